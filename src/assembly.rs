@@ -1,0 +1,411 @@
+//! Global assembly on the structured P2 node grid: the sparsity pattern, parallel assembly of
+//! cell matrices, Dirichlet elimination, and the multigrid transfer operators.
+//!
+//! The pattern is built without sorting: every matrix entry couples a node `p` to `p + o` with
+//! `o` in `[-2,2]^3` (half-grid units), so a row's columns are a 125-bit mask over offsets,
+//! and offsets in mask order are columns in increasing order. The position of a column in a
+//! row is then `row_ptr[p] + popcount(mask_p below bit(o))`: assembly scatters without a
+//! search. Cells of equal index parity share no node, so the eight parity classes are
+//! assembled one after another, each in parallel, with no write conflicts.
+
+use crate::fem::{CellMatrix, CellReference};
+use crate::linalg::csr::Csr;
+use crate::mesh::{block_coords, tet_block_nodes, Mesh, PERMS, TET_EDGES};
+use rayon::prelude::*;
+
+#[inline]
+fn offset_bit(o: [isize; 3]) -> u32 {
+    ((o[2] + 2) * 25 + (o[1] + 2) * 5 + (o[0] + 2)) as u32
+}
+
+/// The P2 sparsity pattern of a mesh with its per-row offset masks.
+pub struct P2Pattern {
+    pub masks: Vec<u128>,
+    pub matrix: Csr,
+}
+
+/// Cells containing half-grid coordinate `p` along an axis of `n` cells.
+fn cells_along(p: usize, n: usize) -> std::ops::Range<usize> {
+    if p % 2 == 1 {
+        p / 2..p / 2 + 1
+    } else {
+        (p / 2).saturating_sub(1)..(p / 2 + 1).min(n)
+    }
+}
+
+impl P2Pattern {
+    pub fn new(mesh: &Mesh, reference: &CellReference) -> Self {
+        // Local masks: for reflection r and block node a, the offsets to its coupled nodes.
+        let mut local = [[0u128; 27]; 8];
+        for (r, lm) in local.iter_mut().enumerate() {
+            for &(a, b) in &reference.pairs[r] {
+                let ba = block_coords(a as usize);
+                let bb = block_coords(b as usize);
+                let o = [bb[0] as isize - ba[0] as isize, bb[1] as isize - ba[1] as isize, bb[2] as isize - ba[2] as isize];
+                lm[a as usize] |= 1u128 << offset_bit(o);
+            }
+        }
+        let d = mesh.p2_dims();
+        let n = mesh.cells();
+        let nn = mesh.n_p2();
+        let masks: Vec<u128> = (0..nn)
+            .into_par_iter()
+            .map(|node| {
+                let p = mesh.p2_coords(node);
+                let mut m = 0u128;
+                for cz in cells_along(p[2], n[2]) {
+                    for cy in cells_along(p[1], n[1]) {
+                        for cx in cells_along(p[0], n[0]) {
+                            let c = [cx, cy, cz];
+                            let b = [p[0] - 2 * cx, p[1] - 2 * cy, p[2] - 2 * cz];
+                            m |= local[Mesh::reflection(c)][crate::mesh::block_index(b)];
+                        }
+                    }
+                }
+                m
+            })
+            .collect();
+        let mut row_ptr = Vec::with_capacity(nn + 1);
+        row_ptr.push(0usize);
+        for m in &masks {
+            row_ptr.push(row_ptr.last().unwrap() + m.count_ones() as usize);
+        }
+        let nnz = *row_ptr.last().unwrap();
+        let mut col_idx = vec![0u32; nnz];
+        // Fill columns in parallel by rows.
+        let stride = [1isize, d[0] as isize, (d[0] * d[1]) as isize];
+        {
+            let chunks = split_by_rows(&mut col_idx, &row_ptr);
+            chunks.into_par_iter().for_each(|(first_row, slice)| {
+                let mut pos = 0;
+                let mut row = first_row;
+                while pos < slice.len() {
+                    let mut m = masks[row];
+                    while m != 0 {
+                        let bit = m.trailing_zeros() as isize;
+                        m &= m - 1;
+                        let o = [bit % 5 - 2, (bit / 5) % 5 - 2, bit / 25 - 2];
+                        let q = row as isize + o[0] * stride[0] + o[1] * stride[1] + o[2] * stride[2];
+                        slice[pos] = q as u32;
+                        pos += 1;
+                    }
+                    row += 1;
+                }
+            });
+        }
+        let vals = vec![0.0; nnz];
+        P2Pattern { masks, matrix: Csr { nrows: nn, ncols: nn, row_ptr, col_idx, vals } }
+    }
+
+    /// Position in `vals` of the entry (row, row + offset).
+    #[inline]
+    pub fn position(&self, row: usize, o: [isize; 3]) -> usize {
+        let bit = offset_bit(o);
+        let below = self.masks[row] & ((1u128 << bit) - 1);
+        self.matrix.row_ptr[row] + below.count_ones() as usize
+    }
+}
+
+/// Split `data` (indexed like a CSR value array) into about 64 chunks of whole rows.
+fn split_by_rows<'a, T>(data: &'a mut [T], row_ptr: &[usize]) -> Vec<(usize, &'a mut [T])> {
+    let nrows = row_ptr.len() - 1;
+    let nchunks = 64.min(nrows.max(1));
+    let mut out = Vec::with_capacity(nchunks);
+    let mut rest = data;
+    let mut start_row = 0;
+    for c in 0..nchunks {
+        let end_row = if c + 1 == nchunks { nrows } else { (nrows * (c + 1)) / nchunks };
+        let len = row_ptr[end_row] - row_ptr[start_row];
+        let (head, tail) = rest.split_at_mut(len);
+        out.push((start_row, head));
+        rest = tail;
+        start_row = end_row;
+    }
+    out
+}
+
+/// A raw pointer that may be shared between the threads of one colour class, whose cells
+/// write to disjoint rows.
+#[derive(Clone, Copy)]
+struct SharedMut(*mut f64);
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+/// Per-cell data needed by the scatter: the offsets between block nodes.
+pub struct Scatter {
+    /// For reflection r: list of (a, b, offset) for coupled pairs.
+    pairs: Vec<Vec<(u8, u8, [i8; 3])>>,
+}
+
+impl Scatter {
+    pub fn new(reference: &CellReference) -> Self {
+        let pairs = (0..8)
+            .map(|r| {
+                reference.pairs[r]
+                    .iter()
+                    .map(|&(a, b)| {
+                        let ba = block_coords(a as usize);
+                        let bb = block_coords(b as usize);
+                        (
+                            a,
+                            b,
+                            [
+                                (bb[0] as i8 - ba[0] as i8),
+                                (bb[1] as i8 - ba[1] as i8),
+                                (bb[2] as i8 - ba[2] as i8),
+                            ],
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        Scatter { pairs }
+    }
+}
+
+/// Assemble `sum over cells` of the cell matrices produced by `cell_matrix(cell, out)` (which
+/// adds into a zeroed 27x27 matrix and returns false to skip the cell) into `vals`, which
+/// has the pattern's layout. Parallel over cells of equal parity.
+pub fn assemble<F>(mesh: &Mesh, pattern: &P2Pattern, scatter: &Scatter, vals: &mut [f64], cells: Option<&[usize]>, cell_matrix: F)
+where
+    F: Fn([usize; 3], &mut CellMatrix) -> bool + Sync,
+{
+    let n = mesh.cells();
+    let ptr = SharedMut(vals.as_mut_ptr());
+    let all: Vec<usize>;
+    let list: &[usize] = match cells {
+        Some(c) => c,
+        None => {
+            all = (0..mesh.n_cells()).collect();
+            &all
+        }
+    };
+    for color in 0..8 {
+        let members: Vec<usize> = list
+            .iter()
+            .copied()
+            .filter(|&ci| {
+                let c = mesh.cell_coords(ci);
+                Mesh::reflection(c) == color
+            })
+            .collect();
+        let _ = n;
+        members.par_chunks(64).for_each(|chunk| {
+            let ptr = ptr;
+            let mut k: Box<CellMatrix> = Box::new([[0.0; 27]; 27]);
+            for &ci in chunk {
+                let c = mesh.cell_coords(ci);
+                for row in k.iter_mut() {
+                    row.fill(0.0);
+                }
+                if !cell_matrix(c, &mut k) {
+                    continue;
+                }
+                let r = Mesh::reflection(c);
+                let mut glob = [0usize; 27];
+                for (l, g) in glob.iter_mut().enumerate() {
+                    *g = mesh.cell_node(c, l);
+                }
+                for &(a, b, o) in &scatter.pairs[r] {
+                    let row = glob[a as usize];
+                    let pos = pattern.position(row, [o[0] as isize, o[1] as isize, o[2] as isize]);
+                    // SAFETY: cells of one parity class share no node, so no two threads write
+                    // the same row; `pos` lies in row `row` of the pattern.
+                    unsafe {
+                        *ptr.0.add(pos) += k[a as usize][b as usize];
+                    }
+                }
+            }
+        });
+    }
+}
+
+/// Dirichlet data: for each node, `Some(value)` if fixed.
+pub struct Dirichlet {
+    pub fixed: Vec<bool>,
+    pub value: Vec<f64>,
+}
+
+impl Dirichlet {
+    pub fn count(&self) -> usize {
+        self.fixed.iter().filter(|&&f| f).count()
+    }
+}
+
+/// Symmetric elimination of Dirichlet nodes: from the raw assembled values `raw` (the
+/// pattern's layout), produce the system matrix (rows and columns of fixed nodes cleared but
+/// for their diagonal, which keeps its value so the scale of the matrix is not disturbed) and
+/// the right-hand side (`b_f = f_f - A_fd u_d`, `b_d = A_dd u_d`).
+pub fn eliminate_dirichlet(a: &Csr, raw: &[f64], load: &[f64], bc: &Dirichlet, vals: &mut [f64], b: &mut [f64]) {
+    vals.copy_from_slice(raw);
+    b.copy_from_slice(load);
+    let n = a.nrows;
+    for i in 0..n {
+        if !bc.fixed[i] {
+            continue;
+        }
+        let ud = bc.value[i];
+        for pos in a.row_ptr[i]..a.row_ptr[i + 1] {
+            let j = a.col_idx[pos] as usize;
+            if j == i {
+                b[i] = raw[pos] * ud;
+                continue;
+            }
+            vals[pos] = 0.0;
+            if !bc.fixed[j] {
+                // symmetric pattern: entry (j, i)
+                let q = a.find(j, i).expect("symmetric pattern");
+                b[j] -= raw[q] * ud;
+                vals[q] = 0.0;
+            }
+        }
+    }
+}
+
+/// Prolongation from P1 (vertices) to P2 on the same mesh: vertex values copied, each edge
+/// midpoint the mean of its two end vertices. Rows of `fixed` P2 nodes are left empty, so
+/// coarse corrections never touch Dirichlet values.
+pub fn prolongation_p1_to_p2(mesh: &Mesh, fixed: &[bool]) -> Csr {
+    let n = mesh.cells();
+    let nn = mesh.n_p2();
+    let mut trip = Vec::with_capacity(2 * nn);
+    for node in 0..nn {
+        if fixed[node] {
+            continue;
+        }
+        let p = mesh.p2_coords(node);
+        if p.iter().all(|&x| x % 2 == 0) {
+            trip.push((node, mesh.p1_index([p[0] / 2, p[1] / 2, p[2] / 2]), 1.0));
+            continue;
+        }
+        // A cell holding the node and the edge of that cell whose midpoint it is.
+        let mut c = [0usize; 3];
+        for k in 0..3 {
+            c[k] = if p[k] % 2 == 1 { p[k] / 2 } else { (p[k] / 2).min(n[k] - 1) };
+        }
+        let b = [p[0] - 2 * c[0], p[1] - 2 * c[1], p[2] - 2 * c[2]];
+        let r = Mesh::reflection(c);
+        let target = crate::mesh::block_index(b);
+        let mut found = None;
+        'outer: for t in 0..6 {
+            let nodes = tet_block_nodes(r, t);
+            for (e, [va, vb]) in TET_EDGES.iter().enumerate() {
+                if nodes[4 + e] == target {
+                    found = Some((nodes[*va], nodes[*vb]));
+                    break 'outer;
+                }
+            }
+        }
+        let (la, lb) = found.expect("every half-grid point is an edge midpoint");
+        for l in [la, lb] {
+            let bb = block_coords(l);
+            let v = [c[0] + bb[0] / 2, c[1] + bb[1] / 2, c[2] + bb[2] / 2];
+            trip.push((node, mesh.p1_index(v), 0.5));
+        }
+    }
+    Csr::from_triplets(nn, mesh.n_p1(), &trip)
+}
+
+/// Prolongation between vertex grids `fine = 2 * coarse` cells per axis: linear interpolation
+/// on the coarse J1 triangulation in index space (each fine vertex is a coarse vertex or the
+/// midpoint of a coarse edge).
+pub fn prolongation_p1_coarse(fine_cells: [usize; 3]) -> Csr {
+    let nc = [fine_cells[0] / 2, fine_cells[1] / 2, fine_cells[2] / 2];
+    let df = [fine_cells[0] + 1, fine_cells[1] + 1, fine_cells[2] + 1];
+    let dc = [nc[0] + 1, nc[1] + 1, nc[2] + 1];
+    let nf = df[0] * df[1] * df[2];
+    let mut trip = Vec::with_capacity(2 * nf);
+    for f in 0..nf {
+        let v = [f % df[0], (f / df[0]) % df[1], f / (df[0] * df[1])];
+        let mut c = [0usize; 3];
+        let mut xi = [0.0f64; 3];
+        for k in 0..3 {
+            c[k] = (v[k] / 2).min(nc[k] - 1);
+            xi[k] = (v[k] as f64 - 2.0 * c[k] as f64) / 2.0;
+        }
+        let r = Mesh::reflection(c);
+        let mut xr = xi;
+        for (k, x) in xr.iter_mut().enumerate() {
+            if (r >> k) & 1 == 1 {
+                *x = 1.0 - *x;
+            }
+        }
+        let mut p = [0usize, 1, 2];
+        p.sort_by(|&a, &b| xr[b].partial_cmp(&xr[a]).unwrap().then(a.cmp(&b)));
+        let t = PERMS.iter().position(|q| *q == p).unwrap();
+        let bary = [1.0 - xr[p[0]], xr[p[0]] - xr[p[1]], xr[p[1]] - xr[p[2]], xr[p[2]]];
+        let nodes = tet_block_nodes(r, t);
+        for vtx in 0..4 {
+            if bary[vtx].abs() < 1e-14 {
+                continue;
+            }
+            let bb = block_coords(nodes[vtx]);
+            let cv = [c[0] + bb[0] / 2, c[1] + bb[1] / 2, c[2] + bb[2] / 2];
+            trip.push((f, cv[0] + dc[0] * (cv[1] + dc[1] * cv[2]), bary[vtx]));
+        }
+    }
+    Csr::from_triplets(nf, dc[0] * dc[1] * dc[2], &trip)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pattern_matches_tet_connectivity() {
+        let mesh = Mesh::uniform([1.0, 1.0, 1.0], [3, 2, 4]);
+        let reference = CellReference::new();
+        let pat = P2Pattern::new(&mesh, &reference);
+        let mut set = std::collections::BTreeSet::new();
+        for ci in 0..mesh.n_cells() {
+            let c = mesh.cell_coords(ci);
+            for t in 0..6 {
+                let nodes = mesh.tet_nodes(c, t);
+                for &a in &nodes {
+                    for &b in &nodes {
+                        set.insert((a, b));
+                    }
+                }
+            }
+        }
+        assert_eq!(set.len(), pat.matrix.nnz());
+        for (a, b) in set {
+            assert!(pat.matrix.find(a, b).is_some());
+        }
+    }
+
+    #[test]
+    fn p1_prolongations_reproduce_linear_functions() {
+        let mesh = Mesh::uniform([1.0, 1.0, 1.0], [4, 2, 4]);
+        let fixed = vec![false; mesh.n_p2()];
+        let p = prolongation_p1_to_p2(&mesh, &fixed);
+        let f = |x: [f64; 3]| 1.0 + 2.0 * x[0] - 3.0 * x[1] + 0.5 * x[2];
+        let d1 = mesh.p1_dims();
+        let coarse: Vec<f64> = (0..mesh.n_p1())
+            .map(|i| {
+                let v = [i % d1[0], (i / d1[0]) % d1[1], i / (d1[0] * d1[1])];
+                f(mesh.p2_point(mesh.p1_to_p2(v)))
+            })
+            .collect();
+        let mut fine = vec![0.0; mesh.n_p2()];
+        p.matvec_serial(&coarse, &mut fine);
+        for (n, v) in fine.iter().enumerate() {
+            assert!((v - f(mesh.p2_point(n))).abs() < 1e-13);
+        }
+        let pc = prolongation_p1_coarse([4, 2, 4]);
+        let cm = Mesh::uniform([1.0, 1.0, 1.0], [2, 1, 2]);
+        let dc = cm.p1_dims();
+        let cvals: Vec<f64> = (0..cm.n_p1())
+            .map(|i| {
+                let v = [i % dc[0], (i / dc[0]) % dc[1], i / (dc[0] * dc[1])];
+                f(cm.p2_point(cm.p1_to_p2(v)))
+            })
+            .collect();
+        let mut fv = vec![0.0; mesh.n_p1()];
+        pc.matvec_serial(&cvals, &mut fv);
+        for (i, v) in fv.iter().enumerate() {
+            let w = [i % d1[0], (i / d1[0]) % d1[1], i / (d1[0] * d1[1])];
+            assert!((v - f(mesh.p2_point(mesh.p1_to_p2(w)))).abs() < 1e-13);
+        }
+    }
+}

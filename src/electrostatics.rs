@@ -1,0 +1,622 @@
+//! The electric potential with the particles in it: div(eps grad phi) = 0 (paper eq. 12),
+//! phi fixed on the electrodes, insulating elsewhere, P2 elements, multigrid-preconditioned CG.
+//!
+//! One solver object per device, with named phases called in order:
+//! `new` (mesh, pattern, particle-free matrix, Dirichlet data, multigrid hierarchy) ->
+//! `set_particles` (local update of the matrix in the cells the particles touch) ->
+//! `solve` (PCG, warm-started from the previous potential) -> `field` (recovered E and
+//! grad|E|^2 at the nodes, evaluation anywhere).
+//!
+//! Permittivities are relative (eps0 enters only the forces). The interface conditions (13)
+//! are the natural conditions of the weak form; cells cut by a particle surface are integrated
+//! by recursive sub-tetrahedra ([`crate::fem::cut_tet_moments`], depth `cut_depth`).
+//!
+//! Dirichlet nodes stay in the system with their row and column cleared (diagonal kept), so
+//! the pattern never changes; the P2 -> P1 prolongation has empty rows there, so the coarse
+//! levels of the multigrid see only free nodes.
+
+use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
+use crate::fem::{self, CellReference, Sphere};
+use crate::linalg::cg::{pcg, CgInfo, CgParams, CgWorkspace, SolveError};
+use crate::linalg::csr::Csr;
+use crate::linalg::multigrid::{Multigrid, MultigridParams};
+use crate::mesh::{AxisLines, Mesh};
+use crate::scenario::{Scenario, Wall};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// Options of the potential solver.
+#[derive(Clone, Debug)]
+pub struct PotentialOptions {
+    /// Relative residual ||b - A phi|| / ||b|| to reach.
+    pub rtol: f64,
+    pub max_iter: usize,
+    /// Recursion depth of the sub-tetrahedra in cells cut by a particle surface.
+    pub cut_depth: u32,
+    pub multigrid: MultigridParams,
+    /// Rebuild the coarse multigrid levels when the particles move (else only the fine level
+    /// is updated; the preconditioner stays SPD and close, so CG still converges).
+    pub rebuild_coarse_on_update: bool,
+}
+
+impl Default for PotentialOptions {
+    fn default() -> Self {
+        PotentialOptions {
+            rtol: 1e-8,
+            max_iter: 200,
+            cut_depth: 3,
+            multigrid: MultigridParams::default(),
+            rebuild_coarse_on_update: false,
+        }
+    }
+}
+
+/// Wall-clock seconds of each set-up phase.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct SetupTimes {
+    pub mesh: f64,
+    pub pattern: f64,
+    pub assembly: f64,
+    pub dirichlet: f64,
+    pub multigrid: f64,
+}
+
+/// What one solve did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SolveReport {
+    pub dofs: usize,
+    pub iterations: usize,
+    pub residual: f64,
+    /// Seconds: matrix update for the particles, CG, field recovery.
+    pub update_seconds: f64,
+    pub solve_seconds: f64,
+    pub recovery_seconds: f64,
+}
+
+/// An electrode as Dirichlet data: an axis-aligned rectangle on a wall and its potential.
+#[derive(Clone, Debug)]
+pub struct ElectrodePatch {
+    pub wall: Wall,
+    pub extent: [[f64; 2]; 3],
+    pub voltage: f64,
+}
+
+/// Error from setting up or solving the potential problem.
+#[derive(Debug, Clone)]
+pub enum FieldError {
+    Input(String),
+    Solve { phase: &'static str, error: String },
+}
+
+impl std::fmt::Display for FieldError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FieldError::Input(s) => write!(f, "{s}"),
+            FieldError::Solve { phase, error } => write!(f, "potential solve failed in {phase}: {error}"),
+        }
+    }
+}
+
+impl std::error::Error for FieldError {}
+
+impl From<SolveError> for FieldError {
+    fn from(e: SolveError) -> Self {
+        FieldError::Solve { phase: "CG", error: e.to_string() }
+    }
+}
+
+/// The mesh of a scenario: uniform lines with the nearest line moved onto every electrode edge.
+pub fn scenario_mesh(sc: &Scenario) -> Result<Mesh, FieldError> {
+    let names = ["x", "y", "z"];
+    let mut axes = Vec::with_capacity(3);
+    for k in 0..3 {
+        let mut targets = vec![];
+        for e in &sc.electrodes {
+            if e.wall.axis() != k {
+                targets.push(e.extent[k][0]);
+                targets.push(e.extent[k][1]);
+            }
+        }
+        let a = AxisLines::snapped(sc.domain.size[k], sc.domain.cells[k], &targets, names[k])
+            .map_err(|m| FieldError::Input(format!("domain.cells: {m}")))?;
+        axes.push(a);
+    }
+    let [x, y, z]: [AxisLines; 3] = axes.try_into().unwrap();
+    Ok(Mesh::new([x, y, z]))
+}
+
+/// Electrode patches of a scenario; refuses what the real solver cannot represent.
+pub fn scenario_electrodes(sc: &Scenario) -> Result<Vec<ElectrodePatch>, FieldError> {
+    if sc.electrodes.is_empty() {
+        return Err(FieldError::Input(
+            "electrodes: none given: the potential problem needs at least one [[electrodes]] entry".into(),
+        ));
+    }
+    for (i, e) in sc.electrodes.iter().enumerate() {
+        if e.phase_deg != 0.0 {
+            return Err(FieldError::Input(format!(
+                "electrodes[{i}].phase = {}: phase-shifted electrodes need the complex (AC) potential solver, \
+                 which this version does not have yet; allowed: 0",
+                e.phase_deg
+            )));
+        }
+    }
+    Ok(sc.electrodes.iter().map(|e| ElectrodePatch { wall: e.wall, extent: e.extent, voltage: e.voltage }).collect())
+}
+
+/// Particles of a scenario as dielectric spheres.
+pub fn scenario_spheres(sc: &Scenario) -> Vec<Sphere> {
+    sc.particles.iter().map(|p| Sphere { center: p.center, radius: p.radius, eps: p.permittivity }).collect()
+}
+
+/// Dirichlet data of electrode patches on the P2 nodes (closed rectangles; grid lines lie on
+/// the electrode edges, so the test is exact up to round-off).
+pub fn electrode_dirichlet(mesh: &Mesh, electrodes: &[ElectrodePatch]) -> Dirichlet {
+    let n = mesh.n_p2();
+    let mut fixed = vec![false; n];
+    let mut value = vec![0.0; n];
+    let size = mesh.size();
+    let tol = 1e-9 * size.iter().cloned().fold(0.0, f64::max);
+    for e in electrodes {
+        let [t0, t1] = e.wall.tangential_axes();
+        for node in mesh.wall_nodes(e.wall) {
+            let x = mesh.p2_point(node);
+            let inside = [t0, t1].iter().all(|&k| x[k] >= e.extent[k][0] - tol && x[k] <= e.extent[k][1] + tol);
+            if inside {
+                fixed[node] = true;
+                value[node] = e.voltage;
+            }
+        }
+    }
+    Dirichlet { fixed, value }
+}
+
+/// The potential solver of one device.
+pub struct Electrostatics {
+    pub mesh: Mesh,
+    pub options: PotentialOptions,
+    pub eps_c: f64,
+    reference: CellReference,
+    scatter: Scatter,
+    pattern: P2Pattern,
+    /// Assembled values without particles (eps_c everywhere), before elimination.
+    base_raw: Vec<f64>,
+    /// Current assembled values (with the particles), before elimination.
+    raw: Vec<f64>,
+    /// The system matrix (Dirichlet eliminated).
+    sys: Csr,
+    bc: Dirichlet,
+    b: Vec<f64>,
+    mg: Multigrid,
+    ws: CgWorkspace,
+    /// Cells whose values differ from `base_raw` (touched by the current particles).
+    touched_cells: Vec<usize>,
+    pub spheres: Vec<Sphere>,
+    /// The potential at the P2 nodes.
+    pub phi: Vec<f64>,
+    pub setup: SetupTimes,
+    solved: bool,
+}
+
+impl Electrostatics {
+    /// Set up the particle-free problem: mesh, pattern, matrix, Dirichlet data, multigrid.
+    pub fn new(mesh: Mesh, eps_c: f64, electrodes: &[ElectrodePatch], options: PotentialOptions) -> Result<Self, FieldError> {
+        Self::new_with_dirichlet(mesh, eps_c, electrodes, &|_| f64::NAN, options)
+    }
+
+    /// As [`Electrostatics::new`], but an electrode whose voltage is NaN takes its nodal
+    /// values from `phi_d(x)` (verification with exact boundary data).
+    pub fn new_with_dirichlet(
+        mesh: Mesh,
+        eps_c: f64,
+        electrodes: &[ElectrodePatch],
+        phi_d: &dyn Fn([f64; 3]) -> f64,
+        options: PotentialOptions,
+    ) -> Result<Self, FieldError> {
+        let mut setup = SetupTimes::default();
+        let t = Instant::now();
+        let reference = CellReference::new();
+        let scatter = Scatter::new(&reference);
+        let pattern = P2Pattern::new(&mesh, &reference);
+        setup.pattern = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let mut base_raw = vec![0.0; pattern.matrix.nnz()];
+        assembly::assemble(&mesh, &pattern, &scatter, &mut base_raw, None, |c, k| {
+            reference.add_constant(Mesh::reflection(c), mesh.cell_widths(c), eps_c, k);
+            true
+        });
+        setup.assembly = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let mut bc = electrode_dirichlet(&mesh, electrodes);
+        for (i, v) in bc.value.iter_mut().enumerate() {
+            if bc.fixed[i] && v.is_nan() {
+                *v = phi_d(mesh.p2_point(i));
+            }
+        }
+        if bc.count() == 0 {
+            return Err(FieldError::Input("electrodes: no mesh node lies on any electrode".into()));
+        }
+        let mut sys = pattern.matrix.clone();
+        let mut b = vec![0.0; mesh.n_p2()];
+        let load = vec![0.0; mesh.n_p2()];
+        assembly::eliminate_dirichlet(&pattern.matrix, &base_raw, &load, &bc, &mut sys.vals, &mut b);
+        setup.dirichlet = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let mg = build_multigrid(&mesh, &sys, &bc, &options.multigrid)?;
+        setup.multigrid = t.elapsed().as_secs_f64();
+
+        let mut phi = vec![0.0; mesh.n_p2()];
+        for (i, p) in phi.iter_mut().enumerate() {
+            if bc.fixed[i] {
+                *p = bc.value[i];
+            }
+        }
+        let n = mesh.n_p2();
+        Ok(Electrostatics {
+            raw: base_raw.clone(),
+            base_raw,
+            sys,
+            bc,
+            b,
+            mg,
+            ws: CgWorkspace::new(n),
+            touched_cells: vec![],
+            spheres: vec![],
+            phi,
+            mesh,
+            options,
+            eps_c,
+            reference,
+            scatter,
+            pattern,
+            setup,
+            solved: false,
+        })
+    }
+
+    /// Set up for a scenario (mesh snapped to its electrodes, its liquid permittivity).
+    pub fn for_scenario(sc: &Scenario, options: PotentialOptions) -> Result<Self, FieldError> {
+        let t = Instant::now();
+        let mesh = scenario_mesh(sc)?;
+        let electrodes = scenario_electrodes(sc)?;
+        let tm = t.elapsed().as_secs_f64();
+        let mut s = Self::new(mesh, sc.fluid.permittivity, &electrodes, options)?;
+        s.setup.mesh = tm;
+        Ok(s)
+    }
+
+    pub fn dofs(&self) -> usize {
+        self.mesh.n_p2()
+    }
+
+    pub fn multigrid_levels(&self) -> Vec<(usize, usize)> {
+        self.mg.levels()
+    }
+
+    pub fn dirichlet(&self) -> &Dirichlet {
+        &self.bc
+    }
+
+    /// Put the particles where they are now: the cells touched by the previous or the new
+    /// spheres are restored from the particle-free matrix and get the new spheres' change.
+    /// Returns seconds spent.
+    pub fn set_particles(&mut self, spheres: &[Sphere]) -> Result<f64, FieldError> {
+        let t = Instant::now();
+        let mut cells: Vec<usize> = self.touched_cells.clone();
+        let new_cells = cells_touching(&self.mesh, spheres);
+        cells.extend_from_slice(&new_cells);
+        cells.sort_unstable();
+        cells.dedup();
+        // Rows of every node of those cells (restoration must cover whole rows).
+        let mut rows: Vec<usize> = Vec::with_capacity(cells.len() * 27);
+        for &ci in &cells {
+            let c = self.mesh.cell_coords(ci);
+            for l in 0..27 {
+                rows.push(self.mesh.cell_node(c, l));
+            }
+        }
+        rows.sort_unstable();
+        rows.dedup();
+        let rp = &self.pattern.matrix.row_ptr;
+        for &r in &rows {
+            let (a, b) = (rp[r], rp[r + 1]);
+            self.raw[a..b].copy_from_slice(&self.base_raw[a..b]);
+        }
+        let (mesh, reference, eps_c, depth) = (&self.mesh, &self.reference, self.eps_c, self.options.cut_depth);
+        assembly::assemble(mesh, &self.pattern, &self.scatter, &mut self.raw, Some(&new_cells), |c, k| {
+            fem::add_sphere_delta(
+                reference,
+                Mesh::reflection(c),
+                mesh.cell_origin(c),
+                mesh.cell_widths(c),
+                eps_c,
+                spheres,
+                depth,
+                k,
+            )
+        });
+        // Eliminate the Dirichlet values row by row on the rows that changed.
+        let a = &self.pattern.matrix;
+        for &i in &rows {
+            eliminate_row(a, &self.raw, &self.bc, i, &mut self.sys.vals, &mut self.b);
+        }
+        self.touched_cells = new_cells;
+        self.spheres = spheres.to_vec();
+        self.mg.fine_values_mut().copy_from_slice(&self.sys.vals);
+        self.mg
+            .refresh(self.options.rebuild_coarse_on_update)
+            .map_err(|e| FieldError::Solve { phase: "multigrid refresh", error: e.to_string() })?;
+        Ok(t.elapsed().as_secs_f64())
+    }
+
+    /// Rebuild the coarse multigrid levels from the current matrix.
+    pub fn rebuild_preconditioner(&mut self) -> Result<f64, FieldError> {
+        let t = Instant::now();
+        self.mg.refresh(true).map_err(|e| FieldError::Solve { phase: "multigrid refresh", error: e.to_string() })?;
+        Ok(t.elapsed().as_secs_f64())
+    }
+
+    /// Solve for the potential; warm-started from the current `phi` when `warm` (the
+    /// previous solution), else from zero in the interior.
+    pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
+        if !warm || !self.solved {
+            for (i, p) in self.phi.iter_mut().enumerate() {
+                *p = if self.bc.fixed[i] { self.bc.value[i] } else { 0.0 };
+            }
+        }
+        let params = CgParams { rtol: self.options.rtol, atol: 0.0, max_iter: self.options.max_iter };
+        let info = pcg(&self.sys, &mut self.mg, &self.b, &mut self.phi, &params, &mut self.ws)?;
+        self.solved = true;
+        Ok(info)
+    }
+
+    /// The recovered field of the current potential.
+    pub fn field(&self) -> FieldSolution<'_> {
+        FieldSolution::recover(&self.mesh, &self.phi)
+    }
+
+    /// Mean relative permittivity of every tetrahedron (cell-major, six per cell).
+    pub fn tet_eps(&self) -> Vec<f64> {
+        let mesh = &self.mesh;
+        (0..mesh.n_cells())
+            .into_par_iter()
+            .flat_map_iter(|ci| {
+                let c = mesh.cell_coords(ci);
+                let (o, h, r) = (mesh.cell_origin(c), mesh.cell_widths(c), Mesh::reflection(c));
+                (0..6).map(move |t| {
+                    let g = fem::tet_geom(h, r, t);
+                    let mut x = [[0.0; 3]; 4];
+                    for v in 0..4 {
+                        for k in 0..3 {
+                            x[v][k] = o[k] + g.corners[v][k] * h[k];
+                        }
+                    }
+                    fem::tet_mean_eps(&x, g.volume, self.eps_c, &self.spheres, self.options.cut_depth)
+                })
+            })
+            .collect()
+    }
+}
+
+/// Row `i` of the eliminated system from the raw values: a fixed row keeps only its
+/// diagonal (and b_i = a_ii u_i); a free row loses its fixed columns (b_i = -sum a_ij u_j).
+fn eliminate_row(a: &Csr, raw: &[f64], bc: &Dirichlet, i: usize, vals: &mut [f64], b: &mut [f64]) {
+    let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+    if bc.fixed[i] {
+        for pos in s..e {
+            let j = a.col_idx[pos] as usize;
+            if j == i {
+                vals[pos] = raw[pos];
+                b[i] = raw[pos] * bc.value[i];
+            } else {
+                vals[pos] = 0.0;
+            }
+        }
+    } else {
+        let mut bi = 0.0;
+        for pos in s..e {
+            let j = a.col_idx[pos] as usize;
+            if bc.fixed[j] {
+                vals[pos] = 0.0;
+                bi -= raw[pos] * bc.value[j];
+            } else {
+                vals[pos] = raw[pos];
+            }
+        }
+        b[i] = bi;
+    }
+}
+
+/// Cells whose box meets any sphere.
+pub fn cells_touching(mesh: &Mesh, spheres: &[Sphere]) -> Vec<usize> {
+    let mut out = vec![];
+    for s in spheres {
+        let mut lo = [0usize; 3];
+        let mut hi = [0usize; 3];
+        for k in 0..3 {
+            let ax = &mesh.axes[k];
+            let a = (s.center[k] - s.radius).max(0.0);
+            let b = (s.center[k] + s.radius).min(ax.length());
+            lo[k] = ax.locate(a).map(|x| x.0).unwrap_or(0);
+            hi[k] = ax.locate(b).map(|x| x.0).unwrap_or(ax.cells() - 1);
+        }
+        for z in lo[2]..=hi[2] {
+            for y in lo[1]..=hi[1] {
+                for x in lo[0]..=hi[0] {
+                    let c = [x, y, z];
+                    if fem::classify_box(mesh.cell_origin(c), mesh.cell_widths(c), s) != fem::Side::Outside {
+                        out.push(mesh.cell_index(c));
+                    }
+                }
+            }
+        }
+    }
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// The multigrid hierarchy: P2 -> P1 on the same mesh -> P1 on meshes coarsened by two along
+/// every axis while the cell counts stay even.
+pub fn build_multigrid(mesh: &Mesh, sys: &Csr, bc: &Dirichlet, params: &MultigridParams) -> Result<Multigrid, FieldError> {
+    let mut ps = vec![assembly::prolongation_p1_to_p2(mesh, &bc.fixed)];
+    let mut cells = mesh.cells();
+    let mut dofs = mesh.n_p1();
+    while cells.iter().all(|&c| c % 2 == 0 && c >= 2) && dofs > params.coarse_max_dofs {
+        ps.push(assembly::prolongation_p1_coarse(cells));
+        cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
+        dofs = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1);
+    }
+    Multigrid::new(sys.clone(), ps, params).map_err(|e| FieldError::Solve { phase: "multigrid set-up", error: e.to_string() })
+}
+
+/// Values at a point.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct PointField {
+    pub point: [f64; 3],
+    /// V
+    pub phi: f64,
+    /// V/m
+    #[serde(rename = "E")]
+    pub e: [f64; 3],
+    pub abs_e: f64,
+    /// V^2/m^3
+    pub grad_e2: [f64; 3],
+}
+
+/// The field of a potential: E = -grad phi recovered as a continuous P2 field by
+/// volume-weighted averaging of the element gradients at every P2 node, and grad|E|^2
+/// recovered the same way from the gradient of |E_rec|^2 (2 (grad E_rec)^T E_rec).
+///
+/// Why recovery: the raw gradient of a P2 potential is linear per element and
+/// discontinuous, and its derivative (needed for grad|E|^2) piecewise constant: averaging at
+/// the nodes of a structured mesh cancels the leading error terms (superconvergence), which
+/// the comparison with the 2D reference measures.
+pub struct FieldSolution<'m> {
+    pub mesh: &'m Mesh,
+    pub phi: Vec<f64>,
+    pub e: Vec<[f64; 3]>,
+    pub grad_e2: Vec<[f64; 3]>,
+}
+
+/// The ten barycentric node positions of a P2 tetrahedron, VTK order.
+fn p2_node_bary() -> [[f64; 4]; 10] {
+    let mut v = [[0.0; 4]; 10];
+    for (i, row) in v.iter_mut().enumerate().take(4) {
+        row[i] = 1.0;
+    }
+    for (e, [a, b]) in crate::mesh::TET_EDGES.iter().enumerate() {
+        v[4 + e][*a] = 0.5;
+        v[4 + e][*b] = 0.5;
+    }
+    v
+}
+
+/// Volume-weighted nodal average of a per-element quantity evaluated at the element's nodes.
+/// `f(cell, tet, geom, nodes, local_node) -> [f64; 3]`.
+fn nodal_average<F>(mesh: &Mesh, f: F) -> Vec<[f64; 3]>
+where
+    F: Fn(&fem::TetGeom, &[usize; 10], usize) -> [f64; 3] + Sync,
+{
+    let n = mesh.n_p2();
+    let mut acc = vec![[0.0f64; 3]; n];
+    let mut wsum = vec![0.0f64; n];
+    // Serial over cells of one parity at a time would allow parallel writes; the work is
+    // O(nodes) and small next to the solve, so a plain loop keeps it simple.
+    for ci in 0..mesh.n_cells() {
+        let c = mesh.cell_coords(ci);
+        let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+        for t in 0..6 {
+            let g = fem::tet_geom(h, r, t);
+            let nodes = mesh.tet_nodes(c, t);
+            for l in 0..10 {
+                let v = f(&g, &nodes, l);
+                let a = &mut acc[nodes[l]];
+                for k in 0..3 {
+                    a[k] += g.volume * v[k];
+                }
+                wsum[nodes[l]] += g.volume;
+            }
+        }
+    }
+    acc.par_iter_mut().zip(wsum.par_iter()).for_each(|(a, &w)| {
+        for x in a.iter_mut() {
+            *x /= w;
+        }
+    });
+    acc
+}
+
+impl<'m> FieldSolution<'m> {
+    pub fn recover(mesh: &'m Mesh, phi: &[f64]) -> Self {
+        let nb = p2_node_bary();
+        let e = nodal_average(mesh, |g, nodes, l| {
+            let gr = fem::p2_grads(g, nb[l]);
+            let mut v = [0.0; 3];
+            for a in 0..10 {
+                for k in 0..3 {
+                    v[k] -= phi[nodes[a]] * gr[a][k];
+                }
+            }
+            v
+        });
+        let e_ref = &e;
+        let grad_e2 = nodal_average(mesh, |g, nodes, l| {
+            // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field.
+            let gr = fem::p2_grads(g, nb[l]);
+            let en = e_ref[nodes[l]];
+            let mut v = [0.0; 3];
+            for a in 0..10 {
+                let ea = e_ref[nodes[a]];
+                let dot = ea[0] * en[0] + ea[1] * en[1] + ea[2] * en[2];
+                for k in 0..3 {
+                    v[k] += 2.0 * dot * gr[a][k];
+                }
+            }
+            v
+        });
+        FieldSolution { mesh, phi: phi.to_vec(), e, grad_e2 }
+    }
+
+    /// phi, E, |E|, grad|E|^2 at a point, by P2 interpolation of the nodal fields.
+    pub fn at(&self, x: [f64; 3]) -> Option<PointField> {
+        let loc = self.mesh.locate(x)?;
+        let nodes = self.mesh.tet_nodes(loc.cell, loc.tet);
+        let w = fem::p2_values(loc.bary);
+        let mut phi = 0.0;
+        let mut e = [0.0; 3];
+        let mut g = [0.0; 3];
+        for a in 0..10 {
+            phi += w[a] * self.phi[nodes[a]];
+            for k in 0..3 {
+                e[k] += w[a] * self.e[nodes[a]][k];
+                g[k] += w[a] * self.grad_e2[nodes[a]][k];
+            }
+        }
+        let abs_e = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+        Some(PointField { point: x, phi, e, abs_e, grad_e2: g })
+    }
+
+    /// The raw element gradient E = -grad phi_h at a point (discontinuous across elements).
+    pub fn raw_e(&self, x: [f64; 3]) -> Option<[f64; 3]> {
+        let loc = self.mesh.locate(x)?;
+        let nodes = self.mesh.tet_nodes(loc.cell, loc.tet);
+        let g = fem::tet_geom(self.mesh.cell_widths(loc.cell), Mesh::reflection(loc.cell), loc.tet);
+        let gr = fem::p2_grads(&g, loc.bary);
+        let mut e = [0.0; 3];
+        for a in 0..10 {
+            for k in 0..3 {
+                e[k] -= self.phi[nodes[a]] * gr[a][k];
+            }
+        }
+        Some(e)
+    }
+
+    /// |E| at the nodes.
+    pub fn abs_e_nodes(&self) -> Vec<f64> {
+        self.e.iter().map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()).collect()
+    }
+}

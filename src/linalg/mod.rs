@@ -1,0 +1,129 @@
+//! Sparse linear algebra for depsim: CSR matrices, a Galerkin triple product,
+//! preconditioned conjugate gradients and a geometric multigrid preconditioner
+//! (Chebyshev-Jacobi smoothing, Galerkin coarse operators, sparse Cholesky on
+//! the coarsest level).
+//!
+//! The module depends only on external crates (`rayon`, `faer`) and on its own
+//! `super::` paths, so the folder can be moved between crates unchanged.
+//!
+//! Parallelism: rayon is used for matvecs, smoother sweeps and vector
+//! operations on large levels only; below [`PAR_MIN_ROWS`] rows the serial code
+//! is faster than the fork/join overhead.  Every parallel kernel computes each
+//! output entry exactly as its serial counterpart (reductions use a fixed
+//! blocking), so results do not depend on the thread count or scheduling.
+
+pub mod cg;
+pub mod csr;
+pub mod multigrid;
+
+pub use cg::{
+    pcg, CgInfo, CgParams, CgWorkspace, Identity, Jacobi, LinOp, Preconditioner, SolveError,
+};
+pub use csr::{Csr, Ptap};
+pub use multigrid::{MgError, Multigrid, MultigridParams};
+
+use rayon::prelude::*;
+
+/// Vectors / matrices with fewer rows than this are processed serially.
+pub const PAR_MIN_ROWS: usize = 20_000;
+
+/// Number of fixed blocks used by the deterministic parallel reductions.
+const RED_BLOCKS: usize = 64;
+
+#[inline]
+pub(crate) fn use_par(n: usize) -> bool {
+    n >= PAR_MIN_ROWS && rayon::current_num_threads() > 1
+}
+
+/// Rows per parallel task: a few tasks per thread for load balance, but big
+/// enough that rayon's per-task overhead is negligible.
+#[inline]
+pub(crate) fn par_chunk(n: usize) -> usize {
+    let t = rayon::current_num_threads().max(1);
+    n.div_ceil(8 * t).max(2048)
+}
+
+#[inline]
+fn dot_serial(a: &[f64], b: &[f64]) -> f64 {
+    // Four independent accumulators: better pipelining, fixed summation order.
+    let mut s = [0.0f64; 4];
+    let mut ca = a.chunks_exact(4);
+    let mut cb = b.chunks_exact(4);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        s[0] += x[0] * y[0];
+        s[1] += x[1] * y[1];
+        s[2] += x[2] * y[2];
+        s[3] += x[3] * y[3];
+    }
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        s[0] += x * y;
+    }
+    (s[0] + s[1]) + (s[2] + s[3])
+}
+
+/// Dot product; parallel on long vectors with a fixed blocking, so the result
+/// is bit-for-bit reproducible whatever the thread count.
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let n = a.len();
+    if !use_par(n) {
+        return dot_serial(a, b);
+    }
+    let chunk = n.div_ceil(RED_BLOCKS);
+    let mut part = [0.0f64; RED_BLOCKS];
+    part.par_iter_mut()
+        .zip(a.par_chunks(chunk).zip(b.par_chunks(chunk)))
+        .for_each(|(p, (x, y))| *p = dot_serial(x, y));
+    part.iter().sum()
+}
+
+pub(crate) fn norm2(a: &[f64]) -> f64 {
+    dot(a, a).sqrt()
+}
+
+/// Applies `f(i, a_i, b_i)` elementwise over two equally long mutable slices
+/// (parallel on long vectors).
+pub(crate) fn zip2_mut<F>(a: &mut [f64], b: &mut [f64], f: F)
+where
+    F: Fn(usize, &mut f64, &mut f64) + Sync,
+{
+    assert_eq!(a.len(), b.len());
+    let n = a.len();
+    if !use_par(n) {
+        for (i, (x, y)) in a.iter_mut().zip(b.iter_mut()).enumerate() {
+            f(i, x, y);
+        }
+        return;
+    }
+    let chunk = par_chunk(n);
+    a.par_chunks_mut(chunk)
+        .zip(b.par_chunks_mut(chunk))
+        .enumerate()
+        .for_each(|(c, (xa, xb))| {
+            let off = c * chunk;
+            for (k, (x, y)) in xa.iter_mut().zip(xb.iter_mut()).enumerate() {
+                f(off + k, x, y);
+            }
+        });
+}
+
+/// Applies `f(i, a_i)` elementwise (parallel on long vectors).
+pub(crate) fn map_mut<F>(a: &mut [f64], f: F)
+where
+    F: Fn(usize, &mut f64) + Sync,
+{
+    let n = a.len();
+    if !use_par(n) {
+        for (i, x) in a.iter_mut().enumerate() {
+            f(i, x);
+        }
+        return;
+    }
+    let chunk = par_chunk(n);
+    a.par_chunks_mut(chunk).enumerate().for_each(|(c, xa)| {
+        let off = c * chunk;
+        for (k, x) in xa.iter_mut().enumerate() {
+            f(off + k, x);
+        }
+    });
+}

@@ -1,0 +1,599 @@
+//! Geometric multigrid preconditioner (symmetric V-cycle) for SPD systems.
+//!
+//! Design choices:
+//! * **Galerkin coarse operators** `A_{l+1} = P_l^T A_l P_l`: the coarse
+//!   operators are built algebraically from the fine matrix rather than
+//!   rediscretised, so they see the dielectric coefficient exactly as the
+//!   fine matrix does (including jumps across material interfaces that do not
+//!   align with coarse cells) and the two-grid correction is an A-orthogonal
+//!   projection.  That is what keeps the iteration count robust to
+//!   permittivity contrasts.
+//! * **Chebyshev-Jacobi smoothing**: a fixed polynomial in `D^{-1} A` that
+//!   damps the eigenvalues in `[lambda_max / eig_ratio, 1.1 lambda_max]`.  It
+//!   needs only matvecs and vector updates (fully parallel, unlike
+//!   Gauss-Seidel), has no damping parameter to tune beyond the spectral
+//!   estimate, and is a *symmetric* operator, so equal pre- and
+//!   post-smoothing give a symmetric positive definite V-cycle that is a
+//!   valid CG preconditioner.
+//! * **Sparse Cholesky (faer) on the coarsest level**: an exact coarse solve
+//!   (keeps the V-cycle symmetric and removes the coarse error completely);
+//!   the symbolic analysis (AMD ordering, elimination tree) is done once and
+//!   only the numeric factorisation is redone when the matrix values change.
+
+use super::cg::Preconditioner;
+use super::csr::{Csr, Ptap};
+use super::{dot, map_mut, norm2, par_chunk, use_par, zip2_mut};
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, LltRef, SymbolicCholesky, SymmetricOrdering,
+};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::{Conj, MatMut, Par, Side};
+use rayon::prelude::*;
+use std::fmt;
+use std::time::Instant;
+
+#[derive(Clone, Debug)]
+pub struct MultigridParams {
+    /// Degree of the Chebyshev polynomial (= matvecs per smoothing pass).
+    pub smoother_degree: usize,
+    /// Smoothing passes before / after the coarse correction.  Must be equal
+    /// (and >= 1) so that the V-cycle is symmetric.
+    pub pre_smooth: usize,
+    pub post_smooth: usize,
+    /// A level with at most this many dofs is solved directly.
+    pub coarse_max_dofs: usize,
+    /// Smoothing interval is `[lambda_max / eig_ratio, 1.1 lambda_max]`.
+    pub eig_ratio: f64,
+    /// Lanczos steps for the estimate of `lambda_max(D^{-1} A)`.
+    pub eig_iters: usize,
+}
+
+impl Default for MultigridParams {
+    fn default() -> Self {
+        MultigridParams {
+            smoother_degree: 2,
+            pre_smooth: 1,
+            post_smooth: 1,
+            coarse_max_dofs: 3000,
+            eig_ratio: 15.0,
+            eig_iters: 12,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub enum MgError {
+    InvalidParams(String),
+    /// Matrix / prolongation dimensions do not fit together.
+    Shape { level: usize, msg: String },
+    /// A diagonal entry `<= 0` (matrix not SPD, or a Dirichlet row left empty).
+    NonPositiveDiagonal { level: usize, row: usize, value: f64 },
+    /// Coarse-level sparse Cholesky failed (matrix not SPD).
+    Cholesky { level: usize, msg: String },
+}
+
+impl fmt::Display for MgError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            MgError::InvalidParams(m) => write!(f, "multigrid: invalid parameters: {m}"),
+            MgError::Shape { level, msg } => write!(f, "multigrid level {level}: {msg}"),
+            MgError::NonPositiveDiagonal { level, row, value } => write!(
+                f,
+                "multigrid level {level}: diagonal entry of row {row} is {value} (matrix not SPD)"
+            ),
+            MgError::Cholesky { level, msg } => write!(
+                f,
+                "multigrid level {level}: coarse Cholesky factorisation failed: {msg}"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for MgError {}
+
+struct Level {
+    a: Csr,
+    inv_diag: Vec<f64>,
+    /// Chebyshev interval centre and half width.
+    theta: f64,
+    delta: f64,
+    lambda_max: f64,
+    /// Transfer to the next coarser level (absent on the coarsest).
+    transfer: Option<Transfer>,
+}
+
+struct Transfer {
+    p: Csr,
+    /// Restriction `P^T`, stored explicitly so that it is a row-parallel matvec.
+    pt: Csr,
+    ptap: Ptap,
+}
+
+/// Per-level vectors, allocated once.  Level 0 uses the caller's `r` and `z`
+/// as right-hand side and solution, so its `b` and `x` stay empty.
+struct Work {
+    b: Vec<f64>,
+    x: Vec<f64>,
+    r: Vec<f64>,
+    d: Vec<f64>,
+    dn: Vec<f64>,
+}
+
+struct Coarse {
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+    symbolic: SymbolicCholesky<usize>,
+    l_vals: Vec<f64>,
+    stack: MemBuffer,
+}
+
+impl Coarse {
+    fn new(a: &Csr, level: usize) -> Result<Coarse, MgError> {
+        let n = a.nrows;
+        // The matrix is symmetric, so its CSR arrays are also its CSC arrays.
+        let col_ptr = a.row_ptr.clone();
+        let row_idx: Vec<usize> = a.col_idx.iter().map(|&c| c as usize).collect();
+        let sym = SymbolicSparseColMatRef::new_checked(n, n, &col_ptr, None, &row_idx);
+        let symbolic = factorize_symbolic_cholesky(
+            sym,
+            Side::Lower,
+            SymmetricOrdering::Amd,
+            Default::default(),
+        )
+        .map_err(|e| MgError::Cholesky {
+            level,
+            msg: format!("{e:?}"),
+        })?;
+        let req = StackReq::any_of(&[
+            symbolic.factorize_numeric_llt_scratch::<f64>(Par::Seq, Default::default()),
+            symbolic.solve_in_place_scratch::<f64>(1, Par::Seq),
+        ]);
+        let l_vals = vec![0.0; symbolic.len_val()];
+        let mut c = Coarse {
+            col_ptr,
+            row_idx,
+            symbolic,
+            l_vals,
+            stack: MemBuffer::new(req),
+        };
+        c.factorize(a, level)?;
+        Ok(c)
+    }
+
+    /// Numeric factorisation (the symbolic part is reused).
+    fn factorize(&mut self, a: &Csr, level: usize) -> Result<(), MgError> {
+        let n = a.nrows;
+        let sym = SymbolicSparseColMatRef::new_checked(n, n, &self.col_ptr, None, &self.row_idx);
+        let mat = SparseColMatRef::new(sym, &a.vals);
+        self.symbolic
+            .factorize_numeric_llt::<f64>(
+                &mut self.l_vals,
+                mat,
+                Side::Lower,
+                Default::default(),
+                Par::Seq,
+                MemStack::new(&mut self.stack),
+                Default::default(),
+            )
+            .map_err(|e| MgError::Cholesky {
+                level,
+                msg: format!("{e:?}"),
+            })?;
+        Ok(())
+    }
+
+    fn solve(&mut self, b: &[f64], x: &mut [f64]) {
+        x.copy_from_slice(b);
+        let n = x.len();
+        let rhs = MatMut::from_column_major_slice_mut(x, n, 1);
+        LltRef::<usize, f64>::new(&self.symbolic, &self.l_vals).solve_in_place_with_conj(
+            Conj::No,
+            rhs,
+            Par::Seq,
+            MemStack::new(&mut self.stack),
+        );
+    }
+}
+
+pub struct Multigrid {
+    levels: Vec<Level>,
+    work: Vec<Work>,
+    coarse: Coarse,
+    params: MultigridParams,
+    setup_seconds: f64,
+}
+
+/// Deterministic pseudo-random numbers in [-1, 1) (splitmix64), for the
+/// Lanczos start vector: it must contain all eigencomponents, which a smooth
+/// vector such as all-ones does not.
+fn pseudo_random(i: usize) -> f64 {
+    let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+}
+
+/// Largest eigenvalue of the symmetric tridiagonal matrix (alpha, beta) by
+/// Sturm-sequence bisection.
+fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
+    let k = alpha.len();
+    let off = |i: usize| if i < beta.len() { beta[i].abs() } else { 0.0 };
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    for i in 0..k {
+        let r = off(i) + if i > 0 { off(i - 1) } else { 0.0 };
+        lo = lo.min(alpha[i] - r);
+        hi = hi.max(alpha[i] + r);
+    }
+    // Number of eigenvalues < x.
+    let count_below = |x: f64| -> usize {
+        let mut c = 0;
+        let mut q = 1.0;
+        for i in 0..k {
+            let b2 = if i > 0 { beta[i - 1] * beta[i - 1] } else { 0.0 };
+            q = alpha[i] - x - if i > 0 { b2 / q } else { 0.0 };
+            if q == 0.0 {
+                q = -f64::EPSILON * (x.abs() + 1.0);
+            }
+            if q < 0.0 {
+                c += 1;
+            }
+        }
+        c
+    };
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if mid <= lo || mid >= hi {
+            break;
+        }
+        if count_below(mid) == k {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    hi
+}
+
+/// Estimate of `lambda_max(D^{-1} A)` by `iters` Lanczos steps on the
+/// symmetric similar matrix `D^{-1/2} A D^{-1/2}`.  The Ritz value is a lower
+/// bound that converges fast for the extreme eigenvalue; the Chebyshev
+/// interval adds a 10% margin.  It is also capped by the Gershgorin bound.
+fn estimate_lambda_max(a: &Csr, inv_diag: &[f64], iters: usize) -> f64 {
+    let n = a.nrows;
+    let gersh = (0..n)
+        .map(|i| a.row_vals(i).iter().map(|v| v.abs()).sum::<f64>() * inv_diag[i])
+        .fold(0.0, f64::max);
+    if n == 0 {
+        return 1.0;
+    }
+    let s: Vec<f64> = inv_diag.iter().map(|d| d.sqrt()).collect();
+    let mut v: Vec<f64> = (0..n).map(pseudo_random).collect();
+    let nv = norm2(&v);
+    v.iter_mut().for_each(|x| *x /= nv);
+    let mut v_old = vec![0.0; n];
+    let mut t = vec![0.0; n];
+    let mut w = vec![0.0; n];
+    let mut alpha = Vec::with_capacity(iters);
+    let mut beta: Vec<f64> = Vec::with_capacity(iters);
+    for j in 0..iters.max(1).min(n) {
+        // w = D^{-1/2} A D^{-1/2} v - beta_{j-1} v_old
+        map_mut(&mut t, |i, ti| *ti = s[i] * v[i]);
+        a.matvec(&t, &mut w);
+        let bprev = if j > 0 { beta[j - 1] } else { 0.0 };
+        map_mut(&mut w, |i, wi| *wi = s[i] * *wi - bprev * v_old[i]);
+        let al = dot(&w, &v);
+        map_mut(&mut w, |i, wi| *wi -= al * v[i]);
+        alpha.push(al);
+        let b = norm2(&w);
+        if !(b > 1e-12 * al.abs()) {
+            break; // invariant subspace found: the Ritz values are exact
+        }
+        beta.push(b);
+        std::mem::swap(&mut v_old, &mut v);
+        map_mut(&mut v, |i, vi| *vi = w[i] / b);
+    }
+    beta.truncate(alpha.len().saturating_sub(1));
+    let ritz = tridiag_max_eig(&alpha, &beta);
+    // 1.1 * ritz is the top of the smoothing interval; never beyond Gershgorin.
+    ritz.min(gersh / 1.1)
+}
+
+fn inverse_diagonal(a: &Csr, level: usize) -> Result<Vec<f64>, MgError> {
+    let d = a.diagonal();
+    let mut inv = Vec::with_capacity(d.len());
+    for (row, &value) in d.iter().enumerate() {
+        if !(value > 0.0) || !value.is_finite() {
+            return Err(MgError::NonPositiveDiagonal { level, row, value });
+        }
+        inv.push(1.0 / value);
+    }
+    Ok(inv)
+}
+
+impl Level {
+    fn setup_smoother(&mut self, level: usize, params: &MultigridParams) -> Result<(), MgError> {
+        self.inv_diag = inverse_diagonal(&self.a, level)?;
+        self.lambda_max = estimate_lambda_max(&self.a, &self.inv_diag, params.eig_iters);
+        let hi = 1.1 * self.lambda_max;
+        let lo = self.lambda_max / params.eig_ratio;
+        self.theta = 0.5 * (hi + lo);
+        self.delta = 0.5 * (hi - lo);
+        Ok(())
+    }
+
+    /// `d = D^{-1} r / theta; x (+)= d`: first Chebyshev step.
+    fn cheb_first(&self, r: &[f64], d: &mut [f64], x: &mut [f64], x_zero: bool) {
+        let (inv, c) = (&self.inv_diag, 1.0 / self.theta);
+        if x_zero {
+            zip2_mut(d, x, |i, di, xi| {
+                *di = c * inv[i] * r[i];
+                *xi = *di;
+            });
+        } else {
+            zip2_mut(d, x, |i, di, xi| {
+                *di = c * inv[i] * r[i];
+                *xi += *di;
+            });
+        }
+    }
+
+    /// One fused Chebyshev step, row by row: `r -= A d; dn = c1 d + c2 D^{-1} r;
+    /// x += dn` (one pass over the matrix and the vectors).
+    fn cheb_step(&self, d: &[f64], dn: &mut [f64], r: &mut [f64], x: &mut [f64], c1: f64, c2: f64) {
+        let n = self.a.nrows;
+        let inv = &self.inv_diag;
+        let row = |i: usize, ri: &mut f64, dni: &mut f64, xi: &mut f64| {
+            *ri -= self.a.row_dot(i, d);
+            *dni = c1 * d[i] + c2 * inv[i] * *ri;
+            *xi += *dni;
+        };
+        if !use_par(n) {
+            for (i, ((ri, dni), xi)) in r.iter_mut().zip(dn.iter_mut()).zip(x.iter_mut()).enumerate() {
+                row(i, ri, dni, xi);
+            }
+            return;
+        }
+        let chunk = par_chunk(n);
+        r.par_chunks_mut(chunk)
+            .zip(dn.par_chunks_mut(chunk))
+            .zip(x.par_chunks_mut(chunk))
+            .enumerate()
+            .for_each(|(c, ((rb, db), xb))| {
+                let off = c * chunk;
+                for (k, ((ri, dni), xi)) in rb.iter_mut().zip(db.iter_mut()).zip(xb.iter_mut()).enumerate() {
+                    row(off + k, ri, dni, xi);
+                }
+            });
+    }
+
+    /// `passes` applications of the degree-`degree` Chebyshev smoother.
+    /// On entry `r = b - A x` (`x` is ignored and overwritten when `x_zero`);
+    /// on exit `r` is the new residual if `need_residual`.
+    #[allow(clippy::too_many_arguments)]
+    fn smooth(
+        &self,
+        x: &mut [f64],
+        r: &mut [f64],
+        d: &mut Vec<f64>,
+        dn: &mut Vec<f64>,
+        passes: usize,
+        degree: usize,
+        mut x_zero: bool,
+        need_residual: bool,
+    ) {
+        let sigma = self.theta / self.delta;
+        for pass in 0..passes {
+            self.cheb_first(r, d, x, x_zero);
+            x_zero = false;
+            let mut rho_old = 1.0 / sigma;
+            for _ in 1..degree {
+                let rho = 1.0 / (2.0 * sigma - rho_old);
+                self.cheb_step(d, dn, r, x, rho * rho_old, 2.0 * rho / self.delta);
+                std::mem::swap(d, dn);
+                rho_old = rho;
+            }
+            if pass + 1 < passes || need_residual {
+                let (a, dd) = (&self.a, &**d);
+                map_mut(r, |i, ri| *ri -= a.row_dot(i, dd));
+            }
+        }
+    }
+}
+
+/// One V-cycle on `levels` (the first is the current one) for `A x = b`,
+/// starting from `x = 0`.
+fn vcycle(
+    levels: &[Level],
+    work: &mut [Work],
+    coarse: &mut Coarse,
+    params: &MultigridParams,
+    b: &[f64],
+    x: &mut [f64],
+) {
+    if levels.len() == 1 {
+        coarse.solve(b, x);
+        return;
+    }
+    let lev = &levels[0];
+    let tr = lev.transfer.as_ref().expect("non-coarsest level has a transfer");
+    let (w, rest) = work.split_first_mut().unwrap();
+    let (r, d, dn) = (&mut w.r, &mut w.d, &mut w.dn);
+    // Pre-smoothing from x = 0 (so r = b), ending with the residual.
+    r.copy_from_slice(b);
+    lev.smooth(x, r, d, dn, params.pre_smooth, params.smoother_degree, true, true);
+    // Coarse-grid correction: x += P A_c^{-1} P^T r (approximately, recursively).
+    let next = &mut rest[0];
+    tr.pt.matvec(r, &mut next.b);
+    let nb = std::mem::take(&mut next.b);
+    let mut nx = std::mem::take(&mut next.x);
+    vcycle(&levels[1..], rest, coarse, params, &nb, &mut nx);
+    tr.p.matvec_add(&nx, x);
+    rest[0].b = nb;
+    rest[0].x = nx;
+    // Post-smoothing: the same symmetric polynomial smoother.
+    {
+        let a = &lev.a;
+        let xx = &*x;
+        map_mut(r, |i, ri| *ri = b[i] - a.row_dot(i, xx));
+    }
+    lev.smooth(x, r, d, dn, params.post_smooth, params.smoother_degree, false, false);
+}
+
+impl Multigrid {
+    /// a0: fine matrix (SPD, Dirichlet rows already eliminated).
+    /// `prolongations[l]`: `n_l x n_{l+1}` (level l+1 coarser).  Builds the
+    /// Galerkin hierarchy, the Chebyshev-Jacobi smoothers and the coarse
+    /// Cholesky factorisation; stops using prolongations once a level has at
+    /// most `coarse_max_dofs` dofs.
+    pub fn new(
+        a0: Csr,
+        prolongations: Vec<Csr>,
+        params: &MultigridParams,
+    ) -> Result<Multigrid, MgError> {
+        let t0 = Instant::now();
+        if params.pre_smooth != params.post_smooth || params.pre_smooth == 0 {
+            return Err(MgError::InvalidParams(format!(
+                "pre_smooth ({}) and post_smooth ({}) must be equal and >= 1 for a symmetric V-cycle",
+                params.pre_smooth, params.post_smooth
+            )));
+        }
+        if params.smoother_degree == 0 {
+            return Err(MgError::InvalidParams("smoother_degree must be >= 1".into()));
+        }
+        if !(params.eig_ratio > 1.0) {
+            return Err(MgError::InvalidParams("eig_ratio must be > 1".into()));
+        }
+        if a0.nrows != a0.ncols {
+            return Err(MgError::Shape {
+                level: 0,
+                msg: format!("matrix is {} x {}, not square", a0.nrows, a0.ncols),
+            });
+        }
+        let mut levels = vec![Level {
+            a: a0,
+            inv_diag: Vec::new(),
+            theta: 0.0,
+            delta: 0.0,
+            lambda_max: 0.0,
+            transfer: None,
+        }];
+        for (l, p) in prolongations.into_iter().enumerate() {
+            let a = &levels[l].a;
+            if a.nrows <= params.coarse_max_dofs {
+                break;
+            }
+            if p.nrows != a.nrows {
+                return Err(MgError::Shape {
+                    level: l,
+                    msg: format!(
+                        "prolongation has {} rows but the level has {} dofs",
+                        p.nrows, a.nrows
+                    ),
+                });
+            }
+            let (ptap, ac) = Ptap::new(a, &p);
+            let pt = p.transpose();
+            levels[l].transfer = Some(Transfer { p, pt, ptap });
+            levels.push(Level {
+                a: ac,
+                inv_diag: Vec::new(),
+                theta: 0.0,
+                delta: 0.0,
+                lambda_max: 0.0,
+                transfer: None,
+            });
+        }
+        let nl = levels.len();
+        for (l, lev) in levels.iter_mut().enumerate().take(nl - 1) {
+            lev.setup_smoother(l, params)?;
+        }
+        let coarse = Coarse::new(&levels[nl - 1].a, nl - 1)?;
+        let work = levels
+            .iter()
+            .enumerate()
+            .map(|(l, lev)| {
+                let n = lev.a.nrows;
+                let (nbx, nw) = if l == 0 { (0, n) } else if l + 1 == nl { (n, 0) } else { (n, n) };
+                Work {
+                    b: vec![0.0; nbx],
+                    x: vec![0.0; nbx],
+                    r: vec![0.0; nw],
+                    d: vec![0.0; nw],
+                    dn: vec![0.0; nw],
+                }
+            })
+            .collect();
+        Ok(Multigrid {
+            levels,
+            work,
+            coarse,
+            params: params.clone(),
+            setup_seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// The level-0 matrix (the operator for CG).
+    pub fn fine(&self) -> &Csr {
+        &self.levels[0].a
+    }
+
+    /// Fine matrix values (same pattern); call [`Multigrid::refresh`] after
+    /// changing them.
+    pub fn fine_values_mut(&mut self) -> &mut [f64] {
+        &mut self.levels[0].a.vals
+    }
+
+    /// After the fine values changed: new fine diagonal and eigenvalue
+    /// estimate; with `rebuild_coarse`, also the Galerkin numeric phases, the
+    /// coarse smoothers and the numeric Cholesky refactorisation (symbolic
+    /// parts reused).  Without it the coarse levels keep the old operators:
+    /// still a valid SPD preconditioner, just a less accurate one.
+    pub fn refresh(&mut self, rebuild_coarse: bool) -> Result<(), MgError> {
+        let nl = self.levels.len();
+        if nl == 1 {
+            return self.coarse.factorize(&self.levels[0].a, 0);
+        }
+        self.levels[0].setup_smoother(0, &self.params)?;
+        if !rebuild_coarse {
+            return Ok(());
+        }
+        for l in 0..nl - 1 {
+            let (left, right) = self.levels.split_at_mut(l + 1);
+            let fine = &left[l];
+            let tr = fine.transfer.as_ref().unwrap();
+            tr.ptap.numeric(&fine.a, &tr.p, &mut right[0].a);
+            if l + 1 < nl - 1 {
+                right[0].setup_smoother(l + 1, &self.params)?;
+            }
+        }
+        self.coarse.factorize(&self.levels[nl - 1].a, nl - 1)
+    }
+
+    /// `(dofs, nnz)` per level, finest first.
+    pub fn levels(&self) -> Vec<(usize, usize)> {
+        self.levels.iter().map(|l| (l.a.nrows, l.a.nnz())).collect()
+    }
+
+    /// Estimated `lambda_max(D^{-1} A)` per smoothed level (for reports).
+    pub fn lambda_max(&self) -> Vec<f64> {
+        let nl = self.levels.len();
+        self.levels[..nl - 1].iter().map(|l| l.lambda_max).collect()
+    }
+
+    /// Wall time of [`Multigrid::new`].
+    pub fn setup_seconds(&self) -> f64 {
+        self.setup_seconds
+    }
+}
+
+impl Preconditioner for Multigrid {
+    /// `z = V-cycle(r)`: one symmetric V-cycle with zero initial guess.
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        assert_eq!(r.len(), self.levels[0].a.nrows);
+        assert_eq!(z.len(), r.len());
+        vcycle(&self.levels, &mut self.work, &mut self.coarse, &self.params, r, z);
+    }
+}

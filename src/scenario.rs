@@ -1,0 +1,2106 @@
+//! Scenario files: TOML in SI units (SPEC section 4), parsed into typed structs and validated
+//! completely before any work is done (SPEC section 7).
+//!
+//! The file is parsed with `toml` into a plain table and walked by hand, not through a serde
+//! derive, so that every refusal names the full key path (`particles[1].radius`), the value found
+//! and what is allowed, in one line:
+//!
+//! ```text
+//! scenario.toml: particles[1].radius = -0.001: must be a finite number > 0 (m)
+//! ```
+//!
+//! Checks, in order: TOML syntax (with the line number), unknown keys (with the closest known
+//! key), types and ranges of every value, then the cross-checks that need the whole scenario:
+//! electrodes that touch with different potentials, particles that leave the box, overlap each
+//! other or are too small for the mesh, walls listed twice.
+
+use serde::Serialize;
+use std::fmt;
+use std::path::Path;
+use toml::{Table, Value};
+
+/// Largest box edge accepted (m): depsim models microfluidic devices.
+const MAX_SIZE: f64 = 1.0;
+/// Largest number of cells along one axis.
+const MAX_CELLS_AXIS: i64 = 512;
+/// Largest total number of cells. A P2 mesh has about 8 nodes per cell, each carrying three
+/// velocity components and a potential, plus the Stokes, potential and DLM systems: beyond this
+/// the run no longer fits in a workstation's memory.
+const MAX_CELLS_TOTAL: usize = 4_000_000;
+/// Largest electrode voltage magnitude accepted (V).
+const MAX_VOLTAGE: f64 = 1.0e6;
+
+// ---------------------------------------------------------------------------------------------
+// Types
+// ---------------------------------------------------------------------------------------------
+
+/// One of the six walls of the box `[0,Lx] x [0,Ly] x [0,Lz]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+pub enum Wall {
+    #[serde(rename = "x-")]
+    XMinus,
+    #[serde(rename = "x+")]
+    XPlus,
+    #[serde(rename = "y-")]
+    YMinus,
+    #[serde(rename = "y+")]
+    YPlus,
+    #[serde(rename = "z-")]
+    ZMinus,
+    #[serde(rename = "z+")]
+    ZPlus,
+}
+
+impl Wall {
+    /// All walls, in the order x-, x+, y-, y+, z-, z+.
+    pub const ALL: [Wall; 6] = [
+        Wall::XMinus,
+        Wall::XPlus,
+        Wall::YMinus,
+        Wall::YPlus,
+        Wall::ZMinus,
+        Wall::ZPlus,
+    ];
+
+    /// The axis normal to the wall: 0, 1, 2 for x, y, z.
+    pub fn axis(self) -> usize {
+        match self {
+            Wall::XMinus | Wall::XPlus => 0,
+            Wall::YMinus | Wall::YPlus => 1,
+            Wall::ZMinus | Wall::ZPlus => 2,
+        }
+    }
+
+    /// True for the walls at the upper end of their axis (x+, y+, z+).
+    pub fn is_upper(self) -> bool {
+        matches!(self, Wall::XPlus | Wall::YPlus | Wall::ZPlus)
+    }
+
+    /// The name used in scenario files: "x-", "x+", ...
+    pub fn name(self) -> &'static str {
+        match self {
+            Wall::XMinus => "x-",
+            Wall::XPlus => "x+",
+            Wall::YMinus => "y-",
+            Wall::YPlus => "y+",
+            Wall::ZMinus => "z-",
+            Wall::ZPlus => "z+",
+        }
+    }
+
+    /// The two axes lying in the wall, in increasing order.
+    pub fn tangential_axes(self) -> [usize; 2] {
+        match self.axis() {
+            0 => [1, 2],
+            1 => [0, 2],
+            _ => [0, 1],
+        }
+    }
+
+    /// Parses "x-", "x+", ..., "z+"; anything else is `None`.
+    pub fn parse(s: &str) -> Option<Wall> {
+        Wall::ALL.into_iter().find(|w| w.name() == s)
+    }
+}
+
+impl fmt::Display for Wall {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The box and its mesh.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Domain {
+    /// Lx, Ly, Lz (m).
+    pub size: [f64; 3],
+    /// nx, ny, nz hexahedral cells.
+    pub cells: [usize; 3],
+}
+
+/// The suspending liquid.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Fluid {
+    /// kg/m^3.
+    pub density: f64,
+    /// Pa s.
+    pub viscosity: f64,
+    /// Relative permittivity eps_c.
+    pub permittivity: f64,
+    /// S/m.
+    pub conductivity: f64,
+}
+
+/// The applied field.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FieldConfig {
+    /// Hz; 0 = DC.
+    pub frequency: f64,
+}
+
+/// A rectangular electrode on a wall, at a fixed (RMS) potential.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Electrode {
+    pub wall: Wall,
+    /// `extent[axis] = [lo, hi]` (m). Along the wall normal `lo == hi ==` the wall coordinate
+    /// (0 or `size[axis]`); a tangential axis omitted in the file is the whole wall along it.
+    pub extent: [[f64; 2]; 3],
+    /// V (RMS when AC).
+    pub voltage: f64,
+    /// Degrees.
+    pub phase_deg: f64,
+}
+
+/// A rigid dielectric sphere.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Particle {
+    /// m.
+    pub center: [f64; 3],
+    /// m.
+    pub radius: f64,
+    /// kg/m^3.
+    pub density: f64,
+    /// Relative permittivity eps_p.
+    pub permittivity: f64,
+    /// S/m.
+    pub conductivity: f64,
+    /// N.
+    pub external_force: [f64; 3],
+    /// N m.
+    pub external_torque: [f64; 3],
+}
+
+/// A wall that slides with a prescribed velocity (the others are at rest).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WallMotion {
+    pub wall: Wall,
+    /// m/s; the normal component is 0 (the box is closed and the mesh does not move).
+    pub velocity: [f64; 3],
+}
+
+/// Time stepping.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TimeConfig {
+    /// s.
+    pub dt: f64,
+    /// s.
+    pub end: f64,
+}
+
+/// Which electric force acts on the particles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ForceModel {
+    /// Maxwell stress tensor on the field with all particles present.
+    Mst,
+    /// Point dipole: DEP force plus dipole-dipole pair force.
+    Pd,
+    /// No electric force.
+    None,
+}
+
+/// Solver choices.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SolverConfig {
+    pub force: ForceModel,
+}
+
+/// Output choices.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OutputConfig {
+    /// Steps between field snapshots.
+    pub every: usize,
+}
+
+/// A complete, validated scenario.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Scenario {
+    pub title: String,
+    pub domain: Domain,
+    pub fluid: Fluid,
+    pub field: FieldConfig,
+    pub electrodes: Vec<Electrode>,
+    pub particles: Vec<Particle>,
+    pub walls: Vec<WallMotion>,
+    /// m/s^2.
+    pub gravity: [f64; 3],
+    pub time: TimeConfig,
+    pub solver: SolverConfig,
+    pub output: OutputConfig,
+}
+
+/// Why a scenario was refused.
+///
+/// `message` is the whole one-line explanation, starting with the key path, e.g.
+/// `particles[1].radius = -0.001: must be a finite number > 0 (m)`; `path` is the key path alone
+/// (empty for syntax and file errors). `Display` prefixes the file and the line where known.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ScenarioError {
+    pub path: String,
+    pub message: String,
+    pub line: Option<usize>,
+    pub file: Option<String>,
+}
+
+impl fmt::Display for ScenarioError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match (&self.file, self.line) {
+            (Some(file), Some(line)) => write!(f, "{file}:{line}: {}", self.message),
+            (Some(file), None) => write!(f, "{file}: {}", self.message),
+            (None, Some(line)) => write!(f, "line {line}: {}", self.message),
+            (None, None) => f.write_str(&self.message),
+        }
+    }
+}
+
+impl std::error::Error for ScenarioError {}
+
+type Res<T> = Result<T, ScenarioError>;
+
+// ---------------------------------------------------------------------------------------------
+// Entry points
+// ---------------------------------------------------------------------------------------------
+
+impl Scenario {
+    /// Parses and validates a scenario given as TOML text.
+    pub fn from_toml_str(src: &str) -> Result<Scenario, ScenarioError> {
+        let table = toml::from_str::<Table>(src).map_err(|e| syntax_error(src, &e))?;
+        let scenario = read_scenario(&table)?;
+        scenario.check_geometry()?;
+        Ok(scenario)
+    }
+
+    /// Reads, parses and validates a scenario file; errors name the file.
+    pub fn from_file(path: &Path) -> Result<Scenario, ScenarioError> {
+        let name = path.display().to_string();
+        let src = std::fs::read_to_string(path).map_err(|e| ScenarioError {
+            path: String::new(),
+            message: format!("cannot read the scenario file: {e}"),
+            line: None,
+            file: Some(name.clone()),
+        })?;
+        Scenario::from_toml_str(&src).map_err(|mut e| {
+            e.file = Some(name);
+            e
+        })
+    }
+
+    /// Things that are allowed but probably not what the user meant.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if self.electrodes.is_empty() {
+            w.push(
+                "no electrodes: there is no electric field; particles move only under gravity, \
+                 external forces and wall motion"
+                    .to_string(),
+            );
+        } else if self.max_voltage_difference() == 0.0 {
+            w.push(format!(
+                "all {} electrodes are at the same voltage and phase: no field",
+                self.electrodes.len()
+            ));
+        }
+        if self.solver.force == ForceModel::None && !self.electrodes.is_empty() {
+            w.push(
+                "solver.force = \"none\": the electrodes make a field but no electric force acts \
+                 on the particles"
+                    .to_string(),
+            );
+        }
+        let conducting =
+            self.fluid.conductivity > 0.0 || self.particles.iter().any(|p| p.conductivity > 0.0);
+        if self.field.frequency > 0.0 && !conducting {
+            w.push(format!(
+                "field.frequency = {}: every medium is non-conducting, so the frequency has no \
+                 effect (the problem is the DC one)",
+                num(self.field.frequency)
+            ));
+        }
+        if self.particles.is_empty() {
+            w.push("no particles: only the field and the flow are computed".to_string());
+        }
+        let steps = self.time.end / self.time.dt;
+        if (steps - steps.round()).abs() > 1e-6 * steps.max(1.0) {
+            w.push(format!(
+                "time.end = {} is not a whole number of steps of time.dt = {}: the run ends \
+                 after {} steps, at t = {}",
+                num(self.time.end),
+                num(self.time.dt),
+                steps.ceil(),
+                num(steps.ceil() * self.time.dt)
+            ));
+        }
+        if (self.output.every as f64) > steps.ceil() {
+            w.push(format!(
+                "output.every = {}: more than the {} steps of the run; only the final fields \
+                 are written",
+                self.output.every,
+                steps.ceil()
+            ));
+        }
+        w
+    }
+
+    /// The largest potential difference between two electrodes (V): the field scale is this
+    /// over L. With AC phases it is the largest |V_i e^{j phi_i} - V_j e^{j phi_j}|; with one
+    /// electrode or none it is 0 (the insulating walls carry no potential of their own).
+    pub fn max_voltage_difference(&self) -> f64 {
+        let phasor = |e: &Electrode| {
+            let p = e.phase_deg.to_radians();
+            (e.voltage * p.cos(), e.voltage * p.sin())
+        };
+        let mut best: f64 = 0.0;
+        for (i, a) in self.electrodes.iter().enumerate() {
+            for b in &self.electrodes[i + 1..] {
+                let (ar, ai) = phasor(a);
+                let (br, bi) = phasor(b);
+                best = best.max((ar - br).hypot(ai - bi));
+            }
+        }
+        best
+    }
+
+    /// Cross-checks that need the whole scenario: electrodes, particles, walls.
+    fn check_geometry(&self) -> Res<()> {
+        self.check_electrodes()?;
+        self.check_particles()?;
+        Ok(())
+    }
+
+    /// Electrodes that overlap or share a boundary point (on one wall, or along a box edge
+    /// between adjacent walls) must carry one potential: their shared mesh nodes cannot hold two.
+    fn check_electrodes(&self) -> Res<()> {
+        let tol = 1e-9 * self.domain.size.iter().cloned().fold(0.0, f64::max);
+        for (j, b) in self.electrodes.iter().enumerate() {
+            for (i, a) in self.electrodes[..j].iter().enumerate() {
+                // Along the normal each extent is the wall coordinate, so one closed-box test
+                // covers both cases; electrodes on opposite walls never meet.
+                let touch = (0..3).all(|k| {
+                    a.extent[k][0] <= b.extent[k][1] + tol && b.extent[k][0] <= a.extent[k][1] + tol
+                });
+                if !touch || (a.voltage == b.voltage && a.phase_deg == b.phase_deg) {
+                    continue;
+                }
+                let how = if a.wall == b.wall {
+                    format!("overlaps or touches electrodes[{i}] on wall {}", a.wall)
+                } else {
+                    format!(
+                        "touches electrodes[{i}] (wall {}) along the edge between walls {} and {}",
+                        a.wall, a.wall, b.wall
+                    )
+                };
+                return Err(fail(
+                    &format!("electrodes[{j}]"),
+                    format!(
+                        "electrodes[{j}] (wall {}, {}) {how}, which has {}: electrodes that \
+                         overlap or share a boundary point must have the same voltage and phase \
+                         (their shared nodes would carry two potentials); leave a gap between them",
+                        b.wall,
+                        describe_potential(b),
+                        describe_potential(a)
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Every sphere strictly inside the box, apart from every other, and resolved by the mesh.
+    fn check_particles(&self) -> Res<()> {
+        let size = self.domain.size;
+        let cells = self.domain.cells;
+        let axis_name = ["x", "y", "z"];
+        for (i, p) in self.particles.iter().enumerate() {
+            let cpath = format!("particles[{i}].center");
+            for k in 0..3 {
+                if p.center[k] <= 0.0 || p.center[k] >= size[k] {
+                    return Err(fail(
+                        &cpath,
+                        format!(
+                            "{cpath} = {}: the centre lies outside the box ({} must be in \
+                             (0, {}) m, domain.size[{k}])",
+                            arr(&p.center),
+                            axis_name[k],
+                            num(size[k])
+                        ),
+                    ));
+                }
+            }
+            for w in Wall::ALL {
+                let k = w.axis();
+                let gap = if w.is_upper() {
+                    size[k] - p.center[k] - p.radius
+                } else {
+                    p.center[k] - p.radius
+                };
+                if gap <= 0.0 {
+                    return Err(fail(
+                        &cpath,
+                        format!(
+                            "{cpath} = {}: the sphere of radius {} m overlaps wall {w} (gap {} m); \
+                             it must lie strictly inside the box, with {} in ({}, {}) m",
+                            arr(&p.center),
+                            num(p.radius),
+                            sig(gap),
+                            axis_name[k],
+                            num(p.radius),
+                            sig(size[k] - p.radius)
+                        ),
+                    ));
+                }
+            }
+            for (j, q) in self.particles[..i].iter().enumerate() {
+                let d = dist(p.center, q.center);
+                let gap = d - p.radius - q.radius;
+                if gap <= 0.0 {
+                    return Err(fail(
+                        &cpath,
+                        format!(
+                            "{cpath} = {}: the sphere overlaps particles[{j}] at {} (centre \
+                             distance {} m, sum of radii {} m, gap {} m); the centre distance \
+                             must exceed the sum of the radii",
+                            arr(&p.center),
+                            arr(&q.center),
+                            sig(d),
+                            sig(p.radius + q.radius),
+                            sig(gap)
+                        ),
+                    ));
+                }
+            }
+            // The coarsest cell size decides whether the sphere holds any DLM collocation
+            // points and P2 nodes at all.
+            let (kmax, h) = (0..3)
+                .map(|k| (k, size[k] / cells[k] as f64))
+                .fold((0, 0.0), |b, c| if c.1 > b.1 { c } else { b });
+            if p.radius < 0.5 * h {
+                let need: Vec<usize> = (0..3)
+                    .map(|k| cells[k].max((size[k] / (2.0 * p.radius)).ceil() as usize))
+                    .collect();
+                let total: usize = need.iter().product();
+                let hint = if need.iter().all(|&n| n as i64 <= MAX_CELLS_AXIS)
+                    && total <= MAX_CELLS_TOTAL
+                {
+                    format!(
+                        "use domain.cells = [{}, {}, {}] or more",
+                        need[0], need[1], need[2]
+                    )
+                } else {
+                    format!(
+                        "that needs domain.cells = [{}, {}, {}], beyond the limits ({} per axis, \
+                         {} in total): enlarge the particle or shrink the box",
+                        need[0], need[1], need[2], MAX_CELLS_AXIS, MAX_CELLS_TOTAL
+                    )
+                };
+                let rpath = format!("particles[{i}].radius");
+                return Err(fail(
+                    &rpath,
+                    format!(
+                        "{rpath} = {}: is {:.2} cells (cell size {} m along {}); the mesh cannot \
+                         resolve a particle whose radius is under half a cell; {hint}",
+                        num(p.radius),
+                        p.radius / h,
+                        sig(h),
+                        axis_name[kmax]
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reading the table
+// ---------------------------------------------------------------------------------------------
+
+const TOP_KEYS: &[&str] = &[
+    "title",
+    "domain",
+    "fluid",
+    "field",
+    "electrodes",
+    "particles",
+    "walls",
+    "gravity",
+    "time",
+    "solver",
+    "output",
+];
+const DOMAIN_KEYS: &[&str] = &["size", "cells"];
+const FLUID_KEYS: &[&str] = &["density", "viscosity", "permittivity", "conductivity"];
+const FIELD_KEYS: &[&str] = &["frequency"];
+const ELECTRODE_KEYS: &[&str] = &["wall", "x", "y", "z", "voltage", "phase"];
+const PARTICLE_KEYS: &[&str] = &[
+    "center",
+    "radius",
+    "density",
+    "permittivity",
+    "conductivity",
+    "external_force",
+    "external_torque",
+];
+const WALL_KEYS: &[&str] = &["wall", "velocity"];
+const GRAVITY_KEYS: &[&str] = &["acceleration"];
+const TIME_KEYS: &[&str] = &["dt", "end"];
+const SOLVER_KEYS: &[&str] = &["force"];
+const OUTPUT_KEYS: &[&str] = &["every"];
+
+fn read_scenario(top: &Table) -> Res<Scenario> {
+    let root = Node::new(top, String::new(), TOP_KEYS)?;
+    let title = root.string("title")?.unwrap_or_default();
+
+    let d = root
+        .table("domain", DOMAIN_KEYS)?
+        .ok_or_else(|| missing("domain", "a [domain] table with size and cells"))?;
+    let size = d.vec3("size", Bound::Positive, "m")?.ok_or_else(|| {
+        missing(
+            "domain.size",
+            "3 numbers > 0 (m), e.g. [1.0e-3, 0.5e-3, 1.0e-3]",
+        )
+    })?;
+    for (k, &s) in size.iter().enumerate() {
+        if s > MAX_SIZE {
+            let p = format!("domain.size[{k}]");
+            return Err(fail(
+                &p,
+                format!(
+                    "{p} = {}: must be <= {} m (depsim models microfluidic devices; scenario \
+                     lengths are in metres)",
+                    num(s),
+                    num(MAX_SIZE)
+                ),
+            ));
+        }
+    }
+    let cells = d
+        .cells("cells")?
+        .ok_or_else(|| missing("domain.cells", "3 integers in 1..=512, e.g. [32, 16, 32]"))?;
+    let domain = Domain { size, cells };
+
+    let fluid = match root.table("fluid", FLUID_KEYS)? {
+        Some(f) => Fluid {
+            density: f
+                .number("density", Bound::Positive, "kg/m^3")?
+                .unwrap_or(1000.0),
+            viscosity: f
+                .number("viscosity", Bound::Positive, "Pa s")?
+                .unwrap_or(1.0e-3),
+            permittivity: f
+                .number("permittivity", Bound::Positive, "relative")?
+                .unwrap_or(1.0),
+            conductivity: f
+                .number("conductivity", Bound::NonNegative, "S/m")?
+                .unwrap_or(0.0),
+        },
+        None => Fluid {
+            density: 1000.0,
+            viscosity: 1.0e-3,
+            permittivity: 1.0,
+            conductivity: 0.0,
+        },
+    };
+
+    let field = FieldConfig {
+        frequency: match root.table("field", FIELD_KEYS)? {
+            Some(f) => f
+                .number("frequency", Bound::NonNegative, "Hz")?
+                .unwrap_or(0.0),
+            None => 0.0,
+        },
+    };
+
+    let mut electrodes = Vec::new();
+    for e in root.array_of_tables("electrodes", ELECTRODE_KEYS)? {
+        electrodes.push(read_electrode(&e, &domain, &field)?);
+    }
+
+    let mut particles = Vec::new();
+    for p in root.array_of_tables("particles", PARTICLE_KEYS)? {
+        particles.push(Particle {
+            center: p
+                .vec3("center", Bound::Finite, "m")?
+                .ok_or_else(|| missing(&p.key("center"), "3 numbers (m)"))?,
+            radius: p
+                .number("radius", Bound::Positive, "m")?
+                .ok_or_else(|| missing(&p.key("radius"), "a number > 0 (m)"))?,
+            density: p
+                .number("density", Bound::Positive, "kg/m^3")?
+                .unwrap_or(fluid.density),
+            permittivity: p
+                .number("permittivity", Bound::Positive, "relative")?
+                .ok_or_else(|| missing(&p.key("permittivity"), "a number > 0 (relative)"))?,
+            conductivity: p
+                .number("conductivity", Bound::NonNegative, "S/m")?
+                .unwrap_or(0.0),
+            external_force: p
+                .vec3("external_force", Bound::Finite, "N")?
+                .unwrap_or([0.0; 3]),
+            external_torque: p
+                .vec3("external_torque", Bound::Finite, "N m")?
+                .unwrap_or([0.0; 3]),
+        });
+    }
+
+    let mut walls: Vec<WallMotion> = Vec::new();
+    for w in root.array_of_tables("walls", WALL_KEYS)? {
+        let wall = w.wall("wall")?.ok_or_else(|| {
+            missing(
+                &w.key("wall"),
+                "one of \"x-\", \"x+\", \"y-\", \"y+\", \"z-\", \"z+\"",
+            )
+        })?;
+        if let Some(j) = walls.iter().position(|m| m.wall == wall) {
+            let p = w.key("wall");
+            return Err(fail(
+                &p,
+                format!("{p} = \"{wall}\": wall {wall} is already listed in walls[{j}]; list each wall once"),
+            ));
+        }
+        let velocity = w
+            .vec3("velocity", Bound::Finite, "m/s")?
+            .ok_or_else(|| missing(&w.key("velocity"), "3 numbers (m/s)"))?;
+        let k = wall.axis();
+        if velocity[k] != 0.0 {
+            let p = w.key("velocity");
+            return Err(fail(
+                &p,
+                format!(
+                    "{p} = {}: the component normal to wall {wall} ({}) must be 0: the box is \
+                     closed and the mesh does not move, so a wall may only slide in its plane",
+                    arr(&velocity),
+                    ["x", "y", "z"][k]
+                ),
+            ));
+        }
+        walls.push(WallMotion { wall, velocity });
+    }
+
+    let gravity = match root.table("gravity", GRAVITY_KEYS)? {
+        Some(g) => g
+            .vec3("acceleration", Bound::Finite, "m/s^2")?
+            .unwrap_or([0.0; 3]),
+        None => [0.0; 3],
+    };
+
+    let time = match root.table("time", TIME_KEYS)? {
+        Some(t) => {
+            let dt = t.number("dt", Bound::Positive, "s")?.unwrap_or(1.0e-4);
+            let end = t.number("end", Bound::Positive, "s")?.unwrap_or(0.1);
+            if end < dt {
+                return Err(fail(
+                    "time.end",
+                    format!(
+                        "time.end = {}: must be >= time.dt = {} s (at least one step)",
+                        num(end),
+                        num(dt)
+                    ),
+                ));
+            }
+            TimeConfig { dt, end }
+        }
+        None => TimeConfig {
+            dt: 1.0e-4,
+            end: 0.1,
+        },
+    };
+
+    let solver = SolverConfig {
+        force: match root.table("solver", SOLVER_KEYS)? {
+            Some(s) => match s.string("force")? {
+                None => ForceModel::Mst,
+                Some(f) => match f.as_str() {
+                    "mst" => ForceModel::Mst,
+                    "pd" => ForceModel::Pd,
+                    "none" => ForceModel::None,
+                    _ => {
+                        return Err(fail(
+                            "solver.force",
+                            format!(
+                                "solver.force = {}: must be one of \"mst\", \"pd\", \"none\"",
+                                show(&Value::String(f.clone()))
+                            ),
+                        ))
+                    }
+                },
+            },
+            None => ForceModel::Mst,
+        },
+    };
+
+    let output = OutputConfig {
+        every: match root.table("output", OUTPUT_KEYS)? {
+            Some(o) => o.integer("every", 1, i64::MAX, "steps")?.unwrap_or(10) as usize,
+            None => 10,
+        },
+    };
+
+    Ok(Scenario {
+        title,
+        domain,
+        fluid,
+        field,
+        electrodes,
+        particles,
+        walls,
+        gravity,
+        time,
+        solver,
+        output,
+    })
+}
+
+fn read_electrode(e: &Node, domain: &Domain, field: &FieldConfig) -> Res<Electrode> {
+    let wall = e.wall("wall")?.ok_or_else(|| {
+        missing(
+            &e.key("wall"),
+            "one of \"x-\", \"x+\", \"y-\", \"y+\", \"z-\", \"z+\"",
+        )
+    })?;
+    let names = ["x", "y", "z"];
+    let n = wall.axis();
+    let wall_coord = if wall.is_upper() { domain.size[n] } else { 0.0 };
+    if let Some(v) = e.get(names[n]) {
+        let p = e.key(names[n]);
+        let [t0, t1] = wall.tangential_axes();
+        return Err(fail(
+            &p,
+            format!(
+                "{p} = {}: the electrode on wall {wall} lies in the plane {} = {} m and takes \
+                 only the two tangential keys {} and {}",
+                show(v),
+                names[n],
+                num(wall_coord),
+                names[t0],
+                names[t1]
+            ),
+        ));
+    }
+    let mut extent = [[0.0; 2]; 3];
+    extent[n] = [wall_coord, wall_coord];
+    for k in wall.tangential_axes() {
+        extent[k] = match e.range(names[k], domain.size[k], k)? {
+            Some(r) => r,
+            None => [0.0, domain.size[k]],
+        };
+    }
+    let voltage = e.number("voltage", Bound::Finite, "V")?.ok_or_else(|| {
+        missing(
+            &e.key("voltage"),
+            "a number of volts, |V| <= 1e6 (RMS when AC)",
+        )
+    })?;
+    if voltage.abs() > MAX_VOLTAGE {
+        let p = e.key("voltage");
+        return Err(fail(
+            &p,
+            format!(
+                "{p} = {}: must satisfy |V| <= {} V",
+                num(voltage),
+                num(MAX_VOLTAGE)
+            ),
+        ));
+    }
+    let phase_deg = e.number("phase", Bound::Finite, "degrees")?.unwrap_or(0.0);
+    if phase_deg != 0.0 && field.frequency == 0.0 {
+        let p = e.key("phase");
+        return Err(fail(
+            &p,
+            format!(
+                "{p} = {}: a phase needs an AC field, but field.frequency = 0 (DC); set \
+                 field.frequency > 0 or remove the phase",
+                num(phase_deg)
+            ),
+        ));
+    }
+    Ok(Electrode {
+        wall,
+        extent,
+        voltage,
+        phase_deg,
+    })
+}
+
+/// What a number must be, besides finite.
+#[derive(Clone, Copy)]
+enum Bound {
+    Finite,
+    Positive,
+    NonNegative,
+}
+
+impl Bound {
+    fn ok(self, x: f64) -> bool {
+        x.is_finite()
+            && match self {
+                Bound::Finite => true,
+                Bound::Positive => x > 0.0,
+                Bound::NonNegative => x >= 0.0,
+            }
+    }
+
+    fn describe(self, unit: &str) -> String {
+        let b = match self {
+            Bound::Finite => "a finite number",
+            Bound::Positive => "a finite number > 0",
+            Bound::NonNegative => "a finite number >= 0",
+        };
+        format!("{b} ({unit})")
+    }
+}
+
+/// A table being read, with its key path and the keys it may hold.
+struct Node<'a> {
+    table: &'a Table,
+    path: String,
+}
+
+impl<'a> Node<'a> {
+    /// Wraps a table, refusing keys it may not hold.
+    fn new(table: &'a Table, path: String, allowed: &[&str]) -> Res<Node<'a>> {
+        let node = Node { table, path };
+        for (k, v) in table {
+            if !allowed.contains(&k.as_str()) {
+                let p = node.key(k);
+                let hint = match closest(k, allowed) {
+                    Some(s) => format!("did you mean \"{s}\"? "),
+                    None => String::new(),
+                };
+                let place = if node.path.is_empty() {
+                    "at the top level".to_string()
+                } else {
+                    format!("in {}", node.path)
+                };
+                return Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: unknown key; {hint}allowed {place}: {}",
+                        show(v),
+                        allowed.join(", ")
+                    ),
+                ));
+            }
+        }
+        Ok(node)
+    }
+
+    fn key(&self, k: &str) -> String {
+        if self.path.is_empty() {
+            k.to_string()
+        } else {
+            format!("{}.{k}", self.path)
+        }
+    }
+
+    fn get(&self, k: &str) -> Option<&'a Value> {
+        self.table.get(k)
+    }
+
+    fn table(&self, k: &str, allowed: &[&str]) -> Res<Option<Node<'a>>> {
+        match self.get(k) {
+            None => Ok(None),
+            Some(Value::Table(t)) => Node::new(t, self.key(k), allowed).map(Some),
+            Some(v) => {
+                let p = self.key(k);
+                Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: must be a table ([{p}] section), found {}",
+                        show(v),
+                        kind(v)
+                    ),
+                ))
+            }
+        }
+    }
+
+    fn array_of_tables(&self, k: &str, allowed: &[&str]) -> Res<Vec<Node<'a>>> {
+        let p = self.key(k);
+        let items = match self.get(k) {
+            None => return Ok(Vec::new()),
+            Some(Value::Array(a)) => a,
+            Some(v) => {
+                return Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: must be an array of tables (write [[{p}]] sections, one per \
+                         entry), found {}",
+                        show(v),
+                        kind(v)
+                    ),
+                ))
+            }
+        };
+        let mut out = Vec::new();
+        for (i, item) in items.iter().enumerate() {
+            let ip = format!("{p}[{i}]");
+            match item {
+                Value::Table(t) => out.push(Node::new(t, ip, allowed)?),
+                v => {
+                    return Err(fail(
+                        &ip,
+                        format!(
+                            "{ip} = {}: must be a table (write [[{p}]] sections), found {}",
+                            show(v),
+                            kind(v)
+                        ),
+                    ))
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    fn string(&self, k: &str) -> Res<Option<String>> {
+        match self.get(k) {
+            None => Ok(None),
+            Some(Value::String(s)) => Ok(Some(s.clone())),
+            Some(v) => {
+                let p = self.key(k);
+                Err(fail(
+                    &p,
+                    format!("{p} = {}: must be a string, found {}", show(v), kind(v)),
+                ))
+            }
+        }
+    }
+
+    fn wall(&self, k: &str) -> Res<Option<Wall>> {
+        let p = self.key(k);
+        let allowed = "one of \"x-\", \"x+\", \"y-\", \"y+\", \"z-\", \"z+\"";
+        match self.get(k) {
+            None => Ok(None),
+            Some(Value::String(s)) => match Wall::parse(s) {
+                Some(w) => Ok(Some(w)),
+                None => Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: must be {allowed}",
+                        show(&Value::String(s.clone()))
+                    ),
+                )),
+            },
+            Some(v) => Err(fail(
+                &p,
+                format!(
+                    "{p} = {}: must be a string, {allowed}; found {}",
+                    show(v),
+                    kind(v)
+                ),
+            )),
+        }
+    }
+
+    fn number(&self, k: &str, bound: Bound, unit: &str) -> Res<Option<f64>> {
+        match self.get(k) {
+            None => Ok(None),
+            Some(v) => number_value(&self.key(k), v, bound, unit).map(Some),
+        }
+    }
+
+    fn integer(&self, k: &str, lo: i64, hi: i64, unit: &str) -> Res<Option<i64>> {
+        match self.get(k) {
+            None => Ok(None),
+            Some(v) => integer_value(&self.key(k), v, lo, hi, unit).map(Some),
+        }
+    }
+
+    fn array(&self, k: &str, len: usize, what: &str) -> Res<Option<&'a Vec<Value>>> {
+        let p = self.key(k);
+        match self.get(k) {
+            None => Ok(None),
+            Some(Value::Array(a)) if a.len() == len => Ok(Some(a)),
+            Some(v @ Value::Array(a)) => Err(fail(
+                &p,
+                format!(
+                    "{p} = {}: must be an array of {len} {what}, found {} element{}",
+                    show(v),
+                    a.len(),
+                    if a.len() == 1 { "" } else { "s" }
+                ),
+            )),
+            Some(v) => Err(fail(
+                &p,
+                format!(
+                    "{p} = {}: must be an array of {len} {what}, found {}",
+                    show(v),
+                    kind(v)
+                ),
+            )),
+        }
+    }
+
+    fn vec3(&self, k: &str, bound: Bound, unit: &str) -> Res<Option<[f64; 3]>> {
+        let what = format!("numbers ({})", bound.describe(unit));
+        let Some(a) = self.array(k, 3, &what)? else {
+            return Ok(None);
+        };
+        let p = self.key(k);
+        let mut out = [0.0; 3];
+        for (i, v) in a.iter().enumerate() {
+            out[i] = number_value(&format!("{p}[{i}]"), v, bound, unit)?;
+        }
+        Ok(Some(out))
+    }
+
+    fn cells(&self, k: &str) -> Res<Option<[usize; 3]>> {
+        let Some(a) = self.array(k, 3, "integers in 1..=512")? else {
+            return Ok(None);
+        };
+        let p = self.key(k);
+        let mut out = [0usize; 3];
+        for (i, v) in a.iter().enumerate() {
+            out[i] = integer_value(&format!("{p}[{i}]"), v, 1, MAX_CELLS_AXIS, "cells")? as usize;
+        }
+        let total: usize = out.iter().product();
+        if total > MAX_CELLS_TOTAL {
+            return Err(fail(
+                &p,
+                format!(
+                    "{p} = [{}, {}, {}]: {total} cells in total; at most {MAX_CELLS_TOTAL} \
+                     allowed (memory: the P2 mesh has about 8 nodes per cell and the flow, \
+                     potential and DLM systems on it would not fit in a workstation's memory)",
+                    out[0], out[1], out[2]
+                ),
+            ));
+        }
+        Ok(Some(out))
+    }
+
+    /// An electrode extent `[lo, hi]` along axis `k` with `0 <= lo < hi <= size`.
+    fn range(&self, k: &str, size: f64, axis: usize) -> Res<Option<[f64; 2]>> {
+        let Some(a) = self.array(k, 2, "numbers [lo, hi] (m)")? else {
+            return Ok(None);
+        };
+        let p = self.key(k);
+        let lo = number_value(&format!("{p}[0]"), &a[0], Bound::Finite, "m")?;
+        let hi = number_value(&format!("{p}[1]"), &a[1], Bound::Finite, "m")?;
+        if !(0.0 <= lo && lo < hi && hi <= size) {
+            return Err(fail(
+                &p,
+                format!(
+                    "{p} = {}: must be [lo, hi] with 0 <= lo < hi <= {} m (domain.size[{axis}]): \
+                     the electrode must lie on its wall",
+                    arr(&[lo, hi]),
+                    num(size)
+                ),
+            ));
+        }
+        Ok(Some([lo, hi]))
+    }
+}
+
+fn number_value(p: &str, v: &Value, bound: Bound, unit: &str) -> Res<f64> {
+    let x = match v {
+        Value::Integer(i) => *i as f64,
+        Value::Float(f) => *f,
+        _ => {
+            return Err(fail(
+                p,
+                format!(
+                    "{p} = {}: must be {}, found {}",
+                    show(v),
+                    bound.describe(unit),
+                    kind(v)
+                ),
+            ))
+        }
+    };
+    if bound.ok(x) {
+        return Ok(x);
+    }
+    let extra = if x.is_finite() {
+        ""
+    } else {
+        "; nan and inf are not allowed"
+    };
+    Err(fail(
+        p,
+        format!("{p} = {}: must be {}{extra}", show(v), bound.describe(unit)),
+    ))
+}
+
+fn integer_value(p: &str, v: &Value, lo: i64, hi: i64, unit: &str) -> Res<i64> {
+    let range = if hi == i64::MAX {
+        format!("an integer >= {lo} ({unit})")
+    } else {
+        format!("an integer in {lo}..={hi} ({unit})")
+    };
+    match v {
+        Value::Integer(i) if (lo..=hi).contains(i) => Ok(*i),
+        Value::Integer(_) => Err(fail(p, format!("{p} = {}: must be {range}", show(v)))),
+        Value::Float(_) => Err(fail(
+            p,
+            format!(
+                "{p} = {}: must be {range}, found a float (write it without a decimal point)",
+                show(v)
+            ),
+        )),
+        _ => Err(fail(
+            p,
+            format!("{p} = {}: must be {range}, found {}", show(v), kind(v)),
+        )),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Messages
+// ---------------------------------------------------------------------------------------------
+
+fn fail(path: &str, message: String) -> ScenarioError {
+    ScenarioError {
+        path: path.to_string(),
+        message,
+        line: None,
+        file: None,
+    }
+}
+
+fn missing(path: &str, what: &str) -> ScenarioError {
+    fail(path, format!("{path}: missing; required: {what}"))
+}
+
+/// A TOML syntax error, with the line of its span.
+fn syntax_error(src: &str, e: &toml::de::Error) -> ScenarioError {
+    let line = e
+        .span()
+        .map(|s| src[..s.start.min(src.len())].matches('\n').count() + 1);
+    let text: Vec<&str> = e
+        .message()
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    ScenarioError {
+        path: String::new(),
+        message: format!("TOML syntax error: {}", text.join("; ")),
+        line,
+        file: None,
+    }
+}
+
+fn describe_potential(e: &Electrode) -> String {
+    if e.phase_deg == 0.0 {
+        format!("voltage {} V", num(e.voltage))
+    } else {
+        format!(
+            "voltage {} V, phase {} deg",
+            num(e.voltage),
+            num(e.phase_deg)
+        )
+    }
+}
+
+/// A number as a user would write it: plain in a middle range, scientific otherwise.
+fn num(x: f64) -> String {
+    if x.is_nan() {
+        "nan".to_string()
+    } else if x.is_infinite() {
+        if x > 0.0 { "inf" } else { "-inf" }.to_string()
+    } else if x == 0.0 || (1e-3..1e6).contains(&x.abs()) {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
+/// A computed number (a gap, a distance), rounded to 6 significant digits.
+fn sig(x: f64) -> String {
+    num(format!("{x:.5e}").parse().unwrap_or(x))
+}
+
+fn arr(xs: &[f64]) -> String {
+    let parts: Vec<String> = xs.iter().map(|&x| num(x)).collect();
+    format!("[{}]", parts.join(", "))
+}
+
+/// A TOML value, shown in one line and kept short.
+fn show(v: &Value) -> String {
+    let s = match v {
+        Value::Float(f) if f.is_finite() && f.fract() == 0.0 && f.abs() < 1e6 => format!("{f:.1}"),
+        Value::Float(f) => num(*f),
+        Value::Integer(i) => i.to_string(),
+        Value::Boolean(b) => b.to_string(),
+        Value::String(_) | Value::Datetime(_) => v.to_string(),
+        Value::Array(a) => {
+            let parts: Vec<String> = a.iter().map(show).collect();
+            format!("[{}]", parts.join(", "))
+        }
+        Value::Table(t) => {
+            let parts: Vec<String> = t
+                .iter()
+                .map(|(k, v)| format!("{k} = {}", show(v)))
+                .collect();
+            format!("{{ {} }}", parts.join(", "))
+        }
+    };
+    let s = s.replace('\n', " ");
+    if s.chars().count() > 80 {
+        let cut: String = s.chars().take(77).collect();
+        format!("{cut}...")
+    } else {
+        s
+    }
+}
+
+fn kind(v: &Value) -> String {
+    match v {
+        Value::String(_) => "a string".into(),
+        Value::Integer(_) => "an integer".into(),
+        Value::Float(_) => "a float".into(),
+        Value::Boolean(_) => "a boolean".into(),
+        Value::Datetime(_) => "a date-time".into(),
+        Value::Array(a) => format!("an array of {}", a.len()),
+        Value::Table(_) => "a table".into(),
+    }
+}
+
+/// The allowed key closest to `key` by edit distance, if it is close enough to be a typo.
+fn closest<'k>(key: &str, allowed: &[&'k str]) -> Option<&'k str> {
+    allowed
+        .iter()
+        .map(|a| (levenshtein(key, a), *a))
+        .filter(|&(d, a)| d <= 3 && d < key.chars().count().max(a.chars().count()).div_ceil(2) + 1)
+        .min_by_key(|&(d, _)| d)
+        .map(|(_, a)| a)
+}
+
+fn levenshtein(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut prev: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut cur = vec![i + 1; b.len() + 1];
+        for (j, &cb) in b.iter().enumerate() {
+            let sub = prev[j] + usize::from(ca != cb);
+            cur[j + 1] = sub.min(prev[j + 1] + 1).min(cur[j] + 1);
+        }
+        prev = cur;
+    }
+    prev[b.len()]
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A small valid scenario that the tests below break one rule at a time.
+    const BASE: &str = r#"
+title = "test"
+[domain]
+size = [1.0e-3, 0.5e-3, 1.0e-3]
+cells = [32, 16, 32]
+[[electrodes]]
+wall = "x-"
+z = [0.6e-3, 0.8e-3]
+voltage = 100.0
+[[electrodes]]
+wall = "x-"
+z = [0.2e-3, 0.4e-3]
+voltage = -100.0
+[[particles]]
+center = [0.5e-3, 0.25e-3, 0.5e-3]
+radius = 0.1e-3
+permittivity = 1.2
+"#;
+
+    fn parse(src: &str) -> Result<Scenario, ScenarioError> {
+        Scenario::from_toml_str(src)
+    }
+
+    /// Asserts that `src` is refused at `path` with a message containing every fragment.
+    #[track_caller]
+    fn refused(src: &str, path: &str, fragments: &[&str]) -> ScenarioError {
+        let e = match parse(src) {
+            Ok(_) => panic!("accepted, expected an error at {path}"),
+            Err(e) => e,
+        };
+        assert_eq!(e.path, path, "wrong path; message: {}", e.message);
+        for f in fragments {
+            assert!(e.message.contains(f), "{:?} lacks {f:?}", e.message);
+        }
+        assert!(!e.message.contains('\n'), "not one line: {:?}", e.message);
+        e
+    }
+
+    fn with(extra: &str) -> String {
+        format!("{BASE}\n{extra}")
+    }
+
+    #[test]
+    fn base_scenario_is_accepted() {
+        let s = parse(BASE).unwrap();
+        assert_eq!(s.electrodes.len(), 2);
+        assert_eq!(s.particles.len(), 1);
+    }
+
+    #[test]
+    fn shipped_scenarios_parse() {
+        let files = [
+            (
+                "side_wall",
+                include_str!(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/scenarios/side_wall.toml"
+                )),
+            ),
+            (
+                "side_wall_empty",
+                include_str!(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/scenarios/side_wall_empty.toml"
+                )),
+            ),
+            (
+                "cage",
+                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/cage.toml")),
+            ),
+            (
+                "cage_empty",
+                include_str!(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/scenarios/cage_empty.toml"
+                )),
+            ),
+        ];
+        for (name, src) in files {
+            let s = parse(src).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(s.domain.cells, [32, 16, 32], "{name}");
+            assert_eq!(s.time.dt, 1.0e-4, "{name}");
+            assert_eq!(s.time.end, 0.15, "{name}");
+            assert_eq!(s.solver.force, ForceModel::Mst, "{name}");
+        }
+    }
+
+    /// The shipped voltages reproduce the paper's Re with Re = rho U* a / eta.
+    #[test]
+    fn shipped_voltages_reproduce_paper_reynolds_numbers() {
+        let eps0 = 8.8541878128e-12;
+        let re = |s: &Scenario| {
+            let p = &s.particles[0];
+            let (ec, l) = (s.fluid.permittivity, s.domain.size[0]);
+            let beta = (p.permittivity - ec) / (p.permittivity + 2.0 * ec);
+            let e0 = s.max_voltage_difference() / l;
+            let u =
+                2.0 * eps0 * ec * beta * p.radius.powi(2) * e0 * e0 / (3.0 * s.fluid.viscosity * l);
+            s.fluid.density * u * p.radius / s.fluid.viscosity
+        };
+        let side = parse(include_str!(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/scenarios/side_wall.toml"
+        )))
+        .unwrap();
+        let cage = parse(include_str!(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/scenarios/cage.toml"
+        )))
+        .unwrap();
+        assert!(
+            (re(&side) - 0.652).abs() < 0.002,
+            "side wall Re = {}",
+            re(&side)
+        );
+        assert!((re(&cage) - 0.113).abs() < 0.001, "cage Re = {}", re(&cage));
+    }
+
+    #[test]
+    fn defaults_are_applied() {
+        let s = parse(
+            "[domain]\nsize = [1.0e-3, 1.0e-3, 1.0e-3]\ncells = [8, 8, 8]\n\
+             [[particles]]\ncenter = [0.5e-3, 0.5e-3, 0.5e-3]\nradius = 0.2e-3\npermittivity = 2\n",
+        )
+        .unwrap();
+        assert_eq!(s.title, "");
+        assert_eq!(
+            s.fluid,
+            Fluid {
+                density: 1000.0,
+                viscosity: 1.0e-3,
+                permittivity: 1.0,
+                conductivity: 0.0
+            }
+        );
+        assert_eq!(s.field.frequency, 0.0);
+        assert!(s.electrodes.is_empty() && s.walls.is_empty());
+        assert_eq!(s.gravity, [0.0; 3]);
+        assert_eq!(
+            s.time,
+            TimeConfig {
+                dt: 1.0e-4,
+                end: 0.1
+            }
+        );
+        assert_eq!(s.solver.force, ForceModel::Mst);
+        assert_eq!(s.output.every, 10);
+        let p = &s.particles[0];
+        assert_eq!(p.density, 1000.0);
+        assert_eq!(p.conductivity, 0.0);
+        assert_eq!(p.external_force, [0.0; 3]);
+        assert_eq!(p.external_torque, [0.0; 3]);
+    }
+
+    #[test]
+    fn particle_density_defaults_to_fluid_density() {
+        let s = parse(&with("[fluid]\ndensity = 1100.0")).unwrap();
+        assert_eq!(s.particles[0].density, 1100.0);
+    }
+
+    #[test]
+    fn omitted_tangential_extent_is_the_whole_wall() {
+        let s = parse(BASE).unwrap();
+        let e = &s.electrodes[0];
+        assert_eq!(e.wall, Wall::XMinus);
+        assert_eq!(e.extent, [[0.0, 0.0], [0.0, 0.5e-3], [0.6e-3, 0.8e-3]]);
+        let s = parse(&BASE.replace("wall = \"x-\"\nz = [0.6e-3", "wall = \"x+\"\nz = [0.6e-3"))
+            .unwrap();
+        assert_eq!(s.electrodes[0].extent[0], [1.0e-3, 1.0e-3]);
+    }
+
+    #[test]
+    fn wall_helpers() {
+        for w in Wall::ALL {
+            assert_eq!(Wall::parse(w.name()), Some(w));
+            let t = w.tangential_axes();
+            assert!(t[0] < t[1] && !t.contains(&w.axis()));
+        }
+        assert_eq!(Wall::ZPlus.axis(), 2);
+        assert!(Wall::YPlus.is_upper() && !Wall::YMinus.is_upper());
+        assert_eq!(Wall::YMinus.tangential_axes(), [0, 2]);
+        assert_eq!(Wall::parse("x"), None);
+        assert_eq!(serde_json::to_string(&Wall::XPlus).unwrap(), "\"x+\"");
+        assert_eq!(serde_json::to_string(&ForceModel::Pd).unwrap(), "\"pd\"");
+    }
+
+    #[test]
+    fn scenario_serialises_to_json() {
+        let s = parse(BASE).unwrap();
+        let j = serde_json::to_value(&s).unwrap();
+        assert_eq!(j["electrodes"][0]["wall"], "x-");
+        assert_eq!(j["solver"]["force"], "mst");
+    }
+
+    #[test]
+    fn syntax_error_gives_line() {
+        let e = parse("title = \"x\"\n[domain]\nsize = [1, 2\ncells = 3\n").unwrap_err();
+        assert!(e.line.is_some_and(|l| (3..=4).contains(&l)), "{e:?}");
+        assert!(e.message.starts_with("TOML syntax error"), "{}", e.message);
+        assert!(e.to_string().starts_with("line "), "{e}");
+        assert!(!e.message.contains('\n'));
+    }
+
+    #[test]
+    fn duplicate_key_is_a_syntax_error_with_line() {
+        let e = parse("[domain]\ncells = [1, 1, 1]\ncells = [2, 2, 2]\n").unwrap_err();
+        assert_eq!(e.line, Some(3), "{e:?}");
+    }
+
+    #[test]
+    fn display_names_file_and_path() {
+        let e = ScenarioError {
+            path: "particles[1].radius".into(),
+            message: "particles[1].radius = -0.001: must be a finite number > 0 (m)".into(),
+            line: None,
+            file: Some("scenario.toml".into()),
+        };
+        assert_eq!(
+            e.to_string(),
+            "scenario.toml: particles[1].radius = -0.001: must be a finite number > 0 (m)"
+        );
+    }
+
+    #[test]
+    fn negative_radius_message_matches_the_spec_style() {
+        let src = BASE.replace("radius = 0.1e-3", "radius = -0.001");
+        let e = refused(&src, "particles[0].radius", &[]);
+        assert_eq!(
+            e.message,
+            "particles[0].radius = -0.001: must be a finite number > 0 (m)"
+        );
+    }
+
+    #[test]
+    fn from_file_names_the_file() {
+        let missing = Path::new("/nonexistent/dir/scenario.toml");
+        let e = Scenario::from_file(missing).unwrap_err();
+        assert_eq!(e.file.as_deref(), Some("/nonexistent/dir/scenario.toml"));
+        assert!(e
+            .to_string()
+            .starts_with("/nonexistent/dir/scenario.toml: cannot read"));
+
+        let dir = std::env::temp_dir().join(format!("depsim-scenario-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("bad.toml");
+        std::fs::write(&f, BASE.replace("radius = 0.1e-3", "radius = -0.001")).unwrap();
+        let e = Scenario::from_file(&f).unwrap_err();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(
+            e.to_string()
+                .contains("bad.toml: particles[0].radius = -0.001"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn unknown_key_suggests_closest() {
+        let src = BASE.replace("radius = 0.1e-3", "raduis = 0.1e-3");
+        refused(
+            &src,
+            "particles[0].raduis",
+            &["unknown key", "did you mean \"radius\""],
+        );
+    }
+
+    #[test]
+    fn unknown_top_level_key_lists_allowed_keys() {
+        refused(
+            &format!("frobnicate = 1\n{BASE}"),
+            "frobnicate",
+            &["unknown key", "allowed at the top level: title, domain"],
+        );
+        refused(
+            &format!("[partciles]\nx = 1\n{BASE}"),
+            "partciles",
+            &["did you mean \"particles\""],
+        );
+    }
+
+    #[test]
+    fn unknown_key_in_table_is_refused() {
+        refused(
+            &with("[time]\ndt = 1e-4\nsteps = 10"),
+            "time.steps",
+            &["unknown key", "allowed in time: dt, end"],
+        );
+        refused(
+            &BASE.replace("voltage = 100.0", "voltage = 100.0\nvoltag = 1"),
+            "electrodes[0].voltag",
+            &["did you mean \"voltage\""],
+        );
+    }
+
+    #[test]
+    fn missing_domain_is_refused() {
+        refused("title = \"x\"", "domain", &["missing", "[domain]"]);
+        refused("[domain]\ncells = [1, 1, 1]", "domain.size", &["missing"]);
+    }
+
+    #[test]
+    fn domain_size_must_be_three_positive_numbers() {
+        refused(
+            &BASE.replace("size = [1.0e-3, 0.5e-3, 1.0e-3]", "size = [1.0e-3, 0.5e-3]"),
+            "domain.size",
+            &["must be an array of 3 numbers", "found 2 elements"],
+        );
+        refused(
+            &BASE.replace(
+                "size = [1.0e-3, 0.5e-3, 1.0e-3]",
+                "size = [1.0e-3, 0.0, 1.0e-3]",
+            ),
+            "domain.size[1]",
+            &["= 0.0: must be a finite number > 0 (m)"],
+        );
+        refused(
+            &BASE.replace(
+                "size = [1.0e-3, 0.5e-3, 1.0e-3]",
+                "size = [1.0e-3, 0.5e-3, 2.0]",
+            ),
+            "domain.size[2]",
+            &["= 2: must be <= 1 m"],
+        );
+    }
+
+    #[test]
+    fn string_where_number_is_wanted_is_refused() {
+        refused(
+            &BASE.replace("voltage = 100.0", "voltage = \"100 V\""),
+            "electrodes[0].voltage",
+            &[
+                "= \"100 V\"",
+                "must be a finite number (V)",
+                "found a string",
+            ],
+        );
+    }
+
+    #[test]
+    fn integers_are_accepted_as_floats() {
+        let s = parse(&BASE.replace("voltage = 100.0", "voltage = 100")).unwrap();
+        assert_eq!(s.electrodes[0].voltage, 100.0);
+    }
+
+    #[test]
+    fn float_where_integer_is_wanted_is_refused() {
+        refused(
+            &BASE.replace("cells = [32, 16, 32]", "cells = [32.0, 16, 32]"),
+            "domain.cells[0]",
+            &["= 32.0", "an integer in 1..=512", "found a float"],
+        );
+        refused(
+            &with("[output]\nevery = 2.5"),
+            "output.every",
+            &["an integer >= 1", "found a float"],
+        );
+    }
+
+    #[test]
+    fn cells_out_of_range_are_refused() {
+        refused(
+            &BASE.replace("cells = [32, 16, 32]", "cells = [32, 0, 32]"),
+            "domain.cells[1]",
+            &["= 0: must be an integer in 1..=512"],
+        );
+        refused(
+            &BASE.replace("cells = [32, 16, 32]", "cells = [513, 16, 32]"),
+            "domain.cells[0]",
+            &["1..=512"],
+        );
+    }
+
+    #[test]
+    fn too_many_cells_in_total_are_refused() {
+        refused(
+            &BASE.replace("cells = [32, 16, 32]", "cells = [512, 256, 512]"),
+            "domain.cells",
+            &["67108864 cells in total", "at most 4000000", "memory"],
+        );
+    }
+
+    #[test]
+    fn nan_is_refused() {
+        refused(
+            &BASE.replace("radius = 0.1e-3", "radius = nan"),
+            "particles[0].radius",
+            &["= nan", "nan and inf are not allowed"],
+        );
+        refused(
+            &BASE.replace(
+                "center = [0.5e-3, 0.25e-3, 0.5e-3]",
+                "center = [0.5e-3, nan, 0.5e-3]",
+            ),
+            "particles[0].center[1]",
+            &["= nan"],
+        );
+    }
+
+    #[test]
+    fn inf_is_refused() {
+        refused(
+            &with("[gravity]\nacceleration = [0.0, 0.0, -inf]"),
+            "gravity.acceleration[2]",
+            &["= -inf", "must be a finite number (m/s^2)"],
+        );
+        refused(
+            &with("[fluid]\nviscosity = inf"),
+            "fluid.viscosity",
+            &["= inf", "> 0 (Pa s)"],
+        );
+    }
+
+    #[test]
+    fn negative_viscosity_is_refused() {
+        refused(
+            &with("[fluid]\nviscosity = -1e-3"),
+            "fluid.viscosity",
+            &["= -0.001", "must be a finite number > 0 (Pa s)"],
+        );
+    }
+
+    #[test]
+    fn negative_conductivity_is_refused() {
+        refused(
+            &with("[fluid]\nconductivity = -1"),
+            "fluid.conductivity",
+            &[">= 0 (S/m)"],
+        );
+        refused(
+            &BASE.replace(
+                "permittivity = 1.2",
+                "permittivity = 1.2\nconductivity = -0.1",
+            ),
+            "particles[0].conductivity",
+            &[">= 0 (S/m)"],
+        );
+    }
+
+    #[test]
+    fn negative_frequency_is_refused() {
+        refused(
+            &with("[field]\nfrequency = -50"),
+            "field.frequency",
+            &[">= 0 (Hz)"],
+        );
+    }
+
+    #[test]
+    fn table_where_array_of_tables_is_wanted_is_refused() {
+        let src = "[domain]\nsize = [1e-3, 1e-3, 1e-3]\ncells = [8, 8, 8]\n\
+                   [particles]\nradius = 1e-4\n";
+        refused(
+            src,
+            "particles",
+            &[
+                "must be an array of tables",
+                "[[particles]]",
+                "found a table",
+            ],
+        );
+    }
+
+    #[test]
+    fn scalar_where_table_is_wanted_is_refused() {
+        let src = BASE.replace("title = \"test\"", "time = 0.1");
+        refused(&src, "time", &["must be a table", "found a float"]);
+    }
+
+    #[test]
+    fn bad_wall_name_is_refused() {
+        refused(
+            &BASE.replace("wall = \"x-\"\nz = [0.6e-3", "wall = \"left\"\nz = [0.6e-3"),
+            "electrodes[0].wall",
+            &["= \"left\"", "one of \"x-\", \"x+\""],
+        );
+    }
+
+    #[test]
+    fn electrode_with_normal_axis_key_is_refused() {
+        refused(
+            &BASE.replace(
+                "z = [0.6e-3, 0.8e-3]",
+                "z = [0.6e-3, 0.8e-3]\nx = [0.0, 1e-3]",
+            ),
+            "electrodes[0].x",
+            &[
+                "lies in the plane x = 0 m",
+                "only the two tangential keys y and z",
+            ],
+        );
+    }
+
+    #[test]
+    fn electrode_off_its_wall_is_refused() {
+        refused(
+            &BASE.replace("z = [0.6e-3, 0.8e-3]", "z = [0.6e-3, 1.2e-3]"),
+            "electrodes[0].z",
+            &["0 <= lo < hi <= 0.001 m (domain.size[2])"],
+        );
+        refused(
+            &BASE.replace("z = [0.6e-3, 0.8e-3]", "z = [0.8e-3, 0.6e-3]"),
+            "electrodes[0].z",
+            &["lo < hi"],
+        );
+        refused(
+            &BASE.replace("z = [0.6e-3, 0.8e-3]", "z = [0.6e-3]"),
+            "electrodes[0].z",
+            &["array of 2 numbers [lo, hi]"],
+        );
+    }
+
+    #[test]
+    fn electrode_without_voltage_is_refused() {
+        refused(
+            &BASE.replace("voltage = 100.0", ""),
+            "electrodes[0].voltage",
+            &["missing"],
+        );
+    }
+
+    #[test]
+    fn huge_voltage_is_refused() {
+        refused(
+            &BASE.replace("voltage = 100.0", "voltage = 2e6"),
+            "electrodes[0].voltage",
+            &["|V| <= 1e6 V"],
+        );
+    }
+
+    #[test]
+    fn phase_without_ac_field_is_refused() {
+        refused(
+            &BASE.replace("voltage = 100.0", "voltage = 100.0\nphase = 90"),
+            "electrodes[0].phase",
+            &["needs an AC field", "field.frequency = 0"],
+        );
+        let s = parse(
+            &with("[field]\nfrequency = 1e5")
+                .replace("voltage = 100.0", "voltage = 100.0\nphase = 90"),
+        )
+        .unwrap();
+        assert_eq!(s.electrodes[0].phase_deg, 90.0);
+    }
+
+    #[test]
+    fn overlapping_electrodes_with_different_voltages_are_refused() {
+        let src = BASE.replace("z = [0.2e-3, 0.4e-3]", "z = [0.5e-3, 0.7e-3]");
+        refused(
+            &src,
+            "electrodes[1]",
+            &[
+                "electrodes[1]",
+                "overlaps or touches electrodes[0] on wall x-",
+                "same voltage",
+            ],
+        );
+    }
+
+    #[test]
+    fn touching_electrodes_with_different_voltages_are_refused() {
+        let src = BASE.replace("z = [0.2e-3, 0.4e-3]", "z = [0.2e-3, 0.6e-3]");
+        refused(
+            &src,
+            "electrodes[1]",
+            &["electrodes[0]", "share a boundary point"],
+        );
+    }
+
+    #[test]
+    fn touching_electrodes_with_equal_voltages_are_accepted() {
+        let src = BASE
+            .replace("z = [0.2e-3, 0.4e-3]", "z = [0.2e-3, 0.6e-3]")
+            .replace("voltage = -100.0", "voltage = 100.0");
+        parse(&src).unwrap();
+    }
+
+    #[test]
+    fn electrodes_touching_at_a_box_edge_with_different_voltages_are_refused() {
+        let src = "[domain]\nsize = [1e-3, 1e-3, 1e-3]\ncells = [8, 8, 8]\n\
+                   [[electrodes]]\nwall = \"x-\"\nz = [0.0, 0.5e-3]\nvoltage = 1.0\n\
+                   [[electrodes]]\nwall = \"z-\"\nx = [0.0, 0.5e-3]\nvoltage = -1.0\n";
+        refused(
+            src,
+            "electrodes[1]",
+            &["touches electrodes[0] (wall x-) along the edge between walls x- and z-"],
+        );
+        // The cage's electrodes stop short of the edges and are accepted.
+        parse(&src.replace("z = [0.0, 0.5e-3]", "z = [0.25e-3, 0.5e-3]")).unwrap();
+    }
+
+    #[test]
+    fn electrodes_on_opposite_walls_never_touch() {
+        let src = "[domain]\nsize = [1e-3, 1e-3, 1e-3]\ncells = [8, 8, 8]\n\
+                   [[electrodes]]\nwall = \"x-\"\nvoltage = 1.0\n\
+                   [[electrodes]]\nwall = \"x+\"\nvoltage = -1.0\n";
+        let s = parse(src).unwrap();
+        assert_eq!(s.max_voltage_difference(), 2.0);
+    }
+
+    #[test]
+    fn electrodes_with_different_phases_that_touch_are_refused() {
+        let src = with("[field]\nfrequency = 1e5")
+            .replace("z = [0.2e-3, 0.4e-3]", "z = [0.2e-3, 0.6e-3]")
+            .replace("voltage = -100.0", "voltage = 100.0\nphase = 180");
+        refused(&src, "electrodes[1]", &["phase 180 deg"]);
+    }
+
+    #[test]
+    fn particle_without_permittivity_is_refused() {
+        refused(
+            &BASE.replace("permittivity = 1.2", ""),
+            "particles[0].permittivity",
+            &["missing"],
+        );
+    }
+
+    #[test]
+    fn particle_with_two_center_coordinates_is_refused() {
+        refused(
+            &BASE.replace(
+                "center = [0.5e-3, 0.25e-3, 0.5e-3]",
+                "center = [0.5e-3, 0.5e-3]",
+            ),
+            "particles[0].center",
+            &["array of 3 numbers", "found 2 elements"],
+        );
+    }
+
+    #[test]
+    fn particle_outside_box_is_refused() {
+        refused(
+            &BASE.replace(
+                "center = [0.5e-3, 0.25e-3, 0.5e-3]",
+                "center = [1.5e-3, 0.25e-3, 0.5e-3]",
+            ),
+            "particles[0].center",
+            &["outside the box", "x must be in (0, 0.001) m"],
+        );
+    }
+
+    #[test]
+    fn particle_overlapping_wall_is_refused() {
+        refused(
+            &BASE.replace(
+                "center = [0.5e-3, 0.25e-3, 0.5e-3]",
+                "center = [0.5e-3, 0.25e-3, 0.95e-3]",
+            ),
+            "particles[0].center",
+            &["overlaps wall z+", "gap -5e-5 m", "strictly inside"],
+        );
+    }
+
+    #[test]
+    fn particle_touching_wall_is_refused() {
+        // The sphere y in [0, 0.2] mm touches wall y- exactly: gap 0 is not allowed.
+        refused(
+            &BASE.replace(
+                "center = [0.5e-3, 0.25e-3, 0.5e-3]",
+                "center = [0.5e-3, 0.1e-3, 0.5e-3]",
+            ),
+            "particles[0].center",
+            &["overlaps wall y-", "gap 0 m"],
+        );
+    }
+
+    #[test]
+    fn overlapping_particles_are_refused() {
+        let src = with(
+            "[[particles]]\ncenter = [0.65e-3, 0.25e-3, 0.5e-3]\nradius = 0.1e-3\npermittivity = 1.2",
+        );
+        refused(
+            &src,
+            "particles[1].center",
+            &[
+                "overlaps particles[0]",
+                "centre distance 1.5e-4 m",
+                "sum of radii 2e-4 m",
+            ],
+        );
+    }
+
+    #[test]
+    fn separated_particles_are_accepted() {
+        let src = with(
+            "[[particles]]\ncenter = [0.75e-3, 0.25e-3, 0.5e-3]\nradius = 0.1e-3\npermittivity = 1.2",
+        );
+        assert_eq!(parse(&src).unwrap().particles.len(), 2);
+    }
+
+    #[test]
+    fn particle_smaller_than_half_a_cell_is_refused() {
+        // h = 1 mm / 8 = 0.125 mm along x; a = 0.05 mm is 0.4 cells.
+        let src = BASE
+            .replace("cells = [32, 16, 32]", "cells = [8, 16, 32]")
+            .replace("radius = 0.1e-3", "radius = 0.05e-3");
+        refused(
+            &src,
+            "particles[0].radius",
+            &[
+                "is 0.40 cells",
+                "along x",
+                "cannot resolve",
+                "domain.cells = [10, 16, 32]",
+            ],
+        );
+    }
+
+    #[test]
+    fn unresolvable_particle_says_the_limits() {
+        let src = BASE.replace("radius = 0.1e-3", "radius = 1e-7");
+        refused(&src, "particles[0].radius", &["beyond the limits"]);
+    }
+
+    #[test]
+    fn wall_listed_twice_is_refused() {
+        let src = with(
+            "[[walls]]\nwall = \"z+\"\nvelocity = [1e-3, 0, 0]\n\
+             [[walls]]\nwall = \"z+\"\nvelocity = [2e-3, 0, 0]",
+        );
+        refused(&src, "walls[1].wall", &["already listed in walls[0]"]);
+    }
+
+    #[test]
+    fn wall_moving_along_its_normal_is_refused() {
+        let src = with("[[walls]]\nwall = \"z+\"\nvelocity = [1e-3, 0, 1e-4]");
+        refused(
+            &src,
+            "walls[0].velocity",
+            &["normal to wall z+ (z) must be 0"],
+        );
+    }
+
+    #[test]
+    fn sliding_wall_is_accepted() {
+        let s = parse(&with("[[walls]]\nwall = \"z+\"\nvelocity = [1e-3, 0, 0]")).unwrap();
+        assert_eq!(
+            s.walls,
+            vec![WallMotion {
+                wall: Wall::ZPlus,
+                velocity: [1e-3, 0.0, 0.0]
+            }]
+        );
+    }
+
+    #[test]
+    fn end_before_dt_is_refused() {
+        refused(
+            &with("[time]\ndt = 1e-3\nend = 1e-4"),
+            "time.end",
+            &["must be >= time.dt"],
+        );
+        refused(&with("[time]\ndt = 0"), "time.dt", &["> 0 (s)"]);
+    }
+
+    #[test]
+    fn unknown_force_model_is_refused() {
+        refused(
+            &with("[solver]\nforce = \"dipole\""),
+            "solver.force",
+            &["= \"dipole\"", "one of \"mst\", \"pd\", \"none\""],
+        );
+        let s = parse(&with("[solver]\nforce = \"pd\"")).unwrap();
+        assert_eq!(s.solver.force, ForceModel::Pd);
+    }
+
+    #[test]
+    fn output_every_zero_is_refused() {
+        refused(
+            &with("[output]\nevery = 0"),
+            "output.every",
+            &["an integer >= 1"],
+        );
+    }
+
+    #[test]
+    fn title_must_be_a_string() {
+        refused(
+            &BASE.replace("title = \"test\"", "title = 3"),
+            "title",
+            &["must be a string", "found an integer"],
+        );
+    }
+
+    #[test]
+    fn warnings_report_missing_field() {
+        let none = parse("[domain]\nsize = [1e-3, 1e-3, 1e-3]\ncells = [8, 8, 8]").unwrap();
+        assert!(none
+            .warnings()
+            .iter()
+            .any(|w| w.starts_with("no electrodes")));
+        let same = parse(&BASE.replace("voltage = -100.0", "voltage = 100.0")).unwrap();
+        assert_eq!(same.max_voltage_difference(), 0.0);
+        assert!(same.warnings().iter().any(|w| w.contains("no field")));
+        let ok = parse(BASE).unwrap();
+        assert_eq!(ok.max_voltage_difference(), 200.0);
+        assert!(ok.warnings().iter().all(|w| !w.contains("no field")));
+    }
+
+    #[test]
+    fn max_voltage_difference_uses_phasors() {
+        let s = parse(
+            &with("[field]\nfrequency = 1e5")
+                .replace("voltage = -100.0", "voltage = 100.0\nphase = 90"),
+        )
+        .unwrap();
+        assert!((s.max_voltage_difference() - 100.0 * 2f64.sqrt()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn levenshtein_distances() {
+        assert_eq!(levenshtein("raduis", "radius"), 2);
+        assert_eq!(levenshtein("", "abc"), 3);
+        assert_eq!(levenshtein("kitten", "sitting"), 3);
+        assert_eq!(closest("velocty", WALL_KEYS), Some("velocity"));
+        assert_eq!(closest("qqqqqq", WALL_KEYS), None);
+    }
+}
