@@ -131,93 +131,205 @@ struct SharedMut(*mut f64);
 unsafe impl Send for SharedMut {}
 unsafe impl Sync for SharedMut {}
 
-/// Per-cell data needed by the scatter: the offsets between block nodes.
+impl SharedMut {
+    #[inline]
+    fn get(&self) -> *mut f64 {
+        self.0
+    }
+}
+
+/// Per-pair data needed by the scatter: for reflection r, the coupled block-node pairs (a, b)
+/// in `CellReference::pairs` order and the mask of offset bits below (b - a).
 pub struct Scatter {
-    /// For reflection r: list of (a, b, offset) for coupled pairs.
-    pairs: Vec<Vec<(u8, u8, [i8; 3])>>,
+    pairs: Vec<Vec<(u8, u8)>>,
+    low: Vec<Vec<u128>>,
+    /// `range[r][a]`: the pairs (a, *) of block node a are `pairs[r][s..e]`.
+    range: Vec<[(usize, usize); 27]>,
 }
 
 impl Scatter {
     pub fn new(reference: &CellReference) -> Self {
-        let pairs = (0..8)
-            .map(|r| {
+        let mut low = Vec::with_capacity(8);
+        for r in 0..8 {
+            low.push(
                 reference.pairs[r]
                     .iter()
                     .map(|&(a, b)| {
                         let ba = block_coords(a as usize);
                         let bb = block_coords(b as usize);
-                        (
-                            a,
-                            b,
-                            [
-                                (bb[0] as i8 - ba[0] as i8),
-                                (bb[1] as i8 - ba[1] as i8),
-                                (bb[2] as i8 - ba[2] as i8),
-                            ],
-                        )
+                        let o = [bb[0] as isize - ba[0] as isize, bb[1] as isize - ba[1] as isize, bb[2] as isize - ba[2] as isize];
+                        (1u128 << offset_bit(o)) - 1
                     })
-                    .collect()
-            })
-            .collect();
-        Scatter { pairs }
+                    .collect(),
+            );
+        }
+        let mut range = vec![[(0usize, 0usize); 27]; 8];
+        for r in 0..8 {
+            for a in 0..27 {
+                let s = reference.pairs[r].iter().position(|&(x, _)| x as usize == a).unwrap();
+                let e = s + reference.pairs[r].iter().filter(|&&(x, _)| x as usize == a).count();
+                assert!(reference.pairs[r][s..e].iter().all(|&(x, _)| x as usize == a), "pairs grouped by row");
+                range[r][a] = (s, e);
+            }
+        }
+        Scatter { pairs: reference.pairs.clone(), low, range }
+    }
+
+    /// Number of coupled pairs of a cell with reflection `r`.
+    pub fn n_pairs(&self, r: usize) -> usize {
+        self.pairs[r].len()
     }
 }
 
-/// Assemble `sum over cells` of the cell matrices produced by `cell_matrix(cell, out)` (which
-/// adds into a zeroed 27x27 matrix and returns false to skip the cell) into `vals`, which
-/// has the pattern's layout. Parallel over cells of equal parity.
+/// Assemble cell contributions given per coupled pair: `kernel(cell, values)` writes every
+/// entry of `values` (one per pair of `CellReference::pairs[r]`, in that order) and returns
+/// false to skip the cell. Parallel over cells of equal parity, which share no node.
+pub fn assemble_pairs<F>(mesh: &Mesh, pattern: &P2Pattern, scatter: &Scatter, vals: &mut [f64], cells: Option<&[usize]>, kernel: F)
+where
+    F: Fn([usize; 3], &mut [f64]) -> bool + Sync,
+{
+    let ptr = SharedMut(vals.as_mut_ptr());
+    let nc = mesh.n_cells();
+    for color in 0..8 {
+        let run = |ci: usize, buf: &mut Vec<f64>| {
+            let c = mesh.cell_coords(ci);
+            let r = Mesh::reflection(c);
+            buf.resize(scatter.pairs[r].len(), 0.0);
+            if !kernel(c, buf) {
+                return;
+            }
+            let mut base = [0usize; 27];
+            let mut mask = [0u128; 27];
+            for l in 0..27 {
+                let row = mesh.cell_node(c, l);
+                base[l] = pattern.matrix.row_ptr[row];
+                mask[l] = pattern.masks[row];
+            }
+            for ((&(a, _), &low), &v) in scatter.pairs[r].iter().zip(&scatter.low[r]).zip(buf.iter()) {
+                let a = a as usize;
+                let pos = base[a] + (mask[a] & low).count_ones() as usize;
+                // SAFETY: cells of one parity class share no node, so no two threads write
+                // the same row; `pos` lies in the row of block node `a`.
+                unsafe {
+                    *ptr.get().add(pos) += v;
+                }
+            }
+        };
+        match cells {
+            None => {
+                let n = mesh.cells();
+                let per = [(n[0] + 1 - (color & 1)) / 2, (n[1] + 1 - ((color >> 1) & 1)) / 2, (n[2] + 1 - ((color >> 2) & 1)) / 2];
+                let count = per[0] * per[1] * per[2];
+                (0..count).into_par_iter().with_min_len(32).for_each_init(Vec::new, |buf, i| {
+                    let c = [
+                        2 * (i % per[0]) + (color & 1),
+                        2 * ((i / per[0]) % per[1]) + ((color >> 1) & 1),
+                        2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
+                    ];
+                    let ci = mesh.cell_index(c);
+                    debug_assert!(ci < nc);
+                    run(ci, buf);
+                });
+            }
+            Some(list) => {
+                let members: Vec<usize> = list.iter().copied().filter(|&ci| Mesh::reflection(mesh.cell_coords(ci)) == color).collect();
+                members.par_iter().with_min_len(8).for_each_init(Vec::new, |buf, &ci| run(ci, buf));
+            }
+        }
+    }
+}
+
+/// What one cell contributes to the matrix, as seen from the gather assembly.
+pub enum CellContribution<'a> {
+    /// Nothing (the cell is skipped).
+    Zero,
+    /// `sum_k w[k] * axis_pairs[r][k]`: a constant coefficient (see
+    /// [`CellReference::constant_pairs`]).
+    Scaled([f64; 3]),
+    /// One value per coupled pair, in `CellReference::pairs[r]` order.
+    Pairs(&'a [f64]),
+}
+
+/// Row-oriented ("gather") assembly: every row is summed from the at most eight cells that
+/// hold its node and written once, so the matrix is streamed through once instead of once per
+/// parity class, and rows are independent (parallel without colouring). `rows = None`
+/// assembles all rows, else only the listed ones (their values are overwritten).
+pub fn assemble_rows<'a, F>(mesh: &Mesh, pattern: &P2Pattern, scatter: &Scatter, reference: &CellReference, vals: &mut [f64], rows: Option<&[usize]>, contribution: F)
+where
+    F: Fn([usize; 3]) -> CellContribution<'a> + Sync,
+{
+    let n = mesh.cells();
+    let row_ptr = &pattern.matrix.row_ptr;
+    let one_row = |node: usize, out: &mut [f64]| {
+        out.fill(0.0);
+        let mask = pattern.masks[node];
+        let p = mesh.p2_coords(node);
+        for cz in cells_along(p[2], n[2]) {
+            for cy in cells_along(p[1], n[1]) {
+                for cx in cells_along(p[0], n[0]) {
+                    let c = [cx, cy, cz];
+                    let r = Mesh::reflection(c);
+                    let a = crate::mesh::block_index([p[0] - 2 * cx, p[1] - 2 * cy, p[2] - 2 * cz]);
+                    let (s, e) = scatter.range[r][a];
+                    let low = &scatter.low[r][s..e];
+                    match contribution(c) {
+                        CellContribution::Zero => {}
+                        CellContribution::Scaled(w) => {
+                            let [m0, m1, m2] = &reference.axis_pairs[r];
+                            for (q, l) in (s..e).zip(low) {
+                                out[(mask & l).count_ones() as usize] += w[0] * m0[q] + w[1] * m1[q] + w[2] * m2[q];
+                            }
+                        }
+                        CellContribution::Pairs(v) => {
+                            for (q, l) in (s..e).zip(low) {
+                                out[(mask & l).count_ones() as usize] += v[q];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    };
+    match rows {
+        None => {
+            let chunks = split_by_rows(vals, row_ptr);
+            chunks.into_par_iter().for_each(|(first, slice)| {
+                let off = row_ptr[first];
+                let mut row = first;
+                let mut pos = 0;
+                while pos < slice.len() {
+                    let len = row_ptr[row + 1] - row_ptr[row];
+                    one_row(row, &mut slice[row_ptr[row] - off..row_ptr[row] - off + len]);
+                    pos += len;
+                    row += 1;
+                }
+            });
+        }
+        Some(list) => {
+            for &row in list {
+                one_row(row, &mut vals[row_ptr[row]..row_ptr[row + 1]]);
+            }
+        }
+    }
+}
+
+/// Assemble dense 27x27 cell matrices: `cell_matrix(cell, out)` adds into a zeroed matrix and
+/// returns false to skip the cell.
 pub fn assemble<F>(mesh: &Mesh, pattern: &P2Pattern, scatter: &Scatter, vals: &mut [f64], cells: Option<&[usize]>, cell_matrix: F)
 where
     F: Fn([usize; 3], &mut CellMatrix) -> bool + Sync,
 {
-    let n = mesh.cells();
-    let ptr = SharedMut(vals.as_mut_ptr());
-    let all: Vec<usize>;
-    let list: &[usize] = match cells {
-        Some(c) => c,
-        None => {
-            all = (0..mesh.n_cells()).collect();
-            &all
+    assemble_pairs(mesh, pattern, scatter, vals, cells, |c, out| {
+        let mut k: CellMatrix = [[0.0; 27]; 27];
+        if !cell_matrix(c, &mut k) {
+            return false;
         }
-    };
-    for color in 0..8 {
-        let members: Vec<usize> = list
-            .iter()
-            .copied()
-            .filter(|&ci| {
-                let c = mesh.cell_coords(ci);
-                Mesh::reflection(c) == color
-            })
-            .collect();
-        let _ = n;
-        members.par_chunks(64).for_each(|chunk| {
-            let ptr = ptr;
-            let mut k: Box<CellMatrix> = Box::new([[0.0; 27]; 27]);
-            for &ci in chunk {
-                let c = mesh.cell_coords(ci);
-                for row in k.iter_mut() {
-                    row.fill(0.0);
-                }
-                if !cell_matrix(c, &mut k) {
-                    continue;
-                }
-                let r = Mesh::reflection(c);
-                let mut glob = [0usize; 27];
-                for (l, g) in glob.iter_mut().enumerate() {
-                    *g = mesh.cell_node(c, l);
-                }
-                for &(a, b, o) in &scatter.pairs[r] {
-                    let row = glob[a as usize];
-                    let pos = pattern.position(row, [o[0] as isize, o[1] as isize, o[2] as isize]);
-                    // SAFETY: cells of one parity class share no node, so no two threads write
-                    // the same row; `pos` lies in row `row` of the pattern.
-                    unsafe {
-                        *ptr.0.add(pos) += k[a as usize][b as usize];
-                    }
-                }
-            }
-        });
-    }
+        let r = Mesh::reflection(c);
+        for (v, &(a, b)) in out.iter_mut().zip(&scatter.pairs[r]) {
+            *v = k[a as usize][b as usize];
+        }
+        true
+    });
 }
 
 /// Dirichlet data: for each node, `Some(value)` if fixed.
@@ -235,30 +347,58 @@ impl Dirichlet {
 /// Symmetric elimination of Dirichlet nodes: from the raw assembled values `raw` (the
 /// pattern's layout), produce the system matrix (rows and columns of fixed nodes cleared but
 /// for their diagonal, which keeps its value so the scale of the matrix is not disturbed) and
-/// the right-hand side (`b_f = f_f - A_fd u_d`, `b_d = A_dd u_d`).
+/// the right-hand side (`b_f = f_f - A_fd u_d`, `b_d = A_dd u_d`). Row by row, in parallel:
+/// the matrix is symmetric, so row i alone determines b_i.
 pub fn eliminate_dirichlet(a: &Csr, raw: &[f64], load: &[f64], bc: &Dirichlet, vals: &mut [f64], b: &mut [f64]) {
-    vals.copy_from_slice(raw);
-    b.copy_from_slice(load);
-    let n = a.nrows;
-    for i in 0..n {
-        if !bc.fixed[i] {
-            continue;
+    let chunks = split_by_rows(vals, &a.row_ptr);
+    let mut bparts = Vec::with_capacity(chunks.len());
+    let mut rest = &mut b[..];
+    let mut prev = 0;
+    for (first, _) in chunks.iter().skip(1) {
+        let (h, t) = rest.split_at_mut(first - prev);
+        bparts.push(h);
+        rest = t;
+        prev = *first;
+    }
+    bparts.push(rest);
+    chunks.into_par_iter().zip(bparts).for_each(|((first, slice), bpart)| {
+        let off = a.row_ptr[first];
+        for (k, bi) in bpart.iter_mut().enumerate() {
+            let i = first + k;
+            *bi = eliminate_row(a, raw, load[i], bc, i, slice, off);
         }
-        let ud = bc.value[i];
-        for pos in a.row_ptr[i]..a.row_ptr[i + 1] {
+    });
+}
+
+/// Row `i` of the eliminated system from the raw values, written into `vals` (which starts at
+/// value position `off`); returns b_i. A fixed row keeps only its diagonal (b_i = a_ii u_i);
+/// a free row loses its fixed columns (b_i = f_i - sum a_ij u_j).
+pub fn eliminate_row(a: &Csr, raw: &[f64], load_i: f64, bc: &Dirichlet, i: usize, vals: &mut [f64], off: usize) -> f64 {
+    let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+    if bc.fixed[i] {
+        let mut bi = 0.0;
+        for pos in s..e {
             let j = a.col_idx[pos] as usize;
             if j == i {
-                b[i] = raw[pos] * ud;
-                continue;
-            }
-            vals[pos] = 0.0;
-            if !bc.fixed[j] {
-                // symmetric pattern: entry (j, i)
-                let q = a.find(j, i).expect("symmetric pattern");
-                b[j] -= raw[q] * ud;
-                vals[q] = 0.0;
+                vals[pos - off] = raw[pos];
+                bi = raw[pos] * bc.value[i];
+            } else {
+                vals[pos - off] = 0.0;
             }
         }
+        bi
+    } else {
+        let mut bi = load_i;
+        for pos in s..e {
+            let j = a.col_idx[pos] as usize;
+            if bc.fixed[j] {
+                vals[pos - off] = 0.0;
+                bi -= raw[pos] * bc.value[j];
+            } else {
+                vals[pos - off] = raw[pos];
+            }
+        }
+        bi
     }
 }
 

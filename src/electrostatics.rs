@@ -117,7 +117,14 @@ pub fn scenario_mesh(sc: &Scenario) -> Result<Mesh, FieldError> {
                 targets.push(e.extent[k][1]);
             }
         }
-        let a = AxisLines::snapped(sc.domain.size[k], sc.domain.cells[k], &targets, names[k])
+        let mut walls = [false, false];
+        for e in &sc.electrodes {
+            let partial = e.wall.tangential_axes().iter().any(|&t| e.extent[t][0] > 0.0 || e.extent[t][1] < sc.domain.size[t]);
+            if e.wall.axis() == k && partial {
+                walls[e.wall.is_upper() as usize] = true;
+            }
+        }
+        let a = AxisLines::graded(sc.domain.size[k], sc.domain.cells[k], &targets, names[k], sc.domain.grading, walls)
             .map_err(|m| FieldError::Input(format!("domain.cells: {m}")))?;
         axes.push(a);
     }
@@ -179,9 +186,7 @@ pub struct Electrostatics {
     reference: CellReference,
     scatter: Scatter,
     pattern: P2Pattern,
-    /// Assembled values without particles (eps_c everywhere), before elimination.
-    base_raw: Vec<f64>,
-    /// Current assembled values (with the particles), before elimination.
+    /// Assembled values with the current particles, before elimination.
     raw: Vec<f64>,
     /// The system matrix (Dirichlet eliminated).
     sys: Csr,
@@ -189,8 +194,9 @@ pub struct Electrostatics {
     b: Vec<f64>,
     mg: Multigrid,
     ws: CgWorkspace,
-    /// Cells whose values differ from `base_raw` (touched by the current particles).
-    touched_cells: Vec<usize>,
+    /// Cells touched by the current particles (sorted) and their pair values.
+    cut_cells: Vec<usize>,
+    cut_values: Vec<Vec<f64>>,
     pub spheres: Vec<Sphere>,
     /// The potential at the P2 nodes.
     pub phi: Vec<f64>,
@@ -199,9 +205,10 @@ pub struct Electrostatics {
 }
 
 impl Electrostatics {
-    /// Set up the particle-free problem: mesh, pattern, matrix, Dirichlet data, multigrid.
-    pub fn new(mesh: Mesh, eps_c: f64, electrodes: &[ElectrodePatch], options: PotentialOptions) -> Result<Self, FieldError> {
-        Self::new_with_dirichlet(mesh, eps_c, electrodes, &|_| f64::NAN, options)
+    /// Set up the problem with the particles at their initial positions: mesh, pattern,
+    /// matrix, Dirichlet data, multigrid.
+    pub fn new(mesh: Mesh, eps_c: f64, electrodes: &[ElectrodePatch], spheres: &[Sphere], options: PotentialOptions) -> Result<Self, FieldError> {
+        Self::new_with_dirichlet(mesh, eps_c, electrodes, &|_| f64::NAN, spheres, options)
     }
 
     /// As [`Electrostatics::new`], but an electrode whose voltage is NaN takes its nodal
@@ -211,6 +218,7 @@ impl Electrostatics {
         eps_c: f64,
         electrodes: &[ElectrodePatch],
         phi_d: &dyn Fn([f64; 3]) -> f64,
+        spheres: &[Sphere],
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
         let mut setup = SetupTimes::default();
@@ -221,50 +229,45 @@ impl Electrostatics {
         setup.pattern = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let mut base_raw = vec![0.0; pattern.matrix.nnz()];
-        assembly::assemble(&mesh, &pattern, &scatter, &mut base_raw, None, |c, k| {
-            reference.add_constant(Mesh::reflection(c), mesh.cell_widths(c), eps_c, k);
-            true
+        let (cut_cells, cut_values) = cut_cell_values(&mesh, &reference, eps_c, spheres, options.cut_depth);
+        let mut raw = vec![0.0; pattern.matrix.nnz()];
+        assembly::assemble_rows(&mesh, &pattern, &scatter, &reference, &mut raw, None, |c| {
+            contribution(&mesh, &cut_cells, &cut_values, eps_c, c)
         });
         setup.assembly = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
         let mut bc = electrode_dirichlet(&mesh, electrodes);
+        if bc.count() == 0 {
+            return Err(FieldError::Input("electrodes: no mesh node lies on any electrode".into()));
+        }
         for (i, v) in bc.value.iter_mut().enumerate() {
             if bc.fixed[i] && v.is_nan() {
                 *v = phi_d(mesh.p2_point(i));
             }
         }
-        if bc.count() == 0 {
-            return Err(FieldError::Input("electrodes: no mesh node lies on any electrode".into()));
-        }
         let mut sys = pattern.matrix.clone();
         let mut b = vec![0.0; mesh.n_p2()];
         let load = vec![0.0; mesh.n_p2()];
-        assembly::eliminate_dirichlet(&pattern.matrix, &base_raw, &load, &bc, &mut sys.vals, &mut b);
+        assembly::eliminate_dirichlet(&pattern.matrix, &raw, &load, &bc, &mut sys.vals, &mut b);
         setup.dirichlet = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
         let mg = build_multigrid(&mesh, &sys, &bc, &options.multigrid)?;
         setup.multigrid = t.elapsed().as_secs_f64();
 
-        let mut phi = vec![0.0; mesh.n_p2()];
-        for (i, p) in phi.iter_mut().enumerate() {
-            if bc.fixed[i] {
-                *p = bc.value[i];
-            }
-        }
+        let phi: Vec<f64> = (0..mesh.n_p2()).map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 }).collect();
         let n = mesh.n_p2();
         Ok(Electrostatics {
-            raw: base_raw.clone(),
-            base_raw,
+            raw,
             sys,
             bc,
             b,
             mg,
             ws: CgWorkspace::new(n),
-            touched_cells: vec![],
-            spheres: vec![],
+            cut_cells,
+            cut_values,
+            spheres: spheres.to_vec(),
             phi,
             mesh,
             options,
@@ -277,13 +280,14 @@ impl Electrostatics {
         })
     }
 
-    /// Set up for a scenario (mesh snapped to its electrodes, its liquid permittivity).
+    /// Set up for a scenario (mesh snapped to its electrodes, its liquid permittivity, its
+    /// particles at their initial positions).
     pub fn for_scenario(sc: &Scenario, options: PotentialOptions) -> Result<Self, FieldError> {
         let t = Instant::now();
         let mesh = scenario_mesh(sc)?;
         let electrodes = scenario_electrodes(sc)?;
         let tm = t.elapsed().as_secs_f64();
-        let mut s = Self::new(mesh, sc.fluid.permittivity, &electrodes, options)?;
+        let mut s = Self::new(mesh, sc.fluid.permittivity, &electrodes, &scenario_spheres(sc), options)?;
         s.setup.mesh = tm;
         Ok(s)
     }
@@ -300,17 +304,16 @@ impl Electrostatics {
         &self.bc
     }
 
-    /// Put the particles where they are now: the cells touched by the previous or the new
-    /// spheres are restored from the particle-free matrix and get the new spheres' change.
-    /// Returns seconds spent.
+    /// Move the particles: the rows of every node of the cells touched by the previous or the
+    /// new spheres are gathered again and re-eliminated; the multigrid's fine level is
+    /// updated (its coarse levels only if `rebuild_coarse_on_update`). Returns seconds spent.
     pub fn set_particles(&mut self, spheres: &[Sphere]) -> Result<f64, FieldError> {
         let t = Instant::now();
-        let mut cells: Vec<usize> = self.touched_cells.clone();
-        let new_cells = cells_touching(&self.mesh, spheres);
+        let (new_cells, new_values) = cut_cell_values(&self.mesh, &self.reference, self.eps_c, spheres, self.options.cut_depth);
+        let mut cells: Vec<usize> = self.cut_cells.clone();
         cells.extend_from_slice(&new_cells);
         cells.sort_unstable();
         cells.dedup();
-        // Rows of every node of those cells (restoration must cover whole rows).
         let mut rows: Vec<usize> = Vec::with_capacity(cells.len() * 27);
         for &ci in &cells {
             let c = self.mesh.cell_coords(ci);
@@ -320,32 +323,22 @@ impl Electrostatics {
         }
         rows.sort_unstable();
         rows.dedup();
-        let rp = &self.pattern.matrix.row_ptr;
-        for &r in &rows {
-            let (a, b) = (rp[r], rp[r + 1]);
-            self.raw[a..b].copy_from_slice(&self.base_raw[a..b]);
-        }
-        let (mesh, reference, eps_c, depth) = (&self.mesh, &self.reference, self.eps_c, self.options.cut_depth);
-        assembly::assemble(mesh, &self.pattern, &self.scatter, &mut self.raw, Some(&new_cells), |c, k| {
-            fem::add_sphere_delta(
-                reference,
-                Mesh::reflection(c),
-                mesh.cell_origin(c),
-                mesh.cell_widths(c),
-                eps_c,
-                spheres,
-                depth,
-                k,
-            )
+        self.cut_cells = new_cells;
+        self.cut_values = new_values;
+        let (mesh, cc, cv, eps_c) = (&self.mesh, &self.cut_cells, &self.cut_values, self.eps_c);
+        assembly::assemble_rows(mesh, &self.pattern, &self.scatter, &self.reference, &mut self.raw, Some(&rows), |c| {
+            contribution(mesh, cc, cv, eps_c, c)
         });
-        // Eliminate the Dirichlet values row by row on the rows that changed.
         let a = &self.pattern.matrix;
         for &i in &rows {
-            eliminate_row(a, &self.raw, &self.bc, i, &mut self.sys.vals, &mut self.b);
+            self.b[i] = assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, &mut self.sys.vals, 0);
         }
-        self.touched_cells = new_cells;
         self.spheres = spheres.to_vec();
-        self.mg.fine_values_mut().copy_from_slice(&self.sys.vals);
+        let fine = self.mg.fine_values_mut();
+        for &i in &rows {
+            let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+            fine[s..e].copy_from_slice(&self.sys.vals[s..e]);
+        }
         self.mg
             .refresh(self.options.rebuild_coarse_on_update)
             .map_err(|e| FieldError::Solve { phase: "multigrid refresh", error: e.to_string() })?;
@@ -373,6 +366,21 @@ impl Electrostatics {
         Ok(info)
     }
 
+    /// Electrostatic energy per eps0 of the current potential, (1/2) phi^T A phi =
+    /// (1/2) int eps |grad phi|^2 (J per F/m; multiply by eps0 for joules).
+    pub fn energy(&self) -> f64 {
+        let a = &self.pattern.matrix;
+        let mut s = 0.0;
+        for i in 0..a.nrows {
+            let mut r = 0.0;
+            for pos in a.row_ptr[i]..a.row_ptr[i + 1] {
+                r += self.raw[pos] * self.phi[a.col_idx[pos] as usize];
+            }
+            s += self.phi[i] * r;
+        }
+        0.5 * s
+    }
+
     /// The recovered field of the current potential.
     pub fn field(&self) -> FieldSolution<'_> {
         FieldSolution::recover(&self.mesh, &self.phi)
@@ -386,7 +394,11 @@ impl Electrostatics {
             .flat_map_iter(|ci| {
                 let c = mesh.cell_coords(ci);
                 let (o, h, r) = (mesh.cell_origin(c), mesh.cell_widths(c), Mesh::reflection(c));
+                let touched = self.cut_cells.binary_search(&ci).is_ok();
                 (0..6).map(move |t| {
+                    if !touched {
+                        return self.eps_c;
+                    }
                     let g = fem::tet_geom(h, r, t);
                     let mut x = [[0.0; 3]; 4];
                     for v in 0..4 {
@@ -401,33 +413,35 @@ impl Electrostatics {
     }
 }
 
-/// Row `i` of the eliminated system from the raw values: a fixed row keeps only its
-/// diagonal (and b_i = a_ii u_i); a free row loses its fixed columns (b_i = -sum a_ij u_j).
-fn eliminate_row(a: &Csr, raw: &[f64], bc: &Dirichlet, i: usize, vals: &mut [f64], b: &mut [f64]) {
-    let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
-    if bc.fixed[i] {
-        for pos in s..e {
-            let j = a.col_idx[pos] as usize;
-            if j == i {
-                vals[pos] = raw[pos];
-                b[i] = raw[pos] * bc.value[i];
-            } else {
-                vals[pos] = 0.0;
-            }
+/// The contribution of cell `c`: its precomputed pair values if a particle touches it, else
+/// the liquid's constant permittivity.
+fn contribution<'a>(mesh: &Mesh, cut_cells: &[usize], cut_values: &'a [Vec<f64>], eps_c: f64, c: [usize; 3]) -> assembly::CellContribution<'a> {
+    if !cut_cells.is_empty() {
+        if let Ok(i) = cut_cells.binary_search(&mesh.cell_index(c)) {
+            return assembly::CellContribution::Pairs(&cut_values[i]);
         }
-    } else {
-        let mut bi = 0.0;
-        for pos in s..e {
-            let j = a.col_idx[pos] as usize;
-            if bc.fixed[j] {
-                vals[pos] = 0.0;
-                bi -= raw[pos] * bc.value[j];
-            } else {
-                vals[pos] = raw[pos];
-            }
-        }
-        b[i] = bi;
     }
+    let h = mesh.cell_widths(c);
+    let v = eps_c * h[0] * h[1] * h[2];
+    assembly::CellContribution::Scaled([v / (h[0] * h[0]), v / (h[1] * h[1]), v / (h[2] * h[2])])
+}
+
+/// Pair values of every cell a sphere touches (sorted by cell index): the liquid's stiffness
+/// plus the spheres' change, integrated by sub-tetrahedra in cut cells.
+fn cut_cell_values(mesh: &Mesh, reference: &CellReference, eps_c: f64, spheres: &[Sphere], depth: u32) -> (Vec<usize>, Vec<Vec<f64>>) {
+    let cells = cells_touching(mesh, spheres);
+    let values = cells
+        .par_iter()
+        .map(|&ci| {
+            let c = mesh.cell_coords(ci);
+            let (r, h) = (Mesh::reflection(c), mesh.cell_widths(c));
+            let mut k: fem::CellMatrix = [[0.0; 27]; 27];
+            reference.add_constant(r, h, eps_c, &mut k);
+            fem::add_sphere_delta(reference, r, mesh.cell_origin(c), h, eps_c, spheres, depth, &mut k);
+            reference.pairs[r].iter().map(|&(a, b)| k[a as usize][b as usize]).collect()
+        })
+        .collect();
+    (cells, values)
 }
 
 /// Cells whose box meets any sphere.

@@ -160,6 +160,8 @@ pub struct CellReference {
     pub axis: Vec<[Box<CellMatrix>; 3]>,
     /// `pairs[r]`: block node pairs (a, b) that share a tetrahedron.
     pub pairs: Vec<Vec<(u8, u8)>>,
+    /// `axis_pairs[r][k][p]`: `axis[r][k]` at pair p.
+    pub axis_pairs: Vec<[Vec<f64>; 3]>,
 }
 
 impl CellReference {
@@ -199,7 +201,24 @@ impl CellReference {
             axis.push(mats);
             pairs.push(list);
         }
-        CellReference { axis, pairs }
+        let axis_pairs = (0..8)
+            .map(|r| {
+                let g = |k: usize| pairs[r].iter().map(|&(a, b): &(u8, u8)| axis[r][k][a as usize][b as usize]).collect::<Vec<f64>>();
+                [g(0), g(1), g(2)]
+            })
+            .collect();
+        CellReference { axis, pairs, axis_pairs }
+    }
+
+    /// Stiffness of a cell with constant coefficient `eps`, one value per coupled pair
+    /// (overwrites `out`).
+    pub fn constant_pairs(&self, r: usize, h: [f64; 3], eps: f64, out: &mut [f64]) {
+        let v = h[0] * h[1] * h[2];
+        let w = [eps * v / (h[0] * h[0]), eps * v / (h[1] * h[1]), eps * v / (h[2] * h[2])];
+        let [m0, m1, m2] = &self.axis_pairs[r];
+        for (p, o) in out.iter_mut().enumerate() {
+            *o = w[0] * m0[p] + w[1] * m1[p] + w[2] * m2[p];
+        }
     }
 
     /// Stiffness of a cell with constant coefficient `eps`, added into `out` (pairs only).

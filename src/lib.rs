@@ -9,3 +9,7 @@ pub mod mesh;
 pub mod scenario;
 pub mod reference2d;
 pub mod verification;
+pub mod output;
+pub mod app;
+pub mod bench;
+pub mod validate;

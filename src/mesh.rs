@@ -34,6 +34,16 @@ impl AxisLines {
     /// lines between fixed lines spread uniformly. Fails (with a message) when two targets
     /// compete for one line or would make a cell thinner than a quarter of the uniform width.
     pub fn snapped(length: f64, cells: usize, targets: &[f64], axis_name: &str) -> Result<Self, String> {
+        Self::graded(length, cells, targets, axis_name, 1.0, [false, false])
+    }
+
+    /// As [`AxisLines::snapped`], and within each segment between fixed lines the cells next to
+    /// every end that is an electrode edge (where the field is singular) are `grading` times
+    /// smaller than uniform, growing geometrically away from it (1 = uniform); the number of
+    /// cells per segment does not change.
+    /// `walls[0]`, `walls[1]`: whether the walls at 0 and at `length` carry electrode edges
+    /// (the lines are then drawn towards those walls too).
+    pub fn graded(length: f64, cells: usize, targets: &[f64], axis_name: &str, grading: f64, walls: [bool; 2]) -> Result<Self, String> {
         let h = length / cells as f64;
         let tol = 1e-9 * length;
         let mut anchors: Vec<(usize, f64)> = vec![(0, 0.0), (cells, length)];
@@ -65,12 +75,18 @@ impl AxisLines {
         for w in anchors.windows(2) {
             let (i0, x0) = w[0];
             let (i1, x1) = w[1];
-            for (i, line) in lines.iter_mut().enumerate().take(i1 + 1).skip(i0) {
-                *line = x0 + (x1 - x0) * (i - i0) as f64 / (i1 - i0) as f64;
+            let left = (i0 != 0 || walls[0]) && grading > 1.0;
+            let right = (i1 != cells || walls[1]) && grading > 1.0;
+            let sizes = graded_sizes(i1 - i0, left, right, grading);
+            let mut x = x0;
+            for (j, &hs) in sizes.iter().enumerate() {
+                lines[i0 + j] = x;
+                x += hs * (x1 - x0);
             }
+            lines[i1] = x1;
         }
         for i in 0..cells {
-            if lines[i + 1] - lines[i] < 0.25 * h {
+            if lines[i + 1] - lines[i] < 0.25 * h / grading {
                 return Err(format!(
                     "electrode edges along {axis_name} make a cell of width {:.3e} m (uniform width {h:.3e} m): \
                      use more cells along {axis_name}",
@@ -126,6 +142,55 @@ impl AxisLines {
         }
         let t = ((x - self.lines[i]) / self.width(i)).clamp(0.0, 1.0);
         Some((i, t))
+    }
+}
+
+/// Relative cell sizes (summing to 1) of a segment of `m` cells whose singular ends get cells
+/// `f` times smaller than uniform, growing geometrically away from them (two singular ends:
+/// the two halves mirror each other).
+fn graded_sizes(m: usize, left: bool, right: bool, f: f64) -> Vec<f64> {
+    let one_sided = |m: usize, f: f64| -> Vec<f64> {
+        // h_j = h0 r^j, h0 = 1/(m f), sum = 1: solve (r^m - 1)/(r - 1) = m f for r >= 1.
+        if m <= 1 || f <= 1.0 {
+            return vec![1.0 / m.max(1) as f64; m.max(1)];
+        }
+        let target = m as f64 * f;
+        let g = |r: f64| if (r - 1.0).abs() < 1e-12 { m as f64 } else { (r.powi(m as i32) - 1.0) / (r - 1.0) };
+        let (mut lo, mut hi) = (1.0, 2.0f64);
+        while g(hi) < target {
+            hi *= 2.0;
+        }
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if g(mid) < target {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        let r = 0.5 * (lo + hi);
+        let h0 = 1.0 / target;
+        (0..m).map(|j| h0 * r.powi(j as i32)).collect()
+    };
+    match (left, right) {
+        (false, false) => vec![1.0 / m as f64; m],
+        (true, false) => one_sided(m, f),
+        (false, true) => one_sided(m, f).into_iter().rev().collect(),
+        (true, true) => {
+            // mirror halves; an odd count gets a middle cell as large as the largest
+            let half = m / 2;
+            let mut a = one_sided(half.max(1), f);
+            if m % 2 == 1 {
+                let last = *a.last().unwrap();
+                a.push(last);
+            }
+            let mut b: Vec<f64> = a[..half].iter().rev().copied().collect();
+            let mut out = a;
+            out.append(&mut b);
+            let total: f64 = out.iter().sum();
+            out.iter_mut().for_each(|x| *x /= total);
+            out
+        }
     }
 }
 

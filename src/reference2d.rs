@@ -26,8 +26,9 @@
 //!    `h, h^3, ...`, on top of the regular `h^2, h^4, ...` expansion of the smooth part.
 //!    Because the end points are nodes on all levels, the error has an expansion in
 //!    integer powers of `h`, which is removed by repeated Richardson extrapolation over a
-//!    sequence of grids `h_k = h_0 / 2^k` with orders `1, 2, 3, 4, ...` (the orders were
-//!    measured, see the tests: the successive-difference ratios approach 2, 4, 8, 16).
+//!    sequence of grids `h_k = h_0 / 2^k` with orders `1, 2, 3, 4, ...`. These orders were
+//!    measured (ignored test `orders_table`, grids L/40 .. L/2560): the observed order of
+//!    the raw levels is 1.00, and 2.0, 3.0, 4.0 after eliminating 1, 2, 3 orders.
 //!    Extrapolation is applied to the six *linear* quantities `phi, phi_x, phi_z, phi_xx,
 //!    phi_xz, phi_zz`; `|E|` and `grad |E|^2 = 2 (phi_x grad phi_x + phi_z grad phi_z)` are
 //!    formed from the extrapolated values.
@@ -45,8 +46,16 @@
 //!    bound for the best one in the asymptotic regime), relative to the local magnitude,
 //!    floored at 5 % of the maximum magnitude over the sample points.
 //!
-//! Quality levels: `Quality::Test` uses grids `h = L/80 ... L/640` (4 levels, about 1 s),
-//! `Quality::Validate` uses `h = L/160 ... L/2560` (5 levels).
+//! Quality levels: `Quality::Test` uses grids `h = L/80 ... L/640` (4 levels, about 0.5 s
+//! on 2 cores, estimated error ~6e-6 for |E| and ~6e-5 for grad|E|^2 on the side-wall and
+//! cage devices), `Quality::Validate` uses `h = L/160 ... L/2560` (5 levels, about 8 s,
+//! estimated error ~4e-9 and ~5e-8). Test-quality results agree with Validate to within
+//! Test's own error estimate.
+//!
+//! Electrode end points are nodes on every level, so they must be rational fractions of
+//! the side with denominator <= 1000 (otherwise `solve` returns `Err`), as must be
+//! electrodes touching each other or a corner with different voltages (an unresolvable
+//! potential jump).
 //!
 //! The module depends only on `rayon`; it is self-contained.
 
@@ -215,7 +224,7 @@ impl Grid {
 
     /// Coarse grid by injection of the Dirichlet mask (None if not possible).
     fn coarsen(&self) -> Option<Grid> {
-        if self.nx % 2 != 0 || self.nz % 2 != 0 || self.nx < 4 || self.nz < 4 {
+        if !self.nx.is_multiple_of(2) || !self.nz.is_multiple_of(2) || self.nx < 4 || self.nz < 4 {
             return None;
         }
         let (cx, cz) = (self.nx / 2, self.nz / 2);
@@ -298,9 +307,7 @@ fn prolong_add(f: &Grid, c: &Grid, ec: &[f64], ef: &mut [f64]) {
                 (0, 0) => at(ic, jc),
                 (1, 0) => 0.5 * (at(ic, jc) + at(ic + 1, jc)),
                 (0, _) => 0.5 * (at(ic, jc) + at(ic, jc + 1)),
-                _ => {
-                    0.25 * (at(ic, jc) + at(ic + 1, jc) + at(ic, jc + 1) + at(ic + 1, jc + 1))
-                }
+                _ => 0.25 * (at(ic, jc) + at(ic + 1, jc) + at(ic, jc + 1) + at(ic + 1, jc + 1)),
             };
             *o += v;
         }
@@ -602,8 +609,8 @@ impl LevelSol {
         let wz = fornberg(z / self.hz - j0 as f64, sz);
         let n1 = self.nx + 1;
         let mut out = [0.0; 6];
-        for b in 0..sz {
-            let row = &self.u[(j0 + b) * n1 + i0..(j0 + b) * n1 + i0 + sx];
+        for (b, full) in self.u.chunks_exact(n1).skip(j0).take(sz).enumerate() {
+            let row = &full[i0..i0 + sx];
             let (mut r0, mut r1, mut r2) = (0.0, 0.0, 0.0);
             for (a, &v) in row.iter().enumerate() {
                 r0 += wx[0][a] * v;
@@ -727,6 +734,15 @@ impl Field2d {
         electrodes: &[Electrode2d],
         quality: Quality,
     ) -> Result<Field2d, String> {
+        Self::solve_cfg(lx, lz, electrodes, quality.config())
+    }
+
+    fn solve_cfg(
+        lx: f64,
+        lz: f64,
+        electrodes: &[Electrode2d],
+        cfg: Config,
+    ) -> Result<Field2d, String> {
         if electrodes.is_empty() {
             return Err("reference2d: no electrodes".into());
         }
@@ -780,7 +796,7 @@ impl Field2d {
             }
             0.0
         };
-        Self::solve_general(lx, lz, &segs, &data, quality.config())
+        Self::solve_general(lx, lz, &segs, &data, cfg)
     }
 
     /// General problem: Dirichlet segments `segs` with data `g(x, z)` (evaluated at the
@@ -800,7 +816,9 @@ impl Field2d {
         for &(side, lo, hi) in segs {
             let len = side_len(side, lx, lz);
             if !(lo < hi && lo >= -1e-12 * len && hi <= len * (1.0 + 1e-12)) {
-                return Err(format!("reference2d: invalid segment {side:?} [{lo}, {hi}]"));
+                return Err(format!(
+                    "reference2d: invalid segment {side:?} [{lo}, {hi}]"
+                ));
             }
             let list = match side {
                 Side::XMinus | Side::XPlus => &mut fz,
@@ -906,10 +924,9 @@ impl Field2d {
             for b in 0..37 {
                 let x = self.lx * (0.05 + 0.025 * a as f64);
                 let z = self.lz * (0.05 + 0.025 * b as f64);
-                let far = self
-                    .ends
-                    .iter()
-                    .all(|e| ((x - e[0]).powi(2) + (z - e[1]).powi(2)).sqrt() >= 0.1 * lmin - 1e-12);
+                let far = self.ends.iter().all(|e| {
+                    ((x - e[0]).powi(2) + (z - e[1]).powi(2)).sqrt() >= 0.1 * lmin - 1e-12
+                });
                 if far {
                     pts.push([x, z]);
                 }
@@ -993,6 +1010,9 @@ mod tests {
     use std::time::Instant;
 
     const L: f64 = 1e-3;
+    /// Required accuracy with Quality::Validate (|E|, grad|E|^2); Test: 4x looser.
+    const REQ_VALIDATE: (f64, f64) = (5e-4, 2e-3);
+    const REQ_TEST: (f64, f64) = (2e-3, 8e-3);
 
     fn side_wall() -> Vec<Electrode2d> {
         vec![
@@ -1026,76 +1046,352 @@ mod tests {
         ]
     }
 
-    /// Experiment: raw level values and successive-difference ratios.
+    /// Observed orders log2(d_k / d_{k+1}) of the successive differences of a sequence.
+    fn orders(v: &[f64]) -> Vec<f64> {
+        let d: Vec<f64> = v.windows(2).map(|w| w[1] - w[0]).collect();
+        d.windows(2).map(|w| (w[0] / w[1]).abs().log2()).collect()
+    }
+
+    /// One Richardson step eliminating order p from a level sequence.
+    fn eliminate(v: &[f64], p: f64) -> Vec<f64> {
+        let f = 1.0 / (2f64.powf(p) - 1.0);
+        v.windows(2).map(|w| w[1] + (w[1] - w[0]) * f).collect()
+    }
+
+    /// Max relative errors (|E|, grad|E|^2) of `f` against `r` over `r`'s sample points.
+    fn max_rel_err(f: &Field2d, r: &Field2d) -> (f64, f64) {
+        let pts = r.sample_points();
+        let rv: Vec<Lin> = pts.iter().map(|p| r.lin(p[0], p[1])).collect();
+        let me = rv.iter().map(abs_e_of).fold(0.0, f64::max);
+        let mg = rv.iter().map(|v| norm2(grad_e2_of(v))).fold(0.0, f64::max);
+        let (mut te, mut tg) = (0.0f64, 0.0f64);
+        for (p, v) in pts.iter().zip(&rv) {
+            let w = f.lin(p[0], p[1]);
+            te = te.max(norm2([w[1] - v[1], w[2] - v[2]]) / abs_e_of(v).max(0.05 * me));
+            let (a, b) = (grad_e2_of(&w), grad_e2_of(v));
+            tg = tg.max(norm2([a[0] - b[0], a[1] - b[1]]) / norm2(b).max(0.05 * mg));
+        }
+        (te, tg)
+    }
+
+    #[test]
+    fn linear_potential_is_exact() {
+        let els = [
+            Electrode2d {
+                side: Side::XMinus,
+                lo: 0.0,
+                hi: L,
+                voltage: 1.0,
+            },
+            Electrode2d {
+                side: Side::XPlus,
+                lo: 0.0,
+                hi: L,
+                voltage: -1.0,
+            },
+        ];
+        let f = Field2d::solve(L, L, &els, Quality::Test).unwrap();
+        let e0 = 2.0 / L;
+        for &(x, z) in &[(0.5, 0.5), (0.1, 0.9), (0.33, 0.07), (0.93, 0.61)] {
+            let (x, z) = (x * L, z * L);
+            assert!((f.phi(x, z) - (1.0 - 2.0 * x / L)).abs() < 1e-10);
+            let e = f.e(x, z);
+            assert!(
+                (e[0] - e0).abs() < 1e-9 * e0 && e[1].abs() < 1e-9 * e0,
+                "{e:?}"
+            );
+            assert!((f.abs_e(x, z) - e0).abs() < 1e-9 * e0);
+            let g = f.grad_e2(x, z);
+            assert!(norm2(g) < 1e-7 * e0 * e0 / L, "{g:?}");
+        }
+        // grad|E|^2 vanishes identically here, so its *relative* estimate is rounding
+        // noise over rounding noise; the absolute check above is the relevant one.
+        let (ee, _) = f.error_estimate();
+        assert!(ee < 1e-9, "{ee}");
+    }
+
+    /// phi = cos(pi x / L) cosh(pi z / L) / cosh(pi): insulating x-sides, Dirichlet data on
+    /// the whole z-sides. Raw FD levels converge with order 2; the extrapolation is exact
+    /// to much higher accuracy.
+    #[test]
+    fn separable_harmonic_order_two() {
+        let k = std::f64::consts::PI / L;
+        let c = std::f64::consts::PI.cosh();
+        let exact = move |x: f64, z: f64| -> Lin {
+            let (cx, sx, ch, sh) = ((k * x).cos(), (k * x).sin(), (k * z).cosh(), (k * z).sinh());
+            [
+                cx * ch / c,
+                -k * sx * ch / c,
+                k * cx * sh / c,
+                -k * k * cx * ch / c,
+                -k * k * sx * sh / c,
+                k * k * cx * ch / c,
+            ]
+        };
+        let data = move |x: f64, z: f64| exact(x, z)[0];
+        let segs = [(Side::ZMinus, 0.0, L), (Side::ZPlus, 0.0, L)];
+        let cfg = Config {
+            n_coarse: 40,
+            levels: 3,
+        };
+        let f = Field2d::solve_general(L, L, &segs, &data, cfg).unwrap();
+        let pts = f.sample_points();
+        let ex: Vec<Lin> = pts.iter().map(|p| exact(p[0], p[1])).collect();
+        let me = ex.iter().map(abs_e_of).fold(0.0, f64::max);
+        let mg = ex.iter().map(|v| norm2(grad_e2_of(v))).fold(0.0, f64::max);
+        let err = |w: &dyn Fn(&[f64; 2]) -> Lin| -> (f64, f64) {
+            let (mut a, mut b) = (0.0f64, 0.0f64);
+            for (p, v) in pts.iter().zip(&ex) {
+                let u = w(p);
+                a = a.max(norm2([u[1] - v[1], u[2] - v[2]]) / abs_e_of(v).max(0.05 * me));
+                let (g, h) = (grad_e2_of(&u), grad_e2_of(v));
+                b = b.max(norm2([g[0] - h[0], g[1] - h[1]]) / norm2(h).max(0.05 * mg));
+            }
+            (a, b)
+        };
+        let lev: Vec<(f64, f64)> = (0..3)
+            .map(|l| err(&|p: &[f64; 2]| f.sols[l].eval(p[0], p[1])))
+            .collect();
+        for w in lev.windows(2) {
+            let (oe, og) = ((w[0].0 / w[1].0).log2(), (w[0].1 / w[1].1).log2());
+            println!("levels errors {w:?}: orders {oe:.3} {og:.3}");
+            assert!((1.9..2.1).contains(&oe), "order |E| {oe}");
+            assert!((1.9..2.1).contains(&og), "order grad|E|^2 {og}");
+        }
+        let best = err(&|p: &[f64; 2]| f.lin(p[0], p[1]));
+        println!(
+            "extrapolated error {best:?}, estimate {:?}",
+            f.error_estimate()
+        );
+        assert!(best.0 < 1e-6 && best.1 < 1e-5, "{best:?}");
+        let est = f.error_estimate();
+        assert!(
+            est.0 >= best.0 && est.1 >= best.1,
+            "estimate not conservative"
+        );
+    }
+
+    fn self_convergence(els: &[Electrode2d], pts: &[[f64; 2]]) {
+        let t = Instant::now();
+        let f = Field2d::solve(L, L, els, Quality::Test).unwrap();
+        println!("Quality::Test solve {:.2} s", t.elapsed().as_secs_f64());
+        let mut raw_orders = Vec::new();
+        for p in pts {
+            let raw = f.raw(p[0] * L, p[1] * L);
+            let e: Vec<f64> = raw.iter().map(abs_e_of).collect();
+            let g: Vec<f64> = raw.iter().map(|r| norm2(grad_e2_of(r))).collect();
+            for (name, v) in [("|E|", e), ("|grad|E|^2|", g)] {
+                let o1 = orders(&v);
+                let o2 = orders(&eliminate(&v, 1.0));
+                println!("  {p:?} {name}: raw orders {o1:.3?}, after h^1 elimination {o2:.3?}");
+                let last = *o1.last().unwrap();
+                // A few quantities are pre-asymptotic on these coarse grids or have a small
+                // h^1 coefficient; the median order is checked below. Eliminating h^1 must
+                // raise the order.
+                assert!((0.3..3.5).contains(&last), "{p:?} {name}: order {last}");
+                assert!((1.5..4.0).contains(&o2[0]), "{p:?} {name}: order {}", o2[0]);
+                raw_orders.push(last);
+            }
+        }
+        raw_orders.sort_by(f64::total_cmp);
+        let median = raw_orders[raw_orders.len() / 2];
+        println!("  median raw order {median:.3}");
+        assert!((0.9..1.1).contains(&median), "median raw order {median}");
+        let (ee, eg) = f.error_estimate();
+        println!("  error estimate |E| {ee:.2e}, grad|E|^2 {eg:.2e}");
+        assert!(ee < REQ_TEST.0 && eg < REQ_TEST.1);
+        // In fact Test already meets the Validate requirement.
+        assert!(ee < REQ_VALIDATE.0 && eg < REQ_VALIDATE.1);
+    }
+
+    #[test]
+    fn self_convergence_side_wall() {
+        let pts = [
+            [0.2, 0.55],
+            [0.3, 0.7],
+            [0.6, 0.35],
+            [0.15, 0.15],
+            [0.5, 0.9],
+        ];
+        self_convergence(&side_wall(), &pts);
+    }
+
+    #[test]
+    fn self_convergence_cage() {
+        let pts = [[0.3, 0.6], [0.2, 0.4], [0.6, 0.15], [0.35, 0.6], [0.8, 0.7]];
+        self_convergence(&cage(), &pts);
+    }
+
+    #[test]
+    fn cage_symmetries() {
+        let f = Field2d::solve(L, L, &cage(), Quality::Test).unwrap();
+        let e_ref = f.abs_e(0.5 * L, 0.1 * L);
+        let g_ref = norm2(f.grad_e2(0.3 * L, 0.3 * L));
+        assert!(f.abs_e(0.5 * L, 0.5 * L) < 1e-8 * e_ref);
+        assert!(norm2(f.grad_e2(0.5 * L, 0.5 * L)) < 1e-8 * g_ref);
+        assert!(f.phi(0.5 * L, 0.5 * L).abs() < 1e-9);
+        for &(x, z) in &[
+            (0.1, 0.2),
+            (0.3, 0.45),
+            (0.37, 0.81),
+            (0.6, 0.13),
+            (0.52, 0.5),
+        ] {
+            let (x, z) = (x * L, z * L);
+            let a = f.abs_e(x, z);
+            for (b, what) in [(f.abs_e(L - x, z), "x mirror"), (f.abs_e(z, x), "diagonal")] {
+                assert!(
+                    (a - b).abs() < 1e-7 * e_ref,
+                    "{what} at ({x}, {z}): {a} vs {b}"
+                );
+            }
+            let g = f.grad_e2(x, z);
+            let gm = f.grad_e2(L - x, z);
+            let gt = f.grad_e2(z, x);
+            let dm = norm2([g[0] + gm[0], g[1] - gm[1]]) / g_ref;
+            let dt = norm2([g[0] - gt[1], g[1] - gt[0]]) / g_ref;
+            println!(
+                "({x}, {z}): mirror {dm:.2e} diagonal {dt:.2e} |g|/g_ref {:.3}",
+                norm2(g) / g_ref
+            );
+            // The 8x8 interpolation window is not mirror-symmetric for points on or near
+            // grid lines, so the mirror symmetry only holds to the interpolation error.
+            assert!(dm < 2e-5 && dt < 2e-5);
+            // phi is antisymmetric under x <-> z (electrodes +V on x-sides, -V on z-sides)
+            assert!((f.phi(x, z) + f.phi(z, x)).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn invalid_input_is_rejected() {
+        let mut els = cage();
+        els[0].lo = 0.0; // touches the -V electrode on z- at the corner
+        els[2].lo = 0.0;
+        assert!(Field2d::solve(L, L, &els, Quality::Test).is_err());
+        let e = [Electrode2d {
+            side: Side::XMinus,
+            lo: 0.2 * L,
+            hi: 0.2 * L * std::f64::consts::SQRT_2,
+            voltage: 1.0,
+        }];
+        assert!(Field2d::solve(L, L, &e, Quality::Test).is_err());
+        assert!(Field2d::solve(L, L, &[], Quality::Test).is_err());
+    }
+
+    /// Table for Quality::Validate (run with --ignored --nocapture).
     #[test]
     #[ignore]
-    fn orders_experiment() {
-        for (name, els) in [("side wall", side_wall()), ("cage", cage())] {
+    fn validate_table() {
+        for (name, els, pts) in [
+            (
+                "side wall",
+                side_wall(),
+                vec![
+                    [0.1, 0.5],
+                    [0.2, 0.55],
+                    [0.3, 0.7],
+                    [0.6, 0.35],
+                    [0.15, 0.15],
+                    [0.5, 0.9],
+                ],
+            ),
+            (
+                "DEP cage",
+                cage(),
+                vec![
+                    [0.5, 0.5],
+                    [0.4, 0.5],
+                    [0.3, 0.6],
+                    [0.2, 0.4],
+                    [0.6, 0.15],
+                    [0.8, 0.7],
+                ],
+            ),
+        ] {
             let t = Instant::now();
-            let segs: Vec<Seg> = els.iter().map(|e| (e.side, e.lo, e.hi)).collect();
-            let els2 = els.clone();
-            let f0 = Field2d::solve(L, L, &els, Quality::Test).unwrap();
-            let _ = els2;
-            let data = |x: f64, z: f64| {
-                // reuse public data via a test solve
-                let _ = (x, z);
-                0.0
+            let v = Field2d::solve(L, L, &els, Quality::Validate).unwrap();
+            let tv = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let f = Field2d::solve(L, L, &els, Quality::Test).unwrap();
+            let tt = t.elapsed().as_secs_f64();
+            let (ee, eg) = v.error_estimate();
+            println!("\n{name}: Validate {tv:.2} s, Test {tt:.2} s");
+            println!("  Validate error estimate: |E| {ee:.2e}, grad|E|^2 {eg:.2e}");
+            let sv: Vec<Lin> = v
+                .sample_points()
+                .iter()
+                .map(|p| v.lin(p[0], p[1]))
+                .collect();
+            let fe = 0.05 * sv.iter().map(abs_e_of).fold(0.0, f64::max);
+            let fg = 0.05 * sv.iter().map(|l| norm2(grad_e2_of(l))).fold(0.0, f64::max);
+            let (te, tg) = f.error_estimate();
+            let (xe, xg) = max_rel_err(&f, &v);
+            println!("  Test estimate: |E| {te:.2e}, grad|E|^2 {tg:.2e}; Test vs Validate: {xe:.2e}, {xg:.2e}");
+            println!(
+                "  {:>6} {:>6} {:>14} {:>14} {:>14} {:>10} {:>10}",
+                "x/L", "z/L", "|E| V/m", "dE2/dx", "dE2/dz", "est |E|", "est grad"
+            );
+            for p in pts {
+                let (x, z) = (p[0] * L, p[1] * L);
+                let raw = v.raw(x, z);
+                let b = combine(&raw, &v.w_best);
+                let s = combine(&raw, &v.w_second);
+                let g = grad_e2_of(&b);
+                let gs = grad_e2_of(&s);
+                let de = norm2([b[1] - s[1], b[2] - s[2]]) / abs_e_of(&b).max(fe);
+                let dg = norm2([g[0] - gs[0], g[1] - gs[1]]) / norm2(g).max(fg);
+                println!(
+                    "  {:>6.3} {:>6.3} {:>14.8e} {:>14.8e} {:>14.8e} {:>10.1e} {:>10.1e}",
+                    p[0],
+                    p[1],
+                    abs_e_of(&b),
+                    g[0],
+                    g[1],
+                    de,
+                    dg
+                );
+            }
+            assert!(ee < REQ_VALIDATE.0 && eg < REQ_VALIDATE.1);
+            assert!(xe < REQ_TEST.0 && xg < REQ_TEST.1 && xe <= te && xg <= tg);
+        }
+    }
+
+    /// Richardson table of observed orders on a long grid sequence h = L/40 .. L/2560
+    /// (run with --ignored --nocapture): raw ~1, then ~2, ~3, ~4 after eliminating
+    /// orders 1, 2, 3 -- the integer-power expansion used by the extrapolation.
+    #[test]
+    #[ignore]
+    fn orders_table() {
+        for (name, els) in [("side wall", side_wall()), ("cage", cage())] {
+            let cfg = Config {
+                n_coarse: 40,
+                levels: 7,
             };
-            let _ = (&segs, &data);
-            drop(f0);
-            let f = {
-                let els = els.clone();
-                let tol = 1e-12;
-                let g = move |x: f64, z: f64| -> f64 {
-                    for e in &els {
-                        let t = match e.side {
-                            Side::XMinus if x.abs() < tol => z,
-                            Side::XPlus if (x - L).abs() < tol => z,
-                            Side::ZMinus if z.abs() < tol => x,
-                            Side::ZPlus if (z - L).abs() < tol => x,
-                            _ => continue,
-                        };
-                        if t >= e.lo - tol && t <= e.hi + tol {
-                            return e.voltage;
-                        }
-                    }
-                    0.0
-                };
-                Field2d::solve_general(
-                    L,
-                    L,
-                    &segs,
-                    &g,
-                    Config {
-                        n_coarse: 40,
-                        levels: 7,
-                    },
-                )
-                .unwrap()
-            };
-            println!("{name}: solve {:.2} s", t.elapsed().as_secs_f64());
-            for p in [[0.2, 0.5], [0.3, 0.7], [0.5, 0.5], [0.6, 0.35], [0.15, 0.15]] {
+            let f = Field2d::solve_cfg(L, L, &els, cfg).unwrap();
+            println!("{name}:");
+            for p in [[0.2, 0.55], [0.3, 0.7], [0.6, 0.35], [0.15, 0.15]] {
                 let raw = f.raw(p[0] * L, p[1] * L);
-                for c in [1usize, 3, 4] {
-                    let v: Vec<f64> = raw.iter().map(|r| r[c]).collect();
-                    let d: Vec<f64> = v.windows(2).map(|w| w[1] - w[0]).collect();
-                    let ratios: Vec<String> = d
-                        .windows(2)
-                        .map(|w| format!("{:.3}", (w[0] / w[1]).abs().log2()))
-                        .collect();
-                    println!("  p={p:?} c={c} v={:.6e} orders {}", v[v.len() - 1], ratios.join(" "));
-                    // eliminate order 1 then look again
-                    let mut t = v.clone();
-                    for (s, &pp) in ORDERS.iter().take(4).enumerate() {
-                        let f = 1.0 / (2f64.powf(pp) - 1.0);
-                        t = t.windows(2).map(|w| w[1] + (w[1] - w[0]) * f).collect();
-                        let d: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).collect();
-                        let ratios: Vec<String> = d
-                            .windows(2)
-                            .map(|w| format!("{:.3}", (w[0] / w[1]).abs().log2()))
-                            .collect();
-                        println!("      after {} elim: {}  lastdiff {:.2e}", s + 1, ratios.join(" "), d.last().unwrap_or(&0.0) / v[v.len()-1].abs());
+                for (c, q) in [
+                    (1usize, "phi_x"),
+                    (2, "phi_z"),
+                    (3, "phi_xx"),
+                    (4, "phi_xz"),
+                ] {
+                    let mut v: Vec<f64> = raw.iter().map(|r| r[c]).collect();
+                    let scale = v.last().unwrap().abs();
+                    let mut line = format!("  {p:?} {q:>6}:");
+                    for &p in ORDERS.iter().take(4) {
+                        line += &format!(
+                            " [{}]",
+                            orders(&v)
+                                .iter()
+                                .map(|o| format!("{o:.2}"))
+                                .collect::<Vec<_>>()
+                                .join(" ")
+                        );
+                        v = eliminate(&v, p);
                     }
+                    println!("{line}  |scale| {scale:.2e}");
                 }
             }
         }

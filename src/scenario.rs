@@ -116,6 +116,9 @@ pub struct Domain {
     pub size: [f64; 3],
     /// nx, ny, nz hexahedral cells.
     pub cells: [usize; 3],
+    /// Mesh grading towards electrode edges: the cells at an edge are this many times smaller
+    /// than uniform, growing geometrically away from it (1 = uniform grid lines).
+    pub grading: f64,
 }
 
 /// The suspending liquid.
@@ -527,7 +530,7 @@ const TOP_KEYS: &[&str] = &[
     "solver",
     "output",
 ];
-const DOMAIN_KEYS: &[&str] = &["size", "cells"];
+const DOMAIN_KEYS: &[&str] = &["size", "cells", "grading"];
 const FLUID_KEYS: &[&str] = &["density", "viscosity", "permittivity", "conductivity"];
 const FIELD_KEYS: &[&str] = &["frequency"];
 const ELECTRODE_KEYS: &[&str] = &["wall", "x", "y", "z", "voltage", "phase"];
@@ -576,7 +579,14 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
     let cells = d
         .cells("cells")?
         .ok_or_else(|| missing("domain.cells", "3 integers in 1..=512, e.g. [32, 16, 32]"))?;
-    let domain = Domain { size, cells };
+    let grading = d.number("grading", Bound::Positive, "")?.unwrap_or(1.0);
+    if !(1.0..=8.0).contains(&grading) {
+        return Err(fail(
+            "domain.grading",
+            format!("domain.grading = {}: must be in [1, 8] (1 = uniform grid lines)", num(grading)),
+        ));
+    }
+    let domain = Domain { size, cells, grading };
 
     let fluid = match root.table("fluid", FLUID_KEYS)? {
         Some(f) => Fluid {

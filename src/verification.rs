@@ -265,13 +265,12 @@ pub fn sphere_in_uniform_field(n: usize, a_over_l: f64, eps_p: f64, depth: u32, 
         0.5 * v - v / l * d[0] * (1.0 - beta * a.powi(3) / r.powi(3))
     };
     let opts = PotentialOptions { cut_depth: depth, rtol: 1e-10, ..Default::default() };
+    let sphere = [Sphere { center: c, radius: a, eps: eps_p }];
     let mut es = if exact_bc {
-        Electrostatics::new_with_dirichlet(mesh, 1.0, &electrodes, &exact_phi, opts).expect("setup")
+        Electrostatics::new_with_dirichlet(mesh, 1.0, &electrodes, &exact_phi, &sphere, opts).expect("setup")
     } else {
-        Electrostatics::new(mesh, 1.0, &electrodes, opts).expect("setup")
+        Electrostatics::new(mesh, 1.0, &electrodes, &sphere, opts).expect("setup")
     };
-    es.set_particles(&[Sphere { center: c, radius: a, eps: eps_p }]).unwrap();
-    es.rebuild_preconditioner().unwrap();
     let info = es.solve(false).expect("solve");
     let field = es.field();
     let exact = 3.0 / (eps_p + 2.0) * v / l;
@@ -364,59 +363,126 @@ pub fn comparison_points(sc: &Scenario, m: usize) -> Vec<[f64; 3]> {
     out
 }
 
-/// The particle-free field of a device against the 2D reference at the comparison points.
-/// Errors are relative to the local magnitude, floored at 5 % of the largest magnitude over
-/// the points (the cage centre has |E| = 0, where a relative error means nothing).
-pub fn device_vs_2d(sc: &Scenario, quality: crate::reference2d::Quality) -> Result<Vec<Check>, String> {
-    let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
-    let reference = crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)?;
+/// Errors of the particle-free 3D field against the 2D reference at the comparison points.
+#[derive(Clone, Debug)]
+pub struct DeviceErrors {
+    pub points: usize,
+    /// Worst pointwise relative error of |E| (relative to the local value, floored at 5 % of
+    /// the largest value over the points: the cage centre has |E| = 0) and its point.
+    pub worst_e: (f64, [f64; 3], f64, f64),
+    pub median_e: f64,
+    /// Worst error of |E| relative to the largest |E| over the points (the field scale).
+    pub worst_e_scale: f64,
+    /// The same three for the vector grad|E|^2 (x and z components).
+    pub worst_g: (f64, [f64; 3], f64, f64),
+    pub median_g: f64,
+    pub worst_g_scale: f64,
+    /// Largest |E_y| / max |E| (the 3D field must not vary in y).
+    pub worst_y: f64,
+}
+
+/// The particle-free field of a device (its scenario's mesh) against the 2D reference.
+pub fn device_errors(sc: &Scenario, reference: &crate::reference2d::Field2d) -> Result<DeviceErrors, String> {
     let mut sc0 = sc.clone();
     sc0.particles.clear();
     let mut es = Electrostatics::for_scenario(&sc0, PotentialOptions::default()).map_err(|e| e.to_string())?;
     es.solve(false).map_err(|e| e.to_string())?;
     let field = es.field();
     let pts = comparison_points(sc, 16);
-    let mut ref_e = vec![];
-    let mut ref_g = vec![];
-    let mut got = vec![];
-    for p in &pts {
-        ref_e.push(reference.abs_e(p[0], p[2]));
-        ref_g.push(reference.grad_e2(p[0], p[2]));
-        got.push(field.at(*p).unwrap());
-    }
+    let ref_e: Vec<f64> = pts.iter().map(|p| reference.abs_e(p[0], p[2])).collect();
+    let ref_g: Vec<[f64; 2]> = pts.iter().map(|p| reference.grad_e2(p[0], p[2])).collect();
+    let got: Vec<_> = pts.iter().map(|p| field.at(*p).unwrap()).collect();
     let emax = ref_e.iter().cloned().fold(0.0, f64::max);
     let gmag: Vec<f64> = ref_g.iter().map(|g| (g[0] * g[0] + g[1] * g[1]).sqrt()).collect();
     let gmax = gmag.iter().cloned().fold(0.0, f64::max);
-    let mut worst_e = (0.0, 0usize);
-    let mut worst_g = (0.0, 0usize);
-    let mut worst_y: f64 = 0.0;
+    let mut ee = vec![];
+    let mut eg = vec![];
+    let mut d = DeviceErrors {
+        points: pts.len(),
+        worst_e: (0.0, [0.0; 3], 0.0, 0.0),
+        median_e: 0.0,
+        worst_e_scale: 0.0,
+        worst_g: (0.0, [0.0; 3], 0.0, 0.0),
+        median_g: 0.0,
+        worst_g_scale: 0.0,
+        worst_y: 0.0,
+    };
     for i in 0..pts.len() {
-        let ee = (got[i].abs_e - ref_e[i]).abs() / ref_e[i].max(0.05 * emax);
+        let de = (got[i].abs_e - ref_e[i]).abs();
+        let e_rel = de / ref_e[i].max(0.05 * emax);
         let dg = ((got[i].grad_e2[0] - ref_g[i][0]).powi(2) + (got[i].grad_e2[2] - ref_g[i][1]).powi(2)).sqrt();
-        let eg = dg / gmag[i].max(0.05 * gmax);
-        if ee > worst_e.0 {
-            worst_e = (ee, i);
+        let g_rel = dg / gmag[i].max(0.05 * gmax);
+        let gm = (got[i].grad_e2[0].powi(2) + got[i].grad_e2[2].powi(2)).sqrt();
+        if e_rel > d.worst_e.0 {
+            d.worst_e = (e_rel, pts[i], got[i].abs_e, ref_e[i]);
         }
-        if eg > worst_g.0 {
-            worst_g = (eg, i);
+        if g_rel > d.worst_g.0 {
+            d.worst_g = (g_rel, pts[i], gm, gmag[i]);
         }
-        worst_y = worst_y.max(got[i].e[1].abs() / emax);
+        d.worst_e_scale = d.worst_e_scale.max(de / emax);
+        d.worst_g_scale = d.worst_g_scale.max(dg / gmax);
+        d.worst_y = d.worst_y.max(got[i].e[1].abs() / emax);
+        ee.push(e_rel);
+        eg.push(g_rel);
     }
-    let name = format!("{} vs 2D reference, {} points", sc.title, pts.len());
-    let (ie, ig) = (worst_e.1, worst_g.1);
-    Ok(vec![
-        Check::at_most(&name, "|E| (worst point), V/m", got[ie].abs_e, ref_e[ie], "max relative error", worst_e.0, 5e-3),
+    let med = |mut v: Vec<f64>| {
+        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        v[v.len() / 2]
+    };
+    d.median_e = med(ee);
+    d.median_g = med(eg);
+    Ok(d)
+}
+
+/// The particle-free field of a device against the 2D reference: at the scenario's mesh
+/// (the accuracy targets, pointwise and relative to the field scale), and the
+/// observed convergence order of the worst |E| error on meshes two cells thick in y
+/// (the field does not vary in y) with 32, 64 and 128 cells in x and z.
+pub fn device_vs_2d(sc: &Scenario, quality: crate::reference2d::Quality) -> Result<Vec<Check>, String> {
+    let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
+    let reference = crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)?;
+    let d = device_errors(sc, &reference)?;
+    let c = sc.domain.cells;
+    let name = format!("{} vs 2D reference, {}x{}x{} cells, {} points", sc.title, c[0], c[1], c[2], d.points);
+    let pt = |p: [f64; 3]| format!("({:.3}, {:.3}) mm", p[0] * 1e3, p[2] * 1e3);
+    let mut out = vec![
+        Check::at_most(&name, &format!("|E| [V/m], worst point {}", pt(d.worst_e.1)), d.worst_e.2, d.worst_e.3, "relative error, pointwise", d.worst_e.0, 5e-3),
+        Check::at_most(&name, "|E|, median over the points", d.median_e, 0.0, "relative error, pointwise", d.median_e, 5e-3),
+        Check::at_most(&name, "|E|, worst point", d.worst_e_scale, 0.0, "error / max|E|", d.worst_e_scale, 5e-3),
         Check::at_most(
             &name,
-            "|grad|E|^2| (worst point), V^2/m^3",
-            (got[ig].grad_e2[0].powi(2) + got[ig].grad_e2[2].powi(2)).sqrt(),
-            gmag[ig],
-            "max relative error",
-            worst_g.0,
+            &format!("|grad|E|^2| [V^2/m^3], worst point {}", pt(d.worst_g.1)),
+            d.worst_g.2,
+            d.worst_g.3,
+            "relative error (vector), pointwise",
+            d.worst_g.0,
             2e-2,
         ),
-        Check::at_most(&name, "|E_y| / max|E|", worst_y, 0.0, "max", worst_y, 1e-6),
-    ])
+        Check::at_most(&name, "grad|E|^2, median over the points", d.median_g, 0.0, "relative error (vector), pointwise", d.median_g, 2e-2),
+        Check::at_most(&name, "grad|E|^2, worst point", d.worst_g_scale, 0.0, "error / max|grad|E|^2|", d.worst_g_scale, 2e-2),
+        Check::at_most(&name, "|E_y| / max|E|", d.worst_y, 0.0, "max", d.worst_y, 1e-6),
+    ];
+    let ns = [32usize, 64, 128];
+    let mut errs = vec![];
+    for &n in &ns {
+        let mut thin = sc.clone();
+        thin.particles.clear();
+        thin.domain.cells = [n, 2, n];
+        errs.push(device_errors(&thin, &reference)?.worst_e.0);
+    }
+    let h: Vec<f64> = ns.iter().map(|&n| 1.0 / n as f64).collect();
+    let r = rates(&h, &errs);
+    for (i, rate) in r.iter().enumerate() {
+        out.push(Check::in_range(
+            &format!("{}: worst |E| error vs cells (n x 2 x n)", sc.title),
+            &format!("observed order, n = {} -> {} (errors {:.2e} -> {:.2e}); 1 = edge-singularity pollution", ns[i], ns[i + 1], errs[i], errs[i + 1]),
+            *rate,
+            1.0,
+            0.7,
+            1.5,
+        ));
+    }
+    Ok(out)
 }
 
 /// Symmetries of the particle-free cage: |E| at the centre, and the largest relative
@@ -477,13 +543,45 @@ mod tests {
             ElectrodePatch { wall: Wall::XMinus, extent: [[0.0, 0.0], [0.0, 0.5], [0.0, 1.0]], voltage: 2.0 },
             ElectrodePatch { wall: Wall::XPlus, extent: [[1.0, 1.0], [0.0, 0.5], [0.0, 1.0]], voltage: 0.0 },
         ];
-        let mut es = Electrostatics::new(mesh, 1.0, &e, PotentialOptions { rtol: 1e-12, ..Default::default() }).unwrap();
+        let mut es = Electrostatics::new(mesh, 1.0, &e, &[], PotentialOptions { rtol: 1e-12, ..Default::default() }).unwrap();
         es.solve(false).unwrap();
         let f = es.field();
         let p = f.at([0.3, 0.2, 0.7]).unwrap();
         assert!((p.phi - 2.0 * 0.7).abs() < 1e-10);
         assert!((p.e[0] - 2.0).abs() < 1e-9 && p.e[1].abs() < 1e-9 && p.e[2].abs() < 1e-9);
         assert!(p.grad_e2.iter().all(|g| g.abs() < 1e-8));
+    }
+
+    #[test]
+    fn device_fields_converge_to_the_2d_reference() {
+        // Thin meshes (the particle-free field does not vary in y); the worst pointwise error
+        // falls at first order (the electrode-edge singularities pollute P2 globally) and the
+        // median error is small.
+        let src = include_str!("../scenarios/cage_empty.toml");
+        let sc = Scenario::from_toml_str(src).unwrap();
+        let els = cross_section(&sc).unwrap();
+        let reference = crate::reference2d::Field2d::solve(1e-3, 1e-3, &els, crate::reference2d::Quality::Test).unwrap();
+        let mut errs = vec![];
+        for n in [16usize, 32] {
+            let mut thin = sc.clone();
+            thin.domain.cells = [n, 2, n];
+            let d = device_errors(&thin, &reference).unwrap();
+            assert!(d.worst_y < 1e-6, "E_y {} at n = {n}", d.worst_y);
+            errs.push(d);
+        }
+        let order = (errs[0].worst_e.0 / errs[1].worst_e.0).log2();
+        assert!((0.6..1.6).contains(&order), "order {order}");
+        assert!(errs[1].median_e < 5e-3, "median {}", errs[1].median_e);
+    }
+
+    #[test]
+    fn cage_field_is_symmetric_to_solver_tolerance() {
+        let src = include_str!("../scenarios/cage_empty.toml");
+        let mut sc = Scenario::from_toml_str(src).unwrap();
+        sc.domain.cells = [16, 2, 16];
+        for c in cage_symmetry(&sc).unwrap() {
+            assert!(c.pass, "{c:?}");
+        }
     }
 
     #[test]

@@ -277,3 +277,193 @@ pub fn pcg(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// SPD test matrix: B^T B + n I with a deterministic pseudo-random B.
+    fn spd_dense(n: usize) -> Vec<Vec<f64>> {
+        let mut s = 12345u64;
+        let mut rnd = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        };
+        let b: Vec<Vec<f64>> = (0..n).map(|_| (0..n).map(|_| rnd()).collect()).collect();
+        let mut a = vec![vec![0.0; n]; n];
+        for i in 0..n {
+            for j in 0..n {
+                a[i][j] = (0..n).map(|k| b[k][i] * b[k][j]).sum::<f64>();
+            }
+            a[i][i] += 0.1 * n as f64;
+        }
+        a
+    }
+
+    fn to_csr(a: &[Vec<f64>]) -> Csr {
+        let n = a.len();
+        let t: Vec<_> = (0..n)
+            .flat_map(|i| (0..n).map(move |j| (i, j)))
+            .map(|(i, j)| (i, j, a[i][j]))
+            .collect();
+        Csr::from_triplets(n, n, &t)
+    }
+
+    /// Gaussian elimination with partial pivoting (independent reference).
+    fn gauss_solve(a: &[Vec<f64>], b: &[f64]) -> Vec<f64> {
+        let n = b.len();
+        let mut m: Vec<Vec<f64>> = a.to_vec();
+        let mut x = b.to_vec();
+        for k in 0..n {
+            let piv = (k..n)
+                .max_by(|&i, &j| m[i][k].abs().total_cmp(&m[j][k].abs()))
+                .unwrap();
+            m.swap(k, piv);
+            x.swap(k, piv);
+            let (top, bottom) = m.split_at_mut(k + 1);
+            let pivot_row = &top[k];
+            for (off, row) in bottom.iter_mut().enumerate() {
+                let f = row[k] / pivot_row[k];
+                for (rj, pj) in row[k..].iter_mut().zip(&pivot_row[k..]) {
+                    *rj -= f * pj;
+                }
+                x[k + 1 + off] -= f * x[k];
+            }
+        }
+        for k in (0..n).rev() {
+            let s: f64 = (k + 1..n).map(|j| m[k][j] * x[j]).sum();
+            x[k] = (x[k] - s) / m[k][k];
+        }
+        x
+    }
+
+    #[test]
+    fn pcg_identity_matches_gaussian_elimination() {
+        let n = 30;
+        let ad = spd_dense(n);
+        let a = to_csr(&ad);
+        let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).sin() + 0.3).collect();
+        let xref = gauss_solve(&ad, &b);
+        let mut ws = CgWorkspace::new(n);
+        let params = CgParams {
+            rtol: 1e-12,
+            ..Default::default()
+        };
+        for pre in 0..2 {
+            let mut x = vec![0.0; n];
+            let info = if pre == 0 {
+                pcg(&a, &mut Identity, &b, &mut x, &params, &mut ws).unwrap()
+            } else {
+                pcg(&a, &mut Jacobi::new(&a), &b, &mut x, &params, &mut ws).unwrap()
+            };
+            assert!(info.iterations > 0 && info.iterations <= 3 * n);
+            assert!(info.residual <= 1e-12);
+            assert!((info.initial_residual - 1.0).abs() < 1e-15);
+            let err = x
+                .iter()
+                .zip(&xref)
+                .map(|(u, v)| (u - v).abs())
+                .fold(0.0, f64::max);
+            let xmax = xref.iter().map(|v| v.abs()).fold(0.0, f64::max);
+            assert!(err <= 1e-9 * xmax, "error {err}");
+            // Reported residual is the true one, relative to ||b||.
+            let mut ax = vec![0.0; n];
+            a.matvec(&x, &mut ax);
+            let rr = ax
+                .iter()
+                .zip(&b)
+                .map(|(u, v)| (u - v) * (u - v))
+                .sum::<f64>()
+                .sqrt()
+                / b.iter().map(|v| v * v).sum::<f64>().sqrt();
+            assert!((rr - info.residual).abs() <= 1e-3 * rr + 1e-16);
+        }
+    }
+
+    #[test]
+    fn pcg_warm_start_and_zero_rhs() {
+        let n = 20;
+        let ad = spd_dense(n);
+        let a = to_csr(&ad);
+        let b: Vec<f64> = (0..n).map(|i| 1.0 + i as f64).collect();
+        let xref = gauss_solve(&ad, &b);
+        let mut ws = CgWorkspace::new(n);
+        let params = CgParams::default();
+        // Warm start at the solution: converged at once, relative to ||b||.
+        let mut x = xref.clone();
+        let info = pcg(&a, &mut Identity, &b, &mut x, &params, &mut ws).unwrap();
+        assert_eq!(info.iterations, 0);
+        assert!(info.initial_residual < 1e-8);
+        // b = 0 -> x = 0, whatever the initial guess.
+        let mut x = vec![3.0; n];
+        let info = pcg(&a, &mut Identity, &vec![0.0; n], &mut x, &params, &mut ws).unwrap();
+        assert_eq!(info.iterations, 0);
+        assert!(x.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn pcg_no_convergence_when_max_iter_too_small() {
+        let n = 30;
+        let a = to_csr(&spd_dense(n));
+        let b = vec![1.0; n];
+        let mut x = vec![0.0; n];
+        let mut ws = CgWorkspace::new(n);
+        let params = CgParams {
+            rtol: 1e-12,
+            atol: 0.0,
+            max_iter: 2,
+        };
+        match pcg(&a, &mut Identity, &b, &mut x, &params, &mut ws) {
+            Err(SolveError::NoConvergence {
+                iterations,
+                residual,
+            }) => {
+                assert_eq!(iterations, 2);
+                assert!(residual > 1e-12 && residual < 1.0);
+            }
+            other => panic!("expected NoConvergence, got {other:?}"),
+        }
+        let e = SolveError::NoConvergence {
+            iterations: 2,
+            residual: 0.5,
+        };
+        assert!(e.to_string().contains("2 iterations"));
+    }
+
+    #[test]
+    fn pcg_nan_in_b_is_not_finite() {
+        let n = 10;
+        let a = to_csr(&spd_dense(n));
+        let mut b = vec![1.0; n];
+        b[3] = f64::NAN;
+        let mut x = vec![0.0; n];
+        let mut ws = CgWorkspace::new(n);
+        let r = pcg(&a, &mut Identity, &b, &mut x, &CgParams::default(), &mut ws);
+        assert!(
+            matches!(r, Err(SolveError::NotFinite { iteration: 0 })),
+            "{r:?}"
+        );
+    }
+
+    #[test]
+    fn pcg_indefinite_is_breakdown() {
+        // diag(1, -1): p^T A p <= 0 for b = (1, 1).
+        let a = Csr::from_triplets(2, 2, &[(0, 0, 1.0), (1, 1, -1.0)]);
+        let mut x = vec![0.0; 2];
+        let mut ws = CgWorkspace::new(2);
+        let r = pcg(
+            &a,
+            &mut Identity,
+            &[1.0, 1.0],
+            &mut x,
+            &CgParams::default(),
+            &mut ws,
+        );
+        assert!(
+            matches!(r, Err(SolveError::Breakdown { iteration: 1 })),
+            "{r:?}"
+        );
+    }
+}

@@ -37,11 +37,17 @@ fn sparse_dot(cols: &[u32], vals: &[f64], x: &[f64]) -> f64 {
 impl Csr {
     /// Builds a matrix from `(row, col, value)` triplets, summing duplicates.
     pub fn from_triplets(nrows: usize, ncols: usize, t: &[(usize, usize, f64)]) -> Csr {
-        assert!(ncols <= u32::MAX as usize, "Csr: too many columns for u32 indices");
+        assert!(
+            ncols <= u32::MAX as usize,
+            "Csr: too many columns for u32 indices"
+        );
         // Counting sort by row, then sort each row by column and merge.
         let mut cnt = vec![0usize; nrows + 1];
         for &(i, j, _) in t {
-            assert!(i < nrows && j < ncols, "Csr::from_triplets: ({i},{j}) out of range");
+            assert!(
+                i < nrows && j < ncols,
+                "Csr::from_triplets: ({i},{j}) out of range"
+            );
             cnt[i + 1] += 1;
         }
         for i in 0..nrows {
@@ -84,14 +90,21 @@ impl Csr {
     /// Builds a pattern-only matrix (all values zero) from sorted, duplicate
     /// free column lists.
     pub fn from_sorted_rows(nrows: usize, ncols: usize, rows: &[Vec<u32>]) -> Csr {
-        assert_eq!(rows.len(), nrows, "Csr::from_sorted_rows: wrong number of rows");
+        assert_eq!(
+            rows.len(),
+            nrows,
+            "Csr::from_sorted_rows: wrong number of rows"
+        );
         let nnz: usize = rows.iter().map(|r| r.len()).sum();
         let mut row_ptr = Vec::with_capacity(nrows + 1);
         let mut col_idx = Vec::with_capacity(nnz);
         row_ptr.push(0);
         for r in rows {
             debug_assert!(r.windows(2).all(|w| w[0] < w[1]), "row not sorted/unique");
-            debug_assert!(r.iter().all(|&c| (c as usize) < ncols), "column out of range");
+            debug_assert!(
+                r.iter().all(|&c| (c as usize) < ncols),
+                "column out of range"
+            );
             col_idx.extend_from_slice(r);
             row_ptr.push(col_idx.len());
         }
@@ -285,37 +298,77 @@ impl Ptap {
             pt_row: pt.col_idx,
             pt_src,
         };
-        // Symbolic: the column set of each row of C, found with a marker array.
-        let sym_row = |mark: &mut Vec<u32>, j: usize| -> Vec<u32> {
+        // Symbolic and numeric phases in one traversal: the column set of each
+        // row of C is collected with a marker array while the values are
+        // accumulated in a dense work vector.
+        let row = |(mark, acc): &mut (Vec<u32>, Vec<f64>), j: usize| -> (Vec<u32>, Vec<f64>) {
             let mut cols = Vec::new();
-            for &i in &plan.pt_row[plan.pt_ptr[j]..plan.pt_ptr[j + 1]] {
-                for &k in a.row_cols(i as usize) {
-                    for &l in p.row_cols(k as usize) {
-                        if mark[l as usize] != j as u32 {
-                            mark[l as usize] = j as u32;
+            for q in plan.pt_ptr[j]..plan.pt_ptr[j + 1] {
+                let i = plan.pt_row[q] as usize;
+                let pij = p.vals[plan.pt_src[q]];
+                for (&k, &aik) in a.row_cols(i).iter().zip(a.row_vals(i)) {
+                    let s = pij * aik;
+                    let k = k as usize;
+                    for (&l, &pkl) in p.row_cols(k).iter().zip(p.row_vals(k)) {
+                        let lu = l as usize;
+                        if mark[lu] != j as u32 {
+                            mark[lu] = j as u32;
                             cols.push(l);
                         }
+                        acc[lu] += s * pkl;
                     }
                 }
             }
             cols.sort_unstable();
-            cols
+            let vals = cols
+                .iter()
+                .map(|&l| std::mem::replace(&mut acc[l as usize], 0.0))
+                .collect();
+            (cols, vals)
         };
-        let rows: Vec<Vec<u32>> = if use_par(n) {
+        let init = || (vec![u32::MAX; m], vec![0.0; m]);
+        let rows: Vec<(Vec<u32>, Vec<f64>)> = if use_par(n) {
+            // Few, large tasks: `map_init` creates the work vectors once per task.
+            let min_len = m.div_ceil(8 * rayon::current_num_threads().max(1)).max(64);
             (0..m)
                 .into_par_iter()
-                .map_init(|| vec![u32::MAX; m], |mark, j| sym_row(mark, j))
+                .with_min_len(min_len)
+                .map_init(init, row)
                 .collect()
         } else {
-            let mut mark = vec![u32::MAX; m];
-            (0..m).map(|j| sym_row(&mut mark, j)).collect()
+            let mut w = init();
+            (0..m).map(|j| row(&mut w, j)).collect()
         };
-        let mut c = Csr::from_sorted_rows(m, m, &rows);
-        drop(rows);
+        let nnz = rows.iter().map(|r| r.0.len()).sum();
+        let mut c = Csr {
+            nrows: m,
+            ncols: m,
+            row_ptr: Vec::with_capacity(m + 1),
+            col_idx: Vec::with_capacity(nnz),
+            vals: Vec::with_capacity(nnz),
+        };
+        c.row_ptr.push(0);
+        for (cols, vals) in rows {
+            c.col_idx.extend_from_slice(&cols);
+            c.vals.extend_from_slice(&vals);
+            c.row_ptr.push(c.col_idx.len());
+        }
         let mut plan = plan;
-        plan.c_nnz = c.nnz();
-        plan.numeric(a, p, &mut c);
+        plan.c_nnz = nnz;
         (plan, c)
+    }
+
+    /// The restriction `P^T` with the current values of `p`, built from the
+    /// stored transpose pattern (saves a second transpose of `P`).
+    pub(crate) fn restriction(&self, p: &Csr) -> Csr {
+        assert!(p.nrows == self.n && p.ncols == self.m && p.nnz() == self.p_nnz);
+        Csr {
+            nrows: self.m,
+            ncols: self.n,
+            row_ptr: self.pt_ptr.clone(),
+            col_idx: self.pt_row.clone(),
+            vals: self.pt_src.iter().map(|&k| p.vals[k]).collect(),
+        }
     }
 
     /// Numeric phase: recomputes the values of `c` for new values of `a`
@@ -362,12 +415,274 @@ impl Ptap {
         if use_par(self.n) {
             let chunk = m.div_ceil(8 * rayon::current_num_threads().max(1)).max(64);
             let blocks = split_rows_mut(c_ptr, &mut c.vals, chunk);
-            blocks
-                .into_par_iter()
-                .for_each_init(|| vec![0.0; m], |acc, (r0, r1, out)| fill_block(acc, r0, r1, out));
+            blocks.into_par_iter().for_each_init(
+                || vec![0.0; m],
+                |acc, (r0, r1, out)| fill_block(acc, r0, r1, out),
+            );
         } else {
             let mut acc = vec![0.0; m];
             fill_block(&mut acc, 0, m, &mut c.vals);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Small deterministic generator for test data (xorshift).
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+        fn unif(&mut self) -> f64 {
+            (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n as u64) as usize
+        }
+    }
+
+    fn random_triplets(rng: &mut Rng, n: usize, m: usize, k: usize) -> Vec<(usize, usize, f64)> {
+        (0..k)
+            .map(|_| (rng.below(n), rng.below(m), rng.unif() * 2.0 - 1.0))
+            .collect()
+    }
+
+    fn dense(a: &Csr) -> Vec<Vec<f64>> {
+        let mut d = vec![vec![0.0; a.ncols]; a.nrows];
+        for (i, row) in d.iter_mut().enumerate() {
+            for k in a.row_ptr[i]..a.row_ptr[i + 1] {
+                row[a.col_idx[k] as usize] += a.vals[k];
+            }
+        }
+        d
+    }
+
+    fn check_invariants(a: &Csr) {
+        assert_eq!(a.row_ptr.len(), a.nrows + 1);
+        assert_eq!(a.row_ptr[a.nrows], a.nnz());
+        assert_eq!(a.vals.len(), a.nnz());
+        for i in 0..a.nrows {
+            let c = a.row_cols(i);
+            assert!(c.windows(2).all(|w| w[0] < w[1]));
+            assert!(c.iter().all(|&j| (j as usize) < a.ncols));
+        }
+    }
+
+    #[test]
+    fn from_triplets_sums_duplicates() {
+        let t = vec![
+            (0, 1, 1.0),
+            (2, 0, 5.0),
+            (0, 1, 2.5),
+            (1, 1, -1.0),
+            (0, 0, 4.0),
+            (2, 0, -5.0),
+            (0, 1, 0.5),
+        ];
+        let a = Csr::from_triplets(3, 2, &t);
+        check_invariants(&a);
+        assert_eq!(a.row_ptr, vec![0, 2, 3, 4]);
+        assert_eq!(a.col_idx, vec![0, 1, 1, 0]);
+        assert_eq!(a.vals, vec![4.0, 4.0, -1.0, 0.0]);
+        assert_eq!(a.find(0, 1), Some(1));
+        assert_eq!(a.find(1, 0), None);
+        assert_eq!(a.find(2, 0), Some(3));
+        assert_eq!(a.find(5, 0), None);
+        assert_eq!(a.diagonal(), vec![4.0, -1.0]);
+
+        // Against a dense accumulation of random triplets.
+        let mut rng = Rng(0x1234_5678);
+        let t = random_triplets(&mut rng, 17, 11, 400);
+        let a = Csr::from_triplets(17, 11, &t);
+        check_invariants(&a);
+        let mut d = vec![vec![0.0; 11]; 17];
+        for &(i, j, v) in &t {
+            d[i][j] += v;
+        }
+        let da = dense(&a);
+        for i in 0..17 {
+            for j in 0..11 {
+                assert!((da[i][j] - d[i][j]).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn from_sorted_rows_pattern() {
+        let a = Csr::from_sorted_rows(3, 4, &[vec![0, 3], vec![], vec![1, 2, 3]]);
+        check_invariants(&a);
+        assert_eq!(a.row_ptr, vec![0, 2, 2, 5]);
+        assert_eq!(a.vals, vec![0.0; 5]);
+        assert_eq!(a.find(2, 2), Some(3));
+    }
+
+    #[test]
+    fn transpose_twice_is_identity() {
+        let mut rng = Rng(99);
+        let t = random_triplets(&mut rng, 40, 25, 300);
+        let a = Csr::from_triplets(40, 25, &t);
+        let at = a.transpose();
+        check_invariants(&at);
+        assert_eq!((at.nrows, at.ncols), (25, 40));
+        let (da, dat) = (dense(&a), dense(&at));
+        for i in 0..40 {
+            for j in 0..25 {
+                assert_eq!(da[i][j], dat[j][i]);
+            }
+        }
+        assert_eq!(at.transpose(), a);
+    }
+
+    #[test]
+    fn matvec_parallel_equals_serial_bitwise() {
+        // Large enough to take the parallel path.
+        let n = 3 * crate::linalg::PAR_MIN_ROWS + 17;
+        let mut rng = Rng(7);
+        let mut t = Vec::new();
+        for i in 0..n {
+            for _ in 0..1 + rng.below(12) {
+                t.push((i, rng.below(n), rng.unif() - 0.5));
+            }
+        }
+        let a = Csr::from_triplets(n, n, &t);
+        let x: Vec<f64> = (0..n).map(|_| rng.unif() - 0.5).collect();
+        let mut y1 = vec![0.0; n];
+        let mut y2 = vec![1.0; n];
+        a.matvec_serial(&x, &mut y1);
+        a.matvec(&x, &mut y2);
+        assert!(y1.iter().zip(&y2).all(|(u, v)| u.to_bits() == v.to_bits()));
+        // And against a naive triplet sum (different order: tolerance).
+        let mut y3 = vec![0.0; n];
+        for &(i, j, v) in &t {
+            y3[i] += v * x[j];
+        }
+        assert!(y1.iter().zip(&y3).all(|(u, v)| (u - v).abs() < 1e-12));
+    }
+
+    fn dense_ptap(a: &[Vec<f64>], p: &[Vec<f64>]) -> Vec<Vec<f64>> {
+        let n = a.len();
+        let m = p[0].len();
+        let mut c = vec![vec![0.0; m]; m];
+        for (i1, row) in c.iter_mut().enumerate() {
+            for (i2, cij) in row.iter_mut().enumerate() {
+                let mut s = 0.0;
+                for k in 0..n {
+                    for l in 0..n {
+                        s += p[k][i1] * a[k][l] * p[l][i2];
+                    }
+                }
+                *cij = s;
+            }
+        }
+        c
+    }
+
+    fn assert_close(c: &Csr, d: &[Vec<f64>]) {
+        check_invariants(c);
+        let dc = dense(c);
+        for (rc, rd) in dc.iter().zip(d) {
+            for (u, v) in rc.iter().zip(rd) {
+                assert!((u - v).abs() <= 1e-12 * (1.0 + v.abs()), "{u} vs {v}");
+            }
+        }
+        // Every structurally possible nonzero of the exact product is present.
+        for (i, rd) in d.iter().enumerate() {
+            for (j, v) in rd.iter().enumerate() {
+                if *v != 0.0 {
+                    assert!(c.find(i, j).is_some());
+                }
+            }
+        }
+    }
+
+    fn random_a_p(rng: &mut Rng, n: usize, m: usize) -> (Csr, Csr) {
+        let a = Csr::from_triplets(n, n, &random_triplets(rng, n, n, 4 * n));
+        let mut tp = random_triplets(rng, n, m, 2 * n);
+        tp.push((n - 1, m - 1, 1.0));
+        let p = Csr::from_triplets(n, m, &tp);
+        (a, p)
+    }
+
+    #[test]
+    fn ptap_matches_dense() {
+        let mut rng = Rng(2024);
+        for &(n, m) in &[(1, 1), (5, 2), (20, 7), (33, 12)] {
+            let (a, p) = random_a_p(&mut rng, n, m);
+            let (_, c) = Ptap::new(&a, &p);
+            assert_eq!((c.nrows, c.ncols), (m, m));
+            assert_close(&c, &dense_ptap(&dense(&a), &dense(&p)));
+        }
+    }
+
+    #[test]
+    fn ptap_numeric_after_value_change() {
+        let mut rng = Rng(31337);
+        let (mut a, mut p) = random_a_p(&mut rng, 30, 9);
+        let (plan, mut c) = Ptap::new(&a, &p);
+        for v in a.vals.iter_mut() {
+            *v = rng.unif() * 3.0 - 1.0;
+        }
+        for v in p.vals.iter_mut() {
+            *v *= 0.5 + rng.unif();
+        }
+        plan.numeric(&a, &p, &mut c);
+        let (_, fresh) = Ptap::new(&a, &p);
+        assert_eq!(c.row_ptr, fresh.row_ptr);
+        assert_eq!(c.col_idx, fresh.col_idx);
+        assert_eq!(c.vals, fresh.vals);
+        assert_close(&c, &dense_ptap(&dense(&a), &dense(&p)));
+    }
+
+    #[test]
+    fn ptap_parallel_path_matches_serial_reference() {
+        // n above the parallel threshold: compare against a serial two-step
+        // product computed here with triplets.
+        let n = crate::linalg::PAR_MIN_ROWS + 500;
+        let m = n / 8;
+        let mut rng = Rng(5);
+        let mut ta = Vec::new();
+        for i in 0..n {
+            ta.push((i, i, 4.0));
+            for _ in 0..3 {
+                let j = (i + 1 + rng.below(50)) % n;
+                let v = rng.unif() - 0.5;
+                ta.push((i, j, v));
+                ta.push((j, i, v));
+            }
+        }
+        let a = Csr::from_triplets(n, n, &ta);
+        let tp: Vec<_> = (0..n)
+            .flat_map(|i| {
+                [
+                    (i, (i / 8).min(m - 1), 1.0),
+                    (i, ((i + 4) / 8).min(m - 1), 0.5),
+                ]
+            })
+            .collect();
+        let p = Csr::from_triplets(n, m, &tp);
+        let (_, c) = Ptap::new(&a, &p);
+        // Reference: C = sum over A entries (k,l) of P[k,:]^T a_kl P[l,:].
+        let mut tc = Vec::new();
+        for k in 0..n {
+            for (&l, &akl) in a.row_cols(k).iter().zip(a.row_vals(k)) {
+                for (&i, &pki) in p.row_cols(k).iter().zip(p.row_vals(k)) {
+                    for (&j, &plj) in p.row_cols(l as usize).iter().zip(p.row_vals(l as usize)) {
+                        tc.push((i as usize, j as usize, pki * akl * plj));
+                    }
+                }
+            }
+        }
+        let r = Csr::from_triplets(m, m, &tc);
+        assert_eq!(c.row_ptr, r.row_ptr);
+        assert_eq!(c.col_idx, r.col_idx);
+        for (u, v) in c.vals.iter().zip(&r.vals) {
+            assert!((u - v).abs() <= 1e-12 * (1.0 + v.abs()));
         }
     }
 }

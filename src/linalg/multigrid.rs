@@ -57,7 +57,7 @@ impl Default for MultigridParams {
             post_smooth: 1,
             coarse_max_dofs: 3000,
             eig_ratio: 15.0,
-            eig_iters: 12,
+            eig_iters: 10,
         }
     }
 }
@@ -66,11 +66,21 @@ impl Default for MultigridParams {
 pub enum MgError {
     InvalidParams(String),
     /// Matrix / prolongation dimensions do not fit together.
-    Shape { level: usize, msg: String },
+    Shape {
+        level: usize,
+        msg: String,
+    },
     /// A diagonal entry `<= 0` (matrix not SPD, or a Dirichlet row left empty).
-    NonPositiveDiagonal { level: usize, row: usize, value: f64 },
+    NonPositiveDiagonal {
+        level: usize,
+        row: usize,
+        value: f64,
+    },
     /// Coarse-level sparse Cholesky failed (matrix not SPD).
-    Cholesky { level: usize, msg: String },
+    Cholesky {
+        level: usize,
+        msg: String,
+    },
 }
 
 impl fmt::Display for MgError {
@@ -222,17 +232,21 @@ fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
     let off = |i: usize| if i < beta.len() { beta[i].abs() } else { 0.0 };
     let mut lo = f64::INFINITY;
     let mut hi = f64::NEG_INFINITY;
-    for i in 0..k {
+    for (i, &a) in alpha.iter().enumerate() {
         let r = off(i) + if i > 0 { off(i - 1) } else { 0.0 };
-        lo = lo.min(alpha[i] - r);
-        hi = hi.max(alpha[i] + r);
+        lo = lo.min(a - r);
+        hi = hi.max(a + r);
     }
     // Number of eigenvalues < x.
     let count_below = |x: f64| -> usize {
         let mut c = 0;
         let mut q = 1.0;
         for i in 0..k {
-            let b2 = if i > 0 { beta[i - 1] * beta[i - 1] } else { 0.0 };
+            let b2 = if i > 0 {
+                beta[i - 1] * beta[i - 1]
+            } else {
+                0.0
+            };
             q = alpha[i] - x - if i > 0 { b2 / q } else { 0.0 };
             if q == 0.0 {
                 q = -f64::EPSILON * (x.abs() + 1.0);
@@ -288,7 +302,7 @@ fn estimate_lambda_max(a: &Csr, inv_diag: &[f64], iters: usize) -> f64 {
         map_mut(&mut w, |i, wi| *wi -= al * v[i]);
         alpha.push(al);
         let b = norm2(&w);
-        if !(b > 1e-12 * al.abs()) {
+        if b.is_nan() || b <= 1e-12 * al.abs() {
             break; // invariant subspace found: the Ritz values are exact
         }
         beta.push(b);
@@ -305,7 +319,7 @@ fn inverse_diagonal(a: &Csr, level: usize) -> Result<Vec<f64>, MgError> {
     let d = a.diagonal();
     let mut inv = Vec::with_capacity(d.len());
     for (row, &value) in d.iter().enumerate() {
-        if !(value > 0.0) || !value.is_finite() {
+        if value.is_nan() || value <= 0.0 || !value.is_finite() {
             return Err(MgError::NonPositiveDiagonal { level, row, value });
         }
         inv.push(1.0 / value);
@@ -351,7 +365,12 @@ impl Level {
             *xi += *dni;
         };
         if !use_par(n) {
-            for (i, ((ri, dni), xi)) in r.iter_mut().zip(dn.iter_mut()).zip(x.iter_mut()).enumerate() {
+            for (i, ((ri, dni), xi)) in r
+                .iter_mut()
+                .zip(dn.iter_mut())
+                .zip(x.iter_mut())
+                .enumerate()
+            {
                 row(i, ri, dni, xi);
             }
             return;
@@ -363,7 +382,12 @@ impl Level {
             .enumerate()
             .for_each(|(c, ((rb, db), xb))| {
                 let off = c * chunk;
-                for (k, ((ri, dni), xi)) in rb.iter_mut().zip(db.iter_mut()).zip(xb.iter_mut()).enumerate() {
+                for (k, ((ri, dni), xi)) in rb
+                    .iter_mut()
+                    .zip(db.iter_mut())
+                    .zip(xb.iter_mut())
+                    .enumerate()
+                {
                     row(off + k, ri, dni, xi);
                 }
             });
@@ -418,12 +442,24 @@ fn vcycle(
         return;
     }
     let lev = &levels[0];
-    let tr = lev.transfer.as_ref().expect("non-coarsest level has a transfer");
+    let tr = lev
+        .transfer
+        .as_ref()
+        .expect("non-coarsest level has a transfer");
     let (w, rest) = work.split_first_mut().unwrap();
     let (r, d, dn) = (&mut w.r, &mut w.d, &mut w.dn);
     // Pre-smoothing from x = 0 (so r = b), ending with the residual.
     r.copy_from_slice(b);
-    lev.smooth(x, r, d, dn, params.pre_smooth, params.smoother_degree, true, true);
+    lev.smooth(
+        x,
+        r,
+        d,
+        dn,
+        params.pre_smooth,
+        params.smoother_degree,
+        true,
+        true,
+    );
     // Coarse-grid correction: x += P A_c^{-1} P^T r (approximately, recursively).
     let next = &mut rest[0];
     tr.pt.matvec(r, &mut next.b);
@@ -439,7 +475,16 @@ fn vcycle(
         let xx = &*x;
         map_mut(r, |i, ri| *ri = b[i] - a.row_dot(i, xx));
     }
-    lev.smooth(x, r, d, dn, params.post_smooth, params.smoother_degree, false, false);
+    lev.smooth(
+        x,
+        r,
+        d,
+        dn,
+        params.post_smooth,
+        params.smoother_degree,
+        false,
+        false,
+    );
 }
 
 impl Multigrid {
@@ -461,9 +506,11 @@ impl Multigrid {
             )));
         }
         if params.smoother_degree == 0 {
-            return Err(MgError::InvalidParams("smoother_degree must be >= 1".into()));
+            return Err(MgError::InvalidParams(
+                "smoother_degree must be >= 1".into(),
+            ));
         }
-        if !(params.eig_ratio > 1.0) {
+        if params.eig_ratio.is_nan() || params.eig_ratio <= 1.0 {
             return Err(MgError::InvalidParams("eig_ratio must be > 1".into()));
         }
         if a0.nrows != a0.ncols {
@@ -495,7 +542,7 @@ impl Multigrid {
                 });
             }
             let (ptap, ac) = Ptap::new(a, &p);
-            let pt = p.transpose();
+            let pt = ptap.restriction(&p);
             levels[l].transfer = Some(Transfer { p, pt, ptap });
             levels.push(Level {
                 a: ac,
@@ -516,7 +563,13 @@ impl Multigrid {
             .enumerate()
             .map(|(l, lev)| {
                 let n = lev.a.nrows;
-                let (nbx, nw) = if l == 0 { (0, n) } else if l + 1 == nl { (n, 0) } else { (n, n) };
+                let (nbx, nw) = if l == 0 {
+                    (0, n)
+                } else if l + 1 == nl {
+                    (n, 0)
+                } else {
+                    (n, n)
+                };
                 Work {
                     b: vec![0.0; nbx],
                     x: vec![0.0; nbx],
@@ -594,6 +647,399 @@ impl Preconditioner for Multigrid {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         assert_eq!(r.len(), self.levels[0].a.nrows);
         assert_eq!(z.len(), r.len());
-        vcycle(&self.levels, &mut self.work, &mut self.coarse, &self.params, r, z);
+        vcycle(
+            &self.levels,
+            &mut self.work,
+            &mut self.coarse,
+            &self.params,
+            r,
+            z,
+        );
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::linalg::cg::{pcg, CgParams, CgWorkspace};
+    use std::f64::consts::PI;
+
+    /// 7-point finite-difference matrix of `-div(k grad u)` on the unit cube
+    /// with `n^3` interior points, homogeneous Dirichlet conditions; the
+    /// coefficient on an edge is the harmonic mean of `k` at its end points.
+    pub(crate) fn fd_matrix(n: usize, k: &dyn Fn(f64, f64, f64) -> f64) -> Csr {
+        let h = 1.0 / (n + 1) as f64;
+        let id = |i: usize, j: usize, l: usize| i + n * (j + n * l);
+        let pos = |i: isize| (i + 1) as f64 * h;
+        let mut t = Vec::with_capacity(7 * n * n * n);
+        for l in 0..n as isize {
+            for j in 0..n as isize {
+                for i in 0..n as isize {
+                    let row = id(i as usize, j as usize, l as usize);
+                    let kc = k(pos(i), pos(j), pos(l));
+                    let mut diag = 0.0;
+                    for (di, dj, dl) in [
+                        (-1, 0, 0),
+                        (1, 0, 0),
+                        (0, -1, 0),
+                        (0, 1, 0),
+                        (0, 0, -1),
+                        (0, 0, 1),
+                    ] {
+                        let (a, b, c) = (i + di, j + dj, l + dl);
+                        let kn = k(pos(a), pos(b), pos(c));
+                        let ke = 2.0 * kc * kn / (kc + kn) / (h * h);
+                        diag += ke;
+                        let inside = |v: isize| v >= 0 && v < n as isize;
+                        if inside(a) && inside(b) && inside(c) {
+                            t.push((row, id(a as usize, b as usize, c as usize), -ke));
+                        }
+                    }
+                    t.push((row, row, diag));
+                }
+            }
+        }
+        Csr::from_triplets(n * n * n, n * n * n, &t)
+    }
+
+    /// Trilinear interpolation from `nc^3` to `(2 nc + 1)^3` interior points.
+    pub(crate) fn trilinear(nc: usize) -> Csr {
+        let nf = 2 * nc + 1;
+        let p1 = |i: usize| -> Vec<(usize, f64)> {
+            if i % 2 == 1 {
+                vec![((i - 1) / 2, 1.0)]
+            } else {
+                let mut v = Vec::new();
+                if i / 2 >= 1 {
+                    v.push((i / 2 - 1, 0.5));
+                }
+                if i / 2 < nc {
+                    v.push((i / 2, 0.5));
+                }
+                v
+            }
+        };
+        let mut t = Vec::new();
+        for l in 0..nf {
+            for j in 0..nf {
+                for i in 0..nf {
+                    let row = i + nf * (j + nf * l);
+                    for &(ci, wi) in &p1(i) {
+                        for &(cj, wj) in &p1(j) {
+                            for &(cl, wl) in &p1(l) {
+                                t.push((row, ci + nc * (cj + nc * cl), wi * wj * wl));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Csr::from_triplets(nf * nf * nf, nc * nc * nc, &t)
+    }
+
+    /// Prolongations n -> (n-1)/2 -> ... down to 3 points per side.
+    pub(crate) fn hierarchy(n: usize) -> Vec<Csr> {
+        let mut ps = Vec::new();
+        let mut m = n;
+        while m > 3 {
+            let nc = (m - 1) / 2;
+            ps.push(trilinear(nc));
+            m = nc;
+        }
+        ps
+    }
+
+    pub(crate) fn test_params() -> MultigridParams {
+        MultigridParams {
+            coarse_max_dofs: 400,
+            ..Default::default()
+        }
+    }
+
+    fn solve(mg: &mut Multigrid, b: &[f64], rtol: f64) -> (Vec<f64>, usize) {
+        let n = b.len();
+        let mut x = vec![0.0; n];
+        let mut ws = CgWorkspace::new(n);
+        let params = CgParams {
+            rtol,
+            atol: 0.0,
+            max_iter: 200,
+        };
+        let a = mg.fine().clone();
+        let info = pcg(&a, mg, b, &mut x, &params, &mut ws).expect("PCG with multigrid");
+        assert!(info.residual <= rtol);
+        (x, info.iterations)
+    }
+
+    fn rhs(n: usize) -> Vec<f64> {
+        (0..n * n * n)
+            .map(|i| 1.0 + 0.5 * ((i as f64) * 0.37).sin())
+            .collect()
+    }
+
+    #[test]
+    fn poisson_iterations_bounded_and_mesh_independent() {
+        let mut its = Vec::new();
+        for &n in &[15usize, 31, 63] {
+            let a = fd_matrix(n, &|_, _, _| 1.0);
+            let mut mg = Multigrid::new(a, hierarchy(n), &test_params()).unwrap();
+            let lv = mg.levels();
+            assert_eq!(lv[0].0, n * n * n);
+            assert!(lv.last().unwrap().0 <= 400);
+            let (_, it) = solve(&mut mg, &rhs(n), 1e-8);
+            eprintln!("n = {n}: levels {lv:?}, {it} PCG iterations");
+            assert!((2..=12).contains(&it), "n = {n}: {it} iterations");
+            its.push(it);
+        }
+        assert!(its[2] <= its[0] + 2, "iterations grow with n: {its:?}");
+    }
+
+    #[test]
+    fn jump_coefficient_converges() {
+        for &n in &[31usize, 63] {
+            let k = |x: f64, _: f64, _: f64| if x < 0.5 { 1.0 } else { 100.0 };
+            let a = fd_matrix(n, &k);
+            let mut mg = Multigrid::new(a, hierarchy(n), &test_params()).unwrap();
+            let (_, it) = solve(&mut mg, &rhs(n), 1e-8);
+            eprintln!("jump n = {n}: {it} PCG iterations");
+            assert!((2..=20).contains(&it), "n = {n}: {it} iterations");
+        }
+        // A jump that does not align with any coarse grid plane, in 3 directions.
+        let n = 31;
+        let k = |x: f64, y: f64, z: f64| {
+            if x > 0.37 && y > 0.29 && z < 0.71 {
+                1000.0
+            } else {
+                1.0
+            }
+        };
+        let mut mg = Multigrid::new(fd_matrix(n, &k), hierarchy(n), &test_params()).unwrap();
+        let (_, it) = solve(&mut mg, &rhs(n), 1e-8);
+        eprintln!("jump (block, 1000) n = {n}: {it} PCG iterations");
+        assert!((2..=25).contains(&it), "{it} iterations");
+    }
+
+    #[test]
+    fn manufactured_solution_second_order() {
+        // u = sin(pi x) sin(pi y) sin(pi z), -lap u = 3 pi^2 u.
+        let mut errs = Vec::new();
+        for &n in &[31usize, 63] {
+            let h = 1.0 / (n + 1) as f64;
+            let mut u = Vec::with_capacity(n * n * n);
+            for l in 0..n {
+                for j in 0..n {
+                    for i in 0..n {
+                        let (x, y, z) =
+                            ((i + 1) as f64 * h, (j + 1) as f64 * h, (l + 1) as f64 * h);
+                        u.push((PI * x).sin() * (PI * y).sin() * (PI * z).sin());
+                    }
+                }
+            }
+            let f: Vec<f64> = u.iter().map(|v| 3.0 * PI * PI * v).collect();
+            let mut mg =
+                Multigrid::new(fd_matrix(n, &|_, _, _| 1.0), hierarchy(n), &test_params()).unwrap();
+            let (x, _) = solve(&mut mg, &f, 1e-10);
+            let err = x
+                .iter()
+                .zip(&u)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            // Leading FD error: (pi h)^2 / 4 relative at most.
+            assert!(err <= 0.3 * (PI * h).powi(2), "n = {n}: max error {err}");
+            errs.push(err);
+        }
+        let ratio = errs[0] / errs[1];
+        eprintln!("manufactured: errors {errs:?}, ratio {ratio}");
+        assert!((3.5..4.5).contains(&ratio), "not second order: {errs:?}");
+    }
+
+    #[test]
+    fn vcycle_is_symmetric_positive_definite() {
+        let n = 15;
+        let k = |x: f64, _: f64, _: f64| if x < 0.5 { 1.0 } else { 10.0 };
+        let mut mg = Multigrid::new(fd_matrix(n, &k), hierarchy(n), &test_params()).unwrap();
+        let m = n * n * n;
+        let u: Vec<f64> = (0..m).map(|i| ((i * 7919) % 101) as f64 - 50.0).collect();
+        let v: Vec<f64> = (0..m).map(|i| ((i as f64) * 0.11).cos()).collect();
+        let (mut mu, mut mv) = (vec![0.0; m], vec![0.0; m]);
+        mg.apply(&u, &mut mu);
+        mg.apply(&v, &mut mv);
+        let d = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let (uv, vu) = (d(&mu, &v), d(&u, &mv));
+        assert!(
+            (uv - vu).abs() <= 1e-10 * uv.abs().max(vu.abs()),
+            "{uv} vs {vu}"
+        );
+        assert!(d(&mu, &u) > 0.0 && d(&mv, &v) > 0.0);
+        // Repeated application gives the same result (no state leaks).
+        let mut mu2 = vec![0.0; m];
+        mg.apply(&u, &mut mu2);
+        assert_eq!(mu, mu2);
+    }
+
+    #[test]
+    fn refresh_matches_fresh_setup() {
+        let n = 31;
+        let k1 = |x: f64, _: f64, _: f64| if x < 0.5 { 1.0 } else { 5.0 };
+        let k2 = |_: f64, y: f64, _: f64| if y < 0.4 { 50.0 } else { 1.0 };
+        let a1 = fd_matrix(n, &k1);
+        let a2 = fd_matrix(n, &k2);
+        assert_eq!(a1.col_idx, a2.col_idx);
+        let b = rhs(n);
+        let mut mg = Multigrid::new(a1, hierarchy(n), &test_params()).unwrap();
+        mg.fine_values_mut().copy_from_slice(&a2.vals);
+        // Only the fine smoother updated: still a valid preconditioner.
+        mg.refresh(false).unwrap();
+        let (x_stale, it_stale) = solve(&mut mg, &b, 1e-8);
+        mg.refresh(true).unwrap();
+        let (x_ref, it_ref) = solve(&mut mg, &b, 1e-8);
+        let mut fresh = Multigrid::new(a2, hierarchy(n), &test_params()).unwrap();
+        let (x_new, it_new) = solve(&mut fresh, &b, 1e-8);
+        eprintln!("refresh: stale coarse {it_stale}, rebuilt {it_ref}, fresh {it_new}");
+        assert_eq!(it_ref, it_new);
+        assert_eq!(x_ref, x_new);
+        let diff = x_stale
+            .iter()
+            .zip(&x_new)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(diff < 1e-6 * x_new.iter().map(|v| v.abs()).fold(0.0, f64::max));
+    }
+
+    #[test]
+    fn single_level_is_direct_solve() {
+        let n = 7;
+        let a = fd_matrix(n, &|_, _, _| 1.0);
+        let mut mg = Multigrid::new(a, hierarchy(n), &test_params()).unwrap();
+        assert_eq!(mg.levels().len(), 1);
+        let (_, it) = solve(&mut mg, &rhs(n), 1e-10);
+        assert_eq!(it, 1);
+    }
+
+    #[test]
+    fn invalid_input_is_reported() {
+        let n = 15;
+        let bad = MultigridParams {
+            pre_smooth: 1,
+            post_smooth: 2,
+            ..test_params()
+        };
+        let e = Multigrid::new(fd_matrix(n, &|_, _, _| 1.0), hierarchy(n), &bad);
+        assert!(matches!(e, Err(MgError::InvalidParams(_))));
+        let e = Multigrid::new(
+            fd_matrix(n, &|_, _, _| 1.0),
+            vec![trilinear(3)],
+            &test_params(),
+        );
+        assert!(matches!(e, Err(MgError::Shape { level: 0, .. })));
+        let mut a = fd_matrix(n, &|_, _, _| 1.0);
+        let k = a.find(5, 5).unwrap();
+        a.vals[k] = -1.0;
+        let e = Multigrid::new(a, hierarchy(n), &test_params());
+        assert!(matches!(
+            e,
+            Err(MgError::NonPositiveDiagonal {
+                level: 0,
+                row: 5,
+                ..
+            })
+        ));
+        if let Err(e) = e {
+            assert!(e.to_string().contains("row 5"));
+        }
+    }
+
+    /// `cargo test --release -- --ignored --nocapture bench_poisson_63`
+    #[test]
+    #[ignore]
+    fn bench_poisson_63() {
+        let n = 63;
+        let a = fd_matrix(n, &|_, _, _| 1.0);
+        let m = a.nrows;
+        let ps = hierarchy(n);
+        let t = Instant::now();
+        let mut mg = Multigrid::new(a, ps, &test_params()).unwrap();
+        let setup_total = t.elapsed().as_secs_f64();
+        println!("levels (dofs, nnz): {:?}", mg.levels());
+        println!("lambda_max(D^-1 A): {:?}", mg.lambda_max());
+        println!(
+            "setup: {:.1} ms (Multigrid::new reports {:.1} ms)",
+            1e3 * setup_total,
+            1e3 * mg.setup_seconds()
+        );
+        let b = rhs(n);
+        let mut z = vec![0.0; m];
+        let reps = 20;
+        mg.apply(&b, &mut z);
+        let t = Instant::now();
+        for _ in 0..reps {
+            mg.apply(&b, &mut z);
+        }
+        let vc = t.elapsed().as_secs_f64() / reps as f64;
+        let a = mg.fine().clone();
+        let mut y = vec![0.0; m];
+        let reps = 50;
+        a.matvec_serial(&b, &mut y);
+        let t = Instant::now();
+        for _ in 0..reps {
+            a.matvec_serial(&b, &mut y);
+        }
+        let mv_s = t.elapsed().as_secs_f64() / reps as f64;
+        a.matvec(&b, &mut y);
+        let t = Instant::now();
+        for _ in 0..reps {
+            a.matvec(&b, &mut y);
+        }
+        let mv_p = t.elapsed().as_secs_f64() / reps as f64;
+        let t = Instant::now();
+        let (_, it) = solve(&mut mg, &b, 1e-8);
+        let ts = t.elapsed().as_secs_f64();
+        println!(
+            "V-cycle {:.2} ms = {:.1} parallel fine matvecs; matvec serial {:.2} ms, parallel {:.2} ms ({:.2}x, {} threads)",
+            1e3 * vc,
+            vc / mv_p,
+            1e3 * mv_s,
+            1e3 * mv_p,
+            mv_s / mv_p,
+            rayon::current_num_threads()
+        );
+        println!("PCG to 1e-8: {it} iterations, {:.1} ms", 1e3 * ts);
+    }
+}
+#[cfg(test)]
+mod bench {
+    use super::tests::*;
+    use super::*;
+    fn min_time(reps: usize, mut f: impl FnMut()) -> f64 {
+        (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+    #[test]
+    #[ignore]
+    fn bench_setup_breakdown() {
+        let n = 63;
+        let a = fd_matrix(n, &|_, _, _| 1.0);
+        let ps = hierarchy(n);
+        let (plan, c) = Ptap::new(&a, &ps[0]);
+        let mut c2 = c.clone();
+        let t_new = min_time(10, || drop(Ptap::new(&a, &ps[0])));
+        let t_num = min_time(10, || plan.numeric(&a, &ps[0], &mut c2));
+        let inv = inverse_diagonal(&a, 0).unwrap();
+        let t_lz = min_time(10, || {
+            let _ = estimate_lambda_max(&a, &inv, 12);
+        });
+        let x = vec![1.0; a.nrows];
+        let mut y = vec![0.0; a.nrows];
+        let t_mv = min_time(20, || a.matvec_serial(&x, &mut y));
+        let t_mvp = min_time(20, || a.matvec(&x, &mut y));
+        let t_mg = min_time(5, || {
+            drop(Multigrid::new(a.clone(), ps.clone(), &test_params()).unwrap())
+        });
+        println!("min ms: ptap new {t_new:.1} numeric {t_num:.1} lanczos12 {t_lz:.1} matvec {t_mv:.2}/{t_mvp:.2} mg-new(incl clone) {t_mg:.1}");
     }
 }

@@ -1,0 +1,316 @@
+//! The commands behind the `depsim` binary: each takes parsed arguments, does its work, and
+//! returns an [`AppError`] with the exit status of SPEC section 4 (1 a check or run failed,
+//! 2 bad input, nothing run or written).
+
+use crate::electrostatics::{Electrostatics, FieldSolution, PointField, PotentialOptions};
+use crate::output::plot::{plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark};
+use crate::output::vtu::{write_vtu, CellData, PointData};
+use crate::scenario::{Scenario, Wall};
+use rayon::prelude::*;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The embedded default scenario of `depsim field`: the DEP cage with one particle (paper
+/// figures 8 and 9).
+pub const DEFAULT_FIELD_SCENARIO: &str = include_str!("../scenarios/cage.toml");
+
+/// An error that ends a command, with its exit status.
+#[derive(Debug)]
+pub struct AppError {
+    pub code: i32,
+    pub message: String,
+}
+
+impl AppError {
+    pub fn input(m: impl Into<String>) -> Self {
+        AppError { code: 2, message: m.into() }
+    }
+    pub fn failed(m: impl Into<String>) -> Self {
+        AppError { code: 1, message: m.into() }
+    }
+}
+
+impl std::fmt::Display for AppError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.message)
+    }
+}
+
+/// Load a scenario file, or the embedded default when `path` is None.
+pub fn load_scenario(path: Option<&Path>, default: &str) -> Result<(Scenario, String), AppError> {
+    match path {
+        Some(p) => {
+            let sc = Scenario::from_file(p).map_err(|e| AppError::input(e.to_string()))?;
+            let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "scenario".into());
+            Ok((sc, stem))
+        }
+        None => {
+            let sc = Scenario::from_toml_str(default).map_err(|e| AppError::input(format!("embedded default scenario: {e}")))?;
+            Ok((sc, "default".into()))
+        }
+    }
+}
+
+/// Parse a `--probe X,Y,Z` value (metres) and check it lies in the box.
+pub fn parse_probe(s: &str, size: [f64; 3]) -> Result<[f64; 3], AppError> {
+    let parts: Vec<&str> = s.split(',').map(|p| p.trim()).collect();
+    let bad = || AppError::input(format!("--probe {s}: expected three numbers X,Y,Z in metres, e.g. --probe 5e-4,2.5e-4,5e-4"));
+    if parts.len() != 3 {
+        return Err(bad());
+    }
+    let mut x = [0.0; 3];
+    for k in 0..3 {
+        x[k] = parts[k].parse::<f64>().map_err(|_| bad())?;
+        if !x[k].is_finite() || x[k] < 0.0 || x[k] > size[k] {
+            return Err(AppError::input(format!(
+                "--probe {s}: {} = {} lies outside the box; allowed: 0 <= {} <= {:e} m",
+                ["x", "y", "z"][k],
+                x[k],
+                ["x", "y", "z"][k],
+                size[k]
+            )));
+        }
+    }
+    Ok(x)
+}
+
+/// Refuse an existing, non-empty output folder unless `overwrite`.
+pub fn check_out_dir(dir: &Path, overwrite: bool) -> Result<(), AppError> {
+    if dir.exists() {
+        if !dir.is_dir() {
+            return Err(AppError::input(format!("--out {}: exists and is not a folder", dir.display())));
+        }
+        let non_empty = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
+        if non_empty && !overwrite {
+            return Err(AppError::input(format!(
+                "--out {}: the folder exists and is not empty; pass --overwrite to replace its files, or choose another --out",
+                dir.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Write a file whole: temporary file in the same folder, then rename.
+pub fn write_whole(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension(format!("{}.tmp", path.extension().map(|e| e.to_string_lossy().into_owned()).unwrap_or_default()));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}
+
+/// Options of `depsim field`.
+pub struct FieldArgs {
+    pub scenario: Option<PathBuf>,
+    pub out: Option<PathBuf>,
+    pub probes: Vec<String>,
+    pub json: bool,
+    pub overwrite: bool,
+}
+
+/// The electrodes and particles of a scenario as seen in the plane y = y0.
+pub fn plane_overlay(sc: &Scenario, y0: f64) -> Overlay {
+    let s = sc.domain.size;
+    let mut electrodes = vec![];
+    for e in &sc.electrodes {
+        if y0 < e.extent[1][0] || y0 > e.extent[1][1] {
+            continue;
+        }
+        let (from, to) = match e.wall {
+            Wall::XMinus => ([0.0, e.extent[2][0]], [0.0, e.extent[2][1]]),
+            Wall::XPlus => ([s[0], e.extent[2][0]], [s[0], e.extent[2][1]]),
+            Wall::ZMinus => ([e.extent[0][0], 0.0], [e.extent[0][1], 0.0]),
+            Wall::ZPlus => ([e.extent[0][0], s[2]], [e.extent[0][1], s[2]]),
+            _ => continue,
+        };
+        electrodes.push(ElectrodeMark { from, to, voltage: e.voltage });
+    }
+    let particles = sc
+        .particles
+        .iter()
+        .filter(|p| (p.center[1] - y0).abs() < p.radius)
+        .map(|p| ParticleMark {
+            center: [p.center[0], p.center[2]],
+            radius: (p.radius * p.radius - (p.center[1] - y0).powi(2)).sqrt(),
+            arrow: None,
+        })
+        .collect();
+    Overlay { lx: s[0], lz: s[2], electrodes, particles }
+}
+
+/// Sample the field on the plane y = y0: `n x m` cell-centred points.
+pub fn sample_plane(field: &FieldSolution, size: [f64; 3], y0: f64, nx: usize, nz: usize) -> (Vec<f64>, Vec<f64>, Vec<PointField>) {
+    let xs: Vec<f64> = (0..nx).map(|i| size[0] * (i as f64 + 0.5) / nx as f64).collect();
+    let zs: Vec<f64> = (0..nz).map(|k| size[2] * (k as f64 + 0.5) / nz as f64).collect();
+    let pts: Vec<PointField> = (0..nx * nz)
+        .into_par_iter()
+        .map(|i| field.at([xs[i % nx], y0, zs[i / nx]]).expect("inside the box"))
+        .collect();
+    (xs, zs, pts)
+}
+
+/// Draw the two mid-plane pictures (log10|E| isolines; grad|E|^2 arrows over its magnitude).
+pub fn plane_pictures(dir: &Path, sc: &Scenario, field: &FieldSolution, tag: &str) -> std::io::Result<Vec<PathBuf>> {
+    let s = sc.domain.size;
+    let y0 = 0.5 * s[1];
+    let (xs, zs, pts) = sample_plane(field, s, y0, 240, (240.0 * s[2] / s[0]).round().max(8.0) as usize);
+    let emax = pts.iter().map(|p| p.abs_e).fold(0.0, f64::max).max(f64::MIN_POSITIVE);
+    let log_e: Vec<f64> = pts.iter().map(|p| p.abs_e.max(1e-4 * emax).log10()).collect();
+    let g: Vec<f64> = pts.iter().map(|p| (p.grad_e2[0].powi(2) + p.grad_e2[2].powi(2)).sqrt()).collect();
+    let gmax = g.iter().cloned().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
+    let log_g: Vec<f64> = g.iter().map(|v| v.max(1e-4 * gmax).log10()).collect();
+    let overlay = plane_overlay(sc, y0);
+    let title = tag;
+    let p1 = dir.join("log_e.png");
+    plot_isolines(
+        &p1,
+        &format!("{title}: log10 |E| on y = {:.3} mm", y0 * 1e3),
+        &Grid2 { xs: xs.clone(), zs: zs.clone(), values: log_e },
+        "log10 |E|  [V/m]",
+        14,
+        &overlay,
+    )?;
+    let na = 22usize;
+    let nza = ((na as f64) * s[2] / s[0]).round().max(4.0) as usize;
+    let mut arrows = Vec::with_capacity(na * nza);
+    for k in 0..nza {
+        for i in 0..na {
+            let x = s[0] * (i as f64 + 0.5) / na as f64;
+            let z = s[2] * (k as f64 + 0.5) / nza as f64;
+            if let Some(p) = field.at([x, y0, z]) {
+                let (gx, gz) = (p.grad_e2[0], p.grad_e2[2]);
+                let m = (gx * gx + gz * gz).sqrt();
+                if m > 1e-3 * gmax {
+                    arrows.push(([x, z], [gx / m, gz / m]));
+                }
+            }
+        }
+    }
+    let p2 = dir.join("grad_e2.png");
+    plot_arrows(
+        &p2,
+        &format!("{title}: grad |E|^2 on y = {:.3} mm (arrows: pDEP direction)", y0 * 1e3),
+        &Grid2 { xs, zs, values: log_g },
+        "log10 |grad |E|^2|  [V^2/m^3]",
+        &arrows,
+        &overlay,
+    )?;
+    Ok(vec![p1, p2])
+}
+
+/// Write the fields for ParaView: phi, E, |E|, log10|E|, grad|E|^2 at the P2 nodes, the mean
+/// relative permittivity per tetrahedron.
+pub fn write_field_vtu(path: &Path, es: &Electrostatics, field: &FieldSolution) -> std::io::Result<()> {
+    let pts = es.mesh.p2_points();
+    let tets = es.mesh.all_tets();
+    let abs_e = field.abs_e_nodes();
+    let emax = abs_e.iter().cloned().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
+    let log_e: Vec<f64> = abs_e.iter().map(|v| v.max(1e-6 * emax).log10()).collect();
+    let eps = es.tet_eps();
+    write_vtu(
+        path,
+        &pts,
+        &tets,
+        &[
+            PointData::Scalar("phi [V]", &field.phi),
+            PointData::Vector("E [V/m]", &field.e),
+            PointData::Scalar("abs_E [V/m]", &abs_e),
+            PointData::Scalar("log10_abs_E", &log_e),
+            PointData::Vector("grad_E2 [V^2/m^3]", &field.grad_e2),
+        ],
+        &[CellData::Scalar("eps [relative]", &eps)],
+    )
+}
+
+/// `depsim field`: solve the potential with the particles at their initial positions; probe
+/// values; .vtu fields; mid-plane pictures.
+pub fn field(args: &FieldArgs) -> Result<(), AppError> {
+    let (sc, stem) = load_scenario(args.scenario.as_deref(), DEFAULT_FIELD_SCENARIO)?;
+    let probes: Vec<[f64; 3]> = args.probes.iter().map(|p| parse_probe(p, sc.domain.size)).collect::<Result<_, _>>()?;
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
+    check_out_dir(&out, args.overwrite)?;
+    let say = |m: String| {
+        if args.json {
+            eprintln!("{m}");
+        } else {
+            println!("{m}");
+        }
+    };
+    for w in sc.warnings() {
+        eprintln!("warning: {w}");
+    }
+    let t0 = Instant::now();
+    let c = sc.domain.cells;
+    say(format!("{}: {}x{}x{} cells, {} particles", if sc.title.is_empty() { &stem } else { &sc.title }, c[0], c[1], c[2], sc.particles.len()));
+    let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).map_err(|e| match e {
+        crate::electrostatics::FieldError::Input(m) => AppError::input(m),
+        other => AppError::failed(other.to_string()),
+    })?;
+    let t_setup = t0.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let info = es.solve(false).map_err(|e| AppError::failed(format!("potential (cold solve): {e}")))?;
+    let t_solve = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let field = es.field();
+    let t_rec = t.elapsed().as_secs_f64();
+    say(format!(
+        "potential: {} P2 dofs, {} CG iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s, field recovery {:.3} s",
+        es.dofs(),
+        info.iterations,
+        info.residual,
+        t_setup,
+        t_solve,
+        t_rec
+    ));
+    let values: Vec<PointField> = probes.iter().map(|&p| field.at(p).expect("probe inside the box")).collect();
+    if !args.json {
+        for v in &values {
+            println!(
+                "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V, E = ({:.6e}, {:.6e}, {:.6e}) V/m, |E| = {:.6e} V/m, grad|E|^2 = ({:.6e}, {:.6e}, {:.6e}) V^2/m^3",
+                v.point[0], v.point[1], v.point[2], v.phi, v.e[0], v.e[1], v.e[2], v.abs_e, v.grad_e2[0], v.grad_e2[1], v.grad_e2[2]
+            );
+        }
+    }
+    let particles: Vec<serde_json::Value> = sc
+        .particles
+        .iter()
+        .enumerate()
+        .map(|(i, p)| serde_json::json!({"id": i, "center": p.center, "radius": p.radius, "permittivity": p.permittivity}))
+        .collect();
+    let json = serde_json::json!({
+        "scenario": sc.title,
+        "probes": values,
+        "particles": particles,
+        "solve": {
+            "dofs": es.dofs(),
+            "iterations": info.iterations,
+            "residual": info.residual,
+            "seconds": t_setup + t_solve,
+            "setup": es.setup,
+            "solve_seconds": t_solve,
+            "recovery_seconds": t_rec,
+            "multigrid_levels": es.multigrid_levels(),
+        },
+    });
+    std::fs::create_dir_all(&out).map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+    let t = Instant::now();
+    let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
+    write_field_vtu(&out.join("field.vtu"), &es, &field).map_err(io)?;
+    let pics = plane_pictures(&out, &sc, &field, &stem).map_err(io)?;
+    write_whole(&out.join("field.json"), serde_json::to_string_pretty(&json).unwrap().as_bytes()).map_err(io)?;
+    say(format!(
+        "wrote {} ({}, {}, field.json) in {:.2} s",
+        out.join("field.vtu").display(),
+        pics[0].file_name().unwrap().to_string_lossy(),
+        pics[1].file_name().unwrap().to_string_lossy(),
+        t.elapsed().as_secs_f64()
+    ));
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&json).unwrap());
+    }
+    Ok(())
+}

@@ -1,0 +1,206 @@
+//! `depsim validate`: runs the verification cases of [`crate::verification`] and prints
+//! computed vs reference, tolerance and pass/fail. The table it prints is recorded in
+//! docs/VALIDATION.md.
+
+use crate::app::{AppError, DEFAULT_FIELD_SCENARIO};
+use crate::electrostatics::{scenario_spheres, Electrostatics, PotentialOptions};
+use crate::fem::Sphere;
+use crate::reference2d::Quality;
+use crate::scenario::Scenario;
+use crate::verification::{self as v, Check};
+use std::time::Instant;
+
+/// All case names, in the order they run.
+pub const CASES: [&str; 7] = ["p2-interpolation", "manufactured", "sphere-uniform", "cut-cell", "side-wall-2d", "cage-2d", "cage-symmetry"];
+
+fn scenario(src: &str) -> Scenario {
+    Scenario::from_toml_str(src).expect("shipped scenario parses")
+}
+
+const SIDE_WALL: &str = include_str!("../scenarios/side_wall_empty.toml");
+const CAGE: &str = include_str!("../scenarios/cage_empty.toml");
+
+/// The dielectric sphere (eps_p = 4, a = 0.2 L) in a uniform field on three meshes: with the
+/// exact unbounded-medium potential imposed on the whole box (discretisation error alone), and
+/// between two electrodes covering x- and x+ (the set-up; includes the finite box).
+pub fn sphere_checks() -> Vec<Check> {
+    let mut out = vec![];
+    let ns = [16usize, 24, 32];
+    let mut errs = vec![];
+    for &n in &ns {
+        let (ah, err, tr, _) = v::sphere_in_uniform_field(n, 0.2, 4.0, 3, true);
+        errs.push(err.abs());
+        out.push(Check::at_most(
+            "sphere in uniform field, eps_p = 4, a = 0.2 L, exact potential on the box",
+            &format!("E_x inside / (3/(eps_p+2) E0) - 1 at a/h = {ah:.1}"),
+            1.0 + err,
+            1.0,
+            "relative error",
+            err.abs(),
+            if n == 32 { 0.02 } else { 0.05 },
+        ));
+        out.push(Check::at_most(
+            "sphere in uniform field, eps_p = 4, a = 0.2 L, exact potential on the box",
+            &format!("transverse E inside / E_inside at a/h = {ah:.1}"),
+            tr,
+            0.0,
+            "value",
+            tr,
+            1e-3,
+        ));
+    }
+    out.push(Check::at_most(
+        "sphere in uniform field, eps_p = 4, a = 0.2 L, exact potential on the box",
+        "error at a/h = 6.4 / error at a/h = 3.2 (falls under refinement)",
+        errs[2] / errs[0],
+        0.0,
+        "ratio",
+        errs[2] / errs[0],
+        0.8,
+    ));
+    for &n in &ns {
+        let (ah, err, _, _) = v::sphere_in_uniform_field(n, 0.2, 4.0, 3, false);
+        out.push(Check::at_most(
+            "sphere in uniform field, eps_p = 4, a = 0.2 L, electrodes on x- and x+ (finite box)",
+            &format!("E_x inside / (3/(eps_p+2) E0) - 1 at a/h = {ah:.1}"),
+            1.0 + err,
+            1.0,
+            "relative error (box images included)",
+            err.abs(),
+            0.05,
+        ));
+    }
+    out
+}
+
+/// The effect of the sub-tetrahedron depth in cut cells: on the field inside the sphere, and
+/// on the x-force on the particle of the DEP cage (a = 0.05 mm, eps_p = 1.5), computed
+/// independently of any stress integral as F = eps0 dW/dx at fixed electrode potentials
+/// (W = 1/2 int eps |grad phi|^2), by central differences with a tenth-of-a-cell shift.
+pub fn cut_cell_checks() -> Vec<Check> {
+    let mut out = vec![];
+    let mut fields = vec![];
+    for depth in [0u32, 1, 3, 5] {
+        let (_, err, _, _) = v::sphere_in_uniform_field(16, 0.2, 4.0, depth, true);
+        fields.push((depth, err));
+    }
+    let best = fields.last().unwrap().1;
+    for &(depth, err) in &fields {
+        out.push(Check::at_most(
+            "cut-cell integration: interior field of the sphere (a/h = 3.2)",
+            &format!("E_x error at depth {depth} minus error at depth 5"),
+            err,
+            best,
+            "difference of relative errors",
+            (err - best).abs(),
+            if depth >= 3 { 1e-3 } else { 1.0 },
+        ));
+    }
+    let sc = scenario(DEFAULT_FIELD_SCENARIO);
+    let eps0 = 8.8541878128e-12;
+    let h = sc.domain.size[0] / sc.domain.cells[0] as f64;
+    let mut forces = vec![];
+    for depth in [0u32, 1, 3, 5] {
+        let f = energy_force_x(&sc, depth, 0.1 * h) * eps0;
+        forces.push((depth, f));
+    }
+    let fbest = forces.last().unwrap().1;
+    for &(depth, f) in &forces {
+        out.push(Check::at_most(
+            "cut-cell integration: F_x = eps0 dW/dx on the cage particle (a = 1.6 h)",
+            &format!("F_x [N] at depth {depth} vs depth 5"),
+            f,
+            fbest,
+            "relative difference",
+            ((f - fbest) / fbest).abs(),
+            if depth >= 3 { 0.01 } else { 1.0 },
+        ));
+    }
+    out
+}
+
+/// dW/dx (W per eps0) of the first particle of a scenario by a central difference.
+pub fn energy_force_x(sc: &Scenario, depth: u32, dx: f64) -> f64 {
+    let spheres = scenario_spheres(sc);
+    let mut w = [0.0; 2];
+    let opts = PotentialOptions { cut_depth: depth, rtol: 1e-11, ..Default::default() };
+    let mut es = Electrostatics::for_scenario(sc, opts).expect("setup");
+    for (k, s) in [-1.0, 1.0].iter().enumerate() {
+        let mut sp: Vec<Sphere> = spheres.clone();
+        sp[0].center[0] += s * dx;
+        es.set_particles(&sp).expect("update");
+        es.rebuild_preconditioner().expect("rebuild");
+        es.solve(false).expect("solve");
+        w[k] = es.energy();
+    }
+    (w[1] - w[0]) / (2.0 * dx)
+}
+
+/// Run one case by name.
+pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
+    match name {
+        "p2-interpolation" => {
+            let e = v::p2_interpolation_error();
+            Ok(vec![Check::at_most("P2 interpolation of a full quadratic (graded mesh, 5000 points)", "max abs error", e, 0.0, "value", e, 1e-12)])
+        }
+        "manufactured" => Ok(v::check_manufactured(&[4, 8, 16])),
+        "sphere-uniform" => Ok(sphere_checks()),
+        "cut-cell" => Ok(cut_cell_checks()),
+        "side-wall-2d" => v::device_vs_2d(&scenario(SIDE_WALL), Quality::Validate),
+        "cage-2d" => v::device_vs_2d(&scenario(CAGE), Quality::Validate),
+        "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
+        other => Err(format!("unknown case `{other}`; allowed: {}", CASES.join(", "))),
+    }
+}
+
+/// Format a table of checks (markdown, so it can be pasted into docs/VALIDATION.md).
+pub fn table(checks: &[Check]) -> String {
+    let mut s = String::from("| case | quantity | computed | reference | measure | error | tolerance | result |\n|---|---|---|---|---|---|---|---|\n");
+    for c in checks {
+        s.push_str(&format!(
+            "| {} | {} | {:.6e} | {:.6e} | {} | {:.3e} | {} | {} |\n",
+            c.case,
+            c.quantity,
+            c.computed,
+            c.reference,
+            c.measure,
+            c.error,
+            c.tolerance,
+            if c.pass { "pass" } else { "FAIL" }
+        ));
+    }
+    s
+}
+
+/// `depsim validate [CASE]... [--json]`.
+pub fn run(cases: &[String], json: bool) -> Result<(), AppError> {
+    let names: Vec<String> = if cases.is_empty() { CASES.iter().map(|s| s.to_string()).collect() } else { cases.to_vec() };
+    for n in &names {
+        if !CASES.contains(&n.as_str()) {
+            return Err(AppError::input(format!("validate: unknown case `{n}`; allowed: {}", CASES.join(", "))));
+        }
+    }
+    let mut all = vec![];
+    let mut timings = vec![];
+    for n in &names {
+        let t = Instant::now();
+        eprintln!("validate: running {n} ...");
+        let checks = run_case(n).map_err(|e| AppError::failed(format!("case {n}: {e}")))?;
+        let secs = t.elapsed().as_secs_f64();
+        eprintln!("validate: {n}: {} checks, {} failed, {secs:.1} s", checks.len(), checks.iter().filter(|c| !c.pass).count());
+        timings.push((n.clone(), secs));
+        all.extend(checks);
+    }
+    let failed = all.iter().filter(|c| !c.pass).count();
+    if json {
+        let j = serde_json::json!({"checks": all, "seconds": timings, "failed": failed});
+        println!("{}", serde_json::to_string_pretty(&j).unwrap());
+    } else {
+        print!("{}", table(&all));
+        println!("\n{} checks, {} passed, {} failed", all.len(), all.len() - failed, failed);
+    }
+    if failed > 0 {
+        return Err(AppError::failed(format!("{failed} validation check(s) failed")));
+    }
+    Ok(())
+}
