@@ -304,6 +304,11 @@ impl Electrostatics {
         &self.bc
     }
 
+    /// The system matrix (Dirichlet rows and columns eliminated).
+    pub fn system_matrix(&self) -> &Csr {
+        &self.sys
+    }
+
     /// Move the particles: the rows of every node of the cells touched by the previous or the
     /// new spheres are gathered again and re-eliminated; the multigrid's fine level is
     /// updated (its coarse levels only if `rebuild_coarse_on_update`). Returns seconds spent.
@@ -334,14 +339,12 @@ impl Electrostatics {
             self.b[i] = assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, &mut self.sys.vals, 0);
         }
         self.spheres = spheres.to_vec();
-        let fine = self.mg.fine_values_mut();
-        for &i in &rows {
-            let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
-            fine[s..e].copy_from_slice(&self.sys.vals[s..e]);
-        }
         self.mg
-            .refresh(self.options.rebuild_coarse_on_update)
-            .map_err(|e| FieldError::Solve { phase: "multigrid refresh", error: e.to_string() })?;
+            .update_fine_rows(&rows, &self.sys)
+            .map_err(|e| FieldError::Solve { phase: "multigrid update", error: e.to_string() })?;
+        if self.options.rebuild_coarse_on_update {
+            self.mg.refresh(true).map_err(|e| FieldError::Solve { phase: "multigrid refresh", error: e.to_string() })?;
+        }
         Ok(t.elapsed().as_secs_f64())
     }
 
@@ -529,68 +532,97 @@ fn p2_node_bary() -> [[f64; 4]; 10] {
     v
 }
 
-/// Volume-weighted nodal average of a per-element quantity evaluated at the element's nodes.
-/// `f(cell, tet, geom, nodes, local_node) -> [f64; 3]`.
+/// Volume-weighted nodal average of a per-element quantity evaluated at the element's nodes:
+/// `f(geom, nodes, local_node) -> [f64; 3]`. Cells of one index parity share no node, so the
+/// eight parity classes are accumulated one after another, each in parallel.
 fn nodal_average<F>(mesh: &Mesh, f: F) -> Vec<[f64; 3]>
 where
     F: Fn(&fem::TetGeom, &[usize; 10], usize) -> [f64; 3] + Sync,
 {
-    let n = mesh.n_p2();
-    let mut acc = vec![[0.0f64; 3]; n];
-    let mut wsum = vec![0.0f64; n];
-    // Serial over cells of one parity at a time would allow parallel writes; the work is
-    // O(nodes) and small next to the solve, so a plain loop keeps it simple.
-    for ci in 0..mesh.n_cells() {
-        let c = mesh.cell_coords(ci);
-        let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-        for t in 0..6 {
-            let g = fem::tet_geom(h, r, t);
-            let nodes = mesh.tet_nodes(c, t);
-            for l in 0..10 {
-                let v = f(&g, &nodes, l);
-                let a = &mut acc[nodes[l]];
-                for k in 0..3 {
-                    a[k] += g.volume * v[k];
-                }
-                wsum[nodes[l]] += g.volume;
-            }
+    #[derive(Clone, Copy)]
+    struct Shared(*mut [f64; 4]);
+    unsafe impl Send for Shared {}
+    unsafe impl Sync for Shared {}
+    impl Shared {
+        fn get(&self) -> *mut [f64; 4] {
+            self.0
         }
     }
-    acc.par_iter_mut().zip(wsum.par_iter()).for_each(|(a, &w)| {
-        for x in a.iter_mut() {
-            *x /= w;
-        }
-    });
-    acc
+    let n = mesh.n_p2();
+    let mut acc = vec![[0.0f64; 4]; n];
+    let ptr = Shared(acc.as_mut_ptr());
+    let nc = mesh.cells();
+    for color in 0..8usize {
+        let per = [(nc[0] + 1 - (color & 1)) / 2, (nc[1] + 1 - ((color >> 1) & 1)) / 2, (nc[2] + 1 - ((color >> 2) & 1)) / 2];
+        (0..per[0] * per[1] * per[2]).into_par_iter().with_min_len(16).for_each(|i| {
+            let c = [
+                2 * (i % per[0]) + (color & 1),
+                2 * ((i / per[0]) % per[1]) + ((color >> 1) & 1),
+                2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
+            ];
+            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+            for t in 0..6 {
+                let g = fem::tet_geom(h, r, t);
+                let nodes = mesh.tet_nodes(c, t);
+                for l in 0..10 {
+                    let v = f(&g, &nodes, l);
+                    // SAFETY: cells of one parity class share no node; nodes[l] < n.
+                    let a = unsafe { &mut *ptr.get().add(nodes[l]) };
+                    for k in 0..3 {
+                        a[k] += g.volume * v[k];
+                    }
+                    a[3] += g.volume;
+                }
+            }
+        });
+    }
+    acc.par_iter().map(|a| [a[0] / a[3], a[1] / a[3], a[2] / a[3]]).collect()
+}
+
+/// `d phi_a / d l_k` of the ten P2 basis functions at the ten P2 nodes: `[node][a][k]`.
+fn dbary_at_nodes() -> [[[f64; 4]; 10]; 10] {
+    let nb = p2_node_bary();
+    let mut t = [[[0.0; 4]; 10]; 10];
+    for (l, b) in nb.iter().enumerate() {
+        t[l] = fem::p2_dbary(*b);
+    }
+    t
 }
 
 impl<'m> FieldSolution<'m> {
     pub fn recover(mesh: &'m Mesh, phi: &[f64]) -> Self {
-        let nb = p2_node_bary();
-        let e = nodal_average(mesh, |g, nodes, l| {
-            let gr = fem::p2_grads(g, nb[l]);
-            let mut v = [0.0; 3];
+        let db = dbary_at_nodes();
+        // grad f at node l of a tet = sum_k (sum_a f_a d phi_a/d l_k) grad l_k.
+        let grad_at = |g: &fem::TetGeom, l: usize, fa: &dyn Fn(usize) -> f64| {
+            let mut s = [0.0; 4];
             for a in 0..10 {
-                for k in 0..3 {
-                    v[k] -= phi[nodes[a]] * gr[a][k];
+                let f = fa(a);
+                for k in 0..4 {
+                    s[k] += f * db[l][a][k];
+                }
+            }
+            let mut v = [0.0; 3];
+            for k in 0..4 {
+                for c in 0..3 {
+                    v[c] += s[k] * g.grad_bary[k][c];
                 }
             }
             v
+        };
+        let e = nodal_average(mesh, |g, nodes, l| {
+            let v = grad_at(g, l, &|a| phi[nodes[a]]);
+            [-v[0], -v[1], -v[2]]
         });
         let e_ref = &e;
         let grad_e2 = nodal_average(mesh, |g, nodes, l| {
-            // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field.
-            let gr = fem::p2_grads(g, nb[l]);
+            // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field:
+            // 2 sum_a (E_a . E_l) grad phi_a at node l.
             let en = e_ref[nodes[l]];
-            let mut v = [0.0; 3];
-            for a in 0..10 {
+            let v = grad_at(g, l, &|a| {
                 let ea = e_ref[nodes[a]];
-                let dot = ea[0] * en[0] + ea[1] * en[1] + ea[2] * en[2];
-                for k in 0..3 {
-                    v[k] += 2.0 * dot * gr[a][k];
-                }
-            }
-            v
+                ea[0] * en[0] + ea[1] * en[1] + ea[2] * en[2]
+            });
+            [2.0 * v[0], 2.0 * v[1], 2.0 * v[2]]
         });
         FieldSolution { mesh, phi: phi.to_vec(), e, grad_e2 }
     }

@@ -436,7 +436,7 @@ pub fn device_errors(sc: &Scenario, reference: &crate::reference2d::Field2d) -> 
 
 /// The particle-free field of a device against the 2D reference: at the scenario's mesh
 /// (the accuracy targets, pointwise and relative to the field scale), and the
-/// observed convergence order of the worst |E| error on meshes two cells thick in y
+/// observed convergence order of the median |E| error on meshes two cells thick in y
 /// (the field does not vary in y) with 32, 64 and 128 cells in x and z.
 pub fn device_vs_2d(sc: &Scenario, quality: crate::reference2d::Quality) -> Result<Vec<Check>, String> {
     let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
@@ -468,18 +468,18 @@ pub fn device_vs_2d(sc: &Scenario, quality: crate::reference2d::Quality) -> Resu
         let mut thin = sc.clone();
         thin.particles.clear();
         thin.domain.cells = [n, 2, n];
-        errs.push(device_errors(&thin, &reference)?.worst_e.0);
+        errs.push(device_errors(&thin, &reference)?.median_e);
     }
     let h: Vec<f64> = ns.iter().map(|&n| 1.0 / n as f64).collect();
     let r = rates(&h, &errs);
     for (i, rate) in r.iter().enumerate() {
         out.push(Check::in_range(
-            &format!("{}: worst |E| error vs cells (n x 2 x n)", sc.title),
+            &format!("{}: median |E| error vs cells (n x 2 x n)", sc.title),
             &format!("observed order, n = {} -> {} (errors {:.2e} -> {:.2e}); 1 = edge-singularity pollution", ns[i], ns[i + 1], errs[i], errs[i + 1]),
             *rate,
             1.0,
-            0.7,
-            1.5,
+            0.8,
+            1.2,
         ));
     }
     Ok(out)
@@ -562,16 +562,16 @@ mod tests {
         let els = cross_section(&sc).unwrap();
         let reference = crate::reference2d::Field2d::solve(1e-3, 1e-3, &els, crate::reference2d::Quality::Test).unwrap();
         let mut errs = vec![];
-        for n in [16usize, 32] {
+        for n in [32usize, 64] {
             let mut thin = sc.clone();
             thin.domain.cells = [n, 2, n];
             let d = device_errors(&thin, &reference).unwrap();
             assert!(d.worst_y < 1e-6, "E_y {} at n = {n}", d.worst_y);
             errs.push(d);
         }
-        let order = (errs[0].worst_e.0 / errs[1].worst_e.0).log2();
-        assert!((0.6..1.6).contains(&order), "order {order}");
-        assert!(errs[1].median_e < 5e-3, "median {}", errs[1].median_e);
+        let order = (errs[0].median_e / errs[1].median_e).log2();
+        assert!((0.8..1.2).contains(&order), "order {order}");
+        assert!(errs[1].median_e < 2e-3, "median {}", errs[1].median_e);
     }
 
     #[test]

@@ -20,18 +20,21 @@ pub struct Csr {
 /// for bit.
 #[inline(always)]
 fn sparse_dot(cols: &[u32], vals: &[f64], x: &[f64]) -> f64 {
-    let mut s0 = 0.0;
-    let mut s1 = 0.0;
-    let mut cc = cols.chunks_exact(2);
-    let mut vv = vals.chunks_exact(2);
+    // Four independent sums: the loop is bound by the latency of the floating-point adds,
+    // not by memory (measured: one sum made the P2 matvec 2x slower).
+    let (mut s0, mut s1, mut s2, mut s3) = (0.0, 0.0, 0.0, 0.0);
+    let mut cc = cols.chunks_exact(4);
+    let mut vv = vals.chunks_exact(4);
     for (c, v) in (&mut cc).zip(&mut vv) {
         s0 += v[0] * x[c[0] as usize];
         s1 += v[1] * x[c[1] as usize];
+        s2 += v[2] * x[c[2] as usize];
+        s3 += v[3] * x[c[3] as usize];
     }
-    if let (Some(c), Some(v)) = (cc.remainder().first(), vv.remainder().first()) {
+    for (c, v) in cc.remainder().iter().zip(vv.remainder()) {
         s0 += v * x[*c as usize];
     }
-    s0 + s1
+    (s0 + s1) + (s2 + s3)
 }
 
 impl Csr {

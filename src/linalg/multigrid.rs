@@ -52,11 +52,11 @@ pub struct MultigridParams {
 impl Default for MultigridParams {
     fn default() -> Self {
         MultigridParams {
-            smoother_degree: 2,
+            smoother_degree: 3,
             pre_smooth: 1,
             post_smooth: 1,
             coarse_max_dofs: 3000,
-            eig_ratio: 15.0,
+            eig_ratio: 8.0,
             eig_iters: 10,
         }
     }
@@ -102,8 +102,39 @@ impl fmt::Display for MgError {
 
 impl std::error::Error for MgError {}
 
+/// The smoother's copy of a level matrix: f32 values and i16 column offsets from the
+/// diagonal (6 bytes a nonzero instead of 12). Smoothing is bound by memory bandwidth, and a
+/// preconditioner needs no more than single precision; the CG iteration itself keeps the f64
+/// matrix, so the solution accuracy is not affected (only, slightly, the iteration count).
+struct Compact {
+    offs: Vec<i16>,
+    vals: Vec<f32>,
+}
+
+impl Compact {
+    /// None when a column lies too far from the diagonal for an i16 offset.
+    fn new(a: &Csr) -> Option<Compact> {
+        let mut offs = Vec::with_capacity(a.nnz());
+        for i in 0..a.nrows {
+            for &c in a.row_cols(i) {
+                if c as usize >= a.ncols {
+                    return None;
+                }
+                let o = c as i64 - i as i64;
+                if o < i16::MIN as i64 || o > i16::MAX as i64 {
+                    return None;
+                }
+                offs.push(o as i16);
+            }
+        }
+        let vals = a.vals.iter().map(|&v| v as f32).collect();
+        Some(Compact { offs, vals })
+    }
+}
+
 struct Level {
     a: Csr,
+    compact: Option<Compact>,
     inv_diag: Vec<f64>,
     /// Chebyshev interval centre and half width.
     theta: f64,
@@ -328,7 +359,41 @@ fn inverse_diagonal(a: &Csr, level: usize) -> Result<Vec<f64>, MgError> {
 }
 
 impl Level {
+    /// Row i of the smoother's matrix times x.
+    #[inline]
+    fn row_dot(&self, i: usize, x: &[f64]) -> f64 {
+        match &self.compact {
+            Some(c) => {
+                let (s, e) = (self.a.row_ptr[i], self.a.row_ptr[i + 1]);
+                assert!(x.len() == self.a.ncols && e <= c.offs.len());
+                let at = |o: i16| (i as isize + o as isize) as usize;
+                // Four independent sums (the adds' latency bounds this loop).
+                let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+                let mut oo = c.offs[s..e].chunks_exact(4);
+                let mut vv = c.vals[s..e].chunks_exact(4);
+                // SAFETY: Compact::new checked that every i + offset is a column of the
+                // matrix, i.e. < ncols == x.len() (asserted above).
+                unsafe {
+                    for (o, v) in (&mut oo).zip(&mut vv) {
+                        s0 += v[0] as f64 * *x.get_unchecked(at(o[0]));
+                        s1 += v[1] as f64 * *x.get_unchecked(at(o[1]));
+                        s2 += v[2] as f64 * *x.get_unchecked(at(o[2]));
+                        s3 += v[3] as f64 * *x.get_unchecked(at(o[3]));
+                    }
+                    for (o, v) in oo.remainder().iter().zip(vv.remainder()) {
+                        s0 += *v as f64 * *x.get_unchecked(at(*o));
+                    }
+                }
+                (s0 + s1) + (s2 + s3)
+            }
+            None => self.a.row_dot(i, x),
+        }
+    }
+
     fn setup_smoother(&mut self, level: usize, params: &MultigridParams) -> Result<(), MgError> {
+        if use_par(self.a.nrows) {
+            self.compact = Compact::new(&self.a);
+        }
         self.inv_diag = inverse_diagonal(&self.a, level)?;
         self.lambda_max = estimate_lambda_max(&self.a, &self.inv_diag, params.eig_iters);
         let hi = 1.1 * self.lambda_max;
@@ -360,7 +425,7 @@ impl Level {
         let n = self.a.nrows;
         let inv = &self.inv_diag;
         let row = |i: usize, ri: &mut f64, dni: &mut f64, xi: &mut f64| {
-            *ri -= self.a.row_dot(i, d);
+            *ri -= self.row_dot(i, d);
             *dni = c1 * d[i] + c2 * inv[i] * *ri;
             *xi += *dni;
         };
@@ -420,8 +485,8 @@ impl Level {
                 rho_old = rho;
             }
             if pass + 1 < passes || need_residual {
-                let (a, dd) = (&self.a, &**d);
-                map_mut(r, |i, ri| *ri -= a.row_dot(i, dd));
+                let dd = &**d;
+                map_mut(r, |i, ri| *ri -= self.row_dot(i, dd));
             }
         }
     }
@@ -471,9 +536,8 @@ fn vcycle(
     rest[0].x = nx;
     // Post-smoothing: the same symmetric polynomial smoother.
     {
-        let a = &lev.a;
         let xx = &*x;
-        map_mut(r, |i, ri| *ri = b[i] - a.row_dot(i, xx));
+        map_mut(r, |i, ri| *ri = b[i] - lev.row_dot(i, xx));
     }
     lev.smooth(
         x,
@@ -521,6 +585,7 @@ impl Multigrid {
         }
         let mut levels = vec![Level {
             a: a0,
+            compact: None,
             inv_diag: Vec::new(),
             theta: 0.0,
             delta: 0.0,
@@ -546,6 +611,7 @@ impl Multigrid {
             levels[l].transfer = Some(Transfer { p, pt, ptap });
             levels.push(Level {
                 a: ac,
+                compact: None,
                 inv_diag: Vec::new(),
                 theta: 0.0,
                 delta: 0.0,
@@ -623,6 +689,36 @@ impl Multigrid {
             }
         }
         self.coarse.factorize(&self.levels[nl - 1].a, nl - 1)
+    }
+
+    /// After the rows `rows` of the fine matrix changed to those of `a` (same pattern):
+    /// copy them in and update the fine smoother's diagonal, keeping its eigenvalue
+    /// estimate and the coarse levels (the cheap update of a time step in which the
+    /// particles moved a little; the preconditioner stays SPD).
+    pub fn update_fine_rows(&mut self, rows: &[usize], a: &Csr) -> Result<(), MgError> {
+        let smoothed = self.levels.len() > 1;
+        let lev = &mut self.levels[0];
+        assert_eq!(a.nnz(), lev.a.nnz(), "update_fine_rows: pattern changed");
+        for &i in rows {
+            let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+            lev.a.vals[s..e].copy_from_slice(&a.vals[s..e]);
+            if let Some(c) = lev.compact.as_mut() {
+                for (d, v) in c.vals[s..e].iter_mut().zip(&a.vals[s..e]) {
+                    *d = *v as f32;
+                }
+            }
+            let diag = a.row_cols(i).iter().position(|&c| c as usize == i).map(|p| a.vals[s + p]).unwrap_or(0.0);
+            if !(diag > 0.0 && diag.is_finite()) {
+                return Err(MgError::NonPositiveDiagonal { level: 0, row: i, value: diag });
+            }
+            if smoothed {
+                lev.inv_diag[i] = 1.0 / diag;
+            }
+        }
+        if !smoothed {
+            return self.coarse.factorize(&self.levels[0].a, 0);
+        }
+        Ok(())
     }
 
     /// `(dofs, nnz)` per level, finest first.
