@@ -3,7 +3,9 @@
 //! 2 bad input, nothing run or written).
 
 use crate::electrostatics::{Electrostatics, FieldSolution, PointField, PotentialOptions};
-use crate::output::plot::{plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark};
+use crate::output::plot::{
+    plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
+};
 use crate::output::vtu::{write_vtu, CellData, PointData};
 use crate::scenario::{Scenario, Wall};
 use rayon::prelude::*;
@@ -24,10 +26,16 @@ pub struct AppError {
 
 impl AppError {
     pub fn input(m: impl Into<String>) -> Self {
-        AppError { code: 2, message: m.into() }
+        AppError {
+            code: 2,
+            message: m.into(),
+        }
     }
     pub fn failed(m: impl Into<String>) -> Self {
-        AppError { code: 1, message: m.into() }
+        AppError {
+            code: 1,
+            message: m.into(),
+        }
     }
 }
 
@@ -42,11 +50,15 @@ pub fn load_scenario(path: Option<&Path>, default: &str) -> Result<(Scenario, St
     match path {
         Some(p) => {
             let sc = Scenario::from_file(p).map_err(|e| AppError::input(e.to_string()))?;
-            let stem = p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "scenario".into());
+            let stem = p
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "scenario".into());
             Ok((sc, stem))
         }
         None => {
-            let sc = Scenario::from_toml_str(default).map_err(|e| AppError::input(format!("embedded default scenario: {e}")))?;
+            let sc = Scenario::from_toml_str(default)
+                .map_err(|e| AppError::input(format!("embedded default scenario: {e}")))?;
             Ok((sc, "default".into()))
         }
     }
@@ -55,7 +67,11 @@ pub fn load_scenario(path: Option<&Path>, default: &str) -> Result<(Scenario, St
 /// Parse a `--probe X,Y,Z` value (metres) and check it lies in the box.
 pub fn parse_probe(s: &str, size: [f64; 3]) -> Result<[f64; 3], AppError> {
     let parts: Vec<&str> = s.split(',').map(|p| p.trim()).collect();
-    let bad = || AppError::input(format!("--probe {s}: expected three numbers X,Y,Z in metres, e.g. --probe 5e-4,2.5e-4,5e-4"));
+    let bad = || {
+        AppError::input(format!(
+            "--probe {s}: expected three numbers X,Y,Z in metres, e.g. --probe 5e-4,2.5e-4,5e-4"
+        ))
+    };
     if parts.len() != 3 {
         return Err(bad());
     }
@@ -79,9 +95,14 @@ pub fn parse_probe(s: &str, size: [f64; 3]) -> Result<[f64; 3], AppError> {
 pub fn check_out_dir(dir: &Path, overwrite: bool) -> Result<(), AppError> {
     if dir.exists() {
         if !dir.is_dir() {
-            return Err(AppError::input(format!("--out {}: exists and is not a folder", dir.display())));
+            return Err(AppError::input(format!(
+                "--out {}: exists and is not a folder",
+                dir.display()
+            )));
         }
-        let non_empty = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
+        let non_empty = std::fs::read_dir(dir)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(false);
         if non_empty && !overwrite {
             return Err(AppError::input(format!(
                 "--out {}: the folder exists and is not empty; pass --overwrite to replace its files, or choose another --out",
@@ -94,7 +115,12 @@ pub fn check_out_dir(dir: &Path, overwrite: bool) -> Result<(), AppError> {
 
 /// Write a file whole: temporary file in the same folder, then rename.
 pub fn write_whole(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension(format!("{}.tmp", path.extension().map(|e| e.to_string_lossy().into_owned()).unwrap_or_default()));
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension()
+            .map(|e| e.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    ));
     {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
@@ -127,7 +153,11 @@ pub fn plane_overlay(sc: &Scenario, y0: f64) -> Overlay {
             Wall::ZPlus => ([e.extent[0][0], s[2]], [e.extent[0][1], s[2]]),
             _ => continue,
         };
-        electrodes.push(ElectrodeMark { from, to, voltage: e.voltage });
+        electrodes.push(ElectrodeMark {
+            from,
+            to,
+            voltage: e.voltage,
+        });
     }
     let particles = sc
         .particles
@@ -139,28 +169,68 @@ pub fn plane_overlay(sc: &Scenario, y0: f64) -> Overlay {
             arrow: None,
         })
         .collect();
-    Overlay { lx: s[0], lz: s[2], electrodes, particles }
+    Overlay {
+        lx: s[0],
+        lz: s[2],
+        electrodes,
+        particles,
+    }
 }
 
 /// Sample the field on the plane y = y0: `n x m` cell-centred points.
-pub fn sample_plane(field: &FieldSolution, size: [f64; 3], y0: f64, nx: usize, nz: usize) -> (Vec<f64>, Vec<f64>, Vec<PointField>) {
-    let xs: Vec<f64> = (0..nx).map(|i| size[0] * (i as f64 + 0.5) / nx as f64).collect();
-    let zs: Vec<f64> = (0..nz).map(|k| size[2] * (k as f64 + 0.5) / nz as f64).collect();
+pub fn sample_plane(
+    field: &FieldSolution,
+    size: [f64; 3],
+    y0: f64,
+    nx: usize,
+    nz: usize,
+) -> (Vec<f64>, Vec<f64>, Vec<PointField>) {
+    let xs: Vec<f64> = (0..nx)
+        .map(|i| size[0] * (i as f64 + 0.5) / nx as f64)
+        .collect();
+    let zs: Vec<f64> = (0..nz)
+        .map(|k| size[2] * (k as f64 + 0.5) / nz as f64)
+        .collect();
     let pts: Vec<PointField> = (0..nx * nz)
         .into_par_iter()
-        .map(|i| field.at([xs[i % nx], y0, zs[i / nx]]).expect("inside the box"))
+        .map(|i| {
+            field
+                .at([xs[i % nx], y0, zs[i / nx]])
+                .expect("inside the box")
+        })
         .collect();
     (xs, zs, pts)
 }
 
 /// Draw the two mid-plane pictures (log10|E| isolines; grad|E|^2 arrows over its magnitude).
-pub fn plane_pictures(dir: &Path, sc: &Scenario, field: &FieldSolution, tag: &str) -> std::io::Result<Vec<PathBuf>> {
+pub fn plane_pictures(
+    dir: &Path,
+    sc: &Scenario,
+    field: &FieldSolution,
+    tag: &str,
+) -> std::io::Result<Vec<PathBuf>> {
     let s = sc.domain.size;
     let y0 = 0.5 * s[1];
-    let (xs, zs, pts) = sample_plane(field, s, y0, 240, (240.0 * s[2] / s[0]).round().max(8.0) as usize);
-    let emax = pts.iter().map(|p| p.abs_e).fold(0.0, f64::max).max(f64::MIN_POSITIVE);
-    let log_e: Vec<f64> = pts.iter().map(|p| p.abs_e.max(1e-4 * emax).log10()).collect();
-    let g: Vec<f64> = pts.iter().map(|p| (p.grad_e2[0].powi(2) + p.grad_e2[2].powi(2)).sqrt()).collect();
+    let (xs, zs, pts) = sample_plane(
+        field,
+        s,
+        y0,
+        240,
+        (240.0 * s[2] / s[0]).round().max(8.0) as usize,
+    );
+    let emax = pts
+        .iter()
+        .map(|p| p.abs_e)
+        .fold(0.0, f64::max)
+        .max(f64::MIN_POSITIVE);
+    let log_e: Vec<f64> = pts
+        .iter()
+        .map(|p| p.abs_e.max(1e-4 * emax).log10())
+        .collect();
+    let g: Vec<f64> = pts
+        .iter()
+        .map(|p| (p.grad_e2[0].powi(2) + p.grad_e2[2].powi(2)).sqrt())
+        .collect();
     let gmax = g.iter().cloned().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
     let log_g: Vec<f64> = g.iter().map(|v| v.max(1e-4 * gmax).log10()).collect();
     let overlay = plane_overlay(sc, y0);
@@ -169,7 +239,11 @@ pub fn plane_pictures(dir: &Path, sc: &Scenario, field: &FieldSolution, tag: &st
     plot_isolines(
         &p1,
         &format!("{title}: log10 |E| on y = {:.3} mm", y0 * 1e3),
-        &Grid2 { xs: xs.clone(), zs: zs.clone(), values: log_e },
+        &Grid2 {
+            xs: xs.clone(),
+            zs: zs.clone(),
+            values: log_e,
+        },
         "log10 |E|  [V/m]",
         14,
         &overlay,
@@ -193,8 +267,15 @@ pub fn plane_pictures(dir: &Path, sc: &Scenario, field: &FieldSolution, tag: &st
     let p2 = dir.join("grad_e2.png");
     plot_arrows(
         &p2,
-        &format!("{title}: grad |E|^2 on y = {:.3} mm (arrows: pDEP direction)", y0 * 1e3),
-        &Grid2 { xs, zs, values: log_g },
+        &format!(
+            "{title}: grad |E|^2 on y = {:.3} mm (arrows: pDEP direction)",
+            y0 * 1e3
+        ),
+        &Grid2 {
+            xs,
+            zs,
+            values: log_g,
+        },
         "log10 |grad |E|^2|  [V^2/m^3]",
         &arrows,
         &overlay,
@@ -204,11 +285,19 @@ pub fn plane_pictures(dir: &Path, sc: &Scenario, field: &FieldSolution, tag: &st
 
 /// Write the fields for ParaView: phi, E, |E|, log10|E|, grad|E|^2 at the P2 nodes, the mean
 /// relative permittivity per tetrahedron.
-pub fn write_field_vtu(path: &Path, es: &Electrostatics, field: &FieldSolution) -> std::io::Result<()> {
+pub fn write_field_vtu(
+    path: &Path,
+    es: &Electrostatics,
+    field: &FieldSolution,
+) -> std::io::Result<()> {
     let pts = es.mesh.p2_points();
     let tets = es.mesh.all_tets();
     let abs_e = field.abs_e_nodes();
-    let emax = abs_e.iter().cloned().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
+    let emax = abs_e
+        .iter()
+        .cloned()
+        .fold(0.0, f64::max)
+        .max(f64::MIN_POSITIVE);
     let log_e: Vec<f64> = abs_e.iter().map(|v| v.max(1e-6 * emax).log10()).collect();
     let eps = es.tet_eps();
     write_vtu(
@@ -230,8 +319,15 @@ pub fn write_field_vtu(path: &Path, es: &Electrostatics, field: &FieldSolution) 
 /// values; .vtu fields; mid-plane pictures.
 pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     let (sc, stem) = load_scenario(args.scenario.as_deref(), DEFAULT_FIELD_SCENARIO)?;
-    let probes: Vec<[f64; 3]> = args.probes.iter().map(|p| parse_probe(p, sc.domain.size)).collect::<Result<_, _>>()?;
-    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
+    let probes: Vec<[f64; 3]> = args
+        .probes
+        .iter()
+        .map(|p| parse_probe(p, sc.domain.size))
+        .collect::<Result<_, _>>()?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
     check_out_dir(&out, args.overwrite)?;
     let say = |m: String| {
         if args.json {
@@ -245,14 +341,28 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     }
     let t0 = Instant::now();
     let c = sc.domain.cells;
-    say(format!("{}: {}x{}x{} cells, {} particles", if sc.title.is_empty() { &stem } else { &sc.title }, c[0], c[1], c[2], sc.particles.len()));
-    let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).map_err(|e| match e {
-        crate::electrostatics::FieldError::Input(m) => AppError::input(m),
-        other => AppError::failed(other.to_string()),
-    })?;
+    say(format!(
+        "{}: {}x{}x{} cells, {} particles",
+        if sc.title.is_empty() {
+            &stem
+        } else {
+            &sc.title
+        },
+        c[0],
+        c[1],
+        c[2],
+        sc.particles.len()
+    ));
+    let mut es =
+        Electrostatics::for_scenario(&sc, PotentialOptions::default()).map_err(|e| match e {
+            crate::electrostatics::FieldError::Input(m) => AppError::input(m),
+            other => AppError::failed(other.to_string()),
+        })?;
     let t_setup = t0.elapsed().as_secs_f64();
     let t = Instant::now();
-    let info = es.solve(false).map_err(|e| AppError::failed(format!("potential (cold solve): {e}")))?;
+    let info = es
+        .solve(false)
+        .map_err(|e| AppError::failed(format!("potential (cold solve): {e}")))?;
     let t_solve = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let field = es.field();
@@ -266,7 +376,10 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         t_solve,
         t_rec
     ));
-    let values: Vec<PointField> = probes.iter().map(|&p| field.at(p).expect("probe inside the box")).collect();
+    let values: Vec<PointField> = probes
+        .iter()
+        .map(|&p| field.at(p).expect("probe inside the box"))
+        .collect();
     if !args.json {
         for v in &values {
             println!(
@@ -296,12 +409,17 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
             "multigrid_levels": es.multigrid_levels(),
         },
     });
-    std::fs::create_dir_all(&out).map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+    std::fs::create_dir_all(&out)
+        .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
     let t = Instant::now();
     let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
     write_field_vtu(&out.join("field.vtu"), &es, &field).map_err(io)?;
     let pics = plane_pictures(&out, &sc, &field, &stem).map_err(io)?;
-    write_whole(&out.join("field.json"), serde_json::to_string_pretty(&json).unwrap().as_bytes()).map_err(io)?;
+    write_whole(
+        &out.join("field.json"),
+        serde_json::to_string_pretty(&json).unwrap().as_bytes(),
+    )
+    .map_err(io)?;
     say(format!(
         "wrote {} ({}, {}, field.json) in {:.2} s",
         out.join("field.vtu").display(),

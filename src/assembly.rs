@@ -41,7 +41,11 @@ impl P2Pattern {
             for &(a, b) in &reference.pairs[r] {
                 let ba = block_coords(a as usize);
                 let bb = block_coords(b as usize);
-                let o = [bb[0] as isize - ba[0] as isize, bb[1] as isize - ba[1] as isize, bb[2] as isize - ba[2] as isize];
+                let o = [
+                    bb[0] as isize - ba[0] as isize,
+                    bb[1] as isize - ba[1] as isize,
+                    bb[2] as isize - ba[2] as isize,
+                ];
                 lm[a as usize] |= 1u128 << offset_bit(o);
             }
         }
@@ -85,7 +89,8 @@ impl P2Pattern {
                         let bit = m.trailing_zeros() as isize;
                         m &= m - 1;
                         let o = [bit % 5 - 2, (bit / 5) % 5 - 2, bit / 25 - 2];
-                        let q = row as isize + o[0] * stride[0] + o[1] * stride[1] + o[2] * stride[2];
+                        let q =
+                            row as isize + o[0] * stride[0] + o[1] * stride[1] + o[2] * stride[2];
                         slice[pos] = q as u32;
                         pos += 1;
                     }
@@ -94,7 +99,16 @@ impl P2Pattern {
             });
         }
         let vals = vec![0.0; nnz];
-        P2Pattern { masks, matrix: Csr { nrows: nn, ncols: nn, row_ptr, col_idx, vals } }
+        P2Pattern {
+            masks,
+            matrix: Csr {
+                nrows: nn,
+                ncols: nn,
+                row_ptr,
+                col_idx,
+                vals,
+            },
+        }
     }
 
     /// Position in `vals` of the entry (row, row + offset).
@@ -114,7 +128,11 @@ fn split_by_rows<'a, T>(data: &'a mut [T], row_ptr: &[usize]) -> Vec<(usize, &'a
     let mut rest = data;
     let mut start_row = 0;
     for c in 0..nchunks {
-        let end_row = if c + 1 == nchunks { nrows } else { (nrows * (c + 1)) / nchunks };
+        let end_row = if c + 1 == nchunks {
+            nrows
+        } else {
+            (nrows * (c + 1)) / nchunks
+        };
         let len = row_ptr[end_row] - row_ptr[start_row];
         let (head, tail) = rest.split_at_mut(len);
         out.push((start_row, head));
@@ -157,7 +175,11 @@ impl Scatter {
                     .map(|&(a, b)| {
                         let ba = block_coords(a as usize);
                         let bb = block_coords(b as usize);
-                        let o = [bb[0] as isize - ba[0] as isize, bb[1] as isize - ba[1] as isize, bb[2] as isize - ba[2] as isize];
+                        let o = [
+                            bb[0] as isize - ba[0] as isize,
+                            bb[1] as isize - ba[1] as isize,
+                            bb[2] as isize - ba[2] as isize,
+                        ];
                         (1u128 << offset_bit(o)) - 1
                     })
                     .collect(),
@@ -166,13 +188,28 @@ impl Scatter {
         let mut range = vec![[(0usize, 0usize); 27]; 8];
         for r in 0..8 {
             for a in 0..27 {
-                let s = reference.pairs[r].iter().position(|&(x, _)| x as usize == a).unwrap();
-                let e = s + reference.pairs[r].iter().filter(|&&(x, _)| x as usize == a).count();
-                assert!(reference.pairs[r][s..e].iter().all(|&(x, _)| x as usize == a), "pairs grouped by row");
+                let s = reference.pairs[r]
+                    .iter()
+                    .position(|&(x, _)| x as usize == a)
+                    .unwrap();
+                let e = s + reference.pairs[r]
+                    .iter()
+                    .filter(|&&(x, _)| x as usize == a)
+                    .count();
+                assert!(
+                    reference.pairs[r][s..e]
+                        .iter()
+                        .all(|&(x, _)| x as usize == a),
+                    "pairs grouped by row"
+                );
                 range[r][a] = (s, e);
             }
         }
-        Scatter { pairs: reference.pairs.clone(), low, range }
+        Scatter {
+            pairs: reference.pairs.clone(),
+            low,
+            range,
+        }
     }
 
     /// Number of coupled pairs of a cell with reflection `r`.
@@ -184,8 +221,14 @@ impl Scatter {
 /// Assemble cell contributions given per coupled pair: `kernel(cell, values)` writes every
 /// entry of `values` (one per pair of `CellReference::pairs[r]`, in that order) and returns
 /// false to skip the cell. Parallel over cells of equal parity, which share no node.
-pub fn assemble_pairs<F>(mesh: &Mesh, pattern: &P2Pattern, scatter: &Scatter, vals: &mut [f64], cells: Option<&[usize]>, kernel: F)
-where
+pub fn assemble_pairs<F>(
+    mesh: &Mesh,
+    pattern: &P2Pattern,
+    scatter: &Scatter,
+    vals: &mut [f64],
+    cells: Option<&[usize]>,
+    kernel: F,
+) where
     F: Fn([usize; 3], &mut [f64]) -> bool + Sync,
 {
     let ptr = SharedMut(vals.as_mut_ptr());
@@ -205,7 +248,9 @@ where
                 base[l] = pattern.matrix.row_ptr[row];
                 mask[l] = pattern.masks[row];
             }
-            for ((&(a, _), &low), &v) in scatter.pairs[r].iter().zip(&scatter.low[r]).zip(buf.iter()) {
+            for ((&(a, _), &low), &v) in
+                scatter.pairs[r].iter().zip(&scatter.low[r]).zip(buf.iter())
+            {
                 let a = a as usize;
                 let pos = base[a] + (mask[a] & low).count_ones() as usize;
                 // SAFETY: cells of one parity class share no node, so no two threads write
@@ -218,22 +263,36 @@ where
         match cells {
             None => {
                 let n = mesh.cells();
-                let per = [(n[0] + 1 - (color & 1)) / 2, (n[1] + 1 - ((color >> 1) & 1)) / 2, (n[2] + 1 - ((color >> 2) & 1)) / 2];
+                let per = [
+                    (n[0] + 1 - (color & 1)) / 2,
+                    (n[1] + 1 - ((color >> 1) & 1)) / 2,
+                    (n[2] + 1 - ((color >> 2) & 1)) / 2,
+                ];
                 let count = per[0] * per[1] * per[2];
-                (0..count).into_par_iter().with_min_len(32).for_each_init(Vec::new, |buf, i| {
-                    let c = [
-                        2 * (i % per[0]) + (color & 1),
-                        2 * ((i / per[0]) % per[1]) + ((color >> 1) & 1),
-                        2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
-                    ];
-                    let ci = mesh.cell_index(c);
-                    debug_assert!(ci < nc);
-                    run(ci, buf);
-                });
+                (0..count)
+                    .into_par_iter()
+                    .with_min_len(32)
+                    .for_each_init(Vec::new, |buf, i| {
+                        let c = [
+                            2 * (i % per[0]) + (color & 1),
+                            2 * ((i / per[0]) % per[1]) + ((color >> 1) & 1),
+                            2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
+                        ];
+                        let ci = mesh.cell_index(c);
+                        debug_assert!(ci < nc);
+                        run(ci, buf);
+                    });
             }
             Some(list) => {
-                let members: Vec<usize> = list.iter().copied().filter(|&ci| Mesh::reflection(mesh.cell_coords(ci)) == color).collect();
-                members.par_iter().with_min_len(8).for_each_init(Vec::new, |buf, &ci| run(ci, buf));
+                let members: Vec<usize> = list
+                    .iter()
+                    .copied()
+                    .filter(|&ci| Mesh::reflection(mesh.cell_coords(ci)) == color)
+                    .collect();
+                members
+                    .par_iter()
+                    .with_min_len(8)
+                    .for_each_init(Vec::new, |buf, &ci| run(ci, buf));
             }
         }
     }
@@ -254,8 +313,15 @@ pub enum CellContribution<'a> {
 /// hold its node and written once, so the matrix is streamed through once instead of once per
 /// parity class, and rows are independent (parallel without colouring). `rows = None`
 /// assembles all rows, else only the listed ones (their values are overwritten).
-pub fn assemble_rows<'a, F>(mesh: &Mesh, pattern: &P2Pattern, scatter: &Scatter, reference: &CellReference, vals: &mut [f64], rows: Option<&[usize]>, contribution: F)
-where
+pub fn assemble_rows<'a, F>(
+    mesh: &Mesh,
+    pattern: &P2Pattern,
+    scatter: &Scatter,
+    reference: &CellReference,
+    vals: &mut [f64],
+    rows: Option<&[usize]>,
+    contribution: F,
+) where
     F: Fn([usize; 3]) -> CellContribution<'a> + Sync,
 {
     let n = mesh.cells();
@@ -277,7 +343,8 @@ where
                         CellContribution::Scaled(w) => {
                             let [m0, m1, m2] = &reference.axis_pairs[r];
                             for (q, l) in (s..e).zip(low) {
-                                out[(mask & l).count_ones() as usize] += w[0] * m0[q] + w[1] * m1[q] + w[2] * m2[q];
+                                out[(mask & l).count_ones() as usize] +=
+                                    w[0] * m0[q] + w[1] * m1[q] + w[2] * m2[q];
                             }
                         }
                         CellContribution::Pairs(v) => {
@@ -299,7 +366,10 @@ where
                 let mut pos = 0;
                 while pos < slice.len() {
                     let len = row_ptr[row + 1] - row_ptr[row];
-                    one_row(row, &mut slice[row_ptr[row] - off..row_ptr[row] - off + len]);
+                    one_row(
+                        row,
+                        &mut slice[row_ptr[row] - off..row_ptr[row] - off + len],
+                    );
                     pos += len;
                     row += 1;
                 }
@@ -315,8 +385,14 @@ where
 
 /// Assemble dense 27x27 cell matrices: `cell_matrix(cell, out)` adds into a zeroed matrix and
 /// returns false to skip the cell.
-pub fn assemble<F>(mesh: &Mesh, pattern: &P2Pattern, scatter: &Scatter, vals: &mut [f64], cells: Option<&[usize]>, cell_matrix: F)
-where
+pub fn assemble<F>(
+    mesh: &Mesh,
+    pattern: &P2Pattern,
+    scatter: &Scatter,
+    vals: &mut [f64],
+    cells: Option<&[usize]>,
+    cell_matrix: F,
+) where
     F: Fn([usize; 3], &mut CellMatrix) -> bool + Sync,
 {
     assemble_pairs(mesh, pattern, scatter, vals, cells, |c, out| {
@@ -349,7 +425,14 @@ impl Dirichlet {
 /// for their diagonal, which keeps its value so the scale of the matrix is not disturbed) and
 /// the right-hand side (`b_f = f_f - A_fd u_d`, `b_d = A_dd u_d`). Row by row, in parallel:
 /// the matrix is symmetric, so row i alone determines b_i.
-pub fn eliminate_dirichlet(a: &Csr, raw: &[f64], load: &[f64], bc: &Dirichlet, vals: &mut [f64], b: &mut [f64]) {
+pub fn eliminate_dirichlet(
+    a: &Csr,
+    raw: &[f64],
+    load: &[f64],
+    bc: &Dirichlet,
+    vals: &mut [f64],
+    b: &mut [f64],
+) {
     let chunks = split_by_rows(vals, &a.row_ptr);
     let mut bparts = Vec::with_capacity(chunks.len());
     let mut rest = &mut b[..];
@@ -361,19 +444,30 @@ pub fn eliminate_dirichlet(a: &Csr, raw: &[f64], load: &[f64], bc: &Dirichlet, v
         prev = *first;
     }
     bparts.push(rest);
-    chunks.into_par_iter().zip(bparts).for_each(|((first, slice), bpart)| {
-        let off = a.row_ptr[first];
-        for (k, bi) in bpart.iter_mut().enumerate() {
-            let i = first + k;
-            *bi = eliminate_row(a, raw, load[i], bc, i, slice, off);
-        }
-    });
+    chunks
+        .into_par_iter()
+        .zip(bparts)
+        .for_each(|((first, slice), bpart)| {
+            let off = a.row_ptr[first];
+            for (k, bi) in bpart.iter_mut().enumerate() {
+                let i = first + k;
+                *bi = eliminate_row(a, raw, load[i], bc, i, slice, off);
+            }
+        });
 }
 
 /// Row `i` of the eliminated system from the raw values, written into `vals` (which starts at
 /// value position `off`); returns b_i. A fixed row keeps only its diagonal (b_i = a_ii u_i);
 /// a free row loses its fixed columns (b_i = f_i - sum a_ij u_j).
-pub fn eliminate_row(a: &Csr, raw: &[f64], load_i: f64, bc: &Dirichlet, i: usize, vals: &mut [f64], off: usize) -> f64 {
+pub fn eliminate_row(
+    a: &Csr,
+    raw: &[f64],
+    load_i: f64,
+    bc: &Dirichlet,
+    i: usize,
+    vals: &mut [f64],
+    off: usize,
+) -> f64 {
     let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
     if bc.fixed[i] {
         let mut bi = 0.0;
@@ -421,7 +515,11 @@ pub fn prolongation_p1_to_p2(mesh: &Mesh, fixed: &[bool]) -> Csr {
         // A cell holding the node and the edge of that cell whose midpoint it is.
         let mut c = [0usize; 3];
         for k in 0..3 {
-            c[k] = if p[k] % 2 == 1 { p[k] / 2 } else { (p[k] / 2).min(n[k] - 1) };
+            c[k] = if p[k] % 2 == 1 {
+                p[k] / 2
+            } else {
+                (p[k] / 2).min(n[k] - 1)
+            };
         }
         let b = [p[0] - 2 * c[0], p[1] - 2 * c[1], p[2] - 2 * c[2]];
         let r = Mesh::reflection(c);
@@ -473,7 +571,12 @@ pub fn prolongation_p1_coarse(fine_cells: [usize; 3]) -> Csr {
         let mut p = [0usize, 1, 2];
         p.sort_by(|&a, &b| xr[b].partial_cmp(&xr[a]).unwrap().then(a.cmp(&b)));
         let t = PERMS.iter().position(|q| *q == p).unwrap();
-        let bary = [1.0 - xr[p[0]], xr[p[0]] - xr[p[1]], xr[p[1]] - xr[p[2]], xr[p[2]]];
+        let bary = [
+            1.0 - xr[p[0]],
+            xr[p[0]] - xr[p[1]],
+            xr[p[1]] - xr[p[2]],
+            xr[p[2]],
+        ];
         let nodes = tet_block_nodes(r, t);
         for vtx in 0..4 {
             if bary[vtx].abs() < 1e-14 {

@@ -34,7 +34,11 @@ fn parse_cells(s: &str) -> Result<Vec<[usize; 3]>, AppError> {
     s.split(',')
         .map(|m| {
             let p: Vec<&str> = m.trim().split('x').collect();
-            let bad = || AppError::input(format!("--cells {s}: `{m}` is not NXxNYxNZ (e.g. 32x16x32), each 2..=256"));
+            let bad = || {
+                AppError::input(format!(
+                    "--cells {s}: `{m}` is not NXxNYxNZ (e.g. 32x16x32), each 2..=256"
+                ))
+            };
             if p.len() != 3 {
                 return Err(bad());
             }
@@ -55,7 +59,8 @@ pub fn measure(cells: [usize; 3]) -> Result<Sample, String> {
     let mut sc = Scenario::from_toml_str(DEFAULT_FIELD_SCENARIO).map_err(|e| e.to_string())?;
     sc.domain.cells = cells;
     let t0 = Instant::now();
-    let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).map_err(|e| e.to_string())?;
+    let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default())
+        .map_err(|e| e.to_string())?;
     let t = Instant::now();
     let cold = es.solve(false).map_err(|e| e.to_string())?;
     let cold_solve = t.elapsed().as_secs_f64();
@@ -101,12 +106,20 @@ fn median(mut v: Vec<f64>) -> f64 {
 pub fn run(cells: &str, repeat: usize, json: bool) -> Result<(), AppError> {
     let meshes = parse_cells(cells)?;
     if repeat == 0 || repeat > 100 {
-        return Err(AppError::input(format!("--repeat {repeat}: allowed 1..=100")));
+        return Err(AppError::input(format!(
+            "--repeat {repeat}: allowed 1..=100"
+        )));
     }
     let mut all = vec![];
     for &c in &meshes {
         for r in 0..repeat {
-            eprintln!("bench: {}x{}x{} cells, repetition {}/{repeat}", c[0], c[1], c[2], r + 1);
+            eprintln!(
+                "bench: {}x{}x{} cells, repetition {}/{repeat}",
+                c[0],
+                c[1],
+                c[2],
+                r + 1
+            );
             all.push(measure(c).map_err(AppError::failed)?);
         }
     }

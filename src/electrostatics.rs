@@ -92,7 +92,9 @@ impl std::fmt::Display for FieldError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             FieldError::Input(s) => write!(f, "{s}"),
-            FieldError::Solve { phase, error } => write!(f, "potential solve failed in {phase}: {error}"),
+            FieldError::Solve { phase, error } => {
+                write!(f, "potential solve failed in {phase}: {error}")
+            }
         }
     }
 }
@@ -101,7 +103,10 @@ impl std::error::Error for FieldError {}
 
 impl From<SolveError> for FieldError {
     fn from(e: SolveError) -> Self {
-        FieldError::Solve { phase: "CG", error: e.to_string() }
+        FieldError::Solve {
+            phase: "CG",
+            error: e.to_string(),
+        }
     }
 }
 
@@ -113,30 +118,80 @@ pub fn scenario_mesh(sc: &Scenario) -> Result<Mesh, FieldError> {
         let mut targets = vec![];
         for e in &sc.electrodes {
             if e.wall.axis() != k {
-                targets.push(e.extent[k][0]);
-                targets.push(e.extent[k][1]);
+                let x = effective_extent(sc, e);
+                targets.push(x[k][0]);
+                targets.push(x[k][1]);
             }
         }
         let mut walls = [false, false];
         for e in &sc.electrodes {
-            let partial = e.wall.tangential_axes().iter().any(|&t| e.extent[t][0] > 0.0 || e.extent[t][1] < sc.domain.size[t]);
+            let partial = e
+                .wall
+                .tangential_axes()
+                .iter()
+                .any(|&t| e.extent[t][0] > 0.0 || e.extent[t][1] < sc.domain.size[t]);
             if e.wall.axis() == k && partial {
                 walls[e.wall.is_upper() as usize] = true;
             }
         }
-        let a = AxisLines::graded(sc.domain.size[k], sc.domain.cells[k], &targets, names[k], sc.domain.grading, walls)
-            .map_err(|m| FieldError::Input(format!("domain.cells: {m}")))?;
+        let a = AxisLines::graded(
+            sc.domain.size[k],
+            sc.domain.cells[k],
+            &targets,
+            names[k],
+            sc.domain.grading,
+            walls,
+        )
+        .map_err(|m| FieldError::Input(format!("domain.cells: {m}")))?;
         axes.push(a);
     }
     let [x, y, z]: [AxisLines; 3] = axes.try_into().unwrap();
     Ok(Mesh::new([x, y, z]))
 }
 
+/// Edge correction, as a fraction of the cell width at the edge: the discrete electrode
+/// behaves as if it reached about 0.09 h further than its last Dirichlet node, so every
+/// electrode edge that lies inside a wall is moved inwards by that much.
+///
+/// Why: at an electrode edge the potential goes like r^(1/2) (Dirichlet meets insulating
+/// wall), and the P2 solution's error there does not stay local: it pollutes the whole field
+/// at first order in h, as if the edge sat slightly elsewhere. Shifting the edge by the
+/// right fraction of a cell cancels that first-order term. The fraction is a property of the
+/// element and of the local mesh (P2 on uniform, near-cubic J1 cells), not of the device:
+/// scanned on both devices of SPEC section 3 at 32 and 64 cells against the independent 2D
+/// reference, the optimum was -0.09 for both within +-0.01 (docs/VALIDATION.md). It is
+/// switched off with `[field] edge_correction = false`.
+pub const EDGE_SHIFT_P2: f64 = -0.09;
+
+/// The extent of an electrode in the discrete problem: edges inside the wall moved by
+/// `EDGE_SHIFT_P2` times the cell width at the edge (outwards for positive values) when the
+/// scenario asks for the correction.
+pub fn effective_extent(sc: &Scenario, e: &crate::scenario::Electrode) -> [[f64; 2]; 3] {
+    let beta = if sc.field.edge_correction {
+        EDGE_SHIFT_P2
+    } else {
+        0.0
+    };
+    let mut x = e.extent;
+    for t in e.wall.tangential_axes() {
+        let h = sc.domain.size[t] / sc.domain.cells[t] as f64 / sc.domain.grading;
+        let tol = 1e-9 * sc.domain.size[t];
+        if x[t][0] > tol {
+            x[t][0] -= beta * h;
+        }
+        if x[t][1] < sc.domain.size[t] - tol {
+            x[t][1] += beta * h;
+        }
+    }
+    x
+}
+
 /// Electrode patches of a scenario; refuses what the real solver cannot represent.
 pub fn scenario_electrodes(sc: &Scenario) -> Result<Vec<ElectrodePatch>, FieldError> {
     if sc.electrodes.is_empty() {
         return Err(FieldError::Input(
-            "electrodes: none given: the potential problem needs at least one [[electrodes]] entry".into(),
+            "electrodes: none given: the potential problem needs at least one [[electrodes]] entry"
+                .into(),
         ));
     }
     for (i, e) in sc.electrodes.iter().enumerate() {
@@ -148,12 +203,27 @@ pub fn scenario_electrodes(sc: &Scenario) -> Result<Vec<ElectrodePatch>, FieldEr
             )));
         }
     }
-    Ok(sc.electrodes.iter().map(|e| ElectrodePatch { wall: e.wall, extent: e.extent, voltage: e.voltage }).collect())
+    Ok(sc
+        .electrodes
+        .iter()
+        .map(|e| ElectrodePatch {
+            wall: e.wall,
+            extent: effective_extent(sc, e),
+            voltage: e.voltage,
+        })
+        .collect())
 }
 
 /// Particles of a scenario as dielectric spheres.
 pub fn scenario_spheres(sc: &Scenario) -> Vec<Sphere> {
-    sc.particles.iter().map(|p| Sphere { center: p.center, radius: p.radius, eps: p.permittivity }).collect()
+    sc.particles
+        .iter()
+        .map(|p| Sphere {
+            center: p.center,
+            radius: p.radius,
+            eps: p.permittivity,
+        })
+        .collect()
 }
 
 /// Dirichlet data of electrode patches on the P2 nodes (closed rectangles; grid lines lie on
@@ -168,7 +238,9 @@ pub fn electrode_dirichlet(mesh: &Mesh, electrodes: &[ElectrodePatch]) -> Dirich
         let [t0, t1] = e.wall.tangential_axes();
         for node in mesh.wall_nodes(e.wall) {
             let x = mesh.p2_point(node);
-            let inside = [t0, t1].iter().all(|&k| x[k] >= e.extent[k][0] - tol && x[k] <= e.extent[k][1] + tol);
+            let inside = [t0, t1]
+                .iter()
+                .all(|&k| x[k] >= e.extent[k][0] - tol && x[k] <= e.extent[k][1] + tol);
             if inside {
                 fixed[node] = true;
                 value[node] = e.voltage;
@@ -207,7 +279,13 @@ pub struct Electrostatics {
 impl Electrostatics {
     /// Set up the problem with the particles at their initial positions: mesh, pattern,
     /// matrix, Dirichlet data, multigrid.
-    pub fn new(mesh: Mesh, eps_c: f64, electrodes: &[ElectrodePatch], spheres: &[Sphere], options: PotentialOptions) -> Result<Self, FieldError> {
+    pub fn new(
+        mesh: Mesh,
+        eps_c: f64,
+        electrodes: &[ElectrodePatch],
+        spheres: &[Sphere],
+        options: PotentialOptions,
+    ) -> Result<Self, FieldError> {
         Self::new_with_dirichlet(mesh, eps_c, electrodes, &|_| f64::NAN, spheres, options)
     }
 
@@ -229,7 +307,8 @@ impl Electrostatics {
         setup.pattern = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let (cut_cells, cut_values) = cut_cell_values(&mesh, &reference, eps_c, spheres, options.cut_depth);
+        let (cut_cells, cut_values) =
+            cut_cell_values(&mesh, &reference, eps_c, spheres, options.cut_depth);
         let mut raw = vec![0.0; pattern.matrix.nnz()];
         assembly::assemble_rows(&mesh, &pattern, &scatter, &reference, &mut raw, None, |c| {
             contribution(&mesh, &cut_cells, &cut_values, eps_c, c)
@@ -239,7 +318,9 @@ impl Electrostatics {
         let t = Instant::now();
         let mut bc = electrode_dirichlet(&mesh, electrodes);
         if bc.count() == 0 {
-            return Err(FieldError::Input("electrodes: no mesh node lies on any electrode".into()));
+            return Err(FieldError::Input(
+                "electrodes: no mesh node lies on any electrode".into(),
+            ));
         }
         for (i, v) in bc.value.iter_mut().enumerate() {
             if bc.fixed[i] && v.is_nan() {
@@ -256,7 +337,9 @@ impl Electrostatics {
         let mg = build_multigrid(&mesh, &sys, &bc, &options.multigrid)?;
         setup.multigrid = t.elapsed().as_secs_f64();
 
-        let phi: Vec<f64> = (0..mesh.n_p2()).map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 }).collect();
+        let phi: Vec<f64> = (0..mesh.n_p2())
+            .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
+            .collect();
         let n = mesh.n_p2();
         Ok(Electrostatics {
             raw,
@@ -287,7 +370,13 @@ impl Electrostatics {
         let mesh = scenario_mesh(sc)?;
         let electrodes = scenario_electrodes(sc)?;
         let tm = t.elapsed().as_secs_f64();
-        let mut s = Self::new(mesh, sc.fluid.permittivity, &electrodes, &scenario_spheres(sc), options)?;
+        let mut s = Self::new(
+            mesh,
+            sc.fluid.permittivity,
+            &electrodes,
+            &scenario_spheres(sc),
+            options,
+        )?;
         s.setup.mesh = tm;
         Ok(s)
     }
@@ -314,7 +403,13 @@ impl Electrostatics {
     /// updated (its coarse levels only if `rebuild_coarse_on_update`). Returns seconds spent.
     pub fn set_particles(&mut self, spheres: &[Sphere]) -> Result<f64, FieldError> {
         let t = Instant::now();
-        let (new_cells, new_values) = cut_cell_values(&self.mesh, &self.reference, self.eps_c, spheres, self.options.cut_depth);
+        let (new_cells, new_values) = cut_cell_values(
+            &self.mesh,
+            &self.reference,
+            self.eps_c,
+            spheres,
+            self.options.cut_depth,
+        );
         let mut cells: Vec<usize> = self.cut_cells.clone();
         cells.extend_from_slice(&new_cells);
         cells.sort_unstable();
@@ -331,19 +426,32 @@ impl Electrostatics {
         self.cut_cells = new_cells;
         self.cut_values = new_values;
         let (mesh, cc, cv, eps_c) = (&self.mesh, &self.cut_cells, &self.cut_values, self.eps_c);
-        assembly::assemble_rows(mesh, &self.pattern, &self.scatter, &self.reference, &mut self.raw, Some(&rows), |c| {
-            contribution(mesh, cc, cv, eps_c, c)
-        });
+        assembly::assemble_rows(
+            mesh,
+            &self.pattern,
+            &self.scatter,
+            &self.reference,
+            &mut self.raw,
+            Some(&rows),
+            |c| contribution(mesh, cc, cv, eps_c, c),
+        );
         let a = &self.pattern.matrix;
         for &i in &rows {
-            self.b[i] = assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, &mut self.sys.vals, 0);
+            self.b[i] =
+                assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, &mut self.sys.vals, 0);
         }
         self.spheres = spheres.to_vec();
         self.mg
             .update_fine_rows(&rows, &self.sys)
-            .map_err(|e| FieldError::Solve { phase: "multigrid update", error: e.to_string() })?;
+            .map_err(|e| FieldError::Solve {
+                phase: "multigrid update",
+                error: e.to_string(),
+            })?;
         if self.options.rebuild_coarse_on_update {
-            self.mg.refresh(true).map_err(|e| FieldError::Solve { phase: "multigrid refresh", error: e.to_string() })?;
+            self.mg.refresh(true).map_err(|e| FieldError::Solve {
+                phase: "multigrid refresh",
+                error: e.to_string(),
+            })?;
         }
         Ok(t.elapsed().as_secs_f64())
     }
@@ -351,7 +459,10 @@ impl Electrostatics {
     /// Rebuild the coarse multigrid levels from the current matrix.
     pub fn rebuild_preconditioner(&mut self) -> Result<f64, FieldError> {
         let t = Instant::now();
-        self.mg.refresh(true).map_err(|e| FieldError::Solve { phase: "multigrid refresh", error: e.to_string() })?;
+        self.mg.refresh(true).map_err(|e| FieldError::Solve {
+            phase: "multigrid refresh",
+            error: e.to_string(),
+        })?;
         Ok(t.elapsed().as_secs_f64())
     }
 
@@ -360,11 +471,26 @@ impl Electrostatics {
     pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
         if !warm || !self.solved {
             for (i, p) in self.phi.iter_mut().enumerate() {
-                *p = if self.bc.fixed[i] { self.bc.value[i] } else { 0.0 };
+                *p = if self.bc.fixed[i] {
+                    self.bc.value[i]
+                } else {
+                    0.0
+                };
             }
         }
-        let params = CgParams { rtol: self.options.rtol, atol: 0.0, max_iter: self.options.max_iter };
-        let info = pcg(&self.sys, &mut self.mg, &self.b, &mut self.phi, &params, &mut self.ws)?;
+        let params = CgParams {
+            rtol: self.options.rtol,
+            atol: 0.0,
+            max_iter: self.options.max_iter,
+        };
+        let info = pcg(
+            &self.sys,
+            &mut self.mg,
+            &self.b,
+            &mut self.phi,
+            &params,
+            &mut self.ws,
+        )?;
         self.solved = true;
         Ok(info)
     }
@@ -396,7 +522,11 @@ impl Electrostatics {
             .into_par_iter()
             .flat_map_iter(|ci| {
                 let c = mesh.cell_coords(ci);
-                let (o, h, r) = (mesh.cell_origin(c), mesh.cell_widths(c), Mesh::reflection(c));
+                let (o, h, r) = (
+                    mesh.cell_origin(c),
+                    mesh.cell_widths(c),
+                    Mesh::reflection(c),
+                );
                 let touched = self.cut_cells.binary_search(&ci).is_ok();
                 (0..6).map(move |t| {
                     if !touched {
@@ -409,7 +539,13 @@ impl Electrostatics {
                             x[v][k] = o[k] + g.corners[v][k] * h[k];
                         }
                     }
-                    fem::tet_mean_eps(&x, g.volume, self.eps_c, &self.spheres, self.options.cut_depth)
+                    fem::tet_mean_eps(
+                        &x,
+                        g.volume,
+                        self.eps_c,
+                        &self.spheres,
+                        self.options.cut_depth,
+                    )
                 })
             })
             .collect()
@@ -418,7 +554,13 @@ impl Electrostatics {
 
 /// The contribution of cell `c`: its precomputed pair values if a particle touches it, else
 /// the liquid's constant permittivity.
-fn contribution<'a>(mesh: &Mesh, cut_cells: &[usize], cut_values: &'a [Vec<f64>], eps_c: f64, c: [usize; 3]) -> assembly::CellContribution<'a> {
+fn contribution<'a>(
+    mesh: &Mesh,
+    cut_cells: &[usize],
+    cut_values: &'a [Vec<f64>],
+    eps_c: f64,
+    c: [usize; 3],
+) -> assembly::CellContribution<'a> {
     if !cut_cells.is_empty() {
         if let Ok(i) = cut_cells.binary_search(&mesh.cell_index(c)) {
             return assembly::CellContribution::Pairs(&cut_values[i]);
@@ -431,7 +573,13 @@ fn contribution<'a>(mesh: &Mesh, cut_cells: &[usize], cut_values: &'a [Vec<f64>]
 
 /// Pair values of every cell a sphere touches (sorted by cell index): the liquid's stiffness
 /// plus the spheres' change, integrated by sub-tetrahedra in cut cells.
-fn cut_cell_values(mesh: &Mesh, reference: &CellReference, eps_c: f64, spheres: &[Sphere], depth: u32) -> (Vec<usize>, Vec<Vec<f64>>) {
+fn cut_cell_values(
+    mesh: &Mesh,
+    reference: &CellReference,
+    eps_c: f64,
+    spheres: &[Sphere],
+    depth: u32,
+) -> (Vec<usize>, Vec<Vec<f64>>) {
     let cells = cells_touching(mesh, spheres);
     let values = cells
         .par_iter()
@@ -440,8 +588,20 @@ fn cut_cell_values(mesh: &Mesh, reference: &CellReference, eps_c: f64, spheres: 
             let (r, h) = (Mesh::reflection(c), mesh.cell_widths(c));
             let mut k: fem::CellMatrix = [[0.0; 27]; 27];
             reference.add_constant(r, h, eps_c, &mut k);
-            fem::add_sphere_delta(reference, r, mesh.cell_origin(c), h, eps_c, spheres, depth, &mut k);
-            reference.pairs[r].iter().map(|&(a, b)| k[a as usize][b as usize]).collect()
+            fem::add_sphere_delta(
+                reference,
+                r,
+                mesh.cell_origin(c),
+                h,
+                eps_c,
+                spheres,
+                depth,
+                &mut k,
+            );
+            reference.pairs[r]
+                .iter()
+                .map(|&(a, b)| k[a as usize][b as usize])
+                .collect()
         })
         .collect();
     (cells, values)
@@ -464,7 +624,9 @@ pub fn cells_touching(mesh: &Mesh, spheres: &[Sphere]) -> Vec<usize> {
             for y in lo[1]..=hi[1] {
                 for x in lo[0]..=hi[0] {
                     let c = [x, y, z];
-                    if fem::classify_box(mesh.cell_origin(c), mesh.cell_widths(c), s) != fem::Side::Outside {
+                    if fem::classify_box(mesh.cell_origin(c), mesh.cell_widths(c), s)
+                        != fem::Side::Outside
+                    {
                         out.push(mesh.cell_index(c));
                     }
                 }
@@ -478,7 +640,12 @@ pub fn cells_touching(mesh: &Mesh, spheres: &[Sphere]) -> Vec<usize> {
 
 /// The multigrid hierarchy: P2 -> P1 on the same mesh -> P1 on meshes coarsened by two along
 /// every axis while the cell counts stay even.
-pub fn build_multigrid(mesh: &Mesh, sys: &Csr, bc: &Dirichlet, params: &MultigridParams) -> Result<Multigrid, FieldError> {
+pub fn build_multigrid(
+    mesh: &Mesh,
+    sys: &Csr,
+    bc: &Dirichlet,
+    params: &MultigridParams,
+) -> Result<Multigrid, FieldError> {
     let mut ps = vec![assembly::prolongation_p1_to_p2(mesh, &bc.fixed)];
     let mut cells = mesh.cells();
     let mut dofs = mesh.n_p1();
@@ -487,7 +654,10 @@ pub fn build_multigrid(mesh: &Mesh, sys: &Csr, bc: &Dirichlet, params: &Multigri
         cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
         dofs = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1);
     }
-    Multigrid::new(sys.clone(), ps, params).map_err(|e| FieldError::Solve { phase: "multigrid set-up", error: e.to_string() })
+    Multigrid::new(sys.clone(), ps, params).map_err(|e| FieldError::Solve {
+        phase: "multigrid set-up",
+        error: e.to_string(),
+    })
 }
 
 /// Values at a point.
@@ -553,30 +723,39 @@ where
     let ptr = Shared(acc.as_mut_ptr());
     let nc = mesh.cells();
     for color in 0..8usize {
-        let per = [(nc[0] + 1 - (color & 1)) / 2, (nc[1] + 1 - ((color >> 1) & 1)) / 2, (nc[2] + 1 - ((color >> 2) & 1)) / 2];
-        (0..per[0] * per[1] * per[2]).into_par_iter().with_min_len(16).for_each(|i| {
-            let c = [
-                2 * (i % per[0]) + (color & 1),
-                2 * ((i / per[0]) % per[1]) + ((color >> 1) & 1),
-                2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
-            ];
-            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-            for t in 0..6 {
-                let g = fem::tet_geom(h, r, t);
-                let nodes = mesh.tet_nodes(c, t);
-                for l in 0..10 {
-                    let v = f(&g, &nodes, l);
-                    // SAFETY: cells of one parity class share no node; nodes[l] < n.
-                    let a = unsafe { &mut *ptr.get().add(nodes[l]) };
-                    for k in 0..3 {
-                        a[k] += g.volume * v[k];
+        let per = [
+            (nc[0] + 1 - (color & 1)) / 2,
+            (nc[1] + 1 - ((color >> 1) & 1)) / 2,
+            (nc[2] + 1 - ((color >> 2) & 1)) / 2,
+        ];
+        (0..per[0] * per[1] * per[2])
+            .into_par_iter()
+            .with_min_len(16)
+            .for_each(|i| {
+                let c = [
+                    2 * (i % per[0]) + (color & 1),
+                    2 * ((i / per[0]) % per[1]) + ((color >> 1) & 1),
+                    2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
+                ];
+                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+                for t in 0..6 {
+                    let g = fem::tet_geom(h, r, t);
+                    let nodes = mesh.tet_nodes(c, t);
+                    for l in 0..10 {
+                        let v = f(&g, &nodes, l);
+                        // SAFETY: cells of one parity class share no node; nodes[l] < n.
+                        let a = unsafe { &mut *ptr.get().add(nodes[l]) };
+                        for k in 0..3 {
+                            a[k] += g.volume * v[k];
+                        }
+                        a[3] += g.volume;
                     }
-                    a[3] += g.volume;
                 }
-            }
-        });
+            });
     }
-    acc.par_iter().map(|a| [a[0] / a[3], a[1] / a[3], a[2] / a[3]]).collect()
+    acc.par_iter()
+        .map(|a| [a[0] / a[3], a[1] / a[3], a[2] / a[3]])
+        .collect()
 }
 
 /// `d phi_a / d l_k` of the ten P2 basis functions at the ten P2 nodes: `[node][a][k]`.
@@ -624,7 +803,12 @@ impl<'m> FieldSolution<'m> {
             });
             [2.0 * v[0], 2.0 * v[1], 2.0 * v[2]]
         });
-        FieldSolution { mesh, phi: phi.to_vec(), e, grad_e2 }
+        FieldSolution {
+            mesh,
+            phi: phi.to_vec(),
+            e,
+            grad_e2,
+        }
     }
 
     /// phi, E, |E|, grad|E|^2 at a point, by P2 interpolation of the nodal fields.
@@ -643,14 +827,24 @@ impl<'m> FieldSolution<'m> {
             }
         }
         let abs_e = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
-        Some(PointField { point: x, phi, e, abs_e, grad_e2: g })
+        Some(PointField {
+            point: x,
+            phi,
+            e,
+            abs_e,
+            grad_e2: g,
+        })
     }
 
     /// The raw element gradient E = -grad phi_h at a point (discontinuous across elements).
     pub fn raw_e(&self, x: [f64; 3]) -> Option<[f64; 3]> {
         let loc = self.mesh.locate(x)?;
         let nodes = self.mesh.tet_nodes(loc.cell, loc.tet);
-        let g = fem::tet_geom(self.mesh.cell_widths(loc.cell), Mesh::reflection(loc.cell), loc.tet);
+        let g = fem::tet_geom(
+            self.mesh.cell_widths(loc.cell),
+            Mesh::reflection(loc.cell),
+            loc.tet,
+        );
         let gr = fem::p2_grads(&g, loc.bary);
         let mut e = [0.0; 3];
         for a in 0..10 {
@@ -663,6 +857,9 @@ impl<'m> FieldSolution<'m> {
 
     /// |E| at the nodes.
     pub fn abs_e_nodes(&self) -> Vec<f64> {
-        self.e.iter().map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()).collect()
+        self.e
+            .iter()
+            .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt())
+            .collect()
     }
 }

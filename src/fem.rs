@@ -17,7 +17,12 @@ use crate::mesh::{block_coords, tet_block_nodes, PERMS, TET_EDGES};
 pub fn tet_rule_deg2() -> [([f64; 4], f64); 4] {
     let a = 0.585_410_196_624_968_5;
     let b = 0.138_196_601_125_010_5;
-    [([a, b, b, b], 0.25), ([b, a, b, b], 0.25), ([b, b, a, b], 0.25), ([b, b, b, a], 0.25)]
+    [
+        ([a, b, b, b], 0.25),
+        ([b, a, b, b], 0.25),
+        ([b, b, a, b], 0.25),
+        ([b, b, b, a], 0.25),
+    ]
 }
 
 /// Gauss-Legendre nodes and weights on [0, 1].
@@ -131,7 +136,11 @@ pub fn tet_geom(h: [f64; 3], r: usize, t: usize) -> TetGeom {
         let b = block_coords(nodes[v]);
         corners[v] = [0.5 * b[0] as f64, 0.5 * b[1] as f64, 0.5 * b[2] as f64];
     }
-    TetGeom { grad_bary: g, volume: h[0] * h[1] * h[2] / 6.0, corners }
+    TetGeom {
+        grad_bary: g,
+        volume: h[0] * h[1] * h[2] / 6.0,
+        corners,
+    }
 }
 
 /// Physical gradients of the ten P2 basis functions at barycentric point `l`.
@@ -169,7 +178,11 @@ impl CellReference {
         let mut axis = Vec::with_capacity(8);
         let mut pairs = Vec::with_capacity(8);
         for r in 0..8 {
-            let mut mats: [Box<CellMatrix>; 3] = [Box::new([[0.0; 27]; 27]), Box::new([[0.0; 27]; 27]), Box::new([[0.0; 27]; 27])];
+            let mut mats: [Box<CellMatrix>; 3] = [
+                Box::new([[0.0; 27]; 27]),
+                Box::new([[0.0; 27]; 27]),
+                Box::new([[0.0; 27]; 27]),
+            ];
             let mut coupled = [[false; 27]; 27];
             for t in 0..6 {
                 let geom = tet_geom([1.0, 1.0, 1.0], r, t);
@@ -203,18 +216,31 @@ impl CellReference {
         }
         let axis_pairs = (0..8)
             .map(|r| {
-                let g = |k: usize| pairs[r].iter().map(|&(a, b): &(u8, u8)| axis[r][k][a as usize][b as usize]).collect::<Vec<f64>>();
+                let g = |k: usize| {
+                    pairs[r]
+                        .iter()
+                        .map(|&(a, b): &(u8, u8)| axis[r][k][a as usize][b as usize])
+                        .collect::<Vec<f64>>()
+                };
                 [g(0), g(1), g(2)]
             })
             .collect();
-        CellReference { axis, pairs, axis_pairs }
+        CellReference {
+            axis,
+            pairs,
+            axis_pairs,
+        }
     }
 
     /// Stiffness of a cell with constant coefficient `eps`, one value per coupled pair
     /// (overwrites `out`).
     pub fn constant_pairs(&self, r: usize, h: [f64; 3], eps: f64, out: &mut [f64]) {
         let v = h[0] * h[1] * h[2];
-        let w = [eps * v / (h[0] * h[0]), eps * v / (h[1] * h[1]), eps * v / (h[2] * h[2])];
+        let w = [
+            eps * v / (h[0] * h[0]),
+            eps * v / (h[1] * h[1]),
+            eps * v / (h[2] * h[2]),
+        ];
         let [m0, m1, m2] = &self.axis_pairs[r];
         for (p, o) in out.iter_mut().enumerate() {
             *o = w[0] * m0[p] + w[1] * m1[p] + w[2] * m2[p];
@@ -224,7 +250,11 @@ impl CellReference {
     /// Stiffness of a cell with constant coefficient `eps`, added into `out` (pairs only).
     pub fn add_constant(&self, r: usize, h: [f64; 3], eps: f64, out: &mut CellMatrix) {
         let v = h[0] * h[1] * h[2];
-        let w = [eps * v / (h[0] * h[0]), eps * v / (h[1] * h[1]), eps * v / (h[2] * h[2])];
+        let w = [
+            eps * v / (h[0] * h[0]),
+            eps * v / (h[1] * h[1]),
+            eps * v / (h[2] * h[2]),
+        ];
         let m = &self.axis[r];
         for &(a, b) in &self.pairs[r] {
             let (a, b) = (a as usize, b as usize);
@@ -287,7 +317,12 @@ fn full_moments(pv: &[[f64; 4]; 4], vol: f64, m: &mut Moments) {
 /// one diagonal), all of volume 1/8, so the rule stays exact for every uncut child.
 pub fn cut_tet_moments(x: &[[f64; 3]; 4], vol: f64, sphere: &Sphere, depth: u32) -> Moments {
     let mut m = [[0.0; 5]; 5];
-    let id = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+    let id = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
     recurse(x, &id, vol, sphere, depth, &mut m);
     m
 }
@@ -335,8 +370,20 @@ pub fn classify_tet(p: &[[f64; 3]; 4], s: &Sphere) -> Side {
     }
 }
 
-fn recurse(x: &[[f64; 3]; 4], pv: &[[f64; 4]; 4], vol: f64, s: &Sphere, depth: u32, m: &mut Moments) {
-    let phys = [to_phys(x, &pv[0]), to_phys(x, &pv[1]), to_phys(x, &pv[2]), to_phys(x, &pv[3])];
+fn recurse(
+    x: &[[f64; 3]; 4],
+    pv: &[[f64; 4]; 4],
+    vol: f64,
+    s: &Sphere,
+    depth: u32,
+    m: &mut Moments,
+) {
+    let phys = [
+        to_phys(x, &pv[0]),
+        to_phys(x, &pv[1]),
+        to_phys(x, &pv[2]),
+        to_phys(x, &pv[3]),
+    ];
     match classify_tet(&phys, s) {
         Side::Inside => full_moments(pv, vol, m),
         Side::Outside => {}
@@ -371,7 +418,14 @@ fn recurse(x: &[[f64; 3]; 4], pv: &[[f64; 4]; 4], vol: f64, s: &Sphere, depth: u
                 q
             };
             let (p0, p1, p2, p3) = (pv[0], pv[1], pv[2], pv[3]);
-            let (m01, m02, m03, m12, m13, m23) = (mid(0, 1), mid(0, 2), mid(0, 3), mid(1, 2), mid(1, 3), mid(2, 3));
+            let (m01, m02, m03, m12, m13, m23) = (
+                mid(0, 1),
+                mid(0, 2),
+                mid(0, 3),
+                mid(1, 2),
+                mid(1, 3),
+                mid(2, 3),
+            );
             let children = [
                 [p0, m01, m02, m03],
                 [m01, p1, m12, m13],
@@ -444,7 +498,9 @@ pub fn grad_products(geom: &TetGeom) -> [[f64; 4]; 4] {
     let mut gg = [[0.0; 4]; 4];
     for k in 0..4 {
         for l in 0..4 {
-            gg[k][l] = (0..3).map(|c| geom.grad_bary[k][c] * geom.grad_bary[l][c]).sum();
+            gg[k][l] = (0..3)
+                .map(|c| geom.grad_bary[k][c] * geom.grad_bary[l][c])
+                .sum();
         }
     }
     gg
@@ -506,7 +562,13 @@ pub fn add_sphere_delta(
 
 /// Volume fraction of a tetrahedron (physical vertices) inside any of the spheres and the
 /// mean relative permittivity over it (for output).
-pub fn tet_mean_eps(x: &[[f64; 3]; 4], vol: f64, eps_c: f64, spheres: &[Sphere], depth: u32) -> f64 {
+pub fn tet_mean_eps(
+    x: &[[f64; 3]; 4],
+    vol: f64,
+    eps_c: f64,
+    spheres: &[Sphere],
+    depth: u32,
+) -> f64 {
     let mut eps = eps_c;
     for s in spheres {
         if classify_tet(x, s) == Side::Outside {
@@ -559,7 +621,15 @@ mod tests {
             for b in 0..=(5 - a) {
                 for c in 0..=(5 - a - b) {
                     let exact = fact(a) * fact(b) * fact(c) / fact(a + b + c + 3);
-                    let q: f64 = rule.iter().map(|(l, w)| w / 6.0 * l[1].powi(a as i32) * l[2].powi(b as i32) * l[3].powi(c as i32)).sum();
+                    let q: f64 = rule
+                        .iter()
+                        .map(|(l, w)| {
+                            w / 6.0
+                                * l[1].powi(a as i32)
+                                * l[2].powi(b as i32)
+                                * l[3].powi(c as i32)
+                        })
+                        .sum();
                     assert!((q - exact).abs() < 1e-14, "{a} {b} {c}");
                 }
             }
@@ -572,7 +642,10 @@ mod tests {
         for a in 0..=2u32 {
             for b in 0..=(2 - a) {
                 let exact = fact(a) * fact(b) / fact(a + b + 3);
-                let q: f64 = tet_rule_deg2().iter().map(|(l, w)| w / 6.0 * l[1].powi(a as i32) * l[2].powi(b as i32)).sum();
+                let q: f64 = tet_rule_deg2()
+                    .iter()
+                    .map(|(l, w)| w / 6.0 * l[1].powi(a as i32) * l[2].powi(b as i32))
+                    .sum();
                 assert!((q - exact).abs() < 1e-15);
             }
         }
@@ -581,7 +654,12 @@ mod tests {
     #[test]
     fn p2_basis_is_nodal_and_sums_to_one() {
         let nodes: Vec<[f64; 4]> = {
-            let mut v = vec![[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+            let mut v = vec![
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ];
             for [a, b] in TET_EDGES {
                 let mut l = [0.0; 4];
                 l[a] = 0.5;
@@ -615,7 +693,10 @@ mod tests {
                     let g = p2_grads(&geom, l);
                     for i in 0..10 {
                         for j in 0..10 {
-                            b[nodes[i]][nodes[j]] += 2.5 * w * geom.volume * (0..3).map(|c| g[i][c] * g[j][c]).sum::<f64>();
+                            b[nodes[i]][nodes[j]] += 2.5
+                                * w
+                                * geom.volume
+                                * (0..3).map(|c| g[i][c] * g[j][c]).sum::<f64>();
                         }
                     }
                 }
@@ -635,7 +716,11 @@ mod tests {
         let h = [1.0, 1.0, 1.0];
         let geom = tet_geom(h, 3, 2);
         let x = geom.corners;
-        let big = Sphere { center: [0.5, 0.5, 0.5], radius: 10.0, eps: 1.0 };
+        let big = Sphere {
+            center: [0.5, 0.5, 0.5],
+            radius: 10.0,
+            eps: 1.0,
+        };
         let m = cut_tet_moments(&x, geom.volume, &big, 3);
         let k = stiffness_from_moments(&m, &grad_products(&geom));
         let mut b = [[0.0; 10]; 10];
@@ -657,7 +742,11 @@ mod tests {
     #[test]
     fn sub_tet_volume_of_a_ball_converges() {
         // The volume inside a sphere summed over the tets of a block of cells tends to 4/3 pi a^3.
-        let s = Sphere { center: [0.5, 0.5, 0.5], radius: 0.3, eps: 1.0 };
+        let s = Sphere {
+            center: [0.5, 0.5, 0.5],
+            radius: 0.3,
+            eps: 1.0,
+        };
         let exact = 4.0 / 3.0 * std::f64::consts::PI * 0.027;
         let n = 6;
         let h = [1.0 / n as f64; 3];

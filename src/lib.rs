@@ -1,15 +1,19 @@
 //! depsim: direct numerical simulation of dielectric particles in the non-uniform electric
 //! field of a microfluidic device (Amah, Janjua & Singh). See ARCHITECTURE.md for the map.
 
+// Element kernels index small fixed arrays by the same loop variable on several arrays at
+// once (nodes, axes, barycentric components); iterator chains would hide the formulas.
+#![allow(clippy::needless_range_loop)]
+
+pub mod app;
 pub mod assembly;
+pub mod bench;
 pub mod electrostatics;
 pub mod fem;
 pub mod linalg;
 pub mod mesh;
-pub mod scenario;
-pub mod reference2d;
-pub mod verification;
 pub mod output;
-pub mod app;
-pub mod bench;
+pub mod reference2d;
+pub mod scenario;
 pub mod validate;
+pub mod verification;

@@ -24,9 +24,11 @@ struct Cli {
 enum Command {
     /// Solve the electric potential with the particles at their initial positions; print
     /// probe values; write the fields (.vtu for ParaView) and mid-plane pictures (PNG).
-    #[command(after_help = "Examples:\n  depsim field                                  # embedded default: DEP cage, one particle (paper fig. 8)\n  depsim field scenarios/side_wall.toml --out sw --probe 2e-4,2.5e-4,7e-4\n  depsim field scenarios/cage_empty.toml --json > cage.json\n\n\
+    #[command(
+        after_help = "Examples:\n  depsim field                                  # embedded default: DEP cage, one particle (paper fig. 8)\n  depsim field scenarios/side_wall.toml --out sw --probe 2e-4,2.5e-4,7e-4\n  depsim field scenarios/cage_empty.toml --json > cage.json\n\n\
 Writes into DIR: field.vtu (phi, E, |E|, log10|E|, grad|E|^2 at the P2 nodes, eps per tetrahedron),\n\
-log_e.png (isolines of log10|E| on y = Ly/2), grad_e2.png (grad|E|^2 arrows over its magnitude), field.json.")]
+log_e.png (isolines of log10|E| on y = Ly/2), grad_e2.png (grad|E|^2 arrows over its magnitude), field.json."
+    )]
     Field {
         /// Scenario file (TOML); without it the embedded DEP cage with one particle.
         scenario: Option<PathBuf>,
@@ -46,8 +48,10 @@ log_e.png (isolines of log10|E| on y = Ly/2), grad_e2.png (grad|E|^2 arrows over
     },
     /// Run the verification cases (computed vs reference, tolerance, pass/fail); exit status 1
     /// if any fails.
-    #[command(after_help = "Cases: p2-interpolation, manufactured, sphere-uniform, cut-cell, side-wall-2d, cage-2d, cage-symmetry.\n\
-Without CASE all run (about a minute here). The recorded table is docs/VALIDATION.md.\n\nExamples:\n  depsim validate\n  depsim validate manufactured cage-2d --json")]
+    #[command(
+        after_help = "Cases: p2-interpolation, manufactured, sphere-uniform, cut-cell, side-wall-2d, cage-2d, edge-correction, cage-symmetry.\n\
+Without CASE all run (about a minute here). The recorded table is docs/VALIDATION.md.\n\nExamples:\n  depsim validate\n  depsim validate manufactured cage-2d --json"
+    )]
     Validate {
         /// Cases to run (default: all).
         cases: Vec<String>,
@@ -57,7 +61,9 @@ Without CASE all run (about a minute here). The recorded table is docs/VALIDATIO
     },
     /// Benchmark the potential solver: per-phase times of the cold solve and of a warm re-solve
     /// after the particle moved a tenth of a cell (DEP cage, one particle).
-    #[command(after_help = "Example:\n  depsim bench --cells 32x16x32,40x20x40\n\nThe recorded numbers are docs/BENCHMARKS.md.")]
+    #[command(
+        after_help = "Example:\n  depsim bench --cells 32x16x32,40x20x40\n\nThe recorded numbers are docs/BENCHMARKS.md."
+    )]
     Bench {
         /// Comma-separated meshes NXxNYxNZ.
         #[arg(long, default_value = "32x16x32,40x20x40")]
@@ -74,11 +80,25 @@ Without CASE all run (about a minute here). The recorded table is docs/VALIDATIO
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Field { scenario, out, probe, json, overwrite } => {
-            app::field(&app::FieldArgs { scenario, out, probes: probe, json, overwrite })
-        }
+        Command::Field {
+            scenario,
+            out,
+            probe,
+            json,
+            overwrite,
+        } => app::field(&app::FieldArgs {
+            scenario,
+            out,
+            probes: probe,
+            json,
+            overwrite,
+        }),
         Command::Validate { cases, json } => depsim::validate::run(&cases, json),
-        Command::Bench { cells, repeat, json } => depsim::bench::run(&cells, repeat, json),
+        Command::Bench {
+            cells,
+            repeat,
+            json,
+        } => depsim::bench::run(&cells, repeat, json),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

@@ -33,7 +33,12 @@ impl AxisLines {
     /// Uniform lines, then the nearest interior line moved onto each target coordinate and the
     /// lines between fixed lines spread uniformly. Fails (with a message) when two targets
     /// compete for one line or would make a cell thinner than a quarter of the uniform width.
-    pub fn snapped(length: f64, cells: usize, targets: &[f64], axis_name: &str) -> Result<Self, String> {
+    pub fn snapped(
+        length: f64,
+        cells: usize,
+        targets: &[f64],
+        axis_name: &str,
+    ) -> Result<Self, String> {
         Self::graded(length, cells, targets, axis_name, 1.0, [false, false])
     }
 
@@ -43,7 +48,14 @@ impl AxisLines {
     /// cells per segment does not change.
     /// `walls[0]`, `walls[1]`: whether the walls at 0 and at `length` carry electrode edges
     /// (the lines are then drawn towards those walls too).
-    pub fn graded(length: f64, cells: usize, targets: &[f64], axis_name: &str, grading: f64, walls: [bool; 2]) -> Result<Self, String> {
+    pub fn graded(
+        length: f64,
+        cells: usize,
+        targets: &[f64],
+        axis_name: &str,
+        grading: f64,
+        walls: [bool; 2],
+    ) -> Result<Self, String> {
         let h = length / cells as f64;
         let tol = 1e-9 * length;
         let mut anchors: Vec<(usize, f64)> = vec![(0, 0.0), (cells, length)];
@@ -94,7 +106,10 @@ impl AxisLines {
                 ));
             }
         }
-        Ok(AxisLines { lines, inv_mean: cells as f64 / length })
+        Ok(AxisLines {
+            lines,
+            inv_mean: cells as f64 / length,
+        })
     }
 
     pub fn uniform(length: f64, cells: usize) -> Self {
@@ -115,7 +130,7 @@ impl AxisLines {
 
     /// Coordinate of half-line `p` (even: grid line p/2; odd: midpoint of cell p/2).
     pub fn half(&self, p: usize) -> f64 {
-        if p % 2 == 0 {
+        if p.is_multiple_of(2) {
             self.lines[p / 2]
         } else {
             0.5 * (self.lines[p / 2] + self.lines[p / 2 + 1])
@@ -155,7 +170,13 @@ fn graded_sizes(m: usize, left: bool, right: bool, f: f64) -> Vec<f64> {
             return vec![1.0 / m.max(1) as f64; m.max(1)];
         }
         let target = m as f64 * f;
-        let g = |r: f64| if (r - 1.0).abs() < 1e-12 { m as f64 } else { (r.powi(m as i32) - 1.0) / (r - 1.0) };
+        let g = |r: f64| {
+            if (r - 1.0).abs() < 1e-12 {
+                m as f64
+            } else {
+                (r.powi(m as i32) - 1.0) / (r - 1.0)
+            }
+        };
         let (mut lo, mut hi) = (1.0, 2.0f64);
         while g(hi) < target {
             hi *= 2.0;
@@ -200,7 +221,14 @@ pub fn corner_offset(c: usize) -> [usize; 3] {
 }
 
 /// The six axis permutations, in a fixed order (tetrahedron `t` of a cell uses `PERMS[t]`).
-pub const PERMS: [[usize; 3]; 6] = [[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]];
+pub const PERMS: [[usize; 3]; 6] = [
+    [0, 1, 2],
+    [0, 2, 1],
+    [1, 0, 2],
+    [1, 2, 0],
+    [2, 0, 1],
+    [2, 1, 0],
+];
 
 /// Local edge order of a P2 tetrahedron (VTK's QUADRATIC_TETRA order).
 pub const TET_EDGES: [[usize; 2]; 6] = [[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]];
@@ -281,11 +309,19 @@ impl Mesh {
     }
 
     pub fn cells(&self) -> [usize; 3] {
-        [self.axes[0].cells(), self.axes[1].cells(), self.axes[2].cells()]
+        [
+            self.axes[0].cells(),
+            self.axes[1].cells(),
+            self.axes[2].cells(),
+        ]
     }
 
     pub fn size(&self) -> [f64; 3] {
-        [self.axes[0].length(), self.axes[1].length(), self.axes[2].length()]
+        [
+            self.axes[0].length(),
+            self.axes[1].length(),
+            self.axes[2].length(),
+        ]
     }
 
     pub fn n_cells(&self) -> usize {
@@ -348,7 +384,11 @@ impl Mesh {
     /// Position of P2 node `n`.
     pub fn p2_point(&self, n: usize) -> [f64; 3] {
         let p = self.p2_coords(n);
-        [self.axes[0].half(p[0]), self.axes[1].half(p[1]), self.axes[2].half(p[2])]
+        [
+            self.axes[0].half(p[0]),
+            self.axes[1].half(p[1]),
+            self.axes[2].half(p[2]),
+        ]
     }
 
     /// All P2 node positions.
@@ -384,12 +424,20 @@ impl Mesh {
 
     /// Cell widths.
     pub fn cell_widths(&self, c: [usize; 3]) -> [f64; 3] {
-        [self.axes[0].width(c[0]), self.axes[1].width(c[1]), self.axes[2].width(c[2])]
+        [
+            self.axes[0].width(c[0]),
+            self.axes[1].width(c[1]),
+            self.axes[2].width(c[2]),
+        ]
     }
 
     /// Lower corner of a cell.
     pub fn cell_origin(&self, c: [usize; 3]) -> [f64; 3] {
-        [self.axes[0].lines[c[0]], self.axes[1].lines[c[1]], self.axes[2].lines[c[2]]]
+        [
+            self.axes[0].lines[c[0]],
+            self.axes[1].lines[c[1]],
+            self.axes[2].lines[c[2]],
+        ]
     }
 
     /// Global P2 nodes of tetrahedron `t` of cell `c`, VTK order.
@@ -435,7 +483,12 @@ impl Mesh {
         let mut p = [0usize, 1, 2];
         p.sort_by(|&a, &b| xi[b].partial_cmp(&xi[a]).unwrap().then(a.cmp(&b)));
         let tet = PERMS.iter().position(|q| *q == p).unwrap();
-        let bary = [1.0 - xi[p[0]], xi[p[0]] - xi[p[1]], xi[p[1]] - xi[p[2]], xi[p[2]]];
+        let bary = [
+            1.0 - xi[p[0]],
+            xi[p[0]] - xi[p[1]],
+            xi[p[1]] - xi[p[2]],
+            xi[p[2]],
+        ];
         Some(Location { cell, tet, bary })
     }
 
@@ -476,15 +529,28 @@ impl Mesh {
                 let wall_side = if wall.is_upper() { 2 } else { 0 };
                 for t in 0..6 {
                     let nodes = tet_block_nodes(r, t);
-                    let on: Vec<usize> = (0..4).filter(|&v| block_coords(nodes[v])[a] == wall_side).collect();
+                    let on: Vec<usize> = (0..4)
+                        .filter(|&v| block_coords(nodes[v])[a] == wall_side)
+                        .collect();
                     if on.len() == 3 {
                         let v = [nodes[on[0]], nodes[on[1]], nodes[on[2]]];
                         let mid = |x: usize, y: usize| {
                             let bx = block_coords(x);
                             let by = block_coords(y);
-                            block_index([(bx[0] + by[0]) / 2, (bx[1] + by[1]) / 2, (bx[2] + by[2]) / 2])
+                            block_index([
+                                (bx[0] + by[0]) / 2,
+                                (bx[1] + by[1]) / 2,
+                                (bx[2] + by[2]) / 2,
+                            ])
                         };
-                        let loc = [v[0], v[1], v[2], mid(v[0], v[1]), mid(v[1], v[2]), mid(v[0], v[2])];
+                        let loc = [
+                            v[0],
+                            v[1],
+                            v[2],
+                            mid(v[0], v[1]),
+                            mid(v[1], v[2]),
+                            mid(v[0], v[2]),
+                        ];
                         let mut g = [0; 6];
                         for q in 0..6 {
                             g[q] = self.cell_node(c, loc[q]);
@@ -506,7 +572,8 @@ mod tests {
         let a = [p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]];
         let b = [p[2][0] - p[0][0], p[2][1] - p[0][1], p[2][2] - p[0][2]];
         let c = [p[3][0] - p[0][0], p[3][1] - p[0][1], p[3][2] - p[0][2]];
-        (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0]))
+        (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+            + a[2] * (b[0] * c[1] - b[1] * c[0]))
             / 6.0
     }
 
@@ -519,7 +586,12 @@ mod tests {
             let mut total = 0.0;
             for t in 0..6 {
                 let n = m.tet_nodes(c, t);
-                let v = vol([m.p2_point(n[0]), m.p2_point(n[1]), m.p2_point(n[2]), m.p2_point(n[3])]);
+                let v = vol([
+                    m.p2_point(n[0]),
+                    m.p2_point(n[1]),
+                    m.p2_point(n[2]),
+                    m.p2_point(n[3]),
+                ]);
                 assert!(v.abs() > 1e-12);
                 total += v.abs();
             }
@@ -549,7 +621,8 @@ mod tests {
             assert!(count <= 2);
             if count == 1 {
                 let on_boundary = (0..3).any(|k| {
-                    f.iter().all(|&n| m.p2_coords(n)[k] == 0) || f.iter().all(|&n| m.p2_coords(n)[k] == d[k] - 1)
+                    f.iter().all(|&n| m.p2_coords(n)[k] == 0)
+                        || f.iter().all(|&n| m.p2_coords(n)[k] == d[k] - 1)
                 });
                 assert!(on_boundary, "hanging face {f:?}");
             }
@@ -601,7 +674,9 @@ mod tests {
         ]);
         let mut s = 12345u64;
         let mut rnd = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (s >> 11) as f64 / (1u64 << 53) as f64
         };
         for _ in 0..2000 {

@@ -139,6 +139,10 @@ pub struct Fluid {
 pub struct FieldConfig {
     /// Hz; 0 = DC.
     pub frequency: f64,
+    /// Move every electrode edge that lies inside a wall inwards by 0.09 of the cell width
+    /// in the discrete problem, which cancels the leading (first-order) error that the edge
+    /// singularity spreads over the whole field (see docs/VALIDATION.md). Default true.
+    pub edge_correction: bool,
 }
 
 /// A rectangular electrode on a wall, at a fixed (RMS) potential.
@@ -320,7 +324,7 @@ impl Scenario {
             ));
         }
         if self.particles.is_empty() {
-            w.push("no particles: only the field and the flow are computed".to_string());
+            w.push("no particles: there is nothing to move or to put a force on".to_string());
         }
         let steps = self.time.end / self.time.dt;
         if (steps - steps.round()).abs() > 1e-6 * steps.max(1.0) {
@@ -532,7 +536,7 @@ const TOP_KEYS: &[&str] = &[
 ];
 const DOMAIN_KEYS: &[&str] = &["size", "cells", "grading"];
 const FLUID_KEYS: &[&str] = &["density", "viscosity", "permittivity", "conductivity"];
-const FIELD_KEYS: &[&str] = &["frequency"];
+const FIELD_KEYS: &[&str] = &["frequency", "edge_correction"];
 const ELECTRODE_KEYS: &[&str] = &["wall", "x", "y", "z", "voltage", "phase"];
 const PARTICLE_KEYS: &[&str] = &[
     "center",
@@ -583,10 +587,17 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
     if !(1.0..=8.0).contains(&grading) {
         return Err(fail(
             "domain.grading",
-            format!("domain.grading = {}: must be in [1, 8] (1 = uniform grid lines)", num(grading)),
+            format!(
+                "domain.grading = {}: must be in [1, 8] (1 = uniform grid lines)",
+                num(grading)
+            ),
         ));
     }
-    let domain = Domain { size, cells, grading };
+    let domain = Domain {
+        size,
+        cells,
+        grading,
+    };
 
     let fluid = match root.table("fluid", FLUID_KEYS)? {
         Some(f) => Fluid {
@@ -611,12 +622,16 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
         },
     };
 
-    let field = FieldConfig {
-        frequency: match root.table("field", FIELD_KEYS)? {
-            Some(f) => f
+    let field = match root.table("field", FIELD_KEYS)? {
+        Some(f) => FieldConfig {
+            frequency: f
                 .number("frequency", Bound::NonNegative, "Hz")?
                 .unwrap_or(0.0),
-            None => 0.0,
+            edge_correction: f.boolean("edge_correction")?.unwrap_or(true),
+        },
+        None => FieldConfig {
+            frequency: 0.0,
+            edge_correction: true,
         },
     };
 
@@ -959,6 +974,24 @@ impl<'a> Node<'a> {
             }
         }
         Ok(out)
+    }
+
+    fn boolean(&self, k: &str) -> Res<Option<bool>> {
+        match self.get(k) {
+            None => Ok(None),
+            Some(Value::Boolean(b)) => Ok(Some(*b)),
+            Some(v) => {
+                let p = self.key(k);
+                Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: must be true or false, found {}",
+                        show(v),
+                        kind(v)
+                    ),
+                ))
+            }
+        }
     }
 
     fn string(&self, k: &str) -> Res<Option<String>> {
@@ -1414,6 +1447,25 @@ permittivity = 1.2
             re(&side)
         );
         assert!((re(&cage) - 0.113).abs() < 0.001, "cage Re = {}", re(&cage));
+    }
+
+    #[test]
+    fn edge_correction_and_grading_are_read_and_checked() {
+        let d = "[domain]\nsize = [1.0e-3, 1.0e-3, 1.0e-3]\ncells = [8, 8, 8]\n";
+        let s = parse(d).unwrap();
+        assert!(s.field.edge_correction);
+        assert_eq!(s.domain.grading, 1.0);
+        let s = parse(&format!(
+            "{d}grading = 2.0\n[field]\nedge_correction = false\n"
+        ))
+        .unwrap();
+        assert!(!s.field.edge_correction);
+        assert_eq!(s.domain.grading, 2.0);
+        let e = parse(&format!("{d}[field]\nedge_correction = 1\n")).unwrap_err();
+        assert_eq!(e.path, "field.edge_correction");
+        assert!(e.message.contains("true or false"), "{}", e.message);
+        let e = parse(&format!("{d}grading = 0.5\n")).unwrap_err();
+        assert_eq!(e.path, "domain.grading");
     }
 
     #[test]

@@ -11,7 +11,16 @@ use crate::verification::{self as v, Check};
 use std::time::Instant;
 
 /// All case names, in the order they run.
-pub const CASES: [&str; 7] = ["p2-interpolation", "manufactured", "sphere-uniform", "cut-cell", "side-wall-2d", "cage-2d", "cage-symmetry"];
+pub const CASES: [&str; 8] = [
+    "p2-interpolation",
+    "manufactured",
+    "sphere-uniform",
+    "cut-cell",
+    "side-wall-2d",
+    "cage-2d",
+    "edge-correction",
+    "cage-symmetry",
+];
 
 fn scenario(src: &str) -> Scenario {
     Scenario::from_toml_str(src).expect("shipped scenario parses")
@@ -123,7 +132,11 @@ pub fn cut_cell_checks() -> Vec<Check> {
 pub fn energy_force_x(sc: &Scenario, depth: u32, dx: f64) -> f64 {
     let spheres = scenario_spheres(sc);
     let mut w = [0.0; 2];
-    let opts = PotentialOptions { cut_depth: depth, rtol: 1e-11, ..Default::default() };
+    let opts = PotentialOptions {
+        cut_depth: depth,
+        rtol: 1e-11,
+        ..Default::default()
+    };
     let mut es = Electrostatics::for_scenario(sc, opts).expect("setup");
     for (k, s) in [-1.0, 1.0].iter().enumerate() {
         let mut sp: Vec<Sphere> = spheres.clone();
@@ -141,15 +154,31 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
     match name {
         "p2-interpolation" => {
             let e = v::p2_interpolation_error();
-            Ok(vec![Check::at_most("P2 interpolation of a full quadratic (graded mesh, 5000 points)", "max abs error", e, 0.0, "value", e, 1e-12)])
+            Ok(vec![Check::at_most(
+                "P2 interpolation of a full quadratic (graded mesh, 5000 points)",
+                "max abs error",
+                e,
+                0.0,
+                "value",
+                e,
+                1e-12,
+            )])
         }
         "manufactured" => Ok(v::check_manufactured(&[4, 8, 16])),
         "sphere-uniform" => Ok(sphere_checks()),
         "cut-cell" => Ok(cut_cell_checks()),
         "side-wall-2d" => v::device_vs_2d(&scenario(SIDE_WALL), Quality::Validate),
         "cage-2d" => v::device_vs_2d(&scenario(CAGE), Quality::Validate),
+        "edge-correction" => {
+            let mut out = v::edge_correction_effect(&scenario(SIDE_WALL), Quality::Test)?;
+            out.extend(v::edge_correction_effect(&scenario(CAGE), Quality::Test)?);
+            Ok(out)
+        }
         "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
-        other => Err(format!("unknown case `{other}`; allowed: {}", CASES.join(", "))),
+        other => Err(format!(
+            "unknown case `{other}`; allowed: {}",
+            CASES.join(", ")
+        )),
     }
 }
 
@@ -174,10 +203,17 @@ pub fn table(checks: &[Check]) -> String {
 
 /// `depsim validate [CASE]... [--json]`.
 pub fn run(cases: &[String], json: bool) -> Result<(), AppError> {
-    let names: Vec<String> = if cases.is_empty() { CASES.iter().map(|s| s.to_string()).collect() } else { cases.to_vec() };
+    let names: Vec<String> = if cases.is_empty() {
+        CASES.iter().map(|s| s.to_string()).collect()
+    } else {
+        cases.to_vec()
+    };
     for n in &names {
         if !CASES.contains(&n.as_str()) {
-            return Err(AppError::input(format!("validate: unknown case `{n}`; allowed: {}", CASES.join(", "))));
+            return Err(AppError::input(format!(
+                "validate: unknown case `{n}`; allowed: {}",
+                CASES.join(", ")
+            )));
         }
     }
     let mut all = vec![];
@@ -187,7 +223,11 @@ pub fn run(cases: &[String], json: bool) -> Result<(), AppError> {
         eprintln!("validate: running {n} ...");
         let checks = run_case(n).map_err(|e| AppError::failed(format!("case {n}: {e}")))?;
         let secs = t.elapsed().as_secs_f64();
-        eprintln!("validate: {n}: {} checks, {} failed, {secs:.1} s", checks.len(), checks.iter().filter(|c| !c.pass).count());
+        eprintln!(
+            "validate: {n}: {} checks, {} failed, {secs:.1} s",
+            checks.len(),
+            checks.iter().filter(|c| !c.pass).count()
+        );
         timings.push((n.clone(), secs));
         all.extend(checks);
     }
@@ -197,10 +237,17 @@ pub fn run(cases: &[String], json: bool) -> Result<(), AppError> {
         println!("{}", serde_json::to_string_pretty(&j).unwrap());
     } else {
         print!("{}", table(&all));
-        println!("\n{} checks, {} passed, {} failed", all.len(), all.len() - failed, failed);
+        println!(
+            "\n{} checks, {} passed, {} failed",
+            all.len(),
+            all.len() - failed,
+            failed
+        );
     }
     if failed > 0 {
-        return Err(AppError::failed(format!("{failed} validation check(s) failed")));
+        return Err(AppError::failed(format!(
+            "{failed} validation check(s) failed"
+        )));
     }
     Ok(())
 }

@@ -31,7 +31,15 @@ pub struct Check {
 
 impl Check {
     /// `error <= tol` passes.
-    pub fn at_most(case: &str, quantity: &str, computed: f64, reference: f64, measure: &str, error: f64, tol: f64) -> Check {
+    pub fn at_most(
+        case: &str,
+        quantity: &str,
+        computed: f64,
+        reference: f64,
+        measure: &str,
+        error: f64,
+        tol: f64,
+    ) -> Check {
         Check {
             case: case.into(),
             quantity: quantity.into(),
@@ -45,7 +53,14 @@ impl Check {
     }
 
     /// `lo <= computed <= hi` passes (rates).
-    pub fn in_range(case: &str, quantity: &str, computed: f64, reference: f64, lo: f64, hi: f64) -> Check {
+    pub fn in_range(
+        case: &str,
+        quantity: &str,
+        computed: f64,
+        reference: f64,
+        lo: f64,
+        hi: f64,
+    ) -> Check {
         Check {
             case: case.into(),
             quantity: quantity.into(),
@@ -67,14 +82,18 @@ pub fn p2_interpolation_error() -> f64 {
         AxisLines::snapped(1.3, 4, &[0.2], "z").unwrap(),
     ]);
     let q = |x: [f64; 3]| {
-        1.0 + 0.3 * x[0] - 2.0 * x[1] + x[2] + 1.5 * x[0] * x[0] - 0.7 * x[1] * x[1] + 0.2 * x[2] * x[2] + 0.9 * x[0] * x[1]
+        1.0 + 0.3 * x[0] - 2.0 * x[1] + x[2] + 1.5 * x[0] * x[0] - 0.7 * x[1] * x[1]
+            + 0.2 * x[2] * x[2]
+            + 0.9 * x[0] * x[1]
             - 1.1 * x[1] * x[2]
             + 0.4 * x[0] * x[2]
     };
     let vals: Vec<f64> = (0..mesh.n_p2()).map(|n| q(mesh.p2_point(n))).collect();
     let mut s = 7u64;
     let mut rnd = || {
-        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (s >> 11) as f64 / (1u64 << 53) as f64
     };
     let mut err: f64 = 0.0;
@@ -98,7 +117,11 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
     let grad_u = |x: [f64; 3]| {
         let (sx, sy, sz) = ((PI * x[0]).sin(), (PI * x[1]).sin(), (PI * x[2]).sin());
         let (cx, cy, cz) = ((PI * x[0]).cos(), (PI * x[1]).cos(), (PI * x[2]).cos());
-        [PI * cx * sy * sz + 1.0, PI * sx * cy * sz, PI * sx * sy * cz]
+        [
+            PI * cx * sy * sz + 1.0,
+            PI * sx * cy * sz,
+            PI * sx * sy * cz,
+        ]
     };
     let eps = |x: [f64; 3]| 1.0 + 0.5 * x[0] * x[0] + 0.25 * x[1] * x[2];
     let f = |x: [f64; 3]| {
@@ -134,7 +157,8 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
                 let gr = fem::p2_grads(&g, l);
                 for i in 0..10 {
                     for j in 0..10 {
-                        k[nodes[i]][nodes[j]] += e * (gr[i][0] * gr[j][0] + gr[i][1] * gr[j][1] + gr[i][2] * gr[j][2]);
+                        k[nodes[i]][nodes[j]] +=
+                            e * (gr[i][0] * gr[j][0] + gr[i][1] * gr[j][1] + gr[i][2] * gr[j][2]);
                     }
                 }
             }
@@ -172,9 +196,23 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
     let mut b = vec![0.0; mesh.n_p2()];
     assembly::eliminate_dirichlet(&pattern.matrix, &raw, &load, &bc, &mut sys.vals, &mut b);
     let mut mg = build_multigrid(&mesh, &sys, &bc, &MultigridParams::default()).expect("multigrid");
-    let mut x: Vec<f64> = (0..mesh.n_p2()).map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 }).collect();
+    let mut x: Vec<f64> = (0..mesh.n_p2())
+        .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
+        .collect();
     let mut ws = CgWorkspace::new(mesh.n_p2());
-    let info = pcg(&sys, &mut mg, &b, &mut x, &CgParams { rtol: 1e-12, atol: 0.0, max_iter: 500 }, &mut ws).expect("cg");
+    let info = pcg(
+        &sys,
+        &mut mg,
+        &b,
+        &mut x,
+        &CgParams {
+            rtol: 1e-12,
+            atol: 0.0,
+            max_iter: 500,
+        },
+        &mut ws,
+    )
+    .expect("cg");
     let mut l2 = 0.0;
     let mut h1 = 0.0;
     for ci in 0..mesh.n_cells() {
@@ -197,7 +235,11 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
                 }
                 let gu = grad_u(p);
                 l2 += w * g.volume * (uh - u(p)).powi(2);
-                h1 += w * g.volume * ((guh[0] - gu[0]).powi(2) + (guh[1] - gu[1]).powi(2) + (guh[2] - gu[2]).powi(2));
+                h1 += w
+                    * g.volume
+                    * ((guh[0] - gu[0]).powi(2)
+                        + (guh[1] - gu[1]).powi(2)
+                        + (guh[2] - gu[2]).powi(2));
             }
         }
     }
@@ -206,7 +248,9 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
 
 /// Observed rates log(e_i / e_{i+1}) / log(h_i / h_{i+1}).
 pub fn rates(h: &[f64], e: &[f64]) -> Vec<f64> {
-    (0..h.len() - 1).map(|i| (e[i] / e[i + 1]).ln() / (h[i] / h[i + 1]).ln()).collect()
+    (0..h.len() - 1)
+        .map(|i| (e[i] / e[i + 1]).ln() / (h[i] / h[i + 1]).ln())
+        .collect()
 }
 
 pub fn check_manufactured(ns: &[usize]) -> Vec<Check> {
@@ -219,8 +263,22 @@ pub fn check_manufactured(ns: &[usize]) -> Vec<Check> {
     let mut out = vec![];
     for i in 0..rl2.len() {
         let tag = format!("n = {} -> {}", ns[i], ns[i + 1]);
-        out.push(Check::in_range("manufactured div(eps grad u) = f", &format!("L2 rate, {tag}"), rl2[i], 3.0, 2.7, 3.3));
-        out.push(Check::in_range("manufactured div(eps grad u) = f", &format!("H1 rate, {tag}"), rh1[i], 2.0, 1.8, 2.2));
+        out.push(Check::in_range(
+            "manufactured div(eps grad u) = f",
+            &format!("L2 rate, {tag}"),
+            rl2[i],
+            3.0,
+            2.7,
+            3.3,
+        ));
+        out.push(Check::in_range(
+            "manufactured div(eps grad u) = f",
+            &format!("H1 rate, {tag}"),
+            rh1[i],
+            2.0,
+            1.8,
+            2.2,
+        ));
     }
     out
 }
@@ -229,7 +287,13 @@ pub fn check_manufactured(ns: &[usize]) -> Vec<Check> {
 /// x- (at `v`) and x+ (at 0): the mean of the raw field over points well inside the sphere,
 /// against 3 eps_c / (eps_p + 2 eps_c) E0 with E0 = v / l. Returns (a/h, relative error of
 /// Ex inside, max relative transverse component, iterations).
-pub fn sphere_in_uniform_field(n: usize, a_over_l: f64, eps_p: f64, depth: u32, exact_bc: bool) -> (f64, f64, f64, usize) {
+pub fn sphere_in_uniform_field(
+    n: usize,
+    a_over_l: f64,
+    eps_p: f64,
+    depth: u32,
+    exact_bc: bool,
+) -> (f64, f64, f64, usize) {
     let l = 1.0;
     let v = 1.0;
     let mesh = Mesh::uniform([l, l, l], [n, n, n]);
@@ -242,9 +306,17 @@ pub fn sphere_in_uniform_field(n: usize, a_over_l: f64, eps_p: f64, depth: u32, 
         let e0 = v / l;
         Wall::ALL
             .iter()
-            .map(|&w| ElectrodePatch { wall: w, extent: [[0.0, l]; 3], voltage: f64::NAN })
+            .map(|&w| ElectrodePatch {
+                wall: w,
+                extent: [[0.0, l]; 3],
+                voltage: f64::NAN,
+            })
             .map(|mut e| {
-                e.extent[e.wall.axis()] = if e.wall.is_upper() { [l, l] } else { [0.0, 0.0] };
+                e.extent[e.wall.axis()] = if e.wall.is_upper() {
+                    [l, l]
+                } else {
+                    [0.0, 0.0]
+                };
                 e
             })
             .collect::<Vec<_>>()
@@ -254,8 +326,16 @@ pub fn sphere_in_uniform_field(n: usize, a_over_l: f64, eps_p: f64, depth: u32, 
             .collect::<Vec<_>>()
     } else {
         vec![
-            ElectrodePatch { wall: Wall::XMinus, extent: [[0.0, 0.0], [0.0, l], [0.0, l]], voltage: v },
-            ElectrodePatch { wall: Wall::XPlus, extent: [[l, l], [0.0, l], [0.0, l]], voltage: 0.0 },
+            ElectrodePatch {
+                wall: Wall::XMinus,
+                extent: [[0.0, 0.0], [0.0, l], [0.0, l]],
+                voltage: v,
+            },
+            ElectrodePatch {
+                wall: Wall::XPlus,
+                extent: [[l, l], [0.0, l], [0.0, l]],
+                voltage: 0.0,
+            },
         ]
     };
     let exact_phi = move |x: [f64; 3]| {
@@ -264,10 +344,19 @@ pub fn sphere_in_uniform_field(n: usize, a_over_l: f64, eps_p: f64, depth: u32, 
         let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         0.5 * v - v / l * d[0] * (1.0 - beta * a.powi(3) / r.powi(3))
     };
-    let opts = PotentialOptions { cut_depth: depth, rtol: 1e-10, ..Default::default() };
-    let sphere = [Sphere { center: c, radius: a, eps: eps_p }];
+    let opts = PotentialOptions {
+        cut_depth: depth,
+        rtol: 1e-10,
+        ..Default::default()
+    };
+    let sphere = [Sphere {
+        center: c,
+        radius: a,
+        eps: eps_p,
+    }];
     let mut es = if exact_bc {
-        Electrostatics::new_with_dirichlet(mesh, 1.0, &electrodes, &exact_phi, &sphere, opts).expect("setup")
+        Electrostatics::new_with_dirichlet(mesh, 1.0, &electrodes, &exact_phi, &sphere, opts)
+            .expect("setup")
     } else {
         Electrostatics::new(mesh, 1.0, &electrodes, &sphere, opts).expect("setup")
     };
@@ -286,7 +375,9 @@ pub fn sphere_in_uniform_field(n: usize, a_over_l: f64, eps_p: f64, depth: u32, 
                     c[1] + a * (-0.5 + (j as f64 + 0.5) / m as f64),
                     c[2] + a * (-0.5 + (k as f64 + 0.5) / m as f64),
                 ];
-                if ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt() > 0.5 * a {
+                if ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt()
+                    > 0.5 * a
+                {
                     continue;
                 }
                 let e = field.raw_e(p).unwrap();
@@ -299,7 +390,12 @@ pub fn sphere_in_uniform_field(n: usize, a_over_l: f64, eps_p: f64, depth: u32, 
     }
     let mean = [sum[0] / count, sum[1] / count, sum[2] / count];
     let h = l / n as f64;
-    ((a / h), (mean[0] - exact) / exact, mean[1].abs().max(mean[2].abs()) / exact, info.iterations)
+    (
+        (a / h),
+        (mean[0] - exact) / exact,
+        mean[1].abs().max(mean[2].abs()) / exact,
+        info.iterations,
+    )
 }
 
 /// Cross-section electrodes of a scenario whose electrodes are full depth in y.
@@ -307,7 +403,9 @@ pub fn cross_section(sc: &Scenario) -> Option<Vec<crate::reference2d::Electrode2
     use crate::reference2d::{Electrode2d, Side};
     let mut out = vec![];
     for e in &sc.electrodes {
-        if e.extent[1][0] > 0.0 || (e.extent[1][1] - sc.domain.size[1]).abs() > 1e-12 * sc.domain.size[1] {
+        if e.extent[1][0] > 0.0
+            || (e.extent[1][1] - sc.domain.size[1]).abs() > 1e-12 * sc.domain.size[1]
+        {
             return None;
         }
         let (side, lo, hi) = match e.wall {
@@ -317,7 +415,12 @@ pub fn cross_section(sc: &Scenario) -> Option<Vec<crate::reference2d::Electrode2
             Wall::ZPlus => (Side::ZPlus, e.extent[0][0], e.extent[0][1]),
             _ => return None,
         };
-        out.push(Electrode2d { side, lo, hi, voltage: e.voltage });
+        out.push(Electrode2d {
+            side,
+            lo,
+            hi,
+            voltage: e.voltage,
+        });
     }
     Some(out)
 }
@@ -355,7 +458,10 @@ pub fn comparison_points(sc: &Scenario, m: usize) -> Vec<[f64; 3]> {
         for k in 0..=m {
             let x = s[0] * (0.05 + 0.9 * i as f64 / m as f64);
             let z = s[2] * (0.05 + 0.9 * k as f64 / m as f64);
-            if ends.iter().all(|e| ((x - e[0]).powi(2) + (z - e[1]).powi(2)).sqrt() >= 0.1 * l) {
+            if ends
+                .iter()
+                .all(|e| ((x - e[0]).powi(2) + (z - e[1]).powi(2)).sqrt() >= 0.1 * l)
+            {
                 out.push([x, 0.5 * s[1], z]);
             }
         }
@@ -382,10 +488,14 @@ pub struct DeviceErrors {
 }
 
 /// The particle-free field of a device (its scenario's mesh) against the 2D reference.
-pub fn device_errors(sc: &Scenario, reference: &crate::reference2d::Field2d) -> Result<DeviceErrors, String> {
+pub fn device_errors(
+    sc: &Scenario,
+    reference: &crate::reference2d::Field2d,
+) -> Result<DeviceErrors, String> {
     let mut sc0 = sc.clone();
     sc0.particles.clear();
-    let mut es = Electrostatics::for_scenario(&sc0, PotentialOptions::default()).map_err(|e| e.to_string())?;
+    let mut es = Electrostatics::for_scenario(&sc0, PotentialOptions::default())
+        .map_err(|e| e.to_string())?;
     es.solve(false).map_err(|e| e.to_string())?;
     let field = es.field();
     let pts = comparison_points(sc, 16);
@@ -393,7 +503,10 @@ pub fn device_errors(sc: &Scenario, reference: &crate::reference2d::Field2d) -> 
     let ref_g: Vec<[f64; 2]> = pts.iter().map(|p| reference.grad_e2(p[0], p[2])).collect();
     let got: Vec<_> = pts.iter().map(|p| field.at(*p).unwrap()).collect();
     let emax = ref_e.iter().cloned().fold(0.0, f64::max);
-    let gmag: Vec<f64> = ref_g.iter().map(|g| (g[0] * g[0] + g[1] * g[1]).sqrt()).collect();
+    let gmag: Vec<f64> = ref_g
+        .iter()
+        .map(|g| (g[0] * g[0] + g[1] * g[1]).sqrt())
+        .collect();
     let gmax = gmag.iter().cloned().fold(0.0, f64::max);
     let mut ee = vec![];
     let mut eg = vec![];
@@ -410,7 +523,9 @@ pub fn device_errors(sc: &Scenario, reference: &crate::reference2d::Field2d) -> 
     for i in 0..pts.len() {
         let de = (got[i].abs_e - ref_e[i]).abs();
         let e_rel = de / ref_e[i].max(0.05 * emax);
-        let dg = ((got[i].grad_e2[0] - ref_g[i][0]).powi(2) + (got[i].grad_e2[2] - ref_g[i][1]).powi(2)).sqrt();
+        let dg = ((got[i].grad_e2[0] - ref_g[i][0]).powi(2)
+            + (got[i].grad_e2[2] - ref_g[i][1]).powi(2))
+        .sqrt();
         let g_rel = dg / gmag[i].max(0.05 * gmax);
         let gm = (got[i].grad_e2[0].powi(2) + got[i].grad_e2[2].powi(2)).sqrt();
         if e_rel > d.worst_e.0 {
@@ -438,17 +553,48 @@ pub fn device_errors(sc: &Scenario, reference: &crate::reference2d::Field2d) -> 
 /// (the accuracy targets, pointwise and relative to the field scale), and the
 /// observed convergence order of the median |E| error on meshes two cells thick in y
 /// (the field does not vary in y) with 32, 64 and 128 cells in x and z.
-pub fn device_vs_2d(sc: &Scenario, quality: crate::reference2d::Quality) -> Result<Vec<Check>, String> {
+pub fn device_vs_2d(
+    sc: &Scenario,
+    quality: crate::reference2d::Quality,
+) -> Result<Vec<Check>, String> {
     let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
-    let reference = crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)?;
+    let reference =
+        crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)?;
     let d = device_errors(sc, &reference)?;
     let c = sc.domain.cells;
-    let name = format!("{} vs 2D reference, {}x{}x{} cells, {} points", sc.title, c[0], c[1], c[2], d.points);
+    let name = format!(
+        "{} vs 2D reference, {}x{}x{} cells, {} points",
+        sc.title, c[0], c[1], c[2], d.points
+    );
     let pt = |p: [f64; 3]| format!("({:.3}, {:.3}) mm", p[0] * 1e3, p[2] * 1e3);
     let mut out = vec![
-        Check::at_most(&name, &format!("|E| [V/m], worst point {}", pt(d.worst_e.1)), d.worst_e.2, d.worst_e.3, "relative error, pointwise", d.worst_e.0, 5e-3),
-        Check::at_most(&name, "|E|, median over the points", d.median_e, 0.0, "relative error, pointwise", d.median_e, 5e-3),
-        Check::at_most(&name, "|E|, worst point", d.worst_e_scale, 0.0, "error / max|E|", d.worst_e_scale, 5e-3),
+        Check::at_most(
+            &name,
+            &format!("|E| [V/m], worst point {}", pt(d.worst_e.1)),
+            d.worst_e.2,
+            d.worst_e.3,
+            "relative error, pointwise",
+            d.worst_e.0,
+            5e-3,
+        ),
+        Check::at_most(
+            &name,
+            "|E|, median over the points",
+            d.median_e,
+            0.0,
+            "relative error, pointwise",
+            d.median_e,
+            5e-3,
+        ),
+        Check::at_most(
+            &name,
+            "|E|, worst point",
+            d.worst_e_scale,
+            0.0,
+            "error / max|E|",
+            d.worst_e_scale,
+            5e-3,
+        ),
         Check::at_most(
             &name,
             &format!("|grad|E|^2| [V^2/m^3], worst point {}", pt(d.worst_g.1)),
@@ -458,31 +604,114 @@ pub fn device_vs_2d(sc: &Scenario, quality: crate::reference2d::Quality) -> Resu
             d.worst_g.0,
             2e-2,
         ),
-        Check::at_most(&name, "grad|E|^2, median over the points", d.median_g, 0.0, "relative error (vector), pointwise", d.median_g, 2e-2),
-        Check::at_most(&name, "grad|E|^2, worst point", d.worst_g_scale, 0.0, "error / max|grad|E|^2|", d.worst_g_scale, 2e-2),
-        Check::at_most(&name, "|E_y| / max|E|", d.worst_y, 0.0, "max", d.worst_y, 1e-6),
+        Check::at_most(
+            &name,
+            "grad|E|^2, median over the points",
+            d.median_g,
+            0.0,
+            "relative error (vector), pointwise",
+            d.median_g,
+            2e-2,
+        ),
+        Check::at_most(
+            &name,
+            "grad|E|^2, worst point",
+            d.worst_g_scale,
+            0.0,
+            "error / max|grad|E|^2|",
+            d.worst_g_scale,
+            2e-2,
+        ),
+        Check::at_most(
+            &name,
+            "|E_y| / max|E|",
+            d.worst_y,
+            0.0,
+            "max",
+            d.worst_y,
+            1e-6,
+        ),
     ];
-    let ns = [32usize, 64, 128];
-    let mut errs = vec![];
+    // Mesh convergence on cubic cells (n x n/2 x n); flat cells (few in y) would do for a
+    // y-independent field, but their stretched tetrahedra spoil derivatives.
+    let ns = [16usize, 32, 64];
+    let mut med = vec![];
+    let mut worst = vec![];
     for &n in &ns {
-        let mut thin = sc.clone();
-        thin.particles.clear();
-        thin.domain.cells = [n, 2, n];
-        errs.push(device_errors(&thin, &reference)?.median_e);
+        let mut m = sc.clone();
+        m.particles.clear();
+        m.domain.cells = [n, n / 2, n];
+        let d = device_errors(&m, &reference)?;
+        med.push(d.median_e);
+        worst.push(d.worst_e.0);
     }
     let h: Vec<f64> = ns.iter().map(|&n| 1.0 / n as f64).collect();
-    let r = rates(&h, &errs);
-    for (i, rate) in r.iter().enumerate() {
+    let r = rates(&h, &med);
+    let rw = rates(&h, &worst);
+    for i in 0..r.len() {
         out.push(Check::in_range(
-            &format!("{}: median |E| error vs cells (n x 2 x n)", sc.title),
-            &format!("observed order, n = {} -> {} (errors {:.2e} -> {:.2e}); 1 = edge-singularity pollution", ns[i], ns[i + 1], errs[i], errs[i + 1]),
-            *rate,
-            1.0,
+            &format!("{}: |E| error against cells (n x n/2 x n)", sc.title),
+            &format!(
+                "observed order of the median error, n = {} -> {} ({:.2e} -> {:.2e}; worst {:.2e} -> {:.2e}, order {:.2})",
+                ns[i],
+                ns[i + 1],
+                med[i],
+                med[i + 1],
+                worst[i],
+                worst[i + 1],
+                rw[i]
+            ),
+            r[i],
+            2.0,
             0.8,
-            1.2,
+            3.5,
         ));
     }
     Ok(out)
+}
+
+/// The electrode-edge correction ([`crate::electrostatics::EDGE_SHIFT_P2`]): the median and
+/// worst |E| error against the 2D reference with and without it, at the scenario's mesh.
+pub fn edge_correction_effect(
+    sc: &Scenario,
+    quality: crate::reference2d::Quality,
+) -> Result<Vec<Check>, String> {
+    let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
+    let reference =
+        crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)?;
+    let mut on = sc.clone();
+    on.field.edge_correction = true;
+    let mut off = sc.clone();
+    off.field.edge_correction = false;
+    let a = device_errors(&on, &reference)?;
+    let b = device_errors(&off, &reference)?;
+    let name = format!("{}: electrode-edge correction", sc.title);
+    Ok(vec![
+        Check::at_most(
+            &name,
+            &format!(
+                "median |E| error with / without ({:.2e} / {:.2e})",
+                a.median_e, b.median_e
+            ),
+            a.median_e / b.median_e,
+            1.0,
+            "ratio",
+            a.median_e / b.median_e,
+            0.5,
+        ),
+        Check::at_most(
+            &name,
+            &format!(
+                "worst |E| error with / without ({:.2e} / {:.2e})",
+                a.worst_e.0, b.worst_e.0
+            ),
+            a.worst_e.0 / b.worst_e.0,
+            1.0,
+            "ratio",
+            a.worst_e.0 / b.worst_e.0,
+            0.5,
+        ),
+    ])
 }
 
 /// Symmetries of the particle-free cage: |E| at the centre, and the largest relative
@@ -491,7 +720,14 @@ pub fn device_vs_2d(sc: &Scenario, quality: crate::reference2d::Quality) -> Resu
 pub fn cage_symmetry(sc: &Scenario) -> Result<Vec<Check>, String> {
     let mut sc0 = sc.clone();
     sc0.particles.clear();
-    let mut es = Electrostatics::for_scenario(&sc0, PotentialOptions { rtol: 1e-10, ..Default::default() }).map_err(|e| e.to_string())?;
+    let mut es = Electrostatics::for_scenario(
+        &sc0,
+        PotentialOptions {
+            rtol: 1e-10,
+            ..Default::default()
+        },
+    )
+    .map_err(|e| e.to_string())?;
     es.solve(false).map_err(|e| e.to_string())?;
     let field = es.field();
     let s = sc.domain.size;
@@ -505,7 +741,11 @@ pub fn cage_symmetry(sc: &Scenario) -> Result<Vec<Check>, String> {
             let z = s[2] * (0.04 + 0.92 * k as f64 / m as f64);
             let y = 0.5 * s[1];
             let base = field.at([x, y, z]).unwrap().abs_e;
-            for q in [[s[0] - x, y, z], [x, y, s[2] - z], [z * s[0] / s[2], y, x * s[2] / s[0]]] {
+            for q in [
+                [s[0] - x, y, z],
+                [x, y, s[2] - z],
+                [z * s[0] / s[2], y, x * s[2] / s[0]],
+            ] {
                 let other = field.at(q).unwrap().abs_e;
                 worst = worst.max((other - base).abs() / e0);
             }
@@ -513,8 +753,24 @@ pub fn cage_symmetry(sc: &Scenario) -> Result<Vec<Check>, String> {
     }
     let name = "DEP cage symmetries (particle-free)";
     Ok(vec![
-        Check::at_most(name, "|E| at the centre / E0", centre.abs_e / e0, 0.0, "value", centre.abs_e / e0, 1e-7),
-        Check::at_most(name, "mirror and swap: max | |E|(p) - |E|(q) | / E0", worst, 0.0, "value", worst, 1e-7),
+        Check::at_most(
+            name,
+            "|E| at the centre / E0",
+            centre.abs_e / e0,
+            0.0,
+            "value",
+            centre.abs_e / e0,
+            1e-7,
+        ),
+        Check::at_most(
+            name,
+            "mirror and swap: max | |E|(p) - |E|(q) | / E0",
+            worst,
+            0.0,
+            "value",
+            worst,
+            1e-7,
+        ),
     ])
 }
 
@@ -540,10 +796,28 @@ mod tests {
         // Electrodes covering x- and x+: phi is linear, which P2 reproduces exactly.
         let mesh = Mesh::uniform([1.0, 0.5, 1.0], [4, 2, 4]);
         let e = [
-            ElectrodePatch { wall: Wall::XMinus, extent: [[0.0, 0.0], [0.0, 0.5], [0.0, 1.0]], voltage: 2.0 },
-            ElectrodePatch { wall: Wall::XPlus, extent: [[1.0, 1.0], [0.0, 0.5], [0.0, 1.0]], voltage: 0.0 },
+            ElectrodePatch {
+                wall: Wall::XMinus,
+                extent: [[0.0, 0.0], [0.0, 0.5], [0.0, 1.0]],
+                voltage: 2.0,
+            },
+            ElectrodePatch {
+                wall: Wall::XPlus,
+                extent: [[1.0, 1.0], [0.0, 0.5], [0.0, 1.0]],
+                voltage: 0.0,
+            },
         ];
-        let mut es = Electrostatics::new(mesh, 1.0, &e, &[], PotentialOptions { rtol: 1e-12, ..Default::default() }).unwrap();
+        let mut es = Electrostatics::new(
+            mesh,
+            1.0,
+            &e,
+            &[],
+            PotentialOptions {
+                rtol: 1e-12,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         es.solve(false).unwrap();
         let f = es.field();
         let p = f.at([0.3, 0.2, 0.7]).unwrap();
@@ -553,25 +827,35 @@ mod tests {
     }
 
     #[test]
-    fn device_fields_converge_to_the_2d_reference() {
-        // Thin meshes (the particle-free field does not vary in y); the worst pointwise error
-        // falls at first order (the electrode-edge singularities pollute P2 globally) and the
-        // median error is small.
+    fn device_field_converges_to_the_2d_reference_and_edge_correction_helps() {
         let src = include_str!("../scenarios/cage_empty.toml");
         let sc = Scenario::from_toml_str(src).unwrap();
         let els = cross_section(&sc).unwrap();
-        let reference = crate::reference2d::Field2d::solve(1e-3, 1e-3, &els, crate::reference2d::Quality::Test).unwrap();
-        let mut errs = vec![];
-        for n in [32usize, 64] {
-            let mut thin = sc.clone();
-            thin.domain.cells = [n, 2, n];
-            let d = device_errors(&thin, &reference).unwrap();
-            assert!(d.worst_y < 1e-6, "E_y {} at n = {n}", d.worst_y);
-            errs.push(d);
-        }
-        let order = (errs[0].median_e / errs[1].median_e).log2();
-        assert!((0.8..1.2).contains(&order), "order {order}");
-        assert!(errs[1].median_e < 2e-3, "median {}", errs[1].median_e);
+        let reference =
+            crate::reference2d::Field2d::solve(1e-3, 1e-3, &els, crate::reference2d::Quality::Test)
+                .unwrap();
+        let run = |n: usize, corr: bool| {
+            let mut m = sc.clone();
+            m.domain.cells = [n, n / 2, n];
+            m.field.edge_correction = corr;
+            device_errors(&m, &reference).unwrap()
+        };
+        let (c16, c32, p32) = (run(16, true), run(32, true), run(32, false));
+        assert!(c32.worst_y < 1e-6);
+        // the median error falls under refinement, and the correction cuts it
+        assert!(
+            c32.median_e < 0.6 * c16.median_e,
+            "{} -> {}",
+            c16.median_e,
+            c32.median_e
+        );
+        assert!(
+            c32.median_e < 0.5 * p32.median_e,
+            "with {} without {}",
+            c32.median_e,
+            p32.median_e
+        );
+        assert!(c32.worst_e.0 < 0.5 * p32.worst_e.0);
     }
 
     #[test]

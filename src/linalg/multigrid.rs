@@ -707,9 +707,18 @@ impl Multigrid {
                     *d = *v as f32;
                 }
             }
-            let diag = a.row_cols(i).iter().position(|&c| c as usize == i).map(|p| a.vals[s + p]).unwrap_or(0.0);
+            let diag = a
+                .row_cols(i)
+                .iter()
+                .position(|&c| c as usize == i)
+                .map(|p| a.vals[s + p])
+                .unwrap_or(0.0);
             if !(diag > 0.0 && diag.is_finite()) {
-                return Err(MgError::NonPositiveDiagonal { level: 0, row: i, value: diag });
+                return Err(MgError::NonPositiveDiagonal {
+                    level: 0,
+                    row: i,
+                    value: diag,
+                });
             }
             if smoothed {
                 lev.inv_diag[i] = 1.0 / diag;
