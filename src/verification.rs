@@ -549,17 +549,24 @@ pub fn device_errors(
     Ok(d)
 }
 
+/// The 2D reference of a device whose electrodes are full depth on the x and z walls.
+pub fn reference_2d(
+    sc: &Scenario,
+    quality: crate::reference2d::Quality,
+) -> Result<crate::reference2d::Field2d, String> {
+    let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
+    crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)
+}
+
 /// The particle-free field of a device against the 2D reference: at the scenario's mesh
 /// (the accuracy targets, pointwise and relative to the field scale), and the
-/// observed convergence order of the median |E| error on meshes two cells thick in y
-/// (the field does not vary in y) with 32, 64 and 128 cells in x and z.
+/// observed convergence order of the median |E| error on cubic-cell meshes with 16, 32 and
+/// 64 cells in x and z.
 pub fn device_vs_2d(
     sc: &Scenario,
     quality: crate::reference2d::Quality,
 ) -> Result<Vec<Check>, String> {
-    let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
-    let reference =
-        crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)?;
+    let reference = reference_2d(sc, quality)?;
     let d = device_errors(sc, &reference)?;
     let c = sc.domain.cells;
     let name = format!(
@@ -676,9 +683,7 @@ pub fn edge_correction_effect(
     sc: &Scenario,
     quality: crate::reference2d::Quality,
 ) -> Result<Vec<Check>, String> {
-    let els = cross_section(sc).ok_or("electrodes are not full depth on x/z walls")?;
-    let reference =
-        crate::reference2d::Field2d::solve(sc.domain.size[0], sc.domain.size[2], &els, quality)?;
+    let reference = reference_2d(sc, quality)?;
     let mut on = sc.clone();
     on.field.edge_correction = true;
     let mut off = sc.clone();
