@@ -203,6 +203,31 @@ pub fn scenario_electrodes(sc: &Scenario) -> Result<Vec<ElectrodePatch>, FieldEr
             )));
         }
     }
+    // Conduction changes the problem (div(sigma grad phi) = 0 at DC, complex permittivities in
+    // AC); solving the permittivity problem instead would silently give another field.
+    if sc.fluid.conductivity > 0.0 {
+        return Err(FieldError::Input(format!(
+            "fluid.conductivity = {}: conducting media need the complex (AC) / conduction potential solver, \
+             which this version does not have yet; allowed: 0 (non-conducting, the paper's case)",
+            sc.fluid.conductivity
+        )));
+    }
+    for (i, p) in sc.particles.iter().enumerate() {
+        if !p.shells.is_empty() {
+            return Err(FieldError::Input(format!(
+                "particles[{i}].shells: {} shell(s) given: the potential solver does not resolve shells yet \
+                 (their effect enters through the Clausius-Mossotti factor, `depsim cm`); allowed here: none",
+                p.shells.len()
+            )));
+        }
+        if p.conductivity > 0.0 {
+            return Err(FieldError::Input(format!(
+                "particles[{i}].conductivity = {}: conducting particles need the complex (AC) / conduction potential \
+                 solver, which this version does not have yet; allowed: 0 (non-conducting, the paper's case)",
+                p.conductivity
+            )));
+        }
+    }
     Ok(sc
         .electrodes
         .iter()

@@ -8,8 +8,11 @@
 pub mod app;
 pub mod assembly;
 pub mod bench;
+pub mod cm;
+pub mod dielectric;
 pub mod electrostatics;
 pub mod fem;
+pub mod forces;
 pub mod linalg;
 pub mod mesh;
 pub mod output;

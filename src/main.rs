@@ -46,10 +46,72 @@ log_e.png (isolines of log10|E| on y = Ly/2), grad_e2.png (grad|E|^2 arrows over
         #[arg(long)]
         overwrite: bool,
     },
+    /// The Clausius-Mossotti factor K(f) of one particle in the liquid (paper eq. 10): Re K
+    /// (beta: > 0 positive DEP, < 0 negative DEP) and Im K against frequency, the limits
+    /// f -> 0 and f -> infinity, the crossover frequencies (Re K = 0); cm.csv and cm.png.
+    #[command(
+        after_help = "The particle is particles[N] of SCENARIO (default: the first; without SCENARIO the embedded\n\
+DEP cage), or, with --permittivity, one given on the command line (--conductivity default 0; --radius\n\
+and --shell for a shelled sphere, shells outermost first, as [[particles.shells]] in a scenario).\n\
+The liquid is the scenario's [fluid] (permittivity 1, conductivity 0 by default), changed by\n\
+--medium-permittivity / --medium-conductivity. Permittivities are relative, conductivities in S/m.\n\n\
+Examples:\n  depsim cm scenarios/cage.toml                 # non-conducting media: K real and constant\n  \
+depsim cm --permittivity 2.55 --conductivity 0.02 --medium-permittivity 78 --medium-conductivity 1e-3\n  \
+depsim cm --permittivity 60 --conductivity 0.5 --radius 5e-6 --shell 5e-9,8.7,1e-8 \\\n            \
+--medium-permittivity 78 --medium-conductivity 0.01 --out cell-cm      # a cell: two crossovers\n  \
+depsim cm my.toml --particle 1 --fmin 1e3 --fmax 1e9 --json > cm.json\n\n\
+Writes into DIR: cm.csv (f [Hz], re_k, im_k), cm.png (Re K and Im K on a log frequency axis, the\n\
+crossovers marked), cm.json (the same as --json prints)."
+    )]
+    Cm {
+        /// Scenario file (TOML); without it the embedded DEP cage.
+        scenario: Option<PathBuf>,
+        /// Which particle of the scenario (0-based).
+        #[arg(long, value_name = "N")]
+        particle: Option<usize>,
+        /// A particle given on the command line: its (core's) relative permittivity.
+        #[arg(long, value_name = "E", allow_hyphen_values = true)]
+        permittivity: Option<f64>,
+        /// Its (core's) conductivity in S/m (default 0); needs --permittivity.
+        #[arg(long, value_name = "S", allow_hyphen_values = true)]
+        conductivity: Option<f64>,
+        /// Its radius in m (needed with --shell); needs --permittivity.
+        #[arg(long, value_name = "A", allow_hyphen_values = true)]
+        radius: Option<f64>,
+        /// A shell THICKNESS,PERMITTIVITY[,CONDUCTIVITY] (m, relative, S/m); repeatable,
+        /// outermost first; needs --permittivity and --radius.
+        #[arg(long, value_name = "T,E,S", allow_hyphen_values = true)]
+        shell: Vec<String>,
+        /// The liquid's relative permittivity (default: the scenario's).
+        #[arg(long, value_name = "E", allow_hyphen_values = true)]
+        medium_permittivity: Option<f64>,
+        /// The liquid's conductivity in S/m (default: the scenario's).
+        #[arg(long, value_name = "S", allow_hyphen_values = true)]
+        medium_conductivity: Option<f64>,
+        /// Lowest frequency (Hz).
+        #[arg(long, default_value_t = 1e2, allow_hyphen_values = true)]
+        fmin: f64,
+        /// Highest frequency (Hz).
+        #[arg(long, default_value_t = 1e10, allow_hyphen_values = true)]
+        fmax: f64,
+        /// Number of frequencies, evenly spaced in log f.
+        #[arg(long, default_value_t = 400)]
+        points: usize,
+        /// Output folder (default: <scenario name>-cm, or particle-cm for a command-line
+        /// particle). Refused if it exists and is not empty, unless --overwrite.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Print the result as JSON on standard output (and nothing else there).
+        #[arg(long)]
+        json: bool,
+        /// Replace the files of an existing output folder.
+        #[arg(long)]
+        overwrite: bool,
+    },
     /// Run the verification cases (computed vs reference, tolerance, pass/fail); exit status 1
     /// if any fails.
     #[command(
-        after_help = "Cases: p2-interpolation, manufactured, sphere-uniform, cut-cell, side-wall-2d, cage-2d, edge-correction, cage-symmetry.\n\
+        after_help = "Cases: p2-interpolation, manufactured, sphere-uniform, cut-cell, side-wall-2d, cage-2d, edge-correction, cage-symmetry, force-linear-field, force-pair.\n\
 Without CASE all run (about a minute here). The recorded table is docs/VALIDATION.md.\n\nExamples:\n  depsim validate\n  depsim validate manufactured cage-2d --json"
     )]
     Validate {
@@ -90,6 +152,37 @@ fn main() {
             scenario,
             out,
             probes: probe,
+            json,
+            overwrite,
+        }),
+        Command::Cm {
+            scenario,
+            particle,
+            permittivity,
+            conductivity,
+            radius,
+            shell,
+            medium_permittivity,
+            medium_conductivity,
+            fmin,
+            fmax,
+            points,
+            out,
+            json,
+            overwrite,
+        } => depsim::cm::run(&depsim::cm::CmArgs {
+            scenario,
+            particle,
+            permittivity,
+            conductivity,
+            radius,
+            shells: shell,
+            medium_permittivity,
+            medium_conductivity,
+            fmin,
+            fmax,
+            points,
+            out,
             json,
             overwrite,
         }),

@@ -167,14 +167,29 @@ pub struct Particle {
     pub radius: f64,
     /// kg/m^3.
     pub density: f64,
-    /// Relative permittivity eps_p.
+    /// Relative permittivity eps_p (of the core when the particle has shells).
     pub permittivity: f64,
-    /// S/m.
+    /// S/m (of the core when the particle has shells).
     pub conductivity: f64,
+    /// Concentric shells, **outermost first** (a cell's membrane is `shells[0]`); empty for a
+    /// homogeneous sphere. Their thicknesses sum to less than `radius`; the core's radius is
+    /// the rest. `dielectric::ShelledSphere` reduces them to one equivalent sphere.
+    pub shells: Vec<Shell>,
     /// N.
     pub external_force: [f64; 3],
     /// N m.
     pub external_torque: [f64; 3],
+}
+
+/// A concentric dielectric shell of a particle (`[[particles.shells]]`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Shell {
+    /// m (> 0 in a scenario file).
+    pub thickness: f64,
+    /// Relative permittivity.
+    pub permittivity: f64,
+    /// S/m.
+    pub conductivity: f64,
 }
 
 /// A wall that slides with a prescribed velocity (the others are at rest).
@@ -314,8 +329,11 @@ impl Scenario {
                     .to_string(),
             );
         }
-        let conducting =
-            self.fluid.conductivity > 0.0 || self.particles.iter().any(|p| p.conductivity > 0.0);
+        let conducting = self.fluid.conductivity > 0.0
+            || self
+                .particles
+                .iter()
+                .any(|p| p.conductivity > 0.0 || p.shells.iter().any(|s| s.conductivity > 0.0));
         if self.field.frequency > 0.0 && !conducting {
             w.push(format!(
                 "field.frequency = {}: every medium is non-conducting, so the frequency has no \
@@ -546,7 +564,9 @@ const PARTICLE_KEYS: &[&str] = &[
     "conductivity",
     "external_force",
     "external_torque",
+    "shells",
 ];
+const SHELL_KEYS: &[&str] = &["thickness", "permittivity", "conductivity"];
 const WALL_KEYS: &[&str] = &["wall", "velocity"];
 const GRAVITY_KEYS: &[&str] = &["acceleration"];
 const TIME_KEYS: &[&str] = &["dt", "end"];
@@ -642,13 +662,14 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
 
     let mut particles = Vec::new();
     for p in root.array_of_tables("particles", PARTICLE_KEYS)? {
+        let radius = p
+            .number("radius", Bound::Positive, "m")?
+            .ok_or_else(|| missing(&p.key("radius"), "a number > 0 (m)"))?;
         particles.push(Particle {
             center: p
                 .vec3("center", Bound::Finite, "m")?
                 .ok_or_else(|| missing(&p.key("center"), "3 numbers (m)"))?,
-            radius: p
-                .number("radius", Bound::Positive, "m")?
-                .ok_or_else(|| missing(&p.key("radius"), "a number > 0 (m)"))?,
+            radius,
             density: p
                 .number("density", Bound::Positive, "kg/m^3")?
                 .unwrap_or(fluid.density),
@@ -664,6 +685,7 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
             external_torque: p
                 .vec3("external_torque", Bound::Finite, "N m")?
                 .unwrap_or([0.0; 3]),
+            shells: read_shells(&p, radius)?,
         });
     }
 
@@ -773,6 +795,44 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
         solver,
         output,
     })
+}
+
+/// `[[particles.shells]]`, outermost first: each with thickness (m, > 0), permittivity
+/// (relative, > 0) and conductivity (S/m, >= 0, default 0); together thinner than the radius.
+fn read_shells(p: &Node, radius: f64) -> Res<Vec<Shell>> {
+    let mut shells = Vec::new();
+    let mut total = 0.0;
+    for s in p.array_of_tables("shells", SHELL_KEYS)? {
+        let thickness = s
+            .number("thickness", Bound::Positive, "m")?
+            .ok_or_else(|| missing(&s.key("thickness"), "a number > 0 (m)"))?;
+        total += thickness;
+        if total >= radius {
+            let tp = s.key("thickness");
+            return Err(fail(
+                &tp,
+                format!(
+                    "{tp} = {}: the shells of {} are then {} m thick in all, not less than its \
+                     radius {} m; the thicknesses must sum to less than the radius (outermost \
+                     shell first, the core is what remains)",
+                    num(thickness),
+                    p.path,
+                    sig(total),
+                    num(radius)
+                ),
+            ));
+        }
+        shells.push(Shell {
+            thickness,
+            permittivity: s
+                .number("permittivity", Bound::Positive, "relative")?
+                .ok_or_else(|| missing(&s.key("permittivity"), "a number > 0 (relative)"))?,
+            conductivity: s
+                .number("conductivity", Bound::NonNegative, "S/m")?
+                .unwrap_or(0.0),
+        });
+    }
+    Ok(shells)
 }
 
 fn read_electrode(e: &Node, domain: &Domain, field: &FieldConfig) -> Res<Electrode> {
@@ -2155,6 +2215,122 @@ permittivity = 1.2
         )
         .unwrap();
         assert!((s.max_voltage_difference() - 100.0 * 2f64.sqrt()).abs() < 1e-9);
+    }
+
+    /// A cell-like membrane and a cell wall, outermost first, on the particle of BASE.
+    const SHELLS: &str = r#"
+[[particles.shells]]
+thickness = 5e-9
+permittivity = 8.7
+conductivity = 1e-8
+[[particles.shells]]
+thickness = 2e-6
+permittivity = 60.0
+"#;
+
+    #[test]
+    fn particle_shells_are_read_outermost_first() {
+        let s = parse(&with(SHELLS)).unwrap();
+        let sh = &s.particles[0].shells;
+        assert_eq!(sh.len(), 2);
+        assert_eq!(
+            sh[0],
+            Shell {
+                thickness: 5e-9,
+                permittivity: 8.7,
+                conductivity: 1e-8
+            }
+        );
+        assert_eq!(sh[1].thickness, 2e-6);
+        assert_eq!(sh[1].conductivity, 0.0, "conductivity defaults to 0");
+        // the particle's own values stay the core's
+        assert_eq!(s.particles[0].permittivity, 1.2);
+        assert!(parse(BASE).unwrap().particles[0].shells.is_empty());
+        let j = serde_json::to_value(&s).unwrap();
+        assert_eq!(j["particles"][0]["shells"][0]["permittivity"], 8.7);
+    }
+
+    #[test]
+    fn unknown_shell_key_suggests_closest() {
+        let src = with(&SHELLS.replacen("permittivity = 8.7", "permitivity = 8.7", 1));
+        refused(
+            &src,
+            "particles[0].shells[0].permitivity",
+            &[
+                "unknown key",
+                "did you mean \"permittivity\"?",
+                "in particles[0].shells[0]",
+                "thickness, permittivity, conductivity",
+            ],
+        );
+    }
+
+    #[test]
+    fn shell_values_are_checked() {
+        refused(
+            &with(&SHELLS.replace("thickness = 5e-9", "thickness = 0.0")),
+            "particles[0].shells[0].thickness",
+            &["must be a finite number > 0 (m)"],
+        );
+        refused(
+            &with(&SHELLS.replace("permittivity = 60.0", "permittivity = -1.0")),
+            "particles[0].shells[1].permittivity",
+            &["must be a finite number > 0 (relative)"],
+        );
+        refused(
+            &with(&SHELLS.replace("conductivity = 1e-8", "conductivity = -1e-8")),
+            "particles[0].shells[0].conductivity",
+            &["must be a finite number >= 0 (S/m)"],
+        );
+        refused(
+            &with(&SHELLS.replace("thickness = 2e-6\n", "")),
+            "particles[0].shells[1].thickness",
+            &["missing", "> 0 (m)"],
+        );
+        refused(
+            &with(&SHELLS.replace("permittivity = 8.7\n", "")),
+            "particles[0].shells[0].permittivity",
+            &["missing"],
+        );
+        refused(
+            &with("shells = 3"),
+            "particles[0].shells",
+            &["must be an array of tables", "[[particles[0].shells]]"],
+        );
+    }
+
+    #[test]
+    fn shells_thicker_than_the_radius_are_refused() {
+        // radius 0.1e-3: 5 nm + 0.1 mm reaches it
+        let e = refused(
+            &with(&SHELLS.replace("thickness = 2e-6", "thickness = 1e-4")),
+            "particles[0].shells[1].thickness",
+            &[
+                "particles[0]",
+                "less than the radius",
+                "1.00005e-4 m thick in all",
+                "radius 1e-4 m",
+            ],
+        );
+        assert!(e.message.contains("outermost"), "{}", e.message);
+        // just under the radius is accepted
+        parse(&with(
+            &SHELLS.replace("thickness = 2e-6", "thickness = 0.99e-4"),
+        ))
+        .unwrap();
+    }
+
+    #[test]
+    fn conducting_shell_counts_for_the_frequency_warning() {
+        let src = with(&format!(
+            "{}\n[field]\nfrequency = 1e5",
+            SHELLS.replace("conductivity = 1e-8", "conductivity = 0.0")
+        ));
+        let s = parse(&src).unwrap();
+        assert!(s.warnings().iter().any(|w| w.contains("non-conducting")));
+        let src = with(&format!("{SHELLS}\n[field]\nfrequency = 1e5"));
+        let s = parse(&src).unwrap();
+        assert!(!s.warnings().iter().any(|w| w.contains("non-conducting")));
     }
 
     #[test]

@@ -11,7 +11,7 @@ use crate::verification::{self as v, Check};
 use std::time::Instant;
 
 /// All case names, in the order they run.
-pub const CASES: [&str; 8] = [
+pub const CASES: [&str; 10] = [
     "p2-interpolation",
     "manufactured",
     "sphere-uniform",
@@ -20,6 +20,8 @@ pub const CASES: [&str; 8] = [
     "cage-2d",
     "edge-correction",
     "cage-symmetry",
+    "force-linear-field",
+    "force-pair",
 ];
 
 fn scenario(src: &str) -> Scenario {
@@ -175,6 +177,8 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
             Ok(out)
         }
         "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
+        "force-linear-field" => Ok(crate::forces::check_linear_field()),
+        "force-pair" => Ok(crate::forces::check_pair_table()),
         other => Err(format!(
             "unknown case `{other}`; allowed: {}",
             CASES.join(", ")

@@ -173,9 +173,171 @@ fn every_command_has_help() {
         vec!["field", "--help"],
         vec!["validate", "--help"],
         vec!["bench", "--help"],
+        vec!["cm", "--help"],
     ] {
         let o = depsim().args(&c).output().unwrap();
         assert!(o.status.success());
         assert!(!o.stdout.is_empty());
+    }
+}
+
+/// The cell of the dielectric tests: cytoplasm in a 5 nm membrane, radius 5 um, in a dilute
+/// electrolyte, given on the command line.
+const CELL: &[&str] = &[
+    "cm",
+    "--permittivity",
+    "60",
+    "--conductivity",
+    "0.5",
+    "--radius",
+    "5e-6",
+    "--shell",
+    "5e-9,8.7,1e-8",
+    "--medium-permittivity",
+    "78",
+    "--medium-conductivity",
+    "0.01",
+    "--points",
+    "120",
+];
+
+#[test]
+fn cm_json_is_the_only_stdout_and_files_are_written() {
+    let d = scratch("cm-json");
+    let out = d.join("out");
+    let o = depsim()
+        .args(CELL)
+        .args(["--out", out.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_slice(&o.stdout).expect("stdout is JSON and nothing else");
+    let x: Vec<f64> = v["crossovers_hz"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_f64().unwrap())
+        .collect();
+    assert_eq!(x.len(), 2, "{x:?}");
+    assert!(
+        (1e4..1e5).contains(&x[0]) && (1e7..1e9).contains(&x[1]),
+        "{x:?}"
+    );
+    assert_eq!(v["f"].as_array().unwrap().len(), 120);
+    assert_eq!(v["re_k"].as_array().unwrap().len(), 120);
+    assert_eq!(v["particle"]["shells"].as_array().unwrap().len(), 1);
+    assert!((v["limits"]["dc"].as_f64().unwrap() + 0.5).abs() < 1e-3);
+    let csv = std::fs::read_to_string(out.join("cm.csv")).unwrap();
+    assert_eq!(csv.lines().next(), Some("f,re_k,im_k"));
+    assert_eq!(csv.lines().count(), 121);
+    let png = std::fs::read(out.join("cm.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(out.join("cm.json").is_file());
+    // Not again into the same folder without --overwrite; with it, yes.
+    let o = depsim()
+        .args(CELL)
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--overwrite"));
+    let o = depsim()
+        .args(CELL)
+        .args(["--out", out.to_str().unwrap(), "--overwrite"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("crossovers (Re K = 0)"), "{text}");
+}
+
+#[test]
+fn cm_reads_shells_of_a_scenario_particle() {
+    let d = scratch("cm-scenario");
+    let sc = small_cage(&d);
+    let src = std::fs::read_to_string(&sc)
+        .unwrap()
+        .replace("conductivity = 0.0", "conductivity = 0.01")
+        .replace("permittivity = 1.0", "permittivity = 78.0");
+    let src = format!(
+        "{src}\n[[particles.shells]]\nthickness = 1e-6\npermittivity = 8.7\nconductivity = 1e-8\n"
+    );
+    let p = d.join("shelled.toml");
+    std::fs::write(&p, src).unwrap();
+    let out = d.join("out");
+    let o = depsim()
+        .args(["cm", p.to_str().unwrap(), "--particle", "0", "--json"])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["particle"]["shells"][0]["thickness"].as_f64(), Some(1e-6));
+    assert_eq!(v["medium"]["conductivity"].as_f64(), Some(0.01));
+    assert!(out.join("cm.png").is_file());
+    // an unknown key inside a shell is refused with the key path and a suggestion
+    let bad = d.join("bad.toml");
+    let text = std::fs::read_to_string(&p)
+        .unwrap()
+        .replace("thickness = 1e-6", "thicknes = 1e-6");
+    std::fs::write(&bad, text).unwrap();
+    let out2 = d.join("out2");
+    let o = depsim()
+        .args(["cm", bad.to_str().unwrap(), "--out", out2.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("particles[0].shells[0].thicknes")
+            && err.contains("did you mean \"thickness\""),
+        "{err}"
+    );
+    assert!(!out2.exists());
+}
+
+#[test]
+fn cm_bad_input_exits_2_and_writes_nothing() {
+    let d = scratch("cm-bad");
+    let out = d.join("out");
+    for args in [
+        vec!["cm", "--particle", "3"],
+        vec!["cm", "--fmin", "1e6", "--fmax", "1e3"],
+        vec!["cm", "--fmin", "-1"],
+        vec!["cm", "--points", "1"],
+        vec!["cm", "--conductivity", "0.1"],
+        vec!["cm", "--permittivity", "2", "--shell", "1e-9,8"],
+        vec![
+            "cm",
+            "--permittivity",
+            "2",
+            "--radius",
+            "1e-6",
+            "--shell",
+            "x",
+        ],
+        vec!["cm", "--permittivity", "2", "--medium-conductivity", "-1"],
+        vec!["cm", "--permittivity", "nan"],
+        vec!["cm", "no-such-file.toml"],
+    ] {
+        let o = depsim()
+            .args(&args)
+            .args(["--out", out.to_str().unwrap()])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains("error"), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert!(o.stdout.is_empty(), "{args:?}");
+        assert!(
+            !out.exists(),
+            "{args:?}: nothing may be written on bad input"
+        );
     }
 }

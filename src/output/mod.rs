@@ -13,7 +13,8 @@ pub mod plot;
 pub mod vtu;
 
 pub use plot::{
-    figure_size, plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
+    figure_size, plot_arrows, plot_isolines, plot_lines, Curve, ElectrodeMark, Grid2, LinePlot,
+    Overlay, ParticleMark, VMarker, LINE_FIGURE_SIZE,
 };
 pub use vtu::{write_pvd, write_vtu, CellData, PointData};
 

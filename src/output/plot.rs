@@ -1218,6 +1218,527 @@ fn typical_spacing(pts: &[(f64, f64)], f: &Frame) -> f64 {
     nn[nn.len() / 2].min(0.25 * f.w.min(f.h) as f64)
 }
 
+// ----------------------------------------------------------------------------
+// Line plots (curves against a linear or logarithmic x axis)
+
+/// One curve of a [`LinePlot`]: `ys[i]` at `xs[i]`, joined by straight
+/// segments (non-finite points break the curve).
+#[derive(Clone, Debug)]
+pub struct Curve {
+    /// The legend entry; empty for none.
+    pub label: String,
+    pub xs: Vec<f64>,
+    pub ys: Vec<f64>,
+    /// RGB.
+    pub colour: (u8, u8, u8),
+    /// Line width in pixels.
+    pub width: f64,
+    pub dashed: bool,
+}
+
+/// A vertical line across the plot at `x`, labelled at its top (e.g. a
+/// crossover frequency).
+#[derive(Clone, Debug)]
+pub struct VMarker {
+    pub x: f64,
+    pub label: String,
+}
+
+/// A line plot: axes, light grid, curves, legend, vertical markers.
+#[derive(Clone, Debug)]
+pub struct LinePlot {
+    pub title: String,
+    /// A smaller line under the title (shrunk to fit the width); empty for
+    /// none.
+    pub subtitle: String,
+    pub x_label: String,
+    pub y_label: String,
+    /// [lo, hi] shown along x (both > 0 when `log_x`).
+    pub x_range: [f64; 2],
+    /// [lo, hi] shown along y; curves are clipped to it.
+    pub y_range: [f64; 2],
+    /// Logarithmic x axis, ticks labelled at the decades (10², 10³, ...)
+    /// with minor ticks at 2..9 times each.
+    pub log_x: bool,
+    pub curves: Vec<Curve>,
+    pub markers: Vec<VMarker>,
+}
+
+/// The size in pixels of the pictures [`plot_lines`] draws.
+pub const LINE_FIGURE_SIZE: (u32, u32) = (900, 660);
+const LINE_RIGHT_AREA: u32 = 36;
+const LINE_TOP_AREA: u32 = 128;
+const LEGEND_Y: i32 = 84;
+const LINE_BOTTOM_AREA: u32 = 76;
+const GRID_GREY: RGBColor = RGBColor(0xe4, 0xe4, 0xe4);
+const AXIS_GREY: RGBColor = RGBColor(0x70, 0x70, 0x70);
+const MARKER_GREY: RGBColor = RGBColor(0x50, 0x50, 0x50);
+
+/// Maps data coordinates to absolute pixels of a line plot's area.
+#[derive(Clone, Copy)]
+struct LineFrame {
+    x0: i32,
+    y0: i32,
+    w: i32,
+    h: i32,
+    x: [f64; 2],
+    y: [f64; 2],
+    log_x: bool,
+}
+
+impl LineFrame {
+    fn fx(&self, x: f64) -> f64 {
+        let t = if self.log_x {
+            (x.ln() - self.x[0].ln()) / (self.x[1].ln() - self.x[0].ln())
+        } else {
+            (x - self.x[0]) / (self.x[1] - self.x[0])
+        };
+        self.x0 as f64 + t * self.w as f64
+    }
+    fn fy(&self, y: f64) -> f64 {
+        self.y0 as f64 + (1.0 - (y - self.y[0]) / (self.y[1] - self.y[0])) * self.h as f64
+    }
+}
+
+/// `n` written with superscript digits, e.g. -3 -> "⁻³".
+fn superscript(n: i32) -> String {
+    const SUP: [char; 10] = ['⁰', '¹', '²', '³', '⁴', '⁵', '⁶', '⁷', '⁸', '⁹'];
+    let mut s = String::new();
+    if n < 0 {
+        s.push('⁻');
+    }
+    for c in n.unsigned_abs().to_string().chars() {
+        s.push(SUP[c.to_digit(10).unwrap_or(0) as usize]);
+    }
+    s
+}
+
+/// Antialiased strokes with round joins and caps: the coverage of every
+/// pixel is the largest over all segments (so joins are not drawn twice),
+/// clipped to the rectangle `clip` = (x0, y0, w, h).
+struct Stroke {
+    clip: (i32, i32, i32, i32),
+    cover: Vec<f32>,
+}
+
+impl Stroke {
+    fn new(clip: (i32, i32, i32, i32)) -> Stroke {
+        Stroke {
+            clip,
+            cover: vec![0.0; (clip.2.max(0) * clip.3.max(0)) as usize],
+        }
+    }
+
+    fn segment(&mut self, a: (f64, f64), b: (f64, f64), width: f64) {
+        let (cx, cy, cw, ch) = self.clip;
+        let half = 0.5 * width;
+        let pad = half + 1.0;
+        let i0 = ((a.0.min(b.0) - pad).floor() as i32).max(cx);
+        let i1 = ((a.0.max(b.0) + pad).ceil() as i32).min(cx + cw - 1);
+        let j0 = ((a.1.min(b.1) - pad).floor() as i32).max(cy);
+        let j1 = ((a.1.max(b.1) + pad).ceil() as i32).min(cy + ch - 1);
+        let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+        let len2 = dx * dx + dy * dy;
+        for j in j0..=j1 {
+            for i in i0..=i1 {
+                let (px, py) = (i as f64 + 0.5, j as f64 + 0.5);
+                let t = if len2 > 0.0 {
+                    (((px - a.0) * dx + (py - a.1) * dy) / len2).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                let d = (px - a.0 - t * dx).hypot(py - a.1 - t * dy);
+                let c = (half + 0.5 - d).clamp(0.0, 1.0) as f32;
+                let k = ((j - cy) * cw + (i - cx)) as usize;
+                if c > self.cover[k] {
+                    self.cover[k] = c;
+                }
+            }
+        }
+    }
+
+    /// A polyline, solid or dashed (dash and gap lengths in pixels).
+    fn polyline(&mut self, pts: &[(f64, f64)], width: f64, dash: Option<(f64, f64)>) {
+        let Some((on, off)) = dash else {
+            for w in pts.windows(2) {
+                self.segment(w[0], w[1], width);
+            }
+            return;
+        };
+        let period = on + off;
+        let mut s = 0.0; // arc length at the start of the current segment
+        for w in pts.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            let len = (b.0 - a.0).hypot(b.1 - a.1);
+            if len == 0.0 {
+                continue;
+            }
+            let at = |u: f64| {
+                let t = (u - s) / len;
+                (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
+            };
+            // dashes [k period, k period + on] that meet [s, s + len]
+            let mut k = (s / period).floor();
+            while k * period < s + len {
+                let (u0, u1) = ((k * period).max(s), (k * period + on).min(s + len));
+                if u1 > u0 {
+                    self.segment(at(u0), at(u1), width);
+                }
+                k += 1.0;
+            }
+            s += len;
+        }
+    }
+
+    fn paint(&self, root: &Area, colour: RGBColor) -> io::Result<()> {
+        let (cx, cy, cw, _) = self.clip;
+        for (k, &c) in self.cover.iter().enumerate() {
+            if c > 0.0 {
+                let (i, j) = (cx + k as i32 % cw, cy + k as i32 / cw);
+                root.draw_pixel((i, j), &colour.mix(c as f64))
+                    .map_err(plot_err)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn check_line_plot(p: &LinePlot) -> io::Result<()> {
+    let [x0, x1] = p.x_range;
+    let [y0, y1] = p.y_range;
+    let ok_x = x0.is_finite() && x1.is_finite() && x0 < x1 && (!p.log_x || x0 > 0.0);
+    if !ok_x {
+        return Err(invalid_input(format!(
+            "plot_lines: x range [{x0}, {x1}] must be increasing{}",
+            if p.log_x { " and > 0 (log axis)" } else { "" }
+        )));
+    }
+    if !(y0.is_finite() && y1.is_finite() && y0 < y1) {
+        return Err(invalid_input(format!(
+            "plot_lines: y range [{y0}, {y1}] must be increasing"
+        )));
+    }
+    for c in &p.curves {
+        if c.xs.len() != c.ys.len() {
+            return Err(invalid_input(format!(
+                "plot_lines: curve {:?} has {} x and {} y values",
+                c.label,
+                c.xs.len(),
+                c.ys.len()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Ticks of the x axis: (position, label or empty for a minor tick).
+fn x_ticks(f: &LineFrame) -> Vec<(f64, String)> {
+    let [lo, hi] = f.x;
+    if !f.log_x {
+        let (t, step) = nice_ticks(
+            lo,
+            hi,
+            ((f.w as f64) / 90.0).round().clamp(2.0, 10.0) as usize,
+        );
+        return t.into_iter().map(|v| (v, tick_label(v, step))).collect();
+    }
+    let (k0, k1) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+    let decades = (k0..=k1)
+        .filter(|&k| (lo..=hi).contains(&10f64.powi(k)))
+        .count();
+    let mut out = Vec::new();
+    for k in k0..=k1 {
+        for m in 1..10 {
+            let v = m as f64 * 10f64.powi(k);
+            if v < lo * (1.0 - 1e-12) || v > hi * (1.0 + 1e-12) {
+                continue;
+            }
+            let label = if m == 1 {
+                format!("10{}", superscript(k))
+            } else if decades < 2 && (m == 2 || m == 5) {
+                format!("{m}\u{d7}10{}", superscript(k))
+            } else {
+                String::new()
+            };
+            out.push((v, label));
+        }
+    }
+    out
+}
+
+/// A line plot (see [`LinePlot`]), [`LINE_FIGURE_SIZE`] pixels, written
+/// whole (temporary file, then rename). Curves are drawn in order; a light
+/// grid marks the major ticks and a grey line y = 0 when it is in range.
+/// Markers are dashed vertical lines with their label in a white box just
+/// above the plot (a label that would overlap another goes inside, near
+/// the top); the legend is a row between the title and the plot, so that
+/// neither ever hides a curve.
+pub fn plot_lines(path: &Path, plot: &LinePlot) -> io::Result<()> {
+    check_line_plot(plot)?;
+    register_bundled_font();
+    let (fig_w, fig_h) = LINE_FIGURE_SIZE;
+    let x0 = (MARGIN_LEFT + Y_LABEL_AREA) as i32;
+    let f = LineFrame {
+        x0,
+        y0: LINE_TOP_AREA as i32,
+        w: fig_w as i32 - x0 - LINE_RIGHT_AREA as i32,
+        h: (fig_h - LINE_TOP_AREA - LINE_BOTTOM_AREA) as i32,
+        x: plot.x_range,
+        y: plot.y_range,
+        log_x: plot.log_x,
+    };
+    let clip = (f.x0, f.y0, f.w, f.h);
+    let (x1, y1) = (f.x0 + f.w, f.y0 + f.h);
+    // Curves in pixels, broken at non-finite points.
+    let pieces: Vec<Vec<Vec<(f64, f64)>>> = plot
+        .curves
+        .iter()
+        .map(|c| {
+            let mut out = vec![Vec::new()];
+            for (&x, &y) in c.xs.iter().zip(&c.ys) {
+                let ok = x.is_finite() && y.is_finite() && (!plot.log_x || x > 0.0);
+                if ok {
+                    out.last_mut().unwrap().push((f.fx(x), f.fy(y)));
+                } else if !out.last().unwrap().is_empty() {
+                    out.push(Vec::new());
+                }
+            }
+            out
+        })
+        .collect();
+
+    write_atomically(path, true, |tmp| {
+        let root = BitMapBackend::new(tmp, (fig_w, fig_h)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+
+        // Grid and ticks.
+        let xt = x_ticks(&f);
+        for (v, label) in &xt {
+            let x = f.fx(*v).round() as i32;
+            let x = x.clamp(f.x0, x1 - 1);
+            let major = !label.is_empty() || !plot.log_x;
+            if major {
+                root.draw(&PathElement::new(vec![(x, f.y0), (x, y1)], GRID_GREY))
+                    .map_err(plot_err)?;
+            }
+            let len = if major { 6 } else { 3 };
+            root.draw(&PathElement::new(vec![(x, y1), (x, y1 + len)], BLACK))
+                .map_err(plot_err)?;
+            if !label.is_empty() {
+                text(
+                    &root,
+                    label,
+                    TICK_PX,
+                    BLACK,
+                    (x, y1 + 13),
+                    HPos::Center,
+                    VPos::Top,
+                    false,
+                )?;
+            }
+        }
+        let target = ((f.h as f64) / 85.0).round().clamp(3.0, 10.0) as usize;
+        let (yt, ys) = nice_ticks(f.y[0], f.y[1], target);
+        let mut widest = 0;
+        for &v in &yt {
+            let y = (f.fy(v).round() as i32).clamp(f.y0, y1 - 1);
+            let colour = if v.abs() < 1e-9 * ys {
+                AXIS_GREY
+            } else {
+                GRID_GREY
+            };
+            root.draw(&PathElement::new(vec![(f.x0, y), (x1, y)], colour))
+                .map_err(plot_err)?;
+            root.draw(&PathElement::new(vec![(f.x0 - 7, y), (f.x0 - 1, y)], BLACK))
+                .map_err(plot_err)?;
+            let s = tick_label(v, ys);
+            widest = widest.max(text_width(&root, &s, TICK_PX)?);
+            text(
+                &root,
+                &s,
+                TICK_PX,
+                BLACK,
+                (f.x0 - 10, y),
+                HPos::Right,
+                VPos::Center,
+                false,
+            )?;
+        }
+
+        // Markers: dashed vertical lines.
+        let mut stroke = Stroke::new(clip);
+        let marker_x: Vec<f64> = plot
+            .markers
+            .iter()
+            .filter(|m| m.x.is_finite() && m.x >= f.x[0] && m.x <= f.x[1])
+            .map(|m| f.fx(m.x))
+            .collect();
+        for &x in &marker_x {
+            stroke.polyline(&[(x, f.y0 as f64), (x, y1 as f64)], 1.3, Some((6.0, 4.0)));
+        }
+        stroke.paint(&root, MARKER_GREY)?;
+
+        // Curves.
+        for (c, parts) in plot.curves.iter().zip(&pieces) {
+            let mut stroke = Stroke::new(clip);
+            for p in parts {
+                stroke.polyline(p, c.width, c.dashed.then_some((10.0, 6.0)));
+            }
+            stroke.paint(&root, RGBColor(c.colour.0, c.colour.1, c.colour.2))?;
+        }
+
+        // Marker labels in white boxes right of their line (left of it near
+        // the right edge): in the row just above the frame; a label that
+        // would overlap one already placed goes one row lower, inside the
+        // frame.
+        let (pad, th) = (5, (0.626 * LABEL_PX).round() as i32 + 10);
+        let mut placed: Vec<(i32, i32, i32)> = Vec::new(); // (left, right, row)
+        for (m, &x) in plot
+            .markers
+            .iter()
+            .filter(|m| m.x.is_finite() && m.x >= f.x[0] && m.x <= f.x[1])
+            .zip(&marker_x)
+        {
+            let tw = text_width(&root, &m.label, LABEL_PX)? + 2 * pad;
+            let x = x.round() as i32;
+            let left = if x + 4 + tw <= x1 { x + 4 } else { x - 4 - tw };
+            let right = left + tw;
+            let mut row = 0;
+            while placed
+                .iter()
+                .any(|&(l, r, rw)| rw == row && l < right + 4 && left < r + 4)
+            {
+                row += 1;
+            }
+            placed.push((left, right, row));
+            let top = if row == 0 {
+                f.y0 - 4 - th
+            } else {
+                f.y0 + 6 + (row - 1) * (th + 4)
+            };
+            if row == 0 {
+                // the dashed line continues up to its label
+                aa_line(
+                    &root,
+                    (x as f64 + 0.5, (top + th) as f64),
+                    (x as f64 + 0.5, f.y0 as f64),
+                    MARKER_GREY,
+                    1.3,
+                )?;
+            }
+            root.draw(&Rectangle::new(
+                [(left, top), (right, top + th)],
+                WHITE.mix(0.9).filled(),
+            ))
+            .map_err(plot_err)?;
+            root.draw(&Rectangle::new(
+                [(left, top), (right, top + th)],
+                MARKER_GREY,
+            ))
+            .map_err(plot_err)?;
+            text(
+                &root,
+                &m.label,
+                LABEL_PX,
+                BLACK,
+                (left + tw / 2, top + th / 2),
+                HPos::Center,
+                VPos::Center,
+                false,
+            )?;
+        }
+
+        // Legend: one row above the plot, centred on it, never over a curve.
+        let entries: Vec<&Curve> = plot.curves.iter().filter(|c| !c.label.is_empty()).collect();
+        let (sample, gap) = (36, 30);
+        let mut widths = Vec::new();
+        for c in &entries {
+            widths.push(sample + 8 + text_width(&root, &c.label, LABEL_PX)?);
+        }
+        let total = widths.iter().sum::<i32>() + gap * (widths.len() as i32 - 1).max(0);
+        let mut lx = (f.x0 + x1) / 2 - total / 2;
+        let ly = LEGEND_Y;
+        for (c, w) in entries.iter().zip(&widths) {
+            let mut s = Stroke::new((lx - 4, ly - 8, sample + 8, 16));
+            s.polyline(
+                &[
+                    (lx as f64, ly as f64 + 0.5),
+                    ((lx + sample) as f64, ly as f64 + 0.5),
+                ],
+                c.width,
+                c.dashed.then_some((10.0, 6.0)),
+            );
+            s.paint(&root, RGBColor(c.colour.0, c.colour.1, c.colour.2))?;
+            text(
+                &root,
+                &c.label,
+                LABEL_PX,
+                BLACK,
+                (lx + sample + 8, ly),
+                HPos::Left,
+                VPos::Center,
+                false,
+            )?;
+            lx += w + gap;
+        }
+
+        // Frame, axis titles, title.
+        root.draw(&Rectangle::new([(f.x0 - 1, f.y0 - 1), (x1, y1)], BLACK))
+            .map_err(plot_err)?;
+        text(
+            &root,
+            &plot.x_label,
+            DESC_PX,
+            BLACK,
+            ((f.x0 + x1) / 2, y1 + 13 + TICK_PX as i32 + 16),
+            HPos::Center,
+            VPos::Top,
+            false,
+        )?;
+        text(
+            &root,
+            &plot.y_label,
+            DESC_PX,
+            BLACK,
+            (
+                f.x0 - 10 - widest - 12 - DESC_PX as i32 / 2,
+                (f.y0 + y1) / 2,
+            ),
+            HPos::Center,
+            VPos::Center,
+            true,
+        )?;
+        let cx = (f.x0 + x1) / 2;
+        text(
+            &root,
+            &plot.title,
+            TITLE_PX,
+            BLACK,
+            (cx, 26),
+            HPos::Center,
+            VPos::Center,
+            false,
+        )?;
+        if !plot.subtitle.is_empty() {
+            let room = (fig_w as i32 - 24) as f64;
+            let natural = layout(&plot.subtitle, LABEL_PX).1;
+            let px = (LABEL_PX * (room / natural).min(1.0)).max(10.0);
+            text(
+                &root,
+                &plot.subtitle,
+                px,
+                RGBColor(0x30, 0x30, 0x30),
+                ((fig_w as i32) / 2, 58),
+                HPos::Center,
+                VPos::Center,
+                false,
+            )?;
+        }
+        root.present().map_err(plot_err)?;
+        Ok(())
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1559,6 +2080,94 @@ mod tests {
         }
         assert!((g.sample(0.5, 0.5) - 0.0).abs() < 1e-12);
         assert!(g.sample(2.0, 0.5).is_nan());
+    }
+
+    #[test]
+    fn line_plot_png_has_expected_size_and_refuses_bad_ranges() {
+        let dir = test_dir("lines");
+        let xs: Vec<f64> = (0..200)
+            .map(|i| 10f64.powf(2.0 + 8.0 * i as f64 / 199.0))
+            .collect();
+        // a Debye relaxation from 1 to -0.5 at 1 MHz
+        let k = |f: f64| {
+            let w = f / 1e6;
+            (-0.5 + 1.5 / (1.0 + w * w), -1.5 * w / (1.0 + w * w))
+        };
+        let plot = LinePlot {
+            title: "Debye relaxation".into(),
+            subtitle: "K = -0.5 + 1.5 / (1 + j f / 1 MHz), a subtitle long enough that it has to be shrunk to fit the width of the picture".into(),
+            x_label: "frequency f [Hz]".into(),
+            y_label: "K".into(),
+            x_range: [1e2, 1e10],
+            y_range: [-0.75, 1.0],
+            log_x: true,
+            curves: vec![
+                Curve {
+                    label: "Re K".into(),
+                    xs: xs.clone(),
+                    ys: xs.iter().map(|&f| k(f).0).collect(),
+                    colour: (0x1f, 0x4e, 0xd6),
+                    width: 2.4,
+                    dashed: false,
+                },
+                Curve {
+                    label: "Im K".into(),
+                    xs: xs.clone(),
+                    ys: xs.iter().map(|&f| k(f).1).collect(),
+                    colour: (0xd6, 0x6a, 0x1f),
+                    width: 2.0,
+                    dashed: true,
+                },
+            ],
+            markers: vec![
+                VMarker {
+                    x: 1.414e6,
+                    label: "1.41 MHz".into(),
+                },
+                VMarker {
+                    x: 1.6e6,
+                    label: "1.6 MHz".into(),
+                },
+            ],
+        };
+        let path = dir.join("lines.png");
+        plot_lines(&path, &plot).unwrap();
+        assert_eq!(png_size(&path), LINE_FIGURE_SIZE);
+        keep(&path);
+        let bad = LinePlot {
+            x_range: [0.0, 1e10],
+            ..plot.clone()
+        };
+        let err = plot_lines(&dir.join("bad.png"), &bad).unwrap_err();
+        assert_eq!(err.kind(), io::ErrorKind::InvalidInput);
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn log_axis_ticks_are_decades() {
+        let f = LineFrame {
+            x0: 0,
+            y0: 0,
+            w: 800,
+            h: 400,
+            x: [1e2, 1e10],
+            y: [0.0, 1.0],
+            log_x: true,
+        };
+        let t = x_ticks(&f);
+        let labels: Vec<&str> = t
+            .iter()
+            .filter(|(_, l)| !l.is_empty())
+            .map(|(_, l)| l.as_str())
+            .collect();
+        assert_eq!(
+            labels,
+            ["10²", "10³", "10⁴", "10⁵", "10⁶", "10⁷", "10⁸", "10⁹", "10¹⁰"]
+        );
+        assert_eq!(t.len(), 8 * 9 + 1);
+        assert_eq!(superscript(-12), "⁻¹²");
+        assert!((f.fx(1e6) - 400.0).abs() < 1e-9);
     }
 
     #[test]

@@ -1,0 +1,1091 @@
+//! The electric force and torque on every particle, two ways (SPEC section 1):
+//!
+//! 1. Point dipole (PD): the dielectrophoretic force (paper eq. 9) from the particle-free
+//!    field at the centre, plus the dipole-dipole pair force (eq. 11, sign corrected).
+//! 2. Maxwell stress tensor (MST): sigma = eps0 eps_c (E E - |E|^2 I / 2) (eq. 15) integrated
+//!    over a sphere concentric with the particle, in the liquid (eqs. 16-17), with E from the
+//!    field computed with every particle present.
+//!
+//! Entry point: [`ElectricForces::new`] (the surface rule, built once) ->
+//! [`ElectricForces::compute`] (one [`ParticleForces`] per particle). The pieces
+//! ([`dep_force`], [`dipole_pair_force`], [`mst_on_sphere`]) are public for checks and for
+//! the AC/shell module, which supplies its own beta.
+//!
+//! SI units: forces in N, torques in N m, E in V/m; permittivities are relative and eps0
+//! enters here only.
+
+use crate::electrostatics::FieldSolution;
+use crate::fem::{self, Sphere};
+use std::f64::consts::PI;
+
+/// Vacuum permittivity [F/m] (CODATA 2018).
+pub const EPS0: f64 = 8.8541878128e-12;
+
+/// Error from a force evaluation (bad input, a surface leaving the box).
+#[derive(Debug, Clone)]
+pub struct ForceError(pub String);
+
+impl std::fmt::Display for ForceError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "electric force: {}", self.0)
+    }
+}
+
+impl std::error::Error for ForceError {}
+
+/// The DC (real-permittivity) Clausius-Mossotti factor (eps_p - eps_c) / (eps_p + 2 eps_c),
+/// eq. 10 without conductivities. Between -1/2 and 1 for positive permittivities.
+pub fn clausius_mossotti_dc(eps_p: f64, eps_c: f64) -> f64 {
+    (eps_p - eps_c) / (eps_p + 2.0 * eps_c)
+}
+
+/// A particle as the force module sees it: centre [m], radius [m] and its Clausius-Mossotti
+/// factor beta (from [`clausius_mossotti_dc`] here; AC and shelled particles supply theirs).
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct ForceParticle {
+    pub center: [f64; 3],
+    pub radius: f64,
+    pub beta: f64,
+}
+
+impl ForceParticle {
+    /// A homogeneous dielectric sphere in a liquid of relative permittivity `eps_c` (DC).
+    pub fn dc(s: &Sphere, eps_c: f64) -> Self {
+        ForceParticle {
+            center: s.center,
+            radius: s.radius,
+            beta: clausius_mossotti_dc(s.eps, eps_c),
+        }
+    }
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn norm(a: [f64; 3]) -> f64 {
+    dot(a, a).sqrt()
+}
+
+fn scale(s: f64, a: [f64; 3]) -> [f64; 3] {
+    [s * a[0], s * a[1], s * a[2]]
+}
+
+fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// Dielectrophoretic force of a point dipole, F = 2 pi eps0 eps_c a^3 beta grad|E|^2 (eq. 9),
+/// with grad|E|^2 [V^2/m^3] of the particle-free field at the centre.
+pub fn dep_force(eps_c: f64, radius: f64, beta: f64, grad_e2: [f64; 3]) -> [f64; 3] {
+    scale(2.0 * PI * EPS0 * eps_c * radius.powi(3) * beta, grad_e2)
+}
+
+/// Induced dipole moment p = 4 pi eps0 eps_c beta a^3 E [C m] of a sphere in the local
+/// particle-free field E.
+pub fn dipole_moment(eps_c: f64, radius: f64, beta: f64, e: [f64; 3]) -> [f64; 3] {
+    scale(4.0 * PI * EPS0 * eps_c * beta * radius.powi(3), e)
+}
+
+/// Force on dipole `p_j` at `x_j` due to dipole `p_i` at `x_i` in a liquid of relative
+/// permittivity `eps_c`:
+/// F = 3 / (4 pi eps0 eps_c r^4) [(p_i.p_j) r^ + (p_i.r^) p_j + (p_j.r^) p_i - 5 (p_i.r^)(p_j.r^) r^],
+/// r^ the unit vector from i to j; the force on i is minus this one.
+///
+/// Why not eq. 11 as printed: with r_ij from i to j it is this expression with the opposite
+/// sign read as the force on i, so two equal spheres in line with the field would repel
+/// (SPEC section 1). Here in line gives -2 * 12 pi eps0 eps_c beta^2 a^6 E^2 / r^4 along r^
+/// (attraction) and side by side +12 pi eps0 eps_c beta^2 a^6 E^2 / r^4 (repulsion), the PD
+/// columns of SPEC section 5.
+pub fn dipole_pair_force(
+    eps_c: f64,
+    p_i: [f64; 3],
+    x_i: [f64; 3],
+    p_j: [f64; 3],
+    x_j: [f64; 3],
+) -> [f64; 3] {
+    let d = sub(x_j, x_i);
+    let r = norm(d);
+    let n = scale(1.0 / r, d);
+    let (pi_n, pj_n) = (dot(p_i, n), dot(p_j, n));
+    let c = 3.0 / (4.0 * PI * EPS0 * eps_c * r.powi(4));
+    let mut f = [0.0; 3];
+    for k in 0..3 {
+        f[k] =
+            c * (dot(p_i, p_j) * n[k] + pi_n * p_j[k] + pj_n * p_i[k] - 5.0 * pi_n * pj_n * n[k]);
+    }
+    f
+}
+
+/// A quadrature rule on the unit sphere: directions and weights (summing to 4 pi).
+#[derive(Clone, Debug)]
+pub struct SphereRule {
+    pub directions: Vec<[f64; 3]>,
+    pub weights: Vec<f64>,
+}
+
+impl SphereRule {
+    /// Product rule: `n` Gauss-Legendre points in cos(theta) times `2n` equally spaced
+    /// angles in phi (the trapezoid rule, exact for trigonometric polynomials of degree
+    /// below 2n). Exact for every spherical harmonic of degree <= 2n - 1.
+    ///
+    /// Why this rule rather than Lebedev: it is exact to a known degree for any `n`, is
+    /// generated in a few lines (no tables to transcribe) and its error on the piecewise
+    /// polynomial stress of a P2 field is governed by the element kinks, not by the degree,
+    /// where Lebedev's ~1.5x fewer points per degree buys nothing (measured: the force changes
+    /// by far less than its discretisation error between n = 8 and n = 16).
+    pub fn gauss_product(n: usize) -> Result<Self, ForceError> {
+        if !(2..=128).contains(&n) {
+            return Err(ForceError(format!(
+                "sphere rule: {n} Gauss points in cos(theta): allowed 2..=128"
+            )));
+        }
+        let gl = fem::gauss_legendre_01(n);
+        let m = 2 * n;
+        let mut directions = Vec::with_capacity(n * m);
+        let mut weights = Vec::with_capacity(n * m);
+        for &(t, w) in &gl {
+            let ct = 2.0 * t - 1.0;
+            let st = (1.0 - ct * ct).max(0.0).sqrt();
+            for j in 0..m {
+                // Half-step offset: no point lies on the mirror planes of the mesh by design.
+                let ph = 2.0 * PI * (j as f64 + 0.5) / m as f64;
+                directions.push([st * ph.cos(), st * ph.sin(), ct]);
+                weights.push(2.0 * w * 2.0 * PI / m as f64);
+            }
+        }
+        Ok(SphereRule {
+            directions,
+            weights,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.weights.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.weights.is_empty()
+    }
+}
+
+/// Which discrete E the stress is built from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub enum FieldSample {
+    /// The recovered continuous P2 field (nodal averages of the element gradients).
+    Recovered,
+    /// The raw element gradient -grad phi_h (discontinuous, not averaged across the particle
+    /// interface, but one order less accurate).
+    Raw,
+}
+
+/// Options of the MST integral.
+#[derive(Clone, Debug)]
+pub struct MstOptions {
+    /// Gauss-Legendre points in cos(theta) of the product rule ([`SphereRule::gauss_product`]).
+    pub rule_points: usize,
+    /// Integration radius R = a + `clearance_fraction` * c, with c the clearance of
+    /// [`mst_radius`]; 1 puts the surface half-way to the nearest other surface.
+    pub clearance_fraction: f64,
+    pub sample: FieldSample,
+}
+
+impl Default for MstOptions {
+    fn default() -> Self {
+        MstOptions {
+            rule_points: 12,
+            clearance_fraction: 1.0,
+            sample: FieldSample::Recovered,
+        }
+    }
+}
+
+/// The clearance c of particle `i`: the smallest of half the gap to the nearest other
+/// particle surface, half the distance to the nearest wall, and the radius (beyond 2a the
+/// surface gains nothing and the rule would sample the field more coarsely).
+pub fn clearance(particles: &[ForceParticle], i: usize, size: [f64; 3]) -> f64 {
+    let p = &particles[i];
+    let mut c = p.radius;
+    for k in 0..3 {
+        c = c.min(0.5 * (p.center[k] - p.radius));
+        c = c.min(0.5 * (size[k] - p.center[k] - p.radius));
+    }
+    for (j, q) in particles.iter().enumerate() {
+        if j != i {
+            c = c.min(0.5 * (norm(sub(q.center, p.center)) - p.radius - q.radius));
+        }
+    }
+    c
+}
+
+/// The integration radius of particle `i`: a + fraction * clearance.
+pub fn mst_radius(particles: &[ForceParticle], i: usize, size: [f64; 3], fraction: f64) -> f64 {
+    particles[i].radius + fraction * clearance(particles, i, size)
+}
+
+/// E at a point, `None` outside the box. One point location and one P2 interpolation of the
+/// three nodal components (recovered), or the element gradient (raw).
+fn sample_e(field: &FieldSolution, x: [f64; 3], how: FieldSample) -> Option<[f64; 3]> {
+    match how {
+        FieldSample::Raw => field.raw_e(x),
+        FieldSample::Recovered => {
+            let loc = field.mesh.locate(x)?;
+            let nodes = field.mesh.tet_nodes(loc.cell, loc.tet);
+            let w = fem::p2_values(loc.bary);
+            let mut e = [0.0; 3];
+            for a in 0..10 {
+                let en = field.e[nodes[a]];
+                for k in 0..3 {
+                    e[k] += w[a] * en[k];
+                }
+            }
+            Some(e)
+        }
+    }
+}
+
+/// Force [N] and torque about the centre [N m] from the Maxwell stress of `field` (relative
+/// liquid permittivity `eps_c`) integrated over the sphere of radius `r` around `center`:
+/// F = int sigma.n dS (eq. 16), T = int (x - x_c) x (sigma.n) dS (eq. 17), with
+/// sigma.n = eps0 eps_c (E (E.n) - |E|^2 n / 2). On a sphere x - x_c = r n, so the torque
+/// density is r eps0 eps_c (E.n) (n x E).
+pub fn mst_on_sphere(
+    field: &FieldSolution,
+    eps_c: f64,
+    center: [f64; 3],
+    r: f64,
+    rule: &SphereRule,
+    how: FieldSample,
+) -> Result<([f64; 3], [f64; 3]), ForceError> {
+    let mut f = [0.0; 3];
+    let mut t = [0.0; 3];
+    for (n, &w) in rule.directions.iter().zip(&rule.weights) {
+        let x = add(center, scale(r, *n));
+        let e = sample_e(field, x, how).ok_or_else(|| {
+            ForceError(format!(
+                "MST surface point ({:.4e}, {:.4e}, {:.4e}) m lies outside the box \
+                 (sphere of radius {r:.4e} m around ({:.4e}, {:.4e}, {:.4e}) m)",
+                x[0], x[1], x[2], center[0], center[1], center[2]
+            ))
+        })?;
+        let en = dot(e, *n);
+        let e2 = dot(e, e);
+        let ws = w * r * r;
+        for k in 0..3 {
+            f[k] += ws * (e[k] * en - 0.5 * e2 * n[k]);
+        }
+        let tn = cross(*n, e);
+        for k in 0..3 {
+            t[k] += ws * r * en * tn[k];
+        }
+    }
+    let c = EPS0 * eps_c;
+    Ok((scale(c, f), scale(c, t)))
+}
+
+/// The electric force on one particle, both ways, with the indicators of the PD model's
+/// validity. SI: N, N m, m.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ParticleForces {
+    pub force_mst: [f64; 3],
+    pub torque_mst: [f64; 3],
+    /// `force_pd_dep + force_pd_pair`.
+    pub force_pd: [f64; 3],
+    pub force_pd_dep: [f64; 3],
+    pub force_pd_pair: [f64; 3],
+    /// Radius of the MST surface [m].
+    pub mst_radius: f64,
+    /// a / l with l = |E| / |grad|E|| of the particle-free field at the centre: the PD model
+    /// assumes the field varies little over the particle (a / l << 1). `None` where |E| = 0
+    /// and grad|E|^2 is not (l = 0: PD is meaningless there).
+    pub pd_size_ratio: Option<f64>,
+    /// Gap to the nearest other particle surface in radii of this particle, (d - a_i - a_j)
+    /// / a_i: PD (eq. 11) assumes gaps large against the radius. `None` for a lone particle.
+    pub gap_nearest_radii: Option<f64>,
+}
+
+/// The electric-force stage of a time step: the surface rule is built once.
+#[derive(Clone, Debug)]
+pub struct ElectricForces {
+    pub options: MstOptions,
+    rule: SphereRule,
+}
+
+impl ElectricForces {
+    pub fn new(options: MstOptions) -> Result<Self, ForceError> {
+        if !(options.clearance_fraction > 0.0 && options.clearance_fraction <= 1.0) {
+            return Err(ForceError(format!(
+                "MST clearance fraction {}: allowed (0, 1]",
+                options.clearance_fraction
+            )));
+        }
+        let rule = SphereRule::gauss_product(options.rule_points)?;
+        Ok(ElectricForces { options, rule })
+    }
+
+    pub fn rule(&self) -> &SphereRule {
+        &self.rule
+    }
+
+    /// MST and PD forces on every particle. `with_particles`: the field solved with all
+    /// `particles` present (MST); `particle_free`: the field of the same device without them
+    /// (PD: E and grad|E|^2 at the centres). `eps_c`: the liquid's relative permittivity.
+    pub fn compute(
+        &self,
+        particles: &[ForceParticle],
+        with_particles: &FieldSolution,
+        particle_free: &FieldSolution,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
+        if !(eps_c.is_finite() && eps_c > 0.0) {
+            return Err(ForceError(format!(
+                "liquid permittivity {eps_c}: must be a finite number > 0"
+            )));
+        }
+        let size = with_particles.mesh.size();
+        for (i, p) in particles.iter().enumerate() {
+            if !(p.radius.is_finite() && p.radius > 0.0 && p.beta.is_finite()) {
+                return Err(ForceError(format!(
+                    "particle {i}: radius {} m, beta {}: radius must be > 0 and both finite",
+                    p.radius, p.beta
+                )));
+            }
+            if clearance(particles, i, size) <= 0.0 {
+                return Err(ForceError(format!(
+                    "particle {i} at ({:.4e}, {:.4e}, {:.4e}) m, radius {:.4e} m touches or \
+                     overlaps another particle or a wall: no MST surface fits",
+                    p.center[0], p.center[1], p.center[2], p.radius
+                )));
+            }
+        }
+        let free: Vec<_> = particles
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                particle_free.at(p.center).ok_or_else(|| {
+                    ForceError(format!(
+                        "particle {i}: centre outside the particle-free field's box"
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        let moments: Vec<[f64; 3]> = particles
+            .iter()
+            .zip(&free)
+            .map(|(p, f)| dipole_moment(eps_c, p.radius, p.beta, f.e))
+            .collect();
+        let mut out = Vec::with_capacity(particles.len());
+        for (i, p) in particles.iter().enumerate() {
+            let r = mst_radius(particles, i, size, self.options.clearance_fraction);
+            let (force_mst, torque_mst) = mst_on_sphere(
+                with_particles,
+                eps_c,
+                p.center,
+                r,
+                &self.rule,
+                self.options.sample,
+            )?;
+            let dep = dep_force(eps_c, p.radius, p.beta, free[i].grad_e2);
+            let mut pair = [0.0; 3];
+            let mut gap: Option<f64> = None;
+            for (j, q) in particles.iter().enumerate() {
+                if j == i {
+                    continue;
+                }
+                pair = add(
+                    pair,
+                    dipole_pair_force(eps_c, moments[j], q.center, moments[i], p.center),
+                );
+                let g = (norm(sub(q.center, p.center)) - p.radius - q.radius) / p.radius;
+                gap = Some(gap.map_or(g, |h| h.min(g)));
+            }
+            let e2 = dot(free[i].e, free[i].e);
+            let g2 = norm(free[i].grad_e2);
+            // l = |E| / |grad|E|| = 2 |E|^2 / |grad|E|^2|.
+            let ratio = p.radius * g2 / (2.0 * e2);
+            out.push(ParticleForces {
+                force_mst,
+                torque_mst,
+                force_pd: add(dep, pair),
+                force_pd_dep: dep,
+                force_pd_pair: pair,
+                mst_radius: r,
+                pd_size_ratio: if g2 == 0.0 {
+                    Some(0.0)
+                } else if ratio.is_finite() {
+                    Some(ratio)
+                } else {
+                    None
+                },
+                gap_nearest_radii: gap,
+            });
+        }
+        Ok(out)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Verification cases (SPEC section 5): exact references, run by the unit tests (cheap sizes)
+// and by `depsim validate` (the full tables).
+
+use crate::electrostatics::{ElectrodePatch, Electrostatics, PotentialOptions};
+use crate::mesh::Mesh;
+use crate::scenario::Wall;
+use crate::verification::Check;
+
+/// Every wall an electrode carrying `phi(x)` at its nodes (exact boundary data).
+fn exact_box(
+    size: [f64; 3],
+    cells: [usize; 3],
+    eps_c: f64,
+    spheres: &[Sphere],
+    phi: &dyn Fn([f64; 3]) -> f64,
+) -> Result<Electrostatics, ForceError> {
+    let electrodes: Vec<ElectrodePatch> = Wall::ALL
+        .iter()
+        .map(|&w| {
+            let mut extent = [[0.0, size[0]], [0.0, size[1]], [0.0, size[2]]];
+            let k = w.axis();
+            extent[k] = if w.is_upper() {
+                [size[k], size[k]]
+            } else {
+                [0.0, 0.0]
+            };
+            ElectrodePatch {
+                wall: w,
+                extent,
+                voltage: f64::NAN,
+            }
+        })
+        .collect();
+    let opts = PotentialOptions {
+        rtol: 1e-10,
+        ..Default::default()
+    };
+    let mut es = Electrostatics::new_with_dirichlet(
+        Mesh::uniform(size, cells),
+        eps_c,
+        &electrodes,
+        phi,
+        spheres,
+        opts,
+    )
+    .map_err(|e| ForceError(e.to_string()))?;
+    es.solve(false).map_err(|e| ForceError(e.to_string()))?;
+    Ok(es)
+}
+
+/// The field of the linear-field case at the centre: E = E0 + Q (x - x_c), Q symmetric and
+/// traceless (so phi0 = -(E0.x + x.Q.x/2) is harmonic). |Q| a ~ 0.4 |E0|: the force is a
+/// sizeable fraction of the stresses that cancel in the surface integral.
+const LIN_E0: [f64; 3] = [0.2, -0.1, 1.0];
+const LIN_Q: [[f64; 3]; 3] = [[-0.6, 0.45, 0.0], [0.45, -0.9, 0.3], [0.0, 0.3, 1.5]];
+
+/// One solve of a sphere (a = 0.2, centre of the unit cube, n^3 cells) in the linear field
+/// E = E0 + q Q (x - x_c) (q = 0: uniform), with the exact unbounded-medium potential imposed
+/// on the whole box, so only the discretisation error remains. Outside the sphere, with
+/// d = x - x_c, r = |d|, the l = 1 and l = 2 responses are
+/// phi = -(E0.d)(1 - beta a^3 / r^3) - (d.Q.d / 2)(1 - gamma2 a^5 / r^5),
+/// beta = (eps_p - eps_c)/(eps_p + 2 eps_c), gamma2 = 2 (eps_p - eps_c)/(2 eps_p + 3 eps_c)
+/// (the standard l-pole factor l (eps_p - eps_c)/(l eps_p + (l+1) eps_c)). Only the dipole
+/// feels grad E, so the exact force is the PD one, 2 pi eps0 eps_c a^3 beta grad|E|^2 with
+/// grad|E|^2 = 2 Q E0 (SPEC section 5). Returns the solved problem and the exact force.
+pub fn linear_field_problem(
+    n: usize,
+    eps_p: f64,
+    eps_c: f64,
+    q: f64,
+) -> Result<(Electrostatics, ForceParticle, [f64; 3]), ForceError> {
+    let a = 0.2;
+    let c = [0.5, 0.5, 0.5];
+    let beta = clausius_mossotti_dc(eps_p, eps_c);
+    let gamma2 = 2.0 * (eps_p - eps_c) / (2.0 * eps_p + 3.0 * eps_c);
+    let qm = LIN_Q.map(|row| row.map(|v| q * v));
+    let phi = move |x: [f64; 3]| {
+        let d = sub(x, c);
+        let r = norm(d);
+        let qd = [dot(qm[0], d), dot(qm[1], d), dot(qm[2], d)];
+        -dot(LIN_E0, d) * (1.0 - beta * (a / r).powi(3))
+            - 0.5 * dot(d, qd) * (1.0 - gamma2 * (a / r).powi(5))
+    };
+    let sphere = Sphere {
+        center: c,
+        radius: a,
+        eps: eps_p,
+    };
+    let es = exact_box([1.0; 3], [n; 3], eps_c, &[sphere], &phi)?;
+    let qe = [dot(qm[0], LIN_E0), dot(qm[1], LIN_E0), dot(qm[2], LIN_E0)];
+    let exact = dep_force(eps_c, a, beta, scale(2.0, qe));
+    Ok((es, ForceParticle::dc(&sphere, eps_c), exact))
+}
+
+/// The particle-free field of the linear-field case (P2 reproduces it exactly).
+fn linear_field_free(n: usize, eps_c: f64, q: f64) -> Result<Electrostatics, ForceError> {
+    let c = [0.5, 0.5, 0.5];
+    let qm = LIN_Q.map(|row| row.map(|v| q * v));
+    let phi = move |x: [f64; 3]| {
+        let d = sub(x, c);
+        let qd = [dot(qm[0], d), dot(qm[1], d), dot(qm[2], d)];
+        -dot(LIN_E0, d) - 0.5 * dot(d, qd)
+    };
+    exact_box([1.0; 3], [n; 3], eps_c, &[], &phi)
+}
+
+/// |a - b| / |b|.
+fn rel_err(a: [f64; 3], b: [f64; 3]) -> f64 {
+    norm(sub(a, b)) / norm(b)
+}
+
+/// Sphere in a linear field (eps_p = 4, eps_c = 2) on 16^3, 24^3, 32^3 cells (a/h = 3.2,
+/// 4.8, 6.4): MST force against the exact 2 pi eps0 eps_c a^3 beta grad|E|^2 (within 2 %), the
+/// error falling under refinement, and the PD force (exact particle-free field) equal to it.
+pub fn check_linear_field() -> Vec<Check> {
+    let case =
+        "sphere (eps_p/eps_c = 4/2, a = 0.2 L) in a linear field, exact potential on the box";
+    let mut out = vec![];
+    let mut errs = vec![];
+    let forces = match ElectricForces::new(MstOptions::default()) {
+        Ok(f) => f,
+        Err(e) => return vec![failed(case, &e.to_string())],
+    };
+    for n in [16usize, 24, 32] {
+        let run = || -> Result<(ParticleForces, [f64; 3]), ForceError> {
+            let (es, p, exact) = linear_field_problem(n, 4.0, 2.0, 1.0)?;
+            let free = linear_field_free(n, 2.0, 1.0)?;
+            let r = forces.compute(&[p], &es.field(), &free.field(), 2.0)?;
+            Ok((r[0].clone(), exact))
+        };
+        match run() {
+            Ok((r, exact)) => {
+                let ah = 0.2 * n as f64;
+                let e = rel_err(r.force_mst, exact);
+                errs.push((ah, e));
+                out.push(Check::at_most(
+                    case,
+                    &format!("|F_MST| [N] at a/h = {ah:.1} (vector error / |F|)"),
+                    norm(r.force_mst),
+                    norm(exact),
+                    "relative error (vector)",
+                    e,
+                    0.02,
+                ));
+                let epd = rel_err(r.force_pd, exact);
+                out.push(Check::at_most(
+                    case,
+                    &format!("|F_PD| [N] at a/h = {ah:.1}"),
+                    norm(r.force_pd),
+                    norm(exact),
+                    "relative error (vector)",
+                    epd,
+                    1e-6,
+                ));
+            }
+            Err(e) => out.push(failed(case, &e.to_string())),
+        }
+    }
+    if errs.len() == 3 {
+        out.push(Check::at_most(
+            case,
+            &format!(
+                "MST error at a/h = {:.1} / at a/h = {:.1} (falls under refinement)",
+                errs[2].0, errs[0].0
+            ),
+            errs[2].1 / errs[0].1,
+            0.0,
+            "ratio",
+            errs[2].1 / errs[0].1,
+            0.9,
+        ));
+    }
+    out
+}
+
+fn failed(case: &str, msg: &str) -> Check {
+    Check {
+        case: case.into(),
+        quantity: format!("could not run: {msg}"),
+        computed: f64::NAN,
+        reference: f64::NAN,
+        measure: "-".into(),
+        error: f64::NAN,
+        tolerance: "-".into(),
+        pass: false,
+    }
+}
+
+/// Exact force on sphere 2 of two equal spheres in a uniform field (SPEC section 5: multipole
+/// re-expansion to order 120), radial component in eps0 eps_c a^2 E0^2:
+/// (eps_p/eps_c, gap/a, parallel, perpendicular).
+pub const PAIR_TABLE: [(f64, f64, f64, f64); 4] = [
+    (4.0, 0.5, -0.61619, 0.21179),
+    (4.0, 1.0, -0.26044, 0.10951),
+    (0.2, 0.5, -0.21428, 0.14304),
+    (0.2, 1.0, -0.11322, 0.064647),
+];
+
+/// What one pair solve gives, radial components (along the line from sphere 1 to sphere 2)
+/// in eps0 eps_c a^2 E0^2.
+#[derive(Clone, Debug)]
+pub struct PairResult {
+    pub mst_on_2: f64,
+    pub mst_on_1: f64,
+    pub pd_on_2: f64,
+    /// The largest non-radial MST component on sphere 2, same units.
+    pub transverse: f64,
+    pub torque_2: f64,
+}
+
+/// Two equal spheres (a = 1, eps_c = 1, E0 = 1 along z) at the centre of a cube of side
+/// `box_over_a` radii with `cells_per_radius` cells per radius, the line of centres along z
+/// (`parallel`) or x. The box walls carry phi = -E0 z plus each sphere's own dipole response
+/// beta a^3 E0 (z - z_i)/|x - x_i|^3: then the box's images come only from the mutual
+/// polarisation (measured with two box sizes in [`check_pair_table`]).
+pub fn pair_in_uniform_field(
+    eps_ratio: f64,
+    gap_over_a: f64,
+    parallel: bool,
+    cells_per_radius: usize,
+    box_over_a: usize,
+    options: &MstOptions,
+) -> Result<PairResult, ForceError> {
+    let a = 1.0;
+    let l = box_over_a as f64 * a;
+    let n = box_over_a * cells_per_radius;
+    let d = 2.0 * a + gap_over_a * a;
+    let axis = if parallel { 2 } else { 0 };
+    let mut c1 = [0.5 * l; 3];
+    let mut c2 = [0.5 * l; 3];
+    c1[axis] -= 0.5 * d;
+    c2[axis] += 0.5 * d;
+    let beta = clausius_mossotti_dc(eps_ratio, 1.0);
+    let phi = move |x: [f64; 3]| {
+        let mut v = -x[2];
+        for c in [c1, c2] {
+            let r = norm(sub(x, c));
+            v += beta * a.powi(3) * (x[2] - c[2]) / r.powi(3);
+        }
+        v
+    };
+    let spheres: Vec<Sphere> = [c1, c2]
+        .iter()
+        .map(|&center| Sphere {
+            center,
+            radius: a,
+            eps: eps_ratio,
+        })
+        .collect();
+    let es = exact_box([l; 3], [n; 3], 1.0, &spheres, &phi)?;
+    let free = exact_box([l; 3], [n; 3], 1.0, &[], &|x| -x[2])?;
+    let particles: Vec<ForceParticle> = spheres.iter().map(|s| ForceParticle::dc(s, 1.0)).collect();
+    let forces = ElectricForces::new(options.clone())?;
+    let r = forces.compute(&particles, &es.field(), &free.field(), 1.0)?;
+    let u = 1.0 / EPS0;
+    let t = (0..3)
+        .filter(|&k| k != axis)
+        .map(|k| r[1].force_mst[k].abs() * u)
+        .fold(0.0, f64::max);
+    Ok(PairResult {
+        mst_on_2: r[1].force_mst[axis] * u,
+        mst_on_1: r[0].force_mst[axis] * u,
+        pd_on_2: r[1].force_pd[axis] * u,
+        transverse: t,
+        torque_2: norm(r[1].torque_mst) * u,
+    })
+}
+
+/// The pair table of SPEC section 5 at a/h = 4, box 8 radii, with the box error estimated
+/// against a box of 12 radii for one configuration; PD against eq. 11 (exact).
+pub fn check_pair_table() -> Vec<Check> {
+    let mut out = vec![];
+    let opts = MstOptions::default();
+    for &(ratio, gap, fpar, fperp) in &PAIR_TABLE {
+        for (parallel, exact) in [(true, fpar), (false, fperp)] {
+            let case = format!(
+                "two equal spheres in a uniform field, eps_p/eps_c = {ratio}, gap = {gap} a, {}, a/h = 4, box 8a",
+                if parallel { "in line" } else { "side by side" }
+            );
+            match pair_in_uniform_field(ratio, gap, parallel, 4, 8, &opts) {
+                Ok(r) => {
+                    let beta = clausius_mossotti_dc(ratio, 1.0);
+                    let d: f64 = 2.0 + gap;
+                    let pd =
+                        12.0 * PI * beta * beta / d.powi(4) * if parallel { -2.0 } else { 1.0 };
+                    out.push(Check::at_most(
+                        &case,
+                        "radial MST force on sphere 2 [eps0 eps_c a^2 E0^2]",
+                        r.mst_on_2,
+                        exact,
+                        "relative error",
+                        ((r.mst_on_2 - exact) / exact).abs(),
+                        0.05,
+                    ));
+                    out.push(Check::at_most(
+                        &case,
+                        "MST force on sphere 1 + on sphere 2 (equal and opposite), / |exact|",
+                        r.mst_on_1 + r.mst_on_2,
+                        0.0,
+                        "value",
+                        ((r.mst_on_1 + r.mst_on_2) / exact).abs(),
+                        0.05,
+                    ));
+                    // Exact up to the CG tolerance of the particle-free solve (rtol 1e-10).
+                    out.push(Check::at_most(
+                        &case,
+                        "radial PD force on sphere 2 vs eq. 11",
+                        r.pd_on_2,
+                        pd,
+                        "relative error",
+                        ((r.pd_on_2 - pd) / pd).abs(),
+                        1e-6,
+                    ));
+                }
+                Err(e) => out.push(failed(&case, &e.to_string())),
+            }
+        }
+    }
+    // Convergence of the hardest entries: eps_p/eps_c = 4, gap = a, at a/h = 6.
+    for (parallel, exact) in [(true, PAIR_TABLE[1].2), (false, PAIR_TABLE[1].3)] {
+        let case = format!(
+            "two equal spheres in a uniform field, eps_p/eps_c = 4, gap = 1 a, {}, a/h = 6, box 8a",
+            if parallel { "in line" } else { "side by side" }
+        );
+        match pair_in_uniform_field(4.0, 1.0, parallel, 6, 8, &opts) {
+            Ok(r) => out.push(Check::at_most(
+                &case,
+                "radial MST force on sphere 2 [eps0 eps_c a^2 E0^2]",
+                r.mst_on_2,
+                exact,
+                "relative error",
+                ((r.mst_on_2 - exact) / exact).abs(),
+                0.05,
+            )),
+            Err(e) => out.push(failed(&case, &e.to_string())),
+        }
+    }
+    // Box error: the same configuration in a box of 12 radii (the MST radius, a + gap/2, is
+    // the same in both boxes).
+    let case = "two equal spheres, eps_p/eps_c = 4, gap = 1 a, in line, a/h = 4: box error";
+    match (
+        pair_in_uniform_field(4.0, 1.0, true, 4, 8, &opts),
+        pair_in_uniform_field(4.0, 1.0, true, 4, 12, &opts),
+    ) {
+        (Ok(b8), Ok(b12)) => out.push(Check::at_most(
+            case,
+            "radial MST force on sphere 2, box 8a vs box 12a",
+            b8.mst_on_2,
+            b12.mst_on_2,
+            "relative difference",
+            ((b8.mst_on_2 - b12.mst_on_2) / b12.mst_on_2).abs(),
+            0.01,
+        )),
+        (Err(e), _) | (_, Err(e)) => out.push(failed(case, &e.to_string())),
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// SPEC section 5's PD columns in units eps0 eps_c = 1 (scaled back from SI).
+    fn pd_pair(beta: f64, a: f64, d: f64, e0: f64, parallel: bool) -> [f64; 3] {
+        let e = [0.0, 0.0, e0];
+        let p = dipole_moment(1.0, a, beta, e);
+        let x1 = [0.0; 3];
+        let x2 = if parallel {
+            [0.0, 0.0, d]
+        } else {
+            [d, 0.0, 0.0]
+        };
+        scale(1.0 / EPS0, dipole_pair_force(1.0, p, x1, p, x2))
+    }
+
+    #[test]
+    fn in_line_pair_attracts_side_by_side_repels_with_spec_pd_values() {
+        let (beta, a, d, e0): (f64, f64, f64, f64) = (0.5, 1.3, 3.1, 0.7);
+        let scale_pd = 12.0 * PI * beta * beta * a.powi(6) * e0 * e0 / d.powi(4);
+        let f = pd_pair(beta, a, d, e0, true);
+        assert!(f[2] < 0.0, "in line: force on 2 points towards 1");
+        assert!((f[2] / (-2.0 * scale_pd) - 1.0).abs() < 1e-12, "{f:?}");
+        assert!(f[0].abs() + f[1].abs() < 1e-12 * scale_pd);
+        let f = pd_pair(beta, a, d, e0, false);
+        assert!(f[0] > 0.0, "side by side: force on 2 points away from 1");
+        assert!((f[0] / scale_pd - 1.0).abs() < 1e-12);
+        assert!(f[1].abs() + f[2].abs() < 1e-12 * scale_pd);
+    }
+
+    #[test]
+    fn pair_forces_are_equal_and_opposite_for_unequal_spheres_in_any_field() {
+        let (x1, x2) = ([0.1, -0.2, 0.3], [1.7, 0.4, -0.9]);
+        let p1 = dipole_moment(2.5, 0.3, 0.7, [0.3, -1.2, 0.8]);
+        let p2 = dipole_moment(2.5, 0.5, -0.4, [1.1, 0.2, -0.5]);
+        let f2 = dipole_pair_force(2.5, p1, x1, p2, x2);
+        let f1 = dipole_pair_force(2.5, p2, x2, p1, x1);
+        let m = norm(f2);
+        assert!(m > 0.0);
+        for k in 0..3 {
+            assert!((f1[k] + f2[k]).abs() < 1e-12 * m);
+        }
+    }
+
+    #[test]
+    fn compute_reports_pd_parts_and_validity_indicators() {
+        // Uniform particle-free field on a small box: no DEP force; the pair force is eq. 11.
+        let free = exact_box([4.0; 3], [4; 3], 1.0, &[], &|x| -x[2]).unwrap();
+        let f = free.field();
+        let ps = [
+            ForceParticle {
+                center: [2.0, 2.0, 1.4],
+                radius: 0.3,
+                beta: 0.5,
+            },
+            ForceParticle {
+                center: [2.0, 2.0, 2.6],
+                radius: 0.3,
+                beta: 0.5,
+            },
+        ];
+        let forces = ElectricForces::new(MstOptions::default()).unwrap();
+        let r = forces.compute(&ps, &f, &f, 1.0).unwrap();
+        let expect = pd_pair(0.5, 0.3, 1.2, 1.0, true);
+        assert!(norm(r[1].force_pd_dep) < 1e-9 * norm(r[1].force_pd_pair));
+        assert!((r[1].force_pd[2] / EPS0 / expect[2] - 1.0).abs() < 1e-9);
+        assert!((r[0].force_pd[2] + r[1].force_pd[2]).abs() < 1e-9 * r[1].force_pd[2].abs());
+        assert!((r[1].gap_nearest_radii.unwrap() - 2.0).abs() < 1e-12);
+        assert!(r[1].pd_size_ratio.unwrap() < 1e-6);
+        // MST radius: half-way to the other surface (gap 0.6, so a + 0.3).
+        assert!((r[1].mst_radius - 0.6).abs() < 1e-12);
+        let j = serde_json::to_string(&r[0]).unwrap();
+        assert!(j.contains("force_mst") && j.contains("gap_nearest_radii"));
+        // Overlapping particles are refused with a message, not a panic.
+        let bad = [
+            ps[0],
+            ForceParticle {
+                center: [2.0, 2.0, 1.6],
+                ..ps[1]
+            },
+        ];
+        assert!(forces.compute(&bad, &f, &f, 1.0).is_err());
+    }
+
+    #[test]
+    fn gauss_product_rule_integrates_spherical_harmonics_to_its_degree() {
+        let r = SphereRule::gauss_product(4).unwrap();
+        let integral = |f: &dyn Fn([f64; 3]) -> f64| -> f64 {
+            r.directions
+                .iter()
+                .zip(&r.weights)
+                .map(|(n, w)| w * f(*n))
+                .sum()
+        };
+        assert!((integral(&|_| 1.0) - 4.0 * PI).abs() < 1e-12);
+        // x^2 y^2 z^2 (degree 6): 4 pi / 105; x^7 y (degree 8 > 7, odd: still 0 by symmetry).
+        let v = integral(&|n| (n[0] * n[1] * n[2]).powi(2));
+        assert!((v - 4.0 * PI / 105.0).abs() < 1e-12, "{v}");
+        assert!((integral(&|n| n[0].powi(4) * n[2].powi(2)) - 4.0 * PI / 35.0).abs() < 1e-12);
+        assert!(SphereRule::gauss_product(1).is_err());
+    }
+
+    #[test]
+    fn sphere_in_linear_field_mst_equals_exact_dep_force_independent_of_surface() {
+        // a/h = 3.2, the coarsest mesh of check_linear_field. Measured there (vector error):
+        // default (12 points, R = 1.75 a) 1.6 %; the four surfaces below 1.4-2.1 %; surfaces
+        // closer than ~1.4 h to the particle are polluted by the recovery (5-25 %).
+        let (es, p, exact) = linear_field_problem(16, 4.0, 2.0, 1.0).unwrap();
+        let field = es.field();
+        let mut results = vec![];
+        for (n, frac) in [(12, 1.0), (12, 0.8), (16, 1.0), (16, 0.8)] {
+            let rule = SphereRule::gauss_product(n).unwrap();
+            let r = mst_radius(&[p], 0, [1.0; 3], frac);
+            let (f, t) =
+                mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered).unwrap();
+            let e = rel_err(f, exact);
+            let tol = if results.is_empty() { 0.02 } else { 0.025 };
+            assert!(
+                e < tol,
+                "rule n = {n}, R = {r}: error {e:.3e}, F = {f:?}, exact {exact:?}"
+            );
+            // The exact torque is zero; compare with |F| a.
+            assert!(norm(t) < 0.02 * norm(exact) * p.radius, "torque {t:?}");
+            results.push(f);
+        }
+        for f in &results[1..] {
+            assert!(rel_err(*f, results[0]) < 0.015);
+        }
+    }
+
+    #[test]
+    fn lone_sphere_in_uniform_field_feels_no_net_force() {
+        let (es, p, _) = linear_field_problem(16, 4.0, 2.0, 0.0).unwrap();
+        let field = es.field();
+        let beta = p.beta;
+        let e0 = norm(LIN_E0);
+        // PD scale of the pair force at contact, 12 pi eps0 eps_c beta^2 a^2 E0^2.
+        let unit = 12.0 * PI * EPS0 * 2.0 * beta * beta * p.radius.powi(2) * e0 * e0;
+        for (n, frac) in [(12, 1.0), (8, 0.6)] {
+            let rule = SphereRule::gauss_product(n).unwrap();
+            let r = mst_radius(&[p], 0, [1.0; 3], frac);
+            let (f, t) =
+                mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered).unwrap();
+            println!("lone sphere, rule {n}, R = {r:.3}: |F| / (12 pi eps0 eps_c beta^2 a^2 E0^2) = {:.3e}, |T| / (.. a) = {:.3e}", norm(f) / unit, norm(t) / unit / p.radius);
+            assert!(
+                norm(f) < 1e-2 * unit,
+                "F = {:?} ({:.3e} of the PD scale)",
+                f,
+                norm(f) / unit
+            );
+            assert!(norm(t) < 1e-2 * unit * p.radius);
+        }
+    }
+
+    #[test]
+    fn in_line_pair_mst_matches_the_exact_table_entry() {
+        // eps_p/eps_c = 0.2, gap = a, in line, a/h = 4, box 8 radii: exact -0.11322 (SPEC
+        // section 5). The eps_p/eps_c = 4 entries need more than 4 cells per radius (see
+        // check_pair_table) and run in `depsim validate`.
+        let r = pair_in_uniform_field(0.2, 1.0, true, 4, 8, &MstOptions::default()).unwrap();
+        let exact = PAIR_TABLE[3].2;
+        assert!(r.mst_on_2 < 0.0 && r.mst_on_1 > 0.0, "attraction: {r:?}");
+        assert!(
+            ((r.mst_on_2 - exact) / exact).abs() < 0.05,
+            "{r:?} vs {exact}"
+        );
+        assert!(((r.mst_on_1 + r.mst_on_2) / exact).abs() < 0.01, "{r:?}");
+        assert!(r.transverse < 1e-6 * exact.abs() && r.torque_2 < 1e-6 * exact.abs());
+        let beta = clausius_mossotti_dc(0.2, 1.0);
+        let pd = -2.0 * 12.0 * PI * beta * beta / 3.0f64.powi(4);
+        // Exact up to the CG tolerance of the particle-free solve (rtol 1e-10).
+        assert!((r.pd_on_2 / pd - 1.0).abs() < 1e-6, "{} vs {pd}", r.pd_on_2);
+        println!(
+            "pair: MST {:.5} exact {exact} PD {:.6} eq. 11 {pd:.6}",
+            r.mst_on_2, r.pd_on_2
+        );
+    }
+
+    /// Measurements behind the choices (run with --ignored --nocapture).
+    #[test]
+    #[ignore]
+    fn explore_radius_rule_and_sample() {
+        for n in [16usize, 20, 24] {
+            let (es, p, exact) = linear_field_problem(n, 4.0, 2.0, 1.0).unwrap();
+            let field = es.field();
+            for how in [FieldSample::Recovered, FieldSample::Raw] {
+                for frac in [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0] {
+                    let mut line = format!("n={n} {how:?} R/a={:.3}:", 1.0 + frac * 0.75);
+                    for rn in [6, 8, 12, 16, 24] {
+                        let rule = SphereRule::gauss_product(rn).unwrap();
+                        let r = mst_radius(&[p], 0, [1.0; 3], frac);
+                        let (f, _) = mst_on_sphere(&field, 2.0, p.center, r, &rule, how).unwrap();
+                        line += &format!(" {rn}:{:.2e}", rel_err(f, exact));
+                    }
+                    println!("{line}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[ignore]
+    fn explore_convergence() {
+        for n in [16usize, 24, 32, 40] {
+            let (es, p, exact) = linear_field_problem(n, 4.0, 2.0, 1.0).unwrap();
+            let field = es.field();
+            let rule = SphereRule::gauss_product(12).unwrap();
+            let mut line = format!("linear n={n} a/h={:.1}:", 0.2 * n as f64);
+            for frac in [0.6, 0.8, 1.0] {
+                let r = mst_radius(&[p], 0, [1.0; 3], frac);
+                let (f, _) =
+                    mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered).unwrap();
+                let proj = dot(f, exact) / dot(exact, exact) - 1.0;
+                line += &format!(
+                    " frac {frac}: signed {proj:+.3e} vec {:.3e};",
+                    rel_err(f, exact)
+                );
+            }
+            println!("{line}");
+        }
+        for (cpr, bx) in [(4usize, 6usize), (4, 8), (6, 6)] {
+            let t = std::time::Instant::now();
+            let r = pair_in_uniform_field(4.0, 1.0, true, cpr, bx, &MstOptions::default()).unwrap();
+            println!(
+                "pair 4/1.0 par cpr={cpr} box={bx}: {:?} exact {} ({:.1} s)",
+                r,
+                PAIR_TABLE[1].2,
+                t.elapsed().as_secs_f64()
+            );
+        }
+    }
+
+    /// MST cost against the potential solve: the DEP cage at 32x16x32 cells with 10
+    /// particles (a = 0.05 mm, eps_p = 1.5). A benchmark print, not an assertion.
+    #[test]
+    #[ignore]
+    fn bench_mst_10_particles_32x16x32() {
+        use crate::scenario::Scenario;
+        let src = include_str!("../scenarios/cage.toml");
+        let mut sc = Scenario::from_toml_str(src).unwrap();
+        let proto = sc.particles[0].clone();
+        sc.particles.clear();
+        let free_es = {
+            let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+            es.solve(false).unwrap();
+            es
+        };
+        for i in 0..5 {
+            for z in [0.35e-3, 0.65e-3] {
+                let mut p = proto.clone();
+                p.center = [0.2e-3 + 0.15e-3 * i as f64, 0.25e-3, z];
+                sc.particles.push(p);
+            }
+        }
+        let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+        es.solve(false).unwrap();
+        let spheres = crate::electrostatics::scenario_spheres(&sc);
+        let moved: Vec<Sphere> = spheres
+            .iter()
+            .map(|s| Sphere {
+                center: add(s.center, [1e-6, 0.0, 0.5e-6]),
+                ..*s
+            })
+            .collect();
+        let t = std::time::Instant::now();
+        es.set_particles(&moved).unwrap();
+        let info = es.solve(true).unwrap();
+        let t_solve = t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
+        let field = es.field();
+        let t_rec = t.elapsed().as_secs_f64();
+        let free = free_es.field();
+        let particles: Vec<ForceParticle> =
+            moved.iter().map(|s| ForceParticle::dc(s, 1.0)).collect();
+        for n in [8usize, 12, 16] {
+            let forces = ElectricForces::new(MstOptions {
+                rule_points: n,
+                ..Default::default()
+            })
+            .unwrap();
+            let reps = 20;
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                std::hint::black_box(forces.compute(&particles, &field, &free, 1.0).unwrap());
+            }
+            let t_mst = t.elapsed().as_secs_f64() / reps as f64;
+            println!(
+                "32x16x32, 10 particles, rule {} points: forces {:.3e} s; warm update+solve {:.3e} s ({} it), recovery {:.3e} s; forces / (solve + recovery) = {:.2} %",
+                forces.rule().len(), t_mst, t_solve, info.iterations, t_rec, 100.0 * t_mst / (t_solve + t_rec)
+            );
+        }
+    }
+}
