@@ -537,7 +537,7 @@ impl Electrostatics {
 
     /// The recovered field of the current potential.
     pub fn field(&self) -> FieldSolution<'_> {
-        FieldSolution::recover(&self.mesh, &self.phi)
+        FieldSolution::recover_sided(&self.mesh, &self.phi, &self.spheres)
     }
 
     /// Mean relative permittivity of every tetrahedron (cell-major, six per cell).
@@ -727,24 +727,101 @@ fn p2_node_bary() -> [[f64; 4]; 10] {
     v
 }
 
+/// Which material each tetrahedron and each P2 node lies in: 0 the liquid, i + 1 inside
+/// particle i, `CUT` a tetrahedron cut by a particle surface. Only cells a particle touches
+/// are looked at; everything else is liquid.
+struct Sides {
+    cells: Vec<usize>,
+    tets: Vec<[u16; 6]>,
+    node: std::collections::HashMap<usize, u16>,
+}
+
+const CUT: u16 = u16::MAX;
+
+impl Sides {
+    fn new(mesh: &Mesh, spheres: &[Sphere]) -> Sides {
+        let cells = cells_touching(mesh, spheres);
+        let mut tets = Vec::with_capacity(cells.len());
+        let mut node = std::collections::HashMap::new();
+        for &ci in &cells {
+            let c = mesh.cell_coords(ci);
+            let (o, h, r) = (
+                mesh.cell_origin(c),
+                mesh.cell_widths(c),
+                Mesh::reflection(c),
+            );
+            let mut tags = [0u16; 6];
+            for (t, tag) in tags.iter_mut().enumerate() {
+                let g = fem::tet_geom(h, r, t);
+                let mut x = [[0.0; 3]; 4];
+                for v in 0..4 {
+                    for k in 0..3 {
+                        x[v][k] = o[k] + g.corners[v][k] * h[k];
+                    }
+                }
+                for (i, s) in spheres.iter().enumerate() {
+                    match fem::classify_tet(&x, s) {
+                        fem::Side::Outside => {}
+                        fem::Side::Inside => *tag = i as u16 + 1,
+                        fem::Side::Cut => *tag = CUT,
+                    }
+                }
+            }
+            tets.push(tags);
+            for l in 0..27 {
+                let n = mesh.cell_node(c, l);
+                let p = mesh.p2_point(n);
+                let side = spheres
+                    .iter()
+                    .position(|s| {
+                        (0..3).map(|k| (p[k] - s.center[k]).powi(2)).sum::<f64>()
+                            < s.radius * s.radius
+                    })
+                    .map(|i| i as u16 + 1)
+                    .unwrap_or(0);
+                node.insert(n, side);
+            }
+        }
+        Sides { cells, tets, node }
+    }
+
+    fn tet(&self, ci: usize, t: usize) -> u16 {
+        match self.cells.binary_search(&ci) {
+            Ok(i) => self.tets[i][t],
+            Err(_) => 0,
+        }
+    }
+
+    fn node(&self, n: usize) -> u16 {
+        if self.cells.is_empty() {
+            return 0;
+        }
+        self.node.get(&n).copied().unwrap_or(0)
+    }
+}
+
 /// Volume-weighted nodal average of a per-element quantity evaluated at the element's nodes:
-/// `f(geom, nodes, local_node) -> [f64; 3]`. Cells of one index parity share no node, so the
-/// eight parity classes are accumulated one after another, each in parallel.
-fn nodal_average<F>(mesh: &Mesh, f: F) -> Vec<[f64; 3]>
+/// `f(geom, nodes, local_node) -> [f64; 3]`, over the elements on the node's side of every
+/// particle surface (elements in the same material; a node with none, e.g. surrounded by cut
+/// elements, takes all). Averaging across a permittivity jump would mix the two one-sided
+/// limits of the normal field, and the Maxwell stress is integrated just outside a particle.
+/// Cells of one index parity share no node, so the eight parity classes are accumulated one
+/// after another, each in parallel.
+fn nodal_average<F>(mesh: &Mesh, sides: &Sides, f: F) -> Vec<[f64; 3]>
 where
     F: Fn(&fem::TetGeom, &[usize; 10], usize) -> [f64; 3] + Sync,
 {
     #[derive(Clone, Copy)]
-    struct Shared(*mut [f64; 4]);
+    struct Shared(*mut [f64; 8]);
     unsafe impl Send for Shared {}
     unsafe impl Sync for Shared {}
     impl Shared {
-        fn get(&self) -> *mut [f64; 4] {
+        fn get(&self) -> *mut [f64; 8] {
             self.0
         }
     }
     let n = mesh.n_p2();
-    let mut acc = vec![[0.0f64; 4]; n];
+    let mut acc = vec![[0.0f64; 8]; n];
     let ptr = Shared(acc.as_mut_ptr());
     let nc = mesh.cells();
     for color in 0..8usize {
@@ -763,23 +840,38 @@ where
                     2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
                 ];
                 let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+                let ci = mesh.cell_index(c);
                 for t in 0..6 {
                     let g = fem::tet_geom(h, r, t);
                     let nodes = mesh.tet_nodes(c, t);
+                    let tag = sides.tet(ci, t);
                     for l in 0..10 {
                         let v = f(&g, &nodes, l);
+                        let same = tag == sides.node(nodes[l]);
                         // SAFETY: cells of one parity class share no node; nodes[l] < n.
                         let a = unsafe { &mut *ptr.get().add(nodes[l]) };
                         for k in 0..3 {
                             a[k] += g.volume * v[k];
                         }
                         a[3] += g.volume;
+                        if same {
+                            for k in 0..3 {
+                                a[4 + k] += g.volume * v[k];
+                            }
+                            a[7] += g.volume;
+                        }
                     }
                 }
             });
     }
     acc.par_iter()
-        .map(|a| [a[0] / a[3], a[1] / a[3], a[2] / a[3]])
+        .map(|a| {
+            if a[7] > 0.0 {
+                [a[4] / a[7], a[5] / a[7], a[6] / a[7]]
+            } else {
+                [a[0] / a[3], a[1] / a[3], a[2] / a[3]]
+            }
+        })
         .collect()
 }
 
@@ -794,7 +886,15 @@ fn dbary_at_nodes() -> [[[f64; 4]; 10]; 10] {
 }
 
 impl<'m> FieldSolution<'m> {
+    /// Recover the field of a potential without particles (or ignoring them).
     pub fn recover(mesh: &'m Mesh, phi: &[f64]) -> Self {
+        Self::recover_sided(mesh, phi, &[])
+    }
+
+    /// Recover the field of a potential computed with `spheres` present, averaging on each
+    /// side of their surfaces separately.
+    pub fn recover_sided(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
+        let sides = Sides::new(mesh, spheres);
         let db = dbary_at_nodes();
         // grad f at node l of a tet = sum_k (sum_a f_a d phi_a/d l_k) grad l_k.
         let grad_at = |g: &fem::TetGeom, l: usize, fa: &dyn Fn(usize) -> f64| {
@@ -813,12 +913,12 @@ impl<'m> FieldSolution<'m> {
             }
             v
         };
-        let e = nodal_average(mesh, |g, nodes, l| {
+        let e = nodal_average(mesh, &sides, |g, nodes, l| {
             let v = grad_at(g, l, &|a| phi[nodes[a]]);
             [-v[0], -v[1], -v[2]]
         });
         let e_ref = &e;
-        let grad_e2 = nodal_average(mesh, |g, nodes, l| {
+        let grad_e2 = nodal_average(mesh, &sides, |g, nodes, l| {
             // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field:
             // 2 sum_a (E_a . E_l) grad phi_a at node l.
             let en = e_ref[nodes[l]];
