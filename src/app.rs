@@ -3,6 +3,7 @@
 //! 2 bad input, nothing run or written).
 
 use crate::electrostatics::{Electrostatics, FieldSolution, PointField, PotentialOptions};
+use crate::forces::{ElectricForces, ForceParticle, MstOptions};
 use crate::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
 };
@@ -177,6 +178,24 @@ pub fn plane_overlay(sc: &Scenario, y0: f64) -> Overlay {
     }
 }
 
+/// Put the in-plane direction of each particle's force on its outline (particles cut by the
+/// plane, in scenario order, as `plane_overlay` lists them).
+fn attach_force_arrows(overlay: &mut Overlay, sc: &Scenario, y0: f64, forces: &[[f64; 3]]) {
+    if forces.len() != sc.particles.len() {
+        return;
+    }
+    let visible = sc
+        .particles
+        .iter()
+        .zip(forces)
+        .filter(|(p, _)| (p.center[1] - y0).abs() < p.radius);
+    for (mark, (_, f)) in overlay.particles.iter_mut().zip(visible) {
+        if (f[0] * f[0] + f[2] * f[2]) > 0.0 {
+            mark.arrow = Some([f[0], f[2]]);
+        }
+    }
+}
+
 /// Sample the field on the plane y = y0: `n x m` cell-centred points.
 pub fn sample_plane(
     field: &FieldSolution,
@@ -203,11 +222,13 @@ pub fn sample_plane(
 }
 
 /// Draw the two mid-plane pictures (log10|E| isolines; grad|E|^2 arrows over its magnitude).
+/// `forces[i]`, when given, is drawn as an arrow on particle i (its direction in the plane).
 pub fn plane_pictures(
     dir: &Path,
     sc: &Scenario,
     field: &FieldSolution,
     tag: &str,
+    forces: &[[f64; 3]],
 ) -> std::io::Result<Vec<PathBuf>> {
     let s = sc.domain.size;
     let y0 = 0.5 * s[1];
@@ -232,8 +253,9 @@ pub fn plane_pictures(
         .map(|p| (p.grad_e2[0].powi(2) + p.grad_e2[2].powi(2)).sqrt())
         .collect();
     let gmax = g.iter().cloned().fold(0.0, f64::max).max(f64::MIN_POSITIVE);
-    let log_g: Vec<f64> = g.iter().map(|v| v.max(1e-4 * gmax).log10()).collect();
-    let overlay = plane_overlay(sc, y0);
+    let log_g: Vec<f64> = g.iter().map(|v| v.max(1e-6 * gmax).log10()).collect();
+    let mut overlay = plane_overlay(sc, y0);
+    attach_force_arrows(&mut overlay, sc, y0, forces);
     let title = tag;
     let p1 = dir.join("log_e.png");
     plot_isolines(
@@ -258,7 +280,7 @@ pub fn plane_pictures(
             if let Some(p) = field.at([x, y0, z]) {
                 let (gx, gz) = (p.grad_e2[0], p.grad_e2[2]);
                 let m = (gx * gx + gz * gz).sqrt();
-                if m > 1e-3 * gmax {
+                if m > 1e-9 * gmax {
                     arrows.push(([x, z], [gx / m, gz / m]));
                 }
             }
@@ -342,7 +364,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     let t0 = Instant::now();
     let c = sc.domain.cells;
     say(format!(
-        "{}: {}x{}x{} cells, {} particles",
+        "{}: {}x{}x{} cells, particles: {}",
         if sc.title.is_empty() {
             &stem
         } else {
@@ -380,6 +402,49 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .iter()
         .map(|&p| field.at(p).expect("probe inside the box"))
         .collect();
+    // Forces: MST from the field with the particles, PD from the particle-free field.
+    let t = Instant::now();
+    let forces = if sc.particles.is_empty() {
+        vec![]
+    } else {
+        let mut free = sc.clone();
+        free.particles.clear();
+        let mut es0 = Electrostatics::for_scenario(&free, PotentialOptions::default())
+            .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
+        es0.solve(false)
+            .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
+        let field0 = es0.field();
+        let eps_c = sc.fluid.permittivity;
+        let fp: Vec<ForceParticle> = es
+            .spheres
+            .iter()
+            .map(|s| ForceParticle::dc(s, eps_c))
+            .collect();
+        ElectricForces::new(MstOptions::default())
+            .and_then(|f| f.compute(&fp, &field, &field0, eps_c))
+            .map_err(|e| AppError::failed(format!("electric force: {e}")))?
+    };
+    let t_forces = t.elapsed().as_secs_f64();
+    if !forces.is_empty() {
+        say(format!(
+            "forces: {t_forces:.3} s (with the particle-free solve the point-dipole model needs)"
+        ));
+    }
+    if !args.json {
+        let n3 = |v: [f64; 3]| format!("({:.4e}, {:.4e}, {:.4e})", v[0], v[1], v[2]);
+        for (i, f) in forces.iter().enumerate() {
+            println!(
+                "particle {i}: F_MST = {} N, F_PD = {} N (DEP {}, pair {}), T_MST = {} N m; PD validity: a/l = {}, gap/a = {}",
+                n3(f.force_mst),
+                n3(f.force_pd),
+                n3(f.force_pd_dep),
+                n3(f.force_pd_pair),
+                n3(f.torque_mst),
+                f.pd_size_ratio.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
+                f.gap_nearest_radii.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into()),
+            );
+        }
+    }
     if !args.json {
         for v in &values {
             println!(
@@ -392,7 +457,16 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .particles
         .iter()
         .enumerate()
-        .map(|(i, p)| serde_json::json!({"id": i, "center": p.center, "radius": p.radius, "permittivity": p.permittivity}))
+        .map(|(i, p)| {
+            let mut v = serde_json::json!({"id": i, "center": p.center, "radius": p.radius, "permittivity": p.permittivity});
+            if let Some(f) = forces.get(i) {
+                let fj = serde_json::to_value(f).expect("forces serialise");
+                if let (Some(o), Some(extra)) = (v.as_object_mut(), fj.as_object()) {
+                    o.extend(extra.clone());
+                }
+            }
+            v
+        })
         .collect();
     let json = serde_json::json!({
         "scenario": sc.title,
@@ -406,6 +480,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
             "setup": es.setup,
             "solve_seconds": t_solve,
             "recovery_seconds": t_rec,
+            "forces_seconds": t_forces,
             "multigrid_levels": es.multigrid_levels(),
         },
     });
@@ -414,7 +489,8 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     let t = Instant::now();
     let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
     write_field_vtu(&out.join("field.vtu"), &es, &field).map_err(io)?;
-    let pics = plane_pictures(&out, &sc, &field, &stem).map_err(io)?;
+    let arrows: Vec<[f64; 3]> = forces.iter().map(|f| f.force_mst).collect();
+    let pics = plane_pictures(&out, &sc, &field, &stem, &arrows).map_err(io)?;
     write_whole(
         &out.join("field.json"),
         serde_json::to_string_pretty(&json).unwrap().as_bytes(),

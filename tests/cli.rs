@@ -58,6 +58,33 @@ fn field_json_is_the_only_stdout_and_files_are_written() {
     let other = probes[1]["abs_e"].as_f64().unwrap();
     assert!(centre < 0.05 * other, "centre {centre}, other {other}");
     assert_eq!(v["solve"]["dofs"].as_u64().unwrap(), 33 * 17 * 33);
+    // Both force models for the particle; a single particle has no pair force, and the MST
+    // and point-dipole forces point the same way (pDEP towards the nearest electrode edge).
+    let p = &v["particles"][0];
+    let mst: Vec<f64> = p["force_mst"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let pd: Vec<f64> = p["force_pd"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let pair: Vec<f64> = p["force_pd_pair"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert!(pair.iter().all(|x| *x == 0.0));
+    let dot: f64 = mst.iter().zip(&pd).map(|(a, b)| a * b).sum();
+    let nm = mst.iter().map(|a| a * a).sum::<f64>().sqrt();
+    let np = pd.iter().map(|a| a * a).sum::<f64>().sqrt();
+    assert!(nm > 0.0 && dot > 0.9 * nm * np, "mst {mst:?} pd {pd:?}");
+    assert!(p["torque_mst"].is_array() && p["pd_size_ratio"].is_number());
     for f in ["field.vtu", "log_e.png", "grad_e2.png", "field.json"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
