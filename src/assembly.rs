@@ -110,14 +110,6 @@ impl P2Pattern {
             },
         }
     }
-
-    /// Position in `vals` of the entry (row, row + offset).
-    #[inline]
-    pub fn position(&self, row: usize, o: [isize; 3]) -> usize {
-        let bit = offset_bit(o);
-        let below = self.masks[row] & ((1u128 << bit) - 1);
-        self.matrix.row_ptr[row] + below.count_ones() as usize
-    }
 }
 
 /// Split `data` (indexed like a CSR value array) into about 64 chunks of whole rows.

@@ -95,18 +95,22 @@ pub fn cut_cell_checks() -> Vec<Check> {
         let (_, err, _, _) = v::sphere_in_uniform_field(16, 0.2, 4.0, depth, true);
         fields.push((depth, err));
     }
+    // Depth 3 (the default) must agree with depth 5; the lower depths are reported (their
+    // error depends on how the sphere happens to cut the grid, so it need not fall steadily).
     let best = fields.last().unwrap().1;
-    for &(depth, err) in &fields {
-        out.push(Check::at_most(
-            "cut-cell integration: interior field of the sphere (a/h = 3.2)",
-            &format!("E_x error at depth {depth} minus error at depth 5"),
-            err,
-            best,
-            "difference of relative errors",
-            (err - best).abs(),
-            if depth >= 3 { 1e-3 } else { 1.0 },
-        ));
-    }
+    let diffs: Vec<f64> = fields.iter().map(|&(_, e)| (e - best).abs()).collect();
+    out.push(Check::at_most(
+        "cut-cell integration: interior field of the sphere (a/h = 3.2)",
+        &format!(
+            "E_x error at depth 3 minus error at depth 5 (depth 0: {:.2e}, depth 1: {:.2e})",
+            diffs[0], diffs[1]
+        ),
+        fields[2].1,
+        best,
+        "difference of relative errors",
+        diffs[2],
+        1e-3,
+    ));
     let sc = scenario(DEFAULT_FIELD_SCENARIO);
     let eps0 = 8.8541878128e-12;
     let h = sc.domain.size[0] / sc.domain.cells[0] as f64;
@@ -116,17 +120,23 @@ pub fn cut_cell_checks() -> Vec<Check> {
         forces.push((depth, f));
     }
     let fbest = forces.last().unwrap().1;
-    for &(depth, f) in &forces {
-        out.push(Check::at_most(
-            "cut-cell integration: F_x = eps0 dW/dx on the cage particle (a = 1.6 h)",
-            &format!("F_x [N] at depth {depth} vs depth 5"),
-            f,
-            fbest,
-            "relative difference",
-            ((f - fbest) / fbest).abs(),
-            if depth >= 3 { 0.01 } else { 1.0 },
-        ));
-    }
+    let fd: Vec<f64> = forces
+        .iter()
+        .map(|&(_, f)| ((f - fbest) / fbest).abs())
+        .collect();
+    out.push(Check::at_most(
+        "cut-cell integration: F_x = eps0 dW/dx on the cage particle (a = 1.6 h)",
+        &format!(
+            "F_x [N] at depth 3 vs depth 5 (depth 0: {:.1} %, depth 1: {:.1} % off)",
+            100.0 * fd[0],
+            100.0 * fd[1]
+        ),
+        forces[2].1,
+        fbest,
+        "relative difference",
+        fd[2],
+        0.01,
+    ));
     out
 }
 
