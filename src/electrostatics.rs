@@ -33,6 +33,9 @@ pub struct PotentialOptions {
     pub max_iter: usize,
     /// Recursion depth of the sub-tetrahedra in cells cut by a particle surface.
     pub cut_depth: u32,
+    /// In cut tetrahedra, replace the two permittivities by their laminate average (harmonic
+    /// across the surface, arithmetic along it) instead of integrating the jump exactly.
+    pub laminate: bool,
     pub multigrid: MultigridParams,
     /// Rebuild the coarse multigrid levels when the particles move (else only the fine level
     /// is updated; the preconditioner stays SPD and close, so CG still converges).
@@ -45,6 +48,7 @@ impl Default for PotentialOptions {
             rtol: 1e-8,
             max_iter: 200,
             cut_depth: 3,
+            laminate: true,
             multigrid: MultigridParams::default(),
             rebuild_coarse_on_update: false,
         }
@@ -332,8 +336,14 @@ impl Electrostatics {
         setup.pattern = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let (cut_cells, cut_values) =
-            cut_cell_values(&mesh, &reference, eps_c, spheres, options.cut_depth);
+        let (cut_cells, cut_values) = cut_cell_values(
+            &mesh,
+            &reference,
+            eps_c,
+            spheres,
+            options.cut_depth,
+            options.laminate,
+        );
         let mut raw = vec![0.0; pattern.matrix.nnz()];
         assembly::assemble_rows(&mesh, &pattern, &scatter, &reference, &mut raw, None, |c| {
             contribution(&mesh, &cut_cells, &cut_values, eps_c, c)
@@ -434,6 +444,7 @@ impl Electrostatics {
             self.eps_c,
             spheres,
             self.options.cut_depth,
+            self.options.laminate,
         );
         let mut cells: Vec<usize> = self.cut_cells.clone();
         cells.extend_from_slice(&new_cells);
@@ -604,6 +615,7 @@ fn cut_cell_values(
     eps_c: f64,
     spheres: &[Sphere],
     depth: u32,
+    laminate: bool,
 ) -> (Vec<usize>, Vec<Vec<f64>>) {
     let cells = cells_touching(mesh, spheres);
     let values = cells
@@ -621,6 +633,7 @@ fn cut_cell_values(
                 eps_c,
                 spheres,
                 depth,
+                laminate,
                 &mut k,
             );
             reference.pairs[r]

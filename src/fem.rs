@@ -518,6 +518,7 @@ pub fn add_sphere_delta(
     eps_c: f64,
     spheres: &[Sphere],
     depth: u32,
+    laminate: bool,
     out: &mut CellMatrix,
 ) -> bool {
     let mut touched = false;
@@ -548,8 +549,53 @@ pub fn add_sphere_delta(
                 continue;
             }
             touched = true;
-            let k = stiffness_from_moments(&m, &grad_products(&geom));
             let nodes = tet_block_nodes(r, t);
+            let frac = m[0][0] / geom.volume;
+            if laminate && frac < 1.0 - 1e-12 {
+                // Laminate (subpixel) average: across the surface the permittivities act in
+                // series (harmonic mean), along it in parallel (arithmetic mean), with the
+                // normal of the sphere at the tetrahedron's centroid (Farjadpour et al.,
+                // Opt. Lett. 31:2972, 2006, for the same unfitted-interface problem).
+                let mut c = [0.0; 3];
+                for v in &x {
+                    for k in 0..3 {
+                        c[k] += 0.25 * v[k];
+                    }
+                }
+                let mut nrm = [c[0] - s.center[0], c[1] - s.center[1], c[2] - s.center[2]];
+                let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
+                if len > 0.0 {
+                    nrm.iter_mut().for_each(|v| *v /= len);
+                }
+                let arith = frac * s.eps + (1.0 - frac) * eps_c;
+                let harm = 1.0 / (frac / s.eps + (1.0 - frac) / eps_c);
+                let mut d = [[0.0; 3]; 3];
+                for a in 0..3 {
+                    for b in 0..3 {
+                        let id = if a == b { 1.0 } else { 0.0 };
+                        d[a][b] =
+                            arith * (id - nrm[a] * nrm[b]) + harm * nrm[a] * nrm[b] - eps_c * id;
+                    }
+                }
+                for (l, w) in tet_rule_deg2() {
+                    let g = p2_grads(&geom, l);
+                    for i in 0..10 {
+                        let mut dg = [0.0; 3];
+                        for a in 0..3 {
+                            for b in 0..3 {
+                                dg[a] += d[a][b] * g[i][b];
+                            }
+                        }
+                        for j in 0..10 {
+                            out[nodes[j]][nodes[i]] += w
+                                * geom.volume
+                                * (dg[0] * g[j][0] + dg[1] * g[j][1] + dg[2] * g[j][2]);
+                        }
+                    }
+                }
+                continue;
+            }
+            let k = stiffness_from_moments(&m, &grad_products(&geom));
             for i in 0..10 {
                 for j in 0..10 {
                     out[nodes[i]][nodes[j]] += de * k[i][j];

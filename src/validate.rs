@@ -37,21 +37,34 @@ const CAGE: &str = include_str!("../scenarios/cage_empty.toml");
 pub fn sphere_checks() -> Vec<Check> {
     let mut out = vec![];
     let ns = [16usize, 24, 32];
-    let mut errs = vec![];
+    let name = "sphere in uniform field, eps_p = 4, a = 0.2 L, exact potential on the box";
+    let mut errs_exact = vec![];
     for &n in &ns {
         let (ah, err, tr, _) = v::sphere_in_uniform_field(n, 0.2, 4.0, 3, true);
-        errs.push(err.abs());
+        let (_, err_x, _, _) = v::sphere_in_uniform_field_with(n, 0.2, 4.0, 3, true, false);
+        errs_exact.push(err_x.abs());
         out.push(Check::at_most(
-            "sphere in uniform field, eps_p = 4, a = 0.2 L, exact potential on the box",
-            &format!("E_x inside / (3/(eps_p+2) E0) - 1 at a/h = {ah:.1}"),
+            name,
+            &format!(
+                "E_x inside / (3/(eps_p+2) E0) - 1 at a/h = {ah:.1}, laminate cut cells (default)"
+            ),
             1.0 + err,
             1.0,
             "relative error",
             err.abs(),
-            if n == 32 { 0.02 } else { 0.05 },
+            0.01,
         ));
         out.push(Check::at_most(
-            "sphere in uniform field, eps_p = 4, a = 0.2 L, exact potential on the box",
+            name,
+            &format!("the same with the jump integrated exactly in cut cells (error {:.2e}): laminate error / this", err_x.abs()),
+            err.abs() / err_x.abs(),
+            0.0,
+            "ratio",
+            err.abs() / err_x.abs(),
+            0.5,
+        ));
+        out.push(Check::at_most(
+            name,
             &format!("transverse E inside / E_inside at a/h = {ah:.1}"),
             tr,
             0.0,
@@ -61,12 +74,12 @@ pub fn sphere_checks() -> Vec<Check> {
         ));
     }
     out.push(Check::at_most(
-        "sphere in uniform field, eps_p = 4, a = 0.2 L, exact potential on the box",
-        "error at a/h = 6.4 / error at a/h = 3.2 (falls under refinement)",
-        errs[2] / errs[0],
+        name,
+        "exact cut-cell integration: error at a/h = 6.4 / error at a/h = 3.2 (falls under refinement)",
+        errs_exact[2] / errs_exact[0],
         0.0,
         "ratio",
-        errs[2] / errs[0],
+        errs_exact[2] / errs_exact[0],
         0.8,
     ));
     for &n in &ns {

@@ -294,6 +294,19 @@ pub fn sphere_in_uniform_field(
     depth: u32,
     exact_bc: bool,
 ) -> (f64, f64, f64, usize) {
+    sphere_in_uniform_field_with(n, a_over_l, eps_p, depth, exact_bc, true)
+}
+
+/// As [`sphere_in_uniform_field`], choosing the cut-cell treatment: `laminate` (the default
+/// of the solver) or the exact integration of the permittivity jump.
+pub fn sphere_in_uniform_field_with(
+    n: usize,
+    a_over_l: f64,
+    eps_p: f64,
+    depth: u32,
+    exact_bc: bool,
+    laminate: bool,
+) -> (f64, f64, f64, usize) {
     let l = 1.0;
     let v = 1.0;
     let mesh = Mesh::uniform([l, l, l], [n, n, n]);
@@ -346,6 +359,7 @@ pub fn sphere_in_uniform_field(
     };
     let opts = PotentialOptions {
         cut_depth: depth,
+        laminate,
         rtol: 1e-10,
         ..Default::default()
     };
@@ -877,7 +891,7 @@ mod tests {
     fn dielectric_sphere_in_uniform_field() {
         let (ah, err, transverse, _) = sphere_in_uniform_field(16, 0.2, 4.0, 3, true);
         assert!(ah > 3.0);
-        assert!(err < 0.03, "interior field error {err}");
+        assert!(err.abs() < 0.01, "interior field error {err}");
         assert!(transverse < 0.01);
     }
 }
