@@ -854,13 +854,16 @@ where
                 ];
                 let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
                 let ci = mesh.cell_index(c);
+                // A cell no particle touches is liquid, and so are all its nodes (a node inside
+                // a particle makes every cell around it touched): no look-ups there.
+                let touched = sides.cells.binary_search(&ci).is_ok();
                 for t in 0..6 {
                     let g = fem::tet_geom(h, r, t);
                     let nodes = mesh.tet_nodes(c, t);
-                    let tag = sides.tet(ci, t);
+                    let tag = if touched { sides.tet(ci, t) } else { 0 };
                     for l in 0..10 {
                         let v = f(&g, &nodes, l);
-                        let same = tag == sides.node(nodes[l]);
+                        let same = !touched || tag == sides.node(nodes[l]);
                         // SAFETY: cells of one parity class share no node; nodes[l] < n.
                         let a = unsafe { &mut *ptr.get().add(nodes[l]) };
                         for k in 0..3 {
