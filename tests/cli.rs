@@ -8,6 +8,11 @@ fn depsim() -> Command {
     Command::new(env!("CARGO_BIN_EXE_depsim"))
 }
 
+/// Run the binary with `args`, capturing its output.
+fn run(args: &[&str]) -> std::process::Output {
+    depsim().args(args).output().unwrap()
+}
+
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("depsim-cli-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -30,20 +35,17 @@ fn field_json_is_the_only_stdout_and_files_are_written() {
     let d = scratch("json");
     let sc = small_cage(&d);
     let out = d.join("out");
-    let o = depsim()
-        .args([
-            "field",
-            sc.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--json",
-            "--probe",
-            "5e-4,2.5e-4,5e-4",
-            "--probe",
-            "3e-4,2.5e-4,3e-4",
-        ])
-        .output()
-        .unwrap();
+    let o = run(&[
+        "field",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+        "--probe",
+        "5e-4,2.5e-4,5e-4",
+        "--probe",
+        "3e-4,2.5e-4,3e-4",
+    ]);
     assert!(
         o.status.success(),
         "stderr: {}",
@@ -93,15 +95,12 @@ fn field_json_is_the_only_stdout_and_files_are_written() {
         .unwrap()
         .modified()
         .unwrap();
-    let o = depsim()
-        .args([
-            "field",
-            sc.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let o = run(&[
+        "field",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--overwrite"));
     assert_eq!(
@@ -123,15 +122,12 @@ fn bad_scenario_exits_2_names_the_key_and_writes_nothing() {
     let bad = d.join("bad.toml");
     std::fs::write(&bad, src).unwrap();
     let out = d.join("out");
-    let o = depsim()
-        .args([
-            "field",
-            bad.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let o = run(&[
+        "field",
+        bad.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("particles[0].radius"), "{err}");
@@ -144,50 +140,38 @@ fn probe_outside_the_box_is_refused() {
     let d = scratch("probe");
     let sc = small_cage(&d);
     let out = d.join("out");
-    let o = depsim()
-        .args([
-            "field",
-            sc.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--probe",
-            "2e-3,1e-4,1e-4",
-        ])
-        .output()
-        .unwrap();
+    let o = run(&[
+        "field",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--probe",
+        "2e-3,1e-4,1e-4",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("outside the box"));
     assert!(!out.exists());
-    let o = depsim()
-        .args([
-            "field",
-            sc.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--probe",
-            "1,2",
-        ])
-        .output()
-        .unwrap();
+    let o = run(&[
+        "field",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--probe",
+        "1,2",
+    ]);
     assert_eq!(o.status.code(), Some(2));
 }
 
 #[test]
 fn unknown_validation_case_is_bad_input() {
-    let o = depsim()
-        .args(["validate", "no-such-case"])
-        .output()
-        .unwrap();
+    let o = run(&["validate", "no-such-case"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("allowed"));
 }
 
 #[test]
 fn validate_runs_a_case_and_prints_the_table() {
-    let o = depsim()
-        .args(["validate", "p2-interpolation", "manufactured"])
-        .output()
-        .unwrap();
+    let o = run(&["validate", "p2-interpolation", "manufactured"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(s.contains("| case |") && s.contains("0 failed"), "{s}");
@@ -202,7 +186,7 @@ fn every_command_has_help() {
         vec!["bench", "--help"],
         vec!["cm", "--help"],
     ] {
-        let o = depsim().args(&c).output().unwrap();
+        let o = run(&c);
         assert!(o.status.success());
         assert!(!o.stdout.is_empty());
     }
@@ -297,11 +281,8 @@ fn cm_reads_shells_of_a_scenario_particle() {
     let p = d.join("shelled.toml");
     std::fs::write(&p, src).unwrap();
     let out = d.join("out");
-    let o = depsim()
-        .args(["cm", p.to_str().unwrap(), "--particle", "0", "--json"])
-        .args(["--out", out.to_str().unwrap()])
-        .output()
-        .unwrap();
+    let o = run(&["cm", p.to_str().unwrap(), "--particle", "0", "--json"])
+        .args(["--out", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["particle"]["shells"][0]["thickness"].as_f64(), Some(1e-6));
@@ -314,10 +295,7 @@ fn cm_reads_shells_of_a_scenario_particle() {
         .replace("thickness = 1e-6", "thicknes = 1e-6");
     std::fs::write(&bad, text).unwrap();
     let out2 = d.join("out2");
-    let o = depsim()
-        .args(["cm", bad.to_str().unwrap(), "--out", out2.to_str().unwrap()])
-        .output()
-        .unwrap();
+    let o = run(&["cm", bad.to_str().unwrap(), "--out", out2.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
