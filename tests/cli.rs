@@ -281,8 +281,15 @@ fn cm_reads_shells_of_a_scenario_particle() {
     let p = d.join("shelled.toml");
     std::fs::write(&p, src).unwrap();
     let out = d.join("out");
-    let o = run(&["cm", p.to_str().unwrap(), "--particle", "0", "--json"])
-        .args(["--out", out.to_str().unwrap()]);
+    let o = run(&[
+        "cm",
+        p.to_str().unwrap(),
+        "--particle",
+        "0",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["particle"]["shells"][0]["thickness"].as_f64(), Some(1e-6));
