@@ -428,6 +428,19 @@ impl Electrostatics {
         &self.bc
     }
 
+    /// Norms of the right-hand side over the free and over the Dirichlet rows.
+    pub fn rhs_norms(&self) -> (f64, f64) {
+        let (mut f, mut d) = (0.0, 0.0);
+        for (i, b) in self.b.iter().enumerate() {
+            if self.bc.fixed[i] {
+                d += b * b;
+            } else {
+                f += b * b;
+            }
+        }
+        (f.sqrt(), d.sqrt())
+    }
+
     /// The system matrix (Dirichlet rows and columns eliminated).
     pub fn system_matrix(&self) -> &Csr {
         &self.sys
@@ -502,8 +515,9 @@ impl Electrostatics {
         Ok(t.elapsed().as_secs_f64())
     }
 
-    /// Solve for the potential; warm-started from the current `phi` when `warm` (the
-    /// previous solution), else from zero in the interior.
+    /// Solve for the potential to `rtol` relative to the free nodes' right-hand side;
+    /// warm-started from the current `phi` when `warm` (the previous solution), else from
+    /// zero in the interior.
     pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
         if !warm || !self.solved {
             for (i, p) in self.phi.iter_mut().enumerate() {
@@ -514,19 +528,41 @@ impl Electrostatics {
                 };
             }
         }
+        // The tolerance is relative to the right-hand side of the free nodes, as when the
+        // Dirichlet nodes are eliminated from the system (what other libraries report): the
+        // kept Dirichlet rows (b_d = a_dd u_d, residual 0 from the start) would otherwise
+        // inflate ||b|| (2.7x for the cage) and loosen the criterion.
+        let (bf, bd) = self.rhs_norms();
+        let scale = if bf > 0.0 {
+            bf / (bf * bf + bd * bd).sqrt()
+        } else {
+            1.0
+        };
         let params = CgParams {
-            rtol: self.options.rtol,
+            rtol: self.options.rtol * scale,
             atol: 0.0,
             max_iter: self.options.max_iter,
         };
-        let info = pcg(
+        let mut info = pcg(
             &self.sys,
             &mut self.mg,
             &self.b,
             &mut self.phi,
             &params,
             &mut self.ws,
-        )?;
+        )
+        .map_err(|e| match e {
+            SolveError::NoConvergence {
+                iterations,
+                residual,
+            } => SolveError::NoConvergence {
+                iterations,
+                residual: residual / scale,
+            },
+            other => other,
+        })?;
+        info.residual /= scale;
+        info.initial_residual /= scale;
         self.solved = true;
         Ok(info)
     }
