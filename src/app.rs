@@ -425,6 +425,21 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
             .map_err(|e| AppError::failed(format!("electric force: {e}")))?
     };
     let t_forces = t.elapsed().as_secs_f64();
+    // The force checks of `depsim validate` hold from about 3 cells per radius (the MST
+    // there: within 2 % at a/h = 3.2); say so where a particle is smaller.
+    let h = (0..3)
+        .map(|k| sc.domain.size[k] / sc.domain.cells[k] as f64)
+        .fold(0.0, f64::max);
+    for (i, p) in sc.particles.iter().enumerate() {
+        if p.radius / h < 3.0 {
+            eprintln!(
+                "warning: particles[{i}].radius = {:e} m spans {:.1} cells; the Maxwell-stress force is validated \
+                 from about 3 cells per radius (docs/VALIDATION.md): treat force_mst as a rough estimate",
+                p.radius,
+                p.radius / h
+            );
+        }
+    }
     if !forces.is_empty() {
         say(format!(
             "forces: {t_forces:.3} s (with the particle-free solve the point-dipole model needs)"
