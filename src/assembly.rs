@@ -1,12 +1,13 @@
-//! Global assembly on the structured P2 node grid: the sparsity pattern, parallel assembly of
-//! cell matrices, Dirichlet elimination, and the multigrid transfer operators.
+//! Global assembly on the structured P2 node grid: the sparsity pattern, parallel (row-wise)
+//! assembly of cell matrices, Dirichlet elimination, and the multigrid transfer operators.
 //!
 //! The pattern is built without sorting: every matrix entry couples a node `p` to `p + o` with
 //! `o` in `[-2,2]^3` (half-grid units), so a row's columns are a 125-bit mask over offsets,
 //! and offsets in mask order are columns in increasing order. The position of a column in a
-//! row is then `row_ptr[p] + popcount(mask_p below bit(o))`: assembly scatters without a
-//! search. Cells of equal index parity share no node, so the eight parity classes are
-//! assembled one after another, each in parallel, with no write conflicts.
+//! row is then `row_ptr[p] + popcount(mask_p below bit(o))`: no search. Assembly gathers
+//! each row from the (at most eight) cells around its node, so rows are independent and
+//! written once, in parallel. (A scatter by cell parity classes, tried first, streamed the
+//! whole matrix eight times and was slower.)
 
 use crate::fem::{CellMatrix, CellReference};
 use crate::linalg::csr::Csr;
@@ -134,21 +135,7 @@ fn split_by_rows<'a, T>(data: &'a mut [T], row_ptr: &[usize]) -> Vec<(usize, &'a
     out
 }
 
-/// A raw pointer that may be shared between the threads of one colour class, whose cells
-/// write to disjoint rows.
-#[derive(Clone, Copy)]
-struct SharedMut(*mut f64);
-unsafe impl Send for SharedMut {}
-unsafe impl Sync for SharedMut {}
-
-impl SharedMut {
-    #[inline]
-    fn get(&self) -> *mut f64 {
-        self.0
-    }
-}
-
-/// Per-pair data needed by the scatter: for reflection r, the coupled block-node pairs (a, b)
+/// Per-pair data of the row assembly: for reflection r, the coupled block-node pairs (a, b)
 /// in `CellReference::pairs` order and the mask of offset bits below (b - a).
 pub struct Scatter {
     pairs: Vec<Vec<(u8, u8)>>,
@@ -201,91 +188,6 @@ impl Scatter {
             pairs: reference.pairs.clone(),
             low,
             range,
-        }
-    }
-
-    /// Number of coupled pairs of a cell with reflection `r`.
-    pub fn n_pairs(&self, r: usize) -> usize {
-        self.pairs[r].len()
-    }
-}
-
-/// Assemble cell contributions given per coupled pair: `kernel(cell, values)` writes every
-/// entry of `values` (one per pair of `CellReference::pairs[r]`, in that order) and returns
-/// false to skip the cell. Parallel over cells of equal parity, which share no node.
-pub fn assemble_pairs<F>(
-    mesh: &Mesh,
-    pattern: &P2Pattern,
-    scatter: &Scatter,
-    vals: &mut [f64],
-    cells: Option<&[usize]>,
-    kernel: F,
-) where
-    F: Fn([usize; 3], &mut [f64]) -> bool + Sync,
-{
-    let ptr = SharedMut(vals.as_mut_ptr());
-    let nc = mesh.n_cells();
-    for color in 0..8 {
-        let run = |ci: usize, buf: &mut Vec<f64>| {
-            let c = mesh.cell_coords(ci);
-            let r = Mesh::reflection(c);
-            buf.resize(scatter.pairs[r].len(), 0.0);
-            if !kernel(c, buf) {
-                return;
-            }
-            let mut base = [0usize; 27];
-            let mut mask = [0u128; 27];
-            for l in 0..27 {
-                let row = mesh.cell_node(c, l);
-                base[l] = pattern.matrix.row_ptr[row];
-                mask[l] = pattern.masks[row];
-            }
-            for ((&(a, _), &low), &v) in
-                scatter.pairs[r].iter().zip(&scatter.low[r]).zip(buf.iter())
-            {
-                let a = a as usize;
-                let pos = base[a] + (mask[a] & low).count_ones() as usize;
-                // SAFETY: cells of one parity class share no node, so no two threads write
-                // the same row; `pos` lies in the row of block node `a`.
-                unsafe {
-                    *ptr.get().add(pos) += v;
-                }
-            }
-        };
-        match cells {
-            None => {
-                let n = mesh.cells();
-                let per = [
-                    (n[0] + 1 - (color & 1)) / 2,
-                    (n[1] + 1 - ((color >> 1) & 1)) / 2,
-                    (n[2] + 1 - ((color >> 2) & 1)) / 2,
-                ];
-                let count = per[0] * per[1] * per[2];
-                (0..count)
-                    .into_par_iter()
-                    .with_min_len(32)
-                    .for_each_init(Vec::new, |buf, i| {
-                        let c = [
-                            2 * (i % per[0]) + (color & 1),
-                            2 * ((i / per[0]) % per[1]) + ((color >> 1) & 1),
-                            2 * (i / (per[0] * per[1])) + ((color >> 2) & 1),
-                        ];
-                        let ci = mesh.cell_index(c);
-                        debug_assert!(ci < nc);
-                        run(ci, buf);
-                    });
-            }
-            Some(list) => {
-                let members: Vec<usize> = list
-                    .iter()
-                    .copied()
-                    .filter(|&ci| Mesh::reflection(mesh.cell_coords(ci)) == color)
-                    .collect();
-                members
-                    .par_iter()
-                    .with_min_len(8)
-                    .for_each_init(Vec::new, |buf, &ci| run(ci, buf));
-            }
         }
     }
 }
@@ -375,29 +277,49 @@ pub fn assemble_rows<'a, F>(
     }
 }
 
-/// Assemble dense 27x27 cell matrices: `cell_matrix(cell, out)` adds into a zeroed matrix and
-/// returns false to skip the cell.
+/// Assemble dense 27x27 cell matrices (all cells): `cell_matrix(cell, out)` adds into a
+/// zeroed matrix and returns false to skip the cell. The cells' pair values are computed in
+/// parallel, then gathered row by row like [`assemble_rows`] (for general kernels such as
+/// variable coefficients; the potential solver passes constant cells without storing them).
 pub fn assemble<F>(
     mesh: &Mesh,
     pattern: &P2Pattern,
     scatter: &Scatter,
+    reference: &CellReference,
     vals: &mut [f64],
-    cells: Option<&[usize]>,
     cell_matrix: F,
 ) where
     F: Fn([usize; 3], &mut CellMatrix) -> bool + Sync,
 {
-    assemble_pairs(mesh, pattern, scatter, vals, cells, |c, out| {
-        let mut k: CellMatrix = [[0.0; 27]; 27];
-        if !cell_matrix(c, &mut k) {
-            return false;
-        }
-        let r = Mesh::reflection(c);
-        for (v, &(a, b)) in out.iter_mut().zip(&scatter.pairs[r]) {
-            *v = k[a as usize][b as usize];
-        }
-        true
-    });
+    let cells: Vec<Option<Vec<f64>>> = (0..mesh.n_cells())
+        .into_par_iter()
+        .map(|ci| {
+            let c = mesh.cell_coords(ci);
+            let mut k: CellMatrix = [[0.0; 27]; 27];
+            if !cell_matrix(c, &mut k) {
+                return None;
+            }
+            let r = Mesh::reflection(c);
+            Some(
+                scatter.pairs[r]
+                    .iter()
+                    .map(|&(a, b)| k[a as usize][b as usize])
+                    .collect(),
+            )
+        })
+        .collect();
+    assemble_rows(
+        mesh,
+        pattern,
+        scatter,
+        reference,
+        vals,
+        None,
+        |c| match &cells[mesh.cell_index(c)] {
+            Some(v) => CellContribution::Pairs(v),
+            None => CellContribution::Zero,
+        },
+    );
 }
 
 /// Dirichlet data: for each node, `Some(value)` if fixed.

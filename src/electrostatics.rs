@@ -2,14 +2,16 @@
 //! phi fixed on the electrodes, insulating elsewhere, P2 elements, multigrid-preconditioned CG.
 //!
 //! One solver object per device, with named phases called in order:
-//! `new` (mesh, pattern, particle-free matrix, Dirichlet data, multigrid hierarchy) ->
+//! `new` (mesh, pattern, matrix with the particles at their initial positions, Dirichlet
+//! data, multigrid hierarchy) ->
 //! `set_particles` (local update of the matrix in the cells the particles touch) ->
 //! `solve` (PCG, warm-started from the previous potential) -> `field` (recovered E and
 //! grad|E|^2 at the nodes, evaluation anywhere).
 //!
 //! Permittivities are relative (eps0 enters only the forces). The interface conditions (13)
-//! are the natural conditions of the weak form; cells cut by a particle surface are integrated
-//! by recursive sub-tetrahedra ([`crate::fem::cut_tet_moments`], depth `cut_depth`).
+//! are the natural conditions of the weak form; in tetrahedra cut by a particle surface the
+//! volume fraction comes from recursive sub-tetrahedra ([`crate::fem::cut_tet_moments`],
+//! depth `cut_depth`) and the permittivity is the laminate average ([`fem::add_sphere_delta`]).
 //!
 //! Dirichlet nodes stay in the system with their row and column cleared (diagonal kept), so
 //! the pattern never changes; the P2 -> P1 prolongation has empty rows there, so the coarse
@@ -28,7 +30,8 @@ use std::time::Instant;
 /// Options of the potential solver.
 #[derive(Clone, Debug)]
 pub struct PotentialOptions {
-    /// Relative residual ||b - A phi|| / ||b|| to reach.
+    /// Relative residual ||b - A phi|| / ||b_free|| to reach (b_free: the right-hand side of
+    /// the free nodes, as if the Dirichlet nodes were eliminated).
     pub rtol: f64,
     pub max_iter: usize,
     /// Recursion depth of the sub-tetrahedra in cells cut by a particle surface.
@@ -63,18 +66,6 @@ pub struct SetupTimes {
     pub assembly: f64,
     pub dirichlet: f64,
     pub multigrid: f64,
-}
-
-/// What one solve did.
-#[derive(Clone, Debug, serde::Serialize)]
-pub struct SolveReport {
-    pub dofs: usize,
-    pub iterations: usize,
-    pub residual: f64,
-    /// Seconds: matrix update for the particles, CG, field recovery.
-    pub update_seconds: f64,
-    pub solve_seconds: f64,
-    pub recovery_seconds: f64,
 }
 
 /// An electrode as Dirichlet data: an axis-aligned rectangle on a wall and its potential.
@@ -424,10 +415,6 @@ impl Electrostatics {
         self.mg.levels()
     }
 
-    pub fn dirichlet(&self) -> &Dirichlet {
-        &self.bc
-    }
-
     /// Norms of the right-hand side over the free and over the Dirichlet rows.
     pub fn rhs_norms(&self) -> (f64, f64) {
         let (mut f, mut d) = (0.0, 0.0);
@@ -439,11 +426,6 @@ impl Electrostatics {
             }
         }
         (f.sqrt(), d.sqrt())
-    }
-
-    /// The system matrix (Dirichlet rows and columns eliminated).
-    pub fn system_matrix(&self) -> &Csr {
-        &self.sys
     }
 
     /// Move the particles: the rows of every node of the cells touched by the previous or the
@@ -584,7 +566,7 @@ impl Electrostatics {
 
     /// The recovered field of the current potential.
     pub fn field(&self) -> FieldSolution<'_> {
-        FieldSolution::recover_sided(&self.mesh, &self.phi, &self.spheres)
+        FieldSolution::recover(&self.mesh, &self.phi, &self.spheres)
     }
 
     /// Mean relative permittivity of every tetrahedron (cell-major, six per cell).
@@ -749,13 +731,15 @@ pub struct PointField {
 }
 
 /// The field of a potential: E = -grad phi recovered as a continuous P2 field by
-/// volume-weighted averaging of the element gradients at every P2 node, and grad|E|^2
-/// recovered the same way from the gradient of |E_rec|^2 (2 (grad E_rec)^T E_rec).
+/// volume-weighted averaging of the element gradients at every P2 node (on each side of a
+/// particle surface separately), and grad|E|^2 recovered the same way from the gradient of
+/// |E_rec|^2 (2 (grad E_rec)^T E_rec).
 ///
 /// Why recovery: the raw gradient of a P2 potential is linear per element and
-/// discontinuous, and its derivative (needed for grad|E|^2) piecewise constant: averaging at
-/// the nodes of a structured mesh cancels the leading error terms (superconvergence), which
-/// the comparison with the 2D reference measures.
+/// discontinuous, and its derivative (needed for grad|E|^2) piecewise constant. Evaluating
+/// the raw derivative of E_rec at a point instead of the averaged G was measured worse (cage
+/// worst point 150 % against 10 %); the errors of this recovery against the independent 2D
+/// reference are in docs/VALIDATION.md.
 pub struct FieldSolution<'m> {
     pub mesh: &'m Mesh,
     pub phi: Vec<f64>,
@@ -938,14 +922,9 @@ fn dbary_at_nodes() -> [[[f64; 4]; 10]; 10] {
 }
 
 impl<'m> FieldSolution<'m> {
-    /// Recover the field of a potential without particles (or ignoring them).
-    pub fn recover(mesh: &'m Mesh, phi: &[f64]) -> Self {
-        Self::recover_sided(mesh, phi, &[])
-    }
-
-    /// Recover the field of a potential computed with `spheres` present, averaging on each
-    /// side of their surfaces separately.
-    pub fn recover_sided(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
+    /// Recover the field of a potential computed with `spheres` present (none for a
+    /// particle-free field), averaging on each side of their surfaces separately.
+    pub fn recover(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
         let sides = Sides::new(mesh, spheres);
         let db = dbary_at_nodes();
         // grad f at node l of a tet = sum_k (sum_a f_a d phi_a/d l_k) grad l_k.

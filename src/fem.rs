@@ -8,8 +8,9 @@
 //! Because every cell is an axis-aligned box split in the same way, the stiffness of a cell
 //! with a constant coefficient is `eps * sum_k (hx hy hz / h_k^2) R_k`, with three reference
 //! matrices `R_k` per reflection pattern (the gradient in physical space is the reference one
-//! scaled by `1/h_k` along axis k). Cells cut by a particle surface are integrated by recursive
-//! sub-tetrahedra (see [`cut_tet_moments`]).
+//! scaled by `1/h_k` along axis k). In cells cut by a particle surface, recursive
+//! sub-tetrahedra ([`cut_tet_moments`]) give each tetrahedron the part inside the sphere, and
+//! [`add_sphere_delta`] turns that into the stiffness change.
 
 use crate::mesh::{block_coords, tet_block_nodes, PERMS, TET_EDGES};
 
@@ -506,9 +507,11 @@ pub fn grad_products(geom: &TetGeom) -> [[f64; 4]; 4] {
     gg
 }
 
-/// The change of a cell's stiffness caused by spheres: `(eps_p - eps_c)` times the
-/// stiffness restricted to the part of the cell inside each sphere, added into `out`.
-/// Returns false when no sphere touches the cell (nothing added).
+/// The change of a cell's stiffness caused by spheres, added into `out`: `(eps_p - eps_c)`
+/// times the stiffness of tetrahedra wholly inside a sphere; in cut tetrahedra either the
+/// same restricted to the part inside (`laminate = false`, from the sub-tetrahedron moments)
+/// or the stiffness of the laminate-average permittivity tensor minus eps_c (`laminate =
+/// true`). Returns false when no sphere touches the cell (nothing added).
 #[allow(clippy::too_many_arguments)]
 pub fn add_sphere_delta(
     reference: &CellReference,

@@ -18,8 +18,8 @@ use crate::electrostatics::FieldSolution;
 use crate::fem::{self, Sphere};
 use std::f64::consts::PI;
 
-/// Vacuum permittivity [F/m] (CODATA 2018).
-pub const EPS0: f64 = 8.8541878128e-12;
+/// Vacuum permittivity [F/m] (CODATA 2018), the one of [`crate::dielectric`].
+pub use crate::dielectric::EPS0;
 
 /// Error from a force evaluation (bad input, a surface leaving the box).
 #[derive(Debug, Clone)]
@@ -738,7 +738,9 @@ pub fn check_pair_table() -> Vec<Check> {
                         0.0,
                         "value",
                         ((r.mst_on_1 + r.mst_on_2) / exact).abs(),
-                        0.05,
+                        // symmetric pair, symmetric mesh: only the solver tolerance (measured
+                        // 3e-7 at most) separates the two
+                        1e-5,
                     ));
                     // Exact up to the CG tolerance of the particle-free solve (rtol 1e-10).
                     out.push(Check::at_most(

@@ -125,7 +125,7 @@ pub fn cut_cell_checks() -> Vec<Check> {
         1e-3,
     ));
     let sc = scenario(DEFAULT_FIELD_SCENARIO);
-    let eps0 = 8.8541878128e-12;
+    let eps0 = crate::dielectric::EPS0;
     let h = sc.domain.size[0] / sc.domain.cells[0] as f64;
     let mut forces = vec![];
     for depth in [0u32, 1, 3, 5] {

@@ -147,7 +147,7 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
         x
     };
     let mut raw = vec![0.0; pattern.matrix.nnz()];
-    assembly::assemble(&mesh, &pattern, &scatter, &mut raw, None, |c, k| {
+    assembly::assemble(&mesh, &pattern, &scatter, &reference, &mut raw, |c, k| {
         let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
         for t in 0..6 {
             let g = fem::tet_geom(h, r, t);
