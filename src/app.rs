@@ -351,6 +351,8 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
     check_out_dir(&out, args.overwrite)?;
+    crate::resources::check_memory(&sc, crate::resources::FIELD_BYTES_PER_NODE, "field")
+        .map_err(AppError::input)?;
     let say = |m: String| {
         if args.json {
             eprintln!("{m}");

@@ -22,6 +22,34 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The full simulation: flow (P2-P1 Navier-Stokes), particle motion (distributed Lagrange
+    /// multipliers) and, unless solver.force = "none", the electric force on every particle at
+    /// every step (Maxwell stress from a re-solved potential, or the point dipole).
+    #[command(
+        after_help = "Examples:\n  depsim run                                    # embedded default: DEP cage, one particle, coarse mesh\n  depsim run scenarios/cage.toml --force pd --out cage-pd\n  depsim run scenarios/couette_sphere.toml      # no field: a sphere spinning in shear flow\n\n\
+Writes into DIR: trajectories.csv (t, id, x, y, z, u, v, w, wx, wy, wz, fx, fy, fz: SI units; f = the\n\
+applied electric + external force), flow_NNNNNN.vtu every output.every steps with flow.pvd (open in\n\
+ParaView), summary.json (scenario, per-phase timings, iterations, final state and fate of every\n\
+particle, closest approach, status). A failed solve stops the run with the step, phase and residual;\n\
+the files written so far stay complete and summary.json says \"failed\"."
+    )]
+    Run {
+        /// Scenario file (TOML); without it the embedded default (scenarios/run_default.toml).
+        scenario: Option<PathBuf>,
+        /// Output folder (default: <scenario name>-run). Refused if it exists and is not
+        /// empty, unless --overwrite.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Electric force model, overriding the scenario's solver.force.
+        #[arg(long, value_parser = ["mst", "pd", "none"])]
+        force: Option<String>,
+        /// Replace the files of an existing output folder.
+        #[arg(long)]
+        overwrite: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Solve the electric potential with the particles at their initial positions; print
     /// probe values; write the fields (.vtu for ParaView) and mid-plane pictures (PNG).
     #[command(
@@ -142,6 +170,23 @@ Without CASE all run (about a minute here). The recorded table is docs/VALIDATIO
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Run {
+            scenario,
+            out,
+            force,
+            overwrite,
+            quiet,
+        } => depsim::run::run(&depsim::run::RunArgs {
+            scenario,
+            out,
+            force: force.map(|f| match f.as_str() {
+                "mst" => depsim::scenario::ForceModel::Mst,
+                "pd" => depsim::scenario::ForceModel::Pd,
+                _ => depsim::scenario::ForceModel::None,
+            }),
+            overwrite,
+            quiet,
+        }),
         Command::Field {
             scenario,
             out,

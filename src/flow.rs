@@ -1,0 +1,394 @@
+//! The fluid-particle solver: one Marchuk-Yanenko step (the paper's section 2.2; Glowinski,
+//! Pan, Hesla & Joseph 1999) on the fixed mesh, with the particles in it by the fictitious
+//! domain method.
+//!
+//! One step from `t^n` to `t^{n+1}`:
+//! 1. **Stokes-like problem** (`stokes::Stokes`, Uzawa/CG on the pressure, Cahouet-Chabard):
+//!    `rho/dt (u1 - u^n) - eta Laplace u1 + grad p = 0`, `div u1 = 0`, wall velocities on the
+//!    boundary. Gravity on the liquid is a gradient and goes into the pressure; only the
+//!    particles' excess weight `(rho_p - rho_L) V g` acts, in step 3.
+//! 2. **Advection** `du/dt + (u1 . grad) u = 0` over `dt` by the method of characteristics
+//!    (semi-Lagrangian): `u2(x_i) = u1(x_i - dt u1(x_i))`, the foot point found in constant
+//!    time (`Mesh::locate`) and `u1` interpolated there by its P2 basis. This replaces the
+//!    paper's least-squares CG for the same sub-problem: it is unconditionally stable, needs
+//!    no linear solve and no allocation, and is first-order in time like the splitting
+//!    itself. A foot point outside the box (a characteristic entering through a wall) is
+//!    moved onto the wall, where the velocity is the wall's.
+//! 3. **Rigid-body constraint** (`particles::Dlm`): the multiplier makes the velocity rigid in
+//!    every particle, with the electric, external and weight forces and the collision
+//!    barrier; the particles' velocities and angular velocities are updated there. The
+//!    constraint is enforced at the predicted positions `X^n + dt U^n`; afterwards
+//!    `X^{n+1} = X^n + dt (U^n + U^{n+1}) / 2`.
+//!
+//! Everything that depends only on the mesh is built once in [`FlowSolver::new`]; a step
+//! works in the solver's buffers.
+
+use crate::mesh::Mesh;
+use crate::particles::{self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody};
+use crate::scenario::WallMotion;
+use crate::stokes::{Stokes, StokesError, StokesInfo, StokesOptions};
+use rayon::prelude::*;
+use std::fmt;
+use std::time::Instant;
+
+/// Physical and numerical parameters of the flow.
+#[derive(Clone, Debug)]
+pub struct FlowParams {
+    /// Liquid density (kg/m^3).
+    pub density: f64,
+    /// Dynamic viscosity (Pa s).
+    pub viscosity: f64,
+    /// Time step (s).
+    pub dt: f64,
+    /// m/s^2.
+    pub gravity: [f64; 3],
+    pub stokes: StokesOptions,
+    /// Relative tolerance of the multiplier CG.
+    pub dlm_rtol: f64,
+    /// Collision barrier: range in smallest cell widths, and stiffness factor.
+    pub barrier_cells: f64,
+    pub barrier_factor: f64,
+    /// Skip the advection step (Stokes flow); for tests and Re -> 0 comparisons.
+    pub advection: bool,
+}
+
+impl FlowParams {
+    pub fn new(density: f64, viscosity: f64, dt: f64) -> FlowParams {
+        FlowParams {
+            density,
+            viscosity,
+            dt,
+            gravity: [0.0; 3],
+            stokes: StokesOptions::default(),
+            dlm_rtol: 1e-10,
+            barrier_cells: 1.0,
+            barrier_factor: 4.0,
+            advection: true,
+        }
+    }
+}
+
+/// Why a flow step failed: the phase and what its solver reported.
+#[derive(Debug, Clone)]
+pub enum FlowError {
+    Stokes(StokesError),
+    Dlm(DlmError),
+    /// NaN or Inf in the velocity after a phase.
+    NotFinite { phase: &'static str },
+}
+
+impl fmt::Display for FlowError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            FlowError::Stokes(e) => write!(f, "Stokes phase: {e}"),
+            FlowError::Dlm(e) => write!(f, "DLM phase: {e}"),
+            FlowError::NotFinite { phase } => write!(f, "{phase} phase: the velocity is NaN or infinite"),
+        }
+    }
+}
+
+impl std::error::Error for FlowError {}
+
+/// Wall-clock seconds per phase.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct PhaseTimes {
+    pub stokes: f64,
+    pub advection: f64,
+    pub dlm: f64,
+}
+
+impl PhaseTimes {
+    pub fn add(&mut self, o: &PhaseTimes) {
+        self.stokes += o.stokes;
+        self.advection += o.advection;
+        self.dlm += o.dlm;
+    }
+}
+
+/// What one step did.
+#[derive(Clone, Debug)]
+pub struct StepReport {
+    pub stokes: StokesInfo,
+    pub dlm: DlmInfo,
+    pub contact: ContactInfo,
+    /// Overlaps resolved geometrically after the move (0 unless dt is too large).
+    pub hard_contacts: usize,
+    pub seconds: PhaseTimes,
+}
+
+/// The fluid-particle solver on a fixed mesh.
+pub struct FlowSolver {
+    pub mesh: Mesh,
+    params: FlowParams,
+    stokes: Stokes,
+    dlm: Dlm,
+    barrier: Barrier,
+    /// Velocity (3 components on the P2 nodes, m/s) and pressure (P1 nodes, Pa).
+    pub u: [Vec<f64>; 3],
+    pub p: Vec<f64>,
+    u1: [Vec<f64>; 3],
+    rhs: [Vec<f64>; 3],
+    boundary: Vec<usize>,
+    boundary_values: Vec<[f64; 3]>,
+    /// Simulated time (s) and steps taken.
+    pub time: f64,
+    pub steps: usize,
+    force: Vec<[f64; 3]>,
+    torque: Vec<[f64; 3]>,
+    old_velocity: Vec<[f64; 3]>,
+    saved_center: Vec<[f64; 3]>,
+}
+
+impl FlowSolver {
+    /// Builds the Stokes operators and the DLM data for `mesh`; the liquid starts at rest,
+    /// the walls at rest (see [`FlowSolver::set_wall_motion`]).
+    pub fn new(mesh: Mesh, params: FlowParams) -> Result<FlowSolver, FlowError> {
+        let alpha = params.density / params.dt;
+        let stokes = Stokes::new(&mesh, alpha, params.viscosity, params.stokes.clone())
+            .map_err(FlowError::Stokes)?;
+        let boundary = stokes.boundary_nodes().to_vec();
+        let n2 = mesh.n_p2();
+        let zeros = || [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+        let hmin = (0..3)
+            .map(|k| {
+                (0..mesh.axes[k].cells())
+                    .map(|i| mesh.axes[k].width(i))
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .fold(f64::INFINITY, f64::min);
+        let barrier = Barrier {
+            range: params.barrier_cells * hmin,
+            factor: params.barrier_factor,
+            viscosity: params.viscosity,
+        };
+        let dlm = Dlm::new(&mesh);
+        let nb = boundary.len();
+        Ok(FlowSolver {
+            p: vec![0.0; mesh.n_p1()],
+            u: zeros(),
+            u1: zeros(),
+            rhs: zeros(),
+            boundary_values: vec![[0.0; 3]; nb],
+            boundary,
+            stokes,
+            dlm,
+            barrier,
+            params,
+            mesh,
+            time: 0.0,
+            steps: 0,
+            force: Vec::new(),
+            torque: Vec::new(),
+            old_velocity: Vec::new(),
+            saved_center: Vec::new(),
+        })
+    }
+
+    pub fn params(&self) -> &FlowParams {
+        &self.params
+    }
+
+    /// The collision barrier in use (its range is reported by runs).
+    pub fn barrier(&self) -> &Barrier {
+        &self.barrier
+    }
+
+    /// Prescribes the velocity on every wall node by a function of position (tests, exact
+    /// far fields); the interior velocity is set to it as well when `also_interior`.
+    pub fn set_boundary_velocity(&mut self, f: impl Fn([f64; 3]) -> [f64; 3], also_interior: bool) {
+        for (k, &n) in self.boundary.iter().enumerate() {
+            self.boundary_values[k] = f(self.mesh.p2_point(n));
+        }
+        if also_interior {
+            for n in 0..self.mesh.n_p2() {
+                let v = f(self.mesh.p2_point(n));
+                for c in 0..3 {
+                    self.u[c][n] = v[c];
+                }
+            }
+        }
+        self.apply_boundary();
+    }
+
+    /// Sliding walls (`[[walls]]`): a node on a moving wall takes its velocity (a node on two
+    /// moving walls, their mean; edges shared with a wall at rest belong to the moving wall,
+    /// the lid-driven-cavity convention); every other wall node is at rest.
+    pub fn set_wall_motion(&mut self, walls: &[WallMotion]) {
+        let size = self.mesh.size();
+        for (k, &n) in self.boundary.iter().enumerate() {
+            let x = self.mesh.p2_point(n);
+            let mut v = [0.0; 3];
+            let mut count = 0.0;
+            for w in walls {
+                let a = w.wall.axis();
+                let at = if w.wall.is_upper() { size[a] } else { 0.0 };
+                if (x[a] - at).abs() <= 1e-12 * size[a] {
+                    for c in 0..3 {
+                        v[c] += w.velocity[c];
+                    }
+                    count += 1.0;
+                }
+            }
+            if count > 0.0 {
+                v = particles::scale(v, 1.0 / count);
+            }
+            self.boundary_values[k] = v;
+        }
+        self.apply_boundary();
+    }
+
+    fn apply_boundary(&mut self) {
+        for (k, &n) in self.boundary.iter().enumerate() {
+            for c in 0..3 {
+                self.u[c][n] = self.boundary_values[k][c];
+            }
+        }
+    }
+
+    /// The fluid velocity at a point (P2 interpolation); `None` outside the box.
+    pub fn velocity_at(&self, x: [f64; 3]) -> Option<[f64; 3]> {
+        interpolate(&self.mesh, &self.u, x)
+    }
+
+    /// One Marchuk-Yanenko step. `applied[i]` = (force, torque) on particle i besides the
+    /// hydrodynamic one and its weight (electric plus external; N, N m). The particles move.
+    pub fn step(
+        &mut self,
+        bodies: &mut [RigidBody],
+        applied: &[([f64; 3], [f64; 3])],
+    ) -> Result<StepReport, FlowError> {
+        assert_eq!(bodies.len(), applied.len());
+        let dt = self.params.dt;
+        let rho = self.params.density;
+        let mut seconds = PhaseTimes::default();
+
+        // (1) Stokes: rho/dt M u1 + eta K u1 + B^T p = rho/dt M u^n.
+        let t0 = Instant::now();
+        let alpha = rho / dt;
+        for c in 0..3 {
+            self.stokes.mass_apply(&self.u[c], &mut self.rhs[c]);
+            self.rhs[c].iter_mut().for_each(|v| *v *= alpha);
+        }
+        self.apply_boundary();
+        let stokes = self
+            .stokes
+            .solve(&self.rhs, &mut self.u, &mut self.p)
+            .map_err(FlowError::Stokes)?;
+        seconds.stokes = t0.elapsed().as_secs_f64();
+
+        // (2) Advection by characteristics.
+        let t1 = Instant::now();
+        if self.params.advection {
+            for c in 0..3 {
+                self.u1[c].copy_from_slice(&self.u[c]);
+            }
+            advect(&self.mesh, &self.u1, dt, &mut self.u);
+            self.apply_boundary();
+            if self.u.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(FlowError::NotFinite { phase: "advection" });
+            }
+        }
+        seconds.advection = t1.elapsed().as_secs_f64();
+
+        // (3) Rigid-body constraint at the predicted positions, then move.
+        let t2 = Instant::now();
+        let mut contact = ContactInfo {
+            min_gap: f64::INFINITY,
+            active: 0,
+        };
+        let mut hard = 0;
+        let mut dlm = DlmInfo::default();
+        if !bodies.is_empty() {
+            let size = self.mesh.size();
+            self.force.clear();
+            self.torque.clear();
+            for (b, (f, t)) in bodies.iter().zip(applied) {
+                let excess = (b.density - rho) * b.volume();
+                self.force.push(particles::add(*f, particles::scale(self.params.gravity, excess)));
+                self.torque.push(*t);
+            }
+            contact = self.barrier.apply(bodies, size, &mut self.force);
+            self.old_velocity.clear();
+            self.saved_center.clear();
+            for b in bodies.iter_mut() {
+                self.old_velocity.push(b.velocity);
+                self.saved_center.push(b.center);
+                for k in 0..3 {
+                    let x = b.center[k] + dt * b.velocity[k];
+                    b.center[k] = x.clamp(b.radius.min(0.5 * size[k]), (size[k] - b.radius).max(0.5 * size[k]));
+                }
+            }
+            let dp = DlmParams {
+                rho_l: rho,
+                dt,
+                rtol: self.params.dlm_rtol,
+                max_iter: 2000,
+            };
+            dlm = self
+                .dlm
+                .step(&self.mesh, bodies, &self.force, &self.torque, &mut self.u, &dp)
+                .map_err(FlowError::Dlm)?;
+            for (b, x) in bodies.iter_mut().zip(&self.saved_center) {
+                b.center = *x;
+            }
+            hard = particles::advance_positions(bodies, &self.old_velocity, dt, size);
+        }
+        seconds.dlm = t2.elapsed().as_secs_f64();
+        self.time += dt;
+        self.steps += 1;
+        Ok(StepReport {
+            stokes,
+            dlm,
+            contact,
+            hard_contacts: hard,
+            seconds,
+        })
+    }
+
+    /// The applied (non-hydrodynamic) force of the last step on each particle, barrier and
+    /// excess weight included (N).
+    pub fn last_forces(&self) -> &[[f64; 3]] {
+        &self.force
+    }
+}
+
+/// P2 interpolation of a 3-component nodal field at `x`.
+pub fn interpolate(mesh: &Mesh, u: &[Vec<f64>; 3], x: [f64; 3]) -> Option<[f64; 3]> {
+    let loc = mesh.locate(x)?;
+    let nodes = mesh.tet_nodes(loc.cell, loc.tet);
+    let phi = crate::fem::p2_values(loc.bary);
+    let mut v = [0.0; 3];
+    for l in 0..10 {
+        for c in 0..3 {
+            v[c] += phi[l] * u[c][nodes[l]];
+        }
+    }
+    Some(v)
+}
+
+/// Semi-Lagrangian advection: `out(x_i) = u(x_i - dt u(x_i))` at every node (the boundary
+/// nodes are overwritten by the caller's Dirichlet values). Parallel over nodes, no allocation.
+pub fn advect(mesh: &Mesh, u: &[Vec<f64>; 3], dt: f64, out: &mut [Vec<f64>; 3]) {
+    let size = mesh.size();
+    let [o0, o1, o2] = out;
+    o0.par_iter_mut()
+        .zip(o1.par_iter_mut())
+        .zip(o2.par_iter_mut())
+        .enumerate()
+        .for_each(|(i, ((a, b), c))| {
+            let v = [u[0][i], u[1][i], u[2][i]];
+            let r = if v == [0.0; 3] {
+                v
+            } else {
+                let x = mesh.p2_point(i);
+                let mut foot = [0.0; 3];
+                for k in 0..3 {
+                    foot[k] = (x[k] - dt * v[k]).clamp(0.0, size[k]);
+                }
+                interpolate(mesh, u, foot).unwrap_or(v)
+            };
+            *a = r[0];
+            *b = r[1];
+            *c = r[2];
+        });
+}

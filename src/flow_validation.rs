@@ -1,0 +1,395 @@
+//! Validation of the fluid-particle solver against references nobody here wrote: the rotation
+//! of a free sphere in simple shear (half the shear rate, Stokes flow), the Stokes rotation
+//! rate of a sphere under a torque `T / (8 pi eta a^3)` with the confinement correction of a
+//! spherical container, momentum bookkeeping, a particle at rest, and (long, `--full`) the
+//! settling sphere of ten Cate et al. 2002 and the wall-corrected Stokes drag of Haberman &
+//! Sayre 1958. The generalised Stokes solver's own manufactured solution is in
+//! [`crate::stokes`].
+
+use crate::flow::{FlowParams, FlowSolver};
+use crate::mesh::Mesh;
+use crate::output::plot::{plot_lines, Curve, LinePlot};
+use crate::particles::{norm, sub, RigidBody};
+use crate::verification::Check;
+use std::f64::consts::PI;
+use std::path::Path;
+use std::time::Instant;
+
+/// A sphere in a box: what to simulate.
+struct SphereCase {
+    size: [f64; 3],
+    cells: [usize; 3],
+    rho: f64,
+    eta: f64,
+    dt: f64,
+    steps: usize,
+    advection: bool,
+    gravity: [f64; 3],
+    bodies: Vec<RigidBody>,
+    /// (force, torque) per particle.
+    applied: Vec<([f64; 3], [f64; 3])>,
+    /// Velocity prescribed on the walls (and as the initial field), if not at rest.
+    far_field: Option<fn([f64; 3], &[f64]) -> [f64; 3]>,
+    far_params: Vec<f64>,
+}
+
+/// The bodies after every step, and the seconds the run took.
+fn simulate(case: &SphereCase, mut each: impl FnMut(usize, &FlowSolver, &[RigidBody])) -> Result<(Vec<RigidBody>, f64), String> {
+    let t0 = Instant::now();
+    let mesh = Mesh::uniform(case.size, case.cells);
+    let mut params = FlowParams::new(case.rho, case.eta, case.dt);
+    params.advection = case.advection;
+    params.gravity = case.gravity;
+    let mut flow = FlowSolver::new(mesh, params).map_err(|e| e.to_string())?;
+    if let Some(f) = case.far_field {
+        let pp = case.far_params.clone();
+        flow.set_boundary_velocity(move |x| f(x, &pp), true);
+    }
+    let mut bodies = case.bodies.clone();
+    // A rigid motion of the far field inside each particle to start with.
+    for step in 1..=case.steps {
+        flow.step(&mut bodies, &case.applied)
+            .map_err(|e| format!("step {step}: {e}"))?;
+        each(step, &flow, &bodies);
+    }
+    Ok((bodies, t0.elapsed().as_secs_f64()))
+}
+
+fn couette(x: [f64; 3], p: &[f64]) -> [f64; 3] {
+    [p[0] * (x[2] - p[1]), 0.0, 0.0]
+}
+
+/// A free, neutrally buoyant sphere at the centre of simple shear `u = gamma (z - L/2) e_x`
+/// (imposed on every wall: the unbounded shear flow truncated to the box; the sphere's
+/// disturbance decays like r^-2, so the box walls at 5 radii change the rotation by a fraction
+/// of a per cent) spins at `gamma / 2` about -... +y (Stokes flow: the vorticity of the shear
+/// is `gamma e_y`) and does not drift.
+pub fn couette_spin(cells: usize, a_over_l: f64) -> Result<Vec<Check>, String> {
+    let l = 1e-3;
+    let gamma = 10.0;
+    let (rho, eta) = (1000.0, 1e-3);
+    let h = l / cells as f64;
+    // alpha / (nu / h^2) = rho h^2 / (eta dt) = 2.
+    let dt = rho * h * h / (2.0 * eta);
+    let a = a_over_l * l;
+    let steps = (0.04 / dt).ceil() as usize; // 4 rho a^2 / eta at a = 0.1 L
+    let x0 = [0.5 * l; 3];
+    let case = SphereCase {
+        size: [l; 3],
+        cells: [cells; 3],
+        rho,
+        eta,
+        dt,
+        steps,
+        advection: true,
+        gravity: [0.0; 3],
+        bodies: vec![RigidBody::new(x0, a, rho)],
+        applied: vec![([0.0; 3], [0.0; 3])],
+        far_field: Some(couette),
+        far_params: vec![gamma, 0.5 * l],
+    };
+    let mut history = Vec::new();
+    let (bodies, secs) = simulate(&case, |_, _, b| history.push(b[0].omega[1]))?;
+    let b = &bodies[0];
+    let w = b.omega[1];
+    let re = rho * gamma * a * a / eta;
+    let name = format!(
+        "free sphere in shear, a/L = {a_over_l}, {cells}^3 cells (a = {:.1} cells), Re_shear = {re:.2}, {steps} steps of {dt:.2e} s, {secs:.0} s",
+        a / h
+    );
+    let last = history[history.len() - 1];
+    let prev = history[history.len() * 3 / 4];
+    let drift = norm(sub(b.center, x0)) / a;
+    Ok(vec![
+        Check::at_most(&name, "omega_y / (gamma/2)", w / (0.5 * gamma), 1.0, "relative error", (w / (0.5 * gamma) - 1.0).abs(), 0.03),
+        Check::at_most(&name, "omega_y change over the last quarter of the run (steady?)", (last - prev) / (0.5 * gamma), 0.0, "relative to gamma/2", ((last - prev) / (0.5 * gamma)).abs(), 0.005),
+        Check::at_most(&name, "drift of the centre / a", drift, 0.0, "value", drift, 1e-3),
+        Check::at_most(&name, "|omega_x| + |omega_z| / (gamma/2)", (b.omega[0].abs() + b.omega[2].abs()) / (0.5 * gamma), 0.0, "value", (b.omega[0].abs() + b.omega[2].abs()) / (0.5 * gamma), 1e-3),
+    ])
+}
+
+/// A sphere at the centre of a closed cubic box turned by a constant torque `T e_y` reaches
+/// `w = T / (8 pi eta a^3) * k`, with `k` the confinement factor: for a sphere in a concentric
+/// spherical container of radius R, k = 1 - (a/R)^3 (exact Stokes flow); the cube of side L
+/// lies between the spheres R = L/2 and R = sqrt(3) L / 2, so its k lies between those two
+/// values; the check takes their mean as the reference and half their difference plus the
+/// tolerance as the allowance.
+pub fn torque_rotation(cells: usize, a_over_l: f64, dt_factor: f64) -> Result<Vec<Check>, String> {
+    let l = 1e-3;
+    let (rho, eta) = (1000.0, 1e-3);
+    let h = l / cells as f64;
+    let dt = dt_factor * rho * h * h / eta;
+    let a = a_over_l * l;
+    // Re = rho w a^2 / eta = 0.05: w = 0.05 eta / (rho a^2).
+    let w_stokes = 0.05 * eta / (rho * a * a);
+    let torque = w_stokes * 8.0 * PI * eta * a.powi(3);
+    let steps = (5.0 * rho * a * a / eta / dt).ceil() as usize;
+    let x0 = [0.5 * l; 3];
+    let case = SphereCase {
+        size: [l; 3],
+        cells: [cells; 3],
+        rho,
+        eta,
+        dt,
+        steps,
+        advection: true,
+        gravity: [0.0; 3],
+        bodies: vec![RigidBody::new(x0, a, rho)],
+        applied: vec![([0.0; 3], [0.0, torque, 0.0])],
+        far_field: None,
+        far_params: vec![],
+    };
+    let mut history = Vec::new();
+    let (bodies, secs) = simulate(&case, |_, _, b| history.push(b[0].omega[1]))?;
+    let w = bodies[0].omega[1];
+    let k_in = 1.0 - (2.0 * a_over_l).powi(3);
+    let k_out = 1.0 - (2.0 * a_over_l / 3f64.sqrt()).powi(3);
+    let k = 0.5 * (k_in + k_out);
+    let ratio = w / w_stokes;
+    let name = format!(
+        "sphere under a torque, a/L = {a_over_l}, {cells}^3 cells (a = {:.1} cells), dt = {dt:.2e} s (rho h^2/(eta dt) = {:.1}), {steps} steps, {secs:.0} s",
+        a / h,
+        1.0 / dt_factor
+    );
+    let last = history[history.len() - 1];
+    let prev = history[history.len() * 4 / 5];
+    Ok(vec![
+        Check::at_most(&name, "omega / (T / (8 pi eta a^3))", ratio, k, "relative error vs mid-bound", (ratio / k - 1.0).abs(), 0.03 + 0.5 * (k_out - k_in)),
+        Check::at_most(&name, "omega change over the last fifth of the run (steady?)", (last - prev) / w_stokes, 0.0, "relative", ((last - prev) / w_stokes).abs(), 0.01),
+    ])
+}
+
+/// A free particle in a closed box with nothing acting stays at rest (exactly: the liquid
+/// starts at rest and every step keeps it there); two equal particles placed as mirror images
+/// and pushed towards each other by equal and opposite forces keep the total momentum
+/// (liquid by the lumped mass plus the particles' excess) at zero to round-off, and the same
+/// with particles of different size off the mirror plane stays small against either
+/// particle's momentum (the walls take a little: a wall can push back on the liquid).
+pub fn momentum_checks() -> Result<Vec<Check>, String> {
+    let l = 1e-3;
+    let (rho, eta) = (1000.0, 1e-3);
+    let cells = 12;
+    let h = l / cells as f64;
+    let dt = rho * h * h / (2.0 * eta);
+    let mut out = Vec::new();
+    // At rest.
+    let case = SphereCase {
+        size: [l; 3],
+        cells: [cells; 3],
+        rho,
+        eta,
+        dt,
+        steps: 5,
+        advection: true,
+        gravity: [0.0; 3],
+        bodies: vec![RigidBody::new([0.41e-3, 0.52e-3, 0.47e-3], 0.15e-3, 1500.0)],
+        applied: vec![([0.0; 3], [0.0; 3])],
+        far_field: None,
+        far_params: vec![],
+    };
+    let mut umax: f64 = 0.0;
+    let (bodies, _) = simulate(&case, |_, f, _| {
+        umax = umax.max(f.u.iter().flatten().fold(0.0, |m: f64, v| m.max(v.abs())));
+    })?;
+    let v = norm(bodies[0].velocity) + norm(bodies[0].omega) * 0.15e-3 + umax;
+    out.push(Check::at_most("free particle, no force, closed box (5 steps)", "max |u| + |U| + |w| a", v, 0.0, "m/s", v, 1e-15));
+    // Two particles pushed together.
+    for (mirror, name) in [(true, "mirror images"), (false, "unequal, off the mirror plane")] {
+        let (b1, b2) = if mirror {
+            (RigidBody::new([0.3e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0), RigidBody::new([0.7e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0))
+        } else {
+            (RigidBody::new([0.3e-3, 0.45e-3, 0.55e-3], 0.12e-3, 1200.0), RigidBody::new([0.72e-3, 0.5e-3, 0.45e-3], 0.09e-3, 1000.0))
+        };
+        let f = 1e-9;
+        let mass = crate::particles::lumped_mass(&Mesh::uniform([l; 3], [cells; 3]));
+        let case = SphereCase {
+            size: [l; 3],
+            cells: [cells; 3],
+            rho,
+            eta,
+            dt,
+            steps: 10,
+            advection: true,
+            gravity: [0.0; 3],
+            bodies: vec![b1, b2],
+            applied: vec![([f, 0.0, 0.0], [0.0; 3]), ([-f, 0.0, 0.0], [0.0; 3])],
+            far_field: None,
+            far_params: vec![],
+        };
+        let mut worst: f64 = 0.0;
+        let (_, _) = simulate(&case, |_, flow, bodies| {
+            let mut p = [0.0; 3];
+            for n in 0..mass.len() {
+                for c in 0..3 {
+                    p[c] += rho * mass[n] * flow.u[c][n];
+                }
+            }
+            let mut scale: f64 = 0.0;
+            for b in bodies {
+                let ex = (b.density - rho) * b.volume();
+                for c in 0..3 {
+                    p[c] += ex * b.velocity[c];
+                }
+                scale = scale.max(b.density * b.volume() * norm(b.velocity));
+            }
+            worst = worst.max(norm(p) / scale);
+        })?;
+        let tol = if mirror { 1e-10 } else { 0.05 };
+        out.push(Check::at_most(
+            &format!("two particles pushed together by +-F ({name}), 10 steps"),
+            "|total momentum| / max particle momentum",
+            worst,
+            0.0,
+            "value",
+            worst,
+            tol,
+        ));
+    }
+    Ok(out)
+}
+
+/// ten Cate et al. 2002 (Phys. Fluids 14:4012): a sphere d = 15 mm, rho_p = 1120 kg/m^3,
+/// released with its bottom 120 mm above the floor of a 100 x 100 x 160 mm box of liquid.
+/// Returns the maximum settling velocity, the curve w(t), and the seconds the run took.
+pub fn ten_cate(case: &str, cells: [usize; 3], dt: f64, t_end: f64) -> Result<(f64, Vec<(f64, f64)>, f64), String> {
+    let (rho, mu) = match case {
+        "E1" => (970.0, 0.373),
+        "E2" => (965.0, 0.212),
+        "E3" => (962.0, 0.113),
+        "E4" => (960.0, 0.058),
+        _ => return Err(format!("unknown ten Cate case {case}")),
+    };
+    let size = [0.1, 0.1, 0.16];
+    let a = 0.0075;
+    let sc = SphereCase {
+        size,
+        cells,
+        rho,
+        eta: mu,
+        dt,
+        steps: (t_end / dt).round() as usize,
+        advection: true,
+        gravity: [0.0, 0.0, -9.81],
+        bodies: vec![RigidBody::new([0.05, 0.05, 0.12 + a], a, 1120.0)],
+        applied: vec![([0.0; 3], [0.0; 3])],
+        far_field: None,
+        far_params: vec![],
+    };
+    let mut curve = vec![(0.0, 0.0)];
+    let (_, secs) = simulate(&sc, |step, _, b| curve.push((step as f64 * dt, -b[0].velocity[2])))?;
+    let wmax = curve.iter().map(|c| c.1).fold(0.0, f64::max);
+    Ok((wmax, curve, secs))
+}
+
+/// The ten Cate cases E1 and E2 on the given meshes, checked against the measured maximum
+/// settling velocity (within 5 %), with a picture of w(t) per case written to `pictures`.
+pub fn ten_cate_checks(meshes: &[[usize; 3]], pictures: Option<&Path>) -> Result<Vec<Check>, String> {
+    let mut out = Vec::new();
+    for (case, measured, t_end) in [("E1", 0.0360, 2.0), ("E2", 0.0572, 1.5)] {
+        let mut curves = Vec::new();
+        for &cells in meshes {
+            let h = 0.1 / cells[0] as f64;
+            let (rho, mu) = if case == "E1" { (970.0, 0.373) } else { (965.0, 0.212) };
+            // rho h^2 / (mu dt) = 5: mass-dominated, like the paper's steps.
+            let dt = (rho * h * h / (5.0 * mu)).min(5e-3);
+            let (wmax, curve, secs) = ten_cate(case, cells, dt, t_end)?;
+            let name = format!(
+                "settling sphere, ten Cate {case}, {}x{}x{} cells (a = {:.1} cells), dt = {dt:.2e} s, {} steps, {secs:.0} s",
+                cells[0], cells[1], cells[2], 0.0075 / h, curve.len() - 1
+            );
+            out.push(Check::at_most(&name, "max settling velocity (m/s)", wmax, measured, "relative error", (wmax / measured - 1.0).abs(), 0.05));
+            curves.push((format!("{}x{}x{}", cells[0], cells[1], cells[2]), curve));
+        }
+        if let Some(dir) = pictures {
+            let colours = [(0x1f, 0x77, 0xb4), (0xd6, 0x27, 0x28), (0x2c, 0xa0, 0x2c), (0x94, 0x67, 0xbd)];
+            let t_max = t_end;
+            let mut plot_curves: Vec<Curve> = curves
+                .iter()
+                .enumerate()
+                .map(|(i, (n, c))| Curve {
+                    label: n.clone(),
+                    xs: c.iter().map(|p| p.0).collect(),
+                    ys: c.iter().map(|p| p.1).collect(),
+                    colour: colours[i % colours.len()],
+                    width: 2.0,
+                    dashed: false,
+                })
+                .collect();
+            plot_curves.push(Curve {
+                label: format!("measured maximum {measured} m/s"),
+                xs: vec![0.0, t_max],
+                ys: vec![measured, measured],
+                colour: (0x30, 0x30, 0x30),
+                width: 1.5,
+                dashed: true,
+            });
+            let plot = LinePlot {
+                title: format!("Settling sphere, ten Cate et al. 2002, case {case}"),
+                subtitle: "d = 15 mm, rho_p = 1120 kg/m^3, box 100 x 100 x 160 mm; dashed: measured maximum".into(),
+                x_label: "t [s]".into(),
+                y_label: "settling velocity [m/s]".into(),
+                x_range: [0.0, t_max],
+                y_range: [0.0, 1.3 * measured],
+                log_x: false,
+                curves: plot_curves,
+                markers: vec![],
+            };
+            plot_lines(&dir.join(format!("ten_cate_{case}.png")), &plot).map_err(|e| e.to_string())?;
+        }
+    }
+    Ok(out)
+}
+
+/// Haberman & Sayre 1958: the drag factor K = F / (6 pi eta a U) of a sphere on the axis of a
+/// cylinder of radius R, l = a/R.
+pub fn haberman_sayre(l: f64) -> f64 {
+    (1.0 - 0.75857 * l.powi(5))
+        / (1.0 - 2.1050 * l + 2.0865 * l.powi(3) - 1.7068 * l.powi(5) + 0.72603 * l.powi(6))
+}
+
+/// A sphere settling at Re << 1 down the axis of a tall square box (width W, height 3W): its
+/// terminal velocity gives K = (rho_p - rho) V g / (6 pi eta a U), compared with the
+/// Haberman-Sayre factor of the cylinder of the same width (R = W/2): the square box is
+/// wider in its corners, so its K should lie a little below the cylinder's, and the trend with
+/// a/W should agree.
+pub fn haberman_checks(cells: usize, ratios: &[f64]) -> Result<Vec<Check>, String> {
+    let w = 1e-3;
+    let (rho, eta) = (1000.0, 1e-2);
+    let h = w / cells as f64;
+    let dt = rho * h * h / (2.0 * eta);
+    let mut out = Vec::new();
+    for &r in ratios {
+        let a = r * w;
+        // Terminal velocity ~ Re 0.01: U = 0.01 eta / (rho a); weight = 6 pi eta a U.
+        let u_target = 0.01 * eta / (rho * a);
+        let drho = 500.0;
+        let v = 4.0 / 3.0 * PI * a.powi(3);
+        let g = 6.0 * PI * eta * a * u_target * haberman_sayre(2.0 * r) / (drho * v);
+        let steps = ((8.0 * (rho + drho) * a * a / eta).max(0.3 * rho * w * w / eta) / dt).ceil() as usize;
+        let case = SphereCase {
+            size: [w, w, 3.0 * w],
+            cells: [cells, cells, 3 * cells],
+            rho,
+            eta,
+            dt,
+            steps,
+            advection: false,
+            gravity: [0.0, 0.0, -g],
+            bodies: vec![RigidBody::new([0.5 * w, 0.5 * w, 2.0 * w], a, rho + drho)],
+            applied: vec![([0.0; 3], [0.0; 3])],
+            far_field: None,
+            far_params: vec![],
+        };
+        let (bodies, secs) = simulate(&case, |_, _, _| {})?;
+        let u = -bodies[0].velocity[2];
+        let k = drho * v * g / (6.0 * PI * eta * a * u);
+        let k_hs = haberman_sayre(2.0 * r);
+        let name = format!(
+            "Stokes settling on the axis of a square box, a/W = {r}, {cells}x{cells}x{} cells (a = {:.1} cells), {steps} steps, {secs:.0} s",
+            3 * cells,
+            a / h
+        );
+        out.push(Check::at_most(&name, "drag factor K vs Haberman-Sayre (cylinder R = W/2)", k, k_hs, "relative difference", (k / k_hs - 1.0).abs(), 0.10));
+    }
+    Ok(out)
+}

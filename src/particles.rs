@@ -1,0 +1,1068 @@
+//! Rigid spheres in the fictitious-domain formulation: their state, the collision barrier, and
+//! step (3) of the Marchuk-Yanenko splitting, the rigid-body constraint enforced by a
+//! distributed Lagrange multiplier (DLM) on collocation points (Glowinski, Pan, Hesla &
+//! Joseph 1999, Int. J. Multiphase Flow 25:755, section 4; the paper's section 2.2).
+//!
+//! # The DLM step
+//! Given the velocity `u~` after the Stokes and advection steps, and for each particle its
+//! velocity and angular velocity `Y~ = (U, w)` of the last step, find `u`, `Y` and the
+//! multiplier `lambda` (a vector at each collocation point `x_k` of each particle) such that
+//!
+//! ```text
+//!   rho_L/dt M (u - u~) . v + (1 - rho_L/rho_p)/dt [m (U - U~).V + I (w - w~).xi]
+//!       = F.V + T.xi + sum_k lambda_k . (v(x_k) - V - xi x (x_k - X))   for all v, V, xi
+//!   u(x_k) = U + w x (x_k - X)                                           for every k
+//! ```
+//!
+//! (F, T: the non-hydrodynamic force and torque: electric, external, buoyancy-corrected
+//! weight, collision barrier). The fluid-particle force `lambda` appears with opposite signs
+//! in the fluid and the particle equations, so it cancels in the combined system: the total
+//! momentum `rho_L sum_i m_i u_i + (rho_p - rho_L) V_p U` changes by exactly `dt sum F`, and
+//! likewise the angular momentum (P2 interpolation reproduces linear functions, so the
+//! multiplier's moment about the origin is the same seen from the nodes and from the points).
+//! The unit tests check both.
+//!
+//! `M` is the HRZ-lumped (diagonal, positive) P2 mass matrix, so `u = u~ + D B^T lambda`
+//! with `D = dt / (rho_L m_i)` and `B` the interpolation at the points. Eliminating `u`:
+//! `Q lambda = C Y - B u~` with `Q = B D B^T` (one scalar SPD operator, the same for the three
+//! components) and `(C Y)_k = U + w x r_k`; the particle equations then give the small system
+//! `(M_p'/dt + C^T Q^{-1} C) Y = F + M_p' Y~/dt + C^T Q^{-1} B u~` (6 unknowns per particle,
+//! `M_p' = (1 - rho_L/rho_p) diag(m, m, m, I, I, I)`; it is positive definite even for light
+//! particles because `C^T Q^{-1} C` is about `rho_L V_p / dt`). Every `Q^{-1}` is a conjugate
+//! gradient solve on the multiplier (9 per particle and 3 for `B u~`, each on a few thousand
+//! points, microseconds per iteration); the dense 6N x 6N system is factorised directly.
+//!
+//! The paper names an H1 inner product for the multiplier. In the collocation form used here
+//! (as in Glowinski et al. 1999, section 4) the multiplier is a sum of point forces and its
+//! pairing with a velocity is `sum_k lambda_k . v(x_k)`: the converged step is fixed by the
+//! collocation points, and an H1 Gram matrix would only change the CG's iterates.
+//!
+//! Collocation points: the P2 velocity nodes at distance < `a - 0.5 s` from the centre
+//! (`s` = the smallest P2 node spacing) and points on the sphere `|x - X| = a`, spread by a
+//! Fibonacci lattice with spacing about `1.25 s` (measured: denser surface points make `Q`
+//! nearly singular next to the interior nodes, sparser ones let the surface velocity bulge).
+//! Without the surface points the rigid region ends at the last node inside, and the
+//! hydrodynamic radius jumps by up to half a node spacing as a particle moves.
+
+use crate::fem::p2_values;
+use crate::mesh::Mesh;
+use std::fmt;
+
+/// A rigid sphere and its motion.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RigidBody {
+    /// m.
+    pub center: [f64; 3],
+    /// m.
+    pub radius: f64,
+    /// kg/m^3.
+    pub density: f64,
+    /// m/s.
+    pub velocity: [f64; 3],
+    /// rad/s.
+    pub omega: [f64; 3],
+}
+
+impl RigidBody {
+    pub fn new(center: [f64; 3], radius: f64, density: f64) -> RigidBody {
+        RigidBody {
+            center,
+            radius,
+            density,
+            velocity: [0.0; 3],
+            omega: [0.0; 3],
+        }
+    }
+
+    /// m^3.
+    pub fn volume(&self) -> f64 {
+        4.0 / 3.0 * std::f64::consts::PI * self.radius.powi(3)
+    }
+
+    /// kg.
+    pub fn mass(&self) -> f64 {
+        self.density * self.volume()
+    }
+
+    /// Moment of inertia of a homogeneous sphere, 2/5 m a^2 (kg m^2).
+    pub fn inertia(&self) -> f64 {
+        0.4 * self.mass() * self.radius * self.radius
+    }
+
+    /// Velocity of the rigid motion at `x`: `U + w x (x - X)`.
+    pub fn rigid_velocity(&self, x: [f64; 3]) -> [f64; 3] {
+        let r = sub(x, self.center);
+        add(self.velocity, cross(self.omega, r))
+    }
+}
+
+/// Why a DLM step failed.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DlmError {
+    /// The multiplier CG did not converge (a collocation set too dense for the mesh).
+    Multiplier { iterations: usize, residual: f64 },
+    /// The 6N x 6N rigid-body system is not positive definite (should not happen).
+    RigidSystem { pivot: usize, value: f64 },
+    /// NaN or Inf in the input velocity or forces.
+    NotFinite(&'static str),
+    /// A particle centre outside the box.
+    OutsideBox { particle: usize, center: [f64; 3] },
+}
+
+impl fmt::Display for DlmError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DlmError::Multiplier {
+                iterations,
+                residual,
+            } => write!(
+                f,
+                "rigid-body constraint: multiplier CG did not converge in {iterations} iterations (relative residual {residual:.3e})"
+            ),
+            DlmError::RigidSystem { pivot, value } => write!(
+                f,
+                "rigid-body constraint: the particle system is not positive definite (pivot {pivot} = {value:.3e})"
+            ),
+            DlmError::NotFinite(what) => write!(f, "rigid-body constraint: {what} is NaN or infinite"),
+            DlmError::OutsideBox { particle, center } => write!(
+                f,
+                "rigid-body constraint: particle {particle} centre {center:?} lies outside the box"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for DlmError {}
+
+/// Iterations and residual of one DLM step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DlmInfo {
+    /// Collocation points of all particles.
+    pub points: usize,
+    /// CG iterations, all multiplier solves together.
+    pub iterations: usize,
+    /// Largest final relative residual of the multiplier solves.
+    pub residual: f64,
+    /// Largest violation of the constraint afterwards, max_k |u(x_k) - U - w x r_k| (m/s).
+    pub constraint: f64,
+}
+
+/// HRZ-lumped P2 mass matrix: each tetrahedron gives V/36 to each vertex and 4V/27 to each
+/// edge midpoint (its consistent mass matrix's diagonal, 6V/420 and 32V/420, scaled to sum
+/// to V). Positive, unlike row-sum lumping of P2 (which gives zero vertex masses).
+pub fn lumped_mass(mesh: &Mesh) -> Vec<f64> {
+    let mut m = vec![0.0; mesh.n_p2()];
+    for ci in 0..mesh.n_cells() {
+        let c = mesh.cell_coords(ci);
+        let h = mesh.cell_widths(c);
+        let v = h[0] * h[1] * h[2] / 6.0;
+        for t in 0..6 {
+            let nodes = mesh.tet_nodes(c, t);
+            for (l, &n) in nodes.iter().enumerate() {
+                m[n] += if l < 4 { v / 36.0 } else { 4.0 * v / 27.0 };
+            }
+        }
+    }
+    m
+}
+
+/// Physical data of a DLM step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DlmParams {
+    /// Liquid density (kg/m^3).
+    pub rho_l: f64,
+    /// s.
+    pub dt: f64,
+    /// Relative tolerance of the multiplier CG.
+    pub rtol: f64,
+    pub max_iter: usize,
+}
+
+/// The collocation points and interpolation rows of all particles, rebuilt at every step
+/// into buffers that keep their capacity (no allocation once the largest set has been seen).
+struct Collocation {
+    /// Per point: owning particle, and position.
+    owner: Vec<usize>,
+    x: Vec<[f64; 3]>,
+    /// Interpolation rows in local node numbering: point k uses `cols/w[ptr[k]..ptr[k+1]]`.
+    ptr: Vec<usize>,
+    cols: Vec<u32>,
+    w: Vec<f64>,
+    /// Local node -> global P2 node, and `D = dt / (rho_L m)` per local node.
+    nodes: Vec<usize>,
+    d: Vec<f64>,
+    /// Global node -> local index + 1 (0 = not touched); reset after each build.
+    stamp: Vec<u32>,
+}
+
+/// Step (3) of the splitting: the rigid-body constraint by the distributed Lagrange
+/// multiplier. Built once per mesh; `step` does not allocate after the first steps.
+pub struct Dlm {
+    mass: Vec<f64>,
+    /// Smallest P2 node spacing (m).
+    spacing: f64,
+    col: Collocation,
+    // Workspaces.
+    rhs: Vec<f64>,
+    sol: Vec<f64>,
+    cg_r: Vec<f64>,
+    cg_p: Vec<f64>,
+    cg_q: Vec<f64>,
+    node_tmp: Vec<f64>,
+    /// Q^{-1} C columns: 6N columns x 3 components x points.
+    qc: Vec<f64>,
+    /// Q^{-1} B u~: 3 components x points.
+    qb: Vec<f64>,
+    lambda: Vec<f64>,
+}
+
+impl Dlm {
+    pub fn new(mesh: &Mesh) -> Dlm {
+        let spacing = (0..3)
+            .map(|k| {
+                (0..mesh.axes[k].cells())
+                    .map(|i| mesh.axes[k].width(i))
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .fold(f64::INFINITY, f64::min)
+            / 2.0;
+        Dlm {
+            mass: lumped_mass(mesh),
+            spacing,
+            col: Collocation {
+                owner: Vec::new(),
+                x: Vec::new(),
+                ptr: Vec::new(),
+                cols: Vec::new(),
+                w: Vec::new(),
+                nodes: Vec::new(),
+                d: Vec::new(),
+                stamp: vec![0; mesh.n_p2()],
+            },
+            rhs: Vec::new(),
+            sol: Vec::new(),
+            cg_r: Vec::new(),
+            cg_p: Vec::new(),
+            cg_q: Vec::new(),
+            node_tmp: Vec::new(),
+            qc: Vec::new(),
+            qb: Vec::new(),
+            lambda: Vec::new(),
+        }
+    }
+
+    /// The lumped mass per P2 node (m^3).
+    pub fn mass(&self) -> &[f64] {
+        &self.mass
+    }
+
+    /// Collocation points of the last step.
+    pub fn points(&self) -> &[[f64; 3]] {
+        &self.col.x
+    }
+
+    fn build(&mut self, mesh: &Mesh, bodies: &[RigidBody], p: &DlmParams) -> Result<(), DlmError> {
+        let s = self.spacing;
+        let col = &mut self.col;
+        col.owner.clear();
+        col.x.clear();
+        col.ptr.clear();
+        col.cols.clear();
+        col.w.clear();
+        col.nodes.clear();
+        col.d.clear();
+        col.ptr.push(0);
+        let d2 = mesh.p2_dims();
+        let local = |col: &mut Collocation, g: usize, mass: &[f64]| -> u32 {
+            if col.stamp[g] == 0 {
+                col.nodes.push(g);
+                col.d.push(p.dt / (p.rho_l * mass[g]));
+                col.stamp[g] = col.nodes.len() as u32;
+            }
+            col.stamp[g] - 1
+        };
+        for (pi, b) in bodies.iter().enumerate() {
+            let size = mesh.size();
+            if (0..3).any(|k| !(b.center[k] >= 0.0 && b.center[k] <= size[k])) {
+                return Err(DlmError::OutsideBox {
+                    particle: pi,
+                    center: b.center,
+                });
+            }
+            // Interior nodes: scan the half-grid index box around the sphere.
+            let inner = b.radius - 0.5 * s;
+            let mut lo = [0usize; 3];
+            let mut hi = [0usize; 3];
+            for k in 0..3 {
+                let ax = &mesh.axes[k];
+                let n = 2 * ax.cells();
+                lo[k] = (0..=n)
+                    .find(|&q| ax.half(q) >= b.center[k] - inner)
+                    .unwrap_or(n);
+                hi[k] = (0..=n)
+                    .rev()
+                    .find(|&q| ax.half(q) <= b.center[k] + inner)
+                    .unwrap_or(0);
+            }
+            debug_assert!(d2[0] > 0);
+            if inner > 0.0 {
+                for k2 in lo[2]..=hi[2] {
+                    for k1 in lo[1]..=hi[1] {
+                        for k0 in lo[0]..=hi[0] {
+                            let g = mesh.p2_index([k0, k1, k2]);
+                            let x = mesh.p2_point(g);
+                            if norm(sub(x, b.center)) < inner {
+                                let l = local(col, g, &self.mass);
+                                col.owner.push(pi);
+                                col.x.push(x);
+                                col.cols.push(l);
+                                col.w.push(1.0);
+                                col.ptr.push(col.cols.len());
+                            }
+                        }
+                    }
+                }
+            }
+            // Surface points: Fibonacci lattice.
+            let area = 4.0 * std::f64::consts::PI * b.radius * b.radius;
+            let spacing = 1.25 * s;
+            let ns = ((area / (spacing * spacing)).round() as usize).max(12);
+            let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+            for i in 0..ns {
+                let zz = 1.0 - (2.0 * i as f64 + 1.0) / ns as f64;
+                let rr = (1.0 - zz * zz).max(0.0).sqrt();
+                let phi = golden * i as f64;
+                let x = [
+                    b.center[0] + b.radius * rr * phi.cos(),
+                    b.center[1] + b.radius * rr * phi.sin(),
+                    b.center[2] + b.radius * zz,
+                ];
+                let Some(loc) = mesh.locate(x) else {
+                    continue; // a surface point outside the box (a particle touching a wall)
+                };
+                let nodes = mesh.tet_nodes(loc.cell, loc.tet);
+                let phi_v = p2_values(loc.bary);
+                col.owner.push(pi);
+                col.x.push(x);
+                for l in 0..10 {
+                    if phi_v[l].abs() > 1e-14 {
+                        let li = local(col, nodes[l], &self.mass);
+                        col.cols.push(li);
+                        col.w.push(phi_v[l]);
+                    }
+                }
+                col.ptr.push(col.cols.len());
+            }
+        }
+        for &g in &col.nodes {
+            col.stamp[g] = 0;
+        }
+        Ok(())
+    }
+
+    /// y = Q x = B D B^T x for one component (x, y over the points).
+    fn apply_q(col: &Collocation, tmp: &mut [f64], x: &[f64], y: &mut [f64]) {
+        tmp.iter_mut().for_each(|t| *t = 0.0);
+        for k in 0..col.x.len() {
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                tmp[col.cols[j] as usize] += col.w[j] * x[k];
+            }
+        }
+        for (t, d) in tmp.iter_mut().zip(&col.d) {
+            *t *= d;
+        }
+        for k in 0..col.x.len() {
+            let mut s = 0.0;
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                s += col.w[j] * tmp[col.cols[j] as usize];
+            }
+            y[k] = s;
+        }
+    }
+
+    /// Solve Q x = b by CG (Jacobi-free: Q's diagonal is nearly constant). Returns
+    /// (iterations, relative residual).
+    #[allow(clippy::too_many_arguments)]
+    fn solve_q(
+        col: &Collocation,
+        tmp: &mut [f64],
+        r: &mut [f64],
+        pv: &mut [f64],
+        q: &mut [f64],
+        b: &[f64],
+        x: &mut [f64],
+        p: &DlmParams,
+    ) -> Result<(usize, f64), DlmError> {
+        let bn = dot(b, b).sqrt();
+        x.iter_mut().for_each(|v| *v = 0.0);
+        if bn == 0.0 {
+            return Ok((0, 0.0));
+        }
+        r.copy_from_slice(b);
+        pv.copy_from_slice(b);
+        let mut rr = bn * bn;
+        for it in 1..=p.max_iter {
+            Self::apply_q(col, tmp, pv, q);
+            let pq = dot(pv, q);
+            if !(pq > 0.0) {
+                return Err(DlmError::Multiplier {
+                    iterations: it,
+                    residual: rr.sqrt() / bn,
+                });
+            }
+            let alpha = rr / pq;
+            for i in 0..x.len() {
+                x[i] += alpha * pv[i];
+                r[i] -= alpha * q[i];
+            }
+            let rr_new = dot(r, r);
+            if rr_new.sqrt() <= p.rtol * bn {
+                return Ok((it, rr_new.sqrt() / bn));
+            }
+            let beta = rr_new / rr;
+            rr = rr_new;
+            for i in 0..x.len() {
+                pv[i] = r[i] + beta * pv[i];
+            }
+        }
+        Err(DlmError::Multiplier {
+            iterations: p.max_iter,
+            residual: rr.sqrt() / bn,
+        })
+    }
+
+    /// One DLM step. `u` (3 components on the P2 nodes) holds `u~` on entry and the
+    /// constrained velocity on exit; `bodies[i].velocity/omega` hold `Y~` on entry and the new
+    /// rigid motion on exit (positions are not moved here). `force[i]`, `torque[i]`: the
+    /// non-hydrodynamic force and torque (N, N m), buoyancy-corrected weight included.
+    pub fn step(
+        &mut self,
+        mesh: &Mesh,
+        bodies: &mut [RigidBody],
+        force: &[[f64; 3]],
+        torque: &[[f64; 3]],
+        u: &mut [Vec<f64>; 3],
+        p: &DlmParams,
+    ) -> Result<DlmInfo, DlmError> {
+        let nb = bodies.len();
+        if nb == 0 {
+            return Ok(DlmInfo::default());
+        }
+        assert_eq!(force.len(), nb);
+        assert_eq!(torque.len(), nb);
+        if force.iter().chain(torque).flatten().any(|v| !v.is_finite()) {
+            return Err(DlmError::NotFinite("the force or torque on a particle"));
+        }
+        self.build(mesh, bodies, p)?;
+        let np = self.col.x.len();
+        let nl = self.col.nodes.len();
+        let col = &self.col;
+        for c in 0..3 {
+            if col.nodes.iter().any(|&g| !u[c][g].is_finite()) {
+                return Err(DlmError::NotFinite("the velocity inside a particle"));
+            }
+        }
+        self.rhs.resize(np, 0.0);
+        self.sol.resize(np, 0.0);
+        self.cg_r.resize(np, 0.0);
+        self.cg_p.resize(np, 0.0);
+        self.cg_q.resize(np, 0.0);
+        self.node_tmp.resize(nl, 0.0);
+        let ny = 6 * nb;
+        self.qc.resize(ny * 3 * np, 0.0);
+        self.qb.resize(3 * np, 0.0);
+        self.lambda.resize(3 * np, 0.0);
+        let mut info = DlmInfo {
+            points: np,
+            ..DlmInfo::default()
+        };
+        // Columns of C: unit U_c and w_c of each particle, as fields on the points.
+        self.qc.iter_mut().for_each(|v| *v = 0.0);
+        for j in 0..ny {
+            let (pi, kind) = (j / 6, j % 6);
+            for c in 0..3 {
+                let mut any = false;
+                for k in 0..np {
+                    let v = if col.owner[k] != pi {
+                        0.0
+                    } else if kind < 3 {
+                        if kind == c {
+                            1.0
+                        } else {
+                            0.0
+                        }
+                    } else {
+                        let mut e = [0.0; 3];
+                        e[kind - 3] = 1.0;
+                        cross(e, sub(col.x[k], bodies[pi].center))[c]
+                    };
+                    self.rhs[k] = v;
+                    any |= v != 0.0;
+                }
+                if !any {
+                    continue;
+                }
+                let off = (j * 3 + c) * np;
+                let (it, res) = Self::solve_q(
+                    col,
+                    &mut self.node_tmp,
+                    &mut self.cg_r,
+                    &mut self.cg_p,
+                    &mut self.cg_q,
+                    &self.rhs,
+                    &mut self.sol,
+                    p,
+                )?;
+                info.iterations += it;
+                info.residual = info.residual.max(res);
+                self.qc[off..off + np].copy_from_slice(&self.sol);
+            }
+        }
+        // Q^{-1} B u~.
+        for c in 0..3 {
+            for k in 0..np {
+                let mut s = 0.0;
+                for j in col.ptr[k]..col.ptr[k + 1] {
+                    s += col.w[j] * u[c][col.nodes[col.cols[j] as usize]];
+                }
+                self.rhs[k] = s;
+            }
+            let (it, res) = Self::solve_q(
+                col,
+                &mut self.node_tmp,
+                &mut self.cg_r,
+                &mut self.cg_p,
+                &mut self.cg_q,
+                &self.rhs,
+                &mut self.sol,
+                p,
+            )?;
+            info.iterations += it;
+            info.residual = info.residual.max(res);
+            self.qb[c * np..(c + 1) * np].copy_from_slice(&self.sol);
+        }
+        // C^T v for a 3-component point field v: 6N numbers.
+        let ct = |v: &[f64], out: &mut [f64]| {
+            out.iter_mut().for_each(|o| *o = 0.0);
+            for k in 0..np {
+                let pi = col.owner[k];
+                let f = [v[k], v[np + k], v[2 * np + k]];
+                let m = cross(sub(col.x[k], bodies[pi].center), f);
+                for c in 0..3 {
+                    out[6 * pi + c] += f[c];
+                    out[6 * pi + 3 + c] += m[c];
+                }
+            }
+        };
+        // The 6N x 6N system.
+        let mut a = vec![0.0; ny * ny]; // small; allocated per step (6N x 6N)
+        let mut col_j = vec![0.0; 3 * np];
+        let mut out = vec![0.0; ny];
+        for j in 0..ny {
+            for c in 0..3 {
+                let off = (j * 3 + c) * np;
+                col_j[c * np..(c + 1) * np].copy_from_slice(&self.qc[off..off + np]);
+            }
+            ct(&col_j, &mut out);
+            for i in 0..ny {
+                a[i * ny + j] = out[i];
+            }
+        }
+        let mut rhs = vec![0.0; ny];
+        ct(&self.qb, &mut rhs);
+        for (pi, b) in bodies.iter().enumerate() {
+            let excess = 1.0 - p.rho_l / b.density;
+            let m = excess * b.mass() / p.dt;
+            let ii = excess * b.inertia() / p.dt;
+            for c in 0..3 {
+                a[(6 * pi + c) * ny + 6 * pi + c] += m;
+                a[(6 * pi + 3 + c) * ny + 6 * pi + 3 + c] += ii;
+                rhs[6 * pi + c] += force[pi][c] + m * b.velocity[c];
+                rhs[6 * pi + 3 + c] += torque[pi][c] + ii * b.omega[c];
+            }
+        }
+        // Symmetrise (C^T Q^{-1} C is symmetric up to the CG tolerance) and factorise.
+        for i in 0..ny {
+            for j in 0..i {
+                let s = 0.5 * (a[i * ny + j] + a[j * ny + i]);
+                a[i * ny + j] = s;
+                a[j * ny + i] = s;
+            }
+        }
+        let y = cholesky_solve(&mut a, &mut rhs, ny)?;
+        for (pi, b) in bodies.iter_mut().enumerate() {
+            b.velocity = [y[6 * pi], y[6 * pi + 1], y[6 * pi + 2]];
+            b.omega = [y[6 * pi + 3], y[6 * pi + 4], y[6 * pi + 5]];
+        }
+        // lambda = Q^{-1}(C Y - B u~) = sum_j Y_j (Q^{-1}C)_j - Q^{-1} B u~.
+        for i in 0..3 * np {
+            self.lambda[i] = -self.qb[i];
+        }
+        for j in 0..ny {
+            if y[j] == 0.0 {
+                continue;
+            }
+            for c in 0..3 {
+                let off = (j * 3 + c) * np;
+                for k in 0..np {
+                    self.lambda[c * np + k] += y[j] * self.qc[off + k];
+                }
+            }
+        }
+        // u = u~ + D B^T lambda.
+        for c in 0..3 {
+            self.node_tmp.iter_mut().for_each(|t| *t = 0.0);
+            for k in 0..np {
+                for j in col.ptr[k]..col.ptr[k + 1] {
+                    self.node_tmp[col.cols[j] as usize] += col.w[j] * self.lambda[c * np + k];
+                }
+            }
+            for l in 0..nl {
+                u[c][col.nodes[l]] += col.d[l] * self.node_tmp[l];
+            }
+        }
+        // Constraint check.
+        for k in 0..np {
+            let rv = bodies[col.owner[k]].rigid_velocity(col.x[k]);
+            let mut e2 = 0.0;
+            for c in 0..3 {
+                let mut s = 0.0;
+                for j in col.ptr[k]..col.ptr[k + 1] {
+                    s += col.w[j] * u[c][col.nodes[col.cols[j] as usize]];
+                }
+                e2 += (s - rv[c]).powi(2);
+            }
+            info.constraint = info.constraint.max(e2.sqrt());
+        }
+        Ok(info)
+    }
+
+    /// The multiplier of the last step (3 components x points, N per point): the force the
+    /// particles exert on the fluid at each collocation point.
+    pub fn multiplier(&self) -> &[f64] {
+        &self.lambda
+    }
+}
+
+/// Dense Cholesky solve of the small SPD rigid-body system (row-major `a`, n x n). Hand
+/// written: 6N unknowns, a few microseconds; a crate would add nothing.
+fn cholesky_solve(a: &mut [f64], b: &mut [f64], n: usize) -> Result<Vec<f64>, DlmError> {
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for k in 0..j {
+            d -= a[j * n + k] * a[j * n + k];
+        }
+        if !(d > 0.0) {
+            return Err(DlmError::RigidSystem { pivot: j, value: d });
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = s / d;
+        }
+    }
+    for i in 0..n {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= a[i * n + k] * b[k];
+        }
+        b[i] = s / a[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut s = b[i];
+        for k in i + 1..n {
+            s -= a[k * n + i] * b[k];
+        }
+        b[i] = s / a[i * n + i];
+    }
+    Ok(b.to_vec())
+}
+
+/// The collision barrier of Glowinski et al. 1999 (their eq. 4.10-4.11): a short-range
+/// repulsion between two spheres, or a sphere and its mirror image in a wall, that acts
+/// only when the gap `g` is below `range`, along the line of centres, with magnitude
+/// `stiffness * ((range - g) / range)^2`. The stiffness is set per contact from the force it
+/// must beat: `factor` times the larger of the driving (non-hydrodynamic) force on either
+/// particle and the Stokes drag `6 pi eta a |approach velocity|`, so that a pushed particle
+/// rests at the gap where the barrier balances the push, `range (1 - 1/sqrt(factor))`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Barrier {
+    /// m: the range (of the order of the mesh size).
+    pub range: f64,
+    /// Dimensionless (> 1).
+    pub factor: f64,
+    /// Pa s (for the drag scale).
+    pub viscosity: f64,
+}
+
+/// Which contacts the barrier saw in a step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ContactInfo {
+    /// Smallest gap between two particles, or a particle and a wall, seen this step (m).
+    pub min_gap: f64,
+    /// Active barrier contacts.
+    pub active: usize,
+}
+
+impl Barrier {
+    /// Adds the barrier forces to `force` (which holds the driving forces on entry).
+    pub fn apply(
+        &self,
+        bodies: &[RigidBody],
+        size: [f64; 3],
+        force: &mut [[f64; 3]],
+    ) -> ContactInfo {
+        let n = bodies.len();
+        let drive: Vec<f64> = force.iter().map(|f| norm(*f)).collect();
+        let mut info = ContactInfo {
+            min_gap: f64::INFINITY,
+            active: 0,
+        };
+        let mut add_f = vec![[0.0; 3]; n];
+        for i in 0..n {
+            for j in i + 1..n {
+                let d = sub(bodies[i].center, bodies[j].center);
+                let dist = norm(d);
+                let gap = dist - bodies[i].radius - bodies[j].radius;
+                info.min_gap = info.min_gap.min(gap);
+                if gap >= self.range || dist == 0.0 {
+                    continue;
+                }
+                let e = scale(d, 1.0 / dist);
+                let approach = -dot3(sub(bodies[i].velocity, bodies[j].velocity), e).min(0.0);
+                let a = bodies[i].radius.min(bodies[j].radius);
+                let k = self.factor
+                    * drive[i]
+                        .max(drive[j])
+                        .max(6.0 * std::f64::consts::PI * self.viscosity * a * approach);
+                let mag = k * ((self.range - gap.max(0.0)) / self.range).powi(2);
+                add_f[i] = add(add_f[i], scale(e, mag));
+                add_f[j] = sub(add_f[j], scale(e, mag));
+                info.active += 1;
+            }
+            for k in 0..3 {
+                for (upper, wall) in [(false, 0.0), (true, size[k])] {
+                    let b = &bodies[i];
+                    let gap = if upper {
+                        wall - b.center[k] - b.radius
+                    } else {
+                        b.center[k] - b.radius - wall
+                    };
+                    info.min_gap = info.min_gap.min(gap);
+                    if gap >= self.range {
+                        continue;
+                    }
+                    let sign = if upper { -1.0 } else { 1.0 };
+                    let approach = (-sign * b.velocity[k]).max(0.0);
+                    let kk = self.factor
+                        * drive[i]
+                            .max(6.0 * std::f64::consts::PI * self.viscosity * b.radius * approach);
+                    let mag = kk * ((self.range - gap.max(0.0)) / self.range).powi(2);
+                    add_f[i][k] += sign * mag;
+                    info.active += 1;
+                }
+            }
+        }
+        for i in 0..n {
+            force[i] = add(force[i], add_f[i]);
+        }
+        info
+    }
+}
+
+/// Moves the particles by `dt (U_old + U_new) / 2` and, should a step still carry a sphere
+/// into a wall or another sphere (the barrier is a force and cannot stop an arbitrarily fast
+/// approach within one step), moves it back to touching and removes the approaching velocity
+/// (momentum-conserving for pairs). Returns how many such hard contacts were resolved; the run
+/// reports the count, and a non-zero count means the time step is too large for the barrier.
+pub fn advance_positions(
+    bodies: &mut [RigidBody],
+    old_velocity: &[[f64; 3]],
+    dt: f64,
+    size: [f64; 3],
+) -> usize {
+    let mut hard = 0;
+    for (b, v0) in bodies.iter_mut().zip(old_velocity) {
+        for k in 0..3 {
+            b.center[k] += 0.5 * dt * (v0[k] + b.velocity[k]);
+        }
+    }
+    // Walls and pairs are resolved in passes until nothing overlaps (a pair pushed apart may
+    // push one of them into a wall).
+    let n = bodies.len();
+    for _pass in 0..20 {
+        let mut changed = 0;
+        for b in bodies.iter_mut() {
+            for k in 0..3 {
+                if b.center[k] - b.radius < 0.0 {
+                    b.center[k] = b.radius;
+                    b.velocity[k] = b.velocity[k].max(0.0);
+                    changed += 1;
+                }
+                if b.center[k] + b.radius > size[k] {
+                    b.center[k] = size[k] - b.radius;
+                    b.velocity[k] = b.velocity[k].min(0.0);
+                    changed += 1;
+                }
+            }
+        }
+        for i in 0..n {
+            for j in i + 1..n {
+                let d = sub(bodies[i].center, bodies[j].center);
+                let dist = norm(d);
+                let overlap = bodies[i].radius + bodies[j].radius - dist;
+                if overlap > 1e-12 * bodies[i].radius && dist > 0.0 {
+                    let e = scale(d, 1.0 / dist);
+                    let (mi, mj) = (bodies[i].mass(), bodies[j].mass());
+                    let (wi, wj) = (mj / (mi + mj), mi / (mi + mj));
+                    bodies[i].center = add(bodies[i].center, scale(e, overlap * wi));
+                    bodies[j].center = sub(bodies[j].center, scale(e, overlap * wj));
+                    let vn = dot3(sub(bodies[i].velocity, bodies[j].velocity), e);
+                    if vn < 0.0 {
+                        bodies[i].velocity = sub(bodies[i].velocity, scale(e, vn * wi));
+                        bodies[j].velocity = add(bodies[j].velocity, scale(e, vn * wj));
+                    }
+                    changed += 1;
+                }
+            }
+        }
+        hard += changed;
+        if changed == 0 {
+            break;
+        }
+    }
+    hard
+}
+
+#[inline]
+pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+#[inline]
+pub(crate) fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+#[inline]
+pub(crate) fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+#[inline]
+pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+#[inline]
+pub(crate) fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+#[inline]
+pub(crate) fn norm(a: [f64; 3]) -> f64 {
+    dot3(a, a).sqrt()
+}
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn setup(n: usize) -> (Mesh, Dlm, DlmParams) {
+        let mesh = Mesh::uniform([1e-3; 3], [n; 3]);
+        let dlm = Dlm::new(&mesh);
+        let p = DlmParams {
+            rho_l: 1000.0,
+            dt: 1e-4,
+            rtol: 1e-12,
+            max_iter: 500,
+        };
+        (mesh, dlm, p)
+    }
+
+    fn field(mesh: &Mesh, f: impl Fn([f64; 3]) -> [f64; 3]) -> [Vec<f64>; 3] {
+        let mut u = [
+            vec![0.0; mesh.n_p2()],
+            vec![0.0; mesh.n_p2()],
+            vec![0.0; mesh.n_p2()],
+        ];
+        for n in 0..mesh.n_p2() {
+            let v = f(mesh.p2_point(n));
+            for c in 0..3 {
+                u[c][n] = v[c];
+            }
+        }
+        u
+    }
+
+    #[test]
+    fn lumped_mass_sums_to_the_volume_and_is_positive() {
+        let mesh = Mesh::uniform([1.0, 0.5, 2.0], [3, 2, 4]);
+        let m = lumped_mass(&mesh);
+        let total: f64 = m.iter().sum();
+        assert!((total - 1.0).abs() < 1e-12, "{total}");
+        assert!(m.iter().all(|&v| v > 0.0));
+    }
+
+    #[test]
+    fn a_rigid_motion_is_left_alone() {
+        // u~ already rigid everywhere and a neutrally buoyant free particle: the step must
+        // return that rigid motion and not change u.
+        let (mesh, mut dlm, p) = setup(12);
+        let u0 = [1e-4, -2e-4, 0.5e-4];
+        let w0 = [0.3, -0.1, 0.2];
+        let x0 = [0.51e-3, 0.48e-3, 0.5e-3];
+        let rigid = |x: [f64; 3]| add(u0, cross(w0, sub(x, x0)));
+        let mut u = field(&mesh, rigid);
+        let before = u.clone();
+        let mut bodies = vec![RigidBody::new(x0, 0.2e-3, 1000.0)];
+        let info = dlm
+            .step(&mesh, &mut bodies, &[[0.0; 3]], &[[0.0; 3]], &mut u, &p)
+            .unwrap();
+        for c in 0..3 {
+            assert!(
+                (bodies[0].velocity[c] - u0[c]).abs() < 1e-12,
+                "{:?}",
+                bodies[0].velocity
+            );
+            assert!(
+                (bodies[0].omega[c] - w0[c]).abs() < 1e-9,
+                "{:?}",
+                bodies[0].omega
+            );
+        }
+        let du = (0..3)
+            .flat_map(|c| u[c].iter().zip(&before[c]).map(|(a, b)| (a - b).abs()))
+            .fold(0.0, f64::max);
+        assert!(du < 1e-12, "u changed by {du}");
+        assert!(info.points > 500, "{info:?}");
+    }
+
+    #[test]
+    fn the_constraint_holds_and_momentum_changes_by_the_impulse() {
+        // An arbitrary u~ and two particles (one heavy, one light) with forces and torques:
+        // afterwards the velocity is rigid at every collocation point, and the total linear
+        // and angular momentum (fluid by the lumped mass, plus the particles' excess mass)
+        // changed by exactly dt times the applied force and torque.
+        let (mesh, mut dlm, p) = setup(12);
+        let mut u = field(&mesh, |x| {
+            [
+                1e-3 * (7e3 * x[1]).sin(),
+                1e-3 * (5e3 * x[2]).cos(),
+                1e-3 * (3e3 * x[0] * x[1] * 1e3).sin(),
+            ]
+        });
+        let mut bodies = vec![
+            RigidBody::new([0.3e-3, 0.5e-3, 0.4e-3], 0.15e-3, 2500.0),
+            RigidBody::new([0.7e-3, 0.45e-3, 0.6e-3], 0.12e-3, 800.0),
+        ];
+        bodies[0].velocity = [1e-4, 0.0, -2e-4];
+        bodies[1].omega = [0.0, 3.0, 0.0];
+        let force = [[1e-9, -2e-9, 0.5e-9], [-0.3e-9, 0.0, 2e-9]];
+        let torque = [[1e-13, 0.0, 0.0], [0.0, -2e-13, 1e-13]];
+        let mass = dlm.mass().to_vec();
+        let momentum = |u: &[Vec<f64>; 3], bodies: &[RigidBody]| {
+            let mut lin = [0.0; 3];
+            let mut ang = [0.0; 3];
+            for n in 0..mesh.n_p2() {
+                let v = scale([u[0][n], u[1][n], u[2][n]], p.rho_l * mass[n]);
+                lin = add(lin, v);
+                ang = add(ang, cross(mesh.p2_point(n), v));
+            }
+            for b in bodies {
+                let ex = b.mass() * (1.0 - p.rho_l / b.density);
+                let v = scale(b.velocity, ex);
+                lin = add(lin, v);
+                ang = add(
+                    ang,
+                    add(
+                        cross(b.center, v),
+                        scale(b.omega, b.inertia() * (1.0 - p.rho_l / b.density)),
+                    ),
+                );
+            }
+            (lin, ang)
+        };
+        let (l0, a0) = momentum(&u, &bodies);
+        let info = dlm
+            .step(&mesh, &mut bodies, &force, &torque, &mut u, &p)
+            .unwrap();
+        let (l1, a1) = momentum(&u, &bodies);
+        assert!(info.constraint < 1e-12, "{info:?}");
+        let fsum = add(force[0], force[1]);
+        let tsum = add(
+            add(torque[0], torque[1]),
+            add(
+                cross(bodies[0].center, force[0]),
+                cross(bodies[1].center, force[1]),
+            ),
+        );
+        for c in 0..3 {
+            let dl = l1[c] - l0[c] - p.dt * fsum[c];
+            let da = a1[c] - a0[c] - p.dt * tsum[c];
+            assert!(
+                dl.abs() < 1e-9 * p.dt * 3e-9,
+                "linear momentum off by {dl:e} ({c})"
+            );
+            assert!(
+                da.abs() < 1e-9 * p.dt * 3e-9 * 1e-3,
+                "angular momentum off by {da:e} ({c})"
+            );
+        }
+        println!("{info:?}");
+    }
+
+    #[test]
+    fn the_barrier_pushes_apart_along_the_line_of_centres() {
+        let b = Barrier {
+            range: 0.1,
+            factor: 4.0,
+            viscosity: 1e-3,
+        };
+        let bodies = vec![
+            RigidBody::new([1.0, 1.0, 1.0], 0.3, 1000.0),
+            RigidBody::new([1.65, 1.0, 1.0], 0.3, 1000.0),
+        ];
+        let mut f = vec![[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]];
+        let info = b.apply(&bodies, [3.0; 3], &mut f);
+        assert_eq!(info.active, 1);
+        // gap 0.05 = half the range: barrier 4 * 1 * 0.25 = 1, balancing the push.
+        assert!(
+            (f[0][0] - 0.0).abs() < 1e-12 && (f[1][0] - 0.0).abs() < 1e-12,
+            "{f:?}"
+        );
+        assert!((info.min_gap - 0.05).abs() < 1e-12);
+        // Wall: a sphere 0.05 from z- with a downward push of 2 is balanced.
+        let bodies = vec![RigidBody::new([1.0, 1.0, 0.35], 0.3, 1000.0)];
+        let mut f = vec![[0.0, 0.0, -2.0]];
+        b.apply(&bodies, [3.0; 3], &mut f);
+        assert!(f[0][2].abs() < 1e-12, "{f:?}");
+    }
+
+    #[test]
+    fn hard_contacts_are_resolved_without_overlap() {
+        let mut bodies = vec![
+            RigidBody::new([0.5, 0.5, 0.5], 0.2, 1000.0),
+            RigidBody::new([0.85, 0.5, 0.5], 0.2, 1000.0),
+        ];
+        bodies[0].velocity = [1.0, 0.0, -4.0];
+        let old = vec![[1.0, 0.0, -4.0], [0.0; 3]];
+        let hard = advance_positions(&mut bodies, &old, 0.1, [2.0; 3]);
+        assert!(hard >= 2);
+        let d = norm(sub(bodies[0].center, bodies[1].center));
+        assert!(d >= 0.4 - 1e-12, "{d}");
+        assert!(bodies[0].center[2] >= 0.2 - 1e-12);
+        // Momentum of the pair conserved in the pair resolution.
+        let p = add(
+            scale(bodies[0].velocity, 1.0),
+            scale(bodies[1].velocity, 1.0),
+        );
+        assert!((p[0] - 1.0).abs() < 1e-12, "{p:?}");
+    }
+}

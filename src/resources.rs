@@ -1,0 +1,55 @@
+//! Memory estimate before any allocation: a mesh too large for the machine is refused as bad
+//! input (exit status 2) with the estimate, instead of failing half-way through a set-up.
+
+use crate::scenario::Scenario;
+
+/// Measured peak memory per P2 node of `depsim field` (two potential solvers, with and
+/// without the particles, and the recovered fields): 425 MB at 139,425 nodes (32x16x32),
+/// 1.40 GB at 461,041 nodes (48x24x48), both about 3.05 kB per node.
+pub const FIELD_BYTES_PER_NODE: f64 = 3.1e3;
+/// Measured peak memory per P2 node of `depsim run` (flow solver, potential solvers,
+/// snapshots); see docs/BENCHMARKS.md.
+pub const RUN_BYTES_PER_NODE: f64 = 6.0e3;
+
+/// Bytes available to this process: `DEPSIM_MAX_MEMORY_GB` if set (tests, shared machines),
+/// else MemAvailable of /proc/meminfo; `None` where neither is known (no check then).
+pub fn available_bytes() -> Option<f64> {
+    if let Ok(v) = std::env::var("DEPSIM_MAX_MEMORY_GB") {
+        if let Ok(g) = v.trim().parse::<f64>() {
+            if g.is_finite() && g > 0.0 {
+                return Some(g * 1024f64.powi(3));
+            }
+        }
+    }
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    info.lines()
+        .find(|l| l.starts_with("MemAvailable:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map(|kb| kb * 1024.0)
+}
+
+/// Refuse a scenario whose mesh would need more memory than the machine has (the message
+/// names `domain.cells`, the estimate and what is available).
+pub fn check_memory(sc: &Scenario, bytes_per_node: f64, command: &str) -> Result<(), String> {
+    let c = sc.domain.cells;
+    let nodes = ((2 * c[0] + 1) * (2 * c[1] + 1) * (2 * c[2] + 1)) as f64;
+    let need = nodes * bytes_per_node;
+    let Some(have) = available_bytes() else {
+        return Ok(());
+    };
+    if need > have {
+        let gib = |b: f64| b / 1024f64.powi(3);
+        return Err(format!(
+            "domain.cells = [{}, {}, {}]: `depsim {command}` needs about {:.1} GiB ({} P2 nodes x {:.1} kB) but {:.1} GiB are available; use fewer cells",
+            c[0],
+            c[1],
+            c[2],
+            gib(need),
+            nodes as u64,
+            bytes_per_node / 1e3,
+            gib(have)
+        ));
+    }
+    Ok(())
+}
