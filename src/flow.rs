@@ -24,7 +24,9 @@
 //! works in the solver's buffers.
 
 use crate::mesh::Mesh;
-use crate::particles::{self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody};
+use crate::particles::{
+    self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody, RigidOperator,
+};
 use crate::scenario::WallMotion;
 use crate::stokes::{Stokes, StokesError, StokesInfo, StokesOptions};
 use rayon::prelude::*;
@@ -50,6 +52,9 @@ pub struct FlowParams {
     pub barrier_factor: f64,
     /// Skip the advection step (Stokes flow); for tests and Re -> 0 comparisons.
     pub advection: bool,
+    /// Penalty of the rigid-body constraint in the Stokes step, relative to rho/dt
+    /// (`particles::RigidOperator`); 0 = the constraint of step (3) alone.
+    pub rigid_penalty: f64,
 }
 
 impl FlowParams {
@@ -64,6 +69,7 @@ impl FlowParams {
             barrier_cells: 1.0,
             barrier_factor: 4.0,
             advection: true,
+            rigid_penalty: 30.0,
         }
     }
 }
@@ -74,7 +80,9 @@ pub enum FlowError {
     Stokes(StokesError),
     Dlm(DlmError),
     /// NaN or Inf in the velocity after a phase.
-    NotFinite { phase: &'static str },
+    NotFinite {
+        phase: &'static str,
+    },
 }
 
 impl fmt::Display for FlowError {
@@ -82,7 +90,9 @@ impl fmt::Display for FlowError {
         match self {
             FlowError::Stokes(e) => write!(f, "Stokes phase: {e}"),
             FlowError::Dlm(e) => write!(f, "DLM phase: {e}"),
-            FlowError::NotFinite { phase } => write!(f, "{phase} phase: the velocity is NaN or infinite"),
+            FlowError::NotFinite { phase } => {
+                write!(f, "{phase} phase: the velocity is NaN or infinite")
+            }
         }
     }
 }
@@ -137,6 +147,8 @@ pub struct FlowSolver {
     torque: Vec<[f64; 3]>,
     old_velocity: Vec<[f64; 3]>,
     saved_center: Vec<[f64; 3]>,
+    fixed: Vec<bool>,
+    zero: Vec<[f64; 3]>,
 }
 
 impl FlowSolver {
@@ -163,6 +175,10 @@ impl FlowSolver {
         };
         let dlm = Dlm::new(&mesh);
         let nb = boundary.len();
+        let mut fixed = vec![false; n2];
+        for &i in &boundary {
+            fixed[i] = true;
+        }
         Ok(FlowSolver {
             p: vec![0.0; mesh.n_p1()],
             u: zeros(),
@@ -181,6 +197,8 @@ impl FlowSolver {
             torque: Vec::new(),
             old_velocity: Vec::new(),
             saved_center: Vec::new(),
+            fixed,
+            zero: Vec::new(),
         })
     }
 
@@ -260,14 +278,80 @@ impl FlowSolver {
         assert_eq!(bodies.len(), applied.len());
         let dt = self.params.dt;
         let rho = self.params.density;
+        let size = self.mesh.size();
         let mut seconds = PhaseTimes::default();
+        let nb = bodies.len();
+        let dp = DlmParams {
+            rho_l: rho,
+            dt,
+            rtol: self.params.dlm_rtol,
+            max_iter: 2000,
+        };
 
-        // (1) Stokes: rho/dt M u1 + eta K u1 + B^T p = rho/dt M u^n.
+        // Forces on the particles (weight less buoyancy, barrier), and the collocation points
+        // at the predicted positions X^n + dt U^n, shared by steps (1) and (3).
         let t0 = Instant::now();
+        let mut contact = ContactInfo {
+            min_gap: f64::INFINITY,
+            active: 0,
+        };
+        self.force.clear();
+        self.torque.clear();
+        self.old_velocity.clear();
+        self.saved_center.clear();
+        if nb > 0 {
+            for (b, (f, t)) in bodies.iter().zip(applied) {
+                let excess = (b.density - rho) * b.volume();
+                self.force.push(particles::add(
+                    *f,
+                    particles::scale(self.params.gravity, excess),
+                ));
+                self.torque.push(*t);
+            }
+            contact = self.barrier.apply(bodies, size, &mut self.force);
+            for b in bodies.iter_mut() {
+                self.old_velocity.push(b.velocity);
+                self.saved_center.push(b.center);
+                for k in 0..3 {
+                    let x = b.center[k] + dt * b.velocity[k];
+                    b.center[k] = x.clamp(
+                        b.radius.min(0.5 * size[k]),
+                        (size[k] - b.radius).max(0.5 * size[k]),
+                    );
+                }
+            }
+            self.dlm
+                .prepare(&self.mesh, bodies, &dp)
+                .map_err(FlowError::Dlm)?;
+        }
+
+        // (1) Stokes: rho/dt M u1 + eta K u1 + B^T p = rho/dt M u^n, with the rigid-body
+        // operator of the particles (penalty, excess inertia, applied force and torque).
         let alpha = rho / dt;
         for c in 0..3 {
             self.stokes.mass_apply(&self.u[c], &mut self.rhs[c]);
             self.rhs[c].iter_mut().for_each(|v| *v *= alpha);
+        }
+        let use_penalty = nb > 0 && self.params.rigid_penalty > 0.0;
+        if use_penalty {
+            let op = RigidOperator::new(
+                &self.dlm,
+                bodies,
+                &self.fixed,
+                rho,
+                dt,
+                self.params.rigid_penalty,
+            );
+            let ft: Vec<([f64; 3], [f64; 3])> = self
+                .force
+                .iter()
+                .copied()
+                .zip(self.torque.iter().copied())
+                .collect();
+            op.rhs_add(bodies, &ft, &mut self.rhs);
+            self.stokes.set_rigid(Some(op));
+        } else {
+            self.stokes.set_rigid(None);
         }
         self.apply_boundary();
         let stokes = self
@@ -290,44 +374,31 @@ impl FlowSolver {
         }
         seconds.advection = t1.elapsed().as_secs_f64();
 
-        // (3) Rigid-body constraint at the predicted positions, then move.
+        // (3) Rigid-body constraint, then move. With the penalty in step (1) the forces have
+        // been applied there; step (3) projects the velocity onto rigid motions in the
+        // particles conserving momentum, starting from the rigid fit of the velocity.
         let t2 = Instant::now();
-        let mut contact = ContactInfo {
-            min_gap: f64::INFINITY,
-            active: 0,
-        };
         let mut hard = 0;
         let mut dlm = DlmInfo::default();
-        if !bodies.is_empty() {
-            let size = self.mesh.size();
-            self.force.clear();
-            self.torque.clear();
-            for (b, (f, t)) in bodies.iter().zip(applied) {
-                let excess = (b.density - rho) * b.volume();
-                self.force.push(particles::add(*f, particles::scale(self.params.gravity, excess)));
-                self.torque.push(*t);
-            }
-            contact = self.barrier.apply(bodies, size, &mut self.force);
-            self.old_velocity.clear();
-            self.saved_center.clear();
-            for b in bodies.iter_mut() {
-                self.old_velocity.push(b.velocity);
-                self.saved_center.push(b.center);
-                for k in 0..3 {
-                    let x = b.center[k] + dt * b.velocity[k];
-                    b.center[k] = x.clamp(b.radius.min(0.5 * size[k]), (size[k] - b.radius).max(0.5 * size[k]));
+        if nb > 0 {
+            if use_penalty {
+                let fit = self.stokes.rigid().expect("set above").fit(&self.u);
+                for (b, y) in bodies.iter_mut().zip(&fit) {
+                    b.velocity = [y[0], y[1], y[2]];
+                    b.omega = [y[3], y[4], y[5]];
                 }
+                self.zero.clear();
+                self.zero.resize(nb, [0.0; 3]);
+                dlm = self
+                    .dlm
+                    .step_prepared(bodies, &self.zero, &self.zero, &mut self.u, &dp)
+                    .map_err(FlowError::Dlm)?;
+            } else {
+                dlm = self
+                    .dlm
+                    .step_prepared(bodies, &self.force, &self.torque, &mut self.u, &dp)
+                    .map_err(FlowError::Dlm)?;
             }
-            let dp = DlmParams {
-                rho_l: rho,
-                dt,
-                rtol: self.params.dlm_rtol,
-                max_iter: 2000,
-            };
-            dlm = self
-                .dlm
-                .step(&self.mesh, bodies, &self.force, &self.torque, &mut self.u, &dp)
-                .map_err(FlowError::Dlm)?;
             for (b, x) in bodies.iter_mut().zip(&self.saved_center) {
                 b.center = *x;
             }

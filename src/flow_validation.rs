@@ -34,7 +34,10 @@ struct SphereCase {
 }
 
 /// The bodies after every step, and the seconds the run took.
-fn simulate(case: &SphereCase, mut each: impl FnMut(usize, &FlowSolver, &[RigidBody])) -> Result<(Vec<RigidBody>, f64), String> {
+fn simulate(
+    case: &SphereCase,
+    mut each: impl FnMut(usize, &FlowSolver, &[RigidBody]),
+) -> Result<(Vec<RigidBody>, f64), String> {
     let t0 = Instant::now();
     let mesh = Mesh::uniform(case.size, case.cells);
     let mut params = FlowParams::new(case.rho, case.eta, case.dt);
@@ -101,10 +104,42 @@ pub fn couette_spin(cells: usize, a_over_l: f64) -> Result<Vec<Check>, String> {
     let prev = history[history.len() * 3 / 4];
     let drift = norm(sub(b.center, x0)) / a;
     Ok(vec![
-        Check::at_most(&name, "omega_y / (gamma/2)", w / (0.5 * gamma), 1.0, "relative error", (w / (0.5 * gamma) - 1.0).abs(), 0.03),
-        Check::at_most(&name, "omega_y change over the last quarter of the run (steady?)", (last - prev) / (0.5 * gamma), 0.0, "relative to gamma/2", ((last - prev) / (0.5 * gamma)).abs(), 0.005),
-        Check::at_most(&name, "drift of the centre / a", drift, 0.0, "value", drift, 1e-3),
-        Check::at_most(&name, "|omega_x| + |omega_z| / (gamma/2)", (b.omega[0].abs() + b.omega[2].abs()) / (0.5 * gamma), 0.0, "value", (b.omega[0].abs() + b.omega[2].abs()) / (0.5 * gamma), 1e-3),
+        Check::at_most(
+            &name,
+            "omega_y / (gamma/2)",
+            w / (0.5 * gamma),
+            1.0,
+            "relative error",
+            (w / (0.5 * gamma) - 1.0).abs(),
+            0.03,
+        ),
+        Check::at_most(
+            &name,
+            "omega_y change over the last quarter of the run (steady?)",
+            (last - prev) / (0.5 * gamma),
+            0.0,
+            "relative to gamma/2",
+            ((last - prev) / (0.5 * gamma)).abs(),
+            0.005,
+        ),
+        Check::at_most(
+            &name,
+            "drift of the centre / a",
+            drift,
+            0.0,
+            "value",
+            drift,
+            1e-3,
+        ),
+        Check::at_most(
+            &name,
+            "|omega_x| + |omega_z| / (gamma/2)",
+            (b.omega[0].abs() + b.omega[2].abs()) / (0.5 * gamma),
+            0.0,
+            "value",
+            (b.omega[0].abs() + b.omega[2].abs()) / (0.5 * gamma),
+            1e-3,
+        ),
     ])
 }
 
@@ -154,8 +189,24 @@ pub fn torque_rotation(cells: usize, a_over_l: f64, dt_factor: f64) -> Result<Ve
     let last = history[history.len() - 1];
     let prev = history[history.len() * 4 / 5];
     Ok(vec![
-        Check::at_most(&name, "omega / (T / (8 pi eta a^3))", ratio, k, "relative error vs mid-bound", (ratio / k - 1.0).abs(), 0.03 + 0.5 * (k_out - k_in)),
-        Check::at_most(&name, "omega change over the last fifth of the run (steady?)", (last - prev) / w_stokes, 0.0, "relative", ((last - prev) / w_stokes).abs(), 0.01),
+        Check::at_most(
+            &name,
+            "omega / (T / (8 pi eta a^3))",
+            ratio,
+            k,
+            "relative error vs mid-bound",
+            (ratio / k - 1.0).abs(),
+            0.03 + 0.5 * (k_out - k_in),
+        ),
+        Check::at_most(
+            &name,
+            "omega change over the last fifth of the run (steady?)",
+            (last - prev) / w_stokes,
+            0.0,
+            "relative",
+            ((last - prev) / w_stokes).abs(),
+            0.01,
+        ),
     ])
 }
 
@@ -192,13 +243,30 @@ pub fn momentum_checks() -> Result<Vec<Check>, String> {
         umax = umax.max(f.u.iter().flatten().fold(0.0, |m: f64, v| m.max(v.abs())));
     })?;
     let v = norm(bodies[0].velocity) + norm(bodies[0].omega) * 0.15e-3 + umax;
-    out.push(Check::at_most("free particle, no force, closed box (5 steps)", "max |u| + |U| + |w| a", v, 0.0, "m/s", v, 1e-15));
+    out.push(Check::at_most(
+        "free particle, no force, closed box (5 steps)",
+        "max |u| + |U| + |w| a",
+        v,
+        0.0,
+        "m/s",
+        v,
+        1e-15,
+    ));
     // Two particles pushed together.
-    for (mirror, name) in [(true, "mirror images"), (false, "unequal, off the mirror plane")] {
+    for (mirror, name) in [
+        (true, "mirror images"),
+        (false, "unequal, off the mirror plane"),
+    ] {
         let (b1, b2) = if mirror {
-            (RigidBody::new([0.3e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0), RigidBody::new([0.7e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0))
+            (
+                RigidBody::new([0.3e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0),
+                RigidBody::new([0.7e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0),
+            )
         } else {
-            (RigidBody::new([0.3e-3, 0.45e-3, 0.55e-3], 0.12e-3, 1200.0), RigidBody::new([0.72e-3, 0.5e-3, 0.45e-3], 0.09e-3, 1000.0))
+            (
+                RigidBody::new([0.3e-3, 0.45e-3, 0.55e-3], 0.12e-3, 1200.0),
+                RigidBody::new([0.72e-3, 0.5e-3, 0.45e-3], 0.09e-3, 1000.0),
+            )
         };
         let f = 1e-9;
         let mass = crate::particles::lumped_mass(&Mesh::uniform([l; 3], [cells; 3]));
@@ -251,7 +319,12 @@ pub fn momentum_checks() -> Result<Vec<Check>, String> {
 /// ten Cate et al. 2002 (Phys. Fluids 14:4012): a sphere d = 15 mm, rho_p = 1120 kg/m^3,
 /// released with its bottom 120 mm above the floor of a 100 x 100 x 160 mm box of liquid.
 /// Returns the maximum settling velocity, the curve w(t), and the seconds the run took.
-pub fn ten_cate(case: &str, cells: [usize; 3], dt: f64, t_end: f64) -> Result<(f64, Vec<(f64, f64)>, f64), String> {
+pub fn ten_cate(
+    case: &str,
+    cells: [usize; 3],
+    dt: f64,
+    t_end: f64,
+) -> Result<(f64, Vec<(f64, f64)>, f64), String> {
     let (rho, mu) = match case {
         "E1" => (970.0, 0.373),
         "E2" => (965.0, 0.212),
@@ -276,20 +349,29 @@ pub fn ten_cate(case: &str, cells: [usize; 3], dt: f64, t_end: f64) -> Result<(f
         far_params: vec![],
     };
     let mut curve = vec![(0.0, 0.0)];
-    let (_, secs) = simulate(&sc, |step, _, b| curve.push((step as f64 * dt, -b[0].velocity[2])))?;
+    let (_, secs) = simulate(&sc, |step, _, b| {
+        curve.push((step as f64 * dt, -b[0].velocity[2]))
+    })?;
     let wmax = curve.iter().map(|c| c.1).fold(0.0, f64::max);
     Ok((wmax, curve, secs))
 }
 
 /// The ten Cate cases E1 and E2 on the given meshes, checked against the measured maximum
 /// settling velocity (within 5 %), with a picture of w(t) per case written to `pictures`.
-pub fn ten_cate_checks(meshes: &[[usize; 3]], pictures: Option<&Path>) -> Result<Vec<Check>, String> {
+pub fn ten_cate_checks(
+    meshes: &[[usize; 3]],
+    pictures: Option<&Path>,
+) -> Result<Vec<Check>, String> {
     let mut out = Vec::new();
     for (case, measured, t_end) in [("E1", 0.0360, 2.0), ("E2", 0.0572, 1.5)] {
         let mut curves = Vec::new();
         for &cells in meshes {
             let h = 0.1 / cells[0] as f64;
-            let (rho, mu) = if case == "E1" { (970.0, 0.373) } else { (965.0, 0.212) };
+            let (rho, mu) = if case == "E1" {
+                (970.0, 0.373)
+            } else {
+                (965.0, 0.212)
+            };
             // rho h^2 / (mu dt) = 5: mass-dominated, like the paper's steps.
             let dt = (rho * h * h / (5.0 * mu)).min(5e-3);
             let (wmax, curve, secs) = ten_cate(case, cells, dt, t_end)?;
@@ -297,11 +379,25 @@ pub fn ten_cate_checks(meshes: &[[usize; 3]], pictures: Option<&Path>) -> Result
                 "settling sphere, ten Cate {case}, {}x{}x{} cells (a = {:.1} cells), dt = {dt:.2e} s, {} steps, {secs:.0} s",
                 cells[0], cells[1], cells[2], 0.0075 / h, curve.len() - 1
             );
-            out.push(Check::at_most(&name, "max settling velocity (m/s)", wmax, measured, "relative error", (wmax / measured - 1.0).abs(), 0.05));
+            out.push(Check::at_most(
+                &name,
+                "max settling velocity (m/s)",
+                wmax,
+                measured,
+                "relative error",
+                (wmax / measured - 1.0).abs(),
+                0.05,
+            ));
             curves.push((format!("{}x{}x{}", cells[0], cells[1], cells[2]), curve));
         }
         if let Some(dir) = pictures {
-            let colours = [(0x1f, 0x77, 0xb4), (0xd6, 0x27, 0x28), (0x2c, 0xa0, 0x2c), (0x94, 0x67, 0xbd)];
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            let colours = [
+                (0x1f, 0x77, 0xb4),
+                (0xd6, 0x27, 0x28),
+                (0x2c, 0xa0, 0x2c),
+                (0x94, 0x67, 0xbd),
+            ];
             let t_max = t_end;
             let mut plot_curves: Vec<Curve> = curves
                 .iter()
@@ -334,7 +430,8 @@ pub fn ten_cate_checks(meshes: &[[usize; 3]], pictures: Option<&Path>) -> Result
                 curves: plot_curves,
                 markers: vec![],
             };
-            plot_lines(&dir.join(format!("ten_cate_{case}.png")), &plot).map_err(|e| e.to_string())?;
+            plot_lines(&dir.join(format!("ten_cate_{case}.png")), &plot)
+                .map_err(|e| e.to_string())?;
         }
     }
     Ok(out)
@@ -365,7 +462,8 @@ pub fn haberman_checks(cells: usize, ratios: &[f64]) -> Result<Vec<Check>, Strin
         let drho = 500.0;
         let v = 4.0 / 3.0 * PI * a.powi(3);
         let g = 6.0 * PI * eta * a * u_target * haberman_sayre(2.0 * r) / (drho * v);
-        let steps = ((8.0 * (rho + drho) * a * a / eta).max(0.3 * rho * w * w / eta) / dt).ceil() as usize;
+        let steps =
+            ((8.0 * (rho + drho) * a * a / eta).max(0.3 * rho * w * w / eta) / dt).ceil() as usize;
         let case = SphereCase {
             size: [w, w, 3.0 * w],
             cells: [cells, cells, 3 * cells],
@@ -389,7 +487,89 @@ pub fn haberman_checks(cells: usize, ratios: &[f64]) -> Result<Vec<Check>, Strin
             3 * cells,
             a / h
         );
-        out.push(Check::at_most(&name, "drag factor K vs Haberman-Sayre (cylinder R = W/2)", k, k_hs, "relative difference", (k / k_hs - 1.0).abs(), 0.10));
+        out.push(Check::at_most(
+            &name,
+            "drag factor K vs Haberman-Sayre (cylinder R = W/2)",
+            k,
+            k_hs,
+            "relative difference",
+            (k / k_hs - 1.0).abs(),
+            0.10,
+        ));
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn show(checks: &[Check]) {
+        for c in checks {
+            println!(
+                "{} | {} | {:.5e} vs {:.5e} | err {:.3e} {} {}",
+                c.case,
+                c.quantity,
+                c.computed,
+                c.reference,
+                c.error,
+                c.tolerance,
+                if c.pass { "pass" } else { "FAIL" }
+            );
+        }
+    }
+
+    #[test]
+    #[ignore]
+    fn probe_couette() {
+        show(&couette_spin(12, 0.2).unwrap());
+    }
+
+    #[test]
+    #[ignore]
+    fn probe_torque() {
+        for f in [0.5, 0.1] {
+            show(&torque_rotation(12, 0.2, f).unwrap());
+        }
+    }
+
+    #[test]
+    #[ignore]
+    fn probe_momentum() {
+        show(&momentum_checks().unwrap());
+    }
+}
+
+#[cfg(test)]
+mod probe_kappa {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn probe_kappa_iterations() {
+        let l = 1e-3;
+        let (rho, eta) = (1000.0, 1e-3);
+        let cells = 12;
+        let h = l / cells as f64;
+        let dt = 0.5 * rho * h * h / eta;
+        let a = 0.2 * l;
+        let w_stokes = 0.05 * eta / (rho * a * a);
+        let torque = w_stokes * 8.0 * PI * eta * a.powi(3);
+        for kappa in [0.0, 30.0, 100.0, 1000.0] {
+            let mesh = Mesh::uniform([l; 3], [cells; 3]);
+            let mut params = FlowParams::new(rho, eta, dt);
+            params.rigid_penalty = kappa;
+            let mut flow = FlowSolver::new(mesh, params).unwrap();
+            let mut bodies = vec![RigidBody::new([0.5 * l; 3], a, rho)];
+            let t = Instant::now();
+            let mut its = Vec::new();
+            for _ in 0..30 {
+                let r = flow
+                    .step(&mut bodies, &[([0.0; 3], [0.0, torque, 0.0])])
+                    .unwrap();
+                its.push((r.stokes.outer_iterations, r.stokes.inner_iterations));
+            }
+            println!("kappa {kappa}: omega/stokes {:.4} after 30 steps, {:.2} s/step, (outer, inner) first {:?} last {:?}", bodies[0].omega[1] / w_stokes, t.elapsed().as_secs_f64() / 30.0, its[0], its[29]);
+        }
+    }
 }

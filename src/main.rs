@@ -139,8 +139,9 @@ crossovers marked), cm.json (the same as --json prints)."
     /// Run the verification cases (computed vs reference, tolerance, pass/fail); exit status 1
     /// if any fails.
     #[command(
-        after_help = "Cases: p2-interpolation, manufactured, sphere-uniform, cut-cell, side-wall-2d, cage-2d, edge-correction, cage-symmetry, force-linear-field, force-pair.\n\
-Without CASE all run (about a minute here). The recorded table is docs/VALIDATION.md.\n\nExamples:\n  depsim validate\n  depsim validate manufactured cage-2d --json"
+        after_help = "Cases: p2-interpolation, manufactured, sphere-uniform, cut-cell, side-wall-2d, cage-2d, edge-correction, cage-symmetry, force-linear-field, force-pair,\n\
+stokes, flow-momentum, flow-couette-spin, flow-torque; long (with --full, or by name): settling-ten-cate, settling-haberman.\n\
+Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md.\n\nExamples:\n  depsim validate\n  depsim validate manufactured cage-2d --json\n  depsim validate settling-ten-cate"
     )]
     Validate {
         /// Cases to run (default: all).
@@ -148,6 +149,9 @@ Without CASE all run (about a minute here). The recorded table is docs/VALIDATIO
         /// Print the table as JSON on standard output.
         #[arg(long)]
         json: bool,
+        /// Also run the long cases (settling spheres: tens of minutes).
+        #[arg(long)]
+        full: bool,
     },
     /// Benchmark the potential solver: per-phase times of the cold solve and of a warm re-solve
     /// after the particle moved a tenth of a cell (DEP cage, one particle).
@@ -231,7 +235,7 @@ fn main() {
             json,
             overwrite,
         }),
-        Command::Validate { cases, json } => depsim::validate::run(&cases, json),
+        Command::Validate { cases, json, full } => depsim::validate::run(&cases, json, full),
         Command::Bench {
             cells,
             repeat,

@@ -38,15 +38,17 @@
 //! collocation points, and an H1 Gram matrix would only change the CG's iterates.
 //!
 //! Collocation points: the P2 velocity nodes at distance < `a - 0.5 s` from the centre
-//! (`s` = the smallest P2 node spacing) and points on the sphere `|x - X| = a`, spread by a
-//! Fibonacci lattice with spacing about `1.25 s` (measured: denser surface points make `Q`
-//! nearly singular next to the interior nodes, sparser ones let the surface velocity bulge).
+//! (`s` = the smallest P2 node spacing) and points on the sphere `|x - X| = a`, on rings of
+//! equal polar spacing `SURFACE_SPACING * s` (mirror-symmetric like the mesh).
 //! Without the surface points the rigid region ends at the last node inside, and the
 //! hydrodynamic radius jumps by up to half a node spacing as a particle moves.
 
 use crate::fem::p2_values;
 use crate::mesh::Mesh;
 use std::fmt;
+
+/// Spacing of the surface collocation points, in smallest P2 node spacings.
+pub const SURFACE_SPACING: f64 = 1.25;
 
 /// A rigid sphere and its motion.
 #[derive(Clone, Debug, PartialEq)]
@@ -261,7 +263,14 @@ impl Dlm {
         &self.col.x
     }
 
-    fn build(&mut self, mesh: &Mesh, bodies: &[RigidBody], p: &DlmParams) -> Result<(), DlmError> {
+    /// Builds the collocation points of `bodies` where they are now (for [`Dlm::step_prepared`]
+    /// and [`RigidOperator::new`]).
+    pub fn prepare(
+        &mut self,
+        mesh: &Mesh,
+        bodies: &[RigidBody],
+        p: &DlmParams,
+    ) -> Result<(), DlmError> {
         let s = self.spacing;
         let col = &mut self.col;
         col.owner.clear();
@@ -323,35 +332,39 @@ impl Dlm {
                     }
                 }
             }
-            // Surface points: Fibonacci lattice.
-            let area = 4.0 * std::f64::consts::PI * b.radius * b.radius;
-            let spacing = 1.25 * s;
-            let ns = ((area / (spacing * spacing)).round() as usize).max(12);
-            let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-            for i in 0..ns {
-                let zz = 1.0 - (2.0 * i as f64 + 1.0) / ns as f64;
-                let rr = (1.0 - zz * zz).max(0.0).sqrt();
-                let phi = golden * i as f64;
-                let x = [
-                    b.center[0] + b.radius * rr * phi.cos(),
-                    b.center[1] + b.radius * rr * phi.sin(),
-                    b.center[2] + b.radius * zz,
-                ];
-                let Some(loc) = mesh.locate(x) else {
-                    continue; // a surface point outside the box (a particle touching a wall)
-                };
-                let nodes = mesh.tet_nodes(loc.cell, loc.tet);
-                let phi_v = p2_values(loc.bary);
-                col.owner.push(pi);
-                col.x.push(x);
-                for l in 0..10 {
-                    if phi_v[l].abs() > 1e-14 {
-                        let li = local(col, nodes[l], &self.mass);
-                        col.cols.push(li);
-                        col.w.push(phi_v[l]);
+            // Surface points: rings of equal polar spacing, each with a multiple of four
+            // points at half-offset azimuths, so that the set is symmetric under the three
+            // mirror planes through the centre (like the mesh), and a mirror-symmetric
+            // configuration stays exactly symmetric.
+            let spacing = SURFACE_SPACING * s;
+            let n_theta = ((std::f64::consts::PI * b.radius / spacing).round() as usize).max(2);
+            for j in 0..n_theta {
+                let theta = (j as f64 + 0.5) * std::f64::consts::PI / n_theta as f64;
+                let ring = 2.0 * std::f64::consts::PI * b.radius * theta.sin();
+                let n_phi = 4 * ((ring / spacing / 4.0).round() as usize).max(1);
+                for k in 0..n_phi {
+                    let phi = (k as f64 + 0.5) * 2.0 * std::f64::consts::PI / n_phi as f64;
+                    let x = [
+                        b.center[0] + b.radius * theta.sin() * phi.cos(),
+                        b.center[1] + b.radius * theta.sin() * phi.sin(),
+                        b.center[2] + b.radius * theta.cos(),
+                    ];
+                    let Some(loc) = mesh.locate(x) else {
+                        continue; // a surface point outside the box (a particle touching a wall)
+                    };
+                    let nodes = mesh.tet_nodes(loc.cell, loc.tet);
+                    let phi_v = p2_values(loc.bary);
+                    col.owner.push(pi);
+                    col.x.push(x);
+                    for l in 0..10 {
+                        if phi_v[l].abs() > 1e-14 {
+                            let li = local(col, nodes[l], &self.mass);
+                            col.cols.push(li);
+                            col.w.push(phi_v[l]);
+                        }
                     }
+                    col.ptr.push(col.cols.len());
                 }
-                col.ptr.push(col.cols.len());
             }
         }
         for &g in &col.nodes {
@@ -453,7 +466,23 @@ impl Dlm {
         if force.iter().chain(torque).flatten().any(|v| !v.is_finite()) {
             return Err(DlmError::NotFinite("the force or torque on a particle"));
         }
-        self.build(mesh, bodies, p)?;
+        self.prepare(mesh, bodies, p)?;
+        self.step_prepared(bodies, force, torque, u, p)
+    }
+
+    /// [`Dlm::step`] on the collocation of the last [`Dlm::prepare`] (same bodies).
+    pub fn step_prepared(
+        &mut self,
+        bodies: &mut [RigidBody],
+        force: &[[f64; 3]],
+        torque: &[[f64; 3]],
+        u: &mut [Vec<f64>; 3],
+        p: &DlmParams,
+    ) -> Result<DlmInfo, DlmError> {
+        let nb = bodies.len();
+        if nb == 0 {
+            return Ok(DlmInfo::default());
+        }
         let np = self.col.x.len();
         let nl = self.col.nodes.len();
         let col = &self.col;
@@ -642,6 +671,326 @@ impl Dlm {
     pub fn multiplier(&self) -> &[f64] {
         &self.lambda
     }
+}
+
+/// The rigid-body constraint inside the Stokes step (1): a penalty on the non-rigid part of
+/// the velocity at the collocation points of each particle, the particles' excess inertia,
+/// and the applied force and torque spread over the particle, as an operator added to the
+/// velocity matrix `alpha M + nu K` of [`crate::stokes::Stokes`].
+///
+/// Why it is needed: with the mass-only constraint of step (3) alone, the viscous step (1)
+/// relaxes the velocity inside each particle for a time `dt` before step (3) makes it rigid
+/// again, so the liquid sees a particle whose surface slips over a layer of about
+/// `sqrt(nu dt)`: measured on a sphere under a torque (a = 2.4 cells), the rotation rate came
+/// out 2.2, 1.50 and 1.36 times the Stokes value at rho h^2 / (eta dt) = 2, 10 and 40. In the
+/// splitting of Glowinski et al. 1999 part of the viscous term sits in the constraint step for
+/// this reason; here the constraint sits in the viscous step instead, by a penalty:
+///
+/// ```text
+///   a_pen(u, v) = kappa alpha sum_k W_k (u(x_k) - Y(u)(x_k)) . (v(x_k) - Y(v)(x_k))
+///               + Y(v) . M_exc (Y(u) - Y^n) / dt  -  Y(v) . (F, T)
+/// ```
+///
+/// with `Y(u)` the W-weighted least-squares rigid motion of `u` at the points of a particle
+/// (W_k: the lumped mass of an interior node, `(spacing)^2 s` for a surface point), `M_exc`
+/// the excess mass and inertia `(rho_p - rho_L) V diag(1, 1, 1, 2a^2/5, 2a^2/5, 2a^2/5)`. The penalty exerts no
+/// net force or torque on the liquid (it acts only on the non-rigid part), so momentum is
+/// still exchanged only through the combined system; the external force enters as a body
+/// force with exactly the net force F and torque T. `Y(u)` is the particle's rigid motion at
+/// the end of step (1); step (3) then removes what is left (of order 1/kappa) and the
+/// disturbance of the advection step.
+pub struct RigidOperator {
+    n2: usize,
+    owner: Vec<usize>,
+    ptr: Vec<usize>,
+    nodes: Vec<u32>,
+    w: Vec<f64>,
+    weight: Vec<f64>,
+    r: Vec<[f64; 3]>,
+    /// Per particle: G^{-1} (6 x 6, row-major) with G = sum_k W_k C_k^T C_k.
+    ginv: Vec<[f64; 36]>,
+    /// Per particle: the diagonal of M_exc / dt.
+    mexc_dt: Vec<[f64; 6]>,
+    kappa_alpha: f64,
+    scratch: std::sync::Mutex<Vec<f64>>,
+}
+
+impl RigidOperator {
+    /// From the collocation of the last [`Dlm::prepare`]; `fixed[n]` marks the wall nodes
+    /// (left out: their values are data). `kappa` is the penalty relative to `alpha = rho/dt`.
+    pub fn new(
+        dlm: &Dlm,
+        bodies: &[RigidBody],
+        fixed: &[bool],
+        rho_l: f64,
+        dt: f64,
+        kappa: f64,
+    ) -> RigidOperator {
+        let col = &dlm.col;
+        let np = col.x.len();
+        let s = dlm.spacing;
+        let surface_w = (SURFACE_SPACING * s).powi(2) * s;
+        let mut owner = Vec::with_capacity(np);
+        let mut ptr = vec![0];
+        let mut nodes = Vec::new();
+        let mut w = Vec::new();
+        let mut weight = Vec::with_capacity(np);
+        let mut r = Vec::with_capacity(np);
+        for k in 0..np {
+            let pi = col.owner[k];
+            let interior = col.ptr[k + 1] - col.ptr[k] == 1 && col.w[col.ptr[k]] == 1.0;
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                let g = col.nodes[col.cols[j] as usize];
+                if !fixed[g] {
+                    nodes.push(g as u32);
+                    w.push(col.w[j]);
+                }
+            }
+            ptr.push(nodes.len());
+            owner.push(pi);
+            weight.push(if interior {
+                dlm.mass[col.nodes[col.cols[col.ptr[k]] as usize]]
+            } else {
+                surface_w
+            });
+            r.push(sub(col.x[k], bodies[pi].center));
+        }
+        let nb = bodies.len();
+        let mut gm = vec![[0.0; 36]; nb];
+        for k in 0..np {
+            let g = &mut gm[owner[k]];
+            let (wk, rk) = (weight[k], r[k]);
+            // C_k = [I | -[r]x]; C^T C = [[I, -[r]x], [[r]x, -[r]x^2]] ([r]x^T = -[r]x).
+            let rx = [
+                [0.0, -rk[2], rk[1]],
+                [rk[2], 0.0, -rk[0]],
+                [-rk[1], rk[0], 0.0],
+            ];
+            for a in 0..3 {
+                g[a * 6 + a] += wk;
+                for b in 0..3 {
+                    g[a * 6 + 3 + b] -= wk * rx[a][b];
+                    g[(3 + a) * 6 + b] += wk * rx[a][b];
+                    let mut rr = 0.0;
+                    for c in 0..3 {
+                        rr += rx[a][c] * rx[c][b];
+                    }
+                    g[(3 + a) * 6 + 3 + b] -= wk * rr;
+                }
+            }
+        }
+        let ginv = gm.iter().map(invert6).collect();
+        let mexc_dt = bodies
+            .iter()
+            .map(|b| {
+                let m = (b.density - rho_l) * b.volume() / dt;
+                let i = 0.4 * m * b.radius * b.radius;
+                [m, m, m, i, i, i]
+            })
+            .collect();
+        RigidOperator {
+            n2: fixed.len(),
+            owner,
+            ptr,
+            nodes,
+            w,
+            weight,
+            r,
+            ginv,
+            mexc_dt,
+            kappa_alpha: kappa * rho_l / dt,
+            scratch: std::sync::Mutex::new(vec![0.0; 3 * np]),
+        }
+    }
+
+    fn point_values(&self, get: impl Fn(usize, usize) -> f64, v: &mut [f64]) {
+        for k in 0..self.owner.len() {
+            let mut s = [0.0; 3];
+            for j in self.ptr[k]..self.ptr[k + 1] {
+                let g = self.nodes[j] as usize;
+                for c in 0..3 {
+                    s[c] += self.w[j] * get(c, g);
+                }
+            }
+            v[3 * k..3 * k + 3].copy_from_slice(&s);
+        }
+    }
+
+    /// The W-weighted rigid fit `Y(u)` of a velocity field, per particle `[U; w]`.
+    pub fn fit(&self, u: &[Vec<f64>; 3]) -> Vec<[f64; 6]> {
+        let mut v = vec![0.0; 3 * self.owner.len()];
+        self.point_values(|c, g| u[c][g], &mut v);
+        self.fit_points(&v)
+    }
+
+    fn fit_points(&self, v: &[f64]) -> Vec<[f64; 6]> {
+        let mut s = vec![[0.0; 6]; self.ginv.len()];
+        for k in 0..self.owner.len() {
+            let vk = [v[3 * k], v[3 * k + 1], v[3 * k + 2]];
+            let m = cross(self.r[k], vk);
+            let sp = &mut s[self.owner[k]];
+            for c in 0..3 {
+                sp[c] += self.weight[k] * vk[c];
+                sp[3 + c] += self.weight[k] * m[c];
+            }
+        }
+        s.iter()
+            .zip(&self.ginv)
+            .map(|(sp, gi)| {
+                let mut t = [0.0; 6];
+                for a in 0..6 {
+                    for b in 0..6 {
+                        t[a] += gi[a * 6 + b] * sp[b];
+                    }
+                }
+                t
+            })
+            .collect()
+    }
+
+    fn ginv_times(&self, p: usize, h: &[f64; 6]) -> [f64; 6] {
+        let gi = &self.ginv[p];
+        let mut t = [0.0; 6];
+        for a in 0..6 {
+            for b in 0..6 {
+                t[a] += gi[a * 6 + b] * h[b];
+            }
+        }
+        t
+    }
+
+    /// y += D^T f with the point forces `f_k = W_k C_k t_p + pf_k` (`t_p` a rigid motion per
+    /// particle, `pf` 3 per point or none).
+    fn spread(&self, t: &[[f64; 6]], pf: Option<&[f64]>, mut add: impl FnMut(usize, usize, f64)) {
+        for k in 0..self.owner.len() {
+            let tp = &t[self.owner[k]];
+            let rot = cross([tp[3], tp[4], tp[5]], self.r[k]);
+            let mut f = [0.0; 3];
+            for c in 0..3 {
+                f[c] = self.weight[k] * (tp[c] + rot[c]);
+                if let Some(pf) = pf {
+                    f[c] += pf[3 * k + c];
+                }
+            }
+            for j in self.ptr[k]..self.ptr[k + 1] {
+                let g = self.nodes[j] as usize;
+                for c in 0..3 {
+                    add(c, g, self.w[j] * f[c]);
+                }
+            }
+        }
+    }
+
+    /// y += A_pen x (3 n2 vectors, components concatenated):
+    /// `D^T [kappa alpha W v + W C (-kappa alpha t + G^{-1} M_exc t / dt)]`, v = D x, t = Y(x).
+    pub fn apply_add(&self, x: &[f64], y: &mut [f64]) {
+        let mut guard = self.scratch.lock().expect("rigid operator scratch");
+        let v = &mut *guard;
+        let n = self.n2;
+        self.point_values(|c, g| x[c * n + g], v);
+        let t = self.fit_points(v);
+        for k in 0..self.owner.len() {
+            let s = self.kappa_alpha * self.weight[k];
+            for c in 0..3 {
+                v[3 * k + c] *= s;
+            }
+        }
+        let tt: Vec<[f64; 6]> = t
+            .iter()
+            .enumerate()
+            .map(|(p, tp)| {
+                let mut m = [0.0; 6];
+                for a in 0..6 {
+                    m[a] = self.mexc_dt[p][a] * tp[a];
+                }
+                let gm = self.ginv_times(p, &m);
+                let mut out = [0.0; 6];
+                for a in 0..6 {
+                    out[a] = -self.kappa_alpha * tp[a] + gm[a];
+                }
+                out
+            })
+            .collect();
+        self.spread(&tt, Some(v), |c, g, val| y[c * n + g] += val);
+    }
+
+    /// The right-hand side of step (1): excess inertia `M_exc Y^n / dt` and the applied force
+    /// and torque, spread as `D^T W C G^{-1} h`, whose net force and torque are exactly `h`
+    /// (`sum_k W_k C_k^T C_k G^{-1} h = h`; P2 interpolation reproduces linear functions, so the
+    /// nodes see the same moments). y: 3 n2.
+    pub fn rhs_add(
+        &self,
+        bodies: &[RigidBody],
+        applied: &[([f64; 3], [f64; 3])],
+        y: &mut [Vec<f64>; 3],
+    ) {
+        let t: Vec<[f64; 6]> = bodies
+            .iter()
+            .enumerate()
+            .map(|(p, b)| {
+                let m = &self.mexc_dt[p];
+                let (f, tq) = applied[p];
+                let h = [
+                    f[0] + m[0] * b.velocity[0],
+                    f[1] + m[1] * b.velocity[1],
+                    f[2] + m[2] * b.velocity[2],
+                    tq[0] + m[3] * b.omega[0],
+                    tq[1] + m[4] * b.omega[1],
+                    tq[2] + m[5] * b.omega[2],
+                ];
+                self.ginv_times(p, &h)
+            })
+            .collect();
+        self.spread(&t, None, |c, g, val| y[c][g] += val);
+    }
+
+    /// Adds the diagonal of the point part, kappa alpha sum_k W_k w_kj^2, to `d` (n2).
+    pub fn add_diagonal(&self, d: &mut [f64]) {
+        for k in 0..self.owner.len() {
+            for j in self.ptr[k]..self.ptr[k + 1] {
+                d[self.nodes[j] as usize] +=
+                    self.kappa_alpha * self.weight[k] * self.w[j] * self.w[j];
+            }
+        }
+    }
+
+    /// The nodes the operator touches (for restoring a diagonal).
+    pub fn touched(&self) -> impl Iterator<Item = usize> + '_ {
+        self.nodes.iter().map(|&g| g as usize)
+    }
+}
+
+/// Inverse of a symmetric positive definite 6 x 6 matrix (Gauss-Jordan with pivoting).
+fn invert6(g: &[f64; 36]) -> [f64; 36] {
+    let mut a = *g;
+    let mut inv = [0.0; 36];
+    for i in 0..6 {
+        inv[i * 6 + i] = 1.0;
+    }
+    for c in 0..6 {
+        let p = (c..6)
+            .max_by(|&i, &j| a[i * 6 + c].abs().partial_cmp(&a[j * 6 + c].abs()).unwrap())
+            .unwrap();
+        for k in 0..6 {
+            a.swap(c * 6 + k, p * 6 + k);
+            inv.swap(c * 6 + k, p * 6 + k);
+        }
+        let d = a[c * 6 + c];
+        for k in 0..6 {
+            a[c * 6 + k] /= d;
+            inv[c * 6 + k] /= d;
+        }
+        for i in 0..6 {
+            if i != c {
+                let f = a[i * 6 + c];
+                for k in 0..6 {
+                    a[i * 6 + k] -= f * a[c * 6 + k];
+                    inv[i * 6 + k] -= f * inv[c * 6 + k];
+                }
+            }
+        }
+    }
+    inv
 }
 
 /// Dense Cholesky solve of the small SPD rigid-body system (row-major `a`, n x n). Hand
@@ -1064,5 +1413,93 @@ mod tests {
             scale(bodies[1].velocity, 1.0),
         );
         assert!((p[0] - 1.0).abs() < 1e-12, "{p:?}");
+    }
+
+    #[test]
+    fn the_rigid_operator_is_symmetric_semidefinite_and_force_free() {
+        let (mesh, mut dlm, p) = setup(10);
+        let bodies = vec![
+            RigidBody::new([0.42e-3, 0.5e-3, 0.47e-3], 0.2e-3, 1000.0),
+            RigidBody::new([0.78e-3, 0.6e-3, 0.7e-3], 0.15e-3, 1000.0),
+        ];
+        dlm.prepare(&mesh, &bodies, &p).unwrap();
+        let n = mesh.n_p2();
+        let fixed: Vec<bool> = (0..n)
+            .map(|i| {
+                let q = mesh.p2_coords(i);
+                let d = mesh.p2_dims();
+                (0..3).any(|k| q[k] == 0 || q[k] == d[k] - 1)
+            })
+            .collect();
+        let op = RigidOperator::new(&dlm, &bodies, &fixed, p.rho_l, p.dt, 100.0);
+        let rnd = |seed: u64| -> Vec<f64> {
+            let mut s = seed;
+            (0..3 * n)
+                .map(|i| {
+                    s = s
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    if fixed[i % n] {
+                        0.0
+                    } else {
+                        ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+                    }
+                })
+                .collect()
+        };
+        let (x, y) = (rnd(1), rnd(2));
+        let mut ax = vec![0.0; 3 * n];
+        let mut ay = vec![0.0; 3 * n];
+        op.apply_add(&x, &mut ax);
+        op.apply_add(&y, &mut ay);
+        let xay = dot(&x, &ay);
+        let yax = dot(&y, &ax);
+        assert!(
+            (xay - yax).abs() <= 1e-12 * xay.abs().max(yax.abs()),
+            "{xay} {yax}"
+        );
+        assert!(dot(&x, &ax) > 0.0);
+        // A rigid motion of each particle's points (one rigid field over the whole box) is
+        // not penalised: neutral particles, so the operator vanishes on it.
+        let (u0, w0) = ([1e-3, 2e-3, -1e-3], [3.0, -1.0, 2.0]);
+        let mut rig = vec![0.0; 3 * n];
+        for i in 0..n {
+            let v = add(u0, cross(w0, mesh.p2_point(i)));
+            for c in 0..3 {
+                rig[c * n + i] = v[c];
+            }
+        }
+        let mut ar = vec![0.0; 3 * n];
+        op.apply_add(&rig, &mut ar);
+        let scale = ax.iter().fold(0.0f64, |m, v| m.max(v.abs())) * 1e-2;
+        let worst = ar.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(worst <= 1e-9 * scale, "{worst} vs {scale}");
+        // The penalty exerts no net force: sum over the nodes of A_pen x per component.
+        for c in 0..3 {
+            let s: f64 = ax[c * n..(c + 1) * n].iter().sum();
+            let m = ax[c * n..(c + 1) * n]
+                .iter()
+                .fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(s.abs() <= 1e-10 * m, "net force {s} (max entry {m})");
+        }
+        // The spread applied force and torque have exactly the given net force and torque.
+        let applied = vec![
+            ([1e-9, -2e-9, 3e-9], [1e-13, 2e-13, -1e-13]),
+            ([0.0; 3], [0.0; 3]),
+        ];
+        let mut f = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+        op.rhs_add(&bodies, &applied, &mut f);
+        let mut net = [0.0; 3];
+        let mut tq = [0.0; 3];
+        for i in 0..n {
+            let v = [f[0][i], f[1][i], f[2][i]];
+            net = add(net, v);
+            tq = add(tq, cross(mesh.p2_point(i), v));
+        }
+        let want_t = add(applied[0].1, cross(bodies[0].center, applied[0].0));
+        for c in 0..3 {
+            assert!((net[c] - applied[0].0[c]).abs() < 1e-21, "{net:?}");
+            assert!((tq[c] - want_t[c]).abs() < 1e-24, "{tq:?} vs {want_t:?}");
+        }
     }
 }

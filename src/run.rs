@@ -49,7 +49,9 @@ pub struct RunTimes {
 enum Electric {
     None,
     /// Point dipole from the particle-free field (solved once).
-    Pd { es0: Electrostatics },
+    Pd {
+        es0: Electrostatics,
+    },
     /// Maxwell stress from the field with the particles, re-solved every step.
     Mst {
         es: Electrostatics,
@@ -166,7 +168,10 @@ fn fate(sc: &Scenario, b: &RigidBody, range: f64, speed_scale: f64) -> String {
                     let d = (b.center[t] - x).abs();
                     if edge.as_ref().is_none_or(|(dd, _)| d < *dd) {
                         let axis = ["x", "y", "z"][t];
-                        edge = Some((d, format!("electrodes[{ei}] {side} {axis} edge ({axis} = {x:e} m)")));
+                        edge = Some((
+                            d,
+                            format!("electrodes[{ei}] {side} {axis} edge ({axis} = {x:e} m)"),
+                        ));
                     }
                 }
             }
@@ -211,7 +216,8 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     let mesh = electrostatics::scenario_mesh(&sc).map_err(|e| AppError::input(e.to_string()))?;
     let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
     params.gravity = sc.gravity;
-    let mut flow = FlowSolver::new(mesh, params).map_err(|e| AppError::failed(format!("set-up: {e}")))?;
+    let mut flow =
+        FlowSolver::new(mesh, params).map_err(|e| AppError::failed(format!("set-up: {e}")))?;
     flow.set_wall_motion(&sc.walls);
     let mut bodies: Vec<RigidBody> = sc
         .particles
@@ -227,29 +233,37 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         model => {
             let mut free = sc.clone();
             free.particles.clear();
-            let mut es0 = Electrostatics::for_scenario(&free, PotentialOptions::default()).map_err(field_err)?;
+            let mut es0 = Electrostatics::for_scenario(&free, PotentialOptions::default())
+                .map_err(field_err)?;
             es0.solve(false)
                 .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
             if model == ForceModel::Pd {
                 Electric::Pd { es0 }
             } else {
-                let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).map_err(field_err)?;
+                let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default())
+                    .map_err(field_err)?;
                 es.solve(false)
                     .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
                 Electric::Mst { es, es0 }
             }
         }
     };
-    let forces = ElectricForces::new(MstOptions::default()).map_err(|e| AppError::failed(e.to_string()))?;
+    let forces =
+        ElectricForces::new(MstOptions::default()).map_err(|e| AppError::failed(e.to_string()))?;
     let setup = t_start.elapsed().as_secs_f64();
-    std::fs::create_dir_all(&out).map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+    std::fs::create_dir_all(&out)
+        .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
 
     let n_steps = (sc.time.end / sc.time.dt).round().max(1.0) as usize;
     let every = sc.output.every.max(1);
     let c = sc.domain.cells;
     println!(
         "{}: {}x{}x{} cells, {} particles, force = {}, {} steps of {:e} s",
-        if sc.title.is_empty() { &stem } else { &sc.title },
+        if sc.title.is_empty() {
+            &stem
+        } else {
+            &sc.title
+        },
         c[0],
         c[1],
         c[2],
@@ -268,8 +282,10 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     } else {
         let b = ProgressBar::new(n_steps as u64);
         b.set_style(
-            ProgressStyle::with_template("{bar:40} step {pos}/{len}  t = {msg}  {per_sec}  eta {eta}")
-                .expect("template"),
+            ProgressStyle::with_template(
+                "{bar:40} step {pos}/{len}  t = {msg}  {per_sec}  eta {eta}",
+            )
+            .expect("template"),
         );
         b
     };
@@ -295,13 +311,14 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
     let mut failure: Option<(usize, String)> = None;
     for step in 1..=n_steps {
-        let (mut applied, pot_it) = match electric_forces(&mut electric, &sc, &bodies, &forces, &mut times) {
-            Ok(v) => v,
-            Err(e) => {
-                failure = Some((step, e));
-                break;
-            }
-        };
+        let (mut applied, pot_it) =
+            match electric_forces(&mut electric, &sc, &bodies, &forces, &mut times) {
+                Ok(v) => v,
+                Err(e) => {
+                    failure = Some((step, e));
+                    break;
+                }
+            };
         iterations.potential += pot_it;
         for (a, p) in applied.iter_mut().zip(&sc.particles) {
             for k in 0..3 {
@@ -340,7 +357,10 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     }
     bar.finish_and_clear();
     write_whole(&out.join("trajectories.csv"), csv.as_bytes()).map_err(io)?;
-    let speed_scale = bodies.iter().map(|b| norm(b.velocity)).fold(1e-30, f64::max);
+    let speed_scale = bodies
+        .iter()
+        .map(|b| norm(b.velocity))
+        .fold(1e-30, f64::max);
     let range = flow.barrier().range;
     let particles: Vec<serde_json::Value> = bodies
         .iter()
@@ -372,7 +392,9 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     });
     write_whole(
         &out.join("summary.json"),
-        serde_json::to_string_pretty(&summary).expect("serialise").as_bytes(),
+        serde_json::to_string_pretty(&summary)
+            .expect("serialise")
+            .as_bytes(),
     )
     .map_err(io)?;
     println!(
@@ -390,7 +412,10 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     for p in &particles {
         println!(
             "particle {}: {:?} -> {:?} m, {}",
-            p["id"], sc.particles[p["id"].as_u64().unwrap_or(0) as usize].center, p["center"], p["fate"].as_str().unwrap_or("")
+            p["id"],
+            sc.particles[p["id"].as_u64().unwrap_or(0) as usize].center,
+            p["center"],
+            p["fate"].as_str().unwrap_or("")
         );
     }
     println!(

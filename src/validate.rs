@@ -5,13 +5,14 @@
 use crate::app::{AppError, DEFAULT_FIELD_SCENARIO};
 use crate::electrostatics::{scenario_spheres, Electrostatics, PotentialOptions};
 use crate::fem::Sphere;
+use crate::flow_validation as fv;
 use crate::reference2d::Quality;
 use crate::scenario::Scenario;
 use crate::verification::{self as v, Check};
 use std::time::Instant;
 
 /// All case names, in the order they run.
-pub const CASES: [&str; 10] = [
+pub const CASES: [&str; 14] = [
     "p2-interpolation",
     "manufactured",
     "sphere-uniform",
@@ -22,7 +23,14 @@ pub const CASES: [&str; 10] = [
     "cage-symmetry",
     "force-linear-field",
     "force-pair",
+    "stokes",
+    "flow-momentum",
+    "flow-couette-spin",
+    "flow-torque",
 ];
+
+/// The long cases, run by `depsim validate --full` or by name (tens of minutes here).
+pub const FULL_CASES: [&str; 2] = ["settling-ten-cate", "settling-haberman"];
 
 fn scenario(src: &str) -> Scenario {
     Scenario::from_toml_str(src).expect("shipped scenario parses")
@@ -202,9 +210,25 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
         "force-linear-field" => Ok(crate::forces::check_linear_field()),
         "force-pair" => Ok(crate::forces::check_pair_table()),
+        "stokes" => Ok(crate::stokes::verification_cases()),
+        "flow-momentum" => fv::momentum_checks(),
+        "flow-couette-spin" => fv::couette_spin(24, 0.1),
+        "flow-torque" => {
+            let mut out = Vec::new();
+            for cells in [12, 16, 24] {
+                out.extend(fv::torque_rotation(cells, 0.2, 0.5)?);
+            }
+            Ok(out)
+        }
+        "settling-ten-cate" => fv::ten_cate_checks(
+            &[[16, 16, 26], [24, 24, 38]],
+            Some(std::path::Path::new("docs/img")),
+        ),
+        "settling-haberman" => fv::haberman_checks(16, &[0.1, 0.2, 0.3]),
         other => Err(format!(
-            "unknown case `{other}`; allowed: {}",
-            CASES.join(", ")
+            "unknown case `{other}`; allowed: {}, {}",
+            CASES.join(", "),
+            FULL_CASES.join(", ")
         )),
     }
 }
@@ -229,17 +253,22 @@ pub fn table(checks: &[Check]) -> String {
 }
 
 /// `depsim validate [CASE]... [--json]`.
-pub fn run(cases: &[String], json: bool) -> Result<(), AppError> {
+pub fn run(cases: &[String], json: bool, full: bool) -> Result<(), AppError> {
     let names: Vec<String> = if cases.is_empty() {
-        CASES.iter().map(|s| s.to_string()).collect()
+        CASES
+            .iter()
+            .chain(if full { &FULL_CASES[..] } else { &[] })
+            .map(|s| s.to_string())
+            .collect()
     } else {
         cases.to_vec()
     };
     for n in &names {
-        if !CASES.contains(&n.as_str()) {
+        if !CASES.contains(&n.as_str()) && !FULL_CASES.contains(&n.as_str()) {
             return Err(AppError::input(format!(
-                "validate: unknown case `{n}`; allowed: {}",
-                CASES.join(", ")
+                "validate: unknown case `{n}`; allowed: {}, and with --full or by name: {}",
+                CASES.join(", "),
+                FULL_CASES.join(", ")
             )));
         }
     }

@@ -39,9 +39,18 @@ fn every_bad_scenario_is_refused_cleanly_by_field_and_run() {
     let mut failures = Vec::new();
     for f in corpus() {
         let src = std::fs::read_to_string(&f).unwrap();
-        let expect = src.lines().next().unwrap().trim_start_matches("# expect: ").trim().to_string();
+        let expect = src
+            .lines()
+            .next()
+            .unwrap()
+            .trim_start_matches("# expect: ")
+            .trim()
+            .to_string();
         for cmd in ["field", "run"] {
-            let out = d.join(format!("{}-{cmd}", f.file_stem().unwrap().to_string_lossy()));
+            let out = d.join(format!(
+                "{}-{cmd}",
+                f.file_stem().unwrap().to_string_lossy()
+            ));
             let o = Command::new(env!("CARGO_BIN_EXE_depsim"))
                 .args([cmd, f.to_str().unwrap(), "--out", out.to_str().unwrap()])
                 .env("DEPSIM_MAX_MEMORY_GB", "1")
@@ -76,15 +85,26 @@ fn electrodes_all_at_one_voltage_is_a_warning_not_an_error() {
         .unwrap()
         .replace("cells = [32, 16, 32]", "cells = [8, 4, 8]")
         .replace("radius = 0.05e-3", "radius = 0.15e-3")
-        .replace("center = [0.35e-3, 0.25e-3, 0.40e-3]", "center = [0.5e-3, 0.25e-3, 0.5e-3]")
+        .replace(
+            "center = [0.35e-3, 0.25e-3, 0.40e-3]",
+            "center = [0.5e-3, 0.25e-3, 0.5e-3]",
+        )
         .replace("voltage = -518.0", "voltage = 518.0");
     let p = d.join("same.toml");
     std::fs::write(&p, src).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_depsim"))
-        .args(["field", p.to_str().unwrap(), "--out", d.join("out").to_str().unwrap()])
+        .args([
+            "field",
+            p.to_str().unwrap(),
+            "--out",
+            d.join("out").to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(0), "{err}");
-    assert!(err.contains("warning: all 4 electrodes are at the same voltage"), "{err}");
+    assert!(
+        err.contains("warning: all 4 electrodes are at the same voltage"),
+        "{err}"
+    );
 }
