@@ -2,7 +2,7 @@
 //! returns an [`AppError`] with the exit status of SPEC section 4 (1 a check or run failed,
 //! 2 bad input, nothing run or written).
 
-use crate::electrostatics::{Electrostatics, FieldSolution, PointField, PotentialOptions};
+use crate::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};
 use crate::forces::{ElectricForces, ForceParticle, MstOptions};
 use crate::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
@@ -305,15 +305,16 @@ pub fn plane_pictures(
     Ok(vec![p1, p2])
 }
 
-/// Write the fields for ParaView: phi, E, |E|, log10|E|, grad|E|^2 at the P2 nodes, the mean
-/// relative permittivity per tetrahedron.
+/// Write the fields for ParaView: phi, E, |E|, log10|E|, grad|E|^2 at the P2 nodes (AC: the
+/// real parts, |E| = sqrt(E . E^*), and the imaginary parts beside), the mean relative
+/// permittivity (real part) per tetrahedron.
 pub fn write_field_vtu(
     path: &Path,
-    es: &Electrostatics,
+    es: &PotentialSolver,
     field: &FieldSolution,
 ) -> std::io::Result<()> {
-    let pts = es.mesh.p2_points();
-    let tets = es.mesh.all_tets();
+    let pts = es.mesh().p2_points();
+    let tets = es.mesh().all_tets();
     let abs_e = field.abs_e_nodes();
     let emax = abs_e
         .iter()
@@ -322,17 +323,22 @@ pub fn write_field_vtu(
         .max(f64::MIN_POSITIVE);
     let log_e: Vec<f64> = abs_e.iter().map(|v| v.max(1e-6 * emax).log10()).collect();
     let eps = es.tet_eps();
+    let mut data = vec![
+        PointData::Scalar("phi [V]", &field.phi),
+        PointData::Vector("E [V/m]", &field.e),
+        PointData::Scalar("abs_E [V/m]", &abs_e),
+        PointData::Scalar("log10_abs_E", &log_e),
+        PointData::Vector("grad_E2 [V^2/m^3]", &field.grad_e2),
+    ];
+    if field.is_complex() {
+        data.push(PointData::Scalar("phi_im [V]", &field.phi_im));
+        data.push(PointData::Vector("E_im [V/m]", &field.e_im));
+    }
     write_vtu(
         path,
         &pts,
         &tets,
-        &[
-            PointData::Scalar("phi [V]", &field.phi),
-            PointData::Vector("E [V/m]", &field.e),
-            PointData::Scalar("abs_E [V/m]", &abs_e),
-            PointData::Scalar("log10_abs_E", &log_e),
-            PointData::Vector("grad_E2 [V^2/m^3]", &field.grad_e2),
-        ],
+        &data,
         &[CellData::Scalar("eps [relative]", &eps)],
     )
 }
@@ -376,7 +382,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         sc.particles.len()
     ));
     let mut es =
-        Electrostatics::for_scenario(&sc, PotentialOptions::default()).map_err(|e| match e {
+        PotentialSolver::for_scenario(&sc, PotentialOptions::default()).map_err(|e| match e {
             crate::electrostatics::FieldError::Input(m) => AppError::input(m),
             other => AppError::failed(other.to_string()),
         })?;
@@ -390,9 +396,11 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     let field = es.field();
     let t_rec = t.elapsed().as_secs_f64();
     say(format!(
-        "potential: {} P2 dofs, {} CG iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s, field recovery {:.3} s",
+        "potential{}: {} P2 dofs, {} {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s, field recovery {:.3} s",
+        if es.is_complex() { " (complex, AC)" } else { "" },
         es.dofs(),
         info.iterations,
+        es.method(),
         info.residual,
         t_setup,
         t_solve,
@@ -409,17 +417,24 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     } else {
         let mut free = sc.clone();
         free.particles.clear();
-        let mut es0 = Electrostatics::for_scenario(&free, PotentialOptions::default())
+        let mut es0 = PotentialSolver::for_scenario(&free, PotentialOptions::default())
             .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
         es0.solve(false)
             .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
         let field0 = es0.field();
         let eps_c = sc.fluid.permittivity;
-        let fp: Vec<ForceParticle> = es
-            .spheres
-            .iter()
-            .map(|s| ForceParticle::dc(s, eps_c))
-            .collect();
+        let fp: Vec<ForceParticle> = match &es {
+            PotentialSolver::Real(r) => r
+                .spheres
+                .iter()
+                .map(|s| ForceParticle::dc(s, eps_c))
+                .collect(),
+            PotentialSolver::Complex(_) => sc
+                .particles
+                .iter()
+                .map(|p| ForceParticle::of_particle(p, &sc))
+                .collect(),
+        };
         ElectricForces::new(MstOptions::default())
             .and_then(|f| f.compute(&fp, &field, &field0, eps_c))
             .map_err(|e| AppError::failed(format!("electric force: {e}")))?
@@ -449,12 +464,13 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         let n3 = |v: [f64; 3]| format!("({:.4e}, {:.4e}, {:.4e})", v[0], v[1], v[2]);
         for (i, f) in forces.iter().enumerate() {
             println!(
-                "particle {i}: F_MST = {} N, F_PD = {} N (DEP {}, pair {}), T_MST = {} N m; PD validity: a/l = {}, gap/a = {}",
+                "particle {i}: F_MST = {} N, F_PD = {} N (DEP {}, pair {}), T_MST = {} N m, T_PD = {} N m; PD validity: a/l = {}, gap/a = {}",
                 n3(f.force_mst),
                 n3(f.force_pd),
                 n3(f.force_pd_dep),
                 n3(f.force_pd_pair),
                 n3(f.torque_mst),
+                n3(f.torque_pd),
                 f.pd_size_ratio.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
                 f.gap_nearest_radii.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into()),
             );
@@ -492,7 +508,8 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
             "iterations": info.iterations,
             "residual": info.residual,
             "seconds": t_setup + t_solve,
-            "setup": es.setup,
+            "setup": es.setup(),
+            "method": es.method(),
             "solve_seconds": t_solve,
             "recovery_seconds": t_rec,
             "forces_seconds": t_forces,

@@ -17,6 +17,10 @@
 //! the pattern never changes; the P2 -> P1 prolongation has empty rows there, so the coarse
 //! levels of the multigrid see only free nodes.
 
+pub mod ac;
+
+pub use ac::{needs_complex, AcElectrode, AcElectrostatics, LossySphere};
+
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::fem::{self, CellReference, Sphere};
 use crate::linalg::cg::{pcg, CgInfo, CgParams, CgWorkspace, SolveError};
@@ -189,37 +193,29 @@ pub fn scenario_electrodes(sc: &Scenario) -> Result<Vec<ElectrodePatch>, FieldEr
                 .into(),
         ));
     }
-    for (i, e) in sc.electrodes.iter().enumerate() {
-        if e.phase_deg != 0.0 {
-            return Err(FieldError::Input(format!(
-                "electrodes[{i}].phase = {}: phase-shifted electrodes need the complex (AC) potential solver, \
-                 which this version does not have yet; allowed: 0",
-                e.phase_deg
-            )));
-        }
+    if needs_complex(sc) {
+        return Err(FieldError::Input(
+            "the scenario has phase-shifted electrodes or conducting media at f > 0: it needs \
+             the complex (AC) solver (`PotentialSolver::for_scenario` picks it)"
+                .into(),
+        ));
     }
-    // Conduction changes the problem (div(sigma grad phi) = 0 at DC, complex permittivities in
-    // AC); solving the permittivity problem instead would silently give another field.
+    // Conduction at DC is another problem (div(sigma grad phi) = 0); solving the
+    // permittivity problem instead would silently give another field.
     if sc.fluid.conductivity > 0.0 {
         return Err(FieldError::Input(format!(
-            "fluid.conductivity = {}: conducting media need the complex (AC) / conduction potential solver, \
-             which this version does not have yet; allowed: 0 (non-conducting, the paper's case)",
+            "fluid.conductivity = {} with field.frequency = 0: conduction at DC \
+             (div(sigma grad phi) = 0) is not supported; allowed: 0, or an AC field \
+             (field.frequency > 0), which the complex solver handles",
             sc.fluid.conductivity
         )));
     }
     for (i, p) in sc.particles.iter().enumerate() {
-        if !p.shells.is_empty() {
+        if p.conductivity > 0.0 || p.shells.iter().any(|s| s.conductivity > 0.0) {
             return Err(FieldError::Input(format!(
-                "particles[{i}].shells: {} shell(s) given: the potential solver does not resolve shells yet \
-                 (their effect enters through the Clausius-Mossotti factor, `depsim cm`); allowed here: none",
-                p.shells.len()
-            )));
-        }
-        if p.conductivity > 0.0 {
-            return Err(FieldError::Input(format!(
-                "particles[{i}].conductivity = {}: conducting particles need the complex (AC) / conduction potential \
-                 solver, which this version does not have yet; allowed: 0 (non-conducting, the paper's case)",
-                p.conductivity
+                "particles[{i}].conductivity (or a shell's) > 0 with field.frequency = 0: \
+                 conduction at DC is not supported; allowed: 0, or an AC field \
+                 (field.frequency > 0), which the complex solver handles"
             )));
         }
     }
@@ -234,14 +230,20 @@ pub fn scenario_electrodes(sc: &Scenario) -> Result<Vec<ElectrodePatch>, FieldEr
         .collect())
 }
 
-/// Particles of a scenario as dielectric spheres.
+/// Particles of a scenario as dielectric spheres (real permittivities: a shelled particle of
+/// non-conducting layers as its equivalent homogeneous sphere).
 pub fn scenario_spheres(sc: &Scenario) -> Vec<Sphere> {
     sc.particles
         .iter()
         .map(|p| Sphere {
             center: p.center,
             radius: p.radius,
-            eps: p.permittivity,
+            eps: if p.shells.is_empty() {
+                p.permittivity
+            } else {
+                crate::dielectric::ShelledSphere::of_particle(p)
+                    .equivalent_high_frequency_permittivity()
+            },
         })
         .collect()
 }
@@ -606,6 +608,83 @@ impl Electrostatics {
     }
 }
 
+/// The potential solver a scenario needs: the real one ([`Electrostatics`]) for DC and for
+/// non-conducting media with all phases 0 (the paper's case, unchanged), the complex one
+/// ([`AcElectrostatics`]) when an electrode carries a phase or a medium conducts at f > 0.
+pub enum PotentialSolver {
+    Real(Electrostatics),
+    Complex(AcElectrostatics),
+}
+
+impl PotentialSolver {
+    pub fn for_scenario(sc: &Scenario, options: PotentialOptions) -> Result<Self, FieldError> {
+        Ok(if needs_complex(sc) {
+            PotentialSolver::Complex(AcElectrostatics::for_scenario(sc, options)?)
+        } else {
+            PotentialSolver::Real(Electrostatics::for_scenario(sc, options)?)
+        })
+    }
+
+    pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
+        match self {
+            PotentialSolver::Real(s) => s.solve(warm),
+            PotentialSolver::Complex(s) => s.solve(warm),
+        }
+    }
+
+    pub fn field(&self) -> FieldSolution<'_> {
+        match self {
+            PotentialSolver::Real(s) => s.field(),
+            PotentialSolver::Complex(s) => s.field(),
+        }
+    }
+
+    pub fn mesh(&self) -> &Mesh {
+        match self {
+            PotentialSolver::Real(s) => &s.mesh,
+            PotentialSolver::Complex(s) => &s.mesh,
+        }
+    }
+
+    pub fn dofs(&self) -> usize {
+        self.mesh().n_p2()
+    }
+
+    pub fn setup(&self) -> &SetupTimes {
+        match self {
+            PotentialSolver::Real(s) => &s.setup,
+            PotentialSolver::Complex(s) => &s.setup,
+        }
+    }
+
+    pub fn multigrid_levels(&self) -> Vec<(usize, usize)> {
+        match self {
+            PotentialSolver::Real(s) => s.multigrid_levels(),
+            PotentialSolver::Complex(s) => s.multigrid_levels(),
+        }
+    }
+
+    /// Mean relative permittivity (real part) of every tetrahedron.
+    pub fn tet_eps(&self) -> Vec<f64> {
+        match self {
+            PotentialSolver::Real(s) => s.tet_eps(),
+            PotentialSolver::Complex(s) => s.tet_eps(),
+        }
+    }
+
+    pub fn is_complex(&self) -> bool {
+        matches!(self, PotentialSolver::Complex(_))
+    }
+
+    /// "CG" or "GMRES (PRESB)": what the iteration count counts.
+    pub fn method(&self) -> &'static str {
+        match self {
+            PotentialSolver::Real(_) => "CG",
+            PotentialSolver::Complex(_) => "GMRES (PRESB)",
+        }
+    }
+}
+
 /// The contribution of cell `c`: its precomputed pair values if a particle touches it, else
 /// the liquid's constant permittivity.
 fn contribution<'a>(
@@ -728,6 +807,12 @@ pub struct PointField {
     pub abs_e: f64,
     /// V^2/m^3
     pub grad_e2: [f64; 3],
+    /// Imaginary parts of the RMS phasors phi and E (AC fields only; `phi` and `E` are then
+    /// the real parts, `abs_e` = sqrt(E . E^*), `grad_e2` = grad(E . E^*)).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub phi_im: Option<f64>,
+    #[serde(rename = "E_im", skip_serializing_if = "Option::is_none")]
+    pub e_im: Option<[f64; 3]>,
 }
 
 /// The field of a potential: E = -grad phi recovered as a continuous P2 field by
@@ -740,11 +825,19 @@ pub struct PointField {
 /// the raw derivative of E_rec at a point instead of the averaged G was measured worse (cage
 /// worst point 150 % against 10 %); the errors of this recovery against the independent 2D
 /// reference are in docs/VALIDATION.md.
+///
+/// AC fields (RMS phasors, [`AcElectrostatics`]): `phi` and `e` are the real parts, `phi_im`
+/// and `e_im` the imaginary parts, recovered the same way; `grad_e2` is grad(E . E^*) =
+/// grad|Re E|^2 + grad|Im E|^2 and `twist` is curl(Re E x Im E), the travelling-wave term of
+/// the point-dipole force. For real fields the three AC vectors are empty.
 pub struct FieldSolution<'m> {
     pub mesh: &'m Mesh,
     pub phi: Vec<f64>,
     pub e: Vec<[f64; 3]>,
     pub grad_e2: Vec<[f64; 3]>,
+    pub phi_im: Vec<f64>,
+    pub e_im: Vec<[f64; 3]>,
+    pub twist: Vec<[f64; 3]>,
 }
 
 /// The ten barycentric node positions of a P2 tetrahedron, VTK order.
@@ -921,50 +1014,113 @@ fn dbary_at_nodes() -> [[[f64; 4]; 10]; 10] {
     t
 }
 
+/// grad f at node l of a tetrahedron = sum_k (sum_a f_a d phi_a/d l_k) grad l_k.
+fn grad_at(
+    db: &[[[f64; 4]; 10]; 10],
+    g: &fem::TetGeom,
+    l: usize,
+    fa: &dyn Fn(usize) -> f64,
+) -> [f64; 3] {
+    let mut s = [0.0; 4];
+    for a in 0..10 {
+        let f = fa(a);
+        for k in 0..4 {
+            s[k] += f * db[l][a][k];
+        }
+    }
+    let mut v = [0.0; 3];
+    for k in 0..4 {
+        for c in 0..3 {
+            v[c] += s[k] * g.grad_bary[k][c];
+        }
+    }
+    v
+}
+
+/// E = -grad phi and grad|E|^2 recovered at the nodes (see [`FieldSolution`]).
+fn recover_e(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    let db = dbary_at_nodes();
+    let e = nodal_average(mesh, sides, |g, nodes, l| {
+        let v = grad_at(&db, g, l, &|a| phi[nodes[a]]);
+        [-v[0], -v[1], -v[2]]
+    });
+    let e_ref = &e;
+    let grad_e2 = nodal_average(mesh, sides, |g, nodes, l| {
+        // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field:
+        // 2 sum_a (E_a . E_l) grad phi_a at node l.
+        let en = e_ref[nodes[l]];
+        let v = grad_at(&db, g, l, &|a| {
+            let ea = e_ref[nodes[a]];
+            ea[0] * en[0] + ea[1] * en[1] + ea[2] * en[2]
+        });
+        [2.0 * v[0], 2.0 * v[1], 2.0 * v[2]]
+    });
+    (e, grad_e2)
+}
+
 impl<'m> FieldSolution<'m> {
     /// Recover the field of a potential computed with `spheres` present (none for a
     /// particle-free field), averaging on each side of their surfaces separately.
     pub fn recover(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
         let sides = Sides::new(mesh, spheres);
-        let db = dbary_at_nodes();
-        // grad f at node l of a tet = sum_k (sum_a f_a d phi_a/d l_k) grad l_k.
-        let grad_at = |g: &fem::TetGeom, l: usize, fa: &dyn Fn(usize) -> f64| {
-            let mut s = [0.0; 4];
-            for a in 0..10 {
-                let f = fa(a);
-                for k in 0..4 {
-                    s[k] += f * db[l][a][k];
-                }
-            }
-            let mut v = [0.0; 3];
-            for k in 0..4 {
-                for c in 0..3 {
-                    v[c] += s[k] * g.grad_bary[k][c];
-                }
-            }
-            v
-        };
-        let e = nodal_average(mesh, &sides, |g, nodes, l| {
-            let v = grad_at(g, l, &|a| phi[nodes[a]]);
-            [-v[0], -v[1], -v[2]]
-        });
-        let e_ref = &e;
-        let grad_e2 = nodal_average(mesh, &sides, |g, nodes, l| {
-            // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field:
-            // 2 sum_a (E_a . E_l) grad phi_a at node l.
-            let en = e_ref[nodes[l]];
-            let v = grad_at(g, l, &|a| {
-                let ea = e_ref[nodes[a]];
-                ea[0] * en[0] + ea[1] * en[1] + ea[2] * en[2]
-            });
-            [2.0 * v[0], 2.0 * v[1], 2.0 * v[2]]
-        });
+        let (e, grad_e2) = recover_e(mesh, &sides, phi);
         FieldSolution {
             mesh,
             phi: phi.to_vec(),
             e,
             grad_e2,
+            phi_im: vec![],
+            e_im: vec![],
+            twist: vec![],
         }
+    }
+
+    /// Recover a complex (RMS phasor) field: both parts as in [`FieldSolution::recover`],
+    /// grad(E . E^*) as the sum of the two parts' grad|E|^2, and curl(Re E x Im E).
+    pub fn recover_complex(
+        mesh: &'m Mesh,
+        phi_re: &[f64],
+        phi_im: &[f64],
+        spheres: &[Sphere],
+    ) -> Self {
+        let sides = Sides::new(mesh, spheres);
+        let (e, g_re) = recover_e(mesh, &sides, phi_re);
+        let (e_im, g_im) = recover_e(mesh, &sides, phi_im);
+        let db = dbary_at_nodes();
+        let twist = ac::twist(mesh, &sides, &e, &e_im, &|g, l, fa| grad_at(&db, g, l, fa));
+        let grad_e2 = g_re
+            .iter()
+            .zip(&g_im)
+            .map(|(a, b)| [a[0] + b[0], a[1] + b[1], a[2] + b[2]])
+            .collect();
+        FieldSolution {
+            mesh,
+            phi: phi_re.to_vec(),
+            e,
+            grad_e2,
+            phi_im: phi_im.to_vec(),
+            e_im,
+            twist,
+        }
+    }
+
+    /// Whether the field carries imaginary parts (AC).
+    pub fn is_complex(&self) -> bool {
+        !self.e_im.is_empty()
+    }
+
+    /// The P2 interpolant of a nodal vector field at a point.
+    pub fn interpolate(&self, nodal: &[[f64; 3]], x: [f64; 3]) -> Option<[f64; 3]> {
+        let loc = self.mesh.locate(x)?;
+        let nodes = self.mesh.tet_nodes(loc.cell, loc.tet);
+        let w = fem::p2_values(loc.bary);
+        let mut e = [0.0; 3];
+        for a in 0..10 {
+            for k in 0..3 {
+                e[k] += w[a] * nodal[nodes[a]][k];
+            }
+        }
+        Some(e)
     }
 
     /// phi, E, |E|, grad|E|^2 at a point, by P2 interpolation of the nodal fields.
@@ -982,13 +1138,29 @@ impl<'m> FieldSolution<'m> {
                 g[k] += w[a] * self.grad_e2[nodes[a]][k];
             }
         }
-        let abs_e = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+        let (mut phi_im, mut e_im) = (None, None);
+        let mut e2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+        if self.is_complex() {
+            let mut p = 0.0;
+            let mut v = [0.0; 3];
+            for a in 0..10 {
+                p += w[a] * self.phi_im[nodes[a]];
+                for k in 0..3 {
+                    v[k] += w[a] * self.e_im[nodes[a]][k];
+                }
+            }
+            e2 += v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+            phi_im = Some(p);
+            e_im = Some(v);
+        }
         Some(PointField {
             point: x,
             phi,
             e,
-            abs_e,
+            abs_e: e2.sqrt(),
             grad_e2: g,
+            phi_im,
+            e_im,
         })
     }
 
@@ -1011,11 +1183,40 @@ impl<'m> FieldSolution<'m> {
         Some(e)
     }
 
-    /// |E| at the nodes.
+    /// The raw element gradient of the imaginary part, -grad Im phi_h (AC fields).
+    pub fn raw_e_im(&self, x: [f64; 3]) -> Option<[f64; 3]> {
+        if !self.is_complex() {
+            return Some([0.0; 3]);
+        }
+        let loc = self.mesh.locate(x)?;
+        let nodes = self.mesh.tet_nodes(loc.cell, loc.tet);
+        let g = fem::tet_geom(
+            self.mesh.cell_widths(loc.cell),
+            Mesh::reflection(loc.cell),
+            loc.tet,
+        );
+        let gr = fem::p2_grads(&g, loc.bary);
+        let mut e = [0.0; 3];
+        for a in 0..10 {
+            for k in 0..3 {
+                e[k] -= self.phi_im[nodes[a]] * gr[a][k];
+            }
+        }
+        Some(e)
+    }
+
+    /// |E| at the nodes (sqrt(E . E^*) for AC fields).
     pub fn abs_e_nodes(&self) -> Vec<f64> {
         self.e
             .iter()
-            .map(|v| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt())
+            .enumerate()
+            .map(|(i, v)| {
+                let mut s = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+                if let Some(w) = self.e_im.get(i) {
+                    s += w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+                }
+                s.sqrt()
+            })
             .collect()
     }
 }

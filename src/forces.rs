@@ -40,12 +40,16 @@ pub fn clausius_mossotti_dc(eps_p: f64, eps_c: f64) -> f64 {
 }
 
 /// A particle as the force module sees it: centre [m], radius [m] and its Clausius-Mossotti
-/// factor beta (from [`clausius_mossotti_dc`] here; AC and shelled particles supply theirs).
+/// factor K = beta + j beta_im (from [`clausius_mossotti_dc`] at DC, beta_im = 0; AC and
+/// shelled particles supply theirs, [`ForceParticle::of_particle`]).
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct ForceParticle {
     pub center: [f64; 3],
     pub radius: f64,
+    /// Re K.
     pub beta: f64,
+    /// Im K (0 for real fields and media).
+    pub beta_im: f64,
 }
 
 impl ForceParticle {
@@ -55,7 +59,29 @@ impl ForceParticle {
             center: s.center,
             radius: s.radius,
             beta: clausius_mossotti_dc(s.eps, eps_c),
+            beta_im: 0.0,
         }
+    }
+
+    /// A sphere of complex Clausius-Mossotti factor `k`.
+    pub fn with_cm(center: [f64; 3], radius: f64, k: crate::dielectric::Complex) -> Self {
+        ForceParticle {
+            center,
+            radius,
+            beta: k.re,
+            beta_im: k.im,
+        }
+    }
+
+    /// A scenario particle (shells included) at the scenario frequency:
+    /// K = [`crate::dielectric::cm_factor`].
+    pub fn of_particle(p: &crate::scenario::Particle, sc: &crate::scenario::Scenario) -> Self {
+        let k = crate::dielectric::cm_factor(
+            &crate::dielectric::ShelledSphere::of_particle(p),
+            crate::dielectric::Medium::of_fluid(&sc.fluid),
+            sc.field.frequency,
+        );
+        Self::with_cm(p.center, p.radius, k)
     }
 }
 
@@ -256,11 +282,23 @@ fn sample_e(field: &FieldSolution, x: [f64; 3], how: FieldSample) -> Option<[f64
     }
 }
 
+/// Im E at a point (AC fields), the same way as [`sample_e`].
+fn sample_e_im(field: &FieldSolution, x: [f64; 3], how: FieldSample) -> Option<[f64; 3]> {
+    match how {
+        FieldSample::Raw => field.raw_e_im(x),
+        FieldSample::Recovered => field.interpolate(&field.e_im, x),
+    }
+}
+
 /// Force [N] and torque about the centre [N m] from the Maxwell stress of `field` (relative
 /// liquid permittivity `eps_c`) integrated over the sphere of radius `r` around `center`:
 /// F = int sigma.n dS (eq. 16), T = int (x - x_c) x (sigma.n) dS (eq. 17), with
 /// sigma.n = eps0 eps_c (E (E.n) - |E|^2 n / 2). On a sphere x - x_c = r n, so the torque
 /// density is r eps0 eps_c (E.n) (n x E).
+///
+/// AC fields (RMS phasors E = R + j I): the time average <sigma> = eps0 eps_c Re[E E^* -
+/// (E . E^*) I / 2] (SPEC section 1) is the stress of R plus the stress of I, so both parts
+/// are integrated alike and added; eps_c is the real part of the liquid's eps* (SPEC).
 pub fn mst_on_sphere(
     field: &FieldSolution,
     eps_c: f64,
@@ -290,6 +328,15 @@ pub fn mst_on_sphere(
         for k in 0..3 {
             t[k] += ws * r * en * tn[k];
         }
+        if field.is_complex() {
+            let ei = sample_e_im(field, x, how).expect("inside the box: the real part was");
+            let (eni, e2i) = (dot(ei, *n), dot(ei, ei));
+            let tni = cross(*n, ei);
+            for k in 0..3 {
+                f[k] += ws * (ei[k] * eni - 0.5 * e2i * n[k]);
+                t[k] += ws * r * eni * tni[k];
+            }
+        }
     }
     let c = EPS0 * eps_c;
     Ok((scale(c, f), scale(c, t)))
@@ -305,6 +352,9 @@ pub struct ParticleForces {
     pub force_pd: [f64; 3],
     pub force_pd_dep: [f64; 3],
     pub force_pd_pair: [f64; 3],
+    /// Point-dipole torque Re[p x E^*] = -4 pi eps0 eps_c a^3 Im K Im(E x E^*) (RMS phasors;
+    /// zero for real fields: electrorotation needs phase-shifted electrodes).
+    pub torque_pd: [f64; 3],
     /// Radius of the MST surface [m].
     pub mst_radius: f64,
     /// a / l with l = |E| / |grad|E|| of the particle-free field at the centre: the PD model
@@ -356,7 +406,11 @@ impl ElectricForces {
         }
         let size = with_particles.mesh.size();
         for (i, p) in particles.iter().enumerate() {
-            if !(p.radius.is_finite() && p.radius > 0.0 && p.beta.is_finite()) {
+            if !(p.radius.is_finite()
+                && p.radius > 0.0
+                && p.beta.is_finite()
+                && p.beta_im.is_finite())
+            {
                 return Err(ForceError(format!(
                     "particle {i}: radius {} m, beta {}: radius must be > 0 and both finite",
                     p.radius, p.beta
@@ -381,10 +435,31 @@ impl ElectricForces {
                 })
             })
             .collect::<Result<_, _>>()?;
+        // RMS phasors E = R + j I and p = 4 pi eps0 eps_c a^3 K E, K = beta + j beta_im:
+        // Re p = c (beta R - beta_im I), Im p = c (beta I + beta_im R).
+        let complex = particle_free.is_complex() || particles.iter().any(|p| p.beta_im != 0.0);
+        let e_im = |f: &crate::electrostatics::PointField| f.e_im.unwrap_or([0.0; 3]);
         let moments: Vec<[f64; 3]> = particles
             .iter()
             .zip(&free)
-            .map(|(p, f)| dipole_moment(eps_c, p.radius, p.beta, f.e))
+            .map(|(p, f)| {
+                let m = dipole_moment(eps_c, p.radius, p.beta, f.e);
+                if complex {
+                    sub(m, dipole_moment(eps_c, p.radius, p.beta_im, e_im(f)))
+                } else {
+                    m
+                }
+            })
+            .collect();
+        let moments_im: Vec<[f64; 3]> = particles
+            .iter()
+            .zip(&free)
+            .map(|(p, f)| {
+                add(
+                    dipole_moment(eps_c, p.radius, p.beta, e_im(f)),
+                    dipole_moment(eps_c, p.radius, p.beta_im, f.e),
+                )
+            })
             .collect();
         let mut out = Vec::with_capacity(particles.len());
         for (i, p) in particles.iter().enumerate() {
@@ -397,7 +472,21 @@ impl ElectricForces {
                 &self.rule,
                 self.options.sample,
             )?;
-            let dep = dep_force(eps_c, p.radius, p.beta, free[i].grad_e2);
+            let mut dep = dep_force(eps_c, p.radius, p.beta, free[i].grad_e2);
+            let mut torque_pd = [0.0; 3];
+            if complex {
+                // <F> = Re[(p . grad) E^*] = 2 pi eps0 eps_c a^3 (Re K grad(E . E^*)
+                //       - 2 Im K curl(R x I)); <T> = Re[p x E^*] = 8 pi eps0 eps_c a^3 Im K R x I
+                // (RMS phasors; Jones, Electromechanics of Particles, 1995, eqs. 3.21 and 4.6
+                // with E_rms = E_peak / sqrt 2).
+                let c = 4.0 * PI * EPS0 * eps_c * p.radius.powi(3) * p.beta_im;
+                if particle_free.is_complex() {
+                    if let Some(tw) = particle_free.interpolate(&particle_free.twist, p.center) {
+                        dep = sub(dep, scale(c, tw));
+                    }
+                }
+                torque_pd = scale(2.0 * c, cross(free[i].e, e_im(&free[i])));
+            }
             let mut pair = [0.0; 3];
             let mut gap: Option<f64> = None;
             for (j, q) in particles.iter().enumerate() {
@@ -408,6 +497,13 @@ impl ElectricForces {
                     pair,
                     dipole_pair_force(eps_c, moments[j], q.center, moments[i], p.center),
                 );
+                if complex {
+                    // The time average of a bilinear force: B(Re p_j, Re p_i) + B(Im p_j, Im p_i).
+                    pair = add(
+                        pair,
+                        dipole_pair_force(eps_c, moments_im[j], q.center, moments_im[i], p.center),
+                    );
+                }
                 let g = (norm(sub(q.center, p.center)) - p.radius - q.radius) / p.radius;
                 gap = Some(gap.map_or(g, |h| h.min(g)));
             }
@@ -421,6 +517,7 @@ impl ElectricForces {
                 force_pd: add(dep, pair),
                 force_pd_dep: dep,
                 force_pd_pair: pair,
+                torque_pd,
                 mst_radius: r,
                 pd_size_ratio: if g2 == 0.0 {
                     Some(0.0)
@@ -852,11 +949,13 @@ mod tests {
                 center: [2.0, 2.0, 1.4],
                 radius: 0.3,
                 beta: 0.5,
+                beta_im: 0.0,
             },
             ForceParticle {
                 center: [2.0, 2.0, 2.6],
                 radius: 0.3,
                 beta: 0.5,
+                beta_im: 0.0,
             },
         ];
         let forces = ElectricForces::new(MstOptions::default()).unwrap();

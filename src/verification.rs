@@ -793,6 +793,465 @@ pub fn cage_symmetry(sc: &Scenario) -> Result<Vec<Check>, String> {
     ])
 }
 
+// ---------------------------------------------------------------------------------------------
+// AC (complex potential) cases: a lossy sphere in a uniform complex field with the exact
+// potential on the whole box, in-phase (interior field) and rotating (electrorotation torque),
+// and a shelled cell in a linear field (force sign between its crossovers).
+
+use crate::dielectric::Complex;
+use crate::electrostatics::{AcElectrode, AcElectrostatics, LossySphere};
+use crate::forces::{self, ForceParticle, MstOptions, SphereRule};
+
+fn c3(a: [Complex; 3], b: [f64; 3]) -> Complex {
+    let mut s = Complex::real(0.0);
+    for k in 0..3 {
+        s = s + b[k] * a[k];
+    }
+    s
+}
+
+/// Every wall an electrode whose nodes take the exact potential (NaN voltage).
+fn exact_walls(size: [f64; 3]) -> Vec<AcElectrode> {
+    Wall::ALL
+        .iter()
+        .map(|&w| {
+            let mut extent = [[0.0, size[0]], [0.0, size[1]], [0.0, size[2]]];
+            let k = w.axis();
+            extent[k] = if w.is_upper() {
+                [size[k], size[k]]
+            } else {
+                [0.0, 0.0]
+            };
+            AcElectrode {
+                patch: ElectrodePatch {
+                    wall: w,
+                    extent,
+                    voltage: f64::NAN,
+                },
+                phase_deg: 0.0,
+            }
+        })
+        .collect()
+}
+
+/// A lossy sphere (a = 0.2, centre of the unit cube, n^3 cells) of relative complex
+/// permittivity `eps_p` in a liquid of `eps_c`, in the uniform complex field `e0` + the linear
+/// real field `q` (x - x_c) (q symmetric traceless, may be zero), with the exact
+/// unbounded-medium potential on the whole box: outside, phi = -(E0.d)(1 - K a^3/r^3) -
+/// (d.Q.d/2)(1 - G2 a^5/r^5), K = (eps_p - eps_c)/(eps_p + 2 eps_c), G2 = 2 (eps_p -
+/// eps_c)/(2 eps_p + 3 eps_c), in complex arithmetic (superposition holds for complex
+/// coefficients). Returns the solved problem.
+pub fn lossy_sphere_exact_box(
+    n: usize,
+    eps_p: Complex,
+    eps_c: Complex,
+    e0: [Complex; 3],
+    q: [[f64; 3]; 3],
+    options: PotentialOptions,
+) -> Result<(AcElectrostatics, crate::linalg::cg::CgInfo), String> {
+    let g = crate::electrostatics::ac::GmresParams::default();
+    lossy_sphere_exact_box_with(n, eps_p, eps_c, e0, q, options, g)
+}
+
+/// As [`lossy_sphere_exact_box`] with the GMRES parameters given.
+pub fn lossy_sphere_exact_box_with(
+    n: usize,
+    eps_p: Complex,
+    eps_c: Complex,
+    e0: [Complex; 3],
+    q: [[f64; 3]; 3],
+    options: PotentialOptions,
+    gmres: crate::electrostatics::ac::GmresParams,
+) -> Result<(AcElectrostatics, crate::linalg::cg::CgInfo), String> {
+    let (a, c) = (0.2, [0.5; 3]);
+    let k = (eps_p - eps_c) / (eps_p + 2.0 * eps_c);
+    let g2 = 2.0 * ((eps_p - eps_c) / (2.0 * eps_p + 3.0 * eps_c));
+    let phi = move |x: [f64; 3]| {
+        let d = [x[0] - c[0], x[1] - c[1], x[2] - c[2]];
+        let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let one = Complex::real(1.0);
+        let dqd: f64 = (0..3)
+            .map(|i| (0..3).map(|j| d[i] * q[i][j] * d[j]).sum::<f64>())
+            .sum();
+        let lin = -(c3(e0, d) * (one - (a / r).powi(3) * k));
+        let quad = -(0.5 * dqd) * (one - (a / r).powi(5) * g2);
+        lin + quad
+    };
+    let sphere = LossySphere {
+        center: c,
+        radius: a,
+        eps: eps_p,
+    };
+    let mut es = AcElectrostatics::new_with_dirichlet(
+        Mesh::uniform([1.0; 3], [n; 3]),
+        eps_c,
+        &exact_walls([1.0; 3]),
+        &phi,
+        &[sphere],
+        options,
+    )
+    .map_err(|e| e.to_string())?;
+    es.gmres = gmres;
+    let info = es.solve(false).map_err(|e| e.to_string())?;
+    Ok((es, info))
+}
+
+/// The interior field of a lossy sphere in a uniform complex field against the exact
+/// 3 eps_c / (eps_p + 2 eps_c) E0 = (1 - K) E0: mean raw element field over r < a/2, complex
+/// vector error |E_h - E| / |E|. Returns (a/h, error, GMRES iterations).
+pub fn lossy_sphere_interior(
+    n: usize,
+    eps_p: Complex,
+    eps_c: Complex,
+    e0: [Complex; 3],
+) -> Result<(f64, f64, usize), String> {
+    let opts = PotentialOptions {
+        rtol: 1e-10,
+        ..Default::default()
+    };
+    let (es, info) = lossy_sphere_exact_box(n, eps_p, eps_c, e0, [[0.0; 3]; 3], opts)?;
+    let field = es.field();
+    let (a, c) = (0.2, [0.5; 3]);
+    let m = 6;
+    let (mut sr, mut si, mut count) = ([0.0; 3], [0.0; 3], 0.0);
+    for i in 0..m {
+        for j in 0..m {
+            for l in 0..m {
+                let p = [
+                    c[0] + a * (-0.5 + (i as f64 + 0.5) / m as f64),
+                    c[1] + a * (-0.5 + (j as f64 + 0.5) / m as f64),
+                    c[2] + a * (-0.5 + (l as f64 + 0.5) / m as f64),
+                ];
+                let r2: f64 = (0..3).map(|k| (p[k] - c[k]).powi(2)).sum();
+                if r2.sqrt() > 0.5 * a {
+                    continue;
+                }
+                let (er, ei) = (field.raw_e(p).unwrap(), field.raw_e_im(p).unwrap());
+                for k in 0..3 {
+                    sr[k] += er[k];
+                    si[k] += ei[k];
+                }
+                count += 1.0;
+            }
+        }
+    }
+    let inside = 3.0 * eps_c / (eps_p + 2.0 * eps_c);
+    let (mut err2, mut ref2) = (0.0, 0.0);
+    for k in 0..3 {
+        let ex = inside * e0[k];
+        err2 += (sr[k] / count - ex.re).powi(2) + (si[k] / count - ex.im).powi(2);
+        ref2 += ex.re * ex.re + ex.im * ex.im;
+    }
+    Ok((a * n as f64, (err2 / ref2).sqrt(), info.iterations))
+}
+
+/// Electrorotation: the sphere in the rotating field E0 = (1, 0, j) (RMS phasor; the field
+/// turns in the xz-plane with constant |E| and E . E^* = 2), the exact potential on the box.
+/// Returns (MST torque, MST force, closed-form torque -4 pi eps0 eps_c a^3 Im K Im(E0 x E0^*))
+/// in N m and N (E in V/m, lengths in m: the unit cube).
+pub fn electrorotation(
+    n: usize,
+    eps_p: Complex,
+    eps_c: Complex,
+) -> Result<([f64; 3], [f64; 3], [f64; 3]), String> {
+    let e0 = [
+        Complex::real(1.0),
+        Complex::real(0.0),
+        Complex::new(0.0, 1.0),
+    ];
+    let opts = PotentialOptions {
+        rtol: 1e-10,
+        ..Default::default()
+    };
+    let (es, _) = lossy_sphere_exact_box(n, eps_p, eps_c, e0, [[0.0; 3]; 3], opts)?;
+    let field = es.field();
+    let k = (eps_p - eps_c) / (eps_p + 2.0 * eps_c);
+    let p = ForceParticle::with_cm([0.5; 3], 0.2, k);
+    let mo = MstOptions::default();
+    let rule = SphereRule::gauss_product(mo.rule_points).map_err(|e| e.to_string())?;
+    let r = forces::mst_radius(&[p], 0, [1.0; 3], mo.clearance_fraction);
+    let (f, t) = forces::mst_on_sphere(&field, eps_c.re, p.center, r, &rule, mo.sample)
+        .map_err(|e| e.to_string())?;
+    // Im(E0 x E0^*) = Im((1,0,j) x (1,0,-j)) = (0, 2, 0).
+    let exact_y = -4.0
+        * std::f64::consts::PI
+        * crate::dielectric::EPS0
+        * eps_c.re
+        * 0.2f64.powi(3)
+        * k.im
+        * 2.0;
+    Ok((t, f, [0.0, exact_y, 0.0]))
+}
+
+/// A shelled cell (the membrane model of [`crate::dielectric`]'s tests: radius 5 um,
+/// cytoplasm 60 / 0.5 S/m, membrane 5 nm of 8.7 / 1e-8 S/m, in 78 / 0.01 S/m) as its
+/// equivalent homogeneous sphere at `f` Hz, scaled into the unit box (a = 0.2; the field
+/// problem depends only on the relative complex permittivities), in the linear field of the
+/// force cases (E0 + Q d, real, in phase). Returns (MST x-force / exact, beta = Re K, GMRES
+/// iterations, liquid loss tangent) with exact = 2 pi eps0 eps_c a^3 Re K grad|E|^2.
+pub fn shelled_cell_force(n: usize, f: f64) -> Result<(f64, f64, usize, f64), String> {
+    use crate::dielectric::{cm_factor, Medium, ShelledSphere};
+    use crate::scenario::Shell;
+    let cell = ShelledSphere {
+        radius: 5e-6,
+        core: Medium::new(60.0, 0.5),
+        shells: vec![Shell {
+            thickness: 5e-9,
+            permittivity: 8.7,
+            conductivity: 1e-8,
+        }],
+    };
+    let liquid = Medium::new(78.0, 0.01);
+    let eq = LossySphere::equivalent([0.5; 3], &cell, f);
+    let eps_c = crate::electrostatics::ac::relative_complex(78.0, 0.01, f);
+    let k = cm_factor(&cell, liquid, f);
+    let e0 = [Complex::real(0.2), Complex::real(-0.1), Complex::real(1.0)];
+    let q = [[-0.6, 0.45, 0.0], [0.45, -0.9, 0.3], [0.0, 0.3, 1.5]];
+    let opts = PotentialOptions {
+        rtol: 1e-10,
+        ..Default::default()
+    };
+    let (es, info) = lossy_sphere_exact_box(n, eq.eps, eps_c, e0, q, opts)?;
+    let field = es.field();
+    let p = ForceParticle::with_cm([0.5; 3], 0.2, k);
+    let mo = MstOptions::default();
+    let rule = SphereRule::gauss_product(mo.rule_points).map_err(|e| e.to_string())?;
+    let r = forces::mst_radius(&[p], 0, [1.0; 3], mo.clearance_fraction);
+    let (fm, _) = forces::mst_on_sphere(&field, eps_c.re, p.center, r, &rule, mo.sample)
+        .map_err(|e| e.to_string())?;
+    // grad|E|^2 = 2 Q E0.
+    let qe: Vec<f64> = (0..3)
+        .map(|i| (0..3).map(|j| q[i][j] * e0[j].re).sum::<f64>())
+        .collect();
+    let exact = forces::dep_force(eps_c.re, 0.2, k.re, [2.0 * qe[0], 2.0 * qe[1], 2.0 * qe[2]]);
+    // the z component dominates (grad|E|^2 = 2 Q E0 = (-0.33, 0.57, 3.0))
+    Ok((
+        fm[2] / exact[2],
+        k.re,
+        info.iterations,
+        -eps_c.im / eps_c.re,
+    ))
+}
+
+/// GMRES (PRESB) iterations of the lossy sphere in a uniform field for meshes `ns` and liquid
+/// loss tangents `tans` (eps_c* = 1 - j tan), particle eps_p* = 4 - j 0.1 tan (a tenth of
+/// the liquid's loss), rtol 1e-8: rows per mesh.
+pub fn presb_iterations(ns: &[usize], tans: &[f64]) -> Result<Vec<Vec<usize>>, String> {
+    block_iterations(ns, tans, crate::electrostatics::ac::GmresParams::default())
+}
+
+/// As [`presb_iterations`] with any GMRES parameters (preconditioner, V-cycles).
+pub fn block_iterations(
+    ns: &[usize],
+    tans: &[f64],
+    gmres: crate::electrostatics::ac::GmresParams,
+) -> Result<Vec<Vec<usize>>, String> {
+    let mut out = vec![];
+    for &n in ns {
+        let mut row = vec![];
+        for &t in tans {
+            let e0 = [
+                Complex::real(1.0),
+                Complex::real(0.0),
+                Complex::new(0.0, 0.5),
+            ];
+            let (_, info) = lossy_sphere_exact_box_with(
+                n,
+                Complex::new(4.0, -0.1 * t),
+                Complex::new(1.0, -t),
+                e0,
+                [[0.0; 3]; 3],
+                PotentialOptions::default(),
+                gmres,
+            )?;
+            row.push(info.iterations);
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+/// The complex solver on a real problem (the dielectric sphere between electrodes on x- and
+/// x+, all phases 0, no losses) against the real solver: max |Im phi| (exactly 0 expected)
+/// and max |Re phi - phi_real| / V (solver tolerance). Returns them and both iteration counts.
+pub fn complex_equals_real(n: usize) -> Result<(f64, f64, usize, usize), String> {
+    let l = 1.0;
+    let mk = |wall: Wall, v: f64| {
+        let mut extent = [[0.0, l]; 3];
+        let k = wall.axis();
+        extent[k] = if wall.is_upper() { [l, l] } else { [0.0, 0.0] };
+        ElectrodePatch {
+            wall,
+            extent,
+            voltage: v,
+        }
+    };
+    let patches = vec![mk(Wall::XMinus, 1.0), mk(Wall::XPlus, 0.0)];
+    let sphere = Sphere {
+        center: [0.45, 0.5, 0.55],
+        radius: 0.2,
+        eps: 4.0,
+    };
+    let opts = PotentialOptions {
+        rtol: 1e-10,
+        ..Default::default()
+    };
+    let mesh = Mesh::uniform([l; 3], [n; 3]);
+    let mut real = Electrostatics::new(mesh.clone(), 1.0, &patches, &[sphere], opts.clone())
+        .map_err(|e| e.to_string())?;
+    let ri = real.solve(false).map_err(|e| e.to_string())?;
+    let ac_el: Vec<AcElectrode> = patches
+        .iter()
+        .map(|p| AcElectrode {
+            patch: p.clone(),
+            phase_deg: 0.0,
+        })
+        .collect();
+    let ls = LossySphere {
+        center: sphere.center,
+        radius: sphere.radius,
+        eps: Complex::real(4.0),
+    };
+    let mut ac = AcElectrostatics::new(mesh, Complex::real(1.0), &ac_el, &[ls], opts)
+        .map_err(|e| e.to_string())?;
+    let ci = ac.solve(false).map_err(|e| e.to_string())?;
+    let im = ac.phi_im.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let diff = ac
+        .phi_re
+        .iter()
+        .zip(&real.phi)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+    Ok((im, diff, ri.iterations, ci.iterations))
+}
+
+/// The `depsim validate` checks of the AC solver.
+pub fn ac_checks() -> Vec<Check> {
+    let mut out = vec![];
+    let fail = |case: &str, e: String| Check {
+        case: case.into(),
+        quantity: format!("error: {e}"),
+        computed: f64::NAN,
+        reference: f64::NAN,
+        measure: "-".into(),
+        error: f64::NAN,
+        tolerance: "-".into(),
+        pass: false,
+    };
+    let case = "complex solver on a real problem (sphere eps_p = 4 between x- and x+, 16^3)";
+    match complex_equals_real(16) {
+        Ok((im, diff, ri, ci)) => {
+            out.push(Check::at_most(
+                case,
+                "max |Im phi| / V",
+                im,
+                0.0,
+                "value",
+                im,
+                0.0,
+            ));
+            out.push(Check::at_most(
+                case,
+                &format!("max |Re phi - phi_real| / V (CG {ri} its, GMRES {ci} its, rtol 1e-10)"),
+                diff,
+                0.0,
+                "value",
+                diff,
+                1e-8,
+            ));
+        }
+        Err(e) => out.push(fail(case, e)),
+    }
+    let case = "lossy sphere at the CM crossover (eps_c* = 1 - 3j, eps_p* = 4, K = 0.5j), uniform complex E0, exact potential on the box";
+    let e0 = [
+        Complex::real(1.0),
+        Complex::real(0.0),
+        Complex::new(0.0, 0.5),
+    ];
+    for n in [16usize, 24, 32] {
+        match lossy_sphere_interior(n, Complex::real(4.0), Complex::new(1.0, -3.0), e0) {
+            Ok((ah, err, its)) => out.push(Check::at_most(
+                case,
+                &format!("|E_inside - 3 eps_c*/(eps_p* + 2 eps_c*) E0| / |..| at a/h = {ah:.1} ({its} GMRES its)"),
+                err,
+                0.0,
+                "relative error (complex vector)",
+                err,
+                0.01,
+            )),
+            Err(e) => out.push(fail(case, e)),
+        }
+    }
+    let case = "electrorotation: sphere (eps_c* = 1 - 3j, eps_p* = 4) in the rotating field E0 = (1, 0, j), exact potential on the box";
+    for n in [16usize, 24] {
+        match electrorotation(n, Complex::real(4.0), Complex::new(1.0, -3.0)) {
+            Ok((t, f, ex)) => {
+                let err =
+                    ((t[0] - ex[0]).powi(2) + (t[1] - ex[1]).powi(2) + (t[2] - ex[2]).powi(2))
+                        .sqrt()
+                        / ex[1].abs();
+                out.push(Check::at_most(
+                    case,
+                    &format!(
+                        "MST torque T_y [N m] vs -4 pi eps0 eps_c a^3 Im K E.E^* at a/h = {:.1}",
+                        0.2 * n as f64
+                    ),
+                    t[1],
+                    ex[1],
+                    "relative error (vector)",
+                    err,
+                    0.03,
+                ));
+                let fr = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() / (ex[1].abs() / 0.2);
+                out.push(Check::at_most(
+                    case,
+                    &format!("|F_MST| / (|T| / a) at a/h = {:.1}", 0.2 * n as f64),
+                    fr,
+                    0.0,
+                    "value",
+                    fr,
+                    0.01,
+                ));
+            }
+            Err(e) => out.push(fail(case, e)),
+        }
+    }
+    let case = "shelled cell (membrane) in a linear field, equivalent sphere, a/h = 3.2";
+    for f in [1e3, 1e6] {
+        match shelled_cell_force(16, f) {
+            Ok((ratio, beta, its, tan)) => out.push(Check::at_most(
+                case,
+                &format!("F_MST,z / (2 pi eps0 eps_c a^3 Re K grad|E|^2)_z at {f:.0e} Hz (Re K = {beta:.3}, liquid loss tangent {tan:.0}, {its} GMRES its)"),
+                ratio,
+                1.0,
+                "relative error (same sign as Re K)",
+                (ratio - 1.0).abs(),
+                0.05,
+            )),
+            Err(e) => out.push(fail(case, e)),
+        }
+    }
+    let tans = [0.0, 1.0, 10.0, 1e3];
+    let ns = [8usize, 16, 32];
+    match presb_iterations(&ns, &tans) {
+        Ok(rows) => {
+            for (n, row) in ns.iter().zip(&rows) {
+                let worst = *row.iter().max().unwrap() as f64;
+                out.push(Check::at_most(
+                    "GMRES (PRESB) iterations, lossy sphere, rtol 1e-8, loss tangent 0, 1, 10, 1e3",
+                    &format!("{n}^3 cells: iterations {row:?}; the worst"),
+                    worst,
+                    0.0,
+                    "iterations",
+                    worst,
+                    40.0,
+                ));
+            }
+        }
+        Err(e) => out.push(fail("GMRES (PRESB) iterations", e)),
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -893,5 +1352,127 @@ mod tests {
         assert!(ah > 3.0);
         assert!(err.abs() < 0.01, "interior field error {err}");
         assert!(transverse < 0.01);
+    }
+
+    #[test]
+    fn complex_solver_on_a_real_problem_equals_the_real_solver() {
+        let (im, diff, _, _) = complex_equals_real(8).unwrap();
+        assert_eq!(im, 0.0);
+        assert!(diff < 1e-8, "max |Re phi - phi| = {diff:e}");
+    }
+
+    #[test]
+    fn lossy_sphere_at_crossover_interior_field_is_exact() {
+        let e0 = [
+            Complex::real(1.0),
+            Complex::real(0.0),
+            Complex::new(0.0, 0.5),
+        ];
+        let (ah, err, its) =
+            lossy_sphere_interior(16, Complex::real(4.0), Complex::new(1.0, -3.0), e0).unwrap();
+        println!("a/h = {ah}, error {err:.3e}, {its} GMRES its");
+        assert!(err < 0.01, "interior field error {err}");
+    }
+
+    #[test]
+    fn electrorotation_torque_matches_the_dipole_closed_form() {
+        let (t, f, ex) = electrorotation(16, Complex::real(4.0), Complex::new(1.0, -3.0)).unwrap();
+        println!("T = {t:?}, exact {ex:?}, F = {f:?}");
+        assert!((t[1] / ex[1] - 1.0).abs() < 0.03);
+        assert!(t[0].abs() + t[2].abs() < 0.01 * ex[1].abs());
+        assert!((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() < 0.01 * ex[1].abs() / 0.2);
+    }
+
+    #[test]
+    fn zero_thickness_shell_field_equals_the_homogeneous_sphere() {
+        use crate::dielectric::{Medium, ShelledSphere};
+        let core = Medium::new(60.0, 0.5);
+        let mut shelled = ShelledSphere::homogeneous(0.2, core);
+        shelled.shells.push(crate::scenario::Shell {
+            thickness: 0.0,
+            permittivity: 8.7,
+            conductivity: 1e-8,
+        });
+        let f = 1e6;
+        let eps_c = crate::electrostatics::ac::relative_complex(78.0, 0.01, f);
+        let solve = |s: &ShelledSphere| {
+            let ls = LossySphere::equivalent([0.5; 3], s, f);
+            let e0 = [Complex::real(1.0), Complex::real(0.0), Complex::real(0.0)];
+            lossy_sphere_exact_box(
+                8,
+                ls.eps,
+                eps_c,
+                e0,
+                [[0.0; 3]; 3],
+                PotentialOptions::default(),
+            )
+            .unwrap()
+            .0
+        };
+        let (a, b) = (
+            solve(&shelled),
+            solve(&ShelledSphere::homogeneous(0.2, core)),
+        );
+        let d = a
+            .phi_re
+            .iter()
+            .zip(&b.phi_re)
+            .chain(a.phi_im.iter().zip(&b.phi_im))
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+        assert!(d < 1e-12, "{d:e}");
+    }
+
+    #[test]
+    fn shelled_cell_force_reverses_between_its_crossovers() {
+        // a/h = 3.2: the MST force follows Re K in sign and size (within 6 % at Re K = 0.92,
+        // a high-contrast sphere; 5 % is met from a/h = 4.8 in `depsim validate`).
+        let (r_low, b_low, _, tan) = shelled_cell_force(16, 1e3).unwrap();
+        let (r_mid, b_mid, _, _) = shelled_cell_force(16, 1e6).unwrap();
+        println!("1 kHz: ratio {r_low}, beta {b_low}, loss tangent {tan}; 1 MHz: ratio {r_mid}, beta {b_mid}");
+        assert!(b_low < 0.0 && b_mid > 0.0);
+        assert!((r_low - 1.0).abs() < 0.05 && (r_mid - 1.0).abs() < 0.06);
+    }
+
+    #[test]
+    #[ignore = "measurement for docs/VALIDATION.md (about a minute)"]
+    fn explore_block_preconditioners() {
+        use crate::electrostatics::ac::{BlockPreconditioner, GmresParams};
+        let tans = [0.0, 0.1, 1.0, 10.0, 100.0, 1e3];
+        let ns = [8, 16, 24, 32];
+        for (name, g) in [
+            ("PRESB, 1 V-cycle", GmresParams::default()),
+            (
+                "PRESB, 2 V-cycles",
+                GmresParams {
+                    vcycles: 2,
+                    ..Default::default()
+                },
+            ),
+            (
+                "block diagonal, 1 V-cycle",
+                GmresParams {
+                    preconditioner: BlockPreconditioner::BlockDiagonal,
+                    ..Default::default()
+                },
+            ),
+        ] {
+            let t = std::time::Instant::now();
+            let rows = block_iterations(&ns, &tans, g).unwrap();
+            println!(
+                "{name}: tangents {tans:?}: {rows:?} ({:.1} s)",
+                t.elapsed().as_secs_f64()
+            );
+        }
+    }
+
+    #[test]
+    fn presb_iterations_stay_bounded_in_mesh_and_loss_tangent() {
+        let rows = presb_iterations(&[8, 16], &[0.0, 1.0, 1e3]).unwrap();
+        println!("{rows:?}");
+        for r in &rows {
+            for &i in r {
+                assert!((2..=40).contains(&i), "{rows:?}");
+            }
+        }
     }
 }

@@ -1,0 +1,776 @@
+//! The complex (AC) potential: div(eps* grad phi) = 0 with the relative complex permittivity
+//! eps* = eps_r - j sigma / (omega eps0) (SPEC section 1), RMS phasors V e^{j phase} on the
+//! electrodes.
+//!
+//! Phases, as in the real solver [`super::Electrostatics`]: `new` (pattern, the two real
+//! matrices of the cells with the particles, Dirichlet elimination, multigrid) -> `solve`
+//! (GMRES with the PRESB preconditioner) -> `field` (E = -grad phi recovered for the real and
+//! the imaginary part alike).
+//!
+//! **Discrete problem.** With eps* = eps' - j eps'' (eps'' = sigma/(omega eps0) >= 0), the
+//! stiffness is K' - j K'' with K' assembled from eps' and K'' from eps'', both symmetric
+//! positive semi-definite (in cut cells the laminate average is taken in complex arithmetic;
+//! its real part and minus its imaginary part stay positive, so this survives). The conjugate
+//! system (K' + j K'') conj(phi) = conj(b), written with x = Re phi, y = -Im phi, is the real
+//! two-by-two block system
+//!
+//! ```text
+//! [ K'  -K'' ] [x]   [f]
+//! [ K''  K'  ] [y] = [g]
+//! ```
+//!
+//! **Solver: PRESB** (preconditioned square block; Axelsson, Neytcheva & Ahmad, Numer.
+//! Algorithms 66:811, 2014): the preconditioner `[K', -K''; K'', K' + 2 K'']` is applied with
+//! two solves with the real SPD matrix K' + K'' (here one multigrid V-cycle each, the
+//! existing [`Multigrid`] built on K' + K'') and one product with K''. For any symmetric
+//! positive semi-definite K', K'' with K' + K'' definite, the eigenvalues of the preconditioned
+//! matrix lie in [1/2, 1], whatever the mesh and the loss tangent eps''/eps', so the outer
+//! Krylov method (restarted GMRES, right preconditioned) converges in a bounded number of
+//! iterations; the measured counts are in docs/VALIDATION.md. When K'' = 0 and the data are
+//! real, the preconditioner is the block diagonal of two V-cycles of K', every Krylov vector
+//! has y = 0, and x is the real solve to solver tolerance.
+
+use super::{
+    build_multigrid, cells_touching, contribution, electrode_dirichlet, nodal_average, CgInfo,
+    ElectrodePatch, FieldError, FieldSolution, PotentialOptions, SetupTimes, Sides,
+};
+use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
+use crate::dielectric::{Complex, ShelledSphere, EPS0};
+use crate::fem::{self, CellMatrix, CellReference, Side, Sphere};
+use crate::linalg::cg::Preconditioner;
+use crate::linalg::csr::Csr;
+use crate::linalg::multigrid::Multigrid;
+use crate::mesh::{tet_block_nodes, Mesh};
+use crate::scenario::Scenario;
+use rayon::prelude::*;
+use std::f64::consts::PI;
+use std::time::Instant;
+
+/// A sphere of relative complex permittivity `eps = eps' - j eps''` (eps'' >= 0).
+#[derive(Clone, Copy, Debug)]
+pub struct LossySphere {
+    pub center: [f64; 3],
+    pub radius: f64,
+    pub eps: Complex,
+}
+
+impl LossySphere {
+    /// A shelled (or homogeneous) sphere as the equivalent homogeneous sphere at `f > 0` Hz,
+    /// relative permittivity (the [`ShelledSphere`] formula, divided by eps0).
+    pub fn equivalent(center: [f64; 3], s: &ShelledSphere, f: f64) -> LossySphere {
+        let e = s.equivalent_permittivity(f);
+        LossySphere {
+            center,
+            radius: s.radius,
+            eps: Complex::new(e.re / EPS0, e.im / EPS0),
+        }
+    }
+
+    /// Its geometry (the real permittivity is the real part; only centre and radius are used
+    /// by the cut-cell geometry and the recovery).
+    pub fn geometry(&self) -> Sphere {
+        Sphere {
+            center: self.center,
+            radius: self.radius,
+            eps: self.eps.re,
+        }
+    }
+}
+
+/// An electrode carrying the RMS phasor `voltage * e^{j phase}`.
+#[derive(Clone, Debug)]
+pub struct AcElectrode {
+    pub patch: ElectrodePatch,
+    /// Degrees.
+    pub phase_deg: f64,
+}
+
+/// The relative complex permittivity eps_r - j sigma / (omega eps0) of a medium at `f > 0` Hz.
+pub fn relative_complex(eps_r: f64, sigma: f64, f: f64) -> Complex {
+    Complex::new(eps_r, -sigma / (2.0 * PI * f * EPS0))
+}
+
+/// Does the scenario need the complex solver: an electrode phase != 0, or f > 0 with any
+/// conducting medium (liquid, particle, shell)?
+pub fn needs_complex(sc: &Scenario) -> bool {
+    let conducting = sc.fluid.conductivity > 0.0
+        || sc
+            .particles
+            .iter()
+            .any(|p| p.conductivity > 0.0 || p.shells.iter().any(|s| s.conductivity > 0.0));
+    sc.electrodes.iter().any(|e| e.phase_deg != 0.0) || (sc.field.frequency > 0.0 && conducting)
+}
+
+/// The preconditioner of the block system.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BlockPreconditioner {
+    /// PRESB (the default): two inner solves with K' + K''.
+    Presb,
+    /// diag(C, C) with C ~ (K' + K'')^{-1}: the simple alternative, kept for the measured
+    /// comparison in docs/VALIDATION.md (its iterations grow with the loss tangent).
+    BlockDiagonal,
+}
+
+/// Restarted GMRES parameters.
+#[derive(Clone, Copy, Debug)]
+pub struct GmresParams {
+    /// Krylov vectors per cycle.
+    pub restart: usize,
+    /// V-cycles per solve with K' + K'' inside the preconditioner.
+    pub vcycles: usize,
+    pub preconditioner: BlockPreconditioner,
+}
+
+impl Default for GmresParams {
+    fn default() -> Self {
+        GmresParams {
+            restart: 40,
+            vcycles: 1,
+            preconditioner: BlockPreconditioner::Presb,
+        }
+    }
+}
+
+/// The complex potential solver of one device.
+pub struct AcElectrostatics {
+    pub mesh: Mesh,
+    pub options: PotentialOptions,
+    pub gmres: GmresParams,
+    /// Relative complex permittivity of the liquid.
+    pub eps_c: Complex,
+    pub spheres: Vec<LossySphere>,
+    /// K' and K'' with the Dirichlet nodes eliminated (K'' has empty Dirichlet rows).
+    kr: Csr,
+    ks: Csr,
+    /// Right-hand side [f; g] of the conjugate block system.
+    b: Vec<f64>,
+    fixed: Vec<bool>,
+    /// Multigrid of K' + K''.
+    mg: Multigrid,
+    /// Real and imaginary parts of the potential at the P2 nodes.
+    pub phi_re: Vec<f64>,
+    pub phi_im: Vec<f64>,
+    pub setup: SetupTimes,
+    /// Cells touched by the particles (for the per-tetrahedron permittivity).
+    cut_cells: Vec<usize>,
+}
+
+/// The change of a cell's two stiffness matrices (from eps' into `re`, from eps'' into `ls`)
+/// caused by lossy spheres: [`fem::add_sphere_delta`] in complex arithmetic, the same
+/// sub-tetrahedra and the same laminate average (harmonic across, arithmetic along the
+/// surface), whose complex harmonic mean is what makes the two parts not separable.
+#[allow(clippy::too_many_arguments)]
+fn add_lossy_sphere_delta(
+    reference: &CellReference,
+    r: usize,
+    origin: [f64; 3],
+    h: [f64; 3],
+    eps_c: Complex,
+    spheres: &[LossySphere],
+    depth: u32,
+    laminate: bool,
+    re: &mut CellMatrix,
+    ls: &mut CellMatrix,
+) {
+    let one = Complex::real(1.0);
+    for ls_sphere in spheres {
+        let s = ls_sphere.geometry();
+        let de = ls_sphere.eps - eps_c;
+        match fem::classify_box(origin, h, &s) {
+            Side::Outside => continue,
+            Side::Inside => {
+                reference.add_constant(r, h, de.re, re);
+                reference.add_constant(r, h, -de.im, ls);
+                continue;
+            }
+            Side::Cut => {}
+        }
+        for t in 0..6 {
+            let geom = fem::tet_geom(h, r, t);
+            let mut x = [[0.0; 3]; 4];
+            for v in 0..4 {
+                for k in 0..3 {
+                    x[v][k] = origin[k] + geom.corners[v][k] * h[k];
+                }
+            }
+            if fem::classify_tet(&x, &s) == Side::Outside {
+                continue;
+            }
+            let m = fem::cut_tet_moments(&x, geom.volume, &s, depth);
+            if m[0][0] == 0.0 {
+                continue;
+            }
+            let nodes = tet_block_nodes(r, t);
+            let frac = m[0][0] / geom.volume;
+            if laminate && frac < 1.0 - 1e-12 {
+                let mut c = [0.0; 3];
+                for v in &x {
+                    for k in 0..3 {
+                        c[k] += 0.25 * v[k];
+                    }
+                }
+                let mut nrm = [c[0] - s.center[0], c[1] - s.center[1], c[2] - s.center[2]];
+                let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
+                if len > 0.0 {
+                    nrm.iter_mut().for_each(|v| *v /= len);
+                }
+                let ep = ls_sphere.eps;
+                let arith = frac * ep + (1.0 - frac) * eps_c;
+                let harm = one / (frac * (one / ep) + (1.0 - frac) * (one / eps_c));
+                // d = arith (I - n n) + harm n n - eps_c I, real part and minus imaginary part.
+                let mut d = [[[0.0; 3]; 3]; 2];
+                for a in 0..3 {
+                    for b in 0..3 {
+                        let id = if a == b { 1.0 } else { 0.0 };
+                        let nn = nrm[a] * nrm[b];
+                        d[0][a][b] = arith.re * (id - nn) + harm.re * nn - eps_c.re * id;
+                        d[1][a][b] = -(arith.im * (id - nn) + harm.im * nn - eps_c.im * id);
+                    }
+                }
+                for (l, w) in fem::tet_rule_deg2() {
+                    let g = fem::p2_grads(&geom, l);
+                    for (part, out) in [(0usize, &mut *re), (1, &mut *ls)] {
+                        for i in 0..10 {
+                            let mut dg = [0.0; 3];
+                            for a in 0..3 {
+                                for b in 0..3 {
+                                    dg[a] += d[part][a][b] * g[i][b];
+                                }
+                            }
+                            for j in 0..10 {
+                                out[nodes[j]][nodes[i]] += w
+                                    * geom.volume
+                                    * (dg[0] * g[j][0] + dg[1] * g[j][1] + dg[2] * g[j][2]);
+                            }
+                        }
+                    }
+                }
+                continue;
+            }
+            let k = fem::stiffness_from_moments(&m, &fem::grad_products(&geom));
+            for i in 0..10 {
+                for j in 0..10 {
+                    re[nodes[i]][nodes[j]] += de.re * k[i][j];
+                    ls[nodes[i]][nodes[j]] -= de.im * k[i][j];
+                }
+            }
+        }
+    }
+}
+
+type PairValues = (Vec<usize>, Vec<Vec<f64>>, Vec<Vec<f64>>);
+
+/// Pair values of K' and K'' of every cell a sphere touches (sorted by cell index).
+fn lossy_cut_cell_values(
+    mesh: &Mesh,
+    reference: &CellReference,
+    eps_c: Complex,
+    spheres: &[LossySphere],
+    depth: u32,
+    laminate: bool,
+) -> PairValues {
+    let geo: Vec<Sphere> = spheres.iter().map(|s| s.geometry()).collect();
+    let cells = cells_touching(mesh, &geo);
+    let (vr, vs): (Vec<Vec<f64>>, Vec<Vec<f64>>) = cells
+        .par_iter()
+        .map(|&ci| {
+            let c = mesh.cell_coords(ci);
+            let (r, h) = (Mesh::reflection(c), mesh.cell_widths(c));
+            let mut kr: CellMatrix = [[0.0; 27]; 27];
+            let mut ks: CellMatrix = [[0.0; 27]; 27];
+            reference.add_constant(r, h, eps_c.re, &mut kr);
+            reference.add_constant(r, h, -eps_c.im, &mut ks);
+            add_lossy_sphere_delta(
+                reference,
+                r,
+                mesh.cell_origin(c),
+                h,
+                eps_c,
+                spheres,
+                depth,
+                laminate,
+                &mut kr,
+                &mut ks,
+            );
+            let pick = |k: &CellMatrix| {
+                reference.pairs[r]
+                    .iter()
+                    .map(|&(a, b)| k[a as usize][b as usize])
+                    .collect::<Vec<f64>>()
+            };
+            (pick(&kr), pick(&ks))
+        })
+        .unzip();
+    (cells, vr, vs)
+}
+
+fn axpy(y: &mut [f64], a: f64, x: &[f64]) {
+    y.par_iter_mut()
+        .with_min_len(4096)
+        .zip(x.par_iter().with_min_len(4096))
+        .for_each(|(y, x)| *y += a * x);
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    crate::linalg::dot(a, b)
+}
+
+impl AcElectrostatics {
+    /// Set up with electrode phasors `V e^{j phase}`; an electrode whose voltage is NaN takes
+    /// its nodal values from `phi_d(x)` (verification with exact complex boundary data).
+    pub fn new_with_dirichlet(
+        mesh: Mesh,
+        eps_c: Complex,
+        electrodes: &[AcElectrode],
+        phi_d: &dyn Fn([f64; 3]) -> Complex,
+        spheres: &[LossySphere],
+        options: PotentialOptions,
+    ) -> Result<Self, FieldError> {
+        if !(eps_c.re > 0.0 && eps_c.im <= 0.0 && eps_c.re.is_finite() && eps_c.im.is_finite()) {
+            return Err(FieldError::Input(format!(
+                "liquid complex permittivity {} {:+} j: needs a real part > 0 and an imaginary part <= 0",
+                eps_c.re, eps_c.im
+            )));
+        }
+        for (i, s) in spheres.iter().enumerate() {
+            if !(s.eps.re >= 0.0 && s.eps.im <= 0.0 && s.eps.abs() > 0.0 && s.eps.abs().is_finite())
+            {
+                return Err(FieldError::Input(format!(
+                    "particles[{i}]: complex permittivity {} {:+} j: needs a real part >= 0, an \
+                     imaginary part <= 0 (a passive medium), not both 0",
+                    s.eps.re, s.eps.im
+                )));
+            }
+        }
+        let mut setup = SetupTimes::default();
+        let t = Instant::now();
+        let reference = CellReference::new();
+        let scatter = Scatter::new(&reference);
+        let pattern = P2Pattern::new(&mesh, &reference);
+        setup.pattern = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let (cut_cells, vr, vs) = lossy_cut_cell_values(
+            &mesh,
+            &reference,
+            eps_c,
+            spheres,
+            options.cut_depth,
+            options.laminate,
+        );
+        let nnz = pattern.matrix.nnz();
+        let (mut raw_r, mut raw_s) = (vec![0.0; nnz], vec![0.0; nnz]);
+        assembly::assemble_rows(
+            &mesh,
+            &pattern,
+            &scatter,
+            &reference,
+            &mut raw_r,
+            None,
+            |c| contribution(&mesh, &cut_cells, &vr, eps_c.re, c),
+        );
+        assembly::assemble_rows(
+            &mesh,
+            &pattern,
+            &scatter,
+            &reference,
+            &mut raw_s,
+            None,
+            |c| contribution(&mesh, &cut_cells, &vs, -eps_c.im, c),
+        );
+        setup.assembly = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let n = mesh.n_p2();
+        let part = |f: &dyn Fn(f64, f64) -> f64| -> Dirichlet {
+            let patches: Vec<ElectrodePatch> = electrodes
+                .iter()
+                .map(|e| {
+                    let ph = e.phase_deg.to_radians();
+                    let mut p = e.patch.clone();
+                    if !p.voltage.is_nan() {
+                        p.voltage = f(p.voltage * ph.cos(), p.voltage * ph.sin());
+                    }
+                    p
+                })
+                .collect();
+            electrode_dirichlet(&mesh, &patches)
+        };
+        // The conjugate system's unknowns: x = Re phi, y = -Im phi.
+        let mut bx = part(&|re, _| re);
+        let mut by = part(&|_, im| -im);
+        if bx.count() == 0 {
+            return Err(FieldError::Input(
+                "electrodes: no mesh node lies on any electrode".into(),
+            ));
+        }
+        for i in 0..n {
+            if bx.fixed[i] && bx.value[i].is_nan() {
+                let v = phi_d(mesh.p2_point(i));
+                bx.value[i] = v.re;
+                by.value[i] = -v.im;
+            }
+        }
+        let zero = vec![0.0; n];
+        let a = &pattern.matrix;
+        let mut kr = a.clone();
+        let mut ks = a.clone();
+        let (mut brx, mut bry, mut bsx, mut bsy) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        assembly::eliminate_dirichlet(a, &raw_r, &zero, &bx, &mut kr.vals, &mut brx);
+        assembly::eliminate_dirichlet(a, &raw_r, &zero, &by, &mut kr.vals, &mut bry);
+        assembly::eliminate_dirichlet(a, &raw_s, &zero, &bx, &mut ks.vals, &mut bsx);
+        assembly::eliminate_dirichlet(a, &raw_s, &zero, &by, &mut ks.vals, &mut bsy);
+        let fixed = bx.fixed.clone();
+        for i in 0..n {
+            if fixed[i] {
+                for pos in a.row_ptr[i]..a.row_ptr[i + 1] {
+                    ks.vals[pos] = 0.0;
+                }
+            }
+        }
+        // Free rows: f = -K' x_d + K'' y_d, g = -K'' x_d - K' y_d; fixed rows: K'_ii x = K'_ii x_d,
+        // K'_ii y = K'_ii y_d.
+        let mut b = vec![0.0; 2 * n];
+        for i in 0..n {
+            if fixed[i] {
+                b[i] = brx[i];
+                b[n + i] = bry[i];
+            } else {
+                b[i] = brx[i] - bsy[i];
+                b[n + i] = bsx[i] + bry[i];
+            }
+        }
+        setup.dirichlet = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let mut sum = kr.clone();
+        sum.vals
+            .par_iter_mut()
+            .zip(ks.vals.par_iter())
+            .for_each(|(a, b)| *a += b);
+        let mg = build_multigrid(&mesh, &sum, &bx, &options.multigrid)?;
+        setup.multigrid = t.elapsed().as_secs_f64();
+
+        let phi_re = (0..n)
+            .map(|i| if fixed[i] { bx.value[i] } else { 0.0 })
+            .collect();
+        let phi_im = (0..n)
+            .map(|i| if fixed[i] { -by.value[i] } else { 0.0 })
+            .collect();
+        Ok(AcElectrostatics {
+            mesh,
+            options,
+            gmres: GmresParams::default(),
+            eps_c,
+            spheres: spheres.to_vec(),
+            kr,
+            ks,
+            b,
+            fixed,
+            mg,
+            phi_re,
+            phi_im,
+            setup,
+            cut_cells,
+        })
+    }
+
+    /// As [`AcElectrostatics::new_with_dirichlet`] with the electrodes' own phasors.
+    pub fn new(
+        mesh: Mesh,
+        eps_c: Complex,
+        electrodes: &[AcElectrode],
+        spheres: &[LossySphere],
+        options: PotentialOptions,
+    ) -> Result<Self, FieldError> {
+        Self::new_with_dirichlet(
+            mesh,
+            eps_c,
+            electrodes,
+            &|_| Complex::new(f64::NAN, f64::NAN),
+            spheres,
+            options,
+        )
+    }
+
+    /// Set up for a scenario: the liquid's and every particle's complex permittivity at the
+    /// scenario frequency (shelled particles as their equivalent homogeneous sphere).
+    pub fn for_scenario(sc: &Scenario, options: PotentialOptions) -> Result<Self, FieldError> {
+        let t = Instant::now();
+        let f = sc.field.frequency;
+        if f <= 0.0 {
+            return Err(FieldError::Input(format!(
+                "field.frequency = {f}: the complex (AC) potential needs a frequency > 0; \
+                 conduction at DC (div(sigma grad phi) = 0) is not supported"
+            )));
+        }
+        let mesh = super::scenario_mesh(sc)?;
+        let electrodes: Vec<AcElectrode> = sc
+            .electrodes
+            .iter()
+            .map(|e| AcElectrode {
+                patch: ElectrodePatch {
+                    wall: e.wall,
+                    extent: super::effective_extent(sc, e),
+                    voltage: e.voltage,
+                },
+                phase_deg: e.phase_deg,
+            })
+            .collect();
+        if electrodes.is_empty() {
+            return Err(FieldError::Input(
+                "electrodes: none given: the potential problem needs at least one [[electrodes]] entry"
+                    .into(),
+            ));
+        }
+        let eps_c = relative_complex(sc.fluid.permittivity, sc.fluid.conductivity, f);
+        let spheres: Vec<LossySphere> = sc
+            .particles
+            .iter()
+            .map(|p| LossySphere::equivalent(p.center, &ShelledSphere::of_particle(p), f))
+            .collect();
+        let tm = t.elapsed().as_secs_f64();
+        let mut s = Self::new(mesh, eps_c, &electrodes, &spheres, options)?;
+        s.setup.mesh = tm;
+        Ok(s)
+    }
+
+    pub fn dofs(&self) -> usize {
+        self.mesh.n_p2()
+    }
+
+    pub fn multigrid_levels(&self) -> Vec<(usize, usize)> {
+        self.mg.levels()
+    }
+
+    /// y = M x for the block matrix [K', -K''; K'', K'].
+    fn apply(&self, x: &[f64], y: &mut [f64], tmp: &mut [f64]) {
+        let n = self.kr.nrows;
+        let (xr, xi) = x.split_at(n);
+        let (yr, yi) = y.split_at_mut(n);
+        self.kr.matvec(xr, yr);
+        self.ks.matvec(xi, tmp);
+        axpy(yr, -1.0, tmp);
+        self.kr.matvec(xi, yi);
+        self.ks.matvec(xr, tmp);
+        axpy(yi, 1.0, tmp);
+    }
+
+    /// C r: `vcycles` V-cycles of K' + K'' (as a stationary iteration from zero).
+    fn inner(&mut self, r: &[f64], z: &mut [f64], w: &mut [f64], t: &mut [f64]) {
+        self.mg.apply(r, z);
+        for _ in 1..self.gmres.vcycles {
+            // z += V(r - (K' + K'') z)
+            self.kr.matvec(z, t);
+            let mut res: Vec<f64> = r.iter().zip(t.iter()).map(|(a, b)| a - b).collect();
+            self.ks.matvec(z, t);
+            axpy(&mut res, -1.0, t);
+            self.mg.apply(&res, w);
+            axpy(z, 1.0, w);
+        }
+    }
+
+    /// The PRESB preconditioner: [f; g] -> h = C(f + g), y = C(g - K'' h), x = h - y.
+    fn presb(&mut self, r: &[f64], z: &mut [f64], scratch: &mut [Vec<f64>; 4]) {
+        let n = self.kr.nrows;
+        let (f, g) = r.split_at(n);
+        let [s, h, w, t] = scratch;
+        if self.gmres.preconditioner == BlockPreconditioner::BlockDiagonal {
+            let (zr, zi) = z.split_at_mut(n);
+            self.inner(f, zr, w, t);
+            self.inner(g, zi, w, t);
+            return;
+        }
+        s.par_iter_mut()
+            .with_min_len(4096)
+            .enumerate()
+            .for_each(|(i, v)| *v = f[i] + g[i]);
+        self.inner(s, h, w, t);
+        self.ks.matvec(h, t);
+        s.par_iter_mut()
+            .with_min_len(4096)
+            .enumerate()
+            .for_each(|(i, v)| *v = g[i] - t[i]);
+        let (zr, zi) = z.split_at_mut(n);
+        self.inner(s, zi, w, t);
+        zr.par_iter_mut()
+            .with_min_len(4096)
+            .enumerate()
+            .for_each(|(i, v)| *v = h[i] - zi[i]);
+    }
+
+    /// Solve to `options.rtol` relative to the free rows' right-hand side, by restarted GMRES
+    /// with PRESB right preconditioning. `warm`: start from the current potential.
+    pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
+        let n = self.kr.nrows;
+        let mut x = vec![0.0; 2 * n];
+        for i in 0..n {
+            if warm || self.fixed[i] {
+                x[i] = self.phi_re[i];
+                x[n + i] = -self.phi_im[i];
+            }
+        }
+        let bnorm = (0..n)
+            .filter(|&i| !self.fixed[i])
+            .map(|i| self.b[i] * self.b[i] + self.b[n + i] * self.b[n + i])
+            .sum::<f64>()
+            .sqrt();
+        let bnorm = if bnorm > 0.0 { bnorm } else { 1.0 };
+        let tol = self.options.rtol * bnorm;
+        let m = self.gmres.restart.max(1);
+        let mut scratch = [vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+        let mut tmp = vec![0.0; n];
+        let mut r = vec![0.0; 2 * n];
+        let mut z = vec![0.0; 2 * n];
+        let mut w = vec![0.0; 2 * n];
+        let residual = |s: &Self, x: &[f64], r: &mut [f64], tmp: &mut [f64]| {
+            s.apply(x, r, tmp);
+            r.par_iter_mut()
+                .with_min_len(4096)
+                .zip(s.b.par_iter().with_min_len(4096))
+                .for_each(|(r, b)| *r = b - *r);
+            dot(r, r).sqrt()
+        };
+        let mut beta = residual(self, &x, &mut r, &mut tmp);
+        let initial = beta / bnorm;
+        let mut its = 0;
+        let mut v: Vec<Vec<f64>> = Vec::with_capacity(m + 1);
+        while beta > tol {
+            if its >= self.options.max_iter {
+                return Err(FieldError::Solve {
+                    phase: "GMRES (complex potential)",
+                    error: format!(
+                        "no convergence in {its} iterations (relative residual {:.3e})",
+                        beta / bnorm
+                    ),
+                });
+            }
+            if !beta.is_finite() {
+                return Err(FieldError::Solve {
+                    phase: "GMRES (complex potential)",
+                    error: format!("non-finite residual at iteration {its}"),
+                });
+            }
+            v.clear();
+            v.push(r.iter().map(|x| x / beta).collect());
+            let mut hess = vec![vec![0.0; m]; m + 1];
+            let (mut cs, mut sn) = (vec![0.0; m], vec![0.0; m]);
+            let mut gvec = vec![0.0; m + 1];
+            gvec[0] = beta;
+            let mut k = 0;
+            while k < m && its < self.options.max_iter {
+                self.presb(&v[k], &mut z, &mut scratch);
+                self.apply(&z, &mut w, &mut tmp);
+                for (i, vi) in v.iter().enumerate() {
+                    let hik = dot(&w, vi);
+                    hess[i][k] = hik;
+                    axpy(&mut w, -hik, vi);
+                }
+                let hn = dot(&w, &w).sqrt();
+                hess[k + 1][k] = hn;
+                for i in 0..k {
+                    let tmp_h = cs[i] * hess[i][k] + sn[i] * hess[i + 1][k];
+                    hess[i + 1][k] = -sn[i] * hess[i][k] + cs[i] * hess[i + 1][k];
+                    hess[i][k] = tmp_h;
+                }
+                let d = hess[k][k].hypot(hess[k + 1][k]);
+                cs[k] = hess[k][k] / d;
+                sn[k] = hess[k + 1][k] / d;
+                hess[k][k] = d;
+                hess[k + 1][k] = 0.0;
+                gvec[k + 1] = -sn[k] * gvec[k];
+                gvec[k] *= cs[k];
+                k += 1;
+                its += 1;
+                if gvec[k].abs() <= tol || hn == 0.0 {
+                    break;
+                }
+                v.push(w.iter().map(|x| x / hn).collect());
+            }
+            // y = H^{-1} g, x += P^{-1} (V y).
+            let mut y = vec![0.0; k];
+            for i in (0..k).rev() {
+                let mut s = gvec[i];
+                for j in i + 1..k {
+                    s -= hess[i][j] * y[j];
+                }
+                y[i] = s / hess[i][i];
+            }
+            w.iter_mut().for_each(|x| *x = 0.0);
+            for (i, yi) in y.iter().enumerate() {
+                axpy(&mut w, *yi, &v[i]);
+            }
+            self.presb(&w, &mut z, &mut scratch);
+            axpy(&mut x, 1.0, &z);
+            beta = residual(self, &x, &mut r, &mut tmp);
+        }
+        for i in 0..n {
+            self.phi_re[i] = x[i];
+            self.phi_im[i] = -x[n + i];
+        }
+        Ok(CgInfo {
+            iterations: its,
+            residual: beta / bnorm,
+            initial_residual: initial,
+        })
+    }
+
+    /// The recovered complex field of the current potential.
+    pub fn field(&self) -> FieldSolution<'_> {
+        let geo: Vec<Sphere> = self.spheres.iter().map(|s| s.geometry()).collect();
+        FieldSolution::recover_complex(&self.mesh, &self.phi_re, &self.phi_im, &geo)
+    }
+
+    /// Mean relative permittivity (real part) of every tetrahedron (cell-major, six per cell).
+    pub fn tet_eps(&self) -> Vec<f64> {
+        let mesh = &self.mesh;
+        let geo: Vec<Sphere> = self.spheres.iter().map(|s| s.geometry()).collect();
+        (0..mesh.n_cells())
+            .into_par_iter()
+            .flat_map_iter(|ci| {
+                let c = mesh.cell_coords(ci);
+                let (o, h, r) = (
+                    mesh.cell_origin(c),
+                    mesh.cell_widths(c),
+                    Mesh::reflection(c),
+                );
+                let touched = self.cut_cells.binary_search(&ci).is_ok();
+                let geo = &geo;
+                (0..6).map(move |t| {
+                    if !touched {
+                        return self.eps_c.re;
+                    }
+                    let g = fem::tet_geom(h, r, t);
+                    let mut x = [[0.0; 3]; 4];
+                    for v in 0..4 {
+                        for k in 0..3 {
+                            x[v][k] = o[k] + g.corners[v][k] * h[k];
+                        }
+                    }
+                    fem::tet_mean_eps(&x, g.volume, self.eps_c.re, geo, self.options.cut_depth)
+                })
+            })
+            .collect()
+    }
+}
+
+/// `curl(Re E x Im E)` at the nodes, recovered like grad|E|^2: for curl- and divergence-free
+/// R, I (the particle-free field in the liquid) it is `I_j grad R_j - R_j grad I_j`, at node l
+/// `sum_a (I_l . R_a - R_l . I_a) grad phi_a`, volume-averaged.
+pub(super) fn twist(
+    mesh: &Mesh,
+    sides: &Sides,
+    e_re: &[[f64; 3]],
+    e_im: &[[f64; 3]],
+    grad_at: &(dyn Fn(&fem::TetGeom, usize, &dyn Fn(usize) -> f64) -> [f64; 3] + Sync),
+) -> Vec<[f64; 3]> {
+    nodal_average(mesh, sides, |g, nodes, l| {
+        let (rl, il) = (e_re[nodes[l]], e_im[nodes[l]]);
+        grad_at(g, l, &|a| {
+            let (ra, ia) = (e_re[nodes[a]], e_im[nodes[a]]);
+            (il[0] * ra[0] + il[1] * ra[1] + il[2] * ra[2])
+                - (rl[0] * ia[0] + rl[1] * ia[1] + rl[2] * ia[2])
+        })
+    })
+}
