@@ -1189,4 +1189,103 @@ mod tests {
             );
         }
     }
+
+    #[test]
+    fn travelling_wave_pd_force_and_torque_match_the_direct_dipole_formula() {
+        // phi = e^{j k x - k z} (RMS phasor, harmonic): a travelling wave whose field has
+        // curl(Re E x Im E) = (-2 k^3 e^{-2kz}, 0, 0) and grad(E.E^*) = (0, 0, -4 k^3 e^{-2kz}).
+        // Reference: <F> = Re[(p . grad) E^*], <T> = Re[p x E^*] with p = 4 pi eps0 eps_c a^3 K E,
+        // evaluated directly from the exact field (central differences), not from the
+        // closed form used in `compute`.
+        use crate::dielectric::Complex as C;
+        use crate::electrostatics::{AcElectrode, AcElectrostatics, ElectrodePatch};
+        let k = 2.0;
+        let phi = move |x: [f64; 3]| {
+            let m = (-k * x[2]).exp();
+            C::new(m * (k * x[0]).cos(), m * (k * x[0]).sin())
+        };
+        let e_at = |x: [f64; 3]| -> [C; 3] {
+            let p = phi(x);
+            // E = -grad phi = (-j k, 0, k) phi
+            [C::new(0.0, -k) * p, C::real(0.0), C::real(k) * p]
+        };
+        let electrodes: Vec<AcElectrode> = Wall::ALL
+            .iter()
+            .map(|&w| {
+                let mut extent = [[0.0, 1.0]; 3];
+                let a = w.axis();
+                extent[a] = if w.is_upper() { [1.0, 1.0] } else { [0.0, 0.0] };
+                AcElectrode {
+                    patch: ElectrodePatch {
+                        wall: w,
+                        extent,
+                        voltage: f64::NAN,
+                    },
+                    phase_deg: 0.0,
+                }
+            })
+            .collect();
+        let mut es = AcElectrostatics::new_with_dirichlet(
+            Mesh::uniform([1.0; 3], [16; 3]),
+            C::real(1.0),
+            &electrodes,
+            &phi,
+            &[],
+            PotentialOptions {
+                rtol: 1e-10,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        es.solve(false).unwrap();
+        let field = es.field();
+        let kcm = C::new(0.2, -0.4);
+        let (x0, a) = ([0.5, 0.5, 0.45], 0.1);
+        let ps = [ForceParticle::with_cm(x0, a, kcm)];
+        let r = ElectricForces::new(MstOptions::default())
+            .unwrap()
+            .compute(&ps, &field, &field, 1.0)
+            .unwrap();
+        let c = 4.0 * PI * EPS0 * a.powi(3);
+        let e0 = e_at(x0);
+        let p: Vec<C> = e0.iter().map(|&e| c * (kcm * e)).collect();
+        let conj = |z: C| C::new(z.re, -z.im);
+        let h = 1e-5;
+        let mut f = [0.0; 3];
+        for j in 0..3 {
+            let (mut xp, mut xm) = (x0, x0);
+            xp[j] += h;
+            xm[j] -= h;
+            let (ep, em) = (e_at(xp), e_at(xm));
+            for i in 0..3 {
+                let d = C::new(
+                    (ep[i].re - em[i].re) / (2.0 * h),
+                    (ep[i].im - em[i].im) / (2.0 * h),
+                );
+                f[i] += (p[j] * conj(d)).re;
+            }
+        }
+        let t = [
+            (p[1] * conj(e0[2]) - p[2] * conj(e0[1])).re,
+            (p[2] * conj(e0[0]) - p[0] * conj(e0[2])).re,
+            (p[0] * conj(e0[1]) - p[1] * conj(e0[0])).re,
+        ];
+        println!(
+            "PD force {:?} vs direct {f:?}; torque {:?} vs {t:?}",
+            r[0].force_pd_dep, r[0].torque_pd
+        );
+        // Measured 1.8 % (16^3 cells, k h = 1/8): the recovered derivatives of E.
+        assert!(
+            rel_err(r[0].force_pd_dep, f) < 0.03,
+            "{:?} vs {f:?}",
+            r[0].force_pd_dep
+        );
+        assert!(
+            rel_err(r[0].torque_pd, t) < 0.01,
+            "{:?} vs {t:?}",
+            r[0].torque_pd
+        );
+        // Both terms matter here: the travelling-wave part alone is comparable to the DEP part.
+        assert!(f[0].abs() > 0.3 * f[2].abs());
+    }
 }

@@ -11,7 +11,7 @@ use crate::verification::{self as v, Check};
 use std::time::Instant;
 
 /// All case names, in the order they run.
-pub const CASES: [&str; 10] = [
+pub const CASES: [&str; 11] = [
     "p2-interpolation",
     "manufactured",
     "sphere-uniform",
@@ -22,6 +22,7 @@ pub const CASES: [&str; 10] = [
     "cage-symmetry",
     "force-linear-field",
     "force-pair",
+    "ac",
 ];
 
 fn scenario(src: &str) -> Scenario {
@@ -202,6 +203,7 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
         "force-linear-field" => Ok(crate::forces::check_linear_field()),
         "force-pair" => Ok(crate::forces::check_pair_table()),
+        "ac" => Ok(v::ac_checks()),
         other => Err(format!(
             "unknown case `{other}`; allowed: {}",
             CASES.join(", ")

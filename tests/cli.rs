@@ -353,3 +353,58 @@ fn cm_bad_input_exits_2_and_writes_nothing() {
         );
     }
 }
+
+#[test]
+fn field_runs_the_electrorotation_scenario_with_the_json_schema_and_a_torque_along_y() {
+    let d = scratch("er");
+    let src = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenarios/electrorotation.toml"
+    ))
+    .unwrap();
+    let src = src.replace("cells = [32, 16, 32]", "cells = [16, 8, 16]");
+    let sc = d.join("er.toml");
+    std::fs::write(&sc, src).unwrap();
+    let out = d.join("out");
+    let o = run(&[
+        "field",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+        "--probe",
+        "3e-4,2.5e-4,5e-4",
+    ]);
+    assert!(
+        o.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("stdout is JSON");
+    let p = &v["particles"][0];
+    for key in [
+        "force_mst",
+        "torque_mst",
+        "force_pd",
+        "force_pd_dep",
+        "force_pd_pair",
+    ] {
+        assert_eq!(p[key].as_array().map(|a| a.len()), Some(3), "{key}");
+    }
+    let t: Vec<f64> = p["torque_mst"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let tpd = p["torque_pd"][1].as_f64().unwrap();
+    // co-field rotation (Im K < 0) about +y; MST and PD within 10 % on this coarse mesh
+    assert!(
+        t[1] > 0.0 && (t[1] / tpd - 1.0).abs() < 0.1,
+        "{t:?} vs {tpd}"
+    );
+    assert!(t[0].abs() + t[2].abs() < 1e-6 * t[1]);
+    let probe = &v["probes"][0];
+    assert!(probe["E_im"].as_array().is_some() && probe["phi_im"].as_f64().is_some());
+    assert!(out.join("field.vtu").exists());
+}
