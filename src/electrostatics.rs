@@ -611,6 +611,8 @@ impl Electrostatics {
 /// The potential solver a scenario needs: the real one ([`Electrostatics`]) for DC and for
 /// non-conducting media with all phases 0 (the paper's case, unchanged), the complex one
 /// ([`AcElectrostatics`]) when an electrode carries a phase or a medium conducts at f > 0.
+/// One per device, built once: the size difference of the variants does not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum PotentialSolver {
     Real(Electrostatics),
     Complex(AcElectrostatics),

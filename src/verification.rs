@@ -945,15 +945,14 @@ pub fn lossy_sphere_interior(
     Ok((a * n as f64, (err2 / ref2).sqrt(), info.iterations))
 }
 
+/// (MST torque, MST force, closed-form torque).
+pub type ErResult = ([f64; 3], [f64; 3], [f64; 3]);
+
 /// Electrorotation: the sphere in the rotating field E0 = (1, 0, j) (RMS phasor; the field
 /// turns in the xz-plane with constant |E| and E . E^* = 2), the exact potential on the box.
 /// Returns (MST torque, MST force, closed-form torque -4 pi eps0 eps_c a^3 Im K Im(E0 x E0^*))
 /// in N m and N (E in V/m, lengths in m: the unit cube).
-pub fn electrorotation(
-    n: usize,
-    eps_p: Complex,
-    eps_c: Complex,
-) -> Result<([f64; 3], [f64; 3], [f64; 3]), String> {
+pub fn electrorotation(n: usize, eps_p: Complex, eps_c: Complex) -> Result<ErResult, String> {
     let e0 = [
         Complex::real(1.0),
         Complex::real(0.0),

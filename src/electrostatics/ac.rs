@@ -755,6 +755,11 @@ impl AcElectrostatics {
     }
 }
 
+/// `grad f` at local node l of a tetrahedron from the nodal values `f(a)` (the parent's
+/// `grad_at`).
+pub(super) type GradAt<'a> =
+    dyn Fn(&fem::TetGeom, usize, &dyn Fn(usize) -> f64) -> [f64; 3] + Sync + 'a;
+
 /// `curl(Re E x Im E)` at the nodes, recovered like grad|E|^2: for curl- and divergence-free
 /// R, I (the particle-free field in the liquid) it is `I_j grad R_j - R_j grad I_j`, at node l
 /// `sum_a (I_l . R_a - R_l . I_a) grad phi_a`, volume-averaged.
@@ -763,7 +768,7 @@ pub(super) fn twist(
     sides: &Sides,
     e_re: &[[f64; 3]],
     e_im: &[[f64; 3]],
-    grad_at: &(dyn Fn(&fem::TetGeom, usize, &dyn Fn(usize) -> f64) -> [f64; 3] + Sync),
+    grad_at: &GradAt<'_>,
 ) -> Vec<[f64; 3]> {
     nodal_average(mesh, sides, |g, nodes, l| {
         let (rl, il) = (e_re[nodes[l]], e_im[nodes[l]]);
