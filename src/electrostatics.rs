@@ -1017,11 +1017,12 @@ fn dbary_at_nodes() -> [[[f64; 4]; 10]; 10] {
 }
 
 /// grad f at node l of a tetrahedron = sum_k (sum_a f_a d phi_a/d l_k) grad l_k.
-fn grad_at(
+#[inline(always)]
+fn grad_at<F: Fn(usize) -> f64>(
     db: &[[[f64; 4]; 10]; 10],
     g: &fem::TetGeom,
     l: usize,
-    fa: &dyn Fn(usize) -> f64,
+    fa: F,
 ) -> [f64; 3] {
     let mut s = [0.0; 4];
     for a in 0..10 {
@@ -1043,7 +1044,7 @@ fn grad_at(
 fn recover_e(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
     let db = dbary_at_nodes();
     let e = nodal_average(mesh, sides, |g, nodes, l| {
-        let v = grad_at(&db, g, l, &|a| phi[nodes[a]]);
+        let v = grad_at(&db, g, l, |a| phi[nodes[a]]);
         [-v[0], -v[1], -v[2]]
     });
     let e_ref = &e;
@@ -1051,7 +1052,7 @@ fn recover_e(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> (Vec<[f64; 3]>, Vec<[f6
         // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field:
         // 2 sum_a (E_a . E_l) grad phi_a at node l.
         let en = e_ref[nodes[l]];
-        let v = grad_at(&db, g, l, &|a| {
+        let v = grad_at(&db, g, l, |a| {
             let ea = e_ref[nodes[a]];
             ea[0] * en[0] + ea[1] * en[1] + ea[2] * en[2]
         });
@@ -1088,8 +1089,7 @@ impl<'m> FieldSolution<'m> {
         let sides = Sides::new(mesh, spheres);
         let (e, g_re) = recover_e(mesh, &sides, phi_re);
         let (e_im, g_im) = recover_e(mesh, &sides, phi_im);
-        let db = dbary_at_nodes();
-        let twist = ac::twist(mesh, &sides, &e, &e_im, &|g, l, fa| grad_at(&db, g, l, fa));
+        let twist = ac::twist(mesh, &sides, &e, &e_im);
         let grad_e2 = g_re
             .iter()
             .zip(&g_im)

@@ -755,11 +755,6 @@ impl AcElectrostatics {
     }
 }
 
-/// `grad f` at local node l of a tetrahedron from the nodal values `f(a)` (the parent's
-/// `grad_at`).
-pub(super) type GradAt<'a> =
-    dyn Fn(&fem::TetGeom, usize, &dyn Fn(usize) -> f64) -> [f64; 3] + Sync + 'a;
-
 /// `curl(Re E x Im E)` at the nodes, recovered like grad|E|^2: for curl- and divergence-free
 /// R, I (the particle-free field in the liquid) it is `I_j grad R_j - R_j grad I_j`, at node l
 /// `sum_a (I_l . R_a - R_l . I_a) grad phi_a`, volume-averaged.
@@ -768,11 +763,11 @@ pub(super) fn twist(
     sides: &Sides,
     e_re: &[[f64; 3]],
     e_im: &[[f64; 3]],
-    grad_at: &GradAt<'_>,
 ) -> Vec<[f64; 3]> {
+    let db = super::dbary_at_nodes();
     nodal_average(mesh, sides, |g, nodes, l| {
         let (rl, il) = (e_re[nodes[l]], e_im[nodes[l]]);
-        grad_at(g, l, &|a| {
+        super::grad_at(&db, g, l, |a| {
             let (ra, ia) = (e_re[nodes[a]], e_im[nodes[a]]);
             (il[0] * ra[0] + il[1] * ra[1] + il[2] * ra[2])
                 - (rl[0] * ia[0] + rl[1] * ia[1] + rl[2] * ia[2])
