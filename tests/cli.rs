@@ -408,3 +408,30 @@ fn field_runs_the_electrorotation_scenario_with_the_json_schema_and_a_torque_alo
     assert!(probe["E_im"].as_array().is_some() && probe["phi_im"].as_f64().is_some());
     assert!(out.join("field.vtu").exists());
 }
+
+#[test]
+fn conduction_at_dc_is_refused_with_exit_2_and_nothing_written() {
+    let d = scratch("dc-cond");
+    let sc = small_cage(&d);
+    let src = std::fs::read_to_string(&sc).unwrap().replace(
+        "conductivity = 0.0                   # S/m",
+        "conductivity = 0.01",
+    );
+    assert!(src.contains("conductivity = 0.01"));
+    let bad = d.join("dc.toml");
+    std::fs::write(&bad, src).unwrap();
+    let out = d.join("out");
+    let o = run(&[
+        "field",
+        bad.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("fluid.conductivity") && err.contains("DC"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing may be written on bad input");
+}
