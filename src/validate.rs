@@ -31,6 +31,60 @@ fn scenario(src: &str) -> Scenario {
 
 const SIDE_WALL: &str = include_str!("../scenarios/side_wall_empty.toml");
 const CAGE: &str = include_str!("../scenarios/cage_empty.toml");
+const ELECTROROTATION: &str = include_str!("../scenarios/electrorotation.toml");
+
+/// The electrorotation scenario (four electrodes at phases 0, 90, 180, 270; lossy bead at the
+/// centre): the MST torque against the point-dipole closed form -4 pi eps0 eps_c a^3 Im K
+/// Im(E x E^*) with the particle-free field at the centre, and the net force against T / a.
+pub fn electrorotation_scenario_checks() -> Result<Vec<Check>, String> {
+    use crate::electrostatics::PotentialSolver;
+    use crate::forces::{ElectricForces, ForceParticle, MstOptions};
+    let sc = scenario(ELECTROROTATION);
+    let opts = PotentialOptions::default();
+    let mut with = PotentialSolver::for_scenario(&sc, opts.clone()).map_err(|e| e.to_string())?;
+    let info = with.solve(false).map_err(|e| e.to_string())?;
+    let mut free = sc.clone();
+    free.particles.clear();
+    let mut without = PotentialSolver::for_scenario(&free, opts).map_err(|e| e.to_string())?;
+    without.solve(false).map_err(|e| e.to_string())?;
+    let (f1, f0) = (with.field(), without.field());
+    let ps: Vec<ForceParticle> = sc
+        .particles
+        .iter()
+        .map(|p| ForceParticle::of_particle(p, &sc))
+        .collect();
+    let r = ElectricForces::new(MstOptions::default())
+        .and_then(|f| f.compute(&ps, &f1, &f0, sc.fluid.permittivity))
+        .map_err(|e| e.to_string())?;
+    let case = format!(
+        "electrorotation scenario (scenarios/electrorotation.toml, 32x16x32, a/h = 3.2, K = {:.3} {:+.3} j, {} GMRES its)",
+        ps[0].beta, ps[0].beta_im, info.iterations
+    );
+    let (t, tpd) = (r[0].torque_mst, r[0].torque_pd);
+    let f = r[0].force_mst;
+    let tn = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
+    let fr = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() / (tn / ps[0].radius);
+    Ok(vec![
+        Check::at_most(
+            &case,
+            "T_MST,y [N m] vs the point-dipole torque -4 pi eps0 eps_c a^3 Im K Im(E x E^*) (particle-free E at the centre)",
+            t[1],
+            tpd[1],
+            "relative difference",
+            ((t[1] - tpd[1]) / tpd[1]).abs(),
+            0.03,
+        ),
+        Check::at_most(
+            &case,
+            "|F_MST| / (|T_MST| / a)",
+            fr,
+            0.0,
+            "value",
+            fr,
+            1e-6,
+        ),
+    ])
+}
 
 /// The dielectric sphere (eps_p = 4, a = 0.2 L) in a uniform field on three meshes: with the
 /// exact unbounded-medium potential imposed on the whole box (discretisation error alone), and
@@ -203,7 +257,11 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
         "force-linear-field" => Ok(crate::forces::check_linear_field()),
         "force-pair" => Ok(crate::forces::check_pair_table()),
-        "ac" => Ok(v::ac_checks()),
+        "ac" => {
+            let mut out = v::ac_checks();
+            out.extend(electrorotation_scenario_checks()?);
+            Ok(out)
+        }
         other => Err(format!(
             "unknown case `{other}`; allowed: {}",
             CASES.join(", ")
