@@ -83,9 +83,15 @@ fn electric_forces(
     let n = bodies.len();
     let eps_c = sc.fluid.permittivity;
     let t0 = Instant::now();
-    let fp: Vec<ForceParticle> = spheres_of(sc, bodies)
+    let fp: Vec<ForceParticle> = sc
+        .particles
         .iter()
-        .map(|s| ForceParticle::dc(s, eps_c))
+        .zip(bodies)
+        .map(|(p, b)| {
+            let mut f = ForceParticle::of_particle(p, sc);
+            f.center = b.center;
+            f
+        })
         .collect();
     match electric {
         Electric::None => Ok((vec![([0.0; 3], [0.0; 3]); n], 0)),
@@ -205,6 +211,13 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         .map_err(AppError::input)?;
     for w in sc.warnings() {
         eprintln!("warning: {w}");
+    }
+    if sc.solver.force != ForceModel::None && crate::electrostatics::needs_complex(&sc) {
+        return Err(AppError::input(
+            "field.frequency / conductivities / electrode phases: this scenario needs the complex (AC) potential, \
+             which `depsim field` solves but `depsim run` does not yet couple to the flow; use `depsim field`, or force = \"none\""
+                .to_string(),
+        ));
     }
     if sc.solver.force != ForceModel::None && sc.electrodes.is_empty() {
         return Err(AppError::input(format!(
