@@ -463,3 +463,57 @@ pub fn advect(mesh: &Mesh, u: &[Vec<f64>; 3], dt: f64, out: &mut [Vec<f64>; 3]) 
             *c = r[2];
         });
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_uniform_flow_is_advected_unchanged_and_interpolation_is_exact_for_quadratics() {
+        let mesh = Mesh::uniform([1.0, 0.5, 1.0], [4, 2, 4]);
+        let n = mesh.n_p2();
+        let f = |x: [f64; 3]| [1.0 + x[0] * x[2], 2.0 * x[1] - x[0] * x[0], 0.5];
+        let mut u = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+        for i in 0..n {
+            let v = f(mesh.p2_point(i));
+            for c in 0..3 {
+                u[c][i] = v[c];
+            }
+        }
+        let x = [0.313, 0.217, 0.771];
+        let v = interpolate(&mesh, &u, x).unwrap();
+        let e = f(x);
+        for c in 0..3 {
+            assert!((v[c] - e[c]).abs() < 1e-13, "{v:?} {e:?}");
+        }
+        let uni = [vec![0.3; n], vec![-0.2; n], vec![0.1; n]];
+        let mut out = [vec![0.0; n], vec![0.0; n], vec![0.0; n]];
+        advect(&mesh, &uni, 0.1, &mut out);
+        for c in 0..3 {
+            assert!(out[c].iter().all(|&w| (w - uni[c][0]).abs() < 1e-14));
+        }
+    }
+
+    #[test]
+    fn a_free_sphere_in_shear_spins_at_about_half_the_shear_rate() {
+        // Coarse (8^3 cells, a = 2 cells): the rotation within 10 % of gamma/2; the validated
+        // case (depsim validate flow-couette-spin) is finer.
+        let l = 1e-3;
+        let (rho, eta, gamma) = (1000.0, 1e-3, 10.0);
+        let h = l / 8.0;
+        let dt = rho * h * h / (2.0 * eta);
+        let mesh = Mesh::uniform([l; 3], [8; 3]);
+        let mut flow = FlowSolver::new(mesh, FlowParams::new(rho, eta, dt)).unwrap();
+        flow.set_boundary_velocity(|x| [gamma * (x[2] - 0.5 * l), 0.0, 0.0], true);
+        let mut bodies = vec![RigidBody::new([0.5 * l; 3], 0.25 * l, rho)];
+        for _ in 0..8 {
+            flow.step(&mut bodies, &[([0.0; 3], [0.0; 3])]).unwrap();
+        }
+        let w = bodies[0].omega[1] / (0.5 * gamma);
+        assert!((w - 1.0).abs() < 0.1, "omega_y / (gamma/2) = {w}");
+        // Symmetric set-up: no drift, no spin about x or z.
+        let drift = particles::norm(particles::sub(bodies[0].center, [0.5 * l; 3]));
+        assert!(drift < 1e-6 * l, "drift {drift}");
+        assert!(bodies[0].omega[0].abs() + bodies[0].omega[2].abs() < 1e-6 * gamma);
+    }
+}

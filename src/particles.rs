@@ -1420,7 +1420,7 @@ mod tests {
         let (mesh, mut dlm, p) = setup(10);
         let bodies = vec![
             RigidBody::new([0.42e-3, 0.5e-3, 0.47e-3], 0.2e-3, 1000.0),
-            RigidBody::new([0.78e-3, 0.6e-3, 0.7e-3], 0.15e-3, 1000.0),
+            RigidBody::new([0.7e-3, 0.6e-3, 0.65e-3], 0.15e-3, 1000.0),
         ];
         dlm.prepare(&mesh, &bodies, &p).unwrap();
         let n = mesh.n_p2();

@@ -435,3 +435,52 @@ fn conduction_at_dc_is_refused_with_exit_2_and_nothing_written() {
     );
     assert!(!out.exists(), "nothing may be written on bad input");
 }
+
+/// A sphere settling under gravity in a closed box, no field: a few steps of `depsim run`.
+#[test]
+fn run_without_a_field_writes_trajectories_snapshots_and_summary() {
+    let d = scratch("run");
+    let sc = d.join("settle.toml");
+    std::fs::write(
+        &sc,
+        "title = \"settling sphere, no field\"\n\
+         [domain]\nsize = [1.0e-3, 1.0e-3, 1.0e-3]\ncells = [6, 6, 6]\n\
+         [fluid]\ndensity = 1000.0\nviscosity = 1.0e-3\n\
+         [[particles]]\ncenter = [0.5e-3, 0.5e-3, 0.6e-3]\nradius = 0.2e-3\ndensity = 2000.0\npermittivity = 2.0\n\
+         [gravity]\nacceleration = [0.0, 0.0, -9.81]\n\
+         [time]\ndt = 1.0e-3\nend = 4.0e-3\n\
+         [solver]\nforce = \"none\"\n[output]\nevery = 2\n",
+    )
+    .unwrap();
+    let out = d.join("out");
+    let o = run(&[
+        "run",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows[0], "t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz");
+    assert_eq!(rows.len(), 1 + 5, "{csv}");
+    // It sinks: z decreases, w < 0.
+    let last: Vec<f64> = rows[5].split(',').map(|v| v.parse().unwrap()).collect();
+    assert!(last[4] < 0.6e-3 && last[7] < 0.0, "{csv}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["status"], "completed");
+    assert_eq!(summary["steps"], 4);
+    assert!(out.join("flow.pvd").exists() && out.join("flow_000004.vtu").exists());
+    // The folder is not reused without --overwrite.
+    let o = run(&[
+        "run",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+}
