@@ -18,5 +18,6 @@ pub mod mesh;
 pub mod output;
 pub mod reference2d;
 pub mod scenario;
+pub mod stokes;
 pub mod validate;
 pub mod verification;

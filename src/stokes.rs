@@ -1,0 +1,1811 @@
+//! The generalised Stokes problem, step (1) of the Marchuk-Yanenko splitting of the particulate
+//! flow: `alpha u - nu Laplace u + grad p = f`, `div u = 0` in the box, `u = g` on every wall,
+//! Taylor-Hood elements (P2 velocity, P1 pressure) on the mesh of [`crate::mesh`].
+//! `alpha = rho / dt` (kg m^-3 s^-1) and `nu` is the dynamic viscosity (Pa s), so every term is
+//! a force density (N/m^3).
+//!
+//! Discretely, with `A = alpha M + nu K` (the scalar P2 matrix, one copy per component) and
+//! `B_c[k][i] = -int q_k d_c phi_i` (so that `B^T p = int grad p . phi` for test functions that
+//! vanish on the walls):
+//!
+//! ```text
+//!   A u + B^T p = F,   B u = 0,   u = g at every P2 node on a wall,   int p = 0.
+//! ```
+//!
+//! Method: Uzawa / conjugate gradient on the pressure (Glowinski, Handbook of Numerical
+//! Analysis IX, 2003, the CG algorithm for the generalised Stokes problem): CG on the Schur
+//! complement `S = B A^{-1} B^T` with the Cahouet-Chabard preconditioner
+//! `S^{-1} ~ C = nu M_p^{-1} + alpha L_p^{-1}` (M_p the P1 mass matrix, L_p the P1 Laplacian
+//! with natural (Neumann) conditions). Each outer iteration costs one vector velocity solve
+//! `A u_bar = B^T w` (three scalar systems with the same matrix, solved as one block CG with a
+//! fused three-vector matvec) and two sparse Cholesky solves on the pressure mesh.
+//!
+//! Both `S` and `L_p` are singular with the constants as kernel (all walls Dirichlet).
+//! The divergence residual is kept in the range of `S` by removing its component along the
+//! P1 mass vector `m = M_p 1` (that is `int q (div u - c) = 0` with `c` the mean of div u:
+//! it is nonzero only when the discrete boundary data carry a net flux, reported as
+//! [`StokesInfo::boundary_flux`]); `L_p` is factorised with one vertex pinned and its solution
+//! re-projected onto mean zero, which is exact for such right-hand sides.
+//!
+//! Convergence is measured as `||r||_C = (r . C r)^(1/2)` for the divergence residual `r = B u`,
+//! relative to `E = (u . A u + F_free . D^{-1} F_free)^(1/2)` (D = diag A). Both are powers
+//! (W): `||r||_C` is about the energy norm of the velocity change that the remaining pressure
+//! correction would cause, `u . A u` the energy of the velocity (the `F` term keeps the scale
+//! when the load is a pure gradient and the velocity vanishes). The yardstick depends on the
+//! data and the solution only, not on the initial guess, so a warm start from a converged
+//! solution takes no outer iteration. At the end the momentum equation is re-solved from the
+//! final pressure and the divergence recomputed from the result (the recursively updated
+//! velocity and residual drift when the inner solves are inexact: Uzawa/CG then loses
+//! orthogonality); if the true residual misses the tolerance, CG restarts from it.
+//!
+//! Measured choices (32x16x32 cells, 1 mm x 0.5 mm x 1 mm, alpha/(nu/h^2) = 10, 2 threads of
+//! the 2-core build machine, see [`bench_cold`] and the report in the commit history):
+//! the inner solve uses Jacobi-preconditioned block CG, see [`InnerPreconditioner`].
+
+use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
+use crate::fem::{self, CellMatrix, CellReference};
+use crate::linalg::cg::{pcg, CgInfo, CgParams, CgWorkspace, LinOp, Preconditioner, SolveError};
+use crate::linalg::csr::Csr;
+use crate::linalg::multigrid::{Multigrid, MultigridParams};
+use crate::mesh::{block_coords, corner_offset, tet_block_nodes, Mesh};
+use crate::scenario::Wall;
+use rayon::prelude::*;
+use std::fmt;
+use std::time::Instant;
+
+/// Preconditioner of the inner velocity solves `A x = b`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InnerPreconditioner {
+    /// Diagonal scaling. A is mass-dominated at the time steps of interest
+    /// (alpha h^2 / nu ~ 10), so D^{-1} A is well conditioned and the cheapest iteration wins.
+    Jacobi,
+    /// The Galerkin V-cycle of [`crate::linalg::multigrid`] on A (P2 -> P1 -> coarser P1).
+    Multigrid,
+}
+
+/// Options of [`Stokes`].
+#[derive(Clone, Debug)]
+pub struct StokesOptions {
+    /// Outer tolerance: `||B u||_C <= rtol * E` (see the module documentation: relative to the
+    /// energy of the velocity and of the load, not to the initial residual).
+    pub rtol: f64,
+    pub max_outer: usize,
+    /// Inner tolerance: search-direction solves `A u_bar = B^T w` to `inner_rtol * ||B^T w||`;
+    /// momentum solves to `inner_rtol` times the size of the terms of the momentum balance.
+    pub inner_rtol: f64,
+    pub max_inner: usize,
+    pub inner_preconditioner: InnerPreconditioner,
+    /// Solve the three velocity components as one block CG (one fused matvec reads the matrix
+    /// once for all three) instead of three CGs one after the other.
+    pub block_inner: bool,
+}
+
+impl Default for StokesOptions {
+    fn default() -> Self {
+        StokesOptions {
+            rtol: 1e-8,
+            max_outer: 200,
+            inner_rtol: 1e-10,
+            max_inner: 2000,
+            inner_preconditioner: InnerPreconditioner::Jacobi,
+            block_inner: true,
+        }
+    }
+}
+
+/// What a solve did.
+#[derive(Clone, Copy, Debug)]
+pub struct StokesInfo {
+    pub outer_iterations: usize,
+    /// Inner CG iterations, all solves together (a block iteration counts once).
+    pub inner_iterations: usize,
+    /// Final `||B u||_C / E` of the re-solved velocity (the outer criterion, true residual).
+    pub residual: f64,
+    pub seconds: f64,
+    /// `||Pi div u_h||_L2 / ||grad u_h||_L2` (Pi the L2 projection on P1, mean removed), i.e.
+    /// `(r . M_p^{-1} r)^(1/2) / (u . K u)^(1/2)`; the numerator alone (m^1.5/s) when
+    /// `grad u_h = 0`.
+    pub divergence: f64,
+    /// Net outflow of the boundary data `int_walls g . n` (m^3/s); the discrete problem is
+    /// solvable only up to it (zero for compatible data).
+    pub boundary_flux: f64,
+    /// `||F - A u - B^T p||` on the free nodes after the final velocity solve, relative to
+    /// `||F|| + ||A u|| + ||B^T p||` (the final solve goes to `min(inner_rtol, rtol / 100)`).
+    pub momentum_residual: f64,
+    /// Times the outer CG restarted from the true residual: the recursively updated velocity
+    /// had drifted from `A^{-1}(F - B^T p)` (inexact inner solves).
+    pub restarts: usize,
+}
+
+/// Where a solve failed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StokesPhase {
+    Setup,
+    Input,
+    OuterCg,
+    InnerVelocity,
+    PressurePreconditioner,
+}
+
+impl fmt::Display for StokesPhase {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let s = match self {
+            StokesPhase::Setup => "set-up",
+            StokesPhase::Input => "input check",
+            StokesPhase::OuterCg => "outer (pressure) CG",
+            StokesPhase::InnerVelocity => "inner velocity solve",
+            StokesPhase::PressurePreconditioner => "pressure preconditioner",
+        };
+        f.write_str(s)
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct StokesError {
+    pub phase: StokesPhase,
+    /// Outer iteration at which it happened (0 = before the first).
+    pub iteration: usize,
+    /// The relevant relative residual (outer, or the inner solve's), NaN when none.
+    pub residual: f64,
+    pub detail: String,
+}
+
+impl fmt::Display for StokesError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "Stokes solver failed in the {} at outer iteration {} (relative residual {:.3e}): {}",
+            self.phase, self.iteration, self.residual, self.detail
+        )
+    }
+}
+
+impl std::error::Error for StokesError {}
+
+fn err(phase: StokesPhase, iteration: usize, residual: f64, detail: String) -> StokesError {
+    StokesError {
+        phase,
+        iteration,
+        residual,
+        detail,
+    }
+}
+
+/// Unit-cube reference data of the Taylor-Hood kernels that [`CellReference`] does not have,
+/// per reflection pattern r: the P2 mass matrix, and on the eight cell corners (the P1 nodes)
+/// the P1 mass, the P1 axis stiffness and the divergence coupling to the 27 P2 block nodes.
+struct TaylorHoodReference {
+    mass2: Vec<Box<CellMatrix>>,
+    mass1: [[[f64; 8]; 8]; 8],
+    stiff1: [[[[f64; 8]; 8]; 3]; 8],
+    /// `div[r][c][k][l] = -int_cube lambda_k d_c phi_l`.
+    div: [[[[f64; 27]; 8]; 3]; 8],
+    /// Coupled columns of corner k: `p1_mask[r][k]` over corners, `p2_mask[r][k]` over block nodes.
+    p1_mask: [[u32; 8]; 8],
+    p2_mask: [[u32; 8]; 8],
+}
+
+fn corner_of_block(l: usize) -> usize {
+    let b = block_coords(l);
+    b[0] / 2 + 2 * (b[1] / 2) + 4 * (b[2] / 2)
+}
+
+impl TaylorHoodReference {
+    fn new() -> Self {
+        let mut s = TaylorHoodReference {
+            mass2: (0..8).map(|_| Box::new([[0.0; 27]; 27])).collect(),
+            mass1: [[[0.0; 8]; 8]; 8],
+            stiff1: [[[[0.0; 8]; 8]; 3]; 8],
+            div: [[[[0.0; 27]; 8]; 3]; 8],
+            p1_mask: [[0; 8]; 8],
+            p2_mask: [[0; 8]; 8],
+        };
+        // Degree 5: exact for P2 x P2 and P1 x grad P2.
+        let rule = fem::tet_rule_collapsed(4);
+        for r in 0..8 {
+            for t in 0..6 {
+                let g = fem::tet_geom([1.0; 3], r, t);
+                let nodes = tet_block_nodes(r, t);
+                let corners: Vec<usize> = nodes[..4].iter().map(|&l| corner_of_block(l)).collect();
+                for a in 0..4 {
+                    for b in 0..4 {
+                        let (ka, kb) = (corners[a], corners[b]);
+                        s.p1_mask[r][ka] |= 1 << kb;
+                        let delta = if a == b { 2.0 } else { 1.0 };
+                        s.mass1[r][ka][kb] += g.volume / 20.0 * delta;
+                        for k in 0..3 {
+                            s.stiff1[r][k][ka][kb] +=
+                                g.volume * g.grad_bary[a][k] * g.grad_bary[b][k];
+                        }
+                    }
+                    for &l in &nodes {
+                        s.p2_mask[r][corners[a]] |= 1 << l;
+                    }
+                }
+                for &(l, w) in &rule {
+                    let phi = fem::p2_values(l);
+                    let gr = fem::p2_grads(&g, l);
+                    let wv = w * g.volume;
+                    for i in 0..10 {
+                        for j in 0..10 {
+                            s.mass2[r][nodes[i]][nodes[j]] += wv * phi[i] * phi[j];
+                        }
+                        for a in 0..4 {
+                            for c in 0..3 {
+                                s.div[r][c][corners[a]][nodes[i]] -= wv * l[a] * gr[i][c];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        s
+    }
+}
+
+/// Matrices whose rows are the P1 test functions (vertices), gathered from the at most eight
+/// cells around each vertex; columns are P1 nodes or (`p2_cols`) P2 nodes. `value(cell, corner,
+/// local)` gives the K matrices' entries of one cell for the row's corner and a local column
+/// (a corner, or a block node) among `masks[reflection][corner]`.
+fn gather_vertex_rows<const K: usize, F>(
+    mesh: &Mesh,
+    p2_cols: bool,
+    masks: &[[u32; 8]; 8],
+    value: F,
+) -> Vec<Csr>
+where
+    F: Fn([usize; 3], usize, usize) -> [f64; K] + Sync,
+{
+    let n = mesh.cells();
+    let d1 = mesh.p1_dims();
+    let span = if p2_cols { 5 } else { 3 };
+    let ncols = if p2_cols { mesh.n_p2() } else { mesh.n_p1() };
+    let rows: Vec<(Vec<u32>, Vec<[f64; K]>)> = (0..mesh.n_p1())
+        .into_par_iter()
+        .map(|row| {
+            let v = [row % d1[0], (row / d1[0]) % d1[1], row / (d1[0] * d1[1])];
+            let mut acc = [[0.0; K]; 125];
+            let mut used = [false; 125];
+            for cz in v[2].saturating_sub(1)..(v[2] + 1).min(n[2]) {
+                for cy in v[1].saturating_sub(1)..(v[1] + 1).min(n[1]) {
+                    for cx in v[0].saturating_sub(1)..(v[0] + 1).min(n[0]) {
+                        let c = [cx, cy, cz];
+                        let corner = (v[0] - cx) + 2 * (v[1] - cy) + 4 * (v[2] - cz);
+                        let mut m = masks[Mesh::reflection(c)][corner];
+                        while m != 0 {
+                            let l = m.trailing_zeros() as usize;
+                            m &= m - 1;
+                            // Offset of the column from the row's node, shifted to be >= 0.
+                            let o = if p2_cols {
+                                let b = block_coords(l);
+                                [
+                                    2 * c[0] + b[0] + 2 - 2 * v[0],
+                                    2 * c[1] + b[1] + 2 - 2 * v[1],
+                                    2 * c[2] + b[2] + 2 - 2 * v[2],
+                                ]
+                            } else {
+                                let b = corner_offset(l);
+                                [
+                                    c[0] + b[0] + 1 - v[0],
+                                    c[1] + b[1] + 1 - v[1],
+                                    c[2] + b[2] + 1 - v[2],
+                                ]
+                            };
+                            let idx = o[0] + span * (o[1] + span * o[2]);
+                            let val = value(c, corner, l);
+                            for k in 0..K {
+                                acc[idx][k] += val[k];
+                            }
+                            used[idx] = true;
+                        }
+                    }
+                }
+            }
+            // Offsets in (z, y, x) order are columns in increasing order.
+            let mut cols = Vec::new();
+            let mut vals = Vec::new();
+            for idx in 0..span * span * span {
+                if used[idx] {
+                    let o = [idx % span, (idx / span) % span, idx / (span * span)];
+                    let col = if p2_cols {
+                        mesh.p2_index([
+                            2 * v[0] + o[0] - 2,
+                            2 * v[1] + o[1] - 2,
+                            2 * v[2] + o[2] - 2,
+                        ])
+                    } else {
+                        mesh.p1_index([v[0] + o[0] - 1, v[1] + o[1] - 1, v[2] + o[2] - 1])
+                    };
+                    cols.push(col as u32);
+                    vals.push(acc[idx]);
+                }
+            }
+            (cols, vals)
+        })
+        .collect();
+    let mut row_ptr = Vec::with_capacity(rows.len() + 1);
+    row_ptr.push(0usize);
+    for (c, _) in &rows {
+        row_ptr.push(row_ptr.last().unwrap() + c.len());
+    }
+    let col_idx: Vec<u32> = rows.iter().flat_map(|(c, _)| c.iter().copied()).collect();
+    (0..K)
+        .map(|k| Csr {
+            nrows: mesh.n_p1(),
+            ncols,
+            row_ptr: row_ptr.clone(),
+            col_idx: col_idx.clone(),
+            vals: rows
+                .iter()
+                .flat_map(|(_, v)| v.iter().map(move |x| x[k]))
+                .collect(),
+        })
+        .collect()
+}
+
+/// The same scalar matrix applied to the three thirds of a vector, reading the matrix once.
+struct Block3<'a>(&'a Csr);
+
+impl LinOp for Block3<'_> {
+    fn nrows(&self) -> usize {
+        3 * self.0.nrows
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let a = self.0;
+        let n = a.nrows;
+        assert!(x.len() == 3 * n && y.len() == 3 * n);
+        let (x0, rest) = x.split_at(n);
+        let (x1, x2) = rest.split_at(n);
+        let (y0, rest) = y.split_at_mut(n);
+        let (y1, y2) = rest.split_at_mut(n);
+        let rows = |first: usize, a0: &mut [f64], a1: &mut [f64], a2: &mut [f64]| {
+            for k in 0..a0.len() {
+                let i = first + k;
+                let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+                let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+                for (&c, &v) in a.col_idx[s..e].iter().zip(&a.vals[s..e]) {
+                    let j = c as usize;
+                    s0 += v * x0[j];
+                    s1 += v * x1[j];
+                    s2 += v * x2[j];
+                }
+                a0[k] = s0;
+                a1[k] = s1;
+                a2[k] = s2;
+            }
+        };
+        if rayon::current_num_threads() == 1 || n < 20_000 {
+            rows(0, y0, y1, y2);
+            return;
+        }
+        let chunk = n.div_ceil(8 * rayon::current_num_threads()).max(2048);
+        y0.par_chunks_mut(chunk)
+            .zip(y1.par_chunks_mut(chunk))
+            .zip(y2.par_chunks_mut(chunk))
+            .enumerate()
+            .for_each(|(ci, ((a0, a1), a2))| rows(ci * chunk, a0, a1, a2));
+    }
+}
+
+/// `z_i = d_{i mod n} r_i`: Jacobi for one component or for the block of three.
+struct DiagPre<'a>(&'a [f64]);
+
+impl Preconditioner for DiagPre<'_> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let n = self.0.len();
+        for (c, (zc, rc)) in z.chunks_mut(n).zip(r.chunks(n)).enumerate() {
+            let _ = c;
+            if rc.len() >= 20_000 && rayon::current_num_threads() > 1 {
+                zc.par_chunks_mut(4096)
+                    .zip(rc.par_chunks(4096))
+                    .zip(self.0.par_chunks(4096))
+                    .for_each(|((z, r), d)| {
+                        for k in 0..z.len() {
+                            z[k] = d[k] * r[k];
+                        }
+                    });
+            } else {
+                for k in 0..zc.len() {
+                    zc[k] = self.0[k] * rc[k];
+                }
+            }
+        }
+    }
+}
+
+/// A V-cycle on each third of a block vector.
+struct BlockMg<'a>(&'a mut Multigrid);
+
+impl Preconditioner for BlockMg<'_> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let n = r.len() / 3;
+        for (zc, rc) in z.chunks_mut(n).zip(r.chunks(n)) {
+            self.0.apply(rc, zc);
+        }
+    }
+}
+
+/// The inner solver `A_sys x = b` for the three velocity components at once (x, b: 3 n2).
+struct VelocitySolver {
+    a: Csr,
+    inv_diag: Vec<f64>,
+    mg: Option<Multigrid>,
+    block: bool,
+    ws3: CgWorkspace,
+    ws1: CgWorkspace,
+}
+
+impl VelocitySolver {
+    fn solve(&mut self, b: &[f64], x: &mut [f64], params: &CgParams) -> Result<CgInfo, SolveError> {
+        if self.block {
+            let op = Block3(&self.a);
+            match self.mg.as_mut() {
+                Some(mg) => pcg(&op, &mut BlockMg(mg), b, x, params, &mut self.ws3),
+                None => pcg(
+                    &op,
+                    &mut DiagPre(&self.inv_diag),
+                    b,
+                    x,
+                    params,
+                    &mut self.ws3,
+                ),
+            }
+        } else {
+            let n = self.a.nrows;
+            let mut total = CgInfo {
+                iterations: 0,
+                residual: 0.0,
+                initial_residual: 0.0,
+            };
+            for (bc, xc) in b.chunks(n).zip(x.chunks_mut(n)) {
+                let info = match self.mg.as_mut() {
+                    Some(mg) => pcg(&self.a, mg, bc, xc, params, &mut self.ws1),
+                    None => pcg(
+                        &self.a,
+                        &mut DiagPre(&self.inv_diag),
+                        bc,
+                        xc,
+                        params,
+                        &mut self.ws1,
+                    ),
+                }?;
+                total.iterations += info.iterations;
+                total.residual = total.residual.max(info.residual);
+                total.initial_residual = total.initial_residual.max(info.initial_residual);
+            }
+            Ok(total)
+        }
+    }
+}
+
+/// Work vectors of [`Stokes::solve`], allocated once.
+struct Work {
+    /// Velocity and load, three components concatenated (3 n2).
+    u: Vec<f64>,
+    f: Vec<f64>,
+    /// Right-hand side and solution of the inner solves (3 n2).
+    rhs: Vec<f64>,
+    sol: Vec<f64>,
+    /// Pressure-space vectors (n1).
+    r: Vec<f64>,
+    g: Vec<f64>,
+    w: Vec<f64>,
+    sw: Vec<f64>,
+    t1: Vec<f64>,
+    t2: Vec<f64>,
+}
+
+/// The generalised Stokes solver on one mesh for fixed alpha and nu.
+pub struct Stokes {
+    mesh: Mesh,
+    alpha: f64,
+    nu: f64,
+    opts: StokesOptions,
+    n2: usize,
+    n1: usize,
+    boundary: Vec<usize>,
+    /// Consistent P2 mass matrix (no boundary conditions).
+    mass: Csr,
+    /// `alpha M + nu K` before elimination.
+    a_raw: Csr,
+    velocity: VelocitySolver,
+    /// `B_c` (n1 x n2) and their transposes.
+    b: [Csr; 3],
+    bt: [Csr; 3],
+    /// `m = M_p 1` (the integral of each P1 basis function) and the box volume.
+    pmass: Vec<f64>,
+    volume: f64,
+    /// Exact (Cholesky) solves with M_p and with L_p pinned at vertex 0.
+    mp: Multigrid,
+    lp: Multigrid,
+    work: Work,
+    setup_seconds: f64,
+}
+
+fn par_dot(a: &[f64], b: &[f64]) -> f64 {
+    if a.len() < 20_000 {
+        return a.iter().zip(b).map(|(x, y)| x * y).sum();
+    }
+    a.par_chunks(8192)
+        .zip(b.par_chunks(8192))
+        .map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>())
+        .collect::<Vec<f64>>()
+        .iter()
+        .sum()
+}
+
+impl Stokes {
+    /// Pattern, matrices (A, M, B, M_p, L_p), Dirichlet elimination on all walls, the inner
+    /// preconditioner and the two pressure Cholesky factorisations.
+    pub fn new(
+        mesh: &Mesh,
+        alpha: f64,
+        nu: f64,
+        opts: StokesOptions,
+    ) -> Result<Stokes, StokesError> {
+        let t0 = Instant::now();
+        let setup_err = |d: String| err(StokesPhase::Setup, 0, f64::NAN, d);
+        if !(alpha.is_finite() && nu.is_finite() && alpha >= 0.0 && nu >= 0.0 && alpha + nu > 0.0) {
+            return Err(setup_err(format!(
+                "alpha = {alpha}, nu = {nu}: both must be finite and >= 0, not both 0"
+            )));
+        }
+        if !(opts.rtol > 0.0 && opts.inner_rtol > 0.0) {
+            return Err(setup_err(format!(
+                "rtol = {}, inner_rtol = {}: both must be > 0",
+                opts.rtol, opts.inner_rtol
+            )));
+        }
+        let mesh = mesh.clone();
+        let (n1, n2) = (mesh.n_p1(), mesh.n_p2());
+        let reference = CellReference::new();
+        let scatter = Scatter::new(&reference);
+        let pattern = P2Pattern::new(&mesh, &reference);
+        let th = TaylorHoodReference::new();
+
+        let vol = |h: [f64; 3]| h[0] * h[1] * h[2];
+        let mut mass = pattern.matrix.clone();
+        assembly::assemble(
+            &mesh,
+            &pattern,
+            &scatter,
+            &reference,
+            &mut mass.vals,
+            |c, k| {
+                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+                let v = vol(h);
+                for &(a, b) in &reference.pairs[r] {
+                    let (a, b) = (a as usize, b as usize);
+                    k[a][b] = v * th.mass2[r][a][b];
+                }
+                true
+            },
+        );
+        let mut a_raw = pattern.matrix.clone();
+        assembly::assemble(
+            &mesh,
+            &pattern,
+            &scatter,
+            &reference,
+            &mut a_raw.vals,
+            |c, k| {
+                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+                let v = vol(h);
+                for &(a, b) in &reference.pairs[r] {
+                    let (a, b) = (a as usize, b as usize);
+                    k[a][b] = alpha * v * th.mass2[r][a][b];
+                }
+                reference.add_constant(r, h, nu, k);
+                true
+            },
+        );
+
+        let mut boundary: Vec<usize> = Wall::ALL.iter().flat_map(|&w| mesh.wall_nodes(w)).collect();
+        boundary.sort_unstable();
+        boundary.dedup();
+        let mut fixed = vec![false; n2];
+        for &i in &boundary {
+            fixed[i] = true;
+        }
+        let bc = Dirichlet {
+            fixed,
+            value: vec![0.0; n2],
+        };
+        let mut a_sys = pattern.matrix.clone();
+        let mut dummy = vec![0.0; n2];
+        assembly::eliminate_dirichlet(
+            &pattern.matrix,
+            &a_raw.vals,
+            &vec![0.0; n2],
+            &bc,
+            &mut a_sys.vals,
+            &mut dummy,
+        );
+        let diag = a_sys.diagonal();
+        if let Some((i, d)) = diag.iter().enumerate().find(|(_, d)| !(**d > 0.0)) {
+            return Err(setup_err(format!("diagonal of A at node {i} is {d}")));
+        }
+        let inv_diag: Vec<f64> = diag.iter().map(|d| 1.0 / d).collect();
+        let mg = match opts.inner_preconditioner {
+            InnerPreconditioner::Jacobi => None,
+            InnerPreconditioner::Multigrid => Some(
+                crate::electrostatics::build_multigrid(
+                    &mesh,
+                    &a_sys,
+                    &bc,
+                    &MultigridParams::default(),
+                )
+                .map_err(|e| setup_err(e.to_string()))?,
+            ),
+        };
+
+        let b: [Csr; 3] = gather_vertex_rows::<3, _>(&mesh, true, &th.p2_mask, |c, k, l| {
+            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+            let v = vol(h);
+            [
+                v / h[0] * th.div[r][0][k][l],
+                v / h[1] * th.div[r][1][k][l],
+                v / h[2] * th.div[r][2][k][l],
+            ]
+        })
+        .try_into()
+        .unwrap();
+        let bt = [b[0].transpose(), b[1].transpose(), b[2].transpose()];
+        let [mp_mat, mut lp_mat]: [Csr; 2] =
+            gather_vertex_rows::<2, _>(&mesh, false, &th.p1_mask, |c, k, l| {
+                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+                let v = vol(h);
+                let s = &th.stiff1[r];
+                [
+                    v * th.mass1[r][k][l],
+                    v / (h[0] * h[0]) * s[0][k][l]
+                        + v / (h[1] * h[1]) * s[1][k][l]
+                        + v / (h[2] * h[2]) * s[2][k][l],
+                ]
+            })
+            .try_into()
+            .unwrap();
+        let pmass: Vec<f64> = (0..n1).map(|i| mp_mat.row_vals(i).iter().sum()).collect();
+        let volume: f64 = pmass.iter().sum();
+        // Pin vertex 0 of the Neumann Laplacian: clear its row and column but the diagonal.
+        for i in 0..n1 {
+            for pos in lp_mat.row_ptr[i]..lp_mat.row_ptr[i + 1] {
+                let j = lp_mat.col_idx[pos] as usize;
+                if (i == 0) != (j == 0) {
+                    lp_mat.vals[pos] = 0.0;
+                }
+            }
+        }
+        let pre_err = |e: crate::linalg::MgError| {
+            err(
+                StokesPhase::PressurePreconditioner,
+                0,
+                f64::NAN,
+                e.to_string(),
+            )
+        };
+        let direct = MultigridParams::default();
+        let mp = Multigrid::new(mp_mat, vec![], &direct).map_err(pre_err)?;
+        let lp = Multigrid::new(lp_mat, vec![], &direct).map_err(pre_err)?;
+
+        let block = opts.block_inner;
+        Ok(Stokes {
+            alpha,
+            nu,
+            n1,
+            n2,
+            boundary,
+            mass,
+            a_raw,
+            velocity: VelocitySolver {
+                a: a_sys,
+                inv_diag,
+                mg,
+                block,
+                ws3: CgWorkspace::new(if block { 3 * n2 } else { 1 }),
+                ws1: CgWorkspace::new(if block { 1 } else { n2 }),
+            },
+            b,
+            bt,
+            pmass,
+            volume,
+            mp,
+            lp,
+            work: Work {
+                u: vec![0.0; 3 * n2],
+                f: vec![0.0; 3 * n2],
+                rhs: vec![0.0; 3 * n2],
+                sol: vec![0.0; 3 * n2],
+                r: vec![0.0; n1],
+                g: vec![0.0; n1],
+                w: vec![0.0; n1],
+                sw: vec![0.0; n1],
+                t1: vec![0.0; n1],
+                t2: vec![0.0; n1],
+            },
+            mesh,
+            opts,
+            setup_seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Boundary (wall) P2 nodes, sorted; `u[c][n]` for these n is Dirichlet data in `solve`.
+    pub fn boundary_nodes(&self) -> &[usize] {
+        &self.boundary
+    }
+
+    pub fn mesh(&self) -> &Mesh {
+        &self.mesh
+    }
+
+    /// Seconds spent in [`Stokes::new`].
+    pub fn setup_seconds(&self) -> f64 {
+        self.setup_seconds
+    }
+
+    pub fn options(&self) -> &StokesOptions {
+        &self.opts
+    }
+
+    /// y = M x with the consistent scalar P2 mass matrix (no boundary conditions); the caller
+    /// builds alpha M u_old with it.
+    pub fn mass_apply(&self, x: &[f64], y: &mut [f64]) {
+        self.mass.matvec(x, y);
+    }
+
+    /// Load vector `int f(x) . phi_i dx` of a vector function, by the conical Gauss rule with 5
+    /// points per direction (exact for polynomial f of degree <= 5 times P2).
+    pub fn load_vector(&self, f: &(dyn Fn([f64; 3]) -> [f64; 3] + Sync)) -> [Vec<f64>; 3] {
+        load_vector(&self.mesh, f)
+    }
+
+    /// Solve. On entry `u` holds the initial guess in the interior and the Dirichlet data at
+    /// the boundary nodes (kept), `p` the initial pressure guess (P1); `f` the load vectors
+    /// (length n2 each: `int f . phi_i` plus whatever the caller adds, e.g. alpha M u_old).
+    /// On return `p` has zero mean.
+    pub fn solve(
+        &mut self,
+        f: &[Vec<f64>; 3],
+        u: &mut [Vec<f64>; 3],
+        p: &mut [f64],
+    ) -> Result<StokesInfo, StokesError> {
+        let t0 = Instant::now();
+        let (n1, n2) = (self.n1, self.n2);
+        assert_eq!(
+            p.len(),
+            n1,
+            "Stokes::solve: p must have mesh.n_p1() entries"
+        );
+        for c in 0..3 {
+            assert_eq!(
+                f[c].len(),
+                n2,
+                "Stokes::solve: f[{c}] must have n_p2 entries"
+            );
+            assert_eq!(
+                u[c].len(),
+                n2,
+                "Stokes::solve: u[{c}] must have n_p2 entries"
+            );
+        }
+        let bad = |what: &str, c: usize, v: &[f64]| -> Result<(), StokesError> {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(err(
+                    StokesPhase::Input,
+                    0,
+                    f64::NAN,
+                    format!("{what}[{c}][{i}] = {} is not finite", v[i]),
+                ));
+            }
+            Ok(())
+        };
+        for c in 0..3 {
+            bad("f", c, &f[c])?;
+            bad("u", c, &u[c])?;
+        }
+        bad("p", 0, p)?;
+        for c in 0..3 {
+            self.work.u[c * n2..(c + 1) * n2].copy_from_slice(&u[c]);
+            self.work.f[c * n2..(c + 1) * n2].copy_from_slice(&f[c]);
+        }
+        let rtol = self.opts.rtol;
+        let mut inner = 0usize;
+        let mut outer = 0usize;
+
+        // Velocity of the initial pressure, then the yardstick E and the residual r = B u.
+        let inner_rtol = self.opts.inner_rtol;
+        let final_rtol = inner_rtol.min(1e-2 * rtol);
+        inner += self.momentum_solve(p, 0, inner_rtol)?.0;
+        let mut scale = self.energy_scale();
+        if scale == 0.0 {
+            // F = 0 and g = 0: u = 0, p = 0.
+            p.fill(0.0);
+            for c in &mut *u {
+                c.fill(0.0);
+            }
+            return Ok(StokesInfo {
+                outer_iterations: 0,
+                inner_iterations: inner,
+                residual: 0.0,
+                seconds: t0.elapsed().as_secs_f64(),
+                divergence: 0.0,
+                boundary_flux: 0.0,
+                momentum_residual: 0.0,
+                restarts: 0,
+            });
+        }
+        self.divergence_residual();
+        let mut gamma = self.precondition(0)?;
+        self.work.w.copy_from_slice(&self.work.g);
+        let mut restarts = 0usize;
+        let max_restarts = 10;
+        let mut momentum;
+        let (residual, flux) = loop {
+            if !gamma.is_finite() {
+                return Err(err(
+                    StokesPhase::OuterCg,
+                    outer,
+                    f64::NAN,
+                    "the preconditioned residual is not finite".into(),
+                ));
+            }
+            if gamma.sqrt() <= rtol * scale {
+                // Recursion says converged: re-solve the momentum equation from p and check the
+                // true divergence residual with the current yardstick.
+                let (it, left) = self.momentum_solve(p, outer, final_rtol)?;
+                inner += it;
+                momentum = left;
+                scale = self.energy_scale();
+                let flux = self.divergence_residual();
+                gamma = self.precondition(outer)?;
+                let rel = gamma.max(0.0).sqrt() / scale;
+                if rel <= rtol {
+                    break (rel, flux);
+                }
+                if restarts >= max_restarts {
+                    return Err(err(
+                        StokesPhase::OuterCg,
+                        outer,
+                        rel,
+                        format!(
+                            "the true residual stays above rtol = {rtol:.1e} after {restarts} restarts \
+                             (inner_rtol = {:.1e} too loose?)",
+                            self.opts.inner_rtol
+                        ),
+                    ));
+                }
+                restarts += 1;
+                self.work.w.copy_from_slice(&self.work.g);
+                continue;
+            }
+            if outer >= self.opts.max_outer {
+                return Err(err(
+                    StokesPhase::OuterCg,
+                    outer,
+                    gamma.sqrt() / scale,
+                    format!(
+                        "no convergence in max_outer = {} iterations",
+                        self.opts.max_outer
+                    ),
+                ));
+            }
+            outer += 1;
+            // u_bar = A^{-1} B^T w (zero on the walls), S w = B u_bar.
+            {
+                let Work { rhs, sol, w, .. } = &mut self.work;
+                for c in 0..3 {
+                    self.bt[c].matvec(w, &mut rhs[c * n2..(c + 1) * n2]);
+                    for &i in &self.boundary {
+                        rhs[c * n2 + i] = 0.0;
+                    }
+                }
+                sol.fill(0.0);
+                let params = CgParams {
+                    rtol: self.opts.inner_rtol,
+                    atol: 0.0,
+                    max_iter: self.opts.max_inner,
+                };
+                let info = self
+                    .velocity
+                    .solve(rhs, sol, &params)
+                    .map_err(|e| inner_err(e, outer))?;
+                inner += info.iterations;
+            }
+            {
+                let Work { sol, sw, t1, .. } = &mut self.work;
+                sw.fill(0.0);
+                for c in 0..3 {
+                    self.b[c].matvec(&sol[c * n2..(c + 1) * n2], t1);
+                    sw.iter_mut().zip(t1.iter()).for_each(|(s, t)| *s += t);
+                }
+                let mean = sw.iter().sum::<f64>() / self.volume;
+                sw.iter_mut()
+                    .zip(&self.pmass)
+                    .for_each(|(s, m)| *s -= mean * m);
+            }
+            let Work {
+                u: uu,
+                sol,
+                r,
+                w,
+                sw,
+                ..
+            } = &mut self.work;
+            let den = par_dot(w, sw);
+            if !(den > 0.0 && den.is_finite()) {
+                return Err(err(
+                    StokesPhase::OuterCg,
+                    outer,
+                    gamma.sqrt() / scale,
+                    format!("w . S w = {den:e}: breakdown (S or C not positive definite, or NaN)"),
+                ));
+            }
+            let rho = gamma / den;
+            p.iter_mut()
+                .zip(w.iter())
+                .for_each(|(pi, wi)| *pi += rho * wi);
+            r.iter_mut()
+                .zip(sw.iter())
+                .for_each(|(ri, si)| *ri -= rho * si);
+            uu.par_iter_mut()
+                .zip(sol.par_iter())
+                .for_each(|(ui, si)| *ui -= rho * si);
+            let gamma_new = self.precondition(outer)?;
+            let beta = gamma_new / gamma;
+            gamma = gamma_new;
+            let Work { g, w, .. } = &mut self.work;
+            w.iter_mut()
+                .zip(g.iter())
+                .for_each(|(wi, gi)| *wi = gi + beta * *wi);
+        };
+
+        // Zero mean pressure, output, and the divergence of the final velocity (r holds B u).
+        let mean = par_dot(&self.pmass, p) / self.volume;
+        p.iter_mut().for_each(|x| *x -= mean);
+        for c in 0..3 {
+            u[c].copy_from_slice(&self.work.u[c * n2..(c + 1) * n2]);
+        }
+        let divergence = self.relative_divergence();
+        Ok(StokesInfo {
+            outer_iterations: outer,
+            inner_iterations: inner,
+            residual,
+            seconds: t0.elapsed().as_secs_f64(),
+            divergence,
+            boundary_flux: flux,
+            momentum_residual: momentum,
+            restarts,
+        })
+    }
+
+    /// `u += A^{-1} (F - A u - B^T p)` on the free nodes (the walls keep their data). The
+    /// inner tolerance is relative to the size of the terms of the balance, so a converged
+    /// state costs no iteration. Returns the inner iterations and the relative momentum
+    /// residual left (Euclidean, relative to the same sum of term sizes).
+    fn momentum_solve(
+        &mut self,
+        p: &[f64],
+        outer: usize,
+        tol: f64,
+    ) -> Result<(usize, f64), StokesError> {
+        let n2 = self.n2;
+        let Work { u, f, rhs, sol, .. } = &mut self.work;
+        Block3(&self.a_raw).apply(u, rhs);
+        let (mut nf, mut na, mut nb) = (0.0, 0.0, 0.0);
+        for c in 0..3 {
+            let s = &mut sol[c * n2..(c + 1) * n2];
+            self.bt[c].matvec(p, s);
+            for &i in &self.boundary {
+                rhs[c * n2 + i] = 0.0;
+                s[i] = 0.0;
+            }
+        }
+        for (k, (ri, si)) in rhs.iter_mut().zip(sol.iter()).enumerate() {
+            nf += f[k] * f[k];
+            na += *ri * *ri;
+            nb += si * si;
+            *ri = f[k] - *ri - si;
+        }
+        for c in 0..3 {
+            for &i in &self.boundary {
+                nf -= f[c * n2 + i] * f[c * n2 + i];
+                rhs[c * n2 + i] = 0.0;
+            }
+        }
+        let nf = nf.max(0.0);
+        let balance = nf.sqrt() + na.sqrt() + nb.sqrt();
+        let rnorm = par_dot(rhs, rhs).sqrt();
+        sol.fill(0.0);
+        let params = CgParams {
+            rtol: tol,
+            atol: tol * balance,
+            max_iter: self.opts.max_inner,
+        };
+        let info = self
+            .velocity
+            .solve(rhs, sol, &params)
+            .map_err(|e| inner_err(e, outer))?;
+        u.par_iter_mut()
+            .zip(sol.par_iter())
+            .for_each(|(ui, si)| *ui += si);
+        let left = if balance > 0.0 {
+            info.residual * rnorm / balance
+        } else {
+            0.0
+        };
+        Ok((info.iterations, left))
+    }
+
+    #[cfg(test)]
+    fn is_fixed(&self, i: usize) -> bool {
+        self.boundary.binary_search(&i).is_ok()
+    }
+
+    /// `E = (u . A u + F_free . D^{-1} F_free)^(1/2)` (W^(1/2)).
+    fn energy_scale(&mut self) -> f64 {
+        let n2 = self.n2;
+        let Work { u, f, rhs, .. } = &mut self.work;
+        Block3(&self.a_raw).apply(u, rhs);
+        let e = par_dot(u, rhs);
+        let d = &self.velocity.inv_diag;
+        let mut s = 0.0;
+        for c in 0..3 {
+            let fc = &f[c * n2..(c + 1) * n2];
+            s += fc.iter().zip(d).map(|(x, di)| x * x * di).sum::<f64>();
+        }
+        for c in 0..3 {
+            for &i in &self.boundary {
+                let x = f[c * n2 + i];
+                s -= x * x * d[i];
+            }
+        }
+        (e.max(0.0) + s.max(0.0)).sqrt()
+    }
+
+    /// `r = B u` with its component along `m` removed; returns the net boundary outflow
+    /// `int div u = -sum r` before the removal.
+    fn divergence_residual(&mut self) -> f64 {
+        let n2 = self.n2;
+        let Work { u, r, t1, .. } = &mut self.work;
+        r.fill(0.0);
+        for c in 0..3 {
+            self.b[c].matvec(&u[c * n2..(c + 1) * n2], t1);
+            r.iter_mut().zip(t1.iter()).for_each(|(a, b)| *a += b);
+        }
+        let total: f64 = r.iter().sum();
+        let mean = total / self.volume;
+        r.iter_mut()
+            .zip(&self.pmass)
+            .for_each(|(a, m)| *a -= mean * m);
+        -total
+    }
+
+    /// `g = C r = nu M_p^{-1} r + alpha L_p^{-1} r` (L_p on mean-zero functions); returns r . g.
+    fn precondition(&mut self, outer: usize) -> Result<f64, StokesError> {
+        let Work { r, g, t1, t2, .. } = &mut self.work;
+        self.mp.apply(r, g);
+        t1.copy_from_slice(r);
+        t1[0] = 0.0;
+        self.lp.apply(t1, t2);
+        let mean = par_dot(&self.pmass, t2) / self.volume;
+        let (nu, alpha) = (self.nu, self.alpha);
+        g.iter_mut()
+            .zip(t2.iter())
+            .for_each(|(gi, ti)| *gi = nu * *gi + alpha * (ti - mean));
+        let gamma = par_dot(r, g);
+        if !gamma.is_finite() {
+            return Err(err(
+                StokesPhase::PressurePreconditioner,
+                outer,
+                f64::NAN,
+                "C r is not finite".into(),
+            ));
+        }
+        Ok(gamma)
+    }
+
+    /// `(r . M_p^{-1} r)^(1/2) / (u . K u)^(1/2)` for the current r = B u (mean removed).
+    fn relative_divergence(&mut self) -> f64 {
+        let Work {
+            u, r, rhs, sol, t1, ..
+        } = &mut self.work;
+        self.mp.apply(r, t1);
+        let num = par_dot(r, t1).max(0.0).sqrt();
+        if self.nu == 0.0 {
+            return num;
+        }
+        // u . K u = (u . A u - alpha u . M u) / nu.
+        Block3(&self.a_raw).apply(u, rhs);
+        Block3(&self.mass).apply(u, sol);
+        let uku = (par_dot(u, rhs) - self.alpha * par_dot(u, sol)) / self.nu;
+        if uku > 0.0 {
+            num / uku.sqrt()
+        } else {
+            num
+        }
+    }
+}
+
+fn inner_err(e: SolveError, outer: usize) -> StokesError {
+    let residual = match e {
+        SolveError::NoConvergence { residual, .. } => residual,
+        _ => f64::NAN,
+    };
+    err(StokesPhase::InnerVelocity, outer, residual, e.to_string())
+}
+
+/// Physical point of barycentric point `l` of tetrahedron geometry `g` in cell `c`.
+fn tet_point(mesh: &Mesh, c: [usize; 3], g: &fem::TetGeom, l: [f64; 4]) -> [f64; 3] {
+    let o = mesh.cell_origin(c);
+    let h = mesh.cell_widths(c);
+    let mut x = [0.0; 3];
+    for v in 0..4 {
+        for k in 0..3 {
+            x[k] += l[v] * (o[k] + g.corners[v][k] * h[k]);
+        }
+    }
+    x
+}
+
+/// `int f . phi_i` on a mesh (conical Gauss rule, 5 points per direction).
+pub fn load_vector(mesh: &Mesh, f: &(dyn Fn([f64; 3]) -> [f64; 3] + Sync)) -> [Vec<f64>; 3] {
+    let rule = fem::tet_rule_collapsed(5);
+    let cells: Vec<[[f64; 27]; 3]> = (0..mesh.n_cells())
+        .into_par_iter()
+        .map(|ci| {
+            let c = mesh.cell_coords(ci);
+            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+            let mut out = [[0.0; 27]; 3];
+            for t in 0..6 {
+                let g = fem::tet_geom(h, r, t);
+                let nodes = tet_block_nodes(r, t);
+                for &(l, w) in &rule {
+                    let fv = f(tet_point(mesh, c, &g, l));
+                    let phi = fem::p2_values(l);
+                    for a in 0..10 {
+                        for k in 0..3 {
+                            out[k][nodes[a]] += w * g.volume * fv[k] * phi[a];
+                        }
+                    }
+                }
+            }
+            out
+        })
+        .collect();
+    let mut load = [
+        vec![0.0; mesh.n_p2()],
+        vec![0.0; mesh.n_p2()],
+        vec![0.0; mesh.n_p2()],
+    ];
+    for (ci, cell) in cells.iter().enumerate() {
+        let c = mesh.cell_coords(ci);
+        for l in 0..27 {
+            let node = mesh.cell_node(c, l);
+            for k in 0..3 {
+                load[k][node] += cell[k][l];
+            }
+        }
+    }
+    load
+}
+
+/// L2 errors of a P2 velocity and a P1 pressure against exact fields, the exact pressure
+/// taken with its mean removed (the discrete one has zero mean): (velocity, pressure).
+pub fn l2_errors(
+    mesh: &Mesh,
+    u: &[Vec<f64>; 3],
+    p: &[f64],
+    u_exact: &(dyn Fn([f64; 3]) -> [f64; 3] + Sync),
+    p_exact: &(dyn Fn([f64; 3]) -> f64 + Sync),
+) -> (f64, f64) {
+    let rule = fem::tet_rule_collapsed(5);
+    let p1 = |node: usize| {
+        let q = mesh.p2_coords(node);
+        mesh.p1_index([q[0] / 2, q[1] / 2, q[2] / 2])
+    };
+    // Pass 0: mean of the exact pressure; pass 1: the errors.
+    let integrate = |pmean: f64| -> [f64; 3] {
+        (0..mesh.n_cells())
+            .into_par_iter()
+            .map(|ci| {
+                let c = mesh.cell_coords(ci);
+                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+                let mut s = [0.0; 3];
+                for t in 0..6 {
+                    let g = fem::tet_geom(h, r, t);
+                    let nodes = mesh.tet_nodes(c, t);
+                    for &(l, w) in &rule {
+                        let x = tet_point(mesh, c, &g, l);
+                        let wv = w * g.volume;
+                        let pe = p_exact(x);
+                        s[0] += wv * pe;
+                        let phi = fem::p2_values(l);
+                        let ue = u_exact(x);
+                        for k in 0..3 {
+                            let uh: f64 = (0..10).map(|a| phi[a] * u[k][nodes[a]]).sum();
+                            s[1] += wv * (uh - ue[k]).powi(2);
+                        }
+                        let ph: f64 = (0..4).map(|a| l[a] * p[p1(nodes[a])]).sum();
+                        s[2] += wv * (ph - (pe - pmean)).powi(2);
+                    }
+                }
+                s
+            })
+            .reduce(|| [0.0; 3], |a, b| [a[0] + b[0], a[1] + b[1], a[2] + b[2]])
+    };
+    let size = mesh.size();
+    let pmean = integrate(0.0)[0] / (size[0] * size[1] * size[2]);
+    let s = integrate(pmean);
+    (s[1].sqrt(), s[2].sqrt())
+}
+
+/// Dirichlet data and initial guess: the exact velocity at the wall nodes, zero inside.
+pub fn boundary_data(solver: &Stokes, g: &(dyn Fn([f64; 3]) -> [f64; 3] + Sync)) -> [Vec<f64>; 3] {
+    let mesh = solver.mesh();
+    let n2 = mesh.n_p2();
+    let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+    for &i in solver.boundary_nodes() {
+        let v = g(mesh.p2_point(i));
+        for k in 0..3 {
+            u[k][i] = v[k];
+        }
+    }
+    u
+}
+
+/// The manufactured solution: a sum of two divergence-free plane waves
+/// `u = sum_j (k_j x a_j) cos(k_j . x + theta_j)` (so `Laplace u = -sum |k_j|^2 ...`, a
+/// genuinely three-dimensional field that does not vanish on the walls) and
+/// `p = cos(2x) sin(3y + 1/2) + z^2`.
+pub struct Manufactured;
+
+impl Manufactured {
+    const WAVES: [([f64; 3], [f64; 3], f64); 2] = [
+        ([2.0, 3.0, 1.0], [0.0, 0.0, 1.0], 0.3),
+        ([-1.0, 2.0, 3.0], [1.0, 0.0, 0.0], 1.1),
+    ];
+
+    fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    }
+
+    /// (u, Laplace u).
+    pub fn velocity(x: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+        let mut u = [0.0; 3];
+        let mut lap = [0.0; 3];
+        for (k, a, th) in Self::WAVES {
+            let c = Self::cross(k, a);
+            let kk = k[0] * k[0] + k[1] * k[1] + k[2] * k[2];
+            let cs = (k[0] * x[0] + k[1] * x[1] + k[2] * x[2] + th).cos();
+            for i in 0..3 {
+                u[i] += c[i] * cs;
+                lap[i] -= kk * c[i] * cs;
+            }
+        }
+        (u, lap)
+    }
+
+    pub fn pressure(x: [f64; 3]) -> f64 {
+        (2.0 * x[0]).cos() * (3.0 * x[1] + 0.5).sin() + x[2] * x[2]
+    }
+
+    pub fn grad_pressure(x: [f64; 3]) -> [f64; 3] {
+        [
+            -2.0 * (2.0 * x[0]).sin() * (3.0 * x[1] + 0.5).sin(),
+            3.0 * (2.0 * x[0]).cos() * (3.0 * x[1] + 0.5).cos(),
+            2.0 * x[2],
+        ]
+    }
+
+    pub fn force(x: [f64; 3], alpha: f64, nu: f64) -> [f64; 3] {
+        let (u, lap) = Self::velocity(x);
+        let gp = Self::grad_pressure(x);
+        [
+            alpha * u[0] - nu * lap[0] + gp[0],
+            alpha * u[1] - nu * lap[1] + gp[1],
+            alpha * u[2] - nu * lap[2] + gp[2],
+        ]
+    }
+}
+
+/// One manufactured-solution run on the 1 x 0.5 x 1 box with `[2n, n, 2n]` cells:
+/// (h, velocity L2 error, pressure L2 error, info).
+pub fn manufactured(
+    n: usize,
+    alpha: f64,
+    nu: f64,
+) -> Result<(f64, f64, f64, StokesInfo), StokesError> {
+    let mesh = Mesh::uniform([1.0, 0.5, 1.0], [2 * n, n, 2 * n]);
+    let mut s = Stokes::new(&mesh, alpha, nu, StokesOptions::default())?;
+    let f = s.load_vector(&|x| Manufactured::force(x, alpha, nu));
+    let mut u = boundary_data(&s, &|x| Manufactured::velocity(x).0);
+    let mut p = vec![0.0; mesh.n_p1()];
+    let info = s.solve(&f, &mut u, &mut p)?;
+    let (eu, ep) = l2_errors(
+        &mesh,
+        &u,
+        &p,
+        &|x| Manufactured::velocity(x).0,
+        &Manufactured::pressure,
+    );
+    Ok((0.5 / n as f64, eu, ep, info))
+}
+
+/// An exact discrete solution imposed through its wall values: (max nodal velocity error /
+/// max |u|, max nodal pressure error / max |p - mean| (or absolute when p is constant), info).
+pub fn exact_flow(
+    mesh: &Mesh,
+    alpha: f64,
+    nu: f64,
+    u_exact: &(dyn Fn([f64; 3]) -> [f64; 3] + Sync),
+    p_exact: &(dyn Fn([f64; 3]) -> f64 + Sync),
+    f: &(dyn Fn([f64; 3]) -> [f64; 3] + Sync),
+    opts: StokesOptions,
+) -> Result<(f64, f64, StokesInfo), StokesError> {
+    let mut s = Stokes::new(mesh, alpha, nu, opts)?;
+    let load = s.load_vector(f);
+    let mut u = boundary_data(&s, u_exact);
+    let mut p = vec![0.0; mesh.n_p1()];
+    let info = s.solve(&load, &mut u, &mut p)?;
+    let (mut eu, mut umax) = (0.0f64, 0.0f64);
+    for n in 0..mesh.n_p2() {
+        let v = u_exact(mesh.p2_point(n));
+        for k in 0..3 {
+            eu = eu.max((u[k][n] - v[k]).abs());
+            umax = umax.max(v[k].abs());
+        }
+    }
+    // Exact pressure with the discrete mean (int p_h = 0) removed.
+    let d1 = mesh.p1_dims();
+    let pe: Vec<f64> = (0..mesh.n_p1())
+        .map(|i| {
+            let v = [i % d1[0], (i / d1[0]) % d1[1], i / (d1[0] * d1[1])];
+            p_exact(mesh.p2_point(mesh.p1_to_p2(v)))
+        })
+        .collect();
+    let mean = s.pmass.iter().zip(&pe).map(|(m, x)| m * x).sum::<f64>() / s.volume;
+    let (mut ep, mut pmax) = (0.0f64, 0.0f64);
+    for i in 0..pe.len() {
+        ep = ep.max((p[i] - (pe[i] - mean)).abs());
+        pmax = pmax.max((pe[i] - mean).abs());
+    }
+    Ok((eu / umax.max(f64::MIN_POSITIVE), ep / pmax.max(1.0), info))
+}
+
+/// A graded 1 x 0.5 x 1 mesh (lines snapped to off-grid targets, so cells differ in width).
+pub fn graded_test_mesh(n: usize) -> Mesh {
+    use crate::mesh::AxisLines;
+    Mesh::new([
+        AxisLines::graded(1.0, 2 * n, &[0.3], "x", 2.0, [true, false]).unwrap(),
+        AxisLines::snapped(0.5, n, &[0.21], "y").unwrap(),
+        AxisLines::graded(1.0, 2 * n, &[0.55], "z", 1.5, [false, true]).unwrap(),
+    ])
+}
+
+/// Plane Couette flow `u = (gamma (z - z0), 0, 0)`, p = 0, on `mesh`.
+pub fn couette(
+    mesh: &Mesh,
+    alpha: f64,
+    nu: f64,
+    opts: StokesOptions,
+) -> Result<(f64, f64, StokesInfo), StokesError> {
+    let (gamma, z0) = (2.0, 0.3);
+    let u = move |x: [f64; 3]| [gamma * (x[2] - z0), 0.0, 0.0];
+    exact_flow(
+        mesh,
+        alpha,
+        nu,
+        &u,
+        &|_| 0.0,
+        &move |x| {
+            let v = u(x);
+            [alpha * v[0], 0.0, 0.0]
+        },
+        opts,
+    )
+}
+
+/// Plane Poiseuille flow between z = 0 and z = Lz driven by `p = -G x`:
+/// `u = (G / (2 nu) z (Lz - z), 0, 0)` (plus `alpha u` in the load).
+pub fn poiseuille(
+    mesh: &Mesh,
+    alpha: f64,
+    nu: f64,
+    opts: StokesOptions,
+) -> Result<(f64, f64, StokesInfo), StokesError> {
+    let lz = mesh.size()[2];
+    let g = 3.0;
+    let u = move |x: [f64; 3]| [g / (2.0 * nu) * x[2] * (lz - x[2]), 0.0, 0.0];
+    exact_flow(
+        mesh,
+        alpha,
+        nu,
+        &u,
+        &move |x| -g * x[0],
+        &move |x| {
+            let v = u(x);
+            [alpha * v[0], 0.0, 0.0]
+        },
+        opts,
+    )
+}
+
+/// The Stokes verification cases for `depsim validate`: manufactured solution on three
+/// meshes (velocity L2 rate 3, pressure L2 rate 2, also mass-dominated), Couette and
+/// Poiseuille flows recovered to solver tolerance on a graded mesh.
+pub fn verification_cases() -> Vec<crate::verification::Check> {
+    use crate::verification::{rates, Check};
+    let mut out = Vec::new();
+    let ns = [2usize, 4, 8];
+    let h_f = 0.5 / ns[2] as f64;
+    for (tag, alpha) in [
+        ("alpha h^2/nu << 1", 1.0),
+        ("alpha h^2/nu = 10 on the finest", 10.0 / (h_f * h_f)),
+    ] {
+        let case = format!("Stokes manufactured (Taylor-Hood), {tag}");
+        let res: Result<Vec<_>, _> = ns.iter().map(|&n| manufactured(n, alpha, 1.0)).collect();
+        match res {
+            Ok(res) => {
+                let h: Vec<f64> = res.iter().map(|r| r.0).collect();
+                let eu: Vec<f64> = res.iter().map(|r| r.1).collect();
+                let ep: Vec<f64> = res.iter().map(|r| r.2).collect();
+                let (ru, rp) = (rates(&h, &eu), rates(&h, &ep));
+                for i in 0..ru.len() {
+                    let m = format!("n = {} -> {}", ns[i], ns[i + 1]);
+                    out.push(Check::in_range(
+                        &case,
+                        &format!("velocity L2 rate, {m}"),
+                        ru[i],
+                        3.0,
+                        2.7,
+                        3.5,
+                    ));
+                    // P1 pressure superconverges on these uniform meshes (measured 2.5 - 3.6).
+                    out.push(Check::in_range(
+                        &case,
+                        &format!("pressure L2 rate, {m}"),
+                        rp[i],
+                        2.0,
+                        1.8,
+                        4.0,
+                    ));
+                }
+            }
+            Err(e) => out.push(Check::at_most(
+                &case,
+                &e.to_string(),
+                f64::NAN,
+                0.0,
+                "solve",
+                1.0,
+                0.0,
+            )),
+        }
+    }
+    let mesh = graded_test_mesh(4);
+    for (name, run) in [
+        (
+            "Stokes plane Couette, graded mesh, rtol 1e-10",
+            couette as fn(&Mesh, f64, f64, StokesOptions) -> _,
+        ),
+        (
+            "Stokes plane Poiseuille, graded mesh, rtol 1e-10",
+            poiseuille,
+        ),
+    ] {
+        let opts = StokesOptions {
+            rtol: 1e-10,
+            ..Default::default()
+        };
+        match run(&mesh, 10.0 / (0.125f64 * 0.125), 1.0, opts) {
+            Ok((eu, ep, _)) => {
+                out.push(Check::at_most(
+                    name,
+                    "max nodal velocity error / max |u|",
+                    eu,
+                    0.0,
+                    "relative error",
+                    eu,
+                    1e-8,
+                ));
+                out.push(Check::at_most(
+                    name,
+                    "max nodal pressure error / max |p|",
+                    ep,
+                    0.0,
+                    "relative error",
+                    ep,
+                    1e-6,
+                ));
+            }
+            Err(e) => out.push(Check::at_most(
+                name,
+                &e.to_string(),
+                f64::NAN,
+                0.0,
+                "solve",
+                1.0,
+                0.0,
+            )),
+        }
+    }
+    out
+}
+
+/// Times the solver at `cells` on a 1 mm x 0.5 mm x 1 mm box with nu = 1e-3 Pa s and
+/// alpha = 10 nu / h^2 (h = 1 mm / cells[0]), rtol 1e-8: set-up, a cold solve (zero initial
+/// guess, smooth body force) and a warm re-solve after perturbing f by 1e-3.
+pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
+    use std::f64::consts::PI;
+    let size = [1e-3, 0.5e-3, 1e-3];
+    let mesh = Mesh::uniform(size, cells);
+    let nu = 1e-3;
+    let h = size[0] / cells[0] as f64;
+    let alpha = 10.0 * nu / (h * h);
+    let t = Instant::now();
+    let mut s = match Stokes::new(&mesh, alpha, nu, opts.clone()) {
+        Ok(s) => s,
+        Err(e) => return format!("set-up failed: {e}"),
+    };
+    let setup = t.elapsed().as_secs_f64();
+    let f0 = 1e3; // N/m^3
+    let force = move |x: [f64; 3]| {
+        let (a, b, c) = (
+            PI * x[0] / size[0],
+            PI * x[1] / size[1],
+            PI * x[2] / size[2],
+        );
+        [
+            f0 * a.sin() * b.cos() * c.sin(),
+            f0 * (2.0 * a).cos() * c.sin(),
+            f0 * (a + 0.5 * b).cos() * (2.0 * c).cos(),
+        ]
+    };
+    let load = s.load_vector(&force);
+    let n2 = mesh.n_p2();
+    let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+    let mut p = vec![0.0; mesh.n_p1()];
+    let cold = s.solve(&load, &mut u, &mut p);
+    let mut f2 = load.clone();
+    for c in &mut f2 {
+        for (i, x) in c.iter_mut().enumerate() {
+            *x *= 1.0 + 1e-3 * ((i as f64) * 0.37).sin();
+        }
+    }
+    let warm = s.solve(&f2, &mut u, &mut p);
+    let fmt = |r: &Result<StokesInfo, StokesError>| match r {
+        Ok(i) => format!(
+            "{:.3} s, {} outer / {} inner iterations, residual {:.2e}, divergence {:.2e}",
+            i.seconds, i.outer_iterations, i.inner_iterations, i.residual, i.divergence
+        ),
+        Err(e) => format!("failed: {e}"),
+    };
+    format!(
+        "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?}{}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {}",
+        cells[0],
+        cells[1],
+        cells[2],
+        3 * n2 + mesh.n_p1(),
+        opts.inner_preconditioner,
+        if opts.block_inner { " block" } else { " per component" },
+        rayon::current_num_threads(),
+        setup,
+        fmt(&cold),
+        fmt(&warm)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::verification::rates;
+
+    #[test]
+    fn divergence_matrix_annihilates_constants_and_matches_flux() {
+        // B^T 1 = 0 on interior rows; sum_k (B u)_k = -int div u for a linear field.
+        let mesh = graded_test_mesh(2);
+        let s = Stokes::new(&mesh, 1.0, 1.0, StokesOptions::default()).unwrap();
+        let ones = vec![1.0; mesh.n_p1()];
+        let mut y = vec![0.0; mesh.n_p2()];
+        for c in 0..3 {
+            s.bt[c].matvec(&ones, &mut y);
+            for (i, v) in y.iter().enumerate() {
+                if !s.is_fixed(i) {
+                    assert!(v.abs() < 1e-13, "B^T 1 at {i}: {v}");
+                }
+            }
+        }
+        let u: Vec<f64> = (0..mesh.n_p2())
+            .map(|i| 2.0 * mesh.p2_point(i)[0])
+            .collect();
+        let mut r = vec![0.0; mesh.n_p1()];
+        s.b[0].matvec(&u, &mut r);
+        let total: f64 = r.iter().sum();
+        assert!((total + 2.0 * 0.5).abs() < 1e-12, "{total}");
+        assert!((s.volume - 0.5).abs() < 1e-13);
+    }
+
+    #[test]
+    fn manufactured_solution_converges_at_rates_3_and_2() {
+        let ns = [2usize, 4, 8];
+        let h_f = 0.5 / 8.0;
+        for alpha in [1.0, 10.0 / (h_f * h_f)] {
+            let res: Vec<_> = ns
+                .iter()
+                .map(|&n| manufactured(n, alpha, 1.0).unwrap())
+                .collect();
+            let h: Vec<f64> = res.iter().map(|r| r.0).collect();
+            let eu: Vec<f64> = res.iter().map(|r| r.1).collect();
+            let ep: Vec<f64> = res.iter().map(|r| r.2).collect();
+            let (ru, rp) = (rates(&h, &eu), rates(&h, &ep));
+            for (i, r) in res.iter().enumerate() {
+                println!(
+                    "alpha {alpha:.3e} n {}: |u-u_h| {:.4e} |p-p_h| {:.4e} outer {} inner {} div {:.2e}",
+                    ns[i], r.1, r.2, r.3.outer_iterations, r.3.inner_iterations, r.3.divergence
+                );
+            }
+            println!("alpha {alpha:.3e}: velocity rates {ru:?} pressure rates {rp:?}");
+            assert!(ru.iter().all(|&r| r > 2.7), "velocity rates {ru:?}");
+            assert!(rp.iter().all(|&r| r > 1.8), "pressure rates {rp:?}");
+        }
+    }
+
+    #[test]
+    fn couette_and_poiseuille_are_exact_on_a_graded_mesh() {
+        // P2 holds the velocities and P1 the pressures: the discrete solution is exact and
+        // the nodal errors are the solver's. The energy criterion weighs the pressure by the
+        // force scale (alpha u dominates when alpha h^2/nu >> 1), so at rtol = 1e-8 the
+        // Poiseuille pressure is good to ~2e-5 only; rtol = 1e-10 gives ~100x less.
+        let mesh = graded_test_mesh(3);
+        for rtol in [1e-8, 1e-10] {
+            let (tu, tp) = (100.0 * rtol, 1e4 * rtol);
+            for alpha in [0.0, 1000.0] {
+                let opts = || StokesOptions {
+                    rtol,
+                    ..Default::default()
+                };
+                let (eu, ep, info) = couette(&mesh, alpha, 1.0, opts()).unwrap();
+                println!("rtol {rtol:.0e} Couette alpha {alpha}: velocity {eu:.2e} pressure {ep:.2e} {info:?}");
+                assert!(eu < tu && ep < tp);
+                let (eu, ep, info) = poiseuille(&mesh, alpha, 1.0, opts()).unwrap();
+                println!("rtol {rtol:.0e} Poiseuille alpha {alpha}: velocity {eu:.2e} pressure {ep:.2e} {info:?}");
+                assert!(eu < tu && ep < tp);
+            }
+        }
+    }
+
+    fn setup(n: usize, opts: StokesOptions) -> (Stokes, [Vec<f64>; 3], [Vec<f64>; 3], Vec<f64>) {
+        let mesh = Mesh::uniform([1.0, 0.5, 1.0], [2 * n, n, 2 * n]);
+        let h = 0.5 / n as f64;
+        let alpha = 10.0 / (h * h);
+        let s = Stokes::new(&mesh, alpha, 1.0, opts).unwrap();
+        let f = s.load_vector(&|x| Manufactured::force(x, alpha, 1.0));
+        let u = boundary_data(&s, &|x| Manufactured::velocity(x).0);
+        let p = vec![0.0; mesh.n_p1()];
+        (s, f, u, p)
+    }
+
+    #[test]
+    fn warm_start_from_the_solution_takes_at_most_one_outer_iteration() {
+        let (mut s, f, mut u, mut p) = setup(4, StokesOptions::default());
+        let first = s.solve(&f, &mut u, &mut p).unwrap();
+        let second = s.solve(&f, &mut u, &mut p).unwrap();
+        println!("cold {first:?}\nwarm {second:?}");
+        assert!(first.outer_iterations > 3);
+        assert!(second.outer_iterations <= 1, "{second:?}");
+        assert!(second.residual <= 1e-8);
+    }
+
+    #[test]
+    fn divergence_at_the_solution_is_below_the_outer_tolerance() {
+        for rtol in [1e-6, 1e-8, 1e-10] {
+            let opts = StokesOptions {
+                rtol,
+                ..Default::default()
+            };
+            let (mut s, f, mut u, mut p) = setup(4, opts);
+            let info = s.solve(&f, &mut u, &mut p).unwrap();
+            println!("rtol {rtol:.0e}: {info:?}");
+            assert!(info.residual <= rtol);
+            assert!(info.divergence <= 10.0 * rtol, "{info:?}");
+        }
+    }
+
+    #[test]
+    fn loose_inner_solves_are_caught_by_the_true_residual_check() {
+        // With inner_rtol above rtol the recursively updated velocity drifts from
+        // A^{-1}(F - B^T p) (Uzawa/CG loses orthogonality); the final re-solve exposes it and
+        // CG restarts. The result must be as accurate as with tight inner solves.
+        let (mut s, f, mut u0, mut p0) = setup(4, StokesOptions::default());
+        let tight = s.solve(&f, &mut u0, &mut p0).unwrap();
+        println!("inner 1e-10: {tight:?}");
+        for inner_rtol in [1e-3, 1e-4, 1e-6, 1e-8] {
+            let opts = StokesOptions {
+                inner_rtol,
+                ..Default::default()
+            };
+            let (mut s, f, mut u, mut p) = setup(4, opts);
+            let info = s.solve(&f, &mut u, &mut p).unwrap();
+            println!("inner {inner_rtol:.0e}: {info:?}");
+            assert!(info.residual <= 1e-8 && info.momentum_residual <= 1e-10);
+            if inner_rtol >= 1e-4 {
+                assert!(info.restarts > 0, "{info:?}");
+            }
+            let du = (0..3)
+                .flat_map(|c| u[c].iter().zip(&u0[c]).map(|(a, b)| (a - b).abs()))
+                .fold(0.0, f64::max);
+            assert!(du < 1e-6, "du {du:e}");
+        }
+    }
+
+    #[test]
+    fn non_finite_input_is_an_error_not_a_panic() {
+        let (mut s, f, mut u, mut p) = setup(2, StokesOptions::default());
+        let mut bad = f.clone();
+        bad[1][7] = f64::NAN;
+        let e = s.solve(&bad, &mut u, &mut p).unwrap_err();
+        assert_eq!(e.phase, StokesPhase::Input);
+        assert!(e.to_string().contains("f[1][7]"), "{e}");
+        p[3] = f64::INFINITY;
+        let e = s.solve(&f, &mut u, &mut p).unwrap_err();
+        assert_eq!(e.phase, StokesPhase::Input);
+        let mesh = Mesh::uniform([1.0; 3], [2; 3]);
+        let e = Stokes::new(&mesh, f64::NAN, 1.0, StokesOptions::default())
+            .err()
+            .unwrap();
+        assert_eq!(e.phase, StokesPhase::Setup);
+    }
+
+    #[test]
+    fn inner_variants_agree() {
+        let mut sols = Vec::new();
+        for (pre, block) in [
+            (InnerPreconditioner::Jacobi, true),
+            (InnerPreconditioner::Jacobi, false),
+            (InnerPreconditioner::Multigrid, true),
+        ] {
+            let opts = StokesOptions {
+                inner_preconditioner: pre,
+                block_inner: block,
+                ..Default::default()
+            };
+            let (mut s, f, mut u, mut p) = setup(4, opts);
+            let info = s.solve(&f, &mut u, &mut p).unwrap();
+            println!("{pre:?} block {block}: {info:?}");
+            sols.push((u, p));
+        }
+        for (u, p) in &sols[1..] {
+            let du = (0..3)
+                .flat_map(|c| u[c].iter().zip(&sols[0].0[c]).map(|(a, b)| (a - b).abs()))
+                .fold(0.0, f64::max);
+            let dp = p
+                .iter()
+                .zip(&sols[0].1)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(du < 1e-6 && dp < 1e-4, "du {du:e} dp {dp:e}");
+        }
+    }
+
+    /// `cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn bench_stokes_32x16x32() {
+        for (pre, block) in [
+            (InnerPreconditioner::Jacobi, true),
+            (InnerPreconditioner::Jacobi, false),
+            (InnerPreconditioner::Multigrid, true),
+        ] {
+            let opts = StokesOptions {
+                inner_preconditioner: pre,
+                block_inner: block,
+                ..Default::default()
+            };
+            println!("{}", bench_cold([32, 16, 32], opts));
+        }
+    }
+}
