@@ -38,9 +38,24 @@
 //! velocity and residual drift when the inner solves are inexact: Uzawa/CG then loses
 //! orthogonality); if the true residual misses the tolerance, CG restarts from it.
 //!
-//! Measured choices (32x16x32 cells, 1 mm x 0.5 mm x 1 mm, alpha/(nu/h^2) = 10, 2 threads of
-//! the 2-core build machine, see [`bench_cold`] and the report in the commit history):
-//! the inner solve uses Jacobi-preconditioned block CG, see [`InnerPreconditioner`].
+//! Measured choices ([`bench_cold`]: 32x16x32 cells, 436,788 dofs, 1 mm x 0.5 mm x 1 mm,
+//! alpha h^2/nu = 10, rtol 1e-8, the solvers built side by side and their solves interleaved,
+//! fastest of three, on the shared 2-core build machine at load ~6, so absolute times are
+//! about twice those of a quiet machine; a single cold run at load ~3.5 took 3.4 s):
+//!
+//! | inner solve                          | cold solve | outer / inner it. | warm re-solve |
+//! |--------------------------------------|-----------:|------------------:|--------------:|
+//! | Jacobi, block of 3, inner_rtol 1e-6  |  7.6 s     | 20 / 440          |  5.3 s        |
+//! | Jacobi, block of 3, inner_rtol 1e-10 | 11.0 s     | 19 / 680          |  6.2 s        |
+//! | Jacobi, one component at a time, 1e-6| 11.9 s     | 22 / 1438         |  8.0 s        |
+//! | V-cycle (P2 -> P1 -> ...), block, 1e-6 | 9.6 s    | 19 / 82           |  5.8 s        |
+//!
+//! So the default is Jacobi block CG with inner_rtol 1e-6: 1.27x faster than the multigrid
+//! preconditioner (a V-cycle costs about as much as 6 Jacobi iterations and saves only about
+//! 5x in iterations at this mass-dominated ratio), 1.57x faster than three separate CGs (the
+//! fused matvec reads the matrix once for three vectors), 1.45x faster than inner 1e-10
+//! (one restart of the outer CG instead, see [`StokesInfo::restarts`]). Velocity solves are
+//! 85 % of the time, the pressure preconditioner (two Cholesky solves) 9 %.
 
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::fem::{self, CellMatrix, CellReference};
@@ -57,7 +72,10 @@ use std::time::Instant;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum InnerPreconditioner {
     /// Diagonal scaling. A is mass-dominated at the time steps of interest
-    /// (alpha h^2 / nu ~ 10), so D^{-1} A is well conditioned and the cheapest iteration wins.
+    /// (alpha h^2 / nu ~ 10), so D^{-1} A is well conditioned (about 22 iterations per
+    /// solve to 1e-6 at 32x16x32) and the cheapest iteration wins: 1.27x faster overall than
+    /// [`InnerPreconditioner::Multigrid`] there (module table). In the viscous regime
+    /// (alpha h^2/nu << 1) the iteration count grows like 1/h and the V-cycle is the choice.
     Jacobi,
     /// The Galerkin V-cycle of [`crate::linalg::multigrid`] on A (P2 -> P1 -> coarser P1).
     Multigrid,
@@ -71,7 +89,11 @@ pub struct StokesOptions {
     pub rtol: f64,
     pub max_outer: usize,
     /// Inner tolerance: search-direction solves `A u_bar = B^T w` to `inner_rtol * ||B^T w||`;
-    /// momentum solves to `inner_rtol` times the size of the terms of the momentum balance.
+    /// the first momentum solve to `inner_rtol` times the size of the terms of the momentum
+    /// balance, the final one to `min(inner_rtol, rtol / 100)` of it. Looser than rtol is
+    /// allowed and measured cheaper (1e-6: one outer restart, 1.45x faster than 1e-10):
+    /// the recursively updated velocity then drifts from `A^{-1}(F - B^T p)`, the final
+    /// momentum solve exposes it and the outer CG restarts from the true residual.
     pub inner_rtol: f64,
     pub max_inner: usize,
     pub inner_preconditioner: InnerPreconditioner,
@@ -85,7 +107,7 @@ impl Default for StokesOptions {
         StokesOptions {
             rtol: 1e-8,
             max_outer: 200,
-            inner_rtol: 1e-10,
+            inner_rtol: 1e-6,
             max_inner: 2000,
             inner_preconditioner: InnerPreconditioner::Jacobi,
             block_inner: true,
@@ -115,6 +137,9 @@ pub struct StokesInfo {
     /// Times the outer CG restarted from the true residual: the recursively updated velocity
     /// had drifted from `A^{-1}(F - B^T p)` (inexact inner solves).
     pub restarts: usize,
+    /// Of `seconds`: in the velocity solves, and in the pressure preconditioner.
+    pub inner_seconds: f64,
+    pub pressure_seconds: f64,
 }
 
 /// Where a solve failed.
@@ -393,8 +418,7 @@ struct DiagPre<'a>(&'a [f64]);
 impl Preconditioner for DiagPre<'_> {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let n = self.0.len();
-        for (c, (zc, rc)) in z.chunks_mut(n).zip(r.chunks(n)).enumerate() {
-            let _ = c;
+        for (zc, rc) in z.chunks_mut(n).zip(r.chunks(n)) {
             if rc.len() >= 20_000 && rayon::current_num_threads() > 1 {
                 zc.par_chunks_mut(4096)
                     .zip(rc.par_chunks(4096))
@@ -433,10 +457,24 @@ struct VelocitySolver {
     block: bool,
     ws3: CgWorkspace,
     ws1: CgWorkspace,
+    /// Wall time spent in `solve` since the counter was last reset.
+    seconds: f64,
 }
 
 impl VelocitySolver {
     fn solve(&mut self, b: &[f64], x: &mut [f64], params: &CgParams) -> Result<CgInfo, SolveError> {
+        let t = Instant::now();
+        let r = self.solve_untimed(b, x, params);
+        self.seconds += t.elapsed().as_secs_f64();
+        r
+    }
+
+    fn solve_untimed(
+        &mut self,
+        b: &[f64],
+        x: &mut [f64],
+        params: &CgParams,
+    ) -> Result<CgInfo, SolveError> {
         if self.block {
             let op = Block3(&self.a);
             match self.mg.as_mut() {
@@ -520,6 +558,7 @@ pub struct Stokes {
     lp: Multigrid,
     work: Work,
     setup_seconds: f64,
+    pressure_seconds: f64,
 }
 
 fn par_dot(a: &[f64], b: &[f64]) -> f64 {
@@ -622,7 +661,11 @@ impl Stokes {
             &mut dummy,
         );
         let diag = a_sys.diagonal();
-        if let Some((i, d)) = diag.iter().enumerate().find(|(_, d)| !(**d > 0.0)) {
+        if let Some((i, d)) = diag
+            .iter()
+            .enumerate()
+            .find(|(_, d)| d.is_nan() || **d <= 0.0)
+        {
             return Err(setup_err(format!("diagonal of A at node {i} is {d}")));
         }
         let inv_diag: Vec<f64> = diag.iter().map(|d| 1.0 / d).collect();
@@ -704,6 +747,7 @@ impl Stokes {
                 block,
                 ws3: CgWorkspace::new(if block { 3 * n2 } else { 1 }),
                 ws1: CgWorkspace::new(if block { 1 } else { n2 }),
+                seconds: 0.0,
             },
             b,
             bt,
@@ -726,6 +770,7 @@ impl Stokes {
             mesh,
             opts,
             setup_seconds: t0.elapsed().as_secs_f64(),
+            pressure_seconds: 0.0,
         })
     }
 
@@ -809,6 +854,8 @@ impl Stokes {
             self.work.f[c * n2..(c + 1) * n2].copy_from_slice(&f[c]);
         }
         let rtol = self.opts.rtol;
+        self.velocity.seconds = 0.0;
+        self.pressure_seconds = 0.0;
         let mut inner = 0usize;
         let mut outer = 0usize;
 
@@ -832,6 +879,8 @@ impl Stokes {
                 boundary_flux: 0.0,
                 momentum_residual: 0.0,
                 restarts: 0,
+                inner_seconds: self.velocity.seconds,
+                pressure_seconds: 0.0,
             });
         }
         self.divergence_residual();
@@ -975,6 +1024,8 @@ impl Stokes {
             boundary_flux: flux,
             momentum_residual: momentum,
             restarts,
+            inner_seconds: self.velocity.seconds,
+            pressure_seconds: self.pressure_seconds,
         })
     }
 
@@ -1082,11 +1133,19 @@ impl Stokes {
 
     /// `g = C r = nu M_p^{-1} r + alpha L_p^{-1} r` (L_p on mean-zero functions); returns r . g.
     fn precondition(&mut self, outer: usize) -> Result<f64, StokesError> {
+        let t = Instant::now();
+        let r = self.precondition_untimed(outer);
+        self.pressure_seconds += t.elapsed().as_secs_f64();
+        r
+    }
+
+    fn precondition_untimed(&mut self, outer: usize) -> Result<f64, StokesError> {
         let Work { r, g, t1, t2, .. } = &mut self.work;
-        self.mp.apply(r, g);
         t1.copy_from_slice(r);
         t1[0] = 0.0;
-        self.lp.apply(t1, t2);
+        // The two Cholesky solves are sequential inside: run them side by side.
+        let (mp, lp) = (&mut self.mp, &mut self.lp);
+        rayon::join(|| mp.apply(r, g), || lp.apply(t1, t2));
         let mean = par_dot(&self.pmass, t2) / self.volume;
         let (nu, alpha) = (self.nu, self.alpha);
         g.iter_mut()
@@ -1538,20 +1597,25 @@ pub fn verification_cases() -> Vec<crate::verification::Check> {
 
 /// Times the solver at `cells` on a 1 mm x 0.5 mm x 1 mm box with nu = 1e-3 Pa s and
 /// alpha = 10 nu / h^2 (h = 1 mm / cells[0]), rtol 1e-8: set-up, a cold solve (zero initial
-/// guess, smooth body force) and a warm re-solve after perturbing f by 1e-3.
-pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
+/// guess, smooth body force of 1e3 N/m^3) and a warm re-solve after perturbing f by 1e-3,
+/// for each option set. The solvers are built side by side and their solves interleaved,
+/// three rounds, keeping the fastest of each (the build machine is shared, so timings of
+/// separate runs are not comparable). One line per option set.
+pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
     use std::f64::consts::PI;
     let size = [1e-3, 0.5e-3, 1e-3];
     let mesh = Mesh::uniform(size, cells);
     let nu = 1e-3;
     let h = size[0] / cells[0] as f64;
     let alpha = 10.0 * nu / (h * h);
-    let t = Instant::now();
-    let mut s = match Stokes::new(&mesh, alpha, nu, opts.clone()) {
-        Ok(s) => s,
-        Err(e) => return format!("set-up failed: {e}"),
-    };
-    let setup = t.elapsed().as_secs_f64();
+    let mut solvers = Vec::new();
+    for opts in configs {
+        let t = Instant::now();
+        match Stokes::new(&mesh, alpha, nu, opts.clone()) {
+            Ok(s) => solvers.push((s, t.elapsed().as_secs_f64())),
+            Err(e) => return format!("set-up failed: {e}"),
+        }
+    }
     let f0 = 1e3; // N/m^3
     let force = move |x: [f64; 3]| {
         let (a, b, c) = (
@@ -1565,38 +1629,63 @@ pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
             f0 * (a + 0.5 * b).cos() * (2.0 * c).cos(),
         ]
     };
-    let load = s.load_vector(&force);
+    let load = load_vector(&mesh, &force);
     let n2 = mesh.n_p2();
-    let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
-    let mut p = vec![0.0; mesh.n_p1()];
-    let cold = s.solve(&load, &mut u, &mut p);
     let mut f2 = load.clone();
     for c in &mut f2 {
         for (i, x) in c.iter_mut().enumerate() {
             *x *= 1.0 + 1e-3 * ((i as f64) * 0.37).sin();
         }
     }
-    let warm = s.solve(&f2, &mut u, &mut p);
-    let fmt = |r: &Result<StokesInfo, StokesError>| match r {
+    type Best = Option<Result<StokesInfo, StokesError>>;
+    let keep = |best: &mut Best, new: Result<StokesInfo, StokesError>| {
+        let better = match (&*best, &new) {
+            (None, _) => true,
+            (Some(Ok(b)), Ok(n)) => n.seconds < b.seconds,
+            (Some(Err(_)), _) => false,
+            (Some(Ok(_)), Err(_)) => true,
+        };
+        if better {
+            *best = Some(new);
+        }
+    };
+    let mut best: Vec<(Best, Best)> = (0..solvers.len()).map(|_| (None, None)).collect();
+    for _ in 0..3 {
+        for ((s, _), (cold, warm)) in solvers.iter_mut().zip(best.iter_mut()) {
+            let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+            let mut p = vec![0.0; mesh.n_p1()];
+            keep(cold, s.solve(&load, &mut u, &mut p));
+            keep(warm, s.solve(&f2, &mut u, &mut p));
+        }
+    }
+    let fmt = |r: &Best| {
+        match r.as_ref().unwrap() {
         Ok(i) => format!(
-            "{:.3} s, {} outer / {} inner iterations, residual {:.2e}, divergence {:.2e}",
-            i.seconds, i.outer_iterations, i.inner_iterations, i.residual, i.divergence
+            "{:.3} s (velocity solves {:.3} s, pressure preconditioner {:.3} s), {} outer / {} inner iterations, {} restarts, residual {:.2e}, divergence {:.2e}",
+            i.seconds, i.inner_seconds, i.pressure_seconds, i.outer_iterations, i.inner_iterations, i.restarts, i.residual, i.divergence
         ),
         Err(e) => format!("failed: {e}"),
+    }
     };
-    format!(
-        "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?}{}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {}",
-        cells[0],
-        cells[1],
-        cells[2],
-        3 * n2 + mesh.n_p1(),
-        opts.inner_preconditioner,
-        if opts.block_inner { " block" } else { " per component" },
-        rayon::current_num_threads(),
-        setup,
-        fmt(&cold),
-        fmt(&warm)
-    )
+    let mut out = String::new();
+    for ((s, setup), (cold, warm)) in solvers.iter().zip(&best) {
+        let o = s.options();
+        out += &format!(
+            "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?}{}, inner_rtol {:.0e}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {} (fastest of 3)\n",
+            cells[0],
+            cells[1],
+            cells[2],
+            3 * n2 + mesh.n_p1(),
+            o.inner_preconditioner,
+            if o.block_inner { " block" } else { " per component" },
+            o.inner_rtol,
+            rayon::current_num_threads(),
+            setup,
+            fmt(cold),
+            fmt(warm)
+        );
+    }
+    out
 }
 
 #[cfg(test)]
@@ -1678,7 +1767,10 @@ mod tests {
         }
     }
 
-    fn setup(n: usize, opts: StokesOptions) -> (Stokes, [Vec<f64>; 3], [Vec<f64>; 3], Vec<f64>) {
+    /// Solver, load, velocity (boundary data, zero inside) and pressure of the manufactured case.
+    type Case = (Stokes, [Vec<f64>; 3], [Vec<f64>; 3], Vec<f64>);
+
+    fn setup(n: usize, opts: StokesOptions) -> Case {
         let mesh = Mesh::uniform([1.0, 0.5, 1.0], [2 * n, n, 2 * n]);
         let h = 0.5 / n as f64;
         let alpha = 10.0 / (h * h);
@@ -1720,7 +1812,11 @@ mod tests {
         // With inner_rtol above rtol the recursively updated velocity drifts from
         // A^{-1}(F - B^T p) (Uzawa/CG loses orthogonality); the final re-solve exposes it and
         // CG restarts. The result must be as accurate as with tight inner solves.
-        let (mut s, f, mut u0, mut p0) = setup(4, StokesOptions::default());
+        let tight_opts = StokesOptions {
+            inner_rtol: 1e-10,
+            ..Default::default()
+        };
+        let (mut s, f, mut u0, mut p0) = setup(4, tight_opts);
         let tight = s.solve(&f, &mut u0, &mut p0).unwrap();
         println!("inner 1e-10: {tight:?}");
         for inner_rtol in [1e-3, 1e-4, 1e-6, 1e-8] {
@@ -1791,21 +1887,43 @@ mod tests {
         }
     }
 
-    /// `cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
+    #[test]
+    fn verification_cases_pass() {
+        let checks = verification_cases();
+        for c in &checks {
+            println!(
+                "{} | {} | {:.3e} | {} | {}",
+                c.case, c.quantity, c.computed, c.tolerance, c.pass
+            );
+        }
+        assert!(checks.len() >= 12);
+        assert!(checks.iter().all(|c| c.pass));
+    }
+
+    /// `STOKES_BENCH=jb6,mb6 cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
     #[test]
     #[ignore]
     fn bench_stokes_32x16x32() {
-        for (pre, block) in [
-            (InnerPreconditioner::Jacobi, true),
-            (InnerPreconditioner::Jacobi, false),
-            (InnerPreconditioner::Multigrid, true),
-        ] {
-            let opts = StokesOptions {
+        let which = std::env::var("STOKES_BENCH").unwrap_or_else(|_| "jb6,mb6".into());
+        let configs = [
+            ("jb10", InnerPreconditioner::Jacobi, true, 1e-10),
+            ("jb6", InnerPreconditioner::Jacobi, true, 1e-6),
+            ("jb4", InnerPreconditioner::Jacobi, true, 1e-4),
+            ("js10", InnerPreconditioner::Jacobi, false, 1e-10),
+            ("js6", InnerPreconditioner::Jacobi, false, 1e-6),
+            ("mb10", InnerPreconditioner::Multigrid, true, 1e-10),
+            ("mb6", InnerPreconditioner::Multigrid, true, 1e-6),
+        ];
+        let opts: Vec<StokesOptions> = configs
+            .iter()
+            .filter(|c| which.split(',').any(|w| w == c.0))
+            .map(|&(_, pre, block, inner_rtol)| StokesOptions {
                 inner_preconditioner: pre,
                 block_inner: block,
+                inner_rtol,
                 ..Default::default()
-            };
-            println!("{}", bench_cold([32, 16, 32], opts));
-        }
+            })
+            .collect();
+        print!("{}", bench_cold([32, 16, 32], &opts));
     }
 }
