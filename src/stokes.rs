@@ -34,14 +34,16 @@
 //! when the load is a pure gradient and the velocity vanishes). The yardstick depends on the
 //! data and the solution only, not on the initial guess, so a warm start from a converged
 //! solution takes no outer iteration. At the end the momentum equation is re-solved from the
-//! final pressure and the divergence recomputed from the result (the recursively updated
-//! velocity and residual drift when the inner solves are inexact: Uzawa/CG then loses
-//! orthogonality); if the true residual misses the tolerance, CG restarts from it.
+//! final pressure and the divergence recomputed from the result: with inexact inner solves
+//! the recursively updated velocity (`u -= rho u_bar`) still has `B u = r` exactly, but drifts
+//! from `A^{-1}(F - B^T p)` (Uzawa/CG loses orthogonality); if the re-solved velocity misses
+//! the tolerance, CG restarts from its true residual ([`StokesInfo::restarts`]).
 //!
 //! Measured choices ([`bench_cold`]: 32x16x32 cells, 436,788 dofs, 1 mm x 0.5 mm x 1 mm,
 //! alpha h^2/nu = 10, rtol 1e-8, the solvers built side by side and their solves interleaved,
-//! fastest of three, on the shared 2-core build machine at load ~6, so absolute times are
-//! about twice those of a quiet machine; a single cold run at load ~3.5 took 3.4 s):
+//! fastest of three, on the shared 2-core build machine while other jobs kept its load at
+//! ~6, so the absolute times are not those of a quiet machine: a single cold run of the
+//! first line at load ~3.5 took 3.4 s; at load 6, 1 and 2 threads gave 7.5 s and 8.0 s):
 //!
 //! | inner solve                          | cold solve | outer / inner it. | warm re-solve |
 //! |--------------------------------------|-----------:|------------------:|--------------:|
