@@ -1598,7 +1598,7 @@ pub fn verification_cases() -> Vec<crate::verification::Check> {
 }
 
 /// Times the solver at `cells` on a 1 mm x 0.5 mm x 1 mm box with nu = 1e-3 Pa s and
-/// alpha = 10 nu / h^2 (h = 1 mm / cells[0]), rtol 1e-8: set-up, a cold solve (zero initial
+/// alpha = 10 nu / h^2 (h = 1 mm / `cells[0]`), rtol 1e-8: set-up, a cold solve (zero initial
 /// guess, smooth body force of 1e3 N/m^3) and a warm re-solve after perturbing f by 1e-3,
 /// for each option set. The solvers are built side by side and their solves interleaved,
 /// three rounds, keeping the fastest of each (the build machine is shared, so timings of
