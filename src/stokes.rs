@@ -41,23 +41,26 @@
 //!
 //! Measured choices ([`bench_cold`]: 32x16x32 cells, 436,788 dofs, 1 mm x 0.5 mm x 1 mm,
 //! alpha h^2/nu = 10, rtol 1e-8, the solvers built side by side and their solves interleaved,
-//! fastest of three, on the shared 2-core build machine while other jobs kept its load at
-//! ~6, so the absolute times are not those of a quiet machine: a single cold run of the
-//! first line at load ~3.5 took 3.4 s; at load 6, 1 and 2 threads gave 7.5 s and 8.0 s):
+//! fastest of three, 2 threads, on the shared 2-core build machine while other jobs kept its
+//! load at 5-6, so the absolute times are not those of a quiet machine and thread scaling
+//! could not be measured: the first line with 1 thread took 6.2 s, with 2 threads 6.8 s; a
+//! single 2-thread cold run of an earlier version at load ~3.5 took 3.4 s):
 //!
-//! | inner solve                          | cold solve | outer / inner it. | warm re-solve |
-//! |--------------------------------------|-----------:|------------------:|--------------:|
-//! | Jacobi, block of 3, inner_rtol 1e-6  |  7.6 s     | 20 / 440          |  5.3 s        |
-//! | Jacobi, block of 3, inner_rtol 1e-10 | 11.0 s     | 19 / 680          |  6.2 s        |
-//! | Jacobi, one component at a time, 1e-6| 11.9 s     | 22 / 1438         |  8.0 s        |
-//! | V-cycle (P2 -> P1 -> ...), block, 1e-6 | 9.6 s    | 19 / 82           |  5.8 s        |
+//! | inner solve                            | cold solve | outer / inner it. | warm re-solve |
+//! |----------------------------------------|-----------:|------------------:|--------------:|
+//! | Jacobi, block of 3, inner_rtol 1e-6    |  6.2 s     | 22 / 496          |  2.8 s        |
+//! | Jacobi, one component at a time, 1e-6  |  8.8 s     | 22 / 1476         |  4.3 s        |
+//! | V-cycle (P2 -> P1 -> ...), block, 1e-6 |  8.4 s     | 19 / 84           |  4.8 s        |
 //!
-//! So the default is Jacobi block CG with inner_rtol 1e-6: 1.27x faster than the multigrid
-//! preconditioner (a V-cycle costs about as much as 6 Jacobi iterations and saves only about
-//! 5x in iterations at this mass-dominated ratio), 1.57x faster than three separate CGs (the
-//! fused matvec reads the matrix once for three vectors), 1.45x faster than inner 1e-10
-//! (one restart of the outer CG instead, see [`StokesInfo::restarts`]). Velocity solves are
-//! 85 % of the time, the pressure preconditioner (two Cholesky solves) 9 %.
+//! So the default is Jacobi block CG with inner_rtol 1e-6: 1.37x faster than the multigrid
+//! preconditioner (a V-cycle costs about as much as 8 Jacobi iterations and saves only about
+//! 6x in iterations at this mass-dominated ratio) and 1.43x faster than three separate CGs
+//! (the fused matvec reads the matrix once for three vectors). In an earlier interleaved run
+//! inner_rtol 1e-10 took 1.45x longer than 1e-6 (19 / 680 iterations against 20 / 440): the
+//! looser inner solves cost at most one restart of the outer CG ([`StokesInfo::restarts`]).
+//! Velocity solves are 87 % of the time, the pressure preconditioner (two Cholesky solves
+//! side by side) 8 %. An f32 copy of the matrix for the search-direction solves was tried
+//! and gave no measurable gain (10.7 against 10.8 ms per block iteration), so it is not kept.
 
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::fem::{self, CellMatrix, CellReference};
@@ -75,7 +78,7 @@ use std::time::Instant;
 pub enum InnerPreconditioner {
     /// Diagonal scaling. A is mass-dominated at the time steps of interest
     /// (alpha h^2 / nu ~ 10), so D^{-1} A is well conditioned (about 22 iterations per
-    /// solve to 1e-6 at 32x16x32) and the cheapest iteration wins: 1.27x faster overall than
+    /// solve to 1e-6 at 32x16x32) and the cheapest iteration wins: 1.37x faster overall than
     /// [`InnerPreconditioner::Multigrid`] there (module table). In the viscous regime
     /// (alpha h^2/nu << 1) the iteration count grows like 1/h and the V-cycle is the choice.
     Jacobi,
@@ -91,9 +94,9 @@ pub struct StokesOptions {
     pub rtol: f64,
     pub max_outer: usize,
     /// Inner tolerance: search-direction solves `A u_bar = B^T w` to `inner_rtol * ||B^T w||`;
-    /// the first momentum solve to `inner_rtol` times the size of the terms of the momentum
-    /// balance, the final one to `min(inner_rtol, rtol / 100)` of it. Looser than rtol is
-    /// allowed and measured cheaper (1e-6: one outer restart, 1.45x faster than 1e-10):
+    /// the first and the final momentum solve to `min(inner_rtol, rtol / 100)` times the size
+    /// of the terms of the momentum balance. Looser than rtol is
+    /// allowed and measured cheaper (1e-6: at most one outer restart, 1.45x faster than 1e-10):
     /// the recursively updated velocity then drifts from `A^{-1}(F - B^T p)`, the final
     /// momentum solve exposes it and the outer CG restarts from the true residual.
     pub inner_rtol: f64,
@@ -864,7 +867,9 @@ impl Stokes {
         // Velocity of the initial pressure, then the yardstick E and the residual r = B u.
         let inner_rtol = self.opts.inner_rtol;
         let final_rtol = inner_rtol.min(1e-2 * rtol);
-        inner += self.momentum_solve(p, 0, inner_rtol)?.0;
+        // Tight from the start: an inexact u here would be "corrected" through the pressure
+        // by the outer CG and then undone by the final re-solve (a restart).
+        inner += self.momentum_solve(p, 0, final_rtol)?.0;
         let mut scale = self.energy_scale();
         if scale == 0.0 {
             // F = 0 and g = 0: u = 0, p = 0.
