@@ -34,13 +34,33 @@
 //! when the load is a pure gradient and the velocity vanishes). The yardstick depends on the
 //! data and the solution only, not on the initial guess, so a warm start from a converged
 //! solution takes no outer iteration. At the end the momentum equation is re-solved from the
-//! final pressure and the divergence recomputed from the result (the recursively updated
-//! velocity and residual drift when the inner solves are inexact: Uzawa/CG then loses
-//! orthogonality); if the true residual misses the tolerance, CG restarts from it.
+//! final pressure and the divergence recomputed from the result: with inexact inner solves
+//! the recursively updated velocity (`u -= rho u_bar`) still has `B u = r` exactly, but drifts
+//! from `A^{-1}(F - B^T p)` (Uzawa/CG loses orthogonality); if the re-solved velocity misses
+//! the tolerance, CG restarts from its true residual ([`StokesInfo::restarts`]).
 //!
-//! Measured choices (32x16x32 cells, 1 mm x 0.5 mm x 1 mm, alpha/(nu/h^2) = 10, 2 threads of
-//! the 2-core build machine, see [`bench_cold`] and the report in the commit history):
-//! the inner solve uses Jacobi-preconditioned block CG, see [`InnerPreconditioner`].
+//! Measured choices ([`bench_cold`]: 32x16x32 cells, 436,788 dofs, 1 mm x 0.5 mm x 1 mm,
+//! alpha h^2/nu = 10, rtol 1e-8, the solvers built side by side and their solves interleaved,
+//! fastest of three, 2 threads, on the shared 2-core build machine while other jobs kept its
+//! load at 5-6, so the absolute times are not those of a quiet machine and thread scaling
+//! could not be measured: the first line with 1 thread took 6.2 s, with 2 threads 6.8 s; a
+//! single 2-thread cold run of an earlier version at load ~3.5 took 3.4 s):
+//!
+//! | inner solve                            | cold solve | outer / inner it. | warm re-solve |
+//! |----------------------------------------|-----------:|------------------:|--------------:|
+//! | Jacobi, block of 3, inner_rtol 1e-6    |  6.2 s     | 22 / 496          |  2.8 s        |
+//! | Jacobi, one component at a time, 1e-6  |  8.8 s     | 22 / 1476         |  4.3 s        |
+//! | V-cycle (P2 -> P1 -> ...), block, 1e-6 |  8.4 s     | 19 / 84           |  4.8 s        |
+//!
+//! So the default is Jacobi block CG with inner_rtol 1e-6: 1.37x faster than the multigrid
+//! preconditioner (a V-cycle costs about as much as 8 Jacobi iterations and saves only about
+//! 6x in iterations at this mass-dominated ratio) and 1.43x faster than three separate CGs
+//! (the fused matvec reads the matrix once for three vectors). In an earlier interleaved run
+//! inner_rtol 1e-10 took 1.45x longer than 1e-6 (19 / 680 iterations against 20 / 440): the
+//! looser inner solves cost at most one restart of the outer CG ([`StokesInfo::restarts`]).
+//! Velocity solves are 87 % of the time, the pressure preconditioner (two Cholesky solves
+//! side by side) 8 %. An f32 copy of the matrix for the search-direction solves was tried
+//! and gave no measurable gain (10.7 against 10.8 ms per block iteration), so it is not kept.
 
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::fem::{self, CellMatrix, CellReference};
@@ -58,7 +78,10 @@ use std::time::Instant;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum InnerPreconditioner {
     /// Diagonal scaling. A is mass-dominated at the time steps of interest
-    /// (alpha h^2 / nu ~ 10), so D^{-1} A is well conditioned and the cheapest iteration wins.
+    /// (alpha h^2 / nu ~ 10), so D^{-1} A is well conditioned (about 22 iterations per
+    /// solve to 1e-6 at 32x16x32) and the cheapest iteration wins: 1.37x faster overall than
+    /// [`InnerPreconditioner::Multigrid`] there (module table). In the viscous regime
+    /// (alpha h^2/nu << 1) the iteration count grows like 1/h and the V-cycle is the choice.
     Jacobi,
     /// The Galerkin V-cycle of [`crate::linalg::multigrid`] on A (P2 -> P1 -> coarser P1).
     Multigrid,
@@ -72,7 +95,11 @@ pub struct StokesOptions {
     pub rtol: f64,
     pub max_outer: usize,
     /// Inner tolerance: search-direction solves `A u_bar = B^T w` to `inner_rtol * ||B^T w||`;
-    /// momentum solves to `inner_rtol` times the size of the terms of the momentum balance.
+    /// the first and the final momentum solve to `min(inner_rtol, rtol / 100)` times the size
+    /// of the terms of the momentum balance. Looser than rtol is
+    /// allowed and measured cheaper (1e-6: at most one outer restart, 1.45x faster than 1e-10):
+    /// the recursively updated velocity then drifts from `A^{-1}(F - B^T p)`, the final
+    /// momentum solve exposes it and the outer CG restarts from the true residual.
     pub inner_rtol: f64,
     pub max_inner: usize,
     pub inner_preconditioner: InnerPreconditioner,
@@ -410,8 +437,7 @@ struct DiagPre<'a>(&'a [f64]);
 impl Preconditioner for DiagPre<'_> {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let n = self.0.len();
-        for (c, (zc, rc)) in z.chunks_mut(n).zip(r.chunks(n)).enumerate() {
-            let _ = c;
+        for (zc, rc) in z.chunks_mut(n).zip(r.chunks(n)) {
             if rc.len() >= 20_000 && rayon::current_num_threads() > 1 {
                 zc.par_chunks_mut(4096)
                     .zip(rc.par_chunks(4096))
@@ -670,7 +696,11 @@ impl Stokes {
             &mut dummy,
         );
         let diag = a_sys.diagonal();
-        if let Some((i, d)) = diag.iter().enumerate().find(|(_, d)| !(**d > 0.0)) {
+        if let Some((i, d)) = diag
+            .iter()
+            .enumerate()
+            .find(|(_, d)| d.is_nan() || **d <= 0.0)
+        {
             return Err(setup_err(format!("diagonal of A at node {i} is {d}")));
         }
         let inv_diag: Vec<f64> = diag.iter().map(|d| 1.0 / d).collect();
@@ -891,7 +921,9 @@ impl Stokes {
         // Velocity of the initial pressure, then the yardstick E and the residual r = B u.
         let inner_rtol = self.opts.inner_rtol;
         let final_rtol = inner_rtol.min(1e-2 * rtol);
-        inner += self.momentum_solve(p, 0, inner_rtol)?.0;
+        // Tight from the start: an inexact u here would be "corrected" through the pressure
+        // by the outer CG and then undone by the final re-solve (a restart).
+        inner += self.momentum_solve(p, 0, final_rtol)?.0;
         let mut scale = self.energy_scale();
         if scale == 0.0 {
             // F = 0 and g = 0: u = 0, p = 0.
@@ -1631,21 +1663,26 @@ pub fn verification_cases() -> Vec<crate::verification::Check> {
 }
 
 /// Times the solver at `cells` on a 1 mm x 0.5 mm x 1 mm box with nu = 1e-3 Pa s and
-/// alpha = 10 nu / h^2 (h = 1 mm / cells[0]), rtol 1e-8: set-up, a cold solve (zero initial
-/// guess, smooth body force) and a warm re-solve after perturbing f by 1e-3.
-pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
+/// alpha = 10 nu / h^2 (h = 1 mm / `cells[0]`), rtol 1e-8: set-up, a cold solve (zero initial
+/// guess, smooth body force of 1e3 N/m^3) and a warm re-solve after perturbing f by 1e-3,
+/// for each option set. The solvers are built side by side and their solves interleaved,
+/// three rounds, keeping the fastest of each (the build machine is shared, so timings of
+/// separate runs are not comparable). One line per option set.
+pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
     use std::f64::consts::PI;
     let size = [1e-3, 0.5e-3, 1e-3];
     let mesh = Mesh::uniform(size, cells);
     let nu = 1e-3;
     let h = size[0] / cells[0] as f64;
     let alpha = 10.0 * nu / (h * h);
-    let t = Instant::now();
-    let mut s = match Stokes::new(&mesh, alpha, nu, opts.clone()) {
-        Ok(s) => s,
-        Err(e) => return format!("set-up failed: {e}"),
-    };
-    let setup = t.elapsed().as_secs_f64();
+    let mut solvers = Vec::new();
+    for opts in configs {
+        let t = Instant::now();
+        match Stokes::new(&mesh, alpha, nu, opts.clone()) {
+            Ok(s) => solvers.push((s, t.elapsed().as_secs_f64())),
+            Err(e) => return format!("set-up failed: {e}"),
+        }
+    }
     let f0 = 1e3; // N/m^3
     let force = move |x: [f64; 3]| {
         let (a, b, c) = (
@@ -1659,7 +1696,7 @@ pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
             f0 * (a + 0.5 * b).cos() * (2.0 * c).cos(),
         ]
     };
-    let load = s.load_vector(&force);
+    let load = load_vector(&mesh, &force);
     let n2 = mesh.n_p2();
     let mut f2 = load.clone();
     for c in &mut f2 {
@@ -1667,11 +1704,8 @@ pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
             *x *= 1.0 + 1e-3 * ((i as f64) * 0.37).sin();
         }
     }
-    // The build machine is shared: repeat and keep the fastest of three.
-    let mut cold: Option<Result<StokesInfo, StokesError>> = None;
-    let mut warm: Option<Result<StokesInfo, StokesError>> = None;
-    let keep = |best: &mut Option<Result<StokesInfo, StokesError>>,
-                new: Result<StokesInfo, StokesError>| {
+    type Best = Option<Result<StokesInfo, StokesError>>;
+    let keep = |best: &mut Best, new: Result<StokesInfo, StokesError>| {
         let better = match (&*best, &new) {
             (None, _) => true,
             (Some(Ok(b)), Ok(n)) => n.seconds < b.seconds,
@@ -1682,15 +1716,17 @@ pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
             *best = Some(new);
         }
     };
+    let mut best: Vec<(Best, Best)> = (0..solvers.len()).map(|_| (None, None)).collect();
     for _ in 0..3 {
-        let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
-        let mut p = vec![0.0; mesh.n_p1()];
-        keep(&mut cold, s.solve(&load, &mut u, &mut p));
-        keep(&mut warm, s.solve(&f2, &mut u, &mut p));
+        for ((s, _), (cold, warm)) in solvers.iter_mut().zip(best.iter_mut()) {
+            let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+            let mut p = vec![0.0; mesh.n_p1()];
+            keep(cold, s.solve(&load, &mut u, &mut p));
+            keep(warm, s.solve(&f2, &mut u, &mut p));
+        }
     }
-    let (cold, warm) = (cold.unwrap(), warm.unwrap());
-    let fmt = |r: &Result<StokesInfo, StokesError>| {
-        match r {
+    let fmt = |r: &Best| {
+        match r.as_ref().unwrap() {
         Ok(i) => format!(
             "{:.3} s (velocity solves {:.3} s, pressure preconditioner {:.3} s), {} outer / {} inner iterations, {} restarts, residual {:.2e}, divergence {:.2e}",
             i.seconds, i.inner_seconds, i.pressure_seconds, i.outer_iterations, i.inner_iterations, i.restarts, i.residual, i.divergence
@@ -1698,19 +1734,25 @@ pub fn bench_cold(cells: [usize; 3], opts: StokesOptions) -> String {
         Err(e) => format!("failed: {e}"),
     }
     };
-    format!(
-        "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?}{}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {} (fastest of 3)",
-        cells[0],
-        cells[1],
-        cells[2],
-        3 * n2 + mesh.n_p1(),
-        opts.inner_preconditioner,
-        if opts.block_inner { " block" } else { " per component" },
-        rayon::current_num_threads(),
-        setup,
-        fmt(&cold),
-        fmt(&warm)
-    )
+    let mut out = String::new();
+    for ((s, setup), (cold, warm)) in solvers.iter().zip(&best) {
+        let o = s.options();
+        out += &format!(
+            "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?}{}, inner_rtol {:.0e}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {} (fastest of 3)\n",
+            cells[0],
+            cells[1],
+            cells[2],
+            3 * n2 + mesh.n_p1(),
+            o.inner_preconditioner,
+            if o.block_inner { " block" } else { " per component" },
+            o.inner_rtol,
+            rayon::current_num_threads(),
+            setup,
+            fmt(cold),
+            fmt(warm)
+        );
+    }
+    out
 }
 
 #[cfg(test)]
@@ -1792,7 +1834,10 @@ mod tests {
         }
     }
 
-    fn setup(n: usize, opts: StokesOptions) -> (Stokes, [Vec<f64>; 3], [Vec<f64>; 3], Vec<f64>) {
+    /// Solver, load, velocity (boundary data, zero inside) and pressure of the manufactured case.
+    type Case = (Stokes, [Vec<f64>; 3], [Vec<f64>; 3], Vec<f64>);
+
+    fn setup(n: usize, opts: StokesOptions) -> Case {
         let mesh = Mesh::uniform([1.0, 0.5, 1.0], [2 * n, n, 2 * n]);
         let h = 0.5 / n as f64;
         let alpha = 10.0 / (h * h);
@@ -1834,7 +1879,11 @@ mod tests {
         // With inner_rtol above rtol the recursively updated velocity drifts from
         // A^{-1}(F - B^T p) (Uzawa/CG loses orthogonality); the final re-solve exposes it and
         // CG restarts. The result must be as accurate as with tight inner solves.
-        let (mut s, f, mut u0, mut p0) = setup(4, StokesOptions::default());
+        let tight_opts = StokesOptions {
+            inner_rtol: 1e-10,
+            ..Default::default()
+        };
+        let (mut s, f, mut u0, mut p0) = setup(4, tight_opts);
         let tight = s.solve(&f, &mut u0, &mut p0).unwrap();
         println!("inner 1e-10: {tight:?}");
         for inner_rtol in [1e-3, 1e-4, 1e-6, 1e-8] {
@@ -1905,11 +1954,24 @@ mod tests {
         }
     }
 
-    /// `cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
+    #[test]
+    fn verification_cases_pass() {
+        let checks = verification_cases();
+        for c in &checks {
+            println!(
+                "{} | {} | {:.3e} | {} | {}",
+                c.case, c.quantity, c.computed, c.tolerance, c.pass
+            );
+        }
+        assert!(checks.len() >= 12);
+        assert!(checks.iter().all(|c| c.pass));
+    }
+
+    /// `STOKES_BENCH=jb6,mb6 cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
     #[test]
     #[ignore]
     fn bench_stokes_32x16x32() {
-        let which = std::env::var("STOKES_BENCH").unwrap_or_else(|_| "all".into());
+        let which = std::env::var("STOKES_BENCH").unwrap_or_else(|_| "jb6,mb6".into());
         let configs = [
             ("jb10", InnerPreconditioner::Jacobi, true, 1e-10),
             ("jb6", InnerPreconditioner::Jacobi, true, 1e-6),
@@ -1919,20 +1981,16 @@ mod tests {
             ("mb10", InnerPreconditioner::Multigrid, true, 1e-10),
             ("mb6", InnerPreconditioner::Multigrid, true, 1e-6),
         ];
-        for (tag, pre, block, inner_rtol) in configs {
-            if which != "all" && !which.split(',').any(|w| w == tag) {
-                continue;
-            }
-            let opts = StokesOptions {
+        let opts: Vec<StokesOptions> = configs
+            .iter()
+            .filter(|c| which.split(',').any(|w| w == c.0))
+            .map(|&(_, pre, block, inner_rtol)| StokesOptions {
                 inner_preconditioner: pre,
                 block_inner: block,
                 inner_rtol,
                 ..Default::default()
-            };
-            println!(
-                "[{tag}] inner_rtol {inner_rtol:.0e}: {}",
-                bench_cold([32, 16, 32], opts)
-            );
-        }
+            })
+            .collect();
+        print!("{}", bench_cold([32, 16, 32], &opts));
     }
 }
