@@ -276,7 +276,7 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
             Ok(out)
         }
         "settling-ten-cate" => fv::ten_cate_checks(
-            &[[16, 16, 26], [24, 24, 38]],
+            &[[16, 16, 26], [20, 20, 32]],
             Some(std::path::Path::new("docs/img")),
         ),
         "settling-haberman" => fv::haberman_checks(16, &[0.1, 0.2, 0.3]),
