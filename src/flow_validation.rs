@@ -15,6 +15,12 @@ use std::f64::consts::PI;
 use std::path::Path;
 use std::time::Instant;
 
+/// A prescribed far-field velocity `f(x, params)`.
+type FarField = fn([f64; 3], &[f64]) -> [f64; 3];
+
+/// Settling velocity against time: (t, w) pairs.
+type Curve2 = Vec<(f64, f64)>;
+
 /// A sphere in a box: what to simulate.
 struct SphereCase {
     size: [f64; 3],
@@ -29,7 +35,7 @@ struct SphereCase {
     /// (force, torque) per particle.
     applied: Vec<([f64; 3], [f64; 3])>,
     /// Velocity prescribed on the walls (and as the initial field), if not at rest.
-    far_field: Option<fn([f64; 3], &[f64]) -> [f64; 3]>,
+    far_field: Option<FarField>,
     far_params: Vec<f64>,
 }
 
@@ -324,7 +330,7 @@ pub fn ten_cate(
     cells: [usize; 3],
     dt: f64,
     t_end: f64,
-) -> Result<(f64, Vec<(f64, f64)>, f64), String> {
+) -> Result<(f64, Curve2, f64), String> {
     let (rho, mu) = match case {
         "E1" => (970.0, 0.373),
         "E2" => (965.0, 0.212),
@@ -498,78 +504,4 @@ pub fn haberman_checks(cells: usize, ratios: &[f64]) -> Result<Vec<Check>, Strin
         ));
     }
     Ok(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn show(checks: &[Check]) {
-        for c in checks {
-            println!(
-                "{} | {} | {:.5e} vs {:.5e} | err {:.3e} {} {}",
-                c.case,
-                c.quantity,
-                c.computed,
-                c.reference,
-                c.error,
-                c.tolerance,
-                if c.pass { "pass" } else { "FAIL" }
-            );
-        }
-    }
-
-    #[test]
-    #[ignore]
-    fn probe_couette() {
-        show(&couette_spin(12, 0.2).unwrap());
-    }
-
-    #[test]
-    #[ignore]
-    fn probe_torque() {
-        for f in [0.5, 0.1] {
-            show(&torque_rotation(12, 0.2, f).unwrap());
-        }
-    }
-
-    #[test]
-    #[ignore]
-    fn probe_momentum() {
-        show(&momentum_checks().unwrap());
-    }
-}
-
-#[cfg(test)]
-mod probe_kappa {
-    use super::*;
-
-    #[test]
-    #[ignore]
-    fn probe_kappa_iterations() {
-        let l = 1e-3;
-        let (rho, eta) = (1000.0, 1e-3);
-        let cells = 12;
-        let h = l / cells as f64;
-        let dt = 0.5 * rho * h * h / eta;
-        let a = 0.2 * l;
-        let w_stokes = 0.05 * eta / (rho * a * a);
-        let torque = w_stokes * 8.0 * PI * eta * a.powi(3);
-        for kappa in [0.0, 30.0, 100.0, 1000.0] {
-            let mesh = Mesh::uniform([l; 3], [cells; 3]);
-            let mut params = FlowParams::new(rho, eta, dt);
-            params.rigid_penalty = kappa;
-            let mut flow = FlowSolver::new(mesh, params).unwrap();
-            let mut bodies = vec![RigidBody::new([0.5 * l; 3], a, rho)];
-            let t = Instant::now();
-            let mut its = Vec::new();
-            for _ in 0..30 {
-                let r = flow
-                    .step(&mut bodies, &[([0.0; 3], [0.0, torque, 0.0])])
-                    .unwrap();
-                its.push((r.stokes.outer_iterations, r.stokes.inner_iterations));
-            }
-            println!("kappa {kappa}: omega/stokes {:.4} after 30 steps, {:.2} s/step, (outer, inner) first {:?} last {:?}", bodies[0].omega[1] / w_stokes, t.elapsed().as_secs_f64() / 30.0, its[0], its[29]);
-        }
-    }
 }

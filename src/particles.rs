@@ -50,6 +50,9 @@ use std::fmt;
 /// Spacing of the surface collocation points, in smallest P2 node spacings.
 pub const SURFACE_SPACING: f64 = 1.25;
 
+/// Force and torque on one particle (N, N m).
+pub type Wrench = ([f64; 3], [f64; 3]);
+
 /// A rigid sphere and its motion.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RigidBody {
@@ -417,7 +420,7 @@ impl Dlm {
         for it in 1..=p.max_iter {
             Self::apply_q(col, tmp, pv, q);
             let pq = dot(pv, q);
-            if !(pq > 0.0) {
+            if pq.is_nan() || pq <= 0.0 {
                 return Err(DlmError::Multiplier {
                     iterations: it,
                     residual: rr.sqrt() / bn,
@@ -1001,7 +1004,7 @@ fn cholesky_solve(a: &mut [f64], b: &mut [f64], n: usize) -> Result<Vec<f64>, Dl
         for k in 0..j {
             d -= a[j * n + k] * a[j * n + k];
         }
-        if !(d > 0.0) {
+        if d.is_nan() || d <= 0.0 {
             return Err(DlmError::RigidSystem { pivot: j, value: d });
         }
         let d = d.sqrt();

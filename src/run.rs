@@ -14,7 +14,7 @@ use crate::fem::Sphere;
 use crate::flow::{FlowParams, FlowSolver};
 use crate::forces::{ElectricForces, ForceParticle, MstOptions};
 use crate::output::vtu::{write_pvd, write_vtu, PointData};
-use crate::particles::{norm, sub, RigidBody};
+use crate::particles::{norm, sub, RigidBody, Wrench};
 use crate::scenario::{ForceModel, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::fmt::Write as _;
@@ -50,12 +50,12 @@ enum Electric {
     None,
     /// Point dipole from the particle-free field (solved once).
     Pd {
-        es0: Electrostatics,
+        es0: Box<Electrostatics>,
     },
     /// Maxwell stress from the field with the particles, re-solved every step.
     Mst {
-        es: Electrostatics,
-        es0: Electrostatics,
+        es: Box<Electrostatics>,
+        es0: Box<Electrostatics>,
     },
 }
 
@@ -79,7 +79,7 @@ fn electric_forces(
     bodies: &[RigidBody],
     forces: &ElectricForces,
     times: &mut RunTimes,
-) -> Result<(Vec<([f64; 3], [f64; 3])>, usize), String> {
+) -> Result<(Vec<Wrench>, usize), String> {
     let n = bodies.len();
     let eps_c = sc.fluid.permittivity;
     let t0 = Instant::now();
@@ -130,7 +130,7 @@ fn pd_only(
     f0: &FieldSolution,
     eps_c: f64,
     forces: &ElectricForces,
-) -> Result<Vec<([f64; 3], [f64; 3])>, String> {
+) -> Result<Vec<Wrench>, String> {
     let r = forces
         .compute(fp, f0, f0, eps_c)
         .map_err(|e| format!("electric force: {e}"))?;
@@ -251,13 +251,16 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
             es0.solve(false)
                 .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
             if model == ForceModel::Pd {
-                Electric::Pd { es0 }
+                Electric::Pd { es0: Box::new(es0) }
             } else {
                 let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default())
                     .map_err(field_err)?;
                 es.solve(false)
                     .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
-                Electric::Mst { es, es0 }
+                Electric::Mst {
+                    es: Box::new(es),
+                    es0: Box::new(es0),
+                }
             }
         }
     };
