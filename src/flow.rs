@@ -516,4 +516,19 @@ mod tests {
         assert!(drift < 1e-6 * l, "drift {drift}");
         assert!(bodies[0].omega[0].abs() + bodies[0].omega[2].abs() < 1e-6 * gamma);
     }
+
+    #[test]
+    fn a_non_finite_force_stops_the_step_with_an_error_not_a_panic() {
+        let mesh = Mesh::uniform([1e-3; 3], [4; 3]);
+        let mut flow = FlowSolver::new(mesh, FlowParams::new(1000.0, 1e-3, 1e-3)).unwrap();
+        let mut bodies = vec![RigidBody::new([0.5e-3; 3], 0.3e-3, 1000.0)];
+        let e = flow
+            .step(&mut bodies, &[([f64::NAN, 0.0, 0.0], [0.0; 3])])
+            .unwrap_err();
+        let m = e.to_string();
+        assert!(
+            m.contains("phase") && (m.contains("not finite") || m.contains("NaN")),
+            "{m}"
+        );
+    }
 }
