@@ -18,6 +18,7 @@ pub mod forces;
 pub mod linalg;
 pub mod mesh;
 pub mod output;
+pub mod params;
 pub mod particles;
 pub mod reference2d;
 pub mod resources;

@@ -50,6 +50,19 @@ the files written so far stay complete and summary.json says \"failed\"."
         #[arg(long)]
         quiet: bool,
     },
+    /// The dimensionless groups of the paper (eqs. 24-25) for every particle: beta (Re K),
+    /// U*, Re, P1-P4, PE, L/a.
+    #[command(
+        after_help = "E0 = (largest voltage difference) / L with L = Lx; U* = 2 eps0 eps_c |beta| a^2 E0^2 / (3 eta L).\n\
+Examples:\n  depsim params scenarios/cage.toml\n  depsim params scenarios/side_wall.toml --json"
+    )]
+    Params {
+        /// Scenario file (TOML); without it the embedded default of `depsim run`.
+        scenario: Option<PathBuf>,
+        /// Print JSON on standard output.
+        #[arg(long)]
+        json: bool,
+    },
     /// Solve the electric potential with the particles at their initial positions; print
     /// probe values; write the fields (.vtu for ParaView) and mid-plane pictures (PNG).
     #[command(
@@ -174,6 +187,7 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Params { scenario, json } => depsim::params::run(scenario, json),
         Command::Run {
             scenario,
             out,

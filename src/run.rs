@@ -395,10 +395,15 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         .collect();
     let steps_done = flow.steps;
     let wall = t_start.elapsed().as_secs_f64();
+    let groups_json = {
+        let (e0, l, g) = crate::params::groups(&sc);
+        serde_json::json!({"E0": e0, "L": l, "particles": g})
+    };
     let summary = serde_json::json!({
         "status": if failure.is_some() { "failed" } else { "completed" },
         "failure": failure.as_ref().map(|(s, m)| serde_json::json!({"step": s, "time": flow.time, "message": m})),
         "scenario": sc,
+        "groups": groups_json,
         "steps": steps_done,
         "time": flow.time,
         "seconds": {"total": wall, "setup": setup, "per_step": if steps_done > 0 { (wall - setup) / steps_done as f64 } else { 0.0 }, "phases": times},
@@ -425,13 +430,17 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         times.dlm,
         times.output
     );
-    for p in &particles {
+    for (i, b) in bodies.iter().enumerate() {
+        let s0 = sc.particles[i].center;
         println!(
-            "particle {}: {:?} -> {:?} m, {}",
-            p["id"],
-            sc.particles[p["id"].as_u64().unwrap_or(0) as usize].center,
-            p["center"],
-            p["fate"].as_str().unwrap_or("")
+            "particle {i}: ({:.4e}, {:.4e}, {:.4e}) -> ({:.4e}, {:.4e}, {:.4e}) m, {}",
+            s0[0],
+            s0[1],
+            s0[2],
+            b.center[0],
+            b.center[1],
+            b.center[2],
+            particles[i]["fate"].as_str().unwrap_or("")
         );
     }
     println!(

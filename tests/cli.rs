@@ -185,6 +185,8 @@ fn every_command_has_help() {
         vec!["validate", "--help"],
         vec!["bench", "--help"],
         vec!["cm", "--help"],
+        vec!["run", "--help"],
+        vec!["params", "--help"],
     ] {
         let o = run(&c);
         assert!(o.status.success());
