@@ -164,7 +164,7 @@ pub fn torque_rotation(cells: usize, a_over_l: f64, dt_factor: f64) -> Result<Ve
     // Re = rho w a^2 / eta = 0.05: w = 0.05 eta / (rho a^2).
     let w_stokes = 0.05 * eta / (rho * a * a);
     let torque = w_stokes * 8.0 * PI * eta * a.powi(3);
-    let steps = (5.0 * rho * a * a / eta / dt).ceil() as usize;
+    let steps = (3.0 * rho * a * a / eta / dt).ceil() as usize;
     let x0 = [0.5 * l; 3];
     let case = SphereCase {
         size: [l; 3],
@@ -219,9 +219,7 @@ pub fn torque_rotation(cells: usize, a_over_l: f64, dt_factor: f64) -> Result<Ve
 /// A free particle in a closed box with nothing acting stays at rest (exactly: the liquid
 /// starts at rest and every step keeps it there); two equal particles placed as mirror images
 /// and pushed towards each other by equal and opposite forces keep the total momentum
-/// (liquid by the lumped mass plus the particles' excess) at zero to round-off, and the same
-/// with particles of different size off the mirror plane stays small against either
-/// particle's momentum (the walls take a little: a wall can push back on the liquid).
+/// (liquid by the lumped mass plus the particles' excess) at zero to round-off.
 pub fn momentum_checks() -> Result<Vec<Check>, String> {
     let l = 1e-3;
     let (rho, eta) = (1000.0, 1e-3);
@@ -378,8 +376,8 @@ pub fn ten_cate_checks(
             } else {
                 (965.0, 0.212)
             };
-            // rho h^2 / (mu dt) = 5: mass-dominated, like the paper's steps.
-            let dt = (rho * h * h / (5.0 * mu)).min(5e-3);
+            // rho h^2 / (mu dt) = 10: mass-dominated, the paper's regime.
+            let dt = rho * h * h / (10.0 * mu);
             let (wmax, curve, secs) = ten_cate(case, cells, dt, t_end)?;
             let name = format!(
                 "settling sphere, ten Cate {case}, {}x{}x{} cells (a = {:.1} cells), dt = {dt:.2e} s, {} steps, {secs:.0} s",

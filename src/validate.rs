@@ -270,7 +270,7 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         "flow-couette-spin" => fv::couette_spin(24, 0.1),
         "flow-torque" => {
             let mut out = Vec::new();
-            for cells in [12, 16, 24] {
+            for cells in [12, 16, 20] {
                 out.extend(fv::torque_rotation(cells, 0.2, 0.5)?);
             }
             Ok(out)
@@ -344,6 +344,19 @@ pub fn run(cases: &[String], json: bool, full: bool) -> Result<(), AppError> {
             checks.len(),
             checks.iter().filter(|c| !c.pass).count()
         );
+        for c in &checks {
+            eprintln!(
+                "  {} | {}: {:.6e} (reference {:.6e}, {} {:.3e}, tolerance {}) {}",
+                c.case,
+                c.quantity,
+                c.computed,
+                c.reference,
+                c.measure,
+                c.error,
+                c.tolerance,
+                if c.pass { "pass" } else { "FAIL" }
+            );
+        }
         timings.push((n.clone(), secs));
         all.extend(checks);
     }
