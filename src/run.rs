@@ -37,6 +37,9 @@ pub struct RunArgs {
 /// Seconds per phase of the whole run.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 pub struct RunTimes {
+    /// Largest |T_MST| / (|F_MST| a) seen (dimensionless; the torque is not applied, see
+    /// `electric_forces`).
+    pub spurious_torque: f64,
     pub potential: f64,
     pub forces: f64,
     pub stokes: f64,
@@ -115,8 +118,19 @@ fn electric_forces(
                 .compute(&fp, &field, &f0, eps_c)
                 .map_err(|e| format!("electric force: {e}"))?;
             times.forces += t1.elapsed().as_secs_f64();
+            // A concentric (homogeneous or shelled) sphere in a real field feels no electric
+            // torque: rotating it about its centre changes nothing, so the energy and the
+            // torque do not depend on the angle. What the surface rule gives is discretisation
+            // error (largest next to electrode edges on coarse meshes: 118 rad/s of spin on the
+            // default run's particle resting at an edge); it is reported, not applied.
+            for (f, b) in r.iter().zip(bodies) {
+                let fa = norm(f.force_mst) * b.radius;
+                if fa > 0.0 {
+                    times.spurious_torque = times.spurious_torque.max(norm(f.torque_mst) / fa);
+                }
+            }
             Ok((
-                r.iter().map(|f| (f.force_mst, f.torque_mst)).collect(),
+                r.iter().map(|f| (f.force_mst, [0.0; 3])).collect(),
                 info.iterations,
             ))
         }
@@ -408,6 +422,7 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         "time": flow.time,
         "seconds": {"total": wall, "setup": setup, "per_step": if steps_done > 0 { (wall - setup) / steps_done as f64 } else { 0.0 }, "phases": times},
         "iterations": iterations,
+        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": times.spurious_torque},
         "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": min_gap, "hard_contacts": hard_contacts},
         "particles": particles,
     });
