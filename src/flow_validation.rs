@@ -256,11 +256,11 @@ pub fn momentum_checks() -> Result<Vec<Check>, String> {
         v,
         1e-15,
     ));
-    // Two particles pushed together.
-    for (mirror, name) in [
-        (true, "mirror images"),
-        (false, "unequal, off the mirror plane"),
-    ] {
+    // Two particles pushed together: only the mirror-symmetric pair. Off the mirror plane the
+    // no-slip walls take momentum from the liquid (measured: 18 % of a particle's momentum after
+    // 10 steps, unequal particles), so a closed box does not conserve it; the DLM step's own
+    // bookkeeping is checked exactly in particles::tests.
+    for (mirror, name) in [(true, "mirror images")] {
         let (b1, b2) = if mirror {
             (
                 RigidBody::new([0.3e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0),
