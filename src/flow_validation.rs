@@ -260,18 +260,9 @@ pub fn momentum_checks() -> Result<Vec<Check>, String> {
     // no-slip walls take momentum from the liquid (measured: 18 % of a particle's momentum after
     // 10 steps, unequal particles), so a closed box does not conserve it; the DLM step's own
     // bookkeeping is checked exactly in particles::tests.
-    for (mirror, name) in [(true, "mirror images")] {
-        let (b1, b2) = if mirror {
-            (
-                RigidBody::new([0.3e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0),
-                RigidBody::new([0.7e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0),
-            )
-        } else {
-            (
-                RigidBody::new([0.3e-3, 0.45e-3, 0.55e-3], 0.12e-3, 1200.0),
-                RigidBody::new([0.72e-3, 0.5e-3, 0.45e-3], 0.09e-3, 1000.0),
-            )
-        };
+    {
+        let b1 = RigidBody::new([0.3e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0);
+        let b2 = RigidBody::new([0.7e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0);
         let f = 1e-9;
         let mass = crate::particles::lumped_mass(&Mesh::uniform([l; 3], [cells; 3]));
         let case = SphereCase {
@@ -306,9 +297,9 @@ pub fn momentum_checks() -> Result<Vec<Check>, String> {
             }
             worst = worst.max(norm(p) / scale);
         })?;
-        let tol = if mirror { 1e-10 } else { 0.05 };
+        let tol = 1e-10;
         out.push(Check::at_most(
-            &format!("two particles pushed together by +-F ({name}), 10 steps"),
+            "two particles pushed together by +-F (mirror images), 10 steps",
             "|total momentum| / max particle momentum",
             worst,
             0.0,
