@@ -297,13 +297,14 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
 pub fn table(checks: &[Check]) -> String {
     let mut s = String::from("| case | quantity | computed | reference | measure | error | tolerance | result |\n|---|---|---|---|---|---|---|---|\n");
     for c in checks {
+        let esc = |t: &str| t.replace('|', "\\|");
         s.push_str(&format!(
             "| {} | {} | {:.6e} | {:.6e} | {} | {:.3e} | {} | {} |\n",
-            c.case,
-            c.quantity,
+            esc(&c.case),
+            esc(&c.quantity),
             c.computed,
             c.reference,
-            c.measure,
+            esc(&c.measure),
             c.error,
             c.tolerance,
             if c.pass { "pass" } else { "FAIL" }
