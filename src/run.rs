@@ -458,6 +458,15 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
             particles[i]["fate"].as_str().unwrap_or("")
         );
     }
+    if !sc.electrodes.is_empty() {
+        let (e0, _, g) = crate::params::groups(&sc);
+        for p in &g {
+            println!(
+                "particle {}: beta = {:+.4}, U* = {:.3e} m/s, Re = {:.3e}, P1 = {:.3e}, P2 = {:.3e}, P3 = {:.3e}, P4 = {:.3e}, PE = {:.3e} (E0 = {:.3e} V/m)",
+                p.id, p.beta, p.u_star, p.re, p.p1, p.p2, p.p3, p.p4, p.pe, e0
+            );
+        }
+    }
     println!(
         "closest approach {:.3e} m (barrier range {:.3e} m), hard contacts {}; wrote {}",
         min_gap,
