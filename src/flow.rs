@@ -107,14 +107,6 @@ pub struct PhaseTimes {
     pub dlm: f64,
 }
 
-impl PhaseTimes {
-    pub fn add(&mut self, o: &PhaseTimes) {
-        self.stokes += o.stokes;
-        self.advection += o.advection;
-        self.dlm += o.dlm;
-    }
-}
-
 /// What one step did.
 #[derive(Clone, Debug)]
 pub struct StepReport {
@@ -263,11 +255,6 @@ impl FlowSolver {
         }
     }
 
-    /// The fluid velocity at a point (P2 interpolation); `None` outside the box.
-    pub fn velocity_at(&self, x: [f64; 3]) -> Option<[f64; 3]> {
-        interpolate(&self.mesh, &self.u, x)
-    }
-
     /// One Marchuk-Yanenko step. `applied[i]` = (force, torque) on particle i besides the
     /// hydrodynamic one and its weight (electric plus external; N, N m). The particles move.
     pub fn step(
@@ -414,12 +401,6 @@ impl FlowSolver {
             hard_contacts: hard,
             seconds,
         })
-    }
-
-    /// The applied (non-hydrodynamic) force of the last step on each particle, barrier and
-    /// excess weight included (N).
-    pub fn last_forces(&self) -> &[[f64; 3]] {
-        &self.force
     }
 }
 

@@ -261,11 +261,6 @@ impl Dlm {
         &self.mass
     }
 
-    /// Collocation points of the last step.
-    pub fn points(&self) -> &[[f64; 3]] {
-        &self.col.x
-    }
-
     /// Builds the collocation points of `bodies` where they are now (for [`Dlm::step_prepared`]
     /// and [`RigidOperator::new`]).
     pub fn prepare(
@@ -668,12 +663,6 @@ impl Dlm {
         }
         Ok(info)
     }
-
-    /// The multiplier of the last step (3 components x points, N per point): the force the
-    /// particles exert on the fluid at each collocation point.
-    pub fn multiplier(&self) -> &[f64] {
-        &self.lambda
-    }
 }
 
 /// The rigid-body constraint inside the Stokes step (1): a penalty on the non-rigid part of
@@ -955,11 +944,6 @@ impl RigidOperator {
                     self.kappa_alpha * self.weight[k] * self.w[j] * self.w[j];
             }
         }
-    }
-
-    /// The nodes the operator touches (for restoring a diagonal).
-    pub fn touched(&self) -> impl Iterator<Item = usize> + '_ {
-        self.nodes.iter().map(|&g| g as usize)
     }
 }
 

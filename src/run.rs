@@ -37,9 +37,6 @@ pub struct RunArgs {
 /// Seconds per phase of the whole run.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 pub struct RunTimes {
-    /// Largest |T_MST| / (|F_MST| a) seen (dimensionless; the torque is not applied, see
-    /// `electric_forces`).
-    pub spurious_torque: f64,
     pub potential: f64,
     pub forces: f64,
     pub stokes: f64,
@@ -82,6 +79,7 @@ fn electric_forces(
     bodies: &[RigidBody],
     forces: &ElectricForces,
     times: &mut RunTimes,
+    spurious_torque: &mut f64,
 ) -> Result<(Vec<Wrench>, usize), String> {
     let n = bodies.len();
     let eps_c = sc.fluid.permittivity;
@@ -126,7 +124,7 @@ fn electric_forces(
             for (f, b) in r.iter().zip(bodies) {
                 let fa = norm(f.force_mst) * b.radius;
                 if fa > 0.0 {
-                    times.spurious_torque = times.spurious_torque.max(norm(f.torque_mst) / fa);
+                    *spurious_torque = spurious_torque.max(norm(f.torque_mst) / fa);
                 }
             }
             Ok((
@@ -322,6 +320,8 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
 
     let mut csv = String::from("t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n");
     let mut times = RunTimes::default();
+    // Largest |T_MST| / (|F_MST| a) seen: the torque is not applied (see electric_forces).
+    let mut spurious_torque: f64 = 0.0;
     let mut iterations = Iterations::default();
     let mut pvd: Vec<(f64, String)> = Vec::new();
     let mut min_gap = f64::INFINITY;
@@ -341,14 +341,20 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
     let mut failure: Option<(usize, String)> = None;
     for step in 1..=n_steps {
-        let (mut applied, pot_it) =
-            match electric_forces(&mut electric, &sc, &bodies, &forces, &mut times) {
-                Ok(v) => v,
-                Err(e) => {
-                    failure = Some((step, e));
-                    break;
-                }
-            };
+        let (mut applied, pot_it) = match electric_forces(
+            &mut electric,
+            &sc,
+            &bodies,
+            &forces,
+            &mut times,
+            &mut spurious_torque,
+        ) {
+            Ok(v) => v,
+            Err(e) => {
+                failure = Some((step, e));
+                break;
+            }
+        };
         iterations.potential += pot_it;
         for (a, p) in applied.iter_mut().zip(&sc.particles) {
             for k in 0..3 {
@@ -422,7 +428,7 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         "time": flow.time,
         "seconds": {"total": wall, "setup": setup, "per_step": if steps_done > 0 { (wall - setup) / steps_done as f64 } else { 0.0 }, "phases": times},
         "iterations": iterations,
-        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": times.spurious_torque},
+        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": spurious_torque},
         "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": min_gap, "hard_contacts": hard_contacts},
         "particles": particles,
     });

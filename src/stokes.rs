@@ -474,6 +474,8 @@ struct VelocitySolver {
     inv_diag: Vec<f64>,
     /// The diagonal of `a` without the rigid-particle operator.
     base_diag: Vec<f64>,
+    /// Workspace of `set_rigid` (the diagonal with the rigid operator's part).
+    diag_work: Vec<f64>,
     /// The rigid-body constraint of the particles, added to `a` (see
     /// [`crate::particles::RigidOperator`]); with it the inner solve is the block Jacobi CG.
     rigid: Option<RigidOperator>,
@@ -779,6 +781,7 @@ impl Stokes {
                 a: a_sys,
                 inv_diag,
                 base_diag: diag.clone(),
+                diag_work: diag.clone(),
                 rigid: None,
                 mg,
                 block,
@@ -817,13 +820,13 @@ impl Stokes {
     /// the block CG with Jacobi, whatever `inner_preconditioner` says.
     pub fn set_rigid(&mut self, rigid: Option<RigidOperator>) {
         let v = &mut self.velocity;
-        let mut d = v.base_diag.clone();
+        v.diag_work.copy_from_slice(&v.base_diag);
         if let Some(r) = rigid.as_ref() {
-            r.add_diagonal(&mut d);
+            r.add_diagonal(&mut v.diag_work);
         }
         v.inv_diag
             .iter_mut()
-            .zip(&d)
+            .zip(&v.diag_work)
             .for_each(|(x, y)| *x = 1.0 / y);
         v.rigid = rigid;
     }
