@@ -130,12 +130,12 @@ pub fn couette_spin(cells: usize, a_over_l: f64) -> Result<Vec<Check>, String> {
         ),
         Check::at_most(
             &name,
-            "drift of the centre / a",
+            "drift of the centre / a (zero by the mesh's and the points' mirror symmetry)",
             drift,
             0.0,
             "value",
             drift,
-            1e-3,
+            1e-9,
         ),
         Check::at_most(
             &name,
@@ -144,7 +144,7 @@ pub fn couette_spin(cells: usize, a_over_l: f64) -> Result<Vec<Check>, String> {
             0.0,
             "value",
             (b.omega[0].abs() + b.omega[2].abs()) / (0.5 * gamma),
-            1e-3,
+            1e-9,
         ),
     ])
 }
