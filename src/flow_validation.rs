@@ -71,7 +71,7 @@ fn couette(x: [f64; 3], p: &[f64]) -> [f64; 3] {
 /// A free, neutrally buoyant sphere at the centre of simple shear `u = gamma (z - L/2) e_x`
 /// (imposed on every wall: the unbounded shear flow truncated to the box; the sphere's
 /// disturbance decays like r^-2, so the box walls at 5 radii change the rotation by a fraction
-/// of a per cent) spins at `gamma / 2` about -... +y (Stokes flow: the vorticity of the shear
+/// of a per cent) spins at `gamma / 2` about +y (Stokes flow: the vorticity of the shear
 /// is `gamma e_y`) and does not drift.
 pub fn couette_spin(cells: usize, a_over_l: f64) -> Result<Vec<Check>, String> {
     let l = 1e-3;
