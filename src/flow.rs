@@ -64,7 +64,13 @@ impl FlowParams {
             viscosity,
             dt,
             gravity: [0.0; 3],
-            stokes: StokesOptions::default(),
+            // The time loop: MINRES (measured 2.5-6x faster than Uzawa per step with
+            // particles, docs/BENCHMARKS.md) to 1e-6 of the energy of the velocity and load.
+            stokes: StokesOptions {
+                method: crate::stokes::StokesMethod::Minres,
+                rtol: 1e-6,
+                ..StokesOptions::default()
+            },
             dlm_rtol: 1e-10,
             barrier_cells: 1.0,
             barrier_factor: 4.0,
@@ -141,6 +147,7 @@ pub struct FlowSolver {
     saved_center: Vec<[f64; 3]>,
     fixed: Vec<bool>,
     zero: Vec<[f64; 3]>,
+    spheres: Vec<([f64; 3], f64)>,
 }
 
 impl FlowSolver {
@@ -191,6 +198,7 @@ impl FlowSolver {
             saved_center: Vec::new(),
             fixed,
             zero: Vec::new(),
+            spheres: Vec::new(),
         })
     }
 
@@ -337,6 +345,12 @@ impl FlowSolver {
                 .collect();
             op.rhs_add(bodies, &ft, &mut self.rhs);
             self.stokes.set_rigid(Some(op));
+            self.spheres.clear();
+            self.spheres
+                .extend(bodies.iter().map(|b| (b.center, b.radius)));
+            self.stokes
+                .set_particle_regions(&self.spheres, self.params.rigid_penalty)
+                .map_err(FlowError::Stokes)?;
         } else {
             self.stokes.set_rigid(None);
         }

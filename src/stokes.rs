@@ -74,6 +74,18 @@ use rayon::prelude::*;
 use std::fmt;
 use std::time::Instant;
 
+mod block;
+
+/// How [`Stokes::solve`] solves the saddle-point system.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StokesMethod {
+    /// Uzawa / CG on the pressure Schur complement with inner velocity CG solves (module doc).
+    Uzawa,
+    /// Preconditioned MINRES on the whole system, a Chebyshev polynomial for the velocity block
+    /// and Cahouet-Chabard for the pressure ([`block`] module doc).
+    Minres,
+}
+
 /// Preconditioner of the inner velocity solves `A x = b`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum InnerPreconditioner {
@@ -106,6 +118,16 @@ pub struct StokesOptions {
     /// Solve the three velocity components as one block CG (one fused matvec reads the matrix
     /// once for all three) instead of three CGs one after the other.
     pub block_inner: bool,
+    pub method: StokesMethod,
+    /// MINRES only: degree of the Chebyshev polynomial approximating the velocity block's
+    /// inverse (operator passes per MINRES iteration), its interval `[lambda_max / cheb_ratio,
+    /// 1.1 lambda_max]`, and the Lanczos steps of the `lambda_max` estimate.
+    pub cheb_degree: usize,
+    pub cheb_ratio: f64,
+    pub eig_iters: usize,
+    /// MINRES only: the Cahouet-Chabard operator with exact Cholesky solves (as Uzawa) instead
+    /// of the lumped P1 mass and a multigrid V-cycle for the P1 Laplacian.
+    pub exact_pressure: bool,
 }
 
 impl Default for StokesOptions {
@@ -117,6 +139,11 @@ impl Default for StokesOptions {
             max_inner: 2000,
             inner_preconditioner: InnerPreconditioner::Jacobi,
             block_inner: true,
+            method: StokesMethod::Uzawa,
+            cheb_degree: 4,
+            cheb_ratio: 20.0,
+            eig_iters: 12,
+            exact_pressure: false,
         }
     }
 }
@@ -374,6 +401,18 @@ where
         .collect()
 }
 
+/// Pins vertex 0 of a Neumann Laplacian: clears its row and column but the diagonal.
+fn pin_vertex_0(l: &mut Csr) {
+    for i in 0..l.nrows {
+        for pos in l.row_ptr[i]..l.row_ptr[i + 1] {
+            let j = l.col_idx[pos] as usize;
+            if (i == 0) != (j == 0) {
+                l.vals[pos] = 0.0;
+            }
+        }
+    }
+}
+
 /// The same scalar matrix applied to the three thirds of a vector, reading the matrix once.
 struct Block3<'a>(&'a Csr);
 
@@ -593,7 +632,18 @@ pub struct Stokes {
     /// Exact (Cholesky) solves with M_p and with L_p pinned at vertex 0.
     mp: Multigrid,
     lp: Multigrid,
+    /// MINRES path: V-cycle on the pinned P1 Laplacian (None: exact solves), its coefficient
+    /// per cell (`1 / (1 + kappa chi)`, chi = 1 for cells whose centre lies in a particle) and
+    /// the reference data to reassemble it.
+    lp_mg: Option<Multigrid>,
+    lp_coeff: Vec<f64>,
+    th_stiff1: Box<[[[[f64; 8]; 8]; 3]; 8]>,
+    th_p1_mask: [[u32; 8]; 8],
     work: Work,
+    /// Wall nodes (velocity data), by P2 node.
+    fixed: Vec<bool>,
+    /// Work of the MINRES path, allocated at its first solve.
+    block: Option<block::BlockWork>,
     setup_seconds: f64,
     pressure_seconds: f64,
 }
@@ -684,7 +734,7 @@ impl Stokes {
             fixed[i] = true;
         }
         let bc = Dirichlet {
-            fixed,
+            fixed: fixed.clone(),
             value: vec![0.0; n2],
         };
         let mut a_sys = pattern.matrix.clone();
@@ -730,7 +780,14 @@ impl Stokes {
         })
         .try_into()
         .unwrap();
-        let bt = [b[0].transpose(), b[1].transpose(), b[2].transpose()];
+        let mut bt = [b[0].transpose(), b[1].transpose(), b[2].transpose()];
+        // Wall rows of B^T are never used (the walls carry data, not unknowns): zero them once.
+        for m in &mut bt {
+            for &i in &boundary {
+                let (s0, e0) = (m.row_ptr[i], m.row_ptr[i + 1]);
+                m.vals[s0..e0].fill(0.0);
+            }
+        }
         let [mp_mat, mut lp_mat]: [Csr; 2] =
             gather_vertex_rows::<2, _>(&mesh, false, &th.p1_mask, |c, k, l| {
                 let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
@@ -747,15 +804,7 @@ impl Stokes {
             .unwrap();
         let pmass: Vec<f64> = (0..n1).map(|i| mp_mat.row_vals(i).iter().sum()).collect();
         let volume: f64 = pmass.iter().sum();
-        // Pin vertex 0 of the Neumann Laplacian: clear its row and column but the diagonal.
-        for i in 0..n1 {
-            for pos in lp_mat.row_ptr[i]..lp_mat.row_ptr[i + 1] {
-                let j = lp_mat.col_idx[pos] as usize;
-                if (i == 0) != (j == 0) {
-                    lp_mat.vals[pos] = 0.0;
-                }
-            }
-        }
+        pin_vertex_0(&mut lp_mat);
         let pre_err = |e: crate::linalg::MgError| {
             err(
                 StokesPhase::PressurePreconditioner,
@@ -765,6 +814,26 @@ impl Stokes {
             )
         };
         let direct = MultigridParams::default();
+        // MINRES: a V-cycle on the pinned Laplacian (P1 -> coarser P1 while the cells halve;
+        // the pinned vertex is left out of the first prolongation).
+        let lp_mg = if opts.method == StokesMethod::Minres && !opts.exact_pressure {
+            let mut ps = Vec::new();
+            let mut cells = mesh.cells();
+            let mut dofs = n1;
+            while cells.iter().all(|&c| c % 2 == 0 && c >= 2) && dofs > direct.coarse_max_dofs {
+                let mut pr = assembly::prolongation_p1_coarse(cells);
+                if ps.is_empty() {
+                    let (s0, e0) = (pr.row_ptr[0], pr.row_ptr[1]);
+                    pr.vals[s0..e0].fill(0.0);
+                }
+                ps.push(pr);
+                cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
+                dofs = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1);
+            }
+            Some(Multigrid::new(lp_mat.clone(), ps, &direct).map_err(pre_err)?)
+        } else {
+            None
+        };
         let mp = Multigrid::new(mp_mat, vec![], &direct).map_err(pre_err)?;
         let lp = Multigrid::new(lp_mat, vec![], &direct).map_err(pre_err)?;
 
@@ -795,6 +864,10 @@ impl Stokes {
             volume,
             mp,
             lp,
+            lp_mg,
+            lp_coeff: vec![1.0; mesh.n_cells()],
+            th_stiff1: Box::new(th.stiff1),
+            th_p1_mask: th.p1_mask,
             work: Work {
                 u: vec![0.0; 3 * n2],
                 f: vec![0.0; 3 * n2],
@@ -809,6 +882,8 @@ impl Stokes {
             },
             mesh,
             opts,
+            fixed,
+            block: None,
             setup_seconds: t0.elapsed().as_secs_f64(),
             pressure_seconds: 0.0,
         })
@@ -829,6 +904,83 @@ impl Stokes {
             .zip(&v.diag_work)
             .for_each(|(x, y)| *x = 1.0 / y);
         v.rigid = rigid;
+        if let Some(b) = self.block.as_mut() {
+            b.interval = None;
+        }
+    }
+
+    /// MINRES path: the particles as spheres `(centre, radius)` with the rigid-body penalty
+    /// `kappa` (relative to alpha) of [`Stokes::set_rigid`]. Inside a rigid particle the velocity
+    /// block is `(1 + kappa) alpha M`, so the Schur complement is `1 + kappa` times smaller there
+    /// than the Cahouet-Chabard operator assumes: the P1 Laplacian of the pressure
+    /// preconditioner gets the coefficient `1 / (1 + kappa)` in the cells whose centre lies in a
+    /// particle (reassembled and the V-cycle refreshed only when that set of cells changes).
+    /// Measured: without it MINRES needed 3.3x the iterations of the particle-free problem.
+    pub fn set_particle_regions(
+        &mut self,
+        spheres: &[([f64; 3], f64)],
+        kappa: f64,
+    ) -> Result<(), StokesError> {
+        if self.lp_mg.is_none() {
+            return Ok(());
+        }
+        let n = self.mesh.cells();
+        let mut changed = false;
+        for cz in 0..n[2] {
+            for cy in 0..n[1] {
+                for cx in 0..n[0] {
+                    let c = [cx, cy, cz];
+                    let (o, h) = (self.mesh.cell_origin(c), self.mesh.cell_widths(c));
+                    // Volume fraction inside the particles from 4^3 sub-points.
+                    let mut inside = 0usize;
+                    for q in 0..64 {
+                        let x = [
+                            o[0] + (0.125 + 0.25 * (q % 4) as f64) * h[0],
+                            o[1] + (0.125 + 0.25 * ((q / 4) % 4) as f64) * h[1],
+                            o[2] + (0.125 + 0.25 * (q / 16) as f64) * h[2],
+                        ];
+                        if spheres.iter().any(|(ctr, r)| {
+                            let d = [x[0] - ctr[0], x[1] - ctr[1], x[2] - ctr[2]];
+                            d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
+                        }) {
+                            inside += 1;
+                        }
+                    }
+                    let w = 1.0 / (1.0 + kappa * inside as f64 / 64.0);
+                    let k = self.mesh.cell_index(c);
+                    if self.lp_coeff[k] != w {
+                        self.lp_coeff[k] = w;
+                        changed = true;
+                    }
+                }
+            }
+        }
+        if !changed {
+            return Ok(());
+        }
+        let mesh = &self.mesh;
+        let (coeff, s, mask) = (&self.lp_coeff, &self.th_stiff1, &self.th_p1_mask);
+        let [mut l]: [Csr; 1] = gather_vertex_rows::<1, _>(mesh, false, mask, |c, k, m| {
+            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+            let v = h[0] * h[1] * h[2] * coeff[mesh.cell_index(c)];
+            let s = &s[r];
+            [v / (h[0] * h[0]) * s[0][k][m]
+                + v / (h[1] * h[1]) * s[1][k][m]
+                + v / (h[2] * h[2]) * s[2][k][m]]
+        })
+        .try_into()
+        .unwrap();
+        pin_vertex_0(&mut l);
+        let mg = self.lp_mg.as_mut().unwrap();
+        mg.fine_values_mut().copy_from_slice(&l.vals);
+        mg.refresh(true).map_err(|e| {
+            err(
+                StokesPhase::PressurePreconditioner,
+                0,
+                f64::NAN,
+                e.to_string(),
+            )
+        })
     }
 
     /// The rigid-body operator in use.
@@ -918,6 +1070,31 @@ impl Stokes {
         let rtol = self.opts.rtol;
         self.velocity.seconds = 0.0;
         self.pressure_seconds = 0.0;
+        if self.opts.method == StokesMethod::Minres {
+            let scale = self.energy_scale();
+            let info = if scale == 0.0 {
+                p.fill(0.0);
+                self.work.u.fill(0.0);
+                StokesInfo {
+                    outer_iterations: 0,
+                    inner_iterations: 0,
+                    residual: 0.0,
+                    seconds: t0.elapsed().as_secs_f64(),
+                    divergence: 0.0,
+                    boundary_flux: 0.0,
+                    momentum_residual: 0.0,
+                    restarts: 0,
+                    inner_seconds: 0.0,
+                    pressure_seconds: 0.0,
+                }
+            } else {
+                self.solve_minres(p, scale, t0)?
+            };
+            for c in 0..3 {
+                u[c].copy_from_slice(&self.work.u[c * n2..(c + 1) * n2]);
+            }
+            return Ok(info);
+        }
         let mut inner = 0usize;
         let mut outer = 0usize;
 
@@ -1741,11 +1918,14 @@ pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
     for ((s, setup), (cold, warm)) in solvers.iter().zip(&best) {
         let o = s.options();
         out += &format!(
-            "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?}{}, inner_rtol {:.0e}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {} (fastest of 3)\n",
+            "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?} (Chebyshev degree {}, ratio {}), {:?}{}, inner_rtol {:.0e}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {} (fastest of 3)\n",
             cells[0],
             cells[1],
             cells[2],
             3 * n2 + mesh.n_p1(),
+            o.method,
+            o.cheb_degree,
+            o.cheb_ratio,
             o.inner_preconditioner,
             if o.block_inner { " block" } else { " per component" },
             o.inner_rtol,
@@ -1958,6 +2138,44 @@ mod tests {
     }
 
     #[test]
+    fn minres_agrees_with_uzawa_and_warm_starts_for_free() {
+        let (mut s, f, mut u0, mut p0) = setup(4, StokesOptions::default());
+        let uz = s.solve(&f, &mut u0, &mut p0).unwrap();
+        for (degree, ratio, exact_pressure) in [
+            (1, 20.0, false),
+            (4, 20.0, false),
+            (6, 30.0, false),
+            (4, 20.0, true),
+        ] {
+            let opts = StokesOptions {
+                method: StokesMethod::Minres,
+                cheb_degree: degree,
+                cheb_ratio: ratio,
+                exact_pressure,
+                ..Default::default()
+            };
+            let (mut s, f, mut u, mut p) = setup(4, opts);
+            let info = s.solve(&f, &mut u, &mut p).unwrap();
+            println!("Uzawa {uz:?}\nMINRES degree {degree}: {info:?}");
+            assert!(info.residual <= 2e-8 && info.divergence <= 1e-7, "{info:?}");
+            let du = (0..3)
+                .flat_map(|c| u[c].iter().zip(&u0[c]).map(|(a, b)| (a - b).abs()))
+                .fold(0.0, f64::max);
+            let umax = u0.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+            let dp = p
+                .iter()
+                .zip(&p0)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            let pmax = p0.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            println!("du/umax {:.2e} dp/pmax {:.2e}", du / umax, dp / pmax);
+            assert!(du < 1e-6 * umax && dp < 1e-4 * pmax, "du {du:e} dp {dp:e}");
+            let again = s.solve(&f, &mut u, &mut p).unwrap();
+            assert_eq!(again.outer_iterations, 0, "{again:?}");
+        }
+    }
+
+    #[test]
     fn verification_cases_pass() {
         let checks = verification_cases();
         for c in &checks {
@@ -1983,14 +2201,28 @@ mod tests {
             ("js6", InnerPreconditioner::Jacobi, false, 1e-6),
             ("mb10", InnerPreconditioner::Multigrid, true, 1e-10),
             ("mb6", InnerPreconditioner::Multigrid, true, 1e-6),
+            ("minres", InnerPreconditioner::Jacobi, true, 1e-6),
         ];
         let opts: Vec<StokesOptions> = configs
             .iter()
             .filter(|c| which.split(',').any(|w| w == c.0))
-            .map(|&(_, pre, block, inner_rtol)| StokesOptions {
+            .map(|&(name, pre, block, inner_rtol)| StokesOptions {
                 inner_preconditioner: pre,
                 block_inner: block,
                 inner_rtol,
+                method: if name == "minres" {
+                    StokesMethod::Minres
+                } else {
+                    StokesMethod::Uzawa
+                },
+                cheb_degree: std::env::var("CHEB_DEGREE")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(4),
+                cheb_ratio: std::env::var("CHEB_RATIO")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(20.0),
                 ..Default::default()
             })
             .collect();

@@ -1,5 +1,5 @@
 //! Sparse linear algebra for depsim: CSR matrices, a Galerkin triple product,
-//! preconditioned conjugate gradients and a geometric multigrid preconditioner
+//! preconditioned conjugate gradients, preconditioned MINRES and a geometric multigrid preconditioner
 //! (Chebyshev-Jacobi smoothing, Galerkin coarse operators, sparse Cholesky on
 //! the coarsest level).
 //!
@@ -14,12 +14,14 @@
 
 pub mod cg;
 pub mod csr;
+pub mod minres;
 pub mod multigrid;
 
 pub use cg::{
     pcg, CgInfo, CgParams, CgWorkspace, Identity, Jacobi, LinOp, Preconditioner, SolveError,
 };
 pub use csr::{Csr, Ptap};
+pub use minres::{minres, MinresError, MinresInfo, MinresParams, MinresWorkspace};
 pub use multigrid::{MgError, Multigrid, MultigridParams};
 
 use rayon::prelude::*;

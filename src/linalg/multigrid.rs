@@ -248,7 +248,7 @@ pub struct Multigrid {
 /// Deterministic pseudo-random numbers in [-1, 1) (splitmix64), for the
 /// Lanczos start vector: it must contain all eigencomponents, which a smooth
 /// vector such as all-ones does not.
-fn pseudo_random(i: usize) -> f64 {
+pub(crate) fn pseudo_random(i: usize) -> f64 {
     let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
@@ -258,7 +258,7 @@ fn pseudo_random(i: usize) -> f64 {
 
 /// Largest eigenvalue of the symmetric tridiagonal matrix (alpha, beta) by
 /// Sturm-sequence bisection.
-fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
+pub(crate) fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
     let k = alpha.len();
     let off = |i: usize| if i < beta.len() { beta[i].abs() } else { 0.0 };
     let mut lo = f64::INFINITY;

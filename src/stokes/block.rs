@@ -1,0 +1,637 @@
+//! The generalised Stokes system solved whole: preconditioned MINRES on
+//!
+//! ```text
+//!   [ A~  B^T ] [du]   [F - A~ u0 - B^T p0]
+//!   [ B   0   ] [dp] = [    - B u0        ]
+//! ```
+//!
+//! (`A~ = alpha M + nu K` plus the particles' rigid-body operator, `du = 0` on the walls), with
+//! the block-diagonal preconditioner `diag(P_u, P_p)` of Silvester & Wathen / Elman,
+//! Silvester & Wathen (Finite Elements and Fast Iterative Solvers, 2nd ed., ch. 4 and 9):
+//! - `P_u^{-1}`: a fixed Chebyshev polynomial of degree `cheb_degree` in `D^{-1} A~` (D the
+//!   diagonal) on `[lambda_max / cheb_ratio, 1.1 lambda_max]`, `lambda_max` by a few Lanczos
+//!   steps whenever the rigid operator changes. A fixed polynomial is a linear, symmetric,
+//!   positive definite operator, as MINRES requires (inner CG solves are not). In the
+//!   mass-dominated regime of the time loop (`alpha h^2 / nu ~ 10`) D^{-1} A~ is well
+//!   conditioned and a low degree approximates A~^{-1} well.
+//! - `P_p^{-1} = nu M_p^{-1} + alpha L_p^{-1}`: the Cahouet-Chabard approximation of the inverse
+//!   Schur complement, with `M_p` lumped (its row sums) and `L_p^{-1}` one multigrid V-cycle
+//!   on the P1 Neumann Laplacian pinned at vertex 0 (P1 -> coarser P1, Chebyshev-Jacobi
+//!   smoothing, Cholesky on the coarsest level), between projections on mean-zero vectors so
+//!   that the operator stays symmetric. Both are spectrally equivalent to the exact solves the
+//!   Uzawa path uses (`exact_pressure` selects those), at a small fraction of their cost.
+//!
+//! Against Uzawa/CG with inner CG solves (the other [`super::StokesMethod`]), which spends a
+//! whole velocity solve per outer iteration, MINRES spends `cheb_degree` operator passes per
+//! iteration; measured in docs/BENCHMARKS.md.
+//!
+//! Convergence: MINRES minimises `||r||_{P^{-1}}` (the preconditioned residual, `r = (r_u,
+//! r_p)`), whose pressure part is the Uzawa criterion `||B u||_C`; it stops when this is at most
+//! `rtol * E` with the same yardstick `E` as the Uzawa path (the energy of the velocity and of the
+//! load), so a warm start from a converged state costs no iteration. At the end the true
+//! residual is recomputed; if rounding made the recurrence drift past `2 rtol E`, MINRES
+//! restarts from the true residual (`StokesInfo::restarts`).
+
+use super::{err, par_dot, Block3, Stokes, StokesError, StokesInfo, StokesPhase};
+use crate::linalg::cg::{LinOp, Preconditioner};
+use crate::linalg::csr::Csr;
+use crate::linalg::minres::{minres, MinresError, MinresParams, MinresWorkspace};
+use crate::linalg::multigrid::{pseudo_random, tridiag_max_eig};
+use crate::linalg::Multigrid;
+use crate::particles::RigidOperator;
+use rayon::prelude::*;
+use std::time::Instant;
+
+const PAR_MIN: usize = 20_000;
+
+fn par_rows() -> bool {
+    rayon::current_num_threads() > 1
+}
+
+/// `y_p = sum_c B_c x_c` for three matrices with one pattern (the column indices read once).
+fn b3_apply(b: &[Csr; 3], xu: &[f64], yp: &mut [f64]) {
+    let n2 = b[0].ncols;
+    let (x0, rest) = xu.split_at(n2);
+    let (x1, x2) = rest.split_at(n2);
+    let row = |i: usize| -> f64 {
+        let (s, e) = (b[0].row_ptr[i], b[0].row_ptr[i + 1]);
+        let cols = &b[0].col_idx[s..e];
+        let (v0, v1, v2) = (&b[0].vals[s..e], &b[1].vals[s..e], &b[2].vals[s..e]);
+        let mut acc = 0.0;
+        for k in 0..cols.len() {
+            let j = cols[k] as usize;
+            acc += v0[k] * x0[j] + v1[k] * x1[j] + v2[k] * x2[j];
+        }
+        acc
+    };
+    if yp.len() < PAR_MIN / 4 || !par_rows() {
+        for (i, y) in yp.iter_mut().enumerate() {
+            *y = row(i);
+        }
+    } else {
+        yp.par_chunks_mut(1024).enumerate().for_each(|(c, ys)| {
+            for (k, y) in ys.iter_mut().enumerate() {
+                *y = row(c * 1024 + k);
+            }
+        });
+    }
+}
+
+/// `y_c += B_c^T x_p` for the three transposes (one pattern; wall rows are zero).
+fn bt3_add(bt: &[Csr; 3], xp: &[f64], yu: &mut [f64]) {
+    let n2 = bt[0].nrows;
+    let (y0, rest) = yu.split_at_mut(n2);
+    let (y1, y2) = rest.split_at_mut(n2);
+    let rows = |first: usize, a0: &mut [f64], a1: &mut [f64], a2: &mut [f64]| {
+        for k in 0..a0.len() {
+            let i = first + k;
+            let (s, e) = (bt[0].row_ptr[i], bt[0].row_ptr[i + 1]);
+            let cols = &bt[0].col_idx[s..e];
+            let (v0, v1, v2) = (&bt[0].vals[s..e], &bt[1].vals[s..e], &bt[2].vals[s..e]);
+            let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+            for q in 0..cols.len() {
+                let x = xp[cols[q] as usize];
+                s0 += v0[q] * x;
+                s1 += v1[q] * x;
+                s2 += v2[q] * x;
+            }
+            a0[k] += s0;
+            a1[k] += s1;
+            a2[k] += s2;
+        }
+    };
+    if n2 < PAR_MIN || !par_rows() {
+        rows(0, y0, y1, y2);
+        return;
+    }
+    let chunk = n2.div_ceil(8 * rayon::current_num_threads()).max(2048);
+    y0.par_chunks_mut(chunk)
+        .zip(y1.par_chunks_mut(chunk))
+        .zip(y2.par_chunks_mut(chunk))
+        .enumerate()
+        .for_each(|(ci, ((a0, a1), a2))| rows(ci * chunk, a0, a1, a2));
+}
+
+/// `A~ = alpha M + nu K` (walls eliminated) plus the rigid-body operator, on 3 n2 vectors.
+#[derive(Clone, Copy)]
+struct VelOp<'a> {
+    a: &'a Csr,
+    rigid: Option<&'a RigidOperator>,
+}
+
+impl LinOp for VelOp<'_> {
+    fn nrows(&self) -> usize {
+        3 * self.a.nrows
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        Block3(self.a).apply(x, y);
+        if let Some(r) = self.rigid {
+            r.apply_add(x, y);
+        }
+    }
+}
+
+/// The saddle-point operator on `[du (3 n2); dp (n1)]`.
+struct SaddleOp<'a> {
+    vel: VelOp<'a>,
+    b: &'a [Csr; 3],
+    bt: &'a [Csr; 3],
+}
+
+impl LinOp for SaddleOp<'_> {
+    fn nrows(&self) -> usize {
+        self.vel.nrows() + self.b[0].nrows
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let n = self.vel.nrows();
+        let (xu, xp) = x.split_at(n);
+        let (yu, yp) = y.split_at_mut(n);
+        self.vel.apply(xu, yu);
+        bt3_add(self.bt, xp, yu);
+        b3_apply(self.b, xu, yp);
+    }
+}
+
+/// Work vectors and spectral data of the MINRES path (allocated at its first solve).
+pub(super) struct BlockWork {
+    ws: MinresWorkspace,
+    /// Right-hand side and correction, `[u-part; p-part]`.
+    rhs: Vec<f64>,
+    x: Vec<f64>,
+    /// Chebyshev and Lanczos work vectors (3 n2).
+    cd: Vec<f64>,
+    cr: Vec<f64>,
+    ct: Vec<f64>,
+    /// Pressure work vectors (n1).
+    pt1: Vec<f64>,
+    pt2: Vec<f64>,
+    pt3: Vec<f64>,
+    /// Chebyshev interval `[lo, hi]` of `D^{-1} A~`; `None` = to be estimated.
+    pub(super) interval: Option<(f64, f64)>,
+    /// Last Lanczos estimates (for reports).
+    pub(super) ritz: (f64, f64),
+}
+
+impl BlockWork {
+    pub(super) fn new(n2: usize, n1: usize) -> Self {
+        let n = 3 * n2 + n1;
+        BlockWork {
+            ws: MinresWorkspace::new(n),
+            rhs: vec![0.0; n],
+            x: vec![0.0; n],
+            cd: vec![0.0; 3 * n2],
+            cr: vec![0.0; 3 * n2],
+            ct: vec![0.0; 3 * n2],
+            pt1: vec![0.0; n1],
+            pt2: vec![0.0; n1],
+            pt3: vec![0.0; n1],
+            interval: None,
+            ritz: (0.0, 0.0),
+        }
+    }
+}
+
+/// Extreme Ritz values of `D^{-1/2} A~ D^{-1/2}` after `iters` Lanczos steps (v, w, t: 3 n2).
+fn lanczos_extremes(
+    op: &VelOp,
+    inv_diag: &[f64],
+    iters: usize,
+    v: &mut [f64],
+    w: &mut [f64],
+    t: &mut [f64],
+    v_old: &mut [f64],
+) -> (f64, f64) {
+    let n2 = inv_diag.len();
+    let s = |i: usize| inv_diag[i % n2].sqrt();
+    // Wall rows are decoupled with eigenvalue 1 (only their diagonal is kept): harmless.
+    v.iter_mut()
+        .enumerate()
+        .for_each(|(i, x)| *x = pseudo_random(i));
+    let nv = par_dot(v, v).sqrt();
+    v.iter_mut().for_each(|x| *x /= nv);
+    v_old.fill(0.0);
+    let mut alpha = Vec::with_capacity(iters);
+    let mut beta: Vec<f64> = Vec::with_capacity(iters);
+    for j in 0..iters {
+        t.iter_mut()
+            .zip(v.iter())
+            .enumerate()
+            .for_each(|(i, (ti, vi))| *ti = s(i) * vi);
+        op.apply(t, w);
+        let bprev = if j > 0 { beta[j - 1] } else { 0.0 };
+        w.iter_mut()
+            .zip(v_old.iter())
+            .enumerate()
+            .for_each(|(i, (wi, oi))| *wi = s(i) * *wi - bprev * oi);
+        let al = par_dot(w, v);
+        w.iter_mut()
+            .zip(v.iter())
+            .for_each(|(wi, vi)| *wi -= al * vi);
+        alpha.push(al);
+        let b = par_dot(w, w).sqrt();
+        if b.is_nan() || b <= 1e-12 * al.abs() {
+            break;
+        }
+        beta.push(b);
+        v_old.copy_from_slice(v);
+        v.iter_mut().zip(w.iter()).for_each(|(vi, wi)| *vi = wi / b);
+    }
+    beta.truncate(alpha.len().saturating_sub(1));
+    let hi = tridiag_max_eig(&alpha, &beta);
+    let neg: Vec<f64> = alpha.iter().map(|a| -a).collect();
+    let lo = -tridiag_max_eig(&neg, &beta);
+    (lo, hi)
+}
+
+/// `f(d_i, z_i, w_i, r_i, a_i)` over 3 n2 vectors, `d` (n2) repeated for each component
+/// (`a` = 0 when None); parallel in fixed chunks.
+fn per_component<F>(d: &[f64], z: &mut [f64], w: &mut [f64], r: &[f64], a: Option<&[f64]>, f: F)
+where
+    F: Fn(f64, &mut f64, &mut f64, f64, f64) + Sync,
+{
+    let n2 = d.len();
+    const CH: usize = 4096;
+    for c in 0..3 {
+        let rng = c * n2..(c + 1) * n2;
+        let (zc, wc, rc) = (&mut z[rng.clone()], &mut w[rng.clone()], &r[rng.clone()]);
+        let ac = a.map(|a| &a[rng]);
+        zc.par_chunks_mut(CH)
+            .zip(wc.par_chunks_mut(CH))
+            .enumerate()
+            .for_each(|(k, (zs, ws))| {
+                let o = k * CH;
+                for q in 0..zs.len() {
+                    let i = o + q;
+                    f(
+                        d[i],
+                        &mut zs[q],
+                        &mut ws[q],
+                        rc[i],
+                        ac.map_or(0.0, |a| a[i]),
+                    );
+                }
+            });
+    }
+}
+
+/// `diag(P_u^{-1}, P_p^{-1})`; see the module documentation.
+struct BlockPre<'a> {
+    vel: VelOp<'a>,
+    inv_diag: &'a [f64],
+    degree: usize,
+    theta: f64,
+    delta: f64,
+    cd: &'a mut Vec<f64>,
+    cr: &'a mut Vec<f64>,
+    /// Exact `M_p^{-1}` (Cholesky), or `None`: the lumped mass `pmass`.
+    mp: Option<&'a mut Multigrid>,
+    pmass: &'a [f64],
+    lp: &'a mut Multigrid,
+    nu: f64,
+    alpha: f64,
+    pt1: &'a mut Vec<f64>,
+    pt2: &'a mut Vec<f64>,
+    pt3: &'a mut Vec<f64>,
+    vel_seconds: f64,
+    pressure_seconds: f64,
+    /// Operator passes spent in the velocity polynomial.
+    passes: usize,
+}
+
+impl BlockPre<'_> {
+    /// `z = p(D^{-1} A~) D^{-1} r`: `degree` steps of the Chebyshev iteration from zero.
+    fn chebyshev(&mut self, r: &[f64], z: &mut [f64]) {
+        let inv = self.inv_diag;
+        let c = 1.0 / self.theta;
+        per_component(inv, z, self.cd, r, None, |d, zi, di, ri, _| {
+            *di = c * d * ri;
+            *zi = *di;
+        });
+        let sigma = self.theta / self.delta;
+        let mut rho = 1.0 / sigma;
+        for _ in 1..self.degree {
+            self.vel.apply(z, self.cr);
+            self.passes += 1;
+            let rho_new = 1.0 / (2.0 * sigma - rho);
+            let (c1, c2) = (rho_new * rho, 2.0 * rho_new / self.delta);
+            per_component(inv, z, self.cd, r, Some(self.cr), |d, zi, di, ri, ai| {
+                *di = c1 * *di + c2 * d * (ri - ai);
+                *zi += *di;
+            });
+            rho = rho_new;
+        }
+    }
+
+    /// `z = nu M_p^{-1} r + alpha Q L~^{-1} Q r`, Q the Euclidean projection on mean zero and
+    /// L~ the Laplacian pinned at vertex 0.
+    fn pressure(&mut self, r: &[f64], z: &mut [f64]) {
+        let n1 = r.len();
+        let mean = r.iter().sum::<f64>() / n1 as f64;
+        self.pt1
+            .iter_mut()
+            .zip(r)
+            .for_each(|(t, ri)| *t = ri - mean);
+        self.pt1[0] = 0.0;
+        let lp = &mut *self.lp;
+        let (pt1, pt2, pt3) = (&*self.pt1, &mut *self.pt2, &mut *self.pt3);
+        match self.mp.as_deref_mut() {
+            Some(mp) => {
+                rayon::join(|| mp.apply(r, pt3), || lp.apply(pt1, pt2));
+            }
+            None => {
+                pt3.iter_mut()
+                    .zip(r.iter().zip(self.pmass))
+                    .for_each(|(z, (ri, m))| *z = ri / m);
+                lp.apply(pt1, pt2);
+            }
+        }
+        let m2 = pt2.iter().sum::<f64>() / n1 as f64;
+        let (nu, alpha) = (self.nu, self.alpha);
+        z.iter_mut()
+            .zip(pt3.iter().zip(pt2.iter()))
+            .for_each(|(zi, (a, b))| *zi = nu * a + alpha * (b - m2));
+    }
+}
+
+impl Preconditioner for BlockPre<'_> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let n = 3 * self.inv_diag.len();
+        let t = Instant::now();
+        self.chebyshev(&r[..n], &mut z[..n]);
+        let t1 = Instant::now();
+        self.pressure(&r[n..], &mut z[n..]);
+        self.vel_seconds += (t1 - t).as_secs_f64();
+        self.pressure_seconds += t1.elapsed().as_secs_f64();
+    }
+}
+
+impl Stokes {
+    /// `rhs = [F - A~ u - B^T p (walls: 0); -B u (mean removed)]` for the current `work.u`, `p`;
+    /// returns `(||F_free||, ||A~ u||_free, ||B^T p||_free)` (Euclidean) for the momentum
+    /// residual's yardstick.
+    fn block_residual(&mut self, p: &[f64]) -> (f64, f64, f64) {
+        let n2 = self.n2;
+        let n = 3 * n2;
+        let bw = self.block.as_mut().expect("block work");
+        let (ru, rp) = bw.rhs.split_at_mut(n);
+        let (u, f, t) = (&self.work.u, &self.work.f, &mut self.work.rhs);
+        Block3(&self.a_raw).apply(u, ru);
+        if let Some(r) = self.velocity.rigid.as_ref() {
+            r.apply_add(u, ru);
+        }
+        t.fill(0.0);
+        bt3_add(&self.bt, p, t);
+        let fixed = &self.fixed;
+        let (mut nf, mut na, mut nb) = (0.0, 0.0, 0.0);
+        for k in 0..n {
+            if fixed[k % n2] {
+                ru[k] = 0.0;
+                continue;
+            }
+            nf += f[k] * f[k];
+            na += ru[k] * ru[k];
+            nb += t[k] * t[k];
+            ru[k] = f[k] - ru[k] - t[k];
+        }
+        b3_apply(&self.b, u, rp);
+        let total: f64 = rp.iter().sum();
+        let mean = total / self.volume;
+        rp.iter_mut()
+            .zip(&self.pmass)
+            .for_each(|(r, m)| *r = -(*r - mean * m));
+        (nf.sqrt(), na.sqrt(), nb.sqrt())
+    }
+
+    /// The MINRES path of [`Stokes::solve`]; `work.u`, `work.f` hold the initial guess and load.
+    pub(super) fn solve_minres(
+        &mut self,
+        p: &mut [f64],
+        scale: f64,
+        t0: Instant,
+    ) -> Result<StokesInfo, StokesError> {
+        let (n1, n2) = (self.n1, self.n2);
+        let n = 3 * n2;
+        if self.block.is_none() {
+            self.block = Some(BlockWork::new(n2, n1));
+        }
+        let opts = self.opts.clone();
+        // Chebyshev interval (re-estimated whenever the rigid operator changed).
+        if self.block.as_ref().unwrap().interval.is_none() {
+            let bw = self.block.as_mut().unwrap();
+            let op = VelOp {
+                a: &self.velocity.a,
+                rigid: self.velocity.rigid.as_ref(),
+            };
+            let BlockWork { cd, cr, ct, x, .. } = bw;
+            let (lo, hi) = lanczos_extremes(
+                &op,
+                &self.velocity.inv_diag,
+                opts.eig_iters,
+                cd,
+                cr,
+                ct,
+                &mut x[..n],
+            );
+            bw.ritz = (lo, hi);
+            let top = 1.1 * hi;
+            bw.interval = Some((top / opts.cheb_ratio, top));
+        }
+        let mut iterations = 0usize;
+        let mut restarts = 0usize;
+        let mut vel_seconds = 0.0;
+        let mut pressure_seconds = 0.0;
+        let mut passes = 0usize;
+        let atol = opts.rtol * scale;
+        let (mut residual, mut norms);
+        // norms: the yardstick of the momentum residual, from the last true residual.
+        loop {
+            self.block_residual(p);
+            let bw = self.block.as_mut().unwrap();
+            let (lo, hi) = bw.interval.unwrap();
+            let BlockWork {
+                ws,
+                rhs,
+                x,
+                cd,
+                cr,
+                pt1,
+                pt2,
+                pt3,
+                ..
+            } = bw;
+            let vel = VelOp {
+                a: &self.velocity.a,
+                rigid: self.velocity.rigid.as_ref(),
+            };
+            let op = SaddleOp {
+                vel,
+                b: &self.b,
+                bt: &self.bt,
+            };
+            let mut pre = BlockPre {
+                vel,
+                inv_diag: &self.velocity.inv_diag,
+                degree: opts.cheb_degree,
+                theta: 0.5 * (hi + lo),
+                delta: 0.5 * (hi - lo),
+                cd,
+                cr,
+                mp: if self.lp_mg.is_some() {
+                    None
+                } else {
+                    Some(&mut self.mp)
+                },
+                pmass: &self.pmass,
+                lp: match self.lp_mg.as_mut() {
+                    Some(m) => m,
+                    None => &mut self.lp,
+                },
+                nu: self.nu,
+                alpha: self.alpha,
+                pt1,
+                pt2,
+                pt3,
+                vel_seconds: 0.0,
+                pressure_seconds: 0.0,
+                passes: 0,
+            };
+            x.fill(0.0);
+            let max_iter = opts.max_outer.saturating_sub(iterations);
+            let prm = MinresParams {
+                rtol: 0.0,
+                atol,
+                max_iter,
+            };
+            let res = minres(&op, &mut pre, rhs, x, &prm, ws);
+            vel_seconds += pre.vel_seconds;
+            pressure_seconds += pre.pressure_seconds;
+            passes += pre.passes;
+            let info = res.map_err(|e| match e {
+                MinresError::NoConvergence {
+                    iterations: it,
+                    residual: r,
+                } => err(
+                    StokesPhase::OuterCg,
+                    iterations + it,
+                    r,
+                    format!(
+                        "MINRES did not converge in max_outer = {} iterations",
+                        opts.max_outer
+                    ),
+                ),
+                MinresError::NotFinite { iteration } => err(
+                    StokesPhase::OuterCg,
+                    iterations + iteration,
+                    f64::NAN,
+                    "MINRES produced a non-finite value".into(),
+                ),
+                MinresError::IndefinitePreconditioner { iteration } => err(
+                    StokesPhase::PressurePreconditioner,
+                    iterations + iteration,
+                    f64::NAN,
+                    "the block preconditioner is not positive definite (Chebyshev interval?)"
+                        .into(),
+                ),
+            })?;
+            iterations += info.iterations;
+            // Apply the correction.
+            {
+                let (xu, xp) = x.split_at(n);
+                self.work
+                    .u
+                    .par_iter_mut()
+                    .zip(xu.par_iter())
+                    .for_each(|(ui, di)| *ui += di);
+                p.iter_mut().zip(xp).for_each(|(pi, di)| *pi += di);
+            }
+            // True residual in the preconditioner's norm.
+            norms = self.block_residual(p);
+            let vel = VelOp {
+                a: &self.velocity.a,
+                rigid: self.velocity.rigid.as_ref(),
+            };
+            let bw = self.block.as_mut().unwrap();
+            let BlockWork {
+                rhs,
+                x,
+                cd,
+                cr,
+                pt1,
+                pt2,
+                pt3,
+                ..
+            } = bw;
+            let mut pre = BlockPre {
+                vel,
+                inv_diag: &self.velocity.inv_diag,
+                degree: opts.cheb_degree,
+                theta: 0.5 * (hi + lo),
+                delta: 0.5 * (hi - lo),
+                cd,
+                cr,
+                mp: if self.lp_mg.is_some() {
+                    None
+                } else {
+                    Some(&mut self.mp)
+                },
+                pmass: &self.pmass,
+                lp: match self.lp_mg.as_mut() {
+                    Some(m) => m,
+                    None => &mut self.lp,
+                },
+                nu: self.nu,
+                alpha: self.alpha,
+                pt1,
+                pt2,
+                pt3,
+                vel_seconds: 0.0,
+                pressure_seconds: 0.0,
+                passes: 0,
+            };
+            pre.apply(rhs, x);
+            passes += pre.passes;
+            let true_norm = par_dot(rhs, x).max(0.0).sqrt();
+            residual = true_norm / scale;
+            if residual <= 2.0 * opts.rtol || restarts >= 3 {
+                break;
+            }
+            restarts += 1;
+        }
+        if residual > 2.0 * opts.rtol {
+            return Err(err(
+                StokesPhase::OuterCg,
+                iterations,
+                residual,
+                format!(
+                    "the true residual stays above rtol = {:.1e} after {restarts} MINRES restarts",
+                    opts.rtol
+                ),
+            ));
+        }
+        let (nf, na, nb) = norms;
+        let bw = self.block.as_ref().unwrap();
+        let ru = &bw.rhs[..n];
+        let balance = nf + na + nb;
+        let momentum = if balance > 0.0 {
+            par_dot(ru, ru).sqrt() / balance
+        } else {
+            0.0
+        };
+        let mean = par_dot(&self.pmass, p) / self.volume;
+        p.iter_mut().for_each(|x| *x -= mean);
+        let flux = self.divergence_residual();
+        let divergence = self.relative_divergence();
+        Ok(StokesInfo {
+            outer_iterations: iterations,
+            inner_iterations: passes,
+            residual,
+            seconds: t0.elapsed().as_secs_f64(),
+            divergence,
+            boundary_flux: flux,
+            momentum_residual: momentum,
+            restarts,
+            inner_seconds: vel_seconds,
+            pressure_seconds,
+        })
+    }
+}
