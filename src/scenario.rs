@@ -227,11 +227,16 @@ pub struct SolverConfig {
     pub force: ForceModel,
 }
 
+/// Steps between checkpoints when `[output] checkpoint_every` is not given.
+pub const DEFAULT_CHECKPOINT_EVERY: usize = 100;
+
 /// Output choices.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct OutputConfig {
     /// Steps between field snapshots.
     pub every: usize,
+    /// Steps between checkpoints of `depsim run` (0: only at the end and when interrupted).
+    pub checkpoint_every: usize,
 }
 
 /// A complete, validated scenario.
@@ -571,7 +576,7 @@ const WALL_KEYS: &[&str] = &["wall", "velocity"];
 const GRAVITY_KEYS: &[&str] = &["acceleration"];
 const TIME_KEYS: &[&str] = &["dt", "end"];
 const SOLVER_KEYS: &[&str] = &["force"];
-const OUTPUT_KEYS: &[&str] = &["every"];
+const OUTPUT_KEYS: &[&str] = &["every", "checkpoint_every"];
 
 fn read_scenario(top: &Table) -> Res<Scenario> {
     let root = Node::new(top, String::new(), TOP_KEYS)?;
@@ -775,10 +780,21 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
         },
     };
 
-    let output = OutputConfig {
-        every: match root.table("output", OUTPUT_KEYS)? {
-            Some(o) => o.integer("every", 1, i64::MAX, "steps")?.unwrap_or(10) as usize,
-            None => 10,
+    let output = match root.table("output", OUTPUT_KEYS)? {
+        Some(o) => OutputConfig {
+            every: o.integer("every", 1, i64::MAX, "steps")?.unwrap_or(10) as usize,
+            checkpoint_every: o
+                .integer(
+                    "checkpoint_every",
+                    0,
+                    i64::MAX,
+                    "steps; 0 = only at the end and when interrupted",
+                )?
+                .unwrap_or(DEFAULT_CHECKPOINT_EVERY as i64) as usize,
+        },
+        None => OutputConfig {
+            every: 10,
+            checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
         },
     };
 
@@ -1557,6 +1573,7 @@ permittivity = 1.2
         );
         assert_eq!(s.solver.force, ForceModel::Mst);
         assert_eq!(s.output.every, 10);
+        assert_eq!(s.output.checkpoint_every, DEFAULT_CHECKPOINT_EVERY);
         let p = &s.particles[0];
         assert_eq!(p.density, 1000.0);
         assert_eq!(p.conductivity, 0.0);
@@ -2172,6 +2189,23 @@ permittivity = 1.2
         );
         let s = parse(&with("[solver]\nforce = \"pd\"")).unwrap();
         assert_eq!(s.solver.force, ForceModel::Pd);
+    }
+
+    #[test]
+    fn checkpoint_every_is_a_whole_number_of_steps_zero_allowed() {
+        let s = parse(&with("[output]\ncheckpoint_every = 0")).unwrap();
+        assert_eq!(s.output.checkpoint_every, 0);
+        assert_eq!(s.output.every, 10);
+        refused(
+            &with("[output]\ncheckpoint_every = -5"),
+            "output.checkpoint_every",
+            &["= -5", "an integer >= 0", "0 = only at the end"],
+        );
+        refused(
+            &with("[output]\ncheckpoint_every = 2.5"),
+            "output.checkpoint_every",
+            &["found a float"],
+        );
     }
 
     #[test]
