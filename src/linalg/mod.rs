@@ -61,12 +61,13 @@ fn dot_serial(a: &[f64], b: &[f64]) -> f64 {
     (s[0] + s[1]) + (s[2] + s[3])
 }
 
-/// Dot product; parallel on long vectors with a fixed blocking, so the result
-/// is bit-for-bit reproducible whatever the thread count.
+/// Dot product; on long vectors blocked in a fixed way (parallel over the blocks when
+/// there are threads), so the result is bit-for-bit reproducible whatever the thread count,
+/// one thread included: the summation order depends on the length alone.
 pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());
     let n = a.len();
-    if !use_par(n) {
+    if n < PAR_MIN_ROWS {
         return dot_serial(a, b);
     }
     let chunk = n.div_ceil(RED_BLOCKS);

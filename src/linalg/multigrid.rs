@@ -22,7 +22,7 @@
 
 use super::cg::Preconditioner;
 use super::csr::{Csr, Ptap};
-use super::{dot, map_mut, norm2, par_chunk, use_par, zip2_mut};
+use super::{dot, map_mut, norm2, par_chunk, use_par, zip2_mut, PAR_MIN_ROWS};
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, LltRef, SymbolicCholesky, SymmetricOrdering,
@@ -391,7 +391,9 @@ impl Level {
     }
 
     fn setup_smoother(&mut self, level: usize, params: &MultigridParams) -> Result<(), MgError> {
-        if use_par(self.a.nrows) {
+        // By size, not by thread count: the smoother (and so every iterate) is then the same
+        // on one thread as on many.
+        if self.a.nrows >= PAR_MIN_ROWS {
             self.compact = Compact::new(&self.a);
         }
         self.inv_diag = inverse_diagonal(&self.a, level)?;
@@ -897,6 +899,31 @@ pub(crate) mod tests {
             its.push(it);
         }
         assert!(its[2] <= its[0] + 2, "iterations grow with n: {its:?}");
+    }
+
+    /// A resumed run must repeat the first session's iterates bit for bit even on another
+    /// thread count: every reduction and the smoother's matrix depend on the size alone.
+    #[test]
+    fn multigrid_pcg_is_bit_identical_on_one_and_three_threads() {
+        let n = 31; // 29,791 rows: above PAR_MIN_ROWS, so the parallel paths run
+        assert!(n * n * n >= PAR_MIN_ROWS);
+        let k = |x: f64, _: f64, _: f64| if x < 0.5 { 1.0 } else { 10.0 };
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut mg =
+                    Multigrid::new(fd_matrix(n, &k), hierarchy(n), &test_params()).unwrap();
+                let (x, it) = solve(&mut mg, &rhs(n), 1e-10);
+                (x.iter().map(|v| v.to_bits()).collect::<Vec<u64>>(), it)
+            })
+        };
+        let (x1, it1) = on(1);
+        let (x3, it3) = on(3);
+        assert_eq!(it1, it3);
+        assert!(x1 == x3, "the solutions differ in their bits");
     }
 
     #[test]
