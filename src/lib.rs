@@ -8,6 +8,7 @@
 pub mod app;
 pub mod assembly;
 pub mod bench;
+pub mod checkpoint;
 pub mod cm;
 pub mod dielectric;
 pub mod electrostatics;
