@@ -84,7 +84,12 @@ pub struct ElectrodePatch {
 #[derive(Debug, Clone)]
 pub enum FieldError {
     Input(String),
-    Solve { phase: &'static str, error: String },
+    Solve {
+        phase: &'static str,
+        error: String,
+    },
+    /// The potential CG itself failed (its iterations and residual are in the error).
+    Cg(SolveError),
 }
 
 impl std::fmt::Display for FieldError {
@@ -94,6 +99,7 @@ impl std::fmt::Display for FieldError {
             FieldError::Solve { phase, error } => {
                 write!(f, "potential solve failed in {phase}: {error}")
             }
+            FieldError::Cg(e) => write!(f, "potential solve failed in CG: {e}"),
         }
     }
 }
@@ -102,10 +108,7 @@ impl std::error::Error for FieldError {}
 
 impl From<SolveError> for FieldError {
     fn from(e: SolveError) -> Self {
-        FieldError::Solve {
-            phase: "CG",
-            error: e.to_string(),
-        }
+        FieldError::Cg(e)
     }
 }
 
@@ -549,6 +552,18 @@ impl Electrostatics {
         info.initial_residual /= scale;
         self.solved = true;
         Ok(info)
+    }
+
+    /// Replaces the potential by `phi` (a checkpointed solution) as if it had been solved
+    /// here: the next `solve(true)` starts from it.
+    pub fn set_potential(&mut self, phi: &[f64]) {
+        assert_eq!(
+            phi.len(),
+            self.phi.len(),
+            "set_potential: one value per P2 node"
+        );
+        self.phi.copy_from_slice(phi);
+        self.solved = true;
     }
 
     /// Electrostatic energy per eps0 of the current potential, (1/2) phi^T A phi =
