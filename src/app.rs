@@ -38,6 +38,14 @@ impl AppError {
             message: m.into(),
         }
     }
+    /// Stopped on request (Ctrl-C) with everything written: exit status 130, as a shell
+    /// reports a process ended by SIGINT.
+    pub fn interrupted(m: impl Into<String>) -> Self {
+        AppError {
+            code: 130,
+            message: m.into(),
+        }
+    }
 }
 
 impl std::fmt::Display for AppError {
@@ -48,19 +56,28 @@ impl std::fmt::Display for AppError {
 
 /// Load a scenario file, or the embedded default when `path` is None.
 pub fn load_scenario(path: Option<&Path>, default: &str) -> Result<(Scenario, String), AppError> {
+    load_scenario_text(path, default).map(|(sc, stem, _)| (sc, stem))
+}
+
+/// [`load_scenario`], with the scenario's TOML text (what a run's checkpoint keeps).
+pub fn load_scenario_text(
+    path: Option<&Path>,
+    default: &str,
+) -> Result<(Scenario, String, String), AppError> {
     match path {
         Some(p) => {
-            let sc = Scenario::from_file(p).map_err(|e| AppError::input(e.to_string()))?;
+            let (sc, text) =
+                Scenario::from_file_with_text(p).map_err(|e| AppError::input(e.to_string()))?;
             let stem = p
                 .file_stem()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "scenario".into());
-            Ok((sc, stem))
+            Ok((sc, stem, text))
         }
         None => {
             let sc = Scenario::from_toml_str(default)
                 .map_err(|e| AppError::input(format!("embedded default scenario: {e}")))?;
-            Ok((sc, "default".into()))
+            Ok((sc, "default".into(), default.to_string()))
         }
     }
 }

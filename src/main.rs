@@ -26,29 +26,45 @@ enum Command {
     /// multipliers) and, unless solver.force = "none", the electric force on every particle at
     /// every step (Maxwell stress from a re-solved potential, or the point dipole).
     #[command(
-        after_help = "Examples:\n  depsim run                                    # embedded default: DEP cage, one particle, coarse mesh\n  depsim run scenarios/cage.toml --force pd --out cage-pd\n  depsim run scenarios/couette_sphere.toml      # no field: a sphere spinning in shear flow\n\n\
+        after_help = "Examples:\n  depsim run                                    # embedded default: DEP cage, one particle, coarse mesh\n  depsim run scenarios/cage.toml --force pd --out cage-pd\n  depsim run scenarios/couette_sphere.toml      # no field: a sphere spinning in shear flow\n  depsim run --resume cage-pd                   # continue a stopped run from its checkpoint\n\n\
 Writes into DIR: trajectories.csv (t, id, x, y, z, u, v, w, wx, wy, wz, fx, fy, fz: SI units; f = the\n\
 applied electric + external force), flow_NNNNNN.vtu every output.every steps with flow.pvd (open in\n\
 ParaView), summary.json (scenario, per-phase timings, iterations, final state and fate of every\n\
-particle, closest approach, status). A failed solve stops the run with the step, phase and residual;\n\
-the files written so far stay complete and summary.json says \"failed\"."
+particle, closest approach, status), checkpoint.bin every output.checkpoint_every steps (default\n\
+100; 0 = only at the end) and at the end. Every file is written whole (temporary file, then rename).\n\n\
+Ctrl-C finishes the step, writes the checkpoint, trajectories.csv and summary.json (\"interrupted\") and\n\
+exits with status 130 (Ctrl-C twice: at once); `depsim run --resume DIR` continues to the end, with the\n\
+same trajectory as an uninterrupted run. A failed solve stops the run with the step, phase and\n\
+residual; the files written so far stay complete and summary.json says \"failed\"."
     )]
     Run {
         /// Scenario file (TOML); without it the embedded default (scenarios/run_default.toml).
+        /// With --resume it may be omitted (the run's own is in its checkpoint); if given, it
+        /// must be the run's.
         scenario: Option<PathBuf>,
         /// Output folder (default: <scenario name>-run). Refused if it exists and is not
         /// empty, unless --overwrite.
-        #[arg(long, value_name = "DIR")]
+        #[arg(long, value_name = "DIR", conflicts_with = "resume")]
         out: Option<PathBuf>,
         /// Electric force model, overriding the scenario's solver.force.
-        #[arg(long, value_parser = ["mst", "pd", "none"])]
+        #[arg(long, value_parser = ["mst", "pd", "none"], conflicts_with = "resume")]
         force: Option<String>,
         /// Replace the files of an existing output folder.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "resume")]
         overwrite: bool,
+        /// Continue the run in DIR from its checkpoint (DIR/checkpoint.bin) to the scenario's
+        /// end; scenario and force model are the run's.
+        #[arg(long, value_name = "DIR")]
+        resume: Option<PathBuf>,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Tests: stop after step N exactly as Ctrl-C would (checkpoint, summary, exit 130).
+        #[arg(long, value_name = "N", hide = true)]
+        stop_after_step: Option<usize>,
+        /// Tests: make the potential CG fail at step N (one iteration, no tolerance).
+        #[arg(long, value_name = "N", hide = true)]
+        fail_at_step: Option<usize>,
     },
     /// The dimensionless groups of the paper (eqs. 24-25) for every particle: beta (Re K),
     /// U*, Re, P1-P4, PE, L/a.
@@ -193,7 +209,10 @@ fn main() {
             out,
             force,
             overwrite,
+            resume,
             quiet,
+            stop_after_step,
+            fail_at_step,
         } => depsim::run::run(&depsim::run::RunArgs {
             scenario,
             out,
@@ -204,6 +223,9 @@ fn main() {
             }),
             overwrite,
             quiet,
+            resume,
+            stop_after_step,
+            fail_at_step,
         }),
         Command::Field {
             scenario,
@@ -257,7 +279,11 @@ fn main() {
         } => depsim::bench::run(&cells, repeat, json),
     };
     if let Err(e) = result {
-        eprintln!("error: {e}");
+        if e.code == 130 {
+            eprintln!("{e}"); // interrupted on request: not an error
+        } else {
+            eprintln!("error: {e}");
+        }
         std::process::exit(e.code);
     }
 }

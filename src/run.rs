@@ -3,22 +3,40 @@
 //! flow and particles by one Marchuk-Yanenko step ([`crate::flow`]).
 //!
 //! Output folder: `trajectories.csv` (rewritten whole at every output interval, so it is
-//! always complete), `flow_NNNNNN.vtu` snapshots with `flow.pvd`, and `summary.json` (the
+//! always complete), `flow_NNNNNN.vtu` snapshots with `flow.pvd`, `checkpoint.bin` (every
+//! `output.checkpoint_every` steps, at the end and when interrupted) and `summary.json` (the
 //! scenario, timings per phase, iteration counts, the final state and fate of every particle,
-//! the closest approach; on a failed solve `"status": "failed"` with the step, phase and
-//! message, written before the command exits).
+//! the closest approach, the status: running, completed, interrupted, or failed with the step,
+//! phase, iterations, residual and message). Every file is written whole (temporary file,
+//! then rename), so whatever stops a run leaves each of them complete.
+//!
+//! Ctrl-C finishes the step, writes the checkpoint, trajectories.csv and summary.json
+//! ("interrupted") and exits with status 130; `depsim run --resume DIR` continues to the end.
+//! The continuation is the uninterrupted run bit for bit: the checkpoint ([`crate::checkpoint`])
+//! holds, with their exact bits, all numbers a step hands to the next (velocity, pressure, the
+//! particles' state, the potential that warm-starts the next MST solve, the time, the run's
+//! accumulated statistics and output), and everything else (meshes, matrices, multigrid, the
+//! particle-free field) is rebuilt from the scenario as the first session built it. The rows
+//! of the potential matrix touched by the particles are gathered afresh from the current
+//! positions at every step, and the multigrid's coarse levels are those of the initial
+//! positions in both sessions, so no other solver state survives a step.
 
-use crate::app::{check_out_dir, load_scenario, write_whole, AppError};
-use crate::electrostatics::{self, Electrostatics, FieldSolution, PotentialOptions};
+use crate::app::{check_out_dir, load_scenario_text, write_whole, AppError};
+use crate::checkpoint::{self, Checkpoint, Header};
+use crate::electrostatics::{self, Electrostatics, FieldError, FieldSolution, PotentialOptions};
 use crate::fem::Sphere;
-use crate::flow::{FlowParams, FlowSolver};
+use crate::flow::{FlowError, FlowParams, FlowSolver};
 use crate::forces::{ElectricForces, ForceParticle, MstOptions};
+use crate::linalg::cg::SolveError;
 use crate::output::vtu::{write_pvd, write_vtu, PointData};
-use crate::particles::{norm, sub, RigidBody, Wrench};
+use crate::particles::{norm, sub, DlmError, RigidBody, Wrench};
 use crate::scenario::{ForceModel, Scenario};
 use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 /// The embedded default of `depsim run`.
@@ -32,10 +50,38 @@ pub struct RunArgs {
     pub overwrite: bool,
     /// No progress bar (tests, logs).
     pub quiet: bool,
+    /// Continue the run in this folder from its checkpoint (`scenario`, when given, must be
+    /// the run's; `out`, `force` and `overwrite` are not used).
+    pub resume: Option<PathBuf>,
+    /// Tests: stop after this step exactly as Ctrl-C would.
+    pub stop_after_step: Option<usize>,
+    /// Tests of the failure path: at this step the potential CG gets one iteration and no
+    /// tolerance, so it fails there (a real non-convergence; MST runs only).
+    pub fail_at_step: Option<usize>,
+}
+
+/// Set by Ctrl-C (SIGINT); the loop stops after the step it is in.
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+fn install_interrupt_handler() {
+    // ctrlc refuses a second handler (a second run in one process): the first one serves.
+    let _ = ctrlc::set_handler(|| {
+        if INTERRUPTED.swap(true, Ordering::SeqCst) {
+            eprintln!(
+                "\nsecond interrupt: exiting now; the files written so far are complete, and \
+                 --resume continues from the last checkpoint"
+            );
+            std::process::exit(130);
+        }
+        eprintln!(
+            "\ninterrupt: finishing this step, then writing the checkpoint and the summary \
+             (Ctrl-C again exits at once)"
+        );
+    });
 }
 
 /// Seconds per phase of the whole run.
-#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
 pub struct RunTimes {
     pub potential: f64,
     pub forces: f64,
@@ -43,6 +89,15 @@ pub struct RunTimes {
     pub advection: f64,
     pub dlm: f64,
     pub output: f64,
+}
+
+/// Solver iteration totals of a run.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+struct Iterations {
+    potential: usize,
+    stokes_outer: usize,
+    stokes_inner: usize,
+    dlm: usize,
 }
 
 /// The electric force stage of a run.
@@ -57,6 +112,69 @@ enum Electric {
         es: Box<Electrostatics>,
         es0: Box<Electrostatics>,
     },
+}
+
+/// Why a step failed: the phase, and the solver's iterations and relative residual where it
+/// reports them.
+#[derive(Debug)]
+struct StepError {
+    phase: String,
+    iterations: Option<usize>,
+    residual: Option<f64>,
+    message: String,
+}
+
+impl StepError {
+    fn other(phase: &str, message: String) -> StepError {
+        StepError {
+            phase: phase.to_string(),
+            iterations: None,
+            residual: None,
+            message,
+        }
+    }
+
+    fn potential(context: &str, e: FieldError) -> StepError {
+        let (iterations, residual) = match &e {
+            FieldError::Cg(SolveError::NoConvergence {
+                iterations,
+                residual,
+            }) => (Some(*iterations), Some(*residual)),
+            _ => (None, None),
+        };
+        StepError {
+            phase: "potential".into(),
+            iterations,
+            residual,
+            message: format!("{context}: {e}"),
+        }
+    }
+
+    fn flow(e: FlowError) -> StepError {
+        let (phase, iterations, residual) = match &e {
+            FlowError::Stokes(s) => (
+                format!("Stokes ({})", s.phase),
+                Some(s.iteration),
+                Some(s.residual).filter(|r| r.is_finite()),
+            ),
+            FlowError::Dlm(DlmError::Multiplier {
+                iterations,
+                residual,
+            }) => (
+                "DLM (multiplier CG)".to_string(),
+                Some(*iterations),
+                Some(*residual),
+            ),
+            FlowError::Dlm(_) => ("DLM".to_string(), None, None),
+            FlowError::NotFinite { phase } => (phase.to_string(), None, None),
+        };
+        StepError {
+            phase,
+            iterations,
+            residual,
+            message: e.to_string(),
+        }
+    }
 }
 
 fn spheres_of(sc: &Scenario, bodies: &[RigidBody]) -> Vec<Sphere> {
@@ -80,7 +198,7 @@ fn electric_forces(
     forces: &ElectricForces,
     times: &mut RunTimes,
     spurious_torque: &mut f64,
-) -> Result<(Vec<Wrench>, usize), String> {
+) -> Result<(Vec<Wrench>, usize), StepError> {
     let n = bodies.len();
     let eps_c = sc.fluid.permittivity;
     let t0 = Instant::now();
@@ -100,21 +218,24 @@ fn electric_forces(
             let f0 = es0.field();
             let t1 = Instant::now();
             times.potential += t1.duration_since(t0).as_secs_f64();
-            let r = pd_only(&fp, &f0, eps_c, forces)?;
+            let r = pd_only(&fp, &f0, eps_c, forces)
+                .map_err(|m| StepError::other("electric force", m))?;
             times.forces += t1.elapsed().as_secs_f64();
             Ok((r, 0))
         }
         Electric::Mst { es, es0 } => {
             es.set_particles(&spheres_of(sc, bodies))
-                .map_err(|e| format!("potential (particles moved): {e}"))?;
-            let info = es.solve(true).map_err(|e| format!("potential: {e}"))?;
+                .map_err(|e| StepError::potential("potential (particles moved)", e))?;
+            let info = es
+                .solve(true)
+                .map_err(|e| StepError::potential("potential", e))?;
             let field = es.field();
             let f0 = es0.field();
             let t1 = Instant::now();
             times.potential += t1.duration_since(t0).as_secs_f64();
             let r = forces
                 .compute(&fp, &field, &f0, eps_c)
-                .map_err(|e| format!("electric force: {e}"))?;
+                .map_err(|e| StepError::other("electric force", format!("electric force: {e}")))?;
             times.forces += t1.elapsed().as_secs_f64();
             // A concentric (homogeneous or shelled) sphere in a real field feels no electric
             // torque: rotating it about its centre changes nothing, so the energy and the
@@ -208,9 +329,37 @@ fn fate(sc: &Scenario, b: &RigidBody, range: f64, speed_scale: f64) -> String {
     "still moving".into()
 }
 
-/// `depsim run`.
-pub fn run(args: &RunArgs) -> Result<(), AppError> {
-    let (mut sc, stem) = load_scenario(args.scenario.as_deref(), DEFAULT_RUN_SCENARIO)?;
+/// What a run is: its scenario (with `--force` applied), the scenario's text and name, the
+/// output folder, the number of steps.
+struct RunInfo {
+    sc: Scenario,
+    text: String,
+    name: String,
+    out: PathBuf,
+    n_steps: usize,
+}
+
+impl RunInfo {
+    fn new(sc: Scenario, text: String, name: String, out: PathBuf) -> RunInfo {
+        let n_steps = (sc.time.end / sc.time.dt).round().max(1.0) as usize;
+        RunInfo {
+            sc,
+            text,
+            name,
+            out,
+            n_steps,
+        }
+    }
+
+    fn resume_command(&self) -> String {
+        format!("depsim run --resume {}", self.out.display())
+    }
+}
+
+/// A new run: the scenario (or the embedded default) and an output folder that does not
+/// exist, is empty, or may be overwritten.
+fn fresh(args: &RunArgs) -> Result<RunInfo, AppError> {
+    let (mut sc, stem, text) = load_scenario_text(args.scenario.as_deref(), DEFAULT_RUN_SCENARIO)?;
     if let Some(f) = args.force {
         sc.solver.force = f;
     }
@@ -219,12 +368,467 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("{stem}-run")));
     check_out_dir(&out, args.overwrite)?;
-    crate::resources::check_memory(&sc, crate::resources::RUN_BYTES_PER_NODE, "run")
+    Ok(RunInfo::new(sc, text, stem, out))
+}
+
+/// The run in `dir` and its checkpoint; `scenario`, when given, must be the run's own.
+fn resumed(dir: &Path, scenario: Option<&Path>) -> Result<(RunInfo, Checkpoint), AppError> {
+    let refuse = |m: String| AppError::input(format!("--resume {}: {m}", dir.display()));
+    if !dir.is_dir() {
+        return Err(refuse("no such folder".into()));
+    }
+    let path = dir.join(checkpoint::FILE);
+    if !path.is_file() {
+        return Err(refuse(format!(
+            "no {} there, so nothing to resume (a run writes one every output.checkpoint_every \
+             steps, at its end and when interrupted)",
+            checkpoint::FILE
+        )));
+    }
+    let c = Checkpoint::read(&path).map_err(|e| refuse(format!("{}: {e}", checkpoint::FILE)))?;
+    let h = &c.header;
+    let mut sc = Scenario::from_toml_str(&h.scenario_toml).map_err(|e| {
+        refuse(format!(
+            "the scenario stored in {} is refused: {e}",
+            checkpoint::FILE
+        ))
+    })?;
+    if let Some(p) = scenario {
+        let (given, _, _) = load_scenario_text(Some(p), DEFAULT_RUN_SCENARIO)?;
+        if given != sc {
+            let diff = first_difference(
+                &serde_json::to_value(&sc).expect("serialise"),
+                &serde_json::to_value(&given).expect("serialise"),
+                "",
+            )
+            .unwrap_or_default();
+            return Err(refuse(format!(
+                "{} is not the scenario of this run ({diff}); resume without SCENARIO to \
+                 continue with the run's own, or start a new run with --out",
+                p.display()
+            )));
+        }
+    }
+    sc.solver.force = force_model(&h.force).ok_or_else(|| {
+        refuse(format!(
+            "{}: unknown force model \"{}\"",
+            checkpoint::FILE,
+            h.force
+        ))
+    })?;
+    if h.version != env!("CARGO_PKG_VERSION") {
+        eprintln!(
+            "warning: the checkpoint was written by depsim {}, this is {}: the continuation may \
+             differ from an uninterrupted run",
+            h.version,
+            env!("CARGO_PKG_VERSION")
+        );
+    }
+    let info = RunInfo::new(
+        sc,
+        h.scenario_toml.clone(),
+        h.scenario_name.clone(),
+        dir.to_path_buf(),
+    );
+    if info.n_steps != h.n_steps {
+        return Err(refuse(format!(
+            "{} says {} steps, its scenario {}",
+            checkpoint::FILE,
+            h.n_steps,
+            info.n_steps
+        )));
+    }
+    Ok((info, c))
+}
+
+/// The first key where two serialised scenarios differ, as `key = A in the run, B in the file`.
+fn first_difference(run: &Value, given: &Value, path: &str) -> Option<String> {
+    match (run, given) {
+        (Value::Object(a), Value::Object(b)) => a.iter().find_map(|(k, va)| {
+            let p = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            first_difference(va, b.get(k).unwrap_or(&Value::Null), &p)
+        }),
+        (Value::Array(a), Value::Array(b)) if a.len() != b.len() => Some(format!(
+            "{path}: {} entries in the run, {} in the file",
+            a.len(),
+            b.len()
+        )),
+        (Value::Array(a), Value::Array(b)) => a
+            .iter()
+            .zip(b)
+            .enumerate()
+            .find_map(|(i, (x, y))| first_difference(x, y, &format!("{path}[{i}]"))),
+        _ if run == given => None,
+        _ => Some(format!("{path} = {run} in the run, {given} in the file")),
+    }
+}
+
+/// The electric force stage; the potential with the particles is solved cold unless a
+/// checkpoint brings it (`Progress::restore` sets it).
+fn electric_stage(sc: &Scenario, solve_with_particles: bool) -> Result<Electric, AppError> {
+    let field_err = |e: FieldError| match e {
+        FieldError::Input(m) => AppError::input(m),
+        other => AppError::failed(other.to_string()),
+    };
+    let model = sc.solver.force;
+    if model == ForceModel::None {
+        return Ok(Electric::None);
+    }
+    let mut free = sc.clone();
+    free.particles.clear();
+    let mut es0 =
+        Electrostatics::for_scenario(&free, PotentialOptions::default()).map_err(field_err)?;
+    es0.solve(false)
+        .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
+    if model == ForceModel::Pd {
+        return Ok(Electric::Pd { es0: Box::new(es0) });
+    }
+    let mut es =
+        Electrostatics::for_scenario(sc, PotentialOptions::default()).map_err(field_err)?;
+    if solve_with_particles {
+        es.solve(false)
+            .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
+    }
+    Ok(Electric::Mst {
+        es: Box::new(es),
+        es0: Box::new(es0),
+    })
+}
+
+/// What the loop accumulates besides the solvers' state: the output so far and the summary's
+/// numbers. A checkpoint holds all of it (`SavedRun` and the arrays of [`Progress::save`]).
+struct Progress {
+    /// Steps done.
+    step: usize,
+    csv: String,
+    pvd: Vec<(f64, String)>,
+    times: RunTimes,
+    iterations: Iterations,
+    /// Largest |T_MST| / (|F_MST| a) seen: the torque is not applied (see electric_forces).
+    spurious_torque: f64,
+    min_gap: f64,
+    hard_contacts: usize,
+    /// Steps at which the run was resumed, and the last checkpoint's step.
+    resumed_at: Vec<usize>,
+    checkpoint_step: Option<usize>,
+    /// Wall and set-up seconds of the earlier sessions, and this session's.
+    earlier_wall: f64,
+    earlier_setup: f64,
+    session_start: Instant,
+    session_setup: f64,
+}
+
+/// The integer and text part of [`Progress`] in a checkpoint header.
+#[derive(Serialize, Deserialize)]
+struct SavedRun {
+    csv: String,
+    pvd_files: Vec<String>,
+    times: RunTimes,
+    iterations: Iterations,
+    hard_contacts: usize,
+    resumed_at: Vec<usize>,
+    wall_seconds: f64,
+    setup_seconds: f64,
+}
+
+/// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
+const BODY_VALUES: usize = 11;
+
+impl Progress {
+    /// A new run: the csv header and the initial rows.
+    fn new(session_start: Instant, bodies: &[RigidBody]) -> Progress {
+        let mut p = Progress {
+            step: 0,
+            csv: String::from("t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n"),
+            pvd: Vec::new(),
+            times: RunTimes::default(),
+            iterations: Iterations::default(),
+            spurious_torque: 0.0,
+            min_gap: f64::INFINITY,
+            hard_contacts: 0,
+            resumed_at: Vec::new(),
+            checkpoint_step: None,
+            earlier_wall: 0.0,
+            earlier_setup: 0.0,
+            session_start,
+            session_setup: 0.0,
+        };
+        p.push_rows(0.0, bodies, &vec![([0.0; 3], [0.0; 3]); bodies.len()]);
+        p
+    }
+
+    fn push_rows(&mut self, t: f64, bodies: &[RigidBody], f: &[Wrench]) {
+        for (i, b) in bodies.iter().enumerate() {
+            let _ = writeln!(
+                self.csv,
+                "{t:.9e},{i},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e}",
+                b.center[0], b.center[1], b.center[2], b.velocity[0], b.velocity[1], b.velocity[2],
+                b.omega[0], b.omega[1], b.omega[2], f[i].0[0], f[i].0[1], f[i].0[2]
+            );
+        }
+    }
+
+    /// Wall and set-up seconds of the whole run so far.
+    fn wall(&self) -> f64 {
+        self.earlier_wall + self.session_start.elapsed().as_secs_f64()
+    }
+
+    fn setup(&self) -> f64 {
+        self.earlier_setup + self.session_setup
+    }
+
+    /// Writes the checkpoint of the state after `self.step` steps.
+    fn save(
+        &mut self,
+        info: &RunInfo,
+        flow: &FlowSolver,
+        bodies: &[RigidBody],
+        electric: &Electric,
+    ) -> std::io::Result<()> {
+        let saved = SavedRun {
+            csv: self.csv.clone(),
+            pvd_files: self.pvd.iter().map(|(_, f)| f.clone()).collect(),
+            times: self.times,
+            iterations: self.iterations,
+            hard_contacts: self.hard_contacts,
+            resumed_at: self.resumed_at.clone(),
+            wall_seconds: self.wall(),
+            setup_seconds: self.setup(),
+        };
+        let mut c = Checkpoint::new(Header {
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            scenario_toml: info.text.clone(),
+            scenario_name: info.name.clone(),
+            force: force_name(info.sc.solver.force).to_string(),
+            step: self.step,
+            n_steps: info.n_steps,
+            run: serde_json::to_value(saved).expect("serialise"),
+            arrays: Vec::new(),
+        });
+        c.push("time", vec![flow.time]);
+        c.push(
+            "bodies",
+            bodies
+                .iter()
+                .flat_map(|b| {
+                    let mut v = Vec::with_capacity(BODY_VALUES);
+                    v.extend(b.center);
+                    v.extend([b.radius, b.density]);
+                    v.extend(b.velocity);
+                    v.extend(b.omega);
+                    v
+                })
+                .collect(),
+        );
+        c.push("u", flow.u.concat());
+        c.push("p", flow.p.clone());
+        if let Electric::Mst { es, .. } = electric {
+            c.push("phi", es.phi.clone());
+        }
+        c.push("pvd_times", self.pvd.iter().map(|(t, _)| *t).collect());
+        c.push("stats", vec![self.spurious_torque, self.min_gap]);
+        write_whole(&info.out.join(checkpoint::FILE), &c.to_bytes())?;
+        self.checkpoint_step = Some(self.step);
+        Ok(())
+    }
+
+    /// The state of checkpoint `c` put back into the solvers (built for its scenario) and the
+    /// progress it records.
+    fn restore(
+        c: &Checkpoint,
+        session_start: Instant,
+        flow: &mut FlowSolver,
+        bodies: &mut [RigidBody],
+        electric: &mut Electric,
+    ) -> Result<Progress, String> {
+        let saved: SavedRun = serde_json::from_value(c.header.run.clone())
+            .map_err(|e| format!("the run record does not parse: {e}"))?;
+        flow.time = c.array("time", Some(1))?[0];
+        flow.steps = c.header.step;
+        let b = c.array("bodies", Some(BODY_VALUES * bodies.len()))?;
+        for (body, v) in bodies.iter_mut().zip(b.chunks_exact(BODY_VALUES)) {
+            body.center = [v[0], v[1], v[2]];
+            body.radius = v[3];
+            body.density = v[4];
+            body.velocity = [v[5], v[6], v[7]];
+            body.omega = [v[8], v[9], v[10]];
+        }
+        let n2 = flow.mesh.n_p2();
+        let u = c.array("u", Some(3 * n2))?;
+        for (k, uk) in flow.u.iter_mut().enumerate() {
+            uk.copy_from_slice(&u[k * n2..(k + 1) * n2]);
+        }
+        let np = flow.p.len();
+        flow.p.copy_from_slice(c.array("p", Some(np))?);
+        if let Electric::Mst { es, .. } = electric {
+            let n = es.phi.len();
+            es.set_potential(c.array("phi", Some(n))?);
+        }
+        let times = c.array("pvd_times", Some(saved.pvd_files.len()))?;
+        let stats = c.array("stats", Some(2))?;
+        let mut resumed_at = saved.resumed_at;
+        resumed_at.push(c.header.step);
+        Ok(Progress {
+            step: c.header.step,
+            csv: saved.csv,
+            pvd: times.iter().copied().zip(saved.pvd_files).collect(),
+            times: saved.times,
+            iterations: saved.iterations,
+            spurious_torque: stats[0],
+            min_gap: stats[1],
+            hard_contacts: saved.hard_contacts,
+            resumed_at,
+            checkpoint_step: Some(c.header.step),
+            earlier_wall: saved.wall_seconds,
+            earlier_setup: saved.setup_seconds,
+            session_start,
+            session_setup: 0.0,
+        })
+    }
+}
+
+/// How the loop ended.
+enum Outcome {
+    Completed,
+    Interrupted,
+    Failed(usize, StepError),
+}
+
+/// One step: the electric force, the flow step, the statistics. Returns the applied force
+/// and torque on every particle.
+fn advance(
+    electric: &mut Electric,
+    sc: &Scenario,
+    forces: &ElectricForces,
+    flow: &mut FlowSolver,
+    bodies: &mut [RigidBody],
+    progress: &mut Progress,
+) -> Result<Vec<Wrench>, StepError> {
+    let (mut applied, pot_it) = electric_forces(
+        electric,
+        sc,
+        bodies,
+        forces,
+        &mut progress.times,
+        &mut progress.spurious_torque,
+    )?;
+    progress.iterations.potential += pot_it;
+    for (a, p) in applied.iter_mut().zip(&sc.particles) {
+        for k in 0..3 {
+            a.0[k] += p.external_force[k];
+            a.1[k] += p.external_torque[k];
+        }
+    }
+    let report = flow.step(bodies, &applied).map_err(StepError::flow)?;
+    let t = &mut progress.times;
+    t.stokes += report.seconds.stokes;
+    t.advection += report.seconds.advection;
+    t.dlm += report.seconds.dlm;
+    let it = &mut progress.iterations;
+    it.stokes_outer += report.stokes.outer_iterations;
+    it.stokes_inner += report.stokes.inner_iterations;
+    it.dlm += report.dlm.iterations;
+    progress.min_gap = progress.min_gap.min(report.contact.min_gap);
+    progress.hard_contacts += report.hard_contacts;
+    Ok(applied)
+}
+
+/// Writes summary.json with `status` ("running", "completed", "interrupted", "failed") and
+/// `detail` under the key of the same name; returns each particle's entry.
+fn write_summary(
+    info: &RunInfo,
+    flow: &FlowSolver,
+    bodies: &[RigidBody],
+    progress: &Progress,
+    status: &str,
+    detail: Value,
+) -> std::io::Result<Vec<Value>> {
+    let sc = &info.sc;
+    let speed_scale = bodies
+        .iter()
+        .map(|b| norm(b.velocity))
+        .fold(1e-30, f64::max);
+    let range = flow.barrier().range;
+    let particles: Vec<Value> = bodies
+        .iter()
+        .enumerate()
+        .map(|(i, b)| {
+            serde_json::json!({
+                "id": i,
+                "start": sc.particles[i].center,
+                "center": b.center,
+                "velocity": b.velocity,
+                "omega": b.omega,
+                "distance_travelled": norm(sub(b.center, sc.particles[i].center)),
+                "fate": fate(sc, b, range, speed_scale),
+            })
+        })
+        .collect();
+    let steps = flow.steps;
+    let (wall, setup) = (progress.wall(), progress.setup());
+    let groups_json = {
+        let (e0, l, g) = crate::params::groups(sc);
+        serde_json::json!({"E0": e0, "L": l, "particles": g})
+    };
+    let mut summary = serde_json::json!({
+        "status": status,
+        "scenario": sc,
+        "groups": groups_json,
+        "steps": steps,
+        "steps_of_run": info.n_steps,
+        "time": flow.time,
+        "seconds": {"total": wall, "setup": setup, "per_step": if steps > 0 { (wall - setup) / steps as f64 } else { 0.0 }, "phases": progress.times},
+        "iterations": progress.iterations,
+        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": progress.spurious_torque},
+        "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": progress.min_gap, "hard_contacts": progress.hard_contacts},
+        "checkpoint": {"file": checkpoint::FILE, "step": progress.checkpoint_step, "every": sc.output.checkpoint_every, "resume": info.resume_command()},
+        "resumed_at_steps": progress.resumed_at,
+        "particles": particles,
+    });
+    if !detail.is_null() {
+        summary[status] = detail;
+    }
+    write_whole(
+        &info.out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)
+            .expect("serialise")
+            .as_bytes(),
+    )?;
+    Ok(particles)
+}
+
+/// `depsim run`, and `depsim run --resume DIR`.
+pub fn run(args: &RunArgs) -> Result<(), AppError> {
+    let t_start = Instant::now();
+    let (info, saved) = match &args.resume {
+        Some(dir) => {
+            let (info, c) = resumed(dir, args.scenario.as_deref())?;
+            (info, Some(c))
+        }
+        None => (fresh(args)?, None),
+    };
+    if let Some(c) = &saved {
+        if c.header.step >= info.n_steps {
+            println!(
+                "{}: the run is complete ({} of {} steps); nothing to resume",
+                info.out.display(),
+                c.header.step,
+                info.n_steps
+            );
+            return Ok(());
+        }
+    }
+    let sc = &info.sc;
+    crate::resources::check_memory(sc, crate::resources::RUN_BYTES_PER_NODE, "run")
         .map_err(AppError::input)?;
     for w in sc.warnings() {
         eprintln!("warning: {w}");
     }
-    if sc.solver.force != ForceModel::None && crate::electrostatics::needs_complex(&sc) {
+    if sc.solver.force != ForceModel::None && crate::electrostatics::needs_complex(sc) {
         return Err(AppError::input(
             "field.frequency / conductivities / electrode phases: this scenario needs the complex (AC) potential, \
              which `depsim field` solves but `depsim run` does not yet couple to the flow; use `depsim field`, or force = \"none\""
@@ -237,8 +841,12 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
             force_name(sc.solver.force)
         )));
     }
-    let t_start = Instant::now();
-    let mesh = electrostatics::scenario_mesh(&sc).map_err(|e| AppError::input(e.to_string()))?;
+    if args.fail_at_step.is_some() && sc.solver.force != ForceModel::Mst {
+        return Err(AppError::input(
+            "--fail-at-step makes the potential solve fail: it needs force = \"mst\"",
+        ));
+    }
+    let mesh = electrostatics::scenario_mesh(sc).map_err(|e| AppError::input(e.to_string()))?;
     let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
     params.gravity = sc.gravity;
     let mut flow =
@@ -249,46 +857,35 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         .iter()
         .map(|p| RigidBody::new(p.center, p.radius, p.density))
         .collect();
-    let field_err = |e: electrostatics::FieldError| match e {
-        electrostatics::FieldError::Input(m) => AppError::input(m),
-        other => AppError::failed(other.to_string()),
-    };
-    let mut electric = match sc.solver.force {
-        ForceModel::None => Electric::None,
-        model => {
-            let mut free = sc.clone();
-            free.particles.clear();
-            let mut es0 = Electrostatics::for_scenario(&free, PotentialOptions::default())
-                .map_err(field_err)?;
-            es0.solve(false)
-                .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
-            if model == ForceModel::Pd {
-                Electric::Pd { es0: Box::new(es0) }
-            } else {
-                let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default())
-                    .map_err(field_err)?;
-                es.solve(false)
-                    .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
-                Electric::Mst {
-                    es: Box::new(es),
-                    es0: Box::new(es0),
-                }
-            }
-        }
-    };
+    let mut electric = electric_stage(sc, saved.is_none())?;
     let forces =
         ElectricForces::new(MstOptions::default()).map_err(|e| AppError::failed(e.to_string()))?;
-    let setup = t_start.elapsed().as_secs_f64();
-    std::fs::create_dir_all(&out)
+    let mut progress = match &saved {
+        Some(c) => Progress::restore(c, t_start, &mut flow, &mut bodies, &mut electric)
+            .map_err(|e| AppError::input(format!("--resume {}: {e}", info.out.display())))?,
+        None => Progress::new(t_start, &bodies),
+    };
+    progress.session_setup = t_start.elapsed().as_secs_f64();
+    let out = &info.out;
+    let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
+    std::fs::create_dir_all(out)
         .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+    install_interrupt_handler();
+    if saved.is_none() {
+        // A checkpoint left by an earlier run in an --overwrite folder is not this run's.
+        match std::fs::remove_file(out.join(checkpoint::FILE)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io(e)),
+            _ => {}
+        }
+    }
 
-    let n_steps = (sc.time.end / sc.time.dt).round().max(1.0) as usize;
+    let n_steps = info.n_steps;
     let every = sc.output.every.max(1);
     let c = sc.domain.cells;
     println!(
         "{}: {}x{}x{} cells, {} particles, force = {}, {} steps of {:e} s",
         if sc.title.is_empty() {
-            &stem
+            &info.name
         } else {
             &sc.title
         },
@@ -300,11 +897,21 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         n_steps,
         sc.time.dt
     );
+    if saved.is_some() {
+        println!(
+            "resuming {} after step {} (t = {:.4e} s)",
+            out.display(),
+            progress.step,
+            flow.time
+        );
+    }
     println!(
-        "set-up {setup:.2} s; collision barrier range {:.3e} m ({} cell)",
+        "set-up {:.2} s; collision barrier range {:.3e} m ({} cell)",
+        progress.session_setup,
         flow.barrier().range,
         flow.params().barrier_cells
     );
+    write_summary(&info, &flow, &bodies, &progress, "running", Value::Null).map_err(io)?;
     let bar = if args.quiet {
         ProgressBar::hidden()
     } else {
@@ -315,135 +922,117 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
             )
             .expect("template"),
         );
+        b.set_position(progress.step as u64);
+        b.reset_eta();
         b
     };
 
-    let mut csv = String::from("t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n");
-    let mut times = RunTimes::default();
-    // Largest |T_MST| / (|F_MST| a) seen: the torque is not applied (see electric_forces).
-    let mut spurious_torque: f64 = 0.0;
-    let mut iterations = Iterations::default();
-    let mut pvd: Vec<(f64, String)> = Vec::new();
-    let mut min_gap = f64::INFINITY;
-    let mut hard_contacts = 0usize;
-    let mut applied_last = vec![([0.0; 3], [0.0; 3]); bodies.len()];
-    let rows = |csv: &mut String, t: f64, bodies: &[RigidBody], f: &[([f64; 3], [f64; 3])]| {
-        for (i, b) in bodies.iter().enumerate() {
-            let _ = writeln!(
-                csv,
-                "{t:.9e},{i},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e}",
-                b.center[0], b.center[1], b.center[2], b.velocity[0], b.velocity[1], b.velocity[2],
-                b.omega[0], b.omega[1], b.omega[2], f[i].0[0], f[i].0[1], f[i].0[2]
-            );
+    let outcome = loop {
+        if progress.step >= n_steps {
+            break Outcome::Completed;
         }
-    };
-    rows(&mut csv, 0.0, &bodies, &applied_last);
-    let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
-    let mut failure: Option<(usize, String)> = None;
-    for step in 1..=n_steps {
-        let (mut applied, pot_it) = match electric_forces(
+        if INTERRUPTED.load(Ordering::SeqCst) || args.stop_after_step == Some(progress.step) {
+            break Outcome::Interrupted;
+        }
+        let step = progress.step + 1;
+        if args.fail_at_step == Some(step) {
+            if let Electric::Mst { es, .. } = &mut electric {
+                es.options.max_iter = 1;
+                es.options.rtol = 0.0;
+            }
+        }
+        let applied = match advance(
             &mut electric,
-            &sc,
-            &bodies,
+            sc,
             &forces,
-            &mut times,
-            &mut spurious_torque,
+            &mut flow,
+            &mut bodies,
+            &mut progress,
         ) {
-            Ok(v) => v,
-            Err(e) => {
-                failure = Some((step, e));
-                break;
-            }
+            Ok(a) => a,
+            Err(e) => break Outcome::Failed(step, e),
         };
-        iterations.potential += pot_it;
-        for (a, p) in applied.iter_mut().zip(&sc.particles) {
-            for k in 0..3 {
-                a.0[k] += p.external_force[k];
-                a.1[k] += p.external_torque[k];
-            }
-        }
-        let report = match flow.step(&mut bodies, &applied) {
-            Ok(r) => r,
-            Err(e) => {
-                failure = Some((step, e.to_string()));
-                break;
-            }
-        };
-        times.stokes += report.seconds.stokes;
-        times.advection += report.seconds.advection;
-        times.dlm += report.seconds.dlm;
-        iterations.stokes_outer += report.stokes.outer_iterations;
-        iterations.stokes_inner += report.stokes.inner_iterations;
-        iterations.dlm += report.dlm.iterations;
-        min_gap = min_gap.min(report.contact.min_gap);
-        hard_contacts += report.hard_contacts;
-        applied_last = applied;
+        progress.step = step;
         let t_out = Instant::now();
-        rows(&mut csv, flow.time, &bodies, &applied_last);
+        progress.push_rows(flow.time, &bodies, &applied);
         if step % every == 0 || step == n_steps {
-            write_whole(&out.join("trajectories.csv"), csv.as_bytes()).map_err(io)?;
+            write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes()).map_err(io)?;
             let name = format!("flow_{step:06}.vtu");
             write_flow_vtu(&out.join(&name), &flow).map_err(io)?;
-            pvd.push((flow.time, name));
-            write_pvd(&out.join("flow.pvd"), &pvd).map_err(io)?;
+            progress.pvd.push((flow.time, name));
+            write_pvd(&out.join("flow.pvd"), &progress.pvd).map_err(io)?;
         }
-        times.output += t_out.elapsed().as_secs_f64();
+        let ck = sc.output.checkpoint_every;
+        if ck > 0 && step % ck == 0 && step < n_steps {
+            progress
+                .save(&info, &flow, &bodies, &electric)
+                .map_err(io)?;
+            write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes()).map_err(io)?;
+            write_summary(&info, &flow, &bodies, &progress, "running", Value::Null).map_err(io)?;
+        }
+        progress.times.output += t_out.elapsed().as_secs_f64();
         bar.set_message(format!("{:.4e} s", flow.time));
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    write_whole(&out.join("trajectories.csv"), csv.as_bytes()).map_err(io)?;
-    let speed_scale = bodies
-        .iter()
-        .map(|b| norm(b.velocity))
-        .fold(1e-30, f64::max);
-    let range = flow.barrier().range;
-    let particles: Vec<serde_json::Value> = bodies
-        .iter()
-        .enumerate()
-        .map(|(i, b)| {
-            serde_json::json!({
-                "id": i,
-                "start": sc.particles[i].center,
-                "center": b.center,
-                "velocity": b.velocity,
-                "omega": b.omega,
-                "distance_travelled": norm(sub(b.center, sc.particles[i].center)),
-                "fate": fate(&sc, b, range, speed_scale),
-            })
-        })
-        .collect();
-    let steps_done = flow.steps;
-    let wall = t_start.elapsed().as_secs_f64();
-    let groups_json = {
-        let (e0, l, g) = crate::params::groups(&sc);
-        serde_json::json!({"E0": e0, "L": l, "particles": g})
+        bar.set_position(step as u64);
     };
-    let summary = serde_json::json!({
-        "status": if failure.is_some() { "failed" } else { "completed" },
-        "failure": failure.as_ref().map(|(s, m)| serde_json::json!({"step": s, "time": flow.time, "message": m})),
-        "scenario": sc,
-        "groups": groups_json,
-        "steps": steps_done,
-        "time": flow.time,
-        "seconds": {"total": wall, "setup": setup, "per_step": if steps_done > 0 { (wall - setup) / steps_done as f64 } else { 0.0 }, "phases": times},
-        "iterations": iterations,
-        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": spurious_torque},
-        "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": min_gap, "hard_contacts": hard_contacts},
-        "particles": particles,
-    });
-    write_whole(
-        &out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)
-            .expect("serialise")
-            .as_bytes(),
-    )
-    .map_err(io)?;
+    bar.finish_and_clear();
+
+    // The end: a checkpoint unless a step failed half-way (the last one stays), the
+    // trajectories, the summary.
+    if !matches!(outcome, Outcome::Failed(..)) {
+        progress
+            .save(&info, &flow, &bodies, &electric)
+            .map_err(io)?;
+    }
+    write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes()).map_err(io)?;
+    let (status, detail) = match &outcome {
+        Outcome::Completed => ("completed", Value::Null),
+        Outcome::Interrupted => (
+            "interrupted",
+            serde_json::json!({"step": progress.step, "time": flow.time, "resume": info.resume_command()}),
+        ),
+        Outcome::Failed(step, e) => (
+            "failed",
+            serde_json::json!({"step": step, "time": flow.time, "phase": e.phase,
+                "iterations": e.iterations, "residual": e.residual, "message": e.message,
+                "last_checkpoint_step": progress.checkpoint_step}),
+        ),
+    };
+    let particles = write_summary(&info, &flow, &bodies, &progress, status, detail).map_err(io)?;
+    report(&info, &flow, &bodies, &progress, &particles);
+    match outcome {
+        Outcome::Completed => Ok(()),
+        Outcome::Interrupted => Err(AppError::interrupted(format!(
+            "interrupted after step {} of {} (t = {:.4e} s); checkpoint, trajectories.csv and \
+             summary.json written. Continue with: {}",
+            progress.step,
+            n_steps,
+            flow.time,
+            info.resume_command()
+        ))),
+        Outcome::Failed(step, e) => Err(AppError::failed(format!(
+            "step {step} (t = {:.4e} s): {}; the files written so far are complete (summary.json marks the run failed)",
+            flow.time, e.message
+        ))),
+    }
+}
+
+/// The end-of-run lines on standard output.
+fn report(
+    info: &RunInfo,
+    flow: &FlowSolver,
+    bodies: &[RigidBody],
+    progress: &Progress,
+    particles: &[Value],
+) {
+    let sc = &info.sc;
+    let steps = flow.steps;
+    let (wall, setup) = (progress.wall(), progress.setup());
+    let times = &progress.times;
     println!(
         "{} steps, t = {:.4e} s, {wall:.1} s ({:.3} s/step): potential {:.1} s, forces {:.1} s, Stokes {:.1} s, advection {:.1} s, DLM {:.1} s, output {:.1} s",
-        steps_done,
+        steps,
         flow.time,
-        if steps_done > 0 { (wall - setup) / steps_done as f64 } else { 0.0 },
+        if steps > 0 { (wall - setup) / steps as f64 } else { 0.0 },
         times.potential,
         times.forces,
         times.stokes,
@@ -465,7 +1054,7 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         );
     }
     if !sc.electrodes.is_empty() {
-        let (e0, _, g) = crate::params::groups(&sc);
+        let (e0, _, g) = crate::params::groups(sc);
         for p in &g {
             println!(
                 "particle {}: beta = {:+.4}, U* = {:.3e} m/s, Re = {:.3e}, P1 = {:.3e}, P2 = {:.3e}, P3 = {:.3e}, P4 = {:.3e}, PE = {:.3e} (E0 = {:.3e} V/m)",
@@ -475,27 +1064,11 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     }
     println!(
         "closest approach {:.3e} m (barrier range {:.3e} m), hard contacts {}; wrote {}",
-        min_gap,
-        range,
-        hard_contacts,
-        out.display()
+        progress.min_gap,
+        flow.barrier().range,
+        progress.hard_contacts,
+        info.out.display()
     );
-    if let Some((step, m)) = failure {
-        return Err(AppError::failed(format!(
-            "step {step} (t = {:.4e} s): {m}; the files written so far are complete (summary.json marks the run failed)",
-            flow.time
-        )));
-    }
-    Ok(())
-}
-
-/// Solver iteration totals of a run.
-#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
-struct Iterations {
-    potential: usize,
-    stokes_outer: usize,
-    stokes_inner: usize,
-    dlm: usize,
 }
 
 fn force_name(f: ForceModel) -> &'static str {
@@ -504,6 +1077,12 @@ fn force_name(f: ForceModel) -> &'static str {
         ForceModel::Pd => "pd",
         ForceModel::None => "none",
     }
+}
+
+fn force_model(name: &str) -> Option<ForceModel> {
+    [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
+        .into_iter()
+        .find(|&f| force_name(f) == name)
 }
 
 /// Velocity and pressure for ParaView (pressure from the P1 vertices, linear along edges).

@@ -299,6 +299,11 @@ impl Scenario {
 
     /// Reads, parses and validates a scenario file; errors name the file.
     pub fn from_file(path: &Path) -> Result<Scenario, ScenarioError> {
+        Scenario::from_file_with_text(path).map(|(sc, _)| sc)
+    }
+
+    /// [`Scenario::from_file`], with the file's text.
+    pub fn from_file_with_text(path: &Path) -> Result<(Scenario, String), ScenarioError> {
         let name = path.display().to_string();
         let src = std::fs::read_to_string(path).map_err(|e| ScenarioError {
             path: String::new(),
@@ -306,10 +311,11 @@ impl Scenario {
             line: None,
             file: Some(name.clone()),
         })?;
-        Scenario::from_toml_str(&src).map_err(|mut e| {
+        let sc = Scenario::from_toml_str(&src).map_err(|mut e| {
             e.file = Some(name);
             e
-        })
+        })?;
+        Ok((sc, src))
     }
 
     /// Things that are allowed but probably not what the user meant.

@@ -486,3 +486,333 @@ fn run_without_a_field_writes_trajectories_snapshots_and_summary() {
     ]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+/// The DEP cage on 8x4x8 cells with two particles, MST force (the potential is re-solved,
+/// warm-started, every step), 12 steps, snapshots every 4, checkpoints every 5: about a second
+/// a run here.
+fn tiny_mst_cage(dir: &Path) -> PathBuf {
+    let electrode = |wall: &str, axis: &str, v: f64| {
+        format!("[[electrodes]]\nwall = \"{wall}\"\n{axis} = [0.25e-3, 0.75e-3]\nvoltage = {v:?}\n")
+    };
+    let particle = |x: f64, z: f64| {
+        format!(
+            "[[particles]]\ncenter = [{x:e}, 0.25e-3, {z:e}]\nradius = 0.1e-3\ndensity = 1000.0\npermittivity = 1.5\n"
+        )
+    };
+    let src = format!(
+        "title = \"tiny cage, two particles, MST\"\n\
+         [domain]\nsize = [1.0e-3, 0.5e-3, 1.0e-3]\ncells = [8, 4, 8]\n\
+         [fluid]\ndensity = 1000.0\nviscosity = 1.0e-3\npermittivity = 1.0\n\
+         {}{}{}{}{}{}\
+         [time]\ndt = 2.0e-4\nend = 2.4e-3\n\
+         [solver]\nforce = \"mst\"\n\
+         [output]\nevery = 4\ncheckpoint_every = 5\n",
+        electrode("x-", "z", 518.0),
+        electrode("x+", "z", 518.0),
+        electrode("z-", "x", -518.0),
+        electrode("z+", "x", -518.0),
+        particle(0.30e-3, 0.38e-3),
+        particle(0.68e-3, 0.64e-3),
+    );
+    let p = dir.join("tiny.toml");
+    std::fs::write(&p, src).unwrap();
+    p
+}
+
+/// Asserts the exit status (showing standard error if it is another) and returns standard error.
+fn exits_with(o: &std::process::Output, code: i32) -> String {
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(code), "{err}");
+    err
+}
+
+fn run_into(sc: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "run",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn summary_of(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
+}
+
+/// The files of `dir` with their bytes, sorted by name.
+fn folder_contents(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let p = e.unwrap().path();
+            (p.display().to_string(), std::fs::read(&p).unwrap())
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// Every file of two run folders that must match byte for byte, and the state in their final
+/// checkpoints bit for bit (the header's timings and resume history may differ).
+fn assert_same_run(a: &Path, b: &Path) {
+    for f in [
+        "trajectories.csv",
+        "flow.pvd",
+        "flow_000004.vtu",
+        "flow_000008.vtu",
+        "flow_000012.vtu",
+    ] {
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
+        assert!(
+            x == y,
+            "{f} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+    let read = |d: &Path| depsim::checkpoint::Checkpoint::read(&d.join("checkpoint.bin")).unwrap();
+    let (ca, cb) = (read(a), read(b));
+    assert_eq!(ca.header.step, 12);
+    assert_eq!(ca.header.arrays, cb.header.arrays);
+    assert_eq!(ca.header.run["csv"], cb.header.run["csv"]);
+    for (name, _) in &ca.header.arrays {
+        let bits = |c: &depsim::checkpoint::Checkpoint| -> Vec<u64> {
+            c.array(name, None)
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        assert!(bits(&ca) == bits(&cb), "checkpoint array {name} differs");
+    }
+}
+
+/// SPEC section 7: a run stopped and resumed from its checkpoint gives the uninterrupted run's
+/// result: trajectories, snapshots and the final state (velocity, pressure, particles,
+/// potential) bit for bit. Two uninterrupted runs agree bit for bit first (the parallel
+/// reductions have a fixed order), or the comparison would prove nothing.
+#[test]
+fn a_run_stopped_at_a_checkpoint_and_resumed_is_bit_identical_to_the_uninterrupted_run() {
+    let d = scratch("resume");
+    let sc = tiny_mst_cage(&d);
+    let (whole, again, split) = (d.join("whole"), d.join("again"), d.join("split"));
+    for out in [&whole, &again] {
+        let o = run_into(&sc, out, &[]);
+        exits_with(&o, 0);
+    }
+    assert_same_run(&whole, &again);
+
+    // Stopped after step 5 (a checkpoint step) the way Ctrl-C stops it.
+    let o = run_into(&sc, &split, &["--stop-after-step", "5"]);
+    let err = exits_with(&o, 130);
+    assert!(
+        err.contains(&format!("depsim run --resume {}", split.display())),
+        "{err}"
+    );
+    let s = summary_of(&split);
+    assert_eq!(s["status"], "interrupted");
+    assert_eq!(s["interrupted"]["step"], 5);
+    assert_eq!(s["checkpoint"]["step"], 5);
+    assert_eq!(s["steps"], 5);
+    let csv = std::fs::read_to_string(split.join("trajectories.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 6 * 2, "{csv}");
+
+    let o = run(&["run", "--resume", split.to_str().unwrap(), "--quiet"]);
+    exits_with(&o, 0);
+    let s = summary_of(&split);
+    assert_eq!(s["status"], "completed");
+    assert_eq!(s["steps"], 12);
+    assert_eq!(s["resumed_at_steps"], serde_json::json!([5]));
+    assert_same_run(&whole, &split);
+    // A complete run has nothing to resume, and says so.
+    let o = run(&["run", "--resume", split.to_str().unwrap(), "--quiet"]);
+    assert_eq!(o.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("nothing to resume"));
+}
+
+/// Ctrl-C itself (SIGINT) at whatever step the run is in: it finishes the step, writes the
+/// checkpoint and exits with 130; the resumed run is the uninterrupted one.
+#[cfg(unix)]
+#[test]
+fn sigint_stops_after_the_step_and_the_resumed_run_is_the_uninterrupted_one() {
+    let d = scratch("sigint");
+    let sc = tiny_mst_cage(&d);
+    let (whole, split) = (d.join("whole"), d.join("split"));
+    let o = run_into(&sc, &whole, &[]);
+    exits_with(&o, 0);
+    let child = depsim()
+        .args([
+            "run",
+            sc.to_str().unwrap(),
+            "--out",
+            split.to_str().unwrap(),
+            "--quiet",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The handler is in place before summary.json is first written; wait for step 4's output.
+    let t0 = std::time::Instant::now();
+    while !split.join("trajectories.csv").exists() {
+        assert!(t0.elapsed().as_secs() < 60, "no output after a minute");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let k = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        o.status.code(),
+        Some(130),
+        "finished before the signal? {err}"
+    );
+    assert!(
+        err.contains("finishing this step") && err.contains("--resume"),
+        "{err}"
+    );
+    let s = summary_of(&split);
+    assert_eq!(s["status"], "interrupted");
+    let step = s["interrupted"]["step"].as_u64().unwrap();
+    assert!((4..12).contains(&step), "stopped after step {step}");
+    assert_eq!(s["checkpoint"]["step"], step);
+    let o = run(&["run", "--resume", split.to_str().unwrap(), "--quiet"]);
+    exits_with(&o, 0);
+    assert_same_run(&whole, &split);
+}
+
+/// `--resume` needs a checkpoint and the run's own scenario; refusals exit 2 and touch nothing.
+#[test]
+fn resume_without_a_checkpoint_or_with_another_scenario_is_refused() {
+    let d = scratch("resume-refused");
+    let sc = tiny_mst_cage(&d);
+    let refused = |args: &[&str], expect: &str| {
+        let o = run(args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(expect), "{args:?}: {err}");
+    };
+    let missing = d.join("missing");
+    refused(
+        &["run", "--resume", missing.to_str().unwrap()],
+        "no such folder",
+    );
+    assert!(!missing.exists());
+    let empty = d.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    std::fs::write(empty.join("notes.txt"), "mine").unwrap();
+    refused(
+        &["run", "--resume", empty.to_str().unwrap()],
+        "no checkpoint.bin",
+    );
+    assert_eq!(std::fs::read_dir(&empty).unwrap().count(), 1);
+
+    let out = d.join("out");
+    let o = run_into(&sc, &out, &["--stop-after-step", "1"]);
+    assert_eq!(o.status.code(), Some(130));
+    let before = folder_contents(&out);
+    let other = d.join("other.toml");
+    let src = std::fs::read_to_string(&sc).unwrap();
+    std::fs::write(&other, src.replace("end = 2.4e-3", "end = 3.0e-3")).unwrap();
+    refused(
+        &[
+            "run",
+            other.to_str().unwrap(),
+            "--resume",
+            out.to_str().unwrap(),
+        ],
+        "time.end = 0.0024 in the run, 0.003 in the file",
+    );
+    // The run's own scenario is accepted (checked in the first test); --out, --force and
+    // --overwrite do not go with --resume.
+    for extra in [["--out", "x"], ["--force", "pd"]] {
+        let mut a = vec!["run", "--resume", out.to_str().unwrap()];
+        a.extend_from_slice(&extra);
+        refused(&a, "cannot be used with");
+    }
+    refused(
+        &["run", "--resume", out.to_str().unwrap(), "--overwrite"],
+        "cannot be used with",
+    );
+    // A damaged checkpoint is refused, not trusted.
+    let bad = d.join("bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    let ck = std::fs::read(out.join("checkpoint.bin")).unwrap();
+    std::fs::write(bad.join("checkpoint.bin"), &ck[..ck.len() - 8]).unwrap();
+    refused(
+        &["run", "--resume", bad.to_str().unwrap()],
+        "checkpoint.bin: truncated",
+    );
+    let after = folder_contents(&out);
+    assert!(before == after, "a refused --resume changed the folder");
+}
+
+/// An existing output folder is left alone without --overwrite; with it, a stale checkpoint
+/// of the earlier run does not survive.
+#[test]
+fn a_run_into_an_existing_folder_is_refused_and_the_folder_untouched() {
+    let d = scratch("existing");
+    let sc = tiny_mst_cage(&d);
+    let out = d.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("summary.json"), "{\"status\": \"mine\"}").unwrap();
+    std::fs::write(out.join("checkpoint.bin"), "not this run's").unwrap();
+    let before = folder_contents(&out);
+    let o = run_into(&sc, &out, &[]);
+    let err = exits_with(&o, 2);
+    assert!(err.contains("--overwrite"), "{err}");
+    assert!(
+        folder_contents(&out) == before,
+        "a refused run changed the folder"
+    );
+    // With --overwrite (and a failure at step 1, so no checkpoint of its own is written).
+    let o = run_into(&sc, &out, &["--overwrite", "--fail-at-step", "1"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(!out.join("checkpoint.bin").exists());
+    assert_eq!(summary_of(&out)["status"], "failed");
+}
+
+/// SPEC section 7: a solver that fails stops the run with the step, phase and residual;
+/// everything written so far stays complete and readable.
+#[test]
+fn a_failed_solve_is_reported_in_the_summary_and_the_files_stay_readable() {
+    let d = scratch("failed");
+    let sc = tiny_mst_cage(&d);
+    let out = d.join("out");
+    let o = run_into(&sc, &out, &["--fail-at-step", "7"]);
+    let err = exits_with(&o, 1);
+    assert!(
+        err.contains("step 7") && err.contains("did not converge"),
+        "{err}"
+    );
+    let s = summary_of(&out);
+    assert_eq!(s["status"], "failed");
+    let f = &s["failed"];
+    assert_eq!(f["step"], 7);
+    assert_eq!(f["phase"], "potential");
+    assert_eq!(f["iterations"], 1);
+    let r = f["residual"].as_f64().unwrap();
+    assert!(r > 0.0 && r.is_finite(), "{f}");
+    assert_eq!(f["last_checkpoint_step"], 5);
+    assert_eq!(s["steps"], 6);
+    // Steps 0 to 6, two particles, 14 numbers a row.
+    let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 1 + 7 * 2, "{csv}");
+    for r in &rows[1..] {
+        let v: Vec<f64> = r.split(',').map(|x| x.parse().unwrap()).collect();
+        assert_eq!(v.len(), 14);
+    }
+    let c = depsim::checkpoint::Checkpoint::read(&out.join("checkpoint.bin")).unwrap();
+    assert_eq!(c.header.step, 5);
+    assert!(out.join("flow_000004.vtu").is_file() && out.join("flow.pvd").is_file());
+}
