@@ -159,3 +159,179 @@ pub fn run(cells: &str, repeat: usize, json: bool) -> Result<(), AppError> {
     }
     Ok(())
 }
+
+/// The coupled-step benchmark's scenario: the DEP cage of scenarios/cage.toml with a second
+/// particle (a = 0.05 mm at (0.65, 0.25, 0.60) mm), MST force, `steps` steps of 1e-4 s, no
+/// snapshots or checkpoints before the end, the given Stokes solver.
+fn step_scenario(cells: [usize; 3], steps: usize, stokes: &str) -> String {
+    let s = DEFAULT_FIELD_SCENARIO
+        .replace(
+            "cells = [32, 16, 32]",
+            &format!("cells = [{}, {}, {}]", cells[0], cells[1], cells[2]),
+        )
+        .replace(
+            "[time]",
+            "[[particles]]\ncenter = [0.65e-3, 0.25e-3, 0.60e-3]\nradius = 0.05e-3\ndensity = 1000.0\npermittivity = 1.5\nconductivity = 0.0\n\n[time]",
+        )
+        .replace("[output]\nevery = 10", &format!("[output]\nevery = {steps}\ncheckpoint_every = 0"))
+        .replace("\n[solver]\n", &format!("\n[solver]\nstokes = \"{stokes}\"\n"));
+    let end = format!("end = {:e}", steps as f64 * 1e-4);
+    let mut out = String::new();
+    for line in s.lines() {
+        if line.starts_with("end = ") {
+            out += &end;
+        } else {
+            out += line;
+        }
+        out.push('\n');
+    }
+    out
+}
+
+/// One measured coupled run of `steps` steps.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct StepSample {
+    pub cells: [usize; 3],
+    pub stokes_solver: String,
+    pub p2_nodes: usize,
+    pub steps: usize,
+    /// Seconds per step, whole and by phase (summary.json of the run, divided by the steps).
+    pub per_step: f64,
+    pub phases: crate::run::RunTimes,
+    pub setup: f64,
+    /// Per step: potential CG, Stokes outer (MINRES or Uzawa) and inner iterations, DLM CG.
+    pub potential_iterations: f64,
+    pub stokes_outer: f64,
+    pub stokes_inner: f64,
+    /// Peak resident memory of the process so far (MB; /proc/self/status VmHWM).
+    pub peak_rss_mb: f64,
+}
+
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse::<f64>().ok())
+        })
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// Runs `depsim run` on the step scenario in a temporary folder and reads its summary.
+pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<StepSample, String> {
+    let dir = std::env::temp_dir().join(format!(
+        "depsim-bench-step-{}-{}x{}x{}-{stokes}",
+        std::process::id(),
+        cells[0],
+        cells[1],
+        cells[2]
+    ));
+    std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
+    let scen = dir.join("scenario.toml");
+    std::fs::write(&scen, step_scenario(cells, steps, stokes)).map_err(|e| e.to_string())?;
+    let out = dir.join("out");
+    let _ = std::fs::remove_dir_all(&out);
+    crate::run::run(&crate::run::RunArgs {
+        scenario: Some(scen),
+        out: Some(out.clone()),
+        force: None,
+        overwrite: true,
+        quiet: true,
+        resume: None,
+        stop_after_step: None,
+        fail_at_step: None,
+    })
+    .map_err(|e| e.to_string())?;
+    let text = std::fs::read_to_string(out.join("summary.json")).map_err(|e| e.to_string())?;
+    let j: serde_json::Value = serde_json::from_str(&text).map_err(|e| e.to_string())?;
+    let _ = std::fs::remove_dir_all(&dir);
+    let n = j["steps"].as_f64().unwrap_or(f64::NAN);
+    let mut ph: crate::run::RunTimes = serde_json::from_value(j["seconds"]["phases"].clone())
+        .map_err(|e| format!("summary.json seconds.phases: {e}"))?;
+    for v in [
+        &mut ph.potential,
+        &mut ph.forces,
+        &mut ph.stokes,
+        &mut ph.advection,
+        &mut ph.dlm,
+        &mut ph.output,
+    ] {
+        *v /= n;
+    }
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN) / n;
+    let it = &j["iterations"];
+    Ok(StepSample {
+        cells,
+        stokes_solver: stokes.to_string(),
+        p2_nodes: (2 * cells[0] + 1) * (2 * cells[1] + 1) * (2 * cells[2] + 1),
+        steps: n as usize,
+        per_step: j["seconds"]["per_step"].as_f64().unwrap_or(f64::NAN),
+        phases: ph,
+        setup: j["seconds"]["setup"].as_f64().unwrap_or(f64::NAN),
+        potential_iterations: f(&it["potential"]),
+        stokes_outer: f(&it["stokes_outer"]),
+        stokes_inner: f(&it["stokes_inner"]),
+        peak_rss_mb: peak_rss_mb(),
+    })
+}
+
+/// `depsim bench --step`: the coupled MST step with two particles, each mesh and solver.
+pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<(), AppError> {
+    let meshes = parse_cells(cells)?;
+    if !(1..=10_000).contains(&steps) {
+        return Err(AppError::input(format!(
+            "--steps {steps}: allowed 1..=10000"
+        )));
+    }
+    let solvers: Vec<&str> = solvers.split(',').map(str::trim).collect();
+    if let Some(bad) = solvers.iter().find(|s| !matches!(**s, "minres" | "uzawa")) {
+        return Err(AppError::input(format!(
+            "--stokes {bad}: allowed \"minres\", \"uzawa\" or both, comma-separated"
+        )));
+    }
+    let mut all = vec![];
+    for &c in &meshes {
+        for s in &solvers {
+            eprintln!(
+                "bench: coupled step, {}x{}x{} cells, {s}, {steps} steps",
+                c[0], c[1], c[2]
+            );
+            all.push(measure_step(c, steps, s).map_err(AppError::failed)?);
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&all).unwrap());
+        return Ok(());
+    }
+    println!(
+        "coupled step, DEP cage with two particles (a = 0.05 mm), MST force, dt = 1e-4 s, mean of {steps} steps from rest, {} threads; seconds per step",
+        rayon::current_num_threads()
+    );
+    println!("| cells | P2 nodes | Stokes solver | step | potential | MST | Stokes | advection | DLM | output | potential its | Stokes its (outer/inner) | set-up | peak RSS (MB) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for s in &all {
+        println!(
+            "| {}x{}x{} | {} | {} | {:.3} | {:.3} | {:.4} | {:.3} | {:.3} | {:.4} | {:.3} | {:.1} | {:.1} / {:.1} | {:.2} | {:.0} |",
+            s.cells[0], s.cells[1], s.cells[2], s.p2_nodes, s.stokes_solver, s.per_step, s.phases.potential, s.phases.forces,
+            s.phases.stokes, s.phases.advection, s.phases.dlm, s.phases.output, s.potential_iterations, s.stokes_outer, s.stokes_inner, s.setup, s.peak_rss_mb
+        );
+    }
+    // Growth of each phase with the number of nodes between consecutive meshes (same solver).
+    for solver in &solvers {
+        let v: Vec<&StepSample> = all.iter().filter(|s| s.stokes_solver == *solver).collect();
+        for w in v.windows(2) {
+            let r = (w[1].p2_nodes as f64 / w[0].p2_nodes as f64).ln();
+            let g = |a: f64, b: f64| (b / a).ln() / r;
+            println!(
+                "growth exponent ({solver}) {}x{}x{} -> {}x{}x{}: step {:.2}, potential {:.2}, Stokes {:.2}, advection {:.2}, DLM {:.2}",
+                w[0].cells[0], w[0].cells[1], w[0].cells[2], w[1].cells[0], w[1].cells[1], w[1].cells[2],
+                g(w[0].per_step, w[1].per_step), g(w[0].phases.potential, w[1].phases.potential),
+                g(w[0].phases.stokes, w[1].phases.stokes), g(w[0].phases.advection, w[1].phases.advection),
+                g(w[0].phases.dlm, w[1].phases.dlm)
+            );
+        }
+    }
+    Ok(())
+}

@@ -185,7 +185,7 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
     /// Benchmark the potential solver: per-phase times of the cold solve and of a warm re-solve
     /// after the particle moved a tenth of a cell (DEP cage, one particle).
     #[command(
-        after_help = "Example:\n  depsim bench --cells 32x16x32,40x20x40\n\nThe recorded numbers are docs/BENCHMARKS.md."
+        after_help = "Examples:\n  depsim bench --cells 32x16x32,40x20x40\n  depsim bench --step --cells 16x8x16,32x16x32 --stokes minres,uzawa --steps 5\n\nThe recorded numbers are docs/BENCHMARKS.md."
     )]
     Bench {
         /// Comma-separated meshes NXxNYxNZ.
@@ -197,6 +197,16 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// Print the results as JSON on standard output.
         #[arg(long)]
         json: bool,
+        /// Benchmark the coupled time step instead (DEP cage, two particles, MST force):
+        /// seconds per step by phase, iterations, peak memory, growth with the mesh.
+        #[arg(long)]
+        step: bool,
+        /// With --step: steps per measurement (from rest).
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+        /// With --step: Stokes solvers to compare, comma-separated (minres, uzawa).
+        #[arg(long, default_value = "minres")]
+        stokes: String,
     },
 }
 
@@ -276,7 +286,16 @@ fn main() {
             cells,
             repeat,
             json,
-        } => depsim::bench::run(&cells, repeat, json),
+            step,
+            steps,
+            stokes,
+        } => {
+            if step {
+                depsim::bench::run_step(&cells, steps, &stokes, json)
+            } else {
+                depsim::bench::run(&cells, repeat, json)
+            }
+        }
     };
     if let Err(e) = result {
         if e.code == 130 {

@@ -849,6 +849,9 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     let mesh = electrostatics::scenario_mesh(sc).map_err(|e| AppError::input(e.to_string()))?;
     let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
     params.gravity = sc.gravity;
+    if sc.solver.stokes == crate::scenario::StokesChoice::Uzawa {
+        params.stokes.method = crate::stokes::StokesMethod::Uzawa;
+    }
     let mut flow =
         FlowSolver::new(mesh, params).map_err(|e| AppError::failed(format!("set-up: {e}")))?;
     flow.set_wall_motion(&sc.walls);

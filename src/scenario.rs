@@ -221,10 +221,21 @@ pub enum ForceModel {
     None,
 }
 
+/// How the Stokes step of the flow is solved (`[solver] stokes`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StokesChoice {
+    /// Preconditioned MINRES on the whole saddle point (the default; fastest measured).
+    Minres,
+    /// Uzawa / CG on the pressure with inner velocity CG solves (the reference solver).
+    Uzawa,
+}
+
 /// Solver choices.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SolverConfig {
     pub force: ForceModel,
+    pub stokes: StokesChoice,
 }
 
 /// Steps between checkpoints when `[output] checkpoint_every` is not given.
@@ -581,7 +592,7 @@ const SHELL_KEYS: &[&str] = &["thickness", "permittivity", "conductivity"];
 const WALL_KEYS: &[&str] = &["wall", "velocity"];
 const GRAVITY_KEYS: &[&str] = &["acceleration"];
 const TIME_KEYS: &[&str] = &["dt", "end"];
-const SOLVER_KEYS: &[&str] = &["force"];
+const SOLVER_KEYS: &[&str] = &["force", "stokes"];
 const OUTPUT_KEYS: &[&str] = &["every", "checkpoint_every"];
 
 fn read_scenario(top: &Table) -> Res<Scenario> {
@@ -763,27 +774,36 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
         },
     };
 
-    let solver = SolverConfig {
-        force: match root.table("solver", SOLVER_KEYS)? {
-            Some(s) => match s.string("force")? {
-                None => ForceModel::Mst,
-                Some(f) => match f.as_str() {
-                    "mst" => ForceModel::Mst,
-                    "pd" => ForceModel::Pd,
-                    "none" => ForceModel::None,
-                    _ => {
-                        return Err(fail(
-                            "solver.force",
-                            format!(
-                                "solver.force = {}: must be one of \"mst\", \"pd\", \"none\"",
-                                show(&Value::String(f.clone()))
-                            ),
-                        ))
-                    }
-                },
+    let solver_table = root.table("solver", SOLVER_KEYS)?;
+    // One of a few named values (`None`: the key is absent).
+    let pick = |key: &str, options: &[&str]| -> Res<Option<usize>> {
+        let Some(t) = &solver_table else {
+            return Ok(None);
+        };
+        match t.string(key)? {
+            None => Ok(None),
+            Some(f) => match options.iter().position(|o| *o == f) {
+                Some(i) => Ok(Some(i)),
+                None => {
+                    let list: Vec<String> = options.iter().map(|o| format!("\"{o}\"")).collect();
+                    Err(fail(
+                        &format!("solver.{key}"),
+                        format!(
+                            "solver.{key} = {}: must be one of {} (default {})",
+                            show(&Value::String(f.clone())),
+                            list.join(", "),
+                            list[0]
+                        ),
+                    ))
+                }
             },
-            None => ForceModel::Mst,
-        },
+        }
+    };
+    let solver = SolverConfig {
+        force: [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
+            [pick("force", &["mst", "pd", "none"])?.unwrap_or(0)],
+        stokes: [StokesChoice::Minres, StokesChoice::Uzawa]
+            [pick("stokes", &["minres", "uzawa"])?.unwrap_or(0)],
     };
 
     let output = match root.table("output", OUTPUT_KEYS)? {
