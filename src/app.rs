@@ -185,6 +185,7 @@ pub fn plane_overlay(sc: &Scenario, y0: f64) -> Overlay {
             center: [p.center[0], p.center[2]],
             radius: (p.radius * p.radius - (p.center[1] - y0).powi(2)).sqrt(),
             arrow: None,
+            fill: None,
         })
         .collect();
     Overlay {

@@ -21,6 +21,7 @@ pub mod mesh;
 pub mod output;
 pub mod params;
 pub mod particles;
+pub mod pictures;
 pub mod reference2d;
 pub mod resources;
 pub mod run;

@@ -66,6 +66,25 @@ residual; the files written so far stay complete and summary.json says \"failed\
         #[arg(long, value_name = "N", hide = true)]
         fail_at_step: Option<usize>,
     },
+    /// Compare runs (e.g. PD against MST, paper figs. 9-11): z(t) and w(t) of their particles
+    /// in one picture each, final positions and arrival times.
+    #[command(
+        after_help = "Example:\n  depsim run scenarios/paper/fig9_mst.toml --out fig9-mst\n  depsim run scenarios/paper/fig9_pd.toml --out fig9-pd\n  depsim compare fig9-mst fig9-pd --out fig9-compare"
+    )]
+    Compare {
+        /// Run folders (each with trajectories.csv and summary.json); the first is drawn solid.
+        #[arg(required = true, num_args = 2..)]
+        runs: Vec<PathBuf>,
+        /// Only this particle (id as in trajectories.csv).
+        #[arg(long)]
+        particle: Option<usize>,
+        /// Output folder for z_t.png and w_t.png.
+        #[arg(long, default_value = "compare")]
+        out: PathBuf,
+        /// Replace the files of an existing --out folder.
+        #[arg(long)]
+        overwrite: bool,
+    },
     /// The dimensionless groups of the paper (eqs. 24-25) for every particle: beta (Re K),
     /// U*, Re, P1-P4, PE, L/a.
     #[command(
@@ -214,6 +233,12 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Params { scenario, json } => depsim::params::run(scenario, json),
+        Command::Compare {
+            runs,
+            particle,
+            out,
+            overwrite,
+        } => depsim::pictures::compare(&runs, particle, &out, overwrite),
         Command::Run {
             scenario,
             out,

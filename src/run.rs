@@ -1001,6 +1001,13 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         ),
     };
     let particles = write_summary(&info, &flow, &bodies, &progress, status, detail).map_err(io)?;
+    // Pictures from the whole history (a drawing problem is reported, never fatal).
+    if let Err(e) = run_pictures(&info, &electric, &progress.csv) {
+        eprintln!(
+            "warning: the pictures of {} were not drawn: {e}",
+            out.display()
+        );
+    }
     report(&info, &flow, &bodies, &progress, &particles);
     match outcome {
         Outcome::Completed => Ok(()),
@@ -1017,6 +1024,30 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
             flow.time, e.message
         ))),
     }
+}
+
+/// trajectory.png (positions over log|E| of the particle-free field), z_t.png, w_t.png.
+fn run_pictures(info: &RunInfo, electric: &Electric, csv: &str) -> std::io::Result<()> {
+    let tracks = crate::pictures::parse_trajectories(csv).map_err(std::io::Error::other)?;
+    let field = match electric {
+        Electric::None => None,
+        Electric::Pd { es0 } | Electric::Mst { es0, .. } => Some(es0.field()),
+    };
+    let sc = &info.sc;
+    let title = if sc.title.is_empty() {
+        "depsim run".to_string()
+    } else {
+        sc.title.clone()
+    };
+    crate::pictures::trajectory_picture(
+        &info.out.join("trajectory.png"),
+        sc,
+        field.as_ref(),
+        &tracks,
+        &title,
+    )?;
+    crate::pictures::zw_pictures(&info.out, &[(String::new(), tracks)], None, &title)?;
+    Ok(())
 }
 
 /// The end-of-run lines on standard output.

@@ -476,6 +476,10 @@ fn run_without_a_field_writes_trajectories_snapshots_and_summary() {
     assert_eq!(summary["status"], "completed");
     assert_eq!(summary["steps"], 4);
     assert!(out.join("flow.pvd").exists() && out.join("flow_000004.vtu").exists());
+    for png in ["trajectory.png", "z_t.png", "w_t.png"] {
+        let b = std::fs::read(out.join(png)).unwrap();
+        assert!(b.starts_with(b"\x89PNG"), "{png}");
+    }
     // The folder is not reused without --overwrite.
     let o = run(&[
         "run",
@@ -517,6 +521,53 @@ fn tiny_mst_cage(dir: &Path) -> PathBuf {
     let p = dir.join("tiny.toml");
     std::fs::write(&p, src).unwrap();
     p
+}
+
+/// `depsim compare`: MST against PD on the tiny cage; pictures and the table of both runs.
+#[test]
+fn compare_draws_two_runs_and_tabulates_them() {
+    let d = scratch("compare");
+    let sc = tiny_mst_cage(&d);
+    let (a, b, c) = (d.join("mst"), d.join("pd"), d.join("cmp"));
+    exits_with(&run_into(&sc, &a, &[]), 0);
+    exits_with(&run_into(&sc, &b, &["--force", "pd"]), 0);
+    let o = run(&[
+        "compare",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--out",
+        c.to_str().unwrap(),
+    ]);
+    exits_with(&o, 0);
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("| MST (mst) | 0 |") && table.contains("| PD (pd) | 1 |"),
+        "{table}"
+    );
+    for png in ["z_t.png", "w_t.png"] {
+        assert!(std::fs::read(c.join(png)).unwrap().starts_with(b"\x89PNG"));
+    }
+    // One folder only, a missing one, a particle that does not exist: refused with status 2.
+    exits_with(&run(&["compare", a.to_str().unwrap()]), 2);
+    let missing = d.join("nothing");
+    let o = run(&[
+        "compare",
+        a.to_str().unwrap(),
+        missing.to_str().unwrap(),
+        "--out",
+        d.join("c2").to_str().unwrap(),
+    ]);
+    assert!(exits_with(&o, 2).contains("trajectories.csv"));
+    let o = run(&[
+        "compare",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--particle",
+        "7",
+        "--out",
+        d.join("c3").to_str().unwrap(),
+    ]);
+    assert!(exits_with(&o, 2).contains("--particle 7"));
 }
 
 /// Asserts the exit status (showing standard error if it is another) and returns standard error.

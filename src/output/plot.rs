@@ -59,6 +59,9 @@ pub struct ParticleMark {
     /// orange arrow from the centre, 1.5 radius long (only the direction is
     /// kept).
     pub arrow: Option<[f64; 2]>,
+    /// Drawn as a disc of this colour (RGB) with a thin black edge instead of
+    /// the white ring (trajectory pictures).
+    pub fill: Option<(u8, u8, u8)>,
 }
 
 /// What is drawn over the colour map: the box [0, lx] x [0, lz] (metres),
@@ -895,6 +898,42 @@ fn draw_ring(root: &Area, c: (f64, f64), r: f64) -> io::Result<()> {
     Ok(())
 }
 
+/// Antialiased filled disc of radius `r` (pixels) with a 1-pixel black edge.
+fn draw_disc(root: &Area, c: (f64, f64), r: f64, colour: RGBColor) -> io::Result<()> {
+    for j in ((c.1 - r - 2.0).floor() as i32)..=((c.1 + r + 2.0).ceil() as i32) {
+        for i in ((c.0 - r - 2.0).floor() as i32)..=((c.0 + r + 2.0).ceil() as i32) {
+            let d = (i as f64 + 0.5 - c.0).hypot(j as f64 + 0.5 - c.1) - r;
+            let edge = (1.5 - d.abs()).clamp(0.0, 1.0);
+            let inside = (0.5 - d).clamp(0.0, 1.0);
+            if inside > 0.0 {
+                root.draw_pixel((i, j), &colour.mix(inside))
+                    .map_err(plot_err)?;
+            }
+            if edge > 0.0 {
+                root.draw_pixel((i, j), &BLACK.mix(0.8 * edge))
+                    .map_err(plot_err)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The paper's red-yellow-green-blue colour code of time: `t` in [0, 1] from start to end.
+pub fn rygb(t: f64) -> (u8, u8, u8) {
+    let stops = [
+        (230.0, 20.0, 20.0),
+        (240.0, 200.0, 0.0),
+        (20.0, 170.0, 40.0),
+        (30.0, 60.0, 230.0),
+    ];
+    let t = t.clamp(0.0, 1.0) * 3.0;
+    let k = (t.floor() as usize).min(2);
+    let u = t - k as f64;
+    let (a, b) = (stops[k], stops[k + 1]);
+    let m = |x: f64, y: f64| (x + u * (y - x)).round() as u8;
+    (m(a.0, b.0), m(a.1, b.1), m(a.2, b.2))
+}
+
 fn draw_particles(root: &Area, f: &Frame, particles: &[ParticleMark]) -> io::Result<()> {
     let s = f.scale();
     for p in particles {
@@ -903,7 +942,10 @@ fn draw_particles(root: &Area, f: &Frame, particles: &[ParticleMark]) -> io::Res
         }
         let c = f.px(p.center);
         let r = (p.radius * s).max(2.0);
-        draw_ring(root, c, r)?;
+        match p.fill {
+            Some(rgb) => draw_disc(root, c, r, RGBColor(rgb.0, rgb.1, rgb.2))?,
+            None => draw_ring(root, c, r)?,
+        }
         if let Some(v) = p.arrow {
             let n = v[0].hypot(v[1]);
             if n.is_finite() && n > 0.0 {
@@ -1835,6 +1877,7 @@ mod tests {
                 center: [0.35 * lx, 0.62 * lz],
                 radius: 0.05 * lx,
                 arrow: Some([-1.0, 0.4]),
+                fill: None,
             }],
         };
         (
@@ -2011,6 +2054,7 @@ mod tests {
                 center: [0.35 * lx, 0.4 * lz],
                 radius: 0.05 * lz,
                 arrow: None,
+                fill: None,
             }],
         };
         let grid = Grid2 { xs, zs, values };

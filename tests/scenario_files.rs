@@ -1,0 +1,38 @@
+//! Every scenario file shipped in scenarios/ (and scenarios/paper/) parses, and each paper case
+//! says what the paper found, which voltage was chosen and why, and how long it takes here.
+
+use std::path::PathBuf;
+
+#[test]
+fn every_shipped_scenario_parses_and_paper_cases_document_themselves() {
+    let root = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios"));
+    let mut n = 0;
+    let mut paper = 0;
+    for dir in [root.clone(), root.join("paper")] {
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_none_or(|x| x != "toml") {
+                continue;
+            }
+            let src = std::fs::read_to_string(&p).unwrap();
+            if let Err(e) = depsim::scenario::Scenario::from_toml_str(&src) {
+                panic!("{}: {e}", p.display());
+            }
+            n += 1;
+            if dir.ends_with("paper") {
+                paper += 1;
+                for needle in [
+                    "# Paper Fig.",
+                    "The paper's result:",
+                    "# Voltage V =",
+                    "Run time here",
+                ] {
+                    assert!(src.contains(needle), "{}: no `{needle}`", p.display());
+                }
+            }
+        }
+    }
+    assert!(n >= 20, "{n} scenario files");
+    // 3a, 3d, 6a-d, 7a-d, and 9, 10, 11 each as MST and PD.
+    assert_eq!(paper, 16);
+}
