@@ -68,7 +68,7 @@ impl FlowParams {
             // particles, docs/BENCHMARKS.md) to 1e-6 of the energy of the velocity and load.
             stokes: StokesOptions {
                 method: crate::stokes::StokesMethod::Minres,
-                rtol: 1e-6,
+                rtol: crate::scenario::DEFAULT_STOKES_RTOL,
                 ..StokesOptions::default()
             },
             dlm_rtol: 1e-10,

@@ -852,6 +852,7 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     if sc.solver.stokes == crate::scenario::StokesChoice::Uzawa {
         params.stokes.method = crate::stokes::StokesMethod::Uzawa;
     }
+    params.stokes.rtol = sc.solver.stokes_rtol;
     let mut flow =
         FlowSolver::new(mesh, params).map_err(|e| AppError::failed(format!("set-up: {e}")))?;
     flow.set_wall_motion(&sc.walls);

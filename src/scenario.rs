@@ -236,7 +236,12 @@ pub enum StokesChoice {
 pub struct SolverConfig {
     pub force: ForceModel,
     pub stokes: StokesChoice,
+    /// Relative tolerance of the Stokes step (of the energy of the velocity and the load).
+    pub stokes_rtol: f64,
 }
+
+/// `[solver] stokes_rtol` when not given: measured not to show in trajectories (README).
+pub const DEFAULT_STOKES_RTOL: f64 = 1e-6;
 
 /// Steps between checkpoints when `[output] checkpoint_every` is not given.
 pub const DEFAULT_CHECKPOINT_EVERY: usize = 100;
@@ -592,7 +597,7 @@ const SHELL_KEYS: &[&str] = &["thickness", "permittivity", "conductivity"];
 const WALL_KEYS: &[&str] = &["wall", "velocity"];
 const GRAVITY_KEYS: &[&str] = &["acceleration"];
 const TIME_KEYS: &[&str] = &["dt", "end"];
-const SOLVER_KEYS: &[&str] = &["force", "stokes"];
+const SOLVER_KEYS: &[&str] = &["force", "stokes", "stokes_rtol"];
 const OUTPUT_KEYS: &[&str] = &["every", "checkpoint_every"];
 
 fn read_scenario(top: &Table) -> Res<Scenario> {
@@ -804,7 +809,22 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
             [pick("force", &["mst", "pd", "none"])?.unwrap_or(0)],
         stokes: [StokesChoice::Minres, StokesChoice::Uzawa]
             [pick("stokes", &["minres", "uzawa"])?.unwrap_or(0)],
+        stokes_rtol: match &solver_table {
+            Some(t) => t
+                .number("stokes_rtol", Bound::Positive, "")?
+                .unwrap_or(DEFAULT_STOKES_RTOL),
+            None => DEFAULT_STOKES_RTOL,
+        },
     };
+    if !(1e-14..=1e-2).contains(&solver.stokes_rtol) {
+        return Err(fail(
+            "solver.stokes_rtol",
+            format!(
+                "solver.stokes_rtol = {}: must be in [1e-14, 1e-2] (default {DEFAULT_STOKES_RTOL:e})",
+                num(solver.stokes_rtol)
+            ),
+        ));
+    }
 
     let output = match root.table("output", OUTPUT_KEYS)? {
         Some(o) => OutputConfig {

@@ -1,0 +1,135 @@
+//! Short coarse runs of the whole simulation (`depsim run`, MST force, 16x8x16 cells) that must
+//! show the paper's qualitative physics (issue 5): a pDEP particle in the DEP cage goes to the
+//! nearest electrode edge, an nDEP particle to the cage centre, and a pDEP pair attracts when in
+//! line with the field and repels side by side (here in a uniform field between two full-wall
+//! electrodes, where the DEP force vanishes and only the particles' interaction is left: in
+//! the cage at these resolutions the DEP force separating the pair wins, see
+//! docs/RESULTS.md). About a minute in all.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("depsim-physics-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Runs the scenario text and returns the tracks: per particle (t, x, z).
+fn run(name: &str, scenario: &str) -> (PathBuf, Vec<Vec<(f64, f64, f64)>>) {
+    let d = scratch(name);
+    let sc = d.join("s.toml");
+    std::fs::write(&sc, scenario).unwrap();
+    let out = d.join("out");
+    let o = Command::new(env!("CARGO_BIN_EXE_depsim"))
+        .args([
+            "run",
+            sc.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
+    let mut tracks: Vec<Vec<(f64, f64, f64)>> = Vec::new();
+    for line in csv.lines().skip(1) {
+        let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
+        let id = v[1] as usize;
+        if tracks.len() <= id {
+            tracks.resize(id + 1, Vec::new());
+        }
+        tracks[id].push((v[0], v[2], v[4]));
+    }
+    (out, tracks)
+}
+
+fn summary(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
+}
+
+/// The embedded default run's cage (16x8x16, V = 518 V) with one particle.
+fn cage_one(eps_p: f64, dt: f64, end: f64) -> String {
+    let base = include_str!("../scenarios/run_default.toml");
+    let i = base.find("[[particles]]").unwrap();
+    format!(
+        "{}[[particles]]\ncenter = [0.30e-3, 0.25e-3, 0.38e-3]\nradius = 0.1e-3\ndensity = 1000.0\n\
+         permittivity = {eps_p}\n\n[time]\ndt = {dt:e}\nend = {end:e}\n\n[solver]\nforce = \"mst\"\n\n\
+         [output]\nevery = 1000\n",
+        &base[..i]
+    )
+}
+
+#[test]
+fn pdep_particle_in_the_cage_goes_to_the_nearest_electrode_edge() {
+    // Starts left of and below the centre: the nearest edge is the lower edge of the left
+    // electrode (x = 0, z = 0.25 mm). 50 steps of 0.4 ms.
+    let (out, t) = run("pdep", &cage_one(1.5, 4e-4, 0.02));
+    let s = summary(&out);
+    let fate = s["particles"][0]["fate"].as_str().unwrap();
+    assert!(fate.contains("electrodes[0] lower z edge"), "{fate}");
+    let (_, x, z) = *t[0].last().unwrap();
+    // At the wall (centre one radius from it, within the barrier range of a cell) and within
+    // two radii of the edge.
+    assert!(x < 0.1e-3 + 0.0625e-3 + 1e-9, "x = {x:e}");
+    assert!((z - 0.25e-3).abs() < 0.2e-3, "z = {z:e}");
+}
+
+#[test]
+fn ndep_particle_in_the_cage_goes_to_the_centre() {
+    let (_, t) = run("ndep", &cage_one(0.2, 4e-4, 0.016));
+    let d = |p: &(f64, f64, f64)| ((p.1 - 0.5e-3).powi(2) + (p.2 - 0.5e-3).powi(2)).sqrt();
+    let d0 = d(&t[0][0]);
+    let dmin = t[0].iter().map(d).fold(f64::INFINITY, f64::min);
+    let dend = d(t[0].last().unwrap());
+    println!("distance to the centre: start {d0:e}, closest {dmin:e}, end {dend:e} m");
+    assert!(
+        dmin < 0.1 * d0 && dend < 0.15 * d0,
+        "start {d0:e} closest {dmin:e} end {dend:e}"
+    );
+}
+
+/// Two particles eps_p = 4 between full-wall electrodes on x- (+518 V) and x+ (-518 V).
+fn uniform_pair(p: [(f64, f64); 2]) -> String {
+    let mut s = String::from(
+        "title = \"pair in a uniform field\"\n[domain]\nsize = [1.0e-3, 0.5e-3, 1.0e-3]\ncells = [16, 8, 16]\n\
+         [fluid]\ndensity = 1000.0\nviscosity = 1.0e-3\npermittivity = 1.0\n\
+         [[electrodes]]\nwall = \"x-\"\nvoltage = 518.0\n[[electrodes]]\nwall = \"x+\"\nvoltage = -518.0\n",
+    );
+    for (x, z) in p {
+        s += &format!(
+            "[[particles]]\ncenter = [{x:e}, 0.25e-3, {z:e}]\nradius = 0.1e-3\ndensity = 1000.0\npermittivity = 4.0\n"
+        );
+    }
+    s + "[time]\ndt = 2.0e-4\nend = 2.0e-3\n[solver]\nforce = \"mst\"\n[output]\nevery = 100\n"
+}
+
+fn distances(t: &[Vec<(f64, f64, f64)>]) -> (f64, f64) {
+    let d = |k: usize| ((t[1][k].1 - t[0][k].1).powi(2) + (t[1][k].2 - t[0][k].2).powi(2)).sqrt();
+    (d(0), d(t[0].len() - 1))
+}
+
+#[test]
+fn pdep_pair_attracts_in_line_with_the_field_and_repels_side_by_side() {
+    let (_, t) = run(
+        "inline",
+        &uniform_pair([(0.33e-3, 0.5e-3), (0.67e-3, 0.5e-3)]),
+    );
+    let (d0, d1) = distances(&t);
+    println!("in line: centre distance {d0:e} -> {d1:e} m");
+    assert!(d1 < d0 - 2e-6, "in line: {d0:e} -> {d1:e}");
+    let (_, t) = run(
+        "side",
+        &uniform_pair([(0.5e-3, 0.33e-3), (0.5e-3, 0.67e-3)]),
+    );
+    let (d0, d1) = distances(&t);
+    println!("side by side: centre distance {d0:e} -> {d1:e} m");
+    assert!(d1 > d0 + 0.5e-6, "side by side: {d0:e} -> {d1:e}");
+}
