@@ -16,8 +16,11 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-/// Runs the scenario text and returns the tracks: per particle (t, x, z).
-fn run(name: &str, scenario: &str) -> (PathBuf, Vec<Vec<(f64, f64, f64)>>) {
+/// Per particle, (t, x, z) at every step.
+type Tracks = Vec<Vec<(f64, f64, f64)>>;
+
+/// Runs the scenario text and returns the output folder and the tracks.
+fn run(name: &str, scenario: &str) -> (PathBuf, Tracks) {
     let d = scratch(name);
     let sc = d.join("s.toml");
     std::fs::write(&sc, scenario).unwrap();
@@ -39,7 +42,7 @@ fn run(name: &str, scenario: &str) -> (PathBuf, Vec<Vec<(f64, f64, f64)>>) {
         String::from_utf8_lossy(&o.stderr)
     );
     let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
-    let mut tracks: Vec<Vec<(f64, f64, f64)>> = Vec::new();
+    let mut tracks: Tracks = Vec::new();
     for line in csv.lines().skip(1) {
         let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
         let id = v[1] as usize;
@@ -111,7 +114,7 @@ fn uniform_pair(p: [(f64, f64); 2]) -> String {
     s + "[time]\ndt = 2.0e-4\nend = 2.0e-3\n[solver]\nforce = \"mst\"\n[output]\nevery = 100\n"
 }
 
-fn distances(t: &[Vec<(f64, f64, f64)>]) -> (f64, f64) {
+fn distances(t: &Tracks) -> (f64, f64) {
     let d = |k: usize| ((t[1][k].1 - t[0][k].1).powi(2) + (t[1][k].2 - t[0][k].2).powi(2)).sqrt();
     (d(0), d(t[0].len() - 1))
 }
