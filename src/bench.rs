@@ -30,7 +30,7 @@ pub struct Sample {
     pub threads: usize,
 }
 
-fn parse_cells(s: &str) -> Result<Vec<[usize; 3]>, AppError> {
+pub(crate) fn parse_cells(s: &str) -> Result<Vec<[usize; 3]>, AppError> {
     s.split(',')
         .map(|m| {
             let p: Vec<&str> = m.trim().split('x').collect();
@@ -233,17 +233,8 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     std::fs::write(&scen, step_scenario(cells, steps, stokes)).map_err(|e| e.to_string())?;
     let out = dir.join("out");
     let _ = std::fs::remove_dir_all(&out);
-    crate::run::run(&crate::run::RunArgs {
-        scenario: Some(scen),
-        out: Some(out.clone()),
-        force: None,
-        overwrite: true,
-        quiet: true,
-        resume: None,
-        stop_after_step: None,
-        fail_at_step: None,
-    })
-    .map_err(|e| e.to_string())?;
+    crate::run::run(&crate::run::RunArgs::quiet_into(scen, out.clone()))
+        .map_err(|e| e.to_string())?;
     let text = std::fs::read_to_string(out.join("summary.json")).map_err(|e| e.to_string())?;
     let j: serde_json::Value = serde_json::from_str(&text).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(&dir);

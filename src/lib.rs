@@ -10,6 +10,7 @@ pub mod assembly;
 pub mod bench;
 pub mod checkpoint;
 pub mod cm;
+pub mod convergence;
 pub mod dielectric;
 pub mod electrostatics;
 pub mod fem;

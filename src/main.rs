@@ -66,6 +66,30 @@ residual; the files written so far stay complete and summary.json says \"failed\
         #[arg(long, value_name = "N", hide = true)]
         fail_at_step: Option<usize>,
     },
+    /// The paper's figure 4: run a scenario on several meshes and time steps, draw x(t) of one
+    /// particle for all of them, tabulate the largest differences from the finest run.
+    #[command(
+        after_help = "Example (the paper's study; hours here):\n  depsim convergence scenarios/paper/fig3a.toml --cells 32x16x32,40x20x40 --dt 2e-4,1e-4,0.5e-4 --out fig4\n\nEach combination runs in its own folder under --out (with the scenario it ran); x_t.png, convergence.csv."
+    )]
+    Convergence {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Comma-separated meshes NXxNYxNZ.
+        #[arg(long, default_value = "32x16x32,40x20x40")]
+        cells: String,
+        /// Comma-separated time steps (s).
+        #[arg(long, default_value = "2e-4,1e-4,0.5e-4")]
+        dt: String,
+        /// The particle whose x(t) is compared (id as in trajectories.csv; the paper's particle 1 is 0).
+        #[arg(long, default_value_t = 0)]
+        particle: usize,
+        /// Output folder.
+        #[arg(long, default_value = "convergence")]
+        out: PathBuf,
+        /// Replace the files of an existing --out folder.
+        #[arg(long)]
+        overwrite: bool,
+    },
     /// Compare runs (e.g. PD against MST, paper figs. 9-11): z(t) and w(t) of their particles
     /// in one picture each, final positions and arrival times.
     #[command(
@@ -233,6 +257,14 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Params { scenario, json } => depsim::params::run(scenario, json),
+        Command::Convergence {
+            scenario,
+            cells,
+            dt,
+            particle,
+            out,
+            overwrite,
+        } => depsim::convergence::run(&scenario, &cells, &dt, particle, &out, overwrite),
         Command::Compare {
             runs,
             particle,

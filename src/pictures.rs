@@ -146,7 +146,8 @@ fn nearest(t: &[f64], x: f64) -> Option<usize> {
     (0..t.len()).min_by(|&a, &b| (t[a] - x).abs().total_cmp(&(t[b] - x).abs()))
 }
 
-const COLOURS: [(u8, u8, u8); 6] = [
+/// Line colours of the run pictures (one per particle or run).
+pub(crate) const COLOURS: [(u8, u8, u8); 6] = [
     (31, 119, 180),
     (214, 39, 40),
     (44, 160, 44),

@@ -60,6 +60,23 @@ pub struct RunArgs {
     pub fail_at_step: Option<usize>,
 }
 
+impl RunArgs {
+    /// A fresh quiet run of `scenario` into `out` (replaced), as the benchmark and the
+    /// convergence study start them.
+    pub fn quiet_into(scenario: PathBuf, out: PathBuf) -> RunArgs {
+        RunArgs {
+            scenario: Some(scenario),
+            out: Some(out),
+            force: None,
+            overwrite: true,
+            quiet: true,
+            resume: None,
+            stop_after_step: None,
+            fail_at_step: None,
+        }
+    }
+}
+
 /// Set by Ctrl-C (SIGINT); the loop stops after the step it is in.
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 

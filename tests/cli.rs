@@ -523,6 +523,53 @@ fn tiny_mst_cage(dir: &Path) -> PathBuf {
     p
 }
 
+/// `depsim convergence` on the tiny cage: 2 meshes x 2 time steps, the reference row is zero.
+#[test]
+fn convergence_runs_every_combination_and_tabulates_differences() {
+    let d = scratch("convergence");
+    let sc = tiny_mst_cage(&d);
+    let out = d.join("conv");
+    let o = run(&[
+        "convergence",
+        sc.to_str().unwrap(),
+        "--cells",
+        "8x4x8,10x4x10",
+        "--dt",
+        "4e-4,2e-4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    exits_with(&o, 0);
+    let csv = std::fs::read_to_string(out.join("convergence.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 5, "{csv}");
+    let reference = rows
+        .iter()
+        .find(|r| r.starts_with("10x4x10_dt2e-4"))
+        .unwrap();
+    assert!(reference.ends_with(",0e0,0e0,0e0,0e0"), "{reference}");
+    // The others differ, but by less than a particle radius in this short run.
+    for r in &rows[1..] {
+        let v: f64 = r.rsplit(',').next().unwrap().parse().unwrap();
+        assert!(v < 1.0, "{r}");
+    }
+    assert!(std::fs::read(out.join("x_t.png"))
+        .unwrap()
+        .starts_with(b"\x89PNG"));
+    assert!(out.join("8x4x8_dt4e-4").join("scenario.toml").exists());
+    // A time step that is not a number is refused before anything runs.
+    let o = run(&[
+        "convergence",
+        sc.to_str().unwrap(),
+        "--dt",
+        "1e-4,fast",
+        "--out",
+        d.join("c2").to_str().unwrap(),
+    ]);
+    assert!(exits_with(&o, 2).contains("--dt"));
+    assert!(!d.join("c2").exists());
+}
+
 /// `depsim compare`: MST against PD on the tiny cage; pictures and the table of both runs.
 #[test]
 fn compare_draws_two_runs_and_tabulates_them() {
