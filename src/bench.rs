@@ -326,3 +326,58 @@ pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<
     }
     Ok(())
 }
+
+/// `depsim bench --stokes-cold`: one cold generalised Stokes solve per mesh and solver
+/// (`stokes::bench_one`: alpha h^2/nu = 10, rtol 1e-8, set-up included), fastest of `repeat`.
+pub fn run_stokes_cold(cells: &str, repeat: usize, json: bool) -> Result<(), AppError> {
+    use crate::stokes::{bench_one, StokesMethod, StokesOptions};
+    let meshes = parse_cells(cells)?;
+    let mut rows = Vec::new();
+    for &c in &meshes {
+        for method in [StokesMethod::Minres, StokesMethod::Uzawa] {
+            let mut best: Option<(f64, crate::stokes::StokesInfo)> = None;
+            for _ in 0..repeat.max(1) {
+                let opts = StokesOptions {
+                    method,
+                    ..StokesOptions::default()
+                };
+                let (setup, info) =
+                    bench_one(c, opts).map_err(|e| AppError::failed(e.to_string()))?;
+                if best
+                    .as_ref()
+                    .is_none_or(|b| setup + info.seconds < b.0 + b.1.seconds)
+                {
+                    best = Some((setup, info));
+                }
+            }
+            let (setup, info) = best.unwrap();
+            rows.push(serde_json::json!({
+                "cells": c, "method": format!("{method:?}"),
+                "dofs": 3 * (2 * c[0] + 1) * (2 * c[1] + 1) * (2 * c[2] + 1) + (c[0] + 1) * (c[1] + 1) * (c[2] + 1),
+                "setup_s": setup, "solve_s": info.seconds, "total_s": setup + info.seconds,
+                "outer_iterations": info.outer_iterations, "inner_iterations": info.inner_iterations,
+                "residual": info.residual, "threads": rayon::current_num_threads(),
+            }));
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string(&rows).unwrap());
+    } else {
+        println!("| cells | dofs | solver | set-up [s] | solve [s] | total [s] | iterations (outer / inner) |");
+        println!("|---|---|---|---|---|---|---|");
+        for r in &rows {
+            println!(
+                "| {:?} | {} | {} | {:.3} | {:.3} | {:.3} | {} / {} |",
+                r["cells"],
+                r["dofs"],
+                r["method"].as_str().unwrap_or(""),
+                r["setup_s"].as_f64().unwrap_or(0.0),
+                r["solve_s"].as_f64().unwrap_or(0.0),
+                r["total_s"].as_f64().unwrap_or(0.0),
+                r["outer_iterations"],
+                r["inner_iterations"]
+            );
+        }
+    }
+    Ok(())
+}

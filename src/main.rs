@@ -250,6 +250,10 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// With --step: Stokes solvers to compare, comma-separated (minres, uzawa).
         #[arg(long, default_value = "minres")]
         stokes: String,
+        /// Benchmark one cold generalised Stokes solve instead (alpha h^2/nu = 10, rtol 1e-8,
+        /// set-up included), MINRES and Uzawa; the problem of bench/peers/.
+        #[arg(long, conflicts_with = "step")]
+        stokes_cold: bool,
     },
 }
 
@@ -346,8 +350,11 @@ fn main() {
             step,
             steps,
             stokes,
+            stokes_cold,
         } => {
-            if step {
+            if stokes_cold {
+                depsim::bench::run_stokes_cold(&cells, repeat, json)
+            } else if step {
                 depsim::bench::run_step(&cells, steps, &stokes, json)
             } else {
                 depsim::bench::run(&cells, repeat, json)

@@ -1848,8 +1848,41 @@ pub fn verification_cases() -> Vec<crate::verification::Check> {
 /// for each option set. The solvers are built side by side and their solves interleaved,
 /// three rounds, keeping the fastest of each (the build machine is shared, so timings of
 /// separate runs are not comparable). One line per option set.
-pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
+/// The load of the Stokes benchmarks (N/m^3) in the box `size`: smooth, not divergence-free.
+pub fn bench_force(size: [f64; 3], x: [f64; 3]) -> [f64; 3] {
     use std::f64::consts::PI;
+    let f0 = 1e3;
+    let (a, b, c) = (
+        PI * x[0] / size[0],
+        PI * x[1] / size[1],
+        PI * x[2] / size[2],
+    );
+    [
+        f0 * a.sin() * b.cos() * c.sin(),
+        f0 * (2.0 * a).cos() * c.sin(),
+        f0 * (a + 0.5 * b).cos() * (2.0 * c).cos(),
+    ]
+}
+
+/// One cold solve of the benchmark problem (1 x 0.5 x 1 mm, alpha h^2/nu = 10 with h = Lx/nx,
+/// [`bench_force`], rtol 1e-8): (set-up seconds, the solve's report).
+pub fn bench_one(cells: [usize; 3], opts: StokesOptions) -> Result<(f64, StokesInfo), StokesError> {
+    let size = [1e-3, 0.5e-3, 1e-3];
+    let mesh = Mesh::uniform(size, cells);
+    let nu = 1e-3;
+    let h = size[0] / cells[0] as f64;
+    let t = Instant::now();
+    let mut s = Stokes::new(&mesh, 10.0 * nu / (h * h), nu, opts)?;
+    let setup = t.elapsed().as_secs_f64();
+    let load = load_vector(&mesh, &|x| bench_force(size, x));
+    let n2 = mesh.n_p2();
+    let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+    let mut p = vec![0.0; mesh.n_p1()];
+    let info = s.solve(&load, &mut u, &mut p)?;
+    Ok((setup, info))
+}
+
+pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
     let size = [1e-3, 0.5e-3, 1e-3];
     let mesh = Mesh::uniform(size, cells);
     let nu = 1e-3;
@@ -1863,19 +1896,7 @@ pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
             Err(e) => return format!("set-up failed: {e}"),
         }
     }
-    let f0 = 1e3; // N/m^3
-    let force = move |x: [f64; 3]| {
-        let (a, b, c) = (
-            PI * x[0] / size[0],
-            PI * x[1] / size[1],
-            PI * x[2] / size[2],
-        );
-        [
-            f0 * a.sin() * b.cos() * c.sin(),
-            f0 * (2.0 * a).cos() * c.sin(),
-            f0 * (a + 0.5 * b).cos() * (2.0 * c).cos(),
-        ]
-    };
+    let force = |x: [f64; 3]| bench_force(size, x);
     let load = load_vector(&mesh, &force);
     let n2 = mesh.n_p2();
     let mut f2 = load.clone();
