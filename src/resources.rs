@@ -7,10 +7,11 @@ use crate::scenario::Scenario;
 /// without the particles, and the recovered fields): 425 MB at 139,425 nodes (32x16x32),
 /// 1.40 GB at 461,041 nodes (48x24x48), both about 3.05 kB per node.
 pub const FIELD_BYTES_PER_NODE: f64 = 3.1e3;
-/// Measured peak memory per P2 node of `depsim run` (flow solver, the two potential solvers
-/// of an MST run, snapshots): 929 MB at 139,425 nodes (scenarios/cage.toml, 32x16x32), 6.7 kB
-/// per node; with a margin.
-pub const RUN_BYTES_PER_NODE: f64 = 7.0e3;
+/// Measured peak memory per P2 node of `depsim run` (flow solver with the MINRES work vectors,
+/// the two potential solvers of an MST run, snapshots; `depsim bench --step`, two particles):
+/// 969 MB at 139,425 nodes (32x16x32), 2.0 GB at 269,001 (40x20x40), 8.8 GB at 1,081,665
+/// (64x32x64), i.e. 6.9 - 8.2 kB per node, growing with the mesh; with a margin.
+pub const RUN_BYTES_PER_NODE: f64 = 8.5e3;
 
 /// Bytes available to this process: `DEPSIM_MAX_MEMORY_GB` if set (tests, shared machines),
 /// else MemAvailable of /proc/meminfo; `None` where neither is known (no check then).
