@@ -117,17 +117,15 @@ struct Iterations {
     dlm: usize,
 }
 
-/// The electric force stage of a run.
+/// The electric force stage of a run. The particle-free field (for the point dipole, and the
+/// PD diagnostics of an MST run) is solved and recovered once, outside this.
 enum Electric {
     None,
-    /// Point dipole from the particle-free field (solved once).
-    Pd {
-        es0: Box<Electrostatics>,
-    },
+    /// Point dipole from the particle-free field.
+    Pd,
     /// Maxwell stress from the field with the particles, re-solved every step.
     Mst {
         es: Box<Electrostatics>,
-        es0: Box<Electrostatics>,
     },
 }
 
@@ -210,6 +208,7 @@ fn spheres_of(sc: &Scenario, bodies: &[RigidBody]) -> Vec<Sphere> {
 /// potential iterations of this step.
 fn electric_forces(
     electric: &mut Electric,
+    f0: Option<&FieldSolution>,
     sc: &Scenario,
     bodies: &[RigidBody],
     forces: &ElectricForces,
@@ -231,27 +230,27 @@ fn electric_forces(
         .collect();
     match electric {
         Electric::None => Ok((vec![([0.0; 3], [0.0; 3]); n], 0)),
-        Electric::Pd { es0 } => {
-            let f0 = es0.field();
+        Electric::Pd => {
+            let f0 = f0.expect("a PD run has the particle-free field");
             let t1 = Instant::now();
             times.potential += t1.duration_since(t0).as_secs_f64();
-            let r = pd_only(&fp, &f0, eps_c, forces)
+            let r = pd_only(&fp, f0, eps_c, forces)
                 .map_err(|m| StepError::other("electric force", m))?;
             times.forces += t1.elapsed().as_secs_f64();
             Ok((r, 0))
         }
-        Electric::Mst { es, es0 } => {
+        Electric::Mst { es } => {
             es.set_particles(&spheres_of(sc, bodies))
                 .map_err(|e| StepError::potential("potential (particles moved)", e))?;
             let info = es
                 .solve(true)
                 .map_err(|e| StepError::potential("potential", e))?;
             let field = es.field();
-            let f0 = es0.field();
+            let f0 = f0.expect("an MST run has the particle-free field");
             let t1 = Instant::now();
             times.potential += t1.duration_since(t0).as_secs_f64();
             let r = forces
-                .compute(&fp, &field, &f0, eps_c)
+                .compute(&fp, &field, f0, eps_c)
                 .map_err(|e| StepError::other("electric force", format!("electric force: {e}")))?;
             times.forces += t1.elapsed().as_secs_f64();
             // A concentric (homogeneous or shelled) sphere in a real field feels no electric
@@ -484,16 +483,19 @@ fn first_difference(run: &Value, given: &Value, path: &str) -> Option<String> {
     }
 }
 
-/// The electric force stage; the potential with the particles is solved cold unless a
-/// checkpoint brings it (`Progress::restore` sets it).
-fn electric_stage(sc: &Scenario, solve_with_particles: bool) -> Result<Electric, AppError> {
+/// The electric force stage and the particle-free potential; the potential with the particles
+/// is solved cold unless a checkpoint brings it (`Progress::restore` sets it).
+fn electric_stage(
+    sc: &Scenario,
+    solve_with_particles: bool,
+) -> Result<(Electric, Option<Electrostatics>), AppError> {
     let field_err = |e: FieldError| match e {
         FieldError::Input(m) => AppError::input(m),
         other => AppError::failed(other.to_string()),
     };
     let model = sc.solver.force;
     if model == ForceModel::None {
-        return Ok(Electric::None);
+        return Ok((Electric::None, None));
     }
     let mut free = sc.clone();
     free.particles.clear();
@@ -502,7 +504,7 @@ fn electric_stage(sc: &Scenario, solve_with_particles: bool) -> Result<Electric,
     es0.solve(false)
         .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
     if model == ForceModel::Pd {
-        return Ok(Electric::Pd { es0: Box::new(es0) });
+        return Ok((Electric::Pd, Some(es0)));
     }
     let mut es =
         Electrostatics::for_scenario(sc, PotentialOptions::default()).map_err(field_err)?;
@@ -510,10 +512,7 @@ fn electric_stage(sc: &Scenario, solve_with_particles: bool) -> Result<Electric,
         es.solve(false)
             .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
     }
-    Ok(Electric::Mst {
-        es: Box::new(es),
-        es0: Box::new(es0),
-    })
+    Ok((Electric::Mst { es: Box::new(es) }, Some(es0)))
 }
 
 /// What the loop accumulates besides the solvers' state: the output so far and the summary's
@@ -719,6 +718,7 @@ enum Outcome {
 /// and torque on every particle.
 fn advance(
     electric: &mut Electric,
+    f0: Option<&FieldSolution>,
     sc: &Scenario,
     forces: &ElectricForces,
     flow: &mut FlowSolver,
@@ -727,6 +727,7 @@ fn advance(
 ) -> Result<Vec<Wrench>, StepError> {
     let (mut applied, pot_it) = electric_forces(
         electric,
+        f0,
         sc,
         bodies,
         forces,
@@ -878,7 +879,10 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         .iter()
         .map(|p| RigidBody::new(p.center, p.radius, p.density))
         .collect();
-    let mut electric = electric_stage(sc, saved.is_none())?;
+    let (mut electric, es0) = electric_stage(sc, saved.is_none())?;
+    // The particle-free field never changes: recovered once (it was every step: 0.06 s at
+    // 32x16x32).
+    let f0 = es0.as_ref().map(|e| e.field());
     let forces =
         ElectricForces::new(MstOptions::default()).map_err(|e| AppError::failed(e.to_string()))?;
     let mut progress = match &saved {
@@ -964,6 +968,7 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         }
         let applied = match advance(
             &mut electric,
+            f0.as_ref(),
             sc,
             &forces,
             &mut flow,
@@ -1020,7 +1025,7 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
     };
     let particles = write_summary(&info, &flow, &bodies, &progress, status, detail).map_err(io)?;
     // Pictures from the whole history (a drawing problem is reported, never fatal).
-    if let Err(e) = run_pictures(&info, &electric, &progress.csv) {
+    if let Err(e) = run_pictures(&info, f0.as_ref(), &progress.csv) {
         eprintln!(
             "warning: the pictures of {} were not drawn: {e}",
             out.display()
@@ -1045,12 +1050,8 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
 }
 
 /// trajectory.png (positions over log|E| of the particle-free field), z_t.png, w_t.png.
-fn run_pictures(info: &RunInfo, electric: &Electric, csv: &str) -> std::io::Result<()> {
+fn run_pictures(info: &RunInfo, field: Option<&FieldSolution>, csv: &str) -> std::io::Result<()> {
     let tracks = crate::pictures::parse_trajectories(csv).map_err(std::io::Error::other)?;
-    let field = match electric {
-        Electric::None => None,
-        Electric::Pd { es0 } | Electric::Mst { es0, .. } => Some(es0.field()),
-    };
     let sc = &info.sc;
     let title = if sc.title.is_empty() {
         "depsim run".to_string()
@@ -1060,7 +1061,7 @@ fn run_pictures(info: &RunInfo, electric: &Electric, csv: &str) -> std::io::Resu
     crate::pictures::trajectory_picture(
         &info.out.join("trajectory.png"),
         sc,
-        field.as_ref(),
+        field,
         &tracks,
         &title,
     )?;
