@@ -175,6 +175,25 @@ pub struct StokesInfo {
     pub pressure_seconds: f64,
 }
 
+impl StokesInfo {
+    /// The report of a solve whose load and wall data vanish (u = 0, p = 0), after `inner`
+    /// velocity iterations taking `inner_seconds`.
+    fn zero_load(t0: Instant, inner: usize, inner_seconds: f64) -> StokesInfo {
+        StokesInfo {
+            outer_iterations: 0,
+            inner_iterations: inner,
+            residual: 0.0,
+            seconds: t0.elapsed().as_secs_f64(),
+            divergence: 0.0,
+            boundary_flux: 0.0,
+            momentum_residual: 0.0,
+            restarts: 0,
+            inner_seconds,
+            pressure_seconds: 0.0,
+        }
+    }
+}
+
 /// Where a solve failed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StokesPhase {
@@ -931,9 +950,16 @@ impl Stokes {
                 for cx in 0..n[0] {
                     let c = [cx, cy, cz];
                     let (o, h) = (self.mesh.cell_origin(c), self.mesh.cell_widths(c));
-                    // Volume fraction inside the particles from 4^3 sub-points.
+                    // Volume fraction inside the particles from 4^3 sub-points; cells that no
+                    // sphere can reach are skipped (most of the mesh).
+                    let half = 0.5 * (h[0] * h[0] + h[1] * h[1] + h[2] * h[2]).sqrt();
+                    let mid = [o[0] + 0.5 * h[0], o[1] + 0.5 * h[1], o[2] + 0.5 * h[2]];
+                    let near = spheres.iter().any(|(ctr, r)| {
+                        let d = [mid[0] - ctr[0], mid[1] - ctr[1], mid[2] - ctr[2]];
+                        (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() < r + half
+                    });
                     let mut inside = 0usize;
-                    for q in 0..64 {
+                    for q in 0..if near { 64 } else { 0 } {
                         let x = [
                             o[0] + (0.125 + 0.25 * (q % 4) as f64) * h[0],
                             o[1] + (0.125 + 0.25 * ((q / 4) % 4) as f64) * h[1],
@@ -1075,18 +1101,7 @@ impl Stokes {
             let info = if scale == 0.0 {
                 p.fill(0.0);
                 self.work.u.fill(0.0);
-                StokesInfo {
-                    outer_iterations: 0,
-                    inner_iterations: 0,
-                    residual: 0.0,
-                    seconds: t0.elapsed().as_secs_f64(),
-                    divergence: 0.0,
-                    boundary_flux: 0.0,
-                    momentum_residual: 0.0,
-                    restarts: 0,
-                    inner_seconds: 0.0,
-                    pressure_seconds: 0.0,
-                }
+                StokesInfo::zero_load(t0, 0, 0.0)
             } else {
                 self.solve_minres(p, scale, t0)?
             };
@@ -1111,18 +1126,7 @@ impl Stokes {
             for c in &mut *u {
                 c.fill(0.0);
             }
-            return Ok(StokesInfo {
-                outer_iterations: 0,
-                inner_iterations: inner,
-                residual: 0.0,
-                seconds: t0.elapsed().as_secs_f64(),
-                divergence: 0.0,
-                boundary_flux: 0.0,
-                momentum_residual: 0.0,
-                restarts: 0,
-                inner_seconds: self.velocity.seconds,
-                pressure_seconds: 0.0,
-            });
+            return Ok(StokesInfo::zero_load(t0, inner, self.velocity.seconds));
         }
         self.divergence_residual();
         let mut gamma = self.precondition(0)?;

@@ -152,6 +152,15 @@ impl LinOp for SaddleOp<'_> {
     }
 }
 
+/// What one MINRES run works with (see [`Stokes::minres_parts`]).
+struct MinresParts<'a> {
+    op: SaddleOp<'a>,
+    pre: BlockPre<'a>,
+    rhs: &'a mut Vec<f64>,
+    x: &'a mut Vec<f64>,
+    ws: &'a mut MinresWorkspace,
+}
+
 /// Work vectors and spectral data of the MINRES path (allocated at its first solve).
 pub(super) struct BlockWork {
     ws: MinresWorkspace,
@@ -168,8 +177,8 @@ pub(super) struct BlockWork {
     pt3: Vec<f64>,
     /// Chebyshev interval `[lo, hi]` of `D^{-1} A~`; `None` = to be estimated.
     pub(super) interval: Option<(f64, f64)>,
-    /// Last Lanczos estimates (for reports).
-    pub(super) ritz: (f64, f64),
+    /// `D^{-1/2}` of the velocity block (n2), for the Lanczos estimate.
+    sq: Vec<f64>,
 }
 
 impl BlockWork {
@@ -186,23 +195,27 @@ impl BlockWork {
             pt2: vec![0.0; n1],
             pt3: vec![0.0; n1],
             interval: None,
-            ritz: (0.0, 0.0),
+            sq: vec![0.0; n2],
         }
     }
 }
 
-/// Extreme Ritz values of `D^{-1/2} A~ D^{-1/2}` after `iters` Lanczos steps (v, w, t: 3 n2).
-fn lanczos_extremes(
+/// Largest Ritz value of `D^{-1/2} A~ D^{-1/2}` after `iters` Lanczos steps (the Chebyshev
+/// interval's top; the same estimate as the multigrid smoothers' `estimate_lambda_max`, on the
+/// 3-component operator). `sq` (n2) receives `D^{-1/2}`; v, w, t, v_old: 3 n2.
+#[allow(clippy::too_many_arguments)]
+fn lanczos_max(
     op: &VelOp,
     inv_diag: &[f64],
     iters: usize,
+    sq: &mut [f64],
     v: &mut [f64],
     w: &mut [f64],
     t: &mut [f64],
     v_old: &mut [f64],
-) -> (f64, f64) {
+) -> f64 {
     let n2 = inv_diag.len();
-    let s = |i: usize| inv_diag[i % n2].sqrt();
+    sq.iter_mut().zip(inv_diag).for_each(|(s, d)| *s = d.sqrt());
     // Wall rows are decoupled with eigenvalue 1 (only their diagonal is kept): harmless.
     v.iter_mut()
         .enumerate()
@@ -210,37 +223,38 @@ fn lanczos_extremes(
     let nv = par_dot(v, v).sqrt();
     v.iter_mut().for_each(|x| *x /= nv);
     v_old.fill(0.0);
-    let mut alpha = Vec::with_capacity(iters);
-    let mut beta: Vec<f64> = Vec::with_capacity(iters);
+    let mut alpha = [0.0; 64];
+    let mut beta = [0.0; 64];
+    let iters = iters.clamp(1, 64);
+    let mut m = 0;
     for j in 0..iters {
-        t.iter_mut()
-            .zip(v.iter())
-            .enumerate()
-            .for_each(|(i, (ti, vi))| *ti = s(i) * vi);
+        for (tc, vc) in t.chunks_mut(n2).zip(v.chunks(n2)) {
+            tc.iter_mut()
+                .zip(vc.iter().zip(sq.iter()))
+                .for_each(|(ti, (vi, si))| *ti = si * vi);
+        }
         op.apply(t, w);
         let bprev = if j > 0 { beta[j - 1] } else { 0.0 };
-        w.iter_mut()
-            .zip(v_old.iter())
-            .enumerate()
-            .for_each(|(i, (wi, oi))| *wi = s(i) * *wi - bprev * oi);
+        for (wc, oc) in w.chunks_mut(n2).zip(v_old.chunks(n2)) {
+            wc.iter_mut()
+                .zip(oc.iter().zip(sq.iter()))
+                .for_each(|(wi, (oi, si))| *wi = si * *wi - bprev * oi);
+        }
         let al = par_dot(w, v);
         w.iter_mut()
             .zip(v.iter())
             .for_each(|(wi, vi)| *wi -= al * vi);
-        alpha.push(al);
+        alpha[j] = al;
+        m = j + 1;
         let b = par_dot(w, w).sqrt();
         if b.is_nan() || b <= 1e-12 * al.abs() {
             break;
         }
-        beta.push(b);
+        beta[j] = b;
         v_old.copy_from_slice(v);
         v.iter_mut().zip(w.iter()).for_each(|(vi, wi)| *vi = wi / b);
     }
-    beta.truncate(alpha.len().saturating_sub(1));
-    let hi = tridiag_max_eig(&alpha, &beta);
-    let neg: Vec<f64> = alpha.iter().map(|a| -a).collect();
-    let lo = -tridiag_max_eig(&neg, &beta);
-    (lo, hi)
+    tridiag_max_eig(&alpha[..m], &beta[..m.saturating_sub(1)])
 }
 
 /// `f(d_i, z_i, w_i, r_i, a_i)` over 3 n2 vectors, `d` (n2) repeated for each component
@@ -402,6 +416,60 @@ impl Stokes {
         (nf.sqrt(), na.sqrt(), nb.sqrt())
     }
 
+    /// The saddle-point operator and the block preconditioner on the current rigid operator and
+    /// Chebyshev interval `[lo, hi]`, with the right-hand side, correction and MINRES work.
+    fn minres_parts(&mut self, lo: f64, hi: f64) -> MinresParts<'_> {
+        let vel = VelOp {
+            a: &self.velocity.a,
+            rigid: self.velocity.rigid.as_ref(),
+        };
+        let BlockWork {
+            ws,
+            rhs,
+            x,
+            cd,
+            cr,
+            pt1,
+            pt2,
+            pt3,
+            ..
+        } = self.block.as_mut().expect("block work");
+        let (mp, lp) = match self.lp_mg.as_mut() {
+            Some(m) => (None, m),
+            None => (Some(&mut self.mp), &mut self.lp),
+        };
+        MinresParts {
+            op: SaddleOp {
+                vel,
+                b: &self.b,
+                bt: &self.bt,
+            },
+            pre: BlockPre {
+                vel,
+                inv_diag: &self.velocity.inv_diag,
+                degree: self.opts.cheb_degree,
+                theta: 0.5 * (hi + lo),
+                delta: 0.5 * (hi - lo),
+                cd,
+                cr,
+                mp,
+                pmass: &self.pmass,
+                lp,
+                nu: self.nu,
+                alpha: self.alpha,
+                pt1,
+                pt2,
+                pt3,
+                vel_seconds: 0.0,
+                pressure_seconds: 0.0,
+                passes: 0,
+            },
+            rhs,
+            x,
+            ws,
+        }
+    }
+
     /// The MINRES path of [`Stokes::solve`]; `work.u`, `work.f` hold the initial guess and load.
     pub(super) fn solve_minres(
         &mut self,
@@ -422,86 +490,47 @@ impl Stokes {
                 a: &self.velocity.a,
                 rigid: self.velocity.rigid.as_ref(),
             };
-            let BlockWork { cd, cr, ct, x, .. } = bw;
-            let (lo, hi) = lanczos_extremes(
+            let BlockWork {
+                cd, cr, ct, x, sq, ..
+            } = bw;
+            let hi = lanczos_max(
                 &op,
                 &self.velocity.inv_diag,
                 opts.eig_iters,
+                sq,
                 cd,
                 cr,
                 ct,
                 &mut x[..n],
             );
-            bw.ritz = (lo, hi);
             let top = 1.1 * hi;
             bw.interval = Some((top / opts.cheb_ratio, top));
         }
+        let (lo, hi) = self.block.as_ref().unwrap().interval.unwrap();
         let mut iterations = 0usize;
         let mut restarts = 0usize;
         let mut vel_seconds = 0.0;
         let mut pressure_seconds = 0.0;
         let mut passes = 0usize;
         let atol = opts.rtol * scale;
-        let (mut residual, mut norms);
-        // norms: the yardstick of the momentum residual, from the last true residual.
-        loop {
-            self.block_residual(p);
-            let bw = self.block.as_mut().unwrap();
-            let (lo, hi) = bw.interval.unwrap();
-            let BlockWork {
-                ws,
-                rhs,
-                x,
-                cd,
-                cr,
-                pt1,
-                pt2,
-                pt3,
-                ..
-            } = bw;
-            let vel = VelOp {
-                a: &self.velocity.a,
-                rigid: self.velocity.rigid.as_ref(),
-            };
-            let op = SaddleOp {
-                vel,
-                b: &self.b,
-                bt: &self.bt,
-            };
-            let mut pre = BlockPre {
-                vel,
-                inv_diag: &self.velocity.inv_diag,
-                degree: opts.cheb_degree,
-                theta: 0.5 * (hi + lo),
-                delta: 0.5 * (hi - lo),
-                cd,
-                cr,
-                mp: if self.lp_mg.is_some() {
-                    None
-                } else {
-                    Some(&mut self.mp)
-                },
-                pmass: &self.pmass,
-                lp: match self.lp_mg.as_mut() {
-                    Some(m) => m,
-                    None => &mut self.lp,
-                },
-                nu: self.nu,
-                alpha: self.alpha,
-                pt1,
-                pt2,
-                pt3,
-                vel_seconds: 0.0,
-                pressure_seconds: 0.0,
-                passes: 0,
-            };
-            x.fill(0.0);
-            let max_iter = opts.max_outer.saturating_sub(iterations);
+        // The residual of the initial guess; after each MINRES run it is recomputed (the true
+        // residual) and, if a restart is needed, is the next run's right-hand side.
+        self.block_residual(p);
+        let mut norms;
+        let residual = loop {
             let prm = MinresParams {
                 rtol: 0.0,
                 atol,
-                max_iter,
+                max_iter: opts.max_outer.saturating_sub(iterations),
             };
+            let MinresParts {
+                op,
+                mut pre,
+                rhs,
+                x,
+                ws,
+            } = self.minres_parts(lo, hi);
+            x.fill(0.0);
             let res = minres(&op, &mut pre, rhs, x, &prm, ws);
             vel_seconds += pre.vel_seconds;
             pressure_seconds += pre.pressure_seconds;
@@ -536,7 +565,7 @@ impl Stokes {
             iterations += info.iterations;
             // Apply the correction.
             {
-                let (xu, xp) = x.split_at(n);
+                let (xu, xp) = self.block.as_ref().unwrap().x.split_at(n);
                 self.work
                     .u
                     .par_iter_mut()
@@ -546,57 +575,17 @@ impl Stokes {
             }
             // True residual in the preconditioner's norm.
             norms = self.block_residual(p);
-            let vel = VelOp {
-                a: &self.velocity.a,
-                rigid: self.velocity.rigid.as_ref(),
-            };
-            let bw = self.block.as_mut().unwrap();
-            let BlockWork {
-                rhs,
-                x,
-                cd,
-                cr,
-                pt1,
-                pt2,
-                pt3,
-                ..
-            } = bw;
-            let mut pre = BlockPre {
-                vel,
-                inv_diag: &self.velocity.inv_diag,
-                degree: opts.cheb_degree,
-                theta: 0.5 * (hi + lo),
-                delta: 0.5 * (hi - lo),
-                cd,
-                cr,
-                mp: if self.lp_mg.is_some() {
-                    None
-                } else {
-                    Some(&mut self.mp)
-                },
-                pmass: &self.pmass,
-                lp: match self.lp_mg.as_mut() {
-                    Some(m) => m,
-                    None => &mut self.lp,
-                },
-                nu: self.nu,
-                alpha: self.alpha,
-                pt1,
-                pt2,
-                pt3,
-                vel_seconds: 0.0,
-                pressure_seconds: 0.0,
-                passes: 0,
-            };
+            let MinresParts {
+                mut pre, rhs, x, ..
+            } = self.minres_parts(lo, hi);
             pre.apply(rhs, x);
             passes += pre.passes;
-            let true_norm = par_dot(rhs, x).max(0.0).sqrt();
-            residual = true_norm / scale;
-            if residual <= 2.0 * opts.rtol || restarts >= 3 {
-                break;
+            let r = par_dot(rhs, x).max(0.0).sqrt() / scale;
+            if r <= 2.0 * opts.rtol || restarts >= 3 {
+                break r;
             }
             restarts += 1;
-        }
+        };
         if residual > 2.0 * opts.rtol {
             return Err(err(
                 StokesPhase::OuterCg,
