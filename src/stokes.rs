@@ -1629,8 +1629,18 @@ pub fn manufactured(
     alpha: f64,
     nu: f64,
 ) -> Result<(f64, f64, f64, StokesInfo), StokesError> {
+    manufactured_with(n, alpha, nu, StokesOptions::default())
+}
+
+/// [`manufactured`] with the given solver options (e.g. the MINRES path).
+pub fn manufactured_with(
+    n: usize,
+    alpha: f64,
+    nu: f64,
+    opts: StokesOptions,
+) -> Result<(f64, f64, f64, StokesInfo), StokesError> {
     let mesh = Mesh::uniform([1.0, 0.5, 1.0], [2 * n, n, 2 * n]);
-    let mut s = Stokes::new(&mesh, alpha, nu, StokesOptions::default())?;
+    let mut s = Stokes::new(&mesh, alpha, nu, opts)?;
     let f = s.load_vector(&|x| Manufactured::force(x, alpha, nu));
     let mut u = boundary_data(&s, &|x| Manufactured::velocity(x).0);
     let mut p = vec![0.0; mesh.n_p1()];
@@ -1997,10 +2007,22 @@ mod tests {
     fn manufactured_solution_converges_at_rates_3_and_2() {
         let ns = [2usize, 4, 8];
         let h_f = 0.5 / 8.0;
-        for alpha in [1.0, 10.0 / (h_f * h_f)] {
+        let minres = StokesOptions {
+            method: StokesMethod::Minres,
+            ..Default::default()
+        };
+        // Both solvers against the exact solution; (method, alpha) pairs. MINRES only in the
+        // mass-dominated regime it is built for (the time loop's): at alpha = 1 (alpha h^2/nu =
+        // 0.004 on the finest mesh, the Stokes limit) its Jacobi-Chebyshev velocity block is a
+        // poor preconditioner and it does not reach 1e-8 in 200 iterations (measured).
+        for (opts, alpha) in [
+            (StokesOptions::default(), 1.0),
+            (StokesOptions::default(), 10.0 / (h_f * h_f)),
+            (minres, 10.0 / (h_f * h_f)),
+        ] {
             let res: Vec<_> = ns
                 .iter()
-                .map(|&n| manufactured(n, alpha, 1.0).unwrap())
+                .map(|&n| manufactured_with(n, alpha, 1.0, opts.clone()).unwrap())
                 .collect();
             let h: Vec<f64> = res.iter().map(|r| r.0).collect();
             let eu: Vec<f64> = res.iter().map(|r| r.1).collect();
@@ -2012,7 +2034,10 @@ mod tests {
                     ns[i], r.1, r.2, r.3.outer_iterations, r.3.inner_iterations, r.3.divergence
                 );
             }
-            println!("alpha {alpha:.3e}: velocity rates {ru:?} pressure rates {rp:?}");
+            println!(
+                "{:?} alpha {alpha:.3e}: velocity rates {ru:?} pressure rates {rp:?}",
+                opts.method
+            );
             assert!(ru.iter().all(|&r| r > 2.7), "velocity rates {ru:?}");
             assert!(rp.iter().all(|&r| r > 1.8), "pressure rates {rp:?}");
         }
