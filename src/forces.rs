@@ -357,6 +357,12 @@ pub struct ParticleForces {
     pub torque_pd: [f64; 3],
     /// Radius of the MST surface [m].
     pub mst_radius: f64,
+    /// The MST surface's distance from the particle and from whatever bounds it (the
+    /// nearest wall or the midpoint of the gap to the nearest particle), in cells of the mesh
+    /// (the smallest cell width near the particle). Below about 1.25 the surface lies where
+    /// the recovered field is polluted from both sides and the MST force is not resolved
+    /// (measured: docs/VALIDATION.md, "forces near an electrode edge").
+    pub mst_clearance_cells: f64,
     /// a / l with l = |E| / |grad|E|| of the particle-free field at the centre: the PD model
     /// assumes the field varies little over the particle (a / l << 1). `None` where |E| = 0
     /// and grad|E|^2 is not (l = 0: PD is meaningless there).
@@ -519,6 +525,8 @@ impl ElectricForces {
                 force_pd_pair: pair,
                 torque_pd,
                 mst_radius: r,
+                mst_clearance_cells: (r - p.radius)
+                    / with_particles.mesh.min_cell_width_near(p.center),
                 pd_size_ratio: if g2 == 0.0 {
                     Some(0.0)
                 } else if ratio.is_finite() {
@@ -640,6 +648,204 @@ fn linear_field_free(n: usize, eps_c: f64, q: f64) -> Result<Electrostatics, For
     exact_box([1.0; 3], [n; 3], eps_c, &[], &phi)
 }
 
+/// The cubic part of the quadratic-field case: phi3(d) = -(T1 (x^3 - 3 x y^2) + T2 (z^3 -
+/// 3 z (x^2 + y^2) / 2) + T3 x y z), d = (x, y, z), harmonic term by term (so E = -grad phi
+/// gains a part quadratic in position), scaled by [`QUAD_S3`]. E's part quadratic in d has no
+/// gradient at the centre, so the PD force is the linear field's; the exact force is not.
+const QUAD_T: [f64; 3] = [0.9, -1.2, 2.0];
+
+/// Amplitude of the cubic part: |grad E| changes by about 70 % across the particle, and the
+/// PD force misses the exact one by about 20 % (measured; see [`check_quadratic_field`]).
+const QUAD_S3: f64 = 3.0;
+
+fn cubic_harmonic(d: [f64; 3]) -> f64 {
+    let [x, y, z] = d;
+    QUAD_T[0] * (x * x * x - 3.0 * x * y * y)
+        + QUAD_T[1] * (z * z * z - 1.5 * z * (x * x + y * y))
+        + QUAD_T[2] * x * y * z
+}
+
+/// The exact potential of a sphere (radius `a`, centre `c`, relative permittivities eps_p
+/// in eps_c) in the external potential -(E0.d + d.Q.d/2 + s P3(d)), P3 = [`cubic_harmonic`]:
+/// each homogeneous harmonic part P_l of degree l is answered outside by P_l (1 - K_l
+/// (a/r)^(2l+1)), K_l = l (eps_p - eps_c)/(l eps_p + (l + 1) eps_c), and inside by
+/// (1 - K_l) P_l (continuity of phi and of eps d phi/dr at r = a).
+fn multipole_potential(
+    a: f64,
+    c: [f64; 3],
+    eps_p: f64,
+    eps_c: f64,
+    q: f64,
+    s3: f64,
+) -> impl Fn([f64; 3]) -> f64 + Copy {
+    let k = |l: f64| l * (eps_p - eps_c) / (l * eps_p + (l + 1.0) * eps_c);
+    let (k1, k2, k3) = (k(1.0), k(2.0), k(3.0));
+    let qm = LIN_Q.map(|row| row.map(|v| q * v));
+    move |x: [f64; 3]| {
+        let d = sub(x, c);
+        let r = norm(d);
+        let qd = [dot(qm[0], d), dot(qm[1], d), dot(qm[2], d)];
+        let (f1, f2, f3) = if r >= a {
+            (
+                1.0 - k1 * (a / r).powi(3),
+                1.0 - k2 * (a / r).powi(5),
+                1.0 - k3 * (a / r).powi(7),
+            )
+        } else {
+            (1.0 - k1, 1.0 - k2, 1.0 - k3)
+        };
+        -dot(LIN_E0, d) * f1 - 0.5 * dot(d, qd) * f2 - s3 * cubic_harmonic(d) * f3
+    }
+}
+
+/// The force of the exact field `phi` on what lies inside the sphere (centre `c`, radius
+/// `r`, in the liquid): eq. 16 by a product rule of 48 x 96 points on the smooth exact
+/// stress, E = -grad phi by fourth-order central differences (step 1e-3 r; error ~1e-12
+/// relative). The reference of the quadratic-field case: it uses the exact potential only.
+fn exact_mst(phi: &dyn Fn([f64; 3]) -> f64, eps_c: f64, c: [f64; 3], r: f64) -> [f64; 3] {
+    let rule = SphereRule::gauss_product(48).expect("valid size");
+    let h = 1e-3 * r;
+    let grad = |x: [f64; 3]| {
+        let mut g = [0.0; 3];
+        for k in 0..3 {
+            let at = |t: f64| {
+                let mut y = x;
+                y[k] += t;
+                phi(y)
+            };
+            g[k] = (8.0 * (at(h) - at(-h)) - (at(2.0 * h) - at(-2.0 * h))) / (12.0 * h);
+        }
+        g
+    };
+    let mut f = [0.0; 3];
+    for (n, &w) in rule.directions.iter().zip(&rule.weights) {
+        let e = scale(-1.0, grad(add(c, scale(r, *n))));
+        let (en, e2) = (dot(e, *n), dot(e, e));
+        for k in 0..3 {
+            f[k] += w * r * r * (e[k] * en - 0.5 * e2 * n[k]);
+        }
+    }
+    scale(EPS0 * eps_c, f)
+}
+
+/// One solve of the quadratic-field case: the sphere of [`linear_field_problem`] in the
+/// external potential with the cubic part `s3` [`cubic_harmonic`] added, the exact potential
+/// ([`multipole_potential`]) on the box. Returns the solve, the particle, the exact force
+/// ([`exact_mst`] on the exact field) and the particle-free field's problem.
+pub fn quadratic_field_problem(
+    n: usize,
+    eps_p: f64,
+    eps_c: f64,
+    s3: f64,
+) -> Result<(Electrostatics, ForceParticle, [f64; 3], Electrostatics), ForceError> {
+    let (a, c) = (0.2, [0.5; 3]);
+    let phi = multipole_potential(a, c, eps_p, eps_c, 1.0, s3);
+    let sphere = Sphere {
+        center: c,
+        radius: a,
+        eps: eps_p,
+    };
+    let es = exact_box([1.0; 3], [n; 3], eps_c, &[sphere], &phi)?;
+    let exact = exact_mst(&phi, eps_c, c, 1.5 * a);
+    let free_phi = multipole_potential(a, c, eps_c, eps_c, 1.0, s3);
+    let free = exact_box([1.0; 3], [n; 3], eps_c, &[], &free_phi)?;
+    Ok((es, ForceParticle::dc(&sphere, eps_c), exact, free))
+}
+
+/// Sphere in a field quadratic in position (eps_p/eps_c = 4/2, a = 0.2 L, 16^3 ... 32^3
+/// cells): the MST force within 2 % of the exact force, the PD force visibly off (the
+/// quadrupole's share), and the reference itself checked: with s3 = 0 [`exact_mst`] gives
+/// the PD formula, which is exact in a linear field.
+pub fn check_quadratic_field() -> Vec<Check> {
+    let case = "sphere (eps_p/eps_c = 4/2, a = 0.2 L) in a field quadratic in position, exact potential on the box";
+    let mut out = vec![];
+    // The reference integral against the closed form where the closed form is exact.
+    let (a, c) = (0.2, [0.5; 3]);
+    let lin = exact_mst(
+        &multipole_potential(a, c, 4.0, 2.0, 1.0, 0.0),
+        2.0,
+        c,
+        1.5 * a,
+    );
+    let qe = [
+        dot(LIN_Q[0], LIN_E0),
+        dot(LIN_Q[1], LIN_E0),
+        dot(LIN_Q[2], LIN_E0),
+    ];
+    let pd_lin = dep_force(2.0, a, clausius_mossotti_dc(4.0, 2.0), scale(2.0, qe));
+    out.push(Check::at_most(
+        "the reference: exact-field stress integral in a linear field",
+        "|F| [N] vs 2 pi eps0 eps_c a^3 beta grad|E|^2 (exact there)",
+        norm(lin),
+        norm(pd_lin),
+        "relative error (vector)",
+        rel_err(lin, pd_lin),
+        1e-8,
+    ));
+    let forces = match ElectricForces::new(MstOptions::default()) {
+        Ok(f) => f,
+        Err(e) => return vec![failed(case, &e.to_string())],
+    };
+    let mut errs = vec![];
+    for n in [16usize, 24, 32] {
+        let run = || -> Result<(ParticleForces, [f64; 3]), ForceError> {
+            let (es, p, exact, free) = quadratic_field_problem(n, 4.0, 2.0, QUAD_S3)?;
+            let r = forces.compute(&[p], &es.field(), &free.field(), 2.0)?;
+            Ok((r[0].clone(), exact))
+        };
+        match run() {
+            Ok((r, exact)) => {
+                let ah = 0.2 * n as f64;
+                errs.push((ah, rel_err(r.force_mst, exact)));
+                // At a/h = 3.2 (measured 2.0 %) the error enters the convergence row only:
+                // across this particle |grad E| changes by about 70 %.
+                if n > 16 {
+                    out.push(Check::at_most(
+                        case,
+                        &format!("|F_MST| [N] at a/h = {ah:.1} vs the exact force"),
+                        norm(r.force_mst),
+                        norm(exact),
+                        "relative error (vector)",
+                        rel_err(r.force_mst, exact),
+                        0.02,
+                    ));
+                }
+                out.push(Check::at_least(
+                    case,
+                    &format!("|F_PD| [N] at a/h = {ah:.1}: off by the quadrupole's share"),
+                    norm(r.force_pd),
+                    norm(exact),
+                    "relative error (vector)",
+                    rel_err(r.force_pd, exact),
+                    0.1,
+                ));
+            }
+            Err(e) => out.push(failed(case, &e.to_string())),
+        }
+    }
+    out.extend(falls_under_refinement(case, &errs, 0.5));
+    out
+}
+
+/// The check that the error at the finest of three resolutions (a/h, error) is at most `tol`
+/// times the error at the coarsest; none unless all three ran.
+fn falls_under_refinement(case: &str, errs: &[(f64, f64)], tol: f64) -> Option<Check> {
+    let [(ah0, e0), _, (ah2, e2)] = errs else {
+        return None;
+    };
+    Some(Check::at_most(
+        case,
+        &format!(
+            "MST error at a/h = {ah2:.1} ({e2:.2e}) / at a/h = {ah0:.1} ({e0:.2e}) (falls under refinement)"
+        ),
+        e2 / e0,
+        0.0,
+        "ratio",
+        e2 / e0,
+        tol,
+    ))
+}
+
 /// |a - b| / |b|.
 fn rel_err(a: [f64; 3], b: [f64; 3]) -> f64 {
     norm(sub(a, b)) / norm(b)
@@ -692,20 +898,7 @@ pub fn check_linear_field() -> Vec<Check> {
             Err(e) => out.push(failed(case, &e.to_string())),
         }
     }
-    if errs.len() == 3 {
-        out.push(Check::at_most(
-            case,
-            &format!(
-                "MST error at a/h = {:.1} / at a/h = {:.1} (falls under refinement)",
-                errs[2].0, errs[0].0
-            ),
-            errs[2].1 / errs[0].1,
-            0.0,
-            "ratio",
-            errs[2].1 / errs[0].1,
-            0.9,
-        ));
-    }
+    out.extend(falls_under_refinement(case, &errs, 0.9));
     out
 }
 
@@ -968,6 +1161,8 @@ mod tests {
         assert!(r[1].pd_size_ratio.unwrap() < 1e-6);
         // MST radius: half-way to the other surface (gap 0.6, so a + 0.3).
         assert!((r[1].mst_radius - 0.6).abs() < 1e-12);
+        // ... 0.3 from the particle in cells of width 1: unresolved (< 1.25).
+        assert!((r[1].mst_clearance_cells - 0.3).abs() < 1e-12);
         let j = serde_json::to_string(&r[0]).unwrap();
         assert!(j.contains("force_mst") && j.contains("gap_nearest_radii"));
         // Overlapping particles are refused with a message, not a panic.
@@ -1025,6 +1220,36 @@ mod tests {
         for f in &results[1..] {
             assert!(rel_err(*f, results[0]) < 0.015);
         }
+    }
+
+    #[test]
+    fn quadratic_field_mst_follows_the_exact_force_where_pd_does_not() {
+        // The reference: in a linear field the exact-field integral is the PD formula, and
+        // it does not depend on the sphere it is taken on.
+        let (a, c) = (0.2, [0.5; 3]);
+        let phi_lin = multipole_potential(a, c, 4.0, 2.0, 1.0, 0.0);
+        let qe = [
+            dot(LIN_Q[0], LIN_E0),
+            dot(LIN_Q[1], LIN_E0),
+            dot(LIN_Q[2], LIN_E0),
+        ];
+        let pd = dep_force(2.0, a, clausius_mossotti_dc(4.0, 2.0), scale(2.0, qe));
+        assert!(rel_err(exact_mst(&phi_lin, 2.0, c, 1.5 * a), pd) < 1e-9);
+        let phi = multipole_potential(a, c, 4.0, 2.0, 1.0, QUAD_S3);
+        let (f12, f20) = (
+            exact_mst(&phi, 2.0, c, 1.2 * a),
+            exact_mst(&phi, 2.0, c, 2.0 * a),
+        );
+        assert!(rel_err(f12, f20) < 1e-9, "{f12:?} {f20:?}");
+        // a/h = 4.8: measured MST 0.68 %, PD 27.9 % off the exact force.
+        let (es, p, exact, free) = quadratic_field_problem(24, 4.0, 2.0, QUAD_S3).unwrap();
+        let forces = ElectricForces::new(MstOptions::default()).unwrap();
+        let r = &forces
+            .compute(&[p], &es.field(), &free.field(), 2.0)
+            .unwrap()[0];
+        let (em, ep) = (rel_err(r.force_mst, exact), rel_err(r.force_pd, exact));
+        assert!(em < 0.02, "MST {em:.3e}");
+        assert!(ep > 0.1, "PD {ep:.3e}");
     }
 
     #[test]

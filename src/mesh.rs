@@ -431,6 +431,17 @@ impl Mesh {
         ]
     }
 
+    /// The smallest width of the cell holding `x` (clamped into the box).
+    pub fn min_cell_width_near(&self, x: [f64; 3]) -> f64 {
+        let mut w = f64::INFINITY;
+        for (k, ax) in self.axes.iter().enumerate() {
+            let t = x[k].clamp(0.0, ax.length());
+            let i = ax.locate(t).map_or(0, |(i, _)| i);
+            w = w.min(ax.width(i));
+        }
+        w
+    }
+
     /// Lower corner of a cell.
     pub fn cell_origin(&self, c: [usize; 3]) -> [f64; 3] {
         [

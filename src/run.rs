@@ -213,7 +213,7 @@ fn electric_forces(
     bodies: &[RigidBody],
     forces: &ElectricForces,
     times: &mut RunTimes,
-    spurious_torque: &mut f64,
+    diag: &mut MstDiagnostics,
 ) -> Result<(Vec<Wrench>, usize), StepError> {
     let n = bodies.len();
     let eps_c = sc.fluid.permittivity;
@@ -258,16 +258,48 @@ fn electric_forces(
             // torque do not depend on the angle. What the surface rule gives is discretisation
             // error (largest next to electrode edges on coarse meshes: 118 rad/s of spin on the
             // default run's particle resting at an edge); it is reported, not applied.
+            let mut unresolved = false;
             for (f, b) in r.iter().zip(bodies) {
                 let fa = norm(f.force_mst) * b.radius;
                 if fa > 0.0 {
-                    *spurious_torque = spurious_torque.max(norm(f.torque_mst) / fa);
+                    diag.spurious_torque = diag.spurious_torque.max(norm(f.torque_mst) / fa);
                 }
+                diag.min_clearance_cells = diag.min_clearance_cells.min(f.mst_clearance_cells);
+                unresolved |= f.mst_clearance_cells < MST_RESOLVED_CELLS;
             }
+            diag.unresolved_steps += usize::from(unresolved);
             Ok((
                 r.iter().map(|f| (f.force_mst, [0.0; 3])).collect(),
                 info.iterations,
             ))
+        }
+    }
+}
+
+/// Below this MST clearance (cells between the particle, its MST surface and the nearest wall
+/// or gap midpoint) the MST force is not resolved: measured near an electrode edge
+/// (`depsim validate force-near-edge`), the force on 32x16x32 cells differs from that on
+/// 64x32x64 by 100-140 % at clearances 0.64-0.86 cells and by 5 % at 1.28 cells.
+pub const MST_RESOLVED_CELLS: f64 = 1.25;
+
+/// What the MST runs report about their own force: the torque that is not applied and how
+/// close the MST surfaces came to being unresolved.
+#[derive(Clone, Copy, Debug)]
+struct MstDiagnostics {
+    /// Largest |T_MST| / (|F_MST| a) seen: the torque is not applied (see electric_forces).
+    spurious_torque: f64,
+    /// Smallest MST clearance in cells ([`crate::forces::ParticleForces::mst_clearance_cells`]).
+    min_clearance_cells: f64,
+    /// Steps with some particle's clearance under [`MST_RESOLVED_CELLS`].
+    unresolved_steps: usize,
+}
+
+impl Default for MstDiagnostics {
+    fn default() -> Self {
+        MstDiagnostics {
+            spurious_torque: 0.0,
+            min_clearance_cells: f64::INFINITY,
+            unresolved_steps: 0,
         }
     }
 }
@@ -524,8 +556,7 @@ struct Progress {
     pvd: Vec<(f64, String)>,
     times: RunTimes,
     iterations: Iterations,
-    /// Largest |T_MST| / (|F_MST| a) seen: the torque is not applied (see electric_forces).
-    spurious_torque: f64,
+    mst: MstDiagnostics,
     min_gap: f64,
     hard_contacts: usize,
     /// Steps at which the run was resumed, and the last checkpoint's step.
@@ -563,7 +594,7 @@ impl Progress {
             pvd: Vec::new(),
             times: RunTimes::default(),
             iterations: Iterations::default(),
-            spurious_torque: 0.0,
+            mst: MstDiagnostics::default(),
             min_gap: f64::INFINITY,
             hard_contacts: 0,
             resumed_at: Vec::new(),
@@ -646,7 +677,14 @@ impl Progress {
             c.push("phi", es.phi.clone());
         }
         c.push("pvd_times", self.pvd.iter().map(|(t, _)| *t).collect());
-        c.push("stats", vec![self.spurious_torque, self.min_gap]);
+        let m = &self.mst;
+        let stats = vec![
+            m.spurious_torque,
+            self.min_gap,
+            m.min_clearance_cells,
+            m.unresolved_steps as f64,
+        ];
+        c.push("stats", stats);
         write_whole(&info.out.join(checkpoint::FILE), &c.to_bytes())?;
         self.checkpoint_step = Some(self.step);
         Ok(())
@@ -685,7 +723,7 @@ impl Progress {
             es.set_potential(c.array("phi", Some(n))?);
         }
         let times = c.array("pvd_times", Some(saved.pvd_files.len()))?;
-        let stats = c.array("stats", Some(2))?;
+        let stats = c.array("stats", Some(4))?;
         let mut resumed_at = saved.resumed_at;
         resumed_at.push(c.header.step);
         Ok(Progress {
@@ -694,7 +732,11 @@ impl Progress {
             pvd: times.iter().copied().zip(saved.pvd_files).collect(),
             times: saved.times,
             iterations: saved.iterations,
-            spurious_torque: stats[0],
+            mst: MstDiagnostics {
+                spurious_torque: stats[0],
+                min_clearance_cells: stats[2],
+                unresolved_steps: stats[3] as usize,
+            },
             min_gap: stats[1],
             hard_contacts: saved.hard_contacts,
             resumed_at,
@@ -732,7 +774,7 @@ fn advance(
         bodies,
         forces,
         &mut progress.times,
-        &mut progress.spurious_torque,
+        &mut progress.mst,
     )?;
     progress.iterations.potential += pot_it;
     for (a, p) in applied.iter_mut().zip(&sc.particles) {
@@ -801,7 +843,12 @@ fn write_summary(
         "time": flow.time,
         "seconds": {"total": wall, "setup": setup, "per_step": if steps > 0 { (wall - setup) / steps as f64 } else { 0.0 }, "phases": progress.times},
         "iterations": progress.iterations,
-        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": progress.spurious_torque},
+        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": progress.mst.spurious_torque},
+        "mst_resolution": {
+            "min_clearance_cells": if progress.mst.min_clearance_cells.is_finite() { Some(progress.mst.min_clearance_cells) } else { None },
+            "resolved_above_cells": MST_RESOLVED_CELLS,
+            "unresolved_steps": progress.mst.unresolved_steps,
+        },
         "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": progress.min_gap, "hard_contacts": progress.hard_contacts},
         "checkpoint": {"file": checkpoint::FILE, "step": progress.checkpoint_step, "every": sc.output.checkpoint_every, "resume": info.resume_command()},
         "resumed_at_steps": progress.resumed_at,
@@ -1114,6 +1161,16 @@ fn report(
                 p.id, p.beta, p.u_star, p.re, p.p1, p.p2, p.p3, p.p4, p.pe, e0
             );
         }
+    }
+    let m = &progress.mst;
+    if m.unresolved_steps > 0 {
+        println!(
+            "warning: in {} step(s) the MST surface of a particle came within {:.2} cells of the \
+             particle and of a wall or another particle (resolved from {MST_RESOLVED_CELLS}): \
+             the MST force there is not resolved on this mesh (docs/VALIDATION.md, forces near \
+             an electrode edge); refine the mesh or compare with the PD run",
+            m.unresolved_steps, m.min_clearance_cells
+        );
     }
     println!(
         "closest approach {:.3e} m (barrier range {:.3e} m), hard contacts {}; wrote {}",

@@ -12,7 +12,7 @@ use crate::verification::{self as v, Check};
 use std::time::Instant;
 
 /// All case names, in the order they run.
-pub const CASES: [&str; 15] = [
+pub const CASES: [&str; 16] = [
     "p2-interpolation",
     "manufactured",
     "sphere-uniform",
@@ -22,6 +22,7 @@ pub const CASES: [&str; 15] = [
     "edge-correction",
     "cage-symmetry",
     "force-linear-field",
+    "force-quadratic-field",
     "force-pair",
     "ac",
     "stokes",
@@ -31,7 +32,7 @@ pub const CASES: [&str; 15] = [
 ];
 
 /// The long cases, run by `depsim validate --full` or by name (tens of minutes here).
-pub const FULL_CASES: [&str; 2] = ["settling-ten-cate", "settling-haberman"];
+pub const FULL_CASES: [&str; 3] = ["force-near-edge", "settling-ten-cate", "settling-haberman"];
 
 fn scenario(src: &str) -> Scenario {
     Scenario::from_toml_str(src).expect("shipped scenario parses")
@@ -237,6 +238,98 @@ pub fn energy_force_x(sc: &Scenario, depth: u32, dx: f64) -> f64 {
     (w[1] - w[0]) / (2.0 * dx)
 }
 
+const FIG9: &str = include_str!("../scenarios/paper/fig9_mst.toml");
+
+/// The forces on the particle of paper fig. 9 (a = 0.05 mm, eps_p = 1.5 in the DEP cage)
+/// where it collects, near the lower edge of the left electrode (x = 0, z = 0.25 mm), on the
+/// paper's mesh (32x16x32, a = 1.6 cells) against the same on 64x32x64 (a = 3.2 cells): how
+/// well each model is resolved there. Positions (x, z) in mm at wall gaps of 1.3 to 4.8
+/// cells of the coarse mesh. No exact value exists here; the fine mesh stands in for it.
+pub fn near_edge_checks() -> Result<Vec<Check>, String> {
+    use crate::forces::{ElectricForces, ForceParticle, MstOptions};
+    let positions = [
+        (0.09, 0.22),
+        (0.104, 0.206),
+        (0.13, 0.2),
+        (0.2, 0.15),
+        (0.35, 0.4),
+    ];
+    let base = scenario(FIG9);
+    let forces = ElectricForces::new(MstOptions::default()).map_err(|e| e.to_string())?;
+    let mut out = vec![];
+    let mut by_mesh = vec![];
+    for n in [32usize, 64] {
+        let mut sc = base.clone();
+        sc.domain.cells = [n, n / 2, n];
+        let mut free = sc.clone();
+        free.particles.clear();
+        let opts = PotentialOptions::default();
+        let mut empty =
+            Electrostatics::for_scenario(&free, opts.clone()).map_err(|e| e.to_string())?;
+        empty.solve(false).map_err(|e| e.to_string())?;
+        let mut es = Electrostatics::for_scenario(&sc, opts).map_err(|e| e.to_string())?;
+        let mut rows = vec![];
+        for &(x, z) in &positions {
+            sc.particles[0].center[0] = x * 1e-3;
+            sc.particles[0].center[2] = z * 1e-3;
+            es.set_particles(&scenario_spheres(&sc))
+                .map_err(|e| e.to_string())?;
+            es.solve(true).map_err(|e| e.to_string())?;
+            let p = ForceParticle::of_particle(&sc.particles[0], &sc);
+            let r = forces
+                .compute(&[p], &es.field(), &empty.field(), sc.fluid.permittivity)
+                .map_err(|e| e.to_string())?;
+            rows.push((r[0].force_mst, r[0].force_pd, r[0].mst_clearance_cells));
+        }
+        by_mesh.push(rows);
+    }
+    let h = base.domain.size[0] / 32.0;
+    let a = base.particles[0].radius;
+    let rel = |u: [f64; 3], v: [f64; 3]| {
+        let d = [u[0] - v[0], u[1] - v[1], u[2] - v[2]];
+        (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+            / (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+    };
+    for (k, &(x, z)) in positions.iter().enumerate() {
+        let (m32, p32, c32) = by_mesh[0][k];
+        let (m64, p64, _) = by_mesh[1][k];
+        let case = format!(
+            "fig. 9 particle at (x, z) = ({x}, {z}) mm, wall gap {:.2} cells, MST clearance {:.2} cells (32x16x32)",
+            (x * 1e-3 - a) / h,
+            c32
+        );
+        let fmt = |f: [f64; 3]| format!("({:.2e}, {:.2e})", f[0], f[2]);
+        out.push(Check::at_most(
+            &case,
+            &format!(
+                "F_MST (x, z) [N] 32 cells {} vs 64 cells {}",
+                fmt(m32),
+                fmt(m64)
+            ),
+            m32[0],
+            m64[0],
+            "relative difference (vector)",
+            rel(m32, m64),
+            0.1,
+        ));
+        out.push(Check::at_most(
+            &case,
+            &format!(
+                "F_PD (x, z) [N] 32 cells {} vs 64 cells {}; vs F_MST at 64 cells: {:.0} %",
+                fmt(p32),
+                fmt(p64),
+                100.0 * rel(p64, m64)
+            ),
+            p32[0],
+            p64[0],
+            "relative difference (vector)",
+            rel(p32, p64),
+            0.1,
+        ));
+    }
+    Ok(out)
+}
+
 /// Run one case by name.
 pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
     match name {
@@ -264,6 +357,7 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         }
         "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
         "force-linear-field" => Ok(crate::forces::check_linear_field()),
+        "force-quadratic-field" => Ok(crate::forces::check_quadratic_field()),
         "force-pair" => Ok(crate::forces::check_pair_table()),
         "stokes" => Ok(crate::stokes::verification_cases()),
         "flow-momentum" => fv::momentum_checks(),
@@ -280,6 +374,7 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
             Some(std::path::Path::new("docs/img")),
         ),
         "settling-haberman" => fv::haberman_checks(16, &[0.1, 0.2, 0.3]),
+        "force-near-edge" => near_edge_checks(),
         "ac" => {
             let mut out = v::ac_checks();
             out.extend(electrorotation_scenario_checks()?);

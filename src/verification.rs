@@ -52,6 +52,23 @@ impl Check {
         }
     }
 
+    /// `error >= tol` passes (a model that must be seen to fail, by at least this much).
+    pub fn at_least(
+        case: &str,
+        quantity: &str,
+        computed: f64,
+        reference: f64,
+        measure: &str,
+        error: f64,
+        tol: f64,
+    ) -> Check {
+        Check {
+            tolerance: format!(">= {tol:.3e}"),
+            pass: error >= tol,
+            ..Check::at_most(case, quantity, computed, reference, measure, error, tol)
+        }
+    }
+
     /// `lo <= computed <= hi` passes (rates).
     pub fn in_range(
         case: &str,
