@@ -65,6 +65,9 @@ residual; the files written so far stay complete and summary.json says \"failed\
         /// Tests: make the potential CG fail at step N (one iteration, no tolerance).
         #[arg(long, value_name = "N", hide = true)]
         fail_at_step: Option<usize>,
+        /// Tests: make writing the output of step N fail (as a full disk would).
+        #[arg(long, value_name = "N", hide = true)]
+        fail_output_at_step: Option<usize>,
     },
     /// The paper's figure 4: run a scenario on several meshes and time steps, draw x(t) of one
     /// particle for all of them, tabulate the largest differences from the finest run.
@@ -284,6 +287,7 @@ fn main() {
             quiet,
             stop_after_step,
             fail_at_step,
+            fail_output_at_step,
         } => depsim::run::run(&depsim::run::RunArgs {
             scenario,
             out,
@@ -297,6 +301,7 @@ fn main() {
             resume,
             stop_after_step,
             fail_at_step,
+            fail_output_at_step,
         }),
         Command::Field {
             scenario,

@@ -58,6 +58,9 @@ pub struct RunArgs {
     /// Tests of the failure path: at this step the potential CG gets one iteration and no
     /// tolerance, so it fails there (a real non-convergence; MST runs only).
     pub fail_at_step: Option<usize>,
+    /// Tests of the output-failure path: writing this step's output fails as a full disk
+    /// would (an I/O error from the output phase).
+    pub fail_output_at_step: Option<usize>,
 }
 
 impl RunArgs {
@@ -73,6 +76,7 @@ impl RunArgs {
             resume: None,
             stop_after_step: None,
             fail_at_step: None,
+            fail_output_at_step: None,
         }
     }
 }
@@ -1028,22 +1032,34 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         progress.step = step;
         let t_out = Instant::now();
         progress.push_rows(flow.time, &bodies, &applied);
-        if step % every == 0 || step == n_steps {
-            write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes()).map_err(io)?;
-            let name = format!("flow_{step:06}.vtu");
-            write_flow_vtu(&out.join(&name), &flow).map_err(io)?;
-            progress.pvd.push((flow.time, name));
-            write_pvd(&out.join("flow.pvd"), &progress.pvd).map_err(io)?;
-        }
-        let ck = sc.output.checkpoint_every;
-        if ck > 0 && step % ck == 0 && step < n_steps {
-            progress
-                .save(&info, &flow, &bodies, &electric)
-                .map_err(io)?;
-            write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes()).map_err(io)?;
-            write_summary(&info, &flow, &bodies, &progress, "running", Value::Null).map_err(io)?;
-        }
+        // An output error (a full disk, a folder removed) stops the run like a failed solve:
+        // the files written before stay whole, the summary says what failed, if it can.
+        let written = (|| -> std::io::Result<()> {
+            if args.fail_output_at_step == Some(step) {
+                return Err(std::io::Error::other("injected output failure (test)"));
+            }
+            if step % every == 0 || step == n_steps {
+                write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes())?;
+                let name = format!("flow_{step:06}.vtu");
+                write_flow_vtu(&out.join(&name), &flow)?;
+                progress.pvd.push((flow.time, name));
+                write_pvd(&out.join("flow.pvd"), &progress.pvd)?;
+            }
+            let ck = sc.output.checkpoint_every;
+            if ck > 0 && step % ck == 0 && step < n_steps {
+                progress.save(&info, &flow, &bodies, &electric)?;
+                write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes())?;
+                write_summary(&info, &flow, &bodies, &progress, "running", Value::Null)?;
+            }
+            Ok(())
+        })();
         progress.times.output += t_out.elapsed().as_secs_f64();
+        if let Err(e) = written {
+            break Outcome::Failed(
+                step,
+                StepError::other("output", format!("writing into {}: {e}", out.display())),
+            );
+        }
         bar.set_message(format!("{:.4e} s", flow.time));
         bar.set_position(step as u64);
     };
@@ -1056,7 +1072,8 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
             .save(&info, &flow, &bodies, &electric)
             .map_err(io)?;
     }
-    write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes()).map_err(io)?;
+    // Tried before the summary, reported after it: a failing disk may still take the summary.
+    let trajectories = write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes());
     let (status, detail) = match &outcome {
         Outcome::Completed => ("completed", Value::Null),
         Outcome::Interrupted => (
@@ -1071,6 +1088,7 @@ pub fn run(args: &RunArgs) -> Result<(), AppError> {
         ),
     };
     let particles = write_summary(&info, &flow, &bodies, &progress, status, detail).map_err(io)?;
+    trajectories.map_err(io)?;
     // Pictures from the whole history (a drawing problem is reported, never fatal).
     if let Err(e) = run_pictures(&info, f0.as_ref(), &progress.csv) {
         eprintln!(

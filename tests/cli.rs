@@ -879,6 +879,30 @@ fn a_run_into_an_existing_folder_is_refused_and_the_folder_untouched() {
     assert_eq!(summary_of(&out)["status"], "failed");
 }
 
+/// An output failure (a full disk) stops the run like a failed solve: the summary names the
+/// output phase, and what was written before stays whole.
+#[test]
+fn an_output_failure_stops_the_run_and_the_summary_says_so() {
+    let d = scratch("output-failed");
+    let sc = tiny_mst_cage(&d);
+    let out = d.join("out");
+    let o = run_into(&sc, &out, &["--fail-output-at-step", "6"]);
+    let err = exits_with(&o, 1);
+    assert!(err.contains("step 6") && err.contains("output"), "{err}");
+    let s = summary_of(&out);
+    assert_eq!(s["status"], "failed");
+    assert_eq!(s["failed"]["step"], 6);
+    assert_eq!(s["failed"]["phase"], "output");
+    assert!(s["failed"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("injected output failure"));
+    // trajectories.csv is complete: header and whole rows up to the failed step.
+    let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
+    assert!(csv.starts_with("t,id,x,y,z"));
+    assert!(csv.ends_with('\n') && csv.lines().skip(1).all(|l| l.split(',').count() == 14));
+}
+
 /// SPEC section 7: a solver that fails stops the run with the step, phase and residual;
 /// everything written so far stays complete and readable.
 #[test]
