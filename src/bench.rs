@@ -7,6 +7,7 @@
 use crate::app::{AppError, DEFAULT_FIELD_SCENARIO};
 use crate::electrostatics::{scenario_spheres, Electrostatics, PotentialOptions};
 use crate::scenario::Scenario;
+use rayon::prelude::*;
 use std::time::Instant;
 
 /// One measured repetition at one mesh.
@@ -376,6 +377,210 @@ pub fn run_stokes_cold(cells: &str, repeat: usize, json: bool) -> Result<(), App
                 r["total_s"].as_f64().unwrap_or(0.0),
                 r["outer_iterations"],
                 r["inner_iterations"]
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Run `f` on a pool of `threads` threads.
+fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> Result<T, AppError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map(|pool| pool.install(f))
+        .map_err(|e| AppError::failed(format!("thread pool of {threads}: {e}")))
+}
+
+/// Fastest of `repeat` timings of `f`, seconds.
+fn best_of(repeat: usize, mut f: impl FnMut()) -> f64 {
+    (0..repeat.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// STREAM-like bandwidths [GB/s] on `threads` threads: copy (a = b, 16 bytes per entry) and
+/// triad (a = b + s c, 24 bytes per entry), 2^24 entries per array (128 MB, far beyond the
+/// caches), fastest of 5; rayon over fixed chunks.
+fn stream(threads: usize) -> Result<(f64, f64), AppError> {
+    with_threads(threads, || {
+        let n = 1usize << 24;
+        let mut a = vec![0.0f64; n];
+        let b = vec![1.0f64; n];
+        let c = vec![2.0f64; n];
+        let chunk = n / 64;
+        let copy = best_of(5, || {
+            a.par_chunks_mut(chunk)
+                .zip(b.par_chunks(chunk))
+                .for_each(|(a, b)| a.copy_from_slice(b));
+        });
+        let triad = best_of(5, || {
+            a.par_chunks_mut(chunk)
+                .zip(b.par_chunks(chunk).zip(c.par_chunks(chunk)))
+                .for_each(|(a, (b, c))| {
+                    for ((x, y), z) in a.iter_mut().zip(b).zip(c) {
+                        *x = y + 3.0 * z;
+                    }
+                });
+        });
+        std::hint::black_box(&a);
+        (16.0 * n as f64 / copy / 1e9, 24.0 * n as f64 / triad / 1e9)
+    })
+}
+
+/// `depsim bench --limits`: the machine's memory bandwidth (STREAM-like copy and triad), the
+/// two kernels every solver phase is built from (the potential's CSR product, the fused
+/// 3-vector velocity pass) against it, and each on one and on two threads, with the cold
+/// potential and Stokes solves: how far from the hardware limit and how well two threads pay.
+pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
+    use crate::stokes::{bench_one, bench_velocity_matrix, velocity_pass, StokesOptions};
+    let meshes = parse_cells(cells)?;
+    let max_threads = rayon::current_num_threads().max(1);
+    let counts: Vec<usize> = if max_threads > 1 {
+        vec![1, max_threads]
+    } else {
+        vec![1]
+    };
+    let mut out = serde_json::json!({"threads": counts, "stream": [], "meshes": []});
+    for &t in &counts {
+        let (copy, triad) = stream(t)?;
+        out["stream"]
+            .as_array_mut()
+            .unwrap()
+            .push(serde_json::json!({"threads": t, "copy_gb_s": copy, "triad_gb_s": triad}));
+    }
+    for &c in &meshes {
+        let mut sc = Scenario::from_toml_str(DEFAULT_FIELD_SCENARIO)
+            .map_err(|e| AppError::failed(e.to_string()))?;
+        sc.domain.cells = c;
+        let es = Electrostatics::for_scenario(&sc, PotentialOptions::default())
+            .map_err(|e| AppError::failed(e.to_string()))?;
+        let ap = es.system_matrix().clone();
+        drop(es);
+        let av = bench_velocity_matrix(c).map_err(|e| AppError::failed(e.to_string()))?;
+        let mut rows = vec![];
+        for &t in &counts {
+            let r = with_threads(t, || -> Result<serde_json::Value, String> {
+                let n = ap.nrows;
+                let x: Vec<f64> = (0..n).map(|i| (i % 97) as f64 * 0.01).collect();
+                let mut y = vec![0.0; n];
+                let pot_mv = best_of(20, || ap.matvec(&x, &mut y));
+                let nv = av.nrows;
+                let x3: Vec<f64> = (0..3 * nv).map(|i| (i % 89) as f64 * 0.01).collect();
+                let mut y3 = vec![0.0; 3 * nv];
+                let vel = best_of(20, || velocity_pass(&av, &x3, &mut y3));
+                let cold = best_of(2, || {
+                    let _ = measure(c);
+                });
+                let sample = measure(c)?;
+                let (setup, info) =
+                    bench_one(c, StokesOptions::default()).map_err(|e| e.to_string())?;
+                Ok(serde_json::json!({
+                    "threads": t,
+                    "potential_matvec_s": pot_mv,
+                    "potential_matvec_bytes": 12 * ap.vals.len() + 16 * n,
+                    "potential_matvec_flops": 2 * ap.vals.len(),
+                    "velocity_pass_s": vel,
+                    "velocity_pass_bytes": 12 * av.vals.len() + 48 * nv,
+                    "velocity_pass_flops": 6 * av.vals.len(),
+                    "potential_cold_total_s": cold,
+                    "potential_warm_total_s": sample.warm_total,
+                    "stokes_cold_total_s": setup + info.seconds,
+                }))
+            })?
+            .map_err(AppError::failed)?;
+            rows.push(r);
+        }
+        out["meshes"]
+            .as_array_mut()
+            .unwrap()
+            .push(serde_json::json!({"cells": c, "potential_dofs": ap.nrows, "velocity_dofs": 3 * av.nrows, "runs": rows}));
+    }
+    if json {
+        println!("{out}");
+        return Ok(());
+    }
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let mesh_name = |m: &serde_json::Value| {
+        let c: Vec<String> = m["cells"]
+            .as_array()
+            .map(|a| a.iter().map(|v| v.to_string()).collect())
+            .unwrap_or_default();
+        c.join("x")
+    };
+    println!("| threads | STREAM copy [GB/s] | STREAM triad [GB/s] |");
+    println!("|---|---|---|");
+    for s in out["stream"].as_array().unwrap() {
+        println!(
+            "| {} | {:.1} | {:.1} |",
+            s["threads"],
+            f(&s["copy_gb_s"]),
+            f(&s["triad_gb_s"])
+        );
+    }
+    let triad_max = out["stream"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| f(&s["triad_gb_s"]))
+        .fold(0.0, f64::max);
+    println!();
+    println!("| cells | threads | kernel | time [ms] | bytes [MB] | GB/s | share of the best triad | GFLOP/s |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for m in out["meshes"].as_array().unwrap() {
+        for r in m["runs"].as_array().unwrap() {
+            for (name, key) in [
+                ("potential CSR product", "potential_matvec"),
+                ("velocity 3-vector pass", "velocity_pass"),
+            ] {
+                let t = f(&r[format!("{key}_s")]);
+                let b = f(&r[format!("{key}_bytes")]);
+                let fl = f(&r[format!("{key}_flops")]);
+                println!(
+                    "| {} | {} | {name} | {:.2} | {:.1} | {:.1} | {:.0} % | {:.2} |",
+                    mesh_name(m),
+                    r["threads"],
+                    1e3 * t,
+                    b / 1e6,
+                    b / t / 1e9,
+                    100.0 * b / t / 1e9 / triad_max,
+                    fl / t / 1e9
+                );
+            }
+        }
+    }
+    println!();
+    println!(
+        "| cells | phase | 1 thread [s] | {} threads [s] | speed-up |",
+        counts.last().unwrap()
+    );
+    println!("|---|---|---|---|---|");
+    for m in out["meshes"].as_array().unwrap() {
+        let runs = m["runs"].as_array().unwrap();
+        let (a, b) = (&runs[0], runs.last().unwrap());
+        for (name, key) in [
+            ("potential CSR product", "potential_matvec_s"),
+            ("velocity 3-vector pass", "velocity_pass_s"),
+            (
+                "potential cold solve, set-up included",
+                "potential_cold_total_s",
+            ),
+            ("potential warm re-solve", "potential_warm_total_s"),
+            (
+                "Stokes cold solve (MINRES), set-up included",
+                "stokes_cold_total_s",
+            ),
+        ] {
+            println!(
+                "| {} | {name} | {:.4} | {:.4} | {:.2} |",
+                mesh_name(m),
+                f(&a[key]),
+                f(&b[key]),
+                f(&a[key]) / f(&b[key])
             );
         }
     }

@@ -554,6 +554,11 @@ impl Electrostatics {
         Ok(info)
     }
 
+    /// The system matrix (Dirichlet rows eliminated): what each CG iteration multiplies by.
+    pub fn system_matrix(&self) -> &Csr {
+        &self.sys
+    }
+
     /// Replaces the potential by `phi` (a checkpointed solution) as if it had been solved
     /// here: the next `solve(true)` starts from it.
     pub fn set_potential(&mut self, phi: &[f64]) {

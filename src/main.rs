@@ -257,6 +257,11 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// set-up included), MINRES and Uzawa; the problem of bench/peers/.
         #[arg(long, conflicts_with = "step")]
         stokes_cold: bool,
+        /// Measure the hardware limits instead: STREAM-like bandwidth, the CSR product and the
+        /// velocity pass against it, and 1 against all threads for the kernels and the cold
+        /// potential and Stokes solves.
+        #[arg(long, conflicts_with_all = ["step", "stokes_cold"])]
+        limits: bool,
     },
 }
 
@@ -356,8 +361,11 @@ fn main() {
             steps,
             stokes,
             stokes_cold,
+            limits,
         } => {
-            if stokes_cold {
+            if limits {
+                depsim::bench::run_limits(&cells, json)
+            } else if stokes_cold {
                 depsim::bench::run_stokes_cold(&cells, repeat, json)
             } else if step {
                 depsim::bench::run_step(&cells, steps, &stokes, json)

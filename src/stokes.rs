@@ -1880,6 +1880,23 @@ pub fn bench_force(size: [f64; 3], x: [f64; 3]) -> [f64; 3] {
 
 /// One cold solve of the benchmark problem (1 x 0.5 x 1 mm, alpha h^2/nu = 10 with h = Lx/nx,
 /// [`bench_force`], rtol 1e-8): (set-up seconds, the solve's report).
+/// The velocity block `alpha M + nu K` (walls eliminated) of the benchmark problem of
+/// [`bench_one`] on `cells`, and one product with it on three vectors at once (the pass that
+/// MINRES and its Chebyshev polynomial repeat), for the roofline of `depsim bench --limits`.
+pub fn bench_velocity_matrix(cells: [usize; 3]) -> Result<Csr, StokesError> {
+    let size = [1e-3, 0.5e-3, 1e-3];
+    let mesh = Mesh::uniform(size, cells);
+    let nu = 1e-3;
+    let h = size[0] / cells[0] as f64;
+    let s = Stokes::new(&mesh, 10.0 * nu / (h * h), nu, StokesOptions::default())?;
+    Ok(s.velocity.a)
+}
+
+/// `y = A x` on the three components of `x` (each `a.nrows` long): the fused velocity pass.
+pub fn velocity_pass(a: &Csr, x: &[f64], y: &mut [f64]) {
+    Block3(a).apply(x, y);
+}
+
 pub fn bench_one(cells: [usize; 3], opts: StokesOptions) -> Result<(f64, StokesInfo), StokesError> {
     let size = [1e-3, 0.5e-3, 1e-3];
     let mesh = Mesh::uniform(size, cells);
