@@ -241,24 +241,47 @@ impl Csr {
     }
 }
 
-/// Splits `vals` (laid out by `row_ptr`) into mutable pieces, one per block of
-/// `chunk` consecutive rows, so that row blocks can be filled in parallel.
-fn split_rows_mut<'a>(
-    row_ptr: &[usize],
-    mut vals: &'a mut [f64],
-    chunk: usize,
-) -> Vec<(usize, usize, &'a mut [f64])> {
-    let nrows = row_ptr.len() - 1;
-    let mut out = Vec::with_capacity(nrows.div_ceil(chunk.max(1)));
-    let mut r0 = 0;
-    while r0 < nrows {
-        let r1 = (r0 + chunk).min(nrows);
-        let (head, tail) = vals.split_at_mut(row_ptr[r1] - row_ptr[r0]);
-        out.push((r0, r1, head));
-        vals = tail;
-        r0 = r1;
+/// Calls `f(r0, r1, piece)` for blocks of at most `chunk` consecutive rows `r0..r1`, `piece`
+/// being their part of `vals` (laid out by `row_ptr`), in parallel: the rows are halved
+/// recursively by `rayon::join`, so nothing is allocated. Each row is handled by exactly one
+/// call, so the result does not depend on the blocking.
+pub(crate) fn par_row_blocks<T, F>(row_ptr: &[usize], vals: &mut [T], chunk: usize, f: &F)
+where
+    T: Send,
+    F: Fn(usize, usize, &mut [T]) + Sync,
+{
+    fn split<T: Send, F: Fn(usize, usize, &mut [T]) + Sync>(
+        row_ptr: &[usize],
+        vals: &mut [T],
+        r0: usize,
+        r1: usize,
+        chunk: usize,
+        f: &F,
+    ) {
+        if r1 - r0 <= chunk {
+            f(r0, r1, vals);
+            return;
+        }
+        let mid = r0 + (r1 - r0) / 2;
+        let (lo, hi) = vals.split_at_mut(row_ptr[mid] - row_ptr[r0]);
+        rayon::join(
+            || split(row_ptr, lo, r0, mid, chunk, f),
+            || split(row_ptr, hi, mid, r1, chunk, f),
+        );
     }
-    out
+    let nrows = row_ptr.len() - 1;
+    assert_eq!(
+        vals.len(),
+        row_ptr[nrows] - row_ptr[0],
+        "par_row_blocks: sizes"
+    );
+    split(row_ptr, vals, 0, nrows, chunk.max(1), f);
+}
+
+thread_local! {
+    /// [`Ptap::numeric`]'s dense row accumulator, one per thread, all zeros between rows;
+    /// kept, so that the numeric phase allocates nothing once a thread has seen the size.
+    static PTAP_ACC: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Symbolic plan of the Galerkin product `C = P^T A P` for fixed sparsity
@@ -268,8 +291,8 @@ fn split_rows_mut<'a>(
 /// `C[j, :] = sum_{i: P_ij != 0} P_ij sum_k A_ik P[k, :]`, accumulated in a
 /// dense per-thread work vector of length `m`.  The plan keeps the pattern of
 /// `P^T` (with a map back into `P.vals`, so changed values of `P` are honoured
-/// too) and the pattern of `C`; the numeric phase then needs no allocation
-/// beyond one accumulator per task and parallelises over rows of `C`.
+/// too) and the pattern of `C`; the numeric phase then parallelises over rows
+/// of `C` and allocates nothing once each thread has its accumulator (kept).
 #[derive(Clone, Debug)]
 pub struct Ptap {
     n: usize,
@@ -392,7 +415,7 @@ impl Ptap {
         let m = self.m;
         let c_ptr = &c.row_ptr;
         let c_col = &c.col_idx;
-        let fill_block = |acc: &mut Vec<f64>, r0: usize, r1: usize, out: &mut [f64]| {
+        let fill_block = |acc: &mut [f64], r0: usize, r1: usize, out: &mut [f64]| {
             let base = c_ptr[r0];
             for j in r0..r1 {
                 for q in self.pt_ptr[j]..self.pt_ptr[j + 1] {
@@ -415,16 +438,22 @@ impl Ptap {
                 }
             }
         };
+        // The thread's accumulator (a block does not call into rayon, so a thread never
+        // holds two).
+        let with_acc = |r0: usize, r1: usize, out: &mut [f64]| {
+            PTAP_ACC.with(|acc| {
+                let mut acc = acc.borrow_mut();
+                if acc.len() < m {
+                    acc.resize(m, 0.0);
+                }
+                fill_block(&mut acc[..m], r0, r1, out);
+            })
+        };
         if use_par(self.n) {
             let chunk = m.div_ceil(8 * rayon::current_num_threads().max(1)).max(64);
-            let blocks = split_rows_mut(c_ptr, &mut c.vals, chunk);
-            blocks.into_par_iter().for_each_init(
-                || vec![0.0; m],
-                |acc, (r0, r1, out)| fill_block(acc, r0, r1, out),
-            );
+            par_row_blocks(c_ptr, &mut c.vals, chunk, &with_acc);
         } else {
-            let mut acc = vec![0.0; m];
-            fill_block(&mut acc, 0, m, &mut c.vals);
+            with_acc(0, m, &mut c.vals);
         }
     }
 }

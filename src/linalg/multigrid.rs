@@ -240,6 +240,7 @@ impl Coarse {
 pub struct Multigrid {
     levels: Vec<Level>,
     work: Vec<Work>,
+    lanczos: LanczosWork,
     coarse: Coarse,
     params: MultigridParams,
     setup_seconds: f64,
@@ -306,7 +307,7 @@ pub(crate) fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
 /// symmetric similar matrix `D^{-1/2} A D^{-1/2}`.  The Ritz value is a lower
 /// bound that converges fast for the extreme eigenvalue; the Chebyshev
 /// interval adds a 10% margin.  It is also capped by the Gershgorin bound.
-fn estimate_lambda_max(a: &Csr, inv_diag: &[f64], iters: usize) -> f64 {
+fn estimate_lambda_max(a: &Csr, inv_diag: &[f64], iters: usize, ws: &mut LanczosWork) -> f64 {
     let n = a.nrows;
     let gersh = (0..n)
         .map(|i| a.row_vals(i).iter().map(|v| v.abs()).sum::<f64>() * inv_diag[i])
@@ -314,48 +315,74 @@ fn estimate_lambda_max(a: &Csr, inv_diag: &[f64], iters: usize) -> f64 {
     if n == 0 {
         return 1.0;
     }
-    let s: Vec<f64> = inv_diag.iter().map(|d| d.sqrt()).collect();
-    let mut v: Vec<f64> = (0..n).map(pseudo_random).collect();
-    let nv = norm2(&v);
+    let LanczosWork {
+        s,
+        v,
+        v_old,
+        t,
+        w,
+        alpha,
+        beta,
+    } = ws;
+    s.clear();
+    s.extend(inv_diag.iter().map(|d| d.sqrt()));
+    v.clear();
+    v.extend((0..n).map(pseudo_random));
+    let nv = norm2(v);
     v.iter_mut().for_each(|x| *x /= nv);
-    let mut v_old = vec![0.0; n];
-    let mut t = vec![0.0; n];
-    let mut w = vec![0.0; n];
-    let mut alpha = Vec::with_capacity(iters);
-    let mut beta: Vec<f64> = Vec::with_capacity(iters);
+    for x in [&mut *v_old, &mut *t, &mut *w] {
+        x.clear();
+        x.resize(n, 0.0);
+    }
+    alpha.clear();
+    beta.clear();
     for j in 0..iters.max(1).min(n) {
         // w = D^{-1/2} A D^{-1/2} v - beta_{j-1} v_old
-        map_mut(&mut t, |i, ti| *ti = s[i] * v[i]);
-        a.matvec(&t, &mut w);
+        map_mut(t, |i, ti| *ti = s[i] * v[i]);
+        a.matvec(t, w);
         let bprev = if j > 0 { beta[j - 1] } else { 0.0 };
-        map_mut(&mut w, |i, wi| *wi = s[i] * *wi - bprev * v_old[i]);
-        let al = dot(&w, &v);
-        map_mut(&mut w, |i, wi| *wi -= al * v[i]);
+        map_mut(w, |i, wi| *wi = s[i] * *wi - bprev * v_old[i]);
+        let al = dot(w, v);
+        map_mut(w, |i, wi| *wi -= al * v[i]);
         alpha.push(al);
-        let b = norm2(&w);
+        let b = norm2(w);
         if b.is_nan() || b <= 1e-12 * al.abs() {
             break; // invariant subspace found: the Ritz values are exact
         }
         beta.push(b);
-        std::mem::swap(&mut v_old, &mut v);
-        map_mut(&mut v, |i, vi| *vi = w[i] / b);
+        std::mem::swap(v_old, v);
+        map_mut(v, |i, vi| *vi = w[i] / b);
     }
     beta.truncate(alpha.len().saturating_sub(1));
-    let ritz = tridiag_max_eig(&alpha, &beta);
+    let ritz = tridiag_max_eig(alpha, beta);
     // 1.1 * ritz is the top of the smoothing interval; never beyond Gershgorin.
     ritz.min(gersh / 1.1)
 }
 
-fn inverse_diagonal(a: &Csr, level: usize) -> Result<Vec<f64>, MgError> {
-    let d = a.diagonal();
-    let mut inv = Vec::with_capacity(d.len());
-    for (row, &value) in d.iter().enumerate() {
+/// Work vectors of [`estimate_lambda_max`] (n of the largest level; the Lanczos
+/// coefficients), kept by the multigrid so that a refresh allocates nothing.
+#[derive(Default)]
+struct LanczosWork {
+    s: Vec<f64>,
+    v: Vec<f64>,
+    v_old: Vec<f64>,
+    t: Vec<f64>,
+    w: Vec<f64>,
+    alpha: Vec<f64>,
+    beta: Vec<f64>,
+}
+
+/// `inv = 1 / diag(a)` (in its buffer), or the first diagonal entry that is not positive.
+fn inverse_diagonal(a: &Csr, level: usize, inv: &mut Vec<f64>) -> Result<(), MgError> {
+    inv.clear();
+    for row in 0..a.nrows.min(a.ncols) {
+        let value = a.find(row, row).map_or(0.0, |k| a.vals[k]);
         if value.is_nan() || value <= 0.0 || !value.is_finite() {
             return Err(MgError::NonPositiveDiagonal { level, row, value });
         }
         inv.push(1.0 / value);
     }
-    Ok(inv)
+    Ok(())
 }
 
 impl Level {
@@ -390,14 +417,35 @@ impl Level {
         }
     }
 
-    fn setup_smoother(&mut self, level: usize, params: &MultigridParams) -> Result<(), MgError> {
+    fn setup_smoother(
+        &mut self,
+        level: usize,
+        params: &MultigridParams,
+        ws: &mut LanczosWork,
+    ) -> Result<(), MgError> {
         // By size, not by thread count: the smoother (and so every iterate) is then the same
         // on one thread as on many.
         if self.a.nrows >= PAR_MIN_ROWS {
             self.compact = Compact::new(&self.a);
         }
-        self.inv_diag = inverse_diagonal(&self.a, level)?;
-        self.lambda_max = estimate_lambda_max(&self.a, &self.inv_diag, params.eig_iters);
+        self.update_smoother(level, params, ws)
+    }
+
+    /// The smoother after the values (not the pattern) of the level matrix changed: its f32
+    /// copy, diagonal and eigenvalue estimate, in their buffers.
+    fn update_smoother(
+        &mut self,
+        level: usize,
+        params: &MultigridParams,
+        ws: &mut LanczosWork,
+    ) -> Result<(), MgError> {
+        if let Some(c) = self.compact.as_mut() {
+            for (d, v) in c.vals.iter_mut().zip(&self.a.vals) {
+                *d = *v as f32;
+            }
+        }
+        inverse_diagonal(&self.a, level, &mut self.inv_diag)?;
+        self.lambda_max = estimate_lambda_max(&self.a, &self.inv_diag, params.eig_iters, ws);
         let hi = 1.1 * self.lambda_max;
         let lo = self.lambda_max / params.eig_ratio;
         self.theta = 0.5 * (hi + lo);
@@ -622,8 +670,9 @@ impl Multigrid {
             });
         }
         let nl = levels.len();
+        let mut lanczos = LanczosWork::default();
         for (l, lev) in levels.iter_mut().enumerate().take(nl - 1) {
-            lev.setup_smoother(l, params)?;
+            lev.setup_smoother(l, params, &mut lanczos)?;
         }
         let coarse = Coarse::new(&levels[nl - 1].a, nl - 1)?;
         let work = levels
@@ -650,6 +699,7 @@ impl Multigrid {
         Ok(Multigrid {
             levels,
             work,
+            lanczos,
             coarse,
             params: params.clone(),
             setup_seconds: t0.elapsed().as_secs_f64(),
@@ -667,6 +717,13 @@ impl Multigrid {
         &mut self.levels[0].a.vals
     }
 
+    /// The fine matrix's pattern (`row_ptr`, `col_idx`) and values, to rewrite the values in
+    /// place; call [`Multigrid::refresh`] after.
+    pub fn fine_parts_mut(&mut self) -> (&[usize], &[u32], &mut [f64]) {
+        let a = &mut self.levels[0].a;
+        (&a.row_ptr, &a.col_idx, &mut a.vals)
+    }
+
     /// After the fine values changed: new fine diagonal and eigenvalue
     /// estimate; with `rebuild_coarse`, also the Galerkin numeric phases, the
     /// coarse smoothers and the numeric Cholesky refactorisation (symbolic
@@ -677,7 +734,7 @@ impl Multigrid {
         if nl == 1 {
             return self.coarse.factorize(&self.levels[0].a, 0);
         }
-        self.levels[0].setup_smoother(0, &self.params)?;
+        self.levels[0].update_smoother(0, &self.params, &mut self.lanczos)?;
         if !rebuild_coarse {
             return Ok(());
         }
@@ -687,7 +744,7 @@ impl Multigrid {
             let tr = fine.transfer.as_ref().unwrap();
             tr.ptap.numeric(&fine.a, &tr.p, &mut right[0].a);
             if l + 1 < nl - 1 {
-                right[0].setup_smoother(l + 1, &self.params)?;
+                right[0].update_smoother(l + 1, &self.params, &mut self.lanczos)?;
             }
         }
         self.coarse.factorize(&self.levels[nl - 1].a, nl - 1)
@@ -1161,9 +1218,11 @@ mod bench {
         let mut c2 = c.clone();
         let t_new = min_time(10, || drop(Ptap::new(&a, &ps[0])));
         let t_num = min_time(10, || plan.numeric(&a, &ps[0], &mut c2));
-        let inv = inverse_diagonal(&a, 0).unwrap();
+        let mut inv = Vec::new();
+        inverse_diagonal(&a, 0, &mut inv).unwrap();
+        let mut ws = LanczosWork::default();
         let t_lz = min_time(10, || {
-            let _ = estimate_lambda_max(&a, &inv, 12);
+            let _ = estimate_lambda_max(&a, &inv, 12, &mut ws);
         });
         let x = vec![1.0; a.nrows];
         let mut y = vec![0.0; a.nrows];
