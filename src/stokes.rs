@@ -333,7 +333,6 @@ fn gather_vertex_rows<const K: usize, F>(
 where
     F: Fn([usize; 3], usize, usize) -> [f64; K] + Sync,
 {
-    let n = mesh.cells();
     let d1 = mesh.p1_dims();
     let span = if p2_cols { 5 } else { 3 };
     let ncols = if p2_cols { mesh.n_p2() } else { mesh.n_p1() };
@@ -341,43 +340,7 @@ where
         .into_par_iter()
         .map(|row| {
             let v = [row % d1[0], (row / d1[0]) % d1[1], row / (d1[0] * d1[1])];
-            let mut acc = [[0.0; K]; 125];
-            let mut used = [false; 125];
-            for cz in v[2].saturating_sub(1)..(v[2] + 1).min(n[2]) {
-                for cy in v[1].saturating_sub(1)..(v[1] + 1).min(n[1]) {
-                    for cx in v[0].saturating_sub(1)..(v[0] + 1).min(n[0]) {
-                        let c = [cx, cy, cz];
-                        let corner = (v[0] - cx) + 2 * (v[1] - cy) + 4 * (v[2] - cz);
-                        let mut m = masks[Mesh::reflection(c)][corner];
-                        while m != 0 {
-                            let l = m.trailing_zeros() as usize;
-                            m &= m - 1;
-                            // Offset of the column from the row's node, shifted to be >= 0.
-                            let o = if p2_cols {
-                                let b = block_coords(l);
-                                [
-                                    2 * c[0] + b[0] + 2 - 2 * v[0],
-                                    2 * c[1] + b[1] + 2 - 2 * v[1],
-                                    2 * c[2] + b[2] + 2 - 2 * v[2],
-                                ]
-                            } else {
-                                let b = corner_offset(l);
-                                [
-                                    c[0] + b[0] + 1 - v[0],
-                                    c[1] + b[1] + 1 - v[1],
-                                    c[2] + b[2] + 1 - v[2],
-                                ]
-                            };
-                            let idx = o[0] + span * (o[1] + span * o[2]);
-                            let val = value(c, corner, l);
-                            for k in 0..K {
-                                acc[idx][k] += val[k];
-                            }
-                            used[idx] = true;
-                        }
-                    }
-                }
-            }
+            let (acc, used) = vertex_row(mesh, p2_cols, masks, &value, row);
             // Offsets in (z, y, x) order are columns in increasing order.
             let mut cols = Vec::new();
             let mut vals = Vec::new();
@@ -420,13 +383,105 @@ where
         .collect()
 }
 
+/// One row of [`gather_vertex_rows`]: the K entries at each column offset `idx` (in (z, y, x)
+/// order, `span^3` of them) and whether the row has that column.
+fn vertex_row<const K: usize, F>(
+    mesh: &Mesh,
+    p2_cols: bool,
+    masks: &[[u32; 8]; 8],
+    value: &F,
+    row: usize,
+) -> ([[f64; K]; 125], [bool; 125])
+where
+    F: Fn([usize; 3], usize, usize) -> [f64; K],
+{
+    let n = mesh.cells();
+    let d1 = mesh.p1_dims();
+    let span = if p2_cols { 5 } else { 3 };
+    let v = [row % d1[0], (row / d1[0]) % d1[1], row / (d1[0] * d1[1])];
+    let mut acc = [[0.0; K]; 125];
+    let mut used = [false; 125];
+    for cz in v[2].saturating_sub(1)..(v[2] + 1).min(n[2]) {
+        for cy in v[1].saturating_sub(1)..(v[1] + 1).min(n[1]) {
+            for cx in v[0].saturating_sub(1)..(v[0] + 1).min(n[0]) {
+                let c = [cx, cy, cz];
+                let corner = (v[0] - cx) + 2 * (v[1] - cy) + 4 * (v[2] - cz);
+                let mut m = masks[Mesh::reflection(c)][corner];
+                while m != 0 {
+                    let l = m.trailing_zeros() as usize;
+                    m &= m - 1;
+                    // Offset of the column from the row's node, shifted to be >= 0.
+                    let o = if p2_cols {
+                        let b = block_coords(l);
+                        [
+                            2 * c[0] + b[0] + 2 - 2 * v[0],
+                            2 * c[1] + b[1] + 2 - 2 * v[1],
+                            2 * c[2] + b[2] + 2 - 2 * v[2],
+                        ]
+                    } else {
+                        let b = corner_offset(l);
+                        [
+                            c[0] + b[0] + 1 - v[0],
+                            c[1] + b[1] + 1 - v[1],
+                            c[2] + b[2] + 1 - v[2],
+                        ]
+                    };
+                    let idx = o[0] + span * (o[1] + span * o[2]);
+                    let val = value(c, corner, l);
+                    for k in 0..K {
+                        acc[idx][k] += val[k];
+                    }
+                    used[idx] = true;
+                }
+            }
+        }
+    }
+    (acc, used)
+}
+
+/// New values of a P1-column matrix of [`gather_vertex_rows`] (K = 1), written in place into
+/// `vals`, laid out by the `row_ptr` that it built; parallel over rows, nothing allocated.
+fn regather_vertex_rows<F>(
+    mesh: &Mesh,
+    masks: &[[u32; 8]; 8],
+    value: F,
+    row_ptr: &[usize],
+    vals: &mut [f64],
+) where
+    F: Fn([usize; 3], usize, usize) -> [f64; 1] + Sync,
+{
+    crate::linalg::csr::par_row_blocks(row_ptr, vals, 256, &|r0, r1, out: &mut [f64]| {
+        let mut pos = 0;
+        for row in r0..r1 {
+            let (acc, used) = vertex_row(mesh, false, masks, &value, row);
+            for idx in 0..27 {
+                // The 3^3 column offsets of a P1 row, as `vertex_row` numbers them.
+                if used[idx] {
+                    out[pos] = acc[idx][0];
+                    pos += 1;
+                }
+            }
+            assert_eq!(
+                pos,
+                row_ptr[row + 1] - row_ptr[r0],
+                "regather: pattern changed"
+            );
+        }
+    });
+}
+
 /// Pins vertex 0 of a Neumann Laplacian: clears its row and column but the diagonal.
 fn pin_vertex_0(l: &mut Csr) {
-    for i in 0..l.nrows {
-        for pos in l.row_ptr[i]..l.row_ptr[i + 1] {
-            let j = l.col_idx[pos] as usize;
+    pin_vertex_0_values(&l.row_ptr, &l.col_idx, &mut l.vals);
+}
+
+/// [`pin_vertex_0`] on a matrix given by its pattern and values.
+fn pin_vertex_0_values(row_ptr: &[usize], col_idx: &[u32], vals: &mut [f64]) {
+    for i in 0..row_ptr.len() - 1 {
+        for pos in row_ptr[i]..row_ptr[i + 1] {
+            let j = col_idx[pos] as usize;
             if (i == 0) != (j == 0) {
-                l.vals[pos] = 0.0;
+                vals[pos] = 0.0;
             }
         }
     }
@@ -667,16 +722,30 @@ pub struct Stokes {
     pressure_seconds: f64,
 }
 
+/// Dot product; long vectors in chunks of 8192 summed in parallel, the chunk sums then added
+/// in order (the result does not depend on the thread count). The chunk sums go through a
+/// buffer on the stack, `PASS` chunks at a time: nothing is allocated.
 fn par_dot(a: &[f64], b: &[f64]) -> f64 {
+    const CHUNK: usize = 8192;
+    const PASS: usize = 256;
     if a.len() < 20_000 {
         return a.iter().zip(b).map(|(x, y)| x * y).sum();
     }
-    a.par_chunks(8192)
-        .zip(b.par_chunks(8192))
-        .map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>())
-        .collect::<Vec<f64>>()
-        .iter()
-        .sum()
+    let mut part = [0.0f64; PASS];
+    // -0.0 is the identity of +, so the running total adds the chunk sums exactly as
+    // `Iterator::sum` over all of them would.
+    let mut total = -0.0;
+    for (xa, xb) in a.chunks(PASS * CHUNK).zip(b.chunks(PASS * CHUNK)) {
+        let k = xa.len().div_ceil(CHUNK);
+        part[..k]
+            .par_iter_mut()
+            .zip(xa.par_chunks(CHUNK).zip(xb.par_chunks(CHUNK)))
+            .for_each(|(s, (x, y))| *s = x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>());
+        for s in &part[..k] {
+            total += s;
+        }
+    }
+    total
 }
 
 impl Stokes {
@@ -984,21 +1053,26 @@ impl Stokes {
         if !changed {
             return Ok(());
         }
+        // Reassembled into the V-cycle's fine matrix in place (the pattern never changes).
         let mesh = &self.mesh;
         let (coeff, s, mask) = (&self.lp_coeff, &self.th_stiff1, &self.th_p1_mask);
-        let [mut l]: [Csr; 1] = gather_vertex_rows::<1, _>(mesh, false, mask, |c, k, m| {
-            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-            let v = h[0] * h[1] * h[2] * coeff[mesh.cell_index(c)];
-            let s = &s[r];
-            [v / (h[0] * h[0]) * s[0][k][m]
-                + v / (h[1] * h[1]) * s[1][k][m]
-                + v / (h[2] * h[2]) * s[2][k][m]]
-        })
-        .try_into()
-        .unwrap();
-        pin_vertex_0(&mut l);
         let mg = self.lp_mg.as_mut().unwrap();
-        mg.fine_values_mut().copy_from_slice(&l.vals);
+        let (row_ptr, col_idx, vals) = mg.fine_parts_mut();
+        regather_vertex_rows(
+            mesh,
+            mask,
+            |c, k, m| {
+                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+                let v = h[0] * h[1] * h[2] * coeff[mesh.cell_index(c)];
+                let s = &s[r];
+                [v / (h[0] * h[0]) * s[0][k][m]
+                    + v / (h[1] * h[1]) * s[1][k][m]
+                    + v / (h[2] * h[2]) * s[2][k][m]]
+            },
+            row_ptr,
+            vals,
+        );
+        pin_vertex_0_values(row_ptr, col_idx, vals);
         mg.refresh(true).map_err(|e| {
             err(
                 StokesPhase::PressurePreconditioner,
