@@ -21,11 +21,12 @@
 //!    `X^{n+1} = X^n + dt (U^n + U^{n+1}) / 2`.
 //!
 //! Everything that depends only on the mesh is built once in [`FlowSolver::new`]; a step
-//! works in the solver's buffers.
+//! works in the solver's buffers, and after the first steps allocates nothing
+//! (tests/no_alloc.rs counts): the rigid-body operator is rebuilt in place.
 
 use crate::mesh::Mesh;
 use crate::particles::{
-    self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody, RigidOperator,
+    self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody, Wrench,
 };
 use crate::scenario::WallMotion;
 use crate::stokes::{Stokes, StokesError, StokesInfo, StokesOptions};
@@ -148,6 +149,11 @@ pub struct FlowSolver {
     fixed: Vec<bool>,
     zero: Vec<[f64; 3]>,
     spheres: Vec<([f64; 3], f64)>,
+    /// Per particle: the barrier force, (force, torque) for the rigid operator, and the
+    /// rigid fit of the velocity.
+    barrier_force: Vec<[f64; 3]>,
+    wrench: Vec<Wrench>,
+    fit: Vec<[f64; 6]>,
 }
 
 impl FlowSolver {
@@ -199,6 +205,9 @@ impl FlowSolver {
             fixed,
             zero: Vec::new(),
             spheres: Vec::new(),
+            barrier_force: Vec::new(),
+            wrench: Vec::new(),
+            fit: Vec::new(),
         })
     }
 
@@ -303,7 +312,9 @@ impl FlowSolver {
                 ));
                 self.torque.push(*t);
             }
-            contact = self.barrier.apply(bodies, size, &mut self.force);
+            contact = self
+                .barrier
+                .apply(bodies, size, &mut self.force, &mut self.barrier_force);
             for b in bodies.iter_mut() {
                 self.old_velocity.push(b.velocity);
                 self.saved_center.push(b.center);
@@ -329,22 +340,14 @@ impl FlowSolver {
         }
         let use_penalty = nb > 0 && self.params.rigid_penalty > 0.0;
         if use_penalty {
-            let op = RigidOperator::new(
-                &self.dlm,
-                bodies,
-                &self.fixed,
-                rho,
-                dt,
-                self.params.rigid_penalty,
-            );
-            let ft: Vec<([f64; 3], [f64; 3])> = self
-                .force
-                .iter()
-                .copied()
-                .zip(self.torque.iter().copied())
-                .collect();
-            op.rhs_add(bodies, &ft, &mut self.rhs);
-            self.stokes.set_rigid(Some(op));
+            let (dlm, fixed, kappa) = (&self.dlm, &self.fixed, self.params.rigid_penalty);
+            self.stokes
+                .rebuild_rigid(|op| op.rebuild(dlm, bodies, fixed, rho, dt, kappa));
+            self.wrench.clear();
+            self.wrench
+                .extend(self.force.iter().copied().zip(self.torque.iter().copied()));
+            let op = self.stokes.rigid().expect("set above");
+            op.rhs_add(bodies, &self.wrench, &mut self.rhs);
             self.spheres.clear();
             self.spheres
                 .extend(bodies.iter().map(|b| (b.center, b.radius)));
@@ -383,8 +386,11 @@ impl FlowSolver {
         let mut dlm = DlmInfo::default();
         if nb > 0 {
             if use_penalty {
-                let fit = self.stokes.rigid().expect("set above").fit(&self.u);
-                for (b, y) in bodies.iter_mut().zip(&fit) {
+                self.stokes
+                    .rigid()
+                    .expect("set above")
+                    .fit(&self.u, &mut self.fit);
+                for (b, y) in bodies.iter_mut().zip(&self.fit) {
                     b.velocity = [y[0], y[1], y[2]];
                     b.omega = [y[3], y[4], y[5]];
                 }

@@ -219,6 +219,12 @@ pub struct Dlm {
     /// Q^{-1} B u~: 3 components x points.
     qb: Vec<f64>,
     lambda: Vec<f64>,
+    /// The 6N x 6N rigid-body system (row-major; factorised in place), its right-hand side
+    /// (the solution on return), one column of Q^{-1} C (3 x points) and `C^T` of it (6N).
+    sys: Vec<f64>,
+    sys_rhs: Vec<f64>,
+    col_j: Vec<f64>,
+    ct_out: Vec<f64>,
 }
 
 impl Dlm {
@@ -253,6 +259,10 @@ impl Dlm {
             qc: Vec::new(),
             qb: Vec::new(),
             lambda: Vec::new(),
+            sys: Vec::new(),
+            sys_rhs: Vec::new(),
+            col_j: Vec::new(),
+            ct_out: Vec::new(),
         }
     }
 
@@ -262,7 +272,7 @@ impl Dlm {
     }
 
     /// Builds the collocation points of `bodies` where they are now (for [`Dlm::step_prepared`]
-    /// and [`RigidOperator::new`]).
+    /// and [`RigidOperator::rebuild`]).
     pub fn prepare(
         &mut self,
         mesh: &Mesh,
@@ -581,22 +591,26 @@ impl Dlm {
                 }
             }
         };
-        // The 6N x 6N system.
-        let mut a = vec![0.0; ny * ny]; // small; allocated per step (6N x 6N)
-        let mut col_j = vec![0.0; 3 * np];
-        let mut out = vec![0.0; ny];
+        // The 6N x 6N system (every entry is written below).
+        let a = &mut self.sys;
+        a.resize(ny * ny, 0.0);
+        let col_j = &mut self.col_j;
+        col_j.resize(3 * np, 0.0);
+        let out = &mut self.ct_out;
+        out.resize(ny, 0.0);
         for j in 0..ny {
             for c in 0..3 {
                 let off = (j * 3 + c) * np;
                 col_j[c * np..(c + 1) * np].copy_from_slice(&self.qc[off..off + np]);
             }
-            ct(&col_j, &mut out);
+            ct(col_j, out);
             for i in 0..ny {
                 a[i * ny + j] = out[i];
             }
         }
-        let mut rhs = vec![0.0; ny];
-        ct(&self.qb, &mut rhs);
+        let rhs = &mut self.sys_rhs;
+        rhs.resize(ny, 0.0);
+        ct(&self.qb, rhs);
         for (pi, b) in bodies.iter().enumerate() {
             let excess = 1.0 - p.rho_l / b.density;
             let m = excess * b.mass() / p.dt;
@@ -616,7 +630,8 @@ impl Dlm {
                 a[j * ny + i] = s;
             }
         }
-        let y = cholesky_solve(&mut a, &mut rhs, ny)?;
+        cholesky_solve(a, rhs, ny)?;
+        let y = &*rhs;
         for (pi, b) in bodies.iter_mut().enumerate() {
             b.velocity = [y[6 * pi], y[6 * pi + 1], y[6 * pi + 2]];
             b.omega = [y[6 * pi + 3], y[6 * pi + 4], y[6 * pi + 5]];
@@ -691,6 +706,7 @@ impl Dlm {
 /// force with exactly the net force F and torque T. `Y(u)` is the particle's rigid motion at
 /// the end of step (1); step (3) then removes what is left (of order 1/kappa) and the
 /// disturbance of the advection step.
+#[derive(Default)]
 pub struct RigidOperator {
     n2: usize,
     owner: Vec<usize>,
@@ -704,54 +720,69 @@ pub struct RigidOperator {
     /// Per particle: the diagonal of M_exc / dt.
     mexc_dt: Vec<[f64; 6]>,
     kappa_alpha: f64,
-    scratch: std::sync::Mutex<Vec<f64>>,
+    /// Work of the `&self` applications (the operator is applied through `LinOp`).
+    scratch: std::sync::Mutex<RigidScratch>,
+}
+
+/// [`RigidOperator`]'s work vectors: point values (3 per point) and one rigid motion per
+/// particle.
+#[derive(Default)]
+struct RigidScratch {
+    v: Vec<f64>,
+    t: Vec<[f64; 6]>,
 }
 
 impl RigidOperator {
-    /// From the collocation of the last [`Dlm::prepare`]; `fixed[n]` marks the wall nodes
-    /// (left out: their values are data). `kappa` is the penalty relative to `alpha = rho/dt`.
-    pub fn new(
+    /// The operator of `bodies` from the collocation of the last [`Dlm::prepare`], built in
+    /// this operator's buffers (the time loop's: nothing is allocated once they have held the
+    /// largest collocation set; `RigidOperator::default()` is the operator of no particle,
+    /// which adds nothing). `fixed[n]` marks the wall nodes (left out: their values are data).
+    /// `kappa` is the penalty relative to `alpha = rho/dt`.
+    pub fn rebuild(
+        &mut self,
         dlm: &Dlm,
         bodies: &[RigidBody],
         fixed: &[bool],
         rho_l: f64,
         dt: f64,
         kappa: f64,
-    ) -> RigidOperator {
+    ) {
         let col = &dlm.col;
         let np = col.x.len();
         let s = dlm.spacing;
         let surface_w = (SURFACE_SPACING * s).powi(2) * s;
-        let mut owner = Vec::with_capacity(np);
-        let mut ptr = vec![0];
-        let mut nodes = Vec::new();
-        let mut w = Vec::new();
-        let mut weight = Vec::with_capacity(np);
-        let mut r = Vec::with_capacity(np);
+        self.owner.clear();
+        self.ptr.clear();
+        self.ptr.push(0);
+        self.nodes.clear();
+        self.w.clear();
+        self.weight.clear();
+        self.r.clear();
         for k in 0..np {
             let pi = col.owner[k];
             let interior = col.ptr[k + 1] - col.ptr[k] == 1 && col.w[col.ptr[k]] == 1.0;
             for j in col.ptr[k]..col.ptr[k + 1] {
                 let g = col.nodes[col.cols[j] as usize];
                 if !fixed[g] {
-                    nodes.push(g as u32);
-                    w.push(col.w[j]);
+                    self.nodes.push(g as u32);
+                    self.w.push(col.w[j]);
                 }
             }
-            ptr.push(nodes.len());
-            owner.push(pi);
-            weight.push(if interior {
+            self.ptr.push(self.nodes.len());
+            self.owner.push(pi);
+            self.weight.push(if interior {
                 dlm.mass[col.nodes[col.cols[col.ptr[k]] as usize]]
             } else {
                 surface_w
             });
-            r.push(sub(col.x[k], bodies[pi].center));
+            self.r.push(sub(col.x[k], bodies[pi].center));
         }
-        let nb = bodies.len();
-        let mut gm = vec![[0.0; 36]; nb];
+        // G per particle, then inverted in place.
+        self.ginv.clear();
+        self.ginv.resize(bodies.len(), [0.0; 36]);
         for k in 0..np {
-            let g = &mut gm[owner[k]];
-            let (wk, rk) = (weight[k], r[k]);
+            let g = &mut self.ginv[self.owner[k]];
+            let (wk, rk) = (self.weight[k], self.r[k]);
             // C_k = [I | -[r]x]; C^T C = [[I, -[r]x], [[r]x, -[r]x^2]] ([r]x^T = -[r]x).
             let rx = [
                 [0.0, -rk[2], rk[1]],
@@ -771,28 +802,20 @@ impl RigidOperator {
                 }
             }
         }
-        let ginv = gm.iter().map(invert6).collect();
-        let mexc_dt = bodies
-            .iter()
-            .map(|b| {
-                let m = (b.density - rho_l) * b.volume() / dt;
-                let i = 0.4 * m * b.radius * b.radius;
-                [m, m, m, i, i, i]
-            })
-            .collect();
-        RigidOperator {
-            n2: fixed.len(),
-            owner,
-            ptr,
-            nodes,
-            w,
-            weight,
-            r,
-            ginv,
-            mexc_dt,
-            kappa_alpha: kappa * rho_l / dt,
-            scratch: std::sync::Mutex::new(vec![0.0; 3 * np]),
+        for g in &mut self.ginv {
+            *g = invert6(g);
         }
+        self.mexc_dt.clear();
+        self.mexc_dt.extend(bodies.iter().map(|b| {
+            let m = (b.density - rho_l) * b.volume() / dt;
+            let i = 0.4 * m * b.radius * b.radius;
+            [m, m, m, i, i, i]
+        }));
+        self.n2 = fixed.len();
+        self.kappa_alpha = kappa * rho_l / dt;
+        let scratch = self.scratch.get_mut().expect("rigid operator scratch");
+        scratch.v.clear();
+        scratch.v.resize(3 * np, 0.0);
     }
 
     fn point_values(&self, get: impl Fn(usize, usize) -> f64, v: &mut [f64]) {
@@ -808,36 +831,30 @@ impl RigidOperator {
         }
     }
 
-    /// The W-weighted rigid fit `Y(u)` of a velocity field, per particle `[U; w]`.
-    pub fn fit(&self, u: &[Vec<f64>; 3]) -> Vec<[f64; 6]> {
-        let mut v = vec![0.0; 3 * self.owner.len()];
-        self.point_values(|c, g| u[c][g], &mut v);
-        self.fit_points(&v)
+    /// The W-weighted rigid fit `Y(u)` of a velocity field, per particle `[U; w]`, into `out`.
+    pub fn fit(&self, u: &[Vec<f64>; 3], out: &mut Vec<[f64; 6]>) {
+        let mut guard = self.scratch.lock().expect("rigid operator scratch");
+        let v = &mut guard.v;
+        self.point_values(|c, g| u[c][g], v);
+        self.fit_points(v, out);
     }
 
-    fn fit_points(&self, v: &[f64]) -> Vec<[f64; 6]> {
-        let mut s = vec![[0.0; 6]; self.ginv.len()];
+    /// `t_p = G_p^{-1} sum_k W_k C_k^T v_k` per particle.
+    fn fit_points(&self, v: &[f64], t: &mut Vec<[f64; 6]>) {
+        t.clear();
+        t.resize(self.ginv.len(), [0.0; 6]);
         for k in 0..self.owner.len() {
             let vk = [v[3 * k], v[3 * k + 1], v[3 * k + 2]];
             let m = cross(self.r[k], vk);
-            let sp = &mut s[self.owner[k]];
+            let sp = &mut t[self.owner[k]];
             for c in 0..3 {
                 sp[c] += self.weight[k] * vk[c];
                 sp[3 + c] += self.weight[k] * m[c];
             }
         }
-        s.iter()
-            .zip(&self.ginv)
-            .map(|(sp, gi)| {
-                let mut t = [0.0; 6];
-                for a in 0..6 {
-                    for b in 0..6 {
-                        t[a] += gi[a * 6 + b] * sp[b];
-                    }
-                }
-                t
-            })
-            .collect()
+        for p in 0..t.len() {
+            t[p] = self.ginv_times(p, &t[p]);
+        }
     }
 
     fn ginv_times(&self, p: usize, h: &[f64; 6]) -> [f64; 6] {
@@ -877,33 +894,27 @@ impl RigidOperator {
     /// `D^T [kappa alpha W v + W C (-kappa alpha t + G^{-1} M_exc t / dt)]`, v = D x, t = Y(x).
     pub fn apply_add(&self, x: &[f64], y: &mut [f64]) {
         let mut guard = self.scratch.lock().expect("rigid operator scratch");
-        let v = &mut *guard;
+        let RigidScratch { v, t } = &mut *guard;
         let n = self.n2;
         self.point_values(|c, g| x[c * n + g], v);
-        let t = self.fit_points(v);
+        self.fit_points(v, t);
         for k in 0..self.owner.len() {
             let s = self.kappa_alpha * self.weight[k];
             for c in 0..3 {
                 v[3 * k + c] *= s;
             }
         }
-        let tt: Vec<[f64; 6]> = t
-            .iter()
-            .enumerate()
-            .map(|(p, tp)| {
-                let mut m = [0.0; 6];
-                for a in 0..6 {
-                    m[a] = self.mexc_dt[p][a] * tp[a];
-                }
-                let gm = self.ginv_times(p, &m);
-                let mut out = [0.0; 6];
-                for a in 0..6 {
-                    out[a] = -self.kappa_alpha * tp[a] + gm[a];
-                }
-                out
-            })
-            .collect();
-        self.spread(&tt, Some(v), |c, g, val| y[c * n + g] += val);
+        for (p, tp) in t.iter_mut().enumerate() {
+            let mut m = [0.0; 6];
+            for a in 0..6 {
+                m[a] = self.mexc_dt[p][a] * tp[a];
+            }
+            let gm = self.ginv_times(p, &m);
+            for a in 0..6 {
+                tp[a] = -self.kappa_alpha * tp[a] + gm[a];
+            }
+        }
+        self.spread(t, Some(v), |c, g, val| y[c * n + g] += val);
     }
 
     /// The right-hand side of step (1): excess inertia `M_exc Y^n / dt` and the applied force
@@ -916,24 +927,23 @@ impl RigidOperator {
         applied: &[([f64; 3], [f64; 3])],
         y: &mut [Vec<f64>; 3],
     ) {
-        let t: Vec<[f64; 6]> = bodies
-            .iter()
-            .enumerate()
-            .map(|(p, b)| {
-                let m = &self.mexc_dt[p];
-                let (f, tq) = applied[p];
-                let h = [
-                    f[0] + m[0] * b.velocity[0],
-                    f[1] + m[1] * b.velocity[1],
-                    f[2] + m[2] * b.velocity[2],
-                    tq[0] + m[3] * b.omega[0],
-                    tq[1] + m[4] * b.omega[1],
-                    tq[2] + m[5] * b.omega[2],
-                ];
-                self.ginv_times(p, &h)
-            })
-            .collect();
-        self.spread(&t, None, |c, g, val| y[c][g] += val);
+        let mut guard = self.scratch.lock().expect("rigid operator scratch");
+        let t = &mut guard.t;
+        t.clear();
+        t.extend(bodies.iter().enumerate().map(|(p, b)| {
+            let m = &self.mexc_dt[p];
+            let (f, tq) = applied[p];
+            let h = [
+                f[0] + m[0] * b.velocity[0],
+                f[1] + m[1] * b.velocity[1],
+                f[2] + m[2] * b.velocity[2],
+                tq[0] + m[3] * b.omega[0],
+                tq[1] + m[4] * b.omega[1],
+                tq[2] + m[5] * b.omega[2],
+            ];
+            self.ginv_times(p, &h)
+        }));
+        self.spread(t, None, |c, g, val| y[c][g] += val);
     }
 
     /// Adds the diagonal of the point part, kappa alpha sum_k W_k w_kj^2, to `d` (n2).
@@ -981,8 +991,9 @@ fn invert6(g: &[f64; 36]) -> [f64; 36] {
 }
 
 /// Dense Cholesky solve of the small SPD rigid-body system (row-major `a`, n x n). Hand
-/// written: 6N unknowns, a few microseconds; a crate would add nothing.
-fn cholesky_solve(a: &mut [f64], b: &mut [f64], n: usize) -> Result<Vec<f64>, DlmError> {
+/// written: 6N unknowns, a few microseconds; a crate would add nothing. `a` is overwritten by
+/// its factor, `b` by the solution.
+fn cholesky_solve(a: &mut [f64], b: &mut [f64], n: usize) -> Result<(), DlmError> {
     for j in 0..n {
         let mut d = a[j * n + j];
         for k in 0..j {
@@ -1015,7 +1026,7 @@ fn cholesky_solve(a: &mut [f64], b: &mut [f64], n: usize) -> Result<Vec<f64>, Dl
         }
         b[i] = s / a[i * n + i];
     }
-    Ok(b.to_vec())
+    Ok(())
 }
 
 /// The collision barrier of Glowinski et al. 1999 (their eq. 4.10-4.11): a short-range
@@ -1045,20 +1056,24 @@ pub struct ContactInfo {
 }
 
 impl Barrier {
-    /// Adds the barrier forces to `force` (which holds the driving forces on entry).
+    /// Adds the barrier forces to `force` (which holds the driving forces on entry);
+    /// `add_f` receives the barrier force alone, per particle (its capacity is reused).
     pub fn apply(
         &self,
         bodies: &[RigidBody],
         size: [f64; 3],
         force: &mut [[f64; 3]],
+        add_f: &mut Vec<[f64; 3]>,
     ) -> ContactInfo {
         let n = bodies.len();
-        let drive: Vec<f64> = force.iter().map(|f| norm(*f)).collect();
+        // The driving force's size; `force` is not changed before the last loop.
+        let drive = |i: usize| norm(force[i]);
         let mut info = ContactInfo {
             min_gap: f64::INFINITY,
             active: 0,
         };
-        let mut add_f = vec![[0.0; 3]; n];
+        add_f.clear();
+        add_f.resize(n, [0.0; 3]);
         for i in 0..n {
             for j in i + 1..n {
                 let d = sub(bodies[i].center, bodies[j].center);
@@ -1072,8 +1087,8 @@ impl Barrier {
                 let approach = -dot3(sub(bodies[i].velocity, bodies[j].velocity), e).min(0.0);
                 let a = bodies[i].radius.min(bodies[j].radius);
                 let k = self.factor
-                    * drive[i]
-                        .max(drive[j])
+                    * drive(i)
+                        .max(drive(j))
                         .max(6.0 * std::f64::consts::PI * self.viscosity * a * approach);
                 let mag = k * ((self.range - gap.max(0.0)) / self.range).powi(2);
                 add_f[i] = add(add_f[i], scale(e, mag));
@@ -1095,7 +1110,7 @@ impl Barrier {
                     let sign = if upper { -1.0 } else { 1.0 };
                     let approach = (-sign * b.velocity[k]).max(0.0);
                     let kk = self.factor
-                        * drive[i]
+                        * drive(i)
                             .max(6.0 * std::f64::consts::PI * self.viscosity * b.radius * approach);
                     let mag = kk * ((self.range - gap.max(0.0)) / self.range).powi(2);
                     add_f[i][k] += sign * mag;
@@ -1366,7 +1381,7 @@ mod tests {
             RigidBody::new([1.65, 1.0, 1.0], 0.3, 1000.0),
         ];
         let mut f = vec![[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]];
-        let info = b.apply(&bodies, [3.0; 3], &mut f);
+        let info = b.apply(&bodies, [3.0; 3], &mut f, &mut Vec::new());
         assert_eq!(info.active, 1);
         // gap 0.05 = half the range: barrier 4 * 1 * 0.25 = 1, balancing the push.
         assert!(
@@ -1377,7 +1392,7 @@ mod tests {
         // Wall: a sphere 0.05 from z- with a downward push of 2 is balanced.
         let bodies = vec![RigidBody::new([1.0, 1.0, 0.35], 0.3, 1000.0)];
         let mut f = vec![[0.0, 0.0, -2.0]];
-        b.apply(&bodies, [3.0; 3], &mut f);
+        b.apply(&bodies, [3.0; 3], &mut f, &mut Vec::new());
         assert!(f[0][2].abs() < 1e-12, "{f:?}");
     }
 
@@ -1418,7 +1433,8 @@ mod tests {
                 (0..3).any(|k| q[k] == 0 || q[k] == d[k] - 1)
             })
             .collect();
-        let op = RigidOperator::new(&dlm, &bodies, &fixed, p.rho_l, p.dt, 100.0);
+        let mut op = RigidOperator::default();
+        op.rebuild(&dlm, &bodies, &fixed, p.rho_l, p.dt, 100.0);
         let rnd = |seed: u64| -> Vec<f64> {
             let mut s = seed;
             (0..3 * n)

@@ -997,6 +997,15 @@ impl Stokes {
         }
     }
 
+    /// [`Stokes::set_rigid`] with the operator in use (or an empty one) after `rebuild` has
+    /// rebuilt it in place ([`RigidOperator::rebuild`]: its buffers are reused, so the time
+    /// loop allocates nothing here).
+    pub fn rebuild_rigid(&mut self, rebuild: impl FnOnce(&mut RigidOperator)) {
+        let mut op = self.velocity.rigid.take().unwrap_or_default();
+        rebuild(&mut op);
+        self.set_rigid(Some(op));
+    }
+
     /// MINRES path: the particles as spheres `(centre, radius)` with the rigid-body penalty
     /// `kappa` (relative to alpha) of [`Stokes::set_rigid`]. Inside a rigid particle the velocity
     /// block is `(1 + kappa) alpha M`, so the Schur complement is `1 + kappa` times smaller there
