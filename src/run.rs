@@ -283,7 +283,7 @@ fn electric_forces(
 /// Below this MST clearance (cells between the particle, its MST surface and the nearest wall
 /// or gap midpoint) the MST force is not resolved: measured near an electrode edge
 /// (`depsim validate force-near-edge`), the force on 32x16x32 cells differs from that on
-/// 64x32x64 by 100-140 % at clearances 0.64-0.86 cells and by 5 % at 1.28 cells.
+/// 64x32x64 by 100-140 % at clearances 0.64-0.86 cells, 47 % at 1.00 and 5 % at 1.28 cells.
 pub const MST_RESOLVED_CELLS: f64 = 1.25;
 
 /// What the MST runs report about their own force: the torque that is not applied and how
@@ -872,6 +872,13 @@ fn write_summary(
 
 /// `depsim run`, and `depsim run --resume DIR`.
 pub fn run(args: &RunArgs) -> Result<(), AppError> {
+    // On one of the pool's threads: parallel loops started from outside the pool go through
+    // rayon's global job queue, which allocates on the way (22-25 times a step measured at
+    // 16^3 cells; tests/no_alloc.rs); started from inside they do not.
+    rayon::scope(|_| run_in_pool(args))
+}
+
+fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     let t_start = Instant::now();
     let (info, saved) = match &args.resume {
         Some(dir) => {

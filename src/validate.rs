@@ -250,6 +250,7 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
     let positions = [
         (0.09, 0.22),
         (0.104, 0.206),
+        (0.1125, 0.205),
         (0.13, 0.2),
         (0.2, 0.15),
         (0.35, 0.4),
