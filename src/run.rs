@@ -727,7 +727,17 @@ impl Progress {
             es.set_potential(c.array("phi", Some(n))?);
         }
         let times = c.array("pvd_times", Some(saved.pvd_files.len()))?;
-        let stats = c.array("stats", Some(4))?;
+        // Checkpoints before the MST-resolution record have 2 values: it starts afresh.
+        let stats = match c.array("stats", None)? {
+            s if s.len() >= 4 => s.to_vec(),
+            s if s.len() == 2 => vec![s[0], s[1], f64::INFINITY, 0.0],
+            s => {
+                return Err(format!(
+                    "the checkpoint's array \"stats\" has {} values, expected 4",
+                    s.len()
+                ))
+            }
+        };
         let mut resumed_at = saved.resumed_at;
         resumed_at.push(c.header.step);
         Ok(Progress {
