@@ -473,10 +473,11 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                 let x3: Vec<f64> = (0..3 * nv).map(|i| (i % 89) as f64 * 0.01).collect();
                 let mut y3 = vec![0.0; 3 * nv];
                 let vel = best_of(20, || velocity_pass(&av, &x3, &mut y3));
-                let cold = best_of(2, || {
-                    let _ = measure(c);
-                });
-                let sample = measure(c)?;
+                // Three potential samples (cold with set-up, then the warm re-solve): fastest.
+                let samples = (0..3).map(|_| measure(c)).collect::<Result<Vec<_>, _>>()?;
+                let fastest =
+                    |g: fn(&Sample) -> f64| samples.iter().map(g).fold(f64::INFINITY, f64::min);
+                let (cold, warm) = (fastest(|s| s.cold_total), fastest(|s| s.warm_total));
                 let (setup, info) =
                     bench_one(c, StokesOptions::default()).map_err(|e| e.to_string())?;
                 Ok(serde_json::json!({
@@ -488,7 +489,7 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                     "velocity_pass_bytes": 12 * av.vals.len() + 48 * nv,
                     "velocity_pass_flops": 6 * av.vals.len(),
                     "potential_cold_total_s": cold,
-                    "potential_warm_total_s": sample.warm_total,
+                    "potential_warm_total_s": warm,
                     "stokes_cold_total_s": setup + info.seconds,
                 }))
             })?

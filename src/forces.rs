@@ -613,18 +613,10 @@ pub fn linear_field_problem(
     eps_c: f64,
     q: f64,
 ) -> Result<(Electrostatics, ForceParticle, [f64; 3]), ForceError> {
-    let a = 0.2;
-    let c = [0.5, 0.5, 0.5];
+    let (a, c) = (0.2, [0.5; 3]);
     let beta = clausius_mossotti_dc(eps_p, eps_c);
-    let gamma2 = 2.0 * (eps_p - eps_c) / (2.0 * eps_p + 3.0 * eps_c);
     let qm = LIN_Q.map(|row| row.map(|v| q * v));
-    let phi = move |x: [f64; 3]| {
-        let d = sub(x, c);
-        let r = norm(d);
-        let qd = [dot(qm[0], d), dot(qm[1], d), dot(qm[2], d)];
-        -dot(LIN_E0, d) * (1.0 - beta * (a / r).powi(3))
-            - 0.5 * dot(d, qd) * (1.0 - gamma2 * (a / r).powi(5))
-    };
+    let phi = multipole_potential(a, c, eps_p, eps_c, q, 0.0);
     let sphere = Sphere {
         center: c,
         radius: a,
@@ -638,13 +630,8 @@ pub fn linear_field_problem(
 
 /// The particle-free field of the linear-field case (P2 reproduces it exactly).
 fn linear_field_free(n: usize, eps_c: f64, q: f64) -> Result<Electrostatics, ForceError> {
-    let c = [0.5, 0.5, 0.5];
-    let qm = LIN_Q.map(|row| row.map(|v| q * v));
-    let phi = move |x: [f64; 3]| {
-        let d = sub(x, c);
-        let qd = [dot(qm[0], d), dot(qm[1], d), dot(qm[2], d)];
-        -dot(LIN_E0, d) - 0.5 * dot(d, qd)
-    };
+    // eps_p = eps_c: no response, the external potential alone.
+    let phi = multipole_potential(0.2, [0.5; 3], eps_c, eps_c, q, 0.0);
     exact_box([1.0; 3], [n; 3], eps_c, &[], &phi)
 }
 
@@ -654,8 +641,8 @@ fn linear_field_free(n: usize, eps_c: f64, q: f64) -> Result<Electrostatics, For
 /// gradient at the centre, so the PD force is the linear field's; the exact force is not.
 const QUAD_T: [f64; 3] = [0.9, -1.2, 2.0];
 
-/// Amplitude of the cubic part: |grad E| changes by about 70 % across the particle, and the
-/// PD force misses the exact one by about 20 % (measured; see [`check_quadratic_field`]).
+/// Amplitude of the cubic part: the PD force misses the exact one by 28 % with it (measured;
+/// see [`check_quadratic_field`]).
 const QUAD_S3: f64 = 3.0;
 
 fn cubic_harmonic(d: [f64; 3]) -> f64 {
@@ -847,7 +834,7 @@ fn falls_under_refinement(case: &str, errs: &[(f64, f64)], tol: f64) -> Option<C
 }
 
 /// |a - b| / |b|.
-fn rel_err(a: [f64; 3], b: [f64; 3]) -> f64 {
+pub(crate) fn rel_err(a: [f64; 3], b: [f64; 3]) -> f64 {
     norm(sub(a, b)) / norm(b)
 }
 

@@ -244,7 +244,7 @@ const FIG9: &str = include_str!("../scenarios/paper/fig9_mst.toml");
 /// where it collects, near the lower edge of the left electrode (x = 0, z = 0.25 mm), on the
 /// paper's mesh (32x16x32, a = 1.6 cells) against the same on 64x32x64 (a = 3.2 cells): how
 /// well each model is resolved there. Positions (x, z) in mm at wall gaps of 1.3 to 4.8
-/// cells of the coarse mesh. No exact value exists here; the fine mesh stands in for it.
+/// cells of the coarse mesh, and the start of fig. 9 (9.6 cells). No exact value exists here; the fine mesh stands in for it.
 pub fn near_edge_checks() -> Result<Vec<Check>, String> {
     use crate::forces::{ElectricForces, ForceParticle, MstOptions};
     let positions = [
@@ -286,11 +286,7 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
     }
     let h = base.domain.size[0] / 32.0;
     let a = base.particles[0].radius;
-    let rel = |u: [f64; 3], v: [f64; 3]| {
-        let d = [u[0] - v[0], u[1] - v[1], u[2] - v[2]];
-        (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
-            / (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-    };
+    let rel = crate::forces::rel_err;
     for (k, &(x, z)) in positions.iter().enumerate() {
         let (m32, p32, c32) = by_mesh[0][k];
         let (m64, p64, _) = by_mesh[1][k];
