@@ -278,9 +278,12 @@ pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<
         )));
     }
     let solvers: Vec<&str> = solvers.split(',').map(str::trim).collect();
-    if let Some(bad) = solvers.iter().find(|s| !matches!(**s, "minres" | "uzawa")) {
+    if let Some(bad) = solvers
+        .iter()
+        .find(|s| !matches!(**s, "minres" | "uzawa" | "minres-plain"))
+    {
         return Err(AppError::input(format!(
-            "--stokes {bad}: allowed \"minres\", \"uzawa\" or both, comma-separated"
+            "--stokes {bad}: allowed \"minres\", \"uzawa\", \"minres-plain\", comma-separated"
         )));
     }
     let mut all = vec![];

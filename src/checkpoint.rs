@@ -59,6 +59,11 @@ impl Checkpoint {
         self.arrays.push(values);
     }
 
+    /// Whether the checkpoint has the array `name`.
+    pub fn has(&self, name: &str) -> bool {
+        self.header.arrays.iter().any(|(n, _)| n == name)
+    }
+
     /// The array `name`, which must have `len` values (`None`: any length).
     pub fn array(&self, name: &str, len: Option<usize>) -> Result<&[f64], String> {
         let i = self

@@ -56,6 +56,11 @@ pub struct FlowParams {
     /// Penalty of the rigid-body constraint in the Stokes step, relative to rho/dt
     /// (`particles::RigidOperator`); 0 = the constraint of step (3) alone.
     pub rigid_penalty: f64,
+    /// Start the Stokes solve from `u^n` plus the last Stokes step's change (and the pressure
+    /// plus its last change) instead of `u^n`, `p^n`: the solution moves smoothly from step
+    /// to step, so the extrapolated start is closer (measured: 18 % fewer MINRES iterations,
+    /// docs/BENCHMARKS.md). The solve's tolerance is the same either way.
+    pub extrapolate: bool,
 }
 
 impl FlowParams {
@@ -77,6 +82,7 @@ impl FlowParams {
             barrier_factor: 4.0,
             advection: true,
             rigid_penalty: 30.0,
+            extrapolate: true,
         }
     }
 }
@@ -136,6 +142,13 @@ pub struct FlowSolver {
     pub u: [Vec<f64>; 3],
     pub p: Vec<f64>,
     u1: [Vec<f64>; 3],
+    /// The last Stokes step's change of the velocity and the pressure (its solution less
+    /// `u^n`, `p^n`), added to the next step's initial guess (`FlowParams::extrapolate`); part
+    /// of a checkpoint. `u_start`, `p_start`: `u^n`, `p^n` of the current step.
+    pub du: [Vec<f64>; 3],
+    pub dp: Vec<f64>,
+    u_start: [Vec<f64>; 3],
+    p_start: Vec<f64>,
     rhs: [Vec<f64>; 3],
     boundary: Vec<usize>,
     boundary_values: Vec<[f64; 3]>,
@@ -188,6 +201,10 @@ impl FlowSolver {
             p: vec![0.0; mesh.n_p1()],
             u: zeros(),
             u1: zeros(),
+            du: zeros(),
+            dp: vec![0.0; mesh.n_p1()],
+            u_start: zeros(),
+            p_start: vec![0.0; mesh.n_p1()],
             rhs: zeros(),
             boundary_values: vec![[0.0; 3]; nb],
             boundary,
@@ -270,6 +287,11 @@ impl FlowSolver {
                 self.u[c][n] = self.boundary_values[k][c];
             }
         }
+    }
+
+    /// Symbolic analyses of the Stokes preconditioner's particle blocks so far.
+    pub fn particle_block_analyses(&self) -> usize {
+        self.stokes.particle_block_analyses()
     }
 
     /// One Marchuk-Yanenko step. `applied[i]` = (force, torque) on particle i besides the
@@ -358,10 +380,40 @@ impl FlowSolver {
             self.stokes.set_rigid(None);
         }
         self.apply_boundary();
+        let extrapolate = self.params.extrapolate;
+        if extrapolate {
+            for c in 0..3 {
+                self.u_start[c].copy_from_slice(&self.u[c]);
+                let fixed = &self.fixed;
+                self.u[c]
+                    .par_iter_mut()
+                    .zip(self.du[c].par_iter())
+                    .zip(fixed.par_iter())
+                    .for_each(|((u, d), f)| {
+                        if !f {
+                            *u += d;
+                        }
+                    });
+            }
+            self.p_start.copy_from_slice(&self.p);
+            self.p.iter_mut().zip(&self.dp).for_each(|(p, d)| *p += d);
+        }
         let stokes = self
             .stokes
             .solve(&self.rhs, &mut self.u, &mut self.p)
             .map_err(FlowError::Stokes)?;
+        if extrapolate {
+            for c in 0..3 {
+                self.du[c]
+                    .par_iter_mut()
+                    .zip(self.u[c].par_iter().zip(self.u_start[c].par_iter()))
+                    .for_each(|(d, (u, s))| *d = u - s);
+            }
+            let (dp, p, ps) = (&mut self.dp, &self.p, &self.p_start);
+            dp.iter_mut()
+                .zip(p.iter().zip(ps))
+                .for_each(|(d, (p, s))| *d = p - s);
+        }
         seconds.stokes = t0.elapsed().as_secs_f64();
 
         // (2) Advection by characteristics.

@@ -250,7 +250,8 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// With --step: steps per measurement (from rest).
         #[arg(long, default_value_t = 5)]
         steps: usize,
-        /// With --step: Stokes solvers to compare, comma-separated (minres, uzawa).
+        /// With --step: Stokes solvers to compare, comma-separated (minres, uzawa, minres-plain:
+        /// MINRES without the particle blocks and the extrapolated start).
         #[arg(long, default_value = "minres")]
         stokes: String,
         /// Benchmark one cold generalised Stokes solve instead (alpha h^2/nu = 10, rtol 1e-8,

@@ -732,7 +732,35 @@ struct RigidScratch {
     t: Vec<[f64; 6]>,
 }
 
+/// Read access to a [`RigidOperator`]'s points (for the particle-block solves of the Stokes
+/// preconditioner, `stokes::local`).
+pub(crate) struct RigidView<'a> {
+    pub owner: &'a [usize],
+    pub ptr: &'a [usize],
+    pub nodes: &'a [u32],
+    pub w: &'a [f64],
+    pub weight: &'a [f64],
+    pub r: &'a [[f64; 3]],
+    pub ginv: &'a [[f64; 36]],
+    pub mexc_dt: &'a [[f64; 6]],
+    pub kappa_alpha: f64,
+}
+
 impl RigidOperator {
+    pub(crate) fn view(&self) -> RigidView<'_> {
+        RigidView {
+            owner: &self.owner,
+            ptr: &self.ptr,
+            nodes: &self.nodes,
+            w: &self.w,
+            weight: &self.weight,
+            r: &self.r,
+            ginv: &self.ginv,
+            mexc_dt: &self.mexc_dt,
+            kappa_alpha: self.kappa_alpha,
+        }
+    }
+
     /// The operator of `bodies` from the collocation of the last [`Dlm::prepare`], built in
     /// this operator's buffers (the time loop's: nothing is allocated once they have held the
     /// largest collocation set; `RigidOperator::default()` is the operator of no particle,
@@ -893,6 +921,11 @@ impl RigidOperator {
     /// y += A_pen x (3 n2 vectors, components concatenated):
     /// `D^T [kappa alpha W v + W C (-kappa alpha t + G^{-1} M_exc t / dt)]`, v = D x, t = Y(x).
     pub fn apply_add(&self, x: &[f64], y: &mut [f64]) {
+        self.apply_scaled_add(1.0, x, y);
+    }
+
+    /// y += s A_pen x (see [`RigidOperator::apply_add`]; `s = 1` gives its bits exactly).
+    pub fn apply_scaled_add(&self, scale: f64, x: &[f64], y: &mut [f64]) {
         let mut guard = self.scratch.lock().expect("rigid operator scratch");
         let RigidScratch { v, t } = &mut *guard;
         let n = self.n2;
@@ -914,7 +947,7 @@ impl RigidOperator {
                 tp[a] = -self.kappa_alpha * tp[a] + gm[a];
             }
         }
-        self.spread(t, Some(v), |c, g, val| y[c * n + g] += val);
+        self.spread(t, Some(v), |c, g, val| y[c * n + g] += scale * val);
     }
 
     /// The right-hand side of step (1): excess inertia `M_exc Y^n / dt` and the applied force
@@ -958,7 +991,7 @@ impl RigidOperator {
 }
 
 /// Inverse of a symmetric positive definite 6 x 6 matrix (Gauss-Jordan with pivoting).
-fn invert6(g: &[f64; 36]) -> [f64; 36] {
+pub(crate) fn invert6(g: &[f64; 36]) -> [f64; 36] {
     let mut a = *g;
     let mut inv = [0.0; 36];
     for i in 0..6 {

@@ -677,6 +677,10 @@ impl Progress {
         );
         c.push("u", flow.u.concat());
         c.push("p", flow.p.clone());
+        // The extrapolated start of the next Stokes solve (FlowParams::extrapolate).
+        let mut change = flow.du.concat();
+        change.extend_from_slice(&flow.dp);
+        c.push("stokes_change", change);
         if let Electric::Mst { es, .. } = electric {
             c.push("phi", es.phi.clone());
         }
@@ -722,6 +726,16 @@ impl Progress {
         }
         let np = flow.p.len();
         flow.p.copy_from_slice(c.array("p", Some(np))?);
+        // Checkpoints before the extrapolated Stokes start have no "stokes_change": the next
+        // solve then starts from u^n, p^n (same tolerance; not bit-identical to an
+        // uninterrupted run).
+        if c.has("stokes_change") {
+            let d = c.array("stokes_change", Some(3 * n2 + np))?;
+            for (k, dk) in flow.du.iter_mut().enumerate() {
+                dk.copy_from_slice(&d[k * n2..(k + 1) * n2]);
+            }
+            flow.dp.copy_from_slice(&d[3 * n2..]);
+        }
         if let Electric::Mst { es, .. } = electric {
             let n = es.phi.len();
             es.set_potential(c.array("phi", Some(n))?);
@@ -935,8 +949,15 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     let mesh = electrostatics::scenario_mesh(sc).map_err(|e| AppError::input(e.to_string()))?;
     let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
     params.gravity = sc.gravity;
-    if sc.solver.stokes == crate::scenario::StokesChoice::Uzawa {
-        params.stokes.method = crate::stokes::StokesMethod::Uzawa;
+    match sc.solver.stokes {
+        crate::scenario::StokesChoice::Minres => {}
+        crate::scenario::StokesChoice::Uzawa => {
+            params.stokes.method = crate::stokes::StokesMethod::Uzawa
+        }
+        crate::scenario::StokesChoice::MinresPlain => {
+            params.stokes.particle_blocks = false;
+            params.extrapolate = false;
+        }
     }
     params.stokes.rtol = sc.solver.stokes_rtol;
     let mut flow =

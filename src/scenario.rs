@@ -229,6 +229,11 @@ pub enum StokesChoice {
     Minres,
     /// Uzawa / CG on the pressure with inner velocity CG solves (the reference solver).
     Uzawa,
+    /// MINRES as before the particle blocks: the Chebyshev polynomial alone as the velocity
+    /// preconditioner, each solve started from the last step's velocity and pressure (for
+    /// comparisons; docs/BENCHMARKS.md).
+    #[serde(rename = "minres-plain")]
+    MinresPlain,
 }
 
 /// Solver choices.
@@ -807,8 +812,11 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
     let solver = SolverConfig {
         force: [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
             [pick("force", &["mst", "pd", "none"])?.unwrap_or(0)],
-        stokes: [StokesChoice::Minres, StokesChoice::Uzawa]
-            [pick("stokes", &["minres", "uzawa"])?.unwrap_or(0)],
+        stokes: [
+            StokesChoice::Minres,
+            StokesChoice::Uzawa,
+            StokesChoice::MinresPlain,
+        ][pick("stokes", &["minres", "uzawa", "minres-plain"])?.unwrap_or(0)],
         stokes_rtol: match &solver_table {
             Some(t) => t
                 .number("stokes_rtol", Bound::Positive, "")?

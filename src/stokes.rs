@@ -75,6 +75,7 @@ use std::fmt;
 use std::time::Instant;
 
 mod block;
+mod local;
 
 /// How [`Stokes::solve`] solves the saddle-point system.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -128,6 +129,9 @@ pub struct StokesOptions {
     /// MINRES only: the Cahouet-Chabard operator with exact Cholesky solves (as Uzawa) instead
     /// of the lumped P1 mass and a multigrid V-cycle for the P1 Laplacian.
     pub exact_pressure: bool,
+    /// MINRES only: exact solves on the nodes around each particle combined with the
+    /// Chebyshev polynomial (`stokes::local`; set with [`Stokes::set_particle_regions`]).
+    pub particle_blocks: bool,
 }
 
 impl Default for StokesOptions {
@@ -144,6 +148,7 @@ impl Default for StokesOptions {
             cheb_ratio: 20.0,
             eig_iters: 12,
             exact_pressure: false,
+            particle_blocks: true,
         }
     }
 }
@@ -718,6 +723,7 @@ pub struct Stokes {
     fixed: Vec<bool>,
     /// Work of the MINRES path, allocated at its first solve.
     block: Option<block::BlockWork>,
+    local: local::LocalBlocks,
     setup_seconds: f64,
     pressure_seconds: f64,
 }
@@ -972,6 +978,7 @@ impl Stokes {
             opts,
             fixed,
             block: None,
+            local: Default::default(),
             setup_seconds: t0.elapsed().as_secs_f64(),
             pressure_seconds: 0.0,
         })
@@ -991,6 +998,9 @@ impl Stokes {
             .iter_mut()
             .zip(&v.diag_work)
             .for_each(|(x, y)| *x = 1.0 / y);
+        if rigid.is_none() {
+            self.local.clear();
+        }
         v.rigid = rigid;
         if let Some(b) = self.block.as_mut() {
             b.interval = None;
@@ -1020,6 +1030,20 @@ impl Stokes {
     ) -> Result<(), StokesError> {
         if self.lp_mg.is_none() {
             return Ok(());
+        }
+        match self.velocity.rigid.as_ref() {
+            Some(r) if self.opts.particle_blocks => self
+                .local
+                .update(&self.mesh, &self.velocity.a, &self.fixed, r, spheres)
+                .map_err(|e| {
+                    err(
+                        StokesPhase::InnerVelocity,
+                        0,
+                        f64::NAN,
+                        format!("particle block of the velocity preconditioner: {e}"),
+                    )
+                })?,
+            _ => self.local.clear(),
         }
         let n = self.mesh.cells();
         let mut changed = false;
@@ -1090,6 +1114,12 @@ impl Stokes {
                 e.to_string(),
             )
         })
+    }
+
+    /// Symbolic analyses of the particle blocks made so far (each time a particle crosses
+    /// into another cell of their lattice; see `stokes::local`).
+    pub fn particle_block_analyses(&self) -> usize {
+        self.local.analyses
     }
 
     /// The rigid-body operator in use.

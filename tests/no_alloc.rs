@@ -115,13 +115,17 @@ fn steps_allocations(
     // velocity unknowns: the parallel paths of the velocity vectors are taken); two spheres of
     // 2.4 cells, heavier than the liquid, under gravity and an applied force and torque, 0.6
     // cells apart (the barrier acts), so they move and the cells they cover change (the
-    // pressure Laplacian is reassembled).
+    // pressure Laplacian is reassembled), and so that the particle blocks of the MINRES
+    // preconditioner are re-analysed in the counted steps.
     let l = 1e-3;
     let (rho, eta) = (1000.0, 1e-3);
     let h = l / 16.0;
     let mut p = FlowParams::new(rho, eta, rho * h * h / (4.0 * eta));
     p.gravity = [0.0, 0.0, -9.81];
     params(&mut p);
+    let p_blocks = p.stokes.particle_blocks
+        && p.rigid_penalty > 0.0
+        && p.stokes.method == depsim::stokes::StokesMethod::Minres;
     let mut flow = FlowSolver::new(Mesh::uniform([l; 3], [16; 3]), p).unwrap();
     let mut bodies = vec![
         RigidBody::new([0.35 * l, 0.5 * l, 0.6 * l], 0.15 * l, 1500.0),
@@ -133,13 +137,20 @@ fn steps_allocations(
     ];
     let start = bodies.clone();
     let mut active = 0;
-    let mut step = || {
+    let mut step = |flow: &mut FlowSolver| {
         let (n, r) = c.count(|| flow.step(&mut bodies, &applied));
         active += r.unwrap().contact.active;
         n
     };
-    let warm_up: Vec<usize> = (0..3).map(|_| step()).collect();
-    let counted: Vec<usize> = (0..5).map(|_| step()).collect();
+    let warm_up: Vec<usize> = (0..3).map(|_| step(&mut flow)).collect();
+    let analyses = flow.particle_block_analyses();
+    let counted: Vec<usize> = (0..5).map(|_| step(&mut flow)).collect();
+    let analyses = flow.particle_block_analyses() - analyses;
+    eprintln!("particle-block analyses in the counted steps: {analyses}");
+    if p_blocks {
+        // The particles cross cells of the block lattice: re-analyses are counted too.
+        assert!(analyses > 0, "no particle block was re-analysed");
+    }
     assert!(active > 0, "the barrier never acted");
     assert!(bodies.iter().zip(&start).all(|(b, s)| b.center != s.center));
     eprintln!("allocations per step: warm-up {warm_up:?}, then {counted:?}");

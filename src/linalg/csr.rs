@@ -6,7 +6,7 @@ use rayon::prelude::*;
 /// Sparse matrix in CSR format.  Invariant: column indices are sorted and
 /// unique within each row, `row_ptr.len() == nrows + 1`, every column
 /// `< ncols`.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Default)]
 pub struct Csr {
     pub nrows: usize,
     pub ncols: usize,

@@ -16,6 +16,7 @@ pub mod cg;
 pub mod csr;
 pub mod minres;
 pub mod multigrid;
+pub mod sparse_chol;
 
 pub use cg::{
     pcg, CgInfo, CgParams, CgWorkspace, Identity, Jacobi, LinOp, Preconditioner, SolveError,

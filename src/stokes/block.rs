@@ -179,6 +179,8 @@ pub(super) struct BlockWork {
     pub(super) interval: Option<(f64, f64)>,
     /// `D^{-1/2}` of the velocity block (n2), for the Lanczos estimate.
     sq: Vec<f64>,
+    lr: Vec<f64>,
+    lz: Vec<f64>,
 }
 
 impl BlockWork {
@@ -196,6 +198,8 @@ impl BlockWork {
             pt3: vec![0.0; n1],
             interval: None,
             sq: vec![0.0; n2],
+            lr: vec![0.0; 3 * n2],
+            lz: vec![0.0; 3 * n2],
         }
     }
 }
@@ -288,6 +292,39 @@ where
     }
 }
 
+/// `z = p(D^{-1} A~) D^{-1} r`: `degree` steps of the Chebyshev iteration from zero on the
+/// interval `[theta - delta, theta + delta]` (`cd`, `cr`: work, 3 n2).
+#[allow(clippy::too_many_arguments)]
+fn chebyshev(
+    vel: &VelOp,
+    inv: &[f64],
+    degree: usize,
+    theta: f64,
+    delta: f64,
+    cd: &mut [f64],
+    cr: &mut [f64],
+    r: &[f64],
+    z: &mut [f64],
+) {
+    let c = 1.0 / theta;
+    per_component(inv, z, cd, r, None, |d, zi, di, ri, _| {
+        *di = c * d * ri;
+        *zi = *di;
+    });
+    let sigma = theta / delta;
+    let mut rho = 1.0 / sigma;
+    for _ in 1..degree {
+        vel.apply(z, cr);
+        let rho_new = 1.0 / (2.0 * sigma - rho);
+        let (c1, c2) = (rho_new * rho, 2.0 * rho_new / delta);
+        per_component(inv, z, cd, r, Some(cr), |d, zi, di, ri, ai| {
+            *di = c1 * *di + c2 * d * (ri - ai);
+            *zi += *di;
+        });
+        rho = rho_new;
+    }
+}
+
 /// `diag(P_u^{-1}, P_p^{-1})`; see the module documentation.
 struct BlockPre<'a> {
     vel: VelOp<'a>,
@@ -310,30 +347,28 @@ struct BlockPre<'a> {
     pressure_seconds: f64,
     /// Operator passes spent in the velocity polynomial.
     passes: usize,
+    local: Option<&'a mut super::local::LocalBlocks>,
+    lr: &'a mut Vec<f64>,
+    lz: &'a mut Vec<f64>,
 }
 
 impl BlockPre<'_> {
-    /// `z = p(D^{-1} A~) D^{-1} r`: `degree` steps of the Chebyshev iteration from zero.
-    fn chebyshev(&mut self, r: &[f64], z: &mut [f64]) {
-        let inv = self.inv_diag;
-        let c = 1.0 / self.theta;
-        per_component(inv, z, self.cd, r, None, |d, zi, di, ri, _| {
-            *di = c * d * ri;
-            *zi = *di;
-        });
-        let sigma = self.theta / self.delta;
-        let mut rho = 1.0 / sigma;
-        for _ in 1..self.degree {
-            self.vel.apply(z, self.cr);
-            self.passes += 1;
-            let rho_new = 1.0 / (2.0 * sigma - rho);
-            let (c1, c2) = (rho_new * rho, 2.0 * rho_new / self.delta);
-            per_component(inv, z, self.cd, r, Some(self.cr), |d, zi, di, ri, ai| {
-                *di = c1 * *di + c2 * d * (ri - ai);
-                *zi += *di;
-            });
-            rho = rho_new;
-        }
+    /// The Chebyshev polynomial `z = p(D^{-1} A~) D^{-1} r` on the current interval.
+    fn polynomial(&mut self, r: &[f64], z: &mut [f64]) {
+        let (theta, delta) = (self.theta, self.delta);
+        let (cd, cr) = (&mut *self.cd, &mut *self.cr);
+        chebyshev(
+            &self.vel,
+            self.inv_diag,
+            self.degree,
+            theta,
+            delta,
+            cd,
+            cr,
+            r,
+            z,
+        );
+        self.passes += self.degree - 1;
     }
 
     /// `z = nu M_p^{-1} r + alpha Q L~^{-1} Q r`, Q the Euclidean projection on mean zero and
@@ -371,7 +406,29 @@ impl Preconditioner for BlockPre<'_> {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let n = 3 * self.inv_diag.len();
         let t = Instant::now();
-        self.chebyshev(&r[..n], &mut z[..n]);
+        let (ru, zu) = (&r[..n], &mut z[..n]);
+        match (self.local.take(), self.vel.rigid) {
+            (Some(local), Some(rigid)) if !local.is_empty() => {
+                // Symmetric multiplicative Schwarz: particle blocks, polynomial, blocks reversed.
+                let a = self.vel.a;
+                let (mut lr, mut lz) = (std::mem::take(self.lr), std::mem::take(self.lz));
+                zu.fill(0.0);
+                lr.copy_from_slice(ru);
+                local.sweep(a, rigid, false, zu, &mut lr);
+                self.polynomial(&lr, &mut lz);
+                zu.par_iter_mut()
+                    .zip(lz.par_iter())
+                    .for_each(|(a, b)| *a += b);
+                local.residual_on_blocks(a, rigid, ru, zu, &mut lr);
+                local.sweep(a, rigid, true, zu, &mut lr);
+                (*self.lr, *self.lz) = (lr, lz);
+                self.local = Some(local);
+            }
+            (local, _) => {
+                self.local = local;
+                self.polynomial(ru, zu);
+            }
+        }
         let t1 = Instant::now();
         self.pressure(&r[n..], &mut z[n..]);
         self.vel_seconds += (t1 - t).as_secs_f64();
@@ -432,6 +489,8 @@ impl Stokes {
             pt1,
             pt2,
             pt3,
+            lr,
+            lz,
             ..
         } = self.block.as_mut().expect("block work");
         let (mp, lp) = match self.lp_mg.as_mut() {
@@ -463,6 +522,9 @@ impl Stokes {
                 vel_seconds: 0.0,
                 pressure_seconds: 0.0,
                 passes: 0,
+                local: Some(&mut self.local),
+                lr,
+                lz,
             },
             rhs,
             x,
@@ -622,5 +684,190 @@ impl Stokes {
             inner_seconds: vel_seconds,
             pressure_seconds,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flow::FlowParams;
+    use crate::mesh::Mesh;
+    use crate::particles::{Dlm, DlmParams, RigidBody};
+
+    /// A Stokes solver on `n^3` cells of a 1 mm box in the time loop's regime (alpha h^2 / nu
+    /// = 10) with one heavy particle of radius 0.2 mm (2.4 cells at n = 12) under the
+    /// rigid-body penalty, and a load: a smooth body force plus an applied force and torque.
+    fn particle_case(n: usize, particle_blocks: bool) -> (Stokes, [Vec<f64>; 3]) {
+        let l = 1e-3;
+        let (rho, eta) = (1000.0, 1e-3);
+        let h = l / n as f64;
+        let dt = rho * h * h / (10.0 * eta);
+        let mesh = Mesh::uniform([l; 3], [n; 3]);
+        let mut opts = FlowParams::new(rho, eta, dt).stokes;
+        opts.particle_blocks = particle_blocks;
+        let mut s = Stokes::new(&mesh, rho / dt, eta, opts).unwrap();
+        let bodies = [RigidBody::new(
+            [0.45 * l, 0.5 * l, 0.55 * l],
+            0.2 * l,
+            1500.0,
+        )];
+        let mut dlm = Dlm::new(&mesh);
+        let dp = DlmParams {
+            rho_l: rho,
+            dt,
+            rtol: 1e-10,
+            max_iter: 100,
+        };
+        dlm.prepare(&mesh, &bodies, &dp).unwrap();
+        let n2 = mesh.n_p2();
+        let mut fixed = vec![false; n2];
+        s.boundary_nodes().iter().for_each(|&i| fixed[i] = true);
+        s.rebuild_rigid(|op| op.rebuild(&dlm, &bodies, &fixed, rho, dt, 30.0));
+        let pts = mesh.p2_points();
+        let mut f = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+        for (c, fc) in f.iter_mut().enumerate() {
+            let g: Vec<f64> = pts
+                .iter()
+                .map(|x| (3e3 * x[(c + 1) % 3] + c as f64).sin() * 1e3)
+                .collect();
+            s.mass_apply(&g, fc);
+        }
+        let applied = [([1e-9, -2e-9, 0.5e-9], [1e-14, 0.0, -2e-14])];
+        s.rigid().unwrap().rhs_add(&bodies, &applied, &mut f);
+        s.set_particle_regions(&[(bodies[0].center, bodies[0].radius)], 30.0)
+            .unwrap();
+        (s, f)
+    }
+
+    fn pseudo(seed: u64, fixed: &[bool], n: usize) -> Vec<f64> {
+        let mut x = seed;
+        (0..n)
+            .map(|i| {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                if fixed[i % fixed.len()] {
+                    0.0
+                } else {
+                    (x >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+                }
+            })
+            .collect()
+    }
+
+    /// A block sweep on the residual of a vector living on the block recovers that vector and
+    /// leaves no residual anywhere: the block solve (sparse Cholesky + Woodbury for the rigid
+    /// part) inverts the operator restricted to the block, and the residual update is exact.
+    #[test]
+    fn a_particle_block_inverts_the_operator_on_its_nodes() {
+        let (s, _) = particle_case(12, true);
+        let mut s = s;
+        assert!(!s.local.is_empty());
+        let n2 = s.n2;
+        let vel = VelOp {
+            a: &s.velocity.a,
+            rigid: s.velocity.rigid.as_ref(),
+        };
+        // y: random on the block's nodes, zero elsewhere.
+        let mut on_block = vec![false; n2];
+        for g in s.local.block_nodes(0) {
+            on_block[*g as usize] = true;
+        }
+        let count = on_block.iter().filter(|&&b| b).count();
+        assert!(count > 200, "{count} block nodes");
+        let mut y = pseudo(7, &s.fixed, 3 * n2);
+        for (i, v) in y.iter_mut().enumerate() {
+            if !on_block[i % n2] {
+                *v = 0.0;
+            }
+        }
+        let mut r = vec![0.0; 3 * n2];
+        vel.apply(&y, &mut r);
+        let r0 = r.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let mut z = vec![0.0; 3 * n2];
+        let a = &s.velocity.a;
+        let rigid = s.velocity.rigid.as_ref().unwrap();
+        s.local.sweep(a, rigid, false, &mut z, &mut r);
+        let ymax = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let err = z
+            .iter()
+            .zip(&y)
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        let rres = r.iter().map(|v| v * v).sum::<f64>().sqrt();
+        println!(
+            "block nodes {count}: max |z - y| / max |y| = {:.2e}, residual {:.2e}",
+            err / ymax,
+            rres / r0
+        );
+        assert!(err <= 1e-9 * ymax, "{err:e}");
+        assert!(rres <= 1e-9 * r0, "{rres:e}");
+    }
+
+    /// The preconditioner with particle blocks is symmetric and positive definite (MINRES
+    /// needs both): <x, P y> = <y, P x> and <x, P x> > 0 for random vectors.
+    #[test]
+    fn the_preconditioner_with_particle_blocks_is_symmetric_positive_definite() {
+        let (mut s, f) = particle_case(12, true);
+        let n2 = s.n2;
+        let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+        let mut p = vec![0.0; s.n1];
+        s.solve(&f, &mut u, &mut p).unwrap();
+        let (lo, hi) = s.block.as_ref().unwrap().interval.unwrap();
+        let n = 3 * n2 + s.n1;
+        let fixed3: Vec<bool> = (0..n)
+            .map(|i| if i < 3 * n2 { s.fixed[i % n2] } else { false })
+            .collect();
+        let parts = s.minres_parts(lo, hi);
+        let mut pre = parts.pre;
+        for seeds in [(1, 2), (3, 4), (5, 6)] {
+            let x = pseudo(seeds.0, &fixed3, n);
+            let y = pseudo(seeds.1, &fixed3, n);
+            let (mut px, mut py) = (vec![0.0; n], vec![0.0; n]);
+            pre.apply(&x, &mut px);
+            pre.apply(&y, &mut py);
+            let xpy: f64 = x.iter().zip(&py).map(|(a, b)| a * b).sum();
+            let ypx: f64 = y.iter().zip(&px).map(|(a, b)| a * b).sum();
+            let xpx: f64 = x.iter().zip(&px).map(|(a, b)| a * b).sum();
+            println!("<x,Py> {xpy:e} <y,Px> {ypx:e} <x,Px> {xpx:e}");
+            assert!((xpy - ypx).abs() <= 1e-10 * xpy.abs().max(ypx.abs()));
+            assert!(xpx > 0.0);
+        }
+    }
+
+    /// With and without the particle blocks MINRES reaches the same solution (to its
+    /// tolerance); the blocks take fewer iterations.
+    #[test]
+    fn particle_blocks_change_the_iterations_not_the_solution() {
+        let mut sols = Vec::new();
+        for blocks in [false, true] {
+            let (mut s, f) = particle_case(12, blocks);
+            let n2 = s.n2;
+            let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+            let mut p = vec![0.0; s.n1];
+            let info = s.solve(&f, &mut u, &mut p).unwrap();
+            println!("particle blocks {blocks}: {info:?}");
+            sols.push((u, info.outer_iterations));
+        }
+        let umax = sols[0]
+            .0
+            .iter()
+            .flatten()
+            .fold(0.0f64, |m, v| m.max(v.abs()));
+        let du = (0..3)
+            .flat_map(|c| {
+                sols[0].0[c]
+                    .iter()
+                    .zip(&sols[1].0[c])
+                    .map(|(a, b)| (a - b).abs())
+            })
+            .fold(0.0, f64::max);
+        println!("max |du| / max |u| = {:.2e}", du / umax);
+        assert!(du <= 1e-4 * umax, "{du:e} {umax:e}");
+        assert!(
+            (sols[1].1 as f64) < 0.9 * sols[0].1 as f64,
+            "iterations without / with blocks: {} / {}",
+            sols[0].1,
+            sols[1].1
+        );
     }
 }
