@@ -34,6 +34,10 @@ use rayon::prelude::*;
 use std::fmt;
 use std::time::Instant;
 
+/// Steps between estimates of the Chebyshev interval of the MINRES velocity polynomial (its
+/// Lanczos estimate costs 12 operator passes, about a tenth of a step's).
+pub const INTERVAL_STEPS: usize = 20;
+
 /// Physical and numerical parameters of the flow.
 #[derive(Clone, Debug)]
 pub struct FlowParams {
@@ -289,6 +293,16 @@ impl FlowSolver {
         }
     }
 
+    /// The Chebyshev interval of the MINRES velocity polynomial in use (part of a checkpoint)
+    /// and its restoration (`None`: estimate it at the next step).
+    pub fn chebyshev_interval(&self) -> Option<(f64, f64)> {
+        self.stokes.chebyshev_interval()
+    }
+
+    pub fn set_chebyshev_interval(&mut self, interval: Option<(f64, f64)>) {
+        self.stokes.set_chebyshev_interval(interval);
+    }
+
     /// Symbolic analyses of the Stokes preconditioner's particle blocks so far.
     pub fn particle_block_analyses(&self) -> usize {
         self.stokes.particle_block_analyses()
@@ -363,8 +377,15 @@ impl FlowSolver {
         let use_penalty = nb > 0 && self.params.rigid_penalty > 0.0;
         if use_penalty {
             let (dlm, fixed, kappa) = (&self.dlm, &self.fixed, self.params.rigid_penalty);
+            let interval = self.stokes.chebyshev_interval();
             self.stokes
                 .rebuild_rigid(|op| op.rebuild(dlm, bodies, fixed, rho, dt, kappa));
+            // The velocity polynomial's interval is re-estimated every INTERVAL_STEPS steps
+            // (the rigid operator changes little from step to step), and at once should it be
+            // too short (Stokes::set_chebyshev_interval).
+            if self.steps % INTERVAL_STEPS != 0 {
+                self.stokes.set_chebyshev_interval(interval);
+            }
             self.wrench.clear();
             self.wrench
                 .extend(self.force.iter().copied().zip(self.torque.iter().copied()));

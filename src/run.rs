@@ -681,6 +681,10 @@ impl Progress {
         let mut change = flow.du.concat();
         change.extend_from_slice(&flow.dp);
         c.push("stokes_change", change);
+        let interval = flow
+            .chebyshev_interval()
+            .map_or([f64::NAN; 2], |(a, b)| [a, b]);
+        c.push("stokes_interval", interval.to_vec());
         if let Electric::Mst { es, .. } = electric {
             c.push("phi", es.phi.clone());
         }
@@ -735,6 +739,12 @@ impl Progress {
                 dk.copy_from_slice(&d[k * n2..(k + 1) * n2]);
             }
             flow.dp.copy_from_slice(&d[3 * n2..]);
+        }
+        if c.has("stokes_interval") {
+            let i = c.array("stokes_interval", Some(2))?;
+            flow.set_chebyshev_interval(
+                (i[0].is_finite() && i[1].is_finite()).then_some((i[0], i[1])),
+            );
         }
         if let Electric::Mst { es, .. } = electric {
             let n = es.phi.len();

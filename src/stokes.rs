@@ -1116,6 +1116,27 @@ impl Stokes {
         })
     }
 
+    /// MINRES: the Chebyshev interval of the velocity polynomial in use (`None`: not yet
+    /// estimated for the current operator).
+    pub fn chebyshev_interval(&self) -> Option<(f64, f64)> {
+        self.block.as_ref().and_then(|b| b.interval)
+    }
+
+    /// MINRES: use `interval` (from [`Stokes::chebyshev_interval`], for an earlier rigid
+    /// operator) instead of estimating one for the current operator (`None`: estimate). Should
+    /// the preconditioner then prove not positive definite, the solve re-estimates it.
+    pub fn set_chebyshev_interval(&mut self, interval: Option<(f64, f64)>) {
+        if self.opts.method != StokesMethod::Minres {
+            return;
+        }
+        if self.block.is_none() {
+            self.block = Some(block::BlockWork::new(self.n2, self.n1));
+        }
+        let b = self.block.as_mut().expect("made above");
+        b.interval = interval;
+        b.kept_interval = interval.is_some();
+    }
+
     /// Symbolic analyses of the particle blocks made so far (each time a particle crosses
     /// into another cell of their lattice; see `stokes::local`).
     pub fn particle_block_analyses(&self) -> usize {

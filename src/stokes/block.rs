@@ -175,8 +175,10 @@ pub(super) struct BlockWork {
     pt1: Vec<f64>,
     pt2: Vec<f64>,
     pt3: Vec<f64>,
-    /// Chebyshev interval `[lo, hi]` of `D^{-1} A~`; `None` = to be estimated.
+    /// Chebyshev interval `[lo, hi]` of `D^{-1} A~`; `None` = to be estimated. `kept_interval`:
+    /// it was estimated for an earlier operator.
     pub(super) interval: Option<(f64, f64)>,
+    pub(super) kept_interval: bool,
     /// `D^{-1/2}` of the velocity block (n2), for the Lanczos estimate.
     sq: Vec<f64>,
     lr: Vec<f64>,
@@ -197,6 +199,7 @@ impl BlockWork {
             pt2: vec![0.0; n1],
             pt3: vec![0.0; n1],
             interval: None,
+            kept_interval: false,
             sq: vec![0.0; n2],
             lr: vec![0.0; 3 * n2],
             lz: vec![0.0; 3 * n2],
@@ -533,7 +536,28 @@ impl Stokes {
     }
 
     /// The MINRES path of [`Stokes::solve`]; `work.u`, `work.f` hold the initial guess and load.
+    /// With a Chebyshev interval kept from an earlier operator ([`Stokes::set_chebyshev_interval`])
+    /// a preconditioner found not positive definite (the interval too short for the new
+    /// operator) is re-estimated and the solve continued once.
     pub(super) fn solve_minres(
+        &mut self,
+        p: &mut [f64],
+        scale: f64,
+        t0: Instant,
+    ) -> Result<StokesInfo, StokesError> {
+        let kept = self.block.as_ref().is_some_and(|b| b.kept_interval);
+        match self.solve_minres_once(p, scale, t0) {
+            Err(e) if kept && e.phase == StokesPhase::PressurePreconditioner => {
+                let bw = self.block.as_mut().expect("made by the first try");
+                bw.interval = None;
+                bw.kept_interval = false;
+                self.solve_minres_once(p, scale, t0)
+            }
+            r => r,
+        }
+    }
+
+    fn solve_minres_once(
         &mut self,
         p: &mut [f64],
         scale: f64,
@@ -567,6 +591,7 @@ impl Stokes {
             );
             let top = 1.1 * hi;
             bw.interval = Some((top / opts.cheb_ratio, top));
+            bw.kept_interval = false;
         }
         let (lo, hi) = self.block.as_ref().unwrap().interval.unwrap();
         let mut iterations = 0usize;
