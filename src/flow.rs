@@ -383,7 +383,7 @@ impl FlowSolver {
             // The velocity polynomial's interval is re-estimated every INTERVAL_STEPS steps
             // (the rigid operator changes little from step to step), and at once should it be
             // too short (Stokes::set_chebyshev_interval).
-            if self.steps % INTERVAL_STEPS != 0 {
+            if !self.steps.is_multiple_of(INTERVAL_STEPS) {
                 self.stokes.set_chebyshev_interval(interval);
             }
             self.wrench.clear();
