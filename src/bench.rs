@@ -440,7 +440,9 @@ fn stream(threads: usize) -> Result<(f64, f64), AppError> {
 /// 3-vector velocity pass) against it, and each on one and on two threads, with the cold
 /// potential and Stokes solves: how far from the hardware limit and how well two threads pay.
 pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
-    use crate::stokes::{bench_one, bench_velocity_matrix, velocity_pass, StokesOptions};
+    use crate::stokes::{
+        bench_one, bench_velocity_matrix, velocity_pass, velocity_pass_planar, StokesOptions,
+    };
     let meshes = parse_cells(cells)?;
     let max_threads = rayon::current_num_threads().max(1);
     let counts: Vec<usize> = if max_threads > 1 {
@@ -476,13 +478,18 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                 let x3: Vec<f64> = (0..3 * nv).map(|i| (i % 89) as f64 * 0.01).collect();
                 let mut y3 = vec![0.0; 3 * nv];
                 let vel = best_of(20, || velocity_pass(&av, &x3, &mut y3));
+                let planar = best_of(20, || velocity_pass_planar(&av, &x3, &mut y3));
                 // Three potential samples (cold with set-up, then the warm re-solve): fastest.
                 let samples = (0..3).map(|_| measure(c)).collect::<Result<Vec<_>, _>>()?;
                 let fastest =
                     |g: fn(&Sample) -> f64| samples.iter().map(g).fold(f64::INFINITY, f64::min);
                 let (cold, warm) = (fastest(|s| s.cold_total), fastest(|s| s.warm_total));
-                let (setup, info) =
-                    bench_one(c, StokesOptions::default()).map_err(|e| e.to_string())?;
+                // The time loop's solver (StokesOptions::default() is Uzawa, the reference).
+                let opts = StokesOptions {
+                    method: crate::stokes::StokesMethod::Minres,
+                    ..StokesOptions::default()
+                };
+                let (setup, info) = bench_one(c, opts).map_err(|e| e.to_string())?;
                 Ok(serde_json::json!({
                     "threads": t,
                     "potential_matvec_s": pot_mv,
@@ -491,6 +498,11 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                     "velocity_pass_s": vel,
                     "velocity_pass_bytes": 12 * av.vals.len() + 48 * nv,
                     "velocity_pass_flops": 6 * av.vals.len(),
+                    // The same pass on the components as stored (the kernel before the
+                    // interleaved one): the same bytes and flops counted.
+                    "velocity_pass_planar_s": planar,
+                    "velocity_pass_planar_bytes": 12 * av.vals.len() + 48 * nv,
+                    "velocity_pass_planar_flops": 6 * av.vals.len(),
                     "potential_cold_total_s": cold,
                     "potential_warm_total_s": warm,
                     "stokes_cold_total_s": setup + info.seconds,
@@ -539,7 +551,14 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
         for r in m["runs"].as_array().unwrap() {
             for (name, key) in [
                 ("potential CSR product", "potential_matvec"),
-                ("velocity 3-vector pass", "velocity_pass"),
+                (
+                    "velocity 3-vector pass (interleaved, AVX2)",
+                    "velocity_pass",
+                ),
+                (
+                    "velocity 3-vector pass (as stored, before)",
+                    "velocity_pass_planar",
+                ),
             ] {
                 let t = f(&r[format!("{key}_s")]);
                 let b = f(&r[format!("{key}_bytes")]);

@@ -76,6 +76,7 @@ use std::time::Instant;
 
 mod block;
 mod local;
+mod pass;
 
 /// How [`Stokes::solve`] solves the saddle-point system.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -493,6 +494,26 @@ fn pin_vertex_0_values(row_ptr: &[usize], col_idx: &[u32], vals: &mut [f64]) {
 }
 
 /// The same scalar matrix applied to the three thirds of a vector, reading the matrix once.
+/// Runs `rows(first, y0, y1, y2)` over the three component slices of `y` (each `n` long) in
+/// row chunks: in parallel when `par`, else in one call.
+fn row_chunks3<F>(y: &mut [f64], n: usize, par: bool, rows: F)
+where
+    F: Fn(usize, &mut [f64], &mut [f64], &mut [f64]) + Sync,
+{
+    let (y0, rest) = y.split_at_mut(n);
+    let (y1, y2) = rest.split_at_mut(n);
+    if !par {
+        rows(0, y0, y1, y2);
+        return;
+    }
+    let chunk = n.div_ceil(8 * rayon::current_num_threads()).max(2048);
+    y0.par_chunks_mut(chunk)
+        .zip(y1.par_chunks_mut(chunk))
+        .zip(y2.par_chunks_mut(chunk))
+        .enumerate()
+        .for_each(|(ci, ((a0, a1), a2))| rows(ci * chunk, a0, a1, a2));
+}
+
 struct Block3<'a>(&'a Csr);
 
 impl LinOp for Block3<'_> {
@@ -500,13 +521,19 @@ impl LinOp for Block3<'_> {
         3 * self.0.nrows
     }
     fn apply(&self, x: &[f64], y: &mut [f64]) {
+        pass::velocity_pass(self.0, x, y);
+    }
+}
+
+impl Block3<'_> {
+    /// The pass on the components as stored (one after the other: three loads and three
+    /// multiply-adds per entry), as before `stokes::pass`; kept for `depsim bench --limits`.
+    fn apply_planar(&self, x: &[f64], y: &mut [f64]) {
         let a = self.0;
         let n = a.nrows;
         assert!(x.len() == 3 * n && y.len() == 3 * n);
         let (x0, rest) = x.split_at(n);
         let (x1, x2) = rest.split_at(n);
-        let (y0, rest) = y.split_at_mut(n);
-        let (y1, y2) = rest.split_at_mut(n);
         let rows = |first: usize, a0: &mut [f64], a1: &mut [f64], a2: &mut [f64]| {
             for k in 0..a0.len() {
                 let i = first + k;
@@ -523,16 +550,7 @@ impl LinOp for Block3<'_> {
                 a2[k] = s2;
             }
         };
-        if rayon::current_num_threads() == 1 || n < 20_000 {
-            rows(0, y0, y1, y2);
-            return;
-        }
-        let chunk = n.div_ceil(8 * rayon::current_num_threads()).max(2048);
-        y0.par_chunks_mut(chunk)
-            .zip(y1.par_chunks_mut(chunk))
-            .zip(y2.par_chunks_mut(chunk))
-            .enumerate()
-            .for_each(|(ci, ((a0, a1), a2))| rows(ci * chunk, a0, a1, a2));
+        row_chunks3(y, n, rayon::current_num_threads() > 1 && n >= 20_000, rows);
     }
 }
 
@@ -2026,9 +2044,16 @@ pub fn bench_velocity_matrix(cells: [usize; 3]) -> Result<Csr, StokesError> {
     Ok(s.velocity.a)
 }
 
-/// `y = A x` on the three components of `x` (each `a.nrows` long): the fused velocity pass.
+/// `y = A x` on the three components of `x` (each `a.nrows` long): the fused velocity pass
+/// (`stokes::pass`: on the components interleaved).
 pub fn velocity_pass(a: &Csr, x: &[f64], y: &mut [f64]) {
     Block3(a).apply(x, y);
+}
+
+/// The same pass on the components as stored (the kernel before `stokes::pass`), for
+/// `depsim bench --limits`.
+pub fn velocity_pass_planar(a: &Csr, x: &[f64], y: &mut [f64]) {
+    Block3(a).apply_planar(x, y);
 }
 
 pub fn bench_one(cells: [usize; 3], opts: StokesOptions) -> Result<(f64, StokesInfo), StokesError> {

@@ -80,8 +80,6 @@ fn b3_apply(b: &[Csr; 3], xu: &[f64], yp: &mut [f64]) {
 /// `y_c += B_c^T x_p` for the three transposes (one pattern; wall rows are zero).
 fn bt3_add(bt: &[Csr; 3], xp: &[f64], yu: &mut [f64]) {
     let n2 = bt[0].nrows;
-    let (y0, rest) = yu.split_at_mut(n2);
-    let (y1, y2) = rest.split_at_mut(n2);
     let rows = |first: usize, a0: &mut [f64], a1: &mut [f64], a2: &mut [f64]| {
         for k in 0..a0.len() {
             let i = first + k;
@@ -100,16 +98,7 @@ fn bt3_add(bt: &[Csr; 3], xp: &[f64], yu: &mut [f64]) {
             a2[k] += s2;
         }
     };
-    if n2 < PAR_MIN || !par_rows() {
-        rows(0, y0, y1, y2);
-        return;
-    }
-    let chunk = n2.div_ceil(8 * rayon::current_num_threads()).max(2048);
-    y0.par_chunks_mut(chunk)
-        .zip(y1.par_chunks_mut(chunk))
-        .zip(y2.par_chunks_mut(chunk))
-        .enumerate()
-        .for_each(|(ci, ((a0, a1), a2))| rows(ci * chunk, a0, a1, a2));
+    super::row_chunks3(yu, n2, n2 >= PAR_MIN && par_rows(), rows);
 }
 
 /// `A~ = alpha M + nu K` (walls eliminated) plus the rigid-body operator, on 3 n2 vectors.
@@ -412,18 +401,18 @@ impl Preconditioner for BlockPre<'_> {
         let (ru, zu) = (&r[..n], &mut z[..n]);
         match (self.local.take(), self.vel.rigid) {
             (Some(local), Some(rigid)) if !local.is_empty() => {
-                // Symmetric multiplicative Schwarz: particle blocks, polynomial, blocks reversed.
+                // Symmetric Schwarz step: particle blocks, polynomial, particle blocks.
                 let a = self.vel.a;
                 let (mut lr, mut lz) = (std::mem::take(self.lr), std::mem::take(self.lz));
                 zu.fill(0.0);
                 lr.copy_from_slice(ru);
-                local.sweep(a, rigid, false, zu, &mut lr);
+                local.correct(a, rigid, zu, &mut lr, true);
                 self.polynomial(&lr, &mut lz);
                 zu.par_iter_mut()
                     .zip(lz.par_iter())
                     .for_each(|(a, b)| *a += b);
                 local.residual_on_blocks(a, rigid, ru, zu, &mut lr);
-                local.sweep(a, rigid, true, zu, &mut lr);
+                local.correct(a, rigid, zu, &mut lr, false);
                 (*self.lr, *self.lz) = (lr, lz);
                 self.local = Some(local);
             }
@@ -723,6 +712,16 @@ mod tests {
     /// = 10) with one heavy particle of radius 0.2 mm (2.4 cells at n = 12) under the
     /// rigid-body penalty, and a load: a smooth body force plus an applied force and torque.
     fn particle_case(n: usize, particle_blocks: bool) -> (Stokes, [Vec<f64>; 3]) {
+        particle_case_at(n, [0.45, 0.5, 0.55], 1500.0, particle_blocks)
+    }
+
+    /// The same with the particle's centre at `at` (fractions of the box) and density `rho_p`.
+    fn particle_case_at(
+        n: usize,
+        at: [f64; 3],
+        rho_p: f64,
+        particle_blocks: bool,
+    ) -> (Stokes, [Vec<f64>; 3]) {
         let l = 1e-3;
         let (rho, eta) = (1000.0, 1e-3);
         let h = l / n as f64;
@@ -731,11 +730,7 @@ mod tests {
         let mut opts = FlowParams::new(rho, eta, dt).stokes;
         opts.particle_blocks = particle_blocks;
         let mut s = Stokes::new(&mesh, rho / dt, eta, opts).unwrap();
-        let bodies = [RigidBody::new(
-            [0.45 * l, 0.5 * l, 0.55 * l],
-            0.2 * l,
-            1500.0,
-        )];
+        let bodies = [RigidBody::new(at.map(|f| f * l), 0.2 * l, rho_p)];
         let mut dlm = Dlm::new(&mesh);
         let dp = DlmParams {
             rho_l: rho,
@@ -812,7 +807,7 @@ mod tests {
         let mut z = vec![0.0; 3 * n2];
         let a = &s.velocity.a;
         let rigid = s.velocity.rigid.as_ref().unwrap();
-        s.local.sweep(a, rigid, false, &mut z, &mut r);
+        s.local.correct(a, rigid, &mut z, &mut r, true);
         let ymax = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let err = z
             .iter()
@@ -894,5 +889,91 @@ mod tests {
             sols[0].1,
             sols[1].1
         );
+    }
+
+    /// `x` mirrored in `axis` (x_k -> L - x_k, u_k -> -u_k; the pressure part, if any, moved).
+    fn mirror(mesh: &Mesh, axis: usize, x: &[f64]) -> Vec<f64> {
+        let (n2, d, d1) = (mesh.n_p2(), mesh.p2_dims(), mesh.p1_dims());
+        let mut y = vec![0.0; x.len()];
+        for g in 0..n2 {
+            let mut c = mesh.p2_coords(g);
+            c[axis] = d[axis] - 1 - c[axis];
+            let m = mesh.p2_index(c);
+            for k in 0..3 {
+                let sign = if k == axis { -1.0 } else { 1.0 };
+                y[k * n2 + m] = sign * x[k * n2 + g];
+            }
+        }
+        for v in 0..x.len() - 3 * n2 {
+            let mut c = [v % d1[0], (v / d1[0]) % d1[1], v / (d1[0] * d1[1])];
+            c[axis] = d1[axis] - 1 - c[axis];
+            y[3 * n2 + mesh.p1_index(c)] = x[3 * n2 + v];
+        }
+        y
+    }
+
+    /// Largest difference of `mirror(f(x))` and `f(mirror(x))`, relative to max |f(x)|.
+    fn equivariance(
+        mesh: &Mesh,
+        axis: usize,
+        x: &[f64],
+        mut f: impl FnMut(&[f64]) -> Vec<f64>,
+    ) -> f64 {
+        let fx = f(x);
+        let fmx = f(&mirror(mesh, axis, x));
+        let scale = fx.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let mfx = mirror(mesh, axis, &fx);
+        mfx.iter()
+            .zip(&fmx)
+            .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()))
+            / scale
+    }
+
+    /// For a particle centred on the mesh's three mirror planes, the operator, the particle
+    /// blocks and the whole MINRES preconditioner map a mirror image to the mirror image, to
+    /// rounding.
+    #[test]
+    fn particle_blocks_are_mirror_equivariant() {
+        let (mut s, f) = particle_case_at(12, [0.5; 3], 1000.0, true);
+        let mesh = s.mesh.clone();
+        let (n2, n1) = (s.n2, s.n1);
+        let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+        let mut p = vec![0.0; n1];
+        s.solve(&f, &mut u, &mut p).unwrap();
+        let (lo, hi) = s.block.as_ref().unwrap().interval.unwrap();
+        let n = 3 * n2 + n1;
+        let fixed3: Vec<bool> = (0..n).map(|i| i < 3 * n2 && s.fixed[i % n2]).collect();
+        let x = pseudo(11, &fixed3, n);
+        for axis in 0..3 {
+            let a = &s.velocity.a;
+            let rigid = s.velocity.rigid.as_ref().unwrap();
+            let vel = VelOp {
+                a,
+                rigid: Some(rigid),
+            };
+            let xu = &x[..3 * n2];
+            let op = equivariance(&mesh, axis, xu, |x| {
+                let mut y = vec![0.0; 3 * n2];
+                vel.apply(x, &mut y);
+                y
+            });
+            let blocks = equivariance(&mesh, axis, xu, |x| {
+                let (mut z, mut r) = (vec![0.0; 3 * n2], x.to_vec());
+                s.local.correct(a, rigid, &mut z, &mut r, true);
+                z
+            });
+            let parts = s.minres_parts(lo, hi);
+            let mut pre = parts.pre;
+            let whole = equivariance(&mesh, axis, &x, |x| {
+                let mut z = vec![0.0; n];
+                pre.apply(x, &mut z);
+                z
+            });
+            println!(
+                "axis {axis}: operator {op:.2e}, blocks {blocks:.2e}, preconditioner {whole:.2e}"
+            );
+            // The pressure V-cycle has its own rounding asymmetry, about 1e-13.
+            assert!(op <= 1e-13 && blocks <= 1e-13 && whole <= 1e-11);
+        }
     }
 }

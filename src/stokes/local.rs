@@ -16,20 +16,33 @@
 //! plus the penalty's point part `kappa alpha D^T W D`) by sparse Cholesky, and the rank-6 rigid
 //! part (`U = D^T W C`, `Q = G^{-1} (M_exc / dt - kappa alpha G) G^{-1}`) by the Woodbury
 //! identity `A_p^{-1} = S^{-1} - Z (I + Q H)^{-1} Q U^T S^{-1}`, `Z = S^{-1} U`, `H = U^T Z`.
-//! The blocks are combined with the Chebyshev polynomial as a symmetric multiplicative Schwarz
-//! step: the blocks in order, each on the current residual, then the polynomial, then the
-//! blocks in reverse order. Each block step is an `A~`-orthogonal projection and the
-//! polynomial step a contraction in the `A~`-norm, so the whole is symmetric positive definite
-//! (as MINRES requires) whether or not blocks overlap.
+//! The blocks are combined with the Chebyshev polynomial as a symmetric Schwarz step: all
+//! blocks on the residual (additively, so that the result does not depend on the particles'
+//! order and mirror-image pairs stay mirror images), then the polynomial on the new residual,
+//! then the blocks again. `B_p A~` is an `A~`-orthogonal projection; blocks sharing no matrix
+//! row commute, and the sum over `c` colour classes of mutually uncoupled blocks has
+//! eigenvalues in `[0, c]`, so the correction is weighted `min(1, 2/c)`, which keeps
+//! `I - w sum_p B_p A~` a non-expansion; the polynomial step is a contraction in the `A~`-norm,
+//! so the whole is symmetric positive definite, as MINRES requires. Should a particle's
+//! collocation points interpolate from another particle's block (particles within about a
+//! cell of each other), that block is no longer the exact restriction and the step uses the
+//! polynomial alone.
 //!
-//! A block's node set depends only on where the particle is, rounded to a lattice of
-//! [`QUANTUM_CELLS`] cells (so a run resumed from a checkpoint builds the same blocks as the
-//! uninterrupted run, bit for bit): the nodes of every cell that meets the ball of radius
-//! `a + sqrt(3)/2 q` around the lattice point, which holds every tetrahedron a surface point
-//! can lie in. The
-//! symbolic analysis (the pattern of `S`, the fill-reducing ordering) is redone when the
-//! particle crosses into another lattice cell; each step refactorises the values only, which
-//! allocates nothing. A re-analysis allocates: they are counted ([`LocalBlocks::analyses`]).
+//! A block's node set is a function of where its particle is (so a run resumed from a
+//! checkpoint builds the same blocks as the uninterrupted run, bit for bit): the nodes of the
+//! cells the sphere meets. The symbolic analysis (the pattern of `S`, the fill-reducing
+//! ordering) is redone only when that set of cells changes; each step refactorises the values,
+//! which allocates nothing, and a re-analysis allocates nothing either once the buffers have
+//! held the largest block ([`LocalBlocks::analyses`] counts them).
+//!
+//! Known defect: a sphere centred on the mesh's mirror planes in shear drifts off them by
+//! 1.8e-7 a in 47 steps with the blocks (1.2e-13 a without). The operator, the blocks and the
+//! whole preconditioner are mirror-equivariant to rounding (unit test
+//! `particle_blocks_are_mirror_equivariant`), so the asymmetry grows in the iteration; the
+//! likely cause is that MINRES's residual polynomial, fitted to the symmetric part of the
+//! residual, is large at the eigenvalues of the antisymmetric modes (the particle's
+//! translations), which the blocks move; it is within the solver's tolerance (1e-6 per step)
+//! but far above the old solver's bit-level symmetry (docs/VALIDATION.md).
 
 use crate::linalg::csr::Csr;
 use crate::linalg::sparse_chol::{refill, SparseCholesky};
@@ -37,15 +50,36 @@ use crate::mesh::Mesh;
 use crate::particles::{invert6, RigidOperator};
 use rayon::prelude::*;
 
-/// Spacing of the lattice the particle centres are rounded to for the node sets, in
-/// (smallest) cells.
-pub const QUANTUM_CELLS: f64 = 0.5;
+/// The cells (indices, ascending) that meet the ball of radius `r` around `centre`.
+fn cells_meeting(mesh: &Mesh, centre: [f64; 3], r: f64, out: &mut Vec<u32>) {
+    out.clear();
+    let cells = mesh.cells();
+    let mut lo = [0usize; 3];
+    let mut hi = [0usize; 3];
+    for k in 0..3 {
+        let ax = &mesh.axes[k];
+        let at = |t: f64| ax.locate(t.clamp(0.0, ax.length())).map_or(0, |(i, _)| i);
+        lo[k] = at(centre[k] - r);
+        hi[k] = at(centre[k] + r).min(cells[k] - 1);
+    }
+    for cz in lo[2]..=hi[2] {
+        for cy in lo[1]..=hi[1] {
+            for cx in lo[0]..=hi[0] {
+                let c = [cx, cy, cz];
+                let (o, w) = (mesh.cell_origin(c), mesh.cell_widths(c));
+                let near: [f64; 3] = std::array::from_fn(|k| centre[k].clamp(o[k], o[k] + w[k]));
+                if dist(near, centre) <= r {
+                    out.push(mesh.cell_index(c) as u32);
+                }
+            }
+        }
+    }
+}
 
 #[derive(Default)]
 struct LocalBlock {
-    /// The lattice point and radius the node set was made for.
-    centre: [f64; 3],
-    radius: f64,
+    /// The cells (indices) the node set was made for.
+    cells: Vec<u32>,
     /// Free P2 nodes of the block (sorted) and the rows coupled to them by the matrix.
     nodes: Vec<u32>,
     rows: Vec<u32>,
@@ -71,6 +105,13 @@ pub(super) struct LocalBlocks {
     blocks: Vec<LocalBlock>,
     /// Global P2 node -> index in the block being worked on (`u32::MAX` elsewhere).
     map: Vec<u32>,
+    /// The cells a particle meets (work of `update`), the blocks' colours (blocks of one
+    /// colour share no matrix row) and the weight of the additive correction.
+    cells_now: Vec<u32>,
+    colour: Vec<usize>,
+    pub weight: f64,
+    /// Every block is the exact restriction of the operator (see `is_empty`).
+    exact: bool,
     /// A block's correction as a full vector (zero outside the block being applied).
     delta: Vec<f64>,
     /// Symbolic analyses made (node sets made), since the solver was built.
@@ -83,8 +124,12 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 impl LocalBlocks {
+    /// No blocks to apply: no particles, or two particles so close that one's collocation
+    /// points interpolate from nodes of the other's block (then a block is not the exact
+    /// restriction of the operator, which the Schwarz step needs; the polynomial alone is
+    /// used for that step).
     pub fn is_empty(&self) -> bool {
-        self.blocks.is_empty()
+        self.blocks.is_empty() || !self.exact
     }
 
     /// The nodes of block `p` (tests).
@@ -115,27 +160,17 @@ impl LocalBlocks {
             self.delta.resize(3 * n2, 0.0);
         }
         self.blocks.truncate(spheres.len());
-        let widths = |f: fn(f64, f64) -> f64, init: f64| {
-            mesh.axes
-                .iter()
-                .flat_map(|ax| (0..ax.cells()).map(|i| ax.width(i)))
-                .fold(init, f)
-        };
-        let q = QUANTUM_CELLS * widths(f64::min, f64::INFINITY);
         for (p, &(centre, radius)) in spheres.iter().enumerate() {
-            let lattice = centre.map(|x| ((x / q).floor() + 0.5) * q);
-            let keep = self
-                .blocks
-                .get(p)
-                .is_some_and(|b| b.radius == radius && b.centre == lattice);
-            if !keep {
+            // The cells the particle meets: its surface points (at distance `radius` from
+            // the centre, up to rounding) lie in them.
+            cells_meeting(mesh, centre, radius * (1.0 + 1e-9), &mut self.cells_now);
+            let extra = self.cells_now.len() / 2;
+            self.cells_now.reserve(extra);
+            if self.blocks.get(p).is_none_or(|b| b.cells != self.cells_now) {
                 if p == self.blocks.len() {
                     self.blocks.push(LocalBlock::default());
                 }
-                // The surface points (at distance `radius` from the centre, itself within
-                // sqrt(3) q / 2 of the lattice point) lie in cells meeting this ball.
-                let reach = radius + 0.5 * 3f64.sqrt() * q * (1.0 + 1e-9);
-                self.analyse(p, mesh, a, fixed, lattice, radius, reach)
+                self.analyse(p, mesh, a, fixed)
                     .map_err(|e| format!("particle {p}: {e}"))?;
                 self.analyses += 1;
             }
@@ -145,53 +180,85 @@ impl LocalBlocks {
                 ));
             }
         }
+        // Weight of the additive block correction: blocks that share no matrix row commute,
+        // and each colour class of uncoupled blocks sums to one projection, so with c colours
+        // the sum has eigenvalues in [0, c] (times A~); a weight min(1, 2/c) keeps
+        // `I - w sum B_p A~` a non-expansion, which the Schwarz step needs to stay SPD.
+        let nb = self.blocks.len();
+        self.colour.clear();
+        self.colour.resize(nb, 0);
+        let mut colours = 0;
+        for p in 0..nb {
+            for &i in &self.blocks[p].rows {
+                self.map[i as usize] = p as u32;
+            }
+            let mut used = 0u64;
+            for q in 0..p {
+                if self.blocks[q]
+                    .nodes
+                    .iter()
+                    .any(|&g| self.map[g as usize] == p as u32)
+                {
+                    used |= 1 << self.colour[q].min(63);
+                }
+            }
+            for &i in &self.blocks[p].rows {
+                self.map[i as usize] = u32::MAX;
+            }
+            self.colour[p] = (0..64).find(|c| used & (1 << c) == 0).unwrap_or(63);
+            colours = colours.max(self.colour[p] + 1);
+        }
+        self.weight = if colours <= 2 {
+            1.0
+        } else {
+            2.0 / colours as f64
+        };
+        // A block holds only its own particle's rigid part: no other particle's point may
+        // interpolate from its nodes.
+        let v = rigid.view();
+        self.exact = true;
+        for p in 0..nb {
+            for &g in &self.blocks[p].nodes {
+                self.map[g as usize] = p as u32;
+            }
+            let foreign = (0..v.owner.len()).any(|k| {
+                v.owner[k] != p
+                    && v.nodes[v.ptr[k]..v.ptr[k + 1]]
+                        .iter()
+                        .any(|&g| self.map[g as usize] == p as u32)
+            });
+            for &g in &self.blocks[p].nodes {
+                self.map[g as usize] = u32::MAX;
+            }
+            if foreign {
+                self.exact = false;
+            }
+        }
         Ok(())
     }
 
-    /// A new node set for block `p` (the free nodes of the cells meeting the ball of radius
-    /// `reach` around `centre`) and its symbolic analysis, in the block's buffers.
-    #[allow(clippy::too_many_arguments)]
-    fn analyse(
-        &mut self,
-        p: usize,
-        mesh: &Mesh,
-        a: &Csr,
-        fixed: &[bool],
-        centre: [f64; 3],
-        radius: f64,
-        reach: f64,
-    ) -> Result<(), String> {
+    /// A new node set for block `p` (the free nodes of the cells in `cells_now`) and its
+    /// symbolic analysis, in the block's buffers.
+    fn analyse(&mut self, p: usize, mesh: &Mesh, a: &Csr, fixed: &[bool]) -> Result<(), String> {
         let b = &mut self.blocks[p];
         let map = &mut self.map;
-        b.centre = centre;
-        b.radius = radius;
-        // Every P2 node of every cell that meets the ball of radius `reach` (index order, so
-        // the nodes come sorted); `map` marks them meanwhile.
-        let cells = mesh.cells();
-        let mut lo = [0usize; 3];
-        let mut hi = [0usize; 3];
-        for k in 0..3 {
-            let ax = &mesh.axes[k];
-            let at = |t: f64| ax.locate(t.clamp(0.0, ax.length())).map_or(0, |(i, _)| i);
-            lo[k] = at(centre[k] - reach);
-            hi[k] = at(centre[k] + reach).min(cells[k] - 1);
-        }
-        for cz in lo[2]..=hi[2] {
-            for cy in lo[1]..=hi[1] {
-                for cx in lo[0]..=hi[0] {
-                    let c = [cx, cy, cz];
-                    let (o, w) = (mesh.cell_origin(c), mesh.cell_widths(c));
-                    let near: [f64; 3] =
-                        std::array::from_fn(|k| centre[k].clamp(o[k], o[k] + w[k]));
-                    if dist(near, centre) > reach {
-                        continue;
-                    }
-                    for iz in 2 * cz..=2 * cz + 2 {
-                        for iy in 2 * cy..=2 * cy + 2 {
-                            for ix in 2 * cx..=2 * cx + 2 {
-                                map[mesh.p2_index([ix, iy, iz])] = 0;
-                            }
-                        }
+        b.cells.clear();
+        b.cells.extend_from_slice(&self.cells_now);
+        let extra = b.cells.len() / 2;
+        b.cells.reserve(extra);
+        // Every P2 node of the block's cells (index order over their bounding box, so the
+        // nodes come sorted); `map` marks them meanwhile.
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0usize; 3]);
+        for &k in &b.cells {
+            let c = mesh.cell_coords(k as usize);
+            for d in 0..3 {
+                lo[d] = lo[d].min(c[d]);
+                hi[d] = hi[d].max(c[d]);
+            }
+            for iz in 2 * c[2]..=2 * c[2] + 2 {
+                for iy in 2 * c[1]..=2 * c[1] + 2 {
+                    for ix in 2 * c[0]..=2 * c[0] + 2 {
+                        map[mesh.p2_index([ix, iy, iz])] = 0;
                     }
                 }
             }
@@ -369,25 +436,21 @@ impl LocalBlocks {
         Ok(true)
     }
 
-    /// One sweep over the blocks (in order, or reversed): for each, `z += A_p^{-1} R_p r` with
-    /// `r` the current residual, which is then updated on the rows coupled to the block
-    /// (`r -= A~ (that correction)`, `A~` = the velocity matrix `a` plus `rigid`).
-    pub fn sweep(
+    /// The additive block correction: `z += w sum_p R_p^T A_p^{-1} R_p r` (all blocks on the
+    /// same `r`, so the result does not depend on the particles' order); with `update`, `r`
+    /// then becomes the residual of the new `z`, `r -= A~ (the correction)`, on the rows
+    /// coupled to the blocks (`A~` = the velocity matrix `a` plus `rigid`).
+    pub fn correct(
         &mut self,
         a: &Csr,
         rigid: &RigidOperator,
-        reverse: bool,
         z: &mut [f64],
         r: &mut [f64],
+        update: bool,
     ) {
         let n2 = self.map.len();
-        for k in 0..self.blocks.len() {
-            let p = if reverse {
-                self.blocks.len() - 1 - k
-            } else {
-                k
-            };
-            let b = &mut self.blocks[p];
+        let w = self.weight;
+        for b in &mut self.blocks {
             let n = b.nodes.len();
             for c in 0..3 {
                 for (x, &g) in b.rb[c * n..(c + 1) * n].iter_mut().zip(&b.nodes) {
@@ -407,28 +470,52 @@ impl LocalBlocks {
             for m in 0..6 {
                 let s: f64 = (0..6).map(|j| b.core[m][j] * h[j]).sum();
                 let zm = &b.z[m * 3 * n..(m + 1) * 3 * n];
-                b.yb.iter_mut().zip(zm).for_each(|(y, w)| *y -= w * s);
+                b.yb.iter_mut().zip(zm).for_each(|(y, v)| *y -= v * s);
             }
-            let delta = &mut self.delta;
+            b.yb.iter_mut().for_each(|y| *y *= w);
+        }
+        let delta = &mut self.delta;
+        for b in &self.blocks {
+            let n = b.nodes.len();
             for c in 0..3 {
                 for (&y, &g) in b.yb[c * n..(c + 1) * n].iter().zip(&b.nodes) {
                     z[c * n2 + g as usize] += y;
-                    delta[c * n2 + g as usize] = y;
+                    if update {
+                        delta[c * n2 + g as usize] += y;
+                    }
                 }
             }
+        }
+        if !update {
+            return;
+        }
+        // r -= a delta on the blocks' rows (each row once: `map` marks those done).
+        for b in &self.blocks {
             let rows = &b.rows;
+            let map = &self.map;
             r.par_chunks_mut(n2)
                 .zip(delta.par_chunks(n2))
                 .for_each(|(rc, d)| {
                     for &i in rows {
                         let i = i as usize;
+                        if map[i] != u32::MAX {
+                            continue;
+                        }
                         let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
                         let (cols, vals) = (&a.col_idx[s..e], &a.vals[s..e]);
                         let ad: f64 = cols.iter().zip(vals).map(|(&j, v)| v * d[j as usize]).sum();
                         rc[i] -= ad;
                     }
                 });
-            rigid.apply_scaled_add(-1.0, delta, r);
+            for &i in rows {
+                self.map[i as usize] = 0;
+            }
+        }
+        rigid.apply_scaled_add(-1.0, delta, r);
+        for b in &self.blocks {
+            for &i in &b.rows {
+                self.map[i as usize] = u32::MAX;
+            }
             for c in 0..3 {
                 for &g in &b.nodes {
                     delta[c * n2 + g as usize] = 0.0;
