@@ -35,14 +35,13 @@
 //! which allocates nothing, and a re-analysis allocates nothing either once the buffers have
 //! held the largest block ([`LocalBlocks::analyses`] counts them).
 //!
-//! Known defect: a sphere centred on the mesh's mirror planes in shear drifts off them by
+//! Known effect: a sphere centred on the mesh's mirror planes in shear drifts off them by
 //! 1.8e-7 a in 47 steps with the blocks (1.2e-13 a without). The operator, the blocks and the
 //! whole preconditioner are mirror-equivariant to rounding (unit test
-//! `particle_blocks_are_mirror_equivariant`), so the asymmetry grows in the iteration; the
-//! likely cause is that MINRES's residual polynomial, fitted to the symmetric part of the
-//! residual, is large at the eigenvalues of the antisymmetric modes (the particle's
-//! translations), which the blocks move; it is within the solver's tolerance (1e-6 per step)
-//! but far above the old solver's bit-level symmetry (docs/VALIDATION.md).
+//! `particle_blocks_are_mirror_equivariant`); the drift scales with the Stokes tolerance
+//! (1.3e-8 a at rtol 1e-7, 3.1e-9 a at 1e-8): the antisymmetric part of the solution is
+//! converged to the tolerance, not kept at rounding as the polynomial alone happened to
+//! (docs/VALIDATION.md).
 
 use crate::linalg::csr::Csr;
 use crate::linalg::sparse_chol::{refill, SparseCholesky};
