@@ -249,6 +249,10 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
         &mut ph.advection,
         &mut ph.dlm,
         &mut ph.output,
+        &mut ph.stokes_prepare,
+        &mut ph.stokes_velocity,
+        &mut ph.stokes_blocks,
+        &mut ph.stokes_pressure,
     ] {
         *v /= n;
     }
@@ -280,10 +284,10 @@ pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<
     let solvers: Vec<&str> = solvers.split(',').map(str::trim).collect();
     if let Some(bad) = solvers
         .iter()
-        .find(|s| !matches!(**s, "minres" | "uzawa" | "minres-plain"))
+        .find(|s| !matches!(**s, "minres" | "uzawa" | "minres-plain" | "minres-f64"))
     {
         return Err(AppError::input(format!(
-            "--stokes {bad}: allowed \"minres\", \"uzawa\", \"minres-plain\", comma-separated"
+            "--stokes {bad}: allowed \"minres\", \"uzawa\", \"minres-plain\", \"minres-f64\", comma-separated"
         )));
     }
     let mut all = vec![];
@@ -304,13 +308,15 @@ pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<
         "coupled step, DEP cage with two particles (a = 0.05 mm), MST force, dt = 1e-4 s, mean of {steps} steps from rest, {} threads; seconds per step",
         rayon::current_num_threads()
     );
-    println!("| cells | P2 nodes | Stokes solver | step | potential | MST | Stokes | advection | DLM | output | potential its | Stokes its (outer/inner) | set-up | peak RSS (MB) |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| cells | P2 nodes | Stokes solver | step | potential | MST | Stokes | (prepare / velocity pre. / of it blocks / pressure pre.) | advection | DLM | output | potential its | Stokes its (outer/inner) | set-up | peak RSS (MB) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for s in &all {
+        let ph = &s.phases;
         println!(
-            "| {}x{}x{} | {} | {} | {:.3} | {:.3} | {:.4} | {:.3} | {:.3} | {:.4} | {:.3} | {:.1} | {:.1} / {:.1} | {:.2} | {:.0} |",
-            s.cells[0], s.cells[1], s.cells[2], s.p2_nodes, s.stokes_solver, s.per_step, s.phases.potential, s.phases.forces,
-            s.phases.stokes, s.phases.advection, s.phases.dlm, s.phases.output, s.potential_iterations, s.stokes_outer, s.stokes_inner, s.setup, s.peak_rss_mb
+            "| {}x{}x{} | {} | {} | {:.3} | {:.3} | {:.4} | {:.3} | {:.3} / {:.3} / {:.3} / {:.3} | {:.3} | {:.4} | {:.3} | {:.1} | {:.1} / {:.1} | {:.2} | {:.0} |",
+            s.cells[0], s.cells[1], s.cells[2], s.p2_nodes, s.stokes_solver, s.per_step, ph.potential, ph.forces,
+            ph.stokes, ph.stokes_prepare, ph.stokes_velocity, ph.stokes_blocks, ph.stokes_pressure, ph.advection, ph.dlm, ph.output,
+            s.potential_iterations, s.stokes_outer, s.stokes_inner, s.setup, s.peak_rss_mb
         );
     }
     // Growth of each phase with the number of nodes between consecutive meshes (same solver).
@@ -479,6 +485,12 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                 let mut y3 = vec![0.0; 3 * nv];
                 let vel = best_of(20, || velocity_pass(&av, &x3, &mut y3));
                 let planar = best_of(20, || velocity_pass_planar(&av, &x3, &mut y3));
+                // The MINRES preconditioner's polynomial (degree 4: three passes), f64 with
+                // separate passes against single precision fused.
+                let mut pb = crate::stokes::PolynomialBench::new(av.clone(), 4)
+                    .ok_or("the velocity matrix has no compact copy")?;
+                let poly64 = best_of(20, || pb.apply_f64(&x3, &mut y3));
+                let poly32 = best_of(20, || pb.apply_compact(&x3, &mut y3));
                 // Three potential samples (cold with set-up, then the warm re-solve): fastest.
                 let samples = (0..3).map(|_| measure(c)).collect::<Result<Vec<_>, _>>()?;
                 let fastest =
@@ -503,6 +515,15 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                     "velocity_pass_planar_s": planar,
                     "velocity_pass_planar_bytes": 12 * av.vals.len() + 48 * nv,
                     "velocity_pass_planar_flops": 6 * av.vals.len(),
+                    // Three passes; each also reads and writes the Chebyshev vectors (f64: the
+                    // interleaved copy 56, the product 24, the update 56 bytes per row; fused:
+                    // iterate 32 + 32, d 48, r 24, D^{-1} 8).
+                    "polynomial_f64_s": poly64,
+                    "polynomial_f64_bytes": 3 * (12 * av.vals.len() + 136 * nv),
+                    "polynomial_f64_flops": 3 * (6 * av.vals.len() + 15 * nv),
+                    "polynomial_compact_s": poly32,
+                    "polynomial_compact_bytes": 3 * (pb.compact_bytes() + 144 * nv),
+                    "polynomial_compact_flops": 3 * (6 * av.vals.len() + 15 * nv),
                     "potential_cold_total_s": cold,
                     "potential_warm_total_s": warm,
                     "stokes_cold_total_s": setup + info.seconds,
@@ -558,6 +579,14 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                 (
                     "velocity 3-vector pass (as stored, before)",
                     "velocity_pass_planar",
+                ),
+                (
+                    "Chebyshev polynomial, degree 4, f64 (before)",
+                    "polynomial_f64",
+                ),
+                (
+                    "Chebyshev polynomial, degree 4, f32 fused",
+                    "polynomial_compact",
                 ),
             ] {
                 let t = f(&r[format!("{key}_s")]);

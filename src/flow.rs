@@ -120,6 +120,9 @@ impl std::error::Error for FlowError {}
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct PhaseTimes {
     pub stokes: f64,
+    /// Of `stokes`: before the solve (collocation points, rigid operator, particle blocks'
+    /// factorisations, start).
+    pub stokes_prepare: f64,
     pub advection: f64,
     pub dlm: f64,
 }
@@ -419,6 +422,7 @@ impl FlowSolver {
             self.p_start.copy_from_slice(&self.p);
             self.p.iter_mut().zip(&self.dp).for_each(|(p, d)| *p += d);
         }
+        seconds.stokes_prepare = t0.elapsed().as_secs_f64();
         let stokes = self
             .stokes
             .solve(&self.rhs, &mut self.u, &mut self.p)

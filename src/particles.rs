@@ -926,10 +926,21 @@ impl RigidOperator {
 
     /// y += s A_pen x (see [`RigidOperator::apply_add`]; `s = 1` gives its bits exactly).
     pub fn apply_scaled_add(&self, scale: f64, x: &[f64], y: &mut [f64]) {
+        let n = self.n2;
+        self.apply_with(|c, g| x[c * n + g], |c, g, val| y[c * n + g] += scale * val);
+    }
+
+    /// `A_pen x` (see [`RigidOperator::apply_add`]) with the input read as `get(component,
+    /// node)` and each node's contribution handed to `add(component, node, value)` (a node
+    /// may receive several), for vectors stored otherwise than as three thirds.
+    pub(crate) fn apply_with(
+        &self,
+        get: impl Fn(usize, usize) -> f64,
+        add: impl FnMut(usize, usize, f64),
+    ) {
         let mut guard = self.scratch.lock().expect("rigid operator scratch");
         let RigidScratch { v, t } = &mut *guard;
-        let n = self.n2;
-        self.point_values(|c, g| x[c * n + g], v);
+        self.point_values(get, v);
         self.fit_points(v, t);
         for k in 0..self.owner.len() {
             let s = self.kappa_alpha * self.weight[k];
@@ -947,7 +958,14 @@ impl RigidOperator {
                 tp[a] = -self.kappa_alpha * tp[a] + gm[a];
             }
         }
-        self.spread(t, Some(v), |c, g, val| y[c * n + g] += scale * val);
+        self.spread(t, Some(v), add);
+    }
+
+    /// `f(node)` for every node the operator touches (with repetitions: a node interpolates
+    /// several points).
+    pub(crate) fn for_each_node(&self, mut f: impl FnMut(usize)) {
+        let end = self.ptr.get(self.owner.len()).copied().unwrap_or(0);
+        self.nodes[..end].iter().for_each(|&g| f(g as usize));
     }
 
     /// The right-hand side of step (1): excess inertia `M_exc Y^n / dt` and the applied force

@@ -110,6 +110,18 @@ pub struct RunTimes {
     pub advection: f64,
     pub dlm: f64,
     pub output: f64,
+    /// Of `stokes`: before the solve (collocation, rigid operator, particle blocks), the
+    /// velocity preconditioner (MINRES: particle blocks and polynomial; Uzawa:
+    /// the inner velocity solves), of that the particle blocks, and the pressure
+    /// preconditioner (absent from checkpoints written before they were timed: 0).
+    #[serde(default)]
+    pub stokes_prepare: f64,
+    #[serde(default)]
+    pub stokes_velocity: f64,
+    #[serde(default)]
+    pub stokes_blocks: f64,
+    #[serde(default)]
+    pub stokes_pressure: f64,
 }
 
 /// Solver iteration totals of a run.
@@ -824,6 +836,10 @@ fn advance(
     let report = flow.step(bodies, &applied).map_err(StepError::flow)?;
     let t = &mut progress.times;
     t.stokes += report.seconds.stokes;
+    t.stokes_prepare += report.seconds.stokes_prepare;
+    t.stokes_velocity += report.stokes.inner_seconds;
+    t.stokes_blocks += report.stokes.block_seconds;
+    t.stokes_pressure += report.stokes.pressure_seconds;
     t.advection += report.seconds.advection;
     t.dlm += report.seconds.dlm;
     let it = &mut progress.iterations;
@@ -967,7 +983,9 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         crate::scenario::StokesChoice::MinresPlain => {
             params.stokes.particle_blocks = false;
             params.extrapolate = false;
+            params.stokes.compact_polynomial = false;
         }
+        crate::scenario::StokesChoice::MinresF64 => params.stokes.compact_polynomial = false,
     }
     params.stokes.rtol = sc.solver.stokes_rtol;
     let mut flow =

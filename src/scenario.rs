@@ -234,6 +234,10 @@ pub enum StokesChoice {
     /// comparisons; docs/BENCHMARKS.md).
     #[serde(rename = "minres-plain")]
     MinresPlain,
+    /// MINRES with the Chebyshev polynomial on the f64 velocity matrix, separate passes (as
+    /// before the single-precision fused polynomial; for comparisons).
+    #[serde(rename = "minres-f64")]
+    MinresF64,
 }
 
 /// Solver choices.
@@ -816,7 +820,8 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
             StokesChoice::Minres,
             StokesChoice::Uzawa,
             StokesChoice::MinresPlain,
-        ][pick("stokes", &["minres", "uzawa", "minres-plain"])?.unwrap_or(0)],
+            StokesChoice::MinresF64,
+        ][pick("stokes", &["minres", "uzawa", "minres-plain", "minres-f64"])?.unwrap_or(0)],
         stokes_rtol: match &solver_table {
             Some(t) => t
                 .number("stokes_rtol", Bound::Positive, "")?

@@ -75,6 +75,7 @@ use std::fmt;
 use std::time::Instant;
 
 mod block;
+pub use block::PolynomialBench;
 mod local;
 mod pass;
 
@@ -133,6 +134,10 @@ pub struct StokesOptions {
     /// MINRES only: exact solves on the nodes around each particle combined with the
     /// Chebyshev polynomial (`stokes::local`; set with [`Stokes::set_particle_regions`]).
     pub particle_blocks: bool,
+    /// MINRES only: the Chebyshev polynomial on a single-precision copy of the velocity
+    /// matrix, each step one fused sweep (`stokes::pass::chebyshev_compact`), instead of the
+    /// f64 matrix with separate passes.
+    pub compact_polynomial: bool,
 }
 
 impl Default for StokesOptions {
@@ -150,6 +155,7 @@ impl Default for StokesOptions {
             eig_iters: 12,
             exact_pressure: false,
             particle_blocks: true,
+            compact_polynomial: true,
         }
     }
 }
@@ -176,9 +182,12 @@ pub struct StokesInfo {
     /// Times the outer CG restarted from the true residual: the recursively updated velocity
     /// had drifted from `A^{-1}(F - B^T p)` (inexact inner solves).
     pub restarts: usize,
-    /// Of `seconds`: in the velocity solves, and in the pressure preconditioner.
+    /// Of `seconds`: in the velocity solves (MINRES: the velocity preconditioner), and in the
+    /// pressure preconditioner.
     pub inner_seconds: f64,
     pub pressure_seconds: f64,
+    /// MINRES only, of `inner_seconds`: in the particle blocks (`stokes::local`).
+    pub block_seconds: f64,
 }
 
 impl StokesInfo {
@@ -196,6 +205,7 @@ impl StokesInfo {
             restarts: 0,
             inner_seconds,
             pressure_seconds: 0.0,
+            block_seconds: 0.0,
         }
     }
 }
@@ -607,6 +617,8 @@ impl Preconditioner for BlockMg<'_> {
 /// The inner solver `A_sys x = b` for the three velocity components at once (x, b: 3 n2).
 struct VelocitySolver {
     a: Csr,
+    /// The single-precision copy of `a` for the MINRES polynomial (`compact_polynomial`).
+    compact: Option<pass::Compact>,
     inv_diag: Vec<f64>,
     /// The diagonal of `a` without the rigid-particle operator.
     base_diag: Vec<f64>,
@@ -959,6 +971,11 @@ impl Stokes {
             mass,
             a_raw,
             velocity: VelocitySolver {
+                compact: if opts.method == StokesMethod::Minres && opts.compact_polynomial {
+                    pass::Compact::new(&a_sys)
+                } else {
+                    None
+                },
                 a: a_sys,
                 inv_diag,
                 base_diag: diag.clone(),
@@ -1423,6 +1440,7 @@ impl Stokes {
             restarts,
             inner_seconds: self.velocity.seconds,
             pressure_seconds: self.pressure_seconds,
+            block_seconds: 0.0,
         })
     }
 

@@ -13,7 +13,10 @@
 //!   steps whenever the rigid operator changes. A fixed polynomial is a linear, symmetric,
 //!   positive definite operator, as MINRES requires (inner CG solves are not). In the
 //!   mass-dominated regime of the time loop (`alpha h^2 / nu ~ 10`) D^{-1} A~ is well
-//!   conditioned and a low degree approximates A~^{-1} well.
+//!   conditioned and a low degree approximates A~^{-1} well. By default
+//!   (`StokesOptions::compact_polynomial`) the polynomial runs on a single-precision copy of
+//!   A~'s matrix part, each step one fused sweep (`stokes::pass::chebyshev_compact`): still
+//!   a fixed symmetric positive definite operator, within 1e-7 of the f64 one.
 //! - `P_p^{-1} = nu M_p^{-1} + alpha L_p^{-1}`: the Cahouet-Chabard approximation of the inverse
 //!   Schur complement, with `M_p` lumped (its row sums) and `L_p^{-1}` one multigrid V-cycle
 //!   on the P1 Neumann Laplacian pinned at vertex 0 (P1 -> coarser P1, Chebyshev-Jacobi
@@ -172,6 +175,8 @@ pub(super) struct BlockWork {
     sq: Vec<f64>,
     lr: Vec<f64>,
     lz: Vec<f64>,
+    /// Work of the fused single-precision polynomial.
+    cheb: super::pass::ChebWork,
 }
 
 impl BlockWork {
@@ -192,6 +197,7 @@ impl BlockWork {
             sq: vec![0.0; n2],
             lr: vec![0.0; 3 * n2],
             lz: vec![0.0; 3 * n2],
+            cheb: Default::default(),
         }
     }
 }
@@ -317,6 +323,102 @@ fn chebyshev(
     }
 }
 
+/// The Chebyshev polynomial of the MINRES preconditioner alone, on a matrix without particles
+/// (degree, interval `[lambda_max / 20, 1.1 lambda_max]` as in the time loop), in f64 with
+/// separate passes and single-precision fused ([`super::pass::chebyshev_compact`]): the
+/// kernel pair of `depsim bench --limits`.
+pub struct PolynomialBench {
+    a: Csr,
+    compact: super::pass::Compact,
+    inv: Vec<f64>,
+    degree: usize,
+    theta: f64,
+    delta: f64,
+    cd: Vec<f64>,
+    cr: Vec<f64>,
+    cheb: super::pass::ChebWork,
+}
+
+impl PolynomialBench {
+    pub fn new(a: Csr, degree: usize) -> Option<Self> {
+        let n = a.nrows;
+        let compact = super::pass::Compact::new(&a)?;
+        let inv: Vec<f64> = (0..n)
+            .map(|i| {
+                let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+                let k = a.col_idx[s..e].iter().position(|&c| c as usize == i)?;
+                Some(1.0 / a.vals[s + k])
+            })
+            .collect::<Option<_>>()?;
+        let (mut v, mut w, mut t, mut o) = (
+            vec![0.0; 3 * n],
+            vec![0.0; 3 * n],
+            vec![0.0; 3 * n],
+            vec![0.0; 3 * n],
+        );
+        let mut sq = vec![0.0; n];
+        let op = VelOp { a: &a, rigid: None };
+        let top = 1.1 * lanczos_max(&op, &inv, 12, &mut sq, &mut v, &mut w, &mut t, &mut o);
+        let lo = top / 20.0;
+        Some(PolynomialBench {
+            compact,
+            inv,
+            degree,
+            theta: 0.5 * (top + lo),
+            delta: 0.5 * (top - lo),
+            cd: vec![0.0; 3 * n],
+            cr: vec![0.0; 3 * n],
+            cheb: Default::default(),
+            a,
+        })
+    }
+
+    /// Entries of the matrix.
+    pub fn nnz(&self) -> usize {
+        self.a.vals.len()
+    }
+
+    /// Bytes the single-precision matrix streams per product.
+    pub fn compact_bytes(&self) -> usize {
+        self.compact.bytes()
+    }
+
+    /// `z = p(D^{-1} A) D^{-1} r` in f64, separate passes (3 n vectors).
+    pub fn apply_f64(&mut self, r: &[f64], z: &mut [f64]) {
+        let op = VelOp {
+            a: &self.a,
+            rigid: None,
+        };
+        chebyshev(
+            &op,
+            &self.inv,
+            self.degree,
+            self.theta,
+            self.delta,
+            &mut self.cd,
+            &mut self.cr,
+            r,
+            z,
+        );
+    }
+
+    /// The same on the single-precision matrix, fused.
+    pub fn apply_compact(&mut self, r: &[f64], z: &mut [f64]) {
+        super::pass::chebyshev_compact(
+            &self.compact,
+            None,
+            &self.inv,
+            self.degree,
+            self.theta,
+            self.delta,
+            &mut self.cd,
+            &mut self.cheb,
+            r,
+            z,
+        );
+    }
+}
+
 /// `diag(P_u^{-1}, P_p^{-1})`; see the module documentation.
 struct BlockPre<'a> {
     vel: VelOp<'a>,
@@ -337,11 +439,15 @@ struct BlockPre<'a> {
     pt3: &'a mut Vec<f64>,
     vel_seconds: f64,
     pressure_seconds: f64,
+    block_seconds: f64,
     /// Operator passes spent in the velocity polynomial.
     passes: usize,
     local: Option<&'a mut super::local::LocalBlocks>,
     lr: &'a mut Vec<f64>,
     lz: &'a mut Vec<f64>,
+    /// The single-precision matrix of the polynomial and its work (`None`: the f64 passes).
+    compact: Option<&'a super::pass::Compact>,
+    cheb: &'a mut super::pass::ChebWork,
 }
 
 impl BlockPre<'_> {
@@ -349,6 +455,22 @@ impl BlockPre<'_> {
     fn polynomial(&mut self, r: &[f64], z: &mut [f64]) {
         let (theta, delta) = (self.theta, self.delta);
         let (cd, cr) = (&mut *self.cd, &mut *self.cr);
+        if let Some(m) = self.compact {
+            super::pass::chebyshev_compact(
+                m,
+                self.vel.rigid,
+                self.inv_diag,
+                self.degree,
+                theta,
+                delta,
+                cd,
+                self.cheb,
+                r,
+                z,
+            );
+            self.passes += self.degree - 1;
+            return;
+        }
         chebyshev(
             &self.vel,
             self.inv_diag,
@@ -404,15 +526,19 @@ impl Preconditioner for BlockPre<'_> {
                 // Symmetric Schwarz step: particle blocks, polynomial, particle blocks.
                 let a = self.vel.a;
                 let (mut lr, mut lz) = (std::mem::take(self.lr), std::mem::take(self.lz));
+                let tb = Instant::now();
                 zu.fill(0.0);
                 lr.copy_from_slice(ru);
                 local.correct(a, rigid, zu, &mut lr, true);
+                let tp = Instant::now();
                 self.polynomial(&lr, &mut lz);
+                let tq = Instant::now();
                 zu.par_iter_mut()
                     .zip(lz.par_iter())
                     .for_each(|(a, b)| *a += b);
                 local.residual_on_blocks(a, rigid, ru, zu, &mut lr);
                 local.correct(a, rigid, zu, &mut lr, false);
+                self.block_seconds += (tp - tb).as_secs_f64() + tq.elapsed().as_secs_f64();
                 (*self.lr, *self.lz) = (lr, lz);
                 self.local = Some(local);
             }
@@ -483,6 +609,7 @@ impl Stokes {
             pt3,
             lr,
             lz,
+            cheb,
             ..
         } = self.block.as_mut().expect("block work");
         let (mp, lp) = match self.lp_mg.as_mut() {
@@ -513,10 +640,13 @@ impl Stokes {
                 pt3,
                 vel_seconds: 0.0,
                 pressure_seconds: 0.0,
+                block_seconds: 0.0,
                 passes: 0,
                 local: Some(&mut self.local),
                 lr,
                 lz,
+                compact: self.velocity.compact.as_ref(),
+                cheb,
             },
             rhs,
             x,
@@ -587,6 +717,7 @@ impl Stokes {
         let mut restarts = 0usize;
         let mut vel_seconds = 0.0;
         let mut pressure_seconds = 0.0;
+        let mut block_seconds = 0.0;
         let mut passes = 0usize;
         let atol = opts.rtol * scale;
         // The residual of the initial guess; after each MINRES run it is recomputed (the true
@@ -610,6 +741,7 @@ impl Stokes {
             let res = minres(&op, &mut pre, rhs, x, &prm, ws);
             vel_seconds += pre.vel_seconds;
             pressure_seconds += pre.pressure_seconds;
+            block_seconds += pre.block_seconds;
             passes += pre.passes;
             let info = res.map_err(|e| match e {
                 MinresError::NoConvergence {
@@ -697,6 +829,7 @@ impl Stokes {
             restarts,
             inner_seconds: vel_seconds,
             pressure_seconds,
+            block_seconds,
         })
     }
 }
@@ -778,6 +911,56 @@ mod tests {
     /// A block sweep on the residual of a vector living on the block recovers that vector and
     /// leaves no residual anywhere: the block solve (sparse Cholesky + Woodbury for the rigid
     /// part) inverts the operator restricted to the block, and the residual update is exact.
+    /// The fused single-precision polynomial is the f64 Chebyshev iteration on the rounded
+    /// matrix: with entries that are already f32 numbers, both give the same `z` to rounding
+    /// (the rigid operator's part folded in after each sweep included), for every degree; on
+    /// the f64 matrix they differ by the rounding of the entries only.
+    #[test]
+    fn the_fused_polynomial_is_the_chebyshev_iteration_on_the_rounded_matrix() {
+        let (s, _) = particle_case(10, true);
+        let n2 = s.n2;
+        let rigid = s.velocity.rigid.as_ref();
+        assert!(rigid.is_some());
+        let mut a32 = s.velocity.a.clone();
+        a32.vals.iter_mut().for_each(|v| *v = *v as f32 as f64);
+        let inv = &s.velocity.inv_diag;
+        let r = pseudo(3, &s.fixed, 3 * n2);
+        let (mut cd, mut cr) = (vec![0.0; 3 * n2], vec![0.0; 3 * n2]);
+        let mut cheb = super::super::pass::ChebWork::default();
+        let (theta, delta) = (0.55, 0.45);
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        for (a, tol) in [(&a32, 1e-13), (&s.velocity.a, 1e-6)] {
+            let compact = super::super::pass::Compact::new(a).unwrap();
+            for degree in 1..=5 {
+                let vel = VelOp { a, rigid };
+                let mut want = vec![0.0; 3 * n2];
+                chebyshev(
+                    &vel, inv, degree, theta, delta, &mut cd, &mut cr, &r, &mut want,
+                );
+                let mut got = vec![0.0; 3 * n2];
+                super::super::pass::chebyshev_compact(
+                    &compact, rigid, inv, degree, theta, delta, &mut cd, &mut cheb, &r, &mut got,
+                );
+                let diff: Vec<f64> = got.iter().zip(&want).map(|(a, b)| a - b).collect();
+                let rel = norm(&diff) / norm(&want);
+                println!("degree {degree}: relative difference {rel:.2e} (tolerance {tol:e})");
+                assert!(rel <= tol, "degree {degree}: {rel:e}");
+            }
+        }
+        // The rigid part's work vector is left zero for the next call.
+        let mut again = vec![0.0; 3 * n2];
+        let compact = super::super::pass::Compact::new(&a32).unwrap();
+        super::super::pass::chebyshev_compact(
+            &compact, rigid, inv, 4, theta, delta, &mut cd, &mut cheb, &r, &mut again,
+        );
+        let mut first = vec![0.0; 3 * n2];
+        let mut fresh = super::super::pass::ChebWork::default();
+        super::super::pass::chebyshev_compact(
+            &compact, rigid, inv, 4, theta, delta, &mut cd, &mut fresh, &r, &mut first,
+        );
+        assert_eq!(again, first);
+    }
+
     #[test]
     fn a_particle_block_inverts_the_operator_on_its_nodes() {
         let (s, _) = particle_case(12, true);
