@@ -377,8 +377,8 @@ pub fn run_stokes_cold(cells: &str, repeat: usize, json: bool) -> Result<(), App
         println!("|---|---|---|---|---|---|---|");
         for r in &rows {
             println!(
-                "| {:?} | {} | {} | {:.3} | {:.3} | {:.3} | {} / {} |",
-                r["cells"],
+                "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {} / {} |",
+                cells_name(&r["cells"]),
                 r["dofs"],
                 r["method"].as_str().unwrap_or(""),
                 r["setup_s"].as_f64().unwrap_or(0.0),
@@ -390,6 +390,15 @@ pub fn run_stokes_cold(cells: &str, repeat: usize, json: bool) -> Result<(), App
         }
     }
     Ok(())
+}
+
+/// `NXxNYxNZ` of a JSON array of three cell counts.
+fn cells_name(c: &serde_json::Value) -> String {
+    let c: Vec<String> = c
+        .as_array()
+        .map(|a| a.iter().map(|v| v.to_string()).collect())
+        .unwrap_or_default();
+    c.join("x")
 }
 
 /// Run `f` on a pool of `threads` threads.
@@ -542,13 +551,7 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
         return Ok(());
     }
     let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
-    let mesh_name = |m: &serde_json::Value| {
-        let c: Vec<String> = m["cells"]
-            .as_array()
-            .map(|a| a.iter().map(|v| v.to_string()).collect())
-            .unwrap_or_default();
-        c.join("x")
-    };
+    let mesh_name = |m: &serde_json::Value| cells_name(&m["cells"]);
     println!("| threads | STREAM copy [GB/s] | STREAM triad [GB/s] |");
     println!("|---|---|---|");
     for s in out["stream"].as_array().unwrap() {
