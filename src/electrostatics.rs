@@ -591,6 +591,11 @@ impl Electrostatics {
         FieldSolution::recover(&self.mesh, &self.phi, &self.spheres)
     }
 
+    /// [`Electrostatics::field`] without grad|E|^2 ([`FieldSolution::recover_e_only`]).
+    pub fn field_e_only(&self) -> FieldSolution<'_> {
+        FieldSolution::recover_e_only(&self.mesh, &self.phi, &self.spheres)
+    }
+
     /// Mean relative permittivity of every tetrahedron (cell-major, six per cell).
     pub fn tet_eps(&self) -> Vec<f64> {
         let mesh = &self.mesh;
@@ -1061,12 +1066,19 @@ fn grad_at<F: Fn(usize) -> f64>(
 }
 
 /// E = -grad phi and grad|E|^2 recovered at the nodes (see [`FieldSolution`]).
-fn recover_e(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+/// The recovered E = -grad phi at the P2 nodes (averaged on each side of the particles'
+/// surfaces).
+fn recover_e_nodal(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> Vec<[f64; 3]> {
     let db = dbary_at_nodes();
-    let e = nodal_average(mesh, sides, |g, nodes, l| {
+    nodal_average(mesh, sides, |g, nodes, l| {
         let v = grad_at(&db, g, l, |a| phi[nodes[a]]);
         [-v[0], -v[1], -v[2]]
-    });
+    })
+}
+
+fn recover_e(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    let db = dbary_at_nodes();
+    let e = recover_e_nodal(mesh, sides, phi);
     let e_ref = &e;
     let grad_e2 = nodal_average(mesh, sides, |g, nodes, l| {
         // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field:
@@ -1092,6 +1104,21 @@ impl<'m> FieldSolution<'m> {
             phi: phi.to_vec(),
             e,
             grad_e2,
+            phi_im: vec![],
+            e_im: vec![],
+            twist: vec![],
+        }
+    }
+
+    /// [`FieldSolution::recover`] without grad|E|^2 (half the work): for the Maxwell stress,
+    /// which needs E only. [`FieldSolution::at`] then gives grad|E|^2 as NaN.
+    pub fn recover_e_only(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
+        let sides = Sides::new(mesh, spheres);
+        FieldSolution {
+            mesh,
+            phi: phi.to_vec(),
+            e: recover_e_nodal(mesh, &sides, phi),
+            grad_e2: vec![],
             phi_im: vec![],
             e_im: vec![],
             twist: vec![],
@@ -1152,12 +1179,15 @@ impl<'m> FieldSolution<'m> {
         let w = fem::p2_values(loc.bary);
         let mut phi = 0.0;
         let mut e = [0.0; 3];
-        let mut g = [0.0; 3];
+        let has_g = !self.grad_e2.is_empty();
+        let mut g = if has_g { [0.0; 3] } else { [f64::NAN; 3] };
         for a in 0..10 {
             phi += w[a] * self.phi[nodes[a]];
             for k in 0..3 {
                 e[k] += w[a] * self.e[nodes[a]][k];
-                g[k] += w[a] * self.grad_e2[nodes[a]][k];
+                if has_g {
+                    g[k] += w[a] * self.grad_e2[nodes[a]][k];
+                }
             }
         }
         let (mut phi_im, mut e_im) = (None, None);
@@ -1240,5 +1270,30 @@ impl<'m> FieldSolution<'m> {
                 s.sqrt()
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The E-only recovery gives the full recovery's E bit for bit (the particle's cut cells
+    /// included) and grad|E|^2 as NaN, never a silent zero.
+    #[test]
+    fn the_e_only_field_is_the_full_field_without_grad_e2() {
+        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+        sc.domain.cells = [8, 4, 8];
+        let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+        es.solve(false).unwrap();
+        let (full, e_only) = (es.field(), es.field_e_only());
+        let c = sc.particles[0].center;
+        let r = sc.particles[0].radius;
+        for x in [c, [c[0] + 1.3 * r, c[1], c[2]], [0.2e-3, 0.25e-3, 0.7e-3]] {
+            let (a, b) = (full.at(x).unwrap(), e_only.at(x).unwrap());
+            assert_eq!(a.e, b.e);
+            assert_eq!(a.phi, b.phi);
+            assert!(a.grad_e2.iter().all(|g| g.is_finite()));
+            assert!(b.grad_e2.iter().all(|g| g.is_nan()));
+        }
     }
 }

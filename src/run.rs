@@ -261,7 +261,8 @@ fn electric_forces(
             let info = es
                 .solve(true)
                 .map_err(|e| StepError::potential("potential", e))?;
-            let field = es.field();
+            // E alone: the Maxwell stress needs no grad|E|^2 (half the recovery).
+            let field = es.field_e_only();
             let f0 = f0.expect("an MST run has the particle-free field");
             let t1 = Instant::now();
             times.potential += t1.duration_since(t0).as_secs_f64();
