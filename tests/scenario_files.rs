@@ -33,6 +33,6 @@ fn every_shipped_scenario_parses_and_paper_cases_document_themselves() {
         }
     }
     assert!(n >= 20, "{n} scenario files");
-    // 3a, 3d, 6a-d, 7a-d, and 9, 10, 11 each as MST and PD.
-    assert_eq!(paper, 16);
+    // 3a, 3d, 6a-d, 7a-d, and 9, 10, 11 each as MST and PD; 6c perturbed off its mirror plane.
+    assert_eq!(paper, 17);
 }
