@@ -419,8 +419,16 @@ impl PolynomialBench {
     }
 }
 
-/// `diag(P_u^{-1}, P_p^{-1})`; see the module documentation.
+/// `diag(P_u^{-1}, P_p^{-1})`; see the module documentation. The two blocks are independent
+/// and applied concurrently (`rayon::join`): the pressure V-cycle, on a mesh too small to split
+/// over threads, runs beside the velocity part instead of after it.
 struct BlockPre<'a> {
+    v: VelPre<'a>,
+    p: PresPre<'a>,
+}
+
+/// The velocity block of [`BlockPre`]: particle blocks around the Chebyshev polynomial.
+struct VelPre<'a> {
     vel: VelOp<'a>,
     inv_diag: &'a [f64],
     degree: usize,
@@ -428,17 +436,9 @@ struct BlockPre<'a> {
     delta: f64,
     cd: &'a mut Vec<f64>,
     cr: &'a mut Vec<f64>,
-    /// Exact `M_p^{-1}` (Cholesky), or `None`: the lumped mass `pmass`.
-    mp: Option<&'a mut Multigrid>,
-    pmass: &'a [f64],
-    lp: &'a mut Multigrid,
-    nu: f64,
-    alpha: f64,
-    pt1: &'a mut Vec<f64>,
-    pt2: &'a mut Vec<f64>,
-    pt3: &'a mut Vec<f64>,
-    vel_seconds: f64,
-    pressure_seconds: f64,
+    /// Seconds in this block (overlapping the pressure block's), of them in the particle
+    /// blocks.
+    seconds: f64,
     block_seconds: f64,
     /// Operator passes spent in the velocity polynomial.
     passes: usize,
@@ -450,7 +450,21 @@ struct BlockPre<'a> {
     cheb: &'a mut super::pass::ChebWork,
 }
 
-impl BlockPre<'_> {
+/// The pressure block of [`BlockPre`]: the Cahouet-Chabard operator.
+struct PresPre<'a> {
+    /// Exact `M_p^{-1}` (Cholesky), or `None`: the lumped mass `pmass`.
+    mp: Option<&'a mut Multigrid>,
+    pmass: &'a [f64],
+    lp: &'a mut Multigrid,
+    nu: f64,
+    alpha: f64,
+    pt1: &'a mut Vec<f64>,
+    pt2: &'a mut Vec<f64>,
+    pt3: &'a mut Vec<f64>,
+    seconds: f64,
+}
+
+impl VelPre<'_> {
     /// The Chebyshev polynomial `z = p(D^{-1} A~) D^{-1} r` on the current interval.
     fn polynomial(&mut self, r: &[f64], z: &mut [f64]) {
         let (theta, delta) = (self.theta, self.delta);
@@ -468,59 +482,25 @@ impl BlockPre<'_> {
                 r,
                 z,
             );
-            self.passes += self.degree - 1;
-            return;
+        } else {
+            chebyshev(
+                &self.vel,
+                self.inv_diag,
+                self.degree,
+                theta,
+                delta,
+                cd,
+                cr,
+                r,
+                z,
+            );
         }
-        chebyshev(
-            &self.vel,
-            self.inv_diag,
-            self.degree,
-            theta,
-            delta,
-            cd,
-            cr,
-            r,
-            z,
-        );
         self.passes += self.degree - 1;
     }
 
-    /// `z = nu M_p^{-1} r + alpha Q L~^{-1} Q r`, Q the Euclidean projection on mean zero and
-    /// L~ the Laplacian pinned at vertex 0.
-    fn pressure(&mut self, r: &[f64], z: &mut [f64]) {
-        let n1 = r.len();
-        let mean = r.iter().sum::<f64>() / n1 as f64;
-        self.pt1
-            .iter_mut()
-            .zip(r)
-            .for_each(|(t, ri)| *t = ri - mean);
-        self.pt1[0] = 0.0;
-        let lp = &mut *self.lp;
-        let (pt1, pt2, pt3) = (&*self.pt1, &mut *self.pt2, &mut *self.pt3);
-        match self.mp.as_deref_mut() {
-            Some(mp) => {
-                rayon::join(|| mp.apply(r, pt3), || lp.apply(pt1, pt2));
-            }
-            None => {
-                pt3.iter_mut()
-                    .zip(r.iter().zip(self.pmass))
-                    .for_each(|(z, (ri, m))| *z = ri / m);
-                lp.apply(pt1, pt2);
-            }
-        }
-        let m2 = pt2.iter().sum::<f64>() / n1 as f64;
-        let (nu, alpha) = (self.nu, self.alpha);
-        z.iter_mut()
-            .zip(pt3.iter().zip(pt2.iter()))
-            .for_each(|(zi, (a, b))| *zi = nu * a + alpha * (b - m2));
-    }
-}
-
-impl Preconditioner for BlockPre<'_> {
-    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
-        let n = 3 * self.inv_diag.len();
+    /// `z_u = P_u^{-1} r_u`.
+    fn apply(&mut self, ru: &[f64], zu: &mut [f64]) {
         let t = Instant::now();
-        let (ru, zu) = (&r[..n], &mut z[..n]);
         match (self.local.take(), self.vel.rigid) {
             (Some(local), Some(rigid)) if !local.is_empty() => {
                 // Symmetric Schwarz step: particle blocks, polynomial, particle blocks.
@@ -547,10 +527,51 @@ impl Preconditioner for BlockPre<'_> {
                 self.polynomial(ru, zu);
             }
         }
-        let t1 = Instant::now();
-        self.pressure(&r[n..], &mut z[n..]);
-        self.vel_seconds += (t1 - t).as_secs_f64();
-        self.pressure_seconds += t1.elapsed().as_secs_f64();
+        self.seconds += t.elapsed().as_secs_f64();
+    }
+}
+
+impl PresPre<'_> {
+    /// `z = nu M_p^{-1} r + alpha Q L~^{-1} Q r`, Q the Euclidean projection on mean zero and
+    /// L~ the Laplacian pinned at vertex 0.
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let t = Instant::now();
+        let n1 = r.len();
+        let mean = r.iter().sum::<f64>() / n1 as f64;
+        self.pt1
+            .iter_mut()
+            .zip(r)
+            .for_each(|(t, ri)| *t = ri - mean);
+        self.pt1[0] = 0.0;
+        let lp = &mut *self.lp;
+        let (pt1, pt2, pt3) = (&*self.pt1, &mut *self.pt2, &mut *self.pt3);
+        match self.mp.as_deref_mut() {
+            Some(mp) => {
+                rayon::join(|| mp.apply(r, pt3), || lp.apply(pt1, pt2));
+            }
+            None => {
+                pt3.iter_mut()
+                    .zip(r.iter().zip(self.pmass))
+                    .for_each(|(z, (ri, m))| *z = ri / m);
+                lp.apply(pt1, pt2);
+            }
+        }
+        let m2 = pt2.iter().sum::<f64>() / n1 as f64;
+        let (nu, alpha) = (self.nu, self.alpha);
+        z.iter_mut()
+            .zip(pt3.iter().zip(pt2.iter()))
+            .for_each(|(zi, (a, b))| *zi = nu * a + alpha * (b - m2));
+        self.seconds += t.elapsed().as_secs_f64();
+    }
+}
+
+impl Preconditioner for BlockPre<'_> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let n = 3 * self.v.inv_diag.len();
+        let (ru, rp) = r.split_at(n);
+        let (zu, zp) = z.split_at_mut(n);
+        let (v, p) = (&mut self.v, &mut self.p);
+        rayon::join(|| v.apply(ru, zu), || p.apply(rp, zp));
     }
 }
 
@@ -623,30 +644,34 @@ impl Stokes {
                 bt: &self.bt,
             },
             pre: BlockPre {
-                vel,
-                inv_diag: &self.velocity.inv_diag,
-                degree: self.opts.cheb_degree,
-                theta: 0.5 * (hi + lo),
-                delta: 0.5 * (hi - lo),
-                cd,
-                cr,
-                mp,
-                pmass: &self.pmass,
-                lp,
-                nu: self.nu,
-                alpha: self.alpha,
-                pt1,
-                pt2,
-                pt3,
-                vel_seconds: 0.0,
-                pressure_seconds: 0.0,
-                block_seconds: 0.0,
-                passes: 0,
-                local: Some(&mut self.local),
-                lr,
-                lz,
-                compact: self.velocity.compact.as_ref(),
-                cheb,
+                v: VelPre {
+                    vel,
+                    inv_diag: &self.velocity.inv_diag,
+                    degree: self.opts.cheb_degree,
+                    theta: 0.5 * (hi + lo),
+                    delta: 0.5 * (hi - lo),
+                    cd,
+                    cr,
+                    seconds: 0.0,
+                    block_seconds: 0.0,
+                    passes: 0,
+                    local: Some(&mut self.local),
+                    lr,
+                    lz,
+                    compact: self.velocity.compact.as_ref(),
+                    cheb,
+                },
+                p: PresPre {
+                    mp,
+                    pmass: &self.pmass,
+                    lp,
+                    nu: self.nu,
+                    alpha: self.alpha,
+                    pt1,
+                    pt2,
+                    pt3,
+                    seconds: 0.0,
+                },
             },
             rhs,
             x,
@@ -739,10 +764,10 @@ impl Stokes {
             } = self.minres_parts(lo, hi);
             x.fill(0.0);
             let res = minres(&op, &mut pre, rhs, x, &prm, ws);
-            vel_seconds += pre.vel_seconds;
-            pressure_seconds += pre.pressure_seconds;
-            block_seconds += pre.block_seconds;
-            passes += pre.passes;
+            vel_seconds += pre.v.seconds;
+            pressure_seconds += pre.p.seconds;
+            block_seconds += pre.v.block_seconds;
+            passes += pre.v.passes;
             let info = res.map_err(|e| match e {
                 MinresError::NoConvergence {
                     iterations: it,
@@ -787,7 +812,7 @@ impl Stokes {
                 mut pre, rhs, x, ..
             } = self.minres_parts(lo, hi);
             pre.apply(rhs, x);
-            passes += pre.passes;
+            passes += pre.v.passes;
             let r = par_dot(rhs, x).max(0.0).sqrt() / scale;
             if r <= 2.0 * opts.rtol || restarts >= 3 {
                 break r;
