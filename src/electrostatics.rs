@@ -1065,7 +1065,6 @@ fn grad_at<F: Fn(usize) -> f64>(
     v
 }
 
-/// E = -grad phi and grad|E|^2 recovered at the nodes (see [`FieldSolution`]).
 /// The recovered E = -grad phi at the P2 nodes (averaged on each side of the particles'
 /// surfaces).
 fn recover_e_nodal(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> Vec<[f64; 3]> {
@@ -1076,6 +1075,7 @@ fn recover_e_nodal(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> Vec<[f64; 3]> {
     })
 }
 
+/// E = -grad phi and grad|E|^2 recovered at the nodes (see [`FieldSolution`]).
 fn recover_e(mesh: &Mesh, sides: &Sides, phi: &[f64]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
     let db = dbary_at_nodes();
     let e = recover_e_nodal(mesh, sides, phi);
@@ -1099,26 +1099,23 @@ impl<'m> FieldSolution<'m> {
     pub fn recover(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
         let sides = Sides::new(mesh, spheres);
         let (e, grad_e2) = recover_e(mesh, &sides, phi);
-        FieldSolution {
-            mesh,
-            phi: phi.to_vec(),
-            e,
-            grad_e2,
-            phi_im: vec![],
-            e_im: vec![],
-            twist: vec![],
-        }
+        Self::real(mesh, phi, e, grad_e2)
     }
 
     /// [`FieldSolution::recover`] without grad|E|^2 (half the work): for the Maxwell stress,
     /// which needs E only. [`FieldSolution::at`] then gives grad|E|^2 as NaN.
     pub fn recover_e_only(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
         let sides = Sides::new(mesh, spheres);
+        Self::real(mesh, phi, recover_e_nodal(mesh, &sides, phi), vec![])
+    }
+
+    /// A real field from its nodal parts.
+    fn real(mesh: &'m Mesh, phi: &[f64], e: Vec<[f64; 3]>, grad_e2: Vec<[f64; 3]>) -> Self {
         FieldSolution {
             mesh,
             phi: phi.to_vec(),
-            e: recover_e_nodal(mesh, &sides, phi),
-            grad_e2: vec![],
+            e,
+            grad_e2,
             phi_im: vec![],
             e_im: vec![],
             twist: vec![],

@@ -503,7 +503,6 @@ fn pin_vertex_0_values(row_ptr: &[usize], col_idx: &[u32], vals: &mut [f64]) {
     }
 }
 
-/// The same scalar matrix applied to the three thirds of a vector, reading the matrix once.
 /// Runs `rows(first, y0, y1, y2)` over the three component slices of `y` (each `n` long) in
 /// row chunks: in parallel when `par`, else in one call.
 fn row_chunks3<F>(y: &mut [f64], n: usize, par: bool, rows: F)
@@ -516,7 +515,7 @@ where
         rows(0, y0, y1, y2);
         return;
     }
-    let chunk = n.div_ceil(8 * rayon::current_num_threads()).max(2048);
+    let chunk = crate::linalg::par_chunk(n);
     y0.par_chunks_mut(chunk)
         .zip(y1.par_chunks_mut(chunk))
         .zip(y2.par_chunks_mut(chunk))
@@ -524,6 +523,7 @@ where
         .for_each(|(ci, ((a0, a1), a2))| rows(ci * chunk, a0, a1, a2));
 }
 
+/// The same scalar matrix applied to the three thirds of a vector, reading the matrix once.
 struct Block3<'a>(&'a Csr);
 
 impl LinOp for Block3<'_> {
@@ -560,7 +560,7 @@ impl Block3<'_> {
                 a2[k] = s2;
             }
         };
-        row_chunks3(y, n, rayon::current_num_threads() > 1 && n >= 20_000, rows);
+        row_chunks3(y, n, crate::linalg::use_par(n), rows);
     }
 }
 

@@ -10,7 +10,10 @@
 //! Silvester & Wathen (Finite Elements and Fast Iterative Solvers, 2nd ed., ch. 4 and 9):
 //! - `P_u^{-1}`: a fixed Chebyshev polynomial of degree `cheb_degree` in `D^{-1} A~` (D the
 //!   diagonal) on `[lambda_max / cheb_ratio, 1.1 lambda_max]`, `lambda_max` by a few Lanczos
-//!   steps whenever the rigid operator changes. A fixed polynomial is a linear, symmetric,
+//!   steps when the rigid operator has changed (kept for `flow::INTERVAL_STEPS` steps in the
+//!   time loop, re-estimated at once if it proves too short). With particles, exact solves on
+//!   the cells each one meets (`stokes::local`, additive among themselves) come before and
+//!   after the polynomial: a symmetric multiplicative Schwarz step. A fixed polynomial is a linear, symmetric,
 //!   positive definite operator, as MINRES requires (inner CG solves are not). In the
 //!   mass-dominated regime of the time loop (`alpha h^2 / nu ~ 10`) D^{-1} A~ is well
 //!   conditioned and a low degree approximates A~^{-1} well. By default
@@ -343,13 +346,7 @@ impl PolynomialBench {
     pub fn new(a: Csr, degree: usize) -> Option<Self> {
         let n = a.nrows;
         let compact = super::pass::Compact::new(&a)?;
-        let inv: Vec<f64> = (0..n)
-            .map(|i| {
-                let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
-                let k = a.col_idx[s..e].iter().position(|&c| c as usize == i)?;
-                Some(1.0 / a.vals[s + k])
-            })
-            .collect::<Option<_>>()?;
+        let inv: Vec<f64> = a.diagonal().iter().map(|d| 1.0 / d).collect();
         let (mut v, mut w, mut t, mut o) = (
             vec![0.0; 3 * n],
             vec![0.0; 3 * n],
@@ -371,11 +368,6 @@ impl PolynomialBench {
             cheb: Default::default(),
             a,
         })
-    }
-
-    /// Entries of the matrix.
-    pub fn nnz(&self) -> usize {
-        self.a.vals.len()
     }
 
     /// Bytes the single-precision matrix streams per product.
@@ -933,9 +925,6 @@ mod tests {
             .collect()
     }
 
-    /// A block sweep on the residual of a vector living on the block recovers that vector and
-    /// leaves no residual anywhere: the block solve (sparse Cholesky + Woodbury for the rigid
-    /// part) inverts the operator restricted to the block, and the residual update is exact.
     /// The fused single-precision polynomial is the f64 Chebyshev iteration on the rounded
     /// matrix: with entries that are already f32 numbers, both give the same `z` to rounding
     /// (the rigid operator's part folded in after each sweep included), for every degree; on
@@ -954,6 +943,10 @@ mod tests {
         let mut cheb = super::super::pass::ChebWork::default();
         let (theta, delta) = (0.55, 0.45);
         let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        // The exact check is the rounded matrix (1e-13). On the f64 matrix the entries differ
+        // by up to 2^-24 = 6e-8 relative; measured 3-5e-8 for degrees 2-5. The bound 1e-6
+        // allows that rounding an amplification of 16, and still catches any error of the
+        // fused update or the rigid fold, which would be of order one.
         for (a, tol) in [(&a32, 1e-13), (&s.velocity.a, 1e-6)] {
             let compact = super::super::pass::Compact::new(a).unwrap();
             for degree in 1..=5 {
@@ -986,6 +979,9 @@ mod tests {
         assert_eq!(again, first);
     }
 
+    /// A block correction on the residual of a vector living on the block recovers that
+    /// vector and leaves no residual anywhere: the block solve (sparse Cholesky + Woodbury for the rigid
+    /// part) inverts the operator restricted to the block, and the residual update is exact.
     #[test]
     fn a_particle_block_inverts_the_operator_on_its_nodes() {
         let (s, _) = particle_case(12, true);

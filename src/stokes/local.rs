@@ -35,13 +35,14 @@
 //! which allocates nothing, and a re-analysis allocates nothing either once the buffers have
 //! held the largest block ([`LocalBlocks::analyses`] counts them).
 //!
-//! Known effect: a sphere centred on the mesh's mirror planes in shear drifts off them by
-//! 1.8e-7 a in 47 steps with the blocks (1.2e-13 a without). The operator, the blocks and the
-//! whole preconditioner are mirror-equivariant to rounding (unit test
-//! `particle_blocks_are_mirror_equivariant`); the drift scales with the Stokes tolerance
-//! (1.3e-8 a at rtol 1e-7, 3.1e-9 a at 1e-8): the antisymmetric part of the solution is
-//! converged to the tolerance, not kept at rounding as the polynomial alone happened to
-//! (docs/VALIDATION.md).
+//! Known effect, cause not found: a sphere centred on the mesh's mirror planes in shear
+//! drifts off them by 1.8e-7 a in 47 steps with the blocks (1.2e-13 a without them; still
+//! 7.2e-8 a without the extrapolated start and 2.3e-7 a without advection). The drift has equal x, y and z
+//! parts (along the cells' split diagonal; y is a mirror direction of the shear too), and it
+//! scales with the Stokes tolerance (1.3e-8 a at rtol 1e-7, 3.1e-9 a at 1e-8). One
+//! application of the operator, the blocks or the whole preconditioner is mirror-equivariant to
+//! rounding (unit test `particle_blocks_are_mirror_equivariant`), so the asymmetry enters
+//! elsewhere in the step; docs/VALIDATION.md.
 
 use crate::linalg::csr::Csr;
 use crate::linalg::sparse_chol::{refill, SparseCholesky};

@@ -1,5 +1,4 @@
-//! The velocity pass `y_c = A x_c` for the three components at once (the kernel of every
-//! Stokes iteration), on the components interleaved.
+//! The velocity kernels of the MINRES step, on the three components interleaved.
 //!
 //! The vectors of the Stokes solver keep the components one after the other; read so, each
 //! matrix entry needs three loads and three multiply-adds from three places in memory, and the
@@ -7,7 +6,11 @@
 //! stencil form without index and value streams was no faster). Here `x` is first copied
 //! into `(x0, x1, x2, 0)` quadruples (one pass over 3 vectors), so that each entry is one
 //! 32-byte load and one four-wide fused multiply-add (AVX2 + FMA, chosen at run time; other
-//! machines run the same sums in the same order without SIMD).
+//! machines run the same sums in the same order without SIMD):
+//! - [`velocity_pass`]: `y_c = A x_c` on the f64 matrix (MINRES's operator);
+//! - [`Compact`] and [`chebyshev_compact`]: the preconditioner's Chebyshev polynomial on a
+//!   single-precision copy of the matrix, its iterate kept interleaved between steps and each
+//!   step one sweep (product and update together).
 
 use crate::linalg::csr::Csr;
 use rayon::prelude::*;
@@ -18,8 +21,6 @@ thread_local! {
     /// first pass on a mesh nothing is allocated.
     static QUADS: RefCell<Vec<f64>> = const { RefCell::new(Vec::new()) };
 }
-
-const PAR_MIN: usize = 20_000;
 
 /// Rows `first..first + y0.len()` of `y_c = A x_c` from the quadruples `q`.
 fn rows_portable(a: &Csr, q: &[f64], first: usize, y0: &mut [f64], y1: &mut [f64], y2: &mut [f64]) {
@@ -134,7 +135,7 @@ pub(super) fn velocity_pass(a: &Csr, x: &[f64], y: &mut [f64]) {
         let q = &mut q[..4 * n];
         let (x0, rest) = x.split_at(n);
         let (x1, x2) = rest.split_at(n);
-        let par = rayon::current_num_threads() > 1 && n >= PAR_MIN;
+        let par = crate::linalg::use_par(n);
         const CH: usize = 4096;
         let fill = |k: usize, qs: &mut [f64]| {
             for (t, v) in qs.chunks_exact_mut(4).enumerate() {
@@ -160,9 +161,9 @@ pub(super) fn velocity_pass(a: &Csr, x: &[f64], y: &mut [f64]) {
 }
 
 /// Column positions of [`Compact`], as offsets into the interleaved vector from the row's
-/// quadruple, `4 (col - row)`: in 16 bits when every entry fits (a P2 row reaches two node
-/// layers in z, `2 (2 nx + 1)(2 ny + 1)` nodes: 4,290 at 32x16x32, 6,642 at 40x20x40 cells),
-/// else in 32 bits. The kernel then adds the offset to the row's address with no shift.
+/// quadruple, `4 (col - row)`: in 16 bits when every entry fits, i.e. `|col - row| <= 8191`
+/// (a P2 row reaches two node layers in z, `2 (2 nx + 1)(2 ny + 1)` nodes: 4,290 at
+/// 32x16x32, 6,642 at 40x20x40 cells; 64x32x64 needs 32 bits), else in 32 bits. The kernel then adds the offset to the row's address with no shift.
 enum Cols {
     Rel16(Vec<i16>),
     Rel32(Vec<i32>),
@@ -456,9 +457,10 @@ pub(super) fn chebyshev_compact(
     let (r0, rest) = r.split_at(n);
     let (r1, r2) = rest.split_at(n);
     let rc = [r0, r1, r2];
-    let par = rayon::current_num_threads() > 1 && n >= PAR_MIN;
+    let par = crate::linalg::use_par(n);
+    // Serially: one chunk (rayon then runs it on the calling thread).
     let chunk = if par {
-        n.div_ceil(8 * rayon::current_num_threads()).max(2048)
+        crate::linalg::par_chunk(n)
     } else {
         n.max(1)
     };
@@ -500,16 +502,12 @@ pub(super) fn chebyshev_compact(
                     qs[4 * k..4 * k + 4].copy_from_slice(&[d0[k], d1[k], d2[k], 0.0]);
                 }
             };
-        if par {
-            d0.par_chunks_mut(chunk)
-                .zip(d1.par_chunks_mut(chunk))
-                .zip(d2.par_chunks_mut(chunk))
-                .zip(qold.par_chunks_mut(4 * chunk))
-                .enumerate()
-                .for_each(|(ci, (((a, b), e), qs))| init(ci * chunk, (a, b, e), qs));
-        } else {
-            init(0, (d0, d1, d2), qold);
-        }
+        d0.par_chunks_mut(chunk)
+            .zip(d1.par_chunks_mut(chunk))
+            .zip(d2.par_chunks_mut(chunk))
+            .zip(qold.par_chunks_mut(4 * chunk))
+            .enumerate()
+            .for_each(|(ci, (((a, b), e), qs))| init(ci * chunk, (a, b, e), qs));
     }
     let simd = has_avx2_fma();
     let sigma = theta / delta;
@@ -534,38 +532,26 @@ pub(super) fn chebyshev_compact(
                 c: (c1, c2),
                 simd,
             };
+            let ds = d0
+                .par_chunks_mut(chunk)
+                .zip(d1.par_chunks_mut(chunk))
+                .zip(d2.par_chunks_mut(chunk));
             if last {
                 let (z0, rest) = z.split_at_mut(n);
                 let (z1, z2) = rest.split_at_mut(n);
-                if par {
-                    d0.par_chunks_mut(chunk)
-                        .zip(d1.par_chunks_mut(chunk))
-                        .zip(d2.par_chunks_mut(chunk))
-                        .zip(
-                            z0.par_chunks_mut(chunk)
-                                .zip(z1.par_chunks_mut(chunk))
-                                .zip(z2.par_chunks_mut(chunk)),
-                        )
-                        .enumerate()
-                        .for_each(|(ci, (((a, b), e), ((x, y), w)))| {
-                            sw.rows(ci * chunk, (a, b, e), put_planar((x, y, w)))
-                        });
-                } else {
-                    sw.rows(0, (d0, d1, d2), put_planar((z0, z1, z2)));
-                }
+                let zs = z0
+                    .par_chunks_mut(chunk)
+                    .zip(z1.par_chunks_mut(chunk))
+                    .zip(z2.par_chunks_mut(chunk));
+                ds.zip(zs)
+                    .enumerate()
+                    .for_each(|(ci, (((a, b), e), ((x, y), w)))| {
+                        sw.rows(ci * chunk, (a, b, e), put_planar((x, y, w)))
+                    });
             } else {
-                if par {
-                    d0.par_chunks_mut(chunk)
-                        .zip(d1.par_chunks_mut(chunk))
-                        .zip(d2.par_chunks_mut(chunk))
-                        .zip(qnew.par_chunks_mut(4 * chunk))
-                        .enumerate()
-                        .for_each(|(ci, (((a, b), e), qn))| {
-                            sw.rows(ci * chunk, (a, b, e), put_quads(qn))
-                        });
-                } else {
-                    sw.rows(0, (d0, d1, d2), put_quads(&mut *qnew));
-                }
+                ds.zip(qnew.par_chunks_mut(4 * chunk)).enumerate().for_each(
+                    |(ci, (((a, b), e), qn))| sw.rows(ci * chunk, (a, b, e), put_quads(qn)),
+                );
             }
         }
         if let Some(rg) = rigid {
