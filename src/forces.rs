@@ -613,7 +613,20 @@ pub fn linear_field_problem(
     eps_c: f64,
     q: f64,
 ) -> Result<(Electrostatics, ForceParticle, [f64; 3]), ForceError> {
-    let (a, c) = (0.2, [0.5; 3]);
+    linear_field_problem_at(n, [0.5; 3], eps_p, eps_c, q)
+}
+
+/// [`linear_field_problem`] with the sphere centred at `c` (the field is defined relative to
+/// the centre, so the exact force does not depend on it; only where the surface cuts the
+/// grid does).
+pub fn linear_field_problem_at(
+    n: usize,
+    c: [f64; 3],
+    eps_p: f64,
+    eps_c: f64,
+    q: f64,
+) -> Result<(Electrostatics, ForceParticle, [f64; 3]), ForceError> {
+    let a = 0.2;
     let beta = clausius_mossotti_dc(eps_p, eps_c);
     let qm = LIN_Q.map(|row| row.map(|v| q * v));
     let phi = multipole_potential(a, c, eps_p, eps_c, q, 0.0);
@@ -629,9 +642,14 @@ pub fn linear_field_problem(
 }
 
 /// The particle-free field of the linear-field case (P2 reproduces it exactly).
-fn linear_field_free(n: usize, eps_c: f64, q: f64) -> Result<Electrostatics, ForceError> {
+fn linear_field_free(
+    n: usize,
+    c: [f64; 3],
+    eps_c: f64,
+    q: f64,
+) -> Result<Electrostatics, ForceError> {
     // eps_p = eps_c: no response, the external potential alone.
-    let phi = multipole_potential(0.2, [0.5; 3], eps_c, eps_c, q, 0.0);
+    let phi = multipole_potential(0.2, c, eps_c, eps_c, q, 0.0);
     exact_box([1.0; 3], [n; 3], eps_c, &[], &phi)
 }
 
@@ -838,55 +856,126 @@ pub(crate) fn rel_err(a: [f64; 3], b: [f64; 3]) -> f64 {
     norm(sub(a, b)) / norm(b)
 }
 
-/// Sphere in a linear field (eps_p = 4, eps_c = 2) on 16^3, 24^3, 32^3 cells (a/h = 3.2,
-/// 4.8, 6.4): MST force against the exact 2 pi eps0 eps_c a^3 beta grad|E|^2 (within 2 %), the
-/// error falling under refinement, and the PD force (exact particle-free field) equal to it.
+/// Meshes of the linear-field check (n^3 cells, a/h = 0.2 n) and the number of sphere
+/// placements per mesh.
+const LIN_MESHES: [usize; 5] = [16, 20, 24, 28, 32];
+const LIN_PLACEMENTS: usize = 8;
+
+/// Sub-cell offset (in cells) of placement k: Roberts' R3 low-discrepancy sequence
+/// (frac(k alpha), alpha_i = phi3^-i, phi3 = 1.2207... the plastic constant's analogue), so
+/// the placements cover the cell evenly; k = 0 is the grid node at the box centre.
+pub fn placement_offset(k: usize) -> [f64; 3] {
+    const PHI3: f64 = 1.220_744_084_605_759_5;
+    let mut off = [0.0; 3];
+    for (i, o) in off.iter_mut().enumerate() {
+        let alpha = PHI3.powi(-(i as i32 + 1));
+        *o = (k as f64 * alpha).fract();
+    }
+    off
+}
+
+/// Sphere in a linear field (eps_p = 4, eps_c = 2) on 16^3 ... 32^3 cells (a/h = 3.2 ... 6.4),
+/// each at [`LIN_PLACEMENTS`] placements of the centre within a cell: the MST force against
+/// the exact 2 pi eps0 eps_c a^3 beta grad|E|^2 within 2 % at every placement, and the PD
+/// force (exact particle-free field) equal to it. The error of one placement is not a smooth
+/// function of h (it depends on where the surface cuts the grid: a factor 2 between
+/// neighbouring meshes, docs/VALIDATION.md), so "the error falls under refinement" is checked
+/// on the mean over the placements, finest mesh against coarsest, with the least-squares
+/// slope of log(mean error) against log(a/h) reported beside it.
 pub fn check_linear_field() -> Vec<Check> {
     let case =
         "sphere (eps_p/eps_c = 4/2, a = 0.2 L) in a linear field, exact potential on the box";
     let mut out = vec![];
-    let mut errs = vec![];
     let forces = match ElectricForces::new(MstOptions::default()) {
         Ok(f) => f,
         Err(e) => return vec![failed(case, &e.to_string())],
     };
-    for n in [16usize, 24, 32] {
-        let run = || -> Result<(ParticleForces, [f64; 3]), ForceError> {
-            let (es, p, exact) = linear_field_problem(n, 4.0, 2.0, 1.0)?;
-            let free = linear_field_free(n, 2.0, 1.0)?;
-            let r = forces.compute(&[p], &es.field(), &free.field(), 2.0)?;
-            Ok((r[0].clone(), exact))
-        };
-        match run() {
-            Ok((r, exact)) => {
-                let ah = 0.2 * n as f64;
-                let e = rel_err(r.force_mst, exact);
-                errs.push((ah, e));
-                out.push(Check::at_most(
-                    case,
-                    &format!("|F_MST| [N] at a/h = {ah:.1} (vector error / |F|)"),
-                    norm(r.force_mst),
-                    norm(exact),
-                    "relative error (vector)",
-                    e,
-                    0.02,
-                ));
-                let epd = rel_err(r.force_pd, exact);
-                out.push(Check::at_most(
-                    case,
-                    &format!("|F_PD| [N] at a/h = {ah:.1}"),
-                    norm(r.force_pd),
-                    norm(exact),
-                    "relative error (vector)",
-                    epd,
-                    1e-6,
-                ));
+    let mut means = vec![];
+    for n in LIN_MESHES {
+        let h = 1.0 / n as f64;
+        let ah = 0.2 * n as f64;
+        let mut mst_errs = vec![];
+        let mut mst_worst = (0.0f64, [0.0; 3], [0.0; 3]);
+        let mut pd_worst = (0.0f64, [0.0; 3], [0.0; 3]);
+        for k in 0..LIN_PLACEMENTS {
+            let off = placement_offset(k);
+            let c = [0.5 + off[0] * h, 0.5 + off[1] * h, 0.5 + off[2] * h];
+            let run = || -> Result<(ParticleForces, [f64; 3]), ForceError> {
+                let (es, p, exact) = linear_field_problem_at(n, c, 4.0, 2.0, 1.0)?;
+                let free = linear_field_free(n, c, 2.0, 1.0)?;
+                let r = forces.compute(&[p], &es.field(), &free.field(), 2.0)?;
+                Ok((r[0].clone(), exact))
+            };
+            match run() {
+                Ok((r, exact)) => {
+                    let e = rel_err(r.force_mst, exact);
+                    mst_errs.push(e);
+                    if e >= mst_worst.0 {
+                        mst_worst = (e, r.force_mst, exact);
+                    }
+                    let e = rel_err(r.force_pd, exact);
+                    if e >= pd_worst.0 {
+                        pd_worst = (e, r.force_pd, exact);
+                    }
+                }
+                Err(e) => out.push(failed(case, &e.to_string())),
             }
-            Err(e) => out.push(failed(case, &e.to_string())),
         }
+        if mst_errs.len() < LIN_PLACEMENTS {
+            continue;
+        }
+        let mean = mst_errs.iter().sum::<f64>() / mst_errs.len() as f64;
+        means.push((ah, mean));
+        let (e, f, exact) = mst_worst;
+        out.push(Check::at_most(
+            case,
+            &format!(
+                "|F_MST| [N] at a/h = {ah:.1}, worst of {LIN_PLACEMENTS} placements (mean error {mean:.2e})"
+            ),
+            norm(f),
+            norm(exact),
+            "relative error (vector)",
+            e,
+            0.02,
+        ));
+        out.push(Check::at_most(
+            case,
+            &format!("|F_PD| [N] at a/h = {ah:.1}, worst of {LIN_PLACEMENTS} placements"),
+            norm(pd_worst.1),
+            norm(pd_worst.2),
+            "relative error (vector)",
+            pd_worst.0,
+            1e-6,
+        ));
     }
-    out.extend(falls_under_refinement(case, &errs, 0.9));
+    if means.len() == LIN_MESHES.len() {
+        let (ah0, e0) = means[0];
+        let (ah1, e1) = means[means.len() - 1];
+        let slope = log_log_slope(&means);
+        out.push(Check::at_most(
+            case,
+            &format!(
+                "mean MST error over placements at a/h = {ah1:.1} ({e1:.2e}) / at a/h = {ah0:.1} ({e0:.2e}) (falls under refinement; log-log slope over {} meshes {slope:.2})",
+                means.len()
+            ),
+            e1 / e0,
+            0.0,
+            "ratio",
+            e1 / e0,
+            0.9,
+        ));
+    }
     out
+}
+
+/// Least-squares slope of log(y) against log(x).
+fn log_log_slope(pts: &[(f64, f64)]) -> f64 {
+    let m = pts.len() as f64;
+    let (lx, ly): (Vec<f64>, Vec<f64>) = pts.iter().map(|&(x, y)| (x.ln(), y.ln())).unzip();
+    let (mx, my) = (lx.iter().sum::<f64>() / m, ly.iter().sum::<f64>() / m);
+    let sxy: f64 = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum();
+    let sxx: f64 = lx.iter().map(|x| (x - mx) * (x - mx)).sum();
+    sxy / sxx
 }
 
 fn failed(case: &str, msg: &str) -> Check {
@@ -1207,6 +1296,43 @@ mod tests {
         for f in &results[1..] {
             assert!(rel_err(*f, results[0]) < 0.015);
         }
+    }
+
+    #[test]
+    fn placements_cover_the_cell_and_the_slope_fit_recovers_a_power_law() {
+        assert_eq!(placement_offset(0), [0.0; 3]);
+        let offs: Vec<[f64; 3]> = (0..LIN_PLACEMENTS).map(placement_offset).collect();
+        for (i, o) in offs.iter().enumerate() {
+            assert!(o.iter().all(|&v| (0.0..1.0).contains(&v)), "{o:?}");
+            for q in &offs[..i] {
+                assert!(norm(sub(*o, *q)) > 0.1, "{o:?} {q:?}");
+            }
+        }
+        let pts: Vec<(f64, f64)> = [3.2, 4.0, 5.6]
+            .iter()
+            .map(|&x| (x, 3.0 * f64::powf(x, -1.5)))
+            .collect();
+        assert!((log_log_slope(&pts) + 1.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn linear_field_force_off_the_grid_node() {
+        // a/h = 3.2, centre at placement 3's sub-cell offset: the exact force does not depend
+        // on the centre (the field is defined relative to it), the discrete one within 2 %.
+        let h = 1.0 / 16.0;
+        let off = placement_offset(3);
+        let c = [0.5 + off[0] * h, 0.5 + off[1] * h, 0.5 + off[2] * h];
+        let (es, p, exact) = linear_field_problem_at(16, c, 4.0, 2.0, 1.0).unwrap();
+        let (_, _, exact0) = linear_field_problem(16, 4.0, 2.0, 1.0).unwrap();
+        assert!(rel_err(exact, exact0) < 1e-14);
+        let free = linear_field_free(16, c, 2.0, 1.0).unwrap();
+        let forces = ElectricForces::new(MstOptions::default()).unwrap();
+        let r = &forces
+            .compute(&[p], &es.field(), &free.field(), 2.0)
+            .unwrap()[0];
+        let e = rel_err(r.force_mst, exact);
+        assert!(e < 0.02, "MST {e:.3e}");
+        assert!(rel_err(r.force_pd, exact) < 1e-6);
     }
 
     #[test]
