@@ -75,7 +75,7 @@ impl FlowParams {
             dt,
             gravity: [0.0; 3],
             // The time loop: MINRES (measured 2.5-6x faster than Uzawa per step with
-            // particles, docs/BENCHMARKS.md) to 1e-6 of the energy of the velocity and load.
+            // particles, docs/BENCHMARKS.md) to 1e-5 of the energy of the velocity and load.
             stokes: StokesOptions {
                 method: crate::stokes::StokesMethod::Minres,
                 rtol: crate::scenario::DEFAULT_STOKES_RTOL,

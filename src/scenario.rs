@@ -249,8 +249,10 @@ pub struct SolverConfig {
     pub stokes_rtol: f64,
 }
 
-/// `[solver] stokes_rtol` when not given: measured not to show in trajectories (README).
-pub const DEFAULT_STOKES_RTOL: f64 = 1e-6;
+/// `[solver] stokes_rtol` when not given: measured not to show in trajectories (README,
+/// docs/BENCHMARKS.md: fig. 9's first 400 steps at 1e-5 and 1e-7 differ by 1.0e-9 m = 2e-5 a,
+/// a thousandth of what halving the time step moves the particle; 1e-6 until session 9).
+pub const DEFAULT_STOKES_RTOL: f64 = 1e-5;
 
 /// Steps between checkpoints when `[output] checkpoint_every` is not given.
 pub const DEFAULT_CHECKPOINT_EVERY: usize = 100;
