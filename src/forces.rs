@@ -978,6 +978,127 @@ fn log_log_slope(pts: &[(f64, f64)]) -> f64 {
     sxy / sxx
 }
 
+/// `depsim validate force-single-sphere`: (1) a lone sphere centred in a uniform field
+/// (eps_p/eps_c = 4/2, a/h = 3.2, exact potential on the box) feels no MST force and no
+/// torque, to discretisation error, in units of the PD pair force scale at contact
+/// 12 pi eps0 eps_c beta^2 a^2 E0^2; (2) in the linear field the MST force does not depend on
+/// the integration surface: rules of 12 and 16 Gauss points in the polar angle, radius at the
+/// default and at 0.8 of the way to the default, each against the exact force and the
+/// spread among them; (3) the PD pair force of eq. 11 against SPEC section 1's closed form,
+/// sign included: in line with the field the spheres attract (F_2 = -2 F0 along the line),
+/// side by side they repel (F_2 = +F0), F0 = 12 pi eps0 eps_c beta^2 a^6 E0^2 / d^4.
+pub fn check_single_sphere() -> Vec<Check> {
+    let mut out = vec![];
+    let lone = "lone sphere (eps_p/eps_c = 4/2, a = 0.2 L, a/h = 3.2) centred in a uniform field, exact potential on the box";
+    match linear_field_problem(16, 4.0, 2.0, 0.0) {
+        Ok((es, p, _)) => {
+            let field = es.field();
+            let e0 = norm(LIN_E0);
+            let unit = 12.0 * PI * EPS0 * 2.0 * p.beta * p.beta * p.radius.powi(2) * e0 * e0;
+            let rule = SphereRule::gauss_product(12).expect("a valid rule");
+            let r = mst_radius(&[p], 0, [1.0; 3], 1.0);
+            match mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered) {
+                Ok((f, t)) => {
+                    out.push(Check::at_most(
+                        lone,
+                        "|F_MST| / (12 pi eps0 eps_c beta^2 a^2 E0^2)",
+                        norm(f) / unit,
+                        0.0,
+                        "value",
+                        norm(f) / unit,
+                        1e-6,
+                    ));
+                    out.push(Check::at_most(
+                        lone,
+                        "|T_MST| / (12 pi eps0 eps_c beta^2 a^3 E0^2)",
+                        norm(t) / (unit * p.radius),
+                        0.0,
+                        "value",
+                        norm(t) / (unit * p.radius),
+                        1e-2,
+                    ));
+                }
+                Err(e) => out.push(failed(lone, &e.to_string())),
+            }
+        }
+        Err(e) => out.push(failed(lone, &e.to_string())),
+    }
+    let surf =
+        "sphere (eps_p/eps_c = 4/2, a = 0.2 L, a/h = 3.2) in a linear field: MST on four surfaces";
+    match linear_field_problem(16, 4.0, 2.0, 1.0) {
+        Ok((es, p, exact)) => {
+            let field = es.field();
+            let mut forces = vec![];
+            for (n, frac) in [(12, 1.0), (12, 0.8), (16, 1.0), (16, 0.8)] {
+                let rule = SphereRule::gauss_product(n).expect("a valid rule");
+                let r = mst_radius(&[p], 0, [1.0; 3], frac);
+                match mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered) {
+                    Ok((f, _)) => {
+                        out.push(Check::at_most(
+                            surf,
+                            &format!(
+                                "|F_MST| [N], {n} x {} points, R = {:.2} a",
+                                2 * n,
+                                r / p.radius
+                            ),
+                            norm(f),
+                            norm(exact),
+                            "relative error (vector)",
+                            rel_err(f, exact),
+                            0.025,
+                        ));
+                        forces.push(f);
+                    }
+                    Err(e) => out.push(failed(surf, &e.to_string())),
+                }
+            }
+            if forces.len() == 4 {
+                let spread = forces[1..]
+                    .iter()
+                    .map(|f| rel_err(*f, forces[0]))
+                    .fold(0.0, f64::max);
+                out.push(Check::at_most(
+                    surf,
+                    "largest difference from the default surface (12 x 24, R default)",
+                    spread,
+                    0.0,
+                    "relative (vector)",
+                    spread,
+                    0.015,
+                ));
+            }
+        }
+        Err(e) => out.push(failed(surf, &e.to_string())),
+    }
+    let pair =
+        "PD pair force (eq. 11), beta = 0.5, a = 1.3, d = 3.1, E0 = 0.7 (eps0 eps_c = 1 units)";
+    let (beta, a, d, e0): (f64, f64, f64, f64) = (0.5, 1.3, 3.1, 0.7);
+    let f0 = 12.0 * PI * beta * beta * a.powi(6) * e0 * e0 / d.powi(4);
+    let p = dipole_moment(1.0, a, beta, [0.0, 0.0, e0]);
+    for (parallel, want, what) in [
+        (true, -2.0, "in line: attract"),
+        (false, 1.0, "side by side: repel"),
+    ] {
+        let x2 = if parallel {
+            [0.0, 0.0, d]
+        } else {
+            [d, 0.0, 0.0]
+        };
+        let f = scale(1.0 / EPS0, dipole_pair_force(1.0, p, [0.0; 3], p, x2));
+        let along = if parallel { f[2] } else { f[0] };
+        out.push(Check::at_most(
+            pair,
+            &format!("force on sphere 2 along the line of centres / F0 ({what}: {want:+})"),
+            along / f0,
+            want,
+            "absolute",
+            (along / f0 - want).abs() + (norm(f) - along.abs()) / f0,
+            1e-12,
+        ));
+    }
+    out
+}
+
 fn failed(case: &str, msg: &str) -> Check {
     Check {
         case: case.into(),
@@ -1295,6 +1416,15 @@ mod tests {
         }
         for f in &results[1..] {
             assert!(rel_err(*f, results[0]) < 0.015);
+        }
+    }
+
+    #[test]
+    fn single_sphere_validation_case_passes() {
+        let checks = check_single_sphere();
+        assert_eq!(checks.len(), 9);
+        for c in checks {
+            assert!(c.pass, "{c:?}");
         }
     }
 

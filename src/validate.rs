@@ -12,7 +12,7 @@ use crate::verification::{self as v, Check};
 use std::time::Instant;
 
 /// All case names, in the order they run.
-pub const CASES: [&str; 17] = [
+pub const CASES: [&str; 19] = [
     "p2-interpolation",
     "manufactured",
     "recovery",
@@ -25,6 +25,8 @@ pub const CASES: [&str; 17] = [
     "force-linear-field",
     "force-quadratic-field",
     "force-pair",
+    "force-single-sphere",
+    "cm-factor",
     "ac",
     "stokes",
     "flow-momentum",
@@ -358,6 +360,8 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         "force-linear-field" => Ok(crate::forces::check_linear_field()),
         "force-quadratic-field" => Ok(crate::forces::check_quadratic_field()),
         "force-pair" => Ok(crate::forces::check_pair_table()),
+        "force-single-sphere" => Ok(crate::forces::check_single_sphere()),
+        "cm-factor" => Ok(crate::dielectric::check_cm()),
         "stokes" => Ok(crate::stokes::verification_cases()),
         "flow-momentum" => fv::momentum_checks(),
         "flow-couette-spin" => fv::couette_spin(24, 0.1),
