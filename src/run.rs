@@ -394,8 +394,13 @@ fn fate(sc: &Scenario, b: &RigidBody, range: f64, speed_scale: f64) -> String {
     let centre = [size[0] / 2.0, size[1] / 2.0, size[2] / 2.0];
     let speed = norm(b.velocity);
     let d = norm([b.center[0] - centre[0], 0.0, b.center[2] - centre[2]]);
-    if d < 0.1 * size[0].min(size[2]) && speed < 0.05 * speed_scale {
-        return "at the centre (xz)".into();
+    if speed < 0.05 * speed_scale {
+        if d < 0.1 * size[0].min(size[2]) {
+            return "at the centre (xz)".into();
+        }
+        // At rest elsewhere: e.g. held beside another particle (fig. 11's nDEP pair side by
+        // side at the centre, figs. 6c/6d's chain on the mid-plane).
+        return format!("at rest, {d:.2e} m from the centre (xz)");
     }
     "still moving".into()
 }
@@ -1325,4 +1330,33 @@ pub fn pressure_on_p2(mesh: &crate::mesh::Mesh, p: &[f64]) -> Vec<f64> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fates_name_an_edge_the_centre_rest_or_motion() {
+        let sc = Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
+        let (range, scale) = (3e-5, 1e-3);
+        let mut b = RigidBody::new([0.5e-3, 0.25e-3, 0.5e-3], 0.05e-3, 1000.0);
+        assert_eq!(fate(&sc, &b, range, scale), "at the centre (xz)");
+        // fig. 11's pair: at rest side by side, 0.108 mm from the centre
+        b.center = [0.6077e-3, 0.25e-3, 0.5e-3];
+        b.radius = 0.1e-3;
+        assert_eq!(
+            fate(&sc, &b, range, scale),
+            "at rest, 1.08e-4 m from the centre (xz)"
+        );
+        b.velocity = [1e-4, 0.0, 0.0];
+        assert_eq!(fate(&sc, &b, range, scale), "still moving");
+        // against wall x- at the upper edge (z = 0.75 mm) of the electrode there
+        b.center = [0.1e-3 + 1e-5, 0.25e-3, 0.749e-3];
+        let f = fate(&sc, &b, range, scale);
+        assert!(
+            f.starts_with("at wall x-, electrodes[0] upper z edge"),
+            "{f}"
+        );
+    }
 }
