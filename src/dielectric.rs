@@ -490,9 +490,8 @@ pub fn crossover_frequencies(p: &ShelledSphere, c: Medium, fmin: f64, fmax: f64)
 /// homogeneous sphere (eps_p = 2.55, sigma_p = 0.02 S/m, a polystyrene-like bead with surface
 /// conductance, in eps_c = 78, sigma_c = 1e-3 S/m): K at 1e-6 Hz against the conductivity
 /// formula (sigma_p - sigma_c)/(sigma_p + 2 sigma_c), K at 1e15 Hz against the permittivity
-/// formula, the crossover found by the scan against the closed form f_c = sqrt(-(sigma_p -
-/// sigma_c)(sigma_p + 2 sigma_c) / ((eps_p - eps_c)(eps_p + 2 eps_c))) / (2 pi eps0) (Morgan &
-/// Green, AC Electrokinetics, eq. 3.12); a shell of zero thickness against the homogeneous
+/// formula, the crossover found by the scan (zeros of Re K) against the closed form
+/// [`homogeneous_crossover`] (Morgan & Green, AC Electrokinetics, eq. 3.12); a shell of zero thickness against the homogeneous
 /// sphere; a cell (5 um radius, 5 nm membrane eps 8.7) whose first crossover follows the
 /// membrane-capacitance law f_c1 = sqrt(2) sigma_c / (2 pi a C_mem), C_mem = eps0 eps_mem / d
 /// (an approximation for a thin insulating membrane, so within 5 %).
@@ -524,9 +523,7 @@ pub fn check_cm() -> Vec<crate::verification::Check> {
         (ki.re - k_high).abs() + ki.im.abs(),
         1e-6,
     ));
-    let num = -(p.conductivity - c.conductivity) * (p.conductivity + 2.0 * c.conductivity);
-    let den = (p.permittivity - c.permittivity) * (p.permittivity + 2.0 * c.permittivity);
-    let fc = (num / den).sqrt() / (2.0 * std::f64::consts::PI * EPS0);
+    let fc = homogeneous_crossover(p, c).unwrap_or(f64::NAN);
     let found = crossover_frequencies(&sphere, c, 1.0, 1e12);
     let (f1, n) = (found.first().copied().unwrap_or(f64::NAN), found.len());
     out.push(Check::at_most(

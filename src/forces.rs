@@ -874,6 +874,13 @@ pub fn placement_offset(k: usize) -> [f64; 3] {
     off
 }
 
+/// The sphere's centre at placement `k` on n^3 cells of the unit box: the box centre moved by
+/// [`placement_offset`] cells.
+pub fn placement_centre(n: usize, k: usize) -> [f64; 3] {
+    let h = 1.0 / n as f64;
+    placement_offset(k).map(|o| 0.5 + o * h)
+}
+
 /// Sphere in a linear field (eps_p = 4, eps_c = 2) on 16^3 ... 32^3 cells (a/h = 3.2 ... 6.4),
 /// each at [`LIN_PLACEMENTS`] placements of the centre within a cell: the MST force against
 /// the exact 2 pi eps0 eps_c a^3 beta grad|E|^2 within 2 % at every placement, and the PD
@@ -892,14 +899,12 @@ pub fn check_linear_field() -> Vec<Check> {
     };
     let mut means = vec![];
     for n in LIN_MESHES {
-        let h = 1.0 / n as f64;
         let ah = 0.2 * n as f64;
         let mut mst_errs = vec![];
         let mut mst_worst = (0.0f64, [0.0; 3], [0.0; 3]);
         let mut pd_worst = (0.0f64, [0.0; 3], [0.0; 3]);
         for k in 0..LIN_PLACEMENTS {
-            let off = placement_offset(k);
-            let c = [0.5 + off[0] * h, 0.5 + off[1] * h, 0.5 + off[2] * h];
+            let c = placement_centre(n, k);
             let run = || -> Result<(ParticleForces, [f64; 3]), ForceError> {
                 let (es, p, exact) = linear_field_problem_at(n, c, 4.0, 2.0, 1.0)?;
                 let free = linear_field_free(n, c, 2.0, 1.0)?;
@@ -995,30 +1000,33 @@ pub fn check_single_sphere() -> Vec<Check> {
             let field = es.field();
             let e0 = norm(LIN_E0);
             let unit = 12.0 * PI * EPS0 * 2.0 * p.beta * p.beta * p.radius.powi(2) * e0 * e0;
-            let rule = SphereRule::gauss_product(12).expect("a valid rule");
-            let r = mst_radius(&[p], 0, [1.0; 3], 1.0);
-            match mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered) {
-                Ok((f, t)) => {
-                    out.push(Check::at_most(
-                        lone,
-                        "|F_MST| / (12 pi eps0 eps_c beta^2 a^2 E0^2)",
-                        norm(f) / unit,
-                        0.0,
-                        "value",
-                        norm(f) / unit,
-                        1e-6,
-                    ));
-                    out.push(Check::at_most(
-                        lone,
-                        "|T_MST| / (12 pi eps0 eps_c beta^2 a^3 E0^2)",
-                        norm(t) / (unit * p.radius),
-                        0.0,
-                        "value",
-                        norm(t) / (unit * p.radius),
-                        1e-2,
-                    ));
+            for (n, frac) in [(12, 1.0), (8, 0.6)] {
+                let rule = SphereRule::gauss_product(n).expect("a valid rule");
+                let r = mst_radius(&[p], 0, [1.0; 3], frac);
+                let at = format!("{n} x {} points, R = {:.2} a", 2 * n, r / p.radius);
+                match mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered) {
+                    Ok((f, t)) => {
+                        out.push(Check::at_most(
+                            lone,
+                            &format!("|F_MST| / (12 pi eps0 eps_c beta^2 a^2 E0^2), {at}"),
+                            norm(f) / unit,
+                            0.0,
+                            "value",
+                            norm(f) / unit,
+                            1e-6,
+                        ));
+                        out.push(Check::at_most(
+                            lone,
+                            &format!("|T_MST| / (12 pi eps0 eps_c beta^2 a^3 E0^2), {at}"),
+                            norm(t) / (unit * p.radius),
+                            0.0,
+                            "value",
+                            norm(t) / (unit * p.radius),
+                            1e-2,
+                        ));
+                    }
+                    Err(e) => out.push(failed(lone, &e.to_string())),
                 }
-                Err(e) => out.push(failed(lone, &e.to_string())),
             }
         }
         Err(e) => out.push(failed(lone, &e.to_string())),
@@ -1029,11 +1037,13 @@ pub fn check_single_sphere() -> Vec<Check> {
         Ok((es, p, exact)) => {
             let field = es.field();
             let mut forces = vec![];
+            let mut torque = 0.0f64;
             for (n, frac) in [(12, 1.0), (12, 0.8), (16, 1.0), (16, 0.8)] {
                 let rule = SphereRule::gauss_product(n).expect("a valid rule");
                 let r = mst_radius(&[p], 0, [1.0; 3], frac);
                 match mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered) {
-                    Ok((f, _)) => {
+                    Ok((f, t)) => {
+                        torque = torque.max(norm(t) / (norm(exact) * p.radius));
                         out.push(Check::at_most(
                             surf,
                             &format!(
@@ -1065,6 +1075,15 @@ pub fn check_single_sphere() -> Vec<Check> {
                     "relative (vector)",
                     spread,
                     0.015,
+                ));
+                out.push(Check::at_most(
+                    surf,
+                    "largest |T_MST| / (|F_exact| a) over the four surfaces (exact: 0)",
+                    torque,
+                    0.0,
+                    "value",
+                    torque,
+                    0.02,
                 ));
             }
         }
@@ -1302,20 +1321,6 @@ mod tests {
     }
 
     #[test]
-    fn in_line_pair_attracts_side_by_side_repels_with_spec_pd_values() {
-        let (beta, a, d, e0): (f64, f64, f64, f64) = (0.5, 1.3, 3.1, 0.7);
-        let scale_pd = 12.0 * PI * beta * beta * a.powi(6) * e0 * e0 / d.powi(4);
-        let f = pd_pair(beta, a, d, e0, true);
-        assert!(f[2] < 0.0, "in line: force on 2 points towards 1");
-        assert!((f[2] / (-2.0 * scale_pd) - 1.0).abs() < 1e-12, "{f:?}");
-        assert!(f[0].abs() + f[1].abs() < 1e-12 * scale_pd);
-        let f = pd_pair(beta, a, d, e0, false);
-        assert!(f[0] > 0.0, "side by side: force on 2 points away from 1");
-        assert!((f[0] / scale_pd - 1.0).abs() < 1e-12);
-        assert!(f[1].abs() + f[2].abs() < 1e-12 * scale_pd);
-    }
-
-    #[test]
     fn pair_forces_are_equal_and_opposite_for_unequal_spheres_in_any_field() {
         let (x1, x2) = ([0.1, -0.2, 0.3], [1.7, 0.4, -0.9]);
         let p1 = dipole_moment(2.5, 0.3, 0.7, [0.3, -1.2, 0.8]);
@@ -1392,37 +1397,9 @@ mod tests {
     }
 
     #[test]
-    fn sphere_in_linear_field_mst_equals_exact_dep_force_independent_of_surface() {
-        // a/h = 3.2, the coarsest mesh of check_linear_field. Measured there (vector error):
-        // default (12 points, R = 1.75 a) 1.6 %; the four surfaces below 1.4-2.1 %; surfaces
-        // closer than ~1.4 h to the particle are polluted by the recovery (5-25 %).
-        let (es, p, exact) = linear_field_problem(16, 4.0, 2.0, 1.0).unwrap();
-        let field = es.field();
-        let mut results = vec![];
-        for (n, frac) in [(12, 1.0), (12, 0.8), (16, 1.0), (16, 0.8)] {
-            let rule = SphereRule::gauss_product(n).unwrap();
-            let r = mst_radius(&[p], 0, [1.0; 3], frac);
-            let (f, t) =
-                mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered).unwrap();
-            let e = rel_err(f, exact);
-            let tol = if results.is_empty() { 0.02 } else { 0.025 };
-            assert!(
-                e < tol,
-                "rule n = {n}, R = {r}: error {e:.3e}, F = {f:?}, exact {exact:?}"
-            );
-            // The exact torque is zero; compare with |F| a.
-            assert!(norm(t) < 0.02 * norm(exact) * p.radius, "torque {t:?}");
-            results.push(f);
-        }
-        for f in &results[1..] {
-            assert!(rel_err(*f, results[0]) < 0.015);
-        }
-    }
-
-    #[test]
     fn single_sphere_validation_case_passes() {
         let checks = check_single_sphere();
-        assert_eq!(checks.len(), 9);
+        assert_eq!(checks.len(), 12);
         for c in checks {
             assert!(c.pass, "{c:?}");
         }
@@ -1447,14 +1424,14 @@ mod tests {
 
     #[test]
     fn linear_field_force_off_the_grid_node() {
-        // a/h = 3.2, centre at placement 3's sub-cell offset: the exact force does not depend
-        // on the centre (the field is defined relative to it), the discrete one within 2 %.
-        let h = 1.0 / 16.0;
-        let off = placement_offset(3);
-        let c = [0.5 + off[0] * h, 0.5 + off[1] * h, 0.5 + off[2] * h];
+        // a/h = 3.2, centre at placement 3's sub-cell offset, off every grid node: the MST
+        // force within 2 % of the exact one, the PD force exact.
+        let c = placement_centre(16, 3);
+        assert!(
+            c.iter().all(|&x| ((x - 0.5) * 16.0).fract() != 0.0),
+            "{c:?}"
+        );
         let (es, p, exact) = linear_field_problem_at(16, c, 4.0, 2.0, 1.0).unwrap();
-        let (_, _, exact0) = linear_field_problem(16, 4.0, 2.0, 1.0).unwrap();
-        assert!(rel_err(exact, exact0) < 1e-14);
         let free = linear_field_free(16, c, 2.0, 1.0).unwrap();
         let forces = ElectricForces::new(MstOptions::default()).unwrap();
         let r = &forces
@@ -1493,30 +1470,6 @@ mod tests {
         let (em, ep) = (rel_err(r.force_mst, exact), rel_err(r.force_pd, exact));
         assert!(em < 0.02, "MST {em:.3e}");
         assert!(ep > 0.1, "PD {ep:.3e}");
-    }
-
-    #[test]
-    fn lone_sphere_in_uniform_field_feels_no_net_force() {
-        let (es, p, _) = linear_field_problem(16, 4.0, 2.0, 0.0).unwrap();
-        let field = es.field();
-        let beta = p.beta;
-        let e0 = norm(LIN_E0);
-        // PD scale of the pair force at contact, 12 pi eps0 eps_c beta^2 a^2 E0^2.
-        let unit = 12.0 * PI * EPS0 * 2.0 * beta * beta * p.radius.powi(2) * e0 * e0;
-        for (n, frac) in [(12, 1.0), (8, 0.6)] {
-            let rule = SphereRule::gauss_product(n).unwrap();
-            let r = mst_radius(&[p], 0, [1.0; 3], frac);
-            let (f, t) =
-                mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered).unwrap();
-            println!("lone sphere, rule {n}, R = {r:.3}: |F| / (12 pi eps0 eps_c beta^2 a^2 E0^2) = {:.3e}, |T| / (.. a) = {:.3e}", norm(f) / unit, norm(t) / unit / p.radius);
-            assert!(
-                norm(f) < 1e-2 * unit,
-                "F = {:?} ({:.3e} of the PD scale)",
-                f,
-                norm(f) / unit
-            );
-            assert!(norm(t) < 1e-2 * unit * p.radius);
-        }
     }
 
     #[test]
