@@ -282,12 +282,14 @@ pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<
         )));
     }
     let solvers: Vec<&str> = solvers.split(',').map(str::trim).collect();
-    if let Some(bad) = solvers
-        .iter()
-        .find(|s| !matches!(**s, "minres" | "uzawa" | "minres-plain" | "minres-f64"))
-    {
+    if let Some(bad) = solvers.iter().find(|s| {
+        !matches!(
+            **s,
+            "gmres" | "minres" | "uzawa" | "minres-plain" | "minres-f64"
+        )
+    }) {
         return Err(AppError::input(format!(
-            "--stokes {bad}: allowed \"minres\", \"uzawa\", \"minres-plain\", \"minres-f64\", comma-separated"
+            "--stokes {bad}: allowed \"gmres\", \"minres\", \"uzawa\", \"minres-plain\", \"minres-f64\", comma-separated"
         )));
     }
     let mut all = vec![];

@@ -74,10 +74,12 @@ impl FlowParams {
             viscosity,
             dt,
             gravity: [0.0; 3],
-            // The time loop: MINRES (measured 2.5-6x faster than Uzawa per step with
-            // particles, docs/BENCHMARKS.md) to 1e-5 of the energy of the velocity and load.
+            // The time loop: GMRES with the block-triangular preconditioner (measured 1.6x
+            // faster than MINRES with the block-diagonal one, and that 2.5-6x faster than
+            // Uzawa per step with particles, docs/BENCHMARKS.md) to 1e-5 of the energy of the
+            // velocity and load.
             stokes: StokesOptions {
-                method: crate::stokes::StokesMethod::Minres,
+                method: crate::stokes::StokesMethod::Gmres,
                 rtol: crate::scenario::DEFAULT_STOKES_RTOL,
                 ..StokesOptions::default()
             },

@@ -256,10 +256,10 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// With --step: steps per measurement (from rest).
         #[arg(long, default_value_t = 5)]
         steps: usize,
-        /// With --step: Stokes solvers to compare, comma-separated (minres, uzawa, minres-plain:
-        /// MINRES without the particle blocks and the extrapolated start, minres-f64: MINRES
-        /// with the Chebyshev polynomial in f64, separate passes).
-        #[arg(long, default_value = "minres")]
+        /// With --step: Stokes solvers to compare, comma-separated (gmres: the time loop's,
+        /// minres, uzawa, minres-plain: MINRES without the particle blocks and the extrapolated
+        /// start, minres-f64: MINRES with the Chebyshev polynomial in f64, separate passes).
+        #[arg(long, default_value = "gmres")]
         stokes: String,
         /// Benchmark one cold generalised Stokes solve instead (alpha h^2/nu = 10, rtol 1e-8,
         /// set-up included), MINRES and Uzawa; the problem of bench/peers/.

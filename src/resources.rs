@@ -8,11 +8,12 @@ use crate::scenario::Scenario;
 /// 452 MB at 139,425 nodes (32x16x32), 1.47 GB at 461,041 nodes (48x24x48), 3.24 and 3.18 kB
 /// per node (session 7; 3.05 kB before the fit).
 pub const FIELD_BYTES_PER_NODE: f64 = 3.3e3;
-/// Measured peak memory per P2 node of `depsim run` (flow solver with the MINRES work vectors,
-/// the two potential solvers of an MST run, snapshots; `depsim bench --step`, two particles):
-/// 969 MB at 139,425 nodes (32x16x32), 2.0 GB at 269,001 (40x20x40), 8.8 GB at 1,081,665
-/// (64x32x64), i.e. 6.9 - 8.2 kB per node, growing with the mesh; with a margin.
-pub const RUN_BYTES_PER_NODE: f64 = 8.5e3;
+/// Measured peak memory per P2 node of `depsim run` (flow solver with the GMRES basis, the two
+/// potential solvers of an MST run, snapshots; `depsim bench --step`, two particles): 1.33 GB
+/// at 139,425 nodes (32x16x32), 2.63 GB at 269,001 (40x20x40), i.e. 9.6 - 9.8 kB per node
+/// (session 10; with MINRES 1.15 and 2.33 GB, and 8.8 GB at 1,081,665 nodes, 64x32x64: 8.2
+/// kB, growing with the mesh); with a margin.
+pub const RUN_BYTES_PER_NODE: f64 = 1.05e4;
 
 /// Bytes available to this process: `DEPSIM_MAX_MEMORY_GB` if set (tests, shared machines),
 /// else MemAvailable of /proc/meminfo; `None` where neither is known (no check then).

@@ -988,16 +988,23 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
     params.gravity = sc.gravity;
     match sc.solver.stokes {
-        crate::scenario::StokesChoice::Minres => {}
+        crate::scenario::StokesChoice::Gmres => {}
+        crate::scenario::StokesChoice::Minres => {
+            params.stokes.method = crate::stokes::StokesMethod::Minres
+        }
         crate::scenario::StokesChoice::Uzawa => {
             params.stokes.method = crate::stokes::StokesMethod::Uzawa
         }
         crate::scenario::StokesChoice::MinresPlain => {
+            params.stokes.method = crate::stokes::StokesMethod::Minres;
             params.stokes.particle_blocks = false;
             params.extrapolate = false;
             params.stokes.compact_polynomial = false;
         }
-        crate::scenario::StokesChoice::MinresF64 => params.stokes.compact_polynomial = false,
+        crate::scenario::StokesChoice::MinresF64 => {
+            params.stokes.method = crate::stokes::StokesMethod::Minres;
+            params.stokes.compact_polynomial = false
+        }
     }
     params.stokes.rtol = sc.solver.stokes_rtol;
     let mut flow =

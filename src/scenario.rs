@@ -225,7 +225,11 @@ pub enum ForceModel {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum StokesChoice {
-    /// Preconditioned MINRES on the whole saddle point (the default; fastest measured).
+    /// Restarted GMRES on the whole saddle point with the block upper-triangular
+    /// preconditioner (the default; fastest measured).
+    Gmres,
+    /// Preconditioned MINRES on the whole saddle point with the block-diagonal preconditioner
+    /// of the same two blocks.
     Minres,
     /// Uzawa / CG on the pressure with inner velocity CG solves (the reference solver).
     Uzawa,
@@ -819,11 +823,16 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
         force: [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
             [pick("force", &["mst", "pd", "none"])?.unwrap_or(0)],
         stokes: [
+            StokesChoice::Gmres,
             StokesChoice::Minres,
             StokesChoice::Uzawa,
             StokesChoice::MinresPlain,
             StokesChoice::MinresF64,
-        ][pick("stokes", &["minres", "uzawa", "minres-plain", "minres-f64"])?.unwrap_or(0)],
+        ][pick(
+            "stokes",
+            &["gmres", "minres", "uzawa", "minres-plain", "minres-f64"],
+        )?
+        .unwrap_or(0)],
         stokes_rtol: match &solver_table {
             Some(t) => t
                 .number("stokes_rtol", Bound::Positive, "")?

@@ -87,6 +87,16 @@ pub enum StokesMethod {
     /// Preconditioned MINRES on the whole system, a Chebyshev polynomial for the velocity block
     /// and Cahouet-Chabard for the pressure ([`block`] module doc).
     Minres,
+    /// Restarted GMRES on the whole system with the block upper-triangular preconditioner of
+    /// the same two blocks ([`block`] module, `gmres`).
+    Gmres,
+}
+
+impl StokesMethod {
+    /// MINRES or GMRES: the whole saddle point with the block preconditioner.
+    pub fn is_block(self) -> bool {
+        matches!(self, StokesMethod::Minres | StokesMethod::Gmres)
+    }
 }
 
 /// Preconditioner of the inner velocity solves `A x = b`.
@@ -138,6 +148,9 @@ pub struct StokesOptions {
     /// matrix, each step one fused sweep (`stokes::pass::chebyshev_compact`), instead of the
     /// f64 matrix with separate passes.
     pub compact_polynomial: bool,
+    /// GMRES only: Krylov vectors kept before a restart (each `3 n2 + n1` values plus a
+    /// `3 n2` velocity image). The time loop needs 5-18 iterations a step (docs/BENCHMARKS.md).
+    pub gmres_restart: usize,
 }
 
 impl Default for StokesOptions {
@@ -156,6 +169,7 @@ impl Default for StokesOptions {
             exact_pressure: false,
             particle_blocks: true,
             compact_polynomial: true,
+            gmres_restart: 20,
         }
     }
 }
@@ -940,7 +954,7 @@ impl Stokes {
         let direct = MultigridParams::default();
         // MINRES: a V-cycle on the pinned Laplacian (P1 -> coarser P1 while the cells halve;
         // the pinned vertex is left out of the first prolongation).
-        let lp_mg = if opts.method == StokesMethod::Minres && !opts.exact_pressure {
+        let lp_mg = if opts.method.is_block() && !opts.exact_pressure {
             let mut ps = Vec::new();
             let mut cells = mesh.cells();
             let mut dofs = n1;
@@ -971,7 +985,7 @@ impl Stokes {
             mass,
             a_raw,
             velocity: VelocitySolver {
-                compact: if opts.method == StokesMethod::Minres && opts.compact_polynomial {
+                compact: if opts.method.is_block() && opts.compact_polynomial {
                     pass::Compact::new(&a_sys)
                 } else {
                     None
@@ -1161,7 +1175,7 @@ impl Stokes {
     /// operator) instead of estimating one for the current operator (`None`: estimate). Should
     /// the preconditioner then prove not positive definite, the solve re-estimates it.
     pub fn set_chebyshev_interval(&mut self, interval: Option<(f64, f64)>) {
-        if self.opts.method != StokesMethod::Minres {
+        if !self.opts.method.is_block() {
             return;
         }
         if self.block.is_none() {
@@ -1265,12 +1279,14 @@ impl Stokes {
         let rtol = self.opts.rtol;
         self.velocity.seconds = 0.0;
         self.pressure_seconds = 0.0;
-        if self.opts.method == StokesMethod::Minres {
+        if self.opts.method.is_block() {
             let scale = self.energy_scale();
             let info = if scale == 0.0 {
                 p.fill(0.0);
                 self.work.u.fill(0.0);
                 StokesInfo::zero_load(t0, 0, 0.0)
+            } else if self.opts.method == StokesMethod::Gmres {
+                self.solve_gmres(p, scale, t0)?
             } else {
                 self.solve_minres(p, scale, t0)?
             };
@@ -2382,17 +2398,28 @@ mod tests {
     }
 
     #[test]
-    fn minres_agrees_with_uzawa_and_warm_starts_for_free() {
-        let (mut s, f, mut u0, mut p0) = setup(4, StokesOptions::default());
+    fn minres_and_gmres_agree_with_uzawa_and_warm_start_for_free() {
+        let (mut s, f, mut u0, mut p0) = setup(
+            4,
+            StokesOptions {
+                rtol: 1e-12,
+                inner_rtol: 1e-13,
+                ..Default::default()
+            },
+        );
         let uz = s.solve(&f, &mut u0, &mut p0).unwrap();
-        for (degree, ratio, exact_pressure) in [
-            (1, 20.0, false),
-            (4, 20.0, false),
-            (6, 30.0, false),
-            (4, 20.0, true),
+        for (method, degree, ratio, exact_pressure) in [
+            (StokesMethod::Minres, 1, 20.0, false),
+            (StokesMethod::Minres, 4, 20.0, false),
+            (StokesMethod::Minres, 6, 30.0, false),
+            (StokesMethod::Minres, 4, 20.0, true),
+            (StokesMethod::Gmres, 1, 20.0, false),
+            (StokesMethod::Gmres, 4, 20.0, false),
+            (StokesMethod::Gmres, 4, 20.0, true),
         ] {
             let opts = StokesOptions {
-                method: StokesMethod::Minres,
+                method,
+                gmres_restart: 60,
                 cheb_degree: degree,
                 cheb_ratio: ratio,
                 exact_pressure,
@@ -2400,7 +2427,7 @@ mod tests {
             };
             let (mut s, f, mut u, mut p) = setup(4, opts);
             let info = s.solve(&f, &mut u, &mut p).unwrap();
-            println!("Uzawa {uz:?}\nMINRES degree {degree}: {info:?}");
+            println!("Uzawa {uz:?}\n{method:?} degree {degree}: {info:?}");
             assert!(info.residual <= 2e-8 && info.divergence <= 1e-7, "{info:?}");
             let du = (0..3)
                 .flat_map(|c| u[c].iter().zip(&u0[c]).map(|(a, b)| (a - b).abs()))

@@ -31,6 +31,10 @@
 //! whole velocity solve per outer iteration, MINRES spends `cheb_degree` operator passes per
 //! iteration; measured in docs/BENCHMARKS.md.
 //!
+//! The time loop's default is GMRES with the block upper-triangular preconditioner of the
+//! same two blocks ([`gmres`] module: about half the iterations for the same tolerance);
+//! MINRES is kept as `[solver] stokes = "minres"`.
+//!
 //! Convergence: MINRES minimises `||r||_{P^{-1}}` (the preconditioned residual, `r = (r_u,
 //! r_p)`), whose pressure part is the Uzawa criterion `||B u||_C`; it stops when this is at most
 //! `rtol * E` with the same yardstick `E` as the Uzawa path (the energy of the velocity and of the
@@ -48,7 +52,12 @@ use crate::particles::RigidOperator;
 use rayon::prelude::*;
 use std::time::Instant;
 
+mod gmres;
+
 const PAR_MIN: usize = 20_000;
+
+/// GMRES stops at this fraction of `rtol` (see [`Stokes::solve_gmres`]).
+const GMRES_TOL_FACTOR: f64 = 0.5;
 
 fn par_rows() -> bool {
     rayon::current_num_threads() > 1
@@ -180,6 +189,8 @@ pub(super) struct BlockWork {
     lz: Vec<f64>,
     /// Work of the fused single-precision polynomial.
     cheb: super::pass::ChebWork,
+    /// The GMRES path's Krylov basis (made at its first solve).
+    gm: Option<gmres::GmresWork>,
 }
 
 impl BlockWork {
@@ -201,6 +212,7 @@ impl BlockWork {
             lr: vec![0.0; 3 * n2],
             lz: vec![0.0; 3 * n2],
             cheb: Default::default(),
+            gm: None,
         }
     }
 }
@@ -671,34 +683,9 @@ impl Stokes {
         }
     }
 
-    /// The MINRES path of [`Stokes::solve`]; `work.u`, `work.f` hold the initial guess and load.
-    /// With a Chebyshev interval kept from an earlier operator ([`Stokes::set_chebyshev_interval`])
-    /// a preconditioner found not positive definite (the interval too short for the new
-    /// operator) is re-estimated and the solve continued once.
-    pub(super) fn solve_minres(
-        &mut self,
-        p: &mut [f64],
-        scale: f64,
-        t0: Instant,
-    ) -> Result<StokesInfo, StokesError> {
-        let kept = self.block.as_ref().is_some_and(|b| b.kept_interval);
-        match self.solve_minres_once(p, scale, t0) {
-            Err(e) if kept && e.phase == StokesPhase::PressurePreconditioner => {
-                let bw = self.block.as_mut().expect("made by the first try");
-                bw.interval = None;
-                bw.kept_interval = false;
-                self.solve_minres_once(p, scale, t0)
-            }
-            r => r,
-        }
-    }
-
-    fn solve_minres_once(
-        &mut self,
-        p: &mut [f64],
-        scale: f64,
-        t0: Instant,
-    ) -> Result<StokesInfo, StokesError> {
+    /// The Chebyshev interval of the velocity polynomial: kept, or estimated (Lanczos) for
+    /// the current rigid operator; allocates the block work at the first solve.
+    fn ensure_interval(&mut self) -> (f64, f64) {
         let (n1, n2) = (self.n1, self.n2);
         let n = 3 * n2;
         if self.block.is_none() {
@@ -729,7 +716,234 @@ impl Stokes {
             bw.interval = Some((top / opts.cheb_ratio, top));
             bw.kept_interval = false;
         }
-        let (lo, hi) = self.block.as_ref().unwrap().interval.unwrap();
+        self.block.as_ref().unwrap().interval.unwrap()
+    }
+
+    /// The end of a block solve: the momentum residual of the last true residual (`norms` from
+    /// [`Stokes::block_residual`]), the pressure's mass-weighted mean removed, the divergence.
+    #[allow(clippy::too_many_arguments)]
+    fn finish_block(
+        &mut self,
+        p: &mut [f64],
+        norms: (f64, f64, f64),
+        outer_iterations: usize,
+        passes: usize,
+        residual: f64,
+        restarts: usize,
+        seconds: [f64; 3],
+        t0: Instant,
+    ) -> StokesInfo {
+        let n = 3 * self.n2;
+        let (nf, na, nb) = norms;
+        let bw = self.block.as_ref().unwrap();
+        let ru = &bw.rhs[..n];
+        let balance = nf + na + nb;
+        let momentum = if balance > 0.0 {
+            par_dot(ru, ru).sqrt() / balance
+        } else {
+            0.0
+        };
+        let mean = par_dot(&self.pmass, p) / self.volume;
+        p.iter_mut().for_each(|x| *x -= mean);
+        let flux = self.divergence_residual();
+        let divergence = self.relative_divergence();
+        StokesInfo {
+            outer_iterations,
+            inner_iterations: passes,
+            residual,
+            seconds: t0.elapsed().as_secs_f64(),
+            divergence,
+            boundary_flux: flux,
+            momentum_residual: momentum,
+            restarts,
+            inner_seconds: seconds[0],
+            pressure_seconds: seconds[1],
+            block_seconds: seconds[2],
+        }
+    }
+
+    /// The GMRES path of [`Stokes::solve`] (`StokesMethod::Gmres`, [`gmres`] module): as
+    /// [`Stokes::solve_minres`], a kept Chebyshev interval that fails is re-estimated once.
+    pub(super) fn solve_gmres(
+        &mut self,
+        p: &mut [f64],
+        scale: f64,
+        t0: Instant,
+    ) -> Result<StokesInfo, StokesError> {
+        self.with_interval_retry(p, scale, t0, Stokes::solve_gmres_once, |e| {
+            e.phase != StokesPhase::Setup
+        })
+    }
+
+    /// `once`, and if it fails as `retry` says with a Chebyshev interval kept from an earlier
+    /// operator, `once` again with the interval re-estimated.
+    fn with_interval_retry(
+        &mut self,
+        p: &mut [f64],
+        scale: f64,
+        t0: Instant,
+        once: fn(&mut Stokes, &mut [f64], f64, Instant) -> Result<StokesInfo, StokesError>,
+        retry: impl Fn(&StokesError) -> bool,
+    ) -> Result<StokesInfo, StokesError> {
+        let kept = self.block.as_ref().is_some_and(|b| b.kept_interval);
+        match once(self, p, scale, t0) {
+            Err(e) if kept && retry(&e) => {
+                let bw = self.block.as_mut().expect("made by the first try");
+                bw.interval = None;
+                bw.kept_interval = false;
+                once(self, p, scale, t0)
+            }
+            r => r,
+        }
+    }
+
+    /// `u += x_u`, `p += x_p` (the block work's correction).
+    fn add_correction(&mut self, p: &mut [f64]) {
+        let n = 3 * self.n2;
+        let (xu, xp) = self.block.as_ref().unwrap().x.split_at(n);
+        self.work
+            .u
+            .par_iter_mut()
+            .zip(xu.par_iter())
+            .for_each(|(ui, di)| *ui += di);
+        p.iter_mut().zip(xp).for_each(|(pi, di)| *pi += di);
+    }
+
+    fn solve_gmres_once(
+        &mut self,
+        p: &mut [f64],
+        scale: f64,
+        t0: Instant,
+    ) -> Result<StokesInfo, StokesError> {
+        let n = 3 * self.n2;
+        let (lo, hi) = self.ensure_interval();
+        let opts = self.opts.clone();
+        let mut gw = match self.block.as_mut().unwrap().gm.take() {
+            Some(g) => g,
+            None => gmres::GmresWork::new(self.n2, self.n1, opts.gmres_restart),
+        };
+        // Half rtol: the W norm weighs smooth velocity residuals less than MINRES's
+        // preconditioner norm does. At the same rtol the manufactured solution's pressure came
+        // out up to 1.7x less accurate than MINRES's; at half rtol it is as accurate
+        // (`minres_and_gmres_agree_with_uzawa_and_warm_start_for_free`).
+        let atol = GMRES_TOL_FACTOR * opts.rtol * scale;
+        let mut iterations = 0usize;
+        let mut restarts = 0usize;
+        let mut seconds = [0.0; 3];
+        let mut passes = 0usize;
+        self.block_residual(p);
+        let result = loop {
+            let MinresParts {
+                op,
+                mut pre,
+                rhs,
+                x,
+                ..
+            } = self.minres_parts(lo, hi);
+            let cycle = gmres::gmres_cycle(
+                &op,
+                &mut pre,
+                rhs,
+                x,
+                &mut gw,
+                atol,
+                opts.max_outer.saturating_sub(iterations),
+            );
+            seconds[0] += pre.v.seconds;
+            seconds[1] += pre.p.seconds;
+            seconds[2] += pre.v.block_seconds;
+            passes += pre.v.passes;
+            let cycle = match cycle {
+                Ok(c) => c,
+                Err(gmres::CycleError::NotFinite(it)) => {
+                    break Err(err(
+                        StokesPhase::OuterCg,
+                        iterations + it,
+                        f64::NAN,
+                        "GMRES produced a non-finite value".into(),
+                    ))
+                }
+                Err(gmres::CycleError::Indefinite(it)) => {
+                    break Err(err(
+                        StokesPhase::PressurePreconditioner,
+                        iterations + it,
+                        f64::NAN,
+                        "the pressure preconditioner is not positive definite".into(),
+                    ))
+                }
+            };
+            iterations += cycle.iterations;
+            self.add_correction(p);
+            // The true residual in the W norm (its pressure part needs the pressure block only).
+            let norms = self.block_residual(p);
+            let MinresParts {
+                mut pre, rhs, x, ..
+            } = self.minres_parts(lo, hi);
+            pre.p.apply(&rhs[n..], &mut x[n..]);
+            seconds[1] += pre.p.seconds;
+            let r2 =
+                gmres::wdot_u(&rhs[..n], &rhs[..n], pre.v.inv_diag) + par_dot(&rhs[n..], &x[n..]);
+            let r = r2.max(0.0).sqrt() / scale;
+            if r <= 2.0 * GMRES_TOL_FACTOR * opts.rtol {
+                break Ok((norms, r));
+            }
+            if iterations >= opts.max_outer {
+                break Err(err(
+                    StokesPhase::OuterCg,
+                    iterations,
+                    r,
+                    format!(
+                        "GMRES did not converge in max_outer = {} iterations",
+                        opts.max_outer
+                    ),
+                ));
+            }
+            if cycle.residual <= atol {
+                // Converged by the recurrence, not in truth: rounding; restart from the truth.
+                restarts += 1;
+                if restarts > 3 {
+                    break Err(err(
+                        StokesPhase::OuterCg,
+                        iterations,
+                        r,
+                        format!(
+                            "the true residual stays above rtol = {:.1e} after {restarts} GMRES restarts",
+                            opts.rtol
+                        ),
+                    ));
+                }
+            }
+        };
+        self.block.as_mut().unwrap().gm = Some(gw);
+        let (norms, residual) = result?;
+        Ok(self.finish_block(
+            p, norms, iterations, passes, residual, restarts, seconds, t0,
+        ))
+    }
+
+    /// The MINRES path of [`Stokes::solve`]; `work.u`, `work.f` hold the initial guess and load.
+    /// With a Chebyshev interval kept from an earlier operator ([`Stokes::set_chebyshev_interval`])
+    /// a preconditioner found not positive definite (the interval too short for the new
+    /// operator) is re-estimated and the solve continued once.
+    pub(super) fn solve_minres(
+        &mut self,
+        p: &mut [f64],
+        scale: f64,
+        t0: Instant,
+    ) -> Result<StokesInfo, StokesError> {
+        self.with_interval_retry(p, scale, t0, Stokes::solve_minres_once, |e| {
+            e.phase == StokesPhase::PressurePreconditioner
+        })
+    }
+
+    fn solve_minres_once(
+        &mut self,
+        p: &mut [f64],
+        scale: f64,
+        t0: Instant,
+    ) -> Result<StokesInfo, StokesError> {
+        let (lo, hi) = self.ensure_interval();
+        let opts = self.opts.clone();
         let mut iterations = 0usize;
         let mut restarts = 0usize;
         let mut vel_seconds = 0.0;
@@ -789,15 +1003,7 @@ impl Stokes {
             })?;
             iterations += info.iterations;
             // Apply the correction.
-            {
-                let (xu, xp) = self.block.as_ref().unwrap().x.split_at(n);
-                self.work
-                    .u
-                    .par_iter_mut()
-                    .zip(xu.par_iter())
-                    .for_each(|(ui, di)| *ui += di);
-                p.iter_mut().zip(xp).for_each(|(pi, di)| *pi += di);
-            }
+            self.add_correction(p);
             // True residual in the preconditioner's norm.
             norms = self.block_residual(p);
             let MinresParts {
@@ -822,32 +1028,16 @@ impl Stokes {
                 ),
             ));
         }
-        let (nf, na, nb) = norms;
-        let bw = self.block.as_ref().unwrap();
-        let ru = &bw.rhs[..n];
-        let balance = nf + na + nb;
-        let momentum = if balance > 0.0 {
-            par_dot(ru, ru).sqrt() / balance
-        } else {
-            0.0
-        };
-        let mean = par_dot(&self.pmass, p) / self.volume;
-        p.iter_mut().for_each(|x| *x -= mean);
-        let flux = self.divergence_residual();
-        let divergence = self.relative_divergence();
-        Ok(StokesInfo {
-            outer_iterations: iterations,
-            inner_iterations: passes,
+        Ok(self.finish_block(
+            p,
+            norms,
+            iterations,
+            passes,
             residual,
-            seconds: t0.elapsed().as_secs_f64(),
-            divergence,
-            boundary_flux: flux,
-            momentum_residual: momentum,
             restarts,
-            inner_seconds: vel_seconds,
-            pressure_seconds,
-            block_seconds,
-        })
+            [vel_seconds, pressure_seconds, block_seconds],
+            t0,
+        ))
     }
 }
 
@@ -1068,6 +1258,9 @@ mod tests {
         let mut sols = Vec::new();
         for blocks in [false, true] {
             let (mut s, f) = particle_case(12, blocks);
+            // MINRES, for which the blocks were made: GMRES's iterations barely change with
+            // them (39 without, 36 with in this case).
+            s.opts.method = super::super::StokesMethod::Minres;
             let n2 = s.n2;
             let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
             let mut p = vec![0.0; s.n1];
@@ -1075,27 +1268,102 @@ mod tests {
             println!("particle blocks {blocks}: {info:?}");
             sols.push((u, info.outer_iterations));
         }
-        let umax = sols[0]
-            .0
-            .iter()
-            .flatten()
-            .fold(0.0f64, |m, v| m.max(v.abs()));
-        let du = (0..3)
-            .flat_map(|c| {
-                sols[0].0[c]
-                    .iter()
-                    .zip(&sols[1].0[c])
-                    .map(|(a, b)| (a - b).abs())
-            })
-            .fold(0.0, f64::max);
-        println!("max |du| / max |u| = {:.2e}", du / umax);
-        assert!(du <= 1e-4 * umax, "{du:e} {umax:e}");
+        let rel = relative_difference(&sols[0].0, &sols[1].0);
+        println!("max |du| / max |u| = {rel:.2e}");
+        assert!(rel <= 1e-4, "{rel:e}");
         assert!(
             (sols[1].1 as f64) < 0.9 * sols[0].1 as f64,
             "iterations without / with blocks: {} / {}",
             sols[0].1,
             sols[1].1
         );
+    }
+
+    /// GMRES with the block-triangular preconditioner and MINRES with the block-diagonal one
+    /// solve the same system: with a particle (rigid operator and particle blocks), tightly,
+    /// both give the same velocity and pressure; GMRES in fewer iterations, and its
+    /// recurrence's residual is the true one (no restart).
+    #[test]
+    fn gmres_and_minres_give_the_same_solution_with_a_particle() {
+        let sols: Vec<_> = [
+            super::super::StokesMethod::Minres,
+            super::super::StokesMethod::Gmres,
+        ]
+        .into_iter()
+        .map(|method| {
+            let (u, p, info) = tight_particle_solve(method, 40);
+            assert_eq!(info.restarts, 0, "{method:?}");
+            (u, p, info.outer_iterations)
+        })
+        .collect();
+        let du = relative_difference(&sols[0].0, &sols[1].0);
+        let pmax = sols[0].1.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let dp = sols[0]
+            .1
+            .iter()
+            .zip(&sols[1].1)
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+            / pmax;
+        println!(
+            "max |du| / max |u| = {du:.2e}, max |dp| / max |p| = {dp:.2e}, iterations {} / {}",
+            sols[0].2, sols[1].2
+        );
+        assert!(du <= 1e-6 && dp <= 1e-4, "{du:e} {dp:e}");
+        assert!(
+            sols[1].2 < sols[0].2,
+            "GMRES {} MINRES {}",
+            sols[1].2,
+            sols[0].2
+        );
+    }
+
+    /// `max |a - b| / max |a|` over the three components.
+    fn relative_difference(a: &[Vec<f64>; 3], b: &[Vec<f64>; 3]) -> f64 {
+        let umax = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+        let du = (0..3)
+            .flat_map(|c| a[c].iter().zip(&b[c]).map(|(x, y)| (x - y).abs()))
+            .fold(0.0, f64::max);
+        du / umax
+    }
+
+    /// The particle case solved from zero to rtol 1e-9 by `method` (GMRES restarting after
+    /// `restart` iterations).
+    fn tight_particle_solve(
+        method: super::super::StokesMethod,
+        restart: usize,
+    ) -> ([Vec<f64>; 3], Vec<f64>, StokesInfo) {
+        let (mut s, f) = particle_case(12, true);
+        s.opts.method = method;
+        s.opts.rtol = 1e-9;
+        s.opts.gmres_restart = restart;
+        let n2 = s.n2;
+        let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+        let mut p = vec![0.0; s.n1];
+        let info = s.solve(&f, &mut u, &mut p).unwrap();
+        println!("{method:?}, restart {restart}: {info:?}");
+        (u, p, info)
+    }
+
+    /// A GMRES solve longer than its restart length restarts and still converges to the
+    /// solution of the unrestarted one.
+    #[test]
+    fn restarted_gmres_converges_to_the_same_solution() {
+        let sols: Vec<_> = [40, 3]
+            .into_iter()
+            .map(|restart| {
+                let (u, _, info) = tight_particle_solve(super::super::StokesMethod::Gmres, restart);
+                assert!(info.residual <= 2e-9, "{info:?}");
+                (u, info.outer_iterations)
+            })
+            .collect();
+        assert!(
+            sols[1].1 > 3 && sols[1].1 > sols[0].1,
+            "{} {}",
+            sols[0].1,
+            sols[1].1
+        );
+        let rel = relative_difference(&sols[0].0, &sols[1].0);
+        assert!(rel <= 1e-6, "{rel:e}");
     }
 
     /// `x` mirrored in `axis` (x_k -> L - x_k, u_k -> -u_k; the pressure part, if any, moved).
