@@ -81,6 +81,7 @@ impl FlowParams {
             stokes: StokesOptions {
                 method: crate::stokes::StokesMethod::Gmres,
                 rtol: crate::scenario::DEFAULT_STOKES_RTOL,
+                report_divergence: false,
                 ..StokesOptions::default()
             },
             dlm_rtol: 1e-10,

@@ -151,6 +151,10 @@ pub struct StokesOptions {
     /// GMRES only: Krylov vectors kept before a restart (each `3 n2 + n1` values plus a
     /// `3 n2` velocity image). The time loop needs 5-18 iterations a step (docs/BENCHMARKS.md).
     pub gmres_restart: usize,
+    /// MINRES and GMRES: compute `StokesInfo::divergence` (an L2 projection and two velocity
+    /// passes, 17 ms a step at 32x16x32, 8 % of the solve); `false` (the time loop, which does
+    /// not read it) reports NaN.
+    pub report_divergence: bool,
 }
 
 impl Default for StokesOptions {
@@ -170,6 +174,7 @@ impl Default for StokesOptions {
             particle_blocks: true,
             compact_polynomial: true,
             gmres_restart: 20,
+            report_divergence: true,
         }
     }
 }
@@ -186,6 +191,7 @@ pub struct StokesInfo {
     /// `||Pi div u_h||_L2 / ||grad u_h||_L2` (Pi the L2 projection on P1, mean removed), i.e.
     /// `(r . M_p^{-1} r)^(1/2) / (u . K u)^(1/2)`; the numerator alone (m^1.5/s) when
     /// `grad u_h = 0`.
+    /// NaN where not computed (`StokesOptions::report_divergence`).
     pub divergence: f64,
     /// Net outflow of the boundary data `int_walls g . n` (m^3/s); the discrete problem is
     /// solvable only up to it (zero for compatible data).
@@ -759,6 +765,9 @@ pub struct Stokes {
     /// per cell (`1 / (1 + kappa chi)`, chi = 1 for cells whose centre lies in a particle) and
     /// the reference data to reassemble it.
     lp_mg: Option<Multigrid>,
+    /// `work.rhs` holds `Ã work.u` from [`Stokes::energy_scale`], for the block solvers' first
+    /// residual to take instead of a pass of its own (cleared by that residual).
+    au_in_rhs: bool,
     lp_coeff: Vec<f64>,
     th_stiff1: Box<[[[[f64; 8]; 8]; 3]; 8]>,
     th_p1_mask: [[u32; 8]; 8],
@@ -1008,6 +1017,7 @@ impl Stokes {
             mp,
             lp,
             lp_mg,
+            au_in_rhs: false,
             lp_coeff: vec![1.0; mesh.n_cells()],
             th_stiff1: Box::new(th.stiff1),
             th_p1_mask: th.p1_mask,
@@ -1281,6 +1291,7 @@ impl Stokes {
         self.pressure_seconds = 0.0;
         if self.opts.method.is_block() {
             let scale = self.energy_scale();
+            self.au_in_rhs = scale != 0.0;
             let info = if scale == 0.0 {
                 p.fill(0.0);
                 self.work.u.fill(0.0);

@@ -13,7 +13,8 @@
 //!   steps when the rigid operator has changed (kept for `flow::INTERVAL_STEPS` steps in the
 //!   time loop, re-estimated at once if it proves too short). With particles, exact solves on
 //!   the cells each one meets (`stokes::local`, additive among themselves) come before and
-//!   after the polynomial: a symmetric multiplicative Schwarz step. A fixed polynomial is a linear, symmetric,
+//!   after the polynomial: a symmetric multiplicative Schwarz step (for GMRES, which needs no
+//!   symmetry, after it only: the same iterations, one block solve less). A fixed polynomial is a linear, symmetric,
 //!   positive definite operator, as MINRES requires (inner CG solves are not). In the
 //!   mass-dominated regime of the time loop (`alpha h^2 / nu ~ 10`) D^{-1} A~ is well
 //!   conditioned and a low degree approximates A~^{-1} well. By default
@@ -191,6 +192,8 @@ pub(super) struct BlockWork {
     cheb: super::pass::ChebWork,
     /// The GMRES path's Krylov basis (made at its first solve).
     gm: Option<gmres::GmresWork>,
+    /// `int div u = -sum B u` of the last [`Stokes::block_residual`].
+    flux: f64,
 }
 
 impl BlockWork {
@@ -213,6 +216,7 @@ impl BlockWork {
             lz: vec![0.0; 3 * n2],
             cheb: Default::default(),
             gm: None,
+            flux: 0.0,
         }
     }
 }
@@ -447,6 +451,9 @@ struct VelPre<'a> {
     /// Operator passes spent in the velocity polynomial.
     passes: usize,
     local: Option<&'a mut super::local::LocalBlocks>,
+    /// The particle blocks before and after the polynomial (symmetric, for MINRES), or after
+    /// it only (GMRES: the same iterations, one block solve less per application).
+    symmetric: bool,
     lr: &'a mut Vec<f64>,
     lz: &'a mut Vec<f64>,
     /// The single-precision matrix of the polynomial and its work (`None`: the f64 passes).
@@ -507,13 +514,16 @@ impl VelPre<'_> {
         let t = Instant::now();
         match (self.local.take(), self.vel.rigid) {
             (Some(local), Some(rigid)) if !local.is_empty() => {
-                // Symmetric Schwarz step: particle blocks, polynomial, particle blocks.
+                // Multiplicative Schwarz step: particle blocks (symmetric case), polynomial,
+                // particle blocks.
                 let a = self.vel.a;
                 let (mut lr, mut lz) = (std::mem::take(self.lr), std::mem::take(self.lz));
                 let tb = Instant::now();
                 zu.fill(0.0);
                 lr.copy_from_slice(ru);
-                local.correct(a, rigid, zu, &mut lr, true);
+                if self.symmetric {
+                    local.correct(a, rigid, zu, &mut lr, true);
+                }
                 let tp = Instant::now();
                 self.polynomial(&lr, &mut lz);
                 let tq = Instant::now();
@@ -589,9 +599,14 @@ impl Stokes {
         let bw = self.block.as_mut().expect("block work");
         let (ru, rp) = bw.rhs.split_at_mut(n);
         let (u, f, t) = (&self.work.u, &self.work.f, &mut self.work.rhs);
-        Block3(&self.a_raw).apply(u, ru);
-        if let Some(r) = self.velocity.rigid.as_ref() {
-            r.apply_add(u, ru);
+        if std::mem::take(&mut self.au_in_rhs) {
+            // The same product, already made by `energy_scale` for the same u.
+            ru.copy_from_slice(t);
+        } else {
+            Block3(&self.a_raw).apply(u, ru);
+            if let Some(r) = self.velocity.rigid.as_ref() {
+                r.apply_add(u, ru);
+            }
         }
         t.fill(0.0);
         bt3_add(&self.bt, p, t);
@@ -609,6 +624,7 @@ impl Stokes {
         }
         b3_apply(&self.b, u, rp);
         let total: f64 = rp.iter().sum();
+        bw.flux = -total;
         let mean = total / self.volume;
         rp.iter_mut()
             .zip(&self.pmass)
@@ -660,6 +676,7 @@ impl Stokes {
                     block_seconds: 0.0,
                     passes: 0,
                     local: Some(&mut self.local),
+                    symmetric: self.opts.method != super::StokesMethod::Gmres,
                     lr,
                     lz,
                     compact: self.velocity.compact.as_ref(),
@@ -745,8 +762,12 @@ impl Stokes {
         };
         let mean = par_dot(&self.pmass, p) / self.volume;
         p.iter_mut().for_each(|x| *x -= mean);
-        let flux = self.divergence_residual();
-        let divergence = self.relative_divergence();
+        let (flux, divergence) = if self.opts.report_divergence {
+            (self.divergence_residual(), self.relative_divergence())
+        } else {
+            // Sum of B u from the last true residual.
+            (self.block.as_ref().unwrap().flux, f64::NAN)
+        };
         StokesInfo {
             outer_iterations,
             inner_iterations: passes,
@@ -1225,6 +1246,8 @@ mod tests {
     #[test]
     fn the_preconditioner_with_particle_blocks_is_symmetric_positive_definite() {
         let (mut s, f) = particle_case(12, true);
+        // MINRES's form (GMRES's puts the blocks after the polynomial only).
+        s.opts.method = super::super::StokesMethod::Minres;
         let n2 = s.n2;
         let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
         let mut p = vec![0.0; s.n1];

@@ -116,7 +116,41 @@ fn rows(a: &Csr, q: &[f64], first: usize, y0: &mut [f64], y1: &mut [f64], y2: &m
 /// `a.nrows` long); `a` square. Parallel over row chunks when worthwhile.
 pub(super) fn velocity_pass(a: &Csr, x: &[f64], y: &mut [f64]) {
     let n = a.nrows;
-    assert!(a.ncols == n && x.len() == 3 * n && y.len() == 3 * n);
+    assert!(a.ncols == n);
+    interleaved_pass(n, x, y, |q, first, y0, y1, y2| {
+        rows(a, q, first, y0, y1, y2)
+    });
+}
+
+/// [`velocity_pass`] on the single-precision copy `m` (f64 sums of the rounded entries): the
+/// GMRES operator's velocity part (`stokes::block::gmres`).
+pub(super) fn compact_pass(m: &Compact, x: &[f64], y: &mut [f64]) {
+    let simd = has_avx2_fma();
+    interleaved_pass(m.n, x, y, |q, first, y0, y1, y2| {
+        let mut buf = [[0.0f64; 4]; BLOCK];
+        let len = y0.len();
+        let mut b0 = 0;
+        while b0 < len {
+            let b1 = (b0 + BLOCK).min(len);
+            let out = &mut buf[..b1 - b0];
+            compact_rows(m, q, first + b0, out, simd);
+            for (t, o) in out.iter().enumerate() {
+                y0[b0 + t] = o[0];
+                y1[b0 + t] = o[1];
+                y2[b0 + t] = o[2];
+            }
+            b0 = b1;
+        }
+    });
+}
+
+/// Copies `x` (3 n, planar) into this thread's quadruples `q` and runs `rows_of(q, first, y0,
+/// y1, y2)` on chunks of rows of the planar `y`.
+fn interleaved_pass<F>(n: usize, x: &[f64], y: &mut [f64], rows_of: F)
+where
+    F: Fn(&[f64], usize, &mut [f64], &mut [f64], &mut [f64]) + Sync,
+{
+    assert!(x.len() == 3 * n && y.len() == 3 * n);
     QUADS.with(|cell| {
         // A pass from inside another on this thread (not made today) would find the copy in
         // use: it gets its own.
@@ -156,7 +190,7 @@ pub(super) fn velocity_pass(a: &Csr, x: &[f64], y: &mut [f64]) {
                 .for_each(|(k, qs)| fill(k, qs));
         }
         let q = &*q;
-        super::row_chunks3(y, n, par, |first, y0, y1, y2| rows(a, q, first, y0, y1, y2));
+        super::row_chunks3(y, n, par, |first, y0, y1, y2| rows_of(q, first, y0, y1, y2));
     });
 }
 

@@ -6,7 +6,8 @@
 //! ```
 //!
 //! with `Â^{-1}` and `Ŝ^{-1}` the velocity and pressure blocks of the MINRES preconditioner
-//! (the module above: particle blocks around the Chebyshev polynomial; Cahouet-Chabard). With
+//! (the module above: the Chebyshev polynomial followed by the particle blocks, which MINRES
+//! also puts before it for symmetry; Cahouet-Chabard). With
 //! exact blocks `K P^{-1} = [I 0; B A^{-1} I]`: one eigenvalue, 1, and GMRES would finish in
 //! two iterations. With the approximate blocks the eigenvalues of `K P^{-1}` cluster where
 //! those of `A Â^{-1}` and of `S Ŝ^{-1}` lie, all on one side of zero (Elman, Silvester &
@@ -26,6 +27,14 @@
 //! which do not need it. The preconditioner's `B^T z_p` is reused by the operator (`K z =
 //! [Ã z_u + B^T z_p; B z_u]`): one `Ã`, one `B`, one `B^T`, one `Â^{-1}` and one `Ŝ^{-1}` per
 //! iteration, as MINRES. The solve stops at half the `rtol` of MINRES (`Stokes::solve_gmres`).
+//!
+//! The operator's velocity pass runs on the single-precision copy of `Ã` that the polynomial
+//! uses (`stokes::pass::compact_pass`, f64 sums of the rounded entries): GMRES then solves a
+//! system within about 1e-7 of the true one, and the end of each cycle checks the true residual
+//! in f64 (`Stokes::block_residual`); a restart from it is a step of iterative refinement, so
+//! tight tolerances are still reached (the unit tests solve to 1e-9). In the time loop (rtol
+//! 1e-5) fig. 9's first 400 steps took 8.9 instead of 8.7 iterations a step (with the one-sided
+//! particle blocks) and moved by 1.0e-10 m.
 //!
 //! Orthogonalisation: classical Gram-Schmidt, each basis vector read once for the products
 //! (all in one sweep over node chunks, the new vector's chunk from cache) and once for the
@@ -320,7 +329,15 @@ pub(in crate::stokes) fn gmres_cycle(
         let q = &mut rest[0];
         {
             let (qu, qp) = q.split_at_mut(n);
-            op.vel.apply(&zu[k], qu);
+            match pre.v.compact {
+                Some(m) => {
+                    super::super::pass::compact_pass(m, &zu[k], qu);
+                    if let Some(r) = op.vel.rigid {
+                        r.apply_add(&zu[k], qu);
+                    }
+                }
+                None => op.vel.apply(&zu[k], qu),
+            }
             qu.par_iter_mut()
                 .zip(w.par_iter())
                 .for_each(|(a, b)| *a -= b);
