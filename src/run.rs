@@ -341,7 +341,21 @@ fn pd_only(
     Ok(r.iter().map(|f| (f.force_pd, [0.0; 3])).collect())
 }
 
-/// Where a particle ended.
+/// The speed against which [`fate`] calls a particle at rest: the larger of the fastest
+/// particle's speed and the scenario's largest DEP velocity scale U* (`params`; zero without a
+/// field). With the particles' own speeds alone a symmetric pair creeping together towards its
+/// resting place (fig. 7a: 6 um/s, 0.6 % of U*, after 0.5 s) would never be at rest.
+fn speed_scale(sc: &Scenario, bodies: &[RigidBody]) -> f64 {
+    let (_, _, groups) = crate::params::groups(sc);
+    let u_star = groups.iter().map(|g| g.u_star).fold(0.0, f64::max);
+    bodies
+        .iter()
+        .map(|b| norm(b.velocity))
+        .fold(u_star.max(1e-30), f64::max)
+}
+
+/// Where a particle ended: at a wall (and the electrode edge there), at the centre, at rest
+/// elsewhere (slower than 5 % of `speed_scale`), or still moving.
 fn fate(sc: &Scenario, b: &RigidBody, range: f64, speed_scale: f64) -> String {
     let size = sc.domain.size;
     // Touching a wall (within two barrier ranges)?
@@ -874,10 +888,7 @@ fn write_summary(
     detail: Value,
 ) -> std::io::Result<Vec<Value>> {
     let sc = &info.sc;
-    let speed_scale = bodies
-        .iter()
-        .map(|b| norm(b.velocity))
-        .fold(1e-30, f64::max);
+    let speed_scale = speed_scale(sc, bodies);
     let range = flow.barrier().range;
     let particles: Vec<Value> = bodies
         .iter()
@@ -1358,6 +1369,23 @@ mod tests {
         );
         b.velocity = [1e-4, 0.0, 0.0];
         assert_eq!(fate(&sc, &b, range, scale), "still moving");
+        // A symmetric pair creeping towards the centre at 0.6 % of U* (fig. 7a at 0.5 s): the
+        // scale is U*, not the pair's own (equal) speed.
+        let mut pair = [b.clone(), b.clone()];
+        for (p, x) in pair.iter_mut().zip([0.4423e-3, 0.5577e-3]) {
+            p.center = [x, 0.25e-3, 0.5014e-3];
+            p.radius = 0.05e-3;
+            p.velocity = [0.0, 0.0, -6.3e-6];
+        }
+        let u_star = crate::params::groups(&sc).2[0].u_star;
+        assert!(u_star > 1e-4, "{u_star}");
+        assert_eq!(speed_scale(&sc, &pair), u_star);
+        assert_eq!(
+            fate(&sc, &pair[0], range, speed_scale(&sc, &pair)),
+            "at the centre (xz)"
+        );
+        // Without the U* scale it would be "still moving".
+        assert_eq!(fate(&sc, &pair[0], range, 6.3e-6), "still moving");
         // against wall x- at the upper edge (z = 0.75 mm) of the electrode there
         b.center = [0.1e-3 + 1e-5, 0.25e-3, 0.749e-3];
         let f = fate(&sc, &b, range, scale);
