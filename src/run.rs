@@ -345,8 +345,7 @@ fn pd_only(
 /// particle's speed and the scenario's largest DEP velocity scale U* (`params`; zero without a
 /// field). With the particles' own speeds alone a symmetric pair creeping together towards its
 /// resting place (fig. 7a: 6 um/s, 0.6 % of U*, after 0.5 s) would never be at rest.
-fn speed_scale(sc: &Scenario, bodies: &[RigidBody]) -> f64 {
-    let (_, _, groups) = crate::params::groups(sc);
+fn speed_scale(groups: &[crate::params::Groups], bodies: &[RigidBody]) -> f64 {
     let u_star = groups.iter().map(|g| g.u_star).fold(0.0, f64::max);
     bodies
         .iter()
@@ -888,7 +887,8 @@ fn write_summary(
     detail: Value,
 ) -> std::io::Result<Vec<Value>> {
     let sc = &info.sc;
-    let speed_scale = speed_scale(sc, bodies);
+    let (e0, l, groups) = crate::params::groups(sc);
+    let speed_scale = speed_scale(&groups, bodies);
     let range = flow.barrier().range;
     let particles: Vec<Value> = bodies
         .iter()
@@ -907,10 +907,7 @@ fn write_summary(
         .collect();
     let steps = flow.steps;
     let (wall, setup) = (progress.wall(), progress.setup());
-    let groups_json = {
-        let (e0, l, g) = crate::params::groups(sc);
-        serde_json::json!({"E0": e0, "L": l, "particles": g})
-    };
+    let groups_json = { serde_json::json!({"E0": e0, "L": l, "particles": groups}) };
     let mut summary = serde_json::json!({
         "status": status,
         "scenario": sc,
@@ -1377,11 +1374,12 @@ mod tests {
             p.radius = 0.05e-3;
             p.velocity = [0.0, 0.0, -6.3e-6];
         }
-        let u_star = crate::params::groups(&sc).2[0].u_star;
+        let groups = crate::params::groups(&sc).2;
+        let u_star = groups[0].u_star;
         assert!(u_star > 1e-4, "{u_star}");
-        assert_eq!(speed_scale(&sc, &pair), u_star);
+        assert_eq!(speed_scale(&groups, &pair), u_star);
         assert_eq!(
-            fate(&sc, &pair[0], range, speed_scale(&sc, &pair)),
+            fate(&sc, &pair[0], range, speed_scale(&groups, &pair)),
             "at the centre (xz)"
         );
         // Without the U* scale it would be "still moving".

@@ -785,22 +785,46 @@ pub struct Stokes {
 /// in order (the result does not depend on the thread count). The chunk sums go through a
 /// buffer on the stack, `PASS` chunks at a time: nothing is allocated.
 fn par_dot(a: &[f64], b: &[f64]) -> f64 {
+    chunked_sum(a.len(), |r| {
+        a[r.clone()].iter().zip(&b[r]).map(|(x, y)| x * y).sum()
+    })
+}
+
+/// `sum_k a_k b_k d_k`, summed as [`par_dot`].
+fn par_dot_weighted(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
+    chunked_sum(a.len(), |r| {
+        a[r.clone()]
+            .iter()
+            .zip(&b[r.clone()])
+            .zip(&d[r])
+            .map(|((x, y), w)| x * y * w)
+            .sum()
+    })
+}
+
+/// `sum` of `part(range)` over `0..len` in chunks of 8192 (serially below 20,000), the chunk
+/// sums added in order.
+fn chunked_sum<F>(len: usize, part: F) -> f64
+where
+    F: Fn(std::ops::Range<usize>) -> f64 + Sync,
+{
     const CHUNK: usize = 8192;
     const PASS: usize = 256;
-    if a.len() < 20_000 {
-        return a.iter().zip(b).map(|(x, y)| x * y).sum();
+    if len < 20_000 {
+        return part(0..len);
     }
-    let mut part = [0.0f64; PASS];
+    let mut sums = [0.0f64; PASS];
     // -0.0 is the identity of +, so the running total adds the chunk sums exactly as
     // `Iterator::sum` over all of them would.
     let mut total = -0.0;
-    for (xa, xb) in a.chunks(PASS * CHUNK).zip(b.chunks(PASS * CHUNK)) {
-        let k = xa.len().div_ceil(CHUNK);
-        part[..k]
-            .par_iter_mut()
-            .zip(xa.par_chunks(CHUNK).zip(xb.par_chunks(CHUNK)))
-            .for_each(|(s, (x, y))| *s = x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>());
-        for s in &part[..k] {
+    for start in (0..len).step_by(PASS * CHUNK) {
+        let end = (start + PASS * CHUNK).min(len);
+        let k = (end - start).div_ceil(CHUNK);
+        sums[..k].par_iter_mut().enumerate().for_each(|(c, s)| {
+            let a = start + c * CHUNK;
+            *s = part(a..(a + CHUNK).min(end));
+        });
+        for s in &sums[..k] {
             total += s;
         }
     }

@@ -123,34 +123,7 @@ pub(in crate::stokes) fn wdot_u(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
     let mut total = -0.0;
     for c in 0..3 {
         let (ac, bc) = (&a[c * n2..(c + 1) * n2], &b[c * n2..(c + 1) * n2]);
-        total += dot3(ac, bc, d);
-    }
-    total
-}
-
-fn dot3(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
-    const PASS: usize = 64;
-    let mut part = [0.0f64; PASS];
-    let mut total = -0.0;
-    let big = PASS * CHUNK;
-    for ((xa, xb), xd) in a.chunks(big).zip(b.chunks(big)).zip(d.chunks(big)) {
-        let k = xa.len().div_ceil(CHUNK);
-        part[..k]
-            .par_iter_mut()
-            .zip(
-                xa.par_chunks(CHUNK)
-                    .zip(xb.par_chunks(CHUNK).zip(xd.par_chunks(CHUNK))),
-            )
-            .for_each(|(s, (x, (y, w)))| {
-                *s = x
-                    .iter()
-                    .zip(y.iter().zip(w))
-                    .map(|(p, (q, r))| p * q * r)
-                    .sum::<f64>()
-            });
-        for s in &part[..k] {
-            total += s;
-        }
+        total += super::super::par_dot_weighted(ac, bc, d);
     }
     total
 }
