@@ -376,10 +376,7 @@ impl FlowSolver {
         // (1) Stokes: rho/dt M u1 + eta K u1 + B^T p = rho/dt M u^n, with the rigid-body
         // operator of the particles (penalty, excess inertia, applied force and torque).
         let alpha = rho / dt;
-        for c in 0..3 {
-            self.stokes.mass_apply(&self.u[c], &mut self.rhs[c]);
-            self.rhs[c].iter_mut().for_each(|v| *v *= alpha);
-        }
+        self.stokes.mass_apply3(&self.u, &mut self.rhs, alpha);
         let use_penalty = nb > 0 && self.params.rigid_penalty > 0.0;
         if use_penalty {
             let (dlm, fixed, kappa) = (&self.dlm, &self.fixed, self.params.rigid_penalty);

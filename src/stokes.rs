@@ -79,6 +79,9 @@ pub use block::PolynomialBench;
 mod local;
 mod pass;
 
+/// Largest coarsest level of the pressure V-cycle of the block solvers (see `Stokes::new`).
+const PRESSURE_COARSE_MAX: usize = 500;
+
 /// How [`Stokes::solve`] solves the saddle-point system.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StokesMethod {
@@ -506,18 +509,13 @@ fn regather_vertex_rows<F>(
     });
 }
 
-/// Pins vertex 0 of a Neumann Laplacian: clears its row and column but the diagonal.
+/// Pins vertex 0 of a Neumann Laplacian: clears its row and column but the diagonal (the
+/// direct solves of the Uzawa path and of `exact_pressure`).
 fn pin_vertex_0(l: &mut Csr) {
-    pin_vertex_0_values(&l.row_ptr, &l.col_idx, &mut l.vals);
-}
-
-/// [`pin_vertex_0`] on a matrix given by its pattern and values.
-fn pin_vertex_0_values(row_ptr: &[usize], col_idx: &[u32], vals: &mut [f64]) {
-    for i in 0..row_ptr.len() - 1 {
-        for pos in row_ptr[i]..row_ptr[i + 1] {
-            let j = col_idx[pos] as usize;
-            if (i == 0) != (j == 0) {
-                vals[pos] = 0.0;
+    for i in 0..l.nrows {
+        for pos in l.row_ptr[i]..l.row_ptr[i + 1] {
+            if (i == 0) != (l.col_idx[pos] == 0) {
+                l.vals[pos] = 0.0;
             }
         }
     }
@@ -531,11 +529,20 @@ where
 {
     let (y0, rest) = y.split_at_mut(n);
     let (y1, y2) = rest.split_at_mut(n);
+    chunks3([y0, y1, y2], par, rows);
+}
+
+/// [`row_chunks3`] on three separate slices of one length.
+fn chunks3<F>(y: [&mut [f64]; 3], par: bool, rows: F)
+where
+    F: Fn(usize, &mut [f64], &mut [f64], &mut [f64]) + Sync,
+{
+    let [y0, y1, y2] = y;
     if !par {
         rows(0, y0, y1, y2);
         return;
     }
-    let chunk = crate::linalg::par_chunk(n);
+    let chunk = crate::linalg::par_chunk(y0.len());
     y0.par_chunks_mut(chunk)
         .zip(y1.par_chunks_mut(chunk))
         .zip(y2.par_chunks_mut(chunk))
@@ -559,29 +566,37 @@ impl Block3<'_> {
     /// The pass on the components as stored (one after the other: three loads and three
     /// multiply-adds per entry), as before `stokes::pass`; kept for `depsim bench --limits`.
     fn apply_planar(&self, x: &[f64], y: &mut [f64]) {
-        let a = self.0;
-        let n = a.nrows;
+        let n = self.0.nrows;
         assert!(x.len() == 3 * n && y.len() == 3 * n);
         let (x0, rest) = x.split_at(n);
         let (x1, x2) = rest.split_at(n);
-        let rows = |first: usize, a0: &mut [f64], a1: &mut [f64], a2: &mut [f64]| {
-            for k in 0..a0.len() {
-                let i = first + k;
-                let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
-                let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
-                for (&c, &v) in a.col_idx[s..e].iter().zip(&a.vals[s..e]) {
-                    let j = c as usize;
-                    s0 += v * x0[j];
-                    s1 += v * x1[j];
-                    s2 += v * x2[j];
-                }
-                a0[k] = s0;
-                a1[k] = s1;
-                a2[k] = s2;
-            }
-        };
-        row_chunks3(y, n, crate::linalg::use_par(n), rows);
+        let (y0, rest) = y.split_at_mut(n);
+        let (y1, y2) = rest.split_at_mut(n);
+        planar_product(self.0, [x0, x1, x2], 1.0, [y0, y1, y2]);
     }
+}
+
+/// `y_c = s A x_c` for three planar components, the matrix read once (rows in parallel chunks).
+fn planar_product(a: &Csr, x: [&[f64]; 3], s: f64, y: [&mut [f64]; 3]) {
+    let n = a.nrows;
+    let [x0, x1, x2] = x;
+    let rows = |first: usize, a0: &mut [f64], a1: &mut [f64], a2: &mut [f64]| {
+        for k in 0..a0.len() {
+            let i = first + k;
+            let (b, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+            let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+            for (&c, &v) in a.col_idx[b..e].iter().zip(&a.vals[b..e]) {
+                let j = c as usize;
+                s0 += v * x0[j];
+                s1 += v * x1[j];
+                s2 += v * x2[j];
+            }
+            a0[k] = s * s0;
+            a1[k] = s * s1;
+            a2[k] = s * s2;
+        }
+    };
+    chunks3(y, crate::linalg::use_par(n), rows);
 }
 
 /// `Block3` plus the rigid-particle operator (which couples the components).
@@ -975,6 +990,10 @@ impl Stokes {
             .unwrap();
         let pmass: Vec<f64> = (0..n1).map(|i| mp_mat.row_vals(i).iter().sum()).collect();
         let volume: f64 = pmass.iter().sum();
+        // The V-cycle works on the singular Neumann Laplacian itself, pinned on its coarsest
+        // level only (mirror-symmetric on the finer levels); the direct solve of the Uzawa
+        // path on the Laplacian pinned at vertex 0.
+        let lp_neumann = lp_mat.clone();
         pin_vertex_0(&mut lp_mat);
         let pre_err = |e: crate::linalg::MgError| {
             err(
@@ -985,23 +1004,32 @@ impl Stokes {
             )
         };
         let direct = MultigridParams::default();
-        // MINRES: a V-cycle on the pinned Laplacian (P1 -> coarser P1 while the cells halve;
-        // the pinned vertex is left out of the first prolongation).
+        // MINRES and GMRES: a V-cycle on the Neumann Laplacian (P1 -> coarser P1 while the
+        // cells halve), its coarsest level pinned at its vertex 0. Pinning vertex 0 of the
+        // fine level instead (as before) made the V-cycle's output lose the mesh's mirror
+        // symmetry near that vertex (2.8e-2 of its size on 12^3 cells once the V-cycle had
+        // two levels; `particle_blocks_are_mirror_equivariant`); a constant from the pinned
+        // coarse solve is removed by the projection after it.
+        // The coarsest level at most PRESSURE_COARSE_MAX dofs: the time loop refactorises it
+        // whenever a particle changes the Laplacian's weights (nearly every step), and a
+        // Cholesky of 2601 dofs (32x16x32 with the multigrid default 3000) took 5 ms of the
+        // 10 ms refresh, one of 405 dofs takes a tenth of a millisecond.
+        let pressure_mg = MultigridParams {
+            coarse_max_dofs: PRESSURE_COARSE_MAX,
+            pin_coarse: true,
+            ..MultigridParams::default()
+        };
         let lp_mg = if opts.method.is_block() && !opts.exact_pressure {
             let mut ps = Vec::new();
             let mut cells = mesh.cells();
             let mut dofs = n1;
-            while cells.iter().all(|&c| c % 2 == 0 && c >= 2) && dofs > direct.coarse_max_dofs {
-                let mut pr = assembly::prolongation_p1_coarse(cells);
-                if ps.is_empty() {
-                    let (s0, e0) = (pr.row_ptr[0], pr.row_ptr[1]);
-                    pr.vals[s0..e0].fill(0.0);
-                }
-                ps.push(pr);
+            while cells.iter().all(|&c| c % 2 == 0 && c >= 2) && dofs > pressure_mg.coarse_max_dofs
+            {
+                ps.push(assembly::prolongation_p1_coarse(cells));
                 cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
                 dofs = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1);
             }
-            Some(Multigrid::new(lp_mat.clone(), ps, &direct).map_err(pre_err)?)
+            Some(Multigrid::new(lp_neumann, ps, &pressure_mg).map_err(pre_err)?)
         } else {
             None
         };
@@ -1173,7 +1201,7 @@ impl Stokes {
         let mesh = &self.mesh;
         let (coeff, s, mask) = (&self.lp_coeff, &self.th_stiff1, &self.th_p1_mask);
         let mg = self.lp_mg.as_mut().unwrap();
-        let (row_ptr, col_idx, vals) = mg.fine_parts_mut();
+        let (row_ptr, _, vals) = mg.fine_parts_mut();
         regather_vertex_rows(
             mesh,
             mask,
@@ -1188,7 +1216,6 @@ impl Stokes {
             row_ptr,
             vals,
         );
-        pin_vertex_0_values(row_ptr, col_idx, vals);
         mg.refresh(true).map_err(|e| {
             err(
                 StokesPhase::PressurePreconditioner,
@@ -1253,6 +1280,19 @@ impl Stokes {
     /// builds alpha M u_old with it.
     pub fn mass_apply(&self, x: &[f64], y: &mut [f64]) {
         self.mass.matvec(x, y);
+    }
+
+    /// `y_c = s M x_c` for the three components at once: the mass matrix (28 entries a row,
+    /// 46 MB at 32x16x32) read once instead of three times (7.5 -> 3 ms a time step).
+    pub fn mass_apply3(&self, x: &[Vec<f64>; 3], y: &mut [Vec<f64>; 3], s: f64) {
+        let n = self.mass.nrows;
+        let [y0, y1, y2] = y;
+        planar_product(
+            &self.mass,
+            [&x[0][..n], &x[1][..n], &x[2][..n]],
+            s,
+            [&mut y0[..n], &mut y1[..n], &mut y2[..n]],
+        );
     }
 
     /// Load vector `int f(x) . phi_i dx` of a vector function, by the conical Gauss rule with 5

@@ -47,6 +47,12 @@ pub struct MultigridParams {
     pub eig_ratio: f64,
     /// Lanczos steps for the estimate of `lambda_max(D^{-1} A)`.
     pub eig_iters: usize,
+    /// The matrix is singular with the constants as its kernel (a Neumann Laplacian): the
+    /// coarsest level is factorised with its first dof pinned (its row and column decoupled,
+    /// its value 0), which solves every consistent coarse system up to a constant. The
+    /// caller hands in right-hand sides orthogonal to the constants and removes the constant
+    /// from the result; the finer levels keep the whole (mirror-symmetric) operator.
+    pub pin_coarse: bool,
 }
 
 impl Default for MultigridParams {
@@ -58,6 +64,7 @@ impl Default for MultigridParams {
             coarse_max_dofs: 3000,
             eig_ratio: 8.0,
             eig_iters: 10,
+            pin_coarse: false,
         }
     }
 }
@@ -188,10 +195,12 @@ struct Coarse {
     symbolic: SymbolicCholesky<usize>,
     l_vals: Vec<f64>,
     stack: MemBuffer,
+    /// `MultigridParams::pin_coarse`: the values with dof 0 decoupled (empty otherwise).
+    pinned: Option<Vec<f64>>,
 }
 
 impl Coarse {
-    fn new(a: &Csr, level: usize) -> Result<Coarse, MgError> {
+    fn new(a: &Csr, level: usize, pin: bool) -> Result<Coarse, MgError> {
         let n = a.nrows;
         // The matrix is symmetric, so its CSR arrays are also its CSC arrays.
         let col_ptr = a.row_ptr.clone();
@@ -218,6 +227,7 @@ impl Coarse {
             symbolic,
             l_vals,
             stack: MemBuffer::new(req),
+            pinned: pin.then(|| a.vals.clone()),
         };
         c.factorize(a, level)?;
         Ok(c)
@@ -227,7 +237,21 @@ impl Coarse {
     fn factorize(&mut self, a: &Csr, level: usize) -> Result<(), MgError> {
         let n = a.nrows;
         let sym = SymbolicSparseColMatRef::new_checked(n, n, &self.col_ptr, None, &self.row_idx);
-        let mat = SparseColMatRef::new(sym, &a.vals);
+        let vals = match self.pinned.as_mut() {
+            Some(v) => {
+                v.copy_from_slice(&a.vals);
+                for j in 0..n {
+                    for pos in self.col_ptr[j]..self.col_ptr[j + 1] {
+                        if (j == 0) != (self.row_idx[pos] == 0) {
+                            v[pos] = 0.0;
+                        }
+                    }
+                }
+                &v[..]
+            }
+            None => &a.vals[..],
+        };
+        let mat = SparseColMatRef::new(sym, vals);
         self.symbolic
             .factorize_numeric_llt::<f64>(
                 &mut self.l_vals,
@@ -247,6 +271,9 @@ impl Coarse {
 
     fn solve(&mut self, b: &[f64], x: &mut [f64]) {
         x.copy_from_slice(b);
+        if self.pinned.is_some() {
+            x[0] = 0.0;
+        }
         let n = x.len();
         let rhs = MatMut::from_column_major_slice_mut(x, n, 1);
         LltRef::<usize, f64>::new(&self.symbolic, &self.l_vals).solve_in_place_with_conj(
@@ -730,7 +757,7 @@ impl Multigrid {
         for (l, lev) in levels.iter_mut().enumerate().take(nl - 1) {
             lev.setup_smoother(l, params, &mut lanczos)?;
         }
-        let coarse = Coarse::new(&levels[nl - 1].a, nl - 1)?;
+        let coarse = Coarse::new(&levels[nl - 1].a, nl - 1, params.pin_coarse)?;
         let work = levels
             .iter()
             .enumerate()
@@ -1068,6 +1095,116 @@ pub(crate) mod tests {
         (0..n * n * n)
             .map(|i| 1.0 + 0.5 * ((i as f64) * 0.37).sin())
             .collect()
+    }
+
+    /// The singular Neumann Laplacian (7-point, on the `(c + 1)^3` vertices of `c^3` cells, no
+    /// boundary terms: the constants are its kernel) with `pin_coarse`: PCG with the V-cycle
+    /// solves a consistent system `L u = L u*` to `u*` up to a constant, in a number of
+    /// iterations that does not grow with the mesh, and the V-cycle commutes with the mesh's
+    /// mirror images (the pin sits on the coarsest level, whose constant the caller removes).
+    #[test]
+    fn pinned_coarse_level_solves_the_neumann_laplacian() {
+        let mut its = Vec::new();
+        for c in [8usize, 16, 32] {
+            let m = c + 1;
+            let id = |i: usize, j: usize, l: usize| i + m * (j + m * l);
+            let mut t = Vec::new();
+            for l in 0..m {
+                for j in 0..m {
+                    for i in 0..m {
+                        let mut d = 0.0;
+                        for (a, b, e) in [(1, 0, 0), (0, 1, 0), (0, 0, 1)] {
+                            for sgn in [-1isize, 1] {
+                                let q = [
+                                    i as isize + sgn * a,
+                                    j as isize + sgn * b,
+                                    l as isize + sgn * e,
+                                ];
+                                if q.iter().all(|&v| v >= 0 && v < m as isize) {
+                                    t.push((
+                                        id(i, j, l),
+                                        id(q[0] as usize, q[1] as usize, q[2] as usize),
+                                        -1.0,
+                                    ));
+                                    d += 1.0;
+                                }
+                            }
+                        }
+                        t.push((id(i, j, l), id(i, j, l), d));
+                    }
+                }
+            }
+            let a = Csr::from_triplets(m * m * m, m * m * m, &t);
+            let mut ps = Vec::new();
+            let mut cells = [c; 3];
+            while cells[0] > 4 {
+                ps.push(crate::assembly::prolongation_p1_coarse(cells));
+                cells = cells.map(|k| k / 2);
+            }
+            let params = MultigridParams {
+                coarse_max_dofs: 200,
+                pin_coarse: true,
+                ..Default::default()
+            };
+            let mut mg = Multigrid::new(a.clone(), ps, &params).unwrap();
+            assert!(mg.levels().len() >= 2);
+            let n = m * m * m;
+            let mean0 = |v: &mut Vec<f64>| {
+                let mu = v.iter().sum::<f64>() / v.len() as f64;
+                v.iter_mut().for_each(|x| *x -= mu);
+            };
+            let mut exact: Vec<f64> = (0..n)
+                .map(|k| {
+                    let (i, j, l) = (k % m, (k / m) % m, k / (m * m));
+                    let x = [i, j, l].map(|v| v as f64 / c as f64);
+                    (PI * x[0]).cos() * (2.0 * PI * x[1]).sin() + x[2] * x[2]
+                })
+                .collect();
+            mean0(&mut exact);
+            let mut b = vec![0.0; n];
+            a.matvec(&exact, &mut b);
+            let (mut x, it) = solve(&mut mg, &b, 1e-10);
+            mean0(&mut x);
+            let err = x
+                .iter()
+                .zip(&exact)
+                .fold(0.0f64, |e, (p, q)| e.max((p - q).abs()));
+            let size = exact.iter().fold(0.0f64, |e, q| e.max(q.abs()));
+            // Mirror x -> c - x of the V-cycle's output for a mean-zero input.
+            let r: Vec<f64> = (0..n).map(|k| ((k as f64) * 0.61).sin()).collect();
+            let mut r = r;
+            mean0(&mut r);
+            let flip = |v: &[f64]| -> Vec<f64> {
+                (0..n)
+                    .map(|k| {
+                        let (i, j, l) = (k % m, (k / m) % m, k / (m * m));
+                        v[id(m - 1 - i, j, l)]
+                    })
+                    .collect()
+            };
+            let (mut z, mut zf) = (vec![0.0; n], vec![0.0; n]);
+            mg.apply(&r, &mut z);
+            mg.apply(&flip(&r), &mut zf);
+            mean0(&mut z);
+            mean0(&mut zf);
+            let fz = flip(&z);
+            let asym = fz
+                .iter()
+                .zip(&zf)
+                .fold(0.0f64, |e, (p, q)| e.max((p - q).abs()))
+                / z.iter().fold(0.0f64, |e, q| e.max(q.abs()));
+            eprintln!(
+                "{c}^3 cells: {it} PCG iterations, error {:.1e}, mirror {asym:.1e}",
+                err / size
+            );
+            assert!(err <= 1e-8 * size, "{c}^3: error {err:e}");
+            assert!(asym <= 1e-12, "{c}^3: mirror asymmetry {asym:e}");
+            its.push(it);
+        }
+        assert!(
+            its[2] <= its[0] + 3,
+            "iterations grow with the mesh: {its:?}"
+        );
     }
 
     #[test]

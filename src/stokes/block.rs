@@ -23,8 +23,8 @@
 //!   a fixed symmetric positive definite operator, within 1e-7 of the f64 one.
 //! - `P_p^{-1} = nu M_p^{-1} + alpha L_p^{-1}`: the Cahouet-Chabard approximation of the inverse
 //!   Schur complement, with `M_p` lumped (its row sums) and `L_p^{-1}` one multigrid V-cycle
-//!   on the P1 Neumann Laplacian pinned at vertex 0 (P1 -> coarser P1, Chebyshev-Jacobi
-//!   smoothing, Cholesky on the coarsest level), between projections on mean-zero vectors so
+//!   on the P1 Neumann Laplacian (P1 -> coarser P1, Chebyshev-Jacobi smoothing, Cholesky on
+//!   the coarsest level, pinned there at its vertex 0), between projections on mean-zero vectors so
 //!   that the operator stays symmetric. Both are spectrally equivalent to the exact solves the
 //!   Uzawa path uses (`exact_pressure` selects those), at a small fraction of their cost.
 //!
@@ -547,7 +547,8 @@ impl VelPre<'_> {
 
 impl PresPre<'_> {
     /// `z = nu M_p^{-1} r + alpha Q L~^{-1} Q r`, Q the Euclidean projection on mean zero and
-    /// L~ the Laplacian pinned at vertex 0.
+    /// L~^{-1} the V-cycle on the Neumann Laplacian (or the direct solve of the Laplacian
+    /// pinned at vertex 0, `exact_pressure`).
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let t = Instant::now();
         let n1 = r.len();
@@ -556,7 +557,11 @@ impl PresPre<'_> {
             .iter_mut()
             .zip(r)
             .for_each(|(t, ri)| *t = ri - mean);
-        self.pt1[0] = 0.0;
+        if self.mp.is_some() {
+            // The direct solve's Laplacian is pinned at vertex 0 (the V-cycle pins its
+            // coarsest level itself).
+            self.pt1[0] = 0.0;
+        }
         let lp = &mut *self.lp;
         let (pt1, pt2, pt3) = (&*self.pt1, &mut *self.pt2, &mut *self.pt3);
         match self.mp.as_deref_mut() {
@@ -1121,6 +1126,34 @@ mod tests {
         s.set_particle_regions(&[(bodies[0].center, bodies[0].radius)], 30.0)
             .unwrap();
         (s, f)
+    }
+
+    /// The three-vector mass product of the time loop's right-hand side is the mass matrix
+    /// applied to each component (to rounding: the same products, summed in another order).
+    #[test]
+    fn fused_mass_product_is_the_mass_matrix_on_each_component() {
+        let (s, _) = particle_case_at(8, [0.5; 3], 1000.0, true);
+        let n2 = s.n2;
+        let u = pseudo(3, &vec![false; 3 * n2], 3 * n2);
+        let x = [
+            u[..n2].to_vec(),
+            u[n2..2 * n2].to_vec(),
+            u[2 * n2..].to_vec(),
+        ];
+        let mut y = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+        s.mass_apply3(&x, &mut y, 2.5);
+        for c in 0..3 {
+            let mut yc = vec![0.0; n2];
+            s.mass_apply(&x[c], &mut yc);
+            yc.iter_mut().for_each(|v| *v *= 2.5);
+            let m = yc.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let e = y[c]
+                .iter()
+                .zip(&yc)
+                .fold(0.0f64, |e, (a, b)| e.max((a - b).abs()))
+                / m;
+            assert!(m > 0.0 && e < 1e-14, "component {c}: {e:.2e}");
+        }
     }
 
     fn pseudo(seed: u64, fixed: &[bool], n: usize) -> Vec<f64> {
