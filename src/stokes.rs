@@ -1013,7 +1013,8 @@ impl Stokes {
         // The coarsest level at most PRESSURE_COARSE_MAX dofs: the time loop refactorises it
         // whenever a particle changes the Laplacian's weights (nearly every step), and a
         // Cholesky of 2601 dofs (32x16x32 with the multigrid default 3000) took 5 ms of the
-        // 10 ms refresh, one of 405 dofs takes a tenth of a millisecond.
+        // 10 ms refresh; with 405 dofs the Stokes step's set-up is 6 ms shorter
+        // (docs/BENCHMARKS.md, session 11).
         let pressure_mg = MultigridParams {
             coarse_max_dofs: PRESSURE_COARSE_MAX,
             pin_coarse: true,
@@ -1283,7 +1284,8 @@ impl Stokes {
     }
 
     /// `y_c = s M x_c` for the three components at once: the mass matrix (28 entries a row,
-    /// 46 MB at 32x16x32) read once instead of three times (7.5 -> 3 ms a time step).
+    /// 46 MB at 32x16x32) read once instead of three times (the three products took 7.5 ms a
+    /// time step; the set-up about 3 ms shorter with this).
     pub fn mass_apply3(&self, x: &[Vec<f64>; 3], y: &mut [Vec<f64>; 3], s: f64) {
         let n = self.mass.nrows;
         let [y0, y1, y2] = y;
