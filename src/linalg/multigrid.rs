@@ -195,7 +195,7 @@ struct Coarse {
     symbolic: SymbolicCholesky<usize>,
     l_vals: Vec<f64>,
     stack: MemBuffer,
-    /// `MultigridParams::pin_coarse`: the values with dof 0 decoupled (empty otherwise).
+    /// `MultigridParams::pin_coarse`: the values with dof 0 decoupled (`None` otherwise).
     pinned: Option<Vec<f64>>,
 }
 
