@@ -907,7 +907,7 @@ fn write_summary(
         .collect();
     let steps = flow.steps;
     let (wall, setup) = (progress.wall(), progress.setup());
-    let groups_json = { serde_json::json!({"E0": e0, "L": l, "particles": groups}) };
+    let groups_json = serde_json::json!({"E0": e0, "L": l, "particles": groups});
     let mut summary = serde_json::json!({
         "status": status,
         "scenario": sc,

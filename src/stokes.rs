@@ -509,18 +509,6 @@ fn regather_vertex_rows<F>(
     });
 }
 
-/// Pins vertex 0 of a Neumann Laplacian: clears its row and column but the diagonal (the
-/// direct solves of the Uzawa path and of `exact_pressure`).
-fn pin_vertex_0(l: &mut Csr) {
-    for i in 0..l.nrows {
-        for pos in l.row_ptr[i]..l.row_ptr[i + 1] {
-            if (i == 0) != (l.col_idx[pos] == 0) {
-                l.vals[pos] = 0.0;
-            }
-        }
-    }
-}
-
 /// Runs `rows(first, y0, y1, y2)` over the three component slices of `y` (each `n` long) in
 /// row chunks: in parallel when `par`, else in one call.
 fn row_chunks3<F>(y: &mut [f64], n: usize, par: bool, rows: F)
@@ -974,7 +962,7 @@ impl Stokes {
                 m.vals[s0..e0].fill(0.0);
             }
         }
-        let [mp_mat, mut lp_mat]: [Csr; 2] =
+        let [mp_mat, lp_mat]: [Csr; 2] =
             gather_vertex_rows::<2, _>(&mesh, false, &th.p1_mask, |c, k, l| {
                 let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
                 let v = vol(h);
@@ -990,11 +978,9 @@ impl Stokes {
             .unwrap();
         let pmass: Vec<f64> = (0..n1).map(|i| mp_mat.row_vals(i).iter().sum()).collect();
         let volume: f64 = pmass.iter().sum();
-        // The V-cycle works on the singular Neumann Laplacian itself, pinned on its coarsest
-        // level only (mirror-symmetric on the finer levels); the direct solve of the Uzawa
-        // path on the Laplacian pinned at vertex 0.
-        let lp_neumann = lp_mat.clone();
-        pin_vertex_0(&mut lp_mat);
+        // Both the V-cycle and the direct solve of the Uzawa path work on the singular Neumann
+        // Laplacian, pinned at vertex 0 of their coarsest level (`MultigridParams::pin_coarse`;
+        // for the direct solve that is the only level).
         let pre_err = |e: crate::linalg::MgError| {
             err(
                 StokesPhase::PressurePreconditioner,
@@ -1030,12 +1016,12 @@ impl Stokes {
                 cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
                 dofs = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1);
             }
-            Some(Multigrid::new(lp_neumann, ps, &pressure_mg).map_err(pre_err)?)
+            Some(Multigrid::new(lp_mat.clone(), ps, &pressure_mg).map_err(pre_err)?)
         } else {
             None
         };
         let mp = Multigrid::new(mp_mat, vec![], &direct).map_err(pre_err)?;
-        let lp = Multigrid::new(lp_mat, vec![], &direct).map_err(pre_err)?;
+        let lp = Multigrid::new(lp_mat, vec![], &pressure_mg).map_err(pre_err)?;
 
         let block = opts.block_inner;
         Ok(Stokes {
@@ -1656,7 +1642,6 @@ impl Stokes {
     fn precondition_untimed(&mut self, outer: usize) -> Result<f64, StokesError> {
         let Work { r, g, t1, t2, .. } = &mut self.work;
         t1.copy_from_slice(r);
-        t1[0] = 0.0;
         // The two Cholesky solves are sequential inside: run them side by side.
         let (mp, lp) = (&mut self.mp, &mut self.lp);
         rayon::join(|| mp.apply(r, g), || lp.apply(t1, t2));

@@ -547,8 +547,8 @@ impl VelPre<'_> {
 
 impl PresPre<'_> {
     /// `z = nu M_p^{-1} r + alpha Q L~^{-1} Q r`, Q the Euclidean projection on mean zero and
-    /// L~^{-1} the V-cycle on the Neumann Laplacian (or the direct solve of the Laplacian
-    /// pinned at vertex 0, `exact_pressure`).
+    /// L~^{-1} the V-cycle on the Neumann Laplacian (or its direct solve, `exact_pressure`),
+    /// pinned at vertex 0 of its coarsest level.
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let t = Instant::now();
         let n1 = r.len();
@@ -557,11 +557,6 @@ impl PresPre<'_> {
             .iter_mut()
             .zip(r)
             .for_each(|(t, ri)| *t = ri - mean);
-        if self.mp.is_some() {
-            // The direct solve's Laplacian is pinned at vertex 0 (the V-cycle pins its
-            // coarsest level itself).
-            self.pt1[0] = 0.0;
-        }
         let lp = &mut *self.lp;
         let (pt1, pt2, pt3) = (&*self.pt1, &mut *self.pt2, &mut *self.pt3);
         match self.mp.as_deref_mut() {
