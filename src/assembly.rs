@@ -10,7 +10,7 @@
 //! whole matrix eight times and was slower.)
 
 use crate::fem::{CellMatrix, CellReference};
-use crate::linalg::csr::Csr;
+use crate::linalg::csr::{split_by_rows, Csr};
 use crate::mesh::{block_coords, tet_block_nodes, Mesh, PERMS, TET_EDGES};
 use rayon::prelude::*;
 
@@ -111,28 +111,6 @@ impl P2Pattern {
             },
         }
     }
-}
-
-/// Split `data` (indexed like a CSR value array) into about 64 chunks of whole rows.
-fn split_by_rows<'a, T>(data: &'a mut [T], row_ptr: &[usize]) -> Vec<(usize, &'a mut [T])> {
-    let nrows = row_ptr.len() - 1;
-    let nchunks = 64.min(nrows.max(1));
-    let mut out = Vec::with_capacity(nchunks);
-    let mut rest = data;
-    let mut start_row = 0;
-    for c in 0..nchunks {
-        let end_row = if c + 1 == nchunks {
-            nrows
-        } else {
-            (nrows * (c + 1)) / nchunks
-        };
-        let len = row_ptr[end_row] - row_ptr[start_row];
-        let (head, tail) = rest.split_at_mut(len);
-        out.push((start_row, head));
-        rest = tail;
-        start_row = end_row;
-    }
-    out
 }
 
 /// Per-pair data of the row assembly: for reflection r, the coupled block-node pairs (a, b)
@@ -416,15 +394,15 @@ pub fn eliminate_row(
 pub fn prolongation_p1_to_p2(mesh: &Mesh, fixed: &[bool]) -> Csr {
     let n = mesh.cells();
     let nn = mesh.n_p2();
-    let mut trip = Vec::with_capacity(2 * nn);
-    for node in 0..nn {
+    // Row `node`: its (P1 vertex, weight) entries, `count` of them (0, 1 or 2).
+    let row = |node: usize| -> ([(usize, f64); 2], usize) {
         if fixed[node] {
-            continue;
+            return ([(0, 0.0); 2], 0);
         }
         let p = mesh.p2_coords(node);
         if p.iter().all(|&x| x % 2 == 0) {
-            trip.push((node, mesh.p1_index([p[0] / 2, p[1] / 2, p[2] / 2]), 1.0));
-            continue;
+            let v = mesh.p1_index([p[0] / 2, p[1] / 2, p[2] / 2]);
+            return ([(v, 1.0), (0, 0.0)], 1);
         }
         // A cell holding the node and the edge of that cell whose midpoint it is.
         let mut c = [0usize; 3];
@@ -449,12 +427,20 @@ pub fn prolongation_p1_to_p2(mesh: &Mesh, fixed: &[bool]) -> Csr {
             }
         }
         let (la, lb) = found.expect("every half-grid point is an edge midpoint");
-        for l in [la, lb] {
+        let vertex = |l: usize| {
             let bb = block_coords(l);
-            let v = [c[0] + bb[0] / 2, c[1] + bb[1] / 2, c[2] + bb[2] / 2];
-            trip.push((node, mesh.p1_index(v), 0.5));
-        }
-    }
+            mesh.p1_index([c[0] + bb[0] / 2, c[1] + bb[1] / 2, c[2] + bb[2] / 2])
+        };
+        ([(vertex(la), 0.5), (vertex(lb), 0.5)], 2)
+    };
+    // Rows in parallel, in row order (the same matrix on any thread count).
+    let trip: Vec<(usize, usize, f64)> = (0..nn)
+        .into_par_iter()
+        .flat_map_iter(|node| {
+            let (e, k) = row(node);
+            e.into_iter().take(k).map(move |(v, w)| (node, v, w))
+        })
+        .collect();
     Csr::from_triplets(nn, mesh.n_p1(), &trip)
 }
 

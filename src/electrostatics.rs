@@ -298,10 +298,10 @@ pub struct Electrostatics {
     pattern: P2Pattern,
     /// Assembled values with the current particles, before elimination.
     raw: Vec<f64>,
-    /// The system matrix (Dirichlet eliminated).
-    sys: Csr,
     bc: Dirichlet,
     b: Vec<f64>,
+    /// The multigrid hierarchy; its fine level is the system matrix (Dirichlet rows
+    /// eliminated), rewritten in place as the particles move.
     mg: Multigrid,
     ws: CgWorkspace,
     /// Cells touched by the current particles (sorted) and their pair values.
@@ -385,7 +385,7 @@ impl Electrostatics {
         setup.dirichlet = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
-        let mg = build_multigrid(&mesh, &sys, &bc, &options.multigrid)?;
+        let mg = build_multigrid(&mesh, sys, &bc, &options.multigrid)?;
         setup.multigrid = t.elapsed().as_secs_f64();
 
         let phi: Vec<f64> = (0..mesh.n_p2())
@@ -394,7 +394,6 @@ impl Electrostatics {
         let n = mesh.n_p2();
         Ok(Electrostatics {
             raw,
-            sys,
             bc,
             b,
             mg,
@@ -496,9 +495,9 @@ impl Electrostatics {
             |c| contribution(mesh, cc, cv, eps_c, c),
         );
         let a = &self.pattern.matrix;
+        let (_, _, vals) = self.mg.fine_parts_mut();
         for &i in &rows {
-            self.b[i] =
-                assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, &mut self.sys.vals, 0);
+            self.b[i] = assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, vals, 0);
         }
         if let Some(margin) = self.options.local_margin {
             if spheres.len() == self.spheres.len() {
@@ -529,7 +528,7 @@ impl Electrostatics {
         // leaves it so: the next solve then computes it afresh).
         let keep_residual = std::mem::replace(&mut self.residual_valid, false);
         self.mg
-            .update_fine_rows(&rows, &self.sys)
+            .fine_rows_changed(&rows)
             .map_err(|e| FieldError::Solve {
                 phase: "multigrid update",
                 error: e.to_string(),
@@ -629,7 +628,7 @@ impl Electrostatics {
             let bx = self.moved[k];
             let info = self
                 .local
-                .correct(&self.mesh, &self.sys, &self.b, &mut self.phi, &bx);
+                .correct(&self.mesh, self.mg.fine(), &self.b, &mut self.phi, &bx);
             self.last_local.0 += info.nodes;
             self.last_local.1 += info.iterations;
             if self.residual_valid {
@@ -644,7 +643,7 @@ impl Electrostatics {
 
     /// The system matrix (Dirichlet rows eliminated): what each CG iteration multiplies by.
     pub fn system_matrix(&self) -> &Csr {
-        &self.sys
+        self.mg.fine()
     }
 
     /// Replaces the potential by `phi` (a checkpointed solution) as if it had been solved
@@ -899,7 +898,7 @@ pub fn cells_touching(mesh: &Mesh, spheres: &[Sphere]) -> Vec<usize> {
 /// every axis while the cell counts stay even.
 pub fn build_multigrid(
     mesh: &Mesh,
-    sys: &Csr,
+    sys: Csr,
     bc: &Dirichlet,
     params: &MultigridParams,
 ) -> Result<Multigrid, FieldError> {
@@ -911,7 +910,7 @@ pub fn build_multigrid(
         cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
         dofs = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1);
     }
-    Multigrid::new(sys.clone(), ps, params).map_err(|e| FieldError::Solve {
+    Multigrid::new(sys, ps, params).map_err(|e| FieldError::Solve {
         phase: "multigrid set-up",
         error: e.to_string(),
     })

@@ -761,9 +761,16 @@ pub struct Stokes {
     /// `m = M_p 1` (the integral of each P1 basis function) and the box volume.
     pmass: Vec<f64>,
     volume: f64,
-    /// Exact (Cholesky) solves with M_p and with L_p pinned at vertex 0.
-    mp: Multigrid,
-    lp: Multigrid,
+    /// Exact (Cholesky) solves with M_p and with L_p pinned at vertex 0: Uzawa's pressure
+    /// preconditioner, and the block methods' with `exact_pressure`; `None` otherwise (the
+    /// V-cycle `lp_mg` replaces them; a factorisation took 0.25 s at 32x16x32).
+    mp: Option<Multigrid>,
+    lp: Option<Multigrid>,
+    /// The P1 mass matrix, its Jacobi preconditioner and CG work: `M_p^{-1}` of the divergence
+    /// report (`StokesInfo::divergence`) where `mp` is not factorised.
+    mp_mat: Csr,
+    mp_jacobi: crate::linalg::cg::Jacobi,
+    mp_ws: CgWorkspace,
     /// MINRES path: V-cycle on the pinned P1 Laplacian (None: exact solves), its coefficient
     /// per cell (`1 / (1 + kappa chi)`, chi = 1 for cells whose centre lies in a particle) and
     /// the reference data to reassemble it.
@@ -935,7 +942,7 @@ impl Stokes {
             InnerPreconditioner::Multigrid => Some(
                 crate::electrostatics::build_multigrid(
                     &mesh,
-                    &a_sys,
+                    a_sys.clone(),
                     &bc,
                     &MultigridParams::default(),
                 )
@@ -1020,8 +1027,15 @@ impl Stokes {
         } else {
             None
         };
-        let mp = Multigrid::new(mp_mat, vec![], &direct).map_err(pre_err)?;
-        let lp = Multigrid::new(lp_mat, vec![], &pressure_mg).map_err(pre_err)?;
+        let (mp, lp) = if lp_mg.is_none() {
+            (
+                Some(Multigrid::new(mp_mat.clone(), vec![], &direct).map_err(pre_err)?),
+                Some(Multigrid::new(lp_mat, vec![], &pressure_mg).map_err(pre_err)?),
+            )
+        } else {
+            (None, None)
+        };
+        let mp_jacobi = crate::linalg::cg::Jacobi::new(&mp_mat);
 
         let block = opts.block_inner;
         Ok(Stokes {
@@ -1056,6 +1070,9 @@ impl Stokes {
             mp,
             lp,
             lp_mg,
+            mp_ws: CgWorkspace::new(n1),
+            mp_jacobi,
+            mp_mat,
             au_in_rhs: false,
             lp_coeff: vec![1.0; mesh.n_cells()],
             th_stiff1: Box::new(th.stiff1),
@@ -1643,7 +1660,8 @@ impl Stokes {
         let Work { r, g, t1, t2, .. } = &mut self.work;
         t1.copy_from_slice(r);
         // The two Cholesky solves are sequential inside: run them side by side.
-        let (mp, lp) = (&mut self.mp, &mut self.lp);
+        let mp = self.mp.as_mut().expect("Uzawa factorises M_p");
+        let lp = self.lp.as_mut().expect("Uzawa factorises L_p");
         rayon::join(|| mp.apply(r, g), || lp.apply(t1, t2));
         let mean = par_dot(&self.pmass, t2) / self.volume;
         let (nu, alpha) = (self.nu, self.alpha);
@@ -1667,7 +1685,23 @@ impl Stokes {
         let Work {
             u, r, rhs, sol, t1, ..
         } = &mut self.work;
-        self.mp.apply(r, t1);
+        match self.mp.as_mut() {
+            Some(mp) => mp.apply(r, t1),
+            None => {
+                // CG on the well-conditioned P1 mass matrix (about 20 iterations), to the
+                // rounding level of the direct solve.
+                t1.fill(0.0);
+                let params = CgParams {
+                    rtol: 1e-13,
+                    atol: 0.0,
+                    max_iter: 200,
+                };
+                let (m, jac, ws) = (&self.mp_mat, &mut self.mp_jacobi, &mut self.mp_ws);
+                if pcg(m, jac, r, t1, &params, ws).is_err() {
+                    return f64::NAN;
+                }
+            }
+        }
         let num = par_dot(r, t1).max(0.0).sqrt();
         if self.nu == 0.0 {
             return num;
@@ -2377,6 +2411,39 @@ mod tests {
             assert!(info.residual <= rtol);
             assert!(info.divergence <= 10.0 * rtol, "{info:?}");
         }
+    }
+
+    #[test]
+    fn divergence_report_by_cg_matches_the_factorised_mass_matrix() {
+        // The block methods do not factorise M_p; their divergence report solves with it by
+        // CG. Same u and r in a solver that factorises it (Uzawa): the same report.
+        let block = setup(
+            3,
+            StokesOptions {
+                method: StokesMethod::Minres,
+                ..Default::default()
+            },
+        );
+        let direct = setup(3, StokesOptions::default());
+        let (mut cg, mut chol) = (block.0, direct.0);
+        assert!(cg.mp.is_none() && chol.mp.is_some());
+        for (k, x) in cg.work.u.iter_mut().enumerate() {
+            *x = ((k * 7919) % 101) as f64 / 101.0 - 0.5;
+        }
+        let n1 = cg.n1;
+        for (k, x) in cg.work.r.iter_mut().enumerate() {
+            *x = ((k * 104729) % 89) as f64 / 89.0 - 0.5;
+        }
+        let mean = cg.work.r.iter().sum::<f64>() / n1 as f64;
+        cg.work.r.iter_mut().for_each(|x| *x -= mean);
+        chol.work.u.copy_from_slice(&cg.work.u);
+        chol.work.r.copy_from_slice(&cg.work.r);
+        let (a, b) = (cg.relative_divergence(), chol.relative_divergence());
+        assert!(a.is_finite() && a > 0.0);
+        assert!(
+            (a - b).abs() <= 1e-11 * b,
+            "CG {a:e} against Cholesky {b:e}"
+        );
     }
 
     #[test]

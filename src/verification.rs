@@ -212,7 +212,8 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
     let mut sys = pattern.matrix.clone();
     let mut b = vec![0.0; mesh.n_p2()];
     assembly::eliminate_dirichlet(&pattern.matrix, &raw, &load, &bc, &mut sys.vals, &mut b);
-    let mut mg = build_multigrid(&mesh, &sys, &bc, &MultigridParams::default()).expect("multigrid");
+    let mut mg =
+        build_multigrid(&mesh, sys.clone(), &bc, &MultigridParams::default()).expect("multigrid");
     let mut x: Vec<f64> = (0..mesh.n_p2())
         .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
         .collect();

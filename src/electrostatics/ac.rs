@@ -449,7 +449,7 @@ impl AcElectrostatics {
             .par_iter_mut()
             .zip(ks.vals.par_iter())
             .for_each(|(a, b)| *a += b);
-        let mg = build_multigrid(&mesh, &sum, &bx, &options.multigrid)?;
+        let mg = build_multigrid(&mesh, sum, &bx, &options.multigrid)?;
         setup.multigrid = t.elapsed().as_secs_f64();
 
         let phi_re = (0..n)

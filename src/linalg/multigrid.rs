@@ -125,37 +125,53 @@ struct Compact {
 }
 
 impl Compact {
-    /// None when a column lies too far from the diagonal for an i16 offset.
+    /// The offsets (values zero until [`Compact::set_values`]); None when a column lies too
+    /// far from the diagonal for an i16 offset. Rows in parallel blocks.
     fn new(a: &Csr) -> Option<Compact> {
-        let mut offs = Vec::with_capacity(a.nnz());
-        for i in 0..a.nrows {
-            for &c in a.row_cols(i) {
-                if c as usize >= a.ncols {
-                    return None;
+        let nnz = a.nnz();
+        let mut offs = vec![0i16; nnz];
+        let fill = |(r0, part): (usize, &mut [i16])| {
+            let base = a.row_ptr[r0];
+            let mut i = r0;
+            for (k, o) in part.iter_mut().enumerate() {
+                let k = base + k;
+                while k >= a.row_ptr[i + 1] {
+                    i += 1;
                 }
-                let o = c as i64 - i as i64;
-                if o < i16::MIN as i64 || o > i16::MAX as i64 {
-                    return None;
+                let c = a.col_idx[k] as usize;
+                let d = c as i64 - i as i64;
+                if c >= a.ncols || d < i16::MIN as i64 || d > i16::MAX as i64 {
+                    return false;
                 }
-                offs.push(o as i16);
+                *o = d as i16;
             }
-        }
-        let mut c = Compact {
-            offs,
-            vals: vec![0.0; a.nnz()],
-            lo: vec![0.0; a.nnz()],
+            true
         };
-        c.set_values(a, 0..a.nnz());
-        Some(c)
+        let parts = super::csr::split_by_rows(&mut offs, &a.row_ptr);
+        if !parts.into_par_iter().all(fill) {
+            return None;
+        }
+        Some(Compact {
+            offs,
+            vals: vec![0.0; nnz],
+            lo: vec![0.0; nnz],
+        })
     }
 
-    /// Copy the values at positions `range` of `a`.
+    /// Copy the values at positions `range` of `a` (in parallel when the range is long).
     fn set_values(&mut self, a: &Csr, range: std::ops::Range<usize>) {
-        for k in range {
-            let v = a.vals[k];
-            let hi = v as f32;
-            self.vals[k] = hi;
-            self.lo[k] = (v - hi as f64) as f32;
+        let (hi, lo) = (&mut self.vals[range.clone()], &mut self.lo[range.clone()]);
+        let src = &a.vals[range];
+        let split = |(h, (l, v)): (&mut f32, (&mut f32, &f64))| {
+            *h = *v as f32;
+            *l = (*v - *h as f64) as f32;
+        };
+        if use_par(src.len()) {
+            hi.par_iter_mut()
+                .zip(lo.par_iter_mut().zip(src.par_iter()))
+                .for_each(split);
+        } else {
+            hi.iter_mut().zip(lo.iter_mut().zip(src)).for_each(split);
         }
     }
 }
@@ -357,9 +373,12 @@ pub(crate) fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
 /// interval adds a 10% margin.  It is also capped by the Gershgorin bound.
 fn estimate_lambda_max(a: &Csr, inv_diag: &[f64], iters: usize, ws: &mut LanczosWork) -> f64 {
     let n = a.nrows;
-    let gersh = (0..n)
-        .map(|i| a.row_vals(i).iter().map(|v| v.abs()).sum::<f64>() * inv_diag[i])
-        .fold(0.0, f64::max);
+    let row_sum = |i: usize| a.row_vals(i).iter().map(|v| v.abs()).sum::<f64>() * inv_diag[i];
+    let gersh = if use_par(n) {
+        (0..n).into_par_iter().map(row_sum).reduce(|| 0.0, f64::max)
+    } else {
+        (0..n).map(row_sum).fold(0.0, f64::max)
+    };
     if n == 0 {
         return 1.0;
     }
@@ -422,14 +441,23 @@ struct LanczosWork {
 
 /// `inv = 1 / diag(a)` (in its buffer), or the first diagonal entry that is not positive.
 fn inverse_diagonal(a: &Csr, level: usize, inv: &mut Vec<f64>) -> Result<(), MgError> {
+    let n = a.nrows.min(a.ncols);
     inv.clear();
-    for row in 0..a.nrows.min(a.ncols) {
-        let value = a.find(row, row).map_or(0.0, |k| a.vals[k]);
-        if value.is_nan() || value <= 0.0 || !value.is_finite() {
-            return Err(MgError::NonPositiveDiagonal { level, row, value });
-        }
-        inv.push(1.0 / value);
+    inv.resize(n, 0.0);
+    map_mut(inv, |row, d| {
+        *d = a.find(row, row).map_or(0.0, |k| a.vals[k])
+    });
+    if let Some(row) = inv
+        .iter()
+        .position(|v| v.is_nan() || *v <= 0.0 || !v.is_finite())
+    {
+        return Err(MgError::NonPositiveDiagonal {
+            level,
+            row,
+            value: inv[row],
+        });
     }
+    map_mut(inv, |_, d| *d = 1.0 / *d);
     Ok(())
 }
 
@@ -834,25 +862,30 @@ impl Multigrid {
     }
 
     /// After the rows `rows` of the fine matrix changed to those of `a` (same pattern):
-    /// copy them in and update the fine smoother's diagonal, keeping its eigenvalue
-    /// estimate and the coarse levels (the cheap update of a time step in which the
-    /// particles moved a little; the preconditioner stays SPD).
+    /// copy them in and [`Multigrid::fine_rows_changed`].
     pub fn update_fine_rows(&mut self, rows: &[usize], a: &Csr) -> Result<(), MgError> {
-        let smoothed = self.levels.len() > 1;
         let lev = &mut self.levels[0];
         assert_eq!(a.nnz(), lev.a.nnz(), "update_fine_rows: pattern changed");
         for &i in rows {
             let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
             lev.a.vals[s..e].copy_from_slice(&a.vals[s..e]);
+        }
+        self.fine_rows_changed(rows)
+    }
+
+    /// After the rows `rows` of the fine matrix were rewritten in place
+    /// ([`Multigrid::fine_parts_mut`]): update the fine smoother's copy and diagonal on them,
+    /// keeping its eigenvalue estimate and the coarse levels (the cheap update of a time step
+    /// in which the particles moved a little; the preconditioner stays SPD).
+    pub fn fine_rows_changed(&mut self, rows: &[usize]) -> Result<(), MgError> {
+        let smoothed = self.levels.len() > 1;
+        let lev = &mut self.levels[0];
+        for &i in rows {
+            let (s, e) = (lev.a.row_ptr[i], lev.a.row_ptr[i + 1]);
             if let Some(c) = lev.compact.as_mut() {
                 c.set_values(&lev.a, s..e);
             }
-            let diag = a
-                .row_cols(i)
-                .iter()
-                .position(|&c| c as usize == i)
-                .map(|p| a.vals[s + p])
-                .unwrap_or(0.0);
+            let diag = lev.a.find(i, i).map_or(0.0, |k| lev.a.vals[k]);
             if !(diag > 0.0 && diag.is_finite()) {
                 return Err(MgError::NonPositiveDiagonal {
                     level: 0,

@@ -655,7 +655,10 @@ impl Stokes {
         } = self.block.as_mut().expect("block work");
         let (mp, lp) = match self.lp_mg.as_mut() {
             Some(m) => (None, m),
-            None => (Some(&mut self.mp), &mut self.lp),
+            None => (
+                self.mp.as_mut(),
+                self.lp.as_mut().expect("exact_pressure factorises L_p"),
+            ),
         };
         MinresParts {
             op: SaddleOp {
