@@ -1310,7 +1310,10 @@ pub struct LinePlot {
 pub const LINE_FIGURE_SIZE: (u32, u32) = (900, 660);
 const LINE_RIGHT_AREA: u32 = 36;
 const LINE_TOP_AREA: u32 = 128;
+/// The legend's centre line, its row pitch and its least distance from the picture's sides.
 const LEGEND_Y: i32 = 84;
+const LEGEND_PITCH: i32 = 22;
+const LEGEND_MARGIN: i32 = 12;
 const LINE_BOTTOM_AREA: u32 = 76;
 const GRID_GREY: RGBColor = RGBColor(0xe4, 0xe4, 0xe4);
 const AXIS_GREY: RGBColor = RGBColor(0x70, 0x70, 0x70);
@@ -1508,13 +1511,33 @@ fn x_ticks(f: &LineFrame) -> Vec<(f64, String)> {
     out
 }
 
+/// The legend entries of pixel widths `widths` packed into rows, in order, each row at most
+/// `max` wide with `gap` between entries (an entry wider than `max` gets a row of its own).
+fn legend_rows(widths: &[i32], gap: i32, max: i32) -> Vec<Vec<usize>> {
+    let mut rows: Vec<Vec<usize>> = Vec::new();
+    let mut used = 0;
+    for (k, &w) in widths.iter().enumerate() {
+        match rows.last_mut() {
+            Some(row) if used + gap + w <= max => {
+                row.push(k);
+                used += gap + w;
+            }
+            _ => {
+                rows.push(vec![k]);
+                used = w;
+            }
+        }
+    }
+    rows
+}
+
 /// A line plot (see [`LinePlot`]), [`LINE_FIGURE_SIZE`] pixels, written
 /// whole (temporary file, then rename). Curves are drawn in order; a light
 /// grid marks the major ticks and a grey line y = 0 when it is in range.
 /// Markers are dashed vertical lines with their label in a white box just
 /// above the plot (a label that would overlap another goes inside, near
-/// the top); the legend is a row between the title and the plot, so that
-/// neither ever hides a curve.
+/// the top); the legend is a row (or, when wider than the picture, rows) between the title
+/// and the plot, so that neither ever hides a curve.
 pub fn plot_lines(path: &Path, plot: &LinePlot) -> io::Result<()> {
     check_line_plot(plot)?;
     register_bundled_font();
@@ -1690,38 +1713,44 @@ pub fn plot_lines(path: &Path, plot: &LinePlot) -> io::Result<()> {
             )?;
         }
 
-        // Legend: one row above the plot, centred on it, never over a curve.
+        // Legend: rows above the plot, each centred on it, never over a curve.
         let entries: Vec<&Curve> = plot.curves.iter().filter(|c| !c.label.is_empty()).collect();
         let (sample, gap) = (36, 30);
         let mut widths = Vec::new();
         for c in &entries {
             widths.push(sample + 8 + text_width(&root, &c.label, LABEL_PX)?);
         }
-        let total = widths.iter().sum::<i32>() + gap * (widths.len() as i32 - 1).max(0);
-        let mut lx = (f.x0 + x1) / 2 - total / 2;
-        let ly = LEGEND_Y;
-        for (c, w) in entries.iter().zip(&widths) {
-            let mut s = Stroke::new((lx - 4, ly - 8, sample + 8, 16));
-            s.polyline(
-                &[
-                    (lx as f64, ly as f64 + 0.5),
-                    ((lx + sample) as f64, ly as f64 + 0.5),
-                ],
-                c.width,
-                c.dashed.then_some((10.0, 6.0)),
-            );
-            s.paint(&root, RGBColor(c.colour.0, c.colour.1, c.colour.2))?;
-            text(
-                &root,
-                &c.label,
-                LABEL_PX,
-                BLACK,
-                (lx + sample + 8, ly),
-                HPos::Left,
-                VPos::Center,
-                false,
-            )?;
-            lx += w + gap;
+        let rows = legend_rows(&widths, gap, fig_w as i32 - 2 * LEGEND_MARGIN);
+        let top = LEGEND_Y - LEGEND_PITCH * (rows.len() as i32 - 1) / 2;
+        for (r, row) in rows.iter().enumerate() {
+            let total =
+                row.iter().map(|&k| widths[k]).sum::<i32>() + gap * (row.len() as i32 - 1).max(0);
+            let mut lx = (fig_w as i32 / 2 - total / 2).max(LEGEND_MARGIN);
+            let ly = top + LEGEND_PITCH * r as i32;
+            for &k in row {
+                let c = entries[k];
+                let mut s = Stroke::new((lx - 4, ly - 8, sample + 8, 16));
+                s.polyline(
+                    &[
+                        (lx as f64, ly as f64 + 0.5),
+                        ((lx + sample) as f64, ly as f64 + 0.5),
+                    ],
+                    c.width,
+                    c.dashed.then_some((10.0, 6.0)),
+                );
+                s.paint(&root, RGBColor(c.colour.0, c.colour.1, c.colour.2))?;
+                text(
+                    &root,
+                    &c.label,
+                    LABEL_PX,
+                    BLACK,
+                    (lx + sample + 8, ly),
+                    HPos::Left,
+                    VPos::Center,
+                    false,
+                )?;
+                lx += widths[k] + gap;
+            }
         }
 
         // Frame, axis titles, title.
@@ -1785,6 +1814,29 @@ pub fn plot_lines(path: &Path, plot: &LinePlot) -> io::Result<()> {
 mod tests {
     use super::*;
     use std::path::PathBuf;
+
+    #[test]
+    fn legend_rows_keep_every_row_inside_the_picture() {
+        // Four entries of 300 px with 30 px gaps: 1290 px, wider than 876 -> two rows of two.
+        assert_eq!(
+            legend_rows(&[300, 300, 300, 300], 30, 876),
+            vec![vec![0, 1], vec![2, 3]]
+        );
+        // Everything fits: one row; an entry wider than the picture: a row of its own.
+        assert_eq!(legend_rows(&[100, 200], 30, 876), vec![vec![0, 1]]);
+        assert_eq!(
+            legend_rows(&[100, 900, 100], 30, 876),
+            vec![vec![0], vec![1], vec![2]]
+        );
+        assert!(legend_rows(&[], 30, 876).is_empty());
+        for widths in [vec![250; 7], vec![400, 50, 420, 10, 300]] {
+            for row in legend_rows(&widths, 30, 876) {
+                let w: i32 =
+                    row.iter().map(|&k| widths[k]).sum::<i32>() + 30 * (row.len() as i32 - 1);
+                assert!(w <= 876 || row.len() == 1, "{row:?}");
+            }
+        }
+    }
 
     fn test_dir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("depsim-plot-{}-{name}", std::process::id()));
