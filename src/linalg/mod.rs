@@ -7,10 +7,11 @@
 //! `super::` paths, so the folder can be moved between crates unchanged.
 //!
 //! Parallelism: rayon is used for matvecs, smoother sweeps and vector
-//! operations on large levels only; below [`PAR_MIN_ROWS`] rows the serial code
-//! is faster than the fork/join overhead.  Every parallel kernel computes each
-//! output entry exactly as its serial counterpart (reductions use a fixed
-//! blocking), so results do not depend on the thread count or scheduling.
+//! operations from [`PAR_MIN_LEN`] rows on; below, the serial code is faster
+//! than the fork/join overhead.  Every parallel kernel computes each output
+//! entry exactly as its serial counterpart, and the reductions use a fixed
+//! blocking from [`PAR_MIN_ROWS`] entries on (whatever the thread count), so
+//! results do not depend on the thread count or scheduling.
 
 pub mod cg;
 pub mod csr;
@@ -27,15 +28,24 @@ pub use multigrid::{MgError, Multigrid, MultigridParams};
 
 use rayon::prelude::*;
 
-/// Vectors / matrices with fewer rows than this are processed serially.
+/// From this length on, dot products sum in [`RED_BLOCKS`] fixed blocks (below, in one serial
+/// pass), and multigrid levels from this size on smooth with a single-precision copy: both by
+/// size, not by thread count, so that every result is the same on any number of threads.
 pub const PAR_MIN_ROWS: usize = 20_000;
+
+/// Row-wise and element-wise kernels with at least this many rows (entries) run in parallel
+/// ([`use_par`]). Measured (2 threads, 2026-12-18): with 20,000, the P1 pressure vectors of a
+/// 32x16x32 mesh (18,513 entries) and every P2 vector of a 16x8x16 mesh (18,513) ran serially;
+/// with 4096 the coupled step at 16x8x16 took 0.069 instead of 0.099 s and at 32x16x32
+/// 7 % less (docs/BENCHMARKS.md), the same arithmetic. 2048 and 8192 measured the same.
+pub const PAR_MIN_LEN: usize = 4096;
 
 /// Number of fixed blocks used by the deterministic parallel reductions.
 const RED_BLOCKS: usize = 64;
 
 #[inline]
 pub(crate) fn use_par(n: usize) -> bool {
-    n >= PAR_MIN_ROWS && rayon::current_num_threads() > 1
+    n >= PAR_MIN_LEN && rayon::current_num_threads() > 1
 }
 
 /// Rows per parallel task: a few tasks per thread for load balance, but big

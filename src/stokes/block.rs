@@ -55,13 +55,11 @@ use std::time::Instant;
 
 mod gmres;
 
-const PAR_MIN: usize = 20_000;
-
 /// GMRES stops at this fraction of `rtol` (see [`Stokes::solve_gmres`]).
 const GMRES_TOL_FACTOR: f64 = 0.5;
 
-fn par_rows() -> bool {
-    rayon::current_num_threads() > 1
+fn par_rows(n: usize) -> bool {
+    crate::linalg::use_par(n)
 }
 
 /// `y_p = sum_c B_c x_c` for three matrices with one pattern (the column indices read once).
@@ -80,7 +78,7 @@ fn b3_apply(b: &[Csr; 3], xu: &[f64], yp: &mut [f64]) {
         }
         acc
     };
-    if yp.len() < PAR_MIN / 4 || !par_rows() {
+    if !par_rows(yp.len()) {
         for (i, y) in yp.iter_mut().enumerate() {
             *y = row(i);
         }
@@ -114,7 +112,7 @@ fn bt3_add(bt: &[Csr; 3], xp: &[f64], yu: &mut [f64]) {
             a2[k] += s2;
         }
     };
-    super::row_chunks3(yu, n2, n2 >= PAR_MIN && par_rows(), rows);
+    super::row_chunks3(yu, n2, par_rows(n2), rows);
 }
 
 /// `A~ = alpha M + nu K` (walls eliminated) plus the rigid-body operator, on 3 n2 vectors.
