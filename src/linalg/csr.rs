@@ -295,6 +295,25 @@ thread_local! {
     static PTAP_ACC: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+/// Grow [`PTAP_ACC`] to `m` entries on the calling thread and on every thread of the current
+/// rayon pool now (at set-up): [`Ptap::numeric`]'s blocks run on whichever thread takes them,
+/// and a thread's first block would otherwise allocate its accumulator then, in some later
+/// time step (tests/no_alloc.rs saw it).
+fn presize_accumulators(m: usize) {
+    let grow = || {
+        PTAP_ACC.with(|acc| {
+            let mut acc = acc.borrow_mut();
+            if acc.len() < m {
+                acc.resize(m, 0.0);
+            }
+        })
+    };
+    grow();
+    if rayon::current_num_threads() > 1 {
+        rayon::broadcast(|_| grow());
+    }
+}
+
 /// Symbolic plan of the Galerkin product `C = P^T A P` for fixed sparsity
 /// patterns of `A` (n x n) and `P` (n x m).
 ///
@@ -392,6 +411,7 @@ impl Ptap {
         }
         let mut plan = plan;
         plan.c_nnz = nnz;
+        presize_accumulators(m);
         (plan, c)
     }
 
