@@ -767,7 +767,7 @@ pub struct Stokes {
     mp: Option<Multigrid>,
     lp: Option<Multigrid>,
     /// The P1 mass matrix, its Jacobi preconditioner and CG work: `M_p^{-1}` of the divergence
-    /// report (`StokesInfo::divergence`) where `mp` is not factorised.
+    /// report (`StokesInfo::divergence`, [`mass_inverse`]), for every method.
     mp_mat: Csr,
     mp_jacobi: crate::linalg::cg::Jacobi,
     mp_ws: CgWorkspace,
@@ -812,15 +812,16 @@ fn par_dot_weighted(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
     })
 }
 
-/// `sum` of `part(range)` over `0..len` in chunks of 8192 (serially below 20,000), the chunk
-/// sums added in order.
+/// `sum` of `part(range)` over `0..len` in chunks of 8192 (in one serial pass below
+/// [`crate::linalg::PAR_MIN_ROWS`], as the linear algebra's dot products), the chunk sums added
+/// in order.
 fn chunked_sum<F>(len: usize, part: F) -> f64
 where
     F: Fn(std::ops::Range<usize>) -> f64 + Sync,
 {
     const CHUNK: usize = 8192;
     const PASS: usize = 256;
-    if len < 20_000 {
+    if len < crate::linalg::PAR_MIN_ROWS {
         return part(0..len);
     }
     let mut sums = [0.0f64; PASS];
@@ -1685,22 +1686,8 @@ impl Stokes {
         let Work {
             u, r, rhs, sol, t1, ..
         } = &mut self.work;
-        match self.mp.as_mut() {
-            Some(mp) => mp.apply(r, t1),
-            None => {
-                // CG on the well-conditioned P1 mass matrix (about 20 iterations), to the
-                // rounding level of the direct solve.
-                t1.fill(0.0);
-                let params = CgParams {
-                    rtol: 1e-13,
-                    atol: 0.0,
-                    max_iter: 200,
-                };
-                let (m, jac, ws) = (&self.mp_mat, &mut self.mp_jacobi, &mut self.mp_ws);
-                if pcg(m, jac, r, t1, &params, ws).is_err() {
-                    return f64::NAN;
-                }
-            }
+        if !mass_inverse(&self.mp_mat, &mut self.mp_jacobi, &mut self.mp_ws, r, t1) {
+            return f64::NAN;
         }
         let num = par_dot(r, t1).max(0.0).sqrt();
         if self.nu == 0.0 {
@@ -1716,6 +1703,24 @@ impl Stokes {
             num
         }
     }
+}
+
+/// `x = M_p^{-1} r` for the divergence report: CG on the well-conditioned P1 mass matrix
+/// (about 20 iterations) to the rounding level of a direct solve; false if it did not converge.
+fn mass_inverse(
+    m: &Csr,
+    jacobi: &mut crate::linalg::cg::Jacobi,
+    ws: &mut CgWorkspace,
+    r: &[f64],
+    x: &mut [f64],
+) -> bool {
+    x.fill(0.0);
+    let params = CgParams {
+        rtol: 1e-13,
+        atol: 0.0,
+        max_iter: 200,
+    };
+    pcg(m, jacobi, r, x, &params, ws).is_ok()
 }
 
 fn inner_err(e: SolveError, outer: usize) -> StokesError {
@@ -2414,9 +2419,37 @@ mod tests {
     }
 
     #[test]
-    fn divergence_report_by_cg_matches_the_factorised_mass_matrix() {
-        // The block methods do not factorise M_p; their divergence report solves with it by
-        // CG. Same u and r in a solver that factorises it (Uzawa): the same report.
+    fn the_divergence_reports_mass_solve_matches_the_factorised_mass_matrix() {
+        // The divergence report solves with M_p by CG; Uzawa's Cholesky factor of the same
+        // matrix gives the reference.
+        let (mut s, ..) = setup(3, StokesOptions::default());
+        let n1 = s.n1;
+        let mut r: Vec<f64> = (0..n1)
+            .map(|k| ((k * 104729) % 89) as f64 / 89.0 - 0.5)
+            .collect();
+        let mean = r.iter().sum::<f64>() / n1 as f64;
+        r.iter_mut().for_each(|x| *x -= mean);
+        let (mut cg, mut chol) = (vec![0.0; n1], vec![0.0; n1]);
+        assert!(mass_inverse(
+            &s.mp_mat,
+            &mut s.mp_jacobi,
+            &mut s.mp_ws,
+            &r,
+            &mut cg
+        ));
+        s.mp.as_mut()
+            .expect("Uzawa factorises M_p")
+            .apply(&r, &mut chol);
+        let scale = chol.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        let err = cg
+            .iter()
+            .zip(&chol)
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            err <= 1e-11 * scale,
+            "CG against Cholesky: {err:e} of {scale:e}"
+        );
+        // The block methods factorise neither M_p nor L_p.
         let block = setup(
             3,
             StokesOptions {
@@ -2424,26 +2457,7 @@ mod tests {
                 ..Default::default()
             },
         );
-        let direct = setup(3, StokesOptions::default());
-        let (mut cg, mut chol) = (block.0, direct.0);
-        assert!(cg.mp.is_none() && chol.mp.is_some());
-        for (k, x) in cg.work.u.iter_mut().enumerate() {
-            *x = ((k * 7919) % 101) as f64 / 101.0 - 0.5;
-        }
-        let n1 = cg.n1;
-        for (k, x) in cg.work.r.iter_mut().enumerate() {
-            *x = ((k * 104729) % 89) as f64 / 89.0 - 0.5;
-        }
-        let mean = cg.work.r.iter().sum::<f64>() / n1 as f64;
-        cg.work.r.iter_mut().for_each(|x| *x -= mean);
-        chol.work.u.copy_from_slice(&cg.work.u);
-        chol.work.r.copy_from_slice(&cg.work.r);
-        let (a, b) = (cg.relative_divergence(), chol.relative_divergence());
-        assert!(a.is_finite() && a > 0.0);
-        assert!(
-            (a - b).abs() <= 1e-11 * b,
-            "CG {a:e} against Cholesky {b:e}"
-        );
+        assert!(block.0.mp.is_none() && block.0.lp.is_none());
     }
 
     #[test]

@@ -489,31 +489,6 @@ impl Ptap {
     }
 }
 
-/// Split `data` (indexed like a CSR value array) into about 64 chunks of whole rows.
-pub(crate) fn split_by_rows<'a, T>(
-    data: &'a mut [T],
-    row_ptr: &[usize],
-) -> Vec<(usize, &'a mut [T])> {
-    let nrows = row_ptr.len() - 1;
-    let nchunks = 64.min(nrows.max(1));
-    let mut out = Vec::with_capacity(nchunks);
-    let mut rest = data;
-    let mut start_row = 0;
-    for c in 0..nchunks {
-        let end_row = if c + 1 == nchunks {
-            nrows
-        } else {
-            (nrows * (c + 1)) / nchunks
-        };
-        let len = row_ptr[end_row] - row_ptr[start_row];
-        let (head, tail) = rest.split_at_mut(len);
-        out.push((start_row, head));
-        rest = tail;
-        start_row = end_row;
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

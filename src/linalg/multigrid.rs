@@ -130,25 +130,23 @@ impl Compact {
     fn new(a: &Csr) -> Option<Compact> {
         let nnz = a.nnz();
         let mut offs = vec![0i16; nnz];
-        let fill = |(r0, part): (usize, &mut [i16])| {
+        let bad = std::sync::atomic::AtomicBool::new(false);
+        let fill = |r0: usize, r1: usize, part: &mut [i16]| {
             let base = a.row_ptr[r0];
-            let mut i = r0;
-            for (k, o) in part.iter_mut().enumerate() {
-                let k = base + k;
-                while k >= a.row_ptr[i + 1] {
-                    i += 1;
+            for i in r0..r1 {
+                for k in a.row_ptr[i]..a.row_ptr[i + 1] {
+                    let c = a.col_idx[k] as usize;
+                    let d = c as i64 - i as i64;
+                    if c >= a.ncols || d < i16::MIN as i64 || d > i16::MAX as i64 {
+                        bad.store(true, std::sync::atomic::Ordering::Relaxed);
+                        return;
+                    }
+                    part[k - base] = d as i16;
                 }
-                let c = a.col_idx[k] as usize;
-                let d = c as i64 - i as i64;
-                if c >= a.ncols || d < i16::MIN as i64 || d > i16::MAX as i64 {
-                    return false;
-                }
-                *o = d as i16;
             }
-            true
         };
-        let parts = super::csr::split_by_rows(&mut offs, &a.row_ptr);
-        if !parts.into_par_iter().all(fill) {
+        super::csr::par_row_blocks(&a.row_ptr, &mut offs, par_chunk(a.nrows), &fill);
+        if bad.into_inner() {
             return None;
         }
         Some(Compact {
@@ -1261,7 +1259,7 @@ pub(crate) mod tests {
     /// thread count: every reduction and the smoother's matrix depend on the size alone.
     #[test]
     fn multigrid_pcg_is_bit_identical_on_one_and_three_threads() {
-        let n = 31; // 29,791 rows: above PAR_MIN_ROWS, so the parallel paths run
+        let n = 31; // 29,791 rows: above PAR_MIN_ROWS (blocked reductions, f32 smoother)
         assert!(n * n * n >= PAR_MIN_ROWS);
         let k = |x: f64, _: f64, _: f64| if x < 0.5 { 1.0 } else { 10.0 };
         let on = |threads: usize| {

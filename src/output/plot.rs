@@ -1725,7 +1725,9 @@ pub fn plot_lines(path: &Path, plot: &LinePlot) -> io::Result<()> {
         for (r, row) in rows.iter().enumerate() {
             let total =
                 row.iter().map(|&k| widths[k]).sum::<i32>() + gap * (row.len() as i32 - 1).max(0);
-            let mut lx = (fig_w as i32 / 2 - total / 2).max(LEGEND_MARGIN);
+            // Centred on the plot, moved in where that would leave the picture.
+            let right = (fig_w as i32 - LEGEND_MARGIN - total).max(LEGEND_MARGIN);
+            let mut lx = ((f.x0 + x1) / 2 - total / 2).clamp(LEGEND_MARGIN, right);
             let ly = top + LEGEND_PITCH * r as i32;
             for &k in row {
                 let c = entries[k];

@@ -58,10 +58,6 @@ mod gmres;
 /// GMRES stops at this fraction of `rtol` (see [`Stokes::solve_gmres`]).
 const GMRES_TOL_FACTOR: f64 = 0.5;
 
-fn par_rows(n: usize) -> bool {
-    crate::linalg::use_par(n)
-}
-
 /// `y_p = sum_c B_c x_c` for three matrices with one pattern (the column indices read once).
 fn b3_apply(b: &[Csr; 3], xu: &[f64], yp: &mut [f64]) {
     let n2 = b[0].ncols;
@@ -78,7 +74,7 @@ fn b3_apply(b: &[Csr; 3], xu: &[f64], yp: &mut [f64]) {
         }
         acc
     };
-    if !par_rows(yp.len()) {
+    if !crate::linalg::use_par(yp.len()) {
         for (i, y) in yp.iter_mut().enumerate() {
             *y = row(i);
         }
@@ -112,7 +108,7 @@ fn bt3_add(bt: &[Csr; 3], xp: &[f64], yu: &mut [f64]) {
             a2[k] += s2;
         }
     };
-    super::row_chunks3(yu, n2, par_rows(n2), rows);
+    super::row_chunks3(yu, n2, crate::linalg::use_par(n2), rows);
 }
 
 /// `A~ = alpha M + nu K` (walls eliminated) plus the rigid-body operator, on 3 n2 vectors.
