@@ -154,6 +154,15 @@ pub struct StokesOptions {
     /// GMRES only: Krylov vectors kept before a restart (each `3 n2 + n1` values plus a
     /// `3 n2` velocity image). The time loop needs 5-18 iterations a step (docs/BENCHMARKS.md).
     pub gmres_restart: usize,
+    /// GMRES only: the pressure block `Ŝ^{-1}` (Cahouet-Chabard) times this factor, in the
+    /// preconditioner and in the W norm (`block::gmres`). The eigenvalues of `S Ŝ^{-1}` lie in
+    /// `(0, 1]` (module documentation of `block::gmres`); the block-triangular preconditioner's
+    /// other eigenvalues cluster at 1, and the factor moves the pressure's towards them.
+    /// Measured (docs/BENCHMARKS.md, session 13): GMRES iterations per step of the coupled
+    /// bench at 16x8x16 / 32x16x32 / 40x20x40 cells 7.8 / 10.3 / 10.9 at 1, 7.2 / 9.2 / 9.6 at
+    /// 2, flat to 3. MINRES (block-diagonal) needs more iterations with any factor above 1 and
+    /// keeps 1.
+    pub gmres_pressure_scale: f64,
     /// MINRES and GMRES: compute `StokesInfo::divergence` (an L2 projection and two velocity
     /// passes, 17 ms a step at 32x16x32, 8 % of the solve); `false` (the time loop, which does
     /// not read it) reports NaN.
@@ -177,6 +186,7 @@ impl Default for StokesOptions {
             particle_blocks: true,
             compact_polynomial: true,
             gmres_restart: 20,
+            gmres_pressure_scale: 2.0,
             report_divergence: true,
         }
     }

@@ -466,6 +466,8 @@ struct PresPre<'a> {
     pt1: &'a mut Vec<f64>,
     pt2: &'a mut Vec<f64>,
     pt3: &'a mut Vec<f64>,
+    /// The factor on the whole block (`StokesOptions::gmres_pressure_scale`; 1 for MINRES).
+    scale: f64,
     seconds: f64,
 }
 
@@ -565,7 +567,7 @@ impl PresPre<'_> {
             }
         }
         let m2 = pt2.iter().sum::<f64>() / n1 as f64;
-        let (nu, alpha) = (self.nu, self.alpha);
+        let (nu, alpha) = (self.scale * self.nu, self.scale * self.alpha);
         z.iter_mut()
             .zip(pt3.iter().zip(pt2.iter()))
             .for_each(|(zi, (a, b))| *zi = nu * a + alpha * (b - m2));
@@ -688,6 +690,11 @@ impl Stokes {
                     pt1,
                     pt2,
                     pt3,
+                    scale: if self.opts.method == super::StokesMethod::Gmres {
+                        self.opts.gmres_pressure_scale
+                    } else {
+                        1.0
+                    },
                     seconds: 0.0,
                 },
             },
@@ -1339,7 +1346,11 @@ mod tests {
         ]
         .into_iter()
         .map(|method| {
-            let (u, p, info) = tight_particle_solve(method, 40);
+            let (u, p, info) = tight_particle_solve(
+                method,
+                40,
+                super::super::StokesOptions::default().gmres_pressure_scale,
+            );
             assert_eq!(info.restarts, 0, "{method:?}");
             (u, p, info.outer_iterations)
         })
@@ -1365,6 +1376,24 @@ mod tests {
         );
     }
 
+    /// The pressure block scaled by 2 (the default) and unscaled: the same solution, and the
+    /// scaled block in fewer GMRES iterations (the eigenvalues of `S Ŝ^{-1}` in `(c, 1]`,
+    /// `gmres` module documentation).
+    #[test]
+    fn the_scaled_pressure_block_takes_fewer_gmres_iterations() {
+        let sols: Vec<_> = [1.0, 2.0]
+            .into_iter()
+            .map(|scale| {
+                let (u, _, info) =
+                    tight_particle_solve(super::super::StokesMethod::Gmres, 40, scale);
+                (u, info.outer_iterations)
+            })
+            .collect();
+        let rel = relative_difference(&sols[0].0, &sols[1].0);
+        assert!(rel <= 1e-6, "{rel:e}");
+        assert!(sols[1].1 < sols[0].1, "{} {}", sols[0].1, sols[1].1);
+    }
+
     /// `max |a - b| / max |a|` over the three components.
     fn relative_difference(a: &[Vec<f64>; 3], b: &[Vec<f64>; 3]) -> f64 {
         let umax = a.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -1375,20 +1404,22 @@ mod tests {
     }
 
     /// The particle case solved from zero to rtol 1e-9 by `method` (GMRES restarting after
-    /// `restart` iterations).
+    /// `restart` iterations, its pressure block times `pressure_scale`).
     fn tight_particle_solve(
         method: super::super::StokesMethod,
         restart: usize,
+        pressure_scale: f64,
     ) -> ([Vec<f64>; 3], Vec<f64>, StokesInfo) {
         let (mut s, f) = particle_case(12, true);
         s.opts.method = method;
         s.opts.rtol = 1e-9;
         s.opts.gmres_restart = restart;
+        s.opts.gmres_pressure_scale = pressure_scale;
         let n2 = s.n2;
         let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
         let mut p = vec![0.0; s.n1];
         let info = s.solve(&f, &mut u, &mut p).unwrap();
-        println!("{method:?}, restart {restart}: {info:?}");
+        println!("{method:?}, restart {restart}, pressure scale {pressure_scale}: {info:?}");
         (u, p, info)
     }
 
@@ -1399,7 +1430,11 @@ mod tests {
         let sols: Vec<_> = [40, 3]
             .into_iter()
             .map(|restart| {
-                let (u, _, info) = tight_particle_solve(super::super::StokesMethod::Gmres, restart);
+                let (u, _, info) = tight_particle_solve(
+                    super::super::StokesMethod::Gmres,
+                    restart,
+                    super::super::StokesOptions::default().gmres_pressure_scale,
+                );
                 assert!(info.residual <= 2e-9, "{info:?}");
                 (u, info.outer_iterations)
             })

@@ -18,6 +18,20 @@
 //! is kept (restarted GMRES, `StokesOptions::gmres_restart` vectors), and the two blocks run
 //! one after the other instead of concurrently.
 //!
+//! The pressure block is the Cahouet-Chabard operator times `γ = StokesOptions::
+//! gmres_pressure_scale` (2). It bounds the Schur complement from above: with `A = alpha M +
+//! nu K` (plus the rigid operator, which only lowers `S`), `B (alpha M)^{-1} B^T <= L_p /
+//! alpha` (the L2 projection of `grad p` onto the velocity space is no longer than `grad p`)
+//! and `B (nu K)^{-1} B^T <= M_p / nu` (`||div u|| <= ||grad u||`), and the inverse of a Schur
+//! complement is superadditive in `A`, so `S^{-1} >= alpha L_p^{-1} + nu M_p^{-1}`; the lumped
+//! `M_p` (which dominates the consistent one) keeps the bound, the V-cycle for `L_p^{-1}` and
+//! the particle cells' weights make it approximate. The eigenvalues of `S Ŝ^{-1}` therefore lie
+//! in about `(c, 1]`, `c` of the order of the squared inf-sup constant, below the velocity
+//! block's cluster at 1; `γ` moves them to straddle it. Measured in the time loop: 10.3
+//! GMRES iterations a step at `γ = 1`, 9.4 at 1.5, 9.2 at 2 to 3 (docs/BENCHMARKS.md,
+//! session 13). `γ` also weighs the pressure residual in the W norm below: the stopping test
+//! is `sqrt(γ)` stricter on it, never looser.
+//!
 //! Right preconditioning: GMRES minimises the true residual `r = b - K x` in the norm
 //! `<r, r>_W = r_u . D^{-1} r_u + r_p . Ŝ^{-1} r_p` (`D` the diagonal of `Ã`: the norm of the
 //! load in the fluid step's yardstick `E`, `Stokes::energy_scale`; `Ŝ^{-1}` the dual norm of
