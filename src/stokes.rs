@@ -156,7 +156,7 @@ pub struct StokesOptions {
     pub gmres_restart: usize,
     /// GMRES only: the pressure block `Ŝ^{-1}` (Cahouet-Chabard) times this factor, in the
     /// preconditioner and in the W norm (`block::gmres`). The eigenvalues of `S Ŝ^{-1}` lie in
-    /// `(0, 1]` (module documentation of `block::gmres`); the block-triangular preconditioner's
+    /// about `(0, 1]` (module documentation of `block::gmres`); the block-triangular preconditioner's
     /// other eigenvalues cluster at 1, and the factor moves the pressure's towards them.
     /// Measured (docs/BENCHMARKS.md, session 13): GMRES iterations per step of the coupled
     /// bench at 16x8x16 / 32x16x32 / 40x20x40 cells 7.8 / 10.3 / 10.9 at 1, 7.2 / 9.2 / 9.6 at

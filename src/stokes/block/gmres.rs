@@ -27,7 +27,9 @@
 //! `M_p` (which dominates the consistent one) keeps the bound, the V-cycle for `L_p^{-1}` and
 //! the particle cells' weights make it approximate. The eigenvalues of `S Ŝ^{-1}` therefore lie
 //! in about `(c, 1]`, `c` of the order of the squared inf-sup constant, below the velocity
-//! block's cluster at 1; `γ` moves them to straddle it. Measured in the time loop: 10.3
+//! block's cluster at 1 (the largest 0.87 at `alpha h^2 / nu = 10` and 0.74 at 0.1 on 6^3 cells
+//! with the exact Laplacian: `the_schur_complement_lies_below_the_cahouet_chabard_operator`);
+//! `γ` moves them to straddle it. Measured in the time loop: 10.3
 //! GMRES iterations a step at `γ = 1`, 9.4 at 1.5, 9.2 at 2 to 3 (docs/BENCHMARKS.md,
 //! session 13). `γ` also weighs the pressure residual in the W norm below: the stopping test
 //! is `sqrt(γ)` stricter on it, never looser.
