@@ -1399,8 +1399,9 @@ mod tests {
     /// pinned solve) satisfies `S <= Ŝ`, so the eigenvalues of `Ŝ^{-1} S` lie in `(0, 1]`, in
     /// the mass-dominated and in the viscous regime. The largest one by power iteration in the
     /// `S` inner product (Rayleigh quotients from below), `S p = B A^{-1} B^T p` with a CG
-    /// velocity solve to 1e-13: 0.869 at alpha h^2/nu = 10, 0.735 at 0.1 on 6^3 cells (with
-    /// the factor 2: 1.74 and 1.47, the small eigenvalues moved towards 1).
+    /// velocity solve to 1e-13, `Ŝ^{-1}` the time loop's own pressure block: 0.868 at alpha
+    /// h^2/nu = 10, 0.735 at 0.1 on 6^3 cells unscaled, twice that with the default scale 2
+    /// (the small eigenvalues moved towards 1). The lower limit only guards the estimate.
     #[test]
     fn the_schur_complement_lies_below_the_cahouet_chabard_operator() {
         let n = 6;
@@ -1409,57 +1410,54 @@ mod tests {
         let nu = 1e-3;
         let h = l / n as f64;
         for alpha_h2_nu in [10.0, 0.1] {
-            let alpha = alpha_h2_nu * nu / (h * h);
-            let opts = super::super::StokesOptions {
-                method: super::super::StokesMethod::Gmres,
-                ..super::super::StokesOptions::default()
-            };
-            let mut s = Stokes::new(&mesh, alpha, nu, opts).unwrap();
-            let (n1, n2) = (s.n1, s.n2);
-            assert!(
-                s.lp_mg.as_ref().unwrap().levels().len() == 1,
-                "one level: an exact solve"
-            );
-            let cg = crate::linalg::cg::CgParams {
-                rtol: 1e-13,
-                atol: 0.0,
-                max_iter: 5000,
-            };
-            // q = S p.
-            let schur = |s: &mut Stokes, p: &[f64]| -> Vec<f64> {
-                let mut w = vec![0.0; 3 * n2];
-                bt3_add(&s.bt, p, &mut w);
-                let mut x = vec![0.0; 3 * n2];
-                s.velocity.solve(&w, &mut x, &cg).unwrap();
-                let mut q = vec![0.0; n1];
-                b3_apply(&s.b, &x, &mut q);
-                q
-            };
-            // z = Ŝ^{-1} q, as PresPre::apply with the scale 1.
-            let shat_inv = |s: &mut Stokes, q: &[f64]| -> Vec<f64> {
-                let mean = q.iter().sum::<f64>() / n1 as f64;
-                let qm: Vec<f64> = q.iter().map(|v| v - mean).collect();
-                let mut y = vec![0.0; n1];
-                s.lp_mg.as_mut().unwrap().apply(&qm, &mut y);
-                let m2 = y.iter().sum::<f64>() / n1 as f64;
-                (0..n1)
-                    .map(|i| nu * q[i] / s.pmass[i] + alpha * (y[i] - m2))
-                    .collect()
-            };
-            let mut p: Vec<f64> = (0..n1).map(|i| pseudo_random(i) - 0.5).collect();
-            let mut lambda = 0.0f64;
-            for _ in 0..60 {
-                let q = schur(&mut s, &p);
-                let z = shat_inv(&mut s, &q);
-                let pq: f64 = p.iter().zip(&q).map(|(a, b)| a * b).sum();
-                let qz: f64 = q.iter().zip(&z).map(|(a, b)| a * b).sum();
-                lambda = lambda.max(qz / pq);
-                let norm = z.iter().map(|v| v * v).sum::<f64>().sqrt();
-                p = z.iter().map(|v| v / norm).collect();
+            let mut lambdas = Vec::new();
+            for scale in [1.0, 2.0] {
+                let alpha = alpha_h2_nu * nu / (h * h);
+                let opts = super::super::StokesOptions {
+                    method: super::super::StokesMethod::Gmres,
+                    gmres_pressure_scale: scale,
+                    ..super::super::StokesOptions::default()
+                };
+                let mut s = Stokes::new(&mesh, alpha, nu, opts).unwrap();
+                let (n1, n2) = (s.n1, s.n2);
+                assert_eq!(
+                    s.lp_mg.as_ref().unwrap().levels().len(),
+                    1,
+                    "an exact solve"
+                );
+                let cg = crate::linalg::cg::CgParams {
+                    rtol: 1e-13,
+                    atol: 0.0,
+                    max_iter: 5000,
+                };
+                let (lo, hi) = s.ensure_interval();
+                let mut p: Vec<f64> = (0..n1).map(|i| pseudo_random(i) - 0.5).collect();
+                let (mut w, mut x) = (vec![0.0; 3 * n2], vec![0.0; 3 * n2]);
+                let (mut q, mut z) = (vec![0.0; n1], vec![0.0; n1]);
+                let mut lambda = 0.0f64;
+                for _ in 0..60 {
+                    // q = S p, z = Ŝ^{-1} q.
+                    w.fill(0.0);
+                    bt3_add(&s.bt, &p, &mut w);
+                    x.fill(0.0);
+                    s.velocity.solve(&w, &mut x, &cg).unwrap();
+                    b3_apply(&s.b, &x, &mut q);
+                    s.minres_parts(lo, hi).pre.p.apply(&q, &mut z);
+                    let pq: f64 = p.iter().zip(&q).map(|(a, b)| a * b).sum();
+                    let qz: f64 = q.iter().zip(&z).map(|(a, b)| a * b).sum();
+                    lambda = lambda.max(qz / pq);
+                    let norm = z.iter().map(|v| v * v).sum::<f64>().sqrt();
+                    p.iter_mut().zip(&z).for_each(|(a, b)| *a = b / norm);
+                }
+                println!(
+                    "alpha h^2/nu = {alpha_h2_nu}, scale {scale}: lambda_max(Ŝ^-1 S) >= {lambda:.6}"
+                );
+                lambdas.push(lambda);
             }
-            println!("alpha h^2/nu = {alpha_h2_nu}: lambda_max(Ŝ^-1 S) >= {lambda:.6}");
-            assert!(lambda <= 1.0 + 1e-9, "{alpha_h2_nu}: {lambda}");
-            assert!(lambda >= 0.5, "{alpha_h2_nu}: {lambda}");
+            assert!(lambdas[0] <= 1.0 + 1e-9, "{alpha_h2_nu}: {lambdas:?}");
+            assert!(lambdas[0] >= 0.5, "{alpha_h2_nu}: {lambdas:?}");
+            // The scale multiplies the operator the time loop uses.
+            assert!((lambdas[1] / lambdas[0] - 2.0).abs() <= 1e-6, "{lambdas:?}");
         }
     }
 
