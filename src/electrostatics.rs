@@ -54,9 +54,12 @@ pub struct PotentialOptions {
     /// the previous potential as it is.
     pub local_margin: Option<usize>,
     /// Chebyshev degree of the V-cycle's smoothers in a warm re-solve (None: the cold
-    /// solve's, `multigrid.smoother_degree`). After the local correction the residual left is
-    /// small and smooth; one more smoothing step per pass lets CG reach the tolerance in
-    /// fewer iterations (docs/BENCHMARKS.md).
+    /// solve's, `multigrid.smoother_degree` = 3). After the local correction the residual
+    /// left is small; in the time loop (particles moving a twentieth of a cell a step, the
+    /// hierarchy out of cache after the Stokes step) degree 2 took 2.2 CG iterations and
+    /// 0.052-0.056 s a step against 1.9 and 0.074 s at degree 4 (session 8's choice, made on
+    /// `depsim bench`'s re-solve after a tenth of a cell, where the two tie:
+    /// docs/BENCHMARKS.md, session 14).
     pub warm_smoother_degree: Option<usize>,
 }
 
@@ -70,7 +73,7 @@ impl Default for PotentialOptions {
             multigrid: MultigridParams::default(),
             rebuild_coarse_on_update: false,
             local_margin: Some(3),
-            warm_smoother_degree: Some(4),
+            warm_smoother_degree: Some(2),
         }
     }
 }

@@ -76,11 +76,12 @@ impl FlowParams {
             gravity: [0.0; 3],
             // The time loop: GMRES with the block-triangular preconditioner (measured 1.6x
             // faster than MINRES with the block-diagonal one, and that 2.5-6x faster than
-            // Uzawa per step with particles, docs/BENCHMARKS.md) to 1e-5 of the energy of the
-            // velocity and load.
+            // Uzawa per step with particles, docs/BENCHMARKS.md) to 1e-4 of the energy of the
+            // velocity and load (`scenario::DEFAULT_GMRES_RTOL`: the trajectory as accurate as
+            // MINRES's at 1e-5).
             stokes: StokesOptions {
                 method: crate::stokes::StokesMethod::Gmres,
-                rtol: crate::scenario::DEFAULT_STOKES_RTOL,
+                rtol: crate::scenario::DEFAULT_GMRES_RTOL,
                 report_divergence: false,
                 ..StokesOptions::default()
             },

@@ -114,7 +114,7 @@ pub fn couette_spin(cells: usize, a_over_l: f64) -> Result<Vec<Check>, String> {
     // particle blocks of the preconditioner it does: docs/VALIDATION.md). The bound for the
     // drift is then rtol x the shear velocity at the particle (gamma a) x the time run, in
     // units of a; measured 0.3-0.75 of it at rtol 1e-8, 1e-7 and 1e-6.
-    let rtol = crate::scenario::DEFAULT_STOKES_RTOL;
+    let rtol = crate::scenario::DEFAULT_GMRES_RTOL;
     let t_run = steps as f64 * dt;
     Ok(vec![
         Check::at_most(

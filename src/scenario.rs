@@ -253,10 +253,26 @@ pub struct SolverConfig {
     pub stokes_rtol: f64,
 }
 
-/// `[solver] stokes_rtol` when not given: measured not to show in trajectories (README,
-/// docs/BENCHMARKS.md: fig. 9's first 400 steps at 1e-5 and 1e-7 differ by 1.0e-9 m = 2e-5 a,
-/// a thousandth of what halving the time step moves the particle; 1e-6 until session 9).
+/// `[solver] stokes_rtol` when not given, for MINRES and Uzawa: measured not to show in
+/// trajectories (docs/BENCHMARKS.md: fig. 9's first 400 steps with MINRES at 1e-5 and 1e-7
+/// differ by 1.0e-9 m = 2e-5 a, a thousandth of what halving the time step moves the particle;
+/// 1e-6 until session 9).
 pub const DEFAULT_STOKES_RTOL: f64 = 1e-5;
+
+/// `[solver] stokes_rtol` when not given, for GMRES (the default solver): the same accuracy
+/// of the trajectory as MINRES at [`DEFAULT_STOKES_RTOL`] (fig. 9's first 400 steps: 1.2e-9 m
+/// from MINRES at 1e-7; 3.3e-11 m at 1e-5, 2.8e-10 m at 3e-5), in 5.3 instead of 8.1 GMRES
+/// iterations a step (docs/BENCHMARKS.md, session 14). GMRES minimises the true residual, so
+/// its error at a given tolerance is smaller than MINRES's.
+pub const DEFAULT_GMRES_RTOL: f64 = 1e-4;
+
+/// The default `[solver] stokes_rtol` of a Stokes solver.
+pub fn default_stokes_rtol(stokes: StokesChoice) -> f64 {
+    match stokes {
+        StokesChoice::Gmres => DEFAULT_GMRES_RTOL,
+        _ => DEFAULT_STOKES_RTOL,
+    }
+}
 
 /// Steps between checkpoints when `[output] checkpoint_every` is not given.
 pub const DEFAULT_CHECKPOINT_EVERY: usize = 100;
@@ -819,32 +835,34 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
             },
         }
     };
+    let stokes = [
+        StokesChoice::Gmres,
+        StokesChoice::Minres,
+        StokesChoice::Uzawa,
+        StokesChoice::MinresPlain,
+        StokesChoice::MinresF64,
+    ][pick(
+        "stokes",
+        &["gmres", "minres", "uzawa", "minres-plain", "minres-f64"],
+    )?
+    .unwrap_or(0)];
+    let default_rtol = default_stokes_rtol(stokes);
     let solver = SolverConfig {
         force: [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
             [pick("force", &["mst", "pd", "none"])?.unwrap_or(0)],
-        stokes: [
-            StokesChoice::Gmres,
-            StokesChoice::Minres,
-            StokesChoice::Uzawa,
-            StokesChoice::MinresPlain,
-            StokesChoice::MinresF64,
-        ][pick(
-            "stokes",
-            &["gmres", "minres", "uzawa", "minres-plain", "minres-f64"],
-        )?
-        .unwrap_or(0)],
+        stokes,
         stokes_rtol: match &solver_table {
             Some(t) => t
                 .number("stokes_rtol", Bound::Positive, "")?
-                .unwrap_or(DEFAULT_STOKES_RTOL),
-            None => DEFAULT_STOKES_RTOL,
+                .unwrap_or(default_rtol),
+            None => default_rtol,
         },
     };
     if !(1e-14..=1e-2).contains(&solver.stokes_rtol) {
         return Err(fail(
             "solver.stokes_rtol",
             format!(
-                "solver.stokes_rtol = {}: must be in [1e-14, 1e-2] (default {DEFAULT_STOKES_RTOL:e})",
+                "solver.stokes_rtol = {}: must be in [1e-14, 1e-2] (default {DEFAULT_GMRES_RTOL:e} with gmres, {DEFAULT_STOKES_RTOL:e} with the other solvers)",
                 num(solver.stokes_rtol)
             ),
         ));
@@ -2435,6 +2453,32 @@ permittivity = 60.0
         let src = with(&format!("{SHELLS}\n[field]\nfrequency = 1e5"));
         let s = parse(&src).unwrap();
         assert!(!s.warnings().iter().any(|w| w.contains("non-conducting")));
+    }
+
+    #[test]
+    fn the_stokes_tolerance_defaults_by_solver_and_an_explicit_one_wins() {
+        let rtol = |solver: &str| {
+            parse(&format!("{BASE}\n[solver]\n{solver}"))
+                .unwrap()
+                .solver
+                .stokes_rtol
+        };
+        assert_eq!(parse(BASE).unwrap().solver.stokes_rtol, DEFAULT_GMRES_RTOL);
+        assert_eq!(rtol("stokes = \"gmres\""), DEFAULT_GMRES_RTOL);
+        assert_eq!(rtol("stokes = \"minres\""), DEFAULT_STOKES_RTOL);
+        assert_eq!(rtol("stokes = \"uzawa\""), DEFAULT_STOKES_RTOL);
+        assert_eq!(rtol("stokes = \"minres\"\nstokes_rtol = 3e-6"), 3e-6);
+        assert_eq!(rtol("stokes_rtol = 2e-5"), 2e-5);
+        refused(
+            &format!("{BASE}\n[solver]\nstokes_rtol = 0.5"),
+            "solver.stokes_rtol",
+            &[
+                "0.5",
+                "[1e-14, 1e-2]",
+                "1e-4 with gmres",
+                "1e-5 with the other",
+            ],
+        );
     }
 
     #[test]

@@ -488,35 +488,41 @@ where
     (acc, used)
 }
 
-/// New values of a P1-column matrix of [`gather_vertex_rows`] (K = 1), written in place into
-/// `vals`, laid out by the `row_ptr` that it built; parallel over rows, nothing allocated.
-fn regather_vertex_rows<F>(
+/// The rows `rows` of the pressure Laplacian with a weight per cell (`coeff`: the particle
+/// weights of [`Stokes::set_particle_regions`]), written in place into `vals`, laid out by the
+/// `row_ptr` of [`gather_vertex_rows`]; serial (the rows around the particles: a few hundred a
+/// step), nothing allocated. Each row is a fixed-order sum over its cells, so rewriting some
+/// rows gives the bits a whole regather would.
+fn weighted_laplacian_rows(
     mesh: &Mesh,
-    masks: &[[u32; 8]; 8],
-    value: F,
+    coeff: &[f64],
+    stiff1: &[[[[f64; 8]; 8]; 3]; 8],
+    mask: &[[u32; 8]; 8],
+    rows: &[usize],
     row_ptr: &[usize],
     vals: &mut [f64],
-) where
-    F: Fn([usize; 3], usize, usize) -> [f64; 1] + Sync,
-{
-    crate::linalg::csr::par_row_blocks(row_ptr, vals, 256, &|r0, r1, out: &mut [f64]| {
+) {
+    let value = |c: [usize; 3], k: usize, m: usize| {
+        let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+        let v = h[0] * h[1] * h[2] * coeff[mesh.cell_index(c)];
+        let s = &stiff1[r];
+        [v / (h[0] * h[0]) * s[0][k][m]
+            + v / (h[1] * h[1]) * s[1][k][m]
+            + v / (h[2] * h[2]) * s[2][k][m]]
+    };
+    for &row in rows {
+        let (acc, used) = vertex_row(mesh, false, mask, &value, row);
+        let out = &mut vals[row_ptr[row]..row_ptr[row + 1]];
         let mut pos = 0;
-        for row in r0..r1 {
-            let (acc, used) = vertex_row(mesh, false, masks, &value, row);
-            for idx in 0..27 {
-                // The 3^3 column offsets of a P1 row, as `vertex_row` numbers them.
-                if used[idx] {
-                    out[pos] = acc[idx][0];
-                    pos += 1;
-                }
+        for idx in 0..27 {
+            // The 3^3 column offsets of a P1 row, as `vertex_row` numbers them.
+            if used[idx] {
+                out[pos] = acc[idx][0];
+                pos += 1;
             }
-            assert_eq!(
-                pos,
-                row_ptr[row + 1] - row_ptr[r0],
-                "regather: pattern changed"
-            );
         }
-    });
+        assert_eq!(pos, out.len(), "regather: pattern changed");
+    }
 }
 
 /// Runs `rows(first, y0, y1, y2)` over the three component slices of `y` (each `n` long) in
@@ -789,6 +795,9 @@ pub struct Stokes {
     /// residual to take instead of a pass of its own (cleared by that residual).
     au_in_rhs: bool,
     lp_coeff: Vec<f64>,
+    /// The P1 rows (vertices of the cells) whose Laplacian weights changed at the last
+    /// [`Stokes::set_particle_regions`], sized for every vertex so that it never allocates.
+    lp_rows: Vec<usize>,
     th_stiff1: Box<[[[[f64; 8]; 8]; 3]; 8]>,
     th_p1_mask: [[u32; 8]; 8],
     work: Work,
@@ -1086,6 +1095,7 @@ impl Stokes {
             mp_mat,
             au_in_rhs: false,
             lp_coeff: vec![1.0; mesh.n_cells()],
+            lp_rows: Vec::with_capacity(8 * mesh.n_cells()),
             th_stiff1: Box::new(th.stiff1),
             th_p1_mask: th.p1_mask,
             work: Work {
@@ -1172,7 +1182,8 @@ impl Stokes {
             _ => self.local.clear(),
         }
         let n = self.mesh.cells();
-        let mut changed = false;
+        let d1 = self.mesh.p1_dims();
+        self.lp_rows.clear();
         for cz in 0..n[2] {
             for cy in 0..n[1] {
                 for cx in 0..n[0] {
@@ -1204,30 +1215,36 @@ impl Stokes {
                     let k = self.mesh.cell_index(c);
                     if self.lp_coeff[k] != w {
                         self.lp_coeff[k] = w;
-                        changed = true;
+                        // The cell's eight vertices: the rows its weight enters.
+                        for corner in 0..8 {
+                            let v = [
+                                cx + (corner & 1),
+                                cy + ((corner >> 1) & 1),
+                                cz + (corner >> 2),
+                            ];
+                            self.lp_rows.push(v[0] + d1[0] * (v[1] + d1[1] * v[2]));
+                        }
                     }
                 }
             }
         }
-        if !changed {
+        if self.lp_rows.is_empty() {
             return Ok(());
         }
-        // Reassembled into the V-cycle's fine matrix in place (the pattern never changes).
-        let mesh = &self.mesh;
-        let (coeff, s, mask) = (&self.lp_coeff, &self.th_stiff1, &self.th_p1_mask);
+        self.lp_rows.sort_unstable();
+        self.lp_rows.dedup();
+        // The rows of the changed cells' vertices reassembled into the V-cycle's fine matrix
+        // in place (the pattern never changes; every other row is as it was, and each row is
+        // what a whole regather would give, bit for bit: `vertex_row` sums its cells in a
+        // fixed order), then the whole hierarchy refreshed.
         let mg = self.lp_mg.as_mut().unwrap();
         let (row_ptr, _, vals) = mg.fine_parts_mut();
-        regather_vertex_rows(
-            mesh,
-            mask,
-            |c, k, m| {
-                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-                let v = h[0] * h[1] * h[2] * coeff[mesh.cell_index(c)];
-                let s = &s[r];
-                [v / (h[0] * h[0]) * s[0][k][m]
-                    + v / (h[1] * h[1]) * s[1][k][m]
-                    + v / (h[2] * h[2]) * s[2][k][m]]
-            },
+        weighted_laplacian_rows(
+            &self.mesh,
+            &self.lp_coeff,
+            &self.th_stiff1,
+            &self.th_p1_mask,
+            &self.lp_rows,
             row_ptr,
             vals,
         );
@@ -2610,6 +2627,64 @@ mod tests {
         }
         assert!(checks.len() >= 12);
         assert!(checks.iter().all(|c| c.pass));
+    }
+
+    /// The pressure Laplacian's particle weights are regathered only on the rows of the cells
+    /// whose weight changed: after each of several moves the V-cycle's fine matrix must be,
+    /// bit for bit, every row regathered with the current weights (and after the particle
+    /// left, the matrix without particles), and each move must have changed it.
+    #[test]
+    fn the_particle_weights_regathered_row_by_row_equal_a_whole_regather() {
+        let mesh = Mesh::uniform([1.0, 0.5, 1.0], [8, 4, 8]);
+        let opts = StokesOptions {
+            method: StokesMethod::Gmres,
+            ..Default::default()
+        };
+        let fine = |s: &Stokes| s.lp_mg.as_ref().unwrap().fine().vals.clone();
+        let (r, kappa) = (0.12, 30.0);
+        // Small moves and large ones, each way (every corner of the changed cells matters).
+        let path = [
+            [0.40, 0.25, 0.45],
+            [0.43, 0.26, 0.47],
+            [0.58, 0.21, 0.63],
+            [0.36, 0.29, 0.38],
+        ];
+        let mut moving = Stokes::new(&mesh, 1e3, 1.0, opts.clone()).unwrap();
+        let untouched = fine(&moving);
+        let mut last = untouched.clone();
+        for c in path {
+            moving.set_particle_regions(&[(c, r)], kappa).unwrap();
+            let now = fine(&moving);
+            let changed = now.iter().zip(&last).filter(|(a, b)| a != b).count();
+            assert!(changed > 0, "the move to {c:?} changed no entry");
+            // The reference: every row gathered with the current weights.
+            let mut want = now.clone();
+            let all: Vec<usize> = (0..mesh.n_p1()).collect();
+            weighted_laplacian_rows(
+                &mesh,
+                &moving.lp_coeff,
+                &moving.th_stiff1,
+                &moving.th_p1_mask,
+                &all,
+                &moving.lp_mg.as_ref().unwrap().fine().row_ptr,
+                &mut want,
+            );
+            let differ = now
+                .iter()
+                .zip(&want)
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(
+                differ, 0,
+                "at {c:?}: {differ} entries differ from a whole regather"
+            );
+            last = now;
+        }
+        moving.set_particle_regions(&[], kappa).unwrap();
+        assert!(fine(&moving)
+            .iter()
+            .zip(&untouched)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 
     /// `STOKES_BENCH=jb6,mb6 cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
