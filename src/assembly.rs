@@ -512,9 +512,109 @@ pub fn prolongation_p1_coarse(fine_cells: [usize; 3]) -> Csr {
     Csr::from_triplets(nf, dc[0] * dc[1] * dc[2], &trip)
 }
 
+/// Prolongation from the vertex grid of `coarse_cells(fine_cells)` cells per axis to that of
+/// `fine_cells`, for grids that do not halve: along each axis the coarse grid keeps every other
+/// line and the last one (an odd count leaves one coarse cell a single fine cell wide), and the
+/// prolongation is the tensor product of the 1D linear interpolations in index space
+/// (trilinear). The coarse space is not nested in the fine P1 space of the J1 tetrahedra, so
+/// this is no exact restriction of finite-element spaces, but a full-rank interpolation that
+/// reproduces linear functions: the Galerkin operator `P^T A P` is SPD and the V-cycle a valid
+/// preconditioner (the pressure block's V-cycle on meshes like ten Cate's 32x32x51, which
+/// [`prolongation_p1_coarse`] cannot coarsen).
+pub fn prolongation_q1_uneven(fine_cells: [usize; 3]) -> (Csr, [usize; 3]) {
+    // Per axis: (coarse index, weight) parents of every fine line, and the coarse cell count.
+    let axis = |n: usize| -> (Vec<[(usize, f64); 2]>, usize) {
+        let m = n.div_ceil(2);
+        let parents = (0..=n)
+            .map(|i| {
+                if i == n {
+                    [(m, 1.0), (m, 0.0)]
+                } else if i % 2 == 0 {
+                    [(i / 2, 1.0), (i / 2, 0.0)]
+                } else {
+                    [(i / 2, 0.5), (i / 2 + 1, 0.5)]
+                }
+            })
+            .collect();
+        (parents, m)
+    };
+    let (px, mx) = axis(fine_cells[0]);
+    let (py, my) = axis(fine_cells[1]);
+    let (pz, mz) = axis(fine_cells[2]);
+    let coarse = [mx, my, mz];
+    let dc = [mx + 1, my + 1];
+    let nf = px.len() * py.len() * pz.len();
+    let mut trip = Vec::with_capacity(8 * nf);
+    let mut f = 0;
+    for kz in &pz {
+        for ky in &py {
+            for kx in &px {
+                for &(cz, wz) in kz {
+                    for &(cy, wy) in ky {
+                        for &(cx, wx) in kx {
+                            let w = wx * wy * wz;
+                            if w != 0.0 {
+                                trip.push((f, cx + dc[0] * (cy + dc[1] * cz), w));
+                            }
+                        }
+                    }
+                }
+                f += 1;
+            }
+        }
+    }
+    let ncoarse = (mx + 1) * (my + 1) * (mz + 1);
+    (Csr::from_triplets(nf, ncoarse, &trip), coarse)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The uneven prolongation reproduces every linear function of the fine grid's index
+    /// coordinates, sums to one in each row, and has the coarse grid's size.
+    #[test]
+    fn the_uneven_prolongation_reproduces_linear_functions() {
+        for fine in [[5, 4, 3], [51, 2, 7], [4, 4, 4]] {
+            let (p, coarse) = prolongation_q1_uneven(fine);
+            assert_eq!(
+                coarse,
+                [
+                    fine[0].div_ceil(2),
+                    fine[1].div_ceil(2),
+                    fine[2].div_ceil(2)
+                ]
+            );
+            // The fine index of every coarse line: every other one, then the last.
+            let line = |j: usize, n: usize| (2 * j).min(n) as f64;
+            let lin = |x: f64, y: f64, z: f64| 1.0 + 2.0 * x - 3.0 * y + 0.5 * z;
+            let dc = [coarse[0] + 1, coarse[1] + 1, coarse[2] + 1];
+            let xc: Vec<f64> = (0..dc[0] * dc[1] * dc[2])
+                .map(|c| {
+                    let v = [c % dc[0], (c / dc[0]) % dc[1], c / (dc[0] * dc[1])];
+                    lin(
+                        line(v[0], fine[0]),
+                        line(v[1], fine[1]),
+                        line(v[2], fine[2]),
+                    )
+                })
+                .collect();
+            assert_eq!(p.ncols, xc.len());
+            let mut y = vec![0.0; p.nrows];
+            p.matvec(&xc, &mut y);
+            let df = [fine[0] + 1, fine[1] + 1];
+            for (f, yf) in y.iter().enumerate() {
+                let v = [f % df[0], (f / df[0]) % df[1], f / (df[0] * df[1])];
+                let want = lin(v[0] as f64, v[1] as f64, v[2] as f64);
+                assert!(
+                    (yf - want).abs() < 1e-12,
+                    "{fine:?} node {v:?}: {yf} vs {want}"
+                );
+                let sum: f64 = p.row_vals(f).iter().sum();
+                assert!((sum - 1.0).abs() < 1e-14);
+            }
+        }
+    }
 
     #[test]
     fn pattern_matches_tet_connectivity() {

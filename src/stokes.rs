@@ -1037,10 +1037,17 @@ impl Stokes {
             let mut ps = Vec::new();
             let mut cells = mesh.cells();
             let mut dofs = n1;
-            while cells.iter().all(|&c| c % 2 == 0 && c >= 2) && dofs > pressure_mg.coarse_max_dofs
-            {
-                ps.push(assembly::prolongation_p1_coarse(cells));
-                cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
+            // Halving where every axis has an even cell count (the nested P1 spaces), else the
+            // uneven trilinear coarsening (an odd axis keeps its last line: 51 -> 26 cells).
+            while cells.iter().all(|&c| c >= 2) && dofs > pressure_mg.coarse_max_dofs {
+                if cells.iter().all(|&c| c % 2 == 0) {
+                    ps.push(assembly::prolongation_p1_coarse(cells));
+                    cells = [cells[0] / 2, cells[1] / 2, cells[2] / 2];
+                } else {
+                    let (p, coarse) = assembly::prolongation_q1_uneven(cells);
+                    ps.push(p);
+                    cells = coarse;
+                }
                 dofs = (cells[0] + 1) * (cells[1] + 1) * (cells[2] + 1);
             }
             Some(Multigrid::new(lp_mat.clone(), ps, &pressure_mg).map_err(pre_err)?)
@@ -1180,6 +1187,15 @@ impl Stokes {
                     )
                 })?,
             _ => self.local.clear(),
+        }
+        // A hierarchy of one level (a mesh with an odd number of cells along some axis is not
+        // coarsened by halving) solves the fine Laplacian directly; refactorising it for new
+        // weights every step cost 2.7 s a step at 32x32x51 cells (56,628 P1 nodes: ten Cate's
+        // settling runs), 40 times the rest of the step. There the factor of the Laplacian
+        // without particle weights is kept: the plain Cahouet-Chabard operator, still an SPD
+        // pressure block (docs/BENCHMARKS.md, session 14).
+        if self.lp_mg.as_ref().is_some_and(|mg| mg.num_levels() == 1) {
+            return Ok(());
         }
         let n = self.mesh.cells();
         let d1 = self.mesh.p1_dims();
@@ -2632,10 +2648,11 @@ mod tests {
     /// The pressure Laplacian's particle weights are regathered only on the rows of the cells
     /// whose weight changed: after each of several moves the V-cycle's fine matrix must be,
     /// bit for bit, every row regathered with the current weights (and after the particle
-    /// left, the matrix without particles), and each move must have changed it.
+    /// left, the matrix without particles), and each move must have changed it (16x8x16
+    /// cells: a hierarchy of two levels).
     #[test]
     fn the_particle_weights_regathered_row_by_row_equal_a_whole_regather() {
-        let mesh = Mesh::uniform([1.0, 0.5, 1.0], [8, 4, 8]);
+        let mesh = Mesh::uniform([1.0, 0.5, 1.0], [16, 8, 16]);
         let opts = StokesOptions {
             method: StokesMethod::Gmres,
             ..Default::default()
@@ -2685,6 +2702,14 @@ mod tests {
             .iter()
             .zip(&untouched)
             .all(|(a, b)| a.to_bits() == b.to_bits()));
+        // A hierarchy of one level (8x4x8 cells: 405 P1 nodes, at most PRESSURE_COARSE_MAX)
+        // keeps the Laplacian without weights (and its factor) instead of refactorising.
+        let small = Mesh::uniform([1.0, 0.5, 1.0], [8, 4, 8]);
+        let mut one = Stokes::new(&small, 1e3, 1.0, opts.clone()).unwrap();
+        assert_eq!(one.lp_mg.as_ref().unwrap().num_levels(), 1);
+        let before = fine(&one);
+        one.set_particle_regions(&[(path[0], r)], kappa).unwrap();
+        assert_eq!(fine(&one), before);
     }
 
     /// `STOKES_BENCH=jb6,mb6 cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
