@@ -1188,15 +1188,6 @@ impl Stokes {
                 })?,
             _ => self.local.clear(),
         }
-        // A hierarchy of one level (a mesh with an odd number of cells along some axis is not
-        // coarsened by halving) solves the fine Laplacian directly; refactorising it for new
-        // weights every step cost 2.7 s a step at 32x32x51 cells (56,628 P1 nodes: ten Cate's
-        // settling runs), 40 times the rest of the step. There the factor of the Laplacian
-        // without particle weights is kept: the plain Cahouet-Chabard operator, still an SPD
-        // pressure block (docs/BENCHMARKS.md, session 14).
-        if self.lp_mg.as_ref().is_some_and(|mg| mg.num_levels() == 1) {
-            return Ok(());
-        }
         let n = self.mesh.cells();
         let d1 = self.mesh.p1_dims();
         self.lp_rows.clear();
@@ -2702,14 +2693,6 @@ mod tests {
             .iter()
             .zip(&untouched)
             .all(|(a, b)| a.to_bits() == b.to_bits()));
-        // A hierarchy of one level (8x4x8 cells: 405 P1 nodes, at most PRESSURE_COARSE_MAX)
-        // keeps the Laplacian without weights (and its factor) instead of refactorising.
-        let small = Mesh::uniform([1.0, 0.5, 1.0], [8, 4, 8]);
-        let mut one = Stokes::new(&small, 1e3, 1.0, opts.clone()).unwrap();
-        assert_eq!(one.lp_mg.as_ref().unwrap().num_levels(), 1);
-        let before = fine(&one);
-        one.set_particle_regions(&[(path[0], r)], kappa).unwrap();
-        assert_eq!(fine(&one), before);
     }
 
     /// `STOKES_BENCH=jb6,mb6 cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`

@@ -911,11 +911,6 @@ impl Multigrid {
         self.params.smoother_degree
     }
 
-    /// The number of levels (1: the fine matrix solved directly).
-    pub fn num_levels(&self) -> usize {
-        self.levels.len()
-    }
-
     /// `(dofs, nnz)` per level, finest first.
     pub fn levels(&self) -> Vec<(usize, usize)> {
         self.levels.iter().map(|l| (l.a.nrows, l.a.nnz())).collect()
