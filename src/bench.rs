@@ -194,6 +194,8 @@ fn step_scenario(cells: [usize; 3], steps: usize, stokes: &str) -> String {
 pub struct StepSample {
     pub cells: [usize; 3],
     pub stokes_solver: String,
+    /// Threads of the pool the run had.
+    pub threads: usize,
     pub p2_nodes: usize,
     pub steps: usize,
     /// Seconds per step, whole and by phase (summary.json of the run, divided by the steps).
@@ -261,6 +263,7 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     Ok(StepSample {
         cells,
         stokes_solver: stokes.to_string(),
+        threads: rayon::current_num_threads(),
         p2_nodes: (2 * cells[0] + 1) * (2 * cells[1] + 1) * (2 * cells[2] + 1),
         steps: n as usize,
         per_step: j["seconds"]["per_step"].as_f64().unwrap_or(f64::NAN),
@@ -273,8 +276,32 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     })
 }
 
-/// `depsim bench --step`: the coupled MST step with two particles, each mesh and solver.
-pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<(), AppError> {
+/// Thread counts of `--threads` (comma-separated, each 1..=256), or the pool's own count.
+fn parse_threads(threads: Option<&str>) -> Result<Vec<usize>, AppError> {
+    let Some(list) = threads else {
+        return Ok(vec![rayon::current_num_threads()]);
+    };
+    list.split(',')
+        .map(|t| match t.trim().parse::<usize>() {
+            Ok(n) if (1..=256).contains(&n) => Ok(n),
+            _ => Err(AppError::input(format!(
+                "--threads {list}: \"{t}\" is not a thread count; allowed whole numbers 1..=256, comma-separated"
+            ))),
+        })
+        .collect()
+}
+
+/// `depsim bench --step`: the coupled MST step with two particles, each mesh and solver; with
+/// `threads`, each on pools of those sizes, `rounds` alternated rounds (the fastest and the
+/// median reported, and the speed-up of each phase from the first count to the last).
+pub fn run_step(
+    cells: &str,
+    steps: usize,
+    solvers: &str,
+    threads: Option<&str>,
+    rounds: usize,
+    json: bool,
+) -> Result<(), AppError> {
     let meshes = parse_cells(cells)?;
     if !(1..=10_000).contains(&steps) {
         return Err(AppError::input(format!(
@@ -292,48 +319,127 @@ pub fn run_step(cells: &str, steps: usize, solvers: &str, json: bool) -> Result<
             "--stokes {bad}: allowed \"gmres\", \"minres\", \"uzawa\", \"minres-plain\", \"minres-f64\", comma-separated"
         )));
     }
-    let mut all = vec![];
-    for &c in &meshes {
-        for s in &solvers {
-            eprintln!(
-                "bench: coupled step, {}x{}x{} cells, {s}, {steps} steps",
-                c[0], c[1], c[2]
-            );
-            all.push(measure_step(c, steps, s).map_err(AppError::failed)?);
+    let counts = parse_threads(threads)?;
+    let rounds = if threads.is_some() { rounds.max(1) } else { 1 };
+    if !(1..=100).contains(&rounds) {
+        return Err(AppError::input(format!(
+            "--repeat {rounds}: allowed 1..=100"
+        )));
+    }
+    // samples[(mesh, solver, count)]: one per round; the rounds alternate the thread counts
+    // so that a slow spell of the machine falls on all of them alike.
+    let mut samples: Vec<Vec<StepSample>> =
+        vec![vec![]; meshes.len() * solvers.len() * counts.len()];
+    for round in 0..rounds {
+        for (im, &c) in meshes.iter().enumerate() {
+            for (is, s) in solvers.iter().enumerate() {
+                for (it, &t) in counts.iter().enumerate() {
+                    eprintln!(
+                        "bench: coupled step, {}x{}x{} cells, {s}, {steps} steps, {t} threads, round {}/{rounds}",
+                        c[0], c[1], c[2], round + 1
+                    );
+                    let sample = if threads.is_some() {
+                        with_threads(t, || measure_step(c, steps, s))?
+                    } else {
+                        measure_step(c, steps, s)
+                    }
+                    .map_err(AppError::failed)?;
+                    samples[(im * solvers.len() + is) * counts.len() + it].push(sample);
+                }
+            }
         }
     }
+    // The fastest round of each (by the whole step) and the median of each phase.
+    let fastest: Vec<StepSample> = samples
+        .iter()
+        .map(|v| {
+            v.iter()
+                .min_by(|a, b| a.per_step.total_cmp(&b.per_step))
+                .expect("one round at least")
+                .clone()
+        })
+        .collect();
     if json {
+        let all: Vec<serde_json::Value> = samples
+            .iter()
+            .zip(&fastest)
+            .map(|(v, f)| serde_json::json!({"fastest": f, "rounds": v}))
+            .collect();
         println!("{}", serde_json::to_string_pretty(&all).unwrap());
         return Ok(());
     }
     println!(
-        "coupled step, DEP cage with two particles (a = 0.05 mm), MST force, dt = 1e-4 s, mean of {steps} steps from rest, {} threads; seconds per step",
-        rayon::current_num_threads()
+        "coupled step, DEP cage with two particles (a = 0.05 mm), MST force, dt = 1e-4 s, mean of {steps} steps from rest; seconds per step{}",
+        if rounds > 1 {
+            format!(", the fastest of {rounds} alternated rounds")
+        } else {
+            String::new()
+        }
     );
-    println!("| cells | P2 nodes | Stokes solver | step | potential | MST | Stokes | (prepare / velocity pre. / of it blocks / pressure pre.) | advection | DLM | output | potential its | Stokes its (outer/inner) | set-up | peak RSS (MB) |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
-    for s in &all {
+    println!("| cells | P2 nodes | Stokes solver | threads | step | potential | MST | Stokes | (prepare / velocity pre. / of it blocks / pressure pre.) | advection | DLM | output | potential its | Stokes its (outer/inner) | set-up | peak RSS (MB) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for s in &fastest {
         let ph = &s.phases;
         println!(
-            "| {}x{}x{} | {} | {} | {:.3} | {:.3} | {:.4} | {:.3} | {:.3} / {:.3} / {:.3} / {:.3} | {:.3} | {:.4} | {:.3} | {:.1} | {:.1} / {:.1} | {:.2} | {:.0} |",
-            s.cells[0], s.cells[1], s.cells[2], s.p2_nodes, s.stokes_solver, s.per_step, ph.potential, ph.forces,
+            "| {}x{}x{} | {} | {} | {} | {:.3} | {:.3} | {:.4} | {:.3} | {:.3} / {:.3} / {:.3} / {:.3} | {:.3} | {:.4} | {:.3} | {:.1} | {:.1} / {:.1} | {:.2} | {:.0} |",
+            s.cells[0], s.cells[1], s.cells[2], s.p2_nodes, s.stokes_solver, s.threads, s.per_step, ph.potential, ph.forces,
             ph.stokes, ph.stokes_prepare, ph.stokes_velocity, ph.stokes_blocks, ph.stokes_pressure, ph.advection, ph.dlm, ph.output,
             s.potential_iterations, s.stokes_outer, s.stokes_inner, s.setup, s.peak_rss_mb
         );
     }
-    // Growth of each phase with the number of nodes between consecutive meshes (same solver).
+    type Phase = fn(&StepSample) -> f64;
+    let phases: [(&str, Phase); 5] = [
+        ("step", |s| s.per_step),
+        ("potential", |s| s.phases.potential),
+        ("Stokes", |s| s.phases.stokes),
+        ("advection", |s| s.phases.advection),
+        ("DLM", |s| s.phases.dlm),
+    ];
+    if counts.len() > 1 {
+        let (t0, t1) = (counts[0], *counts.last().unwrap());
+        let median = |v: &[StepSample], g: Phase| {
+            let mut x: Vec<f64> = v.iter().map(g).collect();
+            x.sort_by(f64::total_cmp);
+            x[x.len() / 2]
+        };
+        println!();
+        println!("| cells | Stokes solver | phase | {t0} threads: fastest / median [s] | {t1} threads: fastest / median [s] | speed-up: fastest / median |");
+        println!("|---|---|---|---|---|---|");
+        for (im, &c) in meshes.iter().enumerate() {
+            for (is, s) in solvers.iter().enumerate() {
+                let k = (im * solvers.len() + is) * counts.len();
+                let (a, b) = (&samples[k], &samples[k + counts.len() - 1]);
+                for (name, g) in phases {
+                    // Each phase's fastest round on its own (the phases of one round are
+                    // not all at their fastest together).
+                    let fa = a.iter().map(g).fold(f64::INFINITY, f64::min);
+                    let fb = b.iter().map(g).fold(f64::INFINITY, f64::min);
+                    let (ma, mb) = (median(a, g), median(b, g));
+                    println!(
+                        "| {}x{}x{} | {s} | {name} | {fa:.4} / {ma:.4} | {fb:.4} / {mb:.4} | {:.2} / {:.2} |",
+                        c[0], c[1], c[2], fa / fb, ma / mb
+                    );
+                }
+            }
+        }
+    }
+    // Growth of each phase with the number of nodes between consecutive meshes (same solver
+    // and thread count, fastest rounds).
     for solver in &solvers {
-        let v: Vec<&StepSample> = all.iter().filter(|s| s.stokes_solver == *solver).collect();
-        for w in v.windows(2) {
-            let r = (w[1].p2_nodes as f64 / w[0].p2_nodes as f64).ln();
-            let g = |a: f64, b: f64| (b / a).ln() / r;
-            println!(
-                "growth exponent ({solver}) {}x{}x{} -> {}x{}x{}: step {:.2}, potential {:.2}, Stokes {:.2}, advection {:.2}, DLM {:.2}",
-                w[0].cells[0], w[0].cells[1], w[0].cells[2], w[1].cells[0], w[1].cells[1], w[1].cells[2],
-                g(w[0].per_step, w[1].per_step), g(w[0].phases.potential, w[1].phases.potential),
-                g(w[0].phases.stokes, w[1].phases.stokes), g(w[0].phases.advection, w[1].phases.advection),
-                g(w[0].phases.dlm, w[1].phases.dlm)
-            );
+        for &t in &counts {
+            let v: Vec<&StepSample> = fastest
+                .iter()
+                .filter(|s| s.stokes_solver == *solver && s.threads == t)
+                .collect();
+            for w in v.windows(2) {
+                let r = (w[1].p2_nodes as f64 / w[0].p2_nodes as f64).ln();
+                let g = |f: Phase| (f(w[1]) / f(w[0])).ln() / r;
+                println!(
+                    "growth exponent ({solver}, {t} threads) {}x{}x{} -> {}x{}x{}: step {:.2}, potential {:.2}, Stokes {:.2}, advection {:.2}, DLM {:.2}",
+                    w[0].cells[0], w[0].cells[1], w[0].cells[2], w[1].cells[0], w[1].cells[1], w[1].cells[2],
+                    g(phases[0].1), g(phases[1].1), g(phases[2].1), g(phases[3].1), g(phases[4].1)
+                );
+            }
         }
     }
     Ok(())

@@ -61,6 +61,30 @@ pub struct PotentialOptions {
     /// `depsim bench`'s re-solve after a tenth of a cell, where the two tie:
     /// docs/BENCHMARKS.md, session 14).
     pub warm_smoother_degree: Option<usize>,
+    /// Relative residual of a warm re-solve (None: `rtol`). The time loop of `depsim run` uses
+    /// [`TIME_LOOP_WARM_RTOL`] ([`PotentialOptions::time_loop`]); every other solve (the field,
+    /// the validation, the benchmarks against the peers) keeps `rtol`.
+    pub warm_rtol: Option<f64>,
+}
+
+/// The warm re-solves' tolerance in the time loop of `depsim run`. Measured (2026-12-20,
+/// against warm solves at 1e-10): fig. 9's first 400 steps (one particle) move by 6.7e-11 m at
+/// 1e-8, 6.6e-10 m at 1e-7 and 8.1e-8 m at 1e-6 (2.8 / 1.8 / 0.8 CG iterations a step); fig.
+/// 7a's first 300 (a pair) by 2.0e-11 m at 1e-8 and 5.4e-10 m at 1e-7 (3.6 / 2.0 iterations).
+/// 1e-7 keeps the change below what the Stokes tolerance already allows (1.2e-9 m,
+/// `scenario::DEFAULT_GMRES_RTOL`) for one to 1.6 CG iterations less a step
+/// (docs/BENCHMARKS.md, session 15).
+pub const TIME_LOOP_WARM_RTOL: f64 = 1e-7;
+
+impl PotentialOptions {
+    /// The options of `depsim run`'s time loop: the defaults, with warm re-solves to
+    /// [`TIME_LOOP_WARM_RTOL`].
+    pub fn time_loop() -> Self {
+        PotentialOptions {
+            warm_rtol: Some(TIME_LOOP_WARM_RTOL),
+            ..PotentialOptions::default()
+        }
+    }
 }
 
 impl Default for PotentialOptions {
@@ -74,6 +98,7 @@ impl Default for PotentialOptions {
             rebuild_coarse_on_update: false,
             local_margin: Some(3),
             warm_smoother_degree: Some(2),
+            warm_rtol: None,
         }
     }
 }
@@ -590,8 +615,12 @@ impl Electrostatics {
         } else {
             1.0
         };
+        let rtol = match (warm, self.options.warm_rtol) {
+            (true, Some(r)) => r,
+            _ => self.options.rtol,
+        };
         let params = CgParams {
-            rtol: self.options.rtol * scale,
+            rtol: rtol * scale,
             atol: 0.0,
             max_iter: self.options.max_iter,
         };
@@ -1641,6 +1670,41 @@ mod tests {
         );
         let d = difference_from_cold(&sc, &moved, &warm.phi);
         assert!(d < 5e-8, "warm vs cold: {d:.3e}");
+    }
+
+    /// `warm_rtol` sets the warm re-solves' tolerance and only theirs: the cold solve still
+    /// reaches `rtol` (1e-8), a warm re-solve at 1e-5 stops at its own tolerance, earlier
+    /// (fewer iterations) than one at the default, which reaches 1e-8.
+    #[test]
+    fn the_warm_tolerance_applies_to_warm_re_solves_only() {
+        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+        sc.domain.cells = [16, 8, 16];
+        let h = sc.domain.size[0] / 16.0;
+        let mut moved = scenario_spheres(&sc);
+        moved[0].center[0] += 0.3 * h;
+        let run = |warm_rtol: Option<f64>| {
+            let opts = PotentialOptions {
+                warm_rtol,
+                ..Default::default()
+            };
+            let mut es = Electrostatics::for_scenario(&sc, opts).unwrap();
+            let cold = es.solve(false).unwrap();
+            es.set_particles(&moved).unwrap();
+            (cold, es.solve(true).unwrap())
+        };
+        let (cold_loose, loose) = run(Some(1e-5));
+        let (cold_tight, tight) = run(None);
+        for cold in [&cold_loose, &cold_tight] {
+            assert!(cold.residual <= 1e-8, "cold: {cold:?}");
+        }
+        assert_eq!(cold_loose.iterations, cold_tight.iterations);
+        assert!(loose.residual <= 1e-5 && loose.residual > 1e-8, "{loose:?}");
+        assert!(tight.residual <= 1e-8, "{tight:?}");
+        assert!(loose.iterations < tight.iterations, "{loose:?} {tight:?}");
+        assert_eq!(
+            PotentialOptions::time_loop().warm_rtol,
+            Some(TIME_LOOP_WARM_RTOL)
+        );
     }
 
     /// The same next to an electrode: the correction box reaches the wall (its nodes from

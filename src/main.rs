@@ -243,7 +243,8 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// Comma-separated meshes NXxNYxNZ.
         #[arg(long, default_value = "32x16x32,40x20x40")]
         cells: String,
-        /// Repetitions of each measurement (the fastest is reported with the median).
+        /// Repetitions of each measurement (the fastest is reported with the median); with
+        /// --step, only with --threads (rounds).
         #[arg(long, default_value_t = 3)]
         repeat: usize,
         /// Print the results as JSON on standard output.
@@ -261,6 +262,11 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// start, minres-f64: MINRES with the Chebyshev polynomial in f64, separate passes).
         #[arg(long, default_value = "gmres")]
         stokes: String,
+        /// With --step: thread counts to compare, comma-separated (say 1,2): each measurement
+        /// on pools of those sizes, --repeat alternated rounds, the fastest and the median of
+        /// each phase and the speed-up from the first count to the last.
+        #[arg(long, requires = "step")]
+        threads: Option<String>,
         /// Benchmark one cold generalised Stokes solve instead (alpha h^2/nu = 10, rtol 1e-8,
         /// set-up included), MINRES and Uzawa; the problem of bench/peers/.
         #[arg(long, conflicts_with = "step")]
@@ -379,6 +385,7 @@ fn main() {
             step,
             steps,
             stokes,
+            threads,
             stokes_cold,
             limits,
         } => {
@@ -387,7 +394,7 @@ fn main() {
             } else if stokes_cold {
                 depsim::bench::run_stokes_cold(&cells, repeat, json)
             } else if step {
-                depsim::bench::run_step(&cells, steps, &stokes, json)
+                depsim::bench::run_step(&cells, steps, &stokes, threads.as_deref(), repeat, json)
             } else {
                 depsim::bench::run(&cells, repeat, json)
             }

@@ -580,7 +580,7 @@ fn electric_stage(
         return Ok((Electric::Pd, Some(es0)));
     }
     let mut es =
-        Electrostatics::for_scenario(sc, PotentialOptions::default()).map_err(field_err)?;
+        Electrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
     if solve_with_particles {
         es.solve(false)
             .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
@@ -1108,6 +1108,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
             if let Electric::Mst { es, .. } = &mut electric {
                 es.options.max_iter = 1;
                 es.options.rtol = 0.0;
+                es.options.warm_rtol = None;
             }
         }
         let applied = match advance(

@@ -488,6 +488,66 @@ where
     (acc, used)
 }
 
+/// The pressure Laplacian's cell weights `1 / (1 + kappa phi)` for the particles `spheres`
+/// (`phi` the volume fraction inside them, from 4^3 sub-points; cells no sphere can reach
+/// are skipped), written into `coeff`; `rows` gets the sorted vertex rows of the cells whose
+/// weight changed.
+fn pressure_weights(
+    mesh: &Mesh,
+    spheres: &[([f64; 3], f64)],
+    kappa: f64,
+    coeff: &mut [f64],
+    rows: &mut Vec<usize>,
+) {
+    let n = mesh.cells();
+    let d1 = mesh.p1_dims();
+    rows.clear();
+    for cz in 0..n[2] {
+        for cy in 0..n[1] {
+            for cx in 0..n[0] {
+                let c = [cx, cy, cz];
+                let (o, h) = (mesh.cell_origin(c), mesh.cell_widths(c));
+                let half = 0.5 * (h[0] * h[0] + h[1] * h[1] + h[2] * h[2]).sqrt();
+                let mid = [o[0] + 0.5 * h[0], o[1] + 0.5 * h[1], o[2] + 0.5 * h[2]];
+                let near = spheres.iter().any(|(ctr, r)| {
+                    let d = [mid[0] - ctr[0], mid[1] - ctr[1], mid[2] - ctr[2]];
+                    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() < r + half
+                });
+                let mut inside = 0usize;
+                for q in 0..if near { 64 } else { 0 } {
+                    let x = [
+                        o[0] + (0.125 + 0.25 * (q % 4) as f64) * h[0],
+                        o[1] + (0.125 + 0.25 * ((q / 4) % 4) as f64) * h[1],
+                        o[2] + (0.125 + 0.25 * (q / 16) as f64) * h[2],
+                    ];
+                    if spheres.iter().any(|(ctr, r)| {
+                        let d = [x[0] - ctr[0], x[1] - ctr[1], x[2] - ctr[2]];
+                        d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
+                    }) {
+                        inside += 1;
+                    }
+                }
+                let w = 1.0 / (1.0 + kappa * inside as f64 / 64.0);
+                let k = mesh.cell_index(c);
+                if coeff[k] != w {
+                    coeff[k] = w;
+                    // The cell's eight vertices: the rows its weight enters.
+                    for corner in 0..8 {
+                        let v = [
+                            cx + (corner & 1),
+                            cy + ((corner >> 1) & 1),
+                            cz + (corner >> 2),
+                        ];
+                        rows.push(v[0] + d1[0] * (v[1] + d1[1] * v[2]));
+                    }
+                }
+            }
+        }
+    }
+    rows.sort_unstable();
+    rows.dedup();
+}
+
 /// The rows `rows` of the pressure Laplacian with a weight per cell (`coeff`: the particle
 /// weights of [`Stokes::set_particle_regions`]), written in place into `vals`, laid out by the
 /// `row_ptr` of [`gather_vertex_rows`]; serial (the rows around the particles: a few hundred a
@@ -1174,95 +1234,65 @@ impl Stokes {
         if self.lp_mg.is_none() {
             return Ok(());
         }
-        match self.velocity.rigid.as_ref() {
-            Some(r) if self.opts.particle_blocks => self
-                .local
-                .update(&self.mesh, &self.velocity.a, &self.fixed, r, spheres)
-                .map_err(|e| {
-                    err(
-                        StokesPhase::InnerVelocity,
-                        0,
-                        f64::NAN,
-                        format!("particle block of the velocity preconditioner: {e}"),
-                    )
-                })?,
-            _ => self.local.clear(),
-        }
-        let n = self.mesh.cells();
-        let d1 = self.mesh.p1_dims();
-        self.lp_rows.clear();
-        for cz in 0..n[2] {
-            for cy in 0..n[1] {
-                for cx in 0..n[0] {
-                    let c = [cx, cy, cz];
-                    let (o, h) = (self.mesh.cell_origin(c), self.mesh.cell_widths(c));
-                    // Volume fraction inside the particles from 4^3 sub-points; cells that no
-                    // sphere can reach are skipped (most of the mesh).
-                    let half = 0.5 * (h[0] * h[0] + h[1] * h[1] + h[2] * h[2]).sqrt();
-                    let mid = [o[0] + 0.5 * h[0], o[1] + 0.5 * h[1], o[2] + 0.5 * h[2]];
-                    let near = spheres.iter().any(|(ctr, r)| {
-                        let d = [mid[0] - ctr[0], mid[1] - ctr[1], mid[2] - ctr[2]];
-                        (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() < r + half
-                    });
-                    let mut inside = 0usize;
-                    for q in 0..if near { 64 } else { 0 } {
-                        let x = [
-                            o[0] + (0.125 + 0.25 * (q % 4) as f64) * h[0],
-                            o[1] + (0.125 + 0.25 * ((q / 4) % 4) as f64) * h[1],
-                            o[2] + (0.125 + 0.25 * (q / 16) as f64) * h[2],
-                        ];
-                        if spheres.iter().any(|(ctr, r)| {
-                            let d = [x[0] - ctr[0], x[1] - ctr[1], x[2] - ctr[2]];
-                            d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
-                        }) {
-                            inside += 1;
-                        }
-                    }
-                    let w = 1.0 / (1.0 + kappa * inside as f64 / 64.0);
-                    let k = self.mesh.cell_index(c);
-                    if self.lp_coeff[k] != w {
-                        self.lp_coeff[k] = w;
-                        // The cell's eight vertices: the rows its weight enters.
-                        for corner in 0..8 {
-                            let v = [
-                                cx + (corner & 1),
-                                cy + ((corner >> 1) & 1),
-                                cz + (corner >> 2),
-                            ];
-                            self.lp_rows.push(v[0] + d1[0] * (v[1] + d1[1] * v[2]));
-                        }
-                    }
+        // The particle blocks (velocity) and the pressure V-cycle's refresh are independent:
+        // on two threads they run side by side (measured 2026-12-20: 5-6 ms each a step at
+        // 32x16x32 with two particles, docs/BENCHMARKS.md, session 15).
+        let Self {
+            local,
+            velocity,
+            mesh,
+            fixed,
+            opts,
+            lp_rows,
+            lp_coeff,
+            lp_mg,
+            th_stiff1,
+            th_p1_mask,
+            ..
+        } = self;
+        let blocks = || -> Result<(), StokesError> {
+            match velocity.rigid.as_ref() {
+                Some(r) if opts.particle_blocks => local
+                    .update(mesh, &velocity.a, fixed, r, spheres)
+                    .map_err(|e| {
+                        err(
+                            StokesPhase::InnerVelocity,
+                            0,
+                            f64::NAN,
+                            format!("particle block of the velocity preconditioner: {e}"),
+                        )
+                    }),
+                _ => {
+                    local.clear();
+                    Ok(())
                 }
             }
-        }
-        if self.lp_rows.is_empty() {
-            return Ok(());
-        }
-        self.lp_rows.sort_unstable();
-        self.lp_rows.dedup();
-        // The rows of the changed cells' vertices reassembled into the V-cycle's fine matrix
-        // in place (the pattern never changes; every other row is as it was, and each row is
-        // what a whole regather would give, bit for bit: `vertex_row` sums its cells in a
-        // fixed order), then the whole hierarchy refreshed.
-        let mg = self.lp_mg.as_mut().unwrap();
-        let (row_ptr, _, vals) = mg.fine_parts_mut();
-        weighted_laplacian_rows(
-            &self.mesh,
-            &self.lp_coeff,
-            &self.th_stiff1,
-            &self.th_p1_mask,
-            &self.lp_rows,
-            row_ptr,
-            vals,
-        );
-        mg.refresh(true).map_err(|e| {
-            err(
-                StokesPhase::PressurePreconditioner,
-                0,
-                f64::NAN,
-                e.to_string(),
-            )
-        })
+        };
+        let pressure = || -> Result<(), StokesError> {
+            pressure_weights(mesh, spheres, kappa, lp_coeff, lp_rows);
+            if lp_rows.is_empty() {
+                return Ok(());
+            }
+            // The rows of the changed cells' vertices reassembled into the V-cycle's fine
+            // matrix in place (the pattern never changes; every other row is as it was, and
+            // each row is what a whole regather would give, bit for bit: `vertex_row` sums
+            // its cells in a fixed order), then the whole hierarchy refreshed.
+            let mg = lp_mg.as_mut().unwrap();
+            let (row_ptr, _, vals) = mg.fine_parts_mut();
+            weighted_laplacian_rows(
+                mesh, lp_coeff, th_stiff1, th_p1_mask, lp_rows, row_ptr, vals,
+            );
+            mg.refresh(true).map_err(|e| {
+                err(
+                    StokesPhase::PressurePreconditioner,
+                    0,
+                    f64::NAN,
+                    e.to_string(),
+                )
+            })
+        };
+        let (b, p) = rayon::join(blocks, pressure);
+        b.and(p)
     }
 
     /// MINRES: the Chebyshev interval of the velocity polynomial in use (`None`: not yet

@@ -448,11 +448,14 @@ impl LocalBlocks {
     ) {
         let n2 = self.map.len();
         let w = self.weight;
-        for b in &mut self.blocks {
+        // Every block on its own (their three components' solves in parallel too: with two
+        // particles, six solves for the threads instead of two rounds of three).
+        let rs = &*r;
+        self.blocks.par_iter_mut().for_each(|b| {
             let n = b.nodes.len();
             for c in 0..3 {
                 for (x, &g) in b.rb[c * n..(c + 1) * n].iter_mut().zip(&b.nodes) {
-                    *x = r[c * n2 + g as usize];
+                    *x = rs[c * n2 + g as usize];
                 }
             }
             let chol = &b.chol;
@@ -471,7 +474,7 @@ impl LocalBlocks {
                 b.yb.iter_mut().zip(zm).for_each(|(y, v)| *y -= v * s);
             }
             b.yb.iter_mut().for_each(|y| *y *= w);
-        }
+        });
         let delta = &mut self.delta;
         for b in &self.blocks {
             let n = b.nodes.len();
