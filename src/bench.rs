@@ -236,8 +236,11 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     std::fs::write(&scen, step_scenario(cells, steps, stokes)).map_err(|e| e.to_string())?;
     let out = dir.join("out");
     let _ = std::fs::remove_dir_all(&out);
-    crate::run::run(&crate::run::RunArgs::quiet_into(scen, out.clone()))
-        .map_err(|e| e.to_string())?;
+    let args = crate::run::RunArgs {
+        silent: true,
+        ..crate::run::RunArgs::quiet_into(scen, out.clone())
+    };
+    crate::run::run(&args).map_err(|e| e.to_string())?;
     let text = std::fs::read_to_string(out.join("summary.json")).map_err(|e| e.to_string())?;
     let j: serde_json::Value = serde_json::from_str(&text).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(&dir);
@@ -326,12 +329,14 @@ pub fn run_step(
             "--repeat {rounds}: allowed 1..=100"
         )));
     }
-    // samples[(mesh, solver, count)]: one per round; the rounds alternate the thread counts
-    // so that a slow spell of the machine falls on all of them alike.
+    // samples[(mesh, solver, count)]: one per round; the rounds alternate the solvers and
+    // thread counts so that a slow spell of the machine falls on all of them alike. Meshes
+    // outermost (in the order given): the peak memory column is the process's high-water
+    // mark, so a mesh's rows show its own peak only when no larger mesh ran before.
     let mut samples: Vec<Vec<StepSample>> =
         vec![vec![]; meshes.len() * solvers.len() * counts.len()];
-    for round in 0..rounds {
-        for (im, &c) in meshes.iter().enumerate() {
+    for (im, &c) in meshes.iter().enumerate() {
+        for round in 0..rounds {
             for (is, s) in solvers.iter().enumerate() {
                 for (it, &t) in counts.iter().enumerate() {
                     eprintln!(

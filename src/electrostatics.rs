@@ -342,7 +342,8 @@ pub struct Electrostatics {
     solved: bool,
     /// Boxes around the particles moved since the last solve, for the local correction.
     moved: Vec<local::NodeBox>,
-    local: local::LocalCorrector,
+    /// One corrector per box of `moved` (grown when more boxes than ever before come).
+    local: Vec<local::LocalCorrector>,
     /// Nodes and local CG iterations of the last warm solve's local corrections.
     last_local: (usize, usize),
     /// Whether `ws`'s residual is `b - A phi` (a solve left it, the updates since kept it).
@@ -439,7 +440,7 @@ impl Electrostatics {
             setup,
             solved: false,
             moved: Vec::new(),
-            local: local::LocalCorrector::default(),
+            local: Vec::new(),
             last_local: (0, 0),
             residual_valid: false,
         })
@@ -656,16 +657,44 @@ impl Electrostatics {
     /// couple only with nodes of their own cells, one step away).
     fn correct_locally(&mut self) {
         self.last_local = (0, 0);
-        for k in 0..self.moved.len() {
-            let bx = self.moved[k];
-            let info = self
-                .local
-                .correct(&self.mesh, self.mg.fine(), &self.b, &mut self.phi, &bx);
-            self.last_local.0 += info.nodes;
-            self.last_local.1 += info.iterations;
+        let m = self.moved.len();
+        if self.local.len() < m {
+            self.local.resize_with(m, Default::default);
+        }
+        // A box's correction reads phi on the box and the one node around it and writes it on
+        // the box: boxes none of which meets another's shell are corrected from the same phi
+        // side by side (two particles on two threads), which gives the bits one after the
+        // other would; otherwise one after the other, each from the phi the ones before left.
+        let independent = (0..m)
+            .all(|j| (j + 1..m).all(|k| !self.moved[j].meets(&self.moved[k].grown(&self.mesh, 1))));
+        let (mesh, sys, b) = (&self.mesh, self.mg.fine(), &self.b);
+        let (boxes, local) = (&self.moved, &mut self.local[..m]);
+        if independent {
+            let phi = &self.phi;
+            local
+                .par_iter_mut()
+                .zip(boxes.par_iter())
+                .for_each(|(lc, bx)| {
+                    lc.solve_box(mesh, sys, b, phi, bx);
+                });
+            for (lc, bx) in local.iter().zip(boxes) {
+                lc.apply(mesh, &mut self.phi, bx);
+            }
+        } else {
+            for (lc, bx) in local.iter_mut().zip(boxes) {
+                lc.solve_box(mesh, sys, b, &self.phi, bx);
+                lc.apply(mesh, &mut self.phi, bx);
+            }
+        }
+        // The kept residual brought up to date on the rows the corrections reach: the box and
+        // one node around it (every row coupled to a box node; each row's value is that of the
+        // final phi, whatever the order above).
+        for (lc, bx) in local.iter().zip(boxes) {
+            self.last_local.0 += lc.info.nodes;
+            self.last_local.1 += lc.info.iterations;
             if self.residual_valid {
-                let (mg, b, phi, r) = (&self.mg, &self.b, &self.phi, self.ws.residual_mut());
-                bx.grown(&self.mesh, 1).for_each_node(&self.mesh, |i| {
+                let (mg, phi, r) = (&self.mg, &self.phi, self.ws.residual_mut());
+                bx.grown(mesh, 1).for_each_node(mesh, |i| {
                     r[i] = b[i] - mg.fine_row_dot(i, phi);
                 });
             }

@@ -332,6 +332,7 @@ fn main() {
             stop_after_step,
             fail_at_step,
             fail_output_at_step,
+            silent: false,
         }),
         Command::Field {
             scenario,

@@ -61,6 +61,9 @@ pub struct RunArgs {
     /// Tests of the output-failure path: writing this step's output fails as a full disk
     /// would (an I/O error from the output phase).
     pub fail_output_at_step: Option<usize>,
+    /// Nothing on standard output (the benchmark's runs: its caller prints a table or JSON
+    /// there); warnings and errors still go to standard error.
+    pub silent: bool,
 }
 
 impl RunArgs {
@@ -77,6 +80,7 @@ impl RunArgs {
             stop_after_step: None,
             fail_at_step: None,
             fail_output_at_step: None,
+            silent: false,
         }
     }
 }
@@ -1048,10 +1052,18 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         }
     }
 
+    // Standard output's lines, unless the caller prints its own (`RunArgs::silent`).
+    macro_rules! say {
+        ($($t:tt)*) => {
+            if !args.silent {
+                println!($($t)*);
+            }
+        };
+    }
     let n_steps = info.n_steps;
     let every = sc.output.every.max(1);
     let c = sc.domain.cells;
-    println!(
+    say!(
         "{}: {}x{}x{} cells, {} particles, force = {}, {} steps of {:e} s",
         if sc.title.is_empty() {
             &info.name
@@ -1067,14 +1079,14 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         sc.time.dt
     );
     if saved.is_some() {
-        println!(
+        say!(
             "resuming {} after step {} (t = {:.4e} s)",
             out.display(),
             progress.step,
             flow.time
         );
     }
-    println!(
+    say!(
         "set-up {:.2} s; collision barrier range {:.3e} m ({} cell)",
         progress.session_setup,
         flow.barrier().range,
@@ -1190,7 +1202,9 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
             out.display()
         );
     }
-    report(&info, &flow, &bodies, &progress, &particles);
+    if !args.silent {
+        report(&info, &flow, &bodies, &progress, &particles);
+    }
     match outcome {
         Outcome::Completed => Ok(()),
         Outcome::Interrupted => Err(AppError::interrupted(format!(

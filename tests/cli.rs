@@ -992,3 +992,35 @@ fn a_failed_solve_is_reported_in_the_summary_and_the_files_stay_readable() {
     assert_eq!(c.header.step, 5);
     assert!(out.join("flow_000004.vtu").is_file() && out.join("flow.pvd").is_file());
 }
+
+/// `bench --step --json` prints JSON and nothing else on standard output (the runs it
+/// measures say nothing there), one entry per mesh, solver and thread count, each with its
+/// rounds; a bad thread count is refused naming the option.
+#[test]
+fn the_step_benchmark_prints_json_only_and_compares_thread_counts() {
+    let o = run(&[
+        "bench",
+        "--step",
+        "--json",
+        "--steps",
+        "1",
+        "--cells",
+        "12x6x12",
+        "--threads",
+        "1,2",
+        "--repeat",
+        "2",
+    ]);
+    exits_with(&o, 0);
+    let v: serde_json::Value =
+        serde_json::from_slice(&o.stdout).expect("stdout is JSON and nothing else");
+    let entries = v.as_array().unwrap();
+    assert_eq!(entries.len(), 2);
+    for (e, threads) in entries.iter().zip([1, 2]) {
+        assert_eq!(e["fastest"]["threads"], threads);
+        assert_eq!(e["rounds"].as_array().unwrap().len(), 2);
+        assert_eq!(e["fastest"]["steps"], 1);
+    }
+    let o = run(&["bench", "--step", "--threads", "1,0"]);
+    assert!(exits_with(&o, 2).contains("--threads 1,0"));
+}

@@ -90,6 +90,11 @@ impl NodeBox {
         }
     }
 
+    /// Whether the two boxes share a node.
+    pub fn meets(&self, other: &NodeBox) -> bool {
+        (0..3).all(|k| self.lo[k] <= other.hi[k] && other.lo[k] <= self.hi[k])
+    }
+
     fn dims(&self) -> [usize; 3] {
         [0, 1, 2].map(|k| self.hi[k] - self.lo[k] + 1)
     }
@@ -120,6 +125,9 @@ pub(super) struct LocalCorrector {
     steps: Vec<[i8; 3]>,
     omax: usize,
     dims: [usize; 3],
+    /// What the last [`LocalCorrector::solve_box`] did, and whether its `d` is to be added.
+    pub info: LocalInfo,
+    ready: bool,
 }
 
 impl LocalCorrector {
@@ -149,13 +157,60 @@ impl LocalCorrector {
     }
 
     /// `phi += d` on the box's nodes, `d` an approximate solution of `A_bb d = (b - A phi)_b`
-    /// with `A_bb` the rows and columns of `sys` on the box (zero correction outside).
+    /// with `A_bb` the rows and columns of `sys` on the box (zero correction outside):
+    /// [`LocalCorrector::solve_box`] then [`LocalCorrector::apply`].
+    #[cfg(test)]
     pub fn correct(
         &mut self,
         mesh: &Mesh,
         sys: &Csr,
         b: &[f64],
         phi: &mut [f64],
+        bx: &NodeBox,
+    ) -> LocalInfo {
+        self.solve_box(mesh, sys, b, phi, bx);
+        self.apply(mesh, phi, bx);
+        self.info
+    }
+
+    /// `d` of [`LocalCorrector::correct`] for the current `phi`, kept for `apply`; reads `phi`
+    /// only on the box and the one node around it (the box's rows; a face inside the domain
+    /// lies on a cell's mid-plane, whose nodes couple one step out). Also in `self.info`.
+    pub fn solve_box(
+        &mut self,
+        mesh: &Mesh,
+        sys: &Csr,
+        b: &[f64],
+        phi: &[f64],
+        bx: &NodeBox,
+    ) -> LocalInfo {
+        self.ready = false;
+        self.info = self.solve_inner(mesh, sys, b, phi, bx);
+        self.info
+    }
+
+    /// `phi += d` on the box (nothing if the last solve made no correction).
+    pub fn apply(&self, mesh: &Mesh, phi: &mut [f64], bx: &NodeBox) {
+        if !self.ready {
+            return;
+        }
+        let mut l = 0;
+        for z in bx.lo[2]..=bx.hi[2] {
+            for y in bx.lo[1]..=bx.hi[1] {
+                for x in bx.lo[0]..=bx.hi[0] {
+                    phi[mesh.p2_index([x, y, z])] += self.d[l];
+                    l += 1;
+                }
+            }
+        }
+    }
+
+    fn solve_inner(
+        &mut self,
+        mesh: &Mesh,
+        sys: &Csr,
+        b: &[f64],
+        phi: &[f64],
         bx: &NodeBox,
     ) -> LocalInfo {
         let d = bx.dims();
@@ -232,15 +287,7 @@ impl LocalCorrector {
                 iterations: 0,
             };
         }
-        let mut l = 0;
-        for z in bx.lo[2]..=bx.hi[2] {
-            for y in bx.lo[1]..=bx.hi[1] {
-                for x in bx.lo[0]..=bx.hi[0] {
-                    phi[mesh.p2_index([x, y, z])] += self.d[l];
-                    l += 1;
-                }
-            }
-        }
+        self.ready = true;
         LocalInfo {
             nodes: n,
             iterations,
@@ -298,6 +345,50 @@ mod tests {
                 }
             }
             assert_eq!(rows, lc.a.nrows);
+        }
+    }
+
+    /// Two boxes none of which meets the other's one-node shell, corrected from the same phi
+    /// (as `Electrostatics::correct_locally` does on two threads), give the bits of one after
+    /// the other; boxes one node closer (sharing shell nodes) do not, so the criterion is not
+    /// looser than it must be (its tight case is the first pair here).
+    #[test]
+    fn independent_boxes_corrected_side_by_side_equal_one_after_the_other() {
+        let mut sc =
+            crate::scenario::Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+        sc.domain.cells = [24, 12, 24];
+        let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+        es.solve(false).unwrap();
+        let (mesh, sys, b) = (&es.mesh, es.system_matrix(), &es.b);
+        // A start with a residual everywhere (faces inside the domain on odd indices).
+        let start: Vec<f64> = (0..es.phi.len())
+            .map(|i| es.phi[i] * (1.0 + 1e-3 * (((i * 7919) % 101) as f64 / 101.0 - 0.5)))
+            .collect();
+        let one = NodeBox {
+            lo: [5, 1, 5],
+            hi: [21, 23, 21],
+        };
+        for (gap, independent) in [(23, true), (22, false)] {
+            let two = NodeBox {
+                lo: [gap, 1, 7],
+                hi: [gap + 16, 23, 23],
+            };
+            assert_eq!(!one.meets(&two.grown(mesh, 1)), independent);
+            let (mut c1, mut c2) = (LocalCorrector::default(), LocalCorrector::default());
+            let mut serial = start.clone();
+            c1.correct(mesh, sys, b, &mut serial, &one);
+            c2.correct(mesh, sys, b, &mut serial, &two);
+            let mut side = start.clone();
+            c1.solve_box(mesh, sys, b, &side, &one);
+            c2.solve_box(mesh, sys, b, &side, &two);
+            assert!(c1.info.iterations > 0 && c2.info.iterations > 0);
+            c1.apply(mesh, &mut side, &one);
+            c2.apply(mesh, &mut side, &two);
+            let same = serial
+                .iter()
+                .zip(&side)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert_eq!(same, independent, "gap at node {gap}");
         }
     }
 }
