@@ -323,12 +323,12 @@ pub fn run_step(
         )));
     }
     let counts = parse_threads(threads)?;
-    let rounds = if threads.is_some() { rounds.max(1) } else { 1 };
-    if !(1..=100).contains(&rounds) {
+    if threads.is_some() && !(1..=100).contains(&rounds) {
         return Err(AppError::input(format!(
-            "--repeat {rounds}: allowed 1..=100"
+            "--repeat {rounds}: allowed 1..=100 rounds with --step --threads"
         )));
     }
+    let rounds = if threads.is_some() { rounds } else { 1 };
     // samples[(mesh, solver, count)]: one per round; the rounds alternate the solvers and
     // thread counts so that a slow spell of the machine falls on all of them alike. Meshes
     // outermost (in the order given): the peak memory column is the process's high-water
@@ -355,13 +355,18 @@ pub fn run_step(
         }
     }
     // The fastest round of each (by the whole step) and the median of each phase.
+    // Its peak memory is the first round's: the process's high-water mark only grows, and
+    // later rounds inherit what the other thread counts' runs of the mesh reached.
     let fastest: Vec<StepSample> = samples
         .iter()
         .map(|v| {
-            v.iter()
+            let mut f = v
+                .iter()
                 .min_by(|a, b| a.per_step.total_cmp(&b.per_step))
                 .expect("one round at least")
-                .clone()
+                .clone();
+            f.peak_rss_mb = v[0].peak_rss_mb;
+            f
         })
         .collect();
     if json {

@@ -1235,8 +1235,9 @@ impl Stokes {
             return Ok(());
         }
         // The particle blocks (velocity) and the pressure V-cycle's refresh are independent:
-        // on two threads they run side by side (measured 2026-12-20: 5-6 ms each a step at
-        // 32x16x32 with two particles, docs/BENCHMARKS.md, session 15).
+        // on two threads they run side by side (5.7 and 5.5 ms a step at 32x16x32 with two
+        // particles, session 14; the prepare phase 17-18 -> 12-15 ms: docs/BENCHMARKS.md,
+        // session 15).
         let Self {
             local,
             velocity,

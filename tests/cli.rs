@@ -1023,4 +1023,6 @@ fn the_step_benchmark_prints_json_only_and_compares_thread_counts() {
     }
     let o = run(&["bench", "--step", "--threads", "1,0"]);
     assert!(exits_with(&o, 2).contains("--threads 1,0"));
+    let o = run(&["bench", "--step", "--threads", "1,2", "--repeat", "0"]);
+    assert!(exits_with(&o, 2).contains("--repeat 0"));
 }
