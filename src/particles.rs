@@ -45,6 +45,7 @@
 
 use crate::fem::p2_values;
 use crate::mesh::Mesh;
+use rayon::prelude::*;
 use std::fmt;
 
 /// Spacing of the surface collocation points, in smallest P2 node spacings.
@@ -202,17 +203,48 @@ struct Collocation {
 
 /// Step (3) of the splitting: the rigid-body constraint by the distributed Lagrange
 /// multiplier. Built once per mesh; `step` does not allocate after the first steps.
+/// The buffers of one CG solve with Q ([`Dlm::solve_q`]) and what it returned.
+#[derive(Default)]
+struct QWork {
+    rhs: Vec<f64>,
+    r: Vec<f64>,
+    p: Vec<f64>,
+    q: Vec<f64>,
+    tmp: Vec<f64>,
+    result: Option<Result<(usize, f64), DlmError>>,
+}
+
+impl QWork {
+    fn size(&mut self, np: usize, nl: usize) {
+        for v in [&mut self.rhs, &mut self.r, &mut self.p, &mut self.q] {
+            v.resize(np, 0.0);
+        }
+        self.tmp.resize(nl, 0.0);
+        self.result = None;
+    }
+
+    /// `x = Q^{-1} rhs` (x: zero when rhs is).
+    fn solve(&mut self, col: &Collocation, x: &mut [f64], p: &DlmParams) {
+        let QWork {
+            rhs,
+            r,
+            p: pv,
+            q,
+            tmp,
+            ..
+        } = self;
+        self.result = Some(Dlm::solve_q(col, tmp, r, pv, q, rhs, x, p));
+    }
+}
+
 pub struct Dlm {
     mass: Vec<f64>,
     /// Smallest P2 node spacing (m).
     spacing: f64,
     col: Collocation,
-    // Workspaces.
-    rhs: Vec<f64>,
-    sol: Vec<f64>,
-    cg_r: Vec<f64>,
-    cg_p: Vec<f64>,
-    cg_q: Vec<f64>,
+    // Workspaces: one per Q solve of a step (the 18 N columns of C, then the three of B u~),
+    // so that the solves, independent of one another, run in parallel.
+    qwork: Vec<QWork>,
     node_tmp: Vec<f64>,
     /// Q^{-1} C columns: 6N columns x 3 components x points.
     qc: Vec<f64>,
@@ -250,11 +282,7 @@ impl Dlm {
                 d: Vec::new(),
                 stamp: vec![0; mesh.n_p2()],
             },
-            rhs: Vec::new(),
-            sol: Vec::new(),
-            cg_r: Vec::new(),
-            cg_p: Vec::new(),
-            cg_q: Vec::new(),
+            qwork: Vec::new(),
             node_tmp: Vec::new(),
             qc: Vec::new(),
             qb: Vec::new(),
@@ -499,11 +527,6 @@ impl Dlm {
                 return Err(DlmError::NotFinite("the velocity inside a particle"));
             }
         }
-        self.rhs.resize(np, 0.0);
-        self.sol.resize(np, 0.0);
-        self.cg_r.resize(np, 0.0);
-        self.cg_p.resize(np, 0.0);
-        self.cg_q.resize(np, 0.0);
         self.node_tmp.resize(nl, 0.0);
         let ny = 6 * nb;
         self.qc.resize(ny * 3 * np, 0.0);
@@ -513,11 +536,23 @@ impl Dlm {
             points: np,
             ..DlmInfo::default()
         };
-        // Columns of C: unit U_c and w_c of each particle, as fields on the points.
-        self.qc.iter_mut().for_each(|v| *v = 0.0);
-        for j in 0..ny {
-            let (pi, kind) = (j / 6, j % 6);
-            for c in 0..3 {
+        if self.qwork.len() < 3 * ny {
+            self.qwork.resize_with(3 * ny, QWork::default);
+        }
+        for w in &mut self.qwork {
+            w.size(np, nl);
+        }
+        // Columns of C: unit U_c and w_c of each particle, as fields on the points, each
+        // solved with Q on its own (in parallel: every solve is independent of the others and
+        // the same whatever the threads).
+        let centres: &[RigidBody] = bodies;
+        self.qc
+            .par_chunks_mut(np)
+            .zip(self.qwork[..3 * ny].par_iter_mut())
+            .enumerate()
+            .for_each(|(jc, (out, w))| {
+                let (j, c) = (jc / 3, jc % 3);
+                let (pi, kind) = (j / 6, j % 6);
                 let mut any = false;
                 for k in 0..np {
                     let v = if col.owner[k] != pi {
@@ -531,52 +566,46 @@ impl Dlm {
                     } else {
                         let mut e = [0.0; 3];
                         e[kind - 3] = 1.0;
-                        cross(e, sub(col.x[k], bodies[pi].center))[c]
+                        cross(e, sub(col.x[k], centres[pi].center))[c]
                     };
-                    self.rhs[k] = v;
+                    w.rhs[k] = v;
                     any |= v != 0.0;
                 }
-                if !any {
-                    continue;
+                if any {
+                    w.solve(col, out, p);
+                } else {
+                    out.fill(0.0);
                 }
-                let off = (j * 3 + c) * np;
-                let (it, res) = Self::solve_q(
-                    col,
-                    &mut self.node_tmp,
-                    &mut self.cg_r,
-                    &mut self.cg_p,
-                    &mut self.cg_q,
-                    &self.rhs,
-                    &mut self.sol,
-                    p,
-                )?;
+            });
+        // The results in column order (the first failure is the one reported).
+        for w in &mut self.qwork[..3 * ny] {
+            if let Some(r) = w.result.take() {
+                let (it, res) = r?;
                 info.iterations += it;
                 info.residual = info.residual.max(res);
-                self.qc[off..off + np].copy_from_slice(&self.sol);
             }
         }
-        // Q^{-1} B u~.
-        for c in 0..3 {
-            for k in 0..np {
-                let mut s = 0.0;
-                for j in col.ptr[k]..col.ptr[k + 1] {
-                    s += col.w[j] * u[c][col.nodes[col.cols[j] as usize]];
+        // Q^{-1} B u~, the three components in parallel.
+        self.qb
+            .par_chunks_mut(np)
+            .zip(self.qwork[..3].par_iter_mut())
+            .enumerate()
+            .for_each(|(c, (out, w))| {
+                for k in 0..np {
+                    let mut s = 0.0;
+                    for j in col.ptr[k]..col.ptr[k + 1] {
+                        s += col.w[j] * u[c][col.nodes[col.cols[j] as usize]];
+                    }
+                    w.rhs[k] = s;
                 }
-                self.rhs[k] = s;
+                w.solve(col, out, p);
+            });
+        for w in &mut self.qwork[..3] {
+            if let Some(r) = w.result.take() {
+                let (it, res) = r?;
+                info.iterations += it;
+                info.residual = info.residual.max(res);
             }
-            let (it, res) = Self::solve_q(
-                col,
-                &mut self.node_tmp,
-                &mut self.cg_r,
-                &mut self.cg_p,
-                &mut self.cg_q,
-                &self.rhs,
-                &mut self.sol,
-                p,
-            )?;
-            info.iterations += it;
-            info.residual = info.residual.max(res);
-            self.qb[c * np..(c + 1) * np].copy_from_slice(&self.sol);
         }
         // C^T v for a 3-component point field v: 6N numbers.
         let ct = |v: &[f64], out: &mut [f64]| {
@@ -1418,6 +1447,43 @@ mod tests {
             );
         }
         println!("{info:?}");
+    }
+
+    /// The step's Q solves run in parallel, each on its own buffers: on one thread and on
+    /// three the constrained velocity and the particles' motion are the same bits.
+    #[test]
+    fn the_dlm_step_is_bit_identical_on_one_and_three_threads() {
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let (mesh, mut dlm, p) = setup(10);
+                let mut u = field(&mesh, |x| {
+                    [1e-3 * (7e3 * x[1]).sin(), 1e-3 * (5e3 * x[2]).cos(), 2e-4]
+                });
+                let mut bodies = vec![
+                    RigidBody::new([0.3e-3, 0.5e-3, 0.4e-3], 0.15e-3, 2500.0),
+                    RigidBody::new([0.7e-3, 0.45e-3, 0.6e-3], 0.12e-3, 800.0),
+                ];
+                let force = [[1e-9, -2e-9, 0.5e-9], [-0.3e-9, 0.0, 2e-9]];
+                let torque = [[1e-13, 0.0, 0.0], [0.0, -2e-13, 1e-13]];
+                let info = dlm
+                    .step(&mesh, &mut bodies, &force, &torque, &mut u, &p)
+                    .unwrap();
+                assert!(info.iterations > 0);
+                let mut bits: Vec<u64> = u.iter().flatten().map(|v| v.to_bits()).collect();
+                for b in &bodies {
+                    bits.extend(b.velocity.iter().chain(&b.omega).map(|v| v.to_bits()));
+                }
+                (bits, info.iterations)
+            })
+        };
+        let (a, ia) = on(1);
+        let (b, ib) = on(3);
+        assert_eq!(ia, ib);
+        assert!(a == b, "the DLM step differs between one and three threads");
     }
 
     #[test]
