@@ -1454,11 +1454,7 @@ mod tests {
     #[test]
     fn the_dlm_step_is_bit_identical_on_one_and_three_threads() {
         let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| {
+            crate::linalg::on_threads(threads, || {
                 let (mesh, mut dlm, p) = setup(10);
                 let mut u = field(&mesh, |x| {
                     [1e-3 * (7e3 * x[1]).sin(), 1e-3 * (5e3 * x[2]).cos(), 2e-4]

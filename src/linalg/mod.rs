@@ -141,3 +141,13 @@ where
         }
     });
 }
+
+/// Tests: `f` run on a pool of `threads` threads (the thread-count independence checks).
+#[cfg(test)]
+pub(crate) fn on_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a thread pool")
+        .install(f)
+}

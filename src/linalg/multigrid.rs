@@ -1263,11 +1263,7 @@ pub(crate) mod tests {
         assert!(n * n * n >= PAR_MIN_ROWS);
         let k = |x: f64, _: f64, _: f64| if x < 0.5 { 1.0 } else { 10.0 };
         let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            pool.install(|| {
+            super::super::on_threads(threads, || {
                 let mut mg =
                     Multigrid::new(fd_matrix(n, &k), hierarchy(n), &test_params()).unwrap();
                 let (x, it) = solve(&mut mg, &rhs(n), 1e-10);
