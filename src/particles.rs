@@ -544,10 +544,10 @@ impl Dlm {
         }
         // Columns of C: unit U_c and w_c of each particle, as fields on the points, each
         // solved with Q on its own (in parallel: every solve is independent of the others and
-        // the same whatever the threads).
+        // the same whatever the threads). Chunks of at least one entry: no points, no chunks.
         let centres: &[RigidBody] = bodies;
         self.qc
-            .par_chunks_mut(np)
+            .par_chunks_mut(np.max(1))
             .zip(self.qwork[..3 * ny].par_iter_mut())
             .enumerate()
             .for_each(|(jc, (out, w))| {
@@ -587,7 +587,7 @@ impl Dlm {
         }
         // Q^{-1} B u~, the three components in parallel.
         self.qb
-            .par_chunks_mut(np)
+            .par_chunks_mut(np.max(1))
             .zip(self.qwork[..3].par_iter_mut())
             .enumerate()
             .for_each(|(c, (out, w))| {
