@@ -203,7 +203,12 @@ struct Collocation {
 
 /// Step (3) of the splitting: the rigid-body constraint by the distributed Lagrange
 /// multiplier. Built once per mesh; `step` does not allocate after the first steps.
-/// The buffers of one CG solve with Q ([`Dlm::solve_q`]) and what it returned.
+/// Groups of the DLM step's Q solves run in parallel, each on a workspace of its own
+/// ([`QWork`]): enough for two threads to balance, few enough that the memory is that of a
+/// few solves whatever the particle count.
+const DLM_WORKSPACES: usize = 8;
+
+/// The buffers of one CG solve with Q ([`Dlm::solve_q`]).
 #[derive(Default)]
 struct QWork {
     rhs: Vec<f64>,
@@ -211,7 +216,6 @@ struct QWork {
     p: Vec<f64>,
     q: Vec<f64>,
     tmp: Vec<f64>,
-    result: Option<Result<(usize, f64), DlmError>>,
 }
 
 impl QWork {
@@ -220,20 +224,24 @@ impl QWork {
             v.resize(np, 0.0);
         }
         self.tmp.resize(nl, 0.0);
-        self.result = None;
     }
 
-    /// `x = Q^{-1} rhs` (x: zero when rhs is).
-    fn solve(&mut self, col: &Collocation, x: &mut [f64], p: &DlmParams) {
+    /// `x = Q^{-1} rhs` (x: zero when rhs is); every buffer is written before it is read, so
+    /// the result does not depend on what the workspace held.
+    fn solve(
+        &mut self,
+        col: &Collocation,
+        x: &mut [f64],
+        p: &DlmParams,
+    ) -> Result<(usize, f64), DlmError> {
         let QWork {
             rhs,
             r,
             p: pv,
             q,
             tmp,
-            ..
         } = self;
-        self.result = Some(Dlm::solve_q(col, tmp, r, pv, q, rhs, x, p));
+        Dlm::solve_q(col, tmp, r, pv, q, rhs, x, p)
     }
 }
 
@@ -242,9 +250,11 @@ pub struct Dlm {
     /// Smallest P2 node spacing (m).
     spacing: f64,
     col: Collocation,
-    // Workspaces: one per Q solve of a step (the 18 N columns of C, then the three of B u~),
-    // so that the solves, independent of one another, run in parallel.
+    // Workspaces of the Q solves (the 18 N columns of C, then the three of B u~), which are
+    // independent of one another and run in parallel, DLM_WORKSPACES groups of columns; and
+    // each column's result.
     qwork: Vec<QWork>,
+    qres: Vec<Option<Result<(usize, f64), DlmError>>>,
     node_tmp: Vec<f64>,
     /// Q^{-1} C columns: 6N columns x 3 components x points.
     qc: Vec<f64>,
@@ -283,6 +293,7 @@ impl Dlm {
                 stamp: vec![0; mesh.n_p2()],
             },
             qwork: Vec::new(),
+            qres: Vec::new(),
             node_tmp: Vec::new(),
             qc: Vec::new(),
             qb: Vec::new(),
@@ -536,61 +547,67 @@ impl Dlm {
             points: np,
             ..DlmInfo::default()
         };
-        if self.qwork.len() < 3 * ny {
-            self.qwork.resize_with(3 * ny, QWork::default);
+        // The Q solves in DLM_WORKSPACES groups of consecutive columns (each group one after
+        // the other on its own workspace, the groups in parallel): the memory stays that of a
+        // few solves whatever the particle count, and every solve is the same whatever the
+        // threads. Chunks of at least one entry: no points, no chunks.
+        let ncol = 3 * ny;
+        let groups = DLM_WORKSPACES.min(ncol);
+        let per = ncol.div_ceil(groups);
+        if self.qwork.len() < groups {
+            self.qwork.resize_with(groups, QWork::default);
         }
         for w in &mut self.qwork {
             w.size(np, nl);
         }
-        // Columns of C: unit U_c and w_c of each particle, as fields on the points, each
-        // solved with Q on its own (in parallel: every solve is independent of the others and
-        // the same whatever the threads). Chunks of at least one entry: no points, no chunks.
+        self.qres.clear();
+        self.qres.resize_with(ncol, || None);
+        // Columns of C: unit U_c and w_c of each particle, as fields on the points.
         let centres: &[RigidBody] = bodies;
         self.qc
-            .par_chunks_mut(np.max(1))
-            .zip(self.qwork[..3 * ny].par_iter_mut())
+            .par_chunks_mut((per * np).max(1))
+            .zip(self.qres.par_chunks_mut(per))
+            .zip(self.qwork[..groups].par_iter_mut())
             .enumerate()
-            .for_each(|(jc, (out, w))| {
-                let (j, c) = (jc / 3, jc % 3);
-                let (pi, kind) = (j / 6, j % 6);
-                let mut any = false;
-                for k in 0..np {
-                    let v = if col.owner[k] != pi {
-                        0.0
-                    } else if kind < 3 {
-                        if kind == c {
-                            1.0
-                        } else {
+            .for_each(|(g, ((outs, results), w))| {
+                for (i, res) in results.iter_mut().enumerate() {
+                    let jc = g * per + i;
+                    let out = &mut outs[i * np..(i + 1) * np];
+                    let (j, c) = (jc / 3, jc % 3);
+                    let (pi, kind) = (j / 6, j % 6);
+                    let mut any = false;
+                    for k in 0..np {
+                        let v = if col.owner[k] != pi {
                             0.0
-                        }
+                        } else if kind < 3 {
+                            if kind == c {
+                                1.0
+                            } else {
+                                0.0
+                            }
+                        } else {
+                            let mut e = [0.0; 3];
+                            e[kind - 3] = 1.0;
+                            cross(e, sub(col.x[k], centres[pi].center))[c]
+                        };
+                        w.rhs[k] = v;
+                        any |= v != 0.0;
+                    }
+                    if any {
+                        *res = Some(w.solve(col, out, p));
                     } else {
-                        let mut e = [0.0; 3];
-                        e[kind - 3] = 1.0;
-                        cross(e, sub(col.x[k], centres[pi].center))[c]
-                    };
-                    w.rhs[k] = v;
-                    any |= v != 0.0;
-                }
-                if any {
-                    w.solve(col, out, p);
-                } else {
-                    out.fill(0.0);
+                        out.fill(0.0);
+                    }
                 }
             });
-        // The results in column order (the first failure is the one reported).
-        for w in &mut self.qwork[..3 * ny] {
-            if let Some(r) = w.result.take() {
-                let (it, res) = r?;
-                info.iterations += it;
-                info.residual = info.residual.max(res);
-            }
-        }
         // Q^{-1} B u~, the three components in parallel.
+        let mut bres: [Option<Result<(usize, f64), DlmError>>; 3] = [None, None, None];
         self.qb
             .par_chunks_mut(np.max(1))
             .zip(self.qwork[..3].par_iter_mut())
+            .zip(bres.par_iter_mut())
             .enumerate()
-            .for_each(|(c, (out, w))| {
+            .for_each(|(c, ((out, w), res))| {
                 for k in 0..np {
                     let mut s = 0.0;
                     for j in col.ptr[k]..col.ptr[k + 1] {
@@ -598,10 +615,11 @@ impl Dlm {
                     }
                     w.rhs[k] = s;
                 }
-                w.solve(col, out, p);
+                *res = Some(w.solve(col, out, p));
             });
-        for w in &mut self.qwork[..3] {
-            if let Some(r) = w.result.take() {
+        // The results in order, the columns' first (the first failure is the one reported).
+        for r in self.qres.iter_mut().chain(bres.iter_mut()) {
+            if let Some(r) = r.take() {
                 let (it, res) = r?;
                 info.iterations += it;
                 info.residual = info.residual.max(res);
