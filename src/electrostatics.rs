@@ -1592,6 +1592,26 @@ impl<'m> FieldSolution<'m> {
 mod tests {
     use super::*;
 
+    /// The default field scenario (the DEP cage, one particle) on `cells` cells, the particle
+    /// at `start` if given, and the spheres with it moved by `dx`, `dz` cell widths (x).
+    fn cage_and_move(
+        cells: [usize; 3],
+        start: Option<[f64; 3]>,
+        dx: f64,
+        dz: f64,
+    ) -> (Scenario, Vec<Sphere>) {
+        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+        sc.domain.cells = cells;
+        if let Some(c) = start {
+            sc.particles[0].center = c;
+        }
+        let h = sc.domain.size[0] / cells[0] as f64;
+        let mut moved = scenario_spheres(&sc);
+        moved[0].center[0] += dx * h;
+        moved[0].center[2] += dz * h;
+        (sc, moved)
+    }
+
     /// The recovered E and grad|E|^2 of a smooth exact potential converge at their orders
     /// (third and second) everywhere, the walls' one-sided fitting blocks included: the checks
     /// of `depsim validate recovery`. Measured for grad|E|^2: 6.6e-2, 1.15e-2, 2.9e-3 at n = 8,
@@ -1641,11 +1661,7 @@ mod tests {
     /// product gives, row by row.
     #[test]
     fn the_kept_residual_is_the_true_one() {
-        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
-        sc.domain.cells = [24, 12, 24];
-        let h = sc.domain.size[0] / 24.0;
-        let mut moved = scenario_spheres(&sc);
-        moved[0].center[0] += 0.3 * h;
+        let (sc, moved) = cage_and_move([24, 12, 24], None, 0.3, 0.0);
         let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
         es.solve(false).unwrap();
         assert!(es.residual_valid);
@@ -1666,12 +1682,7 @@ mod tests {
     /// (both solves stop at the relative residual 1e-8; bound 5e-8, five times that).
     #[test]
     fn a_warm_re_solve_after_a_move_reaches_the_cold_solution() {
-        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
-        sc.domain.cells = [24, 12, 24];
-        let h = sc.domain.size[0] / 24.0;
-        let mut moved = scenario_spheres(&sc);
-        moved[0].center[0] += 0.3 * h;
-        moved[0].center[2] -= 0.1 * h;
+        let (sc, moved) = cage_and_move([24, 12, 24], None, 0.3, -0.1);
         let run = |local: Option<usize>| {
             let opts = PotentialOptions {
                 local_margin: local,
@@ -1706,11 +1717,7 @@ mod tests {
     /// (fewer iterations) than one at the default, which reaches 1e-8.
     #[test]
     fn the_warm_tolerance_applies_to_warm_re_solves_only() {
-        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
-        sc.domain.cells = [16, 8, 16];
-        let h = sc.domain.size[0] / 16.0;
-        let mut moved = scenario_spheres(&sc);
-        moved[0].center[0] += 0.3 * h;
+        let (sc, moved) = cage_and_move([16, 8, 16], None, 0.3, 0.0);
         let run = |warm_rtol: Option<f64>| {
             let opts = PotentialOptions {
                 warm_rtol,
@@ -1741,12 +1748,7 @@ mod tests {
     /// potential is the cold one (measured 6.3e-9; bound as above).
     #[test]
     fn a_warm_re_solve_next_to_an_electrode_keeps_its_boundary_values() {
-        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
-        sc.domain.cells = [24, 12, 24];
-        sc.particles[0].center = [0.075e-3, 0.25e-3, 0.5e-3];
-        let h = sc.domain.size[0] / 24.0;
-        let mut moved = scenario_spheres(&sc);
-        moved[0].center[0] -= 0.2 * h;
+        let (sc, moved) = cage_and_move([24, 12, 24], Some([0.075e-3, 0.25e-3, 0.5e-3]), -0.2, 0.0);
         let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
         es.solve(false).unwrap();
         es.set_particles(&moved).unwrap();

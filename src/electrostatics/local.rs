@@ -125,9 +125,8 @@ pub(super) struct LocalCorrector {
     steps: Vec<[i8; 3]>,
     omax: usize,
     dims: [usize; 3],
-    /// What the last [`LocalCorrector::solve_box`] did, and whether its `d` is to be added.
+    /// What the last [`LocalCorrector::solve_box`] did (0 iterations: no correction to add).
     pub info: LocalInfo,
-    ready: bool,
 }
 
 impl LocalCorrector {
@@ -173,25 +172,89 @@ impl LocalCorrector {
         self.info
     }
 
-    /// `d` of [`LocalCorrector::correct`] for the current `phi`, kept for `apply`; reads `phi`
-    /// only on the box and the one node around it (the box's rows; a face inside the domain
-    /// lies on a cell's mid-plane, whose nodes couple one step out). Also in `self.info`.
-    pub fn solve_box(
-        &mut self,
-        mesh: &Mesh,
-        sys: &Csr,
-        b: &[f64],
-        phi: &[f64],
-        bx: &NodeBox,
-    ) -> LocalInfo {
-        self.ready = false;
-        self.info = self.solve_inner(mesh, sys, b, phi, bx);
-        self.info
+    /// `d` of [`LocalCorrector::correct`] for the current `phi`, kept for `apply`, and what
+    /// it took in `self.info` (0 iterations: no correction); reads `phi` only on the box and
+    /// the one node around it (the box's rows; a face inside the domain lies on a cell's
+    /// mid-plane, whose nodes couple one step out).
+    pub fn solve_box(&mut self, mesh: &Mesh, sys: &Csr, b: &[f64], phi: &[f64], bx: &NodeBox) {
+        self.info = 'solve: {
+            let d = bx.dims();
+            let n = bx.nodes();
+            // A box this large (a particle near most of the mesh) would cost as much as global
+            // iterations, and a mesh of one cell along an axis has no step table: left to the
+            // global solve.
+            if n > mesh.n_p2() / MAX_SHARE || !self.set_dims(mesh.p2_dims()) {
+                break 'solve LocalInfo::default();
+            }
+            let (steps, omax) = (&self.steps, self.omax as isize);
+            // The local index of column c of the row at lattice point p (local index l).
+            let local = |g: usize, c: usize, p: [usize; 3], l: usize| -> Option<u32> {
+                let st = steps[(c as isize - g as isize + omax) as usize];
+                for k in 0..3 {
+                    let q = p[k] as isize + st[k] as isize;
+                    if q < bx.lo[k] as isize || q > bx.hi[k] as isize {
+                        return None;
+                    }
+                }
+                let dl = st[0] as isize
+                    + d[0] as isize * (st[1] as isize + d[1] as isize * st[2] as isize);
+                Some((l as isize + dl) as u32)
+            };
+            let a = &mut self.a;
+            a.reset_square(n);
+            self.r.clear();
+            let mut l = 0;
+            for z in bx.lo[2]..=bx.hi[2] {
+                for y in bx.lo[1]..=bx.hi[1] {
+                    for x in bx.lo[0]..=bx.hi[0] {
+                        let g = mesh.p2_index([x, y, z]);
+                        let (s, e) = (sys.row_ptr[g], sys.row_ptr[g + 1]);
+                        let mut ax = 0.0;
+                        for pos in s..e {
+                            let c = sys.col_idx[pos] as usize;
+                            let v = sys.vals[pos];
+                            ax += v * phi[c];
+                            if let Some(lc) = local(g, c, [x, y, z], l) {
+                                a.col_idx.push(lc);
+                                a.vals.push(v);
+                            }
+                        }
+                        a.row_ptr.push(a.col_idx.len());
+                        self.r.push(b[g] - ax);
+                        l += 1;
+                    }
+                }
+            }
+            self.d.clear();
+            self.d.resize(n, 0.0);
+            let ws = self.ws.get_or_insert_with(|| CgWorkspace::new(n));
+            let mut jacobi = Jacobi::new(a);
+            let params = CgParams {
+                rtol: LOCAL_RTOL,
+                atol: 0.0,
+                max_iter: LOCAL_MAX_ITER,
+            };
+            // A correction that stopped early is still a correction; one that broke down (it
+            // cannot on an SPD matrix, short of rounding) or went non-finite is dropped.
+            let iterations = match pcg(a, &mut jacobi, &self.r, &mut self.d, &params, ws) {
+                Ok(info) => info.iterations,
+                Err(crate::linalg::cg::SolveError::NoConvergence { iterations, .. }) => iterations,
+                Err(_) => 0,
+            };
+            LocalInfo {
+                nodes: n,
+                iterations: if self.d.iter().all(|v| v.is_finite()) {
+                    iterations
+                } else {
+                    0
+                },
+            }
+        };
     }
 
     /// `phi += d` on the box (nothing if the last solve made no correction).
     pub fn apply(&self, mesh: &Mesh, phi: &mut [f64], bx: &NodeBox) {
-        if !self.ready {
+        if self.info.iterations == 0 {
             return;
         }
         let mut l = 0;
@@ -202,95 +265,6 @@ impl LocalCorrector {
                     l += 1;
                 }
             }
-        }
-    }
-
-    fn solve_inner(
-        &mut self,
-        mesh: &Mesh,
-        sys: &Csr,
-        b: &[f64],
-        phi: &[f64],
-        bx: &NodeBox,
-    ) -> LocalInfo {
-        let d = bx.dims();
-        let n = bx.nodes();
-        // A box this large (a particle near most of the mesh) would cost as much as global
-        // iterations, and a mesh of one cell along an axis has no step table: left to the
-        // global solve.
-        if n > mesh.n_p2() / MAX_SHARE || !self.set_dims(mesh.p2_dims()) {
-            return LocalInfo::default();
-        }
-        let (steps, omax) = (&self.steps, self.omax as isize);
-        // The local index of column c of the row at lattice point p (local index l).
-        let local = |g: usize, c: usize, p: [usize; 3], l: usize| -> Option<u32> {
-            let st = steps[(c as isize - g as isize + omax) as usize];
-            for k in 0..3 {
-                let q = p[k] as isize + st[k] as isize;
-                if q < bx.lo[k] as isize || q > bx.hi[k] as isize {
-                    return None;
-                }
-            }
-            let dl =
-                st[0] as isize + d[0] as isize * (st[1] as isize + d[1] as isize * st[2] as isize);
-            Some((l as isize + dl) as u32)
-        };
-        let a = &mut self.a;
-        a.reset_square(n);
-        self.r.clear();
-        let mut l = 0;
-        for z in bx.lo[2]..=bx.hi[2] {
-            for y in bx.lo[1]..=bx.hi[1] {
-                for x in bx.lo[0]..=bx.hi[0] {
-                    let g = mesh.p2_index([x, y, z]);
-                    let (s, e) = (sys.row_ptr[g], sys.row_ptr[g + 1]);
-                    let mut ax = 0.0;
-                    for pos in s..e {
-                        let c = sys.col_idx[pos] as usize;
-                        let v = sys.vals[pos];
-                        ax += v * phi[c];
-                        if let Some(lc) = local(g, c, [x, y, z], l) {
-                            a.col_idx.push(lc);
-                            a.vals.push(v);
-                        }
-                    }
-                    a.row_ptr.push(a.col_idx.len());
-                    self.r.push(b[g] - ax);
-                    l += 1;
-                }
-            }
-        }
-        self.d.clear();
-        self.d.resize(n, 0.0);
-        let ws = self.ws.get_or_insert_with(|| CgWorkspace::new(n));
-        let mut jacobi = Jacobi::new(a);
-        let params = CgParams {
-            rtol: LOCAL_RTOL,
-            atol: 0.0,
-            max_iter: LOCAL_MAX_ITER,
-        };
-        // A correction that stopped early is still a correction; one that broke down (it
-        // cannot on an SPD matrix, short of rounding) or went non-finite is dropped.
-        let iterations = match pcg(a, &mut jacobi, &self.r, &mut self.d, &params, ws) {
-            Ok(info) => info.iterations,
-            Err(crate::linalg::cg::SolveError::NoConvergence { iterations, .. }) => iterations,
-            Err(_) => {
-                return LocalInfo {
-                    nodes: n,
-                    iterations: 0,
-                }
-            }
-        };
-        if self.d.iter().any(|v| !v.is_finite()) {
-            return LocalInfo {
-                nodes: n,
-                iterations: 0,
-            };
-        }
-        self.ready = true;
-        LocalInfo {
-            nodes: n,
-            iterations,
         }
     }
 }
