@@ -208,6 +208,9 @@ pub struct StepSample {
     pub stokes_inner: f64,
     /// Peak resident memory of the process so far (MB; /proc/self/status VmHWM).
     pub peak_rss_mb: f64,
+    /// With `--threads`: the STREAM-like triad bandwidth [GB/s] on the same pool, measured
+    /// just before this run (what the machine's memory gave in this round).
+    pub stream_triad_gb_s: Option<f64>,
 }
 
 fn peak_rss_mb() -> f64 {
@@ -276,6 +279,7 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
         stokes_outer: f(&it["stokes_outer"]),
         stokes_inner: f(&it["stokes_inner"]),
         peak_rss_mb: peak_rss_mb(),
+        stream_triad_gb_s: None,
     })
 }
 
@@ -344,11 +348,16 @@ pub fn run_step(
                         c[0], c[1], c[2], round + 1
                     );
                     let sample = if threads.is_some() {
-                        with_threads(t, || measure_step(c, steps, s))?
+                        // The machine's bandwidth on the same pool just before the run: the
+                        // phases' speed-up is read against what the memory gave that round.
+                        let (_, triad) = stream(t)?;
+                        let mut sample = with_threads(t, || measure_step(c, steps, s))?
+                            .map_err(AppError::failed)?;
+                        sample.stream_triad_gb_s = Some(triad);
+                        sample
                     } else {
-                        measure_step(c, steps, s)
-                    }
-                    .map_err(AppError::failed)?;
+                        measure_step(c, steps, s).map_err(AppError::failed)?
+                    };
                     samples[(im * solvers.len() + is) * counts.len() + it].push(sample);
                 }
             }
@@ -428,6 +437,22 @@ pub fn run_step(
                     println!(
                         "| {}x{}x{} | {s} | {name} | {fa:.4} / {ma:.4} | {fb:.4} / {mb:.4} | {:.2} / {:.2} |",
                         c[0], c[1], c[2], fa / fb, ma / mb
+                    );
+                }
+                // The bandwidth measured before each of the same rounds: its best (highest)
+                // and median, and the gain of the second count over the first, to read the
+                // phases' speed-up against.
+                let bw = |v: &[StepSample]| -> Vec<f64> {
+                    let mut x: Vec<f64> = v.iter().filter_map(|s| s.stream_triad_gb_s).collect();
+                    x.sort_by(f64::total_cmp);
+                    x
+                };
+                let (ba, bb) = (bw(a), bw(b));
+                if let (Some(&xa), Some(&xb)) = (ba.last(), bb.last()) {
+                    let (ma, mb) = (ba[ba.len() / 2], bb[bb.len() / 2]);
+                    println!(
+                        "| {}x{}x{} | {s} | STREAM triad [GB/s], before each round | {xa:.1} / {ma:.1} | {xb:.1} / {mb:.1} | {:.2} / {:.2} |",
+                        c[0], c[1], c[2], xb / xa, mb / ma
                     );
                 }
             }

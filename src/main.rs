@@ -102,7 +102,7 @@ residual; the files written so far stay complete and summary.json says \"failed\
     /// Compare runs (e.g. PD against MST, paper figs. 9-11): z(t) and w(t) of their particles
     /// in one picture each, final positions and arrival times.
     #[command(
-        after_help = "Example:\n  depsim run scenarios/paper/fig9_mst.toml --out fig9-mst\n  depsim run scenarios/paper/fig9_pd.toml --out fig9-pd\n  depsim compare fig9-mst fig9-pd --out fig9-compare"
+        after_help = "Example:\n  depsim run scenarios/paper/fig9_mst.toml --out fig9-mst\n  depsim run scenarios/paper/fig9_pd.toml --out fig9-pd\n  depsim compare fig9-mst fig9-pd --out fig9-compare\n  depsim compare e1-32 e1-40 --mark-w -0.036 --out e1-compare   (a measured settling velocity)"
     )]
     Compare {
         /// Run folders (each with trajectories.csv and summary.json); the first is drawn solid.
@@ -117,6 +117,10 @@ residual; the files written so far stay complete and summary.json says \"failed\
         /// Replace the files of an existing --out folder.
         #[arg(long)]
         overwrite: bool,
+        /// Draw a dashed line across w(t) at this z velocity (m/s; negative is downwards),
+        /// e.g. a measured settling velocity.
+        #[arg(long, allow_hyphen_values = true)]
+        mark_w: Option<f64>,
     },
     /// The dimensionless groups of the paper (eqs. 24-25) for every particle: beta (Re K),
     /// U*, Re, P1-P4, PE, L/a.
@@ -264,7 +268,9 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         stokes: String,
         /// With --step: thread counts to compare, comma-separated (say 1,2): each measurement
         /// on pools of those sizes, --repeat alternated rounds, the fastest and the median of
-        /// each phase and the speed-up from the first count to the last.
+        /// each phase and the speed-up from the first count to the last, beside the STREAM
+        /// triad bandwidth measured on the same pool before each round (its gain is the
+        /// memory-bound phases' ceiling).
         #[arg(long, requires = "step")]
         threads: Option<String>,
         /// Benchmark one cold generalised Stokes solve instead (alpha h^2/nu = 10, rtol 1e-8,
@@ -307,7 +313,8 @@ fn main() {
             particle,
             out,
             overwrite,
-        } => depsim::pictures::compare(&runs, particle, &out, overwrite),
+            mark_w,
+        } => depsim::pictures::compare(&runs, particle, &out, overwrite, mark_w),
         Command::Run {
             scenario,
             out,

@@ -158,13 +158,19 @@ pub(crate) const COLOURS: [(u8, u8, u8); 6] = [
 
 /// `z_t.png` and `w_t.png` in `dir`: z and w (mm, mm/s) against t (ms) of every particle of
 /// every run (`runs`: label, tracks; a run after the first is dashed). `only`: one particle.
+/// With one particle drawn per run, each run has its own colour (else each particle id).
+/// `mark_w`: a dashed horizontal line across w(t) at this velocity (m/s) with its label.
 pub fn zw_pictures(
     dir: &Path,
     runs: &[(String, Vec<Track>)],
     only: Option<usize>,
     title: &str,
+    mark_w: Option<(f64, &str)>,
 ) -> io::Result<Vec<PathBuf>> {
     let mut out = Vec::new();
+    let one_each = runs
+        .iter()
+        .all(|(_, tracks)| only.is_some() || tracks.len() == 1);
     for (file, what, label, k) in [
         ("z_t.png", "z", "z  [mm]", 0usize),
         ("w_t.png", "w", "w (z velocity)  [mm/s]", 1usize),
@@ -192,14 +198,27 @@ pub fn zw_pictures(
                     },
                     xs: tr.t.iter().map(|t| 1e3 * t).collect(),
                     ys,
-                    colour: COLOURS[id % COLOURS.len()],
+                    colour: COLOURS[if one_each { r } else { id } % COLOURS.len()],
                     width: 2.0,
-                    dashed: r > 0,
+                    dashed: r > 0 && !one_each,
                 });
             }
         }
         if curves.is_empty() || !lo.is_finite() {
             continue;
+        }
+        if let (1, Some((w, label))) = (k, mark_w) {
+            let y = 1e3 * w;
+            lo = lo.min(y);
+            hi = hi.max(y);
+            curves.push(Curve {
+                label: label.to_string(),
+                xs: vec![0.0, 1e3 * tmax],
+                ys: vec![y, y],
+                colour: (0x30, 0x30, 0x30),
+                width: 1.5,
+                dashed: true,
+            });
         }
         let pad = 0.06 * (hi - lo).max(1e-9 * hi.abs().max(1e-12));
         let path = dir.join(file);
@@ -240,12 +259,20 @@ pub fn compare(
     particle: Option<usize>,
     out: &Path,
     overwrite: bool,
+    mark_w: Option<f64>,
 ) -> Result<(), crate::app::AppError> {
     use crate::app::AppError;
     if runs.len() < 2 {
         return Err(AppError::input(
             "compare: give at least two run folders".to_string(),
         ));
+    }
+    if let Some(w) = mark_w {
+        if !w.is_finite() {
+            return Err(AppError::input(format!(
+                "--mark-w {w}: must be a finite velocity in m/s"
+            )));
+        }
     }
     let mut sets = Vec::new();
     let mut lx = f64::NAN;
@@ -272,7 +299,8 @@ pub fn compare(
         let name = r
             .file_name()
             .map_or(String::new(), |n| n.to_string_lossy().into_owned());
-        let label = if force.is_empty() {
+        // A flow-only run (force "none") is named by its folder alone.
+        let label = if force.is_empty() || force == "NONE" {
             name
         } else {
             format!("{force} ({name})")
@@ -291,7 +319,8 @@ pub fn compare(
     crate::app::check_out_dir(out, overwrite)?;
     std::fs::create_dir_all(out)
         .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
-    let files = zw_pictures(out, &sets, particle, "compare")
+    let mark = mark_w.map(|w| format!("w = {w:.4} m/s (--mark-w)"));
+    let files = zw_pictures(out, &sets, particle, "compare", mark_w.zip(mark.as_deref()))
         .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
     let tol = 0.01 * if lx.is_finite() { lx } else { 1e-3 };
     println!(

@@ -14,6 +14,11 @@ pub const FIELD_BYTES_PER_NODE: f64 = 3.3e3;
 /// (session 10; with MINRES 1.15 and 2.33 GB, and 8.8 GB at 1,081,665 nodes, 64x32x64: 8.2
 /// kB, growing with the mesh); with a margin.
 pub const RUN_BYTES_PER_NODE: f64 = 1.05e4;
+/// Measured peak memory per P2 node of a `depsim run` with `force = "none"` (the flow solver
+/// alone, no potential): 1.95 GB at 435,175 nodes (ten Cate E1, 32x32x51), 3.76 GB at 846,369
+/// (40x40x64), 4.49 and 4.44 kB per node (session 16, `/usr/bin/time -v`, five steps); with a
+/// margin for the growth with the mesh seen above.
+pub const FLOW_RUN_BYTES_PER_NODE: f64 = 5.0e3;
 
 /// Bytes available to this process: `DEPSIM_MAX_MEMORY_GB` if set (tests, shared machines),
 /// else MemAvailable of /proc/meminfo; `None` where neither is known (no check then).

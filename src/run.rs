@@ -434,7 +434,7 @@ struct RunInfo {
 
 impl RunInfo {
     fn new(sc: Scenario, text: String, name: String, out: PathBuf) -> RunInfo {
-        let n_steps = (sc.time.end / sc.time.dt).round().max(1.0) as usize;
+        let n_steps = sc.time.n_steps();
         RunInfo {
             sc,
             text,
@@ -973,8 +973,12 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         }
     }
     let sc = &info.sc;
-    crate::resources::check_memory(sc, crate::resources::RUN_BYTES_PER_NODE, "run")
-        .map_err(AppError::input)?;
+    let per_node = if sc.solver.force == ForceModel::None {
+        crate::resources::FLOW_RUN_BYTES_PER_NODE
+    } else {
+        crate::resources::RUN_BYTES_PER_NODE
+    };
+    crate::resources::check_memory(sc, per_node, "run").map_err(AppError::input)?;
     for w in sc.warnings() {
         eprintln!("warning: {w}");
     }
@@ -1238,7 +1242,7 @@ fn run_pictures(info: &RunInfo, field: Option<&FieldSolution>, csv: &str) -> std
         &tracks,
         &title,
     )?;
-    crate::pictures::zw_pictures(&info.out, &[(String::new(), tracks)], None, &title)?;
+    crate::pictures::zw_pictures(&info.out, &[(String::new(), tracks)], None, &title, None)?;
     Ok(())
 }
 

@@ -209,6 +209,13 @@ pub struct TimeConfig {
     pub end: f64,
 }
 
+impl TimeConfig {
+    /// The steps a run takes: `end / dt` to the nearest whole number, at least one.
+    pub fn n_steps(&self) -> usize {
+        (self.end / self.dt).round().max(1.0) as usize
+    }
+}
+
 /// Which electric force acts on the particles.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -403,22 +410,22 @@ impl Scenario {
             w.push("no particles: there is nothing to move or to put a force on".to_string());
         }
         let steps = self.time.end / self.time.dt;
+        let n_steps = self.time.n_steps();
         if (steps - steps.round()).abs() > 1e-6 * steps.max(1.0) {
             w.push(format!(
                 "time.end = {} is not a whole number of steps of time.dt = {}: the run ends \
                  after {} steps, at t = {}",
                 num(self.time.end),
                 num(self.time.dt),
-                steps.ceil(),
-                num(steps.ceil() * self.time.dt)
+                n_steps,
+                num(n_steps as f64 * self.time.dt)
             ));
         }
-        if (self.output.every as f64) > steps.ceil() {
+        if self.output.every > n_steps {
             w.push(format!(
                 "output.every = {}: more than the {} steps of the run; only the final fields \
                  are written",
-                self.output.every,
-                steps.ceil()
+                self.output.every, n_steps
             ));
         }
         w
@@ -2327,6 +2334,23 @@ permittivity = 1.2
         let ok = parse(BASE).unwrap();
         assert_eq!(ok.max_voltage_difference(), 200.0);
         assert!(ok.warnings().iter().all(|w| !w.contains("no field")));
+    }
+
+    #[test]
+    fn the_uneven_end_warning_names_the_steps_the_run_takes() {
+        // end / dt = 4.016: the run takes 4 steps (nearest), and the warning must say so
+        // (it said 5, the next whole number, while the run took 4).
+        let mut sc = parse(BASE).unwrap();
+        sc.time.dt = 2.54e-3;
+        sc.time.end = 1.02e-2;
+        assert_eq!(sc.time.n_steps(), 4);
+        let w = sc.warnings();
+        let uneven = w.iter().find(|w| w.contains("not a whole number")).unwrap();
+        assert!(uneven.contains("after 4 steps"), "{uneven}");
+        sc.time.end = 1.1e-2; // 4.33 steps: 4
+        assert_eq!(sc.time.n_steps(), 4);
+        sc.time.end = 1.2e-2; // 4.72 steps: 5
+        assert_eq!(sc.time.n_steps(), 5);
     }
 
     #[test]

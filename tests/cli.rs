@@ -669,6 +669,32 @@ fn compare_draws_two_runs_and_tabulates_them() {
         d.join("c3").to_str().unwrap(),
     ]);
     assert!(exits_with(&o, 2).contains("--particle 7"));
+    // One particle of each run, a marked velocity: drawn; a velocity that is not finite: refused.
+    let o = run(&[
+        "compare",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--particle",
+        "0",
+        "--mark-w",
+        "-1e-4",
+        "--out",
+        d.join("c4").to_str().unwrap(),
+    ]);
+    exits_with(&o, 0);
+    assert!(std::fs::read(d.join("c4").join("w_t.png"))
+        .unwrap()
+        .starts_with(b"\x89PNG"));
+    let o = run(&[
+        "compare",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--mark-w",
+        "inf",
+        "--out",
+        d.join("c5").to_str().unwrap(),
+    ]);
+    assert!(exits_with(&o, 2).contains("--mark-w inf"));
 }
 
 /// Asserts the exit status (showing standard error if it is another) and returns standard error.
@@ -1020,6 +1046,11 @@ fn the_step_benchmark_prints_json_only_and_compares_thread_counts() {
         assert_eq!(e["fastest"]["threads"], threads);
         assert_eq!(e["rounds"].as_array().unwrap().len(), 2);
         assert_eq!(e["fastest"]["steps"], 1);
+        // Each round carries the bandwidth measured on its pool just before it.
+        for r in e["rounds"].as_array().unwrap() {
+            let bw = r["stream_triad_gb_s"].as_f64().expect("a triad bandwidth");
+            assert!(bw.is_finite() && bw > 0.0, "{bw}");
+        }
     }
     let o = run(&["bench", "--step", "--threads", "1,0"]);
     assert!(exits_with(&o, 2).contains("--threads 1,0"));
