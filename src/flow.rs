@@ -408,13 +408,14 @@ impl FlowSolver {
         let extrapolate = self.params.extrapolate;
         if extrapolate {
             for c in 0..3 {
-                self.u_start[c].copy_from_slice(&self.u[c]);
+                // u_start = u, then u += du off the walls: one parallel pass.
                 let fixed = &self.fixed;
                 self.u[c]
                     .par_iter_mut()
-                    .zip(self.du[c].par_iter())
-                    .zip(fixed.par_iter())
-                    .for_each(|((u, d), f)| {
+                    .zip(self.u_start[c].par_iter_mut())
+                    .zip(self.du[c].par_iter().zip(fixed.par_iter()))
+                    .for_each(|((u, s), (d, f))| {
+                        *s = *u;
                         if !f {
                             *u += d;
                         }
@@ -446,11 +447,11 @@ impl FlowSolver {
         let t1 = Instant::now();
         if self.params.advection {
             for c in 0..3 {
-                self.u1[c].copy_from_slice(&self.u[c]);
+                crate::linalg::par_copy(&mut self.u1[c], &self.u[c]);
             }
             advect(&self.mesh, &self.u1, dt, &mut self.u);
             self.apply_boundary();
-            if self.u.iter().flatten().any(|v| !v.is_finite()) {
+            if self.u.iter().any(|c| c.par_iter().any(|v| !v.is_finite())) {
                 return Err(FlowError::NotFinite { phase: "advection" });
             }
         }

@@ -67,6 +67,7 @@ use crate::fem::{self, CellMatrix, CellReference};
 use crate::linalg::cg::{pcg, CgInfo, CgParams, CgWorkspace, LinOp, Preconditioner, SolveError};
 use crate::linalg::csr::Csr;
 use crate::linalg::multigrid::{Multigrid, MultigridParams};
+use crate::linalg::par_copy;
 use crate::mesh::{block_coords, corner_offset, tet_block_nodes, Mesh};
 use crate::particles::RigidOperator;
 use crate::scenario::Wall;
@@ -1402,7 +1403,12 @@ impl Stokes {
             );
         }
         let bad = |what: &str, c: usize, v: &[f64]| -> Result<(), StokesError> {
-            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            // The scan in parallel, the first bad entry found serially (only on failure).
+            if v.par_iter().any(|x| !x.is_finite()) {
+                let i = v
+                    .iter()
+                    .position(|x| !x.is_finite())
+                    .expect("one is not finite");
                 return Err(err(
                     StokesPhase::Input,
                     0,
@@ -1418,8 +1424,8 @@ impl Stokes {
         }
         bad("p", 0, p)?;
         for c in 0..3 {
-            self.work.u[c * n2..(c + 1) * n2].copy_from_slice(&u[c]);
-            self.work.f[c * n2..(c + 1) * n2].copy_from_slice(&f[c]);
+            par_copy(&mut self.work.u[c * n2..(c + 1) * n2], &u[c]);
+            par_copy(&mut self.work.f[c * n2..(c + 1) * n2], &f[c]);
         }
         let rtol = self.opts.rtol;
         self.velocity.seconds = 0.0;
@@ -1437,7 +1443,7 @@ impl Stokes {
                 self.solve_minres(p, scale, t0)?
             };
             for c in 0..3 {
-                u[c].copy_from_slice(&self.work.u[c * n2..(c + 1) * n2]);
+                par_copy(&mut u[c], &self.work.u[c * n2..(c + 1) * n2]);
             }
             return Ok(info);
         }

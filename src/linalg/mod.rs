@@ -142,6 +142,30 @@ where
     });
 }
 
+/// `a[i] = v` for every entry (parallel on long vectors: a serial fill of a velocity vector,
+/// 3.3 MB at 32x16x32, leaves the second core idle for a third of a millisecond).
+pub(crate) fn par_fill(a: &mut [f64], v: f64) {
+    if !use_par(a.len()) {
+        a.fill(v);
+        return;
+    }
+    let chunk = par_chunk(a.len());
+    a.par_chunks_mut(chunk).for_each(|x| x.fill(v));
+}
+
+/// `dst = src` (parallel on long vectors, as [`par_fill`]).
+pub(crate) fn par_copy(dst: &mut [f64], src: &[f64]) {
+    assert_eq!(dst.len(), src.len());
+    if !use_par(dst.len()) {
+        dst.copy_from_slice(src);
+        return;
+    }
+    let chunk = par_chunk(dst.len());
+    dst.par_chunks_mut(chunk)
+        .zip(src.par_chunks(chunk))
+        .for_each(|(d, s)| d.copy_from_slice(s));
+}
+
 /// Tests: `f` run on a pool of `threads` threads (the thread-count independence checks).
 #[cfg(test)]
 pub(crate) fn on_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {

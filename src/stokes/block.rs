@@ -48,7 +48,7 @@ use crate::linalg::cg::{LinOp, Preconditioner};
 use crate::linalg::csr::Csr;
 use crate::linalg::minres::{minres, MinresError, MinresParams, MinresWorkspace};
 use crate::linalg::multigrid::{pseudo_random, tridiag_max_eig};
-use crate::linalg::Multigrid;
+use crate::linalg::{par_copy, par_fill, Multigrid};
 use crate::particles::RigidOperator;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -471,6 +471,9 @@ struct PresPre<'a> {
     seconds: f64,
 }
 
+/// Fixed blocks of [`Stokes::block_residual`]'s parallel loop and its norms.
+const RESIDUAL_BLOCKS: usize = 64;
+
 impl VelPre<'_> {
     /// The Chebyshev polynomial `z = p(D^{-1} A~) D^{-1} r` on the current interval.
     fn polynomial(&mut self, r: &[f64], z: &mut [f64]) {
@@ -515,8 +518,8 @@ impl VelPre<'_> {
                 let a = self.vel.a;
                 let (mut lr, mut lz) = (std::mem::take(self.lr), std::mem::take(self.lz));
                 let tb = Instant::now();
-                zu.fill(0.0);
-                lr.copy_from_slice(ru);
+                par_fill(zu, 0.0);
+                par_copy(&mut lr, ru);
                 if self.symmetric {
                     local.correct(a, rigid, zu, &mut lr, true);
                 }
@@ -597,26 +600,44 @@ impl Stokes {
         let (u, f, t) = (&self.work.u, &self.work.f, &mut self.work.rhs);
         if std::mem::take(&mut self.au_in_rhs) {
             // The same product, already made by `energy_scale` for the same u.
-            ru.copy_from_slice(t);
+            par_copy(ru, t);
         } else {
             Block3(&self.a_raw).apply(u, ru);
             if let Some(r) = self.velocity.rigid.as_ref() {
                 r.apply_add(u, ru);
             }
         }
-        t.fill(0.0);
+        par_fill(t, 0.0);
         bt3_add(&self.bt, p, t);
+        // ru = f - A u - B^T p off the walls, with the three terms' squared norms: in
+        // RESIDUAL_BLOCKS fixed blocks (each summed in order, then the blocks in order), so
+        // the norms do not depend on the thread count.
         let fixed = &self.fixed;
+        let chunk = n.div_ceil(RESIDUAL_BLOCKS).max(1);
+        let mut part = [[0.0f64; 3]; RESIDUAL_BLOCKS];
+        let (f, t) = (&f[..], &t[..]);
+        part.par_iter_mut()
+            .zip(ru.par_chunks_mut(chunk))
+            .enumerate()
+            .for_each(|(b, (s, rb))| {
+                let o = b * chunk;
+                for (j, r) in rb.iter_mut().enumerate() {
+                    let k = o + j;
+                    if fixed[k % n2] {
+                        *r = 0.0;
+                        continue;
+                    }
+                    s[0] += f[k] * f[k];
+                    s[1] += *r * *r;
+                    s[2] += t[k] * t[k];
+                    *r = f[k] - *r - t[k];
+                }
+            });
         let (mut nf, mut na, mut nb) = (0.0, 0.0, 0.0);
-        for k in 0..n {
-            if fixed[k % n2] {
-                ru[k] = 0.0;
-                continue;
-            }
-            nf += f[k] * f[k];
-            na += ru[k] * ru[k];
-            nb += t[k] * t[k];
-            ru[k] = f[k] - ru[k] - t[k];
+        for s in &part {
+            nf += s[0];
+            na += s[1];
+            nb += s[2];
         }
         b3_apply(&self.b, u, rp);
         let total: f64 = rp.iter().sum();

@@ -65,6 +65,7 @@
 
 use super::{b3_apply, bt3_add, BlockPre, SaddleOp};
 use crate::linalg::cg::LinOp;
+use crate::linalg::{par_copy, par_fill};
 use rayon::prelude::*;
 
 const CHUNK: usize = 8192;
@@ -281,7 +282,7 @@ pub(in crate::stokes) fn gmres_cycle(
         part,
     } = gw;
     // v_0 = b / ||b||_W.
-    v[0].copy_from_slice(b);
+    par_copy(&mut v[0], b);
     pre.p.apply(&b[n..], &mut s[0]);
     let beta2 = wdot(&v[0], &v[0], &s[0], inv_diag);
     if !beta2.is_finite() {
@@ -290,7 +291,7 @@ pub(in crate::stokes) fn gmres_cycle(
     if beta2 < 0.0 {
         return Err(CycleError::Indefinite(0));
     }
-    x.fill(0.0);
+    par_fill(x, 0.0);
     let beta = beta2.sqrt();
     if beta <= tol || beta == 0.0 {
         return Ok(Cycle {
@@ -307,7 +308,7 @@ pub(in crate::stokes) fn gmres_cycle(
     let mut res = beta;
     while k < max_iter {
         // z_k = P^{-1} v_k: z_p = -s_k, z_u = Â^{-1} (v_u + B^T s_k).
-        w.fill(0.0);
+        par_fill(w, 0.0);
         bt3_add(op.bt, &s[k], w);
         t.par_iter_mut()
             .zip(v[k][..n].par_iter().zip(w.par_iter()))
