@@ -362,24 +362,29 @@ pub fn ten_cate(
     Ok((wmax, curve, secs))
 }
 
-/// The ten Cate cases E1 and E2 on the given meshes, checked against the measured maximum
-/// settling velocity (within 5 %), with a picture of w(t) per case written to `pictures`.
+/// One run of [`ten_cate_checks`]: the case ("E1" or "E2"), the mesh and the time step (`None`:
+/// rho h^2 / (mu dt) = 10, mass-dominated, the paper's regime).
+pub type TenCateRun = (&'static str, [usize; 3], Option<f64>);
+
+/// The ten Cate cases E1 and E2 on the given runs, checked against the measured maximum
+/// settling velocity (within 5 %), with a picture of w(t) per case written to `pictures`
+/// (`ten_cate_{case}{suffix}.png`, the case's runs together).
 pub fn ten_cate_checks(
-    meshes: &[[usize; 3]],
+    runs: &[TenCateRun],
     pictures: Option<&Path>,
+    suffix: &str,
 ) -> Result<Vec<Check>, String> {
     let mut out = Vec::new();
     for (case, measured, t_end) in [("E1", 0.0360, 2.0), ("E2", 0.0572, 1.5)] {
         let mut curves = Vec::new();
-        for &cells in meshes {
+        for &(_, cells, fixed_dt) in runs.iter().filter(|r| r.0 == case) {
             let h = 0.1 / cells[0] as f64;
             let (rho, mu) = if case == "E1" {
                 (970.0, 0.373)
             } else {
                 (965.0, 0.212)
             };
-            // rho h^2 / (mu dt) = 10: mass-dominated, the paper's regime.
-            let dt = rho * h * h / (10.0 * mu);
+            let dt = fixed_dt.unwrap_or(rho * h * h / (10.0 * mu));
             let (wmax, curve, secs) = ten_cate(case, cells, dt, t_end)?;
             let name = format!(
                 "settling sphere, ten Cate {case}, {}x{}x{} cells (a = {:.1} cells), dt = {dt:.2e} s, {} steps, {secs:.0} s",
@@ -395,6 +400,9 @@ pub fn ten_cate_checks(
                 0.05,
             ));
             curves.push((format!("{}x{}x{}", cells[0], cells[1], cells[2]), curve));
+        }
+        if curves.is_empty() {
+            continue;
         }
         if let Some(dir) = pictures {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
@@ -436,7 +444,7 @@ pub fn ten_cate_checks(
                 curves: plot_curves,
                 markers: vec![],
             };
-            plot_lines(&dir.join(format!("ten_cate_{case}.png")), &plot)
+            plot_lines(&dir.join(format!("ten_cate_{case}{suffix}.png")), &plot)
                 .map_err(|e| e.to_string())?;
         }
     }

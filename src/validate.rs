@@ -35,7 +35,12 @@ pub const CASES: [&str; 19] = [
 ];
 
 /// The long cases, run by `depsim validate --full` or by name (tens of minutes here).
-pub const FULL_CASES: [&str; 3] = ["force-near-edge", "settling-ten-cate", "settling-haberman"];
+pub const FULL_CASES: [&str; 4] = [
+    "force-near-edge",
+    "settling-ten-cate",
+    "settling-ten-cate-fine",
+    "settling-haberman",
+];
 
 fn scenario(src: &str) -> Scenario {
     Scenario::from_toml_str(src).expect("shipped scenario parses")
@@ -373,8 +378,25 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
             Ok(out)
         }
         "settling-ten-cate" => fv::ten_cate_checks(
-            &[[16, 16, 26], [20, 20, 32]],
+            &[
+                ("E1", [16, 16, 26], None),
+                ("E1", [20, 20, 32], None),
+                ("E2", [16, 16, 26], None),
+                ("E2", [20, 20, 32], None),
+            ],
             Some(std::path::Path::new("docs/img")),
+            "",
+        ),
+        // The finest meshes run here: E1 at a = 4.8 cells with twice the time step of
+        // scenarios/ten_cate_e1.toml (the maximum moved by +0.2 % when it was doubled on
+        // 32x32x51: docs/VALIDATION.md), E2 at a = 2.4 cells (about 50 + 4 min here).
+        "settling-ten-cate-fine" => fv::ten_cate_checks(
+            &[
+                ("E1", [64, 64, 102], Some(5.08e-3)),
+                ("E2", [32, 32, 51], None),
+            ],
+            Some(std::path::Path::new("docs/img")),
+            "_fine",
         ),
         "settling-haberman" => fv::haberman_checks(16, &[0.1, 0.2, 0.3]),
         "force-near-edge" => near_edge_checks(),
