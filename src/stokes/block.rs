@@ -1511,6 +1511,32 @@ mod tests {
         (u, p, info)
     }
 
+    /// The whole GMRES solve with a particle (its parallel fills, copies, Gram-Schmidt sweeps
+    /// and the true residual's blocked norms) gives the same bits on one and on three threads:
+    /// the solution, the iterations and the reported momentum residual.
+    #[test]
+    fn the_gmres_solve_is_bit_identical_on_one_and_three_threads() {
+        let solve = |threads| {
+            crate::linalg::on_threads(threads, || {
+                tight_particle_solve(
+                    super::super::StokesMethod::Gmres,
+                    40,
+                    super::super::StokesOptions::default().gmres_pressure_scale,
+                )
+            })
+        };
+        let (u1, p1, i1) = solve(1);
+        let (u3, p3, i3) = solve(3);
+        assert!(u1.iter().zip(&u3).all(|(a, b)| a == b), "velocity differs");
+        assert!(p1 == p3, "pressure differs");
+        assert_eq!(i1.outer_iterations, i3.outer_iterations);
+        assert_eq!(
+            i1.momentum_residual.to_bits(),
+            i3.momentum_residual.to_bits()
+        );
+        assert!(i1.momentum_residual > 0.0 && i1.momentum_residual.is_finite());
+    }
+
     /// A GMRES solve longer than its restart length restarts and still converges to the
     /// solution of the unrestarted one.
     #[test]
