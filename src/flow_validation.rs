@@ -385,7 +385,22 @@ pub fn ten_cate_checks(
                 (965.0, 0.212)
             };
             let dt = fixed_dt.unwrap_or(rho * h * h / (10.0 * mu));
+            // Progress on standard error: the finest of these runs take most of an hour.
+            eprintln!(
+                "  ten Cate {case}, {}x{}x{} cells, {} steps of {dt:.3e} s ...",
+                cells[0],
+                cells[1],
+                cells[2],
+                (t_end / dt).round()
+            );
             let (wmax, curve, secs) = ten_cate(case, cells, dt, t_end)?;
+            eprintln!(
+                "  ten Cate {case}, {}x{}x{} cells: max {wmax:.5} m/s ({:+.1} % of {measured}), {secs:.0} s",
+                cells[0],
+                cells[1],
+                cells[2],
+                100.0 * (wmax / measured - 1.0)
+            );
             let name = format!(
                 "settling sphere, ten Cate {case}, {}x{}x{} cells (a = {:.1} cells), dt = {dt:.2e} s, {} steps, {secs:.0} s",
                 cells[0], cells[1], cells[2], 0.0075 / h, curve.len() - 1
