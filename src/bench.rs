@@ -98,8 +98,9 @@ pub fn measure(cells: [usize; 3]) -> Result<Sample, String> {
     })
 }
 
+/// The middle entry after sorting (the upper one of an even count; NaN sorts last).
 fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
 
@@ -416,11 +417,7 @@ pub fn run_step(
     ];
     if counts.len() > 1 {
         let (t0, t1) = (counts[0], *counts.last().unwrap());
-        let median = |v: &[StepSample], g: Phase| {
-            let mut x: Vec<f64> = v.iter().map(g).collect();
-            x.sort_by(f64::total_cmp);
-            x[x.len() / 2]
-        };
+        let phase_median = |v: &[StepSample], g: Phase| median(v.iter().map(g).collect());
         println!();
         println!("| cells | Stokes solver | phase | {t0} threads: fastest / median [s] | {t1} threads: fastest / median [s] | speed-up: fastest / median |");
         println!("|---|---|---|---|---|---|");
@@ -433,7 +430,7 @@ pub fn run_step(
                     // not all at their fastest together).
                     let fa = a.iter().map(g).fold(f64::INFINITY, f64::min);
                     let fb = b.iter().map(g).fold(f64::INFINITY, f64::min);
-                    let (ma, mb) = (median(a, g), median(b, g));
+                    let (ma, mb) = (phase_median(a, g), phase_median(b, g));
                     println!(
                         "| {}x{}x{} | {s} | {name} | {fa:.4} / {ma:.4} | {fb:.4} / {mb:.4} | {:.2} / {:.2} |",
                         c[0], c[1], c[2], fa / fb, ma / mb
@@ -443,13 +440,13 @@ pub fn run_step(
                 // and median, and the gain of the second count over the first, to read the
                 // phases' speed-up against.
                 let bw = |v: &[StepSample]| -> Vec<f64> {
-                    let mut x: Vec<f64> = v.iter().filter_map(|s| s.stream_triad_gb_s).collect();
-                    x.sort_by(f64::total_cmp);
-                    x
+                    v.iter().filter_map(|s| s.stream_triad_gb_s).collect()
                 };
                 let (ba, bb) = (bw(a), bw(b));
-                if let (Some(&xa), Some(&xb)) = (ba.last(), bb.last()) {
-                    let (ma, mb) = (ba[ba.len() / 2], bb[bb.len() / 2]);
+                if !ba.is_empty() && !bb.is_empty() {
+                    let best = |x: &[f64]| x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let (xa, xb) = (best(&ba), best(&bb));
+                    let (ma, mb) = (median(ba), median(bb));
                     println!(
                         "| {}x{}x{} | {s} | STREAM triad [GB/s], before each round | {xa:.1} / {ma:.1} | {xb:.1} / {mb:.1} | {:.2} / {:.2} |",
                         c[0], c[1], c[2], xb / xa, mb / ma

@@ -322,6 +322,17 @@ pub fn momentum_checks() -> Result<Vec<Check>, String> {
     Ok(out)
 }
 
+/// The liquid of ten Cate's case: density (kg/m^3) and viscosity (Pa s).
+fn ten_cate_fluid(case: &str) -> Result<(f64, f64), String> {
+    match case {
+        "E1" => Ok((970.0, 0.373)),
+        "E2" => Ok((965.0, 0.212)),
+        "E3" => Ok((962.0, 0.113)),
+        "E4" => Ok((960.0, 0.058)),
+        _ => Err(format!("unknown ten Cate case {case}")),
+    }
+}
+
 /// ten Cate et al. 2002 (Phys. Fluids 14:4012): a sphere d = 15 mm, rho_p = 1120 kg/m^3,
 /// released with its bottom 120 mm above the floor of a 100 x 100 x 160 mm box of liquid.
 /// Returns the maximum settling velocity, the curve w(t), and the seconds the run took.
@@ -331,13 +342,7 @@ pub fn ten_cate(
     dt: f64,
     t_end: f64,
 ) -> Result<(f64, Curve2, f64), String> {
-    let (rho, mu) = match case {
-        "E1" => (970.0, 0.373),
-        "E2" => (965.0, 0.212),
-        "E3" => (962.0, 0.113),
-        "E4" => (960.0, 0.058),
-        _ => return Err(format!("unknown ten Cate case {case}")),
-    };
+    let (rho, mu) = ten_cate_fluid(case)?;
     let size = [0.1, 0.1, 0.16];
     let a = 0.0075;
     let sc = SphereCase {
@@ -374,16 +379,19 @@ pub fn ten_cate_checks(
     pictures: Option<&Path>,
     suffix: &str,
 ) -> Result<Vec<Check>, String> {
+    let cases = [("E1", 0.0360, 2.0), ("E2", 0.0572, 1.5)];
+    if let Some(r) = runs.iter().find(|r| cases.iter().all(|c| c.0 != r.0)) {
+        return Err(format!(
+            "ten Cate case {}: only E1 and E2 have a measured maximum here",
+            r.0
+        ));
+    }
     let mut out = Vec::new();
-    for (case, measured, t_end) in [("E1", 0.0360, 2.0), ("E2", 0.0572, 1.5)] {
+    for (case, measured, t_end) in cases {
         let mut curves = Vec::new();
         for &(_, cells, fixed_dt) in runs.iter().filter(|r| r.0 == case) {
             let h = 0.1 / cells[0] as f64;
-            let (rho, mu) = if case == "E1" {
-                (970.0, 0.373)
-            } else {
-                (965.0, 0.212)
-            };
+            let (rho, mu) = ten_cate_fluid(case)?;
             let dt = fixed_dt.unwrap_or(rho * h * h / (10.0 * mu));
             // Progress on standard error: the finest of these runs take most of an hour.
             eprintln!(

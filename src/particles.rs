@@ -201,8 +201,6 @@ struct Collocation {
     stamp: Vec<u32>,
 }
 
-/// Step (3) of the splitting: the rigid-body constraint by the distributed Lagrange
-/// multiplier. Built once per mesh; `step` does not allocate after the first steps.
 /// Groups of the DLM step's Q solves run in parallel, each on a workspace of its own
 /// ([`QWork`]): enough for two threads to balance, few enough that the memory is that of a
 /// few solves whatever the particle count.
@@ -245,6 +243,8 @@ impl QWork {
     }
 }
 
+/// Step (3) of the splitting: the rigid-body constraint by the distributed Lagrange
+/// multiplier. Built once per mesh; `step` does not allocate after the first steps.
 pub struct Dlm {
     mass: Vec<f64>,
     /// Smallest P2 node spacing (m).

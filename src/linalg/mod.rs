@@ -40,8 +40,9 @@ pub const PAR_MIN_ROWS: usize = 20_000;
 /// 7 % less (docs/BENCHMARKS.md), the same arithmetic. 2048 and 8192 measured the same.
 pub const PAR_MIN_LEN: usize = 4096;
 
-/// Number of fixed blocks used by the deterministic parallel reductions.
-const RED_BLOCKS: usize = 64;
+/// Number of fixed blocks used by the deterministic parallel reductions (also the Stokes
+/// true residual's norms, `Stokes::block_residual`).
+pub(crate) const RED_BLOCKS: usize = 64;
 
 #[inline]
 pub(crate) fn use_par(n: usize) -> bool {

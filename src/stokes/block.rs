@@ -48,7 +48,7 @@ use crate::linalg::cg::{LinOp, Preconditioner};
 use crate::linalg::csr::Csr;
 use crate::linalg::minres::{minres, MinresError, MinresParams, MinresWorkspace};
 use crate::linalg::multigrid::{pseudo_random, tridiag_max_eig};
-use crate::linalg::{par_copy, par_fill, Multigrid};
+use crate::linalg::{par_copy, par_fill, Multigrid, RED_BLOCKS};
 use crate::particles::RigidOperator;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -471,9 +471,6 @@ struct PresPre<'a> {
     seconds: f64,
 }
 
-/// Fixed blocks of [`Stokes::block_residual`]'s parallel loop and its norms.
-const RESIDUAL_BLOCKS: usize = 64;
-
 impl VelPre<'_> {
     /// The Chebyshev polynomial `z = p(D^{-1} A~) D^{-1} r` on the current interval.
     fn polynomial(&mut self, r: &[f64], z: &mut [f64]) {
@@ -610,11 +607,12 @@ impl Stokes {
         par_fill(t, 0.0);
         bt3_add(&self.bt, p, t);
         // ru = f - A u - B^T p off the walls, with the three terms' squared norms: in
-        // RESIDUAL_BLOCKS fixed blocks (each summed in order, then the blocks in order), so
-        // the norms do not depend on the thread count.
+        // the linear algebra's RED_BLOCKS fixed blocks (each summed in order, then the blocks
+        // in order), so the norms do not depend on the thread count.
+        // One fused pass: the norms are read off the same entries the residual is formed from.
         let fixed = &self.fixed;
-        let chunk = n.div_ceil(RESIDUAL_BLOCKS).max(1);
-        let mut part = [[0.0f64; 3]; RESIDUAL_BLOCKS];
+        let chunk = n.div_ceil(RED_BLOCKS).max(1);
+        let mut part = [[0.0f64; 3]; RED_BLOCKS];
         let (f, t) = (&f[..], &t[..]);
         part.par_iter_mut()
             .zip(ru.par_chunks_mut(chunk))
