@@ -455,23 +455,30 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 .map(|p| ForceParticle::of_particle(p, &sc))
                 .collect(),
         };
-        ElectricForces::new(MstOptions::default())
+        ElectricForces::for_scenario(MstOptions::default(), &sc)
             .and_then(|f| f.compute(&fp, &field, &field0, eps_c))
             .map_err(|e| AppError::failed(format!("electric force: {e}")))?
     };
     let t_forces = t.elapsed().as_secs_f64();
-    // The force checks of `depsim validate` hold from about 3 cells per radius (the MST
-    // there: within 2 % at a/h = 3.2); say so where a particle is smaller.
-    let h = (0..3)
-        .map(|k| sc.domain.size[k] / sc.domain.cells[k] as f64)
-        .fold(0.0, f64::max);
-    for (i, p) in sc.particles.iter().enumerate() {
-        if p.radius / h < 3.0 {
+    // The force checks of `depsim validate force-near-edge` hold from 1.6 cells per radius
+    // with the shell at least a cell clear of the electrode edges; say so where not.
+    for (i, (p, f)) in sc.particles.iter().zip(&forces).enumerate() {
+        let h = es.mesh().min_cell_width_near(p.center);
+        if p.radius / h < 1.5 {
             eprintln!(
-                "warning: particles[{i}].radius = {:e} m spans {:.1} cells; the Maxwell-stress force is validated \
-                 from about 3 cells per radius (docs/VALIDATION.md): treat force_mst as a rough estimate",
+                "warning: particles[{i}].radius = {:e} m spans {:.2} cells; the Maxwell-stress force is validated \
+                 from 1.6 cells per radius (docs/VALIDATION.md, forces near walls and electrode edges): \
+                 treat force_mst as a rough estimate",
                 p.radius,
                 p.radius / h
+            );
+        } else if f.mst_clearance_cells < crate::run::MST_RESOLVED_CELLS {
+            eprintln!(
+                "warning: particles[{i}] lies {:.2} cells from an electrode edge (resolved from {}): the \
+                 edge's field lies in the particle's cut cells and force_mst is not resolved there \
+                 (docs/VALIDATION.md, forces near walls and electrode edges): refine the mesh",
+                f.mst_clearance_cells,
+                crate::run::MST_RESOLVED_CELLS
             );
         }
     }

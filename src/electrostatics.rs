@@ -746,6 +746,12 @@ impl Electrostatics {
         FieldSolution::recover_e_near(&self.mesh, &self.phi, &self.spheres, balls)
     }
 
+    /// The potential alone, nothing recovered (`e` and `grad_e2` empty): for the shell
+    /// Maxwell-stress force, which reads the element gradients of phi.
+    pub fn potential_only(&self) -> FieldSolution<'_> {
+        FieldSolution::real(&self.mesh, &self.phi, vec![], vec![])
+    }
+
     /// [`Electrostatics::field`] without grad|E|^2 ([`FieldSolution::recover_e_only`]).
     pub fn field_e_only(&self) -> FieldSolution<'_> {
         FieldSolution::recover_e_only(&self.mesh, &self.phi, &self.spheres)

@@ -14,6 +14,8 @@
 //! SI units: forces in N, torques in N m, E in V/m; permittivities are relative and eps0
 //! enters here only.
 
+pub mod shell;
+
 use crate::electrostatics::FieldSolution;
 use crate::fem::{self, Sphere};
 use std::f64::consts::PI;
@@ -217,9 +219,24 @@ pub enum FieldSample {
     Raw,
 }
 
-/// Options of the MST integral.
+/// How the Maxwell stress is integrated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub enum MstMethod {
+    /// The weighted volume integral over a shell, the particle-free stress subtracted
+    /// ([`shell`]): the default, accurate next to walls and electrode edges.
+    Shell,
+    /// The surface integral on one sphere concentric with the particle (eqs. 16-17) of the
+    /// recovered field, [`mst_on_sphere`].
+    Surface,
+}
+
+/// Options of the MST integral. `rule_points`, `clearance_fraction` and `sample` are those of
+/// the surface integral ([`MstMethod::Surface`]).
 #[derive(Clone, Debug)]
 pub struct MstOptions {
+    pub method: MstMethod,
+    /// Where the shell lies ([`MstMethod::Shell`]).
+    pub shell: shell::ShellOptions,
     /// Gauss-Legendre points in cos(theta) of the product rule ([`SphereRule::gauss_product`]).
     pub rule_points: usize,
     /// Integration radius R = a + `clearance_fraction` * c, with c the clearance of
@@ -231,6 +248,8 @@ pub struct MstOptions {
 impl Default for MstOptions {
     fn default() -> Self {
         MstOptions {
+            method: MstMethod::Shell,
+            shell: shell::ShellOptions::default(),
             rule_points: 12,
             clearance_fraction: 1.0,
             sample: FieldSample::Recovered,
@@ -355,13 +374,18 @@ pub struct ParticleForces {
     /// Point-dipole torque Re[p x E^*] = -4 pi eps0 eps_c a^3 Im K Im(E x E^*) (RMS phasors;
     /// zero for real fields: electrorotation needs phase-shifted electrodes).
     pub torque_pd: [f64; 3],
-    /// Radius of the MST surface [m].
+    /// Outer radius of the MST shell, or the radius of the MST surface [m].
     pub mst_radius: f64,
-    /// The MST surface's distance from the particle and from whatever bounds it (the
-    /// nearest wall or the midpoint of the gap to the nearest particle), in cells of the mesh
-    /// (the smallest cell width near the particle). Below about 1.25 the surface lies where
-    /// the recovered field is polluted from both sides and the MST force is not resolved
-    /// (measured: docs/VALIDATION.md, "forces near an electrode edge").
+    /// The shell ([`MstMethod::Shell`]; `None` for the surface integral).
+    pub shell: Option<shell::ShellGeometry>,
+    /// The room the stress integral has, in cells of the mesh (the smallest cell width near
+    /// the particle). Shell: the smaller of the shell's outer offset r2 - a and the distance
+    /// from the particle's surface to the nearest electrode edge; below about 1 the edge's
+    /// polluted field lies in the particle's cut cells and the force is not resolved.
+    /// Surface: the surface's distance from the particle and from whatever bounds it (the
+    /// nearest wall or the midpoint of the gap to the nearest particle); below about 1.25 the
+    /// surface lies where the recovered field is polluted from both sides. Measured:
+    /// docs/VALIDATION.md, "forces near walls and electrode edges".
     pub mst_clearance_cells: f64,
     /// a / l with l = |E| / |grad|E|| of the particle-free field at the centre: the PD model
     /// assumes the field varies little over the particle (a / l << 1). `None` where |E| = 0
@@ -377,6 +401,9 @@ pub struct ParticleForces {
 pub struct ElectricForces {
     pub options: MstOptions,
     rule: SphereRule,
+    shell_rule: shell::ShellRule,
+    /// The electrode edges the shells keep clear of ([`shell::electrode_edges`]).
+    edges: Vec<shell::EdgeLine>,
 }
 
 impl ElectricForces {
@@ -388,7 +415,23 @@ impl ElectricForces {
             )));
         }
         let rule = SphereRule::gauss_product(options.rule_points)?;
-        Ok(ElectricForces { options, rule })
+        let shell_rule = shell::ShellRule::new(options.shell.rule_points)?;
+        Ok(ElectricForces {
+            options,
+            rule,
+            shell_rule,
+            edges: vec![],
+        })
+    }
+
+    /// [`ElectricForces::new`] for the device of `sc`: the shells know its electrode edges.
+    pub fn for_scenario(
+        options: MstOptions,
+        sc: &crate::scenario::Scenario,
+    ) -> Result<Self, ForceError> {
+        let mut f = Self::new(options)?;
+        f.edges = shell::electrode_edges(sc);
+        Ok(f)
     }
 
     pub fn rule(&self) -> &SphereRule {
@@ -468,16 +511,43 @@ impl ElectricForces {
             })
             .collect();
         let mut out = Vec::with_capacity(particles.len());
+        let centers: Vec<[f64; 3]> = particles.iter().map(|p| p.center).collect();
+        let radii: Vec<f64> = particles.iter().map(|p| p.radius).collect();
         for (i, p) in particles.iter().enumerate() {
-            let r = mst_radius(particles, i, size, self.options.clearance_fraction);
-            let (force_mst, torque_mst) = mst_on_sphere(
-                with_particles,
-                eps_c,
-                p.center,
-                r,
-                &self.rule,
-                self.options.sample,
-            )?;
+            let h = with_particles.mesh.min_cell_width_near(p.center);
+            let (force_mst, torque_mst, r, clear, geom) = match self.options.method {
+                MstMethod::Surface => {
+                    let r = mst_radius(particles, i, size, self.options.clearance_fraction);
+                    let (f, t) = mst_on_sphere(
+                        with_particles,
+                        eps_c,
+                        p.center,
+                        r,
+                        &self.rule,
+                        self.options.sample,
+                    )?;
+                    (f, t, r, (r - p.radius) / h, None)
+                }
+                MstMethod::Shell => {
+                    let g = shell::place_shell(
+                        &centers,
+                        &radii,
+                        i,
+                        h,
+                        &self.edges,
+                        &self.options.shell,
+                    );
+                    let (f, t) = shell::shell_force(
+                        with_particles,
+                        particle_free,
+                        eps_c,
+                        &g,
+                        &self.shell_rule,
+                    )?;
+                    let room = (g.r2 - p.radius).min(g.edge_distance - p.radius) / h;
+                    (f, t, g.r2, room, Some(g))
+                }
+            };
             let mut dep = dep_force(eps_c, p.radius, p.beta, free[i].grad_e2);
             let mut torque_pd = [0.0; 3];
             if complex {
@@ -525,8 +595,8 @@ impl ElectricForces {
                 force_pd_pair: pair,
                 torque_pd,
                 mst_radius: r,
-                mst_clearance_cells: (r - p.radius)
-                    / with_particles.mesh.min_cell_width_near(p.center),
+                shell: geom,
+                mst_clearance_cells: clear,
                 pd_size_ratio: if g2 == 0.0 {
                     Some(0.0)
                 } else if ratio.is_finite() {
@@ -1353,7 +1423,11 @@ mod tests {
                 beta_im: 0.0,
             },
         ];
-        let forces = ElectricForces::new(MstOptions::default()).unwrap();
+        let forces = ElectricForces::new(MstOptions {
+            method: MstMethod::Surface,
+            ..Default::default()
+        })
+        .unwrap();
         let r = forces.compute(&ps, &f, &f, 1.0).unwrap();
         let expect = pd_pair(0.5, 0.3, 1.2, 1.0, true);
         assert!(norm(r[1].force_pd_dep) < 1e-9 * norm(r[1].force_pd_pair));

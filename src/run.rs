@@ -26,7 +26,7 @@ use crate::checkpoint::{self, Checkpoint, Header};
 use crate::electrostatics::{self, Electrostatics, FieldError, FieldSolution, PotentialOptions};
 use crate::fem::Sphere;
 use crate::flow::{FlowError, FlowParams, FlowSolver};
-use crate::forces::{ElectricForces, ForceParticle, MstOptions};
+use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
 use crate::linalg::cg::SolveError;
 use crate::output::vtu::{write_pvd, write_vtu, PointData};
 use crate::particles::{norm, sub, DlmError, RigidBody, Wrench};
@@ -265,14 +265,20 @@ fn electric_forces(
             let info = es
                 .solve(true)
                 .map_err(|e| StepError::potential("potential", e))?;
-            // E alone (the Maxwell stress needs no grad|E|^2), and only around the particles'
-            // MST surfaces (NaN elsewhere, so that any other use shows).
-            let size = sc.domain.size;
-            let frac = forces.options.clearance_fraction;
-            let balls: Vec<([f64; 3], f64)> = (0..fp.len())
-                .map(|i| (fp[i].center, crate::forces::mst_radius(&fp, i, size, frac)))
-                .collect();
-            let field = es.field_e_near(&balls);
+            // The shell integral reads the element gradients of phi: nothing is recovered.
+            // The surface integral needs E alone (no grad|E|^2), and only around the
+            // particles' MST surfaces (NaN elsewhere, so that any other use shows).
+            let field = match forces.options.method {
+                MstMethod::Shell => es.potential_only(),
+                MstMethod::Surface => {
+                    let size = sc.domain.size;
+                    let frac = forces.options.clearance_fraction;
+                    let balls: Vec<([f64; 3], f64)> = (0..fp.len())
+                        .map(|i| (fp[i].center, crate::forces::mst_radius(&fp, i, size, frac)))
+                        .collect();
+                    es.field_e_near(&balls)
+                }
+            };
             let f0 = f0.expect("an MST run has the particle-free field");
             let t1 = Instant::now();
             times.potential += t1.duration_since(t0).as_secs_f64();
@@ -303,11 +309,10 @@ fn electric_forces(
     }
 }
 
-/// Below this MST clearance (cells between the particle, its MST surface and the nearest wall
-/// or gap midpoint) the MST force is not resolved: measured near an electrode edge
-/// (`depsim validate force-near-edge`), the force on 32x16x32 cells differs from that on
-/// 64x32x64 by 100-140 % at clearances 0.64-0.86 cells, 47 % at 1.00 and 5 % at 1.28 cells.
-pub const MST_RESOLVED_CELLS: f64 = 1.25;
+/// Below this room of the MST shell ([`crate::forces::ParticleForces::mst_clearance_cells`]:
+/// an electrode edge within a cell of the particle's surface) the force is not resolved
+/// (measured against body-fitted references: `depsim validate force-near-edge`).
+pub const MST_RESOLVED_CELLS: f64 = 1.0;
 
 /// What the MST runs report about their own force: the torque that is not applied and how
 /// close the MST surfaces came to being unresolved.
@@ -1035,8 +1040,8 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     // The particle-free field never changes: recovered once (it was every step: 0.06 s at
     // 32x16x32).
     let f0 = es0.as_ref().map(|e| e.field());
-    let forces =
-        ElectricForces::new(MstOptions::default()).map_err(|e| AppError::failed(e.to_string()))?;
+    let forces = ElectricForces::for_scenario(MstOptions::default(), sc)
+        .map_err(|e| AppError::failed(e.to_string()))?;
     let mut progress = match &saved {
         Some(c) => Progress::restore(c, t_start, &mut flow, &mut bodies, &mut electric)
             .map_err(|e| AppError::input(format!("--resume {}: {e}", info.out.display())))?,
@@ -1295,10 +1300,11 @@ fn report(
     let m = &progress.mst;
     if m.unresolved_steps > 0 {
         println!(
-            "warning: in {} step(s) the MST surface of a particle came within {:.2} cells of the \
-             particle and of a wall or another particle (resolved from {MST_RESOLVED_CELLS}): \
-             the MST force there is not resolved on this mesh (docs/VALIDATION.md, forces near \
-             an electrode edge); refine the mesh or compare with the PD run",
+            "warning: in {} step(s) the Maxwell-stress shell of a particle had {:.2} cells of room \
+             (resolved from {MST_RESOLVED_CELLS}: an electrode edge within a cell of the \
+             particle's surface): the MST force there is not resolved on this mesh \
+             (docs/VALIDATION.md, forces near walls and electrode edges); refine the mesh or \
+             compare with the PD run",
             m.unresolved_steps, m.min_clearance_cells
         );
     }

@@ -70,7 +70,7 @@ pub fn electrorotation_scenario_checks() -> Result<Vec<Check>, String> {
         .iter()
         .map(|p| ForceParticle::of_particle(p, &sc))
         .collect();
-    let r = ElectricForces::new(MstOptions::default())
+    let r = ElectricForces::for_scenario(MstOptions::default(), &sc)
         .and_then(|f| f.compute(&ps, &f1, &f0, sc.fluid.permittivity))
         .map_err(|e| e.to_string())?;
     let case = format!(
@@ -248,26 +248,61 @@ pub fn energy_force_x(sc: &Scenario, depth: u32, dx: f64) -> f64 {
 
 const FIG9: &str = include_str!("../scenarios/paper/fig9_mst.toml");
 
-/// The forces on the particle of paper fig. 9 (a = 0.05 mm, eps_p = 1.5 in the DEP cage)
-/// where it collects, near the lower edge of the left electrode (x = 0, z = 0.25 mm), on the
-/// paper's mesh (32x16x32, a = 1.6 cells) against the same on 64x32x64 (a = 3.2 cells): how
-/// well each model is resolved there. Positions (x, z) in mm at wall gaps of 1.3 to 4.8
-/// cells of the coarse mesh, and the start of fig. 9 (9.6 cells). No exact value exists here; the fine mesh stands in for it.
+/// The body-fitted reference forces (NGSolve, the spheres as a material, curved elements of
+/// order 4, the mesh refined along the electrode edges: bench/reference/README.md).
+const FORCE_REFERENCE: &str = include_str!("../bench/reference/forces.json");
+
+#[derive(serde::Deserialize)]
+struct ReferenceFile {
+    cases: Vec<ReferenceCase>,
+}
+
+#[derive(serde::Deserialize)]
+struct ReferenceSphere {
+    /// mm
+    center: [f64; 3],
+    /// mm
+    radius: f64,
+    eps_p: f64,
+}
+
+#[derive(serde::Deserialize)]
+struct ReferenceConvergence {
+    order3: f64,
+    radius2: f64,
+    no_edge_refinement: f64,
+}
+
+#[derive(serde::Deserialize)]
+struct ReferenceCase {
+    name: String,
+    spheres: Vec<ReferenceSphere>,
+    /// eps0 V^2 at +-1 V, per sphere.
+    force: Vec<[f64; 3]>,
+    convergence: ReferenceConvergence,
+}
+
+/// The meshes of `force-near-edge`: a = 0.8 / 1.6 / 3.2 cells for a = 0.05 mm.
+const NEAR_EDGE_MESHES: [usize; 3] = [16, 32, 64];
+
+/// The forces on spheres in the DEP cage of figs. 9-11 where pDEP particles collect (next to
+/// walls x- and z-, at and beside electrode edges, gaps 0.3-4 radii, eps_p 1.5 and 0.5, a
+/// pair 0.5 a apart next to a wall) against the body-fitted reference, on the paper's mesh
+/// (32x16x32) and on 64x32x64; the 16x8x16 errors and PD's are reported beside them. Targets
+/// (vector error of the MST force): 5 % where every gap is at least 0.3 a, 2 % where every gap
+/// to a wall or another particle is at least 2 a.
 pub fn near_edge_checks() -> Result<Vec<Check>, String> {
     use crate::forces::{ElectricForces, ForceParticle, MstOptions};
-    let positions = [
-        (0.09, 0.22),
-        (0.104, 0.206),
-        (0.1125, 0.205),
-        (0.13, 0.2),
-        (0.2, 0.15),
-        (0.35, 0.4),
-    ];
+    let reference: ReferenceFile = serde_json::from_str(FORCE_REFERENCE)
+        .map_err(|e| format!("bench/reference/forces.json: {e}"))?;
     let base = scenario(FIG9);
-    let forces = ElectricForces::new(MstOptions::default()).map_err(|e| e.to_string())?;
-    let mut out = vec![];
-    let mut by_mesh = vec![];
-    for n in [32usize, 64] {
+    let v = base.electrodes[0].voltage.abs();
+    let unit = crate::dielectric::EPS0 * v * v;
+    let rel = crate::forces::rel_err;
+    // by_mesh[mesh][case][sphere] = (MST, PD) forces in eps0 V^2.
+    type MstPd = ([f64; 3], [f64; 3]);
+    let mut by_mesh: Vec<Vec<Vec<MstPd>>> = vec![];
+    for &n in &NEAR_EDGE_MESHES {
         let mut sc = base.clone();
         sc.domain.cells = [n, n / 2, n];
         let mut free = sc.clone();
@@ -276,61 +311,114 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
         let mut empty =
             Electrostatics::for_scenario(&free, opts.clone()).map_err(|e| e.to_string())?;
         empty.solve(false).map_err(|e| e.to_string())?;
+        let f0 = empty.field();
+        let forces =
+            ElectricForces::for_scenario(MstOptions::default(), &sc).map_err(|e| e.to_string())?;
         let mut es = Electrostatics::for_scenario(&sc, opts).map_err(|e| e.to_string())?;
         let mut rows = vec![];
-        for &(x, z) in &positions {
-            sc.particles[0].center[0] = x * 1e-3;
-            sc.particles[0].center[2] = z * 1e-3;
+        for case in &reference.cases {
+            sc.particles = case
+                .spheres
+                .iter()
+                .map(|s| {
+                    let mut p = base.particles[0].clone();
+                    p.center = s.center.map(|c| c * 1e-3);
+                    p.radius = s.radius * 1e-3;
+                    p.permittivity = s.eps_p;
+                    p
+                })
+                .collect();
             es.set_particles(&scenario_spheres(&sc))
                 .map_err(|e| e.to_string())?;
-            es.solve(true).map_err(|e| e.to_string())?;
-            let p = ForceParticle::of_particle(&sc.particles[0], &sc);
+            es.rebuild_preconditioner().map_err(|e| e.to_string())?;
+            es.solve(false).map_err(|e| e.to_string())?;
+            let ps: Vec<ForceParticle> = sc
+                .particles
+                .iter()
+                .map(|p| ForceParticle::of_particle(p, &sc))
+                .collect();
             let r = forces
-                .compute(&[p], &es.field(), &empty.field(), sc.fluid.permittivity)
-                .map_err(|e| e.to_string())?;
-            rows.push((r[0].force_mst, r[0].force_pd, r[0].mst_clearance_cells));
+                .compute(&ps, &es.field(), &f0, sc.fluid.permittivity)
+                .map_err(|e| format!("{}: {e}", case.name))?;
+            rows.push(
+                r.iter()
+                    .map(|f| (f.force_mst.map(|c| c / unit), f.force_pd.map(|c| c / unit)))
+                    .collect(),
+            );
         }
         by_mesh.push(rows);
     }
-    let h = base.domain.size[0] / 32.0;
-    let a = base.particles[0].radius;
-    let rel = crate::forces::rel_err;
-    for (k, &(x, z)) in positions.iter().enumerate() {
-        let (m32, p32, c32) = by_mesh[0][k];
-        let (m64, p64, _) = by_mesh[1][k];
-        let case = format!(
-            "fig. 9 particle at (x, z) = ({x}, {z}) mm, wall gap {:.2} cells, MST clearance {:.2} cells (32x16x32)",
-            (x * 1e-3 - a) / h,
-            c32
-        );
-        let fmt = |f: [f64; 3]| format!("({:.2e}, {:.2e})", f[0], f[2]);
-        out.push(Check::at_most(
-            &case,
-            &format!(
-                "F_MST (x, z) [N] 32 cells {} vs 64 cells {}",
-                fmt(m32),
-                fmt(m64)
-            ),
-            m32[0],
-            m64[0],
-            "relative difference (vector)",
-            rel(m32, m64),
-            0.1,
-        ));
-        out.push(Check::at_most(
-            &case,
-            &format!(
-                "F_PD (x, z) [N] 32 cells {} vs 64 cells {}; vs F_MST at 64 cells: {:.0} %",
-                fmt(p32),
-                fmt(p64),
-                100.0 * rel(p64, m64)
-            ),
-            p32[0],
-            p64[0],
-            "relative difference (vector)",
-            rel(p32, p64),
-            0.1,
-        ));
+    let size = base.domain.size.map(|c| c * 1e3);
+    let mut out = vec![];
+    for (k, case) in reference.cases.iter().enumerate() {
+        for (s, sp) in case.spheres.iter().enumerate() {
+            // The smallest gap to a wall or another sphere, in radii.
+            let mut gap = f64::INFINITY;
+            for d in 0..3 {
+                gap = gap
+                    .min(sp.center[d] - sp.radius)
+                    .min(size[d] - sp.center[d] - sp.radius);
+            }
+            for (t, q) in case.spheres.iter().enumerate() {
+                if t != s {
+                    let d = (0..3)
+                        .map(|i| (q.center[i] - sp.center[i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
+                    gap = gap.min(d - sp.radius - q.radius);
+                }
+            }
+            let gap = gap / sp.radius;
+            let tol = if gap >= 2.0 { 0.02 } else { 0.05 };
+            let fref = case.force[s];
+            let err = |m: usize| rel(by_mesh[m][k][s].0, fref);
+            let pd = |m: usize| rel(by_mesh[m][k][s].1, fref);
+            let conv = &case.convergence;
+            let name = format!(
+                "{}{}: a = {} mm, eps_p = {}, centre ({}, {}, {}) mm, gap {gap:.2} a; reference \
+                 converged to {:.2} / {:.2} / {:.2} % (order 3, second radius, no edge refinement)",
+                case.name,
+                if case.spheres.len() > 1 {
+                    format!(" (sphere {s})")
+                } else {
+                    String::new()
+                },
+                sp.radius,
+                sp.eps_p,
+                sp.center[0],
+                sp.center[1],
+                sp.center[2],
+                100.0 * conv.order3,
+                100.0 * conv.radius2,
+                100.0 * conv.no_edge_refinement
+            );
+            for (m, &n) in NEAR_EDGE_MESHES.iter().enumerate().skip(1) {
+                let f = by_mesh[m][k][s].0;
+                out.push(Check::at_most(
+                    &name,
+                    &format!(
+                        "F_MST x [eps0 V^2] at {n}x{}x{n} (a = {:.1} cells; F = ({:.3e}, {:.3e}, \
+                         {:.3e}), reference ({:.3e}, {:.3e}, {:.3e})); error at 16x8x16: {:.1} %; \
+                         PD's error: {:.1} %",
+                        n / 2,
+                        sp.radius * n as f64 / size[0],
+                        f[0],
+                        f[1],
+                        f[2],
+                        fref[0],
+                        fref[1],
+                        fref[2],
+                        100.0 * err(0),
+                        100.0 * pd(m)
+                    ),
+                    f[0],
+                    fref[0],
+                    "relative error (vector)",
+                    err(m),
+                    tol,
+                ));
+            }
+        }
     }
     Ok(out)
 }
