@@ -27,6 +27,7 @@ use super::ForceError;
 use crate::electrostatics::FieldSolution;
 use crate::fem;
 use crate::mesh::Mesh;
+use rayon::prelude::*;
 
 /// 1 - s^3 (10 - 15 s + 6 s^2) on [0, 1] (1 below, 0 above) and its derivative in s.
 #[inline]
@@ -215,166 +216,180 @@ fn shell_integral(
     for k in 0..3 {
         ranges[k] = cell_range(mesh, k, center[k] - r2, center[k] + r2);
     }
-    let mut f = [0.0; 3];
-    let mut t = [0.0; 3];
-    let mut add = |x: [f64; 3], e: [f64; 3], e0: [f64; 3], v: [f64; 3], w: f64| {
-        // s = T v (per eps0 eps_c), accumulated with weight w (negative for the volume part).
-        let s = stress_diff_apply(e, e0, v);
-        let d = [x[0] - center[0], x[1] - center[1], x[2] - center[2]];
-        let ts = cross(d, s);
-        for k in 0..3 {
-            f[k] += w * s[k];
-            t[k] += w * ts[k];
-        }
-    };
-    for cz in ranges[2].0..=ranges[2].1 {
-        for cy in ranges[1].0..=ranges[1].1 {
-            for cx in ranges[0].0..=ranges[0].1 {
-                let c = [cx, cy, cz];
-                let o = mesh.cell_origin(c);
-                let h = mesh.cell_widths(c);
-                // Distances from the centre to the nearest and farthest points of the cell.
-                let (mut dmin2, mut dmax2) = (0.0, 0.0);
+    // One layer of cells (fixed z) per task; the layers' sums are added in z order, so the
+    // result does not depend on the thread count.
+    let layers: Vec<([f64; 3], [f64; 3])> = (ranges[2].0..=ranges[2].1)
+        .into_par_iter()
+        .map(|cz| {
+            let mut f = [0.0; 3];
+            let mut t = [0.0; 3];
+            let mut add = |x: [f64; 3], e: [f64; 3], e0: [f64; 3], v: [f64; 3], w: f64| {
+                // s = T v (per eps0 eps_c), accumulated with weight w (negative for the volume part).
+                let s = stress_diff_apply(e, e0, v);
+                let d = [x[0] - center[0], x[1] - center[1], x[2] - center[2]];
+                let ts = cross(d, s);
                 for k in 0..3 {
-                    let (lo, hi) = (o[k] - center[k], o[k] + h[k] - center[k]);
-                    let near = if lo > 0.0 {
-                        lo
-                    } else if hi < 0.0 {
-                        -hi
-                    } else {
-                        0.0
-                    };
-                    let far = lo.abs().max(hi.abs());
-                    dmin2 += near * near;
-                    dmax2 += far * far;
+                    f[k] += w * s[k];
+                    t[k] += w * ts[k];
                 }
-                if dmin2 >= r2 * r2 {
-                    continue;
-                }
-                let volume_part = dmax2 > r1 * r1 || !shell.neighbours.is_empty();
-                // Walls this cell lies on: (axis, upper side).
-                let mut walls = [(0usize, false); 6];
-                let mut nw = 0;
-                for k in 0..3 {
-                    if c[k] == 0 {
-                        walls[nw] = (k, false);
-                        nw += 1;
+            };
+            for cy in ranges[1].0..=ranges[1].1 {
+                for cx in ranges[0].0..=ranges[0].1 {
+                    let c = [cx, cy, cz];
+                    let o = mesh.cell_origin(c);
+                    let h = mesh.cell_widths(c);
+                    // Distances from the centre to the nearest and farthest points of the cell.
+                    let (mut dmin2, mut dmax2) = (0.0, 0.0);
+                    for k in 0..3 {
+                        let (lo, hi) = (o[k] - center[k], o[k] + h[k] - center[k]);
+                        let near = if lo > 0.0 {
+                            lo
+                        } else if hi < 0.0 {
+                            -hi
+                        } else {
+                            0.0
+                        };
+                        let far = lo.abs().max(hi.abs());
+                        dmin2 += near * near;
+                        dmax2 += far * far;
                     }
-                    if c[k] + 1 == n[k] {
-                        walls[nw] = (k, true);
-                        nw += 1;
-                    }
-                }
-                if !volume_part && nw == 0 {
-                    continue;
-                }
-                let refl = Mesh::reflection(c);
-                for tet in 0..6 {
-                    let geom = fem::tet_geom(h, refl, tet);
-                    let nodes = mesh.tet_nodes(c, tet);
-                    let point = |l: [f64; 4]| {
-                        let mut x = o;
-                        for v in 0..4 {
-                            for k in 0..3 {
-                                x[k] += l[v] * geom.corners[v][k] * h[k];
-                            }
-                        }
-                        x
-                    };
-                    // -grad phi_h is linear on the tetrahedron (P2): its values at the four
-                    // vertices give it everywhere, E(l) = sum_v l_v E_v.
-                    // A tetrahedron inside the ball r < r1 (its farthest point is a vertex)
-                    // has grad g = 0.
-                    let mut dmax_t: f64 = 0.0;
-                    for v in 0..4 {
-                        let mut l = [0.0; 4];
-                        l[v] = 1.0;
-                        let x = point(l);
-                        let d = [x[0] - center[0], x[1] - center[1], x[2] - center[2]];
-                        dmax_t = dmax_t.max(dot(d, d));
-                    }
-                    let volume_t =
-                        volume_part && (dmax_t > r1 * r1 || !shell.neighbours.is_empty());
-                    if !volume_t && nw == 0 {
+                    if dmin2 >= r2 * r2 {
                         continue;
                     }
-                    let mut vert: [[[f64; 3]; 4]; 4] = [[[0.0; 3]; 4]; 4];
-                    for v in 0..4 {
-                        let mut l = [0.0; 4];
-                        l[v] = 1.0;
-                        let gr = fem::p2_grads(&geom, l);
-                        vert[0][v] = minus_grad(phi, &nodes, &gr);
-                        vert[1][v] = minus_grad(phi0, &nodes, &gr);
-                        if let Some((pi, p0i)) = phi_im {
-                            vert[2][v] = minus_grad(pi, &nodes, &gr);
-                            vert[3][v] = minus_grad(p0i, &nodes, &gr);
+                    let volume_part = dmax2 > r1 * r1 || !shell.neighbours.is_empty();
+                    // Walls this cell lies on: (axis, upper side).
+                    let mut walls = [(0usize, false); 6];
+                    let mut nw = 0;
+                    for k in 0..3 {
+                        if c[k] == 0 {
+                            walls[nw] = (k, false);
+                            nw += 1;
+                        }
+                        if c[k] + 1 == n[k] {
+                            walls[nw] = (k, true);
+                            nw += 1;
                         }
                     }
-                    let at = |k: usize, l: [f64; 4]| {
-                        let mut e = [0.0; 3];
+                    if !volume_part && nw == 0 {
+                        continue;
+                    }
+                    let refl = Mesh::reflection(c);
+                    for tet in 0..6 {
+                        let geom = fem::tet_geom(h, refl, tet);
+                        let nodes = mesh.tet_nodes(c, tet);
+                        let point = |l: [f64; 4]| {
+                            let mut x = o;
+                            for v in 0..4 {
+                                for k in 0..3 {
+                                    x[k] += l[v] * geom.corners[v][k] * h[k];
+                                }
+                            }
+                            x
+                        };
+                        // -grad phi_h is linear on the tetrahedron (P2): its values at the four
+                        // vertices give it everywhere, E(l) = sum_v l_v E_v.
+                        // A tetrahedron inside the ball r < r1 (its farthest point is a vertex)
+                        // has grad g = 0.
+                        let mut dmax_t: f64 = 0.0;
                         for v in 0..4 {
-                            for c in 0..3 {
-                                e[c] += l[v] * vert[k][v][c];
-                            }
-                        }
-                        e
-                    };
-                    let fields = |l: [f64; 4]| {
-                        let im = phi_im.map(|_| (at(2, l), at(3, l)));
-                        (at(0, l), at(1, l), im)
-                    };
-                    if volume_t {
-                        for &(l, w) in &rule.tet {
+                            let mut l = [0.0; 4];
+                            l[v] = 1.0;
                             let x = point(l);
-                            let (_, gg) = shell.cutoff(x);
-                            if gg == [0.0; 3] {
-                                continue;
-                            }
-                            let (e, e0, im) = fields(l);
-                            let wv = -w * geom.volume;
-                            add(x, e, e0, gg, wv);
-                            if let Some((ei, e0i)) = im {
-                                add(x, ei, e0i, gg, wv);
-                            }
+                            let d = [x[0] - center[0], x[1] - center[1], x[2] - center[2]];
+                            dmax_t = dmax_t.max(dot(d, d));
                         }
-                    }
-                    for &(axis, upper) in &walls[..nw] {
-                        // The tetrahedron's face on this wall: the three corners with the
-                        // wall's cell-local coordinate.
-                        let side = if upper { 1.0 } else { 0.0 };
-                        let on: Vec<usize> =
-                            (0..4).filter(|&v| geom.corners[v][axis] == side).collect();
-                        if on.len() != 3 {
+                        let volume_t =
+                            volume_part && (dmax_t > r1 * r1 || !shell.neighbours.is_empty());
+                        if !volume_t && nw == 0 {
                             continue;
                         }
-                        let mut normal = [0.0; 3];
-                        normal[axis] = if upper { 1.0 } else { -1.0 };
-                        let [t0, t1] = match axis {
-                            0 => [1, 2],
-                            1 => [0, 2],
-                            _ => [0, 1],
-                        };
-                        let area = 0.5 * h[t0] * h[t1];
-                        for &(b, w) in &rule.tri {
+                        let mut vert: [[[f64; 3]; 4]; 4] = [[[0.0; 3]; 4]; 4];
+                        for v in 0..4 {
                             let mut l = [0.0; 4];
-                            for j in 0..3 {
-                                l[on[j]] = b[j];
+                            l[v] = 1.0;
+                            let gr = fem::p2_grads(&geom, l);
+                            vert[0][v] = minus_grad(phi, &nodes, &gr);
+                            vert[1][v] = minus_grad(phi0, &nodes, &gr);
+                            if let Some((pi, p0i)) = phi_im {
+                                vert[2][v] = minus_grad(pi, &nodes, &gr);
+                                vert[3][v] = minus_grad(p0i, &nodes, &gr);
                             }
-                            let x = point(l);
-                            let (g, _) = shell.cutoff(x);
-                            if g == 0.0 {
+                        }
+                        let at = |k: usize, l: [f64; 4]| {
+                            let mut e = [0.0; 3];
+                            for v in 0..4 {
+                                for c in 0..3 {
+                                    e[c] += l[v] * vert[k][v][c];
+                                }
+                            }
+                            e
+                        };
+                        let fields = |l: [f64; 4]| {
+                            let im = phi_im.map(|_| (at(2, l), at(3, l)));
+                            (at(0, l), at(1, l), im)
+                        };
+                        if volume_t {
+                            for &(l, w) in &rule.tet {
+                                let x = point(l);
+                                let (_, gg) = shell.cutoff(x);
+                                if gg == [0.0; 3] {
+                                    continue;
+                                }
+                                let (e, e0, im) = fields(l);
+                                let wv = -w * geom.volume;
+                                add(x, e, e0, gg, wv);
+                                if let Some((ei, e0i)) = im {
+                                    add(x, ei, e0i, gg, wv);
+                                }
+                            }
+                        }
+                        for &(axis, upper) in &walls[..nw] {
+                            // The tetrahedron's face on this wall: the three corners with the
+                            // wall's cell-local coordinate.
+                            let side = if upper { 1.0 } else { 0.0 };
+                            let on: Vec<usize> =
+                                (0..4).filter(|&v| geom.corners[v][axis] == side).collect();
+                            if on.len() != 3 {
                                 continue;
                             }
-                            let (e, e0, im) = fields(l);
-                            let ws = w * area * g;
-                            add(x, e, e0, normal, ws);
-                            if let Some((ei, e0i)) = im {
-                                add(x, ei, e0i, normal, ws);
+                            let mut normal = [0.0; 3];
+                            normal[axis] = if upper { 1.0 } else { -1.0 };
+                            let [t0, t1] = match axis {
+                                0 => [1, 2],
+                                1 => [0, 2],
+                                _ => [0, 1],
+                            };
+                            let area = 0.5 * h[t0] * h[t1];
+                            for &(b, w) in &rule.tri {
+                                let mut l = [0.0; 4];
+                                for j in 0..3 {
+                                    l[on[j]] = b[j];
+                                }
+                                let x = point(l);
+                                let (g, _) = shell.cutoff(x);
+                                if g == 0.0 {
+                                    continue;
+                                }
+                                let (e, e0, im) = fields(l);
+                                let ws = w * area * g;
+                                add(x, e, e0, normal, ws);
+                                if let Some((ei, e0i)) = im {
+                                    add(x, ei, e0i, normal, ws);
+                                }
                             }
                         }
                     }
                 }
             }
+            (f, t)
+        })
+        .collect();
+    let mut f = [0.0; 3];
+    let mut t = [0.0; 3];
+    for (lf, lt) in layers {
+        for k in 0..3 {
+            f[k] += lf[k];
+            t[k] += lt[k];
         }
     }
     (f, t)
@@ -507,7 +522,7 @@ impl Default for ShellOptions {
             inner_min: 0.25,
             outer_max: 3.0,
             width_min: 1.0,
-            edge_reach: 0.25,
+            edge_reach: 0.375,
             rule_points: 4,
         }
     }
@@ -533,22 +548,26 @@ pub fn place_shell(
     outer = outer.max((opts.inner_min + opts.width_min) * h);
     // The inner offset shrinks from `inner` to `inner_min` where the shell is squeezed to
     // less than `inner + width_min + 0.25` cells.
-    let inner = (outer / h - opts.width_min - 0.25).clamp(opts.inner_min, opts.inner) * h;
-    let (r1, r2) = (a + inner, a + outer);
+    let mut inner = (outer / h - opts.width_min - 0.25).clamp(opts.inner_min, opts.inner) * h;
+    let r2 = a + outer;
+    // The neighbours the radial shell would reach (within j's cut layer); a close one
+    // squeezes the inner offset too, so that the two cut layers leave room between them.
+    let dist = |cj: [f64; 3]| {
+        let d = [cj[0] - c[0], cj[1] - c[1], cj[2] - c[2]];
+        dot(d, d).sqrt()
+    };
+    let close: Vec<usize> = (0..centers.len())
+        .filter(|&j| j != i && r2 > dist(centers[j]) - radii[j] - inner)
+        .collect();
+    for &j in &close {
+        let gap = dist(centers[j]) - a - radii[j];
+        inner = inner.min((0.4 * gap).max(opts.inner_min * h));
+    }
+    let r1 = a + inner;
     let mut neighbours = vec![];
-    for (j, (&cj, &aj)) in centers.iter().zip(radii).enumerate() {
-        if j == i {
-            continue;
-        }
-        let d = dot(
-            [cj[0] - c[0], cj[1] - c[1], cj[2] - c[2]],
-            [cj[0] - c[0], cj[1] - c[1], cj[2] - c[2]],
-        )
-        .sqrt();
-        // The radial shell alone is enough where it stays clear of j's cut layer.
-        if r2 <= d - aj - inner {
-            continue;
-        }
+    for &j in &close {
+        let (cj, aj) = (centers[j], radii[j]);
+        let d = dist(cj);
         // On particle i and its cut layer t = r_j - r_i >= d - 2 r1; on j's, t <= 2 (a_j +
         // inner) - d: the rise fits between the two where the gap exceeds twice `inner`.
         let gap = d - a - aj;
@@ -654,5 +673,97 @@ mod tests {
             t48 < 1.5e-3 && t48 < 0.5 * t24,
             "torque errors {t24:.2e} / {t48:.2e}"
         );
+    }
+
+    #[test]
+    fn the_cage_has_eight_edge_lines_inside_its_walls() {
+        let sc =
+            crate::scenario::Scenario::from_toml_str(include_str!("../../scenarios/cage.toml"))
+                .unwrap();
+        let edges = electrode_edges(&sc);
+        // Four electrodes, each with two edges inside its wall (the electrodes span the
+        // whole depth in y: those sides lie on the box's edges).
+        assert_eq!(edges.len(), 8);
+        // The lower edge of the x- electrode: x = 0, z = 0.25 mm, all y.
+        let x = [0.104e-3, 0.25e-3, 0.206e-3];
+        let d = edges
+            .iter()
+            .map(|e| e.distance(x))
+            .fold(f64::INFINITY, f64::min);
+        assert!((d - (0.104e-3f64.hypot(0.044e-3))).abs() < 1e-12, "{d:e}");
+    }
+
+    #[test]
+    fn the_shell_stops_at_an_electrode_edge_and_a_neighbour_cuts_it() {
+        let opts = ShellOptions::default();
+        let h = 1.0;
+        let a = 1.6;
+        // Far from everything: the widest shell.
+        let g = place_shell(&[[10.0; 3]], &[a], 0, h, &[], &opts);
+        assert!((g.r1 - (a + opts.inner * h)).abs() < 1e-12);
+        assert!((g.r2 - (a + opts.outer_max * h)).abs() < 1e-12);
+        assert!(g.neighbours.is_empty());
+        // An edge 2 cells from the surface: r2 = edge distance + reach.
+        let edge = EdgeLine {
+            from: [10.0 + a + 2.0, -100.0, 10.0],
+            to: [10.0 + a + 2.0, 100.0, 10.0],
+        };
+        let g = place_shell(&[[10.0; 3]], &[a], 0, h, &[edge], &opts);
+        assert!((g.r2 - (a + 2.0 + opts.edge_reach * h)).abs() < 1e-12);
+        assert!(g.r1 < g.r2 - opts.width_min * h + 1e-12);
+        // An edge on the surface: the narrowest shell.
+        let edge = EdgeLine {
+            from: [10.0 + a, -100.0, 10.0],
+            to: [10.0 + a, 100.0, 10.0],
+        };
+        let g = place_shell(&[[10.0; 3]], &[a], 0, h, &[edge], &opts);
+        assert!((g.r1 - (a + opts.inner_min * h)).abs() < 1e-12);
+        assert!((g.r2 - g.r1 - opts.width_min * h).abs() < 1e-12);
+        // A neighbour 0.5 a away: g is 1 on this particle and its cut layer, 0 on the other's.
+        let c = [[10.0; 3], [10.0 + 2.5 * a, 10.0, 10.0]];
+        let g = place_shell(&c, &[a, a], 0, h, &[], &opts);
+        assert_eq!(g.neighbours.len(), 1);
+        let near_i = [10.0 + a + opts.inner_min * h, 10.0, 10.0];
+        let near_j = [10.0 + 1.5 * a - opts.inner_min * h, 10.0, 10.0];
+        assert_eq!(g.cutoff(near_i).0, 1.0);
+        assert_eq!(g.cutoff(near_j).0, 0.0);
+        // Off the axis, where only the radial cut-off acts, g falls from 1 to 0.
+        let (g_mid, grad) = g.cutoff([10.0, 10.0 + 0.5 * (g.r1 + g.r2), 10.0]);
+        assert!(g_mid > 0.0 && g_mid < 1.0 && grad[1] < 0.0);
+    }
+
+    /// grad g by central differences, with a neighbour (the product rule of `cutoff`).
+    #[test]
+    fn the_cutoff_gradient_is_the_derivative_of_the_cutoff() {
+        let a = 1.6;
+        let c = [[10.0; 3], [10.0 + 2.5 * a, 10.4, 9.8]];
+        let g = place_shell(&c, &[a, 1.2 * a], 0, 1.0, &[], &ShellOptions::default());
+        assert_eq!(g.neighbours.len(), 1);
+        let mut checked = 0;
+        for k in 0..40 {
+            // Points on spirals around the centre between 1.5 and 4.5 from it.
+            let t = k as f64 * 0.61;
+            let r = 1.5 + 3.0 * (k as f64 / 40.0);
+            let z = (k as f64 / 20.0) - 1.0;
+            let s = (1.0 - z * z).max(0.0).sqrt();
+            let x = [10.0 + r * s * t.cos(), 10.0 + r * s * t.sin(), 10.0 + r * z];
+            let (v, grad) = g.cutoff(x);
+            if v == 0.0 || v == 1.0 {
+                continue;
+            }
+            checked += 1;
+            for k in 0..3 {
+                let (mut xp, mut xm) = (x, x);
+                xp[k] += 1e-6;
+                xm[k] -= 1e-6;
+                let fd = (g.cutoff(xp).0 - g.cutoff(xm).0) / 2e-6;
+                assert!(
+                    (fd - grad[k]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "{x:?} {k}: {fd} vs {}",
+                    grad[k]
+                );
+            }
+        }
+        assert!(checked >= 8, "only {checked} points in the transition");
     }
 }
