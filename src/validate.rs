@@ -266,11 +266,13 @@ struct ReferenceSphere {
     eps_p: f64,
 }
 
+/// The reference's own convergence: its relative change with order 3 instead of 4, with a
+/// second stress radius, and without the refinement along the electrode edges.
 #[derive(serde::Deserialize)]
 struct ReferenceConvergence {
-    order3: f64,
-    radius2: f64,
-    no_edge_refinement: f64,
+    order3: Option<f64>,
+    radius2: Option<f64>,
+    no_edge_refinement: Option<f64>,
 }
 
 #[derive(serde::Deserialize)]
@@ -369,14 +371,15 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
                 }
             }
             let gap = gap / sp.radius;
-            let tol = if gap >= 2.0 { 0.02 } else { 0.05 };
+            let tol = if gap >= 2.0 - 1e-9 { 0.02 } else { 0.05 };
             let fref = case.force[s];
             let err = |m: usize| rel(by_mesh[m][k][s].0, fref);
             let pd = |m: usize| rel(by_mesh[m][k][s].1, fref);
             let conv = &case.convergence;
+            let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.2}", 100.0 * v));
             let name = format!(
                 "{}{}: a = {} mm, eps_p = {}, centre ({}, {}, {}) mm, gap {gap:.2} a; reference \
-                 converged to {:.2} / {:.2} / {:.2} % (order 3, second radius, no edge refinement)",
+                 converged to {} / {} / {} % (order 3, second radius, no edge refinement)",
                 case.name,
                 if case.spheres.len() > 1 {
                     format!(" (sphere {s})")
@@ -388,9 +391,9 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
                 sp.center[0],
                 sp.center[1],
                 sp.center[2],
-                100.0 * conv.order3,
-                100.0 * conv.radius2,
-                100.0 * conv.no_edge_refinement
+                pct(conv.order3),
+                pct(conv.radius2),
+                pct(conv.no_edge_refinement)
             );
             for (m, &n) in NEAR_EDGE_MESHES.iter().enumerate().skip(1) {
                 let f = by_mesh[m][k][s].0;
