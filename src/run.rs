@@ -288,9 +288,9 @@ fn electric_forces(
             times.forces += t1.elapsed().as_secs_f64();
             // A concentric (homogeneous or shelled) sphere in a real field feels no electric
             // torque: rotating it about its centre changes nothing, so the energy and the
-            // torque do not depend on the angle. What the surface rule gives is discretisation
-            // error (largest next to electrode edges on coarse meshes: 118 rad/s of spin on the
-            // default run's particle resting at an edge); it is reported, not applied.
+            // torque do not depend on the angle. What the stress integral gives is
+            // discretisation error (largest next to electrode edges on coarse meshes); it is
+            // reported, not applied.
             let mut unresolved = false;
             for (f, b) in r.iter().zip(bodies) {
                 let fa = norm(f.force_mst) * b.radius;

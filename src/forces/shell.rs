@@ -347,9 +347,15 @@ fn shell_integral(
                             // The tetrahedron's face on this wall: the three corners with the
                             // wall's cell-local coordinate.
                             let side = if upper { 1.0 } else { 0.0 };
-                            let on: Vec<usize> =
-                                (0..4).filter(|&v| geom.corners[v][axis] == side).collect();
-                            if on.len() != 3 {
+                            let mut on = [0usize; 4];
+                            let mut n_on = 0;
+                            for v in 0..4 {
+                                if geom.corners[v][axis] == side {
+                                    on[n_on] = v;
+                                    n_on += 1;
+                                }
+                            }
+                            if n_on != 3 {
                                 continue;
                             }
                             let mut normal = [0.0; 3];
