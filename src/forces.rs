@@ -1668,6 +1668,7 @@ mod tests {
             moved.iter().map(|s| ForceParticle::dc(s, 1.0)).collect();
         for n in [8usize, 12, 16] {
             let forces = ElectricForces::new(MstOptions {
+                method: MstMethod::Surface,
                 rule_points: n,
                 ..Default::default()
             })
@@ -1682,6 +1683,60 @@ mod tests {
                 "32x16x32, 10 particles, rule {} points: forces {:.3e} s; warm update+solve {:.3e} s ({} it), recovery {:.3e} s; forces / (solve + recovery) = {:.2} %",
                 forces.rule().len(), t_mst, t_solve, info.iterations, t_rec, 100.0 * t_mst / (t_solve + t_rec)
             );
+        }
+    }
+
+    /// The shell MST's cost against the mesh and the particle count (the cage, particles of
+    /// a = 0.05 mm on a grid of positions; fastest of 5): docs/BENCHMARKS.md.
+    #[test]
+    #[ignore]
+    fn bench_shell_mst_growth() {
+        use crate::scenario::Scenario;
+        let base = Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
+        for n in [32usize, 48, 64] {
+            let mut sc = base.clone();
+            sc.domain.cells = [n, n / 2, n];
+            let mut free = sc.clone();
+            free.particles.clear();
+            let mut empty =
+                Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
+            empty.solve(false).unwrap();
+            let f0 = empty.field();
+            for np in [1usize, 2, 4, 8] {
+                sc.particles = (0..np)
+                    .map(|k| {
+                        let mut p = base.particles[0].clone();
+                        p.center = [
+                            0.2e-3 + 0.15e-3 * (k % 4) as f64,
+                            0.25e-3,
+                            0.3e-3 + 0.3e-3 * (k / 4) as f64,
+                        ];
+                        p
+                    })
+                    .collect();
+                let mut es =
+                    Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+                es.solve(false).unwrap();
+                let field = es.potential_only();
+                let ps: Vec<ForceParticle> = sc
+                    .particles
+                    .iter()
+                    .map(|p| ForceParticle::of_particle(p, &sc))
+                    .collect();
+                let forces = ElectricForces::for_scenario(MstOptions::default(), &sc).unwrap();
+                let mut best = f64::INFINITY;
+                for _ in 0..5 {
+                    let t = std::time::Instant::now();
+                    std::hint::black_box(forces.compute(&ps, &field, &f0, 1.0).unwrap());
+                    best = best.min(t.elapsed().as_secs_f64());
+                }
+                println!(
+                    "{n}x{}x{n} ({} P2 nodes), {np} particles: shell MST {:.2} ms",
+                    n / 2,
+                    es.mesh.n_p2(),
+                    best * 1e3
+                );
+            }
         }
     }
 
