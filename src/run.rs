@@ -1040,8 +1040,20 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     // The particle-free field never changes: recovered once (it was every step: 0.06 s at
     // 32x16x32).
     let f0 = es0.as_ref().map(|e| e.field());
-    let forces = ElectricForces::for_scenario(MstOptions::default(), sc)
-        .map_err(|e| AppError::failed(e.to_string()))?;
+    // A PD run evaluates `compute` on the particle-free field alone (`pd_only`); its MST part
+    // is not used, so it takes the cheap surface rule instead of the shell.
+    let method = match electric {
+        Electric::Pd => MstMethod::Surface,
+        _ => MstMethod::Shell,
+    };
+    let forces = ElectricForces::for_scenario(
+        MstOptions {
+            method,
+            ..Default::default()
+        },
+        sc,
+    )
+    .map_err(|e| AppError::failed(e.to_string()))?;
     let mut progress = match &saved {
         Some(c) => Progress::restore(c, t_start, &mut flow, &mut bodies, &mut electric)
             .map_err(|e| AppError::input(format!("--resume {}: {e}", info.out.display())))?,
