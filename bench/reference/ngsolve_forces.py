@@ -350,7 +350,7 @@ def stage_a(num, note, spheres):
     return out
 
 
-def stage_variants(out, spheres):
+def stage_variants(out, spheres, skip_d0=False, save=None):
     """Variants B (order 3, mesh A), D (coarser edge refinement) and D0 (none) for a stage-A result."""
     t0 = time.time()
     FA = out["force"]
@@ -364,16 +364,24 @@ def stage_variants(out, spheres):
     conv["order3"] = max(rel(FB[i], FA[i]) for i in range(n))
     out["force_order3"] = FB
     log(f"  B (order 3): {ndof3} dofs, F_B = {fmt(FB[0])}, rel {conv['order3']:.2e}, {time.time() - t0:.1f} s")
-    for key, P, label in (("no_edge_refinement", MESH_D, f"D (hp levels {MESH_D['hp_levels']})"),
-                          ("no_hp_refinement_at_all", MESH_D0, "D0 (no hp levels)")):
+    if save:
+        save(out)
+    todo = [("no_edge_refinement", MESH_D, f"D (hp levels {MESH_D['hp_levels']})")]
+    if not skip_d0:
+        todo.append(("no_hp_refinement_at_all", MESH_D0, "D0 (no hp levels)"))
+    for key, P, label in todo:
         mesh = make_mesh(spheres, P)
         gfu, nd = solve(mesh, spheres, 4)
         FD = forces_on(mesh, gfu, spheres, radii)
         del gfu, mesh
-        conv[key] = max(rel(FD[i], FA[i]) for i in range(n))
+        # D0 is not one of the three required convergence figures: kept apart.
+        cv = conv if key == "no_edge_refinement" else out.setdefault("convergence_extra", {})
+        cv[key] = max(rel(FD[i], FA[i]) for i in range(n))
         out["force_" + key] = FD
         out["dofs_" + key] = nd
-        log(f"  {label}: {nd} dofs, F = {fmt(FD[0])}, rel {conv[key]:.2e}, {time.time() - t0:.1f} s")
+        log(f"  {label}: {nd} dofs, F = {fmt(FD[0])}, rel {cv[key]:.2e}, {time.time() - t0:.1f} s")
+        if save:
+            save(out)
     out["seconds_variants"] = round(time.time() - t0, 1)
     out["seconds"] = round(out["seconds"] + out["seconds_variants"], 1)
     return out
@@ -419,6 +427,7 @@ def main():
     ap.add_argument("--only-a", action="store_true", help="variants A and C only")
     ap.add_argument("--variants-only", action="store_true",
                     help="B, D (and D0) for cases whose A is already in the JSON file")
+    ap.add_argument("--skip-d0", action="store_true", help="leave out the extra variant D0")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                   "forces.json"))
     args = ap.parse_args()
@@ -437,7 +446,8 @@ def main():
             res = stage_a(num, note, spheres)
             store(args.out, load(args.out), res)
         if not args.only_a:
-            res = stage_variants(res, spheres)
+            res = stage_variants(res, spheres, args.skip_d0,
+                                 lambda r: store(args.out, load(args.out), r))
             store(args.out, load(args.out), res)
         log(f"  [{time.time() - t0:.0f} s so far]")
 
