@@ -629,13 +629,14 @@ pub fn tet_mean_eps(
     eps
 }
 
-/// Where a cell (box) lies with respect to a sphere.
-pub fn classify_box(origin: [f64; 3], h: [f64; 3], s: &Sphere) -> Side {
+/// Squared distances from `center` to the nearest and the farthest point of the box with lower
+/// corner `origin` and widths `h`.
+pub fn box_distances2(origin: [f64; 3], h: [f64; 3], center: [f64; 3]) -> (f64, f64) {
     let mut dmin = 0.0;
     let mut dmax = 0.0;
     for k in 0..3 {
-        let lo = origin[k] - s.center[k];
-        let hi = origin[k] + h[k] - s.center[k];
+        let lo = origin[k] - center[k];
+        let hi = origin[k] + h[k] - center[k];
         let near = if lo > 0.0 {
             lo
         } else if hi < 0.0 {
@@ -647,6 +648,12 @@ pub fn classify_box(origin: [f64; 3], h: [f64; 3], s: &Sphere) -> Side {
         dmin += near * near;
         dmax += far * far;
     }
+    (dmin, dmax)
+}
+
+/// Where a cell (box) lies with respect to a sphere.
+pub fn classify_box(origin: [f64; 3], h: [f64; 3], s: &Sphere) -> Side {
+    let (dmin, dmax) = box_distances2(origin, h, s.center);
     let r2 = s.radius * s.radius;
     if dmax < r2 {
         Side::Inside

@@ -391,15 +391,18 @@ def fmt(v):
     return "(" + ", ".join(f"{c:+.6e}" for c in v) + ")"
 
 
-METHOD = ("NGSolve (netgen OCC) body-fitted: box glued from sub-boxes cut at x, z = 0.25, 0.75 so the "
-          "electrode edges are mesh edges (maxh 0.02 along them, then netgen hp refinement towards "
-          "them: 4 geometric levels, factor 0.2); spheres a separate material; curved elements "
-          f"(order {GEOM_ORDER}); H1 order 4, static condensation + sparse Cholesky; force = "
-          "-int_liquid T . grad g dV, T the liquid's Maxwell stress, g a radial cut-off, 1 at r = a, "
-          "0 for r >= r2, dg/ds = -252 s^2 (1-s)^6, s = (r-a)/(r2-a); eps0 = 1, eps_c = 1. "
-          "Convergence: order3 = order 3 on mesh A; radius2 = order 4, second r2; "
-          "no_edge_refinement = order 4 with 2 instead of 4 hp levels at the electrode edges "
-          "(no_hp_refinement_at_all: 0 levels, for information)")
+METHOD = ("NGSolve 6.2.2608 (netgen OCC), body-fitted: box glued from sub-boxes cut at x, z = 0.25, "
+          "0.75 so the electrode edges are mesh edges (maxh 0.02 mm along them, then netgen hp "
+          "refinement towards them: 4 geometric levels, factor 0.2); spheres a separate material; "
+          "global maxh 0.1, sphere surface a/3, stress shell a/2 (cases with clearance - a < 0.45a: "
+          "wall gap gap/4, shell r2' - a); curved elements of order 4; H1 order 4, static "
+          "condensation + sparse Cholesky (<= 450k dofs) or CG + BDDC to 1e-10; force = "
+          "-int_liquid T . grad g dV, T = E E^T - |E|^2 I/2 (eps0 = eps_c = 1), g radial, 1 at "
+          "r = a, 0 for r >= r2, dg/ds = -252 s^2 (1-s)^6, s = (r-a)/(r2-a); torque about the "
+          "centre the same way. convergence: order3 = order 3 on the same mesh; radius2 = same "
+          "solution, second r2; no_edge_refinement = order 4 with 2 instead of 4 hp levels "
+          "(coarser edge refinement); convergence_extra.no_hp_refinement_at_all = 0 hp levels "
+          "(where computed); each |F_X - F_A| / |F_A|, the larger over the spheres of a case")
 
 
 def load(path):

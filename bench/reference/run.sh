@@ -8,8 +8,9 @@
 # forces.json records. NGSolve comes from PyPI into bench/peers/.venv (shared with bench/peers/run.sh;
 # created here when missing). One thread, niced.
 #
-# Usage: bench/reference/run.sh [--cases 4,1,2] [--only-a | --variants-only] [--out FILE]
-#   (default: every case, variants A-D; about 2-3 minutes a case on one core)
+# Usage: bench/reference/run.sh [--cases 4,1,2] [--only-a | --variants-only] [--skip-d0] [--out FILE]
+#   (default: every case, variants A-D and D0; 2-5 minutes a case on one core, 15-20 for the
+#   tight cases 6, 7, 14: 1.5-2 h in all)
 set -eu
 cd "$(dirname "$0")/../.."
 VENV=bench/peers/.venv

@@ -239,20 +239,7 @@ fn shell_integral(
                     let o = mesh.cell_origin(c);
                     let h = mesh.cell_widths(c);
                     // Distances from the centre to the nearest and farthest points of the cell.
-                    let (mut dmin2, mut dmax2) = (0.0, 0.0);
-                    for k in 0..3 {
-                        let (lo, hi) = (o[k] - center[k], o[k] + h[k] - center[k]);
-                        let near = if lo > 0.0 {
-                            lo
-                        } else if hi < 0.0 {
-                            -hi
-                        } else {
-                            0.0
-                        };
-                        let far = lo.abs().max(hi.abs());
-                        dmin2 += near * near;
-                        dmax2 += far * far;
-                    }
+                    let (dmin2, dmax2) = fem::box_distances2(o, h, center);
                     if dmin2 >= r2 * r2 {
                         continue;
                     }
