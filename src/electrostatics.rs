@@ -57,9 +57,8 @@ pub struct PotentialOptions {
     /// solve's, `multigrid.smoother_degree` = 3). After the local correction the residual
     /// left is small; in the time loop (particles moving a twentieth of a cell a step, the
     /// hierarchy out of cache after the Stokes step) degree 2 took 2.2 CG iterations and
-    /// 0.052-0.056 s a step against 1.9 and 0.074 s at degree 4 (session 8's choice, made on
-    /// `depsim bench`'s re-solve after a tenth of a cell, where the two tie:
-    /// docs/BENCHMARKS.md, session 14).
+    /// 0.052-0.056 s a step against 1.9 and 0.074 s at degree 4 (on `depsim bench`'s re-solve
+    /// after a tenth of a cell the two tie: docs/BENCHMARKS.md, coupled step).
     pub warm_smoother_degree: Option<usize>,
     /// Relative residual of a warm re-solve (None: `rtol`). The time loop of `depsim run` uses
     /// [`TIME_LOOP_WARM_RTOL`] ([`PotentialOptions::time_loop`]); every other solve (the field,
@@ -73,7 +72,7 @@ pub struct PotentialOptions {
 /// 7a's first 300 (a pair) by 2.0e-11 m at 1e-8 and 5.4e-10 m at 1e-7 (3.6 / 2.0 iterations).
 /// 1e-7 keeps the change below what the Stokes tolerance already allows (1.2e-9 m,
 /// `scenario::DEFAULT_GMRES_RTOL`) for one to 1.6 CG iterations less a step
-/// (docs/BENCHMARKS.md, session 15).
+/// (docs/BENCHMARKS.md, coupled step).
 pub const TIME_LOOP_WARM_RTOL: f64 = 1e-7;
 
 impl PotentialOptions {

@@ -6,17 +6,17 @@ use crate::scenario::Scenario;
 /// Measured peak memory per P2 node of `depsim field` (two potential solvers, with and
 /// without the particles, and the recovered fields with the quartic fit's derivatives):
 /// 452 MB at 139,425 nodes (32x16x32), 1.47 GB at 461,041 nodes (48x24x48), 3.24 and 3.18 kB
-/// per node (session 7; 3.05 kB before the fit).
+/// per node.
 pub const FIELD_BYTES_PER_NODE: f64 = 3.3e3;
 /// Measured peak memory per P2 node of `depsim run` (flow solver with the GMRES basis, the two
 /// potential solvers of an MST run, snapshots; `depsim bench --step`, two particles): 1.33 GB
 /// at 139,425 nodes (32x16x32), 2.63 GB at 269,001 (40x20x40), i.e. 9.6 - 9.8 kB per node
-/// (session 10; with MINRES 1.15 and 2.33 GB, and 8.8 GB at 1,081,665 nodes, 64x32x64: 8.2
-/// kB, growing with the mesh); with a margin.
+/// (with MINRES 1.15 and 2.33 GB, and 8.8 GB at 1,081,665 nodes, 64x32x64: 8.2 kB, growing
+/// with the mesh); with a margin.
 pub const RUN_BYTES_PER_NODE: f64 = 1.05e4;
 /// Measured peak memory per P2 node of a `depsim run` with `force = "none"` (the flow solver
 /// alone, no potential): 1.95 GB at 435,175 nodes (ten Cate E1, 32x32x51), 3.76 GB at 846,369
-/// (40x40x64), 4.49 and 4.44 kB per node (session 16, `/usr/bin/time -v`, five steps); with a
+/// (40x40x64), 4.49 and 4.44 kB per node (`/usr/bin/time -v`, five steps); with a
 /// margin for the growth with the mesh seen above.
 pub const FLOW_RUN_BYTES_PER_NODE: f64 = 5.0e3;
 

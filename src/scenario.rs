@@ -262,14 +262,14 @@ pub struct SolverConfig {
 
 /// `[solver] stokes_rtol` when not given, for MINRES and Uzawa: measured not to show in
 /// trajectories (docs/BENCHMARKS.md: fig. 9's first 400 steps with MINRES at 1e-5 and 1e-7
-/// differ by 1.0e-9 m = 2e-5 a, a thousandth of what halving the time step moves the particle;
-/// 1e-6 until session 9).
+/// differ by 1.0e-9 m = 2e-5 a, a thousandth of what halving the time step moves the
+/// particle).
 pub const DEFAULT_STOKES_RTOL: f64 = 1e-5;
 
 /// `[solver] stokes_rtol` when not given, for GMRES (the default solver): the same accuracy
 /// of the trajectory as MINRES at [`DEFAULT_STOKES_RTOL`] (fig. 9's first 400 steps: 1.2e-9 m
 /// from MINRES at 1e-7; 3.3e-11 m at 1e-5, 2.8e-10 m at 3e-5), in 5.3 instead of 8.1 GMRES
-/// iterations a step (docs/BENCHMARKS.md, session 14). GMRES minimises the true residual, so
+/// iterations a step (docs/BENCHMARKS.md, coupled step). GMRES minimises the true residual, so
 /// its error at a given tolerance is smaller than MINRES's.
 pub const DEFAULT_GMRES_RTOL: f64 = 1e-4;
 

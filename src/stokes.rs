@@ -43,8 +43,7 @@
 //! alpha h^2/nu = 10, rtol 1e-8, the solvers built side by side and their solves interleaved,
 //! fastest of three, 2 threads, on the shared 2-core build machine while other jobs kept its
 //! load at 5-6, so the absolute times are not those of a quiet machine and thread scaling
-//! could not be measured: the first line with 1 thread took 6.2 s, with 2 threads 6.8 s; a
-//! single 2-thread cold run of an earlier version at load ~3.5 took 3.4 s):
+//! could not be measured: the first line with 1 thread took 6.2 s, with 2 threads 6.8 s):
 //!
 //! | inner solve                            | cold solve | outer / inner it. | warm re-solve |
 //! |----------------------------------------|-----------:|------------------:|--------------:|
@@ -159,7 +158,7 @@ pub struct StokesOptions {
     /// preconditioner and in the W norm (`block::gmres`). The eigenvalues of `S Ŝ^{-1}` lie in
     /// about `(0, 1]` (module documentation of `block::gmres`); the block-triangular preconditioner's
     /// other eigenvalues cluster at 1, and the factor moves the pressure's towards them.
-    /// Measured (docs/BENCHMARKS.md, session 13): GMRES iterations per step of the coupled
+    /// Measured (docs/BENCHMARKS.md, coupled step): GMRES iterations per step of the coupled
     /// bench at 16x8x16 / 32x16x32 / 40x20x40 cells 7.8 / 10.3 / 10.9 at 1, 7.2 / 9.2 / 9.6 at
     /// 2, flat to 3. MINRES (block-diagonal) needs more iterations with any factor above 1 and
     /// keeps 1.
@@ -1088,7 +1087,7 @@ impl Stokes {
         // whenever a particle changes the Laplacian's weights (nearly every step), and a
         // Cholesky of 2601 dofs (32x16x32 with the multigrid default 3000) took 5 ms of the
         // 10 ms refresh; with 405 dofs the Stokes step's set-up is 6 ms shorter
-        // (docs/BENCHMARKS.md, session 11).
+        // (docs/BENCHMARKS.md, coupled step).
         let pressure_mg = MultigridParams {
             coarse_max_dofs: PRESSURE_COARSE_MAX,
             pin_coarse: true,
@@ -1237,8 +1236,8 @@ impl Stokes {
         }
         // The particle blocks (velocity) and the pressure V-cycle's refresh are independent:
         // on two threads they run side by side (5.7 and 5.5 ms a step at 32x16x32 with two
-        // particles, session 14; the prepare phase 17-18 -> 12-15 ms: docs/BENCHMARKS.md,
-        // session 15).
+        // particles; the prepare phase 12-15 ms instead of 17-18 one after the other:
+        // docs/BENCHMARKS.md, coupled step).
         let Self {
             local,
             velocity,

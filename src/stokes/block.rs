@@ -1112,8 +1112,8 @@ mod tests {
         let dt = rho * h * h / (10.0 * eta);
         let mesh = Mesh::uniform([l; 3], [n; 3]);
         let mut opts = FlowParams::new(rho, eta, dt).stokes;
-        // The tolerance these tests' bounds were set for (the time loop's default until
-        // session 9; now 1e-5).
+        // The tolerance these tests' bounds were set for (tighter than the time loop's
+        // default).
         opts.rtol = 1e-6;
         opts.particle_blocks = particle_blocks;
         let mut s = Stokes::new(&mesh, rho / dt, eta, opts).unwrap();

@@ -31,7 +31,7 @@
 //! with the exact Laplacian: `the_schur_complement_lies_below_the_cahouet_chabard_operator`);
 //! `γ` moves them to straddle it. Measured in the time loop: 10.3
 //! GMRES iterations a step at `γ = 1`, 9.4 at 1.5, 9.2 at 2 to 3 (docs/BENCHMARKS.md,
-//! session 13). `γ` also weighs the pressure residual in the W norm below: the stopping test
+//! coupled step). `γ` also weighs the pressure residual in the W norm below: the stopping test
 //! is `sqrt(γ)` stricter on it, never looser.
 //!
 //! Right preconditioning: GMRES minimises the true residual `r = b - K x` in the norm
