@@ -23,7 +23,7 @@
 //! g is radial: 1 for r <= r1, 1 - s^3 (10 - 15 s + 6 s^2) with s = (r - r1) / (r2 - r1) in
 //! between (twice continuously differentiable), 0 for r >= r2.
 
-use super::ForceError;
+use super::{cross, dot, ForceError};
 use crate::electrostatics::FieldSolution;
 use crate::fem;
 use crate::mesh::Mesh;
@@ -156,20 +156,6 @@ fn stress_diff_apply(e: [f64; 3], e0: [f64; 3], v: [f64; 3]) -> [f64; 3] {
         out[k] = e[k] * ev - 0.5 * e2 * v[k] - (e0[k] * e0v - 0.5 * e02 * v[k]);
     }
     out
-}
-
-#[inline]
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-#[inline]
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 /// -grad of the P2 function with nodal values `v` from the basis gradients `gr`.
@@ -645,9 +631,10 @@ mod tests {
 
     #[test]
     fn shell_integral_of_a_dipole_in_a_linear_field_is_the_exact_force() {
+        // Measured 4.6e-5 for both (the shell 4.8-8.4 cells from the singularity).
         let (err, terr) = dipole_in_linear_field(24, [0.5, 0.5, 0.5], 0.2, 0.35);
-        assert!(err < 2e-3, "force error {err:.2e}");
-        assert!(terr < 2e-3, "torque error {terr:.2e}");
+        assert!(err < 2e-4, "force error {err:.2e}");
+        assert!(terr < 2e-4, "torque error {terr:.2e}");
     }
 
     /// The same with the shell cut by the wall x = 0 (the centre 0.2 from it, r1 = 0.15, r2 = 0.35): the
