@@ -3,6 +3,7 @@
 //! 2 bad input, nothing run or written).
 
 use crate::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};
+use crate::forces::patch::{Correction, PatchForces};
 use crate::forces::{ElectricForces, ForceParticle, MstOptions};
 use crate::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
@@ -412,25 +413,8 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .solve(false)
         .map_err(|e| AppError::failed(format!("potential (cold solve): {e}")))?;
     let t_solve = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let field = es.field();
-    let t_rec = t.elapsed().as_secs_f64();
-    say(format!(
-        "potential{}: {} P2 dofs, {} {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s, field recovery {:.3} s",
-        if es.is_complex() { " (complex, AC)" } else { "" },
-        es.dofs(),
-        info.iterations,
-        es.method(),
-        info.residual,
-        t_setup,
-        t_solve,
-        t_rec
-    ));
-    let values: Vec<PointField> = probes
-        .iter()
-        .map(|&p| field.at(p).expect("probe inside the box"))
-        .collect();
-    // Forces: MST from the field with the particles, PD from the particle-free field.
+    // Forces: MST from the potential with the particles (on refined patches for a real
+    // field, with the shell on the mesh for an AC one), PD from the particle-free field.
     let t = Instant::now();
     let forces = if sc.particles.is_empty() {
         vec![]
@@ -455,11 +439,52 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 .map(|p| ForceParticle::of_particle(p, &sc))
                 .collect(),
         };
-        ElectricForces::for_scenario(MstOptions::default(), &sc)
-            .and_then(|f| f.compute(&fp, &field, &field0, eps_c))
-            .map_err(|e| AppError::failed(format!("electric force: {e}")))?
+        let failed =
+            |e: crate::forces::ForceError| AppError::failed(format!("electric force: {e}"));
+        match &mut es {
+            PotentialSolver::Real(r) => {
+                let opts = MstOptions::default();
+                let mut patches =
+                    PatchForces::for_scenario(&sc, opts.patch.clone()).map_err(failed)?;
+                // The defect correction changes the coarse potential; the field written
+                // below is the coarse solution as solved.
+                let (phi, source) = (r.phi.clone(), r.source().to_vec());
+                let res = patches
+                    .compute(r, &field0.phi, Correction::Iterate(1))
+                    .map_err(failed)?;
+                r.set_source(source);
+                r.set_potential(&phi);
+                ElectricForces::for_scenario(opts, &sc)
+                    .and_then(|f| f.compute_patched(&fp, &res, &field0, eps_c))
+                    .map_err(failed)?
+            }
+            PotentialSolver::Complex(_) => {
+                let opts = MstOptions::shell();
+                ElectricForces::for_scenario(opts, &sc)
+                    .and_then(|f| f.compute(&fp, &es.field(), &field0, eps_c))
+                    .map_err(failed)?
+            }
+        }
     };
     let t_forces = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let field = es.field();
+    let t_rec = t.elapsed().as_secs_f64();
+    say(format!(
+        "potential{}: {} P2 dofs, {} {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s, field recovery {:.3} s",
+        if es.is_complex() { " (complex, AC)" } else { "" },
+        es.dofs(),
+        info.iterations,
+        es.method(),
+        info.residual,
+        t_setup,
+        t_solve,
+        t_rec
+    ));
+    let values: Vec<PointField> = probes
+        .iter()
+        .map(|&p| field.at(p).expect("probe inside the box"))
+        .collect();
     // The force checks of `depsim validate force-near-edge` hold from 1.6 cells per radius
     // with the shell at least a cell clear of the electrode edges; say so where not.
     for (i, (p, f)) in sc.particles.iter().zip(&forces).enumerate() {
@@ -474,9 +499,10 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
             );
         } else if f.mst_clearance_cells < crate::run::MST_RESOLVED_CELLS {
             eprintln!(
-                "warning: particles[{i}] lies {:.2} cells from an electrode edge (resolved from {}): the \
-                 edge's field lies in the particle's cut cells and force_mst is not resolved there \
-                 (docs/VALIDATION.md, forces near walls and electrode edges): refine the mesh",
+                "warning: particles[{i}]'s surface lies {:.2} cells from an electrode edge, a wall or \
+                 another particle (checked against body-fitted references from {}): force_mst there \
+                 is outside the validated range (docs/VALIDATION.md, forces near walls and electrode \
+                 edges): refine the mesh",
                 f.mst_clearance_cells,
                 crate::run::MST_RESOLVED_CELLS
             );

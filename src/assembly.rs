@@ -370,6 +370,26 @@ pub fn eliminate_dirichlet(
         });
 }
 
+/// b_i of the eliminated system alone (what [`eliminate_row`] returns, the matrix left as it
+/// is): a_ii u_i on a fixed row, f_i - sum a_ij u_j over the fixed columns on a free one.
+pub fn eliminated_rhs(a: &Csr, raw: &[f64], load_i: f64, bc: &Dirichlet, i: usize) -> f64 {
+    let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+    if bc.fixed[i] {
+        (s..e)
+            .find(|&pos| a.col_idx[pos] as usize == i)
+            .map_or(0.0, |pos| raw[pos] * bc.value[i])
+    } else {
+        let mut bi = load_i;
+        for pos in s..e {
+            let j = a.col_idx[pos] as usize;
+            if bc.fixed[j] {
+                bi -= raw[pos] * bc.value[j];
+            }
+        }
+        bi
+    }
+}
+
 /// Row `i` of the eliminated system from the raw values, written into `vals` (which starts at
 /// value position `off`); returns b_i. A fixed row keeps only its diagonal (b_i = a_ii u_i);
 /// a free row loses its fixed columns (b_i = f_i - sum a_ij u_j).

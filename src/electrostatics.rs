@@ -347,6 +347,12 @@ pub struct Electrostatics {
     last_local: (usize, usize),
     /// Whether `ws`'s residual is `b - A phi` (a solve left it, the updates since kept it).
     residual_valid: bool,
+    /// The extra source in `b` ([`Electrostatics::set_source`]).
+    source: Vec<(usize, f64)>,
+    /// The Dirichlet nodes whose values come from boundary data (NaN-voltage electrodes of
+    /// [`Electrostatics::new_with_dirichlet`]) and the rows of `b` those values enter.
+    data_nodes: Vec<usize>,
+    data_rows: Vec<usize>,
 }
 
 impl Electrostatics {
@@ -368,7 +374,7 @@ impl Electrostatics {
         mesh: Mesh,
         eps_c: f64,
         electrodes: &[ElectrodePatch],
-        phi_d: &dyn Fn([f64; 3]) -> f64,
+        phi_d: &(dyn Fn([f64; 3]) -> f64 + Sync),
         spheres: &[Sphere],
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
@@ -401,11 +407,25 @@ impl Electrostatics {
                 "electrodes: no mesh node lies on any electrode".into(),
             ));
         }
+        let mut data_nodes = vec![];
         for (i, v) in bc.value.iter_mut().enumerate() {
             if bc.fixed[i] && v.is_nan() {
                 *v = phi_d(mesh.p2_point(i));
+                data_nodes.push(i);
             }
         }
+        let data_rows = if data_nodes.is_empty() {
+            vec![]
+        } else {
+            let mut is_data = vec![false; mesh.n_p2()];
+            data_nodes.iter().for_each(|&i| is_data[i] = true);
+            let a = &pattern.matrix;
+            (0..a.nrows)
+                .filter(|&i| {
+                    (a.row_ptr[i]..a.row_ptr[i + 1]).any(|k| is_data[a.col_idx[k] as usize])
+                })
+                .collect()
+        };
         let mut sys = pattern.matrix.clone();
         let mut b = vec![0.0; mesh.n_p2()];
         let load = vec![0.0; mesh.n_p2()];
@@ -442,6 +462,9 @@ impl Electrostatics {
             local: Vec::new(),
             last_local: (0, 0),
             residual_valid: false,
+            source: Vec::new(),
+            data_nodes,
+            data_rows,
         })
     }
 
@@ -526,6 +549,11 @@ impl Electrostatics {
         let (_, _, vals) = self.mg.fine_parts_mut();
         for &i in &rows {
             self.b[i] = assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, vals, 0);
+        }
+        for &(i, v) in &self.source {
+            if rows.binary_search(&i).is_ok() {
+                self.b[i] += v;
+            }
         }
         if let Some(margin) = self.options.local_margin {
             if spheres.len() == self.spheres.len() {
@@ -699,6 +727,72 @@ impl Electrostatics {
             }
         }
         self.moved.clear();
+    }
+
+    /// The residual b - A x of the eliminated system at the free nodes listed (the right-hand
+    /// side with the source of [`Electrostatics::set_source`]).
+    pub fn residual_at(&self, x: &[f64], nodes: &[usize]) -> Vec<f64> {
+        nodes
+            .iter()
+            .map(|&i| self.b[i] - self.mg.fine_row_dot(i, x))
+            .collect()
+    }
+
+    /// Whether a node carries Dirichlet data.
+    pub fn is_fixed(&self, i: usize) -> bool {
+        self.bc.fixed[i]
+    }
+
+    /// New boundary data `phi_d(x)` on the nodes that took theirs from boundary data at set-up
+    /// (the NaN-voltage electrodes of [`Electrostatics::new_with_dirichlet`]); the potential
+    /// there takes the new values, the rest of it is kept as a start.
+    pub fn set_boundary_data(&mut self, phi_d: &(dyn Fn([f64; 3]) -> f64 + Sync)) {
+        let mesh = &self.mesh;
+        let values: Vec<f64> = self
+            .data_nodes
+            .par_iter()
+            .map(|&i| phi_d(mesh.p2_point(i)))
+            .collect();
+        for (&i, v) in self.data_nodes.iter().zip(values) {
+            self.bc.value[i] = v;
+            self.phi[i] = v;
+        }
+        // Only b changes: the eliminated matrix does not depend on the Dirichlet values.
+        let (a, raw, bc) = (&self.pattern.matrix, &self.raw, &self.bc);
+        let rows: Vec<f64> = self
+            .data_rows
+            .par_iter()
+            .map(|&i| assembly::eliminated_rhs(a, raw, 0.0, bc, i))
+            .collect();
+        for (&i, v) in self.data_rows.iter().zip(rows) {
+            self.b[i] = v;
+        }
+        for &(i, v) in &self.source {
+            if self.data_rows.binary_search(&i).is_ok() {
+                self.b[i] += v;
+            }
+        }
+        self.residual_valid = false;
+    }
+
+    /// The extra nodal source of [`Electrostatics::set_source`].
+    pub fn source(&self) -> &[(usize, f64)] {
+        &self.source
+    }
+
+    /// Replace the extra nodal source added to the right-hand side (pairs of free node and
+    /// value; the previous source is taken out first). The local defect correction of
+    /// `forces::patch` passes the fine patches' defects through it.
+    pub fn set_source(&mut self, source: Vec<(usize, f64)>) {
+        for &(i, v) in &self.source {
+            self.b[i] -= v;
+        }
+        for &(i, v) in &source {
+            debug_assert!(!self.bc.fixed[i]);
+            self.b[i] += v;
+        }
+        self.source = source;
+        self.residual_valid = false;
     }
 
     /// The system matrix (Dirichlet rows eliminated): what each CG iteration multiplies by.
@@ -1422,7 +1516,7 @@ impl<'m> FieldSolution<'m> {
     }
 
     /// A real field from its nodal parts.
-    fn real(mesh: &'m Mesh, phi: &[f64], e: Vec<[f64; 3]>, grad_e2: Vec<[f64; 3]>) -> Self {
+    pub fn real(mesh: &'m Mesh, phi: &[f64], e: Vec<[f64; 3]>, grad_e2: Vec<[f64; 3]>) -> Self {
         FieldSolution {
             mesh,
             phi: phi.to_vec(),

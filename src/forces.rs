@@ -14,6 +14,7 @@
 //! SI units: forces in N, torques in N m, E in V/m; permittivities are relative and eps0
 //! enters here only.
 
+pub mod patch;
 pub mod shell;
 
 use crate::electrostatics::FieldSolution;
@@ -222,8 +223,14 @@ pub enum FieldSample {
 /// How the Maxwell stress is integrated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum MstMethod {
+    /// The shell integral on a patch of cells refined around each particle, with local defect
+    /// correction of the coarse potential ([`patch`]): the default, within 5 % of body-fitted
+    /// references down to 0.3 radii from walls, electrode edges and other particles at 1.6
+    /// cells per radius. Computed by [`patch::PatchForces`] and passed in with
+    /// [`ElectricForces::compute_patched`].
+    Patch,
     /// The weighted volume integral over a shell, the particle-free stress subtracted
-    /// ([`shell`]): the default, accurate next to walls and electrode edges.
+    /// ([`shell`]), on the mesh as it is.
     Shell,
     /// The surface integral on one sphere concentric with the particle (eqs. 16-17) of the
     /// recovered field, [`mst_on_sphere`].
@@ -235,8 +242,10 @@ pub enum MstMethod {
 #[derive(Clone, Debug)]
 pub struct MstOptions {
     pub method: MstMethod,
-    /// Where the shell lies ([`MstMethod::Shell`]).
+    /// Where the shell lies ([`MstMethod::Shell`], and on the fine cells of [`MstMethod::Patch`]).
     pub shell: shell::ShellOptions,
+    /// The refined patches ([`MstMethod::Patch`]).
+    pub patch: patch::PatchOptions,
     /// Gauss-Legendre points in cos(theta) of the product rule ([`SphereRule::gauss_product`]).
     pub rule_points: usize,
     /// Integration radius R = a + `clearance_fraction` * c, with c the clearance of
@@ -248,11 +257,24 @@ pub struct MstOptions {
 impl Default for MstOptions {
     fn default() -> Self {
         MstOptions {
-            method: MstMethod::Shell,
+            method: MstMethod::Patch,
             shell: shell::ShellOptions::default(),
+            patch: patch::PatchOptions::default(),
             rule_points: 12,
             clearance_fraction: 1.0,
             sample: FieldSample::Recovered,
+        }
+    }
+}
+
+impl MstOptions {
+    /// The defaults with the shell integral on the mesh as it is ([`MstMethod::Shell`]): what
+    /// [`ElectricForces::compute`] evaluates on a given field (AC fields, the verification
+    /// cases of the integral itself).
+    pub fn shell() -> Self {
+        MstOptions {
+            method: MstMethod::Shell,
+            ..Default::default()
         }
     }
 }
@@ -379,7 +401,10 @@ pub struct ParticleForces {
     /// The shell ([`MstMethod::Shell`]; `None` for the surface integral).
     pub shell: Option<shell::ShellGeometry>,
     /// The room the stress integral has, in cells of the mesh (the smallest cell width near
-    /// the particle). Shell: the smaller of the shell's outer offset r2 - a and the distance
+    /// the particle). Patch: the smallest of the shell's outer offset r2 - a and the gaps from
+    /// the particle's surface to the nearest electrode edge, wall and other particle, in fine
+    /// cells; the references reach down to 0.96 (0.3 radii at 1.6 coarse cells per radius).
+    /// Shell: the smaller of the shell's outer offset r2 - a and the distance
     /// from the particle's surface to the nearest electrode edge; below about 1 the edge's
     /// polluted field lies in the particle's cut cells and the force is not resolved.
     /// Surface: the surface's distance from the particle and from whatever bounds it (the
@@ -394,6 +419,15 @@ pub struct ParticleForces {
     /// Gap to the nearest other particle surface in radii of this particle, (d - a_i - a_j)
     /// / a_i: PD (eq. 11) assumes gaps large against the radius. `None` for a lone particle.
     pub gap_nearest_radii: Option<f64>,
+}
+
+/// Where the MST forces come from.
+#[derive(Clone, Copy)]
+enum Mst<'a> {
+    /// Integrated here, on the field with the particles.
+    Field(&'a FieldSolution<'a>),
+    /// Computed by [`patch::PatchForces`].
+    Patched(&'a [patch::PatchResult]),
 }
 
 /// The electric-force stage of a time step: the surface rule is built once.
@@ -448,12 +482,48 @@ impl ElectricForces {
         particle_free: &FieldSolution,
         eps_c: f64,
     ) -> Result<Vec<ParticleForces>, ForceError> {
+        if self.options.method == MstMethod::Patch {
+            return Err(ForceError(
+                "the patch MST needs the potential solver: patch::PatchForces::compute, then \
+                 ElectricForces::compute_patched"
+                    .into(),
+            ));
+        }
+        self.compute_inner(particles, Mst::Field(with_particles), particle_free, eps_c)
+    }
+
+    /// As [`ElectricForces::compute`], with the MST forces of [`patch::PatchForces::compute`]
+    /// (one per particle, in order); `particle_free` gives the PD force.
+    pub fn compute_patched(
+        &self,
+        particles: &[ForceParticle],
+        patched: &[patch::PatchResult],
+        particle_free: &FieldSolution,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
+        if patched.len() != particles.len() {
+            return Err(ForceError(format!(
+                "{} patch results for {} particles",
+                patched.len(),
+                particles.len()
+            )));
+        }
+        self.compute_inner(particles, Mst::Patched(patched), particle_free, eps_c)
+    }
+
+    fn compute_inner(
+        &self,
+        particles: &[ForceParticle],
+        mst: Mst,
+        particle_free: &FieldSolution,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
         if !(eps_c.is_finite() && eps_c > 0.0) {
             return Err(ForceError(format!(
                 "liquid permittivity {eps_c}: must be a finite number > 0"
             )));
         }
-        let size = with_particles.mesh.size();
+        let size = particle_free.mesh.size();
         for (i, p) in particles.iter().enumerate() {
             if !(p.radius.is_finite()
                 && p.radius > 0.0
@@ -514,9 +584,29 @@ impl ElectricForces {
         let centers: Vec<[f64; 3]> = particles.iter().map(|p| p.center).collect();
         let radii: Vec<f64> = particles.iter().map(|p| p.radius).collect();
         for (i, p) in particles.iter().enumerate() {
-            let h = with_particles.mesh.min_cell_width_near(p.center);
-            let (force_mst, torque_mst, r, clear, geom) = match self.options.method {
-                MstMethod::Surface => {
+            let h = particle_free.mesh.min_cell_width_near(p.center);
+            let (force_mst, torque_mst, r, clear, geom) = match (mst, self.options.method) {
+                (Mst::Patched(res), _) => {
+                    let q = &res[i];
+                    let g = &q.shell;
+                    // The gaps to the walls and the other particles bound it too: the
+                    // references reach down to 0.3 radii.
+                    let mut gap = g.edge_distance - p.radius;
+                    for k in 0..3 {
+                        gap = gap
+                            .min(p.center[k] - p.radius)
+                            .min(size[k] - p.center[k] - p.radius);
+                    }
+                    for (j, q) in particles.iter().enumerate() {
+                        if j != i {
+                            gap = gap.min(norm(sub(q.center, p.center)) - p.radius - q.radius);
+                        }
+                    }
+                    let room = (g.r2 - p.radius).min(gap) / q.h_fine;
+                    (q.force, q.torque, g.r2, room, Some(g.clone()))
+                }
+                (Mst::Field(_), MstMethod::Patch) => unreachable!("refused in compute"),
+                (Mst::Field(with_particles), MstMethod::Surface) => {
                     let r = mst_radius(particles, i, size, self.options.clearance_fraction);
                     let (f, t) = mst_on_sphere(
                         with_particles,
@@ -528,7 +618,7 @@ impl ElectricForces {
                     )?;
                     (f, t, r, (r - p.radius) / h, None)
                 }
-                MstMethod::Shell => {
+                (Mst::Field(with_particles), MstMethod::Shell) => {
                     let g = shell::place_shell(
                         &centers,
                         &radii,
@@ -626,7 +716,7 @@ pub(crate) fn exact_box(
     cells: [usize; 3],
     eps_c: f64,
     spheres: &[Sphere],
-    phi: &dyn Fn([f64; 3]) -> f64,
+    phi: &(dyn Fn([f64; 3]) -> f64 + Sync),
 ) -> Result<Electrostatics, ForceError> {
     let electrodes: Vec<ElectrodePatch> = Wall::ALL
         .iter()
@@ -712,7 +802,7 @@ pub fn linear_field_problem_at(
 }
 
 /// The particle-free field of the linear-field case (P2 reproduces it exactly).
-fn linear_field_free(
+pub(crate) fn linear_field_free(
     n: usize,
     c: [f64; 3],
     eps_c: f64,
@@ -857,7 +947,7 @@ pub fn check_quadratic_field() -> Vec<Check> {
         rel_err(lin, pd_lin),
         1e-8,
     ));
-    let forces = match ElectricForces::new(MstOptions::default()) {
+    let forces = match ElectricForces::new(MstOptions::shell()) {
         Ok(f) => f,
         Err(e) => return vec![failed(case, &e.to_string())],
     };
@@ -963,7 +1053,7 @@ pub fn check_linear_field() -> Vec<Check> {
     let case =
         "sphere (eps_p/eps_c = 4/2, a = 0.2 L) in a linear field, exact potential on the box";
     let mut out = vec![];
-    let forces = match ElectricForces::new(MstOptions::default()) {
+    let forces = match ElectricForces::new(MstOptions::shell()) {
         Ok(f) => f,
         Err(e) => return vec![failed(case, &e.to_string())],
     };
@@ -1285,7 +1375,7 @@ pub fn pair_in_uniform_field(
 /// against a box of 12 radii for one configuration; PD against eq. 11 (exact).
 pub fn check_pair_table() -> Vec<Check> {
     let mut out = vec![];
-    let opts = MstOptions::default();
+    let opts = MstOptions::shell();
     for &(ratio, gap, fpar, fperp) in &PAIR_TABLE {
         for (parallel, exact) in [(true, fpar), (false, fperp)] {
             let case = format!(
@@ -1507,7 +1597,7 @@ mod tests {
         );
         let (es, p, exact) = linear_field_problem_at(16, c, 4.0, 2.0, 1.0).unwrap();
         let free = linear_field_free(16, c, 2.0, 1.0).unwrap();
-        let forces = ElectricForces::new(MstOptions::default()).unwrap();
+        let forces = ElectricForces::new(MstOptions::shell()).unwrap();
         let r = &forces
             .compute(&[p], &es.field(), &free.field(), 2.0)
             .unwrap()[0];
@@ -1537,7 +1627,7 @@ mod tests {
         assert!(rel_err(f12, f20) < 1e-9, "{f12:?} {f20:?}");
         // a/h = 4.8: measured MST 0.68 %, PD 27.9 % off the exact force.
         let (es, p, exact, free) = quadratic_field_problem(24, 4.0, 2.0, QUAD_S3).unwrap();
-        let forces = ElectricForces::new(MstOptions::default()).unwrap();
+        let forces = ElectricForces::new(MstOptions::shell()).unwrap();
         let r = &forces
             .compute(&[p], &es.field(), &free.field(), 2.0)
             .unwrap()[0];
@@ -1551,7 +1641,7 @@ mod tests {
         // eps_p/eps_c = 0.2, gap = a, in line, a/h = 4, box 8 radii: exact -0.11322 (SPEC
         // section 5). The eps_p/eps_c = 4 entries need more than 4 cells per radius (see
         // check_pair_table) and run in `depsim validate`.
-        let r = pair_in_uniform_field(0.2, 1.0, true, 4, 8, &MstOptions::default()).unwrap();
+        let r = pair_in_uniform_field(0.2, 1.0, true, 4, 8, &MstOptions::shell()).unwrap();
         let exact = PAIR_TABLE[3].2;
         assert!(r.mst_on_2 < 0.0 && r.mst_on_1 > 0.0, "attraction: {r:?}");
         assert!(
@@ -1614,7 +1704,7 @@ mod tests {
         }
         for (cpr, bx) in [(4usize, 6usize), (4, 8), (6, 6)] {
             let t = std::time::Instant::now();
-            let r = pair_in_uniform_field(4.0, 1.0, true, cpr, bx, &MstOptions::default()).unwrap();
+            let r = pair_in_uniform_field(4.0, 1.0, true, cpr, bx, &MstOptions::shell()).unwrap();
             println!(
                 "pair 4/1.0 par cpr={cpr} box={bx}: {:?} exact {} ({:.1} s)",
                 r,
@@ -1723,7 +1813,7 @@ mod tests {
                     .iter()
                     .map(|p| ForceParticle::of_particle(p, &sc))
                     .collect();
-                let forces = ElectricForces::for_scenario(MstOptions::default(), &sc).unwrap();
+                let forces = ElectricForces::for_scenario(MstOptions::shell(), &sc).unwrap();
                 let mut best = f64::INFINITY;
                 for _ in 0..5 {
                     let t = std::time::Instant::now();
@@ -1792,7 +1882,7 @@ mod tests {
         let kcm = C::new(0.2, -0.4);
         let (x0, a) = ([0.5, 0.5, 0.45], 0.1);
         let ps = [ForceParticle::with_cm(x0, a, kcm)];
-        let r = ElectricForces::new(MstOptions::default())
+        let r = ElectricForces::new(MstOptions::shell())
             .unwrap()
             .compute(&ps, &field, &field, 1.0)
             .unwrap();

@@ -112,6 +112,20 @@ impl AxisLines {
         })
     }
 
+    /// Lines given explicitly (strictly increasing, the first 0); `None` otherwise.
+    pub fn from_lines(lines: Vec<f64>) -> Option<Self> {
+        if lines.len() < 2
+            || lines[0] != 0.0
+            || lines
+                .windows(2)
+                .any(|w| w[1].partial_cmp(&w[0]) != Some(std::cmp::Ordering::Greater))
+        {
+            return None;
+        }
+        let inv_mean = (lines.len() - 1) as f64 / lines[lines.len() - 1];
+        Some(AxisLines { lines, inv_mean })
+    }
+
     pub fn uniform(length: f64, cells: usize) -> Self {
         Self::snapped(length, cells, &[], "").expect("uniform lines never fail")
     }

@@ -26,6 +26,7 @@ use crate::checkpoint::{self, Checkpoint, Header};
 use crate::electrostatics::{self, Electrostatics, FieldError, FieldSolution, PotentialOptions};
 use crate::fem::Sphere;
 use crate::flow::{FlowError, FlowParams, FlowSolver};
+use crate::forces::patch::{Correction, PatchForces};
 use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
 use crate::linalg::cg::SolveError;
 use crate::output::vtu::{write_pvd, write_vtu, PointData};
@@ -146,6 +147,9 @@ enum Electric {
     /// Maxwell stress from the field with the particles, re-solved every step.
     Mst {
         es: Box<Electrostatics>,
+        /// The refined patches of [`MstMethod::Patch`] (the default); `None` for the shell
+        /// or surface integral on the mesh as it is.
+        patches: Option<Box<PatchForces>>,
     },
 }
 
@@ -259,17 +263,34 @@ fn electric_forces(
             times.forces += t1.elapsed().as_secs_f64();
             Ok((r, 0))
         }
-        Electric::Mst { es } => {
+        Electric::Mst { es, patches } => {
             es.set_particles(&spheres_of(sc, bodies))
                 .map_err(|e| StepError::potential("potential (particles moved)", e))?;
             let info = es
                 .solve(true)
                 .map_err(|e| StepError::potential("potential", e))?;
+            let f0 = f0.expect("an MST run has the particle-free field");
+            if let Some(patches) = patches {
+                // The patches' solves and shells count as the force; the coarse potential
+                // enters the step with the last step's defects as its source (lagged
+                // correction).
+                let t1 = Instant::now();
+                times.potential += t1.duration_since(t0).as_secs_f64();
+                let res = patches
+                    .compute(es, &f0.phi, Correction::Lagged)
+                    .map_err(|e| StepError::other("electric force (patch)", e.to_string()))?;
+                let r = forces.compute_patched(&fp, &res, f0, eps_c).map_err(|e| {
+                    StepError::other("electric force", format!("electric force: {e}"))
+                })?;
+                times.forces += t1.elapsed().as_secs_f64();
+                let its = info.iterations + patches.last.coarse_iterations;
+                return Ok((mst_wrenches(&r, bodies, diag), its));
+            }
             // The shell integral reads the element gradients of phi: nothing is recovered.
             // The surface integral needs E alone (no grad|E|^2), and only around the
             // particles' MST surfaces (NaN elsewhere, so that any other use shows).
             let field = match forces.options.method {
-                MstMethod::Shell => es.potential_only(),
+                MstMethod::Patch | MstMethod::Shell => es.potential_only(),
                 MstMethod::Surface => {
                     let size = sc.domain.size;
                     let frac = forces.options.clearance_fraction;
@@ -279,40 +300,46 @@ fn electric_forces(
                     es.field_e_near(&balls)
                 }
             };
-            let f0 = f0.expect("an MST run has the particle-free field");
             let t1 = Instant::now();
             times.potential += t1.duration_since(t0).as_secs_f64();
             let r = forces
                 .compute(&fp, &field, f0, eps_c)
                 .map_err(|e| StepError::other("electric force", format!("electric force: {e}")))?;
             times.forces += t1.elapsed().as_secs_f64();
-            // A concentric (homogeneous or shelled) sphere in a real field feels no electric
-            // torque: rotating it about its centre changes nothing, so the energy and the
-            // torque do not depend on the angle. What the stress integral gives is
-            // discretisation error (largest next to electrode edges on coarse meshes); it is
-            // reported, not applied.
-            let mut unresolved = false;
-            for (f, b) in r.iter().zip(bodies) {
-                let fa = norm(f.force_mst) * b.radius;
-                if fa > 0.0 {
-                    diag.spurious_torque = diag.spurious_torque.max(norm(f.torque_mst) / fa);
-                }
-                diag.min_clearance_cells = diag.min_clearance_cells.min(f.mst_clearance_cells);
-                unresolved |= f.mst_clearance_cells < MST_RESOLVED_CELLS;
-            }
-            diag.unresolved_steps += usize::from(unresolved);
-            Ok((
-                r.iter().map(|f| (f.force_mst, [0.0; 3])).collect(),
-                info.iterations,
-            ))
+            Ok((mst_wrenches(&r, bodies, diag), info.iterations))
         }
     }
 }
 
-/// Below this room of the MST shell ([`crate::forces::ParticleForces::mst_clearance_cells`]:
-/// an electrode edge within a cell of the particle's surface) the force is not resolved
-/// (measured against body-fitted references: `depsim validate force-near-edge`).
-pub const MST_RESOLVED_CELLS: f64 = 1.0;
+/// The MST forces to apply, the diagnostics updated. A concentric (homogeneous or shelled)
+/// sphere in a real field feels no electric torque: rotating it about its centre changes
+/// nothing, so the energy and the torque do not depend on the angle. What the stress integral
+/// gives is discretisation error (largest next to electrode edges on coarse meshes); it is
+/// reported, not applied.
+fn mst_wrenches(
+    r: &[crate::forces::ParticleForces],
+    bodies: &[RigidBody],
+    diag: &mut MstDiagnostics,
+) -> Vec<Wrench> {
+    let mut unresolved = false;
+    for (f, b) in r.iter().zip(bodies) {
+        let fa = norm(f.force_mst) * b.radius;
+        if fa > 0.0 {
+            diag.spurious_torque = diag.spurious_torque.max(norm(f.torque_mst) / fa);
+        }
+        diag.min_clearance_cells = diag.min_clearance_cells.min(f.mst_clearance_cells);
+        unresolved |= f.mst_clearance_cells < MST_RESOLVED_CELLS;
+    }
+    diag.unresolved_steps += usize::from(unresolved);
+    r.iter().map(|f| (f.force_mst, [0.0; 3])).collect()
+}
+
+/// Below this room of the MST shell ([`crate::forces::ParticleForces::mst_clearance_cells`],
+/// in the patch's fine cells: an electrode edge, a wall or another particle closer to the
+/// particle's surface than this) the force is outside what the body-fitted references check
+/// (`depsim validate force-near-edge`: down to 0.3 radii, 0.96 fine cells at the paper's
+/// resolution, within 3 %).
+pub const MST_RESOLVED_CELLS: f64 = 0.9;
 
 /// What the MST runs report about their own force: the torque that is not applied and how
 /// close the MST surfaces came to being unresolved.
@@ -594,7 +621,20 @@ fn electric_stage(
         es.solve(false)
             .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
     }
-    Ok((Electric::Mst { es: Box::new(es) }, Some(es0)))
+    let patches = match MstOptions::default().method {
+        MstMethod::Patch => Some(Box::new(
+            PatchForces::for_scenario(sc, MstOptions::default().patch)
+                .map_err(|e| AppError::failed(e.to_string()))?,
+        )),
+        _ => None,
+    };
+    Ok((
+        Electric::Mst {
+            es: Box::new(es),
+            patches,
+        },
+        Some(es0),
+    ))
 }
 
 /// What the loop accumulates besides the solvers' state: the output so far and the summary's
@@ -733,6 +773,29 @@ impl Progress {
         c.push("stokes_interval", interval.to_vec());
         if let Electric::Mst { es, .. } = electric {
             c.push("phi", es.phi.clone());
+            // The patches' defects, the source the next step's first solve starts with.
+            let (nodes, values): (Vec<f64>, Vec<f64>) =
+                es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
+            c.push("mst_source_nodes", nodes);
+            c.push("mst_source_values", values);
+        }
+        if let Electric::Mst {
+            patches: Some(p), ..
+        } = electric
+        {
+            // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
+            let snap = p.snapshot();
+            let mut boxes = Vec::with_capacity(6 * snap.len());
+            for (i, s) in snap.into_iter().enumerate() {
+                match s {
+                    Some((lo, hi, phi)) => {
+                        boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
+                        c.push(&format!("patch_phi_{i}"), phi);
+                    }
+                    None => boxes.extend([f64::NAN; 6]),
+                }
+            }
+            c.push("patch_boxes", boxes);
         }
         c.push("pvd_times", self.pvd.iter().map(|(t, _)| *t).collect());
         let m = &self.mst;
@@ -756,6 +819,7 @@ impl Progress {
         flow: &mut FlowSolver,
         bodies: &mut [RigidBody],
         electric: &mut Electric,
+        free: Option<&FieldSolution>,
     ) -> Result<Progress, String> {
         let saved: SavedRun = serde_json::from_value(c.header.run.clone())
             .map_err(|e| format!("the run record does not parse: {e}"))?;
@@ -795,6 +859,44 @@ impl Progress {
         if let Electric::Mst { es, .. } = electric {
             let n = es.phi.len();
             es.set_potential(c.array("phi", Some(n))?);
+            if c.has("mst_source_nodes") {
+                let nodes = c.array("mst_source_nodes", None)?;
+                let values = c.array("mst_source_values", Some(nodes.len()))?;
+                let mut source = Vec::with_capacity(nodes.len());
+                for (&i, &v) in nodes.iter().zip(values) {
+                    if !(i >= 0.0 && i < n as f64 && i.fract() == 0.0) {
+                        return Err(format!("mst_source_nodes: node {i} of {n}"));
+                    }
+                    source.push((i as usize, v));
+                }
+                es.set_source(source);
+            }
+        }
+        if let (
+            Electric::Mst {
+                es,
+                patches: Some(p),
+            },
+            Some(f0),
+        ) = (electric, free)
+        {
+            if c.has("patch_boxes") {
+                let boxes = c.array("patch_boxes", None)?;
+                let mut snap = vec![];
+                for (i, b) in boxes.chunks(6).enumerate() {
+                    if b.iter().any(|v| v.is_nan()) {
+                        snap.push(None);
+                        continue;
+                    }
+                    if b.iter().any(|&v| !(v >= 0.0 && v.fract() == 0.0)) {
+                        return Err(format!("patch_boxes: particle {i}: {b:?}"));
+                    }
+                    let u = |k: usize| b[k] as usize;
+                    let phi = c.array(&format!("patch_phi_{i}"), None)?.to_vec();
+                    snap.push(Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], phi)));
+                }
+                p.restore(es, &f0.phi, snap).map_err(|e| e.to_string())?;
+            }
         }
         let times = c.array("pvd_times", Some(saved.pvd_files.len()))?;
         // Checkpoints before the MST-resolution record have 2 values: it starts afresh.
@@ -1044,7 +1146,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     // is not used, so it takes the cheap surface rule instead of the shell.
     let method = match electric {
         Electric::Pd => MstMethod::Surface,
-        _ => MstMethod::Shell,
+        _ => MstOptions::default().method,
     };
     let forces = ElectricForces::for_scenario(
         MstOptions {
@@ -1055,8 +1157,15 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     )
     .map_err(|e| AppError::failed(e.to_string()))?;
     let mut progress = match &saved {
-        Some(c) => Progress::restore(c, t_start, &mut flow, &mut bodies, &mut electric)
-            .map_err(|e| AppError::input(format!("--resume {}: {e}", info.out.display())))?,
+        Some(c) => Progress::restore(
+            c,
+            t_start,
+            &mut flow,
+            &mut bodies,
+            &mut electric,
+            f0.as_ref(),
+        )
+        .map_err(|e| AppError::input(format!("--resume {}: {e}", info.out.display())))?,
         None => Progress::new(t_start, &bodies),
     };
     progress.session_setup = t_start.elapsed().as_secs_f64();
@@ -1312,9 +1421,9 @@ fn report(
     let m = &progress.mst;
     if m.unresolved_steps > 0 {
         println!(
-            "warning: in {} step(s) the Maxwell-stress shell of a particle had {:.2} cells of room \
-             (resolved from {MST_RESOLVED_CELLS}: an electrode edge within a cell of the \
-             particle's surface): the MST force there is not resolved on this mesh \
+            "warning: in {} step(s) a particle's surface came within {:.2} (fine) cells of an \
+             electrode edge, a wall or another particle (checked against body-fitted references \
+             from {MST_RESOLVED_CELLS}): the MST force there is outside the validated range \
              (docs/VALIDATION.md, forces near walls and electrode edges); refine the mesh or \
              compare with the PD run",
             m.unresolved_steps, m.min_clearance_cells

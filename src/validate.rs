@@ -70,7 +70,7 @@ pub fn electrorotation_scenario_checks() -> Result<Vec<Check>, String> {
         .iter()
         .map(|p| ForceParticle::of_particle(p, &sc))
         .collect();
-    let r = ElectricForces::for_scenario(MstOptions::default(), &sc)
+    let r = ElectricForces::for_scenario(MstOptions::shell(), &sc)
         .and_then(|f| f.compute(&ps, &f1, &f0, sc.fluid.permittivity))
         .map_err(|e| e.to_string())?;
     let case = format!(
@@ -294,6 +294,7 @@ const NEAR_EDGE_MESHES: [usize; 3] = [16, 32, 64];
 /// (vector error of the MST force): 5 % where every gap is at least 0.3 a, 2 % where every gap
 /// to a wall or another particle is at least 2 a.
 pub fn near_edge_checks() -> Result<Vec<Check>, String> {
+    use crate::forces::patch::{Correction, PatchForces};
     use crate::forces::{ElectricForces, ForceParticle, MstOptions};
     let reference: ReferenceFile = serde_json::from_str(FORCE_REFERENCE)
         .map_err(|e| format!("bench/reference/forces.json: {e}"))?;
@@ -301,8 +302,8 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
     let v = base.electrodes[0].voltage.abs();
     let unit = crate::dielectric::EPS0 * v * v;
     let rel = crate::forces::rel_err;
-    // by_mesh[mesh][case][sphere] = (MST, PD) forces in eps0 V^2.
-    type MstPd = ([f64; 3], [f64; 3]);
+    // by_mesh[mesh][case][sphere] = (MST, the shell on the mesh as it is, PD) in eps0 V^2.
+    type MstPd = ([f64; 3], [f64; 3], [f64; 3]);
     let mut by_mesh: Vec<Vec<Vec<MstPd>>> = vec![];
     for &n in &NEAR_EDGE_MESHES {
         let mut sc = base.clone();
@@ -316,6 +317,8 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
         let f0 = empty.field();
         let forces =
             ElectricForces::for_scenario(MstOptions::default(), &sc).map_err(|e| e.to_string())?;
+        let on_mesh =
+            ElectricForces::for_scenario(MstOptions::shell(), &sc).map_err(|e| e.to_string())?;
         let mut es = Electrostatics::for_scenario(&sc, opts).map_err(|e| e.to_string())?;
         let mut rows = vec![];
         for case in &reference.cases {
@@ -333,18 +336,36 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
             es.set_particles(&scenario_spheres(&sc))
                 .map_err(|e| e.to_string())?;
             es.rebuild_preconditioner().map_err(|e| e.to_string())?;
+            es.set_source(vec![]);
             es.solve(false).map_err(|e| e.to_string())?;
             let ps: Vec<ForceParticle> = sc
                 .particles
                 .iter()
                 .map(|p| ForceParticle::of_particle(p, &sc))
                 .collect();
+            let eps_c = sc.fluid.permittivity;
+            let named = |e: crate::forces::ForceError| format!("{}: {e}", case.name);
+            let shell = on_mesh
+                .compute(&ps, &es.potential_only(), &f0, eps_c)
+                .map_err(named)?;
+            let mut patches =
+                PatchForces::for_scenario(&sc, forces.options.patch.clone()).map_err(named)?;
+            let res = patches
+                .compute(&mut es, &f0.phi, Correction::Iterate(1))
+                .map_err(named)?;
             let r = forces
-                .compute(&ps, &es.field(), &f0, sc.fluid.permittivity)
-                .map_err(|e| format!("{}: {e}", case.name))?;
+                .compute_patched(&ps, &res, &f0, eps_c)
+                .map_err(named)?;
             rows.push(
                 r.iter()
-                    .map(|f| (f.force_mst.map(|c| c / unit), f.force_pd.map(|c| c / unit)))
+                    .zip(&shell)
+                    .map(|(f, g)| {
+                        (
+                            f.force_mst.map(|c| c / unit),
+                            g.force_mst.map(|c| c / unit),
+                            f.force_pd.map(|c| c / unit),
+                        )
+                    })
                     .collect(),
             );
         }
@@ -374,7 +395,8 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
             let tol = if gap >= 2.0 - 1e-9 { 0.02 } else { 0.05 };
             let fref = case.force[s];
             let err = |m: usize| rel(by_mesh[m][k][s].0, fref);
-            let pd = |m: usize| rel(by_mesh[m][k][s].1, fref);
+            let on_mesh = |m: usize| rel(by_mesh[m][k][s].1, fref);
+            let pd = |m: usize| rel(by_mesh[m][k][s].2, fref);
             let conv = &case.convergence;
             let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.2}", 100.0 * v));
             let name = format!(
@@ -402,7 +424,7 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
                     &format!(
                         "F_MST x [eps0 V^2] at {n}x{}x{n} (a = {:.1} cells; F = ({:.3e}, {:.3e}, \
                          {:.3e}), reference ({:.3e}, {:.3e}, {:.3e})); error at 16x8x16: {:.1} %; \
-                         PD's error: {:.1} %",
+                         the shell on the mesh as it is: {:.1} %; PD's error: {:.1} %",
                         n / 2,
                         sp.radius * n as f64 / size[0],
                         f[0],
@@ -412,6 +434,7 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
                         fref[1],
                         fref[2],
                         100.0 * err(0),
+                        100.0 * on_mesh(m),
                         100.0 * pd(m)
                     ),
                     f[0],

@@ -1,0 +1,671 @@
+//! The shell force on a refined patch of cells around one particle: the box of cells the
+//! shell and a margin cover, each cell split `factor` times along every axis, the potential
+//! with the particles (and without them) solved on it with the coarse solution as Dirichlet
+//! data on the patch faces inside the box and the device's electrodes (or insulation) on the
+//! faces that lie in a wall; the shell of [`super::shell`] then sits on the fine cells.
+//!
+//! This is a one-way zoom ("local refinement by a subproblem"): the patch sees the coarse
+//! solution only through its boundary, where the particle's own disturbance has decayed; the
+//! particle's cut cells, the gap to a wall or a neighbour and the electrode edge's singular
+//! field are resolved `factor` times finer.
+
+use super::shell::{self, EdgeLine, ShellGeometry, ShellOptions, ShellRule};
+use super::ForceError;
+use crate::electrostatics::{ElectrodePatch, Electrostatics, FieldSolution};
+use crate::fem::{self, Sphere};
+use crate::mesh::{AxisLines, Mesh};
+use crate::scenario::Wall;
+use rayon::prelude::*;
+
+/// The room, in coarse cells, a kept box must still leave around the shell.
+const KEEP_MARGIN: f64 = 0.25;
+
+/// How the patch is built.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PatchOptions {
+    /// Fine cells per coarse cell along each axis.
+    pub factor: usize,
+    /// Coarse cells between the shell's outer radius and the patch faces inside the box when
+    /// it is built (it is kept while a quarter of a cell is left).
+    pub margin: f64,
+    /// Recursion depth of the sub-tetrahedra in the fine cells a particle cuts.
+    pub cut_depth: u32,
+    /// Relative residual of the patch solves from the last step's patch potential.
+    pub warm_rtol: f64,
+    /// The shell on the fine cells (in fine cells h).
+    pub shell: ShellOptions,
+}
+
+impl Default for PatchOptions {
+    fn default() -> Self {
+        PatchOptions {
+            factor: 2,
+            margin: 0.75,
+            cut_depth: 2,
+            warm_rtol: 1e-6,
+            shell: ShellOptions {
+                rule_points: 3,
+                ..ShellOptions::default()
+            },
+        }
+    }
+}
+
+/// A box of coarse cells `lo[k] .. hi[k]` (exclusive) and its refined mesh, in coordinates
+/// relative to `origin` (the box's lower corner).
+pub struct Patch {
+    pub lo: [usize; 3],
+    pub hi: [usize; 3],
+    pub origin: [f64; 3],
+    pub mesh: Mesh,
+}
+
+impl Patch {
+    /// The coarse cells within `reach` of `center` along each axis, refined `factor` times.
+    pub fn around(coarse: &Mesh, center: [f64; 3], reach: f64, factor: usize) -> Patch {
+        let (lo, hi) = Self::cells_around(coarse, center, reach);
+        Self::from_cells(coarse, lo, hi, factor)
+    }
+
+    /// The coarse cells `lo .. hi` within `reach` of `center` along each axis.
+    pub fn cells_around(coarse: &Mesh, center: [f64; 3], reach: f64) -> ([usize; 3], [usize; 3]) {
+        let cells = coarse.cells();
+        let (mut lo, mut hi) = ([0usize; 3], [0usize; 3]);
+        for k in 0..3 {
+            let ax = &coarse.axes[k];
+            let len = ax.length();
+            lo[k] = ax.locate((center[k] - reach).max(0.0)).map_or(0, |l| l.0);
+            hi[k] = if center[k] + reach >= len {
+                cells[k]
+            } else {
+                ax.locate(center[k] + reach).map_or(cells[k], |l| l.0 + 1)
+            };
+        }
+        (lo, hi)
+    }
+
+    /// The coarse cells `lo[k] .. hi[k]`, refined `factor` times.
+    pub fn from_cells(coarse: &Mesh, lo: [usize; 3], hi: [usize; 3], factor: usize) -> Patch {
+        let mut axes = vec![];
+        let mut origin = [0.0; 3];
+        for k in 0..3 {
+            let ax = &coarse.axes[k];
+            origin[k] = ax.lines[lo[k]];
+            let mut lines = Vec::with_capacity((hi[k] - lo[k]) * factor + 1);
+            for i in lo[k]..hi[k] {
+                let (x0, x1) = (ax.lines[i], ax.lines[i + 1]);
+                for j in 0..factor {
+                    lines.push(x0 + (x1 - x0) * j as f64 / factor as f64 - origin[k]);
+                }
+            }
+            lines.push(ax.lines[hi[k]] - origin[k]);
+            lines[0] = 0.0;
+            axes.push(AxisLines::from_lines(lines).expect("refined coarse lines increase"));
+        }
+        let [x, y, z]: [AxisLines; 3] = axes.try_into().expect("three axes");
+        Patch {
+            lo,
+            hi,
+            origin,
+            mesh: Mesh::new([x, y, z]),
+        }
+    }
+
+    /// Whether the patch face on `wall`'s side lies in that wall of the box.
+    fn in_wall(&self, coarse: &Mesh, wall: Wall) -> bool {
+        let a = wall.axis();
+        if wall.is_upper() {
+            self.hi[a] == coarse.cells()[a]
+        } else {
+            self.lo[a] == 0
+        }
+    }
+
+    /// The patch's Dirichlet faces: the device's electrodes clipped to the faces in a wall
+    /// (with their voltages), and every face inside the box as one patch of NaN voltage
+    /// (its values from the coarse solution: [`Electrostatics::new_with_dirichlet`]).
+    pub fn electrodes(&self, coarse: &Mesh, device: &[ElectrodePatch]) -> Vec<ElectrodePatch> {
+        let size = self.mesh.size();
+        let mut out = vec![];
+        for wall in Wall::ALL {
+            if self.in_wall(coarse, wall) {
+                for e in device.iter().filter(|e| e.wall == wall) {
+                    let mut ext = [[0.0; 2]; 3];
+                    let mut empty = false;
+                    for k in wall.tangential_axes() {
+                        let lo = (e.extent[k][0] - self.origin[k]).max(0.0);
+                        let hi = (e.extent[k][1] - self.origin[k]).min(size[k]);
+                        empty |= hi < lo;
+                        ext[k] = [lo, hi];
+                    }
+                    if !empty {
+                        out.push(ElectrodePatch {
+                            wall,
+                            extent: ext,
+                            voltage: e.voltage,
+                        });
+                    }
+                }
+            }
+        }
+        for wall in Wall::ALL {
+            if !self.in_wall(coarse, wall) {
+                let mut ext = [[0.0; 2]; 3];
+                for k in wall.tangential_axes() {
+                    ext[k] = [0.0, size[k]];
+                }
+                out.push(ElectrodePatch {
+                    wall,
+                    extent: ext,
+                    voltage: f64::NAN,
+                });
+            }
+        }
+        out
+    }
+
+    fn to_local(&self, x: [f64; 3]) -> [f64; 3] {
+        [
+            x[0] - self.origin[0],
+            x[1] - self.origin[1],
+            x[2] - self.origin[2],
+        ]
+    }
+}
+
+/// The P2 interpolant of nodal values at a point of the mesh (the nearest point of the box
+/// for a point a round-off outside it).
+fn interpolate(mesh: &Mesh, v: &[f64], x: [f64; 3]) -> f64 {
+    let size = mesh.size();
+    let x = [0, 1, 2].map(|k| x[k].clamp(0.0, size[k]));
+    let loc = mesh.locate(x).expect("clamped point lies in the box");
+    let nodes = mesh.tet_nodes(loc.cell, loc.tet);
+    let w = fem::p2_values(loc.bary);
+    (0..10).map(|a| w[a] * v[nodes[a]]).sum()
+}
+
+impl Patch {
+    /// The coarse P2 nodes whose equations lie wholly in the patch (inside it, or on its
+    /// faces in a wall), each with the fine P2 node at the same point.
+    pub fn interior_nodes(&self, coarse: &Mesh, factor: usize) -> Vec<(usize, usize)> {
+        let mut range = [(0usize, 0usize); 3];
+        for (k, r) in range.iter_mut().enumerate() {
+            let (lo, hi) = (2 * self.lo[k], 2 * self.hi[k]);
+            let lower_wall = self.lo[k] == 0;
+            let upper_wall = self.hi[k] == coarse.cells()[k];
+            *r = (
+                if lower_wall { lo } else { lo + 1 },
+                if upper_wall { hi } else { hi - 1 },
+            );
+        }
+        let mut out = vec![];
+        for pz in range[2].0..=range[2].1 {
+            for py in range[1].0..=range[1].1 {
+                for px in range[0].0..=range[0].1 {
+                    let p = [px, py, pz];
+                    let q = [0, 1, 2].map(|k| (p[k] - 2 * self.lo[k]) * factor);
+                    out.push((coarse.p2_index(p), self.mesh.p2_index(q)));
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One particle's patch: its box, the solver on it (set up without particles, so that its
+/// state depends only on the box and the current particles, not on the history), and the
+/// particle-free potential on it.
+struct PatchState {
+    patch: Patch,
+    solver: Electrostatics,
+    free_phi: Vec<f64>,
+}
+
+/// The refined-patch shell force of every particle, with local defect correction (Hackbusch,
+/// Computing 33:271, 1984): the patches are solved with the coarse potential as boundary data,
+/// and the coarse potential with the particles re-solved with the patches' defects as sources
+/// on the coarse nodes inside them, so that outside the patches it sees the particles as the
+/// fine patches resolve them; the patches are then solved again from it. The particle-free
+/// potential is not corrected (its patch solve changes the force by at most 0.2 % of the
+/// corrected one in the validation cases, docs/VALIDATION.md).
+pub struct PatchForces {
+    pub options: PatchOptions,
+    rule: ShellRule,
+    device: Vec<ElectrodePatch>,
+    edges: Vec<EdgeLine>,
+    states: Vec<Option<PatchState>>,
+    /// Fine nodes and CG iterations of the last call's patch solves, boxes built.
+    pub last: PatchStats,
+}
+
+/// What the last [`PatchForces::compute`] did.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct PatchStats {
+    pub fine_nodes: usize,
+    pub patch_iterations: usize,
+    pub coarse_iterations: usize,
+    pub boxes_built: usize,
+    /// Seconds: building boxes (with their particle-free solves), the interpolation of the
+    /// coarse potential onto the patches, the patch solves, the coarse re-solve, the shells.
+    pub seconds_build: f64,
+    pub seconds_interpolate: f64,
+    pub seconds_patch: f64,
+    pub seconds_coarse: f64,
+    pub seconds_shell: f64,
+}
+
+/// The force, torque and shell of one particle from [`PatchForces::compute`].
+#[derive(Clone, Debug)]
+pub struct PatchResult {
+    pub force: [f64; 3],
+    pub torque: [f64; 3],
+    /// The shell, in the box's coordinates.
+    pub shell: ShellGeometry,
+    /// The fine cell width at the particle [m].
+    pub h_fine: f64,
+}
+
+impl PatchForces {
+    pub fn new(
+        device: Vec<ElectrodePatch>,
+        edges: Vec<EdgeLine>,
+        options: PatchOptions,
+    ) -> Result<Self, ForceError> {
+        if !(1..=4).contains(&options.factor) {
+            return Err(ForceError(format!(
+                "patch refinement factor {}: allowed 1..=4",
+                options.factor
+            )));
+        }
+        if !(options.margin.is_finite() && options.margin >= 0.0) {
+            return Err(ForceError(format!(
+                "patch margin {} cells: must be a finite number >= 0",
+                options.margin
+            )));
+        }
+        let rule = ShellRule::new(options.shell.rule_points)?;
+        Ok(PatchForces {
+            options,
+            rule,
+            device,
+            edges,
+            states: vec![],
+            last: PatchStats::default(),
+        })
+    }
+
+    /// The patches of a scenario's device (its electrodes and their edge lines).
+    pub fn for_scenario(
+        sc: &crate::scenario::Scenario,
+        options: PatchOptions,
+    ) -> Result<Self, ForceError> {
+        let device = crate::electrostatics::scenario_electrodes(sc)
+            .map_err(|e| ForceError(e.to_string()))?;
+        Self::new(device, shell::electrode_edges(sc), options)
+    }
+
+    /// Forces and torques [N, N m] on the particles of `coarse` (solved with them at their
+    /// current positions; its potential is corrected here, and its source term set to the
+    /// patches' defects). `free_phi`: the particle-free potential on the same coarse mesh.
+    /// `iterations` defect corrections (1 converges the validation cases to 0.1 %).
+    pub fn compute(
+        &mut self,
+        coarse: &mut Electrostatics,
+        free_phi: &[f64],
+        mode: Correction,
+    ) -> Result<Vec<PatchResult>, ForceError> {
+        let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
+        let spheres = coarse.spheres.clone();
+        let eps_c = coarse.eps_c;
+        let mesh = coarse.mesh.clone();
+        let centers: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
+        let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
+        self.states.resize_with(spheres.len(), || None);
+        self.last = PatchStats::default();
+        let mut shells = Vec::with_capacity(spheres.len());
+        for (i, &c) in centers.iter().enumerate() {
+            let hc = mesh.min_cell_width_near(c);
+            let hf = hc / self.options.factor as f64;
+            let g = shell::place_shell(&centers, &radii, i, hf, &self.edges, &self.options.shell);
+            // The box is kept while it holds the shell and a quarter of a cell around it (so
+            // that it is rebuilt every half cell of motion or so, not at every cell line).
+            let needed = Patch::cells_around(&mesh, c, g.r2 + KEEP_MARGIN * hc);
+            let keep = self.states[i].as_ref().is_some_and(|s| {
+                (0..3).all(|k| s.patch.lo[k] <= needed.0[k] && needed.1[k] <= s.patch.hi[k])
+            });
+            if !keep {
+                let reach = g.r2 + self.options.margin.max(KEEP_MARGIN) * hc;
+                let patch = Patch::around(&mesh, c, reach, self.options.factor);
+                let t = std::time::Instant::now();
+                let st = self.build(patch, coarse, free_phi)?;
+                self.states[i] = Some(st);
+                self.last.boxes_built += 1;
+                self.last.seconds_build += t.elapsed().as_secs_f64();
+            }
+            shells.push((g, hf));
+        }
+        // Lagged: the coarse potential was solved with the last call's defects as its source;
+        // the patches are solved once from it and the new defects left for the next call.
+        let lagged = mode == Correction::Lagged && !coarse.source().is_empty();
+        let iterations = match mode {
+            Correction::Iterate(n) => n,
+            Correction::Lagged if lagged => 0,
+            Correction::Lagged => 1,
+        };
+        for it in 0..=iterations {
+            // The patches side by side (each solve is independent of the others, so the bits
+            // do not depend on the threads).
+            let coarse_phi = &coarse.phi;
+            let solved: Vec<_> = self
+                .states
+                .par_iter_mut()
+                .take(spheres.len())
+                .map(|st| {
+                    let st = st.as_mut().expect("every particle has its patch");
+                    solve_patch(st, &mesh, coarse_phi, &spheres).map(|r| (r, st.patch.mesh.n_p2()))
+                })
+                .collect::<Result<_, _>>()?;
+            for ((its, ti, tp), n) in solved {
+                self.last.patch_iterations += its;
+                self.last.seconds_interpolate += ti;
+                self.last.seconds_patch += tp;
+                self.last.fine_nodes += n;
+            }
+            if it == iterations && mode != Correction::Lagged {
+                break;
+            }
+            let t = std::time::Instant::now();
+            self.set_defects(coarse, &mesh, spheres.len());
+            if it < iterations {
+                let info = coarse.solve(true).map_err(err)?;
+                self.last.coarse_iterations += info.iterations;
+            }
+            self.last.seconds_coarse += t.elapsed().as_secs_f64();
+            if it == iterations {
+                break;
+            }
+        }
+        let t = std::time::Instant::now();
+        let rule = &self.rule;
+        let out: Vec<PatchResult> = self
+            .states
+            .par_iter()
+            .zip(shells)
+            .map(|(st, (g, hf))| {
+                let st = st.as_ref().expect("every particle has its patch");
+                let mut local = g.clone();
+                local.center = st.patch.to_local(g.center);
+                for nb in &mut local.neighbours {
+                    nb.center = st.patch.to_local(nb.center);
+                }
+                let free = FieldSolution::real(&st.patch.mesh, &st.free_phi, vec![], vec![]);
+                let (force, torque) =
+                    shell::shell_force(&st.solver.potential_only(), &free, eps_c, &local, rule)?;
+                Ok(PatchResult {
+                    force,
+                    torque,
+                    shell: g,
+                    h_fine: hf,
+                })
+            })
+            .collect::<Result<_, ForceError>>()?;
+        self.last.seconds_shell = t.elapsed().as_secs_f64();
+        Ok(out)
+    }
+}
+
+impl PatchForces {
+    /// The coarse source: the coarse residual of the coarse potential with the fine values
+    /// put in at the coarse nodes inside each patch (a later patch's where two overlap),
+    /// negated (the defect the coarse equations there must carry to reproduce the patches).
+    fn set_defects(&self, coarse: &mut Electrostatics, mesh: &Mesh, n: usize) {
+        coarse.set_source(vec![]);
+        let mut psi = coarse.phi.clone();
+        let mut nodes = vec![];
+        for st in self.states.iter().take(n).flatten() {
+            for (c, q) in st.patch.interior_nodes(mesh, self.options.factor) {
+                if !coarse.is_fixed(c) {
+                    psi[c] = st.solver.phi[q];
+                    nodes.push(c);
+                }
+            }
+        }
+        nodes.sort_unstable();
+        nodes.dedup();
+        let r = coarse.residual_at(&psi, &nodes);
+        coarse.set_source(nodes.into_iter().zip(r).map(|(i, v)| (i, -v)).collect());
+    }
+
+    /// Every particle's box (coarse cells lo, hi) and fine potential: with the coarse potential
+    /// and its source, what the next [`PatchForces::compute`] starts from (checkpoints).
+    pub fn snapshot(&self) -> Vec<Option<PatchSnapshot>> {
+        self.states
+            .iter()
+            .map(|s| {
+                s.as_ref()
+                    .map(|s| (s.patch.lo, s.patch.hi, s.solver.phi.clone()))
+            })
+            .collect()
+    }
+
+    /// Rebuild the boxes of a [`PatchForces::snapshot`] on `coarse` (the particle-free
+    /// potential `free_phi`), each with its fine potential.
+    pub fn restore(
+        &mut self,
+        coarse: &Electrostatics,
+        free_phi: &[f64],
+        snapshot: Vec<Option<PatchSnapshot>>,
+    ) -> Result<(), ForceError> {
+        let mesh = &coarse.mesh;
+        let cells = mesh.cells();
+        self.states.clear();
+        for s in snapshot {
+            let Some((lo, hi, phi)) = s else {
+                self.states.push(None);
+                continue;
+            };
+            if (0..3).any(|k| !(lo[k] < hi[k] && hi[k] <= cells[k])) {
+                return Err(ForceError(format!(
+                    "patch box {lo:?}..{hi:?} does not fit the mesh's {cells:?} cells"
+                )));
+            }
+            let patch = Patch::from_cells(mesh, lo, hi, self.options.factor);
+            let mut st = self.build(patch, coarse, free_phi)?;
+            if phi.len() != st.solver.phi.len() {
+                return Err(ForceError(format!(
+                    "patch potential of {} values for {} nodes",
+                    phi.len(),
+                    st.solver.phi.len()
+                )));
+            }
+            st.solver.set_potential(&phi);
+            self.states.push(Some(st));
+        }
+        Ok(())
+    }
+
+    /// The solver on a box, set up without particles, and its particle-free potential.
+    fn build(
+        &self,
+        patch: Patch,
+        coarse: &Electrostatics,
+        free_phi: &[f64],
+    ) -> Result<PatchState, ForceError> {
+        let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
+        let mesh = &coarse.mesh;
+        let mut potential = coarse.options.clone();
+        potential.local_margin = None;
+        potential.rebuild_coarse_on_update = false;
+        potential.cut_depth = self.options.cut_depth;
+        potential.warm_rtol = Some(self.options.warm_rtol);
+        let pe = patch.electrodes(mesh, &self.device);
+        let o = patch.origin;
+        let mut solver = Electrostatics::new_with_dirichlet(
+            patch.mesh.clone(),
+            coarse.eps_c,
+            &pe,
+            &|x| interpolate(mesh, free_phi, [x[0] + o[0], x[1] + o[1], x[2] + o[2]]),
+            &[],
+            potential,
+        )
+        .map_err(err)?;
+        solver.solve(false).map_err(err)?;
+        let free_phi = solver.phi.clone();
+        Ok(PatchState {
+            patch,
+            solver,
+            free_phi,
+        })
+    }
+}
+
+/// One particle's box (coarse cells lo, hi) and fine potential, for a checkpoint.
+pub type PatchSnapshot = ([usize; 3], [usize; 3], Vec<f64>);
+
+/// How the coarse potential is corrected by the patches' defects.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Correction {
+    /// `n` corrections (coarse re-solve, patches re-solved) before the forces.
+    Iterate(usize),
+    /// The time loop's: the coarse potential comes solved with the last step's defects as its
+    /// source, the patches are solved once from it, and the new defects are set as the source
+    /// of the next solve (one full correction when there is no source yet).
+    Lagged,
+}
+
+/// Solve one patch with the particles that reach into it and the coarse potential `phi` as
+/// boundary data, from its last potential (the particle-free one on a new box); returns the CG
+/// iterations and the seconds of the set-up and of the solve.
+fn solve_patch(
+    st: &mut PatchState,
+    coarse: &Mesh,
+    phi: &[f64],
+    spheres: &[Sphere],
+) -> Result<(usize, f64, f64), ForceError> {
+    let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
+    let p = &st.patch;
+    let size = p.mesh.size();
+    let inside: Vec<Sphere> = spheres
+        .iter()
+        .filter(|s| {
+            let (d2, _) = fem::box_distances2([0.0; 3], size, p.to_local(s.center));
+            d2 < s.radius * s.radius
+        })
+        .map(|s| Sphere {
+            center: p.to_local(s.center),
+            ..*s
+        })
+        .collect();
+    let o = p.origin;
+    let global = |x: [f64; 3]| [x[0] + o[0], x[1] + o[1], x[2] + o[2]];
+    let t = std::time::Instant::now();
+    st.solver.set_particles(&inside).map_err(err)?;
+    st.solver
+        .set_boundary_data(&|x| interpolate(coarse, phi, global(x)));
+    let ti = t.elapsed().as_secs_f64();
+    let t = std::time::Instant::now();
+    let info = st.solver.solve(true).map_err(err)?;
+    Ok((info.iterations, ti, t.elapsed().as_secs_f64()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The refined lines hold the coarse ones, the origin is the box's corner, and every
+    /// coarse node inside the patch has its fine twin at the same point.
+    #[test]
+    fn a_patch_refines_its_cells_and_maps_coarse_nodes_onto_fine_ones() {
+        let sc = crate::scenario::Scenario::from_toml_str(include_str!(
+            "../../scenarios/paper/fig9_mst.toml"
+        ))
+        .unwrap();
+        let coarse = crate::electrostatics::scenario_mesh(&sc).unwrap();
+        let c = [0.104e-3, 0.25e-3, 0.206e-3];
+        let p = Patch::around(&coarse, c, 0.1e-3, 2);
+        assert_eq!(p.lo[0], 0, "the box reaches the wall x-");
+        for k in 0..3 {
+            assert_eq!(p.mesh.cells()[k], 2 * (p.hi[k] - p.lo[k]));
+            assert_eq!(p.origin[k], coarse.axes[k].lines[p.lo[k]]);
+            let len = coarse.axes[k].lines[p.hi[k]] - p.origin[k];
+            assert!((p.mesh.size()[k] - len).abs() < 1e-15);
+        }
+        let pairs = p.interior_nodes(&coarse, 2);
+        assert!(!pairs.is_empty());
+        for (cn, fnode) in pairs {
+            let (x, y) = (coarse.p2_point(cn), p.mesh.p2_point(fnode));
+            for k in 0..3 {
+                assert!((x[k] - (y[k] + p.origin[k])).abs() < 1e-15, "{x:?} {y:?}");
+            }
+        }
+        // The face in the wall x- carries the part of the left electrode inside the box
+        // (z from 0.25 mm up); the five faces inside the box take the coarse potential.
+        let pe = p.electrodes(
+            &coarse,
+            &crate::electrostatics::scenario_electrodes(&sc).unwrap(),
+        );
+        let data: Vec<_> = pe.iter().filter(|e| e.voltage.is_nan()).collect();
+        assert_eq!(data.len(), 5);
+        let left: Vec<_> = pe.iter().filter(|e| e.wall == Wall::XMinus).collect();
+        assert_eq!(left.len(), 1);
+        let device = crate::electrostatics::scenario_electrodes(&sc).unwrap();
+        let z0 = device
+            .iter()
+            .find(|e| e.wall == Wall::XMinus)
+            .unwrap()
+            .extent[2][0];
+        assert!(z0 > p.origin[2] && z0 < p.origin[2] + p.mesh.size()[2]);
+        assert!((left[0].extent[2][0] - (z0 - p.origin[2])).abs() < 1e-15);
+        assert_eq!(left[0].extent[2][1], p.mesh.size()[2]);
+        assert_eq!(left[0].voltage, 518.0);
+    }
+
+    /// A sphere at 1.6 cells per radius in a linear field with the exact potential on the
+    /// walls (forces::linear_field_problem_at): the exact force is the dipole's. Measured
+    /// errors (patch / shell on the coarse mesh): 0.47 / 0.76 % in the middle, 1.34 / 2.56 %
+    /// 0.3 a from the wall x = 0, 1.32 / 3.85 % 0.5 a from x = 0 and 0.35 a from z = 0.
+    #[test]
+    fn the_patch_force_of_a_sphere_in_a_linear_field_beats_the_coarse_shell() {
+        use crate::forces::{linear_field_free, linear_field_problem_at, rel_err};
+        use crate::forces::{ElectricForces, MstOptions};
+        let n = 8;
+        for (c, ratio) in [
+            ([0.53, 0.48, 0.51], 1.0),
+            ([0.26, 0.48, 0.51], 0.6),
+            ([0.30, 0.48, 0.27], 0.6),
+        ] {
+            let (mut es, p, exact) = linear_field_problem_at(n, c, 4.0, 2.0, 1.0).unwrap();
+            let free = linear_field_free(n, c, 2.0, 1.0).unwrap();
+            let on_mesh = ElectricForces::new(MstOptions::shell())
+                .unwrap()
+                .compute(&[p], &es.potential_only(), &free.field(), 2.0)
+                .unwrap();
+            let size = es.mesh.size();
+            // Every wall carries the exact potential (NaN: from the coarse solution's data).
+            let device: Vec<ElectrodePatch> = Wall::ALL
+                .iter()
+                .map(|&wall| {
+                    let mut extent = [[0.0, size[0]], [0.0, size[1]], [0.0, size[2]]];
+                    let k = wall.axis();
+                    let v = if wall.is_upper() { size[k] } else { 0.0 };
+                    extent[k] = [v, v];
+                    ElectrodePatch {
+                        wall,
+                        extent,
+                        voltage: f64::NAN,
+                    }
+                })
+                .collect();
+            let mut pf = PatchForces::new(device, vec![], PatchOptions::default()).unwrap();
+            let r = pf
+                .compute(&mut es, &free.phi, Correction::Iterate(1))
+                .unwrap();
+            let e_patch = rel_err(r[0].force, exact);
+            let e_shell = rel_err(on_mesh[0].force_mst, exact);
+            assert!(
+                e_patch < 0.02 && e_patch < ratio * e_shell,
+                "centre {c:?}: patch {e_patch:.4}, coarse shell {e_shell:.4}"
+            );
+        }
+    }
+}
