@@ -223,10 +223,11 @@ pub enum FieldSample {
 /// How the Maxwell stress is integrated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum MstMethod {
-    /// The shell integral on a patch of cells refined around each particle, with local defect
-    /// correction of the coarse potential ([`patch`]): the default, within 5 % of body-fitted
-    /// references down to 0.3 radii from walls, electrode edges and other particles at 1.6
-    /// cells per radius. Computed by [`patch::PatchForces`] and passed in with
+    /// The shell integral on a patch of cells refined around each particle of fewer than 2.5
+    /// cells per radius, with local defect correction of the coarse potential ([`patch`]), and
+    /// on the coarse cells for the others: the default, within 3 % of body-fitted references
+    /// down to 0.3 radii from walls, electrode edges and other particles at 1.6 and 3.2 cells
+    /// per radius. Computed by [`patch::PatchForces`] and passed in with
     /// [`ElectricForces::compute_patched`].
     Patch,
     /// The weighted volume integral over a shell, the particle-free stress subtracted

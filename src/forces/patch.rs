@@ -4,10 +4,12 @@
 //! data on the patch faces inside the box and the device's electrodes (or insulation) on the
 //! faces that lie in a wall; the shell of [`super::shell`] then sits on the fine cells.
 //!
-//! This is a one-way zoom ("local refinement by a subproblem"): the patch sees the coarse
-//! solution only through its boundary, where the particle's own disturbance has decayed; the
-//! particle's cut cells, the gap to a wall or a neighbour and the electrode edge's singular
-//! field are resolved `factor` times finer.
+//! The patch sees the coarse solution through its boundary, where the particle's own
+//! disturbance has decayed, and the coarse solution sees the patch through the defect
+//! correction ([`PatchForces`]); the particle's cut cells, the gap to a wall or a neighbour and
+//! the electrode edge's singular field are resolved `factor` times finer. Particles of 2.5
+//! cells per radius and more get no patch: the shell on the coarse cells is as accurate there
+//! (docs/VALIDATION.md, forces near walls and electrode edges).
 
 use super::shell::{self, EdgeLine, ShellGeometry, ShellOptions, ShellRule};
 use super::ForceError;
@@ -34,6 +36,14 @@ pub struct PatchOptions {
     pub warm_rtol: f64,
     /// The shell on the fine cells (in fine cells h).
     pub shell: ShellOptions,
+    /// Particles with fewer coarse cells per radius than this get a patch; the others the
+    /// shell on the coarse cells (measured: at 3.2 cells per radius that is within 0.2-2.8 %
+    /// of the references, as the patch; at 1.6 up to 37 % off).
+    pub below_cells: f64,
+    /// The shell on the coarse cells of a particle without a patch ([`MstMethod::Shell`]'s).
+    ///
+    /// [`MstMethod::Shell`]: super::MstMethod::Shell
+    pub coarse_shell: ShellOptions,
 }
 
 impl Default for PatchOptions {
@@ -47,6 +57,8 @@ impl Default for PatchOptions {
                 rule_points: 3,
                 ..ShellOptions::default()
             },
+            below_cells: 2.5,
+            coarse_shell: ShellOptions::default(),
         }
     }
 }
@@ -231,6 +243,7 @@ struct PatchState {
 pub struct PatchForces {
     pub options: PatchOptions,
     rule: ShellRule,
+    coarse_rule: ShellRule,
     device: Vec<ElectrodePatch>,
     edges: Vec<EdgeLine>,
     states: Vec<Option<PatchState>>,
@@ -261,7 +274,8 @@ pub struct PatchResult {
     pub torque: [f64; 3],
     /// The shell, in the box's coordinates.
     pub shell: ShellGeometry,
-    /// The fine cell width at the particle [m].
+    /// The width of the cells the shell lies on at the particle (fine, or coarse for a
+    /// particle without a patch) [m].
     pub h_fine: f64,
 }
 
@@ -284,9 +298,11 @@ impl PatchForces {
             )));
         }
         let rule = ShellRule::new(options.shell.rule_points)?;
+        let coarse_rule = ShellRule::new(options.coarse_shell.rule_points)?;
         Ok(PatchForces {
             options,
             rule,
+            coarse_rule,
             device,
             edges,
             states: vec![],
@@ -320,11 +336,27 @@ impl PatchForces {
         let mesh = coarse.mesh.clone();
         let centers: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
         let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
-        self.states.resize_with(spheres.len(), || None);
+        let n = spheres.len();
+        self.states.resize_with(n, || None);
+        self.states.truncate(n);
         self.last = PatchStats::default();
-        let mut shells = Vec::with_capacity(spheres.len());
+        let mut shells = Vec::with_capacity(n);
         for (i, &c) in centers.iter().enumerate() {
             let hc = mesh.min_cell_width_near(c);
+            if radii[i] / hc >= self.options.below_cells {
+                // Resolved on the coarse cells: the shell there.
+                self.states[i] = None;
+                let g = shell::place_shell(
+                    &centers,
+                    &radii,
+                    i,
+                    hc,
+                    &self.edges,
+                    &self.options.coarse_shell,
+                );
+                shells.push((g, hc));
+                continue;
+            }
             let hf = hc / self.options.factor as f64;
             let g = shell::place_shell(&centers, &radii, i, hf, &self.edges, &self.options.shell);
             // The box is kept while it holds the shell and a quarter of a cell around it (so
@@ -352,16 +384,25 @@ impl PatchForces {
             Correction::Lagged if lagged => 0,
             Correction::Lagged => 1,
         };
+        let patched = self.states.iter().any(Option::is_some);
+        if !patched && !coarse.source().is_empty() {
+            // The last patched particle left its patch: its defects go with it.
+            coarse.set_source(vec![]);
+            let info = coarse.solve(true).map_err(err)?;
+            self.last.coarse_iterations += info.iterations;
+        }
         for it in 0..=iterations {
+            if !patched {
+                break;
+            }
             // The patches side by side (each solve is independent of the others, so the bits
             // do not depend on the threads).
             let coarse_phi = &coarse.phi;
             let solved: Vec<_> = self
                 .states
                 .par_iter_mut()
-                .take(spheres.len())
+                .filter_map(|st| st.as_mut())
                 .map(|st| {
-                    let st = st.as_mut().expect("every particle has its patch");
                     solve_patch(st, &mesh, coarse_phi, &spheres).map(|r| (r, st.patch.mesh.n_p2()))
                 })
                 .collect::<Result<_, _>>()?;
@@ -386,21 +427,30 @@ impl PatchForces {
             }
         }
         let t = std::time::Instant::now();
-        let rule = &self.rule;
+        let (rule, coarse_rule) = (&self.rule, &self.coarse_rule);
         let out: Vec<PatchResult> = self
             .states
             .par_iter()
             .zip(shells)
             .map(|(st, (g, hf))| {
-                let st = st.as_ref().expect("every particle has its patch");
-                let mut local = g.clone();
-                local.center = st.patch.to_local(g.center);
-                for nb in &mut local.neighbours {
-                    nb.center = st.patch.to_local(nb.center);
-                }
-                let free = FieldSolution::real(&st.patch.mesh, &st.free_phi, vec![], vec![]);
-                let (force, torque) =
-                    shell::shell_force(&st.solver.potential_only(), &free, eps_c, &local, rule)?;
+                let (force, torque) = match st {
+                    Some(st) => {
+                        let mut local = g.clone();
+                        local.center = st.patch.to_local(g.center);
+                        for nb in &mut local.neighbours {
+                            nb.center = st.patch.to_local(nb.center);
+                        }
+                        let free =
+                            FieldSolution::real(&st.patch.mesh, &st.free_phi, vec![], vec![]);
+                        let with = st.solver.potential_only();
+                        shell::shell_force(&with, &free, eps_c, &local, rule)?
+                    }
+                    None => {
+                        let with = FieldSolution::real(&mesh, &coarse.phi, vec![], vec![]);
+                        let free = FieldSolution::real(&mesh, free_phi, vec![], vec![]);
+                        shell::shell_force(&with, &free, eps_c, &g, coarse_rule)?
+                    }
+                };
                 Ok(PatchResult {
                     force,
                     torque,
@@ -666,6 +716,70 @@ mod tests {
                 e_patch < 0.02 && e_patch < ratio * e_shell,
                 "centre {c:?}: patch {e_patch:.4}, coarse shell {e_shell:.4}"
             );
+        }
+    }
+
+    /// Cost of the patch force against the particle count and the mesh (the time loop's
+    /// step: boxes kept, the particles moved a twentieth of a cell, one lagged correction),
+    /// and of building the boxes. A measurement, not a check:
+    /// `cargo test --release bench_patch_mst_growth -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn bench_patch_mst_growth() {
+        use crate::electrostatics::{scenario_spheres, PotentialOptions};
+        use crate::scenario::Scenario;
+        let base = Scenario::from_toml_str(include_str!("../../scenarios/cage.toml")).unwrap();
+        for n in [32usize, 48, 64] {
+            let mut sc = base.clone();
+            sc.domain.cells = [n, n / 2, n];
+            let mut free = sc.clone();
+            free.particles.clear();
+            let mut empty =
+                Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
+            empty.solve(false).unwrap();
+            for np in [1usize, 2, 4, 8] {
+                sc.particles = (0..np)
+                    .map(|k| {
+                        let mut p = base.particles[0].clone();
+                        p.center = [
+                            0.2e-3 + 0.15e-3 * (k % 4) as f64,
+                            0.25e-3,
+                            0.3e-3 + 0.3e-3 * (k / 4) as f64,
+                        ];
+                        p
+                    })
+                    .collect();
+                let mut es =
+                    Electrostatics::for_scenario(&sc, PotentialOptions::time_loop()).unwrap();
+                es.solve(false).unwrap();
+                let mut pf = PatchForces::for_scenario(&sc, PatchOptions::default()).unwrap();
+                let t = std::time::Instant::now();
+                pf.compute(&mut es, &empty.phi, Correction::Lagged).unwrap();
+                let build = t.elapsed().as_secs_f64();
+                let h = 1e-3 / n as f64;
+                let mut best = f64::INFINITY;
+                for step in 0..5 {
+                    for p in &mut sc.particles {
+                        p.center[0] += 0.05 * h * if step % 2 == 0 { 1.0 } else { -1.0 };
+                    }
+                    es.set_particles(&scenario_spheres(&sc)).unwrap();
+                    es.solve(true).unwrap();
+                    let t = std::time::Instant::now();
+                    std::hint::black_box(
+                        pf.compute(&mut es, &empty.phi, Correction::Lagged).unwrap(),
+                    );
+                    best = best.min(t.elapsed().as_secs_f64());
+                }
+                println!(
+                    "{n}x{}x{n} ({} P2 nodes), {np} particles: patch MST {:.1} ms a step \
+                     ({} fine nodes), first call with the boxes built {:.0} ms",
+                    n / 2,
+                    es.mesh.n_p2(),
+                    best * 1e3,
+                    pf.last.fine_nodes,
+                    build * 1e3
+                );
+            }
         }
     }
 }
