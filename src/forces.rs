@@ -702,6 +702,26 @@ impl ElectricForces {
     }
 }
 
+/// `n` copies of the cage's particle in rows of four, 3 radii apart (the cost measurements'
+/// particles).
+#[cfg(test)]
+pub(crate) fn growth_particles(
+    base: &crate::scenario::Scenario,
+    n: usize,
+) -> Vec<crate::scenario::Particle> {
+    (0..n)
+        .map(|k| {
+            let mut p = base.particles[0].clone();
+            p.center = [
+                0.2e-3 + 0.15e-3 * (k % 4) as f64,
+                0.25e-3,
+                0.3e-3 + 0.3e-3 * (k / 4) as f64,
+            ];
+            p
+        })
+        .collect()
+}
+
 // ---------------------------------------------------------------------------------------------
 // Verification cases (SPEC section 5): exact references, run by the unit tests (cheap sizes)
 // and by `depsim validate` (the full tables).
@@ -1794,17 +1814,7 @@ mod tests {
             empty.solve(false).unwrap();
             let f0 = empty.field();
             for np in [1usize, 2, 4, 8] {
-                sc.particles = (0..np)
-                    .map(|k| {
-                        let mut p = base.particles[0].clone();
-                        p.center = [
-                            0.2e-3 + 0.15e-3 * (k % 4) as f64,
-                            0.25e-3,
-                            0.3e-3 + 0.3e-3 * (k / 4) as f64,
-                        ];
-                        p
-                    })
-                    .collect();
+                sc.particles = growth_particles(&base, np);
                 let mut es =
                     Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
                 es.solve(false).unwrap();

@@ -738,17 +738,7 @@ mod tests {
                 Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
             empty.solve(false).unwrap();
             for np in [1usize, 2, 4, 8] {
-                sc.particles = (0..np)
-                    .map(|k| {
-                        let mut p = base.particles[0].clone();
-                        p.center = [
-                            0.2e-3 + 0.15e-3 * (k % 4) as f64,
-                            0.25e-3,
-                            0.3e-3 + 0.3e-3 * (k / 4) as f64,
-                        ];
-                        p
-                    })
-                    .collect();
+                sc.particles = crate::forces::growth_particles(&base, np);
                 let mut es =
                     Electrostatics::for_scenario(&sc, PotentialOptions::time_loop()).unwrap();
                 es.solve(false).unwrap();
