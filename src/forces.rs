@@ -591,18 +591,8 @@ impl ElectricForces {
                     let q = &res[i];
                     let g = &q.shell;
                     // The gaps to the walls and the other particles bound it too: the
-                    // references reach down to 0.3 radii.
-                    let mut gap = g.edge_distance - p.radius;
-                    for k in 0..3 {
-                        gap = gap
-                            .min(p.center[k] - p.radius)
-                            .min(size[k] - p.center[k] - p.radius);
-                    }
-                    for (j, q) in particles.iter().enumerate() {
-                        if j != i {
-                            gap = gap.min(norm(sub(q.center, p.center)) - p.radius - q.radius);
-                        }
-                    }
+                    // references reach down to 0.96 cells.
+                    let gap = patch::surface_gap(&centers, &radii, i, size, g.edge_distance);
                     let room = (g.r2 - p.radius).min(gap) / q.h_fine;
                     (q.force, q.torque, g.r2, room, Some(g.clone()))
                 }

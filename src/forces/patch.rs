@@ -22,6 +22,33 @@ use rayon::prelude::*;
 /// The room, in coarse cells, a kept box must still leave around the shell.
 const KEEP_MARGIN: f64 = 0.25;
 
+/// A particle with a patch keeps it until its surface is this many coarse cells from every
+/// electrode edge, wall and other particle ([`PatchOptions::coarse_room`] to get one).
+const COARSE_ROOM_KEEP: f64 = 1.25;
+
+/// The smallest gap [m] from the surface of particle `i` (centres, radii) to an electrode edge
+/// (its centre `edge_distance` from the nearest), a wall of the box `size` or another particle.
+pub fn surface_gap(
+    centers: &[[f64; 3]],
+    radii: &[f64],
+    i: usize,
+    size: [f64; 3],
+    edge_distance: f64,
+) -> f64 {
+    let (c, a) = (centers[i], radii[i]);
+    let mut gap = edge_distance - a;
+    for k in 0..3 {
+        gap = gap.min(c[k] - a).min(size[k] - c[k] - a);
+    }
+    for (j, (cj, aj)) in centers.iter().zip(radii).enumerate() {
+        if j != i {
+            let d = [cj[0] - c[0], cj[1] - c[1], cj[2] - c[2]];
+            gap = gap.min((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() - a - aj);
+        }
+    }
+    gap
+}
+
 /// How the patch is built.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct PatchOptions {
@@ -36,10 +63,15 @@ pub struct PatchOptions {
     pub warm_rtol: f64,
     /// The shell on the fine cells (in fine cells h).
     pub shell: ShellOptions,
-    /// Particles with fewer coarse cells per radius than this get a patch; the others the
-    /// shell on the coarse cells (measured: at 3.2 cells per radius that is within 0.2-2.8 %
-    /// of the references, as the patch; at 1.6 up to 37 % off).
+    /// Particles with fewer coarse cells per radius than this get a patch (measured: the shell
+    /// on the coarse cells at 3.2 cells per radius is within 0.4-2.8 % of the references, as
+    /// the patch; at 1.6 up to 37 % off) ...
     pub below_cells: f64,
+    /// ... or whose surface is closer than this many coarse cells to an electrode edge, a wall
+    /// or another particle (the references check the shell down to 0.96 cells of the mesh it
+    /// lies on; at a = 3.2 cells a particle resting against a wall at the collision barrier's
+    /// range is 0.5 cells from it).
+    pub coarse_room: f64,
     /// The shell on the coarse cells of a particle without a patch ([`MstMethod::Shell`]'s).
     ///
     /// [`MstMethod::Shell`]: super::MstMethod::Shell
@@ -58,6 +90,7 @@ impl Default for PatchOptions {
                 ..ShellOptions::default()
             },
             below_cells: 2.5,
+            coarse_room: 0.9,
             coarse_shell: ShellOptions::default(),
         }
     }
@@ -341,19 +374,28 @@ impl PatchForces {
         self.states.truncate(n);
         self.last = PatchStats::default();
         let mut shells = Vec::with_capacity(n);
+        let size = mesh.size();
         for (i, &c) in centers.iter().enumerate() {
             let hc = mesh.min_cell_width_near(c);
-            if radii[i] / hc >= self.options.below_cells {
+            let g = shell::place_shell(
+                &centers,
+                &radii,
+                i,
+                hc,
+                &self.edges,
+                &self.options.coarse_shell,
+            );
+            // Room on the coarse cells (kept patched up to COARSE_ROOM_KEEP, so that a
+            // particle hovering at the threshold does not switch back and forth).
+            let room = surface_gap(&centers, &radii, i, size, g.edge_distance) / hc;
+            let limit = if self.states[i].is_some() {
+                COARSE_ROOM_KEEP
+            } else {
+                self.options.coarse_room
+            };
+            if radii[i] / hc >= self.options.below_cells && room >= limit {
                 // Resolved on the coarse cells: the shell there.
                 self.states[i] = None;
-                let g = shell::place_shell(
-                    &centers,
-                    &radii,
-                    i,
-                    hc,
-                    &self.edges,
-                    &self.options.coarse_shell,
-                );
                 shells.push((g, hc));
                 continue;
             }
@@ -717,6 +759,42 @@ mod tests {
                 "centre {c:?}: patch {e_patch:.4}, coarse shell {e_shell:.4}"
             );
         }
+    }
+
+    /// Which particles get a patch: one of 3 cells per radius far from everything does not;
+    /// half a cell from a wall it does, keeps it at 1.1 cells and gives it up at 1.5.
+    #[test]
+    fn a_particle_gets_a_patch_when_the_coarse_cells_do_not_resolve_its_gap() {
+        use crate::electrostatics::{scenario_spheres, PotentialOptions};
+        let mut sc =
+            crate::scenario::Scenario::from_toml_str(include_str!("../../scenarios/cage.toml"))
+                .unwrap();
+        sc.domain.cells = [24, 12, 24];
+        let h = 1e-3 / 24.0;
+        let a = 3.0 * h;
+        sc.particles.truncate(1);
+        sc.particles[0].radius = a;
+        sc.particles[0].center = [0.5e-3, 0.25e-3, 0.5e-3];
+        let mut free = sc.clone();
+        free.particles.clear();
+        let mut es0 = Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
+        es0.solve(false).unwrap();
+        let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+        let mut pf = PatchForces::for_scenario(&sc, PatchOptions::default()).unwrap();
+        let mut patched_at = |x: f64| {
+            sc.particles[0].center[0] = x;
+            es.set_particles(&scenario_spheres(&sc)).unwrap();
+            es.solve(false).unwrap();
+            let r = pf
+                .compute(&mut es, &es0.phi, Correction::Iterate(1))
+                .unwrap();
+            assert!(r[0].force.iter().all(|f| f.is_finite()));
+            pf.snapshot()[0].is_some()
+        };
+        assert!(!patched_at(0.5e-3), "far from everything");
+        assert!(patched_at(a + 0.5 * h), "half a cell from the wall");
+        assert!(patched_at(a + 1.1 * h), "kept at 1.1 cells");
+        assert!(!patched_at(a + 1.5 * h), "given up at 1.5 cells");
     }
 
     /// Cost of the patch force against the particle count and the mesh (the time loop's
