@@ -224,8 +224,9 @@ pub enum FieldSample {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum MstMethod {
     /// The shell integral on a patch of cells refined around each particle of fewer than 2.5
-    /// cells per radius, with local defect correction of the coarse potential ([`patch`]), and
-    /// on the coarse cells for the others: the default, within 3 % of body-fitted references
+    /// cells per radius or closer than 0.9 cells to an electrode edge, a wall or another
+    /// particle, with local defect correction of the coarse potential ([`patch`]), and on the
+    /// coarse cells for the others: the default, within 3 % of body-fitted references
     /// down to 0.3 radii from walls, electrode edges and other particles at 1.6 and 3.2 cells
     /// per radius. Computed by [`patch::PatchForces`] and passed in with
     /// [`ElectricForces::compute_patched`].

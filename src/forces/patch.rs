@@ -8,7 +8,8 @@
 //! disturbance has decayed, and the coarse solution sees the patch through the defect
 //! correction ([`PatchForces`]); the particle's cut cells, the gap to a wall or a neighbour and
 //! the electrode edge's singular field are resolved `factor` times finer. Particles of 2.5
-//! cells per radius and more get no patch: the shell on the coarse cells is as accurate there
+//! cells per radius and more get no patch while their surface is 0.9 cells or more from every
+//! electrode edge, wall and other particle: the shell on the coarse cells is as accurate there
 //! (docs/VALIDATION.md, forces near walls and electrode edges).
 
 use super::shell::{self, EdgeLine, ShellGeometry, ShellOptions, ShellRule};
