@@ -23,9 +23,10 @@ use rayon::prelude::*;
 /// The room, in coarse cells, a kept box must still leave around the shell.
 const KEEP_MARGIN: f64 = 0.25;
 
-/// A particle with a patch keeps it until its surface is this many coarse cells from every
-/// electrode edge, wall and other particle ([`PatchOptions::coarse_room`] to get one).
-const COARSE_ROOM_KEEP: f64 = 1.25;
+/// A particle with a patch keeps it until its surface is this many coarse cells more than the
+/// room that gets it one ([`PatchOptions::room_small`], [`PatchOptions::room_large`]) from
+/// every electrode edge, wall and other particle.
+const ROOM_KEEP: f64 = 0.35;
 
 /// The smallest gap [m] from the surface of particle `i` (centres, radii) to an electrode edge
 /// (its centre `edge_distance` from the nearest), a wall of the box `size` or another particle.
@@ -64,15 +65,18 @@ pub struct PatchOptions {
     pub warm_rtol: f64,
     /// The shell on the fine cells (in fine cells h).
     pub shell: ShellOptions,
-    /// Particles with fewer coarse cells per radius than this get a patch (measured: the shell
-    /// on the coarse cells at 3.2 cells per radius is within 0.4-2.8 % of the references, as
-    /// the patch; at 1.6 up to 37 % off) ...
+    /// Small particles: fewer coarse cells per radius than this.
     pub below_cells: f64,
-    /// ... or whose surface is closer than this many coarse cells to an electrode edge, a wall
-    /// or another particle (the references check the shell down to 0.96 cells of the mesh it
-    /// lies on; at a = 3.2 cells a particle resting against a wall at the collision barrier's
-    /// range is 0.5 cells from it).
-    pub coarse_room: f64,
+    /// A small particle gets a patch while its surface is closer than this many coarse cells
+    /// to an electrode edge, a wall or another particle (measured at 1.6 cells per radius:
+    /// the shell on the coarse cells is within 0.5-0.7 % of the references 4.8-6.4 cells from
+    /// the walls, 3.2 % at 3.2 cells, up to 37 % closer; the patch 0.26-2.97 % everywhere).
+    pub room_small: f64,
+    /// A larger particle gets one while closer than this many coarse cells (the references
+    /// check the shell down to 0.96 cells of the mesh it lies on, within 0.5-2.8 % at 3.2
+    /// cells per radius; at a = 3.2 cells a particle resting against a wall at the collision
+    /// barrier's range is 0.5 cells from it).
+    pub room_large: f64,
     /// The shell on the coarse cells of a particle without a patch ([`MstMethod::Shell`]'s).
     ///
     /// [`MstMethod::Shell`]: super::MstMethod::Shell
@@ -91,7 +95,8 @@ impl Default for PatchOptions {
                 ..ShellOptions::default()
             },
             below_cells: 2.5,
-            coarse_room: 0.9,
+            room_small: 4.0,
+            room_large: 0.9,
             coarse_shell: ShellOptions::default(),
         }
     }
@@ -386,15 +391,18 @@ impl PatchForces {
                 &self.edges,
                 &self.options.coarse_shell,
             );
-            // Room on the coarse cells (kept patched up to COARSE_ROOM_KEEP, so that a
-            // particle hovering at the threshold does not switch back and forth).
+            // Room on the coarse cells (a patch kept to ROOM_KEEP more, so that a particle
+            // hovering at the threshold does not switch back and forth).
             let room = surface_gap(&centers, &radii, i, size, g.edge_distance) / hc;
-            let limit = if self.states[i].is_some() {
-                COARSE_ROOM_KEEP
+            let mut limit = if radii[i] / hc < self.options.below_cells {
+                self.options.room_small
             } else {
-                self.options.coarse_room
+                self.options.room_large
             };
-            if radii[i] / hc >= self.options.below_cells && room >= limit {
+            if self.states[i].is_some() {
+                limit += ROOM_KEEP;
+            }
+            if room >= limit {
                 // Resolved on the coarse cells: the shell there.
                 self.states[i] = None;
                 shells.push((g, hc));
@@ -799,7 +807,8 @@ mod tests {
     }
 
     /// Cost of the patch force against the particle count and the mesh (the time loop's
-    /// step: boxes kept, the particles moved a twentieth of a cell, one lagged correction),
+    /// step: boxes kept, the particles moved a twentieth of a cell, one lagged correction;
+    /// the particles 0.6 radii from the side walls, so that every one has a patch),
     /// and of building the boxes. A measurement, not a check:
     /// `cargo test --release bench_patch_mst_growth -- --ignored --nocapture`.
     #[test]
@@ -817,7 +826,12 @@ mod tests {
                 Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
             empty.solve(false).unwrap();
             for np in [1usize, 2, 4, 8] {
+                // Next to the side walls (0.6 a from them), where the patches are used.
                 sc.particles = crate::forces::growth_particles(&base, np);
+                for (k, p) in sc.particles.iter_mut().enumerate() {
+                    p.center[0] = if k < 4 { 0.08e-3 } else { 0.92e-3 };
+                    p.center[2] = 0.2e-3 + 0.2e-3 * (k % 4) as f64;
+                }
                 let mut es =
                     Electrostatics::for_scenario(&sc, PotentialOptions::time_loop()).unwrap();
                 es.solve(false).unwrap();
