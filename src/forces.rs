@@ -223,10 +223,10 @@ pub enum FieldSample {
 /// How the Maxwell stress is integrated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 pub enum MstMethod {
-    /// The shell integral on a patch of cells refined around each particle of fewer than 2.5
-    /// cells per radius or closer than 0.9 cells to an electrode edge, a wall or another
-    /// particle, with local defect correction of the coarse potential ([`patch`]), and on the
-    /// coarse cells for the others: the default, within 3 % of body-fitted references
+    /// The shell integral on a patch of cells refined around each particle the coarse cells
+    /// do not resolve (fewer than 2.5 cells per radius and within 4 cells of an electrode
+    /// edge, a wall or another particle, or within 0.9 cells), with local defect correction of
+    /// the coarse potential ([`patch`]), and on the coarse cells for the others: the default, within 3 % of body-fitted references
     /// down to 0.3 radii from walls, electrode edges and other particles at 1.6 and 3.2 cells
     /// per radius. Computed by [`patch::PatchForces`] and passed in with
     /// [`ElectricForces::compute_patched`].

@@ -7,9 +7,9 @@
 //! The patch sees the coarse solution through its boundary, where the particle's own
 //! disturbance has decayed, and the coarse solution sees the patch through the defect
 //! correction ([`PatchForces`]); the particle's cut cells, the gap to a wall or a neighbour and
-//! the electrode edge's singular field are resolved `factor` times finer. Particles of 2.5
-//! cells per radius and more get no patch while their surface is 0.9 cells or more from every
-//! electrode edge, wall and other particle: the shell on the coarse cells is as accurate there
+//! the electrode edge's singular field are resolved `factor` times finer. A particle gets a
+//! patch only where the coarse cells do not resolve it ([`PatchOptions::room_small`],
+//! [`PatchOptions::room_large`]); elsewhere the shell on the coarse cells is as accurate
 //! (docs/VALIDATION.md, forces near walls and electrode edges).
 
 use super::shell::{self, EdgeLine, ShellGeometry, ShellOptions, ShellRule};
