@@ -403,31 +403,13 @@ pub fn eliminate_row(
     off: usize,
 ) -> f64 {
     let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
-    if bc.fixed[i] {
-        let mut bi = 0.0;
-        for pos in s..e {
-            let j = a.col_idx[pos] as usize;
-            if j == i {
-                vals[pos - off] = raw[pos];
-                bi = raw[pos] * bc.value[i];
-            } else {
-                vals[pos - off] = 0.0;
-            }
-        }
-        bi
-    } else {
-        let mut bi = load_i;
-        for pos in s..e {
-            let j = a.col_idx[pos] as usize;
-            if bc.fixed[j] {
-                vals[pos - off] = 0.0;
-                bi -= raw[pos] * bc.value[j];
-            } else {
-                vals[pos - off] = raw[pos];
-            }
-        }
-        bi
+    for pos in s..e {
+        let j = a.col_idx[pos] as usize;
+        // A fixed row keeps its diagonal, a free row its free columns.
+        let keep = if bc.fixed[i] { j == i } else { !bc.fixed[j] };
+        vals[pos - off] = if keep { raw[pos] } else { 0.0 };
     }
+    eliminated_rhs(a, raw, load_i, bc, i)
 }
 
 /// Prolongation from P1 (vertices) to P2 on the same mesh: vertex values copied, each edge

@@ -315,6 +315,16 @@ pub fn electrode_dirichlet(mesh: &Mesh, electrodes: &[ElectrodePatch]) -> Dirich
     Dirichlet { fixed, value }
 }
 
+/// Add the entries of an extra nodal source that fall on `rows` (sorted) to `b`: those rows of
+/// `b` were just assembled afresh without it.
+fn add_source_on(b: &mut [f64], source: &[(usize, f64)], rows: &[usize]) {
+    for &(i, v) in source {
+        if rows.binary_search(&i).is_ok() {
+            b[i] += v;
+        }
+    }
+}
+
 /// The potential solver of one device.
 pub struct Electrostatics {
     pub mesh: Mesh,
@@ -550,11 +560,7 @@ impl Electrostatics {
         for &i in &rows {
             self.b[i] = assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, vals, 0);
         }
-        for &(i, v) in &self.source {
-            if rows.binary_search(&i).is_ok() {
-                self.b[i] += v;
-            }
-        }
+        add_source_on(&mut self.b, &self.source, &rows);
         if let Some(margin) = self.options.local_margin {
             if spheres.len() == self.spheres.len() {
                 for (old, new) in self.spheres.iter().zip(spheres) {
@@ -767,11 +773,7 @@ impl Electrostatics {
         for (&i, v) in self.data_rows.iter().zip(rows) {
             self.b[i] = v;
         }
-        for &(i, v) in &self.source {
-            if self.data_rows.binary_search(&i).is_ok() {
-                self.b[i] += v;
-            }
-        }
+        add_source_on(&mut self.b, &self.source, &self.data_rows);
         self.residual_valid = false;
     }
 
@@ -1516,7 +1518,7 @@ impl<'m> FieldSolution<'m> {
     }
 
     /// A real field from its nodal parts.
-    pub fn real(mesh: &'m Mesh, phi: &[f64], e: Vec<[f64; 3]>, grad_e2: Vec<[f64; 3]>) -> Self {
+    fn real(mesh: &'m Mesh, phi: &[f64], e: Vec<[f64; 3]>, grad_e2: Vec<[f64; 3]>) -> Self {
         FieldSolution {
             mesh,
             phi: phi.to_vec(),

@@ -404,8 +404,9 @@ pub struct ParticleForces {
     pub shell: Option<shell::ShellGeometry>,
     /// The room the stress integral has, in cells of the mesh (the smallest cell width near
     /// the particle). Patch: the smallest of the shell's outer offset r2 - a and the gaps from
-    /// the particle's surface to the nearest electrode edge, wall and other particle, in fine
-    /// cells; the references reach down to 0.96 (0.3 radii at 1.6 coarse cells per radius).
+    /// the particle's surface to the nearest electrode edge, wall and other particle, in cells
+    /// of the mesh the shell lies on (fine where the particle has a patch); the references
+    /// reach down to 0.96 (0.3 radii at 1.6 coarse cells per radius, refined twice).
     /// Shell: the smaller of the shell's outer offset r2 - a and the distance
     /// from the particle's surface to the nearest electrode edge; below about 1 the edge's
     /// polluted field lies in the particle's cut cells and the force is not resolved.
@@ -691,6 +692,20 @@ impl ElectricForces {
         }
         Ok(out)
     }
+}
+
+/// The cost measurements' device: the cage on `n` x n/2 x n cells, and its particle-free
+/// potential, solved.
+#[cfg(test)]
+pub(crate) fn growth_cage(n: usize) -> (crate::scenario::Scenario, Electrostatics) {
+    let mut sc =
+        crate::scenario::Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
+    sc.domain.cells = [n, n / 2, n];
+    let mut free = sc.clone();
+    free.particles.clear();
+    let mut empty = Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
+    empty.solve(false).unwrap();
+    (sc, empty)
 }
 
 /// `n` copies of the cage's particle in rows of four, 3 radii apart (the cost measurements'
@@ -1793,16 +1808,9 @@ mod tests {
     #[test]
     #[ignore]
     fn bench_shell_mst_growth() {
-        use crate::scenario::Scenario;
-        let base = Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
         for n in [32usize, 48, 64] {
-            let mut sc = base.clone();
-            sc.domain.cells = [n, n / 2, n];
-            let mut free = sc.clone();
-            free.particles.clear();
-            let mut empty =
-                Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
-            empty.solve(false).unwrap();
+            let (mut sc, empty) = growth_cage(n);
+            let base = sc.clone();
             let f0 = empty.field();
             for np in [1usize, 2, 4, 8] {
                 sc.particles = growth_particles(&base, np);

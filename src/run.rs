@@ -335,8 +335,8 @@ fn mst_wrenches(
 }
 
 /// Below this room of the MST shell ([`crate::forces::ParticleForces::mst_clearance_cells`],
-/// in the patch's fine cells: an electrode edge, a wall or another particle closer to the
-/// particle's surface than this) the force is outside what the body-fitted references check
+/// in cells of the mesh the shell lies on: an electrode edge, a wall or another particle
+/// closer to the particle's surface than this) the force is outside what the body-fitted references check
 /// (`depsim validate force-near-edge`: down to 0.3 radii, 0.96 fine cells at the paper's
 /// resolution, within 3 %).
 pub const MST_RESOLVED_CELLS: f64 = 0.9;

@@ -14,7 +14,7 @@
 
 use super::shell::{self, EdgeLine, ShellGeometry, ShellOptions, ShellRule};
 use super::ForceError;
-use crate::electrostatics::{ElectrodePatch, Electrostatics, FieldSolution};
+use crate::electrostatics::{ElectrodePatch, Electrostatics};
 use crate::fem::{self, Sphere};
 use crate::mesh::{AxisLines, Mesh};
 use crate::scenario::Wall;
@@ -215,6 +215,14 @@ impl Patch {
         out
     }
 
+    fn to_global(&self, x: [f64; 3]) -> [f64; 3] {
+        [
+            x[0] + self.origin[0],
+            x[1] + self.origin[1],
+            x[2] + self.origin[2],
+        ]
+    }
+
     fn to_local(&self, x: [f64; 3]) -> [f64; 3] {
         [
             x[0] - self.origin[0],
@@ -270,6 +278,8 @@ struct PatchState {
     patch: Patch,
     solver: Electrostatics,
     free_phi: Vec<f64>,
+    /// [`Patch::interior_nodes`], for the defects.
+    interior: Vec<(usize, usize)>,
 }
 
 /// The refined-patch shell force of every particle, with local defect correction (Hackbusch,
@@ -286,7 +296,7 @@ pub struct PatchForces {
     device: Vec<ElectrodePatch>,
     edges: Vec<EdgeLine>,
     states: Vec<Option<PatchState>>,
-    /// Fine nodes and CG iterations of the last call's patch solves, boxes built.
+    /// Fine nodes and CG iterations of the last call's solves, boxes built.
     pub last: PatchStats,
 }
 
@@ -297,13 +307,6 @@ pub struct PatchStats {
     pub patch_iterations: usize,
     pub coarse_iterations: usize,
     pub boxes_built: usize,
-    /// Seconds: building boxes (with their particle-free solves), the interpolation of the
-    /// coarse potential onto the patches, the patch solves, the coarse re-solve, the shells.
-    pub seconds_build: f64,
-    pub seconds_interpolate: f64,
-    pub seconds_patch: f64,
-    pub seconds_coarse: f64,
-    pub seconds_shell: f64,
 }
 
 /// The force, torque and shell of one particle from [`PatchForces::compute`].
@@ -311,7 +314,7 @@ pub struct PatchStats {
 pub struct PatchResult {
     pub force: [f64; 3],
     pub torque: [f64; 3],
-    /// The shell, in the box's coordinates.
+    /// The shell (in the device's coordinates).
     pub shell: ShellGeometry,
     /// The width of the cells the shell lies on at the particle (fine, or coarse for a
     /// particle without a patch) [m].
@@ -362,7 +365,8 @@ impl PatchForces {
     /// Forces and torques [N, N m] on the particles of `coarse` (solved with them at their
     /// current positions; its potential is corrected here, and its source term set to the
     /// patches' defects). `free_phi`: the particle-free potential on the same coarse mesh.
-    /// `iterations` defect corrections (1 converges the validation cases to 0.1 %).
+    /// `mode`: how many defect corrections ([`Correction`]; one converges the validation
+    /// cases to 0.1 %).
     pub fn compute(
         &mut self,
         coarse: &mut Electrostatics,
@@ -377,7 +381,6 @@ impl PatchForces {
         let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
         let n = spheres.len();
         self.states.resize_with(n, || None);
-        self.states.truncate(n);
         self.last = PatchStats::default();
         let mut shells = Vec::with_capacity(n);
         let size = mesh.size();
@@ -419,11 +422,8 @@ impl PatchForces {
             if !keep {
                 let reach = g.r2 + self.options.margin.max(KEEP_MARGIN) * hc;
                 let patch = Patch::around(&mesh, c, reach, self.options.factor);
-                let t = std::time::Instant::now();
-                let st = self.build(patch, coarse, free_phi)?;
-                self.states[i] = Some(st);
+                self.states[i] = Some(self.build(patch, coarse, free_phi)?);
                 self.last.boxes_built += 1;
-                self.last.seconds_build += t.elapsed().as_secs_f64();
             }
             shells.push((g, hf));
         }
@@ -457,27 +457,20 @@ impl PatchForces {
                     solve_patch(st, &mesh, coarse_phi, &spheres).map(|r| (r, st.patch.mesh.n_p2()))
                 })
                 .collect::<Result<_, _>>()?;
-            for ((its, ti, tp), n) in solved {
+            for (its, n) in solved {
                 self.last.patch_iterations += its;
-                self.last.seconds_interpolate += ti;
-                self.last.seconds_patch += tp;
                 self.last.fine_nodes += n;
             }
-            if it == iterations && mode != Correction::Lagged {
-                break;
+            let last = it == iterations;
+            // Lagged: the defects of the last solve are the next call's source.
+            if !last || mode == Correction::Lagged {
+                self.set_defects(coarse);
             }
-            let t = std::time::Instant::now();
-            self.set_defects(coarse, &mesh, spheres.len());
-            if it < iterations {
+            if !last {
                 let info = coarse.solve(true).map_err(err)?;
                 self.last.coarse_iterations += info.iterations;
             }
-            self.last.seconds_coarse += t.elapsed().as_secs_f64();
-            if it == iterations {
-                break;
-            }
         }
-        let t = std::time::Instant::now();
         let (rule, coarse_rule) = (&self.rule, &self.coarse_rule);
         let out: Vec<PatchResult> = self
             .states
@@ -491,16 +484,17 @@ impl PatchForces {
                         for nb in &mut local.neighbours {
                             nb.center = st.patch.to_local(nb.center);
                         }
-                        let free =
-                            FieldSolution::real(&st.patch.mesh, &st.free_phi, vec![], vec![]);
-                        let with = st.solver.potential_only();
-                        shell::shell_force(&with, &free, eps_c, &local, rule)?
+                        let (m, phi) = (&st.patch.mesh, &st.solver.phi);
+                        shell::shell_force_real(m, phi, &st.free_phi, eps_c, &local, rule)?
                     }
-                    None => {
-                        let with = FieldSolution::real(&mesh, &coarse.phi, vec![], vec![]);
-                        let free = FieldSolution::real(&mesh, free_phi, vec![], vec![]);
-                        shell::shell_force(&with, &free, eps_c, &g, coarse_rule)?
-                    }
+                    None => shell::shell_force_real(
+                        &mesh,
+                        &coarse.phi,
+                        free_phi,
+                        eps_c,
+                        &g,
+                        coarse_rule,
+                    )?,
                 };
                 Ok(PatchResult {
                     force,
@@ -510,7 +504,6 @@ impl PatchForces {
                 })
             })
             .collect::<Result<_, ForceError>>()?;
-        self.last.seconds_shell = t.elapsed().as_secs_f64();
         Ok(out)
     }
 }
@@ -519,12 +512,12 @@ impl PatchForces {
     /// The coarse source: the coarse residual of the coarse potential with the fine values
     /// put in at the coarse nodes inside each patch (a later patch's where two overlap),
     /// negated (the defect the coarse equations there must carry to reproduce the patches).
-    fn set_defects(&self, coarse: &mut Electrostatics, mesh: &Mesh, n: usize) {
+    fn set_defects(&self, coarse: &mut Electrostatics) {
         coarse.set_source(vec![]);
         let mut psi = coarse.phi.clone();
         let mut nodes = vec![];
-        for st in self.states.iter().take(n).flatten() {
-            for (c, q) in st.patch.interior_nodes(mesh, self.options.factor) {
+        for st in self.states.iter().flatten() {
+            for &(c, q) in &st.interior {
                 if !coarse.is_fixed(c) {
                     psi[c] = st.solver.phi[q];
                     nodes.push(c);
@@ -600,22 +593,23 @@ impl PatchForces {
         potential.cut_depth = self.options.cut_depth;
         potential.warm_rtol = Some(self.options.warm_rtol);
         let pe = patch.electrodes(mesh, &self.device);
-        let o = patch.origin;
         let mut solver = Electrostatics::new_with_dirichlet(
             patch.mesh.clone(),
             coarse.eps_c,
             &pe,
-            &|x| interpolate(mesh, free_phi, [x[0] + o[0], x[1] + o[1], x[2] + o[2]]),
+            &|x| interpolate(mesh, free_phi, patch.to_global(x)),
             &[],
             potential,
         )
         .map_err(err)?;
         solver.solve(false).map_err(err)?;
         let free_phi = solver.phi.clone();
+        let interior = patch.interior_nodes(mesh, self.options.factor);
         Ok(PatchState {
             patch,
             solver,
             free_phi,
+            interior,
         })
     }
 }
@@ -636,13 +630,13 @@ pub enum Correction {
 
 /// Solve one patch with the particles that reach into it and the coarse potential `phi` as
 /// boundary data, from its last potential (the particle-free one on a new box); returns the CG
-/// iterations and the seconds of the set-up and of the solve.
+/// iterations.
 fn solve_patch(
     st: &mut PatchState,
     coarse: &Mesh,
     phi: &[f64],
     spheres: &[Sphere],
-) -> Result<(usize, f64, f64), ForceError> {
+) -> Result<usize, ForceError> {
     let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
     let p = &st.patch;
     let size = p.mesh.size();
@@ -657,16 +651,11 @@ fn solve_patch(
             ..*s
         })
         .collect();
-    let o = p.origin;
-    let global = |x: [f64; 3]| [x[0] + o[0], x[1] + o[1], x[2] + o[2]];
-    let t = std::time::Instant::now();
     st.solver.set_particles(&inside).map_err(err)?;
     st.solver
-        .set_boundary_data(&|x| interpolate(coarse, phi, global(x)));
-    let ti = t.elapsed().as_secs_f64();
-    let t = std::time::Instant::now();
+        .set_boundary_data(&|x| interpolate(coarse, phi, p.to_global(x)));
     let info = st.solver.solve(true).map_err(err)?;
-    Ok((info.iterations, ti, t.elapsed().as_secs_f64()))
+    Ok(info.iterations)
 }
 
 #[cfg(test)]
@@ -815,16 +804,9 @@ mod tests {
     #[ignore]
     fn bench_patch_mst_growth() {
         use crate::electrostatics::{scenario_spheres, PotentialOptions};
-        use crate::scenario::Scenario;
-        let base = Scenario::from_toml_str(include_str!("../../scenarios/cage.toml")).unwrap();
         for n in [32usize, 48, 64] {
-            let mut sc = base.clone();
-            sc.domain.cells = [n, n / 2, n];
-            let mut free = sc.clone();
-            free.particles.clear();
-            let mut empty =
-                Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
-            empty.solve(false).unwrap();
+            let (mut sc, empty) = crate::forces::growth_cage(n);
+            let base = sc.clone();
             for np in [1usize, 2, 4, 8] {
                 // Next to the side walls (0.6 a from them), where the patches are used.
                 sc.particles = crate::forces::growth_particles(&base, np);

@@ -390,12 +390,6 @@ pub fn shell_force(
             "shell force: the particle-free field lies on another mesh".into(),
         ));
     }
-    if !(shell.r1 > 0.0 && shell.r2 > shell.r1 && shell.r2.is_finite()) {
-        return Err(ForceError(format!(
-            "shell force: radii {:.4e} < r < {:.4e} m: need 0 < r1 < r2",
-            shell.r1, shell.r2
-        )));
-    }
     let im = if field.is_complex() || free.is_complex() {
         if !(field.is_complex() && free.is_complex()) {
             return Err(ForceError(
@@ -406,9 +400,44 @@ pub fn shell_force(
     } else {
         None
     };
+    check_radii(shell)?;
     let (f, t) = shell_integral(field.mesh, &field.phi, &free.phi, im, shell, rule);
     let c = super::EPS0 * eps_c;
     Ok((super::scale(c, f), super::scale(c, t)))
+}
+
+/// [`shell_force`] of a real field from the nodal potentials on `mesh` (nothing copied):
+/// `phi` with the particles, `phi0` without them.
+pub fn shell_force_real(
+    mesh: &Mesh,
+    phi: &[f64],
+    phi0: &[f64],
+    eps_c: f64,
+    shell: &ShellGeometry,
+    rule: &ShellRule,
+) -> Result<([f64; 3], [f64; 3]), ForceError> {
+    if phi.len() != mesh.n_p2() || phi0.len() != mesh.n_p2() {
+        return Err(ForceError(format!(
+            "shell force: {} and {} potential values for {} nodes",
+            phi.len(),
+            phi0.len(),
+            mesh.n_p2()
+        )));
+    }
+    check_radii(shell)?;
+    let (f, t) = shell_integral(mesh, phi, phi0, None, shell, rule);
+    let c = super::EPS0 * eps_c;
+    Ok((super::scale(c, f), super::scale(c, t)))
+}
+
+fn check_radii(shell: &ShellGeometry) -> Result<(), ForceError> {
+    if !(shell.r1 > 0.0 && shell.r2 > shell.r1 && shell.r2.is_finite()) {
+        return Err(ForceError(format!(
+            "shell force: radii {:.4e} < r < {:.4e} m: need 0 < r1 < r2",
+            shell.r1, shell.r2
+        )));
+    }
+    Ok(())
 }
 
 /// A straight electrode edge inside a wall (the line where a Dirichlet patch meets the
