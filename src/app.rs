@@ -4,12 +4,12 @@
 
 use crate::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};
 use crate::forces::patch::{Correction, PatchForces};
-use crate::forces::{ElectricForces, ForceParticle, MstOptions};
+use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
 use crate::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
 };
 use crate::output::vtu::{write_vtu, CellData, PointData};
-use crate::scenario::{Scenario, Wall};
+use crate::scenario::{MstChoice, Scenario, Wall};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -413,9 +413,14 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .solve(false)
         .map_err(|e| AppError::failed(format!("potential (cold solve): {e}")))?;
     let t_solve = t.elapsed().as_secs_f64();
-    // Forces: MST from the potential with the particles (on refined patches for a real
-    // field, with the shell on the mesh for an AC one), PD from the particle-free field.
+    // Forces: MST from the potential with the particles (by `[solver] mst`: on refined
+    // patches for a real field, with the shell on the mesh for an AC one), PD from the
+    // particle-free field.
     let t = Instant::now();
+    let mst_used = match (sc.solver.mst, es.is_complex()) {
+        (MstChoice::Patch, true) => MstChoice::Shell,
+        (m, _) => m,
+    };
     let forces = if sc.particles.is_empty() {
         vec![]
     } else {
@@ -441,9 +446,9 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         };
         let failed =
             |e: crate::forces::ForceError| AppError::failed(format!("electric force: {e}"));
+        let opts = MstOptions::for_scenario(&sc);
         match &mut es {
-            PotentialSolver::Real(r) => {
-                let opts = MstOptions::default();
+            PotentialSolver::Real(r) if opts.method == MstMethod::Patch => {
                 let mut patches =
                     PatchForces::for_scenario(&sc, opts.patch.clone()).map_err(failed)?;
                 // The defect correction changes the coarse potential; the field written
@@ -458,8 +463,13 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                     .and_then(|f| f.compute_patched(&fp, &res, &field0, eps_c))
                     .map_err(failed)?
             }
-            PotentialSolver::Complex(_) => {
-                let opts = MstOptions::shell();
+            // An AC field, or the shell or surface integral on the mesh as it is (AC fields
+            // take the shell where the scenario asks for patches).
+            _ => {
+                let opts = match opts.method {
+                    MstMethod::Patch => MstOptions::shell(),
+                    _ => opts,
+                };
                 ElectricForces::for_scenario(opts, &sc)
                     .and_then(|f| f.compute(&fp, &es.field(), &field0, eps_c))
                     .map_err(failed)?
@@ -510,7 +520,13 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     }
     if !forces.is_empty() {
         say(format!(
-            "forces: {t_forces:.3} s (with the particle-free solve the point-dipole model needs)"
+            "forces: {t_forces:.3} s (MST by the {} integral; with the particle-free solve the \
+             point-dipole model needs)",
+            match mst_used {
+                MstChoice::Patch => "patch",
+                MstChoice::Shell => "shell",
+                MstChoice::Surface => "surface",
+            }
         ));
     }
     if !args.json {
@@ -569,6 +585,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
             "seconds": t_setup + t_solve,
             "setup": es.setup(),
             "method": es.method(),
+            "mst_method": mst_used,
             "solve_seconds": t_solve,
             "recovery_seconds": t_rec,
             "forces_seconds": t_forces,

@@ -1689,6 +1689,26 @@ impl<'m> FieldSolution<'m> {
     }
 }
 
+/// Every wall of a box of `size` as one electrode that takes its values from boundary data
+/// (NaN voltage: [`Electrostatics::new_with_dirichlet`]), for manufactured solutions.
+#[cfg(test)]
+pub(crate) fn data_on_every_wall(size: [f64; 3]) -> Vec<ElectrodePatch> {
+    Wall::ALL
+        .iter()
+        .map(|&wall| {
+            let mut extent = [[0.0, size[0]], [0.0, size[1]], [0.0, size[2]]];
+            let k = wall.axis();
+            let v = if wall.is_upper() { size[k] } else { 0.0 };
+            extent[k] = [v, v];
+            ElectrodePatch {
+                wall,
+                extent,
+                voltage: f64::NAN,
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1727,6 +1747,99 @@ mod tests {
                 c.quantity, c.error, c.tolerance
             );
         }
+    }
+
+    /// A quadratic u lies in the P2 space, so the Galerkin solution of -lap u = f with u on
+    /// the walls is u itself at every node when the right-hand side carries the exact load
+    /// f_i = int f phi_i (per tetrahedron -V/20 at a vertex, V/5 at an edge midpoint, for the
+    /// constant f). Here that load goes in through `set_source` and the wall values through
+    /// `set_boundary_data`, on a mesh graded in every direction: first the boundary data of
+    /// another quadratic, then u's; the source stays in the rows whose right-hand side the new
+    /// data rebuilt. Without the source the solution is harmonic and misses u by O(1).
+    #[test]
+    fn a_nodal_source_and_new_boundary_data_give_the_quadratic_they_make() {
+        let lines = |n: usize, l: f64| {
+            let x: Vec<f64> = (0..=n)
+                .map(|i| l * (i as f64 / n as f64).powf(1.3))
+                .collect();
+            AxisLines::from_lines(x).unwrap()
+        };
+        let mesh = Mesh::new([lines(6, 1.0), lines(5, 0.7), lines(7, 1.2)]);
+        let size = mesh.size();
+        let walls = data_on_every_wall(size);
+        // u_xx = 2, u_yy = -1, u_zz = 4: f = -lap u = -5.
+        let u =
+            |x: [f64; 3]| x[0] * x[0] - 0.5 * x[1] * x[1] + 2.0 * x[2] * x[2] + x[0] * x[2] - x[1];
+        let f = -5.0;
+        let other = |x: [f64; 3]| x[0] * x[1] + 3.0 * x[2];
+        let opts = PotentialOptions {
+            rtol: 1e-12,
+            ..Default::default()
+        };
+        let mut es =
+            Electrostatics::new_with_dirichlet(mesh.clone(), 1.0, &walls, &other, &[], opts)
+                .unwrap();
+        let mut load = vec![0.0; mesh.n_p2()];
+        for ci in 0..mesh.n_cells() {
+            let c = mesh.cell_coords(ci);
+            let w = mesh.cell_widths(c);
+            let v = w[0] * w[1] * w[2] / 6.0;
+            for t in 0..6 {
+                for (l, &n) in mesh.tet_nodes(c, t).iter().enumerate() {
+                    load[n] += f * if l < 4 { -v / 20.0 } else { v / 5.0 };
+                }
+            }
+        }
+        let exact: Vec<f64> = (0..mesh.n_p2()).map(|i| u(mesh.p2_point(i))).collect();
+        let umax = exact.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let error = |phi: &[f64]| {
+            phi.iter()
+                .zip(&exact)
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+                / umax
+        };
+        es.set_boundary_data(&u);
+        es.solve(false).unwrap();
+        assert!(
+            error(&es.phi) > 0.02,
+            "harmonic without the source: {}",
+            error(&es.phi)
+        );
+        let source: Vec<(usize, f64)> = (0..mesh.n_p2())
+            .filter(|&i| !es.is_fixed(i))
+            .map(|i| (i, load[i]))
+            .collect();
+        assert!(source.len() > 100);
+        es.set_boundary_data(&other);
+        es.set_source(source);
+        es.set_boundary_data(&u);
+        es.solve(true).unwrap();
+        assert!(error(&es.phi) < 1e-9, "with the source: {}", error(&es.phi));
+        // The source taken out again: back to the harmonic solution.
+        let harmonic = {
+            let mut h = Electrostatics::new_with_dirichlet(
+                mesh.clone(),
+                1.0,
+                &walls,
+                &u,
+                &[],
+                PotentialOptions {
+                    rtol: 1e-12,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+            h.solve(false).unwrap();
+            h.phi
+        };
+        es.set_source(vec![]);
+        es.solve(true).unwrap();
+        let d = es
+            .phi
+            .iter()
+            .zip(&harmonic)
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(d / umax < 1e-9, "source removed: {}", d / umax);
     }
 
     /// Largest |phi_cold - phi| / max |phi_cold| with phi_cold a cold solve of `moved`.

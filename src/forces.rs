@@ -279,6 +279,19 @@ impl MstOptions {
             ..Default::default()
         }
     }
+
+    /// The defaults with the method a scenario's `[solver] mst` names.
+    pub fn for_scenario(sc: &crate::scenario::Scenario) -> Self {
+        use crate::scenario::MstChoice;
+        MstOptions {
+            method: match sc.solver.mst {
+                MstChoice::Patch => MstMethod::Patch,
+                MstChoice::Shell => MstMethod::Shell,
+                MstChoice::Surface => MstMethod::Surface,
+            },
+            ..Default::default()
+        }
+    }
 }
 
 /// The clearance c of particle `i`: the smallest of half the gap to the nearest other

@@ -621,9 +621,10 @@ fn electric_stage(
         es.solve(false)
             .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
     }
-    let patches = match MstOptions::default().method {
+    let mst = MstOptions::for_scenario(sc);
+    let patches = match mst.method {
         MstMethod::Patch => Some(Box::new(
-            PatchForces::for_scenario(sc, MstOptions::default().patch)
+            PatchForces::for_scenario(sc, mst.patch)
                 .map_err(|e| AppError::failed(e.to_string()))?,
         )),
         _ => None,
@@ -1146,7 +1147,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     // is not used, so it takes the cheap surface rule instead of the shell.
     let method = match electric {
         Electric::Pd => MstMethod::Surface,
-        _ => MstOptions::default().method,
+        _ => MstOptions::for_scenario(sc).method,
     };
     let forces = ElectricForces::for_scenario(
         MstOptions {

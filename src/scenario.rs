@@ -228,6 +228,24 @@ pub enum ForceModel {
     None,
 }
 
+/// How the Maxwell-stress force is integrated (`[solver] mst`; docs/VALIDATION.md, forces
+/// near walls and electrode edges).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MstChoice {
+    /// The shell integral, on a refined patch of cells for a particle the mesh does not
+    /// resolve next to a wall, an edge or another particle (the default; 0.4-3 % against
+    /// body-fitted references on the paper's mesh). AC fields take the shell on the mesh.
+    Patch,
+    /// The shell integral on the mesh as it is (up to 37 % off next to walls on the paper's
+    /// mesh; for comparisons).
+    Shell,
+    /// The surface integral of the stress on a sphere around the particle (the paper's
+    /// eq. 16; up to 160 % off and wrong in sign next to walls on the paper's mesh; for
+    /// comparisons).
+    Surface,
+}
+
 /// How the Stokes step of the flow is solved (`[solver] stokes`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -255,6 +273,9 @@ pub enum StokesChoice {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SolverConfig {
     pub force: ForceModel,
+    /// How the Maxwell-stress force is integrated (with `force = "mst"`, and for the
+    /// force_mst of `depsim field`).
+    pub mst: MstChoice,
     pub stokes: StokesChoice,
     /// Relative tolerance of the Stokes step (of the energy of the velocity and the load).
     pub stokes_rtol: f64,
@@ -635,7 +656,7 @@ const SHELL_KEYS: &[&str] = &["thickness", "permittivity", "conductivity"];
 const WALL_KEYS: &[&str] = &["wall", "velocity"];
 const GRAVITY_KEYS: &[&str] = &["acceleration"];
 const TIME_KEYS: &[&str] = &["dt", "end"];
-const SOLVER_KEYS: &[&str] = &["force", "stokes", "stokes_rtol"];
+const SOLVER_KEYS: &[&str] = &["force", "mst", "stokes", "stokes_rtol"];
 const OUTPUT_KEYS: &[&str] = &["every", "checkpoint_every"];
 
 fn read_scenario(top: &Table) -> Res<Scenario> {
@@ -857,6 +878,8 @@ fn read_scenario(top: &Table) -> Res<Scenario> {
     let solver = SolverConfig {
         force: [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
             [pick("force", &["mst", "pd", "none"])?.unwrap_or(0)],
+        mst: [MstChoice::Patch, MstChoice::Shell, MstChoice::Surface]
+            [pick("mst", &["patch", "shell", "surface"])?.unwrap_or(0)],
         stokes,
         stokes_rtol: match &solver_table {
             Some(t) => t
@@ -2477,6 +2500,29 @@ permittivity = 60.0
         let src = with(&format!("{SHELLS}\n[field]\nfrequency = 1e5"));
         let s = parse(&src).unwrap();
         assert!(!s.warnings().iter().any(|w| w.contains("non-conducting")));
+    }
+
+    #[test]
+    fn the_mst_method_defaults_to_the_patches_and_names_its_choices_when_refused() {
+        let mst = |line: &str| {
+            parse(&format!("{BASE}\n[solver]\n{line}"))
+                .unwrap()
+                .solver
+                .mst
+        };
+        assert_eq!(parse(BASE).unwrap().solver.mst, MstChoice::Patch);
+        assert_eq!(mst("mst = \"patch\""), MstChoice::Patch);
+        assert_eq!(mst("mst = \"shell\""), MstChoice::Shell);
+        assert_eq!(mst("mst = \"surface\""), MstChoice::Surface);
+        refused(
+            &format!("{BASE}\n[solver]\nmst = \"eggshell\""),
+            "solver.mst",
+            &[
+                "\"eggshell\"",
+                "\"patch\", \"shell\", \"surface\"",
+                "default \"patch\"",
+            ],
+        );
     }
 
     #[test]

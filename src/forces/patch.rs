@@ -732,20 +732,7 @@ mod tests {
                 .unwrap();
             let size = es.mesh.size();
             // Every wall carries the exact potential (NaN: from the coarse solution's data).
-            let device: Vec<ElectrodePatch> = Wall::ALL
-                .iter()
-                .map(|&wall| {
-                    let mut extent = [[0.0, size[0]], [0.0, size[1]], [0.0, size[2]]];
-                    let k = wall.axis();
-                    let v = if wall.is_upper() { size[k] } else { 0.0 };
-                    extent[k] = [v, v];
-                    ElectrodePatch {
-                        wall,
-                        extent,
-                        voltage: f64::NAN,
-                    }
-                })
-                .collect();
+            let device = crate::electrostatics::data_on_every_wall(size);
             let mut pf = PatchForces::new(device, vec![], PatchOptions::default()).unwrap();
             let r = pf
                 .compute(&mut es, &free.phi, Correction::Iterate(1))
@@ -757,6 +744,46 @@ mod tests {
                 "centre {c:?}: patch {e_patch:.4}, coarse shell {e_shell:.4}"
             );
         }
+    }
+
+    /// The local defect correction converges in one step: at the position (fig. 9's
+    /// sphere 1.08 a from wall x-, next to the lower edge of the left electrode, paper's mesh)
+    /// the force after one correction is the force after three to 9.2e-5 (two: 2.9e-5), while
+    /// the patch solved once from the uncorrected coarse potential is 6.5e-3 off.
+    #[test]
+    fn one_defect_correction_gives_the_converged_patch_force() {
+        use crate::electrostatics::PotentialOptions;
+        let mut sc = crate::scenario::Scenario::from_toml_str(include_str!(
+            "../../scenarios/paper/fig9_mst.toml"
+        ))
+        .unwrap();
+        sc.particles[0].center = [0.104e-3, 0.25e-3, 0.206e-3];
+        let mut free = sc.clone();
+        free.particles.clear();
+        let mut es0 = Electrostatics::for_scenario(&free, PotentialOptions::default()).unwrap();
+        es0.solve(false).unwrap();
+        let force = |n: usize| {
+            let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+            es.solve(false).unwrap();
+            let mut pf = PatchForces::for_scenario(&sc, PatchOptions::default()).unwrap();
+            let r = pf
+                .compute(&mut es, &es0.phi, Correction::Iterate(n))
+                .unwrap();
+            assert!(pf.snapshot()[0].is_some(), "the particle has a patch");
+            r[0].force
+        };
+        let f: Vec<[f64; 3]> = (0..4).map(force).collect();
+        let d = |a: [f64; 3], b: [f64; 3]| crate::forces::rel_err(a, b);
+        assert!(
+            d(f[1], f[3]) < 1e-3,
+            "one against three corrections {}",
+            d(f[1], f[3])
+        );
+        assert!(
+            d(f[0], f[3]) > 10.0 * d(f[1], f[3]),
+            "without a correction {}",
+            d(f[0], f[3])
+        );
     }
 
     /// Which particles get a patch: one of 3 cells per radius far from everything does not;
