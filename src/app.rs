@@ -507,14 +507,14 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 p.radius,
                 p.radius / h
             );
-        } else if f.mst_clearance_cells < crate::run::MST_RESOLVED_CELLS {
+        } else if f.mst_clearance_cells < crate::simulation::MST_RESOLVED_CELLS {
             eprintln!(
                 "warning: particles[{i}]'s surface lies {:.2} cells from an electrode edge, a wall or \
                  another particle (checked against body-fitted references from {}): force_mst there \
                  is outside the validated range (docs/VALIDATION.md, forces near walls and electrode \
                  edges): refine the mesh",
                 f.mst_clearance_cells,
-                crate::run::MST_RESOLVED_CELLS
+                crate::simulation::MST_RESOLVED_CELLS
             );
         }
     }
@@ -522,11 +522,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         say(format!(
             "forces: {t_forces:.3} s (MST by the {} integral; with the particle-free solve the \
              point-dipole model needs)",
-            match mst_used {
-                MstChoice::Patch => "patch",
-                MstChoice::Shell => "shell",
-                MstChoice::Surface => "surface",
-            }
+            mst_used.name()
         ));
     }
     if !args.json {

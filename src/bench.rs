@@ -201,7 +201,7 @@ pub struct StepSample {
     pub steps: usize,
     /// Seconds per step, whole and by phase (summary.json of the run, divided by the steps).
     pub per_step: f64,
-    pub phases: crate::run::RunTimes,
+    pub phases: crate::simulation::RunTimes,
     pub setup: f64,
     /// Per step: potential CG, Stokes outer (MINRES or Uzawa) and inner iterations, DLM CG.
     pub potential_iterations: f64,
@@ -249,7 +249,7 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     let j: serde_json::Value = serde_json::from_str(&text).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(&dir);
     let n = j["steps"].as_f64().unwrap_or(f64::NAN);
-    let mut ph: crate::run::RunTimes = serde_json::from_value(j["seconds"]["phases"].clone())
+    let mut ph: crate::simulation::RunTimes = serde_json::from_value(j["seconds"]["phases"].clone())
         .map_err(|e| format!("summary.json seconds.phases: {e}"))?;
     for v in [
         &mut ph.potential,

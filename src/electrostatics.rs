@@ -831,24 +831,24 @@ impl Electrostatics {
     }
 
     /// The recovered field of the current potential.
-    pub fn field(&self) -> FieldSolution<'_> {
+    pub fn field(&self) -> FieldSolution {
         FieldSolution::recover(&self.mesh, &self.phi, &self.spheres)
     }
 
     /// [`Electrostatics::field_e_only`] in the balls `(centre, radius)` only
     /// ([`FieldSolution::recover_e_near`]; NaN elsewhere).
-    pub fn field_e_near(&self, balls: &[([f64; 3], f64)]) -> FieldSolution<'_> {
+    pub fn field_e_near(&self, balls: &[([f64; 3], f64)]) -> FieldSolution {
         FieldSolution::recover_e_near(&self.mesh, &self.phi, &self.spheres, balls)
     }
 
     /// The potential alone, nothing recovered (`e` and `grad_e2` empty): for the shell
     /// Maxwell-stress force, which reads the element gradients of phi.
-    pub fn potential_only(&self) -> FieldSolution<'_> {
+    pub fn potential_only(&self) -> FieldSolution {
         FieldSolution::real(&self.mesh, &self.phi, vec![], vec![])
     }
 
     /// [`Electrostatics::field`] without grad|E|^2 ([`FieldSolution::recover_e_only`]).
-    pub fn field_e_only(&self) -> FieldSolution<'_> {
+    pub fn field_e_only(&self) -> FieldSolution {
         FieldSolution::recover_e_only(&self.mesh, &self.phi, &self.spheres)
     }
 
@@ -915,7 +915,7 @@ impl PotentialSolver {
         }
     }
 
-    pub fn field(&self) -> FieldSolution<'_> {
+    pub fn field(&self) -> FieldSolution {
         match self {
             PotentialSolver::Real(s) => s.field(),
             PotentialSolver::Complex(s) => s.field(),
@@ -1117,8 +1117,9 @@ pub struct PointField {
 /// and `e_im` the imaginary parts, recovered the same way; `grad_e2` is grad(E . E^*) =
 /// grad|Re E|^2 + grad|Im E|^2 and `twist` is curl(Re E x Im E), the travelling-wave term of
 /// the point-dipole force. For real fields the three AC vectors are empty.
-pub struct FieldSolution<'m> {
-    pub mesh: &'m Mesh,
+pub struct FieldSolution {
+    /// The mesh the nodal values live on (a copy: a mesh is its grid lines).
+    pub mesh: Mesh,
     pub phi: Vec<f64>,
     pub e: Vec<[f64; 3]>,
     pub grad_e2: Vec<[f64; 3]>,
@@ -1428,10 +1429,10 @@ fn recover_e(
     (e, grad_e2, fits)
 }
 
-impl<'m> FieldSolution<'m> {
+impl FieldSolution {
     /// Recover the field of a potential computed with `spheres` present (none for a
     /// particle-free field), averaging on each side of their surfaces separately.
-    pub fn recover(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
+    pub fn recover(mesh: &Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
         let sides = Sides::new(mesh, spheres);
         let (e, grad_e2, _) = recover_e(mesh, &sides, phi);
         Self::real(mesh, phi, e, grad_e2)
@@ -1439,7 +1440,7 @@ impl<'m> FieldSolution<'m> {
 
     /// [`FieldSolution::recover`] without grad|E|^2 (half the work): for the Maxwell stress,
     /// which needs E only. [`FieldSolution::at`] then gives grad|E|^2 as NaN.
-    pub fn recover_e_only(mesh: &'m Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
+    pub fn recover_e_only(mesh: &Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
         if spheres.is_empty() {
             // The particle-free E comes from the fit (see `recover_e`).
             let mut f = Self::recover(mesh, phi, spheres);
@@ -1455,7 +1456,7 @@ impl<'m> FieldSolution<'m> {
     /// other node's E is NaN (so that a use outside shows). For the Maxwell stress of the time
     /// loop, whose surfaces lie in these balls: 2-6 % of the cells at 32x16x32 instead of all.
     pub fn recover_e_near(
-        mesh: &'m Mesh,
+        mesh: &Mesh,
         phi: &[f64],
         spheres: &[Sphere],
         balls: &[([f64; 3], f64)],
@@ -1518,9 +1519,9 @@ impl<'m> FieldSolution<'m> {
     }
 
     /// A real field from its nodal parts.
-    fn real(mesh: &'m Mesh, phi: &[f64], e: Vec<[f64; 3]>, grad_e2: Vec<[f64; 3]>) -> Self {
+    fn real(mesh: &Mesh, phi: &[f64], e: Vec<[f64; 3]>, grad_e2: Vec<[f64; 3]>) -> Self {
         FieldSolution {
-            mesh,
+            mesh: mesh.clone(),
             phi: phi.to_vec(),
             e,
             grad_e2,
@@ -1533,7 +1534,7 @@ impl<'m> FieldSolution<'m> {
     /// Recover a complex (RMS phasor) field: both parts as in [`FieldSolution::recover`],
     /// grad(E . E^*) as the sum of the two parts' grad|E|^2, and curl(Re E x Im E).
     pub fn recover_complex(
-        mesh: &'m Mesh,
+        mesh: &Mesh,
         phi_re: &[f64],
         phi_im: &[f64],
         spheres: &[Sphere],
@@ -1559,7 +1560,7 @@ impl<'m> FieldSolution<'m> {
             .map(|(a, b)| [a[0] + b[0], a[1] + b[1], a[2] + b[2]])
             .collect();
         FieldSolution {
-            mesh,
+            mesh: mesh.clone(),
             phi: phi_re.to_vec(),
             e,
             grad_e2,

@@ -317,27 +317,66 @@ impl FlowSolver {
 
     /// One Marchuk-Yanenko step. `applied[i]` = (force, torque) on particle i besides the
     /// hydrodynamic one and its weight (electric plus external; N, N m). The particles move.
+    /// The stages, each a method: the loads and the predicted positions
+    /// ([`FlowSolver::predict`]), the Stokes step (1) ([`FlowSolver::stokes_step`]), the
+    /// advection (2) ([`FlowSolver::advection_step`]), the rigid-body projection (3) and the
+    /// new positions ([`FlowSolver::rigid_step`]).
     pub fn step(
         &mut self,
         bodies: &mut [RigidBody],
         applied: &[([f64; 3], [f64; 3])],
     ) -> Result<StepReport, FlowError> {
         assert_eq!(bodies.len(), applied.len());
+        let mut seconds = PhaseTimes::default();
+        let t0 = Instant::now();
+        let contact = self.predict(bodies, applied)?;
+        let predicted = t0.elapsed().as_secs_f64();
+        let (stokes, prepare) = self.stokes_step(bodies)?;
+        // The Stokes phase's "prepare" counts the prediction and the collocation with it.
+        seconds.stokes_prepare = predicted + prepare;
+        seconds.stokes = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        self.advection_step()?;
+        seconds.advection = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let (dlm, hard) = self.rigid_step(bodies)?;
+        seconds.dlm = t2.elapsed().as_secs_f64();
+        self.time += self.params.dt;
+        self.steps += 1;
+        Ok(StepReport {
+            stokes,
+            dlm,
+            contact,
+            hard_contacts: hard,
+            seconds,
+        })
+    }
+
+    fn dlm_params(&self) -> DlmParams {
+        DlmParams {
+            rho_l: self.params.density,
+            dt: self.params.dt,
+            rtol: self.params.dlm_rtol,
+            max_iter: 2000,
+        }
+    }
+
+    /// Whether the Stokes step carries the particles' rigid-body operator.
+    fn uses_penalty(&self, bodies: &[RigidBody]) -> bool {
+        !bodies.is_empty() && self.params.rigid_penalty > 0.0
+    }
+
+    /// The forces on the particles (applied, weight less buoyancy, collision barrier) and the
+    /// collocation points at the predicted positions X^n + dt U^n, shared by steps (1) and (3);
+    /// the bodies sit at the predicted positions until [`FlowSolver::rigid_step`].
+    fn predict(
+        &mut self,
+        bodies: &mut [RigidBody],
+        applied: &[([f64; 3], [f64; 3])],
+    ) -> Result<ContactInfo, FlowError> {
         let dt = self.params.dt;
         let rho = self.params.density;
         let size = self.mesh.size();
-        let mut seconds = PhaseTimes::default();
-        let nb = bodies.len();
-        let dp = DlmParams {
-            rho_l: rho,
-            dt,
-            rtol: self.params.dlm_rtol,
-            max_iter: 2000,
-        };
-
-        // Forces on the particles (weight less buoyancy, barrier), and the collocation points
-        // at the predicted positions X^n + dt U^n, shared by steps (1) and (3).
-        let t0 = Instant::now();
         let mut contact = ContactInfo {
             min_gap: f64::INFINITY,
             active: 0,
@@ -346,40 +385,48 @@ impl FlowSolver {
         self.torque.clear();
         self.old_velocity.clear();
         self.saved_center.clear();
-        if nb > 0 {
-            for (b, (f, t)) in bodies.iter().zip(applied) {
-                let excess = (b.density - rho) * b.volume();
-                self.force.push(particles::add(
-                    *f,
-                    particles::scale(self.params.gravity, excess),
-                ));
-                self.torque.push(*t);
-            }
-            contact = self
-                .barrier
-                .apply(bodies, size, &mut self.force, &mut self.barrier_force);
-            for b in bodies.iter_mut() {
-                self.old_velocity.push(b.velocity);
-                self.saved_center.push(b.center);
-                for k in 0..3 {
-                    let x = b.center[k] + dt * b.velocity[k];
-                    b.center[k] = x.clamp(
-                        b.radius.min(0.5 * size[k]),
-                        (size[k] - b.radius).max(0.5 * size[k]),
-                    );
-                }
-            }
-            self.dlm
-                .prepare(&self.mesh, bodies, &dp)
-                .map_err(FlowError::Dlm)?;
+        if bodies.is_empty() {
+            return Ok(contact);
         }
+        for (b, (f, t)) in bodies.iter().zip(applied) {
+            let excess = (b.density - rho) * b.volume();
+            self.force.push(particles::add(
+                *f,
+                particles::scale(self.params.gravity, excess),
+            ));
+            self.torque.push(*t);
+        }
+        contact = self
+            .barrier
+            .apply(bodies, size, &mut self.force, &mut self.barrier_force);
+        for b in bodies.iter_mut() {
+            self.old_velocity.push(b.velocity);
+            self.saved_center.push(b.center);
+            for k in 0..3 {
+                let x = b.center[k] + dt * b.velocity[k];
+                b.center[k] = x.clamp(
+                    b.radius.min(0.5 * size[k]),
+                    (size[k] - b.radius).max(0.5 * size[k]),
+                );
+            }
+        }
+        let dp = self.dlm_params();
+        self.dlm
+            .prepare(&self.mesh, bodies, &dp)
+            .map_err(FlowError::Dlm)?;
+        Ok(contact)
+    }
 
-        // (1) Stokes: rho/dt M u1 + eta K u1 + B^T p = rho/dt M u^n, with the rigid-body
-        // operator of the particles (penalty, excess inertia, applied force and torque).
+    /// (1) Stokes: rho/dt M u1 + eta K u1 + B^T p = rho/dt M u^n, with the rigid-body operator
+    /// of the particles (penalty, excess inertia, applied force and torque), started from u^n
+    /// plus the last step's change. Returns the solver's report and the seconds before the
+    /// solve (right-hand side, rigid operator, particle regions).
+    fn stokes_step(&mut self, bodies: &[RigidBody]) -> Result<(StokesInfo, f64), FlowError> {
+        let t0 = Instant::now();
+        let (rho, dt) = (self.params.density, self.params.dt);
         let alpha = rho / dt;
         self.stokes.mass_apply3(&self.u, &mut self.rhs, alpha);
-        let use_penalty = nb > 0 && self.params.rigid_penalty > 0.0;
-        if use_penalty {
+        if self.uses_penalty(bodies) {
             let (dlm, fixed, kappa) = (&self.dlm, &self.fixed, self.params.rigid_penalty);
             let interval = self.stokes.chebyshev_interval();
             self.stokes
@@ -424,7 +471,7 @@ impl FlowSolver {
             self.p_start.copy_from_slice(&self.p);
             self.p.iter_mut().zip(&self.dp).for_each(|(p, d)| *p += d);
         }
-        seconds.stokes_prepare = t0.elapsed().as_secs_f64();
+        let prepare = t0.elapsed().as_secs_f64();
         let stokes = self
             .stokes
             .solve(&self.rhs, &mut self.u, &mut self.p)
@@ -441,65 +488,60 @@ impl FlowSolver {
                 .zip(p.iter().zip(ps))
                 .for_each(|(d, (p, s))| *d = p - s);
         }
-        seconds.stokes = t0.elapsed().as_secs_f64();
+        Ok((stokes, prepare))
+    }
 
-        // (2) Advection by characteristics.
-        let t1 = Instant::now();
+    /// (2) Advection of the velocity by characteristics.
+    fn advection_step(&mut self) -> Result<(), FlowError> {
         if self.params.advection {
             for c in 0..3 {
                 crate::linalg::par_copy(&mut self.u1[c], &self.u[c]);
             }
-            advect(&self.mesh, &self.u1, dt, &mut self.u);
+            advect(&self.mesh, &self.u1, self.params.dt, &mut self.u);
             self.apply_boundary();
             if self.u.iter().any(|c| c.par_iter().any(|v| !v.is_finite())) {
                 return Err(FlowError::NotFinite { phase: "advection" });
             }
         }
-        seconds.advection = t1.elapsed().as_secs_f64();
+        Ok(())
+    }
 
-        // (3) Rigid-body constraint, then move. With the penalty in step (1) the forces have
-        // been applied there; step (3) projects the velocity onto rigid motions in the
-        // particles conserving momentum, starting from the rigid fit of the velocity.
-        let t2 = Instant::now();
-        let mut hard = 0;
-        let mut dlm = DlmInfo::default();
-        if nb > 0 {
-            if use_penalty {
-                self.stokes
-                    .rigid()
-                    .expect("set above")
-                    .fit(&self.u, &mut self.fit);
-                for (b, y) in bodies.iter_mut().zip(&self.fit) {
-                    b.velocity = [y[0], y[1], y[2]];
-                    b.omega = [y[3], y[4], y[5]];
-                }
-                self.zero.clear();
-                self.zero.resize(nb, [0.0; 3]);
-                dlm = self
-                    .dlm
-                    .step_prepared(bodies, &self.zero, &self.zero, &mut self.u, &dp)
-                    .map_err(FlowError::Dlm)?;
-            } else {
-                dlm = self
-                    .dlm
-                    .step_prepared(bodies, &self.force, &self.torque, &mut self.u, &dp)
-                    .map_err(FlowError::Dlm)?;
-            }
-            for (b, x) in bodies.iter_mut().zip(&self.saved_center) {
-                b.center = *x;
-            }
-            hard = particles::advance_positions(bodies, &self.old_velocity, dt, size);
+    /// (3) The rigid-body constraint, then the move from the positions before
+    /// [`FlowSolver::predict`]. With the penalty in step (1) the forces have been applied
+    /// there; this step projects the velocity onto rigid motions in the particles conserving
+    /// momentum, starting from the rigid fit of the velocity. Returns the multiplier solve's
+    /// report and the hard contacts resolved after the move.
+    fn rigid_step(&mut self, bodies: &mut [RigidBody]) -> Result<(DlmInfo, usize), FlowError> {
+        let nb = bodies.len();
+        if nb == 0 {
+            return Ok((DlmInfo::default(), 0));
         }
-        seconds.dlm = t2.elapsed().as_secs_f64();
-        self.time += dt;
-        self.steps += 1;
-        Ok(StepReport {
-            stokes,
-            dlm,
-            contact,
-            hard_contacts: hard,
-            seconds,
-        })
+        let dp = self.dlm_params();
+        let dlm = if self.uses_penalty(bodies) {
+            self.stokes
+                .rigid()
+                .expect("set in stokes_step")
+                .fit(&self.u, &mut self.fit);
+            for (b, y) in bodies.iter_mut().zip(&self.fit) {
+                b.velocity = [y[0], y[1], y[2]];
+                b.omega = [y[3], y[4], y[5]];
+            }
+            self.zero.clear();
+            self.zero.resize(nb, [0.0; 3]);
+            self.dlm
+                .step_prepared(bodies, &self.zero, &self.zero, &mut self.u, &dp)
+                .map_err(FlowError::Dlm)?
+        } else {
+            self.dlm
+                .step_prepared(bodies, &self.force, &self.torque, &mut self.u, &dp)
+                .map_err(FlowError::Dlm)?
+        };
+        for (b, x) in bodies.iter_mut().zip(&self.saved_center) {
+            b.center = *x;
+        }
+        let hard =
+            particles::advance_positions(bodies, &self.old_velocity, self.params.dt, self.mesh.size());
+        Ok((dlm, hard))
     }
 }
 

@@ -441,7 +441,7 @@ pub struct ParticleForces {
 #[derive(Clone, Copy)]
 enum Mst<'a> {
     /// Integrated here, on the field with the particles.
-    Field(&'a FieldSolution<'a>),
+    Field(&'a FieldSolution),
     /// Computed by [`patch::PatchForces`].
     Patched(&'a [patch::PatchResult]),
 }

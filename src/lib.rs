@@ -27,6 +27,7 @@ pub mod reference2d;
 pub mod resources;
 pub mod run;
 pub mod scenario;
+pub mod simulation;
 pub mod stokes;
 pub mod validate;
 pub mod verification;

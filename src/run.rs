@@ -1,6 +1,6 @@
-//! `depsim run`: the time loop. Each step solves the potential with the particles where they
-//! are (warm-started; MST only), computes the electric force by the chosen model, and advances
-//! flow and particles by one Marchuk-Yanenko step ([`crate::flow`]).
+//! `depsim run`: the command-line loop over [`Simulation::step`] (`crate::simulation`: the
+//! solvers, the staged step, the checkpointed state), with the output folder, checkpoints,
+//! progress and Ctrl-C.
 //!
 //! Output folder: `trajectories.csv` (rewritten whole at every output interval, so it is
 //! always complete), `flow_NNNNNN.vtu` snapshots with `flow.pvd`, `checkpoint.bin` (every
@@ -13,25 +13,19 @@
 //! Ctrl-C finishes the step, writes the checkpoint, trajectories.csv and summary.json
 //! ("interrupted") and exits with status 130; `depsim run --resume DIR` continues to the end.
 //! The continuation is the uninterrupted run bit for bit: the checkpoint ([`crate::checkpoint`])
-//! holds, with their exact bits, all numbers a step hands to the next (velocity, pressure, the
-//! particles' state, the potential that warm-starts the next MST solve, the time, the run's
-//! accumulated statistics and output), and everything else (meshes, matrices, multigrid, the
-//! particle-free field) is rebuilt from the scenario as the first session built it. The rows
-//! of the potential matrix touched by the particles are gathered afresh from the current
-//! positions at every step, and the multigrid's coarse levels are those of the initial
-//! positions in both sessions, so no other solver state survives a step.
+//! holds the simulation's state ([`Simulation::save_state`]) and the run's record (the csv
+//! text, the snapshots written, the statistics, the wall time of the earlier sessions).
 
 use crate::app::{check_out_dir, load_scenario_text, write_whole, AppError};
 use crate::checkpoint::{self, Checkpoint, Header};
-use crate::electrostatics::{self, Electrostatics, FieldError, FieldSolution, PotentialOptions};
-use crate::fem::Sphere;
-use crate::flow::{FlowError, FlowParams, FlowSolver};
-use crate::forces::patch::{Correction, PatchForces};
-use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
-use crate::linalg::cg::SolveError;
+use crate::electrostatics::FieldSolution;
+use crate::flow::FlowSolver;
 use crate::output::vtu::{write_pvd, write_vtu, PointData};
-use crate::particles::{norm, sub, DlmError, RigidBody, Wrench};
+use crate::particles::{norm, sub, RigidBody, Wrench};
 use crate::scenario::{ForceModel, Scenario};
+use crate::simulation::{
+    Iterations, RunTimes, SetupError, Simulation, StepError, MST_RESOLVED_CELLS,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -104,277 +98,6 @@ fn install_interrupt_handler() {
              (Ctrl-C again exits at once)"
         );
     });
-}
-
-/// Seconds per phase of the whole run.
-#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
-pub struct RunTimes {
-    pub potential: f64,
-    pub forces: f64,
-    pub stokes: f64,
-    pub advection: f64,
-    pub dlm: f64,
-    pub output: f64,
-    /// Of `stokes`: before the solve (collocation, rigid operator, particle blocks), the
-    /// velocity preconditioner (MINRES: particle blocks and polynomial; Uzawa:
-    /// the inner velocity solves), of that the particle blocks, and the pressure
-    /// preconditioner (absent from checkpoints written before they were timed: 0).
-    #[serde(default)]
-    pub stokes_prepare: f64,
-    #[serde(default)]
-    pub stokes_velocity: f64,
-    #[serde(default)]
-    pub stokes_blocks: f64,
-    #[serde(default)]
-    pub stokes_pressure: f64,
-}
-
-/// Solver iteration totals of a run.
-#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
-struct Iterations {
-    potential: usize,
-    stokes_outer: usize,
-    stokes_inner: usize,
-    dlm: usize,
-}
-
-/// The electric force stage of a run. The particle-free field (for the point dipole, and the
-/// PD diagnostics of an MST run) is solved and recovered once, outside this.
-enum Electric {
-    None,
-    /// Point dipole from the particle-free field.
-    Pd,
-    /// Maxwell stress from the field with the particles, re-solved every step.
-    Mst {
-        es: Box<Electrostatics>,
-        /// The refined patches of [`MstMethod::Patch`] (the default); `None` for the shell
-        /// or surface integral on the mesh as it is.
-        patches: Option<Box<PatchForces>>,
-    },
-}
-
-/// Why a step failed: the phase, and the solver's iterations and relative residual where it
-/// reports them.
-#[derive(Debug)]
-struct StepError {
-    phase: String,
-    iterations: Option<usize>,
-    residual: Option<f64>,
-    message: String,
-}
-
-impl StepError {
-    fn other(phase: &str, message: String) -> StepError {
-        StepError {
-            phase: phase.to_string(),
-            iterations: None,
-            residual: None,
-            message,
-        }
-    }
-
-    fn potential(context: &str, e: FieldError) -> StepError {
-        let (iterations, residual) = match &e {
-            FieldError::Cg(SolveError::NoConvergence {
-                iterations,
-                residual,
-            }) => (Some(*iterations), Some(*residual)),
-            _ => (None, None),
-        };
-        StepError {
-            phase: "potential".into(),
-            iterations,
-            residual,
-            message: format!("{context}: {e}"),
-        }
-    }
-
-    fn flow(e: FlowError) -> StepError {
-        let (phase, iterations, residual) = match &e {
-            FlowError::Stokes(s) => (
-                format!("Stokes ({})", s.phase),
-                Some(s.iteration),
-                Some(s.residual).filter(|r| r.is_finite()),
-            ),
-            FlowError::Dlm(DlmError::Multiplier {
-                iterations,
-                residual,
-            }) => (
-                "DLM (multiplier CG)".to_string(),
-                Some(*iterations),
-                Some(*residual),
-            ),
-            FlowError::Dlm(_) => ("DLM".to_string(), None, None),
-            FlowError::NotFinite { phase } => (phase.to_string(), None, None),
-        };
-        StepError {
-            phase,
-            iterations,
-            residual,
-            message: e.to_string(),
-        }
-    }
-}
-
-fn spheres_of(sc: &Scenario, bodies: &[RigidBody]) -> Vec<Sphere> {
-    sc.particles
-        .iter()
-        .zip(bodies)
-        .map(|(p, b)| Sphere {
-            center: b.center,
-            radius: b.radius,
-            eps: p.permittivity,
-        })
-        .collect()
-}
-
-/// Electric force and torque on every particle at the bodies' current positions, with the
-/// potential iterations of this step.
-fn electric_forces(
-    electric: &mut Electric,
-    f0: Option<&FieldSolution>,
-    sc: &Scenario,
-    bodies: &[RigidBody],
-    forces: &ElectricForces,
-    times: &mut RunTimes,
-    diag: &mut MstDiagnostics,
-) -> Result<(Vec<Wrench>, usize), StepError> {
-    let n = bodies.len();
-    let eps_c = sc.fluid.permittivity;
-    let t0 = Instant::now();
-    let fp: Vec<ForceParticle> = sc
-        .particles
-        .iter()
-        .zip(bodies)
-        .map(|(p, b)| {
-            let mut f = ForceParticle::of_particle(p, sc);
-            f.center = b.center;
-            f
-        })
-        .collect();
-    match electric {
-        Electric::None => Ok((vec![([0.0; 3], [0.0; 3]); n], 0)),
-        Electric::Pd => {
-            let f0 = f0.expect("a PD run has the particle-free field");
-            let t1 = Instant::now();
-            times.potential += t1.duration_since(t0).as_secs_f64();
-            let r = pd_only(&fp, f0, eps_c, forces)
-                .map_err(|m| StepError::other("electric force", m))?;
-            times.forces += t1.elapsed().as_secs_f64();
-            Ok((r, 0))
-        }
-        Electric::Mst { es, patches } => {
-            es.set_particles(&spheres_of(sc, bodies))
-                .map_err(|e| StepError::potential("potential (particles moved)", e))?;
-            let info = es
-                .solve(true)
-                .map_err(|e| StepError::potential("potential", e))?;
-            let f0 = f0.expect("an MST run has the particle-free field");
-            if let Some(patches) = patches {
-                // The patches' solves and shells count as the force; the coarse potential
-                // enters the step with the last step's defects as its source (lagged
-                // correction).
-                let t1 = Instant::now();
-                times.potential += t1.duration_since(t0).as_secs_f64();
-                let res = patches
-                    .compute(es, &f0.phi, Correction::Lagged)
-                    .map_err(|e| StepError::other("electric force (patch)", e.to_string()))?;
-                let r = forces.compute_patched(&fp, &res, f0, eps_c).map_err(|e| {
-                    StepError::other("electric force", format!("electric force: {e}"))
-                })?;
-                times.forces += t1.elapsed().as_secs_f64();
-                let its = info.iterations + patches.last.coarse_iterations;
-                return Ok((mst_wrenches(&r, bodies, diag), its));
-            }
-            // The shell integral reads the element gradients of phi: nothing is recovered.
-            // The surface integral needs E alone (no grad|E|^2), and only around the
-            // particles' MST surfaces (NaN elsewhere, so that any other use shows).
-            let field = match forces.options.method {
-                MstMethod::Patch | MstMethod::Shell => es.potential_only(),
-                MstMethod::Surface => {
-                    let size = sc.domain.size;
-                    let frac = forces.options.clearance_fraction;
-                    let balls: Vec<([f64; 3], f64)> = (0..fp.len())
-                        .map(|i| (fp[i].center, crate::forces::mst_radius(&fp, i, size, frac)))
-                        .collect();
-                    es.field_e_near(&balls)
-                }
-            };
-            let t1 = Instant::now();
-            times.potential += t1.duration_since(t0).as_secs_f64();
-            let r = forces
-                .compute(&fp, &field, f0, eps_c)
-                .map_err(|e| StepError::other("electric force", format!("electric force: {e}")))?;
-            times.forces += t1.elapsed().as_secs_f64();
-            Ok((mst_wrenches(&r, bodies, diag), info.iterations))
-        }
-    }
-}
-
-/// The MST forces to apply, the diagnostics updated. A concentric (homogeneous or shelled)
-/// sphere in a real field feels no electric torque: rotating it about its centre changes
-/// nothing, so the energy and the torque do not depend on the angle. What the stress integral
-/// gives is discretisation error (largest next to electrode edges on coarse meshes); it is
-/// reported, not applied.
-fn mst_wrenches(
-    r: &[crate::forces::ParticleForces],
-    bodies: &[RigidBody],
-    diag: &mut MstDiagnostics,
-) -> Vec<Wrench> {
-    let mut unresolved = false;
-    for (f, b) in r.iter().zip(bodies) {
-        let fa = norm(f.force_mst) * b.radius;
-        if fa > 0.0 {
-            diag.spurious_torque = diag.spurious_torque.max(norm(f.torque_mst) / fa);
-        }
-        diag.min_clearance_cells = diag.min_clearance_cells.min(f.mst_clearance_cells);
-        unresolved |= f.mst_clearance_cells < MST_RESOLVED_CELLS;
-    }
-    diag.unresolved_steps += usize::from(unresolved);
-    r.iter().map(|f| (f.force_mst, [0.0; 3])).collect()
-}
-
-/// Below this room of the MST shell ([`crate::forces::ParticleForces::mst_clearance_cells`],
-/// in cells of the mesh the shell lies on: an electrode edge, a wall or another particle
-/// closer to the particle's surface than this) the force is outside what the body-fitted references check
-/// (`depsim validate force-near-edge`: down to 0.3 radii, 0.96 fine cells at the paper's
-/// resolution, within 3 %).
-pub const MST_RESOLVED_CELLS: f64 = 0.9;
-
-/// What the MST runs report about their own force: the torque that is not applied and how
-/// close the MST surfaces came to being unresolved.
-#[derive(Clone, Copy, Debug)]
-struct MstDiagnostics {
-    /// Largest |T_MST| / (|F_MST| a) seen: the torque is not applied (see electric_forces).
-    spurious_torque: f64,
-    /// Smallest MST clearance in cells ([`crate::forces::ParticleForces::mst_clearance_cells`]).
-    min_clearance_cells: f64,
-    /// Steps with some particle's clearance under [`MST_RESOLVED_CELLS`].
-    unresolved_steps: usize,
-}
-
-impl Default for MstDiagnostics {
-    fn default() -> Self {
-        MstDiagnostics {
-            spurious_torque: 0.0,
-            min_clearance_cells: f64::INFINITY,
-            unresolved_steps: 0,
-        }
-    }
-}
-
-/// The point-dipole force from the particle-free field (passed as both fields: the MST part of
-/// `compute` is not used).
-fn pd_only(
-    fp: &[ForceParticle],
-    f0: &FieldSolution,
-    eps_c: f64,
-    forces: &ElectricForces,
-) -> Result<Vec<Wrench>, String> {
-    let r = forces
-        .compute(fp, f0, f0, eps_c)
-        .map_err(|e| format!("electric force: {e}"))?;
-    Ok(r.iter().map(|f| (f.force_pd, [0.0; 3])).collect())
 }
 
 /// The speed against which [`fate`] calls a particle at rest: the larger of the fastest
@@ -592,64 +315,14 @@ fn first_difference(run: &Value, given: &Value, path: &str) -> Option<String> {
     }
 }
 
-/// The electric force stage and the particle-free potential; the potential with the particles
-/// is solved cold unless a checkpoint brings it (`Progress::restore` sets it).
-fn electric_stage(
-    sc: &Scenario,
-    solve_with_particles: bool,
-) -> Result<(Electric, Option<Electrostatics>), AppError> {
-    let field_err = |e: FieldError| match e {
-        FieldError::Input(m) => AppError::input(m),
-        other => AppError::failed(other.to_string()),
-    };
-    let model = sc.solver.force;
-    if model == ForceModel::None {
-        return Ok((Electric::None, None));
-    }
-    let mut free = sc.clone();
-    free.particles.clear();
-    let mut es0 =
-        Electrostatics::for_scenario(&free, PotentialOptions::default()).map_err(field_err)?;
-    es0.solve(false)
-        .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
-    if model == ForceModel::Pd {
-        return Ok((Electric::Pd, Some(es0)));
-    }
-    let mut es =
-        Electrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
-    if solve_with_particles {
-        es.solve(false)
-            .map_err(|e| AppError::failed(format!("potential with the particles: {e}")))?;
-    }
-    let mst = MstOptions::for_scenario(sc);
-    let patches = match mst.method {
-        MstMethod::Patch => Some(Box::new(
-            PatchForces::for_scenario(sc, mst.patch)
-                .map_err(|e| AppError::failed(e.to_string()))?,
-        )),
-        _ => None,
-    };
-    Ok((
-        Electric::Mst {
-            es: Box::new(es),
-            patches,
-        },
-        Some(es0),
-    ))
-}
-
-/// What the loop accumulates besides the solvers' state: the output so far and the summary's
-/// numbers. A checkpoint holds all of it (`SavedRun` and the arrays of [`Progress::save`]).
+/// What the loop accumulates besides the simulation: the output so far, the sessions' wall
+/// time. A checkpoint holds all of it with the simulation's state (`SavedRun`, the arrays of
+/// [`Simulation::save_state`] and "pvd_times").
 struct Progress {
     /// Steps done.
     step: usize,
     csv: String,
     pvd: Vec<(f64, String)>,
-    times: RunTimes,
-    iterations: Iterations,
-    mst: MstDiagnostics,
-    min_gap: f64,
-    hard_contacts: usize,
     /// Steps at which the run was resumed, and the last checkpoint's step.
     resumed_at: Vec<usize>,
     checkpoint_step: Option<usize>,
@@ -673,9 +346,6 @@ struct SavedRun {
     setup_seconds: f64,
 }
 
-/// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
-const BODY_VALUES: usize = 11;
-
 impl Progress {
     /// A new run: the csv header and the initial rows.
     fn new(session_start: Instant, bodies: &[RigidBody]) -> Progress {
@@ -683,11 +353,6 @@ impl Progress {
             step: 0,
             csv: String::from("t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n"),
             pvd: Vec::new(),
-            times: RunTimes::default(),
-            iterations: Iterations::default(),
-            mst: MstDiagnostics::default(),
-            min_gap: f64::INFINITY,
-            hard_contacts: 0,
             resumed_at: Vec::new(),
             checkpoint_step: None,
             earlier_wall: 0.0,
@@ -720,19 +385,14 @@ impl Progress {
     }
 
     /// Writes the checkpoint of the state after `self.step` steps.
-    fn save(
-        &mut self,
-        info: &RunInfo,
-        flow: &FlowSolver,
-        bodies: &[RigidBody],
-        electric: &Electric,
-    ) -> std::io::Result<()> {
+    fn save(&mut self, info: &RunInfo, sim: &Simulation) -> std::io::Result<()> {
+        let st = sim.statistics();
         let saved = SavedRun {
             csv: self.csv.clone(),
             pvd_files: self.pvd.iter().map(|(_, f)| f.clone()).collect(),
-            times: self.times,
-            iterations: self.iterations,
-            hard_contacts: self.hard_contacts,
+            times: st.times,
+            iterations: st.iterations,
+            hard_contacts: st.hard_contacts,
             resumed_at: self.resumed_at.clone(),
             wall_seconds: self.wall(),
             setup_seconds: self.setup(),
@@ -741,191 +401,39 @@ impl Progress {
             version: env!("CARGO_PKG_VERSION").to_string(),
             scenario_toml: info.text.clone(),
             scenario_name: info.name.clone(),
-            force: force_name(info.sc.solver.force).to_string(),
+            force: info.sc.solver.force.name().to_string(),
             step: self.step,
             n_steps: info.n_steps,
             run: serde_json::to_value(saved).expect("serialise"),
             arrays: Vec::new(),
         });
-        c.push("time", vec![flow.time]);
-        c.push(
-            "bodies",
-            bodies
-                .iter()
-                .flat_map(|b| {
-                    let mut v = Vec::with_capacity(BODY_VALUES);
-                    v.extend(b.center);
-                    v.extend([b.radius, b.density]);
-                    v.extend(b.velocity);
-                    v.extend(b.omega);
-                    v
-                })
-                .collect(),
-        );
-        c.push("u", flow.u.concat());
-        c.push("p", flow.p.clone());
-        // The extrapolated start of the next Stokes solve (FlowParams::extrapolate).
-        let mut change = flow.du.concat();
-        change.extend_from_slice(&flow.dp);
-        c.push("stokes_change", change);
-        let interval = flow
-            .chebyshev_interval()
-            .map_or([f64::NAN; 2], |(a, b)| [a, b]);
-        c.push("stokes_interval", interval.to_vec());
-        if let Electric::Mst { es, .. } = electric {
-            c.push("phi", es.phi.clone());
-            // The patches' defects, the source the next step's first solve starts with.
-            let (nodes, values): (Vec<f64>, Vec<f64>) =
-                es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
-            c.push("mst_source_nodes", nodes);
-            c.push("mst_source_values", values);
-        }
-        if let Electric::Mst {
-            patches: Some(p), ..
-        } = electric
-        {
-            // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
-            let snap = p.snapshot();
-            let mut boxes = Vec::with_capacity(6 * snap.len());
-            for (i, s) in snap.into_iter().enumerate() {
-                match s {
-                    Some((lo, hi, phi)) => {
-                        boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
-                        c.push(&format!("patch_phi_{i}"), phi);
-                    }
-                    None => boxes.extend([f64::NAN; 6]),
-                }
-            }
-            c.push("patch_boxes", boxes);
-        }
+        sim.save_state(&mut c);
         c.push("pvd_times", self.pvd.iter().map(|(t, _)| *t).collect());
-        let m = &self.mst;
-        let stats = vec![
-            m.spurious_torque,
-            self.min_gap,
-            m.min_clearance_cells,
-            m.unresolved_steps as f64,
-        ];
-        c.push("stats", stats);
         write_whole(&info.out.join(checkpoint::FILE), &c.to_bytes())?;
         self.checkpoint_step = Some(self.step);
         Ok(())
     }
 
-    /// The state of checkpoint `c` put back into the solvers (built for its scenario) and the
-    /// progress it records.
+    /// The progress checkpoint `c` records, its statistics put into `sim` (restored from
+    /// the same checkpoint by [`Simulation::resume`]).
     fn restore(
         c: &Checkpoint,
         session_start: Instant,
-        flow: &mut FlowSolver,
-        bodies: &mut [RigidBody],
-        electric: &mut Electric,
-        free: Option<&FieldSolution>,
+        sim: &mut Simulation,
     ) -> Result<Progress, String> {
         let saved: SavedRun = serde_json::from_value(c.header.run.clone())
             .map_err(|e| format!("the run record does not parse: {e}"))?;
-        flow.time = c.array("time", Some(1))?[0];
-        flow.steps = c.header.step;
-        let b = c.array("bodies", Some(BODY_VALUES * bodies.len()))?;
-        for (body, v) in bodies.iter_mut().zip(b.chunks_exact(BODY_VALUES)) {
-            body.center = [v[0], v[1], v[2]];
-            body.radius = v[3];
-            body.density = v[4];
-            body.velocity = [v[5], v[6], v[7]];
-            body.omega = [v[8], v[9], v[10]];
-        }
-        let n2 = flow.mesh.n_p2();
-        let u = c.array("u", Some(3 * n2))?;
-        for (k, uk) in flow.u.iter_mut().enumerate() {
-            uk.copy_from_slice(&u[k * n2..(k + 1) * n2]);
-        }
-        let np = flow.p.len();
-        flow.p.copy_from_slice(c.array("p", Some(np))?);
-        // Checkpoints before the extrapolated Stokes start have no "stokes_change": the next
-        // solve then starts from u^n, p^n (same tolerance; not bit-identical to an
-        // uninterrupted run).
-        if c.has("stokes_change") {
-            let d = c.array("stokes_change", Some(3 * n2 + np))?;
-            for (k, dk) in flow.du.iter_mut().enumerate() {
-                dk.copy_from_slice(&d[k * n2..(k + 1) * n2]);
-            }
-            flow.dp.copy_from_slice(&d[3 * n2..]);
-        }
-        if c.has("stokes_interval") {
-            let i = c.array("stokes_interval", Some(2))?;
-            flow.set_chebyshev_interval(
-                (i[0].is_finite() && i[1].is_finite()).then_some((i[0], i[1])),
-            );
-        }
-        if let Electric::Mst { es, .. } = electric {
-            let n = es.phi.len();
-            es.set_potential(c.array("phi", Some(n))?);
-            if c.has("mst_source_nodes") {
-                let nodes = c.array("mst_source_nodes", None)?;
-                let values = c.array("mst_source_values", Some(nodes.len()))?;
-                let mut source = Vec::with_capacity(nodes.len());
-                for (&i, &v) in nodes.iter().zip(values) {
-                    if !(i >= 0.0 && i < n as f64 && i.fract() == 0.0) {
-                        return Err(format!("mst_source_nodes: node {i} of {n}"));
-                    }
-                    source.push((i as usize, v));
-                }
-                es.set_source(source);
-            }
-        }
-        if let (
-            Electric::Mst {
-                es,
-                patches: Some(p),
-            },
-            Some(f0),
-        ) = (electric, free)
-        {
-            if c.has("patch_boxes") {
-                let boxes = c.array("patch_boxes", None)?;
-                let mut snap = vec![];
-                for (i, b) in boxes.chunks(6).enumerate() {
-                    if b.iter().any(|v| v.is_nan()) {
-                        snap.push(None);
-                        continue;
-                    }
-                    if b.iter().any(|&v| !(v >= 0.0 && v.fract() == 0.0)) {
-                        return Err(format!("patch_boxes: particle {i}: {b:?}"));
-                    }
-                    let u = |k: usize| b[k] as usize;
-                    let phi = c.array(&format!("patch_phi_{i}"), None)?.to_vec();
-                    snap.push(Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], phi)));
-                }
-                p.restore(es, &f0.phi, snap).map_err(|e| e.to_string())?;
-            }
-        }
         let times = c.array("pvd_times", Some(saved.pvd_files.len()))?;
-        // Checkpoints before the MST-resolution record have 2 values: it starts afresh.
-        let stats = match c.array("stats", None)? {
-            s if s.len() >= 4 => s.to_vec(),
-            s if s.len() == 2 => vec![s[0], s[1], f64::INFINITY, 0.0],
-            s => {
-                return Err(format!(
-                    "the checkpoint's array \"stats\" has {} values, expected 4",
-                    s.len()
-                ))
-            }
-        };
+        let stats = sim.statistics_mut();
+        stats.times = saved.times;
+        stats.iterations = saved.iterations;
+        stats.hard_contacts = saved.hard_contacts;
         let mut resumed_at = saved.resumed_at;
         resumed_at.push(c.header.step);
         Ok(Progress {
             step: c.header.step,
             csv: saved.csv,
             pvd: times.iter().copied().zip(saved.pvd_files).collect(),
-            times: saved.times,
-            iterations: saved.iterations,
-            mst: MstDiagnostics {
-                spurious_torque: stats[0],
-                min_clearance_cells: stats[2],
-                unresolved_steps: stats[3] as usize,
-            },
-            min_gap: stats[1],
-            hard_contacts: saved.hard_contacts,
             resumed_at,
             checkpoint_step: Some(c.header.step),
             earlier_wall: saved.wall_seconds,
@@ -943,62 +451,17 @@ enum Outcome {
     Failed(usize, StepError),
 }
 
-/// One step: the electric force, the flow step, the statistics. Returns the applied force
-/// and torque on every particle.
-fn advance(
-    electric: &mut Electric,
-    f0: Option<&FieldSolution>,
-    sc: &Scenario,
-    forces: &ElectricForces,
-    flow: &mut FlowSolver,
-    bodies: &mut [RigidBody],
-    progress: &mut Progress,
-) -> Result<Vec<Wrench>, StepError> {
-    let (mut applied, pot_it) = electric_forces(
-        electric,
-        f0,
-        sc,
-        bodies,
-        forces,
-        &mut progress.times,
-        &mut progress.mst,
-    )?;
-    progress.iterations.potential += pot_it;
-    for (a, p) in applied.iter_mut().zip(&sc.particles) {
-        for k in 0..3 {
-            a.0[k] += p.external_force[k];
-            a.1[k] += p.external_torque[k];
-        }
-    }
-    let report = flow.step(bodies, &applied).map_err(StepError::flow)?;
-    let t = &mut progress.times;
-    t.stokes += report.seconds.stokes;
-    t.stokes_prepare += report.seconds.stokes_prepare;
-    t.stokes_velocity += report.stokes.inner_seconds;
-    t.stokes_blocks += report.stokes.block_seconds;
-    t.stokes_pressure += report.stokes.pressure_seconds;
-    t.advection += report.seconds.advection;
-    t.dlm += report.seconds.dlm;
-    let it = &mut progress.iterations;
-    it.stokes_outer += report.stokes.outer_iterations;
-    it.stokes_inner += report.stokes.inner_iterations;
-    it.dlm += report.dlm.iterations;
-    progress.min_gap = progress.min_gap.min(report.contact.min_gap);
-    progress.hard_contacts += report.hard_contacts;
-    Ok(applied)
-}
-
 /// Writes summary.json with `status` ("running", "completed", "interrupted", "failed") and
 /// `detail` under the key of the same name; returns each particle's entry.
 fn write_summary(
     info: &RunInfo,
-    flow: &FlowSolver,
-    bodies: &[RigidBody],
+    sim: &Simulation,
     progress: &Progress,
     status: &str,
     detail: Value,
 ) -> std::io::Result<Vec<Value>> {
     let sc = &info.sc;
+    let (flow, bodies, st) = (sim.flow(), sim.particles(), sim.statistics());
     let (e0, l, groups) = crate::params::groups(sc);
     let speed_scale = speed_scale(&groups, bodies);
     let range = flow.barrier().range;
@@ -1026,16 +489,16 @@ fn write_summary(
         "groups": groups_json,
         "steps": steps,
         "steps_of_run": info.n_steps,
-        "time": flow.time,
-        "seconds": {"total": wall, "setup": setup, "per_step": if steps > 0 { (wall - setup) / steps as f64 } else { 0.0 }, "phases": progress.times},
-        "iterations": progress.iterations,
-        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": progress.mst.spurious_torque},
+        "time": sim.time(),
+        "seconds": {"total": wall, "setup": setup, "per_step": if steps > 0 { (wall - setup) / steps as f64 } else { 0.0 }, "phases": st.times},
+        "iterations": st.iterations,
+        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": st.mst.spurious_torque},
         "mst_resolution": {
-            "min_clearance_cells": if progress.mst.min_clearance_cells.is_finite() { Some(progress.mst.min_clearance_cells) } else { None },
+            "min_clearance_cells": if st.mst.min_clearance_cells.is_finite() { Some(st.mst.min_clearance_cells) } else { None },
             "resolved_above_cells": MST_RESOLVED_CELLS,
-            "unresolved_steps": progress.mst.unresolved_steps,
+            "unresolved_steps": st.mst.unresolved_steps,
         },
-        "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": progress.min_gap, "hard_contacts": progress.hard_contacts},
+        "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": st.min_gap, "hard_contacts": st.hard_contacts},
         "checkpoint": {"file": checkpoint::FILE, "step": progress.checkpoint_step, "every": sc.output.checkpoint_every, "resume": info.resume_command()},
         "resumed_at_steps": progress.resumed_at,
         "particles": particles,
@@ -1081,93 +544,33 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         }
     }
     let sc = &info.sc;
-    let per_node = if sc.solver.force == ForceModel::None {
-        crate::resources::FLOW_RUN_BYTES_PER_NODE
-    } else {
-        crate::resources::RUN_BYTES_PER_NODE
-    };
-    crate::resources::check_memory(sc, per_node, "run").map_err(AppError::input)?;
     for w in sc.warnings() {
         eprintln!("warning: {w}");
-    }
-    if sc.solver.force != ForceModel::None && crate::electrostatics::needs_complex(sc) {
-        return Err(AppError::input(
-            "field.frequency / conductivities / electrode phases: this scenario needs the complex (AC) potential, \
-             which `depsim field` solves but `depsim run` does not yet couple to the flow; use `depsim field`, or force = \"none\""
-                .to_string(),
-        ));
-    }
-    if sc.solver.force != ForceModel::None && sc.electrodes.is_empty() {
-        return Err(AppError::input(format!(
-            "solver.force = \"{}\": the scenario has no electrodes; use force = \"none\" for a run without a field",
-            force_name(sc.solver.force)
-        )));
     }
     if args.fail_at_step.is_some() && sc.solver.force != ForceModel::Mst {
         return Err(AppError::input(
             "--fail-at-step makes the potential solve fail: it needs force = \"mst\"",
         ));
     }
-    let mesh = electrostatics::scenario_mesh(sc).map_err(|e| AppError::input(e.to_string()))?;
-    let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
-    params.gravity = sc.gravity;
-    match sc.solver.stokes {
-        crate::scenario::StokesChoice::Gmres => {}
-        crate::scenario::StokesChoice::Minres => {
-            params.stokes.method = crate::stokes::StokesMethod::Minres
-        }
-        crate::scenario::StokesChoice::Uzawa => {
-            params.stokes.method = crate::stokes::StokesMethod::Uzawa
-        }
-        crate::scenario::StokesChoice::MinresPlain => {
-            params.stokes.method = crate::stokes::StokesMethod::Minres;
-            params.stokes.particle_blocks = false;
-            params.extrapolate = false;
-            params.stokes.compact_polynomial = false;
-        }
-        crate::scenario::StokesChoice::MinresF64 => {
-            params.stokes.method = crate::stokes::StokesMethod::Minres;
-            params.stokes.compact_polynomial = false
-        }
-    }
-    params.stokes.rtol = sc.solver.stokes_rtol;
-    let mut flow =
-        FlowSolver::new(mesh, params).map_err(|e| AppError::failed(format!("set-up: {e}")))?;
-    flow.set_wall_motion(&sc.walls);
-    let mut bodies: Vec<RigidBody> = sc
-        .particles
-        .iter()
-        .map(|p| RigidBody::new(p.center, p.radius, p.density))
-        .collect();
-    let (mut electric, es0) = electric_stage(sc, saved.is_none())?;
-    // The particle-free field never changes: recovered once (it was every step: 0.06 s at
-    // 32x16x32).
-    let f0 = es0.as_ref().map(|e| e.field());
-    // A PD run evaluates `compute` on the particle-free field alone (`pd_only`); its MST part
-    // is not used, so it takes the cheap surface rule instead of the shell.
-    let method = match electric {
-        Electric::Pd => MstMethod::Surface,
-        _ => MstOptions::for_scenario(sc).method,
+    let setup_err = |e: SetupError| match e {
+        SetupError::Input(m) => AppError::input(m),
+        SetupError::Failed(m) => AppError::failed(m),
     };
-    let forces = ElectricForces::for_scenario(
-        MstOptions {
-            method,
-            ..Default::default()
-        },
-        sc,
-    )
-    .map_err(|e| AppError::failed(e.to_string()))?;
-    let mut progress = match &saved {
-        Some(c) => Progress::restore(
-            c,
-            t_start,
-            &mut flow,
-            &mut bodies,
-            &mut electric,
-            f0.as_ref(),
-        )
-        .map_err(|e| AppError::input(format!("--resume {}: {e}", info.out.display())))?,
-        None => Progress::new(t_start, &bodies),
+    let (mut sim, mut progress) = match &saved {
+        Some(c) => {
+            let refuse = |m: String| AppError::input(format!("--resume {}: {m}", info.out.display()));
+            let mut sim = Simulation::resume(sc, c).map_err(|e| match e {
+                SetupError::Input(m) => refuse(m),
+                other => setup_err(other),
+            })?;
+            let progress = Progress::restore(c, t_start, &mut sim).map_err(refuse)?;
+            (sim, progress)
+        }
+        None => {
+            let sim = Simulation::new(sc).map_err(setup_err)?;
+            let progress = Progress::new(t_start, sim.particles());
+            (sim, progress)
+        }
     };
     progress.session_setup = t_start.elapsed().as_secs_f64();
     let out = &info.out;
@@ -1204,8 +607,8 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         c[0],
         c[1],
         c[2],
-        bodies.len(),
-        force_name(sc.solver.force),
+        sim.particles().len(),
+        sc.solver.force.name(),
         n_steps,
         sc.time.dt
     );
@@ -1214,16 +617,16 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
             "resuming {} after step {} (t = {:.4e} s)",
             out.display(),
             progress.step,
-            flow.time
+            sim.time()
         );
     }
     say!(
         "set-up {:.2} s; collision barrier range {:.3e} m ({} cell)",
         progress.session_setup,
-        flow.barrier().range,
-        flow.params().barrier_cells
+        sim.flow().barrier().range,
+        sim.flow().params().barrier_cells
     );
-    write_summary(&info, &flow, &bodies, &progress, "running", Value::Null).map_err(io)?;
+    write_summary(&info, &sim, &progress, "running", Value::Null).map_err(io)?;
     let bar = if args.quiet {
         ProgressBar::hidden()
     } else {
@@ -1248,27 +651,14 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         }
         let step = progress.step + 1;
         if args.fail_at_step == Some(step) {
-            if let Electric::Mst { es, .. } = &mut electric {
-                es.options.max_iter = 1;
-                es.options.rtol = 0.0;
-                es.options.warm_rtol = None;
-            }
+            sim.fail_next_potential_solve();
         }
-        let applied = match advance(
-            &mut electric,
-            f0.as_ref(),
-            sc,
-            &forces,
-            &mut flow,
-            &mut bodies,
-            &mut progress,
-        ) {
-            Ok(a) => a,
-            Err(e) => break Outcome::Failed(step, e),
-        };
+        if let Err(e) = sim.step() {
+            break Outcome::Failed(step, e);
+        }
         progress.step = step;
         let t_out = Instant::now();
-        progress.push_rows(flow.time, &bodies, &applied);
+        progress.push_rows(sim.time(), sim.particles(), sim.applied());
         // An output error (a full disk, a folder removed) stops the run like a failed solve:
         // the files written before stay whole, the summary says what failed, if it can.
         let written = (|| -> std::io::Result<()> {
@@ -1278,26 +668,26 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
             if step % every == 0 || step == n_steps {
                 write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes())?;
                 let name = format!("flow_{step:06}.vtu");
-                write_flow_vtu(&out.join(&name), &flow)?;
-                progress.pvd.push((flow.time, name));
+                write_flow_vtu(&out.join(&name), sim.flow())?;
+                progress.pvd.push((sim.time(), name));
                 write_pvd(&out.join("flow.pvd"), &progress.pvd)?;
             }
             let ck = sc.output.checkpoint_every;
             if ck > 0 && step % ck == 0 && step < n_steps {
-                progress.save(&info, &flow, &bodies, &electric)?;
+                progress.save(&info, &sim)?;
                 write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes())?;
-                write_summary(&info, &flow, &bodies, &progress, "running", Value::Null)?;
+                write_summary(&info, &sim, &progress, "running", Value::Null)?;
             }
             Ok(())
         })();
-        progress.times.output += t_out.elapsed().as_secs_f64();
+        sim.statistics_mut().times.output += t_out.elapsed().as_secs_f64();
         if let Err(e) = written {
             break Outcome::Failed(
                 step,
                 StepError::other("output", format!("writing into {}: {e}", out.display())),
             );
         }
-        bar.set_message(format!("{:.4e} s", flow.time));
+        bar.set_message(format!("{:.4e} s", sim.time()));
         bar.set_position(step as u64);
     };
     bar.finish_and_clear();
@@ -1306,7 +696,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     // trajectories, the summary.
     if !matches!(outcome, Outcome::Failed(..)) {
         progress
-            .save(&info, &flow, &bodies, &electric)
+            .save(&info, &sim)
             .map_err(io)?;
     }
     // Tried before the summary, reported after it: a failing disk may still take the summary.
@@ -1315,26 +705,26 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         Outcome::Completed => ("completed", Value::Null),
         Outcome::Interrupted => (
             "interrupted",
-            serde_json::json!({"step": progress.step, "time": flow.time, "resume": info.resume_command()}),
+            serde_json::json!({"step": progress.step, "time": sim.time(), "resume": info.resume_command()}),
         ),
         Outcome::Failed(step, e) => (
             "failed",
-            serde_json::json!({"step": step, "time": flow.time, "phase": e.phase,
+            serde_json::json!({"step": step, "time": sim.time(), "phase": e.phase,
                 "iterations": e.iterations, "residual": e.residual, "message": e.message,
                 "last_checkpoint_step": progress.checkpoint_step}),
         ),
     };
-    let particles = write_summary(&info, &flow, &bodies, &progress, status, detail).map_err(io)?;
+    let particles = write_summary(&info, &sim, &progress, status, detail).map_err(io)?;
     trajectories.map_err(io)?;
     // Pictures from the whole history (a drawing problem is reported, never fatal).
-    if let Err(e) = run_pictures(&info, f0.as_ref(), &progress.csv) {
+    if let Err(e) = run_pictures(&info, sim.free_field(), &progress.csv) {
         eprintln!(
             "warning: the pictures of {} were not drawn: {e}",
             out.display()
         );
     }
     if !args.silent {
-        report(&info, &flow, &bodies, &progress, &particles);
+        report(&info, &sim, &progress, &particles);
     }
     match outcome {
         Outcome::Completed => Ok(()),
@@ -1343,12 +733,12 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
              summary.json written. Continue with: {}",
             progress.step,
             n_steps,
-            flow.time,
+            sim.time(),
             info.resume_command()
         ))),
         Outcome::Failed(step, e) => Err(AppError::failed(format!(
             "step {step} (t = {:.4e} s): {}; the files written so far are complete (summary.json marks the run failed)",
-            flow.time, e.message
+            sim.time(), e.message
         ))),
     }
 }
@@ -1374,17 +764,12 @@ fn run_pictures(info: &RunInfo, field: Option<&FieldSolution>, csv: &str) -> std
 }
 
 /// The end-of-run lines on standard output.
-fn report(
-    info: &RunInfo,
-    flow: &FlowSolver,
-    bodies: &[RigidBody],
-    progress: &Progress,
-    particles: &[Value],
-) {
+fn report(info: &RunInfo, sim: &Simulation, progress: &Progress, particles: &[Value]) {
     let sc = &info.sc;
+    let (flow, bodies, st) = (sim.flow(), sim.particles(), sim.statistics());
     let steps = flow.steps;
     let (wall, setup) = (progress.wall(), progress.setup());
-    let times = &progress.times;
+    let times = &st.times;
     println!(
         "{} steps, t = {:.4e} s, {wall:.1} s ({:.3} s/step): potential {:.1} s, forces {:.1} s, Stokes {:.1} s, advection {:.1} s, DLM {:.1} s, output {:.1} s",
         steps,
@@ -1419,7 +804,7 @@ fn report(
             );
         }
     }
-    let m = &progress.mst;
+    let m = &st.mst;
     if m.unresolved_steps > 0 {
         println!(
             "warning: in {} step(s) a particle's surface came within {:.2} (fine) cells of an \
@@ -1432,25 +817,17 @@ fn report(
     }
     println!(
         "closest approach {:.3e} m (barrier range {:.3e} m), hard contacts {}; wrote {}",
-        progress.min_gap,
+        st.min_gap,
         flow.barrier().range,
-        progress.hard_contacts,
+        st.hard_contacts,
         info.out.display()
     );
-}
-
-fn force_name(f: ForceModel) -> &'static str {
-    match f {
-        ForceModel::Mst => "mst",
-        ForceModel::Pd => "pd",
-        ForceModel::None => "none",
-    }
 }
 
 fn force_model(name: &str) -> Option<ForceModel> {
     [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
         .into_iter()
-        .find(|&f| force_name(f) == name)
+        .find(|&f| f.name() == name)
 }
 
 /// Velocity and pressure for ParaView (pressure from the P1 vertices, linear along edges).

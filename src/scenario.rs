@@ -228,6 +228,28 @@ pub enum ForceModel {
     None,
 }
 
+impl ForceModel {
+    /// The name the scenario and the command line use.
+    pub fn name(self) -> &'static str {
+        match self {
+            ForceModel::Mst => "mst",
+            ForceModel::Pd => "pd",
+            ForceModel::None => "none",
+        }
+    }
+}
+
+impl MstChoice {
+    /// The name the scenario uses.
+    pub fn name(self) -> &'static str {
+        match self {
+            MstChoice::Patch => "patch",
+            MstChoice::Shell => "shell",
+            MstChoice::Surface => "surface",
+        }
+    }
+}
+
 /// How the Maxwell-stress force is integrated (`[solver] mst`; docs/VALIDATION.md, forces
 /// near walls and electrode edges).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]

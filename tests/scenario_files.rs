@@ -33,6 +33,7 @@ fn every_shipped_scenario_parses_and_paper_cases_document_themselves() {
         }
     }
     assert!(n >= 20, "{n} scenario files");
-    // 3a, 3d, 6a-d, 7a-d, and 9, 10, 11 each as MST and PD; 6c perturbed off its mirror plane.
-    assert_eq!(paper, 17);
+    // 3a, 3d, 6a-d, 7a-d, and 9, 10, 11 each as MST and PD; 6c perturbed off its mirror plane;
+    // 7a at the radius of the paper's printed P4.
+    assert_eq!(paper, 18);
 }

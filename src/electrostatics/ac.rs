@@ -717,7 +717,7 @@ impl AcElectrostatics {
     }
 
     /// The recovered complex field of the current potential.
-    pub fn field(&self) -> FieldSolution<'_> {
+    pub fn field(&self) -> FieldSolution {
         let geo: Vec<Sphere> = self.spheres.iter().map(|s| s.geometry()).collect();
         FieldSolution::recover_complex(&self.mesh, &self.phi_re, &self.phi_im, &geo)
     }

@@ -401,7 +401,7 @@ pub fn shell_force(
         None
     };
     check_radii(shell)?;
-    let (f, t) = shell_integral(field.mesh, &field.phi, &free.phi, im, shell, rule);
+    let (f, t) = shell_integral(&field.mesh, &field.phi, &free.phi, im, shell, rule);
     let c = super::EPS0 * eps_c;
     Ok((super::scale(c, f), super::scale(c, t)))
 }

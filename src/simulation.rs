@@ -1,0 +1,931 @@
+//! The coupled simulation of a scenario: its solvers and state, advanced one step at a time.
+//!
+//! [`Simulation::new`] builds everything a scenario needs (the mesh with its lines on the
+//! electrode edges, the flow solver, the particles, the potential with and without them, the
+//! refined MST patches); [`Simulation::step`] advances by one time step in named stages, each
+//! timing itself:
+//!
+//! 1. **electric** ([`Simulation::step`]'s `electric_forces`): the potential re-solved with the
+//!    particles where they are (warm start, local correction) and the Maxwell-stress force on
+//!    each (on refined patches where the mesh does not resolve it, `forces::patch`), or the
+//!    point-dipole force from the particle-free field, solved once;
+//! 2. **loads**: each particle's prescribed external force and torque added;
+//! 3. **flow** ([`FlowSolver::step`], the Marchuk-Yanenko splitting): the collision barrier and
+//!    the predicted positions, the Stokes step with the particles' rigid-body operator, the
+//!    semi-Lagrangian advection, the DLM projection onto rigid motion, the new positions.
+//!
+//! [`Simulation::save_state`] / [`Simulation::restore_state`] put every number a step hands to
+//! the next into a [`Checkpoint`] with its exact bits (velocity, pressure, the particles, the
+//! potential and the patches' state that warm-start the next solve, the statistics), so that a
+//! restored simulation continues bit for bit; everything else (meshes, matrices, multigrid,
+//! the particle-free field) is rebuilt from the scenario. The rows of the potential matrix
+//! touched by the particles are gathered afresh from the current positions at every step, and
+//! the multigrid's coarse levels are those of the initial positions in both, so no other
+//! solver state survives a step.
+//!
+//! Nothing here prints, writes files or handles signals: `depsim run` (`run.rs`) is a loop
+//! over [`Simulation::step`] that adds the output folder, checkpoints, progress and Ctrl-C.
+
+use crate::checkpoint::Checkpoint;
+use crate::electrostatics::{self, Electrostatics, FieldError, FieldSolution, PotentialOptions};
+use crate::fem::Sphere;
+use crate::flow::{FlowError, FlowParams, FlowSolver};
+use crate::forces::patch::{Correction, PatchForces};
+use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
+use crate::linalg::cg::SolveError;
+use crate::particles::{norm, DlmError, RigidBody, Wrench};
+use crate::scenario::{ForceModel, Scenario, StokesChoice};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Why a simulation could not be set up.
+#[derive(Debug, Clone)]
+pub enum SetupError {
+    /// The scenario asks for something this simulation does not do (the message names the
+    /// key and what is allowed).
+    Input(String),
+    /// A solver failed while setting up (the particle-free or the first potential).
+    Failed(String),
+}
+
+impl std::fmt::Display for SetupError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SetupError::Input(m) | SetupError::Failed(m) => write!(f, "{m}"),
+        }
+    }
+}
+
+impl std::error::Error for SetupError {}
+
+/// Seconds per phase of the whole run.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct RunTimes {
+    pub potential: f64,
+    pub forces: f64,
+    pub stokes: f64,
+    pub advection: f64,
+    pub dlm: f64,
+    pub output: f64,
+    /// Of `stokes`: before the solve (collocation, rigid operator, particle blocks), the
+    /// velocity preconditioner (MINRES: particle blocks and polynomial; Uzawa:
+    /// the inner velocity solves), of that the particle blocks, and the pressure
+    /// preconditioner (absent from checkpoints written before they were timed: 0).
+    #[serde(default)]
+    pub stokes_prepare: f64,
+    #[serde(default)]
+    pub stokes_velocity: f64,
+    #[serde(default)]
+    pub stokes_blocks: f64,
+    #[serde(default)]
+    pub stokes_pressure: f64,
+}
+
+/// Solver iteration totals of a run.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct Iterations {
+    pub potential: usize,
+    pub stokes_outer: usize,
+    pub stokes_inner: usize,
+    pub dlm: usize,
+}
+
+/// The electric force stage of a run. The particle-free field (for the point dipole, and the
+/// PD diagnostics of an MST run) is solved and recovered once, outside this.
+enum Electric {
+    None,
+    /// Point dipole from the particle-free field.
+    Pd,
+    /// Maxwell stress from the field with the particles, re-solved every step.
+    Mst {
+        es: Box<Electrostatics>,
+        /// The refined patches of [`MstMethod::Patch`] (the default); `None` for the shell
+        /// or surface integral on the mesh as it is.
+        patches: Option<Box<PatchForces>>,
+    },
+}
+
+/// Why a step failed: the phase, and the solver's iterations and relative residual where it
+/// reports them.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepError {
+    /// The stage that failed ("potential", "electric force", "Stokes (...)", "DLM ...").
+    pub phase: String,
+    pub iterations: Option<usize>,
+    pub residual: Option<f64>,
+    pub message: String,
+}
+
+impl std::fmt::Display for StepError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.message)
+    }
+}
+
+impl std::error::Error for StepError {}
+
+impl StepError {
+    pub fn other(phase: &str, message: String) -> StepError {
+        StepError {
+            phase: phase.to_string(),
+            iterations: None,
+            residual: None,
+            message,
+        }
+    }
+
+    fn potential(context: &str, e: FieldError) -> StepError {
+        let (iterations, residual) = match &e {
+            FieldError::Cg(SolveError::NoConvergence {
+                iterations,
+                residual,
+            }) => (Some(*iterations), Some(*residual)),
+            _ => (None, None),
+        };
+        StepError {
+            phase: "potential".into(),
+            iterations,
+            residual,
+            message: format!("{context}: {e}"),
+        }
+    }
+
+    fn flow(e: FlowError) -> StepError {
+        let (phase, iterations, residual) = match &e {
+            FlowError::Stokes(s) => (
+                format!("Stokes ({})", s.phase),
+                Some(s.iteration),
+                Some(s.residual).filter(|r| r.is_finite()),
+            ),
+            FlowError::Dlm(DlmError::Multiplier {
+                iterations,
+                residual,
+            }) => (
+                "DLM (multiplier CG)".to_string(),
+                Some(*iterations),
+                Some(*residual),
+            ),
+            FlowError::Dlm(_) => ("DLM".to_string(), None, None),
+            FlowError::NotFinite { phase } => (phase.to_string(), None, None),
+        };
+        StepError {
+            phase,
+            iterations,
+            residual,
+            message: e.to_string(),
+        }
+    }
+}
+
+fn spheres_of(sc: &Scenario, bodies: &[RigidBody]) -> Vec<Sphere> {
+    sc.particles
+        .iter()
+        .zip(bodies)
+        .map(|(p, b)| Sphere {
+            center: b.center,
+            radius: b.radius,
+            eps: p.permittivity,
+        })
+        .collect()
+}
+
+/// Electric force and torque on every particle at the bodies' current positions, with the
+/// potential iterations of this step.
+fn electric_forces(
+    electric: &mut Electric,
+    f0: Option<&FieldSolution>,
+    sc: &Scenario,
+    bodies: &[RigidBody],
+    forces: &ElectricForces,
+    times: &mut RunTimes,
+    diag: &mut MstDiagnostics,
+) -> Result<(Vec<Wrench>, usize), StepError> {
+    let n = bodies.len();
+    let eps_c = sc.fluid.permittivity;
+    let t0 = Instant::now();
+    let fp: Vec<ForceParticle> = sc
+        .particles
+        .iter()
+        .zip(bodies)
+        .map(|(p, b)| {
+            let mut f = ForceParticle::of_particle(p, sc);
+            f.center = b.center;
+            f
+        })
+        .collect();
+    match electric {
+        Electric::None => Ok((vec![([0.0; 3], [0.0; 3]); n], 0)),
+        Electric::Pd => {
+            let f0 = f0.expect("a PD run has the particle-free field");
+            let t1 = Instant::now();
+            times.potential += t1.duration_since(t0).as_secs_f64();
+            let r = pd_only(&fp, f0, eps_c, forces)
+                .map_err(|m| StepError::other("electric force", m))?;
+            times.forces += t1.elapsed().as_secs_f64();
+            Ok((r, 0))
+        }
+        Electric::Mst { es, patches } => {
+            es.set_particles(&spheres_of(sc, bodies))
+                .map_err(|e| StepError::potential("potential (particles moved)", e))?;
+            let info = es
+                .solve(true)
+                .map_err(|e| StepError::potential("potential", e))?;
+            let f0 = f0.expect("an MST run has the particle-free field");
+            if let Some(patches) = patches {
+                // The patches' solves and shells count as the force; the coarse potential
+                // enters the step with the last step's defects as its source (lagged
+                // correction).
+                let t1 = Instant::now();
+                times.potential += t1.duration_since(t0).as_secs_f64();
+                let res = patches
+                    .compute(es, &f0.phi, Correction::Lagged)
+                    .map_err(|e| StepError::other("electric force (patch)", e.to_string()))?;
+                let r = forces.compute_patched(&fp, &res, f0, eps_c).map_err(|e| {
+                    StepError::other("electric force", format!("electric force: {e}"))
+                })?;
+                times.forces += t1.elapsed().as_secs_f64();
+                let its = info.iterations + patches.last.coarse_iterations;
+                return Ok((mst_wrenches(&r, bodies, diag), its));
+            }
+            // The shell integral reads the element gradients of phi: nothing is recovered.
+            // The surface integral needs E alone (no grad|E|^2), and only around the
+            // particles' MST surfaces (NaN elsewhere, so that any other use shows).
+            let field = match forces.options.method {
+                MstMethod::Patch | MstMethod::Shell => es.potential_only(),
+                MstMethod::Surface => {
+                    let size = sc.domain.size;
+                    let frac = forces.options.clearance_fraction;
+                    let balls: Vec<([f64; 3], f64)> = (0..fp.len())
+                        .map(|i| (fp[i].center, crate::forces::mst_radius(&fp, i, size, frac)))
+                        .collect();
+                    es.field_e_near(&balls)
+                }
+            };
+            let t1 = Instant::now();
+            times.potential += t1.duration_since(t0).as_secs_f64();
+            let r = forces
+                .compute(&fp, &field, f0, eps_c)
+                .map_err(|e| StepError::other("electric force", format!("electric force: {e}")))?;
+            times.forces += t1.elapsed().as_secs_f64();
+            Ok((mst_wrenches(&r, bodies, diag), info.iterations))
+        }
+    }
+}
+
+/// The MST forces to apply, the diagnostics updated. A concentric (homogeneous or shelled)
+/// sphere in a real field feels no electric torque: rotating it about its centre changes
+/// nothing, so the energy and the torque do not depend on the angle. What the stress integral
+/// gives is discretisation error (largest next to electrode edges on coarse meshes); it is
+/// reported, not applied.
+fn mst_wrenches(
+    r: &[crate::forces::ParticleForces],
+    bodies: &[RigidBody],
+    diag: &mut MstDiagnostics,
+) -> Vec<Wrench> {
+    let mut unresolved = false;
+    for (f, b) in r.iter().zip(bodies) {
+        let fa = norm(f.force_mst) * b.radius;
+        if fa > 0.0 {
+            diag.spurious_torque = diag.spurious_torque.max(norm(f.torque_mst) / fa);
+        }
+        diag.min_clearance_cells = diag.min_clearance_cells.min(f.mst_clearance_cells);
+        unresolved |= f.mst_clearance_cells < MST_RESOLVED_CELLS;
+    }
+    diag.unresolved_steps += usize::from(unresolved);
+    r.iter().map(|f| (f.force_mst, [0.0; 3])).collect()
+}
+
+/// Below this room of the MST shell ([`crate::forces::ParticleForces::mst_clearance_cells`],
+/// in cells of the mesh the shell lies on: an electrode edge, a wall or another particle
+/// closer to the particle's surface than this) the force is outside what the body-fitted references check
+/// (`depsim validate force-near-edge`: down to 0.3 radii, 0.96 fine cells at the paper's
+/// resolution, within 3 %).
+pub const MST_RESOLVED_CELLS: f64 = 0.9;
+
+/// What the MST runs report about their own force: the torque that is not applied and how
+/// close the MST surfaces came to being unresolved.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct MstDiagnostics {
+    /// Largest |T_MST| / (|F_MST| a) seen: the torque is not applied (see electric_forces).
+    pub spurious_torque: f64,
+    /// Smallest MST clearance in cells ([`crate::forces::ParticleForces::mst_clearance_cells`]).
+    pub min_clearance_cells: f64,
+    /// Steps with some particle's clearance under [`MST_RESOLVED_CELLS`].
+    pub unresolved_steps: usize,
+}
+
+impl Default for MstDiagnostics {
+    fn default() -> Self {
+        MstDiagnostics {
+            spurious_torque: 0.0,
+            min_clearance_cells: f64::INFINITY,
+            unresolved_steps: 0,
+        }
+    }
+}
+
+/// The point-dipole force from the particle-free field (passed as both fields: the MST part of
+/// `compute` is not used).
+fn pd_only(
+    fp: &[ForceParticle],
+    f0: &FieldSolution,
+    eps_c: f64,
+    forces: &ElectricForces,
+) -> Result<Vec<Wrench>, String> {
+    let r = forces
+        .compute(fp, f0, f0, eps_c)
+        .map_err(|e| format!("electric force: {e}"))?;
+    Ok(r.iter().map(|f| (f.force_pd, [0.0; 3])).collect())
+}
+
+/// The electric force stage and the particle-free potential; the potential with the particles
+/// is solved cold unless a checkpoint brings it ([`Simulation::restore_state`] sets it).
+fn electric_stage(
+    sc: &Scenario,
+    solve_with_particles: bool,
+) -> Result<(Electric, Option<Electrostatics>), SetupError> {
+    let field_err = |e: FieldError| match e {
+        FieldError::Input(m) => SetupError::Input(m),
+        other => SetupError::Failed(other.to_string()),
+    };
+    let model = sc.solver.force;
+    if model == ForceModel::None {
+        return Ok((Electric::None, None));
+    }
+    let mut free = sc.clone();
+    free.particles.clear();
+    let mut es0 =
+        Electrostatics::for_scenario(&free, PotentialOptions::default()).map_err(field_err)?;
+    es0.solve(false)
+        .map_err(|e| SetupError::Failed(format!("particle-free potential: {e}")))?;
+    if model == ForceModel::Pd {
+        return Ok((Electric::Pd, Some(es0)));
+    }
+    let mut es =
+        Electrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
+    if solve_with_particles {
+        es.solve(false)
+            .map_err(|e| SetupError::Failed(format!("potential with the particles: {e}")))?;
+    }
+    let mst = MstOptions::for_scenario(sc);
+    let patches = match mst.method {
+        MstMethod::Patch => Some(Box::new(
+            PatchForces::for_scenario(sc, mst.patch)
+                .map_err(|e| SetupError::Failed(e.to_string()))?,
+        )),
+        _ => None,
+    };
+    Ok((
+        Electric::Mst {
+            es: Box::new(es),
+            patches,
+        },
+        Some(es0),
+    ))
+}
+
+/// What a run accumulates over its steps: times per phase, iterations, the MST's view of its
+/// own resolution, the closest approach and the hard contacts.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Statistics {
+    pub times: RunTimes,
+    pub iterations: Iterations,
+    pub mst: MstDiagnostics,
+    /// Smallest gap between two particle surfaces or a surface and a wall [m].
+    pub min_gap: f64,
+    /// Overlaps resolved geometrically after a move (0 unless dt is too large).
+    pub hard_contacts: usize,
+}
+
+impl Default for Statistics {
+    fn default() -> Self {
+        Statistics {
+            times: RunTimes::default(),
+            iterations: Iterations::default(),
+            mst: MstDiagnostics::default(),
+            min_gap: f64::INFINITY,
+            hard_contacts: 0,
+        }
+    }
+}
+
+/// What one [`Simulation::step`] did.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepReport {
+    /// Steps done and the simulated time after this one [s].
+    pub step: usize,
+    pub time: f64,
+    /// Seconds of this step's stages.
+    pub seconds: StepSeconds,
+    /// Potential CG iterations (with the patches' coarse corrections), Stokes outer
+    /// iterations, DLM multiplier iterations.
+    pub potential_iterations: usize,
+    pub stokes_iterations: usize,
+    pub dlm_iterations: usize,
+    /// Smallest gap between surfaces (or a surface and a wall) after the step [m].
+    pub min_gap: f64,
+}
+
+/// Seconds of one step's stages.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct StepSeconds {
+    pub potential: f64,
+    pub forces: f64,
+    pub stokes: f64,
+    pub advection: f64,
+    pub dlm: f64,
+}
+
+/// The coupled simulation of one scenario (see the module's documentation).
+pub struct Simulation {
+    scenario: Scenario,
+    flow: FlowSolver,
+    bodies: Vec<RigidBody>,
+    electric: Electric,
+    /// The particle-free field (recovered once: it never changes).
+    free_field: Option<FieldSolution>,
+    forces: ElectricForces,
+    /// The force and torque applied to each particle in the last step (electric + external).
+    applied: Vec<Wrench>,
+    stats: Statistics,
+}
+
+/// The flow solver's parameters of a scenario.
+fn flow_params(sc: &Scenario) -> FlowParams {
+    let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
+    params.gravity = sc.gravity;
+    match sc.solver.stokes {
+        StokesChoice::Gmres => {}
+        StokesChoice::Minres => params.stokes.method = crate::stokes::StokesMethod::Minres,
+        StokesChoice::Uzawa => params.stokes.method = crate::stokes::StokesMethod::Uzawa,
+        StokesChoice::MinresPlain => {
+            params.stokes.method = crate::stokes::StokesMethod::Minres;
+            params.stokes.particle_blocks = false;
+            params.extrapolate = false;
+            params.stokes.compact_polynomial = false;
+        }
+        StokesChoice::MinresF64 => {
+            params.stokes.method = crate::stokes::StokesMethod::Minres;
+            params.stokes.compact_polynomial = false
+        }
+    }
+    params.stokes.rtol = sc.solver.stokes_rtol;
+    params
+}
+
+/// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
+const BODY_VALUES: usize = 11;
+
+impl Simulation {
+    /// Everything `sc` needs, the potential with the particles solved at their starting
+    /// positions. Refused: a scenario whose memory estimate exceeds this machine's, an AC
+    /// scenario with an electric force (the complex potential is not coupled to the flow), an
+    /// electric force without electrodes.
+    pub fn new(sc: &Scenario) -> Result<Simulation, SetupError> {
+        Self::build(sc, true)
+    }
+
+    /// As [`Simulation::new`], then the state of checkpoint `c` (written by
+    /// [`Simulation::save_state`] for the same scenario) put back: the continuation is the
+    /// uninterrupted simulation bit for bit. The potential with the particles comes from the
+    /// checkpoint, so it is not solved cold.
+    pub fn resume(sc: &Scenario, c: &Checkpoint) -> Result<Simulation, SetupError> {
+        let mut sim = Self::build(sc, false)?;
+        sim.restore_state(c).map_err(SetupError::Input)?;
+        Ok(sim)
+    }
+
+    fn build(sc: &Scenario, solve_with_particles: bool) -> Result<Simulation, SetupError> {
+        let per_node = if sc.solver.force == ForceModel::None {
+            crate::resources::FLOW_RUN_BYTES_PER_NODE
+        } else {
+            crate::resources::RUN_BYTES_PER_NODE
+        };
+        crate::resources::check_memory(sc, per_node, "run").map_err(SetupError::Input)?;
+        if sc.solver.force != ForceModel::None && electrostatics::needs_complex(sc) {
+            return Err(SetupError::Input(
+                "field.frequency / conductivities / electrode phases: this scenario needs the complex (AC) potential, \
+                 which `depsim field` solves but `depsim run` does not yet couple to the flow; use `depsim field`, or force = \"none\""
+                    .to_string(),
+            ));
+        }
+        if sc.solver.force != ForceModel::None && sc.electrodes.is_empty() {
+            return Err(SetupError::Input(format!(
+                "solver.force = \"{}\": the scenario has no electrodes; use force = \"none\" for a run without a field",
+                sc.solver.force.name()
+            )));
+        }
+        let mesh =
+            electrostatics::scenario_mesh(sc).map_err(|e| SetupError::Input(e.to_string()))?;
+        let mut flow = FlowSolver::new(mesh, flow_params(sc))
+            .map_err(|e| SetupError::Failed(format!("set-up: {e}")))?;
+        flow.set_wall_motion(&sc.walls);
+        let bodies: Vec<RigidBody> = sc
+            .particles
+            .iter()
+            .map(|p| RigidBody::new(p.center, p.radius, p.density))
+            .collect();
+        let (electric, es0) = electric_stage(sc, solve_with_particles)?;
+        let free_field = es0.as_ref().map(|e| e.field());
+        // A PD run evaluates `compute` on the particle-free field alone (`pd_only`); its MST
+        // part is not used, so it takes the cheap surface rule instead of the shell.
+        let method = match electric {
+            Electric::Pd => MstMethod::Surface,
+            _ => MstOptions::for_scenario(sc).method,
+        };
+        let forces = ElectricForces::for_scenario(
+            MstOptions {
+                method,
+                ..Default::default()
+            },
+            sc,
+        )
+        .map_err(|e| SetupError::Failed(e.to_string()))?;
+        let applied = vec![([0.0; 3], [0.0; 3]); bodies.len()];
+        Ok(Simulation {
+            scenario: sc.clone(),
+            flow,
+            bodies,
+            electric,
+            free_field,
+            forces,
+            applied,
+            stats: Statistics::default(),
+        })
+    }
+
+    /// One time step: the electric force, the external loads, the flow step. On an error the
+    /// state is that of the failed stage (the caller keeps what it wrote before).
+    pub fn step(&mut self) -> Result<StepReport, StepError> {
+        let before = self.stats;
+        let sc = &self.scenario;
+        let (mut applied, pot_it) = electric_forces(
+            &mut self.electric,
+            self.free_field.as_ref(),
+            sc,
+            &self.bodies,
+            &self.forces,
+            &mut self.stats.times,
+            &mut self.stats.mst,
+        )?;
+        self.stats.iterations.potential += pot_it;
+        for (a, p) in applied.iter_mut().zip(&sc.particles) {
+            for k in 0..3 {
+                a.0[k] += p.external_force[k];
+                a.1[k] += p.external_torque[k];
+            }
+        }
+        let report = self
+            .flow
+            .step(&mut self.bodies, &applied)
+            .map_err(StepError::flow)?;
+        let t = &mut self.stats.times;
+        t.stokes += report.seconds.stokes;
+        t.stokes_prepare += report.seconds.stokes_prepare;
+        t.stokes_velocity += report.stokes.inner_seconds;
+        t.stokes_blocks += report.stokes.block_seconds;
+        t.stokes_pressure += report.stokes.pressure_seconds;
+        t.advection += report.seconds.advection;
+        t.dlm += report.seconds.dlm;
+        let it = &mut self.stats.iterations;
+        it.stokes_outer += report.stokes.outer_iterations;
+        it.stokes_inner += report.stokes.inner_iterations;
+        it.dlm += report.dlm.iterations;
+        self.stats.min_gap = self.stats.min_gap.min(report.contact.min_gap);
+        self.stats.hard_contacts += report.hard_contacts;
+        self.applied = applied;
+        let now = &self.stats.times;
+        Ok(StepReport {
+            step: self.flow.steps,
+            time: self.flow.time,
+            seconds: StepSeconds {
+                potential: now.potential - before.times.potential,
+                forces: now.forces - before.times.forces,
+                stokes: report.seconds.stokes,
+                advection: report.seconds.advection,
+                dlm: report.seconds.dlm,
+            },
+            potential_iterations: pot_it,
+            stokes_iterations: report.stokes.outer_iterations,
+            dlm_iterations: report.dlm.iterations,
+            min_gap: report.contact.min_gap,
+        })
+    }
+
+    /// The scenario simulated.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// Simulated time [s].
+    pub fn time(&self) -> f64 {
+        self.flow.time
+    }
+
+    /// Steps done.
+    pub fn steps(&self) -> usize {
+        self.flow.steps
+    }
+
+    /// The particles: centre [m], velocity [m/s], angular velocity [1/s], radius, density.
+    pub fn particles(&self) -> &[RigidBody] {
+        &self.bodies
+    }
+
+    /// The force [N] and torque [N m] applied to each particle in the last step (electric and
+    /// external; zero before the first step).
+    pub fn applied(&self) -> &[Wrench] {
+        &self.applied
+    }
+
+    /// The flow solver: mesh, velocity `u`, pressure `p`, barrier.
+    pub fn flow(&self) -> &FlowSolver {
+        &self.flow
+    }
+
+    /// The particle-free field (None without an electric force).
+    pub fn free_field(&self) -> Option<&FieldSolution> {
+        self.free_field.as_ref()
+    }
+
+    /// The potential with the particles, where the force model re-solves it (MST).
+    pub fn potential(&self) -> Option<&Electrostatics> {
+        match &self.electric {
+            Electric::Mst { es, .. } => Some(es),
+            _ => None,
+        }
+    }
+
+    /// The statistics accumulated over the steps.
+    pub fn statistics(&self) -> &Statistics {
+        &self.stats
+    }
+
+    /// The statistics, for a caller that keeps some of them beside a checkpoint of its own
+    /// or adds its own phases (the output time of `depsim run`).
+    pub fn statistics_mut(&mut self) -> &mut Statistics {
+        &mut self.stats
+    }
+
+    /// Test hook: the next potential solve gets one iteration and no tolerance, so it fails
+    /// (MST only; `depsim run --fail-at-step`).
+    #[doc(hidden)]
+    pub fn fail_next_potential_solve(&mut self) -> bool {
+        if let Electric::Mst { es, .. } = &mut self.electric {
+            es.options.max_iter = 1;
+            es.options.rtol = 0.0;
+            es.options.warm_rtol = None;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Every number the next step starts from into `c`'s arrays, with its exact bits: time,
+    /// particles, velocity, pressure, the last Stokes change (the next solve's extrapolated
+    /// start), the Chebyshev interval, the potential with its patches' source, each patch box
+    /// and its potential, and the statistics that are not whole numbers ("stats"). The
+    /// iteration totals, times and hard contacts go wherever the caller keeps its record
+    /// ([`Simulation::statistics`]).
+    pub fn save_state(&self, c: &mut Checkpoint) {
+        let flow = &self.flow;
+        c.push("time", vec![flow.time]);
+        c.push(
+            "bodies",
+            self.bodies
+                .iter()
+                .flat_map(|b| {
+                    let mut v = Vec::with_capacity(BODY_VALUES);
+                    v.extend(b.center);
+                    v.extend([b.radius, b.density]);
+                    v.extend(b.velocity);
+                    v.extend(b.omega);
+                    v
+                })
+                .collect(),
+        );
+        c.push("u", flow.u.concat());
+        c.push("p", flow.p.clone());
+        // The extrapolated start of the next Stokes solve (FlowParams::extrapolate).
+        let mut change = flow.du.concat();
+        change.extend_from_slice(&flow.dp);
+        c.push("stokes_change", change);
+        let interval = flow
+            .chebyshev_interval()
+            .map_or([f64::NAN; 2], |(a, b)| [a, b]);
+        c.push("stokes_interval", interval.to_vec());
+        if let Electric::Mst { es, patches } = &self.electric {
+            c.push("phi", es.phi.clone());
+            // The patches' defects, the source the next step's first solve starts with.
+            let (nodes, values): (Vec<f64>, Vec<f64>) =
+                es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
+            c.push("mst_source_nodes", nodes);
+            c.push("mst_source_values", values);
+            if let Some(p) = patches {
+                // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
+                let snap = p.snapshot();
+                let mut boxes = Vec::with_capacity(6 * snap.len());
+                for (i, s) in snap.into_iter().enumerate() {
+                    match s {
+                        Some((lo, hi, phi)) => {
+                            boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
+                            c.push(&format!("patch_phi_{i}"), phi);
+                        }
+                        None => boxes.extend([f64::NAN; 6]),
+                    }
+                }
+                c.push("patch_boxes", boxes);
+            }
+        }
+        let m = &self.stats.mst;
+        let stats = vec![
+            m.spurious_torque,
+            self.stats.min_gap,
+            m.min_clearance_cells,
+            m.unresolved_steps as f64,
+        ];
+        c.push("stats", stats);
+    }
+
+    /// The state of a [`Simulation::save_state`] checkpoint put back (the simulation built
+    /// for its scenario); the step count from its header. Checkpoints without the later
+    /// arrays ("stokes_change", "stokes_interval", the MST source and patches, four "stats")
+    /// restore what they have: the continuation then differs from an uninterrupted run within
+    /// the solver tolerances.
+    pub fn restore_state(&mut self, c: &Checkpoint) -> Result<(), String> {
+        let flow = &mut self.flow;
+        flow.time = c.array("time", Some(1))?[0];
+        flow.steps = c.header.step;
+        let b = c.array("bodies", Some(BODY_VALUES * self.bodies.len()))?;
+        for (body, v) in self.bodies.iter_mut().zip(b.chunks_exact(BODY_VALUES)) {
+            body.center = [v[0], v[1], v[2]];
+            body.radius = v[3];
+            body.density = v[4];
+            body.velocity = [v[5], v[6], v[7]];
+            body.omega = [v[8], v[9], v[10]];
+        }
+        let n2 = flow.mesh.n_p2();
+        let u = c.array("u", Some(3 * n2))?;
+        for (k, uk) in flow.u.iter_mut().enumerate() {
+            uk.copy_from_slice(&u[k * n2..(k + 1) * n2]);
+        }
+        let np = flow.p.len();
+        flow.p.copy_from_slice(c.array("p", Some(np))?);
+        if c.has("stokes_change") {
+            let d = c.array("stokes_change", Some(3 * n2 + np))?;
+            for (k, dk) in flow.du.iter_mut().enumerate() {
+                dk.copy_from_slice(&d[k * n2..(k + 1) * n2]);
+            }
+            flow.dp.copy_from_slice(&d[3 * n2..]);
+        }
+        if c.has("stokes_interval") {
+            let i = c.array("stokes_interval", Some(2))?;
+            flow.set_chebyshev_interval(
+                (i[0].is_finite() && i[1].is_finite()).then_some((i[0], i[1])),
+            );
+        }
+        if let Electric::Mst { es, patches } = &mut self.electric {
+            let n = es.phi.len();
+            es.set_potential(c.array("phi", Some(n))?);
+            if c.has("mst_source_nodes") {
+                let nodes = c.array("mst_source_nodes", None)?;
+                let values = c.array("mst_source_values", Some(nodes.len()))?;
+                let mut source = Vec::with_capacity(nodes.len());
+                for (&i, &v) in nodes.iter().zip(values) {
+                    if !(i >= 0.0 && i < n as f64 && i.fract() == 0.0) {
+                        return Err(format!("mst_source_nodes: node {i} of {n}"));
+                    }
+                    source.push((i as usize, v));
+                }
+                es.set_source(source);
+            }
+            if let (Some(p), Some(f0), true) =
+                (patches, self.free_field.as_ref(), c.has("patch_boxes"))
+            {
+                let boxes = c.array("patch_boxes", None)?;
+                let mut snap = vec![];
+                for (i, b) in boxes.chunks(6).enumerate() {
+                    if b.iter().any(|v| v.is_nan()) {
+                        snap.push(None);
+                        continue;
+                    }
+                    if b.iter().any(|&v| !(v >= 0.0 && v.fract() == 0.0)) {
+                        return Err(format!("patch_boxes: particle {i}: {b:?}"));
+                    }
+                    let u = |k: usize| b[k] as usize;
+                    let phi = c.array(&format!("patch_phi_{i}"), None)?.to_vec();
+                    snap.push(Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], phi)));
+                }
+                p.restore(es, &f0.phi, snap).map_err(|e| e.to_string())?;
+            }
+        }
+        // Checkpoints before the MST-resolution record have 2 values: it starts afresh.
+        let stats = match c.array("stats", None)? {
+            s if s.len() >= 4 => s.to_vec(),
+            s if s.len() == 2 => vec![s[0], s[1], f64::INFINITY, 0.0],
+            s => {
+                return Err(format!(
+                    "the checkpoint's array \"stats\" has {} values, expected 4",
+                    s.len()
+                ))
+            }
+        };
+        self.stats.mst = MstDiagnostics {
+            spurious_torque: stats[0],
+            min_clearance_cells: stats[2],
+            unresolved_steps: stats[3] as usize,
+        };
+        self.stats.min_gap = stats[1];
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::checkpoint::Header;
+
+    /// The cage on 16x8x16 cells with one particle of 0.8 cells radius 1.08 radii from wall
+    /// x- next to the left electrode's lower edge: it has a refined MST patch.
+    fn near_wall() -> Scenario {
+        let mut sc =
+            Scenario::from_toml_str(include_str!("../scenarios/paper/fig9_mst.toml")).unwrap();
+        sc.domain.cells = [16, 8, 16];
+        sc.particles[0].center = [0.104e-3, 0.25e-3, 0.206e-3];
+        sc
+    }
+
+    fn checkpoint_of(sim: &Simulation) -> Checkpoint {
+        let mut c = Checkpoint::new(Header {
+            version: String::new(),
+            scenario_toml: String::new(),
+            scenario_name: String::new(),
+            force: sim.scenario().solver.force.name().into(),
+            step: sim.steps(),
+            n_steps: 0,
+            run: serde_json::Value::Null,
+            arrays: vec![],
+        });
+        sim.save_state(&mut c);
+        Checkpoint::from_bytes(&c.to_bytes()).unwrap()
+    }
+
+    /// Stepped from code: each report counts the step and the time; saved after 4 steps and
+    /// resumed into a new simulation, the next 4 steps give the positions, velocities and
+    /// applied forces of 8 uninterrupted steps bit for bit (the patch's box and potential and
+    /// the coarse source included).
+    #[test]
+    fn a_resumed_simulation_continues_bit_for_bit() {
+        let sc = near_wall();
+        let mut sim = Simulation::new(&sc).unwrap();
+        assert!(sim.potential().is_some());
+        let mut saved = None;
+        for k in 1..=8 {
+            let r = sim.step().unwrap();
+            assert_eq!(r.step, k);
+            assert!((r.time - k as f64 * sc.time.dt).abs() < 1e-15);
+            assert!(r.seconds.potential > 0.0 && r.seconds.stokes > 0.0);
+            if k == 4 {
+                let c = checkpoint_of(&sim);
+                assert!(c.has("patch_boxes"), "the particle has a patch");
+                saved = Some(c);
+            }
+        }
+        let mut resumed = Simulation::resume(&sc, saved.as_ref().unwrap()).unwrap();
+        assert_eq!(resumed.steps(), 4);
+        for _ in 0..4 {
+            resumed.step().unwrap();
+        }
+        assert_eq!(resumed.time().to_bits(), sim.time().to_bits());
+        for (a, b) in resumed.particles().iter().zip(sim.particles()) {
+            assert_eq!(a.center, b.center);
+            assert_eq!(a.velocity, b.velocity);
+            assert_eq!(a.omega, b.omega);
+        }
+        assert_eq!(resumed.applied(), sim.applied());
+        assert_eq!(resumed.flow().u, sim.flow().u);
+        assert_eq!(resumed.flow().p, sim.flow().p);
+        assert_eq!(
+            resumed.statistics().mst.unresolved_steps,
+            sim.statistics().mst.unresolved_steps
+        );
+    }
+
+    /// Set-up refusals come back as errors naming the key, not as panics or exits.
+    #[test]
+    fn a_scenario_the_simulation_cannot_run_is_refused_with_its_key() {
+        let mut sc = near_wall();
+        sc.electrodes.clear();
+        match Simulation::new(&sc) {
+            Err(SetupError::Input(m)) => assert!(m.contains("solver.force"), "{m}"),
+            other => panic!("{:?}", other.err()),
+        }
+        let mut sc = near_wall();
+        sc.field.frequency = 1e5;
+        sc.fluid.conductivity = 1e-3;
+        match Simulation::new(&sc) {
+            Err(SetupError::Input(m)) => assert!(m.contains("field.frequency"), "{m}"),
+            other => panic!("{:?}", other.err()),
+        }
+    }
+}
