@@ -1,23 +1,27 @@
-//! Scenario files: TOML in SI units (SPEC section 4), parsed into typed structs and validated
-//! completely before any work is done (SPEC section 7).
+//! Scenario files: TOML in SI units (docs/MODEL.md, scenario format), read into typed structs
+//! and validated completely before any work is done.
 //!
-//! The file is parsed with `toml` into a plain table and walked by hand, not through a serde
-//! derive, so that every refusal names the full key path (`particles[1].radius`), the value found
-//! and what is allowed, in one line:
+//! The file's schema is [`file::ScenarioFile`] (serde, unknown keys refused, every default in
+//! one place); [`check`] gives each key its rule (type, range, unit) and turns every refusal,
+//! serde's or its own, into one line that names the full key path, the value as written and
+//! what is allowed:
 //!
 //! ```text
 //! scenario.toml: particles[1].radius = -0.001: must be a finite number > 0 (m)
 //! ```
 //!
 //! Checks, in order: TOML syntax (with the line number), unknown keys (with the closest known
-//! key), types and ranges of every value, then the cross-checks that need the whole scenario:
-//! electrodes that touch with different potentials, particles that leave the box, overlap each
-//! other or are too small for the mesh, walls listed twice.
+//! key) and types, the ranges of every value, then the cross-checks that need the whole
+//! scenario: electrodes that touch with different potentials, particles that leave the box,
+//! overlap each other or are too small for the mesh, walls listed twice.
+
+mod check;
+pub mod file;
 
 use serde::Serialize;
 use std::fmt;
 use std::path::Path;
-use toml::{Table, Value};
+use toml::Table;
 
 /// Largest box edge accepted (m): depsim models microfluidic devices.
 const MAX_SIZE: f64 = 1.0;
@@ -239,6 +243,19 @@ impl ForceModel {
     }
 }
 
+impl StokesChoice {
+    /// The name the scenario uses.
+    pub fn name(self) -> &'static str {
+        match self {
+            StokesChoice::Gmres => "gmres",
+            StokesChoice::Minres => "minres",
+            StokesChoice::Uzawa => "uzawa",
+            StokesChoice::MinresPlain => "minres-plain",
+            StokesChoice::MinresF64 => "minres-f64",
+        }
+    }
+}
+
 impl MstChoice {
     /// The name the scenario uses.
     pub fn name(self) -> &'static str {
@@ -389,9 +406,23 @@ impl Scenario {
     /// Parses and validates a scenario given as TOML text.
     pub fn from_toml_str(src: &str) -> Result<Scenario, ScenarioError> {
         let table = toml::from_str::<Table>(src).map_err(|e| syntax_error(src, &e))?;
-        let scenario = read_scenario(&table)?;
+        let scenario = check::read(table)?;
         scenario.check_geometry()?;
         Ok(scenario)
+    }
+
+    /// Checks a scenario given as its file's structure ([`file::ScenarioFile`], for example
+    /// built from a Python dict) as a TOML file is checked.
+    pub fn from_file_struct(f: &file::ScenarioFile) -> Result<Scenario, ScenarioError> {
+        let scenario = check::read_file(f)?;
+        scenario.check_geometry()?;
+        Ok(scenario)
+    }
+
+    /// The scenario as a TOML file that gives it back (every value explicit).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(&file::ScenarioFile::from_scenario(self))
+            .expect("a scenario file serialises")
     }
 
     /// Reads, parses and validates a scenario file; errors name the file.
@@ -644,765 +675,6 @@ impl Scenario {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Reading the table
-// ---------------------------------------------------------------------------------------------
-
-const TOP_KEYS: &[&str] = &[
-    "title",
-    "domain",
-    "fluid",
-    "field",
-    "electrodes",
-    "particles",
-    "walls",
-    "gravity",
-    "time",
-    "solver",
-    "output",
-];
-const DOMAIN_KEYS: &[&str] = &["size", "cells", "grading"];
-const FLUID_KEYS: &[&str] = &["density", "viscosity", "permittivity", "conductivity"];
-const FIELD_KEYS: &[&str] = &["frequency", "edge_correction"];
-const ELECTRODE_KEYS: &[&str] = &["wall", "x", "y", "z", "voltage", "phase"];
-const PARTICLE_KEYS: &[&str] = &[
-    "center",
-    "radius",
-    "density",
-    "permittivity",
-    "conductivity",
-    "external_force",
-    "external_torque",
-    "shells",
-];
-const SHELL_KEYS: &[&str] = &["thickness", "permittivity", "conductivity"];
-const WALL_KEYS: &[&str] = &["wall", "velocity"];
-const GRAVITY_KEYS: &[&str] = &["acceleration"];
-const TIME_KEYS: &[&str] = &["dt", "end"];
-const SOLVER_KEYS: &[&str] = &["force", "mst", "stokes", "stokes_rtol"];
-const OUTPUT_KEYS: &[&str] = &["every", "checkpoint_every"];
-
-fn read_scenario(top: &Table) -> Res<Scenario> {
-    let root = Node::new(top, String::new(), TOP_KEYS)?;
-    let title = root.string("title")?.unwrap_or_default();
-
-    let d = root
-        .table("domain", DOMAIN_KEYS)?
-        .ok_or_else(|| missing("domain", "a [domain] table with size and cells"))?;
-    let size = d.vec3("size", Bound::Positive, "m")?.ok_or_else(|| {
-        missing(
-            "domain.size",
-            "3 numbers > 0 (m), e.g. [1.0e-3, 0.5e-3, 1.0e-3]",
-        )
-    })?;
-    for (k, &s) in size.iter().enumerate() {
-        if s > MAX_SIZE {
-            let p = format!("domain.size[{k}]");
-            return Err(fail(
-                &p,
-                format!(
-                    "{p} = {}: must be <= {} m (depsim models microfluidic devices; scenario \
-                     lengths are in metres)",
-                    num(s),
-                    num(MAX_SIZE)
-                ),
-            ));
-        }
-    }
-    let cells = d
-        .cells("cells")?
-        .ok_or_else(|| missing("domain.cells", "3 integers in 1..=512, e.g. [32, 16, 32]"))?;
-    let grading = d.number("grading", Bound::Positive, "")?.unwrap_or(1.0);
-    if !(1.0..=8.0).contains(&grading) {
-        return Err(fail(
-            "domain.grading",
-            format!(
-                "domain.grading = {}: must be in [1, 8] (1 = uniform grid lines)",
-                num(grading)
-            ),
-        ));
-    }
-    let domain = Domain {
-        size,
-        cells,
-        grading,
-    };
-
-    let fluid = match root.table("fluid", FLUID_KEYS)? {
-        Some(f) => Fluid {
-            density: f
-                .number("density", Bound::Positive, "kg/m^3")?
-                .unwrap_or(1000.0),
-            viscosity: f
-                .number("viscosity", Bound::Positive, "Pa s")?
-                .unwrap_or(1.0e-3),
-            permittivity: f
-                .number("permittivity", Bound::Positive, "relative")?
-                .unwrap_or(1.0),
-            conductivity: f
-                .number("conductivity", Bound::NonNegative, "S/m")?
-                .unwrap_or(0.0),
-        },
-        None => Fluid {
-            density: 1000.0,
-            viscosity: 1.0e-3,
-            permittivity: 1.0,
-            conductivity: 0.0,
-        },
-    };
-
-    let field = match root.table("field", FIELD_KEYS)? {
-        Some(f) => FieldConfig {
-            frequency: f
-                .number("frequency", Bound::NonNegative, "Hz")?
-                .unwrap_or(0.0),
-            edge_correction: f.boolean("edge_correction")?.unwrap_or(true),
-        },
-        None => FieldConfig {
-            frequency: 0.0,
-            edge_correction: true,
-        },
-    };
-
-    let mut electrodes = Vec::new();
-    for e in root.array_of_tables("electrodes", ELECTRODE_KEYS)? {
-        electrodes.push(read_electrode(&e, &domain, &field)?);
-    }
-
-    let mut particles = Vec::new();
-    for p in root.array_of_tables("particles", PARTICLE_KEYS)? {
-        let radius = p
-            .number("radius", Bound::Positive, "m")?
-            .ok_or_else(|| missing(&p.key("radius"), "a number > 0 (m)"))?;
-        particles.push(Particle {
-            center: p
-                .vec3("center", Bound::Finite, "m")?
-                .ok_or_else(|| missing(&p.key("center"), "3 numbers (m)"))?,
-            radius,
-            density: p
-                .number("density", Bound::Positive, "kg/m^3")?
-                .unwrap_or(fluid.density),
-            permittivity: p
-                .number("permittivity", Bound::Positive, "relative")?
-                .ok_or_else(|| missing(&p.key("permittivity"), "a number > 0 (relative)"))?,
-            conductivity: p
-                .number("conductivity", Bound::NonNegative, "S/m")?
-                .unwrap_or(0.0),
-            external_force: p
-                .vec3("external_force", Bound::Finite, "N")?
-                .unwrap_or([0.0; 3]),
-            external_torque: p
-                .vec3("external_torque", Bound::Finite, "N m")?
-                .unwrap_or([0.0; 3]),
-            shells: read_shells(&p, radius)?,
-        });
-    }
-
-    let mut walls: Vec<WallMotion> = Vec::new();
-    for w in root.array_of_tables("walls", WALL_KEYS)? {
-        let wall = w.wall("wall")?.ok_or_else(|| {
-            missing(
-                &w.key("wall"),
-                "one of \"x-\", \"x+\", \"y-\", \"y+\", \"z-\", \"z+\"",
-            )
-        })?;
-        if let Some(j) = walls.iter().position(|m| m.wall == wall) {
-            let p = w.key("wall");
-            return Err(fail(
-                &p,
-                format!("{p} = \"{wall}\": wall {wall} is already listed in walls[{j}]; list each wall once"),
-            ));
-        }
-        let velocity = w
-            .vec3("velocity", Bound::Finite, "m/s")?
-            .ok_or_else(|| missing(&w.key("velocity"), "3 numbers (m/s)"))?;
-        let k = wall.axis();
-        if velocity[k] != 0.0 {
-            let p = w.key("velocity");
-            return Err(fail(
-                &p,
-                format!(
-                    "{p} = {}: the component normal to wall {wall} ({}) must be 0: the box is \
-                     closed and the mesh does not move, so a wall may only slide in its plane",
-                    arr(&velocity),
-                    ["x", "y", "z"][k]
-                ),
-            ));
-        }
-        walls.push(WallMotion { wall, velocity });
-    }
-
-    let gravity = match root.table("gravity", GRAVITY_KEYS)? {
-        Some(g) => g
-            .vec3("acceleration", Bound::Finite, "m/s^2")?
-            .unwrap_or([0.0; 3]),
-        None => [0.0; 3],
-    };
-
-    let time = match root.table("time", TIME_KEYS)? {
-        Some(t) => {
-            let dt = t.number("dt", Bound::Positive, "s")?.unwrap_or(1.0e-4);
-            let end = t.number("end", Bound::Positive, "s")?.unwrap_or(0.1);
-            if end < dt {
-                return Err(fail(
-                    "time.end",
-                    format!(
-                        "time.end = {}: must be >= time.dt = {} s (at least one step)",
-                        num(end),
-                        num(dt)
-                    ),
-                ));
-            }
-            TimeConfig { dt, end }
-        }
-        None => TimeConfig {
-            dt: 1.0e-4,
-            end: 0.1,
-        },
-    };
-
-    let solver_table = root.table("solver", SOLVER_KEYS)?;
-    // One of a few named values (`None`: the key is absent).
-    let pick = |key: &str, options: &[&str]| -> Res<Option<usize>> {
-        let Some(t) = &solver_table else {
-            return Ok(None);
-        };
-        match t.string(key)? {
-            None => Ok(None),
-            Some(f) => match options.iter().position(|o| *o == f) {
-                Some(i) => Ok(Some(i)),
-                None => {
-                    let list: Vec<String> = options.iter().map(|o| format!("\"{o}\"")).collect();
-                    Err(fail(
-                        &format!("solver.{key}"),
-                        format!(
-                            "solver.{key} = {}: must be one of {} (default {})",
-                            show(&Value::String(f.clone())),
-                            list.join(", "),
-                            list[0]
-                        ),
-                    ))
-                }
-            },
-        }
-    };
-    let stokes = [
-        StokesChoice::Gmres,
-        StokesChoice::Minres,
-        StokesChoice::Uzawa,
-        StokesChoice::MinresPlain,
-        StokesChoice::MinresF64,
-    ][pick(
-        "stokes",
-        &["gmres", "minres", "uzawa", "minres-plain", "minres-f64"],
-    )?
-    .unwrap_or(0)];
-    let default_rtol = default_stokes_rtol(stokes);
-    let solver = SolverConfig {
-        force: [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
-            [pick("force", &["mst", "pd", "none"])?.unwrap_or(0)],
-        mst: [MstChoice::Patch, MstChoice::Shell, MstChoice::Surface]
-            [pick("mst", &["patch", "shell", "surface"])?.unwrap_or(0)],
-        stokes,
-        stokes_rtol: match &solver_table {
-            Some(t) => t
-                .number("stokes_rtol", Bound::Positive, "")?
-                .unwrap_or(default_rtol),
-            None => default_rtol,
-        },
-    };
-    if !(1e-14..=1e-2).contains(&solver.stokes_rtol) {
-        return Err(fail(
-            "solver.stokes_rtol",
-            format!(
-                "solver.stokes_rtol = {}: must be in [1e-14, 1e-2] (default {DEFAULT_GMRES_RTOL:e} with gmres, {DEFAULT_STOKES_RTOL:e} with the other solvers)",
-                num(solver.stokes_rtol)
-            ),
-        ));
-    }
-
-    let output = match root.table("output", OUTPUT_KEYS)? {
-        Some(o) => OutputConfig {
-            every: o.integer("every", 1, i64::MAX, "steps")?.unwrap_or(10) as usize,
-            checkpoint_every: o
-                .integer(
-                    "checkpoint_every",
-                    0,
-                    i64::MAX,
-                    "steps; 0 = only at the end and when interrupted",
-                )?
-                .unwrap_or(DEFAULT_CHECKPOINT_EVERY as i64) as usize,
-        },
-        None => OutputConfig {
-            every: 10,
-            checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
-        },
-    };
-
-    Ok(Scenario {
-        title,
-        domain,
-        fluid,
-        field,
-        electrodes,
-        particles,
-        walls,
-        gravity,
-        time,
-        solver,
-        output,
-    })
-}
-
-/// `[[particles.shells]]`, outermost first: each with thickness (m, > 0), permittivity
-/// (relative, > 0) and conductivity (S/m, >= 0, default 0); together thinner than the radius.
-fn read_shells(p: &Node, radius: f64) -> Res<Vec<Shell>> {
-    let mut shells = Vec::new();
-    let mut total = 0.0;
-    for s in p.array_of_tables("shells", SHELL_KEYS)? {
-        let thickness = s
-            .number("thickness", Bound::Positive, "m")?
-            .ok_or_else(|| missing(&s.key("thickness"), "a number > 0 (m)"))?;
-        total += thickness;
-        if total >= radius {
-            let tp = s.key("thickness");
-            return Err(fail(
-                &tp,
-                format!(
-                    "{tp} = {}: the shells of {} are then {} m thick in all, not less than its \
-                     radius {} m; the thicknesses must sum to less than the radius (outermost \
-                     shell first, the core is what remains)",
-                    num(thickness),
-                    p.path,
-                    sig(total),
-                    num(radius)
-                ),
-            ));
-        }
-        shells.push(Shell {
-            thickness,
-            permittivity: s
-                .number("permittivity", Bound::Positive, "relative")?
-                .ok_or_else(|| missing(&s.key("permittivity"), "a number > 0 (relative)"))?,
-            conductivity: s
-                .number("conductivity", Bound::NonNegative, "S/m")?
-                .unwrap_or(0.0),
-        });
-    }
-    Ok(shells)
-}
-
-fn read_electrode(e: &Node, domain: &Domain, field: &FieldConfig) -> Res<Electrode> {
-    let wall = e.wall("wall")?.ok_or_else(|| {
-        missing(
-            &e.key("wall"),
-            "one of \"x-\", \"x+\", \"y-\", \"y+\", \"z-\", \"z+\"",
-        )
-    })?;
-    let names = ["x", "y", "z"];
-    let n = wall.axis();
-    let wall_coord = if wall.is_upper() { domain.size[n] } else { 0.0 };
-    if let Some(v) = e.get(names[n]) {
-        let p = e.key(names[n]);
-        let [t0, t1] = wall.tangential_axes();
-        return Err(fail(
-            &p,
-            format!(
-                "{p} = {}: the electrode on wall {wall} lies in the plane {} = {} m and takes \
-                 only the two tangential keys {} and {}",
-                show(v),
-                names[n],
-                num(wall_coord),
-                names[t0],
-                names[t1]
-            ),
-        ));
-    }
-    let mut extent = [[0.0; 2]; 3];
-    extent[n] = [wall_coord, wall_coord];
-    for k in wall.tangential_axes() {
-        extent[k] = match e.range(names[k], domain.size[k], k)? {
-            Some(r) => r,
-            None => [0.0, domain.size[k]],
-        };
-    }
-    let voltage = e.number("voltage", Bound::Finite, "V")?.ok_or_else(|| {
-        missing(
-            &e.key("voltage"),
-            "a number of volts, |V| <= 1e6 (RMS when AC)",
-        )
-    })?;
-    if voltage.abs() > MAX_VOLTAGE {
-        let p = e.key("voltage");
-        return Err(fail(
-            &p,
-            format!(
-                "{p} = {}: must satisfy |V| <= {} V",
-                num(voltage),
-                num(MAX_VOLTAGE)
-            ),
-        ));
-    }
-    let phase_deg = e.number("phase", Bound::Finite, "degrees")?.unwrap_or(0.0);
-    if phase_deg != 0.0 && field.frequency == 0.0 {
-        let p = e.key("phase");
-        return Err(fail(
-            &p,
-            format!(
-                "{p} = {}: a phase needs an AC field, but field.frequency = 0 (DC); set \
-                 field.frequency > 0 or remove the phase",
-                num(phase_deg)
-            ),
-        ));
-    }
-    Ok(Electrode {
-        wall,
-        extent,
-        voltage,
-        phase_deg,
-    })
-}
-
-/// What a number must be, besides finite.
-#[derive(Clone, Copy)]
-enum Bound {
-    Finite,
-    Positive,
-    NonNegative,
-}
-
-impl Bound {
-    fn ok(self, x: f64) -> bool {
-        x.is_finite()
-            && match self {
-                Bound::Finite => true,
-                Bound::Positive => x > 0.0,
-                Bound::NonNegative => x >= 0.0,
-            }
-    }
-
-    fn describe(self, unit: &str) -> String {
-        let b = match self {
-            Bound::Finite => "a finite number",
-            Bound::Positive => "a finite number > 0",
-            Bound::NonNegative => "a finite number >= 0",
-        };
-        format!("{b} ({unit})")
-    }
-}
-
-/// A table being read, with its key path and the keys it may hold.
-struct Node<'a> {
-    table: &'a Table,
-    path: String,
-}
-
-impl<'a> Node<'a> {
-    /// Wraps a table, refusing keys it may not hold.
-    fn new(table: &'a Table, path: String, allowed: &[&str]) -> Res<Node<'a>> {
-        let node = Node { table, path };
-        for (k, v) in table {
-            if !allowed.contains(&k.as_str()) {
-                let p = node.key(k);
-                let hint = match closest(k, allowed) {
-                    Some(s) => format!("did you mean \"{s}\"? "),
-                    None => String::new(),
-                };
-                let place = if node.path.is_empty() {
-                    "at the top level".to_string()
-                } else {
-                    format!("in {}", node.path)
-                };
-                return Err(fail(
-                    &p,
-                    format!(
-                        "{p} = {}: unknown key; {hint}allowed {place}: {}",
-                        show(v),
-                        allowed.join(", ")
-                    ),
-                ));
-            }
-        }
-        Ok(node)
-    }
-
-    fn key(&self, k: &str) -> String {
-        if self.path.is_empty() {
-            k.to_string()
-        } else {
-            format!("{}.{k}", self.path)
-        }
-    }
-
-    fn get(&self, k: &str) -> Option<&'a Value> {
-        self.table.get(k)
-    }
-
-    fn table(&self, k: &str, allowed: &[&str]) -> Res<Option<Node<'a>>> {
-        match self.get(k) {
-            None => Ok(None),
-            Some(Value::Table(t)) => Node::new(t, self.key(k), allowed).map(Some),
-            Some(v) => {
-                let p = self.key(k);
-                Err(fail(
-                    &p,
-                    format!(
-                        "{p} = {}: must be a table ([{p}] section), found {}",
-                        show(v),
-                        kind(v)
-                    ),
-                ))
-            }
-        }
-    }
-
-    fn array_of_tables(&self, k: &str, allowed: &[&str]) -> Res<Vec<Node<'a>>> {
-        let p = self.key(k);
-        let items = match self.get(k) {
-            None => return Ok(Vec::new()),
-            Some(Value::Array(a)) => a,
-            Some(v) => {
-                return Err(fail(
-                    &p,
-                    format!(
-                        "{p} = {}: must be an array of tables (write [[{p}]] sections, one per \
-                         entry), found {}",
-                        show(v),
-                        kind(v)
-                    ),
-                ))
-            }
-        };
-        let mut out = Vec::new();
-        for (i, item) in items.iter().enumerate() {
-            let ip = format!("{p}[{i}]");
-            match item {
-                Value::Table(t) => out.push(Node::new(t, ip, allowed)?),
-                v => {
-                    return Err(fail(
-                        &ip,
-                        format!(
-                            "{ip} = {}: must be a table (write [[{p}]] sections), found {}",
-                            show(v),
-                            kind(v)
-                        ),
-                    ))
-                }
-            }
-        }
-        Ok(out)
-    }
-
-    fn boolean(&self, k: &str) -> Res<Option<bool>> {
-        match self.get(k) {
-            None => Ok(None),
-            Some(Value::Boolean(b)) => Ok(Some(*b)),
-            Some(v) => {
-                let p = self.key(k);
-                Err(fail(
-                    &p,
-                    format!(
-                        "{p} = {}: must be true or false, found {}",
-                        show(v),
-                        kind(v)
-                    ),
-                ))
-            }
-        }
-    }
-
-    fn string(&self, k: &str) -> Res<Option<String>> {
-        match self.get(k) {
-            None => Ok(None),
-            Some(Value::String(s)) => Ok(Some(s.clone())),
-            Some(v) => {
-                let p = self.key(k);
-                Err(fail(
-                    &p,
-                    format!("{p} = {}: must be a string, found {}", show(v), kind(v)),
-                ))
-            }
-        }
-    }
-
-    fn wall(&self, k: &str) -> Res<Option<Wall>> {
-        let p = self.key(k);
-        let allowed = "one of \"x-\", \"x+\", \"y-\", \"y+\", \"z-\", \"z+\"";
-        match self.get(k) {
-            None => Ok(None),
-            Some(Value::String(s)) => match Wall::parse(s) {
-                Some(w) => Ok(Some(w)),
-                None => Err(fail(
-                    &p,
-                    format!(
-                        "{p} = {}: must be {allowed}",
-                        show(&Value::String(s.clone()))
-                    ),
-                )),
-            },
-            Some(v) => Err(fail(
-                &p,
-                format!(
-                    "{p} = {}: must be a string, {allowed}; found {}",
-                    show(v),
-                    kind(v)
-                ),
-            )),
-        }
-    }
-
-    fn number(&self, k: &str, bound: Bound, unit: &str) -> Res<Option<f64>> {
-        match self.get(k) {
-            None => Ok(None),
-            Some(v) => number_value(&self.key(k), v, bound, unit).map(Some),
-        }
-    }
-
-    fn integer(&self, k: &str, lo: i64, hi: i64, unit: &str) -> Res<Option<i64>> {
-        match self.get(k) {
-            None => Ok(None),
-            Some(v) => integer_value(&self.key(k), v, lo, hi, unit).map(Some),
-        }
-    }
-
-    fn array(&self, k: &str, len: usize, what: &str) -> Res<Option<&'a Vec<Value>>> {
-        let p = self.key(k);
-        match self.get(k) {
-            None => Ok(None),
-            Some(Value::Array(a)) if a.len() == len => Ok(Some(a)),
-            Some(v @ Value::Array(a)) => Err(fail(
-                &p,
-                format!(
-                    "{p} = {}: must be an array of {len} {what}, found {} element{}",
-                    show(v),
-                    a.len(),
-                    if a.len() == 1 { "" } else { "s" }
-                ),
-            )),
-            Some(v) => Err(fail(
-                &p,
-                format!(
-                    "{p} = {}: must be an array of {len} {what}, found {}",
-                    show(v),
-                    kind(v)
-                ),
-            )),
-        }
-    }
-
-    fn vec3(&self, k: &str, bound: Bound, unit: &str) -> Res<Option<[f64; 3]>> {
-        let what = format!("numbers ({})", bound.describe(unit));
-        let Some(a) = self.array(k, 3, &what)? else {
-            return Ok(None);
-        };
-        let p = self.key(k);
-        let mut out = [0.0; 3];
-        for (i, v) in a.iter().enumerate() {
-            out[i] = number_value(&format!("{p}[{i}]"), v, bound, unit)?;
-        }
-        Ok(Some(out))
-    }
-
-    fn cells(&self, k: &str) -> Res<Option<[usize; 3]>> {
-        let Some(a) = self.array(k, 3, "integers in 1..=512")? else {
-            return Ok(None);
-        };
-        let p = self.key(k);
-        let mut out = [0usize; 3];
-        for (i, v) in a.iter().enumerate() {
-            out[i] = integer_value(&format!("{p}[{i}]"), v, 1, MAX_CELLS_AXIS, "cells")? as usize;
-        }
-        let total: usize = out.iter().product();
-        if total > MAX_CELLS_TOTAL {
-            return Err(fail(
-                &p,
-                format!(
-                    "{p} = [{}, {}, {}]: {total} cells in total; at most {MAX_CELLS_TOTAL} \
-                     allowed (memory: the P2 mesh has about 8 nodes per cell and the flow, \
-                     potential and DLM systems on it would not fit in a workstation's memory)",
-                    out[0], out[1], out[2]
-                ),
-            ));
-        }
-        Ok(Some(out))
-    }
-
-    /// An electrode extent `[lo, hi]` along axis `k` with `0 <= lo < hi <= size`.
-    fn range(&self, k: &str, size: f64, axis: usize) -> Res<Option<[f64; 2]>> {
-        let Some(a) = self.array(k, 2, "numbers [lo, hi] (m)")? else {
-            return Ok(None);
-        };
-        let p = self.key(k);
-        let lo = number_value(&format!("{p}[0]"), &a[0], Bound::Finite, "m")?;
-        let hi = number_value(&format!("{p}[1]"), &a[1], Bound::Finite, "m")?;
-        if !(0.0 <= lo && lo < hi && hi <= size) {
-            return Err(fail(
-                &p,
-                format!(
-                    "{p} = {}: must be [lo, hi] with 0 <= lo < hi <= {} m (domain.size[{axis}]): \
-                     the electrode must lie on its wall",
-                    arr(&[lo, hi]),
-                    num(size)
-                ),
-            ));
-        }
-        Ok(Some([lo, hi]))
-    }
-}
-
-fn number_value(p: &str, v: &Value, bound: Bound, unit: &str) -> Res<f64> {
-    let x = match v {
-        Value::Integer(i) => *i as f64,
-        Value::Float(f) => *f,
-        _ => {
-            return Err(fail(
-                p,
-                format!(
-                    "{p} = {}: must be {}, found {}",
-                    show(v),
-                    bound.describe(unit),
-                    kind(v)
-                ),
-            ))
-        }
-    };
-    if bound.ok(x) {
-        return Ok(x);
-    }
-    let extra = if x.is_finite() {
-        ""
-    } else {
-        "; nan and inf are not allowed"
-    };
-    Err(fail(
-        p,
-        format!("{p} = {}: must be {}{extra}", show(v), bound.describe(unit)),
-    ))
-}
-
-fn integer_value(p: &str, v: &Value, lo: i64, hi: i64, unit: &str) -> Res<i64> {
-    let range = if hi == i64::MAX {
-        format!("an integer >= {lo} ({unit})")
-    } else {
-        format!("an integer in {lo}..={hi} ({unit})")
-    };
-    match v {
-        Value::Integer(i) if (lo..=hi).contains(i) => Ok(*i),
-        Value::Integer(_) => Err(fail(p, format!("{p} = {}: must be {range}", show(v)))),
-        Value::Float(_) => Err(fail(
-            p,
-            format!(
-                "{p} = {}: must be {range}, found a float (write it without a decimal point)",
-                show(v)
-            ),
-        )),
-        _ => Err(fail(
-            p,
-            format!("{p} = {}: must be {range}, found {}", show(v), kind(v)),
-        )),
-    }
-}
-
-// ---------------------------------------------------------------------------------------------
 // Messages
 // ---------------------------------------------------------------------------------------------
 
@@ -1471,71 +743,6 @@ fn sig(x: f64) -> String {
 fn arr(xs: &[f64]) -> String {
     let parts: Vec<String> = xs.iter().map(|&x| num(x)).collect();
     format!("[{}]", parts.join(", "))
-}
-
-/// A TOML value, shown in one line and kept short.
-fn show(v: &Value) -> String {
-    let s = match v {
-        Value::Float(f) if f.is_finite() && f.fract() == 0.0 && f.abs() < 1e6 => format!("{f:.1}"),
-        Value::Float(f) => num(*f),
-        Value::Integer(i) => i.to_string(),
-        Value::Boolean(b) => b.to_string(),
-        Value::String(_) | Value::Datetime(_) => v.to_string(),
-        Value::Array(a) => {
-            let parts: Vec<String> = a.iter().map(show).collect();
-            format!("[{}]", parts.join(", "))
-        }
-        Value::Table(t) => {
-            let parts: Vec<String> = t
-                .iter()
-                .map(|(k, v)| format!("{k} = {}", show(v)))
-                .collect();
-            format!("{{ {} }}", parts.join(", "))
-        }
-    };
-    let s = s.replace('\n', " ");
-    if s.chars().count() > 80 {
-        let cut: String = s.chars().take(77).collect();
-        format!("{cut}...")
-    } else {
-        s
-    }
-}
-
-fn kind(v: &Value) -> String {
-    match v {
-        Value::String(_) => "a string".into(),
-        Value::Integer(_) => "an integer".into(),
-        Value::Float(_) => "a float".into(),
-        Value::Boolean(_) => "a boolean".into(),
-        Value::Datetime(_) => "a date-time".into(),
-        Value::Array(a) => format!("an array of {}", a.len()),
-        Value::Table(_) => "a table".into(),
-    }
-}
-
-/// The allowed key closest to `key` by edit distance, if it is close enough to be a typo.
-fn closest<'k>(key: &str, allowed: &[&'k str]) -> Option<&'k str> {
-    allowed
-        .iter()
-        .map(|a| (levenshtein(key, a), *a))
-        .filter(|&(d, a)| d <= 3 && d < key.chars().count().max(a.chars().count()).div_ceil(2) + 1)
-        .min_by_key(|&(d, _)| d)
-        .map(|(_, a)| a)
-}
-
-fn levenshtein(a: &str, b: &str) -> usize {
-    let b: Vec<char> = b.chars().collect();
-    let mut prev: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.chars().enumerate() {
-        let mut cur = vec![i + 1; b.len() + 1];
-        for (j, &cb) in b.iter().enumerate() {
-            let sub = prev[j] + usize::from(ca != cb);
-            cur[j + 1] = sub.min(prev[j + 1] + 1).min(cur[j] + 1);
-        }
-        prev = cur;
-    }
-    prev[b.len()]
 }
 
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -2524,6 +1731,30 @@ permittivity = 60.0
         assert!(!s.warnings().iter().any(|w| w.contains("non-conducting")));
     }
 
+    /// Every shipped scenario written back as TOML (`to_toml`) reads back as the same
+    /// scenario.
+    #[test]
+    fn every_shipped_scenario_reads_back_from_its_toml() {
+        let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios"));
+        let mut n = 0;
+        for dir in [root.clone(), root.join("paper")] {
+            for e in std::fs::read_dir(&dir).unwrap() {
+                let p = e.unwrap().path();
+                if p.extension().is_none_or(|x| x != "toml") {
+                    continue;
+                }
+                let sc = Scenario::from_file(&p).unwrap();
+                let back = Scenario::from_toml_str(&sc.to_toml())
+                    .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                assert_eq!(back, sc, "{}", p.display());
+                let f = file::ScenarioFile::from_scenario(&sc);
+                assert_eq!(Scenario::from_file_struct(&f).unwrap(), sc);
+                n += 1;
+            }
+        }
+        assert!(n >= 20);
+    }
+
     #[test]
     fn the_mst_method_defaults_to_the_patches_and_names_its_choices_when_refused() {
         let mst = |line: &str| {
@@ -2571,14 +1802,5 @@ permittivity = 60.0
                 "1e-5 with the other",
             ],
         );
-    }
-
-    #[test]
-    fn levenshtein_distances() {
-        assert_eq!(levenshtein("raduis", "radius"), 2);
-        assert_eq!(levenshtein("", "abc"), 3);
-        assert_eq!(levenshtein("kitten", "sitting"), 3);
-        assert_eq!(closest("velocty", WALL_KEYS), Some("velocity"));
-        assert_eq!(closest("qqqqqq", WALL_KEYS), None);
     }
 }

@@ -1,0 +1,314 @@
+//! The scenario file's schema: what a TOML scenario may contain, section by section, with
+//! every default in one place (the `Default` impls and the `DEFAULT_*` constants). Read with
+//! serde (unknown keys refused); [`super::check`] turns it into a validated
+//! [`super::Scenario`], and [`ScenarioFile::from_scenario`] turns a scenario back into a file
+//! (`Scenario::to_toml`).
+//!
+//! A key that the file must give (the box, a particle's centre, radius and permittivity, an
+//! electrode's wall and voltage, a moving wall's velocity) is an `Option` here, so that its
+//! absence is reported by the checks with what it must be, not by serde.
+
+use serde::{Deserialize, Serialize};
+
+/// `[fluid]` when not given: water-like.
+pub const DEFAULT_FLUID_DENSITY: f64 = 1000.0;
+pub const DEFAULT_FLUID_VISCOSITY: f64 = 1.0e-3;
+pub const DEFAULT_FLUID_PERMITTIVITY: f64 = 1.0;
+/// `[time]` when not given (s).
+pub const DEFAULT_DT: f64 = 1.0e-4;
+pub const DEFAULT_END: f64 = 0.1;
+/// `[output] every` when not given (steps between flow snapshots).
+pub const DEFAULT_OUTPUT_EVERY: i64 = 10;
+
+/// A whole scenario file.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioFile {
+    #[serde(default)]
+    pub title: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub domain: Option<DomainFile>,
+    #[serde(default)]
+    pub fluid: FluidFile,
+    #[serde(default)]
+    pub field: FieldFile,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub electrodes: Vec<ElectrodeFile>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub particles: Vec<ParticleFile>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub walls: Vec<WallFile>,
+    #[serde(default)]
+    pub gravity: GravityFile,
+    #[serde(default)]
+    pub time: TimeFile,
+    #[serde(default)]
+    pub solver: SolverFile,
+    #[serde(default)]
+    pub output: OutputFile,
+}
+
+/// `[domain]`: the box (m) and its cells; grading towards electrode edges (1 = uniform).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct DomainFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub size: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cells: Option<[i64; 3]>,
+    #[serde(default = "one")]
+    pub grading: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// `[fluid]`: density (kg/m^3), viscosity (Pa s), relative permittivity, conductivity (S/m).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FluidFile {
+    pub density: f64,
+    pub viscosity: f64,
+    pub permittivity: f64,
+    pub conductivity: f64,
+}
+
+impl Default for FluidFile {
+    fn default() -> Self {
+        FluidFile {
+            density: DEFAULT_FLUID_DENSITY,
+            viscosity: DEFAULT_FLUID_VISCOSITY,
+            permittivity: DEFAULT_FLUID_PERMITTIVITY,
+            conductivity: 0.0,
+        }
+    }
+}
+
+/// `[field]`: frequency (Hz, 0 = DC) and the electrode-edge correction.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FieldFile {
+    pub frequency: f64,
+    pub edge_correction: bool,
+}
+
+impl Default for FieldFile {
+    fn default() -> Self {
+        FieldFile {
+            frequency: 0.0,
+            edge_correction: true,
+        }
+    }
+}
+
+/// `[[electrodes]]`: the wall, its extent along the two tangential axes ([lo, hi] m; the whole
+/// wall where omitted), the voltage (V, RMS when AC) and the phase (degrees).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ElectrodeFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub x: Option<[f64; 2]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub y: Option<[f64; 2]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub z: Option<[f64; 2]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voltage: Option<f64>,
+    #[serde(default)]
+    pub phase: f64,
+}
+
+/// `[[particles]]`: centre (m), radius (m), density (kg/m^3; the fluid's when omitted),
+/// relative permittivity and conductivity (S/m) of the core, applied force (N) and torque
+/// (N m), and its shells.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParticleFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub center: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radius: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub density: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub permittivity: Option<f64>,
+    #[serde(default)]
+    pub conductivity: f64,
+    #[serde(default)]
+    pub external_force: [f64; 3],
+    #[serde(default)]
+    pub external_torque: [f64; 3],
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub shells: Vec<ShellFile>,
+}
+
+/// `[[particles.shells]]`, outermost first: thickness (m), relative permittivity,
+/// conductivity (S/m).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShellFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thickness: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub permittivity: Option<f64>,
+    #[serde(default)]
+    pub conductivity: f64,
+}
+
+/// `[[walls]]`: a wall sliding in its plane with `velocity` (m/s).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct WallFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub velocity: Option<[f64; 3]>,
+}
+
+/// `[gravity]`: the acceleration (m/s^2; none when omitted).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GravityFile {
+    pub acceleration: [f64; 3],
+}
+
+/// `[time]`: the step and the end (s).
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TimeFile {
+    pub dt: f64,
+    pub end: f64,
+}
+
+impl Default for TimeFile {
+    fn default() -> Self {
+        TimeFile {
+            dt: DEFAULT_DT,
+            end: DEFAULT_END,
+        }
+    }
+}
+
+/// `[solver]`: the force model, the MST integral, the Stokes solver and its tolerance (the
+/// solver's default when omitted: `super::default_stokes_rtol`). The choices are names,
+/// checked against their lists by [`super::check`].
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct SolverFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mst: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stokes: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stokes_rtol: Option<f64>,
+}
+
+/// `[output]`: steps between flow snapshots and between checkpoints.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OutputFile {
+    pub every: i64,
+    pub checkpoint_every: i64,
+}
+
+impl Default for OutputFile {
+    fn default() -> Self {
+        OutputFile {
+            every: DEFAULT_OUTPUT_EVERY,
+            checkpoint_every: super::DEFAULT_CHECKPOINT_EVERY as i64,
+        }
+    }
+}
+
+impl ScenarioFile {
+    /// The file that gives `sc` (every value explicit).
+    pub fn from_scenario(sc: &super::Scenario) -> ScenarioFile {
+        let d = &sc.domain;
+        ScenarioFile {
+            title: sc.title.clone(),
+            domain: Some(DomainFile {
+                size: Some(d.size),
+                cells: Some(d.cells.map(|c| c as i64)),
+                grading: d.grading,
+            }),
+            fluid: FluidFile {
+                density: sc.fluid.density,
+                viscosity: sc.fluid.viscosity,
+                permittivity: sc.fluid.permittivity,
+                conductivity: sc.fluid.conductivity,
+            },
+            field: FieldFile {
+                frequency: sc.field.frequency,
+                edge_correction: sc.field.edge_correction,
+            },
+            electrodes: sc
+                .electrodes
+                .iter()
+                .map(|e| {
+                    let n = e.wall.axis();
+                    let along = |k: usize| (k != n).then_some(e.extent[k]);
+                    ElectrodeFile {
+                        wall: Some(e.wall.name().to_string()),
+                        x: along(0),
+                        y: along(1),
+                        z: along(2),
+                        voltage: Some(e.voltage),
+                        phase: e.phase_deg,
+                    }
+                })
+                .collect(),
+            particles: sc
+                .particles
+                .iter()
+                .map(|p| ParticleFile {
+                    center: Some(p.center),
+                    radius: Some(p.radius),
+                    density: Some(p.density),
+                    permittivity: Some(p.permittivity),
+                    conductivity: p.conductivity,
+                    external_force: p.external_force,
+                    external_torque: p.external_torque,
+                    shells: p
+                        .shells
+                        .iter()
+                        .map(|s| ShellFile {
+                            thickness: Some(s.thickness),
+                            permittivity: Some(s.permittivity),
+                            conductivity: s.conductivity,
+                        })
+                        .collect(),
+                })
+                .collect(),
+            walls: sc
+                .walls
+                .iter()
+                .map(|w| WallFile {
+                    wall: Some(w.wall.name().to_string()),
+                    velocity: Some(w.velocity),
+                })
+                .collect(),
+            gravity: GravityFile {
+                acceleration: sc.gravity,
+            },
+            time: TimeFile {
+                dt: sc.time.dt,
+                end: sc.time.end,
+            },
+            solver: SolverFile {
+                force: Some(sc.solver.force.name().to_string()),
+                mst: Some(sc.solver.mst.name().to_string()),
+                stokes: Some(sc.solver.stokes.name().to_string()),
+                stokes_rtol: Some(sc.solver.stokes_rtol),
+            },
+            output: OutputFile {
+                every: sc.output.every as i64,
+                checkpoint_every: sc.output.checkpoint_every as i64,
+            },
+        }
+    }
+}
