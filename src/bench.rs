@@ -249,8 +249,9 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     let j: serde_json::Value = serde_json::from_str(&text).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(&dir);
     let n = j["steps"].as_f64().unwrap_or(f64::NAN);
-    let mut ph: crate::simulation::RunTimes = serde_json::from_value(j["seconds"]["phases"].clone())
-        .map_err(|e| format!("summary.json seconds.phases: {e}"))?;
+    let mut ph: crate::simulation::RunTimes =
+        serde_json::from_value(j["seconds"]["phases"].clone())
+            .map_err(|e| format!("summary.json seconds.phases: {e}"))?;
     for v in [
         &mut ph.potential,
         &mut ph.forces,

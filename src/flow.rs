@@ -539,8 +539,12 @@ impl FlowSolver {
         for (b, x) in bodies.iter_mut().zip(&self.saved_center) {
             b.center = *x;
         }
-        let hard =
-            particles::advance_positions(bodies, &self.old_velocity, self.params.dt, self.mesh.size());
+        let hard = particles::advance_positions(
+            bodies,
+            &self.old_velocity,
+            self.params.dt,
+            self.mesh.size(),
+        );
         Ok((dlm, hard))
     }
 }

@@ -558,7 +558,8 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     };
     let (mut sim, mut progress) = match &saved {
         Some(c) => {
-            let refuse = |m: String| AppError::input(format!("--resume {}: {m}", info.out.display()));
+            let refuse =
+                |m: String| AppError::input(format!("--resume {}: {m}", info.out.display()));
             let mut sim = Simulation::resume(sc, c).map_err(|e| match e {
                 SetupError::Input(m) => refuse(m),
                 other => setup_err(other),
@@ -695,9 +696,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     // The end: a checkpoint unless a step failed half-way (the last one stays), the
     // trajectories, the summary.
     if !matches!(outcome, Outcome::Failed(..)) {
-        progress
-            .save(&info, &sim)
-            .map_err(io)?;
+        progress.save(&info, &sim).map_err(io)?;
     }
     // Tried before the summary, reported after it: a failing disk may still take the summary.
     let trajectories = write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes());
