@@ -377,9 +377,7 @@ impl Checker<'_> {
     }
 
     fn wall(&self, p: &str, s: &Option<String>) -> Res<Wall> {
-        let s = s
-            .as_deref()
-            .ok_or_else(|| super::missing(p, WALLS))?;
+        let s = s.as_deref().ok_or_else(|| super::missing(p, WALLS))?;
         Wall::parse(s).ok_or_else(|| {
             fail(
                 p,
