@@ -13,6 +13,7 @@ pub mod cm;
 pub mod convergence;
 pub mod dielectric;
 pub mod electrostatics;
+pub mod fate;
 pub mod fem;
 pub mod flow;
 pub mod flow_validation;

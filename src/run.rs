@@ -19,6 +19,7 @@
 use crate::app::{check_out_dir, load_scenario_text, write_whole, AppError};
 use crate::checkpoint::{self, Checkpoint, Header};
 use crate::electrostatics::FieldSolution;
+use crate::fate::Fate;
 use crate::flow::FlowSolver;
 use crate::output::vtu::{write_pvd, write_vtu, PointData};
 use crate::particles::{norm, sub, RigidBody, Wrench};
@@ -98,83 +99,6 @@ fn install_interrupt_handler() {
              (Ctrl-C again exits at once)"
         );
     });
-}
-
-/// The speed against which [`fate`] calls a particle at rest: the larger of the fastest
-/// particle's speed and the scenario's largest DEP velocity scale U* (`params`; zero without a
-/// field). With the particles' own speeds alone a symmetric pair creeping together towards its
-/// resting place (fig. 7a: 6 um/s, 0.6 % of U*, after 0.5 s) would never be at rest.
-fn speed_scale(groups: &[crate::params::Groups], bodies: &[RigidBody]) -> f64 {
-    let u_star = groups.iter().map(|g| g.u_star).fold(0.0, f64::max);
-    bodies
-        .iter()
-        .map(|b| norm(b.velocity))
-        .fold(u_star.max(1e-30), f64::max)
-}
-
-/// Where a particle ended: at a wall (and the electrode edge there), at the centre, at rest
-/// elsewhere (slower than 5 % of `speed_scale`), or still moving.
-fn fate(sc: &Scenario, b: &RigidBody, range: f64, speed_scale: f64) -> String {
-    let size = sc.domain.size;
-    // Touching a wall (within two barrier ranges)?
-    let mut best: Option<(f64, usize, bool)> = None;
-    for k in 0..3 {
-        for upper in [false, true] {
-            let gap = if upper {
-                size[k] - b.center[k] - b.radius
-            } else {
-                b.center[k] - b.radius
-            };
-            if gap < 2.0 * range && best.is_none_or(|(g, _, _)| gap < g) {
-                best = Some((gap, k, upper));
-            }
-        }
-    }
-    if let Some((_, k, upper)) = best {
-        let wall = crate::scenario::Wall::ALL
-            .iter()
-            .copied()
-            .find(|w| w.axis() == k && w.is_upper() == upper)
-            .expect("six walls");
-        // The nearest electrode edge on that wall.
-        let mut edge: Option<(f64, String)> = None;
-        for (ei, e) in sc.electrodes.iter().enumerate() {
-            if e.wall != wall {
-                continue;
-            }
-            for t in wall.tangential_axes() {
-                if e.extent[t][0] <= 0.0 && e.extent[t][1] >= size[t] {
-                    continue; // full extent: no edge along this axis
-                }
-                for (side, x) in [("lower", e.extent[t][0]), ("upper", e.extent[t][1])] {
-                    let d = (b.center[t] - x).abs();
-                    if edge.as_ref().is_none_or(|(dd, _)| d < *dd) {
-                        let axis = ["x", "y", "z"][t];
-                        edge = Some((
-                            d,
-                            format!("electrodes[{ei}] {side} {axis} edge ({axis} = {x:e} m)"),
-                        ));
-                    }
-                }
-            }
-        }
-        return match edge {
-            Some((d, s)) if d < 2.0 * b.radius => format!("at wall {}, {s}", wall.name()),
-            _ => format!("at wall {}", wall.name()),
-        };
-    }
-    let centre = [size[0] / 2.0, size[1] / 2.0, size[2] / 2.0];
-    let speed = norm(b.velocity);
-    let d = norm([b.center[0] - centre[0], 0.0, b.center[2] - centre[2]]);
-    if speed < 0.05 * speed_scale {
-        if d < 0.1 * size[0].min(size[2]) {
-            return "at the centre (xz)".into();
-        }
-        // At rest elsewhere: e.g. held beside another particle (fig. 11's nDEP pair side by
-        // side at the centre, figs. 6c/6d's chain on the mid-plane).
-        return format!("at rest, {d:.2e} m from the centre (xz)");
-    }
-    "still moving".into()
 }
 
 /// What a run is: its scenario (with `--force` applied), the scenario's text and name, the
@@ -451,68 +375,215 @@ enum Outcome {
     Failed(usize, StepError),
 }
 
-/// Writes summary.json with `status` ("running", "completed", "interrupted", "failed") and
-/// `detail` under the key of the same name; returns each particle's entry.
+/// How a run stands, with what a user needs to continue or to see why it stopped.
+enum Status {
+    Running,
+    Completed,
+    Interrupted(Interrupted),
+    Failed(Failed),
+}
+
+/// Where an interrupted run stopped and how to continue it.
+#[derive(Serialize)]
+struct Interrupted {
+    step: usize,
+    time: f64,
+    resume: String,
+}
+
+/// The step that failed, why, and the last checkpoint.
+#[derive(Serialize)]
+struct Failed {
+    step: usize,
+    time: f64,
+    #[serde(flatten)]
+    error: StepError,
+    last_checkpoint_step: Option<usize>,
+}
+
+impl Status {
+    fn name(&self) -> &'static str {
+        match self {
+            Status::Running => "running",
+            Status::Completed => "completed",
+            Status::Interrupted(_) => "interrupted",
+            Status::Failed(_) => "failed",
+        }
+    }
+}
+
+/// summary.json.
+#[derive(Serialize)]
+struct Summary<'a> {
+    /// "running", "completed", "interrupted", "failed"; the last two with their details under
+    /// the key of the same name.
+    status: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    interrupted: Option<&'a Interrupted>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    failed: Option<&'a Failed>,
+    scenario: &'a Scenario,
+    groups: SummaryGroups,
+    steps: usize,
+    steps_of_run: usize,
+    time: f64,
+    seconds: SummarySeconds,
+    iterations: Iterations,
+    mst_torque_not_applied: TorqueNotApplied,
+    mst_resolution: MstResolution,
+    collision_barrier: BarrierSummary,
+    checkpoint: CheckpointSummary,
+    resumed_at_steps: &'a [usize],
+    particles: Vec<ParticleSummary>,
+}
+
+#[derive(Serialize)]
+struct SummaryGroups {
+    #[serde(rename = "E0")]
+    e0: f64,
+    #[serde(rename = "L")]
+    l: f64,
+    particles: Vec<crate::params::Groups>,
+}
+
+#[derive(Serialize)]
+struct SummarySeconds {
+    total: f64,
+    setup: f64,
+    per_step: f64,
+    phases: RunTimes,
+}
+
+#[derive(Serialize)]
+struct TorqueNotApplied {
+    max_ratio_to_force_times_radius: f64,
+}
+
+#[derive(Serialize)]
+struct MstResolution {
+    min_clearance_cells: Option<f64>,
+    resolved_above_cells: f64,
+    unresolved_steps: usize,
+}
+
+#[derive(Serialize)]
+struct BarrierSummary {
+    range_m: f64,
+    factor: f64,
+    closest_approach_m: f64,
+    hard_contacts: usize,
+}
+
+#[derive(Serialize)]
+struct CheckpointSummary {
+    file: &'static str,
+    step: Option<usize>,
+    every: usize,
+    resume: String,
+}
+
+/// One particle's line of the summary: where it started and is, and its fate in words and
+/// as a typed value.
+#[derive(Serialize)]
+struct ParticleSummary {
+    id: usize,
+    start: [f64; 3],
+    center: [f64; 3],
+    velocity: [f64; 3],
+    omega: [f64; 3],
+    distance_travelled: f64,
+    fate: String,
+    fate_detail: Fate,
+}
+
+/// Writes summary.json; returns each particle's entry.
 fn write_summary(
     info: &RunInfo,
     sim: &Simulation,
     progress: &Progress,
-    status: &str,
-    detail: Value,
-) -> std::io::Result<Vec<Value>> {
+    status: &Status,
+) -> std::io::Result<Vec<ParticleSummary>> {
     let sc = &info.sc;
-    let (flow, bodies, st) = (sim.flow(), sim.particles(), sim.statistics());
+    let (flow, st) = (sim.flow(), sim.statistics());
     let (e0, l, groups) = crate::params::groups(sc);
-    let speed_scale = speed_scale(&groups, bodies);
-    let range = flow.barrier().range;
-    let particles: Vec<Value> = bodies
+    let particles: Vec<ParticleSummary> = sim
+        .particles()
         .iter()
+        .zip(sim.fates())
         .enumerate()
-        .map(|(i, b)| {
-            serde_json::json!({
-                "id": i,
-                "start": sc.particles[i].center,
-                "center": b.center,
-                "velocity": b.velocity,
-                "omega": b.omega,
-                "distance_travelled": norm(sub(b.center, sc.particles[i].center)),
-                "fate": fate(sc, b, range, speed_scale),
-            })
+        .map(|(i, (b, fate))| ParticleSummary {
+            id: i,
+            start: sc.particles[i].center,
+            center: b.center,
+            velocity: b.velocity,
+            omega: b.omega,
+            distance_travelled: norm(sub(b.center, sc.particles[i].center)),
+            fate: fate.to_string(),
+            fate_detail: fate,
         })
         .collect();
     let steps = flow.steps;
     let (wall, setup) = (progress.wall(), progress.setup());
-    let groups_json = serde_json::json!({"E0": e0, "L": l, "particles": groups});
-    let mut summary = serde_json::json!({
-        "status": status,
-        "scenario": sc,
-        "groups": groups_json,
-        "steps": steps,
-        "steps_of_run": info.n_steps,
-        "time": sim.time(),
-        "seconds": {"total": wall, "setup": setup, "per_step": if steps > 0 { (wall - setup) / steps as f64 } else { 0.0 }, "phases": st.times},
-        "iterations": st.iterations,
-        "mst_torque_not_applied": {"max_ratio_to_force_times_radius": st.mst.spurious_torque},
-        "mst_resolution": {
-            "min_clearance_cells": if st.mst.min_clearance_cells.is_finite() { Some(st.mst.min_clearance_cells) } else { None },
-            "resolved_above_cells": MST_RESOLVED_CELLS,
-            "unresolved_steps": st.mst.unresolved_steps,
+    let summary = Summary {
+        status: status.name(),
+        interrupted: match status {
+            Status::Interrupted(i) => Some(i),
+            _ => None,
         },
-        "collision_barrier": {"range_m": range, "factor": flow.barrier().factor, "closest_approach_m": st.min_gap, "hard_contacts": st.hard_contacts},
-        "checkpoint": {"file": checkpoint::FILE, "step": progress.checkpoint_step, "every": sc.output.checkpoint_every, "resume": info.resume_command()},
-        "resumed_at_steps": progress.resumed_at,
-        "particles": particles,
-    });
-    if !detail.is_null() {
-        summary[status] = detail;
-    }
+        failed: match status {
+            Status::Failed(f) => Some(f),
+            _ => None,
+        },
+        scenario: sc,
+        groups: SummaryGroups {
+            e0,
+            l,
+            particles: groups,
+        },
+        steps,
+        steps_of_run: info.n_steps,
+        time: sim.time(),
+        seconds: SummarySeconds {
+            total: wall,
+            setup,
+            per_step: if steps > 0 {
+                (wall - setup) / steps as f64
+            } else {
+                0.0
+            },
+            phases: st.times,
+        },
+        iterations: st.iterations,
+        mst_torque_not_applied: TorqueNotApplied {
+            max_ratio_to_force_times_radius: st.mst.spurious_torque,
+        },
+        mst_resolution: MstResolution {
+            min_clearance_cells: Some(st.mst.min_clearance_cells).filter(|c| c.is_finite()),
+            resolved_above_cells: MST_RESOLVED_CELLS,
+            unresolved_steps: st.mst.unresolved_steps,
+        },
+        collision_barrier: BarrierSummary {
+            range_m: flow.barrier().range,
+            factor: flow.barrier().factor,
+            closest_approach_m: st.min_gap,
+            hard_contacts: st.hard_contacts,
+        },
+        checkpoint: CheckpointSummary {
+            file: checkpoint::FILE,
+            step: progress.checkpoint_step,
+            every: sc.output.checkpoint_every,
+            resume: info.resume_command(),
+        },
+        resumed_at_steps: &progress.resumed_at,
+        particles,
+    };
     write_whole(
         &info.out.join("summary.json"),
         serde_json::to_string_pretty(&summary)
             .expect("serialise")
             .as_bytes(),
     )?;
-    Ok(particles)
+    Ok(summary.particles)
 }
 
 /// `depsim run`, and `depsim run --resume DIR`.
@@ -627,7 +698,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         sim.flow().barrier().range,
         sim.flow().params().barrier_cells
     );
-    write_summary(&info, &sim, &progress, "running", Value::Null).map_err(io)?;
+    write_summary(&info, &sim, &progress, &Status::Running).map_err(io)?;
     let bar = if args.quiet {
         ProgressBar::hidden()
     } else {
@@ -677,7 +748,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
             if ck > 0 && step % ck == 0 && step < n_steps {
                 progress.save(&info, &sim)?;
                 write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes())?;
-                write_summary(&info, &sim, &progress, "running", Value::Null)?;
+                write_summary(&info, &sim, &progress, &Status::Running)?;
             }
             Ok(())
         })();
@@ -700,20 +771,21 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     }
     // Tried before the summary, reported after it: a failing disk may still take the summary.
     let trajectories = write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes());
-    let (status, detail) = match &outcome {
-        Outcome::Completed => ("completed", Value::Null),
-        Outcome::Interrupted => (
-            "interrupted",
-            serde_json::json!({"step": progress.step, "time": sim.time(), "resume": info.resume_command()}),
-        ),
-        Outcome::Failed(step, e) => (
-            "failed",
-            serde_json::json!({"step": step, "time": sim.time(), "phase": e.phase,
-                "iterations": e.iterations, "residual": e.residual, "message": e.message,
-                "last_checkpoint_step": progress.checkpoint_step}),
-        ),
+    let status = match &outcome {
+        Outcome::Completed => Status::Completed,
+        Outcome::Interrupted => Status::Interrupted(Interrupted {
+            step: progress.step,
+            time: sim.time(),
+            resume: info.resume_command(),
+        }),
+        Outcome::Failed(step, e) => Status::Failed(Failed {
+            step: *step,
+            time: sim.time(),
+            error: e.clone(),
+            last_checkpoint_step: progress.checkpoint_step,
+        }),
     };
-    let particles = write_summary(&info, &sim, &progress, status, detail).map_err(io)?;
+    let particles = write_summary(&info, &sim, &progress, &status).map_err(io)?;
     trajectories.map_err(io)?;
     // Pictures from the whole history (a drawing problem is reported, never fatal).
     if let Err(e) = run_pictures(&info, sim.free_field(), &progress.csv) {
@@ -763,7 +835,7 @@ fn run_pictures(info: &RunInfo, field: Option<&FieldSolution>, csv: &str) -> std
 }
 
 /// The end-of-run lines on standard output.
-fn report(info: &RunInfo, sim: &Simulation, progress: &Progress, particles: &[Value]) {
+fn report(info: &RunInfo, sim: &Simulation, progress: &Progress, particles: &[ParticleSummary]) {
     let sc = &info.sc;
     let (flow, bodies, st) = (sim.flow(), sim.particles(), sim.statistics());
     let steps = flow.steps;
@@ -785,13 +857,7 @@ fn report(info: &RunInfo, sim: &Simulation, progress: &Progress, particles: &[Va
         let s0 = sc.particles[i].center;
         println!(
             "particle {i}: ({:.4e}, {:.4e}, {:.4e}) -> ({:.4e}, {:.4e}, {:.4e}) m, {}",
-            s0[0],
-            s0[1],
-            s0[2],
-            b.center[0],
-            b.center[1],
-            b.center[2],
-            particles[i]["fate"].as_str().unwrap_or("")
+            s0[0], s0[1], s0[2], b.center[0], b.center[1], b.center[2], particles[i].fate
         );
     }
     if !sc.electrodes.is_empty() {
@@ -868,51 +934,4 @@ pub fn pressure_on_p2(mesh: &crate::mesh::Mesh, p: &[f64]) -> Vec<f64> {
         }
     }
     out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn fates_name_an_edge_the_centre_rest_or_motion() {
-        let sc = Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
-        let (range, scale) = (3e-5, 1e-3);
-        let mut b = RigidBody::new([0.5e-3, 0.25e-3, 0.5e-3], 0.05e-3, 1000.0);
-        assert_eq!(fate(&sc, &b, range, scale), "at the centre (xz)");
-        // fig. 11's pair: at rest side by side, 0.108 mm from the centre
-        b.center = [0.6077e-3, 0.25e-3, 0.5e-3];
-        b.radius = 0.1e-3;
-        assert_eq!(
-            fate(&sc, &b, range, scale),
-            "at rest, 1.08e-4 m from the centre (xz)"
-        );
-        b.velocity = [1e-4, 0.0, 0.0];
-        assert_eq!(fate(&sc, &b, range, scale), "still moving");
-        // A symmetric pair creeping towards the centre at 0.6 % of U* (fig. 7a at 0.5 s): the
-        // scale is U*, not the pair's own (equal) speed.
-        let mut pair = [b.clone(), b.clone()];
-        for (p, x) in pair.iter_mut().zip([0.4423e-3, 0.5577e-3]) {
-            p.center = [x, 0.25e-3, 0.5014e-3];
-            p.radius = 0.05e-3;
-            p.velocity = [0.0, 0.0, -6.3e-6];
-        }
-        let groups = crate::params::groups(&sc).2;
-        let u_star = groups[0].u_star;
-        assert!(u_star > 1e-4, "{u_star}");
-        assert_eq!(speed_scale(&groups, &pair), u_star);
-        assert_eq!(
-            fate(&sc, &pair[0], range, speed_scale(&groups, &pair)),
-            "at the centre (xz)"
-        );
-        // Without the U* scale it would be "still moving".
-        assert_eq!(fate(&sc, &pair[0], range, 6.3e-6), "still moving");
-        // against wall x- at the upper edge (z = 0.75 mm) of the electrode there
-        b.center = [0.1e-3 + 1e-5, 0.25e-3, 0.749e-3];
-        let f = fate(&sc, &b, range, scale);
-        assert!(
-            f.starts_with("at wall x-, electrodes[0] upper z edge"),
-            "{f}"
-        );
-    }
 }

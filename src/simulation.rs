@@ -656,6 +656,18 @@ impl Simulation {
         }
     }
 
+    /// Where each particle is: at a wall (and the electrode edge there), at the centre, at
+    /// rest elsewhere or still moving ([`crate::fate`]).
+    pub fn fates(&self) -> Vec<crate::fate::Fate> {
+        let groups = crate::params::groups(&self.scenario).2;
+        let scale = crate::fate::speed_scale(&groups, &self.bodies);
+        let range = self.flow.barrier().range;
+        self.bodies
+            .iter()
+            .map(|b| crate::fate::fate(&self.scenario, b, range, scale))
+            .collect()
+    }
+
     /// The statistics accumulated over the steps.
     pub fn statistics(&self) -> &Statistics {
         &self.stats
