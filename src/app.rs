@@ -1,5 +1,5 @@
 //! The commands behind the `depsim` binary: each takes parsed arguments, does its work, and
-//! returns an [`AppError`] with the exit status of SPEC section 4 (1 a check or run failed,
+//! returns an [`AppError`] with the exit status of docs/MODEL.md section 4 (1 a check or run failed,
 //! 2 bad input, nothing run or written).
 
 use crate::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};

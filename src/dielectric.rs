@@ -1,4 +1,4 @@
-//! The Clausius-Mossotti factor of homogeneous and shelled spheres (paper eq. 10, SPEC section 1).
+//! The Clausius-Mossotti factor of homogeneous and shelled spheres (paper eq. 10, docs/MODEL.md section 1).
 //!
 //! Complex permittivity `eps* = eps0 eps_r - j sigma / omega` (omega = 2 pi f, SI units), and
 //!

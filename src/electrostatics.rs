@@ -200,7 +200,7 @@ pub fn scenario_mesh(sc: &Scenario) -> Result<Mesh, FieldError> {
 /// at first order in h, as if the edge sat slightly elsewhere. Shifting the edge by the
 /// right fraction of a cell cancels that first-order term. The fraction is a property of the
 /// element and of the local mesh (P2 on uniform, near-cubic J1 cells), not of the device:
-/// scanned on both devices of SPEC section 3 at 32 and 64 cells against the independent 2D
+/// scanned on both devices of docs/MODEL.md section 3 at 32 and 64 cells against the independent 2D
 /// reference, the optimum was -0.09 for both within +-0.01 (docs/VALIDATION.md). It is
 /// switched off with `[field] edge_correction = false`.
 pub const EDGE_SHIFT_P2: f64 = -0.09;

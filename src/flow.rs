@@ -2,22 +2,28 @@
 //! Pan, Hesla & Joseph 1999) on the fixed mesh, with the particles in it by the fictitious
 //! domain method.
 //!
-//! One step from `t^n` to `t^{n+1}`:
-//! 1. **Stokes-like problem** (`stokes::Stokes`, Uzawa/CG on the pressure, Cahouet-Chabard):
-//!    `rho/dt (u1 - u^n) - eta Laplace u1 + grad p = 0`, `div u1 = 0`, wall velocities on the
-//!    boundary. Gravity on the liquid is a gradient and goes into the pressure; only the
-//!    particles' excess weight `(rho_p - rho_L) V g` acts, in step 3.
-//! 2. **Advection** `du/dt + (u1 . grad) u = 0` over `dt` by the method of characteristics
-//!    (semi-Lagrangian): `u2(x_i) = u1(x_i - dt u1(x_i))`, the foot point found in constant
-//!    time (`Mesh::locate`) and `u1` interpolated there by its P2 basis. This replaces the
-//!    paper's least-squares CG for the same sub-problem: it is unconditionally stable, needs
-//!    no linear solve and no allocation, and is first-order in time like the splitting
-//!    itself. A foot point outside the box (a characteristic entering through a wall) is
-//!    moved onto the wall, where the velocity is the wall's.
-//! 3. **Rigid-body constraint** (`particles::Dlm`): the multiplier makes the velocity rigid in
-//!    every particle, with the electric, external and weight forces and the collision
-//!    barrier; the particles' velocities and angular velocities are updated there. The
-//!    constraint is enforced at the predicted positions `X^n + dt U^n`; afterwards
+//! One step from `t^n` to `t^{n+1}`, each stage a method of [`FlowSolver`]:
+//! 0. **Prediction** (`predict`): the particles' loads (electric and external, weight less
+//!    buoyancy, the collision barrier) and the collocation points at the predicted positions
+//!    `X^n + dt U^n`, shared by stages 1 and 3.
+//! 1. **Stokes-like problem** (`stokes_step`, `stokes::Stokes`; by default restarted GMRES on
+//!    the whole saddle point with the block upper-triangular preconditioner, or MINRES or
+//!    Uzawa/CG by `[solver] stokes`): `rho/dt (u1 - u^n) - eta Laplace u1 + grad p = 0`,
+//!    `div u1 = 0`, wall velocities on the boundary, with the particles' rigid-body operator
+//!    (a penalty that carries their loads and excess inertia). Gravity on the liquid is a
+//!    gradient and goes into the pressure; only the particles' excess weight
+//!    `(rho_p - rho_L) V g` acts.
+//! 2. **Advection** (`advection_step`) `du/dt + (u1 . grad) u = 0` over `dt` by the method of
+//!    characteristics (semi-Lagrangian): `u2(x_i) = u1(x_i - dt u1(x_i))`, the foot point
+//!    found in constant time (`Mesh::locate`) and `u1` interpolated there by its P2 basis.
+//!    This replaces the paper's least-squares CG for the same sub-problem: it is
+//!    unconditionally stable, needs no linear solve and no allocation, and is first-order in
+//!    time like the splitting itself. A foot point outside the box (a characteristic entering
+//!    through a wall) is moved onto the wall, where the velocity is the wall's.
+//! 3. **Rigid-body constraint** (`rigid_step`, `particles::Dlm`): the multiplier makes the
+//!    velocity rigid in every particle, conserving momentum, from the rigid fit of the
+//!    velocity; the particles' velocities and angular velocities are updated there. The
+//!    constraint is enforced at the predicted positions; afterwards
 //!    `X^{n+1} = X^n + dt (U^n + U^{n+1}) / 2`.
 //!
 //! Everything that depends only on the mesh is built once in [`FlowSolver::new`]; a step

@@ -1,4 +1,4 @@
-//! The electric force and torque on every particle, two ways (SPEC section 1):
+//! The electric force and torque on every particle, two ways (docs/MODEL.md section 1):
 //!
 //! 1. Point dipole (PD): the dielectrophoretic force (paper eq. 9) from the particle-free
 //!    field at the centre, plus the dipole-dipole pair force (eq. 11, sign corrected).
@@ -135,9 +135,9 @@ pub fn dipole_moment(eps_c: f64, radius: f64, beta: f64, e: [f64; 3]) -> [f64; 3
 ///
 /// Why not eq. 11 as printed: with r_ij from i to j it is this expression with the opposite
 /// sign read as the force on i, so two equal spheres in line with the field would repel
-/// (SPEC section 1). Here in line gives -2 * 12 pi eps0 eps_c beta^2 a^6 E^2 / r^4 along r^
+/// (docs/MODEL.md section 1). Here in line gives -2 * 12 pi eps0 eps_c beta^2 a^6 E^2 / r^4 along r^
 /// (attraction) and side by side +12 pi eps0 eps_c beta^2 a^6 E^2 / r^4 (repulsion), the PD
-/// columns of SPEC section 5.
+/// columns of docs/MODEL.md section 5.
 pub fn dipole_pair_force(
     eps_c: f64,
     p_i: [f64; 3],
@@ -353,8 +353,8 @@ fn sample_e_im(field: &FieldSolution, x: [f64; 3], how: FieldSample) -> Option<[
 /// density is r eps0 eps_c (E.n) (n x E).
 ///
 /// AC fields (RMS phasors E = R + j I): the time average <sigma> = eps0 eps_c Re[E E^* -
-/// (E . E^*) I / 2] (SPEC section 1) is the stress of R plus the stress of I, so both parts
-/// are integrated alike and added; eps_c is the real part of the liquid's eps* (SPEC).
+/// (E . E^*) I / 2] (docs/MODEL.md section 1) is the stress of R plus the stress of I, so both parts
+/// are integrated alike and added; eps_c is the real part of the liquid's eps* (docs/MODEL.md).
 pub fn mst_on_sphere(
     field: &FieldSolution,
     eps_c: f64,
@@ -742,7 +742,7 @@ pub(crate) fn growth_particles(
 }
 
 // ---------------------------------------------------------------------------------------------
-// Verification cases (SPEC section 5): exact references, run by the unit tests (cheap sizes)
+// Verification cases (docs/MODEL.md section 5): exact references, run by the unit tests (cheap sizes)
 // and by `depsim validate` (the full tables).
 
 use crate::electrostatics::{ElectrodePatch, Electrostatics, PotentialOptions};
@@ -806,7 +806,7 @@ const LIN_Q: [[f64; 3]; 3] = [[-0.6, 0.45, 0.0], [0.45, -0.9, 0.3], [0.0, 0.3, 1
 /// beta = (eps_p - eps_c)/(eps_p + 2 eps_c), gamma2 = 2 (eps_p - eps_c)/(2 eps_p + 3 eps_c)
 /// (the standard l-pole factor l (eps_p - eps_c)/(l eps_p + (l+1) eps_c)). Only the dipole
 /// feels grad E, so the exact force is the PD one, 2 pi eps0 eps_c a^3 beta grad|E|^2 with
-/// grad|E|^2 = 2 Q E0 (SPEC section 5). Returns the solved problem and the exact force.
+/// grad|E|^2 = 2 Q E0 (docs/MODEL.md section 5). Returns the solved problem and the exact force.
 pub fn linear_field_problem(
     n: usize,
     eps_p: f64,
@@ -1189,7 +1189,7 @@ fn log_log_slope(pts: &[(f64, f64)]) -> f64 {
 /// 12 pi eps0 eps_c beta^2 a^2 E0^2; (2) in the linear field the MST force does not depend on
 /// the integration surface: rules of 12 and 16 Gauss points in the polar angle, radius at the
 /// default and at 0.8 of the way to the default, each against the exact force and the
-/// spread among them; (3) the PD pair force of eq. 11 against SPEC section 1's closed form,
+/// spread among them; (3) the PD pair force of eq. 11 against docs/MODEL.md section 1's closed form,
 /// sign included: in line with the field the spheres attract (F_2 = -2 F0 along the line),
 /// side by side they repel (F_2 = +F0), F0 = 12 pi eps0 eps_c beta^2 a^6 E0^2 / d^4.
 pub fn check_single_sphere() -> Vec<Check> {
@@ -1331,7 +1331,7 @@ fn failed(case: &str, msg: &str) -> Check {
     }
 }
 
-/// Exact force on sphere 2 of two equal spheres in a uniform field (SPEC section 5: multipole
+/// Exact force on sphere 2 of two equal spheres in a uniform field (docs/MODEL.md section 5: multipole
 /// re-expansion to order 120), radial component in eps0 eps_c a^2 E0^2:
 /// (eps_p/eps_c, gap/a, parallel, perpendicular).
 pub const PAIR_TABLE: [(f64, f64, f64, f64); 4] = [
@@ -1411,7 +1411,7 @@ pub fn pair_in_uniform_field(
     })
 }
 
-/// The pair table of SPEC section 5 at a/h = 4, box 8 radii, with the box error estimated
+/// The pair table of docs/MODEL.md section 5 at a/h = 4, box 8 radii, with the box error estimated
 /// against a box of 12 radii for one configuration; PD against eq. 11 (exact).
 pub fn check_pair_table() -> Vec<Check> {
     let mut out = vec![];
@@ -1507,7 +1507,7 @@ pub fn check_pair_table() -> Vec<Check> {
 mod tests {
     use super::*;
 
-    /// SPEC section 5's PD columns in units eps0 eps_c = 1 (scaled back from SI).
+    /// docs/MODEL.md section 5's PD columns in units eps0 eps_c = 1 (scaled back from SI).
     fn pd_pair(beta: f64, a: f64, d: f64, e0: f64, parallel: bool) -> [f64; 3] {
         let e = [0.0, 0.0, e0];
         let p = dipole_moment(1.0, a, beta, e);
@@ -1678,7 +1678,7 @@ mod tests {
 
     #[test]
     fn in_line_pair_mst_matches_the_exact_table_entry() {
-        // eps_p/eps_c = 0.2, gap = a, in line, a/h = 4, box 8 radii: exact -0.11322 (SPEC
+        // eps_p/eps_c = 0.2, gap = a, in line, a/h = 4, box 8 radii: exact -0.11322 (docs/MODEL.md
         // section 5). The eps_p/eps_c = 4 entries need more than 4 cells per radius (see
         // check_pair_table) and run in `depsim validate`.
         let r = pair_in_uniform_field(0.2, 1.0, true, 4, 8, &MstOptions::shell()).unwrap();

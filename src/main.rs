@@ -11,8 +11,8 @@ use std::path::PathBuf;
     version,
     about = "Direct numerical simulation of dielectric particles in the non-uniform electric field of a microfluidic device",
     long_about = "depsim solves the electric field of a microfluidic device with dielectric particles in it \
-(P2 finite elements, multigrid) and the force on every particle (Maxwell stress and point dipole), and (in later versions) the flow and particle motion of the paper \
-by Amah, Janjua & Singh. Scenario files are TOML in SI units: see scenarios/ and the README.\n\n\
+(P2 finite elements, multigrid), the force on every particle (Maxwell stress and point dipole), and the flow and particle motion \
+(P2-P1 Navier-Stokes, distributed Lagrange multipliers) of the paper by Amah, Janjua & Singh. Scenario files are TOML in SI units: see scenarios/ and the README.\n\n\
 Exit status: 0 success, 1 a check or run failed, 2 bad input (nothing run, nothing written)."
 )]
 struct Cli {

@@ -16,7 +16,7 @@
 //! them): a tensor product again, 139,425 nodes for 32x16x32 cells, as in the paper.
 //!
 //! Grid lines are uniform, except that the line nearest to each electrode edge is moved onto
-//! it, and the lines between two such fixed lines are spread uniformly again (SPEC section 2):
+//! it, and the lines between two such fixed lines are spread uniformly again (docs/MODEL.md section 2):
 //! an electrode is then a union of cell faces and its Dirichlet nodes are exact.
 
 use crate::scenario::Wall;

@@ -1,5 +1,5 @@
 //! `depsim params`: the dimensionless groups of the paper's eqs. (24)-(25) for every particle
-//! of a scenario (SPEC section 1): beta = Re K at the scenario frequency, the velocity scale
+//! of a scenario (docs/MODEL.md section 1): beta = Re K at the scenario frequency, the velocity scale
 //! U* = 2 eps0 eps_c |beta| a^2 E0^2 / (3 eta L), Re, P1-P4 and PE, with E0 = (largest voltage
 //! difference) / L and L = Lx (the distance between the cage's side electrodes, the paper's
 //! domain width). Where beta < 0 (negative DEP) the groups use |beta|.

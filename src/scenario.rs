@@ -1,4 +1,4 @@
-//! Scenario files: TOML in SI units (docs/MODEL.md, scenario format), read into typed structs
+//! Scenario files: TOML in SI units (docs/MODEL.md section 4.2), read into typed structs
 //! and validated completely before any work is done.
 //!
 //! The file's schema is [`file::ScenarioFile`] (serde, unknown keys refused, every default in

@@ -135,19 +135,19 @@ pub struct StokesOptions {
     /// once for all three) instead of three CGs one after the other.
     pub block_inner: bool,
     pub method: StokesMethod,
-    /// MINRES only: degree of the Chebyshev polynomial approximating the velocity block's
+    /// The block solvers (GMRES, MINRES): degree of the Chebyshev polynomial approximating the velocity block's
     /// inverse (operator passes per MINRES iteration), its interval `[lambda_max / cheb_ratio,
     /// 1.1 lambda_max]`, and the Lanczos steps of the `lambda_max` estimate.
     pub cheb_degree: usize,
     pub cheb_ratio: f64,
     pub eig_iters: usize,
-    /// MINRES only: the Cahouet-Chabard operator with exact Cholesky solves (as Uzawa) instead
+    /// The block solvers (GMRES, MINRES): the Cahouet-Chabard operator with exact Cholesky solves (as Uzawa) instead
     /// of the lumped P1 mass and a multigrid V-cycle for the P1 Laplacian.
     pub exact_pressure: bool,
-    /// MINRES only: exact solves on the nodes around each particle combined with the
+    /// The block solvers (GMRES, MINRES): exact solves on the nodes around each particle combined with the
     /// Chebyshev polynomial (`stokes::local`; set with [`Stokes::set_particle_regions`]).
     pub particle_blocks: bool,
-    /// MINRES only: the Chebyshev polynomial on a single-precision copy of the velocity
+    /// The block solvers (GMRES, MINRES): the Chebyshev polynomial on a single-precision copy of the velocity
     /// matrix, each step one fused sweep (`stokes::pass::chebyshev_compact`), instead of the
     /// f64 matrix with separate passes.
     pub compact_polynomial: bool,
@@ -219,7 +219,7 @@ pub struct StokesInfo {
     /// pressure preconditioner.
     pub inner_seconds: f64,
     pub pressure_seconds: f64,
-    /// MINRES only, of `inner_seconds`: in the particle blocks (`stokes::local`).
+    /// The block solvers, of `inner_seconds`: in the particle blocks (`stokes::local`).
     pub block_seconds: f64,
 }
 

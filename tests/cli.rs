@@ -771,7 +771,7 @@ fn assert_same_run(a: &Path, b: &Path) {
     }
 }
 
-/// SPEC section 7: a run stopped and resumed from its checkpoint gives the uninterrupted run's
+/// docs/MODEL.md section 7: a run stopped and resumed from its checkpoint gives the uninterrupted run's
 /// result: trajectories, snapshots and the final state (velocity, pressure, particles,
 /// potential) bit for bit. Two uninterrupted runs agree bit for bit first (the parallel
 /// reductions have a fixed order), or the comparison would prove nothing.
@@ -983,7 +983,7 @@ fn an_output_failure_stops_the_run_and_the_summary_says_so() {
     assert!(csv.ends_with('\n') && csv.lines().skip(1).all(|l| l.split(',').count() == 14));
 }
 
-/// SPEC section 7: a solver that fails stops the run with the step, phase and residual;
+/// docs/MODEL.md section 7: a solver that fails stops the run with the step, phase and residual;
 /// everything written so far stays complete and readable.
 #[test]
 fn a_failed_solve_is_reported_in_the_summary_and_the_files_stay_readable() {

@@ -1,5 +1,5 @@
 //! The complex (AC) potential: div(eps* grad phi) = 0 with the relative complex permittivity
-//! eps* = eps_r - j sigma / (omega eps0) (SPEC section 1), RMS phasors V e^{j phase} on the
+//! eps* = eps_r - j sigma / (omega eps0) (docs/MODEL.md section 1), RMS phasors V e^{j phase} on the
 //! electrodes.
 //!
 //! Phases, as in the real solver [`super::Electrostatics`]: `new` (pattern, the two real
