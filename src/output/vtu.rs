@@ -33,6 +33,26 @@ pub enum CellData<'a> {
     Scalar(&'a str, &'a [f64]),
 }
 
+/// Six times the signed volume of the tetrahedron with vertices `t[0..4]`.
+fn signed_volume6(points: &[[f64; 3]], t: &[usize; 10]) -> f64 {
+    let [a, b, c, d] = [t[0], t[1], t[2], t[3]].map(|i| points[i]);
+    let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+    let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+    let w = [d[0] - a[0], d[1] - a[1], d[2] - a[2]];
+    u[0] * (v[1] * w[2] - v[2] * w[1]) - u[1] * (v[0] * w[2] - v[2] * w[0])
+        + u[2] * (v[0] * w[1] - v[1] * w[0])
+}
+
+/// `t` in an order of positive volume: as it is, or with vertices 1 and 2 swapped (edge
+/// (0,1) becomes (0,2), (1,3) becomes (2,3), and the other way round).
+fn positive(points: &[[f64; 3]], t: &[usize; 10]) -> [usize; 10] {
+    if signed_volume6(points, t) >= 0.0 {
+        *t
+    } else {
+        [t[0], t[2], t[1], t[3], t[6], t[5], t[4], t[7], t[9], t[8]]
+    }
+}
+
 /// Writes an XML unstructured grid of quadratic tetrahedra (VTK cell type 24,
 /// `VTK_QUADRATIC_TETRA`).
 ///
@@ -40,6 +60,9 @@ pub enum CellData<'a> {
 /// midpoints of edges (0,1), (1,2), (0,2), (0,3), (1,3), (2,3).
 /// Every point-data array must have `points.len()` entries and every
 /// cell-data array `tets10.len()` entries; node indices must be in range.
+/// A tetrahedron whose vertices are ordered with negative volume is written
+/// with vertices 1 and 2 (and their edges) swapped, so that every cell has the
+/// positive volume VTK's filters (ParaView's Integrate Variables) assume.
 /// The file is written whole (temporary file in the same directory, then
 /// rename).
 pub fn write_vtu(
@@ -89,7 +112,11 @@ pub fn write_vtu(
         points: IOBuffer::F64(points.iter().flatten().copied().collect()),
         cells: Cells {
             cell_verts: VertexNumbers::XML {
-                connectivity: tets10.iter().flatten().map(|&n| n as u64).collect(),
+                connectivity: tets10
+                    .iter()
+                    .flat_map(|t| positive(points, t))
+                    .map(|n| n as u64)
+                    .collect(),
                 offsets: (1..=tets10.len() as u64).map(|i| 10 * i).collect(),
             },
             types: vec![CellType::QuadraticTetra; tets10.len()],
@@ -432,5 +459,66 @@ mod tests {
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
         assert!(write_pvd(&path, &[(f64::NAN, "x.vtu".into())]).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The cells of a depsim mesh as written: every one of positive volume, each midpoint
+    /// node the midpoint of its edge in VTK's order, the volumes summing to the box and the
+    /// P2 quadrature of x^2 over the written cells giving the exact Lx^3 Ly Lz / 3 (what
+    /// ParaView's Integrate Variables computes from the file). Half of the mesh's own
+    /// tetrahedra (the reflected cells of the J1 split) have negative orientation, so
+    /// without the reordering every check but the last fails.
+    #[test]
+    fn written_cells_have_positive_volume_and_integrate_exactly() {
+        let size = [1e-3, 0.5e-3, 1e-3];
+        let mesh = crate::mesh::Mesh::uniform(size, [4, 2, 4]);
+        let pts = mesh.p2_points();
+        let tets = mesh.all_tets();
+        let negative = tets
+            .iter()
+            .filter(|t| signed_volume6(&pts, t) < 0.0)
+            .count();
+        assert!(negative > 0, "the mesh has negatively ordered tetrahedra");
+        let dir = test_dir("orientation");
+        let path = dir.join("mesh.vtu");
+        write_vtu(&path, &pts, &tets, &[], &[]).unwrap();
+        let vtk = Vtk::import(&path).unwrap();
+        let DataSet::UnstructuredGrid { pieces, .. } = vtk.data else {
+            panic!("not an unstructured grid");
+        };
+        let Piece::Inline(piece) = &pieces[0] else {
+            panic!("piece not inline");
+        };
+        let xs = f64s(&piece.points);
+        let p: Vec<[f64; 3]> = xs.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let VertexNumbers::XML { connectivity, .. } = &piece.cells.cell_verts else {
+            panic!("not XML vertex numbers");
+        };
+        let (mut volume, mut integral) = (0.0, 0.0);
+        for c in connectivity.chunks(10) {
+            let t: [usize; 10] = std::array::from_fn(|k| c[k] as usize);
+            let v = signed_volume6(&p, &t) / 6.0;
+            assert!(v > 0.0, "cell {t:?} has volume {v}");
+            for (k, (a, b)) in [(0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3)]
+                .into_iter()
+                .enumerate()
+            {
+                for x in 0..3 {
+                    let mid = 0.5 * (p[t[a]][x] + p[t[b]][x]);
+                    assert!((p[t[4 + k]][x] - mid).abs() < 1e-15, "edge {k} of {t:?}");
+                }
+            }
+            volume += v;
+            let f = |i: usize| p[t[i]][0] * p[t[i]][0];
+            integral +=
+                v * ((0..4).map(f).sum::<f64>() * -0.05 + (4..10).map(f).sum::<f64>() * 0.2);
+        }
+        let box_volume = size[0] * size[1] * size[2];
+        assert!((volume - box_volume).abs() < 1e-12 * box_volume);
+        let exact = size[0].powi(3) / 3.0 * size[1] * size[2];
+        assert!(
+            (integral - exact).abs() < 1e-12 * exact,
+            "{integral} {exact}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
