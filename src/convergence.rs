@@ -160,10 +160,8 @@ pub fn run(study: &Study) -> Result<(), AppError> {
                 .collect()
         }
     };
-    let text = std::fs::read_to_string(scenario)
-        .map_err(|e| AppError::input(format!("{}: {e}", scenario.display())))?;
-    let sc = crate::scenario::Scenario::from_toml_str(&text)
-        .map_err(|e| AppError::input(format!("{}: {e}", scenario.display())))?;
+    let (sc, text) = crate::scenario::Scenario::from_file_with_text(scenario)
+        .map_err(|e| AppError::input(e.to_string()))?;
     if particle >= sc.particles.len() {
         return Err(AppError::input(format!(
             "--particle {particle}: the scenario has particles 0..{}",

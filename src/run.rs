@@ -651,11 +651,9 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
     install_interrupt_handler();
     if saved.is_none() {
-        // A checkpoint left by an earlier run in an --overwrite folder is not this run's.
-        match std::fs::remove_file(out.join(checkpoint::FILE)) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io(e)),
-            _ => {}
-        }
+        // What an earlier run left in an --overwrite folder is not this run's: its checkpoint
+        // would be resumed, its snapshots would join this run's series in ParaView.
+        remove_run_files(out).map_err(io)?;
     }
 
     // Standard output's lines, unless the caller prints its own (`RunArgs::silent`).
@@ -812,6 +810,33 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
             sim.time(), e.message
         ))),
     }
+}
+
+/// The files a run writes, removed from `dir` (the others stay): checkpoint, trajectories,
+/// summary, pictures, `flow.pvd` and every `flow_NNNNNN.vtu`, and their temporary files.
+fn remove_run_files(dir: &Path) -> std::io::Result<()> {
+    const NAMES: &[&str] = &[
+        checkpoint::FILE,
+        "trajectories.csv",
+        "summary.json",
+        "flow.pvd",
+        "trajectory.png",
+        "z_t.png",
+        "w_t.png",
+    ];
+    for e in std::fs::read_dir(dir)? {
+        let e = e?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let stem = name.strip_suffix(".tmp").unwrap_or(&name);
+        let snapshot = stem
+            .strip_prefix("flow_")
+            .and_then(|r| r.strip_suffix(".vtu"))
+            .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+        if (NAMES.contains(&stem) || snapshot) && e.file_type()?.is_file() {
+            std::fs::remove_file(e.path())?;
+        }
+    }
+    Ok(())
 }
 
 /// trajectory.png (positions over log|E| of the particle-free field), z_t.png, w_t.png.

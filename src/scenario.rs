@@ -31,6 +31,47 @@ const MAX_CELLS_AXIS: i64 = 512;
 /// velocity components and a potential, plus the Stokes, potential and DLM systems: beyond this
 /// the run no longer fits in a workstation's memory.
 const MAX_CELLS_TOTAL: usize = 4_000_000;
+/// Largest scenario file accepted (bytes): the largest shipped one is a few kB; a bigger file
+/// is not a scenario (or a device like /dev/zero that never ends).
+pub const MAX_SCENARIO_BYTES: u64 = 16 << 20;
+
+/// A scenario file's text: a regular file of at most [`MAX_SCENARIO_BYTES`], read no further
+/// than that even if it grows meanwhile; a FIFO, a device or a folder is refused before
+/// anything is read (a FIFO would block).
+fn read_bounded(path: &Path) -> Result<String, String> {
+    use std::io::Read;
+    let meta =
+        std::fs::metadata(path).map_err(|e| format!("cannot read the scenario file: {e}"))?;
+    if !meta.is_file() {
+        let what = if meta.is_dir() {
+            "a folder"
+        } else {
+            "not a regular file (a pipe, a socket or a device)"
+        };
+        return Err(format!(
+            "cannot read the scenario file: it is {what}; give a TOML file"
+        ));
+    }
+    let too_big = || {
+        format!(
+            "the scenario file is larger than {} MiB; a scenario is a TOML file of a few kB",
+            MAX_SCENARIO_BYTES >> 20
+        )
+    };
+    if meta.len() > MAX_SCENARIO_BYTES {
+        return Err(too_big());
+    }
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_SCENARIO_BYTES + 1).read_to_end(&mut bytes))
+        .map_err(|e| format!("cannot read the scenario file: {e}"))?;
+    if bytes.len() as u64 > MAX_SCENARIO_BYTES {
+        return Err(too_big());
+    }
+    String::from_utf8(bytes)
+        .map_err(|e| format!("cannot read the scenario file: not UTF-8 text ({e})"))
+}
+
 /// Largest electrode voltage magnitude accepted (V).
 const MAX_VOLTAGE: f64 = 1.0e6;
 
@@ -433,12 +474,13 @@ impl Scenario {
     /// [`Scenario::from_file`], with the file's text.
     pub fn from_file_with_text(path: &Path) -> Result<(Scenario, String), ScenarioError> {
         let name = path.display().to_string();
-        let src = std::fs::read_to_string(path).map_err(|e| ScenarioError {
+        let refuse = |message: String| ScenarioError {
             path: String::new(),
-            message: format!("cannot read the scenario file: {e}"),
+            message,
             line: None,
             file: Some(name.clone()),
-        })?;
+        };
+        let src = read_bounded(path).map_err(refuse)?;
         let sc = Scenario::from_toml_str(&src).map_err(|mut e| {
             e.file = Some(name);
             e

@@ -959,6 +959,73 @@ fn a_run_into_an_existing_folder_is_refused_and_the_folder_untouched() {
     assert_eq!(summary_of(&out)["status"], "failed");
 }
 
+/// `--overwrite` removes what an earlier run wrote (its snapshots would join the new series in
+/// ParaView) and leaves the user's own files.
+#[test]
+fn overwrite_removes_the_earlier_runs_files_and_keeps_the_others() {
+    let d = scratch("overwrite");
+    let sc = tiny_mst_cage(&d);
+    let out = d.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    for f in [
+        "flow_999999.vtu",
+        "flow_000004.vtu.tmp",
+        "trajectory.png",
+        "flow.pvd",
+    ] {
+        std::fs::write(out.join(f), "from an earlier run").unwrap();
+    }
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    std::fs::write(out.join("flow_final.vtu"), "mine too").unwrap();
+    let o = run_into(&sc, &out, &["--overwrite"]);
+    exits_with(&o, 0);
+    assert!(!out.join("flow_999999.vtu").exists());
+    assert!(!out.join("flow_000004.vtu.tmp").exists());
+    assert_eq!(
+        std::fs::read_to_string(out.join("notes.txt")).unwrap(),
+        "mine"
+    );
+    assert!(out.join("flow_final.vtu").exists());
+    let pvd = std::fs::read_to_string(out.join("flow.pvd")).unwrap();
+    assert!(
+        pvd.contains("flow_000004.vtu") && !pvd.contains("999999"),
+        "{pvd}"
+    );
+}
+
+/// A scenario path that is not a regular file (a device that never ends, a FIFO that would
+/// block, a folder) or is larger than 16 MiB is refused at once with exit status 2.
+#[test]
+fn a_scenario_that_is_not_a_small_regular_file_is_refused_at_once() {
+    let d = scratch("not-a-file");
+    let fifo = d.join("pipe.toml");
+    let made = Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .is_ok_and(|s| s.success());
+    let big = d.join("big.toml");
+    std::fs::write(&big, vec![b' '; (16 << 20) + 1]).unwrap();
+    let mut paths = vec![PathBuf::from("/dev/zero"), d.clone(), big];
+    if made {
+        paths.push(fifo);
+    }
+    for p in paths {
+        for cmd in ["field", "run", "params"] {
+            let t = std::time::Instant::now();
+            let o = run(&[cmd, p.to_str().unwrap()]);
+            let err = exits_with(&o, 2);
+            assert!(
+                err.contains("not a regular file")
+                    || err.contains("a folder")
+                    || err.contains("larger than 16 MiB"),
+                "{cmd} {}: {err}",
+                p.display()
+            );
+            assert!(t.elapsed().as_secs_f64() < 5.0, "{cmd} {}", p.display());
+        }
+    }
+}
+
 /// An output failure (a full disk) stops the run like a failed solve: the summary names the
 /// output phase, and what was written before stays whole.
 #[test]
