@@ -1,5 +1,5 @@
 //! The `depsim` command line: parse, run the command, report. Exit status 0 success, 1 a
-//! check or run failed, 2 bad input (nothing run, nothing written).
+//! check or run failed, 2 bad input (nothing run, nothing written), 130 interrupted (Ctrl-C).
 
 use clap::{Parser, Subcommand};
 use depsim::app;
@@ -13,7 +13,8 @@ use std::path::PathBuf;
     long_about = "depsim solves the electric field of a microfluidic device with dielectric particles in it \
 (P2 finite elements, multigrid), the force on every particle (Maxwell stress and point dipole), and the flow and particle motion \
 (P2-P1 Navier-Stokes, distributed Lagrange multipliers) of the paper by Amah, Janjua & Singh. Scenario files are TOML in SI units: see scenarios/ and the README.\n\n\
-Exit status: 0 success, 1 a check or run failed, 2 bad input (nothing run, nothing written)."
+Exit status: 0 success, 1 a check or run failed, 2 bad input (nothing run, nothing written), \
+130 interrupted by Ctrl-C (`depsim run --resume DIR` continues)."
 )]
 struct Cli {
     #[command(subcommand)]

@@ -126,7 +126,7 @@ pub fn trajectory_picture(
     plot_isolines(
         path,
         &format!(
-            "{}positions every {:.3} ms, red t = 0 to blue t = {:.2} ms",
+            "{}positions every {:.3} ms (circles at 0.6 of the radius), red t = 0 to blue t = {:.2} ms",
             if title.chars().count() <= 24 {
                 format!("{title}: ")
             } else {

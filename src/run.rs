@@ -793,7 +793,8 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         );
     }
     if !args.silent {
-        report(&info, &sim, &progress, &particles);
+        let failed = matches!(outcome, Outcome::Failed(..));
+        report(&info, &sim, &progress, &particles, failed);
     }
     match outcome {
         Outcome::Completed => Ok(()),
@@ -860,7 +861,13 @@ fn run_pictures(info: &RunInfo, field: Option<&FieldSolution>, csv: &str) -> std
 }
 
 /// The end-of-run lines on standard output.
-fn report(info: &RunInfo, sim: &Simulation, progress: &Progress, particles: &[ParticleSummary]) {
+fn report(
+    info: &RunInfo,
+    sim: &Simulation,
+    progress: &Progress,
+    particles: &[ParticleSummary],
+    failed: bool,
+) {
     let sc = &info.sc;
     let (flow, bodies, st) = (sim.flow(), sim.particles(), sim.statistics());
     let steps = flow.steps;
@@ -896,7 +903,7 @@ fn report(info: &RunInfo, sim: &Simulation, progress: &Progress, particles: &[Pa
     }
     let m = &st.mst;
     if m.unresolved_steps > 0 {
-        println!(
+        eprintln!(
             "warning: in {} step(s) a particle's surface came within {:.2} (fine) cells of an \
              electrode edge, a wall or another particle (checked against body-fitted references \
              from {MST_RESOLVED_CELLS}): the MST force there is outside the validated range \
@@ -906,10 +913,15 @@ fn report(info: &RunInfo, sim: &Simulation, progress: &Progress, particles: &[Pa
         );
     }
     println!(
-        "closest approach {:.3e} m (barrier range {:.3e} m), hard contacts {}; wrote {}",
+        "closest approach {:.3e} m (barrier range {:.3e} m), hard contacts {}; {} {}",
         st.min_gap,
         flow.barrier().range,
         st.hard_contacts,
+        if failed {
+            "the run failed (below); what it wrote is complete in"
+        } else {
+            "wrote"
+        },
         info.out.display()
     );
 }

@@ -192,6 +192,43 @@ fn every_command_has_help() {
         assert!(o.status.success());
         assert!(!o.stdout.is_empty());
     }
+    // The exit statuses the top-level help lists include the interrupt's.
+    let top = String::from_utf8(run(&["--help"]).stdout).unwrap();
+    for code in ["0 success", "1 a check", "2 bad input", "130 interrupted"] {
+        assert!(
+            top.contains(code),
+            "--help must list exit status {code}: {top}"
+        );
+    }
+    assert!(!top.contains("later versions"), "{top}");
+}
+
+/// Warnings go to standard error, results to standard output: a particle whose surface starts
+/// 0.3 cells from wall x- has its MST force under-resolved, and the run says so on stderr only.
+#[test]
+fn run_warnings_go_to_stderr() {
+    let d = scratch("stderr-only");
+    let tiny = std::fs::read_to_string(tiny_mst_cage(&d)).unwrap();
+    let (head, _) = tiny.split_once("[[particles]]").unwrap();
+    let (_, tail) = tiny.split_once("[time]").unwrap();
+    let src = format!(
+        "{}[[particles]]\ncenter = [0.12e-3, 0.25e-3, 0.5e-3]\nradius = 0.1e-3\n\
+         density = 1000.0\npermittivity = 1.5\n[time]{}",
+        head.replace("cells = [8, 4, 8]", "cells = [16, 8, 16]"),
+        tail.replace("end = 2.4e-3", "end = 4.0e-4")
+    );
+    let sc = d.join("wall.toml");
+    std::fs::write(&sc, src).unwrap();
+    let out = d.join("out");
+    let o = run_into(&sc, &out, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+    );
+    assert!(stderr.contains("warning: in 2 step(s)"), "{stderr}");
+    assert!(!stdout.contains("warning"), "{stdout}");
+    assert!(stdout.contains("; wrote"), "{stdout}");
 }
 
 /// The cell of the dielectric tests: cytoplasm in a 5 nm membrane, radius 5 um, in a dilute
@@ -1036,6 +1073,11 @@ fn an_output_failure_stops_the_run_and_the_summary_says_so() {
     let o = run_into(&sc, &out, &["--fail-output-at-step", "6"]);
     let err = exits_with(&o, 1);
     assert!(err.contains("step 6") && err.contains("output"), "{err}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("the run failed") && !stdout.contains("; wrote"),
+        "a failed run must not end with \"wrote DIR\": {stdout}"
+    );
     let s = summary_of(&out);
     assert_eq!(s["status"], "failed");
     assert_eq!(s["failed"]["step"], 6);

@@ -22,6 +22,20 @@ use std::io;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
+/// The operating system's error inside a library's error (a full disk: "No space left on
+/// device (os error 28)"), else the library's own message prefixed by `what`: the line a user
+/// reads, not the nested Debug form of the error chain.
+pub(crate) fn plain_io_error(e: &(dyn std::error::Error + 'static), what: &str) -> io::Error {
+    let mut cur = Some(e);
+    while let Some(err) = cur {
+        if let Some(io) = err.downcast_ref::<io::Error>() {
+            return io::Error::new(io.kind(), io.to_string());
+        }
+        cur = err.source();
+    }
+    io::Error::other(format!("{what}: {e}"))
+}
+
 /// A temporary path in the same directory as `path`, unique within this
 /// process. When `keep_extension` is true the temporary name ends in the
 /// same extension as `path` (some encoders choose the format from it).

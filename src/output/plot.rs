@@ -393,8 +393,21 @@ fn nice_ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, f64) {
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
-fn plot_err<E: std::fmt::Debug>(e: E) -> io::Error {
-    io::Error::other(format!("plotting failed: {e:?}"))
+/// The bitmap backend's error type, named through the backend (plotters does not export it).
+type BitmapError = <BitMapBackend<'static> as DrawingBackend>::ErrorType;
+
+/// A drawing error as the line a user reads: the operating system's message where writing the
+/// PNG failed ("No space left on device (os error 28)"), else plotters' own message.
+fn plot_err(e: DrawingAreaErrorKind<BitmapError>) -> io::Error {
+    use plotters_backend::DrawingErrorKind;
+    match e {
+        DrawingAreaErrorKind::BackendError(DrawingErrorKind::DrawingError(b)) => match b {
+            BitmapError::IOError(io) => io,
+            BitmapError::ImageError(img) => super::plain_io_error(&img, "writing the PNG file"),
+            other => io::Error::other(format!("plotting failed: {other}")),
+        },
+        other => io::Error::other(format!("plotting failed: {other}")),
+    }
 }
 
 /// Maps metres to absolute pixels of the plot area.

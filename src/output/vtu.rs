@@ -15,7 +15,7 @@ use vtkio::model::{
     Version, VertexNumbers, Vtk,
 };
 
-use super::{invalid_input, write_atomically};
+use super::{invalid_input, plain_io_error, write_atomically};
 
 /// A field given at every mesh node (vertices and edge midpoints).
 #[derive(Clone, Copy, Debug)]
@@ -133,7 +133,8 @@ pub fn write_vtu(
 
     write_atomically(path, false, |tmp| {
         let mut w = BufWriter::new(File::create(tmp)?);
-        vtk.write_xml(&mut w).map_err(io::Error::other)?;
+        vtk.write_xml(&mut w)
+            .map_err(|e| plain_io_error(&e, "writing the VTK file"))?;
         w.flush()?;
         w.into_inner().map_err(|e| e.into_error())?.sync_all()
     })

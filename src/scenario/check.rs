@@ -409,6 +409,18 @@ impl Checker<'_> {
     }
 
     fn scenario(&self, f: &ScenarioFile) -> Res<Scenario> {
+        // The title reaches the terminal and the pictures: no escape sequences, no line breaks.
+        if let Some(c) = f.title.chars().find(|c| c.is_control()) {
+            return Err(fail(
+                "title",
+                format!(
+                    "title = {}: must not contain control characters (found U+{:04X}); a title \
+                     is one line of text",
+                    show(&Value::String(f.title.clone())),
+                    c as u32
+                ),
+            ));
+        }
         let d = f
             .domain
             .as_ref()
