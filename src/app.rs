@@ -119,10 +119,7 @@ pub fn check_out_dir(dir: &Path, overwrite: bool) -> Result<(), AppError> {
                 dir.display()
             )));
         }
-        let non_empty = std::fs::read_dir(dir)
-            .map(|mut d| d.next().is_some())
-            .unwrap_or(false);
-        if non_empty && !overwrite {
+        if holds_files(dir) && !overwrite {
             return Err(AppError::input(format!(
                 "--out {}: the folder exists and is not empty; pass --overwrite to replace its files, or choose another --out",
                 dir.display()
@@ -130,6 +127,41 @@ pub fn check_out_dir(dir: &Path, overwrite: bool) -> Result<(), AppError> {
         }
     }
     Ok(())
+}
+
+/// Whether `dir` holds anything besides a lock file.
+fn holds_files(dir: &Path) -> bool {
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .any(|e| e.file_name() != crate::output::LOCK_FILE)
+        })
+        .unwrap_or(false)
+}
+
+/// Create `dir` if needed and lock it for this process for as long as the returned lock
+/// lives (one writer per folder: `output::lock`). A folder another depsim holds is refused
+/// (exit 2). With `fresh = Some(overwrite)` the folder must still be empty unless
+/// `overwrite`: another run may have filled it since `check_out_dir` looked.
+pub fn lock_out_dir(
+    dir: &Path,
+    fresh: Option<bool>,
+) -> Result<crate::output::OutputLock, AppError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| AppError::failed(format!("--out {}: {e}", dir.display())))?;
+    let (lock, note) = crate::output::OutputLock::acquire(dir).map_err(|e| match e {
+        held @ crate::output::LockError::Held { .. } => {
+            AppError::input(format!("--out {}: {held}", dir.display()))
+        }
+        other => AppError::failed(format!("--out {}: {other}", dir.display())),
+    })?;
+    if let Some(n) = note {
+        eprintln!("warning: {n}");
+    }
+    if let Some(overwrite) = fresh {
+        check_out_dir(dir, overwrite)?;
+    }
+    Ok(lock)
 }
 
 /// Write a file whole: temporary file in the same folder, then rename.
@@ -588,8 +620,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
             "multigrid_levels": es.multigrid_levels(),
         },
     });
-    std::fs::create_dir_all(&out)
-        .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+    let _lock = lock_out_dir(&out, Some(args.overwrite))?;
     let t = Instant::now();
     let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
     write_field_vtu(&out.join("field.vtu"), &es, &field).map_err(io)?;

@@ -12,7 +12,7 @@
 //! A study takes hours: `--resume` continues one in an existing `--out`, reusing the runs that
 //! are complete and resuming the others from their checkpoints (`depsim run --resume`).
 
-use crate::app::{check_out_dir, AppError};
+use crate::app::{check_out_dir, lock_out_dir, AppError};
 use crate::output::plot::{plot_lines, Curve, LinePlot};
 use crate::pictures::{parse_trajectories, Track};
 use std::fmt::Write as _;
@@ -188,8 +188,7 @@ pub fn run(study: &Study) -> Result<(), AppError> {
     if !study.resume {
         check_out_dir(out, study.overwrite)?;
     }
-    std::fs::create_dir_all(out)
-        .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+    let _lock = lock_out_dir(out, (!study.resume).then_some(study.overwrite))?;
     let mut results: Vec<(String, Track)> = Vec::new();
     for (c, dt, t) in &cases {
         let name = format!("{}x{}x{}_dt{dt:e}", c[0], c[1], c[2]);

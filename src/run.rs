@@ -16,7 +16,7 @@
 //! holds the simulation's state ([`Simulation::save_state`]) and the run's record (the csv
 //! text, the snapshots written, the statistics, the wall time of the earlier sessions).
 
-use crate::app::{check_out_dir, load_scenario_text, write_whole, AppError};
+use crate::app::{check_out_dir, load_scenario_text, lock_out_dir, write_whole, AppError};
 use crate::checkpoint::{self, Checkpoint, Header};
 use crate::electrostatics::FieldSolution;
 use crate::fate::Fate;
@@ -647,8 +647,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     progress.session_setup = t_start.elapsed().as_secs_f64();
     let out = &info.out;
     let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
-    std::fs::create_dir_all(out)
-        .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+    let _lock = lock_out_dir(out, saved.is_none().then_some(args.overwrite))?;
     install_interrupt_handler();
     if saved.is_none() {
         // What an earlier run left in an --overwrite folder is not this run's: its checkpoint

@@ -1166,3 +1166,79 @@ fn the_step_benchmark_prints_json_only_and_compares_thread_counts() {
     let o = run(&["bench", "--step", "--threads", "1,2", "--repeat", "0"]);
     assert!(exits_with(&o, 2).contains("--repeat 0"));
 }
+
+/// One writer per output folder: a second run, `--resume` or `field` into a folder a run
+/// holds is refused with exit 2 naming the holder's pid, and leaves the run's files alone;
+/// the holder removes its lock when it ends; the lock file of a killed run is taken over with
+/// a warning.
+#[test]
+fn a_folder_a_run_is_writing_into_is_locked_for_others() {
+    let d = scratch("lock");
+    let sc = tiny_mst_cage(&d);
+    let text = std::fs::read_to_string(&sc)
+        .unwrap()
+        .replace("end = 2.4e-3", "end = 4.0e-2");
+    let sc = d.join("longer.toml");
+    std::fs::write(&sc, text).unwrap();
+    let out = d.join("out");
+    let lock = out.join(".depsim.lock");
+    let mut first = depsim()
+        .args([
+            "run",
+            sc.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    // Locked, and a checkpoint there for --resume to find.
+    while !(lock.exists() && out.join("checkpoint.bin").exists()) {
+        assert!(
+            t0.elapsed().as_secs() < 60,
+            "the run never locked its folder"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let pid = first.id().to_string();
+    for extra in [vec!["--overwrite"], vec!["--resume", out.to_str().unwrap()]] {
+        let mut args = vec!["run"];
+        if extra[0] != "--resume" {
+            args.extend([sc.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        }
+        args.extend(extra);
+        let o = run(&args);
+        let err = exits_with(&o, 2);
+        assert!(
+            err.contains("another depsim process") && err.contains(&pid),
+            "{args:?}: {err}"
+        );
+    }
+    let o = run(&[
+        "field",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--overwrite",
+    ]);
+    assert!(exits_with(&o, 2).contains("another depsim process"));
+    assert!(first.wait().unwrap().success());
+    assert!(!lock.exists(), "the run removes its lock when it ends");
+    assert_eq!(summary_of(&out)["status"], "completed");
+
+    // The lock file a killed run leaves (its pid, no lock held) does not stop the next run.
+    let out2 = d.join("out2");
+    std::fs::create_dir_all(&out2).unwrap();
+    std::fs::write(out2.join(".depsim.lock"), "4194303\n").unwrap();
+    let o = run_into(&d.join("tiny.toml"), &out2, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("took over the lock of process 4194303"),
+        "{err}"
+    );
+    assert!(!out2.join(".depsim.lock").exists());
+}

@@ -1,6 +1,7 @@
 //! Output of depsim results: ParaView files (`.vtu` meshes with quadratic
 //! tetrahedra and `.pvd` time-series indices) and PNG pictures of mid-plane
-//! slices (filled colour maps with isolines, or with arrows).
+//! slices (filled colour maps with isolines, or with arrows); the lock that keeps one
+//! writer per output folder (`lock`).
 //!
 //! Every file is written whole: the data goes to a temporary file in the
 //! destination directory, which is then renamed over the destination, so a
@@ -9,9 +10,11 @@
 //! This module depends only on external crates (`vtkio`, `plotters`) and on
 //! paths inside `crate::output`.
 
+pub mod lock;
 pub mod plot;
 pub mod vtu;
 
+pub use lock::{LockError, OutputLock, LOCK_FILE};
 pub use plot::{
     figure_size, plot_arrows, plot_isolines, plot_lines, Curve, ElectrodeMark, Grid2, LinePlot,
     Overlay, ParticleMark, VMarker, LINE_FIGURE_SIZE,
