@@ -110,6 +110,60 @@ pub fn parse_probe(s: &str, size: [f64; 3]) -> Result<[f64; 3], AppError> {
     Ok(x)
 }
 
+/// What is nearest to particle `i`'s surface and the gap [m]: a wall ("wall x-"), an
+/// electrode edge ("the upper z edge of electrodes[0]", distance to the edge line) or another
+/// particle ("particles[1]").
+pub fn nearest_obstacle(sc: &Scenario, i: usize) -> (String, f64) {
+    let p = &sc.particles[i];
+    let (c, a, size) = (p.center, p.radius, sc.domain.size);
+    let mut best = (String::new(), f64::INFINITY);
+    let mut consider = |what: String, gap: f64| {
+        if gap < best.1 {
+            best = (what, gap);
+        }
+    };
+    for w in Wall::ALL {
+        let k = w.axis();
+        let plane = if w.is_upper() { size[k] } else { 0.0 };
+        consider(format!("wall {w}"), (c[k] - plane).abs() - a);
+    }
+    for (ei, e) in sc.electrodes.iter().enumerate() {
+        let k = e.wall.axis();
+        let plane = if e.wall.is_upper() { size[k] } else { 0.0 };
+        for t in e.wall.tangential_axes() {
+            for (side, x) in [("lower", e.extent[t][0]), ("upper", e.extent[t][1])] {
+                if x <= 0.0 || x >= size[t] {
+                    continue; // the electrode reaches the box edge: no edge there
+                }
+                let d = ((c[k] - plane).powi(2) + (c[t] - x).powi(2)).sqrt() - a;
+                let axis = ["x", "y", "z"][t];
+                consider(format!("the {side} {axis} edge of electrodes[{ei}]"), d);
+            }
+        }
+    }
+    for (j, q) in sc.particles.iter().enumerate() {
+        if j != i {
+            let d = [q.center[0] - c[0], q.center[1] - c[1], q.center[2] - c[2]];
+            consider(
+                format!("particles[{j}]"),
+                crate::particles::norm(d) - a - q.radius,
+            );
+        }
+    }
+    best
+}
+
+/// The cosine of the angle between two vectors (1 where either is zero).
+fn cosine(a: [f64; 3], b: [f64; 3]) -> f64 {
+    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let n = crate::particles::norm(a) * crate::particles::norm(b);
+    if n > 0.0 {
+        dot / n
+    } else {
+        1.0
+    }
+}
+
 /// Refuse an existing, non-empty output folder unless `overwrite`.
 pub fn check_out_dir(dir: &Path, overwrite: bool) -> Result<(), AppError> {
     if dir.exists() {
@@ -476,8 +530,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 .map(|p| ForceParticle::of_particle(p, &sc))
                 .collect(),
         };
-        let failed =
-            |e: crate::forces::ForceError| AppError::failed(format!("electric force: {e}"));
+        let failed = |e: crate::forces::ForceError| AppError::failed(e.to_string());
         let opts = MstOptions::for_scenario(&sc);
         match &mut es {
             PotentialSolver::Real(r) if opts.method == MstMethod::Patch => {
@@ -528,26 +581,52 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .map(|&p| field.at(p).expect("probe inside the box"))
         .collect();
     // The force checks of `depsim validate force-near-edge` hold from 1.6 cells per radius
-    // with the shell at least a cell clear of the electrode edges; say so where not.
+    // with the shell at least a cell clear of the electrode edges; say so where not, naming
+    // what is close and whether the two force models still agree in direction.
+    let mut caveats: Vec<Vec<String>> = vec![Vec::new(); forces.len()];
     for (i, (p, f)) in sc.particles.iter().zip(&forces).enumerate() {
         let h = es.mesh().min_cell_width_near(p.center);
+        let (what, gap) = nearest_obstacle(&sc, i);
         if p.radius / h < 1.5 {
-            eprintln!(
-                "warning: particles[{i}].radius = {:e} m spans {:.2} cells; the Maxwell-stress force is validated \
-                 from 1.6 cells per radius (docs/VALIDATION.md, forces near walls and electrode edges): \
-                 treat force_mst as a rough estimate",
+            caveats[i].push(format!(
+                "particles[{i}].radius = {:e} m spans {:.2} cells; the Maxwell-stress force is \
+                 validated from 1.6 cells per radius (docs/VALIDATION.md, forces near walls and \
+                 electrode edges): treat force_mst as a rough estimate",
                 p.radius,
                 p.radius / h
-            );
+            ));
         } else if f.mst_clearance_cells < crate::simulation::MST_RESOLVED_CELLS {
-            eprintln!(
-                "warning: particles[{i}]'s surface lies {:.2} cells from an electrode edge, a wall or \
-                 another particle (checked against body-fitted references from {}): force_mst there \
-                 is outside the validated range (docs/VALIDATION.md, forces near walls and electrode \
-                 edges): refine the mesh",
+            caveats[i].push(format!(
+                "particles[{i}]'s surface is {gap:.3e} m ({:.3} radii) from {what}, {:.2} cells of \
+                 the mesh its stress shell lies on (body-fitted references check from {}): \
+                 force_mst there is outside the validated range (docs/VALIDATION.md, forces near \
+                 walls and electrode edges); refine the mesh",
+                gap / p.radius,
                 f.mst_clearance_cells,
                 crate::simulation::MST_RESOLVED_CELLS
-            );
+            ));
+        }
+        let (m, d) = (f.force_mst, f.force_pd);
+        let angle = cosine(m, d).clamp(-1.0, 1.0).acos().to_degrees();
+        let (nm, nd) = (crate::particles::norm(m), crate::particles::norm(d));
+        let flipped: Vec<&str> = (0..3)
+            .filter(|&k| m[k] * d[k] < 0.0 && m[k].abs() > 0.1 * nm && d[k].abs() > 0.1 * nd)
+            .map(|k| ["x", "y", "z"][k])
+            .collect();
+        if !caveats[i].is_empty() && (angle > 30.0 || !flipped.is_empty()) {
+            caveats[i].push(format!(
+                "particles[{i}]: force_mst and force_pd differ in direction by {angle:.0} degrees{} \
+                 with the surface {gap:.3e} m from {what}: neither is reliable there (the point \
+                 dipole knows no wall or electrode edge, the MST is unresolved)",
+                if flipped.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (opposite signs in {})", flipped.join(", "))
+                }
+            ));
+        }
+        for c in &caveats[i] {
+            eprintln!("warning: {c}");
         }
     }
     if !forces.is_empty() {
@@ -597,6 +676,15 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 let fj = serde_json::to_value(f).expect("forces serialise");
                 if let (Some(o), Some(extra)) = (v.as_object_mut(), fj.as_object()) {
                     o.extend(extra.clone());
+                    let (what, gap) = nearest_obstacle(&sc, i);
+                    o.insert("nearest".into(), serde_json::json!({"what": what, "gap": gap}));
+                    o.insert(
+                        "mst_resolved".into(),
+                        serde_json::json!(
+                            f.mst_clearance_cells >= crate::simulation::MST_RESOLVED_CELLS
+                        ),
+                    );
+                    o.insert("warnings".into(), serde_json::json!(caveats[i]));
                 }
             }
             v

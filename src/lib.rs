@@ -18,6 +18,7 @@ pub mod fem;
 pub mod flow;
 pub mod flow_validation;
 pub mod forces;
+pub mod limits;
 pub mod linalg;
 pub mod mesh;
 pub mod output;

@@ -60,6 +60,9 @@ residual; the files written so far stay complete and summary.json says \"failed\
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Allow more than 1,000,000 time steps (time.end / time.dt; days of computing here).
+        #[arg(long)]
+        allow_long: bool,
         /// Tests: stop after step N exactly as Ctrl-C would (checkpoint, summary, exit 130).
         #[arg(long, value_name = "N", hide = true)]
         stop_after_step: Option<usize>,
@@ -323,6 +326,7 @@ fn main() {
             overwrite,
             resume,
             quiet,
+            allow_long,
             stop_after_step,
             fail_at_step,
             fail_output_at_step,
@@ -336,6 +340,7 @@ fn main() {
             }),
             overwrite,
             quiet,
+            allow_long,
             resume,
             stop_after_step,
             fail_at_step,

@@ -46,6 +46,8 @@ pub struct RunArgs {
     pub overwrite: bool,
     /// No progress bar (tests, logs).
     pub quiet: bool,
+    /// More than `limits::MAX_STEPS` steps allowed.
+    pub allow_long: bool,
     /// Continue the run in this folder from its checkpoint (`scenario`, when given, must be
     /// the run's; `out`, `force` and `overwrite` are not used).
     pub resume: Option<PathBuf>,
@@ -72,6 +74,7 @@ impl RunArgs {
             force: None,
             overwrite: true,
             quiet: true,
+            allow_long: false,
             resume: None,
             stop_after_step: None,
             fail_at_step: None,
@@ -615,7 +618,11 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         }
     }
     let sc = &info.sc;
-    for w in sc.warnings() {
+    // What cannot give a right answer is refused before any set-up (exit 2).
+    let refused = |r: crate::limits::Refusal| AppError::input(r.message);
+    crate::limits::check_steps(sc, args.allow_long).map_err(refused)?;
+    let limit_warnings = crate::limits::check_run(sc).map_err(refused)?;
+    for w in sc.warnings().into_iter().chain(limit_warnings) {
         eprintln!("warning: {w}");
     }
     if args.fail_at_step.is_some() && sc.solver.force != ForceModel::Mst {

@@ -32,6 +32,7 @@ use crate::fem::Sphere;
 use crate::flow::{FlowError, FlowParams, FlowSolver};
 use crate::forces::patch::{Correction, PatchForces};
 use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
+use crate::limits;
 use crate::linalg::cg::SolveError;
 use crate::particles::{norm, DlmError, RigidBody, Wrench};
 use crate::scenario::{ForceModel, Scenario, StokesChoice};
@@ -240,9 +241,9 @@ fn electric_forces(
                 let res = patches
                     .compute(es, &f0.phi, Correction::Lagged)
                     .map_err(|e| StepError::other("electric force (patch)", e.to_string()))?;
-                let r = forces.compute_patched(&fp, &res, f0, eps_c).map_err(|e| {
-                    StepError::other("electric force", format!("electric force: {e}"))
-                })?;
+                let r = forces
+                    .compute_patched(&fp, &res, f0, eps_c)
+                    .map_err(|e| StepError::other("electric force", e.to_string()))?;
                 times.forces += t1.elapsed().as_secs_f64();
                 let its = info.iterations + patches.last.coarse_iterations;
                 return Ok((mst_wrenches(&r, bodies, diag), its));
@@ -265,7 +266,7 @@ fn electric_forces(
             times.potential += t1.duration_since(t0).as_secs_f64();
             let r = forces
                 .compute(&fp, &field, f0, eps_c)
-                .map_err(|e| StepError::other("electric force", format!("electric force: {e}")))?;
+                .map_err(|e| StepError::other("electric force", e.to_string()))?;
             times.forces += t1.elapsed().as_secs_f64();
             Ok((mst_wrenches(&r, bodies, diag), info.iterations))
         }
@@ -334,7 +335,7 @@ fn pd_only(
 ) -> Result<Vec<Wrench>, String> {
     let r = forces
         .compute(fp, f0, f0, eps_c)
-        .map_err(|e| format!("electric force: {e}"))?;
+        .map_err(|e| e.to_string())?;
     Ok(r.iter().map(|f| (f.force_pd, [0.0; 3])).collect())
 }
 
@@ -496,6 +497,7 @@ impl Simulation {
     }
 
     fn build(sc: &Scenario, solve_with_particles: bool) -> Result<Simulation, SetupError> {
+        limits::check_run(sc).map_err(|r| SetupError::Input(r.message))?;
         let per_node = if sc.solver.force == ForceModel::None {
             crate::resources::FLOW_RUN_BYTES_PER_NODE
         } else {
@@ -593,6 +595,7 @@ impl Simulation {
         it.dlm += report.dlm.iterations;
         self.stats.min_gap = self.stats.min_gap.min(report.contact.min_gap);
         self.stats.hard_contacts += report.hard_contacts;
+        self.check_motion()?;
         self.applied = applied;
         let now = &self.stats.times;
         Ok(StepReport {
@@ -610,6 +613,31 @@ impl Simulation {
             dlm_iterations: report.dlm.iterations,
             min_gap: report.contact.min_gap,
         })
+    }
+
+    /// A particle that moves more than [`limits::MAX_CELLS_PER_STEP`] of the cell it is in
+    /// during one step stops the run: the step is too long for the motion the forces drive.
+    fn check_motion(&self) -> Result<(), StepError> {
+        let dt = self.scenario.time.dt;
+        let mesh = &self.flow.mesh;
+        for (i, b) in self.bodies.iter().enumerate() {
+            let speed = norm(b.velocity);
+            let h = mesh.min_cell_width_near(b.center);
+            let cells = speed * dt / h;
+            if cells > limits::MAX_CELLS_PER_STEP || cells.is_nan() {
+                return Err(StepError::other(
+                    "motion",
+                    format!(
+                        "particle {i} moves {cells:.3} cells of {h:.4e} m in one step (speed \
+                         {speed:.4e} m/s, time.dt = {dt:.4e} s); at most {} cell per step gives \
+                         a right answer: rerun with time.dt <= {:.4e} s",
+                        limits::MAX_CELLS_PER_STEP,
+                        limits::MAX_CELLS_PER_STEP * h / speed
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// The scenario simulated.

@@ -1,6 +1,9 @@
 //! The corpus of bad scenario files (tests/bad_scenarios/*.toml): every one must be refused by
 //! `depsim field` and `depsim run` with exit status 2, one line on standard error that names
-//! the key path (its first line says `# expect: <text>`), no panic, and no output folder.
+//! the key path (its first line says `# expect: <text>`), no panic, and no output folder. A
+//! file whose second line is `# commands: run` is checked with `depsim run` only: the limits
+//! of a time-dependent run (time step against the motion, Reynolds number, step count) do not
+//! concern a field solve.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -46,7 +49,14 @@ fn every_bad_scenario_is_refused_cleanly_by_field_and_run() {
             .trim_start_matches("# expect: ")
             .trim()
             .to_string();
-        for cmd in ["field", "run"] {
+        let commands: Vec<&str> = match src.lines().nth(1) {
+            Some(l) if l.starts_with("# commands: ") => l["# commands: ".len()..]
+                .split(',')
+                .map(str::trim)
+                .collect(),
+            _ => vec!["field", "run"],
+        };
+        for cmd in commands {
             let out = d.join(format!(
                 "{}-{cmd}",
                 f.file_stem().unwrap().to_string_lossy()

@@ -487,7 +487,7 @@ fn run_without_a_field_writes_trajectories_snapshots_and_summary() {
          [fluid]\ndensity = 1000.0\nviscosity = 1.0e-3\n\
          [[particles]]\ncenter = [0.5e-3, 0.5e-3, 0.6e-3]\nradius = 0.2e-3\ndensity = 2000.0\npermittivity = 2.0\n\
          [gravity]\nacceleration = [0.0, 0.0, -9.81]\n\
-         [time]\ndt = 1.0e-3\nend = 4.0e-3\n\
+         [time]\ndt = 4.0e-4\nend = 1.6e-3\n\
          [solver]\nforce = \"none\"\n[output]\nevery = 2\n",
     )
     .unwrap();
@@ -1241,4 +1241,78 @@ fn a_folder_a_run_is_writing_into_is_locked_for_others() {
         "{err}"
     );
     assert!(!out2.join(".depsim.lock").exists());
+}
+
+/// A time step the speed-scale check lets through (0.25 cells per step at U*) but in which the
+/// particle, speeding up at the electrode edge, moves more than half a cell: the run stops
+/// there as failed (phase "motion"), never "completed", and says which time step would do.
+#[test]
+fn a_particle_moving_more_than_half_a_cell_in_a_step_stops_the_run() {
+    let d = scratch("motion");
+    let src = depsim::run::DEFAULT_RUN_SCENARIO
+        .replace("dt = 2.0e-4 ", "dt = 1.7e-3 ")
+        .replace("end = 0.025 ", "end = 0.034 ");
+    let sc = d.join("long_steps.toml");
+    std::fs::write(&sc, src).unwrap();
+    let out = d.join("out");
+    let o = run_into(&sc, &out, &[]);
+    let err = exits_with(&o, 1);
+    assert!(
+        err.contains("cells of 6.2500e-5 m in one step") && err.contains("time.dt <="),
+        "{err}"
+    );
+    let s = summary_of(&out);
+    assert_eq!(s["status"], "failed");
+    assert_eq!(s["failed"]["phase"], "motion");
+
+    // A step far too long is refused before anything runs.
+    let src = depsim::run::DEFAULT_RUN_SCENARIO
+        .replace("dt = 2.0e-4 ", "dt = 0.5 ")
+        .replace("end = 0.025 ", "end = 5.0 ");
+    std::fs::write(&sc, src).unwrap();
+    let out = d.join("out2");
+    let err = exits_with(&run_into(&sc, &out, &[]), 2);
+    assert!(
+        err.contains("time.dt = 5.0000e-1 s") && err.contains("72.405 cells"),
+        "{err}"
+    );
+    assert!(!out.exists());
+}
+
+/// `depsim field` with a particle 1e-10 m from wall x- (paper mesh, a = 1.6 cells): the
+/// warning names the wall and the gap, says that MST and PD disagree (opposite x components
+/// here), and field.json marks the force unresolved with the nearest obstacle.
+#[test]
+fn field_names_what_a_particle_touches_and_flags_disagreeing_forces() {
+    let d = scratch("field-near-wall");
+    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/cage.toml"))
+        .unwrap()
+        .replace(
+            "center = [0.35e-3, 0.25e-3, 0.40e-3]",
+            "center = [0.0500001e-3, 0.25e-3, 0.40e-3]",
+        );
+    let sc = d.join("near.toml");
+    std::fs::write(&sc, src).unwrap();
+    let out = d.join("out");
+    let o = run(&[
+        "field",
+        sc.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("1.000e-10 m (0.000 radii) from wall x-"),
+        "{err}"
+    );
+    assert!(err.contains("opposite signs in x"), "{err}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("field.json")).unwrap()).unwrap();
+    let p = &j["particles"][0];
+    assert_eq!(p["nearest"]["what"], "wall x-");
+    assert_eq!(p["mst_resolved"], false);
+    assert_eq!(p["warnings"].as_array().unwrap().len(), 2);
+    let (fm, fd) = (&p["force_mst"], &p["force_pd"]);
+    assert!(fm[0].as_f64().unwrap() * fd[0].as_f64().unwrap() < 0.0);
 }

@@ -1,5 +1,6 @@
 //! Every scenario file shipped in scenarios/ (and scenarios/paper/) parses, and each paper case
-//! says what the paper found, which voltage was chosen and why, and how long it takes here.
+//! says what the paper found, which voltage was chosen and why, and how long it takes here;
+//! each is within the limits a run checks (src/limits.rs).
 
 use std::path::PathBuf;
 
@@ -15,8 +16,26 @@ fn every_shipped_scenario_parses_and_paper_cases_document_themselves() {
                 continue;
             }
             let src = std::fs::read_to_string(&p).unwrap();
-            if let Err(e) = depsim::scenario::Scenario::from_toml_str(&src) {
-                panic!("{}: {e}", p.display());
+            let sc = match depsim::scenario::Scenario::from_toml_str(&src) {
+                Ok(sc) => sc,
+                Err(e) => panic!("{}: {e}", p.display()),
+            };
+            // Within what a run resolves, without --allow-long.
+            if let Err(r) = depsim::limits::check_run(&sc) {
+                panic!("{}: {}", p.display(), r.message);
+            }
+            if let Err(r) = depsim::limits::check_steps(&sc, false) {
+                panic!("{}: {}", p.display(), r.message);
+            }
+            let h = depsim::limits::smallest_cell(&sc);
+            if let Some(s) = depsim::limits::speed_scales(&sc).first() {
+                eprintln!(
+                    "{}: {} = {:.3e} m/s, {:.4} cells per step",
+                    p.display(),
+                    s.what,
+                    s.speed,
+                    s.speed * sc.time.dt / h
+                );
             }
             n += 1;
             if dir.ends_with("paper") {

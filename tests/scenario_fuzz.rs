@@ -1,6 +1,7 @@
-//! A brief property test of the scenario parser: thousands of mutated scenario files (lines
-//! dropped, duplicated or swapped, characters replaced, numbers made huge, negative, NaN or
-//! non-numeric) must each give a scenario or a one-line error naming something, never a panic.
+//! A brief property test of the scenario parser and the run limits: thousands of mutations of
+//! every shipped scenario file (lines dropped, duplicated or swapped, characters replaced,
+//! numbers made huge, negative, NaN or non-numeric) must each give a scenario or a one-line
+//! error naming something, never a panic.
 
 use depsim::scenario::Scenario;
 
@@ -71,34 +72,61 @@ fn mutate(src: &str, rng: &mut Rng) -> String {
     lines.join("\n")
 }
 
+/// Every scenario file shipped in scenarios/ and scenarios/paper/.
+fn shipped() -> Vec<(String, String)> {
+    let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios"));
+    let mut v = Vec::new();
+    for dir in [root.clone(), root.join("paper")] {
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                v.push((name, std::fs::read_to_string(&p).unwrap()));
+            }
+        }
+    }
+    v.sort();
+    v
+}
+
+/// Mutations of every shipped scenario: the parser, and for what it accepts the limits a run
+/// checks (src/limits.rs), give a scenario or a one-line error, never a panic.
 #[test]
 fn mutated_scenarios_never_panic() {
-    let bases = [
-        include_str!("../scenarios/cage.toml"),
-        include_str!("../scenarios/side_wall.toml"),
-        include_str!("../scenarios/cage_empty.toml"),
-    ];
+    let bases = shipped();
+    assert!(bases.len() >= 30, "{} shipped scenarios", bases.len());
     let mut rng = Rng(20261213);
-    let mut refused = 0;
-    for case in 0..3000 {
-        let src = mutate(bases[case % bases.len()], &mut rng);
-        let result = std::panic::catch_unwind(|| Scenario::from_toml_str(&src));
+    let (mut refused, mut limited) = (0, 0);
+    let cases = 120 * bases.len();
+    for case in 0..cases {
+        let (name, base) = &bases[case % bases.len()];
+        let src = mutate(base, &mut rng);
+        let result = std::panic::catch_unwind(|| {
+            Scenario::from_toml_str(&src).map(|sc| {
+                let run = depsim::limits::check_run(&sc).map(|_| ());
+                let steps = depsim::limits::check_steps(&sc, false);
+                run.and(steps).err().map(|r| r.message)
+            })
+        });
+        let one_line = |m: &str| !m.trim().is_empty() && !m.contains('\n');
         match result {
-            Err(_) => panic!("parser panicked on case {case}:\n{src}"),
+            Err(_) => panic!("panicked on case {case} (a mutation of {name}):\n{src}"),
             Ok(Err(e)) => {
                 refused += 1;
                 let m = e.to_string();
-                assert!(
-                    !m.trim().is_empty() && !m.contains('\n'),
-                    "case {case}: message {m:?}"
-                );
+                assert!(one_line(&m), "case {case} ({name}): message {m:?}");
             }
-            Ok(Ok(_)) => {}
+            Ok(Ok(Some(m))) => {
+                limited += 1;
+                assert!(one_line(&m), "case {case} ({name}): limit message {m:?}");
+            }
+            Ok(Ok(None)) => {}
         }
     }
     // Most mutations break something; the test must actually exercise the error paths.
     assert!(
-        refused > 1000,
-        "only {refused} of 3000 mutated scenarios were refused"
+        refused > cases / 3,
+        "only {refused} of {cases} mutated scenarios were refused"
     );
+    eprintln!("{cases} mutations: {refused} refused by the parser, {limited} by the run limits");
 }

@@ -552,6 +552,17 @@ impl Checker<'_> {
         }
         let gravity = self.vec3("gravity.acceleration", f.gravity.acceleration)?;
         let dt = self.number("time.dt", f.time.dt)?;
+        if dt < crate::limits::MIN_DT {
+            return Err(fail(
+                "time.dt",
+                format!(
+                    "time.dt = {}: must be >= {} s (a picosecond: below it the liquid is not a \
+                     continuum)",
+                    num(dt),
+                    num(crate::limits::MIN_DT)
+                ),
+            ));
+        }
         let end = self.number("time.end", f.time.end)?;
         if end < dt {
             return Err(fail(
