@@ -2,7 +2,8 @@
 //! a typed value a program reads: at a wall (and the electrode edge there), at the centre of
 //! the device's xz-plane, at rest elsewhere, or still moving.
 
-use crate::particles::{norm, RigidBody};
+use crate::linalg::vec3::norm;
+use crate::particles::RigidBody;
 use crate::scenario::{Scenario, Wall};
 use serde::Serialize;
 use std::fmt;

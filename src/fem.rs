@@ -12,6 +12,7 @@
 //! sub-tetrahedra ([`cut_tet_moments`]) give each tetrahedron the part inside the sphere, and
 //! [`add_sphere_delta`] turns that into the stiffness change.
 
+use crate::linalg::vec3::dist2;
 use crate::mesh::{block_coords, tet_block_nodes, PERMS, TET_EDGES};
 
 /// The degree-2 four-point rule on a tetrahedron: barycentric points and weights (sum 1).
@@ -326,10 +327,6 @@ pub fn cut_tet_moments(x: &[[f64; 3]; 4], vol: f64, sphere: &Sphere, depth: u32)
     ];
     recurse(x, &id, vol, sphere, depth, &mut m);
     m
-}
-
-fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
-    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
 }
 
 fn to_phys(x: &[[f64; 3]; 4], l: &[f64; 4]) -> [f64; 3] {

@@ -30,6 +30,7 @@
 //! works in the solver's buffers, and after the first steps allocates nothing
 //! (tests/no_alloc.rs counts): the rigid-body operator is rebuilt in place.
 
+use crate::linalg::vec3;
 use crate::mesh::Mesh;
 use crate::particles::{
     self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody, Wrench,
@@ -291,7 +292,7 @@ impl FlowSolver {
                 }
             }
             if count > 0.0 {
-                v = particles::scale(v, 1.0 / count);
+                v = vec3::scale(1.0 / count, v);
             }
             self.boundary_values[k] = v;
         }
@@ -396,10 +397,8 @@ impl FlowSolver {
         }
         for (b, (f, t)) in bodies.iter().zip(applied) {
             let excess = (b.density - rho) * b.volume();
-            self.force.push(particles::add(
-                *f,
-                particles::scale(self.params.gravity, excess),
-            ));
+            self.force
+                .push(vec3::add(*f, vec3::scale(excess, self.params.gravity)));
             self.torque.push(*t);
         }
         contact = self
@@ -644,7 +643,7 @@ mod tests {
         let w = bodies[0].omega[1] / (0.5 * gamma);
         assert!((w - 1.0).abs() < 0.1, "omega_y / (gamma/2) = {w}");
         // Symmetric set-up: no drift, no spin about x or z.
-        let drift = particles::norm(particles::sub(bodies[0].center, [0.5 * l; 3]));
+        let drift = vec3::norm(vec3::sub(bodies[0].center, [0.5 * l; 3]));
         assert!(drift < 1e-6 * l, "drift {drift}");
         assert!(bodies[0].omega[0].abs() + bodies[0].omega[2].abs() < 1e-6 * gamma);
     }

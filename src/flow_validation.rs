@@ -7,9 +7,10 @@
 //! [`crate::stokes`].
 
 use crate::flow::{FlowParams, FlowSolver};
+use crate::linalg::vec3::{norm, sub};
 use crate::mesh::Mesh;
 use crate::output::plot::{plot_lines, Curve, LinePlot};
-use crate::particles::{norm, sub, RigidBody};
+use crate::particles::RigidBody;
 use crate::verification::Check;
 use std::f64::consts::PI;
 use std::path::Path;

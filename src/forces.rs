@@ -19,6 +19,7 @@ pub mod shell;
 
 use crate::electrostatics::FieldSolution;
 use crate::fem::{self, Sphere};
+use crate::linalg::vec3::{add, cross, dot, norm, scale, sub};
 use std::f64::consts::PI;
 
 /// Vacuum permittivity [F/m] (CODATA 2018), the one of [`crate::dielectric`].
@@ -86,34 +87,6 @@ impl ForceParticle {
         );
         Self::with_cm(p.center, p.radius, k)
     }
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-fn norm(a: [f64; 3]) -> f64 {
-    dot(a, a).sqrt()
-}
-
-fn scale(s: f64, a: [f64; 3]) -> [f64; 3] {
-    [s * a[0], s * a[1], s * a[2]]
-}
-
-fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
 /// Dielectrophoretic force of a point dipole, F = 2 pi eps0 eps_c a^3 beta grad|E|^2 (eq. 9),

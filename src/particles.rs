@@ -44,6 +44,7 @@
 //! hydrodynamic radius jumps by up to half a node spacing as a particle moves.
 
 use crate::fem::p2_values;
+use crate::linalg::vec3::{self, add, cross, norm, scale, sub};
 use crate::mesh::Mesh;
 use rayon::prelude::*;
 use std::fmt;
@@ -1181,16 +1182,16 @@ impl Barrier {
                 if gap >= self.range || dist == 0.0 {
                     continue;
                 }
-                let e = scale(d, 1.0 / dist);
-                let approach = -dot3(sub(bodies[i].velocity, bodies[j].velocity), e).min(0.0);
+                let e = scale(1.0 / dist, d);
+                let approach = -vec3::dot(sub(bodies[i].velocity, bodies[j].velocity), e).min(0.0);
                 let a = bodies[i].radius.min(bodies[j].radius);
                 let k = self.factor
                     * drive(i)
                         .max(drive(j))
                         .max(6.0 * std::f64::consts::PI * self.viscosity * a * approach);
                 let mag = k * ((self.range - gap.max(0.0)) / self.range).powi(2);
-                add_f[i] = add(add_f[i], scale(e, mag));
-                add_f[j] = sub(add_f[j], scale(e, mag));
+                add_f[i] = add(add_f[i], scale(mag, e));
+                add_f[j] = sub(add_f[j], scale(mag, e));
                 info.active += 1;
             }
             for k in 0..3 {
@@ -1265,15 +1266,15 @@ pub fn advance_positions(
                 let dist = norm(d);
                 let overlap = bodies[i].radius + bodies[j].radius - dist;
                 if overlap > 1e-12 * bodies[i].radius && dist > 0.0 {
-                    let e = scale(d, 1.0 / dist);
+                    let e = scale(1.0 / dist, d);
                     let (mi, mj) = (bodies[i].mass(), bodies[j].mass());
                     let (wi, wj) = (mj / (mi + mj), mi / (mi + mj));
-                    bodies[i].center = add(bodies[i].center, scale(e, overlap * wi));
-                    bodies[j].center = sub(bodies[j].center, scale(e, overlap * wj));
-                    let vn = dot3(sub(bodies[i].velocity, bodies[j].velocity), e);
+                    bodies[i].center = add(bodies[i].center, scale(overlap * wi, e));
+                    bodies[j].center = sub(bodies[j].center, scale(overlap * wj, e));
+                    let vn = vec3::dot(sub(bodies[i].velocity, bodies[j].velocity), e);
                     if vn < 0.0 {
-                        bodies[i].velocity = sub(bodies[i].velocity, scale(e, vn * wi));
-                        bodies[j].velocity = add(bodies[j].velocity, scale(e, vn * wj));
+                        bodies[i].velocity = sub(bodies[i].velocity, scale(vn * wi, e));
+                        bodies[j].velocity = add(bodies[j].velocity, scale(vn * wj, e));
                     }
                     changed += 1;
                 }
@@ -1287,38 +1288,9 @@ pub fn advance_positions(
     hard
 }
 
-#[inline]
-pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-#[inline]
-pub(crate) fn add(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-#[inline]
-pub(crate) fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
-#[inline]
-pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-#[inline]
-pub(crate) fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-#[inline]
-pub(crate) fn norm(a: [f64; 3]) -> f64 {
-    dot3(a, a).sqrt()
-}
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1420,19 +1392,19 @@ mod tests {
             let mut lin = [0.0; 3];
             let mut ang = [0.0; 3];
             for n in 0..mesh.n_p2() {
-                let v = scale([u[0][n], u[1][n], u[2][n]], p.rho_l * mass[n]);
+                let v = scale(p.rho_l * mass[n], [u[0][n], u[1][n], u[2][n]]);
                 lin = add(lin, v);
                 ang = add(ang, cross(mesh.p2_point(n), v));
             }
             for b in bodies {
                 let ex = b.mass() * (1.0 - p.rho_l / b.density);
-                let v = scale(b.velocity, ex);
+                let v = scale(ex, b.velocity);
                 lin = add(lin, v);
                 ang = add(
                     ang,
                     add(
                         cross(b.center, v),
-                        scale(b.omega, b.inertia() * (1.0 - p.rho_l / b.density)),
+                        scale(b.inertia() * (1.0 - p.rho_l / b.density), b.omega),
                     ),
                 );
             }
@@ -1542,8 +1514,8 @@ mod tests {
         assert!(bodies[0].center[2] >= 0.2 - 1e-12);
         // Momentum of the pair conserved in the pair resolution.
         let p = add(
-            scale(bodies[0].velocity, 1.0),
-            scale(bodies[1].velocity, 1.0),
+            scale(1.0, bodies[0].velocity),
+            scale(1.0, bodies[1].velocity),
         );
         assert!((p[0] - 1.0).abs() < 1e-12, "{p:?}");
     }

@@ -21,8 +21,9 @@ use crate::checkpoint::{self, Checkpoint, Header};
 use crate::electrostatics::FieldSolution;
 use crate::fate::Fate;
 use crate::flow::FlowSolver;
+use crate::linalg::vec3::{norm, sub};
 use crate::output::vtu::{write_pvd, write_vtu, PointData};
-use crate::particles::{norm, sub, RigidBody, Wrench};
+use crate::particles::{RigidBody, Wrench};
 use crate::scenario::{ForceModel, Scenario};
 use crate::simulation::{
     Iterations, RunTimes, SetupError, Simulation, StepError, MST_RESOLVED_CELLS,

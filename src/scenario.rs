@@ -18,6 +18,7 @@
 mod check;
 pub mod file;
 
+use crate::linalg::vec3::dist;
 use serde::Serialize;
 use std::fmt;
 use std::path::Path;
@@ -785,10 +786,6 @@ fn sig(x: f64) -> String {
 fn arr(xs: &[f64]) -> String {
     let parts: Vec<String> = xs.iter().map(|&x| num(x)).collect();
     format!("[{}]", parts.join(", "))
-}
-
-fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 #[cfg(test)]

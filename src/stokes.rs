@@ -1932,20 +1932,12 @@ impl Manufactured {
         ([-1.0, 2.0, 3.0], [1.0, 0.0, 0.0], 1.1),
     ];
 
-    fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-        [
-            a[1] * b[2] - a[2] * b[1],
-            a[2] * b[0] - a[0] * b[2],
-            a[0] * b[1] - a[1] * b[0],
-        ]
-    }
-
     /// (u, Laplace u).
     pub fn velocity(x: [f64; 3]) -> ([f64; 3], [f64; 3]) {
         let mut u = [0.0; 3];
         let mut lap = [0.0; 3];
         for (k, a, th) in Self::WAVES {
-            let c = Self::cross(k, a);
+            let c = crate::linalg::vec3::cross(k, a);
             let kk = k[0] * k[0] + k[1] * k[1] + k[2] * k[2];
             let cs = (k[0] * x[0] + k[1] * x[1] + k[2] * x[2] + th).cos();
             for i in 0..3 {

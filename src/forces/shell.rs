@@ -23,9 +23,10 @@
 //! g is radial: 1 for r <= r1, 1 - s^3 (10 - 15 s + 6 s^2) with s = (r - r1) / (r2 - r1) in
 //! between (twice continuously differentiable), 0 for r >= r2.
 
-use super::{cross, dot, ForceError};
+use super::ForceError;
 use crate::electrostatics::FieldSolution;
 use crate::fem;
+use crate::linalg::vec3::{cross, dot, scale};
 use crate::mesh::Mesh;
 use rayon::prelude::*;
 
@@ -403,7 +404,7 @@ pub fn shell_force(
     check_radii(shell)?;
     let (f, t) = shell_integral(&field.mesh, &field.phi, &free.phi, im, shell, rule);
     let c = super::EPS0 * eps_c;
-    Ok((super::scale(c, f), super::scale(c, t)))
+    Ok((scale(c, f), scale(c, t)))
 }
 
 /// [`shell_force`] of a real field from the nodal potentials on `mesh` (nothing copied):
@@ -427,7 +428,7 @@ pub fn shell_force_real(
     check_radii(shell)?;
     let (f, t) = shell_integral(mesh, phi, phi0, None, shell, rule);
     let c = super::EPS0 * eps_c;
-    Ok((super::scale(c, f), super::scale(c, t)))
+    Ok((scale(c, f), scale(c, t)))
 }
 
 fn check_radii(shell: &ShellGeometry) -> Result<(), ForceError> {

@@ -18,6 +18,7 @@ pub mod csr;
 pub mod minres;
 pub mod multigrid;
 pub mod sparse_chol;
+pub mod vec3;
 
 pub use cg::{
     pcg, CgInfo, CgParams, CgWorkspace, Identity, Jacobi, LinOp, Preconditioner, SolveError,

@@ -48,6 +48,7 @@
 
 use crate::linalg::csr::Csr;
 use crate::linalg::sparse_chol::{refill, SparseCholesky};
+use crate::linalg::vec3::dist;
 use crate::mesh::Mesh;
 use crate::particles::{invert6, RigidOperator};
 use rayon::prelude::*;
@@ -118,11 +119,6 @@ pub(super) struct LocalBlocks {
     delta: Vec<f64>,
     /// Symbolic analyses made (node sets made), since the solver was built.
     pub analyses: usize,
-}
-
-/// Distance of two points.
-fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 impl LocalBlocks {
