@@ -657,6 +657,7 @@ impl Electrostatics {
             rtol: rtol * scale,
             atol: 0.0,
             max_iter: self.options.max_iter,
+            ..CgParams::default()
         };
         let degree = self.mg.smoother_degree();
         if let (Some(d), true) = (self.options.warm_smoother_degree, warm) {

@@ -44,7 +44,9 @@
 //! hydrodynamic radius jumps by up to half a node spacing as a particle moves.
 
 use crate::fem::p2_values;
+use crate::linalg::cg::{pcg_from, CgParams, CgWorkspace, Identity, LinOpMut, SolveError};
 use crate::linalg::vec3::{self, add, cross, norm, scale, sub};
+use crate::linalg::Summation;
 use crate::mesh::Mesh;
 use rayon::prelude::*;
 use std::fmt;
@@ -207,40 +209,75 @@ struct Collocation {
 /// few solves whatever the particle count.
 const DLM_WORKSPACES: usize = 8;
 
-/// The buffers of one CG solve with Q ([`Dlm::solve_q`]).
+/// The buffers of one CG solve with Q ([`QWork::solve`]).
 #[derive(Default)]
 struct QWork {
     rhs: Vec<f64>,
-    r: Vec<f64>,
-    p: Vec<f64>,
-    q: Vec<f64>,
+    cg: CgWorkspace,
     tmp: Vec<f64>,
+}
+
+/// `Q = B D B^T` on the points of one component, with the node scratch of its product.
+struct QOp<'a> {
+    col: &'a Collocation,
+    tmp: &'a mut [f64],
+}
+
+impl LinOpMut for QOp<'_> {
+    fn nrows(&self) -> usize {
+        self.col.x.len()
+    }
+    fn apply(&mut self, x: &[f64], y: &mut [f64]) {
+        Dlm::apply_q(self.col, self.tmp, x, y);
+    }
 }
 
 impl QWork {
     fn size(&mut self, np: usize, nl: usize) {
-        for v in [&mut self.rhs, &mut self.r, &mut self.p, &mut self.q] {
-            v.resize(np, 0.0);
-        }
+        self.rhs.resize(np, 0.0);
+        self.cg.resize(np);
         self.tmp.resize(nl, 0.0);
     }
 
-    /// `x = Q^{-1} rhs` (x: zero when rhs is); every buffer is written before it is read, so
-    /// the result does not depend on what the workspace held.
+    /// `x = Q^{-1} rhs` by CG from zero (x: zero when rhs is), unpreconditioned (Q's diagonal
+    /// is nearly constant), the inner products in index order (the solves run side by side,
+    /// one per thread), the recurrence's residual trusted; returns (iterations, relative
+    /// residual). Every buffer is written before it is read, so the result does not depend on
+    /// what the workspace held.
     fn solve(
         &mut self,
         col: &Collocation,
         x: &mut [f64],
         p: &DlmParams,
     ) -> Result<(usize, f64), DlmError> {
-        let QWork {
-            rhs,
-            r,
-            p: pv,
-            q,
-            tmp,
-        } = self;
-        Dlm::solve_q(col, tmp, r, pv, q, rhs, x, p)
+        let QWork { rhs, cg: ws, tmp } = self;
+        x.fill(0.0);
+        // The residual of x = 0: no product with Q.
+        ws.residual_mut().copy_from_slice(rhs);
+        let params = CgParams {
+            rtol: p.rtol,
+            atol: 0.0,
+            max_iter: p.max_iter,
+            summation: Summation::InOrder,
+            confirm: false,
+        };
+        let mut q = QOp { col, tmp };
+        match pcg_from(&mut q, &mut Identity, rhs, x, &params, ws, true) {
+            Ok(info) => Ok((info.iterations, info.residual)),
+            Err(SolveError::NoConvergence {
+                iterations,
+                residual,
+            }) => Err(DlmError::Multiplier {
+                iterations,
+                residual,
+            }),
+            Err(SolveError::Breakdown { iteration } | SolveError::NotFinite { iteration }) => {
+                Err(DlmError::Multiplier {
+                    iterations: iteration,
+                    residual: f64::NAN,
+                })
+            }
+        }
     }
 }
 
@@ -439,57 +476,6 @@ impl Dlm {
             }
             y[k] = s;
         }
-    }
-
-    /// Solve Q x = b by CG (Jacobi-free: Q's diagonal is nearly constant). Returns
-    /// (iterations, relative residual).
-    #[allow(clippy::too_many_arguments)]
-    fn solve_q(
-        col: &Collocation,
-        tmp: &mut [f64],
-        r: &mut [f64],
-        pv: &mut [f64],
-        q: &mut [f64],
-        b: &[f64],
-        x: &mut [f64],
-        p: &DlmParams,
-    ) -> Result<(usize, f64), DlmError> {
-        let bn = dot(b, b).sqrt();
-        x.iter_mut().for_each(|v| *v = 0.0);
-        if bn == 0.0 {
-            return Ok((0, 0.0));
-        }
-        r.copy_from_slice(b);
-        pv.copy_from_slice(b);
-        let mut rr = bn * bn;
-        for it in 1..=p.max_iter {
-            Self::apply_q(col, tmp, pv, q);
-            let pq = dot(pv, q);
-            if pq.is_nan() || pq <= 0.0 {
-                return Err(DlmError::Multiplier {
-                    iterations: it,
-                    residual: rr.sqrt() / bn,
-                });
-            }
-            let alpha = rr / pq;
-            for i in 0..x.len() {
-                x[i] += alpha * pv[i];
-                r[i] -= alpha * q[i];
-            }
-            let rr_new = dot(r, r);
-            if rr_new.sqrt() <= p.rtol * bn {
-                return Ok((it, rr_new.sqrt() / bn));
-            }
-            let beta = rr_new / rr;
-            rr = rr_new;
-            for i in 0..x.len() {
-                pv[i] = r[i] + beta * pv[i];
-            }
-        }
-        Err(DlmError::Multiplier {
-            iterations: p.max_iter,
-            residual: rr.sqrt() / bn,
-        })
     }
 
     /// One DLM step. `u` (3 components on the P2 nodes) holds `u~` on entry and the
@@ -1288,9 +1274,6 @@ pub fn advance_positions(
     hard
 }
 
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1558,13 +1541,13 @@ mod tests {
         let mut ay = vec![0.0; 3 * n];
         op.apply_add(&x, &mut ax);
         op.apply_add(&y, &mut ay);
-        let xay = dot(&x, &ay);
-        let yax = dot(&y, &ax);
+        let xay = crate::linalg::dot(&x, &ay);
+        let yax = crate::linalg::dot(&y, &ax);
         assert!(
             (xay - yax).abs() <= 1e-12 * xay.abs().max(yax.abs()),
             "{xay} {yax}"
         );
-        assert!(dot(&x, &ax) > 0.0);
+        assert!(crate::linalg::dot(&x, &ax) > 0.0);
         // A rigid motion of each particle's points (one rigid field over the whole box) is
         // not penalised: neutral particles, so the operator vanishes on it.
         let (u0, w0) = ([1e-3, 2e-3, -1e-3], [3.0, -1.0, 2.0]);

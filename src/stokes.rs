@@ -66,7 +66,7 @@ use crate::fem::{self, CellMatrix, CellReference};
 use crate::linalg::cg::{pcg, CgInfo, CgParams, CgWorkspace, LinOp, Preconditioner, SolveError};
 use crate::linalg::csr::Csr;
 use crate::linalg::multigrid::{Multigrid, MultigridParams};
-use crate::linalg::par_copy;
+use crate::linalg::{dot_chunked, par_copy};
 use crate::mesh::{block_coords, corner_offset, tet_block_nodes, Mesh};
 use crate::particles::RigidOperator;
 use crate::scenario::Wall;
@@ -870,57 +870,6 @@ pub struct Stokes {
     pressure_seconds: f64,
 }
 
-/// Dot product; long vectors in chunks of 8192 summed in parallel, the chunk sums then added
-/// in order (the result does not depend on the thread count). The chunk sums go through a
-/// buffer on the stack, `PASS` chunks at a time: nothing is allocated.
-fn par_dot(a: &[f64], b: &[f64]) -> f64 {
-    chunked_sum(a.len(), |r| {
-        a[r.clone()].iter().zip(&b[r]).map(|(x, y)| x * y).sum()
-    })
-}
-
-/// `sum_k a_k b_k d_k`, summed as [`par_dot`].
-fn par_dot_weighted(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
-    chunked_sum(a.len(), |r| {
-        a[r.clone()]
-            .iter()
-            .zip(&b[r.clone()])
-            .zip(&d[r])
-            .map(|((x, y), w)| x * y * w)
-            .sum()
-    })
-}
-
-/// `sum` of `part(range)` over `0..len` in chunks of 8192 (in one serial pass below
-/// [`crate::linalg::PAR_MIN_ROWS`], as the linear algebra's dot products), the chunk sums added
-/// in order.
-fn chunked_sum<F>(len: usize, part: F) -> f64
-where
-    F: Fn(std::ops::Range<usize>) -> f64 + Sync,
-{
-    const CHUNK: usize = 8192;
-    const PASS: usize = 256;
-    if len < crate::linalg::PAR_MIN_ROWS {
-        return part(0..len);
-    }
-    let mut sums = [0.0f64; PASS];
-    // -0.0 is the identity of +, so the running total adds the chunk sums exactly as
-    // `Iterator::sum` over all of them would.
-    let mut total = -0.0;
-    for start in (0..len).step_by(PASS * CHUNK) {
-        let end = (start + PASS * CHUNK).min(len);
-        let k = (end - start).div_ceil(CHUNK);
-        sums[..k].par_iter_mut().enumerate().for_each(|(c, s)| {
-            let a = start + c * CHUNK;
-            *s = part(a..(a + CHUNK).min(end));
-        });
-        for s in &sums[..k] {
-            total += s;
-        }
-    }
-    total
-}
-
 impl Stokes {
     /// Pattern, matrices (A, M, B, M_p, L_p), Dirichlet elimination on all walls, the inner
     /// preconditioner and the two pressure Cholesky factorisations.
@@ -1534,6 +1483,7 @@ impl Stokes {
                     rtol: self.opts.inner_rtol,
                     atol: 0.0,
                     max_iter: self.opts.max_inner,
+                    ..CgParams::default()
                 };
                 let info = self
                     .velocity
@@ -1561,7 +1511,7 @@ impl Stokes {
                 sw,
                 ..
             } = &mut self.work;
-            let den = par_dot(w, sw);
+            let den = dot_chunked(w, sw);
             if !(den > 0.0 && den.is_finite()) {
                 return Err(err(
                     StokesPhase::OuterCg,
@@ -1590,7 +1540,7 @@ impl Stokes {
         };
 
         // Zero mean pressure, output, and the divergence of the final velocity (r holds B u).
-        let mean = par_dot(&self.pmass, p) / self.volume;
+        let mean = dot_chunked(&self.pmass, p) / self.volume;
         p.iter_mut().for_each(|x| *x -= mean);
         for c in 0..3 {
             u[c].copy_from_slice(&self.work.u[c * n2..(c + 1) * n2]);
@@ -1650,12 +1600,13 @@ impl Stokes {
         }
         let nf = nf.max(0.0);
         let balance = nf.sqrt() + na.sqrt() + nb.sqrt();
-        let rnorm = par_dot(rhs, rhs).sqrt();
+        let rnorm = dot_chunked(rhs, rhs).sqrt();
         sol.fill(0.0);
         let params = CgParams {
             rtol: tol,
             atol: tol * balance,
             max_iter: self.opts.max_inner,
+            ..CgParams::default()
         };
         let info = self
             .velocity
@@ -1685,7 +1636,7 @@ impl Stokes {
         if let Some(r) = self.velocity.rigid.as_ref() {
             r.apply_add(u, rhs);
         }
-        let e = par_dot(u, rhs);
+        let e = dot_chunked(u, rhs);
         let d = &self.velocity.inv_diag;
         let mut s = 0.0;
         for c in 0..3 {
@@ -1734,12 +1685,12 @@ impl Stokes {
         let mp = self.mp.as_mut().expect("Uzawa factorises M_p");
         let lp = self.lp.as_mut().expect("Uzawa factorises L_p");
         rayon::join(|| mp.apply(r, g), || lp.apply(t1, t2));
-        let mean = par_dot(&self.pmass, t2) / self.volume;
+        let mean = dot_chunked(&self.pmass, t2) / self.volume;
         let (nu, alpha) = (self.nu, self.alpha);
         g.iter_mut()
             .zip(t2.iter())
             .for_each(|(gi, ti)| *gi = nu * *gi + alpha * (ti - mean));
-        let gamma = par_dot(r, g);
+        let gamma = dot_chunked(r, g);
         if !gamma.is_finite() {
             return Err(err(
                 StokesPhase::PressurePreconditioner,
@@ -1759,14 +1710,14 @@ impl Stokes {
         if !mass_inverse(&self.mp_mat, &mut self.mp_jacobi, &mut self.mp_ws, r, t1) {
             return f64::NAN;
         }
-        let num = par_dot(r, t1).max(0.0).sqrt();
+        let num = dot_chunked(r, t1).max(0.0).sqrt();
         if self.nu == 0.0 {
             return num;
         }
         // u . K u = (u . A u - alpha u . M u) / nu.
         Block3(&self.a_raw).apply(u, rhs);
         Block3(&self.mass).apply(u, sol);
-        let uku = (par_dot(u, rhs) - self.alpha * par_dot(u, sol)) / self.nu;
+        let uku = (dot_chunked(u, rhs) - self.alpha * dot_chunked(u, sol)) / self.nu;
         if uku > 0.0 {
             num / uku.sqrt()
         } else {
@@ -1789,6 +1740,7 @@ fn mass_inverse(
         rtol: 1e-13,
         atol: 0.0,
         max_iter: 200,
+        ..CgParams::default()
     };
     pcg(m, jacobi, r, x, &params, ws).is_ok()
 }

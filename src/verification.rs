@@ -227,6 +227,7 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
             rtol: 1e-12,
             atol: 0.0,
             max_iter: 500,
+            ..CgParams::default()
         },
         &mut ws,
     )

@@ -233,6 +233,7 @@ impl LocalCorrector {
                 rtol: LOCAL_RTOL,
                 atol: 0.0,
                 max_iter: LOCAL_MAX_ITER,
+                ..CgParams::default()
             };
             // A correction that stopped early is still a correction; one that broke down (it
             // cannot on an SPD matrix, short of rounding) or went non-finite is dropped.

@@ -1,7 +1,13 @@
-//! Preconditioned conjugate gradients.
+//! Preconditioned conjugate gradients, and the operator and preconditioner traits every
+//! Krylov solver of [`super`] takes.
+//!
+//! Written here rather than taken from a crate: the solves of the time loop run in workspaces
+//! sized once ([`CgWorkspace`]) and sum their inner products in an order fixed by the vector
+//! length ([`Summation`]), so that a step allocates nothing and gives the same bits on any
+//! number of threads.
 
 use super::csr::Csr;
-use super::{dot, map_mut, norm2, zip2_mut};
+use super::{map_mut, zip2_mut, Summation};
 use std::fmt;
 
 /// A linear operator `y = A x` (square, SPD for use with [`pcg`]).
@@ -19,10 +25,32 @@ impl LinOp for Csr {
     }
 }
 
+/// A linear operator that writes into scratch of its own while it applies (`&mut self`), for
+/// [`pcg_from`]; every shared [`LinOp`] is one.
+pub trait LinOpMut {
+    fn nrows(&self) -> usize;
+    fn apply(&mut self, x: &[f64], y: &mut [f64]);
+}
+
+impl<T: LinOp + ?Sized> LinOpMut for &T {
+    fn nrows(&self) -> usize {
+        LinOp::nrows(*self)
+    }
+    fn apply(&mut self, x: &[f64], y: &mut [f64]) {
+        LinOp::apply(*self, x, y)
+    }
+}
+
 /// `z = M^{-1} r` for a symmetric positive definite `M`.  `&mut self` lets a
 /// preconditioner keep its work vectors and avoid allocating per call.
 pub trait Preconditioner {
     fn apply(&mut self, r: &[f64], z: &mut [f64]);
+
+    /// Whether `M = I`: CG then reads `r` where it would read `z` and takes `r . z = ||r||^2`
+    /// from the norm it has computed (no copy, one reduction less per iteration).
+    fn is_identity(&self) -> bool {
+        false
+    }
 }
 
 /// No preconditioning: `z = r`.
@@ -31,6 +59,9 @@ pub struct Identity;
 impl Preconditioner for Identity {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         z.copy_from_slice(r);
+    }
+    fn is_identity(&self) -> bool {
+        true
     }
 }
 
@@ -69,6 +100,13 @@ pub struct CgParams {
     /// ... or when `||b - A x|| <= atol`.
     pub atol: f64,
     pub max_iter: usize,
+    /// How the inner products and norms are summed.
+    pub summation: Summation,
+    /// Confirm convergence with the true residual `b - A x` (one more product with `A`), and
+    /// restart from it where the recurrence drifted away. Off, the recurrence's residual is
+    /// trusted: for short, well-conditioned solves made many times per step (the DLM
+    /// multiplier's).
+    pub confirm: bool,
 }
 
 impl Default for CgParams {
@@ -77,6 +115,8 @@ impl Default for CgParams {
             rtol: 1e-8,
             atol: 0.0,
             max_iter: 500,
+            summation: Summation::Blocked,
+            confirm: true,
         }
     }
 }
@@ -84,7 +124,8 @@ impl Default for CgParams {
 #[derive(Clone, Copy, Debug)]
 pub struct CgInfo {
     pub iterations: usize,
-    /// Final `||b - A x||_2 / ||b||_2` (true residual, recomputed at the end).
+    /// Final `||b - A x||_2 / ||b||_2` (the true residual, recomputed at the end, with
+    /// [`CgParams::confirm`]; else the recurrence's).
     pub residual: f64,
     /// `||b - A x0||_2 / ||b||_2` for the initial guess.
     pub initial_residual: f64,
@@ -124,7 +165,9 @@ impl fmt::Display for SolveError {
 
 impl std::error::Error for SolveError {}
 
-/// Work vectors for [`pcg`]; create once per problem size and reuse.
+/// Work vectors for [`pcg`]; create once per problem size and reuse (`Default`: empty, sized by
+/// [`CgWorkspace::resize`]).
+#[derive(Default)]
 pub struct CgWorkspace {
     r: Vec<f64>,
     z: Vec<f64>,
@@ -152,9 +195,11 @@ impl CgWorkspace {
         &mut self.r
     }
 
-    fn resize(&mut self, n: usize) {
-        if self.r.len() != n {
-            *self = CgWorkspace::new(n);
+    /// Work for systems of `n` unknowns, in the capacity the vectors have (no allocation
+    /// once they have held `n`); the residual keeps its first entries.
+    pub fn resize(&mut self, n: usize) {
+        for v in [&mut self.r, &mut self.z, &mut self.p, &mut self.q] {
+            v.resize(n, 0.0);
         }
     }
 }
@@ -168,8 +213,8 @@ const MAX_RESTARTS: usize = 3;
 /// entry.  Convergence: `||b - A x|| <= max(rtol ||b||, atol)`.  `b == 0`
 /// returns `x = 0` at once.  No allocation when `ws` has the right size.
 ///
-/// On a successful return with `b != 0`, `ws.residual()` holds the true residual
-/// `b - A x` of the returned `x` (computed by one product with `A`).
+/// On a successful return with `b != 0` and [`CgParams::confirm`], `ws.residual()` holds
+/// the true residual `b - A x` of the returned `x` (computed by one product with `A`).
 pub fn pcg(
     a: &dyn LinOp,
     m: &mut dyn Preconditioner,
@@ -178,17 +223,19 @@ pub fn pcg(
     params: &CgParams,
     ws: &mut CgWorkspace,
 ) -> Result<CgInfo, SolveError> {
-    pcg_from(a, m, b, x, params, ws, false)
+    let mut a = a;
+    pcg_from(&mut a, m, b, x, params, ws, false)
 }
 
 /// As [`pcg`]; with `residual_known`, starting from the residual the caller left in
 /// `ws.residual_mut()`, which must be `b - A x` for the given `x` (for example the one a
 /// previous solve left there, updated in the rows where `A`, `b` or `x` changed since): saves
-/// the initial product with `A`. A wrong residual cannot make the solve return a wrong `x`:
-/// convergence is confirmed with the true residual, and CG restarts from it when the two
-/// differ.
-pub fn pcg_from(
-    a: &dyn LinOp,
+/// the initial product with `A`. A wrong residual cannot make the solve return a wrong `x`
+/// when [`CgParams::confirm`] is on: convergence is confirmed with the true residual, and CG
+/// restarts from it when the two differ. The operator may have scratch of its own
+/// ([`LinOpMut`]; a `&impl LinOp` is one).
+pub fn pcg_from<A: LinOpMut + ?Sized>(
+    a: &mut A,
     m: &mut dyn Preconditioner,
     b: &[f64],
     x: &mut [f64],
@@ -205,8 +252,10 @@ pub fn pcg_from(
     assert_eq!(x.len(), n, "pcg: x has wrong length");
     ws.resize(n);
     let CgWorkspace { r, z, p, q } = ws;
+    let sum = params.summation;
+    let identity = m.is_identity();
 
-    let bnorm = norm2(b);
+    let bnorm = sum.dot(b, b).sqrt();
     if !bnorm.is_finite() {
         return Err(SolveError::NotFinite { iteration: 0 });
     }
@@ -221,20 +270,14 @@ pub fn pcg_from(
     }
     let tol = (params.rtol * bnorm).max(params.atol);
 
-    // r = b - A x
-    let true_residual = |x: &[f64], r: &mut [f64]| -> f64 {
-        a.apply(x, r);
-        map_mut(r, |i, ri| *ri = b[i] - *ri);
-        norm2(r)
-    };
     let mut rnorm = if residual_known {
         // A given residual that says "converged" is confirmed (it may be stale).
-        match norm2(r) {
-            g if g <= tol => true_residual(x, r),
+        match sum.dot(r, r).sqrt() {
+            g if g <= tol && params.confirm => true_residual(a, b, x, r, sum),
             g => g,
         }
     } else {
-        true_residual(x, r)
+        true_residual(a, b, x, r, sum)
     };
     if !rnorm.is_finite() {
         return Err(SolveError::NotFinite { iteration: 0 });
@@ -251,15 +294,19 @@ pub fn pcg_from(
             });
         }
         // (Re)start: p = z = M^{-1} r.
-        m.apply(r, z);
-        let mut rz = dot(r, z);
+        let mut rz = if identity {
+            rnorm * rnorm
+        } else {
+            m.apply(r, z);
+            sum.dot(r, z)
+        };
         if !rz.is_finite() {
             return Err(SolveError::NotFinite { iteration: it });
         }
         if rz <= 0.0 {
             return Err(SolveError::Breakdown { iteration: it });
         }
-        p.copy_from_slice(z);
+        p.copy_from_slice(if identity { &r[..] } else { &z[..] });
         loop {
             if it >= params.max_iter {
                 return Err(SolveError::NoConvergence {
@@ -269,7 +316,7 @@ pub fn pcg_from(
             }
             it += 1;
             a.apply(p, q);
-            let pq = dot(p, q);
+            let pq = sum.dot(p, q);
             if !pq.is_finite() {
                 return Err(SolveError::NotFinite { iteration: it });
             }
@@ -284,13 +331,17 @@ pub fn pcg_from(
                     *ri -= alpha * qq[i];
                 });
             }
-            rnorm = norm2(r);
+            let rr = sum.dot(r, r);
+            rnorm = rr.sqrt();
             if !rnorm.is_finite() {
                 return Err(SolveError::NotFinite { iteration: it });
             }
             if rnorm <= tol {
+                if !params.confirm {
+                    continue 'outer;
+                }
                 // Confirm with the true residual (one extra matvec per solve).
-                rnorm = true_residual(x, r);
+                rnorm = true_residual(a, b, x, r, sum);
                 if !rnorm.is_finite() {
                     return Err(SolveError::NotFinite { iteration: it });
                 }
@@ -306,8 +357,12 @@ pub fn pcg_from(
                 restarts += 1;
                 continue 'outer;
             }
-            m.apply(r, z);
-            let rz_new = dot(r, z);
+            let rz_new = if identity {
+                rr
+            } else {
+                m.apply(r, z);
+                sum.dot(r, z)
+            };
             if !rz_new.is_finite() {
                 return Err(SolveError::NotFinite { iteration: it });
             }
@@ -316,15 +371,29 @@ pub fn pcg_from(
             }
             let beta = rz_new / rz;
             rz = rz_new;
-            let zz = &*z;
+            let zz = if identity { &*r } else { &*z };
             map_mut(p, |i, pi| *pi = zz[i] + beta * *pi);
         }
     }
 }
 
+/// `r = b - A x`; returns `||r||`.
+fn true_residual<A: LinOpMut + ?Sized>(
+    a: &mut A,
+    b: &[f64],
+    x: &[f64],
+    r: &mut [f64],
+    sum: Summation,
+) -> f64 {
+    a.apply(x, r);
+    map_mut(r, |i, ri| *ri = b[i] - *ri);
+    sum.dot(r, r).sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::linalg::norm2;
 
     /// Starting from the residual a solve left (updated where x changed) gives the same
     /// iterates as computing it; a wrong residual still ends at the right solution.
@@ -337,6 +406,7 @@ mod tests {
             rtol: 1e-10,
             atol: 0.0,
             max_iter: 500,
+            ..CgParams::default()
         };
         let mut x0: Vec<f64> = (0..n).map(|i| 0.01 * i as f64).collect();
         let mut ws = CgWorkspace::new(n);
@@ -357,7 +427,7 @@ mod tests {
         for i in 0..n {
             ws.residual_mut()[i] = b[i] - ax[i];
         }
-        let info = pcg_from(&a, &mut jac, &b, &mut x0, &params, &mut ws, true).unwrap();
+        let info = pcg_from(&mut &a, &mut jac, &b, &mut x0, &params, &mut ws, true).unwrap();
         assert_eq!(info.iterations, fresh.1.iterations);
         assert!(x0
             .iter()
@@ -368,7 +438,7 @@ mod tests {
         for stale in [1e-3, 0.0] {
             let mut x: Vec<f64> = vec![0.0; n];
             ws.residual_mut().fill(stale);
-            let info = pcg_from(&a, &mut jac, &b, &mut x, &params, &mut ws, true).unwrap();
+            let info = pcg_from(&mut &a, &mut jac, &b, &mut x, &params, &mut ws, true).unwrap();
             a.matvec(&x, &mut ax);
             let res = (0..n).map(|i| (b[i] - ax[i]).powi(2)).sum::<f64>().sqrt() / norm2(&b);
             assert!(res <= 1e-10, "stale {stale}: {res:e} after {info:?}");
@@ -507,6 +577,7 @@ mod tests {
             rtol: 1e-12,
             atol: 0.0,
             max_iter: 2,
+            ..CgParams::default()
         };
         match pcg(&a, &mut Identity, &b, &mut x, &params, &mut ws) {
             Err(SolveError::NoConvergence {

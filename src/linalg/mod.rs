@@ -1,7 +1,8 @@
-//! Sparse linear algebra for depsim: CSR matrices, a Galerkin triple product,
-//! preconditioned conjugate gradients, preconditioned MINRES and a geometric multigrid preconditioner
-//! (Chebyshev-Jacobi smoothing, Galerkin coarse operators, sparse Cholesky on
-//! the coarsest level).
+//! Sparse linear algebra for depsim: CSR matrices, a Galerkin triple product, the Krylov
+//! solvers (preconditioned conjugate gradients, preconditioned MINRES, restarted GMRES) behind
+//! the operator and preconditioner traits of [`cg`], a geometric multigrid preconditioner
+//! (Chebyshev-Jacobi smoothing, Galerkin coarse operators, sparse Cholesky on the coarsest
+//! level), the dot products, and the small 3-vector functions of [`vec3`].
 //!
 //! The module depends only on external crates (`rayon`, `faer`) and on its own
 //! `super::` paths, so the folder can be moved between crates unchanged.
@@ -58,6 +59,16 @@ pub(crate) fn par_chunk(n: usize) -> usize {
     n.div_ceil(8 * t).max(2048)
 }
 
+// The dot products. Each sums in an order fixed by the vector length alone (never by the
+// thread count), so every result is the same on any number of threads; they differ in that
+// order, and a result computed with one keeps its bits only with the same one:
+// - [`dot`]: four accumulators, from PAR_MIN_ROWS on in RED_BLOCKS blocks (the potential's and
+//   the velocity solves' CG, the multigrid, AC GMRES);
+// - [`dot_chunked`], [`dot_weighted_chunked`]: one accumulator per chunk of 8192 entries, the
+//   chunks added in order (the Stokes solvers' norms and products);
+// - [`dot_in_order`]: one accumulator over the whole vector (short vectors: the DLM
+//   multiplier's CG, which runs many solves side by side, and GMRES's pressure parts).
+
 #[inline]
 fn dot_serial(a: &[f64], b: &[f64]) -> f64 {
     // Four independent accumulators: better pipelining, fixed summation order.
@@ -95,6 +106,79 @@ pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
 
 pub(crate) fn norm2(a: &[f64]) -> f64 {
     dot(a, a).sqrt()
+}
+
+/// `sum_i a_i b_i` with one accumulator in index order, on the calling thread.
+#[inline]
+pub(crate) fn dot_in_order(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// `sum_i a_i b_i`: [`dot_in_order`] below [`PAR_MIN_ROWS`], else in chunks of 8192 entries
+/// (in parallel), the chunk sums added in order.
+pub(crate) fn dot_chunked(a: &[f64], b: &[f64]) -> f64 {
+    chunked_sum(a.len(), |r| dot_in_order(&a[r.clone()], &b[r]))
+}
+
+/// `sum_i a_i b_i d_i`, summed as [`dot_chunked`].
+pub(crate) fn dot_weighted_chunked(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
+    chunked_sum(a.len(), |r| {
+        a[r.clone()]
+            .iter()
+            .zip(&b[r.clone()])
+            .zip(&d[r])
+            .map(|((x, y), w)| x * y * w)
+            .sum()
+    })
+}
+
+/// `sum` of `part(range)` over `0..len` in chunks of 8192 (in one serial pass below
+/// [`PAR_MIN_ROWS`]), the chunk sums added in order.
+fn chunked_sum<F>(len: usize, part: F) -> f64
+where
+    F: Fn(std::ops::Range<usize>) -> f64 + Sync,
+{
+    const CHUNK: usize = 8192;
+    const PASS: usize = 256;
+    if len < PAR_MIN_ROWS {
+        return part(0..len);
+    }
+    let mut sums = [0.0f64; PASS];
+    // -0.0 is the identity of +, so the running total adds the chunk sums exactly as
+    // `Iterator::sum` over all of them would.
+    let mut total = -0.0;
+    for start in (0..len).step_by(PASS * CHUNK) {
+        let end = (start + PASS * CHUNK).min(len);
+        let k = (end - start).div_ceil(CHUNK);
+        sums[..k].par_iter_mut().enumerate().for_each(|(c, s)| {
+            let a = start + c * CHUNK;
+            *s = part(a..(a + CHUNK).min(end));
+        });
+        for s in &sums[..k] {
+            total += s;
+        }
+    }
+    total
+}
+
+/// How a Krylov solver sums its inner products ([`cg::CgParams::summation`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Summation {
+    /// [`dot`].
+    #[default]
+    Blocked,
+    /// [`dot_in_order`].
+    InOrder,
+}
+
+impl Summation {
+    #[inline]
+    pub(crate) fn dot(self, a: &[f64], b: &[f64]) -> f64 {
+        match self {
+            Summation::Blocked => dot(a, b),
+            Summation::InOrder => dot_in_order(a, b),
+        }
+    }
 }
 
 /// Applies `f(i, a_i, b_i)` elementwise over two equally long mutable slices

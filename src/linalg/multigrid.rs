@@ -977,7 +977,7 @@ impl Multigrid {
             params: &self.params,
         };
         pcg_from(
-            &FineOp(&self.levels[0]),
+            &mut &FineOp(&self.levels[0]),
             &mut pre,
             b,
             x,
@@ -1115,6 +1115,7 @@ pub(crate) mod tests {
             rtol,
             atol: 0.0,
             max_iter: 200,
+            ..CgParams::default()
         };
         let a = mg.fine().clone();
         let info = pcg(&a, mg, b, &mut x, &params, &mut ws).expect("PCG with multigrid");
@@ -1385,6 +1386,7 @@ pub(crate) mod tests {
             rtol: 1e-10,
             atol: 0.0,
             max_iter: 100,
+            ..CgParams::default()
         };
         mg.pcg(&b, &mut u, &params, &mut ws, false).unwrap();
         let mut au = vec![0.0; a.nrows];

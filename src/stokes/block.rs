@@ -43,12 +43,12 @@
 //! residual is recomputed; if rounding made the recurrence drift past `2 rtol E`, MINRES
 //! restarts from the true residual (`StokesInfo::restarts`).
 
-use super::{err, par_dot, Block3, Stokes, StokesError, StokesInfo, StokesPhase};
+use super::{err, Block3, Stokes, StokesError, StokesInfo, StokesPhase};
 use crate::linalg::cg::{LinOp, Preconditioner};
 use crate::linalg::csr::Csr;
 use crate::linalg::minres::{minres, MinresError, MinresParams, MinresWorkspace};
 use crate::linalg::multigrid::{pseudo_random, tridiag_max_eig};
-use crate::linalg::{par_copy, par_fill, Multigrid, RED_BLOCKS};
+use crate::linalg::{dot_chunked, par_copy, par_fill, Multigrid, RED_BLOCKS};
 use crate::particles::RigidOperator;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -235,7 +235,7 @@ fn lanczos_max(
     v.iter_mut()
         .enumerate()
         .for_each(|(i, x)| *x = pseudo_random(i));
-    let nv = par_dot(v, v).sqrt();
+    let nv = dot_chunked(v, v).sqrt();
     v.iter_mut().for_each(|x| *x /= nv);
     v_old.fill(0.0);
     let mut alpha = [0.0; 64];
@@ -255,13 +255,13 @@ fn lanczos_max(
                 .zip(oc.iter().zip(sq.iter()))
                 .for_each(|(wi, (oi, si))| *wi = si * *wi - bprev * oi);
         }
-        let al = par_dot(w, v);
+        let al = dot_chunked(w, v);
         w.iter_mut()
             .zip(v.iter())
             .for_each(|(wi, vi)| *wi -= al * vi);
         alpha[j] = al;
         m = j + 1;
-        let b = par_dot(w, w).sqrt();
+        let b = dot_chunked(w, w).sqrt();
         if b.is_nan() || b <= 1e-12 * al.abs() {
             break;
         }
@@ -779,11 +779,11 @@ impl Stokes {
         let ru = &bw.rhs[..n];
         let balance = nf + na + nb;
         let momentum = if balance > 0.0 {
-            par_dot(ru, ru).sqrt() / balance
+            dot_chunked(ru, ru).sqrt() / balance
         } else {
             0.0
         };
-        let mean = par_dot(&self.pmass, p) / self.volume;
+        let mean = dot_chunked(&self.pmass, p) / self.volume;
         p.iter_mut().for_each(|x| *x -= mean);
         let (flux, divergence) = if self.opts.report_divergence {
             (self.divergence_residual(), self.relative_divergence())
@@ -925,8 +925,8 @@ impl Stokes {
             } = self.minres_parts(lo, hi);
             pre.p.apply(&rhs[n..], &mut x[n..]);
             seconds[1] += pre.p.seconds;
-            let r2 =
-                gmres::wdot_u(&rhs[..n], &rhs[..n], pre.v.inv_diag) + par_dot(&rhs[n..], &x[n..]);
+            let r2 = gmres::wdot_u(&rhs[..n], &rhs[..n], pre.v.inv_diag)
+                + dot_chunked(&rhs[n..], &x[n..]);
             let r = r2.max(0.0).sqrt() / scale;
             if r <= 2.0 * GMRES_TOL_FACTOR * opts.rtol {
                 break Ok((norms, r));
@@ -1055,7 +1055,7 @@ impl Stokes {
             } = self.minres_parts(lo, hi);
             pre.apply(rhs, x);
             passes += pre.v.passes;
-            let r = par_dot(rhs, x).max(0.0).sqrt() / scale;
+            let r = dot_chunked(rhs, x).max(0.0).sqrt() / scale;
             if r <= 2.0 * opts.rtol || restarts >= 3 {
                 break r;
             }
@@ -1448,6 +1448,7 @@ mod tests {
                     rtol: 1e-13,
                     atol: 0.0,
                     max_iter: 5000,
+                    ..crate::linalg::cg::CgParams::default()
                 };
                 let (lo, hi) = s.ensure_interval();
                 let mut p: Vec<f64> = (0..n1).map(|i| pseudo_random(i) - 0.5).collect();

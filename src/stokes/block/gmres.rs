@@ -140,7 +140,7 @@ pub(in crate::stokes) fn wdot_u(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
     let mut total = -0.0;
     for c in 0..3 {
         let (ac, bc) = (&a[c * n2..(c + 1) * n2], &b[c * n2..(c + 1) * n2]);
-        total += super::super::par_dot_weighted(ac, bc, d);
+        total += crate::linalg::dot_weighted_chunked(ac, bc, d);
     }
     total
 }
