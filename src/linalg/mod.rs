@@ -16,6 +16,7 @@
 
 pub mod cg;
 pub mod csr;
+pub mod gmres;
 pub mod minres;
 pub mod multigrid;
 pub mod sparse_chol;
