@@ -37,8 +37,10 @@ use super::{
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::dielectric::{Complex, ShelledSphere, EPS0};
 use crate::fem::{self, CellMatrix, CellReference, Side, Sphere};
-use crate::linalg::cg::Preconditioner;
+use crate::linalg::cg::{LinOp, Preconditioner};
 use crate::linalg::csr::Csr;
+use crate::linalg::gmres::{self, GmresError};
+use crate::linalg::map_mut;
 use crate::linalg::multigrid::Multigrid;
 use crate::mesh::{tet_block_nodes, Mesh};
 use crate::scenario::Scenario;
@@ -304,15 +306,87 @@ fn lossy_cut_cell_values(
     (cells, vr, vs)
 }
 
-fn axpy(y: &mut [f64], a: f64, x: &[f64]) {
-    y.par_iter_mut()
-        .with_min_len(4096)
-        .zip(x.par_iter().with_min_len(4096))
-        .for_each(|(y, x)| *y += a * x);
+/// The block matrix `[K', -K''; K'', K']` of the conjugate system on `[x; y]`; K' and K'' share
+/// one pattern, and each row is the two matrices' row products (the same bits as two separate
+/// products added).
+struct BlockOp<'a> {
+    kr: &'a Csr,
+    ks: &'a Csr,
 }
 
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    crate::linalg::dot(a, b)
+impl LinOp for BlockOp<'_> {
+    fn nrows(&self) -> usize {
+        2 * self.kr.nrows
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let n = self.kr.nrows;
+        let (xr, xi) = x.split_at(n);
+        let (yr, yi) = y.split_at_mut(n);
+        let (kr, ks) = (self.kr, self.ks);
+        map_mut(yr, |i, v| *v = kr.row_dot(i, xr) - ks.row_dot(i, xi));
+        map_mut(yi, |i, v| *v = kr.row_dot(i, xi) + ks.row_dot(i, xr));
+    }
+}
+
+/// The preconditioner of the block system (module documentation), with its work vectors.
+struct Presb<'a> {
+    kr: &'a Csr,
+    ks: &'a Csr,
+    /// Multigrid of K' + K''.
+    mg: &'a mut Multigrid,
+    vcycles: usize,
+    kind: BlockPreconditioner,
+    scratch: [Vec<f64>; 5],
+}
+
+/// C r: `vcycles` V-cycles of K' + K'' (as a stationary iteration from zero); `w`, `t`, `res`:
+/// work.
+#[allow(clippy::too_many_arguments)]
+fn inner(
+    kr: &Csr,
+    ks: &Csr,
+    mg: &mut Multigrid,
+    vcycles: usize,
+    r: &[f64],
+    z: &mut [f64],
+    w: &mut [f64],
+    t: &mut [f64],
+    res: &mut [f64],
+) {
+    mg.apply(r, z);
+    for _ in 1..vcycles {
+        // z += V(r - (K' + K'') z)
+        kr.matvec(z, t);
+        map_mut(res, |i, v| *v = r[i] - t[i]);
+        ks.matvec(z, t);
+        map_mut(res, |i, v| *v -= t[i]);
+        mg.apply(res, w);
+        map_mut(z, |i, v| *v += w[i]);
+    }
+}
+
+impl Preconditioner for Presb<'_> {
+    /// PRESB: [f; g] -> h = C(f + g), y = C(g - K'' h), x = h - y; the block diagonal:
+    /// [f; g] -> [C f; C g].
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let n = self.kr.nrows;
+        let (f, g) = r.split_at(n);
+        let (kr, ks, vc) = (self.kr, self.ks, self.vcycles);
+        let mg = &mut *self.mg;
+        let [s, h, w, t, res] = &mut self.scratch;
+        let (zr, zi) = z.split_at_mut(n);
+        if self.kind == BlockPreconditioner::BlockDiagonal {
+            inner(kr, ks, mg, vc, f, zr, w, t, res);
+            inner(kr, ks, mg, vc, g, zi, w, t, res);
+            return;
+        }
+        map_mut(s, |i, v| *v = f[i] + g[i]);
+        inner(kr, ks, mg, vc, s, h, w, t, res);
+        ks.matvec(h, t);
+        map_mut(s, |i, v| *v = g[i] - t[i]);
+        inner(kr, ks, mg, vc, s, zi, w, t, res);
+        map_mut(zr, |i, v| *v = h[i] - zi[i]);
+    }
 }
 
 impl AcElectrostatics {
@@ -544,64 +618,9 @@ impl AcElectrostatics {
         self.mg.levels()
     }
 
-    /// y = M x for the block matrix [K', -K''; K'', K'].
-    fn apply(&self, x: &[f64], y: &mut [f64], tmp: &mut [f64]) {
-        let n = self.kr.nrows;
-        let (xr, xi) = x.split_at(n);
-        let (yr, yi) = y.split_at_mut(n);
-        self.kr.matvec(xr, yr);
-        self.ks.matvec(xi, tmp);
-        axpy(yr, -1.0, tmp);
-        self.kr.matvec(xi, yi);
-        self.ks.matvec(xr, tmp);
-        axpy(yi, 1.0, tmp);
-    }
-
-    /// C r: `vcycles` V-cycles of K' + K'' (as a stationary iteration from zero).
-    fn inner(&mut self, r: &[f64], z: &mut [f64], w: &mut [f64], t: &mut [f64]) {
-        self.mg.apply(r, z);
-        for _ in 1..self.gmres.vcycles {
-            // z += V(r - (K' + K'') z)
-            self.kr.matvec(z, t);
-            let mut res: Vec<f64> = r.iter().zip(t.iter()).map(|(a, b)| a - b).collect();
-            self.ks.matvec(z, t);
-            axpy(&mut res, -1.0, t);
-            self.mg.apply(&res, w);
-            axpy(z, 1.0, w);
-        }
-    }
-
-    /// The PRESB preconditioner: [f; g] -> h = C(f + g), y = C(g - K'' h), x = h - y.
-    fn presb(&mut self, r: &[f64], z: &mut [f64], scratch: &mut [Vec<f64>; 4]) {
-        let n = self.kr.nrows;
-        let (f, g) = r.split_at(n);
-        let [s, h, w, t] = scratch;
-        if self.gmres.preconditioner == BlockPreconditioner::BlockDiagonal {
-            let (zr, zi) = z.split_at_mut(n);
-            self.inner(f, zr, w, t);
-            self.inner(g, zi, w, t);
-            return;
-        }
-        s.par_iter_mut()
-            .with_min_len(4096)
-            .enumerate()
-            .for_each(|(i, v)| *v = f[i] + g[i]);
-        self.inner(s, h, w, t);
-        self.ks.matvec(h, t);
-        s.par_iter_mut()
-            .with_min_len(4096)
-            .enumerate()
-            .for_each(|(i, v)| *v = g[i] - t[i]);
-        let (zr, zi) = z.split_at_mut(n);
-        self.inner(s, zi, w, t);
-        zr.par_iter_mut()
-            .with_min_len(4096)
-            .enumerate()
-            .for_each(|(i, v)| *v = h[i] - zi[i]);
-    }
-
     /// Solve to `options.rtol` relative to the free rows' right-hand side, by restarted GMRES
-    /// with PRESB right preconditioning. `warm`: start from the current potential.
+    /// ([`gmres::gmres`]) with PRESB right preconditioning. `warm`: start from the current
+    /// potential.
     pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
         let n = self.kr.nrows;
         let mut x = vec![0.0; 2 * n];
@@ -617,102 +636,49 @@ impl AcElectrostatics {
             .sum::<f64>()
             .sqrt();
         let bnorm = if bnorm > 0.0 { bnorm } else { 1.0 };
-        let tol = self.options.rtol * bnorm;
-        let m = self.gmres.restart.max(1);
-        let mut scratch = [vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]];
-        let mut tmp = vec![0.0; n];
-        let mut r = vec![0.0; 2 * n];
-        let mut z = vec![0.0; 2 * n];
-        let mut w = vec![0.0; 2 * n];
-        let residual = |s: &Self, x: &[f64], r: &mut [f64], tmp: &mut [f64]| {
-            s.apply(x, r, tmp);
-            r.par_iter_mut()
-                .with_min_len(4096)
-                .zip(s.b.par_iter().with_min_len(4096))
-                .for_each(|(r, b)| *r = b - *r);
-            dot(r, r).sqrt()
+        let params = gmres::GmresParams {
+            tol: self.options.rtol * bnorm,
+            max_iter: self.options.max_iter,
         };
-        let mut beta = residual(self, &x, &mut r, &mut tmp);
-        let initial = beta / bnorm;
-        let mut its = 0;
-        let mut v: Vec<Vec<f64>> = Vec::with_capacity(m + 1);
-        while beta > tol {
-            if its >= self.options.max_iter {
-                return Err(FieldError::Solve {
-                    phase: "GMRES (complex potential)",
-                    error: format!(
-                        "no convergence in {its} iterations (relative residual {:.3e})",
-                        beta / bnorm
+        let mut ws = gmres::GmresWorkspace::new(2 * n, self.gmres.restart);
+        let op = BlockOp {
+            kr: &self.kr,
+            ks: &self.ks,
+        };
+        let mut pre = Presb {
+            kr: &self.kr,
+            ks: &self.ks,
+            mg: &mut self.mg,
+            vcycles: self.gmres.vcycles,
+            kind: self.gmres.preconditioner,
+            scratch: std::array::from_fn(|_| vec![0.0; n]),
+        };
+        let info = gmres::gmres(&op, &mut pre, &self.b, &mut x, &params, &mut ws).map_err(|e| {
+            FieldError::Solve {
+                phase: "GMRES (complex potential)",
+                error: match e {
+                    GmresError::NoConvergence {
+                        iterations,
+                        residual,
+                    } => format!(
+                        "no convergence in {iterations} iterations (relative residual {:.3e})",
+                        residual / bnorm
                     ),
-                });
+                    GmresError::NotFinite { iteration } => {
+                        format!("non-finite value at iteration {iteration}")
+                    }
+                    e @ GmresError::Indefinite { .. } => e.to_string(),
+                },
             }
-            if !beta.is_finite() {
-                return Err(FieldError::Solve {
-                    phase: "GMRES (complex potential)",
-                    error: format!("non-finite residual at iteration {its}"),
-                });
-            }
-            v.clear();
-            v.push(r.iter().map(|x| x / beta).collect());
-            let mut hess = vec![vec![0.0; m]; m + 1];
-            let (mut cs, mut sn) = (vec![0.0; m], vec![0.0; m]);
-            let mut gvec = vec![0.0; m + 1];
-            gvec[0] = beta;
-            let mut k = 0;
-            while k < m && its < self.options.max_iter {
-                self.presb(&v[k], &mut z, &mut scratch);
-                self.apply(&z, &mut w, &mut tmp);
-                for (i, vi) in v.iter().enumerate() {
-                    let hik = dot(&w, vi);
-                    hess[i][k] = hik;
-                    axpy(&mut w, -hik, vi);
-                }
-                let hn = dot(&w, &w).sqrt();
-                hess[k + 1][k] = hn;
-                for i in 0..k {
-                    let tmp_h = cs[i] * hess[i][k] + sn[i] * hess[i + 1][k];
-                    hess[i + 1][k] = -sn[i] * hess[i][k] + cs[i] * hess[i + 1][k];
-                    hess[i][k] = tmp_h;
-                }
-                let d = hess[k][k].hypot(hess[k + 1][k]);
-                cs[k] = hess[k][k] / d;
-                sn[k] = hess[k + 1][k] / d;
-                hess[k][k] = d;
-                hess[k + 1][k] = 0.0;
-                gvec[k + 1] = -sn[k] * gvec[k];
-                gvec[k] *= cs[k];
-                k += 1;
-                its += 1;
-                if gvec[k].abs() <= tol || hn == 0.0 {
-                    break;
-                }
-                v.push(w.iter().map(|x| x / hn).collect());
-            }
-            // y = H^{-1} g, x += P^{-1} (V y).
-            let mut y = vec![0.0; k];
-            for i in (0..k).rev() {
-                let mut s = gvec[i];
-                for j in i + 1..k {
-                    s -= hess[i][j] * y[j];
-                }
-                y[i] = s / hess[i][i];
-            }
-            w.iter_mut().for_each(|x| *x = 0.0);
-            for (i, yi) in y.iter().enumerate() {
-                axpy(&mut w, *yi, &v[i]);
-            }
-            self.presb(&w, &mut z, &mut scratch);
-            axpy(&mut x, 1.0, &z);
-            beta = residual(self, &x, &mut r, &mut tmp);
-        }
+        })?;
         for i in 0..n {
             self.phi_re[i] = x[i];
             self.phi_im[i] = -x[n + i];
         }
         Ok(CgInfo {
-            iterations: its,
-            residual: beta / bnorm,
-            initial_residual: initial,
+            iterations: info.iterations,
+            residual: info.residual / bnorm,
+            initial_residual: info.initial_residual / bnorm,
         })
     }
 
