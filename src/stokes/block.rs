@@ -46,6 +46,7 @@
 use super::{err, Block3, Stokes, StokesError, StokesInfo, StokesPhase};
 use crate::linalg::cg::{LinOp, Preconditioner};
 use crate::linalg::csr::Csr;
+use crate::linalg::gmres::GmresError;
 use crate::linalg::minres::{minres, MinresError, MinresParams, MinresWorkspace};
 use crate::linalg::multigrid::{pseudo_random, tridiag_max_eig};
 use crate::linalg::{dot_chunked, par_copy, par_fill, Multigrid, RED_BLOCKS};
@@ -899,7 +900,7 @@ impl Stokes {
             passes += pre.v.passes;
             let cycle = match cycle {
                 Ok(c) => c,
-                Err(gmres::CycleError::NotFinite(it)) => {
+                Err(GmresError::NotFinite { iteration: it }) => {
                     break Err(err(
                         StokesPhase::OuterCg,
                         iterations + it,
@@ -907,13 +908,16 @@ impl Stokes {
                         "GMRES produced a non-finite value".into(),
                     ))
                 }
-                Err(gmres::CycleError::Indefinite(it)) => {
+                Err(GmresError::Indefinite { iteration: it }) => {
                     break Err(err(
                         StokesPhase::PressurePreconditioner,
                         iterations + it,
                         f64::NAN,
                         "the pressure preconditioner is not positive definite".into(),
                     ))
+                }
+                Err(GmresError::NoConvergence { .. }) => {
+                    unreachable!("a GMRES cycle ends at its iteration limit without an error")
                 }
             };
             iterations += cycle.iterations;

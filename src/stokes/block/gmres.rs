@@ -65,13 +65,21 @@
 
 use super::{b3_apply, bt3_add, BlockPre, SaddleOp};
 use crate::linalg::cg::LinOp;
-use crate::linalg::{par_copy, par_fill};
+use crate::linalg::gmres::{self, Arnoldi, Cycle, GmresError, Hessenberg};
+use crate::linalg::{dot_in_order, par_copy, par_fill};
 use rayon::prelude::*;
 
 const CHUNK: usize = 8192;
 
 /// Work of [`gmres_cycle`], allocated once per size.
 pub(in crate::stokes) struct GmresWork {
+    basis: Basis,
+    /// The cycle's Hessenberg matrix.
+    hs: Hessenberg,
+}
+
+/// The Krylov basis of a cycle and the work of its Arnoldi steps.
+struct Basis {
     /// Krylov vectors kept before a restart.
     m: usize,
     /// Arnoldi basis `[u (3 n2); p (n1)]`, `m + 1` vectors.
@@ -83,13 +91,7 @@ pub(in crate::stokes) struct GmresWork {
     /// `B^T Ŝ^{-1} v_p` and the velocity preconditioner's input (3 n2).
     w: Vec<f64>,
     t: Vec<f64>,
-    /// Hessenberg matrix (column j: `h[j * (m + 1)..]`), Givens rotations, rotated
-    /// right-hand side, the small solution, the Gram-Schmidt coefficients.
-    h: Vec<f64>,
-    cs: Vec<f64>,
-    sn: Vec<f64>,
-    g: Vec<f64>,
-    y: Vec<f64>,
+    /// The Gram-Schmidt coefficients.
     c: Vec<f64>,
     /// Chunk sums of the fused Gram-Schmidt sweeps.
     part: Vec<f64>,
@@ -101,36 +103,19 @@ impl GmresWork {
         let n = 3 * n2 + n1;
         let m = m.max(1);
         GmresWork {
-            m,
-            v: (0..=m).map(|_| vec![0.0; n]).collect(),
-            s: (0..=m).map(|_| vec![0.0; n1]).collect(),
-            zu: (0..m).map(|_| vec![0.0; 3 * n2]).collect(),
-            w: vec![0.0; 3 * n2],
-            t: vec![0.0; 3 * n2],
-            h: vec![0.0; (m + 1) * m],
-            cs: vec![0.0; m],
-            sn: vec![0.0; m],
-            g: vec![0.0; m + 1],
-            y: vec![0.0; m],
-            c: vec![0.0; m + 2],
-            part: vec![0.0; n2.div_ceil(NODE_CHUNK) * (m + 2)],
+            basis: Basis {
+                m,
+                v: (0..=m).map(|_| vec![0.0; n]).collect(),
+                s: (0..=m).map(|_| vec![0.0; n1]).collect(),
+                zu: (0..m).map(|_| vec![0.0; 3 * n2]).collect(),
+                w: vec![0.0; 3 * n2],
+                t: vec![0.0; 3 * n2],
+                c: vec![0.0; m + 2],
+                part: vec![0.0; n2.div_ceil(NODE_CHUNK) * (m + 2)],
+            },
+            hs: Hessenberg::new(m),
         }
     }
-}
-
-/// Why a cycle stopped early.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(in crate::stokes) enum CycleError {
-    /// NaN or infinity at the given iteration of the cycle.
-    NotFinite(usize),
-    /// `r_p . Ŝ^{-1} r_p < 0`: the pressure block is not positive definite.
-    Indefinite(usize),
-}
-
-/// What a cycle did: iterations, and the W-norm of the residual by the recurrence.
-pub(in crate::stokes) struct Cycle {
-    pub iterations: usize,
-    pub residual: f64,
 }
 
 /// `sum_k a_k b_k d_(k mod d.len())` over equal-length velocity vectors (3 components),
@@ -145,14 +130,10 @@ pub(in crate::stokes) fn wdot_u(a: &[f64], b: &[f64], d: &[f64]) -> f64 {
     total
 }
 
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
 /// `<x, y>_W` for `x = [x_u; x_p]`, `y = [y_u; ·]` with `sy = Ŝ^{-1} y_p` given.
 fn wdot(x: &[f64], y: &[f64], sy: &[f64], d: &[f64]) -> f64 {
     let n = 3 * d.len();
-    wdot_u(&x[..n], &y[..n], d) + dot(&x[n..], sy)
+    wdot_u(&x[..n], &y[..n], d) + dot_in_order(&x[n..], sy)
 }
 
 /// Node chunks of the fused Gram-Schmidt sweeps.
@@ -251,62 +232,59 @@ fn subtract_norm(
     t
 }
 
-/// One restarted-GMRES cycle on `K x = b` from `x = 0` (x: `[u; p]`), at most
-/// `max_iter` iterations (at most the work's restart length), until the residual's W-norm is at most `tol`.
-pub(in crate::stokes) fn gmres_cycle(
-    op: &SaddleOp,
-    pre: &mut BlockPre,
-    b: &[f64],
-    x: &mut [f64],
-    gw: &mut GmresWork,
-    tol: f64,
-    max_iter: usize,
-) -> Result<Cycle, CycleError> {
-    let inv_diag = pre.v.inv_diag;
-    let n = 3 * inv_diag.len();
-    let m = gw.m;
-    let max_iter = max_iter.min(m);
-    let GmresWork {
-        m: _,
-        v,
-        s,
-        zu,
-        w,
-        t,
-        h,
-        cs,
-        sn,
-        g,
-        y,
-        c,
-        part,
-    } = gw;
-    // v_0 = b / ||b||_W.
-    par_copy(&mut v[0], b);
-    pre.p.apply(&b[n..], &mut s[0]);
-    let beta2 = wdot(&v[0], &v[0], &s[0], inv_diag);
-    if !beta2.is_finite() {
-        return Err(CycleError::NotFinite(0));
+/// The Arnoldi process of the saddle point (module documentation) for [`linalg::gmres::cycle`]:
+/// the basis `[u; p]` with the `Ŝ^{-1}` images of its pressure parts, `K` applied to
+/// `z_k = P^{-1} v_k` with the preconditioner's `B^T z_p` reused, classical Gram-Schmidt in the
+/// W inner product in fused sweeps; the correction `x = sum_i y_i z_i` from `x = 0`.
+struct SaddleArnoldi<'s, 'o, 'p> {
+    op: &'s SaddleOp<'o>,
+    pre: &'s mut BlockPre<'p>,
+    b: &'s [f64],
+    x: &'s mut [f64],
+    gw: &'s mut Basis,
+}
+
+impl Arnoldi for SaddleArnoldi<'_, '_, '_> {
+    /// `v_0 = b`, `x = 0`.
+    fn start(&mut self) -> Result<f64, GmresError> {
+        let inv_diag = self.pre.v.inv_diag;
+        let n = 3 * inv_diag.len();
+        let Basis { v, s, .. } = &mut *self.gw;
+        par_copy(&mut v[0], self.b);
+        self.pre.p.apply(&self.b[n..], &mut s[0]);
+        let beta2 = wdot(&v[0], &v[0], &s[0], inv_diag);
+        if !beta2.is_finite() {
+            return Err(GmresError::NotFinite { iteration: 0 });
+        }
+        if beta2 < 0.0 {
+            return Err(GmresError::Indefinite { iteration: 0 });
+        }
+        par_fill(self.x, 0.0);
+        Ok(beta2.sqrt())
     }
-    if beta2 < 0.0 {
-        return Err(CycleError::Indefinite(0));
+
+    fn normalize_start(&mut self, beta: f64) {
+        let Basis { v, s, .. } = &mut *self.gw;
+        let inv = 1.0 / beta;
+        v[0].par_iter_mut().for_each(|a| *a *= inv);
+        s[0].iter_mut().for_each(|a| *a *= inv);
     }
-    par_fill(x, 0.0);
-    let beta = beta2.sqrt();
-    if beta <= tol || beta == 0.0 {
-        return Ok(Cycle {
-            iterations: 0,
-            residual: beta,
-        });
-    }
-    let inv = 1.0 / beta;
-    v[0].par_iter_mut().for_each(|a| *a *= inv);
-    s[0].iter_mut().for_each(|a| *a *= inv);
-    g.fill(0.0);
-    g[0] = beta;
-    let mut k = 0;
-    let mut res = beta;
-    while k < max_iter {
+
+    fn extend(&mut self, k: usize, hk: &mut [f64]) -> Result<f64, GmresError> {
+        let (op, pre) = (self.op, &mut *self.pre);
+        let inv_diag = pre.v.inv_diag;
+        let n = 3 * inv_diag.len();
+        let Basis {
+            m,
+            v,
+            s,
+            zu,
+            w,
+            t,
+            c,
+            part,
+        } = &mut *self.gw;
+        let m = *m;
         // z_k = P^{-1} v_k: z_p = -s_k, z_u = Â^{-1} (v_u + B^T s_k).
         par_fill(w, 0.0);
         bt3_add(op.bt, &s[k], w);
@@ -337,8 +315,6 @@ pub(in crate::stokes) fn gmres_cycle(
         let sq = &mut srest[0];
         // Classical Gram-Schmidt in the W inner product: the velocity products (one sweep for
         // all basis vectors) beside the pressure block's Ŝ^{-1} q_p, which they do not need.
-        let hk = &mut h[k * (m + 1)..(k + 1) * (m + 1)];
-        hk.fill(0.0);
         let mut norm2 = 0.0;
         for pass in 0..2 {
             let (qu, qp) = q.split_at_mut(n);
@@ -348,13 +324,13 @@ pub(in crate::stokes) fn gmres_cycle(
                     || pp.apply(qp, sq),
                     || multi_wdot(qu, basis, inv_diag, m, part, c),
                 );
-                qq + dot(qp, sq)
+                qq + dot_in_order(qp, sq)
             } else {
                 multi_wdot(qu, basis, inv_diag, m, part, c);
                 norm2
             };
             for (ci, si) in c.iter_mut().zip(sb.iter()) {
-                *ci += dot(qp, si);
+                *ci += dot_in_order(qp, si);
             }
             let nu2 = subtract_norm(qu, basis, &c[..=k], inv_diag, part);
             for ((vi, si), ci) in basis.iter().zip(sb.iter()).zip(&c[..=k]) {
@@ -362,12 +338,12 @@ pub(in crate::stokes) fn gmres_cycle(
                 sq.iter_mut().zip(si).for_each(|(a, b)| *a -= ci * b);
             }
             hk[..=k].iter_mut().zip(&c[..=k]).for_each(|(a, b)| *a += b);
-            norm2 = nu2 + dot(qp, sq);
+            norm2 = nu2 + dot_in_order(qp, sq);
             if !norm2.is_finite() {
-                return Err(CycleError::NotFinite(k + 1));
+                return Err(GmresError::NotFinite { iteration: k + 1 });
             }
             if norm2 < 0.0 {
-                return Err(CycleError::Indefinite(k + 1));
+                return Err(GmresError::Indefinite { iteration: k + 1 });
             }
             // Once more only if the norm fell below 1e-4 of what it was (module doc).
             if norm2 >= 1e-8 * before {
@@ -375,63 +351,52 @@ pub(in crate::stokes) fn gmres_cycle(
             }
         }
         let hn = norm2.sqrt();
-        hk[k + 1] = hn;
         if hn > 0.0 {
             let inv = 1.0 / hn;
             q.par_iter_mut().for_each(|a| *a *= inv);
             sq.iter_mut().for_each(|a| *a *= inv);
         }
-        // Apply the earlier rotations to column k, then a new one to zero h[k + 1].
-        for i in 0..k {
-            let (a, bb) = (hk[i], hk[i + 1]);
-            hk[i] = cs[i] * a + sn[i] * bb;
-            hk[i + 1] = -sn[i] * a + cs[i] * bb;
-        }
-        let r = hk[k].hypot(hk[k + 1]);
-        let (ck, sk) = if r > 0.0 {
-            (hk[k] / r, hk[k + 1] / r)
-        } else {
-            (1.0, 0.0)
-        };
-        cs[k] = ck;
-        sn[k] = sk;
-        hk[k] = r;
-        hk[k + 1] = 0.0;
-        g[k + 1] = -sk * g[k];
-        g[k] *= ck;
-        res = g[k + 1].abs();
-        k += 1;
-        if !res.is_finite() {
-            return Err(CycleError::NotFinite(k));
-        }
-        if res <= tol || hn == 0.0 {
-            break;
-        }
+        Ok(hn)
     }
-    // y = R^{-1} g, x = sum_i y_i z_i (z_p = -s_i).
-    for i in (0..k).rev() {
-        let mut acc = g[i];
-        for j in i + 1..k {
-            acc -= h[j * (m + 1) + i] * y[j];
-        }
-        y[i] = acc / h[i * (m + 1) + i];
-    }
-    let (xu, xp) = x.split_at_mut(n);
-    {
-        let (zu, y) = (&*zu, &*y);
+
+    /// `x = sum_i y_i z_i` (`z_p = -s_i`; `x = 0` from `start`).
+    fn correct(&mut self, y: &[f64]) {
+        let k = y.len();
+        let n = 3 * self.pre.v.inv_diag.len();
+        let Basis { s, zu, .. } = &*self.gw;
+        let (xu, xp) = self.x.split_at_mut(n);
         xu.par_chunks_mut(CHUNK).enumerate().for_each(|(j, xs)| {
             let o = j * CHUNK;
-            for (zi, yi) in zu[..k].iter().zip(&y[..k]) {
+            for (zi, yi) in zu[..k].iter().zip(y) {
                 let zs = &zi[o..o + xs.len()];
                 xs.iter_mut().zip(zs).for_each(|(a, b)| *a += yi * b);
             }
         });
+        for (si, yi) in s[..k].iter().zip(y) {
+            xp.iter_mut().zip(si).for_each(|(a, b)| *a -= yi * b);
+        }
     }
-    for (si, yi) in s[..k].iter().zip(&y[..k]) {
-        xp.iter_mut().zip(si).for_each(|(a, b)| *a -= yi * b);
-    }
-    Ok(Cycle {
-        iterations: k,
-        residual: res,
-    })
+}
+
+/// One restarted-GMRES cycle on `K x = b` from `x = 0` (x: `[u; p]`), at most `max_iter`
+/// iterations (at most the work's restart length), until the residual's W-norm is at most
+/// `tol`.
+pub(in crate::stokes) fn gmres_cycle(
+    op: &SaddleOp,
+    pre: &mut BlockPre,
+    b: &[f64],
+    x: &mut [f64],
+    gw: &mut GmresWork,
+    tol: f64,
+    max_iter: usize,
+) -> Result<Cycle, GmresError> {
+    let GmresWork { basis, hs } = gw;
+    let mut arn = SaddleArnoldi {
+        op,
+        pre,
+        b,
+        x,
+        gw: basis,
+    };
+    gmres::cycle(&mut arn, hs, tol, max_iter)
 }
