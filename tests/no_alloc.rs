@@ -1,7 +1,8 @@
-//! Issue 4, item 4: nothing is allocated inside the time loop. A counting global allocator
-//! (this test binary only) wraps the system allocator and counts the `alloc`/`realloc` calls
-//! made on the threads of a rayon pool made for the test, whatever code makes them, rayon's
-//! included.
+//! Nothing is allocated inside the time loop: the fluid-particle step with each Stokes solver
+//! (GMRES, the default; MINRES; Uzawa) and the pressure multigrid's refresh. A counting global
+//! allocator (this test binary only) wraps the system allocator and counts the
+//! `alloc`/`realloc` calls made on the threads of a rayon pool made for the test, whatever code
+//! makes them, rayon's included.
 //!
 //! The solver runs inside `ThreadPool::install` of a two-thread pool of its own, so every
 //! thread that runs a part of a step, its parallel loops' chunks included, is counted, and
@@ -19,6 +20,7 @@
 use depsim::flow::{FlowParams, FlowSolver};
 use depsim::mesh::Mesh;
 use depsim::particles::RigidBody;
+use depsim::stokes::StokesMethod;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -105,27 +107,35 @@ impl Counted {
     }
 }
 
+/// Whether the counted steps must re-analyse particle blocks: the block solvers (GMRES and
+/// MINRES) with the rigid-body penalty use them; Uzawa and the penalty-free step have none.
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum Blocks {
+    Reanalysed,
+    None,
+}
+
 /// Allocations in each of 3 warm-up steps and 5 more steps of a small problem with two
-/// particles, on the pool of `c`.
+/// particles, on the pool of `c`, with the Stokes solver `method`.
 fn steps_allocations(
     c: &Counted,
+    method: StokesMethod,
+    blocks: Blocks,
     params: impl FnOnce(&mut FlowParams),
 ) -> (Vec<usize>, Vec<usize>) {
     // 16^3 cells of a 1 mm box (4913 P1 nodes: the pressure multigrid has two levels; 3 x 35 937
     // velocity unknowns: the parallel paths of the velocity vectors are taken); two spheres of
     // 2.4 cells, heavier than the liquid, under gravity and an applied force and torque, 0.6
     // cells apart (the barrier acts), so they move and the cells they cover change (the
-    // pressure Laplacian is reassembled), and so that the particle blocks of the MINRES
-    // preconditioner are re-analysed in the counted steps.
+    // pressure Laplacian is reassembled), and so that the particle blocks of the block
+    // solvers' velocity preconditioner are re-analysed in the counted steps.
     let l = 1e-3;
     let (rho, eta) = (1000.0, 1e-3);
     let h = l / 16.0;
     let mut p = FlowParams::new(rho, eta, rho * h * h / (4.0 * eta));
     p.gravity = [0.0, 0.0, -9.81];
+    p.stokes.method = method;
     params(&mut p);
-    let p_blocks = p.stokes.particle_blocks
-        && p.rigid_penalty > 0.0
-        && p.stokes.method == depsim::stokes::StokesMethod::Minres;
     let mut flow = FlowSolver::new(Mesh::uniform([l; 3], [16; 3]), p).unwrap();
     let mut bodies = vec![
         RigidBody::new([0.35 * l, 0.5 * l, 0.6 * l], 0.15 * l, 1500.0),
@@ -146,38 +156,61 @@ fn steps_allocations(
     let analyses = flow.particle_block_analyses();
     let counted: Vec<usize> = (0..5).map(|_| step(&mut flow)).collect();
     let analyses = flow.particle_block_analyses() - analyses;
-    eprintln!("particle-block analyses in the counted steps: {analyses}");
-    if p_blocks {
-        // The particles cross cells of the block lattice: re-analyses are counted too.
-        assert!(analyses > 0, "no particle block was re-analysed");
-    }
+    eprintln!("{method:?}: particle-block analyses in the counted steps: {analyses}");
+    // The particles cross cells of the block lattice: where there are blocks, re-analyses are
+    // among the counted steps.
+    let seen = if analyses > 0 {
+        Blocks::Reanalysed
+    } else {
+        Blocks::None
+    };
+    assert_eq!(seen, blocks, "{method:?}: particle-block re-analyses");
     assert!(active > 0, "the barrier never acted");
     assert!(bodies.iter().zip(&start).all(|(b, s)| b.center != s.center));
-    eprintln!("allocations per step: warm-up {warm_up:?}, then {counted:?}");
+    eprintln!("{method:?}: allocations per step: warm-up {warm_up:?}, then {counted:?}");
     (warm_up, counted)
 }
 
-/// The time loop's step: MINRES, the rigid-body penalty, the pressure V-cycle refreshed.
+/// The time loop's step with its default Stokes solver, GMRES: the rigid-body penalty, the
+/// particle blocks re-analysed, the pressure V-cycle refreshed.
 #[test]
-fn a_flow_step_with_two_particles_allocates_nothing_after_warm_up() {
+fn a_gmres_flow_step_with_two_particles_allocates_nothing_after_warm_up() {
+    assert_eq!(
+        FlowParams::new(1.0, 1.0, 1.0).stokes.method,
+        StokesMethod::Gmres,
+        "GMRES is the time loop's default"
+    );
     let c = Counted::new();
-    let (_, counted) = c.pool.install(|| steps_allocations(&c, |_| {}));
+    let (_, counted) = c
+        .pool
+        .install(|| steps_allocations(&c, StokesMethod::Gmres, Blocks::Reanalysed, |_| {}));
     assert_eq!(counted, [0; 5]);
 }
 
-/// The same with the Uzawa solver, and with the constraint of step (3) alone (no penalty).
+/// The same step with MINRES (`[solver] stokes = "minres"`).
+#[test]
+fn a_minres_flow_step_with_two_particles_allocates_nothing_after_warm_up() {
+    let c = Counted::new();
+    let (_, counted) = c
+        .pool
+        .install(|| steps_allocations(&c, StokesMethod::Minres, Blocks::Reanalysed, |_| {}));
+    assert_eq!(counted, [0; 5]);
+}
+
+/// The same with the Uzawa solver, and GMRES with the constraint of step (3) alone (no
+/// penalty, so no particle blocks).
 #[test]
 fn the_uzawa_and_penalty_free_steps_allocate_nothing_after_warm_up() {
     let c = Counted::new();
-    let (_, counted) = c.pool.install(|| {
-        steps_allocations(&c, |p| {
-            p.stokes.method = depsim::stokes::StokesMethod::Uzawa
-        })
-    });
-    assert_eq!(counted, [0; 5], "Uzawa");
     let (_, counted) = c
         .pool
-        .install(|| steps_allocations(&c, |p| p.rigid_penalty = 0.0));
+        .install(|| steps_allocations(&c, StokesMethod::Uzawa, Blocks::None, |_| {}));
+    assert_eq!(counted, [0; 5], "Uzawa");
+    let (_, counted) = c.pool.install(|| {
+        steps_allocations(&c, StokesMethod::Gmres, Blocks::None, |p| {
+            p.rigid_penalty = 0.0
+        })
+    });
     assert_eq!(counted, [0; 5], "no penalty");
 }
 
