@@ -5,6 +5,7 @@
 use crate::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};
 use crate::forces::patch::{Correction, PatchForces};
 use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
+use crate::linalg::vec3;
 use crate::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
 };
@@ -143,10 +144,9 @@ pub fn nearest_obstacle(sc: &Scenario, i: usize) -> (String, f64) {
     }
     for (j, q) in sc.particles.iter().enumerate() {
         if j != i {
-            let d = [q.center[0] - c[0], q.center[1] - c[1], q.center[2] - c[2]];
             consider(
                 format!("particles[{j}]"),
-                crate::particles::norm(d) - a - q.radius,
+                vec3::dist(q.center, c) - a - q.radius,
             );
         }
     }
@@ -155,8 +155,7 @@ pub fn nearest_obstacle(sc: &Scenario, i: usize) -> (String, f64) {
 
 /// The cosine of the angle between two vectors (1 where either is zero).
 fn cosine(a: [f64; 3], b: [f64; 3]) -> f64 {
-    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let n = crate::particles::norm(a) * crate::particles::norm(b);
+    let (dot, n) = (vec3::dot(a, b), vec3::norm(a) * vec3::norm(b));
     if n > 0.0 {
         dot / n
     } else {
@@ -608,7 +607,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         }
         let (m, d) = (f.force_mst, f.force_pd);
         let angle = cosine(m, d).clamp(-1.0, 1.0).acos().to_degrees();
-        let (nm, nd) = (crate::particles::norm(m), crate::particles::norm(d));
+        let (nm, nd) = (vec3::norm(m), vec3::norm(d));
         let flipped: Vec<&str> = (0..3)
             .filter(|&k| m[k] * d[k] < 0.0 && m[k].abs() > 0.1 * nm && d[k].abs() > 0.1 * nd)
             .map(|k| ["x", "y", "z"][k])

@@ -12,7 +12,7 @@
 //! at 2.8 U*), so the step limit at the scale speed leaves room, and the time loop checks the
 //! particles' real speed every step ([`MAX_CELLS_PER_STEP`]).
 
-use crate::particles::norm;
+use crate::linalg::vec3::norm;
 use crate::scenario::Scenario;
 use std::f64::consts::PI;
 
