@@ -281,14 +281,20 @@ pub fn scenario_spheres(sc: &Scenario) -> Vec<Sphere> {
         .map(|p| Sphere {
             center: p.center,
             radius: p.radius,
-            eps: if p.shells.is_empty() {
-                p.permittivity
-            } else {
-                crate::dielectric::ShelledSphere::of_particle(p)
-                    .equivalent_high_frequency_permittivity()
-            },
+            eps: sphere_permittivity(p),
         })
         .collect()
+}
+
+/// The relative permittivity of the homogeneous sphere that stands for particle `p` in the
+/// real potential: its own, or with shells the equivalent homogeneous sphere of its
+/// non-conducting layers (docs/MODEL.md section 1.5).
+pub fn sphere_permittivity(p: &crate::scenario::Particle) -> f64 {
+    if p.shells.is_empty() {
+        p.permittivity
+    } else {
+        crate::dielectric::ShelledSphere::of_particle(p).equivalent_high_frequency_permittivity()
+    }
 }
 
 /// Dirichlet data of electrode patches on the P2 nodes (closed rectangles; grid lines lie on

@@ -5,7 +5,8 @@
 //! The speed scales are estimates a user can check by hand:
 //! - U* of every particle (paper eq. 24; `depsim params`), the DEP velocity scale;
 //! - the Stokes settling speed 2 |rho_p - rho_f| |g| a^2 / (9 eta) under gravity;
-//! - the Stokes drag speed |F_ext| / (6 pi eta a) of an external force;
+//! - the Stokes drag speed |F_ext| / (6 pi eta a) of an external force, and the surface speed
+//!   |T_ext| / (8 pi eta a^2) of an external torque;
 //! - the speed of every sliding wall.
 //!
 //! Near electrode edges a particle can move a few times faster than U* (the default run peaks
@@ -78,6 +79,16 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
                 radius: Some(a),
                 key: format!("particles[{i}].density"),
                 what: format!("the Stokes settling speed of particles[{i}]"),
+            });
+        }
+        // An external torque spins the sphere at T / (8 pi eta a^3): its surface at that times a.
+        let t = norm(p.external_torque);
+        if t > 0.0 {
+            out.push(SpeedScale {
+                speed: t / (8.0 * PI * eta * a * a),
+                radius: Some(a),
+                key: format!("particles[{i}].external_torque"),
+                what: format!("the surface speed an external torque spins particles[{i}] at"),
             });
         }
         let f = norm(p.external_force);
@@ -234,6 +245,8 @@ fn key_value(sc: &Scenario, key: &str) -> String {
         let p = &sc.particles[i];
         return if key.ends_with("external_force") {
             vec(p.external_force)
+        } else if key.ends_with("external_torque") {
+            vec(p.external_torque)
         } else {
             sci(p.density)
         };

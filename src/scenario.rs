@@ -25,6 +25,11 @@ use std::path::Path;
 use toml::Table;
 
 /// Largest box edge accepted (m): depsim models microfluidic devices.
+/// The smallest box side [m]: 10 nm.
+const MIN_SIZE: f64 = 1e-8;
+/// Gaps of at most this fraction of the radius are a touch (the decimal input rounded):
+/// a sphere touching a wall or another sphere leaves the flow no room between them.
+const TOUCH: f64 = 1e-9;
 const MAX_SIZE: f64 = 1.0;
 /// Largest number of cells along one axis.
 const MAX_CELLS_AXIS: i64 = 512;
@@ -640,11 +645,12 @@ impl Scenario {
                 } else {
                     p.center[k] - p.radius
                 };
-                if gap <= 0.0 {
+                if gap <= TOUCH * p.radius {
                     return Err(fail(
                         &cpath,
                         format!(
-                            "{cpath} = {}: the sphere of radius {} m overlaps wall {w} (gap {} m); \
+                            "{cpath} = {}: the sphere of radius {} m overlaps or touches wall {w} \
+                             (gap {} m, at most 1e-9 of the radius); \
                              it must lie strictly inside the box, with {} in ({}, {}) m",
                             arr(&p.center),
                             num(p.radius),
@@ -659,11 +665,11 @@ impl Scenario {
             for (j, q) in self.particles[..i].iter().enumerate() {
                 let d = dist(p.center, q.center);
                 let gap = d - p.radius - q.radius;
-                if gap <= 0.0 {
+                if gap <= TOUCH * p.radius.min(q.radius) {
                     return Err(fail(
                         &cpath,
                         format!(
-                            "{cpath} = {}: the sphere overlaps particles[{j}] at {} (centre \
+                            "{cpath} = {}: the sphere overlaps or touches particles[{j}] at {} (centre \
                              distance {} m, sum of radii {} m, gap {} m); the centre distance \
                              must exceed the sum of the radii",
                             arr(&p.center),
@@ -1215,12 +1221,12 @@ permittivity = 1.2
         refused(
             &with("[gravity]\nacceleration = [0.0, 0.0, -inf]"),
             "gravity.acceleration[2]",
-            &["= -inf", "must be a finite number (m/s^2)"],
+            &["= -inf", "must be in [-1e7, 1e7] m/s^2"],
         );
         refused(
             &with("[fluid]\nviscosity = inf"),
             "fluid.viscosity",
-            &["= inf", "> 0 (Pa s)"],
+            &["= inf", "must be in [1e-6, 1e6] Pa s"],
         );
     }
 
@@ -1229,7 +1235,7 @@ permittivity = 1.2
         refused(
             &with("[fluid]\nviscosity = -1e-3"),
             "fluid.viscosity",
-            &["= -0.001", "must be a finite number > 0 (Pa s)"],
+            &["= -0.001", "must be in [1e-6, 1e6] Pa s"],
         );
     }
 
@@ -1238,7 +1244,7 @@ permittivity = 1.2
         refused(
             &with("[fluid]\nconductivity = -1"),
             "fluid.conductivity",
-            &[">= 0 (S/m)"],
+            &["must be in [0, 1e8] S/m"],
         );
         refused(
             &BASE.replace(
@@ -1246,7 +1252,7 @@ permittivity = 1.2
                 "permittivity = 1.2\nconductivity = -0.1",
             ),
             "particles[0].conductivity",
-            &[">= 0 (S/m)"],
+            &["must be in [0, 1e8] S/m"],
         );
     }
 
@@ -1255,7 +1261,7 @@ permittivity = 1.2
         refused(
             &with("[field]\nfrequency = -50"),
             "field.frequency",
-            &[">= 0 (Hz)"],
+            &["must be in [0, 1e12] Hz"],
         );
     }
 
@@ -1460,7 +1466,11 @@ permittivity = 1.2
                 "center = [0.5e-3, 0.25e-3, 0.95e-3]",
             ),
             "particles[0].center",
-            &["overlaps wall z+", "gap -5e-5 m", "strictly inside"],
+            &[
+                "overlaps or touches wall z+",
+                "gap -5e-5 m",
+                "strictly inside",
+            ],
         );
     }
 
@@ -1473,7 +1483,7 @@ permittivity = 1.2
                 "center = [0.5e-3, 0.1e-3, 0.5e-3]",
             ),
             "particles[0].center",
-            &["overlaps wall y-", "gap 0 m"],
+            &["overlaps or touches wall y-", "gap 0 m"],
         );
     }
 
@@ -1486,7 +1496,7 @@ permittivity = 1.2
             &src,
             "particles[1].center",
             &[
-                "overlaps particles[0]",
+                "overlaps or touches particles[0]",
                 "centre distance 1.5e-4 m",
                 "sum of radii 2e-4 m",
             ],
@@ -1712,12 +1722,12 @@ permittivity = 60.0
         refused(
             &with(&SHELLS.replace("permittivity = 60.0", "permittivity = -1.0")),
             "particles[0].shells[1].permittivity",
-            &["must be a finite number > 0 (relative)"],
+            &["must be in [1e-3, 1e6] (relative"],
         );
         refused(
             &with(&SHELLS.replace("conductivity = 1e-8", "conductivity = -1e-8")),
             "particles[0].shells[0].conductivity",
-            &["must be a finite number >= 0 (S/m)"],
+            &["must be in [0, 1e8] S/m"],
         );
         refused(
             &with(&SHELLS.replace("thickness = 2e-6\n", "")),

@@ -186,7 +186,7 @@ fn spheres_of(sc: &Scenario, bodies: &[RigidBody]) -> Vec<Sphere> {
         .map(|(p, b)| Sphere {
             center: b.center,
             radius: b.radius,
-            eps: p.permittivity,
+            eps: electrostatics::sphere_permittivity(p),
         })
         .collect()
 }
@@ -885,6 +885,37 @@ impl Simulation {
 mod tests {
     use super::*;
     use crate::checkpoint::Header;
+
+    /// A shelled particle moves as the homogeneous sphere of its equivalent permittivity: the
+    /// re-solved potential (MST) sees the shell, not the core alone.
+    #[test]
+    fn a_shelled_particle_moves_as_its_equivalent_homogeneous_sphere() {
+        let mut shelled =
+            Scenario::from_toml_str(include_str!("../scenarios/paper/fig9_mst.toml")).unwrap();
+        shelled.domain.cells = [16, 8, 16];
+        shelled.particles[0].radius = 0.1e-3;
+        shelled.particles[0].shells = vec![crate::scenario::Shell {
+            thickness: 0.02e-3,
+            permittivity: 0.01,
+            conductivity: 0.0,
+        }];
+        let eps = electrostatics::sphere_permittivity(&shelled.particles[0]);
+        // Core 1.5 in a shell of 0.01 (a = 0.1 mm, core 0.08 mm): well under the liquid's 1.
+        assert!(eps < 0.2, "equivalent permittivity {eps}");
+        let mut plain = shelled.clone();
+        plain.particles[0].shells.clear();
+        plain.particles[0].permittivity = eps;
+        let (mut a, mut b) = (
+            Simulation::new(&shelled).unwrap(),
+            Simulation::new(&plain).unwrap(),
+        );
+        for _ in 0..2 {
+            a.step().unwrap();
+            b.step().unwrap();
+        }
+        assert_eq!(a.particles()[0].center, b.particles()[0].center);
+        assert_eq!(a.applied()[0], b.applied()[0]);
+    }
 
     /// The cage on 16x8x16 cells with one particle of 0.8 cells radius 1.08 radii from wall
     /// x- next to the left electrode's lower edge: it has a refined MST patch.

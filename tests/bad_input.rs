@@ -19,6 +19,11 @@ fn corpus() -> Vec<PathBuf> {
     v
 }
 
+/// A corpus file as text for its header lines: some files hold invalid UTF-8 on purpose.
+fn header_text(f: &std::path::Path) -> String {
+    String::from_utf8_lossy(&std::fs::read(f).unwrap()).into_owned()
+}
+
 fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("depsim-bad-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -27,11 +32,11 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 #[test]
-fn the_corpus_has_at_least_30_files_each_with_an_expectation() {
+fn the_corpus_has_at_least_80_files_each_with_an_expectation() {
     let files = corpus();
-    assert!(files.len() >= 30, "{} files", files.len());
+    assert!(files.len() >= 80, "{} files", files.len());
     for f in &files {
-        let src = std::fs::read_to_string(f).unwrap();
+        let src = header_text(f);
         assert!(src.starts_with("# expect: "), "{}", f.display());
     }
 }
@@ -41,7 +46,7 @@ fn every_bad_scenario_is_refused_cleanly_by_field_and_run() {
     let d = scratch("corpus");
     let mut failures = Vec::new();
     for f in corpus() {
-        let src = std::fs::read_to_string(&f).unwrap();
+        let src = header_text(&f);
         let expect = src
             .lines()
             .next()

@@ -4,7 +4,7 @@
 //! line with the field and repels side by side (here in a uniform field between two full-wall
 //! electrodes, where the DEP force vanishes and only the particles' interaction is left: in
 //! the cage at these resolutions the DEP force separating the pair wins, see
-//! docs/RESULTS.md). About a minute in all.
+//! docs/RESULTS.md), and a particle at the wall stays at rest. About a minute and a half in all.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -135,4 +135,43 @@ fn pdep_pair_attracts_in_line_with_the_field_and_repels_side_by_side() {
     let (d0, d1) = distances(&t);
     println!("side by side: centre distance {d0:e} -> {d1:e} m");
     assert!(d1 > d0 + 0.5e-6, "side by side: {d0:e} -> {d1:e}");
+}
+
+/// A pDEP particle that has reached the wall and the electrode edge stays there: the default
+/// run continued to 0.08 s settles (speed 35 % of U* = 9.05e-3 m/s at 0.02 s, 1.1 % at 0.04 s)
+/// and keeps the particle's speed under 1 % of U* over its last 0.02 s, its position still to
+/// 1e-3 of a radius. (The surface-integral MST force made a sawtooth of +-0.5 mm/s there, 5 %
+/// of U*, with a period of about 2.5 ms.)
+#[test]
+fn a_particle_at_the_wall_comes_to_rest_without_a_sawtooth() {
+    let src = depsim::run::DEFAULT_RUN_SCENARIO.replace("end = 0.025 ", "end = 0.08 ");
+    let (out, _) = run("rest-at-wall", &src);
+    let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    let late: Vec<&Vec<f64>> = rows.iter().filter(|r| r[0] >= 0.06 - 1e-12).collect();
+    assert!(late.len() >= 100, "{} rows after t = 0.06 s", late.len());
+    let u_star = 9.051e-3;
+    let fastest = late
+        .iter()
+        .map(|r| (r[5] * r[5] + r[6] * r[6] + r[7] * r[7]).sqrt())
+        .fold(0.0, f64::max);
+    assert!(
+        fastest < 0.01 * u_star,
+        "speed up to {fastest:e} m/s = {:.2} % of U* at the wall",
+        100.0 * fastest / u_star
+    );
+    let (first, last) = (late[0], late[late.len() - 1]);
+    let moved = ((last[2] - first[2]).powi(2) + (last[4] - first[4]).powi(2)).sqrt();
+    assert!(
+        moved < 1e-3 * 1e-4,
+        "moved {moved:e} m over the last 0.02 s"
+    );
+    assert!(summary(&out)["particles"][0]["fate"]
+        .as_str()
+        .unwrap()
+        .contains("at wall x-"));
 }

@@ -13,7 +13,7 @@ use super::{
     arr, default_stokes_rtol, fail, num, sig, Domain, Electrode, FieldConfig, Fluid, ForceModel,
     MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell, SolverConfig,
     StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_GMRES_RTOL, DEFAULT_STOKES_RTOL,
-    MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE,
+    MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE, MIN_SIZE,
 };
 use toml::{Table, Value};
 
@@ -22,7 +22,8 @@ use toml::{Table, Value};
 pub(super) enum Bound {
     Finite,
     Positive,
-    NonNegative,
+    /// In [lo, hi], and why: the physical range depsim's model and solvers are made for.
+    Between(f64, f64, &'static str),
 }
 
 impl Bound {
@@ -31,17 +32,35 @@ impl Bound {
             && match self {
                 Bound::Finite => true,
                 Bound::Positive => x > 0.0,
-                Bound::NonNegative => x >= 0.0,
+                Bound::Between(lo, hi, _) => (lo..=hi).contains(&x),
             }
     }
 
     fn describe(self, unit: &str) -> String {
         let b = match self {
-            Bound::Finite => "a finite number",
-            Bound::Positive => "a finite number > 0",
-            Bound::NonNegative => "a finite number >= 0",
+            Bound::Finite => "a finite number".to_string(),
+            Bound::Positive => "a finite number > 0".to_string(),
+            Bound::Between(lo, hi, why) => {
+                let unit = if unit.is_empty() {
+                    String::new()
+                } else {
+                    format!(" {unit}")
+                };
+                let short = |x: f64| {
+                    if x == 0.0 {
+                        "0".to_string()
+                    } else {
+                        format!("{x:e}")
+                    }
+                };
+                return format!("in [{}, {}]{unit} ({why})", short(lo), short(hi));
+            }
         };
-        format!("{b} ({unit})")
+        if unit.is_empty() {
+            b
+        } else {
+            format!("{b} ({unit})")
+        }
     }
 }
 
@@ -72,18 +91,12 @@ const RULES: &[(&str, Rule)] = &[
     ("domain.cells", Rule::Cells),
     ("domain.grading", Rule::Number(Bound::Positive, "")),
     ("fluid", Rule::Table),
-    ("fluid.density", Rule::Number(Bound::Positive, "kg/m^3")),
-    ("fluid.viscosity", Rule::Number(Bound::Positive, "Pa s")),
-    (
-        "fluid.permittivity",
-        Rule::Number(Bound::Positive, "relative"),
-    ),
-    (
-        "fluid.conductivity",
-        Rule::Number(Bound::NonNegative, "S/m"),
-    ),
+    ("fluid.density", Rule::Number(Bound::Between(1e-2, 1e5, "from a light gas to four times osmium"), "kg/m^3")),
+    ("fluid.viscosity", Rule::Number(Bound::Between(1e-6, 1e6, "from liquid helium to bitumen"), "Pa s")),
+    ("fluid.permittivity", Rule::Number(Bound::Between(1e-3, 1e6, "relative; water is 80, ferroelectric ceramics 1e4"), "")),
+    ("fluid.conductivity", Rule::Number(Bound::Between(0.0, 1e8, "copper is 6e7 S/m"), "S/m")),
     ("field", Rule::Table),
-    ("field.frequency", Rule::Number(Bound::NonNegative, "Hz")),
+    ("field.frequency", Rule::Number(Bound::Between(0.0, 1e12, "the static permittivities of the dielectric model hold far below the terahertz range"), "Hz")),
     ("field.edge_correction", Rule::Bool),
     ("electrodes", Rule::Tables),
     ("electrodes[].wall", Rule::Wall),
@@ -95,18 +108,9 @@ const RULES: &[(&str, Rule)] = &[
     ("particles", Rule::Tables),
     ("particles[].center", Rule::Vec3(Bound::Finite, "m")),
     ("particles[].radius", Rule::Number(Bound::Positive, "m")),
-    (
-        "particles[].density",
-        Rule::Number(Bound::Positive, "kg/m^3"),
-    ),
-    (
-        "particles[].permittivity",
-        Rule::Number(Bound::Positive, "relative"),
-    ),
-    (
-        "particles[].conductivity",
-        Rule::Number(Bound::NonNegative, "S/m"),
-    ),
+    ("particles[].density", Rule::Number(Bound::Between(1e-2, 1e5, "from a light gas to four times osmium"), "kg/m^3")),
+    ("particles[].permittivity", Rule::Number(Bound::Between(1e-3, 1e6, "relative; water is 80, ferroelectric ceramics 1e4"), "")),
+    ("particles[].conductivity", Rule::Number(Bound::Between(0.0, 1e8, "copper is 6e7 S/m"), "S/m")),
     ("particles[].external_force", Rule::Vec3(Bound::Finite, "N")),
     (
         "particles[].external_torque",
@@ -117,19 +121,13 @@ const RULES: &[(&str, Rule)] = &[
         "particles[].shells[].thickness",
         Rule::Number(Bound::Positive, "m"),
     ),
-    (
-        "particles[].shells[].permittivity",
-        Rule::Number(Bound::Positive, "relative"),
-    ),
-    (
-        "particles[].shells[].conductivity",
-        Rule::Number(Bound::NonNegative, "S/m"),
-    ),
+    ("particles[].shells[].permittivity", Rule::Number(Bound::Between(1e-3, 1e6, "relative; water is 80, ferroelectric ceramics 1e4"), "")),
+    ("particles[].shells[].conductivity", Rule::Number(Bound::Between(0.0, 1e8, "copper is 6e7 S/m"), "S/m")),
     ("walls", Rule::Tables),
     ("walls[].wall", Rule::Wall),
     ("walls[].velocity", Rule::Vec3(Bound::Finite, "m/s")),
     ("gravity", Rule::Table),
-    ("gravity.acceleration", Rule::Vec3(Bound::Finite, "m/s^2")),
+    ("gravity.acceleration", Rule::Vec3(Bound::Between(-1e7, 1e7, "each component; an ultracentrifuge reaches 1e6 g"), "m/s^2")),
     ("time", Rule::Table),
     ("time.dt", Rule::Number(Bound::Positive, "s")),
     ("time.end", Rule::Number(Bound::Positive, "s")),
@@ -410,13 +408,29 @@ impl Checker<'_> {
 
     fn scenario(&self, f: &ScenarioFile) -> Res<Scenario> {
         // The title reaches the terminal and the pictures: no escape sequences, no line breaks.
-        if let Some(c) = f.title.chars().find(|c| c.is_control()) {
+        let hostile = |c: &char| {
+            c.is_control()
+                || matches!(
+                    *c,
+                    '\u{2028}' | '\u{2029}' | '\u{200E}' | '\u{200F}' | '\u{061C}'
+                )
+                || ('\u{202A}'..='\u{202E}').contains(c)
+                || ('\u{2066}'..='\u{2069}').contains(c)
+        };
+        if let Some(c) = f.title.chars().find(hostile) {
             return Err(fail(
                 "title",
                 format!(
-                    "title = {}: must not contain control characters (found U+{:04X}); a title \
-                     is one line of text",
-                    show(&Value::String(f.title.clone())),
+                    "title = \"{}\": must not contain control, line-separator or text-direction \
+                     characters (found U+{:04X}); a title is one line of plain text",
+                    f.title
+                        .chars()
+                        .map(|c| if hostile(&c) {
+                            c.escape_unicode().to_string()
+                        } else {
+                            c.to_string()
+                        })
+                        .collect::<String>(),
                     c as u32
                 ),
             ));
@@ -435,6 +449,18 @@ impl Checker<'_> {
             })?,
         )?;
         for (k, &s) in size.iter().enumerate() {
+            if s < MIN_SIZE {
+                let p = format!("domain.size[{k}]");
+                return Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: must be >= {} m (10 nm: a smaller box is not a continuum \
+                         liquid; scenario lengths are in metres)",
+                        num(s),
+                        num(MIN_SIZE)
+                    ),
+                ));
+            }
             if s > MAX_SIZE {
                 let p = format!("domain.size[{k}]");
                 return Err(fail(
