@@ -618,6 +618,16 @@ impl Electrostatics {
         Ok(t.elapsed().as_secs_f64())
     }
 
+    /// As [`Electrostatics::set_particles`], with no local correction queued: for a potential
+    /// that comes with the particles already where `spheres` puts them (a checkpoint's, given
+    /// next by [`Electrostatics::set_potential`]), so the next move's correction boxes are
+    /// those of an uninterrupted run (around the last and the new positions).
+    pub fn place_particles(&mut self, spheres: &[Sphere]) -> Result<f64, FieldError> {
+        let seconds = self.set_particles(spheres)?;
+        self.moved.clear();
+        Ok(seconds)
+    }
+
     /// Rebuild the coarse multigrid levels from the current matrix.
     pub fn rebuild_preconditioner(&mut self) -> Result<f64, FieldError> {
         let t = Instant::now();

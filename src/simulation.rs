@@ -16,12 +16,15 @@
 //!
 //! [`Simulation::save_state`] / [`Simulation::restore_state`] put every number a step hands to
 //! the next into a [`Checkpoint`] with its exact bits (velocity, pressure, the particles, the
-//! potential and the patches' state that warm-start the next solve, the statistics), so that a
-//! restored simulation continues bit for bit; everything else (meshes, matrices, multigrid,
-//! the particle-free field) is rebuilt from the scenario. The rows of the potential matrix
-//! touched by the particles are gathered afresh from the current positions at every step, and
-//! the multigrid's coarse levels are those of the initial positions in both, so no other
-//! solver state survives a step.
+//! potential, the particle positions it was solved with and the patches' state that
+//! warm-start the next solve, the statistics), so that a restored simulation continues bit for
+//! bit; everything else (meshes, matrices, multigrid, the particle-free field) is rebuilt from
+//! the scenario. The rows of the potential matrix touched by the particles are gathered afresh
+//! from the current positions at every step, and the multigrid's coarse levels are those of
+//! the initial positions in both. The potential's particle positions are solver state of their
+//! own: the next step's local correction works on boxes around them and the new positions
+//! (boxes that skip the correction when they grow past a quarter of the mesh), so the restored
+//! potential is moved to them before its first step.
 //!
 //! Nothing here prints, writes files or handles signals: `depsim run` (`run.rs`) is a loop
 //! over [`Simulation::step`] that adds the output folder, checkpoints, progress and Ctrl-C.
@@ -478,6 +481,9 @@ fn flow_params(sc: &Scenario) -> FlowParams {
 /// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
 const BODY_VALUES: usize = 11;
 
+/// Values per particle of the potential's particles in a checkpoint: centre, radius.
+const SPHERE_VALUES: usize = 4;
+
 impl Simulation {
     /// Everything `sc` needs, the potential with the particles solved at their starting
     /// positions. Refused: a scenario whose memory estimate exceeds this machine's, an AC
@@ -724,8 +730,9 @@ impl Simulation {
 
     /// Every number the next step starts from into `c`'s arrays, with its exact bits: time,
     /// particles, velocity, pressure, the last Stokes change (the next solve's extrapolated
-    /// start), the Chebyshev interval, the potential with its patches' source, each patch box
-    /// and its potential, and the statistics that are not whole numbers ("stats"). The
+    /// start), the Chebyshev interval, the potential with the particle positions it was solved
+    /// with and its patches' source, each patch box and its potential, and the statistics that
+    /// are not whole numbers ("stats"). The
     /// iteration totals, times and hard contacts go wherever the caller keeps its record
     /// ([`Simulation::statistics`]).
     pub fn save_state(&self, c: &mut Checkpoint) {
@@ -757,6 +764,15 @@ impl Simulation {
         c.push("stokes_interval", interval.to_vec());
         if let Electric::Mst { es, patches } = &self.electric {
             c.push("phi", es.phi.clone());
+            // The particles the potential was solved with (the last step's starting
+            // positions): the next step's local correction works around them and the new ones.
+            c.push(
+                "mst_particles",
+                es.spheres
+                    .iter()
+                    .flat_map(|s| [s.center[0], s.center[1], s.center[2], s.radius])
+                    .collect(),
+            );
             // The patches' defects, the source the next step's first solve starts with.
             let (nodes, values): (Vec<f64>, Vec<f64>) =
                 es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
@@ -790,7 +806,8 @@ impl Simulation {
 
     /// The state of a [`Simulation::save_state`] checkpoint put back (the simulation built
     /// for its scenario); the step count from its header. Checkpoints without the later
-    /// arrays ("stokes_change", "stokes_interval", the MST source and patches, four "stats")
+    /// arrays ("stokes_change", "stokes_interval", "mst_particles", the MST source and
+    /// patches, four "stats")
     /// restore what they have: the continuation then differs from an uninterrupted run within
     /// the solver tolerances.
     pub fn restore_state(&mut self, c: &Checkpoint) -> Result<(), String> {
@@ -826,6 +843,20 @@ impl Simulation {
             );
         }
         if let Electric::Mst { es, patches } = &mut self.electric {
+            // The potential's particles where they were when it was solved (the set-up put
+            // them at the scenario's starting positions): the next step's move, and with it
+            // its local correction boxes, is then the uninterrupted run's. Checkpoints
+            // without "mst_particles" have the bodies' positions instead.
+            let mut spheres = spheres_of(&self.scenario, &self.bodies);
+            if c.has("mst_particles") {
+                let at = c.array("mst_particles", Some(SPHERE_VALUES * spheres.len()))?;
+                for (s, v) in spheres.iter_mut().zip(at.chunks_exact(SPHERE_VALUES)) {
+                    s.center = [v[0], v[1], v[2]];
+                    s.radius = v[3];
+                }
+            }
+            es.place_particles(&spheres)
+                .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
             let n = es.phi.len();
             es.set_potential(c.array("phi", Some(n))?);
             if c.has("mst_source_nodes") {
