@@ -208,17 +208,14 @@ fn every_command_has_help() {
 #[test]
 fn run_warnings_go_to_stderr() {
     let d = scratch("stderr-only");
-    let tiny = std::fs::read_to_string(tiny_mst_cage(&d)).unwrap();
-    let (head, _) = tiny.split_once("[[particles]]").unwrap();
-    let (_, tail) = tiny.split_once("[time]").unwrap();
-    let src = format!(
-        "{}[[particles]]\ncenter = [0.12e-3, 0.25e-3, 0.5e-3]\nradius = 0.1e-3\n\
-         density = 1000.0\npermittivity = 1.5\n[time]{}",
-        head.replace("cells = [8, 4, 8]", "cells = [16, 8, 16]"),
-        tail.replace("end = 2.4e-3", "end = 4.0e-4")
+    let sc = cage_scenario(
+        &d.join("wall.toml"),
+        "one particle next to wall x-",
+        "[16, 8, 16]",
+        "end = 4.0e-4",
+        "every = 4\ncheckpoint_every = 5",
+        &[cage_particle([0.12e-3, 0.25e-3, 0.5e-3], 0.0)],
     );
-    let sc = d.join("wall.toml");
-    std::fs::write(&sc, src).unwrap();
     let out = d.join("out");
     let o = run_into(&sc, &out, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -532,31 +529,61 @@ fn run_without_a_field_writes_trajectories_snapshots_and_summary() {
 /// warm-started, every step), 12 steps, snapshots every 4, checkpoints every 5: about a second
 /// a run here.
 fn tiny_mst_cage(dir: &Path) -> PathBuf {
+    cage_scenario(
+        &dir.join("tiny.toml"),
+        "tiny cage, two particles, MST",
+        "[8, 4, 8]",
+        "end = 2.4e-3",
+        "every = 4\ncheckpoint_every = 5",
+        &[
+            cage_particle([0.30e-3, 0.25e-3, 0.38e-3], 0.0),
+            cage_particle([0.68e-3, 0.25e-3, 0.64e-3], 0.0),
+        ],
+    )
+}
+
+/// The cage of scenarios/cage.toml (its box, fluid and four electrodes at +-518 V, the MST
+/// force, dt = 2e-4 s) on `cells` cells with `particles` ([`cage_particle`]), written to `path`;
+/// `time` and `output`: the lines of the [time] table after dt and of the [output] table.
+fn cage_scenario(
+    path: &Path,
+    title: &str,
+    cells: &str,
+    time: &str,
+    output: &str,
+    particles: &[String],
+) -> PathBuf {
     let electrode = |wall: &str, axis: &str, v: f64| {
         format!("[[electrodes]]\nwall = \"{wall}\"\n{axis} = [0.25e-3, 0.75e-3]\nvoltage = {v:?}\n")
     };
-    let particle = |x: f64, z: f64| {
-        format!(
-            "[[particles]]\ncenter = [{x:e}, 0.25e-3, {z:e}]\nradius = 0.1e-3\ndensity = 1000.0\npermittivity = 1.5\n"
-        )
-    };
     let src = format!(
-        "title = \"tiny cage, two particles, MST\"\n\
-         [domain]\nsize = [1.0e-3, 0.5e-3, 1.0e-3]\ncells = [8, 4, 8]\n\
+        "title = \"{title}\"\n\
+         [domain]\nsize = [1.0e-3, 0.5e-3, 1.0e-3]\ncells = {cells}\n\
          [fluid]\ndensity = 1000.0\nviscosity = 1.0e-3\npermittivity = 1.0\n\
-         {}{}{}{}{}{}\
-         [time]\ndt = 2.0e-4\nend = 2.4e-3\n\
+         {}{}{}{}{}\
+         [time]\ndt = 2.0e-4\n{time}\n\
          [solver]\nforce = \"mst\"\n\
-         [output]\nevery = 4\ncheckpoint_every = 5\n",
+         [output]\n{output}\n",
         electrode("x-", "z", 518.0),
         electrode("x+", "z", 518.0),
         electrode("z-", "x", -518.0),
         electrode("z+", "x", -518.0),
-        particle(0.30e-3, 0.38e-3),
-        particle(0.68e-3, 0.64e-3),
+        particles.concat(),
     );
-    let p = dir.join("tiny.toml");
-    std::fs::write(&p, src).unwrap();
+    std::fs::write(path, src).unwrap();
+    path.to_path_buf()
+}
+
+/// A particle of radius 0.1 mm, eps_p = 1.5, neutrally buoyant, at `center`, with an
+/// external force `fz` along z (none when 0).
+fn cage_particle(center: [f64; 3], fz: f64) -> String {
+    let [x, y, z] = center;
+    let mut p = format!(
+        "[[particles]]\ncenter = [{x:e}, {y:e}, {z:e}]\nradius = 0.1e-3\ndensity = 1000.0\npermittivity = 1.5\n"
+    );
+    if fz != 0.0 {
+        p += &format!("external_force = [0.0, 0.0, {fz:e}]\n");
+    }
     p
 }
 
@@ -770,16 +797,35 @@ fn folder_contents(dir: &Path) -> Vec<(String, Vec<u8>)> {
     v
 }
 
-/// Every file of two run folders that must match byte for byte, and the state in their final
-/// checkpoints bit for bit (the header's timings and resume history may differ).
-fn assert_same_run(a: &Path, b: &Path) {
-    for f in [
-        "trajectories.csv",
-        "flow.pvd",
-        "flow_000004.vtu",
-        "flow_000008.vtu",
-        "flow_000012.vtu",
-    ] {
+/// summary.json of a run folder without what may differ between an uninterrupted run and a
+/// stopped and resumed one: the timings, the resume history, the resume command's folder.
+fn summary_without_timings(out: &Path) -> serde_json::Value {
+    let mut s = summary_of(out);
+    let o = s.as_object_mut().unwrap();
+    o.remove("seconds");
+    o.remove("resumed_at_steps");
+    o["checkpoint"].as_object_mut().unwrap().remove("resume");
+    s
+}
+
+/// Two run folders hold the same run: the same files, each byte for byte (trajectories,
+/// snapshots, pictures), summary.json without its timings, and the state in their final
+/// checkpoints bit for bit (the header's timings and resume history may differ). Returns
+/// the final checkpoint's step.
+fn assert_same_run(a: &Path, b: &Path) -> usize {
+    let names = |d: &Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .filter(|n| n != "summary.json" && n != "checkpoint.bin")
+            .collect();
+        v.sort();
+        v
+    };
+    let files = names(a);
+    assert_eq!(files, names(b), "{} and {}", a.display(), b.display());
+    assert!(files.iter().any(|f| f.ends_with(".vtu")), "{files:?}");
+    for f in &files {
         let (x, y) = (
             std::fs::read(a.join(f)).unwrap(),
             std::fs::read(b.join(f)).unwrap(),
@@ -791,11 +837,19 @@ fn assert_same_run(a: &Path, b: &Path) {
             b.display()
         );
     }
+    assert_eq!(
+        summary_without_timings(a),
+        summary_without_timings(b),
+        "summary.json of {} and {}",
+        a.display(),
+        b.display()
+    );
     let read = |d: &Path| depsim::checkpoint::Checkpoint::read(&d.join("checkpoint.bin")).unwrap();
     let (ca, cb) = (read(a), read(b));
-    assert_eq!(ca.header.step, 12);
+    assert_eq!(ca.header.step, cb.header.step);
     assert_eq!(ca.header.arrays, cb.header.arrays);
     assert_eq!(ca.header.run["csv"], cb.header.run["csv"]);
+    assert_eq!(ca.header.run["iterations"], cb.header.run["iterations"]);
     for (name, _) in &ca.header.arrays {
         let bits = |c: &depsim::checkpoint::Checkpoint| -> Vec<u64> {
             c.array(name, None)
@@ -806,6 +860,7 @@ fn assert_same_run(a: &Path, b: &Path) {
         };
         assert!(bits(&ca) == bits(&cb), "checkpoint array {name} differs");
     }
+    ca.header.step
 }
 
 /// docs/MODEL.md section 7: a run stopped and resumed from its checkpoint gives the uninterrupted run's
@@ -821,7 +876,7 @@ fn a_run_stopped_at_a_checkpoint_and_resumed_is_bit_identical_to_the_uninterrupt
         let o = run_into(&sc, out, &[]);
         exits_with(&o, 0);
     }
-    assert_same_run(&whole, &again);
+    assert_eq!(assert_same_run(&whole, &again), 12);
 
     // Stopped after step 5 (a checkpoint step) the way Ctrl-C stops it.
     let o = run_into(&sc, &split, &["--stop-after-step", "5"]);
