@@ -960,6 +960,179 @@ fn sigint_stops_after_the_step_and_the_resumed_run_is_the_uninterrupted_one() {
     assert_same_run(&whole, &split);
 }
 
+/// The cage on 16x8x16 cells with contacts early on, 50 steps: particle 0 1.6 barrier ranges
+/// from the wall x- below the left electrode's lower edge, drawn into the barrier range of the
+/// wall by the field from about step 25; particle 1 above it, pushed down by an external force
+/// of 0.3 uN into the barrier range of particle 0 from about step 8, and drawn to the wall later.
+/// The MST patches, their defects and the potential's local correction near the wall all come
+/// into play. Snapshots every 5 steps, checkpoints every 5.
+fn contact_cage(dir: &Path) -> PathBuf {
+    cage_scenario(
+        &dir.join("contact.toml"),
+        "cage with wall and particle contacts",
+        "[16, 8, 16]",
+        "end = 1.0e-2",
+        "every = 5\ncheckpoint_every = 5",
+        &[
+            cage_particle([0.2e-3, 0.25e-3, 0.30e-3], 0.0),
+            cage_particle([0.2e-3, 0.25e-3, 0.58e-3], -3.0e-7),
+        ],
+    )
+}
+
+/// Per row of a run's trajectories (0: the start) the smallest gap between a particle's surface
+/// and a wall, and between two particles' surfaces [m] (all particles of radius `radius`).
+fn contact_gaps(out: &Path, size: [f64; 3], radius: f64, particles: usize) -> Vec<(f64, f64)> {
+    let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
+    let centres: Vec<[f64; 3]> = csv
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            [v[2], v[3], v[4]]
+        })
+        .collect();
+    centres
+        .chunks(particles)
+        .map(|c| {
+            let wall = c
+                .iter()
+                .flat_map(|x| (0..3).map(move |k| x[k].min(size[k] - x[k]) - radius))
+                .fold(f64::INFINITY, f64::min);
+            let mut pair = f64::INFINITY;
+            for i in 0..c.len() {
+                for j in i + 1..c.len() {
+                    let d = (0..3).map(|k| (c[i][k] - c[j][k]).powi(2)).sum::<f64>();
+                    pair = pair.min(d.sqrt() - 2.0 * radius);
+                }
+            }
+            (wall, pair)
+        })
+        .collect()
+}
+
+/// splitmix64 from a fixed seed: the stops of the resume property test, the same every run.
+struct StopPicker(u64);
+
+impl StopPicker {
+    fn pick(&mut self, candidates: &[usize], what: &str) -> usize {
+        assert!(
+            !candidates.is_empty(),
+            "no step {what}: the scenario changed?"
+        );
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        candidates[((z ^ (z >> 31)) % candidates.len() as u64) as usize]
+    }
+}
+
+/// The seed of the stops (see [`resume_anywhere_is_the_uninterrupted_run`]).
+const RESUME_STOP_SEED: u64 = 0x2023_0d15_ea5e;
+
+/// Property: a run stopped at any step and resumed is the uninterrupted run, byte for byte
+/// (trajectories, snapshots, pictures, summary.json without timings, the final checkpoint's
+/// state). The run of [`contact_cage`] with force `force` is stopped at five steps drawn
+/// from RESUME_STOP_SEED, in the phases the whole run goes through (read from its
+/// trajectories): before any contact, in the barrier range of the other particle but not yet
+/// of a wall, the first steps in a wall's range, at the wall, later at the wall. Each stop is
+/// resumed from the stopped folder; the first four stop as Ctrl-C does (checkpoint at the
+/// stop), the last as a killed run would (an output failure: the run goes on from the last
+/// periodic checkpoint, retracing steps). Each session's trajectories and snapshots up to its
+/// stop are the uninterrupted run's, and the end is the uninterrupted run's.
+fn resume_anywhere_is_the_uninterrupted_run(force: &str) {
+    let d = scratch(&format!("resume-anywhere-{force}"));
+    let sc = contact_cage(&d);
+    let (whole, split) = (d.join("whole"), d.join("split"));
+    exits_with(&run_into(&sc, &whole, &["--force", force]), 0);
+    let s = summary_of(&whole);
+    let n = s["steps"].as_u64().unwrap() as usize;
+    let range = s["collision_barrier"]["range_m"].as_f64().unwrap();
+    assert!(
+        s["collision_barrier"]["closest_approach_m"]
+            .as_f64()
+            .unwrap()
+            < 0.5 * range
+    );
+    let gaps = contact_gaps(&whole, [1.0e-3, 0.5e-3, 1.0e-3], 0.1e-3, 2);
+    assert_eq!(gaps.len(), n + 1);
+    let first = |f: &dyn Fn(&(f64, f64)) -> bool| (1..=n).find(|&k| f(&gaps[k])).unwrap();
+    let pair = first(&|g| g.1 < range);
+    let wall = first(&|g| g.0 < range);
+    let steps = |lo: usize, hi: usize, f: &dyn Fn(&(f64, f64)) -> bool| -> Vec<usize> {
+        (lo..hi.min(n)).filter(|&k| f(&gaps[k])).collect()
+    };
+    let mut picker = StopPicker(RESUME_STOP_SEED);
+    let stops = [
+        picker.pick(&steps(1, pair, &|g| g.0 >= range), "before the contacts"),
+        picker.pick(&steps(pair, wall, &|g| g.1 < range), "in the pair contact"),
+        picker.pick(
+            &steps(wall, wall + 4, &|g| g.0 < range),
+            "as the wall comes",
+        ),
+        picker.pick(&steps(wall + 4, wall + 10, &|g| g.0 < range), "at the wall"),
+        picker.pick(&steps(wall + 16, n, &|g| g.0 < range), "later at the wall"),
+    ];
+    eprintln!("{force}: stops {stops:?} (pair contact from step {pair}, wall from {wall})");
+    let csv_whole = std::fs::read_to_string(whole.join("trajectories.csv")).unwrap();
+    let rows = |k: usize| csv_whole.lines().take(1 + 2 * (k + 1)).collect::<Vec<_>>();
+    let sc_arg = sc.to_str().unwrap().to_string();
+    let split_arg = split.to_str().unwrap().to_string();
+    let mut resumed_from = vec![];
+    for (i, &stop) in stops.iter().enumerate() {
+        let killed = i == stops.len() - 1;
+        let at = stop.to_string();
+        let flag = if killed {
+            "--fail-output-at-step"
+        } else {
+            "--stop-after-step"
+        };
+        let mut args: Vec<&str> = if i == 0 {
+            vec!["run", &sc_arg, "--out", &split_arg, "--force", force]
+        } else {
+            vec!["run", "--resume", &split_arg]
+        };
+        args.extend(["--quiet", flag, &at]);
+        let o = run(&args);
+        exits_with(&o, if killed { 1 } else { 130 });
+        let csv = std::fs::read_to_string(split.join("trajectories.csv")).unwrap();
+        // Its trajectories and snapshots so far are the uninterrupted run's.
+        let same = csv.lines().collect::<Vec<_>>() == rows(stop)
+            && std::fs::read_dir(&split).unwrap().all(|e| {
+                let f = e.unwrap().file_name();
+                !f.to_str().unwrap().ends_with(".vtu")
+                    || std::fs::read(split.join(&f)).unwrap()
+                        == std::fs::read(whole.join(&f)).unwrap()
+            });
+        assert!(
+            same,
+            "{force}: stops {stops:?} (pair contact from step {pair}, wall from {wall}): the session \
+             resumed from {resumed_from:?} differs from the uninterrupted run by step {stop}"
+        );
+        let c = depsim::checkpoint::Checkpoint::read(&split.join("checkpoint.bin")).unwrap();
+        // At the wall the MST force is on a refined patch, whose state the checkpoint holds.
+        assert!(force != "mst" || stop < wall || c.has("patch_boxes"));
+        resumed_from.push(c.header.step);
+    }
+    assert!(resumed_from[4] > stops[3], "{resumed_from:?} {stops:?}");
+    eprintln!("{force}: resumed at steps {resumed_from:?}");
+    exits_with(&run(&["run", "--resume", &split_arg, "--quiet"]), 0);
+    let s = summary_of(&split);
+    assert_eq!(s["resumed_at_steps"], serde_json::json!(resumed_from));
+    assert_eq!(assert_same_run(&whole, &split), n);
+}
+
+#[test]
+fn a_run_stopped_anywhere_through_the_contacts_resumes_bit_identically_mst() {
+    resume_anywhere_is_the_uninterrupted_run("mst");
+}
+
+#[test]
+fn a_run_stopped_anywhere_through_the_contacts_resumes_bit_identically_pd() {
+    resume_anywhere_is_the_uninterrupted_run("pd");
+}
+
 /// `--resume` needs a checkpoint and the run's own scenario; refusals exit 2 and touch nothing.
 #[test]
 fn resume_without_a_checkpoint_or_with_another_scenario_is_refused() {
