@@ -960,14 +960,14 @@ fn sigint_stops_after_the_step_and_the_resumed_run_is_the_uninterrupted_one() {
     assert_same_run(&whole, &split);
 }
 
-/// The cage on 16x8x16 cells with contacts early on, 50 steps: particle 0 1.6 barrier ranges
-/// from the wall x- below the left electrode's lower edge, drawn into the barrier range of the
-/// wall by the field from about step 25; particle 1 above it, pushed down by an external force
-/// of 0.3 uN into the barrier range of particle 0 from about step 8, and drawn to the wall later.
+/// The cage on 16x8x16 cells with contacts early on, 100 steps of 1e-4 s: particle 0 1.6
+/// barrier ranges from the wall x- below the left electrode's lower edge, drawn into the
+/// barrier range of the wall by the field from step 52 (MST); particle 1 above it, pushed down
+/// by an external force of 0.29 uN into the barrier range of particle 0 from step 19.
 /// The MST patches, their defects and the potential's local correction near the wall all come
 /// into play. Snapshots every 5 steps, checkpoints every 5.
 fn contact_cage(dir: &Path) -> PathBuf {
-    cage_scenario(
+    let path = cage_scenario(
         &dir.join("contact.toml"),
         "cage with wall and particle contacts",
         "[16, 8, 16]",
@@ -975,9 +975,13 @@ fn contact_cage(dir: &Path) -> PathBuf {
         "every = 5\ncheckpoint_every = 5",
         &[
             cage_particle([0.2e-3, 0.25e-3, 0.30e-3], 0.0),
-            cage_particle([0.2e-3, 0.25e-3, 0.58e-3], -3.0e-7),
+            cage_particle([0.2e-3, 0.25e-3, 0.58e-3], -2.9e-7),
         ],
-    )
+    );
+    // The push's Stokes drag speed (0.15 m/s) allows at most 1.07e-4 s a step (src/limits.rs).
+    let text = std::fs::read_to_string(&path).unwrap();
+    std::fs::write(&path, text.replace("dt = 2.0e-4", "dt = 1.0e-4")).unwrap();
+    path
 }
 
 /// Per row of a run's trajectories (0: the start) the smallest gap between a particle's surface
