@@ -638,6 +638,19 @@ impl Scenario {
                     ));
                 }
             }
+            let smallest = size.iter().copied().fold(f64::INFINITY, f64::min);
+            if 2.0 * p.radius >= smallest {
+                let rpath = format!("particles[{i}].radius");
+                return Err(fail(
+                    &rpath,
+                    format!(
+                        "{rpath} = {}: the sphere does not fit in the box; the radius must be \
+                         under half its smallest side, {} m",
+                        num(p.radius),
+                        num(0.5 * smallest)
+                    ),
+                ));
+            }
             for w in Wall::ALL {
                 let k = w.axis();
                 let gap = if w.is_upper() {
@@ -690,7 +703,7 @@ impl Scenario {
                 let need: Vec<usize> = (0..3)
                     .map(|k| cells[k].max((size[k] / (2.0 * p.radius)).ceil() as usize))
                     .collect();
-                let total: usize = need.iter().product();
+                let total = need.iter().fold(1usize, |t, &n| t.saturating_mul(n));
                 let hint = if need.iter().all(|&n| n as i64 <= MAX_CELLS_AXIS)
                     && total <= MAX_CELLS_TOTAL
                 {
@@ -698,18 +711,23 @@ impl Scenario {
                         "use domain.cells = [{}, {}, {}] or more",
                         need[0], need[1], need[2]
                     )
-                } else {
+                } else if need.iter().all(|&n| n < 1 << 40) {
                     format!(
                         "that needs domain.cells = [{}, {}, {}], beyond the limits ({} per axis, \
                          {} in total): enlarge the particle or shrink the box",
                         need[0], need[1], need[2], MAX_CELLS_AXIS, MAX_CELLS_TOTAL
+                    )
+                } else {
+                    format!(
+                        "no mesh within the limits ({MAX_CELLS_AXIS} cells per axis) resolves \
+                         it: enlarge the particle or shrink the box"
                     )
                 };
                 let rpath = format!("particles[{i}].radius");
                 return Err(fail(
                     &rpath,
                     format!(
-                        "{rpath} = {}: is {:.2} cells (cell size {} m along {}); the mesh cannot \
+                        "{rpath} = {}: is {:.3} cells (cell size {} m along {}); the mesh cannot \
                          resolve a particle whose radius is under half a cell; {hint}",
                         num(p.radius),
                         p.radius / h,
@@ -751,9 +769,22 @@ fn syntax_error(src: &str, e: &toml::de::Error) -> ScenarioError {
         .map(str::trim)
         .filter(|l| !l.is_empty())
         .collect();
+    // The line itself, so that the user sees the key (escaped, at most 80 characters).
+    let shown = line
+        .and_then(|l| src.lines().nth(l - 1))
+        .map(|l| {
+            let l: String = l
+                .trim()
+                .chars()
+                .flat_map(char::escape_debug)
+                .take(80)
+                .collect();
+            format!(" in `{l}`")
+        })
+        .unwrap_or_default();
     ScenarioError {
         path: String::new(),
-        message: format!("TOML syntax error: {}", text.join("; ")),
+        message: format!("TOML syntax error: {}{shown}", text.join("; ")),
         line,
         file: None,
     }
@@ -1521,7 +1552,7 @@ permittivity = 1.2
             &src,
             "particles[0].radius",
             &[
-                "is 0.40 cells",
+                "is 0.400 cells",
                 "along x",
                 "cannot resolve",
                 "domain.cells = [10, 16, 32]",

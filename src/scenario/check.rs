@@ -854,7 +854,8 @@ pub(super) fn show(v: &Value) -> String {
         Value::Float(f) => num(*f),
         Value::Integer(i) => i.to_string(),
         Value::Boolean(b) => b.to_string(),
-        Value::String(_) | Value::Datetime(_) => v.to_string(),
+        Value::String(_) => v.to_string(),
+        Value::Datetime(d) => d.to_string(),
         Value::Array(a) => {
             let parts: Vec<String> = a.iter().map(show).collect();
             format!("[{}]", parts.join(", "))
