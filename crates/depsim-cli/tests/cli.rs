@@ -22,7 +22,7 @@ fn scratch(name: &str) -> PathBuf {
 
 /// A small cage scenario (16x8x16 cells) so the tests stay quick.
 fn small_cage(dir: &Path) -> PathBuf {
-    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/cage.toml"))
+    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/cage.toml"))
         .unwrap();
     let src = src.replace("cells = [32, 16, 32]", "cells = [16, 8, 16]");
     let p = dir.join("small.toml");
@@ -395,7 +395,7 @@ fn field_runs_the_electrorotation_scenario_with_the_json_schema_and_a_torque_alo
     let d = scratch("er");
     let src = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/scenarios/electrorotation.toml"
+        "/../../scenarios/electrorotation.toml"
     ))
     .unwrap();
     let src = src.replace("cells = [32, 16, 32]", "cells = [16, 8, 16]");
@@ -1517,7 +1517,7 @@ fn a_particle_moving_more_than_half_a_cell_in_a_step_stops_the_run() {
 #[test]
 fn field_names_what_a_particle_touches_and_flags_disagreeing_forces() {
     let d = scratch("field-near-wall");
-    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/cage.toml"))
+    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/cage.toml"))
         .unwrap()
         .replace(
             "center = [0.35e-3, 0.25e-3, 0.40e-3]",

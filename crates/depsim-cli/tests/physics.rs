@@ -60,7 +60,7 @@ fn summary(out: &Path) -> serde_json::Value {
 
 /// The embedded default run's cage (16x8x16, V = 518 V) with one particle.
 fn cage_one(eps_p: f64, dt: f64, end: f64) -> String {
-    let base = include_str!("../scenarios/run_default.toml");
+    let base = include_str!("../../../scenarios/run_default.toml");
     let i = base.find("[[particles]]").unwrap();
     format!(
         "{}[[particles]]\ncenter = [0.30e-3, 0.25e-3, 0.38e-3]\nradius = 0.1e-3\ndensity = 1000.0\n\

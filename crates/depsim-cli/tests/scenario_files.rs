@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 #[test]
 fn every_shipped_scenario_parses_and_paper_cases_document_themselves() {
-    let root = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios"));
+    let root = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios"));
     let mut n = 0;
     let mut paper = 0;
     for dir in [root.clone(), root.join("paper")] {

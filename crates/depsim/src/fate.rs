@@ -163,7 +163,7 @@ mod tests {
 
     #[test]
     fn fates_name_an_edge_the_centre_rest_or_motion() {
-        let sc = Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
+        let sc = Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml")).unwrap();
         let (range, scale) = (3e-5, 1e-3);
         let mut b = RigidBody::new([0.5e-3, 0.25e-3, 0.5e-3], 0.05e-3, 1000.0);
         assert_eq!(

@@ -18,7 +18,7 @@ use std::time::Instant;
 
 /// The embedded default scenario of `depsim field`: the DEP cage with one particle (paper
 /// figures 8 and 9).
-pub const DEFAULT_FIELD_SCENARIO: &str = include_str!("../scenarios/cage.toml");
+pub const DEFAULT_FIELD_SCENARIO: &str = include_str!("../../../scenarios/cage.toml");
 
 /// An error that ends a command, with its exit status.
 #[derive(Debug)]

@@ -46,9 +46,9 @@ fn scenario(src: &str) -> Scenario {
     Scenario::from_toml_str(src).expect("shipped scenario parses")
 }
 
-const SIDE_WALL: &str = include_str!("../scenarios/side_wall_empty.toml");
-const CAGE: &str = include_str!("../scenarios/cage_empty.toml");
-const ELECTROROTATION: &str = include_str!("../scenarios/electrorotation.toml");
+const SIDE_WALL: &str = include_str!("../../../scenarios/side_wall_empty.toml");
+const CAGE: &str = include_str!("../../../scenarios/cage_empty.toml");
+const ELECTROROTATION: &str = include_str!("../../../scenarios/electrorotation.toml");
 
 /// The electrorotation scenario (four electrodes at phases 0, 90, 180, 270; lossy bead at the
 /// centre): the MST torque against the point-dipole closed form -4 pi eps0 eps_c a^3 Im K
@@ -246,11 +246,11 @@ pub fn energy_force_x(sc: &Scenario, depth: u32, dx: f64) -> f64 {
     (w[1] - w[0]) / (2.0 * dx)
 }
 
-const FIG9: &str = include_str!("../scenarios/paper/fig9_mst.toml");
+const FIG9: &str = include_str!("../../../scenarios/paper/fig9_mst.toml");
 
 /// The body-fitted reference forces (NGSolve, the spheres as a material, curved elements of
 /// order 4, the mesh refined along the electrode edges: bench/reference/README.md).
-const FORCE_REFERENCE: &str = include_str!("../bench/reference/forces.json");
+const FORCE_REFERENCE: &str = include_str!("../../../bench/reference/forces.json");
 
 #[derive(serde::Deserialize)]
 struct ReferenceFile {

@@ -685,7 +685,7 @@ impl ElectricForces {
 #[cfg(test)]
 pub(crate) fn growth_cage(n: usize) -> (crate::scenario::Scenario, Electrostatics) {
     let mut sc =
-        crate::scenario::Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
+        crate::scenario::Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml")).unwrap();
     sc.domain.cells = [n, n / 2, n];
     let mut free = sc.clone();
     free.particles.clear();
@@ -1733,7 +1733,7 @@ mod tests {
     #[ignore]
     fn bench_mst_10_particles_32x16x32() {
         use crate::scenario::Scenario;
-        let src = include_str!("../scenarios/cage.toml");
+        let src = include_str!("../../../scenarios/cage.toml");
         let mut sc = Scenario::from_toml_str(src).unwrap();
         let proto = sc.particles[0].clone();
         sc.particles.clear();

@@ -37,7 +37,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 /// The embedded default of `depsim run`.
-pub const DEFAULT_RUN_SCENARIO: &str = include_str!("../scenarios/run_default.toml");
+pub const DEFAULT_RUN_SCENARIO: &str = include_str!("../../../scenarios/run_default.toml");
 
 /// Options of `depsim run`.
 pub struct RunArgs {

@@ -1426,7 +1426,7 @@ mod tests {
 
     #[test]
     fn device_field_converges_to_the_2d_reference_and_edge_correction_helps() {
-        let src = include_str!("../scenarios/cage_empty.toml");
+        let src = include_str!("../../../scenarios/cage_empty.toml");
         let sc = Scenario::from_toml_str(src).unwrap();
         let els = cross_section(&sc).unwrap();
         let reference =
@@ -1458,7 +1458,7 @@ mod tests {
 
     #[test]
     fn cage_field_is_symmetric_to_solver_tolerance() {
-        let src = include_str!("../scenarios/cage_empty.toml");
+        let src = include_str!("../../../scenarios/cage_empty.toml");
         let mut sc = Scenario::from_toml_str(src).unwrap();
         sc.domain.cells = [16, 2, 16];
         for c in cage_symmetry(&sc).unwrap() {

@@ -667,7 +667,7 @@ mod tests {
     #[test]
     fn a_patch_refines_its_cells_and_maps_coarse_nodes_onto_fine_ones() {
         let sc = crate::scenario::Scenario::from_toml_str(include_str!(
-            "../../scenarios/paper/fig9_mst.toml"
+            "../../../../scenarios/paper/fig9_mst.toml"
         ))
         .unwrap();
         let coarse = crate::electrostatics::scenario_mesh(&sc).unwrap();
@@ -754,7 +754,7 @@ mod tests {
     fn one_defect_correction_gives_the_converged_patch_force() {
         use crate::electrostatics::PotentialOptions;
         let mut sc = crate::scenario::Scenario::from_toml_str(include_str!(
-            "../../scenarios/paper/fig9_mst.toml"
+            "../../../../scenarios/paper/fig9_mst.toml"
         ))
         .unwrap();
         sc.particles[0].center = [0.104e-3, 0.25e-3, 0.206e-3];
@@ -792,7 +792,7 @@ mod tests {
     fn a_particle_gets_a_patch_when_the_coarse_cells_do_not_resolve_its_gap() {
         use crate::electrostatics::{scenario_spheres, PotentialOptions};
         let mut sc =
-            crate::scenario::Scenario::from_toml_str(include_str!("../../scenarios/cage.toml"))
+            crate::scenario::Scenario::from_toml_str(include_str!("../../../../scenarios/cage.toml"))
                 .unwrap();
         sc.domain.cells = [24, 12, 24];
         let h = 1e-3 / 24.0;

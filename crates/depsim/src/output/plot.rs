@@ -98,7 +98,7 @@ const ISOLINE_WIDTH: f64 = 1.2;
 
 static FONT_BYTES: &[u8] = include_bytes!(concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/assets/DejaVuSans.ttf"
+    "/../../assets/DejaVuSans.ttf"
 ));
 
 fn register_bundled_font() {

@@ -74,7 +74,7 @@ fn mutate(src: &str, rng: &mut Rng) -> String {
 
 /// Every scenario file shipped in scenarios/ and scenarios/paper/.
 fn shipped() -> Vec<(String, String)> {
-    let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios"));
+    let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios"));
     let mut v = Vec::new();
     for dir in [root.clone(), root.join("paper")] {
         for e in std::fs::read_dir(&dir).unwrap() {

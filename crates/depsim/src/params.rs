@@ -100,7 +100,7 @@ mod tests {
     fn the_cage_scenario_has_the_groups_its_file_derives() {
         // scenarios/cage.toml chose V = 518 V for the paper's Re = 0.113 and states
         // U* = 2.263e-3 m/s, Re = 0.1131 (its own arithmetic, eqs. 24-25).
-        let sc = Scenario::from_toml_str(include_str!("../scenarios/cage.toml")).unwrap();
+        let sc = Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml")).unwrap();
         let (e0, _, g) = groups(&sc);
         assert!((e0 - 1.036e6).abs() < 1.0);
         let p = &g[0];

@@ -886,25 +886,25 @@ permittivity = 1.2
                 "side_wall",
                 include_str!(concat!(
                     env!("CARGO_MANIFEST_DIR"),
-                    "/scenarios/side_wall.toml"
+                    "/../../scenarios/side_wall.toml"
                 )),
             ),
             (
                 "side_wall_empty",
                 include_str!(concat!(
                     env!("CARGO_MANIFEST_DIR"),
-                    "/scenarios/side_wall_empty.toml"
+                    "/../../scenarios/side_wall_empty.toml"
                 )),
             ),
             (
                 "cage",
-                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/cage.toml")),
+                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/cage.toml")),
             ),
             (
                 "cage_empty",
                 include_str!(concat!(
                     env!("CARGO_MANIFEST_DIR"),
-                    "/scenarios/cage_empty.toml"
+                    "/../../scenarios/cage_empty.toml"
                 )),
             ),
         ];
@@ -932,12 +932,12 @@ permittivity = 1.2
         };
         let side = parse(include_str!(concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/scenarios/side_wall.toml"
+            "/../../scenarios/side_wall.toml"
         )))
         .unwrap();
         let cage = parse(include_str!(concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/scenarios/cage.toml"
+            "/../../scenarios/cage.toml"
         )))
         .unwrap();
         assert!(
@@ -1815,7 +1815,7 @@ permittivity = 60.0
     /// scenario.
     #[test]
     fn every_shipped_scenario_reads_back_from_its_toml() {
-        let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios"));
+        let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios"));
         let mut n = 0;
         for dir in [root.clone(), root.join("paper")] {
             for e in std::fs::read_dir(&dir).unwrap() {

@@ -948,7 +948,7 @@ mod tests {
     #[test]
     fn every_key_of_the_schema_has_a_rule() {
         let mut sc =
-            Scenario::from_toml_str(include_str!("../../scenarios/side_wall.toml")).unwrap();
+            Scenario::from_toml_str(include_str!("../../../../scenarios/side_wall.toml")).unwrap();
         sc.particles[0].shells = vec![Shell {
             thickness: 1e-6,
             permittivity: 8.0,
