@@ -2,7 +2,7 @@
 //! check or run failed, 2 bad input (nothing run, nothing written), 130 interrupted (Ctrl-C).
 
 use clap::{Parser, Subcommand};
-use depsim::app;
+use depsim_cli::app;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -292,7 +292,7 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Params { scenario, json } => depsim::params::run(scenario, json),
+        Command::Params { scenario, json } => depsim_cli::params::run(scenario, json),
         Command::Convergence {
             scenario,
             cells,
@@ -302,7 +302,7 @@ fn main() {
             overwrite,
             runs,
             resume,
-        } => depsim::convergence::run(&depsim::convergence::Study {
+        } => depsim_cli::convergence::run(&depsim_cli::convergence::Study {
             scenario: &scenario,
             cells: &cells,
             dts: &dt,
@@ -318,7 +318,7 @@ fn main() {
             out,
             overwrite,
             mark_w,
-        } => depsim::pictures::compare(&runs, particle, &out, overwrite, mark_w),
+        } => depsim_cli::pictures::compare(&runs, particle, &out, overwrite, mark_w),
         Command::Run {
             scenario,
             out,
@@ -330,7 +330,7 @@ fn main() {
             stop_after_step,
             fail_at_step,
             fail_output_at_step,
-        } => depsim::run::run(&depsim::run::RunArgs {
+        } => depsim_cli::run::run(&depsim_cli::run::RunArgs {
             scenario,
             out,
             force: force.map(|f| match f.as_str() {
@@ -375,7 +375,7 @@ fn main() {
             out,
             json,
             overwrite,
-        } => depsim::cm::run(&depsim::cm::CmArgs {
+        } => depsim_cli::cm::run(&depsim_cli::cm::CmArgs {
             scenario,
             particle,
             permittivity,
@@ -391,7 +391,7 @@ fn main() {
             json,
             overwrite,
         }),
-        Command::Validate { cases, json, full } => depsim::validate::run(&cases, json, full),
+        Command::Validate { cases, json, full } => depsim_cli::validate::run(&cases, json, full),
         Command::Bench {
             cells,
             repeat,
@@ -404,13 +404,20 @@ fn main() {
             limits,
         } => {
             if limits {
-                depsim::bench::run_limits(&cells, json)
+                depsim_cli::bench::run_limits(&cells, json)
             } else if stokes_cold {
-                depsim::bench::run_stokes_cold(&cells, repeat, json)
+                depsim_cli::bench::run_stokes_cold(&cells, repeat, json)
             } else if step {
-                depsim::bench::run_step(&cells, steps, &stokes, threads.as_deref(), repeat, json)
+                depsim_cli::bench::run_step(
+                    &cells,
+                    steps,
+                    &stokes,
+                    threads.as_deref(),
+                    repeat,
+                    json,
+                )
             } else {
-                depsim::bench::run(&cells, repeat, json)
+                depsim_cli::bench::run(&cells, repeat, json)
             }
         }
     };

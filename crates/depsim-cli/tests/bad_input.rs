@@ -96,15 +96,18 @@ fn every_bad_scenario_is_refused_cleanly_by_field_and_run() {
 #[test]
 fn electrodes_all_at_one_voltage_is_a_warning_not_an_error() {
     let d = scratch("same-voltage");
-    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/cage.toml"))
-        .unwrap()
-        .replace("cells = [32, 16, 32]", "cells = [8, 4, 8]")
-        .replace("radius = 0.05e-3", "radius = 0.15e-3")
-        .replace(
-            "center = [0.35e-3, 0.25e-3, 0.40e-3]",
-            "center = [0.5e-3, 0.25e-3, 0.5e-3]",
-        )
-        .replace("voltage = -518.0", "voltage = 518.0");
+    let src = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../scenarios/cage.toml"
+    ))
+    .unwrap()
+    .replace("cells = [32, 16, 32]", "cells = [8, 4, 8]")
+    .replace("radius = 0.05e-3", "radius = 0.15e-3")
+    .replace(
+        "center = [0.35e-3, 0.25e-3, 0.40e-3]",
+        "center = [0.5e-3, 0.25e-3, 0.5e-3]",
+    )
+    .replace("voltage = -518.0", "voltage = 518.0");
     let p = d.join("same.toml");
     std::fs::write(&p, src).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_depsim"))

@@ -22,8 +22,11 @@ fn scratch(name: &str) -> PathBuf {
 
 /// A small cage scenario (16x8x16 cells) so the tests stay quick.
 fn small_cage(dir: &Path) -> PathBuf {
-    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/cage.toml"))
-        .unwrap();
+    let src = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../scenarios/cage.toml"
+    ))
+    .unwrap();
     let src = src.replace("cells = [32, 16, 32]", "cells = [16, 8, 16]");
     let p = dir.join("small.toml");
     std::fs::write(&p, src).unwrap();
@@ -1481,7 +1484,7 @@ fn a_folder_a_run_is_writing_into_is_locked_for_others() {
 #[test]
 fn a_particle_moving_more_than_half_a_cell_in_a_step_stops_the_run() {
     let d = scratch("motion");
-    let src = depsim::run::DEFAULT_RUN_SCENARIO
+    let src = depsim::scenario::DEFAULT_RUN_SCENARIO
         .replace("dt = 2.0e-4 ", "dt = 1.7e-3 ")
         .replace("end = 0.025 ", "end = 0.034 ");
     let sc = d.join("long_steps.toml");
@@ -1498,7 +1501,7 @@ fn a_particle_moving_more_than_half_a_cell_in_a_step_stops_the_run() {
     assert_eq!(s["failed"]["phase"], "motion");
 
     // A step far too long is refused before anything runs.
-    let src = depsim::run::DEFAULT_RUN_SCENARIO
+    let src = depsim::scenario::DEFAULT_RUN_SCENARIO
         .replace("dt = 2.0e-4 ", "dt = 0.5 ")
         .replace("end = 0.025 ", "end = 5.0 ");
     std::fs::write(&sc, src).unwrap();
@@ -1517,12 +1520,15 @@ fn a_particle_moving_more_than_half_a_cell_in_a_step_stops_the_run() {
 #[test]
 fn field_names_what_a_particle_touches_and_flags_disagreeing_forces() {
     let d = scratch("field-near-wall");
-    let src = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/cage.toml"))
-        .unwrap()
-        .replace(
-            "center = [0.35e-3, 0.25e-3, 0.40e-3]",
-            "center = [0.0500001e-3, 0.25e-3, 0.40e-3]",
-        );
+    let src = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../scenarios/cage.toml"
+    ))
+    .unwrap()
+    .replace(
+        "center = [0.35e-3, 0.25e-3, 0.40e-3]",
+        "center = [0.0500001e-3, 0.25e-3, 0.40e-3]",
+    );
     let sc = d.join("near.toml");
     std::fs::write(&sc, src).unwrap();
     let out = d.join("out");

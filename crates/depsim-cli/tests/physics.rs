@@ -144,7 +144,7 @@ fn pdep_pair_attracts_in_line_with_the_field_and_repels_side_by_side() {
 /// of U*, with a period of about 2.5 ms.)
 #[test]
 fn a_particle_at_the_wall_comes_to_rest_without_a_sawtooth() {
-    let src = depsim::run::DEFAULT_RUN_SCENARIO.replace("end = 0.025 ", "end = 0.08 ");
+    let src = depsim::scenario::DEFAULT_RUN_SCENARIO.replace("end = 0.025 ", "end = 0.08 ");
     let (out, _) = run("rest-at-wall", &src);
     let csv = std::fs::read_to_string(out.join("trajectories.csv")).unwrap();
     let rows: Vec<Vec<f64>> = csv

@@ -5,7 +5,7 @@
 //!
 //! Layout: the line `depsim-checkpoint 1`, the header's length in bytes as a little-endian
 //! u64, the header (JSON: [`Header`], which lists the arrays' names and lengths), then the
-//! arrays in that order. What a run puts in it is [`crate::run`]'s business; this module only
+//! arrays in that order. What a run puts in it is the business of `depsim run` (the depsim-cli crate); this module only
 //! reads and writes the container, and refuses anything that is not one whole.
 
 use serde::{Deserialize, Serialize};

@@ -1708,9 +1708,9 @@ impl FieldSolution {
 }
 
 /// Every wall of a box of `size` as one electrode that takes its values from boundary data
-/// (NaN voltage: [`Electrostatics::new_with_dirichlet`]), for manufactured solutions.
-#[cfg(test)]
-pub(crate) fn data_on_every_wall(size: [f64; 3]) -> Vec<ElectrodePatch> {
+/// (NaN voltage: [`Electrostatics::new_with_dirichlet`]), for manufactured solutions (the
+/// library's tests and the cases of depsim-validation).
+pub fn data_on_every_wall(size: [f64; 3]) -> Vec<ElectrodePatch> {
     Wall::ALL
         .iter()
         .map(|&wall| {
@@ -1739,7 +1739,7 @@ mod tests {
         dx: f64,
         dz: f64,
     ) -> (Scenario, Vec<Sphere>) {
-        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+        let mut sc = Scenario::from_toml_str(crate::scenario::DEFAULT_FIELD_SCENARIO).unwrap();
         sc.domain.cells = cells;
         if let Some(c) = start {
             sc.particles[0].center = c;
@@ -1749,22 +1749,6 @@ mod tests {
         moved[0].center[0] += dx * h;
         moved[0].center[2] += dz * h;
         (sc, moved)
-    }
-
-    /// The recovered E and grad|E|^2 of a smooth exact potential converge at their orders
-    /// (third and second) everywhere, the walls' one-sided fitting blocks included: the checks
-    /// of `depsim validate recovery`. Measured for grad|E|^2: 6.6e-2, 1.15e-2, 2.9e-3 at n = 8,
-    /// 16, 32 (orders 2.50, 1.98); the averaged derivative the fit replaced: 0.30, 0.17, 8.6e-2
-    /// (orders 0.85, 0.94).
-    #[test]
-    fn the_recovered_field_of_a_harmonic_potential_converges_at_its_orders() {
-        for c in crate::verification::check_recovery(&[8, 16, 32]) {
-            assert!(
-                c.pass,
-                "{}: {} (tolerance {})",
-                c.quantity, c.error, c.tolerance
-            );
-        }
     }
 
     /// A quadratic u lies in the P2 space, so the Galerkin solution of -lap u = f with u on
@@ -2007,7 +1991,7 @@ mod tests {
     /// node of a cell meeting a ball, and NaN far from them (two particles, one near a wall).
     #[test]
     fn the_e_recovery_near_balls_is_the_whole_one_there() {
-        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+        let mut sc = Scenario::from_toml_str(crate::scenario::DEFAULT_FIELD_SCENARIO).unwrap();
         sc.domain.cells = [16, 8, 16];
         let mut p2 = sc.particles[0].clone();
         p2.center = [0.8e-3, 0.25e-3, 0.12e-3];
@@ -2050,7 +2034,7 @@ mod tests {
     /// included) and grad|E|^2 as NaN, never a silent zero.
     #[test]
     fn the_e_only_field_is_the_full_field_without_grad_e2() {
-        let mut sc = Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+        let mut sc = Scenario::from_toml_str(crate::scenario::DEFAULT_FIELD_SCENARIO).unwrap();
         sc.domain.cells = [8, 4, 8];
         let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
         es.solve(false).unwrap();

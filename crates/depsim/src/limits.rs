@@ -267,7 +267,7 @@ mod tests {
     use super::*;
 
     fn default_run() -> Scenario {
-        Scenario::from_toml_str(crate::run::DEFAULT_RUN_SCENARIO).unwrap()
+        Scenario::from_toml_str(crate::scenario::DEFAULT_RUN_SCENARIO).unwrap()
     }
 
     /// U* of the default run by hand (its scenario file: 9.05e-3 m/s).

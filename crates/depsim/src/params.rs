@@ -1,14 +1,13 @@
-//! `depsim params`: the dimensionless groups of the paper's eqs. (24)-(25) for every particle
+//! The dimensionless groups of the paper's eqs. (24)-(25) for every particle
 //! of a scenario (docs/MODEL.md section 1): beta = Re K at the scenario frequency, the velocity scale
 //! U* = 2 eps0 eps_c |beta| a^2 E0^2 / (3 eta L), Re, P1-P4 and PE, with E0 = (largest voltage
 //! difference) / L and L = Lx (the distance between the cage's side electrodes, the paper's
-//! domain width). Where beta < 0 (negative DEP) the groups use |beta|.
+//! domain width). Where beta < 0 (negative DEP) the groups use |beta|. Printed by
+//! `depsim params` and written into a run's summary.json.
 
-use crate::app::{load_scenario, AppError};
 use crate::forces::ForceParticle;
 use crate::scenario::Scenario;
 use std::f64::consts::PI;
-use std::path::PathBuf;
 
 /// The groups of one particle.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -64,32 +63,6 @@ pub fn groups(sc: &Scenario) -> (f64, f64, Vec<Groups>) {
         })
         .collect();
     (e0, l, out)
-}
-
-/// `depsim params SCENARIO [--json]`.
-pub fn run(scenario: Option<PathBuf>, json: bool) -> Result<(), AppError> {
-    let (sc, _) = load_scenario(scenario.as_deref(), crate::run::DEFAULT_RUN_SCENARIO)?;
-    let (e0, l, g) = groups(&sc);
-    if json {
-        let v = serde_json::json!({"E0": e0, "L": l, "particles": g});
-        println!("{}", serde_json::to_string_pretty(&v).expect("serialise"));
-        return Ok(());
-    }
-    println!(
-        "{}: E0 = {:.4e} V/m (largest voltage difference / L), L = Lx = {:.4e} m, f = {} Hz",
-        sc.title, e0, l, sc.field.frequency
-    );
-    println!("  id      beta         U* [m/s]   Re         P1         P2         P3         P4         PE         L/a");
-    for p in &g {
-        println!(
-            "  {:<4} {:>+10.4e} {:>10.4e} {:>10.4e} {:>10.4e} {:>10.4e} {:>10.4e} {:>10.4e} {:>10.4e} {:>8.2}",
-            p.id, p.beta, p.u_star, p.re, p.p1, p.p2, p.p3, p.p4, p.pe, p.l_over_a
-        );
-    }
-    if g.iter().any(|p| p.beta < 0.0) {
-        println!("  (beta < 0: negative DEP; the groups use |beta|)");
-    }
-    Ok(())
 }
 
 #[cfg(test)]

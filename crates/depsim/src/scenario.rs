@@ -391,6 +391,13 @@ pub fn default_stokes_rtol(stokes: StokesChoice) -> f64 {
 /// Steps between checkpoints when `[output] checkpoint_every` is not given.
 pub const DEFAULT_CHECKPOINT_EVERY: usize = 100;
 
+/// The embedded default scenario of `depsim field`: the DEP cage with one particle (paper
+/// figures 8 and 9), scenarios/cage.toml.
+pub const DEFAULT_FIELD_SCENARIO: &str = include_str!("../../../scenarios/cage.toml");
+
+/// The embedded default of `depsim run`, scenarios/run_default.toml.
+pub const DEFAULT_RUN_SCENARIO: &str = include_str!("../../../scenarios/run_default.toml");
+
 /// Output choices.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct OutputConfig {
@@ -898,7 +905,10 @@ permittivity = 1.2
             ),
             (
                 "cage",
-                include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/cage.toml")),
+                include_str!(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/../../scenarios/cage.toml"
+                )),
             ),
             (
                 "cage_empty",
@@ -1815,7 +1825,8 @@ permittivity = 60.0
     /// scenario.
     #[test]
     fn every_shipped_scenario_reads_back_from_its_toml() {
-        let root = std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios"));
+        let root =
+            std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios"));
         let mut n = 0;
         for dir in [root.clone(), root.join("paper")] {
             for e in std::fs::read_dir(&dir).unwrap() {

@@ -922,7 +922,8 @@ mod tests {
     #[test]
     fn a_shelled_particle_moves_as_its_equivalent_homogeneous_sphere() {
         let mut shelled =
-            Scenario::from_toml_str(include_str!("../../../scenarios/paper/fig9_mst.toml")).unwrap();
+            Scenario::from_toml_str(include_str!("../../../scenarios/paper/fig9_mst.toml"))
+                .unwrap();
         shelled.domain.cells = [16, 8, 16];
         shelled.particles[0].radius = 0.1e-3;
         shelled.particles[0].shells = vec![crate::scenario::Shell {
@@ -952,7 +953,8 @@ mod tests {
     /// x- next to the left electrode's lower edge: it has a refined MST patch.
     fn near_wall() -> Scenario {
         let mut sc =
-            Scenario::from_toml_str(include_str!("../../../scenarios/paper/fig9_mst.toml")).unwrap();
+            Scenario::from_toml_str(include_str!("../../../scenarios/paper/fig9_mst.toml"))
+                .unwrap();
         sc.domain.cells = [16, 8, 16];
         sc.particles[0].center = [0.104e-3, 0.25e-3, 0.206e-3];
         sc

@@ -2055,134 +2055,8 @@ pub fn poiseuille(
     )
 }
 
-/// The Stokes verification cases for `depsim validate`: manufactured solution on three
-/// meshes (velocity L2 rate 3, pressure L2 rate 2, also mass-dominated), Couette and
-/// Poiseuille flows recovered to solver tolerance on a graded mesh.
-pub fn verification_cases() -> Vec<crate::verification::Check> {
-    use crate::verification::{rates, Check};
-    let mut out = Vec::new();
-    let ns = [2usize, 4, 8];
-    let h_f = 0.5 / ns[2] as f64;
-    for (tag, alpha) in [
-        ("alpha h^2/nu << 1", 1.0),
-        ("alpha h^2/nu = 10 on the finest", 10.0 / (h_f * h_f)),
-    ] {
-        let case = format!("Stokes manufactured (Taylor-Hood), {tag}");
-        let res: Result<Vec<_>, _> = ns.iter().map(|&n| manufactured(n, alpha, 1.0)).collect();
-        match res {
-            Ok(res) => {
-                let h: Vec<f64> = res.iter().map(|r| r.0).collect();
-                let eu: Vec<f64> = res.iter().map(|r| r.1).collect();
-                let ep: Vec<f64> = res.iter().map(|r| r.2).collect();
-                let (ru, rp) = (rates(&h, &eu), rates(&h, &ep));
-                for i in 0..ru.len() {
-                    let m = format!("n = {} -> {}", ns[i], ns[i + 1]);
-                    out.push(Check::in_range(
-                        &case,
-                        &format!("velocity L2 rate, {m}"),
-                        ru[i],
-                        3.0,
-                        2.7,
-                        3.5,
-                    ));
-                    // P1 pressure superconverges on these uniform meshes (measured 2.5 - 3.6).
-                    out.push(Check::in_range(
-                        &case,
-                        &format!("pressure L2 rate, {m}"),
-                        rp[i],
-                        2.0,
-                        1.8,
-                        4.0,
-                    ));
-                }
-            }
-            Err(e) => out.push(Check::at_most(
-                &case,
-                &e.to_string(),
-                f64::NAN,
-                0.0,
-                "solve",
-                1.0,
-                0.0,
-            )),
-        }
-    }
-    let mesh = graded_test_mesh(4);
-    for (name, run) in [
-        (
-            "Stokes plane Couette, graded mesh, rtol 1e-10",
-            couette as fn(&Mesh, f64, f64, StokesOptions) -> _,
-        ),
-        (
-            "Stokes plane Poiseuille, graded mesh, rtol 1e-10",
-            poiseuille,
-        ),
-    ] {
-        let opts = StokesOptions {
-            rtol: 1e-10,
-            ..Default::default()
-        };
-        match run(&mesh, 10.0 / (0.125f64 * 0.125), 1.0, opts) {
-            Ok((eu, ep, _)) => {
-                out.push(Check::at_most(
-                    name,
-                    "max nodal velocity error / max |u|",
-                    eu,
-                    0.0,
-                    "relative error",
-                    eu,
-                    1e-8,
-                ));
-                out.push(Check::at_most(
-                    name,
-                    "max nodal pressure error / max |p|",
-                    ep,
-                    0.0,
-                    "relative error",
-                    ep,
-                    1e-6,
-                ));
-            }
-            Err(e) => out.push(Check::at_most(
-                name,
-                &e.to_string(),
-                f64::NAN,
-                0.0,
-                "solve",
-                1.0,
-                0.0,
-            )),
-        }
-    }
-    out
-}
-
-/// Times the solver at `cells` on a 1 mm x 0.5 mm x 1 mm box with nu = 1e-3 Pa s and
-/// alpha = 10 nu / h^2 (h = 1 mm / `cells[0]`), rtol 1e-8: set-up, a cold solve (zero initial
-/// guess, smooth body force of 1e3 N/m^3) and a warm re-solve after perturbing f by 1e-3,
-/// for each option set. The solvers are built side by side and their solves interleaved,
-/// three rounds, keeping the fastest of each (the build machine is shared, so timings of
-/// separate runs are not comparable). One line per option set.
-/// The load of the Stokes benchmarks (N/m^3) in the box `size`: smooth, not divergence-free.
-pub fn bench_force(size: [f64; 3], x: [f64; 3]) -> [f64; 3] {
-    use std::f64::consts::PI;
-    let f0 = 1e3;
-    let (a, b, c) = (
-        PI * x[0] / size[0],
-        PI * x[1] / size[1],
-        PI * x[2] / size[2],
-    );
-    [
-        f0 * a.sin() * b.cos() * c.sin(),
-        f0 * (2.0 * a).cos() * c.sin(),
-        f0 * (a + 0.5 * b).cos() * (2.0 * c).cos(),
-    ]
-}
-
-/// One cold solve of the benchmark problem (1 x 0.5 x 1 mm, alpha h^2/nu = 10 with h = Lx/nx,
-/// [`bench_force`], rtol 1e-8): (set-up seconds, the solve's report).
 /// The velocity block `alpha M + nu K` (walls eliminated) of the benchmark problem of
-/// [`bench_one`] on `cells`, and one product with it on three vectors at once (the pass that
+/// `depsim bench --stokes-cold` on `cells`, and one product with it on three vectors at once (the pass that
 /// MINRES and its Chebyshev polynomial repeat), for the roofline of `depsim bench --limits`.
 pub fn bench_velocity_matrix(cells: [usize; 3]) -> Result<Csr, StokesError> {
     let size = [1e-3, 0.5e-3, 1e-3];
@@ -2205,103 +2079,9 @@ pub fn velocity_pass_planar(a: &Csr, x: &[f64], y: &mut [f64]) {
     Block3(a).apply_planar(x, y);
 }
 
-pub fn bench_one(cells: [usize; 3], opts: StokesOptions) -> Result<(f64, StokesInfo), StokesError> {
-    let size = [1e-3, 0.5e-3, 1e-3];
-    let mesh = Mesh::uniform(size, cells);
-    let nu = 1e-3;
-    let h = size[0] / cells[0] as f64;
-    let t = Instant::now();
-    let mut s = Stokes::new(&mesh, 10.0 * nu / (h * h), nu, opts)?;
-    let setup = t.elapsed().as_secs_f64();
-    let load = load_vector(&mesh, &|x| bench_force(size, x));
-    let n2 = mesh.n_p2();
-    let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
-    let mut p = vec![0.0; mesh.n_p1()];
-    let info = s.solve(&load, &mut u, &mut p)?;
-    Ok((setup, info))
-}
-
-pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
-    let size = [1e-3, 0.5e-3, 1e-3];
-    let mesh = Mesh::uniform(size, cells);
-    let nu = 1e-3;
-    let h = size[0] / cells[0] as f64;
-    let alpha = 10.0 * nu / (h * h);
-    let mut solvers = Vec::new();
-    for opts in configs {
-        let t = Instant::now();
-        match Stokes::new(&mesh, alpha, nu, opts.clone()) {
-            Ok(s) => solvers.push((s, t.elapsed().as_secs_f64())),
-            Err(e) => return format!("set-up failed: {e}"),
-        }
-    }
-    let force = |x: [f64; 3]| bench_force(size, x);
-    let load = load_vector(&mesh, &force);
-    let n2 = mesh.n_p2();
-    let mut f2 = load.clone();
-    for c in &mut f2 {
-        for (i, x) in c.iter_mut().enumerate() {
-            *x *= 1.0 + 1e-3 * ((i as f64) * 0.37).sin();
-        }
-    }
-    type Best = Option<Result<StokesInfo, StokesError>>;
-    let keep = |best: &mut Best, new: Result<StokesInfo, StokesError>| {
-        let better = match (&*best, &new) {
-            (None, _) => true,
-            (Some(Ok(b)), Ok(n)) => n.seconds < b.seconds,
-            (Some(Err(_)), _) => false,
-            (Some(Ok(_)), Err(_)) => true,
-        };
-        if better {
-            *best = Some(new);
-        }
-    };
-    let mut best: Vec<(Best, Best)> = (0..solvers.len()).map(|_| (None, None)).collect();
-    for _ in 0..3 {
-        for ((s, _), (cold, warm)) in solvers.iter_mut().zip(best.iter_mut()) {
-            let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
-            let mut p = vec![0.0; mesh.n_p1()];
-            keep(cold, s.solve(&load, &mut u, &mut p));
-            keep(warm, s.solve(&f2, &mut u, &mut p));
-        }
-    }
-    let fmt = |r: &Best| {
-        match r.as_ref().unwrap() {
-        Ok(i) => format!(
-            "{:.3} s (velocity solves {:.3} s, pressure preconditioner {:.3} s), {} outer / {} inner iterations, {} restarts, residual {:.2e}, divergence {:.2e}",
-            i.seconds, i.inner_seconds, i.pressure_seconds, i.outer_iterations, i.inner_iterations, i.restarts, i.residual, i.divergence
-        ),
-        Err(e) => format!("failed: {e}"),
-    }
-    };
-    let mut out = String::new();
-    for ((s, setup), (cold, warm)) in solvers.iter().zip(&best) {
-        let o = s.options();
-        out += &format!(
-            "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?} (Chebyshev degree {}, ratio {}), {:?}{}, inner_rtol {:.0e}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {} (fastest of 3)\n",
-            cells[0],
-            cells[1],
-            cells[2],
-            3 * n2 + mesh.n_p1(),
-            o.method,
-            o.cheb_degree,
-            o.cheb_ratio,
-            o.inner_preconditioner,
-            if o.block_inner { " block" } else { " per component" },
-            o.inner_rtol,
-            rayon::current_num_threads(),
-            setup,
-            fmt(cold),
-            fmt(warm)
-        );
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::verification::rates;
 
     #[test]
     fn divergence_matrix_annihilates_constants_and_matches_flux() {
@@ -2326,46 +2106,6 @@ mod tests {
         let total: f64 = r.iter().sum();
         assert!((total + 2.0 * 0.5).abs() < 1e-12, "{total}");
         assert!((s.volume - 0.5).abs() < 1e-13);
-    }
-
-    #[test]
-    fn manufactured_solution_converges_at_rates_3_and_2() {
-        let ns = [2usize, 4, 8];
-        let h_f = 0.5 / 8.0;
-        let minres = StokesOptions {
-            method: StokesMethod::Minres,
-            ..Default::default()
-        };
-        // Both solvers against the exact solution; (method, alpha) pairs. MINRES only in the
-        // mass-dominated regime it is built for (the time loop's): at alpha = 1 (alpha h^2/nu =
-        // 0.004 on the finest mesh, the Stokes limit) its Jacobi-Chebyshev velocity block is a
-        // poor preconditioner and it does not reach 1e-8 in 200 iterations (measured).
-        for (opts, alpha) in [
-            (StokesOptions::default(), 1.0),
-            (StokesOptions::default(), 10.0 / (h_f * h_f)),
-            (minres, 10.0 / (h_f * h_f)),
-        ] {
-            let res: Vec<_> = ns
-                .iter()
-                .map(|&n| manufactured_with(n, alpha, 1.0, opts.clone()).unwrap())
-                .collect();
-            let h: Vec<f64> = res.iter().map(|r| r.0).collect();
-            let eu: Vec<f64> = res.iter().map(|r| r.1).collect();
-            let ep: Vec<f64> = res.iter().map(|r| r.2).collect();
-            let (ru, rp) = (rates(&h, &eu), rates(&h, &ep));
-            for (i, r) in res.iter().enumerate() {
-                println!(
-                    "alpha {alpha:.3e} n {}: |u-u_h| {:.4e} |p-p_h| {:.4e} outer {} inner {} div {:.2e}",
-                    ns[i], r.1, r.2, r.3.outer_iterations, r.3.inner_iterations, r.3.divergence
-                );
-            }
-            println!(
-                "{:?} alpha {alpha:.3e}: velocity rates {ru:?} pressure rates {rp:?}",
-                opts.method
-            );
-            assert!(ru.iter().all(|&r| r > 2.7), "velocity rates {ru:?}");
-            assert!(rp.iter().all(|&r| r > 1.8), "pressure rates {rp:?}");
-        }
     }
 
     #[test]
@@ -2603,19 +2343,6 @@ mod tests {
         }
     }
 
-    #[test]
-    fn verification_cases_pass() {
-        let checks = verification_cases();
-        for c in &checks {
-            println!(
-                "{} | {} | {:.3e} | {} | {}",
-                c.case, c.quantity, c.computed, c.tolerance, c.pass
-            );
-        }
-        assert!(checks.len() >= 12);
-        assert!(checks.iter().all(|c| c.pass));
-    }
-
     /// The pressure Laplacian's particle weights are regathered only on the rows of the cells
     /// whose weight changed: after each of several moves the V-cycle's fine matrix must be,
     /// bit for bit, every row regathered with the current weights (and after the particle
@@ -2673,46 +2400,5 @@ mod tests {
             .iter()
             .zip(&untouched)
             .all(|(a, b)| a.to_bits() == b.to_bits()));
-    }
-
-    /// `STOKES_BENCH=jb6,mb6 cargo test --release --lib stokes::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
-    #[test]
-    #[ignore]
-    fn bench_stokes_32x16x32() {
-        let which = std::env::var("STOKES_BENCH").unwrap_or_else(|_| "jb6,mb6".into());
-        let configs = [
-            ("jb10", InnerPreconditioner::Jacobi, true, 1e-10),
-            ("jb6", InnerPreconditioner::Jacobi, true, 1e-6),
-            ("jb4", InnerPreconditioner::Jacobi, true, 1e-4),
-            ("js10", InnerPreconditioner::Jacobi, false, 1e-10),
-            ("js6", InnerPreconditioner::Jacobi, false, 1e-6),
-            ("mb10", InnerPreconditioner::Multigrid, true, 1e-10),
-            ("mb6", InnerPreconditioner::Multigrid, true, 1e-6),
-            ("minres", InnerPreconditioner::Jacobi, true, 1e-6),
-        ];
-        let opts: Vec<StokesOptions> = configs
-            .iter()
-            .filter(|c| which.split(',').any(|w| w == c.0))
-            .map(|&(name, pre, block, inner_rtol)| StokesOptions {
-                inner_preconditioner: pre,
-                block_inner: block,
-                inner_rtol,
-                method: if name == "minres" {
-                    StokesMethod::Minres
-                } else {
-                    StokesMethod::Uzawa
-                },
-                cheb_degree: std::env::var("CHEB_DEGREE")
-                    .ok()
-                    .and_then(|v| v.parse().ok())
-                    .unwrap_or(4),
-                cheb_ratio: std::env::var("CHEB_RATIO")
-                    .ok()
-                    .and_then(|v| v.parse().ok())
-                    .unwrap_or(20.0),
-                ..Default::default()
-            })
-            .collect();
-        print!("{}", bench_cold([32, 16, 32], &opts));
     }
 }

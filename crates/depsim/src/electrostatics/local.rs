@@ -281,7 +281,8 @@ mod tests {
     #[test]
     fn the_box_matrix_is_the_restriction_of_the_global_one() {
         let mut sc =
-            crate::scenario::Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+            crate::scenario::Scenario::from_toml_str(crate::scenario::DEFAULT_FIELD_SCENARIO)
+                .unwrap();
         sc.domain.cells = [16, 8, 16];
         let es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
         let (mesh, sys) = (&es.mesh, es.system_matrix());
@@ -330,7 +331,8 @@ mod tests {
     #[test]
     fn independent_boxes_corrected_side_by_side_equal_one_after_the_other() {
         let mut sc =
-            crate::scenario::Scenario::from_toml_str(crate::app::DEFAULT_FIELD_SCENARIO).unwrap();
+            crate::scenario::Scenario::from_toml_str(crate::scenario::DEFAULT_FIELD_SCENARIO)
+                .unwrap();
         sc.domain.cells = [24, 12, 24];
         let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
         es.solve(false).unwrap();

@@ -710,42 +710,6 @@ mod tests {
         assert_eq!(left[0].voltage, 518.0);
     }
 
-    /// A sphere at 1.6 cells per radius in a linear field with the exact potential on the
-    /// walls (forces::linear_field_problem_at): the exact force is the dipole's. Measured
-    /// errors (patch / shell on the coarse mesh): 0.47 / 0.76 % in the middle, 1.34 / 2.56 %
-    /// 0.3 a from the wall x = 0, 1.32 / 3.85 % 0.5 a from x = 0 and 0.35 a from z = 0.
-    #[test]
-    fn the_patch_force_of_a_sphere_in_a_linear_field_beats_the_coarse_shell() {
-        use crate::forces::{linear_field_free, linear_field_problem_at, rel_err};
-        use crate::forces::{ElectricForces, MstOptions};
-        let n = 8;
-        for (c, ratio) in [
-            ([0.53, 0.48, 0.51], 1.0),
-            ([0.26, 0.48, 0.51], 0.6),
-            ([0.30, 0.48, 0.27], 0.6),
-        ] {
-            let (mut es, p, exact) = linear_field_problem_at(n, c, 4.0, 2.0, 1.0).unwrap();
-            let free = linear_field_free(n, c, 2.0, 1.0).unwrap();
-            let on_mesh = ElectricForces::new(MstOptions::shell())
-                .unwrap()
-                .compute(&[p], &es.potential_only(), &free.field(), 2.0)
-                .unwrap();
-            let size = es.mesh.size();
-            // Every wall carries the exact potential (NaN: from the coarse solution's data).
-            let device = crate::electrostatics::data_on_every_wall(size);
-            let mut pf = PatchForces::new(device, vec![], PatchOptions::default()).unwrap();
-            let r = pf
-                .compute(&mut es, &free.phi, Correction::Iterate(1))
-                .unwrap();
-            let e_patch = rel_err(r[0].force, exact);
-            let e_shell = rel_err(on_mesh[0].force_mst, exact);
-            assert!(
-                e_patch < 0.02 && e_patch < ratio * e_shell,
-                "centre {c:?}: patch {e_patch:.4}, coarse shell {e_shell:.4}"
-            );
-        }
-    }
-
     /// The local defect correction converges in one step: at the position (fig. 9's
     /// sphere 1.08 a from wall x-, next to the lower edge of the left electrode, paper's mesh)
     /// the force after one correction is the force after three to 9.2e-5 (two: 2.9e-5), while
@@ -773,7 +737,9 @@ mod tests {
             r[0].force
         };
         let f: Vec<[f64; 3]> = (0..4).map(force).collect();
-        let d = |a: [f64; 3], b: [f64; 3]| crate::forces::rel_err(a, b);
+        let d = |a: [f64; 3], b: [f64; 3]| {
+            crate::linalg::vec3::norm(crate::linalg::vec3::sub(a, b)) / crate::linalg::vec3::norm(b)
+        };
         assert!(
             d(f[1], f[3]) < 1e-3,
             "one against three corrections {}",
@@ -791,9 +757,10 @@ mod tests {
     #[test]
     fn a_particle_gets_a_patch_when_the_coarse_cells_do_not_resolve_its_gap() {
         use crate::electrostatics::{scenario_spheres, PotentialOptions};
-        let mut sc =
-            crate::scenario::Scenario::from_toml_str(include_str!("../../../../scenarios/cage.toml"))
-                .unwrap();
+        let mut sc = crate::scenario::Scenario::from_toml_str(include_str!(
+            "../../../../scenarios/cage.toml"
+        ))
+        .unwrap();
         sc.domain.cells = [24, 12, 24];
         let h = 1e-3 / 24.0;
         let a = 3.0 * h;

@@ -687,9 +687,10 @@ mod tests {
 
     #[test]
     fn the_cage_has_eight_edge_lines_inside_its_walls() {
-        let sc =
-            crate::scenario::Scenario::from_toml_str(include_str!("../../../../scenarios/cage.toml"))
-                .unwrap();
+        let sc = crate::scenario::Scenario::from_toml_str(include_str!(
+            "../../../../scenarios/cage.toml"
+        ))
+        .unwrap();
         let edges = electrode_edges(&sc);
         // Four electrodes, each with two edges inside its wall (the electrodes span the
         // whole depth in y: those sides lie on the box's edges).

@@ -3,12 +3,12 @@
 //! its limits and crossover frequencies; `cm.csv` and `cm.png` in the output folder.
 
 use crate::app::{check_out_dir, load_scenario, write_whole, AppError, DEFAULT_FIELD_SCENARIO};
-use crate::dielectric::{
+use depsim::dielectric::{
     cm_factor, crossover_frequencies, high_frequency_limit, homogeneous_crossover, log_grid,
     Complex, Medium, ShelledSphere,
 };
-use crate::output::plot::{plot_lines, Curve, LinePlot, VMarker};
-use crate::scenario::Shell;
+use depsim::output::plot::{plot_lines, Curve, LinePlot, VMarker};
+use depsim::scenario::Shell;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 

@@ -1,4 +1,4 @@
-//! `depsim run`: the command-line loop over [`Simulation::step`] (`crate::simulation`: the
+//! `depsim run`: the command-line loop over [`Simulation::step`] (`depsim::simulation`: the
 //! solvers, the staged step, the checkpointed state), with the output folder, checkpoints,
 //! progress and Ctrl-C.
 //!
@@ -12,20 +12,20 @@
 //!
 //! Ctrl-C finishes the step, writes the checkpoint, trajectories.csv and summary.json
 //! ("interrupted") and exits with status 130; `depsim run --resume DIR` continues to the end.
-//! The continuation is the uninterrupted run bit for bit: the checkpoint ([`crate::checkpoint`])
+//! The continuation is the uninterrupted run bit for bit: the checkpoint ([`depsim::checkpoint`])
 //! holds the simulation's state ([`Simulation::save_state`]) and the run's record (the csv
 //! text, the snapshots written, the statistics, the wall time of the earlier sessions).
 
 use crate::app::{check_out_dir, load_scenario_text, lock_out_dir, write_whole, AppError};
-use crate::checkpoint::{self, Checkpoint, Header};
-use crate::electrostatics::FieldSolution;
-use crate::fate::Fate;
-use crate::flow::FlowSolver;
-use crate::linalg::vec3::{norm, sub};
-use crate::output::vtu::{write_pvd, write_vtu, PointData};
-use crate::particles::{RigidBody, Wrench};
-use crate::scenario::{ForceModel, Scenario};
-use crate::simulation::{
+use depsim::checkpoint::{self, Checkpoint, Header};
+use depsim::electrostatics::FieldSolution;
+use depsim::fate::Fate;
+use depsim::flow::FlowSolver;
+use depsim::linalg::vec3::{norm, sub};
+use depsim::output::vtu::{write_pvd, write_vtu, PointData};
+use depsim::particles::{RigidBody, Wrench};
+use depsim::scenario::{ForceModel, Scenario};
+use depsim::simulation::{
     Iterations, RunTimes, SetupError, Simulation, StepError, MST_RESOLVED_CELLS,
 };
 use indicatif::{ProgressBar, ProgressStyle};
@@ -36,8 +36,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-/// The embedded default of `depsim run`.
-pub const DEFAULT_RUN_SCENARIO: &str = include_str!("../../../scenarios/run_default.toml");
+pub use depsim::scenario::DEFAULT_RUN_SCENARIO;
 
 /// Options of `depsim run`.
 pub struct RunArgs {
@@ -447,7 +446,7 @@ struct SummaryGroups {
     e0: f64,
     #[serde(rename = "L")]
     l: f64,
-    particles: Vec<crate::params::Groups>,
+    particles: Vec<depsim::params::Groups>,
 }
 
 #[derive(Serialize)]
@@ -509,7 +508,7 @@ fn write_summary(
 ) -> std::io::Result<Vec<ParticleSummary>> {
     let sc = &info.sc;
     let (flow, st) = (sim.flow(), sim.statistics());
-    let (e0, l, groups) = crate::params::groups(sc);
+    let (e0, l, groups) = depsim::params::groups(sc);
     let particles: Vec<ParticleSummary> = sim
         .particles()
         .iter()
@@ -620,9 +619,9 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     }
     let sc = &info.sc;
     // What cannot give a right answer is refused before any set-up (exit 2).
-    let refused = |r: crate::limits::Refusal| AppError::input(r.message);
-    crate::limits::check_steps(sc, args.allow_long).map_err(refused)?;
-    let limit_warnings = crate::limits::check_run(sc).map_err(refused)?;
+    let refused = |r: depsim::limits::Refusal| AppError::input(r.message);
+    depsim::limits::check_steps(sc, args.allow_long).map_err(refused)?;
+    let limit_warnings = depsim::limits::check_run(sc).map_err(refused)?;
     for w in sc.warnings().into_iter().chain(limit_warnings) {
         eprintln!("warning: {w}");
     }
@@ -900,7 +899,7 @@ fn report(
         );
     }
     if !sc.electrodes.is_empty() {
-        let (e0, _, g) = crate::params::groups(sc);
+        let (e0, _, g) = depsim::params::groups(sc);
         for p in &g {
             println!(
                 "particle {}: beta = {:+.4}, U* = {:.3e} m/s, Re = {:.3e}, P1 = {:.3e}, P2 = {:.3e}, P3 = {:.3e}, P4 = {:.3e}, PE = {:.3e} (E0 = {:.3e} V/m)",
@@ -962,7 +961,7 @@ pub fn write_flow_vtu(path: &Path, flow: &FlowSolver) -> std::io::Result<()> {
 
 /// P1 pressure at the P2 nodes: vertices carry their value, each edge midpoint the mean of
 /// its edge's two vertices (exactly the linear interpolant on every tetrahedron).
-pub fn pressure_on_p2(mesh: &crate::mesh::Mesh, p: &[f64]) -> Vec<f64> {
+pub fn pressure_on_p2(mesh: &depsim::mesh::Mesh, p: &[f64]) -> Vec<f64> {
     const EDGES: [[usize; 2]; 6] = [[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]];
     let mut out = vec![0.0; mesh.n_p2()];
     let p1 = |n: usize| {

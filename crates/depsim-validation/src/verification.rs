@@ -7,13 +7,13 @@
 //! Each case returns [`Check`]s (computed, reference, tolerance, pass); `depsim validate`
 //! prints them and docs/VALIDATION.md records the table. The unit tests run the cheap ones.
 
-use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
-use crate::electrostatics::{build_multigrid, ElectrodePatch, Electrostatics, PotentialOptions};
-use crate::fem::{self, CellReference, Sphere};
-use crate::linalg::cg::{pcg, CgParams, CgWorkspace};
-use crate::linalg::multigrid::MultigridParams;
-use crate::mesh::{AxisLines, Mesh};
-use crate::scenario::{Scenario, Wall};
+use depsim::assembly::{self, Dirichlet, P2Pattern, Scatter};
+use depsim::electrostatics::{build_multigrid, ElectrodePatch, Electrostatics, PotentialOptions};
+use depsim::fem::{self, CellReference, Sphere};
+use depsim::linalg::cg::{pcg, CgParams, CgWorkspace};
+use depsim::linalg::multigrid::MultigridParams;
+use depsim::mesh::{AxisLines, Mesh};
+use depsim::scenario::{Scenario, Wall};
 
 /// One verified number.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -168,7 +168,7 @@ pub fn manufactured(n: usize) -> (f64, f64, f64, usize) {
         let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
         for t in 0..6 {
             let g = fem::tet_geom(h, r, t);
-            let nodes = crate::mesh::tet_block_nodes(r, t);
+            let nodes = depsim::mesh::tet_block_nodes(r, t);
             for &(l, w) in &rule {
                 let e = eps(phys(c, &g, l)) * w * g.volume;
                 let gr = fem::p2_grads(&g, l);
@@ -281,7 +281,7 @@ pub fn recovery_errors_harmonic(n: usize) -> (f64, f64) {
     let phi = move |x: [f64; 3]| {
         1.0 / ((x[0] - x0[0]).powi(2) + (x[1] - x0[1]).powi(2) + (x[2] - x0[2]).powi(2)).sqrt()
     };
-    let es = crate::forces::exact_box([1.0, 0.5, 1.0], [n, n / 2, n], 1.0, &[], &phi)
+    let es = crate::force_cases::exact_box([1.0, 0.5, 1.0], [n, n / 2, n], 1.0, &[], &phi)
         .expect("exact-box potential solve");
     let field = es.field();
     let (mut err, mut big) = ([0.0f64; 2], [0.0f64; 2]);
@@ -777,7 +777,7 @@ pub fn device_vs_2d(
     Ok(out)
 }
 
-/// The electrode-edge correction ([`crate::electrostatics::EDGE_SHIFT_P2`]): the median and
+/// The electrode-edge correction ([`depsim::electrostatics::EDGE_SHIFT_P2`]): the median and
 /// worst |E| error against the 2D reference with and without it, at the scenario's mesh.
 pub fn edge_correction_effect(
     sc: &Scenario,
@@ -884,9 +884,9 @@ pub fn cage_symmetry(sc: &Scenario) -> Result<Vec<Check>, String> {
 // potential on the whole box, in-phase (interior field) and rotating (electrorotation torque),
 // and a shelled cell in a linear field (force sign between its crossovers).
 
-use crate::dielectric::Complex;
-use crate::electrostatics::{AcElectrode, AcElectrostatics, LossySphere};
-use crate::forces::{self, ForceParticle, MstOptions, SphereRule};
+use depsim::dielectric::Complex;
+use depsim::electrostatics::{AcElectrode, AcElectrostatics, LossySphere};
+use depsim::forces::{self, ForceParticle, MstOptions, SphereRule};
 
 fn c3(a: [Complex; 3], b: [f64; 3]) -> Complex {
     let mut s = Complex::real(0.0);
@@ -934,8 +934,8 @@ pub fn lossy_sphere_exact_box(
     e0: [Complex; 3],
     q: [[f64; 3]; 3],
     options: PotentialOptions,
-) -> Result<(AcElectrostatics, crate::linalg::cg::CgInfo), String> {
-    let g = crate::electrostatics::ac::GmresParams::default();
+) -> Result<(AcElectrostatics, depsim::linalg::cg::CgInfo), String> {
+    let g = depsim::electrostatics::ac::GmresParams::default();
     lossy_sphere_exact_box_with(n, eps_p, eps_c, e0, q, options, g)
 }
 
@@ -947,8 +947,8 @@ pub fn lossy_sphere_exact_box_with(
     e0: [Complex; 3],
     q: [[f64; 3]; 3],
     options: PotentialOptions,
-    gmres: crate::electrostatics::ac::GmresParams,
-) -> Result<(AcElectrostatics, crate::linalg::cg::CgInfo), String> {
+    gmres: depsim::electrostatics::ac::GmresParams,
+) -> Result<(AcElectrostatics, depsim::linalg::cg::CgInfo), String> {
     let (a, c) = (0.2, [0.5; 3]);
     let k = (eps_p - eps_c) / (eps_p + 2.0 * eps_c);
     let g2 = 2.0 * ((eps_p - eps_c) / (2.0 * eps_p + 3.0 * eps_c));
@@ -1060,7 +1060,7 @@ pub fn electrorotation(n: usize, eps_p: Complex, eps_c: Complex) -> Result<ErRes
     // Im(E0 x E0^*) = Im((1,0,j) x (1,0,-j)) = (0, 2, 0).
     let exact_y = -4.0
         * std::f64::consts::PI
-        * crate::dielectric::EPS0
+        * depsim::dielectric::EPS0
         * eps_c.re
         * 0.2f64.powi(3)
         * k.im
@@ -1068,15 +1068,15 @@ pub fn electrorotation(n: usize, eps_p: Complex, eps_c: Complex) -> Result<ErRes
     Ok((t, f, [0.0, exact_y, 0.0]))
 }
 
-/// A shelled cell (the membrane model of [`crate::dielectric`]'s tests: radius 5 um,
+/// A shelled cell (the membrane model of [`depsim::dielectric`]'s tests: radius 5 um,
 /// cytoplasm 60 / 0.5 S/m, membrane 5 nm of 8.7 / 1e-8 S/m, in 78 / 0.01 S/m) as its
 /// equivalent homogeneous sphere at `f` Hz, scaled into the unit box (a = 0.2; the field
 /// problem depends only on the relative complex permittivities), in the linear field of the
 /// force cases (E0 + Q d, real, in phase). Returns (MST x-force / exact, beta = Re K, GMRES
 /// iterations, liquid loss tangent) with exact = 2 pi eps0 eps_c a^3 Re K grad|E|^2.
 pub fn shelled_cell_force(n: usize, f: f64) -> Result<(f64, f64, usize, f64), String> {
-    use crate::dielectric::{cm_factor, Medium, ShelledSphere};
-    use crate::scenario::Shell;
+    use depsim::dielectric::{cm_factor, Medium, ShelledSphere};
+    use depsim::scenario::Shell;
     let cell = ShelledSphere {
         radius: 5e-6,
         core: Medium::new(60.0, 0.5),
@@ -1088,7 +1088,7 @@ pub fn shelled_cell_force(n: usize, f: f64) -> Result<(f64, f64, usize, f64), St
     };
     let liquid = Medium::new(78.0, 0.01);
     let eq = LossySphere::equivalent([0.5; 3], &cell, f);
-    let eps_c = crate::electrostatics::ac::relative_complex(78.0, 0.01, f);
+    let eps_c = depsim::electrostatics::ac::relative_complex(78.0, 0.01, f);
     let k = cm_factor(&cell, liquid, f);
     let e0 = [Complex::real(0.2), Complex::real(-0.1), Complex::real(1.0)];
     let q = [[-0.6, 0.45, 0.0], [0.45, -0.9, 0.3], [0.0, 0.3, 1.5]];
@@ -1122,14 +1122,14 @@ pub fn shelled_cell_force(n: usize, f: f64) -> Result<(f64, f64, usize, f64), St
 /// loss tangents `tans` (eps_c* = 1 - j tan), particle eps_p* = 4 - j 0.1 tan (a tenth of
 /// the liquid's loss), rtol 1e-8: rows per mesh.
 pub fn presb_iterations(ns: &[usize], tans: &[f64]) -> Result<Vec<Vec<usize>>, String> {
-    block_iterations(ns, tans, crate::electrostatics::ac::GmresParams::default())
+    block_iterations(ns, tans, depsim::electrostatics::ac::GmresParams::default())
 }
 
 /// As [`presb_iterations`] with any GMRES parameters (preconditioner, V-cycles).
 pub fn block_iterations(
     ns: &[usize],
     tans: &[f64],
-    gmres: crate::electrostatics::ac::GmresParams,
+    gmres: depsim::electrostatics::ac::GmresParams,
 ) -> Result<Vec<Vec<usize>>, String> {
     let mut out = vec![];
     for &n in ns {
@@ -1312,7 +1312,7 @@ pub fn ac_checks() -> Vec<Check> {
                 if f == 1e6 {
                     // Re K = 0.92 is a high contrast; the MST error there is the real solver's
                     // own at the same contrast (eps_p/eps_c = 35.5, beta = 0.920), shown beside.
-                    let real = crate::forces::linear_field_problem(n, 35.5, 1.0, 1.0)
+                    let real = crate::force_cases::linear_field_problem(n, 35.5, 1.0, 1.0)
                         .map_err(|e| e.to_string())
                         .and_then(|(es, p, exact)| {
                             let field = es.field();
@@ -1375,6 +1375,22 @@ pub fn ac_checks() -> Vec<Check> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The recovered E and grad|E|^2 of a smooth exact potential converge at their orders
+    /// (third and second) everywhere, the walls' one-sided fitting blocks included: the checks
+    /// of `depsim validate recovery`. Measured for grad|E|^2: 6.6e-2, 1.15e-2, 2.9e-3 at n = 8,
+    /// 16, 32 (orders 2.50, 1.98); the averaged derivative the fit replaced: 0.30, 0.17, 8.6e-2
+    /// (orders 0.85, 0.94).
+    #[test]
+    fn the_recovered_field_of_a_harmonic_potential_converges_at_its_orders() {
+        for c in check_recovery(&[8, 16, 32]) {
+            assert!(
+                c.pass,
+                "{}: {} (tolerance {})",
+                c.quantity, c.error, c.tolerance
+            );
+        }
+    }
 
     #[test]
     fn p2_reproduces_quadratics_exactly() {
@@ -1505,16 +1521,16 @@ mod tests {
 
     #[test]
     fn zero_thickness_shell_field_equals_the_homogeneous_sphere() {
-        use crate::dielectric::{Medium, ShelledSphere};
+        use depsim::dielectric::{Medium, ShelledSphere};
         let core = Medium::new(60.0, 0.5);
         let mut shelled = ShelledSphere::homogeneous(0.2, core);
-        shelled.shells.push(crate::scenario::Shell {
+        shelled.shells.push(depsim::scenario::Shell {
             thickness: 0.0,
             permittivity: 8.7,
             conductivity: 1e-8,
         });
         let f = 1e6;
-        let eps_c = crate::electrostatics::ac::relative_complex(78.0, 0.01, f);
+        let eps_c = depsim::electrostatics::ac::relative_complex(78.0, 0.01, f);
         let solve = |s: &ShelledSphere| {
             let ls = LossySphere::equivalent([0.5; 3], s, f);
             let e0 = [Complex::real(1.0), Complex::real(0.0), Complex::real(0.0)];
@@ -1558,7 +1574,8 @@ mod tests {
     fn explore_high_contrast_mst_real_vs_complex() {
         // The real (DC) solver at the same contrast as the cell at 1 MHz (Re K = 0.917):
         // does its MST error at a/h = 3.2 and 4.8 match the complex case's?
-        use crate::forces::{linear_field_problem, mst_on_sphere, mst_radius, FieldSample};
+        use crate::force_cases::linear_field_problem;
+        use depsim::forces::{mst_on_sphere, mst_radius, FieldSample};
         for n in [16, 24] {
             let (es, p, exact) = linear_field_problem(n, 35.5, 1.0, 1.0).unwrap();
             let field = es.field();
@@ -1577,7 +1594,7 @@ mod tests {
     #[test]
     #[ignore = "measurement for docs/VALIDATION.md (about a minute)"]
     fn explore_block_preconditioners() {
-        use crate::electrostatics::ac::{BlockPreconditioner, GmresParams};
+        use depsim::electrostatics::ac::{BlockPreconditioner, GmresParams};
         let tans = [0.0, 0.1, 1.0, 10.0, 100.0, 1e3];
         let ns = [8, 16, 24, 32];
         for (name, g) in [

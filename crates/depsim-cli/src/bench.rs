@@ -5,8 +5,8 @@
 //! measurements, never assertions; the recorded numbers are docs/BENCHMARKS.md.
 
 use crate::app::{AppError, DEFAULT_FIELD_SCENARIO};
-use crate::electrostatics::{scenario_spheres, Electrostatics, PotentialOptions};
-use crate::scenario::Scenario;
+use depsim::electrostatics::{scenario_spheres, Electrostatics, PotentialOptions};
+use depsim::scenario::Scenario;
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -201,7 +201,7 @@ pub struct StepSample {
     pub steps: usize,
     /// Seconds per step, whole and by phase (summary.json of the run, divided by the steps).
     pub per_step: f64,
-    pub phases: crate::simulation::RunTimes,
+    pub phases: depsim::simulation::RunTimes,
     pub setup: f64,
     /// Per step: potential CG, Stokes outer (MINRES or Uzawa) and inner iterations, DLM CG.
     pub potential_iterations: f64,
@@ -249,7 +249,7 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     let j: serde_json::Value = serde_json::from_str(&text).map_err(|e| e.to_string())?;
     let _ = std::fs::remove_dir_all(&dir);
     let n = j["steps"].as_f64().unwrap_or(f64::NAN);
-    let mut ph: crate::simulation::RunTimes =
+    let mut ph: depsim::simulation::RunTimes =
         serde_json::from_value(j["seconds"]["phases"].clone())
             .map_err(|e| format!("summary.json seconds.phases: {e}"))?;
     for v in [
@@ -479,14 +479,14 @@ pub fn run_step(
 }
 
 /// `depsim bench --stokes-cold`: one cold generalised Stokes solve per mesh and solver
-/// (`stokes::bench_one`: alpha h^2/nu = 10, rtol 1e-8, set-up included), fastest of `repeat`.
+/// ([`bench_one`]: alpha h^2/nu = 10, rtol 1e-8, set-up included), fastest of `repeat`.
 pub fn run_stokes_cold(cells: &str, repeat: usize, json: bool) -> Result<(), AppError> {
-    use crate::stokes::{bench_one, StokesMethod, StokesOptions};
+    use depsim::stokes::{StokesMethod, StokesOptions};
     let meshes = parse_cells(cells)?;
     let mut rows = Vec::new();
     for &c in &meshes {
         for method in [StokesMethod::Minres, StokesMethod::Uzawa] {
-            let mut best: Option<(f64, crate::stokes::StokesInfo)> = None;
+            let mut best: Option<(f64, depsim::stokes::StokesInfo)> = None;
             for _ in 0..repeat.max(1) {
                 let opts = StokesOptions {
                     method,
@@ -596,8 +596,8 @@ fn stream(threads: usize) -> Result<(f64, f64), AppError> {
 /// 3-vector velocity pass) against it, and each on one and on two threads, with the cold
 /// potential and Stokes solves: how far from the hardware limit and how well two threads pay.
 pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
-    use crate::stokes::{
-        bench_one, bench_velocity_matrix, velocity_pass, velocity_pass_planar, StokesOptions,
+    use depsim::stokes::{
+        bench_velocity_matrix, velocity_pass, velocity_pass_planar, StokesOptions,
     };
     let meshes = parse_cells(cells)?;
     let max_threads = rayon::current_num_threads().max(1);
@@ -637,7 +637,7 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                 let planar = best_of(20, || velocity_pass_planar(&av, &x3, &mut y3));
                 // The MINRES preconditioner's polynomial (degree 4: three passes), f64 with
                 // separate passes against single precision fused.
-                let mut pb = crate::stokes::PolynomialBench::new(av.clone(), 4)
+                let mut pb = depsim::stokes::PolynomialBench::new(av.clone(), 4)
                     .ok_or("the velocity matrix has no compact copy")?;
                 let poly64 = best_of(20, || pb.apply_f64(&x3, &mut y3));
                 let poly32 = best_of(20, || pb.apply_compact(&x3, &mut y3));
@@ -648,7 +648,7 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
                 let (cold, warm) = (fastest(|s| s.cold_total), fastest(|s| s.warm_total));
                 // The time loop's solver (StokesOptions::default() is Uzawa, the reference).
                 let opts = StokesOptions {
-                    method: crate::stokes::StokesMethod::Minres,
+                    method: depsim::stokes::StokesMethod::Minres,
                     ..StokesOptions::default()
                 };
                 let (setup, info) = bench_one(c, opts).map_err(|e| e.to_string())?;
@@ -781,4 +781,174 @@ pub fn run_limits(cells: &str, json: bool) -> Result<(), AppError> {
         }
     }
     Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// The Stokes benchmark problem of `depsim bench --stokes-cold` and `--limits`.
+
+use depsim::mesh::Mesh;
+use depsim::stokes::{load_vector, Stokes, StokesError, StokesInfo, StokesOptions};
+
+/// The load of the Stokes benchmarks (N/m^3) in the box `size`: smooth, not divergence-free.
+pub fn bench_force(size: [f64; 3], x: [f64; 3]) -> [f64; 3] {
+    use std::f64::consts::PI;
+    let f0 = 1e3;
+    let (a, b, c) = (
+        PI * x[0] / size[0],
+        PI * x[1] / size[1],
+        PI * x[2] / size[2],
+    );
+    [
+        f0 * a.sin() * b.cos() * c.sin(),
+        f0 * (2.0 * a).cos() * c.sin(),
+        f0 * (a + 0.5 * b).cos() * (2.0 * c).cos(),
+    ]
+}
+
+/// One cold solve of the benchmark problem (1 x 0.5 x 1 mm, alpha h^2/nu = 10 with h = Lx/nx,
+/// [`bench_force`], rtol 1e-8): (set-up seconds, the solve's report).
+pub fn bench_one(cells: [usize; 3], opts: StokesOptions) -> Result<(f64, StokesInfo), StokesError> {
+    let size = [1e-3, 0.5e-3, 1e-3];
+    let mesh = Mesh::uniform(size, cells);
+    let nu = 1e-3;
+    let h = size[0] / cells[0] as f64;
+    let t = Instant::now();
+    let mut s = Stokes::new(&mesh, 10.0 * nu / (h * h), nu, opts)?;
+    let setup = t.elapsed().as_secs_f64();
+    let load = load_vector(&mesh, &|x| bench_force(size, x));
+    let n2 = mesh.n_p2();
+    let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+    let mut p = vec![0.0; mesh.n_p1()];
+    let info = s.solve(&load, &mut u, &mut p)?;
+    Ok((setup, info))
+}
+
+/// Times the solver at `cells` on a 1 mm x 0.5 mm x 1 mm box with nu = 1e-3 Pa s and
+/// alpha = 10 nu / h^2 (h = 1 mm / `cells[0]`), rtol 1e-8: set-up, a cold solve (zero initial
+/// guess, smooth body force of 1e3 N/m^3) and a warm re-solve after perturbing f by 1e-3,
+/// for each option set. The solvers are built side by side and their solves interleaved,
+/// three rounds, keeping the fastest of each (the build machine is shared, so timings of
+/// separate runs are not comparable). One line per option set.
+pub fn bench_cold(cells: [usize; 3], configs: &[StokesOptions]) -> String {
+    let size = [1e-3, 0.5e-3, 1e-3];
+    let mesh = Mesh::uniform(size, cells);
+    let nu = 1e-3;
+    let h = size[0] / cells[0] as f64;
+    let alpha = 10.0 * nu / (h * h);
+    let mut solvers = Vec::new();
+    for opts in configs {
+        let t = Instant::now();
+        match Stokes::new(&mesh, alpha, nu, opts.clone()) {
+            Ok(s) => solvers.push((s, t.elapsed().as_secs_f64())),
+            Err(e) => return format!("set-up failed: {e}"),
+        }
+    }
+    let force = |x: [f64; 3]| bench_force(size, x);
+    let load = load_vector(&mesh, &force);
+    let n2 = mesh.n_p2();
+    let mut f2 = load.clone();
+    for c in &mut f2 {
+        for (i, x) in c.iter_mut().enumerate() {
+            *x *= 1.0 + 1e-3 * ((i as f64) * 0.37).sin();
+        }
+    }
+    type Best = Option<Result<StokesInfo, StokesError>>;
+    let keep = |best: &mut Best, new: Result<StokesInfo, StokesError>| {
+        let better = match (&*best, &new) {
+            (None, _) => true,
+            (Some(Ok(b)), Ok(n)) => n.seconds < b.seconds,
+            (Some(Err(_)), _) => false,
+            (Some(Ok(_)), Err(_)) => true,
+        };
+        if better {
+            *best = Some(new);
+        }
+    };
+    let mut best: Vec<(Best, Best)> = (0..solvers.len()).map(|_| (None, None)).collect();
+    for _ in 0..3 {
+        for ((s, _), (cold, warm)) in solvers.iter_mut().zip(best.iter_mut()) {
+            let mut u = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
+            let mut p = vec![0.0; mesh.n_p1()];
+            keep(cold, s.solve(&load, &mut u, &mut p));
+            keep(warm, s.solve(&f2, &mut u, &mut p));
+        }
+    }
+    let fmt = |r: &Best| {
+        match r.as_ref().unwrap() {
+        Ok(i) => format!(
+            "{:.3} s (velocity solves {:.3} s, pressure preconditioner {:.3} s), {} outer / {} inner iterations, {} restarts, residual {:.2e}, divergence {:.2e}",
+            i.seconds, i.inner_seconds, i.pressure_seconds, i.outer_iterations, i.inner_iterations, i.restarts, i.residual, i.divergence
+        ),
+        Err(e) => format!("failed: {e}"),
+    }
+    };
+    let mut out = String::new();
+    for ((s, setup), (cold, warm)) in solvers.iter().zip(&best) {
+        let o = s.options();
+        out += &format!(
+            "Stokes {}x{}x{} cells, {} dofs, alpha h^2/nu = 10, {:?} (Chebyshev degree {}, ratio {}), {:?}{}, inner_rtol {:.0e}, {} threads: set-up {:.3} s; cold: {}; warm (f x (1 + 1e-3 noise)): {} (fastest of 3)\n",
+            cells[0],
+            cells[1],
+            cells[2],
+            3 * n2 + mesh.n_p1(),
+            o.method,
+            o.cheb_degree,
+            o.cheb_ratio,
+            o.inner_preconditioner,
+            if o.block_inner { " block" } else { " per component" },
+            o.inner_rtol,
+            rayon::current_num_threads(),
+            setup,
+            fmt(cold),
+            fmt(warm)
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use depsim::stokes::{InnerPreconditioner, StokesMethod};
+
+    /// `STOKES_BENCH=jb6,mb6 cargo test --release -p depsim-cli --lib bench::tests::bench_stokes_32x16x32 -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn bench_stokes_32x16x32() {
+        let which = std::env::var("STOKES_BENCH").unwrap_or_else(|_| "jb6,mb6".into());
+        let configs = [
+            ("jb10", InnerPreconditioner::Jacobi, true, 1e-10),
+            ("jb6", InnerPreconditioner::Jacobi, true, 1e-6),
+            ("jb4", InnerPreconditioner::Jacobi, true, 1e-4),
+            ("js10", InnerPreconditioner::Jacobi, false, 1e-10),
+            ("js6", InnerPreconditioner::Jacobi, false, 1e-6),
+            ("mb10", InnerPreconditioner::Multigrid, true, 1e-10),
+            ("mb6", InnerPreconditioner::Multigrid, true, 1e-6),
+            ("minres", InnerPreconditioner::Jacobi, true, 1e-6),
+        ];
+        let opts: Vec<StokesOptions> = configs
+            .iter()
+            .filter(|c| which.split(',').any(|w| w == c.0))
+            .map(|&(name, pre, block, inner_rtol)| StokesOptions {
+                inner_preconditioner: pre,
+                block_inner: block,
+                inner_rtol,
+                method: if name == "minres" {
+                    StokesMethod::Minres
+                } else {
+                    StokesMethod::Uzawa
+                },
+                cheb_degree: std::env::var("CHEB_DEGREE")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(4),
+                cheb_ratio: std::env::var("CHEB_RATIO")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(20.0),
+                ..Default::default()
+            })
+            .collect();
+        print!("{}", bench_cold([32, 16, 32], &opts));
+    }
 }

@@ -9,9 +9,9 @@
 //! history.
 
 use crate::app::{plane_overlay, sample_plane};
-use crate::electrostatics::FieldSolution;
-use crate::output::plot::{plot_isolines, plot_lines, rygb, Curve, Grid2, LinePlot, ParticleMark};
-use crate::scenario::Scenario;
+use depsim::electrostatics::FieldSolution;
+use depsim::output::plot::{plot_isolines, plot_lines, rygb, Curve, Grid2, LinePlot, ParticleMark};
+use depsim::scenario::Scenario;
 use std::io;
 use std::path::{Path, PathBuf};
 

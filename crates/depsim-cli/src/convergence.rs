@@ -13,8 +13,8 @@
 //! are complete and resuming the others from their checkpoints (`depsim run --resume`).
 
 use crate::app::{check_out_dir, lock_out_dir, AppError};
-use crate::output::plot::{plot_lines, Curve, LinePlot};
 use crate::pictures::{parse_trajectories, Track};
+use depsim::output::plot::{plot_lines, Curve, LinePlot};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -160,7 +160,7 @@ pub fn run(study: &Study) -> Result<(), AppError> {
                 .collect()
         }
     };
-    let (sc, text) = crate::scenario::Scenario::from_file_with_text(scenario)
+    let (sc, text) = depsim::scenario::Scenario::from_file_with_text(scenario)
         .map_err(|e| AppError::input(e.to_string()))?;
     if particle >= sc.particles.len() {
         return Err(AppError::input(format!(
@@ -174,7 +174,7 @@ pub fn run(study: &Study) -> Result<(), AppError> {
         let t = override_key(&text, "cells", &format!("[{}, {}, {}]", c[0], c[1], c[2]))
             .and_then(|t| override_key(&t, "dt", &format!("{dt:e}")))
             .map_err(|e| AppError::input(format!("{}: {e}", scenario.display())))?;
-        crate::scenario::Scenario::from_toml_str(&t).map_err(|e| {
+        depsim::scenario::Scenario::from_toml_str(&t).map_err(|e| {
             AppError::input(format!(
                 "{} with cells {}x{}x{}, dt {dt:e}: {e}",
                 scenario.display(),
@@ -197,7 +197,7 @@ pub fn run(study: &Study) -> Result<(), AppError> {
             .map_err(|e| AppError::failed(format!("{}: {e}", dir.display())))?;
         let file = dir.join("scenario.toml");
         let run_dir = dir.join("run");
-        let checkpoint = run_dir.join(crate::checkpoint::FILE);
+        let checkpoint = run_dir.join(depsim::checkpoint::FILE);
         let mut args = crate::run::RunArgs::quiet_into(file.clone(), run_dir.clone());
         if study.resume && checkpoint.exists() {
             // The run's own scenario must be this case's (the run checks it against its

@@ -4,14 +4,14 @@
 //! spherical container, momentum bookkeeping, a particle at rest, and (long, `--full`) the
 //! settling sphere of ten Cate et al. 2002 and the wall-corrected Stokes drag of Haberman &
 //! Sayre 1958. The generalised Stokes solver's own manufactured solution is in
-//! [`crate::stokes`].
+//! [`depsim::stokes`].
 
-use crate::flow::{FlowParams, FlowSolver};
-use crate::linalg::vec3::{norm, sub};
-use crate::mesh::Mesh;
-use crate::output::plot::{plot_lines, Curve, LinePlot};
-use crate::particles::RigidBody;
 use crate::verification::Check;
+use depsim::flow::{FlowParams, FlowSolver};
+use depsim::linalg::vec3::{norm, sub};
+use depsim::mesh::Mesh;
+use depsim::output::plot::{plot_lines, Curve, LinePlot};
+use depsim::particles::RigidBody;
 use std::f64::consts::PI;
 use std::path::Path;
 use std::time::Instant;
@@ -115,7 +115,7 @@ pub fn couette_spin(cells: usize, a_over_l: f64) -> Result<Vec<Check>, String> {
     // particle blocks of the preconditioner it does: docs/VALIDATION.md). The bound for the
     // drift is then rtol x the shear velocity at the particle (gamma a) x the time run, in
     // units of a; measured 0.3-0.75 of it at rtol 1e-8, 1e-7 and 1e-6.
-    let rtol = crate::scenario::DEFAULT_GMRES_RTOL;
+    let rtol = depsim::scenario::DEFAULT_GMRES_RTOL;
     let t_run = steps as f64 * dt;
     Ok(vec![
         Check::at_most(
@@ -276,7 +276,7 @@ pub fn momentum_checks() -> Result<Vec<Check>, String> {
         let b1 = RigidBody::new([0.3e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0);
         let b2 = RigidBody::new([0.7e-3, 0.5e-3, 0.5e-3], 0.12e-3, 1000.0);
         let f = 1e-9;
-        let mass = crate::particles::lumped_mass(&Mesh::uniform([l; 3], [cells; 3]));
+        let mass = depsim::particles::lumped_mass(&Mesh::uniform([l; 3], [cells; 3]));
         let case = SphereCase {
             size: [l; 3],
             cells: [cells; 3],

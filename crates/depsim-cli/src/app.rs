@@ -2,23 +2,21 @@
 //! returns an [`AppError`] with the exit status of docs/MODEL.md section 4 (1 a check or run failed,
 //! 2 bad input, nothing run or written).
 
-use crate::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};
-use crate::forces::patch::{Correction, PatchForces};
-use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
-use crate::linalg::vec3;
-use crate::output::plot::{
+use depsim::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};
+use depsim::forces::patch::{Correction, PatchForces};
+use depsim::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
+use depsim::linalg::vec3;
+use depsim::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
 };
-use crate::output::vtu::{write_vtu, CellData, PointData};
-use crate::scenario::{MstChoice, Scenario, Wall};
+use depsim::output::vtu::{write_vtu, CellData, PointData};
+use depsim::scenario::{MstChoice, Scenario, Wall};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// The embedded default scenario of `depsim field`: the DEP cage with one particle (paper
-/// figures 8 and 9).
-pub const DEFAULT_FIELD_SCENARIO: &str = include_str!("../../../scenarios/cage.toml");
+pub use depsim::scenario::DEFAULT_FIELD_SCENARIO;
 
 /// An error that ends a command, with its exit status.
 #[derive(Debug)]
@@ -187,7 +185,7 @@ fn holds_files(dir: &Path) -> bool {
     std::fs::read_dir(dir)
         .map(|d| {
             d.flatten()
-                .any(|e| e.file_name() != crate::output::LOCK_FILE)
+                .any(|e| e.file_name() != depsim::output::LOCK_FILE)
         })
         .unwrap_or(false)
 }
@@ -199,11 +197,11 @@ fn holds_files(dir: &Path) -> bool {
 pub fn lock_out_dir(
     dir: &Path,
     fresh: Option<bool>,
-) -> Result<crate::output::OutputLock, AppError> {
+) -> Result<depsim::output::OutputLock, AppError> {
     std::fs::create_dir_all(dir)
         .map_err(|e| AppError::failed(format!("--out {}: {e}", dir.display())))?;
-    let (lock, note) = crate::output::OutputLock::acquire(dir).map_err(|e| match e {
-        held @ crate::output::LockError::Held { .. } => {
+    let (lock, note) = depsim::output::OutputLock::acquire(dir).map_err(|e| match e {
+        held @ depsim::output::LockError::Held { .. } => {
             AppError::input(format!("--out {}: {held}", dir.display()))
         }
         other => AppError::failed(format!("--out {}: {other}", dir.display())),
@@ -461,7 +459,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
     check_out_dir(&out, args.overwrite)?;
-    crate::resources::check_memory(&sc, crate::resources::FIELD_BYTES_PER_NODE, "field")
+    depsim::resources::check_memory(&sc, depsim::resources::FIELD_BYTES_PER_NODE, "field")
         .map_err(AppError::input)?;
     let say = |m: String| {
         if args.json {
@@ -489,7 +487,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     ));
     let mut es =
         PotentialSolver::for_scenario(&sc, PotentialOptions::default()).map_err(|e| match e {
-            crate::electrostatics::FieldError::Input(m) => AppError::input(m),
+            depsim::electrostatics::FieldError::Input(m) => AppError::input(m),
             other => AppError::failed(other.to_string()),
         })?;
     let t_setup = t0.elapsed().as_secs_f64();
@@ -529,7 +527,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 .map(|p| ForceParticle::of_particle(p, &sc))
                 .collect(),
         };
-        let failed = |e: crate::forces::ForceError| AppError::failed(e.to_string());
+        let failed = |e: depsim::forces::ForceError| AppError::failed(e.to_string());
         let opts = MstOptions::for_scenario(&sc);
         match &mut es {
             PotentialSolver::Real(r) if opts.method == MstMethod::Patch => {
@@ -594,7 +592,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 p.radius,
                 p.radius / h
             ));
-        } else if f.mst_clearance_cells < crate::simulation::MST_RESOLVED_CELLS {
+        } else if f.mst_clearance_cells < depsim::simulation::MST_RESOLVED_CELLS {
             caveats[i].push(format!(
                 "particles[{i}]'s surface is {gap:.3e} m ({:.3} radii) from {what}, {:.2} cells of \
                  the mesh its stress shell lies on (body-fitted references check from {}): \
@@ -602,7 +600,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                  walls and electrode edges); refine the mesh",
                 gap / p.radius,
                 f.mst_clearance_cells,
-                crate::simulation::MST_RESOLVED_CELLS
+                depsim::simulation::MST_RESOLVED_CELLS
             ));
         }
         let (m, d) = (f.force_mst, f.force_pd);
@@ -680,7 +678,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                     o.insert(
                         "mst_resolved".into(),
                         serde_json::json!(
-                            f.mst_clearance_cells >= crate::simulation::MST_RESOLVED_CELLS
+                            f.mst_clearance_cells >= depsim::simulation::MST_RESOLVED_CELLS
                         ),
                     );
                     o.insert("warnings".into(), serde_json::json!(caveats[i]));

@@ -2,14 +2,13 @@
 //! computed vs reference, tolerance and pass/fail. The table it prints is recorded in
 //! docs/VALIDATION.md.
 
-use crate::app::{AppError, DEFAULT_FIELD_SCENARIO};
-use crate::electrostatics::{scenario_spheres, Electrostatics, PotentialOptions};
-use crate::fem::Sphere;
 use crate::flow_validation as fv;
 use crate::reference2d::Quality;
-use crate::scenario::Scenario;
 use crate::verification::{self as v, Check};
-use std::time::Instant;
+use depsim::electrostatics::{scenario_spheres, Electrostatics, PotentialOptions};
+use depsim::fem::Sphere;
+use depsim::scenario::Scenario;
+use depsim::scenario::DEFAULT_FIELD_SCENARIO;
 
 /// All case names, in the order they run.
 pub const CASES: [&str; 19] = [
@@ -54,8 +53,8 @@ const ELECTROROTATION: &str = include_str!("../../../scenarios/electrorotation.t
 /// centre): the MST torque against the point-dipole closed form -4 pi eps0 eps_c a^3 Im K
 /// Im(E x E^*) with the particle-free field at the centre, and the net force against T / a.
 pub fn electrorotation_scenario_checks() -> Result<Vec<Check>, String> {
-    use crate::electrostatics::PotentialSolver;
-    use crate::forces::{ElectricForces, ForceParticle, MstOptions};
+    use depsim::electrostatics::PotentialSolver;
+    use depsim::forces::{ElectricForces, ForceParticle, MstOptions};
     let sc = scenario(ELECTROROTATION);
     let opts = PotentialOptions::default();
     let mut with = PotentialSolver::for_scenario(&sc, opts.clone()).map_err(|e| e.to_string())?;
@@ -197,7 +196,7 @@ pub fn cut_cell_checks() -> Vec<Check> {
         1e-3,
     ));
     let sc = scenario(DEFAULT_FIELD_SCENARIO);
-    let eps0 = crate::dielectric::EPS0;
+    let eps0 = depsim::dielectric::EPS0;
     let h = sc.domain.size[0] / sc.domain.cells[0] as f64;
     let mut forces = vec![];
     for depth in [0u32, 1, 3, 5] {
@@ -294,14 +293,14 @@ const NEAR_EDGE_MESHES: [usize; 3] = [16, 32, 64];
 /// (vector error of the MST force): 5 % where every gap is at least 0.3 a, 2 % where every gap
 /// to a wall or another particle is at least 2 a.
 pub fn near_edge_checks() -> Result<Vec<Check>, String> {
-    use crate::forces::patch::{Correction, PatchForces};
-    use crate::forces::{ElectricForces, ForceParticle, MstOptions};
+    use depsim::forces::patch::{Correction, PatchForces};
+    use depsim::forces::{ElectricForces, ForceParticle, MstOptions};
     let reference: ReferenceFile = serde_json::from_str(FORCE_REFERENCE)
         .map_err(|e| format!("bench/reference/forces.json: {e}"))?;
     let base = scenario(FIG9);
     let v = base.electrodes[0].voltage.abs();
-    let unit = crate::dielectric::EPS0 * v * v;
-    let rel = crate::forces::rel_err;
+    let unit = depsim::dielectric::EPS0 * v * v;
+    let rel = crate::force_cases::rel_err;
     // by_mesh[mesh][case][sphere] = (MST, the shell on the mesh as it is, PD) in eps0 V^2.
     type MstPd = ([f64; 3], [f64; 3], [f64; 3]);
     let mut by_mesh: Vec<Vec<Vec<MstPd>>> = vec![];
@@ -344,7 +343,7 @@ pub fn near_edge_checks() -> Result<Vec<Check>, String> {
                 .map(|p| ForceParticle::of_particle(p, &sc))
                 .collect();
             let eps_c = sc.fluid.permittivity;
-            let named = |e: crate::forces::ForceError| format!("{}: {e}", case.name);
+            let named = |e: depsim::forces::ForceError| format!("{}: {e}", case.name);
             let shell = on_mesh
                 .compute(&ps, &es.potential_only(), &f0, eps_c)
                 .map_err(named)?;
@@ -476,12 +475,12 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
             Ok(out)
         }
         "cage-symmetry" => v::cage_symmetry(&scenario(CAGE)),
-        "force-linear-field" => Ok(crate::forces::check_linear_field()),
-        "force-quadratic-field" => Ok(crate::forces::check_quadratic_field()),
-        "force-pair" => Ok(crate::forces::check_pair_table()),
-        "force-single-sphere" => Ok(crate::forces::check_single_sphere()),
-        "cm-factor" => Ok(crate::dielectric::check_cm()),
-        "stokes" => Ok(crate::stokes::verification_cases()),
+        "force-linear-field" => Ok(crate::force_cases::check_linear_field()),
+        "force-quadratic-field" => Ok(crate::force_cases::check_quadratic_field()),
+        "force-pair" => Ok(crate::force_cases::check_pair_table()),
+        "force-single-sphere" => Ok(crate::force_cases::check_single_sphere()),
+        "cm-factor" => Ok(crate::cm_cases::check_cm()),
+        "stokes" => Ok(crate::stokes_cases::verification_cases()),
         "flow-momentum" => fv::momentum_checks(),
         "flow-couette-spin" => fv::couette_spin(24, 0.1),
         "flow-torque" => {
@@ -545,73 +544,4 @@ pub fn table(checks: &[Check]) -> String {
         ));
     }
     s
-}
-
-/// `depsim validate [CASE]... [--json]`.
-pub fn run(cases: &[String], json: bool, full: bool) -> Result<(), AppError> {
-    let names: Vec<String> = if cases.is_empty() {
-        CASES
-            .iter()
-            .chain(if full { &FULL_CASES[..] } else { &[] })
-            .map(|s| s.to_string())
-            .collect()
-    } else {
-        cases.to_vec()
-    };
-    for n in &names {
-        if !CASES.contains(&n.as_str()) && !FULL_CASES.contains(&n.as_str()) {
-            return Err(AppError::input(format!(
-                "validate: unknown case `{n}`; allowed: {}, and with --full or by name: {}",
-                CASES.join(", "),
-                FULL_CASES.join(", ")
-            )));
-        }
-    }
-    let mut all = vec![];
-    let mut timings = vec![];
-    for n in &names {
-        let t = Instant::now();
-        eprintln!("validate: running {n} ...");
-        let checks = run_case(n).map_err(|e| AppError::failed(format!("case {n}: {e}")))?;
-        let secs = t.elapsed().as_secs_f64();
-        eprintln!(
-            "validate: {n}: {} checks, {} failed, {secs:.1} s",
-            checks.len(),
-            checks.iter().filter(|c| !c.pass).count()
-        );
-        for c in &checks {
-            eprintln!(
-                "  {} | {}: {:.6e} (reference {:.6e}, {} {:.3e}, tolerance {}) {}",
-                c.case,
-                c.quantity,
-                c.computed,
-                c.reference,
-                c.measure,
-                c.error,
-                c.tolerance,
-                if c.pass { "pass" } else { "FAIL" }
-            );
-        }
-        timings.push((n.clone(), secs));
-        all.extend(checks);
-    }
-    let failed = all.iter().filter(|c| !c.pass).count();
-    if json {
-        let j = serde_json::json!({"checks": all, "seconds": timings, "failed": failed});
-        println!("{}", serde_json::to_string_pretty(&j).unwrap());
-    } else {
-        print!("{}", table(&all));
-        println!(
-            "\n{} checks, {} passed, {} failed",
-            all.len(),
-            all.len() - failed,
-            failed
-        );
-    }
-    if failed > 0 {
-        return Err(AppError::failed(format!(
-            "{failed} validation check(s) failed"
-        )));
-    }
-    Ok(())
 }
