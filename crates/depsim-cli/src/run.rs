@@ -593,7 +593,7 @@ fn write_summary(
 pub fn run(args: &RunArgs) -> Result<(), AppError> {
     // On one of the pool's threads: parallel loops started from outside the pool go through
     // rayon's global job queue, which allocates on the way (22-25 times a step measured at
-    // 16^3 cells; tests/no_alloc.rs); started from inside they do not.
+    // 16^3 cells; crates/depsim-cli/tests/no_alloc.rs); started from inside they do not.
     rayon::scope(|_| run_in_pool(args))
 }
 

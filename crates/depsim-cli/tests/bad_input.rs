@@ -1,4 +1,4 @@
-//! The corpus of bad scenario files (tests/bad_scenarios/*.toml): every one must be refused by
+//! The corpus of bad scenario files (crates/depsim-cli/tests/bad_scenarios/*.toml): every one must be refused by
 //! `depsim field` and `depsim run` with exit status 2, one line on standard error that names
 //! the key path (its first line says `# expect: <text>`), no panic, and no output folder. A
 //! file whose second line is `# commands: run` is checked with `depsim run` only: the limits

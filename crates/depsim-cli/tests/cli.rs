@@ -981,7 +981,7 @@ fn contact_cage(dir: &Path) -> PathBuf {
             cage_particle([0.2e-3, 0.25e-3, 0.58e-3], -2.9e-7),
         ],
     );
-    // The push's Stokes drag speed (0.15 m/s) allows at most 1.07e-4 s a step (src/limits.rs).
+    // The push's Stokes drag speed (0.15 m/s) allows at most 1.07e-4 s a step (crates/depsim/src/limits.rs).
     let text = std::fs::read_to_string(&path).unwrap();
     std::fs::write(&path, text.replace("dt = 2.0e-4", "dt = 1.0e-4")).unwrap();
     path

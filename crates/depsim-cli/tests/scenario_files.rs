@@ -1,6 +1,6 @@
 //! Every scenario file shipped in scenarios/ (and scenarios/paper/) parses, and each paper case
 //! says what the paper found, which voltage was chosen and why, and how long it takes here;
-//! each is within the limits a run checks (src/limits.rs).
+//! each is within the limits a run checks (crates/depsim/src/limits.rs).
 
 use std::path::PathBuf;
 

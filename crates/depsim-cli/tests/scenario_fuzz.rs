@@ -90,7 +90,7 @@ fn shipped() -> Vec<(String, String)> {
 }
 
 /// Mutations of every shipped scenario: the parser, and for what it accepts the limits a run
-/// checks (src/limits.rs), give a scenario or a one-line error, never a panic.
+/// checks (crates/depsim/src/limits.rs), give a scenario or a one-line error, never a panic.
 #[test]
 fn mutated_scenarios_never_panic() {
     let bases = shipped();

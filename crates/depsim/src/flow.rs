@@ -28,7 +28,7 @@
 //!
 //! Everything that depends only on the mesh is built once in [`FlowSolver::new`]; a step
 //! works in the solver's buffers, and after the first steps allocates nothing
-//! (tests/no_alloc.rs counts): the rigid-body operator is rebuilt in place.
+//! (crates/depsim-cli/tests/no_alloc.rs counts): the rigid-body operator is rebuilt in place.
 
 use crate::linalg::vec3;
 use crate::mesh::Mesh;

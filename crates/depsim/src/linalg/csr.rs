@@ -298,7 +298,7 @@ thread_local! {
 /// Grow [`PTAP_ACC`] to `m` entries on the calling thread and on every thread of the current
 /// rayon pool now (at set-up): [`Ptap::numeric`]'s blocks run on whichever thread takes them,
 /// and a thread's first block would otherwise allocate its accumulator then, in some later
-/// time step (tests/no_alloc.rs saw it).
+/// time step (crates/depsim-cli/tests/no_alloc.rs saw it).
 fn presize_accumulators(m: usize) {
     let grow = || {
         PTAP_ACC.with(|acc| {
