@@ -109,9 +109,9 @@ pub fn parse_probe(s: &str, size: [f64; 3]) -> Result<[f64; 3], AppError> {
     Ok(x)
 }
 
-/// What is nearest to particle `i`'s surface and the gap [m]: a wall ("wall x-"), an
-/// electrode edge ("the upper z edge of electrodes[0]", distance to the edge line) or another
-/// particle ("particles[1]").
+/// What is nearest to particle `i`'s surface and the gap \[m\]: a wall ("wall x-"), an
+/// electrode edge ("the upper z edge of electrodes\[0\]", distance to the edge line) or another
+/// particle ("particles\[1\]").
 pub fn nearest_obstacle(sc: &Scenario, i: usize) -> (String, f64) {
     let p = &sc.particles[i];
     let (c, a, size) = (p.center, p.radius, sc.domain.size);

@@ -29,7 +29,7 @@ pub struct CmArgs {
     pub conductivity: Option<f64>,
     /// m; needed with shells.
     pub radius: Option<f64>,
-    /// "THICKNESS,PERMITTIVITY[,CONDUCTIVITY]" per shell, outermost first.
+    /// "THICKNESS,PERMITTIVITY\[,CONDUCTIVITY\]" per shell, outermost first.
     pub shells: Vec<String>,
     pub medium_permittivity: Option<f64>,
     pub medium_conductivity: Option<f64>,

@@ -197,9 +197,9 @@ fn exact_mst(phi: &dyn Fn([f64; 3]) -> f64, eps_c: f64, c: [f64; 3], r: f64) -> 
 }
 
 /// One solve of the quadratic-field case: the sphere of [`linear_field_problem`] in the
-/// external potential with the cubic part `s3` [`cubic_harmonic`] added, the exact potential
-/// ([`multipole_potential`]) on the box. Returns the solve, the particle, the exact force
-/// ([`exact_mst`] on the exact field) and the particle-free field's problem.
+/// external potential with the cubic part `s3` `cubic_harmonic` added, the exact potential
+/// (`multipole_potential`) on the box. Returns the solve, the particle, the exact force
+/// (`exact_mst` on the exact field) and the particle-free field's problem.
 pub fn quadratic_field_problem(
     n: usize,
     eps_p: f64,
@@ -222,7 +222,7 @@ pub fn quadratic_field_problem(
 
 /// Sphere in a field quadratic in position (eps_p/eps_c = 4/2, a = 0.2 L, 16^3 ... 32^3
 /// cells): the MST force within 2 % of the exact force, the PD force visibly off (the
-/// quadrupole's share), and the reference itself checked: with s3 = 0 [`exact_mst`] gives
+/// quadrupole's share), and the reference itself checked: with s3 = 0 `exact_mst` gives
 /// the PD formula, which is exact in a linear field.
 pub fn check_quadratic_field() -> Vec<Check> {
     let case = "sphere (eps_p/eps_c = 4/2, a = 0.2 L) in a field quadratic in position, exact potential on the box";
@@ -345,7 +345,7 @@ pub fn placement_centre(n: usize, k: usize) -> [f64; 3] {
 }
 
 /// Sphere in a linear field (eps_p = 4, eps_c = 2) on 16^3 ... 32^3 cells (a/h = 3.2 ... 6.4),
-/// each at [`LIN_PLACEMENTS`] placements of the centre within a cell: the MST force against
+/// each at `LIN_PLACEMENTS` placements of the centre within a cell: the MST force against
 /// the exact 2 pi eps0 eps_c a^3 beta grad|E|^2 within 2 % at every placement, and the PD
 /// force (exact particle-free field) equal to it. The error of one placement is not a smooth
 /// function of h (it depends on where the surface cuts the grid: a factor 2 between

@@ -1117,7 +1117,7 @@ pub struct PointField {
 
 /// The field of a potential, continuous P2 fields at the nodes:
 /// - grad|E|^2 = 2 H grad phi from a local quartic fit of the potential around each node
-///   ([`fit`]); at nodes whose fitting block reaches into a cell a particle touches, by
+///   (`fit`); at nodes whose fitting block reaches into a cell a particle touches, by
 ///   averaging (below) from the gradient of |E_rec|^2 (2 (grad E_rec)^T E_rec);
 /// - E = -grad phi: in a particle-free field from the same fit; with particles by
 ///   volume-weighted averaging of the element gradients at every P2 node, on each side of a

@@ -24,7 +24,7 @@ pub struct EdgeNear {
     pub side: Side,
     /// The axis along which the edge bounds the electrode ("x", "y" or "z").
     pub axis: &'static str,
-    /// Where the edge lies on that axis [m].
+    /// Where the edge lies on that axis \[m\].
     pub at: f64,
 }
 
@@ -41,7 +41,7 @@ pub enum Fate {
     /// At rest within a tenth of the box of the centre of the xz-plane.
     AtCentre,
     /// At rest elsewhere (held beside another particle, for example), this far from the
-    /// centre of the xz-plane [m].
+    /// centre of the xz-plane \[m\].
     AtRest {
         distance_from_centre: f64,
     },

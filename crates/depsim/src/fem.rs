@@ -1,4 +1,4 @@
-//! P2 Lagrange elements on the tetrahedra of [`Mesh`]: basis, quadrature, element kernels.
+//! P2 Lagrange elements on the tetrahedra of [`Mesh`](crate::mesh::Mesh): basis, quadrature, element kernels.
 //!
 //! Everything here is local: a kernel receives one cell (its widths, its reflection flags, its
 //! coefficient) and returns the 27 x 27 matrix on the cell's 3x3x3 block of P2 nodes, or the
@@ -104,7 +104,7 @@ pub fn p2_dbary(l: [f64; 4]) -> [[f64; 4]; 10] {
 
 /// Geometry of tetrahedron `t` of a cell with widths `h` and reflection flags `r`:
 /// gradients of the barycentric coordinates, volume, and the cell-local coordinates (in
-/// [0,1]^3, cell frame) of its four vertices.
+/// \[0,1\]^3, cell frame) of its four vertices.
 #[derive(Clone, Copy, Debug)]
 pub struct TetGeom {
     pub grad_bary: [[f64; 3]; 4],
@@ -442,7 +442,7 @@ fn recurse(
 }
 
 /// `int D_ak D_bl` over a region with moments `m`, where D_ak = d phi_a / d l_k is linear in
-/// l, as a [10][4][10][4] table flattened to 40x40, then contracted with the barycentric
+/// l, as a `[10][4][10][4]` table flattened to 40x40, then contracted with the barycentric
 /// gradient products `gg[k][l] = grad l_k . grad l_l` into a 10x10 matrix.
 pub fn stiffness_from_moments(m: &Moments, gg: &[[f64; 4]; 4]) -> [[f64; 10]; 10] {
     // Coefficients of D_ak(l) = c[a][k][0] + sum_i c[a][k][i+1] l_i.

@@ -325,9 +325,9 @@ impl FlowSolver {
     /// One Marchuk-Yanenko step. `applied[i]` = (force, torque) on particle i besides the
     /// hydrodynamic one and its weight (electric plus external; N, N m). The particles move.
     /// The stages, each a method: the loads and the predicted positions
-    /// ([`FlowSolver::predict`]), the Stokes step (1) ([`FlowSolver::stokes_step`]), the
-    /// advection (2) ([`FlowSolver::advection_step`]), the rigid-body projection (3) and the
-    /// new positions ([`FlowSolver::rigid_step`]).
+    /// (`FlowSolver::predict`), the Stokes step (1) (`FlowSolver::stokes_step`), the
+    /// advection (2) (`FlowSolver::advection_step`), the rigid-body projection (3) and the
+    /// new positions (`FlowSolver::rigid_step`).
     pub fn step(
         &mut self,
         bodies: &mut [RigidBody],

@@ -43,7 +43,7 @@ pub fn clausius_mossotti_dc(eps_p: f64, eps_c: f64) -> f64 {
     (eps_p - eps_c) / (eps_p + 2.0 * eps_c)
 }
 
-/// A particle as the force module sees it: centre [m], radius [m] and its Clausius-Mossotti
+/// A particle as the force module sees it: centre \[m\], radius \[m\] and its Clausius-Mossotti
 /// factor K = beta + j beta_im (from [`clausius_mossotti_dc`] at DC, beta_im = 0; AC and
 /// shelled particles supply theirs, [`ForceParticle::of_particle`]).
 #[derive(Clone, Copy, Debug, serde::Serialize)]
@@ -319,13 +319,13 @@ fn sample_e_im(field: &FieldSolution, x: [f64; 3], how: FieldSample) -> Option<[
     }
 }
 
-/// Force [N] and torque about the centre [N m] from the Maxwell stress of `field` (relative
+/// Force \[N\] and torque about the centre [N m] from the Maxwell stress of `field` (relative
 /// liquid permittivity `eps_c`) integrated over the sphere of radius `r` around `center`:
 /// F = int sigma.n dS (eq. 16), T = int (x - x_c) x (sigma.n) dS (eq. 17), with
 /// sigma.n = eps0 eps_c (E (E.n) - |E|^2 n / 2). On a sphere x - x_c = r n, so the torque
 /// density is r eps0 eps_c (E.n) (n x E).
 ///
-/// AC fields (RMS phasors E = R + j I): the time average <sigma> = eps0 eps_c Re[E E^* -
+/// AC fields (RMS phasors E = R + j I): the time average `<sigma>` = eps0 eps_c Re[E E^* -
 /// (E . E^*) I / 2] (docs/MODEL.md section 1) is the stress of R plus the stress of I, so both parts
 /// are integrated alike and added; eps_c is the real part of the liquid's eps* (docs/MODEL.md).
 pub fn mst_on_sphere(
@@ -384,7 +384,7 @@ pub struct ParticleForces {
     /// Point-dipole torque Re[p x E^*] = -4 pi eps0 eps_c a^3 Im K Im(E x E^*) (RMS phasors;
     /// zero for real fields: electrorotation needs phase-shifted electrodes).
     pub torque_pd: [f64; 3],
-    /// Outer radius of the MST shell, or the radius of the MST surface [m].
+    /// Outer radius of the MST shell, or the radius of the MST surface \[m\].
     pub mst_radius: f64,
     /// The shell ([`MstMethod::Shell`]; `None` for the surface integral).
     pub shell: Option<shell::ShellGeometry>,

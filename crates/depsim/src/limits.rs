@@ -32,7 +32,7 @@ pub const MAX_REYNOLDS: f64 = 100.0;
 /// Above this particle Reynolds number (by this module's estimate) a run warns: beyond the
 /// validated range.
 pub const VALIDATED_REYNOLDS: f64 = 4.0;
-/// The shortest time step [s]: below a picosecond the liquid is not a continuum.
+/// The shortest time step \[s\]: below a picosecond the liquid is not a continuum.
 pub const MIN_DT: f64 = 1e-12;
 /// The most steps a run takes without `--allow-long`: at 0.05-0.5 s per step here, 14 hours
 /// to 6 days of computing.
@@ -45,12 +45,12 @@ pub const MAX_STEPS_ALLOWED_LONG: f64 = 9.007_199_254_740_992e15;
 pub struct SpeedScale {
     /// m/s.
     pub speed: f64,
-    /// The radius of the particle whose Reynolds number it sets [m]: its own, for a wall the
+    /// The radius of the particle whose Reynolds number it sets \[m\]: its own, for a wall the
     /// largest particle's (None without particles).
     pub radius: Option<f64>,
     /// The scenario key that sets it (named in a refusal).
     pub key: String,
-    /// What it is, for a message: "U* of particles[0]".
+    /// What it is, for a message: "U* of particles\[0\]".
     pub what: String,
 }
 
@@ -120,7 +120,7 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
     out
 }
 
-/// The smallest cell width the mesh will have [m]: the uniform width divided by the grading.
+/// The smallest cell width the mesh will have \[m\]: the uniform width divided by the grading.
 pub fn smallest_cell(sc: &Scenario) -> f64 {
     let d = &sc.domain;
     (0..3)

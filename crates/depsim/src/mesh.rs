@@ -151,7 +151,7 @@ impl AxisLines {
         }
     }
 
-    /// Cell index holding `x` and the local coordinate in [0,1]; points on a line go to the
+    /// Cell index holding `x` and the local coordinate in \[0,1\]; points on a line go to the
     /// cell above it except on the last line. `None` outside [0, length] (beyond round-off).
     pub fn locate(&self, x: f64) -> Option<(usize, f64)> {
         let n = self.cells();

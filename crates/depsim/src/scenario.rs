@@ -2,7 +2,7 @@
 //! and validated completely before any work is done.
 //!
 //! The file's schema is [`file::ScenarioFile`] (serde, unknown keys refused, every default in
-//! one place); [`check`] gives each key its rule (type, range, unit) and turns every refusal,
+//! one place); `check` gives each key its rule (type, range, unit) and turns every refusal,
 //! serde's or its own, into one line that names the full key path, the value as written and
 //! what is allowed:
 //!

@@ -396,7 +396,7 @@ pub struct Statistics {
     pub times: RunTimes,
     pub iterations: Iterations,
     pub mst: MstDiagnostics,
-    /// Smallest gap between two particle surfaces or a surface and a wall [m].
+    /// Smallest gap between two particle surfaces or a surface and a wall \[m\].
     pub min_gap: f64,
     /// Overlaps resolved geometrically after a move (0 unless dt is too large).
     pub hard_contacts: usize,
@@ -417,7 +417,7 @@ impl Default for Statistics {
 /// What one [`Simulation::step`] did.
 #[derive(Clone, Debug, Serialize)]
 pub struct StepReport {
-    /// Steps done and the simulated time after this one [s].
+    /// Steps done and the simulated time after this one \[s\].
     pub step: usize,
     pub time: f64,
     /// Seconds of this step's stages.
@@ -427,7 +427,7 @@ pub struct StepReport {
     pub potential_iterations: usize,
     pub stokes_iterations: usize,
     pub dlm_iterations: usize,
-    /// Smallest gap between surfaces (or a surface and a wall) after the step [m].
+    /// Smallest gap between surfaces (or a surface and a wall) after the step \[m\].
     pub min_gap: f64,
 }
 
@@ -652,7 +652,7 @@ impl Simulation {
         &self.scenario
     }
 
-    /// Simulated time [s].
+    /// Simulated time \[s\].
     pub fn time(&self) -> f64 {
         self.flow.time
     }
@@ -662,12 +662,12 @@ impl Simulation {
         self.flow.steps
     }
 
-    /// The particles: centre [m], velocity [m/s], angular velocity [1/s], radius, density.
+    /// The particles: centre \[m\], velocity [m/s], angular velocity [1/s], radius, density.
     pub fn particles(&self) -> &[RigidBody] {
         &self.bodies
     }
 
-    /// The force [N] and torque [N m] applied to each particle in the last step (electric and
+    /// The force \[N\] and torque [N m] applied to each particle in the last step (electric and
     /// external; zero before the first step).
     pub fn applied(&self) -> &[Wrench] {
         &self.applied

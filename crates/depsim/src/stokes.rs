@@ -39,7 +39,7 @@
 //! from `A^{-1}(F - B^T p)` (Uzawa/CG loses orthogonality); if the re-solved velocity misses
 //! the tolerance, CG restarts from its true residual ([`StokesInfo::restarts`]).
 //!
-//! Measured choices ([`bench_cold`]: 32x16x32 cells, 436,788 dofs, 1 mm x 0.5 mm x 1 mm,
+//! Measured choices (`bench_cold` (depsim-cli): 32x16x32 cells, 436,788 dofs, 1 mm x 0.5 mm x 1 mm,
 //! alpha h^2/nu = 10, rtol 1e-8, the solvers built side by side and their solves interleaved,
 //! fastest of three, 2 threads, on the shared 2-core build machine while other jobs kept its
 //! load at 5-6, so the absolute times are not those of a quiet machine and thread scaling
@@ -88,10 +88,10 @@ pub enum StokesMethod {
     /// Uzawa / CG on the pressure Schur complement with inner velocity CG solves (module doc).
     Uzawa,
     /// Preconditioned MINRES on the whole system, a Chebyshev polynomial for the velocity block
-    /// and Cahouet-Chabard for the pressure ([`block`] module doc).
+    /// and Cahouet-Chabard for the pressure (`block` module doc).
     Minres,
     /// Restarted GMRES on the whole system with the block upper-triangular preconditioner of
-    /// the same two blocks ([`block`] module, `gmres`).
+    /// the same two blocks (`block` module, `gmres`).
     Gmres,
 }
 

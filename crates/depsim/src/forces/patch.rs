@@ -28,7 +28,7 @@ const KEEP_MARGIN: f64 = 0.25;
 /// every electrode edge, wall and other particle.
 const ROOM_KEEP: f64 = 0.35;
 
-/// The smallest gap [m] from the surface of particle `i` (centres, radii) to an electrode edge
+/// The smallest gap \[m\] from the surface of particle `i` (centres, radii) to an electrode edge
 /// (its centre `edge_distance` from the nearest), a wall of the box `size` or another particle.
 pub fn surface_gap(
     centers: &[[f64; 3]],
@@ -317,7 +317,7 @@ pub struct PatchResult {
     /// The shell (in the device's coordinates).
     pub shell: ShellGeometry,
     /// The width of the cells the shell lies on at the particle (fine, or coarse for a
-    /// particle without a patch) [m].
+    /// particle without a patch) \[m\].
     pub h_fine: f64,
 }
 

@@ -64,7 +64,7 @@ pub struct ShellGeometry {
     pub r1: f64,
     pub r2: f64,
     pub neighbours: Vec<Neighbour>,
-    /// Distance from the centre to the nearest electrode edge [m] (infinite without one).
+    /// Distance from the centre to the nearest electrode edge \[m\] (infinite without one).
     pub edge_distance: f64,
 }
 
@@ -537,7 +537,7 @@ impl Default for ShellOptions {
     }
 }
 
-/// The shell of particle `i` of `particles` (centres and radii [m]) on a mesh of cell width
+/// The shell of particle `i` of `particles` (centres and radii \[m\]) on a mesh of cell width
 /// `h` at the particle, with the electrode edges `edges`.
 pub fn place_shell(
     centers: &[[f64; 3]],

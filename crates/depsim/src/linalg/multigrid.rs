@@ -959,7 +959,7 @@ impl LinOp for FineOp<'_> {
 impl Multigrid {
     /// Preconditioned CG on the fine matrix with this V-cycle. The operator is the fine
     /// matrix read from the smoother's compact copy with its rounding remainders (about 4e-15
-    /// relative to the f64 values; see [`Compact`]), or the f64 CSR when the level has no
+    /// relative to the f64 values; see `Compact`), or the f64 CSR when the level has no
     /// compact copy. With `residual_known`, CG starts from the residual in `ws`
     /// ([`pcg_from`]; keep it current with [`Multigrid::fine_row_dot`]).
     pub fn pcg(

@@ -1,6 +1,6 @@
 //! The scenario file's schema: what a TOML scenario may contain, section by section, with
 //! every default in one place (the `Default` impls and the `DEFAULT_*` constants). Read with
-//! serde (unknown keys refused); [`super::check`] turns it into a validated
+//! serde (unknown keys refused); `super::check` turns it into a validated
 //! [`super::Scenario`], and [`ScenarioFile::from_scenario`] turns a scenario back into a file
 //! (`Scenario::to_toml`).
 //!
@@ -194,7 +194,7 @@ impl Default for TimeFile {
 
 /// `[solver]`: the force model, the MST integral, the Stokes solver and its tolerance (the
 /// solver's default when omitted: `super::default_stokes_rtol`). The choices are names,
-/// checked against their lists by [`super::check`].
+/// checked against their lists by `super::check`.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SolverFile {

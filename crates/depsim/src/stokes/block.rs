@@ -339,7 +339,7 @@ fn chebyshev(
 
 /// The Chebyshev polynomial of the MINRES preconditioner alone, on a matrix without particles
 /// (degree, interval `[lambda_max / 20, 1.1 lambda_max]` as in the time loop), in f64 with
-/// separate passes and single-precision fused ([`super::pass::chebyshev_compact`]): the
+/// separate passes and single-precision fused (`super::pass::chebyshev_compact`): the
 /// kernel pair of `depsim bench --limits`.
 pub struct PolynomialBench {
     a: Csr,
