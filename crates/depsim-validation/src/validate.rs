@@ -1,6 +1,7 @@
-//! `depsim validate`: runs the verification cases of [`crate::verification`] and prints
-//! computed vs reference, tolerance and pass/fail. The table it prints is recorded in
-//! docs/VALIDATION.md.
+//! The cases of `depsim validate`: their names ([`CASES`], [`FULL_CASES`]), each run by name
+//! ([`run_case`]) to its [`Check`]s against the references of [`crate::verification`] and the
+//! other case modules, and the markdown [`table`] recorded in docs/VALIDATION.md. The command
+//! that prints them is depsim-cli's `validate`.
 
 use crate::flow_validation as fv;
 use crate::reference2d::Quality;
