@@ -19,10 +19,14 @@ use std::io;
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::combinators::WithKeyPoints;
+use plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint, ValueFormatter};
 use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::{register_font, FontStyle, FontTransform};
+use plotters_backend::{BackendColor, BackendCoord, BackendTextStyle, DrawingErrorKind};
 
 use super::{invalid_input, write_atomically};
 
@@ -399,7 +403,6 @@ type BitmapError = <BitMapBackend<'static> as DrawingBackend>::ErrorType;
 /// A drawing error as the line a user reads: the operating system's message where writing the
 /// PNG failed ("No space left on device (os error 28)"), else plotters' own message.
 fn plot_err(e: DrawingAreaErrorKind<BitmapError>) -> io::Error {
-    use plotters_backend::DrawingErrorKind;
     match e {
         DrawingAreaErrorKind::BackendError(DrawingErrorKind::DrawingError(b)) => match b {
             BitmapError::IOError(io) => io,
@@ -581,6 +584,27 @@ fn text_width(_root: &Area, s: &str, px: f64) -> io::Result<i32> {
     Ok(layout(s, px).1.round() as i32)
 }
 
+/// Where plotters' renderer must put each character of `s` (size `px`, drawn from its
+/// top left corner, before any rotation) so that the glyphs keep their side bearings: along
+/// the text aligned to the anchor by `h`, across it with the middle of the capitals `cap_mid`
+/// pixels below the anchor. Spaces are left out.
+fn glyph_offsets(s: &str, px: f64, h: HPos, cap_mid: f64) -> Vec<(char, i32, i32)> {
+    // With plotters' ab_glyph renderer and a "Top" anchor, the baseline lies px/2 below the
+    // anchor and DejaVu's capitals are 0.626 px tall: their middle is 0.187 px below it.
+    let dy = (cap_mid - 0.187 * px).round() as i32;
+    let (chars, width) = layout(s, px);
+    let start = match h {
+        HPos::Left => 0.0,
+        HPos::Center => -0.5 * width,
+        HPos::Right => -width,
+    };
+    chars
+        .into_iter()
+        .filter(|&(c, _, _)| c != ' ')
+        .map(|(c, pen, lsb)| (c, (start + pen + lsb).round() as i32, dy))
+        .collect()
+}
+
 /// Draws `s` with its visible glyphs (digits, capitals) aligned to `at`:
 /// horizontally by `h`, vertically by `v` (Top: cap line, Center: middle of
 /// the capitals, Bottom: baseline). `upwards` rotates the text to read
@@ -597,43 +621,24 @@ fn text(
     v: VPos,
     upwards: bool,
 ) -> io::Result<()> {
-    // With plotters' ab_glyph renderer and a "Top" anchor, the baseline
-    // lies px/2 below the anchor and DejaVu's capitals are 0.626 px tall.
-    let (cap_top, centre, base) = (-0.126 * px, 0.187 * px, 0.5 * px);
-    let (chars, width) = layout(s, px);
-    let start = match h {
-        HPos::Left => 0.0,
-        HPos::Center => -0.5 * width,
-        HPos::Right => -width,
+    let cap_mid = match v {
+        _ if upwards => 0.0,
+        VPos::Top => 0.313 * px,
+        VPos::Center => 0.0,
+        VPos::Bottom => -0.313 * px,
+    };
+    let turn = if upwards {
+        FontTransform::Rotate270
+    } else {
+        FontTransform::None
     };
     let style = TextStyle::from((FONT, px).into_font())
         .color(&colour)
-        .pos(Pos::new(HPos::Left, VPos::Top));
-    if upwards {
-        let style = style.transform(FontTransform::Rotate270);
-        let x = at.0 - centre.round() as i32;
-        for (c, pen, lsb) in chars {
-            if c == ' ' {
-                continue;
-            }
-            let y = at.1 - (start + pen + lsb).round() as i32;
-            root.draw_text(c.encode_utf8(&mut [0; 4]), &style, (x, y))
-                .map_err(plot_err)?;
-        }
-        return Ok(());
-    }
-    let dy = match v {
-        VPos::Top => cap_top,
-        VPos::Center => centre,
-        VPos::Bottom => base,
-    }
-    .round() as i32;
-    for (c, pen, lsb) in chars {
-        if c == ' ' {
-            continue;
-        }
-        let x = at.0 + (start + pen + lsb).round() as i32;
-        root.draw_text(c.encode_utf8(&mut [0; 4]), &style, (x, at.1 - dy))
+        .pos(Pos::new(HPos::Left, VPos::Top))
+        .transform(turn.clone());
+    for (c, dx, dy) in glyph_offsets(s, px, h, cap_mid) {
+        let (x, y) = turn.transform(dx, dy);
+        root.draw_text(c.encode_utf8(&mut [0; 4]), &style, (at.0 + x, at.1 + y))
             .map_err(plot_err)?;
     }
     Ok(())
@@ -1321,42 +1326,22 @@ pub struct LinePlot {
 
 /// The size in pixels of the pictures [`plot_lines`] draws.
 pub const LINE_FIGURE_SIZE: (u32, u32) = (900, 660);
-const LINE_RIGHT_AREA: u32 = 36;
-const LINE_TOP_AREA: u32 = 128;
-/// The legend's centre line, its row pitch and its least distance from the picture's sides.
-const LEGEND_Y: i32 = 84;
-const LEGEND_PITCH: i32 = 22;
-const LEGEND_MARGIN: i32 = 12;
-const LINE_BOTTOM_AREA: u32 = 76;
+/// Line plots are drawn `SS` times larger in each direction and averaged down: plotters'
+/// bitmap lines have no antialiasing, this gives smooth curves, dashes and grid lines.
+const SS: i32 = 3;
+/// Layout of a line plot in pixels of the final picture: the title's band, the right margin,
+/// the band of the x ticks' labels and axis title, the margin below it, the least width of
+/// the y ticks' labels and axis title, and the length of a (major) tick.
+const LINE_TITLE_BAND: i32 = 52;
+const LINE_RIGHT_AREA: i32 = 36;
+const LINE_X_AXIS_AREA: i32 = 60;
+const LINE_BOTTOM_MARGIN: i32 = 16;
+const LINE_Y_AXIS_AREA: i32 = 78;
+const TICK_LEN: i32 = 6;
 const GRID_GREY: RGBColor = RGBColor(0xe4, 0xe4, 0xe4);
+const MINOR_GREY: RGBColor = RGBColor(0xf2, 0xf2, 0xf2);
 const AXIS_GREY: RGBColor = RGBColor(0x70, 0x70, 0x70);
 const MARKER_GREY: RGBColor = RGBColor(0x50, 0x50, 0x50);
-
-/// Maps data coordinates to absolute pixels of a line plot's area.
-#[derive(Clone, Copy)]
-struct LineFrame {
-    x0: i32,
-    y0: i32,
-    w: i32,
-    h: i32,
-    x: [f64; 2],
-    y: [f64; 2],
-    log_x: bool,
-}
-
-impl LineFrame {
-    fn fx(&self, x: f64) -> f64 {
-        let t = if self.log_x {
-            (x.ln() - self.x[0].ln()) / (self.x[1].ln() - self.x[0].ln())
-        } else {
-            (x - self.x[0]) / (self.x[1] - self.x[0])
-        };
-        self.x0 as f64 + t * self.w as f64
-    }
-    fn fy(&self, y: f64) -> f64 {
-        self.y0 as f64 + (1.0 - (y - self.y[0]) / (self.y[1] - self.y[0])) * self.h as f64
-    }
-}
 
 /// `n` written with superscript digits, e.g. -3 -> "⁻³".
 fn superscript(n: i32) -> String {
@@ -1371,93 +1356,37 @@ fn superscript(n: i32) -> String {
     s
 }
 
-/// Antialiased strokes with round joins and caps: the coverage of every
-/// pixel is the largest over all segments (so joins are not drawn twice),
-/// clipped to the rectangle `clip` = (x0, y0, w, h).
-struct Stroke {
-    clip: (i32, i32, i32, i32),
-    cover: Vec<f32>,
-}
-
-impl Stroke {
-    fn new(clip: (i32, i32, i32, i32)) -> Stroke {
-        Stroke {
-            clip,
-            cover: vec![0.0; (clip.2.max(0) * clip.3.max(0)) as usize],
-        }
-    }
-
-    fn segment(&mut self, a: (f64, f64), b: (f64, f64), width: f64) {
-        let (cx, cy, cw, ch) = self.clip;
-        let half = 0.5 * width;
-        let pad = half + 1.0;
-        let i0 = ((a.0.min(b.0) - pad).floor() as i32).max(cx);
-        let i1 = ((a.0.max(b.0) + pad).ceil() as i32).min(cx + cw - 1);
-        let j0 = ((a.1.min(b.1) - pad).floor() as i32).max(cy);
-        let j1 = ((a.1.max(b.1) + pad).ceil() as i32).min(cy + ch - 1);
-        let (dx, dy) = (b.0 - a.0, b.1 - a.1);
-        let len2 = dx * dx + dy * dy;
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let (px, py) = (i as f64 + 0.5, j as f64 + 0.5);
-                let t = if len2 > 0.0 {
-                    (((px - a.0) * dx + (py - a.1) * dy) / len2).clamp(0.0, 1.0)
-                } else {
-                    0.0
-                };
-                let d = (px - a.0 - t * dx).hypot(py - a.1 - t * dy);
-                let c = (half + 0.5 - d).clamp(0.0, 1.0) as f32;
-                let k = ((j - cy) * cw + (i - cx)) as usize;
-                if c > self.cover[k] {
-                    self.cover[k] = c;
-                }
-            }
-        }
-    }
-
-    /// A polyline, solid or dashed (dash and gap lengths in pixels).
-    fn polyline(&mut self, pts: &[(f64, f64)], width: f64, dash: Option<(f64, f64)>) {
-        let Some((on, off)) = dash else {
-            for w in pts.windows(2) {
-                self.segment(w[0], w[1], width);
-            }
-            return;
-        };
-        let period = on + off;
-        let mut s = 0.0; // arc length at the start of the current segment
-        for w in pts.windows(2) {
-            let (a, b) = (w[0], w[1]);
-            let len = (b.0 - a.0).hypot(b.1 - a.1);
-            if len == 0.0 {
+/// Ticks of a logarithmic axis over [lo, hi]: the labelled ones (the decades, and 2 and 5
+/// times them when fewer than two decades are in range) and the others (2..9 times the
+/// decades).
+fn log_ticks(lo: f64, hi: f64) -> (Vec<f64>, Vec<f64>) {
+    let (k0, k1) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+    let decades = (k0..=k1)
+        .filter(|&k| (lo..=hi).contains(&10f64.powi(k)))
+        .count();
+    let (mut major, mut minor) = (Vec::new(), Vec::new());
+    for k in k0..=k1 {
+        for m in 1..10 {
+            let v = m as f64 * 10f64.powi(k);
+            if v < lo * (1.0 - 1e-12) || v > hi * (1.0 + 1e-12) {
                 continue;
             }
-            let at = |u: f64| {
-                let t = (u - s) / len;
-                (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
-            };
-            // dashes [k period, k period + on] that meet [s, s + len]
-            let mut k = (s / period).floor();
-            while k * period < s + len {
-                let (u0, u1) = ((k * period).max(s), (k * period + on).min(s + len));
-                if u1 > u0 {
-                    self.segment(at(u0), at(u1), width);
-                }
-                k += 1.0;
+            if m == 1 || decades < 2 && (m == 2 || m == 5) {
+                major.push(v);
+            } else {
+                minor.push(v);
             }
-            s += len;
         }
     }
+    (major, minor)
+}
 
-    fn paint(&self, root: &Area, colour: RGBColor) -> io::Result<()> {
-        let (cx, cy, cw, _) = self.clip;
-        for (k, &c) in self.cover.iter().enumerate() {
-            if c > 0.0 {
-                let (i, j) = (cx + k as i32 % cw, cy + k as i32 / cw);
-                root.draw_pixel((i, j), &colour.mix(c as f64))
-                    .map_err(plot_err)?;
-            }
-        }
-        Ok(())
+/// The label of a labelled log-axis tick: "10³", "2×10³".
+fn log_label(v: f64) -> String {
+    let k = (v.log10() + 1e-9).floor() as i32;
+    match (v / 10f64.powi(k)).round() as i32 {
+        1 => format!("10{}", superscript(k)),
+        m => format!("{m}\u{d7}10{}", superscript(k)),
     }
 }
 
@@ -1489,369 +1418,579 @@ fn check_line_plot(p: &LinePlot) -> io::Result<()> {
     Ok(())
 }
 
-/// Ticks of the x axis: (position, label or empty for a minor tick).
-fn x_ticks(f: &LineFrame) -> Vec<(f64, String)> {
-    let [lo, hi] = f.x;
-    if !f.log_x {
-        let (t, step) = nice_ticks(
-            lo,
-            hi,
-            ((f.w as f64) / 90.0).round().clamp(2.0, 10.0) as usize,
-        );
-        return t.into_iter().map(|v| (v, tick_label(v, step))).collect();
-    }
-    let (k0, k1) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
-    let decades = (k0..=k1)
-        .filter(|&k| (lo..=hi).contains(&10f64.powi(k)))
-        .count();
-    let mut out = Vec::new();
-    for k in k0..=k1 {
-        for m in 1..10 {
-            let v = m as f64 * 10f64.powi(k);
-            if v < lo * (1.0 - 1e-12) || v > hi * (1.0 + 1e-12) {
-                continue;
+/// A straight segment between two points.
+type Segment = ((f64, f64), (f64, f64));
+
+/// The part of the segment `a`-`b` inside the rectangle `r` = [[x0, x1], [y0, y1]]
+/// (Liang-Barsky); an end inside comes back unchanged.
+fn clip_segment(a: (f64, f64), b: (f64, f64), r: [[f64; 2]; 2]) -> Option<Segment> {
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [
+        (-dx, a.0 - r[0][0]),
+        (dx, r[0][1] - a.0),
+        (-dy, a.1 - r[1][0]),
+        (dy, r[1][1] - a.1),
+    ] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
             }
-            let label = if m == 1 {
-                format!("10{}", superscript(k))
-            } else if decades < 2 && (m == 2 || m == 5) {
-                format!("{m}\u{d7}10{}", superscript(k))
-            } else {
-                String::new()
+        } else if p < 0.0 {
+            t0 = t0.max(q / p);
+        } else {
+            t1 = t1.min(q / p);
+        }
+    }
+    let at = |t: f64| match t {
+        0.0 => a,
+        1.0 => b,
+        _ => (a.0 + t * dx, a.1 + t * dy),
+    };
+    (t0 <= t1).then(|| (at(t0), at(t1)))
+}
+
+/// The polylines of a curve's points inside the rectangle `r`: broken at points that are not
+/// finite and where the curve leaves `r`.
+fn visible_parts(pts: impl Iterator<Item = (f64, f64)>, r: [[f64; 2]; 2]) -> Vec<Vec<(f64, f64)>> {
+    let mut parts: Vec<Vec<(f64, f64)>> = Vec::new();
+    let mut prev: Option<(f64, f64)> = None;
+    // whether the last part ends at `prev`
+    let mut open = false;
+    for p in pts {
+        if !(p.0.is_finite() && p.1.is_finite()) {
+            (prev, open) = (None, false);
+            continue;
+        }
+        if let Some(q) = prev {
+            open = match clip_segment(q, p, r) {
+                Some((a, b)) => {
+                    match parts.last_mut() {
+                        Some(last) if open && a == q => last.push(b),
+                        _ => parts.push(vec![a, b]),
+                    }
+                    b == p
+                }
+                None => false,
             };
-            out.push((v, label));
+        }
+        prev = Some(p);
+    }
+    parts
+}
+
+/// An axis with the given ticks whose labels the chart's formatters write (plotters formats
+/// the labels of a [`WithKeyPoints`] axis only where the axis inside has a default format).
+struct Labelled<R: Ranged>(WithKeyPoints<R>);
+
+impl<R: Ranged> Ranged for Labelled<R>
+where
+    R::ValueType: Clone,
+{
+    type FormatOption = DefaultFormatting;
+    type ValueType = R::ValueType;
+    fn map(&self, value: &R::ValueType, limit: (i32, i32)) -> i32 {
+        self.0.map(value, limit)
+    }
+    fn key_points<H: KeyPointHint>(&self, hint: H) -> Vec<R::ValueType> {
+        self.0.key_points(hint)
+    }
+    fn range(&self) -> std::ops::Range<R::ValueType> {
+        self.0.range()
+    }
+    fn axis_pixel_range(&self, limit: (i32, i32)) -> std::ops::Range<i32> {
+        self.0.axis_pixel_range(limit)
+    }
+}
+
+/// A bitmap backend that draws text glyph by glyph with their side bearings (plotters' own
+/// renderer drops them, see [`FontMetrics`]) and with the capitals centred on plotters' text
+/// box: plotters' charts lay out their ticks, axis titles and legend through it.
+struct Typeset<'a>(BitMapBackend<'a>);
+
+type LineArea<'a> = DrawingArea<Typeset<'a>, Shift>;
+
+/// A text style as given, drawn from its top left corner (one glyph of [`Typeset`]).
+struct LeftTop<'s, S>(&'s S);
+
+impl<S: BackendTextStyle> BackendTextStyle for LeftTop<'_, S> {
+    type FontError = S::FontError;
+    fn color(&self) -> BackendColor {
+        self.0.color()
+    }
+    fn size(&self) -> f64 {
+        self.0.size()
+    }
+    fn transform(&self) -> FontTransform {
+        self.0.transform()
+    }
+    fn style(&self) -> FontStyle {
+        self.0.style()
+    }
+    fn anchor(&self) -> Pos {
+        Pos::new(HPos::Left, VPos::Top)
+    }
+    fn family(&self) -> FontFamily<'_> {
+        self.0.family()
+    }
+    fn layout_box(&self, text: &str) -> Result<((i32, i32), (i32, i32)), Self::FontError> {
+        self.0.layout_box(text)
+    }
+    fn draw<E, F: FnMut(i32, i32, BackendColor) -> Result<(), E>>(
+        &self,
+        text: &str,
+        pos: (i32, i32),
+        draw: F,
+    ) -> Result<Result<(), E>, Self::FontError> {
+        self.0.draw(text, pos, draw)
+    }
+}
+
+impl DrawingBackend for Typeset<'_> {
+    type ErrorType = BitmapError;
+
+    fn get_size(&self) -> (u32, u32) {
+        self.0.get_size()
+    }
+    fn ensure_prepared(&mut self) -> Result<(), DrawingErrorKind<BitmapError>> {
+        self.0.ensure_prepared()
+    }
+    fn present(&mut self) -> Result<(), DrawingErrorKind<BitmapError>> {
+        self.0.present()
+    }
+    fn draw_pixel(
+        &mut self,
+        p: BackendCoord,
+        c: BackendColor,
+    ) -> Result<(), DrawingErrorKind<BitmapError>> {
+        self.0.draw_pixel(p, c)
+    }
+    fn draw_line<S: plotters_backend::BackendStyle>(
+        &mut self,
+        from: BackendCoord,
+        to: BackendCoord,
+        style: &S,
+    ) -> Result<(), DrawingErrorKind<BitmapError>> {
+        self.0.draw_line(from, to, style)
+    }
+    fn draw_rect<S: plotters_backend::BackendStyle>(
+        &mut self,
+        a: BackendCoord,
+        b: BackendCoord,
+        style: &S,
+        fill: bool,
+    ) -> Result<(), DrawingErrorKind<BitmapError>> {
+        self.0.draw_rect(a, b, style, fill)
+    }
+    fn fill_polygon<S: plotters_backend::BackendStyle, I: IntoIterator<Item = BackendCoord>>(
+        &mut self,
+        vert: I,
+        style: &S,
+    ) -> Result<(), DrawingErrorKind<BitmapError>> {
+        self.0.fill_polygon(vert, style)
+    }
+    fn estimate_text_size<S: BackendTextStyle>(
+        &self,
+        text: &str,
+        style: &S,
+    ) -> Result<(u32, u32), DrawingErrorKind<BitmapError>> {
+        let px = style.size();
+        Ok((layout(text, px).1.round() as u32, (px / 1.24) as u32))
+    }
+    fn draw_text<S: BackendTextStyle>(
+        &mut self,
+        text: &str,
+        style: &S,
+        pos: BackendCoord,
+    ) -> Result<(), DrawingErrorKind<BitmapError>> {
+        // plotters' text box is px / 1.24 tall (its layout estimate): a Top anchor is its top
+        let half = 0.5 * style.size() / 1.24;
+        let anchor = style.anchor();
+        let cap_mid = match anchor.v_pos {
+            VPos::Top => half,
+            VPos::Center => 0.0,
+            VPos::Bottom => -half,
+        };
+        let turn = style.transform();
+        let glyph = LeftTop(style);
+        for (c, dx, dy) in glyph_offsets(text, style.size(), anchor.h_pos, cap_mid) {
+            let (x, y) = turn.transform(dx, dy);
+            self.0
+                .draw_text(c.encode_utf8(&mut [0; 4]), &glyph, (pos.0 + x, pos.1 + y))?;
+        }
+        Ok(())
+    }
+}
+
+/// The legend's box (left, top, width, height; pixels of the plotting area) at the first of
+/// the corners, then the middles of the sides, then the centre, that the fewest of
+/// `segments` (pixels of the plotting area) cross.
+fn legend_place(
+    size: (i32, i32),
+    area: (i32, i32),
+    inset: i32,
+    segments: &[Segment],
+) -> (i32, i32) {
+    let (w, h) = size;
+    let xs = [area.0 - w - inset, inset, (area.0 - w) / 2];
+    let ys = [inset, area.1 - h - inset, (area.1 - h) / 2];
+    let order = [
+        (0, 0),
+        (1, 0),
+        (0, 1),
+        (1, 1),
+        (2, 0),
+        (2, 1),
+        (0, 2),
+        (1, 2),
+        (2, 2),
+    ];
+    let crossing = |&(i, j): &(usize, usize)| {
+        let (x, y) = (xs[i] as f64, ys[j] as f64);
+        let r = [[x, x + w as f64], [y, y + h as f64]];
+        segments
+            .iter()
+            .filter(|(a, b)| clip_segment(*a, *b, r).is_some())
+            .count()
+    };
+    let (i, j) = order
+        .iter()
+        .min_by_key(|p| crossing(p))
+        .copied()
+        .unwrap_or((0, 0));
+    (xs[i], ys[j])
+}
+
+/// The picture `big`, `SS` times `size` in each direction (RGB), averaged down to `size`.
+fn downsample(big: &[u8], size: (u32, u32)) -> Vec<u8> {
+    let (w, h, s) = (size.0 as usize, size.1 as usize, SS as usize);
+    let mut out = vec![0u8; w * h * 3];
+    for j in 0..h {
+        for i in 0..w {
+            for c in 0..3 {
+                let sum: u32 = (0..s)
+                    .flat_map(|dj| (0..s).map(move |di| (dj, di)))
+                    .map(|(dj, di)| big[(((j * s + dj) * w * s) + i * s + di) * 3 + c] as u32)
+                    .sum();
+                let n = (s * s) as u32;
+                out[(j * w + i) * 3 + c] = ((sum + n / 2) / n) as u8;
+            }
         }
     }
     out
 }
 
-/// The legend entries of pixel widths `widths` packed into rows, in order, each row at most
-/// `max` wide with `gap` between entries (an entry wider than `max` gets a row of its own).
-fn legend_rows(widths: &[i32], gap: i32, max: i32) -> Vec<Vec<usize>> {
-    let mut rows: Vec<Vec<usize>> = Vec::new();
-    let mut used = 0;
-    for (k, &w) in widths.iter().enumerate() {
-        match rows.last_mut() {
-            Some(row) if used + gap + w <= max => {
-                row.push(k);
-                used += gap + w;
-            }
-            _ => {
-                rows.push(vec![k]);
-                used = w;
-            }
-        }
-    }
-    rows
+/// A line plot (see [`LinePlot`]), [`LINE_FIGURE_SIZE`] pixels, written
+/// whole (temporary file, then rename). Curves are drawn in order, clipped to
+/// the ranges; a light grid marks the major ticks (and, on a log axis, a
+/// fainter one the minor ticks) and a grey line y = 0 when it is in range.
+/// Markers are dashed vertical lines with their label in a white box just
+/// above the plot (a label that would overlap another goes inside, near the
+/// top). The legend is a box inside the plot in the corner (or the middle of
+/// a side) that the fewest curve segments cross.
+pub fn plot_lines(path: &Path, plot: &LinePlot) -> io::Result<()> {
+    let rgb = render_lines(plot)?;
+    let size = LINE_FIGURE_SIZE;
+    let backend_err = |e| plot_err(DrawingAreaErrorKind::BackendError(e));
+    write_atomically(path, true, |tmp| {
+        let mut png = BitMapBackend::new(tmp, size);
+        png.blit_bitmap((0, 0), size, &rgb).map_err(backend_err)?;
+        png.present().map_err(backend_err)
+    })
 }
 
-/// A line plot (see [`LinePlot`]), [`LINE_FIGURE_SIZE`] pixels, written
-/// whole (temporary file, then rename). Curves are drawn in order; a light
-/// grid marks the major ticks and a grey line y = 0 when it is in range.
-/// Markers are dashed vertical lines with their label in a white box just
-/// above the plot (a label that would overlap another goes inside, near
-/// the top); the legend is a row (or, when wider than the picture, rows) between the title
-/// and the plot, so that neither ever hides a curve.
-pub fn plot_lines(path: &Path, plot: &LinePlot) -> io::Result<()> {
+/// The pixels (RGB, rows from the top) of the line plot [`plot_lines`] writes.
+fn render_lines(plot: &LinePlot) -> io::Result<Vec<u8>> {
     check_line_plot(plot)?;
     register_bundled_font();
-    let (fig_w, fig_h) = LINE_FIGURE_SIZE;
-    let x0 = (MARGIN_LEFT + Y_LABEL_AREA) as i32;
-    let f = LineFrame {
-        x0,
-        y0: LINE_TOP_AREA as i32,
-        w: fig_w as i32 - x0 - LINE_RIGHT_AREA as i32,
-        h: (fig_h - LINE_TOP_AREA - LINE_BOTTOM_AREA) as i32,
-        x: plot.x_range,
-        y: plot.y_range,
-        log_x: plot.log_x,
-    };
-    let clip = (f.x0, f.y0, f.w, f.h);
-    let (x1, y1) = (f.x0 + f.w, f.y0 + f.h);
-    // Curves in pixels, broken at non-finite points.
-    let pieces: Vec<Vec<Vec<(f64, f64)>>> = plot
-        .curves
-        .iter()
-        .map(|c| {
-            let mut out = vec![Vec::new()];
-            for (&x, &y) in c.xs.iter().zip(&c.ys) {
-                let ok = x.is_finite() && y.is_finite() && (!plot.log_x || x > 0.0);
-                if ok {
-                    out.last_mut().unwrap().push((f.fx(x), f.fy(y)));
-                } else if !out.last().unwrap().is_empty() {
-                    out.push(Vec::new());
-                }
-            }
-            out
-        })
-        .collect();
-
-    write_atomically(path, true, |tmp| {
-        let root = BitMapBackend::new(tmp, (fig_w, fig_h)).into_drawing_area();
+    let (w, h) = LINE_FIGURE_SIZE;
+    let big_size = (w * SS as u32, h * SS as u32);
+    let mut big = vec![255u8; (big_size.0 * big_size.1 * 3) as usize];
+    {
+        let root = Typeset(BitMapBackend::with_buffer(&mut big, big_size)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
-
-        // Grid and ticks.
-        let xt = x_ticks(&f);
-        for (v, label) in &xt {
-            let x = f.fx(*v).round() as i32;
-            let x = x.clamp(f.x0, x1 - 1);
-            let major = !label.is_empty() || !plot.log_x;
-            if major {
-                root.draw(&PathElement::new(vec![(x, f.y0), (x, y1)], GRID_GREY))
-                    .map_err(plot_err)?;
-            }
-            let len = if major { 6 } else { 3 };
-            root.draw(&PathElement::new(vec![(x, y1), (x, y1 + len)], BLACK))
-                .map_err(plot_err)?;
-            if !label.is_empty() {
-                text(
-                    &root,
-                    label,
-                    TICK_PX,
-                    BLACK,
-                    (x, y1 + 13),
-                    HPos::Center,
-                    VPos::Top,
-                    false,
-                )?;
-            }
-        }
-        let target = ((f.h as f64) / 85.0).round().clamp(3.0, 10.0) as usize;
-        let (yt, ys) = nice_ticks(f.y[0], f.y[1], target);
-        let mut widest = 0;
-        for &v in &yt {
-            let y = (f.fy(v).round() as i32).clamp(f.y0, y1 - 1);
-            let colour = if v.abs() < 1e-9 * ys {
-                AXIS_GREY
-            } else {
-                GRID_GREY
-            };
-            root.draw(&PathElement::new(vec![(f.x0, y), (x1, y)], colour))
-                .map_err(plot_err)?;
-            root.draw(&PathElement::new(vec![(f.x0 - 7, y), (f.x0 - 1, y)], BLACK))
-                .map_err(plot_err)?;
-            let s = tick_label(v, ys);
-            widest = widest.max(text_width(&root, &s, TICK_PX)?);
-            text(
-                &root,
-                &s,
-                TICK_PX,
-                BLACK,
-                (f.x0 - 10, y),
-                HPos::Right,
-                VPos::Center,
-                false,
-            )?;
-        }
-
-        // Markers: dashed vertical lines.
-        let mut stroke = Stroke::new(clip);
-        let marker_x: Vec<f64> = plot
-            .markers
-            .iter()
-            .filter(|m| m.x.is_finite() && m.x >= f.x[0] && m.x <= f.x[1])
-            .map(|m| f.fx(m.x))
-            .collect();
-        for &x in &marker_x {
-            stroke.polyline(&[(x, f.y0 as f64), (x, y1 as f64)], 1.3, Some((6.0, 4.0)));
-        }
-        stroke.paint(&root, MARKER_GREY)?;
-
-        // Curves.
-        for (c, parts) in plot.curves.iter().zip(&pieces) {
-            let mut stroke = Stroke::new(clip);
-            for p in parts {
-                stroke.polyline(p, c.width, c.dashed.then_some((10.0, 6.0)));
-            }
-            stroke.paint(&root, RGBColor(c.colour.0, c.colour.1, c.colour.2))?;
-        }
-
-        // Marker labels in white boxes right of their line (left of it near
-        // the right edge): in the row just above the frame; a label that
-        // would overlap one already placed goes one row lower, inside the
-        // frame.
-        let (pad, th) = (5, (0.626 * LABEL_PX).round() as i32 + 10);
-        let mut placed: Vec<(i32, i32, i32)> = Vec::new(); // (left, right, row)
-        for (m, &x) in plot
-            .markers
-            .iter()
-            .filter(|m| m.x.is_finite() && m.x >= f.x[0] && m.x <= f.x[1])
-            .zip(&marker_x)
-        {
-            let tw = text_width(&root, &m.label, LABEL_PX)? + 2 * pad;
-            let x = x.round() as i32;
-            let left = if x + 4 + tw <= x1 { x + 4 } else { x - 4 - tw };
-            let right = left + tw;
-            let mut row = 0;
-            while placed
-                .iter()
-                .any(|&(l, r, rw)| rw == row && l < right + 4 && left < r + 4)
-            {
-                row += 1;
-            }
-            placed.push((left, right, row));
-            let top = if row == 0 {
-                f.y0 - 4 - th
-            } else {
-                f.y0 + 6 + (row - 1) * (th + 4)
-            };
-            if row == 0 {
-                // the dashed line continues up to its label
-                aa_line(
-                    &root,
-                    (x as f64 + 0.5, (top + th) as f64),
-                    (x as f64 + 0.5, f.y0 as f64),
-                    MARKER_GREY,
-                    1.3,
-                )?;
-            }
-            root.draw(&Rectangle::new(
-                [(left, top), (right, top + th)],
-                WHITE.mix(0.9).filled(),
-            ))
-            .map_err(plot_err)?;
-            root.draw(&Rectangle::new(
-                [(left, top), (right, top + th)],
-                MARKER_GREY,
-            ))
-            .map_err(plot_err)?;
-            text(
-                &root,
-                &m.label,
-                LABEL_PX,
-                BLACK,
-                (left + tw / 2, top + th / 2),
-                HPos::Center,
-                VPos::Center,
-                false,
-            )?;
-        }
-
-        // Legend: rows above the plot, each centred on it, never over a curve.
-        let entries: Vec<&Curve> = plot.curves.iter().filter(|c| !c.label.is_empty()).collect();
-        let (sample, gap) = (36, 30);
-        let mut widths = Vec::new();
-        for c in &entries {
-            widths.push(sample + 8 + text_width(&root, &c.label, LABEL_PX)?);
-        }
-        let rows = legend_rows(&widths, gap, fig_w as i32 - 2 * LEGEND_MARGIN);
-        let top = LEGEND_Y - LEGEND_PITCH * (rows.len() as i32 - 1) / 2;
-        for (r, row) in rows.iter().enumerate() {
-            let total =
-                row.iter().map(|&k| widths[k]).sum::<i32>() + gap * (row.len() as i32 - 1).max(0);
-            // Centred on the plot, moved in where that would leave the picture.
-            let right = (fig_w as i32 - LEGEND_MARGIN - total).max(LEGEND_MARGIN);
-            let mut lx = ((f.x0 + x1) / 2 - total / 2).clamp(LEGEND_MARGIN, right);
-            let ly = top + LEGEND_PITCH * r as i32;
-            for &k in row {
-                let c = entries[k];
-                let mut s = Stroke::new((lx - 4, ly - 8, sample + 8, 16));
-                s.polyline(
-                    &[
-                        (lx as f64, ly as f64 + 0.5),
-                        ((lx + sample) as f64, ly as f64 + 0.5),
-                    ],
-                    c.width,
-                    c.dashed.then_some((10.0, 6.0)),
-                );
-                s.paint(&root, RGBColor(c.colour.0, c.colour.1, c.colour.2))?;
-                text(
-                    &root,
-                    &c.label,
-                    LABEL_PX,
-                    BLACK,
-                    (lx + sample + 8, ly),
-                    HPos::Left,
-                    VPos::Center,
-                    false,
-                )?;
-                lx += widths[k] + gap;
-            }
-        }
-
-        // Frame, axis titles, title.
-        root.draw(&Rectangle::new([(f.x0 - 1, f.y0 - 1), (x1, y1)], BLACK))
-            .map_err(plot_err)?;
-        text(
-            &root,
-            &plot.x_label,
-            DESC_PX,
-            BLACK,
-            ((f.x0 + x1) / 2, y1 + 13 + TICK_PX as i32 + 16),
-            HPos::Center,
-            VPos::Top,
-            false,
-        )?;
-        text(
-            &root,
-            &plot.y_label,
-            DESC_PX,
-            BLACK,
-            (
-                f.x0 - 10 - widest - 12 - DESC_PX as i32 / 2,
-                (f.y0 + y1) / 2,
-            ),
-            HPos::Center,
-            VPos::Center,
-            true,
-        )?;
-        let cx = (f.x0 + x1) / 2;
-        text(
-            &root,
-            &plot.title,
-            TITLE_PX,
-            BLACK,
-            (cx, 26),
-            HPos::Center,
-            VPos::Center,
-            false,
-        )?;
-        if !plot.subtitle.is_empty() {
-            let room = (fig_w as i32 - 24) as f64;
-            let natural = layout(&plot.subtitle, LABEL_PX).1;
-            let px = (LABEL_PX * (room / natural).min(1.0)).max(10.0);
-            text(
-                &root,
-                &plot.subtitle,
-                px,
-                RGBColor(0x30, 0x30, 0x30),
-                ((fig_w as i32) / 2, 58),
-                HPos::Center,
-                VPos::Center,
-                false,
-            )?;
+        let [lo, hi] = plot.x_range;
+        if plot.log_x {
+            let (major, minor) = log_ticks(lo, hi);
+            let axis = (lo..hi)
+                .log_scale()
+                .with_key_points(major)
+                .with_light_points(minor.clone());
+            draw_line_chart(&root, plot, Labelled(axis), &|v| log_label(*v), &minor)?;
+        } else {
+            let target = ((w as f64 - 126.0) / 90.0).round().clamp(2.0, 10.0) as usize;
+            let (ticks, step) = nice_ticks(lo, hi, target);
+            let axis = Labelled((lo..hi).with_key_points(ticks));
+            draw_line_chart(&root, plot, axis, &|v| tick_label(*v, step), &[])?;
         }
         root.present().map_err(plot_err)?;
-        Ok(())
-    })
+    }
+    Ok(downsample(&big, LINE_FIGURE_SIZE))
+}
+
+/// Draws `plot` on `root` (`SS` times [`LINE_FIGURE_SIZE`]) with the x axis `x_axis`: its
+/// key points are the labelled ticks (`x_label` writes them), its light points `x_minor`
+/// get short ticks.
+fn draw_line_chart<X>(
+    root: &LineArea,
+    plot: &LinePlot,
+    x_axis: X,
+    x_label: &dyn Fn(&f64) -> String,
+    x_minor: &[f64],
+) -> io::Result<()>
+where
+    X: Ranged<ValueType = f64> + ValueFormatter<f64>,
+{
+    let s = SS;
+    let font = |px: f64| (FONT, px * s as f64).into_font();
+    let (fig_w, fig_h) = (LINE_FIGURE_SIZE.0 as i32, LINE_FIGURE_SIZE.1 as i32);
+    let [y_lo, y_hi] = plot.y_range;
+    let in_x = |x: f64| x.is_finite() && x >= plot.x_range[0] && x <= plot.x_range[1];
+    let markers: Vec<&VMarker> = plot.markers.iter().filter(|m| in_x(m.x)).collect();
+    let top = LINE_TITLE_BAND
+        + if plot.subtitle.is_empty() { 0 } else { 24 }
+        + if markers.is_empty() { 0 } else { 28 };
+    let plot_h = fig_h - top - LINE_X_AXIS_AREA - LINE_BOTTOM_MARGIN;
+    let target = ((plot_h as f64) / 85.0).round().clamp(3.0, 10.0) as usize;
+    let (y_ticks, y_step) = nice_ticks(y_lo, y_hi, target);
+    let widest = y_ticks
+        .iter()
+        .map(|&v| layout(&tick_label(v, y_step), TICK_PX).1.ceil() as i32)
+        .max()
+        .unwrap_or(0);
+    // tick, gap, labels, gap, the axis title turned upwards
+    let y_area = (2 * TICK_LEN + widest + 12 + DESC_PX as i32).max(LINE_Y_AXIS_AREA);
+    let left = (MARGIN_LEFT as i32 + LINE_Y_AXIS_AREA - y_area).max(4);
+    // plotters centres its axis lines (s px wide) on the pixel next to the plotting area;
+    // these offsets put them, and the frame drawn over them, on whole pixels of the picture
+    let mut chart = ChartBuilder::on(root)
+        .margin_top(top * s + 2)
+        .margin_left(left * s)
+        .margin_right(LINE_RIGHT_AREA * s - 1)
+        .margin_bottom(LINE_BOTTOM_MARGIN * s - 1)
+        .x_label_area_size(LINE_X_AXIS_AREA * s)
+        .y_label_area_size(y_area * s + 2)
+        .build_cartesian_2d(x_axis, Labelled((y_lo..y_hi).with_key_points(y_ticks)))
+        .map_err(plot_err)?;
+    let y_label = |v: &f64| tick_label(*v, y_step);
+    chart
+        .configure_mesh()
+        .bold_line_style(GRID_GREY.stroke_width(s as u32))
+        .light_line_style(MINOR_GREY.stroke_width(s as u32))
+        .axis_style(BLACK.stroke_width(2))
+        .set_all_tick_mark_size(TICK_LEN * s)
+        .x_label_style(font(TICK_PX))
+        .y_label_style(font(TICK_PX))
+        .axis_desc_style(font(DESC_PX))
+        .x_label_formatter(x_label)
+        .y_label_formatter(&y_label)
+        .x_desc(plot.x_label.as_str())
+        .y_desc(plot.y_label.as_str())
+        .draw()
+        .map_err(plot_err)?;
+
+    let (xs, ys) = chart.plotting_area().get_pixel_range();
+    let (x0, y0, x1, y1) = (xs.start, ys.start, xs.end, ys.end);
+    let [x_lo, x_hi] = plot.x_range;
+    if y_lo < 0.0 && y_hi > 0.0 {
+        chart
+            .draw_series(LineSeries::new(
+                [(x_lo, 0.0), (x_hi, 0.0)],
+                AXIS_GREY.stroke_width(s as u32),
+            ))
+            .map_err(plot_err)?;
+    }
+    for &x in x_minor {
+        let (px, _) = chart.backend_coord(&(x, y_lo));
+        root.draw(&PathElement::new(
+            [(px, y1), (px, y1 + TICK_LEN * s / 2)],
+            BLACK.stroke_width(s as u32),
+        ))
+        .map_err(plot_err)?;
+    }
+
+    let marker_style = MARKER_GREY.stroke_width((1.3 * s as f64).round() as u32);
+    for m in &markers {
+        chart
+            .draw_series(std::iter::once(DashedPathElement::new(
+                [(m.x, y_lo), (m.x, y_hi)],
+                6 * s,
+                4 * s,
+                marker_style,
+            )))
+            .map_err(plot_err)?;
+    }
+
+    // Curves, clipped in the axes' own scale (ln x on a log axis).
+    let to_axis = |x: f64| if plot.log_x { x.ln() } else { x };
+    let from_axis = |u: f64| if plot.log_x { u.exp() } else { u };
+    let window = [[to_axis(x_lo), to_axis(x_hi)], [y_lo, y_hi]];
+    let mut crossing = Vec::new(); // the drawn segments in pixels, for the legend's place
+    for c in &plot.curves {
+        let style = RGBColor(c.colour.0, c.colour.1, c.colour.2)
+            .stroke_width(((c.width * s as f64).round() as u32).max(1));
+        let dashed = c.dashed;
+        if !c.label.is_empty() {
+            chart
+                .draw_series(std::iter::empty::<PathElement<(f64, f64)>>())
+                .map_err(plot_err)?
+                .label(c.label.as_str())
+                .legend(move |(x, y)| {
+                    let sample = [(x, y), (x + 36 * s, y)];
+                    if dashed {
+                        DashedPathElement::new(sample, 10 * s, 6 * s, style).into_dyn()
+                    } else {
+                        PathElement::new(sample, style).into_dyn()
+                    }
+                });
+        }
+        let pts = c.xs.iter().zip(&c.ys).map(|(&x, &y)| {
+            let u = if plot.log_x && x <= 0.0 {
+                f64::NAN
+            } else {
+                to_axis(x)
+            };
+            (u, y)
+        });
+        for part in visible_parts(pts, window) {
+            let part: Vec<(f64, f64)> = part.into_iter().map(|(u, y)| (from_axis(u), y)).collect();
+            let px: Vec<(f64, f64)> = part
+                .iter()
+                .map(|p| {
+                    let (a, b) = chart.backend_coord(p);
+                    ((a - x0) as f64, (b - y0) as f64)
+                })
+                .collect();
+            crossing.extend(px.windows(2).map(|w| (w[0], w[1])));
+            if dashed {
+                chart.draw_series(std::iter::once(DashedPathElement::new(
+                    part,
+                    10 * s,
+                    6 * s,
+                    style,
+                )))
+            } else {
+                chart.draw_series(std::iter::once(PathElement::new(part, style)))
+            }
+            .map_err(plot_err)?;
+        }
+    }
+
+    // Marker labels in white boxes right of their line (left of it near the right edge): in
+    // the row just above the frame; a label that would overlap one already placed goes one
+    // row lower, inside the frame.
+    let (pad, th) = (5 * s, ((0.626 * LABEL_PX).round() as i32 + 10) * s);
+    let mut placed: Vec<(i32, i32, i32)> = Vec::new(); // (left, right, row)
+    for m in &markers {
+        let tw = layout(&m.label, LABEL_PX * s as f64).1.round() as i32 + 2 * pad;
+        let (x, _) = chart.backend_coord(&(m.x, y_lo));
+        crossing.push((((x - x0) as f64, 0.0), ((x - x0) as f64, (y1 - y0) as f64)));
+        let l = if x + 4 * s + tw <= x1 {
+            x + 4 * s
+        } else {
+            x - 4 * s - tw
+        };
+        let r = l + tw;
+        let mut row = 0;
+        while placed
+            .iter()
+            .any(|&(pl, pr, rw)| rw == row && pl < r + 4 * s && l < pr + 4 * s)
+        {
+            row += 1;
+        }
+        placed.push((l, r, row));
+        let t = if row == 0 {
+            y0 - 4 * s - th
+        } else {
+            y0 + (6 + (row - 1) * 4) * s + (row - 1) * th
+        };
+        if row == 0 {
+            // the marker's line continues up to its label
+            root.draw(&PathElement::new([(x, t + th), (x, y0)], marker_style))
+                .map_err(plot_err)?;
+        }
+        root.draw(&Rectangle::new(
+            [(l, t), (r, t + th)],
+            WHITE.mix(0.9).filled(),
+        ))
+        .map_err(plot_err)?;
+        root.draw(&Rectangle::new(
+            [(l, t), (r, t + th)],
+            MARKER_GREY.stroke_width(s as u32),
+        ))
+        .map_err(plot_err)?;
+        let style = TextStyle::from(font(LABEL_PX)).pos(Pos::new(HPos::Center, VPos::Center));
+        root.draw_text(&m.label, &style, ((l + r) / 2, t + th / 2))
+            .map_err(plot_err)?;
+    }
+
+    // The legend, where it crosses the fewest curves.
+    let labels: Vec<&str> = plot
+        .curves
+        .iter()
+        .filter(|c| !c.label.is_empty())
+        .map(|c| c.label.as_str())
+        .collect();
+    if !labels.is_empty() {
+        let (margin, sample) = (8 * s, 44 * s);
+        let px = LABEL_PX * s as f64;
+        let text_w = labels
+            .iter()
+            .map(|l| layout(l, px).1.ceil() as i32)
+            .max()
+            .unwrap_or(0);
+        // plotters' legend: rows 1.25 px apart, each px / 1.24 tall
+        let size = (
+            text_w + sample + 2 * margin,
+            ((labels.len() - 1) as f64 * 1.25 * px + px / 1.24) as i32 + 2 * margin,
+        );
+        let at = legend_place(size, (x1 - x0, y1 - y0), 10 * s, &crossing);
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::Coordinate(at.0, at.1))
+            .margin(margin)
+            .legend_area_size(sample)
+            .label_font(font(LABEL_PX))
+            .background_style(WHITE.mix(0.9))
+            .border_style(MARKER_GREY.stroke_width(s as u32))
+            .draw()
+            .map_err(plot_err)?;
+    }
+
+    // The frame: the pixels of the picture that hold the plotting area's edges, black over
+    // plotters' axis lines (which lie on the same pixels).
+    let (fl, ft, fr, fb) = ((x0 - 2) / s, (y0 - 2) / s, (x1 - 1) / s, (y1 - 1) / s);
+    for (c0, r0, c1, r1) in [
+        (fl, ft, fr, ft),
+        (fl, fb, fr, fb),
+        (fl, ft, fl, fb),
+        (fr, ft, fr, fb),
+    ] {
+        let rect = [(c0 * s, r0 * s), (c1 * s + s, r1 * s + s)];
+        root.draw(&Rectangle::new(rect, BLACK.filled()))
+            .map_err(plot_err)?;
+    }
+
+    // Title and subtitle, centred over the plot.
+    let cx = (x0 + x1) / 2;
+    let centred = |px: f64| TextStyle::from(font(px)).pos(Pos::new(HPos::Center, VPos::Center));
+    root.draw_text(&plot.title, &centred(TITLE_PX), (cx, 26 * s))
+        .map_err(plot_err)?;
+    if !plot.subtitle.is_empty() {
+        let room = (fig_w - 24) as f64;
+        let natural = layout(&plot.subtitle, LABEL_PX).1;
+        let px = (LABEL_PX * (room / natural).min(1.0)).max(10.0);
+        let style = centred(px).color(&RGBColor(0x30, 0x30, 0x30));
+        root.draw_text(&plot.subtitle, &style, (fig_w * s / 2, 58 * s))
+            .map_err(plot_err)?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use std::path::PathBuf;
-
-    #[test]
-    fn legend_rows_keep_every_row_inside_the_picture() {
-        // Four entries of 300 px with 30 px gaps: 1290 px, wider than 876 -> two rows of two.
-        assert_eq!(
-            legend_rows(&[300, 300, 300, 300], 30, 876),
-            vec![vec![0, 1], vec![2, 3]]
-        );
-        // Everything fits: one row; an entry wider than the picture: a row of its own.
-        assert_eq!(legend_rows(&[100, 200], 30, 876), vec![vec![0, 1]]);
-        assert_eq!(
-            legend_rows(&[100, 900, 100], 30, 876),
-            vec![vec![0], vec![1], vec![2]]
-        );
-        assert!(legend_rows(&[], 30, 876).is_empty());
-        for widths in [vec![250; 7], vec![400, 50, 420, 10, 300]] {
-            for row in legend_rows(&widths, 30, 876) {
-                let w: i32 =
-                    row.iter().map(|&k| widths[k]).sum::<i32>() + 30 * (row.len() as i32 - 1);
-                assert!(w <= 876 || row.len() == 1, "{row:?}");
-            }
-        }
-    }
 
     fn test_dir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("depsim-plot-{}-{name}", std::process::id()));
@@ -2257,28 +2396,126 @@ mod tests {
 
     #[test]
     fn log_axis_ticks_are_decades() {
-        let f = LineFrame {
-            x0: 0,
-            y0: 0,
-            w: 800,
-            h: 400,
-            x: [1e2, 1e10],
-            y: [0.0, 1.0],
-            log_x: true,
-        };
-        let t = x_ticks(&f);
-        let labels: Vec<&str> = t
-            .iter()
-            .filter(|(_, l)| !l.is_empty())
-            .map(|(_, l)| l.as_str())
-            .collect();
+        let (major, minor) = log_ticks(1e2, 1e10);
+        let labels: Vec<String> = major.iter().map(|&v| log_label(v)).collect();
         assert_eq!(
             labels,
             ["10²", "10³", "10⁴", "10⁵", "10⁶", "10⁷", "10⁸", "10⁹", "10¹⁰"]
         );
-        assert_eq!(t.len(), 8 * 9 + 1);
+        assert_eq!(minor.len(), 8 * 8);
+        // less than two decades: 2 and 5 times them are labelled too
+        let (major, minor) = log_ticks(150.0, 9e3);
+        let labels: Vec<String> = major.iter().map(|&v| log_label(v)).collect();
+        assert_eq!(labels, ["2×10²", "5×10²", "10³", "2×10³", "5×10³"]);
+        assert_eq!(minor.len(), 12);
         assert_eq!(superscript(-12), "⁻¹²");
-        assert!((f.fx(1e6) - 400.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn clipping_keeps_the_inside_and_breaks_at_gaps() {
+        let r = [[0.0, 1.0], [0.0, 1.0]];
+        assert_eq!(
+            clip_segment((-1.0, 0.5), (0.5, 0.5), r),
+            Some(((0.0, 0.5), (0.5, 0.5)))
+        );
+        assert_eq!(clip_segment((2.0, 2.0), (3.0, 0.5), r), None);
+        // in, out through the top, back in, a gap, in again
+        let pts = [
+            (0.1, 0.5),
+            (0.5, 2.0),
+            (0.9, 0.5),
+            (f64::NAN, 0.5),
+            (0.2, 0.2),
+            (0.3, 0.3),
+        ];
+        let parts = visible_parts(pts.into_iter(), r);
+        assert_eq!(parts.len(), 3);
+        assert_eq!(parts[0][0], (0.1, 0.5));
+        assert!((parts[0][1].1 - 1.0).abs() < 1e-12);
+        assert_eq!(parts[1].last(), Some(&(0.9, 0.5)));
+        assert_eq!(parts[2], vec![(0.2, 0.2), (0.3, 0.3)]);
+    }
+
+    #[test]
+    fn log_plot_shows_every_curve_and_its_legend() {
+        let xs: Vec<f64> = (0..100)
+            .map(|i| 10f64.powf(1.0 + 4.0 * i as f64 / 99.0))
+            .collect();
+        let colours = [(0xd6, 0x1f, 0x1f), (0x1f, 0xa0, 0x3c)];
+        let curve = |k: usize, dashed| Curve {
+            label: format!("curve {k}"),
+            xs: xs.clone(),
+            ys: xs
+                .iter()
+                .map(|x| x.log10() / 5.0 + 0.3 * k as f64)
+                .collect(),
+            colour: colours[k],
+            width: 2.0,
+            dashed,
+        };
+        let plot = LinePlot {
+            title: "two curves".into(),
+            subtitle: String::new(),
+            x_label: "f [Hz]".into(),
+            y_label: "y".into(),
+            x_range: [10.0, 1e5],
+            y_range: [0.0, 1.5],
+            log_x: true,
+            curves: vec![curve(0, false), curve(1, true)],
+            markers: Vec::new(),
+        };
+        let (w, h) = LINE_FIGURE_SIZE;
+        let px = render_lines(&plot).unwrap();
+        assert_eq!(px.len(), (w * h * 3) as usize);
+        let rows_with = |c: (u8, u8, u8)| -> Vec<usize> {
+            let mut rows: Vec<usize> = px
+                .chunks(3)
+                .enumerate()
+                .filter(|(_, p)| {
+                    p.iter()
+                        .zip([c.0, c.1, c.2])
+                        .all(|(&a, b)| a.abs_diff(b) <= 8)
+                })
+                .map(|(k, _)| k / w as usize)
+                .collect();
+            rows.dedup();
+            rows
+        };
+        for c in colours {
+            let rows = rows_with(c);
+            // the curve climbs across the plot, and its legend sample is drawn too
+            assert!(rows.len() > 100, "{c:?}: {} rows", rows.len());
+        }
+        let dir = test_dir("log-legend");
+        let path = dir.join("log.png");
+        plot_lines(&path, &plot).unwrap();
+        assert_eq!(png_size(&path), LINE_FIGURE_SIZE);
+        keep(&path);
+        // without labels there is no legend: fewer pixels of the curves' colours
+        let bare = LinePlot {
+            curves: plot
+                .curves
+                .iter()
+                .map(|c| Curve {
+                    label: String::new(),
+                    ..c.clone()
+                })
+                .collect(),
+            ..plot.clone()
+        };
+        let count = |px: &[u8], c: (u8, u8, u8)| {
+            px.chunks(3)
+                .filter(|p| p[0] == c.0 && p[1] == c.1 && p[2] == c.2)
+                .count()
+        };
+        let bare_px = render_lines(&bare).unwrap();
+        for c in colours {
+            assert!(
+                count(&px, c) > count(&bare_px, c),
+                "{c:?}: no legend sample"
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
