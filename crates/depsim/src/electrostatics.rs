@@ -66,7 +66,7 @@ pub struct PotentialOptions {
     pub warm_rtol: Option<f64>,
 }
 
-/// The warm re-solves' tolerance in the time loop of `depsim run`. Measured (2026-12-20,
+/// The warm re-solves' tolerance in the time loop of `depsim run`. Measured (
 /// against warm solves at 1e-10): fig. 9's first 400 steps (one particle) move by 6.7e-11 m at
 /// 1e-8, 6.6e-10 m at 1e-7 and 8.1e-8 m at 1e-6 (2.8 / 1.8 / 0.8 CG iterations a step); fig.
 /// 7a's first 300 (a pair) by 2.0e-11 m at 1e-8 and 5.4e-10 m at 1e-7 (3.6 / 2.0 iterations).

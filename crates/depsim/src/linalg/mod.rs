@@ -37,7 +37,7 @@ use rayon::prelude::*;
 pub const PAR_MIN_ROWS: usize = 20_000;
 
 /// Row-wise and element-wise kernels with at least this many rows (entries) run in parallel
-/// (`use_par`). Measured (2 threads, 2026-12-18): with 20,000, the P1 pressure vectors of a
+/// (`use_par`). Measured on 2 threads (docs/BENCHMARKS.md): with 20,000, the P1 pressure vectors of a
 /// 32x16x32 mesh (18,513 entries) and every P2 vector of a 16x8x16 mesh (18,513) ran serially;
 /// with 4096 the coupled step at 16x8x16 took 0.069 instead of 0.099 s and at 32x16x32
 /// 7 % less (docs/BENCHMARKS.md), the same arithmetic. 2048 and 8192 measured the same.
