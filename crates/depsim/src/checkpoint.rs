@@ -23,11 +23,13 @@ pub struct Header {
     pub version: String,
     /// The scenario as its TOML text, and the name its output folder was derived from.
     pub scenario_toml: String,
+    /// The name the output folder was derived from.
     pub scenario_name: String,
     /// The force model in effect (the scenario's, or `--force`).
     pub force: String,
     /// Steps done, and steps of the whole run.
     pub step: usize,
+    /// Steps of the whole run.
     pub n_steps: usize,
     /// The run's own integer state and output so far (see `run::Progress`).
     pub run: serde_json::Value,
@@ -38,6 +40,7 @@ pub struct Header {
 /// A checkpoint in memory.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Checkpoint {
+    /// The integers and strings.
     pub header: Header,
     arrays: Vec<Vec<f64>>,
 }

@@ -39,12 +39,14 @@ pub struct PotentialOptions {
     /// Relative residual ||b - A phi|| / ||b_free|| to reach (b_free: the right-hand side of
     /// the free nodes, as if the Dirichlet nodes were eliminated).
     pub rtol: f64,
+    /// Most CG iterations before the solve fails.
     pub max_iter: usize,
     /// Recursion depth of the sub-tetrahedra in cells cut by a particle surface.
     pub cut_depth: u32,
     /// In cut tetrahedra, replace the two permittivities by their laminate average (harmonic
     /// across the surface, arithmetic along it) instead of integrating the jump exactly.
     pub laminate: bool,
+    /// Parameters of the multigrid preconditioner.
     pub multigrid: MultigridParams,
     /// Rebuild the coarse multigrid levels when the particles move (else only the fine level
     /// is updated; the preconditioner stays SPD and close, so CG still converges).
@@ -105,27 +107,39 @@ impl Default for PotentialOptions {
 /// Wall-clock seconds of each set-up phase.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct SetupTimes {
+    /// Mesh generation \[s\].
     pub mesh: f64,
+    /// Sparsity pattern of the P2 matrix \[s\].
     pub pattern: f64,
+    /// Matrix assembly \[s\].
     pub assembly: f64,
+    /// Dirichlet data and elimination \[s\].
     pub dirichlet: f64,
+    /// Multigrid hierarchy \[s\].
     pub multigrid: f64,
 }
 
 /// An electrode as Dirichlet data: an axis-aligned rectangle on a wall and its potential.
 #[derive(Clone, Debug)]
 pub struct ElectrodePatch {
+    /// The wall the electrode lies on.
     pub wall: Wall,
+    /// `extent[axis] = [lo, hi]` (m); along the wall normal both are the wall coordinate.
     pub extent: [[f64; 2]; 3],
+    /// Potential (V).
     pub voltage: f64,
 }
 
 /// Error from setting up or solving the potential problem.
 #[derive(Debug, Clone)]
 pub enum FieldError {
+    /// The input is refused (the message says why).
     Input(String),
+    /// A step of the solve other than the iteration failed.
     Solve {
+        /// The step that failed (e.g. "multigrid update").
         phase: &'static str,
+        /// What went wrong.
         error: String,
     },
     /// The potential CG itself failed (its iterations and residual are in the error).
@@ -333,8 +347,11 @@ fn add_source_on(b: &mut [f64], source: &[(usize, f64)], rows: &[usize]) {
 
 /// The potential solver of one device.
 pub struct Electrostatics {
+    /// The mesh the P2 potential lives on.
     pub mesh: Mesh,
+    /// The solver's options.
     pub options: PotentialOptions,
+    /// Relative permittivity of the liquid.
     pub eps_c: f64,
     reference: CellReference,
     scatter: Scatter,
@@ -350,9 +367,11 @@ pub struct Electrostatics {
     /// Cells touched by the current particles (sorted) and their pair values.
     cut_cells: Vec<usize>,
     cut_values: Vec<Vec<f64>>,
+    /// The particles as they are in the current matrix.
     pub spheres: Vec<Sphere>,
     /// The potential at the P2 nodes.
     pub phi: Vec<f64>,
+    /// Wall-clock seconds of the set-up phases.
     pub setup: SetupTimes,
     solved: bool,
     /// Boxes around the particles moved since the last solve, for the local correction.
@@ -502,10 +521,12 @@ impl Electrostatics {
         Ok(s)
     }
 
+    /// Number of P2 unknowns (nodes, Dirichlet nodes included).
     pub fn dofs(&self) -> usize {
         self.mesh.n_p2()
     }
 
+    /// Rows and non-zeros of each multigrid level, finest first.
     pub fn multigrid_levels(&self) -> Vec<(usize, usize)> {
         self.mg.levels()
     }
@@ -912,11 +933,14 @@ impl Electrostatics {
 /// One per device, built once: the size difference of the variants does not matter.
 #[allow(clippy::large_enum_variant)]
 pub enum PotentialSolver {
+    /// The real potential (DC, or non-conducting media with all phases 0).
     Real(Electrostatics),
+    /// The complex RMS phasor potential (AC with phases or conducting media).
     Complex(AcElectrostatics),
 }
 
 impl PotentialSolver {
+    /// The solver the scenario needs, set up with the particles at their initial positions.
     pub fn for_scenario(sc: &Scenario, options: PotentialOptions) -> Result<Self, FieldError> {
         Ok(if needs_complex(sc) {
             PotentialSolver::Complex(AcElectrostatics::for_scenario(sc, options)?)
@@ -925,6 +949,7 @@ impl PotentialSolver {
         })
     }
 
+    /// Solve for the potential (`warm`: start from the current one).
     pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
         match self {
             PotentialSolver::Real(s) => s.solve(warm),
@@ -932,6 +957,7 @@ impl PotentialSolver {
         }
     }
 
+    /// The recovered field of the current potential.
     pub fn field(&self) -> FieldSolution {
         match self {
             PotentialSolver::Real(s) => s.field(),
@@ -939,6 +965,7 @@ impl PotentialSolver {
         }
     }
 
+    /// The mesh the potential lives on.
     pub fn mesh(&self) -> &Mesh {
         match self {
             PotentialSolver::Real(s) => &s.mesh,
@@ -946,10 +973,12 @@ impl PotentialSolver {
         }
     }
 
+    /// Number of P2 unknowns.
     pub fn dofs(&self) -> usize {
         self.mesh().n_p2()
     }
 
+    /// Wall-clock seconds of the set-up phases.
     pub fn setup(&self) -> &SetupTimes {
         match self {
             PotentialSolver::Real(s) => &s.setup,
@@ -957,6 +986,7 @@ impl PotentialSolver {
         }
     }
 
+    /// Rows and non-zeros of each multigrid level, finest first.
     pub fn multigrid_levels(&self) -> Vec<(usize, usize)> {
         match self {
             PotentialSolver::Real(s) => s.multigrid_levels(),
@@ -972,6 +1002,7 @@ impl PotentialSolver {
         }
     }
 
+    /// Whether this is the complex (AC phasor) solver.
     pub fn is_complex(&self) -> bool {
         matches!(self, PotentialSolver::Complex(_))
     }
@@ -1098,12 +1129,14 @@ pub fn build_multigrid(
 /// Values at a point.
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct PointField {
+    /// The point (m).
     pub point: [f64; 3],
     /// V
     pub phi: f64,
     /// V/m
     #[serde(rename = "E")]
     pub e: [f64; 3],
+    /// |E| (V/m).
     pub abs_e: f64,
     /// V^2/m^3
     pub grad_e2: [f64; 3],
@@ -1111,6 +1144,7 @@ pub struct PointField {
     /// the real parts, `abs_e` = sqrt(E . E^*), `grad_e2` = grad(E . E^*)).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub phi_im: Option<f64>,
+    /// Imaginary part of E (V/m; AC fields only).
     #[serde(rename = "E_im", skip_serializing_if = "Option::is_none")]
     pub e_im: Option<[f64; 3]>,
 }
@@ -1137,11 +1171,17 @@ pub struct PointField {
 pub struct FieldSolution {
     /// The mesh the nodal values live on (a copy: a mesh is its grid lines).
     pub mesh: Mesh,
+    /// Potential at the P2 nodes (V; the real part for AC).
     pub phi: Vec<f64>,
+    /// E = -grad phi at the P2 nodes (V/m; the real part for AC).
     pub e: Vec<[f64; 3]>,
+    /// grad|E|^2 at the P2 nodes (V^2/m^3; grad(E . E^*) for AC).
     pub grad_e2: Vec<[f64; 3]>,
+    /// Imaginary part of the potential at the P2 nodes (V; empty for real fields).
     pub phi_im: Vec<f64>,
+    /// Imaginary part of E at the P2 nodes (V/m; empty for real fields).
     pub e_im: Vec<[f64; 3]>,
+    /// curl(Re E x Im E) at the P2 nodes (V^2/m^3; empty for real fields).
     pub twist: Vec<[f64; 3]>,
 }
 

@@ -12,7 +12,9 @@ use std::fmt;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Side {
+    /// The lower end of the extent.
     Lower,
+    /// The upper end of the extent.
     Upper,
 }
 
@@ -21,6 +23,7 @@ pub enum Side {
 pub struct EdgeNear {
     /// Index in the scenario's `electrodes`.
     pub electrode: usize,
+    /// Which end of the electrode's extent the edge is.
     pub side: Side,
     /// The axis along which the edge bounds the electrode ("x", "y" or "z").
     pub axis: &'static str,
@@ -35,7 +38,9 @@ pub enum Fate {
     /// Within two collision-barrier ranges of a wall; the electrode edge on that wall within
     /// two radii, if any.
     AtWall {
+        /// The wall.
         wall: Wall,
+        /// The nearest electrode edge on that wall, within two radii.
         edge: Option<EdgeNear>,
     },
     /// At rest within a tenth of the box of the centre of the xz-plane.
@@ -43,8 +48,10 @@ pub enum Fate {
     /// At rest elsewhere (held beside another particle, for example), this far from the
     /// centre of the xz-plane \[m\].
     AtRest {
+        /// Distance from the centre of the xz-plane \[m\].
         distance_from_centre: f64,
     },
+    /// Still moving at the end of the run.
     StillMoving,
 }
 

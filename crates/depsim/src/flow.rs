@@ -56,11 +56,13 @@ pub struct FlowParams {
     pub dt: f64,
     /// m/s^2.
     pub gravity: [f64; 3],
+    /// Options of the Stokes solver.
     pub stokes: StokesOptions,
     /// Relative tolerance of the multiplier CG.
     pub dlm_rtol: f64,
     /// Collision barrier: range in smallest cell widths, and stiffness factor.
     pub barrier_cells: f64,
+    /// Collision barrier stiffness factor.
     pub barrier_factor: f64,
     /// Skip the advection step (Stokes flow); for tests and Re -> 0 comparisons.
     pub advection: bool,
@@ -75,6 +77,8 @@ pub struct FlowParams {
 }
 
 impl FlowParams {
+    /// Parameters for a liquid of `density` (kg/m^3) and `viscosity` (Pa s) with time step
+    /// `dt` (s); the rest at their defaults.
     pub fn new(density: f64, viscosity: f64, dt: f64) -> FlowParams {
         FlowParams {
             density,
@@ -105,10 +109,13 @@ impl FlowParams {
 /// Why a flow step failed: the phase and what its solver reported.
 #[derive(Debug, Clone)]
 pub enum FlowError {
+    /// The Stokes step failed.
     Stokes(StokesError),
+    /// The DLM projection failed.
     Dlm(DlmError),
     /// NaN or Inf in the velocity after a phase.
     NotFinite {
+        /// The phase after which the velocity was not finite.
         phase: &'static str,
     },
 }
@@ -130,27 +137,35 @@ impl std::error::Error for FlowError {}
 /// Wall-clock seconds per phase.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct PhaseTimes {
+    /// Stokes step \[s\].
     pub stokes: f64,
     /// Of `stokes`: before the solve (collocation points, rigid operator, particle blocks'
     /// factorisations, start).
     pub stokes_prepare: f64,
+    /// Semi-Lagrangian advection \[s\].
     pub advection: f64,
+    /// DLM projection \[s\].
     pub dlm: f64,
 }
 
 /// What one step did.
 #[derive(Clone, Debug)]
 pub struct StepReport {
+    /// What the Stokes solve did.
     pub stokes: StokesInfo,
+    /// What the DLM projection did.
     pub dlm: DlmInfo,
+    /// Which contacts the collision barrier saw.
     pub contact: ContactInfo,
     /// Overlaps resolved geometrically after the move (0 unless dt is too large).
     pub hard_contacts: usize,
+    /// Wall-clock seconds per phase.
     pub seconds: PhaseTimes,
 }
 
 /// The fluid-particle solver on a fixed mesh.
 pub struct FlowSolver {
+    /// The mesh of the velocity (P2) and the pressure (P1).
     pub mesh: Mesh,
     params: FlowParams,
     stokes: Stokes,
@@ -158,12 +173,14 @@ pub struct FlowSolver {
     barrier: Barrier,
     /// Velocity (3 components on the P2 nodes, m/s) and pressure (P1 nodes, Pa).
     pub u: [Vec<f64>; 3],
+    /// Pressure at the P1 nodes (Pa).
     pub p: Vec<f64>,
     u1: [Vec<f64>; 3],
     /// The last Stokes step's change of the velocity and the pressure (its solution less
     /// `u^n`, `p^n`), added to the next step's initial guess (`FlowParams::extrapolate`); part
     /// of a checkpoint. `u_start`, `p_start`: `u^n`, `p^n` of the current step.
     pub du: [Vec<f64>; 3],
+    /// The last Stokes step's change of the pressure (Pa).
     pub dp: Vec<f64>,
     u_start: [Vec<f64>; 3],
     p_start: Vec<f64>,
@@ -172,6 +189,7 @@ pub struct FlowSolver {
     boundary_values: Vec<[f64; 3]>,
     /// Simulated time (s) and steps taken.
     pub time: f64,
+    /// Steps taken.
     pub steps: usize,
     force: Vec<[f64; 3]>,
     torque: Vec<[f64; 3]>,
@@ -246,6 +264,7 @@ impl FlowSolver {
         })
     }
 
+    /// The parameters the solver was built with.
     pub fn params(&self) -> &FlowParams {
         &self.params
     }
@@ -313,6 +332,7 @@ impl FlowSolver {
         self.stokes.chebyshev_interval()
     }
 
+    /// Set the Chebyshev interval (`None`: estimate it at the next step).
     pub fn set_chebyshev_interval(&mut self, interval: Option<(f64, f64)>) {
         self.stokes.set_chebyshev_interval(interval);
     }

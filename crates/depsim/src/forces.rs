@@ -48,7 +48,9 @@ pub fn clausius_mossotti_dc(eps_p: f64, eps_c: f64) -> f64 {
 /// shelled particles supply theirs, [`ForceParticle::of_particle`]).
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct ForceParticle {
+    /// Centre \[m\].
     pub center: [f64; 3],
+    /// Radius \[m\].
     pub radius: f64,
     /// Re K.
     pub beta: f64,
@@ -134,7 +136,9 @@ pub fn dipole_pair_force(
 /// A quadrature rule on the unit sphere: directions and weights (summing to 4 pi).
 #[derive(Clone, Debug)]
 pub struct SphereRule {
+    /// Unit directions of the points.
     pub directions: Vec<[f64; 3]>,
+    /// Weights of the points (summing to 4 pi).
     pub weights: Vec<f64>,
 }
 
@@ -174,10 +178,12 @@ impl SphereRule {
         })
     }
 
+    /// Number of points.
     pub fn len(&self) -> usize {
         self.weights.len()
     }
 
+    /// Whether the rule has no points.
     pub fn is_empty(&self) -> bool {
         self.weights.is_empty()
     }
@@ -216,6 +222,7 @@ pub enum MstMethod {
 /// the surface integral ([`MstMethod::Surface`]).
 #[derive(Clone, Debug)]
 pub struct MstOptions {
+    /// How the stress is integrated.
     pub method: MstMethod,
     /// Where the shell lies ([`MstMethod::Shell`], and on the fine cells of [`MstMethod::Patch`]).
     pub shell: shell::ShellOptions,
@@ -226,6 +233,7 @@ pub struct MstOptions {
     /// Integration radius R = a + `clearance_fraction` * c, with c the clearance of
     /// [`mst_radius`]; 1 puts the surface half-way to the nearest other surface.
     pub clearance_fraction: f64,
+    /// Which discrete E the stress is built from.
     pub sample: FieldSample,
 }
 
@@ -375,11 +383,15 @@ pub fn mst_on_sphere(
 /// validity. SI: N, N m, m.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct ParticleForces {
+    /// Maxwell-stress force (N).
     pub force_mst: [f64; 3],
+    /// Maxwell-stress torque about the centre (N m).
     pub torque_mst: [f64; 3],
     /// `force_pd_dep + force_pd_pair`.
     pub force_pd: [f64; 3],
+    /// Point-dipole DEP force from the particle-free field (N).
     pub force_pd_dep: [f64; 3],
+    /// Point-dipole pair force from the other particles' dipoles (N).
     pub force_pd_pair: [f64; 3],
     /// Point-dipole torque Re[p x E^*] = -4 pi eps0 eps_c a^3 Im K Im(E x E^*) (RMS phasors;
     /// zero for real fields: electrorotation needs phase-shifted electrodes).
@@ -422,6 +434,7 @@ enum Mst<'a> {
 /// The electric-force stage of a time step: the surface rule is built once.
 #[derive(Clone, Debug)]
 pub struct ElectricForces {
+    /// The MST options.
     pub options: MstOptions,
     rule: SphereRule,
     shell_rule: shell::ShellRule,
@@ -430,6 +443,7 @@ pub struct ElectricForces {
 }
 
 impl ElectricForces {
+    /// The force stage with `options` and its quadrature rules (no electrode edges known).
     pub fn new(options: MstOptions) -> Result<Self, ForceError> {
         if !(options.clearance_fraction > 0.0 && options.clearance_fraction <= 1.0) {
             return Err(ForceError(format!(
@@ -457,6 +471,7 @@ impl ElectricForces {
         Ok(f)
     }
 
+    /// The quadrature rule of the surface integral.
     pub fn rule(&self) -> &SphereRule {
         &self.rule
     }

@@ -132,7 +132,9 @@ pub fn smallest_cell(sc: &Scenario) -> f64 {
 /// A refusal: the key, and the line that names the value, the bound and the reason.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Refusal {
+    /// The key path of the refused value.
     pub key: String,
+    /// The line that names the value, the bound and the reason.
     pub message: String,
 }
 

@@ -24,6 +24,7 @@ use crate::scenario::Wall;
 /// Grid lines of one axis: strictly increasing, first 0, last the box length.
 #[derive(Clone, Debug)]
 pub struct AxisLines {
+    /// The line coordinates (m).
     pub lines: Vec<f64>,
     /// Cell-index guess scale for O(1) location: cells / length.
     inv_mean: f64,
@@ -126,18 +127,22 @@ impl AxisLines {
         Some(AxisLines { lines, inv_mean })
     }
 
+    /// `cells` equal cells over `length` (m).
     pub fn uniform(length: f64, cells: usize) -> Self {
         Self::snapped(length, cells, &[], "").expect("uniform lines never fail")
     }
 
+    /// Number of cells.
     pub fn cells(&self) -> usize {
         self.lines.len() - 1
     }
 
+    /// The box length along this axis (m).
     pub fn length(&self) -> f64 {
         *self.lines.last().unwrap()
     }
 
+    /// Width of cell `i` (m).
     pub fn width(&self, i: usize) -> f64 {
         self.lines[i + 1] - self.lines[i]
     }
@@ -295,6 +300,7 @@ pub fn tet_block_nodes(r: usize, t: usize) -> [usize; 10] {
 /// A point located in the mesh.
 #[derive(Clone, Copy, Debug)]
 pub struct Location {
+    /// The cell's index along each axis.
     pub cell: [usize; 3],
     /// Tetrahedron within the cell (0..6).
     pub tet: usize,
@@ -305,10 +311,12 @@ pub struct Location {
 /// The box mesh.
 #[derive(Clone, Debug)]
 pub struct Mesh {
+    /// The grid lines along x, y and z.
     pub axes: [AxisLines; 3],
 }
 
 impl Mesh {
+    /// The mesh of the box with these grid lines.
     pub fn new(axes: [AxisLines; 3]) -> Self {
         Mesh { axes }
     }
@@ -322,6 +330,7 @@ impl Mesh {
         ])
     }
 
+    /// Cells along each axis.
     pub fn cells(&self) -> [usize; 3] {
         [
             self.axes[0].cells(),
@@ -330,6 +339,7 @@ impl Mesh {
         ]
     }
 
+    /// The box size along each axis (m).
     pub fn size(&self) -> [f64; 3] {
         [
             self.axes[0].length(),
@@ -338,11 +348,13 @@ impl Mesh {
         ]
     }
 
+    /// Number of cells.
     pub fn n_cells(&self) -> usize {
         let c = self.cells();
         c[0] * c[1] * c[2]
     }
 
+    /// Number of tetrahedra (6 per cell).
     pub fn n_tets(&self) -> usize {
         6 * self.n_cells()
     }
@@ -359,11 +371,13 @@ impl Mesh {
         [2 * c[0] + 1, 2 * c[1] + 1, 2 * c[2] + 1]
     }
 
+    /// Number of P1 nodes (vertices).
     pub fn n_p1(&self) -> usize {
         let d = self.p1_dims();
         d[0] * d[1] * d[2]
     }
 
+    /// Number of P2 nodes.
     pub fn n_p2(&self) -> usize {
         let d = self.p2_dims();
         d[0] * d[1] * d[2]
@@ -423,6 +437,7 @@ impl Mesh {
         c[0] + n[0] * (c[1] + n[1] * c[2])
     }
 
+    /// Per-axis cell coordinates of linear cell index `i` (inverse of [`Mesh::cell_index`]).
     #[inline]
     pub fn cell_coords(&self, i: usize) -> [usize; 3] {
         let n = self.cells();

@@ -73,6 +73,7 @@ pub struct RigidBody {
 }
 
 impl RigidBody {
+    /// A body at rest with centre (m), radius (m) and density (kg/m^3).
     pub fn new(center: [f64; 3], radius: f64, density: f64) -> RigidBody {
         RigidBody {
             center,
@@ -184,6 +185,7 @@ pub struct DlmParams {
     pub dt: f64,
     /// Relative tolerance of the multiplier CG.
     pub rtol: f64,
+    /// Most multiplier CG iterations before the step fails.
     pub max_iter: usize,
 }
 
@@ -308,6 +310,7 @@ pub struct Dlm {
 }
 
 impl Dlm {
+    /// The DLM of `mesh`, with no particles yet.
     pub fn new(mesh: &Mesh) -> Dlm {
         let spacing = (0..3)
             .map(|k| {

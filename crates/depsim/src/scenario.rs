@@ -88,16 +88,22 @@ const MAX_VOLTAGE: f64 = 1.0e6;
 /// One of the six walls of the box `[0,Lx] x [0,Ly] x [0,Lz]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 pub enum Wall {
+    /// The wall `x = 0`.
     #[serde(rename = "x-")]
     XMinus,
+    /// The wall `x = Lx`.
     #[serde(rename = "x+")]
     XPlus,
+    /// The wall `y = 0`.
     #[serde(rename = "y-")]
     YMinus,
+    /// The wall `y = Ly`.
     #[serde(rename = "y+")]
     YPlus,
+    /// The wall `z = 0`.
     #[serde(rename = "z-")]
     ZMinus,
+    /// The wall `z = Lz`.
     #[serde(rename = "z+")]
     ZPlus,
 }
@@ -199,6 +205,7 @@ pub struct FieldConfig {
 /// A rectangular electrode on a wall, at a fixed (RMS) potential.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Electrode {
+    /// The wall the electrode lies on.
     pub wall: Wall,
     /// `extent[axis] = [lo, hi]` (m). Along the wall normal `lo == hi ==` the wall coordinate
     /// (0 or `size[axis]`); a tangential axis omitted in the file is the whole wall along it.
@@ -246,6 +253,7 @@ pub struct Shell {
 /// A wall that slides with a prescribed velocity (the others are at rest).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct WallMotion {
+    /// The wall that slides.
     pub wall: Wall,
     /// m/s; the normal component is 0 (the box is closed and the mesh does not move).
     pub velocity: [f64; 3],
@@ -358,10 +366,12 @@ pub enum StokesChoice {
 /// Solver choices.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SolverConfig {
+    /// The electric force model.
     pub force: ForceModel,
     /// How the Maxwell-stress force is integrated (with `force = "mst"`, and for the
     /// force_mst of `depsim field`).
     pub mst: MstChoice,
+    /// The Stokes solver.
     pub stokes: StokesChoice,
     /// Relative tolerance of the Stokes step (of the energy of the velocity and the load).
     pub stokes_rtol: f64,
@@ -410,17 +420,27 @@ pub struct OutputConfig {
 /// A complete, validated scenario.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Scenario {
+    /// A free-text title.
     pub title: String,
+    /// The box and its mesh.
     pub domain: Domain,
+    /// The suspending fluid.
     pub fluid: Fluid,
+    /// The electric field: frequency and edge correction.
     pub field: FieldConfig,
+    /// The electrodes on the walls.
     pub electrodes: Vec<Electrode>,
+    /// The particles.
     pub particles: Vec<Particle>,
+    /// The walls that slide (the others are at rest).
     pub walls: Vec<WallMotion>,
     /// m/s^2.
     pub gravity: [f64; 3],
+    /// Time stepping.
     pub time: TimeConfig,
+    /// Solver choices.
     pub solver: SolverConfig,
+    /// Output choices.
     pub output: OutputConfig,
 }
 
@@ -431,9 +451,13 @@ pub struct Scenario {
 /// (empty for syntax and file errors). `Display` prefixes the file and the line where known.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ScenarioError {
+    /// The key path alone, e.g. `particles[1].radius` (empty for syntax and file errors).
     pub path: String,
+    /// The whole one-line explanation, starting with the key path.
     pub message: String,
+    /// The line of the scenario file, where known.
     pub line: Option<usize>,
+    /// The scenario file, where known.
     pub file: Option<String>,
 }
 

@@ -66,22 +66,30 @@ impl std::error::Error for SetupError {}
 /// Seconds per phase of the whole run.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
 pub struct RunTimes {
+    /// Potential solves \[s\].
     pub potential: f64,
+    /// Electric force evaluation (MST or point dipole) \[s\].
     pub forces: f64,
+    /// Stokes solves \[s\].
     pub stokes: f64,
+    /// Semi-Lagrangian advection \[s\].
     pub advection: f64,
+    /// DLM projection onto rigid motion \[s\].
     pub dlm: f64,
+    /// Output written by the caller (snapshots, plots, checkpoints) \[s\].
     pub output: f64,
-    /// Of `stokes`: before the solve (collocation, rigid operator, particle blocks), the
-    /// velocity preconditioner (MINRES: particle blocks and polynomial; Uzawa:
-    /// the inner velocity solves), of that the particle blocks, and the pressure
-    /// preconditioner (absent from checkpoints written before they were timed: 0).
+    /// Of `stokes`: before the solve (collocation, rigid operator, particle blocks) \[s\]
+    /// (this and the three below are 0 when read from checkpoints that lack them).
     #[serde(default)]
     pub stokes_prepare: f64,
+    /// Of `stokes`: the velocity preconditioner (MINRES: particle blocks and polynomial;
+    /// Uzawa: the inner velocity solves) \[s\].
     #[serde(default)]
     pub stokes_velocity: f64,
+    /// Of `stokes_velocity`: the particle blocks \[s\].
     #[serde(default)]
     pub stokes_blocks: f64,
+    /// Of `stokes`: the pressure preconditioner \[s\].
     #[serde(default)]
     pub stokes_pressure: f64,
 }
@@ -89,9 +97,13 @@ pub struct RunTimes {
 /// Solver iteration totals of a run.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
 pub struct Iterations {
+    /// Potential CG iterations.
     pub potential: usize,
+    /// Stokes outer iterations.
     pub stokes_outer: usize,
+    /// Stokes inner iterations (velocity solves inside the outer iteration).
     pub stokes_inner: usize,
+    /// DLM multiplier iterations.
     pub dlm: usize,
 }
 
@@ -116,8 +128,11 @@ enum Electric {
 pub struct StepError {
     /// The stage that failed ("potential", "electric force", "Stokes (...)", "DLM ...").
     pub phase: String,
+    /// Iterations of the failed solver, where it reports them.
     pub iterations: Option<usize>,
+    /// Relative residual of the failed solver, where it reports it.
     pub residual: Option<f64>,
+    /// The human-readable message.
     pub message: String,
 }
 
@@ -130,6 +145,7 @@ impl std::fmt::Display for StepError {
 impl std::error::Error for StepError {}
 
 impl StepError {
+    /// A step error in `phase` with a message and no solver iterations or residual.
     pub fn other(phase: &str, message: String) -> StepError {
         StepError {
             phase: phase.to_string(),
@@ -393,8 +409,11 @@ fn electric_stage(
 /// own resolution, the closest approach and the hard contacts.
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct Statistics {
+    /// Seconds per phase.
     pub times: RunTimes,
+    /// Solver iteration totals.
     pub iterations: Iterations,
+    /// The MST's view of its own resolution.
     pub mst: MstDiagnostics,
     /// Smallest gap between two particle surfaces or a surface and a wall \[m\].
     pub min_gap: f64,
@@ -419,13 +438,16 @@ impl Default for Statistics {
 pub struct StepReport {
     /// Steps done and the simulated time after this one \[s\].
     pub step: usize,
+    /// Simulated time after this step \[s\].
     pub time: f64,
     /// Seconds of this step's stages.
     pub seconds: StepSeconds,
     /// Potential CG iterations (with the patches' coarse corrections), Stokes outer
     /// iterations, DLM multiplier iterations.
     pub potential_iterations: usize,
+    /// Stokes outer iterations of this step.
     pub stokes_iterations: usize,
+    /// DLM multiplier iterations of this step.
     pub dlm_iterations: usize,
     /// Smallest gap between surfaces (or a surface and a wall) after the step \[m\].
     pub min_gap: f64,
@@ -434,10 +456,15 @@ pub struct StepReport {
 /// Seconds of one step's stages.
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct StepSeconds {
+    /// Potential solve \[s\].
     pub potential: f64,
+    /// Electric force evaluation \[s\].
     pub forces: f64,
+    /// Stokes solve \[s\].
     pub stokes: f64,
+    /// Semi-Lagrangian advection \[s\].
     pub advection: f64,
+    /// DLM projection \[s\].
     pub dlm: f64,
 }
 

@@ -121,6 +121,7 @@ pub struct StokesOptions {
     /// Outer tolerance: `||B u||_C <= rtol * E` (see the module documentation: relative to the
     /// energy of the velocity and of the load, not to the initial residual).
     pub rtol: f64,
+    /// Most outer iterations before the solve fails.
     pub max_outer: usize,
     /// Inner tolerance: search-direction solves `A u_bar = B^T w` to `inner_rtol * ||B^T w||`;
     /// the first and the final momentum solve to `min(inner_rtol, rtol / 100)` times the size
@@ -129,17 +130,22 @@ pub struct StokesOptions {
     /// the recursively updated velocity then drifts from `A^{-1}(F - B^T p)`, the final
     /// momentum solve exposes it and the outer CG restarts from the true residual.
     pub inner_rtol: f64,
+    /// Most iterations of one inner velocity solve.
     pub max_inner: usize,
+    /// Preconditioner of the inner velocity CG solves.
     pub inner_preconditioner: InnerPreconditioner,
     /// Solve the three velocity components as one block CG (one fused matvec reads the matrix
     /// once for all three) instead of three CGs one after the other.
     pub block_inner: bool,
+    /// How the saddle-point system is solved.
     pub method: StokesMethod,
     /// The block solvers (GMRES, MINRES): degree of the Chebyshev polynomial approximating the velocity block's
     /// inverse (operator passes per MINRES iteration), its interval `[lambda_max / cheb_ratio,
     /// 1.1 lambda_max]`, and the Lanczos steps of the `lambda_max` estimate.
     pub cheb_degree: usize,
+    /// Ratio `lambda_max / lambda_min` of the Chebyshev interval.
     pub cheb_ratio: f64,
+    /// Lanczos steps of the `lambda_max` estimate.
     pub eig_iters: usize,
     /// The block solvers (GMRES, MINRES): the Cahouet-Chabard operator with exact Cholesky solves (as Uzawa) instead
     /// of the lumped P1 mass and a multigrid V-cycle for the P1 Laplacian.
@@ -195,11 +201,13 @@ impl Default for StokesOptions {
 /// What a solve did.
 #[derive(Clone, Copy, Debug)]
 pub struct StokesInfo {
+    /// Outer iterations (Uzawa CG, GMRES or MINRES).
     pub outer_iterations: usize,
     /// Inner CG iterations, all solves together (a block iteration counts once).
     pub inner_iterations: usize,
     /// Final `||B u||_C / E` of the re-solved velocity (the outer criterion, true residual).
     pub residual: f64,
+    /// Wall-clock seconds of the solve.
     pub seconds: f64,
     /// `||Pi div u_h||_L2 / ||grad u_h||_L2` (Pi the L2 projection on P1, mean removed), i.e.
     /// `(r . M_p^{-1} r)^(1/2) / (u . K u)^(1/2)`; the numerator alone (m^1.5/s) when
@@ -218,6 +226,7 @@ pub struct StokesInfo {
     /// Of `seconds`: in the velocity solves (MINRES: the velocity preconditioner), and in the
     /// pressure preconditioner.
     pub inner_seconds: f64,
+    /// Of `seconds`: in the pressure preconditioner.
     pub pressure_seconds: f64,
     /// The block solvers, of `inner_seconds`: in the particle blocks (`stokes::local`).
     pub block_seconds: f64,
@@ -246,10 +255,15 @@ impl StokesInfo {
 /// Where a solve failed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StokesPhase {
+    /// While setting up the solver.
     Setup,
+    /// The input data failed its checks (e.g. a value that is not finite).
     Input,
+    /// In the outer (pressure or block) iteration.
     OuterCg,
+    /// In an inner velocity solve.
     InnerVelocity,
+    /// In the pressure preconditioner.
     PressurePreconditioner,
 }
 
@@ -266,13 +280,16 @@ impl fmt::Display for StokesPhase {
     }
 }
 
+/// Why a Stokes solve failed: where, at which outer iteration, the residual and a message.
 #[derive(Clone, Debug)]
 pub struct StokesError {
+    /// Where the solve failed.
     pub phase: StokesPhase,
     /// Outer iteration at which it happened (0 = before the first).
     pub iteration: usize,
     /// The relevant relative residual (outer, or the inner solve's), NaN when none.
     pub residual: f64,
+    /// What went wrong, in words.
     pub detail: String,
 }
 
@@ -1282,6 +1299,7 @@ impl Stokes {
         &self.boundary
     }
 
+    /// The mesh of the velocity (P2) and the pressure (P1).
     pub fn mesh(&self) -> &Mesh {
         &self.mesh
     }
@@ -1291,6 +1309,7 @@ impl Stokes {
         self.setup_seconds
     }
 
+    /// The options the solver was built with.
     pub fn options(&self) -> &StokesOptions {
         &self.opts
     }
@@ -1900,10 +1919,12 @@ impl Manufactured {
         (u, lap)
     }
 
+    /// The exact pressure `p(x)`.
     pub fn pressure(x: [f64; 3]) -> f64 {
         (2.0 * x[0]).cos() * (3.0 * x[1] + 0.5).sin() + x[2] * x[2]
     }
 
+    /// The gradient of the exact pressure.
     pub fn grad_pressure(x: [f64; 3]) -> [f64; 3] {
         [
             -2.0 * (2.0 * x[0]).sin() * (3.0 * x[1] + 0.5).sin(),
@@ -1912,6 +1933,8 @@ impl Manufactured {
         ]
     }
 
+    /// The load `f = alpha u - nu Laplace u + grad p` of the exact solution, for `alpha` and
+    /// `nu`.
     pub fn force(x: [f64; 3], alpha: f64, nu: f64) -> [f64; 3] {
         let (u, lap) = Self::velocity(x);
         let gp = Self::grad_pressure(x);

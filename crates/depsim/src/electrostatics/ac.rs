@@ -51,8 +51,11 @@ use std::time::Instant;
 /// A sphere of relative complex permittivity `eps = eps' - j eps''` (eps'' >= 0).
 #[derive(Clone, Copy, Debug)]
 pub struct LossySphere {
+    /// Centre (m).
     pub center: [f64; 3],
+    /// Radius (m).
     pub radius: f64,
+    /// Relative complex permittivity `eps' - j eps''`.
     pub eps: Complex,
 }
 
@@ -82,6 +85,7 @@ impl LossySphere {
 /// An electrode carrying the RMS phasor `voltage * e^{j phase}`.
 #[derive(Clone, Debug)]
 pub struct AcElectrode {
+    /// The electrode's rectangle and its RMS voltage magnitude (V).
     pub patch: ElectrodePatch,
     /// Degrees.
     pub phase_deg: f64,
@@ -120,6 +124,7 @@ pub struct GmresParams {
     pub restart: usize,
     /// V-cycles per solve with K' + K'' inside the preconditioner.
     pub vcycles: usize,
+    /// The block preconditioner of GMRES.
     pub preconditioner: BlockPreconditioner,
 }
 
@@ -135,11 +140,15 @@ impl Default for GmresParams {
 
 /// The complex potential solver of one device.
 pub struct AcElectrostatics {
+    /// The mesh the P2 potential lives on.
     pub mesh: Mesh,
+    /// The solver's options.
     pub options: PotentialOptions,
+    /// Parameters of the restarted GMRES.
     pub gmres: GmresParams,
     /// Relative complex permittivity of the liquid.
     pub eps_c: Complex,
+    /// The particles as they are in the current matrix.
     pub spheres: Vec<LossySphere>,
     /// K' and K'' with the Dirichlet nodes eliminated (K'' has empty Dirichlet rows).
     kr: Csr,
@@ -149,9 +158,11 @@ pub struct AcElectrostatics {
     fixed: Vec<bool>,
     /// Multigrid of K' + K''.
     mg: Multigrid,
-    /// Real and imaginary parts of the potential at the P2 nodes.
+    /// Real part of the potential at the P2 nodes (V).
     pub phi_re: Vec<f64>,
+    /// Imaginary part of the potential at the P2 nodes (V).
     pub phi_im: Vec<f64>,
+    /// Wall-clock seconds of the set-up phases.
     pub setup: SetupTimes,
     /// Cells touched by the particles (for the per-tetrahedron permittivity).
     cut_cells: Vec<usize>,
@@ -610,10 +621,12 @@ impl AcElectrostatics {
         Ok(s)
     }
 
+    /// Number of P2 unknowns (nodes, Dirichlet nodes included).
     pub fn dofs(&self) -> usize {
         self.mesh.n_p2()
     }
 
+    /// Rows and non-zeros of each multigrid level, finest first.
     pub fn multigrid_levels(&self) -> Vec<(usize, usize)> {
         self.mg.levels()
     }

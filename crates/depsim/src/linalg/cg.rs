@@ -12,7 +12,9 @@ use std::fmt;
 
 /// A linear operator `y = A x` (square, SPD for use with [`pcg`]).
 pub trait LinOp: Sync {
+    /// Number of rows (= columns).
     fn nrows(&self) -> usize;
+    /// `y = A x`.
     fn apply(&self, x: &[f64], y: &mut [f64]);
 }
 
@@ -28,7 +30,9 @@ impl LinOp for Csr {
 /// A linear operator that writes into scratch of its own while it applies (`&mut self`), for
 /// [`pcg_from`]; every shared [`LinOp`] is one.
 pub trait LinOpMut {
+    /// Number of rows (= columns).
     fn nrows(&self) -> usize;
+    /// `y = A x`.
     fn apply(&mut self, x: &[f64], y: &mut [f64]);
 }
 
@@ -44,6 +48,7 @@ impl<T: LinOp + ?Sized> LinOpMut for &T {
 /// `z = M^{-1} r` for a symmetric positive definite `M`.  `&mut self` lets a
 /// preconditioner keep its work vectors and avoid allocating per call.
 pub trait Preconditioner {
+    /// `z = M^{-1} r`.
     fn apply(&mut self, r: &[f64], z: &mut [f64]);
 
     /// Whether `M = I`: CG then reads `r` where it would read `z` and takes `r . z = ||r||^2`
@@ -93,12 +98,14 @@ impl Preconditioner for Jacobi {
     }
 }
 
+/// Parameters of [`pcg`].
 #[derive(Clone, Copy, Debug)]
 pub struct CgParams {
     /// Stop when `||b - A x|| <= rtol ||b||` ...
     pub rtol: f64,
     /// ... or when `||b - A x|| <= atol`.
     pub atol: f64,
+    /// Most iterations before [`SolveError::NoConvergence`].
     pub max_iter: usize,
     /// How the inner products and norms are summed.
     pub summation: Summation,
@@ -121,8 +128,10 @@ impl Default for CgParams {
     }
 }
 
+/// What a converged CG solve did.
 #[derive(Clone, Copy, Debug)]
 pub struct CgInfo {
+    /// Iterations done.
     pub iterations: usize,
     /// Final `||b - A x||_2 / ||b||_2` (the true residual, recomputed at the end, with
     /// [`CgParams::confirm`]; else the recurrence's).
@@ -131,6 +140,7 @@ pub struct CgInfo {
     pub initial_residual: f64,
 }
 
+/// Why a CG solve failed.
 #[derive(Debug, Clone)]
 pub enum SolveError {
     /// `max_iter` reached; `residual` is relative to `||b||`.
@@ -176,6 +186,7 @@ pub struct CgWorkspace {
 }
 
 impl CgWorkspace {
+    /// A workspace for systems of `n` unknowns.
     pub fn new(n: usize) -> CgWorkspace {
         CgWorkspace {
             r: vec![0.0; n],

@@ -33,6 +33,7 @@ use rayon::prelude::*;
 use std::fmt;
 use std::time::Instant;
 
+/// Parameters of the multigrid V-cycle.
 #[derive(Clone, Debug)]
 pub struct MultigridParams {
     /// Degree of the Chebyshev polynomial (= matvecs per smoothing pass).
@@ -40,6 +41,7 @@ pub struct MultigridParams {
     /// Smoothing passes before / after the coarse correction.  Must be equal
     /// (and >= 1) so that the V-cycle is symmetric.
     pub pre_smooth: usize,
+    /// Smoothing passes after the coarse correction (must equal `pre_smooth`).
     pub post_smooth: usize,
     /// A level with at most this many dofs is solved directly.
     pub coarse_max_dofs: usize,
@@ -69,23 +71,32 @@ impl Default for MultigridParams {
     }
 }
 
+/// Why the multigrid hierarchy could not be built or updated.
 #[derive(Debug, Clone)]
 pub enum MgError {
+    /// The parameters are out of range (the message says which).
     InvalidParams(String),
     /// Matrix / prolongation dimensions do not fit together.
     Shape {
+        /// The level (0 = finest).
         level: usize,
+        /// What does not fit.
         msg: String,
     },
     /// A diagonal entry `<= 0` (matrix not SPD, or a Dirichlet row left empty).
     NonPositiveDiagonal {
+        /// The level (0 = finest).
         level: usize,
+        /// The row.
         row: usize,
+        /// The diagonal entry.
         value: f64,
     },
     /// Coarse-level sparse Cholesky failed (matrix not SPD).
     Cholesky {
+        /// The level (0 = finest).
         level: usize,
+        /// The factorisation's message.
         msg: String,
     },
 }
@@ -299,6 +310,8 @@ impl Coarse {
     }
 }
 
+/// The symmetric V-cycle preconditioner: the levels with their transfers and smoothers, and
+/// the direct solver of the coarsest.
 pub struct Multigrid {
     levels: Vec<Level>,
     work: Vec<Work>,
@@ -907,6 +920,7 @@ impl Multigrid {
         self.params.smoother_degree = degree;
     }
 
+    /// Degree of the Chebyshev smoother.
     pub fn smoother_degree(&self) -> usize {
         self.params.smoother_degree
     }

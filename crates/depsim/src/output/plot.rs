@@ -39,15 +39,20 @@ use super::{invalid_input, write_atomically};
 /// samples fill the box).
 #[derive(Clone, Debug, Default)]
 pub struct Grid2 {
+    /// Sample x coordinates (m), strictly increasing.
     pub xs: Vec<f64>,
+    /// Sample z coordinates (m), strictly increasing.
     pub zs: Vec<f64>,
+    /// Values, `values[iz * xs.len() + ix]` at `(xs[ix], zs[iz])`; NaN for no data.
     pub values: Vec<f64>,
 }
 
 /// An electrode: a segment `from`-`to` on the box outline, in (x, z) metres.
 #[derive(Clone, Debug)]
 pub struct ElectrodeMark {
+    /// One end of the segment, (x, z) in metres.
     pub from: [f64; 2],
+    /// The other end of the segment, (x, z) in metres.
     pub to: [f64; 2],
     /// Volts; drawn red if positive, blue if negative, grey if zero, and
     /// labelled e.g. "+518 V".
@@ -57,7 +62,9 @@ pub struct ElectrodeMark {
 /// A particle cut by the plane: centre (x, z) and radius in metres.
 #[derive(Clone, Debug)]
 pub struct ParticleMark {
+    /// Centre (x, z) in metres.
     pub center: [f64; 2],
+    /// Radius in metres.
     pub radius: f64,
     /// Optional direction (e.g. the force on the particle), drawn as an
     /// orange arrow from the centre, 1.5 radius long (only the direction is
@@ -72,9 +79,13 @@ pub struct ParticleMark {
 /// its electrodes and the particles.
 #[derive(Clone, Debug)]
 pub struct Overlay {
+    /// Box length along x (m).
     pub lx: f64,
+    /// Box length along z (m).
     pub lz: f64,
+    /// The electrodes on the box outline.
     pub electrodes: Vec<ElectrodeMark>,
+    /// The particles cut by the plane.
     pub particles: Vec<ParticleMark>,
 }
 
@@ -1287,12 +1298,15 @@ fn typical_spacing(pts: &[(f64, f64)], f: &Frame) -> f64 {
 pub struct Curve {
     /// The legend entry; empty for none.
     pub label: String,
+    /// x values of the points.
     pub xs: Vec<f64>,
+    /// y values of the points.
     pub ys: Vec<f64>,
     /// RGB.
     pub colour: (u8, u8, u8),
     /// Line width in pixels.
     pub width: f64,
+    /// Draw the curve dashed.
     pub dashed: bool,
 }
 
@@ -1300,18 +1314,23 @@ pub struct Curve {
 /// crossover frequency).
 #[derive(Clone, Debug)]
 pub struct VMarker {
+    /// Where the line crosses the x axis (in x-axis units).
     pub x: f64,
+    /// The label at its top.
     pub label: String,
 }
 
 /// A line plot: axes, light grid, curves, legend, vertical markers.
 #[derive(Clone, Debug)]
 pub struct LinePlot {
+    /// The title above the plot.
     pub title: String,
     /// A smaller line under the title (shrunk to fit the width); empty for
     /// none.
     pub subtitle: String,
+    /// The x axis label.
     pub x_label: String,
+    /// The y axis label.
     pub y_label: String,
     /// [lo, hi] shown along x (both > 0 when `log_x`).
     pub x_range: [f64; 2],
@@ -1320,7 +1339,9 @@ pub struct LinePlot {
     /// Logarithmic x axis, ticks labelled at the decades (10², 10³, ...)
     /// with minor ticks at 2..9 times each.
     pub log_x: bool,
+    /// The curves, drawn in order.
     pub curves: Vec<Curve>,
+    /// The vertical markers.
     pub markers: Vec<VMarker>,
 }
 

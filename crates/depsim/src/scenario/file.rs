@@ -12,10 +12,13 @@ use serde::{Deserialize, Serialize};
 
 /// `[fluid]` when not given: water-like.
 pub const DEFAULT_FLUID_DENSITY: f64 = 1000.0;
+/// `[fluid] viscosity` when not given (Pa s).
 pub const DEFAULT_FLUID_VISCOSITY: f64 = 1.0e-3;
+/// `[fluid] permittivity` when not given (relative permittivity).
 pub const DEFAULT_FLUID_PERMITTIVITY: f64 = 1.0;
 /// `[time]` when not given (s).
 pub const DEFAULT_DT: f64 = 1.0e-4;
+/// `[time] end` when not given (s).
 pub const DEFAULT_END: f64 = 0.1;
 /// `[output] every` when not given (steps between flow snapshots).
 pub const DEFAULT_OUTPUT_EVERY: i64 = 10;
@@ -24,26 +27,37 @@ pub const DEFAULT_OUTPUT_EVERY: i64 = 10;
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScenarioFile {
+    /// `title`: free text (empty when omitted).
     #[serde(default)]
     pub title: String,
+    /// `[domain]` (required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub domain: Option<DomainFile>,
+    /// `[fluid]`.
     #[serde(default)]
     pub fluid: FluidFile,
+    /// `[field]`.
     #[serde(default)]
     pub field: FieldFile,
+    /// `[[electrodes]]`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub electrodes: Vec<ElectrodeFile>,
+    /// `[[particles]]`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub particles: Vec<ParticleFile>,
+    /// `[[walls]]`: the sliding walls.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub walls: Vec<WallFile>,
+    /// `[gravity]`.
     #[serde(default)]
     pub gravity: GravityFile,
+    /// `[time]`.
     #[serde(default)]
     pub time: TimeFile,
+    /// `[solver]`.
     #[serde(default)]
     pub solver: SolverFile,
+    /// `[output]`.
     #[serde(default)]
     pub output: OutputFile,
 }
@@ -52,10 +66,13 @@ pub struct ScenarioFile {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct DomainFile {
+    /// Box size `[Lx, Ly, Lz]` (m; required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub size: Option<[f64; 3]>,
+    /// Cells along x, y, z (required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cells: Option<[i64; 3]>,
+    /// Grading of the cells towards electrode edges (1 = uniform; default 1).
     #[serde(default = "one")]
     pub grading: f64,
 }
@@ -68,9 +85,13 @@ fn one() -> f64 {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FluidFile {
+    /// Density (kg/m^3).
     pub density: f64,
+    /// Dynamic viscosity (Pa s).
     pub viscosity: f64,
+    /// Relative permittivity.
     pub permittivity: f64,
+    /// Conductivity (S/m; default 0).
     pub conductivity: f64,
 }
 
@@ -89,7 +110,10 @@ impl Default for FluidFile {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FieldFile {
+    /// Frequency (Hz; 0 = DC).
     pub frequency: f64,
+    /// Move electrode edges inside a wall inwards to cancel the edge singularity's leading
+    /// error (default true).
     pub edge_correction: bool,
 }
 
@@ -107,16 +131,22 @@ impl Default for FieldFile {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ElectrodeFile {
+    /// The wall: "x-", "x+", "y-", "y+", "z-" or "z+" (required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wall: Option<String>,
+    /// Extent along x, `[lo, hi]` (m; a tangential axis omitted is the whole wall).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub x: Option<[f64; 2]>,
+    /// Extent along y, `[lo, hi]` (m; a tangential axis omitted is the whole wall).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub y: Option<[f64; 2]>,
+    /// Extent along z, `[lo, hi]` (m; a tangential axis omitted is the whole wall).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub z: Option<[f64; 2]>,
+    /// Voltage (V, RMS when AC; required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub voltage: Option<f64>,
+    /// Phase (degrees; default 0).
     #[serde(default)]
     pub phase: f64,
 }
@@ -127,20 +157,28 @@ pub struct ElectrodeFile {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ParticleFile {
+    /// Centre (m; required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub center: Option<[f64; 3]>,
+    /// Radius (m; required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub radius: Option<f64>,
+    /// Density (kg/m^3; the fluid's when omitted).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub density: Option<f64>,
+    /// Relative permittivity of the core (required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub permittivity: Option<f64>,
+    /// Conductivity of the core (S/m; default 0).
     #[serde(default)]
     pub conductivity: f64,
+    /// Applied external force (N; default 0).
     #[serde(default)]
     pub external_force: [f64; 3],
+    /// Applied external torque (N m; default 0).
     #[serde(default)]
     pub external_torque: [f64; 3],
+    /// Shells around the core, outermost first.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub shells: Vec<ShellFile>,
 }
@@ -150,10 +188,13 @@ pub struct ParticleFile {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ShellFile {
+    /// Thickness (m; required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub thickness: Option<f64>,
+    /// Relative permittivity (required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub permittivity: Option<f64>,
+    /// Conductivity (S/m; default 0).
     #[serde(default)]
     pub conductivity: f64,
 }
@@ -162,8 +203,10 @@ pub struct ShellFile {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct WallFile {
+    /// The wall: "x-", "x+", "y-", "y+", "z-" or "z+" (required).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wall: Option<String>,
+    /// Velocity (m/s; required; its normal component must be 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub velocity: Option<[f64; 3]>,
 }
@@ -172,6 +215,7 @@ pub struct WallFile {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GravityFile {
+    /// Acceleration (m/s^2; default 0).
     pub acceleration: [f64; 3],
 }
 
@@ -179,7 +223,9 @@ pub struct GravityFile {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TimeFile {
+    /// Time step (s).
     pub dt: f64,
+    /// End time (s).
     pub end: f64,
 }
 
@@ -198,12 +244,16 @@ impl Default for TimeFile {
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SolverFile {
+    /// Force model: "mst", "pd" or "none".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub force: Option<String>,
+    /// Maxwell-stress integral: "patch", "shell" or "surface" (see `super::MstChoice`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mst: Option<String>,
+    /// Stokes solver (see `super::StokesChoice` for the names).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stokes: Option<String>,
+    /// Relative tolerance of the Stokes step (the solver's default when omitted).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stokes_rtol: Option<f64>,
 }
@@ -212,7 +262,9 @@ pub struct SolverFile {
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OutputFile {
+    /// Steps between flow snapshots.
     pub every: i64,
+    /// Steps between checkpoints (0: only at the end and when interrupted).
     pub checkpoint_every: i64,
 }
 
