@@ -21,7 +21,9 @@ fn offset_bit(o: [isize; 3]) -> u32 {
 
 /// The P2 sparsity pattern of a mesh with its per-row offset masks.
 pub struct P2Pattern {
+    /// Per P2 node, the bit mask of the neighbour offsets it couples to.
     pub masks: Vec<u128>,
+    /// The pattern as a matrix (values zero).
     pub matrix: Csr,
 }
 
@@ -35,6 +37,7 @@ fn cells_along(p: usize, n: usize) -> std::ops::Range<usize> {
 }
 
 impl P2Pattern {
+    /// The pattern of `mesh`.
     pub fn new(mesh: &Mesh, reference: &CellReference) -> Self {
         // Local masks: for reflection r and block node a, the offsets to its coupled nodes.
         let mut local = [[0u128; 27]; 8];
@@ -145,6 +148,7 @@ pub struct Scatter {
 }
 
 impl Scatter {
+    /// The pair data of `reference`.
     pub fn new(reference: &CellReference) -> Self {
         let mut low = Vec::with_capacity(8);
         for r in 0..8 {
@@ -324,11 +328,14 @@ pub fn assemble<F>(
 
 /// Dirichlet data: for each node, `Some(value)` if fixed.
 pub struct Dirichlet {
+    /// Whether each node is fixed.
     pub fixed: Vec<bool>,
+    /// The value of each fixed node.
     pub value: Vec<f64>,
 }
 
 impl Dirichlet {
+    /// Number of fixed nodes.
     pub fn count(&self) -> usize {
         self.fixed.iter().filter(|&&f| f).count()
     }

@@ -51,14 +51,18 @@ pub const EPS0: f64 = 8.854_187_812_8e-12;
 /// A complex number: just what the Clausius-Mossotti algebra needs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Complex {
+    /// Real part.
     pub re: f64,
+    /// Imaginary part.
     pub im: f64,
 }
 
 impl Complex {
+    /// `re + j im`.
     pub const fn new(re: f64, im: f64) -> Complex {
         Complex { re, im }
     }
+    /// `re + j 0`.
     pub const fn real(re: f64) -> Complex {
         Complex { re, im: 0.0 }
     }
@@ -132,6 +136,7 @@ pub struct Medium {
 }
 
 impl Medium {
+    /// A medium of relative `permittivity` and `conductivity` (S/m).
     pub const fn new(permittivity: f64, conductivity: f64) -> Medium {
         Medium {
             permittivity,
@@ -161,8 +166,11 @@ impl Medium {
 /// A sphere of radius `radius` (m): a core of `core` inside `shells`, **outermost first**.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ShelledSphere {
+    /// Outer radius (m).
     pub radius: f64,
+    /// The core's medium.
     pub core: Medium,
+    /// The shells, outermost first.
     pub shells: Vec<Shell>,
 }
 
@@ -322,7 +330,9 @@ fn shell_formula(inner: Complex, shell: Complex, delta: f64) -> Complex {
 /// (rho -> -1/2).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct DcAdmittivity {
+    /// Conductivity (S/m); the leading term where > 0.
     pub conductivity: f64,
+    /// Relative permittivity, used only where `conductivity` is 0.
     pub permittivity: f64,
 }
 

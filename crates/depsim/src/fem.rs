@@ -107,11 +107,15 @@ pub fn p2_dbary(l: [f64; 4]) -> [[f64; 4]; 10] {
 /// \[0,1\]^3, cell frame) of its four vertices.
 #[derive(Clone, Copy, Debug)]
 pub struct TetGeom {
+    /// Gradients of the four barycentric coordinates (1/m).
     pub grad_bary: [[f64; 3]; 4],
+    /// Volume (m^3).
     pub volume: f64,
+    /// Cell-local coordinates of the four vertices (in \[0,1\]^3).
     pub corners: [[f64; 3]; 4],
 }
 
+/// The geometry of tetrahedron `t` of a cell with widths `h` (m) and reflection flags `r`.
 pub fn tet_geom(h: [f64; 3], r: usize, t: usize) -> TetGeom {
     let p = PERMS[t];
     let s = [
@@ -176,6 +180,7 @@ pub struct CellReference {
 }
 
 impl CellReference {
+    /// The reference data of all 8 reflection patterns.
     pub fn new() -> Self {
         let mut axis = Vec::with_capacity(8);
         let mut pairs = Vec::with_capacity(8);
@@ -275,8 +280,11 @@ impl Default for CellReference {
 /// centre and radius in physical coordinates; the caller supplies the cell origin.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Sphere {
+    /// Centre (m).
     pub center: [f64; 3],
+    /// Radius (m).
     pub radius: f64,
+    /// Relative permittivity.
     pub eps: f64,
 }
 
@@ -342,8 +350,11 @@ fn to_phys(x: &[[f64; 3]; 4], l: &[f64; 4]) -> [f64; 3] {
 /// Where a tetrahedron lies with respect to a sphere.
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
 pub enum Side {
+    /// Entirely inside the sphere.
     Inside,
+    /// Entirely outside the sphere.
     Outside,
+    /// Cut by the sphere's surface.
     Cut,
 }
 

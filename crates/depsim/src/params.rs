@@ -12,6 +12,7 @@ use std::f64::consts::PI;
 /// The groups of one particle.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Groups {
+    /// Index of the particle in the scenario's `particles`.
     pub id: usize,
     /// Re K.
     pub beta: f64,
@@ -19,11 +20,17 @@ pub struct Groups {
     pub beta_im: f64,
     /// m/s.
     pub u_star: f64,
+    /// Particle Reynolds number `rho_L U* a / eta`.
     pub re: f64,
+    /// `P1 = 6 pi eta a^2 / (m U*)` (docs/MODEL.md section 1.8).
     pub p1: f64,
+    /// `P2 = 3 pi eps0 eps_c beta^2 a^3 E0^2 / (4 m U*^2)`.
     pub p2: f64,
+    /// `P3 = 4 pi eps0 eps_c |beta| a^4 E0^2 / (m U*^2 L)`.
     pub p3: f64,
+    /// `P4 = P2 / P3 = 3 |beta| L / (16 a)`.
     pub p4: f64,
+    /// `PE = eps0 eps_c E0^2 a^3 / (m U*^2)`.
     pub pe: f64,
     /// L / a (the paper's h').
     pub l_over_a: f64,

@@ -105,9 +105,13 @@ impl Default for PatchOptions {
 /// A box of coarse cells `lo[k] .. hi[k]` (exclusive) and its refined mesh, in coordinates
 /// relative to `origin` (the box's lower corner).
 pub struct Patch {
+    /// First coarse cell of the box along each axis.
     pub lo: [usize; 3],
+    /// One past the last coarse cell of the box along each axis.
     pub hi: [usize; 3],
+    /// The box's lower corner in the device's coordinates (m).
     pub origin: [f64; 3],
+    /// The refined mesh of the box, relative to `origin`.
     pub mesh: Mesh,
 }
 
@@ -290,6 +294,7 @@ struct PatchState {
 /// potential is not corrected (its patch solve changes the force by at most 0.2 % of the
 /// corrected one in the validation cases, docs/VALIDATION.md).
 pub struct PatchForces {
+    /// The options of the patches.
     pub options: PatchOptions,
     rule: ShellRule,
     coarse_rule: ShellRule,
@@ -303,16 +308,22 @@ pub struct PatchForces {
 /// What the last [`PatchForces::compute`] did.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize)]
 pub struct PatchStats {
+    /// Fine nodes of the patch solves.
     pub fine_nodes: usize,
+    /// CG iterations of the patch solves.
     pub patch_iterations: usize,
+    /// CG iterations of the coarse corrections.
     pub coarse_iterations: usize,
+    /// Patch boxes built (rather than reused).
     pub boxes_built: usize,
 }
 
 /// The force, torque and shell of one particle from [`PatchForces::compute`].
 #[derive(Clone, Debug)]
 pub struct PatchResult {
+    /// Maxwell-stress force (N).
     pub force: [f64; 3],
+    /// Maxwell-stress torque about the centre (N m).
     pub torque: [f64; 3],
     /// The shell (in the device's coordinates).
     pub shell: ShellGeometry,
@@ -322,6 +333,7 @@ pub struct PatchResult {
 }
 
 impl PatchForces {
+    /// The patch stage for the electrodes `device` with their edges `edges`.
     pub fn new(
         device: Vec<ElectrodePatch>,
         edges: Vec<EdgeLine>,

@@ -50,9 +50,11 @@ fn step_down(s: f64) -> (f64, f64) {
 /// from the two centres; level sets are hyperboloids with the centres as foci).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct Neighbour {
+    /// Centre of the other particle (m).
     pub center: [f64; 3],
     /// P rises from 0 at t = t_mid - t_half to 1 at t_mid + t_half, t = r_j - r_i.
     pub t_mid: f64,
+    /// Half-width of the rise of P (m).
     pub t_half: f64,
 }
 
@@ -60,9 +62,13 @@ pub struct Neighbour {
 /// the neighbours that cut it.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct ShellGeometry {
+    /// Centre of the particle (m).
     pub center: [f64; 3],
+    /// Inner radius of the shell (m).
     pub r1: f64,
+    /// Outer radius of the shell (m).
     pub r2: f64,
+    /// The other particles that cut the shell.
     pub neighbours: Vec<Neighbour>,
     /// Distance from the centre to the nearest electrode edge \[m\] (infinite without one).
     pub edge_distance: f64,
@@ -446,7 +452,9 @@ fn check_radii(shell: &ShellGeometry) -> Result<(), ForceError> {
 /// the discrete field is polluted within a cell or two of it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EdgeLine {
+    /// One end of the edge (m).
     pub from: [f64; 3],
+    /// The other end of the edge (m).
     pub to: [f64; 3],
 }
 

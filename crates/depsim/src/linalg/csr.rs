@@ -8,10 +8,15 @@ use rayon::prelude::*;
 /// `< ncols`.
 #[derive(Clone, Debug, PartialEq, Default)]
 pub struct Csr {
+    /// Number of rows.
     pub nrows: usize,
+    /// Number of columns.
     pub ncols: usize,
+    /// Start of each row in `col_idx` and `vals` (`nrows + 1` entries).
     pub row_ptr: Vec<usize>,
+    /// Column indices, sorted within each row.
     pub col_idx: Vec<u32>,
+    /// Values.
     pub vals: Vec<f64>,
 }
 
@@ -132,6 +137,7 @@ impl Csr {
         self.row_ptr.push(0);
     }
 
+    /// Number of stored entries.
     pub fn nnz(&self) -> usize {
         self.col_idx.len()
     }
@@ -239,6 +245,7 @@ impl Csr {
         )
     }
 
+    /// The transpose.
     pub fn transpose(&self) -> Csr {
         self.transpose_with_map().0
     }

@@ -128,6 +128,7 @@ impl Hessenberg {
 /// What a cycle did.
 #[derive(Clone, Copy, Debug)]
 pub struct Cycle {
+    /// Iterations done.
     pub iterations: usize,
     /// The norm of the residual at the end, by the recurrence.
     pub residual: f64,
@@ -215,14 +216,18 @@ pub fn cycle<A: Arnoldi + ?Sized>(
 pub struct GmresParams {
     /// Stop when `||b - A x|| <= tol` (Euclidean, absolute).
     pub tol: f64,
+    /// Most iterations, all cycles together.
     pub max_iter: usize,
 }
 
 /// What [`gmres`] did; residuals are Euclidean norms of the true residual `b - A x`.
 #[derive(Clone, Copy, Debug)]
 pub struct GmresInfo {
+    /// Iterations done.
     pub iterations: usize,
+    /// Final `||b - A x||`.
     pub residual: f64,
+    /// `||b - A x0||` for the initial guess.
     pub initial_residual: f64,
 }
 
@@ -236,6 +241,7 @@ pub struct GmresWorkspace {
 }
 
 impl GmresWorkspace {
+    /// A workspace for `n` unknowns and cycles of `restart` iterations.
     pub fn new(n: usize, restart: usize) -> GmresWorkspace {
         let hs = Hessenberg::new(restart);
         GmresWorkspace {

@@ -13,6 +13,7 @@ use super::{dot, map_mut, zip2_mut};
 /// What a solve did.
 #[derive(Clone, Copy, Debug)]
 pub struct MinresInfo {
+    /// Iterations done.
     pub iterations: usize,
     /// `||b - A x||_{M^{-1}} / ||b||_{M^{-1}}` from the recurrence (not recomputed).
     pub residual: f64,
@@ -66,6 +67,7 @@ pub struct MinresWorkspace {
 }
 
 impl MinresWorkspace {
+    /// A workspace for `n` unknowns.
     pub fn new(n: usize) -> Self {
         let z = || vec![0.0; n];
         MinresWorkspace {
@@ -83,8 +85,11 @@ impl MinresWorkspace {
 /// Stopping rule and iteration limit of [`minres`].
 #[derive(Clone, Copy, Debug)]
 pub struct MinresParams {
+    /// Relative tolerance, of `||b||_{M^{-1}}`.
     pub rtol: f64,
+    /// Absolute tolerance of `||b - A x||_{M^{-1}}`.
     pub atol: f64,
+    /// Most iterations.
     pub max_iter: usize,
 }
 

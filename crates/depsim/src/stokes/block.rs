@@ -354,6 +354,8 @@ pub struct PolynomialBench {
 }
 
 impl PolynomialBench {
+    /// The bench on `a` with a polynomial of `degree` (`None` when `a` is too large for the
+    /// single-precision copy).
     pub fn new(a: Csr, degree: usize) -> Option<Self> {
         let n = a.nrows;
         let compact = super::pass::Compact::new(&a)?;
