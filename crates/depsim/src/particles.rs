@@ -110,13 +110,28 @@ impl RigidBody {
 #[derive(Clone, Debug, PartialEq)]
 pub enum DlmError {
     /// The multiplier CG did not converge (a collocation set too dense for the mesh).
-    Multiplier { iterations: usize, residual: f64 },
+    Multiplier {
+        /// Iterations done.
+        iterations: usize,
+        /// The last relative residual (NaN when the CG broke down).
+        residual: f64,
+    },
     /// The 6N x 6N rigid-body system is not positive definite (should not happen).
-    RigidSystem { pivot: usize, value: f64 },
+    RigidSystem {
+        /// The index of the failing pivot.
+        pivot: usize,
+        /// The pivot's value.
+        value: f64,
+    },
     /// NaN or Inf in the input velocity or forces.
     NotFinite(&'static str),
     /// A particle centre outside the box.
-    OutsideBox { particle: usize, center: [f64; 3] },
+    OutsideBox {
+        /// Index of the particle.
+        particle: usize,
+        /// Its centre (m).
+        center: [f64; 3],
+    },
 }
 
 impl fmt::Display for DlmError {

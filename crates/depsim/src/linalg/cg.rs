@@ -144,12 +144,23 @@ pub struct CgInfo {
 #[derive(Debug, Clone)]
 pub enum SolveError {
     /// `max_iter` reached; `residual` is relative to `||b||`.
-    NoConvergence { iterations: usize, residual: f64 },
+    NoConvergence {
+        /// Iterations done.
+        iterations: usize,
+        /// The last residual's norm relative to `||b||`.
+        residual: f64,
+    },
     /// A NaN or infinity appeared (in `b`, `x0`, the operator or the
     /// preconditioner) at the given iteration (0 = before the first one).
-    NotFinite { iteration: usize },
+    NotFinite {
+        /// The iteration (0 = before the first one).
+        iteration: usize,
+    },
     /// `p^T A p <= 0` or `r^T M^{-1} r <= 0`: operator or preconditioner not SPD.
-    Breakdown { iteration: usize },
+    Breakdown {
+        /// The iteration at which it broke down.
+        iteration: usize,
+    },
 }
 
 impl fmt::Display for SolveError {

@@ -23,12 +23,23 @@ use super::{dot, map_mut};
 #[derive(Clone, Debug, PartialEq)]
 pub enum GmresError {
     /// `max_iter` reached; `residual` is the norm of the last residual.
-    NoConvergence { iterations: usize, residual: f64 },
+    NoConvergence {
+        /// Iterations done.
+        iterations: usize,
+        /// The norm of the last residual.
+        residual: f64,
+    },
     /// NaN or infinity at the given iteration (0 = in the input or the initial residual).
-    NotFinite { iteration: usize },
+    NotFinite {
+        /// The iteration (0 = in the input or the initial residual).
+        iteration: usize,
+    },
     /// A squared norm of the inner product came out negative: the operator that weighs it
     /// (for the Stokes solver a preconditioner block) is not positive definite.
-    Indefinite { iteration: usize },
+    Indefinite {
+        /// The iteration at which it came out negative.
+        iteration: usize,
+    },
 }
 
 impl GmresError {

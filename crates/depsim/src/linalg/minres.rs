@@ -25,11 +25,22 @@ pub struct MinresInfo {
 #[derive(Clone, Debug, PartialEq)]
 pub enum MinresError {
     /// `max_iter` reached; the residual is relative, as in [`MinresInfo::residual`].
-    NoConvergence { iterations: usize, residual: f64 },
+    NoConvergence {
+        /// Iterations done.
+        iterations: usize,
+        /// The last relative residual, as in [`MinresInfo::residual`].
+        residual: f64,
+    },
     /// NaN or infinity at the given iteration (0 = in the input).
-    NotFinite { iteration: usize },
+    NotFinite {
+        /// The iteration (0 = in the input).
+        iteration: usize,
+    },
     /// `r . M^{-1} r < 0`: the preconditioner is not positive definite.
-    IndefinitePreconditioner { iteration: usize },
+    IndefinitePreconditioner {
+        /// The iteration at which it was found.
+        iteration: usize,
+    },
 }
 
 impl std::fmt::Display for MinresError {

@@ -52,7 +52,12 @@ pub enum CholError {
     /// faer's ordering refused the pattern.
     Ordering(String),
     /// A pivot was not positive (the matrix is not positive definite), at this column.
-    NotPositive { column: usize, pivot: f64 },
+    NotPositive {
+        /// The column of the pivot.
+        column: usize,
+        /// The pivot's value.
+        pivot: f64,
+    },
 }
 
 impl std::fmt::Display for CholError {

@@ -25,9 +25,19 @@ pub struct OutputLock {
 #[derive(Debug)]
 pub enum LockError {
     /// Another live process holds the lock; its process id as the lock file gives it.
-    Held { path: PathBuf, pid: Option<u32> },
+    Held {
+        /// The lock file.
+        path: PathBuf,
+        /// The holder's process id, as the lock file gives it.
+        pid: Option<u32>,
+    },
     /// The lock file could not be created, read or locked.
-    Io { path: PathBuf, error: io::Error },
+    Io {
+        /// The lock file.
+        path: PathBuf,
+        /// The I/O error.
+        error: io::Error,
+    },
 }
 
 impl std::fmt::Display for LockError {
