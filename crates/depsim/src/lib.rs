@@ -5,6 +5,7 @@
 //! `depsim-validation`) nor the command line (crate `depsim-cli`). See ARCHITECTURE.md for
 //! the map.
 
+#![warn(missing_docs)]
 // Element kernels index small fixed arrays by the same loop variable on several arrays at
 // once (nodes, axes, barycentric components); iterator chains would hide the formulas.
 #![allow(clippy::needless_range_loop)]
