@@ -126,7 +126,7 @@ pub struct ElectrodePatch {
     pub wall: Wall,
     /// `extent[axis] = [lo, hi]` (m); along the wall normal both are the wall coordinate.
     pub extent: [[f64; 2]; 3],
-    /// Potential (V).
+    /// Potential (V, RMS when AC).
     pub voltage: f64,
 }
 

@@ -76,7 +76,7 @@ pub struct RunTimes {
     pub advection: f64,
     /// DLM projection onto rigid motion \[s\].
     pub dlm: f64,
-    /// Output written by the caller (snapshots, plots, checkpoints) \[s\].
+    /// Writing output (snapshots, trajectories, checkpoints; timed by the caller) \[s\].
     pub output: f64,
     /// Of `stokes`: before the solve (collocation, rigid operator, particle blocks) \[s\]
     /// (this and the three below are 0 when read from checkpoints that lack them).
@@ -97,11 +97,11 @@ pub struct RunTimes {
 /// Solver iteration totals of a run.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
 pub struct Iterations {
-    /// Potential CG iterations.
+    /// Potential CG iterations (with the patches' coarse corrections).
     pub potential: usize,
     /// Stokes outer iterations.
     pub stokes_outer: usize,
-    /// Stokes inner iterations (velocity solves inside the outer iteration).
+    /// Stokes inner CG iterations, all solves together.
     pub stokes_inner: usize,
     /// DLM multiplier iterations.
     pub dlm: usize,

@@ -143,7 +143,7 @@ pub struct StokesOptions {
     /// inverse (operator passes per MINRES iteration), its interval `[lambda_max / cheb_ratio,
     /// 1.1 lambda_max]`, and the Lanczos steps of the `lambda_max` estimate.
     pub cheb_degree: usize,
-    /// Ratio `lambda_max / lambda_min` of the Chebyshev interval.
+    /// The Chebyshev interval's lower end is `lambda_max / cheb_ratio`.
     pub cheb_ratio: f64,
     /// Lanczos steps of the `lambda_max` estimate.
     pub eig_iters: usize,
