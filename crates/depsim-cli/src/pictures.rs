@@ -126,20 +126,35 @@ pub fn trajectory_picture(
     plot_isolines(
         path,
         &format!(
-            "{}positions every {:.3} ms (circles at 0.6 of the radius), red t = 0 to blue t = {:.2} ms",
+            "{}positions every {} ms, red t = 0 to blue {} ms; circles 0.6 a",
             if title.chars().count() <= 24 {
                 format!("{title}: ")
             } else {
                 String::new()
             },
-            1e3 * t_end / (SNAPSHOTS - 1) as f64,
-            1e3 * t_end
+            three_digits(1e3 * t_end / (SNAPSHOTS - 1) as f64),
+            three_digits(1e3 * t_end)
         ),
         &grid,
         "log10 |E| of the particle-free field  [V/m]",
         if field.is_some() { 14 } else { 0 },
         &overlay,
     )
+}
+
+/// `x` to three significant digits, without trailing zeros (90.909 -> "90.9", 1000 -> "1000"),
+/// so that the picture's title fits its width.
+fn three_digits(x: f64) -> String {
+    if !(x.is_finite() && x > 0.0) {
+        return format!("{x}");
+    }
+    let decimals = (2 - x.log10().floor() as i32).max(0) as usize;
+    let s = format!("{x:.decimals$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
 }
 
 fn nearest(t: &[f64], x: f64) -> Option<usize> {
@@ -352,6 +367,15 @@ pub fn compare(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn times_in_titles_have_three_significant_digits() {
+        assert_eq!(three_digits(90.909), "90.9");
+        assert_eq!(three_digits(1000.0), "1000");
+        assert_eq!(three_digits(2.5), "2.5");
+        assert_eq!(three_digits(0.012345), "0.0123");
+        assert_eq!(three_digits(45.0), "45");
+    }
 
     #[test]
     fn parses_a_trajectories_file_and_refuses_garbage() {
