@@ -127,17 +127,12 @@ pub fn nearest_obstacle(sc: &Scenario, i: usize) -> (String, f64) {
         consider(format!("wall {w}"), (c[k] - plane).abs() - a);
     }
     for (ei, e) in sc.electrodes.iter().enumerate() {
-        let k = e.wall.axis();
-        let plane = if e.wall.is_upper() { size[k] } else { 0.0 };
-        for t in e.wall.tangential_axes() {
-            for (side, x) in [("lower", e.extent[t][0]), ("upper", e.extent[t][1])] {
-                if x <= 0.0 || x >= size[t] {
-                    continue; // the electrode reaches the box edge: no edge there
-                }
-                let d = ((c[k] - plane).powi(2) + (c[t] - x).powi(2)).sqrt() - a;
-                let axis = ["x", "y", "z"][t];
-                consider(format!("the {side} {axis} edge of electrodes[{ei}]"), d);
-            }
+        for (t, side, line) in depsim::forces::shell::edges_of(e, size) {
+            let (side, axis) = (["lower", "upper"][side], ["x", "y", "z"][t]);
+            consider(
+                format!("the {side} {axis} edge of electrodes[{ei}]"),
+                line.distance(c) - a,
+            );
         }
     }
     for (j, q) in sc.particles.iter().enumerate() {

@@ -485,30 +485,39 @@ impl EdgeLine {
 /// The electrode edges of a scenario that lie inside a wall (sides of an electrode's
 /// rectangle on the box's edges are not singular lines of the potential and are left out).
 pub fn electrode_edges(sc: &crate::scenario::Scenario) -> Vec<EdgeLine> {
-    let size = sc.domain.size;
-    let mut out = vec![];
-    for e in &sc.electrodes {
-        let a = e.wall.axis();
-        let w = if e.wall.is_upper() { size[a] } else { 0.0 };
-        let [t0, t1] = e.wall.tangential_axes();
-        for (u, v) in [(t0, t1), (t1, t0)] {
-            for side in 0..2 {
-                let c = e.extent[u][side];
-                let tol = 1e-9 * size[u];
-                if c <= tol || c >= size[u] - tol {
-                    continue;
-                }
-                let mut from = [0.0; 3];
-                from[a] = w;
-                from[u] = c;
-                from[v] = e.extent[v][0];
-                let mut to = from;
-                to[v] = e.extent[v][1];
-                out.push(EdgeLine { from, to });
+    sc.electrodes
+        .iter()
+        .flat_map(|e| edges_of(e, sc.domain.size))
+        .map(|(_, _, line)| line)
+        .collect()
+}
+
+/// The edges of one electrode that lie inside its wall (box of sides `size`): the tangential
+/// axis the edge is at a fixed coordinate of, the side (0 lower, 1 upper) and the segment.
+pub fn edges_of(
+    e: &crate::scenario::Electrode,
+    size: [f64; 3],
+) -> impl Iterator<Item = (usize, usize, EdgeLine)> + '_ {
+    let a = e.wall.axis();
+    let w = if e.wall.is_upper() { size[a] } else { 0.0 };
+    let [t0, t1] = e.wall.tangential_axes();
+    [(t0, t1), (t1, t0)]
+        .into_iter()
+        .flat_map(|uv| [(uv, 0), (uv, 1)])
+        .filter_map(move |((u, v), side)| {
+            let c = e.extent[u][side];
+            let tol = 1e-9 * size[u];
+            if c <= tol || c >= size[u] - tol {
+                return None;
             }
-        }
-    }
-    out
+            let mut from = [0.0; 3];
+            from[a] = w;
+            from[u] = c;
+            from[v] = e.extent[v][0];
+            let mut to = from;
+            to[v] = e.extent[v][1];
+            Some((u, side, EdgeLine { from, to }))
+        })
 }
 
 /// How the shell is placed, in cells h of the mesh at the particle (the smallest width of the
