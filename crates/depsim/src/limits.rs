@@ -50,6 +50,8 @@ pub struct SpeedScale {
     pub radius: Option<f64>,
     /// The scenario key that sets it (named in a refusal).
     pub key: String,
+    /// That key's value as the scenario holds it.
+    pub value: String,
     /// What it is, for a message: "U* of particles\[0\]".
     pub what: String,
 }
@@ -65,6 +67,7 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
                 speed: g.u_star,
                 radius: Some(sc.particles[g.id].radius),
                 key: "fluid.viscosity".into(),
+                value: sci(eta),
                 what: format!("U* of particles[{}]", g.id),
             });
         }
@@ -78,6 +81,7 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
                 speed: settle,
                 radius: Some(a),
                 key: format!("particles[{i}].density"),
+                value: sci(p.density),
                 what: format!("the Stokes settling speed of particles[{i}]"),
             });
         }
@@ -88,6 +92,7 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
                 speed: t / (8.0 * PI * eta * a * a),
                 radius: Some(a),
                 key: format!("particles[{i}].external_torque"),
+                value: vec(p.external_torque),
                 what: format!("the surface speed an external torque spins particles[{i}] at"),
             });
         }
@@ -97,6 +102,7 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
                 speed: f / (6.0 * PI * eta * a),
                 radius: Some(a),
                 key: format!("particles[{i}].external_force"),
+                value: vec(p.external_force),
                 what: format!("the Stokes drag speed of particles[{i}]'s external force"),
             });
         }
@@ -108,6 +114,7 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
             speed: norm(w.velocity),
             radius: largest,
             key: format!("walls[{i}].velocity"),
+            value: vec(w.velocity),
             what: format!("the speed of walls[{i}]"),
         });
     }
@@ -159,7 +166,7 @@ pub fn check_run(sc: &Scenario) -> Result<Vec<String>, Refusal> {
                      {MAX_REYNOLDS}; the flow solver is validated to Re = 3.1 by this estimate (ten \
                      Cate E2) and cannot resolve the wake beyond {MAX_REYNOLDS}",
                     s.key,
-                    key_value(sc, &s.key),
+                    s.value,
                     sci(re),
                     s.what,
                     sci(s.speed),
@@ -231,29 +238,8 @@ pub fn check_steps(sc: &Scenario, allow_long: bool) -> Result<(), Refusal> {
     })
 }
 
-/// The value of a key a refusal names, as the scenario holds it.
-fn key_value(sc: &Scenario, key: &str) -> String {
-    if key == "fluid.viscosity" {
-        return sci(sc.fluid.viscosity);
-    }
-    let index = |prefix: &str| -> Option<usize> {
-        key.strip_prefix(prefix)?.split(']').next()?.parse().ok()
-    };
-    let vec = |v: [f64; 3]| format!("[{}, {}, {}]", sci(v[0]), sci(v[1]), sci(v[2]));
-    if let Some(i) = index("walls[") {
-        return vec(sc.walls[i].velocity);
-    }
-    if let Some(i) = index("particles[") {
-        let p = &sc.particles[i];
-        return if key.ends_with("external_force") {
-            vec(p.external_force)
-        } else if key.ends_with("external_torque") {
-            vec(p.external_torque)
-        } else {
-            sci(p.density)
-        };
-    }
-    String::new()
+fn vec(v: [f64; 3]) -> String {
+    format!("[{}, {}, {}]", sci(v[0]), sci(v[1]), sci(v[2]))
 }
 
 fn sci(x: f64) -> String {
