@@ -9,6 +9,7 @@ pub mod app;
 pub mod bench;
 pub mod cm;
 pub mod convergence;
+pub mod measure;
 pub mod params;
 pub mod pictures;
 pub mod run;

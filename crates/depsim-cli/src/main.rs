@@ -245,7 +245,7 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
     /// Benchmark the potential solver: per-phase times of the cold solve and of a warm re-solve
     /// after the particle moved a tenth of a cell (DEP cage, one particle).
     #[command(
-        after_help = "Examples:\n  depsim bench --cells 32x16x32,40x20x40\n  depsim bench --step --cells 16x8x16,32x16x32 --stokes minres,uzawa --steps 5\n\nThe recorded numbers are docs/BENCHMARKS.md."
+        after_help = "Examples:\n  depsim bench --cells 32x16x32,40x20x40\n  depsim bench --step --cells 16x8x16,32x16x32 --stokes minres,uzawa --steps 5\n  depsim bench --measure list\n  depsim bench --measure multigrid-poisson\n\nThe recorded numbers are docs/BENCHMARKS.md."
     )]
     Bench {
         /// Comma-separated meshes NXxNYxNZ.
@@ -286,6 +286,10 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// potential and Stokes solves.
         #[arg(long, conflicts_with_all = ["step", "stokes_cold"])]
         limits: bool,
+        /// Run one of the measurements behind documented choices instead (`list` names them
+        /// with what each measures and how long it takes): a table on standard output.
+        #[arg(long, value_name = "NAME", conflicts_with_all = ["step", "stokes_cold", "limits", "json"])]
+        measure: Option<String>,
     },
 }
 
@@ -402,8 +406,11 @@ fn main() {
             threads,
             stokes_cold,
             limits,
+            measure,
         } => {
-            if limits {
+            if let Some(name) = measure {
+                depsim_cli::measure::run(&name)
+            } else if limits {
                 depsim_cli::bench::run_limits(&cells, json)
             } else if stokes_cold {
                 depsim_cli::bench::run_stokes_cold(&cells, repeat, json)

@@ -181,6 +181,39 @@ fn validate_runs_a_case_and_prints_the_table() {
 }
 
 #[test]
+fn bench_measure_lists_runs_and_refuses_unknown_names() {
+    let o = run(&["bench", "--measure", "list"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = String::from_utf8_lossy(&o.stdout);
+    for name in [
+        "multigrid-poisson",
+        "patch-mst-growth",
+        "reference2d-orders",
+    ] {
+        assert!(s.lines().any(|l| l.starts_with(name)), "{s}");
+    }
+    let o = run(&["bench", "--measure", "no-such"]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("--measure no-such") && e.contains("multigrid-poisson"),
+        "{e}"
+    );
+    // The V-cycle preconditions the 63^3 Poisson problem to 1e-8 in a handful of iterations,
+    // independent of the mesh (6 here; a broken hierarchy takes hundreds or fails).
+    let o = run(&["bench", "--measure", "multigrid-poisson"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = String::from_utf8_lossy(&o.stdout);
+    let it: usize = s
+        .lines()
+        .find_map(|l| l.strip_prefix("PCG to 1e-8: "))
+        .and_then(|l| l.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{s}"));
+    assert!((3..=12).contains(&it), "{s}");
+}
+
+#[test]
 fn every_command_has_help() {
     for c in [
         vec!["--help"],

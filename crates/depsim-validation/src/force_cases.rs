@@ -931,60 +931,6 @@ mod tests {
         );
     }
 
-    /// Measurements behind the choices (run with --ignored --nocapture).
-    #[test]
-    #[ignore]
-    fn explore_radius_rule_and_sample() {
-        for n in [16usize, 20, 24] {
-            let (es, p, exact) = linear_field_problem(n, 4.0, 2.0, 1.0).unwrap();
-            let field = es.field();
-            for how in [FieldSample::Recovered, FieldSample::Raw] {
-                for frac in [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0] {
-                    let mut line = format!("n={n} {how:?} R/a={:.3}:", 1.0 + frac * 0.75);
-                    for rn in [6, 8, 12, 16, 24] {
-                        let rule = SphereRule::gauss_product(rn).unwrap();
-                        let r = mst_radius(&[p], 0, [1.0; 3], frac);
-                        let (f, _) = mst_on_sphere(&field, 2.0, p.center, r, &rule, how).unwrap();
-                        line += &format!(" {rn}:{:.2e}", rel_err(f, exact));
-                    }
-                    println!("{line}");
-                }
-            }
-        }
-    }
-
-    #[test]
-    #[ignore]
-    fn explore_convergence() {
-        for n in [16usize, 24, 32, 40] {
-            let (es, p, exact) = linear_field_problem(n, 4.0, 2.0, 1.0).unwrap();
-            let field = es.field();
-            let rule = SphereRule::gauss_product(12).unwrap();
-            let mut line = format!("linear n={n} a/h={:.1}:", 0.2 * n as f64);
-            for frac in [0.6, 0.8, 1.0] {
-                let r = mst_radius(&[p], 0, [1.0; 3], frac);
-                let (f, _) =
-                    mst_on_sphere(&field, 2.0, p.center, r, &rule, FieldSample::Recovered).unwrap();
-                let proj = dot(f, exact) / dot(exact, exact) - 1.0;
-                line += &format!(
-                    " frac {frac}: signed {proj:+.3e} vec {:.3e};",
-                    rel_err(f, exact)
-                );
-            }
-            println!("{line}");
-        }
-        for (cpr, bx) in [(4usize, 6usize), (4, 8), (6, 6)] {
-            let t = std::time::Instant::now();
-            let r = pair_in_uniform_field(4.0, 1.0, true, cpr, bx, &MstOptions::shell()).unwrap();
-            println!(
-                "pair 4/1.0 par cpr={cpr} box={bx}: {:?} exact {} ({:.1} s)",
-                r,
-                PAIR_TABLE[1].2,
-                t.elapsed().as_secs_f64()
-            );
-        }
-    }
-
     /// A sphere at 1.6 cells per radius in a linear field with the exact potential on the
     /// walls (forces::linear_field_problem_at): the exact force is the dipole's. Measured
     /// errors (patch / shell on the coarse mesh): 0.47 / 0.76 % in the middle, 1.34 / 2.56 %

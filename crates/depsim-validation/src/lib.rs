@@ -10,6 +10,7 @@
 pub mod cm_cases;
 pub mod flow_validation;
 pub mod force_cases;
+pub mod measurements;
 pub mod reference2d;
 pub mod stokes_cases;
 pub mod validate;

@@ -27,7 +27,7 @@
 //!    Because the end points are nodes on all levels, the error has an expansion in
 //!    integer powers of `h`, which is removed by repeated Richardson extrapolation over a
 //!    sequence of grids `h_k = h_0 / 2^k` with orders `1, 2, 3, 4, ...`. These orders were
-//!    measured (ignored test `orders_table`, grids L/40 .. L/2560): the observed order of
+//!    measured (`depsim bench --measure reference2d-orders`, grids L/40 .. L/2560): the observed order of
 //!    the raw levels is 1.00, and 2.0, 3.0, 4.0 after eliminating 1, 2, 3 orders.
 //!    Extrapolation is applied to the six *linear* quantities `phi, phi_x, phi_z, phi_xx,
 //!    phi_xz, phi_zz`; `|E|` and `grad |E|^2 = 2 (phi_x grad phi_x + phi_z grad phi_z)` are
@@ -1004,75 +1004,215 @@ fn norm2(v: [f64; 2]) -> f64 {
     (v[0] * v[0] + v[1] * v[1]).sqrt()
 }
 
+// The benchmark devices and tables of the measurements (`depsim bench --measure`), shared
+// with the tests.
+
+const L: f64 = 1e-3;
+/// Required accuracy with Quality::Validate (|E|, grad|E|^2); Test: 4x looser.
+const REQ_VALIDATE: (f64, f64) = (5e-4, 2e-3);
+const REQ_TEST: (f64, f64) = (2e-3, 8e-3);
+
+fn side_wall() -> Vec<Electrode2d> {
+    vec![
+        Electrode2d {
+            side: Side::XMinus,
+            lo: 0.6 * L,
+            hi: 0.8 * L,
+            voltage: 1.0,
+        },
+        Electrode2d {
+            side: Side::XMinus,
+            lo: 0.2 * L,
+            hi: 0.4 * L,
+            voltage: -1.0,
+        },
+    ]
+}
+
+fn cage() -> Vec<Electrode2d> {
+    let mk = |side, v| Electrode2d {
+        side,
+        lo: 0.25 * L,
+        hi: 0.75 * L,
+        voltage: v,
+    };
+    vec![
+        mk(Side::XMinus, 1.0),
+        mk(Side::XPlus, 1.0),
+        mk(Side::ZMinus, -1.0),
+        mk(Side::ZPlus, -1.0),
+    ]
+}
+
+/// Observed orders log2(d_k / d_{k+1}) of the successive differences of a sequence.
+fn orders(v: &[f64]) -> Vec<f64> {
+    let d: Vec<f64> = v.windows(2).map(|w| w[1] - w[0]).collect();
+    d.windows(2).map(|w| (w[0] / w[1]).abs().log2()).collect()
+}
+
+/// One Richardson step eliminating order p from a level sequence.
+fn eliminate(v: &[f64], p: f64) -> Vec<f64> {
+    let f = 1.0 / (2f64.powf(p) - 1.0);
+    v.windows(2).map(|w| w[1] + (w[1] - w[0]) * f).collect()
+}
+
+/// Max relative errors (|E|, grad|E|^2) of `f` against `r` over `r`'s sample points.
+fn max_rel_err(f: &Field2d, r: &Field2d) -> (f64, f64) {
+    let pts = r.sample_points();
+    let rv: Vec<Lin> = pts.iter().map(|p| r.lin(p[0], p[1])).collect();
+    let me = rv.iter().map(abs_e_of).fold(0.0, f64::max);
+    let mg = rv.iter().map(|v| norm2(grad_e2_of(v))).fold(0.0, f64::max);
+    let (mut te, mut tg) = (0.0f64, 0.0f64);
+    for (p, v) in pts.iter().zip(&rv) {
+        let w = f.lin(p[0], p[1]);
+        te = te.max(norm2([w[1] - v[1], w[2] - v[2]]) / abs_e_of(v).max(0.05 * me));
+        let (a, b) = (grad_e2_of(&w), grad_e2_of(v));
+        tg = tg.max(norm2([a[0] - b[0], a[1] - b[1]]) / norm2(b).max(0.05 * mg));
+    }
+    (te, tg)
+}
+
+/// The accuracy table of Quality::Validate against Quality::Test on the side-wall and cage
+/// devices, with the error estimates and the field at six points each (`depsim bench
+/// --measure reference2d-table`); an error when either quality misses its requirement.
+pub fn validate_table(out: &mut dyn std::io::Write) -> Result<(), String> {
+    for (name, els, pts) in [
+        (
+            "side wall",
+            side_wall(),
+            vec![
+                [0.1, 0.5],
+                [0.2, 0.55],
+                [0.3, 0.7],
+                [0.6, 0.35],
+                [0.15, 0.15],
+                [0.5, 0.9],
+            ],
+        ),
+        (
+            "DEP cage",
+            cage(),
+            vec![
+                [0.5, 0.5],
+                [0.4, 0.5],
+                [0.3, 0.6],
+                [0.2, 0.4],
+                [0.6, 0.15],
+                [0.8, 0.7],
+            ],
+        ),
+    ] {
+        let t = std::time::Instant::now();
+        let v = Field2d::solve(L, L, &els, Quality::Validate)?;
+        let tv = t.elapsed().as_secs_f64();
+        let t = std::time::Instant::now();
+        let f = Field2d::solve(L, L, &els, Quality::Test)?;
+        let tt = t.elapsed().as_secs_f64();
+        let (ee, eg) = v.error_estimate();
+        writeln!(out, "\n{name}: Validate {tv:.2} s, Test {tt:.2} s")
+            .map_err(crate::measurements::io_error)?;
+        writeln!(
+            out,
+            "  Validate error estimate: |E| {ee:.2e}, grad|E|^2 {eg:.2e}"
+        )
+        .map_err(crate::measurements::io_error)?;
+        let sv: Vec<Lin> = v
+            .sample_points()
+            .iter()
+            .map(|p| v.lin(p[0], p[1]))
+            .collect();
+        let fe = 0.05 * sv.iter().map(abs_e_of).fold(0.0, f64::max);
+        let fg = 0.05 * sv.iter().map(|l| norm2(grad_e2_of(l))).fold(0.0, f64::max);
+        let (te, tg) = f.error_estimate();
+        let (xe, xg) = max_rel_err(&f, &v);
+        writeln!(out, "  Test estimate: |E| {te:.2e}, grad|E|^2 {tg:.2e}; Test vs Validate: {xe:.2e}, {xg:.2e}").map_err(crate::measurements::io_error)?;
+        writeln!(
+            out,
+            "  {:>6} {:>6} {:>14} {:>14} {:>14} {:>10} {:>10}",
+            "x/L", "z/L", "|E| V/m", "dE2/dx", "dE2/dz", "est |E|", "est grad"
+        )
+        .map_err(crate::measurements::io_error)?;
+        for p in pts {
+            let (x, z) = (p[0] * L, p[1] * L);
+            let raw = v.raw(x, z);
+            let b = combine(&raw, &v.w_best);
+            let s = combine(&raw, &v.w_second);
+            let g = grad_e2_of(&b);
+            let gs = grad_e2_of(&s);
+            let de = norm2([b[1] - s[1], b[2] - s[2]]) / abs_e_of(&b).max(fe);
+            let dg = norm2([g[0] - gs[0], g[1] - gs[1]]) / norm2(g).max(fg);
+            writeln!(
+                out,
+                "  {:>6.3} {:>6.3} {:>14.8e} {:>14.8e} {:>14.8e} {:>10.1e} {:>10.1e}",
+                p[0],
+                p[1],
+                abs_e_of(&b),
+                g[0],
+                g[1],
+                de,
+                dg
+            )
+            .map_err(crate::measurements::io_error)?;
+        }
+        if !(ee < REQ_VALIDATE.0 && eg < REQ_VALIDATE.1) {
+            return Err(format!(
+                "{name}: the Validate error estimate ({ee:.2e}, {eg:.2e}) misses the requirement {REQ_VALIDATE:?}"
+            ));
+        }
+        if !(xe < REQ_TEST.0 && xg < REQ_TEST.1 && xe <= te && xg <= tg) {
+            return Err(format!(
+                "{name}: Test against Validate ({xe:.2e}, {xg:.2e}) misses the requirement {REQ_TEST:?} or exceeds Test's estimate ({te:.2e}, {tg:.2e})"
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Richardson table of observed orders on a long grid sequence h = L/40 .. L/2560
+/// (`depsim bench --measure reference2d-orders`): raw ~1, then ~2, ~3, ~4 after eliminating
+/// orders 1, 2, 3 -- the integer-power expansion used by the extrapolation.
+pub fn orders_table(out: &mut dyn std::io::Write) -> Result<(), String> {
+    for (name, els) in [("side wall", side_wall()), ("cage", cage())] {
+        let cfg = Config {
+            n_coarse: 40,
+            levels: 7,
+        };
+        let f = Field2d::solve_cfg(L, L, &els, cfg)?;
+        writeln!(out, "{name}:").map_err(crate::measurements::io_error)?;
+        for p in [[0.2, 0.55], [0.3, 0.7], [0.6, 0.35], [0.15, 0.15]] {
+            let raw = f.raw(p[0] * L, p[1] * L);
+            for (c, q) in [
+                (1usize, "phi_x"),
+                (2, "phi_z"),
+                (3, "phi_xx"),
+                (4, "phi_xz"),
+            ] {
+                let mut v: Vec<f64> = raw.iter().map(|r| r[c]).collect();
+                let scale = v.last().unwrap().abs();
+                let mut line = format!("  {p:?} {q:>6}:");
+                for &p in ORDERS.iter().take(4) {
+                    line += &format!(
+                        " [{}]",
+                        orders(&v)
+                            .iter()
+                            .map(|o| format!("{o:.2}"))
+                            .collect::<Vec<_>>()
+                            .join(" ")
+                    );
+                    v = eliminate(&v, p);
+                }
+                writeln!(out, "{line}  |scale| {scale:.2e}")
+                    .map_err(crate::measurements::io_error)?;
+            }
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use std::time::Instant;
-
-    const L: f64 = 1e-3;
-    /// Required accuracy with Quality::Validate (|E|, grad|E|^2); Test: 4x looser.
-    const REQ_VALIDATE: (f64, f64) = (5e-4, 2e-3);
-    const REQ_TEST: (f64, f64) = (2e-3, 8e-3);
-
-    fn side_wall() -> Vec<Electrode2d> {
-        vec![
-            Electrode2d {
-                side: Side::XMinus,
-                lo: 0.6 * L,
-                hi: 0.8 * L,
-                voltage: 1.0,
-            },
-            Electrode2d {
-                side: Side::XMinus,
-                lo: 0.2 * L,
-                hi: 0.4 * L,
-                voltage: -1.0,
-            },
-        ]
-    }
-
-    fn cage() -> Vec<Electrode2d> {
-        let mk = |side, v| Electrode2d {
-            side,
-            lo: 0.25 * L,
-            hi: 0.75 * L,
-            voltage: v,
-        };
-        vec![
-            mk(Side::XMinus, 1.0),
-            mk(Side::XPlus, 1.0),
-            mk(Side::ZMinus, -1.0),
-            mk(Side::ZPlus, -1.0),
-        ]
-    }
-
-    /// Observed orders log2(d_k / d_{k+1}) of the successive differences of a sequence.
-    fn orders(v: &[f64]) -> Vec<f64> {
-        let d: Vec<f64> = v.windows(2).map(|w| w[1] - w[0]).collect();
-        d.windows(2).map(|w| (w[0] / w[1]).abs().log2()).collect()
-    }
-
-    /// One Richardson step eliminating order p from a level sequence.
-    fn eliminate(v: &[f64], p: f64) -> Vec<f64> {
-        let f = 1.0 / (2f64.powf(p) - 1.0);
-        v.windows(2).map(|w| w[1] + (w[1] - w[0]) * f).collect()
-    }
-
-    /// Max relative errors (|E|, grad|E|^2) of `f` against `r` over `r`'s sample points.
-    fn max_rel_err(f: &Field2d, r: &Field2d) -> (f64, f64) {
-        let pts = r.sample_points();
-        let rv: Vec<Lin> = pts.iter().map(|p| r.lin(p[0], p[1])).collect();
-        let me = rv.iter().map(abs_e_of).fold(0.0, f64::max);
-        let mg = rv.iter().map(|v| norm2(grad_e2_of(v))).fold(0.0, f64::max);
-        let (mut te, mut tg) = (0.0f64, 0.0f64);
-        for (p, v) in pts.iter().zip(&rv) {
-            let w = f.lin(p[0], p[1]);
-            te = te.max(norm2([w[1] - v[1], w[2] - v[2]]) / abs_e_of(v).max(0.05 * me));
-            let (a, b) = (grad_e2_of(&w), grad_e2_of(v));
-            tg = tg.max(norm2([a[0] - b[0], a[1] - b[1]]) / norm2(b).max(0.05 * mg));
-        }
-        (te, tg)
-    }
 
     #[test]
     fn linear_potential_is_exact() {
@@ -1276,124 +1416,5 @@ mod tests {
         }];
         assert!(Field2d::solve(L, L, &e, Quality::Test).is_err());
         assert!(Field2d::solve(L, L, &[], Quality::Test).is_err());
-    }
-
-    /// Table for Quality::Validate (run with --ignored --nocapture).
-    #[test]
-    #[ignore]
-    fn validate_table() {
-        for (name, els, pts) in [
-            (
-                "side wall",
-                side_wall(),
-                vec![
-                    [0.1, 0.5],
-                    [0.2, 0.55],
-                    [0.3, 0.7],
-                    [0.6, 0.35],
-                    [0.15, 0.15],
-                    [0.5, 0.9],
-                ],
-            ),
-            (
-                "DEP cage",
-                cage(),
-                vec![
-                    [0.5, 0.5],
-                    [0.4, 0.5],
-                    [0.3, 0.6],
-                    [0.2, 0.4],
-                    [0.6, 0.15],
-                    [0.8, 0.7],
-                ],
-            ),
-        ] {
-            let t = Instant::now();
-            let v = Field2d::solve(L, L, &els, Quality::Validate).unwrap();
-            let tv = t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let f = Field2d::solve(L, L, &els, Quality::Test).unwrap();
-            let tt = t.elapsed().as_secs_f64();
-            let (ee, eg) = v.error_estimate();
-            println!("\n{name}: Validate {tv:.2} s, Test {tt:.2} s");
-            println!("  Validate error estimate: |E| {ee:.2e}, grad|E|^2 {eg:.2e}");
-            let sv: Vec<Lin> = v
-                .sample_points()
-                .iter()
-                .map(|p| v.lin(p[0], p[1]))
-                .collect();
-            let fe = 0.05 * sv.iter().map(abs_e_of).fold(0.0, f64::max);
-            let fg = 0.05 * sv.iter().map(|l| norm2(grad_e2_of(l))).fold(0.0, f64::max);
-            let (te, tg) = f.error_estimate();
-            let (xe, xg) = max_rel_err(&f, &v);
-            println!("  Test estimate: |E| {te:.2e}, grad|E|^2 {tg:.2e}; Test vs Validate: {xe:.2e}, {xg:.2e}");
-            println!(
-                "  {:>6} {:>6} {:>14} {:>14} {:>14} {:>10} {:>10}",
-                "x/L", "z/L", "|E| V/m", "dE2/dx", "dE2/dz", "est |E|", "est grad"
-            );
-            for p in pts {
-                let (x, z) = (p[0] * L, p[1] * L);
-                let raw = v.raw(x, z);
-                let b = combine(&raw, &v.w_best);
-                let s = combine(&raw, &v.w_second);
-                let g = grad_e2_of(&b);
-                let gs = grad_e2_of(&s);
-                let de = norm2([b[1] - s[1], b[2] - s[2]]) / abs_e_of(&b).max(fe);
-                let dg = norm2([g[0] - gs[0], g[1] - gs[1]]) / norm2(g).max(fg);
-                println!(
-                    "  {:>6.3} {:>6.3} {:>14.8e} {:>14.8e} {:>14.8e} {:>10.1e} {:>10.1e}",
-                    p[0],
-                    p[1],
-                    abs_e_of(&b),
-                    g[0],
-                    g[1],
-                    de,
-                    dg
-                );
-            }
-            assert!(ee < REQ_VALIDATE.0 && eg < REQ_VALIDATE.1);
-            assert!(xe < REQ_TEST.0 && xg < REQ_TEST.1 && xe <= te && xg <= tg);
-        }
-    }
-
-    /// Richardson table of observed orders on a long grid sequence h = L/40 .. L/2560
-    /// (run with --ignored --nocapture): raw ~1, then ~2, ~3, ~4 after eliminating
-    /// orders 1, 2, 3 -- the integer-power expansion used by the extrapolation.
-    #[test]
-    #[ignore]
-    fn orders_table() {
-        for (name, els) in [("side wall", side_wall()), ("cage", cage())] {
-            let cfg = Config {
-                n_coarse: 40,
-                levels: 7,
-            };
-            let f = Field2d::solve_cfg(L, L, &els, cfg).unwrap();
-            println!("{name}:");
-            for p in [[0.2, 0.55], [0.3, 0.7], [0.6, 0.35], [0.15, 0.15]] {
-                let raw = f.raw(p[0] * L, p[1] * L);
-                for (c, q) in [
-                    (1usize, "phi_x"),
-                    (2, "phi_z"),
-                    (3, "phi_xx"),
-                    (4, "phi_xz"),
-                ] {
-                    let mut v: Vec<f64> = raw.iter().map(|r| r[c]).collect();
-                    let scale = v.last().unwrap().abs();
-                    let mut line = format!("  {p:?} {q:>6}:");
-                    for &p in ORDERS.iter().take(4) {
-                        line += &format!(
-                            " [{}]",
-                            orders(&v)
-                                .iter()
-                                .map(|o| format!("{o:.2}"))
-                                .collect::<Vec<_>>()
-                                .join(" ")
-                        );
-                        v = eliminate(&v, p);
-                    }
-                    println!("{line}  |scale| {scale:.2e}");
-                }
-            }
-        }
     }
 }

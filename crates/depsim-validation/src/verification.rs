@@ -1570,60 +1570,6 @@ mod tests {
     }
 
     #[test]
-    #[ignore = "measurement for docs/VALIDATION.md"]
-    fn explore_high_contrast_mst_real_vs_complex() {
-        // The real (DC) solver at the same contrast as the cell at 1 MHz (Re K = 0.917):
-        // does its MST error at a/h = 3.2 and 4.8 match the complex case's?
-        use crate::force_cases::linear_field_problem;
-        use depsim::forces::{mst_on_sphere, mst_radius, FieldSample};
-        for n in [16, 24] {
-            let (es, p, exact) = linear_field_problem(n, 35.5, 1.0, 1.0).unwrap();
-            let field = es.field();
-            let rule = SphereRule::gauss_product(12).unwrap();
-            let r = mst_radius(&[p], 0, [1.0; 3], 1.0);
-            let (f, _) =
-                mst_on_sphere(&field, 1.0, p.center, r, &rule, FieldSample::Recovered).unwrap();
-            println!(
-                "real, eps_p/eps_c = 35.5 (beta {:.3}), n = {n}: F_z / exact_z = {:.4}",
-                p.beta,
-                f[2] / exact[2]
-            );
-        }
-    }
-
-    #[test]
-    #[ignore = "measurement for docs/VALIDATION.md (about a minute)"]
-    fn explore_block_preconditioners() {
-        use depsim::electrostatics::ac::{BlockPreconditioner, GmresParams};
-        let tans = [0.0, 0.1, 1.0, 10.0, 100.0, 1e3];
-        let ns = [8, 16, 24, 32];
-        for (name, g) in [
-            ("PRESB, 1 V-cycle", GmresParams::default()),
-            (
-                "PRESB, 2 V-cycles",
-                GmresParams {
-                    vcycles: 2,
-                    ..Default::default()
-                },
-            ),
-            (
-                "block diagonal, 1 V-cycle",
-                GmresParams {
-                    preconditioner: BlockPreconditioner::BlockDiagonal,
-                    ..Default::default()
-                },
-            ),
-        ] {
-            let t = std::time::Instant::now();
-            let rows = block_iterations(&ns, &tans, g).unwrap();
-            println!(
-                "{name}: tangents {tans:?}: {rows:?} ({:.1} s)",
-                t.elapsed().as_secs_f64()
-            );
-        }
-    }
-
-    #[test]
     fn presb_iterations_stay_bounded_in_mesh_and_loss_tangent() {
         let rows = presb_iterations(&[8, 16], &[0.0, 1.0, 1e3]).unwrap();
         println!("{rows:?}");

@@ -695,54 +695,10 @@ impl ElectricForces {
     }
 }
 
-/// The cost measurements' device: the cage on `n` x n/2 x n cells, and its particle-free
-/// potential, solved.
-#[cfg(test)]
-pub(crate) fn growth_cage(
-    n: usize,
-) -> (
-    crate::scenario::Scenario,
-    crate::electrostatics::Electrostatics,
-) {
-    let mut sc =
-        crate::scenario::Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml"))
-            .unwrap();
-    sc.domain.cells = [n, n / 2, n];
-    let mut free = sc.clone();
-    free.particles.clear();
-    let mut empty = crate::electrostatics::Electrostatics::for_scenario(
-        &free,
-        crate::electrostatics::PotentialOptions::default(),
-    )
-    .unwrap();
-    empty.solve(false).unwrap();
-    (sc, empty)
-}
-
-/// `n` copies of the cage's particle in rows of four, 3 radii apart (the cost measurements'
-/// particles).
-#[cfg(test)]
-pub(crate) fn growth_particles(
-    base: &crate::scenario::Scenario,
-    n: usize,
-) -> Vec<crate::scenario::Particle> {
-    (0..n)
-        .map(|k| {
-            let mut p = base.particles[0].clone();
-            p.center = [
-                0.2e-3 + 0.15e-3 * (k % 4) as f64,
-                0.25e-3,
-                0.3e-3 + 0.3e-3 * (k / 4) as f64,
-            ];
-            p
-        })
-        .collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::electrostatics::{Electrostatics, PotentialOptions};
+    use crate::electrostatics::PotentialOptions;
     use crate::mesh::Mesh;
     use crate::scenario::Wall;
 
@@ -781,105 +737,6 @@ mod tests {
         assert!((v - 4.0 * PI / 105.0).abs() < 1e-12, "{v}");
         assert!((integral(&|n| n[0].powi(4) * n[2].powi(2)) - 4.0 * PI / 35.0).abs() < 1e-12);
         assert!(SphereRule::gauss_product(1).is_err());
-    }
-
-    /// MST cost against the potential solve: the DEP cage at 32x16x32 cells with 10
-    /// particles (a = 0.05 mm, eps_p = 1.5). A benchmark print, not an assertion.
-    #[test]
-    #[ignore]
-    fn bench_mst_10_particles_32x16x32() {
-        use crate::scenario::Scenario;
-        let src = include_str!("../../../scenarios/cage.toml");
-        let mut sc = Scenario::from_toml_str(src).unwrap();
-        let proto = sc.particles[0].clone();
-        sc.particles.clear();
-        let free_es = {
-            let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
-            es.solve(false).unwrap();
-            es
-        };
-        for i in 0..5 {
-            for z in [0.35e-3, 0.65e-3] {
-                let mut p = proto.clone();
-                p.center = [0.2e-3 + 0.15e-3 * i as f64, 0.25e-3, z];
-                sc.particles.push(p);
-            }
-        }
-        let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
-        es.solve(false).unwrap();
-        let spheres = crate::electrostatics::scenario_spheres(&sc);
-        let moved: Vec<Sphere> = spheres
-            .iter()
-            .map(|s| Sphere {
-                center: add(s.center, [1e-6, 0.0, 0.5e-6]),
-                ..*s
-            })
-            .collect();
-        let t = std::time::Instant::now();
-        es.set_particles(&moved).unwrap();
-        let info = es.solve(true).unwrap();
-        let t_solve = t.elapsed().as_secs_f64();
-        let t = std::time::Instant::now();
-        let field = es.field();
-        let t_rec = t.elapsed().as_secs_f64();
-        let free = free_es.field();
-        let particles: Vec<ForceParticle> =
-            moved.iter().map(|s| ForceParticle::dc(s, 1.0)).collect();
-        for n in [8usize, 12, 16] {
-            let forces = ElectricForces::new(MstOptions {
-                method: MstMethod::Surface,
-                rule_points: n,
-                ..Default::default()
-            })
-            .unwrap();
-            let reps = 20;
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                std::hint::black_box(forces.compute(&particles, &field, &free, 1.0).unwrap());
-            }
-            let t_mst = t.elapsed().as_secs_f64() / reps as f64;
-            println!(
-                "32x16x32, 10 particles, rule {} points: forces {:.3e} s; warm update+solve {:.3e} s ({} it), recovery {:.3e} s; forces / (solve + recovery) = {:.2} %",
-                forces.rule().len(), t_mst, t_solve, info.iterations, t_rec, 100.0 * t_mst / (t_solve + t_rec)
-            );
-        }
-    }
-
-    /// The shell MST's cost against the mesh and the particle count (the cage, particles of
-    /// a = 0.05 mm on a grid of positions; fastest of 5): docs/BENCHMARKS.md.
-    #[test]
-    #[ignore]
-    fn bench_shell_mst_growth() {
-        for n in [32usize, 48, 64] {
-            let (mut sc, empty) = growth_cage(n);
-            let base = sc.clone();
-            let f0 = empty.field();
-            for np in [1usize, 2, 4, 8] {
-                sc.particles = growth_particles(&base, np);
-                let mut es =
-                    Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
-                es.solve(false).unwrap();
-                let field = es.potential_only();
-                let ps: Vec<ForceParticle> = sc
-                    .particles
-                    .iter()
-                    .map(|p| ForceParticle::of_particle(p, &sc))
-                    .collect();
-                let forces = ElectricForces::for_scenario(MstOptions::shell(), &sc).unwrap();
-                let mut best = f64::INFINITY;
-                for _ in 0..5 {
-                    let t = std::time::Instant::now();
-                    std::hint::black_box(forces.compute(&ps, &field, &f0, 1.0).unwrap());
-                    best = best.min(t.elapsed().as_secs_f64());
-                }
-                println!(
-                    "{n}x{}x{n} ({} P2 nodes), {np} particles: shell MST {:.2} ms",
-                    n / 2,
-                    es.mesh.n_p2(),
-                    best * 1e3
-                );
-            }
-        }
     }
 
     #[test]

@@ -318,7 +318,20 @@ pub struct Multigrid {
     lanczos: LanczosWork,
     coarse: Coarse,
     params: MultigridParams,
-    setup_seconds: f64,
+    setup: SetupTimes,
+}
+
+/// Wall times of the phases of [`Multigrid::new`], in seconds.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct SetupTimes {
+    /// The Galerkin products `P^T A P` (symbolic and numeric) and the restrictions.
+    pub galerkin: f64,
+    /// The smoothers: inverse diagonals and the Lanczos estimates of `lambda_max(D^-1 A)`.
+    pub smoothers: f64,
+    /// The coarsest level's Cholesky factorisation.
+    pub coarse: f64,
+    /// All of [`Multigrid::new`].
+    pub total: f64,
 }
 
 /// Deterministic pseudo-random numbers in [-1, 1) (splitmix64), for the
@@ -764,6 +777,7 @@ impl Multigrid {
             lambda_max: 0.0,
             transfer: None,
         }];
+        let t_galerkin = Instant::now();
         for (l, p) in prolongations.into_iter().enumerate() {
             let a = &levels[l].a;
             if a.nrows <= params.coarse_max_dofs {
@@ -791,12 +805,17 @@ impl Multigrid {
                 transfer: None,
             });
         }
+        let galerkin = t_galerkin.elapsed().as_secs_f64();
         let nl = levels.len();
         let mut lanczos = LanczosWork::default();
+        let t_smoothers = Instant::now();
         for (l, lev) in levels.iter_mut().enumerate().take(nl - 1) {
             lev.setup_smoother(l, params, &mut lanczos)?;
         }
+        let smoothers = t_smoothers.elapsed().as_secs_f64();
+        let t_coarse = Instant::now();
         let coarse = Coarse::new(&levels[nl - 1].a, nl - 1, params.pin_coarse)?;
+        let coarse_seconds = t_coarse.elapsed().as_secs_f64();
         let work = levels
             .iter()
             .enumerate()
@@ -824,7 +843,12 @@ impl Multigrid {
             lanczos,
             coarse,
             params: params.clone(),
-            setup_seconds: t0.elapsed().as_secs_f64(),
+            setup: SetupTimes {
+                galerkin,
+                smoothers,
+                coarse: coarse_seconds,
+                total: t0.elapsed().as_secs_f64(),
+            },
         })
     }
 
@@ -938,7 +962,12 @@ impl Multigrid {
 
     /// Wall time of [`Multigrid::new`].
     pub fn setup_seconds(&self) -> f64 {
-        self.setup_seconds
+        self.setup.total
+    }
+
+    /// Wall times of the phases of [`Multigrid::new`].
+    pub fn setup_times(&self) -> SetupTimes {
+        self.setup
     }
 }
 
@@ -1023,16 +1052,17 @@ impl Preconditioner for Multigrid {
     }
 }
 
-#[cfg(test)]
-pub(crate) mod tests {
-    use super::*;
-    use crate::linalg::cg::{pcg, CgParams, CgWorkspace};
-    use std::f64::consts::PI;
+/// The model problem of a geometric multigrid: the 7-point finite-difference Laplacian (with a
+/// variable coefficient) on the unit cube and its hierarchy of trilinear prolongations. The
+/// tests and `depsim bench --measure multigrid-poisson` run the V-cycle on it, apart from any
+/// finite-element assembly.
+pub mod model {
+    use crate::linalg::Csr;
 
     /// 7-point finite-difference matrix of `-div(k grad u)` on the unit cube
     /// with `n^3` interior points, homogeneous Dirichlet conditions; the
     /// coefficient on an edge is the harmonic mean of `k` at its end points.
-    pub(crate) fn fd_matrix(n: usize, k: &dyn Fn(f64, f64, f64) -> f64) -> Csr {
+    pub fn fd_matrix(n: usize, k: &dyn Fn(f64, f64, f64) -> f64) -> Csr {
         let h = 1.0 / (n + 1) as f64;
         let id = |i: usize, j: usize, l: usize| i + n * (j + n * l);
         let pos = |i: isize| (i + 1) as f64 * h;
@@ -1068,7 +1098,7 @@ pub(crate) mod tests {
     }
 
     /// Trilinear interpolation from `nc^3` to `(2 nc + 1)^3` interior points.
-    pub(crate) fn trilinear(nc: usize) -> Csr {
+    pub fn trilinear(nc: usize) -> Csr {
         let nf = 2 * nc + 1;
         let p1 = |i: usize| -> Vec<(usize, f64)> {
             if i % 2 == 1 {
@@ -1103,7 +1133,7 @@ pub(crate) mod tests {
     }
 
     /// Prolongations n -> (n-1)/2 -> ... down to 3 points per side.
-    pub(crate) fn hierarchy(n: usize) -> Vec<Csr> {
+    pub fn hierarchy(n: usize) -> Vec<Csr> {
         let mut ps = Vec::new();
         let mut m = n;
         while m > 3 {
@@ -1113,6 +1143,14 @@ pub(crate) mod tests {
         }
         ps
     }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    pub(crate) use super::model::{fd_matrix, hierarchy, trilinear};
+    use super::*;
+    use crate::linalg::cg::{pcg, CgParams, CgWorkspace};
+    use std::f64::consts::PI;
 
     pub(crate) fn test_params() -> MultigridParams {
         MultigridParams {
@@ -1485,101 +1523,5 @@ pub(crate) mod tests {
         if let Err(e) = e {
             assert!(e.to_string().contains("row 5"));
         }
-    }
-
-    /// `cargo test --release -- --ignored --nocapture bench_poisson_63`
-    #[test]
-    #[ignore]
-    fn bench_poisson_63() {
-        let n = 63;
-        let a = fd_matrix(n, &|_, _, _| 1.0);
-        let m = a.nrows;
-        let ps = hierarchy(n);
-        let t = Instant::now();
-        let mut mg = Multigrid::new(a, ps, &test_params()).unwrap();
-        let setup_total = t.elapsed().as_secs_f64();
-        println!("levels (dofs, nnz): {:?}", mg.levels());
-        println!("lambda_max(D^-1 A): {:?}", mg.lambda_max());
-        println!(
-            "setup: {:.1} ms (Multigrid::new reports {:.1} ms)",
-            1e3 * setup_total,
-            1e3 * mg.setup_seconds()
-        );
-        let b = rhs(n);
-        let mut z = vec![0.0; m];
-        let reps = 20;
-        mg.apply(&b, &mut z);
-        let t = Instant::now();
-        for _ in 0..reps {
-            mg.apply(&b, &mut z);
-        }
-        let vc = t.elapsed().as_secs_f64() / reps as f64;
-        let a = mg.fine().clone();
-        let mut y = vec![0.0; m];
-        let reps = 50;
-        a.matvec_serial(&b, &mut y);
-        let t = Instant::now();
-        for _ in 0..reps {
-            a.matvec_serial(&b, &mut y);
-        }
-        let mv_s = t.elapsed().as_secs_f64() / reps as f64;
-        a.matvec(&b, &mut y);
-        let t = Instant::now();
-        for _ in 0..reps {
-            a.matvec(&b, &mut y);
-        }
-        let mv_p = t.elapsed().as_secs_f64() / reps as f64;
-        let t = Instant::now();
-        let (_, it) = solve(&mut mg, &b, 1e-8);
-        let ts = t.elapsed().as_secs_f64();
-        println!(
-            "V-cycle {:.2} ms = {:.1} parallel fine matvecs; matvec serial {:.2} ms, parallel {:.2} ms ({:.2}x, {} threads)",
-            1e3 * vc,
-            vc / mv_p,
-            1e3 * mv_s,
-            1e3 * mv_p,
-            mv_s / mv_p,
-            rayon::current_num_threads()
-        );
-        println!("PCG to 1e-8: {it} iterations, {:.1} ms", 1e3 * ts);
-    }
-}
-#[cfg(test)]
-mod bench {
-    use super::tests::*;
-    use super::*;
-    fn min_time(reps: usize, mut f: impl FnMut()) -> f64 {
-        (0..reps)
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64() * 1e3
-            })
-            .fold(f64::INFINITY, f64::min)
-    }
-    #[test]
-    #[ignore]
-    fn bench_setup_breakdown() {
-        let n = 63;
-        let a = fd_matrix(n, &|_, _, _| 1.0);
-        let ps = hierarchy(n);
-        let (plan, c) = Ptap::new(&a, &ps[0]);
-        let mut c2 = c.clone();
-        let t_new = min_time(10, || drop(Ptap::new(&a, &ps[0])));
-        let t_num = min_time(10, || plan.numeric(&a, &ps[0], &mut c2));
-        let mut inv = Vec::new();
-        inverse_diagonal(&a, 0, &mut inv).unwrap();
-        let mut ws = LanczosWork::default();
-        let t_lz = min_time(10, || {
-            let _ = estimate_lambda_max(&a, &inv, 12, &mut ws);
-        });
-        let x = vec![1.0; a.nrows];
-        let mut y = vec![0.0; a.nrows];
-        let t_mv = min_time(20, || a.matvec_serial(&x, &mut y));
-        let t_mvp = min_time(20, || a.matvec(&x, &mut y));
-        let t_mg = min_time(5, || {
-            drop(Multigrid::new(a.clone(), ps.clone(), &test_params()).unwrap())
-        });
-        println!("min ms: ptap new {t_new:.1} numeric {t_num:.1} lanczos12 {t_lz:.1} matvec {t_mv:.2}/{t_mvp:.2} mg-new(incl clone) {t_mg:.1}");
     }
 }
