@@ -12,7 +12,8 @@ use depsim::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
 use depsim::linalg::cg::{pcg, CgParams, CgWorkspace, Preconditioner};
 use depsim::linalg::multigrid::{model, Multigrid, MultigridParams};
 use depsim::linalg::vec3::add;
-use depsim::scenario::{Particle, Scenario};
+use depsim::scenario::{ForceModel, Particle, Scenario};
+use depsim::simulation::{RunTimes, Simulation};
 use depsim::stokes::{InnerPreconditioner, StokesMethod, StokesOptions};
 use depsim_validation::measurements::{io_error, Measurement, MEASUREMENTS};
 use std::io::Write;
@@ -46,6 +47,13 @@ const SOLVER_MEASUREMENTS: &[Measurement] = &[
         what: "the shell MST's cost on 32-64 cells and 1-8 particles in the cage, fastest of 5 \
                (a minute)",
         run: shell_mst_growth,
+    },
+    Measurement {
+        name: "particle-growth",
+        what: "the coupled step per phase against the particle count: N = 1, 10, 100 random \
+               particles of 1.6 cells radius in the cage at 32x16x32 (MST), and N = 1000 of 1.2 \
+               cells radius at 48x24x48 with the PD force (and N = 100 there); three steps after a first (minutes)",
+        run: particle_growth,
     },
     Measurement {
         name: "patch-mst-growth",
@@ -397,6 +405,134 @@ fn patch_mst_growth(out: &mut dyn Write) -> Result<(), String> {
                 best * 1e3,
                 pf.last.fine_nodes,
                 build * 1e3
+            )
+            .map_err(io_error)?;
+        }
+    }
+    Ok(())
+}
+
+/// `n` copies of `proto` at seeded pseudo-random positions in the box, at least `gap` radii
+/// apart and from the walls (rejection sampling; an error when they do not fit).
+fn random_particles(
+    sc: &Scenario,
+    proto: &Particle,
+    n: usize,
+    gap: f64,
+) -> Result<Vec<Particle>, String> {
+    let a = proto.radius;
+    let size = sc.domain.size;
+    let mut i = 0;
+    let mut next = || {
+        i += 1;
+        0.5 * (depsim::linalg::pseudo_random(i) + 1.0)
+    };
+    let mut out: Vec<Particle> = Vec::with_capacity(n);
+    let margin = a * (1.0 + gap);
+    let mut tries = 0usize;
+    while out.len() < n {
+        tries += 1;
+        if tries > 1000 * n {
+            return Err(format!(
+                "{n} particles of radius {a:e} m do not fit {gap} radii apart"
+            ));
+        }
+        let c: [f64; 3] = std::array::from_fn(|k| margin + (size[k] - 2.0 * margin) * next());
+        if out.iter().any(|q| {
+            let d = depsim::linalg::vec3::norm(depsim::linalg::vec3::sub(q.center, c));
+            d < 2.0 * a * (1.0 + gap / 2.0)
+        }) {
+            continue;
+        }
+        let mut p = proto.clone();
+        p.center = c;
+        out.push(p);
+    }
+    Ok(out)
+}
+
+/// The per-step phases of steps 2..=4 of `sc`.
+fn measured_steps(sc: &Scenario) -> Result<(f64, RunTimes, f64, f64), String> {
+    let t = Instant::now();
+    let mut sim = Simulation::new(sc).map_err(text)?;
+    let setup = t.elapsed().as_secs_f64();
+    sim.step().map_err(text)?;
+    let before = sim.statistics().times;
+    let dlm_before = sim.statistics().iterations.dlm;
+    let steps = 3;
+    let t = Instant::now();
+    for _ in 0..steps {
+        sim.step().map_err(text)?;
+    }
+    let wall = t.elapsed().as_secs_f64() / steps as f64;
+    let now = sim.statistics().times;
+    let per = |a: f64, b: f64| (a - b) / steps as f64;
+    let d = RunTimes {
+        potential: per(now.potential, before.potential),
+        forces: per(now.forces, before.forces),
+        stokes: per(now.stokes, before.stokes),
+        advection: per(now.advection, before.advection),
+        dlm: per(now.dlm, before.dlm),
+        output: 0.0,
+        stokes_prepare: per(now.stokes_prepare, before.stokes_prepare),
+        stokes_velocity: per(now.stokes_velocity, before.stokes_velocity),
+        stokes_blocks: per(now.stokes_blocks, before.stokes_blocks),
+        stokes_pressure: per(now.stokes_pressure, before.stokes_pressure),
+    };
+    let dlm_it = (sim.statistics().iterations.dlm - dlm_before) as f64 / steps as f64;
+    Ok((setup, d, wall, dlm_it))
+}
+
+fn particle_growth(out: &mut dyn Write) -> Result<(), String> {
+    writeln!(
+        out,
+        "{:>9} {:>5} {:>6} | {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8}",
+        "mesh",
+        "N",
+        "force",
+        "step",
+        "potent.",
+        "forces",
+        "stokes",
+        "(prep.)",
+        "advect.",
+        "dlm",
+        "dlm it.",
+        "set-up"
+    )
+    .map_err(io_error)?;
+    for (cells, radius, force, counts) in [
+        (
+            [32usize, 16, 32],
+            0.05e-3,
+            ForceModel::Mst,
+            &[1usize, 10, 100][..],
+        ),
+        ([48, 24, 48], 0.025e-3, ForceModel::Pd, &[100, 1000][..]),
+    ] {
+        let mut sc =
+            Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml")).map_err(text)?;
+        sc.domain.cells = cells;
+        sc.solver.force = force;
+        let mut proto = sc.particles[0].clone();
+        proto.radius = radius;
+        for &n in counts {
+            sc.particles = random_particles(&sc, &proto, n, 0.5)?;
+            let (setup, t, wall, dlm_it) = measured_steps(&sc)?;
+            writeln!(
+                out,
+                "{:>9} {n:>5} {:>6} | {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} | {:>8.0} {:>8.2}",
+                format!("{}x{}x{}", cells[0], cells[1], cells[2]),
+                format!("{force:?}").to_lowercase(),
+                wall,
+                t.potential,
+                t.forces,
+                t.stokes,
+                t.stokes_prepare,
+                t.advection,
+                t.dlm,
+                dlm_it,
+                setup
             )
             .map_err(io_error)?;
         }

@@ -201,6 +201,8 @@ pub struct FlowSolver {
     /// Per particle: the barrier force, (force, torque) for the rigid operator, and the
     /// rigid fit of the velocity.
     barrier_force: Vec<[f64; 3]>,
+    /// The neighbour search of the barrier and the hard contacts.
+    pairs: particles::PairSearch,
     wrench: Vec<Wrench>,
     fit: Vec<[f64; 6]>,
 }
@@ -259,6 +261,7 @@ impl FlowSolver {
             zero: Vec::new(),
             spheres: Vec::new(),
             barrier_force: Vec::new(),
+            pairs: particles::PairSearch::default(),
             wrench: Vec::new(),
             fit: Vec::new(),
         })
@@ -421,9 +424,13 @@ impl FlowSolver {
                 .push(vec3::add(*f, vec3::scale(excess, self.params.gravity)));
             self.torque.push(*t);
         }
-        contact = self
-            .barrier
-            .apply(bodies, size, &mut self.force, &mut self.barrier_force);
+        contact = self.barrier.apply(
+            bodies,
+            size,
+            &mut self.force,
+            &mut self.barrier_force,
+            &mut self.pairs,
+        );
         for b in bodies.iter_mut() {
             self.old_velocity.push(b.velocity);
             self.saved_center.push(b.center);
@@ -569,6 +576,7 @@ impl FlowSolver {
             &self.old_velocity,
             self.params.dt,
             self.mesh.size(),
+            &mut self.pairs,
         );
         Ok((dlm, hard))
     }

@@ -219,12 +219,163 @@ struct Collocation {
     d: Vec<f64>,
     /// Global node -> local index + 1 (0 = not touched); reset after each build.
     stamp: Vec<u32>,
+    /// Per local node: the first particle whose point interpolates from it.
+    node_owner: Vec<u32>,
+    /// Pairs of particles whose points share a node (repeats allowed): the couplings of Q.
+    links: Vec<(u32, u32)>,
+}
+
+/// The particles whose collocation points share nodes, directly or through others: `Q = B D
+/// B^T` couples the points of one cluster only, so the multiplier solves and the rigid-body
+/// system of the DLM step split by cluster, and the step's cost grows with the particles
+/// rather than with their square. Built by [`Dlm::prepare`] in buffers that keep their
+/// capacity. Each list is in increasing order within a cluster; the clusters are ordered by
+/// their first particle.
+#[derive(Default)]
+struct Clusters {
+    /// Cluster c: particles `parts[part_ptr[c]..part_ptr[c + 1]]`, points
+    /// `points[point_ptr[c]..]`, local nodes `nodes[node_ptr[c]..]`.
+    part_ptr: Vec<usize>,
+    parts: Vec<u32>,
+    point_ptr: Vec<usize>,
+    points: Vec<u32>,
+    node_ptr: Vec<usize>,
+    nodes: Vec<u32>,
+    /// Per particle: its cluster and its place in that cluster's list.
+    of_part: Vec<(usize, usize)>,
+    /// Per particle its first point, and one past the last point (a particle's points are
+    /// consecutive).
+    start: Vec<usize>,
+    /// Per local node: its place in its cluster's node list.
+    node_slot: Vec<u32>,
+    /// Union-find parents of the particles, and per root its cluster (scratch).
+    parent: Vec<usize>,
+    root_cluster: Vec<usize>,
+}
+
+/// `out`: the values of `items` (cluster, value) grouped by cluster in their order, `ptr` the
+/// start of each cluster's group (a counting sort into reused buffers).
+fn sort_by_cluster(
+    ptr: &mut Vec<usize>,
+    out: &mut Vec<u32>,
+    nc: usize,
+    items: impl Iterator<Item = (usize, u32)> + Clone,
+) {
+    ptr.clear();
+    ptr.resize(nc + 1, 0);
+    for (c, _) in items.clone() {
+        ptr[c + 1] += 1;
+    }
+    for c in 0..nc {
+        ptr[c + 1] += ptr[c];
+    }
+    out.clear();
+    out.resize(ptr[nc], 0);
+    for (c, v) in items {
+        out[ptr[c]] = v;
+        ptr[c] += 1;
+    }
+    for c in (1..=nc).rev() {
+        ptr[c] = ptr[c - 1];
+    }
+    ptr[0] = 0;
+}
+
+impl Clusters {
+    fn len(&self) -> usize {
+        self.part_ptr.len() - 1
+    }
+
+    fn find(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+
+    /// The clusters of the `nb` particles of `col`.
+    fn build(&mut self, col: &Collocation, nb: usize) {
+        self.start.clear();
+        self.start.resize(nb + 1, col.owner.len());
+        for k in (0..col.owner.len()).rev() {
+            self.start[col.owner[k]] = k;
+        }
+        for i in (0..nb).rev() {
+            self.start[i] = self.start[i].min(self.start[i + 1]);
+        }
+        self.parent.clear();
+        self.parent.extend(0..nb);
+        for &(a, b) in &col.links {
+            let (ra, rb) = (
+                Self::find(&mut self.parent, a as usize),
+                Self::find(&mut self.parent, b as usize),
+            );
+            if ra != rb {
+                // The smaller index as the root: the root is the cluster's first particle.
+                let (lo, hi) = (ra.min(rb), ra.max(rb));
+                self.parent[hi] = lo;
+            }
+        }
+        self.root_cluster.clear();
+        self.root_cluster.resize(nb, usize::MAX);
+        self.of_part.clear();
+        self.of_part.resize(nb, (0, 0));
+        let mut nc = 0;
+        for i in 0..nb {
+            let r = Self::find(&mut self.parent, i);
+            if self.root_cluster[r] == usize::MAX {
+                self.root_cluster[r] = nc;
+                nc += 1;
+            }
+            self.of_part[i].0 = self.root_cluster[r];
+        }
+        // Counting sorts by cluster: particles, points, nodes (each stays in increasing order).
+        let of_part = &self.of_part;
+        sort_by_cluster(
+            &mut self.part_ptr,
+            &mut self.parts,
+            nc,
+            (0..nb).map(|i| (of_part[i].0, i as u32)),
+        );
+        sort_by_cluster(
+            &mut self.point_ptr,
+            &mut self.points,
+            nc,
+            (0..col.owner.len()).map(|k| (of_part[col.owner[k]].0, k as u32)),
+        );
+        sort_by_cluster(
+            &mut self.node_ptr,
+            &mut self.nodes,
+            nc,
+            (0..col.nodes.len()).map(|l| (of_part[col.node_owner[l] as usize].0, l as u32)),
+        );
+        for c in 0..nc {
+            for slot in self.part_ptr[c]..self.part_ptr[c + 1] {
+                let i = self.parts[slot] as usize;
+                self.of_part[i].1 = slot - self.part_ptr[c];
+            }
+        }
+        self.node_slot.clear();
+        self.node_slot.resize(col.nodes.len(), 0);
+        for c in 0..nc {
+            for (slot, &l) in self.nodes[self.node_ptr[c]..self.node_ptr[c + 1]]
+                .iter()
+                .enumerate()
+            {
+                self.node_slot[l as usize] = slot as u32;
+            }
+        }
+    }
 }
 
 /// Groups of the DLM step's Q solves run in parallel, each on a workspace of its own
 /// ([`QWork`]): enough for two threads to balance, few enough that the memory is that of a
 /// few solves whatever the particle count.
 const DLM_WORKSPACES: usize = 8;
+
+/// What one multiplier solve gave: its iterations and relative residual, or why it failed.
+type SolveResult = Option<Result<(usize, f64), DlmError>>;
 
 /// The buffers of one CG solve with Q ([`QWork::solve`]).
 #[derive(Default)]
@@ -234,18 +385,77 @@ struct QWork {
     tmp: Vec<f64>,
 }
 
-/// `Q = B D B^T` on the points of one component, with the node scratch of its product.
+/// `Q = B D B^T` on the points of one cluster (or all), one component, with the node scratch
+/// of its product.
 struct QOp<'a> {
     col: &'a Collocation,
+    cl: &'a Clusters,
+    on: On<'a>,
     tmp: &'a mut [f64],
+}
+
+/// The points a Q solve is on.
+#[derive(Clone, Copy)]
+enum On<'a> {
+    /// Every point.
+    All,
+    /// The points of one cluster.
+    Cluster(usize),
+    /// The points of one particle alone (its block of Q, for [`cluster_cg`]'s preconditioner).
+    Particle(&'a OneParticle),
+}
+
+/// The points of one particle (a range of the collocation: a particle's points are
+/// consecutive) and the local nodes they interpolate from, with each node's place in that
+/// list (`u32::MAX`: not one of them).
+#[derive(Default)]
+struct OneParticle {
+    points: std::ops::Range<usize>,
+    nodes: Vec<u32>,
+    slot: Vec<u32>,
+}
+
+impl OneParticle {
+    /// The points of `pi` (from `start`, the first point of each particle and one past the
+    /// last) and their nodes; `slot` must hold `u32::MAX` for every local node on entry, as
+    /// [`OneParticle::clear`] leaves it.
+    fn set(&mut self, col: &Collocation, start: &[usize], pi: usize) {
+        self.slot.resize(col.nodes.len(), u32::MAX);
+        self.points = start[pi]..start[pi + 1];
+        self.nodes.clear();
+        for k in self.points.clone() {
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                let l = col.cols[j] as usize;
+                if self.slot[l] == u32::MAX {
+                    self.slot[l] = self.nodes.len() as u32;
+                    self.nodes.push(l as u32);
+                }
+            }
+        }
+    }
+
+    fn clear(&mut self) {
+        for &l in &self.nodes {
+            self.slot[l as usize] = u32::MAX;
+        }
+        self.nodes.clear();
+    }
 }
 
 impl LinOpMut for QOp<'_> {
     fn nrows(&self) -> usize {
-        self.col.x.len()
+        match self.on {
+            On::Cluster(c) => self.cl.point_ptr[c + 1] - self.cl.point_ptr[c],
+            On::All => self.col.x.len(),
+            On::Particle(op) => op.points.len(),
+        }
     }
     fn apply(&mut self, x: &[f64], y: &mut [f64]) {
-        Dlm::apply_q(self.col, self.tmp, x, y);
+        match self.on {
+            On::Cluster(c) => Dlm::apply_q(self.col, self.cl, c, self.tmp, x, y),
+            On::All => Dlm::apply_q_all(self.col, self.tmp, x, y),
+            On::Particle(op) => Dlm::apply_q_particle(self.col, op, self.tmp, x, y),
+        }
     }
 }
 
@@ -256,7 +466,8 @@ impl QWork {
         self.tmp.resize(nl, 0.0);
     }
 
-    /// `x = Q^{-1} rhs` by CG from zero (x: zero when rhs is), unpreconditioned (Q's diagonal
+    /// `x = Q^{-1} rhs` on the points of cluster `c` (None: all) by CG from zero (x: zero when rhs is),
+    /// unpreconditioned (Q's diagonal
     /// is nearly constant), the inner products in index order (the solves run side by side,
     /// one per thread), the recurrence's residual trusted; returns (iterations, relative
     /// residual). Every buffer is written before it is read, so the result does not depend on
@@ -264,6 +475,8 @@ impl QWork {
     fn solve(
         &mut self,
         col: &Collocation,
+        cl: &Clusters,
+        on: On,
         x: &mut [f64],
         p: &DlmParams,
     ) -> Result<(usize, f64), DlmError> {
@@ -278,7 +491,7 @@ impl QWork {
             summation: Summation::InOrder,
             confirm: false,
         };
-        let mut q = QOp { col, tmp };
+        let mut q = QOp { col, cl, on, tmp };
         match pcg_from(&mut q, &mut Identity, rhs, x, &params, ws, true) {
             Ok(info) => Ok((info.iterations, info.residual)),
             Err(SolveError::NoConvergence {
@@ -305,22 +518,33 @@ pub struct Dlm {
     /// Smallest P2 node spacing (m).
     spacing: f64,
     col: Collocation,
-    // Workspaces of the Q solves (the 18 N columns of C, then the three of B u~), which are
-    // independent of one another and run in parallel, DLM_WORKSPACES groups of columns; and
-    // each column's result.
+    clusters: Clusters,
+    // Workspaces of the Q solves (per cluster the 18 n columns of C, then the three of B u~),
+    // which are independent of one another and run in parallel, DLM_WORKSPACES groups of
+    // solves; and each solve's result.
     qwork: Vec<QWork>,
-    qres: Vec<Option<Result<(usize, f64), DlmError>>>,
+    qres: Vec<SolveResult>,
     node_tmp: Vec<f64>,
-    /// Q^{-1} C columns: 6N columns x 3 components x points.
+    /// Per cluster: Q^{-1} C (6n columns x 3 components x the cluster's points);
+    /// `task_off[t]` is where solve t's result starts, and `task_of[t]` its (cluster, column).
     qc: Vec<f64>,
+    task_off: Vec<usize>,
+    task_of: Vec<(u32, u32)>,
     /// Q^{-1} B u~: 3 components x points.
     qb: Vec<f64>,
+    /// The multiplier on one cluster's points (3 components x points).
     lambda: Vec<f64>,
-    /// The 6N x 6N rigid-body system (row-major; factorised in place), its right-hand side
-    /// (the solution on return), one column of Q^{-1} C (3 x points) and `C^T` of it (6N).
+    /// Clusters of more particles than this take the rigid-body system by CG
+    /// ([`cluster_cg`]); smaller ones directly.
+    direct_max: usize,
+    /// One cluster's excess inertia per rigid-body unknown (mass or moment over dt), and the
+    /// work of its CG.
+    mass_dt: Vec<f64>,
+    cluster_cg: ClusterCg,
+    /// One cluster's 6n x 6n rigid-body system (row-major; factorised in place), its
+    /// right-hand side (the solution on return) and `C^T` of one column of Q^{-1} C (6n).
     sys: Vec<f64>,
     sys_rhs: Vec<f64>,
-    col_j: Vec<f64>,
     ct_out: Vec<f64>,
 }
 
@@ -347,16 +571,23 @@ impl Dlm {
                 nodes: Vec::new(),
                 d: Vec::new(),
                 stamp: vec![0; mesh.n_p2()],
+                node_owner: Vec::new(),
+                links: Vec::new(),
             },
+            clusters: Clusters::default(),
             qwork: Vec::new(),
             qres: Vec::new(),
             node_tmp: Vec::new(),
             qc: Vec::new(),
+            task_off: Vec::new(),
+            task_of: Vec::new(),
             qb: Vec::new(),
             lambda: Vec::new(),
+            direct_max: DIRECT_CLUSTER_MAX,
+            mass_dt: Vec::new(),
+            cluster_cg: ClusterCg::default(),
             sys: Vec::new(),
             sys_rhs: Vec::new(),
-            col_j: Vec::new(),
             ct_out: Vec::new(),
         }
     }
@@ -383,15 +614,23 @@ impl Dlm {
         col.w.clear();
         col.nodes.clear();
         col.d.clear();
+        col.node_owner.clear();
+        col.links.clear();
         col.ptr.push(0);
         let d2 = mesh.p2_dims();
-        let local = |col: &mut Collocation, g: usize, mass: &[f64]| -> u32 {
+        let local = |col: &mut Collocation, g: usize, pi: usize, mass: &[f64]| -> u32 {
             if col.stamp[g] == 0 {
                 col.nodes.push(g);
                 col.d.push(p.dt / (p.rho_l * mass[g]));
+                col.node_owner.push(pi as u32);
                 col.stamp[g] = col.nodes.len() as u32;
             }
-            col.stamp[g] - 1
+            let l = col.stamp[g] - 1;
+            let first = col.node_owner[l as usize];
+            if first != pi as u32 {
+                col.links.push((first, pi as u32));
+            }
+            l
         };
         for (pi, b) in bodies.iter().enumerate() {
             let size = mesh.size();
@@ -424,7 +663,7 @@ impl Dlm {
                             let g = mesh.p2_index([k0, k1, k2]);
                             let x = mesh.p2_point(g);
                             if norm(sub(x, b.center)) < inner {
-                                let l = local(col, g, &self.mass);
+                                let l = local(col, g, pi, &self.mass);
                                 col.owner.push(pi);
                                 col.x.push(x);
                                 col.cols.push(l);
@@ -461,7 +700,7 @@ impl Dlm {
                     col.x.push(x);
                     for l in 0..10 {
                         if phi_v[l].abs() > 1e-14 {
-                            let li = local(col, nodes[l], &self.mass);
+                            let li = local(col, nodes[l], pi, &self.mass);
                             col.cols.push(li);
                             col.w.push(phi_v[l]);
                         }
@@ -473,11 +712,38 @@ impl Dlm {
         for &g in &col.nodes {
             col.stamp[g] = 0;
         }
+        self.clusters.build(&self.col, bodies.len());
         Ok(())
     }
 
-    /// y = Q x = B D B^T x for one component (x, y over the points).
-    fn apply_q(col: &Collocation, tmp: &mut [f64], x: &[f64], y: &mut [f64]) {
+    /// y = Q x = B D B^T x for one component on the points of one particle alone.
+    fn apply_q_particle(
+        col: &Collocation,
+        op: &OneParticle,
+        tmp: &mut [f64],
+        x: &[f64],
+        y: &mut [f64],
+    ) {
+        tmp.iter_mut().for_each(|t| *t = 0.0);
+        for (kk, k) in op.points.clone().enumerate() {
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                tmp[op.slot[col.cols[j] as usize] as usize] += col.w[j] * x[kk];
+            }
+        }
+        for (t, &l) in tmp.iter_mut().zip(&op.nodes) {
+            *t *= col.d[l as usize];
+        }
+        for (kk, k) in op.points.clone().enumerate() {
+            let mut s = 0.0;
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                s += col.w[j] * tmp[op.slot[col.cols[j] as usize] as usize];
+            }
+            y[kk] = s;
+        }
+    }
+
+    /// y = Q x = B D B^T x for one component on every point.
+    fn apply_q_all(col: &Collocation, tmp: &mut [f64], x: &[f64], y: &mut [f64]) {
         tmp.iter_mut().for_each(|t| *t = 0.0);
         for k in 0..col.x.len() {
             for j in col.ptr[k]..col.ptr[k + 1] {
@@ -493,6 +759,39 @@ impl Dlm {
                 s += col.w[j] * tmp[col.cols[j] as usize];
             }
             y[k] = s;
+        }
+    }
+
+    /// y = Q x = B D B^T x for one component on the points of cluster `c` (x, y over them
+    /// in the cluster's order; `tmp` over its nodes).
+    fn apply_q(
+        col: &Collocation,
+        cl: &Clusters,
+        c: usize,
+        tmp: &mut [f64],
+        x: &[f64],
+        y: &mut [f64],
+    ) {
+        let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+        let nodes = &cl.nodes[cl.node_ptr[c]..cl.node_ptr[c + 1]];
+        let slot = &cl.node_slot;
+        tmp.iter_mut().for_each(|t| *t = 0.0);
+        for (kk, &k) in points.iter().enumerate() {
+            let k = k as usize;
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                tmp[slot[col.cols[j] as usize] as usize] += col.w[j] * x[kk];
+            }
+        }
+        for (t, &l) in tmp.iter_mut().zip(nodes) {
+            *t *= col.d[l as usize];
+        }
+        for (kk, &k) in points.iter().enumerate() {
+            let k = k as usize;
+            let mut s = 0.0;
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                s += col.w[j] * tmp[slot[col.cols[j] as usize] as usize];
+            }
+            y[kk] = s;
         }
     }
 
@@ -523,6 +822,14 @@ impl Dlm {
     }
 
     /// [`Dlm::step`] on the collocation of the last [`Dlm::prepare`] (same bodies).
+    ///
+    /// Cluster by cluster (particles whose points share nodes, [`Clusters`]): the multiplier
+    /// solves of the 18 columns of C per particle on its cluster's points, then the 6 n x 6 n
+    /// rigid-body system of the cluster's n particles. A column vanishes on every other
+    /// cluster's points, and so do the off-cluster blocks of the system, so this is the
+    /// whole-system step restricted to each block: the same operations on the same numbers,
+    /// in the same order, without the zeros. The three solves of `B u~`, which spans every
+    /// cluster, run over all points.
     pub fn step_prepared(
         &mut self,
         bodies: &mut [RigidBody],
@@ -536,76 +843,123 @@ impl Dlm {
             return Ok(DlmInfo::default());
         }
         let np = self.col.x.len();
-        let nl = self.col.nodes.len();
         let col = &self.col;
+        let cl = &self.clusters;
         for c in 0..3 {
             if col.nodes.iter().any(|&g| !u[c][g].is_finite()) {
                 return Err(DlmError::NotFinite("the velocity inside a particle"));
             }
         }
-        self.node_tmp.resize(nl, 0.0);
-        let ny = 6 * nb;
-        self.qc.resize(ny * 3 * np, 0.0);
-        self.qb.resize(3 * np, 0.0);
-        self.lambda.resize(3 * np, 0.0);
         let mut info = DlmInfo {
             points: np,
             ..DlmInfo::default()
         };
-        // The Q solves in DLM_WORKSPACES groups of consecutive columns (each group one after
-        // the other on its own workspace, the groups in parallel): the memory stays that of a
-        // few solves whatever the particle count, and every solve is the same whatever the
-        // threads. Chunks of at least one entry: no points, no chunks.
-        let ncol = 3 * ny;
-        let groups = DLM_WORKSPACES.min(ncol);
-        let per = ncol.div_ceil(groups);
-        if self.qwork.len() < groups {
-            self.qwork.resize_with(groups, QWork::default);
+        // The solves of the columns of C as tasks: per cluster its 18 n columns (unit U_c and
+        // w_c of each particle as fields on the cluster's points); each task's result is the
+        // next block of `qc`, as long as its cluster has points.
+        let nc = cl.len();
+        self.task_off.clear();
+        self.task_off.push(0);
+        self.task_of.clear();
+        for c in 0..nc {
+            let npc = cl.point_ptr[c + 1] - cl.point_ptr[c];
+            let n = cl.part_ptr[c + 1] - cl.part_ptr[c];
+            if n > self.direct_max {
+                continue;
+            }
+            for jl in 0..18 * n {
+                let last = *self.task_off.last().expect("starts with 0");
+                self.task_off.push(last + npc);
+                self.task_of.push((c as u32, jl as u32));
+            }
         }
-        for w in &mut self.qwork {
-            w.size(np, nl);
-        }
+        let ntask = self.task_of.len();
+        let total = self.task_off[ntask];
+        self.qc.resize(total, 0.0);
         self.qres.clear();
-        self.qres.resize_with(ncol, || None);
-        // Columns of C: unit U_c and w_c of each particle, as fields on the points.
+        self.qres.resize_with(ntask, || None);
+        // DLM_WORKSPACES groups of consecutive tasks of about equal length (each group one
+        // after the other on its own workspace, the groups in parallel): the memory stays
+        // that of a few solves, and every solve is the same whatever the threads.
+        let groups = DLM_WORKSPACES.min(ntask);
+        let mut bounds = [0usize; DLM_WORKSPACES + 1];
+        for g in 1..groups {
+            let target = total * g / groups;
+            let t = self.task_off[..ntask].partition_point(|&o| o < target);
+            bounds[g] = t.max(bounds[g - 1]);
+        }
+        bounds[groups] = ntask;
+        // At least six: cluster_cg solves a particle's six rigid motions side by side.
+        if self.qwork.len() < groups.max(6) {
+            self.qwork.resize_with(groups.max(6), QWork::default);
+        }
+        let mut outs: [&mut [f64]; DLM_WORKSPACES] = Default::default();
+        let mut results: [&mut [SolveResult]; DLM_WORKSPACES] = Default::default();
+        {
+            let mut rest_out = &mut self.qc[..];
+            let mut rest_res = &mut self.qres[..];
+            for g in 0..groups {
+                let len = self.task_off[bounds[g + 1]] - self.task_off[bounds[g]];
+                let (a, b) = std::mem::take(&mut rest_out).split_at_mut(len);
+                outs[g] = a;
+                rest_out = b;
+                let (a, b) = std::mem::take(&mut rest_res).split_at_mut(bounds[g + 1] - bounds[g]);
+                results[g] = a;
+                rest_res = b;
+            }
+        }
+        let (task_off, task_of) = (&self.task_off, &self.task_of);
         let centres: &[RigidBody] = bodies;
-        self.qc
-            .par_chunks_mut((per * np).max(1))
-            .zip(self.qres.par_chunks_mut(per))
+        let uu: &[Vec<f64>; 3] = u;
+        outs[..groups]
+            .par_iter_mut()
+            .zip(results[..groups].par_iter_mut())
             .zip(self.qwork[..groups].par_iter_mut())
             .enumerate()
             .for_each(|(g, ((outs, results), w))| {
-                for (i, res) in results.iter_mut().enumerate() {
-                    let jc = g * per + i;
-                    let out = &mut outs[i * np..(i + 1) * np];
-                    let (j, c) = (jc / 3, jc % 3);
-                    let (pi, kind) = (j / 6, j % 6);
-                    let mut any = false;
-                    for k in 0..np {
-                        let v = if col.owner[k] != pi {
-                            0.0
-                        } else if kind < 3 {
-                            if kind == c {
-                                1.0
-                            } else {
+                let base = task_off[bounds[g]];
+                for (i, t) in (bounds[g]..bounds[g + 1]).enumerate() {
+                    let (c, jl) = (task_of[t].0 as usize, task_of[t].1 as usize);
+                    let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+                    w.size(points.len(), cl.node_ptr[c + 1] - cl.node_ptr[c]);
+                    let out = &mut outs[task_off[t] - base..task_off[t + 1] - base];
+                    {
+                        let (j, comp) = (jl / 3, jl % 3);
+                        let (lp, kind) = (j / 6, j % 6);
+                        let pi = cl.parts[cl.part_ptr[c] + lp] as usize;
+                        let mut any = false;
+                        for (kk, &k) in points.iter().enumerate() {
+                            let k = k as usize;
+                            let v = if col.owner[k] != pi {
                                 0.0
-                            }
+                            } else if kind < 3 {
+                                if kind == comp {
+                                    1.0
+                                } else {
+                                    0.0
+                                }
+                            } else {
+                                let mut e = [0.0; 3];
+                                e[kind - 3] = 1.0;
+                                cross(e, sub(col.x[k], centres[pi].center))[comp]
+                            };
+                            w.rhs[kk] = v;
+                            any |= v != 0.0;
+                        }
+                        if any {
+                            results[i] = Some(w.solve(col, cl, On::Cluster(c), out, p));
                         } else {
-                            let mut e = [0.0; 3];
-                            e[kind - 3] = 1.0;
-                            cross(e, sub(col.x[k], centres[pi].center))[c]
-                        };
-                        w.rhs[k] = v;
-                        any |= v != 0.0;
-                    }
-                    if any {
-                        *res = Some(w.solve(col, out, p));
-                    } else {
-                        out.fill(0.0);
+                            out.fill(0.0);
+                        }
                     }
                 }
             });
-        // Q^{-1} B u~, the three components in parallel.
+        // Q^{-1} B u~ on every point (one solve per component, in parallel: B u~ spans every
+        // cluster, and its solve over all of them is what the step's multiplier takes).
+        self.qb.resize(3 * np, 0.0);
+        for w in &mut self.qwork[..3] {
+            w.size(np, col.nodes.len());
+        }
         let mut bres: [Option<Result<(usize, f64), DlmError>>; 3] = [None, None, None];
         self.qb
             .par_chunks_mut(np.max(1))
@@ -616,11 +970,11 @@ impl Dlm {
                 for k in 0..np {
                     let mut s = 0.0;
                     for j in col.ptr[k]..col.ptr[k + 1] {
-                        s += col.w[j] * u[c][col.nodes[col.cols[j] as usize]];
+                        s += col.w[j] * uu[c][col.nodes[col.cols[j] as usize]];
                     }
                     w.rhs[k] = s;
                 }
-                *res = Some(w.solve(col, out, p));
+                *res = Some(w.solve(col, cl, On::All, out, p));
             });
         // The results in order, the columns' first (the first failure is the one reported).
         for r in self.qres.iter_mut().chain(bres.iter_mut()) {
@@ -630,89 +984,143 @@ impl Dlm {
                 info.residual = info.residual.max(res);
             }
         }
-        // C^T v for a 3-component point field v: 6N numbers.
-        let ct = |v: &[f64], out: &mut [f64]| {
-            out.iter_mut().for_each(|o| *o = 0.0);
-            for k in 0..np {
-                let pi = col.owner[k];
-                let f = [v[k], v[np + k], v[2 * np + k]];
-                let m = cross(sub(col.x[k], bodies[pi].center), f);
+        // Per cluster: the rigid-body system, the motion, the multiplier, the velocity.
+        let mut task0 = 0;
+        for c in 0..nc {
+            let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+            let nodes = &cl.nodes[cl.node_ptr[c]..cl.node_ptr[c + 1]];
+            let parts = &cl.parts[cl.part_ptr[c]..cl.part_ptr[c + 1]];
+            let npc = points.len();
+            let ny = 6 * parts.len();
+            let direct = parts.len() <= self.direct_max;
+            let qb = &self.qb;
+            // C^T v for a 3-component point field v (over the cluster's points, or over every
+            // point with `all`): 6 n numbers.
+            let ct = |v: &[f64], all: bool, out: &mut [f64]| {
+                out.iter_mut().for_each(|o| *o = 0.0);
+                let (stride, n) = if all { (np, np) } else { (npc, npc) };
+                debug_assert_eq!(v.len(), 3 * n);
+                for (kk, &k) in points.iter().enumerate() {
+                    let k = k as usize;
+                    let i = if all { k } else { kk };
+                    let (pi, lp) = (col.owner[k], cl.of_part[col.owner[k]].1);
+                    let f = [v[i], v[stride + i], v[2 * stride + i]];
+                    let m = cross(sub(col.x[k], bodies[pi].center), f);
+                    for c in 0..3 {
+                        out[6 * lp + c] += f[c];
+                        out[6 * lp + 3 + c] += m[c];
+                    }
+                }
+            };
+            // The right-hand side and the excess inertia of each particle's motion.
+            let rhs = &mut self.sys_rhs;
+            rhs.resize(ny, 0.0);
+            ct(qb, true, rhs);
+            let md = &mut self.mass_dt;
+            md.resize(ny, 0.0);
+            for (lp, &pi) in parts.iter().enumerate() {
+                let b = &bodies[pi as usize];
+                let pi = pi as usize;
+                let excess = 1.0 - p.rho_l / b.density;
+                let m = excess * b.mass() / p.dt;
+                let ii = excess * b.inertia() / p.dt;
                 for c in 0..3 {
-                    out[6 * pi + c] += f[c];
-                    out[6 * pi + 3 + c] += m[c];
+                    md[6 * lp + c] = m;
+                    md[6 * lp + 3 + c] = ii;
+                    rhs[6 * lp + c] += force[pi][c] + m * b.velocity[c];
+                    rhs[6 * lp + 3 + c] += torque[pi][c] + ii * b.omega[c];
                 }
             }
-        };
-        // The 6N x 6N system (every entry is written below).
-        let a = &mut self.sys;
-        a.resize(ny * ny, 0.0);
-        let col_j = &mut self.col_j;
-        col_j.resize(3 * np, 0.0);
-        let out = &mut self.ct_out;
-        out.resize(ny, 0.0);
-        for j in 0..ny {
-            for c in 0..3 {
-                let off = (j * 3 + c) * np;
-                col_j[c * np..(c + 1) * np].copy_from_slice(&self.qc[off..off + np]);
-            }
-            ct(col_j, out);
-            for i in 0..ny {
-                a[i * ny + j] = out[i];
-            }
-        }
-        let rhs = &mut self.sys_rhs;
-        rhs.resize(ny, 0.0);
-        ct(&self.qb, rhs);
-        for (pi, b) in bodies.iter().enumerate() {
-            let excess = 1.0 - p.rho_l / b.density;
-            let m = excess * b.mass() / p.dt;
-            let ii = excess * b.inertia() / p.dt;
-            for c in 0..3 {
-                a[(6 * pi + c) * ny + 6 * pi + c] += m;
-                a[(6 * pi + 3 + c) * ny + 6 * pi + 3 + c] += ii;
-                rhs[6 * pi + c] += force[pi][c] + m * b.velocity[c];
-                rhs[6 * pi + 3 + c] += torque[pi][c] + ii * b.omega[c];
-            }
-        }
-        // Symmetrise (C^T Q^{-1} C is symmetric up to the CG tolerance) and factorise.
-        for i in 0..ny {
-            for j in 0..i {
-                let s = 0.5 * (a[i * ny + j] + a[j * ny + i]);
-                a[i * ny + j] = s;
-                a[j * ny + i] = s;
-            }
-        }
-        cholesky_solve(a, rhs, ny)?;
-        let y = &*rhs;
-        for (pi, b) in bodies.iter_mut().enumerate() {
-            b.velocity = [y[6 * pi], y[6 * pi + 1], y[6 * pi + 2]];
-            b.omega = [y[6 * pi + 3], y[6 * pi + 4], y[6 * pi + 5]];
-        }
-        // lambda = Q^{-1}(C Y - B u~) = sum_j Y_j (Q^{-1}C)_j - Q^{-1} B u~.
-        for i in 0..3 * np {
-            self.lambda[i] = -self.qb[i];
-        }
-        for j in 0..ny {
-            if y[j] == 0.0 {
-                continue;
-            }
-            for c in 0..3 {
-                let off = (j * 3 + c) * np;
-                for k in 0..np {
-                    self.lambda[c * np + k] += y[j] * self.qc[off + k];
+            let lambda = &mut self.lambda;
+            lambda.resize(3 * npc, 0.0);
+            if direct {
+                let qc = &self.qc[self.task_off[task0]..self.task_off[task0 + ny * 3]];
+                task0 += ny * 3;
+                // The 6n x 6n system (every entry is written below).
+                let a = &mut self.sys;
+                a.resize(ny * ny, 0.0);
+                let out = &mut self.ct_out;
+                out.resize(ny, 0.0);
+                for j in 0..ny {
+                    ct(&qc[j * 3 * npc..(j + 1) * 3 * npc], false, out);
+                    for i in 0..ny {
+                        a[i * ny + j] = out[i];
+                    }
                 }
-            }
-        }
-        // u = u~ + D B^T lambda.
-        for c in 0..3 {
-            self.node_tmp.iter_mut().for_each(|t| *t = 0.0);
-            for k in 0..np {
-                for j in col.ptr[k]..col.ptr[k + 1] {
-                    self.node_tmp[col.cols[j] as usize] += col.w[j] * self.lambda[c * np + k];
+                for i in 0..ny {
+                    a[i * ny + i] += md[i];
                 }
+                // Symmetrise (C^T Q^{-1} C is symmetric up to the CG tolerance) and factorise.
+                for i in 0..ny {
+                    for j in 0..i {
+                        let s = 0.5 * (a[i * ny + j] + a[j * ny + i]);
+                        a[i * ny + j] = s;
+                        a[j * ny + i] = s;
+                    }
+                }
+                cholesky_solve(a, rhs, ny).map_err(|e| match e {
+                    DlmError::RigidSystem { pivot, value } => DlmError::RigidSystem {
+                        pivot: 6 * parts[pivot / 6] as usize + pivot % 6,
+                        value,
+                    },
+                    e => e,
+                })?;
+                // lambda = Q^{-1}(C Y - B u~) = sum_j Y_j (Q^{-1}C)_j - Q^{-1} B u~.
+                for comp in 0..3 {
+                    for (kk, &k) in points.iter().enumerate() {
+                        lambda[comp * npc + kk] = -qb[comp * np + k as usize];
+                    }
+                }
+                let y = &*rhs;
+                for j in 0..ny {
+                    if y[j] == 0.0 {
+                        continue;
+                    }
+                    let qj = &qc[j * 3 * npc..(j + 1) * 3 * npc];
+                    for (l, q) in lambda.iter_mut().zip(qj) {
+                        *l += y[j] * q;
+                    }
+                }
+            } else {
+                let cg = &mut self.cluster_cg;
+                info.iterations += cluster_cg(col, cl, c, bodies, md, rhs, &mut self.qwork, cg, p)?;
+                // lambda = Q^{-1} C Y - Q^{-1} B u~.
+                let (w, z) = (&mut cg.w, &mut cg.z3);
+                let inner = DlmParams {
+                    rtol: 0.01 * p.rtol,
+                    ..*p
+                };
+                info.iterations +=
+                    q_inv_c(col, cl, c, bodies, &cg.x, w, z, &mut self.qwork, &inner)?;
+                for comp in 0..3 {
+                    for (kk, &k) in points.iter().enumerate() {
+                        lambda[comp * npc + kk] = z[comp * npc + kk] - qb[comp * np + k as usize];
+                    }
+                }
+                rhs.copy_from_slice(&cg.x);
             }
-            for l in 0..nl {
-                u[c][col.nodes[l]] += col.d[l] * self.node_tmp[l];
+            let y = &*rhs;
+            for (lp, &pi) in parts.iter().enumerate() {
+                let b = &mut bodies[pi as usize];
+                b.velocity = [y[6 * lp], y[6 * lp + 1], y[6 * lp + 2]];
+                b.omega = [y[6 * lp + 3], y[6 * lp + 4], y[6 * lp + 5]];
+            }
+            // u = u~ + D B^T lambda.
+            let node_tmp = &mut self.node_tmp;
+            node_tmp.resize(nodes.len(), 0.0);
+            for comp in 0..3 {
+                node_tmp.iter_mut().for_each(|t| *t = 0.0);
+                for (kk, &k) in points.iter().enumerate() {
+                    let k = k as usize;
+                    for j in col.ptr[k]..col.ptr[k + 1] {
+                        node_tmp[cl.node_slot[col.cols[j] as usize] as usize] +=
+                            col.w[j] * lambda[comp * npc + kk];
+                    }
+                }
+                for (ls, &l) in nodes.iter().enumerate() {
+                    let l = l as usize;
+                    u[comp][col.nodes[l]] += col.d[l] * node_tmp[ls];
+                }
             }
         }
         // Constraint check.
@@ -729,6 +1137,283 @@ impl Dlm {
             info.constraint = info.constraint.max(e2.sqrt());
         }
         Ok(info)
+    }
+}
+
+/// The largest cluster whose rigid-body system is formed and factorised: its 18 n columns of
+/// `Q^{-1} C` cost n times a cluster's solve, n^2 in all, against a few tens of solves for
+/// CG on the system ([`cluster_cg`]) whatever n. Pairs and triplets in contact, the common
+/// case, stay direct.
+const DIRECT_CLUSTER_MAX: usize = 4;
+
+/// Work of [`cluster_cg`]: the CG vectors on the 6 n unknowns, the particles' 6 x 6
+/// preconditioner factors, and two point fields of the cluster (3 components each).
+#[derive(Default)]
+struct ClusterCg {
+    x: Vec<f64>,
+    r: Vec<f64>,
+    z: Vec<f64>,
+    d: Vec<f64>,
+    q: Vec<f64>,
+    blocks: Vec<[f64; 36]>,
+    w: Vec<f64>,
+    z3: Vec<f64>,
+    /// One particle's points, and its 18 columns of `Q_pp^{-1} C_p` (3 x its points each).
+    one: OneParticle,
+    cols: Vec<f64>,
+}
+
+/// `z = Q^{-1} C v` on the points of cluster `c` (`w` = C v on the way; both 3 x points):
+/// the rigid motions `v` (6 per particle of the cluster) as velocities at the points, then
+/// the three components' solves, side by side on `qwork[..3]`. Returns the iterations.
+#[allow(clippy::too_many_arguments)]
+fn q_inv_c(
+    col: &Collocation,
+    cl: &Clusters,
+    c: usize,
+    bodies: &[RigidBody],
+    v: &[f64],
+    w: &mut Vec<f64>,
+    z: &mut Vec<f64>,
+    qwork: &mut [QWork],
+    p: &DlmParams,
+) -> Result<usize, DlmError> {
+    let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+    let npc = points.len();
+    let nn = cl.node_ptr[c + 1] - cl.node_ptr[c];
+    w.resize(3 * npc, 0.0);
+    z.resize(3 * npc, 0.0);
+    for (kk, &k) in points.iter().enumerate() {
+        let k = k as usize;
+        let (pi, lp) = (col.owner[k], cl.of_part[col.owner[k]].1);
+        let vk = add(
+            [v[6 * lp], v[6 * lp + 1], v[6 * lp + 2]],
+            cross(
+                [v[6 * lp + 3], v[6 * lp + 4], v[6 * lp + 5]],
+                sub(col.x[k], bodies[pi].center),
+            ),
+        );
+        for comp in 0..3 {
+            w[comp * npc + kk] = vk[comp];
+        }
+    }
+    let mut res: [SolveResult; 3] = [None, None, None];
+    z.par_chunks_mut(npc.max(1))
+        .zip(w.par_chunks(npc.max(1)))
+        .zip(qwork[..3].par_iter_mut())
+        .zip(res.par_iter_mut())
+        .for_each(|(((out, rhs), q), r)| {
+            q.size(npc, nn);
+            q.rhs.copy_from_slice(rhs);
+            *r = Some(q.solve(col, cl, On::Cluster(c), out, p));
+        });
+    let mut it = 0;
+    for r in res.into_iter().flatten() {
+        it += r?.0;
+    }
+    Ok(it)
+}
+
+/// The rigid-body system `(C^T Q^{-1} C + M/dt) Y = rhs` of cluster `c` by preconditioned
+/// CG, its product through [`q_inv_c`] (three solves on the cluster's points) and its
+/// preconditioner each particle's own 6 x 6 system, `C_p^T Q_pp^{-1} C_p + M_p/dt` (exact
+/// for a particle whose points share no node; the coupling through shared nodes is what the
+/// iterations resolve), started from the particles' motion on entry. Stops at
+/// `||r|| <= rtol ||rhs||`; `Y` in `cg.x`. Returns the iterations, inner ones included.
+#[allow(clippy::too_many_arguments)]
+fn cluster_cg(
+    col: &Collocation,
+    cl: &Clusters,
+    c: usize,
+    bodies: &[RigidBody],
+    md: &[f64],
+    rhs: &[f64],
+    qwork: &mut [QWork],
+    cg: &mut ClusterCg,
+    p: &DlmParams,
+) -> Result<usize, DlmError> {
+    let parts = &cl.parts[cl.part_ptr[c]..cl.part_ptr[c + 1]];
+    let ny = 6 * parts.len();
+    let mut iterations = 0;
+    // The inner solves a hundred times tighter than the outer one, so that the product's
+    // error stays below what the outer CG resolves.
+    let inner = DlmParams {
+        rtol: 0.01 * p.rtol,
+        ..*p
+    };
+    // The preconditioner's blocks: each particle's own system C_p^T Q_pp^{-1} C_p + M_p/dt,
+    // Q_pp the block of Q on the particle's points (the coupling through the nodes it shares
+    // with its neighbours left out), from its 18 columns solved side by side.
+    cg.blocks.clear();
+    cg.blocks.resize(parts.len(), [0.0; 36]);
+    for (lp, &pi) in parts.iter().enumerate() {
+        let pi = pi as usize;
+        cg.one.set(col, &cl.start, pi);
+        let one = &cg.one;
+        let nps = one.points.len();
+        let nn = one.nodes.len();
+        cg.cols.resize(18 * nps, 0.0);
+        let mut res: [SolveResult; 18] = Default::default();
+        let centre = bodies[pi].center;
+        cg.cols
+            .par_chunks_mut((3 * nps).max(1))
+            .zip(res.par_chunks_mut(3))
+            .zip(qwork[..6].par_iter_mut())
+            .enumerate()
+            .for_each(|(j, ((out, res), w))| {
+                w.size(nps, nn);
+                for comp in 0..3 {
+                    for (kk, k) in one.points.clone().enumerate() {
+                        w.rhs[kk] = if j < 3 {
+                            if j == comp {
+                                1.0
+                            } else {
+                                0.0
+                            }
+                        } else {
+                            let mut e = [0.0; 3];
+                            e[j - 3] = 1.0;
+                            cross(e, sub(col.x[k], centre))[comp]
+                        };
+                    }
+                    let o = &mut out[comp * nps..(comp + 1) * nps];
+                    res[comp] = Some(w.solve(col, cl, On::Particle(one), o, &inner));
+                }
+            });
+        for r in res.into_iter().flatten() {
+            iterations += r?.0;
+        }
+        let g = &mut cg.blocks[lp];
+        for b in 0..6 {
+            let z = &cg.cols[3 * b * nps..3 * (b + 1) * nps];
+            let mut out = [0.0; 6];
+            for (kk, k) in one.points.clone().enumerate() {
+                let f = [z[kk], z[nps + kk], z[2 * nps + kk]];
+                let m = cross(sub(col.x[k], centre), f);
+                for comp in 0..3 {
+                    out[comp] += f[comp];
+                    out[3 + comp] += m[comp];
+                }
+            }
+            for a in 0..6 {
+                g[a * 6 + b] = out[a];
+            }
+        }
+        for a in 0..6 {
+            g[a * 6 + a] += md[6 * lp + a];
+            for b in 0..a {
+                let s = 0.5 * (g[a * 6 + b] + g[b * 6 + a]);
+                g[a * 6 + b] = s;
+                g[b * 6 + a] = s;
+            }
+        }
+        *g = invert6(g);
+        cg.one.clear();
+    }
+    let precondition = |blocks: &[[f64; 36]], r: &[f64], z: &mut [f64]| {
+        for (lp, g) in blocks.iter().enumerate() {
+            for a in 0..6 {
+                let mut s = 0.0;
+                for b in 0..6 {
+                    s += g[a * 6 + b] * r[6 * lp + b];
+                }
+                z[6 * lp + a] = s;
+            }
+        }
+    };
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    for v in [&mut cg.x, &mut cg.r, &mut cg.z, &mut cg.d, &mut cg.q] {
+        v.clear();
+        v.resize(ny, 0.0);
+    }
+    let bnorm = dot(rhs, rhs).sqrt();
+    if bnorm == 0.0 {
+        return Ok(0);
+    }
+    // From the particles' motion on entry (the rigid fit of the velocity, which the penalty
+    // of the Stokes step has brought close to the answer): r = rhs - S Y~.
+    for (lp, &pi) in parts.iter().enumerate() {
+        let b = &bodies[pi as usize];
+        cg.x[6 * lp..6 * lp + 3].copy_from_slice(&b.velocity);
+        cg.x[6 * lp + 3..6 * lp + 6].copy_from_slice(&b.omega);
+    }
+    iterations += q_inv_c(
+        col, cl, c, bodies, &cg.x, &mut cg.w, &mut cg.z3, qwork, &inner,
+    )?;
+    ct_cluster(col, cl, c, bodies, &cg.z3, &mut cg.q);
+    for i in 0..ny {
+        cg.r[i] = rhs[i] - cg.q[i] - md[i] * cg.x[i];
+    }
+    if dot(&cg.r, &cg.r).sqrt() <= p.rtol * bnorm {
+        return Ok(iterations);
+    }
+    precondition(&cg.blocks, &cg.r, &mut cg.z);
+    cg.d.copy_from_slice(&cg.z);
+    let mut rz = dot(&cg.r, &cg.z);
+    for it in 0..p.max_iter {
+        // q = S d.
+        iterations += q_inv_c(
+            col, cl, c, bodies, &cg.d, &mut cg.w, &mut cg.z3, qwork, &inner,
+        )?;
+        ct_cluster(col, cl, c, bodies, &cg.z3, &mut cg.q);
+        for i in 0..ny {
+            cg.q[i] += md[i] * cg.d[i];
+        }
+        let dq = dot(&cg.d, &cg.q);
+        if dq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+            return Err(DlmError::RigidSystem {
+                pivot: it,
+                value: dq,
+            });
+        }
+        let alpha = rz / dq;
+        for i in 0..ny {
+            cg.x[i] += alpha * cg.d[i];
+            cg.r[i] -= alpha * cg.q[i];
+        }
+        iterations += 1;
+        let rnorm = dot(&cg.r, &cg.r).sqrt();
+        if !rnorm.is_finite() {
+            return Err(DlmError::NotFinite("the rigid-body system of a cluster"));
+        }
+        if rnorm <= p.rtol * bnorm {
+            return Ok(iterations);
+        }
+        precondition(&cg.blocks, &cg.r, &mut cg.z);
+        let rz_new = dot(&cg.r, &cg.z);
+        let beta = rz_new / rz;
+        rz = rz_new;
+        for i in 0..ny {
+            cg.d[i] = cg.z[i] + beta * cg.d[i];
+        }
+    }
+    Err(DlmError::Multiplier {
+        iterations,
+        residual: dot(&cg.r, &cg.r).sqrt() / bnorm,
+    })
+}
+
+/// `out = C^T v` for a 3-component field `v` on the points of cluster `c` (6 per particle).
+fn ct_cluster(
+    col: &Collocation,
+    cl: &Clusters,
+    c: usize,
+    bodies: &[RigidBody],
+    v: &[f64],
+    out: &mut [f64],
+) {
+    let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+    let npc = points.len();
+    out.iter_mut().for_each(|o| *o = 0.0);
+    for (kk, &k) in points.iter().enumerate() {
+        let k = k as usize;
+        let (pi, lp) = (col.owner[k], cl.of_part[col.owner[k]].1);
+        let f = [v[kk], v[npc + kk], v[2 * npc + kk]];
+        let m = cross(sub(col.x[k], bodies[pi].center), f);
+        for comp in 0..3 {
+            out[6 * lp + comp] += f[comp];
+            out[6 * lp + 3 + comp] += m[comp];
+        }
     }
 }
 
@@ -1132,6 +1817,75 @@ fn cholesky_solve(a: &mut [f64], b: &mut [f64], n: usize) -> Result<(), DlmError
     Ok(())
 }
 
+/// The pairs of particles closer than a reach, by sort and sweep along the axis on which the
+/// centres spread most: the collision barrier's and the hard contacts' neighbour search, in
+/// time growing as N log N with the particles (a pair farther apart along that axis than the
+/// reach is never looked at) rather than N^2. Its buffers keep their capacity.
+#[derive(Default, Debug, Clone)]
+pub struct PairSearch {
+    order: Vec<u32>,
+    pairs: Vec<(u32, u32)>,
+}
+
+impl PairSearch {
+    /// Every pair `(i, j)`, `i < j`, whose surface gap is below `reach`, in increasing order
+    /// of `(i, j)`. With `best`: pairs below `max(reach, best)` are looked at, and `best`
+    /// becomes the smallest of its value and every pair's gap (exact: a pair with a smaller
+    /// gap is never skipped).
+    pub fn within(
+        &mut self,
+        bodies: &[RigidBody],
+        reach: f64,
+        mut best: Option<&mut f64>,
+    ) -> &[(u32, u32)] {
+        let n = bodies.len();
+        self.pairs.clear();
+        if n < 2 {
+            return &self.pairs;
+        }
+        let spread = |k: usize| {
+            let (lo, hi) = bodies
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), b| {
+                    (l.min(b.center[k]), h.max(b.center[k]))
+                });
+            hi - lo
+        };
+        let axis = (0..3)
+            .max_by(|&a, &b| spread(a).total_cmp(&spread(b)))
+            .unwrap_or(0);
+        let lo = |i: u32| bodies[i as usize].center[axis] - bodies[i as usize].radius;
+        let hi = |i: u32| bodies[i as usize].center[axis] + bodies[i as usize].radius;
+        self.order.clear();
+        self.order.extend(0..n as u32);
+        self.order
+            .sort_unstable_by(|&a, &b| lo(a).total_cmp(&lo(b)).then(a.cmp(&b)));
+        for (s, &i) in self.order.iter().enumerate() {
+            for &j in &self.order[s + 1..] {
+                let limit = match best.as_deref() {
+                    Some(&b) => reach.max(b),
+                    None => reach,
+                };
+                // Sorted by their lower ends: every later particle starts farther away.
+                // (A NaN position ends the sweep too.)
+                if (lo(j) - hi(i)).partial_cmp(&limit) != Some(std::cmp::Ordering::Less) {
+                    break;
+                }
+                let (bi, bj) = (&bodies[i as usize], &bodies[j as usize]);
+                let gap = norm(sub(bi.center, bj.center)) - bi.radius - bj.radius;
+                if let Some(b) = best.as_deref_mut() {
+                    *b = b.min(gap);
+                }
+                if gap < reach {
+                    self.pairs.push((i.min(j), i.max(j)));
+                }
+            }
+        }
+        self.pairs.sort_unstable();
+        &self.pairs
+    }
+}
+
 /// The collision barrier of Glowinski et al. 1999 (their eq. 4.10-4.11): a short-range
 /// repulsion between two spheres, or a sphere and its mirror image in a wall, that acts
 /// only when the gap `g` is below `range`, along the line of centres, with magnitude
@@ -1160,13 +1914,15 @@ pub struct ContactInfo {
 
 impl Barrier {
     /// Adds the barrier forces to `force` (which holds the driving forces on entry);
-    /// `add_f` receives the barrier force alone, per particle (its capacity is reused).
+    /// `add_f` receives the barrier force alone, per particle (its capacity is reused), and
+    /// `search` finds the pairs in range.
     pub fn apply(
         &self,
         bodies: &[RigidBody],
         size: [f64; 3],
         force: &mut [[f64; 3]],
         add_f: &mut Vec<[f64; 3]>,
+        search: &mut PairSearch,
     ) -> ContactInfo {
         let n = bodies.len();
         // The driving force's size; `force` is not changed before the last loop.
@@ -1177,12 +1933,31 @@ impl Barrier {
         };
         add_f.clear();
         add_f.resize(n, [0.0; 3]);
+        let wall_gap = |b: &RigidBody, k: usize, upper: bool| {
+            if upper {
+                size[k] - b.center[k] - b.radius
+            } else {
+                b.center[k] - b.radius
+            }
+        };
+        for b in bodies {
+            for k in 0..3 {
+                for upper in [false, true] {
+                    info.min_gap = info.min_gap.min(wall_gap(b, k, upper));
+                }
+            }
+        }
+        let pairs = search.within(bodies, self.range, Some(&mut info.min_gap));
+        // Each particle's pairs (with the later particles, in order), then its walls: the
+        // order in which the contributions are summed.
+        let mut next = 0;
         for i in 0..n {
-            for j in i + 1..n {
+            while next < pairs.len() && pairs[next].0 as usize == i {
+                let j = pairs[next].1 as usize;
+                next += 1;
                 let d = sub(bodies[i].center, bodies[j].center);
                 let dist = norm(d);
                 let gap = dist - bodies[i].radius - bodies[j].radius;
-                info.min_gap = info.min_gap.min(gap);
                 if gap >= self.range || dist == 0.0 {
                     continue;
                 }
@@ -1199,14 +1974,9 @@ impl Barrier {
                 info.active += 1;
             }
             for k in 0..3 {
-                for (upper, wall) in [(false, 0.0), (true, size[k])] {
+                for upper in [false, true] {
                     let b = &bodies[i];
-                    let gap = if upper {
-                        wall - b.center[k] - b.radius
-                    } else {
-                        b.center[k] - b.radius - wall
-                    };
-                    info.min_gap = info.min_gap.min(gap);
+                    let gap = wall_gap(b, k, upper);
                     if gap >= self.range {
                         continue;
                     }
@@ -1233,11 +2003,13 @@ impl Barrier {
 /// approach within one step), moves it back to touching and removes the approaching velocity
 /// (momentum-conserving for pairs). Returns how many such hard contacts were resolved; the run
 /// reports the count, and a non-zero count means the time step is too large for the barrier.
+/// `search` finds the pairs that may overlap.
 pub fn advance_positions(
     bodies: &mut [RigidBody],
     old_velocity: &[[f64; 3]],
     dt: f64,
     size: [f64; 3],
+    search: &mut PairSearch,
 ) -> usize {
     let mut hard = 0;
     for (b, v0) in bodies.iter_mut().zip(old_velocity) {
@@ -1247,7 +2019,13 @@ pub fn advance_positions(
     }
     // Walls and pairs are resolved in passes until nothing overlaps (a pair pushed apart may
     // push one of them into a wall).
-    let n = bodies.len();
+    // Pairs within half the smallest radius of touching are the candidates of a pass: the
+    // corrections of one pass move a particle by overlaps, far less than that.
+    let reach = 0.5
+        * bodies
+            .iter()
+            .map(|b| b.radius)
+            .fold(f64::INFINITY, f64::min);
     for _pass in 0..20 {
         let mut changed = 0;
         for b in bodies.iter_mut() {
@@ -1264,24 +2042,23 @@ pub fn advance_positions(
                 }
             }
         }
-        for i in 0..n {
-            for j in i + 1..n {
-                let d = sub(bodies[i].center, bodies[j].center);
-                let dist = norm(d);
-                let overlap = bodies[i].radius + bodies[j].radius - dist;
-                if overlap > 1e-12 * bodies[i].radius && dist > 0.0 {
-                    let e = scale(1.0 / dist, d);
-                    let (mi, mj) = (bodies[i].mass(), bodies[j].mass());
-                    let (wi, wj) = (mj / (mi + mj), mi / (mi + mj));
-                    bodies[i].center = add(bodies[i].center, scale(overlap * wi, e));
-                    bodies[j].center = sub(bodies[j].center, scale(overlap * wj, e));
-                    let vn = vec3::dot(sub(bodies[i].velocity, bodies[j].velocity), e);
-                    if vn < 0.0 {
-                        bodies[i].velocity = sub(bodies[i].velocity, scale(vn * wi, e));
-                        bodies[j].velocity = add(bodies[j].velocity, scale(vn * wj, e));
-                    }
-                    changed += 1;
+        for &(i, j) in search.within(bodies, reach, None) {
+            let (i, j) = (i as usize, j as usize);
+            let d = sub(bodies[i].center, bodies[j].center);
+            let dist = norm(d);
+            let overlap = bodies[i].radius + bodies[j].radius - dist;
+            if overlap > 1e-12 * bodies[i].radius && dist > 0.0 {
+                let e = scale(1.0 / dist, d);
+                let (mi, mj) = (bodies[i].mass(), bodies[j].mass());
+                let (wi, wj) = (mj / (mi + mj), mi / (mi + mj));
+                bodies[i].center = add(bodies[i].center, scale(overlap * wi, e));
+                bodies[j].center = sub(bodies[j].center, scale(overlap * wj, e));
+                let vn = vec3::dot(sub(bodies[i].velocity, bodies[j].velocity), e);
+                if vn < 0.0 {
+                    bodies[i].velocity = sub(bodies[i].velocity, scale(vn * wi, e));
+                    bodies[j].velocity = add(bodies[j].velocity, scale(vn * wj, e));
                 }
+                changed += 1;
             }
         }
         hard += changed;
@@ -1473,6 +2250,250 @@ mod tests {
         assert!(a == b, "the DLM step differs between one and three threads");
     }
 
+    /// `n` spheres of radii 0.5-1 at seeded positions in a box of side `l` (overlaps allowed).
+    fn random_spheres(n: usize, l: f64, seed: u64) -> Vec<RigidBody> {
+        let mut i = seed as usize * 1_000_003;
+        let mut next = || {
+            i += 1;
+            0.5 * (crate::linalg::pseudo_random(i) + 1.0)
+        };
+        (0..n)
+            .map(|_| {
+                let c = [l * next(), l * next(), 0.3 * l * next()];
+                let mut b = RigidBody::new(c, 0.5 + 0.5 * next(), 1000.0 + 100.0 * next());
+                b.velocity = [next() - 0.5, next() - 0.5, next() - 0.5];
+                b
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_pair_search_finds_every_close_pair_and_the_smallest_gap_of_a_thousand_spheres() {
+        // Against every pair, looked at one by one.
+        let bodies = random_spheres(1000, 60.0, 7);
+        let mut search = PairSearch::default();
+        for reach in [0.0, 0.3, 2.0] {
+            let mut brute = Vec::new();
+            let mut min_gap = f64::INFINITY;
+            for i in 0..bodies.len() {
+                for j in i + 1..bodies.len() {
+                    let g = norm(sub(bodies[i].center, bodies[j].center))
+                        - bodies[i].radius
+                        - bodies[j].radius;
+                    min_gap = min_gap.min(g);
+                    if g < reach {
+                        brute.push((i as u32, j as u32));
+                    }
+                }
+            }
+            let mut best = f64::INFINITY;
+            let found = search.within(&bodies, reach, Some(&mut best)).to_vec();
+            assert_eq!(found, brute, "reach {reach}");
+            assert_eq!(best, min_gap);
+            assert_eq!(search.within(&bodies, reach, None), &brute[..]);
+        }
+        // Spread along y rather than x, and far apart (the smallest gap is still exact).
+        let far: Vec<RigidBody> = (0..200)
+            .map(|i| {
+                RigidBody::new(
+                    [1.0, 10.0 * i as f64 + 0.01 * (i % 7) as f64, 1.0],
+                    1.0,
+                    1e3,
+                )
+            })
+            .collect();
+        let mut best = f64::INFINITY;
+        assert!(search.within(&far, 0.5, Some(&mut best)).is_empty());
+        assert!((best - 8.0).abs() < 0.07, "{best}");
+    }
+
+    #[test]
+    fn the_barrier_on_a_thousand_spheres_equals_the_sum_over_every_pair() {
+        // The barrier summed over every pair (i < j in order, then the walls of i), as
+        // written out here, bit for bit.
+        let l = 60.0;
+        let bodies = random_spheres(1000, l, 11);
+        let size = [l, l, 0.3 * l];
+        let b = Barrier {
+            range: 0.4,
+            factor: 4.0,
+            viscosity: 1e-3,
+        };
+        let drive: Vec<[f64; 3]> = (0..bodies.len())
+            .map(|i| [1.0 + (i % 5) as f64, -0.5, 0.25 * (i % 3) as f64])
+            .collect();
+        let mut f = drive.clone();
+        let info = b.apply(
+            &bodies,
+            size,
+            &mut f,
+            &mut Vec::new(),
+            &mut PairSearch::default(),
+        );
+        let n = bodies.len();
+        let mut add_f = vec![[0.0; 3]; n];
+        let mut active = 0;
+        let mut min_gap = f64::INFINITY;
+        let pi = std::f64::consts::PI;
+        for i in 0..n {
+            for j in i + 1..n {
+                let d = sub(bodies[i].center, bodies[j].center);
+                let dist = norm(d);
+                let gap = dist - bodies[i].radius - bodies[j].radius;
+                min_gap = min_gap.min(gap);
+                if gap >= b.range || dist == 0.0 {
+                    continue;
+                }
+                let e = scale(1.0 / dist, d);
+                let approach = -vec3::dot(sub(bodies[i].velocity, bodies[j].velocity), e).min(0.0);
+                let a = bodies[i].radius.min(bodies[j].radius);
+                let k = b.factor
+                    * norm(drive[i])
+                        .max(norm(drive[j]))
+                        .max(6.0 * pi * b.viscosity * a * approach);
+                let mag = k * ((b.range - gap.max(0.0)) / b.range).powi(2);
+                add_f[i] = add(add_f[i], scale(mag, e));
+                add_f[j] = sub(add_f[j], scale(mag, e));
+                active += 1;
+            }
+            for k in 0..3 {
+                for (upper, wall) in [(false, 0.0), (true, size[k])] {
+                    let p = &bodies[i];
+                    let gap = if upper {
+                        wall - p.center[k] - p.radius
+                    } else {
+                        p.center[k] - p.radius - wall
+                    };
+                    min_gap = min_gap.min(gap);
+                    if gap >= b.range {
+                        continue;
+                    }
+                    let sign = if upper { -1.0 } else { 1.0 };
+                    let approach = (-sign * p.velocity[k]).max(0.0);
+                    let kk =
+                        b.factor * norm(drive[i]).max(6.0 * pi * b.viscosity * p.radius * approach);
+                    add_f[i][k] += sign * kk * ((b.range - gap.max(0.0)) / b.range).powi(2);
+                    active += 1;
+                }
+            }
+        }
+        assert!(active > 100, "{active}");
+        assert_eq!(info.active, active);
+        assert_eq!(info.min_gap, min_gap);
+        for i in 0..n {
+            assert_eq!(f[i], add(drive[i], add_f[i]), "particle {i}");
+        }
+    }
+
+    #[test]
+    fn the_dlm_step_splits_into_the_clusters_of_particles_that_share_nodes() {
+        // Particles 0 and 2 a fifth of a cell apart share nodes, particle 1 is alone: the
+        // step with all three gives each cluster the motion of the step with that cluster
+        // alone (the same solves, up to the multiplier CG's tolerance in the part that spans
+        // both clusters), and the constraint holds.
+        let (mesh, _, p) = setup(12);
+        let h = 1e-3 / 12.0;
+        let mk = |x: [f64; 3], rho: f64| RigidBody::new(x, 1.6 * h, rho);
+        let all = [
+            mk([0.35e-3, 0.5e-3, 0.5e-3], 1100.0),
+            mk([0.8e-3, 0.8e-3, 0.2e-3], 1300.0),
+            mk([0.35e-3 + 3.4 * h, 0.5e-3, 0.52e-3], 900.0),
+        ];
+        let u0 = field(&mesh, |x| {
+            [
+                x[1] * 1e-3 - x[2] * 2e-3,
+                0.3e-6 + x[0] * 1e-3,
+                x[0] * x[1] * 5.0,
+            ]
+        });
+        let force = [
+            [1e-12, 0.0, -2e-12],
+            [0.0, 3e-12, 0.0],
+            [-1e-12, 1e-12, 0.0],
+        ];
+        let torque = [[0.0, 1e-17, 0.0], [2e-17, 0.0, 0.0], [0.0, 0.0, -1e-17]];
+        let run = |which: &[usize]| {
+            let mut dlm = Dlm::new(&mesh);
+            let mut bodies: Vec<RigidBody> = which.iter().map(|&i| all[i].clone()).collect();
+            let f: Vec<[f64; 3]> = which.iter().map(|&i| force[i]).collect();
+            let t: Vec<[f64; 3]> = which.iter().map(|&i| torque[i]).collect();
+            let mut u = u0.clone();
+            let info = dlm.step(&mesh, &mut bodies, &f, &t, &mut u, &p).unwrap();
+            (bodies, info, dlm.clusters.len())
+        };
+        let (whole, info, clusters) = run(&[0, 1, 2]);
+        assert_eq!(clusters, 2);
+        assert!(info.constraint < 1e-9 * 1e-3, "{info:?}");
+        let (pair, _, c2) = run(&[0, 2]);
+        let (alone, _, c1) = run(&[1]);
+        assert_eq!((c2, c1), (1, 1));
+        let close = |a: &RigidBody, b: &RigidBody| {
+            let scale_u = norm(b.velocity).max(1e-9);
+            let scale_w = norm(b.omega).max(1e-9);
+            norm(sub(a.velocity, b.velocity)) < 1e-8 * scale_u
+                && norm(sub(a.omega, b.omega)) < 1e-8 * scale_w
+        };
+        assert!(close(&whole[0], &pair[0]), "{:?} {:?}", whole[0], pair[0]);
+        assert!(close(&whole[2], &pair[1]), "{:?} {:?}", whole[2], pair[1]);
+        assert!(close(&whole[1], &alone[0]), "{:?} {:?}", whole[1], alone[0]);
+    }
+
+    #[test]
+    fn a_large_cluster_by_cg_moves_as_the_directly_solved_one() {
+        // Six particles in a chain, neighbours a fifth of a cell apart (one cluster), with
+        // different densities, forces and torques: CG on the cluster's rigid-body system
+        // gives the motion of the formed and factorised system, to the tolerances.
+        let (mesh, _, p) = setup(16);
+        let h = 1e-3 / 16.0;
+        let a = 1.2 * h;
+        let bodies0: Vec<RigidBody> = (0..6)
+            .map(|i| {
+                let x = [
+                    0.09e-3 + i as f64 * (2.0 * a + 0.2 * h),
+                    0.5e-3,
+                    0.5e-3 + 0.1 * h * (i % 2) as f64,
+                ];
+                let mut b = RigidBody::new(x, a, 1000.0 + 150.0 * i as f64);
+                b.velocity = [1e-6 * i as f64, 0.0, -2e-6];
+                b
+            })
+            .collect();
+        let u0 = field(&mesh, |x| {
+            [x[2] * 2e-3, 0.3e-6 - x[0] * 1e-3, x[0] * x[1] * 5.0]
+        });
+        let force: Vec<[f64; 3]> = (0..6).map(|i| [1e-12 * i as f64, -1e-12, 2e-12]).collect();
+        let torque: Vec<[f64; 3]> = (0..6).map(|i| [0.0, 1e-17 * (i % 3) as f64, 0.0]).collect();
+        let run = |direct_max: usize| {
+            let mut dlm = Dlm::new(&mesh);
+            dlm.direct_max = direct_max;
+            let mut bodies = bodies0.clone();
+            let mut u = u0.clone();
+            let info = dlm
+                .step(&mesh, &mut bodies, &force, &torque, &mut u, &p)
+                .unwrap();
+            assert_eq!(dlm.clusters.len(), 1);
+            (bodies, u, info)
+        };
+        let (direct, ud, _) = run(100);
+        let (iterative, ui, info) = run(0);
+        assert!(info.constraint < 1e-9 * 1e-3, "{info:?}");
+        let umax = direct.iter().map(|b| norm(b.velocity)).fold(0.0, f64::max);
+        let wmax = direct.iter().map(|b| norm(b.omega)).fold(0.0, f64::max);
+        for (d, i) in direct.iter().zip(&iterative) {
+            assert!(
+                norm(sub(d.velocity, i.velocity)) < 1e-8 * umax,
+                "{d:?} {i:?}"
+            );
+            assert!(norm(sub(d.omega, i.omega)) < 1e-8 * wmax, "{d:?} {i:?}");
+        }
+        let scale_u = ud[0].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let du = ud[0]
+            .iter()
+            .zip(&ui[0])
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(du < 1e-8 * scale_u, "{du} of {scale_u}");
+    }
+
     #[test]
     fn the_barrier_pushes_apart_along_the_line_of_centres() {
         let b = Barrier {
@@ -1485,7 +2506,13 @@ mod tests {
             RigidBody::new([1.65, 1.0, 1.0], 0.3, 1000.0),
         ];
         let mut f = vec![[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]];
-        let info = b.apply(&bodies, [3.0; 3], &mut f, &mut Vec::new());
+        let info = b.apply(
+            &bodies,
+            [3.0; 3],
+            &mut f,
+            &mut Vec::new(),
+            &mut PairSearch::default(),
+        );
         assert_eq!(info.active, 1);
         // gap 0.05 = half the range: barrier 4 * 1 * 0.25 = 1, balancing the push.
         assert!(
@@ -1496,7 +2523,13 @@ mod tests {
         // Wall: a sphere 0.05 from z- with a downward push of 2 is balanced.
         let bodies = vec![RigidBody::new([1.0, 1.0, 0.35], 0.3, 1000.0)];
         let mut f = vec![[0.0, 0.0, -2.0]];
-        b.apply(&bodies, [3.0; 3], &mut f, &mut Vec::new());
+        b.apply(
+            &bodies,
+            [3.0; 3],
+            &mut f,
+            &mut Vec::new(),
+            &mut PairSearch::default(),
+        );
         assert!(f[0][2].abs() < 1e-12, "{f:?}");
     }
 
@@ -1508,7 +2541,7 @@ mod tests {
         ];
         bodies[0].velocity = [1.0, 0.0, -4.0];
         let old = vec![[1.0, 0.0, -4.0], [0.0; 3]];
-        let hard = advance_positions(&mut bodies, &old, 0.1, [2.0; 3]);
+        let hard = advance_positions(&mut bodies, &old, 0.1, [2.0; 3], &mut PairSearch::default());
         assert!(hard >= 2);
         let d = norm(sub(bodies[0].center, bodies[1].center));
         assert!(d >= 0.4 - 1e-12, "{d}");

@@ -262,3 +262,15 @@ pub(crate) fn on_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) 
         .expect("a thread pool")
         .install(f)
 }
+
+/// Deterministic pseudo-random numbers in [-1, 1), one per index (the splitmix64 mixing
+/// function), reproducible on any machine and thread count: the Lanczos start vectors (which
+/// must contain all eigencomponents, which a smooth vector such as all-ones does not), and the
+/// seeded particle placements of tests and measurements.
+pub fn pseudo_random(i: usize) -> f64 {
+    let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+}

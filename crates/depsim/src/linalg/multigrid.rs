@@ -22,7 +22,7 @@
 
 use super::cg::{pcg_from, CgInfo, CgParams, CgWorkspace, LinOp, Preconditioner, SolveError};
 use super::csr::{Csr, Ptap};
-use super::{dot, map_mut, norm2, par_chunk, use_par, zip2_mut, PAR_MIN_ROWS};
+use super::{dot, map_mut, norm2, par_chunk, pseudo_random, use_par, zip2_mut, PAR_MIN_ROWS};
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, LltRef, SymbolicCholesky, SymmetricOrdering,
@@ -332,17 +332,6 @@ pub struct SetupTimes {
     pub coarse: f64,
     /// All of [`Multigrid::new`].
     pub total: f64,
-}
-
-/// Deterministic pseudo-random numbers in [-1, 1) (splitmix64), for the
-/// Lanczos start vector: it must contain all eigencomponents, which a smooth
-/// vector such as all-ones does not.
-pub(crate) fn pseudo_random(i: usize) -> f64 {
-    let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^= z >> 31;
-    (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
 }
 
 /// Largest eigenvalue of the symmetric tridiagonal matrix (alpha, beta) by

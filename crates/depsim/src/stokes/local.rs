@@ -112,6 +112,11 @@ pub(super) struct LocalBlocks {
     /// colour share no matrix row) and the weight of the additive correction.
     cells_now: Vec<u32>,
     colour: Vec<usize>,
+    /// Per P2 node the last entry of the blocks holding it (`u32::MAX`: none), per entry the
+    /// one before and its block (work of `update`).
+    head: Vec<u32>,
+    next: Vec<u32>,
+    entry_block: Vec<u32>,
     pub weight: f64,
     /// Every block is the exact restriction of the operator (see `is_empty`).
     exact: bool,
@@ -183,25 +188,37 @@ impl LocalBlocks {
         // the sum has eigenvalues in [0, c] (times A~); a weight min(1, 2/c) keeps
         // `I - w sum B_p A~` a non-expansion, which the Schwarz step needs to stay SPD.
         let nb = self.blocks.len();
+        // Which blocks hold each node: a linked list per node (`head`, `next`), built over
+        // every block's nodes, so that the two checks below look at the blocks a node is in
+        // rather than at every pair of blocks (linear in the particles).
+        if self.head.len() != n2 {
+            self.head.clear();
+            self.head.resize(n2, u32::MAX);
+        }
+        self.next.clear();
+        self.entry_block.clear();
+        for (p, b) in self.blocks.iter().enumerate() {
+            for &g in &b.nodes {
+                self.next.push(self.head[g as usize]);
+                self.entry_block.push(p as u32);
+                self.head[g as usize] = (self.entry_block.len() - 1) as u32;
+            }
+        }
         self.colour.clear();
         self.colour.resize(nb, 0);
         let mut colours = 0;
         for p in 0..nb {
-            for &i in &self.blocks[p].rows {
-                self.map[i as usize] = p as u32;
-            }
+            // The colours of the earlier blocks whose nodes include a row of this one.
             let mut used = 0u64;
-            for q in 0..p {
-                if self.blocks[q]
-                    .nodes
-                    .iter()
-                    .any(|&g| self.map[g as usize] == p as u32)
-                {
-                    used |= 1 << self.colour[q].min(63);
-                }
-            }
             for &i in &self.blocks[p].rows {
-                self.map[i as usize] = u32::MAX;
+                let mut e = self.head[i as usize];
+                while e != u32::MAX {
+                    let q = self.entry_block[e as usize] as usize;
+                    if q < p {
+                        used |= 1 << self.colour[q].min(63);
+                    }
+                    e = self.next[e as usize];
+                }
             }
             self.colour[p] = (0..64).find(|c| used & (1 << c) == 0).unwrap_or(63);
             colours = colours.max(self.colour[p] + 1);
@@ -214,22 +231,21 @@ impl LocalBlocks {
         // A block holds only its own particle's rigid part: no other particle's point may
         // interpolate from its nodes.
         let v = rigid.view();
-        self.exact = true;
-        for p in 0..nb {
-            for &g in &self.blocks[p].nodes {
-                self.map[g as usize] = p as u32;
-            }
-            let foreign = (0..v.owner.len()).any(|k| {
-                v.owner[k] != p
-                    && v.nodes[v.ptr[k]..v.ptr[k + 1]]
-                        .iter()
-                        .any(|&g| self.map[g as usize] == p as u32)
-            });
-            for &g in &self.blocks[p].nodes {
-                self.map[g as usize] = u32::MAX;
-            }
-            if foreign {
-                self.exact = false;
+        self.exact = (0..v.owner.len()).all(|k| {
+            v.nodes[v.ptr[k]..v.ptr[k + 1]].iter().all(|&g| {
+                let mut e = self.head[g as usize];
+                while e != u32::MAX {
+                    if self.entry_block[e as usize] as usize != v.owner[k] {
+                        return false;
+                    }
+                    e = self.next[e as usize];
+                }
+                true
+            })
+        });
+        for b in &self.blocks {
+            for &g in &b.nodes {
+                self.head[g as usize] = u32::MAX;
             }
         }
         Ok(())
