@@ -2,15 +2,13 @@
 //! returns an [`AppError`] with the exit status of docs/MODEL.md section 4 (1 a check or run failed,
 //! 2 bad input, nothing run or written).
 
-use depsim::electrostatics::{FieldSolution, PointField, PotentialOptions, PotentialSolver};
-use depsim::forces::patch::{Correction, PatchForces};
-use depsim::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
-use depsim::linalg::vec3;
+use depsim::electrostatics::{FieldSolution, PointField, PotentialSolver};
+use depsim::field_study::{FieldStudy, StudyError};
 use depsim::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
 };
 use depsim::output::vtu::{write_vtu, CellData, PointData};
-use depsim::scenario::{MstChoice, Scenario, Wall};
+use depsim::scenario::{Scenario, Wall};
 use rayon::prelude::*;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -96,64 +94,10 @@ pub fn parse_probe(s: &str, size: [f64; 3]) -> Result<[f64; 3], AppError> {
     let mut x = [0.0; 3];
     for k in 0..3 {
         x[k] = parts[k].parse::<f64>().map_err(|_| bad())?;
-        if !x[k].is_finite() || x[k] < 0.0 || x[k] > size[k] {
-            return Err(AppError::input(format!(
-                "--probe {s}: {} = {} lies outside the box; allowed: 0 <= {} <= {:e} m",
-                ["x", "y", "z"][k],
-                x[k],
-                ["x", "y", "z"][k],
-                size[k]
-            )));
-        }
     }
+    depsim::field_study::check_probe(x, size)
+        .map_err(|m| AppError::input(format!("--probe {s}: {m}")))?;
     Ok(x)
-}
-
-/// What is nearest to particle `i`'s surface and the gap \[m\]: a wall ("wall x-"), an
-/// electrode edge ("the upper z edge of electrodes\[0\]", distance to the edge line) or another
-/// particle ("particles\[1\]").
-pub fn nearest_obstacle(sc: &Scenario, i: usize) -> (String, f64) {
-    let p = &sc.particles[i];
-    let (c, a, size) = (p.center, p.radius, sc.domain.size);
-    let mut best = (String::new(), f64::INFINITY);
-    let mut consider = |what: String, gap: f64| {
-        if gap < best.1 {
-            best = (what, gap);
-        }
-    };
-    for w in Wall::ALL {
-        let k = w.axis();
-        let plane = if w.is_upper() { size[k] } else { 0.0 };
-        consider(format!("wall {w}"), (c[k] - plane).abs() - a);
-    }
-    for (ei, e) in sc.electrodes.iter().enumerate() {
-        for (t, side, line) in depsim::forces::shell::edges_of(e, size) {
-            let (side, axis) = (["lower", "upper"][side], ["x", "y", "z"][t]);
-            consider(
-                format!("the {side} {axis} edge of electrodes[{ei}]"),
-                line.distance(c) - a,
-            );
-        }
-    }
-    for (j, q) in sc.particles.iter().enumerate() {
-        if j != i {
-            consider(
-                format!("particles[{j}]"),
-                vec3::dist(q.center, c) - a - q.radius,
-            );
-        }
-    }
-    best
-}
-
-/// The cosine of the angle between two vectors (1 where either is zero).
-fn cosine(a: [f64; 3], b: [f64; 3]) -> f64 {
-    let (dot, n) = (vec3::dot(a, b), vec3::norm(a) * vec3::norm(b));
-    if n > 0.0 {
-        dot / n
-    } else {
-        1.0
-    }
 }
 
 /// Refuse an existing, non-empty output folder unless `overwrite`.
@@ -454,8 +398,6 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
     check_out_dir(&out, args.overwrite)?;
-    depsim::resources::check_memory(&sc, depsim::resources::FIELD_BYTES_PER_NODE, "field")
-        .map_err(AppError::input)?;
     let say = |m: String| {
         if args.json {
             eprintln!("{m}");
@@ -466,7 +408,6 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     for w in sc.warnings() {
         eprintln!("warning: {w}");
     }
-    let t0 = Instant::now();
     let c = sc.domain.cells;
     say(format!(
         "{}: {}x{}x{} cells, particles: {}",
@@ -480,83 +421,24 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         c[2],
         sc.particles.len()
     ));
-    let mut es =
-        PotentialSolver::for_scenario(&sc, PotentialOptions::default()).map_err(|e| match e {
-            depsim::electrostatics::FieldError::Input(m) => AppError::input(m),
-            other => AppError::failed(other.to_string()),
-        })?;
-    let t_setup = t0.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let info = es
-        .solve(false)
-        .map_err(|e| AppError::failed(format!("potential (cold solve): {e}")))?;
-    let t_solve = t.elapsed().as_secs_f64();
-    // Forces: MST from the potential with the particles (by `[solver] mst`: on refined
-    // patches for a real field, with the shell on the mesh for an AC one), PD from the
-    // particle-free field.
-    let t = Instant::now();
-    let mst_used = match (sc.solver.mst, es.is_complex()) {
-        (MstChoice::Patch, true) => MstChoice::Shell,
-        (m, _) => m,
-    };
-    let forces = if sc.particles.is_empty() {
-        vec![]
-    } else {
-        let mut free = sc.clone();
-        free.particles.clear();
-        let mut es0 = PotentialSolver::for_scenario(&free, PotentialOptions::default())
-            .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
-        es0.solve(false)
-            .map_err(|e| AppError::failed(format!("particle-free potential: {e}")))?;
-        let field0 = es0.field();
-        let eps_c = sc.fluid.permittivity;
-        let fp: Vec<ForceParticle> = match &es {
-            PotentialSolver::Real(r) => r
-                .spheres
-                .iter()
-                .map(|s| ForceParticle::dc(s, eps_c))
-                .collect(),
-            PotentialSolver::Complex(_) => sc
-                .particles
-                .iter()
-                .map(|p| ForceParticle::of_particle(p, &sc))
-                .collect(),
-        };
-        let failed = |e: depsim::forces::ForceError| AppError::failed(e.to_string());
-        let opts = MstOptions::for_scenario(&sc);
-        match &mut es {
-            PotentialSolver::Real(r) if opts.method == MstMethod::Patch => {
-                let mut patches =
-                    PatchForces::for_scenario(&sc, opts.patch.clone()).map_err(failed)?;
-                // The defect correction changes the coarse potential; the field written
-                // below is the coarse solution as solved.
-                let (phi, source) = (r.phi.clone(), r.source().to_vec());
-                let res = patches
-                    .compute(r, &field0.phi, Correction::Iterate(1))
-                    .map_err(failed)?;
-                r.set_source(source);
-                r.set_potential(&phi);
-                ElectricForces::for_scenario(opts, &sc)
-                    .and_then(|f| f.compute_patched(&fp, &res, &field0, eps_c))
-                    .map_err(failed)?
-            }
-            // An AC field, or the shell or surface integral on the mesh as it is (AC fields
-            // take the shell where the scenario asks for patches).
-            _ => {
-                let opts = match opts.method {
-                    MstMethod::Patch => MstOptions::shell(),
-                    _ => opts,
-                };
-                ElectricForces::for_scenario(opts, &sc)
-                    .and_then(|f| f.compute(&fp, &es.field(), &field0, eps_c))
-                    .map_err(failed)?
-            }
-        }
-    };
-    let t_forces = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let field = es.field();
-    let t_rec = t.elapsed().as_secs_f64();
+    let FieldStudy {
+        solver: es,
+        info,
+        field,
+        forces,
+        mst_used,
+        caveats,
+        seconds,
+    } = depsim::field_study::solve(&sc).map_err(|e| match e {
+        StudyError::Input(m) => AppError::input(m),
+        StudyError::Failed(m) => AppError::failed(m),
+    })?;
+    let (t_setup, t_solve, t_forces, t_rec) = (
+        seconds.setup,
+        seconds.solve,
+        seconds.forces,
+        seconds.recovery,
+    );
     say(format!(
         "potential{}: {} P2 dofs, {} {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s, field recovery {:.3} s",
         if es.is_complex() { " (complex, AC)" } else { "" },
@@ -572,54 +454,8 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         .iter()
         .map(|&p| field.at(p).expect("probe inside the box"))
         .collect();
-    // The force checks of `depsim validate force-near-edge` hold from 1.6 cells per radius
-    // with the shell at least a cell clear of the electrode edges; say so where not, naming
-    // what is close and whether the two force models still agree in direction.
-    let mut caveats: Vec<Vec<String>> = vec![Vec::new(); forces.len()];
-    for (i, (p, f)) in sc.particles.iter().zip(&forces).enumerate() {
-        let h = es.mesh().min_cell_width_near(p.center);
-        let (what, gap) = nearest_obstacle(&sc, i);
-        if p.radius / h < 1.5 {
-            caveats[i].push(format!(
-                "particles[{i}].radius = {:e} m spans {:.2} cells; the Maxwell-stress force is \
-                 validated from 1.6 cells per radius (docs/VALIDATION.md, forces near walls and \
-                 electrode edges): treat force_mst as a rough estimate",
-                p.radius,
-                p.radius / h
-            ));
-        } else if f.mst_clearance_cells < depsim::simulation::MST_RESOLVED_CELLS {
-            caveats[i].push(format!(
-                "particles[{i}]'s surface is {gap:.3e} m ({:.3} radii) from {what}, {:.2} cells of \
-                 the mesh its stress shell lies on (body-fitted references check from {}): \
-                 force_mst there is outside the validated range (docs/VALIDATION.md, forces near \
-                 walls and electrode edges); refine the mesh",
-                gap / p.radius,
-                f.mst_clearance_cells,
-                depsim::simulation::MST_RESOLVED_CELLS
-            ));
-        }
-        let (m, d) = (f.force_mst, f.force_pd);
-        let angle = cosine(m, d).clamp(-1.0, 1.0).acos().to_degrees();
-        let (nm, nd) = (vec3::norm(m), vec3::norm(d));
-        let flipped: Vec<&str> = (0..3)
-            .filter(|&k| m[k] * d[k] < 0.0 && m[k].abs() > 0.1 * nm && d[k].abs() > 0.1 * nd)
-            .map(|k| ["x", "y", "z"][k])
-            .collect();
-        if !caveats[i].is_empty() && (angle > 30.0 || !flipped.is_empty()) {
-            caveats[i].push(format!(
-                "particles[{i}]: force_mst and force_pd differ in direction by {angle:.0} degrees{} \
-                 with the surface {gap:.3e} m from {what}: neither is reliable there (the point \
-                 dipole knows no wall or electrode edge, the MST is unresolved)",
-                if flipped.is_empty() {
-                    String::new()
-                } else {
-                    format!(" (opposite signs in {})", flipped.join(", "))
-                }
-            ));
-        }
-        for c in &caveats[i] {
-            eprintln!("warning: {c}");
-        }
+    for c in caveats.iter().flatten() {
+        eprintln!("warning: {c}");
     }
     if !forces.is_empty() {
         say(format!(
@@ -668,7 +504,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
                 let fj = serde_json::to_value(f).expect("forces serialise");
                 if let (Some(o), Some(extra)) = (v.as_object_mut(), fj.as_object()) {
                     o.extend(extra.clone());
-                    let (what, gap) = nearest_obstacle(&sc, i);
+                    let (what, gap) = depsim::field_study::nearest_obstacle(&sc, i);
                     o.insert("nearest".into(), serde_json::json!({"what": what, "gap": gap}));
                     o.insert(
                         "mst_resolved".into(),

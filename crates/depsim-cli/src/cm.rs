@@ -3,19 +3,11 @@
 //! its limits and crossover frequencies; `cm.csv` and `cm.png` in the output folder.
 
 use crate::app::{check_out_dir, load_scenario, write_whole, AppError, DEFAULT_FIELD_SCENARIO};
-use depsim::dielectric::{
-    cm_factor, crossover_frequencies, high_frequency_limit, homogeneous_crossover, log_grid,
-    Complex, Medium, ShelledSphere,
-};
+use depsim::dielectric::{cm_factor, Medium, ShelledSphere};
 use depsim::output::plot::{plot_lines, Curve, LinePlot, VMarker};
 use depsim::scenario::Shell;
 use std::fmt::Write as _;
 use std::path::PathBuf;
-
-/// Highest frequency accepted (Hz): beyond it the quasi-static model (sphere much smaller than
-/// the wavelength) has long stopped holding for any particle depsim can mesh.
-const MAX_FREQUENCY: f64 = 1e15;
-const MAX_POINTS: usize = 100_000;
 
 /// Options of `depsim cm`.
 #[derive(Debug, Clone, Default)]
@@ -126,19 +118,14 @@ fn parse_shell(s: &str) -> Result<Shell, AppError> {
     })
 }
 
-/// What `depsim cm` computes.
+/// What `depsim cm` computes: the spectrum and where its particle came from.
 struct Spectrum {
     source: String,
     sphere: ShelledSphere,
     /// False when the command line gave no radius (it does not matter without shells).
     radius_known: bool,
     medium: Medium,
-    freqs: Vec<f64>,
-    k: Vec<Complex>,
-    dc: f64,
-    high: f64,
-    crossovers: Vec<f64>,
-    closed_form: Option<f64>,
+    spec: depsim::dielectric::Spectrum,
 }
 
 /// The particle and the liquid, from the scenario and the command line, all checked.
@@ -244,43 +231,19 @@ fn resolve(args: &CmArgs) -> Result<(String, String, ShelledSphere, bool, Medium
 }
 
 fn compute(args: &CmArgs) -> Result<(String, Spectrum), AppError> {
-    let fmin = positive("--fmin", args.fmin, "Hz")?;
-    let fmax = positive("--fmax", args.fmax, "Hz")?;
-    if fmax <= fmin || fmax > MAX_FREQUENCY {
-        return Err(AppError::input(format!(
-            "--fmin {fmin:e} --fmax {fmax:e}: need 0 < fmin < fmax <= {MAX_FREQUENCY:e} Hz"
-        )));
-    }
-    if !(2..=MAX_POINTS).contains(&args.points) {
-        return Err(AppError::input(format!(
-            "--points {}: must be in 2..={MAX_POINTS}",
-            args.points
-        )));
-    }
+    let (fmin, fmax, points) = (args.fmin, args.fmax, args.points);
+    depsim::dielectric::Spectrum::check_range(fmin, fmax, points, "--").map_err(AppError::input)?;
     let (stem, source, sphere, radius_known, medium) = resolve(args)?;
-    let freqs = log_grid(fmin, fmax, args.points);
-    let k: Vec<Complex> = freqs
-        .iter()
-        .map(|&f| cm_factor(&sphere, medium, f))
-        .collect();
-    let closed_form = if sphere.shells.is_empty() {
-        homogeneous_crossover(sphere.core, medium).filter(|f| (fmin..=fmax).contains(f))
-    } else {
-        None
-    };
+    let spec = depsim::dielectric::Spectrum::compute(&sphere, medium, fmin, fmax, points, "--")
+        .map_err(AppError::input)?;
     Ok((
         stem,
         Spectrum {
             source,
-            dc: cm_factor(&sphere, medium, 0.0).re,
-            high: high_frequency_limit(&sphere, medium),
-            crossovers: crossover_frequencies(&sphere, medium, fmin, fmax),
             sphere,
             radius_known,
             medium,
-            freqs,
-            k,
-            closed_form,
+            spec,
         },
     ))
 }
@@ -316,10 +279,10 @@ fn describe(s: &Spectrum) -> Vec<String> {
     ));
     lines.push(format!(
         "limits: K(f -> 0) = {:.6}, K(f -> inf) = {:.6}",
-        s.dc, s.high
+        s.spec.dc, s.spec.high
     ));
-    let fs = (s.freqs[0], s.freqs[s.freqs.len() - 1]);
-    if s.crossovers.is_empty() {
+    let fs = (s.spec.freqs[0], s.spec.freqs[s.spec.freqs.len() - 1]);
+    if s.spec.crossovers.is_empty() {
         lines.push(format!(
             "no crossover (Re K = 0) between {} and {}",
             hz(fs.0),
@@ -327,13 +290,14 @@ fn describe(s: &Spectrum) -> Vec<String> {
         ));
     } else {
         let list: Vec<String> = s
+            .spec
             .crossovers
             .iter()
             .map(|f| format!("{} ({f:.6e} Hz)", hz(*f)))
             .collect();
         lines.push(format!("crossovers (Re K = 0): {}", list.join(", ")));
     }
-    if let Some(fc) = s.closed_form {
+    if let Some(fc) = s.spec.closed_form {
         lines.push(format!(
             "closed form of the homogeneous sphere: f_c = {fc:.6e} Hz"
         ));
@@ -343,7 +307,7 @@ fn describe(s: &Spectrum) -> Vec<String> {
 
 fn csv(s: &Spectrum) -> String {
     let mut out = String::from("f,re_k,im_k\n");
-    for (f, k) in s.freqs.iter().zip(&s.k) {
+    for (f, k) in s.spec.freqs.iter().zip(&s.spec.k) {
         let _ = writeln!(out, "{f:.9e},{:.9e},{:.9e}", k.re, k.im);
     }
     out
@@ -360,21 +324,23 @@ fn json(s: &Spectrum) -> serde_json::Value {
             "shells": p.shells,
         },
         "medium": s.medium,
-        "limits": {"dc": s.dc, "high_frequency": s.high},
-        "crossovers_hz": s.crossovers,
-        "closed_form_crossover_hz": s.closed_form,
-        "f": s.freqs,
-        "re_k": s.k.iter().map(|k| k.re).collect::<Vec<_>>(),
-        "im_k": s.k.iter().map(|k| k.im).collect::<Vec<_>>(),
+        "limits": {"dc": s.spec.dc, "high_frequency": s.spec.high},
+        "crossovers_hz": s.spec.crossovers,
+        "closed_form_crossover_hz": s.spec.closed_form,
+        "f": s.spec.freqs,
+        "re_k": s.spec.k.iter().map(|k| k.re).collect::<Vec<_>>(),
+        "im_k": s.spec.k.iter().map(|k| k.im).collect::<Vec<_>>(),
     })
 }
 
 fn picture(path: &std::path::Path, s: &Spectrum) -> std::io::Result<()> {
-    let (lo, hi) =
-        s.k.iter()
-            .flat_map(|k| [k.re, k.im])
-            .filter(|v| v.is_finite())
-            .fold((-0.5f64, 1.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let (lo, hi) = s
+        .spec
+        .k
+        .iter()
+        .flat_map(|k| [k.re, k.im])
+        .filter(|v| v.is_finite())
+        .fold((-0.5f64, 1.0f64), |(a, b), v| (a.min(v), b.max(v)));
     // -0.5..1 holds every homogeneous sphere's Re K; Im K can reach -0.75 or 0.75
     let y_range = [
         (lo * 4.0 + 1e-9).floor() / 4.0,
@@ -382,13 +348,14 @@ fn picture(path: &std::path::Path, s: &Spectrum) -> std::io::Result<()> {
     ];
     let subscripts = ['\u{2081}', '\u{2082}', '\u{2083}', '\u{2084}', '\u{2085}'];
     let markers = s
+        .spec
         .crossovers
         .iter()
         .enumerate()
         .map(|(i, &f)| VMarker {
             x: f,
             label: match subscripts.get(i) {
-                Some(c) if s.crossovers.len() > 1 => format!("f{c} = {}", hz(f)),
+                Some(c) if s.spec.crossovers.len() > 1 => format!("f{c} = {}", hz(f)),
                 _ => format!("f = {}", hz(f)),
             },
         })
@@ -431,22 +398,22 @@ fn picture(path: &std::path::Path, s: &Spectrum) -> std::io::Result<()> {
             subtitle: sub,
             x_label: "frequency f  [Hz]".into(),
             y_label: "K".into(),
-            x_range: [s.freqs[0], s.freqs[s.freqs.len() - 1]],
+            x_range: [s.spec.freqs[0], s.spec.freqs[s.spec.freqs.len() - 1]],
             y_range,
             log_x: true,
             curves: vec![
                 Curve {
                     label: "Re K  (\u{3b2}: > 0 pDEP, < 0 nDEP)".into(),
-                    xs: s.freqs.clone(),
-                    ys: s.k.iter().map(|k| k.re).collect(),
+                    xs: s.spec.freqs.clone(),
+                    ys: s.spec.k.iter().map(|k| k.re).collect(),
                     colour: (0x1f, 0x4e, 0xd6),
                     width: 2.6,
                     dashed: false,
                 },
                 Curve {
                     label: "Im K".into(),
-                    xs: s.freqs.clone(),
-                    ys: s.k.iter().map(|k| k.im).collect(),
+                    xs: s.spec.freqs.clone(),
+                    ys: s.spec.k.iter().map(|k| k.im).collect(),
                     colour: (0xd6, 0x5a, 0x1f),
                     width: 2.2,
                     dashed: true,
@@ -479,7 +446,7 @@ pub fn run(args: &CmArgs) -> Result<(), AppError> {
     if !args.json {
         // one row per decade of the range, and its ends
         println!("{:>12}  {:>10}  {:>10}", "f [Hz]", "Re K", "Im K");
-        let (lo, hi) = (s.freqs[0], s.freqs[s.freqs.len() - 1]);
+        let (lo, hi) = (s.spec.freqs[0], s.spec.freqs[s.spec.freqs.len() - 1]);
         let mut rows = vec![lo];
         let mut k = lo.log10().floor() as i32 + 1;
         while 10f64.powi(k) < hi * (1.0 - 1e-12) {
@@ -655,10 +622,10 @@ mod tests {
         };
         let (stem, s) = compute(&a).unwrap();
         assert_eq!(stem, "particle");
-        assert_eq!(s.crossovers.len(), 2);
-        assert!((s.dc + 0.5).abs() < 1e-3);
-        assert_eq!(s.freqs.len(), 50);
-        assert!(s.closed_form.is_none());
+        assert_eq!(s.spec.crossovers.len(), 2);
+        assert!((s.spec.dc + 0.5).abs() < 1e-3);
+        assert_eq!(s.spec.freqs.len(), 50);
+        assert!(s.spec.closed_form.is_none());
         let c = csv(&s);
         assert!(c.starts_with("f,re_k,im_k\n1.000000000e2,"));
         assert_eq!(c.lines().count(), 51);

@@ -20,9 +20,8 @@ use crate::app::{check_out_dir, load_scenario_text, lock_out_dir, write_whole, A
 use depsim::checkpoint::{self, Checkpoint, Header};
 use depsim::electrostatics::FieldSolution;
 use depsim::fate::Fate;
-use depsim::flow::FlowSolver;
 use depsim::linalg::vec3::{norm, sub};
-use depsim::output::vtu::{write_pvd, write_vtu, PointData};
+use depsim::output::vtu::write_pvd;
 use depsim::particles::{RigidBody, Wrench};
 use depsim::scenario::{ForceModel, Scenario};
 use depsim::simulation::{
@@ -744,7 +743,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
             if step % every == 0 || step == n_steps {
                 write_whole(&out.join("trajectories.csv"), progress.csv.as_bytes())?;
                 let name = format!("flow_{step:06}.vtu");
-                write_flow_vtu(&out.join(&name), sim.flow())?;
+                sim.flow().write_vtu(&out.join(&name))?;
                 progress.pvd.push((sim.time(), name));
                 write_pvd(&out.join("flow.pvd"), &progress.pvd)?;
             }
@@ -936,45 +935,4 @@ fn force_model(name: &str) -> Option<ForceModel> {
     [ForceModel::Mst, ForceModel::Pd, ForceModel::None]
         .into_iter()
         .find(|&f| f.name() == name)
-}
-
-/// Velocity and pressure for ParaView (pressure from the P1 vertices, linear along edges).
-pub fn write_flow_vtu(path: &Path, flow: &FlowSolver) -> std::io::Result<()> {
-    let mesh = &flow.mesh;
-    let pts = mesh.p2_points();
-    let tets = mesh.all_tets();
-    let vel: Vec<[f64; 3]> = (0..mesh.n_p2())
-        .map(|n| [flow.u[0][n], flow.u[1][n], flow.u[2][n]])
-        .collect();
-    let p2 = pressure_on_p2(mesh, &flow.p);
-    write_vtu(
-        path,
-        &pts,
-        &tets,
-        &[
-            PointData::Vector("velocity [m/s]", &vel),
-            PointData::Scalar("pressure [Pa]", &p2),
-        ],
-        &[],
-    )
-}
-
-/// P1 pressure at the P2 nodes: vertices carry their value, each edge midpoint the mean of
-/// its edge's two vertices (exactly the linear interpolant on every tetrahedron).
-pub fn pressure_on_p2(mesh: &depsim::mesh::Mesh, p: &[f64]) -> Vec<f64> {
-    const EDGES: [[usize; 2]; 6] = [[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]];
-    let mut out = vec![0.0; mesh.n_p2()];
-    let p1 = |n: usize| {
-        let q = mesh.p2_coords(n);
-        p[mesh.p1_index([q[0] / 2, q[1] / 2, q[2] / 2])]
-    };
-    for t in mesh.all_tets() {
-        for l in 0..4 {
-            out[t[l]] = p1(t[l]);
-        }
-        for (e, [a, b]) in EDGES.iter().enumerate() {
-            out[t[4 + e]] = 0.5 * (p1(t[*a]) + p1(t[*b]));
-        }
-    }
-    out
 }

@@ -496,6 +496,93 @@ pub fn crossover_frequencies(p: &ShelledSphere, c: Medium, fmin: f64, fmax: f64)
     out
 }
 
+/// Highest frequency a spectrum reaches (Hz): beyond it the quasi-static model (sphere much
+/// smaller than the wavelength) has long stopped holding for any particle depsim can mesh.
+pub const MAX_SPECTRUM_FREQUENCY: f64 = 1e15;
+
+/// Most frequencies in one spectrum.
+pub const MAX_SPECTRUM_POINTS: usize = 100_000;
+
+/// The Clausius-Mossotti spectrum of a sphere in a medium (what `depsim cm` reports): K(f)
+/// on a log grid, its limits and its crossover frequencies.
+#[derive(Debug, Clone)]
+pub struct Spectrum {
+    /// The frequencies (Hz), log-spaced from `fmin` to `fmax`.
+    pub freqs: Vec<f64>,
+    /// K at each frequency.
+    pub k: Vec<Complex>,
+    /// Re K at f -> 0.
+    pub dc: f64,
+    /// K at f -> infinity.
+    pub high: f64,
+    /// The frequencies (Hz) in `fmin..=fmax` where Re K changes sign.
+    pub crossovers: Vec<f64>,
+    /// The closed-form crossover of a homogeneous sphere, where it lies in the range.
+    pub closed_form: Option<f64>,
+}
+
+impl Spectrum {
+    /// The checks of [`Spectrum::compute`] on the range alone: `fmin` and `fmax` finite and
+    /// positive, `fmin < fmax <= MAX_SPECTRUM_FREQUENCY`, `2 <= points <= MAX_SPECTRUM_POINTS`.
+    pub fn check_range(fmin: f64, fmax: f64, points: usize, flag: &str) -> Result<(), String> {
+        for (name, v) in [("fmin", fmin), ("fmax", fmax)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!(
+                    "{flag}{name} {v}: must be a finite number > 0 (Hz)"
+                ));
+            }
+        }
+        if fmax <= fmin || fmax > MAX_SPECTRUM_FREQUENCY {
+            return Err(format!(
+                "{flag}fmin {fmin:e} {flag}fmax {fmax:e}: need 0 < fmin < fmax <= \
+                 {MAX_SPECTRUM_FREQUENCY:e} Hz"
+            ));
+        }
+        if !(2..=MAX_SPECTRUM_POINTS).contains(&points) {
+            return Err(format!(
+                "{flag}points {points}: must be in 2..={MAX_SPECTRUM_POINTS}"
+            ));
+        }
+        Ok(())
+    }
+
+    /// K(f) of `sphere` in `medium` at `points` frequencies from `fmin` to `fmax` (Hz). Both
+    /// are checked, and so are the sphere and the medium; `flag` is put before the names
+    /// `fmin`, `fmax` and `points` in the messages (`"--"` on the command line).
+    pub fn compute(
+        sphere: &ShelledSphere,
+        medium: Medium,
+        fmin: f64,
+        fmax: f64,
+        points: usize,
+        flag: &str,
+    ) -> Result<Spectrum, String> {
+        Spectrum::check_range(fmin, fmax, points, flag)?;
+        sphere.check()?;
+        ShelledSphere::homogeneous(1.0, medium)
+            .check()
+            .map_err(|e| e.replace("core", "medium"))?;
+        let freqs = log_grid(fmin, fmax, points);
+        let k = freqs
+            .iter()
+            .map(|&f| cm_factor(sphere, medium, f))
+            .collect();
+        let closed_form = if sphere.shells.is_empty() {
+            homogeneous_crossover(sphere.core, medium).filter(|f| (fmin..=fmax).contains(f))
+        } else {
+            None
+        };
+        Ok(Spectrum {
+            freqs,
+            k,
+            dc: cm_factor(sphere, medium, 0.0).re,
+            high: high_frequency_limit(sphere, medium),
+            crossovers: crossover_frequencies(sphere, medium, fmin, fmax),
+            closed_form,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -32,6 +32,7 @@
 
 use crate::linalg::vec3;
 use crate::mesh::Mesh;
+use crate::output::vtu::{write_vtu, PointData};
 use crate::particles::{
     self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody, Wrench,
 };
@@ -621,6 +622,49 @@ pub fn advect(mesh: &Mesh, u: &[Vec<f64>; 3], dt: f64, out: &mut [Vec<f64>; 3]) 
             *b = r[1];
             *c = r[2];
         });
+}
+
+impl FlowSolver {
+    /// Writes the velocity and the pressure at the P2 nodes for ParaView (.vtu with quadratic
+    /// tetrahedra; the pressure from the P1 vertices, linear along edges), as `depsim run`
+    /// writes its `flow_NNNNNN.vtu` snapshots.
+    pub fn write_vtu(&self, path: &std::path::Path) -> std::io::Result<()> {
+        let mesh = &self.mesh;
+        let vel: Vec<[f64; 3]> = (0..mesh.n_p2())
+            .map(|n| [self.u[0][n], self.u[1][n], self.u[2][n]])
+            .collect();
+        let p2 = pressure_on_p2(mesh, &self.p);
+        write_vtu(
+            path,
+            &mesh.p2_points(),
+            &mesh.all_tets(),
+            &[
+                PointData::Vector("velocity [m/s]", &vel),
+                PointData::Scalar("pressure [Pa]", &p2),
+            ],
+            &[],
+        )
+    }
+}
+
+/// P1 pressure at the P2 nodes: vertices carry their value, each edge midpoint the mean of
+/// its edge's two vertices (exactly the linear interpolant on every tetrahedron).
+pub fn pressure_on_p2(mesh: &Mesh, p: &[f64]) -> Vec<f64> {
+    const EDGES: [[usize; 2]; 6] = [[0, 1], [1, 2], [0, 2], [0, 3], [1, 3], [2, 3]];
+    let mut out = vec![0.0; mesh.n_p2()];
+    let p1 = |n: usize| {
+        let q = mesh.p2_coords(n);
+        p[mesh.p1_index([q[0] / 2, q[1] / 2, q[2] / 2])]
+    };
+    for t in mesh.all_tets() {
+        for l in 0..4 {
+            out[t[l]] = p1(t[l]);
+        }
+        for (e, [a, b]) in EDGES.iter().enumerate() {
+            out[t[4 + e]] = 0.5 * (p1(t[*a]) + p1(t[*b]));
+        }
+    }
+    out
 }
 
 #[cfg(test)]

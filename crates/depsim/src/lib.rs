@@ -16,6 +16,7 @@ pub mod dielectric;
 pub mod electrostatics;
 pub mod fate;
 pub mod fem;
+pub mod field_study;
 pub mod flow;
 pub mod forces;
 pub mod limits;

@@ -484,6 +484,12 @@ impl Scenario {
     /// Parses and validates a scenario given as TOML text.
     pub fn from_toml_str(src: &str) -> Result<Scenario, ScenarioError> {
         let table = toml::from_str::<Table>(src).map_err(|e| syntax_error(src, &e))?;
+        Scenario::from_table(table)
+    }
+
+    /// Checks a scenario given as a TOML table (a parsed file, or a Python dict converted
+    /// value by value) as a file is checked: the same key paths and messages, no line.
+    pub fn from_table(table: Table) -> Result<Scenario, ScenarioError> {
         let scenario = check::read(table)?;
         scenario.check_geometry()?;
         Ok(scenario)
