@@ -39,7 +39,9 @@ class SimulationError(RuntimeError):
     """A step failed (a solver did not converge, a particle moved too far in one step).
 
     ``step`` is the step that failed (1-based), ``phase`` the stage ("potential", "stokes",
-    "dlm", "motion", ...), ``iterations`` and ``residual`` the solver's where known.
+    "dlm", "motion", ...), ``iterations`` and ``residual`` the solver's where known. The
+    simulation's state is then that of a step half done: its record and state stay readable,
+    and a further step raises RuntimeError.
     """
 
     def __init__(

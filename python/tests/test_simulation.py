@@ -107,3 +107,17 @@ def test_ctrl_c_stops_at_a_step_boundary_and_the_simulation_steps_on(short_run) 
     assert np.array_equal(sim.particles.positions, ref.particles.positions)
     assert np.array_equal(sim.particles.velocities, ref.particles.velocities)
     assert np.array_equal(sim.record()[1], ref.record()[1])
+
+
+def test_a_failed_step_raises_with_its_phase_and_no_step_follows(short_run) -> None:
+    sim = depsim.Simulation(short_run)
+    sim.step()
+    assert sim._sim._fail_next_potential_solve()
+    with pytest.raises(depsim.SimulationError) as err:
+        sim.step()
+    assert err.value.step == 2
+    assert err.value.phase == "potential"
+    assert err.value.iterations == 1
+    assert len(sim.record()[0]) == 2, "the record ends at the last whole step"
+    with pytest.raises(RuntimeError, match="step 2 failed"):
+        sim.step()

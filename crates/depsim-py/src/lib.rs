@@ -190,6 +190,9 @@ struct PySimulation {
     times: Vec<f64>,
     /// Per record, per particle, the `COLUMNS` values.
     rows: Vec<f64>,
+    /// The step that failed: the state is that of a step half done, so no further step is
+    /// taken (as `depsim run` writes no checkpoint after a failed step).
+    failed: Option<usize>,
 }
 
 impl PySimulation {
@@ -216,10 +219,18 @@ impl PySimulation {
 
     /// One step with the GIL released; recorded.
     fn one_step(&mut self, py: Python<'_>) -> PyResult<()> {
+        if let Some(step) = self.failed {
+            return Err(PyRuntimeError::new_err(format!(
+                "step {step} failed, leaving the state half updated: this simulation takes no \
+                 further step (its record and state stay readable)"
+            )));
+        }
         let sim = &mut self.sim;
         let step = sim.steps() + 1;
-        py.detach(|| sim.step())
-            .map_err(|e| Self::step_error(py, step, e))?;
+        py.detach(|| sim.step()).map_err(|e| {
+            self.failed = Some(step);
+            Self::step_error(py, step, e)
+        })?;
         self.record();
         Ok(())
     }
@@ -257,6 +268,7 @@ impl PySimulation {
             toml,
             times: Vec::new(),
             rows: Vec::new(),
+            failed: None,
         };
         s.record();
         Ok(s)
@@ -356,6 +368,12 @@ impl PySimulation {
     /// JSON text (summary.json's fields of the same names).
     fn statistics_json(&self) -> String {
         serde_json::to_string(self.sim.statistics()).expect("statistics serialise")
+    }
+
+    /// Test hook: the next potential solve gets one iteration and no tolerance, so it fails
+    /// (MST only; `depsim run --fail-at-step`). Returns whether it was armed.
+    fn _fail_next_potential_solve(&mut self) -> bool {
+        self.sim.fail_next_potential_solve()
     }
 
     /// Writes the velocity and pressure (.vtu for ParaView), as `depsim run`'s snapshots.
