@@ -22,6 +22,7 @@ if TYPE_CHECKING:
 
 __all__ = ["CmSpectrum", "FieldResult", "cm", "field", "load_run", "to_pandas", "trajectory_dataset"]
 
+# The particle columns of a record, in trajectories.csv's order after t and id.
 COLUMNS = ("x", "y", "z", "u", "v", "w", "wx", "wy", "wz", "fx", "fy", "fz")
 _VARIABLES = (
     ("position", slice(0, 3), "m", "particle centre"),

@@ -21,10 +21,6 @@ if TYPE_CHECKING:
 
 __all__ = ["ParticleState", "Simulation"]
 
-# The particle columns of a record, in trajectories.csv's order after t and id.
-COLUMNS = ("x", "y", "z", "u", "v", "w", "wx", "wy", "wz", "fx", "fy", "fz")
-
-
 @dataclass(frozen=True)
 class ParticleState:
     """The particles after the last step, one row per particle (scenario order), SI units."""
