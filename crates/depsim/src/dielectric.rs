@@ -907,4 +907,26 @@ mod tests {
             assert!(rel(*f, 10f64.powi(2 + i as i32)) < 1e-12);
         }
     }
+
+    #[test]
+    fn spectrum_checks_its_range_and_media() {
+        let bead = ShelledSphere::homogeneous(1e-5, Medium::new(2.5, 1e-2));
+        let water = Medium::new(78.0, 1e-3);
+        let err = |r: Result<Spectrum, String>| r.expect_err("refused");
+        assert!(err(Spectrum::compute(&bead, water, 1e6, 1e3, 10, "--"))
+            .starts_with("--fmin 1e6 --fmax 1e3: need 0 < fmin < fmax"));
+        assert!(err(Spectrum::compute(&bead, water, 1e3, 1e6, 1, "")).starts_with("points 1:"));
+        assert!(err(Spectrum::compute(&bead, water, -1.0, 1e6, 10, "")).starts_with("fmin -1:"));
+        let dry = Medium::new(0.0, 0.0);
+        assert!(err(Spectrum::compute(&bead, dry, 1e3, 1e6, 10, ""))
+            .starts_with("medium permittivity = 0"));
+        // The bisected crossover is the closed form's; K at the ends of the grid is cm_factor.
+        let s = Spectrum::compute(&bead, water, 1e3, 1e9, 61, "").expect("valid");
+        let fc = homogeneous_crossover(bead.core, water).expect("a crossover");
+        assert_eq!(s.crossovers.len(), 1);
+        assert!(rel(s.crossovers[0], fc) < 1e-9);
+        assert_eq!(s.closed_form, Some(fc));
+        assert_eq!(s.k[60], cm_factor(&bead, water, 1e9));
+        assert_eq!(s.freqs.len(), 61);
+    }
 }
