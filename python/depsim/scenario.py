@@ -82,6 +82,8 @@ class _Section(_Node):
 
     def __getattr__(self, name: str) -> Any:
         v = self._value()
+        if name not in v and name in _SECTION_LISTS:
+            return _List(self._root, self._path + (name,))  # a list the file form leaves out while empty
         if name.startswith("_") or name not in v:
             raise AttributeError(
                 f"{_name(self._path)} has no key {name!r}; keys: {', '.join(sorted(v))}"

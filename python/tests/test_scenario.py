@@ -78,3 +78,18 @@ def test_force_override_is_checked() -> None:
     with pytest.raises(depsim.ScenarioError) as err:
         depsim.Simulation(depsim.Scenario.default("run"), force="dipole")
     assert err.value.path == "solver.force"
+
+
+def test_lists_of_sections_grow_and_shrink_checked() -> None:
+    sc = depsim.Scenario.default("run")
+    assert len(sc.walls) == 0 and len(sc.particles[0].shells) == 0
+    sc.particles[0].shells.append({"thickness": 1e-6, "permittivity": 5.0})
+    assert sc.particles[0].shells[0].conductivity == 0.0  # the file's default
+    with pytest.raises(depsim.ScenarioError) as err:
+        sc.particles[0].shells.append({"thickness": 2e-4, "permittivity": 5.0})
+    assert err.value.path == "particles[0].shells[1].thickness"
+    assert len(sc.particles[0].shells) == 1
+    del sc.particles[0].shells[0]
+    sc.walls.append({"wall": "z+", "velocity": [1e-3, 0.0, 0.0]})
+    back = depsim.Scenario.from_toml_str(sc.to_toml())
+    assert back == sc and back.walls[0].wall == "z+" and len(back.particles[0].shells) == 0
