@@ -13,4 +13,5 @@ pub mod measure;
 pub mod params;
 pub mod pictures;
 pub mod run;
+pub mod sweep;
 pub mod validate;

@@ -242,6 +242,33 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         #[arg(long)]
         full: bool,
     },
+    /// A parameter study: the runs of a sweep file (a base scenario and values of its keys by
+    /// path, as a grid or a list) in run folders with a manifest, run here --jobs at a time
+    /// (what is completed is kept, what was interrupted resumed), or as a Slurm job array;
+    /// --collect gathers every run's particles into one CSV.
+    #[command(
+        after_help = "Sweep file:\n  scenario = \"../scenarios/cage.toml\"   # relative to the sweep file\n  [grid]                                  # every combination; or [[runs]] one table each\n  \"field.frequency\" = [1e5, 1e6]\n  \"particles[*].radius\" = [4e-5, 5e-5]\n\nExamples:\n  depsim sweep study.toml --out study --jobs 2\n  depsim sweep study.toml --out study --slurm     (then: sbatch study/sweep.slurm)\n  depsim sweep --collect study                    (study/sweep.csv)"
+    )]
+    Sweep {
+        /// The sweep file (TOML).
+        #[arg(required_unless_present = "collect")]
+        sweep: Option<PathBuf>,
+        /// The sweep's folder: run-0000, ... , manifest.jsonl.
+        #[arg(long, value_name = "DIR", required_unless_present = "collect")]
+        out: Option<PathBuf>,
+        /// Runs at once here (each with the threads divided among them).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        /// Write DIR/sweep.slurm (a job array, one task per run) instead of running.
+        #[arg(long, conflicts_with_all = ["jobs", "task"])]
+        slurm: bool,
+        /// Run only run I (what a job array's task runs).
+        #[arg(long, value_name = "I")]
+        task: Option<usize>,
+        /// Gather the runs of the sweep folder DIR into DIR/sweep.csv.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["sweep", "out", "slurm", "task"])]
+        collect: Option<PathBuf>,
+    },
     /// Benchmark the potential solver: per-phase times of the cold solve and of a warm re-solve
     /// after the particle moved a tenth of a cell (DEP cage, one particle).
     #[command(
@@ -395,6 +422,22 @@ fn main() {
             json,
             overwrite,
         }),
+        Command::Sweep {
+            sweep,
+            out,
+            jobs,
+            slurm,
+            task,
+            collect,
+        } => match (collect, sweep, out) {
+            (Some(dir), _, _) => depsim_cli::sweep::collect(&dir),
+            (None, Some(sweep), Some(out)) => {
+                depsim_cli::sweep::run(&sweep, &out, jobs, slurm, task)
+            }
+            _ => Err(depsim_cli::app::AppError::input(
+                "sweep: give SWEEP and --out DIR, or --collect DIR",
+            )),
+        },
         Command::Validate { cases, json, full } => depsim_cli::validate::run(&cases, json, full),
         Command::Bench {
             cells,

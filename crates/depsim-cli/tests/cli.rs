@@ -223,6 +223,9 @@ fn every_command_has_help() {
         vec!["cm", "--help"],
         vec!["run", "--help"],
         vec!["params", "--help"],
+        vec!["sweep", "--help"],
+        vec!["compare", "--help"],
+        vec!["convergence", "--help"],
     ] {
         let o = run(&c);
         assert!(o.status.success());
@@ -1586,4 +1589,123 @@ fn field_names_what_a_particle_touches_and_flags_disagreeing_forces() {
     assert_eq!(p["warnings"].as_array().unwrap().len(), 2);
     let (fm, fd) = (&p["force_mst"], &p["force_pd"]);
     assert!(fm[0].as_f64().unwrap() * fd[0].as_f64().unwrap() < 0.0);
+}
+
+#[test]
+fn a_sweep_expands_runs_resumes_collects_and_writes_a_job_array() {
+    let d = scratch("sweep");
+    let src = std::fs::read_to_string(small_cage(&d)).unwrap();
+    let src = src
+        .lines()
+        .map(|l| {
+            if l.starts_with("end = ") {
+                "end = 4.0e-4"
+            } else {
+                l
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    std::fs::write(d.join("base.toml"), src).unwrap();
+    let sweep = d.join("study.toml");
+    std::fs::write(
+        &sweep,
+        "scenario = \"base.toml\"\n[grid]\n\"electrodes[0].voltage\" = [300.0, 600.0]\n\
+         \"particles[*].radius\" = [5.0e-5, 6.0e-5]\n",
+    )
+    .unwrap();
+    let out = d.join("study");
+    let (s, o) = (sweep.to_str().unwrap(), out.to_str().unwrap());
+    let r = run(&["sweep", s, "--out", o, "--jobs", "2"]);
+    let stdout = String::from_utf8_lossy(&r.stdout);
+    assert!(
+        r.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    assert!(
+        stdout.contains("4 runs in") && stdout.contains("4 to run"),
+        "{stdout}"
+    );
+    let manifest = std::fs::read_to_string(out.join("manifest.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = manifest
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4);
+    assert_eq!(lines[3]["run"], "run-0003");
+    assert_eq!(lines[3]["parameters"]["electrodes[0].voltage"], 600.0);
+    assert_eq!(lines[3]["parameters"]["particles[*].radius"], 6.0e-5);
+    assert!(lines[0]["git_commit"]
+        .as_str()
+        .is_some_and(|c| !c.is_empty()));
+    let sc = depsim::scenario::Scenario::from_file(&out.join("run-0002/scenario.toml")).unwrap();
+    assert_eq!(
+        (sc.electrodes[0].voltage, sc.electrodes[1].voltage),
+        (600.0, 518.0)
+    );
+    assert_eq!(sc.particles[0].radius, 5.0e-5);
+    for i in 0..4 {
+        let j: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join(format!("run-{i:04}/summary.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(j["status"], "completed", "run {i}");
+    }
+    // Started again: nothing to do; with one run's folder gone: that run only.
+    let r = run(&["sweep", s, "--out", o]);
+    assert!(String::from_utf8_lossy(&r.stdout).contains("4 completed, 0 to run"));
+    std::fs::remove_dir_all(out.join("run-0001")).unwrap();
+    let r = run(&["sweep", s, "--out", o]);
+    let stdout = String::from_utf8_lossy(&r.stdout);
+    assert!(
+        r.status.success() && stdout.contains("3 completed, 1 to run"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("run-0001: completed"), "{stdout}");
+    // Collected: one row per run and particle, the parameters beside the fate.
+    let r = run(&["sweep", "--collect", o]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(
+        rows[0],
+        "run,electrodes[0].voltage,particles[*].radius,status,particle,fate,arrival_time_s,x,y,z"
+    );
+    assert_eq!(rows.len(), 5, "{csv}");
+    assert!(
+        rows[4].starts_with("run-0003,600.0,0.00006,completed,0,still moving,,"),
+        "{csv}"
+    );
+    // A job array instead.
+    let r = run(&["sweep", s, "--out", o, "--slurm"]);
+    assert!(r.status.success());
+    let script = std::fs::read_to_string(out.join("sweep.slurm")).unwrap();
+    assert!(
+        script.contains("#SBATCH --array=0-3") && script.contains("--task"),
+        "{script}"
+    );
+    // Another sweep into that folder, and a key past the scenario's list: refused, exit 2.
+    std::fs::write(
+        &sweep,
+        "scenario = \"base.toml\"\n[grid]\n\"particles[3].radius\" = [5.0e-5]\n",
+    )
+    .unwrap();
+    let r = run(&["sweep", s, "--out", d.join("other").to_str().unwrap()]);
+    assert_eq!(r.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        e.contains("particles[3].radius") && e.contains("index 3"),
+        "{e}"
+    );
+    assert!(!d.join("other").exists());
+    std::fs::write(
+        &sweep,
+        "scenario = \"base.toml\"\n[grid]\n\"field.frequenzy\" = [0.0]\n",
+    )
+    .unwrap();
+    let r = run(&["sweep", s, "--out", o]);
+    assert_eq!(r.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(e.contains("frequenzy"), "{e}");
 }

@@ -56,3 +56,31 @@ fn every_shipped_scenario_parses_and_paper_cases_document_themselves() {
     // 7a at the radius of the paper's printed P4.
     assert_eq!(paper, 18);
 }
+
+#[test]
+fn every_shipped_sweep_expands_into_valid_scenarios() {
+    let dir = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../scenarios/sweeps"
+    ));
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_none_or(|x| x != "toml") {
+            continue;
+        }
+        let (_, runs) = match depsim_cli::sweep::expand(&p) {
+            Ok(r) => r,
+            Err(e) => panic!("{}: {}", p.display(), e.message),
+        };
+        assert!(!runs.is_empty(), "{}", p.display());
+        let src = std::fs::read_to_string(&p).unwrap();
+        assert!(
+            src.starts_with('#') && src.contains("Expected"),
+            "{}: no header",
+            p.display()
+        );
+        n += 1;
+    }
+    assert!(n >= 1);
+}
