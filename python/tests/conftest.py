@@ -17,8 +17,12 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="session")
 def depsim_bin() -> Path:
-    """The command line the Python results are compared with (DEPSIM_BIN or target/release)."""
-    path = Path(os.environ.get("DEPSIM_BIN", ROOT / "target" / "release" / "depsim"))
+    """The command line the Python results are compared with: DEPSIM_BIN, or release/depsim
+    in CARGO_TARGET_DIR (where `cargo build --release` puts it) or in the repository's target/."""
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    if not target.is_absolute():
+        target = ROOT / target
+    path = Path(os.environ.get("DEPSIM_BIN", target / "release" / "depsim"))
     assert path.is_file(), (
         f"{path} is missing: build it with `cargo build --release` (./test does) before pytest"
     )

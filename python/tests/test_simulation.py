@@ -90,11 +90,17 @@ def test_ctrl_c_stops_at_a_step_boundary_and_the_simulation_steps_on(short_run) 
     sc.time.end = 40 * sc.time.dt
     sim = depsim.Simulation(sc)
     sim.step()  # the first step is the slowest (cold solves)
+    # Python's own SIGINT handler, as in a terminal or a notebook: a process started in the
+    # background of a non-interactive shell inherits SIGINT ignored, and Python then keeps it so.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
-    with pytest.raises(KeyboardInterrupt):
-        sim.run()
-    timer.join()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            sim.run()
+    finally:
+        timer.join()
+        signal.signal(signal.SIGINT, previous)
     k = sim.steps
     assert 1 < k < 40
     assert sim.time == pytest.approx(k * sc.time.dt, rel=1e-12)
