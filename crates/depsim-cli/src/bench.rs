@@ -165,7 +165,12 @@ pub fn run(cells: &str, repeat: usize, json: bool) -> Result<(), AppError> {
 /// The coupled-step benchmark's scenario: the DEP cage of scenarios/cage.toml with a second
 /// particle (a = 0.05 mm at (0.65, 0.25, 0.60) mm), MST force, `steps` steps of 1e-4 s, no
 /// snapshots or checkpoints before the end, the given Stokes solver.
-fn step_scenario(cells: [usize; 3], steps: usize, stokes: &str) -> String {
+/// With `ac`, the AC case (issue 28): the same cage in a conducting liquid (eps_c = 78,
+/// sigma_c = 1e-3 S/m) at 1 MHz, the electrodes in quadrature (x- 0, z- 90, x+ 180, z+ 270
+/// degrees) at 40 V RMS, two lossy beads (eps_p = 2.55, sigma_p = 1e-2 S/m: K = 0.32 - 0.55 j),
+/// so that eps_c Re K V^2 is about the real case's and the particles move alike; the complex
+/// potential re-solved every step, the time-averaged MST force and torque (shell).
+fn step_scenario(cells: [usize; 3], steps: usize, stokes: &str, ac: bool) -> String {
     let s = DEFAULT_FIELD_SCENARIO
         .replace(
             "cells = [32, 16, 32]",
@@ -179,9 +184,27 @@ fn step_scenario(cells: [usize; 3], steps: usize, stokes: &str) -> String {
         .replace("\n[solver]\n", &format!("\n[solver]\nstokes = \"{stokes}\"\n"));
     let end = format!("end = {:e}", steps as f64 * 1e-4);
     let mut out = String::new();
+    let mut phases = ["0.0", "180.0", "90.0", "270.0"].into_iter();
+    let mut in_fluid = false;
     for line in s.lines() {
+        if line.starts_with('[') {
+            in_fluid = line.starts_with("[fluid]");
+        }
+        let key = line.split_whitespace().next().unwrap_or("");
         if line.starts_with("end = ") {
             out += &end;
+        } else if ac && in_fluid && key == "permittivity" {
+            out += "permittivity = 78.0";
+        } else if ac && in_fluid && key == "conductivity" {
+            out += "conductivity = 1.0e-3";
+        } else if ac && key == "frequency" {
+            out += "frequency = 1.0e6";
+        } else if ac && key == "voltage" {
+            out += &format!("voltage = 40.0\nphase = {}", phases.next().unwrap_or("0.0"));
+        } else if ac && !in_fluid && key == "permittivity" {
+            out += "permittivity = 2.55";
+        } else if ac && !in_fluid && key == "conductivity" {
+            out += "conductivity = 1.0e-2";
         } else {
             out += line;
         }
@@ -195,6 +218,8 @@ fn step_scenario(cells: [usize; 3], steps: usize, stokes: &str) -> String {
 pub struct StepSample {
     pub cells: [usize; 3],
     pub stokes_solver: String,
+    /// "real" or "ac" (the complex potential, [`step_scenario`]).
+    pub field: &'static str,
     /// Threads of the pool the run had.
     pub threads: usize,
     pub p2_nodes: usize,
@@ -227,9 +252,15 @@ fn peak_rss_mb() -> f64 {
 }
 
 /// Runs `depsim run` on the step scenario in a temporary folder and reads its summary.
-pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<StepSample, String> {
+pub fn measure_step(
+    cells: [usize; 3],
+    steps: usize,
+    stokes: &str,
+    ac: bool,
+) -> Result<StepSample, String> {
+    let field = if ac { "ac" } else { "real" };
     let dir = std::env::temp_dir().join(format!(
-        "depsim-bench-step-{}-{}x{}x{}-{stokes}",
+        "depsim-bench-step-{}-{}x{}x{}-{stokes}-{field}",
         std::process::id(),
         cells[0],
         cells[1],
@@ -237,7 +268,7 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     ));
     std::fs::create_dir_all(&dir).map_err(|e| e.to_string())?;
     let scen = dir.join("scenario.toml");
-    std::fs::write(&scen, step_scenario(cells, steps, stokes)).map_err(|e| e.to_string())?;
+    std::fs::write(&scen, step_scenario(cells, steps, stokes, ac)).map_err(|e| e.to_string())?;
     let out = dir.join("out");
     let _ = std::fs::remove_dir_all(&out);
     let args = crate::run::RunArgs {
@@ -271,6 +302,7 @@ pub fn measure_step(cells: [usize; 3], steps: usize, stokes: &str) -> Result<Ste
     Ok(StepSample {
         cells,
         stokes_solver: stokes.to_string(),
+        field,
         threads: rayon::current_num_threads(),
         p2_nodes: (2 * cells[0] + 1) * (2 * cells[1] + 1) * (2 * cells[2] + 1),
         steps: n as usize,
@@ -307,6 +339,7 @@ pub fn run_step(
     cells: &str,
     steps: usize,
     solvers: &str,
+    fields: &str,
     threads: Option<&str>,
     rounds: usize,
     json: bool,
@@ -328,6 +361,17 @@ pub fn run_step(
             "--stokes {bad}: allowed \"gmres\", \"minres\", \"uzawa\", \"minres-plain\", \"minres-f64\", comma-separated"
         )));
     }
+    let fields: Vec<&str> = fields.split(',').map(str::trim).collect();
+    if let Some(bad) = fields.iter().find(|f| !matches!(**f, "real" | "ac")) {
+        return Err(AppError::input(format!(
+            "--field {bad}: allowed \"real\", \"ac\", comma-separated"
+        )));
+    }
+    // Each Stokes solver with each field, alternated like the solvers.
+    let cases: Vec<(&str, bool)> = solvers
+        .iter()
+        .flat_map(|&s| fields.iter().map(move |&f| (s, f == "ac")))
+        .collect();
     let counts = parse_threads(threads)?;
     if threads.is_some() && !(1..=100).contains(&rounds) {
         return Err(AppError::input(format!(
@@ -339,28 +383,27 @@ pub fn run_step(
     // thread counts so that a slow spell of the machine falls on all of them alike. Meshes
     // outermost (in the order given): the peak memory column is the process's high-water
     // mark, so a mesh's rows show its own peak only when no larger mesh ran before.
-    let mut samples: Vec<Vec<StepSample>> =
-        vec![vec![]; meshes.len() * solvers.len() * counts.len()];
+    let mut samples: Vec<Vec<StepSample>> = vec![vec![]; meshes.len() * cases.len() * counts.len()];
     for (im, &c) in meshes.iter().enumerate() {
         for round in 0..rounds {
-            for (is, s) in solvers.iter().enumerate() {
+            for (is, &(s, ac)) in cases.iter().enumerate() {
                 for (it, &t) in counts.iter().enumerate() {
                     eprintln!(
-                        "bench: coupled step, {}x{}x{} cells, {s}, {steps} steps, {t} threads, round {}/{rounds}",
-                        c[0], c[1], c[2], round + 1
+                        "bench: coupled step, {}x{}x{} cells, {s}, {} field, {steps} steps, {t} threads, round {}/{rounds}",
+                        c[0], c[1], c[2], if ac { "AC" } else { "real" }, round + 1
                     );
                     let sample = if threads.is_some() {
                         // The machine's bandwidth on the same pool just before the run: the
                         // phases' speed-up is read against what the memory gave that round.
                         let (_, triad) = stream(t)?;
-                        let mut sample = with_threads(t, || measure_step(c, steps, s))?
+                        let mut sample = with_threads(t, || measure_step(c, steps, s, ac))?
                             .map_err(AppError::failed)?;
                         sample.stream_triad_gb_s = Some(triad);
                         sample
                     } else {
-                        measure_step(c, steps, s).map_err(AppError::failed)?
+                        measure_step(c, steps, s, ac).map_err(AppError::failed)?
                     };
-                    samples[(im * solvers.len() + is) * counts.len() + it].push(sample);
+                    samples[(im * cases.len() + is) * counts.len() + it].push(sample);
                 }
             }
         }
@@ -397,13 +440,13 @@ pub fn run_step(
             String::new()
         }
     );
-    println!("| cells | P2 nodes | Stokes solver | threads | step | potential | MST | Stokes | (prepare / velocity pre. / of it blocks / pressure pre.) | advection | DLM | output | potential its | Stokes its (outer/inner) | set-up | peak RSS (MB) |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| cells | P2 nodes | Stokes solver | field | threads | step | potential | MST | Stokes | (prepare / velocity pre. / of it blocks / pressure pre.) | advection | DLM | output | potential its | Stokes its (outer/inner) | set-up | peak RSS (MB) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for s in &fastest {
         let ph = &s.phases;
         println!(
-            "| {}x{}x{} | {} | {} | {} | {:.3} | {:.3} | {:.4} | {:.3} | {:.3} / {:.3} / {:.3} / {:.3} | {:.3} | {:.4} | {:.3} | {:.1} | {:.1} / {:.1} | {:.2} | {:.0} |",
-            s.cells[0], s.cells[1], s.cells[2], s.p2_nodes, s.stokes_solver, s.threads, s.per_step, ph.potential, ph.forces,
+            "| {}x{}x{} | {} | {} | {} | {} | {:.3} | {:.3} | {:.4} | {:.3} | {:.3} / {:.3} / {:.3} / {:.3} | {:.3} | {:.4} | {:.3} | {:.1} | {:.1} / {:.1} | {:.2} | {:.0} |",
+            s.cells[0], s.cells[1], s.cells[2], s.p2_nodes, s.stokes_solver, s.field, s.threads, s.per_step, ph.potential, ph.forces,
             ph.stokes, ph.stokes_prepare, ph.stokes_velocity, ph.stokes_blocks, ph.stokes_pressure, ph.advection, ph.dlm, ph.output,
             s.potential_iterations, s.stokes_outer, s.stokes_inner, s.setup, s.peak_rss_mb
         );
@@ -423,8 +466,13 @@ pub fn run_step(
         println!("| cells | Stokes solver | phase | {t0} threads: fastest / median [s] | {t1} threads: fastest / median [s] | speed-up: fastest / median |");
         println!("|---|---|---|---|---|---|");
         for (im, &c) in meshes.iter().enumerate() {
-            for (is, s) in solvers.iter().enumerate() {
-                let k = (im * solvers.len() + is) * counts.len();
+            for (is, &(s, ac)) in cases.iter().enumerate() {
+                let s = if ac {
+                    format!("{s}, AC")
+                } else {
+                    s.to_string()
+                };
+                let k = (im * cases.len() + is) * counts.len();
                 let (a, b) = (&samples[k], &samples[k + counts.len() - 1]);
                 for (name, g) in phases {
                     // Each phase's fastest round on its own (the phases of one round are
@@ -458,17 +506,18 @@ pub fn run_step(
     }
     // Growth of each phase with the number of nodes between consecutive meshes (same solver
     // and thread count, fastest rounds).
-    for solver in &solvers {
+    for &(solver, ac) in &cases {
+        let field = if ac { "ac" } else { "real" };
         for &t in &counts {
             let v: Vec<&StepSample> = fastest
                 .iter()
-                .filter(|s| s.stokes_solver == *solver && s.threads == t)
+                .filter(|s| s.stokes_solver == *solver && s.field == field && s.threads == t)
                 .collect();
             for w in v.windows(2) {
                 let r = (w[1].p2_nodes as f64 / w[0].p2_nodes as f64).ln();
                 let g = |f: Phase| (f(w[1]) / f(w[0])).ln() / r;
                 println!(
-                    "growth exponent ({solver}, {t} threads) {}x{}x{} -> {}x{}x{}: step {:.2}, potential {:.2}, Stokes {:.2}, advection {:.2}, DLM {:.2}",
+                    "growth exponent ({solver}, {field}, {t} threads) {}x{}x{} -> {}x{}x{}: step {:.2}, potential {:.2}, Stokes {:.2}, advection {:.2}, DLM {:.2}",
                     w[0].cells[0], w[0].cells[1], w[0].cells[2], w[1].cells[0], w[1].cells[1], w[1].cells[2],
                     g(phases[0].1), g(phases[1].1), g(phases[2].1), g(phases[3].1), g(phases[4].1)
                 );

@@ -297,6 +297,11 @@ Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md
         /// start, minres-f64: MINRES with the Chebyshev polynomial in f64, separate passes).
         #[arg(long, default_value = "gmres")]
         stokes: String,
+        /// With --step: the fields to compare, comma-separated: real (the DEP cage as it is)
+        /// and ac (the same cage in a conducting liquid at 1 MHz, electrodes in quadrature,
+        /// lossy beads: the complex potential re-solved every step).
+        #[arg(long, default_value = "real")]
+        field: String,
         /// With --step: thread counts to compare, comma-separated (say 1,2): each measurement
         /// on pools of those sizes, --repeat alternated rounds, the fastest and the median of
         /// each phase and the speed-up from the first count to the last, beside the STREAM
@@ -446,6 +451,7 @@ fn main() {
             step,
             steps,
             stokes,
+            field,
             threads,
             stokes_cold,
             limits,
@@ -462,6 +468,7 @@ fn main() {
                     &cells,
                     steps,
                     &stokes,
+                    &field,
                     threads.as_deref(),
                     repeat,
                     json,

@@ -431,7 +431,11 @@ struct Summary<'a> {
     time: f64,
     seconds: SummarySeconds,
     iterations: Iterations,
-    mst_torque_not_applied: TorqueNotApplied,
+    field: FieldSummary,
+    /// Real fields only: the torque of a concentric sphere in a real field is discretisation
+    /// error, not applied; an AC run applies the (electrorotation) torque.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mst_torque_not_applied: Option<TorqueNotApplied>,
     mst_resolution: MstResolution,
     collision_barrier: BarrierSummary,
     checkpoint: CheckpointSummary,
@@ -454,6 +458,15 @@ struct SummarySeconds {
     setup: f64,
     per_step: f64,
     phases: RunTimes,
+}
+
+/// The field a run's particles feel: its frequency, whether the potential is the complex (AC)
+/// one, and whether the electric torque is applied.
+#[derive(Serialize)]
+struct FieldSummary {
+    frequency_hz: f64,
+    complex: bool,
+    torque_applied: bool,
 }
 
 #[derive(Serialize)]
@@ -496,6 +509,30 @@ struct ParticleSummary {
     distance_travelled: f64,
     fate: String,
     fate_detail: Fate,
+    /// Re K and Im K of the Clausius-Mossotti factor at the scenario frequency (shells
+    /// included): Re K > 0 positive DEP (towards high field), < 0 negative; Im K drives the
+    /// travelling-wave force and the electrorotation torque.
+    cm_re: f64,
+    cm_im: f64,
+    /// "positive", "negative" or "none" (Re K = 0: at the crossover).
+    dep: &'static str,
+}
+
+/// Re K and Im K of particle `i` at the scenario frequency.
+fn cm_of(sc: &Scenario, i: usize) -> (f64, f64) {
+    let k = depsim::forces::ForceParticle::of_particle(&sc.particles[i], sc);
+    (k.beta, k.beta_im)
+}
+
+/// "positive", "negative" or "none" for Re K.
+fn dep_sign(re: f64) -> &'static str {
+    if re > 0.0 {
+        "positive"
+    } else if re < 0.0 {
+        "negative"
+    } else {
+        "none"
+    }
 }
 
 /// Writes summary.json; returns each particle's entry.
@@ -508,6 +545,7 @@ fn write_summary(
     let sc = &info.sc;
     let (flow, st) = (sim.flow(), sim.statistics());
     let (e0, l, groups) = depsim::params::groups(sc);
+    let ac = !sc.electrodes.is_empty() && depsim::electrostatics::needs_complex(sc);
     let particles: Vec<ParticleSummary> = sim
         .particles()
         .iter()
@@ -522,6 +560,9 @@ fn write_summary(
             distance_travelled: norm(sub(b.center, sc.particles[i].center)),
             fate: fate.to_string(),
             fate_detail: fate,
+            cm_re: cm_of(sc, i).0,
+            cm_im: cm_of(sc, i).1,
+            dep: dep_sign(cm_of(sc, i).0),
         })
         .collect();
     let steps = flow.steps;
@@ -556,9 +597,14 @@ fn write_summary(
             phases: st.times,
         },
         iterations: st.iterations,
-        mst_torque_not_applied: TorqueNotApplied {
-            max_ratio_to_force_times_radius: st.mst.spurious_torque,
+        field: FieldSummary {
+            frequency_hz: sc.field.frequency,
+            complex: ac,
+            torque_applied: ac,
         },
+        mst_torque_not_applied: (!ac).then_some(TorqueNotApplied {
+            max_ratio_to_force_times_radius: st.mst.spurious_torque,
+        }),
         mst_resolution: MstResolution {
             min_clearance_cells: Some(st.mst.min_clearance_cells).filter(|c| c.is_finite()),
             resolved_above_cells: MST_RESOLVED_CELLS,
@@ -904,6 +950,15 @@ fn report(
                 "particle {}: beta = {:+.4}, U* = {:.3e} m/s, Re = {:.3e}, P1 = {:.3e}, P2 = {:.3e}, P3 = {:.3e}, P4 = {:.3e}, PE = {:.3e} (E0 = {:.3e} V/m)",
                 p.id, p.beta, p.u_star, p.re, p.p1, p.p2, p.p3, p.p4, p.pe, e0
             );
+        }
+        if depsim::electrostatics::needs_complex(sc) {
+            for (i, p) in particles.iter().enumerate() {
+                let w = bodies[i].omega;
+                println!(
+                    "particle {i}: at {:.4e} Hz K = {:+.4} {:+.4} j ({} DEP), spin ({:.3e}, {:.3e}, {:.3e}) rad/s",
+                    sc.field.frequency, p.cm_re, p.cm_im, p.dep, w[0], w[1], w[2]
+                );
+            }
         }
     }
     let m = &st.mst;

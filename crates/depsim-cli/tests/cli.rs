@@ -910,6 +910,57 @@ fn assert_same_run(a: &Path, b: &Path) -> usize {
 fn a_run_stopped_at_a_checkpoint_and_resumed_is_bit_identical_to_the_uninterrupted_run() {
     let d = scratch("resume");
     let sc = tiny_mst_cage(&d);
+    stopped_at_5_and_resumed_is_the_uninterrupted_run(&d, &sc);
+}
+
+/// The same for an AC run (issue 28): the tiny cage in a conducting liquid with its
+/// electrodes in quadrature and two lossy beads, the complex potential re-solved every step
+/// (warm start, local correction) and the time-averaged MST force and electrorotation torque;
+/// its checkpoint holds both parts of the potential.
+#[test]
+fn an_ac_run_stopped_at_a_checkpoint_and_resumed_is_bit_identical_to_the_uninterrupted_run() {
+    let d = scratch("resume-ac");
+    let sc = tiny_mst_cage(&d);
+    let src = std::fs::read_to_string(&sc).unwrap();
+    let mut phases = [0.0, 180.0, 90.0, 270.0].iter();
+    let mut ac = String::new();
+    for line in src.lines() {
+        let line = match line {
+            "permittivity = 1.0" => {
+                "permittivity = 78.0\nconductivity = 1.0e-3\n[field]\nfrequency = 1.0e6".to_string()
+            }
+            "permittivity = 1.5" => "permittivity = 2.55\nconductivity = 1.0e-2".to_string(),
+            l if l.starts_with("voltage = ") => {
+                format!("voltage = 30.0\nphase = {:?}", phases.next().unwrap())
+            }
+            l => l.to_string(),
+        };
+        ac += &line;
+        ac.push('\n');
+    }
+    let sc = d.join("tiny_ac.toml");
+    std::fs::write(&sc, ac).unwrap();
+    stopped_at_5_and_resumed_is_the_uninterrupted_run(&d, &sc);
+    let s = summary_of(&d.join("split"));
+    assert_eq!(s["field"]["complex"], true);
+    assert_eq!(s["field"]["frequency_hz"], 1.0e6);
+    assert!(s.get("mst_torque_not_applied").is_none());
+    for p in s["particles"].as_array().unwrap() {
+        // The bead at 1 MHz, eps 2.55, 1e-2 S/m in eps 78, 1e-3 S/m (`depsim cm`).
+        let (re, im) = (p["cm_re"].as_f64().unwrap(), p["cm_im"].as_f64().unwrap());
+        assert!(re > 0.0 && im < 0.0 && p["dep"] == "positive", "{p}");
+        // Electrorotation about y: the quadrature field turns in the xz-plane.
+        let w = p["omega"].as_array().unwrap();
+        assert!(w[1].as_f64().unwrap().abs() > 0.0, "{p}");
+    }
+    let c = depsim::checkpoint::Checkpoint::read(&d.join("split").join("checkpoint.bin")).unwrap();
+    assert!(c.has("phi_im") && c.has("mst_particles"));
+}
+
+/// Runs `sc` whole twice (the same bits) and stopped after step 5 then resumed (the same bits
+/// as the whole run), in folders under `d`.
+fn stopped_at_5_and_resumed_is_the_uninterrupted_run(d: &Path, sc: &Path) {
+    let sc = sc.to_path_buf();
     let (whole, again, split) = (d.join("whole"), d.join("again"), d.join("split"));
     for out in [&whole, &again] {
         let o = run_into(&sc, out, &[]);

@@ -21,7 +21,7 @@ pub mod ac;
 mod fit;
 mod local;
 
-pub use ac::{needs_complex, AcElectrode, AcElectrostatics, LossySphere};
+pub use ac::{needs_complex, scenario_lossy_spheres, AcElectrode, AcElectrostatics, LossySphere};
 
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::fem::{self, CellReference, Sphere};
@@ -337,6 +337,45 @@ pub fn electrode_dirichlet(mesh: &Mesh, electrodes: &[ElectrodePatch]) -> Dirich
 
 /// Add the entries of an extra nodal source that fall on `rows` (sorted) to `b`: those rows of
 /// `b` were just assembled afresh without it.
+/// The sorted rows of every node of the cells in `old` or `new` (the cells touched by the
+/// particles before and after a move): the rows a move changes.
+fn rows_of_cells(mesh: &Mesh, old: &[usize], new: &[usize]) -> Vec<usize> {
+    let mut cells: Vec<usize> = old.to_vec();
+    cells.extend_from_slice(new);
+    cells.sort_unstable();
+    cells.dedup();
+    let mut rows: Vec<usize> = Vec::with_capacity(cells.len() * 27);
+    for &ci in &cells {
+        let c = mesh.cell_coords(ci);
+        for l in 0..27 {
+            rows.push(mesh.cell_node(c, l));
+        }
+    }
+    rows.sort_unstable();
+    rows.dedup();
+    rows
+}
+
+/// The multigrid's fine level after the rows of a move changed ([`Multigrid::fine_rows_changed`]).
+fn fine_rows_changed(mg: &mut Multigrid, rows: &[usize]) -> Result<(), FieldError> {
+    mg.fine_rows_changed(rows).map_err(|e| FieldError::Solve {
+        phase: "multigrid update",
+        error: e.to_string(),
+    })
+}
+
+/// The coarse levels rebuilt from the current fine matrix when `rebuild`
+/// (`PotentialOptions::rebuild_coarse_on_update`).
+fn refresh_coarse(mg: &mut Multigrid, rebuild: bool) -> Result<(), FieldError> {
+    if !rebuild {
+        return Ok(());
+    }
+    mg.refresh(true).map_err(|e| FieldError::Solve {
+        phase: "multigrid refresh",
+        error: e.to_string(),
+    })
+}
+
 fn add_source_on(b: &mut [f64], source: &[(usize, f64)], rows: &[usize]) {
     for &(i, v) in source {
         if rows.binary_search(&i).is_ok() {
@@ -557,19 +596,7 @@ impl Electrostatics {
             self.options.cut_depth,
             self.options.laminate,
         );
-        let mut cells: Vec<usize> = self.cut_cells.clone();
-        cells.extend_from_slice(&new_cells);
-        cells.sort_unstable();
-        cells.dedup();
-        let mut rows: Vec<usize> = Vec::with_capacity(cells.len() * 27);
-        for &ci in &cells {
-            let c = self.mesh.cell_coords(ci);
-            for l in 0..27 {
-                rows.push(self.mesh.cell_node(c, l));
-            }
-        }
-        rows.sort_unstable();
-        rows.dedup();
+        let rows = rows_of_cells(&self.mesh, &self.cut_cells, &new_cells);
         self.cut_cells = new_cells;
         self.cut_values = new_values;
         let (mesh, cc, cv, eps_c) = (&self.mesh, &self.cut_cells, &self.cut_values, self.eps_c);
@@ -589,39 +616,13 @@ impl Electrostatics {
         }
         add_source_on(&mut self.b, &self.source, &rows);
         if let Some(margin) = self.options.local_margin {
-            if spheres.len() == self.spheres.len() {
-                for (old, new) in self.spheres.iter().zip(spheres) {
-                    if old != new {
-                        // One box around both positions, or one around each when the move
-                        // is long enough for that to be smaller.
-                        let both = local::NodeBox::around(&self.mesh, &[*old, *new], margin);
-                        let a = local::NodeBox::around(&self.mesh, &[*old], margin);
-                        let b = local::NodeBox::around(&self.mesh, &[*new], margin);
-                        if both.nodes() <= a.nodes() + b.nodes() {
-                            self.moved.push(both);
-                        } else {
-                            self.moved.push(a);
-                            self.moved.push(b);
-                        }
-                    }
-                }
-            } else {
-                for new in spheres {
-                    self.moved
-                        .push(local::NodeBox::around(&self.mesh, &[*new], margin));
-                }
-            }
+            local::queue_moves(&self.mesh, &self.spheres, spheres, margin, &mut self.moved);
         }
         self.spheres = spheres.to_vec();
         // Until the rows below are updated the kept residual is stale (an error return
         // leaves it so: the next solve then computes it afresh).
         let keep_residual = std::mem::replace(&mut self.residual_valid, false);
-        self.mg
-            .fine_rows_changed(&rows)
-            .map_err(|e| FieldError::Solve {
-                phase: "multigrid update",
-                error: e.to_string(),
-            })?;
+        fine_rows_changed(&mut self.mg, &rows)?;
         if keep_residual {
             self.residual_valid = true;
             // Only these rows of the matrix and the right-hand side changed.
@@ -630,12 +631,7 @@ impl Electrostatics {
                 r[i] = self.b[i] - self.mg.fine_row_dot(i, &self.phi);
             }
         }
-        if self.options.rebuild_coarse_on_update {
-            self.mg.refresh(true).map_err(|e| FieldError::Solve {
-                phase: "multigrid refresh",
-                error: e.to_string(),
-            })?;
-        }
+        refresh_coarse(&mut self.mg, self.options.rebuild_coarse_on_update)?;
         Ok(t.elapsed().as_secs_f64())
     }
 
@@ -732,31 +728,16 @@ impl Electrostatics {
         if self.local.len() < m {
             self.local.resize_with(m, Default::default);
         }
-        // A box's correction reads phi on the box and the one node around it and writes it on
-        // the box: boxes none of which meets another's shell are corrected from the same phi
-        // side by side (two particles on two threads), which gives the bits one after the
-        // other would; otherwise one after the other, each from the phi the ones before left.
-        let independent = (0..m)
-            .all(|j| (j + 1..m).all(|k| !self.moved[j].meets(&self.moved[k].grown(&self.mesh, 1))));
         let (mesh, sys, b) = (&self.mesh, self.mg.fine(), &self.b);
         let (boxes, local) = (&self.moved, &mut self.local[..m]);
-        if independent {
-            let phi = &self.phi;
-            local
-                .par_iter_mut()
-                .zip(boxes.par_iter())
-                .for_each(|(lc, bx)| {
-                    lc.solve_box(mesh, sys, b, phi, bx);
-                });
-            for (lc, bx) in local.iter().zip(boxes) {
-                lc.apply(mesh, &mut self.phi, bx);
-            }
-        } else {
-            for (lc, bx) in local.iter_mut().zip(boxes) {
-                lc.solve_box(mesh, sys, b, &self.phi, bx);
-                lc.apply(mesh, &mut self.phi, bx);
-            }
-        }
+        local::correct_boxes(
+            mesh,
+            boxes,
+            local,
+            &mut self.phi,
+            |lc, phi, bx| lc.solve_box(mesh, sys, b, phi, bx),
+            |lc, phi, bx| lc.apply(mesh, phi, bx),
+        );
         // The kept residual brought up to date on the rows the corrections reach: the box and
         // one node around it (every row coupled to a box node; each row's value is that of the
         // final phi, whatever the order above).
@@ -1629,7 +1610,7 @@ impl FieldSolution {
 
     /// Whether the field carries imaginary parts (AC).
     pub fn is_complex(&self) -> bool {
-        !self.e_im.is_empty()
+        !self.phi_im.is_empty()
     }
 
     /// The P2 interpolant of a nodal vector field at a point.

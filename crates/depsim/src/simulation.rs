@@ -8,7 +8,10 @@
 //! 1. **electric** ([`Simulation::step`]'s `electric_forces`): the potential re-solved with the
 //!    particles where they are (warm start, local correction) and the Maxwell-stress force on
 //!    each (on refined patches where the mesh does not resolve it, `forces::patch`), or the
-//!    point-dipole force from the particle-free field, solved once;
+//!    point-dipole force from the particle-free field, solved once. AC scenarios (conducting
+//!    media at f > 0, phase-shifted electrodes) re-solve the complex potential the same way
+//!    and apply the time-averaged Maxwell-stress force and torque (the electrorotation
+//!    torque), or the point dipole with the complex K (DEP, travelling-wave term, torque);
 //! 2. **loads**: each particle's prescribed external force and torque added;
 //! 3. **flow** ([`FlowSolver::step`], the Marchuk-Yanenko splitting): the collision barrier and
 //!    the predicted positions, the Stokes step with the particles' rigid-body operator, the
@@ -30,7 +33,10 @@
 //! over [`Simulation::step`] that adds the output folder, checkpoints, progress and Ctrl-C.
 
 use crate::checkpoint::Checkpoint;
-use crate::electrostatics::{self, Electrostatics, FieldError, FieldSolution, PotentialOptions};
+use crate::electrostatics::{
+    self, AcElectrostatics, Electrostatics, FieldError, FieldSolution, PotentialOptions,
+    PotentialSolver,
+};
 use crate::fem::Sphere;
 use crate::flow::{FlowError, FlowParams, FlowSolver};
 use crate::forces::patch::{Correction, PatchForces};
@@ -119,6 +125,12 @@ enum Electric {
         /// The refined patches of [`MstMethod::Patch`] (the default); `None` for the shell
         /// or surface integral on the mesh as it is.
         patches: Option<Box<PatchForces>>,
+    },
+    /// Time-averaged Maxwell stress from the complex (AC) potential with the particles,
+    /// re-solved every step (warm start, local correction), by the shell integral on the
+    /// mesh (or the surface rule, `solver.mst = "surface"`): the refined patches are real.
+    AcMst {
+        es: Box<AcElectrostatics>,
     },
 }
 
@@ -245,6 +257,23 @@ fn electric_forces(
             times.forces += t1.elapsed().as_secs_f64();
             Ok((r, 0))
         }
+        Electric::AcMst { es } => {
+            let centers: Vec<[f64; 3]> = bodies.iter().map(|b| b.center).collect();
+            es.set_particles(&electrostatics::scenario_lossy_spheres(sc, &centers))
+                .map_err(|e| StepError::potential("potential (particles moved)", e))?;
+            let info = es
+                .solve(true)
+                .map_err(|e| StepError::potential("potential", e))?;
+            let f0 = f0.expect("an MST run has the particle-free field");
+            // The shell reads the element gradients of both parts; the surface rule needs
+            // the recovered E of both.
+            let field = match forces.options.method {
+                MstMethod::Surface => es.field(),
+                _ => es.potential_only(),
+            };
+            let r = timed_forces(forces, &fp, &field, f0, eps_c, t0, times)?;
+            Ok((ac_wrenches(&r, diag), info.iterations))
+        }
         Electric::Mst { es, patches } => {
             es.set_particles(&spheres_of(sc, bodies))
                 .map_err(|e| StepError::potential("potential (particles moved)", e))?;
@@ -282,12 +311,7 @@ fn electric_forces(
                     es.field_e_near(&balls)
                 }
             };
-            let t1 = Instant::now();
-            times.potential += t1.duration_since(t0).as_secs_f64();
-            let r = forces
-                .compute(&fp, &field, f0, eps_c)
-                .map_err(|e| StepError::other("electric force", e.to_string()))?;
-            times.forces += t1.elapsed().as_secs_f64();
+            let r = timed_forces(forces, &fp, &field, f0, eps_c, t0, times)?;
             Ok((mst_wrenches(&r, bodies, diag), info.iterations))
         }
     }
@@ -314,6 +338,39 @@ fn mst_wrenches(
     }
     diag.unresolved_steps += usize::from(unresolved);
     r.iter().map(|f| (f.force_mst, [0.0; 3])).collect()
+}
+
+/// The forces of `compute` on `field`, the time since `t0` counted as the potential's and
+/// the evaluation's as the force's.
+fn timed_forces(
+    forces: &ElectricForces,
+    fp: &[ForceParticle],
+    field: &FieldSolution,
+    f0: &FieldSolution,
+    eps_c: f64,
+    t0: Instant,
+    times: &mut RunTimes,
+) -> Result<Vec<crate::forces::ParticleForces>, StepError> {
+    let t1 = Instant::now();
+    times.potential += t1.duration_since(t0).as_secs_f64();
+    let r = forces
+        .compute(fp, field, f0, eps_c)
+        .map_err(|e| StepError::other("electric force", e.to_string()))?;
+    times.forces += t1.elapsed().as_secs_f64();
+    Ok(r)
+}
+
+/// The time-averaged MST force and torque to apply (AC), the resolution diagnostics updated:
+/// in a rotating field (phase-shifted electrodes) the torque is the electrorotation torque,
+/// physical, so it is applied (and not counted as spurious).
+fn ac_wrenches(r: &[crate::forces::ParticleForces], diag: &mut MstDiagnostics) -> Vec<Wrench> {
+    let mut unresolved = false;
+    for f in r {
+        diag.min_clearance_cells = diag.min_clearance_cells.min(f.mst_clearance_cells);
+        unresolved |= f.mst_clearance_cells < MST_RESOLVED_CELLS;
+    }
+    diag.unresolved_steps += usize::from(unresolved);
+    r.iter().map(|f| (f.force_mst, f.torque_mst)).collect()
 }
 
 /// Below this room of the MST shell ([`crate::forces::ParticleForces::mst_clearance_cells`],
@@ -345,8 +402,9 @@ impl Default for MstDiagnostics {
     }
 }
 
-/// The point-dipole force from the particle-free field (passed as both fields: the MST part of
-/// `compute` is not used).
+/// The point-dipole force and torque from the particle-free field (passed as both fields: the
+/// MST part of `compute` is not used). The torque is the electrorotation torque of an AC
+/// field (zero for a real one: a dipole parallel to the field).
 fn pd_only(
     fp: &[ForceParticle],
     f0: &FieldSolution,
@@ -356,7 +414,7 @@ fn pd_only(
     let r = forces
         .compute(fp, f0, f0, eps_c)
         .map_err(|e| e.to_string())?;
-    Ok(r.iter().map(|f| (f.force_pd, [0.0; 3])).collect())
+    Ok(r.iter().map(|f| (f.force_pd, f.torque_pd)).collect())
 }
 
 /// The electric force stage and the particle-free potential; the potential with the particles
@@ -364,7 +422,7 @@ fn pd_only(
 fn electric_stage(
     sc: &Scenario,
     solve_with_particles: bool,
-) -> Result<(Electric, Option<Electrostatics>), SetupError> {
+) -> Result<(Electric, Option<PotentialSolver>), SetupError> {
     let field_err = |e: FieldError| match e {
         FieldError::Input(m) => SetupError::Input(m),
         other => SetupError::Failed(other.to_string()),
@@ -376,11 +434,20 @@ fn electric_stage(
     let mut free = sc.clone();
     free.particles.clear();
     let mut es0 =
-        Electrostatics::for_scenario(&free, PotentialOptions::default()).map_err(field_err)?;
+        PotentialSolver::for_scenario(&free, PotentialOptions::default()).map_err(field_err)?;
     es0.solve(false)
         .map_err(|e| SetupError::Failed(format!("particle-free potential: {e}")))?;
     if model == ForceModel::Pd {
         return Ok((Electric::Pd, Some(es0)));
+    }
+    if es0.is_complex() {
+        let mut es =
+            AcElectrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
+        if solve_with_particles {
+            es.solve(false)
+                .map_err(|e| SetupError::Failed(format!("potential with the particles: {e}")))?;
+        }
+        return Ok((Electric::AcMst { es: Box::new(es) }, Some(es0)));
     }
     let mut es =
         Electrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
@@ -511,11 +578,16 @@ const BODY_VALUES: usize = 11;
 /// Values per particle of the potential's particles in a checkpoint: centre, radius.
 const SPHERE_VALUES: usize = 4;
 
+/// The potential's particles as a checkpoint array ([`SPHERE_VALUES`] each).
+fn sphere_values(spheres: impl Iterator<Item = ([f64; 3], f64)>) -> Vec<f64> {
+    spheres.flat_map(|(c, r)| [c[0], c[1], c[2], r]).collect()
+}
+
 impl Simulation {
     /// Everything `sc` needs, the potential with the particles solved at their starting
-    /// positions. Refused: a scenario whose memory estimate exceeds this machine's, an AC
-    /// scenario with an electric force (the complex potential is not coupled to the flow), an
-    /// electric force without electrodes.
+    /// positions. Refused: a scenario whose memory estimate exceeds this machine's, conducting
+    /// media at f = 0 (conduction at DC) or phases at f = 0, an electric force without
+    /// electrodes.
     pub fn new(sc: &Scenario) -> Result<Simulation, SetupError> {
         Self::build(sc, true)
     }
@@ -538,13 +610,6 @@ impl Simulation {
             crate::resources::RUN_BYTES_PER_NODE
         };
         crate::resources::check_memory(sc, per_node, "run").map_err(SetupError::Input)?;
-        if sc.solver.force != ForceModel::None && electrostatics::needs_complex(sc) {
-            return Err(SetupError::Input(
-                "field.frequency / conductivities / electrode phases: this scenario needs the complex (AC) potential, \
-                 which `depsim field` solves but `depsim run` does not yet couple to the flow; use `depsim field`, or force = \"none\""
-                    .to_string(),
-            ));
-        }
         if sc.solver.force != ForceModel::None && sc.electrodes.is_empty() {
             return Err(SetupError::Input(format!(
                 "solver.force = \"{}\": the scenario has no electrodes; use force = \"none\" for a run without a field",
@@ -565,9 +630,12 @@ impl Simulation {
         let free_field = es0.as_ref().map(|e| e.field());
         // A PD run evaluates `compute` on the particle-free field alone (`pd_only`); its MST
         // part is not used, so it takes the cheap surface rule instead of the shell.
-        let method = match electric {
-            Electric::Pd => MstMethod::Surface,
-            _ => MstOptions::for_scenario(sc).method,
+        let method = match (&electric, MstOptions::for_scenario(sc).method) {
+            (Electric::Pd, _) => MstMethod::Surface,
+            // The refined patches solve the real potential: an AC run takes the shell on the
+            // mesh (as `depsim field` does).
+            (Electric::AcMst { .. }, MstMethod::Patch) => MstMethod::Shell,
+            (_, m) => m,
         };
         let forces = ElectricForces::for_scenario(
             MstOptions {
@@ -745,13 +813,22 @@ impl Simulation {
     /// (MST only; `depsim run --fail-at-step`).
     #[doc(hidden)]
     pub fn fail_next_potential_solve(&mut self) -> bool {
-        if let Electric::Mst { es, .. } = &mut self.electric {
-            es.options.max_iter = 1;
-            es.options.rtol = 0.0;
-            es.options.warm_rtol = None;
-            true
-        } else {
-            false
+        let options = match &mut self.electric {
+            Electric::Mst { es, .. } => &mut es.options,
+            Electric::AcMst { es } => &mut es.options,
+            _ => return false,
+        };
+        options.max_iter = 1;
+        options.rtol = 0.0;
+        options.warm_rtol = None;
+        true
+    }
+
+    /// The complex potential with the particles, where an AC run re-solves it.
+    pub fn ac_potential(&self) -> Option<&AcElectrostatics> {
+        match &self.electric {
+            Electric::AcMst { es } => Some(es),
+            _ => None,
         }
     }
 
@@ -789,17 +866,20 @@ impl Simulation {
             .chebyshev_interval()
             .map_or([f64::NAN; 2], |(a, b)| [a, b]);
         c.push("stokes_interval", interval.to_vec());
+        if let Electric::AcMst { es } = &self.electric {
+            // Both parts, and the particles they were solved with (the next step's local
+            // correction works around them and the new ones).
+            c.push("phi", es.phi_re.clone());
+            c.push("phi_im", es.phi_im.clone());
+            let at = es.spheres.iter().map(|s| (s.center, s.radius));
+            c.push("mst_particles", sphere_values(at));
+        }
         if let Electric::Mst { es, patches } = &self.electric {
             c.push("phi", es.phi.clone());
             // The particles the potential was solved with (the last step's starting
             // positions): the next step's local correction works around them and the new ones.
-            c.push(
-                "mst_particles",
-                es.spheres
-                    .iter()
-                    .flat_map(|s| [s.center[0], s.center[1], s.center[2], s.radius])
-                    .collect(),
-            );
+            let at = es.spheres.iter().map(|s| (s.center, s.radius));
+            c.push("mst_particles", sphere_values(at));
             // The patches' defects, the source the next step's first solve starts with.
             let (nodes, values): (Vec<f64>, Vec<f64>) =
                 es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
@@ -868,6 +948,20 @@ impl Simulation {
             flow.set_chebyshev_interval(
                 (i[0].is_finite() && i[1].is_finite()).then_some((i[0], i[1])),
             );
+        }
+        if let Electric::AcMst { es } = &mut self.electric {
+            let at = c.array("mst_particles", Some(SPHERE_VALUES * self.bodies.len()))?;
+            let centers: Vec<[f64; 3]> = at
+                .chunks_exact(SPHERE_VALUES)
+                .map(|v| [v[0], v[1], v[2]])
+                .collect();
+            es.place_particles(&electrostatics::scenario_lossy_spheres(
+                &self.scenario,
+                &centers,
+            ))
+            .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
+            let n = es.phi_re.len();
+            es.set_potential(c.array("phi", Some(n))?, c.array("phi_im", Some(n))?);
         }
         if let Electric::Mst { es, patches } = &mut self.electric {
             // The potential's particles where they were when it was solved (the set-up put
@@ -1052,9 +1146,16 @@ mod tests {
             Err(SetupError::Input(m)) => assert!(m.contains("solver.force"), "{m}"),
             other => panic!("{:?}", other.err()),
         }
+        // Conduction at DC is another problem (div(sigma grad phi) = 0): refused with its key.
         let mut sc = near_wall();
-        sc.field.frequency = 1e5;
         sc.fluid.conductivity = 1e-3;
+        match Simulation::new(&sc) {
+            Err(SetupError::Input(m)) => assert!(m.contains("fluid.conductivity"), "{m}"),
+            other => panic!("{:?}", other.err()),
+        }
+        // Phase-shifted electrodes at f = 0 have no meaning: refused with the frequency key.
+        let mut sc = near_wall();
+        sc.electrodes[1].phase_deg = 90.0;
         match Simulation::new(&sc) {
             Err(SetupError::Input(m)) => assert!(m.contains("field.frequency"), "{m}"),
             other => panic!("{:?}", other.err()),

@@ -117,6 +117,34 @@ pub enum BlockPreconditioner {
     BlockDiagonal,
 }
 
+/// Refuses a frequency the complex potential cannot take (f <= 0: conduction at DC).
+fn check_frequency(f: f64) -> Result<(), FieldError> {
+    if f > 0.0 {
+        return Ok(());
+    }
+    Err(FieldError::Input(format!(
+        "field.frequency = {f}: the complex (AC) potential needs a frequency > 0; \
+         conduction at DC (div(sigma grad phi) = 0) is not supported"
+    )))
+}
+
+fn centers_of(sc: &Scenario) -> Vec<[f64; 3]> {
+    sc.particles.iter().map(|p| p.center).collect()
+}
+
+/// The scenario's particles at `centers` as lossy spheres at the scenario frequency (shelled
+/// particles as their equivalent homogeneous sphere): what [`AcElectrostatics::for_scenario`]
+/// sets up with and the time loop passes to [`AcElectrostatics::set_particles`].
+pub fn scenario_lossy_spheres(sc: &Scenario, centers: &[[f64; 3]]) -> Vec<LossySphere> {
+    sc.particles
+        .iter()
+        .zip(centers)
+        .map(|(p, &c)| {
+            LossySphere::equivalent(c, &ShelledSphere::of_particle(p), sc.field.frequency)
+        })
+        .collect()
+}
+
 /// Restarted GMRES parameters.
 #[derive(Clone, Copy, Debug)]
 pub struct GmresParams {
@@ -164,8 +192,32 @@ pub struct AcElectrostatics {
     pub phi_im: Vec<f64>,
     /// Wall-clock seconds of the set-up phases.
     pub setup: SetupTimes,
-    /// Cells touched by the particles (for the per-tetrahedron permittivity).
+    /// Cells touched by the particles (sorted) and their pair values of K' and K''.
     cut_cells: Vec<usize>,
+    cut_vr: Vec<Vec<f64>>,
+    cut_vs: Vec<Vec<f64>>,
+    /// What re-assembles the rows a move changes: the cell reference, the scatter, the
+    /// pattern and the raw (not eliminated) values of K' and K'', the Dirichlet data of
+    /// x = Re phi and y = -Im phi.
+    reference: CellReference,
+    scatter: Scatter,
+    pattern: P2Pattern,
+    raw_r: Vec<f64>,
+    raw_s: Vec<f64>,
+    bc_x: Dirichlet,
+    bc_y: Dirichlet,
+    /// Whether the potential is a solution (or a checkpoint's): a warm start starts from it.
+    solved: bool,
+    /// Boxes around the particles moved since the last solve, for the local correction, and
+    /// one corrector per box (as in the real solver, `super::local`).
+    moved: Vec<super::local::NodeBox>,
+    local: Vec<super::local::AcLocalCorrector>,
+    /// Nodes and local CG iterations of the last warm solve's local corrections.
+    last_local: (usize, usize),
+    /// GMRES's Krylov basis, the iterate and the preconditioner's work vectors, kept between
+    /// the time loop's solves (a basis of 2 x 41 vectors of the node count is not allocated
+    /// afresh every step).
+    work: Option<(gmres::GmresWorkspace, Vec<f64>, [Vec<f64>; 5])>,
 }
 
 /// The change of a cell's two stiffness matrices (from eps' into `re`, from eps'' into `ls`)
@@ -271,6 +323,21 @@ fn add_lossy_sphere_delta(
     }
 }
 
+/// Refuses a sphere that is not a passive medium (real part >= 0, imaginary part <= 0, not
+/// both 0, finite).
+fn check_spheres(spheres: &[LossySphere]) -> Result<(), FieldError> {
+    for (i, s) in spheres.iter().enumerate() {
+        if !(s.eps.re >= 0.0 && s.eps.im <= 0.0 && s.eps.abs() > 0.0 && s.eps.abs().is_finite()) {
+            return Err(FieldError::Input(format!(
+                "particles[{i}]: complex permittivity {} {:+} j: needs a real part >= 0, an \
+                 imaginary part <= 0 (a passive medium), not both 0",
+                s.eps.re, s.eps.im
+            )));
+        }
+    }
+    Ok(())
+}
+
 type PairValues = (Vec<usize>, Vec<Vec<f64>>, Vec<Vec<f64>>);
 
 /// Pair values of K' and K'' of every cell a sphere touches (sorted by cell index).
@@ -334,9 +401,37 @@ impl LinOp for BlockOp<'_> {
         let (xr, xi) = x.split_at(n);
         let (yr, yi) = y.split_at_mut(n);
         let (kr, ks) = (self.kr, self.ks);
-        map_mut(yr, |i, v| *v = kr.row_dot(i, xr) - ks.row_dot(i, xi));
-        map_mut(yi, |i, v| *v = kr.row_dot(i, xi) + ks.row_dot(i, xr));
+        // One sweep over the shared pattern reads each column index and both values once
+        // (20 bytes a non-zero against 48 for four separate row products: the product is
+        // bound by memory). Rows in parallel chunks.
+        let chunk = 4096;
+        yr.par_chunks_mut(chunk)
+            .zip(yi.par_chunks_mut(chunk))
+            .enumerate()
+            .for_each(|(c, (yr, yi))| {
+                for (k, (a, b)) in yr.iter_mut().zip(yi.iter_mut()).enumerate() {
+                    (*a, *b) = block_row(kr, ks, c * chunk + k, xr, xi);
+                }
+            });
     }
+}
+
+/// Row `i` of `[K', -K''; K'', K'] [xr; xi]`: (K' xr - K'' xi, K'' xr + K' xi), the two
+/// matrices sharing one pattern.
+#[inline]
+fn block_row(kr: &Csr, ks: &Csr, i: usize, xr: &[f64], xi: &[f64]) -> (f64, f64) {
+    let (s, e) = (kr.row_ptr[i], kr.row_ptr[i + 1]);
+    let (cols, vr, vs) = (&kr.col_idx[s..e], &kr.vals[s..e], &ks.vals[s..e]);
+    // Four independent sums (the adds' latency bounds the loop otherwise).
+    let (mut rr, mut si, mut ri, mut sr) = (0.0, 0.0, 0.0, 0.0);
+    for ((&c, &a), &b) in cols.iter().zip(vr).zip(vs) {
+        let (p, q) = (xr[c as usize], xi[c as usize]);
+        rr += a * p;
+        si += b * q;
+        ri += a * q;
+        sr += b * p;
+    }
+    (rr - si, sr + ri)
 }
 
 /// The preconditioner of the block system (module documentation), with its work vectors.
@@ -417,16 +512,7 @@ impl AcElectrostatics {
                 eps_c.re, eps_c.im
             )));
         }
-        for (i, s) in spheres.iter().enumerate() {
-            if !(s.eps.re >= 0.0 && s.eps.im <= 0.0 && s.eps.abs() > 0.0 && s.eps.abs().is_finite())
-            {
-                return Err(FieldError::Input(format!(
-                    "particles[{i}]: complex permittivity {} {:+} j: needs a real part >= 0, an \
-                     imaginary part <= 0 (a passive medium), not both 0",
-                    s.eps.re, s.eps.im
-                )));
-            }
-        }
+        check_spheres(spheres)?;
         let mut setup = SetupTimes::default();
         let t = Instant::now();
         let reference = CellReference::new();
@@ -558,6 +644,20 @@ impl AcElectrostatics {
             phi_im,
             setup,
             cut_cells,
+            cut_vr: vr,
+            cut_vs: vs,
+            reference,
+            scatter,
+            pattern,
+            raw_r,
+            raw_s,
+            bc_x: bx,
+            bc_y: by,
+            solved: false,
+            moved: Vec::new(),
+            local: Vec::new(),
+            last_local: (0, 0),
+            work: None,
         })
     }
 
@@ -584,12 +684,7 @@ impl AcElectrostatics {
     pub fn for_scenario(sc: &Scenario, options: PotentialOptions) -> Result<Self, FieldError> {
         let t = Instant::now();
         let f = sc.field.frequency;
-        if f <= 0.0 {
-            return Err(FieldError::Input(format!(
-                "field.frequency = {f}: the complex (AC) potential needs a frequency > 0; \
-                 conduction at DC (div(sigma grad phi) = 0) is not supported"
-            )));
-        }
+        check_frequency(f)?;
         let mesh = super::scenario_mesh(sc)?;
         let electrodes: Vec<AcElectrode> = sc
             .electrodes
@@ -610,11 +705,7 @@ impl AcElectrostatics {
             ));
         }
         let eps_c = relative_complex(sc.fluid.permittivity, sc.fluid.conductivity, f);
-        let spheres: Vec<LossySphere> = sc
-            .particles
-            .iter()
-            .map(|p| LossySphere::equivalent(p.center, &ShelledSphere::of_particle(p), f))
-            .collect();
+        let spheres = scenario_lossy_spheres(sc, &centers_of(sc));
         let tm = t.elapsed().as_secs_f64();
         let mut s = Self::new(mesh, eps_c, &electrodes, &spheres, options)?;
         s.setup.mesh = tm;
@@ -631,17 +722,162 @@ impl AcElectrostatics {
         self.mg.levels()
     }
 
-    /// Solve to `options.rtol` relative to the free rows' right-hand side, by restarted GMRES
-    /// ([`gmres::gmres`]) with PRESB right preconditioning. `warm`: start from the current
-    /// potential.
-    pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
-        let n = self.kr.nrows;
-        let mut x = vec![0.0; 2 * n];
-        for i in 0..n {
-            if warm || self.fixed[i] {
-                x[i] = self.phi_re[i];
-                x[n + i] = -self.phi_im[i];
+    /// Move the particles (new positions, the same media): the rows of K' and K'' of every
+    /// node of the cells the previous or the new spheres touch are gathered again and
+    /// re-eliminated, with the right-hand side and the fine level of the multigrid of
+    /// K' + K'' (its coarse levels only if `rebuild_coarse_on_update`), as
+    /// [`super::Electrostatics::set_particles`] does for the real potential; the boxes of
+    /// the local correction queued. Returns seconds spent.
+    pub fn set_particles(&mut self, spheres: &[LossySphere]) -> Result<f64, FieldError> {
+        let t = Instant::now();
+        check_spheres(spheres)?;
+        let (new_cells, vr, vs) = lossy_cut_cell_values(
+            &self.mesh,
+            &self.reference,
+            self.eps_c,
+            spheres,
+            self.options.cut_depth,
+            self.options.laminate,
+        );
+        let rows = super::rows_of_cells(&self.mesh, &self.cut_cells, &new_cells);
+        self.cut_cells = new_cells;
+        self.cut_vr = vr;
+        self.cut_vs = vs;
+        let (mesh, cc, eps_c) = (&self.mesh, &self.cut_cells, self.eps_c);
+        let (pattern, scatter, reference) = (&self.pattern, &self.scatter, &self.reference);
+        let (vr, vs) = (&self.cut_vr, &self.cut_vs);
+        assembly::assemble_rows(
+            mesh,
+            pattern,
+            scatter,
+            reference,
+            &mut self.raw_r,
+            Some(&rows),
+            |c| contribution(mesh, cc, vr, eps_c.re, c),
+        );
+        assembly::assemble_rows(
+            mesh,
+            pattern,
+            scatter,
+            reference,
+            &mut self.raw_s,
+            Some(&rows),
+            |c| contribution(mesh, cc, vs, -eps_c.im, c),
+        );
+        let a = &self.pattern.matrix;
+        let n = a.nrows;
+        let (_, _, sum) = self.mg.fine_parts_mut();
+        for &i in &rows {
+            let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+            let (bx, by) = (&self.bc_x, &self.bc_y);
+            let brx =
+                assembly::eliminate_row(a, &self.raw_r, 0.0, bx, i, &mut self.kr.vals[s..e], s);
+            let bry = assembly::eliminated_rhs(a, &self.raw_r, 0.0, by, i);
+            if self.fixed[i] {
+                self.ks.vals[s..e].iter_mut().for_each(|v| *v = 0.0);
+                self.b[i] = brx;
+                self.b[n + i] = bry;
+            } else {
+                let bsx =
+                    assembly::eliminate_row(a, &self.raw_s, 0.0, bx, i, &mut self.ks.vals[s..e], s);
+                let bsy = assembly::eliminated_rhs(a, &self.raw_s, 0.0, by, i);
+                self.b[i] = brx - bsy;
+                self.b[n + i] = bsx + bry;
             }
+            for pos in s..e {
+                sum[pos] = self.kr.vals[pos] + self.ks.vals[pos];
+            }
+        }
+        if let Some(margin) = self.options.local_margin {
+            let old: Vec<Sphere> = self.spheres.iter().map(|s| s.geometry()).collect();
+            let new: Vec<Sphere> = spheres.iter().map(|s| s.geometry()).collect();
+            super::local::queue_moves(&self.mesh, &old, &new, margin, &mut self.moved);
+        }
+        self.spheres = spheres.to_vec();
+        super::fine_rows_changed(&mut self.mg, &rows)?;
+        super::refresh_coarse(&mut self.mg, self.options.rebuild_coarse_on_update)?;
+        Ok(t.elapsed().as_secs_f64())
+    }
+
+    /// As [`AcElectrostatics::set_particles`], with no local correction queued: for a
+    /// potential that comes with the particles already there (a checkpoint's, given next by
+    /// [`AcElectrostatics::set_potential`]).
+    pub fn place_particles(&mut self, spheres: &[LossySphere]) -> Result<f64, FieldError> {
+        let seconds = self.set_particles(spheres)?;
+        self.moved.clear();
+        Ok(seconds)
+    }
+
+    /// Replaces the potential by a checkpointed one (real and imaginary parts) as if it had
+    /// been solved here: the next `solve(true)` starts from it.
+    pub fn set_potential(&mut self, re: &[f64], im: &[f64]) {
+        assert!(
+            re.len() == self.phi_re.len() && im.len() == self.phi_im.len(),
+            "set_potential: one value per P2 node"
+        );
+        self.phi_re.copy_from_slice(re);
+        self.phi_im.copy_from_slice(im);
+        self.solved = true;
+    }
+
+    /// Nodes and local CG iterations of the last warm solve's local corrections.
+    pub fn last_local(&self) -> (usize, usize) {
+        self.last_local
+    }
+
+    /// Local corrections around the particles that moved (none after a cold start):
+    /// [`super::local::AcLocalCorrector`] on each box, in the order of
+    /// [`super::local::correct_boxes`].
+    fn correct_locally(&mut self) {
+        self.last_local = (0, 0);
+        let m = self.moved.len();
+        if self.local.len() < m {
+            self.local.resize_with(m, Default::default);
+        }
+        let (mesh, sum, kr, ks, b) = (&self.mesh, self.mg.fine(), &self.kr, &self.ks, &self.b);
+        let mut state = (
+            std::mem::take(&mut self.phi_re),
+            std::mem::take(&mut self.phi_im),
+        );
+        super::local::correct_boxes(
+            mesh,
+            &self.moved,
+            &mut self.local[..m],
+            &mut state,
+            |lc, (re, im), bx| lc.solve_box(mesh, sum, kr, ks, b, re, im, bx),
+            |lc, (re, im), bx| lc.apply(mesh, re, im, bx),
+        );
+        (self.phi_re, self.phi_im) = state;
+        for lc in &self.local[..m] {
+            self.last_local.0 += lc.info.nodes;
+            self.last_local.1 += lc.info.iterations;
+        }
+        self.moved.clear();
+    }
+
+    /// Solve to `options.rtol` relative to the free rows' right-hand side (`warm_rtol` for a
+    /// warm start where set), by restarted GMRES ([`gmres::gmres`]) with PRESB right
+    /// preconditioning. `warm`: start from the current potential (after the local
+    /// corrections around the particles moved since the last solve), else from zero.
+    pub fn solve(&mut self, warm: bool) -> Result<CgInfo, FieldError> {
+        let warm = warm && self.solved;
+        if warm {
+            self.correct_locally();
+        } else {
+            self.moved.clear();
+        }
+        let n = self.kr.nrows;
+        let (ws, x, scratch) = self.work.get_or_insert_with(|| {
+            (
+                gmres::GmresWorkspace::new(2 * n, self.gmres.restart),
+                vec![0.0; 2 * n],
+                std::array::from_fn(|_| vec![0.0; n]),
+            )
+        });
+        for i in 0..n {
+            let keep = warm || self.fixed[i];
+            x[i] = if keep { self.phi_re[i] } else { 0.0 };
+            x[n + i] = if keep { -self.phi_im[i] } else { 0.0 };
         }
         let bnorm = (0..n)
             .filter(|&i| !self.fixed[i])
@@ -649,11 +885,14 @@ impl AcElectrostatics {
             .sum::<f64>()
             .sqrt();
         let bnorm = if bnorm > 0.0 { bnorm } else { 1.0 };
+        let rtol = match (warm, self.options.warm_rtol) {
+            (true, Some(r)) => r,
+            _ => self.options.rtol,
+        };
         let params = gmres::GmresParams {
-            tol: self.options.rtol * bnorm,
+            tol: rtol * bnorm,
             max_iter: self.options.max_iter,
         };
-        let mut ws = gmres::GmresWorkspace::new(2 * n, self.gmres.restart);
         let op = BlockOp {
             kr: &self.kr,
             ks: &self.ks,
@@ -664,35 +903,50 @@ impl AcElectrostatics {
             mg: &mut self.mg,
             vcycles: self.gmres.vcycles,
             kind: self.gmres.preconditioner,
-            scratch: std::array::from_fn(|_| vec![0.0; n]),
+            scratch: std::mem::take(scratch),
         };
-        let info = gmres::gmres(&op, &mut pre, &self.b, &mut x, &params, &mut ws).map_err(|e| {
-            FieldError::Solve {
-                phase: "GMRES (complex potential)",
-                error: match e {
-                    GmresError::NoConvergence {
-                        iterations,
-                        residual,
-                    } => format!(
-                        "no convergence in {iterations} iterations (relative residual {:.3e})",
-                        residual / bnorm
-                    ),
-                    GmresError::NotFinite { iteration } => {
-                        format!("non-finite value at iteration {iteration}")
-                    }
-                    e @ GmresError::Indefinite { .. } => e.to_string(),
-                },
-            }
+        let res = gmres::gmres(&op, &mut pre, &self.b, x, &params, ws);
+        *scratch = pre.scratch;
+        let info = res.map_err(|e| FieldError::Solve {
+            phase: "GMRES (complex potential)",
+            error: match e {
+                GmresError::NoConvergence {
+                    iterations,
+                    residual,
+                } => format!(
+                    "no convergence in {iterations} iterations (relative residual {:.3e})",
+                    residual / bnorm
+                ),
+                GmresError::NotFinite { iteration } => {
+                    format!("non-finite value at iteration {iteration}")
+                }
+                e @ GmresError::Indefinite { .. } => e.to_string(),
+            },
         })?;
         for i in 0..n {
             self.phi_re[i] = x[i];
             self.phi_im[i] = -x[n + i];
         }
+        self.solved = true;
         Ok(CgInfo {
             iterations: info.iterations,
             residual: info.residual / bnorm,
             initial_residual: info.initial_residual / bnorm,
         })
+    }
+
+    /// The potential alone, nothing recovered (`e`, `e_im`, `grad_e2`, `twist` empty): for
+    /// the shell Maxwell-stress force, which reads the element gradients of both parts.
+    pub fn potential_only(&self) -> FieldSolution {
+        FieldSolution {
+            mesh: self.mesh.clone(),
+            phi: self.phi_re.clone(),
+            e: vec![],
+            grad_e2: vec![],
+            phi_im: self.phi_im.clone(),
+            e_im: vec![],
+            twist: vec![],
+        }
     }
 
     /// The recovered complex field of the current potential.
@@ -752,4 +1006,81 @@ pub(super) fn twist(
                 - (rl[0] * ia[0] + rl[1] * ia[1] + rl[2] * ia[2])
         })
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The electrorotation cage (scenarios/electrorotation.toml) on 16x8x16 cells.
+    fn cage() -> Scenario {
+        let mut sc =
+            Scenario::from_toml_str(include_str!("../../../../scenarios/electrorotation.toml"))
+                .unwrap();
+        sc.domain.cells = [16, 8, 16];
+        sc.particles[0].center = [0.45e-3, 0.25e-3, 0.55e-3];
+        sc
+    }
+
+    /// A particle moved by a tenth of a cell: the warm re-solve (local correction, then GMRES
+    /// from the last potential) gives the cold solve of a solver set up afresh at the new
+    /// position, to the solver tolerance, in fewer iterations; the local correction lowers the
+    /// residual GMRES starts from; the re-assembled rows equal the fresh assembly's.
+    #[test]
+    fn a_moved_particle_re_solved_warm_is_the_fresh_cold_solve() {
+        let sc = cage();
+        let opts = PotentialOptions {
+            rtol: 1e-10,
+            ..PotentialOptions::default()
+        };
+        let mut moved = sc.clone();
+        moved.particles[0].center[0] += 0.1 * 1e-3 / 16.0;
+        let mut fresh = AcElectrostatics::for_scenario(&moved, opts.clone()).unwrap();
+        let cold = fresh.solve(false).unwrap();
+        let centers: Vec<[f64; 3]> = moved.particles.iter().map(|p| p.center).collect();
+        let mut starts = vec![];
+        for margin in [None, Some(1)] {
+            let mut es = AcElectrostatics::for_scenario(
+                &sc,
+                PotentialOptions {
+                    local_margin: margin,
+                    ..opts.clone()
+                },
+            )
+            .unwrap();
+            es.solve(false).unwrap();
+            es.set_particles(&scenario_lossy_spheres(&moved, &centers))
+                .unwrap();
+            assert_eq!(es.kr.vals, fresh.kr.vals, "K' re-assembled");
+            assert_eq!(es.ks.vals, fresh.ks.vals, "K'' re-assembled");
+            assert_eq!(es.b, fresh.b);
+            let warm = es.solve(true).unwrap();
+            assert!(
+                warm.iterations < cold.iterations,
+                "warm {} against cold {}",
+                warm.iterations,
+                cold.iterations
+            );
+            let scale = fresh.phi_re.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let diff = (0..es.phi_re.len())
+                .map(|i| {
+                    (es.phi_re[i] - fresh.phi_re[i])
+                        .abs()
+                        .max((es.phi_im[i] - fresh.phi_im[i]).abs())
+                })
+                .fold(0.0, f64::max);
+            assert!(diff < 1e-7 * scale, "{margin:?}: {diff:e} of {scale:e}");
+            if margin.is_some() {
+                assert!(es.last_local().1 > 0, "no local iterations");
+            }
+            eprintln!(
+                "{margin:?}: warm {} cold {} iterations",
+                warm.iterations, cold.iterations
+            );
+            starts.push(warm.initial_residual);
+        }
+        eprintln!("initial residuals without / with the local correction {starts:?}");
+        // The local correction removes most of the move's residual.
+        assert!(starts[1] < 0.3 * starts[0], "{starts:?}");
+    }
 }

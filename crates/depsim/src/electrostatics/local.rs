@@ -177,80 +177,55 @@ impl LocalCorrector {
     /// the one node around it (the box's rows; a face inside the domain lies on a cell's
     /// mid-plane, whose nodes couple one step out).
     pub fn solve_box(&mut self, mesh: &Mesh, sys: &Csr, b: &[f64], phi: &[f64], bx: &NodeBox) {
-        self.info = 'solve: {
-            let d = bx.dims();
-            let n = bx.nodes();
-            // A box this large (a particle near most of the mesh) would cost as much as global
-            // iterations, and a mesh of one cell along an axis has no step table: left to the
-            // global solve.
-            if n > mesh.n_p2() / MAX_SHARE || !self.set_dims(mesh.p2_dims()) {
-                break 'solve LocalInfo::default();
-            }
-            let (steps, omax) = (&self.steps, self.omax as isize);
-            // The local index of column c of the row at lattice point p (local index l).
-            let local = |g: usize, c: usize, p: [usize; 3], l: usize| -> Option<u32> {
-                let st = steps[(c as isize - g as isize + omax) as usize];
-                for k in 0..3 {
-                    let q = p[k] as isize + st[k] as isize;
-                    if q < bx.lo[k] as isize || q > bx.hi[k] as isize {
-                        return None;
-                    }
-                }
-                let dl = st[0] as isize
-                    + d[0] as isize * (st[1] as isize + d[1] as isize * st[2] as isize);
-                Some((l as isize + dl) as u32)
-            };
-            let a = &mut self.a;
-            a.reset_square(n);
-            self.r.clear();
-            let mut l = 0;
-            for z in bx.lo[2]..=bx.hi[2] {
-                for y in bx.lo[1]..=bx.hi[1] {
-                    for x in bx.lo[0]..=bx.hi[0] {
-                        let g = mesh.p2_index([x, y, z]);
-                        let (s, e) = (sys.row_ptr[g], sys.row_ptr[g + 1]);
-                        let mut ax = 0.0;
-                        for pos in s..e {
-                            let c = sys.col_idx[pos] as usize;
-                            let v = sys.vals[pos];
-                            ax += v * phi[c];
-                            if let Some(lc) = local(g, c, [x, y, z], l) {
-                                a.col_idx.push(lc);
-                                a.vals.push(v);
-                            }
-                        }
-                        a.row_ptr.push(a.col_idx.len());
-                        self.r.push(b[g] - ax);
-                        l += 1;
-                    }
-                }
-            }
-            self.d.clear();
-            self.d.resize(n, 0.0);
-            let ws = self.ws.get_or_insert_with(|| CgWorkspace::new(n));
-            let mut jacobi = Jacobi::new(a);
-            let params = CgParams {
-                rtol: LOCAL_RTOL,
-                atol: 0.0,
-                max_iter: LOCAL_MAX_ITER,
-                ..CgParams::default()
-            };
-            // A correction that stopped early is still a correction; one that broke down (it
-            // cannot on an SPD matrix, short of rounding) or went non-finite is dropped.
-            let iterations = match pcg(a, &mut jacobi, &self.r, &mut self.d, &params, ws) {
-                Ok(info) => info.iterations,
-                Err(crate::linalg::cg::SolveError::NoConvergence { iterations, .. }) => iterations,
-                Err(_) => 0,
-            };
-            LocalInfo {
-                nodes: n,
-                iterations: if self.d.iter().all(|v| v.is_finite()) {
-                    iterations
-                } else {
-                    0
-                },
-            }
+        self.info = LocalInfo::default();
+        if !self.restrict(mesh, sys, bx) {
+            return;
+        }
+        self.r.clear();
+        bx.for_each_node(mesh, |g| self.r.push(b[g] - sys.row_dot(g, phi)));
+        let iterations = self.local_solve(bx.nodes());
+        self.info = LocalInfo {
+            nodes: bx.nodes(),
+            iterations,
         };
+    }
+
+    /// `self.a` = the rows and columns of `sys` on the box (box order, x fastest); false
+    /// (nothing built) for a box too large to pay (a particle near most of the mesh costs as
+    /// much as global iterations) or a mesh of one cell along an axis (no step table).
+    fn restrict(&mut self, mesh: &Mesh, sys: &Csr, bx: &NodeBox) -> bool {
+        if bx.nodes() > mesh.n_p2() / MAX_SHARE || !self.set_dims(mesh.p2_dims()) {
+            return false;
+        }
+        restrict_into(&self.steps, self.omax, mesh, sys, bx, &mut self.a);
+        true
+    }
+
+    /// `self.d` = an approximate solution of `self.a d = self.r` (Jacobi CG from zero to
+    /// [`LOCAL_RTOL`]); the iterations, 0 when the solve broke down or went non-finite (a
+    /// correction that stopped early is still a correction; one that broke down, which it
+    /// cannot on an SPD matrix short of rounding, is dropped).
+    fn local_solve(&mut self, n: usize) -> usize {
+        self.d.clear();
+        self.d.resize(n, 0.0);
+        let ws = self.ws.get_or_insert_with(|| CgWorkspace::new(n));
+        let mut jacobi = Jacobi::new(&self.a);
+        let params = CgParams {
+            rtol: LOCAL_RTOL,
+            atol: 0.0,
+            max_iter: LOCAL_MAX_ITER,
+            ..CgParams::default()
+        };
+        let iterations = match pcg(&self.a, &mut jacobi, &self.r, &mut self.d, &params, ws) {
+            Ok(info) => info.iterations,
+            Err(crate::linalg::cg::SolveError::NoConvergence { iterations, .. }) => iterations,
+            Err(_) => 0,
+        };
+        if self.d.iter().all(|v| v.is_finite()) {
+            iterations
+        } else {
+            0
+        }
     }
 
     /// `phi += d` on the box (nothing if the last solve made no correction).
@@ -265,6 +240,244 @@ impl LocalCorrector {
                     phi[mesh.p2_index([x, y, z])] += self.d[l];
                     l += 1;
                 }
+            }
+        }
+    }
+}
+
+/// The corrections of `boxes` (one corrector each in `local`) on `state`: `solve` reads the
+/// state on a box and the one node around it, `apply` writes it on the box. Boxes none of
+/// which meets another's shell are solved from the same state side by side (two particles on
+/// two threads), which gives the bits one after the other would; otherwise one after the
+/// other, each from the state the ones before left. The real and the complex potential share
+/// this order.
+pub(super) fn correct_boxes<L: Send, S: Sync>(
+    mesh: &Mesh,
+    boxes: &[NodeBox],
+    local: &mut [L],
+    state: &mut S,
+    solve: impl Fn(&mut L, &S, &NodeBox) + Sync,
+    apply: impl Fn(&L, &mut S, &NodeBox),
+) {
+    use rayon::prelude::*;
+    let m = boxes.len();
+    let independent = (0..m).all(|j| (j + 1..m).all(|k| !boxes[j].meets(&boxes[k].grown(mesh, 1))));
+    let local = &mut local[..m];
+    if independent {
+        let st = &*state;
+        local
+            .par_iter_mut()
+            .zip(boxes.par_iter())
+            .for_each(|(lc, bx)| solve(lc, st, bx));
+        for (lc, bx) in local.iter().zip(boxes) {
+            apply(lc, state, bx);
+        }
+    } else {
+        for (lc, bx) in local.iter_mut().zip(boxes) {
+            solve(lc, state, bx);
+            apply(lc, state, bx);
+        }
+    }
+}
+
+/// The boxes of a move from `old` to `new` spheres, pushed onto `moved`: for each particle
+/// that moved one box around both positions, or one around each when the move is long enough
+/// for that to be smaller; a box around every new sphere when the count changed.
+pub(super) fn queue_moves(
+    mesh: &Mesh,
+    old: &[Sphere],
+    new: &[Sphere],
+    margin: usize,
+    moved: &mut Vec<NodeBox>,
+) {
+    if old.len() != new.len() {
+        moved.extend(new.iter().map(|s| NodeBox::around(mesh, &[*s], margin)));
+        return;
+    }
+    for (o, n) in old.iter().zip(new) {
+        if o.center != n.center || o.radius != n.radius {
+            let both = NodeBox::around(mesh, &[*o, *n], margin);
+            let a = NodeBox::around(mesh, &[*o], margin);
+            let b = NodeBox::around(mesh, &[*n], margin);
+            if both.nodes() <= a.nodes() + b.nodes() {
+                moved.push(both);
+            } else {
+                moved.push(a);
+                moved.push(b);
+            }
+        }
+    }
+}
+
+/// The local correction of the complex potential (`super::ac`): the conjugate block system
+/// `[K', -K''; K'', K'] [x; y] = [f; g]` (x = Re phi, y = -Im phi) restricted to the box,
+/// approximately solved by [`AC_LOCAL_SWEEPS`] Richardson sweeps with the PRESB
+/// preconditioner, the box's K' + K'' solved by the same Jacobi CG as the real correction:
+/// h = C(f + g), dy = C(g - K'' h), dx = h - dy. PRESB's spectrum lies in [1/2, 1] for any
+/// loss tangent (`super::ac`), so each sweep at least halves the error; GMRES takes over from
+/// there.
+/// PRESB sweeps of the complex local correction. Measured on the electrorotation cage at
+/// 16x8x16 cells (a = 1.6 cells moved by a tenth of a cell, margin 1;
+/// `ac::tests::a_moved_particle_re_solved_warm_is_the_fresh_cold_solve`): the residual GMRES
+/// starts from falls 1.5x / 3.6x / 6.7x / 9.1x / 10.2x after 1 / 2 / 3 / 4 / 10 sweeps (the
+/// last the box faces' limit; the real correction's is 8.5x at this margin). In the coupled
+/// step at 32x16x32 (`depsim bench --step --field ac`, margin 3) 1 / 3 / 6 sweeps left 5 / 3
+/// / 2 GMRES iterations a step, the local part costing 29 / 64 / 131 ms and GMRES 0.39 /
+/// 0.28 / 0.22 s (the machine loaded by other jobs): 3 is about as fast as 6 at half the
+/// local work.
+const AC_LOCAL_SWEEPS: usize = 3;
+
+#[derive(Default)]
+pub(super) struct AcLocalCorrector {
+    /// K' + K'' on the box, its right-hand side and solution buffers.
+    sum: LocalCorrector,
+    /// K'' on the box.
+    ks: Csr,
+    g: Vec<f64>,
+    dx: Vec<f64>,
+    dy: Vec<f64>,
+    /// What the last [`AcLocalCorrector::solve_box`] did (0 iterations: no correction).
+    pub info: LocalInfo,
+}
+
+impl AcLocalCorrector {
+    /// The correction of the box for the current potential (`re`, `im`: its real and
+    /// imaginary parts; `b`: the block right-hand side `[f; g]`; `sum`: K' + K''), kept for
+    /// `apply`. Reads the potential on the box and the one node around it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn solve_box(
+        &mut self,
+        mesh: &Mesh,
+        sum: &Csr,
+        kr: &Csr,
+        ks: &Csr,
+        b: &[f64],
+        re: &[f64],
+        im: &[f64],
+        bx: &NodeBox,
+    ) {
+        self.info = LocalInfo::default();
+        if !self.sum.restrict(mesh, sum, bx) {
+            return;
+        }
+        restrict_into(&self.sum.steps, self.sum.omax, mesh, ks, bx, &mut self.ks);
+        let n2 = mesh.n_p2();
+        let n = bx.nodes();
+        // f - (K' x - K'' y) and g - (K'' x + K' y) with x = re, y = -im.
+        let (r, g) = (&mut self.sum.r, &mut self.g);
+        r.clear();
+        g.clear();
+        bx.for_each_node(mesh, |i| {
+            let (krr, kri) = (kr.row_dot(i, re), kr.row_dot(i, im));
+            let (ksr, ksi) = (ks.row_dot(i, re), ks.row_dot(i, im));
+            r.push(b[i] - krr - ksi);
+            g.push(b[n2 + i] - ksr + kri);
+        });
+        // Richardson sweeps with PRESB on the box residual [f; g]: h = C(f + g),
+        // dy = C(g - K'' h), dx = h - dy, then the residual of the block system updated.
+        let f0 = self.sum.r.clone();
+        let g0 = self.g.clone();
+        let (mut f, mut gg) = (f0.clone(), g0.clone());
+        self.dx.clear();
+        self.dx.resize(n, 0.0);
+        self.dy.clear();
+        self.dy.resize(n, 0.0);
+        let mut total = 0;
+        for sweep in 0..AC_LOCAL_SWEEPS {
+            if sweep > 0 {
+                // f = f0 - (K' dx - K'' dy), g = g0 - (K'' dx + K' dy) on the box.
+                for l in 0..n {
+                    let (a, b) = (
+                        self.sum.a.row_dot(l, &self.dx),
+                        self.sum.a.row_dot(l, &self.dy),
+                    );
+                    let (c, d) = (self.ks.row_dot(l, &self.dx), self.ks.row_dot(l, &self.dy));
+                    // K' = (K' + K'') - K''.
+                    f[l] = f0[l] - ((a - c) - d);
+                    gg[l] = g0[l] - (c + (b - d));
+                }
+            }
+            self.sum.r.clear();
+            self.sum.r.extend(f.iter().zip(&gg).map(|(a, b)| a + b));
+            let it_h = self.sum.local_solve(n);
+            if it_h == 0 {
+                break;
+            }
+            let h = std::mem::take(&mut self.sum.d);
+            self.sum.r.clear();
+            for l in 0..n {
+                self.sum.r.push(gg[l] - self.ks.row_dot(l, &h));
+            }
+            let it_y = self.sum.local_solve(n);
+            if it_y == 0 {
+                break;
+            }
+            for l in 0..n {
+                self.dy[l] += self.sum.d[l];
+                self.dx[l] += h[l] - self.sum.d[l];
+            }
+            total += it_h + it_y;
+        }
+        self.info = LocalInfo {
+            nodes: n,
+            iterations: total,
+        };
+    }
+
+    /// The correction added on the box: `re += dx`, `im -= dy` (nothing if the last solve
+    /// made none).
+    pub fn apply(&self, mesh: &Mesh, re: &mut [f64], im: &mut [f64], bx: &NodeBox) {
+        if self.info.iterations == 0 {
+            return;
+        }
+        let mut l = 0;
+        bx.for_each_node(mesh, |i| {
+            re[i] += self.dx[l];
+            im[i] -= self.dy[l];
+            l += 1;
+        });
+    }
+}
+
+/// `out` = the rows and columns of `sys` on the box `bx` (box order, x fastest), with the
+/// step table `steps` (offset `omax`) of [`LocalCorrector::set_dims`] for the mesh's nodes.
+fn restrict_into(
+    steps: &[[i8; 3]],
+    omax: usize,
+    mesh: &Mesh,
+    sys: &Csr,
+    bx: &NodeBox,
+    out: &mut Csr,
+) {
+    let d = bx.dims();
+    let omax = omax as isize;
+    // The local index of column c of the row at lattice point p (local index l).
+    let local = |g: usize, c: usize, p: [usize; 3], l: usize| -> Option<u32> {
+        let st = steps[(c as isize - g as isize + omax) as usize];
+        for k in 0..3 {
+            let q = p[k] as isize + st[k] as isize;
+            if q < bx.lo[k] as isize || q > bx.hi[k] as isize {
+                return None;
+            }
+        }
+        let dl = st[0] as isize + d[0] as isize * (st[1] as isize + d[1] as isize * st[2] as isize);
+        Some((l as isize + dl) as u32)
+    };
+    out.reset_square(bx.nodes());
+    let mut l = 0;
+    for z in bx.lo[2]..=bx.hi[2] {
+        for y in bx.lo[1]..=bx.hi[1] {
+            for x in bx.lo[0]..=bx.hi[0] {
+                let g = mesh.p2_index([x, y, z]);
+                for pos in sys.row_ptr[g]..sys.row_ptr[g + 1] {
+                    let c = sys.col_idx[pos] as usize;
+                    if let Some(lc) = local(g, c, [x, y, z], l) {
+                        out.col_idx.push(lc);
+                        out.vals.push(sys.vals[pos]);
+                    }
+                }
+                out.row_ptr.push(out.col_idx.len());
+                l += 1;
             }
         }
     }
