@@ -229,7 +229,7 @@ crossovers marked), cm.json (the same as --json prints)."
     /// if any fails.
     #[command(
         after_help = "Cases: p2-interpolation, manufactured, recovery, sphere-uniform, cut-cell, side-wall-2d, cage-2d, edge-correction, cage-symmetry, force-linear-field, force-quadratic-field, force-pair,\n\
-force-single-sphere, cm-factor, ac, stokes, flow-momentum, flow-couette-spin, flow-torque; long (with --full, or by name): force-near-edge, settling-ten-cate, settling-ten-cate-fine (about 1 h), settling-haberman.\n\
+force-single-sphere, cm-factor, ac, ac-shelled-crossover, ac-travelling-wave, stokes, flow-momentum, flow-couette-spin, flow-torque; long (with --full, or by name): force-near-edge, ac-lossy-bead, ac-electrorotation-spin, settling-ten-cate, settling-ten-cate-fine (about 1 h), settling-haberman.\n\
 Without CASE all but the long ones run. The recorded table is docs/VALIDATION.md.\n\nExamples:\n  depsim validate\n  depsim validate manufactured cage-2d --json\n  depsim validate settling-ten-cate"
     )]
     Validate {

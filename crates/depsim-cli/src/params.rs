@@ -1,5 +1,5 @@
 //! `depsim params`: the dimensionless groups of [`depsim::params`] for every particle of a
-//! scenario, as a table or JSON.
+//! scenario and its electrodes (`[[electrode_arrays]]` expanded), as a table or JSON.
 
 use crate::app::{load_scenario, AppError};
 use depsim::params::groups;
@@ -10,7 +10,7 @@ pub fn run(scenario: Option<PathBuf>, json: bool) -> Result<(), AppError> {
     let (sc, _) = load_scenario(scenario.as_deref(), depsim::scenario::DEFAULT_RUN_SCENARIO)?;
     let (e0, l, g) = groups(&sc);
     if json {
-        let v = serde_json::json!({"E0": e0, "L": l, "particles": g});
+        let v = serde_json::json!({"E0": e0, "L": l, "particles": g, "electrodes": sc.electrodes});
         println!("{}", serde_json::to_string_pretty(&v).expect("serialise"));
         return Ok(());
     }
@@ -27,6 +27,25 @@ pub fn run(scenario: Option<PathBuf>, json: bool) -> Result<(), AppError> {
     }
     if g.iter().any(|p| p.beta < 0.0) {
         println!("  (beta < 0: negative DEP; the groups use |beta|)");
+    }
+    // Every electrode the potential sees, [[electrode_arrays]] expanded (after the plain
+    // [[electrodes]], in order).
+    println!(
+        "  electrodes ({}; [[electrode_arrays]] expanded after [[electrodes]]):",
+        sc.electrodes.len()
+    );
+    println!("  id    wall  x [m]                     y [m]                     z [m]                     V [V]       phase [deg]");
+    for (i, e) in sc.electrodes.iter().enumerate() {
+        let r = |k: usize| format!("[{:.4e}, {:.4e}]", e.extent[k][0], e.extent[k][1]);
+        println!(
+            "  {i:<5} {:<5} {:<25} {:<25} {:<25} {:>+10.4e} {:>8.2}",
+            e.wall.name(),
+            r(0),
+            r(1),
+            r(2),
+            e.voltage,
+            e.phase_deg
+        );
     }
     Ok(())
 }

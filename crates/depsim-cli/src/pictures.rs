@@ -126,20 +126,46 @@ pub fn trajectory_picture(
     plot_isolines(
         path,
         &format!(
-            "{}positions every {} ms, red t = 0 to blue {} ms; circles 0.6 a",
+            "{}positions every {} ms, red t = 0 to blue {} ms; circles 0.6 a{}",
             if title.chars().count() <= 24 {
                 format!("{title}: ")
             } else {
                 String::new()
             },
             three_digits(1e3 * t_end / (SNAPSHOTS - 1) as f64),
-            three_digits(1e3 * t_end)
+            three_digits(1e3 * t_end),
+            dep_signs(sc)
         ),
         &grid,
         "log10 |E| of the particle-free field  [V/m]",
         if field.is_some() { 14 } else { 0 },
         &overlay,
     )
+}
+
+/// For an AC field (conducting media, phases): which particles are under positive and which
+/// under negative DEP at the scenario's frequency (the sign of Re K, shells included), as
+/// "; +DEP: 0, 2; -DEP: 1"; empty for a real field (K is the DC one, as the summary gives).
+fn dep_signs(sc: &Scenario) -> String {
+    if sc.electrodes.is_empty() || !depsim::electrostatics::needs_complex(sc) {
+        return String::new();
+    }
+    let (mut pos, mut neg) = (vec![], vec![]);
+    for (i, p) in sc.particles.iter().enumerate() {
+        let k = depsim::forces::ForceParticle::of_particle(p, sc).beta;
+        if k > 0.0 {
+            pos.push(i.to_string());
+        } else if k < 0.0 {
+            neg.push(i.to_string());
+        }
+    }
+    let mut out = String::new();
+    for (name, ids) in [("+DEP", pos), ("-DEP", neg)] {
+        if !ids.is_empty() {
+            out += &format!("; {name}: {}", ids.join(", "));
+        }
+    }
+    out
 }
 
 /// `x` to three significant digits, without trailing zeros (90.909 -> "90.9", 1000 -> "1000"),

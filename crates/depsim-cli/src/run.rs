@@ -461,7 +461,8 @@ struct SummarySeconds {
 }
 
 /// The field a run's particles feel: its frequency, whether the potential is the complex (AC)
-/// one, and whether the electric torque is applied.
+/// one, and whether the electric torque is applied (AC: the point dipole's always, the
+/// Maxwell stress's where the electrodes' phases differ, so that the field turns or travels).
 #[derive(Serialize)]
 struct FieldSummary {
     frequency_hz: f64,
@@ -546,6 +547,11 @@ fn write_summary(
     let (flow, st) = (sim.flow(), sim.statistics());
     let (e0, l, groups) = depsim::params::groups(sc);
     let ac = !sc.electrodes.is_empty() && depsim::electrostatics::needs_complex(sc);
+    // The PD torque is applied in every AC run (zero without phases); the MST torque where
+    // the phases differ (`simulation`).
+    let torque_applied = ac
+        && (sc.solver.force == depsim::scenario::ForceModel::Pd
+            || depsim::electrostatics::phases_differ(sc));
     let particles: Vec<ParticleSummary> = sim
         .particles()
         .iter()
@@ -600,9 +606,9 @@ fn write_summary(
         field: FieldSummary {
             frequency_hz: sc.field.frequency,
             complex: ac,
-            torque_applied: ac,
+            torque_applied,
         },
-        mst_torque_not_applied: (!ac).then_some(TorqueNotApplied {
+        mst_torque_not_applied: (!torque_applied).then_some(TorqueNotApplied {
             max_ratio_to_force_times_radius: st.mst.spurious_torque,
         }),
         mst_resolution: MstResolution {

@@ -7,6 +7,7 @@
 // once (nodes, axes, barycentric components); iterator chains would hide the formulas.
 #![allow(clippy::needless_range_loop)]
 
+pub mod ac_cases;
 pub mod cm_cases;
 pub mod flow_validation;
 pub mod force_cases;

@@ -12,7 +12,7 @@ use depsim::scenario::Scenario;
 use depsim::scenario::DEFAULT_FIELD_SCENARIO;
 
 /// All case names, in the order they run.
-pub const CASES: [&str; 19] = [
+pub const CASES: [&str; 21] = [
     "p2-interpolation",
     "manufactured",
     "recovery",
@@ -28,6 +28,8 @@ pub const CASES: [&str; 19] = [
     "force-single-sphere",
     "cm-factor",
     "ac",
+    "ac-shelled-crossover",
+    "ac-travelling-wave",
     "stokes",
     "flow-momentum",
     "flow-couette-spin",
@@ -35,8 +37,10 @@ pub const CASES: [&str; 19] = [
 ];
 
 /// The long cases, run by `depsim validate --full` or by name (tens of minutes here).
-pub const FULL_CASES: [&str; 4] = [
+pub const FULL_CASES: [&str; 6] = [
     "force-near-edge",
+    "ac-lossy-bead",
+    "ac-electrorotation-spin",
     "settling-ten-cate",
     "settling-ten-cate-fine",
     "settling-haberman",
@@ -514,6 +518,10 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         ),
         "settling-haberman" => fv::haberman_checks(16, &[0.1, 0.2, 0.3]),
         "force-near-edge" => near_edge_checks(),
+        "ac-shelled-crossover" => crate::ac_cases::shelled_crossover_checks(),
+        "ac-travelling-wave" => crate::ac_cases::travelling_wave_checks(),
+        "ac-lossy-bead" => crate::ac_cases::lossy_bead_checks(),
+        "ac-electrorotation-spin" => crate::ac_cases::electrorotation_spin_checks(),
         "ac" => {
             let mut out = v::ac_checks();
             out.extend(electrorotation_scenario_checks()?);

@@ -21,7 +21,10 @@ pub mod ac;
 mod fit;
 mod local;
 
-pub use ac::{needs_complex, scenario_lossy_spheres, AcElectrode, AcElectrostatics, LossySphere};
+pub use ac::{
+    needs_complex, phases_differ, scenario_lossy_spheres, AcElectrode, AcElectrostatics,
+    LossySphere,
+};
 
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::fem::{self, CellReference, Sphere};

@@ -909,6 +909,108 @@ permittivity = 1.2
         format!("{BASE}\n{extra}")
     }
 
+    /// A travelling-wave array on wall z-: 8 strips of 0.0625 mm (2 cells) with 0.0625 mm gaps
+    /// from x = 0.0625 mm, phases cycled, 10 V.
+    const ARRAY: &str = r#"
+[field]
+frequency = 1.0e6
+[[electrode_arrays]]
+wall = "z-"
+axis = "x"
+first = 0.0625e-3
+width = 0.0625e-3
+gap = 0.0625e-3
+count = 8
+y = [0.1e-3, 0.4e-3]
+voltages = [10.0]
+phases = [0.0, 90.0, 180.0, 270.0]
+"#;
+
+    /// The expansion: after the two plain electrodes, one per strip at first + k (width +
+    /// gap), the voltages and phases cycled, the other tangential extent as given; written
+    /// back (to_toml) as plain electrodes that read to the same scenario.
+    #[test]
+    fn an_electrode_array_expands_into_strips() {
+        let s = parse(&with(ARRAY)).unwrap();
+        assert_eq!(s.electrodes.len(), 2 + 8);
+        for k in 0..8 {
+            let e = &s.electrodes[2 + k];
+            let lo = 0.0625e-3 + k as f64 * 0.125e-3;
+            assert_eq!(e.wall, Wall::ZMinus);
+            assert!(
+                (e.extent[0][0] - lo).abs() < 1e-18
+                    && (e.extent[0][1] - lo - 0.0625e-3).abs() < 1e-18
+            );
+            assert_eq!(e.extent[1], [0.1e-3, 0.4e-3]);
+            assert_eq!(e.extent[2], [0.0, 0.0]);
+            assert_eq!(e.voltage, 10.0);
+            assert_eq!(e.phase_deg, [0.0, 90.0, 180.0, 270.0][k % 4]);
+        }
+        let again = parse(&s.to_toml()).unwrap();
+        assert_eq!(again.electrodes, s.electrodes);
+        // Interdigitated: +V / -V, no phases.
+        let idt = ARRAY
+            .replace("voltages = [10.0]", "voltages = [10.0, -10.0]")
+            .replace("phases = [0.0, 90.0, 180.0, 270.0]\n", "");
+        let s = parse(&with(&idt)).unwrap();
+        let v: Vec<f64> = s.electrodes[2..].iter().map(|e| e.voltage).collect();
+        assert_eq!(v, [10.0, -10.0, 10.0, -10.0, 10.0, -10.0, 10.0, -10.0]);
+        assert!(s.electrodes[2..].iter().all(|e| e.phase_deg == 0.0));
+    }
+
+    /// Arrays that leave the wall, overlap an electrode, have fewer than two cells across a
+    /// strip, name an axis not tangential to the wall or have no voltages are refused with the
+    /// key and what is allowed.
+    #[test]
+    fn bad_electrode_arrays_are_refused_with_their_key() {
+        refused(
+            &with(&ARRAY.replace("count = 8", "count = 9")),
+            "electrode_arrays[0]",
+            &["outside the wall", "domain.size[0]"],
+        );
+        refused(
+            &with(&ARRAY.replace("first = 0.0625e-3", "first = -0.01e-3")),
+            "electrode_arrays[0]",
+            &["outside the wall"],
+        );
+        refused(
+            &with(&ARRAY.replace("width = 0.0625e-3", "width = 0.05e-3")),
+            "electrode_arrays[0].width",
+            &["1.60 cells", "at least 2"],
+        );
+        refused(
+            &with(&ARRAY.replace("axis = \"x\"", "axis = \"z\"")),
+            "electrode_arrays[0].axis",
+            &["tangential to wall z-"],
+        );
+        refused(
+            &with(&ARRAY.replace("voltages = [10.0]\n", "")),
+            "electrode_arrays[0].voltages",
+            &[],
+        );
+        refused(
+            &with(&ARRAY.replace("gap = 0.0625e-3", "gap = 0.0")),
+            "electrode_arrays[0].gap",
+            &[],
+        );
+        // Overlap: an array on wall x- across the plain electrodes there.
+        let over = ARRAY
+            .replace("wall = \"z-\"", "wall = \"x-\"")
+            .replace("axis = \"x\"", "axis = \"z\"");
+        refused(
+            &with(&over),
+            "electrode_arrays[0]",
+            &["strip 1", "overlaps electrode 1", "wall x-"],
+        );
+        // Phases at DC.
+        let dc = ARRAY.replace("frequency = 1.0e6", "frequency = 0.0");
+        refused(
+            &with(&dc),
+            "electrode_arrays[0].phases[1]",
+            &["needs an AC field"],
+        );
+    }
+
     #[test]
     fn base_scenario_is_accepted() {
         let s = parse(BASE).unwrap();

@@ -131,6 +131,9 @@ enum Electric {
     /// mesh (or the surface rule, `solver.mst = "surface"`): the refined patches are real.
     AcMst {
         es: Box<AcElectrostatics>,
+        /// Whether the torque is applied: the electrodes' phases differ (other than by 180
+        /// degrees), so the field turns or travels ([`electrostatics::phases_differ`]).
+        torque: bool,
     },
 }
 
@@ -257,7 +260,8 @@ fn electric_forces(
             times.forces += t1.elapsed().as_secs_f64();
             Ok((r, 0))
         }
-        Electric::AcMst { es } => {
+        Electric::AcMst { es, torque } => {
+            let torque = *torque;
             let centers: Vec<[f64; 3]> = bodies.iter().map(|b| b.center).collect();
             es.set_particles(&electrostatics::scenario_lossy_spheres(sc, &centers))
                 .map_err(|e| StepError::potential("potential (particles moved)", e))?;
@@ -272,6 +276,9 @@ fn electric_forces(
                 _ => es.potential_only(),
             };
             let r = timed_forces(forces, &fp, &field, f0, eps_c, t0, times)?;
+            if !torque {
+                return Ok((mst_wrenches(&r, bodies, diag), info.iterations));
+            }
             Ok((ac_wrenches(&r, diag), info.iterations))
         }
         Electric::Mst { es, patches } => {
@@ -360,9 +367,11 @@ fn timed_forces(
     Ok(r)
 }
 
-/// The time-averaged MST force and torque to apply (AC), the resolution diagnostics updated:
-/// in a rotating field (phase-shifted electrodes) the torque is the electrorotation torque,
-/// physical, so it is applied (and not counted as spurious).
+/// The time-averaged MST force and torque to apply (AC with phases that differ), the
+/// resolution diagnostics updated: in a rotating or travelling field the torque is the
+/// electrorotation torque, physical, so it is applied (and not counted as spurious). With all
+/// phases equal (or opposite) the torque on a concentric sphere is zero, and what the stress
+/// integral gives is discretisation error: `mst_wrenches` reports it and applies none.
 fn ac_wrenches(r: &[crate::forces::ParticleForces], diag: &mut MstDiagnostics) -> Vec<Wrench> {
     let mut unresolved = false;
     for f in r {
@@ -447,7 +456,14 @@ fn electric_stage(
             es.solve(false)
                 .map_err(|e| SetupError::Failed(format!("potential with the particles: {e}")))?;
         }
-        return Ok((Electric::AcMst { es: Box::new(es) }, Some(es0)));
+        let torque = electrostatics::phases_differ(sc);
+        return Ok((
+            Electric::AcMst {
+                es: Box::new(es),
+                torque,
+            },
+            Some(es0),
+        ));
     }
     let mut es =
         Electrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
@@ -815,7 +831,7 @@ impl Simulation {
     pub fn fail_next_potential_solve(&mut self) -> bool {
         let options = match &mut self.electric {
             Electric::Mst { es, .. } => &mut es.options,
-            Electric::AcMst { es } => &mut es.options,
+            Electric::AcMst { es, .. } => &mut es.options,
             _ => return false,
         };
         options.max_iter = 1;
@@ -827,7 +843,7 @@ impl Simulation {
     /// The complex potential with the particles, where an AC run re-solves it.
     pub fn ac_potential(&self) -> Option<&AcElectrostatics> {
         match &self.electric {
-            Electric::AcMst { es } => Some(es),
+            Electric::AcMst { es, .. } => Some(es),
             _ => None,
         }
     }
@@ -866,7 +882,7 @@ impl Simulation {
             .chebyshev_interval()
             .map_or([f64::NAN; 2], |(a, b)| [a, b]);
         c.push("stokes_interval", interval.to_vec());
-        if let Electric::AcMst { es } = &self.electric {
+        if let Electric::AcMst { es, .. } = &self.electric {
             // Both parts, and the particles they were solved with (the next step's local
             // correction works around them and the new ones).
             c.push("phi", es.phi_re.clone());
@@ -949,7 +965,7 @@ impl Simulation {
                 (i[0].is_finite() && i[1].is_finite()).then_some((i[0], i[1])),
             );
         }
-        if let Electric::AcMst { es } = &mut self.electric {
+        if let Electric::AcMst { es, .. } = &mut self.electric {
             let at = c.array("mst_particles", Some(SPHERE_VALUES * self.bodies.len()))?;
             let centers: Vec<[f64; 3]> = at
                 .chunks_exact(SPHERE_VALUES)

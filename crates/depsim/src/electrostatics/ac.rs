@@ -107,6 +107,19 @@ pub fn needs_complex(sc: &Scenario) -> bool {
     sc.electrodes.iter().any(|e| e.phase_deg != 0.0) || (sc.field.frequency > 0.0 && conducting)
 }
 
+/// Do the electrodes carry phases other than 0 and 180 degrees apart (a field that turns or
+/// travels)? Otherwise the particle-free RMS phasor is one real field times a constant (all
+/// electrodes in phase or in antiphase in a homogeneous liquid), Re E x Im E = 0 and a
+/// concentric sphere feels no electric torque, whatever its K: the time loop applies the MST
+/// torque only when this holds (`simulation`).
+pub fn phases_differ(sc: &Scenario) -> bool {
+    let first = sc.electrodes.first().map_or(0.0, |e| e.phase_deg);
+    sc.electrodes.iter().any(|e| {
+        let d = (e.phase_deg - first).rem_euclid(180.0);
+        d > 1e-9 && d < 180.0 - 1e-9
+    })
+}
+
 /// The preconditioner of the block system.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BlockPreconditioner {

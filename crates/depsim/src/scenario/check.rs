@@ -8,7 +8,7 @@
 //! fluid.viscosty = 0.001: unknown key; did you mean "viscosity"? allowed in fluid: density, ...
 //! ```
 
-use super::file::{ElectrodeFile, ParticleFile, ScenarioFile};
+use super::file::{ElectrodeArrayFile, ElectrodeFile, ParticleFile, ScenarioFile};
 use super::{
     arr, default_stokes_rtol, fail, num, sig, Domain, Electrode, FieldConfig, Fluid, ForceModel,
     MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell, SolverConfig,
@@ -79,6 +79,8 @@ enum Rule {
     Vec3(Bound, &'static str),
     /// An electrode extent [lo, hi] (m).
     Range,
+    /// An array of numbers, each within its bound, with their unit.
+    Numbers(Bound, &'static str),
     /// Three cell counts.
     Cells,
 }
@@ -105,6 +107,18 @@ const RULES: &[(&str, Rule)] = &[
     ("electrodes[].z", Rule::Range),
     ("electrodes[].voltage", Rule::Number(Bound::Finite, "V")),
     ("electrodes[].phase", Rule::Number(Bound::Finite, "degrees")),
+    ("electrode_arrays", Rule::Tables),
+    ("electrode_arrays[].wall", Rule::Wall),
+    ("electrode_arrays[].axis", Rule::Str),
+    ("electrode_arrays[].first", Rule::Number(Bound::Finite, "m")),
+    ("electrode_arrays[].width", Rule::Number(Bound::Positive, "m")),
+    ("electrode_arrays[].gap", Rule::Number(Bound::Positive, "m")),
+    ("electrode_arrays[].count", Rule::Integer(1, 10_000, "strips")),
+    ("electrode_arrays[].x", Rule::Range),
+    ("electrode_arrays[].y", Rule::Range),
+    ("electrode_arrays[].z", Rule::Range),
+    ("electrode_arrays[].voltages", Rule::Numbers(Bound::Finite, "V")),
+    ("electrode_arrays[].phases", Rule::Numbers(Bound::Finite, "degrees")),
     ("particles", Rule::Tables),
     ("particles[].center", Rule::Vec3(Bound::Finite, "m")),
     ("particles[].radius", Rule::Number(Bound::Positive, "m")),
@@ -249,6 +263,7 @@ pub(super) fn translate(table: &Table, path: &str, message: &str) -> ScenarioErr
         match rule_of(&p[..i])? {
             Rule::Vec3(b, u) => Some(Rule::Number(b, u)),
             Rule::Range => Some(Rule::Number(Bound::Finite, "m")),
+            Rule::Numbers(b, u) => Some(Rule::Number(b, u)),
             Rule::Cells => Some(Rule::Integer(1, MAX_CELLS_AXIS, "cells")),
             Rule::Tables => Some(Rule::Table),
             _ => None,
@@ -300,6 +315,12 @@ pub(super) fn translate(table: &Table, path: &str, message: &str) -> ScenarioErr
         }
         Some(Rule::Vec3(b, u)) => array_of(3, &format!("numbers ({})", b.describe(u))),
         Some(Rule::Range) => array_of(2, "numbers [lo, hi] (m)"),
+        Some(Rule::Numbers(b, u)) => {
+            format!(
+                "{p} = {shown}: must be an array of numbers ({}), found {found}",
+                b.describe(u)
+            )
+        }
         Some(Rule::Cells) => array_of(3, "integers in 1..=512"),
         None => format!("{p} = {shown}: {message}"),
     };
@@ -530,12 +551,35 @@ impl Checker<'_> {
             frequency: self.number("field.frequency", f.field.frequency)?,
             edge_correction: f.field.edge_correction,
         };
-        let electrodes = f
+        let mut electrodes = f
             .electrodes
             .iter()
             .enumerate()
             .map(|(i, e)| self.electrode(&format!("electrodes[{i}]"), e, &domain, &field))
             .collect::<Res<Vec<_>>>()?;
+        for (i, a) in f.electrode_arrays.iter().enumerate() {
+            let strips =
+                self.electrode_array(&format!("electrode_arrays[{i}]"), a, &domain, &field)?;
+            // An array's strips may not overlap an electrode given before them.
+            for (k, s) in strips.iter().enumerate() {
+                if let Some(j) = electrodes.iter().position(|e| overlap(e, s)) {
+                    let p = format!("electrode_arrays[{i}]");
+                    return Err(fail(
+                        &p,
+                        format!(
+                            "{p}: strip {k} ({} = [{}, {}] m) overlaps electrode {j} of the \
+                             expansion (electrodes first, then the arrays in order) on wall {}; \
+                             move the array or shorten it",
+                            ["x", "y", "z"][array_axis(s, &strips)],
+                            num(s.extent[array_axis(s, &strips)][0]),
+                            num(s.extent[array_axis(s, &strips)][1]),
+                            s.wall
+                        ),
+                    ));
+                }
+            }
+            electrodes.extend(strips);
+        }
         let particles = f
             .particles
             .iter()
@@ -741,6 +785,199 @@ impl Checker<'_> {
         })
     }
 
+    /// An electrode's (or a strip's) extent `[lo, hi]` at key `p` along the tangential axis
+    /// `k`: finite, 0 <= lo < hi <= domain.size[k]; the whole wall when not given.
+    fn extent_on_wall(
+        &self,
+        p: &str,
+        given: Option<[f64; 2]>,
+        k: usize,
+        domain: &Domain,
+    ) -> Res<[f64; 2]> {
+        let Some([lo, hi]) = given else {
+            return Ok([0.0, domain.size[k]]);
+        };
+        self.bounded(&format!("{p}[0]"), lo, Bound::Finite, "m")?;
+        self.bounded(&format!("{p}[1]"), hi, Bound::Finite, "m")?;
+        let size = domain.size[k];
+        if !(0.0 <= lo && lo < hi && hi <= size) {
+            return Err(fail(
+                p,
+                format!(
+                    "{p} = {}: must be [lo, hi] with 0 <= lo < hi <= {} m \
+                     (domain.size[{k}]): the electrode must lie on its wall",
+                    arr(&[lo, hi]),
+                    num(size)
+                ),
+            ));
+        }
+        Ok([lo, hi])
+    }
+
+    /// The strips of one `[[electrode_arrays]]` entry, checked: the axis tangential to the
+    /// wall, the strips inside the wall, at least two cells across each strip (cells of the
+    /// uniform grid, domain.size / domain.cells), at least one voltage, each voltage within
+    /// |V| <= MAX_VOLTAGE, phases only with an AC field.
+    fn electrode_array(
+        &self,
+        ap: &str,
+        a: &ElectrodeArrayFile,
+        domain: &Domain,
+        field: &FieldConfig,
+    ) -> Res<Vec<Electrode>> {
+        let key = |k: &str| format!("{ap}.{k}");
+        let wall = self.wall(&key("wall"), &a.wall)?;
+        let names = ["x", "y", "z"];
+        let [t0, t1] = wall.tangential_axes();
+        let tangential = format!(
+            "\"{}\" or \"{}\" (tangential to wall {wall})",
+            names[t0], names[t1]
+        );
+        let axp = key("axis");
+        let ax_name = a
+            .axis
+            .as_deref()
+            .ok_or_else(|| super::missing(&axp, &tangential))?;
+        let axis = match names.iter().position(|n| *n == ax_name) {
+            Some(k) if k != wall.axis() => k,
+            _ => {
+                return Err(fail(
+                    &axp,
+                    format!("{axp} = \"{ax_name}\": must be {tangential}"),
+                ))
+            }
+        };
+        let need = |k: &str, v: Option<f64>, what: &str| -> Res<f64> {
+            let p = key(k);
+            let x = v.ok_or_else(|| super::missing(&p, what))?;
+            self.number(&p, x)
+        };
+        let first = need("first", a.first, "the first strip's lower edge (m)")?;
+        let width = need("width", a.width, "each strip's width (m, > 0)")?;
+        let gap = need("gap", a.gap, "the gap between strips (m, > 0)")?;
+        let cp = key("count");
+        let count = self.integer(
+            &cp,
+            a.count
+                .ok_or_else(|| super::missing(&cp, "the number of strips (1..=10000)"))?,
+        )? as usize;
+        let len = domain.size[axis];
+        let last = first + count as f64 * width + (count - 1) as f64 * gap;
+        if first < 0.0 || last > len * (1.0 + 1e-12) {
+            return Err(fail(
+                ap,
+                format!(
+                    "{ap}: {count} strips of {} m with gaps of {} m from {} = {} m end at {} = {} m, \
+                     outside the wall (0 to {} m, domain.size[{axis}]); lower count, width or gap",
+                    num(width),
+                    num(gap),
+                    names[axis],
+                    num(first),
+                    names[axis],
+                    num(last),
+                    num(len)
+                ),
+            ));
+        }
+        let h = len / domain.cells[axis] as f64;
+        if width < 2.0 * h * (1.0 - 1e-9) {
+            return Err(fail(
+                &key("width"),
+                format!(
+                    "{} = {}: {:.2} cells of {} m (domain.size[{axis}] / domain.cells[{axis}]) \
+                     across each strip; at least 2 resolve its field: widen the strips or use \
+                     at least {} cells along {}",
+                    key("width"),
+                    num(width),
+                    width / h,
+                    num(h),
+                    (2.0 * len / width).ceil(),
+                    names[axis]
+                ),
+            ));
+        }
+        let vp = key("voltages");
+        if a.voltages.is_empty() {
+            return Err(super::missing(
+                &vp,
+                "an array of voltages (V), cycled over the strips",
+            ));
+        }
+        for (k, &v) in a.voltages.iter().enumerate() {
+            let p = format!("{vp}[{k}]");
+            self.bounded(&p, v, Bound::Finite, "V")?;
+            if v.abs() > MAX_VOLTAGE {
+                return Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: must satisfy |V| <= {} V",
+                        num(v),
+                        num(MAX_VOLTAGE)
+                    ),
+                ));
+            }
+        }
+        let pp = key("phases");
+        for (k, &ph) in a.phases.iter().enumerate() {
+            let p = format!("{pp}[{k}]");
+            self.bounded(&p, ph, Bound::Finite, "degrees")?;
+            if ph != 0.0 && field.frequency == 0.0 {
+                return Err(fail(
+                    &p,
+                    format!(
+                        "{p} = {}: a phase needs an AC field, but field.frequency = 0 (DC); set \
+                         field.frequency > 0 or remove the phase",
+                        num(ph)
+                    ),
+                ));
+            }
+        }
+        // The other tangential axis: as for an electrode.
+        let other = if axis == t0 { t1 } else { t0 };
+        let given = [a.x, a.y, a.z];
+        for k in [wall.axis(), axis] {
+            if given[k].is_some() {
+                let p = key(names[k]);
+                return Err(fail(
+                    &p,
+                    format!(
+                        "{p}: the strips' extent along {} comes from first, width, gap and \
+                         count{}; only {} = [lo, hi] may be given",
+                        names[k],
+                        if k == wall.axis() {
+                            " (it is the wall's normal)"
+                        } else {
+                            ""
+                        },
+                        names[other]
+                    ),
+                ));
+            }
+        }
+        let across = self.extent_on_wall(&key(names[other]), given[other], other, domain)?;
+        let n = wall.axis();
+        let wall_coord = if wall.is_upper() { domain.size[n] } else { 0.0 };
+        Ok((0..count)
+            .map(|k| {
+                let lo = first + k as f64 * (width + gap);
+                let mut extent = [[0.0; 2]; 3];
+                extent[n] = [wall_coord, wall_coord];
+                extent[axis] = [lo, (lo + width).min(len)];
+                extent[other] = across;
+                Electrode {
+                    wall,
+                    extent,
+                    voltage: a.voltages[k % a.voltages.len()],
+                    phase_deg: if a.phases.is_empty() {
+                        0.0
+                    } else {
+                        a.phases[k % a.phases.len()]
+                    },
+                }
+            })
+            .collect())
+    }
+
     fn electrode(
         &self,
         ep: &str,
@@ -773,27 +1010,7 @@ impl Checker<'_> {
         let mut extent = [[0.0; 2]; 3];
         extent[n] = [wall_coord, wall_coord];
         for k in wall.tangential_axes() {
-            let p = key(names[k]);
-            extent[k] = match given[k] {
-                Some([lo, hi]) => {
-                    self.bounded(&format!("{p}[0]"), lo, Bound::Finite, "m")?;
-                    self.bounded(&format!("{p}[1]"), hi, Bound::Finite, "m")?;
-                    let size = domain.size[k];
-                    if !(0.0 <= lo && lo < hi && hi <= size) {
-                        return Err(fail(
-                            &p,
-                            format!(
-                                "{p} = {}: must be [lo, hi] with 0 <= lo < hi <= {} m \
-                                 (domain.size[{k}]): the electrode must lie on its wall",
-                                arr(&[lo, hi]),
-                                num(size)
-                            ),
-                        ));
-                    }
-                    [lo, hi]
-                }
-                None => [0.0, domain.size[k]],
-            };
+            extent[k] = self.extent_on_wall(&key(names[k]), given[k], k, domain)?;
         }
         let vp = key("voltage");
         let voltage = self.number(
@@ -830,6 +1047,26 @@ impl Checker<'_> {
             voltage,
             phase_deg,
         })
+    }
+}
+
+/// Whether two electrodes on the same wall share a patch of positive area.
+fn overlap(a: &Electrode, b: &Electrode) -> bool {
+    a.wall == b.wall
+        && a.wall
+            .tangential_axes()
+            .iter()
+            .all(|&k| a.extent[k][0] < b.extent[k][1] && b.extent[k][0] < a.extent[k][1])
+}
+
+/// The tangential axis along which an array's strips differ (the first one for a single
+/// strip).
+fn array_axis(s: &Electrode, strips: &[Electrode]) -> usize {
+    let [t0, t1] = s.wall.tangential_axes();
+    if strips.iter().any(|o| o.extent[t1] != s.extent[t1]) {
+        t1
+    } else {
+        t0
     }
 }
 

@@ -42,6 +42,10 @@ pub struct ScenarioFile {
     /// `[[electrodes]]`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub electrodes: Vec<ElectrodeFile>,
+    /// `[[electrode_arrays]]`: rows of equal strips, expanded into electrodes after those of
+    /// `[[electrodes]]` (a scenario written back has the expansion as `[[electrodes]]`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub electrode_arrays: Vec<ElectrodeArrayFile>,
     /// `[[particles]]`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub particles: Vec<ParticleFile>,
@@ -149,6 +153,49 @@ pub struct ElectrodeFile {
     /// Phase (degrees; default 0).
     #[serde(default)]
     pub phase: f64,
+}
+
+/// `[[electrode_arrays]]`: `count` strips on `wall`, repeating along the tangential `axis`
+/// from the first strip's lower edge `first` with `width` and `gap` (m), the other tangential
+/// axis's extent as for an electrode (the whole wall where omitted); the strips take
+/// `voltages` (V, RMS when AC) and `phases` (degrees; default all 0) in turn, cycled
+/// (interdigitated: [+V, -V]; travelling wave: phases [0, 90, 180, 270]).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ElectrodeArrayFile {
+    /// The wall (required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall: Option<String>,
+    /// The tangential axis the strips repeat along: "x", "y" or "z" (required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
+    /// The first strip's lower edge along `axis` (m; required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first: Option<f64>,
+    /// Each strip's width along `axis` (m; required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub width: Option<f64>,
+    /// The gap between neighbouring strips (m; required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gap: Option<f64>,
+    /// How many strips (required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub count: Option<i64>,
+    /// Extent along x of every strip where x is the other tangential axis (m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub x: Option<[f64; 2]>,
+    /// Extent along y, as `x`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub y: Option<[f64; 2]>,
+    /// Extent along z, as `x`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub z: Option<[f64; 2]>,
+    /// The strips' voltages, cycled (V; required, at least one).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub voltages: Vec<f64>,
+    /// The strips' phases, cycled (degrees; default [0]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub phases: Vec<f64>,
 }
 
 /// `[[particles]]`: centre (m), radius (m), density (kg/m^3; the fluid's when omitted),
@@ -314,6 +361,7 @@ impl ScenarioFile {
                     }
                 })
                 .collect(),
+            electrode_arrays: Vec::new(),
             particles: sc
                 .particles
                 .iter()
