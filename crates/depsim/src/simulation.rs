@@ -1153,6 +1153,52 @@ mod tests {
         );
     }
 
+    /// AC runs apply the electrorotation torque: with PD it is 8 pi eps0 eps_c a^3 Im K
+    /// (Re E x Im E) of the particle-free field at the centre (the quadrature cage of
+    /// scenarios/electrorotation.toml on 16x8x16 cells), and the MST torque is applied too and
+    /// agrees within 5 %; with the same electrodes all in phase no torque is applied.
+    #[test]
+    fn ac_runs_apply_the_electrorotation_torque_where_the_field_turns() {
+        let mut sc =
+            Scenario::from_toml_str(include_str!("../../../scenarios/electrorotation.toml"))
+                .unwrap();
+        sc.domain.cells = [16, 8, 16];
+        let mut pd = sc.clone();
+        pd.solver.force = ForceModel::Pd;
+        let mut sim = Simulation::new(&pd).unwrap();
+        sim.step().unwrap();
+        let p = &sc.particles[0];
+        let k = ForceParticle::of_particle(p, &sc);
+        let at = sim.free_field().unwrap().at(p.center).unwrap();
+        let (r, i) = (at.e, at.e_im.unwrap());
+        let c = 8.0 * std::f64::consts::PI * crate::dielectric::EPS0 * sc.fluid.permittivity;
+        let want = c * p.radius.powi(3) * k.beta_im * (r[2] * i[0] - r[0] * i[2]);
+        let got = sim.applied()[0].1[1];
+        assert!(want.abs() > 1e-13, "{want}");
+        assert!(
+            ((got - want) / want).abs() < 1e-12,
+            "PD torque {got} vs {want}"
+        );
+        assert!(
+            sim.particles()[0].omega[1] * want > 0.0,
+            "turns with the torque"
+        );
+        let mut mst = Simulation::new(&sc).unwrap();
+        mst.step().unwrap();
+        let t = mst.applied()[0].1[1];
+        assert!(((t - want) / want).abs() < 0.05, "MST torque {t} vs {want}");
+        let mut in_phase = sc.clone();
+        in_phase
+            .electrodes
+            .iter_mut()
+            .for_each(|e| e.phase_deg = 0.0);
+        in_phase.electrodes[2].voltage = -10.0;
+        in_phase.electrodes[3].voltage = -10.0;
+        let mut sim = Simulation::new(&in_phase).unwrap();
+        sim.step().unwrap();
+        assert_eq!(sim.applied()[0].1, [0.0; 3]);
+    }
+
     /// Set-up refusals come back as errors naming the key, not as panics or exits.
     #[test]
     fn a_scenario_the_simulation_cannot_run_is_refused_with_its_key() {
