@@ -921,16 +921,7 @@ impl Checker<'_> {
         for (k, &ph) in a.phases.iter().enumerate() {
             let p = format!("{pp}[{k}]");
             self.bounded(&p, ph, Bound::Finite, "degrees")?;
-            if ph != 0.0 && field.frequency == 0.0 {
-                return Err(fail(
-                    &p,
-                    format!(
-                        "{p} = {}: a phase needs an AC field, but field.frequency = 0 (DC); set \
-                         field.frequency > 0 or remove the phase",
-                        num(ph)
-                    ),
-                ));
-            }
+            phase_needs_ac(&p, ph, field)?;
         }
         // The other tangential axis: as for an electrode.
         let other = if axis == t0 { t1 } else { t0 };
@@ -1031,16 +1022,7 @@ impl Checker<'_> {
         }
         let pp = key("phase");
         let phase_deg = self.number(&pp, e.phase)?;
-        if phase_deg != 0.0 && field.frequency == 0.0 {
-            return Err(fail(
-                &pp,
-                format!(
-                    "{pp} = {}: a phase needs an AC field, but field.frequency = 0 (DC); set \
-                     field.frequency > 0 or remove the phase",
-                    num(phase_deg)
-                ),
-            ));
-        }
+        phase_needs_ac(&pp, phase_deg, field)?;
         Ok(Electrode {
             wall,
             extent,
@@ -1048,6 +1030,21 @@ impl Checker<'_> {
             phase_deg,
         })
     }
+}
+
+/// A phase other than 0 at key `p` needs an AC field (field.frequency > 0).
+fn phase_needs_ac(p: &str, phase: f64, field: &FieldConfig) -> Res<()> {
+    if phase == 0.0 || field.frequency != 0.0 {
+        return Ok(());
+    }
+    Err(fail(
+        p,
+        format!(
+            "{p} = {}: a phase needs an AC field, but field.frequency = 0 (DC); set \
+             field.frequency > 0 or remove the phase",
+            num(phase)
+        ),
+    ))
 }
 
 /// Whether two electrodes on the same wall share a patch of positive area.
