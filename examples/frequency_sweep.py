@@ -8,13 +8,11 @@
 3. A figure of where the cell goes at each frequency: ``frequency_sweep.png`` (and the
    numbers in ``frequency_sweep.json``).
 
-The coupled time loop takes the real (DC) potential: an AC field in a conducting liquid is
-not yet coupled to the flow. Each run therefore gives the cell, in a non-conducting liquid of
-the buffer's permittivity, the real permittivity whose Clausius-Mossotti factor is Re K(f) of
-the cell at that frequency: the factor of the time-averaged DEP force (the point-dipole
-force is then exactly the AC one; the Maxwell-stress force is that of the equivalent sphere).
+Each run is the AC problem itself: the buffer's conductivity, the cell's cytoplasm and
+membrane, the electrodes at the run's frequency; every step re-solves the complex potential
+with the cell where it is and moves it by the time-averaged Maxwell stress.
 
-Run: ``python examples/frequency_sweep.py [--out DIR]`` (about a minute on 2 cores).
+Run: ``python examples/frequency_sweep.py [--out DIR]`` (about 25 s on 2 cores).
 """
 
 from __future__ import annotations
@@ -29,12 +27,6 @@ import depsim
 
 CELL = dict(permittivity=60.0, conductivity=0.5, radius=1e-4, shells=[(5e-9, 8.7, 1e-8)])
 BUFFER = dict(medium_permittivity=78.0, medium_conductivity=0.01)
-
-
-def equivalent_permittivity(re_k: float, eps_c: float) -> float:
-    """The real permittivity of a sphere whose DC Clausius-Mossotti factor
-    (eps_p - eps_c) / (eps_p + 2 eps_c) is ``re_k`` (-0.5 < re_k < 1)."""
-    return eps_c * (1.0 + 2.0 * re_k) / (1.0 - re_k)
 
 
 def main() -> None:
@@ -59,10 +51,20 @@ def main() -> None:
     runs = []
     for f in (fc / 2, fc, 4 * fc):
         re_k = float(depsim.cm(**CELL, **BUFFER, fmin=f, fmax=2 * f, points=2).k[0].real)
-        sc = base.copy()
-        sc.field.frequency = 0.0  # the equivalent sphere in the real potential (see above)
-        sc.particles[0].radius = CELL["radius"]
-        sc.particles[0].permittivity = equivalent_permittivity(re_k, sc.fluid.permittivity)
+        # The conducting buffer only at f > 0 (at DC a conducting liquid is refused), so the
+        # frequency, the conductivities and the cell go in together.
+        d = base.to_dict()
+        d["field"]["frequency"] = f
+        d["fluid"]["conductivity"] = BUFFER["medium_conductivity"]
+        d["particles"][0].update(
+            radius=CELL["radius"],
+            permittivity=CELL["permittivity"],
+            conductivity=CELL["conductivity"],
+            shells=[
+                dict(thickness=t, permittivity=e, conductivity=s) for t, e, s in CELL["shells"]
+            ],
+        )
+        sc = depsim.Scenario.from_dict(d)
         sim = depsim.Simulation(sc)
         sim.run(progress=args.progress)
         ds = sim.trajectories()
@@ -72,7 +74,6 @@ def main() -> None:
             dict(
                 frequency_hz=f,
                 re_k=re_k,
-                equivalent_permittivity=float(sc.particles[0].permittivity),
                 start_m=start.tolist(),
                 end_m=end.tolist(),
                 moved_m=float(np.linalg.norm(end - start)),
