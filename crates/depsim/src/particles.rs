@@ -451,10 +451,39 @@ impl LinOpMut for QOp<'_> {
         }
     }
     fn apply(&mut self, x: &[f64], y: &mut [f64]) {
+        let (col, cl) = (self.col, self.cl);
         match self.on {
-            On::Cluster(c) => Dlm::apply_q(self.col, self.cl, c, self.tmp, x, y),
-            On::All => Dlm::apply_q_all(self.col, self.tmp, x, y),
-            On::Particle(op) => Dlm::apply_q_particle(self.col, op, self.tmp, x, y),
+            On::Cluster(c) => Dlm::apply_q_on(
+                col,
+                cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]]
+                    .iter()
+                    .map(|&k| k as usize),
+                |l| cl.node_slot[l] as usize,
+                cl.nodes[cl.node_ptr[c]..cl.node_ptr[c + 1]]
+                    .iter()
+                    .map(|&l| l as usize),
+                self.tmp,
+                x,
+                y,
+            ),
+            On::All => Dlm::apply_q_on(
+                col,
+                0..col.x.len(),
+                |l| l,
+                0..col.nodes.len(),
+                self.tmp,
+                x,
+                y,
+            ),
+            On::Particle(op) => Dlm::apply_q_on(
+                col,
+                op.points.clone(),
+                |l| op.slot[l] as usize,
+                op.nodes.iter().map(|&l| l as usize),
+                self.tmp,
+                x,
+                y,
+            ),
         }
     }
 }
@@ -716,80 +745,31 @@ impl Dlm {
         Ok(())
     }
 
-    /// y = Q x = B D B^T x for one component on the points of one particle alone.
-    fn apply_q_particle(
+    /// y = Q x = B D B^T x for one component on the points `points` (x, y over them in that
+    /// order), `tmp` over the nodes they interpolate from: local node `l` at `tmp[slot(l)]`,
+    /// `nodes` the local nodes in slot order. Every point, a cluster's or one particle's.
+    fn apply_q_on(
         col: &Collocation,
-        op: &OneParticle,
+        points: impl Iterator<Item = usize> + Clone,
+        slot: impl Fn(usize) -> usize,
+        nodes: impl Iterator<Item = usize>,
         tmp: &mut [f64],
         x: &[f64],
         y: &mut [f64],
     ) {
         tmp.iter_mut().for_each(|t| *t = 0.0);
-        for (kk, k) in op.points.clone().enumerate() {
+        for (kk, k) in points.clone().enumerate() {
             for j in col.ptr[k]..col.ptr[k + 1] {
-                tmp[op.slot[col.cols[j] as usize] as usize] += col.w[j] * x[kk];
+                tmp[slot(col.cols[j] as usize)] += col.w[j] * x[kk];
             }
         }
-        for (t, &l) in tmp.iter_mut().zip(&op.nodes) {
-            *t *= col.d[l as usize];
+        for (t, l) in tmp.iter_mut().zip(nodes) {
+            *t *= col.d[l];
         }
-        for (kk, k) in op.points.clone().enumerate() {
+        for (kk, k) in points.enumerate() {
             let mut s = 0.0;
             for j in col.ptr[k]..col.ptr[k + 1] {
-                s += col.w[j] * tmp[op.slot[col.cols[j] as usize] as usize];
-            }
-            y[kk] = s;
-        }
-    }
-
-    /// y = Q x = B D B^T x for one component on every point.
-    fn apply_q_all(col: &Collocation, tmp: &mut [f64], x: &[f64], y: &mut [f64]) {
-        tmp.iter_mut().for_each(|t| *t = 0.0);
-        for k in 0..col.x.len() {
-            for j in col.ptr[k]..col.ptr[k + 1] {
-                tmp[col.cols[j] as usize] += col.w[j] * x[k];
-            }
-        }
-        for (t, d) in tmp.iter_mut().zip(&col.d) {
-            *t *= d;
-        }
-        for k in 0..col.x.len() {
-            let mut s = 0.0;
-            for j in col.ptr[k]..col.ptr[k + 1] {
-                s += col.w[j] * tmp[col.cols[j] as usize];
-            }
-            y[k] = s;
-        }
-    }
-
-    /// y = Q x = B D B^T x for one component on the points of cluster `c` (x, y over them
-    /// in the cluster's order; `tmp` over its nodes).
-    fn apply_q(
-        col: &Collocation,
-        cl: &Clusters,
-        c: usize,
-        tmp: &mut [f64],
-        x: &[f64],
-        y: &mut [f64],
-    ) {
-        let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
-        let nodes = &cl.nodes[cl.node_ptr[c]..cl.node_ptr[c + 1]];
-        let slot = &cl.node_slot;
-        tmp.iter_mut().for_each(|t| *t = 0.0);
-        for (kk, &k) in points.iter().enumerate() {
-            let k = k as usize;
-            for j in col.ptr[k]..col.ptr[k + 1] {
-                tmp[slot[col.cols[j] as usize] as usize] += col.w[j] * x[kk];
-            }
-        }
-        for (t, &l) in tmp.iter_mut().zip(nodes) {
-            *t *= col.d[l as usize];
-        }
-        for (kk, &k) in points.iter().enumerate() {
-            let k = k as usize;
-            let mut s = 0.0;
-            for j in col.ptr[k]..col.ptr[k + 1] {
-                s += col.w[j] * tmp[slot[col.cols[j] as usize] as usize];
+                s += col.w[j] * tmp[slot(col.cols[j] as usize)];
             }
             y[kk] = s;
         }
@@ -932,16 +912,8 @@ impl Dlm {
                             let k = k as usize;
                             let v = if col.owner[k] != pi {
                                 0.0
-                            } else if kind < 3 {
-                                if kind == comp {
-                                    1.0
-                                } else {
-                                    0.0
-                                }
                             } else {
-                                let mut e = [0.0; 3];
-                                e[kind - 3] = 1.0;
-                                cross(e, sub(col.x[k], centres[pi].center))[comp]
+                                rigid_column(kind, comp, sub(col.x[k], centres[pi].center))
                             };
                             w.rhs[kk] = v;
                             any |= v != 0.0;
@@ -994,28 +966,10 @@ impl Dlm {
             let ny = 6 * parts.len();
             let direct = parts.len() <= self.direct_max;
             let qb = &self.qb;
-            // C^T v for a 3-component point field v (over the cluster's points, or over every
-            // point with `all`): 6 n numbers.
-            let ct = |v: &[f64], all: bool, out: &mut [f64]| {
-                out.iter_mut().for_each(|o| *o = 0.0);
-                let (stride, n) = if all { (np, np) } else { (npc, npc) };
-                debug_assert_eq!(v.len(), 3 * n);
-                for (kk, &k) in points.iter().enumerate() {
-                    let k = k as usize;
-                    let i = if all { k } else { kk };
-                    let (pi, lp) = (col.owner[k], cl.of_part[col.owner[k]].1);
-                    let f = [v[i], v[stride + i], v[2 * stride + i]];
-                    let m = cross(sub(col.x[k], bodies[pi].center), f);
-                    for c in 0..3 {
-                        out[6 * lp + c] += f[c];
-                        out[6 * lp + 3 + c] += m[c];
-                    }
-                }
-            };
             // The right-hand side and the excess inertia of each particle's motion.
             let rhs = &mut self.sys_rhs;
             rhs.resize(ny, 0.0);
-            ct(qb, true, rhs);
+            ct_cluster(col, cl, c, bodies, qb, true, rhs);
             let md = &mut self.mass_dt;
             md.resize(ny, 0.0);
             for (lp, &pi) in parts.iter().enumerate() {
@@ -1042,7 +996,15 @@ impl Dlm {
                 let out = &mut self.ct_out;
                 out.resize(ny, 0.0);
                 for j in 0..ny {
-                    ct(&qc[j * 3 * npc..(j + 1) * 3 * npc], false, out);
+                    ct_cluster(
+                        col,
+                        cl,
+                        c,
+                        bodies,
+                        &qc[j * 3 * npc..(j + 1) * 3 * npc],
+                        false,
+                        out,
+                    );
                     for i in 0..ny {
                         a[i * ny + j] = out[i];
                     }
@@ -1264,17 +1226,7 @@ fn cluster_cg(
                 w.size(nps, nn);
                 for comp in 0..3 {
                     for (kk, k) in one.points.clone().enumerate() {
-                        w.rhs[kk] = if j < 3 {
-                            if j == comp {
-                                1.0
-                            } else {
-                                0.0
-                            }
-                        } else {
-                            let mut e = [0.0; 3];
-                            e[j - 3] = 1.0;
-                            cross(e, sub(col.x[k], centre))[comp]
-                        };
+                        w.rhs[kk] = rigid_column(j, comp, sub(col.x[k], centre));
                     }
                     let o = &mut out[comp * nps..(comp + 1) * nps];
                     res[comp] = Some(w.solve(col, cl, On::Particle(one), o, &inner));
@@ -1340,7 +1292,7 @@ fn cluster_cg(
     iterations += q_inv_c(
         col, cl, c, bodies, &cg.x, &mut cg.w, &mut cg.z3, qwork, &inner,
     )?;
-    ct_cluster(col, cl, c, bodies, &cg.z3, &mut cg.q);
+    ct_cluster(col, cl, c, bodies, &cg.z3, false, &mut cg.q);
     for i in 0..ny {
         cg.r[i] = rhs[i] - cg.q[i] - md[i] * cg.x[i];
     }
@@ -1355,7 +1307,7 @@ fn cluster_cg(
         iterations += q_inv_c(
             col, cl, c, bodies, &cg.d, &mut cg.w, &mut cg.z3, qwork, &inner,
         )?;
-        ct_cluster(col, cl, c, bodies, &cg.z3, &mut cg.q);
+        ct_cluster(col, cl, c, bodies, &cg.z3, false, &mut cg.q);
         for i in 0..ny {
             cg.q[i] += md[i] * cg.d[i];
         }
@@ -1393,22 +1345,42 @@ fn cluster_cg(
     })
 }
 
-/// `out = C^T v` for a 3-component field `v` on the points of cluster `c` (6 per particle).
+/// Component `comp` at offset `r` from the centre of the rigid motion `kind` (0-2: unit
+/// translation along x, y, z; 3-5: unit rotation about x, y, z): one column of C.
+fn rigid_column(kind: usize, comp: usize, r: [f64; 3]) -> f64 {
+    if kind < 3 {
+        if kind == comp {
+            1.0
+        } else {
+            0.0
+        }
+    } else {
+        let mut e = [0.0; 3];
+        e[kind - 3] = 1.0;
+        cross(e, r)[comp]
+    }
+}
+
+/// `out = C^T v` for a 3-component field `v` on the points of cluster `c` (6 per particle):
+/// `v` over the cluster's points, or with `all` over every point.
 fn ct_cluster(
     col: &Collocation,
     cl: &Clusters,
     c: usize,
     bodies: &[RigidBody],
     v: &[f64],
+    all: bool,
     out: &mut [f64],
 ) {
     let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
-    let npc = points.len();
+    let stride = if all { col.x.len() } else { points.len() };
+    debug_assert_eq!(v.len(), 3 * stride);
     out.iter_mut().for_each(|o| *o = 0.0);
     for (kk, &k) in points.iter().enumerate() {
         let k = k as usize;
+        let i = if all { k } else { kk };
         let (pi, lp) = (col.owner[k], cl.of_part[col.owner[k]].1);
-        let f = [v[kk], v[npc + kk], v[2 * npc + kk]];
+        let f = [v[i], v[stride + i], v[2 * stride + i]];
         let m = cross(sub(col.x[k], bodies[pi].center), f);
         for comp in 0..3 {
             out[6 * lp + comp] += f[comp];
