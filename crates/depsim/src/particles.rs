@@ -28,9 +28,14 @@
 //! components) and `(C Y)_k = U + w x r_k`; the particle equations then give the small system
 //! `(M_p'/dt + C^T Q^{-1} C) Y = F + M_p' Y~/dt + C^T Q^{-1} B u~` (6 unknowns per particle,
 //! `M_p' = (1 - rho_L/rho_p) diag(m, m, m, I, I, I)`; it is positive definite even for light
-//! particles because `C^T Q^{-1} C` is about `rho_L V_p / dt`). Every `Q^{-1}` is a conjugate
-//! gradient solve on the multiplier (9 per particle and 3 for `B u~`, each on a few thousand
-//! points, microseconds per iteration); the dense 6N x 6N system is factorised directly.
+//! particles because `C^T Q^{-1} C` is about `rho_L V_p / dt`). Q couples only particles
+//! whose points share nodes, so the step works cluster by cluster ([`Clusters`]). Every
+//! `Q^{-1}` is a conjugate gradient solve on the multiplier: for a cluster of up to four
+//! particles 18 per particle on the cluster's points, and its 6n x 6n system formed and
+//! factorised; for a larger one the system by CG ([`cluster_cg`]), each of its products three
+//! solves on the cluster's points preconditioned by the Cholesky factor of each particle's
+//! own block of Q ([`PointBlocks`]), so that neither the outer nor the inner iterations grow
+//! with the cluster; and 3 solves for `B u~` on every point.
 //!
 //! The paper names an H1 inner product for the multiplier. In the collocation form used here
 //! (as in Glowinski et al. 1999, section 4) the multiplier is a sum of point forces and its
@@ -44,7 +49,9 @@
 //! hydrodynamic radius jumps by up to half a node spacing as a particle moves.
 
 use crate::fem::p2_values;
-use crate::linalg::cg::{pcg_from, CgParams, CgWorkspace, Identity, LinOpMut, SolveError};
+use crate::linalg::cg::{
+    pcg_from, CgParams, CgWorkspace, Identity, LinOpMut, Preconditioner, SolveError,
+};
 use crate::linalg::vec3::{self, add, cross, norm, scale, sub};
 use crate::linalg::Summation;
 use crate::mesh::Mesh;
@@ -509,6 +516,19 @@ impl QWork {
         x: &mut [f64],
         p: &DlmParams,
     ) -> Result<(usize, f64), DlmError> {
+        self.solve_with(col, cl, on, &mut Identity, x, p)
+    }
+
+    /// [`QWork::solve`] preconditioned by `m`.
+    fn solve_with(
+        &mut self,
+        col: &Collocation,
+        cl: &Clusters,
+        on: On,
+        m: &mut dyn Preconditioner,
+        x: &mut [f64],
+        p: &DlmParams,
+    ) -> Result<(usize, f64), DlmError> {
         let QWork { rhs, cg: ws, tmp } = self;
         x.fill(0.0);
         // The residual of x = 0: no product with Q.
@@ -521,7 +541,7 @@ impl QWork {
             confirm: false,
         };
         let mut q = QOp { col, cl, on, tmp };
-        match pcg_from(&mut q, &mut Identity, rhs, x, &params, ws, true) {
+        match pcg_from(&mut q, m, rhs, x, &params, ws, true) {
             Ok(info) => Ok((info.iterations, info.residual)),
             Err(SolveError::NoConvergence {
                 iterations,
@@ -614,7 +634,13 @@ impl Dlm {
             lambda: Vec::new(),
             direct_max: DIRECT_CLUSTER_MAX,
             mass_dt: Vec::new(),
-            cluster_cg: ClusterCg::default(),
+            cluster_cg: ClusterCg {
+                pb: PointBlocks {
+                    dense_max: DENSE_POINTS_MAX,
+                    ..PointBlocks::default()
+                },
+                ..ClusterCg::default()
+            },
             sys: Vec::new(),
             sys_rhs: Vec::new(),
             ct_out: Vec::new(),
@@ -1047,13 +1073,13 @@ impl Dlm {
                 let cg = &mut self.cluster_cg;
                 info.iterations += cluster_cg(col, cl, c, bodies, md, rhs, &mut self.qwork, cg, p)?;
                 // lambda = Q^{-1} C Y - Q^{-1} B u~.
-                let (w, z) = (&mut cg.w, &mut cg.z3);
+                let (w, z, pb) = (&mut cg.w, &mut cg.z3, &cg.pb);
                 let inner = DlmParams {
                     rtol: 0.01 * p.rtol,
                     ..*p
                 };
                 info.iterations +=
-                    q_inv_c(col, cl, c, bodies, &cg.x, w, z, &mut self.qwork, &inner)?;
+                    q_inv_c(col, cl, c, bodies, &cg.x, pb, w, z, &mut self.qwork, &inner)?;
                 for comp in 0..3 {
                     for (kk, &k) in points.iter().enumerate() {
                         lambda[comp * npc + kk] = z[comp * npc + kk] - qb[comp * np + k as usize];
@@ -1109,7 +1135,8 @@ impl Dlm {
 const DIRECT_CLUSTER_MAX: usize = 4;
 
 /// Work of [`cluster_cg`]: the CG vectors on the 6 n unknowns, the particles' 6 x 6
-/// preconditioner factors, and two point fields of the cluster (3 components each).
+/// preconditioner factors, the factors of each particle's block of Q, and two point fields of
+/// the cluster (3 components each).
 #[derive(Default)]
 struct ClusterCg {
     x: Vec<f64>,
@@ -1120,14 +1147,186 @@ struct ClusterCg {
     blocks: Vec<[f64; 36]>,
     w: Vec<f64>,
     z3: Vec<f64>,
-    /// One particle's points, and its 18 columns of `Q_pp^{-1} C_p` (3 x its points each).
+    /// One particle's points and nodes, its 6 rigid motions' `Q_pp^{-1} C_p` (3 x its points
+    /// each) and their right-hand side.
     one: OneParticle,
     cols: Vec<f64>,
+    pb: PointBlocks,
+}
+
+/// The Cholesky factor of each particle's own block of Q in a large cluster, `Q_pp = B_p D
+/// B_p^T` on its points (dense, the packed lower triangle: a particle has of the order of a
+/// hundred points), for two preconditioners: block Jacobi for the Q solves on the whole
+/// cluster ([`BlockJacobi`]) and each particle's 6 x 6 system `C_p^T Q_pp^{-1} C_p + M_p/dt`
+/// of [`cluster_cg`]. Q's ill-conditioning sits inside a particle (its points are denser than
+/// the nodes they interpolate from); between particles it couples only through the nodes
+/// they share, so block Jacobi takes a number of iterations that does not grow with the
+/// cluster, where plain CG on a cluster took about 190 at 1e-12.
+#[derive(Default)]
+struct PointBlocks {
+    /// Per particle of the cluster (in its order): its first point in the cluster's point
+    /// list, and one past the last.
+    seg: Vec<usize>,
+    /// Where each particle's factor starts in `l`, and one past the last.
+    off: Vec<usize>,
+    l: Vec<f64>,
+    /// Per node of one particle: the (point, weight) pairs that interpolate from it (CSR).
+    node_ptr: Vec<usize>,
+    node_pts: Vec<(u32, f64)>,
+    /// The most points of a particle that gets a factor ([`DENSE_POINTS_MAX`]).
+    dense_max: usize,
+}
+
+impl PointBlocks {
+    /// Factor particle `one`'s block of Q into the next `n (n + 1) / 2` values of `l`
+    /// (`n` its points) and record its segment. A pivot below `1e-12` of its diagonal entry is
+    /// raised to that: the factor serves only as a preconditioner, which may be any SPD
+    /// approximation, and `Q_pp` is semidefinite where points outnumber their nodes.
+    /// Returns whether it did: a particle of more than `dense_max` points gets no factor (an
+    /// empty one: the identity on its segment).
+    fn push(&mut self, col: &Collocation, one: &OneParticle) -> bool {
+        let n = one.points.len();
+        let s0 = *self.seg.last().unwrap_or(&0);
+        if self.seg.is_empty() {
+            self.seg.push(0);
+            self.off.push(0);
+        }
+        self.seg.push(s0 + n);
+        let o = *self.off.last().expect("starts with 0");
+        if n > self.dense_max {
+            self.off.push(o);
+            return false;
+        }
+        self.off.push(o + n * (n + 1) / 2);
+        self.l.resize(o + n * (n + 1) / 2, 0.0);
+        // The points of each node (counting sort by the node's slot in the particle).
+        let nn = one.nodes.len();
+        self.node_ptr.clear();
+        self.node_ptr.resize(nn + 1, 0);
+        for k in one.points.clone() {
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                self.node_ptr[one.slot[col.cols[j] as usize] as usize + 1] += 1;
+            }
+        }
+        for i in 0..nn {
+            self.node_ptr[i + 1] += self.node_ptr[i];
+        }
+        self.node_pts.clear();
+        self.node_pts.resize(self.node_ptr[nn], (0, 0.0));
+        for (kk, k) in one.points.clone().enumerate() {
+            for j in col.ptr[k]..col.ptr[k + 1] {
+                let sl = one.slot[col.cols[j] as usize] as usize;
+                self.node_pts[self.node_ptr[sl]] = (kk as u32, col.w[j]);
+                self.node_ptr[sl] += 1;
+            }
+        }
+        for i in (1..=nn).rev() {
+            self.node_ptr[i] = self.node_ptr[i - 1];
+        }
+        self.node_ptr[0] = 0;
+        // Q_pp = sum over nodes of d_l w_il w_jl, lower triangle, then factorised in place.
+        let a = &mut self.l[o..];
+        a.fill(0.0);
+        for (sl, &l) in one.nodes.iter().enumerate() {
+            let d = col.d[l as usize];
+            let pts = &self.node_pts[self.node_ptr[sl]..self.node_ptr[sl + 1]];
+            for &(i, wi) in pts {
+                for &(j, wj) in pts {
+                    if j <= i {
+                        let (i, j) = (i as usize, j as usize);
+                        a[i * (i + 1) / 2 + j] += d * wi * wj;
+                    }
+                }
+            }
+        }
+        cholesky_packed(a, n);
+        true
+    }
+
+    fn clear(&mut self) {
+        self.seg.clear();
+        self.off.clear();
+        self.l.clear();
+    }
+
+    /// `z = Q_pp^{-1} z` for particle `lp` on its points alone (unchanged where it has no
+    /// factor).
+    fn solve(&self, lp: usize, z: &mut [f64]) {
+        if self.off[lp + 1] > self.off[lp] {
+            solve_packed(&self.l[self.off[lp]..self.off[lp + 1]], z);
+        }
+    }
+}
+
+/// The most points of a particle whose block of Q [`PointBlocks`] factorises densely. A Q
+/// product costs about 40 n flops on a particle's n points, the factor's solve n^2: plain CG
+/// took about 190 iterations to the inner 1e-12, block Jacobi 27, so the factor pays while
+/// 27 (40 n + n^2) < 190 (40 n), n below about 240. Measured (`depsim run`, 5 steps,
+/// alternated with the binary without factors): 2-2.7 times faster DLM for 100 particles of
+/// 1.6 cells radius, 2-2.8 times slower for 30 of 2.4 cells (about 500 points).
+const DENSE_POINTS_MAX: usize = 256;
+
+/// In-place Cholesky of the packed lower triangle `a` (row i at `i (i + 1) / 2`) of an n x n
+/// SPD matrix, pivots below 1e-12 of their diagonal entry raised to that (see
+/// [`PointBlocks::push`]).
+fn cholesky_packed(a: &mut [f64], n: usize) {
+    for i in 0..n {
+        let ri = i * (i + 1) / 2;
+        for j in 0..=i {
+            let rj = j * (j + 1) / 2;
+            let mut s = a[ri + j];
+            for k in 0..j {
+                s -= a[ri + k] * a[rj + k];
+            }
+            if j == i {
+                let floor = 1e-12 * a[ri + i].abs().max(f64::MIN_POSITIVE);
+                a[ri + i] = s.max(floor).sqrt();
+            } else {
+                a[ri + j] = s / a[rj + j];
+            }
+        }
+    }
+}
+
+/// `z = (L L^T)^{-1} z` for the packed factor `l` of [`cholesky_packed`].
+fn solve_packed(l: &[f64], z: &mut [f64]) {
+    let n = z.len();
+    for i in 0..n {
+        let ri = i * (i + 1) / 2;
+        let mut s = z[i];
+        for k in 0..i {
+            s -= l[ri + k] * z[k];
+        }
+        z[i] = s / l[ri + i];
+    }
+    for i in (0..n).rev() {
+        let ri = i * (i + 1) / 2;
+        z[i] /= l[ri + i];
+        let zi = z[i];
+        for k in 0..i {
+            z[k] -= l[ri + k] * zi;
+        }
+    }
+}
+
+/// Block Jacobi for the Q solves on a large cluster's points: each particle's factor of
+/// [`PointBlocks`] on its segment.
+struct BlockJacobi<'a>(&'a PointBlocks);
+
+impl Preconditioner for BlockJacobi<'_> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        z.copy_from_slice(r);
+        let pb = self.0;
+        for lp in 0..pb.seg.len().saturating_sub(1) {
+            pb.solve(lp, &mut z[pb.seg[lp]..pb.seg[lp + 1]]);
+        }
+    }
 }
 
 /// `z = Q^{-1} C v` on the points of cluster `c` (`w` = C v on the way; both 3 x points):
 /// the rigid motions `v` (6 per particle of the cluster) as velocities at the points, then
-/// the three components' solves, side by side on `qwork[..3]`. Returns the iterations.
+/// the three components' solves, block-Jacobi preconditioned by `pb`, side by side on
+/// `qwork[..3]`. Returns the iterations.
 #[allow(clippy::too_many_arguments)]
 fn q_inv_c(
     col: &Collocation,
@@ -1135,6 +1334,7 @@ fn q_inv_c(
     c: usize,
     bodies: &[RigidBody],
     v: &[f64],
+    pb: &PointBlocks,
     w: &mut Vec<f64>,
     z: &mut Vec<f64>,
     qwork: &mut [QWork],
@@ -1167,11 +1367,13 @@ fn q_inv_c(
         .for_each(|(((out, rhs), q), r)| {
             q.size(npc, nn);
             q.rhs.copy_from_slice(rhs);
-            *r = Some(q.solve(col, cl, On::Cluster(c), out, p));
+            let mut m = BlockJacobi(pb);
+            *r = Some(q.solve_with(col, cl, On::Cluster(c), &mut m, out, p));
         });
     let mut it = 0;
     for r in res.into_iter().flatten() {
-        it += r?.0;
+        let r = r?;
+        it += r.0;
     }
     Ok(it)
 }
@@ -1203,37 +1405,52 @@ fn cluster_cg(
         rtol: 0.01 * p.rtol,
         ..*p
     };
-    // The preconditioner's blocks: each particle's own system C_p^T Q_pp^{-1} C_p + M_p/dt,
-    // Q_pp the block of Q on the particle's points (the coupling through the nodes it shares
-    // with its neighbours left out), from its 18 columns solved side by side.
+    // Each particle's factor of Q_pp, and from it the preconditioner's block: the particle's
+    // own system C_p^T Q_pp^{-1} C_p + M_p/dt (the coupling through the nodes it shares with
+    // its neighbours left out).
     cg.blocks.clear();
     cg.blocks.resize(parts.len(), [0.0; 36]);
+    cg.pb.clear();
     for (lp, &pi) in parts.iter().enumerate() {
         let pi = pi as usize;
         cg.one.set(col, &cl.start, pi);
         let one = &cg.one;
+        let factored = cg.pb.push(col, one);
         let nps = one.points.len();
         let nn = one.nodes.len();
         cg.cols.resize(18 * nps, 0.0);
-        let mut res: [SolveResult; 18] = Default::default();
         let centre = bodies[pi].center;
-        cg.cols
-            .par_chunks_mut((3 * nps).max(1))
-            .zip(res.par_chunks_mut(3))
-            .zip(qwork[..6].par_iter_mut())
-            .enumerate()
-            .for_each(|(j, ((out, res), w))| {
-                w.size(nps, nn);
+        if factored {
+            for j in 0..6 {
                 for comp in 0..3 {
+                    let o = &mut cg.cols[(3 * j + comp) * nps..(3 * j + comp + 1) * nps];
                     for (kk, k) in one.points.clone().enumerate() {
-                        w.rhs[kk] = rigid_column(j, comp, sub(col.x[k], centre));
+                        o[kk] = rigid_column(j, comp, sub(col.x[k], centre));
                     }
-                    let o = &mut out[comp * nps..(comp + 1) * nps];
-                    res[comp] = Some(w.solve(col, cl, On::Particle(one), o, &inner));
+                    cg.pb.solve(lp, o);
                 }
-            });
-        for r in res.into_iter().flatten() {
-            iterations += r?.0;
+            }
+        } else {
+            // The 18 columns by CG on the particle's points, six rigid motions side by side.
+            let mut res: [SolveResult; 18] = Default::default();
+            cg.cols
+                .par_chunks_mut((3 * nps).max(1))
+                .zip(res.par_chunks_mut(3))
+                .zip(qwork[..6].par_iter_mut())
+                .enumerate()
+                .for_each(|(j, ((out, res), w))| {
+                    w.size(nps, nn);
+                    for comp in 0..3 {
+                        for (kk, k) in one.points.clone().enumerate() {
+                            w.rhs[kk] = rigid_column(j, comp, sub(col.x[k], centre));
+                        }
+                        let o = &mut out[comp * nps..(comp + 1) * nps];
+                        res[comp] = Some(w.solve(col, cl, On::Particle(one), o, &inner));
+                    }
+                });
+            for r in res.into_iter().flatten() {
+                iterations += r?.0;
+            }
         }
         let g = &mut cg.blocks[lp];
         for b in 0..6 {
@@ -1290,7 +1507,7 @@ fn cluster_cg(
         cg.x[6 * lp + 3..6 * lp + 6].copy_from_slice(&b.omega);
     }
     iterations += q_inv_c(
-        col, cl, c, bodies, &cg.x, &mut cg.w, &mut cg.z3, qwork, &inner,
+        col, cl, c, bodies, &cg.x, &cg.pb, &mut cg.w, &mut cg.z3, qwork, &inner,
     )?;
     ct_cluster(col, cl, c, bodies, &cg.z3, false, &mut cg.q);
     for i in 0..ny {
@@ -1305,7 +1522,7 @@ fn cluster_cg(
     for it in 0..p.max_iter {
         // q = S d.
         iterations += q_inv_c(
-            col, cl, c, bodies, &cg.d, &mut cg.w, &mut cg.z3, qwork, &inner,
+            col, cl, c, bodies, &cg.d, &cg.pb, &mut cg.w, &mut cg.z3, qwork, &inner,
         )?;
         ct_cluster(col, cl, c, bodies, &cg.z3, false, &mut cg.q);
         for i in 0..ny {
@@ -2435,9 +2652,10 @@ mod tests {
         });
         let force: Vec<[f64; 3]> = (0..6).map(|i| [1e-12 * i as f64, -1e-12, 2e-12]).collect();
         let torque: Vec<[f64; 3]> = (0..6).map(|i| [0.0, 1e-17 * (i % 3) as f64, 0.0]).collect();
-        let run = |direct_max: usize| {
+        let run = |direct_max: usize, dense_max: usize| {
             let mut dlm = Dlm::new(&mesh);
             dlm.direct_max = direct_max;
+            dlm.cluster_cg.pb.dense_max = dense_max;
             let mut bodies = bodies0.clone();
             let mut u = u0.clone();
             let info = dlm
@@ -2446,24 +2664,68 @@ mod tests {
             assert_eq!(dlm.clusters.len(), 1);
             (bodies, u, info)
         };
-        let (direct, ud, _) = run(100);
-        let (iterative, ui, info) = run(0);
-        assert!(info.constraint < 1e-9 * 1e-3, "{info:?}");
-        let umax = direct.iter().map(|b| norm(b.velocity)).fold(0.0, f64::max);
-        let wmax = direct.iter().map(|b| norm(b.omega)).fold(0.0, f64::max);
-        for (d, i) in direct.iter().zip(&iterative) {
-            assert!(
-                norm(sub(d.velocity, i.velocity)) < 1e-8 * umax,
-                "{d:?} {i:?}"
-            );
-            assert!(norm(sub(d.omega, i.omega)) < 1e-8 * wmax, "{d:?} {i:?}");
+        let (direct, ud, _) = run(100, DENSE_POINTS_MAX);
+        // CG with each particle's block of Q factorised (block-Jacobi inner solves), and
+        // without (the unpreconditioned inner solves of particles above the dense limit).
+        for dense_max in [DENSE_POINTS_MAX, 0] {
+            let (iterative, ui, info) = run(0, dense_max);
+            assert!(info.constraint < 1e-9 * 1e-3, "{info:?}");
+            let umax = direct.iter().map(|b| norm(b.velocity)).fold(0.0, f64::max);
+            let wmax = direct.iter().map(|b| norm(b.omega)).fold(0.0, f64::max);
+            for (d, i) in direct.iter().zip(&iterative) {
+                assert!(
+                    norm(sub(d.velocity, i.velocity)) < 1e-8 * umax,
+                    "{d:?} {i:?}"
+                );
+                assert!(norm(sub(d.omega, i.omega)) < 1e-8 * wmax, "{d:?} {i:?}");
+            }
+            let scale_u = ud[0].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let du = ud[0]
+                .iter()
+                .zip(&ui[0])
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(du < 1e-8 * scale_u, "{du} of {scale_u}");
         }
-        let scale_u = ud[0].iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let du = ud[0]
-            .iter()
-            .zip(&ui[0])
-            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
-        assert!(du < 1e-8 * scale_u, "{du} of {scale_u}");
+    }
+
+    #[test]
+    fn the_packed_cholesky_solves_an_spd_system() {
+        // A = G G^T + n I for a pseudo-random G: the solve's residual to rounding, and the
+        // factor's product L L^T back to A.
+        let n = 37;
+        let g: Vec<f64> = (0..n * n)
+            .map(|i| crate::linalg::pseudo_random(i + 11))
+            .collect();
+        let a = |i: usize, j: usize| {
+            (0..n).map(|k| g[i * n + k] * g[j * n + k]).sum::<f64>()
+                + if i == j { n as f64 } else { 0.0 }
+        };
+        let mut l = vec![0.0; n * (n + 1) / 2];
+        for i in 0..n {
+            for j in 0..=i {
+                l[i * (i + 1) / 2 + j] = a(i, j);
+            }
+        }
+        cholesky_packed(&mut l, n);
+        for i in 0..n {
+            for j in 0..=i {
+                let llt: f64 = (0..=j)
+                    .map(|k| l[i * (i + 1) / 2 + k] * l[j * (j + 1) / 2 + k])
+                    .sum();
+                assert!((llt - a(i, j)).abs() < 1e-12 * a(i, i), "{i} {j}");
+            }
+        }
+        let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.7).cos()).collect();
+        let mut x = b.clone();
+        solve_packed(&l, &mut x);
+        for i in 0..n {
+            let ax: f64 = (0..n).map(|j| a(i, j) * x[j]).sum();
+            assert!(
+                (ax - b[i]).abs() < 1e-12 * n as f64,
+                "row {i}: {ax} vs {}",
+                b[i]
+            );
+        }
     }
 
     #[test]

@@ -505,17 +505,110 @@ where
     (acc, used)
 }
 
+/// The spheres each cell may meet, for [`pressure_weights`]: per cell `list[ptr[c]..ptr[c +
+/// 1]]`, every sphere whose bounding box grown by the largest cell half-diagonal reaches the
+/// cell (a superset of those within `r + half` of the cell's middle). Built by a pass over
+/// each sphere's box of cells, so the cost is the cells plus the particles times the cells
+/// each covers, not their product; the buffers keep their capacity.
+#[derive(Default)]
+struct CellSpheres {
+    ptr: Vec<u32>,
+    list: Vec<u32>,
+    half_max: f64,
+    /// The narrowest cell along each axis: the most cells a sphere's box can cover, to which
+    /// `list` is reserved, so that a sphere moving to finer cells does not allocate.
+    min_width: [f64; 3],
+}
+
+impl CellSpheres {
+    /// The cells along axis `k` whose interval meets `[lo, hi]`.
+    fn cell_range(mesh: &Mesh, k: usize, lo: f64, hi: f64) -> std::ops::Range<usize> {
+        let lines = &mesh.axes[k].lines;
+        let n = lines.len() - 1;
+        let first = lines.partition_point(|&x| x <= lo).saturating_sub(1).min(n);
+        let last = lines.partition_point(|&x| x < hi).min(n);
+        first..last.max(first)
+    }
+
+    /// `f(sphere, cell)` for every cell of each sphere's grown box, sphere by sphere.
+    fn each_cell(
+        mesh: &Mesh,
+        half_max: f64,
+        spheres: &[([f64; 3], f64)],
+        mut f: impl FnMut(u32, usize),
+    ) {
+        let n = mesh.cells();
+        for (i, (ctr, r)) in spheres.iter().enumerate() {
+            let reach = r + half_max;
+            let range = |k: usize| Self::cell_range(mesh, k, ctr[k] - reach, ctr[k] + reach);
+            for cz in range(2) {
+                for cy in range(1) {
+                    for cx in range(0) {
+                        f(i as u32, cx + n[0] * (cy + n[1] * cz));
+                    }
+                }
+            }
+        }
+    }
+
+    fn build(&mut self, mesh: &Mesh, spheres: &[([f64; 3], f64)]) {
+        if self.half_max == 0.0 {
+            let n = mesh.cells();
+            let w = |k: usize| (0..n[k]).map(|i| mesh.axes[k].width(i)).fold(0.0, f64::max);
+            self.half_max = 0.5 * (w(0) * w(0) + w(1) * w(1) + w(2) * w(2)).sqrt();
+            self.min_width = std::array::from_fn(|k| {
+                (0..n[k])
+                    .map(|i| mesh.axes[k].width(i))
+                    .fold(f64::INFINITY, f64::min)
+            });
+        }
+        let most: usize = spheres
+            .iter()
+            .map(|(_, r)| {
+                let reach = r + self.half_max;
+                (0..3)
+                    .map(|k| {
+                        ((2.0 * reach / self.min_width[k]).ceil() as usize + 2).min(mesh.cells()[k])
+                    })
+                    .product::<usize>()
+            })
+            .sum();
+        let nc = mesh.n_cells();
+        let (ptr, list) = (&mut self.ptr, &mut self.list);
+        // A counting sort of the (sphere, cell) pairs by cell.
+        ptr.clear();
+        ptr.resize(nc + 1, 0);
+        Self::each_cell(mesh, self.half_max, spheres, |_, c| ptr[c + 1] += 1);
+        for c in 0..nc {
+            ptr[c + 1] += ptr[c];
+        }
+        list.clear();
+        list.reserve(most);
+        list.resize(ptr[nc] as usize, 0);
+        Self::each_cell(mesh, self.half_max, spheres, |i, c| {
+            list[ptr[c] as usize] = i;
+            ptr[c] += 1;
+        });
+        for c in (1..=nc).rev() {
+            ptr[c] = ptr[c - 1];
+        }
+        ptr[0] = 0;
+    }
+}
+
 /// The pressure Laplacian's cell weights `1 / (1 + kappa phi)` for the particles `spheres`
-/// (`phi` the volume fraction inside them, from 4^3 sub-points; cells no sphere can reach
-/// are skipped), written into `coeff`; `rows` gets the sorted vertex rows of the cells whose
-/// weight changed.
+/// (`phi` the volume fraction inside them, from 4^3 sub-points; each cell tests only the
+/// spheres `near` lists for it, cells with none are weight 1), written into `coeff`; `rows`
+/// gets the sorted vertex rows of the cells whose weight changed.
 fn pressure_weights(
     mesh: &Mesh,
     spheres: &[([f64; 3], f64)],
     kappa: f64,
+    near: &mut CellSpheres,
     coeff: &mut [f64],
     rows: &mut Vec<usize>,
 ) {
+    near.build(mesh, spheres);
     let n = mesh.cells();
     let d1 = mesh.p1_dims();
     rows.clear();
@@ -523,29 +616,34 @@ fn pressure_weights(
         for cy in 0..n[1] {
             for cx in 0..n[0] {
                 let c = [cx, cy, cz];
-                let (o, h) = (mesh.cell_origin(c), mesh.cell_widths(c));
-                let half = 0.5 * (h[0] * h[0] + h[1] * h[1] + h[2] * h[2]).sqrt();
-                let mid = [o[0] + 0.5 * h[0], o[1] + 0.5 * h[1], o[2] + 0.5 * h[2]];
-                let near = spheres.iter().any(|(ctr, r)| {
-                    let d = [mid[0] - ctr[0], mid[1] - ctr[1], mid[2] - ctr[2]];
-                    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() < r + half
-                });
+                let k = mesh.cell_index(c);
+                let cand = &near.list[near.ptr[k] as usize..near.ptr[k + 1] as usize];
                 let mut inside = 0usize;
-                for q in 0..if near { 64 } else { 0 } {
-                    let x = [
-                        o[0] + (0.125 + 0.25 * (q % 4) as f64) * h[0],
-                        o[1] + (0.125 + 0.25 * ((q / 4) % 4) as f64) * h[1],
-                        o[2] + (0.125 + 0.25 * (q / 16) as f64) * h[2],
-                    ];
-                    if spheres.iter().any(|(ctr, r)| {
-                        let d = [x[0] - ctr[0], x[1] - ctr[1], x[2] - ctr[2]];
-                        d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
-                    }) {
-                        inside += 1;
+                if !cand.is_empty() {
+                    let (o, h) = (mesh.cell_origin(c), mesh.cell_widths(c));
+                    let half = 0.5 * (h[0] * h[0] + h[1] * h[1] + h[2] * h[2]).sqrt();
+                    let mid = [o[0] + 0.5 * h[0], o[1] + 0.5 * h[1], o[2] + 0.5 * h[2]];
+                    let near = cand.iter().any(|&i| {
+                        let (ctr, r) = spheres[i as usize];
+                        let d = [mid[0] - ctr[0], mid[1] - ctr[1], mid[2] - ctr[2]];
+                        (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() < r + half
+                    });
+                    for q in 0..if near { 64 } else { 0 } {
+                        let x = [
+                            o[0] + (0.125 + 0.25 * (q % 4) as f64) * h[0],
+                            o[1] + (0.125 + 0.25 * ((q / 4) % 4) as f64) * h[1],
+                            o[2] + (0.125 + 0.25 * (q / 16) as f64) * h[2],
+                        ];
+                        if cand.iter().any(|&i| {
+                            let (ctr, r) = spheres[i as usize];
+                            let d = [x[0] - ctr[0], x[1] - ctr[1], x[2] - ctr[2]];
+                            d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
+                        }) {
+                            inside += 1;
+                        }
                     }
                 }
                 let w = 1.0 / (1.0 + kappa * inside as f64 / 64.0);
-                let k = mesh.cell_index(c);
                 if coeff[k] != w {
                     coeff[k] = w;
                     // The cell's eight vertices: the rows its weight enters.
@@ -875,6 +973,8 @@ pub struct Stokes {
     /// The P1 rows (vertices of the cells) whose Laplacian weights changed at the last
     /// [`Stokes::set_particle_regions`], sized for every vertex so that it never allocates.
     lp_rows: Vec<usize>,
+    /// The spheres each cell may meet, for the weights.
+    lp_near: CellSpheres,
     th_stiff1: Box<[[[[f64; 8]; 8]; 3]; 8]>,
     th_p1_mask: [[u32; 8]; 8],
     work: Work,
@@ -1129,6 +1229,7 @@ impl Stokes {
             au_in_rhs: false,
             lp_coeff: vec![1.0; mesh.n_cells()],
             lp_rows: Vec::with_capacity(8 * mesh.n_cells()),
+            lp_near: CellSpheres::default(),
             th_stiff1: Box::new(th.stiff1),
             th_p1_mask: th.p1_mask,
             work: Work {
@@ -1212,6 +1313,7 @@ impl Stokes {
             opts,
             lp_rows,
             lp_coeff,
+            lp_near,
             lp_mg,
             th_stiff1,
             th_p1_mask,
@@ -1236,7 +1338,7 @@ impl Stokes {
             }
         };
         let pressure = || -> Result<(), StokesError> {
-            pressure_weights(mesh, spheres, kappa, lp_coeff, lp_rows);
+            pressure_weights(mesh, spheres, kappa, lp_near, lp_coeff, lp_rows);
             if lp_rows.is_empty() {
                 return Ok(());
             }
@@ -2371,6 +2473,90 @@ mod tests {
     /// bit for bit, every row regathered with the current weights (and after the particle
     /// left, the matrix without particles), and each move must have changed it (16x8x16
     /// cells: a hierarchy of two levels).
+    #[test]
+    fn the_particle_weights_from_cell_lists_equal_those_of_every_sphere_tested_everywhere() {
+        // 300 pseudo-random spheres of 0.3-1.8 cells on a graded mesh (some overlapping, some
+        // past the walls): the weights from the per-cell candidate lists against every cell
+        // tested against every sphere, bit for bit, and the changed rows of a second set.
+        let mesh = graded_test_mesh(8);
+        let size = mesh.size();
+        let h = size[0] / mesh.cells()[0] as f64;
+        let spheres = |seed: usize| -> Vec<([f64; 3], f64)> {
+            (0..300)
+                .map(|i| {
+                    let r = |k: usize| 0.5 * (crate::linalg::pseudo_random(seed + 4 * i + k) + 1.0);
+                    (
+                        [
+                            1.1 * size[0] * r(0) - 0.05 * size[0],
+                            size[1] * r(1),
+                            size[2] * r(2),
+                        ],
+                        h * (0.3 + 1.5 * r(3)),
+                    )
+                })
+                .collect()
+        };
+        let brute = |sp: &[([f64; 3], f64)], kappa: f64| -> Vec<f64> {
+            let n = mesh.cells();
+            let mut w = vec![0.0; mesh.n_cells()];
+            for cz in 0..n[2] {
+                for cy in 0..n[1] {
+                    for cx in 0..n[0] {
+                        let c = [cx, cy, cz];
+                        let (o, h) = (mesh.cell_origin(c), mesh.cell_widths(c));
+                        let inside = (0..64)
+                            .filter(|q| {
+                                let x = [
+                                    o[0] + (0.125 + 0.25 * (q % 4) as f64) * h[0],
+                                    o[1] + (0.125 + 0.25 * ((q / 4) % 4) as f64) * h[1],
+                                    o[2] + (0.125 + 0.25 * (q / 16) as f64) * h[2],
+                                ];
+                                sp.iter().any(|(ctr, r)| {
+                                    let d = [x[0] - ctr[0], x[1] - ctr[1], x[2] - ctr[2]];
+                                    d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
+                                })
+                            })
+                            .count();
+                        w[mesh.cell_index(c)] = 1.0 / (1.0 + kappa * inside as f64 / 64.0);
+                    }
+                }
+            }
+            w
+        };
+        let kappa = 7.0;
+        let mut near = CellSpheres::default();
+        let mut coeff = vec![1.0; mesh.n_cells()];
+        let mut rows = Vec::new();
+        let first = spheres(1);
+        pressure_weights(&mesh, &first, kappa, &mut near, &mut coeff, &mut rows);
+        let want = brute(&first, kappa);
+        assert!(want.iter().filter(|&&w| w != 1.0).count() > mesh.n_cells() / 10);
+        assert_eq!(coeff, want);
+        let second = spheres(5000);
+        pressure_weights(&mesh, &second, kappa, &mut near, &mut coeff, &mut rows);
+        let want2 = brute(&second, kappa);
+        assert_eq!(coeff, want2);
+        // The rows: the vertices of exactly the cells whose weight changed.
+        let d1 = mesh.p1_dims();
+        let mut expect = Vec::new();
+        for k in 0..mesh.n_cells() {
+            if want[k] != want2[k] {
+                let c = mesh.cell_coords(k);
+                for corner in 0..8 {
+                    let v = [
+                        c[0] + (corner & 1),
+                        c[1] + ((corner >> 1) & 1),
+                        c[2] + (corner >> 2),
+                    ];
+                    expect.push(v[0] + d1[0] * (v[1] + d1[1] * v[2]));
+                }
+            }
+        }
+        expect.sort_unstable();
+        expect.dedup();
+        assert_eq!(rows, expect);
+    }
+
     #[test]
     fn the_particle_weights_regathered_row_by_row_equal_a_whole_regather() {
         let mesh = Mesh::uniform([1.0, 0.5, 1.0], [16, 8, 16]);
