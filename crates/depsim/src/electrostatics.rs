@@ -387,6 +387,77 @@ fn add_source_on(b: &mut [f64], source: &[(usize, f64)], rows: &[usize]) {
     }
 }
 
+/// The raw assembled matrix of a mesh with its particles, before any Dirichlet elimination,
+/// and what assembled it (kept by [`Electrostatics`] to re-assemble the rows a move changes).
+struct Assembled {
+    reference: CellReference,
+    scatter: Scatter,
+    pattern: P2Pattern,
+    cut_cells: Vec<usize>,
+    cut_values: Vec<Vec<f64>>,
+    raw: Vec<f64>,
+}
+
+impl Assembled {
+    /// Pattern, cut cells and gather assembly of every row; their seconds into `setup`.
+    fn new(
+        mesh: &Mesh,
+        eps_c: f64,
+        spheres: &[Sphere],
+        options: &PotentialOptions,
+        setup: &mut SetupTimes,
+    ) -> Self {
+        let t = Instant::now();
+        let reference = CellReference::new();
+        let scatter = Scatter::new(&reference);
+        let pattern = P2Pattern::new(mesh, &reference);
+        setup.pattern = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let (cut_cells, cut_values) = cut_cell_values(
+            mesh,
+            &reference,
+            eps_c,
+            spheres,
+            options.cut_depth,
+            options.laminate,
+        );
+        let mut raw = vec![0.0; pattern.matrix.nnz()];
+        assembly::assemble_rows(mesh, &pattern, &scatter, &reference, &mut raw, None, |c| {
+            contribution(mesh, &cut_cells, &cut_values, eps_c, c)
+        });
+        setup.assembly = t.elapsed().as_secs_f64();
+        Assembled {
+            reference,
+            scatter,
+            pattern,
+            cut_cells,
+            cut_values,
+            raw,
+        }
+    }
+}
+
+/// The potential's system on `mesh` with the particles `spheres` (liquid permittivity
+/// `eps_c`): the matrix with the rows and columns of the nodes `bc` fixes cleared but for their
+/// diagonal, and its right-hand side (`b_d = a_dd u_d` on the fixed rows), as
+/// [`Electrostatics::new`] assembles them. For a solver that keeps its own copy of part of a
+/// mesh (the slab of one MPI rank, `depsim-mpi`).
+pub fn assemble_system(
+    mesh: &Mesh,
+    eps_c: f64,
+    spheres: &[Sphere],
+    bc: &Dirichlet,
+    options: &PotentialOptions,
+) -> (Csr, Vec<f64>) {
+    let a = Assembled::new(mesh, eps_c, spheres, options, &mut SetupTimes::default());
+    let mut sys = a.pattern.matrix.clone();
+    let mut b = vec![0.0; mesh.n_p2()];
+    let load = vec![0.0; mesh.n_p2()];
+    assembly::eliminate_dirichlet(&a.pattern.matrix, &a.raw, &load, bc, &mut sys.vals, &mut b);
+    (sys, b)
+}
+
 /// The potential solver of one device.
 pub struct Electrostatics {
     /// The mesh the P2 potential lives on.
@@ -456,26 +527,14 @@ impl Electrostatics {
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
         let mut setup = SetupTimes::default();
-        let t = Instant::now();
-        let reference = CellReference::new();
-        let scatter = Scatter::new(&reference);
-        let pattern = P2Pattern::new(&mesh, &reference);
-        setup.pattern = t.elapsed().as_secs_f64();
-
-        let t = Instant::now();
-        let (cut_cells, cut_values) = cut_cell_values(
-            &mesh,
-            &reference,
-            eps_c,
-            spheres,
-            options.cut_depth,
-            options.laminate,
-        );
-        let mut raw = vec![0.0; pattern.matrix.nnz()];
-        assembly::assemble_rows(&mesh, &pattern, &scatter, &reference, &mut raw, None, |c| {
-            contribution(&mesh, &cut_cells, &cut_values, eps_c, c)
-        });
-        setup.assembly = t.elapsed().as_secs_f64();
+        let Assembled {
+            reference,
+            scatter,
+            pattern,
+            cut_cells,
+            cut_values,
+            raw,
+        } = Assembled::new(&mesh, eps_c, spheres, &options, &mut setup);
 
         let t = Instant::now();
         let mut bc = electrode_dirichlet(&mesh, electrodes);

@@ -1,0 +1,471 @@
+//! The slab decomposition of the box mesh over MPI ranks, without MPI: which cells and P2
+//! nodes each rank owns, the ghost nodes around them, the rank's own mesh and the index maps
+//! of the halo exchange.
+//!
+//! The box is cut along one axis (the one with most cells; ties go to the highest, z before
+//! y before x, the slowest index of the node numbering, so that a slab's nodes are one
+//! contiguous run) into `ranks` slabs of whole cells, the first `cells % ranks` one cell
+//! thicker. The P2 nodes lie on the half-line planes `0..=2n` along that axis; rank `r`,
+//! owning cells `c0..c1`, owns the node planes `2 c0 .. 2 c1` (its lower grid plane and
+//! everything up to, not including, its upper grid plane), the last rank also the wall plane
+//! `2n`: every node has exactly one owner.
+//!
+//! A row of the P2 matrix at a grid plane `2c` couples to the planes `2c - 2 ..= 2c + 2`, at a
+//! mid-plane `2c + 1` to `2c ..= 2c + 2`. The owned rows of rank `r` therefore reach two planes
+//! below its slab (`2 c0 - 2`, `2 c0 - 1`: the top of rank `r - 1`) and one above (`2 c1`: the
+//! bottom plane of rank `r + 1`), and they are assembled from the cells `c0 - 1 .. c1`. That
+//! is the rank's local mesh: its cells plus the cell below, and one more below that when
+//! `c0 - 1` is odd, because the J1 split of a cell depends on the parity of its index
+//! (`Mesh::reflection`) and a local mesh starting at an even cell splits every cell as the
+//! global one does. It is held in coordinates shifted so that it starts at 0 along the axis.
+//! The ghosts are the local nodes on the planes `2 c0 - 2`, `2 c0 - 1` and `2 c1`; the plane
+//! pair below them that the extra cell brings is never read (no owned row reaches it).
+//! Every rank needs at least one cell, so that its ghosts belong to its neighbours only.
+
+use depsim::mesh::{AxisLines, Mesh};
+use std::ops::Range;
+
+/// The axis the box is cut along: the one with most cells, ties to the highest.
+pub fn slab_axis(cells: [usize; 3]) -> usize {
+    let mut axis = 2;
+    for k in [1, 0] {
+        if cells[k] > cells[axis] {
+            axis = k;
+        }
+    }
+    axis
+}
+
+/// The cells `c0..c1` along the slab axis that rank `rank` of `ranks` owns out of `cells`: the
+/// first `cells % ranks` ranks one more than the others.
+pub fn cell_range(cells: usize, ranks: usize, rank: usize) -> Range<usize> {
+    let (q, extra) = (cells / ranks, cells % ranks);
+    let start = rank * q + rank.min(extra);
+    start..start + q + usize::from(rank < extra)
+}
+
+/// One rank's part of the mesh.
+#[derive(Clone, Debug)]
+pub struct Slab {
+    /// This rank.
+    pub rank: usize,
+    /// The number of ranks.
+    pub ranks: usize,
+    /// The axis the box is cut along.
+    pub axis: usize,
+    /// The global cell counts.
+    pub global_cells: [usize; 3],
+    /// The owned cells along the axis (global indices).
+    pub cells: Range<usize>,
+    /// The cells of the local mesh along the axis: the owned ones, one below (not on rank 0)
+    /// and one more when that one is odd.
+    pub local_cells: Range<usize>,
+}
+
+impl Slab {
+    /// Rank `rank` of `ranks` on a mesh of `cells`; refused (one line) when a rank would have
+    /// no cell.
+    pub fn new(cells: [usize; 3], ranks: usize, rank: usize) -> Result<Slab, String> {
+        let axis = slab_axis(cells);
+        if ranks == 0 || rank >= ranks {
+            return Err(format!("rank {rank} of {ranks} ranks"));
+        }
+        if ranks > cells[axis] {
+            return Err(format!(
+                "{ranks} MPI ranks for domain.cells = {cells:?}: the slabs are cut along {} with {} cells, \
+                 at most {} ranks (one cell each)",
+                ["x", "y", "z"][axis],
+                cells[axis],
+                cells[axis]
+            ));
+        }
+        let own = cell_range(cells[axis], ranks, rank);
+        // One cell below, its start rounded down to an even cell (see the module's notes).
+        let local_cells = (own.start.saturating_sub(1) & !1)..own.end;
+        Ok(Slab {
+            rank,
+            ranks,
+            axis,
+            global_cells: cells,
+            cells: own,
+            local_cells,
+        })
+    }
+
+    /// Whether this is the last rank (which owns the upper wall plane).
+    pub fn is_last(&self) -> bool {
+        self.rank + 1 == self.ranks
+    }
+
+    /// The node planes (global half-line indices along the axis) this rank owns.
+    pub fn owned_planes(&self) -> Range<usize> {
+        2 * self.cells.start..2 * self.cells.end + usize::from(self.is_last())
+    }
+
+    /// The node planes of the local mesh (global indices): owned and ghosts.
+    pub fn local_planes(&self) -> Range<usize> {
+        2 * self.local_cells.start..2 * self.local_cells.end + 1
+    }
+
+    /// The P2 node dimensions of the local mesh.
+    pub fn local_dims(&self) -> [usize; 3] {
+        let mut d = self.global_cells.map(|c| 2 * c + 1);
+        d[self.axis] = self.local_planes().len();
+        d
+    }
+
+    /// The P2 node dimensions of the global mesh.
+    pub fn global_dims(&self) -> [usize; 3] {
+        self.global_cells.map(|c| 2 * c + 1)
+    }
+
+    /// The number of local nodes (owned and ghosts).
+    pub fn local_nodes(&self) -> usize {
+        self.local_dims().iter().product()
+    }
+
+    /// The local mesh: the global mesh's lines, along the axis only those of the local cells,
+    /// shifted to start at 0 (by [`Slab::offset`]).
+    pub fn local_mesh(&self, global: &Mesh) -> Mesh {
+        self.sub_mesh(global, self.local_cells.clone())
+    }
+
+    fn sub_mesh(&self, global: &Mesh, cells: Range<usize>) -> Mesh {
+        let lines = &global.axes[self.axis].lines[cells.start..=cells.end];
+        let shift = lines[0];
+        let sub = AxisLines::from_lines(lines.iter().map(|x| x - shift).collect())
+            .expect("a slab's lines increase from 0");
+        let mut axes = global.axes.clone();
+        axes[self.axis] = sub;
+        Mesh::new(axes)
+    }
+
+    /// The coordinate along the axis where the local mesh starts (m): add it to a local
+    /// position to get the global one.
+    pub fn offset(&self, global: &Mesh) -> f64 {
+        global.axes[self.axis].lines[self.local_cells.start]
+    }
+
+    /// The local plane (along the axis) of global plane `p`, if the local mesh has it.
+    pub fn local_plane(&self, p: usize) -> Option<usize> {
+        let r = self.local_planes();
+        r.contains(&p).then(|| p - r.start)
+    }
+
+    /// The global index of local node `n`.
+    pub fn global_node(&self, n: usize) -> usize {
+        let (l, g) = (self.local_dims(), self.global_dims());
+        let mut p = [n % l[0], (n / l[0]) % l[1], n / (l[0] * l[1])];
+        p[self.axis] += self.local_planes().start;
+        p[0] + g[0] * (p[1] + g[1] * p[2])
+    }
+
+    /// The local index of global node `n`, if the local mesh has it.
+    pub fn local_node(&self, n: usize) -> Option<usize> {
+        let (l, g) = (self.local_dims(), self.global_dims());
+        let mut p = [n % g[0], (n / g[0]) % g[1], n / (g[0] * g[1])];
+        p[self.axis] = self.local_plane(p[self.axis])?;
+        Some(p[0] + l[0] * (p[1] + l[1] * p[2]))
+    }
+
+    /// The local nodes on the local planes `planes` (local indices along the axis), ascending.
+    pub fn plane_nodes(&self, planes: Range<usize>) -> Vec<usize> {
+        let l = self.local_dims();
+        let mut out = Vec::with_capacity(planes.len() * l.iter().product::<usize>() / l[self.axis]);
+        for k in 0..l[2] {
+            for j in 0..l[1] {
+                for i in 0..l[0] {
+                    let q = [i, j, k][self.axis];
+                    if planes.contains(&q) {
+                        out.push(i + l[0] * (j + l[1] * k));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The owned local nodes as runs of consecutive indices, ascending (one run when the axis
+    /// is z).
+    pub fn owned_runs(&self) -> Vec<Range<usize>> {
+        let own = self.owned_planes();
+        let first = own.start - self.local_planes().start;
+        let nodes = self.plane_nodes(first..first + own.len());
+        let mut runs: Vec<Range<usize>> = vec![];
+        for n in nodes {
+            match runs.last_mut() {
+                Some(r) if r.end == n => r.end += 1,
+                _ => runs.push(n..n + 1),
+            }
+        }
+        runs
+    }
+
+    /// The halo exchange's index maps (local indices, in the order both sides agree on).
+    pub fn halo(&self) -> Halo {
+        let own = self.owned_planes();
+        let lp = self.local_planes();
+        let (o0, o1) = (own.start - lp.start, own.end - lp.start);
+        let g0 = o0.saturating_sub(2);
+        let none = Vec::new;
+        let below = self.rank > 0;
+        let above = !self.is_last();
+        Halo {
+            // To rank - 1: the first owned plane, its ghost above.
+            send_down: if below {
+                self.plane_nodes(o0..o0 + 1)
+            } else {
+                none()
+            },
+            // From rank - 1: the two planes below the owned ones.
+            recv_down: if below {
+                self.plane_nodes(g0..o0)
+            } else {
+                none()
+            },
+            // To rank + 1: the two top owned planes, its ghosts below.
+            send_up: if above {
+                self.plane_nodes(o1 - 2..o1)
+            } else {
+                none()
+            },
+            // From rank + 1: the plane above the owned ones.
+            recv_up: if above {
+                self.plane_nodes(o1..lp.len())
+            } else {
+                none()
+            },
+        }
+    }
+}
+
+/// The local indices a rank sends to and receives from its neighbours along the axis
+/// (`down`: rank - 1, `up`: rank + 1; empty where there is none).
+#[derive(Clone, Debug, Default)]
+pub struct Halo {
+    /// Owned nodes sent to rank - 1 (its ghosts above).
+    pub send_down: Vec<usize>,
+    /// Ghost nodes received from rank - 1.
+    pub recv_down: Vec<usize>,
+    /// Owned nodes sent to rank + 1 (its ghosts below).
+    pub send_up: Vec<usize>,
+    /// Ghost nodes received from rank + 1.
+    pub recv_up: Vec<usize>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use depsim::assembly::{Dirichlet, P2Pattern};
+    use depsim::electrostatics::{assemble_system, PotentialOptions};
+    use depsim::fem::CellReference;
+
+    #[test]
+    fn the_axis_is_the_one_with_most_cells_ties_to_the_highest() {
+        assert_eq!(slab_axis([32, 16, 32]), 2);
+        assert_eq!(slab_axis([40, 16, 32]), 0);
+        assert_eq!(slab_axis([8, 16, 16]), 2);
+        assert_eq!(slab_axis([8, 16, 4]), 1);
+        assert_eq!(slab_axis([5, 5, 5]), 2);
+    }
+
+    #[test]
+    fn the_cell_ranges_cover_the_axis_in_order_and_differ_by_at_most_one() {
+        for n in 1..40 {
+            for p in 1..=n {
+                let rs: Vec<_> = (0..p).map(|r| cell_range(n, p, r)).collect();
+                assert_eq!(rs[0].start, 0);
+                assert_eq!(rs[p - 1].end, n);
+                for w in rs.windows(2) {
+                    assert_eq!(w[0].end, w[1].start);
+                }
+                let (lo, hi) = (
+                    rs.iter().map(|r| r.len()).min().unwrap(),
+                    rs.iter().map(|r| r.len()).max().unwrap(),
+                );
+                assert!(lo >= 1 && hi - lo <= 1, "{n} cells, {p} ranks: {rs:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn more_ranks_than_cells_along_the_axis_are_refused_in_one_line() {
+        let e = Slab::new([4, 3, 5], 6, 0).unwrap_err();
+        assert!(e.contains("6 MPI ranks") && e.contains("at most 5"), "{e}");
+        assert!(!e.contains('\n'));
+        assert!(Slab::new([4, 3, 5], 5, 4).is_ok());
+    }
+
+    /// The slabs of a few meshes and rank counts, one cell each up to a single rank, the cut
+    /// along every axis in turn.
+    fn cases() -> Vec<([usize; 3], usize)> {
+        let mut out = vec![];
+        for cells in [[2, 3, 5], [3, 6, 2], [7, 2, 3], [4, 4, 4]] {
+            let n = cells[slab_axis(cells)];
+            for p in 1..=n {
+                out.push((cells, p));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_node_has_exactly_one_owner_and_local_and_global_indices_agree() {
+        for (cells, p) in cases() {
+            let g = cells.map(|c| 2 * c + 1);
+            let mut owners = vec![0usize; g.iter().product()];
+            for r in 0..p {
+                let s = Slab::new(cells, p, r).unwrap();
+                for run in s.owned_runs() {
+                    for n in run {
+                        owners[s.global_node(n)] += 1;
+                        assert_eq!(s.local_node(s.global_node(n)), Some(n));
+                    }
+                }
+                for n in 0..s.local_nodes() {
+                    assert_eq!(s.local_node(s.global_node(n)), Some(n));
+                }
+            }
+            assert!(owners.iter().all(|&c| c == 1), "{cells:?} on {p} ranks");
+        }
+    }
+
+    #[test]
+    fn the_slab_axis_runs_are_one_when_cut_along_z() {
+        let s = Slab::new([3, 4, 6], 3, 1).unwrap();
+        assert_eq!(s.axis, 2);
+        assert_eq!(s.owned_runs().len(), 1);
+        let s = Slab::new([6, 4, 3], 3, 1).unwrap();
+        assert_eq!(s.owned_runs().len(), 9 * 7);
+    }
+
+    /// The ghosts a rank receives are exactly the nodes its neighbour sends, in the same
+    /// order, and every one is owned by that neighbour.
+    #[test]
+    fn the_halo_maps_of_neighbours_match_and_the_ghosts_are_theirs() {
+        for (cells, p) in cases() {
+            let slabs: Vec<Slab> = (0..p).map(|r| Slab::new(cells, p, r).unwrap()).collect();
+            let halos: Vec<Halo> = slabs.iter().map(Slab::halo).collect();
+            let global = |s: &Slab, v: &[usize]| -> Vec<usize> {
+                v.iter().map(|&n| s.global_node(n)).collect::<Vec<_>>()
+            };
+            for r in 0..p {
+                let (s, h) = (&slabs[r], &halos[r]);
+                if r + 1 < p {
+                    let (t, ht) = (&slabs[r + 1], &halos[r + 1]);
+                    assert_eq!(global(s, &h.send_up), global(t, &ht.recv_down));
+                    assert_eq!(global(s, &h.recv_up), global(t, &ht.send_down));
+                    let own = t.owned_planes();
+                    let dims = t.global_dims();
+                    for g in global(s, &h.recv_up) {
+                        let q = [
+                            g % dims[0],
+                            (g / dims[0]) % dims[1],
+                            g / (dims[0] * dims[1]),
+                        ];
+                        assert!(own.contains(&q[t.axis]));
+                    }
+                } else {
+                    assert!(h.send_up.is_empty() && h.recv_up.is_empty());
+                }
+                if r == 0 {
+                    assert!(h.send_down.is_empty() && h.recv_down.is_empty());
+                }
+                // Owned plus received is the local mesh from the plane 2 c0 - 2 up, once each.
+                let mut seen = vec![0; s.local_nodes()];
+                let floor = s
+                    .local_plane(s.owned_planes().start.saturating_sub(2))
+                    .unwrap();
+                for n in s.plane_nodes(0..floor) {
+                    seen[n] = 1;
+                }
+                for n in s.owned_runs().into_iter().flatten() {
+                    seen[n] += 1;
+                }
+                for &n in h.recv_down.iter().chain(&h.recv_up) {
+                    seen[n] += 1;
+                }
+                assert!(seen.iter().all(|&c| c == 1), "{cells:?}, rank {r} of {p}");
+            }
+        }
+    }
+
+    /// Every column of every owned row of the global P2 matrix is a node of the local mesh,
+    /// and the local mesh's pattern has the same columns in that row (all its cells are
+    /// there): the rank's rows are complete.
+    #[test]
+    fn the_owned_rows_are_complete_on_the_local_mesh() {
+        let reference = CellReference::new();
+        for (cells, p) in cases() {
+            let mesh = Mesh::uniform([1.0, 1.5, 2.0], cells);
+            let a = P2Pattern::new(&mesh, &reference).matrix;
+            for r in 0..p {
+                let s = Slab::new(cells, p, r).unwrap();
+                let local = s.local_mesh(&mesh);
+                assert_eq!(local.n_p2(), s.local_nodes());
+                let la = P2Pattern::new(&local, &reference).matrix;
+                for n in s.owned_runs().into_iter().flatten() {
+                    let g = s.global_node(n);
+                    let mut want: Vec<usize> = a
+                        .row_cols(g)
+                        .iter()
+                        .map(|&c| {
+                            s.local_node(c as usize)
+                                .expect("a column off the local mesh")
+                        })
+                        .collect();
+                    want.sort_unstable();
+                    let got: Vec<usize> = la.row_cols(n).iter().map(|&c| c as usize).collect();
+                    assert_eq!(got, want, "{cells:?}, rank {r} of {p}, node {g}");
+                }
+            }
+        }
+    }
+
+    /// The owned rows of the local matrix are the global matrix's rows, value by value (the
+    /// local mesh splits its cells as the global one does), on a graded mesh.
+    #[test]
+    fn the_owned_rows_of_the_local_matrix_are_the_global_ones() {
+        let options = PotentialOptions::default();
+        for (cells, p) in cases() {
+            let axes = [0, 1, 2].map(|k| {
+                let n = cells[k];
+                AxisLines::from_lines((0..=n).map(|i| (i * i + 3 * i) as f64 * 0.1).collect())
+                    .unwrap()
+            });
+            let mesh = Mesh::new(axes);
+            let none = |m: &Mesh| Dirichlet {
+                fixed: vec![false; m.n_p2()],
+                value: vec![0.0; m.n_p2()],
+            };
+            let (a, _) = assemble_system(&mesh, 2.0, &[], &none(&mesh), &options);
+            for r in 0..p {
+                let s = Slab::new(cells, p, r).unwrap();
+                let local = s.local_mesh(&mesh);
+                let (la, _) = assemble_system(&local, 2.0, &[], &none(&local), &options);
+                for n in s.owned_runs().into_iter().flatten() {
+                    let g = s.global_node(n);
+                    for (&c, &v) in la.row_cols(n).iter().zip(la.row_vals(n)) {
+                        let k = a.find(g, s.global_node(c as usize)).unwrap();
+                        let w = a.vals[k];
+                        assert!((v - w).abs() <= 1e-13 * w.abs().max(1.0), "{v} {w}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_local_mesh_is_the_global_one_shifted() {
+        let mesh = Mesh::uniform([1.0, 1.5, 2.0], [2, 3, 5]);
+        let s = Slab::new([2, 3, 5], 2, 1).unwrap();
+        assert_eq!(s.local_cells, 2..5);
+        let local = s.local_mesh(&mesh);
+        let off = s.offset(&mesh);
+        assert!((off - 0.8).abs() < 1e-15);
+        for n in 0..local.n_p2() {
+            let (x, y) = (local.p2_point(n), mesh.p2_point(s.global_node(n)));
+            assert!((x[2] + off - y[2]).abs() < 1e-14 && x[0] == y[0] && x[1] == y[1]);
+        }
+    }
+}
