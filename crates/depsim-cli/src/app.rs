@@ -179,6 +179,20 @@ pub struct FieldArgs {
     pub overwrite: bool,
 }
 
+/// The first line `depsim field` prints: the scenario's title (or file stem), its cells and
+/// particle count.
+pub fn field_heading(sc: &Scenario, stem: &str) -> String {
+    let c = sc.domain.cells;
+    format!(
+        "{}: {}x{}x{} cells, particles: {}",
+        if sc.title.is_empty() { stem } else { &sc.title },
+        c[0],
+        c[1],
+        c[2],
+        sc.particles.len()
+    )
+}
+
 /// The electrodes and particles of a scenario as seen in the plane y = y0.
 pub fn plane_overlay(sc: &Scenario, y0: f64) -> Overlay {
     let s = sc.domain.size;
@@ -408,19 +422,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     for w in sc.warnings() {
         eprintln!("warning: {w}");
     }
-    let c = sc.domain.cells;
-    say(format!(
-        "{}: {}x{}x{} cells, particles: {}",
-        if sc.title.is_empty() {
-            &stem
-        } else {
-            &sc.title
-        },
-        c[0],
-        c[1],
-        c[2],
-        sc.particles.len()
-    ));
+    say(field_heading(&sc, &stem));
     let FieldStudy {
         solver: es,
         info,

@@ -9,6 +9,8 @@ pub mod app;
 pub mod bench;
 pub mod cm;
 pub mod convergence;
+#[cfg(feature = "mpi")]
+pub mod distributed;
 pub mod measure;
 pub mod params;
 pub mod pictures;

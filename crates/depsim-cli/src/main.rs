@@ -162,6 +162,13 @@ log_e.png (isolines of log10|E| on y = Ly/2), grad_e2.png (grad|E|^2 arrows over
         /// Replace the files of an existing output folder.
         #[arg(long)]
         overwrite: bool,
+        /// On MPI ranks: solve to this relative residual (default 1e-8).
+        #[arg(long, value_name = "RTOL", hide = true)]
+        rtol: Option<f64>,
+        /// On MPI ranks, tests: gather the potential on rank 0, solve serially there, fail if
+        /// the largest nodal difference relative to max |phi| exceeds BOUND.
+        #[arg(long, value_name = "BOUND", hide = true)]
+        check_serial: Option<f64>,
     },
     /// The Clausius-Mossotti factor K(f) of one particle in the liquid (paper eq. 10): Re K
     /// (beta: > 0 positive DEP, < 0 negative DEP) and Im K against frequency, the limits
@@ -366,22 +373,24 @@ fn main() {
             stop_after_step,
             fail_at_step,
             fail_output_at_step,
-        } => depsim_cli::run::run(&depsim_cli::run::RunArgs {
-            scenario,
-            out,
-            force: force.map(|f| match f.as_str() {
-                "mst" => depsim::scenario::ForceModel::Mst,
-                "pd" => depsim::scenario::ForceModel::Pd,
-                _ => depsim::scenario::ForceModel::None,
-            }),
-            overwrite,
-            quiet,
-            allow_long,
-            resume,
-            stop_after_step,
-            fail_at_step,
-            fail_output_at_step,
-            silent: false,
+        } => mpi_run_refusal().and_then(|_| {
+            depsim_cli::run::run(&depsim_cli::run::RunArgs {
+                scenario,
+                out,
+                force: force.map(|f| match f.as_str() {
+                    "mst" => depsim::scenario::ForceModel::Mst,
+                    "pd" => depsim::scenario::ForceModel::Pd,
+                    _ => depsim::scenario::ForceModel::None,
+                }),
+                overwrite,
+                quiet,
+                allow_long,
+                resume,
+                stop_after_step,
+                fail_at_step,
+                fail_output_at_step,
+                silent: false,
+            })
         }),
         Command::Field {
             scenario,
@@ -389,13 +398,18 @@ fn main() {
             probe,
             json,
             overwrite,
-        } => app::field(&app::FieldArgs {
-            scenario,
-            out,
-            probes: probe,
-            json,
-            overwrite,
-        }),
+            rtol,
+            check_serial,
+        } => {
+            let args = app::FieldArgs {
+                scenario,
+                out,
+                probes: probe,
+                json,
+                overwrite,
+            };
+            field(&args, rtol, check_serial)
+        }
         Command::Cm {
             scenario,
             particle,
@@ -479,11 +493,41 @@ fn main() {
         }
     };
     if let Err(e) = result {
-        if e.code == 130 {
+        if e.message.is_empty() {
+            // Another MPI rank printed the message (depsim_cli::distributed).
+        } else if e.code == 130 {
             eprintln!("{e}"); // interrupted on request: not an error
         } else {
             eprintln!("error: {e}");
         }
         std::process::exit(e.code);
     }
+}
+
+/// `depsim field`: on MPI ranks when started by mpirun (with the feature `mpi`), else serial.
+fn field(
+    args: &app::FieldArgs,
+    rtol: Option<f64>,
+    check_serial: Option<f64>,
+) -> Result<(), app::AppError> {
+    #[cfg(feature = "mpi")]
+    if depsim_cli::distributed::launched_by_mpirun() {
+        let extra = depsim_cli::distributed::MpiFieldArgs { rtol, check_serial };
+        return depsim_cli::distributed::field(args, &extra);
+    }
+    if rtol.is_some() || check_serial.is_some() {
+        return Err(app::AppError::input(
+            "--rtol and --check-serial are for depsim field on MPI ranks (a build with --features mpi, under mpirun)",
+        ));
+    }
+    app::field(args)
+}
+
+/// `depsim run` under mpirun with more than one rank is refused (the time loop is not
+/// distributed); without the feature `mpi` there is nothing to check.
+fn mpi_run_refusal() -> Result<(), app::AppError> {
+    #[cfg(feature = "mpi")]
+    return depsim_cli::distributed::refuse_run();
+    #[cfg(not(feature = "mpi"))]
+    Ok(())
 }

@@ -5,4 +5,6 @@
 //! and nodes, ghosts, the rank's local mesh, the halo's index maps), without MPI. With the
 //! feature `mpi`: `potential`, the distributed potential solve on it.
 
+#[cfg(feature = "mpi")]
+pub mod potential;
 pub mod slab;

@@ -4,8 +4,11 @@
 //!
 //! The box is cut along one axis (the one with most cells; ties go to the highest, z before
 //! y before x, the slowest index of the node numbering, so that a slab's nodes are one
-//! contiguous run) into `ranks` slabs of whole cells, the first `cells % ranks` one cell
-//! thicker. The P2 nodes lie on the half-line planes `0..=2n` along that axis; rank `r`,
+//! contiguous run) into `ranks` slabs of whole pairs of cells (the last also takes the odd
+//! cell of an odd count), the first ranks one pair thicker where they do not share evenly.
+//! Every slab starts at an even cell: the J1 split of a cell depends on the parity of its
+//! index (`Mesh::reflection`), so a mesh of the slab's own cells splits every cell as the
+//! global mesh does, and each slab halves along the axis as the multigrid coarsens it. The P2 nodes lie on the half-line planes `0..=2n` along that axis; rank `r`,
 //! owning cells `c0..c1`, owns the node planes `2 c0 .. 2 c1` (its lower grid plane and
 //! everything up to, not including, its upper grid plane), the last rank also the wall plane
 //! `2n`: every node has exactly one owner.
@@ -14,13 +17,13 @@
 //! mid-plane `2c + 1` to `2c ..= 2c + 2`. The owned rows of rank `r` therefore reach two planes
 //! below its slab (`2 c0 - 2`, `2 c0 - 1`: the top of rank `r - 1`) and one above (`2 c1`: the
 //! bottom plane of rank `r + 1`), and they are assembled from the cells `c0 - 1 .. c1`. That
-//! is the rank's local mesh: its cells plus the cell below, and one more below that when
-//! `c0 - 1` is odd, because the J1 split of a cell depends on the parity of its index
-//! (`Mesh::reflection`) and a local mesh starting at an even cell splits every cell as the
-//! global one does. It is held in coordinates shifted so that it starts at 0 along the axis.
+//! is the rank's local mesh: its cells plus the two cells below (`c0 - 1` is odd; starting at
+//! the even `c0 - 2` keeps the global split), held in coordinates shifted so that it starts
+//! at 0 along the axis.
 //! The ghosts are the local nodes on the planes `2 c0 - 2`, `2 c0 - 1` and `2 c1`; the plane
 //! pair below them that the extra cell brings is never read (no owned row reaches it).
-//! Every rank needs at least one cell, so that its ghosts belong to its neighbours only.
+//! Every rank needs at least a pair of cells (one would do for the ghosts to belong to the
+//! neighbours only; the pairs keep the split and the coarsening).
 
 use depsim::mesh::{AxisLines, Mesh};
 use std::ops::Range;
@@ -36,12 +39,20 @@ pub fn slab_axis(cells: [usize; 3]) -> usize {
     axis
 }
 
-/// The cells `c0..c1` along the slab axis that rank `rank` of `ranks` owns out of `cells`: the
-/// first `cells % ranks` ranks one more than the others.
+/// The cells `c0..c1` along the slab axis that rank `rank` of `ranks` owns out of `cells`:
+/// whole pairs, the first `(cells / 2) % ranks` ranks one pair more than the others, the odd
+/// cell of an odd count to the last. Needs `ranks <= max(1, cells / 2)` ([`max_ranks`]).
 pub fn cell_range(cells: usize, ranks: usize, rank: usize) -> Range<usize> {
-    let (q, extra) = (cells / ranks, cells % ranks);
-    let start = rank * q + rank.min(extra);
-    start..start + q + usize::from(rank < extra)
+    let pairs = cells / 2;
+    let (q, extra) = (pairs / ranks, pairs % ranks);
+    let start = 2 * (rank * q + rank.min(extra));
+    let odd = if rank + 1 == ranks { cells % 2 } else { 0 };
+    start..start + 2 * (q + usize::from(rank < extra)) + odd
+}
+
+/// The most ranks a slab axis of `cells` cells takes: a pair of cells each.
+pub fn max_ranks(cells: usize) -> usize {
+    (cells / 2).max(1)
 }
 
 /// One rank's part of the mesh.
@@ -57,8 +68,8 @@ pub struct Slab {
     pub global_cells: [usize; 3],
     /// The owned cells along the axis (global indices).
     pub cells: Range<usize>,
-    /// The cells of the local mesh along the axis: the owned ones, one below (not on rank 0)
-    /// and one more when that one is odd.
+    /// The cells of the local mesh along the axis: the owned ones and two below (not on
+    /// rank 0).
     pub local_cells: Range<usize>,
 }
 
@@ -70,17 +81,17 @@ impl Slab {
         if ranks == 0 || rank >= ranks {
             return Err(format!("rank {rank} of {ranks} ranks"));
         }
-        if ranks > cells[axis] {
+        if ranks > max_ranks(cells[axis]) {
             return Err(format!(
                 "{ranks} MPI ranks for domain.cells = {cells:?}: the slabs are cut along {} with {} cells, \
-                 at most {} ranks (one cell each)",
+                 at most {} ranks (two cells each)",
                 ["x", "y", "z"][axis],
                 cells[axis],
-                cells[axis]
+                max_ranks(cells[axis])
             ));
         }
         let own = cell_range(cells[axis], ranks, rank);
-        // One cell below, its start rounded down to an even cell (see the module's notes).
+        // The cell below, its start rounded down to an even cell (see the module's notes).
         let local_cells = (own.start.saturating_sub(1) & !1)..own.end;
         Ok(Slab {
             rank,
@@ -128,6 +139,24 @@ impl Slab {
     /// shifted to start at 0 (by [`Slab::offset`]).
     pub fn local_mesh(&self, global: &Mesh) -> Mesh {
         self.sub_mesh(global, self.local_cells.clone())
+    }
+
+    /// The mesh of the owned cells alone, shifted by [`Slab::owned_offset`]: its nodes are the
+    /// owned planes and, but on the last rank, the ghost plane above. The block the rank's
+    /// preconditioner inverts and the rank's piece of the output live on it.
+    pub fn owned_mesh(&self, global: &Mesh) -> Mesh {
+        self.sub_mesh(global, self.cells.clone())
+    }
+
+    /// As [`Slab::offset`], for [`Slab::owned_mesh`].
+    pub fn owned_offset(&self, global: &Mesh) -> f64 {
+        global.axes[self.axis].lines[self.cells.start]
+    }
+
+    /// For each node of [`Slab::owned_mesh`] (in its numbering), the local node.
+    pub fn owned_mesh_nodes(&self) -> Vec<usize> {
+        let first = 2 * self.cells.start - self.local_planes().start;
+        self.plane_nodes(first..self.local_planes().len())
     }
 
     fn sub_mesh(&self, global: &Mesh, cells: Range<usize>) -> Mesh {
@@ -272,7 +301,7 @@ mod tests {
     #[test]
     fn the_cell_ranges_cover_the_axis_in_order_and_differ_by_at_most_one() {
         for n in 1..40 {
-            for p in 1..=n {
+            for p in 1..=max_ranks(n) {
                 let rs: Vec<_> = (0..p).map(|r| cell_range(n, p, r)).collect();
                 assert_eq!(rs[0].start, 0);
                 assert_eq!(rs[p - 1].end, n);
@@ -283,26 +312,28 @@ mod tests {
                     rs.iter().map(|r| r.len()).min().unwrap(),
                     rs.iter().map(|r| r.len()).max().unwrap(),
                 );
-                assert!(lo >= 1 && hi - lo <= 1, "{n} cells, {p} ranks: {rs:?}");
+                assert!(lo >= 1 && hi - lo <= 2, "{n} cells, {p} ranks: {rs:?}");
+                assert!(rs.iter().all(|r| r.start % 2 == 0));
             }
         }
     }
 
     #[test]
     fn more_ranks_than_cells_along_the_axis_are_refused_in_one_line() {
-        let e = Slab::new([4, 3, 5], 6, 0).unwrap_err();
-        assert!(e.contains("6 MPI ranks") && e.contains("at most 5"), "{e}");
+        let e = Slab::new([4, 3, 5], 3, 0).unwrap_err();
+        assert!(e.contains("3 MPI ranks") && e.contains("at most 2"), "{e}");
         assert!(!e.contains('\n'));
-        assert!(Slab::new([4, 3, 5], 5, 4).is_ok());
+        assert!(Slab::new([4, 3, 5], 2, 1).is_ok());
+        assert!(Slab::new([1, 1, 1], 1, 0).is_ok());
     }
 
     /// The slabs of a few meshes and rank counts, one cell each up to a single rank, the cut
     /// along every axis in turn.
     fn cases() -> Vec<([usize; 3], usize)> {
         let mut out = vec![];
-        for cells in [[2, 3, 5], [3, 6, 2], [7, 2, 3], [4, 4, 4]] {
+        for cells in [[2, 3, 5], [3, 6, 2], [7, 2, 3], [4, 4, 4], [3, 4, 9]] {
             let n = cells[slab_axis(cells)];
-            for p in 1..=n {
+            for p in 1..=max_ranks(n) {
                 out.push((cells, p));
             }
         }
@@ -336,6 +367,7 @@ mod tests {
         assert_eq!(s.axis, 2);
         assert_eq!(s.owned_runs().len(), 1);
         let s = Slab::new([6, 4, 3], 3, 1).unwrap();
+        assert_eq!(s.axis, 0);
         assert_eq!(s.owned_runs().len(), 9 * 7);
     }
 
@@ -455,14 +487,47 @@ mod tests {
         }
     }
 
+    fn mesh_of(s: &Slab) -> Mesh {
+        Mesh::uniform([1.0, 1.5, 2.0], s.global_cells)
+    }
+
+    /// The owned mesh's nodes are the local nodes from the first owned plane up, and its
+    /// points are theirs shifted.
+    #[test]
+    fn the_owned_mesh_is_the_owned_planes_and_the_ghost_above() {
+        for (cells, p) in cases() {
+            for r in 0..p {
+                let s = Slab::new(cells, p, r).unwrap();
+                let mesh = mesh_of(&s);
+                let (own, local) = (s.owned_mesh(&mesh), s.local_mesh(&mesh));
+                let map = s.owned_mesh_nodes();
+                assert_eq!(map.len(), own.n_p2());
+                let shift = s.owned_offset(&mesh) - s.offset(&mesh);
+                for (n, &l) in map.iter().enumerate() {
+                    let (x, y) = (own.p2_point(n), local.p2_point(l));
+                    let d = (0..3).map(|k| y[k] - x[k]).collect::<Vec<_>>();
+                    assert!(d.iter().enumerate().all(|(k, &d)| {
+                        let want = if k == s.axis { shift } else { 0.0 };
+                        (d - want).abs() < 1e-14
+                    }));
+                }
+            }
+        }
+    }
+
     #[test]
     fn the_local_mesh_is_the_global_one_shifted() {
         let mesh = Mesh::uniform([1.0, 1.5, 2.0], [2, 3, 5]);
         let s = Slab::new([2, 3, 5], 2, 1).unwrap();
-        assert_eq!(s.local_cells, 2..5);
+        assert_eq!(s.cells, 2..5);
+        assert_eq!(s.local_cells, 0..5);
+        assert_eq!(s.offset(&mesh), 0.0);
+        let s = Slab::new([2, 3, 9], 3, 2).unwrap();
+        assert_eq!((s.cells.clone(), s.local_cells.clone()), (6..9, 4..9));
+        let mesh = mesh_of(&s);
         let local = s.local_mesh(&mesh);
         let off = s.offset(&mesh);
-        assert!((off - 0.8).abs() < 1e-15);
+        assert!((off - 8.0 / 9.0).abs() < 1e-15);
         for n in 0..local.n_p2() {
             let (x, y) = (local.p2_point(n), mesh.p2_point(s.global_node(n)));
             assert!((x[2] + off - y[2]).abs() < 1e-14 && x[0] == y[0] && x[1] == y[1]);

@@ -1,0 +1,435 @@
+//! `depsim field` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the
+//! potential solved on slabs (`depsim_mpi::potential`), field.json on rank 0 with the probe
+//! values, the bytes each rank sent and its peak memory, the potential as one .vtu per rank
+//! with a .pvtu. An error on a rank stops every rank: the lowest rank that failed prints its
+//! message, the others exit with its status silently.
+
+use crate::app::{self, AppError, FieldArgs};
+use depsim::electrostatics::{Electrostatics, PotentialOptions};
+use depsim::output::vtu::{write_vtu, PointData};
+use depsim_mpi::potential::{DistributedPotential, SlabComm};
+use mpi::traits::*;
+use std::path::{Path, PathBuf};
+
+const AXES: [&str; 3] = ["x", "y", "z"];
+
+/// Whether this process was started by an MPI launcher (OpenMPI's mpirun, or a PMI one such as
+/// MPICH's or Slurm's): the environment it sets.
+pub fn launched_by_mpirun() -> bool {
+    ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"]
+        .iter()
+        .any(|v| std::env::var_os(v).is_some())
+}
+
+/// The rank and number of ranks the launcher gave this process (from its environment, without
+/// starting MPI); (0, 1) when not launched so.
+pub fn launcher_rank_size() -> (usize, usize) {
+    let get = |names: &[&str]| {
+        names
+            .iter()
+            .find_map(|v| std::env::var(v).ok()?.parse::<usize>().ok())
+    };
+    (
+        get(&["OMPI_COMM_WORLD_RANK", "PMI_RANK"]).unwrap_or(0),
+        get(&["OMPI_COMM_WORLD_SIZE", "PMI_SIZE"]).unwrap_or(1),
+    )
+}
+
+/// `depsim run` under a launcher with more than one rank: refused in one line (rank 0 says it,
+/// every rank exits with status 2).
+pub fn refuse_run() -> Result<(), AppError> {
+    let (rank, size) = launcher_rank_size();
+    if size > 1 {
+        return Err(AppError {
+            code: 2,
+            message: if rank == 0 {
+                format!(
+                    "depsim run on {size} MPI ranks: distributed runs of the time loop are not there yet \
+                     (only `depsim field` runs on MPI ranks); run it on one rank"
+                )
+            } else {
+                String::new()
+            },
+        });
+    }
+    Ok(())
+}
+
+/// The same outcome on every rank: if any rank failed, the lowest such rank returns its
+/// error and the others an error with its status and no message.
+fn agree<T>(comm: &mut SlabComm, r: Result<T, AppError>) -> Result<T, AppError> {
+    let (rank, size) = comm.rank_size();
+    let mine = match &r {
+        Ok(_) => size as f64,
+        Err(_) => rank as f64,
+    };
+    let first = -comm.max(-mine);
+    if first as usize >= size {
+        return r;
+    }
+    let mut code = [match &r {
+        Err(e) if rank == first as usize => e.code as f64,
+        _ => 0.0,
+    }];
+    comm.sum(&mut code);
+    match r {
+        Err(e) if rank == first as usize => Err(e),
+        _ => Err(AppError {
+            code: code[0] as i32,
+            message: String::new(),
+        }),
+    }
+}
+
+/// Peak resident memory of this process (VmHWM, bytes); 0 where /proc does not say.
+fn peak_rss() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<u64>().ok())
+        })
+        .map_or(0, |kb| kb * 1024)
+}
+
+/// One number per rank on every rank (each contributes its own slot).
+fn per_rank(comm: &mut SlabComm, v: f64) -> Vec<f64> {
+    let (rank, size) = comm.rank_size();
+    let mut all = vec![0.0; size];
+    all[rank] = v;
+    comm.sum(&mut all);
+    all
+}
+
+/// The options of the solve: the serial `depsim field`'s, with `rtol` if given.
+fn options(rtol: Option<f64>) -> PotentialOptions {
+    let mut o = PotentialOptions::default();
+    if let Some(r) = rtol {
+        o.rtol = r;
+        o.max_iter = 1000;
+    }
+    o
+}
+
+/// Extra settings of the distributed `depsim field`.
+pub struct MpiFieldArgs {
+    /// Solve to this relative residual instead of the default 1e-8.
+    pub rtol: Option<f64>,
+    /// Gather the potential on rank 0, solve serially there and report the largest relative
+    /// difference at the nodes; fail above this bound.
+    pub check_serial: Option<f64>,
+}
+
+/// `depsim field` on MPI ranks.
+pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
+    let universe =
+        mpi::initialize().ok_or_else(|| AppError::failed("MPI: initialisation failed"))?;
+    let mut comm = SlabComm::new(&universe.world());
+    let (rank, size) = comm.rank_size();
+    let loaded = app::load_scenario(args.scenario.as_deref(), app::DEFAULT_FIELD_SCENARIO)
+        .and_then(|(sc, stem)| {
+            if depsim::electrostatics::needs_complex(&sc) {
+                return Err(AppError::input(
+                    "depsim field on MPI ranks: the complex (AC) potential is not distributed yet; \
+                     run it on one rank",
+                ));
+            }
+            let probes = args
+                .probes
+                .iter()
+                .map(|p| app::parse_probe(p, sc.domain.size))
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok((sc, stem, probes))
+        });
+    let (sc, stem, probes) = agree(&mut comm, loaded)?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
+    // One writer: rank 0 checks and locks the folder; the others write their pieces into it.
+    let lock = if rank == 0 {
+        app::check_out_dir(&out, args.overwrite)
+            .and_then(|_| app::lock_out_dir(&out, Some(args.overwrite)))
+            .map(Some)
+    } else {
+        Ok(None)
+    };
+    let _lock = agree(&mut comm, lock)?;
+    let say = |m: String| {
+        if rank == 0 {
+            if args.json {
+                eprintln!("{m}");
+            } else {
+                println!("{m}");
+            }
+        }
+    };
+    say(format!(
+        "{}, on {size} MPI ranks",
+        app::field_heading(&sc, &stem)
+    ));
+    let opts = options(extra.rtol);
+    let dp =
+        DistributedPotential::for_scenario(&sc, opts.clone(), &mut comm).map_err(AppError::input);
+    let mut dp = agree(&mut comm, dp)?;
+    let info = dp.solve(&mut comm).map_err(AppError::failed);
+    let info = agree(&mut comm, info)?;
+    // What the set-up and the solve sent, before the reporting below adds its own.
+    let sent = (comm.halo_bytes, comm.reduce_bytes);
+    let (exchanges, reductions) = (comm.exchanges, comm.reductions);
+    let (local_nodes, owned_nodes) = dp.nodes();
+    let solve_s = per_rank(&mut comm, info.seconds);
+    let setup_s = per_rank(&mut comm, dp.setup_seconds);
+    say(format!(
+        "potential: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with block-Jacobi multigrid: \
+         {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s",
+        dp.global.n_p2(),
+        ["x", "y", "z"][dp.slab.axis],
+        info.iterations,
+        info.residual,
+        setup_s.iter().cloned().fold(0.0, f64::max),
+        solve_s.iter().cloned().fold(0.0, f64::max),
+    ));
+
+    // Probe values: the rank owning each point's cell gives it.
+    let mut pv = vec![0.0; 2 * probes.len()];
+    for (k, &x) in probes.iter().enumerate() {
+        if let Some(v) = dp.at(x) {
+            pv[2 * k] = v;
+            pv[2 * k + 1] = 1.0;
+        }
+    }
+    comm.sum(&mut pv);
+
+    // The potential: each rank its own cells.
+    let piece = |r: usize| format!("field_{r:04}.vtu");
+    let written = write_piece(&dp, &out.join(piece(rank)));
+    agree(&mut comm, written)?;
+
+    let check = match extra.check_serial {
+        Some(bound) => Some(check_against_serial(&mut comm, &dp, &sc, &opts, bound)?),
+        None => None,
+    };
+    let bytes = per_rank(&mut comm, (sent.0 + sent.1) as f64);
+    let halo = per_rank(&mut comm, sent.0 as f64);
+    let reduce = per_rank(&mut comm, sent.1 as f64);
+    let owned = per_rank(&mut comm, owned_nodes as f64);
+    let local = per_rank(&mut comm, local_nodes as f64);
+    let cells = per_rank(&mut comm, dp.slab.cells.len() as f64);
+    let rss = per_rank(&mut comm, peak_rss() as f64);
+    let result = if rank == 0 {
+        let ranks: Vec<serde_json::Value> = (0..size)
+            .map(|r| {
+                serde_json::json!({
+                    "rank": r,
+                    "cells_along_axis": cells[r] as u64,
+                    "owned_nodes": owned[r] as u64,
+                    "local_nodes": local[r] as u64,
+                    "peak_rss_bytes": rss[r] as u64,
+                    "halo_bytes_sent": halo[r] as u64,
+                    "reduce_bytes_sent": reduce[r] as u64,
+                    "bytes_sent": bytes[r] as u64,
+                    "setup_seconds": setup_s[r],
+                    "solve_seconds": solve_s[r],
+                })
+            })
+            .collect();
+        let probes_json: Vec<serde_json::Value> = probes
+            .iter()
+            .enumerate()
+            .map(|(k, x)| {
+                serde_json::json!({
+                    "point": x,
+                    "phi": if pv[2 * k + 1] == 1.0 { serde_json::json!(pv[2 * k]) } else { serde_json::Value::Null },
+                })
+            })
+            .collect();
+        let json = serde_json::json!({
+            "scenario": stem,
+            "mpi_ranks": size,
+            "slab_axis": AXES[dp.slab.axis],
+            "dofs": dp.global.n_p2(),
+            "solver": {
+                "method": "distributed CG, block-Jacobi preconditioner (multigrid V-cycle of each rank's owned block)",
+                "iterations": info.iterations,
+                "residual": info.residual,
+                "rtol": opts.rtol,
+                "halo_exchanges": exchanges,
+                "allreduces": reductions,
+            },
+            "probes": probes_json,
+            "ranks": ranks,
+            "check_serial": check,
+            "not_computed": "on MPI ranks depsim field gives the potential only: no recovered E or grad|E|^2, no forces, no pictures yet",
+            "pieces": (0..size).map(piece).collect::<Vec<_>>(),
+        });
+        let text = serde_json::to_string_pretty(&json).expect("JSON of plain values");
+        write_pvtu(&out.join("field.pvtu"), size)
+            .and_then(|_| app::write_whole(&out.join("field.json"), text.as_bytes()))
+            .map_err(|e| AppError::failed(format!("writing {}: {e}", out.display())))
+            .map(|_| text)
+    } else {
+        Ok(String::new())
+    };
+    let text = agree(&mut comm, result)?;
+    if rank == 0 {
+        if args.json {
+            println!("{text}");
+        } else {
+            for (k, x) in probes.iter().enumerate() {
+                println!(
+                    "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V",
+                    x[0],
+                    x[1],
+                    x[2],
+                    pv[2 * k]
+                );
+            }
+            println!(
+                "peak memory per rank: {} MB; bytes sent per rank: {}",
+                rss.iter()
+                    .map(|b| format!("{:.1}", b / 1e6))
+                    .collect::<Vec<_>>()
+                    .join(" / "),
+                bytes
+                    .iter()
+                    .map(|b| format!("{b:.0}"))
+                    .collect::<Vec<_>>()
+                    .join(" / ")
+            );
+            println!(
+                "wrote {}/field.json, field.pvtu and {size} pieces",
+                out.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// This rank's cells with the potential at their nodes, in global coordinates.
+fn write_piece(dp: &DistributedPotential, path: &Path) -> Result<(), AppError> {
+    let own = dp.slab.owned_mesh(&dp.global);
+    let shift = dp.slab.owned_offset(&dp.global);
+    let axis = dp.slab.axis;
+    let points: Vec<[f64; 3]> = own
+        .p2_points()
+        .into_iter()
+        .map(|mut x| {
+            x[axis] += shift;
+            x
+        })
+        .collect();
+    let phi: Vec<f64> = dp
+        .slab
+        .owned_mesh_nodes()
+        .iter()
+        .map(|&l| dp.phi[l])
+        .collect();
+    write_vtu(
+        path,
+        &points,
+        &own.all_tets(),
+        &[PointData::Scalar("phi", &phi)],
+        &[],
+    )
+    .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))
+}
+
+/// The ParaView index of the pieces.
+fn write_pvtu(path: &Path, ranks: usize) -> std::io::Result<()> {
+    let mut s = String::from(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"PUnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\">\n\
+         <PUnstructuredGrid GhostLevel=\"0\">\n<PPointData Scalars=\"phi\">\n\
+         <PDataArray type=\"Float64\" Name=\"phi\" NumberOfComponents=\"1\"/>\n</PPointData>\n\
+         <PPoints>\n<PDataArray type=\"Float64\" NumberOfComponents=\"3\"/>\n</PPoints>\n",
+    );
+    for r in 0..ranks {
+        s.push_str(&format!("<Piece Source=\"field_{r:04}.vtu\"/>\n"));
+    }
+    s.push_str("</PUnstructuredGrid>\n</VTKFile>\n");
+    app::write_whole(path, s.as_bytes())
+}
+
+/// Gather the potential on rank 0, solve the same problem there with the serial solver, and
+/// return the largest difference at the nodes relative to the largest |phi|; an error on
+/// every rank if it exceeds `bound`.
+fn check_against_serial(
+    comm: &mut SlabComm,
+    dp: &DistributedPotential,
+    sc: &depsim::scenario::Scenario,
+    opts: &PotentialOptions,
+    bound: f64,
+) -> Result<serde_json::Value, AppError> {
+    use mpi::datatype::PartitionMut;
+    let (rank, size) = comm.rank_size();
+    let mut idx = vec![];
+    let mut val = vec![];
+    for run in dp.owned_runs() {
+        for l in run.clone() {
+            idx.push(dp.slab.global_node(l) as u64);
+            val.push(dp.phi[l]);
+        }
+    }
+    let counts: Vec<i32> = per_rank(comm, idx.len() as f64)
+        .iter()
+        .map(|&c| c as i32)
+        .collect();
+    let root = comm.cart.process_at_rank(0);
+    let outcome = if rank == 0 {
+        let displs: Vec<i32> = counts
+            .iter()
+            .scan(0, |a, &c| {
+                let d = *a;
+                *a += c;
+                Some(d)
+            })
+            .collect();
+        let n: usize = counts.iter().map(|&c| c as usize).sum();
+        let (mut gi, mut gv) = (vec![0u64; n], vec![0.0; n]);
+        root.gather_varcount_into_root(
+            &idx[..],
+            &mut PartitionMut::new(&mut gi[..], &counts[..], &displs[..]),
+        );
+        root.gather_varcount_into_root(
+            &val[..],
+            &mut PartitionMut::new(&mut gv[..], &counts[..], &displs[..]),
+        );
+        let mut es = Electrostatics::for_scenario(sc, opts.clone())
+            .map_err(|e| AppError::failed(format!("serial check: {e}")))?;
+        let serial = es
+            .solve(false)
+            .map_err(|e| AppError::failed(format!("serial check: {e}")))?;
+        let mut seen = vec![false; es.phi.len()];
+        let scale = es.phi.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let mut worst = 0.0f64;
+        for (&i, &v) in gi.iter().zip(&gv) {
+            seen[i as usize] = true;
+            worst = worst.max((v - es.phi[i as usize]).abs() / scale);
+        }
+        let all = seen.iter().all(|&s| s);
+        println!(
+            "serial check: {} nodes from {size} ranks (every node once: {all}), largest |phi - phi_serial| / max|phi| = {worst:.3e} \
+             (bound {bound:.1e}; serial {} iterations to {:.2e})",
+            gi.len(),
+            serial.iterations,
+            serial.residual
+        );
+        if !all || gi.len() != es.phi.len() || worst.is_nan() || worst > bound {
+            Err(AppError::failed(format!(
+                "serial check failed: relative difference {worst:.3e} above {bound:.1e}, or nodes missing"
+            )))
+        } else {
+            Ok(serde_json::json!({
+                "max_relative_difference": worst,
+                "bound": bound,
+                "serial_iterations": serial.iterations,
+            }))
+        }
+    } else {
+        root.gather_varcount_into(&idx[..]);
+        root.gather_varcount_into(&val[..]);
+        Ok(serde_json::Value::Null)
+    };
+    agree(comm, outcome)
+}

@@ -1,0 +1,538 @@
+//! The electric potential solved on MPI ranks, each holding only its slab ([`crate::slab`]):
+//! its local mesh, its rows of the matrix and its part of every vector.
+//!
+//! Each rank assembles its local mesh (owned cells plus the ghost cells below) with the
+//! library's assembly ([`depsim::electrostatics::assemble_system`]): the owned rows are the
+//! global matrix's rows, the ghost columns those of the neighbours' nodes. The solve is CG on
+//! the owned rows: before each product the ghost values come from the neighbours (the halo
+//! exchange on the Cartesian communicator), the inner products are sums over the owned nodes
+//! in fixed blocks and then one `MPI_Allreduce` (two numbers at a time where CG needs two).
+//! The preconditioner is block Jacobi: on each rank the library's multigrid V-cycle of the
+//! block of its owned nodes (the matrix on its own cells with the ghost plane above held
+//! fixed), so one rank is the serial solver's preconditioner exactly and more ranks need a few
+//! more iterations (the blocks do not talk to each other within a V-cycle).
+
+use crate::slab::{Halo, Slab};
+use depsim::assembly::Dirichlet;
+use depsim::electrostatics::{
+    assemble_system, build_multigrid, electrode_dirichlet, scenario_electrodes, scenario_mesh,
+    scenario_spheres, ElectrodePatch, PotentialOptions,
+};
+use depsim::fem::Sphere;
+use depsim::linalg::cg::Preconditioner;
+use depsim::linalg::{Csr, Multigrid};
+use depsim::mesh::Mesh;
+use depsim::scenario::Scenario;
+use mpi::collective::SystemOperation;
+use mpi::point_to_point::send_receive_into_with_tags;
+use mpi::topology::{CartesianCommunicator, Rank};
+use mpi::traits::*;
+use std::ops::Range;
+use std::time::Instant;
+
+/// The communicator of the slabs: a one-dimensional Cartesian communicator along the slab
+/// axis, the neighbours below and above, and the bytes this rank sent.
+pub struct SlabComm {
+    /// The Cartesian communicator (rank order = slab order).
+    pub cart: CartesianCommunicator,
+    down: Option<Rank>,
+    up: Option<Rank>,
+    /// Bytes this rank sent in halo exchanges (the payload).
+    pub halo_bytes: u64,
+    /// Bytes this rank contributed to all-reductions (the payload: 8 per number reduced; what
+    /// the MPI library moves for it depends on its algorithm, about twice that for a ring or
+    /// tree).
+    pub reduce_bytes: u64,
+    /// Halo exchanges and all-reductions done.
+    pub exchanges: u64,
+    /// All-reductions done.
+    pub reductions: u64,
+}
+
+impl SlabComm {
+    /// The Cartesian communicator over all ranks of `world`, in a line.
+    pub fn new<C: Communicator>(world: &C) -> SlabComm {
+        let p = world.size();
+        let cart = world
+            .create_cartesian_communicator(&[p], &[false], false)
+            .expect("every rank is in the Cartesian communicator");
+        let (down, up) = cart.shift(0, 1);
+        SlabComm {
+            cart,
+            down,
+            up,
+            halo_bytes: 0,
+            reduce_bytes: 0,
+            exchanges: 0,
+            reductions: 0,
+        }
+    }
+
+    /// This rank and the number of ranks.
+    pub fn rank_size(&self) -> (usize, usize) {
+        (self.cart.rank() as usize, self.cart.size() as usize)
+    }
+
+    /// Sum `v` over all ranks, element by element (in rank order on every rank: the MPI
+    /// library's reduction is deterministic for a fixed rank count).
+    pub fn sum(&mut self, v: &mut [f64]) {
+        let local = v.to_vec();
+        self.cart
+            .all_reduce_into(&local[..], v, SystemOperation::sum());
+        self.reduce_bytes += 8 * v.len() as u64;
+        self.reductions += 1;
+    }
+
+    /// The largest of `v` over all ranks.
+    pub fn max(&mut self, v: f64) -> f64 {
+        let mut out = 0.0;
+        self.cart
+            .all_reduce_into(&v, &mut out, SystemOperation::max());
+        self.reduce_bytes += 8;
+        self.reductions += 1;
+        out
+    }
+
+    /// The ghost values of `x` from the neighbours: first upwards (each rank's two top owned
+    /// planes to the rank above), then downwards (the first owned plane to the rank below).
+    pub fn exchange(&mut self, halo: &Halo, x: &mut [f64], buf: &mut HaloBuffers) {
+        self.shift(
+            &halo.send_up,
+            &halo.recv_down,
+            self.up,
+            self.down,
+            x,
+            buf,
+            1,
+        );
+        self.shift(
+            &halo.send_down,
+            &halo.recv_up,
+            self.down,
+            self.up,
+            x,
+            buf,
+            2,
+        );
+        self.exchanges += 1;
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn shift(
+        &mut self,
+        send: &[usize],
+        recv: &[usize],
+        to: Option<Rank>,
+        from: Option<Rank>,
+        x: &mut [f64],
+        buf: &mut HaloBuffers,
+        tag: i32,
+    ) {
+        buf.send.clear();
+        buf.send.extend(send.iter().map(|&i| x[i]));
+        buf.recv.resize(recv.len(), 0.0);
+        match (to, from) {
+            (Some(t), Some(f)) => {
+                send_receive_into_with_tags(
+                    &buf.send[..],
+                    &self.cart.process_at_rank(t),
+                    tag,
+                    &mut buf.recv[..],
+                    &self.cart.process_at_rank(f),
+                    tag,
+                );
+            }
+            (Some(t), None) => self
+                .cart
+                .process_at_rank(t)
+                .send_with_tag(&buf.send[..], tag),
+            (None, Some(f)) => {
+                self.cart
+                    .process_at_rank(f)
+                    .receive_into_with_tag(&mut buf.recv[..], tag);
+            }
+            (None, None) => {}
+        }
+        if to.is_some() {
+            self.halo_bytes += 8 * send.len() as u64;
+        }
+        if from.is_some() {
+            for (&i, &v) in recv.iter().zip(&buf.recv) {
+                x[i] = v;
+            }
+        }
+    }
+}
+
+/// Scratch of the halo exchange.
+#[derive(Default)]
+pub struct HaloBuffers {
+    send: Vec<f64>,
+    recv: Vec<f64>,
+}
+
+/// What a distributed solve did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SolveInfo {
+    /// CG iterations.
+    pub iterations: usize,
+    /// The final true relative residual `||b - A phi|| / ||b_free||`.
+    pub residual: f64,
+    /// Seconds of the solve on this rank (set-up not included).
+    pub seconds: f64,
+}
+
+/// The sum of `a[i] b[i]` over the owned runs, in fixed blocks of 1024 summed in order (the
+/// same bits for any thread count).
+fn owned_dot(runs: &[Range<usize>], a: &[f64], b: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for r in runs {
+        for (x, y) in a[r.clone()].chunks(1024).zip(b[r.clone()].chunks(1024)) {
+            s += x.iter().zip(y).map(|(u, v)| u * v).sum::<f64>();
+        }
+    }
+    s
+}
+
+/// One rank's part of the potential problem.
+pub struct DistributedPotential {
+    /// The rank's slab.
+    pub slab: Slab,
+    /// The global mesh's lines (the tensor product; no node data).
+    pub global: Mesh,
+    /// The local mesh (owned cells plus the ghost cells below), shifted by `offset`.
+    pub mesh: Mesh,
+    /// Where the local mesh starts along the slab axis (m).
+    pub offset: f64,
+    a: Csr,
+    b: Vec<f64>,
+    fixed: Vec<bool>,
+    runs: Vec<Range<usize>>,
+    halo: Halo,
+    /// The preconditioner: the V-cycle of the owned block, on the owned mesh's numbering.
+    mg: Multigrid,
+    /// For each node of the owned mesh, its local node.
+    block_nodes: Vec<usize>,
+    block_r: Vec<f64>,
+    block_z: Vec<f64>,
+    buf: HaloBuffers,
+    /// The potential on the local nodes (ghosts current after a solve).
+    pub phi: Vec<f64>,
+    /// The solver's options.
+    pub options: PotentialOptions,
+    /// Seconds of this rank's set-up.
+    pub setup_seconds: f64,
+}
+
+/// The electrodes as this rank's local mesh sees them: shifted along the axis; one on a wall
+/// across the axis only on the rank whose local mesh has that wall (the local mesh's own end
+/// planes elsewhere are interior planes of the box).
+fn local_electrodes(
+    slab: &Slab,
+    offset: f64,
+    electrodes: &[ElectrodePatch],
+) -> Vec<ElectrodePatch> {
+    electrodes
+        .iter()
+        .filter(|e| {
+            e.wall.axis() != slab.axis
+                || if e.wall.is_upper() {
+                    slab.is_last()
+                } else {
+                    slab.rank == 0
+                }
+        })
+        .map(|e| {
+            let mut e = e.clone();
+            for x in &mut e.extent[slab.axis] {
+                *x -= offset;
+            }
+            e
+        })
+        .collect()
+}
+
+impl DistributedPotential {
+    /// Set up this rank's part of the scenario's potential problem (particle-free or with
+    /// its dielectric particles, as `depsim field` solves it).
+    pub fn for_scenario(
+        sc: &Scenario,
+        options: PotentialOptions,
+        comm: &mut SlabComm,
+    ) -> Result<Self, String> {
+        let t = Instant::now();
+        let (rank, size) = comm.rank_size();
+        let global = scenario_mesh(sc).map_err(|e| e.to_string())?;
+        let electrodes = scenario_electrodes(sc).map_err(|e| e.to_string())?;
+        let slab = Slab::new(global.cells(), size, rank)?;
+        let mesh = slab.local_mesh(&global);
+        let offset = slab.offset(&global);
+        let bc = electrode_dirichlet(&mesh, &local_electrodes(&slab, offset, &electrodes));
+        let fixed_count = {
+            let mut n = [bc.fixed.iter().filter(|&&f| f).count() as f64];
+            comm.sum(&mut n);
+            n[0]
+        };
+        if fixed_count == 0.0 {
+            return Err("electrodes: no mesh node lies on any electrode".into());
+        }
+        let spheres: Vec<Sphere> = scenario_spheres(sc)
+            .into_iter()
+            .map(|mut s| {
+                s.center[slab.axis] -= offset;
+                s
+            })
+            .collect();
+        let (a, b) = assemble_system(&mesh, sc.fluid.permittivity, &spheres, &bc, &options);
+
+        // The owned block on the owned mesh: the rows of its nodes with the columns of the
+        // ghosts below dropped; the ghost plane above (not on the last rank) held fixed, its
+        // row the diagonal alone, as an electrode's.
+        let own_mesh = slab.owned_mesh(&global);
+        let block_nodes = slab.owned_mesh_nodes();
+        let mut to_block = vec![u32::MAX; mesh.n_p2()];
+        for (k, &l) in block_nodes.iter().enumerate() {
+            to_block[l] = k as u32;
+        }
+        let top = slab.local_planes().len() - 1;
+        let ghost_top: Vec<bool> = {
+            let mut g = vec![false; mesh.n_p2()];
+            if !slab.is_last() {
+                for n in slab.plane_nodes(top..top + 1) {
+                    g[n] = true;
+                }
+            }
+            g
+        };
+        let mut rows = Vec::with_capacity(block_nodes.len());
+        let mut trip_vals = Vec::with_capacity(a.nnz());
+        for &l in &block_nodes {
+            let mut cols = vec![];
+            for (&c, &v) in a.row_cols(l).iter().zip(a.row_vals(l)) {
+                let c = c as usize;
+                let keep = if ghost_top[l] {
+                    c == l
+                } else {
+                    to_block[c] != u32::MAX && (!ghost_top[c] || c == l)
+                };
+                if keep {
+                    cols.push(to_block[c]);
+                    trip_vals.push(v);
+                }
+            }
+            rows.push(cols);
+        }
+        let mut block = Csr::from_sorted_rows(block_nodes.len(), block_nodes.len(), &rows);
+        block.vals = trip_vals;
+        let block_bc = Dirichlet {
+            fixed: block_nodes
+                .iter()
+                .map(|&l| bc.fixed[l] || ghost_top[l])
+                .collect(),
+            value: vec![0.0; block_nodes.len()],
+        };
+        let mg = build_multigrid(&own_mesh, block, &block_bc, &options.multigrid)
+            .map_err(|e| e.to_string())?;
+
+        let phi = (0..mesh.n_p2())
+            .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
+            .collect();
+        let nb = block_nodes.len();
+        Ok(DistributedPotential {
+            runs: slab.owned_runs(),
+            halo: slab.halo(),
+            slab,
+            global,
+            mesh,
+            offset,
+            a,
+            b,
+            fixed: bc.fixed,
+            mg,
+            block_nodes,
+            block_r: vec![0.0; nb],
+            block_z: vec![0.0; nb],
+            buf: HaloBuffers::default(),
+            phi,
+            options,
+            setup_seconds: t.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Number of local nodes (owned and ghosts) and of owned nodes.
+    pub fn nodes(&self) -> (usize, usize) {
+        (self.mesh.n_p2(), self.runs.iter().map(|r| r.len()).sum())
+    }
+
+    /// The owned nodes as runs of local indices.
+    pub fn owned_runs(&self) -> &[Range<usize>] {
+        &self.runs
+    }
+
+    /// `y = A x` on the owned rows (the other entries of `y` untouched).
+    fn matvec(&self, x: &[f64], y: &mut [f64]) {
+        use rayon::prelude::*;
+        let a = &self.a;
+        for r in &self.runs {
+            y[r.clone()]
+                .par_chunks_mut(4096)
+                .enumerate()
+                .for_each(|(k, chunk)| {
+                    let first = r.start + 4096 * k;
+                    for (j, yi) in chunk.iter_mut().enumerate() {
+                        let i = first + j;
+                        let (lo, hi) = (a.row_ptr[i], a.row_ptr[i + 1]);
+                        *yi = a.col_idx[lo..hi]
+                            .iter()
+                            .zip(&a.vals[lo..hi])
+                            .map(|(&c, &v)| v * x[c as usize])
+                            .sum();
+                    }
+                });
+        }
+    }
+
+    /// `z = M r` on the owned nodes: the owned block's V-cycle.
+    fn precondition(&mut self, r: &[f64], z: &mut [f64]) {
+        for (k, &l) in self.block_nodes.iter().enumerate() {
+            self.block_r[k] = if self.fixed[l] { 0.0 } else { r[l] };
+        }
+        self.mg.apply(&self.block_r, &mut self.block_z);
+        for (k, &l) in self.block_nodes.iter().enumerate() {
+            z[l] = self.block_z[k];
+        }
+    }
+
+    /// `r = b - A phi` on the owned rows (ghosts of `phi` brought up to date first); returns
+    /// `||r||^2` over all ranks.
+    fn residual(&mut self, comm: &mut SlabComm, r: &mut [f64]) -> f64 {
+        comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
+        self.matvec(&self.phi, r);
+        for run in &self.runs {
+            for i in run.clone() {
+                r[i] = self.b[i] - r[i];
+            }
+        }
+        let mut s = [owned_dot(&self.runs, r, r)];
+        comm.sum(&mut s);
+        s[0]
+    }
+
+    /// Solve from the electrodes' values (zero elsewhere) to `options.rtol` relative to the
+    /// free nodes' right-hand side, as the serial solver's cold solve.
+    pub fn solve(&mut self, comm: &mut SlabComm) -> Result<SolveInfo, String> {
+        let t = Instant::now();
+        let n = self.mesh.n_p2();
+        for (i, p) in self.phi.iter_mut().enumerate() {
+            if !self.fixed[i] {
+                *p = 0.0;
+            }
+        }
+        let mut norms = [0.0, 0.0];
+        for run in &self.runs {
+            for i in run.clone() {
+                norms[usize::from(self.fixed[i])] += self.b[i] * self.b[i];
+            }
+        }
+        comm.sum(&mut norms);
+        let bf = norms[0].sqrt();
+        if bf == 0.0 {
+            comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
+            return Ok(SolveInfo {
+                iterations: 0,
+                residual: 0.0,
+                seconds: t.elapsed().as_secs_f64(),
+            });
+        }
+        let tol = self.options.rtol * bf;
+        let (mut r, mut z, mut p, mut q) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let mut rnorm = self.residual(comm, &mut r).sqrt();
+        let mut it = 0;
+        let mut restarts = 0;
+        'outer: loop {
+            if rnorm <= tol {
+                break;
+            }
+            self.precondition(&r, &mut z);
+            let mut rz = [owned_dot(&self.runs, &r, &z)];
+            comm.sum(&mut rz);
+            let mut rz = rz[0];
+            p.copy_from_slice(&z);
+            loop {
+                if it >= self.options.max_iter {
+                    return Err(format!(
+                        "potential solve failed in distributed CG: no convergence in {it} iterations \
+                         (relative residual {:.3e}, tolerance {:.1e})",
+                        rnorm / bf,
+                        self.options.rtol
+                    ));
+                }
+                it += 1;
+                comm.exchange(&self.halo, &mut p, &mut self.buf);
+                self.matvec(&p, &mut q);
+                let mut pq = [owned_dot(&self.runs, &p, &q)];
+                comm.sum(&mut pq);
+                if pq[0].is_nan() || pq[0] <= 0.0 {
+                    return Err(format!(
+                        "potential solve failed in distributed CG: breakdown at iteration {it} (p.Ap = {:e})",
+                        pq[0]
+                    ));
+                }
+                let alpha = rz / pq[0];
+                for run in &self.runs {
+                    for i in run.clone() {
+                        self.phi[i] += alpha * p[i];
+                        r[i] -= alpha * q[i];
+                    }
+                }
+                self.precondition(&r, &mut z);
+                let mut s = [owned_dot(&self.runs, &r, &r), owned_dot(&self.runs, &r, &z)];
+                comm.sum(&mut s);
+                rnorm = s[0].sqrt();
+                if !rnorm.is_finite() {
+                    return Err(format!(
+                        "potential solve failed in distributed CG: not finite at iteration {it}"
+                    ));
+                }
+                if rnorm <= tol {
+                    // Confirmed with the true residual; restarted from it where the
+                    // recurrence drifted (at most twice).
+                    rnorm = self.residual(comm, &mut r).sqrt();
+                    if rnorm <= tol || restarts == 2 {
+                        break 'outer;
+                    }
+                    restarts += 1;
+                    continue 'outer;
+                }
+                let beta = s[1] / rz;
+                rz = s[1];
+                for run in &self.runs {
+                    for i in run.clone() {
+                        p[i] = z[i] + beta * p[i];
+                    }
+                }
+            }
+        }
+        comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
+        Ok(SolveInfo {
+            iterations: it,
+            residual: rnorm / bf,
+            seconds: t.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// The potential at the global point `x` if this rank owns the cell holding it (a point on
+    /// a plane between two slabs goes to the upper one, as `Mesh::locate` does): the P2
+    /// interpolation in its tetrahedron, as the serial `FieldSolution::at`.
+    pub fn at(&self, x: [f64; 3]) -> Option<f64> {
+        let loc = self.global.locate(x)?;
+        if !self.slab.cells.contains(&loc.cell[self.slab.axis]) {
+            return None;
+        }
+        let mut c = loc.cell;
+        c[self.slab.axis] -= self.slab.local_cells.start;
+        let nodes = self.mesh.tet_nodes(c, loc.tet);
+        let w = depsim::fem::p2_values(loc.bary);
+        Some((0..10).map(|a| w[a] * self.phi[nodes[a]]).sum())
+    }
+}
