@@ -182,7 +182,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let solve_s = per_rank(&mut comm, info.seconds);
     let setup_s = per_rank(&mut comm, dp.setup_seconds);
     say(format!(
-        "potential: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with block-Jacobi multigrid: \
+        "potential: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with two-level multigrid: \
          {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s",
         dp.global.n_p2(),
         ["x", "y", "z"][dp.slab.axis],
@@ -251,7 +251,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "slab_axis": AXES[dp.slab.axis],
             "dofs": dp.global.n_p2(),
             "solver": {
-                "method": "distributed CG, block-Jacobi preconditioner (multigrid V-cycle of each rank's owned block)",
+                "method": "distributed CG; one rank: the serial multigrid V-cycle; more: two-level, block-Jacobi V-cycles of each rank's owned block balanced with a global coarse grid",
                 "iterations": info.iterations,
                 "residual": info.residual,
                 "rtol": opts.rtol,

@@ -5,6 +5,7 @@
 //! and nodes, ghosts, the rank's local mesh, the halo's index maps), without MPI. With the
 //! feature `mpi`: `potential`, the distributed potential solve on it.
 
+pub mod coarse;
 #[cfg(feature = "mpi")]
 pub mod potential;
 pub mod slab;

@@ -7,11 +7,17 @@
 //! the owned rows: before each product the ghost values come from the neighbours (the halo
 //! exchange on the Cartesian communicator), the inner products are sums over the owned nodes
 //! in fixed blocks and then one `MPI_Allreduce` (two numbers at a time where CG needs two).
-//! The preconditioner is block Jacobi: on each rank the library's multigrid V-cycle of the
-//! block of its owned nodes (the matrix on its own cells with the ghost plane above held
-//! fixed), so one rank is the serial solver's preconditioner exactly and more ranks need a few
-//! more iterations (the blocks do not talk to each other within a V-cycle).
+//! The preconditioner on one rank is the library's multigrid V-cycle, the serial solver's
+//! exactly. On more it is two-level: the block-Jacobi V-cycle `B` (each rank the multigrid of
+//! the block of its owned nodes: the matrix on its own cells with the ghost plane above held
+//! fixed) balanced with a coarse correction `Q = P A_c^{-1} P^T` on a global grid of every
+//! `f`-th grid line ([`crate::coarse`], at most [`COARSE_MAX_VERTICES`] vertices; `A_c`
+//! summed over the ranks once and factored on each): `Q r + (I - Q A) B (I - A Q) r`. The
+//! blocks alone lose the coupling across the cuts (6 -> 40 -> 60 iterations on 1 / 2 / 4
+//! ranks for the cage at 64x32x64); with the coarse grid 6 -> 21 -> 24 -> 26 on 1 / 2 / 4 / 8,
+//! for three products with A an iteration instead of one.
 
+use crate::coarse::CoarseGrid;
 use crate::slab::{Halo, Slab};
 use depsim::assembly::Dirichlet;
 use depsim::electrostatics::{
@@ -23,6 +29,7 @@ use depsim::linalg::cg::Preconditioner;
 use depsim::linalg::{Csr, Multigrid};
 use depsim::mesh::Mesh;
 use depsim::scenario::Scenario;
+use faer::linalg::solvers::{Llt, Solve};
 use mpi::collective::SystemOperation;
 use mpi::point_to_point::send_receive_into_with_tags;
 use mpi::topology::{CartesianCommunicator, Rank};
@@ -194,6 +201,56 @@ fn owned_dot(runs: &[Range<usize>], a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
+/// The most vertices of the coarse grid (`coarse::CoarseGrid::at_most`): its dense matrix is
+/// summed over the ranks once (8 n^2 bytes) and factored on every rank.
+pub const COARSE_MAX_VERTICES: usize = 1000;
+
+/// The Cholesky factor of the coarse matrix `P^T A P`: each rank's owned rows' share, summed
+/// over the ranks. A coarse vertex that no free node reaches gets a unit diagonal (its
+/// correction is zero).
+fn coarse_matrix(
+    a: &Csr,
+    runs: &[Range<usize>],
+    rows: &[Vec<(u32, f64)>],
+    n: usize,
+    comm: &mut SlabComm,
+) -> Result<Llt<f64>, String> {
+    let mut ac = vec![0.0; n * n];
+    let mut ap: Vec<(u32, f64)> = Vec::with_capacity(64);
+    for run in runs {
+        for i in run.clone() {
+            if rows[i].is_empty() {
+                continue;
+            }
+            // (A P)_i, then P_i^T (A P)_i.
+            ap.clear();
+            for (&j, &v) in a.row_cols(i).iter().zip(a.row_vals(i)) {
+                for &(c, w) in &rows[j as usize] {
+                    match ap.iter_mut().find(|e| e.0 == c) {
+                        Some(e) => e.1 += v * w,
+                        None => ap.push((c, v * w)),
+                    }
+                }
+            }
+            for &(c1, w1) in &rows[i] {
+                let row = &mut ac[c1 as usize * n..(c1 as usize + 1) * n];
+                for &(c2, t) in &ap {
+                    row[c2 as usize] += w1 * t;
+                }
+            }
+        }
+    }
+    comm.sum(&mut ac);
+    for k in 0..n {
+        if ac[k * n + k] == 0.0 {
+            ac[k * n + k] = 1.0;
+        }
+    }
+    faer::Mat::from_fn(n, n, |i, j| ac[i * n + j])
+        .llt(faer::Side::Lower)
+        .map_err(|e| format!("potential set-up: the coarse matrix: {e:?}"))
+}
+
 /// One rank's part of the potential problem.
 pub struct DistributedPotential {
     /// The rank's slab.
@@ -213,6 +270,13 @@ pub struct DistributedPotential {
     mg: Multigrid,
     /// For each node of the owned mesh, its local node.
     block_nodes: Vec<usize>,
+    /// The coarse correction: the interpolation rows of the local nodes, the Cholesky factor
+    /// of the coarse matrix (dense, the same on every rank) and its order.
+    coarse_rows: Vec<Vec<(u32, f64)>>,
+    coarse_factor: Llt<f64>,
+    coarse_v: Vec<f64>,
+    /// Scratch vectors of the two-level preconditioner.
+    scratch: [Vec<f64>; 3],
     block_r: Vec<f64>,
     block_z: Vec<f64>,
     buf: HaloBuffers,
@@ -334,10 +398,16 @@ impl DistributedPotential {
         let mg = build_multigrid(&own_mesh, block, &block_bc, &options.multigrid)
             .map_err(|e| e.to_string())?;
 
+        let grid = CoarseGrid::at_most(global.cells(), COARSE_MAX_VERTICES);
+        let coarse_rows = grid.rows(&slab, &bc.fixed);
+        let coarse_n = grid.vertices();
+        let coarse_factor = coarse_matrix(&a, &slab.owned_runs(), &coarse_rows, coarse_n, comm)?;
+
         let phi = (0..mesh.n_p2())
             .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
             .collect();
         let nb = block_nodes.len();
+        let nl = mesh.n_p2();
         Ok(DistributedPotential {
             runs: slab.owned_runs(),
             halo: slab.halo(),
@@ -350,6 +420,10 @@ impl DistributedPotential {
             fixed: bc.fixed,
             mg,
             block_nodes,
+            coarse_rows,
+            coarse_factor,
+            coarse_v: vec![0.0; coarse_n],
+            scratch: [(); 3].map(|_| vec![0.0; nl]),
             block_r: vec![0.0; nb],
             block_z: vec![0.0; nb],
             buf: HaloBuffers::default(),
@@ -393,7 +467,7 @@ impl DistributedPotential {
     }
 
     /// `z = M r` on the owned nodes: the owned block's V-cycle.
-    fn precondition(&mut self, r: &[f64], z: &mut [f64]) {
+    fn block(&mut self, r: &[f64], z: &mut [f64]) {
         for (k, &l) in self.block_nodes.iter().enumerate() {
             self.block_r[k] = if self.fixed[l] { 0.0 } else { r[l] };
         }
@@ -401,6 +475,65 @@ impl DistributedPotential {
         for (k, &l) in self.block_nodes.iter().enumerate() {
             z[l] = self.block_z[k];
         }
+    }
+
+    /// `z = Q r = P A_c^{-1} P^T r` on the owned nodes (the restriction summed over the ranks,
+    /// the coarse system solved on every rank).
+    fn coarse(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
+        let c = &mut self.coarse_v;
+        c.fill(0.0);
+        for run in &self.runs {
+            for i in run.clone() {
+                for &(k, w) in &self.coarse_rows[i] {
+                    c[k as usize] += w * r[i];
+                }
+            }
+        }
+        comm.sum(c);
+        self.coarse_factor
+            .solve_in_place(faer::ColMut::from_slice_mut(c));
+        for run in &self.runs {
+            for i in run.clone() {
+                z[i] = self.coarse_rows[i]
+                    .iter()
+                    .map(|&(k, w)| w * c[k as usize])
+                    .sum::<f64>();
+            }
+        }
+    }
+
+    /// `y = A x` on the owned rows, the ghosts of `x` brought up to date first.
+    fn product(&mut self, comm: &mut SlabComm, x: &mut [f64], y: &mut [f64]) {
+        comm.exchange(&self.halo, x, &mut self.buf);
+        self.matvec(x, y);
+    }
+
+    /// `z = M r`: on one rank the owned block's V-cycle (the serial preconditioner); on more,
+    /// the balanced two-level form `Q r + (I - Q A) B (I - A Q) r` of that block-Jacobi
+    /// V-cycle `B` with the coarse correction `Q` (symmetric positive definite, so CG applies).
+    fn precondition(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
+        if self.slab.ranks == 1 {
+            self.block(r, z);
+            return;
+        }
+        let mut s = std::mem::take(&mut self.scratch);
+        let [q1, t, u] = &mut s;
+        self.coarse(comm, r, q1);
+        self.product(comm, q1, t);
+        for run in &self.runs {
+            for i in run.clone() {
+                t[i] = r[i] - t[i];
+            }
+        }
+        self.block(t, z);
+        self.product(comm, z, t);
+        self.coarse(comm, t, u);
+        for run in &self.runs {
+            for i in run.clone() {
+                z[i] += q1[i] - u[i];
+            }
+        }
+        self.scratch = s;
     }
 
     /// `r = b - A phi` on the owned rows (ghosts of `phi` brought up to date first); returns
@@ -453,7 +586,7 @@ impl DistributedPotential {
             if rnorm <= tol {
                 break;
             }
-            self.precondition(&r, &mut z);
+            self.precondition(comm, &r, &mut z);
             let mut rz = [owned_dot(&self.runs, &r, &z)];
             comm.sum(&mut rz);
             let mut rz = rz[0];
@@ -485,7 +618,7 @@ impl DistributedPotential {
                         r[i] -= alpha * q[i];
                     }
                 }
-                self.precondition(&r, &mut z);
+                self.precondition(comm, &r, &mut z);
                 let mut s = [owned_dot(&self.runs, &r, &r), owned_dot(&self.runs, &r, &z)];
                 comm.sum(&mut s);
                 rnorm = s[0].sqrt();
