@@ -173,11 +173,26 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let dp =
         DistributedPotential::for_scenario(&sc, opts.clone(), &mut comm).map_err(AppError::input);
     let mut dp = agree(&mut comm, dp)?;
+    // The counters of the set-up (the coarse matrix's sum is most of its bytes), so that the
+    // solve's are reported on their own.
+    let at_setup = (
+        comm.halo_bytes,
+        comm.reduce_bytes,
+        comm.exchanges,
+        comm.reductions,
+        comm.halo_seconds,
+        comm.reduce_seconds,
+    );
     let info = dp.solve(&mut comm).map_err(AppError::failed);
     let info = agree(&mut comm, info)?;
     // What the set-up and the solve sent, before the reporting below adds its own.
-    let sent = (comm.halo_bytes, comm.reduce_bytes);
-    let (exchanges, reductions) = (comm.exchanges, comm.reductions);
+    let sent = (comm.halo_bytes - at_setup.0, comm.reduce_bytes - at_setup.1);
+    let setup_bytes = at_setup.0 + at_setup.1;
+    let (exchanges, reductions) = (comm.exchanges - at_setup.2, comm.reductions - at_setup.3);
+    let (halo_s, reduce_s) = (
+        comm.halo_seconds - at_setup.4,
+        comm.reduce_seconds - at_setup.5,
+    );
     let (local_nodes, owned_nodes) = dp.nodes();
     let solve_s = per_rank(&mut comm, info.seconds);
     let setup_s = per_rank(&mut comm, dp.setup_seconds);
@@ -212,12 +227,22 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         None => None,
     };
     let bytes = per_rank(&mut comm, (sent.0 + sent.1) as f64);
+    let setup_sent = per_rank(&mut comm, setup_bytes as f64);
     let halo = per_rank(&mut comm, sent.0 as f64);
     let reduce = per_rank(&mut comm, sent.1 as f64);
     let owned = per_rank(&mut comm, owned_nodes as f64);
     let local = per_rank(&mut comm, local_nodes as f64);
     let cells = per_rank(&mut comm, dp.slab.cells.len() as f64);
     let rss = per_rank(&mut comm, peak_rss() as f64);
+    let k = &dp.kernel_seconds;
+    let seconds = [
+        ("matvec", k.matvec.get()),
+        ("vcycle", k.vcycle),
+        ("coarse", k.coarse),
+        ("halo", halo_s),
+        ("allreduce", reduce_s),
+    ]
+    .map(|(name, v)| (name, per_rank(&mut comm, v)));
     let result = if rank == 0 {
         let ranks: Vec<serde_json::Value> = (0..size)
             .map(|r| {
@@ -230,8 +255,13 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                     "halo_bytes_sent": halo[r] as u64,
                     "reduce_bytes_sent": reduce[r] as u64,
                     "bytes_sent": bytes[r] as u64,
+                    "setup_bytes_sent": setup_sent[r] as u64,
                     "setup_seconds": setup_s[r],
                     "solve_seconds": solve_s[r],
+                    "solve_seconds_by_kernel": seconds
+                        .iter()
+                        .map(|(name, v)| (name.to_string(), serde_json::json!(v[r])))
+                        .collect::<serde_json::Map<_, _>>(),
                 })
             })
             .collect();
@@ -256,6 +286,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                 "residual": info.residual,
                 "rtol": opts.rtol,
                 "halo_exchanges": exchanges,
+                "iterations_note": "halo exchanges and all-reductions of the solve (the set-up's apart, in setup_bytes_sent)",
                 "allreduces": reductions,
             },
             "probes": probes_json,
@@ -287,7 +318,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                 );
             }
             println!(
-                "peak memory per rank: {} MB; bytes sent per rank: {}",
+                "peak memory per rank: {} MB; bytes sent per rank in the solve: {}",
                 rss.iter()
                     .map(|b| format!("{:.1}", b / 1e6))
                     .collect::<Vec<_>>()

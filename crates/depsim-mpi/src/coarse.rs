@@ -65,33 +65,60 @@ impl CoarseGrid {
         [(j, 1.0 - t), (j + 1, t)]
     }
 
-    /// The interpolation weights at every local node of `slab` (rows of P: coarse vertex,
-    /// weight; zero weights left out), empty rows at the nodes `fixed` holds.
-    pub fn rows(&self, slab: &Slab, fixed: &[bool]) -> Vec<Vec<(u32, f64)>> {
+    /// The interpolation at the local nodes of `slab`, zero at the nodes `fixed` holds.
+    pub fn interpolation(&self, slab: &Slab, fixed: Vec<bool>) -> Interpolation {
         let d = slab.local_dims();
         let start = slab.local_planes().start;
-        (0..slab.local_nodes())
-            .map(|n| {
-                if fixed[n] {
-                    return vec![];
-                }
-                let mut p = [n % d[0], (n / d[0]) % d[1], n / (d[0] * d[1])];
-                p[slab.axis] += start;
-                let w = [0, 1, 2].map(|k| self.axis_weights(k, p[k]));
-                let mut row = Vec::with_capacity(8);
-                for &(cz, wz) in &w[2] {
-                    for &(cy, wy) in &w[1] {
-                        for &(cx, wx) in &w[0] {
-                            let v = wx * wy * wz;
-                            if v != 0.0 {
-                                row.push((self.index([cx, cy, cz]) as u32, v));
-                            }
-                        }
+        let axes = [0, 1, 2].map(|k| {
+            let first = if k == slab.axis { start } else { 0 };
+            (first..first + d[k])
+                .map(|p| {
+                    let [(a, wa), (b, wb)] = self.axis_weights(k, p);
+                    [(a as u32, wa), (b as u32, wb)]
+                })
+                .collect()
+        });
+        Interpolation {
+            axes,
+            dims: d,
+            coarse: [self.lines[0].len(), self.lines[1].len()],
+            fixed,
+        }
+    }
+}
+
+/// The rows of P at a rank's local nodes, held as its three one-dimensional factors (a few
+/// numbers per grid line, nothing per node).
+pub struct Interpolation {
+    axes: [Vec<[(u32, f64); 2]>; 3],
+    dims: [usize; 3],
+    coarse: [usize; 2],
+    fixed: Vec<bool>,
+}
+
+impl Interpolation {
+    /// Call `f(vertex, weight)` for every coarse vertex of the row of local node `n` (none for a
+    /// fixed node; zero weights left out).
+    #[inline]
+    pub fn row(&self, n: usize, mut f: impl FnMut(usize, f64)) {
+        if self.fixed[n] {
+            return;
+        }
+        let d = self.dims;
+        let p = [n % d[0], (n / d[0]) % d[1], n / (d[0] * d[1])];
+        let [wx, wy, wz] = [0, 1, 2].map(|k| self.axes[k][p[k]]);
+        for &(cz, az) in &wz {
+            for &(cy, ay) in &wy {
+                for &(cx, ax) in &wx {
+                    let w = ax * ay * az;
+                    if w != 0.0 {
+                        let v = cx as usize
+                            + self.coarse[0] * (cy as usize + self.coarse[1] * cz as usize);
+                        f(v, w);
                     }
                 }
-                row
-            })
-            .collect()
+            }
+        }
     }
 }
 
@@ -112,16 +139,19 @@ mod tests {
                     let s = Slab::new(cells, p, r).unwrap();
                     let mut fixed = vec![false; s.local_nodes()];
                     fixed[0] = true;
-                    let rows = g.rows(&s, &fixed);
-                    assert!(rows[0].is_empty());
+                    let p = g.interpolation(&s, fixed);
+                    let mut first = vec![];
+                    p.row(0, |c, w| first.push((c, w)));
+                    assert!(first.is_empty());
                     let d = s.local_dims();
-                    for (n, row) in rows.iter().enumerate().skip(1) {
+                    for n in 1..s.local_nodes() {
+                        let mut row = vec![];
+                        p.row(n, |c, w| row.push((c, w)));
                         let mut q = [n % d[0], (n / d[0]) % d[1], n / (d[0] * d[1])];
                         q[s.axis] += s.local_planes().start;
                         let want = lin(0.5 * q[0] as f64, 0.5 * q[1] as f64, 0.5 * q[2] as f64);
                         let (mut sum, mut got) = (0.0, 0.0);
-                        for &(c, w) in row {
-                            let c = c as usize;
+                        for (c, w) in row {
                             let nx = g.lines[0].len();
                             let ny = g.lines[1].len();
                             let v = [c % nx, (c / nx) % ny, c / (nx * ny)];

@@ -17,7 +17,7 @@
 //! ranks for the cage at 64x32x64); with the coarse grid 6 -> 21 -> 24 -> 26 on 1 / 2 / 4 / 8,
 //! for three products with A an iteration instead of one.
 
-use crate::coarse::CoarseGrid;
+use crate::coarse::{CoarseGrid, Interpolation};
 use crate::slab::{Halo, Slab};
 use depsim::assembly::Dirichlet;
 use depsim::electrostatics::{
@@ -54,6 +54,10 @@ pub struct SlabComm {
     pub exchanges: u64,
     /// All-reductions done.
     pub reductions: u64,
+    /// Seconds in halo exchanges (with the waits for the neighbours).
+    pub halo_seconds: f64,
+    /// Seconds in all-reductions (with the waits for the slowest rank).
+    pub reduce_seconds: f64,
 }
 
 impl SlabComm {
@@ -72,6 +76,8 @@ impl SlabComm {
             reduce_bytes: 0,
             exchanges: 0,
             reductions: 0,
+            halo_seconds: 0.0,
+            reduce_seconds: 0.0,
         }
     }
 
@@ -83,11 +89,13 @@ impl SlabComm {
     /// Sum `v` over all ranks, element by element (in rank order on every rank: the MPI
     /// library's reduction is deterministic for a fixed rank count).
     pub fn sum(&mut self, v: &mut [f64]) {
+        let t = Instant::now();
         let local = v.to_vec();
         self.cart
             .all_reduce_into(&local[..], v, SystemOperation::sum());
         self.reduce_bytes += 8 * v.len() as u64;
         self.reductions += 1;
+        self.reduce_seconds += t.elapsed().as_secs_f64();
     }
 
     /// The largest of `v` over all ranks.
@@ -103,6 +111,7 @@ impl SlabComm {
     /// The ghost values of `x` from the neighbours: first upwards (each rank's two top owned
     /// planes to the rank above), then downwards (the first owned plane to the rank below).
     pub fn exchange(&mut self, halo: &Halo, x: &mut [f64], buf: &mut HaloBuffers) {
+        let t = Instant::now();
         self.shift(
             &halo.send_up,
             &halo.recv_down,
@@ -122,6 +131,7 @@ impl SlabComm {
             2,
         );
         self.exchanges += 1;
+        self.halo_seconds += t.elapsed().as_secs_f64();
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -211,33 +221,28 @@ pub const COARSE_MAX_VERTICES: usize = 1000;
 fn coarse_matrix(
     a: &Csr,
     runs: &[Range<usize>],
-    rows: &[Vec<(u32, f64)>],
+    rows: &Interpolation,
     n: usize,
     comm: &mut SlabComm,
 ) -> Result<Llt<f64>, String> {
     let mut ac = vec![0.0; n * n];
-    let mut ap: Vec<(u32, f64)> = Vec::with_capacity(64);
+    let mut ap: Vec<(usize, f64)> = Vec::with_capacity(64);
     for run in runs {
         for i in run.clone() {
-            if rows[i].is_empty() {
-                continue;
-            }
             // (A P)_i, then P_i^T (A P)_i.
             ap.clear();
             for (&j, &v) in a.row_cols(i).iter().zip(a.row_vals(i)) {
-                for &(c, w) in &rows[j as usize] {
-                    match ap.iter_mut().find(|e| e.0 == c) {
-                        Some(e) => e.1 += v * w,
-                        None => ap.push((c, v * w)),
-                    }
-                }
+                rows.row(j as usize, |c, w| match ap.iter_mut().find(|e| e.0 == c) {
+                    Some(e) => e.1 += v * w,
+                    None => ap.push((c, v * w)),
+                });
             }
-            for &(c1, w1) in &rows[i] {
-                let row = &mut ac[c1 as usize * n..(c1 as usize + 1) * n];
+            rows.row(i, |c1, w1| {
+                let row = &mut ac[c1 * n..(c1 + 1) * n];
                 for &(c2, t) in &ap {
-                    row[c2 as usize] += w1 * t;
+                    row[c2] += w1 * t;
                 }
-            }
+            });
         }
     }
     comm.sum(&mut ac);
@@ -249,6 +254,15 @@ fn coarse_matrix(
     faer::Mat::from_fn(n, n, |i, j| ac[i * n + j])
         .llt(faer::Side::Lower)
         .map_err(|e| format!("potential set-up: the coarse matrix: {e:?}"))
+}
+
+/// The coarse correction of the two-level preconditioner: the interpolation at the local
+/// nodes, the Cholesky factor of the coarse matrix (dense, the same on every rank) and a
+/// coarse vector.
+struct Coarse {
+    rows: Interpolation,
+    factor: Llt<f64>,
+    v: Vec<f64>,
 }
 
 /// One rank's part of the potential problem.
@@ -270,11 +284,8 @@ pub struct DistributedPotential {
     mg: Multigrid,
     /// For each node of the owned mesh, its local node.
     block_nodes: Vec<usize>,
-    /// The coarse correction: the interpolation rows of the local nodes, the Cholesky factor
-    /// of the coarse matrix (dense, the same on every rank) and its order.
-    coarse_rows: Vec<Vec<(u32, f64)>>,
-    coarse_factor: Llt<f64>,
-    coarse_v: Vec<f64>,
+    /// The coarse correction (more than one rank).
+    coarse: Option<Coarse>,
     /// Scratch vectors of the two-level preconditioner.
     scratch: [Vec<f64>; 3],
     block_r: Vec<f64>,
@@ -286,6 +297,20 @@ pub struct DistributedPotential {
     pub options: PotentialOptions,
     /// Seconds of this rank's set-up.
     pub setup_seconds: f64,
+    /// Seconds of this rank's products with A (owned rows), V-cycles of its block, and coarse
+    /// corrections (without their all-reductions).
+    pub kernel_seconds: KernelSeconds,
+}
+
+/// Seconds of a rank's kernels, summed over its solves.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct KernelSeconds {
+    /// Products with A on the owned rows.
+    pub matvec: std::cell::Cell<f64>,
+    /// V-cycles of the owned block.
+    pub vcycle: f64,
+    /// The coarse corrections' restriction, solve and interpolation.
+    pub coarse: f64,
 }
 
 /// The electrodes as this rank's local mesh sees them: shifted along the axis; one on a wall
@@ -398,10 +423,19 @@ impl DistributedPotential {
         let mg = build_multigrid(&own_mesh, block, &block_bc, &options.multigrid)
             .map_err(|e| e.to_string())?;
 
-        let grid = CoarseGrid::at_most(global.cells(), COARSE_MAX_VERTICES);
-        let coarse_rows = grid.rows(&slab, &bc.fixed);
-        let coarse_n = grid.vertices();
-        let coarse_factor = coarse_matrix(&a, &slab.owned_runs(), &coarse_rows, coarse_n, comm)?;
+        let coarse = if size > 1 {
+            let grid = CoarseGrid::at_most(global.cells(), COARSE_MAX_VERTICES);
+            let rows = grid.interpolation(&slab, bc.fixed.clone());
+            let n = grid.vertices();
+            let factor = coarse_matrix(&a, &slab.owned_runs(), &rows, n, comm)?;
+            Some(Coarse {
+                rows,
+                factor,
+                v: vec![0.0; n],
+            })
+        } else {
+            None
+        };
 
         let phi = (0..mesh.n_p2())
             .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
@@ -420,16 +454,15 @@ impl DistributedPotential {
             fixed: bc.fixed,
             mg,
             block_nodes,
-            coarse_rows,
-            coarse_factor,
-            coarse_v: vec![0.0; coarse_n],
-            scratch: [(); 3].map(|_| vec![0.0; nl]),
+            coarse,
+            scratch: [(); 3].map(|_| vec![0.0; if size > 1 { nl } else { 0 }]),
             block_r: vec![0.0; nb],
             block_z: vec![0.0; nb],
             buf: HaloBuffers::default(),
             phi,
             options,
             setup_seconds: t.elapsed().as_secs_f64(),
+            kernel_seconds: KernelSeconds::default(),
         })
     }
 
@@ -446,6 +479,7 @@ impl DistributedPotential {
     /// `y = A x` on the owned rows (the other entries of `y` untouched).
     fn matvec(&self, x: &[f64], y: &mut [f64]) {
         use rayon::prelude::*;
+        let t = Instant::now();
         let a = &self.a;
         for r in &self.runs {
             y[r.clone()]
@@ -464,6 +498,8 @@ impl DistributedPotential {
                     }
                 });
         }
+        let m = &self.kernel_seconds.matvec;
+        m.set(m.get() + t.elapsed().as_secs_f64());
     }
 
     /// `z = M r` on the owned nodes: the owned block's V-cycle.
@@ -471,7 +507,9 @@ impl DistributedPotential {
         for (k, &l) in self.block_nodes.iter().enumerate() {
             self.block_r[k] = if self.fixed[l] { 0.0 } else { r[l] };
         }
+        let t = Instant::now();
         self.mg.apply(&self.block_r, &mut self.block_z);
+        self.kernel_seconds.vcycle += t.elapsed().as_secs_f64();
         for (k, &l) in self.block_nodes.iter().enumerate() {
             z[l] = self.block_z[k];
         }
@@ -480,26 +518,30 @@ impl DistributedPotential {
     /// `z = Q r = P A_c^{-1} P^T r` on the owned nodes (the restriction summed over the ranks,
     /// the coarse system solved on every rank).
     fn coarse(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
-        let c = &mut self.coarse_v;
+        let t = Instant::now();
+        let Some(co) = self.coarse.as_mut() else {
+            return;
+        };
+        let c = &mut co.v;
         c.fill(0.0);
         for run in &self.runs {
             for i in run.clone() {
-                for &(k, w) in &self.coarse_rows[i] {
-                    c[k as usize] += w * r[i];
-                }
+                co.rows.row(i, |k, w| c[k] += w * r[i]);
             }
         }
+        let mut seconds = t.elapsed().as_secs_f64();
         comm.sum(c);
-        self.coarse_factor
-            .solve_in_place(faer::ColMut::from_slice_mut(c));
+        let t = Instant::now();
+        co.factor.solve_in_place(faer::ColMut::from_slice_mut(c));
         for run in &self.runs {
             for i in run.clone() {
-                z[i] = self.coarse_rows[i]
-                    .iter()
-                    .map(|&(k, w)| w * c[k as usize])
-                    .sum::<f64>();
+                let mut v = 0.0;
+                co.rows.row(i, |k, w| v += w * c[k]);
+                z[i] = v;
             }
         }
+        seconds += t.elapsed().as_secs_f64();
+        self.kernel_seconds.coarse += seconds;
     }
 
     /// `y = A x` on the owned rows, the ghosts of `x` brought up to date first.
@@ -512,7 +554,7 @@ impl DistributedPotential {
     /// the balanced two-level form `Q r + (I - Q A) B (I - A Q) r` of that block-Jacobi
     /// V-cycle `B` with the coarse correction `Q` (symmetric positive definite, so CG applies).
     fn precondition(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
-        if self.slab.ranks == 1 {
+        if self.coarse.is_none() {
             self.block(r, z);
             return;
         }
