@@ -1,0 +1,77 @@
+#!/usr/bin/env python3
+"""The model of docs/SCALING.md: the time of one distributed potential solve on P ranks.
+
+    T(P) = N_it(P) * (t_compute + t_halo + t_reduce + t_coarse)
+
+t_compute: the owned rows' bytes of one iteration over the rank's memory bandwidth. One
+iteration of the two-level CG is 3 products with A (12 bytes per stored entry, 27.7 entries a
+row, + 16 bytes a row: 349 bytes a row, docs/BENCHMARKS.md "Hardware limits"), one V-cycle of
+the rank's block (R_VC products' worth, measured: the V-cycle's seconds over a product's on one
+rank), two coarse restrictions and interpolations (R_C products' worth each) and about 20
+vector sweeps of 8 bytes (CG's updates and dots, the preconditioner's
+combinations): (3 + 2 R_C + R_VC) * 349 + 160 bytes a node (one rank: (1 + R_VC) * 349 + 160).
+t_halo: 3 exchanges an iteration, each two shifts in turn (2 planes up, 1 down): 2 alpha +
+3 * plane * 8 / beta.
+t_reduce: 2 all-reductions of 1-2 numbers and 2 of the coarse vector (n_c numbers), each
+2 log2(P) (alpha + bytes / beta) (recursive doubling).
+t_coarse: the coarse solve on every rank: a dense triangular pair, 4 n_c^2 flops at 1 GFLOP/s
+(a memory-bound triangular solve), or, where that is out of reach, a sparse factor (see the
+docs).
+
+Usage: bench/mpi/model.py   (prints the check against this machine and the predictions).
+"""
+import math
+
+ROW_BYTES = 349.0  # one product with A, per row
+R_C = 0.6  # one coarse restriction + interpolation, in products (measured: 0.4-0.8)
+VEC_BYTES = 160.0  # vector sweeps of one iteration, per node
+
+
+def step_bytes_per_node(r_vc, products):
+    return (products + r_vc) * ROW_BYTES + VEC_BYTES
+
+
+def solve_time(n_nodes, plane, ranks, iterations, bw_rank, alpha, beta, n_coarse, r_vc,
+               coarse_flops=1e9):
+    owned = n_nodes / ranks
+    # One rank: the serial preconditioner, one product an iteration; more: three, and two
+    # coarse restrictions and interpolations of R_C products' worth each (measured).
+    products = 1.0 if ranks == 1 else 3.0 + 2 * R_C
+    t_compute = owned * step_bytes_per_node(r_vc, products) / bw_rank
+    t_halo = 3 * (2 * alpha + 3 * plane * 8 / beta) if ranks > 1 else 0.0
+    lg = math.ceil(math.log2(ranks)) if ranks > 1 else 0
+    t_reduce = 2 * 2 * lg * (alpha + 16 / beta) + 2 * 2 * lg * (alpha + 8 * n_coarse / beta)
+    t_coarse = 2 * 4 * n_coarse**2 / coarse_flops if ranks > 1 else 0.0
+    per_it = t_compute + t_halo + t_reduce + t_coarse
+    return iterations * per_it, dict(compute=t_compute, halo=t_halo, reduce=t_reduce,
+                                     coarse=t_coarse, per_iteration=per_it)
+
+
+def show(label, total, parts):
+    print(f"{label}: {total:.3f} s per solve; per iteration "
+          + ", ".join(f"{k} {1e3 * v:.3f} ms" for k, v in parts.items()))
+
+
+if __name__ == "__main__":
+    # The measured inputs (docs/SCALING.md): the V-cycle is R_VC products on one rank.
+    R_VC = 5.4
+    # This machine: 64x32x64 cage, 1,081,665 nodes, plane 129 x 65; one rank alone at the
+    # product's measured 16.6 GB/s; two ranks each at half the two-thread triad.
+    n, plane = 1_081_665, 129 * 65
+    for ranks, its, bw in [(1, 6, 16.6e9), (2, 21, 10.5e9), (4, 24, 5.2e9), (8, 26, 2.6e9)]:
+        total, parts = solve_time(n, plane, ranks, its, bw, 1e-6, 5e9, 405, R_VC)
+        show(f"this VM, {ranks} ranks on 2 cores", total, parts)
+    # The 4 mm channel: 1024 x 128 x 96 cells (2049 x 257 x 193 = 1.02e8 P2 nodes), cut along
+    # its length; 64 ranks a node of 300 GB/s (4.7 GB/s a rank), 100 Gb/s InfiniBand
+    # (beta 12.5 GB/s, alpha 1.5 us).
+    n, plane = 2049 * 257 * 193, 257 * 193
+    for ranks, its, n_coarse in [(64, 34, 129 * 17 * 13), (512, 41, 513 * 17 * 13)]:
+        # A coarse grid with 2 coarse cells per slab, solved by a gathered sparse factor:
+        # modelled as 50 n_c log2 n_c flops of triangular solves at 1 GFLOP/s each way.
+        total, parts = solve_time(n, plane, ranks, its, 4.7e9, 1.5e-6, 12.5e9, 0, R_VC)
+        sparse = 2 * 50 * n_coarse * math.log2(n_coarse) / 1e9
+        gather = 2 * (2 * math.log2(ranks) * 1.5e-6 + 8 * n_coarse / 12.5e9)
+        parts["coarse"] = sparse + gather
+        parts["per_iteration"] += sparse + gather
+        show(f"4 mm channel, {ranks} ranks, {its} iterations, n_c = {n_coarse}",
+             its * parts["per_iteration"], parts)
