@@ -147,15 +147,14 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("{stem}-field")));
-    // One writer: rank 0 checks and locks the folder; the others write their pieces into it.
-    let lock = if rank == 0 {
+    // One writer: rank 0 checks the folder first, and locks it once the set-up has passed
+    // (bad input leaves nothing behind); the others write their pieces into it.
+    let checked = if rank == 0 {
         app::check_out_dir(&out, args.overwrite)
-            .and_then(|_| app::lock_out_dir(&out, Some(args.overwrite)))
-            .map(Some)
     } else {
-        Ok(None)
+        Ok(())
     };
-    let _lock = agree(&mut comm, lock)?;
+    agree(&mut comm, checked)?;
     let say = |m: String| {
         if rank == 0 {
             if args.json {
@@ -173,6 +172,12 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let dp =
         DistributedPotential::for_scenario(&sc, opts.clone(), &mut comm).map_err(AppError::input);
     let mut dp = agree(&mut comm, dp)?;
+    let lock = if rank == 0 {
+        app::lock_out_dir(&out, Some(args.overwrite)).map(Some)
+    } else {
+        Ok(None)
+    };
+    let _lock = agree(&mut comm, lock)?;
     // The counters of the set-up (the coarse matrix's sum is most of its bytes), so that the
     // solve's are reported on their own.
     let at_setup = (
