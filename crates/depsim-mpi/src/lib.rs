@@ -1,9 +1,10 @@
 //! depsim on MPI ranks.
-#![warn(missing_docs)]
 //!
 //! `slab`: the decomposition of the box into slabs of grid planes, one per rank (owned cells
-//! and nodes, ghosts, the rank's local mesh, the halo's index maps), without MPI. With the
-//! feature `mpi`: `potential`, the distributed potential solve on it.
+//! and nodes, ghosts, the rank's local mesh, the halo's index maps); `coarse`: the global
+//! coarse grid of the two-level preconditioner and its interpolation at a rank's nodes. Both
+//! without MPI. With the feature `mpi`: `potential`, the distributed potential solve on them.
+#![warn(missing_docs)]
 
 pub mod coarse;
 #[cfg(feature = "mpi")]

@@ -50,7 +50,7 @@ pub struct SlabComm {
     /// the MPI library moves for it depends on its algorithm, about twice that for a ring or
     /// tree).
     pub reduce_bytes: u64,
-    /// Halo exchanges and all-reductions done.
+    /// Halo exchanges done.
     pub exchanges: u64,
     /// All-reductions done.
     pub reductions: u64,
@@ -393,10 +393,16 @@ impl DistributedPotential {
             }
             g
         };
-        let mut rows = Vec::with_capacity(block_nodes.len());
-        let mut trip_vals = Vec::with_capacity(a.nnz());
+        let nb = block_nodes.len();
+        let mut block = Csr {
+            nrows: nb,
+            ncols: nb,
+            row_ptr: Vec::with_capacity(nb + 1),
+            col_idx: Vec::with_capacity(a.nnz()),
+            vals: Vec::with_capacity(a.nnz()),
+        };
+        block.row_ptr.push(0);
         for &l in &block_nodes {
-            let mut cols = vec![];
             for (&c, &v) in a.row_cols(l).iter().zip(a.row_vals(l)) {
                 let c = c as usize;
                 let keep = if ghost_top[l] {
@@ -405,14 +411,13 @@ impl DistributedPotential {
                     to_block[c] != u32::MAX && (!ghost_top[c] || c == l)
                 };
                 if keep {
-                    cols.push(to_block[c]);
-                    trip_vals.push(v);
+                    block.col_idx.push(to_block[c]);
+                    block.vals.push(v);
                 }
             }
-            rows.push(cols);
+            block.row_ptr.push(block.col_idx.len());
         }
-        let mut block = Csr::from_sorted_rows(block_nodes.len(), block_nodes.len(), &rows);
-        block.vals = trip_vals;
+        drop(to_block);
         let block_bc = Dirichlet {
             fixed: block_nodes
                 .iter()
@@ -440,7 +445,6 @@ impl DistributedPotential {
         let phi = (0..mesh.n_p2())
             .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
             .collect();
-        let nb = block_nodes.len();
         let nl = mesh.n_p2();
         Ok(DistributedPotential {
             runs: slab.owned_runs(),
