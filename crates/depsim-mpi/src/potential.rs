@@ -22,7 +22,7 @@ use crate::slab::{Halo, Slab};
 use depsim::assembly::Dirichlet;
 use depsim::electrostatics::{
     assemble_system, build_multigrid, electrode_dirichlet, scenario_electrodes, scenario_mesh,
-    scenario_spheres, ElectrodePatch, PotentialOptions,
+    scenario_spheres, PotentialOptions,
 };
 use depsim::fem::Sphere;
 use depsim::linalg::cg::Preconditioner;
@@ -313,34 +313,6 @@ pub struct KernelSeconds {
     pub coarse: f64,
 }
 
-/// The electrodes as this rank's local mesh sees them: shifted along the axis; one on a wall
-/// across the axis only on the rank whose local mesh has that wall (the local mesh's own end
-/// planes elsewhere are interior planes of the box).
-fn local_electrodes(
-    slab: &Slab,
-    offset: f64,
-    electrodes: &[ElectrodePatch],
-) -> Vec<ElectrodePatch> {
-    electrodes
-        .iter()
-        .filter(|e| {
-            e.wall.axis() != slab.axis
-                || if e.wall.is_upper() {
-                    slab.is_last()
-                } else {
-                    slab.rank == 0
-                }
-        })
-        .map(|e| {
-            let mut e = e.clone();
-            for x in &mut e.extent[slab.axis] {
-                *x -= offset;
-            }
-            e
-        })
-        .collect()
-}
-
 impl DistributedPotential {
     /// Set up this rank's part of the scenario's potential problem (particle-free or with
     /// its dielectric particles, as `depsim field` solves it).
@@ -356,7 +328,7 @@ impl DistributedPotential {
         let slab = Slab::new(global.cells(), size, rank)?;
         let mesh = slab.local_mesh(&global);
         let offset = slab.offset(&global);
-        let bc = electrode_dirichlet(&mesh, &local_electrodes(&slab, offset, &electrodes));
+        let bc = electrode_dirichlet(&mesh, &slab.local_electrodes(offset, &electrodes));
         let fixed_count = {
             let mut n = [bc.fixed.iter().filter(|&&f| f).count() as f64];
             comm.sum(&mut n);

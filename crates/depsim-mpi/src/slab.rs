@@ -25,6 +25,7 @@
 //! Every rank needs at least a pair of cells (one would do for the ghosts to belong to the
 //! neighbours only; the pairs keep the split and the coarsening).
 
+use depsim::electrostatics::ElectrodePatch;
 use depsim::mesh::{AxisLines, Mesh};
 use std::ops::Range;
 
@@ -228,6 +229,35 @@ impl Slab {
             }
         }
         runs
+    }
+
+    /// The electrodes as the local mesh sees them (`offset`: [`Slab::offset`]): shifted along
+    /// the axis; one on a wall across the axis only where the local mesh reaches that wall
+    /// (its end planes elsewhere are interior planes of the box; rank 1's local mesh reaches
+    /// the lower wall when rank 0 owns two cells).
+    pub fn local_electrodes(
+        &self,
+        offset: f64,
+        electrodes: &[ElectrodePatch],
+    ) -> Vec<ElectrodePatch> {
+        electrodes
+            .iter()
+            .filter(|e| {
+                e.wall.axis() != self.axis
+                    || if e.wall.is_upper() {
+                        self.is_last()
+                    } else {
+                        self.local_cells.start == 0
+                    }
+            })
+            .map(|e| {
+                let mut e = e.clone();
+                for x in &mut e.extent[self.axis] {
+                    *x -= offset;
+                }
+                e
+            })
+            .collect()
     }
 
     /// The halo exchange's index maps (local indices, in the order both sides agree on).
@@ -481,6 +511,49 @@ mod tests {
                         let k = a.find(g, s.global_node(c as usize)).unwrap();
                         let w = a.vals[k];
                         assert!((v - w).abs() <= 1e-13 * w.abs().max(1.0), "{v} {w}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// On every rank the local electrodes fix exactly the local nodes the global electrodes
+    /// fix, with their values: the side-wall device cut along z (electrodes along the cut) and
+    /// along x (its electrodes on the wall across the cut), the cage cut along z and y.
+    #[test]
+    fn the_local_dirichlet_nodes_are_the_global_ones() {
+        use depsim::electrostatics::{electrode_dirichlet, scenario_electrodes, scenario_mesh};
+        let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/");
+        for (file, cells) in [
+            ("side_wall.toml", [16, 8, 16]),
+            ("side_wall.toml", [16, 8, 8]),
+            ("cage.toml", [16, 8, 16]),
+            ("cage.toml", [16, 24, 16]),
+        ] {
+            let mut sc = depsim::scenario::Scenario::from_file(std::path::Path::new(&format!(
+                "{root}{file}"
+            )))
+            .unwrap();
+            sc.domain.cells = cells;
+            let mesh = scenario_mesh(&sc).unwrap();
+            let electrodes = scenario_electrodes(&sc).unwrap();
+            let global = electrode_dirichlet(&mesh, &electrodes);
+            assert!(global.count() > 0);
+            for p in 1..=max_ranks(cells[slab_axis(cells)]) {
+                for r in 0..p {
+                    let s = Slab::new(cells, p, r).unwrap();
+                    let local = s.local_mesh(&mesh);
+                    let off = s.offset(&mesh);
+                    let bc = electrode_dirichlet(&local, &s.local_electrodes(off, &electrodes));
+                    for n in 0..local.n_p2() {
+                        let g = s.global_node(n);
+                        assert_eq!(
+                            bc.fixed[n], global.fixed[g],
+                            "{file} {cells:?} rank {r} of {p}"
+                        );
+                        if bc.fixed[n] {
+                            assert_eq!(bc.value[n], global.value[g]);
+                        }
                     }
                 }
             }
