@@ -38,25 +38,24 @@ pub fn launcher_rank_size() -> (usize, usize) {
 /// `depsim run` under a launcher with more than one rank: refused in one line (rank 0 says it,
 /// every rank exits with status 2).
 pub fn refuse_run() -> Result<(), AppError> {
-    let (rank, size) = launcher_rank_size();
+    let (_, size) = launcher_rank_size();
     if size > 1 {
-        return Err(AppError {
-            code: 2,
-            message: if rank == 0 {
-                format!(
-                    "depsim run on {size} MPI ranks: distributed runs of the time loop are not there yet \
-                     (only `depsim field` runs on MPI ranks); run it on one rank"
-                )
-            } else {
-                String::new()
-            },
-        });
+        // MPI is started only to hold every rank until rank 0 has said it (see `agree`).
+        let universe =
+            mpi::initialize().ok_or_else(|| AppError::failed("MPI: initialisation failed"))?;
+        let mut comm = SlabComm::new(&universe.world());
+        let refused: Result<(), AppError> = Err(AppError::input(format!(
+            "depsim run on {size} MPI ranks: distributed runs of the time loop are not there yet \
+             (only `depsim field` runs on MPI ranks); run it on one rank"
+        )));
+        return agree(&mut comm, refused);
     }
     Ok(())
 }
 
-/// The same outcome on every rank: if any rank failed, the lowest such rank returns its
-/// error and the others an error with its status and no message.
+/// The same outcome on every rank: if any rank failed, the lowest such rank prints its error
+/// and every rank returns an error with its status and no message (which `main` does not
+/// print again).
 fn agree<T>(comm: &mut SlabComm, r: Result<T, AppError>) -> Result<T, AppError> {
     let (rank, size) = comm.rank_size();
     let mine = match &r {
@@ -72,13 +71,26 @@ fn agree<T>(comm: &mut SlabComm, r: Result<T, AppError>) -> Result<T, AppError> 
         _ => 0.0,
     }];
     comm.sum(&mut code);
-    match r {
-        Err(e) if rank == first as usize => Err(e),
-        _ => Err(AppError {
-            code: code[0] as i32,
-            message: String::new(),
-        }),
+    // The message is printed before any rank exits: mpirun ends the whole job when the first
+    // rank exits with a non-zero status, and a rank still printing would lose its line.
+    if let Err(e) = &r {
+        if rank == first as usize {
+            print_error(e);
+        }
     }
+    comm.cart.barrier();
+    Err(AppError {
+        code: code[0] as i32,
+        message: String::new(),
+    })
+}
+
+/// The error line as `main` prints it, written out at once.
+fn print_error(e: &AppError) {
+    use std::io::Write;
+    let mut err = std::io::stderr().lock();
+    let _ = writeln!(err, "error: {e}");
+    let _ = err.flush();
 }
 
 /// Peak resident memory of this process (VmHWM, bytes); 0 where /proc does not say.
@@ -366,7 +378,7 @@ fn write_piece(dp: &DistributedPotential, path: &Path) -> Result<(), AppError> {
         path,
         &points,
         &own.all_tets(),
-        &[PointData::Scalar("phi", &phi)],
+        &[PointData::Scalar("phi [V]", &phi)],
         &[],
     )
     .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))
@@ -376,8 +388,8 @@ fn write_piece(dp: &DistributedPotential, path: &Path) -> Result<(), AppError> {
 fn write_pvtu(path: &Path, ranks: usize) -> std::io::Result<()> {
     let mut s = String::from(
         "<?xml version=\"1.0\"?>\n<VTKFile type=\"PUnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\">\n\
-         <PUnstructuredGrid GhostLevel=\"0\">\n<PPointData Scalars=\"phi\">\n\
-         <PDataArray type=\"Float64\" Name=\"phi\" NumberOfComponents=\"1\"/>\n</PPointData>\n\
+         <PUnstructuredGrid GhostLevel=\"0\">\n<PPointData Scalars=\"phi [V]\">\n\
+         <PDataArray type=\"Float64\" Name=\"phi [V]\" NumberOfComponents=\"1\"/>\n</PPointData>\n\
          <PPoints>\n<PDataArray type=\"Float64\" NumberOfComponents=\"3\"/>\n</PPoints>\n",
     );
     for r in 0..ranks {
