@@ -1,0 +1,689 @@
+//! The electric potential solved on MPI ranks, each holding only its slab ([`crate::slab`]):
+//! its local mesh, its rows of the matrix and its part of every vector.
+//!
+//! Each rank assembles its local mesh (owned cells plus the ghost cells below) with the
+//! library's assembly ([`depsim::electrostatics::assemble_system`]): the owned rows are the
+//! global matrix's rows, the ghost columns those of the neighbours' nodes. The solve is CG on
+//! the owned rows: before each product the ghost values come from the neighbours (the halo
+//! exchange on the Cartesian communicator), the inner products are sums over the owned nodes
+//! in fixed blocks and then one `MPI_Allreduce` (two numbers at a time where CG needs two).
+//! The preconditioner on one rank is the library's multigrid V-cycle, the serial solver's
+//! exactly. On more it is two-level: the block-Jacobi V-cycle `B` (each rank the multigrid of
+//! the block of its owned nodes: the matrix on its own cells with the ghost plane above held
+//! fixed) balanced with a coarse correction `Q = P A_c^{-1} P^T` on a global grid of every
+//! `f`-th grid line ([`crate::coarse`], at most [`COARSE_MAX_VERTICES`] vertices; `A_c`
+//! summed over the ranks once and factored on each): `Q r + (I - Q A) B (I - A Q) r`. The
+//! blocks alone lose the coupling across the cuts (6 -> 40 -> 60 iterations on 1 / 2 / 4
+//! ranks for the cage at 64x32x64); with the coarse grid 6 -> 21 -> 24 -> 26 on 1 / 2 / 4 / 8,
+//! for three products with A an iteration instead of one.
+
+use crate::coarse::{CoarseGrid, Interpolation};
+use crate::slab::{Halo, Slab};
+use depsim::assembly::Dirichlet;
+use depsim::electrostatics::{
+    assemble_system, build_multigrid, electrode_dirichlet, scenario_electrodes, scenario_mesh,
+    scenario_spheres, PotentialOptions,
+};
+use depsim::fem::Sphere;
+use depsim::linalg::cg::Preconditioner;
+use depsim::linalg::{Csr, Multigrid};
+use depsim::mesh::Mesh;
+use depsim::scenario::Scenario;
+use faer::linalg::solvers::{Llt, Solve};
+use mpi::collective::SystemOperation;
+use mpi::point_to_point::send_receive_into_with_tags;
+use mpi::topology::{CartesianCommunicator, Rank};
+use mpi::traits::*;
+use std::ops::Range;
+use std::time::Instant;
+
+/// The communicator of the slabs: a one-dimensional Cartesian communicator along the slab
+/// axis, the neighbours below and above, and the bytes this rank sent.
+pub struct SlabComm {
+    /// The Cartesian communicator (rank order = slab order).
+    pub cart: CartesianCommunicator,
+    down: Option<Rank>,
+    up: Option<Rank>,
+    /// Bytes this rank sent in halo exchanges (the payload).
+    pub halo_bytes: u64,
+    /// Bytes this rank contributed to all-reductions (the payload: 8 per number reduced; what
+    /// the MPI library moves for it depends on its algorithm, about twice that for a ring or
+    /// tree).
+    pub reduce_bytes: u64,
+    /// Halo exchanges done.
+    pub exchanges: u64,
+    /// All-reductions done.
+    pub reductions: u64,
+    /// Seconds in halo exchanges (with the waits for the neighbours).
+    pub halo_seconds: f64,
+    /// Seconds in all-reductions (with the waits for the slowest rank).
+    pub reduce_seconds: f64,
+}
+
+impl SlabComm {
+    /// The Cartesian communicator over all ranks of `world`, in a line.
+    pub fn new<C: Communicator>(world: &C) -> SlabComm {
+        let p = world.size();
+        let cart = world
+            .create_cartesian_communicator(&[p], &[false], false)
+            .expect("every rank is in the Cartesian communicator");
+        let (down, up) = cart.shift(0, 1);
+        SlabComm {
+            cart,
+            down,
+            up,
+            halo_bytes: 0,
+            reduce_bytes: 0,
+            exchanges: 0,
+            reductions: 0,
+            halo_seconds: 0.0,
+            reduce_seconds: 0.0,
+        }
+    }
+
+    /// This rank and the number of ranks.
+    pub fn rank_size(&self) -> (usize, usize) {
+        (self.cart.rank() as usize, self.cart.size() as usize)
+    }
+
+    /// Sum `v` over all ranks, element by element (in rank order on every rank: the MPI
+    /// library's reduction is deterministic for a fixed rank count).
+    pub fn sum(&mut self, v: &mut [f64]) {
+        let t = Instant::now();
+        let local = v.to_vec();
+        self.cart
+            .all_reduce_into(&local[..], v, SystemOperation::sum());
+        self.reduce_bytes += 8 * v.len() as u64;
+        self.reductions += 1;
+        self.reduce_seconds += t.elapsed().as_secs_f64();
+    }
+
+    /// The largest of `v` over all ranks.
+    pub fn max(&mut self, v: f64) -> f64 {
+        let mut out = 0.0;
+        self.cart
+            .all_reduce_into(&v, &mut out, SystemOperation::max());
+        self.reduce_bytes += 8;
+        self.reductions += 1;
+        out
+    }
+
+    /// The ghost values of `x` from the neighbours: first upwards (each rank's two top owned
+    /// planes to the rank above), then downwards (the first owned plane to the rank below).
+    pub fn exchange(&mut self, halo: &Halo, x: &mut [f64], buf: &mut HaloBuffers) {
+        let t = Instant::now();
+        self.shift(
+            &halo.send_up,
+            &halo.recv_down,
+            self.up,
+            self.down,
+            x,
+            buf,
+            1,
+        );
+        self.shift(
+            &halo.send_down,
+            &halo.recv_up,
+            self.down,
+            self.up,
+            x,
+            buf,
+            2,
+        );
+        self.exchanges += 1;
+        self.halo_seconds += t.elapsed().as_secs_f64();
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn shift(
+        &mut self,
+        send: &[usize],
+        recv: &[usize],
+        to: Option<Rank>,
+        from: Option<Rank>,
+        x: &mut [f64],
+        buf: &mut HaloBuffers,
+        tag: i32,
+    ) {
+        buf.send.clear();
+        buf.send.extend(send.iter().map(|&i| x[i]));
+        buf.recv.resize(recv.len(), 0.0);
+        match (to, from) {
+            (Some(t), Some(f)) => {
+                send_receive_into_with_tags(
+                    &buf.send[..],
+                    &self.cart.process_at_rank(t),
+                    tag,
+                    &mut buf.recv[..],
+                    &self.cart.process_at_rank(f),
+                    tag,
+                );
+            }
+            (Some(t), None) => self
+                .cart
+                .process_at_rank(t)
+                .send_with_tag(&buf.send[..], tag),
+            (None, Some(f)) => {
+                self.cart
+                    .process_at_rank(f)
+                    .receive_into_with_tag(&mut buf.recv[..], tag);
+            }
+            (None, None) => {}
+        }
+        if to.is_some() {
+            self.halo_bytes += 8 * send.len() as u64;
+        }
+        if from.is_some() {
+            for (&i, &v) in recv.iter().zip(&buf.recv) {
+                x[i] = v;
+            }
+        }
+    }
+}
+
+/// Scratch of the halo exchange.
+#[derive(Default)]
+pub struct HaloBuffers {
+    send: Vec<f64>,
+    recv: Vec<f64>,
+}
+
+/// What a distributed solve did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SolveInfo {
+    /// CG iterations.
+    pub iterations: usize,
+    /// The final true relative residual `||b - A phi|| / ||b_free||`.
+    pub residual: f64,
+    /// Seconds of the solve on this rank (set-up not included).
+    pub seconds: f64,
+}
+
+/// The sum of `a[i] b[i]` over the owned runs, in fixed blocks of 1024 summed in order (the
+/// same bits for any thread count).
+fn owned_dot(runs: &[Range<usize>], a: &[f64], b: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for r in runs {
+        for (x, y) in a[r.clone()].chunks(1024).zip(b[r.clone()].chunks(1024)) {
+            s += x.iter().zip(y).map(|(u, v)| u * v).sum::<f64>();
+        }
+    }
+    s
+}
+
+/// The most vertices of the coarse grid (`coarse::CoarseGrid::at_most`): its dense matrix is
+/// summed over the ranks once (8 n^2 bytes) and factored on every rank.
+pub const COARSE_MAX_VERTICES: usize = 1000;
+
+/// The Cholesky factor of the coarse matrix `P^T A P`: each rank's owned rows' share, summed
+/// over the ranks. A coarse vertex that no free node reaches gets a unit diagonal (its
+/// correction is zero).
+fn coarse_matrix(
+    a: &Csr,
+    runs: &[Range<usize>],
+    rows: &Interpolation,
+    n: usize,
+    comm: &mut SlabComm,
+) -> Result<Llt<f64>, String> {
+    let mut ac = vec![0.0; n * n];
+    let mut ap: Vec<(usize, f64)> = Vec::with_capacity(64);
+    for run in runs {
+        for i in run.clone() {
+            // (A P)_i, then P_i^T (A P)_i.
+            ap.clear();
+            for (&j, &v) in a.row_cols(i).iter().zip(a.row_vals(i)) {
+                rows.row(j as usize, |c, w| match ap.iter_mut().find(|e| e.0 == c) {
+                    Some(e) => e.1 += v * w,
+                    None => ap.push((c, v * w)),
+                });
+            }
+            rows.row(i, |c1, w1| {
+                let row = &mut ac[c1 * n..(c1 + 1) * n];
+                for &(c2, t) in &ap {
+                    row[c2] += w1 * t;
+                }
+            });
+        }
+    }
+    comm.sum(&mut ac);
+    for k in 0..n {
+        if ac[k * n + k] == 0.0 {
+            ac[k * n + k] = 1.0;
+        }
+    }
+    faer::Mat::from_fn(n, n, |i, j| ac[i * n + j])
+        .llt(faer::Side::Lower)
+        .map_err(|e| format!("potential set-up: the coarse matrix: {e:?}"))
+}
+
+/// The coarse correction of the two-level preconditioner: the interpolation at the local
+/// nodes, the Cholesky factor of the coarse matrix (dense, the same on every rank) and a
+/// coarse vector.
+struct Coarse {
+    rows: Interpolation,
+    factor: Llt<f64>,
+    v: Vec<f64>,
+}
+
+/// One rank's part of the potential problem.
+pub struct DistributedPotential {
+    /// The rank's slab.
+    pub slab: Slab,
+    /// The global mesh's lines (the tensor product; no node data).
+    pub global: Mesh,
+    /// The local mesh (owned cells plus the ghost cells below), shifted by `offset`.
+    pub mesh: Mesh,
+    /// Where the local mesh starts along the slab axis (m).
+    pub offset: f64,
+    a: Csr,
+    b: Vec<f64>,
+    fixed: Vec<bool>,
+    runs: Vec<Range<usize>>,
+    halo: Halo,
+    /// The preconditioner: the V-cycle of the owned block, on the owned mesh's numbering.
+    mg: Multigrid,
+    /// For each node of the owned mesh, its local node.
+    block_nodes: Vec<usize>,
+    /// The coarse correction (more than one rank).
+    coarse: Option<Coarse>,
+    /// Scratch vectors of the two-level preconditioner.
+    scratch: [Vec<f64>; 3],
+    block_r: Vec<f64>,
+    block_z: Vec<f64>,
+    buf: HaloBuffers,
+    /// The potential on the local nodes (ghosts current after a solve).
+    pub phi: Vec<f64>,
+    /// The solver's options.
+    pub options: PotentialOptions,
+    /// Seconds of this rank's set-up.
+    pub setup_seconds: f64,
+    /// Seconds of this rank's products with A (owned rows), V-cycles of its block, and coarse
+    /// corrections (without their all-reductions).
+    pub kernel_seconds: KernelSeconds,
+}
+
+/// Seconds of a rank's kernels, summed over its solves.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct KernelSeconds {
+    /// Products with A on the owned rows.
+    pub matvec: std::cell::Cell<f64>,
+    /// V-cycles of the owned block.
+    pub vcycle: f64,
+    /// The coarse corrections' restriction, solve and interpolation.
+    pub coarse: f64,
+}
+
+impl DistributedPotential {
+    /// Set up this rank's part of the scenario's potential problem (particle-free or with
+    /// its dielectric particles, as `depsim field` solves it).
+    pub fn for_scenario(
+        sc: &Scenario,
+        options: PotentialOptions,
+        comm: &mut SlabComm,
+    ) -> Result<Self, String> {
+        let t = Instant::now();
+        let (rank, size) = comm.rank_size();
+        let global = scenario_mesh(sc).map_err(|e| e.to_string())?;
+        let electrodes = scenario_electrodes(sc).map_err(|e| e.to_string())?;
+        let slab = Slab::new(global.cells(), size, rank)?;
+        let mesh = slab.local_mesh(&global);
+        let offset = slab.offset(&global);
+        let bc = electrode_dirichlet(&mesh, &slab.local_electrodes(offset, &electrodes));
+        let fixed_count = {
+            let mut n = [bc.fixed.iter().filter(|&&f| f).count() as f64];
+            comm.sum(&mut n);
+            n[0]
+        };
+        if fixed_count == 0.0 {
+            return Err("electrodes: no mesh node lies on any electrode".into());
+        }
+        let spheres: Vec<Sphere> = scenario_spheres(sc)
+            .into_iter()
+            .map(|mut s| {
+                s.center[slab.axis] -= offset;
+                s
+            })
+            .collect();
+        let (a, b) = assemble_system(&mesh, sc.fluid.permittivity, &spheres, &bc, &options);
+
+        // The owned block on the owned mesh: the rows of its nodes with the columns of the
+        // ghosts below dropped; the ghost plane above (not on the last rank) held fixed, its
+        // row the diagonal alone, as an electrode's.
+        let own_mesh = slab.owned_mesh(&global);
+        let block_nodes = slab.owned_mesh_nodes();
+        let mut to_block = vec![u32::MAX; mesh.n_p2()];
+        for (k, &l) in block_nodes.iter().enumerate() {
+            to_block[l] = k as u32;
+        }
+        let top = slab.local_planes().len() - 1;
+        let ghost_top: Vec<bool> = {
+            let mut g = vec![false; mesh.n_p2()];
+            if !slab.is_last() {
+                for n in slab.plane_nodes(top..top + 1) {
+                    g[n] = true;
+                }
+            }
+            g
+        };
+        let nb = block_nodes.len();
+        let mut block = Csr {
+            nrows: nb,
+            ncols: nb,
+            row_ptr: Vec::with_capacity(nb + 1),
+            col_idx: Vec::with_capacity(a.nnz()),
+            vals: Vec::with_capacity(a.nnz()),
+        };
+        block.row_ptr.push(0);
+        for &l in &block_nodes {
+            for (&c, &v) in a.row_cols(l).iter().zip(a.row_vals(l)) {
+                let c = c as usize;
+                let keep = if ghost_top[l] {
+                    c == l
+                } else {
+                    to_block[c] != u32::MAX && (!ghost_top[c] || c == l)
+                };
+                if keep {
+                    block.col_idx.push(to_block[c]);
+                    block.vals.push(v);
+                }
+            }
+            block.row_ptr.push(block.col_idx.len());
+        }
+        drop(to_block);
+        let block_bc = Dirichlet {
+            fixed: block_nodes
+                .iter()
+                .map(|&l| bc.fixed[l] || ghost_top[l])
+                .collect(),
+            value: vec![0.0; block_nodes.len()],
+        };
+        let mg = build_multigrid(&own_mesh, block, &block_bc, &options.multigrid)
+            .map_err(|e| e.to_string())?;
+
+        let coarse = if size > 1 {
+            let grid = CoarseGrid::at_most(global.cells(), COARSE_MAX_VERTICES);
+            let rows = grid.interpolation(&slab, bc.fixed.clone());
+            let n = grid.vertices();
+            let factor = coarse_matrix(&a, &slab.owned_runs(), &rows, n, comm)?;
+            Some(Coarse {
+                rows,
+                factor,
+                v: vec![0.0; n],
+            })
+        } else {
+            None
+        };
+
+        let phi = (0..mesh.n_p2())
+            .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
+            .collect();
+        let nl = mesh.n_p2();
+        Ok(DistributedPotential {
+            runs: slab.owned_runs(),
+            halo: slab.halo(),
+            slab,
+            global,
+            mesh,
+            offset,
+            a,
+            b,
+            fixed: bc.fixed,
+            mg,
+            block_nodes,
+            coarse,
+            scratch: [(); 3].map(|_| vec![0.0; if size > 1 { nl } else { 0 }]),
+            block_r: vec![0.0; nb],
+            block_z: vec![0.0; nb],
+            buf: HaloBuffers::default(),
+            phi,
+            options,
+            setup_seconds: t.elapsed().as_secs_f64(),
+            kernel_seconds: KernelSeconds::default(),
+        })
+    }
+
+    /// Number of local nodes (owned and ghosts) and of owned nodes.
+    pub fn nodes(&self) -> (usize, usize) {
+        (self.mesh.n_p2(), self.runs.iter().map(|r| r.len()).sum())
+    }
+
+    /// The owned nodes as runs of local indices.
+    pub fn owned_runs(&self) -> &[Range<usize>] {
+        &self.runs
+    }
+
+    /// `y = A x` on the owned rows (the other entries of `y` untouched).
+    fn matvec(&self, x: &[f64], y: &mut [f64]) {
+        use rayon::prelude::*;
+        let t = Instant::now();
+        let a = &self.a;
+        for r in &self.runs {
+            y[r.clone()]
+                .par_chunks_mut(4096)
+                .enumerate()
+                .for_each(|(k, chunk)| {
+                    let first = r.start + 4096 * k;
+                    for (j, yi) in chunk.iter_mut().enumerate() {
+                        let i = first + j;
+                        let (lo, hi) = (a.row_ptr[i], a.row_ptr[i + 1]);
+                        *yi = a.col_idx[lo..hi]
+                            .iter()
+                            .zip(&a.vals[lo..hi])
+                            .map(|(&c, &v)| v * x[c as usize])
+                            .sum();
+                    }
+                });
+        }
+        let m = &self.kernel_seconds.matvec;
+        m.set(m.get() + t.elapsed().as_secs_f64());
+    }
+
+    /// `z = M r` on the owned nodes: the owned block's V-cycle.
+    fn block(&mut self, r: &[f64], z: &mut [f64]) {
+        for (k, &l) in self.block_nodes.iter().enumerate() {
+            self.block_r[k] = if self.fixed[l] { 0.0 } else { r[l] };
+        }
+        let t = Instant::now();
+        self.mg.apply(&self.block_r, &mut self.block_z);
+        self.kernel_seconds.vcycle += t.elapsed().as_secs_f64();
+        for (k, &l) in self.block_nodes.iter().enumerate() {
+            z[l] = self.block_z[k];
+        }
+    }
+
+    /// `z = Q r = P A_c^{-1} P^T r` on the owned nodes (the restriction summed over the ranks,
+    /// the coarse system solved on every rank).
+    fn coarse(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
+        let t = Instant::now();
+        let Some(co) = self.coarse.as_mut() else {
+            return;
+        };
+        let c = &mut co.v;
+        c.fill(0.0);
+        for run in &self.runs {
+            for i in run.clone() {
+                co.rows.row(i, |k, w| c[k] += w * r[i]);
+            }
+        }
+        let mut seconds = t.elapsed().as_secs_f64();
+        comm.sum(c);
+        let t = Instant::now();
+        co.factor.solve_in_place(faer::ColMut::from_slice_mut(c));
+        for run in &self.runs {
+            for i in run.clone() {
+                let mut v = 0.0;
+                co.rows.row(i, |k, w| v += w * c[k]);
+                z[i] = v;
+            }
+        }
+        seconds += t.elapsed().as_secs_f64();
+        self.kernel_seconds.coarse += seconds;
+    }
+
+    /// `y = A x` on the owned rows, the ghosts of `x` brought up to date first.
+    fn product(&mut self, comm: &mut SlabComm, x: &mut [f64], y: &mut [f64]) {
+        comm.exchange(&self.halo, x, &mut self.buf);
+        self.matvec(x, y);
+    }
+
+    /// `z = M r`: on one rank the owned block's V-cycle (the serial preconditioner); on more,
+    /// the balanced two-level form `Q r + (I - Q A) B (I - A Q) r` of that block-Jacobi
+    /// V-cycle `B` with the coarse correction `Q` (symmetric positive definite, so CG applies).
+    fn precondition(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
+        if self.coarse.is_none() {
+            self.block(r, z);
+            return;
+        }
+        let mut s = std::mem::take(&mut self.scratch);
+        let [q1, t, u] = &mut s;
+        self.coarse(comm, r, q1);
+        self.product(comm, q1, t);
+        for run in &self.runs {
+            for i in run.clone() {
+                t[i] = r[i] - t[i];
+            }
+        }
+        self.block(t, z);
+        self.product(comm, z, t);
+        self.coarse(comm, t, u);
+        for run in &self.runs {
+            for i in run.clone() {
+                z[i] += q1[i] - u[i];
+            }
+        }
+        self.scratch = s;
+    }
+
+    /// `r = b - A phi` on the owned rows (ghosts of `phi` brought up to date first); returns
+    /// `||r||^2` over all ranks.
+    fn residual(&mut self, comm: &mut SlabComm, r: &mut [f64]) -> f64 {
+        comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
+        self.matvec(&self.phi, r);
+        for run in &self.runs {
+            for i in run.clone() {
+                r[i] = self.b[i] - r[i];
+            }
+        }
+        let mut s = [owned_dot(&self.runs, r, r)];
+        comm.sum(&mut s);
+        s[0]
+    }
+
+    /// Solve from the electrodes' values (zero elsewhere) to `options.rtol` relative to the
+    /// free nodes' right-hand side, as the serial solver's cold solve.
+    pub fn solve(&mut self, comm: &mut SlabComm) -> Result<SolveInfo, String> {
+        let t = Instant::now();
+        let n = self.mesh.n_p2();
+        for (i, p) in self.phi.iter_mut().enumerate() {
+            if !self.fixed[i] {
+                *p = 0.0;
+            }
+        }
+        let mut norms = [0.0, 0.0];
+        for run in &self.runs {
+            for i in run.clone() {
+                norms[usize::from(self.fixed[i])] += self.b[i] * self.b[i];
+            }
+        }
+        comm.sum(&mut norms);
+        let bf = norms[0].sqrt();
+        if bf == 0.0 {
+            comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
+            return Ok(SolveInfo {
+                iterations: 0,
+                residual: 0.0,
+                seconds: t.elapsed().as_secs_f64(),
+            });
+        }
+        let tol = self.options.rtol * bf;
+        let (mut r, mut z, mut p, mut q) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let mut rnorm = self.residual(comm, &mut r).sqrt();
+        let mut it = 0;
+        let mut restarts = 0;
+        'outer: loop {
+            if rnorm <= tol {
+                break;
+            }
+            self.precondition(comm, &r, &mut z);
+            let mut rz = [owned_dot(&self.runs, &r, &z)];
+            comm.sum(&mut rz);
+            let mut rz = rz[0];
+            p.copy_from_slice(&z);
+            loop {
+                if it >= self.options.max_iter {
+                    return Err(format!(
+                        "potential solve failed in distributed CG: no convergence in {it} iterations \
+                         (relative residual {:.3e}, tolerance {:.1e})",
+                        rnorm / bf,
+                        self.options.rtol
+                    ));
+                }
+                it += 1;
+                comm.exchange(&self.halo, &mut p, &mut self.buf);
+                self.matvec(&p, &mut q);
+                let mut pq = [owned_dot(&self.runs, &p, &q)];
+                comm.sum(&mut pq);
+                if pq[0].is_nan() || pq[0] <= 0.0 {
+                    return Err(format!(
+                        "potential solve failed in distributed CG: breakdown at iteration {it} (p.Ap = {:e})",
+                        pq[0]
+                    ));
+                }
+                let alpha = rz / pq[0];
+                for run in &self.runs {
+                    for i in run.clone() {
+                        self.phi[i] += alpha * p[i];
+                        r[i] -= alpha * q[i];
+                    }
+                }
+                self.precondition(comm, &r, &mut z);
+                let mut s = [owned_dot(&self.runs, &r, &r), owned_dot(&self.runs, &r, &z)];
+                comm.sum(&mut s);
+                rnorm = s[0].sqrt();
+                if !rnorm.is_finite() {
+                    return Err(format!(
+                        "potential solve failed in distributed CG: not finite at iteration {it}"
+                    ));
+                }
+                if rnorm <= tol {
+                    // Confirmed with the true residual; restarted from it where the
+                    // recurrence drifted (at most twice).
+                    rnorm = self.residual(comm, &mut r).sqrt();
+                    if rnorm <= tol || restarts == 2 {
+                        break 'outer;
+                    }
+                    restarts += 1;
+                    continue 'outer;
+                }
+                let beta = s[1] / rz;
+                rz = s[1];
+                for run in &self.runs {
+                    for i in run.clone() {
+                        p[i] = z[i] + beta * p[i];
+                    }
+                }
+            }
+        }
+        comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
+        Ok(SolveInfo {
+            iterations: it,
+            residual: rnorm / bf,
+            seconds: t.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// The potential at the global point `x` if this rank owns the cell holding it (a point on
+    /// a plane between two slabs goes to the upper one, as `Mesh::locate` does): the P2
+    /// interpolation in its tetrahedron, as the serial `FieldSolution::at`.
+    pub fn at(&self, x: [f64; 3]) -> Option<f64> {
+        let loc = self.global.locate(x)?;
+        if !self.slab.cells.contains(&loc.cell[self.slab.axis]) {
+            return None;
+        }
+        let mut c = loc.cell;
+        c[self.slab.axis] -= self.slab.local_cells.start;
+        let nodes = self.mesh.tet_nodes(c, loc.tet);
+        let w = depsim::fem::p2_values(loc.bary);
+        Some((0..10).map(|a| w[a] * self.phi[nodes[a]]).sum())
+    }
+}
