@@ -286,17 +286,20 @@ impl Progress {
             session_start,
             session_setup: 0.0,
         };
-        p.push_rows(0.0, bodies, &vec![([0.0; 3], [0.0; 3]); bodies.len()]);
+        let ids: Vec<usize> = (0..bodies.len()).collect();
+        p.push_rows(0.0, bodies, &ids, &vec![([0.0; 3], [0.0; 3]); bodies.len()]);
         p
     }
 
-    fn push_rows(&mut self, t: f64, bodies: &[RigidBody], f: &[Wrench]) {
-        for (i, b) in bodies.iter().enumerate() {
+    /// One row per particle in the box, named by its scenario index (a particle that left
+    /// through an outlet has no rows after it left).
+    fn push_rows(&mut self, t: f64, bodies: &[RigidBody], ids: &[usize], f: &[Wrench]) {
+        for (k, (b, &i)) in bodies.iter().zip(ids).enumerate() {
             let _ = writeln!(
                 self.csv,
                 "{t:.9e},{i},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e}",
                 b.center[0], b.center[1], b.center[2], b.velocity[0], b.velocity[1], b.velocity[2],
-                b.omega[0], b.omega[1], b.omega[2], f[i].0[0], f[i].0[1], f[i].0[2]
+                b.omega[0], b.omega[1], b.omega[2], f[k].0[0], f[k].0[1], f[k].0[2]
             );
         }
     }
@@ -439,6 +442,8 @@ struct Summary<'a> {
     mst_resolution: MstResolution,
     collision_barrier: BarrierSummary,
     checkpoint: CheckpointSummary,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    inflow: Option<InflowSummary>,
     resumed_at_steps: &'a [usize],
     particles: Vec<ParticleSummary>,
 }
@@ -488,6 +493,41 @@ struct BarrierSummary {
     factor: f64,
     closest_approach_m: f64,
     hard_contacts: usize,
+}
+
+/// A through-flow: inlet, outlet, mean and centreline velocity, flow rate, the channel's
+/// Reynolds number `rho U_mean D_h / eta` (D_h = 4 area / perimeter, the hydraulic diameter)
+/// and the flux balance of the final velocity (inlet in, outlet out, m^3/s).
+#[derive(Serialize)]
+struct InflowSummary {
+    inlet: &'static str,
+    outlet: &'static str,
+    mean_velocity: f64,
+    centreline_velocity: f64,
+    flow_rate: f64,
+    hydraulic_diameter: f64,
+    reynolds: f64,
+    inlet_flux: f64,
+    outlet_flux: f64,
+}
+
+/// The summary's `inflow` of the scenario's through-flow and the flow's final velocity.
+fn inflow_summary(sc: &Scenario, flow: &depsim::flow::FlowSolver) -> Option<InflowSummary> {
+    let i = sc.inflow?;
+    let profile = i.profile(sc.domain.size);
+    let w = i.section(sc.domain.size);
+    let d_h = 4.0 * w[0] * w[1] / (2.0 * (w[0] + w[1]));
+    Some(InflowSummary {
+        inlet: i.wall.name(),
+        outlet: i.outlet().name(),
+        mean_velocity: i.mean_velocity,
+        centreline_velocity: profile.velocity([0.5 * w[0], 0.5 * w[1]]),
+        flow_rate: profile.flow_rate(),
+        hydraulic_diameter: d_h,
+        reynolds: sc.fluid.density * i.mean_velocity * d_h / sc.fluid.viscosity,
+        inlet_flux: -flow.wall_flux(i.wall),
+        outlet_flux: flow.wall_flux(i.outlet()),
+    })
 }
 
 #[derive(Serialize)]
@@ -553,9 +593,8 @@ fn write_summary(
         && (sc.solver.force == depsim::scenario::ForceModel::Pd
             || depsim::electrostatics::phases_differ(sc));
     let particles: Vec<ParticleSummary> = sim
-        .particles()
-        .iter()
-        .zip(sim.fates())
+        .final_states()
+        .into_iter()
         .enumerate()
         .map(|(i, (b, fate))| ParticleSummary {
             id: i,
@@ -628,6 +667,7 @@ fn write_summary(
             every: sc.output.checkpoint_every,
             resume: info.resume_command(),
         },
+        inflow: inflow_summary(sc, flow),
         resumed_at_steps: &progress.resumed_at,
         particles,
     };
@@ -785,7 +825,12 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         }
         progress.step = step;
         let t_out = Instant::now();
-        progress.push_rows(sim.time(), sim.particles(), sim.applied());
+        progress.push_rows(
+            sim.time(),
+            sim.particles(),
+            sim.particle_ids(),
+            sim.applied(),
+        );
         // An output error (a full disk, a folder removed) stops the run like a failed solve:
         // the files written before stay whole, the summary says what failed, if it can.
         let written = (|| -> std::io::Result<()> {
@@ -926,7 +971,7 @@ fn report(
     failed: bool,
 ) {
     let sc = &info.sc;
-    let (flow, bodies, st) = (sim.flow(), sim.particles(), sim.statistics());
+    let (flow, st) = (sim.flow(), sim.statistics());
     let steps = flow.steps;
     let (wall, setup) = (progress.wall(), progress.setup());
     let times = &st.times;
@@ -942,11 +987,11 @@ fn report(
         times.dlm,
         times.output
     );
-    for (i, b) in bodies.iter().enumerate() {
-        let s0 = sc.particles[i].center;
+    for (i, p) in particles.iter().enumerate() {
+        let (s0, c) = (p.start, p.center);
         println!(
             "particle {i}: ({:.4e}, {:.4e}, {:.4e}) -> ({:.4e}, {:.4e}, {:.4e}) m, {}",
-            s0[0], s0[1], s0[2], b.center[0], b.center[1], b.center[2], particles[i].fate
+            s0[0], s0[1], s0[2], c[0], c[1], c[2], p.fate
         );
     }
     if !sc.electrodes.is_empty() {
@@ -959,7 +1004,7 @@ fn report(
         }
         if depsim::electrostatics::needs_complex(sc) {
             for (i, p) in particles.iter().enumerate() {
-                let w = bodies[i].omega;
+                let w = p.omega;
                 println!(
                     "particle {i}: at {:.4e} Hz K = {:+.4} {:+.4} j ({} DEP), spin ({:.3e}, {:.3e}, {:.3e}) rad/s",
                     sc.field.frequency, p.cm_re, p.cm_im, p.dep, w[0], w[1], w[2]

@@ -1760,3 +1760,85 @@ fn a_sweep_expands_runs_resumes_collects_and_writes_a_job_array() {
     let e = String::from_utf8_lossy(&r.stderr);
     assert!(e.contains("frequenzy"), "{e}");
 }
+
+/// A through-flow channel (`[inflow]`, issue 29): two beads over a floor array, MST; the one
+/// next to the outlet leaves after a few steps with its fate and time in summary.json and no
+/// csv rows after it; the run stopped after the departure (step 8) and resumed, and one
+/// stopped before it (step 2), are the uninterrupted run bit for bit.
+#[test]
+fn a_particle_leaves_through_the_outlet_and_the_resumed_run_is_the_uninterrupted_one() {
+    let d = scratch("inflow");
+    let sc = d.join("channel.toml");
+    std::fs::write(
+        &sc,
+        r#"title = "tiny channel"
+[domain]
+size = [0.4e-3, 0.2e-3, 0.2e-3]
+cells = [16, 8, 8]
+[fluid]
+permittivity = 80.0
+[inflow]
+wall = "x-"
+mean_velocity = 1.0e-3
+[[electrode_arrays]]
+wall = "z-"
+axis = "x"
+first = 0.1e-3
+width = 0.05e-3
+gap = 0.05e-3
+count = 2
+voltages = [10.0, -10.0]
+[[particles]]
+center = [0.35e-3, 0.1e-3, 0.1e-3]
+radius = 0.02e-3
+permittivity = 2.0
+[[particles]]
+center = [0.15e-3, 0.1e-3, 0.12e-3]
+radius = 0.02e-3
+permittivity = 2.0
+[time]
+dt = 1.0e-3
+end = 0.012
+[output]
+every = 4
+checkpoint_every = 2
+"#,
+    )
+    .unwrap();
+    let (whole, again) = (d.join("whole"), d.join("again"));
+    for out in [&whole, &again] {
+        exits_with(&run_into(&sc, out, &[]), 0);
+    }
+    assert_eq!(assert_same_run(&whole, &again), 12);
+    let s = summary_of(&whole);
+    let p = &s["particles"][0];
+    let fate = p["fate"].as_str().unwrap();
+    assert!(fate.starts_with("left through x+ at t = "), "{fate}");
+    assert_eq!(p["fate_detail"]["kind"], "left");
+    let t_left = p["fate_detail"]["time"].as_f64().unwrap();
+    assert!(t_left > 0.0 && t_left < 0.008, "{t_left}");
+    assert_eq!(s["particles"][1]["fate"], "still moving");
+    assert_eq!(s["inflow"]["outlet"], "x+");
+    let q = s["inflow"]["flow_rate"].as_f64().unwrap();
+    assert!((q - 4.0e-11).abs() < 1e-24, "{q}");
+    // Particle 0's rows stop at the step before it left; particle 1 has every step's.
+    let csv = std::fs::read_to_string(whole.join("trajectories.csv")).unwrap();
+    let rows = |id: &str| {
+        csv.lines()
+            .skip(1)
+            .filter(|l| l.split(',').nth(1) == Some(id))
+            .map(|l| l.split(',').next().unwrap().parse::<f64>().unwrap())
+            .collect::<Vec<f64>>()
+    };
+    let (r0, r1) = (rows("0"), rows("1"));
+    assert_eq!(r1.len(), 13);
+    assert!(r0.len() < 9, "{}", r0.len());
+    assert!(*r0.last().unwrap() < t_left, "{r0:?} {t_left}");
+    for stop in ["2", "8"] {
+        let split = d.join(format!("split{stop}"));
+        exits_with(&run_into(&sc, &split, &["--stop-after-step", stop]), 130);
+        let o = run(&["run", "--resume", split.to_str().unwrap(), "--quiet"]);
+        exits_with(&o, 0);
+        assert_same_run(&whole, &split);
+    }
+}

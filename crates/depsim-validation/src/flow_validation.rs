@@ -563,6 +563,138 @@ pub fn haberman_checks(cells: usize, ratios: &[f64]) -> Result<Vec<Check>, Strin
     Ok(out)
 }
 
+/// A through-flow channel (`[inflow]`, docs/MODEL.md section 1.2) with the paper's box and
+/// mesh (1 x 0.5 x 1 mm, 32x16x32 cells: the section y-z is the paper's 16 x 32 cells), inlet
+/// x-, outlet x+, mean velocity 1e-4 m/s, against the series solution of the rectangular duct
+/// (White, Viscous Fluid Flow, eq. 3-48; `depsim::duct`):
+/// - the liquid at rest and the inlet's profile switched on: the centreline velocity at
+///   mid-channel and next to the outlet after 20 steps of 0.01 s of the time loop (Stokes,
+///   advection, GMRES at rtol 1e-6; 3.2 viscous times (a_min^2 / nu), the slowest mode down
+///   to 5e-5) within 1 % of the series';
+/// - the outflow flux equal to the inflow flux to the solver tolerance (2 Stokes steps from
+///   rest without the advection at rtol 1e-10; the fluxes by a rule exact for P2 on the faces);
+/// - a neutrally buoyant sphere (a = 0.1 mm = 3.2 cells, a fifth of the smaller half-width)
+///   on the centreline at its Faxen velocity u_c + a^2/6 Laplace u (Laplace u = -G/mu of the
+///   series; exact for the quadratic-in-section flow's sphere, the walls at 2.5 a change it by
+///   O((a/h)^5)) within 3 %, averaged over steps 11-20 (the start-up from rest takes a step).
+pub fn channel_checks() -> Result<Vec<Check>, String> {
+    use depsim::scenario::{Inflow, Wall};
+    let size = [1.0e-3, 0.5e-3, 1.0e-3];
+    let cells = [32, 16, 32];
+    let (rho, eta) = (1000.0, 1e-3);
+    let inflow = Inflow {
+        wall: Wall::XMinus,
+        mean_velocity: 1e-4,
+    };
+    let profile = inflow.profile(size);
+    let centre = [0.5 * size[0], 0.5 * size[1], 0.5 * size[2]];
+    let u_c = profile.velocity([centre[1], centre[2]]);
+    // `from_rest`: only the inlet's nodes keep the profile.
+    let build =
+        |advection: bool, rtol: f64, dt: f64, from_rest: bool| -> Result<FlowSolver, String> {
+            let mut params = FlowParams::new(rho, eta, dt);
+            params.advection = advection;
+            params.stokes.rtol = rtol;
+            params.stokes.outlet = Some(inflow.outlet());
+            let mut flow =
+                FlowSolver::new(Mesh::uniform(size, cells), params).map_err(|e| e.to_string())?;
+            flow.set_inflow(&inflow);
+            if from_rest {
+                for n in 0..flow.mesh.n_p2() {
+                    if flow.mesh.p2_point(n)[0] > 0.0 {
+                        flow.u[0][n] = 0.0;
+                    }
+                }
+            }
+            Ok(flow)
+        };
+    let mut out = Vec::new();
+    let mut flow = build(true, 1e-6, 1e-2, true)?;
+    for step in 1..=20 {
+        flow.step(&mut [], &[])
+            .map_err(|e| format!("channel, step {step}: {e}"))?;
+    }
+    let at = |flow: &FlowSolver, x: [f64; 3]| {
+        depsim::flow::interpolate(&flow.mesh, &flow.u, x).map_or(f64::NAN, |v| v[0])
+    };
+    let mid = at(&flow, centre);
+    out.push(Check::at_most(
+        "channel 32x16x32 (section 16 x 32 cells) from rest, centreline at mid-channel after 0.2 s",
+        "u_c (m/s)",
+        mid,
+        u_c,
+        "rel",
+        (mid - u_c).abs() / u_c,
+        0.01,
+    ));
+    let near_out = at(&flow, [0.95 * size[0], centre[1], centre[2]]);
+    out.push(Check::at_most(
+        "channel 32x16x32 from rest, centreline at x = 0.95 L (next to the outlet) after 0.2 s",
+        "u_c (m/s)",
+        near_out,
+        u_c,
+        "rel",
+        (near_out - u_c).abs() / u_c,
+        0.01,
+    ));
+    let mut stokes = build(false, 1e-10, 1e-3, true)?;
+    for step in 1..=2 {
+        stokes
+            .step(&mut [], &[])
+            .map_err(|e| format!("channel flux, step {step}: {e}"))?;
+    }
+    let (qin, qout) = (
+        -stokes.wall_flux(inflow.wall),
+        stokes.wall_flux(inflow.outlet()),
+    );
+    out.push(Check::at_most(
+        "channel 32x16x32, 2 Stokes steps from rest at rtol 1e-10: outflow against inflow",
+        "flux (m^3/s)",
+        qout,
+        qin,
+        "rel",
+        (qout - qin).abs() / qin,
+        1e-8,
+    ));
+    out.push(Check::at_most(
+        "channel 32x16x32: inflow against the prescribed flow rate",
+        "flux (m^3/s)",
+        qin,
+        profile.flow_rate(),
+        "rel",
+        (qin - profile.flow_rate()).abs() / profile.flow_rate(),
+        1e-12,
+    ));
+    let a = 0.1e-3;
+    let faxen = u_c + a * a / 6.0 * profile.laplacian();
+    let mut bodies = vec![RigidBody::new(centre, a, rho)];
+    let applied = vec![([0.0; 3], [0.0; 3])];
+    let mut sphere = build(true, 1e-4, 1e-3, false)?;
+    let mut mean = 0.0;
+    for step in 1..=20 {
+        sphere
+            .step(&mut bodies, &applied)
+            .map_err(|e| format!("channel sphere, step {step}: {e}"))?;
+        if step > 10 {
+            mean += bodies[0].velocity[0] / 10.0;
+        }
+    }
+    out.push(Check::at_most(
+        &format!(
+            "channel 32x16x32, sphere a = 0.1 mm on the centreline, steps 11-20 (the Faxen term \
+             is {:.2} % of u_c)",
+            100.0 * (u_c - faxen) / u_c
+        ),
+        "U (m/s)",
+        mean,
+        faxen,
+        "rel",
+        (mean - faxen).abs() / faxen,
+        0.03,
+    ));
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -37,7 +37,8 @@ pub const CASES: [&str; 21] = [
 ];
 
 /// The long cases, run by `depsim validate --full` or by name (tens of minutes here).
-pub const FULL_CASES: [&str; 6] = [
+pub const FULL_CASES: [&str; 7] = [
+    "channel-flow",
     "force-near-edge",
     "ac-lossy-bead",
     "ac-electrorotation-spin",
@@ -488,6 +489,7 @@ pub fn run_case(name: &str) -> Result<Vec<Check>, String> {
         "stokes" => Ok(crate::stokes_cases::verification_cases()),
         "flow-momentum" => fv::momentum_checks(),
         "flow-couette-spin" => fv::couette_spin(24, 0.1),
+        "channel-flow" => fv::channel_checks(),
         "flow-torque" => {
             let mut out = Vec::new();
             for cells in [12, 16, 20] {

@@ -1,6 +1,7 @@
 //! Where each particle of a simulation ended up, in words a user reads in the summary and as
 //! a typed value a program reads: at a wall (and the electrode edge there), at the centre of
-//! the device's xz-plane, at rest elsewhere, or still moving.
+//! the device's xz-plane, at rest elsewhere, still moving, or out through a through-flow's
+//! outlet.
 
 use crate::linalg::vec3::norm;
 use crate::particles::RigidBody;
@@ -53,6 +54,14 @@ pub enum Fate {
     },
     /// Still moving at the end of the run.
     StillMoving,
+    /// Carried out of the box through a through-flow's outlet (its centre crossed the
+    /// wall's plane) at `time`; it left the computation then.
+    Left {
+        /// The outlet wall.
+        wall: Wall,
+        /// Simulated time of the step after which the centre lay past the outlet \[s\].
+        time: f64,
+    },
 }
 
 impl fmt::Display for Fate {
@@ -81,6 +90,9 @@ impl fmt::Display for Fate {
                 distance_from_centre: d,
             } => write!(f, "at rest, {d:.2e} m from the centre (xz)"),
             Fate::StillMoving => f.write_str("still moving"),
+            Fate::Left { wall, time } => {
+                write!(f, "left through {} at t = {time:.6e} s", wall.name())
+            }
         }
     }
 }

@@ -19,7 +19,9 @@
 //!    This replaces the paper's least-squares CG for the same sub-problem: it is
 //!    unconditionally stable, needs no linear solve and no allocation, and is first-order in
 //!    time like the splitting itself. A foot point outside the box (a characteristic entering
-//!    through a wall) is moved onto the wall, where the velocity is the wall's.
+//!    through a wall) is moved onto the wall, where the velocity is the wall's: through an
+//!    inlet that is the P2 interpolant of the duct profile. At an outlet the liquid leaves, the
+//!    feet lie inside.
 //! 3. **Rigid-body constraint** (`rigid_step`, `particles::Dlm`): the multiplier makes the
 //!    velocity rigid in every particle, conserving momentum, from the rigid fit of the
 //!    velocity; the particles' velocities and angular velocities are updated there. The
@@ -36,7 +38,7 @@ use crate::output::vtu::{write_vtu, PointData};
 use crate::particles::{
     self, Barrier, ContactInfo, Dlm, DlmError, DlmInfo, DlmParams, RigidBody, Wrench,
 };
-use crate::scenario::WallMotion;
+use crate::scenario::{Inflow, Wall, WallMotion};
 use crate::stokes::{Stokes, StokesError, StokesInfo, StokesOptions};
 use rayon::prelude::*;
 use std::fmt;
@@ -229,6 +231,7 @@ impl FlowSolver {
             range: params.barrier_cells * hmin,
             factor: params.barrier_factor,
             viscosity: params.viscosity,
+            open: params.stokes.outlet,
         };
         let dlm = Dlm::new(&mesh);
         let nb = boundary.len();
@@ -320,6 +323,77 @@ impl FlowSolver {
             self.boundary_values[k] = v;
         }
         self.apply_boundary();
+    }
+
+    /// A through-flow (`[inflow]`; the solver built with `StokesOptions::outlet` set to its
+    /// outlet): the inlet's nodes off its edges take the fully developed duct profile
+    /// ([`crate::duct::DuctProfile`]), and the liquid everywhere starts as that profile carried
+    /// along the channel (the steady solution of the continuous problem, divergence-free as
+    /// its P2 interpolant: a channel whose flow is established before the particles arrive).
+    /// Both are the profile's P2 interpolant scaled so that the inlet's flux (by the rule of
+    /// [`FlowSolver::wall_flux`]) is the prescribed flow rate exactly: the interpolant alone
+    /// misses it by its quadrature error (1.6e-4 with 8 cells across a square section).
+    /// Call after [`FlowSolver::set_wall_motion`].
+    pub fn set_inflow(&mut self, inflow: &Inflow) {
+        assert_eq!(
+            self.params.stokes.outlet,
+            Some(inflow.outlet()),
+            "FlowSolver::set_inflow: the solver's outlet must be the inflow's"
+        );
+        let size = self.mesh.size();
+        let profile = inflow.profile(size);
+        let (a, [t0, t1]) = (inflow.wall.axis(), inflow.wall.tangential_axes());
+        let at = if inflow.wall.is_upper() { size[a] } else { 0.0 };
+        let inside =
+            |x: [f64; 3], k: usize| x[k] > 1e-12 * size[k] && x[k] < size[k] * (1.0 - 1e-12);
+        let mut inlet = Vec::new();
+        for (k, &n) in self.boundary.iter().enumerate() {
+            let x = self.mesh.p2_point(n);
+            if (x[a] - at).abs() <= 1e-12 * size[a] && inside(x, t0) && inside(x, t1) {
+                self.boundary_values[k] = inflow.velocity_at(&profile, x);
+                inlet.push(k);
+            }
+        }
+        self.apply_boundary();
+        let scale = profile.flow_rate() / -self.wall_flux(inflow.wall);
+        for &k in &inlet {
+            self.boundary_values[k] = vec3::scale(scale, self.boundary_values[k]);
+        }
+        for n in 0..self.mesh.n_p2() {
+            if !self.fixed[n] {
+                let v = inflow.velocity_at(&profile, self.mesh.p2_point(n));
+                for c in 0..3 {
+                    self.u[c][n] = scale * v[c];
+                }
+            }
+        }
+        self.apply_boundary();
+    }
+
+    /// The outlet of a through-flow (`StokesOptions::outlet`), if any.
+    pub fn outlet(&self) -> Option<Wall> {
+        self.params.stokes.outlet
+    }
+
+    /// The net flux through `wall` (m^3/s, along its outward normal) of the velocity: the
+    /// P2 velocity's normal component integrated over the wall's faces by a rule exact for
+    /// quadratics (each quadratic triangle's integral is a third of its area times the sum
+    /// of its edge-midpoint values).
+    pub fn wall_flux(&self, wall: Wall) -> f64 {
+        let a = wall.axis();
+        let sign = if wall.is_upper() { 1.0 } else { -1.0 };
+        let mut q = 0.0;
+        for f in self.mesh.wall_faces(wall) {
+            let [t0, t1] = wall.tangential_axes();
+            let p = |l: usize| self.mesh.p2_point(f[l]);
+            let (p0, p1, p2) = (p(0), p(1), p(2));
+            let area = 0.5
+                * ((p1[t0] - p0[t0]) * (p2[t1] - p0[t1]) - (p2[t0] - p0[t0]) * (p1[t1] - p0[t1]))
+                    .abs();
+            let mid: f64 = f[3..].iter().map(|&n| self.u[a][n]).sum();
+            q += sign * area * mid / 3.0;
+        }
+        q
     }
 
     fn apply_boundary(&mut self) {
@@ -432,15 +506,25 @@ impl FlowSolver {
             &mut self.barrier_force,
             &mut self.pairs,
         );
+        let open = self.params.stokes.outlet;
         for b in bodies.iter_mut() {
             self.old_velocity.push(b.velocity);
             self.saved_center.push(b.center);
             for k in 0..3 {
                 let x = b.center[k] + dt * b.velocity[k];
-                b.center[k] = x.clamp(
+                // Towards an outlet the predicted centre may reach the wall's plane (the
+                // collocation skips the points outside the box); the move after the step
+                // may take it past, and the simulation removes it.
+                let (mut lo, mut hi) = (
                     b.radius.min(0.5 * size[k]),
                     (size[k] - b.radius).max(0.5 * size[k]),
                 );
+                match open {
+                    Some(w) if w.axis() == k && w.is_upper() => hi = size[k],
+                    Some(w) if w.axis() == k => lo = 0.0,
+                    _ => {}
+                }
+                b.center[k] = x.clamp(lo, hi);
             }
         }
         let dp = self.dlm_params();
@@ -577,6 +661,7 @@ impl FlowSolver {
             &self.old_velocity,
             self.params.dt,
             self.mesh.size(),
+            self.params.stokes.outlet,
             &mut self.pairs,
         );
         Ok((dlm, hard))
@@ -670,6 +755,61 @@ pub fn pressure_on_p2(mesh: &Mesh, p: &[f64]) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A particle-free channel (inlet x-, outlet x+) with every Stokes solver: the inlet
+    /// carries the prescribed flow rate exactly, the outlet lets the same out to the solver
+    /// tolerance, and the centreline velocity mid-channel is the series solution's.
+    #[test]
+    fn a_channel_lets_out_what_enters_and_keeps_the_developed_profile() {
+        let size = [0.6e-3, 0.2e-3, 0.2e-3];
+        let inflow = Inflow {
+            wall: Wall::XMinus,
+            mean_velocity: 1e-3,
+        };
+        let profile = inflow.profile(size);
+        let centre = profile.velocity([0.1e-3, 0.1e-3]);
+        for method in [
+            crate::stokes::StokesMethod::Gmres,
+            crate::stokes::StokesMethod::Minres,
+            crate::stokes::StokesMethod::Uzawa,
+        ] {
+            let mut params = FlowParams::new(1000.0, 1e-3, 1e-3);
+            params.stokes.method = method;
+            params.stokes.rtol = 1e-10;
+            params.stokes.outlet = Some(Wall::XPlus);
+            // The flux balance is the Stokes step's (the semi-Lagrangian advection does not
+            // conserve a section's flux exactly).
+            params.advection = false;
+            let mut flow = FlowSolver::new(Mesh::uniform(size, [12, 4, 4]), params).unwrap();
+            flow.set_inflow(&inflow);
+            let q = profile.flow_rate();
+            for _ in 0..3 {
+                let r = flow.step(&mut [], &[]).unwrap();
+                assert!(
+                    r.stokes.residual <= 1e-10,
+                    "{method:?}: {}",
+                    r.stokes.residual
+                );
+            }
+            let (qin, qout) = (-flow.wall_flux(Wall::XMinus), flow.wall_flux(Wall::XPlus));
+            assert!(
+                (qin - q).abs() < 1e-14 * q,
+                "{method:?}: inlet {qin:e} of {q:e}"
+            );
+            assert!(
+                (qout - q).abs() < 1e-8 * q,
+                "{method:?}: outlet {qout:e} of {q:e}"
+            );
+            let mid = interpolate(&flow.mesh, &flow.u, [0.3e-3, 0.1e-3, 0.1e-3]).unwrap();
+            let rel = (mid[0] - centre).abs() / centre;
+            // 4 cells across the section: 0.71 % measured.
+            assert!(
+                rel < 0.01,
+                "{method:?}: centreline {:e} against {centre:e}",
+                mid[0]
+            );
+        }
+    }
 
     #[test]
     fn a_uniform_flow_is_advected_unchanged_and_interpolation_is_exact_for_quadratics() {

@@ -13,6 +13,7 @@
 pub mod assembly;
 pub mod checkpoint;
 pub mod dielectric;
+pub mod duct;
 pub mod electrostatics;
 pub mod fate;
 pub mod fem;

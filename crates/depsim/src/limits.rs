@@ -7,7 +7,8 @@
 //! - the Stokes settling speed 2 |rho_p - rho_f| |g| a^2 / (9 eta) under gravity;
 //! - the Stokes drag speed |F_ext| / (6 pi eta a) of an external force, and the surface speed
 //!   |T_ext| / (8 pi eta a^2) of an external torque;
-//! - the speed of every sliding wall.
+//! - the speed of every sliding wall;
+//! - the centreline speed of a through-flow (`[inflow]`).
 //!
 //! Near electrode edges a particle can move a few times faster than U* (the default run peaks
 //! at 2.8 U*), so the step limit at the scale speed leaves room, and the time loop checks the
@@ -116,6 +117,18 @@ pub fn speed_scales(sc: &Scenario) -> Vec<SpeedScale> {
             key: format!("walls[{i}].velocity"),
             value: vec(w.velocity),
             what: format!("the speed of walls[{i}]"),
+        });
+    }
+    // A particle carried by a through-flow moves at up to its peak (centreline) speed.
+    if let Some(inflow) = &sc.inflow {
+        let profile = inflow.profile(sc.domain.size);
+        let w = inflow.section(sc.domain.size);
+        out.push(SpeedScale {
+            speed: profile.velocity([0.5 * w[0], 0.5 * w[1]]),
+            radius: largest,
+            key: "inflow.mean_velocity".to_string(),
+            value: sci(inflow.mean_velocity),
+            what: "the centreline speed of the inflow".to_string(),
         });
     }
     // NaN (a zero viscosity cannot pass the scenario checks, but 0/0 must not hide) first.

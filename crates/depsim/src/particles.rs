@@ -1873,6 +1873,9 @@ pub struct Barrier {
     pub factor: f64,
     /// Pa s (for the drag scale).
     pub viscosity: f64,
+    /// An open wall (a through-flow's outlet): no barrier and no contact there, a particle
+    /// passes it.
+    pub open: Option<crate::scenario::Wall>,
 }
 
 /// Which contacts the barrier saw in a step.
@@ -1905,8 +1908,11 @@ impl Barrier {
         };
         add_f.clear();
         add_f.resize(n, [0.0; 3]);
+        let open = self.open.map(|w| (w.axis(), w.is_upper()));
         let wall_gap = |b: &RigidBody, k: usize, upper: bool| {
-            if upper {
+            if open == Some((k, upper)) {
+                f64::INFINITY
+            } else if upper {
                 size[k] - b.center[k] - b.radius
             } else {
                 b.center[k] - b.radius
@@ -1975,12 +1981,14 @@ impl Barrier {
 /// approach within one step), moves it back to touching and removes the approaching velocity
 /// (momentum-conserving for pairs). Returns how many such hard contacts were resolved; the run
 /// reports the count, and a non-zero count means the time step is too large for the barrier.
-/// `search` finds the pairs that may overlap.
+/// `search` finds the pairs that may overlap. `open`: a wall particles pass (a through-flow's
+/// outlet), no contact there.
 pub fn advance_positions(
     bodies: &mut [RigidBody],
     old_velocity: &[[f64; 3]],
     dt: f64,
     size: [f64; 3],
+    open: Option<crate::scenario::Wall>,
     search: &mut PairSearch,
 ) -> usize {
     let mut hard = 0;
@@ -2000,8 +2008,25 @@ pub fn advance_positions(
             .fold(f64::INFINITY, f64::min);
     for _pass in 0..20 {
         let mut changed = 0;
+        let open = open.map(|w| (w.axis(), w.is_upper()));
         for b in bodies.iter_mut() {
             for k in 0..3 {
+                if open == Some((k, false)) {
+                    if b.center[k] + b.radius > size[k] {
+                        b.center[k] = size[k] - b.radius;
+                        b.velocity[k] = b.velocity[k].min(0.0);
+                        changed += 1;
+                    }
+                    continue;
+                }
+                if open == Some((k, true)) {
+                    if b.center[k] - b.radius < 0.0 {
+                        b.center[k] = b.radius;
+                        b.velocity[k] = b.velocity[k].max(0.0);
+                        changed += 1;
+                    }
+                    continue;
+                }
                 if b.center[k] - b.radius < 0.0 {
                     b.center[k] = b.radius;
                     b.velocity[k] = b.velocity[k].max(0.0);
@@ -2290,6 +2315,7 @@ mod tests {
             range: 0.4,
             factor: 4.0,
             viscosity: 1e-3,
+            open: None,
         };
         let drive: Vec<[f64; 3]> = (0..bodies.len())
             .map(|i| [1.0 + (i % 5) as f64, -0.5, 0.25 * (i % 3) as f64])
@@ -2472,6 +2498,7 @@ mod tests {
             range: 0.1,
             factor: 4.0,
             viscosity: 1e-3,
+            open: None,
         };
         let bodies = vec![
             RigidBody::new([1.0, 1.0, 1.0], 0.3, 1000.0),
@@ -2513,7 +2540,14 @@ mod tests {
         ];
         bodies[0].velocity = [1.0, 0.0, -4.0];
         let old = vec![[1.0, 0.0, -4.0], [0.0; 3]];
-        let hard = advance_positions(&mut bodies, &old, 0.1, [2.0; 3], &mut PairSearch::default());
+        let hard = advance_positions(
+            &mut bodies,
+            &old,
+            0.1,
+            [2.0; 3],
+            None,
+            &mut PairSearch::default(),
+        );
         assert!(hard >= 2);
         let d = norm(sub(bodies[0].center, bodies[1].center));
         assert!(d >= 0.4 - 1e-12, "{d}");

@@ -158,6 +158,18 @@ impl Wall {
     pub fn parse(s: &str) -> Option<Wall> {
         Wall::ALL.into_iter().find(|w| w.name() == s)
     }
+
+    /// The wall across the box from this one (x- and x+, ...).
+    pub fn opposite(self) -> Wall {
+        match self {
+            Wall::XMinus => Wall::XPlus,
+            Wall::XPlus => Wall::XMinus,
+            Wall::YMinus => Wall::YPlus,
+            Wall::YPlus => Wall::YMinus,
+            Wall::ZMinus => Wall::ZPlus,
+            Wall::ZPlus => Wall::ZMinus,
+        }
+    }
 }
 
 impl fmt::Display for Wall {
@@ -257,6 +269,44 @@ pub struct WallMotion {
     pub wall: Wall,
     /// m/s; the normal component is 0 (the box is closed and the mesh does not move).
     pub velocity: [f64; 3],
+}
+
+/// A through-flow channel (`[inflow]`): the fully developed duct profile
+/// ([`crate::duct::DuctProfile`]) with a prescribed mean velocity enters through `wall`; the
+/// opposite wall is the outlet (traction-free, "do nothing").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Inflow {
+    /// The inlet wall.
+    pub wall: Wall,
+    /// The mean velocity over the inlet (m/s, > 0, into the box).
+    pub mean_velocity: f64,
+}
+
+impl Inflow {
+    /// The outlet: the wall opposite the inlet.
+    pub fn outlet(&self) -> Wall {
+        self.wall.opposite()
+    }
+
+    /// The inlet's section widths along its two tangential axes (m).
+    pub fn section(&self, size: [f64; 3]) -> [f64; 2] {
+        self.wall.tangential_axes().map(|k| size[k])
+    }
+
+    /// The fully developed profile of the box's section at this mean velocity.
+    pub fn profile(&self, size: [f64; 3]) -> crate::duct::DuctProfile {
+        crate::duct::DuctProfile::new(self.section(size), self.mean_velocity)
+    }
+
+    /// The velocity the inlet prescribes at `x` (m/s, along the inward normal; 0 off the
+    /// section's edges).
+    pub fn velocity_at(&self, profile: &crate::duct::DuctProfile, x: [f64; 3]) -> [f64; 3] {
+        let [t0, t1] = self.wall.tangential_axes();
+        let w = profile.velocity([x[t0], x[t1]]);
+        let mut v = [0.0; 3];
+        v[self.wall.axis()] = if self.wall.is_upper() { -w } else { w };
+        v
+    }
 }
 
 /// Time stepping.
@@ -434,6 +484,8 @@ pub struct Scenario {
     pub particles: Vec<Particle>,
     /// The walls that slide (the others are at rest).
     pub walls: Vec<WallMotion>,
+    /// A through-flow: inlet, mean velocity and the outlet opposite (`None`: a closed box).
+    pub inflow: Option<Inflow>,
     /// m/s^2.
     pub gravity: [f64; 3],
     /// Time stepping.
@@ -1579,6 +1631,55 @@ phases = [0.0, 90.0, 180.0, 270.0]
         );
         // The cage's electrodes stop short of the edges and are accepted.
         parse(&src.replace("z = [0.0, 0.5e-3]", "z = [0.25e-3, 0.5e-3]")).unwrap();
+    }
+
+    /// `[inflow]`: a flow rate becomes the mean velocity over the inlet's section, the
+    /// scenario round-trips through its file form, and every conflict is refused at its key.
+    #[test]
+    fn an_inflow_is_read_and_its_conflicts_are_refused() {
+        let with = |extra: &str| format!("{BASE}\n[inflow]\n{extra}\n");
+        let sc = parse(&with("wall = \"y-\"\nflow_rate = 5.0e-11")).unwrap();
+        let i = sc.inflow.unwrap();
+        assert_eq!((i.wall, i.outlet()), (Wall::YMinus, Wall::YPlus));
+        assert!((i.mean_velocity - 5.0e-11 / (1.0e-3 * 1.0e-3)).abs() < 1e-20);
+        let back = parse(&sc.to_toml()).unwrap();
+        assert_eq!(back, sc);
+        refused(
+            &with("wall = \"y-\""),
+            "inflow.mean_velocity",
+            &["missing", "flow_rate"],
+        );
+        refused(
+            &with("wall = \"y-\"\nmean_velocity = 1e-4\nflow_rate = 1e-12"),
+            "inflow.flow_rate",
+            &["not both"],
+        );
+        refused(
+            &with("wall = \"y-\"\nmean_velocity = 0.0"),
+            "inflow.mean_velocity",
+            &["> 0"],
+        );
+        refused(&with("mean_velocity = 1e-4"), "inflow.wall", &["missing"]);
+        // The electrodes lie on x-: an x inflow has one on its inlet, x+ on its outlet.
+        refused(
+            &with("wall = \"x-\"\nmean_velocity = 1e-4"),
+            "inflow.wall",
+            &["inlet", "side walls"],
+        );
+        refused(
+            &with("wall = \"x+\"\nmean_velocity = 1e-4"),
+            "inflow.wall",
+            &["outlet", "side walls"],
+        );
+        let sliding = format!(
+            "{}[[walls]]\nwall = \"y+\"\nvelocity = [1e-4, 0.0, 0.0]\n",
+            with("wall = \"y-\"\nmean_velocity = 1e-4")
+        );
+        refused(
+            &sliding,
+            "walls[0].wall",
+            &["outlet", "side walls may slide"],
+        );
     }
 
     #[test]

@@ -553,9 +553,18 @@ pub struct StepSeconds {
 
 /// The coupled simulation of one scenario (see the module's documentation).
 pub struct Simulation {
+    /// The scenario as given, and the one simulated: the same less the particles that left
+    /// through an outlet (`bodies`, `ids` and its `particles` in step).
     scenario: Scenario,
+    present: Scenario,
     flow: FlowSolver,
     bodies: Vec<RigidBody>,
+    /// The scenario index of each body, and the particles that left.
+    ids: Vec<usize>,
+    departed: Vec<Departure>,
+    /// Where the particles were when the potential with them was last set up anew (a
+    /// particle left): that set-up's multigrid is theirs, and a resumed run rebuilds it there.
+    electric_at: Option<Vec<[f64; 3]>>,
     electric: Electric,
     /// The particle-free field (recovered once: it never changes).
     free_field: Option<FieldSolution>,
@@ -585,7 +594,58 @@ fn flow_params(sc: &Scenario) -> FlowParams {
         }
     }
     params.stokes.rtol = sc.solver.stokes_rtol;
+    params.stokes.outlet = sc.inflow.map(|i| i.outlet());
     params
+}
+
+/// A particle that left through a through-flow's outlet: its scenario index, when, and its
+/// last state (the centre just past the outlet's plane).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Departure {
+    /// The particle's index in the scenario's `particles`.
+    pub id: usize,
+    /// Simulated time of the step that carried its centre past the outlet \[s\].
+    pub time: f64,
+    /// The outlet.
+    pub wall: crate::scenario::Wall,
+    /// Its state after that step.
+    pub body: RigidBody,
+}
+
+/// Values per departure in a checkpoint: id, time, then the body's [`BODY_VALUES`].
+const DEPARTURE_VALUES: usize = 2 + BODY_VALUES;
+
+/// The body's values in a checkpoint: centre, radius, density, velocity, angular velocity.
+fn body_values(b: &RigidBody) -> [f64; BODY_VALUES] {
+    let mut v = [0.0; BODY_VALUES];
+    v[..3].copy_from_slice(&b.center);
+    v[3] = b.radius;
+    v[4] = b.density;
+    v[5..8].copy_from_slice(&b.velocity);
+    v[8..].copy_from_slice(&b.omega);
+    v
+}
+
+/// The electric force of the scenario's model: the MST rule the force model and the
+/// potential allow.
+fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, SetupError> {
+    // A PD run evaluates `compute` on the particle-free field alone (`pd_only`); its MST
+    // part is not used, so it takes the cheap surface rule instead of the shell.
+    let method = match (electric, MstOptions::for_scenario(sc).method) {
+        (Electric::Pd, _) => MstMethod::Surface,
+        // The refined patches solve the real potential: an AC run takes the shell on the
+        // mesh (as `depsim field` does).
+        (Electric::AcMst { .. }, MstMethod::Patch) => MstMethod::Shell,
+        (_, m) => m,
+    };
+    ElectricForces::for_scenario(
+        MstOptions {
+            method,
+            ..Default::default()
+        },
+        sc,
+    )
+    .map_err(|e| SetupError::Failed(e.to_string()))
 }
 
 /// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
@@ -637,6 +697,9 @@ impl Simulation {
         let mut flow = FlowSolver::new(mesh, flow_params(sc))
             .map_err(|e| SetupError::Failed(format!("set-up: {e}")))?;
         flow.set_wall_motion(&sc.walls);
+        if let Some(inflow) = &sc.inflow {
+            flow.set_inflow(inflow);
+        }
         let bodies: Vec<RigidBody> = sc
             .particles
             .iter()
@@ -644,27 +707,15 @@ impl Simulation {
             .collect();
         let (electric, es0) = electric_stage(sc, solve_with_particles)?;
         let free_field = es0.as_ref().map(|e| e.field());
-        // A PD run evaluates `compute` on the particle-free field alone (`pd_only`); its MST
-        // part is not used, so it takes the cheap surface rule instead of the shell.
-        let method = match (&electric, MstOptions::for_scenario(sc).method) {
-            (Electric::Pd, _) => MstMethod::Surface,
-            // The refined patches solve the real potential: an AC run takes the shell on the
-            // mesh (as `depsim field` does).
-            (Electric::AcMst { .. }, MstMethod::Patch) => MstMethod::Shell,
-            (_, m) => m,
-        };
-        let forces = ElectricForces::for_scenario(
-            MstOptions {
-                method,
-                ..Default::default()
-            },
-            sc,
-        )
-        .map_err(|e| SetupError::Failed(e.to_string()))?;
+        let forces = forces_for(sc, &electric)?;
         let applied = vec![([0.0; 3], [0.0; 3]); bodies.len()];
         Ok(Simulation {
             scenario: sc.clone(),
+            present: sc.clone(),
             flow,
+            ids: (0..bodies.len()).collect(),
+            departed: Vec::new(),
+            electric_at: None,
             bodies,
             electric,
             free_field,
@@ -678,7 +729,7 @@ impl Simulation {
     /// state is that of the failed stage (the caller keeps what it wrote before).
     pub fn step(&mut self) -> Result<StepReport, StepError> {
         let before = self.stats;
-        let sc = &self.scenario;
+        let sc = &self.present;
         let (mut applied, pot_it) = electric_forces(
             &mut self.electric,
             self.free_field.as_ref(),
@@ -715,6 +766,7 @@ impl Simulation {
         self.stats.hard_contacts += report.hard_contacts;
         self.check_motion()?;
         self.applied = applied;
+        self.remove_departed()?;
         let now = &self.stats.times;
         Ok(StepReport {
             step: self.flow.steps,
@@ -733,10 +785,89 @@ impl Simulation {
         })
     }
 
+    /// The particles whose centre lies past the outlet's plane leave: they are recorded
+    /// ([`Departure`]) and taken out of the flow, the DLM and the electric force; with an MST
+    /// force the potential with the remaining particles is set up anew at their positions.
+    /// The Maxwell stress needs a surface around the particle inside the box, so with an MST
+    /// force a particle leaves earlier, when its surface comes within one barrier range (a
+    /// cell) of the outlet's plane.
+    fn remove_departed(&mut self) -> Result<(), StepError> {
+        let Some(wall) = self.present.inflow.map(|i| i.outlet()) else {
+            return Ok(());
+        };
+        let (a, at) = (wall.axis(), self.present.domain.size[wall.axis()]);
+        let mst = !matches!(self.electric, Electric::None | Electric::Pd);
+        let range = self.flow.barrier().range;
+        let past = |b: &RigidBody| {
+            // How far the centre is past the plane (negative inside), and the surface's room.
+            let beyond = if wall.is_upper() {
+                b.center[a] - at
+            } else {
+                -b.center[a]
+            };
+            if mst {
+                beyond + b.radius + range > 0.0
+            } else {
+                beyond > 0.0
+            }
+        };
+        if !self.bodies.iter().any(past) {
+            return Ok(());
+        }
+        let mut i = 0;
+        while i < self.bodies.len() {
+            if past(&self.bodies[i]) {
+                self.departed.push(Departure {
+                    id: self.ids[i],
+                    time: self.flow.time,
+                    wall,
+                    body: self.bodies[i].clone(),
+                });
+                self.bodies.remove(i);
+                self.ids.remove(i);
+                self.present.particles.remove(i);
+                self.applied.remove(i);
+            } else {
+                i += 1;
+            }
+        }
+        let at: Vec<[f64; 3]> = self.bodies.iter().map(|b| b.center).collect();
+        self.rebuild_electric(at, true)
+            .map_err(|e| StepError::other("electric set-up (a particle left)", e.to_string()))
+    }
+
+    /// The electric stage for the remaining particles, set up with them at `at` (and solved
+    /// there when `solve`); nothing to do without a potential that sees the particles.
+    fn rebuild_electric(&mut self, at: Vec<[f64; 3]>, solve: bool) -> Result<(), SetupError> {
+        if matches!(self.electric, Electric::None | Electric::Pd) {
+            return Ok(());
+        }
+        let mut placed = self.present.clone();
+        for (p, c) in placed.particles.iter_mut().zip(&at) {
+            p.center = *c;
+        }
+        // The particle-free field is the scenario's and stays; the solver with the particles
+        // and the force rule are those of the remaining ones.
+        self.electric = electric_stage(&placed, solve)?.0;
+        self.forces = forces_for(&self.present, &self.electric)?;
+        self.electric_at = Some(at);
+        Ok(())
+    }
+
+    /// The particles that left through the outlet so far, in the order they left.
+    pub fn departed(&self) -> &[Departure] {
+        &self.departed
+    }
+
+    /// The scenario index of each particle of [`Simulation::particles`].
+    pub fn particle_ids(&self) -> &[usize] {
+        &self.ids
+    }
+
     /// A particle that moves more than [`limits::MAX_CELLS_PER_STEP`] of the cell it is in
     /// during one step stops the run: the step is too long for the motion the forces drive.
     fn check_motion(&self) -> Result<(), StepError> {
-        let dt = self.scenario.time.dt;
+        let dt = self.present.time.dt;
         let mesh = &self.flow.mesh;
         for (i, b) in self.bodies.iter().enumerate() {
             let speed = norm(b.velocity);
@@ -758,7 +889,7 @@ impl Simulation {
         Ok(())
     }
 
-    /// The scenario simulated.
+    /// The scenario simulated (as given: the particles that left included).
     pub fn scenario(&self) -> &Scenario {
         &self.scenario
     }
@@ -773,7 +904,9 @@ impl Simulation {
         self.flow.steps
     }
 
-    /// The particles: centre \[m\], velocity [m/s], angular velocity [1/s], radius, density.
+    /// The particles in the box (those that left through an outlet are in
+    /// [`Simulation::departed`]; [`Simulation::particle_ids`] names each): centre \[m\], velocity
+    /// [m/s], angular velocity [1/s], radius, density.
     pub fn particles(&self) -> &[RigidBody] {
         &self.bodies
     }
@@ -802,15 +935,33 @@ impl Simulation {
         }
     }
 
-    /// Where each particle is: at a wall (and the electrode edge there), at the centre, at
-    /// rest elsewhere or still moving ([`crate::fate`]).
+    /// Where each particle of the scenario is, in its order: at a wall (and the electrode
+    /// edge there), at the centre, at rest elsewhere, still moving, or out through the outlet
+    /// ([`crate::fate`]).
     pub fn fates(&self) -> Vec<crate::fate::Fate> {
-        let groups = crate::params::groups(&self.scenario).2;
+        self.final_states().into_iter().map(|(_, f)| f).collect()
+    }
+
+    /// Each particle of the scenario, in its order: its last state (in the box, or as it
+    /// left) and its fate.
+    pub fn final_states(&self) -> Vec<(RigidBody, crate::fate::Fate)> {
+        let groups = crate::params::groups(&self.present).2;
         let scale = crate::fate::speed_scale(&groups, &self.bodies);
         let range = self.flow.barrier().range;
-        self.bodies
-            .iter()
-            .map(|b| crate::fate::fate(&self.scenario, b, range, scale))
+        let mut out: Vec<Option<(RigidBody, crate::fate::Fate)>> =
+            vec![None; self.scenario.particles.len()];
+        for (b, &id) in self.bodies.iter().zip(&self.ids) {
+            out[id] = Some((b.clone(), crate::fate::fate(&self.present, b, range, scale)));
+        }
+        for d in &self.departed {
+            let fate = crate::fate::Fate::Left {
+                wall: d.wall,
+                time: d.time,
+            };
+            out[d.id] = Some((d.body.clone(), fate));
+        }
+        out.into_iter()
+            .map(|o| o.expect("every particle is in the box or has left"))
             .collect()
     }
 
@@ -858,20 +1009,20 @@ impl Simulation {
     pub fn save_state(&self, c: &mut Checkpoint) {
         let flow = &self.flow;
         c.push("time", vec![flow.time]);
-        c.push(
-            "bodies",
-            self.bodies
-                .iter()
-                .flat_map(|b| {
-                    let mut v = Vec::with_capacity(BODY_VALUES);
-                    v.extend(b.center);
-                    v.extend([b.radius, b.density]);
-                    v.extend(b.velocity);
-                    v.extend(b.omega);
-                    v
-                })
-                .collect(),
-        );
+        if !self.departed.is_empty() {
+            // Each departure (id, time, its last state), and where the potential with the
+            // remaining particles was set up.
+            let d = self.departed.iter().flat_map(|d| {
+                let mut v = vec![d.id as f64, d.time];
+                v.extend(body_values(&d.body));
+                v
+            });
+            c.push("departed", d.collect());
+            if let Some(at) = &self.electric_at {
+                c.push("electric_at", at.concat());
+            }
+        }
+        c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
         c.push("u", flow.u.concat());
         c.push("p", flow.p.clone());
         // The extrapolated start of the next Stokes solve (FlowParams::extrapolate).
@@ -927,6 +1078,51 @@ impl Simulation {
         c.push("stats", stats);
     }
 
+    /// The departures of a checkpoint: those particles taken out as the step that carried them
+    /// out did, and the potential with the rest set up where that was done (not solved: the
+    /// checkpoint's potential follows).
+    fn restore_departed(&mut self, c: &Checkpoint) -> Result<(), String> {
+        let d = c.array("departed", None)?;
+        if d.is_empty() || d.len() % DEPARTURE_VALUES != 0 {
+            return Err(format!("departed: {} values", d.len()));
+        }
+        let wall = self
+            .scenario
+            .inflow
+            .map(|i| i.outlet())
+            .ok_or("departed: the scenario has no outlet")?;
+        for v in d.chunks_exact(DEPARTURE_VALUES) {
+            let id = v[0];
+            let Some(i) = self.ids.iter().position(|&k| k as f64 == id) else {
+                return Err(format!("departed: particle {id} is not in the box"));
+            };
+            let b = &v[2..];
+            self.departed.push(Departure {
+                id: self.ids[i],
+                time: v[1],
+                wall,
+                body: RigidBody {
+                    center: [b[0], b[1], b[2]],
+                    radius: b[3],
+                    density: b[4],
+                    velocity: [b[5], b[6], b[7]],
+                    omega: [b[8], b[9], b[10]],
+                },
+            });
+            self.bodies.remove(i);
+            self.ids.remove(i);
+            self.present.particles.remove(i);
+            self.applied.remove(i);
+        }
+        if c.has("electric_at") {
+            let at = c.array("electric_at", Some(3 * self.bodies.len()))?;
+            let at = at.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect();
+            self.rebuild_electric(at, false)
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+
     /// The state of a [`Simulation::save_state`] checkpoint put back (the simulation built
     /// for its scenario); the step count from its header. Checkpoints without the later
     /// arrays ("stokes_change", "stokes_interval", "mst_particles", the MST source and
@@ -934,6 +1130,9 @@ impl Simulation {
     /// restore what they have: the continuation then differs from an uninterrupted run within
     /// the solver tolerances.
     pub fn restore_state(&mut self, c: &Checkpoint) -> Result<(), String> {
+        if c.has("departed") {
+            self.restore_departed(c)?;
+        }
         let flow = &mut self.flow;
         flow.time = c.array("time", Some(1))?[0];
         flow.steps = c.header.step;
@@ -972,7 +1171,7 @@ impl Simulation {
                 .map(|v| [v[0], v[1], v[2]])
                 .collect();
             es.place_particles(&electrostatics::scenario_lossy_spheres(
-                &self.scenario,
+                &self.present,
                 &centers,
             ))
             .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
@@ -984,7 +1183,7 @@ impl Simulation {
             // them at the scenario's starting positions): the next step's move, and with it
             // its local correction boxes, is then the uninterrupted run's. Checkpoints
             // without "mst_particles" have the bodies' positions instead.
-            let mut spheres = spheres_of(&self.scenario, &self.bodies);
+            let mut spheres = spheres_of(&self.present, &self.bodies);
             if c.has("mst_particles") {
                 let at = c.array("mst_particles", Some(SPHERE_VALUES * spheres.len()))?;
                 for (s, v) in spheres.iter_mut().zip(at.chunks_exact(SPHERE_VALUES)) {

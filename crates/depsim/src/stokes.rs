@@ -173,6 +173,12 @@ pub struct StokesOptions {
     /// passes, 17 ms a step at 32x16x32, 8 % of the solve); `false` (the time loop, which does
     /// not read it) reports NaN.
     pub report_divergence: bool,
+    /// A traction-free ("do nothing") outlet: the velocity on this wall's face (off its edges,
+    /// which belong to the side walls) is unknown, the natural condition of the Laplacian form
+    /// `nu du/dn - p n = 0` holds there. The pressure is then unique (no mean removed, no
+    /// pinned vertex) and the Cahouet-Chabard Laplacian takes `p = 0` on the outlet's vertices
+    /// (module documentation). `None`: every wall carries velocity data.
+    pub outlet: Option<Wall>,
 }
 
 impl Default for StokesOptions {
@@ -194,6 +200,7 @@ impl Default for StokesOptions {
             gmres_restart: 20,
             gmres_pressure_scale: 2.0,
             report_divergence: true,
+            outlet: None,
         }
     }
 }
@@ -602,6 +609,48 @@ fn weighted_laplacian_rows(
     }
 }
 
+/// The P1 vertices on the outlet wall, by vertex (empty without an outlet).
+fn outlet_vertices(mesh: &Mesh, outlet: Option<Wall>) -> Vec<bool> {
+    let Some(w) = outlet else {
+        return Vec::new();
+    };
+    let dims = mesh.p1_dims();
+    let (a, at) = (w.axis(), if w.is_upper() { dims[w.axis()] - 1 } else { 0 });
+    let mut mark = vec![false; mesh.n_p1()];
+    for i in 0..dims[0] {
+        for j in 0..dims[1] {
+            for k in 0..dims[2] {
+                if [i, j, k][a] == at {
+                    mark[mesh.p1_index([i, j, k])] = true;
+                }
+            }
+        }
+    }
+    mark
+}
+
+/// The Dirichlet condition `p = 0` on the marked vertices of the pressure Laplacian, in the
+/// rows `rows` of the matrix (`row_ptr`, `cols`, `vals`): a marked row keeps only its diagonal,
+/// every other row loses its marked columns, so the matrix stays symmetric and positive
+/// definite with the diagonal's scale (the V-cycle's smoother and coarse levels see the
+/// Laplacian of the free vertices and a diagonal on the outlet).
+fn pressure_dirichlet(
+    row_ptr: &[usize],
+    cols: &[u32],
+    vals: &mut [f64],
+    rows: &[usize],
+    marked: &[bool],
+) {
+    for &r in rows {
+        for e in row_ptr[r]..row_ptr[r + 1] {
+            let c = cols[e] as usize;
+            if c != r && (marked[r] || marked[c]) {
+                vals[e] = 0.0;
+            }
+        }
+    }
+}
+
 /// Runs `rows(first, y0, y1, y2)` over the three component slices of `y` (each `n` long) in
 /// row chunks: in parallel when `par`, else in one call.
 fn row_chunks3<F>(y: &mut [f64], n: usize, par: bool, rows: F)
@@ -880,6 +929,11 @@ pub struct Stokes {
     work: Work,
     /// Wall nodes (velocity data), by P2 node.
     fixed: Vec<bool>,
+    /// A traction-free outlet (`StokesOptions::outlet`): the pressure is unique, nothing is
+    /// projected; `p_outlet` marks the P1 vertices on it (the Laplacian's Dirichlet vertices;
+    /// empty without an outlet).
+    open: bool,
+    p_outlet: Vec<bool>,
     /// Work of the MINRES path, allocated at its first solve.
     block: Option<block::BlockWork>,
     local: local::LocalBlocks,
@@ -953,7 +1007,11 @@ impl Stokes {
             },
         );
 
-        let mut boundary: Vec<usize> = Wall::ALL.iter().flat_map(|&w| mesh.wall_nodes(w)).collect();
+        let mut boundary: Vec<usize> = Wall::ALL
+            .iter()
+            .filter(|&&w| Some(w) != opts.outlet)
+            .flat_map(|&w| mesh.wall_nodes(w))
+            .collect();
         boundary.sort_unstable();
         boundary.dedup();
         let mut fixed = vec![false; n2];
@@ -1015,7 +1073,7 @@ impl Stokes {
                 m.vals[s0..e0].fill(0.0);
             }
         }
-        let [mp_mat, lp_mat]: [Csr; 2] =
+        let [mp_mat, mut lp_mat]: [Csr; 2] =
             gather_vertex_rows::<2, _>(&mesh, false, &th.p1_mask, |c, k, l| {
                 let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
                 let v = vol(h);
@@ -1029,6 +1087,17 @@ impl Stokes {
             })
             .try_into()
             .unwrap();
+        let p_outlet = outlet_vertices(&mesh, opts.outlet);
+        if opts.outlet.is_some() {
+            let rows: Vec<usize> = (0..n1).collect();
+            pressure_dirichlet(
+                &lp_mat.row_ptr,
+                &lp_mat.col_idx,
+                &mut lp_mat.vals,
+                &rows,
+                &p_outlet,
+            );
+        }
         let pmass: Vec<f64> = (0..n1).map(|i| mp_mat.row_vals(i).iter().sum()).collect();
         let volume: f64 = pmass.iter().sum();
         // Both the V-cycle and the direct solve of the Uzawa path work on the singular Neumann
@@ -1054,9 +1123,10 @@ impl Stokes {
         // Cholesky of 2601 dofs (32x16x32 with the multigrid default 3000) took 5 ms of the
         // 10 ms refresh; with 405 dofs the Stokes step's set-up is 6 ms shorter
         // (docs/BENCHMARKS.md, coupled step).
+        // With an outlet the Laplacian has its Dirichlet vertices and is not singular.
         let pressure_mg = MultigridParams {
             coarse_max_dofs: PRESSURE_COARSE_MAX,
-            pin_coarse: true,
+            pin_coarse: opts.outlet.is_none(),
             ..MultigridParams::default()
         };
         let lp_mg = if opts.method.is_block() && !opts.exact_pressure {
@@ -1144,6 +1214,8 @@ impl Stokes {
                 t2: vec![0.0; n1],
             },
             mesh,
+            open: opts.outlet.is_some(),
+            p_outlet,
             opts,
             fixed,
             block: None,
@@ -1215,6 +1287,7 @@ impl Stokes {
             lp_mg,
             th_stiff1,
             th_p1_mask,
+            p_outlet,
             ..
         } = self;
         let blocks = || -> Result<(), StokesError> {
@@ -1245,10 +1318,13 @@ impl Stokes {
             // each row is what a whole regather would give, bit for bit: `vertex_row` sums
             // its cells in a fixed order), then the whole hierarchy refreshed.
             let mg = lp_mg.as_mut().unwrap();
-            let (row_ptr, _, vals) = mg.fine_parts_mut();
+            let (row_ptr, cols, vals) = mg.fine_parts_mut();
             weighted_laplacian_rows(
                 mesh, lp_coeff, th_stiff1, th_p1_mask, lp_rows, row_ptr, vals,
             );
+            if !p_outlet.is_empty() {
+                pressure_dirichlet(row_ptr, cols, vals, lp_rows, p_outlet);
+            }
             mg.refresh(true).map_err(|e| {
                 err(
                     StokesPhase::PressurePreconditioner,
@@ -1517,10 +1593,12 @@ impl Stokes {
                     self.b[c].matvec(&sol[c * n2..(c + 1) * n2], t1);
                     sw.iter_mut().zip(t1.iter()).for_each(|(s, t)| *s += t);
                 }
-                let mean = sw.iter().sum::<f64>() / self.volume;
-                sw.iter_mut()
-                    .zip(&self.pmass)
-                    .for_each(|(s, m)| *s -= mean * m);
+                if !self.open {
+                    let mean = sw.iter().sum::<f64>() / self.volume;
+                    sw.iter_mut()
+                        .zip(&self.pmass)
+                        .for_each(|(s, m)| *s -= mean * m);
+                }
             }
             let Work {
                 u: uu,
@@ -1558,9 +1636,9 @@ impl Stokes {
                 .for_each(|(wi, gi)| *wi = gi + beta * *wi);
         };
 
-        // Zero mean pressure, output, and the divergence of the final velocity (r holds B u).
-        let mean = dot_chunked(&self.pmass, p) / self.volume;
-        p.iter_mut().for_each(|x| *x -= mean);
+        // Zero mean pressure (closed box), output, and the divergence of the final velocity
+        // (r holds B u).
+        self.remove_pressure_mean(p);
         for c in 0..3 {
             u[c].copy_from_slice(&self.work.u[c * n2..(c + 1) * n2]);
         }
@@ -1682,11 +1760,27 @@ impl Stokes {
             r.iter_mut().zip(t1.iter()).for_each(|(a, b)| *a += b);
         }
         let total: f64 = r.iter().sum();
-        let mean = total / self.volume;
-        r.iter_mut()
-            .zip(&self.pmass)
-            .for_each(|(a, m)| *a -= mean * m);
+        if !self.open {
+            let mean = total / self.volume;
+            r.iter_mut()
+                .zip(&self.pmass)
+                .for_each(|(a, m)| *a -= mean * m);
+        }
         -total
+    }
+
+    /// A closed box's pressure is defined up to a constant: its mass-weighted mean is removed.
+    /// With an outlet the pressure is unique and kept.
+    pub(crate) fn remove_pressure_mean(&self, p: &mut [f64]) {
+        if !self.open {
+            let mean = dot_chunked(&self.pmass, p) / self.volume;
+            p.iter_mut().for_each(|x| *x -= mean);
+        }
+    }
+
+    /// Whether the solver has a traction-free outlet (`StokesOptions::outlet`).
+    pub fn has_outlet(&self) -> bool {
+        self.open
     }
 
     /// `g = C r = nu M_p^{-1} r + alpha L_p^{-1} r` (L_p on mean-zero functions); returns r . g.
@@ -1704,7 +1798,11 @@ impl Stokes {
         let mp = self.mp.as_mut().expect("Uzawa factorises M_p");
         let lp = self.lp.as_mut().expect("Uzawa factorises L_p");
         rayon::join(|| mp.apply(r, g), || lp.apply(t1, t2));
-        let mean = dot_chunked(&self.pmass, t2) / self.volume;
+        let mean = if self.open {
+            0.0
+        } else {
+            dot_chunked(&self.pmass, t2) / self.volume
+        };
         let (nu, alpha) = (self.nu, self.alpha);
         g.iter_mut()
             .zip(t2.iter())

@@ -8,10 +8,10 @@
 //! fluid.viscosty = 0.001: unknown key; did you mean "viscosity"? allowed in fluid: density, ...
 //! ```
 
-use super::file::{ElectrodeArrayFile, ElectrodeFile, ParticleFile, ScenarioFile};
+use super::file::{ElectrodeArrayFile, ElectrodeFile, InflowFile, ParticleFile, ScenarioFile};
 use super::{
     arr, default_stokes_rtol, fail, num, sig, Domain, Electrode, FieldConfig, Fluid, ForceModel,
-    MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell, SolverConfig,
+    Inflow, MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell, SolverConfig,
     StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_GMRES_RTOL, DEFAULT_STOKES_RTOL,
     MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE, MIN_SIZE,
 };
@@ -140,6 +140,10 @@ const RULES: &[(&str, Rule)] = &[
     ("walls", Rule::Tables),
     ("walls[].wall", Rule::Wall),
     ("walls[].velocity", Rule::Vec3(Bound::Finite, "m/s")),
+    ("inflow", Rule::Table),
+    ("inflow.wall", Rule::Wall),
+    ("inflow.mean_velocity", Rule::Number(Bound::Positive, "m/s")),
+    ("inflow.flow_rate", Rule::Number(Bound::Positive, "m^3/s")),
     ("gravity", Rule::Table),
     ("gravity.acceleration", Rule::Vec3(Bound::Between(-1e7, 1e7, "each component; an ultracentrifuge reaches 1e6 g"), "m/s^2")),
     ("time", Rule::Table),
@@ -620,6 +624,10 @@ impl Checker<'_> {
             }
             walls.push(WallMotion { wall, velocity });
         }
+        let inflow = match &f.inflow {
+            None => None,
+            Some(i) => Some(self.inflow(i, &domain, &electrodes, &walls)?),
+        };
         let gravity = self.vec3("gravity.acceleration", f.gravity.acceleration)?;
         let dt = self.number("time.dt", f.time.dt)?;
         if dt < crate::limits::MIN_DT {
@@ -702,6 +710,7 @@ impl Checker<'_> {
             electrodes,
             particles,
             walls,
+            inflow,
             gravity,
             time: TimeConfig { dt, end },
             solver: SolverConfig {
@@ -711,6 +720,77 @@ impl Checker<'_> {
                 stokes_rtol,
             },
             output,
+        })
+    }
+
+    /// `[inflow]`: the inlet wall, exactly one of mean_velocity and flow_rate; neither the
+    /// inlet nor the outlet may carry an electrode or slide.
+    fn inflow(
+        &self,
+        i: &InflowFile,
+        domain: &Domain,
+        electrodes: &[Electrode],
+        walls: &[WallMotion],
+    ) -> Res<Inflow> {
+        let wall = self.wall("inflow.wall", &i.wall)?;
+        let area = {
+            let [t0, t1] = wall.tangential_axes();
+            domain.size[t0] * domain.size[t1]
+        };
+        let mean_velocity = match (i.mean_velocity, i.flow_rate) {
+            (Some(u), None) => self.number("inflow.mean_velocity", u)?,
+            (None, Some(q)) => self.number("inflow.flow_rate", q)? / area,
+            (Some(u), Some(q)) => {
+                return Err(fail(
+                    "inflow.flow_rate",
+                    format!(
+                        "inflow.flow_rate = {}: give either inflow.mean_velocity (m/s) or \
+                         inflow.flow_rate (m^3/s), not both (mean_velocity = {} is given)",
+                        self.shown("inflow.flow_rate", q),
+                        self.shown("inflow.mean_velocity", u)
+                    ),
+                ))
+            }
+            (None, None) => {
+                return Err(super::missing(
+                    "inflow.mean_velocity",
+                    "a number > 0 (m/s), or inflow.flow_rate (m^3/s) instead",
+                ))
+            }
+        };
+        let outlet = wall.opposite();
+        for (j, e) in electrodes.iter().enumerate() {
+            if e.wall == wall || e.wall == outlet {
+                let what = if e.wall == wall { "inlet" } else { "outlet" };
+                return Err(fail(
+                    "inflow.wall",
+                    format!(
+                        "inflow.wall = \"{wall}\": electrode {j} of the expansion (electrodes \
+                         first, then the arrays) lies on wall {}, the {what} (outlet = the wall \
+                         opposite the inlet, {outlet}); electrodes are allowed on the four side \
+                         walls only: the inlet and the outlet are open to the liquid",
+                        e.wall
+                    ),
+                ));
+            }
+        }
+        if let Some(j) = walls
+            .iter()
+            .position(|m| m.wall == wall || m.wall == outlet)
+        {
+            let w = walls[j].wall;
+            let what = if w == wall { "inlet" } else { "outlet" };
+            return Err(fail(
+                &format!("walls[{j}].wall"),
+                format!(
+                    "walls[{j}].wall = \"{w}\": wall {w} is the {what} of inflow.wall = \
+                     \"{wall}\" (outlet {outlet}); only the four side walls may slide"
+                ),
+            ));
+        }
+        Ok(Inflow {
+            wall,
+            mean_velocity,
         })
     }
 
@@ -1192,6 +1272,10 @@ mod tests {
             wall: Wall::ZPlus,
             velocity: [1e-4, 0.0, 0.0],
         }];
+        sc.inflow = Some(Inflow {
+            wall: Wall::YMinus,
+            mean_velocity: 1e-4,
+        });
         let text = toml::to_string(&ScenarioFile::from_scenario(&sc)).unwrap();
         let table: Table = toml::from_str(&text).unwrap();
         fn walk(t: &Table, prefix: &str, out: &mut Vec<String>) {

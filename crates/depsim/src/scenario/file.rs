@@ -52,6 +52,9 @@ pub struct ScenarioFile {
     /// `[[walls]]`: the sliding walls.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub walls: Vec<WallFile>,
+    /// `[inflow]`: a through-flow channel.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inflow: Option<InflowFile>,
     /// `[gravity]`.
     #[serde(default)]
     pub gravity: GravityFile,
@@ -258,6 +261,22 @@ pub struct WallFile {
     pub velocity: Option<[f64; 3]>,
 }
 
+/// `[inflow]`: the inlet wall and either the mean velocity (m/s) or the flow rate (m^3/s);
+/// the opposite wall is the outlet.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct InflowFile {
+    /// The inlet: "x-", "x+", "y-", "y+", "z-" or "z+" (required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall: Option<String>,
+    /// Mean velocity over the inlet (m/s; this or `flow_rate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_velocity: Option<f64>,
+    /// Flow rate through the inlet (m^3/s; this or `mean_velocity`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flow_rate: Option<f64>,
+}
+
 /// `[gravity]`: the acceleration (m/s^2; none when omitted).
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
@@ -392,6 +411,11 @@ impl ScenarioFile {
                     velocity: Some(w.velocity),
                 })
                 .collect(),
+            inflow: sc.inflow.map(|i| InflowFile {
+                wall: Some(i.wall.name().to_string()),
+                mean_velocity: Some(i.mean_velocity),
+                flow_rate: None,
+            }),
             gravity: GravityFile {
                 acceleration: sc.gravity,
             },

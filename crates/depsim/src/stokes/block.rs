@@ -464,6 +464,8 @@ struct PresPre<'a> {
     /// Exact `M_p^{-1}` (Cholesky), or `None`: the lumped mass `pmass`.
     mp: Option<&'a mut Multigrid>,
     pmass: &'a [f64],
+    /// Project on mean zero (a closed box's singular Laplacian); false with an outlet.
+    project: bool,
     lp: &'a mut Multigrid,
     nu: f64,
     alpha: f64,
@@ -552,7 +554,11 @@ impl PresPre<'_> {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let t = Instant::now();
         let n1 = r.len();
-        let mean = r.iter().sum::<f64>() / n1 as f64;
+        let mean = if self.project {
+            r.iter().sum::<f64>() / n1 as f64
+        } else {
+            0.0
+        };
         self.pt1
             .iter_mut()
             .zip(r)
@@ -570,7 +576,11 @@ impl PresPre<'_> {
                 lp.apply(pt1, pt2);
             }
         }
-        let m2 = pt2.iter().sum::<f64>() / n1 as f64;
+        let m2 = if self.project {
+            pt2.iter().sum::<f64>() / n1 as f64
+        } else {
+            0.0
+        };
         let (nu, alpha) = (self.scale * self.nu, self.scale * self.alpha);
         z.iter_mut()
             .zip(pt3.iter().zip(pt2.iter()))
@@ -644,7 +654,7 @@ impl Stokes {
         b3_apply(&self.b, u, rp);
         let total: f64 = rp.iter().sum();
         bw.flux = -total;
-        let mean = total / self.volume;
+        let mean = if self.open { 0.0 } else { total / self.volume };
         rp.iter_mut()
             .zip(&self.pmass)
             .for_each(|(r, m)| *r = -(*r - mean * m));
@@ -706,6 +716,7 @@ impl Stokes {
                 },
                 p: PresPre {
                     mp,
+                    project: !self.open,
                     pmass: &self.pmass,
                     lp,
                     nu: self.nu,
@@ -787,8 +798,7 @@ impl Stokes {
         } else {
             0.0
         };
-        let mean = dot_chunked(&self.pmass, p) / self.volume;
-        p.iter_mut().for_each(|x| *x -= mean);
+        self.remove_pressure_mean(p);
         let (flux, divergence) = if self.opts.report_divergence {
             (self.divergence_residual(), self.relative_divergence())
         } else {
