@@ -543,6 +543,8 @@ struct CheckpointSummary {
 #[derive(Serialize)]
 struct ParticleSummary {
     id: usize,
+    /// `[[particles]] population` ("" when not given).
+    population: String,
     start: [f64; 3],
     center: [f64; 3],
     velocity: [f64; 3],
@@ -598,6 +600,7 @@ fn write_summary(
         .enumerate()
         .map(|(i, (b, fate))| ParticleSummary {
             id: i,
+            population: sc.particles[i].population.clone(),
             start: sc.particles[i].center,
             center: b.center,
             velocity: b.velocity,

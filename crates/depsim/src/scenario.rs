@@ -249,6 +249,9 @@ pub struct Particle {
     pub external_force: [f64; 3],
     /// N m.
     pub external_torque: [f64; 3],
+    /// The population the particle belongs to (`[[particles]] population`; "" when not
+    /// given): a label for reports by population, e.g. "live cells", "beads".
+    pub population: String,
 }
 
 /// A concentric dielectric shell of a particle (`[[particles.shells]]`).

@@ -130,6 +130,7 @@ const RULES: &[(&str, Rule)] = &[
         "particles[].external_torque",
         Rule::Vec3(Bound::Finite, "N m"),
     ),
+    ("particles[].population", Rule::Str),
     ("particles[].shells", Rule::Tables),
     (
         "particles[].shells[].thickness",
@@ -853,6 +854,18 @@ impl Checker<'_> {
                 conductivity: self.number(&sp("conductivity"), s.conductivity)?,
             });
         }
+        let population = p.population.clone();
+        if population.chars().count() > 64 || population.chars().any(char::is_control) {
+            return Err(fail(
+                &key("population"),
+                format!(
+                    "{} = {}: must be a label of at most 64 characters without control \
+                     characters or line breaks",
+                    key("population"),
+                    show(&Value::String(population.clone()))
+                ),
+            ));
+        }
         Ok(Particle {
             center,
             radius,
@@ -862,6 +875,7 @@ impl Checker<'_> {
             shells,
             external_force,
             external_torque,
+            population,
         })
     }
 
@@ -1263,6 +1277,7 @@ mod tests {
     fn every_key_of_the_schema_has_a_rule() {
         let mut sc =
             Scenario::from_toml_str(include_str!("../../../../scenarios/side_wall.toml")).unwrap();
+        sc.particles[0].population = "beads".to_string();
         sc.particles[0].shells = vec![Shell {
             thickness: 1e-6,
             permittivity: 8.0,

@@ -231,6 +231,9 @@ pub struct ParticleFile {
     /// Shells around the core, outermost first.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub shells: Vec<ShellFile>,
+    /// The population label (default "").
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub population: String,
 }
 
 /// `[[particles.shells]]`, outermost first: thickness (m), relative permittivity,
@@ -392,6 +395,7 @@ impl ScenarioFile {
                     conductivity: p.conductivity,
                     external_force: p.external_force,
                     external_torque: p.external_torque,
+                    population: p.population.clone(),
                     shells: p
                         .shells
                         .iter()
