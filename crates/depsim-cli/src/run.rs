@@ -444,6 +444,8 @@ struct Summary<'a> {
     checkpoint: CheckpointSummary,
     #[serde(skip_serializing_if = "Option::is_none")]
     inflow: Option<InflowSummary>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    injections: Option<InjectionSummary>,
     resumed_at_steps: &'a [usize],
     particles: Vec<ParticleSummary>,
 }
@@ -530,6 +532,16 @@ fn inflow_summary(sc: &Scenario, flow: &depsim::flow::FlowSolver) -> Option<Infl
     })
 }
 
+/// `[[injections]]`: the particles that entered (their ids follow the scenario's particles),
+/// those still to come, and the steps in which an entry waited because another particle
+/// took its place (a warning: the stream is denser than the channel carries it away).
+#[derive(Serialize)]
+struct InjectionSummary {
+    entered: usize,
+    pending: usize,
+    waited_steps: usize,
+}
+
 #[derive(Serialize)]
 struct CheckpointSummary {
     file: &'static str,
@@ -545,6 +557,9 @@ struct ParticleSummary {
     id: usize,
     /// `[[particles]] population` ("" when not given).
     population: String,
+    /// When it entered through `[[injections]]` (s; none for the scenario's own particles).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    entered_at: Option<f64>,
     start: [f64; 3],
     center: [f64; 3],
     velocity: [f64; 3],
@@ -561,9 +576,9 @@ struct ParticleSummary {
     dep: &'static str,
 }
 
-/// Re K and Im K of particle `i` at the scenario frequency.
-fn cm_of(sc: &Scenario, i: usize) -> (f64, f64) {
-    let k = depsim::forces::ForceParticle::of_particle(&sc.particles[i], sc);
+/// Re K and Im K of particle `p` at the scenario frequency.
+fn cm_of(sc: &Scenario, p: &depsim::scenario::Particle) -> (f64, f64) {
+    let k = depsim::forces::ForceParticle::of_particle(p, sc);
     (k.beta, k.beta_im)
 }
 
@@ -598,19 +613,24 @@ fn write_summary(
         .final_states()
         .into_iter()
         .enumerate()
-        .map(|(i, (b, fate))| ParticleSummary {
+        .map(|(i, (b, fate))| (i, sim.particle_spec(i), b, fate))
+        .map(|(i, spec, b, fate)| ParticleSummary {
             id: i,
-            population: sc.particles[i].population.clone(),
-            start: sc.particles[i].center,
+            population: spec.population.clone(),
+            entered_at: sim
+                .entered()
+                .get(i.wrapping_sub(sc.particles.len()))
+                .map(|e| e.2),
+            start: spec.center,
             center: b.center,
             velocity: b.velocity,
             omega: b.omega,
-            distance_travelled: norm(sub(b.center, sc.particles[i].center)),
+            distance_travelled: norm(sub(b.center, spec.center)),
             fate: fate.to_string(),
             fate_detail: fate,
-            cm_re: cm_of(sc, i).0,
-            cm_im: cm_of(sc, i).1,
-            dep: dep_sign(cm_of(sc, i).0),
+            cm_re: cm_of(sc, spec).0,
+            cm_im: cm_of(sc, spec).1,
+            dep: dep_sign(cm_of(sc, spec).0),
         })
         .collect();
     let steps = flow.steps;
@@ -671,6 +691,11 @@ fn write_summary(
             resume: info.resume_command(),
         },
         inflow: inflow_summary(sc, flow),
+        injections: (!sc.injections.is_empty()).then(|| InjectionSummary {
+            entered: sim.entered().len(),
+            pending: sc.injections.iter().map(|j| j.count).sum::<usize>() - sim.entered().len(),
+            waited_steps: sim.injection_waits(),
+        }),
         resumed_at_steps: &progress.resumed_at,
         particles,
     };

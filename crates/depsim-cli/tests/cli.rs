@@ -1841,4 +1841,36 @@ checkpoint_every = 2
         exits_with(&o, 0);
         assert_same_run(&whole, &split);
     }
+    // A stream of five through `[[injections]]` (every 4 ms from 2 ms) next to the inlet:
+    // the first enters at t = 2 ms with the next id and its label; the later ones wait while
+    // it is in their place (the stream is denser than the flow carries it away), counted in
+    // the summary; stopped after the entry (step 5) and resumed: the same run.
+    let src = std::fs::read_to_string(&sc).unwrap().replace(
+        "[time]",
+        "[[injections]]\ntime = 0.002\nperiod = 0.004\ncount = 5\n[injections.particle]\n\
+         center = [0.04e-3, 0.1e-3, 0.08e-3]\nradius = 0.02e-3\npermittivity = 2.0\n\
+         population = \"stream\"\n[time]",
+    );
+    let sc = d.join("stream.toml");
+    std::fs::write(&sc, src).unwrap();
+    let whole = d.join("stream_whole");
+    exits_with(&run_into(&sc, &whole, &[]), 0);
+    let s = summary_of(&whole);
+    let p = &s["particles"][2];
+    assert_eq!(p["population"], "stream");
+    assert_eq!(p["entered_at"], 0.002);
+    assert_eq!(s["injections"]["entered"], 1);
+    assert_eq!(s["injections"]["pending"], 4);
+    assert!(
+        s["injections"]["waited_steps"].as_u64().unwrap() > 0,
+        "{}",
+        s["injections"]
+    );
+    let split = d.join("stream_split");
+    exits_with(&run_into(&sc, &split, &["--stop-after-step", "5"]), 130);
+    exits_with(
+        &run(&["run", "--resume", split.to_str().unwrap(), "--quiet"]),
+        0,
+    );
+    assert_same_run(&whole, &split);
 }

@@ -312,6 +312,28 @@ impl Inflow {
     }
 }
 
+/// Particles that enter a through-flow channel during the run (`[[injections]]`): copies of
+/// `particle` (its centre the entry position) at `time`, `time + period`, ... (`count` in
+/// all). One that would overlap a particle present at its time waits until it fits.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Injection {
+    /// The template: position (near the inlet, inside the box), radius, material, label.
+    pub particle: Particle,
+    /// The first entry (s, >= 0).
+    pub time: f64,
+    /// Between entries (s; 0 with a single entry).
+    pub period: f64,
+    /// How many enter.
+    pub count: usize,
+}
+
+impl Injection {
+    /// When entry `k` (0-based) is due (s).
+    pub fn due(&self, k: usize) -> f64 {
+        self.time + k as f64 * self.period
+    }
+}
+
 /// Time stepping.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TimeConfig {
@@ -489,6 +511,8 @@ pub struct Scenario {
     pub walls: Vec<WallMotion>,
     /// A through-flow: inlet, mean velocity and the outlet opposite (`None`: a closed box).
     pub inflow: Option<Inflow>,
+    /// Particles entering a through-flow during the run (empty without).
+    pub injections: Vec<Injection>,
     /// m/s^2.
     pub gravity: [f64; 3],
     /// Time stepping.
@@ -667,7 +691,22 @@ impl Scenario {
     /// Cross-checks that need the whole scenario: electrodes, particles, walls.
     fn check_geometry(&self) -> Res<()> {
         self.check_electrodes()?;
-        self.check_particles()?;
+        let own: Vec<(String, &Particle)> = self
+            .particles
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (format!("particles[{i}]"), p))
+            .collect();
+        self.check_particles(&own, true)?;
+        // An injection's template must fit the box and the mesh as a particle does; it may
+        // overlap the particles (it waits until it fits).
+        let templates: Vec<(String, &Particle)> = self
+            .injections
+            .iter()
+            .enumerate()
+            .map(|(i, j)| (format!("injections[{i}].particle"), &j.particle))
+            .collect();
+        self.check_particles(&templates, false)?;
         Ok(())
     }
 
@@ -709,13 +748,14 @@ impl Scenario {
         Ok(())
     }
 
-    /// Every sphere strictly inside the box, apart from every other, and resolved by the mesh.
-    fn check_particles(&self) -> Res<()> {
+    /// Every sphere (named by its key path) strictly inside the box, apart from every other
+    /// when `apart`, and resolved by the mesh.
+    fn check_particles(&self, list: &[(String, &Particle)], apart: bool) -> Res<()> {
         let size = self.domain.size;
         let cells = self.domain.cells;
         let axis_name = ["x", "y", "z"];
-        for (i, p) in self.particles.iter().enumerate() {
-            let cpath = format!("particles[{i}].center");
+        for (i, (path, p)) in list.iter().enumerate() {
+            let cpath = format!("{path}.center");
             for k in 0..3 {
                 if p.center[k] <= 0.0 || p.center[k] >= size[k] {
                     return Err(fail(
@@ -732,7 +772,7 @@ impl Scenario {
             }
             let smallest = size.iter().copied().fold(f64::INFINITY, f64::min);
             if 2.0 * p.radius >= smallest {
-                let rpath = format!("particles[{i}].radius");
+                let rpath = format!("{path}.radius");
                 return Err(fail(
                     &rpath,
                     format!(
@@ -767,7 +807,10 @@ impl Scenario {
                     ));
                 }
             }
-            for (j, q) in self.particles[..i].iter().enumerate() {
+            for (j, q) in self.particles[..if apart { i } else { 0 }]
+                .iter()
+                .enumerate()
+            {
                 let d = dist(p.center, q.center);
                 let gap = d - p.radius - q.radius;
                 if gap <= TOUCH * p.radius.min(q.radius) {
@@ -815,7 +858,7 @@ impl Scenario {
                          it: enlarge the particle or shrink the box"
                     )
                 };
-                let rpath = format!("particles[{i}].radius");
+                let rpath = format!("{path}.radius");
                 return Err(fail(
                     &rpath,
                     format!(

@@ -559,9 +559,15 @@ pub struct Simulation {
     present: Scenario,
     flow: FlowSolver,
     bodies: Vec<RigidBody>,
-    /// The scenario index of each body, and the particles that left.
+    /// The index of each body (the scenario's particles first, then those that entered, in
+    /// the order they entered), and the particles that left.
     ids: Vec<usize>,
     departed: Vec<Departure>,
+    /// `[[injections]]`: how many of each entry have entered, the particles that entered
+    /// (the entry, its number, the time), and the steps an entry waited for room.
+    injected: Vec<usize>,
+    entered: Vec<(usize, usize, f64)>,
+    waits: usize,
     /// Where the particles were when the potential with them was last set up anew (a
     /// particle left): that set-up's multigrid is theirs, and a resumed run rebuilds it there.
     electric_at: Option<Vec<[f64; 3]>>,
@@ -715,6 +721,9 @@ impl Simulation {
             flow,
             ids: (0..bodies.len()).collect(),
             departed: Vec::new(),
+            injected: vec![0; sc.injections.len()],
+            entered: Vec::new(),
+            waits: 0,
             electric_at: None,
             bodies,
             electric,
@@ -728,6 +737,7 @@ impl Simulation {
     /// One time step: the electric force, the external loads, the flow step. On an error the
     /// state is that of the failed stage (the caller keeps what it wrote before).
     pub fn step(&mut self) -> Result<StepReport, StepError> {
+        self.inject_due()?;
         let before = self.stats;
         let sc = &self.present;
         let (mut applied, pot_it) = electric_forces(
@@ -823,10 +833,7 @@ impl Simulation {
                     wall,
                     body: self.bodies[i].clone(),
                 });
-                self.bodies.remove(i);
-                self.ids.remove(i);
-                self.present.particles.remove(i);
-                self.applied.remove(i);
+                self.take_out(i);
             } else {
                 i += 1;
             }
@@ -852,6 +859,84 @@ impl Simulation {
         self.forces = forces_for(&self.present, &self.electric)?;
         self.electric_at = Some(at);
         Ok(())
+    }
+
+    /// The `[[injections]]` due at the current time enter, each at its template's position
+    /// with the liquid's velocity there, unless it would come within a barrier range of a
+    /// particle present: then it (and the later ones of its entry) waits for a later step
+    /// (counted in [`Simulation::injection_waits`]). With an MST force the potential with the
+    /// particles is set up anew where they are.
+    fn inject_due(&mut self) -> Result<(), StepError> {
+        let t = self.flow.time + 1e-9 * self.present.time.dt;
+        let range = self.flow.barrier().range;
+        let mut added = false;
+        for j in 0..self.scenario.injections.len() {
+            let inj = self.scenario.injections[j].clone();
+            while self.injected[j] < inj.count && inj.due(self.injected[j]) <= t {
+                let p = &inj.particle;
+                let blocked = self.bodies.iter().any(|b| {
+                    crate::linalg::vec3::dist(b.center, p.center) - b.radius - p.radius < range
+                });
+                if blocked {
+                    self.waits += 1;
+                    break;
+                }
+                let mut body = RigidBody::new(p.center, p.radius, p.density);
+                if let Some(v) = crate::flow::interpolate(&self.flow.mesh, &self.flow.u, p.center) {
+                    body.velocity = v;
+                }
+                let p = p.clone();
+                self.admit(body, p, (j, self.injected[j], self.flow.time));
+                self.injected[j] += 1;
+                added = true;
+            }
+        }
+        if added {
+            let at: Vec<[f64; 3]> = self.bodies.iter().map(|b| b.center).collect();
+            self.rebuild_electric(at, true).map_err(|e| {
+                StepError::other("electric set-up (a particle entered)", e.to_string())
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Particle `i` of the box leaves every list that names it.
+    fn take_out(&mut self, i: usize) {
+        self.bodies.remove(i);
+        self.ids.remove(i);
+        self.present.particles.remove(i);
+        self.applied.remove(i);
+    }
+
+    /// A particle enters: its body, its template, and (entry, number, time) of its injection;
+    /// it takes the next index after the scenario's particles and those entered before it.
+    fn admit(&mut self, body: RigidBody, p: crate::scenario::Particle, entry: (usize, usize, f64)) {
+        self.ids
+            .push(self.scenario.particles.len() + self.entered.len());
+        self.entered.push(entry);
+        self.bodies.push(body);
+        self.present.particles.push(p);
+        self.applied.push(([0.0; 3], [0.0; 3]));
+    }
+
+    /// Steps in which an injection waited because its place was taken.
+    pub fn injection_waits(&self) -> usize {
+        self.waits
+    }
+
+    /// The particles that entered through `[[injections]]`: (entry, its number, time).
+    pub fn entered(&self) -> &[(usize, usize, f64)] {
+        &self.entered
+    }
+
+    /// The particle with index `id` (the scenario's, or the template of one that entered).
+    pub fn particle_spec(&self, id: usize) -> &crate::scenario::Particle {
+        let n0 = self.scenario.particles.len();
+        if id < n0 {
+            &self.scenario.particles[id]
+        } else {
+            &self.scenario.injections[self.entered[id - n0].0].particle
+        }
     }
 
     /// The particles that left through the outlet so far, in the order they left.
@@ -949,7 +1034,7 @@ impl Simulation {
         let scale = crate::fate::speed_scale(&groups, &self.bodies);
         let range = self.flow.barrier().range;
         let mut out: Vec<Option<(RigidBody, crate::fate::Fate)>> =
-            vec![None; self.scenario.particles.len()];
+            vec![None; self.scenario.particles.len() + self.entered.len()];
         for (b, &id) in self.bodies.iter().zip(&self.ids) {
             out[id] = Some((b.clone(), crate::fate::fate(&self.present, b, range, scale)));
         }
@@ -1009,6 +1094,24 @@ impl Simulation {
     pub fn save_state(&self, c: &mut Checkpoint) {
         let flow = &self.flow;
         c.push("time", vec![flow.time]);
+        if !self.scenario.injections.is_empty() {
+            // Which injections entered (entry, number, time) and the waits.
+            c.push(
+                "injected",
+                self.injected.iter().map(|&k| k as f64).collect(),
+            );
+            let e = self
+                .entered
+                .iter()
+                .flat_map(|&(j, k, t)| [j as f64, k as f64, t]);
+            c.push("entered", e.collect());
+            c.push("injection_waits", vec![self.waits as f64]);
+        }
+        if !self.departed.is_empty() || !self.entered.is_empty() {
+            if let Some(at) = &self.electric_at {
+                c.push("electric_at", at.concat());
+            }
+        }
         if !self.departed.is_empty() {
             // Each departure (id, time, its last state), and where the potential with the
             // remaining particles was set up.
@@ -1018,9 +1121,6 @@ impl Simulation {
                 v
             });
             c.push("departed", d.collect());
-            if let Some(at) = &self.electric_at {
-                c.push("electric_at", at.concat());
-            }
         }
         c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
         c.push("u", flow.u.concat());
@@ -1079,8 +1179,7 @@ impl Simulation {
     }
 
     /// The departures of a checkpoint: those particles taken out as the step that carried them
-    /// out did, and the potential with the rest set up where that was done (not solved: the
-    /// checkpoint's potential follows).
+    /// out did (the potential with the rest is set up by the caller where the run did it).
     fn restore_departed(&mut self, c: &Checkpoint) -> Result<(), String> {
         let d = c.array("departed", None)?;
         if d.is_empty() || d.len() % DEPARTURE_VALUES != 0 {
@@ -1109,17 +1208,31 @@ impl Simulation {
                     omega: [b[8], b[9], b[10]],
                 },
             });
-            self.bodies.remove(i);
-            self.ids.remove(i);
-            self.present.particles.remove(i);
-            self.applied.remove(i);
+            self.take_out(i);
         }
-        if c.has("electric_at") {
-            let at = c.array("electric_at", Some(3 * self.bodies.len()))?;
-            let at = at.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect();
-            self.rebuild_electric(at, false)
-                .map_err(|e| e.to_string())?;
+        Ok(())
+    }
+
+    /// The injections of a checkpoint: the particles that entered put in as they entered
+    /// (their state follows with the bodies'), the counts and the waits.
+    fn restore_entered(&mut self, c: &Checkpoint) -> Result<(), String> {
+        let n = self.scenario.injections.len();
+        let counts = c.array("injected", Some(n))?;
+        let e = c.array("entered", None)?;
+        if e.len() % 3 != 0 {
+            return Err(format!("entered: {} values", e.len()));
         }
+        for v in e.chunks_exact(3) {
+            let (j, k) = (v[0] as usize, v[1] as usize);
+            if !(v[0] >= 0.0 && v[0].fract() == 0.0 && j < n) {
+                return Err(format!("entered: injection {} of {n}", v[0]));
+            }
+            let p = self.scenario.injections[j].particle.clone();
+            let body = RigidBody::new(p.center, p.radius, p.density);
+            self.admit(body, p, (j, k, v[2]));
+        }
+        self.injected = counts.iter().map(|&k| k as usize).collect();
+        self.waits = c.array("injection_waits", Some(1))?[0] as usize;
         Ok(())
     }
 
@@ -1130,8 +1243,17 @@ impl Simulation {
     /// restore what they have: the continuation then differs from an uninterrupted run within
     /// the solver tolerances.
     pub fn restore_state(&mut self, c: &Checkpoint) -> Result<(), String> {
+        if c.has("entered") {
+            self.restore_entered(c)?;
+        }
         if c.has("departed") {
             self.restore_departed(c)?;
+        }
+        if c.has("electric_at") {
+            let at = c.array("electric_at", Some(3 * self.bodies.len()))?;
+            let at = at.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect();
+            self.rebuild_electric(at, false)
+                .map_err(|e| e.to_string())?;
         }
         let flow = &mut self.flow;
         flow.time = c.array("time", Some(1))?[0];

@@ -8,12 +8,14 @@
 //! fluid.viscosty = 0.001: unknown key; did you mean "viscosity"? allowed in fluid: density, ...
 //! ```
 
-use super::file::{ElectrodeArrayFile, ElectrodeFile, InflowFile, ParticleFile, ScenarioFile};
+use super::file::{
+    ElectrodeArrayFile, ElectrodeFile, InflowFile, InjectionFile, ParticleFile, ScenarioFile,
+};
 use super::{
     arr, default_stokes_rtol, fail, num, sig, Domain, Electrode, FieldConfig, Fluid, ForceModel,
-    Inflow, MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell, SolverConfig,
-    StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_GMRES_RTOL, DEFAULT_STOKES_RTOL,
-    MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE, MIN_SIZE,
+    Inflow, Injection, MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell,
+    SolverConfig, StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_GMRES_RTOL,
+    DEFAULT_STOKES_RTOL, MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE, MIN_SIZE,
 };
 use toml::{Table, Value};
 
@@ -145,6 +147,11 @@ const RULES: &[(&str, Rule)] = &[
     ("inflow.wall", Rule::Wall),
     ("inflow.mean_velocity", Rule::Number(Bound::Positive, "m/s")),
     ("inflow.flow_rate", Rule::Number(Bound::Positive, "m^3/s")),
+    ("injections", Rule::Tables),
+    ("injections[].time", Rule::Number(Bound::Finite, "s")),
+    ("injections[].period", Rule::Number(Bound::Positive, "s")),
+    ("injections[].count", Rule::Integer(1, 100_000, "particles")),
+    ("injections[].particle", Rule::Table),
     ("gravity", Rule::Table),
     ("gravity.acceleration", Rule::Vec3(Bound::Between(-1e7, 1e7, "each component; an ultracentrifuge reaches 1e6 g"), "m/s^2")),
     ("time", Rule::Table),
@@ -192,6 +199,11 @@ fn pattern(path: &str) -> String {
 
 fn rule_of(path: &str) -> Option<Rule> {
     let p = pattern(path);
+    // An injection's template holds the keys of a particle.
+    let p = match p.strip_prefix("injections[].particle.") {
+        Some(rest) => format!("particles[].{rest}"),
+        None => p,
+    };
     RULES.iter().find(|(k, _)| *k == p).map(|&(_, r)| r)
 }
 
@@ -629,6 +641,12 @@ impl Checker<'_> {
             None => None,
             Some(i) => Some(self.inflow(i, &domain, &electrodes, &walls)?),
         };
+        let injections = f
+            .injections
+            .iter()
+            .enumerate()
+            .map(|(i, j)| self.injection(i, j, &fluid, inflow.is_some()))
+            .collect::<Res<Vec<_>>>()?;
         let gravity = self.vec3("gravity.acceleration", f.gravity.acceleration)?;
         let dt = self.number("time.dt", f.time.dt)?;
         if dt < crate::limits::MIN_DT {
@@ -712,6 +730,7 @@ impl Checker<'_> {
             particles,
             walls,
             inflow,
+            injections,
             gravity,
             time: TimeConfig { dt, end },
             solver: SolverConfig {
@@ -792,6 +811,69 @@ impl Checker<'_> {
         Ok(Inflow {
             wall,
             mean_velocity,
+        })
+    }
+
+    /// `[[injections]]` entry `i`: its template (the checks of a particle; where it may lie is
+    /// checked with the whole scenario), the first time, and a stream's period and count.
+    fn injection(
+        &self,
+        i: usize,
+        j: &InjectionFile,
+        fluid: &Fluid,
+        inflow: bool,
+    ) -> Res<Injection> {
+        let p = format!("injections[{i}]");
+        if !inflow {
+            return Err(fail(
+                &p,
+                format!(
+                    "{p}: particles enter through an inlet: injections need an [inflow] section \
+                     (inflow.wall and inflow.mean_velocity or inflow.flow_rate)"
+                ),
+            ));
+        }
+        let template = j.particle.as_ref().ok_or_else(|| {
+            super::missing(
+                &format!("{p}.particle"),
+                "an [injections.particle] table with the keys of a [[particles]] entry",
+            )
+        })?;
+        let particle = self.particle(&format!("{p}.particle"), template, fluid)?;
+        let tp = format!("{p}.time");
+        let time = self.number(
+            &tp,
+            j.time
+                .ok_or_else(|| super::missing(&tp, "a number >= 0 (s)"))?,
+        )?;
+        if time < 0.0 {
+            return Err(fail(
+                &tp,
+                format!(
+                    "{tp} = {}: must be >= 0 (s from the start of the run)",
+                    self.shown(&tp, time)
+                ),
+            ));
+        }
+        let count = match j.count {
+            Some(c) => self.integer(&format!("{p}.count"), c)? as usize,
+            None => 1,
+        };
+        let period = match (j.period, count) {
+            (Some(t), _) => self.number(&format!("{p}.period"), t)?,
+            (None, 1) => 0.0,
+            (None, _) => {
+                return Err(super::missing(
+                    &format!("{p}.period"),
+                    &format!("a number > 0 (s) between the {count} entries of {p}.count"),
+                ))
+            }
+        };
+        Ok(Injection {
+            particle,
+            time,
+            period,
+            count,
         })
     }
 
@@ -1291,6 +1373,12 @@ mod tests {
             wall: Wall::YMinus,
             mean_velocity: 1e-4,
         });
+        sc.injections = vec![Injection {
+            particle: sc.particles[0].clone(),
+            time: 0.0,
+            period: 1e-3,
+            count: 2,
+        }];
         let text = toml::to_string(&ScenarioFile::from_scenario(&sc)).unwrap();
         let table: Table = toml::from_str(&text).unwrap();
         fn walk(t: &Table, prefix: &str, out: &mut Vec<String>) {

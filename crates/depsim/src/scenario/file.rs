@@ -55,6 +55,9 @@ pub struct ScenarioFile {
     /// `[inflow]`: a through-flow channel.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub inflow: Option<InflowFile>,
+    /// `[[injections]]`: particles entering a through-flow during the run.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub injections: Vec<InjectionFile>,
     /// `[gravity]`.
     #[serde(default)]
     pub gravity: GravityFile,
@@ -280,6 +283,25 @@ pub struct InflowFile {
     pub flow_rate: Option<f64>,
 }
 
+/// `[[injections]]`: the template (`[injections.particle]`, the keys of `[[particles]]`), the
+/// first entry's time (s), the period (s) and the count of a stream.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct InjectionFile {
+    /// The first entry (s; required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time: Option<f64>,
+    /// Between entries (s; required with count > 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub period: Option<f64>,
+    /// How many enter (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub count: Option<i64>,
+    /// The particle that enters (required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub particle: Option<ParticleFile>,
+}
+
 /// `[gravity]`: the acceleration (m/s^2; none when omitted).
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
@@ -384,27 +406,15 @@ impl ScenarioFile {
                 })
                 .collect(),
             electrode_arrays: Vec::new(),
-            particles: sc
-                .particles
+            particles: sc.particles.iter().map(particle_file).collect(),
+            injections: sc
+                .injections
                 .iter()
-                .map(|p| ParticleFile {
-                    center: Some(p.center),
-                    radius: Some(p.radius),
-                    density: Some(p.density),
-                    permittivity: Some(p.permittivity),
-                    conductivity: p.conductivity,
-                    external_force: p.external_force,
-                    external_torque: p.external_torque,
-                    population: p.population.clone(),
-                    shells: p
-                        .shells
-                        .iter()
-                        .map(|s| ShellFile {
-                            thickness: Some(s.thickness),
-                            permittivity: Some(s.permittivity),
-                            conductivity: s.conductivity,
-                        })
-                        .collect(),
+                .map(|j| InjectionFile {
+                    time: Some(j.time),
+                    period: (j.count > 1).then_some(j.period),
+                    count: Some(j.count as i64),
+                    particle: Some(particle_file(&j.particle)),
                 })
                 .collect(),
             walls: sc
@@ -438,5 +448,28 @@ impl ScenarioFile {
                 checkpoint_every: sc.output.checkpoint_every as i64,
             },
         }
+    }
+}
+
+/// The file form of a particle (every value explicit).
+fn particle_file(p: &super::Particle) -> ParticleFile {
+    ParticleFile {
+        center: Some(p.center),
+        radius: Some(p.radius),
+        density: Some(p.density),
+        permittivity: Some(p.permittivity),
+        conductivity: p.conductivity,
+        external_force: p.external_force,
+        external_torque: p.external_torque,
+        population: p.population.clone(),
+        shells: p
+            .shells
+            .iter()
+            .map(|s| ShellFile {
+                thickness: Some(s.thickness),
+                permittivity: Some(s.permittivity),
+                conductivity: s.conductivity,
+            })
+            .collect(),
     }
 }
