@@ -1040,6 +1040,13 @@ fn report(
             }
         }
     }
+    if sim.injection_waits() > 0 {
+        eprintln!(
+            "warning: injections waited {} step(s) for their place to clear (a stream denser \
+             than the flow carries its particles away); summary.json injections has the counts",
+            sim.injection_waits()
+        );
+    }
     let m = &st.mst;
     if m.unresolved_steps > 0 {
         eprintln!(
