@@ -255,6 +255,20 @@ impl PySimulation {
     #[new]
     fn new(py: Python<'_>, scenario: &Bound<'_, PyDict>) -> PyResult<Self> {
         let sc = scenario_of(py, scenario)?;
+        // The records below are arrays of a fixed particle count; a through-flow's particles
+        // leave and enter (`depsim run` handles it).
+        if sc.inflow.is_some() {
+            return Err(python_error(
+                py,
+                "SetupError",
+                (
+                    "inflow: a through-flow (particles leaving and entering) is not yet \
+                     supported by depsim.Simulation; run it with `depsim run`"
+                        .to_string(),
+                    "input",
+                ),
+            ));
+        }
         let toml = sc.to_toml();
         let sim = py.detach(|| Simulation::new(&sc)).map_err(|e| {
             let kind = match e {
