@@ -158,6 +158,18 @@ impl Wall {
     pub fn parse(s: &str) -> Option<Wall> {
         Wall::ALL.into_iter().find(|w| w.name() == s)
     }
+
+    /// The wall across the box from this one (x- and x+, ...).
+    pub fn opposite(self) -> Wall {
+        match self {
+            Wall::XMinus => Wall::XPlus,
+            Wall::XPlus => Wall::XMinus,
+            Wall::YMinus => Wall::YPlus,
+            Wall::YPlus => Wall::YMinus,
+            Wall::ZMinus => Wall::ZPlus,
+            Wall::ZPlus => Wall::ZMinus,
+        }
+    }
 }
 
 impl fmt::Display for Wall {
@@ -237,6 +249,9 @@ pub struct Particle {
     pub external_force: [f64; 3],
     /// N m.
     pub external_torque: [f64; 3],
+    /// The population the particle belongs to (`[[particles]] population`; "" when not
+    /// given): a label for reports by population, e.g. "live cells", "beads".
+    pub population: String,
 }
 
 /// A concentric dielectric shell of a particle (`[[particles.shells]]`).
@@ -257,6 +272,66 @@ pub struct WallMotion {
     pub wall: Wall,
     /// m/s; the normal component is 0 (the box is closed and the mesh does not move).
     pub velocity: [f64; 3],
+}
+
+/// A through-flow channel (`[inflow]`): the fully developed duct profile
+/// ([`crate::duct::DuctProfile`]) with a prescribed mean velocity enters through `wall`; the
+/// opposite wall is the outlet (traction-free, "do nothing").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Inflow {
+    /// The inlet wall.
+    pub wall: Wall,
+    /// The mean velocity over the inlet (m/s, > 0, into the box).
+    pub mean_velocity: f64,
+}
+
+impl Inflow {
+    /// The outlet: the wall opposite the inlet.
+    pub fn outlet(&self) -> Wall {
+        self.wall.opposite()
+    }
+
+    /// The inlet's section widths along its two tangential axes (m).
+    pub fn section(&self, size: [f64; 3]) -> [f64; 2] {
+        self.wall.tangential_axes().map(|k| size[k])
+    }
+
+    /// The fully developed profile of the box's section at this mean velocity.
+    pub fn profile(&self, size: [f64; 3]) -> crate::duct::DuctProfile {
+        crate::duct::DuctProfile::new(self.section(size), self.mean_velocity)
+    }
+
+    /// The velocity the inlet prescribes at `x` (m/s, along the inward normal; 0 off the
+    /// section's edges).
+    pub fn velocity_at(&self, profile: &crate::duct::DuctProfile, x: [f64; 3]) -> [f64; 3] {
+        let [t0, t1] = self.wall.tangential_axes();
+        let w = profile.velocity([x[t0], x[t1]]);
+        let mut v = [0.0; 3];
+        v[self.wall.axis()] = if self.wall.is_upper() { -w } else { w };
+        v
+    }
+}
+
+/// Particles that enter a through-flow channel during the run (`[[injections]]`): copies of
+/// `particle` (its centre the entry position) at `time`, `time + period`, ... (`count` in
+/// all). One that would overlap a particle present at its time waits until it fits.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Injection {
+    /// The template: position (near the inlet, inside the box), radius, material, label.
+    pub particle: Particle,
+    /// The first entry (s, >= 0).
+    pub time: f64,
+    /// Between entries (s; 0 with a single entry).
+    pub period: f64,
+    /// How many enter.
+    pub count: usize,
+}
+
+impl Injection {
+    /// When entry `k` (0-based) is due (s).
+    pub fn due(&self, k: usize) -> f64 {
+        self.time + k as f64 * self.period
+    }
 }
 
 /// Time stepping.
@@ -434,6 +509,10 @@ pub struct Scenario {
     pub particles: Vec<Particle>,
     /// The walls that slide (the others are at rest).
     pub walls: Vec<WallMotion>,
+    /// A through-flow: inlet, mean velocity and the outlet opposite (`None`: a closed box).
+    pub inflow: Option<Inflow>,
+    /// Particles entering a through-flow during the run (empty without).
+    pub injections: Vec<Injection>,
     /// m/s^2.
     pub gravity: [f64; 3],
     /// Time stepping.
@@ -612,7 +691,22 @@ impl Scenario {
     /// Cross-checks that need the whole scenario: electrodes, particles, walls.
     fn check_geometry(&self) -> Res<()> {
         self.check_electrodes()?;
-        self.check_particles()?;
+        let own: Vec<(String, &Particle)> = self
+            .particles
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (format!("particles[{i}]"), p))
+            .collect();
+        self.check_particles(&own, true)?;
+        // An injection's template must fit the box and the mesh as a particle does; it may
+        // overlap the particles (it waits until it fits).
+        let templates: Vec<(String, &Particle)> = self
+            .injections
+            .iter()
+            .enumerate()
+            .map(|(i, j)| (format!("injections[{i}].particle"), &j.particle))
+            .collect();
+        self.check_particles(&templates, false)?;
         Ok(())
     }
 
@@ -654,13 +748,14 @@ impl Scenario {
         Ok(())
     }
 
-    /// Every sphere strictly inside the box, apart from every other, and resolved by the mesh.
-    fn check_particles(&self) -> Res<()> {
+    /// Every sphere (named by its key path) strictly inside the box, apart from every other
+    /// when `apart`, and resolved by the mesh.
+    fn check_particles(&self, list: &[(String, &Particle)], apart: bool) -> Res<()> {
         let size = self.domain.size;
         let cells = self.domain.cells;
         let axis_name = ["x", "y", "z"];
-        for (i, p) in self.particles.iter().enumerate() {
-            let cpath = format!("particles[{i}].center");
+        for (i, (path, p)) in list.iter().enumerate() {
+            let cpath = format!("{path}.center");
             for k in 0..3 {
                 if p.center[k] <= 0.0 || p.center[k] >= size[k] {
                     return Err(fail(
@@ -677,7 +772,7 @@ impl Scenario {
             }
             let smallest = size.iter().copied().fold(f64::INFINITY, f64::min);
             if 2.0 * p.radius >= smallest {
-                let rpath = format!("particles[{i}].radius");
+                let rpath = format!("{path}.radius");
                 return Err(fail(
                     &rpath,
                     format!(
@@ -712,7 +807,10 @@ impl Scenario {
                     ));
                 }
             }
-            for (j, q) in self.particles[..i].iter().enumerate() {
+            for (j, q) in self.particles[..if apart { i } else { 0 }]
+                .iter()
+                .enumerate()
+            {
                 let d = dist(p.center, q.center);
                 let gap = d - p.radius - q.radius;
                 if gap <= TOUCH * p.radius.min(q.radius) {
@@ -760,7 +858,7 @@ impl Scenario {
                          it: enlarge the particle or shrink the box"
                     )
                 };
-                let rpath = format!("particles[{i}].radius");
+                let rpath = format!("{path}.radius");
                 return Err(fail(
                     &rpath,
                     format!(
@@ -1579,6 +1677,55 @@ phases = [0.0, 90.0, 180.0, 270.0]
         );
         // The cage's electrodes stop short of the edges and are accepted.
         parse(&src.replace("z = [0.0, 0.5e-3]", "z = [0.25e-3, 0.5e-3]")).unwrap();
+    }
+
+    /// `[inflow]`: a flow rate becomes the mean velocity over the inlet's section, the
+    /// scenario round-trips through its file form, and every conflict is refused at its key.
+    #[test]
+    fn an_inflow_is_read_and_its_conflicts_are_refused() {
+        let with = |extra: &str| format!("{BASE}\n[inflow]\n{extra}\n");
+        let sc = parse(&with("wall = \"y-\"\nflow_rate = 5.0e-11")).unwrap();
+        let i = sc.inflow.unwrap();
+        assert_eq!((i.wall, i.outlet()), (Wall::YMinus, Wall::YPlus));
+        assert!((i.mean_velocity - 5.0e-11 / (1.0e-3 * 1.0e-3)).abs() < 1e-20);
+        let back = parse(&sc.to_toml()).unwrap();
+        assert_eq!(back, sc);
+        refused(
+            &with("wall = \"y-\""),
+            "inflow.mean_velocity",
+            &["missing", "flow_rate"],
+        );
+        refused(
+            &with("wall = \"y-\"\nmean_velocity = 1e-4\nflow_rate = 1e-12"),
+            "inflow.flow_rate",
+            &["not both"],
+        );
+        refused(
+            &with("wall = \"y-\"\nmean_velocity = 0.0"),
+            "inflow.mean_velocity",
+            &["> 0"],
+        );
+        refused(&with("mean_velocity = 1e-4"), "inflow.wall", &["missing"]);
+        // The electrodes lie on x-: an x inflow has one on its inlet, x+ on its outlet.
+        refused(
+            &with("wall = \"x-\"\nmean_velocity = 1e-4"),
+            "inflow.wall",
+            &["inlet", "side walls"],
+        );
+        refused(
+            &with("wall = \"x+\"\nmean_velocity = 1e-4"),
+            "inflow.wall",
+            &["outlet", "side walls"],
+        );
+        let sliding = format!(
+            "{}[[walls]]\nwall = \"y+\"\nvelocity = [1e-4, 0.0, 0.0]\n",
+            with("wall = \"y-\"\nmean_velocity = 1e-4")
+        );
+        refused(
+            &sliding,
+            "walls[0].wall",
+            &["outlet", "side walls may slide"],
+        );
     }
 
     #[test]

@@ -8,12 +8,14 @@
 //! fluid.viscosty = 0.001: unknown key; did you mean "viscosity"? allowed in fluid: density, ...
 //! ```
 
-use super::file::{ElectrodeArrayFile, ElectrodeFile, ParticleFile, ScenarioFile};
+use super::file::{
+    ElectrodeArrayFile, ElectrodeFile, InflowFile, InjectionFile, ParticleFile, ScenarioFile,
+};
 use super::{
     arr, default_stokes_rtol, fail, num, sig, Domain, Electrode, FieldConfig, Fluid, ForceModel,
-    MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell, SolverConfig,
-    StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_GMRES_RTOL, DEFAULT_STOKES_RTOL,
-    MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE, MIN_SIZE,
+    Inflow, Injection, MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell,
+    SolverConfig, StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_GMRES_RTOL,
+    DEFAULT_STOKES_RTOL, MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE, MIN_SIZE,
 };
 use toml::{Table, Value};
 
@@ -130,6 +132,7 @@ const RULES: &[(&str, Rule)] = &[
         "particles[].external_torque",
         Rule::Vec3(Bound::Finite, "N m"),
     ),
+    ("particles[].population", Rule::Str),
     ("particles[].shells", Rule::Tables),
     (
         "particles[].shells[].thickness",
@@ -140,6 +143,15 @@ const RULES: &[(&str, Rule)] = &[
     ("walls", Rule::Tables),
     ("walls[].wall", Rule::Wall),
     ("walls[].velocity", Rule::Vec3(Bound::Finite, "m/s")),
+    ("inflow", Rule::Table),
+    ("inflow.wall", Rule::Wall),
+    ("inflow.mean_velocity", Rule::Number(Bound::Positive, "m/s")),
+    ("inflow.flow_rate", Rule::Number(Bound::Positive, "m^3/s")),
+    ("injections", Rule::Tables),
+    ("injections[].time", Rule::Number(Bound::Finite, "s")),
+    ("injections[].period", Rule::Number(Bound::Positive, "s")),
+    ("injections[].count", Rule::Integer(1, 100_000, "particles")),
+    ("injections[].particle", Rule::Table),
     ("gravity", Rule::Table),
     ("gravity.acceleration", Rule::Vec3(Bound::Between(-1e7, 1e7, "each component; an ultracentrifuge reaches 1e6 g"), "m/s^2")),
     ("time", Rule::Table),
@@ -187,6 +199,11 @@ fn pattern(path: &str) -> String {
 
 fn rule_of(path: &str) -> Option<Rule> {
     let p = pattern(path);
+    // An injection's template holds the keys of a particle.
+    let p = match p.strip_prefix("injections[].particle.") {
+        Some(rest) => format!("particles[].{rest}"),
+        None => p,
+    };
     RULES.iter().find(|(k, _)| *k == p).map(|&(_, r)| r)
 }
 
@@ -620,6 +637,16 @@ impl Checker<'_> {
             }
             walls.push(WallMotion { wall, velocity });
         }
+        let inflow = match &f.inflow {
+            None => None,
+            Some(i) => Some(self.inflow(i, &domain, &electrodes, &walls)?),
+        };
+        let injections = f
+            .injections
+            .iter()
+            .enumerate()
+            .map(|(i, j)| self.injection(i, j, &fluid, inflow.is_some()))
+            .collect::<Res<Vec<_>>>()?;
         let gravity = self.vec3("gravity.acceleration", f.gravity.acceleration)?;
         let dt = self.number("time.dt", f.time.dt)?;
         if dt < crate::limits::MIN_DT {
@@ -702,6 +729,8 @@ impl Checker<'_> {
             electrodes,
             particles,
             walls,
+            inflow,
+            injections,
             gravity,
             time: TimeConfig { dt, end },
             solver: SolverConfig {
@@ -711,6 +740,140 @@ impl Checker<'_> {
                 stokes_rtol,
             },
             output,
+        })
+    }
+
+    /// `[inflow]`: the inlet wall, exactly one of mean_velocity and flow_rate; neither the
+    /// inlet nor the outlet may carry an electrode or slide.
+    fn inflow(
+        &self,
+        i: &InflowFile,
+        domain: &Domain,
+        electrodes: &[Electrode],
+        walls: &[WallMotion],
+    ) -> Res<Inflow> {
+        let wall = self.wall("inflow.wall", &i.wall)?;
+        let area = {
+            let [t0, t1] = wall.tangential_axes();
+            domain.size[t0] * domain.size[t1]
+        };
+        let mean_velocity = match (i.mean_velocity, i.flow_rate) {
+            (Some(u), None) => self.number("inflow.mean_velocity", u)?,
+            (None, Some(q)) => self.number("inflow.flow_rate", q)? / area,
+            (Some(u), Some(q)) => {
+                return Err(fail(
+                    "inflow.flow_rate",
+                    format!(
+                        "inflow.flow_rate = {}: give either inflow.mean_velocity (m/s) or \
+                         inflow.flow_rate (m^3/s), not both (mean_velocity = {} is given)",
+                        self.shown("inflow.flow_rate", q),
+                        self.shown("inflow.mean_velocity", u)
+                    ),
+                ))
+            }
+            (None, None) => {
+                return Err(super::missing(
+                    "inflow.mean_velocity",
+                    "a number > 0 (m/s), or inflow.flow_rate (m^3/s) instead",
+                ))
+            }
+        };
+        let outlet = wall.opposite();
+        for (j, e) in electrodes.iter().enumerate() {
+            if e.wall == wall || e.wall == outlet {
+                let what = if e.wall == wall { "inlet" } else { "outlet" };
+                return Err(fail(
+                    "inflow.wall",
+                    format!(
+                        "inflow.wall = \"{wall}\": electrode {j} of the expansion (electrodes \
+                         first, then the arrays) lies on wall {}, the {what} (outlet = the wall \
+                         opposite the inlet, {outlet}); electrodes are allowed on the four side \
+                         walls only: the inlet and the outlet are open to the liquid",
+                        e.wall
+                    ),
+                ));
+            }
+        }
+        if let Some(j) = walls
+            .iter()
+            .position(|m| m.wall == wall || m.wall == outlet)
+        {
+            let w = walls[j].wall;
+            let what = if w == wall { "inlet" } else { "outlet" };
+            return Err(fail(
+                &format!("walls[{j}].wall"),
+                format!(
+                    "walls[{j}].wall = \"{w}\": wall {w} is the {what} of inflow.wall = \
+                     \"{wall}\" (outlet {outlet}); only the four side walls may slide"
+                ),
+            ));
+        }
+        Ok(Inflow {
+            wall,
+            mean_velocity,
+        })
+    }
+
+    /// `[[injections]]` entry `i`: its template (the checks of a particle; where it may lie is
+    /// checked with the whole scenario), the first time, and a stream's period and count.
+    fn injection(
+        &self,
+        i: usize,
+        j: &InjectionFile,
+        fluid: &Fluid,
+        inflow: bool,
+    ) -> Res<Injection> {
+        let p = format!("injections[{i}]");
+        if !inflow {
+            return Err(fail(
+                &p,
+                format!(
+                    "{p}: particles enter through an inlet: injections need an [inflow] section \
+                     (inflow.wall and inflow.mean_velocity or inflow.flow_rate)"
+                ),
+            ));
+        }
+        let template = j.particle.as_ref().ok_or_else(|| {
+            super::missing(
+                &format!("{p}.particle"),
+                "an [injections.particle] table with the keys of a [[particles]] entry",
+            )
+        })?;
+        let particle = self.particle(&format!("{p}.particle"), template, fluid)?;
+        let tp = format!("{p}.time");
+        let time = self.number(
+            &tp,
+            j.time
+                .ok_or_else(|| super::missing(&tp, "a number >= 0 (s)"))?,
+        )?;
+        if time < 0.0 {
+            return Err(fail(
+                &tp,
+                format!(
+                    "{tp} = {}: must be >= 0 (s from the start of the run)",
+                    self.shown(&tp, time)
+                ),
+            ));
+        }
+        let count = match j.count {
+            Some(c) => self.integer(&format!("{p}.count"), c)? as usize,
+            None => 1,
+        };
+        let period = match (j.period, count) {
+            (Some(t), _) => self.number(&format!("{p}.period"), t)?,
+            (None, 1) => 0.0,
+            (None, _) => {
+                return Err(super::missing(
+                    &format!("{p}.period"),
+                    &format!("a number > 0 (s) between the {count} entries of {p}.count"),
+                ))
+            }
+        };
+        Ok(Injection {
+            particle,
+            time,
+            period,
+            count,
         })
     }
 
@@ -773,6 +936,18 @@ impl Checker<'_> {
                 conductivity: self.number(&sp("conductivity"), s.conductivity)?,
             });
         }
+        let population = p.population.clone();
+        if population.chars().count() > 64 || population.chars().any(char::is_control) {
+            return Err(fail(
+                &key("population"),
+                format!(
+                    "{} = {}: must be a label of at most 64 characters without control \
+                     characters or line breaks",
+                    key("population"),
+                    show(&Value::String(population.clone()))
+                ),
+            ));
+        }
         Ok(Particle {
             center,
             radius,
@@ -782,6 +957,7 @@ impl Checker<'_> {
             shells,
             external_force,
             external_torque,
+            population,
         })
     }
 
@@ -1183,6 +1359,7 @@ mod tests {
     fn every_key_of_the_schema_has_a_rule() {
         let mut sc =
             Scenario::from_toml_str(include_str!("../../../../scenarios/side_wall.toml")).unwrap();
+        sc.particles[0].population = "beads".to_string();
         sc.particles[0].shells = vec![Shell {
             thickness: 1e-6,
             permittivity: 8.0,
@@ -1191,6 +1368,16 @@ mod tests {
         sc.walls = vec![WallMotion {
             wall: Wall::ZPlus,
             velocity: [1e-4, 0.0, 0.0],
+        }];
+        sc.inflow = Some(Inflow {
+            wall: Wall::YMinus,
+            mean_velocity: 1e-4,
+        });
+        sc.injections = vec![Injection {
+            particle: sc.particles[0].clone(),
+            time: 0.0,
+            period: 1e-3,
+            count: 2,
         }];
         let text = toml::to_string(&ScenarioFile::from_scenario(&sc)).unwrap();
         let table: Table = toml::from_str(&text).unwrap();

@@ -52,6 +52,12 @@ pub struct ScenarioFile {
     /// `[[walls]]`: the sliding walls.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub walls: Vec<WallFile>,
+    /// `[inflow]`: a through-flow channel.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inflow: Option<InflowFile>,
+    /// `[[injections]]`: particles entering a through-flow during the run.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub injections: Vec<InjectionFile>,
     /// `[gravity]`.
     #[serde(default)]
     pub gravity: GravityFile,
@@ -228,6 +234,9 @@ pub struct ParticleFile {
     /// Shells around the core, outermost first.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub shells: Vec<ShellFile>,
+    /// The population label (default "").
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub population: String,
 }
 
 /// `[[particles.shells]]`, outermost first: thickness (m), relative permittivity,
@@ -256,6 +265,41 @@ pub struct WallFile {
     /// Velocity (m/s; required; its normal component must be 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub velocity: Option<[f64; 3]>,
+}
+
+/// `[inflow]`: the inlet wall and either the mean velocity (m/s) or the flow rate (m^3/s);
+/// the opposite wall is the outlet.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct InflowFile {
+    /// The inlet: "x-", "x+", "y-", "y+", "z-" or "z+" (required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wall: Option<String>,
+    /// Mean velocity over the inlet (m/s; this or `flow_rate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_velocity: Option<f64>,
+    /// Flow rate through the inlet (m^3/s; this or `mean_velocity`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flow_rate: Option<f64>,
+}
+
+/// `[[injections]]`: the template (`[injections.particle]`, the keys of `[[particles]]`), the
+/// first entry's time (s), the period (s) and the count of a stream.
+#[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct InjectionFile {
+    /// The first entry (s; required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time: Option<f64>,
+    /// Between entries (s; required with count > 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub period: Option<f64>,
+    /// How many enter (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub count: Option<i64>,
+    /// The particle that enters (required).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub particle: Option<ParticleFile>,
 }
 
 /// `[gravity]`: the acceleration (m/s^2; none when omitted).
@@ -362,26 +406,15 @@ impl ScenarioFile {
                 })
                 .collect(),
             electrode_arrays: Vec::new(),
-            particles: sc
-                .particles
+            particles: sc.particles.iter().map(particle_file).collect(),
+            injections: sc
+                .injections
                 .iter()
-                .map(|p| ParticleFile {
-                    center: Some(p.center),
-                    radius: Some(p.radius),
-                    density: Some(p.density),
-                    permittivity: Some(p.permittivity),
-                    conductivity: p.conductivity,
-                    external_force: p.external_force,
-                    external_torque: p.external_torque,
-                    shells: p
-                        .shells
-                        .iter()
-                        .map(|s| ShellFile {
-                            thickness: Some(s.thickness),
-                            permittivity: Some(s.permittivity),
-                            conductivity: s.conductivity,
-                        })
-                        .collect(),
+                .map(|j| InjectionFile {
+                    time: Some(j.time),
+                    period: (j.count > 1).then_some(j.period),
+                    count: Some(j.count as i64),
+                    particle: Some(particle_file(&j.particle)),
                 })
                 .collect(),
             walls: sc
@@ -392,6 +425,11 @@ impl ScenarioFile {
                     velocity: Some(w.velocity),
                 })
                 .collect(),
+            inflow: sc.inflow.map(|i| InflowFile {
+                wall: Some(i.wall.name().to_string()),
+                mean_velocity: Some(i.mean_velocity),
+                flow_rate: None,
+            }),
             gravity: GravityFile {
                 acceleration: sc.gravity,
             },
@@ -410,5 +448,28 @@ impl ScenarioFile {
                 checkpoint_every: sc.output.checkpoint_every as i64,
             },
         }
+    }
+}
+
+/// The file form of a particle (every value explicit).
+fn particle_file(p: &super::Particle) -> ParticleFile {
+    ParticleFile {
+        center: Some(p.center),
+        radius: Some(p.radius),
+        density: Some(p.density),
+        permittivity: Some(p.permittivity),
+        conductivity: p.conductivity,
+        external_force: p.external_force,
+        external_torque: p.external_torque,
+        population: p.population.clone(),
+        shells: p
+            .shells
+            .iter()
+            .map(|s| ShellFile {
+                thickness: Some(s.thickness),
+                permittivity: Some(s.permittivity),
+                conductivity: s.conductivity,
+            })
+            .collect(),
     }
 }
