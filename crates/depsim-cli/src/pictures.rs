@@ -107,14 +107,36 @@ pub fn trajectory_picture(
         .iter()
         .filter_map(|t| t.t.last().copied())
         .fold(0.0, f64::max);
-    for k in 0..SNAPSHOTS {
-        let tk = t_end * k as f64 / (SNAPSHOTS - 1) as f64;
-        let colour = rygb(k as f64 / (SNAPSHOTS - 1) as f64);
+    // With populations, each its own colour (and more snapshots, for the paths through a
+    // channel); else red to blue in time.
+    let pops = populations(sc);
+    let snapshots = if pops.is_empty() {
+        SNAPSHOTS
+    } else {
+        3 * SNAPSHOTS
+    };
+    let dt_snap = t_end / (snapshots - 1) as f64;
+    for k in 0..snapshots {
+        let tk = dt_snap * k as f64;
         for (id, tr) in tracks.iter().enumerate() {
+            // Only while the particle is in the box (a particle that left has no rows after).
+            let (Some(&t0), Some(&t1)) = (tr.t.first(), tr.t.last()) else {
+                continue;
+            };
+            if tk < t0 - 0.5 * dt_snap || tk > t1 + 0.5 * dt_snap {
+                continue;
+            }
             let Some(i) = nearest(&tr.t, tk) else {
                 continue;
             };
             let a = sc.particles.get(id).map_or(0.0, |p| p.radius);
+            let colour = match sc.particles.get(id) {
+                Some(p) if !pops.is_empty() => {
+                    let j = pops.iter().position(|q| *q == p.population).unwrap_or(0);
+                    COLOURS[j % COLOURS.len()]
+                }
+                _ => rygb(k as f64 / (snapshots - 1) as f64),
+            };
             overlay.particles.push(ParticleMark {
                 center: [tr.x[i][0], tr.x[i][2]],
                 radius: 0.6 * a,
@@ -123,18 +145,41 @@ pub fn trajectory_picture(
             });
         }
     }
+    let colours = if pops.is_empty() {
+        format!(
+            "red t = 0 to blue {} ms",
+            three_digits(1e3 * t_end)
+        )
+    } else {
+        let names: Vec<String> = pops
+            .iter()
+            .enumerate()
+            .map(|(j, p)| {
+                format!(
+                    "{} {}",
+                    COLOUR_NAMES[j % COLOURS.len()],
+                    if p.is_empty() { "(none)" } else { p.as_str() }
+                )
+            })
+            .collect();
+        format!("to {} ms: {}", three_digits(1e3 * t_end), names.join(", "))
+    };
+    // With populations the colours say which is which; the DEP signs would not fit too.
+    let signs = if pops.is_empty() {
+        dep_signs(sc)
+    } else {
+        String::new()
+    };
     plot_isolines(
         path,
         &format!(
-            "{}positions every {} ms, red t = 0 to blue {} ms; circles 0.6 a{}",
+            "{}positions every {} ms, {colours}; circles 0.6 a{signs}",
             if title.chars().count() <= 24 {
                 format!("{title}: ")
             } else {
                 String::new()
             },
-            three_digits(1e3 * t_end / (SNAPSHOTS - 1) as f64),
-            three_digits(1e3 * t_end),
-            dep_signs(sc)
+            three_digits(1e3 * dt_snap),
         ),
         &grid,
         "log10 |E| of the particle-free field  [V/m]",
@@ -186,6 +231,24 @@ fn three_digits(x: f64) -> String {
 fn nearest(t: &[f64], x: f64) -> Option<usize> {
     (0..t.len()).min_by(|&a, &b| (t[a] - x).abs().total_cmp(&(t[b] - x).abs()))
 }
+
+/// The populations of a scenario's particles in the order they first appear, none when no
+/// particle has one.
+fn populations(sc: &Scenario) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    if sc.particles.iter().all(|p| p.population.is_empty()) {
+        return out;
+    }
+    for p in &sc.particles {
+        if !out.contains(&p.population) {
+            out.push(p.population.clone());
+        }
+    }
+    out
+}
+
+/// The names of [`COLOURS`], for titles.
+const COLOUR_NAMES: [&str; 6] = ["blue", "red", "green", "purple", "orange", "cyan"];
 
 /// Line colours of the run pictures (one per particle or run).
 pub(crate) const COLOURS: [(u8, u8, u8); 6] = [

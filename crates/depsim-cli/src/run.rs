@@ -447,6 +447,10 @@ struct Summary<'a> {
     #[serde(skip_serializing_if = "Option::is_none")]
     injections: Option<InjectionSummary>,
     resumed_at_steps: &'a [usize],
+    /// Per population (where any particle has a `population`): held at electrodes, left
+    /// through the outlet, in the channel.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    populations: Vec<depsim::fate::PopulationTally>,
     particles: Vec<ParticleSummary>,
 }
 
@@ -593,6 +597,31 @@ fn dep_sign(re: f64) -> &'static str {
     }
 }
 
+/// The tally of each population, none when no particle has a population; at rest as
+/// [`depsim::fate::fate`] calls it (slower than 5 % of the speed scale: the fastest particle or
+/// the largest U*).
+fn populations(sc: &Scenario, particles: &[ParticleSummary]) -> Vec<depsim::fate::PopulationTally> {
+    if particles.iter().all(|p| p.population.is_empty()) {
+        return Vec::new();
+    }
+    let u_star = depsim::params::groups(sc)
+        .2
+        .iter()
+        .map(|g| g.u_star)
+        .fold(0.0, f64::max);
+    let scale = particles
+        .iter()
+        .map(|p| norm(p.velocity))
+        .fold(u_star.max(1e-30), f64::max);
+    depsim::fate::tally(particles.iter().map(|p| {
+        (
+            p.population.as_str(),
+            &p.fate_detail,
+            norm(p.velocity) < 0.05 * scale,
+        )
+    }))
+}
+
 /// Writes summary.json; returns each particle's entry.
 fn write_summary(
     info: &RunInfo,
@@ -697,6 +726,7 @@ fn write_summary(
             waited_steps: sim.injection_waits(),
         }),
         resumed_at_steps: &progress.resumed_at,
+        populations: populations(sc, &particles),
         particles,
     };
     write_whole(
@@ -1039,6 +1069,9 @@ fn report(
                 );
             }
         }
+    }
+    for t in populations(sc, particles) {
+        println!("{t}");
     }
     if sim.injection_waits() > 0 {
         eprintln!(

@@ -176,9 +176,126 @@ pub fn fate(sc: &Scenario, b: &RigidBody, range: f64, speed_scale: f64) -> Fate 
     Fate::StillMoving
 }
 
+/// What a device did with one population (`[[particles]] population`): of its particles, how
+/// many are held at electrodes (at rest against a wall within two radii of an electrode edge
+/// there), how many left through the outlet and how many are still in the channel (anywhere
+/// else, moving past an electrode included).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct PopulationTally {
+    /// The label ("" for particles without one).
+    pub population: String,
+    /// Its particles.
+    pub particles: usize,
+    /// Held at an electrode edge ([`Fate::AtWall`] with an edge, at rest).
+    pub held_at_electrodes: usize,
+    /// Carried out through the outlet ([`Fate::Left`]).
+    pub left_through_outlet: usize,
+    /// Anywhere else in the box.
+    pub in_channel: usize,
+}
+
+impl fmt::Display for PopulationTally {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{}: {} particle{}, {} held at electrodes, {} left through the outlet, {} in the channel",
+            if self.population.is_empty() {
+                "(no population)"
+            } else {
+                &self.population
+            },
+            self.particles,
+            if self.particles == 1 { "" } else { "s" },
+            self.held_at_electrodes,
+            self.left_through_outlet,
+            self.in_channel
+        )
+    }
+}
+
+/// The tally of each population among `(population, fate, at rest)` triples (at rest: slower
+/// than 5 % of [`speed_scale`], as [`fate`] calls it), in the order the populations first
+/// appear.
+pub fn tally<'a>(
+    items: impl IntoIterator<Item = (&'a str, &'a Fate, bool)>,
+) -> Vec<PopulationTally> {
+    let mut out: Vec<PopulationTally> = Vec::new();
+    for (pop, fate, at_rest) in items {
+        let i = match out.iter().position(|t| t.population == pop) {
+            Some(i) => i,
+            None => {
+                out.push(PopulationTally {
+                    population: pop.to_string(),
+                    particles: 0,
+                    held_at_electrodes: 0,
+                    left_through_outlet: 0,
+                    in_channel: 0,
+                });
+                out.len() - 1
+            }
+        };
+        let t = &mut out[i];
+        t.particles += 1;
+        match fate {
+            Fate::AtWall { edge: Some(_), .. } if at_rest => t.held_at_electrodes += 1,
+            Fate::Left { .. } => t.left_through_outlet += 1,
+            _ => t.in_channel += 1,
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tally_counts_each_population_by_fate() {
+        let edge = EdgeNear {
+            electrode: 1,
+            side: Side::Upper,
+            axis: "x",
+            at: 1e-4,
+        };
+        let held = Fate::AtWall {
+            wall: Wall::ZMinus,
+            edge: Some(edge),
+        };
+        let floor = Fate::AtWall {
+            wall: Wall::ZMinus,
+            edge: None,
+        };
+        let left = Fate::Left {
+            wall: Wall::XPlus,
+            time: 0.5,
+        };
+        // The second "live" one passes the edge: not held.
+        let items = [
+            ("live", &held, true),
+            ("dead", &left, false),
+            ("live", &held, false),
+            ("dead", &Fate::StillMoving, false),
+            ("live", &floor, true),
+            ("dead", &left, false),
+            ("live", &held, true),
+        ];
+        let t = tally(items);
+        assert_eq!(t.len(), 2);
+        assert_eq!(
+            (t[0].population.as_str(), t[0].particles, t[0].held_at_electrodes),
+            ("live", 4, 2)
+        );
+        assert_eq!((t[0].left_through_outlet, t[0].in_channel), (0, 2));
+        assert_eq!(
+            (t[1].population.as_str(), t[1].particles, t[1].held_at_electrodes),
+            ("dead", 3, 0)
+        );
+        assert_eq!((t[1].left_through_outlet, t[1].in_channel), (2, 1));
+        assert_eq!(
+            t[1].to_string(),
+            "dead: 3 particles, 0 held at electrodes, 2 left through the outlet, 1 in the channel"
+        );
+    }
 
     #[test]
     fn fates_name_an_edge_the_centre_rest_or_motion() {
