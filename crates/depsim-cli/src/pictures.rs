@@ -11,7 +11,7 @@
 use crate::app::{plane_overlay, sample_plane};
 use depsim::electrostatics::FieldSolution;
 use depsim::output::plot::{plot_isolines, plot_lines, rygb, Curve, Grid2, LinePlot, ParticleMark};
-use depsim::scenario::Scenario;
+use depsim::scenario::{Particle, Scenario};
 use std::io;
 use std::path::{Path, PathBuf};
 
@@ -61,11 +61,13 @@ pub fn parse_trajectories(csv: &str) -> Result<Vec<Track>, String> {
 const SNAPSHOTS: usize = 12;
 
 /// `trajectory.png`: positions at `SNAPSHOTS` equally spaced times over log10|E| of `field`
-/// (grey without a field). Circles are drawn at 0.6 of the particle radius, as the paper
-/// draws them smaller than the particles for clarity.
+/// (grey without a field); `particles`: each track id's particle (the scenario's, then those
+/// that entered through `[[injections]]`). Circles are drawn at 0.6 of the particle radius,
+/// as the paper draws them smaller than the particles for clarity.
 pub fn trajectory_picture(
     path: &Path,
     sc: &Scenario,
+    particles: &[Particle],
     field: Option<&FieldSolution>,
     tracks: &[Track],
     title: &str,
@@ -109,7 +111,7 @@ pub fn trajectory_picture(
         .fold(0.0, f64::max);
     // With populations, each its own colour (and more snapshots, for the paths through a
     // channel); else red to blue in time.
-    let pops = populations(sc);
+    let pops = populations(particles);
     let snapshots = if pops.is_empty() {
         SNAPSHOTS
     } else {
@@ -129,8 +131,8 @@ pub fn trajectory_picture(
             let Some(i) = nearest(&tr.t, tk) else {
                 continue;
             };
-            let a = sc.particles.get(id).map_or(0.0, |p| p.radius);
-            let colour = match sc.particles.get(id) {
+            let a = particles.get(id).map_or(0.0, |p| p.radius);
+            let colour = match particles.get(id) {
                 Some(p) if !pops.is_empty() => {
                     let j = pops.iter().position(|q| *q == p.population).unwrap_or(0);
                     COLOURS[j % COLOURS.len()]
@@ -232,14 +234,14 @@ fn nearest(t: &[f64], x: f64) -> Option<usize> {
     (0..t.len()).min_by(|&a, &b| (t[a] - x).abs().total_cmp(&(t[b] - x).abs()))
 }
 
-/// The populations of a scenario's particles in the order they first appear, none when no
-/// particle has one.
-fn populations(sc: &Scenario) -> Vec<String> {
+/// The populations of `particles` in the order they first appear, none when no particle has
+/// one.
+fn populations(particles: &[Particle]) -> Vec<String> {
     let mut out: Vec<String> = Vec::new();
-    if sc.particles.iter().all(|p| p.population.is_empty()) {
+    if particles.iter().all(|p| p.population.is_empty()) {
         return out;
     }
-    for p in &sc.particles {
+    for p in particles {
         if !out.contains(&p.population) {
             out.push(p.population.clone());
         }

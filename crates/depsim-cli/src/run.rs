@@ -18,7 +18,6 @@
 
 use crate::app::{check_out_dir, load_scenario_text, lock_out_dir, write_whole, AppError};
 use depsim::checkpoint::{self, Checkpoint, Header};
-use depsim::electrostatics::FieldSolution;
 use depsim::fate::Fate;
 use depsim::linalg::vec3::{norm, sub};
 use depsim::output::vtu::write_pvd;
@@ -946,7 +945,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
     let particles = write_summary(&info, &sim, &progress, &status).map_err(io)?;
     trajectories.map_err(io)?;
     // Pictures from the whole history (a drawing problem is reported, never fatal).
-    if let Err(e) = run_pictures(&info, sim.free_field(), &progress.csv) {
+    if let Err(e) = run_pictures(&info, &sim, &progress.csv) {
         eprintln!(
             "warning: the pictures of {} were not drawn: {e}",
             out.display()
@@ -1001,9 +1000,12 @@ fn remove_run_files(dir: &Path) -> std::io::Result<()> {
 }
 
 /// trajectory.png (positions over log|E| of the particle-free field), z_t.png, w_t.png.
-fn run_pictures(info: &RunInfo, field: Option<&FieldSolution>, csv: &str) -> std::io::Result<()> {
+fn run_pictures(info: &RunInfo, sim: &Simulation, csv: &str) -> std::io::Result<()> {
     let tracks = crate::pictures::parse_trajectories(csv).map_err(std::io::Error::other)?;
     let sc = &info.sc;
+    let specs: Vec<depsim::scenario::Particle> = (0..sc.particles.len() + sim.entered().len())
+        .map(|i| sim.particle_spec(i).clone())
+        .collect();
     let title = if sc.title.is_empty() {
         "depsim run".to_string()
     } else {
@@ -1012,7 +1014,8 @@ fn run_pictures(info: &RunInfo, field: Option<&FieldSolution>, csv: &str) -> std
     crate::pictures::trajectory_picture(
         &info.out.join("trajectory.png"),
         sc,
-        field,
+        &specs,
+        sim.free_field(),
         &tracks,
         &title,
     )?;
