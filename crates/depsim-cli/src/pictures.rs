@@ -148,10 +148,7 @@ pub fn trajectory_picture(
         }
     }
     let colours = if pops.is_empty() {
-        format!(
-            "red t = 0 to blue {} ms",
-            three_digits(1e3 * t_end)
-        )
+        format!("red t = 0 to blue {} ms", three_digits(1e3 * t_end))
     } else {
         let names: Vec<String> = pops
             .iter()

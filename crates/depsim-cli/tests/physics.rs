@@ -1,10 +1,12 @@
-//! Short coarse runs of the whole simulation (`depsim run`, MST force, 16x8x16 cells) that must
+//! Short coarse runs of the whole simulation (`depsim run`; the MST force on 16x8x16 cells, the
+//! sorter the point dipole on 40x8x8) that must
 //! show the paper's qualitative physics (issue 5): a pDEP particle in the DEP cage goes to the
 //! nearest electrode edge, an nDEP particle to the cage centre, and a pDEP pair attracts when in
 //! line with the field and repels side by side (here in a uniform field between two full-wall
 //! electrodes, where the DEP force vanishes and only the particles' interaction is left: in
 //! the cage at these resolutions the DEP force separating the pair wins, see
-//! docs/RESULTS.md), and a particle at the wall stays at rest. About a minute and a half in all.
+//! docs/RESULTS.md), a particle at the wall stays at rest, and the coarse cell sorter holds the
+//! viable cell and carries the heat-treated one out. About two and a half minutes in all.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -174,4 +176,44 @@ fn a_particle_at_the_wall_comes_to_rest_without_a_sawtooth() {
         .as_str()
         .unwrap()
         .contains("at wall x-"));
+}
+
+/// The coarse cell sorter (scenarios/separation_coarse.toml, about a minute): at 10 MHz,
+/// between the two yeasts' crossovers, the viable cell (positive DEP) is held at a strip edge
+/// of the floor array and the heat-treated one (negative DEP) is carried out through the
+/// outlet; the summary's per-population tally says so.
+#[test]
+fn the_coarse_sorter_holds_the_viable_cell_and_carries_the_heat_treated_one_out() {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios/separation_coarse.toml"),
+    )
+    .unwrap();
+    let (out, tracks) = run("sorter", &text);
+    let s = summary(&out);
+    let pops = s["populations"].as_array().unwrap();
+    let tally = |name: &str, key: &str| {
+        pops.iter()
+            .find(|p| p["population"] == name)
+            .unwrap_or_else(|| panic!("no population {name} in {pops:?}"))[key]
+            .as_u64()
+            .unwrap()
+    };
+    assert_eq!(tally("viable", "held_at_electrodes"), 1, "{pops:?}");
+    assert_eq!(tally("heat-treated", "left_through_outlet"), 1, "{pops:?}");
+    // The viable cell ends on the floor at a strip edge (x = 30, 40, ..., 80 um), at rest.
+    let p0 = &s["particles"][0];
+    assert_eq!(p0["fate_detail"]["kind"], "at_wall", "{p0}");
+    let (x, z) = (tracks[0].last().unwrap().1, tracks[0].last().unwrap().2);
+    let to_edge = (0..6)
+        .map(|k| (x - (30e-6 + 10e-6 * k as f64)).abs())
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        to_edge < 4e-6 && z < 6e-6,
+        "viable cell at x = {x:e}, z = {z:e}"
+    );
+    // The heat-treated one rose above mid-height before it left, and its rows stop there.
+    let zmax = tracks[1].iter().map(|r| r.2).fold(0.0, f64::max);
+    assert!(zmax > 11e-6, "heat-treated cell's highest z {zmax:e}");
+    let t_left = s["particles"][1]["fate_detail"]["time"].as_f64().unwrap();
+    assert!(tracks[1].last().unwrap().0 <= t_left, "rows after it left");
 }

@@ -282,12 +282,20 @@ mod tests {
         let t = tally(items);
         assert_eq!(t.len(), 2);
         assert_eq!(
-            (t[0].population.as_str(), t[0].particles, t[0].held_at_electrodes),
+            (
+                t[0].population.as_str(),
+                t[0].particles,
+                t[0].held_at_electrodes
+            ),
             ("live", 4, 2)
         );
         assert_eq!((t[0].left_through_outlet, t[0].in_channel), (0, 2));
         assert_eq!(
-            (t[1].population.as_str(), t[1].particles, t[1].held_at_electrodes),
+            (
+                t[1].population.as_str(),
+                t[1].particles,
+                t[1].held_at_electrodes
+            ),
             ("dead", 3, 0)
         );
         assert_eq!((t[1].left_through_outlet, t[1].in_channel), (2, 1));

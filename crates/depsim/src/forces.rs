@@ -429,6 +429,8 @@ enum Mst<'a> {
     Field(&'a FieldSolution),
     /// Computed by [`patch::PatchForces`].
     Patched(&'a [patch::PatchResult]),
+    /// Not computed (the point dipole alone).
+    None,
 }
 
 /// The electric-force stage of a time step: the surface rule is built once.
@@ -496,6 +498,19 @@ impl ElectricForces {
         self.compute_inner(particles, Mst::Field(with_particles), particle_free, eps_c)
     }
 
+    /// The point-dipole force and torque alone, from the particle-free field (the MST fields of
+    /// the result are zero): what a PD run applies. Unlike [`ElectricForces::compute`] it needs
+    /// no room for a stress surface, only each centre inside the box, so a particle may cross
+    /// a through-flow's outlet.
+    pub fn compute_pd(
+        &self,
+        particles: &[ForceParticle],
+        particle_free: &FieldSolution,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
+        self.compute_inner(particles, Mst::None, particle_free, eps_c)
+    }
+
     /// As [`ElectricForces::compute`], with the MST forces of [`patch::PatchForces::compute`]
     /// (one per particle, in order); `particle_free` gives the PD force.
     pub fn compute_patched(
@@ -539,7 +554,7 @@ impl ElectricForces {
                     p.radius, p.beta
                 )));
             }
-            if clearance(particles, i, size) <= 0.0 {
+            if !matches!(mst, Mst::None) && clearance(particles, i, size) <= 0.0 {
                 return Err(ForceError(format!(
                     "particle {i} at ({:.4e}, {:.4e}, {:.4e}) m, radius {:.4e} m touches or \
                      overlaps another particle or a wall: no MST surface fits",
@@ -600,6 +615,7 @@ impl ElectricForces {
                     (q.force, q.torque, g.r2, room, Some(g.clone()))
                 }
                 (Mst::Field(_), MstMethod::Patch) => unreachable!("refused in compute"),
+                (Mst::None, _) => ([0.0; 3], [0.0; 3], p.radius, f64::INFINITY, None),
                 (Mst::Field(with_particles), MstMethod::Surface) => {
                     let r = mst_radius(particles, i, size, self.options.clearance_fraction);
                     let (f, t) = mst_on_sphere(

@@ -644,7 +644,7 @@ impl Scenario {
                 num(self.field.frequency)
             ));
         }
-        if self.particles.is_empty() {
+        if self.particles.is_empty() && self.injections.is_empty() {
             w.push("no particles: there is nothing to move or to put a force on".to_string());
         }
         let steps = self.time.end / self.time.dt;

@@ -411,9 +411,9 @@ impl Default for MstDiagnostics {
     }
 }
 
-/// The point-dipole force and torque from the particle-free field (passed as both fields: the
-/// MST part of `compute` is not used). The torque is the electrorotation torque of an AC
-/// field (zero for a real one: a dipole parallel to the field).
+/// The point-dipole force and torque from the particle-free field. The torque is the
+/// electrorotation torque of an AC field (zero for a real one: a dipole parallel to the
+/// field).
 fn pd_only(
     fp: &[ForceParticle],
     f0: &FieldSolution,
@@ -421,7 +421,7 @@ fn pd_only(
     forces: &ElectricForces,
 ) -> Result<Vec<Wrench>, String> {
     let r = forces
-        .compute(fp, f0, f0, eps_c)
+        .compute_pd(fp, f0, eps_c)
         .map_err(|e| e.to_string())?;
     Ok(r.iter().map(|f| (f.force_pd, f.torque_pd)).collect())
 }
@@ -635,8 +635,8 @@ fn body_values(b: &RigidBody) -> [f64; BODY_VALUES] {
 /// The electric force of the scenario's model: the MST rule the force model and the
 /// potential allow.
 fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, SetupError> {
-    // A PD run evaluates `compute` on the particle-free field alone (`pd_only`); its MST
-    // part is not used, so it takes the cheap surface rule instead of the shell.
+    // A PD run evaluates the point dipole alone (`pd_only`: `compute_pd`); its method is
+    // never used, the cheap surface rule is what it builds.
     let method = match (electric, MstOptions::for_scenario(sc).method) {
         (Electric::Pd, _) => MstMethod::Surface,
         // The refined patches solve the real potential: an AC run takes the shell on the
