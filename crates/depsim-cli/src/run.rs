@@ -596,27 +596,21 @@ fn dep_sign(re: f64) -> &'static str {
     }
 }
 
-/// The tally of each population, none when no particle has a population; at rest as
-/// [`depsim::fate::fate`] calls it (slower than 5 % of the speed scale: the fastest particle or
-/// the largest U*).
-fn populations(sc: &Scenario, particles: &[ParticleSummary]) -> Vec<depsim::fate::PopulationTally> {
+/// The tally of each population, none when no particle has a population; at rest as the
+/// fates call it ([`depsim::fate::at_rest`] against [`Simulation::rest_speed_scale`]).
+fn populations(
+    sim: &Simulation,
+    particles: &[ParticleSummary],
+) -> Vec<depsim::fate::PopulationTally> {
     if particles.iter().all(|p| p.population.is_empty()) {
         return Vec::new();
     }
-    let u_star = depsim::params::groups(sc)
-        .2
-        .iter()
-        .map(|g| g.u_star)
-        .fold(0.0, f64::max);
-    let scale = particles
-        .iter()
-        .map(|p| norm(p.velocity))
-        .fold(u_star.max(1e-30), f64::max);
+    let scale = sim.rest_speed_scale();
     depsim::fate::tally(particles.iter().map(|p| {
         (
             p.population.as_str(),
             &p.fate_detail,
-            norm(p.velocity) < 0.05 * scale,
+            depsim::fate::at_rest(p.velocity, scale),
         )
     }))
 }
@@ -725,7 +719,7 @@ fn write_summary(
             waited_steps: sim.injection_waits(),
         }),
         resumed_at_steps: &progress.resumed_at,
-        populations: populations(sc, &particles),
+        populations: populations(sim, &particles),
         particles,
     };
     write_whole(
@@ -1073,7 +1067,7 @@ fn report(
             }
         }
     }
-    for t in populations(sc, particles) {
+    for t in populations(sim, particles) {
         println!("{t}");
     }
     if sim.injection_waits() > 0 {

@@ -109,6 +109,12 @@ pub fn speed_scale(groups: &[crate::params::Groups], bodies: &[RigidBody]) -> f6
         .fold(u_star.max(1e-30), f64::max)
 }
 
+/// Whether a particle moving at `velocity` is at rest against [`speed_scale`]: slower than 5 %
+/// of it.
+pub fn at_rest(velocity: [f64; 3], speed_scale: f64) -> bool {
+    norm(velocity) < 0.05 * speed_scale
+}
+
 /// Where particle `b` is: at a wall when within two barrier ranges `range` of it (and the
 /// electrode edge there within two radii), at the centre or at rest elsewhere when slower than
 /// 5 % of `speed_scale`, or still moving.
@@ -161,9 +167,8 @@ pub fn fate(sc: &Scenario, b: &RigidBody, range: f64, speed_scale: f64) -> Fate 
         return Fate::AtWall { wall, edge };
     }
     let centre = [size[0] / 2.0, size[1] / 2.0, size[2] / 2.0];
-    let speed = norm(b.velocity);
     let d = norm([b.center[0] - centre[0], 0.0, b.center[2] - centre[2]]);
-    if speed < 0.05 * speed_scale {
+    if at_rest(b.velocity, speed_scale) {
         if d < 0.1 * size[0].min(size[2]) {
             return Fate::AtCentre;
         }
@@ -213,9 +218,8 @@ impl fmt::Display for PopulationTally {
     }
 }
 
-/// The tally of each population among `(population, fate, at rest)` triples (at rest: slower
-/// than 5 % of [`speed_scale`], as [`fate`] calls it), in the order the populations first
-/// appear.
+/// The tally of each population among `(population, fate, at rest)` triples (at rest as
+/// [`at_rest`] says), in the order the populations first appear.
 pub fn tally<'a>(
     items: impl IntoIterator<Item = (&'a str, &'a Fate, bool)>,
 ) -> Vec<PopulationTally> {

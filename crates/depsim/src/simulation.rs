@@ -871,9 +871,10 @@ impl Simulation {
         let range = self.flow.barrier().range;
         let mut added = false;
         for j in 0..self.scenario.injections.len() {
-            let inj = self.scenario.injections[j].clone();
-            while self.injected[j] < inj.count && inj.due(self.injected[j]) <= t {
-                let p = &inj.particle;
+            while self.injected[j] < self.scenario.injections[j].count
+                && self.scenario.injections[j].due(self.injected[j]) <= t
+            {
+                let p = &self.scenario.injections[j].particle;
                 let blocked = self.bodies.iter().any(|b| {
                     crate::linalg::vec3::dist(b.center, p.center) - b.radius - p.radius < range
                 });
@@ -1027,11 +1028,17 @@ impl Simulation {
         self.final_states().into_iter().map(|(_, f)| f).collect()
     }
 
+    /// The speed against which the fates call a particle at rest
+    /// ([`crate::fate::speed_scale`] of the particles in the box).
+    pub fn rest_speed_scale(&self) -> f64 {
+        let groups = crate::params::groups(&self.present).2;
+        crate::fate::speed_scale(&groups, &self.bodies)
+    }
+
     /// Each particle of the scenario, in its order: its last state (in the box, or as it
     /// left) and its fate.
     pub fn final_states(&self) -> Vec<(RigidBody, crate::fate::Fate)> {
-        let groups = crate::params::groups(&self.present).2;
-        let scale = crate::fate::speed_scale(&groups, &self.bodies);
+        let scale = self.rest_speed_scale();
         let range = self.flow.barrier().range;
         let mut out: Vec<Option<(RigidBody, crate::fate::Fate)>> =
             vec![None; self.scenario.particles.len() + self.entered.len()];
