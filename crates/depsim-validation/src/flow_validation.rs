@@ -637,7 +637,10 @@ pub fn channel_checks() -> Result<Vec<Check>, String> {
         (near_out - u_c).abs() / u_c,
         0.01,
     ));
-    let mut stokes = build(false, 1e-10, 1e-3, true)?;
+    // The flux imbalance is a divergence residual, which the solve brings below its relative
+    // tolerance: held to ten times that tolerance (measured 3.7e-11 at 1e-10).
+    let rtol = 1e-10;
+    let mut stokes = build(false, rtol, 1e-3, true)?;
     for step in 1..=2 {
         stokes
             .step(&mut [], &[])
@@ -654,7 +657,7 @@ pub fn channel_checks() -> Result<Vec<Check>, String> {
         qin,
         "rel",
         (qout - qin).abs() / qin,
-        1e-8,
+        10.0 * rtol,
     ));
     out.push(Check::at_most(
         "channel 32x16x32: inflow against the prescribed flow rate",
