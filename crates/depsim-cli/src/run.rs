@@ -635,24 +635,27 @@ fn write_summary(
         .final_states()
         .into_iter()
         .enumerate()
-        .map(|(i, (b, fate))| (i, sim.particle_spec(i), b, fate))
-        .map(|(i, spec, b, fate)| ParticleSummary {
-            id: i,
-            population: spec.population.clone(),
-            entered_at: sim
-                .entered()
-                .get(i.wrapping_sub(sc.particles.len()))
-                .map(|e| e.2),
-            start: spec.center,
-            center: b.center,
-            velocity: b.velocity,
-            omega: b.omega,
-            distance_travelled: norm(sub(b.center, spec.center)),
-            fate: fate.to_string(),
-            fate_detail: fate,
-            cm_re: cm_of(sc, spec).0,
-            cm_im: cm_of(sc, spec).1,
-            dep: dep_sign(cm_of(sc, spec).0),
+        .map(|(i, (b, fate))| {
+            let spec = sim.particle_spec(i);
+            let (cm_re, cm_im) = cm_of(sc, spec);
+            ParticleSummary {
+                id: i,
+                population: spec.population.clone(),
+                entered_at: i
+                    .checked_sub(sc.particles.len())
+                    .and_then(|k| sim.entered().get(k))
+                    .map(|e| e.2),
+                start: spec.center,
+                center: b.center,
+                velocity: b.velocity,
+                omega: b.omega,
+                distance_travelled: norm(sub(b.center, spec.center)),
+                fate: fate.to_string(),
+                fate_detail: fate,
+                cm_re,
+                cm_im,
+                dep: dep_sign(cm_re),
+            }
         })
         .collect();
     let steps = flow.steps;
