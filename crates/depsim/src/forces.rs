@@ -20,6 +20,7 @@ pub mod shell;
 use crate::electrostatics::FieldSolution;
 use crate::fem::{self, Sphere};
 use crate::linalg::vec3::{add, cross, dot, norm, scale, sub};
+use crate::neighbours::{SphereTree, PAIR_THETA};
 use std::f64::consts::PI;
 
 /// Vacuum permittivity [F/m] (CODATA 2018), the one of [`crate::dielectric`].
@@ -277,20 +278,100 @@ impl MstOptions {
 
 /// The clearance c of particle `i`: the smallest of half the gap to the nearest other
 /// particle surface, half the distance to the nearest wall, and the radius (beyond 2a the
-/// surface gains nothing and the rule would sample the field more coarsely).
+/// surface gains nothing and the rule would sample the field more coarsely). One particle's,
+/// looking at every other; [`mst_radii`] gives all of them from a [`SphereTree`].
 pub fn clearance(particles: &[ForceParticle], i: usize, size: [f64; 3]) -> f64 {
     let p = &particles[i];
+    let nearest = particles
+        .iter()
+        .enumerate()
+        .filter(|&(j, _)| j != i)
+        .map(|(_, q)| norm(sub(q.center, p.center)) - p.radius - q.radius)
+        .fold(f64::INFINITY, f64::min);
+    clearance_with_gap(p, size, nearest)
+}
+
+/// [`clearance`] of `p` with the gap to the nearest other surface known (infinite for none).
+fn clearance_with_gap(p: &ForceParticle, size: [f64; 3], nearest: f64) -> f64 {
     let mut c = p.radius;
     for k in 0..3 {
         c = c.min(0.5 * (p.center[k] - p.radius));
         c = c.min(0.5 * (size[k] - p.center[k] - p.radius));
     }
-    for (j, q) in particles.iter().enumerate() {
-        if j != i {
-            c = c.min(0.5 * (norm(sub(q.center, p.center)) - p.radius - q.radius));
+    c.min(0.5 * nearest)
+}
+
+/// The tree of the particles' centres and radii.
+fn tree_of(particles: &[ForceParticle]) -> SphereTree {
+    let centers: Vec<[f64; 3]> = particles.iter().map(|p| p.center).collect();
+    let radii: Vec<f64> = particles.iter().map(|p| p.radius).collect();
+    SphereTree::new(&centers, &radii)
+}
+
+/// [`clearance`] of every particle, the nearest surfaces found on `tree` (of `particles`).
+fn clearances(particles: &[ForceParticle], tree: &SphereTree, size: [f64; 3]) -> Vec<f64> {
+    (0..particles.len())
+        .map(|i| {
+            let nearest = tree.nearest(i).map_or(f64::INFINITY, |(_, g)| g);
+            clearance_with_gap(&particles[i], size, nearest)
+        })
+        .collect()
+}
+
+/// The integration radius a + fraction * clearance of every particle ([`mst_radius`]), in
+/// time growing as N log N.
+pub fn mst_radii(particles: &[ForceParticle], size: [f64; 3], fraction: f64) -> Vec<f64> {
+    clearances(particles, &tree_of(particles), size)
+        .into_iter()
+        .zip(particles)
+        .map(|(c, p)| p.radius + fraction * c)
+        .collect()
+}
+
+/// Particle counts up to this sum the point dipoles' pair force pair by pair (the sum of
+/// [`dipole_pair_force`] in index order); larger ones by the Barnes-Hut sum of
+/// [`SphereTree::dipole_pair_forces`] at [`PAIR_THETA`] (its errors are measured there: a few
+/// 1e-6 of the largest pair force). The tree sum is no faster below about 4000 particles
+/// (measured: 0.10 against 0.12 s at 4000, 0.31 against 0.50 s at 8000), so up to there the
+/// sum is exact.
+pub const PAIR_DIRECT_MAX: usize = 4000;
+
+/// The pair force on every particle of `tree` from the others' dipoles `moments` and, for
+/// a complex field, the imaginary parts `moments_im` too (the time average of the bilinear
+/// force: B(Re p_j, Re p_i) + B(Im p_j, Im p_i)).
+fn pair_forces(
+    tree: &SphereTree,
+    moments: &[[f64; 3]],
+    moments_im: Option<&[[f64; 3]]>,
+    eps_c: f64,
+) -> Vec<[f64; 3]> {
+    let n = moments.len();
+    if n > PAIR_DIRECT_MAX {
+        let mut out = vec![[0.0; 3]; n];
+        tree.dipole_pair_forces(eps_c, moments, PAIR_THETA, &mut out);
+        if let Some(im) = moments_im {
+            tree.dipole_pair_forces(eps_c, im, PAIR_THETA, &mut out);
         }
+        return out;
     }
-    c
+    (0..n)
+        .map(|i| {
+            let (x, mut pair) = (tree.center(i), [0.0; 3]);
+            for j in (0..n).filter(|&j| j != i) {
+                pair = add(
+                    pair,
+                    dipole_pair_force(eps_c, moments[j], tree.center(j), moments[i], x),
+                );
+                if let Some(im) = moments_im {
+                    pair = add(
+                        pair,
+                        dipole_pair_force(eps_c, im[j], tree.center(j), im[i], x),
+                    );
+                }
+            }
+            pair
+        })
+        .collect()
 }
 
 /// The integration radius of particle `i`: a + fraction * clearance.
@@ -543,6 +624,11 @@ impl ElectricForces {
             )));
         }
         let size = particle_free.mesh.size();
+        let tree = tree_of(particles);
+        let clear = match mst {
+            Mst::None => vec![],
+            _ => clearances(particles, &tree, size),
+        };
         for (i, p) in particles.iter().enumerate() {
             if !(p.radius.is_finite()
                 && p.radius > 0.0
@@ -554,7 +640,7 @@ impl ElectricForces {
                     p.radius, p.beta
                 )));
             }
-            if !matches!(mst, Mst::None) && clearance(particles, i, size) <= 0.0 {
+            if !matches!(mst, Mst::None) && clear[i] <= 0.0 {
                 return Err(ForceError(format!(
                     "particle {i} at ({:.4e}, {:.4e}, {:.4e}) m, radius {:.4e} m touches or \
                      overlaps another particle or a wall: no MST surface fits",
@@ -599,9 +685,8 @@ impl ElectricForces {
                 )
             })
             .collect();
+        let pairs = pair_forces(&tree, &moments, complex.then_some(&moments_im[..]), eps_c);
         let mut out = Vec::with_capacity(particles.len());
-        let centers: Vec<[f64; 3]> = particles.iter().map(|p| p.center).collect();
-        let radii: Vec<f64> = particles.iter().map(|p| p.radius).collect();
         for (i, p) in particles.iter().enumerate() {
             let h = particle_free.mesh.min_cell_width_near(p.center);
             let (force_mst, torque_mst, r, clear, geom) = match (mst, self.options.method) {
@@ -610,14 +695,14 @@ impl ElectricForces {
                     let g = &q.shell;
                     // The gaps to the walls and the other particles bound it too: the
                     // references reach down to 0.96 cells.
-                    let gap = patch::surface_gap(&centers, &radii, i, size, g.edge_distance);
+                    let gap = patch::surface_gap(&tree, i, size, g.edge_distance);
                     let room = (g.r2 - p.radius).min(gap) / q.h_fine;
                     (q.force, q.torque, g.r2, room, Some(g.clone()))
                 }
                 (Mst::Field(_), MstMethod::Patch) => unreachable!("refused in compute"),
                 (Mst::None, _) => ([0.0; 3], [0.0; 3], p.radius, f64::INFINITY, None),
                 (Mst::Field(with_particles), MstMethod::Surface) => {
-                    let r = mst_radius(particles, i, size, self.options.clearance_fraction);
+                    let r = p.radius + self.options.clearance_fraction * clear[i];
                     let (f, t) = mst_on_sphere(
                         with_particles,
                         eps_c,
@@ -629,14 +714,7 @@ impl ElectricForces {
                     (f, t, r, (r - p.radius) / h, None)
                 }
                 (Mst::Field(with_particles), MstMethod::Shell) => {
-                    let g = shell::place_shell(
-                        &centers,
-                        &radii,
-                        i,
-                        h,
-                        &self.edges,
-                        &self.options.shell,
-                    );
+                    let g = shell::place_shell(&tree, i, h, &self.edges, &self.options.shell);
                     let (f, t) = shell::shell_force(
                         with_particles,
                         particle_free,
@@ -663,26 +741,8 @@ impl ElectricForces {
                 }
                 torque_pd = scale(2.0 * c, cross(free[i].e, e_im(&free[i])));
             }
-            let mut pair = [0.0; 3];
-            let mut gap: Option<f64> = None;
-            for (j, q) in particles.iter().enumerate() {
-                if j == i {
-                    continue;
-                }
-                pair = add(
-                    pair,
-                    dipole_pair_force(eps_c, moments[j], q.center, moments[i], p.center),
-                );
-                if complex {
-                    // The time average of a bilinear force: B(Re p_j, Re p_i) + B(Im p_j, Im p_i).
-                    pair = add(
-                        pair,
-                        dipole_pair_force(eps_c, moments_im[j], q.center, moments_im[i], p.center),
-                    );
-                }
-                let g = (norm(sub(q.center, p.center)) - p.radius - q.radius) / p.radius;
-                gap = Some(gap.map_or(g, |h| h.min(g)));
-            }
+            let pair = pairs[i];
+            let gap = tree.nearest(i).map(|(_, g)| g / p.radius);
             let e2 = dot(free[i].e, free[i].e);
             let g2 = norm(free[i].grad_e2);
             // l = |E| / |grad|E|| = 2 |E|^2 / |grad|E|^2|.
@@ -714,13 +774,97 @@ impl ElectricForces {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::electrostatics::PotentialOptions;
+    use crate::electrostatics::{ElectrodePatch, Electrostatics, PotentialOptions};
     use crate::mesh::Mesh;
     use crate::scenario::Wall;
 
     /// |a - b| / |b|.
     fn rel_err(a: [f64; 3], b: [f64; 3]) -> f64 {
         norm(sub(a, b)) / norm(b)
+    }
+
+    #[test]
+    fn above_the_direct_count_the_pair_forces_and_nearest_gaps_match_every_pair() {
+        // PAIR_DIRECT_MAX + 200 spheres (the Barnes-Hut sum) in the field of the harmonic
+        // phi = x^2 - z^2 + x y, so that the moments differ in size and direction: the pair
+        // force against the sum over every pair of the same moments, the nearest gap against
+        // every pair's.
+        let n = PAIR_DIRECT_MAX + 200;
+        let phi = |x: [f64; 3]| x[0] * x[0] - x[2] * x[2] + x[0] * x[1];
+        let walls: Vec<ElectrodePatch> = Wall::ALL
+            .iter()
+            .map(|&w| {
+                let mut extent = [[0.0, 1.0]; 3];
+                extent[w.axis()] = if w.is_upper() { [1.0, 1.0] } else { [0.0, 0.0] };
+                ElectrodePatch {
+                    wall: w,
+                    extent,
+                    voltage: f64::NAN,
+                }
+            })
+            .collect();
+        let mut es = Electrostatics::new_with_dirichlet(
+            Mesh::uniform([1.0; 3], [6; 3]),
+            2.0,
+            &walls,
+            &phi,
+            &[],
+            PotentialOptions::default(),
+        )
+        .unwrap();
+        es.solve(false).unwrap();
+        let field = es.field();
+        let (centers, radii) = crate::neighbours::tests::spheres(n, 0.9, 5);
+        let (betas, _) = crate::neighbours::tests::spheres(n, 1.0, 6);
+        let ps: Vec<ForceParticle> = (0..n)
+            .map(|i| ForceParticle {
+                center: add(centers[i], [0.05; 3]),
+                radius: 0.004 * radii[i],
+                beta: betas[i][0] - 0.3,
+                beta_im: 0.0,
+            })
+            .collect();
+        let r = ElectricForces::new(MstOptions::default())
+            .unwrap()
+            .compute_pd(&ps, &field, 2.0)
+            .unwrap();
+        let moments: Vec<[f64; 3]> = ps
+            .iter()
+            .map(|p| dipole_moment(2.0, p.radius, p.beta, field.at(p.center).unwrap().e))
+            .collect();
+        let exact: Vec<[f64; 3]> = (0..n)
+            .map(|i| {
+                (0..n).filter(|&j| j != i).fold([0.0; 3], |f, j| {
+                    add(
+                        f,
+                        dipole_pair_force(2.0, moments[j], ps[j].center, moments[i], ps[i].center),
+                    )
+                })
+            })
+            .collect();
+        // The largest error against the largest pair force, and the root mean square
+        // error against the root mean square force.
+        let fmax = exact.iter().map(|f| norm(*f)).fold(0.0, f64::max);
+        let err: Vec<f64> = (0..n)
+            .map(|i| norm(sub(r[i].force_pd_pair, exact[i])))
+            .collect();
+        let worst = err.iter().fold(0.0f64, |a, &e| a.max(e)) / fmax;
+        let rms = (err.iter().map(|e| e * e).sum::<f64>()
+            / exact.iter().map(|f| dot(*f, *f)).sum::<f64>())
+        .sqrt();
+        eprintln!("pair sum of {n}: largest error {worst:.2e}, rms {rms:.2e}");
+        assert!(worst < 1e-5 && rms < 2e-5, "{worst:e} {rms:e}");
+        for i in 0..n {
+            let gap = (0..n)
+                .filter(|&j| j != i)
+                .map(|j| norm(sub(ps[j].center, ps[i].center)) - ps[i].radius - ps[j].radius)
+                .fold(f64::INFINITY, f64::min);
+            assert_eq!(
+                r[i].gap_nearest_radii,
+                Some(gap / ps[i].radius),
+                "particle {i}"
+            );
+        }
     }
 
     #[test]

@@ -23,6 +23,7 @@ pub mod forces;
 pub mod limits;
 pub mod linalg;
 pub mod mesh;
+pub mod neighbours;
 pub mod output;
 pub mod params;
 pub mod particles;

@@ -312,8 +312,10 @@ fn electric_forces(
                 MstMethod::Surface => {
                     let size = sc.domain.size;
                     let frac = forces.options.clearance_fraction;
-                    let balls: Vec<([f64; 3], f64)> = (0..fp.len())
-                        .map(|i| (fp[i].center, crate::forces::mst_radius(&fp, i, size, frac)))
+                    let balls: Vec<([f64; 3], f64)> = fp
+                        .iter()
+                        .map(|p| p.center)
+                        .zip(crate::forces::mst_radii(&fp, size, frac))
                         .collect();
                     es.field_e_near(&balls)
                 }

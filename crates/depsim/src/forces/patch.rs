@@ -17,6 +17,7 @@ use super::ForceError;
 use crate::electrostatics::{ElectrodePatch, Electrostatics};
 use crate::fem::{self, Sphere};
 use crate::mesh::{AxisLines, Mesh};
+use crate::neighbours::SphereTree;
 use crate::scenario::Wall;
 use rayon::prelude::*;
 
@@ -28,27 +29,19 @@ const KEEP_MARGIN: f64 = 0.25;
 /// every electrode edge, wall and other particle.
 const ROOM_KEEP: f64 = 0.35;
 
-/// The smallest gap \[m\] from the surface of particle `i` (centres, radii) to an electrode edge
-/// (its centre `edge_distance` from the nearest), a wall of the box `size` or another particle.
-pub fn surface_gap(
-    centers: &[[f64; 3]],
-    radii: &[f64],
-    i: usize,
-    size: [f64; 3],
-    edge_distance: f64,
-) -> f64 {
-    let (c, a) = (centers[i], radii[i]);
+/// The smallest gap \[m\] from the surface of particle `i` of the spheres of `tree` to an
+/// electrode edge (its centre `edge_distance` from the nearest), a wall of the box `size` or
+/// another particle.
+pub fn surface_gap(tree: &SphereTree, i: usize, size: [f64; 3], edge_distance: f64) -> f64 {
+    let (c, a) = (tree.center(i), tree.radius(i));
     let mut gap = edge_distance - a;
     for k in 0..3 {
         gap = gap.min(c[k] - a).min(size[k] - c[k] - a);
     }
-    for (j, (cj, aj)) in centers.iter().zip(radii).enumerate() {
-        if j != i {
-            let d = [cj[0] - c[0], cj[1] - c[1], cj[2] - c[2]];
-            gap = gap.min((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() - a - aj);
-        }
+    match tree.nearest(i) {
+        Some((_, g)) => gap.min(g),
+        None => gap,
     }
-    gap
 }
 
 /// How the patch is built.
@@ -391,6 +384,7 @@ impl PatchForces {
         let mesh = coarse.mesh.clone();
         let centers: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
         let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
+        let tree = SphereTree::new(&centers, &radii);
         let n = spheres.len();
         self.states.resize_with(n, || None);
         self.last = PatchStats::default();
@@ -398,17 +392,10 @@ impl PatchForces {
         let size = mesh.size();
         for (i, &c) in centers.iter().enumerate() {
             let hc = mesh.min_cell_width_near(c);
-            let g = shell::place_shell(
-                &centers,
-                &radii,
-                i,
-                hc,
-                &self.edges,
-                &self.options.coarse_shell,
-            );
+            let g = shell::place_shell(&tree, i, hc, &self.edges, &self.options.coarse_shell);
             // Room on the coarse cells (a patch kept to ROOM_KEEP more, so that a particle
             // hovering at the threshold does not switch back and forth).
-            let room = surface_gap(&centers, &radii, i, size, g.edge_distance) / hc;
+            let room = surface_gap(&tree, i, size, g.edge_distance) / hc;
             let mut limit = if radii[i] / hc < self.options.below_cells {
                 self.options.room_small
             } else {
@@ -424,7 +411,7 @@ impl PatchForces {
                 continue;
             }
             let hf = hc / self.options.factor as f64;
-            let g = shell::place_shell(&centers, &radii, i, hf, &self.edges, &self.options.shell);
+            let g = shell::place_shell(&tree, i, hf, &self.edges, &self.options.shell);
             // The box is kept while it holds the shell and a quarter of a cell around it (so
             // that it is rebuilt every half cell of motion or so, not at every cell line).
             let needed = Patch::cells_around(&mesh, c, g.r2 + KEEP_MARGIN * hc);

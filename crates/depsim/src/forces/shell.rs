@@ -28,6 +28,7 @@ use crate::electrostatics::FieldSolution;
 use crate::fem;
 use crate::linalg::vec3::{cross, dot, scale};
 use crate::mesh::Mesh;
+use crate::neighbours::SphereTree;
 use rayon::prelude::*;
 
 /// 1 - s^3 (10 - 15 s + 6 s^2) on [0, 1] (1 below, 0 above) and its derivative in s.
@@ -554,17 +555,16 @@ impl Default for ShellOptions {
     }
 }
 
-/// The shell of particle `i` of `particles` (centres and radii \[m\]) on a mesh of cell width
-/// `h` at the particle, with the electrode edges `edges`.
+/// The shell of particle `i` of the spheres of `tree` (centres and radii \[m\]) on a mesh of
+/// cell width `h` at the particle, with the electrode edges `edges`.
 pub fn place_shell(
-    centers: &[[f64; 3]],
-    radii: &[f64],
+    tree: &SphereTree,
     i: usize,
     h: f64,
     edges: &[EdgeLine],
     opts: &ShellOptions,
 ) -> ShellGeometry {
-    let (c, a) = (centers[i], radii[i]);
+    let (c, a) = (tree.center(i), tree.radius(i));
     let mut outer = opts.outer_max * h;
     let d_edge = edges
         .iter()
@@ -578,21 +578,23 @@ pub fn place_shell(
     let r2 = a + outer;
     // The neighbours the radial shell would reach (within j's cut layer); a close one
     // squeezes the inner offset too, so that the two cut layers leave room between them.
+    // The tree gives every sphere whose gap is below r2 - a + inner (and a margin for
+    // rounding), the test below those it reaches.
     let dist = |cj: [f64; 3]| {
         let d = [cj[0] - c[0], cj[1] - c[1], cj[2] - c[2]];
         dot(d, d).sqrt()
     };
-    let close: Vec<usize> = (0..centers.len())
-        .filter(|&j| j != i && r2 > dist(centers[j]) - radii[j] - inner)
-        .collect();
+    let mut close = Vec::new();
+    tree.within(i, (outer + inner) * (1.0 + 1e-9) + 1e-9 * a, &mut close);
+    close.retain(|&j| r2 > dist(tree.center(j)) - tree.radius(j) - inner);
     for &j in &close {
-        let gap = dist(centers[j]) - a - radii[j];
+        let gap = dist(tree.center(j)) - a - tree.radius(j);
         inner = inner.min((0.4 * gap).max(opts.inner_min * h));
     }
     let r1 = a + inner;
     let mut neighbours = vec![];
     for &j in &close {
-        let (cj, aj) = (centers[j], radii[j]);
+        let (cj, aj) = (tree.center(j), tree.radius(j));
         let d = dist(cj);
         // On particle i and its cut layer t = r_j - r_i >= d - 2 r1; on j's, t <= 2 (a_j +
         // inner) - d: the rise fits between the two where the gap exceeds twice `inner`.
@@ -727,7 +729,7 @@ mod tests {
         let h = 1.0;
         let a = 1.6;
         // Far from everything: the widest shell.
-        let g = place_shell(&[[10.0; 3]], &[a], 0, h, &[], &opts);
+        let g = place_shell(&SphereTree::new(&[[10.0; 3]], &[a]), 0, h, &[], &opts);
         assert!((g.r1 - (a + opts.inner * h)).abs() < 1e-12);
         assert!((g.r2 - (a + opts.outer_max * h)).abs() < 1e-12);
         assert!(g.neighbours.is_empty());
@@ -736,7 +738,7 @@ mod tests {
             from: [10.0 + a + 2.0, -100.0, 10.0],
             to: [10.0 + a + 2.0, 100.0, 10.0],
         };
-        let g = place_shell(&[[10.0; 3]], &[a], 0, h, &[edge], &opts);
+        let g = place_shell(&SphereTree::new(&[[10.0; 3]], &[a]), 0, h, &[edge], &opts);
         assert!((g.r2 - (a + 2.0 + opts.edge_reach * h)).abs() < 1e-12);
         assert!(g.r1 < g.r2 - opts.width_min * h + 1e-12);
         // An edge on the surface: the narrowest shell.
@@ -744,12 +746,12 @@ mod tests {
             from: [10.0 + a, -100.0, 10.0],
             to: [10.0 + a, 100.0, 10.0],
         };
-        let g = place_shell(&[[10.0; 3]], &[a], 0, h, &[edge], &opts);
+        let g = place_shell(&SphereTree::new(&[[10.0; 3]], &[a]), 0, h, &[edge], &opts);
         assert!((g.r1 - (a + opts.inner_min * h)).abs() < 1e-12);
         assert!((g.r2 - g.r1 - opts.width_min * h).abs() < 1e-12);
         // A neighbour 0.5 a away: g is 1 on this particle and its cut layer, 0 on the other's.
         let c = [[10.0; 3], [10.0 + 2.5 * a, 10.0, 10.0]];
-        let g = place_shell(&c, &[a, a], 0, h, &[], &opts);
+        let g = place_shell(&SphereTree::new(&c, &[a, a]), 0, h, &[], &opts);
         assert_eq!(g.neighbours.len(), 1);
         let near_i = [10.0 + a + opts.inner_min * h, 10.0, 10.0];
         let near_j = [10.0 + 1.5 * a - opts.inner_min * h, 10.0, 10.0];
@@ -765,7 +767,13 @@ mod tests {
     fn the_cutoff_gradient_is_the_derivative_of_the_cutoff() {
         let a = 1.6;
         let c = [[10.0; 3], [10.0 + 2.5 * a, 10.4, 9.8]];
-        let g = place_shell(&c, &[a, 1.2 * a], 0, 1.0, &[], &ShellOptions::default());
+        let g = place_shell(
+            &SphereTree::new(&c, &[a, 1.2 * a]),
+            0,
+            1.0,
+            &[],
+            &ShellOptions::default(),
+        );
         assert_eq!(g.neighbours.len(), 1);
         let mut checked = 0;
         for k in 0..40 {
