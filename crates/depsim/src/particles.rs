@@ -29,13 +29,17 @@
 //! `(M_p'/dt + C^T Q^{-1} C) Y = F + M_p' Y~/dt + C^T Q^{-1} B u~` (6 unknowns per particle,
 //! `M_p' = (1 - rho_L/rho_p) diag(m, m, m, I, I, I)`; it is positive definite even for light
 //! particles because `C^T Q^{-1} C` is about `rho_L V_p / dt`). Q couples only particles
-//! whose points share nodes, so the step works cluster by cluster ([`Clusters`]). Every
-//! `Q^{-1}` is a conjugate gradient solve on the multiplier: for a cluster of up to four
-//! particles 18 per particle on the cluster's points, and its 6n x 6n system formed and
-//! factorised; for a larger one the system by CG ([`cluster_cg`]), each of its products three
-//! solves on the cluster's points preconditioned by the Cholesky factor of each particle's
-//! own block of Q ([`PointBlocks`]), so that neither the outer nor the inner iterations grow
-//! with the cluster; and 3 solves for `B u~` on every point.
+//! whose points share nodes, so the step works cluster by cluster ([`Clusters`]). A
+//! cluster of up to four particles takes 18 conjugate gradient solves per particle on the
+//! cluster's points, and its 6n x 6n system is formed and factorised. A larger one, each of
+//! whose particles has its own block of Q factorised ([`PointBlocks`], particles of up to
+//! [`DENSE_POINTS_MAX`] points), solves the multiplier and the motion at once by MINRES on
+//! the symmetric saddle point `[Q, -C; -C^T, -M_p'/dt] [lambda; Y] = [-B u~; -F - M_p' Y~/dt]`
+//! ([`cluster_minres`]), preconditioned by those factors and each particle's own 6 x 6
+//! system: one Q product an iteration, 43 iterations for a cluster of 1000 particles, 54 for
+//! one of 2000. A large cluster with a particle above that size takes the system by CG
+//! ([`cluster_cg`]), each product three Q solves on the cluster's points. The other clusters
+//! take `Q^{-1} B u~` from three solves on their points together.
 //!
 //! The paper names an H1 inner product for the multiplier. In the collocation form used here
 //! (as in Glowinski et al. 1999, section 4) the multiplier is a sum of point forces and its
@@ -50,10 +54,11 @@
 
 use crate::fem::p2_values;
 use crate::linalg::cg::{
-    pcg_from, CgParams, CgWorkspace, Identity, LinOpMut, Preconditioner, SolveError,
+    pcg_from, CgParams, CgWorkspace, Identity, LinOp, LinOpMut, Preconditioner, SolveError,
 };
 use crate::linalg::vec3::{self, add, cross, norm, scale, sub};
 use crate::linalg::Summation;
+use crate::linalg::{minres, MinresError, MinresParams, MinresWorkspace};
 use crate::mesh::Mesh;
 use rayon::prelude::*;
 use std::fmt;
@@ -410,6 +415,18 @@ enum On<'a> {
     Cluster(usize),
     /// The points of one particle alone (its block of Q, for [`cluster_cg`]'s preconditioner).
     Particle(&'a OneParticle),
+    /// The points of the clusters that take Q^{-1} B u~ ([`RestPoints`]).
+    Rest(&'a RestPoints),
+}
+
+/// The points of the clusters outside the saddle ones ([`cluster_minres`]), in cluster order,
+/// and the local nodes they interpolate from, with each node's place in that list (read
+/// only at those nodes).
+#[derive(Default)]
+struct RestPoints {
+    points: Vec<u32>,
+    nodes: Vec<u32>,
+    slot: Vec<u32>,
 }
 
 /// The points of one particle (a range of the collocation: a particle's points are
@@ -455,6 +472,7 @@ impl LinOpMut for QOp<'_> {
             On::Cluster(c) => self.cl.point_ptr[c + 1] - self.cl.point_ptr[c],
             On::All => self.col.x.len(),
             On::Particle(op) => op.points.len(),
+            On::Rest(rest) => rest.points.len(),
         }
     }
     fn apply(&mut self, x: &[f64], y: &mut [f64]) {
@@ -487,6 +505,15 @@ impl LinOpMut for QOp<'_> {
                 op.points.clone(),
                 |l| op.slot[l] as usize,
                 op.nodes.iter().map(|&l| l as usize),
+                self.tmp,
+                x,
+                y,
+            ),
+            On::Rest(rest) => Dlm::apply_q_on(
+                col,
+                rest.points.iter().map(|&k| k as usize),
+                |l| rest.slot[l] as usize,
+                rest.nodes.iter().map(|&l| l as usize),
                 self.tmp,
                 x,
                 y,
@@ -586,6 +613,12 @@ pub struct Dlm {
     /// Clusters of more particles than this take the rigid-body system by CG
     /// ([`cluster_cg`]); smaller ones directly.
     direct_max: usize,
+    /// Per cluster: whether MINRES on its saddle point gives its multiplier
+    /// ([`cluster_minres`]).
+    saddle: Vec<bool>,
+    /// The points of the other clusters and their Q^{-1} B u~ (3 components).
+    rest: RestPoints,
+    qb_rest: Vec<f64>,
     /// One cluster's excess inertia per rigid-body unknown (mass or moment over dt), and the
     /// work of its CG.
     mass_dt: Vec<f64>,
@@ -633,6 +666,9 @@ impl Dlm {
             qb: Vec::new(),
             lambda: Vec::new(),
             direct_max: DIRECT_CLUSTER_MAX,
+            saddle: Vec::new(),
+            rest: RestPoints::default(),
+            qb_rest: Vec::new(),
             mass_dt: Vec::new(),
             cluster_cg: ClusterCg {
                 pb: PointBlocks {
@@ -952,28 +988,77 @@ impl Dlm {
                     }
                 }
             });
-        // Q^{-1} B u~ on every point (one solve per component, in parallel: B u~ spans every
-        // cluster, and its solve over all of them is what the step's multiplier takes).
+        // The large clusters whose every particle gets a factor of its block of Q take their
+        // multiplier whole from MINRES on the saddle point (B u~ in its right-hand side), the
+        // others from Q^{-1} B u~ here.
+        self.saddle.clear();
+        self.saddle.extend((0..nc).map(|c| {
+            let parts = &cl.parts[cl.part_ptr[c]..cl.part_ptr[c + 1]];
+            parts.len() > self.direct_max
+                && parts.iter().all(|&pi| {
+                    let pi = pi as usize;
+                    cl.start[pi + 1] - cl.start[pi] <= self.cluster_cg.pb.dense_max
+                })
+        }));
+        // Q^{-1} B u~ on the points of the other clusters, zero on the saddle clusters' (one
+        // solve per component, in parallel over all of those clusters: on every point where
+        // no cluster is a saddle one).
         self.qb.resize(3 * np, 0.0);
-        for w in &mut self.qwork[..3] {
-            w.size(np, col.nodes.len());
-        }
         let mut bres: [Option<Result<(usize, f64), DlmError>>; 3] = [None, None, None];
-        self.qb
-            .par_chunks_mut(np.max(1))
-            .zip(self.qwork[..3].par_iter_mut())
-            .zip(bres.par_iter_mut())
-            .enumerate()
-            .for_each(|(c, ((out, w), res))| {
-                for k in 0..np {
-                    let mut s = 0.0;
-                    for j in col.ptr[k]..col.ptr[k + 1] {
-                        s += col.w[j] * uu[c][col.nodes[col.cols[j] as usize]];
-                    }
-                    w.rhs[k] = s;
+        if self.saddle.iter().any(|&s| s) {
+            let rest = &mut self.rest;
+            rest.points.clear();
+            rest.nodes.clear();
+            for c in (0..nc).filter(|&c| !self.saddle[c]) {
+                rest.points
+                    .extend_from_slice(&cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]]);
+                rest.nodes
+                    .extend_from_slice(&cl.nodes[cl.node_ptr[c]..cl.node_ptr[c + 1]]);
+            }
+            rest.slot.resize(col.nodes.len(), u32::MAX);
+            for (i, &l) in rest.nodes.iter().enumerate() {
+                rest.slot[l as usize] = i as u32;
+            }
+            let (nr, rest) = (rest.points.len(), &self.rest);
+            self.qb_rest.resize(3 * nr, 0.0);
+            if nr > 0 {
+                for w in &mut self.qwork[..3] {
+                    w.size(nr, rest.nodes.len());
                 }
-                *res = Some(w.solve(col, cl, On::All, out, p));
-            });
+                self.qb_rest
+                    .par_chunks_mut(nr)
+                    .zip(self.qwork[..3].par_iter_mut())
+                    .zip(bres.par_iter_mut())
+                    .enumerate()
+                    .for_each(|(c, ((out, w), res))| {
+                        for (kk, &k) in rest.points.iter().enumerate() {
+                            w.rhs[kk] = interpolate(col, &uu[c], k as usize);
+                        }
+                        *res = Some(w.solve(col, cl, On::Rest(rest), out, p));
+                    });
+            }
+            self.qb.fill(0.0);
+            for c in 0..3 {
+                for (kk, &k) in rest.points.iter().enumerate() {
+                    self.qb[c * np + k as usize] = self.qb_rest[c * nr + kk];
+                }
+            }
+        } else {
+            for w in &mut self.qwork[..3] {
+                w.size(np, col.nodes.len());
+            }
+            self.qb
+                .par_chunks_mut(np.max(1))
+                .zip(self.qwork[..3].par_iter_mut())
+                .zip(bres.par_iter_mut())
+                .enumerate()
+                .for_each(|(c, ((out, w), res))| {
+                    for k in 0..np {
+                        w.rhs[k] = interpolate(col, &uu[c], k);
+                    }
+                    *res = Some(w.solve(col, cl, On::All, out, p));
+                });
+        }
         // The results in order, the columns' first (the first failure is the one reported).
         for r in self.qres.iter_mut().chain(bres.iter_mut()) {
             if let Some(r) = r.take() {
@@ -1071,15 +1156,19 @@ impl Dlm {
                 }
             } else {
                 let cg = &mut self.cluster_cg;
-                info.iterations += cluster_cg(col, cl, c, bodies, md, rhs, &mut self.qwork, cg, p)?;
-                // lambda = Q^{-1} C Y - Q^{-1} B u~.
+                let (it, z_done) =
+                    cluster_cg(col, cl, c, bodies, md, rhs, u, &mut self.qwork, cg, p)?;
+                info.iterations += it;
+                // lambda = Q^{-1} C Y - Q^{-1} B u~ (MINRES has Q^{-1} C Y already).
                 let (w, z, pb) = (&mut cg.w, &mut cg.z3, &cg.pb);
                 let inner = DlmParams {
                     rtol: 0.01 * p.rtol,
                     ..*p
                 };
-                info.iterations +=
-                    q_inv_c(col, cl, c, bodies, &cg.x, pb, w, z, &mut self.qwork, &inner)?;
+                if !z_done {
+                    info.iterations +=
+                        q_inv_c(col, cl, c, bodies, &cg.x, pb, w, z, &mut self.qwork, &inner)?;
+                }
                 for comp in 0..3 {
                     for (kk, &k) in points.iter().enumerate() {
                         lambda[comp * npc + kk] = z[comp * npc + kk] - qb[comp * np + k as usize];
@@ -1152,6 +1241,12 @@ struct ClusterCg {
     one: OneParticle,
     cols: Vec<f64>,
     pb: PointBlocks,
+    /// MINRES on the saddle point ([`ClusterSaddle`]): unknowns, right-hand side, work, and
+    /// the operator's node scratch.
+    mx: Vec<f64>,
+    mb: Vec<f64>,
+    mws: MinresWorkspace,
+    node_tmp: Vec<f64>,
 }
 
 /// The Cholesky factor of each particle's own block of Q in a large cluster, `Q_pp = B_p D
@@ -1340,25 +1435,11 @@ fn q_inv_c(
     qwork: &mut [QWork],
     p: &DlmParams,
 ) -> Result<usize, DlmError> {
-    let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
-    let npc = points.len();
+    let npc = cl.point_ptr[c + 1] - cl.point_ptr[c];
     let nn = cl.node_ptr[c + 1] - cl.node_ptr[c];
     w.resize(3 * npc, 0.0);
     z.resize(3 * npc, 0.0);
-    for (kk, &k) in points.iter().enumerate() {
-        let k = k as usize;
-        let (pi, lp) = (col.owner[k], cl.of_part[col.owner[k]].1);
-        let vk = add(
-            [v[6 * lp], v[6 * lp + 1], v[6 * lp + 2]],
-            cross(
-                [v[6 * lp + 3], v[6 * lp + 4], v[6 * lp + 5]],
-                sub(col.x[k], bodies[pi].center),
-            ),
-        );
-        for comp in 0..3 {
-            w[comp * npc + kk] = vk[comp];
-        }
-    }
+    c_cluster(col, cl, c, bodies, v, w);
     let mut res: [SolveResult; 3] = [None, None, None];
     z.par_chunks_mut(npc.max(1))
         .zip(w.par_chunks(npc.max(1)))
@@ -1378,12 +1459,142 @@ fn q_inv_c(
     Ok(it)
 }
 
+/// The value at collocation point `k` of the nodal field `v` (a row of B).
+fn interpolate(col: &Collocation, v: &[f64], k: usize) -> f64 {
+    let mut s = 0.0;
+    for j in col.ptr[k]..col.ptr[k + 1] {
+        s += col.w[j] * v[col.nodes[col.cols[j] as usize]];
+    }
+    s
+}
+
+/// `w = C v` on the points of cluster `c` (3 x its points): the rigid motions `v` (6 per
+/// particle of the cluster) as velocities at the points.
+fn c_cluster(
+    col: &Collocation,
+    cl: &Clusters,
+    c: usize,
+    bodies: &[RigidBody],
+    v: &[f64],
+    w: &mut [f64],
+) {
+    let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+    let npc = points.len();
+    for (kk, &k) in points.iter().enumerate() {
+        let k = k as usize;
+        let (pi, lp) = (col.owner[k], cl.of_part[col.owner[k]].1);
+        let vk = add(
+            [v[6 * lp], v[6 * lp + 1], v[6 * lp + 2]],
+            cross(
+                [v[6 * lp + 3], v[6 * lp + 4], v[6 * lp + 5]],
+                sub(col.x[k], bodies[pi].center),
+            ),
+        );
+        for comp in 0..3 {
+            w[comp * npc + kk] = vk[comp];
+        }
+    }
+}
+
+/// The DLM system of a large cluster `c` as one symmetric saddle point, for MINRES:
+///
+/// ```text
+///   [ Q    -C  ] [z]   [  0  ]
+///   [ -C^T -M_d] [Y] = [-rhs ]
+/// ```
+///
+/// (Q on each of the three components of the points, M_d the particles' diagonal M/dt),
+/// whose second row is the rigid-body system `(C^T Q^{-1} C + M_d) Y = rhs` once the first
+/// gives `z = Q^{-1} C Y`. Solving both at once costs one Q product an iteration where the
+/// nested CG ([`cluster_cg`]) takes three Q solves of 30-40 iterations each per outer one.
+struct ClusterSaddle<'a> {
+    col: &'a Collocation,
+    cl: &'a Clusters,
+    c: usize,
+    bodies: &'a [RigidBody],
+    md: &'a [f64],
+    /// The node scratch of the Q product and C Y at the points.
+    scratch: std::sync::Mutex<(Vec<f64>, Vec<f64>)>,
+}
+
+impl LinOp for ClusterSaddle<'_> {
+    fn nrows(&self) -> usize {
+        3 * (self.cl.point_ptr[self.c + 1] - self.cl.point_ptr[self.c]) + self.md.len()
+    }
+
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let (col, cl, c) = (self.col, self.cl, self.c);
+        let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+        let npc = points.len();
+        let mut guard = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
+        let (tmp, w) = &mut *guard;
+        let (z, yv) = x.split_at(3 * npc);
+        let (qz, ry) = y.split_at_mut(3 * npc);
+        c_cluster(col, cl, c, self.bodies, yv, w);
+        for comp in 0..3 {
+            let r = comp * npc..(comp + 1) * npc;
+            Dlm::apply_q_on(
+                col,
+                points.iter().map(|&k| k as usize),
+                |l| cl.node_slot[l] as usize,
+                cl.nodes[cl.node_ptr[c]..cl.node_ptr[c + 1]]
+                    .iter()
+                    .map(|&l| l as usize),
+                tmp,
+                &z[r.clone()],
+                &mut qz[r.clone()],
+            );
+            for (q, wk) in qz[r.clone()].iter_mut().zip(&w[r]) {
+                *q -= wk;
+            }
+        }
+        ct_cluster(col, cl, c, self.bodies, z, false, ry);
+        for ((r, m), v) in ry.iter_mut().zip(self.md).zip(yv) {
+            *r = -*r - m * v;
+        }
+    }
+}
+
+/// The block-diagonal preconditioner of [`ClusterSaddle`]: each particle's factor of its
+/// block of Q on each component ([`PointBlocks`]) and the inverse of its own 6 x 6 system
+/// `C_p^T Q_pp^{-1} C_p + M_p/dt`, both symmetric positive definite.
+struct SaddleBlocks<'a> {
+    pb: &'a PointBlocks,
+    blocks: &'a [[f64; 36]],
+    npc: usize,
+}
+
+impl Preconditioner for SaddleBlocks<'_> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let (npc, pb) = (self.npc, self.pb);
+        z[..3 * npc].copy_from_slice(&r[..3 * npc]);
+        for comp in 0..3 {
+            let zc = &mut z[comp * npc..(comp + 1) * npc];
+            for lp in 0..pb.seg.len().saturating_sub(1) {
+                pb.solve(lp, &mut zc[pb.seg[lp]..pb.seg[lp + 1]]);
+            }
+        }
+        let (ry, zy) = (&r[3 * npc..], &mut z[3 * npc..]);
+        for (lp, g) in self.blocks.iter().enumerate() {
+            for a in 0..6 {
+                let mut s = 0.0;
+                for b in 0..6 {
+                    s += g[a * 6 + b] * ry[6 * lp + b];
+                }
+                zy[6 * lp + a] = s;
+            }
+        }
+    }
+}
+
 /// The rigid-body system `(C^T Q^{-1} C + M/dt) Y = rhs` of cluster `c` by preconditioned
 /// CG, its product through [`q_inv_c`] (three solves on the cluster's points) and its
 /// preconditioner each particle's own 6 x 6 system, `C_p^T Q_pp^{-1} C_p + M_p/dt` (exact
 /// for a particle whose points share no node; the coupling through shared nodes is what the
 /// iterations resolve), started from the particles' motion on entry. Stops at
-/// `||r|| <= rtol ||rhs||`; `Y` in `cg.x`. Returns the iterations, inner ones included.
+/// `||r|| <= rtol ||rhs||`; `Y` in `cg.x`. Returns the iterations, inner ones included, and
+/// `false`. Where every particle of the cluster has a factor, [`cluster_minres`] instead:
+/// returns `true`, the multiplier in `cg.z3`.
 #[allow(clippy::too_many_arguments)]
 fn cluster_cg(
     col: &Collocation,
@@ -1392,10 +1603,11 @@ fn cluster_cg(
     bodies: &[RigidBody],
     md: &[f64],
     rhs: &[f64],
+    u: &[Vec<f64>; 3],
     qwork: &mut [QWork],
     cg: &mut ClusterCg,
     p: &DlmParams,
-) -> Result<usize, DlmError> {
+) -> Result<(usize, bool), DlmError> {
     let parts = &cl.parts[cl.part_ptr[c]..cl.part_ptr[c + 1]];
     let ny = 6 * parts.len();
     let mut iterations = 0;
@@ -1411,11 +1623,13 @@ fn cluster_cg(
     cg.blocks.clear();
     cg.blocks.resize(parts.len(), [0.0; 36]);
     cg.pb.clear();
+    let mut all_factored = true;
     for (lp, &pi) in parts.iter().enumerate() {
         let pi = pi as usize;
         cg.one.set(col, &cl.start, pi);
         let one = &cg.one;
         let factored = cg.pb.push(col, one);
+        all_factored &= factored;
         let nps = one.points.len();
         let nn = one.nodes.len();
         cg.cols.resize(18 * nps, 0.0);
@@ -1490,6 +1704,10 @@ fn cluster_cg(
             }
         }
     };
+    if all_factored {
+        return cluster_minres(col, cl, c, bodies, md, rhs, u, cg, p)
+            .map(|it| (iterations + it, true));
+    }
     let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
     for v in [&mut cg.x, &mut cg.r, &mut cg.z, &mut cg.d, &mut cg.q] {
         v.clear();
@@ -1497,7 +1715,8 @@ fn cluster_cg(
     }
     let bnorm = dot(rhs, rhs).sqrt();
     if bnorm == 0.0 {
-        return Ok(0);
+        cg.x.fill(0.0);
+        return Ok((0, false));
     }
     // From the particles' motion on entry (the rigid fit of the velocity, which the penalty
     // of the Stokes step has brought close to the answer): r = rhs - S Y~.
@@ -1514,7 +1733,7 @@ fn cluster_cg(
         cg.r[i] = rhs[i] - cg.q[i] - md[i] * cg.x[i];
     }
     if dot(&cg.r, &cg.r).sqrt() <= p.rtol * bnorm {
-        return Ok(iterations);
+        return Ok((iterations, false));
     }
     precondition(&cg.blocks, &cg.r, &mut cg.z);
     cg.d.copy_from_slice(&cg.z);
@@ -1546,7 +1765,7 @@ fn cluster_cg(
             return Err(DlmError::NotFinite("the rigid-body system of a cluster"));
         }
         if rnorm <= p.rtol * bnorm {
-            return Ok(iterations);
+            return Ok((iterations, false));
         }
         precondition(&cg.blocks, &cg.r, &mut cg.z);
         let rz_new = dot(&cg.r, &cg.z);
@@ -1560,6 +1779,93 @@ fn cluster_cg(
         iterations,
         residual: dot(&cg.r, &cg.r).sqrt() / bnorm,
     })
+}
+
+/// [`cluster_cg`]'s system and the multiplier `z = Q^{-1} (C Y - B u~)` at once, by MINRES on
+/// the saddle point [`ClusterSaddle`] with `-B u~` (from `u`) in its first rows, with the
+/// block-diagonal preconditioner [`SaddleBlocks`] (every particle of the cluster
+/// factorised), from the particles' motion on entry and z = 0, to `rtol` of the
+/// preconditioned residual. `rhs` holds no `C^T Q^{-1} B u~` for such a cluster (its
+/// points' Q^{-1} B u~ is left zero). `Y` in `cg.x`, `z` in `cg.z3`; returns the iterations.
+#[allow(clippy::too_many_arguments)]
+fn cluster_minres(
+    col: &Collocation,
+    cl: &Clusters,
+    c: usize,
+    bodies: &[RigidBody],
+    md: &[f64],
+    rhs: &[f64],
+    u: &[Vec<f64>; 3],
+    cg: &mut ClusterCg,
+    p: &DlmParams,
+) -> Result<usize, DlmError> {
+    let parts = &cl.parts[cl.part_ptr[c]..cl.part_ptr[c + 1]];
+    let (npc, ny) = (cl.point_ptr[c + 1] - cl.point_ptr[c], 6 * parts.len());
+    let n = 3 * npc + ny;
+    cg.mx.clear();
+    cg.mx.resize(n, 0.0);
+    cg.mb.clear();
+    cg.mb.resize(n, 0.0);
+    for (lp, &pi) in parts.iter().enumerate() {
+        let b = &bodies[pi as usize];
+        let y = &mut cg.mx[3 * npc + 6 * lp..3 * npc + 6 * lp + 6];
+        y[..3].copy_from_slice(&b.velocity);
+        y[3..].copy_from_slice(&b.omega);
+    }
+    let points = &cl.points[cl.point_ptr[c]..cl.point_ptr[c + 1]];
+    for comp in 0..3 {
+        for (kk, &k) in points.iter().enumerate() {
+            cg.mb[comp * npc + kk] = -interpolate(col, &u[comp], k as usize);
+        }
+    }
+    for (b, r) in cg.mb[3 * npc..].iter_mut().zip(rhs) {
+        *b = -r;
+    }
+    cg.mws.resize(n);
+    cg.node_tmp.resize(cl.node_ptr[c + 1] - cl.node_ptr[c], 0.0);
+    cg.w.resize(3 * npc, 0.0);
+    let op = ClusterSaddle {
+        col,
+        cl,
+        c,
+        bodies,
+        md,
+        scratch: std::sync::Mutex::new((
+            std::mem::take(&mut cg.node_tmp),
+            std::mem::take(&mut cg.w),
+        )),
+    };
+    let mut pre = SaddleBlocks {
+        pb: &cg.pb,
+        blocks: &cg.blocks,
+        npc,
+    };
+    let params = MinresParams {
+        rtol: p.rtol,
+        atol: 0.0,
+        max_iter: p.max_iter,
+    };
+    let res = minres(&op, &mut pre, &cg.mb, &mut cg.mx, &params, &mut cg.mws);
+    (cg.node_tmp, cg.w) = op.scratch.into_inner().unwrap_or_else(|e| e.into_inner());
+    let info = res.map_err(|e| match e {
+        MinresError::NoConvergence {
+            iterations,
+            residual,
+        } => DlmError::Multiplier {
+            iterations,
+            residual,
+        },
+        MinresError::NotFinite { .. } => DlmError::NotFinite("the rigid-body system of a cluster"),
+        MinresError::IndefinitePreconditioner { iteration } => DlmError::Multiplier {
+            iterations: iteration,
+            residual: f64::NAN,
+        },
+    })?;
+    cg.x.clear();
+    cg.x.extend_from_slice(&cg.mx[3 * npc..]);
+    cg.z3.clear();
+    cg.z3.extend_from_slice(&cg.mx[..3 * npc]);
+    Ok(info.iterations)
 }
 
 /// Component `comp` at offset `r` from the centre of the rigid motion `kind` (0-2: unit
@@ -2654,10 +2960,11 @@ mod tests {
     }
 
     #[test]
-    fn a_large_cluster_by_cg_moves_as_the_directly_solved_one() {
+    fn a_large_cluster_iteratively_moves_as_the_directly_solved_one() {
         // Six particles in a chain, neighbours a fifth of a cell apart (one cluster), with
-        // different densities, forces and torques: CG on the cluster's rigid-body system
-        // gives the motion of the formed and factorised system, to the tolerances.
+        // different densities, forces and torques: MINRES on the saddle point and CG on the
+        // rigid-body system give the motion of the formed and factorised system, to the
+        // tolerances.
         let (mesh, _, p) = setup(16);
         let h = 1e-3 / 16.0;
         let a = 1.2 * h;
@@ -2691,8 +2998,9 @@ mod tests {
             (bodies, u, info)
         };
         let (direct, ud, _) = run(100, DENSE_POINTS_MAX);
-        // CG with each particle's block of Q factorised (block-Jacobi inner solves), and
-        // without (the unpreconditioned inner solves of particles above the dense limit).
+        // MINRES on the saddle point (each particle's block of Q factorised), and CG on the
+        // rigid-body system with the unpreconditioned inner solves of particles above the
+        // dense limit.
         for dense_max in [DENSE_POINTS_MAX, 0] {
             let (iterative, ui, info) = run(0, dense_max);
             assert!(info.constraint < 1e-9 * 1e-3, "{info:?}");

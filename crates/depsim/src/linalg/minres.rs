@@ -91,6 +91,28 @@ impl MinresWorkspace {
             w2: z(),
         }
     }
+
+    /// Sized for `n` unknowns, keeping the capacity it has (no allocation once it held
+    /// that many).
+    pub fn resize(&mut self, n: usize) {
+        for v in [
+            &mut self.r1,
+            &mut self.r2,
+            &mut self.y,
+            &mut self.v,
+            &mut self.w,
+            &mut self.w1,
+            &mut self.w2,
+        ] {
+            v.resize(n, 0.0);
+        }
+    }
+}
+
+impl Default for MinresWorkspace {
+    fn default() -> Self {
+        MinresWorkspace::new(0)
+    }
 }
 
 /// Stopping rule and iteration limit of [`minres`].
