@@ -56,6 +56,13 @@ const SOLVER_MEASUREMENTS: &[Measurement] = &[
         run: particle_growth,
     },
     Measurement {
+        name: "particle-density",
+        what: "the coupled step per phase at a fixed particle density: N = 500, 1000, 2000 \
+               random particles of 1.2 cells radius (PD) in the cage stretched along x to 0.5, \
+               1 and 2 mm (24, 48, 96 cells); three steps after a first (minutes, 6 GB at 2000)",
+        run: particle_density,
+    },
+    Measurement {
         name: "patch-mst-growth",
         what: "the patch force's cost a step (boxes kept, particles moved a twentieth of a cell, \
                one lagged correction) on 32-64 cells and 1-8 particles next to the side walls, \
@@ -483,7 +490,8 @@ fn measured_steps(sc: &Scenario) -> Result<(f64, RunTimes, f64, f64), String> {
     Ok((setup, d, wall, dlm_it))
 }
 
-fn particle_growth(out: &mut dyn Write) -> Result<(), String> {
+/// The header of [`particle_growth`]'s and [`particle_density`]'s tables.
+fn growth_header(out: &mut dyn Write) -> Result<(), String> {
     writeln!(
         out,
         "{:>9} {:>5} {:>6} | {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8}",
@@ -500,7 +508,39 @@ fn particle_growth(out: &mut dyn Write) -> Result<(), String> {
         "dlm it.",
         "set-up"
     )
-    .map_err(io_error)?;
+    .map_err(io_error)
+}
+
+/// One row of [`growth_header`]'s table: `n` random particles like `proto` in `sc`.
+fn growth_row(
+    out: &mut dyn Write,
+    sc: &mut Scenario,
+    proto: &Particle,
+    n: usize,
+) -> Result<(), String> {
+    sc.particles = random_particles(sc, proto, n, 0.5)?;
+    let (setup, t, wall, dlm_it) = measured_steps(sc)?;
+    let cells = sc.domain.cells;
+    writeln!(
+        out,
+        "{:>9} {n:>5} {:>6} | {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} | {:>8.0} {:>8.2}",
+        format!("{}x{}x{}", cells[0], cells[1], cells[2]),
+        format!("{:?}", sc.solver.force).to_lowercase(),
+        wall,
+        t.potential,
+        t.forces,
+        t.stokes,
+        t.stokes_prepare,
+        t.advection,
+        t.dlm,
+        dlm_it,
+        setup
+    )
+    .map_err(io_error)
+}
+
+fn particle_growth(out: &mut dyn Write) -> Result<(), String> {
+    growth_header(out)?;
     for (cells, radius, force, counts) in [
         (
             [32usize, 16, 32],
@@ -517,25 +557,30 @@ fn particle_growth(out: &mut dyn Write) -> Result<(), String> {
         let mut proto = sc.particles[0].clone();
         proto.radius = radius;
         for &n in counts {
-            sc.particles = random_particles(&sc, &proto, n, 0.5)?;
-            let (setup, t, wall, dlm_it) = measured_steps(&sc)?;
-            writeln!(
-                out,
-                "{:>9} {n:>5} {:>6} | {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} | {:>8.0} {:>8.2}",
-                format!("{}x{}x{}", cells[0], cells[1], cells[2]),
-                format!("{force:?}").to_lowercase(),
-                wall,
-                t.potential,
-                t.forces,
-                t.stokes,
-                t.stokes_prepare,
-                t.advection,
-                t.dlm,
-                dlm_it,
-                setup
-            )
-            .map_err(io_error)?;
+            growth_row(out, &mut sc, &proto, n)?;
         }
+    }
+    Ok(())
+}
+
+/// The step at a fixed particle density: the cage of scenarios/cage.toml stretched along x
+/// (its electrodes with it) to 0.5, 1 and 2 mm on 48 cells a millimetre, 500 particles a
+/// millimetre of 1.2 cells radius, PD: every phase's growth with N where the mesh grows
+/// with it, and the DLM's in one cluster that spans the box.
+fn particle_density(out: &mut dyn Write) -> Result<(), String> {
+    growth_header(out)?;
+    for scale in [0.5, 1.0, 2.0] {
+        let mut sc =
+            Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml")).map_err(text)?;
+        sc.domain.size[0] *= scale;
+        sc.domain.cells = [(48.0 * scale) as usize, 24, 48];
+        for e in &mut sc.electrodes {
+            e.extent[0] = [e.extent[0][0] * scale, e.extent[0][1] * scale];
+        }
+        sc.solver.force = ForceModel::Pd;
+        let mut proto = sc.particles[0].clone();
+        proto.radius = 0.025e-3;
+        growth_row(out, &mut sc, &proto, (1000.0 * scale) as usize)?;
     }
     Ok(())
 }
