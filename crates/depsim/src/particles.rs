@@ -1270,6 +1270,9 @@ struct PointBlocks {
     node_pts: Vec<(u32, f64)>,
     /// The most points of a particle that gets a factor ([`DENSE_POINTS_MAX`]).
     dense_max: usize,
+    /// Each factorised particle's `Q_pp^{-1}` (packed lower triangle, at its factor's offsets)
+    /// for [`SaddleBlocks`] ([`PointBlocks::invert`]).
+    inv: Vec<f64>,
 }
 
 impl PointBlocks {
@@ -1344,6 +1347,55 @@ impl PointBlocks {
         self.l.clear();
     }
 
+    /// Every factorised particle's `Q_pp^{-1}` into `inv` from its factor, the particles in
+    /// parallel. Why the explicit inverse: MINRES applies it to three components at once,
+    /// reading it once as a symmetric product with independent sums, where three pairs of
+    /// triangular solves read the factor six times along a chain of dependent updates;
+    /// computing it costs n^3 / 3 a particle, about three iterations' worth.
+    fn invert(&mut self) {
+        self.inv.resize(self.l.len(), 0.0);
+        let n = self.seg.len().saturating_sub(1);
+        invert_range(&self.off, &self.seg, &self.l, 0, n, &mut self.inv);
+    }
+
+    /// `z_c = Q_pp^{-1} r_c` for the three components `c` on the points of particles
+    /// `lo..hi` (the slices start at particle `lo`'s first point), from `inv`; the two halves
+    /// of the range in parallel down to [`SEGMENTS_SEQUENTIAL`] particles.
+    fn apply_inverse(&self, lo: usize, hi: usize, r: [&[f64]; 3], z: [&mut [f64]; 3]) {
+        if hi - lo <= SEGMENTS_SEQUENTIAL {
+            let [z0, z1, z2] = z;
+            for lp in lo..hi {
+                let pts = self.seg[lp] - self.seg[lo]..self.seg[lp + 1] - self.seg[lo];
+                sym_packed_apply3(
+                    &self.inv[self.off[lp]..self.off[lp + 1]],
+                    [&r[0][pts.clone()], &r[1][pts.clone()], &r[2][pts.clone()]],
+                    [
+                        &mut z0[pts.clone()],
+                        &mut z1[pts.clone()],
+                        &mut z2[pts.clone()],
+                    ],
+                );
+            }
+            return;
+        }
+        let mid = (lo + hi) / 2;
+        let at = self.seg[mid] - self.seg[lo];
+        let [z0, z1, z2] = z;
+        let ((z0a, z0b), (z1a, z1b), (z2a, z2b)) = (
+            z0.split_at_mut(at),
+            z1.split_at_mut(at),
+            z2.split_at_mut(at),
+        );
+        let (ra, rb) = (
+            [&r[0][..at], &r[1][..at], &r[2][..at]],
+            [&r[0][at..], &r[1][at..], &r[2][at..]],
+        );
+        rayon::join(
+            || self.apply_inverse(lo, mid, ra, [z0a, z1a, z2a]),
+            || self.apply_inverse(mid, hi, rb, [z0b, z1b, z2b]),
+        );
+    }
+
     /// `z = Q_pp^{-1} z` for particle `lp` on its points alone (unchanged where it has no
     /// factor).
     fn solve(&self, lp: usize, z: &mut [f64]) {
@@ -1360,6 +1412,97 @@ impl PointBlocks {
 /// alternated with the binary without factors): 2-2.7 times faster DLM for 100 particles of
 /// 1.6 cells radius, 2-2.8 times slower for 30 of 2.4 cells (about 500 points).
 const DENSE_POINTS_MAX: usize = 256;
+
+/// Particle ranges of up to this many are inverted or applied by one thread
+/// ([`PointBlocks::invert`], [`PointBlocks::apply_inverse`]): a few hundred microseconds of
+/// work, against the microseconds a parallel split costs.
+const SEGMENTS_SEQUENTIAL: usize = 16;
+
+/// The inverses of the factors `off[lo]..off[hi]` of `l` (particle `lp` of `seg[lp + 1] -
+/// seg[lp]` points) into `inv` (the slice from `off[lo]`), the two halves of the range in
+/// parallel.
+fn invert_range(off: &[usize], seg: &[usize], l: &[f64], lo: usize, hi: usize, inv: &mut [f64]) {
+    if hi - lo <= SEGMENTS_SEQUENTIAL {
+        for lp in lo..hi {
+            let (a, b) = (off[lp] - off[lo], off[lp + 1] - off[lo]);
+            if b > a {
+                inverse_packed(
+                    &l[off[lp]..off[lp + 1]],
+                    &mut inv[a..b],
+                    seg[lp + 1] - seg[lp],
+                );
+            }
+        }
+        return;
+    }
+    let mid = (lo + hi) / 2;
+    let (a, b) = inv.split_at_mut(off[mid] - off[lo]);
+    rayon::join(
+        || invert_range(off, seg, l, lo, mid, a),
+        || invert_range(off, seg, l, mid, hi, b),
+    );
+}
+
+/// `out` = (L L^T)^{-1}, packed lower triangle, for the packed factor `l` of
+/// [`cholesky_packed`] of an n x n matrix: W = L^{-1} row by row in place, then W^T W row by
+/// row (row i needs the rows of W from i on, which are still W), each row through a stack
+/// buffer (n <= [`DENSE_POINTS_MAX`]).
+fn inverse_packed(l: &[f64], out: &mut [f64], n: usize) {
+    assert!(
+        n <= DENSE_POINTS_MAX,
+        "inverse_packed: {n} > {DENSE_POINTS_MAX} points"
+    );
+    out.copy_from_slice(l);
+    let at = |i: usize, j: usize| i * (i + 1) / 2 + j;
+    for i in 0..n {
+        let d = 1.0 / out[at(i, i)];
+        for j in 0..i {
+            let mut s = 0.0;
+            for k in j..i {
+                s += out[at(i, k)] * out[at(k, j)];
+            }
+            out[at(i, j)] = -s * d;
+        }
+        out[at(i, i)] = d;
+    }
+    let mut row = [0.0; DENSE_POINTS_MAX];
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = 0.0;
+            for k in i..n {
+                s += out[at(k, i)] * out[at(k, j)];
+            }
+            row[j] = s;
+        }
+        out[at(i, 0)..=at(i, i)].copy_from_slice(&row[..=i]);
+    }
+}
+
+/// `z_c = A r_c` for three vectors at once, `A` symmetric as its packed lower triangle `a`.
+fn sym_packed_apply3(a: &[f64], r: [&[f64]; 3], z: [&mut [f64]; 3]) {
+    let [z0, z1, z2] = z;
+    let n = z0.len();
+    z0.fill(0.0);
+    z1.fill(0.0);
+    z2.fill(0.0);
+    for i in 0..n {
+        let row = &a[i * (i + 1) / 2..i * (i + 1) / 2 + i + 1];
+        let (ri0, ri1, ri2) = (r[0][i], r[1][i], r[2][i]);
+        let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+        for j in 0..i {
+            let aij = row[j];
+            s0 += aij * r[0][j];
+            s1 += aij * r[1][j];
+            s2 += aij * r[2][j];
+            z0[j] += aij * ri0;
+            z1[j] += aij * ri1;
+            z2[j] += aij * ri2;
+        }
+        z0[i] += s0 + row[i] * ri0;
+        z1[i] += s1 + row[i] * ri1;
+        z2[i] += s2 + row[i] * ri2;
+    }
+}
 
 /// In-place Cholesky of the packed lower triangle `a` (row i at `i (i + 1) / 2`) of an n x n
 /// SPD matrix, pivots below 1e-12 of their diagonal entry raised to that (see
@@ -1555,9 +1698,9 @@ impl LinOp for ClusterSaddle<'_> {
     }
 }
 
-/// The block-diagonal preconditioner of [`ClusterSaddle`]: each particle's factor of its
-/// block of Q on each component ([`PointBlocks`]) and the inverse of its own 6 x 6 system
-/// `C_p^T Q_pp^{-1} C_p + M_p/dt`, both symmetric positive definite.
+/// The block-diagonal preconditioner of [`ClusterSaddle`]: the inverse of each particle's
+/// block of Q on each component ([`PointBlocks::invert`]) and the inverse of its own 6 x 6
+/// system `C_p^T Q_pp^{-1} C_p + M_p/dt`, both symmetric positive definite.
 struct SaddleBlocks<'a> {
     pb: &'a PointBlocks,
     blocks: &'a [[f64; 36]],
@@ -1567,14 +1710,12 @@ struct SaddleBlocks<'a> {
 impl Preconditioner for SaddleBlocks<'_> {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let (npc, pb) = (self.npc, self.pb);
-        z[..3 * npc].copy_from_slice(&r[..3 * npc]);
-        for comp in 0..3 {
-            let zc = &mut z[comp * npc..(comp + 1) * npc];
-            for lp in 0..pb.seg.len().saturating_sub(1) {
-                pb.solve(lp, &mut zc[pb.seg[lp]..pb.seg[lp + 1]]);
-            }
-        }
-        let (ry, zy) = (&r[3 * npc..], &mut z[3 * npc..]);
+        let (zl, zy) = z.split_at_mut(3 * npc);
+        let (z0, rest) = zl.split_at_mut(npc);
+        let (z1, z2) = rest.split_at_mut(npc);
+        let rl = [&r[..npc], &r[npc..2 * npc], &r[2 * npc..3 * npc]];
+        pb.apply_inverse(0, pb.seg.len().saturating_sub(1), rl, [z0, z1, z2]);
+        let ry = &r[3 * npc..];
         for (lp, g) in self.blocks.iter().enumerate() {
             for a in 0..6 {
                 let mut s = 0.0;
@@ -1822,6 +1963,7 @@ fn cluster_minres(
         *b = -r;
     }
     cg.mws.resize(n);
+    cg.pb.invert();
     cg.node_tmp.resize(cl.node_ptr[c + 1] - cl.node_ptr[c], 0.0);
     cg.w.resize(3 * npc, 0.0);
     let op = ClusterSaddle {
@@ -3059,6 +3201,24 @@ mod tests {
                 "row {i}: {ax} vs {}",
                 b[i]
             );
+        }
+        // The explicit inverse from the factor, applied to three vectors at once: A times
+        // each result is its vector again.
+        let mut inv = vec![0.0; l.len()];
+        inverse_packed(&l, &mut inv, n);
+        let bs: Vec<Vec<f64>> = (0..3)
+            .map(|c| (0..n).map(|i| (i as f64 * 0.7 + c as f64).cos()).collect())
+            .collect();
+        let mut zs = vec![vec![0.0; n]; 3];
+        let [z0, z1, z2] = &mut zs[..] else {
+            unreachable!()
+        };
+        sym_packed_apply3(&inv, [&bs[0], &bs[1], &bs[2]], [z0, z1, z2]);
+        for c in 0..3 {
+            for i in 0..n {
+                let az: f64 = (0..n).map(|j| a(i, j) * zs[c][j]).sum();
+                assert!((az - bs[c][i]).abs() < 1e-12 * n as f64, "{c} {i}: {az}");
+            }
         }
     }
 
