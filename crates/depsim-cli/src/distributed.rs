@@ -7,7 +7,7 @@
 use crate::app::{self, AppError, FieldArgs};
 use depsim::electrostatics::{Electrostatics, PotentialOptions};
 use depsim::output::vtu::{write_vtu, PointData};
-use depsim_mpi::potential::{DistributedPotential, SlabComm};
+use depsim_mpi::potential::{gather_on_root, DistributedPotential, SlabComm};
 use mpi::traits::*;
 use std::path::{Path, PathBuf};
 
@@ -409,8 +409,7 @@ fn check_against_serial(
     opts: &PotentialOptions,
     bound: f64,
 ) -> Result<serde_json::Value, AppError> {
-    use mpi::datatype::PartitionMut;
-    let (rank, size) = comm.rank_size();
+    let (_, size) = comm.rank_size();
     let mut idx = vec![];
     let mut val = vec![];
     for run in dp.owned_runs() {
@@ -419,30 +418,8 @@ fn check_against_serial(
             val.push(dp.phi[l]);
         }
     }
-    let counts: Vec<i32> = per_rank(comm, idx.len() as f64)
-        .iter()
-        .map(|&c| c as i32)
-        .collect();
-    let root = comm.cart.process_at_rank(0);
-    let outcome = if rank == 0 {
-        let displs: Vec<i32> = counts
-            .iter()
-            .scan(0, |a, &c| {
-                let d = *a;
-                *a += c;
-                Some(d)
-            })
-            .collect();
-        let n: usize = counts.iter().map(|&c| c as usize).sum();
-        let (mut gi, mut gv) = (vec![0u64; n], vec![0.0; n]);
-        root.gather_varcount_into_root(
-            &idx[..],
-            &mut PartitionMut::new(&mut gi[..], &counts[..], &displs[..]),
-        );
-        root.gather_varcount_into_root(
-            &val[..],
-            &mut PartitionMut::new(&mut gv[..], &counts[..], &displs[..]),
-        );
+    let gathered = gather_on_root(comm, &idx, &val);
+    let outcome = if let Some((gi, gv)) = gathered {
         let mut es = Electrostatics::for_scenario(sc, opts.clone())
             .map_err(|e| AppError::failed(format!("serial check: {e}")))?;
         let serial = es
@@ -475,8 +452,6 @@ fn check_against_serial(
             }))
         }
     } else {
-        root.gather_varcount_into(&idx[..]);
-        root.gather_varcount_into(&val[..]);
         Ok(serde_json::Value::Null)
     };
     agree(comm, outcome)

@@ -5,8 +5,14 @@
 //! coarse grid of the two-level preconditioner and its interpolation at a rank's nodes. Both
 //! without MPI. With the feature `mpi`: `potential`, the distributed potential solve on them.
 #![warn(missing_docs)]
+// Component loops index several arrays by the same component, as the library does.
+#![allow(clippy::needless_range_loop)]
 
 pub mod coarse;
 #[cfg(feature = "mpi")]
+pub mod flow;
+#[cfg(feature = "mpi")]
 pub mod potential;
 pub mod slab;
+#[cfg(feature = "mpi")]
+pub mod stokes;

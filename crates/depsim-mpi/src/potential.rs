@@ -31,6 +31,7 @@ use depsim::mesh::Mesh;
 use depsim::scenario::Scenario;
 use faer::linalg::solvers::{Llt, Solve};
 use mpi::collective::SystemOperation;
+use mpi::datatype::PartitionMut;
 use mpi::point_to_point::send_receive_into_with_tags;
 use mpi::topology::{CartesianCommunicator, Rank};
 use mpi::traits::*;
@@ -181,6 +182,76 @@ impl SlabComm {
     }
 }
 
+/// Each rank's `(index, value)` pairs gathered on rank 0, in rank order (`None` on the other
+/// ranks): the owned entries of a distributed vector with their global indices.
+pub fn gather_on_root(comm: &SlabComm, idx: &[u64], val: &[f64]) -> Option<(Vec<u64>, Vec<f64>)> {
+    let (rank, size) = comm.rank_size();
+    let root = comm.cart.process_at_rank(0);
+    let n = idx.len() as i32;
+    if rank == 0 {
+        let mut counts = vec![0i32; size];
+        root.gather_into_root(&n, &mut counts[..]);
+        let displs: Vec<i32> = counts
+            .iter()
+            .scan(0, |a, &c| {
+                let d = *a;
+                *a += c;
+                Some(d)
+            })
+            .collect();
+        let total: usize = counts.iter().map(|&c| c as usize).sum();
+        let (mut gi, mut gv) = (vec![0u64; total], vec![0.0; total]);
+        root.gather_varcount_into_root(
+            idx,
+            &mut PartitionMut::new(&mut gi[..], &counts[..], &displs[..]),
+        );
+        root.gather_varcount_into_root(
+            val,
+            &mut PartitionMut::new(&mut gv[..], &counts[..], &displs[..]),
+        );
+        Some((gi, gv))
+    } else {
+        root.gather_into(&n);
+        root.gather_varcount_into(idx);
+        root.gather_varcount_into(val);
+        None
+    }
+}
+
+/// The block of the rows `nodes` (local indices, in the block's order) of `a`: columns off the
+/// block dropped, the rows and columns of `held` (a Dirichlet plane) reduced to the diagonal.
+pub(crate) fn block_of(a: &Csr, nodes: &[usize], held: &[bool]) -> Csr {
+    let mut to_block = vec![u32::MAX; a.nrows];
+    for (k, &l) in nodes.iter().enumerate() {
+        to_block[l] = k as u32;
+    }
+    let nb = nodes.len();
+    let mut block = Csr {
+        nrows: nb,
+        ncols: nb,
+        row_ptr: Vec::with_capacity(nb + 1),
+        col_idx: Vec::new(),
+        vals: Vec::new(),
+    };
+    block.row_ptr.push(0);
+    for &l in nodes {
+        for (&c, &v) in a.row_cols(l).iter().zip(a.row_vals(l)) {
+            let c = c as usize;
+            let keep = if held[l] {
+                c == l
+            } else {
+                to_block[c] != u32::MAX && (!held[c] || c == l)
+            };
+            if keep {
+                block.col_idx.push(to_block[c]);
+                block.vals.push(v);
+            }
+        }
+        block.row_ptr.push(block.col_idx.len());
+    }
+    block
+}
+
 /// Scratch of the halo exchange.
 #[derive(Default)]
 pub struct HaloBuffers {
@@ -215,54 +286,106 @@ fn owned_dot(runs: &[Range<usize>], a: &[f64], b: &[f64]) -> f64 {
 /// summed over the ranks once (8 n^2 bytes) and factored on every rank.
 pub const COARSE_MAX_VERTICES: usize = 1000;
 
-/// The Cholesky factor of the coarse matrix `P^T A P`: each rank's owned rows' share, summed
-/// over the ranks. A coarse vertex that no free node reaches gets a unit diagonal (its
-/// correction is zero).
-fn coarse_matrix(
-    a: &Csr,
-    runs: &[Range<usize>],
-    rows: &Interpolation,
-    n: usize,
-    comm: &mut SlabComm,
-) -> Result<Llt<f64>, String> {
-    let mut ac = vec![0.0; n * n];
-    let mut ap: Vec<(usize, f64)> = Vec::with_capacity(64);
-    for run in runs {
-        for i in run.clone() {
-            // (A P)_i, then P_i^T (A P)_i.
-            ap.clear();
-            for (&j, &v) in a.row_cols(i).iter().zip(a.row_vals(i)) {
-                rows.row(j as usize, |c, w| match ap.iter_mut().find(|e| e.0 == c) {
-                    Some(e) => e.1 += v * w,
-                    None => ap.push((c, v * w)),
-                });
-            }
-            rows.row(i, |c1, w1| {
-                let row = &mut ac[c1 * n..(c1 + 1) * n];
-                for &(c2, t) in &ap {
-                    row[c2] += w1 * t;
-                }
-            });
-        }
-    }
-    comm.sum(&mut ac);
-    for k in 0..n {
-        if ac[k * n + k] == 0.0 {
-            ac[k * n + k] = 1.0;
-        }
-    }
-    faer::Mat::from_fn(n, n, |i, j| ac[i * n + j])
-        .llt(faer::Side::Lower)
-        .map_err(|e| format!("potential set-up: the coarse matrix: {e:?}"))
-}
-
-/// The coarse correction of the two-level preconditioner: the interpolation at the local
-/// nodes, the Cholesky factor of the coarse matrix (dense, the same on every rank) and a
-/// coarse vector.
-struct Coarse {
+/// The coarse correction of a two-level preconditioner: the interpolation at the local
+/// nodes, the Cholesky factor of the coarse matrix `P^T A P` (dense, the same on every rank)
+/// and a coarse vector. `node` maps a row (and column) of `A` to its node of the
+/// interpolation (the identity for P2 vectors; a P1 vertex's P2 node for pressures).
+pub(crate) struct Coarse {
     rows: Interpolation,
     factor: Llt<f64>,
     v: Vec<f64>,
+}
+
+impl Coarse {
+    /// The coarse matrix from each rank's owned rows of `a`, summed over the ranks, and its
+    /// factor. A coarse vertex that no free node reaches gets a unit diagonal (its correction
+    /// is zero). `singular`: `A` has the constants as its kernel (a Neumann Laplacian), and so
+    /// has `P^T A P` (P reproduces the constants): the coarse matrix is then factored with
+    /// `d 1 1^T / n` added (`d` its mean diagonal), which leaves its solutions for right-hand
+    /// sides of zero sum as they are, up to a constant.
+    pub(crate) fn new(
+        a: &Csr,
+        runs: &[Range<usize>],
+        rows: Interpolation,
+        n: usize,
+        node: impl Fn(usize) -> usize,
+        singular: bool,
+        comm: &mut SlabComm,
+    ) -> Result<Coarse, String> {
+        let mut ac = vec![0.0; n * n];
+        let mut ap: Vec<(usize, f64)> = Vec::with_capacity(64);
+        for run in runs {
+            for i in run.clone() {
+                // (A P)_i, then P_i^T (A P)_i.
+                ap.clear();
+                for (&j, &v) in a.row_cols(i).iter().zip(a.row_vals(i)) {
+                    rows.row(node(j as usize), |c, w| {
+                        match ap.iter_mut().find(|e| e.0 == c) {
+                            Some(e) => e.1 += v * w,
+                            None => ap.push((c, v * w)),
+                        }
+                    });
+                }
+                rows.row(node(i), |c1, w1| {
+                    let row = &mut ac[c1 * n..(c1 + 1) * n];
+                    for &(c2, t) in &ap {
+                        row[c2] += w1 * t;
+                    }
+                });
+            }
+        }
+        comm.sum(&mut ac);
+        for k in 0..n {
+            if ac[k * n + k] == 0.0 {
+                ac[k * n + k] = 1.0;
+            }
+        }
+        if singular {
+            let d = (0..n).map(|k| ac[k * n + k]).sum::<f64>() / n as f64;
+            ac.iter_mut().for_each(|x| *x += d / n as f64);
+        }
+        let factor = faer::Mat::from_fn(n, n, |i, j| ac[i * n + j])
+            .llt(faer::Side::Lower)
+            .map_err(|e| format!("the coarse matrix: {e:?}"))?;
+        Ok(Coarse {
+            rows,
+            factor,
+            v: vec![0.0; n],
+        })
+    }
+
+    /// `z = P A_c^{-1} P^T r` on the owned rows (the restriction summed over the ranks, the
+    /// coarse system solved on every rank). Returns the seconds outside the all-reduction.
+    pub(crate) fn apply(
+        &mut self,
+        comm: &mut SlabComm,
+        runs: &[Range<usize>],
+        node: impl Fn(usize) -> usize,
+        r: &[f64],
+        z: &mut [f64],
+    ) -> f64 {
+        let t = Instant::now();
+        let c = &mut self.v;
+        c.fill(0.0);
+        for run in runs {
+            for i in run.clone() {
+                self.rows.row(node(i), |k, w| c[k] += w * r[i]);
+            }
+        }
+        let mut seconds = t.elapsed().as_secs_f64();
+        comm.sum(c);
+        let t = Instant::now();
+        self.factor.solve_in_place(faer::ColMut::from_slice_mut(c));
+        for run in runs {
+            for i in run.clone() {
+                let mut v = 0.0;
+                self.rows.row(node(i), |k, w| v += w * c[k]);
+                z[i] = v;
+            }
+        }
+        seconds += t.elapsed().as_secs_f64();
+        seconds
+    }
 }
 
 /// One rank's part of the potential problem.
@@ -351,10 +474,6 @@ impl DistributedPotential {
         // row the diagonal alone, as an electrode's.
         let own_mesh = slab.owned_mesh(&global);
         let block_nodes = slab.owned_mesh_nodes();
-        let mut to_block = vec![u32::MAX; mesh.n_p2()];
-        for (k, &l) in block_nodes.iter().enumerate() {
-            to_block[l] = k as u32;
-        }
         let top = slab.local_planes().len() - 1;
         let ghost_top: Vec<bool> = {
             let mut g = vec![false; mesh.n_p2()];
@@ -365,31 +484,8 @@ impl DistributedPotential {
             }
             g
         };
+        let block = block_of(&a, &block_nodes, &ghost_top);
         let nb = block_nodes.len();
-        let mut block = Csr {
-            nrows: nb,
-            ncols: nb,
-            row_ptr: Vec::with_capacity(nb + 1),
-            col_idx: Vec::with_capacity(a.nnz()),
-            vals: Vec::with_capacity(a.nnz()),
-        };
-        block.row_ptr.push(0);
-        for &l in &block_nodes {
-            for (&c, &v) in a.row_cols(l).iter().zip(a.row_vals(l)) {
-                let c = c as usize;
-                let keep = if ghost_top[l] {
-                    c == l
-                } else {
-                    to_block[c] != u32::MAX && (!ghost_top[c] || c == l)
-                };
-                if keep {
-                    block.col_idx.push(to_block[c]);
-                    block.vals.push(v);
-                }
-            }
-            block.row_ptr.push(block.col_idx.len());
-        }
-        drop(to_block);
         let block_bc = Dirichlet {
             fixed: block_nodes
                 .iter()
@@ -404,12 +500,10 @@ impl DistributedPotential {
             let grid = CoarseGrid::at_most(global.cells(), COARSE_MAX_VERTICES);
             let rows = grid.interpolation(&slab, bc.fixed.clone());
             let n = grid.vertices();
-            let factor = coarse_matrix(&a, &slab.owned_runs(), &rows, n, comm)?;
-            Some(Coarse {
-                rows,
-                factor,
-                v: vec![0.0; n],
-            })
+            Some(
+                Coarse::new(&a, &slab.owned_runs(), rows, n, |i| i, false, comm)
+                    .map_err(|e| format!("potential set-up: {e}"))?,
+            )
         } else {
             None
         };
@@ -491,33 +585,11 @@ impl DistributedPotential {
         }
     }
 
-    /// `z = Q r = P A_c^{-1} P^T r` on the owned nodes (the restriction summed over the ranks,
-    /// the coarse system solved on every rank).
+    /// `z = Q r = P A_c^{-1} P^T r` on the owned nodes.
     fn coarse(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
-        let t = Instant::now();
-        let Some(co) = self.coarse.as_mut() else {
-            return;
-        };
-        let c = &mut co.v;
-        c.fill(0.0);
-        for run in &self.runs {
-            for i in run.clone() {
-                co.rows.row(i, |k, w| c[k] += w * r[i]);
-            }
+        if let Some(co) = self.coarse.as_mut() {
+            self.kernel_seconds.coarse += co.apply(comm, &self.runs, |i| i, r, z);
         }
-        let mut seconds = t.elapsed().as_secs_f64();
-        comm.sum(c);
-        let t = Instant::now();
-        co.factor.solve_in_place(faer::ColMut::from_slice_mut(c));
-        for run in &self.runs {
-            for i in run.clone() {
-                let mut v = 0.0;
-                co.rows.row(i, |k, w| v += w * c[k]);
-                z[i] = v;
-            }
-        }
-        seconds += t.elapsed().as_secs_f64();
-        self.kernel_seconds.coarse += seconds;
     }
 
     /// `y = A x` on the owned rows, the ghosts of `x` brought up to date first.

@@ -220,15 +220,7 @@ impl Slab {
     pub fn owned_runs(&self) -> Vec<Range<usize>> {
         let own = self.owned_planes();
         let first = own.start - self.local_planes().start;
-        let nodes = self.plane_nodes(first..first + own.len());
-        let mut runs: Vec<Range<usize>> = vec![];
-        for n in nodes {
-            match runs.last_mut() {
-                Some(r) if r.end == n => r.end += 1,
-                _ => runs.push(n..n + 1),
-            }
-        }
-        runs
+        runs_of(self.plane_nodes(first..first + own.len()).into_iter())
     }
 
     /// The electrodes as the local mesh sees them (`offset`: [`Slab::offset`]): shifted along
@@ -296,6 +288,69 @@ impl Slab {
             },
         }
     }
+}
+
+impl Slab {
+    /// The P1 vertex dimensions of the local mesh (the grid lines of its cells).
+    pub fn local_p1_dims(&self) -> [usize; 3] {
+        let l = self.local_dims();
+        l.map(|d| d / 2 + 1)
+    }
+
+    /// The local P1 vertex of local P2 node `n`, if `n` is a vertex (every coordinate even).
+    pub fn p1_of_p2(&self, n: usize) -> Option<usize> {
+        let (l, v) = (self.local_dims(), self.local_p1_dims());
+        let p = [n % l[0], (n / l[0]) % l[1], n / (l[0] * l[1])];
+        p.iter()
+            .all(|c| c % 2 == 0)
+            .then(|| p[0] / 2 + v[0] * (p[1] / 2 + v[1] * (p[2] / 2)))
+    }
+
+    /// The local P2 node of local P1 vertex `v`.
+    pub fn p2_of_p1(&self, v: usize) -> usize {
+        let (l, d) = (self.local_dims(), self.local_p1_dims());
+        let q = [v % d[0], (v / d[0]) % d[1], v / (d[0] * d[1])];
+        2 * q[0] + l[0] * (2 * q[1] + l[1] * 2 * q[2])
+    }
+
+    /// The owned local P1 vertices (the vertices among the owned P2 nodes) as runs of
+    /// consecutive indices, ascending.
+    pub fn p1_owned_runs(&self) -> Vec<Range<usize>> {
+        runs_of(
+            self.owned_runs()
+                .into_iter()
+                .flatten()
+                .filter_map(|n| self.p1_of_p2(n)),
+        )
+    }
+
+    /// The halo exchange's index maps of P1 vectors (local vertex indices): the P2 halo's
+    /// vertices. A P1 row (the pressure mass and Laplacian) reaches one vertex plane either
+    /// side, a divergence row (P1 row, P2 columns) the P2 planes the P2 rows reach, and a
+    /// gradient row (P2 row, P1 columns) the vertex planes of the cells around its node: all
+    /// within the P2 ghosts, whose vertex planes these are.
+    pub fn p1_halo(&self) -> Halo {
+        let h = self.halo();
+        let f = |v: &[usize]| v.iter().filter_map(|&n| self.p1_of_p2(n)).collect();
+        Halo {
+            send_down: f(&h.send_down),
+            recv_down: f(&h.recv_down),
+            send_up: f(&h.send_up),
+            recv_up: f(&h.recv_up),
+        }
+    }
+}
+
+/// Ascending indices as runs of consecutive ones.
+fn runs_of(nodes: impl Iterator<Item = usize>) -> Vec<Range<usize>> {
+    let mut runs: Vec<Range<usize>> = vec![];
+    for n in nodes {
+        match runs.last_mut() {
+            Some(r) if r.end == n => r.end += 1,
+            _ => runs.push(n..n + 1),
+        }
+    }
+    runs
 }
 
 /// The local indices a rank sends to and receives from its neighbours along the axis
@@ -557,6 +612,60 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The P1 maps: every vertex has exactly one owner, the P1 halo's received vertices are
+    /// what the neighbour sends (the same global vertices, in order), and every column of an
+    /// owned row of the global P1 Laplacian, divergence and gradient is a local vertex or node.
+    #[test]
+    fn the_p1_vertices_have_one_owner_and_their_rows_are_local() {
+        let mesh_of_cells = |c: [usize; 3]| Mesh::uniform([1.0, 1.5, 2.0], c);
+        for (cells, p) in cases() {
+            let mesh = mesh_of_cells(cells);
+            let th = depsim::stokes::taylor_hood_matrices(&mesh, 1.0, 1.0);
+            let gp1 = |s: &Slab, v: usize| -> usize {
+                let q = mesh.p2_coords(s.global_node(s.p2_of_p1(v)));
+                mesh.p1_index([q[0] / 2, q[1] / 2, q[2] / 2])
+            };
+            let mut owners = vec![0usize; mesh.n_p1()];
+            let slabs: Vec<Slab> = (0..p).map(|r| Slab::new(cells, p, r).unwrap()).collect();
+            for (r, s) in slabs.iter().enumerate() {
+                let local = s.local_mesh(&mesh);
+                assert_eq!(local.p1_dims(), s.local_p1_dims());
+                let mut have = vec![false; mesh.n_p1()];
+                for v in 0..local.n_p1() {
+                    assert_eq!(s.p1_of_p2(s.p2_of_p1(v)), Some(v));
+                    have[gp1(s, v)] = true;
+                }
+                let mut have2 = vec![false; mesh.n_p2()];
+                for n in 0..s.local_nodes() {
+                    have2[s.global_node(n)] = true;
+                }
+                for v in s.p1_owned_runs().into_iter().flatten() {
+                    let g = gp1(s, v);
+                    owners[g] += 1;
+                    assert!(th.lp.row_cols(g).iter().all(|&c| have[c as usize]));
+                    assert!(th.b[0].row_cols(g).iter().all(|&c| have2[c as usize]));
+                }
+                let bt = th.b[1].transpose();
+                for n in s.owned_runs().into_iter().flatten() {
+                    let g = s.global_node(n);
+                    assert!(bt.row_cols(g).iter().all(|&c| have[c as usize]));
+                }
+                let h = s.p1_halo();
+                if r + 1 < p {
+                    let (t, ht) = (&slabs[r + 1], slabs[r + 1].p1_halo());
+                    let up: Vec<usize> = h.send_up.iter().map(|&v| gp1(s, v)).collect();
+                    let down: Vec<usize> = ht.recv_down.iter().map(|&v| gp1(t, v)).collect();
+                    assert_eq!(up, down);
+                    let up: Vec<usize> = h.recv_up.iter().map(|&v| gp1(s, v)).collect();
+                    let down: Vec<usize> = ht.send_down.iter().map(|&v| gp1(t, v)).collect();
+                    assert_eq!(up, down);
+                    assert!(!h.recv_up.is_empty());
+                }
+            }
+            assert!(owners.iter().all(|&c| c == 1), "{cells:?} on {p} ranks");
         }
     }
 

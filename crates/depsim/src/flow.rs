@@ -304,23 +304,7 @@ impl FlowSolver {
     pub fn set_wall_motion(&mut self, walls: &[WallMotion]) {
         let size = self.mesh.size();
         for (k, &n) in self.boundary.iter().enumerate() {
-            let x = self.mesh.p2_point(n);
-            let mut v = [0.0; 3];
-            let mut count = 0.0;
-            for w in walls {
-                let a = w.wall.axis();
-                let at = if w.wall.is_upper() { size[a] } else { 0.0 };
-                if (x[a] - at).abs() <= 1e-12 * size[a] {
-                    for c in 0..3 {
-                        v[c] += w.velocity[c];
-                    }
-                    count += 1.0;
-                }
-            }
-            if count > 0.0 {
-                v = vec3::scale(1.0 / count, v);
-            }
-            self.boundary_values[k] = v;
+            self.boundary_values[k] = wall_motion_at(walls, size, self.mesh.p2_point(n));
         }
         self.apply_boundary();
     }
@@ -342,14 +326,10 @@ impl FlowSolver {
         );
         let size = self.mesh.size();
         let profile = inflow.profile(size);
-        let (a, [t0, t1]) = (inflow.wall.axis(), inflow.wall.tangential_axes());
-        let at = if inflow.wall.is_upper() { size[a] } else { 0.0 };
-        let inside =
-            |x: [f64; 3], k: usize| x[k] > 1e-12 * size[k] && x[k] < size[k] * (1.0 - 1e-12);
         let mut inlet = Vec::new();
         for (k, &n) in self.boundary.iter().enumerate() {
             let x = self.mesh.p2_point(n);
-            if (x[a] - at).abs() <= 1e-12 * size[a] && inside(x, t0) && inside(x, t1) {
+            if on_inlet(inflow, size, x) {
                 self.boundary_values[k] = inflow.velocity_at(&profile, x);
                 inlet.push(k);
             }
@@ -381,19 +361,11 @@ impl FlowSolver {
     /// of its edge-midpoint values).
     pub fn wall_flux(&self, wall: Wall) -> f64 {
         let a = wall.axis();
-        let sign = if wall.is_upper() { 1.0 } else { -1.0 };
-        let mut q = 0.0;
-        for f in self.mesh.wall_faces(wall) {
-            let [t0, t1] = wall.tangential_axes();
-            let p = |l: usize| self.mesh.p2_point(f[l]);
-            let (p0, p1, p2) = (p(0), p(1), p(2));
-            let area = 0.5
-                * ((p1[t0] - p0[t0]) * (p2[t1] - p0[t1]) - (p2[t0] - p0[t0]) * (p1[t1] - p0[t1]))
-                    .abs();
-            let mid: f64 = f[3..].iter().map(|&n| self.u[a][n]).sum();
-            q += sign * area * mid / 3.0;
-        }
-        q
+        self.mesh
+            .wall_faces(wall)
+            .iter()
+            .map(|f| face_flux(&self.mesh, wall, f, |n| self.u[a][n]))
+            .sum()
     }
 
     fn apply_boundary(&mut self) {
@@ -666,6 +638,51 @@ impl FlowSolver {
         );
         Ok((dlm, hard))
     }
+}
+
+/// The velocity of sliding walls at a wall node `x` of a box of `size` (`[[walls]]`): a
+/// moving wall's velocity (two moving walls', their mean; an edge shared with a wall at rest
+/// belongs to the moving wall); zero off the moving walls.
+pub fn wall_motion_at(walls: &[WallMotion], size: [f64; 3], x: [f64; 3]) -> [f64; 3] {
+    let mut v = [0.0; 3];
+    let mut count = 0.0;
+    for w in walls {
+        let a = w.wall.axis();
+        let at = if w.wall.is_upper() { size[a] } else { 0.0 };
+        if (x[a] - at).abs() <= 1e-12 * size[a] {
+            for c in 0..3 {
+                v[c] += w.velocity[c];
+            }
+            count += 1.0;
+        }
+    }
+    if count > 0.0 {
+        v = vec3::scale(1.0 / count, v);
+    }
+    v
+}
+
+/// Whether the point `x` of a box of `size` lies on the inlet of `inflow` off its edges (the
+/// nodes that take the duct profile; the edges belong to the side walls).
+pub fn on_inlet(inflow: &Inflow, size: [f64; 3], x: [f64; 3]) -> bool {
+    let (a, [t0, t1]) = (inflow.wall.axis(), inflow.wall.tangential_axes());
+    let at = if inflow.wall.is_upper() { size[a] } else { 0.0 };
+    let inside = |k: usize| x[k] > 1e-12 * size[k] && x[k] < size[k] * (1.0 - 1e-12);
+    (x[a] - at).abs() <= 1e-12 * size[a] && inside(t0) && inside(t1)
+}
+
+/// The outward flux through one quadratic face `f` of `wall` (nodes as
+/// `Mesh::wall_faces` gives them) of the normal velocity `normal(node)`: a third of the
+/// triangle's area times the sum of its edge-midpoint values (exact for quadratics).
+pub fn face_flux(mesh: &Mesh, wall: Wall, f: &[usize; 6], normal: impl Fn(usize) -> f64) -> f64 {
+    let sign = if wall.is_upper() { 1.0 } else { -1.0 };
+    let [t0, t1] = wall.tangential_axes();
+    let p = |l: usize| mesh.p2_point(f[l]);
+    let (p0, p1, p2) = (p(0), p(1), p(2));
+    let area =
+        0.5 * ((p1[t0] - p0[t0]) * (p2[t1] - p0[t1]) - (p2[t0] - p0[t0]) * (p1[t1] - p0[t1])).abs();
+    let mid: f64 = f[3..].iter().map(|&n| normal(n)).sum();
+    sign * area * mid / 3.0
 }
 
 /// P2 interpolation of a 3-component nodal field at `x`.

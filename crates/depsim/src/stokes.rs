@@ -1070,43 +1070,13 @@ impl Stokes {
         let pattern = P2Pattern::new(&mesh, &reference);
         let th = TaylorHoodReference::new();
 
-        let vol = |h: [f64; 3]| h[0] * h[1] * h[2];
-        let mut mass = pattern.matrix.clone();
-        assembly::assemble(
-            &mesh,
-            &pattern,
-            &scatter,
-            &reference,
-            &mut mass.vals,
-            |c, k| {
-                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-                let v = vol(h);
-                for &(a, b) in &reference.pairs[r] {
-                    let (a, b) = (a as usize, b as usize);
-                    k[a][b] = v * th.mass2[r][a][b];
-                }
-                true
-            },
-        );
-        let mut a_raw = pattern.matrix.clone();
-        assembly::assemble(
-            &mesh,
-            &pattern,
-            &scatter,
-            &reference,
-            &mut a_raw.vals,
-            |c, k| {
-                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-                let v = vol(h);
-                for &(a, b) in &reference.pairs[r] {
-                    let (a, b) = (a as usize, b as usize);
-                    k[a][b] = alpha * v * th.mass2[r][a][b];
-                }
-                reference.add_constant(r, h, nu, k);
-                true
-            },
-        );
-
+        let TaylorHoodMatrices {
+            mass,
+            a_raw,
+            b,
+            mp: mp_mat,
+            lp: mut lp_mat,
+        } = assemble_taylor_hood(&mesh, alpha, nu, &reference, &scatter, &pattern, &th);
         let mut boundary: Vec<usize> = Wall::ALL
             .iter()
             .filter(|&&w| Some(w) != opts.outlet)
@@ -1154,17 +1124,6 @@ impl Stokes {
             ),
         };
 
-        let b: [Csr; 3] = gather_vertex_rows::<3, _>(&mesh, true, &th.p2_mask, |c, k, l| {
-            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-            let v = vol(h);
-            [
-                v / h[0] * th.div[r][0][k][l],
-                v / h[1] * th.div[r][1][k][l],
-                v / h[2] * th.div[r][2][k][l],
-            ]
-        })
-        .try_into()
-        .unwrap();
         let mut bt = [b[0].transpose(), b[1].transpose(), b[2].transpose()];
         // Wall rows of B^T are never used (the walls carry data, not unknowns): zero them once.
         for m in &mut bt {
@@ -1173,20 +1132,6 @@ impl Stokes {
                 m.vals[s0..e0].fill(0.0);
             }
         }
-        let [mp_mat, mut lp_mat]: [Csr; 2] =
-            gather_vertex_rows::<2, _>(&mesh, false, &th.p1_mask, |c, k, l| {
-                let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
-                let v = vol(h);
-                let s = &th.stiff1[r];
-                [
-                    v * th.mass1[r][k][l],
-                    v / (h[0] * h[0]) * s[0][k][l]
-                        + v / (h[1] * h[1]) * s[1][k][l]
-                        + v / (h[2] * h[2]) * s[2][k][l],
-                ]
-            })
-            .try_into()
-            .unwrap();
         let p_outlet = outlet_vertices(&mesh, opts.outlet);
         if opts.outlet.is_some() {
             let rows: Vec<usize> = (0..n1).collect();
@@ -1942,6 +1887,104 @@ impl Stokes {
         } else {
             num
         }
+    }
+}
+
+/// The raw matrices of the Taylor-Hood system on a mesh (no boundary conditions): what
+/// [`Stokes::new`] assembles before it eliminates the walls. The distributed solver
+/// (crates/depsim-mpi) assembles them on each rank's local mesh.
+pub struct TaylorHoodMatrices {
+    /// The consistent scalar P2 mass matrix `M`.
+    pub mass: Csr,
+    /// `alpha M + nu K` (scalar P2, one copy per velocity component).
+    pub a_raw: Csr,
+    /// `B_c[k][i] = -int q_k d_c phi_i` (P1 rows, P2 columns), per component `c`.
+    pub b: [Csr; 3],
+    /// The P1 mass matrix `M_p`.
+    pub mp: Csr,
+    /// The P1 Laplacian `L_p` with natural (Neumann) conditions.
+    pub lp: Csr,
+}
+
+/// [`TaylorHoodMatrices`] of `mesh` for `alpha` and `nu`.
+pub fn taylor_hood_matrices(mesh: &Mesh, alpha: f64, nu: f64) -> TaylorHoodMatrices {
+    let reference = CellReference::new();
+    let scatter = Scatter::new(&reference);
+    let pattern = P2Pattern::new(mesh, &reference);
+    let th = TaylorHoodReference::new();
+    assemble_taylor_hood(mesh, alpha, nu, &reference, &scatter, &pattern, &th)
+}
+
+fn assemble_taylor_hood(
+    mesh: &Mesh,
+    alpha: f64,
+    nu: f64,
+    reference: &CellReference,
+    scatter: &Scatter,
+    pattern: &P2Pattern,
+    th: &TaylorHoodReference,
+) -> TaylorHoodMatrices {
+    let vol = |h: [f64; 3]| h[0] * h[1] * h[2];
+    let mut mass = pattern.matrix.clone();
+    assembly::assemble(mesh, pattern, scatter, reference, &mut mass.vals, |c, k| {
+        let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+        let v = vol(h);
+        for &(a, b) in &reference.pairs[r] {
+            let (a, b) = (a as usize, b as usize);
+            k[a][b] = v * th.mass2[r][a][b];
+        }
+        true
+    });
+    let mut a_raw = pattern.matrix.clone();
+    assembly::assemble(
+        mesh,
+        pattern,
+        scatter,
+        reference,
+        &mut a_raw.vals,
+        |c, k| {
+            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+            let v = vol(h);
+            for &(a, b) in &reference.pairs[r] {
+                let (a, b) = (a as usize, b as usize);
+                k[a][b] = alpha * v * th.mass2[r][a][b];
+            }
+            reference.add_constant(r, h, nu, k);
+            true
+        },
+    );
+
+    let b: [Csr; 3] = gather_vertex_rows::<3, _>(mesh, true, &th.p2_mask, |c, k, l| {
+        let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+        let v = vol(h);
+        [
+            v / h[0] * th.div[r][0][k][l],
+            v / h[1] * th.div[r][1][k][l],
+            v / h[2] * th.div[r][2][k][l],
+        ]
+    })
+    .try_into()
+    .unwrap();
+    let [mp_mat, lp_mat]: [Csr; 2] =
+        gather_vertex_rows::<2, _>(mesh, false, &th.p1_mask, |c, k, l| {
+            let (h, r) = (mesh.cell_widths(c), Mesh::reflection(c));
+            let v = vol(h);
+            let s = &th.stiff1[r];
+            [
+                v * th.mass1[r][k][l],
+                v / (h[0] * h[0]) * s[0][k][l]
+                    + v / (h[1] * h[1]) * s[1][k][l]
+                    + v / (h[2] * h[2]) * s[2][k][l],
+            ]
+        })
+        .try_into()
+        .unwrap();
+    TaylorHoodMatrices {
+        mass,
+        a_raw,
+        b,
+        mp: mp_mat,
+        lp: lp_mat,
     }
 }
 

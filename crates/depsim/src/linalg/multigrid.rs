@@ -336,7 +336,7 @@ pub struct SetupTimes {
 
 /// Largest eigenvalue of the symmetric tridiagonal matrix (alpha, beta) by
 /// Sturm-sequence bisection.
-pub(crate) fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
+pub fn tridiag_max_eig(alpha: &[f64], beta: &[f64]) -> f64 {
     let k = alpha.len();
     let off = |i: usize| if i < beta.len() { beta[i].abs() } else { 0.0 };
     let mut lo = f64::INFINITY;
