@@ -6,8 +6,10 @@
 
 use crate::app::{self, AppError, FieldArgs};
 use depsim::electrostatics::{Electrostatics, PotentialOptions};
+use depsim::mesh::Mesh;
 use depsim::output::vtu::{write_vtu, PointData};
 use depsim_mpi::potential::{gather_on_root, DistributedPotential, SlabComm};
+use depsim_mpi::slab::Slab;
 use mpi::traits::*;
 use std::path::{Path, PathBuf};
 
@@ -35,28 +37,10 @@ pub fn launcher_rank_size() -> (usize, usize) {
     )
 }
 
-/// `depsim run` under a launcher with more than one rank: refused in one line (rank 0 says it,
-/// every rank exits with status 2).
-pub fn refuse_run() -> Result<(), AppError> {
-    let (_, size) = launcher_rank_size();
-    if size > 1 {
-        // MPI is started only to hold every rank until rank 0 has said it (see `agree`).
-        let universe =
-            mpi::initialize().ok_or_else(|| AppError::failed("MPI: initialisation failed"))?;
-        let mut comm = SlabComm::new(&universe.world());
-        let refused: Result<(), AppError> = Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: distributed runs of the time loop are not there yet \
-             (only `depsim field` runs on MPI ranks); run it on one rank"
-        )));
-        return agree(&mut comm, refused);
-    }
-    Ok(())
-}
-
 /// The same outcome on every rank: if any rank failed, the lowest such rank prints its error
 /// and every rank returns an error with its status and no message (which `main` does not
 /// print again).
-fn agree<T>(comm: &mut SlabComm, r: Result<T, AppError>) -> Result<T, AppError> {
+pub(crate) fn agree<T>(comm: &mut SlabComm, r: Result<T, AppError>) -> Result<T, AppError> {
     let (rank, size) = comm.rank_size();
     let mine = match &r {
         Ok(_) => size as f64,
@@ -94,7 +78,7 @@ fn print_error(e: &AppError) {
 }
 
 /// Peak resident memory of this process (VmHWM, bytes); 0 where /proc does not say.
-fn peak_rss() -> u64 {
+pub(crate) fn peak_rss() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
@@ -106,7 +90,7 @@ fn peak_rss() -> u64 {
 }
 
 /// One number per rank on every rank (each contributes its own slot).
-fn per_rank(comm: &mut SlabComm, v: f64) -> Vec<f64> {
+pub(crate) fn per_rank(comm: &mut SlabComm, v: f64) -> Vec<f64> {
     let (rank, size) = comm.rank_size();
     let mut all = vec![0.0; size];
     all[rank] = v;
@@ -313,7 +297,8 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "pieces": (0..size).map(piece).collect::<Vec<_>>(),
         });
         let text = serde_json::to_string_pretty(&json).expect("JSON of plain values");
-        write_pvtu(&out.join("field.pvtu"), size)
+        let pieces: Vec<String> = (0..size).map(piece).collect();
+        write_pvtu(&out.join("field.pvtu"), &pieces, &[("phi [V]", 1)])
             .and_then(|_| app::write_whole(&out.join("field.json"), text.as_bytes()))
             .map_err(|e| AppError::failed(format!("writing {}: {e}", out.display())))
             .map(|_| text)
@@ -355,45 +340,66 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     Ok(())
 }
 
-/// This rank's cells with the potential at their nodes, in global coordinates.
-fn write_piece(dp: &DistributedPotential, path: &Path) -> Result<(), AppError> {
-    let own = dp.slab.owned_mesh(&dp.global);
-    let shift = dp.slab.owned_offset(&dp.global);
-    let axis = dp.slab.axis;
+/// A rank's piece of the output: its cells (the owned mesh, [`Slab::owned_mesh`]), their
+/// nodes' global positions, the local node of each of them, and the point data of `fields`
+/// (from the local node values) written as a .vtu at `path`.
+pub(crate) fn write_owned_piece(
+    slab: &Slab,
+    global: &Mesh,
+    path: &Path,
+    fields: &[PointData],
+) -> std::io::Result<()> {
+    let own = slab.owned_mesh(global);
+    let shift = slab.owned_offset(global);
     let points: Vec<[f64; 3]> = own
         .p2_points()
         .into_iter()
         .map(|mut x| {
-            x[axis] += shift;
+            x[slab.axis] += shift;
             x
         })
         .collect();
+    write_vtu(path, &points, &own.all_tets(), fields, &[])
+}
+
+/// This rank's cells with the potential at their nodes, in global coordinates.
+fn write_piece(dp: &DistributedPotential, path: &Path) -> Result<(), AppError> {
     let phi: Vec<f64> = dp
         .slab
         .owned_mesh_nodes()
         .iter()
         .map(|&l| dp.phi[l])
         .collect();
-    write_vtu(
+    write_owned_piece(
+        &dp.slab,
+        &dp.global,
         path,
-        &points,
-        &own.all_tets(),
         &[PointData::Scalar("phi [V]", &phi)],
-        &[],
     )
     .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))
 }
 
-/// The ParaView index of the pieces.
-fn write_pvtu(path: &Path, ranks: usize) -> std::io::Result<()> {
+/// The ParaView index of the pieces `pieces` (file names beside it) with the point arrays
+/// `arrays` (name, number of components).
+pub(crate) fn write_pvtu(
+    path: &Path,
+    pieces: &[String],
+    arrays: &[(&str, usize)],
+) -> std::io::Result<()> {
     let mut s = String::from(
         "<?xml version=\"1.0\"?>\n<VTKFile type=\"PUnstructuredGrid\" version=\"1.0\" byte_order=\"LittleEndian\">\n\
-         <PUnstructuredGrid GhostLevel=\"0\">\n<PPointData Scalars=\"phi [V]\">\n\
-         <PDataArray type=\"Float64\" Name=\"phi [V]\" NumberOfComponents=\"1\"/>\n</PPointData>\n\
-         <PPoints>\n<PDataArray type=\"Float64\" NumberOfComponents=\"3\"/>\n</PPoints>\n",
+         <PUnstructuredGrid GhostLevel=\"0\">\n<PPointData>\n",
     );
-    for r in 0..ranks {
-        s.push_str(&format!("<Piece Source=\"field_{r:04}.vtu\"/>\n"));
+    for (name, k) in arrays {
+        s.push_str(&format!(
+            "<PDataArray type=\"Float64\" Name=\"{name}\" NumberOfComponents=\"{k}\"/>\n"
+        ));
+    }
+    s.push_str(
+        "</PPointData>\n<PPoints>\n<PDataArray type=\"Float64\" NumberOfComponents=\"3\"/>\n</PPoints>\n",
+    );
+    for p in pieces {
+        s.push_str(&format!("<Piece Source=\"{p}\"/>\n"));
     }
     s.push_str("</PUnstructuredGrid>\n</VTKFile>\n");
     app::write_whole(path, s.as_bytes())

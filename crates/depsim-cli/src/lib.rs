@@ -12,6 +12,8 @@ pub mod convergence;
 #[cfg(feature = "mpi")]
 pub mod distributed;
 pub mod measure;
+#[cfg(feature = "mpi")]
+pub mod mpi_run;
 pub mod params;
 pub mod pictures;
 pub mod run;

@@ -373,24 +373,22 @@ fn main() {
             stop_after_step,
             fail_at_step,
             fail_output_at_step,
-        } => mpi_run_refusal().and_then(|_| {
-            depsim_cli::run::run(&depsim_cli::run::RunArgs {
-                scenario,
-                out,
-                force: force.map(|f| match f.as_str() {
-                    "mst" => depsim::scenario::ForceModel::Mst,
-                    "pd" => depsim::scenario::ForceModel::Pd,
-                    _ => depsim::scenario::ForceModel::None,
-                }),
-                overwrite,
-                quiet,
-                allow_long,
-                resume,
-                stop_after_step,
-                fail_at_step,
-                fail_output_at_step,
-                silent: false,
-            })
+        } => run(&depsim_cli::run::RunArgs {
+            scenario,
+            out,
+            force: force.map(|f| match f.as_str() {
+                "mst" => depsim::scenario::ForceModel::Mst,
+                "pd" => depsim::scenario::ForceModel::Pd,
+                _ => depsim::scenario::ForceModel::None,
+            }),
+            overwrite,
+            quiet,
+            allow_long,
+            resume,
+            stop_after_step,
+            fail_at_step,
+            fail_output_at_step,
+            silent: false,
         }),
         Command::Field {
             scenario,
@@ -523,11 +521,14 @@ fn field(
     app::field(args)
 }
 
-/// `depsim run` under mpirun with more than one rank is refused (the time loop is not
-/// distributed); without the feature `mpi` there is nothing to check.
-fn mpi_run_refusal() -> Result<(), app::AppError> {
+/// `depsim run`: a scenario without particles on MPI ranks when started by mpirun (with the
+/// feature `mpi`; one with particles refused on more than one rank), else serial.
+fn run(args: &depsim_cli::run::RunArgs) -> Result<(), app::AppError> {
     #[cfg(feature = "mpi")]
-    return depsim_cli::distributed::refuse_run();
-    #[cfg(not(feature = "mpi"))]
-    Ok(())
+    if depsim_cli::distributed::launched_by_mpirun() {
+        if let Some(r) = depsim_cli::mpi_run::run(args) {
+            return r;
+        }
+    }
+    depsim_cli::run::run(args)
 }

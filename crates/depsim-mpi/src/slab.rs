@@ -313,6 +313,24 @@ impl Slab {
         2 * q[0] + l[0] * (2 * q[1] + l[1] * 2 * q[2])
     }
 
+    /// For each P1 vertex of [`Slab::owned_mesh`] (in its numbering), the local vertex.
+    pub fn owned_mesh_p1_nodes(&self) -> Vec<usize> {
+        let p2 = self.owned_mesh_nodes();
+        let mut d = self.global_cells.map(|c| c + 1);
+        d[self.axis] = self.cells.len() + 1;
+        let d2 = d.map(|v| 2 * v - 1);
+        let mut out = Vec::with_capacity(d.iter().product());
+        for k in 0..d[2] {
+            for j in 0..d[1] {
+                for i in 0..d[0] {
+                    let n = 2 * i + d2[0] * (2 * j + d2[1] * 2 * k);
+                    out.push(self.p1_of_p2(p2[n]).expect("a vertex"));
+                }
+            }
+        }
+        out
+    }
+
     /// The owned local P1 vertices (the vertices among the owned P2 nodes) as runs of
     /// consecutive indices, ascending.
     pub fn p1_owned_runs(&self) -> Vec<Range<usize>> {
@@ -685,6 +703,13 @@ mod tests {
                 let map = s.owned_mesh_nodes();
                 assert_eq!(map.len(), own.n_p2());
                 let shift = s.owned_offset(&mesh) - s.offset(&mesh);
+                let p1 = s.owned_mesh_p1_nodes();
+                assert_eq!(p1.len(), own.n_p1());
+                let d = own.p1_dims();
+                for (w, &v) in p1.iter().enumerate() {
+                    let q = [w % d[0], (w / d[0]) % d[1], w / (d[0] * d[1])];
+                    assert_eq!(map[own.p1_to_p2(q)], s.p2_of_p1(v));
+                }
                 for (n, &l) in map.iter().enumerate() {
                     let (x, y) = (own.p2_point(n), local.p2_point(l));
                     let d = (0..3).map(|k| y[k] - x[k]).collect::<Vec<_>>();

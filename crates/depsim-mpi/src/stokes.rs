@@ -259,17 +259,7 @@ impl DistributedStokes {
         // The owned block of L_p on the owned mesh's vertices; the vertex plane above (the
         // neighbour's) held at zero.
         let own_mesh = slab.owned_mesh(global);
-        let own_p2 = slab.owned_mesh_nodes();
-        let od = own_mesh.p1_dims();
-        let mut block_nodes = Vec::with_capacity(own_mesh.n_p1());
-        for k in 0..od[2] {
-            for j in 0..od[1] {
-                for i in 0..od[0] {
-                    let l2 = own_p2[own_mesh.p1_to_p2([i, j, k])];
-                    block_nodes.push(slab.p1_of_p2(l2).expect("a vertex"));
-                }
-            }
-        }
+        let block_nodes = slab.owned_mesh_p1_nodes();
         let top = slab.local_p1_dims()[slab.axis] - 1;
         let held: Vec<bool> = (0..n1)
             .map(|v| {

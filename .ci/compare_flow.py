@@ -1,0 +1,38 @@
+#!/usr/bin/env python3
+# The last snapshot of a distributed `depsim run` (flow_NNNNNN.pvtu and its pieces) against
+# the serial run's flow_NNNNNN.vtu: the velocity and the pressure at every node (matched by
+# position), relative to their maxima, within BOUND; both summaries completed with the same
+# steps. Usage: compare_flow.py SERIAL_DIR MPI_DIR STEP BOUND (.ci/mpi-test).
+import base64, re, struct, sys, os, json
+def arrays(path):
+    s = open(path).read()
+    out = {}
+    for m in re.finditer(r'<DataArray type="Float64"( Name="([^"]*)")? format="binary" NumberOfComponents="(\d)">([^<]*)</DataArray>', s):
+        name = m.group(2) or "points"
+        raw = base64.b64decode(m.group(4).strip())
+        n = struct.unpack('<Q', raw[:8])[0] // 8
+        vals = struct.unpack('<%dd' % n, raw[8:8 + 8 * n])
+        k = int(m.group(3))
+        out[name] = [vals[i:i + k] for i in range(0, n, k)]
+    return out
+def field(files):
+    f = {}
+    for p in files:
+        a = arrays(p)
+        for x, u, pr in zip(a["points"], a["velocity [m/s]"], a["pressure [Pa]"]):
+            f[tuple(round(c * 1e9) for c in x)] = (u, pr[0])
+    return f
+serial_dir, mpi_dir, step, bound = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+s = field([os.path.join(serial_dir, "flow_%06d.vtu" % step)])
+pieces = re.findall(r'Source="([^"]*)"', open(os.path.join(mpi_dir, "flow_%06d.pvtu" % step)).read())
+m = field([os.path.join(mpi_dir, p) for p in pieces])
+assert s.keys() == m.keys(), "the pieces do not cover the serial nodes"
+umax = max(max(abs(c) for c in v[0]) for v in s.values())
+pmax = max(abs(v[1]) for v in s.values())
+du = max(max(abs(a - b) for a, b in zip(s[k][0], m[k][0])) for k in s) / umax
+dp = max(abs(s[k][1] - m[k][1]) for k in s) / pmax
+js, jm = json.load(open(os.path.join(serial_dir, "summary.json"))), json.load(open(os.path.join(mpi_dir, "summary.json")))
+print(f"{jm['mpi_ranks']} ranks, step {step}: {len(s)} nodes, max |u - u_serial| / max |u| = {du:.3e}, "
+      f"max |p - p_serial| / max |p| = {dp:.3e} (bound {bound:.0e}); outlet flux {jm['inflow']['outlet_flux']:.9e}, serial {js['inflow']['outlet_flux']:.9e}")
+assert du <= bound and dp <= bound, "differs from the serial depsim run"
+assert jm["status"] == "completed" and jm["steps"] == js["steps"]
