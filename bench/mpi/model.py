@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""The model of docs/SCALING.md: the time of one distributed potential solve on P ranks.
+"""The model of docs/SCALING.md: the time of one distributed potential solve on P ranks (and,
+at the end, of one particle-free flow step of `depsim run`).
 
     T(P) = N_it(P) * (t_compute + t_halo + t_reduce + t_coarse)
 
@@ -47,8 +48,8 @@ def solve_time(n_nodes, plane, ranks, iterations, bw_rank, alpha, beta, n_coarse
                                      coarse=t_coarse, per_iteration=per_it)
 
 
-def show(label, total, parts):
-    print(f"{label}: {total:.3f} s per solve; per iteration "
+def show(label, total, parts, unit="solve"):
+    print(f"{label}: {total:.3f} s per {unit}; per iteration "
           + ", ".join(f"{k} {1e3 * v:.3f} ms" for k, v in parts.items()))
 
 
@@ -75,3 +76,41 @@ if __name__ == "__main__":
         parts["per_iteration"] += sparse + gather
         show(f"4 mm channel, {ranks} ranks, {its} iterations, n_c = {n_coarse}",
              its * parts["per_iteration"], parts)
+
+    # The particle-free flow step of `depsim run` (bench/mpi/flow.sh), per step:
+    #   T(P) = N_it(P) * (owned(P) * t_node * f_cores + t_halo + t_reduce + t_coarse)
+    # t_node: one rank's Stokes seconds a step per GMRES iteration per node (measured, it
+    # carries the step's fixed parts: the load, the residuals); f_cores: the slowdown of one
+    # core beside another busy one (the serial binary's 1 -> 2 thread speed-up S2 on the same
+    # mesh: f = 2 / S2). An iteration exchanges the velocity 4 times (the operator, the 3
+    # products of the degree-4 polynomial; 3 components, each 2 planes up and 1 down) and the
+    # pressure 4 times (the operator, the preconditioner's B^T, the two products of the
+    # two-level Laplacian inverse; one vertex plane each way), and all-reduces 2 short vectors
+    # (Gram-Schmidt) and 2 coarse vectors.
+    def flow_step(owned, plane2, plane1, ranks, its, t_node, f_cores, alpha, beta, n_coarse):
+        compute = owned * t_node * f_cores
+        if ranks == 1:
+            return its * compute, dict(compute=compute)
+        halo = 12 * (2 * alpha + 3 * plane2 * 8 / beta) + 4 * (2 * alpha + 2 * plane1 * 8 / beta)
+        lg = math.ceil(math.log2(ranks))
+        reduce = 2 * lg * (2 * (alpha + 8 * 20 / beta) + 2 * (alpha + 8 * n_coarse / beta))
+        coarse = 2 * 4 * n_coarse**2 / 1e9
+        per = compute + halo + reduce + coarse
+        return its * per, dict(compute=compute, halo=halo, reduce=reduce, coarse=coarse,
+                               per_iteration=per)
+
+    # This machine, the channel at 64x16x16 (140,481 nodes, cut along x: planes 33 x 33 and
+    # 17 x 17): one rank 0.570 s of Stokes a step at 85 / 5 iterations; serial 1 -> 2 threads
+    # 0.506 -> 0.276 s of Stokes a step (S2 = 1.83); the larger rank of 2 owns 70,785 nodes.
+    t_node = 0.570 / (85 / 5) / 140_481
+    for ranks, owned, its in [(1, 140_481, 85 / 5), (2, 70_785, 86 / 5)]:
+        total, parts = flow_step(owned, 33 * 33, 17 * 17, ranks, its, t_node,
+                                 1.0 if ranks == 1 else 2 / 1.83, 1e-6, 5e9, 17 * 5 * 5)
+        show(f"flow step, this VM, {ranks} ranks on 2 cores", total, parts, "step")
+    # The 4 mm channel (above) a step: the same bytes a node and iteration, at 4.7 GB/s a rank
+    # instead of this machine's 16.6 (t_node scaled by 16.6 / 4.7), the iterations of this
+    # mesh (17 a step; at 10^8 nodes not measured), the present dense coarse grid (<= 1000).
+    for ranks in (64, 512):
+        total, parts = flow_step(2049 * 257 * 193 / ranks, 257 * 193, 129 * 97, ranks, 17,
+                                 t_node * 16.6 / 4.7, 1.0, 1.5e-6, 12.5e9, 1000)
+        show(f"flow step, 4 mm channel, {ranks} ranks, 17 iterations", total, parts, "step")

@@ -27,8 +27,8 @@
 //!
 //! Products need the ghosts: before each, the halo exchange of the velocity's three
 //! components and of the pressure. GMRES's inner products are sums over the owned entries,
-//! all-reduced (classical Gram-Schmidt, twice: two all-reductions of `j + 1` numbers an
-//! iteration). The norm is the diagonal `W = diag(D^{-1}, nu / m + alpha / diag L_p)` (the
+//! all-reduced (classical Gram-Schmidt, repeated where the norm falls below 1e-4 of what it
+//! was: two all-reductions an iteration, of `j + 2` numbers and of one). The norm is the diagonal `W = diag(D^{-1}, nu / m + alpha / diag L_p)` (the
 //! serial GMRES weighs the pressure residual by `Ŝ^{-1}` itself, which with the two-level
 //! `L̃^{-1}` is not symmetric); the solve stops at `||r||_W <= rtol E / 2` with the serial
 //! yardstick `E = (u . A u + F_free . D^{-1} F_free)^(1/2)`, confirmed by the true residual at
@@ -393,26 +393,32 @@ impl DistributedStokes {
         }
     }
 
-    /// `y = A x` on the owned rows of every component (`x` stacked, `3 n2`; ghosts current);
-    /// the wall rows and columns left out where `free` (the eliminated operator).
+    /// `y = A x` on the owned rows of every component (`x` stacked, `3 n2`; ghosts current),
+    /// the three components in one pass over the matrix (read once for all three). `free`: the
+    /// eliminated operator, the wall rows zero; `x` must then vanish on the walls (every
+    /// Krylov vector does: the residual's and the operator's wall rows are zero, and so is
+    /// `D^{-1}` there), so that the wall columns drop out by themselves.
     fn apply_a(&self, x: &[f64], y: &mut [f64], free: bool) {
         let n2 = self.n2;
-        for c in 0..3 {
-            let (xc, yc) = (&x[c * n2..(c + 1) * n2], &mut y[c * n2..(c + 1) * n2]);
-            for r in &self.runs2 {
-                for i in r.clone() {
-                    if free && self.fixed[i] {
-                        yc[i] = 0.0;
-                        continue;
-                    }
-                    let (cols, vals) = (self.a.row_cols(i), self.a.row_vals(i));
-                    yc[i] = cols
-                        .iter()
-                        .zip(vals)
-                        .filter(|(&j, _)| !(free && self.fixed[j as usize]))
-                        .map(|(&j, &v)| v * xc[j as usize])
-                        .sum::<f64>();
+        let (x0, rest) = x.split_at(n2);
+        let (x1, x2) = rest.split_at(n2);
+        let (y0, rest) = y.split_at_mut(n2);
+        let (y1, y2) = rest.split_at_mut(n2);
+        for r in &self.runs2 {
+            for i in r.clone() {
+                if free && self.fixed[i] {
+                    (y0[i], y1[i], y2[i]) = (0.0, 0.0, 0.0);
+                    continue;
                 }
+                let (lo, hi) = (self.a.row_ptr[i], self.a.row_ptr[i + 1]);
+                let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+                for (&j, &v) in self.a.col_idx[lo..hi].iter().zip(&self.a.vals[lo..hi]) {
+                    let j = j as usize;
+                    s0 += v * x0[j];
+                    s1 += v * x1[j];
+                    s2 += v * x2[j];
+                }
+                (y0[i], y1[i], y2[i]) = (s0, s1, s2);
             }
         }
     }
@@ -683,11 +689,14 @@ impl DistributedStokes {
         self.velocity_block(comm, w, zu, cd, cr);
     }
 
-    /// `<x, y>_W` over the owned entries of all ranks, for several `y` at once.
-    fn wdots(&self, comm: &mut SlabComm, x: &[f64], ys: &[Vec<f64>]) -> Vec<f64> {
+    /// `<x, y>_W` over the owned entries of all ranks, for several `y` at once, and `<x, x>_W`
+    /// after them where `with_self`: one all-reduction.
+    fn wdots(&self, comm: &mut SlabComm, x: &[f64], ys: &[Vec<f64>], with_self: bool) -> Vec<f64> {
         let n = 3 * self.n2;
         let mut out: Vec<f64> = ys
             .iter()
+            .map(Vec::as_slice)
+            .chain(with_self.then_some(x))
             .map(|y| {
                 let mut s = 0.0;
                 for c in 0..3 {
@@ -806,7 +815,7 @@ impl DistributedStokes {
         let rel;
         loop {
             self.residual(comm, &fs, &mut x, &mut r);
-            let beta = self.wdots(comm, &r, std::slice::from_ref(&r))[0].sqrt();
+            let beta = self.wdots(comm, &r, &[], true)[0].sqrt();
             if !beta.is_finite() {
                 return Err(format!(
                     "Stokes solve: GMRES residual not finite after {} iterations",
@@ -839,18 +848,30 @@ impl DistributedStokes {
                 self.operator(comm, &mut z, &mut w);
                 zs.push(z);
                 let tk = Instant::now();
-                // Classical Gram-Schmidt, twice.
+                // Classical Gram-Schmidt (the products with the basis and the norm of w in one
+                // all-reduction, the new norm in a second), repeated once where the norm fell
+                // below 1e-4 of what it was (as the serial GMRES: the basis then orthogonal to
+                // about eps / 1e-4).
                 let mut hj = vec![0.0; j + 2];
-                for _ in 0..2 {
-                    let c = self.wdots(comm, &w, &basis);
+                let mut before = f64::INFINITY;
+                let mut hn = 0.0;
+                for pass in 0..2 {
+                    let mut c = self.wdots(comm, &w, &basis[..=j], true);
+                    let ww = c.pop().expect("the norm");
+                    if pass == 0 {
+                        before = ww.sqrt();
+                    }
                     for (k, ck) in c.iter().enumerate() {
                         hj[k] += ck;
                         w.iter_mut()
                             .zip(&basis[k])
                             .for_each(|(wi, vi)| *wi -= ck * vi);
                     }
+                    hn = self.wdots(comm, &w, &[], true)[0].sqrt();
+                    if hn >= 1e-4 * before {
+                        break;
+                    }
                 }
-                let hn = self.wdots(comm, &w, std::slice::from_ref(&w))[0].sqrt();
                 hj[j + 1] = hn;
                 for (k, &(c, s)) in rot.iter().enumerate() {
                     let (a, b) = (hj[k], hj[k + 1]);
