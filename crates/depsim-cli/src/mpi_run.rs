@@ -187,8 +187,14 @@ fn run_on_ranks(
             Ok(f)
         });
     let mut flow = agree(&mut comm, flow)?;
+    // Rank 0 locks the folder and removes what an earlier run left in an --overwrite folder
+    // (its snapshots would join this run's series in ParaView).
     let lock = if rank == 0 {
-        app::lock_out_dir(&out, Some(args.overwrite)).map(Some)
+        app::lock_out_dir(&out, Some(args.overwrite)).and_then(|l| {
+            crate::run::remove_run_files(&out)
+                .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+            Ok(Some(l))
+        })
     } else {
         Ok(None)
     };

@@ -970,8 +970,9 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
 }
 
 /// The files a run writes, removed from `dir` (the others stay): checkpoint, trajectories,
-/// summary, pictures, `flow.pvd` and every `flow_NNNNNN.vtu`, and their temporary files.
-fn remove_run_files(dir: &Path) -> std::io::Result<()> {
+/// summary, pictures, `flow.pvd` and every `flow_NNNNNN.vtu` (and a run's on MPI ranks,
+/// `flow_NNNNNN.pvtu` and `flow_NNNNNN_RRRR.vtu`), and their temporary files.
+pub(crate) fn remove_run_files(dir: &Path) -> std::io::Result<()> {
     const NAMES: &[&str] = &[
         checkpoint::FILE,
         "trajectories.csv",
@@ -985,10 +986,15 @@ fn remove_run_files(dir: &Path) -> std::io::Result<()> {
         let e = e?;
         let name = e.file_name().to_string_lossy().into_owned();
         let stem = name.strip_suffix(".tmp").unwrap_or(&name);
-        let snapshot = stem
-            .strip_prefix("flow_")
-            .and_then(|r| r.strip_suffix(".vtu"))
-            .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+        let digits = |n: &str| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit());
+        let snapshot = stem.strip_prefix("flow_").is_some_and(|r| {
+            r.strip_suffix(".pvtu").is_some_and(digits)
+                || r.strip_suffix(".vtu").is_some_and(|n| {
+                    digits(n)
+                        || n.split_once('_')
+                            .is_some_and(|(a, b)| digits(a) && digits(b))
+                })
+        });
         if (NAMES.contains(&stem) || snapshot) && e.file_type()?.is_file() {
             std::fs::remove_file(e.path())?;
         }

@@ -1329,6 +1329,8 @@ fn overwrite_removes_the_earlier_runs_files_and_keeps_the_others() {
     for f in [
         "flow_999999.vtu",
         "flow_000004.vtu.tmp",
+        "flow_000003.pvtu",
+        "flow_000003_0001.vtu",
         "trajectory.png",
         "flow.pvd",
     ] {
@@ -1340,6 +1342,9 @@ fn overwrite_removes_the_earlier_runs_files_and_keeps_the_others() {
     exits_with(&o, 0);
     assert!(!out.join("flow_999999.vtu").exists());
     assert!(!out.join("flow_000004.vtu.tmp").exists());
+    // A run's on MPI ranks: the index and the pieces.
+    assert!(!out.join("flow_000003.pvtu").exists());
+    assert!(!out.join("flow_000003_0001.vtu").exists());
     assert_eq!(
         std::fs::read_to_string(out.join("notes.txt")).unwrap(),
         "mine"

@@ -157,8 +157,8 @@ impl DistributedFlow {
     }
 
     /// The net flux through `wall` (m^3/s, outward) of the velocity, as
-    /// `FlowSolver::wall_flux`: each rank the wall's faces in its owned cells (or, on a wall
-    /// across the slab axis, the rank owning that wall's plane), summed over the ranks.
+    /// `FlowSolver::wall_flux`: each rank the wall's faces it counts (`Slab::owns_wall_face`),
+    /// summed over the ranks.
     pub fn wall_flux(&self, wall: Wall, comm: &mut SlabComm) -> f64 {
         let s = &self.stokes;
         let (g, slab) = (&s.global, &s.slab);
@@ -171,12 +171,7 @@ impl DistributedFlow {
                 .map(|&n| g.p2_coords(n)[axis])
                 .min()
                 .expect("6 nodes");
-            let mine = if a == axis {
-                slab.owned_planes().contains(&pmin)
-            } else {
-                slab.cells.contains(&(pmin / 2))
-            };
-            if mine {
+            if slab.owns_wall_face(a, pmin) {
                 q += face_flux(g, wall, &f, |n| {
                     self.u[a][slab.local_node(n).expect("an owned cell's node")]
                 });

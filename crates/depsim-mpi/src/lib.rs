@@ -1,9 +1,11 @@
 //! depsim on MPI ranks.
 //!
 //! `slab`: the decomposition of the box into slabs of grid planes, one per rank (owned cells
-//! and nodes, ghosts, the rank's local mesh, the halo's index maps); `coarse`: the global
-//! coarse grid of the two-level preconditioner and its interpolation at a rank's nodes. Both
-//! without MPI. With the feature `mpi`: `potential`, the distributed potential solve on them.
+//! and nodes, ghosts, the rank's local mesh, the halo's index maps of the P2 nodes and of the
+//! P1 vertices); `coarse`: the global coarse grid of the two-level preconditioners and its
+//! interpolation at a rank's nodes. Both without MPI. With the feature `mpi`: `potential`,
+//! the distributed potential solve on them; `stokes`, the distributed Stokes step; `flow`,
+//! the particle-free flow step (the Stokes step and the advection).
 #![warn(missing_docs)]
 // Component loops index several arrays by the same component, as the library does.
 #![allow(clippy::needless_range_loop)]

@@ -331,6 +331,18 @@ impl Slab {
         out
     }
 
+    /// Whether this rank counts the wall face of a wall normal to `wall_axis` whose nodes' lowest
+    /// half-line plane along the slab axis is `pmin`: on a wall across the slab axis the rank
+    /// owning that plane, on the others the rank owning the face's cell. Every face is one
+    /// rank's, and all its nodes are that rank's local nodes.
+    pub fn owns_wall_face(&self, wall_axis: usize, pmin: usize) -> bool {
+        if wall_axis == self.axis {
+            self.owned_planes().contains(&pmin)
+        } else {
+            self.cells.contains(&(pmin / 2))
+        }
+    }
+
     /// The owned local P1 vertices (the vertices among the owned P2 nodes) as runs of
     /// consecutive indices, ascending.
     pub fn p1_owned_runs(&self) -> Vec<Range<usize>> {
@@ -684,6 +696,27 @@ mod tests {
                 }
             }
             assert!(owners.iter().all(|&c| c == 1), "{cells:?} on {p} ranks");
+        }
+    }
+
+    /// Every wall face is counted by exactly one rank, which holds all its nodes.
+    #[test]
+    fn every_wall_face_has_one_rank_holding_its_nodes() {
+        for (cells, p) in cases() {
+            let mesh = Mesh::uniform([1.0, 1.5, 2.0], cells);
+            let slabs: Vec<Slab> = (0..p).map(|r| Slab::new(cells, p, r).unwrap()).collect();
+            for w in depsim::scenario::Wall::ALL {
+                for f in mesh.wall_faces(w) {
+                    let axis = slabs[0].axis;
+                    let pmin = f.iter().map(|&n| mesh.p2_coords(n)[axis]).min().unwrap();
+                    let owners: Vec<&Slab> = slabs
+                        .iter()
+                        .filter(|s| s.owns_wall_face(w.axis(), pmin))
+                        .collect();
+                    assert_eq!(owners.len(), 1, "{cells:?} on {p} ranks, {w:?}");
+                    assert!(f.iter().all(|&n| owners[0].local_node(n).is_some()));
+                }
+            }
         }
     }
 
