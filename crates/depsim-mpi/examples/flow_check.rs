@@ -5,7 +5,8 @@
 //! gathers the velocity and the pressure at every node and prints the largest differences
 //! relative to max |u| and max |p|, failing above `bound`. Then the semi-Lagrangian advection
 //! of a smooth field on the channel (dt such that the feet move up to 0.4 cells along the
-//! cut) against the serial `advect`, which must be bit-identical.
+//! cut) against the serial `advect`, which must be bit-identical, and a velocity that carries
+//! the feet past the halo, which every rank but the last must report.
 //!
 //! `flow_check [rtol] [bound]` (defaults 1e-10 and 1e-8: the two solves each stop at a W-norm
 //! residual of rtol / 2 of the yardstick E, and their nodal difference, measured at 0.6-4
@@ -257,6 +258,32 @@ fn main() {
         );
         failed |= !ok;
     }
+    // A velocity that carries the feet 0.8 cells up the cut axis (past the half cell the halo
+    // allows above a rank's top node plane): every rank but the last (whose top is the wall)
+    // must report a foot point off its mesh, of 0.8 cells.
+    let mut up = u.clone();
+    for n in 0..n2 {
+        up[0][n] = -0.8 * h / dt;
+    }
+    let mut scratch = up.clone();
+    let off = advect_owned(&flow.stokes, &up, dt, &mut scratch);
+    let expected = !flow.stokes.slab.is_last();
+    let ok = off.is_some() == expected && off.is_none_or(|(d, _)| (d - 0.8).abs() < 1e-9);
+    let mut bad = [
+        if ok { 0.0 } else { 1.0 },
+        if off.is_some() { 1.0 } else { 0.0 },
+    ];
+    comm.sum(&mut bad);
+    if rank == 0 {
+        println!(
+            "advection past the halo on {size} ranks: {} of {size} ranks report a foot point 0.8 cells off \
+             their mesh (expected {}){}",
+            bad[1],
+            size - 1,
+            if bad[0] == 0.0 { "" } else { ": FAILED" }
+        );
+    }
+    failed |= bad[0] > 0.0;
     let mut f = [if failed { 1.0 } else { 0.0 }];
     comm.sum(&mut f);
     if f[0] > 0.0 {
