@@ -32,7 +32,9 @@ pmax = max(abs(v[1]) for v in s.values())
 du = max(max(abs(a - b) for a, b in zip(s[k][0], m[k][0])) for k in s) / umax
 dp = max(abs(s[k][1] - m[k][1]) for k in s) / pmax
 js, jm = json.load(open(os.path.join(serial_dir, "summary.json"))), json.load(open(os.path.join(mpi_dir, "summary.json")))
+flux = (f"; outlet flux {jm['inflow']['outlet_flux']:.9e}, serial {js['inflow']['outlet_flux']:.9e}"
+        if js.get("inflow") else "")
 print(f"{jm['mpi_ranks']} ranks, step {step}: {len(s)} nodes, max |u - u_serial| / max |u| = {du:.3e}, "
-      f"max |p - p_serial| / max |p| = {dp:.3e} (bound {bound:.0e}); outlet flux {jm['inflow']['outlet_flux']:.9e}, serial {js['inflow']['outlet_flux']:.9e}")
+      f"max |p - p_serial| / max |p| = {dp:.3e} (bound {bound:.0e}){flux}")
 assert du <= bound and dp <= bound, "differs from the serial depsim run"
 assert jm["status"] == "completed" and jm["steps"] == js["steps"]
