@@ -270,9 +270,10 @@ impl DistributedFlow {
 
 /// The semi-Lagrangian advection at the owned nodes of `stokes`'s slab: `out(x_i) = u(x_i - dt
 /// u(x_i))` (the serial `depsim::flow::advect` at those nodes; `u`'s ghosts current; the
-/// other entries of `out` untouched). Returns `None`, or where a foot point left the local
-/// mesh the largest such displacement along the slab axis (in cells of the node's cell) and
-/// the node.
+/// other entries of `out` untouched). Returns `None`, or where a foot point of a node off the
+/// walls left the local mesh the largest such displacement along the slab axis (in cells of
+/// the node's cell) and the node; such a node (and a wall node whose foot is off the local
+/// mesh, whose value the wall's replaces) keeps its own value.
 pub fn advect_owned(
     stokes: &DistributedStokes,
     u: &[Vec<f64>; 3],
@@ -308,6 +309,8 @@ pub fn advect_owned(
                         }
                         w
                     }
+                    // A wall node's value is replaced by the wall's: its foot is not needed.
+                    Some(_) if stokes.is_fixed(i) => v,
                     Some(_) => {
                         let q = g.p2_coords(slab.global_node(i))[axis];
                         let h = g.axes[axis].width((q / 2).min(g.cells()[axis] - 1));
