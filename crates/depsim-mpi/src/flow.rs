@@ -7,11 +7,11 @@
 //! serial `advect` does, then `u1` is interpolated from the local nodes of that tetrahedron
 //! (the local mesh splits its cells as the global one, its cell index shifted by an even
 //! number). The same numbers in the same order: the distributed advection is bit-identical
-//! to the serial one when `u1` is. A foot point must lie in the local mesh: from the rank's
-//! lower ghost grid plane (two cells below its slab, or the box's wall) to its upper grid
-//! plane (half a cell above its top node plane, or the wall). A step whose velocity carries a
-//! foot point past that stops every rank with one line naming the step, the displacement in
-//! cells and what the halo allows.
+//! to the serial one when `u1` is. The foot point of a node off the walls must lie in the
+//! local mesh: from the rank's lower ghost grid plane (two cells below its slab, or the box's
+//! wall) to its upper grid plane (half a cell above its top node plane, or the wall). A step
+//! whose velocity carries a foot point past that stops every rank with one line naming the
+//! step, the displacement in cells and what the halo allows.
 
 use crate::potential::SlabComm;
 use crate::stokes::{DistributedStokes, DistributedStokesInfo};

@@ -28,11 +28,12 @@
 //! Products need the ghosts: before each, the halo exchange of the velocity's three
 //! components and of the pressure. GMRES's inner products are sums over the owned entries,
 //! all-reduced (classical Gram-Schmidt, repeated where the norm falls below 1e-4 of what it
-//! was: two all-reductions an iteration, of `j + 2` numbers and of one). The norm is the diagonal `W = diag(D^{-1}, nu / m + alpha / diag L_p)` (the
-//! serial GMRES weighs the pressure residual by `Ŝ^{-1}` itself, which with the two-level
-//! `L̃^{-1}` is not symmetric); the solve stops at `||r||_W <= rtol E / 2` with the serial
-//! yardstick `E = (u . A u + F_free . D^{-1} F_free)^(1/2)`, confirmed by the true residual at
-//! the end of each cycle.
+//! was: two all-reductions an iteration, of `j + 2` numbers and of one). The norm is the
+//! diagonal `W = diag(D^{-1}, nu / m + alpha / diag L_p)` (the serial GMRES weighs the
+//! pressure residual by `Ŝ^{-1}` itself, which with the two-level `L̃^{-1}` is not
+//! symmetric); the solve stops at `||r||_W <= rtol E / 2` with the serial yardstick
+//! `E = (u . A u + F_free . D^{-1} F_free)^(1/2)`, confirmed by the true residual at the end
+//! of each cycle.
 
 use crate::coarse::CoarseGrid;
 use crate::potential::{block_of, Coarse, HaloBuffers, SlabComm, COARSE_MAX_VERTICES};
