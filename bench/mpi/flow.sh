@@ -5,23 +5,27 @@
 # threads, in alternated rounds; then 4 ranks once (memory and bytes). Time per step and per
 # phase from each summary.json, peak resident memory per rank (serial: /usr/bin/time), bytes
 # sent per rank per step. Needs the MPI build (cargo build --release -p depsim-cli --features mpi).
-# Usage: bench/mpi/flow.sh [ROUNDS] [CELLS]   (defaults 3, 64,16,16); results in bench/mpi/flow_out/.
+# Usage: bench/mpi/flow.sh [ROUNDS] [CELLS] [DT] [END]   (defaults 3, 64,16,16, 1e-3, 0.005 s);
+# results in bench/mpi/flow_out/.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROUNDS=${1:-3}
 CELLS=${2:-64,16,16}
+DT=${3:-1.0e-3}
+END=${4:-0.005}
 export OMPI_MCA_btl_vader_single_copy_mechanism=none
 BIN=target/release/depsim
 MPIRUN=(mpirun --allow-run-as-root --oversubscribe --bind-to none)
 OUT=bench/mpi/flow_out
 rm -rf "$OUT" && mkdir -p "$OUT"
 SC="$OUT/channel_empty_${CELLS//,/x}.toml"
-python3 - scenarios/channel_flow.toml "$SC" "${CELLS//,/, }" <<'PY'
+python3 - scenarios/channel_flow.toml "$SC" "${CELLS//,/, }" "$DT" "$END" <<'PY'
 import sys
 s = open(sys.argv[1]).read()
 s = s[:s.index("[[particles]]")] + s[s.index("[time]"):]
-s = s.replace("cells = [32, 8, 8]", f"cells = [{sys.argv[3]}]").replace("end = 0.1 ", "end = 0.005 ")
-open(sys.argv[2], "w").write(s.replace("every = 20", "every = 5"))
+s = s.replace("cells = [32, 8, 8]", f"cells = [{sys.argv[3]}]")
+s = s.replace("dt = 1.0e-3 ", f"dt = {sys.argv[4]} ").replace("end = 0.1 ", f"end = {sys.argv[5]} ")
+open(sys.argv[2], "w").write(s.replace("every = 20", "every = 1000"))
 PY
 grep -q "cells = \[${CELLS//,/, }\]" "$SC"
 report() {
