@@ -33,9 +33,15 @@ _VARIABLES = (
 
 
 def trajectory_dataset(
-    t: np.ndarray, rows: np.ndarray, scenario: Scenario, source: str
+    t: np.ndarray,
+    rows: np.ndarray,
+    scenario: Scenario,
+    source: str,
+    radii: Sequence[float] | np.ndarray | None = None,
 ) -> xarray.Dataset:
-    """The Dataset of a record: times (T,) s and (T, N, 12) columns (trajectories.csv's)."""
+    """The Dataset of a record: times (T,) s and (T, N, 12) columns (trajectories.csv's) by
+    particle id, NaN while a particle is not in the box; ``radii`` by id (default: the
+    scenario's particles', NaN for the ids after them)."""
     import xarray as xr
 
     n = rows.shape[1]
@@ -47,7 +53,9 @@ def trajectory_dataset(
         )
         for name, cols, units, long in _VARIABLES
     }
-    radii = [p.radius for p in scenario.particles]
+    if radii is None:
+        given = [p.radius for p in scenario.particles][:n]
+        radii = given + [float("nan")] * (n - len(given))
     return xr.Dataset(
         data,
         coords={
@@ -67,8 +75,9 @@ def trajectory_dataset(
 
 
 def to_pandas(ds: xarray.Dataset) -> pandas.DataFrame:
-    """A trajectory Dataset as trajectories.csv's table: MultiIndex (time, particle),
-    columns x, y, z, u, v, w, wx, wy, wz, fx, fy, fz (SI units)."""
+    """A trajectory Dataset as trajectories.csv's table: MultiIndex (time, particle), one row
+    per time and particle in the box (the NaN rows of the others left out), columns x, y, z,
+    u, v, w, wx, wy, wz, fx, fy, fz (SI units)."""
     import pandas as pd
 
     t = ds["time"].values
@@ -77,13 +86,16 @@ def to_pandas(ds: xarray.Dataset) -> pandas.DataFrame:
     index = pd.MultiIndex.from_arrays(
         [np.repeat(t, n), np.tile(np.arange(n), len(t))], names=["time", "particle"]
     )
-    return pd.DataFrame(cols.reshape(len(t) * n, len(COLUMNS)), index=index, columns=list(COLUMNS))
+    df = pd.DataFrame(cols.reshape(len(t) * n, len(COLUMNS)), index=index, columns=list(COLUMNS))
+    return df.dropna(how="all")
 
 
 def load_run(path: str | os.PathLike[str]) -> xarray.Dataset:
     """Reads a ``depsim run`` folder (its trajectories.csv, and the scenario from its
     checkpoint.bin) into the Dataset of :meth:`Simulation.trajectories`. The csv holds ten
-    significant digits; ``attrs["status"]`` is summary.json's status where there is one."""
+    significant digits; ``attrs["status"]`` is summary.json's status where there is one. A
+    through-flow's particles have NaN rows while not in the box, and an injected particle's
+    ``radius`` is NaN (the csv does not say which template it entered from)."""
     d = Path(path)
     csv = d / "trajectories.csv"
     if not csv.is_file():
@@ -93,16 +105,27 @@ def load_run(path: str | os.PathLike[str]) -> xarray.Dataset:
     if header != ["t", "id", *COLUMNS]:
         raise ValueError(f"{csv}: unexpected header {','.join(header)}")
     table = np.loadtxt(csv, delimiter=",", skiprows=1, ndmin=2)
-    ids = table[:, 1].astype(int)
-    n = int(ids.max()) + 1 if len(ids) else 0
-    if n == 0 or len(table) % n or np.any(ids != np.tile(np.arange(n), len(table) // n)):
-        raise ValueError(f"{csv}: rows are not one per particle per time")
-    rows = table[:, 2:].reshape(len(table) // n, n, len(COLUMNS))
-    t = table[::n, 0]
     ck = d / "checkpoint.bin"
     if not ck.is_file():
         raise FileNotFoundError(f"{d}: no checkpoint.bin, which holds the run's scenario")
-    sc = Scenario(_depsim.checkpoint_scenario(os.fspath(ck)))
+    data = _depsim.checkpoint_scenario(os.fspath(ck))
+    sc = Scenario(data)
+    # Every particle the run can hold, by id (as Simulation's record): the scenario's and
+    # every injection's entries.
+    n = len(data.get("particles", [])) + sum(j["count"] for j in data.get("injections", []))
+    ids = table[:, 1].astype(int)
+    # One row per time and particle in the box (a through-flow's particles enter and leave):
+    # the record by id, NaN where a particle has no row.
+    t, at = np.unique(table[:, 0], return_inverse=True)
+    rows = np.full((len(t), n, len(COLUMNS)), np.nan)
+    if (
+        len(table) == 0
+        or np.any(ids < 0)
+        or np.any(ids >= n)
+        or len(set(zip(at.tolist(), ids.tolist()))) != len(table)
+    ):
+        raise ValueError(f"{csv}: rows are not at most one per particle of the run per time")
+    rows[at, ids] = table[:, 2:]
     ds = trajectory_dataset(t, rows, sc, source=os.fspath(d))
     summary = d / "summary.json"
     if summary.is_file():

@@ -23,7 +23,10 @@ __all__ = ["ParticleState", "Simulation"]
 
 @dataclass(frozen=True)
 class ParticleState:
-    """The particles after the last step, one row per particle (scenario order), SI units."""
+    """The particles after the last step, one row per particle id (the scenario's in its
+    order, then those a through-flow's ``[[injections]]`` bring, in the order they enter), SI
+    units. The rows of a particle not in the box (one still to enter, one that left through
+    the outlet) are NaN; ``present`` says which are in it."""
 
     positions: np.ndarray
     """Centres, (N, 3), m."""
@@ -37,7 +40,9 @@ class ParticleState:
     torques: np.ndarray
     """The torque applied in the last step (electric + external), (N, 3), N m."""
     radii: np.ndarray
-    """Radii, (N,), m."""
+    """Radii, (N,), m (NaN for an injected particle still to enter)."""
+    present: np.ndarray
+    """Whether each particle is in the box, (N,) booleans."""
 
 
 class Simulation:
@@ -96,6 +101,7 @@ class Simulation:
             forces=s.forces(),
             torques=s.torques(),
             radii=s.radii(),
+            present=s.present(),
         )
 
     def step(self, n: int = 1) -> None:
@@ -139,8 +145,9 @@ class Simulation:
         return self
 
     def fates(self) -> list[str]:
-        """Where each particle ended (or is): an electrode edge, a wall, the centre, at rest
-        elsewhere, still moving (summary.json's words)."""
+        """Where each particle ended (or is), by id: an electrode edge, a wall, the centre, at
+        rest elsewhere, still moving, left through the outlet (summary.json's words); "not
+        entered yet" for an injected particle still to come."""
         return self._sim.fates()
 
     def statistics(self) -> dict[str, Any]:
@@ -155,7 +162,8 @@ class Simulation:
 
     def record(self) -> tuple[np.ndarray, np.ndarray]:
         """The state after every step: times (T,) in s and (T, N, 12) with the columns
-        x, y, z, u, v, w, wx, wy, wz, fx, fy, fz (trajectories.csv's, SI units)."""
+        x, y, z, u, v, w, wx, wy, wz, fx, fy, fz (trajectories.csv's, SI units), by particle
+        id; NaN while a particle is not in the box."""
         return self._sim.record_arrays()
 
     def trajectories(self) -> xarray.Dataset:
@@ -166,11 +174,14 @@ class Simulation:
         from .results import trajectory_dataset
 
         t, rows = self.record()
-        return trajectory_dataset(t, rows, self._scenario, source="depsim.Simulation")
+        return trajectory_dataset(
+            t, rows, self._scenario, source="depsim.Simulation", radii=self._sim.radii()
+        )
 
     def to_pandas(self) -> pandas.DataFrame:
-        """The trajectories as trajectories.csv's table: one row per time and particle
-        (MultiIndex ``time``, ``particle``), columns x, y, z, u, v, w, wx, wy, wz, fx, fy, fz."""
+        """The trajectories as trajectories.csv's table: one row per time and particle in the
+        box (MultiIndex ``time``, ``particle``), columns x, y, z, u, v, w, wx, wy, wz, fx, fy,
+        fz."""
         from .results import to_pandas
 
         return to_pandas(self.trajectories())
@@ -178,5 +189,5 @@ class Simulation:
     def __repr__(self) -> str:
         return (
             f"<depsim.Simulation {self._scenario.title!r}: step {self.steps}, "
-            f"t = {self.time:.4e} s, {len(self.particles.radii)} particles>"
+            f"t = {self.time:.4e} s, {int(self.particles.present.sum())} particles in the box>"
         )

@@ -1774,42 +1774,7 @@ fn a_sweep_expands_runs_resumes_collects_and_writes_a_job_array() {
 fn a_particle_leaves_through_the_outlet_and_the_resumed_run_is_the_uninterrupted_one() {
     let d = scratch("inflow");
     let sc = d.join("channel.toml");
-    std::fs::write(
-        &sc,
-        r#"title = "tiny channel"
-[domain]
-size = [0.4e-3, 0.2e-3, 0.2e-3]
-cells = [16, 8, 8]
-[fluid]
-permittivity = 80.0
-[inflow]
-wall = "x-"
-mean_velocity = 1.0e-3
-[[electrode_arrays]]
-wall = "z-"
-axis = "x"
-first = 0.1e-3
-width = 0.05e-3
-gap = 0.05e-3
-count = 2
-voltages = [10.0, -10.0]
-[[particles]]
-center = [0.35e-3, 0.1e-3, 0.1e-3]
-radius = 0.02e-3
-permittivity = 2.0
-[[particles]]
-center = [0.15e-3, 0.1e-3, 0.12e-3]
-radius = 0.02e-3
-permittivity = 2.0
-[time]
-dt = 1.0e-3
-end = 0.012
-[output]
-every = 4
-checkpoint_every = 2
-"#,
-    )
-    .unwrap();
+    std::fs::write(&sc, include_str!("data/tiny_channel.toml")).unwrap();
     let (whole, again) = (d.join("whole"), d.join("again"));
     for out in [&whole, &again] {
         exits_with(&run_into(&sc, out, &[]), 0);

@@ -188,7 +188,10 @@ struct PySimulation {
     /// The scenario's TOML text (every value explicit).
     toml: String,
     times: Vec<f64>,
-    /// Per record, per particle, the `COLUMNS` values.
+    /// Every particle the run can hold: the scenario's and every `[[injections]]` entry's,
+    /// by id (the scenario's first, then the entered ones in the order they enter).
+    n_total: usize,
+    /// Per record, per particle id, the `COLUMNS` values (NaN while it is not in the box).
     rows: Vec<f64>,
     /// The step that failed: the state is that of a step half done, so no further step is
     /// taken (as `depsim run` writes no checkpoint after a failed step).
@@ -199,13 +202,19 @@ impl PySimulation {
     fn record(&mut self) {
         let (bodies, applied) = (self.sim.particles(), self.sim.applied());
         self.times.push(self.sim.time());
-        for (i, b) in bodies.iter().enumerate() {
+        let start = self.rows.len();
+        self.rows.resize(start + self.n_total * COLUMNS, f64::NAN);
+        for (i, (b, &id)) in bodies.iter().zip(self.sim.particle_ids()).enumerate() {
             // The initial record has no applied force yet (as trajectories.csv).
             let f = applied.get(i).map(|w| w.0).unwrap_or([0.0; 3]);
-            self.rows.extend(b.center);
-            self.rows.extend(b.velocity);
-            self.rows.extend(b.omega);
-            self.rows.extend(f);
+            let row = &mut self.rows[start + id * COLUMNS..start + (id + 1) * COLUMNS];
+            for (k, v) in [b.center, b.velocity, b.omega, f]
+                .into_iter()
+                .flatten()
+                .enumerate()
+            {
+                row[k] = v;
+            }
         }
     }
 
@@ -235,14 +244,18 @@ impl PySimulation {
         Ok(())
     }
 
+    /// `f(i)` of each particle in the box (`i` its place in `Simulation::particles`) as
+    /// the row of its id, NaN rows for the others: (n_total, 3).
     fn vectors<'py>(
         &self,
         py: Python<'py>,
         f: impl Fn(usize) -> [f64; 3],
     ) -> Bound<'py, PyArray2<f64>> {
-        let n = self.sim.particles().len();
-        let v: Vec<f64> = (0..n).flat_map(&f).collect();
-        Array2::from_shape_vec((n, 3), v)
+        let mut v = vec![f64::NAN; 3 * self.n_total];
+        for (i, &id) in self.sim.particle_ids().iter().enumerate() {
+            v[3 * id..3 * id + 3].copy_from_slice(&f(i));
+        }
+        Array2::from_shape_vec((self.n_total, 3), v)
             .expect("n x 3")
             .into_pyarray(py)
     }
@@ -255,20 +268,7 @@ impl PySimulation {
     #[new]
     fn new(py: Python<'_>, scenario: &Bound<'_, PyDict>) -> PyResult<Self> {
         let sc = scenario_of(py, scenario)?;
-        // The records below are arrays of a fixed particle count; a through-flow's particles
-        // leave and enter (`depsim run` handles it).
-        if sc.inflow.is_some() {
-            return Err(python_error(
-                py,
-                "SetupError",
-                (
-                    "inflow: a through-flow (particles leaving and entering) is not yet \
-                     supported by depsim.Simulation; run it with `depsim run`"
-                        .to_string(),
-                    "input",
-                ),
-            ));
-        }
+        let n_total = sc.particles.len() + sc.injections.iter().map(|j| j.count).sum::<usize>();
         let toml = sc.to_toml();
         let sim = py.detach(|| Simulation::new(&sc)).map_err(|e| {
             let kind = match e {
@@ -281,6 +281,7 @@ impl PySimulation {
             sim,
             toml,
             times: Vec::new(),
+            n_total,
             rows: Vec::new(),
             failed: None,
         };
@@ -354,18 +355,38 @@ impl PySimulation {
         self.vectors(py, |i| a.get(i).map(|w| w.1).unwrap_or([0.0; 3]))
     }
 
-    /// Particle radii (N,), m.
+    /// Particle radii by id (N,), m; NaN for an injected particle that has not entered yet.
     fn radii<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        let r: Vec<f64> = self.sim.particles().iter().map(|b| b.radius).collect();
+        let known = self.sim.scenario().particles.len() + self.sim.entered().len();
+        let r: Vec<f64> = (0..self.n_total)
+            .map(|id| {
+                if id < known {
+                    self.sim.particle_spec(id).radius
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect();
         Array1::from(r).into_pyarray(py)
     }
 
-    /// The record: times (T,) in s and the particle columns (T, N, 12).
+    /// Whether each particle (by id, (N,)) is in the box: false before an injected one enters
+    /// and after one leaves through the outlet.
+    fn present<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
+        let mut v = vec![false; self.n_total];
+        for &id in self.sim.particle_ids() {
+            v[id] = true;
+        }
+        Array1::from(v).into_pyarray(py)
+    }
+
+    /// The record: times (T,) in s and the particle columns (T, N, 12) by id, NaN while a
+    /// particle is not in the box.
     fn record_arrays<'py>(
         &self,
         py: Python<'py>,
     ) -> (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray3<f64>>) {
-        let (t, n) = (self.times.len(), self.sim.particles().len());
+        let (t, n) = (self.times.len(), self.n_total);
         let rows = Array3::from_shape_vec((t, n, COLUMNS), self.rows.clone()).expect("T x N x 12");
         (
             Array1::from(self.times.clone()).into_pyarray(py),
@@ -373,9 +394,12 @@ impl PySimulation {
         )
     }
 
-    /// Where each particle ends (or is, while the run goes on), in the words of summary.json.
+    /// Where each particle ends (or is, while the run goes on), in the words of summary.json,
+    /// by id; "not entered yet" for an injected particle still to come.
     fn fates(&self) -> Vec<String> {
-        self.sim.fates().iter().map(|f| f.to_string()).collect()
+        let mut f: Vec<String> = self.sim.fates().iter().map(|f| f.to_string()).collect();
+        f.resize(self.n_total, "not entered yet".into());
+        f
     }
 
     /// Timings per phase, iteration counts, the MST's resolution, the closest approach, as
