@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
-# The last snapshot of a distributed `depsim run` (flow_NNNNNN.pvtu and its pieces) against
-# the serial run's flow_NNNNNN.vtu: the velocity and the pressure at every node (matched by
-# position), relative to their maxima, within BOUND; both summaries completed with the same
-# steps. Usage: compare_flow.py SERIAL_DIR MPI_DIR STEP BOUND (.ci/mpi-test).
+# A snapshot of a `depsim run` (flow_NNNNNN.vtu of a serial run, or flow_NNNNNN.pvtu and its
+# pieces of a run on ranks) against a reference run's: the velocity and the pressure at every
+# node (matched by position), relative to their maxima, within BOUND (0: bit-identical);
+# both summaries completed with the same steps.
+# Usage: compare_flow.py REFERENCE_DIR RUN_DIR STEP BOUND (.ci/mpi-test).
 import base64, re, struct, sys, os, json
 def arrays(path):
     s = open(path).read()
@@ -22,10 +23,15 @@ def field(files):
         for x, u, pr in zip(a["points"], a["velocity [m/s]"], a["pressure [Pa]"]):
             f[tuple(round(c * 1e9) for c in x)] = (u, pr[0])
     return f
+def snapshot(d, step):
+    vtu = os.path.join(d, "flow_%06d.vtu" % step)
+    if os.path.exists(vtu):
+        return field([vtu])
+    pieces = re.findall(r'Source="([^"]*)"', open(os.path.join(d, "flow_%06d.pvtu" % step)).read())
+    return field([os.path.join(d, p) for p in pieces])
 serial_dir, mpi_dir, step, bound = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
-s = field([os.path.join(serial_dir, "flow_%06d.vtu" % step)])
-pieces = re.findall(r'Source="([^"]*)"', open(os.path.join(mpi_dir, "flow_%06d.pvtu" % step)).read())
-m = field([os.path.join(mpi_dir, p) for p in pieces])
+s = snapshot(serial_dir, step)
+m = snapshot(mpi_dir, step)
 assert s.keys() == m.keys(), "the pieces do not cover the serial nodes"
 umax = max(max(abs(c) for c in v[0]) for v in s.values())
 pmax = max(abs(v[1]) for v in s.values())
@@ -34,7 +40,7 @@ dp = max(abs(s[k][1] - m[k][1]) for k in s) / pmax
 js, jm = json.load(open(os.path.join(serial_dir, "summary.json"))), json.load(open(os.path.join(mpi_dir, "summary.json")))
 flux = (f"; outlet flux {jm['inflow']['outlet_flux']:.9e}, serial {js['inflow']['outlet_flux']:.9e}"
         if js.get("inflow") else "")
-print(f"{jm['mpi_ranks']} ranks, step {step}: {len(s)} nodes, max |u - u_serial| / max |u| = {du:.3e}, "
+print(f"{jm.get('mpi_ranks', 'serial:')} ranks, step {step}: {len(s)} nodes, max |u - u_serial| / max |u| = {du:.3e}, "
       f"max |p - p_serial| / max |p| = {dp:.3e} (bound {bound:.0e}){flux}")
 assert du <= bound and dp <= bound, "differs from the serial depsim run"
 assert jm["status"] == "completed" and jm["steps"] == js["steps"]

@@ -4,23 +4,37 @@
 //! (`depsim_mpi::flow`). Outputs: each rank its cells' velocity and pressure as
 //! `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end, rank 0 the
 //! `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv` (its header:
-//! no particles) and `summary.json` (what the run did, its iterations, seconds by phase and,
-//! per rank, its nodes, peak memory and bytes sent a step). Progress and the result on rank
-//! 0. An error on a rank stops every rank with that rank's line (`distributed::agree`).
+//! no particles), `summary.json` (what the run did, its iterations, seconds by phase and,
+//! per rank, its nodes, peak memory and bytes sent a step) and `checkpoint.bin` every
+//! `output.checkpoint_every` steps and at the end. Progress and the result on rank 0. An
+//! error on a rank stops every rank with that rank's line (`distributed::agree`).
+//!
+//! The checkpoint is the serial run's file (`depsim::checkpoint`, the arrays of
+//! `Simulation::save_state` for a run without particles): rank 0 gathers the velocity, the
+//! pressure, their last change (the next Stokes solve's start) and the potential in the
+//! serial mesh's numbering (`DistributedFlow::gather_state`) and writes it whole. So
+//! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
+//! continue a serial checkpoint of a scenario without particles: every rank reads the file
+//! and takes its own nodes (`DistributedFlow::set_state`). On the same number of ranks the
+//! continuation is the uninterrupted run bit for bit; on another, or serially, it differs
+//! within the Stokes tolerance (another solve of the same steps).
 //!
 //! Not on ranks, refused in one line: a scenario with particles (the DLM step and the forces
-//! are not distributed), `--resume` (no checkpoints are written on ranks) and the hidden
-//! failure-injection flags. On one rank these go to the serial run.
+//! are not distributed), a checkpoint of one, and the hidden failure-injection flags. On one
+//! rank these, and `--resume`, go to the serial run.
 
 use crate::app::{self, AppError};
 use crate::distributed::{agree, peak_rss, per_rank, write_owned_piece, write_pvtu};
-use crate::run::RunArgs;
+use crate::run::{RunArgs, RunInfo, SavedRun};
+use depsim::checkpoint::{self, Checkpoint};
 use depsim::electrostatics::{needs_complex, PotentialOptions};
 use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
 use depsim::scenario::{Scenario, StokesChoice};
-use depsim_mpi::flow::DistributedFlow;
-use depsim_mpi::potential::{DistributedPotential, SlabComm};
+use depsim::simulation::{Iterations, RunTimes};
+use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
+use depsim_mpi::potential::{gather_on_root, DistributedPotential, SlabComm};
+use depsim_mpi::slab::place_rows;
 use serde_json::json;
 use std::path::Path;
 use std::time::Instant;
@@ -28,7 +42,7 @@ use std::time::Instant;
 /// `depsim run` under mpirun: `None` where the serial run serves (one rank with particles or
 /// `--resume`), else the distributed run's outcome.
 pub fn run(args: &RunArgs) -> Option<Result<(), AppError>> {
-    let (_, size) = crate::distributed::launcher_rank_size();
+    let (rank, size) = crate::distributed::launcher_rank_size();
     if size == 1 && args.resume.is_some() {
         return None;
     }
@@ -36,48 +50,92 @@ pub fn run(args: &RunArgs) -> Option<Result<(), AppError>> {
     if size == 1 && matches!(loaded, Ok(None)) {
         return None;
     }
+    if let Ok(Some(l)) = &loaded {
+        if let Some(c) = l
+            .resume
+            .as_ref()
+            .filter(|c| c.header.step >= l.info.n_steps)
+        {
+            if rank == 0 {
+                println!(
+                    "{}: the run is complete ({} of {} steps); nothing to resume",
+                    l.info.out.display(),
+                    c.header.step,
+                    l.info.n_steps
+                );
+            }
+            return Some(Ok(()));
+        }
+    }
     Some(run_on_ranks(args, loaded))
 }
 
-/// The scenario (with `--force`), its name and the output folder, or `None` if it has
-/// particles (the serial run's on one rank; refused on more).
-fn load(
-    args: &RunArgs,
-    size: usize,
-) -> Result<Option<(Scenario, String, std::path::PathBuf)>, AppError> {
-    if args.resume.is_some() {
-        return Err(AppError::input(format!(
-            "depsim run --resume on {size} MPI ranks: runs on MPI ranks write no checkpoints yet; \
-             resume on one rank"
-        )));
-    }
+/// What a run on ranks is (the scenario with `--force`, its text and name, the output
+/// folder, the steps) and for `--resume` the checkpoint it continues.
+struct Loaded {
+    info: RunInfo,
+    resume: Option<Checkpoint>,
+}
+
+/// The run, or `None` if its scenario has particles (the serial run's on one rank; refused
+/// on more).
+fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
     if args.fail_at_step.is_some() || args.fail_output_at_step.is_some() {
         return Err(AppError::input(format!(
             "--fail-at-step and --fail-output-at-step are not available on {size} MPI ranks"
         )));
     }
-    let (mut sc, stem, _) =
-        app::load_scenario_text(args.scenario.as_deref(), crate::run::DEFAULT_RUN_SCENARIO)?;
-    if let Some(f) = args.force {
-        sc.solver.force = f;
-    }
-    let particles = sc.particles.len() + sc.injections.iter().map(|j| j.count).sum::<usize>();
+    let loaded = match &args.resume {
+        // Every rank reads the checkpoint (the run's scenario, its step, the whole state).
+        Some(dir) => {
+            let (info, c) = crate::run::resumed(dir, args.scenario.as_deref())?;
+            Loaded {
+                info,
+                resume: Some(c),
+            }
+        }
+        None => {
+            let (mut sc, stem, text) = app::load_scenario_text(
+                args.scenario.as_deref(),
+                crate::run::DEFAULT_RUN_SCENARIO,
+            )?;
+            if let Some(f) = args.force {
+                sc.solver.force = f;
+            }
+            let out = args
+                .out
+                .clone()
+                .unwrap_or_else(|| std::path::PathBuf::from(format!("{stem}-run")));
+            Loaded {
+                info: RunInfo::new(sc, text, stem, out),
+                resume: None,
+            }
+        }
+    };
+    let particles = loaded.info.sc.particles.len()
+        + loaded
+            .info
+            .sc
+            .injections
+            .iter()
+            .map(|j| j.count)
+            .sum::<usize>();
     if particles > 0 {
         if size == 1 {
             return Ok(None);
         }
+        let what = match &args.resume {
+            Some(dir) => format!("--resume {}: the run's scenario", dir.display()),
+            None => "the scenario".into(),
+        };
         return Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: the scenario has {particles} particle{}, and the particles' DLM \
+            "depsim run on {size} MPI ranks: {what} has {particles} particle{}, and the particles' DLM \
              step and forces are not distributed yet (only scenarios without [[particles]] and [[injections]] \
              run on ranks); run it on one rank",
             if particles == 1 { "" } else { "s" }
         )));
     }
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| std::path::PathBuf::from(format!("{stem}-run")));
-    Ok(Some((sc, stem, out)))
+    Ok(Some(loaded))
 }
 
 /// The flow's parameters of a scenario on ranks: the serial run's (density, viscosity, dt, the
@@ -123,23 +181,187 @@ fn sent(comm: &SlabComm) -> (u64, u64) {
     (comm.halo_bytes, comm.reduce_bytes)
 }
 
-fn run_on_ranks(
-    args: &RunArgs,
-    loaded: Result<Option<(Scenario, String, std::path::PathBuf)>, AppError>,
+/// The state of checkpoint `c` in the distributed flow's terms (`n1`: the mesh's P1
+/// vertices); a checkpoint without "stokes_change" starts the next solve from the state.
+fn checkpoint_state(c: &Checkpoint, n1: usize) -> Result<GlobalFlowState, String> {
+    let u = c.array("u", None)?.to_vec();
+    let p = c.array("p", Some(n1))?.to_vec();
+    let (du, dp) = if c.has("stokes_change") {
+        let mut d = c.array("stokes_change", Some(u.len() + n1))?.to_vec();
+        let dp = d.split_off(u.len());
+        (d, dp)
+    } else {
+        (vec![0.0; u.len()], vec![0.0; n1])
+    };
+    Ok(GlobalFlowState {
+        time: c.array("time", Some(1))?[0],
+        u,
+        p,
+        du,
+        dp,
+    })
+}
+
+/// What the run did before this session and so far in it, for the checkpoint's record.
+struct Record {
+    pvd: Vec<(f64, String)>,
+    iterations: usize,
+    cycles: usize,
+    potential_cg: usize,
+    times: RunTimes,
+    resumed_at: Vec<usize>,
+    earlier_wall: f64,
+    earlier_setup: f64,
+}
+
+impl Record {
+    /// A new run's, or the one checkpoint `c` holds (of a run on ranks or a serial one).
+    fn of(c: Option<&Checkpoint>) -> Result<Record, String> {
+        let Some(c) = c else {
+            return Ok(Record {
+                pvd: Vec::new(),
+                iterations: 0,
+                cycles: 0,
+                potential_cg: 0,
+                times: RunTimes::default(),
+                resumed_at: Vec::new(),
+                earlier_wall: 0.0,
+                earlier_setup: 0.0,
+            });
+        };
+        let saved: SavedRun = serde_json::from_value(c.header.run.clone())
+            .map_err(|e| format!("the run record does not parse: {e}"))?;
+        let times = c.array("pvd_times", Some(saved.pvd_files.len()))?;
+        let mut resumed_at = saved.resumed_at;
+        resumed_at.push(c.header.step);
+        Ok(Record {
+            pvd: times.iter().copied().zip(saved.pvd_files).collect(),
+            iterations: saved.iterations.stokes_outer,
+            cycles: c.header.run["stokes_gmres_cycles"].as_u64().unwrap_or(0) as usize,
+            potential_cg: saved.iterations.potential,
+            times: saved.times,
+            resumed_at,
+            earlier_wall: saved.wall_seconds,
+            earlier_setup: saved.setup_seconds,
+        })
+    }
+}
+
+/// What a checkpoint cost on rank 0: bytes, seconds of the gather and of the write.
+#[derive(Default)]
+struct CheckpointCost {
+    step: Option<usize>,
+    bytes: u64,
+    gather_seconds: f64,
+    write_seconds: f64,
+    written: usize,
+}
+
+/// Writes `checkpoint.bin` of the state after `flow.steps` steps (collective): rank 0
+/// gathers the flow and writes the serial run's file whole (a temporary file renamed).
+/// `record` holds this session's totals; `phi` is the gathered potential (rank 0).
+#[allow(clippy::too_many_arguments)]
+fn save(
+    comm: &mut SlabComm,
+    flow: &DistributedFlow,
+    l: &Loaded,
+    record: &Record,
+    session: (f64, f64),
+    phi: Option<&[f64]>,
+    cost: &mut CheckpointCost,
 ) -> Result<(), AppError> {
+    let t = Instant::now();
+    let state = flow
+        .gather_state(comm)
+        .map_err(|e| AppError::failed(format!("checkpoint: {e}")));
+    let state = agree(comm, state)?;
+    let gathered = t.elapsed().as_secs_f64();
+    let written = match state {
+        Some(st) => {
+            let t = Instant::now();
+            let saved = SavedRun {
+                csv: TRAJECTORIES_HEADER.into(),
+                pvd_files: record.pvd.iter().map(|(_, f)| f.clone()).collect(),
+                times: record.times,
+                iterations: Iterations {
+                    potential: record.potential_cg,
+                    stokes_outer: record.iterations,
+                    ..Default::default()
+                },
+                hard_contacts: 0,
+                resumed_at: record.resumed_at.clone(),
+                wall_seconds: record.earlier_wall + session.0,
+                setup_seconds: record.earlier_setup + session.1,
+            };
+            let mut run = serde_json::to_value(saved).expect("serialise");
+            run["stokes_gmres_cycles"] = json!(record.cycles);
+            run["mpi_ranks"] = json!(comm.rank_size().1);
+            let mut c = Checkpoint::new(l.info.header(flow.steps, run));
+            // The arrays of `Simulation::save_state` for a run without particles.
+            c.push("time", vec![st.time]);
+            c.push("bodies", Vec::new());
+            c.push("u", st.u);
+            c.push("p", st.p);
+            let mut change = st.du;
+            change.extend_from_slice(&st.dp);
+            c.push("stokes_change", change);
+            c.push("stokes_interval", vec![f64::NAN; 2]);
+            if let Some(phi) = phi {
+                c.push("phi", phi.to_vec());
+            }
+            c.push("stats", vec![0.0, f64::INFINITY, f64::INFINITY, 0.0]);
+            c.push("pvd_times", record.pvd.iter().map(|(t, _)| *t).collect());
+            let bytes = c.to_bytes();
+            let w = app::write_whole(&l.info.out.join(checkpoint::FILE), &bytes).map_err(|e| {
+                AppError::failed(format!("writing into {}: {e}", l.info.out.display()))
+            });
+            cost.bytes = bytes.len() as u64;
+            cost.write_seconds += t.elapsed().as_secs_f64();
+            w
+        }
+        None => Ok(()),
+    };
+    agree(comm, written)?;
+    cost.gather_seconds += gathered;
+    cost.step = Some(flow.steps);
+    cost.written += 1;
+    Ok(())
+}
+
+/// The potential at every node in the serial numbering, on rank 0 (collective).
+fn gather_phi(comm: &mut SlabComm, dp: &DistributedPotential) -> Result<Option<Vec<f64>>, String> {
+    let (mut idx, mut val) = (Vec::new(), Vec::new());
+    for l in dp.owned_runs().iter().cloned().flatten() {
+        idx.push(dp.slab.global_node(l) as u64);
+        val.push(dp.phi[l]);
+    }
+    match gather_on_root(comm, &idx, &val) {
+        Some((i, v)) => place_rows(dp.slab.global_counts().0, 1, &i, &v).map(Some),
+        None => Ok(None),
+    }
+}
+
+/// trajectories.csv of a run without particles: its header.
+const TRAJECTORIES_HEADER: &str = "t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n";
+
+fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Result<(), AppError> {
     let t_start = Instant::now();
     let universe =
         mpi::initialize().ok_or_else(|| AppError::failed("MPI: initialisation failed"))?;
     let mut comm = SlabComm::new(&universe.world());
     let (rank, size) = comm.rank_size();
     let loaded = loaded.and_then(|l| {
-        let (sc, stem, out) = l.expect("particles refused in load");
-        depsim::limits::check_steps(&sc, args.allow_long)
+        let l = l.expect("particles refused in load");
+        depsim::limits::check_steps(&l.info.sc, args.allow_long)
             .map_err(|r| AppError::input(r.message))?;
-        let warnings = depsim::limits::check_run(&sc).map_err(|r| AppError::input(r.message))?;
-        Ok((sc, stem, out, warnings))
+        let warnings =
+            depsim::limits::check_run(&l.info.sc).map_err(|r| AppError::input(r.message))?;
+        let record = Record::of(l.resume.as_ref())
+            .map_err(|e| AppError::input(format!("--resume {}: {e}", l.info.out.display())))?;
+        Ok((l, warnings, record))
     });
-    let (sc, stem, out, warnings) = agree(&mut comm, loaded)?;
+    let (l, warnings, mut record) = agree(&mut comm, loaded)?;
+    let (sc, stem, out) = (&l.info.sc, &l.info.name, &l.info.out);
     let say = |m: String| {
         if rank == 0 && !args.silent {
             println!("{m}");
@@ -157,61 +379,91 @@ fn run_on_ranks(
             );
         }
     }
-    let checked = if rank == 0 {
-        app::check_out_dir(&out, args.overwrite)
+    let checked = if rank == 0 && l.resume.is_none() {
+        app::check_out_dir(out, args.overwrite)
     } else {
         Ok(())
     };
     agree(&mut comm, checked)?;
 
     // The potential (a real field: the serial run's particle-free field), then the flow.
-    let potential = if !sc.electrodes.is_empty() && !needs_complex(&sc) {
-        let dp = DistributedPotential::for_scenario(&sc, PotentialOptions::default(), &mut comm)
+    let potential = if !sc.electrodes.is_empty() && !needs_complex(sc) {
+        let dp = DistributedPotential::for_scenario(sc, PotentialOptions::default(), &mut comm)
             .map_err(AppError::input);
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
-        Some(agree(&mut comm, info)?)
+        let info = agree(&mut comm, info)?;
+        let phi =
+            gather_phi(&mut comm, &dp).map_err(|e| AppError::failed(format!("potential: {e}")));
+        Some((info, agree(&mut comm, phi)?))
     } else {
         None
     };
+    let (potential, phi) = match potential {
+        Some((i, phi)) => (Some(i), phi),
+        None => (None, None),
+    };
     let mesh =
-        depsim::electrostatics::scenario_mesh(&sc).map_err(|e| AppError::input(e.to_string()));
+        depsim::electrostatics::scenario_mesh(sc).map_err(|e| AppError::input(e.to_string()));
     let mesh = agree(&mut comm, mesh)?;
-    let flow = DistributedFlow::new(&mesh, flow_params(&sc), &mut comm)
+    let flow = DistributedFlow::new(&mesh, flow_params(sc), &mut comm)
         .map_err(|e| AppError::failed(format!("set-up: {e}")))
         .and_then(|mut f| {
             f.set_wall_motion(&sc.walls);
             if let Some(i) = &sc.inflow {
                 f.set_inflow(i, &mut comm).map_err(AppError::failed)?;
             }
+            if let Some(c) = &l.resume {
+                let n1 = f.stokes.slab.global_counts().1;
+                checkpoint_state(c, n1)
+                    .and_then(|st| f.set_state(&st, c.header.step))
+                    .map_err(|e| {
+                        AppError::input(format!(
+                            "--resume {}: {}: {e}",
+                            out.display(),
+                            checkpoint::FILE
+                        ))
+                    })?;
+            }
             Ok(f)
         });
     let mut flow = agree(&mut comm, flow)?;
-    // Rank 0 locks the folder and removes what an earlier run left in an --overwrite folder
-    // (its snapshots would join this run's series in ParaView).
+    // Rank 0 locks the folder and, for a new run, removes what an earlier run left in an
+    // --overwrite folder (its snapshots would join this run's series in ParaView).
     let lock = if rank == 0 {
-        app::lock_out_dir(&out, Some(args.overwrite)).and_then(|l| {
-            crate::run::remove_run_files(&out)
-                .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
-            Ok(Some(l))
+        let fresh = l.resume.is_none();
+        app::lock_out_dir(out, fresh.then_some(args.overwrite)).and_then(|lock| {
+            if fresh {
+                crate::run::remove_run_files(out)
+                    .map_err(|e| AppError::failed(format!("--out {}: {e}", out.display())))?;
+            }
+            Ok(Some(lock))
         })
     } else {
         Ok(None)
     };
     let _lock = agree(&mut comm, lock)?;
     let setup = t_start.elapsed().as_secs_f64();
-    let n_steps = sc.time.n_steps();
+    let n_steps = l.info.n_steps;
     let every = sc.output.every.max(1);
     let c = sc.domain.cells;
     say(format!(
         "{}: {}x{}x{} cells, no particles, {n_steps} steps of {:e} s, on {size} MPI ranks (slabs along {})",
-        if sc.title.is_empty() { &stem } else { &sc.title },
+        if sc.title.is_empty() { stem } else { &sc.title },
         c[0],
         c[1],
         c[2],
         sc.time.dt,
         ["x", "y", "z"][flow.stokes.slab.axis]
     ));
+    if l.resume.is_some() {
+        say(format!(
+            "resuming {} after step {} (t = {:.4e} s)",
+            out.display(),
+            flow.steps,
+            flow.time
+        ));
+    }
     if let Some(p) = &potential {
         say(format!(
             "set-up {setup:.2} s; the particle-free potential: {} distributed CG iterations to {:.2e}",
@@ -222,12 +474,48 @@ fn run_on_ranks(
     }
 
     let at_setup = sent(&comm);
-    let mut pvd: Vec<(f64, String)> = Vec::new();
     let (mut stokes_s, mut advection_s, mut output_s) = (0.0, 0.0, 0.0);
     let (mut iterations, mut cycles) = (0usize, 0usize);
+    let first = flow.steps + 1;
     let mut step_seconds = Vec::with_capacity(n_steps);
     let mut failed = None;
-    for step in 1..=n_steps {
+    let mut interrupted = false;
+    let mut cost = CheckpointCost::default();
+    let ck = sc.output.checkpoint_every;
+    record.potential_cg += potential.as_ref().map_or(0, |p| p.iterations);
+    // The record a checkpoint after this session's steps so far holds.
+    let so_far = |record: &Record, s: [f64; 3], it: [usize; 2]| Record {
+        pvd: record.pvd.clone(),
+        iterations: record.iterations + it[0],
+        cycles: record.cycles + it[1],
+        potential_cg: record.potential_cg,
+        times: RunTimes {
+            stokes: record.times.stokes + s[0],
+            advection: record.times.advection + s[1],
+            output: record.times.output + s[2],
+            ..record.times
+        },
+        resumed_at: record.resumed_at.clone(),
+        earlier_wall: record.earlier_wall,
+        earlier_setup: record.earlier_setup,
+    };
+    // The checkpoint of the state after the steps so far (collective).
+    macro_rules! save_now {
+        () => {
+            let r = so_far(
+                &record,
+                [stokes_s, advection_s, output_s],
+                [iterations, cycles],
+            );
+            let session = (t_start.elapsed().as_secs_f64(), setup);
+            save(&mut comm, &flow, &l, &r, session, phi.as_deref(), &mut cost)?;
+        };
+    }
+    for step in first..=n_steps {
+        if args.stop_after_step == Some(step - 1) {
+            interrupted = true;
+            break;
+        }
         let t = Instant::now();
         let report = flow.step(&mut comm).map_err(AppError::failed);
         let report = match agree(&mut comm, report) {
@@ -248,15 +536,15 @@ fn run_on_ranks(
             let written = write_piece(&flow, &out.join(format!("{name}_{rank:04}.vtu")))
                 .map_err(|e| AppError::failed(format!("writing into {}: {e}", out.display())));
             agree(&mut comm, written)?;
+            record.pvd.push((flow.time, format!("{name}.pvtu")));
             if rank == 0 {
                 let pieces: Vec<String> = (0..size).map(|r| format!("{name}_{r:04}.vtu")).collect();
-                pvd.push((flow.time, format!("{name}.pvtu")));
                 let index = write_pvtu(
                     &out.join(format!("{name}.pvtu")),
                     &pieces,
                     &[("velocity [m/s]", 3), ("pressure [Pa]", 1)],
                 )
-                .and_then(|_| write_pvd(&out.join("flow.pvd"), &pvd))
+                .and_then(|_| write_pvd(&out.join("flow.pvd"), &record.pvd))
                 .map_err(|e| AppError::failed(format!("writing into {}: {e}", out.display())));
                 agree(&mut comm, index)?;
             } else {
@@ -269,9 +557,17 @@ fn run_on_ranks(
                 step_seconds.iter().sum::<f64>() / step_seconds.len() as f64
             ));
         }
+        if ck > 0 && step % ck == 0 && step < n_steps {
+            save_now!();
+        }
         output_s += t_out.elapsed().as_secs_f64();
     }
-    let steps = flow.steps;
+    // The end: a checkpoint unless a step failed (the last one stays) or the loop's was of
+    // this step.
+    if failed.is_none() && cost.step != Some(flow.steps) {
+        save_now!();
+    }
+    let steps = flow.steps - (first - 1);
     let bytes = sent(&comm);
     let per_step = |b: u64, a: u64| {
         if steps > 0 {
@@ -315,6 +611,7 @@ fn run_on_ranks(
     let axis_name = ["x", "y", "z"][flow.stokes.slab.axis];
     let written = if rank == 0 {
         let status = match &failed {
+            None if interrupted => json!("interrupted"),
             None => json!("completed"),
             Some(_) => json!("failed"),
         };
@@ -339,8 +636,10 @@ fn run_on_ranks(
             "scenario": sc,
             "mpi_ranks": size,
             "slab_axis": axis_name,
-            "steps": steps,
+            "steps": flow.steps,
+            "steps_this_session": steps,
             "steps_of_run": n_steps,
+            "resumed_at_steps": record.resumed_at,
             "time": flow.time,
             "seconds": {
                 "total": total,
@@ -356,6 +655,11 @@ fn run_on_ranks(
                 "stokes_gmres": iterations,
                 "stokes_gmres_cycles": cycles,
                 "potential_cg": potential.as_ref().map(|p| p.iterations),
+                "whole_run": {
+                    "stokes": record.iterations + iterations,
+                    "stokes_gmres_cycles": record.cycles + cycles,
+                    "note": "Stokes iterations of every session, a serial session's its outer iterations",
+                },
             },
             "inflow": sc.inflow.map(|i| json!({
                 "inlet": i.wall.name(),
@@ -363,14 +667,23 @@ fn run_on_ranks(
                 "inlet_flux": inlet_flux,
                 "outlet_flux": outlet_flux,
             })),
-            "checkpoint": {"file": null, "note": "runs on MPI ranks write no checkpoint; --resume is refused on ranks"},
+            "checkpoint": {
+                "file": checkpoint::FILE,
+                "step": cost.step,
+                "every": ck,
+                "written_this_session": cost.written,
+                "bytes": cost.bytes,
+                "gather_seconds": cost.gather_seconds,
+                "write_seconds": cost.write_seconds,
+                "resume": format!("mpirun -n P depsim run --resume {}", out.display()),
+            },
             "ranks": ranks,
             "particles": [],
-            "not_computed": "on MPI ranks: no checkpoint, no pictures; the Stokes step is GMRES whatever solver.stokes says",
+            "not_computed": "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says",
         });
         app::write_whole(
             &out.join("trajectories.csv"),
-            b"t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n",
+            TRAJECTORIES_HEADER.as_bytes(),
         )
         .and_then(|_| {
             app::write_whole(
@@ -390,6 +703,21 @@ fn run_on_ranks(
         let _ = step;
         return Err(e);
     }
+    if interrupted {
+        let m = format!(
+            "stopped after step {} of {n_steps} (t = {:.4e} s); checkpoint, trajectories.csv and \
+             summary.json written. Continue with: mpirun -n P depsim run --resume {}",
+            flow.steps,
+            flow.time,
+            out.display()
+        );
+        // Rank 0 says it; every rank exits with the status.
+        return Err(AppError::interrupted(if rank == 0 {
+            m
+        } else {
+            String::new()
+        }));
+    }
     say(format!(
         "{steps} steps in {:.2} s ({:.3} s a step: Stokes {:.3}, advection {:.3}); {iterations} GMRES iterations; \
          peak memory per rank {} MB; bytes sent per rank a step {}",
@@ -407,7 +735,7 @@ fn run_on_ranks(
     say(format!(
         "wrote {}: summary.json, flow.pvd, {} snapshots of {size} pieces",
         out.display(),
-        pvd.len()
+        record.pvd.len()
     ));
     Ok(())
 }

@@ -104,16 +104,16 @@ fn install_interrupt_handler() {
 
 /// What a run is: its scenario (with `--force` applied), the scenario's text and name, the
 /// output folder, the number of steps.
-struct RunInfo {
-    sc: Scenario,
-    text: String,
-    name: String,
-    out: PathBuf,
-    n_steps: usize,
+pub(crate) struct RunInfo {
+    pub(crate) sc: Scenario,
+    pub(crate) text: String,
+    pub(crate) name: String,
+    pub(crate) out: PathBuf,
+    pub(crate) n_steps: usize,
 }
 
 impl RunInfo {
-    fn new(sc: Scenario, text: String, name: String, out: PathBuf) -> RunInfo {
+    pub(crate) fn new(sc: Scenario, text: String, name: String, out: PathBuf) -> RunInfo {
         let n_steps = sc.time.n_steps();
         RunInfo {
             sc,
@@ -121,6 +121,20 @@ impl RunInfo {
             name,
             out,
             n_steps,
+        }
+    }
+
+    /// The header of a checkpoint of the state after `step` steps; `run` is the run's record.
+    pub(crate) fn header(&self, step: usize, run: Value) -> Header {
+        Header {
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            scenario_toml: self.text.clone(),
+            scenario_name: self.name.clone(),
+            force: self.sc.solver.force.name().to_string(),
+            step,
+            n_steps: self.n_steps,
+            run,
+            arrays: Vec::new(),
         }
     }
 
@@ -145,7 +159,10 @@ fn fresh(args: &RunArgs) -> Result<RunInfo, AppError> {
 }
 
 /// The run in `dir` and its checkpoint; `scenario`, when given, must be the run's own.
-fn resumed(dir: &Path, scenario: Option<&Path>) -> Result<(RunInfo, Checkpoint), AppError> {
+pub(crate) fn resumed(
+    dir: &Path,
+    scenario: Option<&Path>,
+) -> Result<(RunInfo, Checkpoint), AppError> {
     let refuse = |m: String| AppError::input(format!("--resume {}: {m}", dir.display()));
     if !dir.is_dir() {
         return Err(refuse("no such folder".into()));
@@ -259,16 +276,18 @@ struct Progress {
 }
 
 /// The integer and text part of [`Progress`] in a checkpoint header.
+/// A run on MPI ranks (`mpi_run`) writes the same record, its own totals added under other
+/// keys, which this one ignores.
 #[derive(Serialize, Deserialize)]
-struct SavedRun {
-    csv: String,
-    pvd_files: Vec<String>,
-    times: RunTimes,
-    iterations: Iterations,
-    hard_contacts: usize,
-    resumed_at: Vec<usize>,
-    wall_seconds: f64,
-    setup_seconds: f64,
+pub(crate) struct SavedRun {
+    pub(crate) csv: String,
+    pub(crate) pvd_files: Vec<String>,
+    pub(crate) times: RunTimes,
+    pub(crate) iterations: Iterations,
+    pub(crate) hard_contacts: usize,
+    pub(crate) resumed_at: Vec<usize>,
+    pub(crate) wall_seconds: f64,
+    pub(crate) setup_seconds: f64,
 }
 
 impl Progress {
@@ -325,16 +344,9 @@ impl Progress {
             wall_seconds: self.wall(),
             setup_seconds: self.setup(),
         };
-        let mut c = Checkpoint::new(Header {
-            version: env!("CARGO_PKG_VERSION").to_string(),
-            scenario_toml: info.text.clone(),
-            scenario_name: info.name.clone(),
-            force: info.sc.solver.force.name().to_string(),
-            step: self.step,
-            n_steps: info.n_steps,
-            run: serde_json::to_value(saved).expect("serialise"),
-            arrays: Vec::new(),
-        });
+        let mut c = Checkpoint::new(
+            info.header(self.step, serde_json::to_value(saved).expect("serialise")),
+        );
         sim.save_state(&mut c);
         c.push("pvd_times", self.pvd.iter().map(|(t, _)| *t).collect());
         write_whole(&info.out.join(checkpoint::FILE), &c.to_bytes())?;

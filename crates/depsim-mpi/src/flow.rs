@@ -13,7 +13,8 @@
 //! whose velocity carries a foot point past that stops every rank with one line naming the
 //! step, the displacement in cells and what the halo allows.
 
-use crate::potential::SlabComm;
+use crate::potential::{gather_rows_on_root, SlabComm};
+use crate::slab::place_rows;
 use crate::stokes::{DistributedStokes, DistributedStokesInfo};
 use depsim::flow::{face_flux, on_inlet, wall_motion_at, FlowParams};
 use depsim::linalg::vec3;
@@ -265,6 +266,96 @@ impl DistributedFlow {
         self.time += self.params.dt;
         self.steps += 1;
         Ok(FlowStepReport { stokes, seconds })
+    }
+}
+
+/// The state the next distributed step starts from, in the serial solver's global numbering
+/// (`Mesh::p2_index`, `Mesh::p1_index`) and layout (`FlowSolver`'s `u.concat()`): what a
+/// checkpoint of a particle-free run holds, whatever the number of ranks that wrote it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GlobalFlowState {
+    /// Simulated time (s).
+    pub time: f64,
+    /// Velocity at the P2 nodes, the three components one after another.
+    pub u: Vec<f64>,
+    /// Pressure at the P1 vertices.
+    pub p: Vec<f64>,
+    /// The last step's change of the velocity (as `u`) and of the pressure, the extrapolated
+    /// start of the next Stokes solve (`FlowParams::extrapolate`).
+    pub du: Vec<f64>,
+    /// The pressure's change.
+    pub dp: Vec<f64>,
+}
+
+impl DistributedFlow {
+    /// The state gathered on rank 0 (`None` on the others): each rank sends its owned nodes
+    /// and vertices with their global indices, so rank 0 holds one copy of the whole
+    /// velocity and pressure (collective).
+    pub fn gather_state(&self, comm: &mut SlabComm) -> Result<Option<GlobalFlowState>, String> {
+        let slab = &self.stokes.slab;
+        let (n2, n1) = slab.global_counts();
+        let (mut i2, mut v2) = (Vec::new(), Vec::new());
+        for n in self.stokes.owned_runs().iter().cloned().flatten() {
+            i2.push(slab.global_node(n) as u64);
+            v2.extend((0..3).map(|c| self.u[c][n]));
+            v2.extend((0..3).map(|c| self.du[c][n]));
+        }
+        let (mut i1, mut v1) = (Vec::new(), Vec::new());
+        for v in self.stokes.owned_p1_runs().iter().cloned().flatten() {
+            i1.push(slab.global_p1(v) as u64);
+            v1.extend([self.p[v], self.dp[v]]);
+        }
+        let g2 = gather_rows_on_root(comm, &i2, &v2, 6);
+        let g1 = gather_rows_on_root(comm, &i1, &v1, 2);
+        let (Some((i2, v2)), Some((i1, v1))) = (g2, g1) else {
+            return Ok(None);
+        };
+        let mut a2 = place_rows(n2, 6, &i2, &v2).map_err(|e| format!("velocity: {e}"))?;
+        let mut a1 = place_rows(n1, 2, &i1, &v1).map_err(|e| format!("pressure: {e}"))?;
+        let du = a2.split_off(3 * n2);
+        let dp = a1.split_off(n1);
+        Ok(Some(GlobalFlowState {
+            time: self.time,
+            u: a2,
+            p: a1,
+            du,
+            dp,
+        }))
+    }
+
+    /// Puts `state` (every rank the whole of it) into this rank's nodes, ghosts included (the
+    /// owners' values, as a halo exchange leaves them), with `steps` steps taken; the lengths
+    /// must be the global mesh's.
+    pub fn set_state(&mut self, state: &GlobalFlowState, steps: usize) -> Result<(), String> {
+        let slab = &self.stokes.slab;
+        let (n2, n1) = slab.global_counts();
+        for (name, len, want) in [
+            ("u", state.u.len(), 3 * n2),
+            ("du", state.du.len(), 3 * n2),
+            ("p", state.p.len(), n1),
+            ("dp", state.dp.len(), n1),
+        ] {
+            if len != want {
+                return Err(format!(
+                    "the checkpoint's {name} has {len} values, the mesh {want} (another mesh?)"
+                ));
+            }
+        }
+        for n in 0..self.u[0].len() {
+            let g = slab.global_node(n);
+            for c in 0..3 {
+                self.u[c][n] = state.u[c * n2 + g];
+                self.du[c][n] = state.du[c * n2 + g];
+            }
+        }
+        for v in 0..self.p.len() {
+            let g = slab.global_p1(v);
+            self.p[v] = state.p[g];
+            self.dp[v] = state.dp[g];
+        }
+        self.time = state.time;
+        self.steps = steps;
+        Ok(())
     }
 }
 

@@ -185,29 +185,44 @@ impl SlabComm {
 /// Each rank's `(index, value)` pairs gathered on rank 0, in rank order (`None` on the other
 /// ranks): the owned entries of a distributed vector with their global indices.
 pub fn gather_on_root(comm: &SlabComm, idx: &[u64], val: &[f64]) -> Option<(Vec<u64>, Vec<f64>)> {
+    gather_rows_on_root(comm, idx, val, 1)
+}
+
+/// As [`gather_on_root`] with `per` values a row: `val` holds `per` values for each index of
+/// `idx`, row after row, and so does the gathered vector.
+pub fn gather_rows_on_root(
+    comm: &SlabComm,
+    idx: &[u64],
+    val: &[f64],
+    per: usize,
+) -> Option<(Vec<u64>, Vec<f64>)> {
+    assert_eq!(val.len(), per * idx.len(), "per values a row");
     let (rank, size) = comm.rank_size();
     let root = comm.cart.process_at_rank(0);
     let n = idx.len() as i32;
     if rank == 0 {
         let mut counts = vec![0i32; size];
         root.gather_into_root(&n, &mut counts[..]);
-        let displs: Vec<i32> = counts
-            .iter()
-            .scan(0, |a, &c| {
-                let d = *a;
-                *a += c;
-                Some(d)
-            })
-            .collect();
+        let displs = |k: i32| -> Vec<i32> {
+            counts
+                .iter()
+                .scan(0, |a, &c| {
+                    let d = *a;
+                    *a += k * c;
+                    Some(d)
+                })
+                .collect()
+        };
         let total: usize = counts.iter().map(|&c| c as usize).sum();
-        let (mut gi, mut gv) = (vec![0u64; total], vec![0.0; total]);
+        let (mut gi, mut gv) = (vec![0u64; total], vec![0.0; per * total]);
         root.gather_varcount_into_root(
             idx,
-            &mut PartitionMut::new(&mut gi[..], &counts[..], &displs[..]),
+            &mut PartitionMut::new(&mut gi[..], &counts[..], &displs(1)[..]),
         );
+        let counts_v: Vec<i32> = counts.iter().map(|&c| per as i32 * c).collect();
         root.gather_varcount_into_root(
             val,
-            &mut PartitionMut::new(&mut gv[..], &counts[..], &displs[..]),
+            &mut PartitionMut::new(&mut gv[..], &counts_v[..], &displs(per as i32)[..]),
         );
         Some((gi, gv))
     } else {

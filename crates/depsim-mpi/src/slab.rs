@@ -371,6 +371,54 @@ impl Slab {
     }
 }
 
+impl Slab {
+    /// The global P1 vertex (the serial mesh's numbering, `Mesh::p1_index`) of local P1
+    /// vertex `v`.
+    pub fn global_p1(&self, v: usize) -> usize {
+        let d = self.local_p1_dims();
+        let mut q = [v % d[0], (v / d[0]) % d[1], v / (d[0] * d[1])];
+        q[self.axis] += self.local_cells.start;
+        let g = self.global_cells.map(|c| c + 1);
+        q[0] + g[0] * (q[1] + g[1] * q[2])
+    }
+
+    /// The number of P2 nodes and of P1 vertices of the global mesh.
+    pub fn global_counts(&self) -> (usize, usize) {
+        (
+            self.global_dims().iter().product(),
+            self.global_cells.iter().map(|c| c + 1).product(),
+        )
+    }
+}
+
+/// Rows gathered from the ranks (each index of `idx` with `per` values of `val`, row after
+/// row) put in global order, one array after another: value `c` of the row of index `i` at
+/// `c * n + i`. Every index of `0..n` must come exactly once (the owned rows of all ranks).
+pub fn place_rows(n: usize, per: usize, idx: &[u64], val: &[f64]) -> Result<Vec<f64>, String> {
+    if val.len() != per * idx.len() {
+        return Err(format!(
+            "{} values for {} rows of {per}",
+            val.len(),
+            idx.len()
+        ));
+    }
+    let mut out = vec![0.0; per * n];
+    let mut seen = vec![false; n];
+    for (r, &i) in idx.iter().enumerate() {
+        let i = i as usize;
+        if i >= n || std::mem::replace(&mut seen[i], true) {
+            return Err(format!("row {i} of {n}: out of range or twice"));
+        }
+        for c in 0..per {
+            out[c * n + i] = val[per * r + c];
+        }
+    }
+    match seen.iter().position(|&s| !s) {
+        Some(i) => Err(format!("row {i} of {n}: missing")),
+        None => Ok(out),
+    }
+}
+
 /// Ascending indices as runs of consecutive ones.
 fn runs_of(nodes: impl Iterator<Item = usize>) -> Vec<Range<usize>> {
     let mut runs: Vec<Range<usize>> = vec![];
@@ -403,6 +451,59 @@ mod tests {
     use depsim::assembly::{Dirichlet, P2Pattern};
     use depsim::electrostatics::{assemble_system, PotentialOptions};
     use depsim::fem::CellReference;
+
+    /// The owned rows of every rank, each a field's value at its global node, placed in
+    /// global order give that field back; each local node and vertex reads the global entry
+    /// of its position (the P1 vertex through the P2 node at it, `Mesh::p1_index` of half its
+    /// half-line coordinates).
+    #[test]
+    fn owned_rows_of_all_ranks_place_every_global_node_once() {
+        for cells in [[4, 3, 6], [6, 4, 4], [3, 5, 4]] {
+            let g = Mesh::uniform([1.0, 1.0, 1.0], cells);
+            let (n2, n1) = (g.n_p2(), g.n_p1());
+            for ranks in 1..=max_ranks(cells[slab_axis(cells)]) {
+                let (mut i2, mut v2, mut i1, mut v1) = (vec![], vec![], vec![], vec![]);
+                for rank in 0..ranks {
+                    let s = Slab::new(cells, ranks, rank).unwrap();
+                    assert_eq!(s.global_counts(), (n2, n1));
+                    for n in s.owned_runs().into_iter().flatten() {
+                        let k = s.global_node(n);
+                        i2.push(k as u64);
+                        v2.extend([k as f64, -(k as f64)]);
+                    }
+                    for v in s.p1_owned_runs().into_iter().flatten() {
+                        i1.push(s.global_p1(v) as u64);
+                        v1.push(s.global_p1(v) as f64);
+                    }
+                    let d = s.local_p1_dims();
+                    for v in 0..d.iter().product() {
+                        let q = g.p2_coords(s.global_node(s.p2_of_p1(v)));
+                        assert_eq!(s.global_p1(v), g.p1_index(q.map(|c| c / 2)));
+                    }
+                }
+                let a = place_rows(n2, 2, &i2, &v2).unwrap();
+                assert!((0..n2).all(|k| a[k] == k as f64 && a[n2 + k] == -(k as f64)));
+                let b = place_rows(n1, 1, &i1, &v1).unwrap();
+                assert!((0..n1).all(|k| b[k] == k as f64), "{cells:?} on {ranks}");
+            }
+        }
+    }
+
+    #[test]
+    fn rows_missing_twice_or_out_of_range_are_refused() {
+        assert!(place_rows(3, 1, &[0, 2], &[1.0, 2.0])
+            .unwrap_err()
+            .contains("row 1 of 3: missing"));
+        assert!(place_rows(2, 1, &[0, 0], &[1.0, 2.0])
+            .unwrap_err()
+            .contains("twice"));
+        assert!(place_rows(2, 1, &[0, 2], &[1.0, 2.0]).is_err());
+        assert!(place_rows(2, 2, &[0, 1], &[1.0, 2.0]).is_err());
+        assert_eq!(
+            place_rows(2, 2, &[1, 0], &[1.0, 2.0, 3.0, 4.0]).unwrap(),
+            [3.0, 1.0, 4.0, 2.0]
+        );
+    }
 
     #[test]
     fn the_axis_is_the_one_with_most_cells_ties_to_the_highest() {
