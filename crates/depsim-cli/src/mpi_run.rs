@@ -305,10 +305,12 @@ fn save(
             let mut change = st.du;
             change.extend_from_slice(&st.dp);
             c.push("stokes_change", change);
+            // No Chebyshev interval of the serial solver's: a serial resume finds its own.
             c.push("stokes_interval", vec![f64::NAN; 2]);
             if let Some(phi) = phi {
                 c.push("phi", phi.to_vec());
             }
+            // The particle statistics as a run without particles leaves them (nothing met).
             c.push("stats", vec![0.0, f64::INFINITY, f64::INFINITY, 0.0]);
             c.push("pvd_times", record.pvd.iter().map(|(t, _)| *t).collect());
             let bytes = c.to_bytes();
