@@ -2,9 +2,9 @@
 //! sphere, the nearest other surface and the spheres within a reach, and gives every
 //! particle's point-dipole pair force by a Barnes-Hut sum.
 //!
-//! Why: the force stage looked at every other particle for each particle (the stress
-//! surface's clearance, the shell's neighbours, the nearest gap, the dipole pair force), N^2
-//! a step. On the balanced tree a nearest or within query visits O(log N) nodes, and the pair
+//! Why: looking at every other particle for each particle (the stress surface's clearance,
+//! the shell's neighbours, the nearest gap, the dipole pair force) costs N^2 a step. On the
+//! balanced tree a nearest or within query visits O(log N) nodes, and the pair
 //! sum costs N log N at a fixed opening angle. Written here rather than taken from a k-d
 //! tree crate because the queries are on sphere surfaces of unequal radii (gaps, not centre
 //! distances) and the pair sum needs the nodes' multipole moments, which such crates do not
@@ -17,8 +17,8 @@
 //! p_j,a d_j,b d_j,e (the Taylor expansion of each dipole's kernel in d_j), s the node's half
 //! diagonal. A node is used whole where s / |R| < theta, else its children are looked at,
 //! down to the leaves' own particles one by one. Its cost per particle grows as log N only
-//! once the near field (the particles within s / theta of it, about 600 at theta = 0.3)
-//! is a small part of the whole: measured on random spheres at a fixed density, 0.010 /
+//! once the near field (the particles within s / theta of it, several hundred at theta =
+//! 0.3) is a small part of the whole: measured on random spheres at a fixed density, 0.010 /
 //! 0.033 / 0.10 / 0.31 s at N = 1000 / 2000 / 4000 / 8000 against 0.0076 / 0.030 / 0.12 /
 //! 0.50 s for every pair. A fast multipole method would be linear at any N; it is not built.
 
