@@ -308,20 +308,27 @@ fn tree_of(particles: &[ForceParticle]) -> SphereTree {
     SphereTree::new(&centers, &radii)
 }
 
-/// [`clearance`] of every particle, the nearest surfaces found on `tree` (of `particles`).
-fn clearances(particles: &[ForceParticle], tree: &SphereTree, size: [f64; 3]) -> Vec<f64> {
-    (0..particles.len())
-        .map(|i| {
-            let nearest = tree.nearest(i).map_or(f64::INFINITY, |(_, g)| g);
-            clearance_with_gap(&particles[i], size, nearest)
-        })
+/// The gap from each particle's surface to the nearest other one (`None` for a lone particle),
+/// found on `tree` (of those particles).
+fn nearest_gaps(tree: &SphereTree) -> Vec<Option<f64>> {
+    (0..tree.len())
+        .map(|i| tree.nearest(i).map(|(_, g)| g))
+        .collect()
+}
+
+/// [`clearance`] of every particle from its nearest gap.
+fn clearances(particles: &[ForceParticle], gaps: &[Option<f64>], size: [f64; 3]) -> Vec<f64> {
+    particles
+        .iter()
+        .zip(gaps)
+        .map(|(p, g)| clearance_with_gap(p, size, g.unwrap_or(f64::INFINITY)))
         .collect()
 }
 
 /// The integration radius a + fraction * clearance of every particle ([`mst_radius`]), in
 /// time growing as N log N.
 pub fn mst_radii(particles: &[ForceParticle], size: [f64; 3], fraction: f64) -> Vec<f64> {
-    clearances(particles, &tree_of(particles), size)
+    clearances(particles, &nearest_gaps(&tree_of(particles)), size)
         .into_iter()
         .zip(particles)
         .map(|(c, p)| p.radius + fraction * c)
@@ -625,9 +632,10 @@ impl ElectricForces {
         }
         let size = particle_free.mesh.size();
         let tree = tree_of(particles);
+        let gaps = nearest_gaps(&tree);
         let clear = match mst {
             Mst::None => vec![],
-            _ => clearances(particles, &tree, size),
+            _ => clearances(particles, &gaps, size),
         };
         for (i, p) in particles.iter().enumerate() {
             if !(p.radius.is_finite()
@@ -695,7 +703,8 @@ impl ElectricForces {
                     let g = &q.shell;
                     // The gaps to the walls and the other particles bound it too: the
                     // references reach down to 0.96 cells.
-                    let gap = patch::surface_gap(&tree, i, size, g.edge_distance);
+                    let gap =
+                        patch::surface_gap(p.center, p.radius, gaps[i], size, g.edge_distance);
                     let room = (g.r2 - p.radius).min(gap) / q.h_fine;
                     (q.force, q.torque, g.r2, room, Some(g.clone()))
                 }
@@ -742,7 +751,7 @@ impl ElectricForces {
                 torque_pd = scale(2.0 * c, cross(free[i].e, e_im(&free[i])));
             }
             let pair = pairs[i];
-            let gap = tree.nearest(i).map(|(_, g)| g / p.radius);
+            let gap = gaps[i].map(|g| g / p.radius);
             let e2 = dot(free[i].e, free[i].e);
             let g2 = norm(free[i].grad_e2);
             // l = |E| / |grad|E|| = 2 |E|^2 / |grad|E|^2|.

@@ -28,6 +28,35 @@ use std::f64::consts::PI;
 /// Particles in a leaf.
 const LEAF: usize = 8;
 
+/// The nodes a depth-first walk has still to visit, on the stack frame: a walk holds at most
+/// one pending sibling per level plus the two children just pushed, and the median splits
+/// keep the depth below log2(N) + 1, so 130 entries serve any N a machine can hold. The
+/// queries run once per particle per step and allocate nothing.
+struct NodeStack {
+    items: [usize; 130],
+    len: usize,
+}
+
+impl NodeStack {
+    fn root() -> NodeStack {
+        NodeStack {
+            items: [0; 130],
+            len: 1,
+        }
+    }
+
+    fn pop(&mut self) -> Option<usize> {
+        self.len = self.len.checked_sub(1)?;
+        Some(self.items[self.len])
+    }
+
+    fn push2(&mut self, a: usize, b: usize) {
+        self.items[self.len] = a;
+        self.items[self.len + 1] = b;
+        self.len += 2;
+    }
+}
+
 /// Opening angle of [`SphereTree::dipole_pair_forces`]: a node is summed whole where its
 /// half diagonal is below this fraction of its distance. Measured (the tests below and in
 /// `forces`): on 1000 random spheres with aligned and with random moments the largest error
@@ -169,7 +198,10 @@ impl SphereTree {
     /// ([`SphereTree::gap`]; the lowest index among equal gaps); `None` for a lone sphere.
     pub fn nearest(&self, i: usize) -> Option<(usize, f64)> {
         let mut best: Option<(usize, f64)> = None;
-        let mut stack = vec![0];
+        if self.nodes.is_empty() {
+            return None;
+        }
+        let mut stack = NodeStack::root();
         while let Some(id) = stack.pop() {
             let node = &self.nodes[id];
             if best.is_some_and(|(_, g)| self.gap_bound(i, node) > g) {
@@ -183,9 +215,9 @@ impl SphereTree {
                         self.gap_bound(i, &self.nodes[r]),
                     );
                     if bl <= br {
-                        stack.extend([r, l]);
+                        stack.push2(r, l);
                     } else {
-                        stack.extend([l, r]);
+                        stack.push2(l, r);
                     }
                 }
                 None => {
@@ -215,7 +247,7 @@ impl SphereTree {
         if self.nodes.is_empty() {
             return;
         }
-        let mut stack = vec![0];
+        let mut stack = NodeStack::root();
         while let Some(id) = stack.pop() {
             let node = &self.nodes[id];
             // The bound is exact to rounding; a sphere just above it is tested below.
@@ -223,7 +255,7 @@ impl SphereTree {
                 continue;
             }
             match node.children {
-                Some((l, r)) => stack.extend([l, r]),
+                Some((l, r)) => stack.push2(l, r),
                 None => out.extend(
                     self.order[node.start..node.end]
                         .iter()

@@ -29,17 +29,23 @@ const KEEP_MARGIN: f64 = 0.25;
 /// every electrode edge, wall and other particle.
 const ROOM_KEEP: f64 = 0.35;
 
-/// The smallest gap \[m\] from the surface of particle `i` of the spheres of `tree` to an
+/// The smallest gap \[m\] from the surface of a particle (centre `c`, radius `a`) to an
 /// electrode edge (its centre `edge_distance` from the nearest), a wall of the box `size` or
-/// another particle.
-pub fn surface_gap(tree: &SphereTree, i: usize, size: [f64; 3], edge_distance: f64) -> f64 {
-    let (c, a) = (tree.center(i), tree.radius(i));
+/// the nearest other particle (`nearest`: that gap, `None` for a lone particle;
+/// [`SphereTree::nearest`]).
+pub fn surface_gap(
+    c: [f64; 3],
+    a: f64,
+    nearest: Option<f64>,
+    size: [f64; 3],
+    edge_distance: f64,
+) -> f64 {
     let mut gap = edge_distance - a;
     for k in 0..3 {
         gap = gap.min(c[k] - a).min(size[k] - c[k] - a);
     }
-    match tree.nearest(i) {
-        Some((_, g)) => gap.min(g),
+    match nearest {
+        Some(g) => gap.min(g),
         None => gap,
     }
 }
@@ -395,7 +401,8 @@ impl PatchForces {
             let g = shell::place_shell(&tree, i, hc, &self.edges, &self.options.coarse_shell);
             // Room on the coarse cells (a patch kept to ROOM_KEEP more, so that a particle
             // hovering at the threshold does not switch back and forth).
-            let room = surface_gap(&tree, i, size, g.edge_distance) / hc;
+            let nearest = tree.nearest(i).map(|(_, g)| g);
+            let room = surface_gap(c, radii[i], nearest, size, g.edge_distance) / hc;
             let mut limit = if radii[i] / hc < self.options.below_cells {
                 self.options.room_small
             } else {
