@@ -1156,8 +1156,19 @@ impl Dlm {
                 }
             } else {
                 let cg = &mut self.cluster_cg;
-                let (it, z_done) =
-                    cluster_cg(col, cl, c, bodies, md, rhs, u, &mut self.qwork, cg, p)?;
+                let (it, z_done) = cluster_cg(
+                    col,
+                    cl,
+                    c,
+                    bodies,
+                    md,
+                    rhs,
+                    u,
+                    self.saddle[c],
+                    &mut self.qwork,
+                    cg,
+                    p,
+                )?;
                 info.iterations += it;
                 // lambda = Q^{-1} C Y - Q^{-1} B u~ (MINRES has Q^{-1} C Y already).
                 let (w, z, pb) = (&mut cg.w, &mut cg.z3, &cg.pb);
@@ -1734,8 +1745,9 @@ impl Preconditioner for SaddleBlocks<'_> {
 /// for a particle whose points share no node; the coupling through shared nodes is what the
 /// iterations resolve), started from the particles' motion on entry. Stops at
 /// `||r|| <= rtol ||rhs||`; `Y` in `cg.x`. Returns the iterations, inner ones included, and
-/// `false`. Where every particle of the cluster has a factor, [`cluster_minres`] instead:
-/// returns `true`, the multiplier in `cg.z3`.
+/// `false`. For a `saddle` cluster (every particle gets a factor: [`Dlm::step_prepared`]
+/// decides, and its `Q^{-1} B u~` is left zero), [`cluster_minres`] instead: returns `true`,
+/// the multiplier in `cg.z3`.
 #[allow(clippy::too_many_arguments)]
 fn cluster_cg(
     col: &Collocation,
@@ -1745,6 +1757,7 @@ fn cluster_cg(
     md: &[f64],
     rhs: &[f64],
     u: &[Vec<f64>; 3],
+    saddle: bool,
     qwork: &mut [QWork],
     cg: &mut ClusterCg,
     p: &DlmParams,
@@ -1764,13 +1777,15 @@ fn cluster_cg(
     cg.blocks.clear();
     cg.blocks.resize(parts.len(), [0.0; 36]);
     cg.pb.clear();
-    let mut all_factored = true;
     for (lp, &pi) in parts.iter().enumerate() {
         let pi = pi as usize;
         cg.one.set(col, &cl.start, pi);
         let one = &cg.one;
         let factored = cg.pb.push(col, one);
-        all_factored &= factored;
+        debug_assert!(
+            factored || !saddle,
+            "a saddle cluster's particles all get factors"
+        );
         let nps = one.points.len();
         let nn = one.nodes.len();
         cg.cols.resize(18 * nps, 0.0);
@@ -1845,7 +1860,7 @@ fn cluster_cg(
             }
         }
     };
-    if all_factored {
+    if saddle {
         return cluster_minres(col, cl, c, bodies, md, rhs, u, cg, p)
             .map(|it| (iterations + it, true));
     }
