@@ -63,6 +63,14 @@ const SOLVER_MEASUREMENTS: &[Measurement] = &[
         run: particle_density,
     },
     Measurement {
+        name: "particle-lattice",
+        what: "the coupled step per phase with the particles' neighbourhoods alike at every N: \
+               particles of 1.2 cells radius (PD) on a cubic lattice of 2.8 radii, jittered by \
+               0.1 radius, in the cage stretched along x to 0.5, 1 and 2 mm: N = 686, 1372, \
+               2744; three steps after a first (minutes, 9 GB at 2744)",
+        run: particle_lattice,
+    },
+    Measurement {
         name: "patch-mst-growth",
         what: "the patch force's cost a step (boxes kept, particles moved a twentieth of a cell, \
                one lagged correction) on 32-64 cells and 1-8 particles next to the side walls, \
@@ -494,7 +502,7 @@ fn measured_steps(sc: &Scenario) -> Result<(f64, RunTimes, f64, f64), String> {
 fn growth_header(out: &mut dyn Write) -> Result<(), String> {
     writeln!(
         out,
-        "{:>9} {:>5} {:>6} | {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8}",
+        "{:>9} {:>5} {:>6} | {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} {:>6}",
         "mesh",
         "N",
         "force",
@@ -506,7 +514,8 @@ fn growth_header(out: &mut dyn Write) -> Result<(), String> {
         "advect.",
         "dlm",
         "dlm it.",
-        "set-up"
+        "set-up",
+        "gap/a"
     )
     .map_err(io_error)
 }
@@ -519,11 +528,18 @@ fn growth_row(
     n: usize,
 ) -> Result<(), String> {
     sc.particles = random_particles(sc, proto, n, 0.5)?;
+    scenario_row(out, sc)
+}
+
+/// One row of [`growth_header`]'s table: the steps of `sc` with its particles.
+fn scenario_row(out: &mut dyn Write, sc: &Scenario) -> Result<(), String> {
+    let n = sc.particles.len();
+    let gap = closest_gap(&sc.particles);
     let (setup, t, wall, dlm_it) = measured_steps(sc)?;
     let cells = sc.domain.cells;
     writeln!(
         out,
-        "{:>9} {n:>5} {:>6} | {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} | {:>8.0} {:>8.2}",
+        "{:>9} {n:>5} {:>6} | {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} {:>8.4} | {:>8.0} {:>8.2} {gap:>6.3}",
         format!("{}x{}x{}", cells[0], cells[1], cells[2]),
         format!("{:?}", sc.solver.force).to_lowercase(),
         wall,
@@ -563,6 +579,77 @@ fn particle_growth(out: &mut dyn Write) -> Result<(), String> {
     Ok(())
 }
 
+/// The smallest surface gap between two of `particles` at the start, in radii of the first
+/// (infinite for fewer than two).
+fn closest_gap(particles: &[Particle]) -> f64 {
+    let centres: Vec<[f64; 3]> = particles.iter().map(|p| p.center).collect();
+    let radii: Vec<f64> = particles.iter().map(|p| p.radius).collect();
+    let tree = depsim::neighbours::SphereTree::new(&centres, &radii);
+    let gap = (0..particles.len())
+        .filter_map(|i| tree.nearest(i).map(|(_, g)| g))
+        .fold(f64::INFINITY, f64::min);
+    gap / radii.first().copied().unwrap_or(1.0)
+}
+
+/// Particles like `proto` on a cubic lattice of spacing `spacing` radii filling `sc`'s box
+/// (the first at 1.3 radii from the walls), each moved by up to `jitter` radii along each axis
+/// (seeded).
+fn lattice_particles(sc: &Scenario, proto: &Particle, spacing: f64, jitter: f64) -> Vec<Particle> {
+    let a = proto.radius;
+    let size = sc.domain.size;
+    let (first, step) = (1.3 * a, spacing * a);
+    let count: [usize; 3] =
+        std::array::from_fn(|k| ((size[k] - 2.0 * first) / step).floor() as usize + 1);
+    let mut i = 0;
+    let mut out = Vec::with_capacity(count.iter().product());
+    for ix in 0..count[0] {
+        for iy in 0..count[1] {
+            for iz in 0..count[2] {
+                let mut p = proto.clone();
+                p.center = std::array::from_fn(|k| {
+                    i += 1;
+                    first
+                        + step * [ix, iy, iz][k] as f64
+                        + jitter * a * depsim::linalg::pseudo_random(i)
+                });
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+/// The cage of scenarios/cage.toml stretched along x by `scale` (its electrodes with it) on
+/// 48 cells a millimetre, with the PD force, and its particle at 1.2 cells radius.
+fn stretched_cage(scale: f64) -> Result<(Scenario, Particle), String> {
+    let mut sc =
+        Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml")).map_err(text)?;
+    sc.domain.size[0] *= scale;
+    sc.domain.cells = [(48.0 * scale) as usize, 24, 48];
+    for e in &mut sc.electrodes {
+        e.extent[0] = [e.extent[0][0] * scale, e.extent[0][1] * scale];
+    }
+    sc.solver.force = ForceModel::Pd;
+    let mut proto = sc.particles[0].clone();
+    proto.radius = 0.025e-3;
+    Ok((sc, proto))
+}
+
+/// The step with the particles' neighbourhoods alike at every N: [`stretched_cage`] at 0.5, 1
+/// and 2 mm with particles of 1.2 cells radius on a jittered lattice ([`lattice_particles`],
+/// 2.8 radii apart: neighbours 0.8 radius apart share nodes, so one cluster spans the box).
+/// Random placement ([`particle_density`]) brings the closest pairs closer as N grows; here the
+/// closest gap stays within 0.6-1.0 radius whatever N.
+fn particle_lattice(out: &mut dyn Write) -> Result<(), String> {
+    growth_header(out)?;
+    for scale in [0.5, 1.0, 2.0] {
+        let (mut sc, proto) = stretched_cage(scale)?;
+        sc.particles = lattice_particles(&sc, &proto, 2.8, 0.1);
+        scenario_row(out, &sc)?;
+    }
+    Ok(())
+}
+
 /// The step at a fixed particle density: the cage of scenarios/cage.toml stretched along x
 /// (its electrodes with it) to 0.5, 1 and 2 mm on 48 cells a millimetre, 500 particles a
 /// millimetre of 1.2 cells radius, PD: every phase's growth with N where the mesh grows
@@ -570,17 +657,33 @@ fn particle_growth(out: &mut dyn Write) -> Result<(), String> {
 fn particle_density(out: &mut dyn Write) -> Result<(), String> {
     growth_header(out)?;
     for scale in [0.5, 1.0, 2.0] {
-        let mut sc =
-            Scenario::from_toml_str(include_str!("../../../scenarios/cage.toml")).map_err(text)?;
-        sc.domain.size[0] *= scale;
-        sc.domain.cells = [(48.0 * scale) as usize, 24, 48];
-        for e in &mut sc.electrodes {
-            e.extent[0] = [e.extent[0][0] * scale, e.extent[0][1] * scale];
-        }
-        sc.solver.force = ForceModel::Pd;
-        let mut proto = sc.particles[0].clone();
-        proto.radius = 0.025e-3;
+        let (mut sc, proto) = stretched_cage(scale)?;
         growth_row(out, &mut sc, &proto, (1000.0 * scale) as usize)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_lattice_fills_the_box_with_its_gaps() {
+        let (sc, proto) = stretched_cage(0.5).unwrap();
+        let ps = lattice_particles(&sc, &proto, 2.8, 0.1);
+        // 0.5 x 0.5 x 1 mm, a = 25 um: floor((L - 2.6 a) / 2.8 a) + 1 = 7, 7, 14.
+        assert_eq!(ps.len(), 7 * 7 * 14);
+        let a = proto.radius;
+        for p in &ps {
+            for k in 0..3 {
+                assert!(p.center[k] >= a && p.center[k] <= sc.domain.size[k] - a);
+            }
+        }
+        // Neighbours 2.8 a apart, each moved by under 0.1 a per axis: the gap is at least
+        // 2.8 a - 0.2 a - 2 a = 0.6 a, and the unjittered lattice's is 0.8 a.
+        let gap = closest_gap(&ps);
+        assert!((0.6..0.8).contains(&gap), "{gap}");
+        let exact = closest_gap(&lattice_particles(&sc, &proto, 2.8, 0.0));
+        assert!((exact - 0.8).abs() < 1e-9, "{exact}");
+    }
 }

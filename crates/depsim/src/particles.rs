@@ -36,10 +36,16 @@
 //! [`DENSE_POINTS_MAX`] points), solves the multiplier and the motion at once by MINRES on
 //! the symmetric saddle point `[Q, -C; -C^T, -M_p'/dt] [lambda; Y] = [-B u~; -F - M_p' Y~/dt]`
 //! ([`cluster_minres`]), preconditioned by those factors and each particle's own 6 x 6
-//! system: one Q product an iteration, 43 iterations for a cluster of 1000 particles, 54 for
-//! one of 2000. A large cluster with a particle above that size takes the system by CG
-//! ([`cluster_cg`]), each product three Q solves on the cluster's points. The other clusters
-//! take `Q^{-1} B u~` from three solves on their points together.
+//! system: one Q product an iteration. The iterations follow how closely the nearest
+//! neighbours sit, not how many particles the cluster holds: 23-35 for 686 to 5586 particles
+//! on a lattice whose neighbours are 0.6-1 radius apart; 35, 43 and 54 for 500, 1000 and 2000
+//! random ones at least half a radius apart (more pairs near that bound); a few hundred at
+//! 0.2-0.6 radius (docs/BENCHMARKS.md, "Many particles on a lattice"). The slow modes are
+//! multipliers on the points of close pairs, which the particles' own blocks do not couple
+//! (the collision barrier pushes apart pairs closer than a cell, 0.83 radius for those
+//! particles). A large cluster with a particle of more than [`DENSE_POINTS_MAX`] points
+//! takes the system by CG ([`cluster_cg`]), each product three Q solves on the cluster's
+//! points. The other clusters take `Q^{-1} B u~` from three solves on their points together.
 //!
 //! The paper names an H1 inner product for the multiplier. In the collocation form used here
 //! (as in Glowinski et al. 1999, section 4) the multiplier is a sum of point forces and its
