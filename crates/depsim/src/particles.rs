@@ -39,8 +39,8 @@
 //! system: one Q product an iteration. The iterations follow how closely the nearest
 //! neighbours sit, not how many particles the cluster holds: 23-35 for 686 to 5586 particles
 //! on a lattice whose neighbours are 0.6-1 radius apart; 35, 43 and 54 for 500, 1000 and 2000
-//! random ones at least half a radius apart (more pairs near that bound); a few hundred at
-//! 0.2-0.6 radius (docs/BENCHMARKS.md, "Many particles on a lattice"). The slow modes are
+//! random ones at least half a radius apart (more pairs near that bound), 26-30 for as many
+//! at least 0.62 radius apart; a few hundred at 0.2-0.6 radius (docs/BENCHMARKS.md, "Many particles on a lattice"). The slow modes are
 //! multipliers on the points of close pairs, which the particles' own blocks do not couple
 //! (the collision barrier pushes apart pairs closer than a cell, 0.83 radius for those
 //! particles). A large cluster with a particle of more than [`DENSE_POINTS_MAX`] points
@@ -2115,6 +2115,10 @@ pub struct RigidOperator {
     /// Per particle: the diagonal of M_exc / dt.
     mexc_dt: Vec<[f64; 6]>,
     kappa_alpha: f64,
+    /// The nodes of `nodes`, each once (in the order they first appear), and per mesh node
+    /// whether it is one of them (all false between rebuilds).
+    unique: Vec<u32>,
+    listed: Vec<bool>,
     /// Work of the `&self` applications (the operator is applied through `LinOp`).
     scratch: std::sync::Mutex<RigidScratch>,
 }
@@ -2236,6 +2240,17 @@ impl RigidOperator {
         }));
         self.n2 = fixed.len();
         self.kappa_alpha = kappa * rho_l / dt;
+        self.listed.resize(self.n2, false);
+        self.unique.clear();
+        for &g in &self.nodes {
+            if !self.listed[g as usize] {
+                self.listed[g as usize] = true;
+                self.unique.push(g);
+            }
+        }
+        for &g in &self.unique {
+            self.listed[g as usize] = false;
+        }
         let scratch = self.scratch.get_mut().expect("rigid operator scratch");
         scratch.v.clear();
         scratch.v.resize(3 * np, 0.0);
@@ -2356,11 +2371,9 @@ impl RigidOperator {
         self.spread(t, Some(v), add);
     }
 
-    /// `f(node)` for every node the operator touches (with repetitions: a node interpolates
-    /// several points).
+    /// `f(node)` for every node the operator touches, each once.
     pub(crate) fn for_each_node(&self, mut f: impl FnMut(usize)) {
-        let end = self.ptr.get(self.owner.len()).copied().unwrap_or(0);
-        self.nodes[..end].iter().for_each(|&g| f(g as usize));
+        self.unique.iter().for_each(|&g| f(g as usize));
     }
 
     /// The right-hand side of step (1): excess inertia `M_exc Y^n / dt` and the applied force

@@ -550,12 +550,15 @@ pub(super) fn chebyshev_compact(
         let last = step + 1 == degree;
         let rho_new = 1.0 / (2.0 * sigma - rho);
         let (c1, c2) = (rho_new * rho, 2.0 * rho_new / delta);
-        if let Some(rg) = rigid {
-            let q = &*qold;
-            rg.apply_with(|cc, g| q[4 * g + cc], |cc, g, v| ar[cc * n + g] += v);
-        }
-        {
-            let q = &*qold;
+        // R z (one thread, particle by particle) beside the sweep, which neither reads nor
+        // writes `ar`: the other thread takes the sweep's blocks meanwhile.
+        let q = &*qold;
+        let rigid_part = || {
+            if let Some(rg) = rigid {
+                rg.apply_with(|cc, g| q[4 * g + cc], |cc, g, v| ar[cc * n + g] += v);
+            }
+        };
+        let sweep_part = || {
             let (d0, rest) = d.split_at_mut(n);
             let (d1, d2) = rest.split_at_mut(n);
             let sw = Sweep {
@@ -587,7 +590,8 @@ pub(super) fn chebyshev_compact(
                     |(ci, (((a, b), e), qn))| sw.rows(ci * chunk, (a, b, e), put_quads(qn)),
                 );
             }
-        }
+        };
+        rayon::join(rigid_part, sweep_part);
         if let Some(rg) = rigid {
             // Fold R z in on the particles' nodes: d and the new iterate lose c2 D^{-1} (R z);
             // each node once (its contribution is zeroed when folded).
