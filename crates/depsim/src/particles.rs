@@ -2105,6 +2105,8 @@ fn ct_cluster(
 pub struct RigidOperator {
     n2: usize,
     owner: Vec<usize>,
+    /// Per particle its first point, and one past the last.
+    start: Vec<usize>,
     ptr: Vec<usize>,
     nodes: Vec<u32>,
     w: Vec<f64>,
@@ -2135,6 +2137,9 @@ struct RigidScratch {
 /// preconditioner, `stokes::local`).
 pub(crate) struct RigidView<'a> {
     pub owner: &'a [usize],
+    /// Per particle its first point, and one past the last (a particle's points are
+    /// consecutive).
+    pub start: &'a [usize],
     pub ptr: &'a [usize],
     pub nodes: &'a [u32],
     pub w: &'a [f64],
@@ -2149,6 +2154,7 @@ impl RigidOperator {
     pub(crate) fn view(&self) -> RigidView<'_> {
         RigidView {
             owner: &self.owner,
+            start: &self.start,
             ptr: &self.ptr,
             nodes: &self.nodes,
             w: &self.w,
@@ -2204,6 +2210,19 @@ impl RigidOperator {
             });
             self.r.push(sub(col.x[k], bodies[pi].center));
         }
+        // The collocation lists each particle's points together, in particle order.
+        self.start.clear();
+        self.start.push(0);
+        for p in 0..bodies.len() {
+            let from = self.start[p];
+            let to = from + self.owner[from..].iter().take_while(|&&o| o == p).count();
+            self.start.push(to);
+        }
+        assert_eq!(
+            self.start[bodies.len()],
+            np,
+            "collocation points grouped by particle"
+        );
         // G per particle, then inverted in place.
         self.ginv.clear();
         self.ginv.resize(bodies.len(), [0.0; 36]);

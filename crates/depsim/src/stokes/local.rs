@@ -31,9 +31,10 @@
 //! A block's node set is a function of where its particle is (so a run resumed from a
 //! checkpoint builds the same blocks as the uninterrupted run, bit for bit): the nodes of the
 //! cells the sphere meets. The symbolic analysis (the pattern of `S`, the fill-reducing
-//! ordering) is redone only when that set of cells changes; each step refactorises the values,
-//! which allocates nothing, and a re-analysis allocates nothing either once the buffers have
-//! held the largest block ([`LocalBlocks::analyses`] counts them).
+//! ordering) is redone only when that set of cells changes; each step whose blocks are all
+//! exact restrictions refactorises the values (the others apply none), which allocates
+//! nothing, and a re-analysis allocates nothing either once the buffers have held the largest
+//! block ([`LocalBlocks::analyses`] counts them).
 //!
 //! Known effect, cause not found: a sphere centred on the mesh's mirror planes in shear
 //! drifts off them by 1.8e-7 a in 47 steps with the blocks (1.2e-13 a without them; still
@@ -177,11 +178,6 @@ impl LocalBlocks {
                     .map_err(|e| format!("particle {p}: {e}"))?;
                 self.analyses += 1;
             }
-            if !self.numeric(p, a, rigid)? {
-                return Err(format!(
-                    "particle {p}: a collocation point interpolates from a node outside its block"
-                ));
-            }
         }
         // Weight of the additive block correction: blocks that share no matrix row commute,
         // and each colour class of uncoupled blocks sums to one projection, so with c colours
@@ -246,6 +242,17 @@ impl LocalBlocks {
         for b in &self.blocks {
             for &g in &b.nodes {
                 self.head[g as usize] = u32::MAX;
+            }
+        }
+        // The values only where the blocks will be applied (`is_empty`): with a block that is
+        // not the exact restriction the preconditioner uses none of them.
+        if self.exact {
+            for p in 0..nb {
+                if !self.numeric(p, a, rigid)? {
+                    return Err(format!(
+                        "particle {p}: a collocation point interpolates from a node outside its block"
+                    ));
+                }
             }
         }
         Ok(())
@@ -348,7 +355,7 @@ impl LocalBlocks {
             map[g as usize] = i as u32;
         }
         let v = rigid.view();
-        let points = || (0..v.owner.len()).filter(|&k| v.owner[k] == p);
+        let points = || v.start[p]..v.start[p + 1];
         let covered = points().all(|k| {
             v.nodes[v.ptr[k]..v.ptr[k + 1]]
                 .iter()
