@@ -109,6 +109,18 @@ impl FlowParams {
     }
 }
 
+impl FlowParams {
+    /// The DLM step's parameters (liquid density, dt, the multiplier CG's tolerance).
+    pub fn dlm(&self) -> DlmParams {
+        DlmParams {
+            rho_l: self.density,
+            dt: self.dt,
+            rtol: self.dlm_rtol,
+            max_iter: 2000,
+        }
+    }
+}
+
 /// Why a flow step failed: the phase and what its solver reported.
 #[derive(Debug, Clone)]
 pub enum FlowError {
@@ -194,20 +206,135 @@ pub struct FlowSolver {
     pub time: f64,
     /// Steps taken.
     pub steps: usize,
-    force: Vec<[f64; 3]>,
-    torque: Vec<[f64; 3]>,
-    old_velocity: Vec<[f64; 3]>,
-    saved_center: Vec<[f64; 3]>,
+    /// The particles' loads, predicted positions and move (stages 0 and 3).
+    motion: ParticleMotion,
     fixed: Vec<bool>,
     zero: Vec<[f64; 3]>,
     spheres: Vec<([f64; 3], f64)>,
-    /// Per particle: the barrier force, (force, torque) for the rigid operator, and the
-    /// rigid fit of the velocity.
+    /// Per particle: (force, torque) for the rigid operator, and the rigid fit of the
+    /// velocity.
+    wrench: Vec<Wrench>,
+    fit: Vec<[f64; 6]>,
+}
+
+/// The particles' side of a step that does not touch the velocity: their loads (applied,
+/// weight less buoyancy, the collision barrier) and predicted positions `X^n + dt U^n`
+/// before the Stokes step ([`ParticleMotion::predict`]), and their move `X^{n+1} = X^n + dt
+/// (U^n + U^{n+1}) / 2` after the rigid-body projection ([`ParticleMotion::advance`]). Its
+/// buffers keep their capacity from step to step.
+#[derive(Default)]
+pub struct ParticleMotion {
+    /// Per particle: the force (N) and torque (N m) of the step, the hydrodynamic ones left
+    /// out.
+    pub force: Vec<[f64; 3]>,
+    /// The torque (N m).
+    pub torque: Vec<[f64; 3]>,
+    old_velocity: Vec<[f64; 3]>,
+    saved_center: Vec<[f64; 3]>,
+    /// Per particle the barrier force.
     barrier_force: Vec<[f64; 3]>,
     /// The neighbour search of the barrier and the hard contacts.
     pairs: particles::PairSearch,
-    wrench: Vec<Wrench>,
-    fit: Vec<[f64; 6]>,
+}
+
+impl ParticleMotion {
+    /// The loads on `bodies` (`applied[i]`: electric plus external force and torque) and the
+    /// predicted positions in a box of `size` (the bodies sit there until
+    /// [`ParticleMotion::advance`]); returns the contacts the barrier saw.
+    pub fn predict(
+        &mut self,
+        params: &FlowParams,
+        barrier: &Barrier,
+        size: [f64; 3],
+        bodies: &mut [RigidBody],
+        applied: &[([f64; 3], [f64; 3])],
+    ) -> ContactInfo {
+        let dt = params.dt;
+        let rho = params.density;
+        self.force.clear();
+        self.torque.clear();
+        self.old_velocity.clear();
+        self.saved_center.clear();
+        if bodies.is_empty() {
+            return ContactInfo {
+                min_gap: f64::INFINITY,
+                active: 0,
+            };
+        }
+        for (b, (f, t)) in bodies.iter().zip(applied) {
+            let excess = (b.density - rho) * b.volume();
+            self.force
+                .push(vec3::add(*f, vec3::scale(excess, params.gravity)));
+            self.torque.push(*t);
+        }
+        let contact = barrier.apply(
+            bodies,
+            size,
+            &mut self.force,
+            &mut self.barrier_force,
+            &mut self.pairs,
+        );
+        let open = params.stokes.outlet;
+        for b in bodies.iter_mut() {
+            self.old_velocity.push(b.velocity);
+            self.saved_center.push(b.center);
+            for k in 0..3 {
+                let x = b.center[k] + dt * b.velocity[k];
+                // Towards an outlet the predicted centre may reach the wall's plane (the
+                // collocation skips the points outside the box); the move after the step
+                // may take it past, and the simulation removes it.
+                let (mut lo, mut hi) = (
+                    b.radius.min(0.5 * size[k]),
+                    (size[k] - b.radius).max(0.5 * size[k]),
+                );
+                match open {
+                    Some(w) if w.axis() == k && w.is_upper() => hi = size[k],
+                    Some(w) if w.axis() == k => lo = 0.0,
+                    _ => {}
+                }
+                b.center[k] = x.clamp(lo, hi);
+            }
+        }
+        contact
+    }
+
+    /// The move from the positions before [`ParticleMotion::predict`] with the bodies' new
+    /// velocities; returns the hard contacts resolved after it.
+    pub fn advance(
+        &mut self,
+        params: &FlowParams,
+        size: [f64; 3],
+        bodies: &mut [RigidBody],
+    ) -> usize {
+        for (b, x) in bodies.iter_mut().zip(&self.saved_center) {
+            b.center = *x;
+        }
+        particles::advance_positions(
+            bodies,
+            &self.old_velocity,
+            params.dt,
+            size,
+            params.stokes.outlet,
+            &mut self.pairs,
+        )
+    }
+}
+
+/// The collision barrier of `params` on `mesh`: its range in the smallest cell width.
+pub fn barrier_of(mesh: &Mesh, params: &FlowParams) -> Barrier {
+    let hmin = (0..3)
+        .map(|k| {
+            (0..mesh.axes[k].cells())
+                .map(|i| mesh.axes[k].width(i))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .fold(f64::INFINITY, f64::min);
+    Barrier {
+        range: params.barrier_cells * hmin,
+        factor: params.barrier_factor,
+        viscosity: params.viscosity,
+        open: params.stokes.outlet,
+    }
 }
 
 impl FlowSolver {
@@ -220,19 +347,7 @@ impl FlowSolver {
         let boundary = stokes.boundary_nodes().to_vec();
         let n2 = mesh.n_p2();
         let zeros = || [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
-        let hmin = (0..3)
-            .map(|k| {
-                (0..mesh.axes[k].cells())
-                    .map(|i| mesh.axes[k].width(i))
-                    .fold(f64::INFINITY, f64::min)
-            })
-            .fold(f64::INFINITY, f64::min);
-        let barrier = Barrier {
-            range: params.barrier_cells * hmin,
-            factor: params.barrier_factor,
-            viscosity: params.viscosity,
-            open: params.stokes.outlet,
-        };
+        let barrier = barrier_of(&mesh, &params);
         let dlm = Dlm::new(&mesh);
         let nb = boundary.len();
         let mut fixed = vec![false; n2];
@@ -257,15 +372,10 @@ impl FlowSolver {
             mesh,
             time: 0.0,
             steps: 0,
-            force: Vec::new(),
-            torque: Vec::new(),
-            old_velocity: Vec::new(),
-            saved_center: Vec::new(),
+            motion: ParticleMotion::default(),
             fixed,
             zero: Vec::new(),
             spheres: Vec::new(),
-            barrier_force: Vec::new(),
-            pairs: particles::PairSearch::default(),
             wrench: Vec::new(),
             fit: Vec::new(),
         })
@@ -430,12 +540,7 @@ impl FlowSolver {
     }
 
     fn dlm_params(&self) -> DlmParams {
-        DlmParams {
-            rho_l: self.params.density,
-            dt: self.params.dt,
-            rtol: self.params.dlm_rtol,
-            max_iter: 2000,
-        }
+        self.params.dlm()
     }
 
     /// Whether the Stokes step carries the particles' rigid-body operator.
@@ -451,53 +556,12 @@ impl FlowSolver {
         bodies: &mut [RigidBody],
         applied: &[([f64; 3], [f64; 3])],
     ) -> Result<ContactInfo, FlowError> {
-        let dt = self.params.dt;
-        let rho = self.params.density;
         let size = self.mesh.size();
-        let mut contact = ContactInfo {
-            min_gap: f64::INFINITY,
-            active: 0,
-        };
-        self.force.clear();
-        self.torque.clear();
-        self.old_velocity.clear();
-        self.saved_center.clear();
+        let contact = self
+            .motion
+            .predict(&self.params, &self.barrier, size, bodies, applied);
         if bodies.is_empty() {
             return Ok(contact);
-        }
-        for (b, (f, t)) in bodies.iter().zip(applied) {
-            let excess = (b.density - rho) * b.volume();
-            self.force
-                .push(vec3::add(*f, vec3::scale(excess, self.params.gravity)));
-            self.torque.push(*t);
-        }
-        contact = self.barrier.apply(
-            bodies,
-            size,
-            &mut self.force,
-            &mut self.barrier_force,
-            &mut self.pairs,
-        );
-        let open = self.params.stokes.outlet;
-        for b in bodies.iter_mut() {
-            self.old_velocity.push(b.velocity);
-            self.saved_center.push(b.center);
-            for k in 0..3 {
-                let x = b.center[k] + dt * b.velocity[k];
-                // Towards an outlet the predicted centre may reach the wall's plane (the
-                // collocation skips the points outside the box); the move after the step
-                // may take it past, and the simulation removes it.
-                let (mut lo, mut hi) = (
-                    b.radius.min(0.5 * size[k]),
-                    (size[k] - b.radius).max(0.5 * size[k]),
-                );
-                match open {
-                    Some(w) if w.axis() == k && w.is_upper() => hi = size[k],
-                    Some(w) if w.axis() == k => lo = 0.0,
-                    _ => {}
-                }
-                b.center[k] = x.clamp(lo, hi);
-            }
         }
         let dp = self.dlm_params();
         self.dlm
@@ -527,8 +591,13 @@ impl FlowSolver {
                 self.stokes.set_chebyshev_interval(interval);
             }
             self.wrench.clear();
-            self.wrench
-                .extend(self.force.iter().copied().zip(self.torque.iter().copied()));
+            self.wrench.extend(
+                self.motion
+                    .force
+                    .iter()
+                    .copied()
+                    .zip(self.motion.torque.iter().copied()),
+            );
             let op = self.stokes.rigid().expect("set above");
             op.rhs_add(bodies, &self.wrench, &mut self.rhs);
             self.spheres.clear();
@@ -622,20 +691,16 @@ impl FlowSolver {
                 .map_err(FlowError::Dlm)?
         } else {
             self.dlm
-                .step_prepared(bodies, &self.force, &self.torque, &mut self.u, &dp)
+                .step_prepared(
+                    bodies,
+                    &self.motion.force,
+                    &self.motion.torque,
+                    &mut self.u,
+                    &dp,
+                )
                 .map_err(FlowError::Dlm)?
         };
-        for (b, x) in bodies.iter_mut().zip(&self.saved_center) {
-            b.center = *x;
-        }
-        let hard = particles::advance_positions(
-            bodies,
-            &self.old_velocity,
-            self.params.dt,
-            self.mesh.size(),
-            self.params.stokes.outlet,
-            &mut self.pairs,
-        );
+        let hard = self.motion.advance(&self.params, self.mesh.size(), bodies);
         Ok((dlm, hard))
     }
 }

@@ -688,6 +688,12 @@ impl Dlm {
         &self.mass
     }
 
+    /// The P2 nodes the collocation points of the last [`Dlm::prepare`] interpolate from (each
+    /// once): the only nodes [`Dlm::step_prepared`] reads and writes.
+    pub fn nodes(&self) -> &[usize] {
+        &self.col.nodes
+    }
+
     /// Builds the collocation points of `bodies` where they are now (for [`Dlm::step_prepared`]
     /// and [`RigidOperator::rebuild`]).
     pub fn prepare(
@@ -2330,6 +2336,40 @@ impl RigidOperator {
         let mut guard = self.scratch.lock().expect("rigid operator scratch");
         let RigidScratch { v, t } = &mut *guard;
         self.point_values(get, v);
+        self.apply_from_points(v, t, add);
+    }
+
+    /// The number of collocation points (3 values each in [`RigidOperator::point_values_with`]).
+    pub fn points(&self) -> usize {
+        self.owner.len()
+    }
+
+    /// The velocity at the points, `v[3k + c] = sum_j w_kj get(c, node_kj)`: linear in the
+    /// nodal values, so a caller holding part of the nodes (an MPI rank) sums the parts.
+    /// `v`: 3 [`RigidOperator::points`] values.
+    pub fn point_values_with(&self, get: impl Fn(usize, usize) -> f64, v: &mut [f64]) {
+        self.point_values(get, v);
+    }
+
+    /// `A_pen x` as [`RigidOperator::apply_with`] from the point values of `x`
+    /// ([`RigidOperator::point_values_with`]; `v` is overwritten): the same operations in the
+    /// same order.
+    pub fn apply_points_with(&self, v: &mut [f64], add: impl FnMut(usize, usize, f64)) {
+        let mut guard = self.scratch.lock().expect("rigid operator scratch");
+        self.apply_from_points(v, &mut guard.t, add);
+    }
+
+    /// The rigid fit `Y` per particle ([`RigidOperator::fit`]) from the point values.
+    pub fn fit_from_points(&self, v: &[f64], out: &mut Vec<[f64; 6]>) {
+        self.fit_points(v, out);
+    }
+
+    fn apply_from_points(
+        &self,
+        v: &mut [f64],
+        t: &mut Vec<[f64; 6]>,
+        add: impl FnMut(usize, usize, f64),
+    ) {
         self.fit_points(v, t);
         for k in 0..self.owner.len() {
             let s = self.kappa_alpha * self.weight[k];
@@ -2367,6 +2407,17 @@ impl RigidOperator {
         applied: &[([f64; 3], [f64; 3])],
         y: &mut [Vec<f64>; 3],
     ) {
+        self.rhs_add_with(bodies, applied, |c, g, val| y[c][g] += val);
+    }
+
+    /// [`RigidOperator::rhs_add`] with each node's contribution handed to `add(component,
+    /// node, value)` (a node may receive several).
+    pub fn rhs_add_with(
+        &self,
+        bodies: &[RigidBody],
+        applied: &[([f64; 3], [f64; 3])],
+        add: impl FnMut(usize, usize, f64),
+    ) {
         let mut guard = self.scratch.lock().expect("rigid operator scratch");
         let t = &mut guard.t;
         t.clear();
@@ -2383,15 +2434,22 @@ impl RigidOperator {
             ];
             self.ginv_times(p, &h)
         }));
-        self.spread(t, None, |c, g, val| y[c][g] += val);
+        self.spread(t, None, add);
     }
 
     /// Adds the diagonal of the point part, kappa alpha sum_k W_k w_kj^2, to `d` (n2).
     pub fn add_diagonal(&self, d: &mut [f64]) {
+        self.add_diagonal_with(|g, v| d[g] += v);
+    }
+
+    /// [`RigidOperator::add_diagonal`] with each term handed to `add(node, value)`.
+    pub fn add_diagonal_with(&self, mut add: impl FnMut(usize, f64)) {
         for k in 0..self.owner.len() {
             for j in self.ptr[k]..self.ptr[k + 1] {
-                d[self.nodes[j] as usize] +=
-                    self.kappa_alpha * self.weight[k] * self.w[j] * self.w[j];
+                add(
+                    self.nodes[j] as usize,
+                    self.kappa_alpha * self.weight[k] * self.w[j] * self.w[j],
+                );
             }
         }
     }
