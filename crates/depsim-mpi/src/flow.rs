@@ -186,9 +186,61 @@ impl DistributedFlow {
     /// One particle-free Marchuk-Yanenko step: the Stokes step from `rho/dt M u^n` started
     /// from `u^n` plus the last step's change (`FlowParams::extrapolate`), then the advection.
     pub fn step(&mut self, comm: &mut SlabComm) -> Result<FlowStepReport, String> {
-        let t0 = Instant::now();
+        // The particles' operator of an earlier step (all of them gone) removed.
+        let (stokes, seconds) = self.flow_phases(comm, Instant::now(), |s, comm, _| {
+            if s.rigid().is_some() {
+                s.set_rigid(comm, None);
+            }
+            Ok(())
+        })?;
+        self.time += self.params.dt;
+        self.steps += 1;
+        Ok(FlowStepReport { stokes, seconds })
+    }
+
+    /// The Stokes step ([`DistributedFlow::stokes_phase`] with `load`) and the advection, their
+    /// seconds (the Stokes step's counted from `t0`).
+    pub(crate) fn flow_phases(
+        &mut self,
+        comm: &mut SlabComm,
+        t0: Instant,
+        load: impl FnOnce(
+            &mut DistributedStokes,
+            &mut SlabComm,
+            &mut [Vec<f64>; 3],
+        ) -> Result<(), String>,
+    ) -> Result<(DistributedStokesInfo, FlowSeconds), String> {
+        let stokes = self.stokes_phase(comm, load)?;
+        let mut seconds = FlowSeconds {
+            stokes: t0.elapsed().as_secs_f64(),
+            ..Default::default()
+        };
+        let t1 = Instant::now();
+        self.advection_phase(comm)?;
+        seconds.advection = t1.elapsed().as_secs_f64();
+        Ok((stokes, seconds))
+    }
+
+    /// The parameters the solver was built with.
+    pub fn params(&self) -> &FlowParams {
+        &self.params
+    }
+
+    /// The Stokes step (1): the load `rho/dt M u^n` on the owned rows, then `load(stokes,
+    /// comm, rhs)` (the particles' rigid-body operator set and its right-hand side added; nothing
+    /// without particles), the wall data, the extrapolated start and the solve.
+    pub(crate) fn stokes_phase(
+        &mut self,
+        comm: &mut SlabComm,
+        load: impl FnOnce(
+            &mut DistributedStokes,
+            &mut SlabComm,
+            &mut [Vec<f64>; 3],
+        ) -> Result<(), String>,
+    ) -> Result<DistributedStokesInfo, String> {
         let alpha = self.params.density / self.params.dt;
         self.stokes.mass_apply3(&self.u, &mut self.rhs, alpha);
+        load(&mut self.stokes, comm, &mut self.rhs)?;
         self.apply_boundary();
         let extrapolate = self.params.extrapolate;
         if extrapolate {
@@ -217,55 +269,53 @@ impl DistributedFlow {
                 *d = self.p[i] - self.p_start[i];
             }
         }
-        let mut seconds = FlowSeconds {
-            stokes: t0.elapsed().as_secs_f64(),
-            ..Default::default()
-        };
-        let t1 = Instant::now();
-        if self.params.advection {
-            for c in 0..3 {
-                self.u1[c].copy_from_slice(&self.u[c]);
-            }
-            let mut out = std::mem::take(&mut self.u);
-            let worst = advect_owned(&self.stokes, &self.u1, self.params.dt, &mut out);
-            self.u = out;
-            // Every rank learns every rank's worst foot point, and all stop with the line of
-            // the lowest rank that has one.
-            let (rank, size) = comm.rank_size();
-            let mut all = vec![0.0; size];
-            all[rank] = worst.map_or(-1.0, |w| w.0 + 1.0);
-            comm.sum(&mut all);
-            if let Some((r, d)) = all.iter().enumerate().find(|(_, &d)| d > 0.0) {
-                return Err(format!(
-                    "advection at step {} (dt = {:e} s) on rank {r} of {size}: a characteristic's foot lies {:.2} cells \
-                     along {} from its node, outside that rank's part of the mesh, which reaches two cells below its \
-                     slab and half a cell above its top node plane; dt |u| / h below 0.5 along the slab axis always \
-                     fits: a smaller time step, or one rank",
-                    self.steps + 1,
-                    self.params.dt,
-                    d - 1.0,
-                    ["x", "y", "z"][self.stokes.slab.axis],
-                ));
-            }
-            self.apply_boundary();
-            let n2 = self.u[0].len();
-            let mut flat = vec![0.0; 3 * n2];
-            for c in 0..3 {
-                flat[c * n2..(c + 1) * n2].copy_from_slice(&self.u[c]);
-            }
-            self.stokes.exchange_u(comm, &mut flat);
-            for c in 0..3 {
-                self.u[c].copy_from_slice(&flat[c * n2..(c + 1) * n2]);
-            }
-            let bad = self.u.iter().any(|c| c.iter().any(|v| !v.is_finite()));
-            if comm.max(if bad { 1.0 } else { 0.0 }) > 0.0 {
-                return Err("advection phase: the velocity is NaN or infinite".into());
-            }
+        Ok(stokes)
+    }
+
+    /// The advection (2) at the owned nodes, the wall data, the halo exchange.
+    pub(crate) fn advection_phase(&mut self, comm: &mut SlabComm) -> Result<(), String> {
+        if !self.params.advection {
+            return Ok(());
         }
-        seconds.advection = t1.elapsed().as_secs_f64();
-        self.time += self.params.dt;
-        self.steps += 1;
-        Ok(FlowStepReport { stokes, seconds })
+        for c in 0..3 {
+            self.u1[c].copy_from_slice(&self.u[c]);
+        }
+        let mut out = std::mem::take(&mut self.u);
+        let worst = advect_owned(&self.stokes, &self.u1, self.params.dt, &mut out);
+        self.u = out;
+        // Every rank learns every rank's worst foot point, and all stop with the line of
+        // the lowest rank that has one.
+        let (rank, size) = comm.rank_size();
+        let mut all = vec![0.0; size];
+        all[rank] = worst.map_or(-1.0, |w| w.0 + 1.0);
+        comm.sum(&mut all);
+        if let Some((r, d)) = all.iter().enumerate().find(|(_, &d)| d > 0.0) {
+            return Err(format!(
+                "advection at step {} (dt = {:e} s) on rank {r} of {size}: a characteristic's foot lies {:.2} cells \
+                 along {} from its node, outside that rank's part of the mesh, which reaches two cells below its \
+                 slab and half a cell above its top node plane; dt |u| / h below 0.5 along the slab axis always \
+                 fits: a smaller time step, or one rank",
+                self.steps + 1,
+                self.params.dt,
+                d - 1.0,
+                ["x", "y", "z"][self.stokes.slab.axis],
+            ));
+        }
+        self.apply_boundary();
+        let n2 = self.u[0].len();
+        let mut flat = vec![0.0; 3 * n2];
+        for c in 0..3 {
+            flat[c * n2..(c + 1) * n2].copy_from_slice(&self.u[c]);
+        }
+        self.stokes.exchange_u(comm, &mut flat);
+        for c in 0..3 {
+            self.u[c].copy_from_slice(&flat[c * n2..(c + 1) * n2]);
+        }
+        let bad = self.u.iter().any(|c| c.iter().any(|v| !v.is_finite()));
+        if comm.max(if bad { 1.0 } else { 0.0 }) > 0.0 {
+            return Err("advection phase: the velocity is NaN or infinite".into());
+        }
+        Ok(())
     }
 }
 

@@ -3,9 +3,12 @@
 //! `slab`: the decomposition of the box into slabs of grid planes, one per rank (owned cells
 //! and nodes, ghosts, the rank's local mesh, the halo's index maps of the P2 nodes and of the
 //! P1 vertices); `coarse`: the global coarse grid of the two-level preconditioners and its
-//! interpolation at a rank's nodes. Both without MPI. With the feature `mpi`: `potential`,
+//! interpolation at a rank's nodes; `rigid`, the particles' rigid-body operator on a slab. These
+//! without MPI. With the feature `mpi`: `potential`,
 //! the distributed potential solve on them; `stokes`, the distributed Stokes step; `flow`,
-//! the particle-free flow step (the Stokes step and the advection).
+//! the flow step (the Stokes step and the advection); `particles`, the step with particles
+//! replicated on every rank (their loads, the rigid-body operator in the Stokes step, the
+//! DLM step, the move).
 #![warn(missing_docs)]
 // Component loops index several arrays by the same component, as the library does.
 #![allow(clippy::needless_range_loop)]
@@ -14,7 +17,10 @@ pub mod coarse;
 #[cfg(feature = "mpi")]
 pub mod flow;
 #[cfg(feature = "mpi")]
+pub mod particles;
+#[cfg(feature = "mpi")]
 pub mod potential;
+pub mod rigid;
 pub mod slab;
 #[cfg(feature = "mpi")]
 pub mod stokes;

@@ -99,6 +99,15 @@ impl SlabComm {
         self.reduce_seconds += t.elapsed().as_secs_f64();
     }
 
+    /// Rank 0's `v` on every rank (the same length on all).
+    pub fn broadcast(&mut self, v: &mut [f64]) {
+        let t = Instant::now();
+        self.cart.process_at_rank(0).broadcast_into(v);
+        self.reduce_bytes += 8 * v.len() as u64;
+        self.reductions += 1;
+        self.reduce_seconds += t.elapsed().as_secs_f64();
+    }
+
     /// The largest of `v` over all ranks.
     pub fn max(&mut self, v: f64) -> f64 {
         let mut out = 0.0;

@@ -198,6 +198,18 @@ impl Slab {
         Some(p[0] + l[0] * (p[1] + l[1] * p[2]))
     }
 
+    /// The local index of global node `n` if this rank owns it.
+    pub fn owned_local_node(&self, n: usize) -> Option<usize> {
+        let g = self.global_dims();
+        let stride = [1, g[0], g[0] * g[1]][self.axis];
+        let plane = (n / stride) % g[self.axis];
+        if self.owned_planes().contains(&plane) {
+            self.local_node(n)
+        } else {
+            None
+        }
+    }
+
     /// The local nodes on the local planes `planes` (local indices along the axis), ascending.
     pub fn plane_nodes(&self, planes: Range<usize>) -> Vec<usize> {
         let l = self.local_dims();
@@ -569,8 +581,12 @@ mod tests {
                         assert_eq!(s.local_node(s.global_node(n)), Some(n));
                     }
                 }
+                let owned: std::collections::HashSet<usize> =
+                    s.owned_runs().into_iter().flatten().collect();
                 for n in 0..s.local_nodes() {
                     assert_eq!(s.local_node(s.global_node(n)), Some(n));
+                    let own = owned.contains(&n).then_some(n);
+                    assert_eq!(s.owned_local_node(s.global_node(n)), own);
                 }
             }
             assert!(owners.iter().all(|&c| c == 1), "{cells:?} on {p} ranks");

@@ -37,12 +37,14 @@
 
 use crate::coarse::CoarseGrid;
 use crate::potential::{block_of, Coarse, HaloBuffers, SlabComm, COARSE_MAX_VERTICES};
+use crate::rigid::{add_owned, owned_point_values};
 use crate::slab::{Halo, Slab};
 use depsim::assembly;
 use depsim::linalg::cg::Preconditioner;
 use depsim::linalg::multigrid::{tridiag_max_eig, MultigridParams};
 use depsim::linalg::{Csr, Multigrid};
 use depsim::mesh::Mesh;
+use depsim::particles::RigidOperator;
 use depsim::scenario::Wall;
 use depsim::stokes::{taylor_hood_matrices, StokesOptions};
 use std::ops::Range;
@@ -109,8 +111,13 @@ pub struct DistributedStokes {
     lp: Csr,
     /// Velocity walls, by local P2 node.
     fixed: Vec<bool>,
-    /// `1 / diag A` off the walls, 0 on them.
+    /// `1 / diag A` off the walls, 0 on them (with the particles' operator, of `A + A_pen`).
     inv_diag: Vec<f64>,
+    /// `diag A`.
+    diag: Vec<f64>,
+    /// The particles' rigid-body operator (`depsim::particles::RigidOperator`), every rank
+    /// the whole of it in the global numbering: `A_pen` is added to `A` in every product.
+    rigid: Option<RigidOperator>,
     /// The lumped P1 mass and the W weight of the pressure residual.
     pmass: Vec<f64>,
     wp: Vec<f64>,
@@ -320,6 +327,8 @@ impl DistributedStokes {
             lp,
             fixed,
             inv_diag,
+            diag,
+            rigid: None,
             pmass,
             wp,
             volume: sums[0],
@@ -338,10 +347,7 @@ impl DistributedStokes {
             seconds: StokesSeconds::default(),
             opts,
         };
-        let lmax = s.lanczos_max(comm);
-        let (lo, hi) = (lmax / s.opts.cheb_ratio, 1.1 * lmax);
-        s.theta = 0.5 * (hi + lo);
-        s.delta = 0.5 * (hi - lo);
+        s.estimate_interval(comm);
         s.setup_seconds = t0.elapsed().as_secs_f64();
         Ok(s)
     }
@@ -376,6 +382,69 @@ impl DistributedStokes {
     /// The ghosts of a P1 vector from the neighbours.
     pub fn exchange_p(&mut self, comm: &mut SlabComm, p: &mut [f64]) {
         comm.exchange(&self.halo1, p, &mut self.buf);
+    }
+
+    /// Adds the particles' rigid-body operator to `A` for the following solves, or removes it
+    /// (`None`): the Jacobi diagonal gets its diagonal, and the Chebyshev interval of the
+    /// velocity block is estimated anew for `A + A_pen` (collective; every rank the same
+    /// operator). The caller adds `RigidOperator::rhs_add_with` to the load.
+    pub fn set_rigid(&mut self, comm: &mut SlabComm, rigid: Option<RigidOperator>) {
+        let had = self.rigid.is_some();
+        for (i, d) in self.inv_diag.iter_mut().enumerate() {
+            *d = if self.fixed[i] { 0.0 } else { self.diag[i] };
+        }
+        if let Some(r) = rigid.as_ref() {
+            let slab = &self.slab;
+            let d = &mut self.inv_diag;
+            r.add_diagonal_with(|g, v| {
+                if let Some(l) = slab.local_node(g) {
+                    d[l] += v;
+                }
+            });
+        }
+        for d in self.inv_diag.iter_mut() {
+            if *d != 0.0 {
+                *d = 1.0 / *d;
+            }
+        }
+        self.rigid = rigid;
+        if had || self.rigid.is_some() {
+            self.estimate_interval(comm);
+        }
+    }
+
+    /// The rigid-body operator in use, taken out (to be rebuilt in its buffers and handed
+    /// back to [`DistributedStokes::set_rigid`]).
+    pub fn take_rigid(&mut self) -> Option<RigidOperator> {
+        self.rigid.take()
+    }
+
+    /// The rigid-body operator in use.
+    pub fn rigid(&self) -> Option<&RigidOperator> {
+        self.rigid.as_ref()
+    }
+
+    /// The Chebyshev interval `[lambda_max / cheb_ratio, 1.1 lambda_max]` of the velocity
+    /// block from the Lanczos estimate of `lambda_max(D^{-1} A)` (collective).
+    fn estimate_interval(&mut self, comm: &mut SlabComm) {
+        let lmax = self.lanczos_max(comm);
+        let (lo, hi) = (lmax / self.opts.cheb_ratio, 1.1 * lmax);
+        self.theta = 0.5 * (hi + lo);
+        self.delta = 0.5 * (hi - lo);
+    }
+
+    /// `y += A_pen x` on the owned rows (`x` stacked, `3 n2`): each rank's part of the
+    /// velocity at the collocation points from its owned nodes, the parts summed over the
+    /// ranks (one all-reduction of 3 values a point), then every rank spreads the points'
+    /// forces onto its owned nodes. Nothing without particles.
+    fn rigid_add(&self, comm: &mut SlabComm, x: &[f64], y: &mut [f64]) {
+        let Some(r) = self.rigid.as_ref() else {
+            return;
+        };
+        let mut v = Vec::new();
+        owned_point_values(r, &self.slab, x, &mut v);
+        comm.sum(&mut v);
+        add_owned(r, &self.slab, &mut v, y);
     }
 
     /// `y_c = s M x_c` on the owned rows (the ghosts of `x` current).
@@ -487,6 +556,7 @@ impl DistributedStokes {
         self.exchange_p(comm, xp);
         let (yu, yp) = y.split_at_mut(n);
         self.apply_a(xu, yu, true);
+        self.rigid_add(comm, xu, yu);
         self.add_bt(xp, yu);
         self.apply_b(xu, yp);
         self.seconds.operator += t.elapsed().as_secs_f64();
@@ -527,6 +597,7 @@ impl DistributedStokes {
             }
             self.exchange_u(comm, &mut t);
             self.apply_a(&t, &mut w, true);
+            self.rigid_add(comm, &t, &mut w);
             let bprev = if j > 0 { be[j - 1] } else { 0.0 };
             for k in 0..n {
                 w[k] = sq[k % n2] * w[k] - bprev * v_old[k];
@@ -572,6 +643,7 @@ impl DistributedStokes {
         for _ in 1..self.opts.cheb_degree {
             self.exchange_u(comm, z);
             self.apply_a(z, cr, true);
+            self.rigid_add(comm, z, cr);
             let rho_new = 1.0 / (2.0 * sigma - rho);
             let (c1, c2) = (rho_new * rho, 2.0 * rho_new / delta);
             for k in 0..3 * n2 {
@@ -728,6 +800,7 @@ impl DistributedStokes {
         let (xu, xp) = x.split_at(n);
         let (ru, rp) = r.split_at_mut(n);
         self.apply_a(xu, ru, false);
+        self.rigid_add(comm, xu, ru);
         self.add_bt(xp, ru);
         for c in 0..3 {
             for run in &self.runs2 {
@@ -785,6 +858,7 @@ impl DistributedStokes {
             self.exchange_u(comm, xu);
         }
         self.apply_a(&x[..n], &mut au, false);
+        self.rigid_add(comm, &x[..n], &mut au);
         let mut e = [0.0, 0.0];
         for c in 0..3 {
             for r in &self.runs2 {
