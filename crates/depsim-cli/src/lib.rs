@@ -13,6 +13,8 @@ pub mod convergence;
 pub mod distributed;
 pub mod measure;
 #[cfg(feature = "mpi")]
+mod mpi_particles;
+#[cfg(feature = "mpi")]
 pub mod mpi_run;
 pub mod params;
 pub mod pictures;

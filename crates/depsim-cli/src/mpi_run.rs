@@ -1,11 +1,13 @@
-//! `depsim run` on MPI ranks (the binary's feature `mpi`, started by `mpirun`) for a scenario
-//! without particles: the potential once (`depsim_mpi::potential`, as the serial run solves the
-//! particle-free field; none for an AC field), then the flow step by step
-//! (`depsim_mpi::flow`). Outputs: each rank its cells' velocity and pressure as
-//! `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end, rank 0 the
-//! `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv` (its header:
-//! no particles), `summary.json` (what the run did, its iterations, seconds by phase and,
-//! per rank, its nodes, peak memory and bytes sent a step) and `checkpoint.bin` every
+//! `depsim run` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the potential
+//! once (`depsim_mpi::potential`, the particle-free field as the serial run solves it; none for
+//! an AC field), then the flow step by step (`depsim_mpi::flow`), with the scenario's particles
+//! replicated on every rank (`mpi_particles`, `depsim_mpi::particles`; their point-dipole
+//! force from the particle-free field gathered on rank 0). Outputs: each rank its cells'
+//! velocity and pressure as `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end,
+//! rank 0 the `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv`
+//! (the serial run's rows; its header alone without particles), `summary.json` (what the run
+//! did, its iterations, seconds by phase, the particles' fates and, per rank, its nodes, peak
+//! memory and bytes sent a step) and, without particles, `checkpoint.bin` every
 //! `output.checkpoint_every` steps and at the end. Progress and the result on rank 0. An
 //! error on a rank stops every rank with that rank's line (`distributed::agree`).
 //!
@@ -19,18 +21,20 @@
 //! continuation is the uninterrupted run bit for bit; on another, or serially, it differs
 //! within the Stokes tolerance (another solve of the same steps).
 //!
-//! Not on ranks, refused in one line: a scenario with particles (the DLM step and the forces
-//! are not distributed), a checkpoint of one, and the hidden failure-injection flags. On one
-//! rank these, and `--resume`, go to the serial run.
+//! Not on ranks, refused in one line: with particles the Maxwell-stress force, the point
+//! dipole of an AC field, `[[injections]]`, a checkpoint and `--resume` (a run with particles
+//! on ranks writes no checkpoint); the hidden failure-injection flags. On one rank these, and
+//! `--resume`, go to the serial run.
 
 use crate::app::{self, AppError};
 use crate::distributed::{agree, peak_rss, per_rank, write_owned_piece, write_pvtu};
+use crate::mpi_particles::{RunParticles, TRAJECTORIES_HEADER};
 use crate::run::{RunArgs, RunInfo, SavedRun};
 use depsim::checkpoint::{self, Checkpoint};
 use depsim::electrostatics::{needs_complex, PotentialOptions};
 use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
-use depsim::scenario::{Scenario, StokesChoice};
+use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
 use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
 use depsim_mpi::potential::{gather_on_root, DistributedPotential, SlabComm};
@@ -77,8 +81,8 @@ struct Loaded {
     resume: Option<Checkpoint>,
 }
 
-/// The run, or `None` if its scenario has particles (the serial run's on one rank; refused
-/// on more).
+/// The run, or `None` if its scenario has particles on one rank (the serial run's); what a
+/// run with particles cannot do on more is refused.
 fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
     if args.fail_at_step.is_some() || args.fail_output_at_step.is_some() {
         return Err(AppError::input(format!(
@@ -124,18 +128,49 @@ fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
         if size == 1 {
             return Ok(None);
         }
-        let what = match &args.resume {
-            Some(dir) => format!("--resume {}: the run's scenario", dir.display()),
-            None => "the scenario".into(),
-        };
-        return Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: {what} has {particles} particle{}, and the particles' DLM \
-             step and forces are not distributed yet (only scenarios without [[particles]] and [[injections]] \
-             run on ranks); run it on one rank",
-            if particles == 1 { "" } else { "s" }
-        )));
+        refuse_particles(args, &loaded.info.sc, particles, size)?;
     }
     Ok(Some(loaded))
+}
+
+/// What a run with particles on `size` ranks cannot do, refused in one line: `--resume` (no
+/// checkpoint of one is written), `[[injections]]`, a force other than the point dipole of a
+/// real field or none.
+fn refuse_particles(
+    args: &RunArgs,
+    sc: &Scenario,
+    particles: usize,
+    size: usize,
+) -> Result<(), AppError> {
+    let s = if particles == 1 { "" } else { "s" };
+    if let Some(dir) = &args.resume {
+        return Err(AppError::input(format!(
+            "depsim run on {size} MPI ranks: --resume {}: the run's scenario has {particles} particle{s}, and \
+             a run with particles on MPI ranks writes no checkpoint; resume it on one rank",
+            dir.display()
+        )));
+    }
+    if !sc.injections.is_empty() {
+        return Err(AppError::input(format!(
+            "depsim run on {size} MPI ranks: the scenario has [[injections]]; on MPI ranks the particles are \
+             the scenario's [[particles]] alone; run it on one rank"
+        )));
+    }
+    let ac = !sc.electrodes.is_empty() && needs_complex(sc);
+    match sc.solver.force {
+        ForceModel::None => Ok(()),
+        ForceModel::Pd if !ac => Ok(()),
+        ForceModel::Pd => Err(AppError::input(format!(
+            "depsim run on {size} MPI ranks: solver.force = \"pd\" with an AC field (field.frequency, \
+             complex permittivities): on MPI ranks force = \"pd\" of a real field, or \"none\"; run it on one rank"
+        ))),
+        f => Err(AppError::input(format!(
+            "depsim run on {size} MPI ranks: solver.force = \"{}\" with {particles} particle{s}: on MPI ranks \
+             force = \"pd\" or \"none\" (the Maxwell stress needs the potential with the particles); run it \
+             on one rank",
+            f.name()
+        ))),
+    }
 }
 
 /// The flow's parameters of a scenario on ranks: the serial run's (density, viscosity, dt, the
@@ -343,9 +378,6 @@ fn gather_phi(comm: &mut SlabComm, dp: &DistributedPotential) -> Result<Option<V
     }
 }
 
-/// trajectories.csv of a run without particles: its header.
-const TRAJECTORIES_HEADER: &str = "t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n";
-
 fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Result<(), AppError> {
     let t_start = Instant::now();
     let universe =
@@ -390,7 +422,10 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
 
     // The potential (a real field: the serial run's particle-free field), then the flow.
     let potential = if !sc.electrodes.is_empty() && !needs_complex(sc) {
-        let dp = DistributedPotential::for_scenario(sc, PotentialOptions::default(), &mut comm)
+        // The particle-free field (the serial run's, and the PD force's).
+        let mut free = sc.clone();
+        free.particles.clear();
+        let dp = DistributedPotential::for_scenario(&free, PotentialOptions::default(), &mut comm)
             .map_err(AppError::input);
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
@@ -430,6 +465,18 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             Ok(f)
         });
     let mut flow = agree(&mut comm, flow)?;
+    let particles = if sc.particles.is_empty() {
+        Ok(None)
+    } else {
+        RunParticles::new(sc, &flow, &mesh, phi.as_deref()).map(Some)
+    };
+    let mut particles = agree(&mut comm, particles)?;
+    if rank == 0 && particles.is_some() && sc.output.checkpoint_every > 0 {
+        eprintln!(
+            "warning: output.checkpoint_every = {}: a run with particles on MPI ranks writes no checkpoint",
+            sc.output.checkpoint_every
+        );
+    }
     // Rank 0 locks the folder and, for a new run, removes what an earlier run left in an
     // --overwrite folder (its snapshots would join this run's series in ParaView).
     let lock = if rank == 0 {
@@ -450,11 +497,16 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     let every = sc.output.every.max(1);
     let c = sc.domain.cells;
     say(format!(
-        "{}: {}x{}x{} cells, no particles, {n_steps} steps of {:e} s, on {size} MPI ranks (slabs along {})",
+        "{}: {}x{}x{} cells, {}, {n_steps} steps of {:e} s, on {size} MPI ranks (slabs along {})",
         if sc.title.is_empty() { stem } else { &sc.title },
         c[0],
         c[1],
         c[2],
+        match sc.particles.len() {
+            0 => "no particles".to_string(),
+            1 => "1 particle".to_string(),
+            n => format!("{n} particles"),
+        },
         sc.time.dt,
         ["x", "y", "z"][flow.stokes.slab.axis]
     ));
@@ -519,21 +571,32 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             break;
         }
         let t = Instant::now();
-        let report = flow.step(&mut comm).map_err(AppError::failed);
-        let report = match agree(&mut comm, report) {
+        let report = match particles.as_mut() {
+            Some(p) => p.step(&mut comm, &mut flow).map(|r| (r.stokes, r.seconds)),
+            None => flow.step(&mut comm).map(|r| (r.stokes, r.seconds)),
+        }
+        .map_err(AppError::failed);
+        let (stokes_info, seconds) = match agree(&mut comm, report) {
             Ok(r) => r,
             Err(e) => {
                 failed = Some((step, e));
                 break;
             }
         };
-        stokes_s += report.seconds.stokes;
-        advection_s += report.seconds.advection;
-        iterations += report.stokes.iterations;
-        cycles += report.stokes.cycles;
+        stokes_s += seconds.stokes;
+        advection_s += seconds.advection;
+        iterations += stokes_info.iterations;
+        cycles += stokes_info.cycles;
         step_seconds.push(t.elapsed().as_secs_f64());
         let t_out = Instant::now();
         if step % every == 0 || step == n_steps {
+            if let (Some(p), 0) = (&particles, rank) {
+                let written = app::write_whole(&out.join("trajectories.csv"), p.csv.as_bytes())
+                    .map_err(|e| AppError::failed(format!("writing into {}: {e}", out.display())));
+                agree(&mut comm, written)?;
+            } else if particles.is_some() {
+                agree(&mut comm, Ok(()))?;
+            }
             let name = format!("flow_{step:06}");
             let written = write_piece(&flow, &out.join(format!("{name}_{rank:04}.vtu")))
                 .map_err(|e| AppError::failed(format!("writing into {}: {e}", out.display())));
@@ -555,18 +618,18 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             say(format!(
                 "step {step}/{n_steps}  t = {:.4e} s  GMRES {} iterations  {:.3} s a step",
                 flow.time,
-                report.stokes.iterations,
+                stokes_info.iterations,
                 step_seconds.iter().sum::<f64>() / step_seconds.len() as f64
             ));
         }
-        if ck > 0 && step % ck == 0 && step < n_steps {
+        if ck > 0 && step % ck == 0 && step < n_steps && particles.is_none() {
             save_now!();
         }
         output_s += t_out.elapsed().as_secs_f64();
     }
     // The end: a checkpoint unless a step failed (the last one stays) or the loop's was of
     // this step.
-    if failed.is_none() && cost.step != Some(flow.steps) {
+    if failed.is_none() && cost.step != Some(flow.steps) && particles.is_none() {
         save_now!();
     }
     let steps = flow.steps - (first - 1);
@@ -680,12 +743,31 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                 "resume": format!("mpirun -n P depsim run --resume {}", out.display()),
             },
             "ranks": ranks,
-            "particles": [],
-            "not_computed": "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says",
+            "particles": particles.as_ref().map_or(Vec::new(), |p| p.summary(sc)),
+            "particle_steps": particles.as_ref().map(|p| {
+                let t = &p.totals;
+                json!({
+                    "in_box": p.count(),
+                    "dlm_iterations": t.dlm_iterations,
+                    "closest_approach_m": t.min_gap,
+                    "hard_contacts": t.hard_contacts,
+                    "replica_spread": t.replica_spread,
+                    "seconds": {"dlm": t.dlm_seconds, "forces": t.force_seconds},
+                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical)",
+                })
+            }),
+            "not_computed": if particles.is_some() {
+                "on MPI ranks: no pictures, no checkpoint of a run with particles; the Stokes step is GMRES whatever solver.stokes says"
+            } else {
+                "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says"
+            },
         });
         app::write_whole(
             &out.join("trajectories.csv"),
-            TRAJECTORIES_HEADER.as_bytes(),
+            particles
+                .as_ref()
+                .map_or(TRAJECTORIES_HEADER, |p| p.csv.as_str())
+                .as_bytes(),
         )
         .and_then(|_| {
             app::write_whole(
@@ -706,13 +788,21 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         return Err(e);
     }
     if interrupted {
-        let m = format!(
-            "stopped after step {} of {n_steps} (t = {:.4e} s); checkpoint, trajectories.csv and \
-             summary.json written. Continue with: mpirun -n P depsim run --resume {}",
-            flow.steps,
-            flow.time,
-            out.display()
-        );
+        let m = if particles.is_some() {
+            format!(
+                "stopped after step {} of {n_steps} (t = {:.4e} s); trajectories.csv and summary.json \
+                 written (a run with particles on MPI ranks writes no checkpoint)",
+                flow.steps, flow.time
+            )
+        } else {
+            format!(
+                "stopped after step {} of {n_steps} (t = {:.4e} s); checkpoint, trajectories.csv and \
+                 summary.json written. Continue with: mpirun -n P depsim run --resume {}",
+                flow.steps,
+                flow.time,
+                out.display()
+            )
+        };
         // Rank 0 says it; every rank exits with the status.
         return Err(AppError::interrupted(if rank == 0 {
             m

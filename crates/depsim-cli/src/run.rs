@@ -275,6 +275,28 @@ struct Progress {
     session_setup: f64,
 }
 
+/// trajectories.csv's columns.
+pub(crate) const TRAJECTORIES_HEADER: &str = "t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n";
+
+/// trajectories.csv's rows at time `t`: one per particle in the box, named by its scenario
+/// index `ids[k]`, with the applied force `f[k]` (a run's on ranks too).
+pub(crate) fn push_trajectory_rows(
+    csv: &mut String,
+    t: f64,
+    bodies: &[RigidBody],
+    ids: &[usize],
+    f: &[Wrench],
+) {
+    for (k, (b, &i)) in bodies.iter().zip(ids).enumerate() {
+        let _ = writeln!(
+            csv,
+            "{t:.9e},{i},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e}",
+            b.center[0], b.center[1], b.center[2], b.velocity[0], b.velocity[1], b.velocity[2],
+            b.omega[0], b.omega[1], b.omega[2], f[k].0[0], f[k].0[1], f[k].0[2]
+        );
+    }
+}
+
 /// The integer and text part of [`Progress`] in a checkpoint header.
 /// A run on MPI ranks (`mpi_run`) writes the same record, its own totals added under other
 /// keys, which this one ignores.
@@ -295,7 +317,7 @@ impl Progress {
     fn new(session_start: Instant, bodies: &[RigidBody]) -> Progress {
         let mut p = Progress {
             step: 0,
-            csv: String::from("t,id,x,y,z,u,v,w,wx,wy,wz,fx,fy,fz\n"),
+            csv: String::from(TRAJECTORIES_HEADER),
             pvd: Vec::new(),
             resumed_at: Vec::new(),
             checkpoint_step: None,
@@ -312,14 +334,7 @@ impl Progress {
     /// One row per particle in the box, named by its scenario index (a particle that left
     /// through an outlet has no rows after it left).
     fn push_rows(&mut self, t: f64, bodies: &[RigidBody], ids: &[usize], f: &[Wrench]) {
-        for (k, (b, &i)) in bodies.iter().zip(ids).enumerate() {
-            let _ = writeln!(
-                self.csv,
-                "{t:.9e},{i},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e},{:.9e}",
-                b.center[0], b.center[1], b.center[2], b.velocity[0], b.velocity[1], b.velocity[2],
-                b.omega[0], b.omega[1], b.omega[2], f[k].0[0], f[k].0[1], f[k].0[2]
-            );
-        }
+        push_trajectory_rows(&mut self.csv, t, bodies, ids, f);
     }
 
     /// Wall and set-up seconds of the whole run so far.

@@ -239,16 +239,7 @@ fn electric_forces(
     let n = bodies.len();
     let eps_c = sc.fluid.permittivity;
     let t0 = Instant::now();
-    let fp: Vec<ForceParticle> = sc
-        .particles
-        .iter()
-        .zip(bodies)
-        .map(|(p, b)| {
-            let mut f = ForceParticle::of_particle(p, sc);
-            f.center = b.center;
-            f
-        })
-        .collect();
+    let fp = force_particles(sc, bodies);
     match electric {
         Electric::None => Ok((vec![([0.0; 3], [0.0; 3]); n], 0)),
         Electric::Pd => {
@@ -411,6 +402,41 @@ impl Default for MstDiagnostics {
             unresolved_steps: 0,
         }
     }
+}
+
+/// The force stage's view of the particles of `sc` (in its order) at the centres of `bodies`.
+fn force_particles(sc: &Scenario, bodies: &[RigidBody]) -> Vec<ForceParticle> {
+    sc.particles
+        .iter()
+        .zip(bodies)
+        .map(|(p, b)| {
+            let mut f = ForceParticle::of_particle(p, sc);
+            f.center = b.center;
+            f
+        })
+        .collect()
+}
+
+/// The point-dipole force and torque a PD run applies to the particles of `sc` (in its
+/// order) at the centres of `bodies`, from the particle-free field `f0` with the force rule
+/// of [`pd_force_rule`]: what a run that holds the field elsewhere (on MPI ranks) needs.
+pub fn pd_wrenches(
+    sc: &Scenario,
+    bodies: &[RigidBody],
+    f0: &FieldSolution,
+    forces: &ElectricForces,
+) -> Result<Vec<Wrench>, String> {
+    pd_only(
+        &force_particles(sc, bodies),
+        f0,
+        sc.fluid.permittivity,
+        forces,
+    )
+}
+
+/// The force rule of a PD run of `sc` (see [`pd_wrenches`]).
+pub fn pd_force_rule(sc: &Scenario) -> Result<ElectricForces, SetupError> {
+    forces_for(sc, &Electric::Pd)
 }
 
 /// The point-dipole force and torque from the particle-free field. The torque is the
@@ -580,6 +606,33 @@ pub struct Simulation {
     /// The force and torque applied to each particle in the last step (electric + external).
     applied: Vec<Wrench>,
     stats: Statistics,
+}
+
+/// A particle that moves more than [`limits::MAX_CELLS_PER_STEP`] of the cell it is in
+/// during one step stops the run: the step is too long for the motion the forces drive.
+pub fn check_motion(
+    mesh: &crate::mesh::Mesh,
+    bodies: &[RigidBody],
+    dt: f64,
+) -> Result<(), StepError> {
+    for (i, b) in bodies.iter().enumerate() {
+        let speed = norm(b.velocity);
+        let h = mesh.min_cell_width_near(b.center);
+        let cells = speed * dt / h;
+        if cells > limits::MAX_CELLS_PER_STEP || cells.is_nan() {
+            return Err(StepError::other(
+                "motion",
+                format!(
+                    "particle {i} moves {cells:.3} cells of {h:.4e} m in one step (speed \
+                     {speed:.4e} m/s, time.dt = {dt:.4e} s); at most {} cell per step gives \
+                     a right answer: rerun with time.dt <= {:.4e} s",
+                    limits::MAX_CELLS_PER_STEP,
+                    limits::MAX_CELLS_PER_STEP * h / speed
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// The flow solver's parameters of a scenario.
@@ -952,29 +1005,9 @@ impl Simulation {
         &self.ids
     }
 
-    /// A particle that moves more than [`limits::MAX_CELLS_PER_STEP`] of the cell it is in
-    /// during one step stops the run: the step is too long for the motion the forces drive.
+    /// See [`check_motion`].
     fn check_motion(&self) -> Result<(), StepError> {
-        let dt = self.present.time.dt;
-        let mesh = &self.flow.mesh;
-        for (i, b) in self.bodies.iter().enumerate() {
-            let speed = norm(b.velocity);
-            let h = mesh.min_cell_width_near(b.center);
-            let cells = speed * dt / h;
-            if cells > limits::MAX_CELLS_PER_STEP || cells.is_nan() {
-                return Err(StepError::other(
-                    "motion",
-                    format!(
-                        "particle {i} moves {cells:.3} cells of {h:.4e} m in one step (speed \
-                         {speed:.4e} m/s, time.dt = {dt:.4e} s); at most {} cell per step gives \
-                         a right answer: rerun with time.dt <= {:.4e} s",
-                        limits::MAX_CELLS_PER_STEP,
-                        limits::MAX_CELLS_PER_STEP * h / speed
-                    ),
-                ));
-            }
-        }
-        Ok(())
+        check_motion(&self.flow.mesh, &self.bodies, self.present.time.dt)
     }
 
     /// The scenario simulated (as given: the particles that left included).

@@ -1,0 +1,249 @@
+//! The particles of `depsim run` on MPI ranks (`mpi_run`): every rank holds every particle
+//! and steps them with `DistributedFlow::step_with_particles` (`depsim_mpi::particles`).
+//! Their loads are the serial PD run's: rank 0 holds the particle-free field recovered from
+//! the gathered potential (`FieldSolution::recover`, as the serial run's `es0.field()`) and
+//! evaluates the point-dipole force and torque at the centres (`simulation::pd_wrenches`);
+//! they are broadcast, and the scenario's external loads added on every rank. After a step
+//! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
+//! particles whose centre crossed a through-flow's outlet leave (a PD run's rule), one row a
+//! particle in trajectories.csv (the serial run's columns), and at the end each particle's
+//! last state and fate (`depsim::fate`).
+
+use crate::app::AppError;
+use depsim::electrostatics::FieldSolution;
+use depsim::forces::ElectricForces;
+use depsim::linalg::vec3::{norm, sub};
+use depsim::mesh::Mesh;
+use depsim::particles::{RigidBody, Wrench};
+use depsim::scenario::{ForceModel, Scenario, Wall};
+use depsim::simulation::{check_motion, pd_force_rule, pd_wrenches};
+use depsim_mpi::flow::DistributedFlow;
+use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
+use depsim_mpi::potential::SlabComm;
+use serde_json::{json, Value};
+use std::time::Instant;
+
+pub(crate) use crate::run::TRAJECTORIES_HEADER;
+
+/// What the particles of a run accumulate over its steps.
+#[derive(Default)]
+pub(crate) struct ParticleTotals {
+    /// The smallest gap the barrier saw (m) and the hard contacts resolved.
+    pub min_gap: f64,
+    pub hard_contacts: usize,
+    /// DLM multiplier iterations.
+    pub dlm_iterations: usize,
+    /// The largest difference of a rank's particles from rank 0's after a step.
+    pub replica_spread: f64,
+    /// Seconds of the DLM phase and of the force evaluation (rank 0's PD and the broadcast).
+    pub dlm_seconds: f64,
+    pub force_seconds: f64,
+}
+
+/// A particle that left through the outlet: its index, the time, the wall, its last state.
+struct Left {
+    id: usize,
+    time: f64,
+    wall: Wall,
+    body: RigidBody,
+}
+
+/// The particles of a run on ranks (the same on every rank).
+pub(crate) struct RunParticles {
+    parts: DistributedParticles,
+    bodies: Vec<RigidBody>,
+    /// The scenario index of each body, and the scenario with the particles in the box.
+    ids: Vec<usize>,
+    present: Scenario,
+    departed: Vec<Left>,
+    /// The particle-free field and the PD force rule (rank 0, PD runs).
+    pd: Option<(FieldSolution, ElectricForces)>,
+    pd_run: bool,
+    /// trajectories.csv so far.
+    pub csv: String,
+    /// Totals over the steps.
+    pub totals: ParticleTotals,
+}
+
+impl RunParticles {
+    /// The scenario's particles at their starting positions on `flow`'s mesh; `phi`: the
+    /// gathered particle-free potential (rank 0 of a PD run).
+    pub fn new(
+        sc: &Scenario,
+        flow: &DistributedFlow,
+        mesh: &Mesh,
+        phi: Option<&[f64]>,
+    ) -> Result<RunParticles, AppError> {
+        let pd_run = sc.solver.force == ForceModel::Pd;
+        let pd = match phi {
+            Some(phi) if pd_run => Some((
+                FieldSolution::recover(mesh, phi, &[]),
+                pd_force_rule(sc).map_err(|e| AppError::failed(e.to_string()))?,
+            )),
+            _ => None,
+        };
+        let bodies: Vec<RigidBody> = sc
+            .particles
+            .iter()
+            .map(|p| RigidBody::new(p.center, p.radius, p.density))
+            .collect();
+        let mut r = RunParticles {
+            parts: DistributedParticles::new(flow),
+            ids: (0..bodies.len()).collect(),
+            bodies,
+            present: sc.clone(),
+            departed: Vec::new(),
+            pd,
+            pd_run,
+            csv: TRAJECTORIES_HEADER.to_string(),
+            totals: ParticleTotals {
+                min_gap: f64::INFINITY,
+                ..Default::default()
+            },
+        };
+        let zero = vec![([0.0; 3], [0.0; 3]); r.bodies.len()];
+        r.push_rows(0.0, &zero);
+        Ok(r)
+    }
+
+    /// The particles in the box.
+    pub fn count(&self) -> usize {
+        self.bodies.len()
+    }
+
+    /// One row per particle in the box at time `t` with the loads `f` (the serial run's).
+    fn push_rows(&mut self, t: f64, f: &[Wrench]) {
+        crate::run::push_trajectory_rows(&mut self.csv, t, &self.bodies, &self.ids, f);
+    }
+
+    /// The electric (rank 0's PD, broadcast) and external loads on the particles in the box.
+    fn loads(&mut self, comm: &mut SlabComm) -> Result<Vec<Wrench>, String> {
+        let n = self.bodies.len();
+        // Six numbers a particle and a last one that says whether rank 0's evaluation failed.
+        let mut flat = vec![0.0; 6 * n + 1];
+        let mut failure = None;
+        if self.pd_run {
+            if let Some((f0, rule)) = &self.pd {
+                match pd_wrenches(&self.present, &self.bodies, f0, rule) {
+                    Ok(w) => {
+                        for (k, (f, t)) in w.iter().enumerate() {
+                            flat[6 * k..6 * k + 3].copy_from_slice(f);
+                            flat[6 * k + 3..6 * k + 6].copy_from_slice(t);
+                        }
+                    }
+                    Err(e) => {
+                        flat[6 * n] = 1.0;
+                        failure = Some(e);
+                    }
+                }
+            }
+            comm.broadcast(&mut flat);
+        }
+        if flat[6 * n] != 0.0 {
+            return Err(format!(
+                "electric force: {}",
+                failure.unwrap_or_else(|| "on rank 0".into())
+            ));
+        }
+        Ok(self
+            .present
+            .particles
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let mut w = ([0.0; 3], [0.0; 3]);
+                for c in 0..3 {
+                    w.0[c] = flat[6 * k + c] + p.external_force[c];
+                    w.1[c] = flat[6 * k + 3 + c] + p.external_torque[c];
+                }
+                w
+            })
+            .collect())
+    }
+
+    /// One step of the flow with the particles, then the serial run's checks, departures and
+    /// rows (collective).
+    pub fn step(
+        &mut self,
+        comm: &mut SlabComm,
+        flow: &mut DistributedFlow,
+    ) -> Result<ParticleStepReport, String> {
+        let t = Instant::now();
+        let applied = self.loads(comm)?;
+        self.totals.force_seconds += t.elapsed().as_secs_f64();
+        let r = flow.step_with_particles(comm, &mut self.parts, &mut self.bodies, &applied)?;
+        let tt = &mut self.totals;
+        tt.min_gap = tt.min_gap.min(r.contact.min_gap);
+        tt.hard_contacts += r.hard_contacts;
+        tt.dlm_iterations += r.dlm.iterations;
+        tt.replica_spread = tt.replica_spread.max(r.replica_spread);
+        tt.dlm_seconds += r.dlm_seconds;
+        check_motion(&flow.stokes.global, &self.bodies, self.present.time.dt)
+            .map_err(|e| e.message)?;
+        let mut applied = applied;
+        // The particles whose centre is past the outlet's plane leave (a PD or force-free
+        // run's rule: `Simulation::remove_departed`).
+        if let Some(wall) = self.present.inflow.map(|i| i.outlet()) {
+            let (a, at) = (wall.axis(), self.present.domain.size[wall.axis()]);
+            let mut i = 0;
+            while i < self.bodies.len() {
+                let c = self.bodies[i].center[a];
+                let past = if wall.is_upper() { c > at } else { c < 0.0 };
+                if past {
+                    self.departed.push(Left {
+                        id: self.ids[i],
+                        time: flow.time,
+                        wall,
+                        body: self.bodies.remove(i),
+                    });
+                    self.ids.remove(i);
+                    self.present.particles.remove(i);
+                    applied.remove(i);
+                } else {
+                    i += 1;
+                }
+            }
+        }
+        self.push_rows(flow.time, &applied);
+        Ok(r)
+    }
+
+    /// Each particle of the scenario, in its order: its last state and fate (the serial
+    /// run's `Simulation::final_states`), as summary.json entries.
+    pub fn summary(&self, sc: &Scenario) -> Vec<Value> {
+        let groups = depsim::params::groups(&self.present).2;
+        let scale = depsim::fate::speed_scale(&groups, &self.bodies);
+        let range = self.parts.barrier().range;
+        let mut out: Vec<Option<(RigidBody, depsim::fate::Fate)>> = vec![None; sc.particles.len()];
+        for (b, &id) in self.bodies.iter().zip(&self.ids) {
+            out[id] = Some((
+                b.clone(),
+                depsim::fate::fate(&self.present, b, range, scale),
+            ));
+        }
+        for d in &self.departed {
+            let fate = depsim::fate::Fate::Left {
+                wall: d.wall,
+                time: d.time,
+            };
+            out[d.id] = Some((d.body.clone(), fate));
+        }
+        out.into_iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let (b, fate) = o.expect("every particle is in the box or has left");
+                let start = sc.particles[i].center;
+                json!({
+                    "id": i,
+                    "start": start,
+                    "center": b.center,
+                    "velocity": b.velocity,
+                    "omega": b.omega,
+                    "distance_travelled": norm(sub(b.center, start)),
+                    "fate": fate.to_string(),
+                    "fate_detail": fate,
+                })
+            })
+            .collect()
+    }
+}
