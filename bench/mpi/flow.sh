@@ -5,24 +5,30 @@
 # threads, in alternated rounds; then 4 ranks once (memory and bytes). Time per step and per
 # phase from each summary.json, peak resident memory per rank (serial: /usr/bin/time), bytes
 # sent per rank per step. Needs the MPI build (cargo build --release -p depsim-cli --features mpi).
-# Usage: bench/mpi/flow.sh [ROUNDS] [CELLS] [DT] [END]   (defaults 3, 64,16,16, 1e-3, 0.005 s);
-# results in bench/mpi/flow_out/.
+# Usage: bench/mpi/flow.sh [ROUNDS] [CELLS] [DT] [END] [MODE]   (defaults 3, 64,16,16, 1e-3,
+# 0.005 s, empty); results in bench/mpi/flow_out/. MODE pd: the channel with its two particles
+# and solver.force = "pd" (the particles replicated on the ranks); one rank is then the serial
+# run (mpirun -n 1 runs the serial code with particles), so the ranks are 2 (and 4 once).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROUNDS=${1:-3}
 CELLS=${2:-64,16,16}
 DT=${3:-1.0e-3}
 END=${4:-0.005}
+MODE=${5:-empty}
 export OMPI_MCA_btl_vader_single_copy_mechanism=none
 BIN=target/release/depsim
 MPIRUN=(mpirun --allow-run-as-root --oversubscribe --bind-to none)
 OUT=bench/mpi/flow_out
 rm -rf "$OUT" && mkdir -p "$OUT"
-SC="$OUT/channel_empty_${CELLS//,/x}.toml"
-python3 - scenarios/channel_flow.toml "$SC" "${CELLS//,/, }" "$DT" "$END" <<'PY'
+SC="$OUT/channel_${MODE}_${CELLS//,/x}.toml"
+python3 - scenarios/channel_flow.toml "$SC" "${CELLS//,/, }" "$DT" "$END" "$MODE" <<'PY'
 import sys
 s = open(sys.argv[1]).read()
-s = s[:s.index("[[particles]]")] + s[s.index("[time]"):]
+if sys.argv[6] == "pd":
+    s = s.replace('force = "mst"', 'force = "pd"')
+else:
+    s = s[:s.index("[[particles]]")] + s[s.index("[time]"):]
 s = s.replace("cells = [32, 8, 8]", f"cells = [{sys.argv[3]}]")
 s = s.replace("dt = 1.0e-3 ", f"dt = {sys.argv[4]} ").replace("end = 0.1 ", f"end = {sys.argv[5]} ")
 open(sys.argv[2], "w").write(s.replace("every = 20", "every = 1000"))
@@ -42,6 +48,10 @@ if "ranks" in j:
           f"GMRES {j['iterations']['stokes_gmres']} iterations; peak RSS MB {[round(x['peak_rss_bytes'] / 1e6) for x in r]}; "
           f"bytes a step halo {[round(x['halo_bytes_per_step']) for x in r]} reduce {[round(x['reduce_bytes_per_step']) for x in r]}; "
           f"owned / local nodes {[(x['owned_nodes'], x['local_nodes']) for x in r]}; Stokes kernels a step {kern}")
+    if j.get("particle_steps"):
+        ps = j["particle_steps"]
+        print(f"  particles (rank 0): DLM {ps['seconds']['dlm'] / j['steps']:.4f} s a step, forces "
+              f"{ps['seconds']['forces'] / j['steps']:.5f} s a step, replica spread {ps['replica_spread']}")
 else:
     p = s["phases"]
     n = j["steps"]
@@ -58,7 +68,9 @@ for round in $(seq 1 "$ROUNDS"); do
             $BIN run "$SC" --out "$D" --quiet > "$D.log" 2>&1
         report "$D" "round $round serial $threads threads"
     done
-    for ranks in 1 2; do
+    RANKS="1 2"
+    [ "$MODE" = pd ] && RANKS=2
+    for ranks in $RANKS; do
         D="$OUT/mpi_n${ranks}_r$round"
         RAYON_NUM_THREADS=1 "${MPIRUN[@]}" -n $ranks $BIN run "$SC" --out "$D" --quiet > "$D.log" 2>&1
         report "$D" "round $round $ranks ranks"

@@ -189,7 +189,7 @@ impl DistributedFlow {
         // The particles' operator of an earlier step (all of them gone) removed.
         let (stokes, seconds) = self.flow_phases(comm, Instant::now(), |s, comm, _| {
             if s.rigid().is_some() {
-                s.set_rigid(comm, None);
+                s.set_rigid(comm, None, false);
             }
             Ok(())
         })?;

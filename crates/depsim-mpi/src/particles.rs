@@ -11,8 +11,9 @@
 //!    ([`crate::stokes::DistributedStokes::set_rigid`]: the ranks' parts of the velocity at
 //!    the points all-reduced, 3 values a point). The serial preconditioner's particle blocks
 //!    and its pressure weights inside the particles are not used on ranks: the velocity
-//!    block is the Chebyshev polynomial of `D^{-1} (A + A_pen)`; GMRES converges to the same
-//!    tolerance.
+//!    block is the Chebyshev polynomial of `D^{-1} (A + A_pen)` (its interval estimated when
+//!    the particles come and every `INTERVAL_STEPS` steps, as the serial loop's); GMRES
+//!    converges to the same tolerance.
 //! 2. The advection ([`crate::flow`]).
 //! 3. The rigid fit of the velocity (point values all-reduced), then the DLM step on the
 //!    nodes its points interpolate from: their velocity gathered onto every rank (one
@@ -33,7 +34,7 @@ use crate::flow::{DistributedFlow, FlowSeconds};
 use crate::potential::SlabComm;
 use crate::rigid::owned_node_values;
 use crate::stokes::DistributedStokesInfo;
-use depsim::flow::{barrier_of, ParticleMotion};
+use depsim::flow::{barrier_of, ParticleMotion, INTERVAL_STEPS};
 use depsim::mesh::Mesh;
 use depsim::particles::{Barrier, ContactInfo, Dlm, DlmInfo, RigidBody, RigidOperator, Wrench};
 use depsim::scenario::Wall;
@@ -167,6 +168,7 @@ impl DistributedFlow {
             .prepare(&self.stokes.global, bodies, &dp)
             .map_err(|e| format!("DLM phase: {e}"))?;
         let penalty = params.rigid_penalty > 0.0;
+        let steps = self.steps;
         let (stokes, seconds) = {
             let DistributedParticles {
                 dlm,
@@ -178,7 +180,7 @@ impl DistributedFlow {
             let bodies: &[RigidBody] = bodies;
             self.flow_phases(comm, t0, |stokes, comm, rhs| {
                 if !penalty {
-                    stokes.set_rigid(comm, None);
+                    stokes.set_rigid(comm, None, false);
                     return Ok(());
                 }
                 let mut op: RigidOperator = stokes.take_rigid().unwrap_or_default();
@@ -204,7 +206,7 @@ impl DistributedFlow {
                         rhs[c][l] += val;
                     }
                 });
-                stokes.set_rigid(comm, Some(op));
+                stokes.set_rigid(comm, Some(op), steps.is_multiple_of(INTERVAL_STEPS));
                 Ok(())
             })?
         };

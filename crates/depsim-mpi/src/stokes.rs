@@ -386,9 +386,12 @@ impl DistributedStokes {
 
     /// Adds the particles' rigid-body operator to `A` for the following solves, or removes it
     /// (`None`): the Jacobi diagonal gets its diagonal, and the Chebyshev interval of the
-    /// velocity block is estimated anew for `A + A_pen` (collective; every rank the same
-    /// operator). The caller adds `RigidOperator::rhs_add_with` to the load.
-    pub fn set_rigid(&mut self, comm: &mut SlabComm, rigid: Option<RigidOperator>) {
+    /// velocity block is estimated anew for `A + A_pen` where `estimate`, where the operator
+    /// comes or goes, and at its first use (collective; every rank the same operator). The
+    /// serial time loop likewise keeps the interval for `depsim::flow::INTERVAL_STEPS` steps:
+    /// the operator changes little from step to step. The caller adds
+    /// `RigidOperator::rhs_add_with` to the load.
+    pub fn set_rigid(&mut self, comm: &mut SlabComm, rigid: Option<RigidOperator>, estimate: bool) {
         let had = self.rigid.is_some();
         for (i, d) in self.inv_diag.iter_mut().enumerate() {
             *d = if self.fixed[i] { 0.0 } else { self.diag[i] };
@@ -408,7 +411,7 @@ impl DistributedStokes {
             }
         }
         self.rigid = rigid;
-        if had || self.rigid.is_some() {
+        if had != self.rigid.is_some() || (estimate && had) {
             self.estimate_interval(comm);
         }
     }
