@@ -7,16 +7,22 @@
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
 //! particles whose centre crossed a through-flow's outlet leave (a PD run's rule), one row a
 //! particle in trajectories.csv (the serial run's columns), and at the end each particle's
-//! last state and fate (`depsim::fate`).
+//! last state and fate (`depsim::fate`). A checkpoint holds the particles as the serial run's
+//! (`Simulation::save_state`'s "bodies" and "departed"), so either continues the other's.
 
 use crate::app::AppError;
+use crate::run::SavedRun;
+use depsim::checkpoint::Checkpoint;
 use depsim::electrostatics::FieldSolution;
 use depsim::forces::ElectricForces;
 use depsim::linalg::vec3::{norm, sub};
 use depsim::mesh::Mesh;
 use depsim::particles::{RigidBody, Wrench};
 use depsim::scenario::{ForceModel, Scenario, Wall};
-use depsim::simulation::{check_motion, pd_force_rule, pd_wrenches};
+use depsim::simulation::{
+    body_of_values, body_values, check_motion, departure_values, pd_force_rule, pd_wrenches,
+    BODY_VALUES, DEPARTURE_VALUES,
+};
 use depsim_mpi::flow::DistributedFlow;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
 use depsim_mpi::potential::SlabComm;
@@ -104,6 +110,61 @@ impl RunParticles {
         let zero = vec![([0.0; 3], [0.0; 3]); r.bodies.len()];
         r.push_rows(0.0, &zero);
         Ok(r)
+    }
+
+    /// The particles' arrays of a checkpoint, as `Simulation::save_state` writes them: the
+    /// departures (id, time, last state) and the bodies in the box.
+    pub fn save(&self, c: &mut Checkpoint) {
+        if !self.departed.is_empty() {
+            let d = self.departed.iter();
+            let d = d.flat_map(|d| departure_values(d.id, d.time, &d.body));
+            c.push("departed", d.collect());
+        }
+        c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
+    }
+
+    /// The particles of checkpoint `c` (written on ranks or by the serial run): the departures
+    /// taken out, the bodies in the box, the trajectories so far and the closest approach and
+    /// hard contacts of the run's record.
+    pub fn restore(&mut self, c: &Checkpoint) -> Result<(), String> {
+        if c.has("departed") {
+            let d = c.array("departed", None)?;
+            let wall = self
+                .present
+                .inflow
+                .map(|i| i.outlet())
+                .ok_or("departed: the scenario has no outlet")?;
+            if d.is_empty() || d.len() % DEPARTURE_VALUES != 0 {
+                return Err(format!("departed: {} values", d.len()));
+            }
+            for v in d.chunks_exact(DEPARTURE_VALUES) {
+                let Some(i) = self.ids.iter().position(|&k| k as f64 == v[0]) else {
+                    return Err(format!("departed: particle {} is not in the box", v[0]));
+                };
+                self.departed.push(Left {
+                    id: self.ids.remove(i),
+                    time: v[1],
+                    wall,
+                    body: body_of_values(&v[2..]),
+                });
+                self.bodies.remove(i);
+                self.present.particles.remove(i);
+            }
+        }
+        let b = c.array("bodies", Some(BODY_VALUES * self.bodies.len()))?;
+        for (body, v) in self.bodies.iter_mut().zip(b.chunks_exact(BODY_VALUES)) {
+            *body = body_of_values(v);
+        }
+        let saved: SavedRun = serde_json::from_value(c.header.run.clone())
+            .map_err(|e| format!("the run record does not parse: {e}"))?;
+        self.csv = saved.csv;
+        self.totals.hard_contacts = saved.hard_contacts;
+        self.totals.min_gap = c
+            .array("stats", None)?
+            .get(1)
+            .copied()
+            .unwrap_or(f64::INFINITY);
+        Ok(())
     }
 
     /// The particles in the box.

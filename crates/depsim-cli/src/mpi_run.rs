@@ -7,23 +7,25 @@
 //! rank 0 the `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv`
 //! (the serial run's rows; its header alone without particles), `summary.json` (what the run
 //! did, its iterations, seconds by phase, the particles' fates and, per rank, its nodes, peak
-//! memory and bytes sent a step) and, without particles, `checkpoint.bin` every
-//! `output.checkpoint_every` steps and at the end. Progress and the result on rank 0. An
+//! memory and bytes sent a step) and `checkpoint.bin` every `output.checkpoint_every` steps and at the end. Progress and the result on rank 0. An
 //! error on a rank stops every rank with that rank's line (`distributed::agree`).
 //!
 //! The checkpoint is the serial run's file (`depsim::checkpoint`, the arrays of
-//! `Simulation::save_state` for a run without particles): rank 0 gathers the velocity, the
+//! `Simulation::save_state` of a PD or force-free run; the particles' "bodies" and
+//! "departed" from `mpi_particles`): rank 0 gathers the velocity, the
 //! pressure, their last change (the next Stokes solve's start) and the potential in the
 //! serial mesh's numbering (`DistributedFlow::gather_state`) and writes it whole. So
 //! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
-//! continue a serial checkpoint of a scenario without particles: every rank reads the file
+//! continue a serial checkpoint (of a scenario they run): every rank reads the file
 //! and takes its own nodes (`DistributedFlow::set_state`). On the same number of ranks the
-//! continuation is the uninterrupted run bit for bit; on another, or serially, it differs
-//! within the Stokes tolerance (another solve of the same steps).
+//! continuation is the uninterrupted run bit for bit without particles (with particles the
+//! velocity block's interval is estimated anew at the resume: to the printed digits); on
+//! another, or serially, it differs within the Stokes tolerance (another solve of the same
+//! steps).
 //!
 //! Not on ranks, refused in one line: with particles the Maxwell-stress force, the point
-//! dipole of an AC field, `[[injections]]`, a checkpoint and `--resume` (a run with particles
-//! on ranks writes no checkpoint); the hidden failure-injection flags. On one rank these, and
+//! dipole of an AC field and `[[injections]]` (a new run or a `--resume`); the hidden
+//! failure-injection flags. On one rank these, and
 //! `--resume`, go to the serial run.
 
 use crate::app::{self, AppError};
@@ -133,9 +135,8 @@ fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
     Ok(Some(loaded))
 }
 
-/// What a run with particles on `size` ranks cannot do, refused in one line: `--resume` (no
-/// checkpoint of one is written), `[[injections]]`, a force other than the point dipole of a
-/// real field or none.
+/// What a run with particles on `size` ranks cannot do, refused in one line (a new run or a
+/// `--resume`): `[[injections]]`, a force other than the point dipole of a real field or none.
 fn refuse_particles(
     args: &RunArgs,
     sc: &Scenario,
@@ -143,17 +144,14 @@ fn refuse_particles(
     size: usize,
 ) -> Result<(), AppError> {
     let s = if particles == 1 { "" } else { "s" };
-    if let Some(dir) = &args.resume {
-        return Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: --resume {}: the run's scenario has {particles} particle{s}, and \
-             a run with particles on MPI ranks writes no checkpoint; resume it on one rank",
-            dir.display()
-        )));
-    }
+    let what = match &args.resume {
+        Some(dir) => format!("--resume {}: the run's scenario", dir.display()),
+        None => "the scenario".into(),
+    };
     if !sc.injections.is_empty() {
         return Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: the scenario has [[injections]]; on MPI ranks the particles are \
-             the scenario's [[particles]] alone; run it on one rank"
+            "depsim run on {size} MPI ranks: {what} has [[injections]]; on MPI ranks the particles are the \
+             scenario's [[particles]] alone; run it on one rank"
         )));
     }
     let ac = !sc.electrodes.is_empty() && needs_complex(sc);
@@ -161,13 +159,14 @@ fn refuse_particles(
         ForceModel::None => Ok(()),
         ForceModel::Pd if !ac => Ok(()),
         ForceModel::Pd => Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: solver.force = \"pd\" with an AC field (field.frequency, \
-             complex permittivities): on MPI ranks force = \"pd\" of a real field, or \"none\"; run it on one rank"
+            "depsim run on {size} MPI ranks: {what} has solver.force = \"pd\" with an AC field \
+             (field.frequency, complex permittivities): on MPI ranks force = \"pd\" of a real field, or \"none\"; \
+             run it on one rank"
         ))),
         f => Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: solver.force = \"{}\" with {particles} particle{s}: on MPI ranks \
-             force = \"pd\" or \"none\" (the Maxwell stress needs the potential with the particles); run it \
-             on one rank",
+            "depsim run on {size} MPI ranks: {what} has solver.force = \"{}\" with {particles} particle{s}: \
+             on MPI ranks force = \"pd\" or \"none\" (the Maxwell stress needs the potential with the \
+             particles); run it on one rank",
             f.name()
         ))),
     }
@@ -303,6 +302,7 @@ fn save(
     record: &Record,
     session: (f64, f64),
     phi: Option<&[f64]>,
+    particles: Option<&RunParticles>,
     cost: &mut CheckpointCost,
 ) -> Result<(), AppError> {
     let t = Instant::now();
@@ -315,7 +315,7 @@ fn save(
         Some(st) => {
             let t = Instant::now();
             let saved = SavedRun {
-                csv: TRAJECTORIES_HEADER.into(),
+                csv: particles.map_or(TRAJECTORIES_HEADER.into(), |p| p.csv.clone()),
                 pvd_files: record.pvd.iter().map(|(_, f)| f.clone()).collect(),
                 times: record.times,
                 iterations: Iterations {
@@ -323,7 +323,7 @@ fn save(
                     stokes_outer: record.iterations,
                     ..Default::default()
                 },
-                hard_contacts: 0,
+                hard_contacts: particles.map_or(0, |p| p.totals.hard_contacts),
                 resumed_at: record.resumed_at.clone(),
                 wall_seconds: record.earlier_wall + session.0,
                 setup_seconds: record.earlier_setup + session.1,
@@ -332,9 +332,12 @@ fn save(
             run["stokes_gmres_cycles"] = json!(record.cycles);
             run["mpi_ranks"] = json!(comm.rank_size().1);
             let mut c = Checkpoint::new(l.info.header(flow.steps, run));
-            // The arrays of `Simulation::save_state` for a run without particles.
+            // The arrays of `Simulation::save_state` (a PD or force-free run's).
             c.push("time", vec![st.time]);
-            c.push("bodies", Vec::new());
+            match particles {
+                Some(p) => p.save(&mut c),
+                None => c.push("bodies", Vec::new()),
+            }
             c.push("u", st.u);
             c.push("p", st.p);
             let mut change = st.du;
@@ -345,8 +348,9 @@ fn save(
             if let Some(phi) = phi {
                 c.push("phi", phi.to_vec());
             }
-            // The particle statistics as a run without particles leaves them (nothing met).
-            c.push("stats", vec![0.0, f64::INFINITY, f64::INFINITY, 0.0]);
+            // The particle statistics: the closest approach (nothing met without particles).
+            let gap = particles.map_or(f64::INFINITY, |p| p.totals.min_gap);
+            c.push("stats", vec![0.0, gap, f64::INFINITY, 0.0]);
             c.push("pvd_times", record.pvd.iter().map(|(t, _)| *t).collect());
             let bytes = c.to_bytes();
             let w = app::write_whole(&l.info.out.join(checkpoint::FILE), &bytes).map_err(|e| {
@@ -468,15 +472,20 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     let particles = if sc.particles.is_empty() {
         Ok(None)
     } else {
-        RunParticles::new(sc, &flow, &mesh, phi.as_deref()).map(Some)
+        RunParticles::new(sc, &flow, &mesh, phi.as_deref()).and_then(|mut p| {
+            if let Some(c) = &l.resume {
+                p.restore(c).map_err(|e| {
+                    AppError::input(format!(
+                        "--resume {}: {}: {e}",
+                        out.display(),
+                        checkpoint::FILE
+                    ))
+                })?;
+            }
+            Ok(Some(p))
+        })
     };
     let mut particles = agree(&mut comm, particles)?;
-    if rank == 0 && particles.is_some() && sc.output.checkpoint_every > 0 {
-        eprintln!(
-            "warning: output.checkpoint_every = {}: a run with particles on MPI ranks writes no checkpoint",
-            sc.output.checkpoint_every
-        );
-    }
     // Rank 0 locks the folder and, for a new run, removes what an earlier run left in an
     // --overwrite folder (its snapshots would join this run's series in ParaView).
     let lock = if rank == 0 {
@@ -562,7 +571,16 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                 [iterations, cycles],
             );
             let session = (t_start.elapsed().as_secs_f64(), setup);
-            save(&mut comm, &flow, &l, &r, session, phi.as_deref(), &mut cost)?;
+            save(
+                &mut comm,
+                &flow,
+                &l,
+                &r,
+                session,
+                phi.as_deref(),
+                particles.as_ref(),
+                &mut cost,
+            )?;
         };
     }
     for step in first..=n_steps {
@@ -622,14 +640,14 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                 step_seconds.iter().sum::<f64>() / step_seconds.len() as f64
             ));
         }
-        if ck > 0 && step % ck == 0 && step < n_steps && particles.is_none() {
+        if ck > 0 && step % ck == 0 && step < n_steps {
             save_now!();
         }
         output_s += t_out.elapsed().as_secs_f64();
     }
     // The end: a checkpoint unless a step failed (the last one stays) or the loop's was of
     // this step.
-    if failed.is_none() && cost.step != Some(flow.steps) && particles.is_none() {
+    if failed.is_none() && cost.step != Some(flow.steps) {
         save_now!();
     }
     let steps = flow.steps - (first - 1);
@@ -756,11 +774,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                     "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical)",
                 })
             }),
-            "not_computed": if particles.is_some() {
-                "on MPI ranks: no pictures, no checkpoint of a run with particles; the Stokes step is GMRES whatever solver.stokes says"
-            } else {
-                "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says"
-            },
+            "not_computed": "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says",
         });
         app::write_whole(
             &out.join("trajectories.csv"),
@@ -788,21 +802,13 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         return Err(e);
     }
     if interrupted {
-        let m = if particles.is_some() {
-            format!(
-                "stopped after step {} of {n_steps} (t = {:.4e} s); trajectories.csv and summary.json \
-                 written (a run with particles on MPI ranks writes no checkpoint)",
-                flow.steps, flow.time
-            )
-        } else {
-            format!(
-                "stopped after step {} of {n_steps} (t = {:.4e} s); checkpoint, trajectories.csv and \
-                 summary.json written. Continue with: mpirun -n P depsim run --resume {}",
-                flow.steps,
-                flow.time,
-                out.display()
-            )
-        };
+        let m = format!(
+            "stopped after step {} of {n_steps} (t = {:.4e} s); checkpoint, trajectories.csv and \
+             summary.json written. Continue with: mpirun -n P depsim run --resume {}",
+            flow.steps,
+            flow.time,
+            out.display()
+        );
         // Rank 0 says it; every rank exits with the status.
         return Err(AppError::interrupted(if rank == 0 {
             m

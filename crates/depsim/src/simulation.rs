@@ -674,10 +674,10 @@ pub struct Departure {
 }
 
 /// Values per departure in a checkpoint: id, time, then the body's [`BODY_VALUES`].
-const DEPARTURE_VALUES: usize = 2 + BODY_VALUES;
+pub const DEPARTURE_VALUES: usize = 2 + BODY_VALUES;
 
 /// The body's values in a checkpoint: centre, radius, density, velocity, angular velocity.
-fn body_values(b: &RigidBody) -> [f64; BODY_VALUES] {
+pub fn body_values(b: &RigidBody) -> [f64; BODY_VALUES] {
     let mut v = [0.0; BODY_VALUES];
     v[..3].copy_from_slice(&b.center);
     v[3] = b.radius;
@@ -710,7 +710,28 @@ fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, Setu
 }
 
 /// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
-const BODY_VALUES: usize = 11;
+pub const BODY_VALUES: usize = 11;
+
+/// A departure's [`DEPARTURE_VALUES`] checkpoint values: the particle's index, the time, its
+/// last state.
+pub fn departure_values(id: usize, time: f64, body: &RigidBody) -> [f64; DEPARTURE_VALUES] {
+    let mut v = [0.0; DEPARTURE_VALUES];
+    v[0] = id as f64;
+    v[1] = time;
+    v[2..].copy_from_slice(&body_values(body));
+    v
+}
+
+/// The body of [`BODY_VALUES`] checkpoint values (see [`body_values`]).
+pub fn body_of_values(v: &[f64]) -> RigidBody {
+    RigidBody {
+        center: [v[0], v[1], v[2]],
+        radius: v[3],
+        density: v[4],
+        velocity: [v[5], v[6], v[7]],
+        omega: [v[8], v[9], v[10]],
+    }
+}
 
 /// Values per particle of the potential's particles in a checkpoint: centre, radius.
 const SPHERE_VALUES: usize = 4;
@@ -1157,11 +1178,8 @@ impl Simulation {
         if !self.departed.is_empty() {
             // Each departure (id, time, its last state), and where the potential with the
             // remaining particles was set up.
-            let d = self.departed.iter().flat_map(|d| {
-                let mut v = vec![d.id as f64, d.time];
-                v.extend(body_values(&d.body));
-                v
-            });
+            let d = self.departed.iter();
+            let d = d.flat_map(|d| departure_values(d.id, d.time, &d.body));
             c.push("departed", d.collect());
         }
         c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
@@ -1237,18 +1255,11 @@ impl Simulation {
             let Some(i) = self.ids.iter().position(|&k| k as f64 == id) else {
                 return Err(format!("departed: particle {id} is not in the box"));
             };
-            let b = &v[2..];
             self.departed.push(Departure {
                 id: self.ids[i],
                 time: v[1],
                 wall,
-                body: RigidBody {
-                    center: [b[0], b[1], b[2]],
-                    radius: b[3],
-                    density: b[4],
-                    velocity: [b[5], b[6], b[7]],
-                    omega: [b[8], b[9], b[10]],
-                },
+                body: body_of_values(&v[2..]),
             });
             self.take_out(i);
         }
@@ -1302,11 +1313,7 @@ impl Simulation {
         flow.steps = c.header.step;
         let b = c.array("bodies", Some(BODY_VALUES * self.bodies.len()))?;
         for (body, v) in self.bodies.iter_mut().zip(b.chunks_exact(BODY_VALUES)) {
-            body.center = [v[0], v[1], v[2]];
-            body.radius = v[3];
-            body.density = v[4];
-            body.velocity = [v[5], v[6], v[7]];
-            body.omega = [v[8], v[9], v[10]];
+            *body = body_of_values(v);
         }
         let n2 = flow.mesh.n_p2();
         let u = c.array("u", Some(3 * n2))?;
