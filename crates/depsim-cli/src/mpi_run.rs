@@ -39,8 +39,7 @@ use depsim::output::vtu::{write_pvd, PointData};
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
 use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
-use depsim_mpi::potential::{gather_on_root, DistributedPotential, SlabComm};
-use depsim_mpi::slab::place_rows;
+use depsim_mpi::potential::{DistributedPotential, SlabComm};
 use serde_json::json;
 use std::path::Path;
 use std::time::Instant;
@@ -369,19 +368,6 @@ fn save(
     Ok(())
 }
 
-/// The potential at every node in the serial numbering, on rank 0 (collective).
-fn gather_phi(comm: &mut SlabComm, dp: &DistributedPotential) -> Result<Option<Vec<f64>>, String> {
-    let (mut idx, mut val) = (Vec::new(), Vec::new());
-    for l in dp.owned_runs().iter().cloned().flatten() {
-        idx.push(dp.slab.global_node(l) as u64);
-        val.push(dp.phi[l]);
-    }
-    match gather_on_root(comm, &idx, &val) {
-        Some((i, v)) => place_rows(dp.slab.global_counts().0, 1, &i, &v).map(Some),
-        None => Ok(None),
-    }
-}
-
 fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Result<(), AppError> {
     let t_start = Instant::now();
     let universe =
@@ -434,8 +420,9 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
         let info = agree(&mut comm, info)?;
-        let phi =
-            gather_phi(&mut comm, &dp).map_err(|e| AppError::failed(format!("potential: {e}")));
+        let phi = dp
+            .gather_phi(&comm)
+            .map_err(|e| AppError::failed(format!("potential: {e}")));
         Some((info, agree(&mut comm, phi)?))
     } else {
         None

@@ -560,6 +560,22 @@ impl DistributedPotential {
         })
     }
 
+    /// The potential at every node in the serial numbering on rank 0, `None` on the others
+    /// (collective).
+    pub fn gather_phi(&self, comm: &SlabComm) -> Result<Option<Vec<f64>>, String> {
+        let (mut idx, mut val) = (Vec::new(), Vec::new());
+        for l in self.owned_runs().iter().cloned().flatten() {
+            idx.push(self.slab.global_node(l) as u64);
+            val.push(self.phi[l]);
+        }
+        match gather_on_root(comm, &idx, &val) {
+            Some((i, v)) => {
+                crate::slab::place_rows(self.slab.global_counts().0, 1, &i, &v).map(Some)
+            }
+            None => Ok(None),
+        }
+    }
+
     /// Number of local nodes (owned and ghosts) and of owned nodes.
     pub fn nodes(&self) -> (usize, usize) {
         (self.mesh.n_p2(), self.runs.iter().map(|r| r.len()).sum())
