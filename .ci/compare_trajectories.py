@@ -2,9 +2,9 @@
 # trajectories.csv of a `depsim run` on MPI ranks against the serial run's: the same rows
 # (time, particle), and per column group the largest difference over the rows relative to
 # the group's scale over the reference rows: the centres to the largest distance a particle
-# travelled from its start, the velocities to the largest speed, the angular velocities to
+# travelled from its first row, the velocities to the largest speed, the angular velocities to
 # the largest |omega|, the applied forces to the largest |f|; each within BOUND. The fates
-# and final states in both summary.json files the same.
+# and the injections' counts in both summary.json files the same.
 # Usage: compare_trajectories.py REFERENCE_DIR RUN_DIR BOUND (.ci/mpi-test).
 import csv, json, math, os, sys
 ref_dir, run_dir, bound = sys.argv[1], sys.argv[2], float(sys.argv[3])
@@ -13,7 +13,10 @@ def rows(d):
         return {(r["t"], r["id"]): [float(r[k]) for k in r if k not in ("t", "id")] for r in csv.DictReader(f)}
 ref, run = rows(ref_dir), rows(run_dir)
 assert set(ref) == set(run), f"rows differ: {sorted(set(ref) ^ set(run))[:5]}"
-start = {i: v[:3] for (t, i), v in ref.items() if float(t) == 0.0}
+# Each particle's first row (t = 0, or when it entered through an injection).
+start = {}
+for (t, i), v in sorted(ref.items(), key=lambda kv: float(kv[0][0])):
+    start.setdefault(i, v[:3])
 groups = {"centres": range(0, 3), "velocities": range(3, 6), "angular velocities": range(6, 9), "forces": range(9, 12)}
 def norm(v):
     return math.sqrt(sum(x * x for x in v))
@@ -27,6 +30,8 @@ for name, g in groups.items():
     worst[name] = diff / scale if scale > 0 else diff
     print(f"{run_dir}: {name} within {worst[name]:.2e} of their scale {scale:.3e} over {len(ref)} rows (bound {bound:.0e})")
 assert all(w <= bound for w in worst.values()), worst
-a = json.load(open(os.path.join(ref_dir, "summary.json")))["particles"]
-b = json.load(open(os.path.join(run_dir, "summary.json")))["particles"]
-assert [p["fate"] for p in a] == [p["fate"] for p in b], ([p["fate"] for p in a], [p["fate"] for p in b])
+sa = json.load(open(os.path.join(ref_dir, "summary.json")))
+sb = json.load(open(os.path.join(run_dir, "summary.json")))
+fa, fb = [p["fate"] for p in sa["particles"]], [p["fate"] for p in sb["particles"]]
+assert fa == fb, (fa, fb)
+assert sa.get("injections") == sb.get("injections"), (sa.get("injections"), sb.get("injections"))

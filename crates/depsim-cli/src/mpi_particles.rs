@@ -6,7 +6,8 @@
 //! they are broadcast, and the scenario's external loads added on every rank. After a step
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
 //! particles whose centre crossed a through-flow's outlet leave (a PD run's rule), one row a
-//! particle in trajectories.csv (the serial run's columns), and at the end each particle's
+//! particle in trajectories.csv (the serial run's columns), `[[injections]]` entering as the
+//! serial run's (the liquid's velocity at the entry from the rank owning it), and at the end each particle's
 //! last state and fate (`depsim::fate`). A checkpoint holds the particles as the serial run's
 //! (`Simulation::save_state`'s "bodies" and "departed"), so either continues the other's.
 
@@ -15,13 +16,13 @@ use crate::run::SavedRun;
 use depsim::checkpoint::Checkpoint;
 use depsim::electrostatics::FieldSolution;
 use depsim::forces::ElectricForces;
-use depsim::linalg::vec3::{norm, sub};
+use depsim::linalg::vec3::{dist, norm, sub};
 use depsim::mesh::Mesh;
 use depsim::particles::{RigidBody, Wrench};
-use depsim::scenario::{ForceModel, Scenario, Wall};
+use depsim::scenario::{ForceModel, Particle, Scenario, Wall};
 use depsim::simulation::{
-    body_of_values, body_values, check_motion, departure_values, pd_force_rule, pd_wrenches,
-    BODY_VALUES, DEPARTURE_VALUES,
+    body_of_values, body_values, check_motion, checkpoint_injections, departure_values,
+    pd_force_rule, pd_wrenches, BODY_VALUES, DEPARTURE_VALUES,
 };
 use depsim_mpi::flow::DistributedFlow;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
@@ -62,6 +63,13 @@ pub(crate) struct RunParticles {
     ids: Vec<usize>,
     present: Scenario,
     departed: Vec<Left>,
+    /// `[[injections]]`: how many of each entry have entered, the particles that entered
+    /// (entry, number, time), the steps an entry waited for room (the serial run's rules).
+    injected: Vec<usize>,
+    entered: Vec<(usize, usize, f64)>,
+    waits: usize,
+    /// The scenario as given.
+    scenario: Scenario,
     /// The particle-free field and the PD force rule (rank 0, PD runs).
     pd: Option<(FieldSolution, ElectricForces)>,
     pd_run: bool,
@@ -99,6 +107,10 @@ impl RunParticles {
             bodies,
             present: sc.clone(),
             departed: Vec::new(),
+            injected: vec![0; sc.injections.len()],
+            entered: Vec::new(),
+            waits: 0,
+            scenario: sc.clone(),
             pd,
             pd_run,
             csv: TRAJECTORIES_HEADER.to_string(),
@@ -115,6 +127,16 @@ impl RunParticles {
     /// The particles' arrays of a checkpoint, as `Simulation::save_state` writes them: the
     /// departures (id, time, last state) and the bodies in the box.
     pub fn save(&self, c: &mut Checkpoint) {
+        if !self.scenario.injections.is_empty() {
+            let counts = self.injected.iter().map(|&k| k as f64).collect();
+            c.push("injected", counts);
+            let e = self
+                .entered
+                .iter()
+                .flat_map(|&(j, k, t)| [j as f64, k as f64, t]);
+            c.push("entered", e.collect());
+            c.push("injection_waits", vec![self.waits as f64]);
+        }
         if !self.departed.is_empty() {
             let d = self.departed.iter();
             let d = d.flat_map(|d| departure_values(d.id, d.time, &d.body));
@@ -127,6 +149,17 @@ impl RunParticles {
     /// taken out, the bodies in the box, the trajectories so far and the closest approach and
     /// hard contacts of the run's record.
     pub fn restore(&mut self, c: &Checkpoint) -> Result<(), String> {
+        if c.has("entered") {
+            let (counts, entered, waits) =
+                checkpoint_injections(c, self.scenario.injections.len())?;
+            for (j, k, t) in entered {
+                let p = self.scenario.injections[j].particle.clone();
+                let body = RigidBody::new(p.center, p.radius, p.density);
+                self.admit(body, p, (j, k, t));
+            }
+            self.injected = counts;
+            self.waits = waits;
+        }
         if c.has("departed") {
             let d = c.array("departed", None)?;
             let wall = self
@@ -175,6 +208,58 @@ impl RunParticles {
     /// One row per particle in the box at time `t` with the loads `f` (the serial run's).
     fn push_rows(&mut self, t: f64, f: &[Wrench]) {
         crate::run::push_trajectory_rows(&mut self.csv, t, &self.bodies, &self.ids, f);
+    }
+
+    /// A particle enters: its body, its template, and (entry, number, time) of its injection;
+    /// it takes the next index after the scenario's particles and those entered before it.
+    fn admit(&mut self, body: RigidBody, p: Particle, entry: (usize, usize, f64)) {
+        self.ids
+            .push(self.scenario.particles.len() + self.entered.len());
+        self.entered.push(entry);
+        self.bodies.push(body);
+        self.present.particles.push(p);
+    }
+
+    /// The `[[injections]]` due at the flow's time enter (`Simulation::inject_due`'s rules):
+    /// each at its template's position with the liquid's velocity there, unless within a
+    /// barrier range of a particle present (then it and the later ones of its entry wait).
+    /// Collective (the velocity from the rank that owns the point).
+    fn inject_due(&mut self, comm: &mut SlabComm, flow: &DistributedFlow) {
+        let t = flow.time + 1e-9 * self.present.time.dt;
+        let range = self.parts.barrier().range;
+        for j in 0..self.scenario.injections.len() {
+            while self.injected[j] < self.scenario.injections[j].count
+                && self.scenario.injections[j].due(self.injected[j]) <= t
+            {
+                let p = self.scenario.injections[j].particle.clone();
+                let blocked = self
+                    .bodies
+                    .iter()
+                    .any(|b| dist(b.center, p.center) - b.radius - p.radius < range);
+                if blocked {
+                    self.waits += 1;
+                    break;
+                }
+                let mut body = RigidBody::new(p.center, p.radius, p.density);
+                if let Some(v) = flow.velocity_at(comm, p.center) {
+                    body.velocity = v;
+                }
+                self.admit(body, p, (j, self.injected[j], flow.time));
+                self.injected[j] += 1;
+            }
+        }
+    }
+
+    /// What the injections did for summary.json (none without `[[injections]]`).
+    pub fn injections(&self) -> Option<Value> {
+        let total: usize = self.scenario.injections.iter().map(|j| j.count).sum();
+        (!self.scenario.injections.is_empty()).then(|| {
+            json!({
+                "entered": self.entered.len(),
+                "pending": total - self.entered.len(),
+                "waited_steps": self.waits,
+            })
+        })
     }
 
     /// The electric (rank 0's PD, broadcast) and external loads on the particles in the box.
@@ -229,6 +314,7 @@ impl RunParticles {
         comm: &mut SlabComm,
         flow: &mut DistributedFlow,
     ) -> Result<ParticleStepReport, String> {
+        self.inject_due(comm, flow);
         let t = Instant::now();
         let applied = self.loads(comm)?;
         self.totals.force_seconds += t.elapsed().as_secs_f64();
@@ -271,11 +357,14 @@ impl RunParticles {
 
     /// Each particle of the scenario, in its order: its last state and fate (the serial
     /// run's `Simulation::final_states`), as summary.json entries.
-    pub fn summary(&self, sc: &Scenario) -> Vec<Value> {
+    pub fn summary(&self) -> Vec<Value> {
+        let sc = &self.scenario;
+        let n0 = sc.particles.len();
         let groups = depsim::params::groups(&self.present).2;
         let scale = depsim::fate::speed_scale(&groups, &self.bodies);
         let range = self.parts.barrier().range;
-        let mut out: Vec<Option<(RigidBody, depsim::fate::Fate)>> = vec![None; sc.particles.len()];
+        let mut out: Vec<Option<(RigidBody, depsim::fate::Fate)>> =
+            vec![None; n0 + self.entered.len()];
         for (b, &id) in self.bodies.iter().zip(&self.ids) {
             out[id] = Some((
                 b.clone(),
@@ -293,9 +382,16 @@ impl RunParticles {
             .enumerate()
             .map(|(i, o)| {
                 let (b, fate) = o.expect("every particle is in the box or has left");
-                let start = sc.particles[i].center;
+                let (start, entered_at) = match i.checked_sub(n0) {
+                    None => (sc.particles[i].center, None),
+                    Some(k) => {
+                        let (j, _, t) = self.entered[k];
+                        (sc.injections[j].particle.center, Some(t))
+                    }
+                };
                 json!({
                     "id": i,
+                    "entered_at": entered_at,
                     "start": start,
                     "center": b.center,
                     "velocity": b.velocity,

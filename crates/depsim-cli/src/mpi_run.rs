@@ -24,7 +24,7 @@
 //! steps).
 //!
 //! Not on ranks, refused in one line: with particles the Maxwell-stress force, the point
-//! dipole of an AC field and `[[injections]]` (a new run or a `--resume`); the hidden
+//! dipole of an AC field (a new run or a `--resume`); the hidden
 //! failure-injection flags. On one rank these, and
 //! `--resume`, go to the serial run.
 
@@ -135,7 +135,7 @@ fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
 }
 
 /// What a run with particles on `size` ranks cannot do, refused in one line (a new run or a
-/// `--resume`): `[[injections]]`, a force other than the point dipole of a real field or none.
+/// `--resume`): a force other than the point dipole of a real field or none.
 fn refuse_particles(
     args: &RunArgs,
     sc: &Scenario,
@@ -147,12 +147,6 @@ fn refuse_particles(
         Some(dir) => format!("--resume {}: the run's scenario", dir.display()),
         None => "the scenario".into(),
     };
-    if !sc.injections.is_empty() {
-        return Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: {what} has [[injections]]; on MPI ranks the particles are the \
-             scenario's [[particles]] alone; run it on one rank"
-        )));
-    }
     let ac = !sc.electrodes.is_empty() && needs_complex(sc);
     match sc.solver.force {
         ForceModel::None => Ok(()),
@@ -456,7 +450,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             Ok(f)
         });
     let mut flow = agree(&mut comm, flow)?;
-    let particles = if sc.particles.is_empty() {
+    let particles = if sc.particles.is_empty() && sc.injections.is_empty() {
         Ok(None)
     } else {
         RunParticles::new(sc, &flow, &mesh, phi.as_deref()).and_then(|mut p| {
@@ -748,7 +742,8 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                 "resume": format!("mpirun -n P depsim run --resume {}", out.display()),
             },
             "ranks": ranks,
-            "particles": particles.as_ref().map_or(Vec::new(), |p| p.summary(sc)),
+            "particles": particles.as_ref().map_or(Vec::new(), |p| p.summary()),
+            "injections": particles.as_ref().and_then(|p| p.injections()),
             "particle_steps": particles.as_ref().map(|p| {
                 let t = &p.totals;
                 json!({

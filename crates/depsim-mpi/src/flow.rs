@@ -157,6 +157,29 @@ impl DistributedFlow {
         Ok(())
     }
 
+    /// The velocity at `x` (the serial `depsim::flow::interpolate`: located on the global
+    /// mesh's lines, the P2 interpolant of the tetrahedron there) on every rank, from the rank
+    /// owning the cell; `None` outside the box (collective).
+    pub fn velocity_at(&self, comm: &mut SlabComm, x: [f64; 3]) -> Option<[f64; 3]> {
+        let s = &self.stokes;
+        let (g, slab) = (&s.global, &s.slab);
+        let loc = g.locate(x)?;
+        let mut v = [0.0; 3];
+        if slab.cells.contains(&loc.cell[slab.axis]) {
+            let mut c = loc.cell;
+            c[slab.axis] -= slab.local_cells.start;
+            let nodes = s.mesh.tet_nodes(c, loc.tet);
+            let phi = depsim::fem::p2_values(loc.bary);
+            for l in 0..10 {
+                for k in 0..3 {
+                    v[k] += phi[l] * self.u[k][nodes[l]];
+                }
+            }
+        }
+        comm.sum(&mut v);
+        Some(v)
+    }
+
     /// The net flux through `wall` (m^3/s, outward) of the velocity, as
     /// `FlowSolver::wall_flux`: each rank the wall's faces it counts (`Slab::owns_wall_face`),
     /// summed over the ranks.

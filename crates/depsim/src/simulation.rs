@@ -712,6 +712,29 @@ fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, Setu
 /// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
 pub const BODY_VALUES: usize = 11;
 
+/// The injections of checkpoint `c` of a scenario with `n` entries: per entry how many
+/// entered, the particles that entered (entry, number, time) in their order, the waits.
+#[allow(clippy::type_complexity)]
+pub fn checkpoint_injections(
+    c: &Checkpoint,
+    n: usize,
+) -> Result<(Vec<usize>, Vec<(usize, usize, f64)>, usize), String> {
+    let counts = c.array("injected", Some(n))?;
+    let e = c.array("entered", None)?;
+    if e.len() % 3 != 0 {
+        return Err(format!("entered: {} values", e.len()));
+    }
+    let mut entered = Vec::with_capacity(e.len() / 3);
+    for v in e.chunks_exact(3) {
+        if !(v[0] >= 0.0 && v[0].fract() == 0.0 && (v[0] as usize) < n) {
+            return Err(format!("entered: injection {} of {n}", v[0]));
+        }
+        entered.push((v[0] as usize, v[1] as usize, v[2]));
+    }
+    let waits = c.array("injection_waits", Some(1))?[0] as usize;
+    Ok((counts.iter().map(|&k| k as usize).collect(), entered, waits))
+}
+
 /// A departure's [`DEPARTURE_VALUES`] checkpoint values: the particle's index, the time, its
 /// last state.
 pub fn departure_values(id: usize, time: f64, body: &RigidBody) -> [f64; DEPARTURE_VALUES] {
@@ -1269,23 +1292,14 @@ impl Simulation {
     /// The injections of a checkpoint: the particles that entered put in as they entered
     /// (their state follows with the bodies'), the counts and the waits.
     fn restore_entered(&mut self, c: &Checkpoint) -> Result<(), String> {
-        let n = self.scenario.injections.len();
-        let counts = c.array("injected", Some(n))?;
-        let e = c.array("entered", None)?;
-        if e.len() % 3 != 0 {
-            return Err(format!("entered: {} values", e.len()));
-        }
-        for v in e.chunks_exact(3) {
-            let (j, k) = (v[0] as usize, v[1] as usize);
-            if !(v[0] >= 0.0 && v[0].fract() == 0.0 && j < n) {
-                return Err(format!("entered: injection {} of {n}", v[0]));
-            }
+        let (counts, entered, waits) = checkpoint_injections(c, self.scenario.injections.len())?;
+        for (j, k, t) in entered {
             let p = self.scenario.injections[j].particle.clone();
             let body = RigidBody::new(p.center, p.radius, p.density);
-            self.admit(body, p, (j, k, v[2]));
+            self.admit(body, p, (j, k, t));
         }
-        self.injected = counts.iter().map(|&k| k as usize).collect();
-        self.waits = c.array("injection_waits", Some(1))?[0] as usize;
+        self.injected = counts;
+        self.waits = waits;
         Ok(())
     }
 
