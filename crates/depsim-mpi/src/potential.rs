@@ -99,6 +99,15 @@ impl SlabComm {
         self.reduce_seconds += t.elapsed().as_secs_f64();
     }
 
+    /// Rank 0's `v` on every rank (the same length on all).
+    pub fn broadcast(&mut self, v: &mut [f64]) {
+        let t = Instant::now();
+        self.cart.process_at_rank(0).broadcast_into(v);
+        self.reduce_bytes += 8 * v.len() as u64;
+        self.reductions += 1;
+        self.reduce_seconds += t.elapsed().as_secs_f64();
+    }
+
     /// The largest of `v` over all ranks.
     pub fn max(&mut self, v: f64) -> f64 {
         let mut out = 0.0;
@@ -549,6 +558,22 @@ impl DistributedPotential {
             setup_seconds: t.elapsed().as_secs_f64(),
             kernel_seconds: KernelSeconds::default(),
         })
+    }
+
+    /// The potential at every node in the serial numbering on rank 0, `None` on the others
+    /// (collective).
+    pub fn gather_phi(&self, comm: &SlabComm) -> Result<Option<Vec<f64>>, String> {
+        let (mut idx, mut val) = (Vec::new(), Vec::new());
+        for l in self.owned_runs().iter().cloned().flatten() {
+            idx.push(self.slab.global_node(l) as u64);
+            val.push(self.phi[l]);
+        }
+        match gather_on_root(comm, &idx, &val) {
+            Some((i, v)) => {
+                crate::slab::place_rows(self.slab.global_counts().0, 1, &i, &v).map(Some)
+            }
+            None => Ok(None),
+        }
     }
 
     /// Number of local nodes (owned and ghosts) and of owned nodes.

@@ -239,16 +239,7 @@ fn electric_forces(
     let n = bodies.len();
     let eps_c = sc.fluid.permittivity;
     let t0 = Instant::now();
-    let fp: Vec<ForceParticle> = sc
-        .particles
-        .iter()
-        .zip(bodies)
-        .map(|(p, b)| {
-            let mut f = ForceParticle::of_particle(p, sc);
-            f.center = b.center;
-            f
-        })
-        .collect();
+    let fp = force_particles(sc, bodies);
     match electric {
         Electric::None => Ok((vec![([0.0; 3], [0.0; 3]); n], 0)),
         Electric::Pd => {
@@ -411,6 +402,41 @@ impl Default for MstDiagnostics {
             unresolved_steps: 0,
         }
     }
+}
+
+/// The force stage's view of the particles of `sc` (in its order) at the centres of `bodies`.
+fn force_particles(sc: &Scenario, bodies: &[RigidBody]) -> Vec<ForceParticle> {
+    sc.particles
+        .iter()
+        .zip(bodies)
+        .map(|(p, b)| {
+            let mut f = ForceParticle::of_particle(p, sc);
+            f.center = b.center;
+            f
+        })
+        .collect()
+}
+
+/// The point-dipole force and torque a PD run applies to the particles of `sc` (in its
+/// order) at the centres of `bodies`, from the particle-free field `f0` with the force rule
+/// of [`pd_force_rule`]: what a run that holds the field elsewhere (on MPI ranks) needs.
+pub fn pd_wrenches(
+    sc: &Scenario,
+    bodies: &[RigidBody],
+    f0: &FieldSolution,
+    forces: &ElectricForces,
+) -> Result<Vec<Wrench>, String> {
+    pd_only(
+        &force_particles(sc, bodies),
+        f0,
+        sc.fluid.permittivity,
+        forces,
+    )
+}
+
+/// The force rule of a PD run of `sc` (see [`pd_wrenches`]).
+pub fn pd_force_rule(sc: &Scenario) -> Result<ElectricForces, SetupError> {
+    forces_for(sc, &Electric::Pd)
 }
 
 /// The point-dipole force and torque from the particle-free field. The torque is the
@@ -582,6 +608,33 @@ pub struct Simulation {
     stats: Statistics,
 }
 
+/// A particle that moves more than [`limits::MAX_CELLS_PER_STEP`] of the cell it is in
+/// during one step stops the run: the step is too long for the motion the forces drive.
+pub fn check_motion(
+    mesh: &crate::mesh::Mesh,
+    bodies: &[RigidBody],
+    dt: f64,
+) -> Result<(), StepError> {
+    for (i, b) in bodies.iter().enumerate() {
+        let speed = norm(b.velocity);
+        let h = mesh.min_cell_width_near(b.center);
+        let cells = speed * dt / h;
+        if cells > limits::MAX_CELLS_PER_STEP || cells.is_nan() {
+            return Err(StepError::other(
+                "motion",
+                format!(
+                    "particle {i} moves {cells:.3} cells of {h:.4e} m in one step (speed \
+                     {speed:.4e} m/s, time.dt = {dt:.4e} s); at most {} cell per step gives \
+                     a right answer: rerun with time.dt <= {:.4e} s",
+                    limits::MAX_CELLS_PER_STEP,
+                    limits::MAX_CELLS_PER_STEP * h / speed
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// The flow solver's parameters of a scenario.
 fn flow_params(sc: &Scenario) -> FlowParams {
     let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
@@ -621,10 +674,10 @@ pub struct Departure {
 }
 
 /// Values per departure in a checkpoint: id, time, then the body's [`BODY_VALUES`].
-const DEPARTURE_VALUES: usize = 2 + BODY_VALUES;
+pub const DEPARTURE_VALUES: usize = 2 + BODY_VALUES;
 
 /// The body's values in a checkpoint: centre, radius, density, velocity, angular velocity.
-fn body_values(b: &RigidBody) -> [f64; BODY_VALUES] {
+pub fn body_values(b: &RigidBody) -> [f64; BODY_VALUES] {
     let mut v = [0.0; BODY_VALUES];
     v[..3].copy_from_slice(&b.center);
     v[3] = b.radius;
@@ -657,7 +710,51 @@ fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, Setu
 }
 
 /// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
-const BODY_VALUES: usize = 11;
+pub const BODY_VALUES: usize = 11;
+
+/// The injections of checkpoint `c` of a scenario with `n` entries: per entry how many
+/// entered, the particles that entered (entry, number, time) in their order, the waits.
+#[allow(clippy::type_complexity)]
+pub fn checkpoint_injections(
+    c: &Checkpoint,
+    n: usize,
+) -> Result<(Vec<usize>, Vec<(usize, usize, f64)>, usize), String> {
+    let counts = c.array("injected", Some(n))?;
+    let e = c.array("entered", None)?;
+    if e.len() % 3 != 0 {
+        return Err(format!("entered: {} values", e.len()));
+    }
+    let mut entered = Vec::with_capacity(e.len() / 3);
+    for v in e.chunks_exact(3) {
+        if !(v[0] >= 0.0 && v[0].fract() == 0.0 && (v[0] as usize) < n) {
+            return Err(format!("entered: injection {} of {n}", v[0]));
+        }
+        entered.push((v[0] as usize, v[1] as usize, v[2]));
+    }
+    let waits = c.array("injection_waits", Some(1))?[0] as usize;
+    Ok((counts.iter().map(|&k| k as usize).collect(), entered, waits))
+}
+
+/// A departure's [`DEPARTURE_VALUES`] checkpoint values: the particle's index, the time, its
+/// last state.
+pub fn departure_values(id: usize, time: f64, body: &RigidBody) -> [f64; DEPARTURE_VALUES] {
+    let mut v = [0.0; DEPARTURE_VALUES];
+    v[0] = id as f64;
+    v[1] = time;
+    v[2..].copy_from_slice(&body_values(body));
+    v
+}
+
+/// The body of [`BODY_VALUES`] checkpoint values (see [`body_values`]).
+pub fn body_of_values(v: &[f64]) -> RigidBody {
+    RigidBody {
+        center: [v[0], v[1], v[2]],
+        radius: v[3],
+        density: v[4],
+        velocity: [v[5], v[6], v[7]],
+        omega: [v[8], v[9], v[10]],
+    }
+}
 
 /// Values per particle of the potential's particles in a checkpoint: centre, radius.
 const SPHERE_VALUES: usize = 4;
@@ -952,29 +1049,9 @@ impl Simulation {
         &self.ids
     }
 
-    /// A particle that moves more than [`limits::MAX_CELLS_PER_STEP`] of the cell it is in
-    /// during one step stops the run: the step is too long for the motion the forces drive.
+    /// See [`check_motion`].
     fn check_motion(&self) -> Result<(), StepError> {
-        let dt = self.present.time.dt;
-        let mesh = &self.flow.mesh;
-        for (i, b) in self.bodies.iter().enumerate() {
-            let speed = norm(b.velocity);
-            let h = mesh.min_cell_width_near(b.center);
-            let cells = speed * dt / h;
-            if cells > limits::MAX_CELLS_PER_STEP || cells.is_nan() {
-                return Err(StepError::other(
-                    "motion",
-                    format!(
-                        "particle {i} moves {cells:.3} cells of {h:.4e} m in one step (speed \
-                         {speed:.4e} m/s, time.dt = {dt:.4e} s); at most {} cell per step gives \
-                         a right answer: rerun with time.dt <= {:.4e} s",
-                        limits::MAX_CELLS_PER_STEP,
-                        limits::MAX_CELLS_PER_STEP * h / speed
-                    ),
-                ));
-            }
-        }
-        Ok(())
+        check_motion(&self.flow.mesh, &self.bodies, self.present.time.dt)
     }
 
     /// The scenario simulated (as given: the particles that left included).
@@ -1124,11 +1201,8 @@ impl Simulation {
         if !self.departed.is_empty() {
             // Each departure (id, time, its last state), and where the potential with the
             // remaining particles was set up.
-            let d = self.departed.iter().flat_map(|d| {
-                let mut v = vec![d.id as f64, d.time];
-                v.extend(body_values(&d.body));
-                v
-            });
+            let d = self.departed.iter();
+            let d = d.flat_map(|d| departure_values(d.id, d.time, &d.body));
             c.push("departed", d.collect());
         }
         c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
@@ -1204,18 +1278,11 @@ impl Simulation {
             let Some(i) = self.ids.iter().position(|&k| k as f64 == id) else {
                 return Err(format!("departed: particle {id} is not in the box"));
             };
-            let b = &v[2..];
             self.departed.push(Departure {
                 id: self.ids[i],
                 time: v[1],
                 wall,
-                body: RigidBody {
-                    center: [b[0], b[1], b[2]],
-                    radius: b[3],
-                    density: b[4],
-                    velocity: [b[5], b[6], b[7]],
-                    omega: [b[8], b[9], b[10]],
-                },
+                body: body_of_values(&v[2..]),
             });
             self.take_out(i);
         }
@@ -1225,23 +1292,14 @@ impl Simulation {
     /// The injections of a checkpoint: the particles that entered put in as they entered
     /// (their state follows with the bodies'), the counts and the waits.
     fn restore_entered(&mut self, c: &Checkpoint) -> Result<(), String> {
-        let n = self.scenario.injections.len();
-        let counts = c.array("injected", Some(n))?;
-        let e = c.array("entered", None)?;
-        if e.len() % 3 != 0 {
-            return Err(format!("entered: {} values", e.len()));
-        }
-        for v in e.chunks_exact(3) {
-            let (j, k) = (v[0] as usize, v[1] as usize);
-            if !(v[0] >= 0.0 && v[0].fract() == 0.0 && j < n) {
-                return Err(format!("entered: injection {} of {n}", v[0]));
-            }
+        let (counts, entered, waits) = checkpoint_injections(c, self.scenario.injections.len())?;
+        for (j, k, t) in entered {
             let p = self.scenario.injections[j].particle.clone();
             let body = RigidBody::new(p.center, p.radius, p.density);
-            self.admit(body, p, (j, k, v[2]));
+            self.admit(body, p, (j, k, t));
         }
-        self.injected = counts.iter().map(|&k| k as usize).collect();
-        self.waits = c.array("injection_waits", Some(1))?[0] as usize;
+        self.injected = counts;
+        self.waits = waits;
         Ok(())
     }
 
@@ -1269,11 +1327,7 @@ impl Simulation {
         flow.steps = c.header.step;
         let b = c.array("bodies", Some(BODY_VALUES * self.bodies.len()))?;
         for (body, v) in self.bodies.iter_mut().zip(b.chunks_exact(BODY_VALUES)) {
-            body.center = [v[0], v[1], v[2]];
-            body.radius = v[3];
-            body.density = v[4];
-            body.velocity = [v[5], v[6], v[7]];
-            body.omega = [v[8], v[9], v[10]];
+            *body = body_of_values(v);
         }
         let n2 = flow.mesh.n_p2();
         let u = c.array("u", Some(3 * n2))?;

@@ -1,0 +1,406 @@
+//! The particles of `depsim run` on MPI ranks (`mpi_run`): every rank holds every particle
+//! and steps them with `DistributedFlow::step_with_particles` (`depsim_mpi::particles`).
+//! Their loads are the serial PD run's: rank 0 holds the particle-free field recovered from
+//! the gathered potential (`FieldSolution::recover`, as the serial run's `es0.field()`) and
+//! evaluates the point-dipole force and torque at the centres (`simulation::pd_wrenches`);
+//! they are broadcast, and the scenario's external loads added on every rank. After a step
+//! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
+//! particles whose centre crossed a through-flow's outlet leave (a PD run's rule), one row a
+//! particle in trajectories.csv (the serial run's columns), `[[injections]]` entering as the
+//! serial run's (the liquid's velocity at the entry from the rank owning it), and at the end each particle's
+//! last state and fate (`depsim::fate`). A checkpoint holds the particles as the serial run's
+//! (`Simulation::save_state`'s "bodies" and "departed"), so either continues the other's.
+
+use crate::app::AppError;
+use crate::run::SavedRun;
+use depsim::checkpoint::Checkpoint;
+use depsim::electrostatics::FieldSolution;
+use depsim::forces::ElectricForces;
+use depsim::linalg::vec3::{dist, norm, sub};
+use depsim::mesh::Mesh;
+use depsim::particles::{RigidBody, Wrench};
+use depsim::scenario::{ForceModel, Particle, Scenario, Wall};
+use depsim::simulation::{
+    body_of_values, body_values, check_motion, checkpoint_injections, departure_values,
+    pd_force_rule, pd_wrenches, BODY_VALUES, DEPARTURE_VALUES,
+};
+use depsim_mpi::flow::DistributedFlow;
+use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
+use depsim_mpi::potential::SlabComm;
+use serde_json::{json, Value};
+use std::time::Instant;
+
+pub(crate) use crate::run::TRAJECTORIES_HEADER;
+
+/// What the particles of a run accumulate over its steps.
+#[derive(Default)]
+pub(crate) struct ParticleTotals {
+    /// The smallest gap the barrier saw (m) and the hard contacts resolved.
+    pub min_gap: f64,
+    pub hard_contacts: usize,
+    /// DLM multiplier iterations.
+    pub dlm_iterations: usize,
+    /// The largest difference of a rank's particles from rank 0's after a step.
+    pub replica_spread: f64,
+    /// Seconds of the DLM phase and of the force evaluation (rank 0's PD and the broadcast).
+    pub dlm_seconds: f64,
+    pub force_seconds: f64,
+}
+
+/// A particle that left through the outlet: its index, the time, the wall, its last state.
+struct Left {
+    id: usize,
+    time: f64,
+    wall: Wall,
+    body: RigidBody,
+}
+
+/// The particles of a run on ranks (the same on every rank).
+pub(crate) struct RunParticles {
+    parts: DistributedParticles,
+    bodies: Vec<RigidBody>,
+    /// The scenario index of each body, and the scenario with the particles in the box.
+    ids: Vec<usize>,
+    present: Scenario,
+    departed: Vec<Left>,
+    /// `[[injections]]`: how many of each entry have entered, the particles that entered
+    /// (entry, number, time), the steps an entry waited for room (the serial run's rules).
+    injected: Vec<usize>,
+    entered: Vec<(usize, usize, f64)>,
+    waits: usize,
+    /// The scenario as given.
+    scenario: Scenario,
+    /// The particle-free field and the PD force rule (rank 0, PD runs).
+    pd: Option<(FieldSolution, ElectricForces)>,
+    pd_run: bool,
+    /// trajectories.csv so far.
+    pub csv: String,
+    /// Totals over the steps.
+    pub totals: ParticleTotals,
+}
+
+impl RunParticles {
+    /// The scenario's particles at their starting positions on `flow`'s mesh; `phi`: the
+    /// gathered particle-free potential (rank 0 of a PD run).
+    pub fn new(
+        sc: &Scenario,
+        flow: &DistributedFlow,
+        mesh: &Mesh,
+        phi: Option<&[f64]>,
+    ) -> Result<RunParticles, AppError> {
+        let pd_run = sc.solver.force == ForceModel::Pd;
+        let pd = match phi {
+            Some(phi) if pd_run => Some((
+                FieldSolution::recover(mesh, phi, &[]),
+                pd_force_rule(sc).map_err(|e| AppError::failed(e.to_string()))?,
+            )),
+            _ => None,
+        };
+        let bodies: Vec<RigidBody> = sc
+            .particles
+            .iter()
+            .map(|p| RigidBody::new(p.center, p.radius, p.density))
+            .collect();
+        let mut r = RunParticles {
+            parts: DistributedParticles::new(flow),
+            ids: (0..bodies.len()).collect(),
+            bodies,
+            present: sc.clone(),
+            departed: Vec::new(),
+            injected: vec![0; sc.injections.len()],
+            entered: Vec::new(),
+            waits: 0,
+            scenario: sc.clone(),
+            pd,
+            pd_run,
+            csv: TRAJECTORIES_HEADER.to_string(),
+            totals: ParticleTotals {
+                min_gap: f64::INFINITY,
+                ..Default::default()
+            },
+        };
+        let zero = vec![([0.0; 3], [0.0; 3]); r.bodies.len()];
+        r.push_rows(0.0, &zero);
+        Ok(r)
+    }
+
+    /// The particles' arrays of a checkpoint, as `Simulation::save_state` writes them: the
+    /// departures (id, time, last state) and the bodies in the box.
+    pub fn save(&self, c: &mut Checkpoint) {
+        if !self.scenario.injections.is_empty() {
+            let counts = self.injected.iter().map(|&k| k as f64).collect();
+            c.push("injected", counts);
+            let e = self
+                .entered
+                .iter()
+                .flat_map(|&(j, k, t)| [j as f64, k as f64, t]);
+            c.push("entered", e.collect());
+            c.push("injection_waits", vec![self.waits as f64]);
+        }
+        if !self.departed.is_empty() {
+            let d = self.departed.iter();
+            let d = d.flat_map(|d| departure_values(d.id, d.time, &d.body));
+            c.push("departed", d.collect());
+        }
+        c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
+    }
+
+    /// The particles of checkpoint `c` (written on ranks or by the serial run): the departures
+    /// taken out, the bodies in the box, the trajectories so far and the closest approach and
+    /// hard contacts of the run's record.
+    pub fn restore(&mut self, c: &Checkpoint) -> Result<(), String> {
+        if c.has("entered") {
+            let (counts, entered, waits) =
+                checkpoint_injections(c, self.scenario.injections.len())?;
+            for (j, k, t) in entered {
+                let p = self.scenario.injections[j].particle.clone();
+                let body = RigidBody::new(p.center, p.radius, p.density);
+                self.admit(body, p, (j, k, t));
+            }
+            self.injected = counts;
+            self.waits = waits;
+        }
+        if c.has("departed") {
+            let d = c.array("departed", None)?;
+            let wall = self
+                .present
+                .inflow
+                .map(|i| i.outlet())
+                .ok_or("departed: the scenario has no outlet")?;
+            if d.is_empty() || d.len() % DEPARTURE_VALUES != 0 {
+                return Err(format!("departed: {} values", d.len()));
+            }
+            for v in d.chunks_exact(DEPARTURE_VALUES) {
+                let Some(i) = self.ids.iter().position(|&k| k as f64 == v[0]) else {
+                    return Err(format!("departed: particle {} is not in the box", v[0]));
+                };
+                self.departed.push(Left {
+                    id: self.ids.remove(i),
+                    time: v[1],
+                    wall,
+                    body: body_of_values(&v[2..]),
+                });
+                self.bodies.remove(i);
+                self.present.particles.remove(i);
+            }
+        }
+        let b = c.array("bodies", Some(BODY_VALUES * self.bodies.len()))?;
+        for (body, v) in self.bodies.iter_mut().zip(b.chunks_exact(BODY_VALUES)) {
+            *body = body_of_values(v);
+        }
+        let saved: SavedRun = serde_json::from_value(c.header.run.clone())
+            .map_err(|e| format!("the run record does not parse: {e}"))?;
+        self.csv = saved.csv;
+        self.totals.hard_contacts = saved.hard_contacts;
+        self.totals.min_gap = c
+            .array("stats", None)?
+            .get(1)
+            .copied()
+            .unwrap_or(f64::INFINITY);
+        Ok(())
+    }
+
+    /// The particles in the box.
+    pub fn count(&self) -> usize {
+        self.bodies.len()
+    }
+
+    /// One row per particle in the box at time `t` with the loads `f` (the serial run's).
+    fn push_rows(&mut self, t: f64, f: &[Wrench]) {
+        crate::run::push_trajectory_rows(&mut self.csv, t, &self.bodies, &self.ids, f);
+    }
+
+    /// A particle enters: its body, its template, and (entry, number, time) of its injection;
+    /// it takes the next index after the scenario's particles and those entered before it.
+    fn admit(&mut self, body: RigidBody, p: Particle, entry: (usize, usize, f64)) {
+        self.ids
+            .push(self.scenario.particles.len() + self.entered.len());
+        self.entered.push(entry);
+        self.bodies.push(body);
+        self.present.particles.push(p);
+    }
+
+    /// The `[[injections]]` due at the flow's time enter (`Simulation::inject_due`'s rules):
+    /// each at its template's position with the liquid's velocity there, unless within a
+    /// barrier range of a particle present (then it and the later ones of its entry wait).
+    /// Collective (the velocity from the rank that owns the point).
+    fn inject_due(&mut self, comm: &mut SlabComm, flow: &DistributedFlow) {
+        let t = flow.time + 1e-9 * self.present.time.dt;
+        let range = self.parts.barrier().range;
+        for j in 0..self.scenario.injections.len() {
+            while self.injected[j] < self.scenario.injections[j].count
+                && self.scenario.injections[j].due(self.injected[j]) <= t
+            {
+                let p = self.scenario.injections[j].particle.clone();
+                let blocked = self
+                    .bodies
+                    .iter()
+                    .any(|b| dist(b.center, p.center) - b.radius - p.radius < range);
+                if blocked {
+                    self.waits += 1;
+                    break;
+                }
+                let mut body = RigidBody::new(p.center, p.radius, p.density);
+                if let Some(v) = flow.velocity_at(comm, p.center) {
+                    body.velocity = v;
+                }
+                self.admit(body, p, (j, self.injected[j], flow.time));
+                self.injected[j] += 1;
+            }
+        }
+    }
+
+    /// What the injections did for summary.json (none without `[[injections]]`).
+    pub fn injections(&self) -> Option<Value> {
+        let total: usize = self.scenario.injections.iter().map(|j| j.count).sum();
+        (!self.scenario.injections.is_empty()).then(|| {
+            json!({
+                "entered": self.entered.len(),
+                "pending": total - self.entered.len(),
+                "waited_steps": self.waits,
+            })
+        })
+    }
+
+    /// The electric (rank 0's PD, broadcast) and external loads on the particles in the box.
+    fn loads(&mut self, comm: &mut SlabComm) -> Result<Vec<Wrench>, String> {
+        let n = self.bodies.len();
+        // Six numbers a particle and a last one that says whether rank 0's evaluation failed.
+        let mut flat = vec![0.0; 6 * n + 1];
+        let mut failure = None;
+        if self.pd_run {
+            if let Some((f0, rule)) = &self.pd {
+                match pd_wrenches(&self.present, &self.bodies, f0, rule) {
+                    Ok(w) => {
+                        for (k, (f, t)) in w.iter().enumerate() {
+                            flat[6 * k..6 * k + 3].copy_from_slice(f);
+                            flat[6 * k + 3..6 * k + 6].copy_from_slice(t);
+                        }
+                    }
+                    Err(e) => {
+                        flat[6 * n] = 1.0;
+                        failure = Some(e);
+                    }
+                }
+            }
+            comm.broadcast(&mut flat);
+        }
+        if flat[6 * n] != 0.0 {
+            return Err(format!(
+                "electric force: {}",
+                failure.unwrap_or_else(|| "on rank 0".into())
+            ));
+        }
+        Ok(self
+            .present
+            .particles
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let mut w = ([0.0; 3], [0.0; 3]);
+                for c in 0..3 {
+                    w.0[c] = flat[6 * k + c] + p.external_force[c];
+                    w.1[c] = flat[6 * k + 3 + c] + p.external_torque[c];
+                }
+                w
+            })
+            .collect())
+    }
+
+    /// One step of the flow with the particles, then the serial run's checks, departures and
+    /// rows (collective).
+    pub fn step(
+        &mut self,
+        comm: &mut SlabComm,
+        flow: &mut DistributedFlow,
+    ) -> Result<ParticleStepReport, String> {
+        self.inject_due(comm, flow);
+        let t = Instant::now();
+        let applied = self.loads(comm)?;
+        self.totals.force_seconds += t.elapsed().as_secs_f64();
+        let r = flow.step_with_particles(comm, &mut self.parts, &mut self.bodies, &applied)?;
+        let tt = &mut self.totals;
+        tt.min_gap = tt.min_gap.min(r.contact.min_gap);
+        tt.hard_contacts += r.hard_contacts;
+        tt.dlm_iterations += r.dlm.iterations;
+        tt.replica_spread = tt.replica_spread.max(r.replica_spread);
+        tt.dlm_seconds += r.dlm_seconds;
+        check_motion(&flow.stokes.global, &self.bodies, self.present.time.dt)
+            .map_err(|e| e.message)?;
+        let mut applied = applied;
+        // The particles whose centre is past the outlet's plane leave (a PD or force-free
+        // run's rule: `Simulation::remove_departed`).
+        if let Some(wall) = self.present.inflow.map(|i| i.outlet()) {
+            let (a, at) = (wall.axis(), self.present.domain.size[wall.axis()]);
+            let mut i = 0;
+            while i < self.bodies.len() {
+                let c = self.bodies[i].center[a];
+                let past = if wall.is_upper() { c > at } else { c < 0.0 };
+                if past {
+                    self.departed.push(Left {
+                        id: self.ids[i],
+                        time: flow.time,
+                        wall,
+                        body: self.bodies.remove(i),
+                    });
+                    self.ids.remove(i);
+                    self.present.particles.remove(i);
+                    applied.remove(i);
+                } else {
+                    i += 1;
+                }
+            }
+        }
+        self.push_rows(flow.time, &applied);
+        Ok(r)
+    }
+
+    /// Each particle of the scenario, in its order: its last state and fate (the serial
+    /// run's `Simulation::final_states`), as summary.json entries.
+    pub fn summary(&self) -> Vec<Value> {
+        let sc = &self.scenario;
+        let n0 = sc.particles.len();
+        let groups = depsim::params::groups(&self.present).2;
+        let scale = depsim::fate::speed_scale(&groups, &self.bodies);
+        let range = self.parts.barrier().range;
+        let mut out: Vec<Option<(RigidBody, depsim::fate::Fate)>> =
+            vec![None; n0 + self.entered.len()];
+        for (b, &id) in self.bodies.iter().zip(&self.ids) {
+            out[id] = Some((
+                b.clone(),
+                depsim::fate::fate(&self.present, b, range, scale),
+            ));
+        }
+        for d in &self.departed {
+            let fate = depsim::fate::Fate::Left {
+                wall: d.wall,
+                time: d.time,
+            };
+            out[d.id] = Some((d.body.clone(), fate));
+        }
+        out.into_iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let (b, fate) = o.expect("every particle is in the box or has left");
+                let (start, entered_at) = match i.checked_sub(n0) {
+                    None => (sc.particles[i].center, None),
+                    Some(k) => {
+                        let (j, _, t) = self.entered[k];
+                        (sc.injections[j].particle.center, Some(t))
+                    }
+                };
+                json!({
+                    "id": i,
+                    "entered_at": entered_at,
+                    "start": start,
+                    "center": b.center,
+                    "velocity": b.velocity,
+                    "omega": b.omega,
+                    "distance_travelled": norm(sub(b.center, start)),
+                    "fate": fate.to_string(),
+                    "fate_detail": fate,
+                })
+            })
+            .collect()
+    }
+}
