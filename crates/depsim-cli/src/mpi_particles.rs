@@ -19,10 +19,10 @@ use depsim::forces::ElectricForces;
 use depsim::linalg::vec3::{dist, norm, sub};
 use depsim::mesh::Mesh;
 use depsim::particles::{RigidBody, Wrench};
-use depsim::scenario::{ForceModel, Particle, Scenario, Wall};
+use depsim::scenario::{ForceModel, Particle, Scenario};
 use depsim::simulation::{
     body_of_values, body_values, check_motion, checkpoint_injections, departure_values,
-    pd_force_rule, pd_wrenches, BODY_VALUES, DEPARTURE_VALUES,
+    final_states_of, pd_force_rule, pd_wrenches, Departure, BODY_VALUES, DEPARTURE_VALUES,
 };
 use depsim_mpi::flow::DistributedFlow;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
@@ -47,14 +47,6 @@ pub(crate) struct ParticleTotals {
     pub force_seconds: f64,
 }
 
-/// A particle that left through the outlet: its index, the time, the wall, its last state.
-struct Left {
-    id: usize,
-    time: f64,
-    wall: Wall,
-    body: RigidBody,
-}
-
 /// The particles of a run on ranks (the same on every rank).
 pub(crate) struct RunParticles {
     parts: DistributedParticles,
@@ -62,7 +54,7 @@ pub(crate) struct RunParticles {
     /// The scenario index of each body, and the scenario with the particles in the box.
     ids: Vec<usize>,
     present: Scenario,
-    departed: Vec<Left>,
+    departed: Vec<Departure>,
     /// `[[injections]]`: how many of each entry have entered, the particles that entered
     /// (entry, number, time), the steps an entry waited for room (the serial run's rules).
     injected: Vec<usize>,
@@ -174,7 +166,7 @@ impl RunParticles {
                 let Some(i) = self.ids.iter().position(|&k| k as f64 == v[0]) else {
                     return Err(format!("departed: particle {} is not in the box", v[0]));
                 };
-                self.departed.push(Left {
+                self.departed.push(Departure {
                     id: self.ids.remove(i),
                     time: v[1],
                     wall,
@@ -337,7 +329,7 @@ impl RunParticles {
                 let c = self.bodies[i].center[a];
                 let past = if wall.is_upper() { c > at } else { c < 0.0 };
                 if past {
-                    self.departed.push(Left {
+                    self.departed.push(Departure {
                         id: self.ids[i],
                         time: flow.time,
                         wall,
@@ -360,28 +352,18 @@ impl RunParticles {
     pub fn summary(&self) -> Vec<Value> {
         let sc = &self.scenario;
         let n0 = sc.particles.len();
-        let groups = depsim::params::groups(&self.present).2;
-        let scale = depsim::fate::speed_scale(&groups, &self.bodies);
-        let range = self.parts.barrier().range;
-        let mut out: Vec<Option<(RigidBody, depsim::fate::Fate)>> =
-            vec![None; n0 + self.entered.len()];
-        for (b, &id) in self.bodies.iter().zip(&self.ids) {
-            out[id] = Some((
-                b.clone(),
-                depsim::fate::fate(&self.present, b, range, scale),
-            ));
-        }
-        for d in &self.departed {
-            let fate = depsim::fate::Fate::Left {
-                wall: d.wall,
-                time: d.time,
-            };
-            out[d.id] = Some((d.body.clone(), fate));
-        }
-        out.into_iter()
+        let states = final_states_of(
+            n0 + self.entered.len(),
+            &self.bodies,
+            &self.ids,
+            &self.departed,
+            &self.present,
+            self.parts.barrier().range,
+        );
+        states
+            .into_iter()
             .enumerate()
-            .map(|(i, o)| {
-                let (b, fate) = o.expect("every particle is in the box or has left");
+            .map(|(i, (b, fate))| {
                 let (start, entered_at) = match i.checked_sub(n0) {
                     None => (sc.particles[i].center, None),
                     Some(k) => {

@@ -673,6 +673,36 @@ pub struct Departure {
     pub body: RigidBody,
 }
 
+/// Each of the `count` particles a run holds (the scenario's, then the injections' entries
+/// in the order they entered), by index: its last state and its fate. `bodies` are those in
+/// the box (`ids` their indices) and `present` the scenario with them; `departed` those that
+/// left; `range` the collision barrier's. Every index must be in one of the two.
+pub fn final_states_of(
+    count: usize,
+    bodies: &[RigidBody],
+    ids: &[usize],
+    departed: &[Departure],
+    present: &Scenario,
+    range: f64,
+) -> Vec<(RigidBody, crate::fate::Fate)> {
+    let groups = crate::params::groups(present).2;
+    let scale = crate::fate::speed_scale(&groups, bodies);
+    let mut out: Vec<Option<(RigidBody, crate::fate::Fate)>> = vec![None; count];
+    for (b, &id) in bodies.iter().zip(ids) {
+        out[id] = Some((b.clone(), crate::fate::fate(present, b, range, scale)));
+    }
+    for d in departed {
+        let fate = crate::fate::Fate::Left {
+            wall: d.wall,
+            time: d.time,
+        };
+        out[d.id] = Some((d.body.clone(), fate));
+    }
+    out.into_iter()
+        .map(|o| o.expect("every particle is in the box or has left"))
+        .collect()
+}
+
 /// Values per departure in a checkpoint: id, time, then the body's [`BODY_VALUES`].
 pub const DEPARTURE_VALUES: usize = 2 + BODY_VALUES;
 
@@ -1117,23 +1147,14 @@ impl Simulation {
     /// Each particle of the scenario, in its order: its last state (in the box, or as it
     /// left) and its fate.
     pub fn final_states(&self) -> Vec<(RigidBody, crate::fate::Fate)> {
-        let scale = self.rest_speed_scale();
-        let range = self.flow.barrier().range;
-        let mut out: Vec<Option<(RigidBody, crate::fate::Fate)>> =
-            vec![None; self.scenario.particles.len() + self.entered.len()];
-        for (b, &id) in self.bodies.iter().zip(&self.ids) {
-            out[id] = Some((b.clone(), crate::fate::fate(&self.present, b, range, scale)));
-        }
-        for d in &self.departed {
-            let fate = crate::fate::Fate::Left {
-                wall: d.wall,
-                time: d.time,
-            };
-            out[d.id] = Some((d.body.clone(), fate));
-        }
-        out.into_iter()
-            .map(|o| o.expect("every particle is in the box or has left"))
-            .collect()
+        final_states_of(
+            self.scenario.particles.len() + self.entered.len(),
+            &self.bodies,
+            &self.ids,
+            &self.departed,
+            &self.present,
+            self.flow.barrier().range,
+        )
     }
 
     /// The statistics accumulated over the steps.
