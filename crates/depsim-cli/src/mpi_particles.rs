@@ -21,8 +21,9 @@ use depsim::mesh::Mesh;
 use depsim::particles::{RigidBody, Wrench};
 use depsim::scenario::{ForceModel, Particle, Scenario};
 use depsim::simulation::{
-    body_of_values, body_values, check_motion, checkpoint_injections, departure_values,
-    final_states_of, pd_force_rule, pd_wrenches, Departure, BODY_VALUES, DEPARTURE_VALUES,
+    body_of_values, body_values, check_motion, checkpoint_departures, checkpoint_injections,
+    departure_values, final_states_of, pd_force_rule, pd_wrenches, save_injections, Departure,
+    BODY_VALUES,
 };
 use depsim_mpi::flow::DistributedFlow;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
@@ -120,14 +121,7 @@ impl RunParticles {
     /// departures (id, time, last state) and the bodies in the box.
     pub fn save(&self, c: &mut Checkpoint) {
         if !self.scenario.injections.is_empty() {
-            let counts = self.injected.iter().map(|&k| k as f64).collect();
-            c.push("injected", counts);
-            let e = self
-                .entered
-                .iter()
-                .flat_map(|&(j, k, t)| [j as f64, k as f64, t]);
-            c.push("entered", e.collect());
-            c.push("injection_waits", vec![self.waits as f64]);
+            save_injections(c, &self.injected, &self.entered, self.waits);
         }
         if !self.departed.is_empty() {
             let d = self.departed.iter();
@@ -142,36 +136,17 @@ impl RunParticles {
     /// hard contacts of the run's record.
     pub fn restore(&mut self, c: &Checkpoint) -> Result<(), String> {
         if c.has("entered") {
-            let (counts, entered, waits) =
-                checkpoint_injections(c, self.scenario.injections.len())?;
-            for (j, k, t) in entered {
-                let p = self.scenario.injections[j].particle.clone();
-                let body = RigidBody::new(p.center, p.radius, p.density);
-                self.admit(body, p, (j, k, t));
+            let (counts, entered, waits) = checkpoint_injections(c, &self.scenario)?;
+            for (body, p, entry) in entered {
+                self.admit(body, p, entry);
             }
             self.injected = counts;
             self.waits = waits;
         }
         if c.has("departed") {
-            let d = c.array("departed", None)?;
-            let wall = self
-                .present
-                .inflow
-                .map(|i| i.outlet())
-                .ok_or("departed: the scenario has no outlet")?;
-            if d.is_empty() || d.len() % DEPARTURE_VALUES != 0 {
-                return Err(format!("departed: {} values", d.len()));
-            }
-            for v in d.chunks_exact(DEPARTURE_VALUES) {
-                let Some(i) = self.ids.iter().position(|&k| k as f64 == v[0]) else {
-                    return Err(format!("departed: particle {} is not in the box", v[0]));
-                };
-                self.departed.push(Departure {
-                    id: self.ids.remove(i),
-                    time: v[1],
-                    wall,
-                    body: body_of_values(&v[2..]),
-                });
+            for (i, d) in checkpoint_departures(c, &self.present, &self.ids)? {
+                self.departed.push(d);
+                self.ids.remove(i);
                 self.bodies.remove(i);
                 self.present.particles.remove(i);
             }

@@ -742,13 +742,34 @@ fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, Setu
 /// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
 pub const BODY_VALUES: usize = 11;
 
-/// The injections of checkpoint `c` of a scenario with `n` entries: per entry how many
-/// entered, the particles that entered (entry, number, time) in their order, the waits.
-#[allow(clippy::type_complexity)]
+/// The injections' arrays of a checkpoint ([`checkpoint_injections`] reads them): per entry
+/// how many entered, which entered (entry, number, time), and the waits.
+pub fn save_injections(
+    c: &mut Checkpoint,
+    injected: &[usize],
+    entered: &[(usize, usize, f64)],
+    waits: usize,
+) {
+    c.push("injected", injected.iter().map(|&k| k as f64).collect());
+    let e = entered
+        .iter()
+        .flat_map(|&(j, k, t)| [j as f64, k as f64, t]);
+    c.push("entered", e.collect());
+    c.push("injection_waits", vec![waits as f64]);
+}
+
+/// A particle that entered through an injection, as a checkpoint restores it: its body at
+/// the template's place (its state follows with the bodies'), the template, and (entry, its
+/// number, time).
+pub type Entry = (RigidBody, crate::scenario::Particle, (usize, usize, f64));
+
+/// The injections of checkpoint `c` of a run of `sc`: per entry how many entered, the
+/// particles that entered in their order, the waits.
 pub fn checkpoint_injections(
     c: &Checkpoint,
-    n: usize,
-) -> Result<(Vec<usize>, Vec<(usize, usize, f64)>, usize), String> {
+    sc: &Scenario,
+) -> Result<(Vec<usize>, Vec<Entry>, usize), String> {
+    let n = sc.injections.len();
     let counts = c.array("injected", Some(n))?;
     let e = c.array("entered", None)?;
     if e.len() % 3 != 0 {
@@ -759,10 +780,47 @@ pub fn checkpoint_injections(
         if !(v[0] >= 0.0 && v[0].fract() == 0.0 && (v[0] as usize) < n) {
             return Err(format!("entered: injection {} of {n}", v[0]));
         }
-        entered.push((v[0] as usize, v[1] as usize, v[2]));
+        let j = v[0] as usize;
+        let p = sc.injections[j].particle.clone();
+        let body = RigidBody::new(p.center, p.radius, p.density);
+        entered.push((body, p, (j, v[1] as usize, v[2])));
     }
     let waits = c.array("injection_waits", Some(1))?[0] as usize;
     Ok((counts.iter().map(|&k| k as usize).collect(), entered, waits))
+}
+
+/// The departures of checkpoint `c` ("departed") of a run of `sc` whose particles in the box
+/// are `ids` before they are taken out: each with its place in `ids` at its turn (taking them
+/// out one after the other in this order, as the run did).
+pub fn checkpoint_departures(
+    c: &Checkpoint,
+    sc: &Scenario,
+    ids: &[usize],
+) -> Result<Vec<(usize, Departure)>, String> {
+    let d = c.array("departed", None)?;
+    if d.is_empty() || d.len() % DEPARTURE_VALUES != 0 {
+        return Err(format!("departed: {} values", d.len()));
+    }
+    let wall = sc
+        .inflow
+        .map(|i| i.outlet())
+        .ok_or("departed: the scenario has no outlet")?;
+    let mut ids = ids.to_vec();
+    let mut out = Vec::with_capacity(d.len() / DEPARTURE_VALUES);
+    for v in d.chunks_exact(DEPARTURE_VALUES) {
+        let id = v[0];
+        let Some(i) = ids.iter().position(|&k| k as f64 == id) else {
+            return Err(format!("departed: particle {id} is not in the box"));
+        };
+        let dep = Departure {
+            id: ids.remove(i),
+            time: v[1],
+            wall,
+            body: body_of_values(&v[2..]),
+        };
+        out.push((i, dep));
+    }
+    Ok(out)
 }
 
 /// A departure's [`DEPARTURE_VALUES`] checkpoint values: the particle's index, the time, its
@@ -1202,17 +1260,7 @@ impl Simulation {
         let flow = &self.flow;
         c.push("time", vec![flow.time]);
         if !self.scenario.injections.is_empty() {
-            // Which injections entered (entry, number, time) and the waits.
-            c.push(
-                "injected",
-                self.injected.iter().map(|&k| k as f64).collect(),
-            );
-            let e = self
-                .entered
-                .iter()
-                .flat_map(|&(j, k, t)| [j as f64, k as f64, t]);
-            c.push("entered", e.collect());
-            c.push("injection_waits", vec![self.waits as f64]);
+            save_injections(c, &self.injected, &self.entered, self.waits);
         }
         if !self.departed.is_empty() || !self.entered.is_empty() {
             if let Some(at) = &self.electric_at {
@@ -1285,26 +1333,8 @@ impl Simulation {
     /// The departures of a checkpoint: those particles taken out as the step that carried them
     /// out did (the potential with the rest is set up by the caller where the run did it).
     fn restore_departed(&mut self, c: &Checkpoint) -> Result<(), String> {
-        let d = c.array("departed", None)?;
-        if d.is_empty() || d.len() % DEPARTURE_VALUES != 0 {
-            return Err(format!("departed: {} values", d.len()));
-        }
-        let wall = self
-            .scenario
-            .inflow
-            .map(|i| i.outlet())
-            .ok_or("departed: the scenario has no outlet")?;
-        for v in d.chunks_exact(DEPARTURE_VALUES) {
-            let id = v[0];
-            let Some(i) = self.ids.iter().position(|&k| k as f64 == id) else {
-                return Err(format!("departed: particle {id} is not in the box"));
-            };
-            self.departed.push(Departure {
-                id: self.ids[i],
-                time: v[1],
-                wall,
-                body: body_of_values(&v[2..]),
-            });
+        for (i, d) in checkpoint_departures(c, &self.scenario, &self.ids)? {
+            self.departed.push(d);
             self.take_out(i);
         }
         Ok(())
@@ -1313,11 +1343,9 @@ impl Simulation {
     /// The injections of a checkpoint: the particles that entered put in as they entered
     /// (their state follows with the bodies'), the counts and the waits.
     fn restore_entered(&mut self, c: &Checkpoint) -> Result<(), String> {
-        let (counts, entered, waits) = checkpoint_injections(c, self.scenario.injections.len())?;
-        for (j, k, t) in entered {
-            let p = self.scenario.injections[j].particle.clone();
-            let body = RigidBody::new(p.center, p.radius, p.density);
-            self.admit(body, p, (j, k, t));
+        let (counts, entered, waits) = checkpoint_injections(c, &self.scenario)?;
+        for (body, p, entry) in entered {
+            self.admit(body, p, entry);
         }
         self.injected = counts;
         self.waits = waits;
