@@ -1,12 +1,14 @@
 //! The distributed flow step with particles against the serial `FlowSolver::step`, under
 //! `mpirun -n P`: a closed box of 12x6x6 cells (cut along x) with two heavy spheres settling
 //! under gravity, one across the cut of two ranks (x = 6 cells) and one across the second
-//! cut of three (x = 8 cells), closer than the collision barrier's range, and a sliding lid, so that the spheres also drift and spin;
-//! `steps` steps (default 5) with the Stokes step to `rtol` (default 1e-10) on both sides.
+//! cut of three (x = 8 cells), closer than the collision barrier's range, and a sliding lid,
+//! so that the spheres also drift and spin; `steps` steps (default 5) with the Stokes step
+//! to `rtol` (default 1e-10) on both sides.
 //! Rank 0 prints, per step, the largest difference of the particles' velocities and angular
 //! velocities relative to the largest speed, of their centres relative to the largest
 //! displacement, and at the end of the velocity at every node relative to max |u|, failing
-//! above `bound` (default 1e-7), or where the ranks' particles were not identical
+//! above `bound` (default 1e-8: 100 times the default rtol, as for flow_check; measured at
+//! most 6.3e-10 on 1-3 ranks), or where the ranks' particles were not identical
 //! (`ParticleStepReport::replica_spread`).
 //!
 //! `particle_check [steps] [rtol] [bound]`
@@ -29,7 +31,7 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let steps: usize = args.first().map_or(5, |a| a.parse().expect("a step count"));
     let rtol: f64 = args.get(1).map_or(1e-10, |a| a.parse().expect("a number"));
-    let bound: f64 = args.get(2).map_or(1e-7, |a| a.parse().expect("a number"));
+    let bound: f64 = args.get(2).map_or(1e-8, |a| a.parse().expect("a number"));
     let universe = mpi::initialize().expect("MPI");
     let mut comm = SlabComm::new(&universe.world());
     let (rank, size) = comm.rank_size();

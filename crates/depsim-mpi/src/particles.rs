@@ -53,6 +53,10 @@ pub struct DistributedParticles {
     wrench: Vec<Wrench>,
     fit: Vec<[f64; 6]>,
     values: Vec<f64>,
+    /// The velocity on the rank's nodes, components stacked, and the DLM's nodes (work of
+    /// the rigid phase, kept between steps).
+    flat: Vec<f64>,
+    nodes: Vec<usize>,
 }
 
 /// What one distributed step with particles did.
@@ -104,6 +108,8 @@ impl DistributedParticles {
             wrench: Vec::new(),
             fit: Vec::new(),
             values: Vec::new(),
+            flat: Vec::new(),
+            nodes: Vec::new(),
         }
     }
 
@@ -256,11 +262,12 @@ impl DistributedFlow {
         if penalty {
             let op = self.stokes.rigid().expect("set in the Stokes phase");
             let n2 = slab.local_nodes();
-            let mut flat = vec![0.0; 3 * n2];
+            let flat = &mut parts.flat;
+            flat.resize(3 * n2, 0.0);
             for c in 0..3 {
                 flat[c * n2..(c + 1) * n2].copy_from_slice(&self.u[c]);
             }
-            crate::rigid::owned_point_values(op, slab, &flat, &mut parts.values);
+            crate::rigid::owned_point_values(op, slab, flat, &mut parts.values);
             comm.sum(&mut parts.values);
             op.fit_from_points(&parts.values, &mut parts.fit);
             for (b, y) in bodies.iter_mut().zip(&parts.fit) {
@@ -268,8 +275,10 @@ impl DistributedFlow {
                 b.omega = [y[3], y[4], y[5]];
             }
         }
-        let nodes = parts.dlm.nodes().to_vec();
-        owned_node_values(slab, &nodes, &self.u, &mut parts.values);
+        let nodes = &mut parts.nodes;
+        nodes.clear();
+        nodes.extend_from_slice(parts.dlm.nodes());
+        owned_node_values(slab, nodes, &self.u, &mut parts.values);
         comm.sum(&mut parts.values);
         for (i, &g) in nodes.iter().enumerate() {
             for c in 0..3 {
@@ -287,7 +296,7 @@ impl DistributedFlow {
             .dlm
             .step_prepared(bodies, force, torque, &mut parts.u_global, &dp)
             .map_err(|e| format!("DLM phase: {e}"))?;
-        for &g in &nodes {
+        for &g in &parts.nodes {
             if let Some(l) = slab.local_node(g) {
                 for c in 0..3 {
                     self.u[c][l] = parts.u_global[c][g];

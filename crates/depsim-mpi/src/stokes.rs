@@ -118,6 +118,8 @@ pub struct DistributedStokes {
     /// The particles' rigid-body operator (`depsim::particles::RigidOperator`), every rank
     /// the whole of it in the global numbering: `A_pen` is added to `A` in every product.
     rigid: Option<RigidOperator>,
+    /// The point values of a rigid product (work of `rigid_add`, kept between products).
+    rigid_values: std::sync::Mutex<Vec<f64>>,
     /// The lumped P1 mass and the W weight of the pressure residual.
     pmass: Vec<f64>,
     wp: Vec<f64>,
@@ -329,6 +331,7 @@ impl DistributedStokes {
             inv_diag,
             diag,
             rigid: None,
+            rigid_values: std::sync::Mutex::new(Vec::new()),
             pmass,
             wp,
             volume: sums[0],
@@ -444,10 +447,11 @@ impl DistributedStokes {
         let Some(r) = self.rigid.as_ref() else {
             return;
         };
-        let mut v = Vec::new();
-        owned_point_values(r, &self.slab, x, &mut v);
-        comm.sum(&mut v);
-        add_owned(r, &self.slab, &mut v, y);
+        let mut guard = self.rigid_values.lock().unwrap_or_else(|e| e.into_inner());
+        let v = &mut *guard;
+        owned_point_values(r, &self.slab, x, v);
+        comm.sum(v);
+        add_owned(r, &self.slab, v, y);
     }
 
     /// `y_c = s M x_c` on the owned rows (the ghosts of `x` current).
