@@ -516,6 +516,248 @@ fn electric_stage(
     ))
 }
 
+/// The electric force stage of a run on its own: the force model's solvers (the potential
+/// with the particles for the Maxwell stress, re-solved every step), the particle-free field,
+/// the force rule, and where the potential with the particles was last set up anew. The
+/// serial [`Simulation`] holds one; a run on MPI ranks holds one on rank 0 for the Maxwell
+/// stress, where the Stokes step is distributed and the potential is not.
+pub struct ElectricStage {
+    electric: Electric,
+    /// The particle-free field (recovered once: it never changes).
+    free_field: Option<FieldSolution>,
+    forces: ElectricForces,
+    /// Where the particles were when the potential with them was last set up anew (a
+    /// particle left or entered): that set-up's multigrid is theirs, and a resumed run
+    /// rebuilds it there.
+    at: Option<Vec<[f64; 3]>>,
+}
+
+impl ElectricStage {
+    /// The stage of `sc`'s force model with its particles at their starting positions; the
+    /// potential with the particles solved there when `solve_with_particles` (a checkpoint
+    /// brings it otherwise: [`ElectricStage::restore`]).
+    pub fn new(sc: &Scenario, solve_with_particles: bool) -> Result<Self, SetupError> {
+        let (electric, es0) = electric_stage(sc, solve_with_particles)?;
+        let free_field = es0.as_ref().map(|e| e.field());
+        let forces = forces_for(sc, &electric)?;
+        Ok(ElectricStage {
+            electric,
+            free_field,
+            forces,
+            at: None,
+        })
+    }
+
+    /// Electric force and torque on every body of `present` (the scenario with the particles
+    /// in the box) at the bodies' positions, and the potential iterations this took; the
+    /// seconds go to `times`, the Maxwell stress's view of its resolution to `diag`.
+    pub fn wrenches(
+        &mut self,
+        present: &Scenario,
+        bodies: &[RigidBody],
+        times: &mut RunTimes,
+        diag: &mut MstDiagnostics,
+    ) -> Result<(Vec<Wrench>, usize), StepError> {
+        electric_forces(
+            &mut self.electric,
+            self.free_field.as_ref(),
+            present,
+            bodies,
+            &self.forces,
+            times,
+            diag,
+        )
+    }
+
+    /// Whether the force re-solves a potential that sees the particles (the Maxwell stress):
+    /// then a particle that enters or leaves sets it up anew ([`ElectricStage::rebuild`]), and
+    /// a particle leaves through an outlet when its stress surface reaches it.
+    pub fn sees_particles(&self) -> bool {
+        !matches!(self.electric, Electric::None | Electric::Pd)
+    }
+
+    /// The stage for the particles of `present`, set up with them at `at` (and solved there
+    /// when `solve`); nothing to do without a potential that sees the particles. The
+    /// particle-free field is the scenario's and stays.
+    pub fn rebuild(
+        &mut self,
+        present: &Scenario,
+        at: Vec<[f64; 3]>,
+        solve: bool,
+    ) -> Result<(), SetupError> {
+        if !self.sees_particles() {
+            return Ok(());
+        }
+        let mut placed = present.clone();
+        for (p, c) in placed.particles.iter_mut().zip(&at) {
+            p.center = *c;
+        }
+        self.electric = electric_stage(&placed, solve)?.0;
+        self.forces = forces_for(present, &self.electric)?;
+        self.at = Some(at);
+        Ok(())
+    }
+
+    /// Where the potential with the particles was last set up anew, if a particle entered
+    /// or left since the start.
+    pub fn set_up_at(&self) -> Option<&[[f64; 3]]> {
+        self.at.as_deref()
+    }
+
+    /// The particle-free field (None without an electric force).
+    pub fn free_field(&self) -> Option<&FieldSolution> {
+        self.free_field.as_ref()
+    }
+
+    /// The potential with the particles, where the force model re-solves it (MST).
+    pub fn potential(&self) -> Option<&Electrostatics> {
+        match &self.electric {
+            Electric::Mst { es, .. } => Some(es),
+            _ => None,
+        }
+    }
+
+    /// The complex potential with the particles, where an AC run re-solves it.
+    pub fn ac_potential(&self) -> Option<&AcElectrostatics> {
+        match &self.electric {
+            Electric::AcMst { es, .. } => Some(es),
+            _ => None,
+        }
+    }
+
+    /// See [`Simulation::fail_next_potential_solve`].
+    fn fail_next_potential_solve(&mut self) -> bool {
+        let options = match &mut self.electric {
+            Electric::Mst { es, .. } => &mut es.options,
+            Electric::AcMst { es, .. } => &mut es.options,
+            _ => return false,
+        };
+        options.max_iter = 1;
+        options.rtol = 0.0;
+        options.warm_rtol = None;
+        true
+    }
+
+    /// The potential with the particles into `c` (for the Maxwell stress; nothing for the
+    /// point dipole, whose field is the scenario's): its values, the particles it was
+    /// solved with, the patches' source and each patch box with its potential.
+    pub fn save(&self, c: &mut Checkpoint) {
+        if let Electric::AcMst { es, .. } = &self.electric {
+            // Both parts, and the particles they were solved with (the next step's local
+            // correction works around them and the new ones).
+            c.push("phi", es.phi_re.clone());
+            c.push("phi_im", es.phi_im.clone());
+            let at = es.spheres.iter().map(|s| (s.center, s.radius));
+            c.push("mst_particles", sphere_values(at));
+        }
+        if let Electric::Mst { es, patches } = &self.electric {
+            c.push("phi", es.phi.clone());
+            // The particles the potential was solved with (the last step's starting
+            // positions): the next step's local correction works around them and the new ones.
+            let at = es.spheres.iter().map(|s| (s.center, s.radius));
+            c.push("mst_particles", sphere_values(at));
+            // The patches' defects, the source the next step's first solve starts with.
+            let (nodes, values): (Vec<f64>, Vec<f64>) =
+                es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
+            c.push("mst_source_nodes", nodes);
+            c.push("mst_source_values", values);
+            if let Some(p) = patches {
+                // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
+                let snap = p.snapshot();
+                let mut boxes = Vec::with_capacity(6 * snap.len());
+                for (i, s) in snap.into_iter().enumerate() {
+                    match s {
+                        Some((lo, hi, phi)) => {
+                            boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
+                            c.push(&format!("patch_phi_{i}"), phi);
+                        }
+                        None => boxes.extend([f64::NAN; 6]),
+                    }
+                }
+                c.push("patch_boxes", boxes);
+            }
+        }
+    }
+
+    /// The potential with the particles of a checkpoint written by [`ElectricStage::save`]
+    /// put back, the stage set up for `present`'s particles (at "electric_at" where the
+    /// checkpoint has it); `bodies`: the particles' restored states.
+    pub fn restore(
+        &mut self,
+        c: &Checkpoint,
+        present: &Scenario,
+        bodies: &[RigidBody],
+    ) -> Result<(), String> {
+        if c.has("electric_at") {
+            let at = c.array("electric_at", Some(3 * bodies.len()))?;
+            let at = at.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect();
+            self.rebuild(present, at, false)
+                .map_err(|e| e.to_string())?;
+        }
+        if let Electric::AcMst { es, .. } = &mut self.electric {
+            let at = c.array("mst_particles", Some(SPHERE_VALUES * bodies.len()))?;
+            let centers: Vec<[f64; 3]> = at
+                .chunks_exact(SPHERE_VALUES)
+                .map(|v| [v[0], v[1], v[2]])
+                .collect();
+            es.place_particles(&electrostatics::scenario_lossy_spheres(present, &centers))
+                .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
+            let n = es.phi_re.len();
+            es.set_potential(c.array("phi", Some(n))?, c.array("phi_im", Some(n))?);
+        }
+        if let Electric::Mst { es, patches } = &mut self.electric {
+            // The potential's particles where they were when it was solved (the set-up put
+            // them at the scenario's starting positions): the next step's move, and with it
+            // its local correction boxes, is then the uninterrupted run's. Checkpoints
+            // without "mst_particles" have the bodies' positions instead.
+            let mut spheres = spheres_of(present, bodies);
+            if c.has("mst_particles") {
+                let at = c.array("mst_particles", Some(SPHERE_VALUES * spheres.len()))?;
+                for (s, v) in spheres.iter_mut().zip(at.chunks_exact(SPHERE_VALUES)) {
+                    s.center = [v[0], v[1], v[2]];
+                    s.radius = v[3];
+                }
+            }
+            es.place_particles(&spheres)
+                .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
+            let n = es.phi.len();
+            es.set_potential(c.array("phi", Some(n))?);
+            if c.has("mst_source_nodes") {
+                let nodes = c.array("mst_source_nodes", None)?;
+                let values = c.array("mst_source_values", Some(nodes.len()))?;
+                let mut source = Vec::with_capacity(nodes.len());
+                for (&i, &v) in nodes.iter().zip(values) {
+                    if !(i >= 0.0 && i < n as f64 && i.fract() == 0.0) {
+                        return Err(format!("mst_source_nodes: node {i} of {n}"));
+                    }
+                    source.push((i as usize, v));
+                }
+                es.set_source(source);
+            }
+            if let (Some(p), Some(f0), true) =
+                (patches, self.free_field.as_ref(), c.has("patch_boxes"))
+            {
+                let boxes = c.array("patch_boxes", None)?;
+                let mut snap = vec![];
+                for (i, b) in boxes.chunks(6).enumerate() {
+                    if b.iter().any(|v| v.is_nan()) {
+                        snap.push(None);
+                        continue;
+                    }
+                    if b.iter().any(|&v| !(v >= 0.0 && v.fract() == 0.0)) {
+                        return Err(format!("patch_boxes: particle {i}: {b:?}"));
+                    }
+                    let u = |k: usize| b[k] as usize;
+                    let phi = c.array(&format!("patch_phi_{i}"), None)?.to_vec();
+                    snap.push(Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], phi)));
+                }
+                p.restore(es, &f0.phi, snap).map_err(|e| e.to_string())?;
+            }
+        }
+        Ok(())
+    }
+}
+
 /// What a run accumulates over its steps: times per phase, iterations, the MST's view of its
 /// own resolution, the closest approach and the hard contacts.
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -596,13 +838,7 @@ pub struct Simulation {
     injected: Vec<usize>,
     entered: Vec<(usize, usize, f64)>,
     waits: usize,
-    /// Where the particles were when the potential with them was last set up anew (a
-    /// particle left): that set-up's multigrid is theirs, and a resumed run rebuilds it there.
-    electric_at: Option<Vec<[f64; 3]>>,
-    electric: Electric,
-    /// The particle-free field (recovered once: it never changes).
-    free_field: Option<FieldSolution>,
-    forces: ElectricForces,
+    electric: ElectricStage,
     /// The force and torque applied to each particle in the last step (electric + external).
     applied: Vec<Wrench>,
     stats: Statistics,
@@ -898,9 +1134,7 @@ impl Simulation {
             .iter()
             .map(|p| RigidBody::new(p.center, p.radius, p.density))
             .collect();
-        let (electric, es0) = electric_stage(sc, solve_with_particles)?;
-        let free_field = es0.as_ref().map(|e| e.field());
-        let forces = forces_for(sc, &electric)?;
+        let electric = ElectricStage::new(sc, solve_with_particles)?;
         let applied = vec![([0.0; 3], [0.0; 3]); bodies.len()];
         Ok(Simulation {
             scenario: sc.clone(),
@@ -911,11 +1145,8 @@ impl Simulation {
             injected: vec![0; sc.injections.len()],
             entered: Vec::new(),
             waits: 0,
-            electric_at: None,
             bodies,
             electric,
-            free_field,
-            forces,
             applied,
             stats: Statistics::default(),
         })
@@ -927,15 +1158,9 @@ impl Simulation {
         self.inject_due()?;
         let before = self.stats;
         let sc = &self.present;
-        let (mut applied, pot_it) = electric_forces(
-            &mut self.electric,
-            self.free_field.as_ref(),
-            sc,
-            &self.bodies,
-            &self.forces,
-            &mut self.stats.times,
-            &mut self.stats.mst,
-        )?;
+        let (mut applied, pot_it) =
+            self.electric
+                .wrenches(sc, &self.bodies, &mut self.stats.times, &mut self.stats.mst)?;
         self.stats.iterations.potential += pot_it;
         for (a, p) in applied.iter_mut().zip(&sc.particles) {
             for k in 0..3 {
@@ -993,7 +1218,7 @@ impl Simulation {
             return Ok(());
         };
         let (a, at) = (wall.axis(), self.present.domain.size[wall.axis()]);
-        let mst = !matches!(self.electric, Electric::None | Electric::Pd);
+        let mst = self.electric.sees_particles();
         let range = self.flow.barrier().range;
         let past = |b: &RigidBody| {
             // How far the centre is past the plane (negative inside), and the surface's room.
@@ -1033,19 +1258,7 @@ impl Simulation {
     /// The electric stage for the remaining particles, set up with them at `at` (and solved
     /// there when `solve`); nothing to do without a potential that sees the particles.
     fn rebuild_electric(&mut self, at: Vec<[f64; 3]>, solve: bool) -> Result<(), SetupError> {
-        if matches!(self.electric, Electric::None | Electric::Pd) {
-            return Ok(());
-        }
-        let mut placed = self.present.clone();
-        for (p, c) in placed.particles.iter_mut().zip(&at) {
-            p.center = *c;
-        }
-        // The particle-free field is the scenario's and stays; the solver with the particles
-        // and the force rule are those of the remaining ones.
-        self.electric = electric_stage(&placed, solve)?.0;
-        self.forces = forces_for(&self.present, &self.electric)?;
-        self.electric_at = Some(at);
-        Ok(())
+        self.electric.rebuild(&self.present, at, solve)
     }
 
     /// The `[[injections]]` due at the current time enter, each at its template's position
@@ -1177,15 +1390,12 @@ impl Simulation {
 
     /// The particle-free field (None without an electric force).
     pub fn free_field(&self) -> Option<&FieldSolution> {
-        self.free_field.as_ref()
+        self.electric.free_field()
     }
 
     /// The potential with the particles, where the force model re-solves it (MST).
     pub fn potential(&self) -> Option<&Electrostatics> {
-        match &self.electric {
-            Electric::Mst { es, .. } => Some(es),
-            _ => None,
-        }
+        self.electric.potential()
     }
 
     /// Where each particle of the scenario is, in its order: at a wall (and the electrode
@@ -1230,23 +1440,12 @@ impl Simulation {
     /// (MST only; `depsim run --fail-at-step`).
     #[doc(hidden)]
     pub fn fail_next_potential_solve(&mut self) -> bool {
-        let options = match &mut self.electric {
-            Electric::Mst { es, .. } => &mut es.options,
-            Electric::AcMst { es, .. } => &mut es.options,
-            _ => return false,
-        };
-        options.max_iter = 1;
-        options.rtol = 0.0;
-        options.warm_rtol = None;
-        true
+        self.electric.fail_next_potential_solve()
     }
 
     /// The complex potential with the particles, where an AC run re-solves it.
     pub fn ac_potential(&self) -> Option<&AcElectrostatics> {
-        match &self.electric {
-            Electric::AcMst { es, .. } => Some(es),
-            _ => None,
-        }
+        self.electric.ac_potential()
     }
 
     /// Every number the next step starts from into `c`'s arrays, with its exact bits: time,
@@ -1263,7 +1462,7 @@ impl Simulation {
             save_injections(c, &self.injected, &self.entered, self.waits);
         }
         if !self.departed.is_empty() || !self.entered.is_empty() {
-            if let Some(at) = &self.electric_at {
+            if let Some(at) = self.electric.set_up_at() {
                 c.push("electric_at", at.concat());
             }
         }
@@ -1285,41 +1484,7 @@ impl Simulation {
             .chebyshev_interval()
             .map_or([f64::NAN; 2], |(a, b)| [a, b]);
         c.push("stokes_interval", interval.to_vec());
-        if let Electric::AcMst { es, .. } = &self.electric {
-            // Both parts, and the particles they were solved with (the next step's local
-            // correction works around them and the new ones).
-            c.push("phi", es.phi_re.clone());
-            c.push("phi_im", es.phi_im.clone());
-            let at = es.spheres.iter().map(|s| (s.center, s.radius));
-            c.push("mst_particles", sphere_values(at));
-        }
-        if let Electric::Mst { es, patches } = &self.electric {
-            c.push("phi", es.phi.clone());
-            // The particles the potential was solved with (the last step's starting
-            // positions): the next step's local correction works around them and the new ones.
-            let at = es.spheres.iter().map(|s| (s.center, s.radius));
-            c.push("mst_particles", sphere_values(at));
-            // The patches' defects, the source the next step's first solve starts with.
-            let (nodes, values): (Vec<f64>, Vec<f64>) =
-                es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
-            c.push("mst_source_nodes", nodes);
-            c.push("mst_source_values", values);
-            if let Some(p) = patches {
-                // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
-                let snap = p.snapshot();
-                let mut boxes = Vec::with_capacity(6 * snap.len());
-                for (i, s) in snap.into_iter().enumerate() {
-                    match s {
-                        Some((lo, hi, phi)) => {
-                            boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
-                            c.push(&format!("patch_phi_{i}"), phi);
-                        }
-                        None => boxes.extend([f64::NAN; 6]),
-                    }
-                }
-                c.push("patch_boxes", boxes);
-            }
-        }
+        self.electric.save(c);
         let m = &self.stats.mst;
         let stats = vec![
             m.spurious_torque,
@@ -1365,12 +1530,6 @@ impl Simulation {
         if c.has("departed") {
             self.restore_departed(c)?;
         }
-        if c.has("electric_at") {
-            let at = c.array("electric_at", Some(3 * self.bodies.len()))?;
-            let at = at.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect();
-            self.rebuild_electric(at, false)
-                .map_err(|e| e.to_string())?;
-        }
         let flow = &mut self.flow;
         flow.time = c.array("time", Some(1))?[0];
         flow.steps = c.header.step;
@@ -1398,69 +1557,7 @@ impl Simulation {
                 (i[0].is_finite() && i[1].is_finite()).then_some((i[0], i[1])),
             );
         }
-        if let Electric::AcMst { es, .. } = &mut self.electric {
-            let at = c.array("mst_particles", Some(SPHERE_VALUES * self.bodies.len()))?;
-            let centers: Vec<[f64; 3]> = at
-                .chunks_exact(SPHERE_VALUES)
-                .map(|v| [v[0], v[1], v[2]])
-                .collect();
-            es.place_particles(&electrostatics::scenario_lossy_spheres(
-                &self.present,
-                &centers,
-            ))
-            .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
-            let n = es.phi_re.len();
-            es.set_potential(c.array("phi", Some(n))?, c.array("phi_im", Some(n))?);
-        }
-        if let Electric::Mst { es, patches } = &mut self.electric {
-            // The potential's particles where they were when it was solved (the set-up put
-            // them at the scenario's starting positions): the next step's move, and with it
-            // its local correction boxes, is then the uninterrupted run's. Checkpoints
-            // without "mst_particles" have the bodies' positions instead.
-            let mut spheres = spheres_of(&self.present, &self.bodies);
-            if c.has("mst_particles") {
-                let at = c.array("mst_particles", Some(SPHERE_VALUES * spheres.len()))?;
-                for (s, v) in spheres.iter_mut().zip(at.chunks_exact(SPHERE_VALUES)) {
-                    s.center = [v[0], v[1], v[2]];
-                    s.radius = v[3];
-                }
-            }
-            es.place_particles(&spheres)
-                .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
-            let n = es.phi.len();
-            es.set_potential(c.array("phi", Some(n))?);
-            if c.has("mst_source_nodes") {
-                let nodes = c.array("mst_source_nodes", None)?;
-                let values = c.array("mst_source_values", Some(nodes.len()))?;
-                let mut source = Vec::with_capacity(nodes.len());
-                for (&i, &v) in nodes.iter().zip(values) {
-                    if !(i >= 0.0 && i < n as f64 && i.fract() == 0.0) {
-                        return Err(format!("mst_source_nodes: node {i} of {n}"));
-                    }
-                    source.push((i as usize, v));
-                }
-                es.set_source(source);
-            }
-            if let (Some(p), Some(f0), true) =
-                (patches, self.free_field.as_ref(), c.has("patch_boxes"))
-            {
-                let boxes = c.array("patch_boxes", None)?;
-                let mut snap = vec![];
-                for (i, b) in boxes.chunks(6).enumerate() {
-                    if b.iter().any(|v| v.is_nan()) {
-                        snap.push(None);
-                        continue;
-                    }
-                    if b.iter().any(|&v| !(v >= 0.0 && v.fract() == 0.0)) {
-                        return Err(format!("patch_boxes: particle {i}: {b:?}"));
-                    }
-                    let u = |k: usize| b[k] as usize;
-                    let phi = c.array(&format!("patch_phi_{i}"), None)?.to_vec();
-                    snap.push(Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], phi)));
-                }
-                p.restore(es, &f0.phi, snap).map_err(|e| e.to_string())?;
-            }
-        }
+        self.electric.restore(c, &self.present, &self.bodies)?;
         // Checkpoints before the MST-resolution record have 2 values: it starts afresh.
         let stats = match c.array("stats", None)? {
             s if s.len() >= 4 => s.to_vec(),
