@@ -7,8 +7,10 @@
 # sent per rank per step. Needs the MPI build (cargo build --release -p depsim-cli --features mpi).
 # Usage: bench/mpi/flow.sh [ROUNDS] [CELLS] [DT] [END] [MODE]   (defaults 3, 64,16,16, 1e-3,
 # 0.005 s, empty); results in bench/mpi/flow_out/. MODE pd: the channel with its two particles
-# and solver.force = "pd" (the particles replicated on the ranks); one rank is then the serial
-# run (mpirun -n 1 runs the serial code with particles), so the ranks are 2 (and 4 once).
+# and solver.force = "pd" (the particles replicated on the ranks); MODE mst: the same with the
+# channel's Maxwell-stress force (the potential with the particles on rank 0); one rank is then
+# the serial run (mpirun -n 1 runs the serial code with particles), so the ranks are 2 (and 4
+# once).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROUNDS=${1:-3}
@@ -27,7 +29,7 @@ import sys
 s = open(sys.argv[1]).read()
 if sys.argv[6] == "pd":
     s = s.replace('force = "mst"', 'force = "pd"')
-else:
+elif sys.argv[6] != "mst":
     s = s[:s.index("[[particles]]")] + s[s.index("[time]"):]
 s = s.replace("cells = [32, 8, 8]", f"cells = [{sys.argv[3]}]")
 s = s.replace("dt = 1.0e-3 ", f"dt = {sys.argv[4]} ").replace("end = 0.1 ", f"end = {sys.argv[5]} ")
@@ -51,7 +53,8 @@ if "ranks" in j:
     if j.get("particle_steps"):
         ps = j["particle_steps"]
         print(f"  particles (rank 0): DLM {ps['seconds']['dlm'] / j['steps']:.4f} s a step, forces "
-              f"{ps['seconds']['forces'] / j['steps']:.5f} s a step, replica spread {ps['replica_spread']}")
+              f"{ps['seconds']['forces'] / j['steps']:.5f} s a step (of which the potential "
+              f"{ps['seconds']['rank0_potential'] / j['steps']:.5f}), replica spread {ps['replica_spread']}")
 else:
     p = s["phases"]
     n = j["steps"]
@@ -69,7 +72,7 @@ for round in $(seq 1 "$ROUNDS"); do
         report "$D" "round $round serial $threads threads"
     done
     RANKS="1 2"
-    [ "$MODE" = pd ] && RANKS=2
+    [ "$MODE" != empty ] && RANKS=2
     for ranks in $RANKS; do
         D="$OUT/mpi_n${ranks}_r$round"
         RAYON_NUM_THREADS=1 "${MPIRUN[@]}" -n $ranks $BIN run "$SC" --out "$D" --quiet > "$D.log" 2>&1

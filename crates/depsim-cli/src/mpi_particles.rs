@@ -2,14 +2,20 @@
 //! and steps them with `DistributedFlow::step_with_particles` (`depsim_mpi::particles`).
 //! Their loads are the serial PD run's: rank 0 holds the particle-free field recovered from
 //! the gathered potential (`FieldSolution::recover`, as the serial run's `es0.field()`) and
-//! evaluates the point-dipole force and torque at the centres (`simulation::pd_wrenches`);
-//! they are broadcast, and the scenario's external loads added on every rank. After a step
+//! evaluates the point-dipole force and torque at the centres (`simulation::pd_wrenches`).
+//! With the Maxwell stress rank 0 holds the serial run's electric stage
+//! (`simulation::ElectricStage`: the potential with the particles re-solved every step, the
+//! refined patches, the AC potential) and evaluates it at the particles' positions, which every
+//! rank holds alike; the other ranks hold no potential. The loads are broadcast, and the
+//! scenario's external loads added on every rank. After a step
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
-//! particles whose centre crossed a through-flow's outlet leave (a PD run's rule), one row a
+//! particles whose centre crossed a through-flow's outlet leave (with the Maxwell stress those
+//! whose surface comes within a barrier range of it, the stage set up anew), one row a
 //! particle in trajectories.csv (the serial run's columns), `[[injections]]` entering as the
 //! serial run's (the liquid's velocity at the entry from the rank owning it), and at the end each particle's
 //! last state and fate (`depsim::fate`). A checkpoint holds the particles as the serial run's
-//! (`Simulation::save_state`'s "bodies" and "departed"), so either continues the other's.
+//! (`Simulation::save_state`'s "bodies" and "departed", and rank 0's `ElectricStage::save`),
+//! so either continues the other's.
 
 use crate::app::AppError;
 use crate::run::SavedRun;
@@ -23,7 +29,7 @@ use depsim::scenario::{ForceModel, Particle, Scenario};
 use depsim::simulation::{
     body_of_values, body_values, check_motion, checkpoint_departures, checkpoint_injections,
     departure_values, final_states_of, pd_force_rule, pd_wrenches, save_injections, Departure,
-    BODY_VALUES,
+    ElectricStage, MstDiagnostics, RunTimes, BODY_VALUES,
 };
 use depsim_mpi::flow::DistributedFlow;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
@@ -43,9 +49,16 @@ pub(crate) struct ParticleTotals {
     pub dlm_iterations: usize,
     /// The largest difference of a rank's particles from rank 0's after a step.
     pub replica_spread: f64,
-    /// Seconds of the DLM phase and of the force evaluation (rank 0's PD and the broadcast).
+    /// Seconds of the DLM phase and of the force evaluation (rank 0's PD or Maxwell stress
+    /// and the broadcast).
     pub dlm_seconds: f64,
     pub force_seconds: f64,
+    /// The Maxwell stress's potential with the particles on rank 0: its CG iterations this
+    /// session (with the patches' coarse corrections), its seconds (potential and force, as the serial
+    /// run's phases), and the stress's view of its own resolution.
+    pub potential_iterations: usize,
+    pub electric_times: RunTimes,
+    pub mst: MstDiagnostics,
 }
 
 /// The particles of a run on ranks (the same on every rank).
@@ -66,6 +79,10 @@ pub(crate) struct RunParticles {
     /// The particle-free field and the PD force rule (rank 0, PD runs).
     pd: Option<(FieldSolution, ElectricForces)>,
     pd_run: bool,
+    /// The serial run's electric stage (rank 0 of a Maxwell-stress run: the potential with
+    /// the particles solved there, the Stokes step on every rank).
+    electric: Option<ElectricStage>,
+    mst_run: bool,
     /// trajectories.csv so far.
     pub csv: String,
     /// Totals over the steps.
@@ -74,14 +91,28 @@ pub(crate) struct RunParticles {
 
 impl RunParticles {
     /// The scenario's particles at their starting positions on `flow`'s mesh; `phi`: the
-    /// gathered particle-free potential (rank 0 of a PD run).
+    /// gathered particle-free potential (rank 0 of a PD run). On `rank` 0 of a Maxwell-stress
+    /// run the serial electric stage is set up, its potential with the particles solved
+    /// unless `resume` (the checkpoint brings it).
     pub fn new(
         sc: &Scenario,
         flow: &DistributedFlow,
         mesh: &Mesh,
         phi: Option<&[f64]>,
+        rank: usize,
+        resume: bool,
     ) -> Result<RunParticles, AppError> {
         let pd_run = sc.solver.force == ForceModel::Pd;
+        let mst_run = sc.solver.force == ForceModel::Mst;
+        let electric = if mst_run && rank == 0 {
+            let stage = ElectricStage::new(sc, !resume).map_err(|e| match e {
+                depsim::simulation::SetupError::Input(m) => AppError::input(m),
+                other => AppError::failed(other.to_string()),
+            })?;
+            Some(stage)
+        } else {
+            None
+        };
         let pd = match phi {
             Some(phi) if pd_run => Some((
                 FieldSolution::recover(mesh, phi, &[]),
@@ -106,6 +137,8 @@ impl RunParticles {
             scenario: sc.clone(),
             pd,
             pd_run,
+            electric,
+            mst_run,
             csv: TRAJECTORIES_HEADER.to_string(),
             totals: ParticleTotals {
                 min_gap: f64::INFINITY,
@@ -129,6 +162,27 @@ impl RunParticles {
             c.push("departed", d.collect());
         }
         c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
+        if let Some(es) = &self.electric {
+            if !self.departed.is_empty() || !self.entered.is_empty() {
+                if let Some(at) = es.set_up_at() {
+                    c.push("electric_at", at.concat());
+                }
+            }
+            es.save(c);
+        }
+    }
+
+    /// The checkpoint's "stats" (`Simulation::save_state`'s): the Maxwell stress's spurious
+    /// torque, the closest approach, the smallest clearance of its surfaces in cells and the
+    /// steps it called unresolved.
+    pub fn stats(&self) -> Vec<f64> {
+        let m = &self.totals.mst;
+        vec![
+            m.spurious_torque,
+            self.totals.min_gap,
+            m.min_clearance_cells,
+            m.unresolved_steps as f64,
+        ]
     }
 
     /// The particles of checkpoint `c` (written on ranks or by the serial run): the departures
@@ -159,11 +213,18 @@ impl RunParticles {
             .map_err(|e| format!("the run record does not parse: {e}"))?;
         self.csv = saved.csv;
         self.totals.hard_contacts = saved.hard_contacts;
-        self.totals.min_gap = c
-            .array("stats", None)?
-            .get(1)
-            .copied()
-            .unwrap_or(f64::INFINITY);
+        let stats = c.array("stats", None)?;
+        self.totals.min_gap = stats.get(1).copied().unwrap_or(f64::INFINITY);
+        if let [torque, _, clearance, unresolved, ..] = *stats {
+            self.totals.mst = MstDiagnostics {
+                spurious_torque: torque,
+                min_clearance_cells: clearance,
+                unresolved_steps: unresolved as usize,
+            };
+        }
+        if let Some(es) = &mut self.electric {
+            es.restore(c, &self.present, &self.bodies)?;
+        }
         Ok(())
     }
 
@@ -190,10 +251,12 @@ impl RunParticles {
     /// The `[[injections]]` due at the flow's time enter (`Simulation::inject_due`'s rules):
     /// each at its template's position with the liquid's velocity there, unless within a
     /// barrier range of a particle present (then it and the later ones of its entry wait).
-    /// Collective (the velocity from the rank that owns the point).
-    fn inject_due(&mut self, comm: &mut SlabComm, flow: &DistributedFlow) {
+    /// Collective (the velocity from the rank that owns the point). With the Maxwell stress
+    /// rank 0 sets its potential up anew with the particles where they are.
+    fn inject_due(&mut self, comm: &mut SlabComm, flow: &DistributedFlow) -> Result<(), String> {
         let t = flow.time + 1e-9 * self.present.time.dt;
         let range = self.parts.barrier().range;
+        let before = self.bodies.len();
         for j in 0..self.scenario.injections.len() {
             while self.injected[j] < self.scenario.injections[j].count
                 && self.scenario.injections[j].due(self.injected[j]) <= t
@@ -215,6 +278,22 @@ impl RunParticles {
                 self.injected[j] += 1;
             }
         }
+        if self.bodies.len() > before {
+            self.rebuild_electric()
+                .map_err(|e| format!("electric set-up (a particle entered): {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// Rank 0's Maxwell-stress stage for the particles in the box, where they are
+    /// (`Simulation::rebuild_electric`).
+    fn rebuild_electric(&mut self) -> Result<(), String> {
+        if let Some(es) = &mut self.electric {
+            let at = self.bodies.iter().map(|b| b.center).collect();
+            es.rebuild(&self.present, at, true)
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
     }
 
     /// What the injections did for summary.json (none without `[[injections]]`).
@@ -251,6 +330,29 @@ impl RunParticles {
                 }
             }
             comm.broadcast(&mut flat);
+        } else if self.mst_run {
+            if let Some(es) = &mut self.electric {
+                let tt = &mut self.totals;
+                match es.wrenches(
+                    &self.present,
+                    &self.bodies,
+                    &mut tt.electric_times,
+                    &mut tt.mst,
+                ) {
+                    Ok((w, its)) => {
+                        tt.potential_iterations += its;
+                        for (k, (f, t)) in w.iter().enumerate() {
+                            flat[6 * k..6 * k + 3].copy_from_slice(f);
+                            flat[6 * k + 3..6 * k + 6].copy_from_slice(t);
+                        }
+                    }
+                    Err(e) => {
+                        flat[6 * n] = 1.0;
+                        failure = Some(e.to_string());
+                    }
+                }
+            }
+            comm.broadcast(&mut flat);
         }
         if flat[6 * n] != 0.0 {
             return Err(format!(
@@ -281,7 +383,7 @@ impl RunParticles {
         comm: &mut SlabComm,
         flow: &mut DistributedFlow,
     ) -> Result<ParticleStepReport, String> {
-        self.inject_due(comm, flow);
+        self.inject_due(comm, flow)?;
         let t = Instant::now();
         let applied = self.loads(comm)?;
         self.totals.force_seconds += t.elapsed().as_secs_f64();
@@ -295,14 +397,26 @@ impl RunParticles {
         check_motion(&flow.stokes.global, &self.bodies, self.present.time.dt)
             .map_err(|e| e.message)?;
         let mut applied = applied;
-        // The particles whose centre is past the outlet's plane leave (a PD or force-free
-        // run's rule: `Simulation::remove_departed`).
+        // The particles whose centre is past the outlet's plane leave; with the Maxwell stress
+        // those whose surface comes within a barrier range of it, and rank 0 sets the
+        // potential up anew with the rest (`Simulation::remove_departed`).
         if let Some(wall) = self.present.inflow.map(|i| i.outlet()) {
             let (a, at) = (wall.axis(), self.present.domain.size[wall.axis()]);
+            let range = self.parts.barrier().range;
             let mut i = 0;
+            let before = self.bodies.len();
             while i < self.bodies.len() {
-                let c = self.bodies[i].center[a];
-                let past = if wall.is_upper() { c > at } else { c < 0.0 };
+                let b = &self.bodies[i];
+                let beyond = if wall.is_upper() {
+                    b.center[a] - at
+                } else {
+                    -b.center[a]
+                };
+                let past = if self.mst_run {
+                    beyond + b.radius + range > 0.0
+                } else {
+                    beyond > 0.0
+                };
                 if past {
                     self.departed.push(Departure {
                         id: self.ids[i],
@@ -316,6 +430,10 @@ impl RunParticles {
                 } else {
                     i += 1;
                 }
+            }
+            if self.bodies.len() < before {
+                self.rebuild_electric()
+                    .map_err(|e| format!("electric set-up (a particle left): {e}"))?;
             }
         }
         self.push_rows(flow.time, &applied);

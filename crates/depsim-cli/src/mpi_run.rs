@@ -2,7 +2,8 @@
 //! once (`depsim_mpi::potential`, the particle-free field as the serial run solves it; none for
 //! an AC field), then the flow step by step (`depsim_mpi::flow`), with the scenario's particles
 //! replicated on every rank (`mpi_particles`, `depsim_mpi::particles`; their point-dipole
-//! force from the particle-free field gathered on rank 0). Outputs: each rank its cells'
+//! force from the particle-free field gathered on rank 0, or their Maxwell-stress force from
+//! the serial electric stage on rank 0, which solves the potential with the particles there). Outputs: each rank its cells'
 //! velocity and pressure as `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end,
 //! rank 0 the `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv`
 //! (the serial run's rows; its header alone without particles), `summary.json` (what the run
@@ -23,9 +24,8 @@
 //! another, or serially, it differs within the Stokes tolerance (another solve of the same
 //! steps).
 //!
-//! Not on ranks, refused in one line: with particles the Maxwell-stress force, the point
-//! dipole of an AC field (a new run or a `--resume`); the hidden
-//! failure-injection flags. On one rank these, and
+//! Not on ranks, refused in one line: with particles the point dipole of an AC field (a new
+//! run or a `--resume`); the hidden failure-injection flags. On one rank these, and
 //! `--resume`, go to the serial run.
 
 use crate::app::{self, AppError};
@@ -129,20 +129,14 @@ fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
         if size == 1 {
             return Ok(None);
         }
-        refuse_particles(args, &loaded.info.sc, particles, size)?;
+        refuse_particles(args, &loaded.info.sc, size)?;
     }
     Ok(Some(loaded))
 }
 
 /// What a run with particles on `size` ranks cannot do, refused in one line (a new run or a
-/// `--resume`): a force other than the point dipole of a real field or none.
-fn refuse_particles(
-    args: &RunArgs,
-    sc: &Scenario,
-    particles: usize,
-    size: usize,
-) -> Result<(), AppError> {
-    let s = if particles == 1 { "" } else { "s" };
+/// `--resume`): the point dipole of an AC field.
+fn refuse_particles(args: &RunArgs, sc: &Scenario, size: usize) -> Result<(), AppError> {
     let what = match &args.resume {
         Some(dir) => format!("--resume {}: the run's scenario", dir.display()),
         None => "the scenario".into(),
@@ -156,12 +150,7 @@ fn refuse_particles(
              (field.frequency, complex permittivities): on MPI ranks force = \"pd\" of a real field, or \"none\"; \
              run it on one rank"
         ))),
-        f => Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: {what} has solver.force = \"{}\" with {particles} particle{s}: \
-             on MPI ranks force = \"pd\" or \"none\" (the Maxwell stress needs the potential with the \
-             particles); run it on one rank",
-            f.name()
-        ))),
+        ForceModel::Mst => Ok(()),
     }
 }
 
@@ -312,7 +301,8 @@ fn save(
                 pvd_files: record.pvd.iter().map(|(_, f)| f.clone()).collect(),
                 times: record.times,
                 iterations: Iterations {
-                    potential: record.potential_cg,
+                    potential: record.potential_cg
+                        + particles.map_or(0, |p| p.totals.potential_iterations),
                     stokes_outer: record.iterations,
                     ..Default::default()
                 },
@@ -341,9 +331,11 @@ fn save(
             if let Some(phi) = phi {
                 c.push("phi", phi.to_vec());
             }
-            // The particle statistics: the closest approach (nothing met without particles).
-            let gap = particles.map_or(f64::INFINITY, |p| p.totals.min_gap);
-            c.push("stats", vec![0.0, gap, f64::INFINITY, 0.0]);
+            // The particle statistics: the Maxwell stress's record and the closest approach
+            // (nothing met without particles).
+            let stats =
+                particles.map_or(vec![0.0, f64::INFINITY, f64::INFINITY, 0.0], |p| p.stats());
+            c.push("stats", stats);
             c.push("pvd_times", record.pvd.iter().map(|(t, _)| *t).collect());
             let bytes = c.to_bytes();
             let w = app::write_whole(&l.info.out.join(checkpoint::FILE), &bytes).map_err(|e| {
@@ -404,8 +396,11 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     };
     agree(&mut comm, checked)?;
 
-    // The potential (a real field: the serial run's particle-free field), then the flow.
-    let potential = if !sc.electrodes.is_empty() && !needs_complex(sc) {
+    // The potential (a real field: the serial run's particle-free field), then the flow. With
+    // the Maxwell stress and particles rank 0's electric stage solves the potentials itself.
+    let has_particles = !(sc.particles.is_empty() && sc.injections.is_empty());
+    let mst_stage = has_particles && sc.solver.force == ForceModel::Mst;
+    let potential = if !sc.electrodes.is_empty() && !needs_complex(sc) && !mst_stage {
         // The particle-free field (the serial run's, and the PD force's).
         let mut free = sc.clone();
         free.particles.clear();
@@ -450,10 +445,11 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             Ok(f)
         });
     let mut flow = agree(&mut comm, flow)?;
-    let particles = if sc.particles.is_empty() && sc.injections.is_empty() {
+    let particles = if !has_particles {
         Ok(None)
     } else {
-        RunParticles::new(sc, &flow, &mesh, phi.as_deref()).and_then(|mut p| {
+        let resume = l.resume.is_some();
+        RunParticles::new(sc, &flow, &mesh, phi.as_deref(), rank, resume).and_then(|mut p| {
             if let Some(c) = &l.resume {
                 p.restore(c).map_err(|e| {
                     AppError::input(format!(
@@ -752,8 +748,17 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                     "closest_approach_m": t.min_gap,
                     "hard_contacts": t.hard_contacts,
                     "replica_spread": t.replica_spread,
-                    "seconds": {"dlm": t.dlm_seconds, "forces": t.force_seconds},
-                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical)",
+                    "seconds": {
+                        "dlm": t.dlm_seconds,
+                        "forces": t.force_seconds,
+                        "rank0_potential": t.electric_times.potential,
+                        "rank0_force_evaluation": t.electric_times.forces,
+                    },
+                    "mst": (sc.solver.force == ForceModel::Mst).then(|| json!({
+                        "potential_cg_on_rank0": t.potential_iterations,
+                        "diagnostics": t.mst,
+                    })),
+                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical); the Maxwell stress: the potential with the particles solved on rank 0 (its seconds inside forces)",
                 })
             }),
             "not_computed": "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says",
