@@ -198,10 +198,12 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let solve_s = per_rank(&mut comm, info.seconds);
     let setup_s = per_rank(&mut comm, dp.setup_seconds);
     say(format!(
-        "potential: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with two-level multigrid: \
+        "potential: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with two-level multigrid{}: \
          {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s",
         dp.global.n_p2(),
         ["x", "y", "z"][dp.slab.axis],
+        dp.coarse_grid()
+            .map_or(String::new(), |c| format!(" ({} coarse vertices)", c.vertices)),
         info.iterations,
         info.residual,
         setup_s.iter().cloned().fold(0.0, f64::max),
@@ -289,6 +291,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                 "halo_exchanges": exchanges,
                 "iterations_note": "halo exchanges and all-reductions of the solve (the set-up's apart, in setup_bytes_sent)",
                 "allreduces": reductions,
+                "coarse_grid": dp.coarse_grid(),
             },
             "probes": probes_json,
             "ranks": ranks,

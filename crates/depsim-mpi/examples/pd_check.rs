@@ -36,6 +36,20 @@ fn main() {
     let mut dp = DistributedPotential::for_scenario(&free, opts.clone(), &mut comm)
         .expect("the distributed set-up");
     let info = dp.solve(&mut comm).expect("the distributed solve");
+    // The coarse correction by the sparse factor on rank 0 and by the dense one on every rank:
+    // the same matrix, so the same correction to rounding.
+    let coarse = dp
+        .coarse_forms_differ(&mut comm)
+        .expect("the coarse factors");
+    if let Some(d) = coarse {
+        if comm.rank_size().0 == 0 {
+            println!("{size} ranks: coarse correction, sparse against dense factor: {d:.2e} (bound 1e-10)");
+        }
+        assert!(
+            d <= 1e-10,
+            "the coarse factors' corrections differ by {d:e}"
+        );
+    }
     let axis = dp.slab.axis;
     let Some(phi) = dp.gather_phi(&comm).expect("the gathered potential") else {
         return;

@@ -11,11 +11,13 @@
 //! exactly. On more it is two-level: the block-Jacobi V-cycle `B` (each rank the multigrid of
 //! the block of its owned nodes: the matrix on its own cells with the ghost plane above held
 //! fixed) balanced with a coarse correction `Q = P A_c^{-1} P^T` on a global grid of every
-//! `f`-th grid line ([`crate::coarse`], at most [`COARSE_MAX_VERTICES`] vertices; `A_c`
-//! summed over the ranks once and factored on each): `Q r + (I - Q A) B (I - A Q) r`. The
-//! blocks alone lose the coupling across the cuts (6 -> 40 -> 60 iterations on 1 / 2 / 4
-//! ranks for the cage at 64x32x64); with the coarse grid 6 -> 21 -> 24 -> 26 on 1 / 2 / 4 / 8,
-//! for three products with A an iteration instead of one.
+//! `f`-th grid line ([`crate::coarse`], at most [`POTENTIAL_COARSE_MAX_VERTICES`] vertices;
+//! `A_c` assembled once from every rank's rows, dense and factored on each rank up to
+//! [`COARSE_MAX_VERTICES`], above that sparse and factored on rank 0): `Q r + (I - Q A) B (I -
+//! A Q) r`. The blocks alone lose the coupling across the cuts (6 -> 40 -> 60 iterations on 1 /
+//! 2 / 4 ranks for the cage at 64x32x64); with the coarse grid of every 8th line (405 vertices)
+//! 6 -> 21 -> 24 -> 26 on 1 / 2 / 4 / 8, of every 2nd line (18,513) 6 -> 10 -> 13 -> 13, for
+//! three products with A an iteration instead of one.
 
 use crate::coarse::{CoarseGrid, Interpolation};
 use crate::slab::{Halo, Slab};
@@ -26,7 +28,7 @@ use depsim::electrostatics::{
 };
 use depsim::fem::Sphere;
 use depsim::linalg::cg::Preconditioner;
-use depsim::linalg::{Csr, Multigrid};
+use depsim::linalg::{Csr, Multigrid, SparseLlt};
 use depsim::mesh::Mesh;
 use depsim::scenario::Scenario;
 use faer::linalg::solvers::{Llt, Solve};
@@ -306,58 +308,177 @@ fn owned_dot(runs: &[Range<usize>], a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
-/// The most vertices of the coarse grid (`coarse::CoarseGrid::at_most`): its dense matrix is
-/// summed over the ranks once (8 n^2 bytes) and factored on every rank.
+/// The most vertices of a coarse grid whose matrix is dense (`coarse::CoarseGrid::at_most`; the
+/// Stokes step's pressure grid): it is summed over the ranks once (8 n^2 bytes) and factored
+/// on every rank. Larger grids are sparse and factored on rank 0 ([`Coarse::new`]).
 pub const COARSE_MAX_VERTICES: usize = 1000;
 
+/// The most vertices of the potential's coarse grid. The cage at 64x32x64 cells on 2 / 4 / 8
+/// ranks takes 21 / 24 / 26 CG iterations with 405 vertices (every 8th line), 14 / 18 / 18
+/// with 2601 (every 4th) and 10 / 13 / 13 with 18,513 (every 2nd: a factor of 100 MB on rank 0,
+/// 1 s more set-up; docs/SCALING.md). The 4 mm channel of docs/SCALING.md's model (1024 x 128 x
+/// 96 cells) gets every 8th line, 28,509 vertices: two coarse cells a slab on 64 ranks.
+pub const POTENTIAL_COARSE_MAX_VERTICES: usize = 30_000;
+
+/// What [`DistributedPotential::coarse_grid`] reports.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CoarseInfo {
+    /// Coarse vertices.
+    pub vertices: usize,
+    /// Where and how the coarse matrix is factored.
+    pub form: &'static str,
+    /// Stored entries of the factor on this rank.
+    pub factor_entries: usize,
+}
+
+/// The factor of the coarse matrix.
+enum CoarseFactor {
+    /// Dense, the same on every rank (at most [`COARSE_MAX_VERTICES`] vertices).
+    Dense(Llt<f64>),
+    /// Sparse, on rank 0 alone (`None` on the others), with a right-hand side's buffer.
+    Sparse(Option<Box<SparseLlt>>, Vec<f64>),
+}
+
+/// Which coarse matrix [`Coarse::new`] factors, and how.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum CoarseForm {
+    /// Dense up to [`COARSE_MAX_VERTICES`] vertices, sparse above.
+    Auto,
+    /// Dense.
+    Dense,
+    /// Sparse (rank 0's factor).
+    Sparse,
+    /// `A` has the constants as its kernel (dense only).
+    Singular,
+}
+
 /// The coarse correction of a two-level preconditioner: the interpolation at the local
-/// nodes, the Cholesky factor of the coarse matrix `P^T A P` (dense, the same on every rank)
-/// and a coarse vector. `node` maps a row (and column) of `A` to its node of the
-/// interpolation (the identity for P2 vectors; a P1 vertex's P2 node for pressures).
+/// nodes, the Cholesky factor of the coarse matrix `P^T A P` and a coarse vector. `node` maps
+/// a row (and column) of `A` to its node of the interpolation (the identity for P2 vectors; a
+/// P1 vertex's P2 node for pressures).
 pub(crate) struct Coarse {
     rows: Interpolation,
-    factor: Llt<f64>,
+    factor: CoarseFactor,
     v: Vec<f64>,
+    /// Stored entries of the factor (on the rank that holds it).
+    factor_entries: usize,
+}
+
+/// Calls `f(c1, c2, value)` for every entry of `P_i^T (A P)_i`, the part of `P^T A P` of each
+/// owned row `i` of `a`.
+fn galerkin_rows(
+    a: &Csr,
+    runs: &[Range<usize>],
+    rows: &Interpolation,
+    node: impl Fn(usize) -> usize,
+    mut f: impl FnMut(usize, usize, f64),
+) {
+    let mut ap: Vec<(usize, f64)> = Vec::with_capacity(64);
+    for run in runs {
+        for i in run.clone() {
+            ap.clear();
+            for (&j, &v) in a.row_cols(i).iter().zip(a.row_vals(i)) {
+                rows.row(node(j as usize), |c, w| {
+                    match ap.iter_mut().find(|e| e.0 == c) {
+                        Some(e) => e.1 += v * w,
+                        None => ap.push((c, v * w)),
+                    }
+                });
+            }
+            rows.row(node(i), |c1, w1| {
+                for &(c2, t) in &ap {
+                    f(c1, c2, w1 * t);
+                }
+            });
+        }
+    }
 }
 
 impl Coarse {
     /// The coarse matrix from each rank's owned rows of `a`, summed over the ranks, and its
     /// factor. A coarse vertex that no free node reaches gets a unit diagonal (its correction
-    /// is zero). `singular`: `A` has the constants as its kernel (a Neumann Laplacian), and so
-    /// has `P^T A P` (P reproduces the constants): the coarse matrix is then factored with
-    /// `d 1 1^T / n` added (`d` its mean diagonal), which leaves its solutions for right-hand
-    /// sides of zero sum as they are, up to a constant.
+    /// is zero). [`CoarseForm::Singular`]: `A` has the constants as its kernel (a Neumann
+    /// Laplacian), and so has `P^T A P` (P reproduces the constants): the coarse matrix is then
+    /// factored with `d 1 1^T / n` added (`d` its mean diagonal), which leaves its solutions for
+    /// right-hand sides of zero sum as they are, up to a constant (dense grids only).
+    ///
+    /// [`CoarseForm::Auto`]: up to [`COARSE_MAX_VERTICES`] vertices the matrix is dense, summed
+    /// over the ranks and factored on every rank. Above, each rank sums its part in a sparse
+    /// map, rank 0 gathers
+    /// the parts (in rank order, so the sums do not depend on timing), factors the sparse
+    /// matrix (faer's Cholesky, as the serial V-cycle's coarsest level) and solves the coarse
+    /// systems, whose solutions it broadcasts: the coarse grid can then follow the mesh (its
+    /// matrix 27 entries a vertex, not n^2) at the price of one broadcast an application.
     pub(crate) fn new(
         a: &Csr,
         runs: &[Range<usize>],
         rows: Interpolation,
         n: usize,
         node: impl Fn(usize) -> usize,
-        singular: bool,
+        form: CoarseForm,
         comm: &mut SlabComm,
     ) -> Result<Coarse, String> {
-        let mut ac = vec![0.0; n * n];
-        let mut ap: Vec<(usize, f64)> = Vec::with_capacity(64);
-        for run in runs {
-            for i in run.clone() {
-                // (A P)_i, then P_i^T (A P)_i.
-                ap.clear();
-                for (&j, &v) in a.row_cols(i).iter().zip(a.row_vals(i)) {
-                    rows.row(node(j as usize), |c, w| {
-                        match ap.iter_mut().find(|e| e.0 == c) {
-                            Some(e) => e.1 += v * w,
-                            None => ap.push((c, v * w)),
-                        }
-                    });
-                }
-                rows.row(node(i), |c1, w1| {
-                    let row = &mut ac[c1 * n..(c1 + 1) * n];
-                    for &(c2, t) in &ap {
-                        row[c2] += w1 * t;
-                    }
-                });
-            }
+        let singular = form == CoarseForm::Singular;
+        let sparse = match form {
+            CoarseForm::Sparse => true,
+            CoarseForm::Dense | CoarseForm::Singular => false,
+            CoarseForm::Auto => n > COARSE_MAX_VERTICES,
+        };
+        if singular && n > COARSE_MAX_VERTICES {
+            return Err(format!(
+                "a singular coarse matrix of {n} vertices: the dense form only (at most \
+                 {COARSE_MAX_VERTICES})"
+            ));
         }
+        if sparse {
+            let mut part: std::collections::HashMap<u64, f64> = Default::default();
+            galerkin_rows(a, runs, &rows, node, |c1, c2, v| {
+                *part.entry((c1 * n + c2) as u64).or_insert(0.0) += v;
+            });
+            let mut part: Vec<(u64, f64)> = part.into_iter().collect();
+            part.sort_unstable_by_key(|e| e.0);
+            let (idx, val): (Vec<u64>, Vec<f64>) = part.into_iter().unzip();
+            let factored = gather_on_root(comm, &idx, &val).map(|(idx, val)| {
+                // Every diagonal present (a zero one, no free node reaching the vertex, becomes 1).
+                let mut t: Vec<(usize, usize, f64)> = (0..n).map(|k| (k, k, 0.0)).collect();
+                t.extend(
+                    idx.iter()
+                        .zip(&val)
+                        .map(|(&k, &v)| ((k / n as u64) as usize, (k % n as u64) as usize, v)),
+                );
+                let mut ac = Csr::from_triplets(n, n, &t);
+                for k in 0..n {
+                    for e in ac.row_ptr[k]..ac.row_ptr[k + 1] {
+                        if ac.col_idx[e] as usize == k && ac.vals[e] == 0.0 {
+                            ac.vals[e] = 1.0;
+                        }
+                    }
+                }
+                SparseLlt::new(&ac)
+                    .map(Box::new)
+                    .map_err(|e| format!("the coarse matrix: {e}"))
+            });
+            let mut ok = [match &factored {
+                None | Some(Ok(_)) => 1.0,
+                Some(Err(_)) => 0.0,
+            }];
+            comm.broadcast(&mut ok);
+            let factor = match factored {
+                Some(Err(e)) => return Err(e),
+                _ if ok[0] == 0.0 => {
+                    return Err("the coarse matrix: its factor failed on rank 0".into())
+                }
+                f => f.map(|f| f.expect("checked")),
+            };
+            return Ok(Coarse {
+                rows,
+                factor_entries: factor.as_ref().map_or(0, |f| f.factor_entries()),
+                factor: CoarseFactor::Sparse(factor, vec![0.0; n]),
+                v: vec![0.0; n],
+            });
+        }
+        let mut ac = vec![0.0; n * n];
+        galerkin_rows(a, runs, &rows, node, |c1, c2, v| ac[c1 * n + c2] += v);
         comm.sum(&mut ac);
         for k in 0..n {
             if ac[k * n + k] == 0.0 {
@@ -373,13 +494,15 @@ impl Coarse {
             .map_err(|e| format!("the coarse matrix: {e:?}"))?;
         Ok(Coarse {
             rows,
-            factor,
+            factor: CoarseFactor::Dense(factor),
             v: vec![0.0; n],
+            factor_entries: n * (n + 1) / 2,
         })
     }
 
     /// `z = P A_c^{-1} P^T r` on the owned rows (the restriction summed over the ranks, the
-    /// coarse system solved on every rank). Returns the seconds outside the all-reduction.
+    /// coarse system solved on every rank, or on rank 0 and broadcast). Returns the seconds
+    /// outside the collectives.
     pub(crate) fn apply(
         &mut self,
         comm: &mut SlabComm,
@@ -399,7 +522,18 @@ impl Coarse {
         let mut seconds = t.elapsed().as_secs_f64();
         comm.sum(c);
         let t = Instant::now();
-        self.factor.solve_in_place(faer::ColMut::from_slice_mut(c));
+        match &mut self.factor {
+            CoarseFactor::Dense(f) => f.solve_in_place(faer::ColMut::from_slice_mut(c)),
+            CoarseFactor::Sparse(f, b) => {
+                if let Some(f) = f {
+                    b.copy_from_slice(c);
+                    f.solve(b, c);
+                }
+                seconds += t.elapsed().as_secs_f64();
+                comm.broadcast(c);
+            }
+        }
+        let t = Instant::now();
         for run in runs {
             for i in run.clone() {
                 let mut v = 0.0;
@@ -521,12 +655,20 @@ impl DistributedPotential {
             .map_err(|e| e.to_string())?;
 
         let coarse = if size > 1 {
-            let grid = CoarseGrid::at_most(global.cells(), COARSE_MAX_VERTICES);
+            let grid = CoarseGrid::at_most(global.cells(), POTENTIAL_COARSE_MAX_VERTICES);
             let rows = grid.interpolation(&slab, bc.fixed.clone());
             let n = grid.vertices();
             Some(
-                Coarse::new(&a, &slab.owned_runs(), rows, n, |i| i, false, comm)
-                    .map_err(|e| format!("potential set-up: {e}"))?,
+                Coarse::new(
+                    &a,
+                    &slab.owned_runs(),
+                    rows,
+                    n,
+                    |i| i,
+                    CoarseForm::Auto,
+                    comm,
+                )
+                .map_err(|e| format!("potential set-up: {e}"))?,
             )
         } else {
             None
@@ -558,6 +700,64 @@ impl DistributedPotential {
             setup_seconds: t.elapsed().as_secs_f64(),
             kernel_seconds: KernelSeconds::default(),
         })
+    }
+
+    /// The coarse grid of the preconditioner on more than one rank: its vertices, the form of
+    /// its factor and the factor's stored entries on this rank (0 on the ranks without it).
+    pub fn coarse_grid(&self) -> Option<CoarseInfo> {
+        self.coarse.as_ref().map(|c| CoarseInfo {
+            vertices: c.v.len(),
+            form: match c.factor {
+                CoarseFactor::Dense(_) => "dense, on every rank",
+                CoarseFactor::Sparse(..) => "sparse Cholesky on rank 0, broadcast",
+            },
+            factor_entries: c.factor_entries,
+        })
+    }
+
+    /// The largest difference, relative to the largest value, between the coarse correction
+    /// of a random residual by the coarse grid's factor and by the other form of factor
+    /// (sparse on rank 0 against dense on every rank), on this rank's owned nodes; `None` on
+    /// one rank (no coarse grid). The factor's coarse matrix is the same in both, so they agree
+    /// to rounding (collective; a check of `examples/pd_check.rs`).
+    pub fn coarse_forms_differ(&mut self, comm: &mut SlabComm) -> Result<Option<f64>, String> {
+        let Some(co) = self.coarse.as_mut() else {
+            return Ok(None);
+        };
+        let n = co.v.len();
+        if n > 4 * COARSE_MAX_VERTICES {
+            return Err(format!(
+                "{n} coarse vertices: too many for the dense form (8 n^2 bytes)"
+            ));
+        }
+        let sparse = matches!(co.factor, CoarseFactor::Sparse(..));
+        let grid = CoarseGrid::at_most(self.global.cells(), POTENTIAL_COARSE_MAX_VERTICES);
+        let rows = grid.interpolation(&self.slab, self.fixed.clone());
+        let form = if sparse {
+            CoarseForm::Dense
+        } else {
+            CoarseForm::Sparse
+        };
+        let mut other = Coarse::new(&self.a, &self.runs, rows, n, |i| i, form, comm)?;
+        let nl = self.phi.len();
+        // A residual that is not smooth: a fixed pseudo-random value at each global node.
+        let r: Vec<f64> = (0..nl)
+            .map(|l| {
+                let g = self.slab.global_node(l) as u64;
+                let h = g.wrapping_mul(0x9E37_79B9_7F4A_7C15).rotate_left(17);
+                (h % 2001) as f64 / 1000.0 - 1.0
+            })
+            .collect();
+        let (mut z1, mut z2) = (vec![0.0; nl], vec![0.0; nl]);
+        co.apply(comm, &self.runs, |i| i, &r, &mut z1);
+        other.apply(comm, &self.runs, |i| i, &r, &mut z2);
+        let (mut d, mut m) = (0.0f64, 0.0f64);
+        for i in self.runs.iter().cloned().flatten() {
+            d = d.max((z1[i] - z2[i]).abs());
+            m = m.max(z1[i].abs());
+        }
+        let dm = [comm.max(d), comm.max(m)];
+        Ok(Some(dm[0] / dm[1]))
     }
 
     /// The potential at every node in the serial numbering on rank 0, `None` on the others

@@ -36,7 +36,7 @@
 //! of each cycle.
 
 use crate::coarse::CoarseGrid;
-use crate::potential::{block_of, Coarse, HaloBuffers, SlabComm, COARSE_MAX_VERTICES};
+use crate::potential::{block_of, Coarse, CoarseForm, HaloBuffers, SlabComm, COARSE_MAX_VERTICES};
 use crate::rigid::{add_owned, owned_point_values};
 use crate::slab::{Halo, Slab};
 use depsim::assembly;
@@ -301,8 +301,14 @@ impl DistributedStokes {
             }
             let rows = grid.interpolation(&slab, fixed2);
             let p2 = |v: usize| slab.p2_of_p1(v);
+            // A closed box's pressure Laplacian (Neumann all round) is singular.
+            let form = if open {
+                CoarseForm::Auto
+            } else {
+                CoarseForm::Singular
+            };
             Some(
-                Coarse::new(&lp, &runs1, rows, grid.vertices(), p2, !open, comm)
+                Coarse::new(&lp, &runs1, rows, grid.vertices(), p2, form, comm)
                     .map_err(|e| format!("Stokes set-up: the pressure {e}"))?,
             )
         } else {

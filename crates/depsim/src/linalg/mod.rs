@@ -27,7 +27,7 @@ pub use cg::{
 };
 pub use csr::{Csr, Ptap};
 pub use minres::{minres, MinresError, MinresInfo, MinresParams, MinresWorkspace};
-pub use multigrid::{MgError, Multigrid, MultigridParams};
+pub use multigrid::{MgError, Multigrid, MultigridParams, SparseLlt};
 
 use rayon::prelude::*;
 

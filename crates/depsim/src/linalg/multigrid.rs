@@ -310,6 +310,28 @@ impl Coarse {
     }
 }
 
+/// The sparse Cholesky factor of a symmetric positive definite matrix, the V-cycle's direct
+/// solver of its coarsest level (faer's, approximate minimum degree ordering): for a coarse
+/// problem that one process holds whole (the distributed preconditioner's coarse grid).
+pub struct SparseLlt(Coarse);
+
+impl SparseLlt {
+    /// The factor of `a` (symmetric, each row sorted, the diagonal present).
+    pub fn new(a: &Csr) -> Result<Self, MgError> {
+        Coarse::new(a, 0, false).map(SparseLlt)
+    }
+
+    /// `x = A^{-1} b`.
+    pub fn solve(&mut self, b: &[f64], x: &mut [f64]) {
+        self.0.solve(b, x);
+    }
+
+    /// The stored entries of the factor.
+    pub fn factor_entries(&self) -> usize {
+        self.0.l_vals.len()
+    }
+}
+
 /// The symmetric V-cycle preconditioner: the levels with their transfers and smoothers, and
 /// the direct solver of the coarsest.
 pub struct Multigrid {
