@@ -9,7 +9,8 @@
 //! (the serial run's rows; its header alone without particles), `summary.json` (what the run
 //! did, its iterations, seconds by phase, the particles' fates and, per rank, its nodes, peak
 //! memory and bytes sent a step) and `checkpoint.bin` every `output.checkpoint_every` steps and at the end. Progress and the result on rank 0. An
-//! error on a rank stops every rank with that rank's line (`distributed::agree`).
+//! error on a rank stops every rank with that rank's line (`distributed::agree`); a signal
+//! to a rank (Ctrl-C, SIGTERM) stops every rank after the same step, as the serial run.
 //!
 //! The checkpoint is the serial run's file (`depsim::checkpoint`, the arrays of
 //! `Simulation::save_state` of a PD or force-free run; the particles' "bodies" and
@@ -42,6 +43,7 @@ use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
 use depsim_mpi::potential::{DistributedPotential, SlabComm};
 use serde_json::json;
 use std::path::Path;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 /// `depsim run` under mpirun: `None` where the serial run serves (one rank with particles or
@@ -360,6 +362,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         mpi::initialize().ok_or_else(|| AppError::failed("MPI: initialisation failed"))?;
     let mut comm = SlabComm::new(&universe.world());
     let (rank, size) = comm.rank_size();
+    crate::run::install_interrupt_handler();
     let loaded = loaded.and_then(|l| {
         let l = l.expect("particles refused in load");
         depsim::limits::check_steps(&l.info.sc, args.allow_long)
@@ -561,7 +564,10 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         };
     }
     for step in first..=n_steps {
-        if args.stop_after_step == Some(step - 1) {
+        // A signal on any rank (Ctrl-C, or a batch system's SIGTERM at its time limit) stops
+        // every rank before the same step: one all-reduction of a flag a step.
+        let signalled = f64::from(u8::from(crate::run::INTERRUPTED.load(Ordering::SeqCst)));
+        if args.stop_after_step == Some(step - 1) || comm.max(signalled) > 0.0 {
             interrupted = true;
             break;
         }

@@ -10,8 +10,8 @@
 //! phase, iterations, residual and message). Every file is written whole (temporary file,
 //! then rename), so whatever stops a run leaves each of them complete.
 //!
-//! Ctrl-C finishes the step, writes the checkpoint, trajectories.csv and summary.json
-//! ("interrupted") and exits with status 130; `depsim run --resume DIR` continues to the end.
+//! Ctrl-C (SIGINT, also SIGTERM and SIGHUP) finishes the step, writes the checkpoint,
+//! trajectories.csv and summary.json ("interrupted") and exits with status 130; `depsim run --resume DIR` continues to the end.
 //! The continuation is the uninterrupted run bit for bit: the checkpoint ([`depsim::checkpoint`])
 //! holds the simulation's state ([`Simulation::save_state`]) and the run's record (the csv
 //! text, the snapshots written, the statistics, the wall time of the earlier sessions).
@@ -82,10 +82,13 @@ impl RunArgs {
     }
 }
 
-/// Set by Ctrl-C (SIGINT); the loop stops after the step it is in.
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+/// Set by Ctrl-C (SIGINT), SIGTERM (a batch system's time limit, `kill`) or SIGHUP; the loop
+/// stops after the step it is in.
+pub(crate) static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
-fn install_interrupt_handler() {
+/// The handler of [`INTERRUPTED`]: the first signal asks the run to stop after its step, a
+/// second exits at once.
+pub(crate) fn install_interrupt_handler() {
     // ctrlc refuses a second handler (a second run in one process): the first one serves.
     let _ = ctrlc::set_handler(|| {
         if INTERRUPTED.swap(true, Ordering::SeqCst) {
