@@ -902,50 +902,6 @@ fn assert_same_run(a: &Path, b: &Path) -> usize {
     ca.header.step
 }
 
-/// A SIGTERM (a batch system's time limit) stops a run as Ctrl-C does: after the step in
-/// progress, the checkpoint of that step and the summary written, exit status 130. The tiny
-/// channel of 200 steps, signalled once its snapshot of step 4 is written.
-#[test]
-fn a_run_sent_sigterm_stops_after_its_step_with_its_checkpoint() {
-    let d = scratch("sigterm");
-    let src = include_str!("data/tiny_channel.toml");
-    let sc = d.join("long.toml");
-    std::fs::write(&sc, src.replace("end = 0.012", "end = 0.2")).unwrap();
-    let out = d.join("run");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_depsim"))
-        .args([
-            "run",
-            sc.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let start = std::time::Instant::now();
-    while !out.join("flow_000004.vtu").exists() {
-        assert!(
-            start.elapsed().as_secs() < 120,
-            "no snapshot of step 4 in 120 s"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
-    let killed = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
-    let o = child.wait_with_output().unwrap();
-    let err = exits_with(&o, 130);
-    assert!(err.contains("interrupt: finishing this step"), "{err}");
-    let s = summary_of(&out);
-    assert_eq!(s["status"], "interrupted");
-    let steps = s["steps"].as_u64().unwrap();
-    assert!((4..200).contains(&steps), "{steps}");
-    assert_eq!(s["checkpoint"]["step"], steps);
-}
-
 /// docs/MODEL.md section 7: a run stopped and resumed from its checkpoint gives the uninterrupted run's
 /// result: trajectories, snapshots and the final state (velocity, pressure, particles,
 /// potential) bit for bit. Two uninterrupted runs agree bit for bit first (the parallel
@@ -1045,7 +1001,21 @@ fn stopped_at_5_and_resumed_is_the_uninterrupted_run(d: &Path, sc: &Path) {
 #[cfg(unix)]
 #[test]
 fn sigint_stops_after_the_step_and_the_resumed_run_is_the_uninterrupted_one() {
-    let d = scratch("sigint");
+    signal_stops_after_the_step("INT");
+}
+
+/// The same for SIGTERM, what a batch system sends at a job's time limit.
+#[cfg(unix)]
+#[test]
+fn sigterm_stops_after_the_step_and_the_resumed_run_is_the_uninterrupted_one() {
+    signal_stops_after_the_step("TERM");
+}
+
+/// A run sent `signal` once its trajectories are written stops after its step with its
+/// checkpoint and exit status 130, and resumed is the uninterrupted run.
+#[cfg(unix)]
+fn signal_stops_after_the_step(signal: &str) {
+    let d = scratch(&format!("sig{signal}"));
     let sc = tiny_mst_cage(&d);
     let (whole, split) = (d.join("whole"), d.join("split"));
     let o = run_into(&sc, &whole, &[]);
@@ -1069,7 +1039,7 @@ fn sigint_stops_after_the_step_and_the_resumed_run_is_the_uninterrupted_one() {
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
     let k = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+        .args([format!("-{signal}"), child.id().to_string()])
         .status()
         .unwrap();
     assert!(k.success());
