@@ -22,8 +22,8 @@ mod fit;
 mod local;
 
 pub use ac::{
-    needs_complex, phases_differ, scenario_lossy_spheres, AcElectrode, AcElectrostatics,
-    LossySphere,
+    needs_complex, particle_free_parts, phases_differ, scenario_lossy_spheres, AcElectrode,
+    AcElectrostatics, LossySphere,
 };
 
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};

@@ -107,6 +107,31 @@ pub fn needs_complex(sc: &Scenario) -> bool {
     sc.electrodes.iter().any(|e| e.phase_deg != 0.0) || (sc.field.frequency > 0.0 && conducting)
 }
 
+/// The particle-free potential of an AC scenario as two real problems: without particles the
+/// liquid's complex permittivity eps* is one constant, so div(eps* grad phi) = 0 with the
+/// electrodes' phasors V e^{j phase} is Laplace's equation for each part of phi on the same
+/// walls, the real part fixed to V cos(phase) on the electrodes and the imaginary part to
+/// V sin(phase) (the values [`AcElectrostatics`] fixes, computed by the same expression).
+/// Returns the scenarios of the real and of the imaginary part: `sc` without particles, with
+/// those voltages, every phase 0, no conductivity and f = 0, which the real solver
+/// ([`super::Electrostatics`], the distributed one) takes as they are; their permittivity, the
+/// liquid's eps', scales out of the solution.
+pub fn particle_free_parts(sc: &Scenario) -> [Scenario; 2] {
+    let part = |f: fn(f64) -> f64| {
+        let mut s = sc.clone();
+        s.particles.clear();
+        s.injections.clear();
+        s.fluid.conductivity = 0.0;
+        s.field.frequency = 0.0;
+        for e in &mut s.electrodes {
+            e.voltage *= f(e.phase_deg.to_radians());
+            e.phase_deg = 0.0;
+        }
+        s
+    };
+    [part(f64::cos), part(f64::sin)]
+}
+
 /// Do the electrodes carry phases other than 0 and 180 degrees apart (a field that turns or
 /// travels)? Otherwise the particle-free RMS phasor is one real field times a constant (all
 /// electrodes in phase or in antiphase in a homogeneous liquid), Re E x Im E = 0 and a
@@ -1033,6 +1058,38 @@ mod tests {
         sc.domain.cells = [16, 8, 16];
         sc.particles[0].center = [0.45e-3, 0.25e-3, 0.55e-3];
         sc
+    }
+
+    /// The two real problems of `particle_free_parts`, solved by the real solver, are the
+    /// complex solver's particle-free potential, both parts at every node (the cage's four
+    /// phases and its conducting liquid), within the solvers' tolerance.
+    #[test]
+    fn the_real_parts_are_the_particle_free_complex_potential() {
+        let mut sc = cage();
+        sc.particles.clear();
+        let opts = PotentialOptions {
+            rtol: 1e-12,
+            max_iter: 2000,
+            ..PotentialOptions::default()
+        };
+        let mut ac = AcElectrostatics::for_scenario(&sc, opts.clone()).unwrap();
+        ac.solve(false).unwrap();
+        let scale = (0..ac.phi_re.len())
+            .map(|i| ac.phi_re[i].hypot(ac.phi_im[i]))
+            .fold(0.0, f64::max);
+        let [re, im] = particle_free_parts(&sc);
+        for (part, want) in [(re, &ac.phi_re), (im, &ac.phi_im)] {
+            assert!(!needs_complex(&part));
+            let mut es = super::super::Electrostatics::for_scenario(&part, opts.clone()).unwrap();
+            es.solve(false).unwrap();
+            let diff = (0..want.len())
+                .map(|i| (es.phi[i] - want[i]).abs())
+                .fold(0.0, f64::max);
+            let size = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            eprintln!("part within {:.2e} of max |phi| {scale:.3e}", diff / scale);
+            assert!(size > 0.1 * scale, "a part of size {size:e}");
+            assert!(diff < 1e-9 * scale, "{diff:e} of {scale:e}");
+        }
     }
 
     /// A particle moved by a tenth of a cell: the warm re-solve (local correction, then GMRES
