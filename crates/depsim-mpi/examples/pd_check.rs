@@ -1,11 +1,15 @@
 //! The point-dipole force of a run on MPI ranks against the serial run's, under `mpirun -n P`:
-//! the particle-free potential of `SCENARIO` solved to `rtol` by `DistributedPotential` and
-//! gathered on rank 0 (`gather_phi`), the field recovered there and the PD force and torque
+//! the particle-free potential of `SCENARIO` solved to `rtol` on the ranks (`PhasorPotential`:
+//! the scenario's real problem, or for an AC field its real and imaginary parts, two real
+//! problems) and gathered on rank 0 (`gather_phi`), the field recovered there
+//! (`FieldSolution::recover`, `recover_complex` for an AC field) and the PD force and torque
 //! evaluated at the scenario's particles and at copies of them moved along the slab axis
 //! across the box (`simulation::pd_wrenches`, as `depsim run` on ranks does), against the
-//! serial particle-free potential solved to the same `rtol` and its field
-//! (`PotentialSolver::field`, as the serial PD run's). Rank 0 prints the largest difference
-//! relative to the largest force and fails above `bound`.
+//! serial particle-free potential solved to the same `rtol` (`PotentialSolver`: the complex
+//! solver for an AC field) and its field (`PotentialSolver::field`, as the serial PD run's).
+//! Rank 0 prints the largest difference of the potential at the nodes relative to the largest
+//! |phi| (each part), of the force relative to the largest force and of the torque relative to
+//! the largest torque, and fails above `bound` (or if an AC field gives no torque).
 //!
 //! `pd_check SCENARIO [rtol] [bound]` (defaults 1e-12 and 1e-9).
 
@@ -14,7 +18,7 @@ use depsim::linalg::vec3;
 use depsim::particles::RigidBody;
 use depsim::scenario::Scenario;
 use depsim::simulation::{pd_force_rule, pd_wrenches};
-use depsim_mpi::potential::{DistributedPotential, SlabComm};
+use depsim_mpi::potential::{PhasorPotential, SlabComm};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -33,10 +37,10 @@ fn main() {
         max_iter: 2000,
         ..PotentialOptions::default()
     };
-    let mut dp = DistributedPotential::for_scenario(&free, opts.clone(), &mut comm)
+    let mut dp = PhasorPotential::for_scenario(&free, opts.clone(), &mut comm)
         .expect("the distributed set-up");
     let info = dp.solve(&mut comm).expect("the distributed solve");
-    let axis = dp.slab.axis;
+    let axis = dp.parts[0].slab.axis;
     let Some(phi) = dp.gather_phi(&comm).expect("the gathered potential") else {
         return;
     };
@@ -58,27 +62,83 @@ fn main() {
         .collect();
     let rule = pd_force_rule(&sc).expect("the PD rule");
     let mesh = depsim::electrostatics::scenario_mesh(&sc).expect("the mesh");
-    let ranks_field = FieldSolution::recover(&mesh, &phi, &[]);
+    let ranks_field = match &phi[..] {
+        [re] => FieldSolution::recover(&mesh, re, &[]),
+        [re, im] => FieldSolution::recover_complex(&mesh, re, im, &[]),
+        _ => unreachable!("one or two parts"),
+    };
     let on_ranks = pd_wrenches(&sc, &bodies, &ranks_field, &rule).expect("the PD force");
     let mut serial = PotentialSolver::for_scenario(&free, opts).expect("the serial set-up");
     let sinfo = serial.solve(false).expect("the serial solve");
     let serial_field = serial.field();
-    let want = pd_wrenches(&sc, &bodies, &serial_field, &rule).expect("the serial PD force");
-    let scale = want.iter().map(|w| vec3::norm(w.0)).fold(0.0f64, f64::max);
-    let worst = on_ranks
+    assert_eq!(serial_field.is_complex(), dp.is_complex());
+    // The potential at the nodes, each part relative to the largest |phi| (complex modulus).
+    let parts = [&serial_field.phi, &serial_field.phi_im];
+    let scale_phi = (0..serial_field.phi.len())
+        .map(|i| {
+            parts
+                .iter()
+                .filter(|p| !p.is_empty())
+                .map(|p| p[i] * p[i])
+                .sum::<f64>()
+        })
+        .fold(0.0f64, f64::max)
+        .sqrt();
+    let phi_rel: Vec<f64> = phi
         .iter()
-        .zip(&want)
-        .map(|(a, b)| vec3::dist(a.0, b.0).max(vec3::dist(a.1, b.1)))
-        .fold(0.0f64, f64::max);
-    let rel = worst / scale;
+        .zip(parts)
+        .map(|(a, b)| {
+            let d = a.iter().zip(b).map(|(x, y)| (x - y).abs());
+            d.fold(0.0f64, f64::max) / scale_phi
+        })
+        .collect();
+    let want = pd_wrenches(&sc, &bodies, &serial_field, &rule).expect("the serial PD force");
+    let largest = |k: usize| {
+        want.iter()
+            .map(|w| vec3::norm(if k == 0 { w.0 } else { w.1 }))
+            .fold(0.0f64, f64::max)
+    };
+    let worst = |k: usize| {
+        on_ranks
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| match k {
+                0 => vec3::dist(a.0, b.0),
+                _ => vec3::dist(a.1, b.1),
+            })
+            .fold(0.0f64, f64::max)
+    };
+    let (scale_f, scale_t) = (largest(0), largest(1));
+    let rel_f = worst(0) / scale_f;
+    // A real field's torque is zero on both sides (a dipole parallel to the field).
+    let rel_t = if scale_t > 0.0 {
+        worst(1) / scale_t
+    } else {
+        worst(1)
+    };
+    let its: Vec<String> = info.iter().map(|i| i.iterations.to_string()).collect();
     println!(
-        "{size} ranks: PD force at {} points within {rel:.2e} of the largest {scale:.3e} N (bound {bound:e}); \
-         potential {} distributed CG iterations, serial {} (rtol {rtol:e})",
+        "{size} ranks: {} potential at the nodes within {} of max |phi| {scale_phi:.3e} V; \
+         PD force at {} points within {rel_f:.2e} of the largest {scale_f:.3e} N, torque within \
+         {rel_t:.2e} of the largest {scale_t:.3e} N m (bound {bound:e}); {} distributed CG \
+         iterations, serial {} (rtol {rtol:e})",
+        if dp.is_complex() {
+            "AC: both parts of the"
+        } else {
+            "the"
+        },
+        phi_rel
+            .iter()
+            .map(|r| format!("{r:.2e}"))
+            .collect::<Vec<_>>()
+            .join(" / "),
         bodies.len(),
-        info.iterations,
+        its.join(" + "),
         sinfo.iterations
     );
-    if !(scale > 0.0 && rel <= bound) {
+    let torque_missing = dp.is_complex() && scale_t <= 0.0;
+    let phi_ok = phi_rel.iter().all(|&r| r <= bound);
+    if !(scale_f > 0.0 && rel_f <= bound && rel_t <= bound && phi_ok) || torque_missing {
         eprintln!("pd_check: the PD force on ranks differs from the serial one");
         std::process::exit(1);
     }

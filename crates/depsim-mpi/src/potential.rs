@@ -21,8 +21,8 @@ use crate::coarse::{CoarseGrid, Interpolation};
 use crate::slab::{Halo, Slab};
 use depsim::assembly::Dirichlet;
 use depsim::electrostatics::{
-    assemble_system, build_multigrid, electrode_dirichlet, scenario_electrodes, scenario_mesh,
-    scenario_spheres, PotentialOptions,
+    assemble_system, build_multigrid, electrode_dirichlet, needs_complex, particle_free_parts,
+    scenario_electrodes, scenario_mesh, scenario_spheres, PotentialOptions,
 };
 use depsim::fem::Sphere;
 use depsim::linalg::cg::Preconditioner;
@@ -797,5 +797,65 @@ impl DistributedPotential {
         let nodes = self.mesh.tet_nodes(c, loc.tet);
         let w = depsim::fem::p2_values(loc.bary);
         Some((0..10).map(|a| w[a] * self.phi[nodes[a]]).sum())
+    }
+}
+
+/// The potential of a scenario on ranks as real problems ([`DistributedPotential`]): the
+/// scenario's own for a real field; for an AC field without particles its real and its
+/// imaginary part (`depsim::electrostatics::particle_free_parts`: two Laplace problems, the
+/// electrodes' voltages V cos(phase) and V sin(phase)). An AC field with particles is not
+/// done: a lossy particle or liquid around them couples the two parts (the system is truly
+/// complex).
+pub struct PhasorPotential {
+    /// The real part, then for an AC field the imaginary part.
+    pub parts: Vec<DistributedPotential>,
+}
+
+impl PhasorPotential {
+    /// Set up this rank's part of each real problem of `sc` (as [`DistributedPotential`]).
+    pub fn for_scenario(
+        sc: &Scenario,
+        options: PotentialOptions,
+        comm: &mut SlabComm,
+    ) -> Result<Self, String> {
+        if !needs_complex(sc) {
+            let dp = DistributedPotential::for_scenario(sc, options, comm)?;
+            return Ok(PhasorPotential { parts: vec![dp] });
+        }
+        if !sc.particles.is_empty() {
+            return Err(format!(
+                "the complex (AC) potential with {} particle{}: on MPI ranks its real and \
+                 imaginary parts are two real problems without particles (a lossy particle or \
+                 liquid around them couples the two); on MPI ranks the AC potential without \
+                 particles",
+                sc.particles.len(),
+                if sc.particles.len() == 1 { "" } else { "s" }
+            ));
+        }
+        let parts = particle_free_parts(sc)
+            .iter()
+            .map(|p| DistributedPotential::for_scenario(p, options.clone(), comm))
+            .collect::<Result<_, _>>()?;
+        Ok(PhasorPotential { parts })
+    }
+
+    /// Whether it is an AC potential (two parts).
+    pub fn is_complex(&self) -> bool {
+        self.parts.len() == 2
+    }
+
+    /// Solve each part ([`DistributedPotential::solve`]); what each solve did.
+    pub fn solve(&mut self, comm: &mut SlabComm) -> Result<Vec<SolveInfo>, String> {
+        self.parts.iter_mut().map(|p| p.solve(comm)).collect()
+    }
+
+    /// Each part at every node in the serial numbering on rank 0, `None` on the others
+    /// (collective).
+    pub fn gather_phi(&self, comm: &SlabComm) -> Result<Option<Vec<Vec<f64>>>, String> {
+        // Every part's gather on every rank (each is collective; none skipped after an
+        // error), then rank 0's parts.
+        let all: Vec<_> = self.parts.iter().map(|p| p.gather_phi(comm)).collect();
+        let all = all.into_iter().collect::<Result<Vec<_>, _>>()?;
+        Ok(all.into_iter().collect())
     }
 }
