@@ -1,14 +1,17 @@
 //! `depsim field` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the
-//! potential solved on slabs (`depsim_mpi::potential`), field.json on rank 0 with the probe
-//! values, the bytes each rank sent and its peak memory, the potential as one .vtu per rank
-//! with a .pvtu. An error on a rank stops every rank: the lowest rank that failed prints its
-//! message, the others exit with its status silently.
+//! potential solved on slabs (`depsim_mpi::potential`; an AC field without particles as its
+//! real and imaginary parts, two real problems), field.json on rank 0 with the probe values,
+//! the bytes each rank sent and its peak memory, the potential as one .vtu per rank with a
+//! .pvtu. An AC field with particles is refused in one line (a lossy particle or liquid
+//! around them couples the two parts: a truly complex system, which the ranks do not solve).
+//! An error on a rank stops every rank: the lowest rank that failed prints its message, the
+//! others exit with its status silently.
 
 use crate::app::{self, AppError, FieldArgs};
-use depsim::electrostatics::{Electrostatics, PotentialOptions};
+use depsim::electrostatics::{PotentialOptions, PotentialSolver};
 use depsim::mesh::Mesh;
 use depsim::output::vtu::{write_vtu, PointData};
-use depsim_mpi::potential::{gather_on_root, DistributedPotential, SlabComm};
+use depsim_mpi::potential::{gather_rows_on_root, KernelSeconds, PhasorPotential, SlabComm};
 use depsim_mpi::slab::Slab;
 use mpi::traits::*;
 use std::path::{Path, PathBuf};
@@ -125,11 +128,16 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let (rank, size) = comm.rank_size();
     let loaded = app::load_scenario(args.scenario.as_deref(), app::DEFAULT_FIELD_SCENARIO)
         .and_then(|(sc, stem)| {
-            if depsim::electrostatics::needs_complex(&sc) {
-                return Err(AppError::input(
-                    "depsim field on MPI ranks: the complex (AC) potential is not distributed yet; \
-                     run it on one rank",
-                ));
+            if depsim::electrostatics::needs_complex(&sc) && !sc.particles.is_empty() {
+                let n = sc.particles.len();
+                return Err(AppError::input(format!(
+                    "depsim field on MPI ranks: the scenario has an AC field (electrode phases, or \
+                     conducting media at field.frequency) with {n} particle{}: the ranks solve the AC \
+                     potential as two real problems, its real and imaginary parts, which holds \
+                     without particles (a lossy particle or liquid around them couples the two: a \
+                     truly complex system); on MPI ranks an AC field without particles; run it on one rank",
+                    if n == 1 { "" } else { "s" }
+                )));
             }
             let probes = args
                 .probes
@@ -165,9 +173,8 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         app::field_heading(&sc, &stem)
     ));
     let opts = options(extra.rtol);
-    let dp =
-        DistributedPotential::for_scenario(&sc, opts.clone(), &mut comm).map_err(AppError::input);
-    let mut dp = agree(&mut comm, dp)?;
+    let dp = PhasorPotential::for_scenario(&sc, opts.clone(), &mut comm).map_err(AppError::input);
+    let mut pp = agree(&mut comm, dp)?;
     let lock = if rank == 0 {
         app::lock_out_dir(&out, Some(args.overwrite)).map(Some)
     } else {
@@ -184,8 +191,10 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         comm.halo_seconds,
         comm.reduce_seconds,
     );
-    let info = dp.solve(&mut comm).map_err(AppError::failed);
-    let info = agree(&mut comm, info)?;
+    let infos = pp.solve(&mut comm).map_err(AppError::failed);
+    let infos = agree(&mut comm, infos)?;
+    let dp = &pp.parts[0];
+    let complex = pp.is_complex();
     // What the set-up and the solve sent, before the reporting below adds its own.
     let sent = (comm.halo_bytes - at_setup.0, comm.reduce_bytes - at_setup.1);
     let setup_bytes = at_setup.0 + at_setup.1;
@@ -195,36 +204,44 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         comm.reduce_seconds - at_setup.5,
     );
     let (local_nodes, owned_nodes) = dp.nodes();
-    let solve_s = per_rank(&mut comm, info.seconds);
-    let setup_s = per_rank(&mut comm, dp.setup_seconds);
+    // The parts' sums (one part for a real field).
+    let iterations: usize = infos.iter().map(|i| i.iterations).sum();
+    let residual = infos.iter().map(|i| i.residual).fold(0.0, f64::max);
+    let solve_s = per_rank(&mut comm, infos.iter().map(|i| i.seconds).sum());
+    let setup_s = per_rank(&mut comm, pp.parts.iter().map(|p| p.setup_seconds).sum());
+    let its: Vec<String> = infos.iter().map(|i| i.iterations.to_string()).collect();
     say(format!(
-        "potential: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with two-level multigrid: \
+        "potential{}: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with two-level multigrid: \
          {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s",
+        if complex { " (complex, AC: its real and imaginary parts, two real solves)" } else { "" },
         dp.global.n_p2(),
         ["x", "y", "z"][dp.slab.axis],
-        info.iterations,
-        info.residual,
+        its.join(" + "),
+        residual,
         setup_s.iter().cloned().fold(0.0, f64::max),
         solve_s.iter().cloned().fold(0.0, f64::max),
     ));
 
-    // Probe values: the rank owning each point's cell gives it.
-    let mut pv = vec![0.0; 2 * probes.len()];
+    // Probe values (the real part, the imaginary part, 1): the rank owning each point's cell
+    // gives them.
+    let mut pv = vec![0.0; 3 * probes.len()];
     for (k, &x) in probes.iter().enumerate() {
-        if let Some(v) = dp.at(x) {
-            pv[2 * k] = v;
-            pv[2 * k + 1] = 1.0;
+        for (j, p) in pp.parts.iter().enumerate() {
+            if let Some(v) = p.at(x) {
+                pv[3 * k + j] = v;
+                pv[3 * k + 2] = 1.0;
+            }
         }
     }
     comm.sum(&mut pv);
 
     // The potential: each rank its own cells.
     let piece = |r: usize| format!("field_{r:04}.vtu");
-    let written = write_piece(&dp, &out.join(piece(rank)));
+    let written = write_piece(&pp, &out.join(piece(rank)));
     agree(&mut comm, written)?;
 
     let check = match extra.check_serial {
-        Some(bound) => Some(check_against_serial(&mut comm, &dp, &sc, &opts, bound)?),
+        Some(bound) => Some(check_against_serial(&mut comm, &pp, &sc, &opts, bound)?),
         None => None,
     };
     let bytes = per_rank(&mut comm, (sent.0 + sent.1) as f64);
@@ -235,11 +252,11 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let local = per_rank(&mut comm, local_nodes as f64);
     let cells = per_rank(&mut comm, dp.slab.cells.len() as f64);
     let rss = per_rank(&mut comm, peak_rss() as f64);
-    let k = &dp.kernel_seconds;
+    let k = |f: fn(&KernelSeconds) -> f64| pp.parts.iter().map(|p| f(&p.kernel_seconds)).sum();
     let seconds = [
-        ("matvec", k.matvec.get()),
-        ("vcycle", k.vcycle),
-        ("coarse", k.coarse),
+        ("matvec", k(|k| k.matvec.get())),
+        ("vcycle", k(|k| k.vcycle)),
+        ("coarse", k(|k| k.coarse)),
         ("halo", halo_s),
         ("allreduce", reduce_s),
     ]
@@ -270,10 +287,16 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             .iter()
             .enumerate()
             .map(|(k, x)| {
-                serde_json::json!({
+                let found = pv[3 * k + 2] == 1.0;
+                let mut v = serde_json::json!({
                     "point": x,
-                    "phi": if pv[2 * k + 1] == 1.0 { serde_json::json!(pv[2 * k]) } else { serde_json::Value::Null },
-                })
+                    "phi": if found { serde_json::json!(pv[3 * k]) } else { serde_json::Value::Null },
+                });
+                if complex {
+                    // The serial field.json's name for the imaginary part of the RMS phasor.
+                    v["phi_im"] = if found { serde_json::json!(pv[3 * k + 1]) } else { serde_json::Value::Null };
+                }
+                v
             })
             .collect();
         let json = serde_json::json!({
@@ -283,8 +306,17 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "dofs": dp.global.n_p2(),
             "solver": {
                 "method": "distributed CG; one rank: the serial multigrid V-cycle; more: two-level, block-Jacobi V-cycles of each rank's owned block balanced with a global coarse grid",
-                "iterations": info.iterations,
-                "residual": info.residual,
+                "iterations": iterations,
+                "residual": residual,
+                "parts": if complex {
+                    serde_json::json!({
+                        "note": "the AC potential without particles: its real and imaginary parts, two real solves (iterations: their sum, residual: the larger)",
+                        "iterations": infos.iter().map(|i| i.iterations).collect::<Vec<_>>(),
+                        "residuals": infos.iter().map(|i| i.residual).collect::<Vec<_>>(),
+                    })
+                } else {
+                    serde_json::Value::Null
+                },
                 "rtol": opts.rtol,
                 "halo_exchanges": exchanges,
                 "iterations_note": "halo exchanges and all-reductions of the solve (the set-up's apart, in setup_bytes_sent)",
@@ -298,7 +330,12 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         });
         let text = serde_json::to_string_pretty(&json).expect("JSON of plain values");
         let pieces: Vec<String> = (0..size).map(piece).collect();
-        write_pvtu(&out.join("field.pvtu"), &pieces, &[("phi [V]", 1)])
+        let arrays: &[(&str, usize)] = if complex {
+            &[("phi [V]", 1), ("phi_im [V]", 1)]
+        } else {
+            &[("phi [V]", 1)]
+        };
+        write_pvtu(&out.join("field.pvtu"), &pieces, arrays)
             .and_then(|_| app::write_whole(&out.join("field.json"), text.as_bytes()))
             .map_err(|e| AppError::failed(format!("writing {}: {e}", out.display())))
             .map(|_| text)
@@ -312,11 +349,16 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         } else {
             for (k, x) in probes.iter().enumerate() {
                 println!(
-                    "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V",
+                    "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V{}",
                     x[0],
                     x[1],
                     x[2],
-                    pv[2 * k]
+                    pv[3 * k],
+                    if complex {
+                        format!(", imaginary part {:.6e} V (RMS phasor)", pv[3 * k + 1])
+                    } else {
+                        String::new()
+                    }
                 );
             }
             println!(
@@ -362,21 +404,28 @@ pub(crate) fn write_owned_piece(
     write_vtu(path, &points, &own.all_tets(), fields, &[])
 }
 
-/// This rank's cells with the potential at their nodes, in global coordinates.
-fn write_piece(dp: &DistributedPotential, path: &Path) -> Result<(), AppError> {
-    let phi: Vec<f64> = dp
-        .slab
-        .owned_mesh_nodes()
+/// This rank's cells with the potential at their nodes (an AC field's imaginary part as
+/// "phi_im [V]", the serial field.vtu's name), in global coordinates.
+fn write_piece(pp: &PhasorPotential, path: &Path) -> Result<(), AppError> {
+    let dp = &pp.parts[0];
+    let parts: Vec<Vec<f64>> = pp
+        .parts
         .iter()
-        .map(|&l| dp.phi[l])
+        .map(|p| {
+            dp.slab
+                .owned_mesh_nodes()
+                .iter()
+                .map(|&l| p.phi[l])
+                .collect()
+        })
         .collect();
-    write_owned_piece(
-        &dp.slab,
-        &dp.global,
-        path,
-        &[PointData::Scalar("phi [V]", &phi)],
-    )
-    .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))
+    let data: Vec<PointData> = ["phi [V]", "phi_im [V]"]
+        .iter()
+        .zip(&parts)
+        .map(|(name, v)| PointData::Scalar(name, v))
+        .collect();
+    write_owned_piece(&dp.slab, &dp.global, path, &data)
+        .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))
 }
 
 /// The ParaView index of the pieces `pieces` (file names beside it) with the point arrays
@@ -405,60 +454,87 @@ pub(crate) fn write_pvtu(
     app::write_whole(path, s.as_bytes())
 }
 
-/// Gather the potential on rank 0, solve the same problem there with the serial solver, and
-/// return the largest difference at the nodes relative to the largest |phi|; an error on
-/// every rank if it exceeds `bound`.
+/// Gather the potential on rank 0, solve the same problem there with the serial solver (the
+/// complex one for an AC field), and return the largest difference at the nodes relative to
+/// the largest |phi| (each part; an AC field's |phi| the phasor's modulus); an error on every
+/// rank if it exceeds `bound`.
 fn check_against_serial(
     comm: &mut SlabComm,
-    dp: &DistributedPotential,
+    pp: &PhasorPotential,
     sc: &depsim::scenario::Scenario,
     opts: &PotentialOptions,
     bound: f64,
 ) -> Result<serde_json::Value, AppError> {
     let (_, size) = comm.rank_size();
+    let dp = &pp.parts[0];
     let mut idx = vec![];
     let mut val = vec![];
     for run in dp.owned_runs() {
         for l in run.clone() {
             idx.push(dp.slab.global_node(l) as u64);
-            val.push(dp.phi[l]);
+            val.extend(pp.parts.iter().map(|p| p.phi[l]));
         }
     }
-    let gathered = gather_on_root(comm, &idx, &val);
-    let outcome = if let Some((gi, gv)) = gathered {
-        let mut es = Electrostatics::for_scenario(sc, opts.clone())
+    let per = pp.parts.len();
+    let gathered = gather_rows_on_root(comm, &idx, &val, per);
+    // Rank 0's comparison; its outcome, an error included, then agreed on every rank.
+    let compare = |gi: Vec<u64>, gv: Vec<f64>| -> Result<serde_json::Value, AppError> {
+        let mut es = PotentialSolver::for_scenario(sc, opts.clone())
             .map_err(|e| AppError::failed(format!("serial check: {e}")))?;
         let serial = es
             .solve(false)
             .map_err(|e| AppError::failed(format!("serial check: {e}")))?;
-        let mut seen = vec![false; es.phi.len()];
-        let scale = es.phi.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let mut worst = 0.0f64;
-        for (&i, &v) in gi.iter().zip(&gv) {
-            seen[i as usize] = true;
-            worst = worst.max((v - es.phi[i as usize]).abs() / scale);
+        let want: Vec<&[f64]> = match &es {
+            PotentialSolver::Real(s) => vec![&s.phi],
+            PotentialSolver::Complex(s) => vec![&s.phi_re, &s.phi_im],
+        };
+        if want.len() != per {
+            return Err(AppError::failed(format!(
+                "serial check: the serial solver has {} parts, the ranks {per}",
+                want.len()
+            )));
+        }
+        let n = want[0].len();
+        let mut seen = vec![false; n];
+        let scale = (0..n)
+            .map(|i| want.iter().map(|w| w[i] * w[i]).sum::<f64>())
+            .fold(0.0f64, f64::max)
+            .sqrt();
+        let mut worst = vec![0.0f64; per];
+        for (&i, v) in gi.iter().zip(gv.chunks_exact(per)) {
+            let i = i as usize;
+            seen[i] = true;
+            for (j, w) in want.iter().enumerate() {
+                worst[j] = worst[j].max((v[j] - w[i]).abs() / scale);
+            }
         }
         let all = seen.iter().all(|&s| s);
+        let largest = worst.iter().cloned().fold(0.0f64, f64::max);
         println!(
-            "serial check: {} nodes from {size} ranks (every node once: {all}), largest |phi - phi_serial| / max|phi| = {worst:.3e} \
+            "serial check: {} nodes from {size} ranks (every node once: {all}), largest |phi - phi_serial| / max|phi| = {}{} \
              (bound {bound:.1e}; serial {} iterations to {:.2e})",
             gi.len(),
+            worst.iter().map(|w| format!("{w:.3e}")).collect::<Vec<_>>().join(" / "),
+            if per == 2 { " (real / imaginary part)" } else { "" },
             serial.iterations,
             serial.residual
         );
-        if !all || gi.len() != es.phi.len() || worst.is_nan() || worst > bound {
+        if !all || gi.len() != n || worst.iter().any(|w| w.is_nan()) || largest > bound {
             Err(AppError::failed(format!(
-                "serial check failed: relative difference {worst:.3e} above {bound:.1e}, or nodes missing"
+                "serial check failed: relative difference {largest:.3e} above {bound:.1e}, or nodes missing"
             )))
         } else {
             Ok(serde_json::json!({
-                "max_relative_difference": worst,
+                "max_relative_difference": largest,
+                "max_relative_difference_by_part": worst,
                 "bound": bound,
                 "serial_iterations": serial.iterations,
             }))
         }
-    } else {
-        Ok(serde_json::Value::Null)
+    };
+    let outcome = match gathered {
+        Some((gi, gv)) => compare(gi, gv),
+        None => Ok(serde_json::Value::Null),
     };
     agree(comm, outcome)
 }

@@ -1,8 +1,9 @@
 //! The particles of `depsim run` on MPI ranks (`mpi_run`): every rank holds every particle
 //! and steps them with `DistributedFlow::step_with_particles` (`depsim_mpi::particles`).
 //! Their loads are the serial PD run's: rank 0 holds the particle-free field recovered from
-//! the gathered potential (`FieldSolution::recover`, as the serial run's `es0.field()`) and
-//! evaluates the point-dipole force and torque at the centres (`simulation::pd_wrenches`);
+//! the gathered potential (`FieldSolution::recover`, or `recover_complex` from both parts of
+//! an AC field, as the serial run's `es0.field()`) and evaluates the point-dipole force and
+//! torque (an AC field's electrorotation torque) at the centres (`simulation::pd_wrenches`);
 //! they are broadcast, and the scenario's external loads added on every rank. After a step
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
 //! particles whose centre crossed a through-flow's outlet leave (a PD run's rule), one row a
@@ -32,6 +33,17 @@ use serde_json::{json, Value};
 use std::time::Instant;
 
 pub(crate) use crate::run::TRAJECTORIES_HEADER;
+
+/// The particle-free field of the gathered potential `phi` (a real field's, or an AC field's
+/// real and imaginary parts), recovered as the serial run's `es0.field()`:
+/// `FieldSolution::recover`, or `recover_complex` (E of both parts, grad(E . E^*) and the
+/// twist term of the electrorotation torque), with no particles.
+fn free_field(mesh: &Mesh, phi: &[Vec<f64>]) -> FieldSolution {
+    match phi {
+        [re, im] => FieldSolution::recover_complex(mesh, re, im, &[]),
+        parts => FieldSolution::recover(mesh, &parts[0], &[]),
+    }
+}
 
 /// What the particles of a run accumulate over its steps.
 #[derive(Default)]
@@ -74,17 +86,18 @@ pub(crate) struct RunParticles {
 
 impl RunParticles {
     /// The scenario's particles at their starting positions on `flow`'s mesh; `phi`: the
-    /// gathered particle-free potential (rank 0 of a PD run).
+    /// gathered particle-free potential (rank 0 of a PD run; an AC field's real and
+    /// imaginary parts).
     pub fn new(
         sc: &Scenario,
         flow: &DistributedFlow,
         mesh: &Mesh,
-        phi: Option<&[f64]>,
+        phi: Option<&[Vec<f64>]>,
     ) -> Result<RunParticles, AppError> {
         let pd_run = sc.solver.force == ForceModel::Pd;
         let pd = match phi {
             Some(phi) if pd_run => Some((
-                FieldSolution::recover(mesh, phi, &[]),
+                free_field(mesh, phi),
                 pd_force_rule(sc).map_err(|e| AppError::failed(e.to_string()))?,
             )),
             _ => None,

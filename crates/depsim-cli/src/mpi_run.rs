@@ -1,8 +1,9 @@
 //! `depsim run` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the potential
-//! once (`depsim_mpi::potential`, the particle-free field as the serial run solves it; none for
-//! an AC field), then the flow step by step (`depsim_mpi::flow`), with the scenario's particles
-//! replicated on every rank (`mpi_particles`, `depsim_mpi::particles`; their point-dipole
-//! force from the particle-free field gathered on rank 0). Outputs: each rank its cells'
+//! once (`depsim_mpi::potential::PhasorPotential`, the particle-free field as the serial run
+//! solves it; of an AC field its real and imaginary parts, two real problems), then the flow
+//! step by step (`depsim_mpi::flow`), with the scenario's particles replicated on every rank
+//! (`mpi_particles`, `depsim_mpi::particles`; their point-dipole force and torque from the
+//! particle-free field gathered on rank 0). Outputs: each rank its cells'
 //! velocity and pressure as `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end,
 //! rank 0 the `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv`
 //! (the serial run's rows; its header alone without particles), `summary.json` (what the run
@@ -13,8 +14,10 @@
 //! The checkpoint is the serial run's file (`depsim::checkpoint`, the arrays of
 //! `Simulation::save_state` of a PD or force-free run; the particles' "bodies" and
 //! "departed" from `mpi_particles`): rank 0 gathers the velocity, the
-//! pressure, their last change (the next Stokes solve's start) and the potential in the
-//! serial mesh's numbering (`DistributedFlow::gather_state`) and writes it whole. So
+//! pressure and their last change (the next Stokes solve's start) in the serial mesh's
+//! numbering (`DistributedFlow::gather_state`) and writes it whole, with the particle-free
+//! potential ("phi", an AC field's imaginary part "phi_im"; a resume, serial or on ranks,
+//! solves it anew, as the serial run's PD checkpoint has none). So
 //! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
 //! continue a serial checkpoint (of a scenario they run): every rank reads the file
 //! and takes its own nodes (`DistributedFlow::set_state`). On the same number of ranks the
@@ -23,23 +26,22 @@
 //! another, or serially, it differs within the Stokes tolerance (another solve of the same
 //! steps).
 //!
-//! Not on ranks, refused in one line: with particles the Maxwell-stress force, the point
-//! dipole of an AC field (a new run or a `--resume`); the hidden
-//! failure-injection flags. On one rank these, and
-//! `--resume`, go to the serial run.
+//! Not on ranks, refused in one line: with particles the Maxwell-stress force (a new run or
+//! a `--resume`); the hidden failure-injection flags. On one rank these, and `--resume`, go
+//! to the serial run.
 
 use crate::app::{self, AppError};
 use crate::distributed::{agree, peak_rss, per_rank, write_owned_piece, write_pvtu};
 use crate::mpi_particles::{RunParticles, TRAJECTORIES_HEADER};
 use crate::run::{RunArgs, RunInfo, SavedRun};
 use depsim::checkpoint::{self, Checkpoint};
-use depsim::electrostatics::{needs_complex, PotentialOptions};
+use depsim::electrostatics::PotentialOptions;
 use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
 use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
-use depsim_mpi::potential::{DistributedPotential, SlabComm};
+use depsim_mpi::potential::{PhasorPotential, SlabComm};
 use serde_json::json;
 use std::path::Path;
 use std::time::Instant;
@@ -135,7 +137,7 @@ fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
 }
 
 /// What a run with particles on `size` ranks cannot do, refused in one line (a new run or a
-/// `--resume`): a force other than the point dipole of a real field or none.
+/// `--resume`): a force other than the point dipole (of a real or an AC field) or none.
 fn refuse_particles(
     args: &RunArgs,
     sc: &Scenario,
@@ -147,15 +149,8 @@ fn refuse_particles(
         Some(dir) => format!("--resume {}: the run's scenario", dir.display()),
         None => "the scenario".into(),
     };
-    let ac = !sc.electrodes.is_empty() && needs_complex(sc);
     match sc.solver.force {
-        ForceModel::None => Ok(()),
-        ForceModel::Pd if !ac => Ok(()),
-        ForceModel::Pd => Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: {what} has solver.force = \"pd\" with an AC field \
-             (field.frequency, complex permittivities): on MPI ranks force = \"pd\" of a real field, or \"none\"; \
-             run it on one rank"
-        ))),
+        ForceModel::None | ForceModel::Pd => Ok(()),
         f => Err(AppError::input(format!(
             "depsim run on {size} MPI ranks: {what} has solver.force = \"{}\" with {particles} particle{s}: \
              on MPI ranks force = \"pd\" or \"none\" (the Maxwell stress needs the potential with the \
@@ -286,7 +281,8 @@ struct CheckpointCost {
 
 /// Writes `checkpoint.bin` of the state after `flow.steps` steps (collective): rank 0
 /// gathers the flow and writes the serial run's file whole (a temporary file renamed).
-/// `record` holds this session's totals; `phi` is the gathered potential (rank 0).
+/// `record` holds this session's totals; `phi` is the gathered potential (rank 0; an AC
+/// field's real and imaginary parts).
 #[allow(clippy::too_many_arguments)]
 fn save(
     comm: &mut SlabComm,
@@ -294,7 +290,7 @@ fn save(
     l: &Loaded,
     record: &Record,
     session: (f64, f64),
-    phi: Option<&[f64]>,
+    phi: Option<&[Vec<f64>]>,
     particles: Option<&RunParticles>,
     cost: &mut CheckpointCost,
 ) -> Result<(), AppError> {
@@ -338,8 +334,12 @@ fn save(
             c.push("stokes_change", change);
             // No Chebyshev interval of the serial solver's: a serial resume finds its own.
             c.push("stokes_interval", vec![f64::NAN; 2]);
+            // The particle-free potential, an AC one's imaginary part as "phi_im" (the
+            // arrays of the serial AC run's potential).
             if let Some(phi) = phi {
-                c.push("phi", phi.to_vec());
+                for (name, part) in ["phi", "phi_im"].iter().zip(phi) {
+                    c.push(name, part.clone());
+                }
             }
             // The particle statistics: the closest approach (nothing met without particles).
             let gap = particles.map_or(f64::INFINITY, |p| p.totals.min_gap);
@@ -404,12 +404,12 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     };
     agree(&mut comm, checked)?;
 
-    // The potential (a real field: the serial run's particle-free field), then the flow.
-    let potential = if !sc.electrodes.is_empty() && !needs_complex(sc) {
-        // The particle-free field (the serial run's, and the PD force's).
+    // The particle-free potential (the serial run's, and the PD force's field): a real
+    // field's, or the real and imaginary parts of an AC one; then the flow.
+    let potential = if !sc.electrodes.is_empty() {
         let mut free = sc.clone();
         free.particles.clear();
-        let dp = DistributedPotential::for_scenario(&free, PotentialOptions::default(), &mut comm)
+        let dp = PhasorPotential::for_scenario(&free, PotentialOptions::default(), &mut comm)
             .map_err(AppError::input);
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
@@ -509,9 +509,12 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         ));
     }
     if let Some(p) = &potential {
+        let its: Vec<String> = p.iter().map(|i| i.iterations.to_string()).collect();
         say(format!(
-            "set-up {setup:.2} s; the particle-free potential: {} distributed CG iterations to {:.2e}",
-            p.iterations, p.residual
+            "set-up {setup:.2} s; the particle-free potential{}: {} distributed CG iterations to {:.2e}",
+            if p.len() == 2 { " (AC: its real and imaginary parts)" } else { "" },
+            its.join(" + "),
+            p.iter().map(|i| i.residual).fold(0.0, f64::max)
         ));
     } else {
         say(format!("set-up {setup:.2} s"));
@@ -526,7 +529,10 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     let mut interrupted = false;
     let mut cost = CheckpointCost::default();
     let ck = sc.output.checkpoint_every;
-    record.potential_cg += potential.as_ref().map_or(0, |p| p.iterations);
+    let potential_cg = potential
+        .as_ref()
+        .map(|p| p.iter().map(|i| i.iterations).sum::<usize>());
+    record.potential_cg += potential_cg.unwrap_or(0);
     // The record a checkpoint after this session's steps so far holds.
     let so_far = |record: &Record, s: [f64; 3], it: [usize; 2]| Record {
         pvd: record.pvd.clone(),
@@ -718,7 +724,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             "iterations": {
                 "stokes_gmres": iterations,
                 "stokes_gmres_cycles": cycles,
-                "potential_cg": potential.as_ref().map(|p| p.iterations),
+                "potential_cg": potential_cg,
                 "whole_run": {
                     "stokes": record.iterations + iterations,
                     "stokes_gmres_cycles": record.cycles + cycles,
