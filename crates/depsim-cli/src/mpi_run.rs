@@ -1,9 +1,11 @@
 //! `depsim run` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the potential
-//! once (`depsim_mpi::potential`, the particle-free field as the serial run solves it; none for
-//! an AC field), then the flow step by step (`depsim_mpi::flow`), with the scenario's particles
-//! replicated on every rank (`mpi_particles`, `depsim_mpi::particles`; their point-dipole
-//! force from the particle-free field gathered on rank 0, or their Maxwell-stress force from
-//! the serial electric stage on rank 0, which solves the potential with the particles there). Outputs: each rank its cells'
+//! once (`depsim_mpi::potential::PhasorPotential`, the particle-free field as the serial run
+//! solves it; of an AC field its real and imaginary parts, two real problems), then the flow
+//! step by step (`depsim_mpi::flow`), with the scenario's particles replicated on every rank
+//! (`mpi_particles`, `depsim_mpi::particles`; their point-dipole force and torque from the
+//! particle-free field gathered on rank 0, or their Maxwell-stress force from the serial
+//! electric stage on rank 0, which solves the potential with the particles there). Outputs:
+//! each rank its cells'
 //! velocity and pressure as `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end,
 //! rank 0 the `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv`
 //! (the serial run's rows; its header alone without particles), `summary.json` (what the run
@@ -15,8 +17,10 @@
 //! The checkpoint is the serial run's file (`depsim::checkpoint`, the arrays of
 //! `Simulation::save_state` of a PD or force-free run; the particles' "bodies" and
 //! "departed" from `mpi_particles`): rank 0 gathers the velocity, the
-//! pressure, their last change (the next Stokes solve's start) and the potential in the
-//! serial mesh's numbering (`DistributedFlow::gather_state`) and writes it whole. So
+//! pressure and their last change (the next Stokes solve's start) in the serial mesh's
+//! numbering (`DistributedFlow::gather_state`) and writes it whole, with the particle-free
+//! potential ("phi", an AC field's imaginary part "phi_im"; a resume, serial or on ranks,
+//! solves it anew, as the serial run's PD checkpoint has none). So
 //! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
 //! continue a serial checkpoint (of a scenario they run): every rank reads the file
 //! and takes its own nodes (`DistributedFlow::set_state`). On the same number of ranks the
@@ -25,22 +29,21 @@
 //! another, or serially, it differs within the Stokes tolerance (another solve of the same
 //! steps).
 //!
-//! Not on ranks, refused in one line: with particles the point dipole of an AC field (a new
-//! run or a `--resume`); the hidden failure-injection flags. On one rank these, and
-//! `--resume`, go to the serial run.
+//! Not on ranks, refused in one line: the hidden failure-injection flags. On one rank these,
+//! and `--resume`, go to the serial run.
 
 use crate::app::{self, AppError};
 use crate::distributed::{agree, peak_rss, per_rank, write_owned_piece, write_pvtu};
 use crate::mpi_particles::{RunParticles, TRAJECTORIES_HEADER};
 use crate::run::{RunArgs, RunInfo, SavedRun};
 use depsim::checkpoint::{self, Checkpoint};
-use depsim::electrostatics::{needs_complex, PotentialOptions};
+use depsim::electrostatics::PotentialOptions;
 use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
 use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
-use depsim_mpi::potential::{DistributedPotential, SlabComm};
+use depsim_mpi::potential::{PhasorPotential, SlabComm};
 use serde_json::json;
 use std::path::Path;
 use std::sync::atomic::Ordering;
@@ -85,7 +88,7 @@ struct Loaded {
 }
 
 /// The run, or `None` if its scenario has particles on one rank (the serial run's); what a
-/// run with particles cannot do on more is refused.
+/// run on ranks cannot do is refused (the hidden failure-injection flags).
 fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
     if args.fail_at_step.is_some() || args.fail_output_at_step.is_some() {
         return Err(AppError::input(format!(
@@ -127,33 +130,10 @@ fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
             .iter()
             .map(|j| j.count)
             .sum::<usize>();
-    if particles > 0 {
-        if size == 1 {
-            return Ok(None);
-        }
-        refuse_particles(args, &loaded.info.sc, size)?;
+    if particles > 0 && size == 1 {
+        return Ok(None);
     }
     Ok(Some(loaded))
-}
-
-/// What a run with particles on `size` ranks cannot do, refused in one line (a new run or a
-/// `--resume`): the point dipole of an AC field.
-fn refuse_particles(args: &RunArgs, sc: &Scenario, size: usize) -> Result<(), AppError> {
-    let what = match &args.resume {
-        Some(dir) => format!("--resume {}: the run's scenario", dir.display()),
-        None => "the scenario".into(),
-    };
-    let ac = !sc.electrodes.is_empty() && needs_complex(sc);
-    match sc.solver.force {
-        ForceModel::None => Ok(()),
-        ForceModel::Pd if !ac => Ok(()),
-        ForceModel::Pd => Err(AppError::input(format!(
-            "depsim run on {size} MPI ranks: {what} has solver.force = \"pd\" with an AC field \
-             (field.frequency, complex permittivities): on MPI ranks force = \"pd\" of a real field, or \"none\"; \
-             run it on one rank"
-        ))),
-        ForceModel::Mst => Ok(()),
-    }
 }
 
 /// The flow's parameters of a scenario on ranks: the serial run's (density, viscosity, dt, the
@@ -277,7 +257,8 @@ struct CheckpointCost {
 
 /// Writes `checkpoint.bin` of the state after `flow.steps` steps (collective): rank 0
 /// gathers the flow and writes the serial run's file whole (a temporary file renamed).
-/// `record` holds this session's totals; `phi` is the gathered potential (rank 0).
+/// `record` holds this session's totals; `phi` is the gathered potential (rank 0; an AC
+/// field's real and imaginary parts).
 #[allow(clippy::too_many_arguments)]
 fn save(
     comm: &mut SlabComm,
@@ -285,7 +266,7 @@ fn save(
     l: &Loaded,
     record: &Record,
     session: (f64, f64),
-    phi: Option<&[f64]>,
+    phi: Option<&[Vec<f64>]>,
     particles: Option<&RunParticles>,
     cost: &mut CheckpointCost,
 ) -> Result<(), AppError> {
@@ -330,8 +311,12 @@ fn save(
             c.push("stokes_change", change);
             // No Chebyshev interval of the serial solver's: a serial resume finds its own.
             c.push("stokes_interval", vec![f64::NAN; 2]);
+            // The particle-free potential, an AC one's imaginary part as "phi_im" (the
+            // arrays of the serial AC run's potential).
             if let Some(phi) = phi {
-                c.push("phi", phi.to_vec());
+                for (name, part) in ["phi", "phi_im"].iter().zip(phi) {
+                    c.push(name, part.clone());
+                }
             }
             // The particle statistics: the Maxwell stress's record and the closest approach
             // (nothing met without particles).
@@ -399,15 +384,15 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     };
     agree(&mut comm, checked)?;
 
-    // The potential (a real field: the serial run's particle-free field), then the flow. With
-    // the Maxwell stress and particles rank 0's electric stage solves the potentials itself.
+    // The particle-free potential (the serial run's, and the PD force's field): a real
+    // field's, or the real and imaginary parts of an AC one; then the flow. With the Maxwell
+    // stress and particles rank 0's electric stage solves the potentials itself.
     let has_particles = !(sc.particles.is_empty() && sc.injections.is_empty());
     let mst_stage = has_particles && sc.solver.force == ForceModel::Mst;
-    let potential = if !sc.electrodes.is_empty() && !needs_complex(sc) && !mst_stage {
-        // The particle-free field (the serial run's, and the PD force's).
+    let potential = if !sc.electrodes.is_empty() && !mst_stage {
         let mut free = sc.clone();
         free.particles.clear();
-        let dp = DistributedPotential::for_scenario(&free, PotentialOptions::default(), &mut comm)
+        let dp = PhasorPotential::for_scenario(&free, PotentialOptions::default(), &mut comm)
             .map_err(AppError::input);
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
@@ -508,9 +493,12 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         ));
     }
     if let Some(p) = &potential {
+        let its: Vec<String> = p.iter().map(|i| i.iterations.to_string()).collect();
         say(format!(
-            "set-up {setup:.2} s; the particle-free potential: {} distributed CG iterations to {:.2e}",
-            p.iterations, p.residual
+            "set-up {setup:.2} s; the particle-free potential{}: {} distributed CG iterations to {:.2e}",
+            if p.len() == 2 { " (AC: its real and imaginary parts)" } else { "" },
+            its.join(" + "),
+            p.iter().map(|i| i.residual).fold(0.0, f64::max)
         ));
     } else {
         say(format!("set-up {setup:.2} s"));
@@ -525,7 +513,10 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     let mut interrupted = false;
     let mut cost = CheckpointCost::default();
     let ck = sc.output.checkpoint_every;
-    record.potential_cg += potential.as_ref().map_or(0, |p| p.iterations);
+    let potential_cg = potential
+        .as_ref()
+        .map(|p| p.iter().map(|i| i.iterations).sum::<usize>());
+    record.potential_cg += potential_cg.unwrap_or(0);
     // The record a checkpoint after this session's steps so far holds.
     let so_far = |record: &Record, s: [f64; 3], it: [usize; 2]| Record {
         pvd: record.pvd.clone(),
@@ -720,7 +711,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             "iterations": {
                 "stokes_gmres": iterations,
                 "stokes_gmres_cycles": cycles,
-                "potential_cg": potential.as_ref().map(|p| p.iterations),
+                "potential_cg": potential_cg,
                 "whole_run": {
                     "stokes": record.iterations + iterations,
                     "stokes_gmres_cycles": record.cycles + cycles,
