@@ -15,9 +15,10 @@ t_halo: 3 exchanges an iteration, each two shifts in turn (2 planes up, 1 down):
 3 * plane * 8 / beta.
 t_reduce: 2 all-reductions of 1-2 numbers and 2 of the coarse vector (n_c numbers), each
 2 log2(P) (alpha + bytes / beta) (recursive doubling).
-t_coarse: the coarse solve on every rank: a dense triangular pair, 4 n_c^2 flops at 1 GFLOP/s
-(a memory-bound triangular solve), or, where that is out of reach, a sparse factor (see the
-docs).
+t_coarse: two coarse solves an iteration: up to DENSE_MAX vertices on every rank, a dense
+triangular pair, 4 n_c^2 flops at 1 GFLOP/s (a memory-bound triangular solve); above, rank 0's
+sparse factor, modelled as 50 n_c log2 n_c flops each way at 1 GFLOP/s, its solution
+broadcast (one more reduction-sized message of the coarse vector).
 
 Usage: bench/mpi/model.py   (prints the check against this machine and the predictions).
 """
@@ -26,6 +27,7 @@ import math
 ROW_BYTES = 349.0  # one product with A, per row
 R_C = 0.6  # one coarse restriction + interpolation, in products (measured: 0.4-0.8)
 VEC_BYTES = 160.0  # vector sweeps of one iteration, per node
+DENSE_MAX = 1000  # the most coarse vertices factored dense (depsim_mpi COARSE_MAX_VERTICES)
 
 
 def step_bytes_per_node(r_vc, products):
@@ -42,7 +44,13 @@ def solve_time(n_nodes, plane, ranks, iterations, bw_rank, alpha, beta, n_coarse
     t_halo = 3 * (2 * alpha + 3 * plane * 8 / beta) if ranks > 1 else 0.0
     lg = math.ceil(math.log2(ranks)) if ranks > 1 else 0
     t_reduce = 2 * 2 * lg * (alpha + 16 / beta) + 2 * 2 * lg * (alpha + 8 * n_coarse / beta)
-    t_coarse = 2 * 4 * n_coarse**2 / coarse_flops if ranks > 1 else 0.0
+    if ranks == 1:
+        t_coarse = 0.0
+    elif n_coarse <= DENSE_MAX:
+        t_coarse = 2 * 4 * n_coarse**2 / coarse_flops
+    else:
+        t_coarse = 2 * 2 * 50 * n_coarse * math.log2(n_coarse) / coarse_flops
+        t_reduce += 2 * lg * (alpha + 8 * n_coarse / beta)
     per_it = t_compute + t_halo + t_reduce + t_coarse
     return iterations * per_it, dict(compute=t_compute, halo=t_halo, reduce=t_reduce,
                                      coarse=t_coarse, per_iteration=per_it)
@@ -59,23 +67,22 @@ if __name__ == "__main__":
     # This machine: 64x32x64 cage, 1,081,665 nodes, plane 129 x 65; one rank alone at the
     # product's measured 16.6 GB/s; two ranks each at half the two-thread triad.
     n, plane = 1_081_665, 129 * 65
-    for ranks, its, bw in [(1, 6, 16.6e9), (2, 21, 10.5e9), (4, 24, 5.2e9), (8, 26, 2.6e9)]:
-        total, parts = solve_time(n, plane, ranks, its, bw, 1e-6, 5e9, 405, R_VC)
-        show(f"this VM, {ranks} ranks on 2 cores", total, parts)
+    # The coarse grid of every 2nd line (18,513 vertices; measured 10 / 13 / 13 iterations),
+    # and of every 8th (405, dense; 21 / 24 / 26).
+    for n_c, runs in [(33 * 17 * 33, [(1, 6), (2, 10), (4, 13), (8, 13)]),
+                      (405, [(2, 21), (4, 24), (8, 26)])]:
+        for ranks, its in runs:
+            bw = {1: 16.6e9, 2: 10.5e9, 4: 5.2e9, 8: 2.6e9}[ranks]
+            total, parts = solve_time(n, plane, ranks, its, bw, 1e-6, 5e9, n_c, R_VC)
+            show(f"this VM, {ranks} ranks on 2 cores, n_c = {n_c}", total, parts)
     # The 4 mm channel: 1024 x 128 x 96 cells (2049 x 257 x 193 = 1.02e8 P2 nodes), cut along
     # its length; 64 ranks a node of 300 GB/s (4.7 GB/s a rank), 100 Gb/s InfiniBand
     # (beta 12.5 GB/s, alpha 1.5 us).
     n, plane = 2049 * 257 * 193, 257 * 193
     for ranks, its, n_coarse in [(64, 34, 129 * 17 * 13), (512, 41, 513 * 17 * 13)]:
-        # A coarse grid with 2 coarse cells per slab, solved by a gathered sparse factor:
-        # modelled as 50 n_c log2 n_c flops of triangular solves at 1 GFLOP/s each way.
-        total, parts = solve_time(n, plane, ranks, its, 4.7e9, 1.5e-6, 12.5e9, 0, R_VC)
-        sparse = 2 * 50 * n_coarse * math.log2(n_coarse) / 1e9
-        gather = 2 * (2 * math.log2(ranks) * 1.5e-6 + 8 * n_coarse / 12.5e9)
-        parts["coarse"] = sparse + gather
-        parts["per_iteration"] += sparse + gather
-        show(f"4 mm channel, {ranks} ranks, {its} iterations, n_c = {n_coarse}",
-             its * parts["per_iteration"], parts)
+        # A coarse grid with 2 coarse cells per slab, solved by rank 0's sparse factor.
+        total, parts = solve_time(n, plane, ranks, its, 4.7e9, 1.5e-6, 12.5e9, n_coarse, R_VC)
+        show(f"4 mm channel, {ranks} ranks, {its} iterations, n_c = {n_coarse}", total, parts)
 
     # The particle-free flow step of `depsim run` (bench/mpi/flow.sh), per step:
     #   T(P) = N_it(P) * (owned(P) * t_node * f_cores + t_halo + t_reduce + t_coarse)
