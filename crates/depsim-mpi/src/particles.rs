@@ -17,7 +17,7 @@
 //! 2. The advection ([`crate::flow`]).
 //! 3. The rigid fit of the velocity (point values all-reduced), then the DLM step on the
 //!    nodes its points interpolate from: their velocity gathered onto every rank (one
-//!    all-reduction of 3 values a node), the serial `Dlm::step_prepared` run on every rank
+//!    all-reduction of 3 values a node), the serial `Dlm::step_on_nodes` run on every rank
 //!    on those nodes (identical arithmetic on identical numbers: identical particle
 //!    velocities), each rank taking back its local nodes (owned and ghosts: the same values
 //!    everywhere, so no halo exchange). Then the move (`ParticleMotion::advance`).
@@ -26,9 +26,9 @@
 //! differ ([`ParticleStepReport::replica_spread`], zero when every rank did the same
 //! arithmetic); every rank continues from rank 0's.
 //!
-//! Memory: besides its slab every rank holds the DLM's lumped mass and node stamps and a
-//! velocity buffer in the global numbering (37 bytes a global node), the particles' data
-//! and the wall flags of the global nodes.
+//! Memory: besides its slab every rank holds the DLM's lumped mass and node stamps, the wall
+//! flags and the rigid operator's node marks in the global numbering (14 bytes a global node),
+//! and the particles' data (the velocity at the DLM's nodes among them).
 
 use crate::flow::{DistributedFlow, FlowSeconds};
 use crate::potential::SlabComm;
@@ -47,8 +47,8 @@ pub struct DistributedParticles {
     barrier: Barrier,
     /// The wall nodes of the global mesh (the rigid operator leaves them out).
     fixed: Vec<bool>,
-    /// The velocity at the DLM's nodes, in the global numbering (other entries unused).
-    u_global: [Vec<f64>; 3],
+    /// The velocity at the DLM's nodes (`Dlm::nodes`), component by component.
+    u_nodes: [Vec<f64>; 3],
     zero: Vec<[f64; 3]>,
     wrench: Vec<Wrench>,
     fit: Vec<[f64; 6]>,
@@ -97,13 +97,12 @@ impl DistributedParticles {
     /// The particles' data of `flow`'s mesh.
     pub fn new(flow: &DistributedFlow) -> DistributedParticles {
         let g = &flow.stokes.global;
-        let n = g.n_p2();
         DistributedParticles {
             dlm: Dlm::new(g),
             motion: ParticleMotion::default(),
             barrier: barrier_of(g, flow.params()),
             fixed: global_walls(g, flow.params().stokes.outlet),
-            u_global: [vec![0.0; n], vec![0.0; n], vec![0.0; n]],
+            u_nodes: Default::default(),
             zero: Vec::new(),
             wrench: Vec::new(),
             fit: Vec::new(),
@@ -280,10 +279,9 @@ impl DistributedFlow {
         nodes.extend_from_slice(parts.dlm.nodes());
         owned_node_values(slab, nodes, &self.u, &mut parts.values);
         comm.sum(&mut parts.values);
-        for (i, &g) in nodes.iter().enumerate() {
-            for c in 0..3 {
-                parts.u_global[c][g] = parts.values[3 * i + c];
-            }
+        for (c, uc) in parts.u_nodes.iter_mut().enumerate() {
+            uc.clear();
+            uc.extend(parts.values.iter().skip(c).step_by(3));
         }
         parts.zero.clear();
         parts.zero.resize(nb, [0.0; 3]);
@@ -294,12 +292,12 @@ impl DistributedFlow {
         };
         let info = parts
             .dlm
-            .step_prepared(bodies, force, torque, &mut parts.u_global, &dp)
+            .step_on_nodes(bodies, force, torque, &mut parts.u_nodes, &dp)
             .map_err(|e| format!("DLM phase: {e}"))?;
-        for &g in &parts.nodes {
+        for (i, &g) in parts.nodes.iter().enumerate() {
             if let Some(l) = slab.local_node(g) {
                 for c in 0..3 {
-                    self.u[c][l] = parts.u_global[c][g];
+                    self.u[c][l] = parts.u_nodes[c][i];
                 }
             }
         }

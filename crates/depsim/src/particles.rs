@@ -634,6 +634,8 @@ pub struct Dlm {
     sys: Vec<f64>,
     sys_rhs: Vec<f64>,
     ct_out: Vec<f64>,
+    /// The velocity at the collocation's nodes ([`Dlm::nodes`]), for [`Dlm::step_prepared`].
+    u_nodes: [Vec<f64>; 3],
 }
 
 impl Dlm {
@@ -686,6 +688,7 @@ impl Dlm {
             sys: Vec::new(),
             sys_rhs: Vec::new(),
             ct_out: Vec::new(),
+            u_nodes: Default::default(),
         }
     }
 
@@ -892,6 +895,37 @@ impl Dlm {
         u: &mut [Vec<f64>; 3],
         p: &DlmParams,
     ) -> Result<DlmInfo, DlmError> {
+        if bodies.is_empty() {
+            return Ok(DlmInfo::default());
+        }
+        let mut un = std::mem::take(&mut self.u_nodes);
+        for (c, uc) in un.iter_mut().enumerate() {
+            uc.clear();
+            uc.extend(self.col.nodes.iter().map(|&g| u[c][g]));
+        }
+        let info = self.step_on_nodes(bodies, force, torque, &mut un, p);
+        if info.is_ok() {
+            for (c, uc) in un.iter().enumerate() {
+                for (&g, &v) in self.col.nodes.iter().zip(uc) {
+                    u[c][g] = v;
+                }
+            }
+        }
+        self.u_nodes = un;
+        info
+    }
+
+    /// [`Dlm::step_prepared`] on the velocity at the collocation's nodes alone: `u[c][l]` is
+    /// component c at node [`Dlm::nodes`]`()[l]` (a run on MPI ranks gathers just these). The
+    /// same arithmetic on the same numbers.
+    pub fn step_on_nodes(
+        &mut self,
+        bodies: &mut [RigidBody],
+        force: &[[f64; 3]],
+        torque: &[[f64; 3]],
+        u: &mut [Vec<f64>; 3],
+        p: &DlmParams,
+    ) -> Result<DlmInfo, DlmError> {
         let nb = bodies.len();
         if nb == 0 {
             return Ok(DlmInfo::default());
@@ -899,10 +933,12 @@ impl Dlm {
         let np = self.col.x.len();
         let col = &self.col;
         let cl = &self.clusters;
-        for c in 0..3 {
-            if col.nodes.iter().any(|&g| !u[c][g].is_finite()) {
-                return Err(DlmError::NotFinite("the velocity inside a particle"));
-            }
+        assert!(
+            u.iter().all(|uc| uc.len() == col.nodes.len()),
+            "step_on_nodes: one value a collocation node"
+        );
+        if u.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(DlmError::NotFinite("the velocity inside a particle"));
         }
         let mut info = DlmInfo {
             points: np,
@@ -1219,7 +1255,7 @@ impl Dlm {
                 }
                 for (ls, &l) in nodes.iter().enumerate() {
                     let l = l as usize;
-                    u[comp][col.nodes[l]] += col.d[l] * node_tmp[ls];
+                    u[comp][l] += col.d[l] * node_tmp[ls];
                 }
             }
         }
@@ -1230,7 +1266,7 @@ impl Dlm {
             for c in 0..3 {
                 let mut s = 0.0;
                 for j in col.ptr[k]..col.ptr[k + 1] {
-                    s += col.w[j] * u[c][col.nodes[col.cols[j] as usize]];
+                    s += col.w[j] * u[c][col.cols[j] as usize];
                 }
                 e2 += (s - rv[c]).powi(2);
             }
@@ -1625,11 +1661,12 @@ fn q_inv_c(
     Ok(it)
 }
 
-/// The value at collocation point `k` of the nodal field `v` (a row of B).
+/// The value at collocation point `k` of the field `v` on the collocation's nodes (a row of
+/// B; `v[l]` at node `col.nodes[l]`).
 fn interpolate(col: &Collocation, v: &[f64], k: usize) -> f64 {
     let mut s = 0.0;
     for j in col.ptr[k]..col.ptr[k + 1] {
-        s += col.w[j] * v[col.nodes[col.cols[j] as usize]];
+        s += col.w[j] * v[col.cols[j] as usize];
     }
     s
 }
@@ -1950,7 +1987,8 @@ fn cluster_cg(
 }
 
 /// [`cluster_cg`]'s system and the multiplier `z = Q^{-1} (C Y - B u~)` at once, by MINRES on
-/// the saddle point [`ClusterSaddle`] with `-B u~` (from `u`) in its first rows, with the
+/// the saddle point [`ClusterSaddle`] with `-B u~` (from `u`, on the collocation's nodes) in
+/// its first rows, with the
 /// block-diagonal preconditioner [`SaddleBlocks`] (every particle of the cluster
 /// factorised), from the particles' motion on entry and z = 0, to `rtol` of the
 /// preconditioned residual. `rhs` holds no `C^T Q^{-1} B u~` for such a cluster (its
