@@ -298,7 +298,7 @@ fn save(
             run["stokes_gmres_cycles"] = json!(record.cycles);
             run["mpi_ranks"] = json!(comm.rank_size().1);
             let mut c = Checkpoint::new(l.info.header(flow.steps, run));
-            // The arrays of `Simulation::save_state` (a PD or force-free run's).
+            // The arrays of `Simulation::save_state`.
             c.push("time", vec![st.time]);
             match particles {
                 Some(p) => p.save(&mut c),
@@ -316,6 +316,11 @@ fn save(
             if let Some(phi) = phi {
                 for (name, part) in ["phi", "phi_im"].iter().zip(phi) {
                     c.push(name, part.clone());
+                }
+                // Without particles the Maxwell stress's potential is the particle-free one:
+                // the serial run's arrays of it, solved with no particles.
+                if particles.is_none() && l.info.sc.solver.force == ForceModel::Mst {
+                    c.push("mst_particles", Vec::new());
                 }
             }
             // The particle statistics: the Maxwell stress's record and the closest approach
