@@ -316,7 +316,7 @@ pub const COARSE_MAX_VERTICES: usize = 1000;
 /// The most vertices of the potential's coarse grid. The cage at 64x32x64 cells on 2 / 4 / 8
 /// ranks takes 21 / 24 / 26 CG iterations with 405 vertices (every 8th line), 14 / 18 / 18
 /// with 2601 (every 4th) and 10 / 13 / 13 with 18,513 (every 2nd: a factor of 100 MB on rank 0,
-/// 1 s more set-up; docs/SCALING.md). The 4 mm channel of docs/SCALING.md's model (1024 x 128 x
+/// 0.1-0.8 s more set-up, a solve faster on a quiet machine; docs/SCALING.md). The 4 mm channel of docs/SCALING.md's model (1024 x 128 x
 /// 96 cells) gets every 8th line, 28,509 vertices: two coarse cells a slab on 64 ranks.
 pub const POTENTIAL_COARSE_MAX_VERTICES: usize = 30_000;
 
