@@ -18,9 +18,10 @@
 //! `Simulation::save_state` of a PD or force-free run; the particles' "bodies" and
 //! "departed" from `mpi_particles`): rank 0 gathers the velocity, the
 //! pressure and their last change (the next Stokes solve's start) in the serial mesh's
-//! numbering (`DistributedFlow::gather_state`) and writes it whole, with the particle-free
-//! potential ("phi", an AC field's imaginary part "phi_im"; a resume, serial or on ranks,
-//! solves it anew, as the serial run's PD checkpoint has none). So
+//! numbering (`DistributedFlow::gather_state`) and writes it whole; a Maxwell-stress run
+//! without particles adds the particle-free potential as its potential ("phi", an AC field's
+//! imaginary part "phi_im"), a PD run none (every resume solves it anew, as the serial run's).
+//! So
 //! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
 //! continue a serial checkpoint (of a scenario they run): every rank reads the file
 //! and takes its own nodes (`DistributedFlow::set_state`). On the same number of ranks the
@@ -311,17 +312,15 @@ fn save(
             c.push("stokes_change", change);
             // No Chebyshev interval of the serial solver's: a serial resume finds its own.
             c.push("stokes_interval", vec![f64::NAN; 2]);
-            // The particle-free potential, an AC one's imaginary part as "phi_im" (the
-            // arrays of the serial AC run's potential).
-            if let Some(phi) = phi {
+            // Without particles the Maxwell stress's potential is the particle-free one: the
+            // serial run's arrays of it ("phi", an AC one's imaginary part "phi_im"), solved
+            // with no particles. A PD run's checkpoint has none, as the serial run's: every
+            // resume solves the particle-free potential anew.
+            if let (Some(phi), ForceModel::Mst) = (phi, l.info.sc.solver.force) {
                 for (name, part) in ["phi", "phi_im"].iter().zip(phi) {
                     c.push(name, part.clone());
                 }
-                // Without particles the Maxwell stress's potential is the particle-free one:
-                // the serial run's arrays of it, solved with no particles.
-                if particles.is_none() && l.info.sc.solver.force == ForceModel::Mst {
-                    c.push("mst_particles", Vec::new());
-                }
+                c.push("mst_particles", Vec::new());
             }
             // The particle statistics: the Maxwell stress's record and the closest approach
             // (nothing met without particles).
@@ -391,10 +390,12 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
 
     // The particle-free potential (the serial run's, and the PD force's field): a real
     // field's, or the real and imaginary parts of an AC one; then the flow. With the Maxwell
-    // stress and particles rank 0's electric stage solves the potentials itself.
+    // stress and particles rank 0's electric stage solves the potentials itself; without an
+    // electric force there is none, as in the serial run.
     let has_particles = !(sc.particles.is_empty() && sc.injections.is_empty());
     let mst_stage = has_particles && sc.solver.force == ForceModel::Mst;
-    let potential = if !sc.electrodes.is_empty() && !mst_stage {
+    let force = sc.solver.force != ForceModel::None;
+    let potential = if !sc.electrodes.is_empty() && force && !mst_stage {
         let mut free = sc.clone();
         free.particles.clear();
         let dp = PhasorPotential::for_scenario(&free, PotentialOptions::default(), &mut comm)
