@@ -23,15 +23,15 @@ use crate::run::SavedRun;
 use depsim::checkpoint::Checkpoint;
 use depsim::electrostatics::FieldSolution;
 use depsim::forces::ElectricForces;
-use depsim::linalg::vec3::{dist, norm, sub};
+use depsim::linalg::vec3::{norm, sub};
 use depsim::mesh::Mesh;
 use depsim::particles::{RigidBody, Wrench};
 use depsim::resources::{check_memory, FLOW_RUN_BYTES_PER_NODE, RUN_BYTES_PER_NODE};
 use depsim::scenario::{ForceModel, Particle, Scenario};
 use depsim::simulation::{
     body_of_values, body_values, check_motion, checkpoint_departures, checkpoint_injections,
-    departure_values, final_states_of, pd_force_rule, pd_wrenches, save_injections, Departure,
-    ElectricStage, MstDiagnostics, RunTimes, BODY_VALUES,
+    departure_values, due_injections, final_states_of, past_outlet, pd_force_rule, pd_wrenches,
+    save_injections, Departure, ElectricStage, MstDiagnostics, RunTimes, BODY_VALUES,
 };
 use depsim_mpi::flow::DistributedFlow;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
@@ -276,31 +276,20 @@ impl RunParticles {
     /// Collective (the velocity from the rank that owns the point). With the Maxwell stress
     /// rank 0 sets its potential up anew with the particles where they are.
     fn inject_due(&mut self, comm: &mut SlabComm, flow: &DistributedFlow) -> Result<(), String> {
-        let t = flow.time + 1e-9 * self.present.time.dt;
-        let range = self.parts.barrier().range;
-        let before = self.bodies.len();
-        for j in 0..self.scenario.injections.len() {
-            while self.injected[j] < self.scenario.injections[j].count
-                && self.scenario.injections[j].due(self.injected[j]) <= t
-            {
-                let p = self.scenario.injections[j].particle.clone();
-                let blocked = self
-                    .bodies
-                    .iter()
-                    .any(|b| dist(b.center, p.center) - b.radius - p.radius < range);
-                if blocked {
-                    self.waits += 1;
-                    break;
-                }
-                let mut body = RigidBody::new(p.center, p.radius, p.density);
-                if let Some(v) = flow.velocity_at(comm, p.center) {
-                    body.velocity = v;
-                }
-                self.admit(body, p, (j, self.injected[j], flow.time));
-                self.injected[j] += 1;
-            }
+        let due = due_injections(
+            &self.scenario,
+            &mut self.injected,
+            &mut self.waits,
+            flow.time,
+            &self.bodies,
+            self.parts.barrier().range,
+            |x| flow.velocity_at(comm, x),
+        );
+        let added = !due.is_empty();
+        for (body, p, entry) in due {
+            self.admit(body, p, entry);
         }
-        if self.bodies.len() > before {
+        if added {
             self.rebuild_electric()
                 .map_err(|e| format!("electric set-up (a particle entered): {e}"))?;
         }
@@ -336,44 +325,42 @@ impl RunParticles {
         // Six numbers a particle and a last one that says whether rank 0's evaluation failed.
         let mut flat = vec![0.0; 6 * n + 1];
         let mut failure = None;
-        if self.pd_run {
-            if let Some((f0, rule)) = &self.pd {
-                match pd_wrenches(&self.present, &self.bodies, f0, rule) {
-                    Ok(w) => {
-                        for (k, (f, t)) in w.iter().enumerate() {
-                            flat[6 * k..6 * k + 3].copy_from_slice(f);
-                            flat[6 * k + 3..6 * k + 6].copy_from_slice(t);
-                        }
-                    }
-                    Err(e) => {
-                        flat[6 * n] = 1.0;
-                        failure = Some(e);
-                    }
-                }
-            }
-            comm.broadcast(&mut flat);
+        // Rank 0's evaluation (the other ranks hold neither the field nor the stage).
+        let tt = &mut self.totals;
+        let mine = if self.pd_run {
+            let pd = self.pd.as_ref();
+            pd.map(|(f0, rule)| pd_wrenches(&self.present, &self.bodies, f0, rule))
         } else if self.mst_run {
-            if let Some(es) = &mut self.electric {
-                let tt = &mut self.totals;
-                match es.wrenches(
+            self.electric.as_mut().map(|es| {
+                es.wrenches(
                     &self.present,
                     &self.bodies,
                     &mut tt.electric_times,
                     &mut tt.mst,
-                ) {
-                    Ok((w, its)) => {
-                        tt.potential_iterations += its;
-                        for (k, (f, t)) in w.iter().enumerate() {
-                            flat[6 * k..6 * k + 3].copy_from_slice(f);
-                            flat[6 * k + 3..6 * k + 6].copy_from_slice(t);
-                        }
-                    }
-                    Err(e) => {
-                        flat[6 * n] = 1.0;
-                        failure = Some(e.to_string());
-                    }
+                )
+                .map(|(w, its)| {
+                    tt.potential_iterations += its;
+                    w
+                })
+                .map_err(|e| e.to_string())
+            })
+        } else {
+            None
+        };
+        match mine {
+            Some(Ok(w)) => {
+                for (k, (f, t)) in w.iter().enumerate() {
+                    flat[6 * k..6 * k + 3].copy_from_slice(f);
+                    flat[6 * k + 3..6 * k + 6].copy_from_slice(t);
                 }
             }
+            Some(Err(e)) => {
+                flat[6 * n] = 1.0;
+                failure = Some(e);
+            }
+            None => {}
+        }
+        if self.pd_run || self.mst_run {
             comm.broadcast(&mut flat);
         }
         if flat[6 * n] != 0.0 {
@@ -423,22 +410,12 @@ impl RunParticles {
         // those whose surface comes within a barrier range of it, and rank 0 sets the
         // potential up anew with the rest (`Simulation::remove_departed`).
         if let Some(wall) = self.present.inflow.map(|i| i.outlet()) {
-            let (a, at) = (wall.axis(), self.present.domain.size[wall.axis()]);
-            let range = self.parts.barrier().range;
+            let size = self.present.domain.size;
+            let mst_range = self.mst_run.then_some(self.parts.barrier().range);
             let mut i = 0;
             let before = self.bodies.len();
             while i < self.bodies.len() {
-                let b = &self.bodies[i];
-                let beyond = if wall.is_upper() {
-                    b.center[a] - at
-                } else {
-                    -b.center[a]
-                };
-                let past = if self.mst_run {
-                    beyond + b.radius + range > 0.0
-                } else {
-                    beyond > 0.0
-                };
+                let past = past_outlet(&self.bodies[i], wall, size, mst_range);
                 if past {
                     self.departed.push(Departure {
                         id: self.ids[i],

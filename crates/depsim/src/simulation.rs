@@ -45,7 +45,7 @@ use crate::limits;
 use crate::linalg::cg::SolveError;
 use crate::linalg::vec3::norm;
 use crate::particles::{DlmError, RigidBody, Wrench};
-use crate::scenario::{ForceModel, Scenario, StokesChoice};
+use crate::scenario::{ForceModel, Scenario, StokesChoice, Wall};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -904,7 +904,7 @@ pub struct Departure {
     /// Simulated time of the step that carried its centre past the outlet \[s\].
     pub time: f64,
     /// The outlet.
-    pub wall: crate::scenario::Wall,
+    pub wall: Wall,
     /// Its state after that step.
     pub body: RigidBody,
 }
@@ -973,6 +973,61 @@ fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, Setu
         sc,
     )
     .map_err(|e| SetupError::Failed(e.to_string()))
+}
+
+/// The `[[injections]]` of `scenario` due at `time`, in entry order: each enters at its
+/// template's position with the liquid's velocity there (`velocity`), unless it would come
+/// within `range` (the barrier's) of a particle in the box (`bodies`) or of one entering
+/// before it: then it and the later ones of its entry wait for a later step (`waits` counts
+/// the steps an entry waited). `injected` counts the entered of each entry. Returns the bodies,
+/// their templates and (entry, number, time) of each, for the caller to admit in that order.
+pub fn due_injections(
+    scenario: &Scenario,
+    injected: &mut [usize],
+    waits: &mut usize,
+    time: f64,
+    bodies: &[RigidBody],
+    range: f64,
+    mut velocity: impl FnMut([f64; 3]) -> Option<[f64; 3]>,
+) -> Vec<(RigidBody, crate::scenario::Particle, (usize, usize, f64))> {
+    let t = time + 1e-9 * scenario.time.dt;
+    let mut due: Vec<(RigidBody, crate::scenario::Particle, (usize, usize, f64))> = Vec::new();
+    for (j, entry) in scenario.injections.iter().enumerate() {
+        while injected[j] < entry.count && entry.due(injected[j]) <= t {
+            let p = &entry.particle;
+            let blocked = bodies.iter().chain(due.iter().map(|d| &d.0)).any(|b| {
+                crate::linalg::vec3::dist(b.center, p.center) - b.radius - p.radius < range
+            });
+            if blocked {
+                *waits += 1;
+                break;
+            }
+            let mut body = RigidBody::new(p.center, p.radius, p.density);
+            if let Some(v) = velocity(p.center) {
+                body.velocity = v;
+            }
+            due.push((body, p.clone(), (j, injected[j], time)));
+            injected[j] += 1;
+        }
+    }
+    due
+}
+
+/// Whether `body` leaves through the outlet `wall` of a box of `size`: its centre is past the
+/// wall's plane, or, with a Maxwell-stress force (`mst_range`: the barrier range), its surface
+/// within that range of the plane (the stress surface needs the room inside the box).
+pub fn past_outlet(body: &RigidBody, wall: Wall, size: [f64; 3], mst_range: Option<f64>) -> bool {
+    let a = wall.axis();
+    // How far the centre is past the plane (negative inside).
+    let beyond = if wall.is_upper() {
+        body.center[a] - size[a]
+    } else {
+        -body.center[a]
+    };
+    match mst_range {
+        Some(range) => beyond + body.radius + range > 0.0,
+        None => beyond > 0.0,
+    }
 }
 
 /// Values per particle in a checkpoint: centre, radius, density, velocity, angular velocity.
@@ -1217,22 +1272,9 @@ impl Simulation {
         let Some(wall) = self.present.inflow.map(|i| i.outlet()) else {
             return Ok(());
         };
-        let (a, at) = (wall.axis(), self.present.domain.size[wall.axis()]);
-        let mst = self.electric.sees_particles();
+        let (size, mst) = (self.present.domain.size, self.electric.sees_particles());
         let range = self.flow.barrier().range;
-        let past = |b: &RigidBody| {
-            // How far the centre is past the plane (negative inside), and the surface's room.
-            let beyond = if wall.is_upper() {
-                b.center[a] - at
-            } else {
-                -b.center[a]
-            };
-            if mst {
-                beyond + b.radius + range > 0.0
-            } else {
-                beyond > 0.0
-            }
-        };
+        let past = |b: &RigidBody| past_outlet(b, wall, size, mst.then_some(range));
         if !self.bodies.iter().any(past) {
             return Ok(());
         }
@@ -1267,30 +1309,20 @@ impl Simulation {
     /// (counted in [`Simulation::injection_waits`]). With an MST force the potential with the
     /// particles is set up anew where they are.
     fn inject_due(&mut self) -> Result<(), StepError> {
-        let t = self.flow.time + 1e-9 * self.present.time.dt;
         let range = self.flow.barrier().range;
-        let mut added = false;
-        for j in 0..self.scenario.injections.len() {
-            while self.injected[j] < self.scenario.injections[j].count
-                && self.scenario.injections[j].due(self.injected[j]) <= t
-            {
-                let p = &self.scenario.injections[j].particle;
-                let blocked = self.bodies.iter().any(|b| {
-                    crate::linalg::vec3::dist(b.center, p.center) - b.radius - p.radius < range
-                });
-                if blocked {
-                    self.waits += 1;
-                    break;
-                }
-                let mut body = RigidBody::new(p.center, p.radius, p.density);
-                if let Some(v) = crate::flow::interpolate(&self.flow.mesh, &self.flow.u, p.center) {
-                    body.velocity = v;
-                }
-                let p = p.clone();
-                self.admit(body, p, (j, self.injected[j], self.flow.time));
-                self.injected[j] += 1;
-                added = true;
-            }
+        let (mesh, u) = (&self.flow.mesh, &self.flow.u);
+        let due = due_injections(
+            &self.scenario,
+            &mut self.injected,
+            &mut self.waits,
+            self.flow.time,
+            &self.bodies,
+            range,
+            |x| crate::flow::interpolate(mesh, u, x),
+        );
+        let added = !due.is_empty();
+        for (body, p, entry) in due {
+            self.admit(body, p, entry);
         }
         if added {
             let at: Vec<[f64; 3]> = self.bodies.iter().map(|b| b.center).collect();
