@@ -101,9 +101,10 @@ pub(crate) fn per_rank(comm: &mut SlabComm, v: f64) -> Vec<f64> {
     all
 }
 
-/// The options of the solve: the serial `depsim field`'s, with `rtol` if given.
-fn options(rtol: Option<f64>) -> PotentialOptions {
-    let mut o = PotentialOptions::default();
+/// The options of the solve: the serial `depsim field`'s (the scenario's `potential_rtol`
+/// included), with `rtol` if given.
+fn options(sc: &depsim::scenario::Scenario, rtol: Option<f64>) -> PotentialOptions {
+    let mut o = PotentialOptions::for_scenario(sc);
     if let Some(r) = rtol {
         o.rtol = r;
         o.max_iter = 1000;
@@ -172,7 +173,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         "{}, on {size} MPI ranks",
         app::field_heading(&sc, &stem)
     ));
-    let opts = options(extra.rtol);
+    let opts = options(&sc, extra.rtol);
     let dp = PhasorPotential::for_scenario(&sc, opts.clone(), &mut comm).map_err(AppError::input);
     let mut pp = agree(&mut comm, dp)?;
     let lock = if rank == 0 {

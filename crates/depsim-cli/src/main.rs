@@ -162,7 +162,8 @@ log_e.png (isolines of log10|E| on y = Ly/2), grad_e2.png (grad|E|^2 arrows over
         /// Replace the files of an existing output folder.
         #[arg(long)]
         overwrite: bool,
-        /// On MPI ranks: solve to this relative residual (default 1e-8).
+        /// On MPI ranks: solve to this relative residual (default: the scenario's
+        /// `[solver] potential_rtol`, else 1e-8).
         #[arg(long, value_name = "RTOL", hide = true)]
         rtol: Option<f64>,
         /// On MPI ranks, tests: gather the potential on rank 0, solve serially there, fail if

@@ -138,11 +138,12 @@ fn load(args: &RunArgs, size: usize) -> Result<Option<Loaded>, AppError> {
 }
 
 /// The flow's parameters of a scenario on ranks: the serial run's (density, viscosity, dt, the
-/// Stokes tolerance, the outlet); the Stokes step is always GMRES there.
+/// Stokes and DLM tolerances, the outlet); the Stokes step is always GMRES there.
 fn flow_params(sc: &Scenario) -> FlowParams {
     let mut params = FlowParams::new(sc.fluid.density, sc.fluid.viscosity, sc.time.dt);
     params.gravity = sc.gravity;
     params.stokes.rtol = sc.solver.stokes_rtol;
+    params.dlm_rtol = sc.solver.dlm_rtol;
     params.stokes.outlet = sc.inflow.map(|i| i.outlet());
     params
 }
@@ -398,8 +399,9 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     let potential = if !sc.electrodes.is_empty() && force && !mst_stage {
         let mut free = sc.clone();
         free.particles.clear();
-        let dp = PhasorPotential::for_scenario(&free, PotentialOptions::default(), &mut comm)
-            .map_err(AppError::input);
+        let dp =
+            PhasorPotential::for_scenario(&free, PotentialOptions::for_scenario(sc), &mut comm)
+                .map_err(AppError::input);
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
         let info = agree(&mut comm, info)?;

@@ -89,6 +89,25 @@ impl PotentialOptions {
             ..PotentialOptions::default()
         }
     }
+
+    /// The defaults, every solve to `sc`'s `[solver] potential_rtol` if it gives one.
+    pub fn for_scenario(sc: &Scenario) -> Self {
+        Self::default().with_rtol(sc.solver.potential_rtol)
+    }
+
+    /// [`PotentialOptions::time_loop`], every solve (warm re-solves too) to `sc`'s
+    /// `[solver] potential_rtol` if it gives one.
+    pub fn time_loop_for(sc: &Scenario) -> Self {
+        Self::time_loop().with_rtol(sc.solver.potential_rtol)
+    }
+
+    fn with_rtol(mut self, rtol: Option<f64>) -> Self {
+        if let Some(r) = rtol {
+            self.rtol = r;
+            self.warm_rtol = Some(r);
+        }
+        self
+    }
 }
 
 impl Default for PotentialOptions {

@@ -72,11 +72,12 @@ pub fn solve(sc: &Scenario) -> Result<FieldStudy, StudyError> {
     crate::resources::check_memory(sc, crate::resources::FIELD_BYTES_PER_NODE, "field")
         .map_err(StudyError::Input)?;
     let t0 = Instant::now();
-    let mut es =
-        PotentialSolver::for_scenario(sc, PotentialOptions::default()).map_err(|e| match e {
+    let mut es = PotentialSolver::for_scenario(sc, PotentialOptions::for_scenario(sc)).map_err(
+        |e| match e {
             FieldError::Input(m) => StudyError::Input(m),
             other => StudyError::Failed(other.to_string()),
-        })?;
+        },
+    )?;
     let t_setup = t0.elapsed().as_secs_f64();
     let t = Instant::now();
     let info = es
@@ -119,7 +120,7 @@ pub fn solve(sc: &Scenario) -> Result<FieldStudy, StudyError> {
 fn forces(sc: &Scenario, es: &mut PotentialSolver) -> Result<Vec<ParticleForces>, StudyError> {
     let mut free = sc.clone();
     free.particles.clear();
-    let mut es0 = PotentialSolver::for_scenario(&free, PotentialOptions::default())
+    let mut es0 = PotentialSolver::for_scenario(&free, PotentialOptions::for_scenario(sc))
         .map_err(|e| StudyError::Failed(format!("particle-free potential: {e}")))?;
     es0.solve(false)
         .map_err(|e| StudyError::Failed(format!("particle-free potential: {e}")))?;

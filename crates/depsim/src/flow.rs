@@ -99,7 +99,7 @@ impl FlowParams {
                 report_divergence: false,
                 ..StokesOptions::default()
             },
-            dlm_rtol: 1e-10,
+            dlm_rtol: crate::scenario::DEFAULT_DLM_RTOL,
             barrier_cells: 1.0,
             barrier_factor: 4.0,
             advection: true,

@@ -262,17 +262,22 @@ impl MstOptions {
         }
     }
 
-    /// The defaults with the method a scenario's `[solver] mst` names.
+    /// The defaults with the method a scenario's `[solver] mst` names, and the patches'
+    /// solves to its `[solver] potential_rtol` if it gives one.
     pub fn for_scenario(sc: &crate::scenario::Scenario) -> Self {
         use crate::scenario::MstChoice;
-        MstOptions {
+        let mut o = MstOptions {
             method: match sc.solver.mst {
                 MstChoice::Patch => MstMethod::Patch,
                 MstChoice::Shell => MstMethod::Shell,
                 MstChoice::Surface => MstMethod::Surface,
             },
             ..Default::default()
+        };
+        if let Some(r) = sc.solver.potential_rtol {
+            o.patch.warm_rtol = r;
         }
+        o
     }
 }
 

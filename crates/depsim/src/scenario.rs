@@ -450,7 +450,18 @@ pub struct SolverConfig {
     pub stokes: StokesChoice,
     /// Relative tolerance of the Stokes step (of the energy of the velocity and the load).
     pub stokes_rtol: f64,
+    /// Relative residual of every potential solve (`[solver] potential_rtol`); None: each
+    /// solve's own default (`electrostatics::PotentialOptions`: 1e-8 from scratch, the time
+    /// loop's warm re-solves to `electrostatics::TIME_LOOP_WARM_RTOL`, the refined patches'
+    /// to `forces::patch::PatchOptions::warm_rtol`).
+    pub potential_rtol: Option<f64>,
+    /// Relative tolerance of the DLM step's multiplier CG (`[solver] dlm_rtol`).
+    pub dlm_rtol: f64,
 }
+
+/// `[solver] dlm_rtol` when not given: the rigid motion's residual below what the Stokes
+/// tolerance leaves in the trajectories.
+pub const DEFAULT_DLM_RTOL: f64 = 1e-10;
 
 /// `[solver] stokes_rtol` when not given, for MINRES and Uzawa: measured not to show in
 /// trajectories (docs/BENCHMARKS.md: fig. 9's first 400 steps with MINRES at 1e-5 and 1e-7
@@ -2171,6 +2182,44 @@ permittivity = 60.0
                 "1e-4 with gmres",
                 "1e-5 with the other",
             ],
+        );
+    }
+
+    #[test]
+    fn the_potential_and_dlm_tolerances_reach_their_solvers() {
+        use crate::electrostatics::{PotentialOptions, TIME_LOOP_WARM_RTOL};
+        let base = parse(BASE).unwrap();
+        assert_eq!(base.solver.potential_rtol, None);
+        assert_eq!(base.solver.dlm_rtol, DEFAULT_DLM_RTOL);
+        let o = PotentialOptions::time_loop_for(&base);
+        assert_eq!((o.rtol, o.warm_rtol), (1e-8, Some(TIME_LOOP_WARM_RTOL)));
+        let mst = crate::forces::MstOptions::for_scenario(&base);
+        assert_eq!(mst.patch.warm_rtol, 1e-6);
+        let tight = parse(&format!(
+            "{BASE}\n[solver]\npotential_rtol = 1e-13\ndlm_rtol = 1e-15"
+        ))
+        .unwrap();
+        assert_eq!(tight.solver.potential_rtol, Some(1e-13));
+        assert_eq!(tight.solver.dlm_rtol, 1e-15);
+        let o = PotentialOptions::time_loop_for(&tight);
+        assert_eq!((o.rtol, o.warm_rtol), (1e-13, Some(1e-13)));
+        let o = PotentialOptions::for_scenario(&tight);
+        assert_eq!((o.rtol, o.warm_rtol), (1e-13, Some(1e-13)));
+        let mst = crate::forces::MstOptions::for_scenario(&tight);
+        assert_eq!(mst.patch.warm_rtol, 1e-13);
+        // The file written back with the run reads as the same scenario.
+        let text =
+            toml::to_string(&crate::scenario::file::ScenarioFile::from_scenario(&tight)).unwrap();
+        assert_eq!(parse(&text).unwrap().solver, tight.solver);
+        refused(
+            &format!("{BASE}\n[solver]\npotential_rtol = 1e-3"),
+            "solver.potential_rtol",
+            &["0.001", "[1e-14, 1e-4]", "1e-8 for a solve from scratch"],
+        );
+        refused(
+            &format!("{BASE}\n[solver]\ndlm_rtol = 1e-16"),
+            "solver.dlm_rtol",
+            &["1e-16", "[1e-15, 1e-6]", "1e-10"],
         );
     }
 }

@@ -470,16 +470,16 @@ fn electric_stage(
     }
     let mut free = sc.clone();
     free.particles.clear();
-    let mut es0 =
-        PotentialSolver::for_scenario(&free, PotentialOptions::default()).map_err(field_err)?;
+    let mut es0 = PotentialSolver::for_scenario(&free, PotentialOptions::for_scenario(sc))
+        .map_err(field_err)?;
     es0.solve(false)
         .map_err(|e| SetupError::Failed(format!("particle-free potential: {e}")))?;
     if model == ForceModel::Pd {
         return Ok((Electric::Pd, Some(es0)));
     }
     if es0.is_complex() {
-        let mut es =
-            AcElectrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
+        let mut es = AcElectrostatics::for_scenario(sc, PotentialOptions::time_loop_for(sc))
+            .map_err(field_err)?;
         if solve_with_particles {
             es.solve(false)
                 .map_err(|e| SetupError::Failed(format!("potential with the particles: {e}")))?;
@@ -494,7 +494,7 @@ fn electric_stage(
         ));
     }
     let mut es =
-        Electrostatics::for_scenario(sc, PotentialOptions::time_loop()).map_err(field_err)?;
+        Electrostatics::for_scenario(sc, PotentialOptions::time_loop_for(sc)).map_err(field_err)?;
     if solve_with_particles {
         es.solve(false)
             .map_err(|e| SetupError::Failed(format!("potential with the particles: {e}")))?;
@@ -891,6 +891,7 @@ fn flow_params(sc: &Scenario) -> FlowParams {
         }
     }
     params.stokes.rtol = sc.solver.stokes_rtol;
+    params.dlm_rtol = sc.solver.dlm_rtol;
     params.stokes.outlet = sc.inflow.map(|i| i.outlet());
     params
 }

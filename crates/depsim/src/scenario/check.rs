@@ -14,7 +14,7 @@ use super::file::{
 use super::{
     arr, default_stokes_rtol, fail, num, sig, Domain, Electrode, FieldConfig, Fluid, ForceModel,
     Inflow, Injection, MstChoice, OutputConfig, Particle, Res, Scenario, ScenarioError, Shell,
-    SolverConfig, StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_GMRES_RTOL,
+    SolverConfig, StokesChoice, TimeConfig, Wall, WallMotion, DEFAULT_DLM_RTOL, DEFAULT_GMRES_RTOL,
     DEFAULT_STOKES_RTOL, MAX_CELLS_AXIS, MAX_CELLS_TOTAL, MAX_SIZE, MAX_VOLTAGE, MIN_SIZE,
 };
 use toml::{Table, Value};
@@ -162,6 +162,8 @@ const RULES: &[(&str, Rule)] = &[
     ("solver.mst", Rule::Str),
     ("solver.stokes", Rule::Str),
     ("solver.stokes_rtol", Rule::Number(Bound::Positive, "")),
+    ("solver.potential_rtol", Rule::Number(Bound::Positive, "")),
+    ("solver.dlm_rtol", Rule::Number(Bound::Positive, "")),
     ("output", Rule::Table),
     ("output.every", Rule::Integer(1, i64::MAX, "steps")),
     (
@@ -716,6 +718,39 @@ impl Checker<'_> {
                 ),
             ));
         }
+        let potential_rtol = match s.potential_rtol {
+            Some(r) => {
+                let r = self.number("solver.potential_rtol", r)?;
+                if !(1e-14..=1e-4).contains(&r) {
+                    return Err(fail(
+                        "solver.potential_rtol",
+                        format!(
+                            "solver.potential_rtol = {}: must be in [1e-14, 1e-4] (omitted: \
+                             1e-8 for a solve from scratch, {:e} for the time \
+                             loop's warm re-solves)",
+                            num(r),
+                            crate::electrostatics::TIME_LOOP_WARM_RTOL
+                        ),
+                    ));
+                }
+                Some(r)
+            }
+            None => None,
+        };
+        let dlm_rtol = match s.dlm_rtol {
+            Some(r) => self.number("solver.dlm_rtol", r)?,
+            None => DEFAULT_DLM_RTOL,
+        };
+        if !(1e-15..=1e-6).contains(&dlm_rtol) {
+            return Err(fail(
+                "solver.dlm_rtol",
+                format!(
+                    "solver.dlm_rtol = {}: must be in [1e-15, 1e-6] (default \
+                     {DEFAULT_DLM_RTOL:e})",
+                    num(dlm_rtol)
+                ),
+            ));
+        }
         let output = OutputConfig {
             every: self.integer("output.every", f.output.every)? as usize,
             checkpoint_every: self.integer("output.checkpoint_every", f.output.checkpoint_every)?
@@ -738,6 +773,8 @@ impl Checker<'_> {
                 mst,
                 stokes,
                 stokes_rtol,
+                potential_rtol,
+                dlm_rtol,
             },
             output,
         })

@@ -330,7 +330,7 @@ impl Default for TimeFile {
 }
 
 /// `[solver]`: the force model, the MST integral, the Stokes solver and its tolerance (the
-/// solver's default when omitted: `super::default_stokes_rtol`). The choices are names,
+/// solver's default when omitted: `super::default_stokes_rtol`), the potential's tolerance. The choices are names,
 /// checked against their lists by `super::check`.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
@@ -347,6 +347,12 @@ pub struct SolverFile {
     /// Relative tolerance of the Stokes step (the solver's default when omitted).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stokes_rtol: Option<f64>,
+    /// Relative residual of every potential solve (each solve's default when omitted).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub potential_rtol: Option<f64>,
+    /// Relative tolerance of the DLM step's multiplier CG (1e-10 when omitted).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dlm_rtol: Option<f64>,
 }
 
 /// `[output]`: steps between flow snapshots and between checkpoints.
@@ -442,6 +448,8 @@ impl ScenarioFile {
                 mst: Some(sc.solver.mst.name().to_string()),
                 stokes: Some(sc.solver.stokes.name().to_string()),
                 stokes_rtol: Some(sc.solver.stokes_rtol),
+                potential_rtol: sc.solver.potential_rtol,
+                dlm_rtol: Some(sc.solver.dlm_rtol),
             },
             output: OutputFile {
                 every: sc.output.every as i64,
