@@ -484,16 +484,7 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
     }
     if !args.json {
         for v in &values {
-            println!(
-                "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V, E = ({:.6e}, {:.6e}, {:.6e}) V/m, |E| = {:.6e} V/m, grad|E|^2 = ({:.6e}, {:.6e}, {:.6e}) V^2/m^3",
-                v.point[0], v.point[1], v.point[2], v.phi, v.e[0], v.e[1], v.e[2], v.abs_e, v.grad_e2[0], v.grad_e2[1], v.grad_e2[2]
-            );
-            if let (Some(p), Some(e)) = (v.phi_im, v.e_im) {
-                println!(
-                    "      imaginary parts (RMS phasors; |E| above is sqrt(E . E^*)): phi = {p:.6e} V, E = ({:.6e}, {:.6e}, {:.6e}) V/m",
-                    e[0], e[1], e[2]
-                );
-            }
+            print_probe(v);
         }
     }
     let particles: Vec<serde_json::Value> = sc
@@ -560,4 +551,18 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         println!("{}", serde_json::to_string_pretty(&json).unwrap());
     }
     Ok(())
+}
+
+/// The probe lines of `depsim field` (serially and on MPI ranks).
+pub(crate) fn print_probe(v: &PointField) {
+    println!(
+        "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V, E = ({:.6e}, {:.6e}, {:.6e}) V/m, |E| = {:.6e} V/m, grad|E|^2 = ({:.6e}, {:.6e}, {:.6e}) V^2/m^3",
+        v.point[0], v.point[1], v.point[2], v.phi, v.e[0], v.e[1], v.e[2], v.abs_e, v.grad_e2[0], v.grad_e2[1], v.grad_e2[2]
+    );
+    if let (Some(p), Some(e)) = (v.phi_im, v.e_im) {
+        println!(
+            "      imaginary parts (RMS phasors; |E| above is sqrt(E . E^*)): phi = {p:.6e} V, E = ({:.6e}, {:.6e}, {:.6e}) V/m",
+            e[0], e[1], e[2]
+        );
+    }
 }

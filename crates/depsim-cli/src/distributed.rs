@@ -11,10 +11,12 @@ use crate::app::{self, AppError, FieldArgs};
 use depsim::electrostatics::{PotentialOptions, PotentialSolver};
 use depsim::mesh::Mesh;
 use depsim::output::vtu::{write_vtu, PointData};
+use depsim_mpi::field::SlabField;
 use depsim_mpi::potential::{gather_rows_on_root, KernelSeconds, PhasorPotential, SlabComm};
 use depsim_mpi::slab::Slab;
 use mpi::traits::*;
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 const AXES: [&str; 3] = ["x", "y", "z"];
 
@@ -225,8 +227,18 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         solve_s.iter().cloned().fold(0.0, f64::max),
     ));
 
+    // Without particles the field, each rank on its slab (the serial recovery); with them
+    // the potential only: beside a particle the recovery averages over two cells each way,
+    // which the field mesh does not hold across a cut.
+    let t = Instant::now();
+    let field = sc
+        .particles
+        .is_empty()
+        .then(|| SlabField::recover(&pp, &mut comm));
+    let recovery_s = per_rank(&mut comm, t.elapsed().as_secs_f64());
+
     // Probe values (the real part, the imaginary part, 1): the rank owning each point's cell
-    // gives them.
+    // gives them; with the field all of it.
     let mut pv = vec![0.0; 3 * probes.len()];
     for (k, &x) in probes.iter().enumerate() {
         for (j, p) in pp.parts.iter().enumerate() {
@@ -237,10 +249,18 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         }
     }
     comm.sum(&mut pv);
+    let probe_fields = field.as_ref().map(|f| f.at_points(&probes, &mut comm));
 
-    // The potential: each rank its own cells.
+    // The potential (and the field): each rank its own cells.
     let piece = |r: usize| format!("field_{r:04}.vtu");
-    let written = write_piece(&pp, &out.join(piece(rank)));
+    let abs_e_max = match &field {
+        Some(f) => {
+            let owned = f.on_owned_mesh(&f.field.abs_e_nodes());
+            comm.max(owned.iter().cloned().fold(0.0, f64::max))
+        }
+        None => 0.0,
+    };
+    let written = write_piece(&pp, field.as_ref(), abs_e_max, &out.join(piece(rank)));
     agree(&mut comm, written)?;
 
     let check = match extra.check_serial {
@@ -279,6 +299,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                     "setup_bytes_sent": setup_sent[r] as u64,
                     "setup_seconds": setup_s[r],
                     "solve_seconds": solve_s[r],
+                    "recovery_seconds": field.as_ref().map(|_| recovery_s[r]),
                     "solve_seconds_by_kernel": seconds
                         .iter()
                         .map(|(name, v)| (name.to_string(), serde_json::json!(v[r])))
@@ -290,6 +311,10 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             .iter()
             .enumerate()
             .map(|(k, x)| {
+                if let Some(Some(c)) = probe_fields.as_ref().map(|p| &p[k]) {
+                    // The serial field.json's probe.
+                    return serde_json::to_value(c.field).expect("JSON of plain values");
+                }
                 let found = pv[3 * k + 2] == 1.0;
                 let mut v = serde_json::json!({
                     "point": x,
@@ -329,15 +354,20 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "probes": probes_json,
             "ranks": ranks,
             "check_serial": check,
-            "not_computed": "on MPI ranks depsim field gives the potential only: no recovered E or grad|E|^2, no forces, no pictures yet",
+            "not_computed": if field.is_some() {
+                "on MPI ranks depsim field gives no forces and no pictures"
+            } else {
+                "on MPI ranks depsim field of a scenario with particles gives the potential only: no recovered E or grad|E|^2 (beside a particle the recovery reads two cells each way, more than a rank holds across a cut), no forces, no pictures"
+            },
             "pieces": (0..size).map(piece).collect::<Vec<_>>(),
         });
         let text = serde_json::to_string_pretty(&json).expect("JSON of plain values");
         let pieces: Vec<String> = (0..size).map(piece).collect();
-        let arrays: &[(&str, usize)] = if complex {
-            &[("phi [V]", 1), ("phi_im [V]", 1)]
-        } else {
-            &[("phi [V]", 1)]
+        let arrays: &[(&str, usize)] = match (field.is_some(), complex) {
+            (false, false) => &[("phi [V]", 1)],
+            (false, true) => &[("phi [V]", 1), ("phi_im [V]", 1)],
+            (true, false) => &FIELD_ARRAYS[..5],
+            (true, true) => &FIELD_ARRAYS,
         };
         write_pvtu(&out.join("field.pvtu"), &pieces, arrays)
             .and_then(|_| app::write_whole(&out.join("field.json"), text.as_bytes()))
@@ -352,6 +382,10 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             println!("{text}");
         } else {
             for (k, x) in probes.iter().enumerate() {
+                if let Some(Some(c)) = probe_fields.as_ref().map(|p| &p[k]) {
+                    app::print_probe(&c.field);
+                    continue;
+                }
                 println!(
                     "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V{}",
                     x[0],
@@ -408,9 +442,28 @@ pub(crate) fn write_owned_piece(
     write_vtu(path, &points, &own.all_tets(), fields, &[])
 }
 
+/// The point arrays of a piece with the field, the serial field.vtu's: the first five for a
+/// real field, all seven for an AC one.
+const FIELD_ARRAYS: [(&str, usize); 7] = [
+    ("phi [V]", 1),
+    ("E [V/m]", 3),
+    ("abs_E [V/m]", 1),
+    ("log10_abs_E", 1),
+    ("grad_E2 [V^2/m^3]", 3),
+    ("phi_im [V]", 1),
+    ("E_im [V/m]", 3),
+];
+
 /// This rank's cells with the potential at their nodes (an AC field's imaginary part as
-/// "phi_im [V]", the serial field.vtu's name), in global coordinates.
-fn write_piece(pp: &PhasorPotential, path: &Path) -> Result<(), AppError> {
+/// "phi_im [V]", the serial field.vtu's name), and with `field` the recovered E, |E|,
+/// log10 |E| (floored at 1e-6 of `abs_e_max`, the largest |E| of all ranks, as the serial
+/// file's), grad|E|^2 and an AC field's Im E, in global coordinates.
+fn write_piece(
+    pp: &PhasorPotential,
+    field: Option<&SlabField>,
+    abs_e_max: f64,
+    path: &Path,
+) -> Result<(), AppError> {
     let dp = &pp.parts[0];
     let parts: Vec<Vec<f64>> = pp
         .parts
@@ -423,11 +476,34 @@ fn write_piece(pp: &PhasorPotential, path: &Path) -> Result<(), AppError> {
                 .collect()
         })
         .collect();
-    let data: Vec<PointData> = ["phi [V]", "phi_im [V]"]
-        .iter()
-        .zip(&parts)
-        .map(|(name, v)| PointData::Scalar(name, v))
-        .collect();
+    let mut data: Vec<PointData> = vec![PointData::Scalar(FIELD_ARRAYS[0].0, &parts[0])];
+    let vectors;
+    let scalars;
+    if let Some(f) = field {
+        let abs_e = f.on_owned_mesh(&f.field.abs_e_nodes());
+        let floor = abs_e_max.max(f64::MIN_POSITIVE) * 1e-6;
+        let log_e: Vec<f64> = abs_e.iter().map(|v| v.max(floor).log10()).collect();
+        vectors = [
+            f.on_owned_mesh(&f.field.e),
+            f.on_owned_mesh(&f.field.grad_e2),
+            if f.is_complex() {
+                f.on_owned_mesh(&f.field.e_im)
+            } else {
+                Vec::new()
+            },
+        ];
+        scalars = [abs_e, log_e];
+        data.push(PointData::Vector(FIELD_ARRAYS[1].0, &vectors[0]));
+        data.push(PointData::Scalar(FIELD_ARRAYS[2].0, &scalars[0]));
+        data.push(PointData::Scalar(FIELD_ARRAYS[3].0, &scalars[1]));
+        data.push(PointData::Vector(FIELD_ARRAYS[4].0, &vectors[1]));
+        if f.is_complex() {
+            data.push(PointData::Scalar(FIELD_ARRAYS[5].0, &parts[1]));
+            data.push(PointData::Vector(FIELD_ARRAYS[6].0, &vectors[2]));
+        }
+    } else if let Some(im) = parts.get(1) {
+        data.push(PointData::Scalar(FIELD_ARRAYS[5].0, im));
+    }
     write_owned_piece(&dp.slab, &dp.global, path, &data)
         .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))
 }

@@ -1,9 +1,10 @@
 //! The particles of `depsim run` on MPI ranks (`mpi_run`): every rank holds every particle
 //! and steps them with `DistributedFlow::step_with_particles` (`depsim_mpi::particles`).
-//! Their loads are the serial PD run's: rank 0 holds the particle-free field recovered from
-//! the gathered potential (`FieldSolution::recover`, or `recover_complex` from both parts of
-//! an AC field, as the serial run's `es0.field()`) and evaluates the point-dipole force and
-//! torque (an AC field's electrorotation torque) at the centres (`simulation::pd_wrenches`).
+//! Their loads are the serial PD run's: every rank holds the particle-free field recovered on
+//! its slab (`depsim_mpi::field::SlabField`: the serial recovery, of both parts of an AC
+//! field too), the field at the centres comes from the ranks owning them (one all-reduction),
+//! and rank 0 evaluates the point-dipole force and torque (an AC field's electrorotation
+//! torque) from it (`simulation::pd_wrenches`, the serial arithmetic).
 //! With the Maxwell stress rank 0 holds the serial run's electric stage
 //! (`simulation::ElectricStage`: the potential with the particles re-solved every step, the
 //! refined patches, the AC potential) and evaluates it at the particles' positions, which every
@@ -21,10 +22,8 @@
 use crate::app::AppError;
 use crate::run::SavedRun;
 use depsim::checkpoint::Checkpoint;
-use depsim::electrostatics::FieldSolution;
 use depsim::forces::ElectricForces;
 use depsim::linalg::vec3::{norm, sub};
-use depsim::mesh::Mesh;
 use depsim::particles::{RigidBody, Wrench};
 use depsim::resources::{check_memory, FLOW_RUN_BYTES_PER_NODE, RUN_BYTES_PER_NODE};
 use depsim::scenario::{ForceModel, Particle, Scenario};
@@ -33,6 +32,7 @@ use depsim::simulation::{
     departure_values, due_injections, final_states_of, past_outlet, pd_force_rule, pd_wrenches,
     save_injections, Departure, ElectricStage, MstDiagnostics, RunTimes, BODY_VALUES,
 };
+use depsim_mpi::field::SlabField;
 use depsim_mpi::flow::DistributedFlow;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
 use depsim_mpi::potential::SlabComm;
@@ -40,17 +40,6 @@ use serde_json::{json, Value};
 use std::time::Instant;
 
 pub(crate) use crate::run::TRAJECTORIES_HEADER;
-
-/// The particle-free field of the gathered potential `phi` (a real field's, or an AC field's
-/// real and imaginary parts), recovered as the serial run's `es0.field()`:
-/// `FieldSolution::recover`, or `recover_complex` (E of both parts, grad(E . E^*) and the
-/// twist term of the electrorotation torque), with no particles.
-fn free_field(mesh: &Mesh, phi: &[Vec<f64>]) -> FieldSolution {
-    match phi {
-        [re, im] => FieldSolution::recover_complex(mesh, re, im, &[]),
-        parts => FieldSolution::recover(mesh, &parts[0], &[]),
-    }
-}
 
 /// What the particles of a run accumulate over its steps.
 #[derive(Default)]
@@ -89,8 +78,8 @@ pub(crate) struct RunParticles {
     waits: usize,
     /// The scenario as given.
     scenario: Scenario,
-    /// The particle-free field and the PD force rule (rank 0, PD runs).
-    pd: Option<(FieldSolution, ElectricForces)>,
+    /// The particle-free field on this rank's slab and the PD force rule (PD runs).
+    pd: Option<(SlabField, ElectricForces)>,
     pd_run: bool,
     /// The serial run's electric stage (rank 0 of a Maxwell-stress run: the potential with
     /// the particles solved there, the Stokes step on every rank).
@@ -103,15 +92,14 @@ pub(crate) struct RunParticles {
 }
 
 impl RunParticles {
-    /// The scenario's particles at their starting positions on `flow`'s mesh; `phi`: the
-    /// gathered particle-free potential (rank 0 of a PD run; an AC field's real and
-    /// imaginary parts). On `rank` 0 of a Maxwell-stress run the serial electric stage is set
-    /// up, its potential with the particles solved unless `resume` (the checkpoint brings it).
+    /// The scenario's particles at their starting positions on `flow`'s mesh; `field`: the
+    /// particle-free field on this rank's slab (PD runs with electrodes). On `rank` 0 of a
+    /// Maxwell-stress run the serial electric stage is set up, its potential with the
+    /// particles solved unless `resume` (the checkpoint brings it).
     pub fn new(
         sc: &Scenario,
         flow: &DistributedFlow,
-        mesh: &Mesh,
-        phi: Option<&[Vec<f64>]>,
+        field: Option<SlabField>,
         rank: usize,
         resume: bool,
     ) -> Result<RunParticles, AppError> {
@@ -135,9 +123,9 @@ impl RunParticles {
         } else {
             None
         };
-        let pd = match phi {
-            Some(phi) if pd_run => Some((
-                free_field(mesh, phi),
+        let pd = match field {
+            Some(f) if pd_run => Some((
+                f,
                 pd_force_rule(sc).map_err(|e| AppError::failed(e.to_string()))?,
             )),
             _ => None,
@@ -319,17 +307,41 @@ impl RunParticles {
         })
     }
 
-    /// The electric (rank 0's PD, broadcast) and external loads on the particles in the box.
+    /// The electric (rank 0's PD or Maxwell stress, broadcast) and external loads on the
+    /// particles in the box.
     fn loads(&mut self, comm: &mut SlabComm) -> Result<Vec<Wrench>, String> {
         let n = self.bodies.len();
         // Six numbers a particle and a last one that says whether rank 0's evaluation failed.
         let mut flat = vec![0.0; 6 * n + 1];
         let mut failure = None;
-        // Rank 0's evaluation (the other ranks hold neither the field nor the stage).
+        // The point dipole's field at the centres, from the ranks holding them (collective).
+        let centres: Vec<[f64; 3]> = self.bodies.iter().map(|b| b.center).collect();
+        let samples = match &self.pd {
+            Some((f, _)) if self.pd_run => Some(f.at_points(&centres, comm)),
+            _ => None,
+        };
+        // Rank 0's evaluation (the other ranks hold no Maxwell-stress stage).
         let tt = &mut self.totals;
-        let mine = if self.pd_run {
-            let pd = self.pd.as_ref();
-            pd.map(|(f0, rule)| pd_wrenches(&self.present, &self.bodies, f0, rule))
+        let mine = if self.pd_run && comm.rank_size().0 == 0 {
+            self.pd.as_ref().zip(samples).map(|((f, rule), s)| {
+                let s: Vec<_> = s
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, c)| {
+                        c.ok_or_else(|| {
+                            format!("particle {i}: centre outside the particle-free field's box")
+                        })
+                    })
+                    .collect::<Result<_, _>>()?;
+                pd_wrenches(
+                    &self.present,
+                    &self.bodies,
+                    &s,
+                    f.is_complex(),
+                    &f.global,
+                    rule,
+                )
+            })
         } else if self.mst_run {
             self.electric.as_mut().map(|es| {
                 es.wrenches(

@@ -43,6 +43,7 @@ use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
+use depsim_mpi::field::SlabField;
 use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
 use depsim_mpi::potential::{PhasorPotential, SlabComm};
 use serde_json::json;
@@ -405,16 +406,23 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
         let info = agree(&mut comm, info)?;
-        let phi = dp
-            .gather_phi(&comm)
-            .map_err(|e| AppError::failed(format!("potential: {e}")));
-        Some((info, agree(&mut comm, phi)?))
+        // The point dipole's field, each rank on its slab; the Maxwell stress without
+        // particles writes the potential into its checkpoints, gathered on rank 0.
+        let field = (sc.solver.force == ForceModel::Pd && has_particles)
+            .then(|| SlabField::recover(&dp, &mut comm));
+        let phi = if sc.solver.force == ForceModel::Mst {
+            dp.gather_phi(&comm)
+                .map_err(|e| AppError::failed(format!("potential: {e}")))
+        } else {
+            Ok(None)
+        };
+        Some((info, agree(&mut comm, phi)?, field))
     } else {
         None
     };
-    let (potential, phi) = match potential {
-        Some((i, phi)) => (Some(i), phi),
-        None => (None, None),
+    let (potential, phi, field) = match potential {
+        Some((i, phi, field)) => (Some(i), phi, field),
+        None => (None, None, None),
     };
     let mesh =
         depsim::electrostatics::scenario_mesh(sc).map_err(|e| AppError::input(e.to_string()));
@@ -445,7 +453,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         Ok(None)
     } else {
         let resume = l.resume.is_some();
-        RunParticles::new(sc, &flow, &mesh, phi.as_deref(), rank, resume).and_then(|mut p| {
+        RunParticles::new(sc, &flow, field, rank, resume).and_then(|mut p| {
             if let Some(c) = &l.resume {
                 p.restore(c).map_err(|e| {
                     AppError::input(format!(

@@ -1,23 +1,28 @@
 //! The point-dipole force of a run on MPI ranks against the serial run's, under `mpirun -n P`:
 //! the particle-free potential of `SCENARIO` solved to `rtol` on the ranks (`PhasorPotential`:
 //! the scenario's real problem, or for an AC field its real and imaginary parts, two real
-//! problems) and gathered on rank 0 (`gather_phi`), the field recovered there
-//! (`FieldSolution::recover`, `recover_complex` for an AC field) and the PD force and torque
-//! evaluated at the scenario's particles and at copies of them moved along the slab axis
-//! across the box (`simulation::pd_wrenches`, as `depsim run` on ranks does), against the
+//! problems), its field recovered on each rank's slab (`SlabField`) and sampled at the
+//! scenario's particles and at copies of them moved along the slab axis across the box, on the
+//! cuts between the slabs and a third of a cell below them among them (`SlabField::at_points`), and the PD force and torque
+//! from those samples (`simulation::pd_wrenches`, as `depsim run` on ranks does), against the
 //! serial particle-free potential solved to the same `rtol` (`PotentialSolver`: the complex
 //! solver for an AC field) and its field (`PotentialSolver::field`, as the serial PD run's).
 //! Rank 0 prints the largest difference of the potential at the nodes relative to the largest
-//! |phi| (each part), of the force relative to the largest force and of the torque relative to
-//! the largest torque, and fails above `bound` (or if an AC field gives no torque).
+//! |phi| (each part, gathered on rank 0), of the force relative to the largest force and of the
+//! torque relative to the largest torque, and fails above `bound` (or if an AC field gives no
+//! torque). Apart from the solves: the slabs' samples against the serial recovery of the
+//! gathered potential at the same points (E, grad|E|^2 and the twist relative to their
+//! largest), which must agree to 1e-12 (rounding: the slabs' coordinates are shifted).
 //!
 //! `pd_check SCENARIO [rtol] [bound]` (defaults 1e-12 and 1e-9).
 
 use depsim::electrostatics::{FieldSolution, PotentialOptions, PotentialSolver};
+use depsim::forces::CentreField;
 use depsim::linalg::vec3;
 use depsim::particles::RigidBody;
 use depsim::scenario::Scenario;
 use depsim::simulation::{pd_force_rule, pd_wrenches};
+use depsim_mpi::field::SlabField;
 use depsim_mpi::potential::{PhasorPotential, SlabComm};
 
 fn main() {
@@ -55,17 +60,28 @@ fn main() {
         );
     }
     let axis = dp.parts[0].slab.axis;
-    let Some(phi) = dp.gather_phi(&comm).expect("the gathered potential") else {
-        return;
-    };
-    // The scenario's particles, and copies moved along the slab axis to 0.2, 0.4, 0.6, 0.8
-    // of the box (across the cuts).
-    let size_axis = sc.domain.size[axis];
+    let field = SlabField::recover(&dp, &mut comm);
+    // The scenario's particles, copies moved along the slab axis to 0.2, 0.4, 0.6, 0.8 of the
+    // box (across the cuts) and onto and just below every cut between the slabs.
+    let mesh = depsim::electrostatics::scenario_mesh(&sc).expect("the mesh");
+    let lines = &mesh.axes[axis].lines;
+    // Each cut, and a third of a cell below it (in the top cell of the slab below, whose
+    // upper nodes' field reads the planes the rank above sends).
+    let cuts: Vec<f64> = (1..size)
+        .flat_map(|r| {
+            let c = depsim_mpi::slab::cell_range(mesh.cells()[axis], size, r).start;
+            [lines[c], lines[c] - (lines[c] - lines[c - 1]) / 3.0]
+        })
+        .collect();
     let templates = sc.particles.clone();
-    for f in [0.2, 0.4, 0.6, 0.8] {
+    for at in [0.2, 0.4, 0.6, 0.8]
+        .map(|f| f * sc.domain.size[axis])
+        .iter()
+        .chain(&cuts)
+    {
         for p in &templates {
             let mut q = p.clone();
-            q.center[axis] = f * size_axis;
+            q.center[axis] = *at;
             sc.particles.push(q);
         }
     }
@@ -74,14 +90,66 @@ fn main() {
         .iter()
         .map(|p| RigidBody::new(p.center, p.radius, p.density))
         .collect();
+    let centres: Vec<[f64; 3]> = bodies.iter().map(|b| b.center).collect();
+    let samples: Vec<CentreField> = field
+        .at_points(&centres, &mut comm)
+        .into_iter()
+        .map(|c| c.expect("every centre in the box"))
+        .collect();
+    let Some(phi) = dp.gather_phi(&comm).expect("the gathered potential") else {
+        return;
+    };
     let rule = pd_force_rule(&sc).expect("the PD rule");
-    let mesh = depsim::electrostatics::scenario_mesh(&sc).expect("the mesh");
-    let ranks_field = match &phi[..] {
+    let on_ranks =
+        pd_wrenches(&sc, &bodies, &samples, dp.is_complex(), &mesh, &rule).expect("the PD force");
+    // The slabs' recovery against the serial recovery of the same nodal potential.
+    let gathered_field = match &phi[..] {
         [re] => FieldSolution::recover(&mesh, re, &[]),
         [re, im] => FieldSolution::recover_complex(&mesh, re, im, &[]),
         _ => unreachable!("one or two parts"),
     };
-    let on_ranks = pd_wrenches(&sc, &bodies, &ranks_field, &rule).expect("the PD force");
+    let same: Vec<CentreField> = centres
+        .iter()
+        .map(|&x| CentreField::sample(&gathered_field, x).expect("in the box"))
+        .collect();
+    let rel = |get: &dyn Fn(&CentreField) -> [f64; 3]| {
+        let scale = same
+            .iter()
+            .map(|c| vec3::norm(get(c)))
+            .fold(0.0f64, f64::max);
+        let d = samples
+            .iter()
+            .zip(&same)
+            .map(|(a, b)| vec3::dist(get(a), get(b)))
+            .fold(
+                0.0f64,
+                |m, v| if v.is_nan() { f64::INFINITY } else { m.max(v) },
+            );
+        if scale > 0.0 {
+            d / scale
+        } else {
+            d
+        }
+    };
+    let recovery = [
+        rel(&|c| c.field.e),
+        rel(&|c| c.field.grad_e2),
+        rel(&|c| c.twist.unwrap_or([0.0; 3])),
+    ];
+    println!(
+        "{size} ranks: the field on the slabs at {} points ({} on and below the cuts) against the serial \
+         recovery of the gathered potential: E {:.2e}, grad|E|^2 {:.2e}, twist {:.2e} of \
+         their largest (bound 1e-12)",
+        centres.len(),
+        cuts.len() * templates.len(),
+        recovery[0],
+        recovery[1],
+        recovery[2]
+    );
+    assert!(
+        recovery.iter().all(|&r| r <= 1e-12),
+        "the field on the slabs differs from the serial recovery: {recovery:?}"
+    );
     let mut serial = PotentialSolver::for_scenario(&free, opts).expect("the serial set-up");
     let sinfo = serial.solve(false).expect("the serial solve");
     let serial_field = serial.field();
@@ -106,7 +174,19 @@ fn main() {
             d.fold(0.0f64, f64::max) / scale_phi
         })
         .collect();
-    let want = pd_wrenches(&sc, &bodies, &serial_field, &rule).expect("the serial PD force");
+    let serial_samples: Vec<CentreField> = centres
+        .iter()
+        .map(|&x| CentreField::sample(&serial_field, x).expect("in the box"))
+        .collect();
+    let want = pd_wrenches(
+        &sc,
+        &bodies,
+        &serial_samples,
+        serial_field.is_complex(),
+        &mesh,
+        &rule,
+    )
+    .expect("the serial PD force");
     let largest = |k: usize| {
         want.iter()
             .map(|w| vec3::norm(if k == 0 { w.0 } else { w.1 }))

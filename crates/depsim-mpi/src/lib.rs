@@ -5,7 +5,8 @@
 //! P1 vertices); `coarse`: the global coarse grid of the two-level preconditioners and its
 //! interpolation at a rank's nodes; `rigid`, the particles' rigid-body operator on a slab. These
 //! without MPI. With the feature `mpi`: `potential`,
-//! the distributed potential solve on them; `stokes`, the distributed Stokes step; `flow`,
+//! the distributed potential solve on them; `field`, the particle-free field recovered on
+//! each slab and sampled where it is held; `stokes`, the distributed Stokes step; `flow`,
 //! the flow step (the Stokes step and the advection); `particles`, the step with particles
 //! replicated on every rank (their loads, the rigid-body operator in the Stokes step, the
 //! DLM step, the move).
@@ -14,6 +15,8 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod coarse;
+#[cfg(feature = "mpi")]
+pub mod field;
 #[cfg(feature = "mpi")]
 pub mod flow;
 #[cfg(feature = "mpi")]

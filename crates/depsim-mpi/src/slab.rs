@@ -403,6 +403,92 @@ impl Slab {
     }
 }
 
+/// The field's recovery on a slab (`crate::field`, with MPI): the serial recovery's fit
+/// reads the 5 x 5 x 5 block of P2 nodes around each node, two planes each way, shifted inwards
+/// only at the box's walls. The nodes of the owned cells (planes `2 c0 ..= 2 c1`) therefore
+/// read the planes `2 c0 - 2 ..= 2 c1 + 2`: the local nodes (owned planes and ghosts) and the
+/// two planes above the ghost plane, owned by the rank above (it owns at least four). They are
+/// recovered on the mesh of the local cells and the cell above (the field mesh), so that their
+/// blocks are centred as on the global mesh; the field mesh's lowest pair of planes (the
+/// local mesh's, below the ghosts) holds no potential and its recovered values are never
+/// read.
+impl Slab {
+    /// The cells of the field mesh along the axis: the local cells and the one above (none
+    /// at the upper wall).
+    pub fn field_cells(&self) -> Range<usize> {
+        let n = self.global_cells[self.axis];
+        self.local_cells.start..(self.cells.end + 1).min(n)
+    }
+
+    /// The field mesh: the global mesh's lines, along the axis those of
+    /// [`Slab::field_cells`], shifted to start at 0 by [`Slab::offset`] (as the local mesh).
+    pub fn field_mesh(&self, global: &Mesh) -> Mesh {
+        self.sub_mesh(global, self.field_cells())
+    }
+
+    /// The P2 node dimensions of the field mesh.
+    pub fn field_dims(&self) -> [usize; 3] {
+        let mut d = self.global_dims();
+        d[self.axis] = 2 * self.field_cells().len() + 1;
+        d
+    }
+
+    /// For each local node, its index on the field mesh (the field mesh's planes start with
+    /// the local mesh's).
+    pub fn field_nodes_of_local(&self) -> Vec<usize> {
+        let (l, f) = (self.local_dims(), self.field_dims());
+        (0..self.local_nodes())
+            .map(|n| {
+                let (i, j, k) = (n % l[0], (n / l[0]) % l[1], n / (l[0] * l[1]));
+                i + f[0] * (j + f[1] * k)
+            })
+            .collect()
+    }
+
+    /// The field mesh's nodes on its planes `planes` (indices along the axis), ascending.
+    pub fn field_plane_nodes(&self, planes: Range<usize>) -> Vec<usize> {
+        let f = self.field_dims();
+        let mut out = Vec::new();
+        for k in 0..f[2] {
+            for j in 0..f[1] {
+                for i in 0..f[0] {
+                    if planes.contains(&[i, j, k][self.axis]) {
+                        out.push(i + f[0] * (j + f[1] * k));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The exchange that completes the field mesh's potential (indices on the field mesh):
+    /// planes `2 c0 + 1`, `2 c0 + 2` to the rank below, planes `2 c1 + 1`, `2 c1 + 2` from the
+    /// rank above; nothing upwards.
+    pub fn field_halo(&self) -> Halo {
+        let start = 2 * self.local_cells.start;
+        let (c0, c1) = (2 * self.cells.start, 2 * self.cells.end);
+        Halo {
+            send_down: if self.rank > 0 {
+                self.field_plane_nodes(c0 + 1 - start..c0 + 3 - start)
+            } else {
+                Vec::new()
+            },
+            recv_up: if self.is_last() {
+                Vec::new()
+            } else {
+                self.field_plane_nodes(c1 + 1 - start..c1 + 3 - start)
+            },
+            ..Halo::default()
+        }
+    }
+
+    /// The cell of the field mesh holding global cell `c` (indices per axis).
+    pub fn field_cell(&self, mut c: [usize; 3]) -> [usize; 3] {
+        c[self.axis] -= self.local_cells.start;
+        c
+    }
+}
+
 /// Rows gathered from the ranks (each index of `idx` with `per` values of `val`, row after
 /// row) put in global order, one array after another: value `c` of the row of index `i` at
 /// `c * n + i`. Every index of `0..n` must come exactly once (the owned rows of all ranks).
@@ -888,6 +974,175 @@ mod tests {
         for n in 0..local.n_p2() {
             let (x, y) = (local.p2_point(n), mesh.p2_point(s.global_node(n)));
             assert!((x[2] + off - y[2]).abs() < 1e-14 && x[0] == y[0] && x[1] == y[1]);
+        }
+    }
+
+    /// Each rank's field recovered on its field mesh from its local nodes and the planes the
+    /// rank above sends ([`Slab::field_halo`]) is the global recovery at the nodes of its owned
+    /// cells, the field sampled in those cells the global field's sample there, for a real
+    /// and an AC potential, on uniform and graded lines cut along x and z. The planes the
+    /// field mesh holds no potential on are NaN: a block reading one shows.
+    #[test]
+    fn the_field_recovered_on_each_slab_is_the_global_recovery_in_its_cells() {
+        use depsim::electrostatics::FieldSolution;
+        use depsim::forces::CentreField;
+        let graded = |n: usize, len: f64| {
+            let mut x = vec![0.0];
+            for i in 0..n {
+                x.push(x[i] + len / n as f64 * (1.0 + 0.3 * ((i % 3) as f64 - 1.0)));
+            }
+            let l = x[n];
+            AxisLines::from_lines(x.iter().map(|v| v * len / l).collect()).unwrap()
+        };
+        let meshes = [
+            Mesh::uniform([1.2e-3, 0.5e-3, 0.4e-3], [12, 5, 4]),
+            Mesh::new([graded(5, 0.5e-3), graded(4, 0.4e-3), graded(11, 1.1e-3)]),
+        ];
+        for g in &meshes {
+            let cells = g.cells();
+            let re: Vec<f64> = (0..g.n_p2())
+                .map(|n| {
+                    let x = g.p2_point(n).map(|v| v * 1e3);
+                    (3.0 * x[0]).sin() * (2.0 * x[1]).cosh() + x[0] * x[2] * x[2]
+                })
+                .collect();
+            let im: Vec<f64> = (0..g.n_p2())
+                .map(|n| {
+                    let x = g.p2_point(n).map(|v| v * 1e3);
+                    (x[2] - x[1]).exp() - x[0] * x[1]
+                })
+                .collect();
+            let whole = [
+                FieldSolution::recover(g, &re, &[]),
+                FieldSolution::recover_complex(g, &re, &im, &[]),
+            ];
+            let scale = |v: &[[f64; 3]]| {
+                v.iter()
+                    .map(|a| a.iter().map(|x| x.abs()).fold(0.0, f64::max))
+                    .fold(0.0, f64::max)
+            };
+            let axis = slab_axis(cells);
+            for ranks in 1..=max_ranks(cells[axis]) {
+                let slabs: Vec<Slab> = (0..ranks)
+                    .map(|r| Slab::new(cells, ranks, r).unwrap())
+                    .collect();
+                for s in &slabs {
+                    let fdims = s.field_dims();
+                    let global_of_field = |n: usize| {
+                        let mut p = [
+                            n % fdims[0],
+                            (n / fdims[0]) % fdims[1],
+                            n / (fdims[0] * fdims[1]),
+                        ];
+                        p[axis] += 2 * s.local_cells.start;
+                        let d = s.global_dims();
+                        p[0] + d[0] * (p[1] + d[1] * p[2])
+                    };
+                    // The local nodes but the lowest pair of planes below the ghosts (never
+                    // read), then the planes from the rank above.
+                    let fill = |v: &[f64]| {
+                        let mut x = vec![f64::NAN; s.field_dims().iter().product()];
+                        let skip = if s.rank > 0 { 2 } else { 0 };
+                        let l = s.local_dims();
+                        for (n, &f) in s.field_nodes_of_local().iter().enumerate() {
+                            let q = [n % l[0], (n / l[0]) % l[1], n / (l[0] * l[1])][axis];
+                            if q >= skip {
+                                x[f] = v[s.global_node(n)];
+                            }
+                        }
+                        if !s.is_last() {
+                            let up = &slabs[s.rank + 1];
+                            let sent = up.field_halo().send_down;
+                            let recv = s.field_halo().recv_up;
+                            assert_eq!(sent.len(), recv.len());
+                            let ufd = up.field_dims();
+                            for (&a, &b) in sent.iter().zip(&recv) {
+                                let mut p =
+                                    [a % ufd[0], (a / ufd[0]) % ufd[1], a / (ufd[0] * ufd[1])];
+                                p[axis] += 2 * up.local_cells.start;
+                                let d = s.global_dims();
+                                x[b] = v[p[0] + d[0] * (p[1] + d[1] * p[2])];
+                                assert_eq!(global_of_field(b), p[0] + d[0] * (p[1] + d[1] * p[2]));
+                            }
+                        }
+                        x
+                    };
+                    let fm = s.field_mesh(g);
+                    let parts = [
+                        FieldSolution::recover(&fm, &fill(&re), &[]),
+                        FieldSolution::recover_complex(&fm, &fill(&re), &fill(&im), &[]),
+                    ];
+                    for (w, f) in whole.iter().zip(&parts) {
+                        let (se, sg) = (scale(&w.e), scale(&w.grad_e2));
+                        let planes = 2 * s.cells.start..=2 * s.cells.end;
+                        let mut worst = [0.0f64; 3];
+                        // NaN (a plane without potential read) counts as worst.
+                        let up = |w: &mut f64, d: f64| {
+                            *w = if d.is_nan() { f64::INFINITY } else { w.max(d) }
+                        };
+                        for n in 0..fm.n_p2() {
+                            let q = [
+                                n % fdims[0],
+                                (n / fdims[0]) % fdims[1],
+                                n / (fdims[0] * fdims[1]),
+                            ][axis];
+                            if !planes.contains(&(q + 2 * s.local_cells.start)) {
+                                continue;
+                            }
+                            let gn = global_of_field(n);
+                            for k in 0..3 {
+                                up(&mut worst[0], (f.e[n][k] - w.e[gn][k]).abs() / se);
+                                up(
+                                    &mut worst[1],
+                                    (f.grad_e2[n][k] - w.grad_e2[gn][k]).abs() / sg,
+                                );
+                                if w.is_complex() {
+                                    let st = scale(&w.twist);
+                                    up(&mut worst[2], (f.twist[n][k] - w.twist[gn][k]).abs() / st);
+                                }
+                            }
+                        }
+                        assert!(
+                            worst.iter().all(|&d| d <= 1e-13),
+                            "{ranks} ranks, rank {}: {worst:?}",
+                            s.rank
+                        );
+                        // Samples in the owned cells, located on the global mesh.
+                        for t in 0..40 {
+                            let u = |k: usize, a: f64| (t as f64 * a + 0.37 * k as f64).fract();
+                            let mut x: [f64; 3] = std::array::from_fn(|k| {
+                                u(k, [0.618, 0.414, 0.732][k]) * g.size()[k]
+                            });
+                            let lo = g.axes[axis].lines[s.cells.start];
+                            let hi = g.axes[axis].lines[s.cells.end];
+                            x[axis] = lo + u(3, 0.577) * (hi - lo);
+                            if t == 0 {
+                                x[axis] = lo;
+                            }
+                            let loc = g.locate(x).unwrap();
+                            assert!(s.cells.contains(&loc.cell[axis]));
+                            let nodes = fm.tet_nodes(s.field_cell(loc.cell), loc.tet);
+                            let a = CentreField::sample_in(f, x, &nodes, loc.bary);
+                            let b = CentreField::sample(w, x).unwrap();
+                            let d = |p: [f64; 3], q: [f64; 3], sc: f64| {
+                                (0..3).map(|k| (p[k] - q[k]).abs() / sc).fold(0.0, f64::max)
+                            };
+                            assert!(
+                                d(a.field.e, b.field.e, se) <= 1e-13
+                                    && d(a.field.grad_e2, b.field.grad_e2, sg) <= 1e-13
+                            );
+                            assert_eq!(a.twist.is_some(), b.twist.is_some());
+                            if let (Some(p), Some(q)) = (a.twist, b.twist) {
+                                assert!(d(p, q, scale(&w.twist)) <= 1e-13);
+                            }
+                            assert!(
+                                (a.field.phi - b.field.phi).abs()
+                                    <= 1e-13 * re.iter().fold(0.0f64, |m, v| m.max(v.abs()))
+                            );
+                        }
+                    }
+                }
+            }
         }
     }
 }

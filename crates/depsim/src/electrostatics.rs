@@ -1698,21 +1698,34 @@ impl FieldSolution {
     pub fn interpolate(&self, nodal: &[[f64; 3]], x: [f64; 3]) -> Option<[f64; 3]> {
         let loc = self.mesh.locate(x)?;
         let nodes = self.mesh.tet_nodes(loc.cell, loc.tet);
-        let w = fem::p2_values(loc.bary);
+        Some(Self::interpolate_nodes(nodal, &nodes, loc.bary))
+    }
+
+    /// [`FieldSolution::interpolate`] in the tetrahedron of nodes `nodes` (the nodal field's
+    /// numbering) at barycentric coordinates `bary`.
+    pub fn interpolate_nodes(nodal: &[[f64; 3]], nodes: &[usize; 10], bary: [f64; 4]) -> [f64; 3] {
+        let w = fem::p2_values(bary);
         let mut e = [0.0; 3];
         for a in 0..10 {
             for k in 0..3 {
                 e[k] += w[a] * nodal[nodes[a]][k];
             }
         }
-        Some(e)
+        e
     }
 
     /// phi, E, |E|, grad|E|^2 at a point, by P2 interpolation of the nodal fields.
     pub fn at(&self, x: [f64; 3]) -> Option<PointField> {
         let loc = self.mesh.locate(x)?;
         let nodes = self.mesh.tet_nodes(loc.cell, loc.tet);
-        let w = fem::p2_values(loc.bary);
+        Some(self.at_nodes(x, &nodes, loc.bary))
+    }
+
+    /// [`FieldSolution::at`] in the tetrahedron of nodes `nodes` (this solution's numbering)
+    /// at barycentric coordinates `bary`, reported as the point `x`: for a solution held on a
+    /// part of a mesh, located on the whole mesh.
+    pub fn at_nodes(&self, x: [f64; 3], nodes: &[usize; 10], bary: [f64; 4]) -> PointField {
+        let w = fem::p2_values(bary);
         let mut phi = 0.0;
         let mut e = [0.0; 3];
         let has_g = !self.grad_e2.is_empty();
@@ -1741,7 +1754,7 @@ impl FieldSolution {
             phi_im = Some(p);
             e_im = Some(v);
         }
-        Some(PointField {
+        PointField {
             point: x,
             phi,
             e,
@@ -1749,7 +1762,7 @@ impl FieldSolution {
             grad_e2: g,
             phi_im,
             e_im,
-        })
+        }
     }
 
     /// The raw element gradient E = -grad phi_h at a point (discontinuous across elements).

@@ -17,9 +17,10 @@
 pub mod patch;
 pub mod shell;
 
-use crate::electrostatics::FieldSolution;
+use crate::electrostatics::{FieldSolution, PointField};
 use crate::fem::{self, Sphere};
 use crate::linalg::vec3::{add, cross, dot, norm, scale, sub};
+use crate::mesh::Mesh;
 use crate::neighbours::{SphereTree, PAIR_THETA};
 use std::f64::consts::PI;
 
@@ -515,11 +516,50 @@ pub struct ParticleForces {
     pub gap_nearest_radii: Option<f64>,
 }
 
+/// The particle-free field at a particle's centre: what the point-dipole force reads.
+#[derive(Clone, Debug)]
+pub struct CentreField {
+    /// phi, E, |E|, grad|E|^2 (and the imaginary parts of an AC field).
+    pub field: PointField,
+    /// curl(Re E x Im E), the travelling-wave term of an AC field (None for a real field).
+    pub twist: Option<[f64; 3]>,
+}
+
+impl CentreField {
+    /// The field `f` at `x` (None outside its mesh).
+    pub fn sample(f: &FieldSolution, x: [f64; 3]) -> Option<CentreField> {
+        let field = f.at(x)?;
+        let twist = if f.is_complex() {
+            f.interpolate(&f.twist, x)
+        } else {
+            None
+        };
+        Some(CentreField { field, twist })
+    }
+
+    /// The field `f` at `x` in the tetrahedron of nodes `nodes` (`f`'s numbering) at
+    /// barycentric `bary`: [`CentreField::sample`] for a field held on part of the mesh the
+    /// point was located on.
+    pub fn sample_in(
+        f: &FieldSolution,
+        x: [f64; 3],
+        nodes: &[usize; 10],
+        bary: [f64; 4],
+    ) -> CentreField {
+        let field = f.at_nodes(x, nodes, bary);
+        let twist = f
+            .is_complex()
+            .then(|| FieldSolution::interpolate_nodes(&f.twist, nodes, bary));
+        CentreField { field, twist }
+    }
+}
+
 /// Where the MST forces come from.
 #[derive(Clone, Copy)]
 enum Mst<'a> {
-    /// Integrated here, on the field with the particles.
-    Field(&'a FieldSolution),
+    /// Integrated here, on the field with the particles (and the particle-free field the
+    /// shell subtracts).
+    Field(&'a FieldSolution, &'a FieldSolution),
     /// Computed by [`patch::PatchForces`].
     Patched(&'a [patch::PatchResult]),
     /// Not computed (the point dipole alone).
@@ -588,7 +628,12 @@ impl ElectricForces {
                     .into(),
             ));
         }
-        self.compute_inner(particles, Mst::Field(with_particles), particle_free, eps_c)
+        self.compute_inner(
+            particles,
+            Mst::Field(with_particles, particle_free),
+            particle_free,
+            eps_c,
+        )
     }
 
     /// The point-dipole force and torque alone, from the particle-free field (the MST fields of
@@ -602,6 +647,28 @@ impl ElectricForces {
         eps_c: f64,
     ) -> Result<Vec<ParticleForces>, ForceError> {
         self.compute_inner(particles, Mst::None, particle_free, eps_c)
+    }
+
+    /// [`ElectricForces::compute_pd`] from the particle-free field sampled at the centres
+    /// ([`CentreField::sample`], one per particle, in order) on `mesh`: for a field held in
+    /// pieces (MPI ranks), each sampled where it is held. `complex`: whether the field is an
+    /// AC one. The same arithmetic as `compute_pd` on the whole field's samples.
+    pub fn compute_pd_sampled(
+        &self,
+        particles: &[ForceParticle],
+        free: &[CentreField],
+        complex: bool,
+        mesh: &Mesh,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
+        if free.len() != particles.len() {
+            return Err(ForceError(format!(
+                "{} field samples for {} particles",
+                free.len(),
+                particles.len()
+            )));
+        }
+        self.compute_core(particles, Mst::None, free, complex, mesh, eps_c)
     }
 
     /// As [`ElectricForces::compute`], with the MST forces of [`patch::PatchForces::compute`]
@@ -630,12 +697,36 @@ impl ElectricForces {
         particle_free: &FieldSolution,
         eps_c: f64,
     ) -> Result<Vec<ParticleForces>, ForceError> {
+        let free: Vec<_> = particles
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                CentreField::sample(particle_free, p.center).ok_or_else(|| {
+                    ForceError(format!(
+                        "particle {i}: centre outside the particle-free field's box"
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        let complex = particle_free.is_complex();
+        self.compute_core(particles, mst, &free, complex, &particle_free.mesh, eps_c)
+    }
+
+    fn compute_core(
+        &self,
+        particles: &[ForceParticle],
+        mst: Mst,
+        free: &[CentreField],
+        free_complex: bool,
+        mesh: &Mesh,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
         if !(eps_c.is_finite() && eps_c > 0.0) {
             return Err(ForceError(format!(
                 "liquid permittivity {eps_c}: must be a finite number > 0"
             )));
         }
-        let size = particle_free.mesh.size();
+        let size = mesh.size();
         let tree = tree_of(particles);
         let gaps = nearest_gaps(&tree);
         let clear = match mst {
@@ -661,24 +752,13 @@ impl ElectricForces {
                 )));
             }
         }
-        let free: Vec<_> = particles
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                particle_free.at(p.center).ok_or_else(|| {
-                    ForceError(format!(
-                        "particle {i}: centre outside the particle-free field's box"
-                    ))
-                })
-            })
-            .collect::<Result<_, _>>()?;
         // RMS phasors E = R + j I and p = 4 pi eps0 eps_c a^3 K E, K = beta + j beta_im:
         // Re p = c (beta R - beta_im I), Im p = c (beta I + beta_im R).
-        let complex = particle_free.is_complex() || particles.iter().any(|p| p.beta_im != 0.0);
+        let complex = free_complex || particles.iter().any(|p| p.beta_im != 0.0);
         let e_im = |f: &crate::electrostatics::PointField| f.e_im.unwrap_or([0.0; 3]);
         let moments: Vec<[f64; 3]> = particles
             .iter()
-            .zip(&free)
+            .zip(free.iter().map(|c| &c.field))
             .map(|(p, f)| {
                 let m = dipole_moment(eps_c, p.radius, p.beta, f.e);
                 if complex {
@@ -690,7 +770,7 @@ impl ElectricForces {
             .collect();
         let moments_im: Vec<[f64; 3]> = particles
             .iter()
-            .zip(&free)
+            .zip(free.iter().map(|c| &c.field))
             .map(|(p, f)| {
                 add(
                     dipole_moment(eps_c, p.radius, p.beta, e_im(f)),
@@ -701,7 +781,7 @@ impl ElectricForces {
         let pairs = pair_forces(&tree, &moments, complex.then_some(&moments_im[..]), eps_c);
         let mut out = Vec::with_capacity(particles.len());
         for (i, p) in particles.iter().enumerate() {
-            let h = particle_free.mesh.min_cell_width_near(p.center);
+            let h = mesh.min_cell_width_near(p.center);
             let (force_mst, torque_mst, r, clear, geom) = match (mst, self.options.method) {
                 (Mst::Patched(res), _) => {
                     let q = &res[i];
@@ -713,9 +793,9 @@ impl ElectricForces {
                     let room = (g.r2 - p.radius).min(gap) / q.h_fine;
                     (q.force, q.torque, g.r2, room, Some(g.clone()))
                 }
-                (Mst::Field(_), MstMethod::Patch) => unreachable!("refused in compute"),
+                (Mst::Field(..), MstMethod::Patch) => unreachable!("refused in compute"),
                 (Mst::None, _) => ([0.0; 3], [0.0; 3], p.radius, f64::INFINITY, None),
-                (Mst::Field(with_particles), MstMethod::Surface) => {
+                (Mst::Field(with_particles, _), MstMethod::Surface) => {
                     let r = p.radius + self.options.clearance_fraction * clear[i];
                     let (f, t) = mst_on_sphere(
                         with_particles,
@@ -727,7 +807,7 @@ impl ElectricForces {
                     )?;
                     (f, t, r, (r - p.radius) / h, None)
                 }
-                (Mst::Field(with_particles), MstMethod::Shell) => {
+                (Mst::Field(with_particles, particle_free), MstMethod::Shell) => {
                     let g = shell::place_shell(&tree, i, h, &self.edges, &self.options.shell);
                     let (f, t) = shell::shell_force(
                         with_particles,
@@ -740,7 +820,8 @@ impl ElectricForces {
                     (f, t, g.r2, room, Some(g))
                 }
             };
-            let mut dep = dep_force(eps_c, p.radius, p.beta, free[i].grad_e2);
+            let f = &free[i].field;
+            let mut dep = dep_force(eps_c, p.radius, p.beta, f.grad_e2);
             let mut torque_pd = [0.0; 3];
             if complex {
                 // <F> = Re[(p . grad) E^*] = 2 pi eps0 eps_c a^3 (Re K grad(E . E^*)
@@ -748,17 +829,17 @@ impl ElectricForces {
                 // (RMS phasors; Jones, Electromechanics of Particles, 1995, eqs. 3.21 and 4.6
                 // with E_rms = E_peak / sqrt 2).
                 let c = 4.0 * PI * EPS0 * eps_c * p.radius.powi(3) * p.beta_im;
-                if particle_free.is_complex() {
-                    if let Some(tw) = particle_free.interpolate(&particle_free.twist, p.center) {
+                if free_complex {
+                    if let Some(tw) = free[i].twist {
                         dep = sub(dep, scale(c, tw));
                     }
                 }
-                torque_pd = scale(2.0 * c, cross(free[i].e, e_im(&free[i])));
+                torque_pd = scale(2.0 * c, cross(f.e, e_im(f)));
             }
             let pair = pairs[i];
             let gap = gaps[i].map(|g| g / p.radius);
-            let e2 = dot(free[i].e, free[i].e);
-            let g2 = norm(free[i].grad_e2);
+            let e2 = dot(f.e, f.e);
+            let g2 = norm(f.grad_e2);
             // l = |E| / |grad|E|| = 2 |E|^2 / |grad|E|^2|.
             let ratio = p.radius * g2 / (2.0 * e2);
             out.push(ParticleForces {

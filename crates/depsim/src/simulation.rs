@@ -418,20 +418,23 @@ fn force_particles(sc: &Scenario, bodies: &[RigidBody]) -> Vec<ForceParticle> {
 }
 
 /// The point-dipole force and torque a PD run applies to the particles of `sc` (in its
-/// order) at the centres of `bodies`, from the particle-free field `f0` with the force rule
-/// of [`pd_force_rule`]: what a run that holds the field elsewhere (on MPI ranks) needs.
+/// order) at the centres of `bodies`, from the particle-free field sampled there (`free[i]`
+/// at `bodies[i].center`: `forces::CentreField`; `complex`: an AC field's) on `mesh`, with the
+/// force rule of [`pd_force_rule`]: what a run that holds the field in pieces (on MPI ranks)
+/// needs. The serial run's arithmetic on the same samples.
 pub fn pd_wrenches(
     sc: &Scenario,
     bodies: &[RigidBody],
-    f0: &FieldSolution,
+    free: &[crate::forces::CentreField],
+    complex: bool,
+    mesh: &crate::mesh::Mesh,
     forces: &ElectricForces,
 ) -> Result<Vec<Wrench>, String> {
-    pd_only(
-        &force_particles(sc, bodies),
-        f0,
-        sc.fluid.permittivity,
-        forces,
-    )
+    let fp = force_particles(sc, bodies);
+    let r = forces
+        .compute_pd_sampled(&fp, free, complex, mesh, sc.fluid.permittivity)
+        .map_err(|e| e.to_string())?;
+    Ok(r.iter().map(|f| (f.force_pd, f.torque_pd)).collect())
 }
 
 /// The force rule of a PD run of `sc` (see [`pd_wrenches`]).

@@ -1,0 +1,133 @@
+//! The particle-free field on MPI ranks, each rank on its slab: E, grad|E|^2 (and an AC
+//! field's imaginary parts and its twist curl(Re E x Im E)) recovered by the serial recovery
+//! (`FieldSolution::recover`, `recover_complex`) on the rank's field mesh
+//! ([`Slab::field_mesh`]: its local cells and the cell above), from its potential and the two
+//! planes above its ghosts that the rank above sends ([`Slab::field_halo`]). At the nodes of
+//! its owned cells that is the serial recovery of the whole mesh to rounding (the slab's
+//! coordinates are shifted: `slab::tests`), and a point's field comes from the rank owning
+//! its cell, located on the global mesh, so that the interpolation is the serial
+//! `FieldSolution::at`'s. No rank holds more than its slab: what the point-dipole force
+//! reads (the field at the particles' centres, [`SlabField::at_points`]) is all-reduced, 16
+//! numbers a point.
+
+use crate::potential::{HaloBuffers, PhasorPotential, SlabComm};
+use crate::slab::Slab;
+use depsim::electrostatics::{FieldSolution, PointField};
+use depsim::forces::CentreField;
+use depsim::mesh::Mesh;
+
+/// One rank's part of the particle-free field.
+pub struct SlabField {
+    /// The rank's slab.
+    pub slab: Slab,
+    /// The global mesh's lines.
+    pub global: Mesh,
+    /// The field on the rank's field mesh (valid at the nodes of its owned cells).
+    pub field: FieldSolution,
+}
+
+/// Numbers a point takes in [`SlabField::at_points`]' all-reduction: whether the rank holds
+/// it, phi, E, |E|, grad|E|^2, Im phi, Im E, the twist.
+const PER_POINT: usize = 16;
+
+impl SlabField {
+    /// Recover the field of the solved potential `pp` (its real part, and an AC field's
+    /// imaginary part) on every rank's slab (collective: one exchange a part).
+    pub fn recover(pp: &PhasorPotential, comm: &mut SlabComm) -> SlabField {
+        let dp = &pp.parts[0];
+        let slab = dp.slab.clone();
+        let map = slab.field_nodes_of_local();
+        let halo = slab.field_halo();
+        let n: usize = slab.field_dims().iter().product();
+        let mut buf = HaloBuffers::default();
+        let parts: Vec<Vec<f64>> = pp
+            .parts
+            .iter()
+            .map(|p| {
+                let mut x = vec![0.0; n];
+                for (l, &f) in map.iter().enumerate() {
+                    x[f] = p.phi[l];
+                }
+                comm.exchange(&halo, &mut x, &mut buf);
+                x
+            })
+            .collect();
+        let mesh = slab.field_mesh(&dp.global);
+        let field = match &parts[..] {
+            [re, im] => FieldSolution::recover_complex(&mesh, re, im, &[]),
+            parts => FieldSolution::recover(&mesh, &parts[0], &[]),
+        };
+        SlabField {
+            slab,
+            global: dp.global.clone(),
+            field,
+        }
+    }
+
+    /// Whether the field is an AC one.
+    pub fn is_complex(&self) -> bool {
+        self.field.is_complex()
+    }
+
+    /// The field at the global point `x` if this rank owns the cell holding it (a point on a
+    /// plane between two slabs goes to the upper one, as `Mesh::locate` does).
+    pub fn sample(&self, x: [f64; 3]) -> Option<CentreField> {
+        let loc = self.global.locate(x)?;
+        if !self.slab.cells.contains(&loc.cell[self.slab.axis]) {
+            return None;
+        }
+        let cell = self.slab.field_cell(loc.cell);
+        let nodes = self.field.mesh.tet_nodes(cell, loc.tet);
+        Some(CentreField::sample_in(&self.field, x, &nodes, loc.bary))
+    }
+
+    /// The field at each point of `xs` on every rank (collective: one all-reduction), each
+    /// from the rank owning its cell; None for a point outside the box.
+    pub fn at_points(&self, xs: &[[f64; 3]], comm: &mut SlabComm) -> Vec<Option<CentreField>> {
+        let mut flat = vec![0.0; PER_POINT * xs.len()];
+        for (v, &x) in flat.chunks_exact_mut(PER_POINT).zip(xs) {
+            if let Some(c) = self.sample(x) {
+                let f = &c.field;
+                v[0] = 1.0;
+                v[1] = f.phi;
+                v[2..5].copy_from_slice(&f.e);
+                v[5] = f.abs_e;
+                v[6..9].copy_from_slice(&f.grad_e2);
+                v[9] = f.phi_im.unwrap_or(0.0);
+                v[10..13].copy_from_slice(&f.e_im.unwrap_or([0.0; 3]));
+                v[13..16].copy_from_slice(&c.twist.unwrap_or([0.0; 3]));
+            }
+        }
+        comm.sum(&mut flat);
+        let complex = self.is_complex();
+        let v3 = |v: &[f64]| [v[0], v[1], v[2]];
+        flat.chunks_exact(PER_POINT)
+            .zip(xs)
+            .map(|(v, &x)| {
+                (v[0] == 1.0).then(|| CentreField {
+                    field: PointField {
+                        point: x,
+                        phi: v[1],
+                        e: v3(&v[2..5]),
+                        abs_e: v[5],
+                        grad_e2: v3(&v[6..9]),
+                        phi_im: complex.then_some(v[9]),
+                        e_im: complex.then(|| v3(&v[10..13])),
+                    },
+                    twist: complex.then(|| v3(&v[13..16])),
+                })
+            })
+            .collect()
+    }
+
+    /// `values` (a nodal field of [`SlabField::field`]) at the nodes of the rank's owned mesh
+    /// ([`Slab::owned_mesh`], in its numbering): the rank's piece of the output.
+    pub fn on_owned_mesh<T: Copy>(&self, values: &[T]) -> Vec<T> {
+        let map = self.slab.field_nodes_of_local();
+        self.slab
+            .owned_mesh_nodes()
+            .iter()
+            .map(|&l| values[map[l]])
+            .collect()
+    }
+}
