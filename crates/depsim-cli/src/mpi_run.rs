@@ -16,15 +16,16 @@
 //!
 //! The checkpoint is the serial run's file (`depsim::checkpoint`, the arrays of
 //! `Simulation::save_state` of a PD or force-free run; the particles' "bodies" and
-//! "departed" from `mpi_particles`): rank 0 gathers the velocity, the
-//! pressure and their last change (the next Stokes solve's start) in the serial mesh's
-//! numbering (`DistributedFlow::gather_state`) and writes it whole; a Maxwell-stress run
-//! without particles adds the particle-free potential as its potential ("phi", an AC field's
-//! imaginary part "phi_im"), a PD run none (every resume solves it anew, as the serial run's).
-//! So
+//! "departed" from `mpi_particles`), written into one temporary file by every rank: rank 0
+//! the header and the arrays it holds, every rank the rows it owns of the velocity, the
+//! pressure and their last change (the next Stokes solve's start) at their places in the
+//! serial mesh's numbering (`DistributedFlow::write_owned_state`), then rank 0 renames it; a
+//! Maxwell-stress run without particles adds the particle-free potential as its potential
+//! ("phi", an AC field's imaginary part "phi_im", gathered on rank 0), a PD run none (every
+//! resume solves it anew, as the serial run's). So
 //! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
-//! continue a serial checkpoint (of a scenario they run): every rank reads the file
-//! and takes its own nodes (`DistributedFlow::set_state`). On the same number of ranks the
+//! continue a serial checkpoint (of a scenario they run): every rank reads the header and
+//! the rows of its own nodes and ghosts (`DistributedFlow::read_local_state`). On the same number of ranks the
 //! continuation is the uninterrupted run bit for bit without particles (with particles the
 //! velocity block's interval is estimated anew at the resume: to the printed digits); on
 //! another, or serially, it differs within the Stokes tolerance (another solve of the same
@@ -44,7 +45,7 @@ use depsim::output::vtu::{write_pvd, PointData};
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
 use depsim_mpi::field::SlabField;
-use depsim_mpi::flow::{DistributedFlow, GlobalFlowState};
+use depsim_mpi::flow::{DistributedFlow, StatePlaces};
 use depsim_mpi::potential::{PhasorPotential, SlabComm};
 use serde_json::json;
 use std::path::Path;
@@ -182,27 +183,6 @@ fn sent(comm: &SlabComm) -> (u64, u64) {
     (comm.halo_bytes, comm.reduce_bytes)
 }
 
-/// The state of checkpoint `c` in the distributed flow's terms (`n1`: the mesh's P1
-/// vertices); a checkpoint without "stokes_change" starts the next solve from the state.
-fn checkpoint_state(c: &Checkpoint, n1: usize) -> Result<GlobalFlowState, String> {
-    let u = c.array("u", None)?.to_vec();
-    let p = c.array("p", Some(n1))?.to_vec();
-    let (du, dp) = if c.has("stokes_change") {
-        let mut d = c.array("stokes_change", Some(u.len() + n1))?.to_vec();
-        let dp = d.split_off(u.len());
-        (d, dp)
-    } else {
-        (vec![0.0; u.len()], vec![0.0; n1])
-    };
-    Ok(GlobalFlowState {
-        time: c.array("time", Some(1))?[0],
-        u,
-        p,
-        du,
-        dp,
-    })
-}
-
 /// What the run did before this session and so far in it, for the checkpoint's record.
 struct Record {
     pvd: Vec<(f64, String)>,
@@ -253,15 +233,21 @@ impl Record {
 struct CheckpointCost {
     step: Option<usize>,
     bytes: u64,
-    gather_seconds: f64,
+    /// Seconds of every rank writing its rows (from the header's being written to the last
+    /// rank's sync), and of the whole checkpoint.
+    rows_seconds: f64,
     write_seconds: f64,
     written: usize,
 }
 
-/// Writes `checkpoint.bin` of the state after `flow.steps` steps (collective): rank 0
-/// gathers the flow and writes the serial run's file whole (a temporary file renamed).
-/// `record` holds this session's totals; `phi` is the gathered potential (rank 0; an AC
-/// field's real and imaginary parts).
+/// Writes `checkpoint.bin` of the state after `flow.steps` steps (collective), the serial
+/// run's file, without gathering the flow: rank 0 writes the header and the arrays it holds
+/// (the time, the particles and its Maxwell-stress stage, the record) into a temporary file
+/// with the flow's places left open, every rank its owned rows of the velocity, the pressure
+/// and their change into their places (`DistributedFlow::write_owned_state`), and once all
+/// have written and synced it rank 0 renames the file over the last one. `record` holds this
+/// session's totals; `phi` is the gathered particle-free potential of a Maxwell-stress run
+/// without particles (rank 0; an AC field's real and imaginary parts).
 #[allow(clippy::too_many_arguments)]
 fn save(
     comm: &mut SlabComm,
@@ -274,74 +260,99 @@ fn save(
     cost: &mut CheckpointCost,
 ) -> Result<(), AppError> {
     let t = Instant::now();
-    let state = flow
-        .gather_state(comm)
-        .map_err(|e| AppError::failed(format!("checkpoint: {e}")));
-    let state = agree(comm, state)?;
-    let gathered = t.elapsed().as_secs_f64();
-    let written = match state {
-        Some(st) => {
-            let t = Instant::now();
-            let saved = SavedRun {
-                csv: particles.map_or(TRAJECTORIES_HEADER.into(), |p| p.csv.clone()),
-                pvd_files: record.pvd.iter().map(|(_, f)| f.clone()).collect(),
-                times: record.times,
-                iterations: Iterations {
-                    potential: record.potential_cg
-                        + particles.map_or(0, |p| p.totals.potential_iterations),
-                    stokes_outer: record.iterations,
-                    ..Default::default()
-                },
-                hard_contacts: particles.map_or(0, |p| p.totals.hard_contacts),
-                resumed_at: record.resumed_at.clone(),
-                wall_seconds: record.earlier_wall + session.0,
-                setup_seconds: record.earlier_setup + session.1,
-            };
-            let mut run = serde_json::to_value(saved).expect("serialise");
-            run["stokes_gmres_cycles"] = json!(record.cycles);
-            run["mpi_ranks"] = json!(comm.rank_size().1);
-            let mut c = Checkpoint::new(l.info.header(flow.steps, run));
-            // The arrays of `Simulation::save_state`.
-            c.push("time", vec![st.time]);
-            match particles {
-                Some(p) => p.save(&mut c),
-                None => c.push("bodies", Vec::new()),
-            }
-            c.push("u", st.u);
-            c.push("p", st.p);
-            let mut change = st.du;
-            change.extend_from_slice(&st.dp);
-            c.push("stokes_change", change);
-            // No Chebyshev interval of the serial solver's: a serial resume finds its own.
-            c.push("stokes_interval", vec![f64::NAN; 2]);
-            // Without particles the Maxwell stress's potential is the particle-free one: the
-            // serial run's arrays of it ("phi", an AC one's imaginary part "phi_im"), solved
-            // with no particles. A PD run's checkpoint has none, as the serial run's: every
-            // resume solves the particle-free potential anew.
-            if let (Some(phi), ForceModel::Mst) = (phi, l.info.sc.solver.force) {
-                for (name, part) in ["phi", "phi_im"].iter().zip(phi) {
-                    c.push(name, part.clone());
-                }
-                c.push("mst_particles", Vec::new());
-            }
-            // The particle statistics: the Maxwell stress's record and the closest approach
-            // (nothing met without particles).
-            let stats =
-                particles.map_or(vec![0.0, f64::INFINITY, f64::INFINITY, 0.0], |p| p.stats());
-            c.push("stats", stats);
-            c.push("pvd_times", record.pvd.iter().map(|(t, _)| *t).collect());
-            let bytes = c.to_bytes();
-            let w = app::write_whole(&l.info.out.join(checkpoint::FILE), &bytes).map_err(|e| {
-                AppError::failed(format!("writing into {}: {e}", l.info.out.display()))
-            });
-            cost.bytes = bytes.len() as u64;
-            cost.write_seconds += t.elapsed().as_secs_f64();
-            w
+    let rank = comm.rank_size().0;
+    let path = l.info.out.join(checkpoint::FILE);
+    let tmp = path.with_extension("bin.tmp");
+    let failed =
+        |e: std::io::Error| AppError::failed(format!("writing into {}: {e}", l.info.out.display()));
+    let (n2, n1) = flow.stokes.slab.global_counts();
+    // Where the flow's arrays go and the file's length (rank 0's, broadcast).
+    let mut places = [0.0; 4];
+    let held = if rank == 0 {
+        let saved = SavedRun {
+            csv: particles.map_or(TRAJECTORIES_HEADER.into(), |p| p.csv.clone()),
+            pvd_files: record.pvd.iter().map(|(_, f)| f.clone()).collect(),
+            times: record.times,
+            iterations: Iterations {
+                potential: record.potential_cg
+                    + particles.map_or(0, |p| p.totals.potential_iterations),
+                stokes_outer: record.iterations,
+                ..Default::default()
+            },
+            hard_contacts: particles.map_or(0, |p| p.totals.hard_contacts),
+            resumed_at: record.resumed_at.clone(),
+            wall_seconds: record.earlier_wall + session.0,
+            setup_seconds: record.earlier_setup + session.1,
+        };
+        let mut run = serde_json::to_value(saved).expect("serialise");
+        run["stokes_gmres_cycles"] = json!(record.cycles);
+        run["mpi_ranks"] = json!(comm.rank_size().1);
+        let mut c = Checkpoint::new(l.info.header(flow.steps, run));
+        // The arrays of `Simulation::save_state`.
+        c.push("time", vec![flow.time]);
+        match particles {
+            Some(p) => p.save(&mut c),
+            None => c.push("bodies", Vec::new()),
         }
-        None => Ok(()),
+        c.push_elsewhere("u", 3 * n2);
+        c.push_elsewhere("p", n1);
+        c.push_elsewhere("stokes_change", 3 * n2 + n1);
+        // No Chebyshev interval of the serial solver's: a serial resume finds its own.
+        c.push("stokes_interval", vec![f64::NAN; 2]);
+        // Without particles the Maxwell stress's potential is the particle-free one: the
+        // serial run's arrays of it ("phi", an AC one's imaginary part "phi_im"), solved
+        // with no particles. A PD run's checkpoint has none, as the serial run's: every
+        // resume solves the particle-free potential anew.
+        if let (Some(phi), ForceModel::Mst) = (phi, l.info.sc.solver.force) {
+            for (name, part) in ["phi", "phi_im"].iter().zip(phi) {
+                c.push(name, part.clone());
+            }
+            c.push("mst_particles", Vec::new());
+        }
+        // The particle statistics: the Maxwell stress's record and the closest approach
+        // (nothing met without particles).
+        let stats = particles.map_or(vec![0.0, f64::INFINITY, f64::INFINITY, 0.0], |p| p.stats());
+        c.push("stats", stats);
+        c.push("pvd_times", record.pvd.iter().map(|(t, _)| *t).collect());
+        let place = |name: &str| c.offset(name).expect("pushed above") as f64;
+        places = [place("u"), place("p"), place("stokes_change"), 0.0];
+        std::fs::File::create(&tmp)
+            .and_then(|f| {
+                c.write_held(&f)?;
+                places[3] = f.metadata()?.len() as f64;
+                Ok(())
+            })
+            .map_err(failed)
+    } else {
+        Ok(())
     };
-    agree(comm, written)?;
-    cost.gather_seconds += gathered;
+    agree(comm, held)?;
+    let t_rows = Instant::now();
+    comm.broadcast(&mut places);
+    let at = StatePlaces {
+        u: places[0] as u64,
+        p: places[1] as u64,
+        change: places[2] as u64,
+    };
+    let rows = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&tmp)
+        .and_then(|f| {
+            flow.write_owned_state(&f, &at)?;
+            f.sync_all()
+        })
+        .map_err(failed);
+    agree(comm, rows)?;
+    let rows_seconds = t_rows.elapsed().as_secs_f64();
+    let renamed = if rank == 0 {
+        std::fs::rename(&tmp, &path).map_err(failed)
+    } else {
+        Ok(())
+    };
+    agree(comm, renamed)?;
+    cost.bytes = places[3] as u64;
+    cost.rows_seconds += rows_seconds;
+    cost.write_seconds += t.elapsed().as_secs_f64();
     cost.step = Some(flow.steps);
     cost.written += 1;
     Ok(())
@@ -435,16 +446,13 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                 f.set_inflow(i, &mut comm).map_err(AppError::failed)?;
             }
             if let Some(c) = &l.resume {
-                let n1 = f.stokes.slab.global_counts().1;
-                checkpoint_state(c, n1)
-                    .and_then(|st| f.set_state(&st, c.header.step))
-                    .map_err(|e| {
-                        AppError::input(format!(
-                            "--resume {}: {}: {e}",
-                            out.display(),
-                            checkpoint::FILE
-                        ))
-                    })?;
+                f.read_local_state(c, c.header.step).map_err(|e| {
+                    AppError::input(format!(
+                        "--resume {}: {}: {e}",
+                        out.display(),
+                        checkpoint::FILE
+                    ))
+                })?;
             }
             Ok(f)
         });
@@ -746,7 +754,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                 "every": ck,
                 "written_this_session": cost.written,
                 "bytes": cost.bytes,
-                "gather_seconds": cost.gather_seconds,
+                "rows_seconds": cost.rows_seconds,
                 "write_seconds": cost.write_seconds,
                 "resume": format!("mpirun -n P depsim run --resume {}", out.display()),
             },

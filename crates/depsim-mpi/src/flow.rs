@@ -13,8 +13,7 @@
 //! whose velocity carries a foot point past that stops every rank with one line naming the
 //! step, the displacement in cells and what the halo allows.
 
-use crate::potential::{gather_rows_on_root, SlabComm};
-use crate::slab::place_rows;
+use crate::potential::SlabComm;
 use crate::stokes::{DistributedStokes, DistributedStokesInfo};
 use depsim::flow::{face_flux, on_inlet, wall_motion_at, FlowParams};
 use depsim::linalg::vec3;
@@ -342,91 +341,124 @@ impl DistributedFlow {
     }
 }
 
-/// The state the next distributed step starts from, in the serial solver's global numbering
-/// (`Mesh::p2_index`, `Mesh::p1_index`) and layout (`FlowSolver`'s `u.concat()`): what a
-/// checkpoint of a particle-free run holds, whatever the number of ranks that wrote it.
-#[derive(Clone, Debug, PartialEq)]
-pub struct GlobalFlowState {
-    /// Simulated time (s).
-    pub time: f64,
-    /// Velocity at the P2 nodes, the three components one after another.
-    pub u: Vec<f64>,
-    /// Pressure at the P1 vertices.
-    pub p: Vec<f64>,
-    /// The last step's change of the velocity (as `u`) and of the pressure, the extrapolated
-    /// start of the next Stokes solve (`FlowParams::extrapolate`).
-    pub du: Vec<f64>,
-    /// The pressure's change.
-    pub dp: Vec<f64>,
+/// Where the flow's arrays lie in a checkpoint file being written (byte offsets of "u", "p"
+/// and "stokes_change": `depsim::checkpoint::Checkpoint::offset`).
+#[derive(Clone, Copy, Debug)]
+pub struct StatePlaces {
+    /// The velocity, its three components one after another.
+    pub u: u64,
+    /// The pressure.
+    pub p: u64,
+    /// The velocity's change (as `u`), then the pressure's.
+    pub change: u64,
+}
+
+/// Indices `locals` (ascending, and ascending in `global` too) in runs of consecutive global
+/// indices: each run's first global index and its local indices.
+fn global_runs(
+    locals: impl Iterator<Item = usize>,
+    global: impl Fn(usize) -> usize,
+) -> Vec<(usize, Vec<usize>)> {
+    let mut runs: Vec<(usize, Vec<usize>)> = Vec::new();
+    for l in locals {
+        let g = global(l);
+        match runs.last_mut() {
+            Some((g0, ls)) if *g0 + ls.len() == g => ls.push(l),
+            _ => runs.push((g, vec![l])),
+        }
+    }
+    runs
 }
 
 impl DistributedFlow {
-    /// The state gathered on rank 0 (`None` on the others): each rank sends its owned nodes
-    /// and vertices with their global indices, so rank 0 holds one copy of the whole
-    /// velocity and pressure (collective).
-    pub fn gather_state(&self, comm: &mut SlabComm) -> Result<Option<GlobalFlowState>, String> {
+    /// Writes this rank's owned nodes and vertices into their places of a checkpoint file
+    /// (the serial run's layout, `FlowSolver`'s `u.concat()` in `Mesh::p2_index` order and
+    /// the pressure in `Mesh::p1_index` order: a value at its array's offset plus 8 bytes its
+    /// global index, a component's `3 n2` values one after another), one write a run of consecutive global indices: no rank holds more than
+    /// its own, and every value of the arrays is written by exactly one rank.
+    pub fn write_owned_state(&self, file: &std::fs::File, at: &StatePlaces) -> std::io::Result<()> {
+        use depsim::checkpoint::write_values_at;
         let slab = &self.stokes.slab;
         let (n2, n1) = slab.global_counts();
-        let (mut i2, mut v2) = (Vec::new(), Vec::new());
-        for n in self.stokes.owned_runs().iter().cloned().flatten() {
-            i2.push(slab.global_node(n) as u64);
-            v2.extend((0..3).map(|c| self.u[c][n]));
-            v2.extend((0..3).map(|c| self.du[c][n]));
+        let nodes = self.stokes.owned_runs().iter().cloned().flatten();
+        for (g0, ls) in global_runs(nodes, |n| slab.global_node(n)) {
+            for c in 0..3 {
+                let u: Vec<f64> = ls.iter().map(|&l| self.u[c][l]).collect();
+                let du: Vec<f64> = ls.iter().map(|&l| self.du[c][l]).collect();
+                let k = 8 * (c * n2 + g0) as u64;
+                write_values_at(file, at.u + k, &u)?;
+                write_values_at(file, at.change + k, &du)?;
+            }
         }
-        let (mut i1, mut v1) = (Vec::new(), Vec::new());
-        for v in self.stokes.owned_p1_runs().iter().cloned().flatten() {
-            i1.push(slab.global_p1(v) as u64);
-            v1.extend([self.p[v], self.dp[v]]);
+        let vertices = self.stokes.owned_p1_runs().iter().cloned().flatten();
+        for (v0, ls) in global_runs(vertices, |v| slab.global_p1(v)) {
+            let p: Vec<f64> = ls.iter().map(|&l| self.p[l]).collect();
+            let dp: Vec<f64> = ls.iter().map(|&l| self.dp[l]).collect();
+            write_values_at(file, at.p + 8 * v0 as u64, &p)?;
+            write_values_at(file, at.change + 8 * (3 * n2 + v0) as u64, &dp)?;
         }
-        let g2 = gather_rows_on_root(comm, &i2, &v2, 6);
-        let g1 = gather_rows_on_root(comm, &i1, &v1, 2);
-        let (Some((i2, v2)), Some((i1, v1))) = (g2, g1) else {
-            return Ok(None);
-        };
-        let mut a2 = place_rows(n2, 6, &i2, &v2).map_err(|e| format!("velocity: {e}"))?;
-        let mut a1 = place_rows(n1, 2, &i1, &v1).map_err(|e| format!("pressure: {e}"))?;
-        let du = a2.split_off(3 * n2);
-        let dp = a1.split_off(n1);
-        Ok(Some(GlobalFlowState {
-            time: self.time,
-            u: a2,
-            p: a1,
-            du,
-            dp,
-        }))
+        debug_assert!(n1 > 0);
+        Ok(())
     }
 
-    /// Puts `state` (every rank the whole of it) into this rank's nodes, ghosts included (the
-    /// owners' values, as a halo exchange leaves them), with `steps` steps taken; the lengths
-    /// must be the global mesh's.
-    pub fn set_state(&mut self, state: &GlobalFlowState, steps: usize) -> Result<(), String> {
-        let slab = &self.stokes.slab;
+    /// Sets this rank's nodes, ghosts included, from checkpoint `c` (the serial run's arrays
+    /// "time", "u", "p" and "stokes_change", this one absent in older files: no change),
+    /// reading only their values ([`Checkpoint::rows`]), with `steps` steps taken; the
+    /// lengths must be the global mesh's.
+    ///
+    /// [`Checkpoint::rows`]: depsim::checkpoint::Checkpoint::rows
+    pub fn read_local_state(
+        &mut self,
+        c: &depsim::checkpoint::Checkpoint,
+        steps: usize,
+    ) -> Result<(), String> {
+        let slab = self.stokes.slab.clone();
         let (n2, n1) = slab.global_counts();
-        for (name, len, want) in [
-            ("u", state.u.len(), 3 * n2),
-            ("du", state.du.len(), 3 * n2),
-            ("p", state.p.len(), n1),
-            ("dp", state.dp.len(), n1),
+        let time = c.array("time", Some(1))?[0];
+        let len = |name: &str| c.header.arrays.iter().find(|a| a.0 == name).map(|a| a.1);
+        let change = c.has("stokes_change");
+        for (name, want) in [
+            ("u", Some(3 * n2)),
+            ("p", Some(n1)),
+            ("stokes_change", change.then_some(3 * n2 + n1)),
         ] {
-            if len != want {
-                return Err(format!(
-                    "the checkpoint's {name} has {len} values, the mesh {want} (another mesh?)"
-                ));
+            if let Some(want) = want {
+                let have =
+                    len(name).ok_or_else(|| format!("the checkpoint has no array \"{name}\""))?;
+                if have != want {
+                    return Err(format!(
+                        "the checkpoint's {name} has {have} values, the mesh {want} (another mesh?)"
+                    ));
+                }
             }
         }
-        for n in 0..self.u[0].len() {
-            let g = slab.global_node(n);
-            for c in 0..3 {
-                self.u[c][n] = state.u[c * n2 + g];
-                self.du[c][n] = state.du[c * n2 + g];
+        for (g0, ls) in global_runs(0..self.u[0].len(), |n| slab.global_node(n)) {
+            for c_ in 0..3 {
+                let u = c.rows("u", c_ * n2 + g0, ls.len())?;
+                let du = if change {
+                    c.rows("stokes_change", c_ * n2 + g0, ls.len())?
+                } else {
+                    vec![0.0; ls.len()]
+                };
+                for (k, &l) in ls.iter().enumerate() {
+                    self.u[c_][l] = u[k];
+                    self.du[c_][l] = du[k];
+                }
             }
         }
-        for v in 0..self.p.len() {
-            let g = slab.global_p1(v);
-            self.p[v] = state.p[g];
-            self.dp[v] = state.dp[g];
+        for (v0, ls) in global_runs(0..self.p.len(), |v| slab.global_p1(v)) {
+            let p = c.rows("p", v0, ls.len())?;
+            let dp = if change {
+                c.rows("stokes_change", 3 * n2 + v0, ls.len())?
+            } else {
+                vec![0.0; ls.len()]
+            };
+            for (k, &l) in ls.iter().enumerate() {
+                self.p[l] = p[k];
+                self.dp[l] = dp[k];
+            }
         }
-        self.time = state.time;
+        self.time = time;
         self.steps = steps;
         Ok(())
     }
