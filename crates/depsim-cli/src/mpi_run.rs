@@ -21,7 +21,7 @@
 //! pressure and their last change (the next Stokes solve's start) at their places in the
 //! serial mesh's numbering (`DistributedFlow::write_owned_state`), then rank 0 renames it; a
 //! Maxwell-stress run without particles adds the particle-free potential as its potential
-//! ("phi", an AC field's imaginary part "phi_im", gathered on rank 0), a PD run none (every
+//! ("phi", an AC field's imaginary part "phi_im", each rank its rows), a PD run none (every
 //! resume solves it anew, as the serial run's). So
 //! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
 //! continue a serial checkpoint (of a scenario they run): every rank reads the header and
@@ -38,6 +38,7 @@ use crate::app::{self, AppError};
 use crate::distributed::{agree, peak_rss, per_rank, write_owned_piece, write_pvtu};
 use crate::mpi_particles::{RunParticles, TRAJECTORIES_HEADER};
 use crate::run::{RunArgs, RunInfo, SavedRun};
+use depsim::checkpoint::write_values_at;
 use depsim::checkpoint::{self, Checkpoint};
 use depsim::electrostatics::PotentialOptions;
 use depsim::flow::{pressure_on_p2, FlowParams};
@@ -183,6 +184,9 @@ fn sent(comm: &SlabComm) -> (u64, u64) {
     (comm.halo_bytes, comm.reduce_bytes)
 }
 
+/// A rank's rows of a potential in runs of consecutive global nodes (first node, values).
+type PhiRuns = Vec<(usize, Vec<f64>)>;
+
 /// What the run did before this session and so far in it, for the checkpoint's record.
 struct Record {
     pvd: Vec<(f64, String)>,
@@ -246,8 +250,9 @@ struct CheckpointCost {
 /// with the flow's places left open, every rank its owned rows of the velocity, the pressure
 /// and their change into their places (`DistributedFlow::write_owned_state`), and once all
 /// have written and synced it rank 0 renames the file over the last one. `record` holds this
-/// session's totals; `phi` is the gathered particle-free potential of a Maxwell-stress run
-/// without particles (rank 0; an AC field's real and imaginary parts).
+/// session's totals; `phi` is this rank's rows of the particle-free potential of a
+/// Maxwell-stress run without particles (`DistributedPotential::owned_phi_runs`; an AC
+/// field's real and imaginary parts), written at their places as the flow's.
 #[allow(clippy::too_many_arguments)]
 fn save(
     comm: &mut SlabComm,
@@ -255,7 +260,7 @@ fn save(
     l: &Loaded,
     record: &Record,
     session: (f64, f64),
-    phi: Option<&[Vec<f64>]>,
+    phi: Option<&[PhiRuns]>,
     particles: Option<&RunParticles>,
     cost: &mut CheckpointCost,
 ) -> Result<(), AppError> {
@@ -266,8 +271,11 @@ fn save(
     let failed =
         |e: std::io::Error| AppError::failed(format!("writing into {}: {e}", l.info.out.display()));
     let (n2, n1) = flow.stokes.slab.global_counts();
-    // Where the flow's arrays go and the file's length (rank 0's, broadcast).
-    let mut places = [0.0; 4];
+    // Where the flow's arrays and the potential's parts go and the file's length (rank 0's,
+    // broadcast).
+    let mut places = [0.0; 6];
+    let parts = ["phi", "phi_im"];
+    let phi = phi.filter(|_| l.info.sc.solver.force == ForceModel::Mst);
     let held = if rank == 0 {
         let saved = SavedRun {
             csv: particles.map_or(TRAJECTORIES_HEADER.into(), |p| p.csv.clone()),
@@ -303,9 +311,9 @@ fn save(
         // serial run's arrays of it ("phi", an AC one's imaginary part "phi_im"), solved
         // with no particles. A PD run's checkpoint has none, as the serial run's: every
         // resume solves the particle-free potential anew.
-        if let (Some(phi), ForceModel::Mst) = (phi, l.info.sc.solver.force) {
-            for (name, part) in ["phi", "phi_im"].iter().zip(phi) {
-                c.push(name, part.clone());
+        if let Some(phi) = phi {
+            for name in &parts[..phi.len()] {
+                c.push_elsewhere(name, n2);
             }
             c.push("mst_particles", Vec::new());
         }
@@ -314,8 +322,15 @@ fn save(
         let stats = particles.map_or(vec![0.0, f64::INFINITY, f64::INFINITY, 0.0], |p| p.stats());
         c.push("stats", stats);
         c.push("pvd_times", record.pvd.iter().map(|(t, _)| *t).collect());
-        let place = |name: &str| c.offset(name).expect("pushed above") as f64;
-        places = [place("u"), place("p"), place("stokes_change"), 0.0];
+        let place = |name: &str| c.offset(name).map_or(f64::NAN, |o| o as f64);
+        places = [
+            place("u"),
+            place("p"),
+            place("stokes_change"),
+            0.0,
+            place("phi"),
+            place("phi_im"),
+        ];
         std::fs::File::create(&tmp)
             .and_then(|f| {
                 c.write_held(&f)?;
@@ -339,6 +354,11 @@ fn save(
         .open(&tmp)
         .and_then(|f| {
             flow.write_owned_state(&f, &at)?;
+            for (runs, at) in phi.unwrap_or_default().iter().zip(&places[4..]) {
+                for (g0, v) in runs {
+                    write_values_at(&f, *at as u64 + 8 * *g0 as u64, v)?;
+                }
+            }
             f.sync_all()
         })
         .map_err(failed);
@@ -375,7 +395,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             .map_err(|e| AppError::input(format!("--resume {}: {e}", l.info.out.display())))?;
         Ok((l, warnings, record))
     });
-    let (l, warnings, mut record) = agree(&mut comm, loaded)?;
+    let (mut l, warnings, mut record) = agree(&mut comm, loaded)?;
     let (sc, stem, out) = (&l.info.sc, &l.info.name, &l.info.out);
     let say = |m: String| {
         if rank == 0 && !args.silent {
@@ -418,16 +438,12 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         let info = dp.solve(&mut comm).map_err(AppError::failed);
         let info = agree(&mut comm, info)?;
         // The point dipole's field, each rank on its slab; the Maxwell stress without
-        // particles writes the potential into its checkpoints, gathered on rank 0.
+        // particles writes the potential into its checkpoints, each rank its rows.
         let field = (sc.solver.force == ForceModel::Pd && has_particles)
             .then(|| SlabField::recover(&dp, &mut comm));
-        let phi = if sc.solver.force == ForceModel::Mst {
-            dp.gather_phi(&comm)
-                .map_err(|e| AppError::failed(format!("potential: {e}")))
-        } else {
-            Ok(None)
-        };
-        Some((info, agree(&mut comm, phi)?, field))
+        let phi: Option<Vec<PhiRuns>> = (sc.solver.force == ForceModel::Mst)
+            .then(|| dp.parts.iter().map(|p| p.owned_phi_runs()).collect());
+        Some((info, phi, field))
     } else {
         None
     };
@@ -475,10 +491,13 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         })
     };
     let mut particles = agree(&mut comm, particles)?;
+    // The checkpoint is read: let its file go (it is held open while its arrays may be read,
+    // and the run's next checkpoint renames over it).
+    let resumed_run = l.resume.take().is_some();
     // Rank 0 locks the folder and, for a new run, removes what an earlier run left in an
     // --overwrite folder (its snapshots would join this run's series in ParaView).
     let lock = if rank == 0 {
-        let fresh = l.resume.is_none();
+        let fresh = !resumed_run;
         app::lock_out_dir(out, fresh.then_some(args.overwrite)).and_then(|lock| {
             if fresh {
                 crate::run::remove_run_files(out)
@@ -508,7 +527,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         sc.time.dt,
         ["x", "y", "z"][flow.stokes.slab.axis]
     ));
-    if l.resume.is_some() {
+    if resumed_run {
         say(format!(
             "resuming {} after step {} (t = {:.4e} s)",
             out.display(),

@@ -827,11 +827,15 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         }
     };
     progress.session_setup = t_start.elapsed().as_secs_f64();
+    // The checkpoint is read: let its file go (it is held open while its arrays may be read,
+    // and the run's next checkpoint renames over it).
+    let resumed_run = saved.is_some();
+    drop(saved);
     let out = &info.out;
     let io = |e: std::io::Error| AppError::failed(format!("writing to {}: {e}", out.display()));
-    let _lock = lock_out_dir(out, saved.is_none().then_some(args.overwrite))?;
+    let _lock = lock_out_dir(out, (!resumed_run).then_some(args.overwrite))?;
     install_interrupt_handler();
-    if saved.is_none() {
+    if !resumed_run {
         // What an earlier run left in an --overwrite folder is not this run's: its checkpoint
         // would be resumed, its snapshots would join this run's series in ParaView.
         remove_run_files(out).map_err(io)?;
@@ -863,7 +867,7 @@ fn run_in_pool(args: &RunArgs) -> Result<(), AppError> {
         n_steps,
         sc.time.dt
     );
-    if saved.is_some() {
+    if resumed_run {
         say!(
             "resuming {} after step {} (t = {:.4e} s)",
             out.display(),

@@ -14,6 +14,7 @@
 //! step, the displacement in cells and what the halo allows.
 
 use crate::potential::SlabComm;
+use crate::slab::global_runs;
 use crate::stokes::{DistributedStokes, DistributedStokesInfo};
 use depsim::flow::{face_flux, on_inlet, wall_motion_at, FlowParams};
 use depsim::linalg::vec3;
@@ -351,23 +352,6 @@ pub struct StatePlaces {
     pub p: u64,
     /// The velocity's change (as `u`), then the pressure's.
     pub change: u64,
-}
-
-/// Indices `locals` (ascending, and ascending in `global` too) in runs of consecutive global
-/// indices: each run's first global index and its local indices.
-fn global_runs(
-    locals: impl Iterator<Item = usize>,
-    global: impl Fn(usize) -> usize,
-) -> Vec<(usize, Vec<usize>)> {
-    let mut runs: Vec<(usize, Vec<usize>)> = Vec::new();
-    for l in locals {
-        let g = global(l);
-        match runs.last_mut() {
-            Some((g0, ls)) if *g0 + ls.len() == g => ls.push(l),
-            _ => runs.push((g, vec![l])),
-        }
-    }
-    runs
 }
 
 impl DistributedFlow {

@@ -776,6 +776,17 @@ impl DistributedPotential {
         }
     }
 
+    /// The potential at the owned nodes in runs of consecutive global indices (each run's
+    /// first global node and its values): this rank's rows of the potential in the serial
+    /// numbering, to be written at their places of a file (`depsim::checkpoint`).
+    pub fn owned_phi_runs(&self) -> Vec<(usize, Vec<f64>)> {
+        let owned = self.owned_runs().iter().cloned().flatten();
+        crate::slab::global_runs(owned, |n| self.slab.global_node(n))
+            .into_iter()
+            .map(|(g0, ls)| (g0, ls.iter().map(|&l| self.phi[l]).collect()))
+            .collect()
+    }
+
     /// Number of local nodes (owned and ghosts) and of owned nodes.
     pub fn nodes(&self) -> (usize, usize) {
         (self.mesh.n_p2(), self.runs.iter().map(|r| r.len()).sum())

@@ -489,6 +489,24 @@ impl Slab {
     }
 }
 
+/// Indices `locals` (ascending, and ascending in `global` too) in runs of consecutive global
+/// indices: each run's first global index and its local indices (a rank's rows written at
+/// their places of a file in the global numbering, one write a run).
+pub fn global_runs(
+    locals: impl Iterator<Item = usize>,
+    global: impl Fn(usize) -> usize,
+) -> Vec<(usize, Vec<usize>)> {
+    let mut runs: Vec<(usize, Vec<usize>)> = Vec::new();
+    for l in locals {
+        let g = global(l);
+        match runs.last_mut() {
+            Some((g0, ls)) if *g0 + ls.len() == g => ls.push(l),
+            _ => runs.push((g, vec![l])),
+        }
+    }
+    runs
+}
+
 /// Rows gathered from the ranks (each index of `idx` with `per` values of `val`, row after
 /// row) put in global order, one array after another: value `c` of the row of index `i` at
 /// `c * n + i`. Every index of `0..n` must come exactly once (the owned rows of all ranks).
