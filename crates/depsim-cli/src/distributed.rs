@@ -227,40 +227,21 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         solve_s.iter().cloned().fold(0.0, f64::max),
     ));
 
-    // Without particles the field, each rank on its slab (the serial recovery); with them
-    // the potential only: beside a particle the recovery averages over two cells each way,
-    // which the field mesh does not hold across a cut.
+    // The field, each rank on its slab (the serial recovery; with particles in two halves,
+    // E exchanged between them).
     let t = Instant::now();
-    let field = sc
-        .particles
-        .is_empty()
-        .then(|| SlabField::recover(&pp, &mut comm));
+    let spheres = depsim::electrostatics::scenario_spheres(&sc);
+    let field = SlabField::recover(&pp, &spheres, &mut comm);
     let recovery_s = per_rank(&mut comm, t.elapsed().as_secs_f64());
 
-    // Probe values (the real part, the imaginary part, 1): the rank owning each point's cell
-    // gives them; with the field all of it.
-    let mut pv = vec![0.0; 3 * probes.len()];
-    for (k, &x) in probes.iter().enumerate() {
-        for (j, p) in pp.parts.iter().enumerate() {
-            if let Some(v) = p.at(x) {
-                pv[3 * k + j] = v;
-                pv[3 * k + 2] = 1.0;
-            }
-        }
-    }
-    comm.sum(&mut pv);
-    let probe_fields = field.as_ref().map(|f| f.at_points(&probes, &mut comm));
+    // The probes' field: the rank owning each point's cell gives it.
+    let probe_fields = field.at_points(&probes, &mut comm);
 
-    // The potential (and the field): each rank its own cells.
+    // The potential and the field: each rank its own cells.
     let piece = |r: usize| format!("field_{r:04}.vtu");
-    let abs_e_max = match &field {
-        Some(f) => {
-            let owned = f.on_owned_mesh(&f.field.abs_e_nodes());
-            comm.max(owned.iter().cloned().fold(0.0, f64::max))
-        }
-        None => 0.0,
-    };
-    let written = write_piece(&pp, field.as_ref(), abs_e_max, &out.join(piece(rank)));
+    let owned_abs_e = field.on_owned_mesh(&field.field.abs_e_nodes());
+    let abs_e_max = comm.max(owned_abs_e.iter().cloned().fold(0.0, f64::max));
+    let written = write_piece(&pp, &field, abs_e_max, &out.join(piece(rank)));
     agree(&mut comm, written)?;
 
     let check = match extra.check_serial {
@@ -299,7 +280,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                     "setup_bytes_sent": setup_sent[r] as u64,
                     "setup_seconds": setup_s[r],
                     "solve_seconds": solve_s[r],
-                    "recovery_seconds": field.as_ref().map(|_| recovery_s[r]),
+                    "recovery_seconds": recovery_s[r],
                     "solve_seconds_by_kernel": seconds
                         .iter()
                         .map(|(name, v)| (name.to_string(), serde_json::json!(v[r])))
@@ -309,22 +290,11 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             .collect();
         let probes_json: Vec<serde_json::Value> = probes
             .iter()
-            .enumerate()
-            .map(|(k, x)| {
-                if let Some(Some(c)) = probe_fields.as_ref().map(|p| &p[k]) {
-                    // The serial field.json's probe.
-                    return serde_json::to_value(c.field).expect("JSON of plain values");
-                }
-                let found = pv[3 * k + 2] == 1.0;
-                let mut v = serde_json::json!({
-                    "point": x,
-                    "phi": if found { serde_json::json!(pv[3 * k]) } else { serde_json::Value::Null },
-                });
-                if complex {
-                    // The serial field.json's name for the imaginary part of the RMS phasor.
-                    v["phi_im"] = if found { serde_json::json!(pv[3 * k + 1]) } else { serde_json::Value::Null };
-                }
-                v
+            .zip(&probe_fields)
+            .map(|(x, c)| match c {
+                // The serial field.json's probe.
+                Some(c) => serde_json::to_value(c.field).expect("JSON of plain values"),
+                None => serde_json::json!({ "point": x, "phi": serde_json::Value::Null }),
             })
             .collect();
         let json = serde_json::json!({
@@ -354,21 +324,12 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "probes": probes_json,
             "ranks": ranks,
             "check_serial": check,
-            "not_computed": if field.is_some() {
-                "on MPI ranks depsim field gives no forces and no pictures"
-            } else {
-                "on MPI ranks depsim field of a scenario with particles gives the potential only: no recovered E or grad|E|^2 (beside a particle the recovery reads two cells each way, more than a rank holds across a cut), no forces, no pictures"
-            },
+            "not_computed": "on MPI ranks depsim field gives no forces and no pictures",
             "pieces": (0..size).map(piece).collect::<Vec<_>>(),
         });
         let text = serde_json::to_string_pretty(&json).expect("JSON of plain values");
         let pieces: Vec<String> = (0..size).map(piece).collect();
-        let arrays: &[(&str, usize)] = match (field.is_some(), complex) {
-            (false, false) => &[("phi [V]", 1)],
-            (false, true) => &[("phi [V]", 1), ("phi_im [V]", 1)],
-            (true, false) => &FIELD_ARRAYS[..5],
-            (true, true) => &FIELD_ARRAYS,
-        };
+        let arrays = &FIELD_ARRAYS[..if complex { 7 } else { 5 }];
         write_pvtu(&out.join("field.pvtu"), &pieces, arrays)
             .and_then(|_| app::write_whole(&out.join("field.json"), text.as_bytes()))
             .map_err(|e| AppError::failed(format!("writing {}: {e}", out.display())))
@@ -381,23 +342,14 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         if args.json {
             println!("{text}");
         } else {
-            for (k, x) in probes.iter().enumerate() {
-                if let Some(Some(c)) = probe_fields.as_ref().map(|p| &p[k]) {
-                    app::print_probe(&c.field);
-                    continue;
+            for (c, x) in probe_fields.iter().zip(&probes) {
+                match c {
+                    Some(c) => app::print_probe(&c.field),
+                    None => println!(
+                        "probe ({:.4e}, {:.4e}, {:.4e}) m: outside the box",
+                        x[0], x[1], x[2]
+                    ),
                 }
-                println!(
-                    "probe ({:.4e}, {:.4e}, {:.4e}) m: phi = {:.6e} V{}",
-                    x[0],
-                    x[1],
-                    x[2],
-                    pv[3 * k],
-                    if complex {
-                        format!(", imaginary part {:.6e} V (RMS phasor)", pv[3 * k + 1])
-                    } else {
-                        String::new()
-                    }
-                );
             }
             println!(
                 "peak memory per rank: {} MB; bytes sent per rank in the solve: {}",
@@ -454,13 +406,13 @@ const FIELD_ARRAYS: [(&str, usize); 7] = [
     ("E_im [V/m]", 3),
 ];
 
-/// This rank's cells with the potential at their nodes (an AC field's imaginary part as
-/// "phi_im [V]", the serial field.vtu's name), and with `field` the recovered E, |E|,
-/// log10 |E| (floored at 1e-6 of `abs_e_max`, the largest |E| of all ranks, as the serial
-/// file's), grad|E|^2 and an AC field's Im E, in global coordinates.
+/// This rank's cells with the potential at their nodes, the recovered E, |E|, log10 |E|
+/// (floored at 1e-6 of `abs_e_max`, the largest |E| of all ranks, as the serial file's) and
+/// grad|E|^2, and an AC field's imaginary parts: the serial field.vtu's arrays, in global
+/// coordinates.
 fn write_piece(
     pp: &PhasorPotential,
-    field: Option<&SlabField>,
+    field: &SlabField,
     abs_e_max: f64,
     path: &Path,
 ) -> Result<(), AppError> {
@@ -476,33 +428,27 @@ fn write_piece(
                 .collect()
         })
         .collect();
-    let mut data: Vec<PointData> = vec![PointData::Scalar(FIELD_ARRAYS[0].0, &parts[0])];
-    let vectors;
-    let scalars;
-    if let Some(f) = field {
-        let abs_e = f.on_owned_mesh(&f.field.abs_e_nodes());
-        let floor = abs_e_max.max(f64::MIN_POSITIVE) * 1e-6;
-        let log_e: Vec<f64> = abs_e.iter().map(|v| v.max(floor).log10()).collect();
-        vectors = [
-            f.on_owned_mesh(&f.field.e),
-            f.on_owned_mesh(&f.field.grad_e2),
-            if f.is_complex() {
-                f.on_owned_mesh(&f.field.e_im)
-            } else {
-                Vec::new()
-            },
-        ];
-        scalars = [abs_e, log_e];
-        data.push(PointData::Vector(FIELD_ARRAYS[1].0, &vectors[0]));
-        data.push(PointData::Scalar(FIELD_ARRAYS[2].0, &scalars[0]));
-        data.push(PointData::Scalar(FIELD_ARRAYS[3].0, &scalars[1]));
-        data.push(PointData::Vector(FIELD_ARRAYS[4].0, &vectors[1]));
-        if f.is_complex() {
-            data.push(PointData::Scalar(FIELD_ARRAYS[5].0, &parts[1]));
-            data.push(PointData::Vector(FIELD_ARRAYS[6].0, &vectors[2]));
-        }
-    } else if let Some(im) = parts.get(1) {
-        data.push(PointData::Scalar(FIELD_ARRAYS[5].0, im));
+    let f = field;
+    let abs_e = f.on_owned_mesh(&f.field.abs_e_nodes());
+    let floor = abs_e_max.max(f64::MIN_POSITIVE) * 1e-6;
+    let log_e: Vec<f64> = abs_e.iter().map(|v| v.max(floor).log10()).collect();
+    let e = f.on_owned_mesh(&f.field.e);
+    let grad_e2 = f.on_owned_mesh(&f.field.grad_e2);
+    let mut data = vec![
+        PointData::Scalar(FIELD_ARRAYS[0].0, &parts[0]),
+        PointData::Vector(FIELD_ARRAYS[1].0, &e),
+        PointData::Scalar(FIELD_ARRAYS[2].0, &abs_e),
+        PointData::Scalar(FIELD_ARRAYS[3].0, &log_e),
+        PointData::Vector(FIELD_ARRAYS[4].0, &grad_e2),
+    ];
+    let e_im = if f.is_complex() {
+        f.on_owned_mesh(&f.field.e_im)
+    } else {
+        Vec::new()
+    };
+    if f.is_complex() {
+        data.push(PointData::Scalar(FIELD_ARRAYS[5].0, &parts[1]));
+        data.push(PointData::Vector(FIELD_ARRAYS[6].0, &e_im));
     }
     write_owned_piece(&dp.slab, &dp.global, path, &data)
         .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))

@@ -440,7 +440,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         // The point dipole's field, each rank on its slab; the Maxwell stress without
         // particles writes the potential into its checkpoints, each rank its rows.
         let field = (sc.solver.force == ForceModel::Pd && has_particles)
-            .then(|| SlabField::recover(&dp, &mut comm));
+            .then(|| SlabField::recover(&dp, &[], &mut comm));
         let phi: Option<Vec<PhiRuns>> = (sc.solver.force == ForceModel::Mst)
             .then(|| dp.parts.iter().map(|p| p.owned_phi_runs()).collect());
         Some((info, phi, field))

@@ -60,7 +60,7 @@ fn main() {
         );
     }
     let axis = dp.parts[0].slab.axis;
-    let field = SlabField::recover(&dp, &mut comm);
+    let field = SlabField::recover(&dp, &[], &mut comm);
     // The scenario's particles, copies moved along the slab axis to 0.2, 0.4, 0.6, 0.8 of the
     // box (across the cuts) and onto and just below every cut between the slabs.
     let mesh = depsim::electrostatics::scenario_mesh(&sc).expect("the mesh");

@@ -1,5 +1,6 @@
-//! The particle-free field on MPI ranks, each rank on its slab: E, grad|E|^2 (and an AC
-//! field's imaginary parts and its twist curl(Re E x Im E)) recovered by the serial recovery
+//! The field on MPI ranks, each rank on its slab: E, grad|E|^2 (and an AC field's imaginary
+//! parts and its twist curl(Re E x Im E); with particles in two halves, E exchanged between
+//! them, [`SlabField::recover`]) recovered by the serial recovery
 //! (`FieldSolution::recover`, `recover_complex`) on the rank's field mesh
 //! ([`Slab::field_mesh`]: its local cells and the cell above), from its potential and the two
 //! planes above its ghosts that the rank above sends ([`Slab::field_halo`]). At the nodes of
@@ -13,6 +14,7 @@
 use crate::potential::{HaloBuffers, PhasorPotential, SlabComm};
 use crate::slab::Slab;
 use depsim::electrostatics::{FieldSolution, PointField};
+use depsim::fem::Sphere;
 use depsim::forces::CentreField;
 use depsim::mesh::Mesh;
 
@@ -32,8 +34,11 @@ const PER_POINT: usize = 16;
 
 impl SlabField {
     /// Recover the field of the solved potential `pp` (its real part, and an AC field's
-    /// imaginary part) on every rank's slab (collective: one exchange a part).
-    pub fn recover(pp: &PhasorPotential, comm: &mut SlabComm) -> SlabField {
+    /// imaginary part) on every rank's slab (collective: one exchange a part). With `spheres`
+    /// (the particles of a real potential solved with them, global coordinates) in two halves
+    /// as `FieldSolution::recover` does it: E averaged on each side of their surfaces, three
+    /// more exchanges completing E beside the cuts ([`Slab::field_e_halo`]), then grad|E|^2.
+    pub fn recover(pp: &PhasorPotential, spheres: &[Sphere], comm: &mut SlabComm) -> SlabField {
         let dp = &pp.parts[0];
         let slab = dp.slab.clone();
         let map = slab.field_nodes_of_local();
@@ -55,6 +60,31 @@ impl SlabField {
         let mesh = slab.field_mesh(&dp.global);
         let field = match &parts[..] {
             [re, im] => FieldSolution::recover_complex(&mesh, re, im, &[]),
+            [re] if !spheres.is_empty() => {
+                let offset = slab.offset(&dp.global);
+                let moved: Vec<Sphere> = spheres
+                    .iter()
+                    .map(|p| {
+                        let mut q = *p;
+                        q.center[slab.axis] -= offset;
+                        q
+                    })
+                    .collect();
+                let e = FieldSolution::recover_e_averaged(&mesh, re, &moved);
+                let halo = slab.field_e_halo();
+                let mut e_k = vec![0.0; e.len()];
+                let mut complete = e;
+                for k in 0..3 {
+                    for (x, v) in e_k.iter_mut().zip(&complete) {
+                        *x = v[k];
+                    }
+                    comm.exchange(&halo, &mut e_k, &mut buf);
+                    for (v, x) in complete.iter_mut().zip(&e_k) {
+                        v[k] = *x;
+                    }
+                }
+                FieldSolution::recover_with_e(&mesh, re, &moved, complete)
+            }
             parts => FieldSolution::recover(&mesh, &parts[0], &[]),
         };
         SlabField {

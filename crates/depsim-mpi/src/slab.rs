@@ -482,6 +482,29 @@ impl Slab {
         }
     }
 
+    /// The exchange that completes E at the field mesh's nodes beside a cut, for the
+    /// recovery with particles (`FieldSolution::recover_e_averaged`, then `recover_with_e`:
+    /// grad|E|^2 at a node reads E two planes each way, and E is right only at the planes
+    /// `2 c0 ..= 2 c1`): [`Slab::field_halo`]'s planes, and planes `2 c1 - 2`, `2 c1 - 1` to
+    /// the rank above, planes `2 c0 - 2`, `2 c0 - 1` from the rank below.
+    pub fn field_e_halo(&self) -> Halo {
+        let start = 2 * self.local_cells.start;
+        let (c0, c1) = (2 * self.cells.start, 2 * self.cells.end);
+        Halo {
+            send_up: if self.is_last() {
+                Vec::new()
+            } else {
+                self.field_plane_nodes(c1 - 2 - start..c1 - start)
+            },
+            recv_down: if self.rank > 0 {
+                self.field_plane_nodes(c0 - 2 - start..c0 - start)
+            } else {
+                Vec::new()
+            },
+            ..self.field_halo()
+        }
+    }
+
     /// The cell of the field mesh holding global cell `c` (indices per axis).
     pub fn field_cell(&self, mut c: [usize; 3]) -> [usize; 3] {
         c[self.axis] -= self.local_cells.start;
@@ -1046,45 +1069,8 @@ mod tests {
                     .collect();
                 for s in &slabs {
                     let fdims = s.field_dims();
-                    let global_of_field = |n: usize| {
-                        let mut p = [
-                            n % fdims[0],
-                            (n / fdims[0]) % fdims[1],
-                            n / (fdims[0] * fdims[1]),
-                        ];
-                        p[axis] += 2 * s.local_cells.start;
-                        let d = s.global_dims();
-                        p[0] + d[0] * (p[1] + d[1] * p[2])
-                    };
-                    // The local nodes but the lowest pair of planes below the ghosts (never
-                    // read), then the planes from the rank above.
-                    let fill = |v: &[f64]| {
-                        let mut x = vec![f64::NAN; s.field_dims().iter().product()];
-                        let skip = if s.rank > 0 { 2 } else { 0 };
-                        let l = s.local_dims();
-                        for (n, &f) in s.field_nodes_of_local().iter().enumerate() {
-                            let q = [n % l[0], (n / l[0]) % l[1], n / (l[0] * l[1])][axis];
-                            if q >= skip {
-                                x[f] = v[s.global_node(n)];
-                            }
-                        }
-                        if !s.is_last() {
-                            let up = &slabs[s.rank + 1];
-                            let sent = up.field_halo().send_down;
-                            let recv = s.field_halo().recv_up;
-                            assert_eq!(sent.len(), recv.len());
-                            let ufd = up.field_dims();
-                            for (&a, &b) in sent.iter().zip(&recv) {
-                                let mut p =
-                                    [a % ufd[0], (a / ufd[0]) % ufd[1], a / (ufd[0] * ufd[1])];
-                                p[axis] += 2 * up.local_cells.start;
-                                let d = s.global_dims();
-                                x[b] = v[p[0] + d[0] * (p[1] + d[1] * p[2])];
-                                assert_eq!(global_of_field(b), p[0] + d[0] * (p[1] + d[1] * p[2]));
-                            }
-                        }
-                        x
-                    };
+                    let global_of_field = |n: usize| field_global(s, n);
+                    let fill = |v: &[f64]| slab_potential(&slabs, s.rank, v);
                     let fm = s.field_mesh(g);
                     let parts = [
                         FieldSolution::recover(&fm, &fill(&re), &[]),
@@ -1160,6 +1146,146 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// The global P2 node of node `n` of slab `s`'s field mesh.
+    fn field_global(s: &Slab, n: usize) -> usize {
+        let f = s.field_dims();
+        let mut p = [n % f[0], (n / f[0]) % f[1], n / (f[0] * f[1])];
+        p[s.axis] += 2 * s.local_cells.start;
+        let d = s.global_dims();
+        p[0] + d[0] * (p[1] + d[1] * p[2])
+    }
+
+    /// The global field `v` on rank `r`'s field mesh as the ranks would hold it: its local
+    /// nodes but the lowest pair of planes below the ghosts (never read), then the planes the
+    /// rank above sends ([`Slab::field_halo`]); NaN elsewhere, so that a read of them shows.
+    fn slab_potential(slabs: &[Slab], r: usize, v: &[f64]) -> Vec<f64> {
+        let s = &slabs[r];
+        let mut x = vec![f64::NAN; s.field_dims().iter().product()];
+        let skip = if s.rank > 0 { 2 } else { 0 };
+        let l = s.local_dims();
+        for (n, &f) in s.field_nodes_of_local().iter().enumerate() {
+            let q = [n % l[0], (n / l[0]) % l[1], n / (l[0] * l[1])][s.axis];
+            if q >= skip {
+                x[f] = v[s.global_node(n)];
+            }
+        }
+        if !s.is_last() {
+            let up = &slabs[r + 1];
+            let (sent, recv) = (up.field_halo().send_down, s.field_halo().recv_up);
+            assert_eq!(sent.len(), recv.len());
+            for (&a, &b) in sent.iter().zip(&recv) {
+                assert_eq!(field_global(s, b), field_global(up, a));
+                x[b] = v[field_global(up, a)];
+            }
+        }
+        x
+    }
+
+    /// With particles (the recovery in two halves, E exchanged between them as
+    /// `depsim_mpi::field` does: [`Slab::field_e_halo`]) each slab's field at the nodes of
+    /// its owned cells is the global recovery's: two spheres, one across a cut of 2 and 3
+    /// ranks, on a mesh cut along x.
+    #[test]
+    fn with_particles_each_slabs_field_is_the_global_recovery_in_its_cells() {
+        use depsim::electrostatics::FieldSolution;
+        use depsim::fem::Sphere;
+        let g = Mesh::uniform([1.2e-3, 0.5e-3, 0.4e-3], [12, 5, 4]);
+        let cells = g.cells();
+        let spheres = [
+            Sphere {
+                center: [0.6e-3, 0.25e-3, 0.2e-3],
+                radius: 0.12e-3,
+                eps: 2.0,
+            },
+            Sphere {
+                center: [0.41e-3, 0.2e-3, 0.17e-3],
+                radius: 0.08e-3,
+                eps: 4.0,
+            },
+        ];
+        let re: Vec<f64> = (0..g.n_p2())
+            .map(|n| {
+                let x = g.p2_point(n).map(|v| v * 1e3);
+                let inside = spheres.iter().any(|s| {
+                    (0..3)
+                        .map(|k| (x[k] * 1e-3 - s.center[k]).powi(2))
+                        .sum::<f64>()
+                        < s.radius * s.radius
+                });
+                (3.0 * x[0]).sin() * (2.0 * x[1]).cosh()
+                    + x[0] * x[2] * x[2]
+                    + if inside { 0.3 * x[1] } else { 0.0 }
+            })
+            .collect();
+        let whole = FieldSolution::recover(&g, &re, &spheres);
+        let scale = |v: &[[f64; 3]]| v.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+        let (se, sg) = (scale(&whole.e), scale(&whole.grad_e2));
+        let axis = slab_axis(cells);
+        for ranks in 1..=max_ranks(cells[axis]) {
+            let slabs: Vec<Slab> = (0..ranks)
+                .map(|r| Slab::new(cells, ranks, r).unwrap())
+                .collect();
+            let local: Vec<(Mesh, Vec<f64>, Vec<Sphere>)> = slabs
+                .iter()
+                .map(|s| {
+                    let off = s.offset(&g);
+                    let moved = spheres
+                        .iter()
+                        .map(|p| {
+                            let mut q = *p;
+                            q.center[axis] -= off;
+                            q
+                        })
+                        .collect();
+                    (s.field_mesh(&g), slab_potential(&slabs, s.rank, &re), moved)
+                })
+                .collect();
+            let e: Vec<Vec<[f64; 3]>> = local
+                .iter()
+                .map(|(m, phi, sp)| FieldSolution::recover_e_averaged(m, phi, sp))
+                .collect();
+            for (r, s) in slabs.iter().enumerate() {
+                let mut er = e[r].clone();
+                let h = s.field_e_halo();
+                if r + 1 < ranks {
+                    for (&a, &b) in slabs[r + 1].field_e_halo().send_down.iter().zip(&h.recv_up) {
+                        er[b] = e[r + 1][a];
+                    }
+                }
+                if r > 0 {
+                    for (&a, &b) in slabs[r - 1].field_e_halo().send_up.iter().zip(&h.recv_down) {
+                        assert_eq!(field_global(&slabs[r - 1], a), field_global(s, b));
+                        er[b] = e[r - 1][a];
+                    }
+                }
+                let (m, phi, sp) = &local[r];
+                let f = FieldSolution::recover_with_e(m, phi, sp, er);
+                let planes = 2 * s.cells.start..=2 * s.cells.end;
+                let fd = s.field_dims();
+                let mut worst = [0.0f64; 2];
+                for n in 0..m.n_p2() {
+                    let q = [n % fd[0], (n / fd[0]) % fd[1], n / (fd[0] * fd[1])][axis];
+                    if !planes.contains(&(q + 2 * s.local_cells.start)) {
+                        continue;
+                    }
+                    let gn = field_global(s, n);
+                    for k in 0..3 {
+                        for (w, d) in worst.iter_mut().zip([
+                            (f.e[n][k] - whole.e[gn][k]).abs() / se,
+                            (f.grad_e2[n][k] - whole.grad_e2[gn][k]).abs() / sg,
+                        ]) {
+                            *w = if d.is_nan() { f64::INFINITY } else { w.max(d) };
+                        }
+                    }
+                }
+                assert!(
+                    worst.iter().all(|&d| d <= 1e-13),
+                    "{ranks} ranks, rank {r}: {worst:?}"
+                );
             }
         }
     }

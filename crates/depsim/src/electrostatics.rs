@@ -1513,8 +1513,23 @@ fn recover_e(
             .unzip();
         return (e, grad_e2, fits);
     }
-    let db = dbary_at_nodes();
     let e = recover_e_nodal(mesh, sides, phi);
+    let particle_free = sides.cells.is_empty();
+    let (e, grad_e2) = grad_e2_from(mesh, sides, e, &fits, particle_free);
+    (e, grad_e2, fits)
+}
+
+/// The second half of [`recover_e`]: grad|E|^2 from the fit where there is one, else by
+/// averaging the gradient of |E_rec|^2 of the averaged `e`; in a `particle_free` field E from
+/// the fit too.
+fn grad_e2_from(
+    mesh: &Mesh,
+    sides: &Sides,
+    e: NodalVectors,
+    fits: &[Option<fit::Derivs>],
+    particle_free: bool,
+) -> (NodalVectors, NodalVectors) {
+    let db = dbary_at_nodes();
     let e_ref = &e;
     let mut grad_e2 = nodal_average(mesh, sides, |g, nodes, l| {
         // grad |E|^2 = 2 J^T E with J_ij = d E_i / d x_j of the recovered P2 field:
@@ -1532,20 +1547,20 @@ fn recover_e(
     // reaching from averaged into fitted nodes was measured less accurate (the pair forces of
     // `depsim validate force-pair`: worst 7.9 % against 4.0 % with averaged E throughout).
     let mut e = e;
-    if sides.cells.is_empty() {
-        e.par_iter_mut().zip(&fits).for_each(|(v, f)| {
+    if particle_free {
+        e.par_iter_mut().zip(fits).for_each(|(v, f)| {
             if let Some((g, _)) = f {
                 *v = [-g[0], -g[1], -g[2]];
             }
         });
     }
-    grad_e2.par_iter_mut().zip(&fits).for_each(|(g, f)| {
+    grad_e2.par_iter_mut().zip(fits).for_each(|(g, f)| {
         if let Some((gr, h)) = f {
             let v = fit::hess_times(h, *gr);
             *g = [2.0 * v[0], 2.0 * v[1], 2.0 * v[2]];
         }
     });
-    (e, grad_e2, fits)
+    (e, grad_e2)
 }
 
 impl FieldSolution {
@@ -1554,6 +1569,26 @@ impl FieldSolution {
     pub fn recover(mesh: &Mesh, phi: &[f64], spheres: &[Sphere]) -> Self {
         let sides = Sides::new(mesh, spheres);
         let (e, grad_e2, _) = recover_e(mesh, &sides, phi);
+        Self::real(mesh, phi, e, grad_e2)
+    }
+
+    /// The first half of [`FieldSolution::recover`] with particles: E at the nodes, the
+    /// element gradients averaged over each node's cells on each side of the surfaces of
+    /// `spheres` (not empty). For a field held in pieces (MPI ranks): grad|E|^2 at a node
+    /// reads E at the nodes of its cells, so the pieces complete their E where they meet
+    /// before [`FieldSolution::recover_with_e`].
+    pub fn recover_e_averaged(mesh: &Mesh, phi: &[f64], spheres: &[Sphere]) -> Vec<[f64; 3]> {
+        recover_e_nodal(mesh, &Sides::new(mesh, spheres), phi)
+    }
+
+    /// The second half: the field of `phi` with `spheres` present from E at the nodes (`e`,
+    /// [`FieldSolution::recover_e_averaged`]'s); [`FieldSolution::recover`]'s arithmetic. E
+    /// stays the averaged one everywhere, as in the whole field with particles, also on a
+    /// piece of the mesh that none of them touches.
+    pub fn recover_with_e(mesh: &Mesh, phi: &[f64], spheres: &[Sphere], e: Vec<[f64; 3]>) -> Self {
+        let sides = Sides::new(mesh, spheres);
+        let fits = fit::fit_derivatives(mesh, &sides.cells, phi);
+        let (e, grad_e2) = grad_e2_from(mesh, &sides, e, &fits, spheres.is_empty());
         Self::real(mesh, phi, e, grad_e2)
     }
 
@@ -2163,5 +2198,22 @@ mod tests {
             assert!(a.grad_e2.iter().all(|g| g.is_finite()));
             assert!(b.grad_e2.iter().all(|g| g.is_nan()));
         }
+    }
+
+    /// The recovery in two halves (E averaged, then the field from it) is the whole
+    /// recovery with particles, bit for bit.
+    #[test]
+    fn the_recovery_in_two_halves_is_the_whole_one() {
+        let mut sc = Scenario::from_toml_str(crate::scenario::DEFAULT_FIELD_SCENARIO).unwrap();
+        sc.domain.cells = [8, 4, 8];
+        let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+        es.solve(false).unwrap();
+        let whole = es.field();
+        let spheres = scenario_spheres(&sc);
+        let e = FieldSolution::recover_e_averaged(&es.mesh, &whole.phi, &spheres);
+        let halves = FieldSolution::recover_with_e(&es.mesh, &whole.phi, &spheres, e);
+        let bits = |v: &[[f64; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&halves.e), bits(&whole.e));
+        assert_eq!(bits(&halves.grad_e2), bits(&whole.grad_e2));
     }
 }
