@@ -276,8 +276,54 @@ pub fn sample_plane(
     (xs, zs, pts)
 }
 
-/// Draw the two mid-plane pictures (log10|E| isolines; grad|E|^2 arrows over its magnitude).
-/// `forces[i]`, when given, is drawn as an arrow on particle i (its direction in the plane).
+/// The points the two mid-plane pictures sample on y = Ly/2: a grid of 240 cell-centred
+/// points along x (`xs`, `zs`; `grid` row by row) and the arrows' coarser grid.
+pub struct PlanePoints {
+    pub y0: f64,
+    pub xs: Vec<f64>,
+    pub zs: Vec<f64>,
+    pub grid: Vec<[f64; 3]>,
+    pub arrows: Vec<[f64; 3]>,
+}
+
+impl PlanePoints {
+    /// The points of `sc`'s box.
+    pub fn of(sc: &Scenario) -> PlanePoints {
+        let s = sc.domain.size;
+        let y0 = 0.5 * s[1];
+        let (nx, nz) = (240, (240.0 * s[2] / s[0]).round().max(8.0) as usize);
+        let xs: Vec<f64> = (0..nx)
+            .map(|i| s[0] * (i as f64 + 0.5) / nx as f64)
+            .collect();
+        let zs: Vec<f64> = (0..nz)
+            .map(|k| s[2] * (k as f64 + 0.5) / nz as f64)
+            .collect();
+        let grid = (0..nx * nz).map(|i| [xs[i % nx], y0, zs[i / nx]]).collect();
+        let na = 22usize;
+        let nza = ((na as f64) * s[2] / s[0]).round().max(4.0) as usize;
+        let mut arrows = Vec::with_capacity(na * nza);
+        for k in 0..nza {
+            for i in 0..na {
+                arrows.push([
+                    s[0] * (i as f64 + 0.5) / na as f64,
+                    y0,
+                    s[2] * (k as f64 + 0.5) / nza as f64,
+                ]);
+            }
+        }
+        PlanePoints {
+            y0,
+            xs,
+            zs,
+            grid,
+            arrows,
+        }
+    }
+}
+
+/// Draw the two mid-plane pictures (log10|E| isolines; grad|E|^2 arrows over its magnitude)
+/// of `field`. `forces[i]`, when given, is drawn as an arrow on particle i (its direction in
+/// the plane).
 pub fn plane_pictures(
     dir: &Path,
     sc: &Scenario,
@@ -285,25 +331,38 @@ pub fn plane_pictures(
     tag: &str,
     forces: &[[f64; 3]],
 ) -> std::io::Result<Vec<PathBuf>> {
-    let s = sc.domain.size;
-    let y0 = 0.5 * s[1];
-    let (xs, zs, pts) = sample_plane(
-        field,
-        s,
-        y0,
-        240,
-        (240.0 * s[2] / s[0]).round().max(8.0) as usize,
-    );
-    let emax = pts
+    let pts = PlanePoints::of(sc);
+    let grid: Vec<PointField> = pts
+        .grid
+        .par_iter()
+        .map(|&x| field.at(x).expect("inside the box"))
+        .collect();
+    let arrows: Vec<Option<PointField>> = pts.arrows.iter().map(|&x| field.at(x)).collect();
+    draw_plane_pictures(dir, sc, &pts, &grid, &arrows, tag, forces)
+}
+
+/// [`plane_pictures`] from the field sampled at `pts` (`grid`, `arrows`: one per point, in
+/// order): for a field held elsewhere (on MPI ranks).
+pub fn draw_plane_pictures(
+    dir: &Path,
+    sc: &Scenario,
+    pts: &PlanePoints,
+    grid: &[PointField],
+    arrows: &[Option<PointField>],
+    tag: &str,
+    forces: &[[f64; 3]],
+) -> std::io::Result<Vec<PathBuf>> {
+    let y0 = pts.y0;
+    let emax = grid
         .iter()
         .map(|p| p.abs_e)
         .fold(0.0, f64::max)
         .max(f64::MIN_POSITIVE);
-    let log_e: Vec<f64> = pts
+    let log_e: Vec<f64> = grid
         .iter()
         .map(|p| p.abs_e.max(1e-4 * emax).log10())
         .collect();
-    let g: Vec<f64> = pts
+    let g: Vec<f64> = grid
         .iter()
         .map(|p| (p.grad_e2[0].powi(2) + p.grad_e2[2].powi(2)).sqrt())
         .collect();
@@ -317,27 +376,21 @@ pub fn plane_pictures(
         &p1,
         &format!("{title}: log10 |E| on y = {:.3} mm", y0 * 1e3),
         &Grid2 {
-            xs: xs.clone(),
-            zs: zs.clone(),
+            xs: pts.xs.clone(),
+            zs: pts.zs.clone(),
             values: log_e,
         },
         "log10 |E|  [V/m]",
         14,
         &overlay,
     )?;
-    let na = 22usize;
-    let nza = ((na as f64) * s[2] / s[0]).round().max(4.0) as usize;
-    let mut arrows = Vec::with_capacity(na * nza);
-    for k in 0..nza {
-        for i in 0..na {
-            let x = s[0] * (i as f64 + 0.5) / na as f64;
-            let z = s[2] * (k as f64 + 0.5) / nza as f64;
-            if let Some(p) = field.at([x, y0, z]) {
-                let (gx, gz) = (p.grad_e2[0], p.grad_e2[2]);
-                let m = (gx * gx + gz * gz).sqrt();
-                if m > 1e-9 * gmax {
-                    arrows.push(([x, z], [gx / m, gz / m]));
-                }
+    let mut marks = Vec::with_capacity(arrows.len());
+    for (x, p) in pts.arrows.iter().zip(arrows) {
+        if let Some(p) = p {
+            let (gx, gz) = (p.grad_e2[0], p.grad_e2[2]);
+            let m = (gx * gx + gz * gz).sqrt();
+            if m > 1e-9 * gmax {
+                marks.push(([x[0], x[2]], [gx / m, gz / m]));
             }
         }
     }
@@ -349,12 +402,12 @@ pub fn plane_pictures(
             y0 * 1e3
         ),
         &Grid2 {
-            xs,
-            zs,
+            xs: pts.xs.clone(),
+            zs: pts.zs.clone(),
             values: log_g,
         },
         "log10 |grad |E|^2|  [V^2/m^3]",
-        &arrows,
+        &marks,
         &overlay,
     )?;
     Ok(vec![p1, p2])

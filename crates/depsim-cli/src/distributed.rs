@@ -234,8 +234,13 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let field = SlabField::recover(&pp, &spheres, &mut comm);
     let recovery_s = per_rank(&mut comm, t.elapsed().as_secs_f64());
 
-    // The probes' field: the rank owning each point's cell gives it.
+    // The probes' field: the rank owning each point's cell gives it; so the mid-plane
+    // pictures' points, drawn by rank 0 as the serial `depsim field` draws them.
     let probe_fields = field.at_points(&probes, &mut comm);
+    let plane = app::PlanePoints::of(&sc);
+    let mut plane_fields =
+        field.at_points(&[&plane.grid[..], &plane.arrows[..]].concat(), &mut comm);
+    let arrow_fields = plane_fields.split_off(plane.grid.len());
 
     // The potential and the field: each rank its own cells.
     let piece = |r: usize| format!("field_{r:04}.vtu");
@@ -324,13 +329,27 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "probes": probes_json,
             "ranks": ranks,
             "check_serial": check,
-            "not_computed": "on MPI ranks depsim field gives no forces and no pictures",
+            "not_computed": "on MPI ranks depsim field gives no forces",
             "pieces": (0..size).map(piece).collect::<Vec<_>>(),
         });
         let text = serde_json::to_string_pretty(&json).expect("JSON of plain values");
         let pieces: Vec<String> = (0..size).map(piece).collect();
         let arrays = &FIELD_ARRAYS[..if complex { 7 } else { 5 }];
+        let grid: Option<Vec<_>> = plane_fields
+            .iter()
+            .map(|c| c.as_ref().map(|c| c.field))
+            .collect();
+        let arrows: Vec<_> = arrow_fields
+            .iter()
+            .map(|c| c.as_ref().map(|c| c.field))
+            .collect();
         write_pvtu(&out.join("field.pvtu"), &pieces, arrays)
+            .and_then(|_| match &grid {
+                Some(g) => app::draw_plane_pictures(&out, &sc, &plane, g, &arrows, &stem, &[]),
+                None => Err(std::io::Error::other(
+                    "a point of the mid-plane outside the box",
+                )),
+            })
             .and_then(|_| app::write_whole(&out.join("field.json"), text.as_bytes()))
             .map_err(|e| AppError::failed(format!("writing {}: {e}", out.display())))
             .map(|_| text)
@@ -364,7 +383,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                     .join(" / ")
             );
             println!(
-                "wrote {}/field.json, field.pvtu and {size} pieces",
+                "wrote {}/field.json, field.pvtu and {size} pieces, log_e.png, grad_e2.png",
                 out.display()
             );
         }
