@@ -259,12 +259,7 @@ pub fn sample_plane(
     nx: usize,
     nz: usize,
 ) -> (Vec<f64>, Vec<f64>, Vec<PointField>) {
-    let xs: Vec<f64> = (0..nx)
-        .map(|i| size[0] * (i as f64 + 0.5) / nx as f64)
-        .collect();
-    let zs: Vec<f64> = (0..nz)
-        .map(|k| size[2] * (k as f64 + 0.5) / nz as f64)
-        .collect();
+    let (xs, zs) = cell_centres(size, nx, nz);
     let pts: Vec<PointField> = (0..nx * nz)
         .into_par_iter()
         .map(|i| {
@@ -274,6 +269,17 @@ pub fn sample_plane(
         })
         .collect();
     (xs, zs, pts)
+}
+
+/// `nx` cell-centred coordinates along x and `nz` along z of a box of `size`.
+fn cell_centres(size: [f64; 3], nx: usize, nz: usize) -> (Vec<f64>, Vec<f64>) {
+    let xs = (0..nx)
+        .map(|i| size[0] * (i as f64 + 0.5) / nx as f64)
+        .collect();
+    let zs = (0..nz)
+        .map(|k| size[2] * (k as f64 + 0.5) / nz as f64)
+        .collect();
+    (xs, zs)
 }
 
 /// The points the two mid-plane pictures sample on y = Ly/2: a grid of 240 cell-centred
@@ -292,12 +298,7 @@ impl PlanePoints {
         let s = sc.domain.size;
         let y0 = 0.5 * s[1];
         let (nx, nz) = (240, (240.0 * s[2] / s[0]).round().max(8.0) as usize);
-        let xs: Vec<f64> = (0..nx)
-            .map(|i| s[0] * (i as f64 + 0.5) / nx as f64)
-            .collect();
-        let zs: Vec<f64> = (0..nz)
-            .map(|k| s[2] * (k as f64 + 0.5) / nz as f64)
-            .collect();
+        let (xs, zs) = cell_centres(s, nx, nz);
         let grid = (0..nx * nz).map(|i| [xs[i % nx], y0, zs[i / nx]]).collect();
         let na = 22usize;
         let nza = ((na as f64) * s[2] / s[0]).round().max(4.0) as usize;
