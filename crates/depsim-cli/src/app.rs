@@ -154,14 +154,20 @@ pub fn lock_out_dir(
     Ok(lock)
 }
 
-/// Write a file whole: temporary file in the same folder, then rename.
-pub fn write_whole(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension(format!(
+/// The temporary file a whole output is written into before it is renamed over `path`
+/// (`checkpoint.bin` -> `checkpoint.bin.tmp`).
+pub fn temporary_path(path: &Path) -> std::path::PathBuf {
+    path.with_extension(format!(
         "{}.tmp",
         path.extension()
             .map(|e| e.to_string_lossy().into_owned())
             .unwrap_or_default()
-    ));
+    ))
+}
+
+/// Write a file whole: temporary file in the same folder, then rename.
+pub fn write_whole(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = temporary_path(path);
     {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;

@@ -246,7 +246,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let piece = |r: usize| format!("field_{r:04}.vtu");
     let owned_abs_e = field.on_owned_mesh(&field.field.abs_e_nodes());
     let abs_e_max = comm.max(owned_abs_e.iter().cloned().fold(0.0, f64::max));
-    let written = write_piece(&pp, &field, abs_e_max, &out.join(piece(rank)));
+    let written = write_piece(&field, &owned_abs_e, abs_e_max, &out.join(piece(rank)));
     agree(&mut comm, written)?;
 
     let check = match extra.check_serial {
@@ -430,46 +430,39 @@ const FIELD_ARRAYS: [(&str, usize); 7] = [
 /// grad|E|^2, and an AC field's imaginary parts: the serial field.vtu's arrays, in global
 /// coordinates.
 fn write_piece(
-    pp: &PhasorPotential,
     field: &SlabField,
+    abs_e: &[f64],
     abs_e_max: f64,
     path: &Path,
 ) -> Result<(), AppError> {
-    let dp = &pp.parts[0];
-    let parts: Vec<Vec<f64>> = pp
-        .parts
-        .iter()
-        .map(|p| {
-            dp.slab
-                .owned_mesh_nodes()
-                .iter()
-                .map(|&l| p.phi[l])
-                .collect()
-        })
-        .collect();
     let f = field;
-    let abs_e = f.on_owned_mesh(&f.field.abs_e_nodes());
     let floor = abs_e_max.max(f64::MIN_POSITIVE) * 1e-6;
     let log_e: Vec<f64> = abs_e.iter().map(|v| v.max(floor).log10()).collect();
-    let e = f.on_owned_mesh(&f.field.e);
-    let grad_e2 = f.on_owned_mesh(&f.field.grad_e2);
+    let (phi, e, grad_e2) = (
+        f.on_owned_mesh(&f.field.phi),
+        f.on_owned_mesh(&f.field.e),
+        f.on_owned_mesh(&f.field.grad_e2),
+    );
     let mut data = vec![
-        PointData::Scalar(FIELD_ARRAYS[0].0, &parts[0]),
+        PointData::Scalar(FIELD_ARRAYS[0].0, &phi),
         PointData::Vector(FIELD_ARRAYS[1].0, &e),
-        PointData::Scalar(FIELD_ARRAYS[2].0, &abs_e),
+        PointData::Scalar(FIELD_ARRAYS[2].0, abs_e),
         PointData::Scalar(FIELD_ARRAYS[3].0, &log_e),
         PointData::Vector(FIELD_ARRAYS[4].0, &grad_e2),
     ];
-    let e_im = if f.is_complex() {
-        f.on_owned_mesh(&f.field.e_im)
+    let (phi_im, e_im) = if f.is_complex() {
+        (
+            f.on_owned_mesh(&f.field.phi_im),
+            f.on_owned_mesh(&f.field.e_im),
+        )
     } else {
-        Vec::new()
+        (Vec::new(), Vec::new())
     };
     if f.is_complex() {
-        data.push(PointData::Scalar(FIELD_ARRAYS[5].0, &parts[1]));
+        data.push(PointData::Scalar(FIELD_ARRAYS[5].0, &phi_im));
         data.push(PointData::Vector(FIELD_ARRAYS[6].0, &e_im));
     }
-    write_owned_piece(&dp.slab, &dp.global, path, &data)
+    write_owned_piece(&f.slab, &f.global, path, &data)
         .map_err(|e| AppError::failed(format!("writing {}: {e}", path.display())))
 }
 

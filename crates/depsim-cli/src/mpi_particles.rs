@@ -316,10 +316,7 @@ impl RunParticles {
         let mut failure = None;
         // The point dipole's field at the centres, from the ranks holding them (collective).
         let centres: Vec<[f64; 3]> = self.bodies.iter().map(|b| b.center).collect();
-        let samples = match &self.pd {
-            Some((f, _)) if self.pd_run => Some(f.at_points(&centres, comm)),
-            _ => None,
-        };
+        let samples = self.pd.as_ref().map(|(f, _)| f.at_points(&centres, comm));
         // Rank 0's evaluation (the other ranks hold no Maxwell-stress stage).
         let tt = &mut self.totals;
         let mine = if self.pd_run && comm.rank_size().0 == 0 {

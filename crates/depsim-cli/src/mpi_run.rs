@@ -267,7 +267,7 @@ fn save(
     let t = Instant::now();
     let rank = comm.rank_size().0;
     let path = l.info.out.join(checkpoint::FILE);
-    let tmp = path.with_extension("bin.tmp");
+    let tmp = app::temporary_path(&path);
     let failed =
         |e: std::io::Error| AppError::failed(format!("writing into {}: {e}", l.info.out.display()));
     let (n2, n1) = flow.stokes.slab.global_counts();
@@ -275,7 +275,6 @@ fn save(
     // broadcast).
     let mut places = [0.0; 6];
     let parts = ["phi", "phi_im"];
-    let phi = phi.filter(|_| l.info.sc.solver.force == ForceModel::Mst);
     let held = if rank == 0 {
         let saved = SavedRun {
             csv: particles.map_or(TRAJECTORIES_HEADER.into(), |p| p.csv.clone()),

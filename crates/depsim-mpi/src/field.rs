@@ -26,6 +26,8 @@ pub struct SlabField {
     pub global: Mesh,
     /// The field on the rank's field mesh (valid at the nodes of its owned cells).
     pub field: FieldSolution,
+    /// The field mesh's node at each node of the rank's owned mesh ([`Slab::owned_mesh`]).
+    owned: Vec<usize>,
 }
 
 /// Numbers a point takes in [`SlabField::at_points`]' all-reduction: whether the rank holds
@@ -61,15 +63,7 @@ impl SlabField {
         let field = match &parts[..] {
             [re, im] => FieldSolution::recover_complex(&mesh, re, im, &[]),
             [re] if !spheres.is_empty() => {
-                let offset = slab.offset(&dp.global);
-                let moved: Vec<Sphere> = spheres
-                    .iter()
-                    .map(|p| {
-                        let mut q = *p;
-                        q.center[slab.axis] -= offset;
-                        q
-                    })
-                    .collect();
+                let moved = slab.local_spheres(dp.offset, spheres);
                 let e = FieldSolution::recover_e_averaged(&mesh, re, &moved);
                 let halo = slab.field_e_halo();
                 let mut e_k = vec![0.0; e.len()];
@@ -87,10 +81,12 @@ impl SlabField {
             }
             parts => FieldSolution::recover(&mesh, &parts[0], &[]),
         };
+        let owned = slab.owned_mesh_nodes().iter().map(|&l| map[l]).collect();
         SlabField {
             slab,
             global: dp.global.clone(),
             field,
+            owned,
         }
     }
 
@@ -153,11 +149,6 @@ impl SlabField {
     /// `values` (a nodal field of [`SlabField::field`]) at the nodes of the rank's owned mesh
     /// ([`Slab::owned_mesh`], in its numbering): the rank's piece of the output.
     pub fn on_owned_mesh<T: Copy>(&self, values: &[T]) -> Vec<T> {
-        let map = self.slab.field_nodes_of_local();
-        self.slab
-            .owned_mesh_nodes()
-            .iter()
-            .map(|&l| values[map[l]])
-            .collect()
+        self.owned.iter().map(|&f| values[f]).collect()
     }
 }

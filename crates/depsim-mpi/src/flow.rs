@@ -363,29 +363,24 @@ impl DistributedFlow {
     pub fn write_owned_state(&self, file: &std::fs::File, at: &StatePlaces) -> std::io::Result<()> {
         use depsim::checkpoint::write_values_at;
         let slab = &self.stokes.slab;
-        let (n2, n1) = slab.global_counts();
+        let n2 = slab.global_counts().0;
         let nodes = self.stokes.owned_runs().iter().cloned().flatten();
         for (g0, ls) in global_runs(nodes, |n| slab.global_node(n)) {
             for c in 0..3 {
-                let u: Vec<f64> = ls.iter().map(|&l| self.u[c][l]).collect();
-                let du: Vec<f64> = ls.iter().map(|&l| self.du[c][l]).collect();
                 let k = 8 * (c * n2 + g0) as u64;
-                write_values_at(file, at.u + k, &u)?;
-                write_values_at(file, at.change + k, &du)?;
+                write_values_at(file, at.u + k, &self.u[c][ls.clone()])?;
+                write_values_at(file, at.change + k, &self.du[c][ls.clone()])?;
             }
         }
         let vertices = self.stokes.owned_p1_runs().iter().cloned().flatten();
         for (v0, ls) in global_runs(vertices, |v| slab.global_p1(v)) {
-            let p: Vec<f64> = ls.iter().map(|&l| self.p[l]).collect();
-            let dp: Vec<f64> = ls.iter().map(|&l| self.dp[l]).collect();
-            write_values_at(file, at.p + 8 * v0 as u64, &p)?;
-            write_values_at(file, at.change + 8 * (3 * n2 + v0) as u64, &dp)?;
+            write_values_at(file, at.p + 8 * v0 as u64, &self.p[ls.clone()])?;
+            write_values_at(file, at.change + 8 * (3 * n2 + v0) as u64, &self.dp[ls])?;
         }
-        debug_assert!(n1 > 0);
         Ok(())
     }
 
-    /// Sets this rank's nodes, ghosts included, from checkpoint `c` (the serial run's arrays
+    /// Sets this rank's nodes, ghosts included, from checkpoint `ck` (the serial run's arrays
     /// "time", "u", "p" and "stokes_change", this one absent in older files: no change),
     /// reading only their values ([`Checkpoint::rows`]), with `steps` steps taken; the
     /// lengths must be the global mesh's.
@@ -393,22 +388,22 @@ impl DistributedFlow {
     /// [`Checkpoint::rows`]: depsim::checkpoint::Checkpoint::rows
     pub fn read_local_state(
         &mut self,
-        c: &depsim::checkpoint::Checkpoint,
+        ck: &depsim::checkpoint::Checkpoint,
         steps: usize,
     ) -> Result<(), String> {
         let slab = self.stokes.slab.clone();
         let (n2, n1) = slab.global_counts();
-        let time = c.array("time", Some(1))?[0];
-        let len = |name: &str| c.header.arrays.iter().find(|a| a.0 == name).map(|a| a.1);
-        let change = c.has("stokes_change");
+        let time = ck.array("time", Some(1))?[0];
+        let change = ck.has("stokes_change");
         for (name, want) in [
             ("u", Some(3 * n2)),
             ("p", Some(n1)),
             ("stokes_change", change.then_some(3 * n2 + n1)),
         ] {
             if let Some(want) = want {
-                let have =
-                    len(name).ok_or_else(|| format!("the checkpoint has no array \"{name}\""))?;
+                let have = ck
+                    .array_len(name)
+                    .ok_or_else(|| format!("the checkpoint has no array \"{name}\""))?;
                 if have != want {
                     return Err(format!(
                         "the checkpoint's {name} has {have} values, the mesh {want} (another mesh?)"
@@ -416,31 +411,25 @@ impl DistributedFlow {
                 }
             }
         }
+        // `out.len()` values of `name` from `start` into `out` (zeros for a change the file has
+        // not got).
+        let read = |name: &str, start: usize, out: &mut [f64]| -> Result<(), String> {
+            if name == "stokes_change" && !change {
+                out.fill(0.0);
+            } else {
+                out.copy_from_slice(&ck.rows(name, start, out.len())?);
+            }
+            Ok(())
+        };
         for (g0, ls) in global_runs(0..self.u[0].len(), |n| slab.global_node(n)) {
-            for c_ in 0..3 {
-                let u = c.rows("u", c_ * n2 + g0, ls.len())?;
-                let du = if change {
-                    c.rows("stokes_change", c_ * n2 + g0, ls.len())?
-                } else {
-                    vec![0.0; ls.len()]
-                };
-                for (k, &l) in ls.iter().enumerate() {
-                    self.u[c_][l] = u[k];
-                    self.du[c_][l] = du[k];
-                }
+            for k in 0..3 {
+                read("u", k * n2 + g0, &mut self.u[k][ls.clone()])?;
+                read("stokes_change", k * n2 + g0, &mut self.du[k][ls.clone()])?;
             }
         }
         for (v0, ls) in global_runs(0..self.p.len(), |v| slab.global_p1(v)) {
-            let p = c.rows("p", v0, ls.len())?;
-            let dp = if change {
-                c.rows("stokes_change", 3 * n2 + v0, ls.len())?
-            } else {
-                vec![0.0; ls.len()]
-            };
-            for (k, &l) in ls.iter().enumerate() {
-                self.p[l] = p[k];
-                self.dp[l] = dp[k];
-            }
+            read("p", v0, &mut self.p[ls.clone()])?;
+            read("stokes_change", 3 * n2 + v0, &mut self.dp[ls])?;
         }
         self.time = time;
         self.steps = steps;

@@ -26,7 +26,6 @@ use depsim::electrostatics::{
     assemble_system, build_multigrid, electrode_dirichlet, needs_complex, particle_free_parts,
     scenario_electrodes, scenario_mesh, scenario_spheres, PotentialOptions,
 };
-use depsim::fem::Sphere;
 use depsim::linalg::cg::Preconditioner;
 use depsim::linalg::{Csr, Multigrid, SparseLlt};
 use depsim::mesh::Mesh;
@@ -618,13 +617,7 @@ impl DistributedPotential {
         if fixed_count == 0.0 {
             return Err("electrodes: no mesh node lies on any electrode".into());
         }
-        let spheres: Vec<Sphere> = scenario_spheres(sc)
-            .into_iter()
-            .map(|mut s| {
-                s.center[slab.axis] -= offset;
-                s
-            })
-            .collect();
+        let spheres = slab.local_spheres(offset, &scenario_spheres(sc));
         let (a, b) = assemble_system(&mesh, sc.fluid.permittivity, &spheres, &bc, &options);
 
         // The owned block on the owned mesh: the rows of its nodes with the columns of the
@@ -783,7 +776,7 @@ impl DistributedPotential {
         let owned = self.owned_runs().iter().cloned().flatten();
         crate::slab::global_runs(owned, |n| self.slab.global_node(n))
             .into_iter()
-            .map(|(g0, ls)| (g0, ls.iter().map(|&l| self.phi[l]).collect()))
+            .map(|(g0, ls)| (g0, self.phi[ls].to_vec()))
             .collect()
     }
 
@@ -993,21 +986,6 @@ impl DistributedPotential {
             residual: rnorm / bf,
             seconds: t.elapsed().as_secs_f64(),
         })
-    }
-
-    /// The potential at the global point `x` if this rank owns the cell holding it (a point on
-    /// a plane between two slabs goes to the upper one, as `Mesh::locate` does): the P2
-    /// interpolation in its tetrahedron, as the serial `FieldSolution::at`.
-    pub fn at(&self, x: [f64; 3]) -> Option<f64> {
-        let loc = self.global.locate(x)?;
-        if !self.slab.cells.contains(&loc.cell[self.slab.axis]) {
-            return None;
-        }
-        let mut c = loc.cell;
-        c[self.slab.axis] -= self.slab.local_cells.start;
-        let nodes = self.mesh.tet_nodes(c, loc.tet);
-        let w = depsim::fem::p2_values(loc.bary);
-        Some((0..10).map(|a| w[a] * self.phi[nodes[a]]).sum())
     }
 }
 

@@ -26,6 +26,7 @@
 //! neighbours only; the pairs keep the split and the coarsening).
 
 use depsim::electrostatics::ElectrodePatch;
+use depsim::fem::Sphere;
 use depsim::mesh::{AxisLines, Mesh};
 use std::ops::Range;
 
@@ -212,19 +213,7 @@ impl Slab {
 
     /// The local nodes on the local planes `planes` (local indices along the axis), ascending.
     pub fn plane_nodes(&self, planes: Range<usize>) -> Vec<usize> {
-        let l = self.local_dims();
-        let mut out = Vec::with_capacity(planes.len() * l.iter().product::<usize>() / l[self.axis]);
-        for k in 0..l[2] {
-            for j in 0..l[1] {
-                for i in 0..l[0] {
-                    let q = [i, j, k][self.axis];
-                    if planes.contains(&q) {
-                        out.push(i + l[0] * (j + l[1] * k));
-                    }
-                }
-            }
-        }
-        out
+        nodes_on_planes(self.local_dims(), self.axis, planes)
     }
 
     /// The owned local nodes as runs of consecutive indices, ascending (one run when the axis
@@ -260,6 +249,19 @@ impl Slab {
                     *x -= offset;
                 }
                 e
+            })
+            .collect()
+    }
+
+    /// Spheres (global coordinates) as the local mesh sees them (`offset`: [`Slab::offset`]):
+    /// shifted along the axis.
+    pub fn local_spheres(&self, offset: f64, spheres: &[Sphere]) -> Vec<Sphere> {
+        spheres
+            .iter()
+            .map(|s| {
+                let mut s = *s;
+                s.center[self.axis] -= offset;
+                s
             })
             .collect()
     }
@@ -447,18 +449,7 @@ impl Slab {
 
     /// The field mesh's nodes on its planes `planes` (indices along the axis), ascending.
     pub fn field_plane_nodes(&self, planes: Range<usize>) -> Vec<usize> {
-        let f = self.field_dims();
-        let mut out = Vec::new();
-        for k in 0..f[2] {
-            for j in 0..f[1] {
-                for i in 0..f[0] {
-                    if planes.contains(&[i, j, k][self.axis]) {
-                        out.push(i + f[0] * (j + f[1] * k));
-                    }
-                }
-            }
-        }
-        out
+        nodes_on_planes(self.field_dims(), self.axis, planes)
     }
 
     /// The exchange that completes the field mesh's potential (indices on the field mesh):
@@ -512,19 +503,35 @@ impl Slab {
     }
 }
 
-/// Indices `locals` (ascending, and ascending in `global` too) in runs of consecutive global
-/// indices: each run's first global index and its local indices (a rank's rows written at
-/// their places of a file in the global numbering, one write a run).
+/// The nodes of a lattice of `dims` nodes on its planes `planes` across `axis` (indices
+/// along it), ascending.
+fn nodes_on_planes(dims: [usize; 3], axis: usize, planes: Range<usize>) -> Vec<usize> {
+    let mut out = Vec::with_capacity(planes.len() * dims.iter().product::<usize>() / dims[axis]);
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                if planes.contains(&[i, j, k][axis]) {
+                    out.push(i + dims[0] * (j + dims[1] * k));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Indices `locals` (ascending, and ascending in `global` too) in runs consecutive in both:
+/// each run's first global index and its local range (a rank's rows written at their places
+/// of a file in the global numbering, or read from there, one write or read a run).
 pub fn global_runs(
     locals: impl Iterator<Item = usize>,
     global: impl Fn(usize) -> usize,
-) -> Vec<(usize, Vec<usize>)> {
-    let mut runs: Vec<(usize, Vec<usize>)> = Vec::new();
+) -> Vec<(usize, Range<usize>)> {
+    let mut runs: Vec<(usize, Range<usize>)> = Vec::new();
     for l in locals {
         let g = global(l);
         match runs.last_mut() {
-            Some((g0, ls)) if *g0 + ls.len() == g => ls.push(l),
-            _ => runs.push((g, vec![l])),
+            Some((g0, r)) if *g0 + r.len() == g && r.end == l => r.end += 1,
+            _ => runs.push((g, l..l + 1)),
         }
     }
     runs
@@ -1232,15 +1239,7 @@ mod tests {
             let local: Vec<(Mesh, Vec<f64>, Vec<Sphere>)> = slabs
                 .iter()
                 .map(|s| {
-                    let off = s.offset(&g);
-                    let moved = spheres
-                        .iter()
-                        .map(|p| {
-                            let mut q = *p;
-                            q.center[axis] -= off;
-                            q
-                        })
-                        .collect();
+                    let moved = s.local_spheres(s.offset(&g), &spheres);
                     (s.field_mesh(&g), slab_potential(&slabs, s.rank, &re), moved)
                 })
                 .collect();

@@ -148,7 +148,12 @@ impl Checkpoint {
 
     /// Whether the checkpoint has the array `name`.
     pub fn has(&self, name: &str) -> bool {
-        self.header.arrays.iter().any(|(n, _)| n == name)
+        self.index(name).is_some()
+    }
+
+    /// The length of the array `name`, if the checkpoint has it (without reading it).
+    pub fn array_len(&self, name: &str) -> Option<usize> {
+        self.index(name).map(|i| self.header.arrays[i].1)
     }
 
     /// The array `name`, which must have `len` values (`None`: any length); read from the

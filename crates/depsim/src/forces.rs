@@ -528,13 +528,9 @@ pub struct CentreField {
 impl CentreField {
     /// The field `f` at `x` (None outside its mesh).
     pub fn sample(f: &FieldSolution, x: [f64; 3]) -> Option<CentreField> {
-        let field = f.at(x)?;
-        let twist = if f.is_complex() {
-            f.interpolate(&f.twist, x)
-        } else {
-            None
-        };
-        Some(CentreField { field, twist })
+        let loc = f.mesh.locate(x)?;
+        let nodes = f.mesh.tet_nodes(loc.cell, loc.tet);
+        Some(Self::sample_in(f, x, &nodes, loc.bary))
     }
 
     /// The field `f` at `x` in the tetrahedron of nodes `nodes` (`f`'s numbering) at
