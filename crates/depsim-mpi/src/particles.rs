@@ -26,9 +26,10 @@
 //! differ ([`ParticleStepReport::replica_spread`], zero when every rank did the same
 //! arithmetic); every rank continues from rank 0's.
 //!
-//! Memory: besides its slab every rank holds the DLM's lumped mass and node stamps, the wall
-//! flags and the rigid operator's node marks in the global numbering (14 bytes a global node),
-//! and the particles' data (the velocity at the DLM's nodes among them).
+//! Memory: besides its slab every rank holds the particles' data and nothing per global node:
+//! the DLM computes the lumped masses at its nodes and indexes them by a map
+//! (`Dlm::on_nodes`), the wall nodes are a rule on a node's indices ([`WallNodes`]), and the
+//! rigid operator lists its nodes from the DLM's.
 
 use crate::flow::{DistributedFlow, FlowSeconds};
 use crate::potential::SlabComm;
@@ -46,7 +47,7 @@ pub struct DistributedParticles {
     motion: ParticleMotion,
     barrier: Barrier,
     /// The wall nodes of the global mesh (the rigid operator leaves them out).
-    fixed: Vec<bool>,
+    fixed: WallNodes,
     /// The velocity at the DLM's nodes (`Dlm::nodes`), component by component.
     u_nodes: [Vec<f64>; 3],
     zero: Vec<[f64; 3]>,
@@ -79,18 +80,31 @@ pub struct ParticleStepReport {
     pub dlm_seconds: f64,
 }
 
-/// The global wall nodes: on a wall of the box other than the outlet.
-fn global_walls(global: &Mesh, outlet: Option<Wall>) -> Vec<bool> {
-    let d = global.p2_dims();
-    (0..global.n_p2())
-        .map(|n| {
-            let q = global.p2_coords(n);
-            Wall::ALL.iter().any(|&w| {
-                let a = w.axis();
-                Some(w) != outlet && q[a] == if w.is_upper() { d[a] - 1 } else { 0 }
-            })
+/// The global wall nodes: on a wall of the box other than the outlet (the rule of the
+/// serial flow's wall flags, evaluated at a node: nothing held per node).
+struct WallNodes {
+    /// The global mesh's P2 nodes along each axis.
+    dims: [usize; 3],
+    outlet: Option<Wall>,
+}
+
+impl WallNodes {
+    fn new(global: &Mesh, outlet: Option<Wall>) -> WallNodes {
+        WallNodes {
+            dims: global.p2_dims(),
+            outlet,
+        }
+    }
+
+    /// Whether global node `n` lies on a wall other than the outlet.
+    fn holds(&self, n: usize) -> bool {
+        let d = self.dims;
+        let q = [n % d[0], (n / d[0]) % d[1], n / (d[0] * d[1])];
+        Wall::ALL.iter().any(|&w| {
+            let a = w.axis();
+            Some(w) != self.outlet && q[a] == if w.is_upper() { d[a] - 1 } else { 0 }
         })
-        .collect()
+    }
 }
 
 impl DistributedParticles {
@@ -98,10 +112,10 @@ impl DistributedParticles {
     pub fn new(flow: &DistributedFlow) -> DistributedParticles {
         let g = &flow.stokes.global;
         DistributedParticles {
-            dlm: Dlm::new(g),
+            dlm: Dlm::on_nodes(g),
             motion: ParticleMotion::default(),
             barrier: barrier_of(g, flow.params()),
-            fixed: global_walls(g, flow.params().stokes.outlet),
+            fixed: WallNodes::new(g, flow.params().stokes.outlet),
             u_nodes: Default::default(),
             zero: Vec::new(),
             wrench: Vec::new(),
@@ -192,7 +206,7 @@ impl DistributedFlow {
                 op.rebuild(
                     dlm,
                     bodies,
-                    fixed,
+                    |g| fixed.holds(g),
                     params.density,
                     params.dt,
                     params.rigid_penalty,

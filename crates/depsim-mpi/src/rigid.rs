@@ -80,7 +80,7 @@ mod tests {
             })
             .collect();
         let mut op = RigidOperator::default();
-        op.rebuild(&dlm, &bodies, &fixed, p.rho_l, p.dt, 30.0);
+        op.rebuild(&dlm, &bodies, |g| fixed[g], p.rho_l, p.dt, 30.0);
         let x: Vec<f64> = (0..3 * n)
             .map(|i| {
                 if fixed[i % n] {

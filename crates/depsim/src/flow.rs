@@ -583,7 +583,7 @@ impl FlowSolver {
             let (dlm, fixed, kappa) = (&self.dlm, &self.fixed, self.params.rigid_penalty);
             let interval = self.stokes.chebyshev_interval();
             self.stokes
-                .rebuild_rigid(|op| op.rebuild(dlm, bodies, fixed, rho, dt, kappa));
+                .rebuild_rigid(|op| op.rebuild(dlm, bodies, |g| fixed[g], rho, dt, kappa));
             // The velocity polynomial's interval is re-estimated every INTERVAL_STEPS steps
             // (the rigid operator changes little from step to step), and at once should it be
             // too short (Stokes::set_chebyshev_interval).

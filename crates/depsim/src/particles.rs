@@ -67,6 +67,7 @@ use crate::linalg::Summation;
 use crate::linalg::{minres, MinresError, MinresParams, MinresWorkspace};
 use crate::mesh::Mesh;
 use rayon::prelude::*;
+use rustc_hash::FxHashMap as HashMap;
 use std::fmt;
 
 /// Spacing of the surface collocation points, in smallest P2 node spacings.
@@ -209,6 +210,61 @@ pub fn lumped_mass(mesh: &Mesh) -> Vec<f64> {
     m
 }
 
+/// [`lumped_mass`] at the one node `g`, bit for bit: the same contributions added in the same
+/// order (its cells by increasing index, their tetrahedra in order), without a vector over
+/// the mesh.
+pub fn lumped_mass_at(mesh: &Mesh, g: usize) -> f64 {
+    let q = mesh.p2_coords(g);
+    let cells = mesh.cells();
+    // The cells holding the node along each axis: both sides of a grid line, one otherwise.
+    let range = |k: usize| {
+        let (lo, hi) = if q[k].is_multiple_of(2) {
+            ((q[k] / 2).saturating_sub(1), (q[k] / 2).min(cells[k] - 1))
+        } else {
+            (q[k] / 2, q[k] / 2)
+        };
+        lo..=hi
+    };
+    let mut m = 0.0;
+    for c2 in range(2) {
+        for c1 in range(1) {
+            for c0 in range(0) {
+                let c = [c0, c1, c2];
+                let h = mesh.cell_widths(c);
+                let v = h[0] * h[1] * h[2] / 6.0;
+                for t in 0..6 {
+                    let nodes = mesh.tet_nodes(c, t);
+                    if let Some(l) = nodes.iter().position(|&n| n == g) {
+                        m += if l < 4 { v / 36.0 } else { 4.0 * v / 27.0 };
+                    }
+                }
+            }
+        }
+    }
+    m
+}
+
+/// What a [`Dlm`] knows of the mesh's nodes: vectors over the mesh, or the nodes its builds
+/// touch alone.
+enum NodeData {
+    /// The lumped masses, and each node's collocation index + 1 while [`Dlm::prepare`] builds
+    /// (0 = not touched; reset after each build).
+    Whole { mass: Vec<f64>, stamp: Vec<u32> },
+    /// The nodes of the last build (and of this one while it builds), each with its lumped
+    /// mass, the build that touched it last and its index there; builds count from 1.
+    Nodes {
+        map: HashMap<usize, Touched>,
+        build: u32,
+    },
+}
+
+/// A node of [`NodeData::Nodes`].
+struct Touched {
+    mass: f64,
+    build: u32,
+    index: u32,
+}
+
 /// Physical data of a DLM step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DlmParams {
@@ -232,11 +288,10 @@ struct Collocation {
     ptr: Vec<usize>,
     cols: Vec<u32>,
     w: Vec<f64>,
-    /// Local node -> global P2 node, and `D = dt / (rho_L m)` per local node.
+    /// Local node -> global P2 node, its lumped mass `m` and `D = dt / (rho_L m)`.
     nodes: Vec<usize>,
+    m: Vec<f64>,
     d: Vec<f64>,
-    /// Global node -> local index + 1 (0 = not touched); reset after each build.
-    stamp: Vec<u32>,
     /// Per local node: the first particle whose point interpolates from it.
     node_owner: Vec<u32>,
     /// Pairs of particles whose points share a node (repeats allowed): the couplings of Q.
@@ -596,7 +651,9 @@ impl QWork {
 /// Step (3) of the splitting: the rigid-body constraint by the distributed Lagrange
 /// multiplier. Built once per mesh; `step` does not allocate after the first steps.
 pub struct Dlm {
-    mass: Vec<f64>,
+    node_data: NodeData,
+    /// P2 nodes of the mesh.
+    n2: usize,
     /// Smallest P2 node spacing (m).
     spacing: f64,
     col: Collocation,
@@ -641,6 +698,31 @@ pub struct Dlm {
 impl Dlm {
     /// The DLM of `mesh`, with no particles yet.
     pub fn new(mesh: &Mesh) -> Dlm {
+        Self::with(
+            mesh,
+            NodeData::Whole {
+                mass: lumped_mass(mesh),
+                stamp: vec![0; mesh.n_p2()],
+            },
+        )
+    }
+
+    /// As [`Dlm::new`], holding nothing per mesh node: the lumped masses computed at the
+    /// collocation's nodes ([`lumped_mass_at`], the same bits) and kept while they stay
+    /// among them, the nodes indexed by a map. For a process that holds a part of a large
+    /// mesh (an MPI rank): its memory grows with the particles' nodes (a map entry of 24 bytes
+    /// each), not with the mesh; each new node costs its cells' tetrahedra.
+    pub fn on_nodes(mesh: &Mesh) -> Dlm {
+        Self::with(
+            mesh,
+            NodeData::Nodes {
+                map: HashMap::default(),
+                build: 0,
+            },
+        )
+    }
+
+    fn with(mesh: &Mesh, node_data: NodeData) -> Dlm {
         let spacing = (0..3)
             .map(|k| {
                 (0..mesh.axes[k].cells())
@@ -650,7 +732,8 @@ impl Dlm {
             .fold(f64::INFINITY, f64::min)
             / 2.0;
         Dlm {
-            mass: lumped_mass(mesh),
+            node_data,
+            n2: mesh.n_p2(),
             spacing,
             col: Collocation {
                 owner: Vec::new(),
@@ -659,8 +742,8 @@ impl Dlm {
                 cols: Vec::new(),
                 w: Vec::new(),
                 nodes: Vec::new(),
+                m: Vec::new(),
                 d: Vec::new(),
-                stamp: vec![0; mesh.n_p2()],
                 node_owner: Vec::new(),
                 links: Vec::new(),
             },
@@ -692,11 +775,6 @@ impl Dlm {
         }
     }
 
-    /// The lumped mass per P2 node (m^3).
-    pub fn mass(&self) -> &[f64] {
-        &self.mass
-    }
-
     /// The P2 nodes the collocation points of the last [`Dlm::prepare`] interpolate from (each
     /// once): the only nodes [`Dlm::step_prepared`] reads and writes.
     pub fn nodes(&self) -> &[usize] {
@@ -719,19 +797,46 @@ impl Dlm {
         col.cols.clear();
         col.w.clear();
         col.nodes.clear();
+        col.m.clear();
         col.d.clear();
         col.node_owner.clear();
         col.links.clear();
         col.ptr.push(0);
         let d2 = mesh.p2_dims();
-        let local = |col: &mut Collocation, g: usize, pi: usize, mass: &[f64]| -> u32 {
-            if col.stamp[g] == 0 {
+        if let NodeData::Nodes { build, .. } = &mut self.node_data {
+            *build += 1;
+        }
+        let local = |col: &mut Collocation, g: usize, pi: usize, nd: &mut NodeData| -> u32 {
+            let (l, mass) = match nd {
+                NodeData::Whole { mass, stamp } => {
+                    if stamp[g] > 0 {
+                        (stamp[g] - 1, None)
+                    } else {
+                        stamp[g] = col.nodes.len() as u32 + 1;
+                        (stamp[g] - 1, Some(mass[g]))
+                    }
+                }
+                NodeData::Nodes { map, build } => {
+                    let e = map.entry(g).or_insert_with(|| Touched {
+                        mass: lumped_mass_at(mesh, g),
+                        build: 0,
+                        index: 0,
+                    });
+                    if e.build == *build {
+                        (e.index, None)
+                    } else {
+                        e.build = *build;
+                        e.index = col.nodes.len() as u32;
+                        (e.index, Some(e.mass))
+                    }
+                }
+            };
+            if let Some(m) = mass {
                 col.nodes.push(g);
-                col.d.push(p.dt / (p.rho_l * mass[g]));
+                col.m.push(m);
+                col.d.push(p.dt / (p.rho_l * m));
                 col.node_owner.push(pi as u32);
-                col.stamp[g] = col.nodes.len() as u32;
             }
-            let l = col.stamp[g] - 1;
             let first = col.node_owner[l as usize];
             if first != pi as u32 {
                 col.links.push((first, pi as u32));
@@ -769,7 +874,7 @@ impl Dlm {
                             let g = mesh.p2_index([k0, k1, k2]);
                             let x = mesh.p2_point(g);
                             if norm(sub(x, b.center)) < inner {
-                                let l = local(col, g, pi, &self.mass);
+                                let l = local(col, g, pi, &mut self.node_data);
                                 col.owner.push(pi);
                                 col.x.push(x);
                                 col.cols.push(l);
@@ -806,7 +911,7 @@ impl Dlm {
                     col.x.push(x);
                     for l in 0..10 {
                         if phi_v[l].abs() > 1e-14 {
-                            let li = local(col, nodes[l], pi, &self.mass);
+                            let li = local(col, nodes[l], pi, &mut self.node_data);
                             col.cols.push(li);
                             col.w.push(phi_v[l]);
                         }
@@ -815,8 +920,9 @@ impl Dlm {
                 }
             }
         }
-        for &g in &col.nodes {
-            col.stamp[g] = 0;
+        match &mut self.node_data {
+            NodeData::Whole { stamp, .. } => col.nodes.iter().for_each(|&g| stamp[g] = 0),
+            NodeData::Nodes { map, build } => map.retain(|_, e| e.build == *build),
         }
         self.clusters.build(&self.col, bodies.len());
         Ok(())
@@ -2161,10 +2267,8 @@ pub struct RigidOperator {
     /// Per particle: the diagonal of M_exc / dt.
     mexc_dt: Vec<[f64; 6]>,
     kappa_alpha: f64,
-    /// The nodes of `nodes`, each once (in the order they first appear), and per mesh node
-    /// whether it is one of them (all false between rebuilds).
+    /// The nodes of `nodes`, each once (in the order they first appear).
     unique: Vec<u32>,
-    listed: Vec<bool>,
     /// Work of the `&self` applications (the operator is applied through `LinOp`).
     scratch: std::sync::Mutex<RigidScratch>,
 }
@@ -2213,13 +2317,13 @@ impl RigidOperator {
     /// The operator of `bodies` from the collocation of the last [`Dlm::prepare`], built in
     /// this operator's buffers (the time loop's: nothing is allocated once they have held the
     /// largest collocation set; `RigidOperator::default()` is the operator of no particle,
-    /// which adds nothing). `fixed[n]` marks the wall nodes (left out: their values are data).
+    /// which adds nothing). `fixed(n)` marks the wall nodes (left out: their values are data).
     /// `kappa` is the penalty relative to `alpha = rho/dt`.
     pub fn rebuild(
         &mut self,
         dlm: &Dlm,
         bodies: &[RigidBody],
-        fixed: &[bool],
+        fixed: impl Fn(usize) -> bool,
         rho_l: f64,
         dt: f64,
         kappa: f64,
@@ -2240,7 +2344,7 @@ impl RigidOperator {
             let interior = col.ptr[k + 1] - col.ptr[k] == 1 && col.w[col.ptr[k]] == 1.0;
             for j in col.ptr[k]..col.ptr[k + 1] {
                 let g = col.nodes[col.cols[j] as usize];
-                if !fixed[g] {
+                if !fixed(g) {
                     self.nodes.push(g as u32);
                     self.w.push(col.w[j]);
                 }
@@ -2248,7 +2352,7 @@ impl RigidOperator {
             self.ptr.push(self.nodes.len());
             self.owner.push(pi);
             self.weight.push(if interior {
-                dlm.mass[col.nodes[col.cols[col.ptr[k]] as usize]]
+                col.m[col.cols[col.ptr[k]] as usize]
             } else {
                 surface_w
             });
@@ -2301,19 +2405,13 @@ impl RigidOperator {
             let i = 0.4 * m * b.radius * b.radius;
             [m, m, m, i, i, i]
         }));
-        self.n2 = fixed.len();
+        self.n2 = dlm.n2;
         self.kappa_alpha = kappa * rho_l / dt;
-        self.listed.resize(self.n2, false);
+        // The collocation lists its nodes each once in the order the points first use them,
+        // and `nodes` is the points' rows in the same order less the wall nodes.
         self.unique.clear();
-        for &g in &self.nodes {
-            if !self.listed[g as usize] {
-                self.listed[g as usize] = true;
-                self.unique.push(g);
-            }
-        }
-        for &g in &self.unique {
-            self.listed[g as usize] = false;
-        }
+        self.unique
+            .extend(col.nodes.iter().filter(|&&g| !fixed(g)).map(|&g| g as u32));
         let scratch = self.scratch.get_mut().expect("rigid operator scratch");
         scratch.v.clear();
         scratch.v.resize(3 * np, 0.0);
@@ -2920,6 +3018,83 @@ mod tests {
         assert!(m.iter().all(|&v| v > 0.0));
     }
 
+    /// The mass at one node is the vector's, bit for bit, at every node of a graded mesh
+    /// (unequal cells along every axis, so that a wrong cell or tetrahedron shows).
+    #[test]
+    fn the_lumped_mass_at_a_node_is_the_vectors_bit_for_bit() {
+        let lines = [
+            vec![0.0, 0.1, 0.25, 0.45, 0.7, 1.0],
+            vec![0.0, 0.2, 0.3, 0.35, 0.5],
+            vec![0.0, 0.5, 0.8, 1.0, 1.1, 1.5, 2.0],
+        ];
+        let axes = lines.map(|l| crate::mesh::AxisLines::from_lines(l).unwrap());
+        let mesh = Mesh::new(axes);
+        let widths: Vec<f64> = (0..5).map(|i| mesh.axes[0].width(i)).collect();
+        assert!(widths.windows(2).any(|w| w[0] != w[1]), "{widths:?}");
+        let m = lumped_mass(&mesh);
+        for (g, &v) in m.iter().enumerate() {
+            assert_eq!(lumped_mass_at(&mesh, g).to_bits(), v.to_bits(), "node {g}");
+        }
+    }
+
+    /// A DLM that holds nothing per mesh node takes the same steps as the one with the
+    /// mesh's vectors, bit for bit, over moves that bring new nodes and drop old ones; and
+    /// the rigid operators built from them are the same.
+    #[test]
+    fn the_dlm_on_its_nodes_alone_steps_as_the_whole_one() {
+        let (mesh, mut whole, p) = setup(12);
+        let mut nodes = Dlm::on_nodes(&mesh);
+        let mut u = field(&mesh, |x| [1e-4 * x[1] / 1e-3, -2e-4, 0.5e-4 * x[0] / 1e-3]);
+        let mut u2 = u.clone();
+        let start = vec![
+            RigidBody::new([0.41e-3, 0.48e-3, 0.5e-3], 0.2e-3, 1200.0),
+            RigidBody::new([0.40e-3, 0.5e-3, 0.83e-3], 0.1e-3, 900.0),
+        ];
+        let (mut b1, mut b2) = (start.clone(), start);
+        let fixed = |g: usize| {
+            let (q, d) = (mesh.p2_coords(g), mesh.p2_dims());
+            (0..3).any(|k| q[k] == 0 || q[k] == d[k] - 1)
+        };
+        let force = [[1e-9, 0.0, 0.0], [0.0, -1e-9, 0.0]];
+        let torque = [[0.0; 3]; 2];
+        for step in 0..4 {
+            for (a, b) in b1.iter_mut().zip(b2.iter_mut()) {
+                a.center[0] += 0.05e-3;
+                b.center[0] += 0.05e-3;
+            }
+            let i1 = whole
+                .step(&mesh, &mut b1, &force, &torque, &mut u, &p)
+                .unwrap();
+            let i2 = nodes
+                .step(&mesh, &mut b2, &force, &torque, &mut u2, &p)
+                .unwrap();
+            assert_eq!(i1.iterations, i2.iterations, "step {step}");
+            assert_eq!(whole.nodes(), nodes.nodes(), "step {step}");
+            for (a, b) in b1.iter().zip(&b2) {
+                assert_eq!(a.velocity, b.velocity, "step {step}");
+                assert_eq!(a.omega, b.omega, "step {step}");
+            }
+            assert_eq!(u, u2, "step {step}");
+            let (mut o1, mut o2) = (RigidOperator::default(), RigidOperator::default());
+            o1.rebuild(&whole, &b1, fixed, p.rho_l, p.dt, 30.0);
+            o2.rebuild(&nodes, &b2, fixed, p.rho_l, p.dt, 30.0);
+            assert_eq!(o1.weight, o2.weight);
+            assert_eq!(o1.unique, o2.unique);
+            let mut listed = vec![false; mesh.n_p2()];
+            let firsts: Vec<u32> = o1
+                .nodes
+                .iter()
+                .copied()
+                .filter(|&g| !std::mem::replace(&mut listed[g as usize], true))
+                .collect();
+            assert_eq!(o1.unique, firsts, "each node once, in the order first used");
+        }
+        match &nodes.node_data {
+            NodeData::Nodes { map, .. } => assert_eq!(map.len(), nodes.nodes().len()),
+            NodeData::Whole { .. } => panic!("the DLM on its nodes holds a vector"),
+        }
+    }
+
     #[test]
     fn a_rigid_motion_is_left_alone() {
         // u~ already rigid everywhere and a neutrally buoyant free particle: the step must
@@ -2976,7 +3151,7 @@ mod tests {
         bodies[1].omega = [0.0, 3.0, 0.0];
         let force = [[1e-9, -2e-9, 0.5e-9], [-0.3e-9, 0.0, 2e-9]];
         let torque = [[1e-13, 0.0, 0.0], [0.0, -2e-13, 1e-13]];
-        let mass = dlm.mass().to_vec();
+        let mass = lumped_mass(&mesh);
         let momentum = |u: &[Vec<f64>; 3], bodies: &[RigidBody]| {
             let mut lin = [0.0; 3];
             let mut ang = [0.0; 3];
@@ -3456,7 +3631,7 @@ mod tests {
             })
             .collect();
         let mut op = RigidOperator::default();
-        op.rebuild(&dlm, &bodies, &fixed, p.rho_l, p.dt, 100.0);
+        op.rebuild(&dlm, &bodies, |g| fixed[g], p.rho_l, p.dt, 100.0);
         let rnd = |seed: u64| -> Vec<f64> {
             let mut s = seed;
             (0..3 * n)

@@ -1146,7 +1146,7 @@ mod tests {
         let n2 = mesh.n_p2();
         let mut fixed = vec![false; n2];
         s.boundary_nodes().iter().for_each(|&i| fixed[i] = true);
-        s.rebuild_rigid(|op| op.rebuild(&dlm, &bodies, &fixed, rho, dt, 30.0));
+        s.rebuild_rigid(|op| op.rebuild(&dlm, &bodies, |g| fixed[g], rho, dt, 30.0));
         let pts = mesh.p2_points();
         let mut f = [vec![0.0; n2], vec![0.0; n2], vec![0.0; n2]];
         for (c, fc) in f.iter_mut().enumerate() {
