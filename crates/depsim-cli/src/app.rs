@@ -4,6 +4,7 @@
 
 use depsim::electrostatics::{FieldSolution, PointField, PotentialSolver};
 use depsim::field_study::{FieldStudy, StudyError};
+use depsim::forces::ParticleForces;
 use depsim::output::plot::{
     plot_arrows, plot_isolines, ElectrodeMark, Grid2, Overlay, ParticleMark,
 };
@@ -527,50 +528,14 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         ));
     }
     if !args.json {
-        let n3 = |v: [f64; 3]| format!("({:.4e}, {:.4e}, {:.4e})", v[0], v[1], v[2]);
-        for (i, f) in forces.iter().enumerate() {
-            println!(
-                "particle {i}: F_MST = {} N, F_PD = {} N (DEP {}, pair {}), T_MST = {} N m, T_PD = {} N m; PD validity: a/l = {}, gap/a = {}",
-                n3(f.force_mst),
-                n3(f.force_pd),
-                n3(f.force_pd_dep),
-                n3(f.force_pd_pair),
-                n3(f.torque_mst),
-                n3(f.torque_pd),
-                f.pd_size_ratio.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
-                f.gap_nearest_radii.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into()),
-            );
-        }
+        print_forces(&forces, true);
     }
     if !args.json {
         for v in &values {
             print_probe(v);
         }
     }
-    let particles: Vec<serde_json::Value> = sc
-        .particles
-        .iter()
-        .enumerate()
-        .map(|(i, p)| {
-            let mut v = serde_json::json!({"id": i, "center": p.center, "radius": p.radius, "permittivity": p.permittivity});
-            if let Some(f) = forces.get(i) {
-                let fj = serde_json::to_value(f).expect("forces serialise");
-                if let (Some(o), Some(extra)) = (v.as_object_mut(), fj.as_object()) {
-                    o.extend(extra.clone());
-                    let (what, gap) = depsim::field_study::nearest_obstacle(&sc, i);
-                    o.insert("nearest".into(), serde_json::json!({"what": what, "gap": gap}));
-                    o.insert(
-                        "mst_resolved".into(),
-                        serde_json::json!(
-                            f.mst_clearance_cells >= depsim::simulation::MST_RESOLVED_CELLS
-                        ),
-                    );
-                    o.insert("warnings".into(), serde_json::json!(caveats[i]));
-                }
-            }
-            v
-        })
-        .collect();
+    let particles = particles_json(&sc, &forces, &caveats);
     let json = serde_json::json!({
         "scenario": sc.title,
         "probes": values,
@@ -611,6 +576,64 @@ pub fn field(args: &FieldArgs) -> Result<(), AppError> {
         println!("{}", serde_json::to_string_pretty(&json).unwrap());
     }
     Ok(())
+}
+
+/// The force lines of `depsim field`, one a particle (serially and on MPI ranks); `mst`:
+/// whether the Maxwell stress was computed.
+pub(crate) fn print_forces(forces: &[ParticleForces], mst: bool) {
+    let n3 = |v: [f64; 3]| format!("({:.4e}, {:.4e}, {:.4e})", v[0], v[1], v[2]);
+    let or_not = |v: [f64; 3], unit: &str| {
+        if mst {
+            format!("{} {unit}", n3(v))
+        } else {
+            "not computed".into()
+        }
+    };
+    for (i, f) in forces.iter().enumerate() {
+        println!(
+            "particle {i}: F_MST = {}, F_PD = {} N (DEP {}, pair {}), T_MST = {}, T_PD = {} N m; PD validity: a/l = {}, gap/a = {}",
+            or_not(f.force_mst, "N"),
+            n3(f.force_pd),
+            n3(f.force_pd_dep),
+            n3(f.force_pd_pair),
+            or_not(f.torque_mst, "N m"),
+            n3(f.torque_pd),
+            f.pd_size_ratio.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
+            f.gap_nearest_radii.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into()),
+        );
+    }
+}
+
+/// field.json's "particles": each particle of `sc` with its forces, what is nearest to it,
+/// whether its stress shell is resolved, and its caveats (serially and on MPI ranks).
+pub(crate) fn particles_json(
+    sc: &Scenario,
+    forces: &[ParticleForces],
+    caveats: &[Vec<String>],
+) -> Vec<serde_json::Value> {
+    sc.particles
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut v = serde_json::json!({"id": i, "center": p.center, "radius": p.radius, "permittivity": p.permittivity});
+            if let Some(f) = forces.get(i) {
+                let fj = serde_json::to_value(f).expect("forces serialise");
+                if let (Some(o), Some(extra)) = (v.as_object_mut(), fj.as_object()) {
+                    o.extend(extra.clone());
+                    let (what, gap) = depsim::field_study::nearest_obstacle(sc, i);
+                    o.insert("nearest".into(), serde_json::json!({"what": what, "gap": gap}));
+                    o.insert(
+                        "mst_resolved".into(),
+                        serde_json::json!(
+                            f.mst_clearance_cells >= depsim::simulation::MST_RESOLVED_CELLS
+                        ),
+                    );
+                    o.insert("warnings".into(), serde_json::json!(caveats[i]));
+                }
+            }
+            v
+        })
+        .collect()
 }
 
 /// The probe lines of `depsim field` (serially and on MPI ranks).

@@ -1,14 +1,16 @@
 //! `depsim field` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the
 //! potential solved on slabs (`depsim_mpi::potential`; an AC field without particles as its
 //! real and imaginary parts, two real problems), field.json on rank 0 with the probe values,
-//! the bytes each rank sent and its peak memory, the potential as one .vtu per rank with a
-//! .pvtu. An AC field with particles is refused in one line (a lossy particle or liquid
+//! the particles' forces (the point dipole; the Maxwell stress where every shell lies on the
+//! mesh's cells, `depsim_mpi::shells`), the bytes each rank sent and its peak memory, the
+//! field as one .vtu per rank with a .pvtu. An AC field with particles is refused in one line (a lossy particle or liquid
 //! around them couples the two parts: a truly complex system, which the ranks do not solve).
 //! An error on a rank stops every rank: the lowest rank that failed prints its message, the
 //! others exit with its status silently.
 
 use crate::app::{self, AppError, FieldArgs};
 use depsim::electrostatics::{PotentialOptions, PotentialSolver};
+use depsim::forces::ParticleForces;
 use depsim::mesh::Mesh;
 use depsim::output::vtu::{write_vtu, PointData};
 use depsim_mpi::field::SlabField;
@@ -242,6 +244,17 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         field.at_points(&[&plane.grid[..], &plane.arrows[..]].concat(), &mut comm);
     let arrow_fields = plane_fields.split_off(plane.grid.len());
 
+    // The forces on the particles: PD from the particle-free field at the centres, MST
+    // where the shells lie on the mesh's cells.
+    let t = Instant::now();
+    let forces = if sc.particles.is_empty() {
+        None
+    } else {
+        let f = particle_forces(&sc, &opts, dp, &spheres, &mut comm);
+        Some(agree(&mut comm, f)?)
+    };
+    let forces_s = t.elapsed().as_secs_f64();
+
     // The potential and the field: each rank its own cells.
     let piece = |r: usize| format!("field_{r:04}.vtu");
     let owned_abs_e = field.on_owned_mesh(&field.field.abs_e_nodes());
@@ -329,7 +342,8 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "probes": probes_json,
             "ranks": ranks,
             "check_serial": check,
-            "not_computed": "on MPI ranks depsim field gives no forces",
+            "particles": forces.as_ref().map_or(vec![], |f| f.json(&sc)),
+            "forces_seconds": forces.as_ref().map(|_| forces_s),
             "pieces": (0..size).map(piece).collect::<Vec<_>>(),
         });
         let text = serde_json::to_string_pretty(&json).expect("JSON of plain values");
@@ -345,7 +359,10 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             .collect();
         write_pvtu(&out.join("field.pvtu"), &pieces, arrays)
             .and_then(|_| match &grid {
-                Some(g) => app::draw_plane_pictures(&out, &sc, &plane, g, &arrows, &stem, &[]),
+                Some(g) => {
+                    let shown = forces.as_ref().map_or(vec![], |f| f.arrows());
+                    app::draw_plane_pictures(&out, &sc, &plane, g, &arrows, &stem, &shown)
+                }
                 None => Err(std::io::Error::other(
                     "a point of the mid-plane outside the box",
                 )),
@@ -358,9 +375,29 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     };
     let text = agree(&mut comm, result)?;
     if rank == 0 {
+        if let Some(f) = &forces {
+            for c in f.caveats.iter().flatten() {
+                eprintln!("warning: {c}");
+            }
+            if let Some(why) = &f.mst_missing {
+                eprintln!("warning: force_mst not computed on MPI ranks: {why}");
+            }
+        }
         if args.json {
             println!("{text}");
         } else {
+            if let Some(f) = &forces {
+                println!(
+                    "forces: {forces_s:.3} s ({}; with the particle-free solve the point-dipole \
+                     model needs)",
+                    if f.mst_missing.is_some() {
+                        "the point dipole alone".to_string()
+                    } else {
+                        "MST by the patch integral, every shell on the mesh's cells".to_string()
+                    }
+                );
+                app::print_forces(&f.forces, f.mst_missing.is_none());
+            }
             for (c, x) in probe_fields.iter().zip(&probes) {
                 match c {
                     Some(c) => app::print_probe(&c.field),
@@ -389,6 +426,128 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         }
     }
     Ok(())
+}
+
+/// The forces of `depsim field` on MPI ranks.
+struct RankForces {
+    forces: Vec<ParticleForces>,
+    caveats: Vec<Vec<String>>,
+    /// Why the Maxwell stress is not computed (its fields are then zero and left out of
+    /// field.json).
+    mst_missing: Option<String>,
+}
+
+impl RankForces {
+    /// field.json's "particles", as the serial one's; without the Maxwell stress its fields
+    /// are null and "mst_not_computed" says why.
+    fn json(&self, sc: &depsim::scenario::Scenario) -> Vec<serde_json::Value> {
+        let mut out = app::particles_json(sc, &self.forces, &self.caveats);
+        if let Some(why) = &self.mst_missing {
+            for v in out.iter_mut().filter_map(|v| v.as_object_mut()) {
+                for key in [
+                    "force_mst",
+                    "torque_mst",
+                    "mst_radius",
+                    "shell",
+                    "mst_clearance_cells",
+                    "mst_resolved",
+                ] {
+                    v.insert(key.into(), serde_json::Value::Null);
+                }
+                v.insert("mst_not_computed".into(), serde_json::json!(why));
+            }
+        }
+        out
+    }
+
+    /// The arrows of the mid-plane pictures: the MST force, as serially (none without it).
+    fn arrows(&self) -> Vec<[f64; 3]> {
+        match self.mst_missing {
+            None => self.forces.iter().map(|f| f.force_mst).collect(),
+            Some(_) => vec![],
+        }
+    }
+}
+
+/// The forces on the particles of a real field solved with them (`with`, the spheres
+/// `spheres`): the particle-free potential solved on the same slabs, its field at the centres
+/// (PD), and the Maxwell stress of the serial patch method where every shell lies on the
+/// mesh's cells (`depsim_mpi::shells`); otherwise (a particle that needs a refined patch, or
+/// `[solver] mst` other than "patch") the point dipole alone, and why. Collective.
+fn particle_forces(
+    sc: &depsim::scenario::Scenario,
+    opts: &PotentialOptions,
+    with: &depsim_mpi::potential::DistributedPotential,
+    spheres: &[depsim::fem::Sphere],
+    comm: &mut SlabComm,
+) -> Result<RankForces, AppError> {
+    use depsim::forces::patch::PatchForces;
+    use depsim::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
+    let mut free_sc = sc.clone();
+    free_sc.particles.clear();
+    let failed = |e: String| AppError::failed(format!("particle-free potential: {e}"));
+    let mut free = PhasorPotential::for_scenario(&free_sc, opts.clone(), comm).map_err(failed)?;
+    free.solve(comm).map_err(failed)?;
+    let field0 = SlabField::recover(&free, &[], comm);
+    let centres: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
+    let samples = field0
+        .at_points(&centres, comm)
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| {
+            c.ok_or_else(|| AppError::failed(format!("particles[{i}]: centre outside the box")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let eps_c = sc.fluid.permittivity;
+    let fp: Vec<ForceParticle> = spheres
+        .iter()
+        .map(|s| ForceParticle::dc(s, eps_c))
+        .collect();
+    let mst = MstOptions::for_scenario(sc);
+    let force_err = |e: depsim::forces::ForceError| AppError::failed(e.to_string());
+    let stage = ElectricForces::for_scenario(mst.clone(), sc).map_err(force_err)?;
+    let global = &with.global;
+    let shells = match mst.method {
+        MstMethod::Patch => {
+            let patches = PatchForces::for_scenario(sc, mst.patch.clone()).map_err(force_err)?;
+            depsim_mpi::shells::coarse_shell_forces(
+                &patches,
+                with,
+                &free.parts[0],
+                spheres,
+                eps_c,
+                comm,
+            )
+        }
+        _ => Err(format!(
+            "[solver] mst = \"{}\": on MPI ranks the patch method alone (the default)",
+            sc.solver.mst.name()
+        )),
+    };
+    let (forces, mst_missing) = match shells {
+        Ok(res) => (
+            stage
+                .compute_patched_sampled(&fp, &res, &samples, global, eps_c)
+                .map_err(force_err)?,
+            None,
+        ),
+        Err(why) => (
+            stage
+                .compute_pd_sampled(&fp, &samples, false, global, eps_c)
+                .map_err(force_err)?,
+            Some(why),
+        ),
+    };
+    let caveats = if mst_missing.is_none() {
+        depsim::field_study::caveats(sc, global, &forces)
+    } else {
+        vec![vec![]; forces.len()]
+    };
+    Ok(RankForces {
+        forces,
+        caveats,
+        mst_missing,
+    })
 }
 
 /// A rank's piece of the output: its cells (the owned mesh, [`Slab::owned_mesh`]), their

@@ -9,7 +9,8 @@
 //! each slab and sampled where it is held; `stokes`, the distributed Stokes step; `flow`,
 //! the flow step (the Stokes step and the advection); `particles`, the step with particles
 //! replicated on every rank (their loads, the rigid-body operator in the Stokes step, the
-//! DLM step, the move).
+//! DLM step, the move); `shells`, the Maxwell-stress force of shells on the mesh's cells from
+//! the potentials gathered on a box around each.
 #![warn(missing_docs)]
 // Component loops index several arrays by the same component, as the library does.
 #![allow(clippy::needless_range_loop)]
@@ -24,6 +25,8 @@ pub mod particles;
 #[cfg(feature = "mpi")]
 pub mod potential;
 pub mod rigid;
+#[cfg(feature = "mpi")]
+pub mod shells;
 pub mod slab;
 #[cfg(feature = "mpi")]
 pub mod stokes;

@@ -9,6 +9,7 @@ use crate::forces::patch::{Correction, PatchForces};
 use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions, ParticleForces};
 use crate::linalg::cg::CgInfo;
 use crate::linalg::vec3;
+use crate::mesh::Mesh;
 use crate::scenario::{MstChoice, Scenario, Wall};
 use crate::simulation::MST_RESOLVED_CELLS;
 use std::time::Instant;
@@ -98,7 +99,7 @@ pub fn solve(sc: &Scenario) -> Result<FieldStudy, StudyError> {
     let t = Instant::now();
     let field = es.field();
     let t_rec = t.elapsed().as_secs_f64();
-    let caveats = caveats(sc, &es, &forces);
+    let caveats = caveats(sc, es.mesh(), &forces);
     Ok(FieldStudy {
         solver: es,
         info,
@@ -172,10 +173,10 @@ fn forces(sc: &Scenario, es: &mut PotentialSolver) -> Result<Vec<ParticleForces>
 /// The force checks of `depsim validate force-near-edge` hold from 1.6 cells per radius with
 /// the shell at least a cell clear of the electrode edges; these lines say so where not,
 /// naming what is close and whether the two force models still agree in direction.
-fn caveats(sc: &Scenario, es: &PotentialSolver, forces: &[ParticleForces]) -> Vec<Vec<String>> {
+pub fn caveats(sc: &Scenario, mesh: &Mesh, forces: &[ParticleForces]) -> Vec<Vec<String>> {
     let mut caveats: Vec<Vec<String>> = vec![Vec::new(); forces.len()];
     for (i, (p, f)) in sc.particles.iter().zip(forces).enumerate() {
-        let h = es.mesh().min_cell_width_near(p.center);
+        let h = mesh.min_cell_width_near(p.center);
         let (what, gap) = nearest_obstacle(sc, i);
         if p.radius / h < 1.5 {
             caveats[i].push(format!(

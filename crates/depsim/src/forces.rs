@@ -686,6 +686,28 @@ impl ElectricForces {
         self.compute_inner(particles, Mst::Patched(patched), particle_free, eps_c)
     }
 
+    /// [`ElectricForces::compute_patched`] with the particle-free field sampled at the centres
+    /// ([`CentreField::sample`], one per particle, in order) on `mesh`, as
+    /// [`ElectricForces::compute_pd_sampled`]: for potentials held in pieces (MPI ranks).
+    pub fn compute_patched_sampled(
+        &self,
+        particles: &[ForceParticle],
+        patched: &[patch::PatchResult],
+        free: &[CentreField],
+        mesh: &Mesh,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
+        if patched.len() != particles.len() || free.len() != particles.len() {
+            return Err(ForceError(format!(
+                "{} patch results and {} field samples for {} particles",
+                patched.len(),
+                free.len(),
+                particles.len()
+            )));
+        }
+        self.compute_core(particles, Mst::Patched(patched), free, false, mesh, eps_c)
+    }
+
     fn compute_inner(
         &self,
         particles: &[ForceParticle],

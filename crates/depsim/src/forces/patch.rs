@@ -233,6 +233,17 @@ impl Patch {
             x[2] - self.origin[2],
         ]
     }
+
+    /// A shell in the device's coordinates moved into the box's (its centre and its
+    /// neighbours').
+    pub fn shell_in(&self, g: &ShellGeometry) -> ShellGeometry {
+        let mut local = g.clone();
+        local.center = self.to_local(g.center);
+        for nb in &mut local.neighbours {
+            nb.center = self.to_local(nb.center);
+        }
+        local
+    }
 }
 
 /// The P2 interpolant of nodal values at a point of the mesh (the nearest point of the box
@@ -395,30 +406,21 @@ impl PatchForces {
         self.states.resize_with(n, || None);
         self.last = PatchStats::default();
         let mut shells = Vec::with_capacity(n);
-        let size = mesh.size();
         for (i, &c) in centers.iter().enumerate() {
-            let hc = mesh.min_cell_width_near(c);
-            let g = shell::place_shell(&tree, i, hc, &self.edges, &self.options.coarse_shell);
-            // Room on the coarse cells (a patch kept to ROOM_KEEP more, so that a particle
-            // hovering at the threshold does not switch back and forth).
-            let nearest = tree.nearest(i).map(|(_, g)| g);
-            let room = surface_gap(c, radii[i], nearest, size, g.edge_distance) / hc;
-            let mut limit = if radii[i] / hc < self.options.below_cells {
-                self.options.room_small
-            } else {
-                self.options.room_large
+            let kept = self.states[i].is_some();
+            let (g, hc, hf) = match self.place(&mesh, &tree, (&centers, &radii), i, kept) {
+                Placement::Coarse { shell, h } => {
+                    // Resolved on the coarse cells: the shell there.
+                    self.states[i] = None;
+                    shells.push((shell, h));
+                    continue;
+                }
+                Placement::Patch {
+                    shell,
+                    h_coarse,
+                    h_fine,
+                } => (shell, h_coarse, h_fine),
             };
-            if self.states[i].is_some() {
-                limit += ROOM_KEEP;
-            }
-            if room >= limit {
-                // Resolved on the coarse cells: the shell there.
-                self.states[i] = None;
-                shells.push((g, hc));
-                continue;
-            }
-            let hf = hc / self.options.factor as f64;
-            let g = shell::place_shell(&tree, i, hf, &self.edges, &self.options.shell);
             // The box is kept while it holds the shell and a quarter of a cell around it (so
             // that it is rebuilt every half cell of motion or so, not at every cell line).
             let needed = Patch::cells_around(&mesh, c, g.r2 + KEEP_MARGIN * hc);
@@ -485,12 +487,8 @@ impl PatchForces {
             .map(|(st, (g, hf))| {
                 let (force, torque) = match st {
                     Some(st) => {
-                        let mut local = g.clone();
-                        local.center = st.patch.to_local(g.center);
-                        for nb in &mut local.neighbours {
-                            nb.center = st.patch.to_local(nb.center);
-                        }
                         let (m, phi) = (&st.patch.mesh, &st.solver.phi);
+                        let local = st.patch.shell_in(&g);
                         shell::shell_force_real(m, phi, &st.free_phi, eps_c, &local, rule)?
                     }
                     None => shell::shell_force_real(
@@ -512,6 +510,100 @@ impl PatchForces {
             .collect::<Result<_, ForceError>>()?;
         Ok(out)
     }
+}
+
+impl PatchForces {
+    /// Where particle `i`'s stress shell lies: on the coarse cells where they resolve its
+    /// room to the walls, the electrode edges and the other particles (`kept`: it had a patch,
+    /// which it keeps to [`ROOM_KEEP`] cells more, so that a particle hovering at the
+    /// threshold does not switch back and forth), else on a refined patch.
+    fn place(
+        &self,
+        mesh: &Mesh,
+        tree: &SphereTree,
+        (centers, radii): (&[[f64; 3]], &[f64]),
+        i: usize,
+        kept: bool,
+    ) -> Placement {
+        let c = centers[i];
+        let hc = mesh.min_cell_width_near(c);
+        let g = shell::place_shell(tree, i, hc, &self.edges, &self.options.coarse_shell);
+        let nearest = tree.nearest(i).map(|(_, g)| g);
+        let room = surface_gap(c, radii[i], nearest, mesh.size(), g.edge_distance) / hc;
+        let mut limit = if radii[i] / hc < self.options.below_cells {
+            self.options.room_small
+        } else {
+            self.options.room_large
+        };
+        if kept {
+            limit += ROOM_KEEP;
+        }
+        if room >= limit {
+            return Placement::Coarse { shell: g, h: hc };
+        }
+        let hf = hc / self.options.factor as f64;
+        Placement::Patch {
+            shell: shell::place_shell(tree, i, hf, &self.edges, &self.options.shell),
+            h_coarse: hc,
+            h_fine: hf,
+        }
+    }
+
+    /// Where the stress shells of `spheres` on `mesh` lie at a first [`PatchForces::compute`]
+    /// (no patch from an earlier call).
+    pub fn placements(&self, mesh: &Mesh, spheres: &[Sphere]) -> Vec<Placement> {
+        let centers: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
+        let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
+        let tree = SphereTree::new(&centers, &radii);
+        (0..spheres.len())
+            .map(|i| self.place(mesh, &tree, (&centers, &radii), i, false))
+            .collect()
+    }
+
+    /// The force and torque of [`PatchForces::compute`] on a shell that lies on the coarse
+    /// cells, from the potentials on a box of them (`window`: [`Patch::from_cells`] with
+    /// factor 1; `phi` with the particles, `free_phi` without, on its nodes): for potentials
+    /// held in pieces (MPI ranks), gathered on a box around the particle. `shell` in the
+    /// device's coordinates.
+    pub fn coarse_shell_force(
+        &self,
+        window: &Patch,
+        phi: &[f64],
+        free_phi: &[f64],
+        eps_c: f64,
+        shell: &ShellGeometry,
+    ) -> Result<([f64; 3], [f64; 3]), ForceError> {
+        let local = window.shell_in(shell);
+        shell::shell_force_real(
+            &window.mesh,
+            phi,
+            free_phi,
+            eps_c,
+            &local,
+            &self.coarse_rule,
+        )
+    }
+}
+
+/// Where [`PatchForces`] puts a particle's stress shell.
+#[derive(Clone, Debug)]
+pub enum Placement {
+    /// On the coarse cells (of width `h` at the particle).
+    Coarse {
+        /// The shell, in the device's coordinates.
+        shell: ShellGeometry,
+        /// The cell width at the particle \[m\].
+        h: f64,
+    },
+    /// On a patch of cells refined from `h_coarse` to `h_fine`.
+    Patch {
+        /// The shell on the fine cells, in the device's coordinates.
+        shell: ShellGeometry,
+        /// The coarse cells' width at the particle \[m\].
+        h_coarse: f64,
+        /// The patch's cell width \[m\].
+        h_fine: f64,
+    },
 }
 
 impl PatchForces {
