@@ -1,9 +1,9 @@
 //! `depsim field` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the
 //! potential solved on slabs (`depsim_mpi::potential`; an AC field without particles as its
 //! real and imaginary parts, two real problems), field.json on rank 0 with the probe values,
-//! the particles' forces (the point dipole; the Maxwell stress where every shell lies on the
-//! mesh's cells, `depsim_mpi::shells`), the bytes each rank sent and its peak memory, the
-//! field as one .vtu per rank with a .pvtu. An AC field with particles is refused in one line (a lossy particle or liquid
+//! the particles' forces (the point dipole; the Maxwell stress of the serial patch method on
+//! the slabs, `depsim_mpi::shells`), the bytes each rank sent and its peak memory, the field
+//! as one .vtu per rank with a .pvtu. An AC field with particles is refused in one line (a lossy particle or liquid
 //! around them couples the two parts: a truly complex system, which the ranks do not solve).
 //! An error on a rank stops every rank: the lowest rank that failed prints its message, the
 //! others exit with its status silently.
@@ -250,10 +250,11 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let forces = if sc.particles.is_empty() {
         None
     } else {
-        let f = particle_forces(&sc, &opts, dp, &spheres, &mut comm);
+        let f = particle_forces(&sc, &opts, &mut pp.parts[0], &spheres, &mut comm);
         Some(agree(&mut comm, f)?)
     };
     let forces_s = t.elapsed().as_secs_f64();
+    let dp = &pp.parts[0];
 
     // The potential and the field: each rank its own cells.
     let piece = |r: usize| format!("field_{r:04}.vtu");
@@ -393,7 +394,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                     if f.mst_missing.is_some() {
                         "the point dipole alone".to_string()
                     } else {
-                        "MST by the patch integral, every shell on the mesh's cells".to_string()
+                        "MST by the patch integral on the slabs".to_string()
                     }
                 );
                 app::print_forces(&f.forces, f.mst_missing.is_none());
@@ -471,17 +472,17 @@ impl RankForces {
 
 /// The forces on the particles of a real field solved with them (`with`, the spheres
 /// `spheres`): the particle-free potential solved on the same slabs, its field at the centres
-/// (PD), and the Maxwell stress of the serial patch method where every shell lies on the
-/// mesh's cells (`depsim_mpi::shells`); otherwise (a particle that needs a refined patch, or
-/// `[solver] mst` other than "patch") the point dipole alone, and why. Collective.
+/// (PD), and the Maxwell stress of the serial patch method with its one defect correction
+/// (`depsim_mpi::shells::SlabCoarse`; `with` is corrected); under `[solver] mst` other than
+/// "patch" the point dipole alone, and why. Collective.
 fn particle_forces(
     sc: &depsim::scenario::Scenario,
     opts: &PotentialOptions,
-    with: &depsim_mpi::potential::DistributedPotential,
+    with: &mut depsim_mpi::potential::DistributedPotential,
     spheres: &[depsim::fem::Sphere],
     comm: &mut SlabComm,
 ) -> Result<RankForces, AppError> {
-    use depsim::forces::patch::PatchForces;
+    use depsim::forces::patch::{Correction, PatchForces};
     use depsim::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
     let mut free_sc = sc.clone();
     free_sc.particles.clear();
@@ -506,18 +507,23 @@ fn particle_forces(
     let mst = MstOptions::for_scenario(sc);
     let force_err = |e: depsim::forces::ForceError| AppError::failed(e.to_string());
     let stage = ElectricForces::for_scenario(mst.clone(), sc).map_err(force_err)?;
-    let global = &with.global;
+    let global = with.global.clone();
+    let global = &global;
     let shells = match mst.method {
         MstMethod::Patch => {
-            let patches = PatchForces::for_scenario(sc, mst.patch.clone()).map_err(force_err)?;
-            depsim_mpi::shells::coarse_shell_forces(
-                &patches,
+            // The serial `depsim field`'s: one defect correction where a particle has a patch.
+            let mut patches =
+                PatchForces::for_scenario(sc, mst.patch.clone()).map_err(force_err)?;
+            let mut coarse = depsim_mpi::shells::SlabCoarse {
                 with,
-                &free.parts[0],
-                spheres,
+                free: &free.parts[0],
+                spheres: spheres.to_vec(),
                 eps_c,
                 comm,
-            )
+            };
+            Ok(patches
+                .compute_on(&mut coarse, Correction::Iterate(1))
+                .map_err(force_err)?)
         }
         _ => Err(format!(
             "[solver] mst = \"{}\": on MPI ranks the patch method alone (the default)",

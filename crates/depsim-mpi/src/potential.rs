@@ -573,6 +573,10 @@ pub struct DistributedPotential {
     buf: HaloBuffers,
     /// The potential on the local nodes (ghosts current after a solve).
     pub phi: Vec<f64>,
+    /// The extra source in `b` on the owned rows ([`DistributedPotential::set_source`]), and
+    /// whether any rank has one.
+    source: Vec<(usize, f64)>,
+    source_anywhere: bool,
     /// The solver's options.
     pub options: PotentialOptions,
     /// Seconds of this rank's set-up.
@@ -689,6 +693,8 @@ impl DistributedPotential {
             block_z: vec![0.0; nb],
             buf: HaloBuffers::default(),
             phi,
+            source: Vec::new(),
+            source_anywhere: false,
             options,
             setup_seconds: t.elapsed().as_secs_f64(),
             kernel_seconds: KernelSeconds::default(),
@@ -885,16 +891,70 @@ impl DistributedPotential {
         s[0]
     }
 
+    /// Whether local node `l` is fixed (an electrode's).
+    pub fn is_fixed(&self, l: usize) -> bool {
+        self.fixed[l]
+    }
+
+    /// Replace the extra nodal source added to the right-hand side (owned free local node,
+    /// value; the previous source taken out first), as the serial solver's `set_source`
+    /// (collective: whether any rank has one is kept, [`DistributedPotential::source_set`]).
+    pub fn set_source(&mut self, source: Vec<(usize, f64)>, comm: &mut SlabComm) {
+        for &(i, v) in &self.source {
+            self.b[i] -= v;
+        }
+        for &(i, v) in &source {
+            self.b[i] += v;
+        }
+        self.source = source;
+        self.source_anywhere = comm.max(if self.source.is_empty() { 0.0 } else { 1.0 }) > 0.0;
+    }
+
+    /// Whether a source is set on any rank.
+    pub fn source_set(&self) -> bool {
+        self.source_anywhere
+    }
+
+    /// `b - A psi` (with the source of [`DistributedPotential::set_source`]) at the owned
+    /// local rows `rows` (`psi` local, its ghosts consistent with the neighbours'): the serial
+    /// `residual_at`'s rows.
+    pub fn residual_rows(&self, psi: &[f64], rows: &[usize]) -> Vec<f64> {
+        let a = &self.a;
+        rows.iter()
+            .map(|&i| {
+                let (lo, hi) = (a.row_ptr[i], a.row_ptr[i + 1]);
+                let ax: f64 = a.col_idx[lo..hi]
+                    .iter()
+                    .zip(&a.vals[lo..hi])
+                    .map(|(&c, &v)| v * psi[c as usize])
+                    .sum();
+                self.b[i] - ax
+            })
+            .collect()
+    }
+
     /// Solve from the electrodes' values (zero elsewhere) to `options.rtol` relative to the
     /// free nodes' right-hand side, as the serial solver's cold solve.
     pub fn solve(&mut self, comm: &mut SlabComm) -> Result<SolveInfo, String> {
+        self.solve_from(comm, false)
+    }
+
+    /// [`DistributedPotential::solve`], from the current potential where `warm` (to
+    /// `options.warm_rtol` where it is given, as the serial solver's warm solve).
+    pub fn solve_from(&mut self, comm: &mut SlabComm, warm: bool) -> Result<SolveInfo, String> {
         let t = Instant::now();
         let n = self.mesh.n_p2();
-        for (i, p) in self.phi.iter_mut().enumerate() {
-            if !self.fixed[i] {
-                *p = 0.0;
+        if !warm {
+            for (i, p) in self.phi.iter_mut().enumerate() {
+                if !self.fixed[i] {
+                    *p = 0.0;
+                }
             }
         }
+        let rtol = match (warm, self.options.warm_rtol) {
+            (true, Some(r)) => r,
+            _ => self.options.rtol,
+        };
         let mut norms = [0.0, 0.0];
         for run in &self.runs {
             for i in run.clone() {
@@ -911,7 +971,7 @@ impl DistributedPotential {
                 seconds: t.elapsed().as_secs_f64(),
             });
         }
-        let tol = self.options.rtol * bf;
+        let tol = rtol * bf;
         let (mut r, mut z, mut p, mut q) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         let mut rnorm = self.residual(comm, &mut r).sqrt();
         let mut it = 0;
@@ -931,7 +991,7 @@ impl DistributedPotential {
                         "potential solve failed in distributed CG: no convergence in {it} iterations \
                          (relative residual {:.3e}, tolerance {:.1e})",
                         rnorm / bf,
-                        self.options.rtol
+                        rtol
                     ));
                 }
                 it += 1;

@@ -1,16 +1,24 @@
-//! The Maxwell-stress force on MPI ranks for the particles whose stress shells lie on the
-//! mesh's own cells: each shell's integral reads the potentials with and without the
-//! particles in the cells it crosses alone, so they are gathered on a box of cells around it
-//! (every rank its owned nodes of the box, one all-reduction for all boxes, [`Window`]) and
-//! the serial integral runs on the box (`PatchForces::coarse_shell_force`, the box's
-//! coordinates shifted to its corner). Where the serial patch method would refine a patch
-//! around a particle (near a wall, an electrode edge or another particle,
-//! `PatchForces::placements`) there is no force here: [`coarse_shell_forces`] says which.
+//! The Maxwell-stress force of the serial patch method on MPI ranks ([`SlabCoarse`]: the
+//! potentials held in pieces as `PatchForces::compute_on` reads and corrects them). A shell
+//! that lies on the mesh's own cells reads the potentials with and without the particles in
+//! the cells it crosses alone: they are gathered on a box of cells around it (every rank its
+//! owned nodes of the box, one all-reduction for all boxes, [`Window`]) and the serial
+//! integral runs on the box (`PatchForces::coarse_shell_force_with`, the box's coordinates shifted
+//! to its corner). A refined patch (a particle near a wall, an electrode edge or another
+//! particle) takes its boundary data at its faces' nodes from the rank owning each point's
+//! cell (the serial interpolation on the global mesh, one all-reduction), and every rank solves
+//! every patch (the same arithmetic on the same numbers); its defects enter the coarse
+//! equations on the ranks owning their rows, and the coarse potential is solved again on the
+//! slabs.
 
 use crate::potential::{DistributedPotential, SlabComm};
 use crate::slab::Slab;
-use depsim::fem::Sphere;
-use depsim::forces::patch::{Patch, PatchForces, PatchResult, Placement};
+use depsim::electrostatics::{FieldError, PotentialOptions};
+use depsim::fem::{self, Sphere};
+use depsim::forces::patch::{CoarsePotential, ForceTorque, Patch, PatchForces};
+use depsim::forces::shell::{ShellGeometry, ShellRule};
+use depsim::forces::ForceError;
+use depsim::linalg::cg::CgInfo;
 use depsim::mesh::Mesh;
 
 /// A box of the global mesh's cells around a shell, and its nodes in the global numbering.
@@ -59,65 +67,155 @@ impl Window {
     }
 }
 
-/// The Maxwell-stress force and torque of every particle of `spheres` (global coordinates)
-/// from the potential solved with them (`with`) and without them (`free`) on the same slabs,
-/// as the serial patch method gives them where every shell lies on the coarse cells; `Err`
-/// names the first particle that needs a refined patch. Collective; every rank gets the
-/// results.
-pub fn coarse_shell_forces(
-    patches: &PatchForces,
-    with: &DistributedPotential,
-    free: &DistributedPotential,
-    spheres: &[Sphere],
-    eps_c: f64,
-    comm: &mut SlabComm,
-) -> Result<Vec<PatchResult>, String> {
-    let global = &with.global;
-    let mut shells = Vec::with_capacity(spheres.len());
-    for (i, p) in patches.placements(global, spheres).into_iter().enumerate() {
-        match p {
-            Placement::Coarse { shell, h } => shells.push((shell, h)),
-            Placement::Patch { h_coarse, .. } => {
-                return Err(format!(
-                    "particles[{i}] is too close to a wall, an electrode edge or another particle \
-                     for its stress shell on the cells of {h_coarse:.3e} m there: the serial patch \
-                     method refines a patch around it, which the ranks do not; run on one rank for \
-                     its force_mst"
-                ))
+/// The potential with the particles (`with`) and the particle-free one (`free`) on the same
+/// slabs, as [`PatchForces::compute_on`] reads and corrects them; every call collective.
+pub struct SlabCoarse<'a> {
+    /// The potential with the particles (the coarse one the patches correct).
+    pub with: &'a mut DistributedPotential,
+    /// The particle-free potential.
+    pub free: &'a DistributedPotential,
+    /// The particles, in the device's coordinates.
+    pub spheres: Vec<Sphere>,
+    /// The liquid's relative permittivity.
+    pub eps_c: f64,
+    /// The communicator.
+    pub comm: &'a mut SlabComm,
+}
+
+impl SlabCoarse<'_> {
+    /// This rank's part of the P2 interpolant of `v` (local) at `x`: the serial interpolation
+    /// where the rank owns the cell holding `x` on the global mesh, 0 elsewhere.
+    fn owned_value(&self, v: &[f64], x: [f64; 3]) -> f64 {
+        let (global, slab) = (&self.with.global, &self.with.slab);
+        let size = global.size();
+        let x = [0, 1, 2].map(|k| x[k].clamp(0.0, size[k]));
+        let Some(loc) = global.locate(x) else {
+            return 0.0;
+        };
+        if !slab.cells.contains(&loc.cell[slab.axis]) {
+            return 0.0;
+        }
+        let nodes = global.tet_nodes(loc.cell, loc.tet);
+        let w = fem::p2_values(loc.bary);
+        (0..10)
+            .map(|a| {
+                let l = slab
+                    .local_node(nodes[a])
+                    .expect("an owned cell's nodes are local");
+                w[a] * v[l]
+            })
+            .sum()
+    }
+}
+
+impl CoarsePotential for SlabCoarse<'_> {
+    fn device_mesh(&self) -> &Mesh {
+        &self.with.global
+    }
+
+    fn spheres(&self) -> &[Sphere] {
+        &self.spheres
+    }
+
+    fn eps_c(&self) -> f64 {
+        self.eps_c
+    }
+
+    fn options(&self) -> &PotentialOptions {
+        &self.with.options
+    }
+
+    fn has_source(&self) -> bool {
+        self.with.source_set()
+    }
+
+    fn values_at(&mut self, free: bool, xs: &[[f64; 3]]) -> Vec<f64> {
+        let v = if free { &self.free.phi } else { &self.with.phi };
+        let mut out: Vec<f64> = xs.iter().map(|&x| self.owned_value(v, x)).collect();
+        self.comm.sum(&mut out);
+        out
+    }
+
+    fn set_defects(&mut self, fine: &[(usize, f64)]) {
+        let with = &mut *self.with;
+        with.set_source(vec![], self.comm);
+        if fine.is_empty() {
+            return;
+        }
+        let slab = with.slab.clone();
+        let mut psi = with.phi.clone();
+        let mut rows = vec![];
+        for &(c, v) in fine {
+            if let Some(l) = slab.local_node(c) {
+                if !with.is_fixed(l) {
+                    psi[l] = v;
+                    if slab.owned_local_node(c).is_some() {
+                        rows.push((c, l));
+                    }
+                }
             }
         }
+        rows.sort_unstable();
+        rows.dedup();
+        let local: Vec<usize> = rows.iter().map(|&(_, l)| l).collect();
+        let r = with.residual_rows(&psi, &local);
+        with.set_source(
+            local.into_iter().zip(r).map(|(i, v)| (i, -v)).collect(),
+            self.comm,
+        );
     }
-    // Each box holds the cells its shell reaches (the integral's points lie within the outer
-    // radius; the box's lines are the global mesh's).
-    let windows: Vec<Window> = shells
-        .iter()
-        .map(|(g, _)| Window::around(global, g.center, g.r2))
-        .collect();
-    let total: usize = windows.iter().map(|w| 2 * w.nodes.len()).sum();
-    let mut values = vec![0.0; total];
-    let mut at = 0;
-    for w in &windows {
-        let n = w.nodes.len();
-        w.add_owned(&with.slab, &with.phi, &mut values[at..at + n]);
-        w.add_owned(&free.slab, &free.phi, &mut values[at + n..at + 2 * n]);
-        at += 2 * n;
+
+    fn resolve(&mut self) -> Result<CgInfo, FieldError> {
+        let info = self
+            .with
+            .solve_from(self.comm, true)
+            .map_err(|e| FieldError::Solve {
+                phase: "coarse potential with the patches' defects",
+                error: e,
+            })?;
+        Ok(CgInfo {
+            iterations: info.iterations,
+            residual: info.residual,
+            initial_residual: f64::NAN,
+        })
     }
-    comm.sum(&mut values);
-    let mut at = 0;
-    let mut out = Vec::with_capacity(shells.len());
-    for (w, (g, h)) in windows.iter().zip(shells) {
-        let n = w.nodes.len();
-        let (phi, phi0) = values[at..at + 2 * n].split_at(n);
-        at += 2 * n;
-        let (force, torque) = patches
-            .coarse_shell_force(&w.patch, phi, phi0, eps_c, &g)
-            .map_err(|e| e.to_string())?;
-        out.push(PatchResult {
-            force,
-            torque,
-            shell: g,
-            h_fine: h,
-        });
+
+    fn coarse_shell_forces(
+        &mut self,
+        shells: &[ShellGeometry],
+        rule: &ShellRule,
+    ) -> Result<Vec<ForceTorque>, ForceError> {
+        let global = &self.with.global;
+        // Each box holds the cells its shell reaches (the integral's points lie within the
+        // outer radius; the box's lines are the global mesh's).
+        let windows: Vec<Window> = shells
+            .iter()
+            .map(|g| Window::around(global, g.center, g.r2))
+            .collect();
+        let total: usize = windows.iter().map(|w| 2 * w.nodes.len()).sum();
+        let mut values = vec![0.0; total];
+        let mut at = 0;
+        for w in &windows {
+            let n = w.nodes.len();
+            w.add_owned(&self.with.slab, &self.with.phi, &mut values[at..at + n]);
+            w.add_owned(
+                &self.free.slab,
+                &self.free.phi,
+                &mut values[at + n..at + 2 * n],
+            );
+            at += 2 * n;
+        }
+        self.comm.sum(&mut values);
+        let mut at = 0;
+        let mut out = Vec::with_capacity(shells.len());
+        for (w, g) in windows.iter().zip(shells) {
+            let n = w.nodes.len();
+            let (phi, phi0) = values[at..at + 2 * n].split_at(n);
+            at += 2 * n;
+            out.push(PatchForces::coarse_shell_force_with(
+                &w.patch, phi, phi0, self.eps_c, g, rule,
+            )?);
+        }
+        Ok(out)
     }
-    Ok(out)
 }

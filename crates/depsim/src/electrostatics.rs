@@ -477,6 +477,17 @@ pub fn assemble_system(
     (sys, b)
 }
 
+/// The points where [`Electrostatics::new_with_dirichlet`] on `mesh` with `electrodes` reads
+/// its boundary data (the nodes of the NaN-voltage electrodes, in node order): the order of
+/// [`Electrostatics::new_with_data_values`]' values.
+pub fn data_points(mesh: &Mesh, electrodes: &[ElectrodePatch]) -> Vec<[f64; 3]> {
+    let bc = electrode_dirichlet(mesh, electrodes);
+    (0..mesh.n_p2())
+        .filter(|&i| bc.fixed[i] && bc.value[i].is_nan())
+        .map(|i| mesh.p2_point(i))
+        .collect()
+}
+
 /// The potential solver of one device.
 pub struct Electrostatics {
     /// The mesh the P2 potential lives on.
@@ -545,6 +556,44 @@ impl Electrostatics {
         spheres: &[Sphere],
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
+        Self::new_with_data(mesh, eps_c, electrodes, |x, _| phi_d(x), spheres, options)
+    }
+
+    /// As [`Electrostatics::new_with_dirichlet`], the boundary data given as values at the
+    /// points of [`data_points`] in their order (data read elsewhere, all at once: a potential
+    /// held in pieces on MPI ranks).
+    pub fn new_with_data_values(
+        mesh: Mesh,
+        eps_c: f64,
+        electrodes: &[ElectrodePatch],
+        values: &[f64],
+        spheres: &[Sphere],
+        options: PotentialOptions,
+    ) -> Result<Self, FieldError> {
+        let mut k = 0;
+        let mut next = || {
+            k += 1;
+            values.get(k - 1).copied().unwrap_or(f64::NAN)
+        };
+        let es = Self::new_with_data(mesh, eps_c, electrodes, |_, _| next(), spheres, options)?;
+        if es.data_nodes.len() != values.len() {
+            return Err(FieldError::Input(format!(
+                "{} boundary values for {} data nodes",
+                values.len(),
+                es.data_nodes.len()
+            )));
+        }
+        Ok(es)
+    }
+
+    fn new_with_data(
+        mesh: Mesh,
+        eps_c: f64,
+        electrodes: &[ElectrodePatch],
+        mut phi_d: impl FnMut([f64; 3], usize) -> f64,
+        spheres: &[Sphere],
+        options: PotentialOptions,
+    ) -> Result<Self, FieldError> {
         let mut setup = SetupTimes::default();
         let Assembled {
             reference,
@@ -565,7 +614,7 @@ impl Electrostatics {
         let mut data_nodes = vec![];
         for (i, v) in bc.value.iter_mut().enumerate() {
             if bc.fixed[i] && v.is_nan() {
-                *v = phi_d(mesh.p2_point(i));
+                *v = phi_d(mesh.p2_point(i), i);
                 data_nodes.push(i);
             }
         }
@@ -859,7 +908,23 @@ impl Electrostatics {
             .par_iter()
             .map(|&i| phi_d(mesh.p2_point(i)))
             .collect();
-        for (&i, v) in self.data_nodes.iter().zip(values) {
+        self.set_boundary_values(&values);
+    }
+
+    /// The points of the nodes that take boundary data ([`Electrostatics::set_boundary_data`]),
+    /// in the order [`Electrostatics::set_boundary_values`] takes their values.
+    pub fn data_points(&self) -> Vec<[f64; 3]> {
+        self.data_nodes
+            .iter()
+            .map(|&i| self.mesh.p2_point(i))
+            .collect()
+    }
+
+    /// [`Electrostatics::set_boundary_data`] with the values at [`Electrostatics::data_points`]
+    /// given (one a point, in order).
+    pub fn set_boundary_values(&mut self, values: &[f64]) {
+        assert_eq!(values.len(), self.data_nodes.len(), "one value a data node");
+        for (&i, &v) in self.data_nodes.iter().zip(values) {
             self.bc.value[i] = v;
             self.phi[i] = v;
         }

@@ -14,7 +14,7 @@
 
 use super::shell::{self, EdgeLine, ShellGeometry, ShellOptions, ShellRule};
 use super::ForceError;
-use crate::electrostatics::{ElectrodePatch, Electrostatics};
+use crate::electrostatics::{ElectrodePatch, Electrostatics, PotentialOptions};
 use crate::fem::{self, Sphere};
 use crate::mesh::{AxisLines, Mesh};
 use crate::neighbours::SphereTree;
@@ -218,7 +218,8 @@ impl Patch {
         out
     }
 
-    fn to_global(&self, x: [f64; 3]) -> [f64; 3] {
+    /// A point of the box's coordinates in the device's.
+    pub fn to_global(&self, x: [f64; 3]) -> [f64; 3] {
         [
             x[0] + self.origin[0],
             x[1] + self.origin[1],
@@ -395,10 +396,27 @@ impl PatchForces {
         free_phi: &[f64],
         mode: Correction,
     ) -> Result<Vec<PatchResult>, ForceError> {
+        self.compute_on(
+            &mut SerialCoarse {
+                es: coarse,
+                free_phi,
+            },
+            mode,
+        )
+    }
+
+    /// [`PatchForces::compute`] on any [`CoarsePotential`]: the serial solver's, or one held
+    /// in pieces (MPI ranks). Every call on `coarse` is made in the same order whatever it
+    /// holds, so that ranks running this together meet in their collectives.
+    pub fn compute_on(
+        &mut self,
+        coarse: &mut dyn CoarsePotential,
+        mode: Correction,
+    ) -> Result<Vec<PatchResult>, ForceError> {
         let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
-        let spheres = coarse.spheres.clone();
-        let eps_c = coarse.eps_c;
-        let mesh = coarse.mesh.clone();
+        let spheres = coarse.spheres().to_vec();
+        let eps_c = coarse.eps_c();
+        let mesh = coarse.device_mesh().clone();
         let centers: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
         let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
         let tree = SphereTree::new(&centers, &radii);
@@ -430,40 +448,52 @@ impl PatchForces {
             if !keep {
                 let reach = g.r2 + self.options.margin.max(KEEP_MARGIN) * hc;
                 let patch = Patch::around(&mesh, c, reach, self.options.factor);
-                self.states[i] = Some(self.build(patch, coarse, free_phi)?);
+                self.states[i] = Some(self.build(patch, coarse)?);
                 self.last.boxes_built += 1;
             }
             shells.push((g, hf));
         }
         // Lagged: the coarse potential was solved with the last call's defects as its source;
         // the patches are solved once from it and the new defects left for the next call.
-        let lagged = mode == Correction::Lagged && !coarse.source().is_empty();
+        let lagged = mode == Correction::Lagged && coarse.has_source();
         let iterations = match mode {
             Correction::Iterate(n) => n,
             Correction::Lagged if lagged => 0,
             Correction::Lagged => 1,
         };
         let patched = self.states.iter().any(Option::is_some);
-        if !patched && !coarse.source().is_empty() {
+        if !patched && coarse.has_source() {
             // The last patched particle left its patch: its defects go with it.
-            coarse.set_source(vec![]);
-            let info = coarse.solve(true).map_err(err)?;
+            coarse.set_defects(&[]);
+            let info = coarse.resolve().map_err(err)?;
             self.last.coarse_iterations += info.iterations;
         }
         for it in 0..=iterations {
             if !patched {
                 break;
             }
-            // The patches side by side (each solve is independent of the others, so the bits
-            // do not depend on the threads).
-            let coarse_phi = &coarse.phi;
-            let solved: Vec<_> = self
-                .states
-                .par_iter_mut()
-                .filter_map(|st| st.as_mut())
-                .map(|st| {
-                    solve_patch(st, &mesh, coarse_phi, &spheres).map(|r| (r, st.patch.mesh.n_p2()))
-                })
+            // Every patch's boundary data from the coarse potential at once, then the patches
+            // side by side (each solve is independent of the others, so the bits do not
+            // depend on the threads).
+            let mut points = vec![];
+            let mut counts = vec![];
+            for st in self.states.iter().flatten() {
+                let p = st.solver.data_points();
+                counts.push(p.len());
+                points.extend(p.into_iter().map(|x| st.patch.to_global(x)));
+            }
+            let values = coarse.values_at(false, &points);
+            let mut data = Vec::with_capacity(counts.len());
+            let mut at = 0;
+            for k in counts {
+                data.push(&values[at..at + k]);
+                at += k;
+            }
+            let patches: Vec<&mut PatchState> = self.states.iter_mut().flatten().collect();
+            let solved: Vec<_> = patches
+                .into_par_iter()
+                .zip(data)
+                .map(|(st, v)| solve_patch(st, v, &spheres).map(|r| (r, st.patch.mesh.n_p2())))
                 .collect::<Result<_, _>>()?;
             for (its, n) in solved {
                 self.last.patch_iterations += its;
@@ -475,40 +505,159 @@ impl PatchForces {
                 self.set_defects(coarse);
             }
             if !last {
-                let info = coarse.solve(true).map_err(err)?;
+                let info = coarse.resolve().map_err(err)?;
                 self.last.coarse_iterations += info.iterations;
             }
         }
-        let (rule, coarse_rule) = (&self.rule, &self.coarse_rule);
-        let out: Vec<PatchResult> = self
+        let on_coarse: Vec<ShellGeometry> = self
+            .states
+            .iter()
+            .zip(&shells)
+            .filter(|(st, _)| st.is_none())
+            .map(|(_, (g, _))| g.clone())
+            .collect();
+        let mut coarse_forces = coarse
+            .coarse_shell_forces(&on_coarse, &self.coarse_rule)?
+            .into_iter();
+        let rule = &self.rule;
+        let fine: Vec<Option<ForceTorque>> = self
             .states
             .par_iter()
-            .zip(shells)
-            .map(|(st, (g, hf))| {
-                let (force, torque) = match st {
-                    Some(st) => {
+            .zip(&shells)
+            .map(|(st, (g, _))| {
+                st.as_ref()
+                    .map(|st| {
                         let (m, phi) = (&st.patch.mesh, &st.solver.phi);
-                        let local = st.patch.shell_in(&g);
-                        shell::shell_force_real(m, phi, &st.free_phi, eps_c, &local, rule)?
-                    }
-                    None => shell::shell_force_real(
-                        &mesh,
-                        &coarse.phi,
-                        free_phi,
-                        eps_c,
-                        &g,
-                        coarse_rule,
-                    )?,
-                };
-                Ok(PatchResult {
+                        let local = st.patch.shell_in(g);
+                        shell::shell_force_real(m, phi, &st.free_phi, eps_c, &local, rule)
+                    })
+                    .transpose()
+            })
+            .collect::<Result<_, ForceError>>()?;
+        let out = fine
+            .into_iter()
+            .zip(shells)
+            .map(|(f, (g, hf))| {
+                let (force, torque) = f.unwrap_or_else(|| {
+                    coarse_forces
+                        .next()
+                        .expect("one coarse shell force a particle without a patch")
+                });
+                PatchResult {
                     force,
                     torque,
                     shell: g,
                     h_fine: hf,
-                })
+                }
             })
-            .collect::<Result<_, ForceError>>()?;
+            .collect();
         Ok(out)
+    }
+}
+
+/// A force \[N\] and a torque \[N m\].
+pub type ForceTorque = ([f64; 3], [f64; 3]);
+
+/// The coarse potential [`PatchForces::compute_on`] reads and corrects: what the patches need
+/// of it, so that it may be held whole (the serial solver, [`PatchForces::compute`]) or in
+/// pieces (MPI ranks, each call then collective).
+pub trait CoarsePotential {
+    /// The coarse mesh (the whole device's lines).
+    fn device_mesh(&self) -> &Mesh;
+    /// The particles the coarse potential is solved with.
+    fn spheres(&self) -> &[Sphere];
+    /// The liquid's relative permittivity.
+    fn eps_c(&self) -> f64;
+    /// The coarse solver's options (a patch's solver starts from them).
+    fn options(&self) -> &PotentialOptions;
+    /// Whether a source (the patches' defects) is in the coarse equations.
+    fn has_source(&self) -> bool;
+    /// The P2 interpolant of the coarse potential with the particles (`free`: of the
+    /// particle-free one) at the points `xs` (device coordinates; a point a round-off outside
+    /// the box at its nearest point of the box).
+    fn values_at(&mut self, free: bool, xs: &[[f64; 3]]) -> Vec<f64>;
+    /// Replace the source by the defects of `fine` (coarse free node, value; a later pair's
+    /// value where a node repeats): the coarse residual, without a source, of the coarse
+    /// potential with those values put in at those nodes, negated there (empty: no source).
+    fn set_defects(&mut self, fine: &[(usize, f64)]);
+    /// Solve the coarse potential again, from its current values.
+    fn resolve(&mut self) -> Result<crate::linalg::cg::CgInfo, crate::electrostatics::FieldError>;
+    /// The shell force and torque of the coarse potential on each of `shells` (on the coarse
+    /// cells, device coordinates) by the rule `rule`.
+    fn coarse_shell_forces(
+        &mut self,
+        shells: &[ShellGeometry],
+        rule: &ShellRule,
+    ) -> Result<Vec<ForceTorque>, ForceError>;
+}
+
+/// The serial solver's potential and the particle-free one on the same mesh.
+struct SerialCoarse<'a> {
+    es: &'a mut Electrostatics,
+    free_phi: &'a [f64],
+}
+
+impl CoarsePotential for SerialCoarse<'_> {
+    fn device_mesh(&self) -> &Mesh {
+        &self.es.mesh
+    }
+
+    fn spheres(&self) -> &[Sphere] {
+        &self.es.spheres
+    }
+
+    fn eps_c(&self) -> f64 {
+        self.es.eps_c
+    }
+
+    fn options(&self) -> &PotentialOptions {
+        &self.es.options
+    }
+
+    fn has_source(&self) -> bool {
+        !self.es.source().is_empty()
+    }
+
+    fn values_at(&mut self, free: bool, xs: &[[f64; 3]]) -> Vec<f64> {
+        let v = if free { self.free_phi } else { &self.es.phi };
+        let mesh = &self.es.mesh;
+        xs.par_iter().map(|&x| interpolate(mesh, v, x)).collect()
+    }
+
+    fn set_defects(&mut self, fine: &[(usize, f64)]) {
+        let coarse = &mut *self.es;
+        coarse.set_source(vec![]);
+        if fine.is_empty() {
+            return;
+        }
+        let mut psi = coarse.phi.clone();
+        let mut nodes = vec![];
+        for &(c, v) in fine {
+            if !coarse.is_fixed(c) {
+                psi[c] = v;
+                nodes.push(c);
+            }
+        }
+        nodes.sort_unstable();
+        nodes.dedup();
+        let r = coarse.residual_at(&psi, &nodes);
+        coarse.set_source(nodes.into_iter().zip(r).map(|(i, v)| (i, -v)).collect());
+    }
+
+    fn resolve(&mut self) -> Result<crate::linalg::cg::CgInfo, crate::electrostatics::FieldError> {
+        self.es.solve(true)
+    }
+
+    fn coarse_shell_forces(
+        &mut self,
+        shells: &[ShellGeometry],
+        rule: &ShellRule,
+    ) -> Result<Vec<ForceTorque>, ForceError> {
+        let (mesh, phi, eps_c) = (&self.es.mesh, &self.es.phi, self.es.eps_c);
+        shells
+            .par_iter()
+            .map(|g| shell::shell_force_real(mesh, phi, self.free_phi, eps_c, g, rule))
+            .collect()
     }
 }
 
@@ -560,28 +709,21 @@ impl PatchForces {
             .collect()
     }
 
-    /// The force and torque of [`PatchForces::compute`] on a shell that lies on the coarse
-    /// cells, from the potentials on a box of them (`window`: [`Patch::from_cells`] with
-    /// factor 1; `phi` with the particles, `free_phi` without, on its nodes): for potentials
-    /// held in pieces (MPI ranks), gathered on a box around the particle. `shell` in the
-    /// device's coordinates.
-    pub fn coarse_shell_force(
-        &self,
+    /// The force and torque of a shell that lies on the coarse cells by the rule `rule`, from
+    /// the potentials on a box of them (`window`: [`Patch::from_cells`] with factor 1; `phi`
+    /// with the particles, `free_phi` without, on its nodes): for potentials held in pieces
+    /// (MPI ranks), gathered on a box around the particle. `shell` in the device's
+    /// coordinates.
+    pub fn coarse_shell_force_with(
         window: &Patch,
         phi: &[f64],
         free_phi: &[f64],
         eps_c: f64,
         shell: &ShellGeometry,
-    ) -> Result<([f64; 3], [f64; 3]), ForceError> {
+        rule: &ShellRule,
+    ) -> Result<ForceTorque, ForceError> {
         let local = window.shell_in(shell);
-        shell::shell_force_real(
-            &window.mesh,
-            phi,
-            free_phi,
-            eps_c,
-            &local,
-            &self.coarse_rule,
-        )
+        shell::shell_force_real(&window.mesh, phi, free_phi, eps_c, &local, rule)
     }
 }
 
@@ -610,22 +752,12 @@ impl PatchForces {
     /// The coarse source: the coarse residual of the coarse potential with the fine values
     /// put in at the coarse nodes inside each patch (a later patch's where two overlap),
     /// negated (the defect the coarse equations there must carry to reproduce the patches).
-    fn set_defects(&self, coarse: &mut Electrostatics) {
-        coarse.set_source(vec![]);
-        let mut psi = coarse.phi.clone();
-        let mut nodes = vec![];
+    fn set_defects(&self, coarse: &mut dyn CoarsePotential) {
+        let mut fine = vec![];
         for st in self.states.iter().flatten() {
-            for &(c, q) in &st.interior {
-                if !coarse.is_fixed(c) {
-                    psi[c] = st.solver.phi[q];
-                    nodes.push(c);
-                }
-            }
+            fine.extend(st.interior.iter().map(|&(c, q)| (c, st.solver.phi[q])));
         }
-        nodes.sort_unstable();
-        nodes.dedup();
-        let r = coarse.residual_at(&psi, &nodes);
-        coarse.set_source(nodes.into_iter().zip(r).map(|(i, v)| (i, -v)).collect());
+        coarse.set_defects(&fine);
     }
 
     /// Every particle's box (coarse cells lo, hi) and fine potential: with the coarse potential
@@ -644,11 +776,15 @@ impl PatchForces {
     /// potential `free_phi`), each with its fine potential.
     pub fn restore(
         &mut self,
-        coarse: &Electrostatics,
+        coarse: &mut Electrostatics,
         free_phi: &[f64],
         snapshot: Vec<Option<PatchSnapshot>>,
     ) -> Result<(), ForceError> {
-        let mesh = &coarse.mesh;
+        let coarse = &mut SerialCoarse {
+            es: coarse,
+            free_phi,
+        };
+        let mesh = coarse.device_mesh().clone();
         let cells = mesh.cells();
         self.states.clear();
         for s in snapshot {
@@ -661,8 +797,8 @@ impl PatchForces {
                     "patch box {lo:?}..{hi:?} does not fit the mesh's {cells:?} cells"
                 )));
             }
-            let patch = Patch::from_cells(mesh, lo, hi, self.options.factor);
-            let mut st = self.build(patch, coarse, free_phi)?;
+            let patch = Patch::from_cells(&mesh, lo, hi, self.options.factor);
+            let mut st = self.build(patch, coarse)?;
             if phi.len() != st.solver.phi.len() {
                 return Err(ForceError(format!(
                     "patch potential of {} values for {} nodes",
@@ -680,29 +816,34 @@ impl PatchForces {
     fn build(
         &self,
         patch: Patch,
-        coarse: &Electrostatics,
-        free_phi: &[f64],
+        coarse: &mut dyn CoarsePotential,
     ) -> Result<PatchState, ForceError> {
         let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
-        let mesh = &coarse.mesh;
-        let mut potential = coarse.options.clone();
+        let mesh = coarse.device_mesh().clone();
+        let mut potential = coarse.options().clone();
         potential.local_margin = None;
         potential.rebuild_coarse_on_update = false;
         potential.cut_depth = self.options.cut_depth;
         potential.warm_rtol = Some(self.options.warm_rtol);
-        let pe = patch.electrodes(mesh, &self.device);
-        let mut solver = Electrostatics::new_with_dirichlet(
+        let pe = patch.electrodes(&mesh, &self.device);
+        // The faces inside the device take the particle-free coarse potential.
+        let points: Vec<[f64; 3]> = crate::electrostatics::data_points(&patch.mesh, &pe)
+            .into_iter()
+            .map(|x| patch.to_global(x))
+            .collect();
+        let values = coarse.values_at(true, &points);
+        let mut solver = Electrostatics::new_with_data_values(
             patch.mesh.clone(),
-            coarse.eps_c,
+            coarse.eps_c(),
             &pe,
-            &|x| interpolate(mesh, free_phi, patch.to_global(x)),
+            &values,
             &[],
             potential,
         )
         .map_err(err)?;
         solver.solve(false).map_err(err)?;
         let free_phi = solver.phi.clone();
-        let interior = patch.interior_nodes(mesh, self.options.factor);
+        let interior = patch.interior_nodes(&mesh, self.options.factor);
         Ok(PatchState {
             patch,
             solver,
@@ -726,15 +867,10 @@ pub enum Correction {
     Lagged,
 }
 
-/// Solve one patch with the particles that reach into it and the coarse potential `phi` as
-/// boundary data, from its last potential (the particle-free one on a new box); returns the CG
-/// iterations.
-fn solve_patch(
-    st: &mut PatchState,
-    coarse: &Mesh,
-    phi: &[f64],
-    spheres: &[Sphere],
-) -> Result<usize, ForceError> {
+/// Solve one patch with the particles that reach into it and the coarse potential's values
+/// at its data points (`Electrostatics::data_points`, in order) as boundary data, from its
+/// last potential (the particle-free one on a new box); returns the CG iterations.
+fn solve_patch(st: &mut PatchState, data: &[f64], spheres: &[Sphere]) -> Result<usize, ForceError> {
     let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
     let p = &st.patch;
     let size = p.mesh.size();
@@ -750,8 +886,7 @@ fn solve_patch(
         })
         .collect();
     st.solver.set_particles(&inside).map_err(err)?;
-    st.solver
-        .set_boundary_data(&|x| interpolate(coarse, phi, p.to_global(x)));
+    st.solver.set_boundary_values(data);
     let info = st.solver.solve(true).map_err(err)?;
     Ok(info.iterations)
 }
