@@ -3,7 +3,8 @@
 //! `slab`: the decomposition of the box into slabs of grid planes, one per rank (owned cells
 //! and nodes, ghosts, the rank's local mesh, the halo's index maps of the P2 nodes and of the
 //! P1 vertices); `coarse`: the global coarse grid of the two-level preconditioners and its
-//! interpolation at a rank's nodes; `rigid`, the particles' rigid-body operator on a slab. These
+//! interpolation at a rank's nodes; `rigid`, the particles' rigid-body operator on a slab;
+//! `window`, a box of cells around a point with its nodes in the global numbering. These
 //! without MPI. With the feature `mpi`: `potential`,
 //! the distributed potential solve on them; `field`, the particle-free field recovered on
 //! each slab and sampled where it is held; `stokes`, the distributed Stokes step; `flow`,
@@ -30,3 +31,4 @@ pub mod shells;
 pub mod slab;
 #[cfg(feature = "mpi")]
 pub mod stokes;
+pub mod window;

@@ -1,71 +1,27 @@
 //! The Maxwell-stress force of the serial patch method on MPI ranks ([`SlabCoarse`]: the
-//! potentials held in pieces as `PatchForces::compute_on` reads and corrects them). A shell
-//! that lies on the mesh's own cells reads the potentials with and without the particles in
-//! the cells it crosses alone: they are gathered on a box of cells around it (every rank its
-//! owned nodes of the box, one all-reduction for all boxes, [`Window`]) and the serial
-//! integral runs on the box (`PatchForces::coarse_shell_force_with`, the box's coordinates shifted
-//! to its corner). A refined patch (a particle near a wall, an electrode edge or another
-//! particle) takes its boundary data at its faces' nodes from the rank owning each point's
-//! cell (the serial interpolation on the global mesh, one all-reduction), and every rank solves
-//! every patch (the same arithmetic on the same numbers); its defects enter the coarse
-//! equations on the ranks owning their rows, and the coarse potential is solved again on the
-//! slabs.
+//! potentials held in pieces as `PatchForces::compute_on` reads and corrects them).
+//!
+//! A shell that lies on the mesh's own cells reads the potentials with and without the
+//! particles in the cells it crosses alone: they are gathered on a box of cells around it
+//! (every rank its owned nodes of the box, one all-reduction for all boxes, [`Window`]) and
+//! the serial integral runs on the box (`PatchForces::coarse_shell_force_with`, the box's
+//! coordinates shifted to its corner).
+//!
+//! A refined patch (a particle near a wall, an electrode edge or another particle) takes its
+//! boundary data at its faces' nodes from the rank owning each point's cell (the serial
+//! interpolation on the global mesh, one all-reduction), and every rank solves every patch
+//! (the same arithmetic on the same numbers); its defects enter the coarse equations on the
+//! ranks owning their rows, and the coarse potential is solved again on the slabs.
 
 use crate::potential::{DistributedPotential, SlabComm};
-use crate::slab::Slab;
+use crate::window::Window;
 use depsim::electrostatics::{FieldError, PotentialOptions};
 use depsim::fem::{self, Sphere};
-use depsim::forces::patch::{CoarsePotential, ForceTorque, Patch, PatchForces};
+use depsim::forces::patch::{CoarsePotential, ForceTorque, PatchForces};
 use depsim::forces::shell::{ShellGeometry, ShellRule};
 use depsim::forces::ForceError;
 use depsim::linalg::cg::CgInfo;
 use depsim::mesh::Mesh;
-
-/// A box of the global mesh's cells around a shell, and its nodes in the global numbering.
-pub struct Window {
-    /// The box's cells as a mesh of its own (factor 1: the global cells, shifted to the box's
-    /// corner).
-    pub patch: Patch,
-    /// The global P2 node of each of the box mesh's nodes.
-    pub nodes: Vec<usize>,
-}
-
-impl Window {
-    /// The cells of `global` within `reach` of `center` along each axis and one cell more on
-    /// each side inside the box (two below where the first would be odd): the box's outer
-    /// cells then lie beyond `reach` (the shell integral takes a mesh's outermost cells for
-    /// walls, and these are not; where the box meets the device's wall its outer cells are
-    /// the wall's).
-    pub fn around(global: &Mesh, center: [f64; 3], reach: f64) -> Window {
-        let (mut lo, mut hi) = Patch::cells_around(global, center, reach);
-        let cells = global.cells();
-        for k in 0..3 {
-            lo[k] = lo[k].saturating_sub(1);
-            // An even first cell: the box's cells are then split into tetrahedra as the
-            // global mesh's (the split alternates with the cell's parity, `Mesh::reflection`).
-            lo[k] -= lo[k] % 2;
-            hi[k] = (hi[k] + 1).min(cells[k]);
-        }
-        let patch = Patch::from_cells(global, lo, hi, 1);
-        let nodes = (0..patch.mesh.n_p2())
-            .map(|q| {
-                let p = patch.mesh.p2_coords(q);
-                global.p2_index([0, 1, 2].map(|k| p[k] + 2 * lo[k]))
-            })
-            .collect();
-        Window { patch, nodes }
-    }
-
-    /// This rank's values of the local vector `v` at the box's nodes it owns, added to `out`
-    /// (zero elsewhere): summed over the ranks, every node's value once.
-    pub fn add_owned(&self, slab: &Slab, v: &[f64], out: &mut [f64]) {
-        for (o, &g) in out.iter_mut().zip(&self.nodes) {
-            if let Some(l) = slab.owned_local_node(g) {
-                *o += v[l];
-            }
-        }
-    }
-}
 
 /// The potential with the particles (`with`) and the particle-free one (`free`) on the same
 /// slabs, as [`PatchForces::compute_on`] reads and corrects them; every call collective.
