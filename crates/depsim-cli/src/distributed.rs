@@ -473,8 +473,8 @@ impl RankForces {
 /// The forces on the particles of a real field solved with them (`with`, the spheres
 /// `spheres`): the particle-free potential solved on the same slabs, its field at the centres
 /// (PD), and the Maxwell stress of the serial patch method with its one defect correction
-/// (`depsim_mpi::shells::SlabCoarse`; `with` is corrected); under `[solver] mst` other than
-/// "patch" the point dipole alone, and why. Collective.
+/// (`depsim_mpi::shells::SlabCoarse`; `with` is left as solved); under `[solver] mst` other
+/// than "patch" the point dipole alone, and why. Collective.
 fn particle_forces(
     sc: &depsim::scenario::Scenario,
     opts: &PotentialOptions,
@@ -512,8 +512,11 @@ fn particle_forces(
     let shells = match mst.method {
         MstMethod::Patch => {
             // The serial `depsim field`'s: one defect correction where a particle has a patch.
+            // The correction changes the coarse potential; what is reported (the serial
+            // check's gather included) is the coarse solution as solved, so it is put back.
             let mut patches =
                 PatchForces::for_scenario(sc, mst.patch.clone()).map_err(force_err)?;
+            let solved = with.phi.clone();
             let mut coarse = depsim_mpi::shells::SlabCoarse {
                 with,
                 free: &free.parts[0],
@@ -521,9 +524,12 @@ fn particle_forces(
                 eps_c,
                 comm,
             };
-            Ok(patches
+            let res = patches
                 .compute_on(&mut coarse, Correction::Iterate(1))
-                .map_err(force_err)?)
+                .map_err(force_err)?;
+            with.set_source(vec![], comm);
+            with.phi = solved;
+            Ok(res)
         }
         _ => Err(format!(
             "[solver] mst = \"{}\": on MPI ranks the patch method alone (the default)",
