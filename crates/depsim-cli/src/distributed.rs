@@ -507,8 +507,6 @@ fn particle_forces(
     let mst = MstOptions::for_scenario(sc);
     let force_err = |e: depsim::forces::ForceError| AppError::failed(e.to_string());
     let stage = ElectricForces::for_scenario(mst.clone(), sc).map_err(force_err)?;
-    let global = with.global.clone();
-    let global = &global;
     let shells = match mst.method {
         MstMethod::Patch => {
             // The serial `depsim field`'s: one defect correction where a particle has a patch.
@@ -536,6 +534,7 @@ fn particle_forces(
             sc.solver.mst.name()
         )),
     };
+    let global = &with.global;
     let (forces, mst_missing) = match shells {
         Ok(res) => (
             stage

@@ -358,8 +358,9 @@ impl DistributedFlow {
     /// Writes this rank's owned nodes and vertices into their places of a checkpoint file
     /// (the serial run's layout, `FlowSolver`'s `u.concat()` in `Mesh::p2_index` order and
     /// the pressure in `Mesh::p1_index` order: a value at its array's offset plus 8 bytes its
-    /// global index, a component's `3 n2` values one after another), one write a run of consecutive global indices: no rank holds more than
-    /// its own, and every value of the arrays is written by exactly one rank.
+    /// global index, a component's `3 n2` values one after another), one write a run of
+    /// consecutive global indices: no rank holds more than its own, and every value of the
+    /// arrays is written by exactly one rank.
     pub fn write_owned_state(&self, file: &std::fs::File, at: &StatePlaces) -> std::io::Result<()> {
         use depsim::checkpoint::write_values_at;
         let slab = &self.stokes.slab;

@@ -4,8 +4,8 @@
 //! A shell that lies on the mesh's own cells reads the potentials with and without the
 //! particles in the cells it crosses alone: they are gathered on a box of cells around it
 //! (every rank its owned nodes of the box, one all-reduction for all boxes, [`Window`]) and
-//! the serial integral runs on the box (`PatchForces::coarse_shell_force_with`, the box's
-//! coordinates shifted to its corner).
+//! the serial integral runs on the box (`shell::shell_force_real`, the box's coordinates
+//! shifted to its corner by `Patch::shell_in`).
 //!
 //! A refined patch (a particle near a wall, an electrode edge or another particle) takes its
 //! boundary data at its faces' nodes from the rank owning each point's cell (the serial
@@ -16,9 +16,9 @@
 use crate::potential::{DistributedPotential, SlabComm};
 use crate::window::Window;
 use depsim::electrostatics::{FieldError, PotentialOptions};
-use depsim::fem::{self, Sphere};
-use depsim::forces::patch::{CoarsePotential, ForceTorque, PatchForces};
-use depsim::forces::shell::{ShellGeometry, ShellRule};
+use depsim::fem::Sphere;
+use depsim::forces::patch::{interpolate_at, locate_clamped, CoarsePotential, ForceTorque};
+use depsim::forces::shell::{self, ShellGeometry, ShellRule};
 use depsim::forces::ForceError;
 use depsim::linalg::cg::CgInfo;
 use depsim::mesh::Mesh;
@@ -43,24 +43,13 @@ impl SlabCoarse<'_> {
     /// where the rank owns the cell holding `x` on the global mesh, 0 elsewhere.
     fn owned_value(&self, v: &[f64], x: [f64; 3]) -> f64 {
         let (global, slab) = (&self.with.global, &self.with.slab);
-        let size = global.size();
-        let x = [0, 1, 2].map(|k| x[k].clamp(0.0, size[k]));
-        let Some(loc) = global.locate(x) else {
-            return 0.0;
-        };
+        let loc = locate_clamped(global, x);
         if !slab.cells.contains(&loc.cell[slab.axis]) {
             return 0.0;
         }
-        let nodes = global.tet_nodes(loc.cell, loc.tet);
-        let w = fem::p2_values(loc.bary);
-        (0..10)
-            .map(|a| {
-                let l = slab
-                    .local_node(nodes[a])
-                    .expect("an owned cell's nodes are local");
-                w[a] * v[l]
-            })
-            .sum()
+        interpolate_at(global, &loc, |n| {
+            v[slab.local_node(n).expect("an owned cell's nodes are local")]
+        })
     }
 }
 
@@ -98,7 +87,7 @@ impl CoarsePotential for SlabCoarse<'_> {
         if fine.is_empty() {
             return;
         }
-        let slab = with.slab.clone();
+        let slab = &with.slab;
         let mut psi = with.phi.clone();
         let mut rows = vec![];
         for &(c, v) in fine {
@@ -168,8 +157,14 @@ impl CoarsePotential for SlabCoarse<'_> {
             let n = w.nodes.len();
             let (phi, phi0) = values[at..at + 2 * n].split_at(n);
             at += 2 * n;
-            out.push(PatchForces::coarse_shell_force_with(
-                &w.patch, phi, phi0, self.eps_c, g, rule,
+            let local = w.patch.shell_in(g);
+            out.push(shell::shell_force_real(
+                &w.patch.mesh,
+                phi,
+                phi0,
+                self.eps_c,
+                &local,
+                rule,
             )?);
         }
         Ok(out)

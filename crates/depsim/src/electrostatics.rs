@@ -556,7 +556,7 @@ impl Electrostatics {
         spheres: &[Sphere],
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
-        Self::new_with_data(mesh, eps_c, electrodes, |x, _| phi_d(x), spheres, options)
+        Self::new_with_data(mesh, eps_c, electrodes, phi_d, spheres, options)
     }
 
     /// As [`Electrostatics::new_with_dirichlet`], the boundary data given as values at the
@@ -575,7 +575,7 @@ impl Electrostatics {
             k += 1;
             values.get(k - 1).copied().unwrap_or(f64::NAN)
         };
-        let es = Self::new_with_data(mesh, eps_c, electrodes, |_, _| next(), spheres, options)?;
+        let es = Self::new_with_data(mesh, eps_c, electrodes, |_| next(), spheres, options)?;
         if es.data_nodes.len() != values.len() {
             return Err(FieldError::Input(format!(
                 "{} boundary values for {} data nodes",
@@ -590,7 +590,7 @@ impl Electrostatics {
         mesh: Mesh,
         eps_c: f64,
         electrodes: &[ElectrodePatch],
-        mut phi_d: impl FnMut([f64; 3], usize) -> f64,
+        mut phi_d: impl FnMut([f64; 3]) -> f64,
         spheres: &[Sphere],
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
@@ -614,7 +614,7 @@ impl Electrostatics {
         let mut data_nodes = vec![];
         for (i, v) in bc.value.iter_mut().enumerate() {
             if bc.fixed[i] && v.is_nan() {
-                *v = phi_d(mesh.p2_point(i), i);
+                *v = phi_d(mesh.p2_point(i));
                 data_nodes.push(i);
             }
         }

@@ -688,7 +688,8 @@ impl ElectricForces {
 
     /// [`ElectricForces::compute_patched`] with the particle-free field sampled at the centres
     /// ([`CentreField::sample`], one per particle, in order) on `mesh`, as
-    /// [`ElectricForces::compute_pd_sampled`]: for potentials held in pieces (MPI ranks).
+    /// [`ElectricForces::compute_pd_sampled`]: for potentials held in pieces (MPI ranks). The
+    /// field is a real one, as the patch method's.
     pub fn compute_patched_sampled(
         &self,
         particles: &[ForceParticle],

@@ -197,17 +197,22 @@ pub struct DlmInfo {
 pub fn lumped_mass(mesh: &Mesh) -> Vec<f64> {
     let mut m = vec![0.0; mesh.n_p2()];
     for ci in 0..mesh.n_cells() {
-        let c = mesh.cell_coords(ci);
-        let h = mesh.cell_widths(c);
-        let v = h[0] * h[1] * h[2] / 6.0;
-        for t in 0..6 {
-            let nodes = mesh.tet_nodes(c, t);
-            for (l, &n) in nodes.iter().enumerate() {
-                m[n] += if l < 4 { v / 36.0 } else { 4.0 * v / 27.0 };
-            }
-        }
+        cell_mass_shares(mesh, mesh.cell_coords(ci), |n, share| m[n] += share);
     }
     m
+}
+
+/// Cell `c`'s shares of [`lumped_mass`], `f(node, share)`: its tetrahedra in order, each
+/// node of each.
+fn cell_mass_shares(mesh: &Mesh, c: [usize; 3], mut f: impl FnMut(usize, f64)) {
+    let h = mesh.cell_widths(c);
+    let v = h[0] * h[1] * h[2] / 6.0;
+    for t in 0..6 {
+        let nodes = mesh.tet_nodes(c, t);
+        for (l, &n) in nodes.iter().enumerate() {
+            f(n, if l < 4 { v / 36.0 } else { 4.0 * v / 27.0 });
+        }
+    }
 }
 
 /// [`lumped_mass`] at the one node `g`, bit for bit: the same contributions added in the same
@@ -229,15 +234,11 @@ pub fn lumped_mass_at(mesh: &Mesh, g: usize) -> f64 {
     for c2 in range(2) {
         for c1 in range(1) {
             for c0 in range(0) {
-                let c = [c0, c1, c2];
-                let h = mesh.cell_widths(c);
-                let v = h[0] * h[1] * h[2] / 6.0;
-                for t in 0..6 {
-                    let nodes = mesh.tet_nodes(c, t);
-                    if let Some(l) = nodes.iter().position(|&n| n == g) {
-                        m += if l < 4 { v / 36.0 } else { 4.0 * v / 27.0 };
+                cell_mass_shares(mesh, [c0, c1, c2], |n, share| {
+                    if n == g {
+                        m += share;
                     }
-                }
+                });
             }
         }
     }

@@ -247,15 +247,29 @@ impl Patch {
     }
 }
 
-/// The P2 interpolant of nodal values at a point of the mesh (the nearest point of the box
-/// for a point a round-off outside it).
-fn interpolate(mesh: &Mesh, v: &[f64], x: [f64; 3]) -> f64 {
+/// Where a point lies on the mesh (the nearest point of the box for a point a round-off
+/// outside it): where [`interpolate_at`] reads.
+pub fn locate_clamped(mesh: &Mesh, x: [f64; 3]) -> crate::mesh::Location {
     let size = mesh.size();
     let x = [0, 1, 2].map(|k| x[k].clamp(0.0, size[k]));
-    let loc = mesh.locate(x).expect("clamped point lies in the box");
+    mesh.locate(x).expect("clamped point lies in the box")
+}
+
+/// The P2 interpolant at `loc` of nodal values given by `value(node)` (a vector's, or one
+/// held in pieces: an MPI rank's local values of the cells it owns).
+pub fn interpolate_at(
+    mesh: &Mesh,
+    loc: &crate::mesh::Location,
+    value: impl Fn(usize) -> f64,
+) -> f64 {
     let nodes = mesh.tet_nodes(loc.cell, loc.tet);
     let w = fem::p2_values(loc.bary);
-    (0..10).map(|a| w[a] * v[nodes[a]]).sum()
+    (0..10).map(|a| w[a] * value(nodes[a])).sum()
+}
+
+/// The P2 interpolant of nodal values at a point of the mesh ([`locate_clamped`]).
+fn interpolate(mesh: &Mesh, v: &[f64], x: [f64; 3]) -> f64 {
+    interpolate_at(mesh, &locate_clamped(mesh, x), |n| v[n])
 }
 
 impl Patch {
@@ -697,39 +711,11 @@ impl PatchForces {
             h_fine: hf,
         }
     }
-
-    /// Where the stress shells of `spheres` on `mesh` lie at a first [`PatchForces::compute`]
-    /// (no patch from an earlier call).
-    pub fn placements(&self, mesh: &Mesh, spheres: &[Sphere]) -> Vec<Placement> {
-        let centers: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
-        let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
-        let tree = SphereTree::new(&centers, &radii);
-        (0..spheres.len())
-            .map(|i| self.place(mesh, &tree, (&centers, &radii), i, false))
-            .collect()
-    }
-
-    /// The force and torque of a shell that lies on the coarse cells by the rule `rule`, from
-    /// the potentials on a box of them (`window`: [`Patch::from_cells`] with factor 1; `phi`
-    /// with the particles, `free_phi` without, on its nodes): for potentials held in pieces
-    /// (MPI ranks), gathered on a box around the particle. `shell` in the device's
-    /// coordinates.
-    pub fn coarse_shell_force_with(
-        window: &Patch,
-        phi: &[f64],
-        free_phi: &[f64],
-        eps_c: f64,
-        shell: &ShellGeometry,
-        rule: &ShellRule,
-    ) -> Result<ForceTorque, ForceError> {
-        let local = window.shell_in(shell);
-        shell::shell_force_real(&window.mesh, phi, free_phi, eps_c, &local, rule)
-    }
 }
 
 /// Where [`PatchForces`] puts a particle's stress shell.
 #[derive(Clone, Debug)]
-pub enum Placement {
+enum Placement {
     /// On the coarse cells (of width `h` at the particle).
     Coarse {
         /// The shell, in the device's coordinates.
