@@ -24,8 +24,9 @@ use crate::slab::{Halo, Slab};
 use depsim::assembly::Dirichlet;
 use depsim::electrostatics::{
     assemble_system, build_multigrid, electrode_dirichlet, needs_complex, particle_free_parts,
-    scenario_electrodes, scenario_mesh, scenario_spheres, PotentialOptions,
+    scenario_electrodes, scenario_mesh, scenario_spheres, ParticleAssembly, PotentialOptions,
 };
+use depsim::fem::Sphere;
 use depsim::linalg::cg::Preconditioner;
 use depsim::linalg::{Csr, Multigrid, SparseLlt};
 use depsim::mesh::Mesh;
@@ -243,13 +244,36 @@ pub fn gather_rows_on_root(
     }
 }
 
-/// The block of the rows `nodes` (local indices, in the block's order) of `a`: columns off the
-/// block dropped, the rows and columns of `held` (a Dirichlet plane) reduced to the diagonal.
-pub(crate) fn block_of(a: &Csr, nodes: &[usize], held: &[bool]) -> Csr {
-    let mut to_block = vec![u32::MAX; a.nrows];
+/// Calls `f(column in the block, value)` for each entry of row `l` of `a` that the block of
+/// [`block_of`] keeps: columns off the block (`to_block` `u32::MAX`) dropped, the row and
+/// columns of `held` (a Dirichlet plane) reduced to the diagonal.
+fn block_row(a: &Csr, l: usize, held: &[bool], to_block: &[u32], mut f: impl FnMut(u32, f64)) {
+    for (&c, &v) in a.row_cols(l).iter().zip(a.row_vals(l)) {
+        let c = c as usize;
+        let keep = if held[l] {
+            c == l
+        } else {
+            to_block[c] != u32::MAX && (!held[c] || c == l)
+        };
+        if keep {
+            f(to_block[c], v);
+        }
+    }
+}
+
+/// For each local node its row in the block of the rows `nodes` (`u32::MAX`: none).
+fn block_index(n: usize, nodes: &[usize]) -> Vec<u32> {
+    let mut to_block = vec![u32::MAX; n];
     for (k, &l) in nodes.iter().enumerate() {
         to_block[l] = k as u32;
     }
+    to_block
+}
+
+/// The block of the rows `nodes` (local indices, in the block's order) of `a`: columns off the
+/// block dropped, the rows and columns of `held` (a Dirichlet plane) reduced to the diagonal.
+pub(crate) fn block_of(a: &Csr, nodes: &[usize], held: &[bool]) -> Csr {
+    let to_block = block_index(a.nrows, nodes);
     let nb = nodes.len();
     let mut block = Csr {
         nrows: nb,
@@ -260,18 +284,10 @@ pub(crate) fn block_of(a: &Csr, nodes: &[usize], held: &[bool]) -> Csr {
     };
     block.row_ptr.push(0);
     for &l in nodes {
-        for (&c, &v) in a.row_cols(l).iter().zip(a.row_vals(l)) {
-            let c = c as usize;
-            let keep = if held[l] {
-                c == l
-            } else {
-                to_block[c] != u32::MAX && (!held[c] || c == l)
-            };
-            if keep {
-                block.col_idx.push(to_block[c]);
-                block.vals.push(v);
-            }
-        }
+        block_row(a, l, held, &to_block, |c, v| {
+            block.col_idx.push(c);
+            block.vals.push(v);
+        });
         block.row_ptr.push(block.col_idx.len());
     }
     block
@@ -579,11 +595,26 @@ pub struct DistributedPotential {
     source_anywhere: bool,
     /// The solver's options.
     pub options: PotentialOptions,
+    /// The liquid's relative permittivity.
+    pub eps_c: f64,
+    /// What moves the particles ([`DistributedPotential::for_moving_particles`]).
+    moving: Option<Box<Moving>>,
     /// Seconds of this rank's set-up.
     pub setup_seconds: f64,
     /// Seconds of this rank's products with A (owned rows), V-cycles of its block, and coarse
     /// corrections (without their all-reductions).
     pub kernel_seconds: KernelSeconds,
+}
+
+/// What [`DistributedPotential::set_particles`] needs: the local assembly and the Dirichlet
+/// data it eliminates, each local node's row in the owned block, the plane the block holds
+/// fixed, and the particles (device coordinates) as the matrix has them.
+struct Moving {
+    asm: ParticleAssembly,
+    bc: Dirichlet,
+    to_block: Vec<u32>,
+    held: Vec<bool>,
+    spheres: Vec<Sphere>,
 }
 
 /// Seconds of a rank's kernels, summed over its solves.
@@ -605,6 +636,26 @@ impl DistributedPotential {
         options: PotentialOptions,
         comm: &mut SlabComm,
     ) -> Result<Self, String> {
+        Self::new(sc, options, comm, false)
+    }
+
+    /// [`DistributedPotential::for_scenario`] with what moving its particles needs kept
+    /// ([`DistributedPotential::set_particles`]: the local assembly, about the matrix's size
+    /// again).
+    pub fn for_moving_particles(
+        sc: &Scenario,
+        options: PotentialOptions,
+        comm: &mut SlabComm,
+    ) -> Result<Self, String> {
+        Self::new(sc, options, comm, true)
+    }
+
+    fn new(
+        sc: &Scenario,
+        options: PotentialOptions,
+        comm: &mut SlabComm,
+        movable: bool,
+    ) -> Result<Self, String> {
         let t = Instant::now();
         let (rank, size) = comm.rank_size();
         let global = scenario_mesh(sc).map_err(|e| e.to_string())?;
@@ -621,8 +672,10 @@ impl DistributedPotential {
         if fixed_count == 0.0 {
             return Err("electrodes: no mesh node lies on any electrode".into());
         }
-        let spheres = slab.local_spheres(offset, &scenario_spheres(sc));
-        let (a, b) = assemble_system(&mesh, sc.fluid.permittivity, &spheres, &bc, &options);
+        let device_spheres = scenario_spheres(sc);
+        let spheres = slab.local_spheres(offset, &device_spheres);
+        let eps_c = sc.fluid.permittivity;
+        let (a, b, asm) = assemble_system(&mesh, eps_c, &spheres, &bc, &options);
 
         // The owned block on the owned mesh: the rows of its nodes with the columns of the
         // ghosts below dropped; the ghost plane above (not on the last rank) held fixed, its
@@ -675,6 +728,15 @@ impl DistributedPotential {
             .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
             .collect();
         let nl = mesh.n_p2();
+        let moving = movable.then(|| {
+            Box::new(Moving {
+                asm,
+                to_block: block_index(nl, &block_nodes),
+                held: ghost_top,
+                spheres: device_spheres,
+                bc: bc.clone(),
+            })
+        });
         Ok(DistributedPotential {
             runs: slab.owned_runs(),
             halo: slab.halo(),
@@ -696,6 +758,8 @@ impl DistributedPotential {
             source: Vec::new(),
             source_anywhere: false,
             options,
+            eps_c,
+            moving,
             setup_seconds: t.elapsed().as_secs_f64(),
             kernel_seconds: KernelSeconds::default(),
         })
@@ -889,6 +953,108 @@ impl DistributedPotential {
         let mut s = [owned_dot(&self.runs, r, r)];
         comm.sum(&mut s);
         s[0]
+    }
+
+    /// Move the particles to `spheres` (device coordinates; a potential set up by
+    /// [`DistributedPotential::for_moving_particles`]), as the serial solver's
+    /// `Electrostatics::set_particles` on the local mesh: the rows of every local node of the
+    /// cells the previous or the new spheres touch gathered again and re-eliminated (the
+    /// source put back on them), the owned block's rows rewritten and its V-cycle's fine
+    /// level updated. The coarse levels (the block's and the coarse grid's) keep the set-up's
+    /// matrix, as the serial solver's, unless `rebuild_coarse_on_update` (then collective):
+    /// still symmetric positive definite preconditioners. Returns the local rows changed.
+    pub fn set_particles(
+        &mut self,
+        spheres: &[Sphere],
+        comm: &mut SlabComm,
+    ) -> Result<usize, String> {
+        let m = self
+            .moving
+            .as_deref_mut()
+            .ok_or("set_particles: a potential set up without its assembly")?;
+        let local = self.slab.local_spheres(self.offset, spheres);
+        let rows = m
+            .asm
+            .move_particles(&self.mesh, self.eps_c, &local, &self.options);
+        for &i in &rows {
+            self.b[i] = m.asm.eliminate_row(&m.bc, i, &mut self.a.vals);
+        }
+        for &(i, v) in &self.source {
+            if rows.binary_search(&i).is_ok() {
+                self.b[i] += v;
+            }
+        }
+        let (row_ptr, _, vals) = self.mg.fine_parts_mut();
+        let mut block_rows = Vec::with_capacity(rows.len());
+        for &l in &rows {
+            let k = m.to_block[l];
+            if k == u32::MAX {
+                continue;
+            }
+            let mut e = row_ptr[k as usize];
+            block_row(&self.a, l, &m.held, &m.to_block, |_, v| {
+                vals[e] = v;
+                e += 1;
+            });
+            debug_assert_eq!(e, row_ptr[k as usize + 1]);
+            block_rows.push(k as usize);
+        }
+        block_rows.sort_unstable();
+        self.mg
+            .fine_rows_changed(&block_rows)
+            .map_err(|e| format!("multigrid update: {e}"))?;
+        m.spheres = spheres.to_vec();
+        if self.options.rebuild_coarse_on_update {
+            self.mg
+                .refresh(true)
+                .map_err(|e| format!("multigrid refresh: {e}"))?;
+            if let Some(co) = &self.coarse {
+                let n = co.v.len();
+                let grid = CoarseGrid::at_most(self.global.cells(), POTENTIAL_COARSE_MAX_VERTICES);
+                let interp = grid.interpolation(&self.slab, self.fixed.clone());
+                self.coarse = Some(Coarse::new(
+                    &self.a,
+                    &self.runs,
+                    interp,
+                    n,
+                    |i| i,
+                    CoarseForm::Auto,
+                    comm,
+                )?);
+            }
+        }
+        Ok(rows.len())
+    }
+
+    /// The particles the matrix has (device coordinates), where they move
+    /// ([`DistributedPotential::for_moving_particles`]).
+    pub fn spheres(&self) -> Option<&[Sphere]> {
+        self.moving.as_ref().map(|m| &m.spheres[..])
+    }
+
+    /// The owned rows of the matrix and the right-hand side (local row, its global node, the
+    /// row's (global column, value) pairs, b): for comparing two set-ups.
+    pub fn owned_system(&self) -> Vec<(usize, Vec<(usize, f64)>, f64)> {
+        let a = &self.a;
+        self.runs
+            .iter()
+            .cloned()
+            .flatten()
+            .map(|i| {
+                let row = a
+                    .row_cols(i)
+                    .iter()
+                    .zip(a.row_vals(i))
+                    .map(|(&c, &v)| (self.slab.global_node(c as usize), v))
+                    .collect();
+                (self.slab.global_node(i), row, self.b[i])
+            })
+            .collect()
+    }
+
+    /// The owned block's matrix (the fine level of its V-cycle).
+    pub fn block_matrix(&self) -> &Csr {
+        self.mg.fine()
     }
 
     /// Whether local node `l` is fixed (an electrode's).

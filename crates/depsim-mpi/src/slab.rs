@@ -836,11 +836,11 @@ mod tests {
                 fixed: vec![false; m.n_p2()],
                 value: vec![0.0; m.n_p2()],
             };
-            let (a, _) = assemble_system(&mesh, 2.0, &[], &none(&mesh), &options);
+            let (a, _, _) = assemble_system(&mesh, 2.0, &[], &none(&mesh), &options);
             for r in 0..p {
                 let s = Slab::new(cells, p, r).unwrap();
                 let local = s.local_mesh(&mesh);
-                let (la, _) = assemble_system(&local, 2.0, &[], &none(&local), &options);
+                let (la, _, _) = assemble_system(&local, 2.0, &[], &none(&local), &options);
                 for n in s.owned_runs().into_iter().flatten() {
                     let g = s.global_node(n);
                     for (&c, &v) in la.row_cols(n).iter().zip(la.row_vals(n)) {

@@ -327,6 +327,7 @@ pub fn assemble<F>(
 }
 
 /// Dirichlet data: for each node, `Some(value)` if fixed.
+#[derive(Clone, Debug)]
 pub struct Dirichlet {
     /// Whether each node is fixed.
     pub fixed: Vec<bool>,

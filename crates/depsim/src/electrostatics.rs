@@ -407,8 +407,9 @@ fn add_source_on(b: &mut [f64], source: &[(usize, f64)], rows: &[usize]) {
 }
 
 /// The raw assembled matrix of a mesh with its particles, before any Dirichlet elimination,
-/// and what assembled it (kept by [`Electrostatics`] to re-assemble the rows a move changes).
-struct Assembled {
+/// and what assembled it: kept by [`Electrostatics`] (and by a solver that holds a part of a
+/// mesh, `depsim-mpi`) to re-assemble the rows a move of the particles changes.
+pub struct ParticleAssembly {
     reference: CellReference,
     scatter: Scatter,
     pattern: P2Pattern,
@@ -417,7 +418,7 @@ struct Assembled {
     raw: Vec<f64>,
 }
 
-impl Assembled {
+impl ParticleAssembly {
     /// Pattern, cut cells and gather assembly of every row; their seconds into `setup`.
     fn new(
         mesh: &Mesh,
@@ -446,7 +447,7 @@ impl Assembled {
             contribution(mesh, &cut_cells, &cut_values, eps_c, c)
         });
         setup.assembly = t.elapsed().as_secs_f64();
-        Assembled {
+        ParticleAssembly {
             reference,
             scatter,
             pattern,
@@ -455,26 +456,71 @@ impl Assembled {
             raw,
         }
     }
+
+    /// The matrix's pattern (its values those of the set-up, before elimination).
+    pub fn pattern(&self) -> &Csr {
+        &self.pattern.matrix
+    }
+
+    /// The particles moved to `spheres`: the rows of every node of the cells touched by the
+    /// previous or the new spheres are gathered again (sorted, returned).
+    pub fn move_particles(
+        &mut self,
+        mesh: &Mesh,
+        eps_c: f64,
+        spheres: &[Sphere],
+        options: &PotentialOptions,
+    ) -> Vec<usize> {
+        let (new_cells, new_values) = cut_cell_values(
+            mesh,
+            &self.reference,
+            eps_c,
+            spheres,
+            options.cut_depth,
+            options.laminate,
+        );
+        let rows = rows_of_cells(mesh, &self.cut_cells, &new_cells);
+        self.cut_cells = new_cells;
+        self.cut_values = new_values;
+        let (cc, cv) = (&self.cut_cells, &self.cut_values);
+        assembly::assemble_rows(
+            mesh,
+            &self.pattern,
+            &self.scatter,
+            &self.reference,
+            &mut self.raw,
+            Some(&rows),
+            |c| contribution(mesh, cc, cv, eps_c, c),
+        );
+        rows
+    }
+
+    /// Row `i` with the Dirichlet conditions `bc` eliminated, written into `vals` (the
+    /// values of a matrix of the same pattern); returns its right-hand side.
+    pub fn eliminate_row(&self, bc: &Dirichlet, i: usize, vals: &mut [f64]) -> f64 {
+        assembly::eliminate_row(&self.pattern.matrix, &self.raw, 0.0, bc, i, vals, 0)
+    }
 }
 
 /// The potential's system on `mesh` with the particles `spheres` (liquid permittivity
 /// `eps_c`): the matrix with the rows and columns of the nodes `bc` fixes cleared but for their
 /// diagonal, and its right-hand side (`b_d = a_dd u_d` on the fixed rows), as
-/// [`Electrostatics::new`] assembles them. For a solver that keeps its own copy of part of a
-/// mesh (the slab of one MPI rank, `depsim-mpi`).
+/// [`Electrostatics::new`] assembles them, and the assembly that re-assembles the rows of a
+/// move ([`ParticleAssembly::move_particles`]). For a solver that keeps its own copy of part
+/// of a mesh (the slab of one MPI rank, `depsim-mpi`).
 pub fn assemble_system(
     mesh: &Mesh,
     eps_c: f64,
     spheres: &[Sphere],
     bc: &Dirichlet,
     options: &PotentialOptions,
-) -> (Csr, Vec<f64>) {
-    let a = Assembled::new(mesh, eps_c, spheres, options, &mut SetupTimes::default());
+) -> (Csr, Vec<f64>, ParticleAssembly) {
+    let a = ParticleAssembly::new(mesh, eps_c, spheres, options, &mut SetupTimes::default());
     let mut sys = a.pattern.matrix.clone();
     let mut b = vec![0.0; mesh.n_p2()];
     let load = vec![0.0; mesh.n_p2()];
     assembly::eliminate_dirichlet(&a.pattern.matrix, &a.raw, &load, bc, &mut sys.vals, &mut b);
-    (sys, b)
+    (sys, b, a)
 }
 
 /// The points where [`Electrostatics::new_with_dirichlet`] on `mesh` with `electrodes` reads
@@ -496,20 +542,14 @@ pub struct Electrostatics {
     pub options: PotentialOptions,
     /// Relative permittivity of the liquid.
     pub eps_c: f64,
-    reference: CellReference,
-    scatter: Scatter,
-    pattern: P2Pattern,
-    /// Assembled values with the current particles, before elimination.
-    raw: Vec<f64>,
+    /// The assembly with the current particles, before elimination.
+    asm: ParticleAssembly,
     bc: Dirichlet,
     b: Vec<f64>,
     /// The multigrid hierarchy; its fine level is the system matrix (Dirichlet rows
     /// eliminated), rewritten in place as the particles move.
     mg: Multigrid,
     ws: CgWorkspace,
-    /// Cells touched by the current particles (sorted) and their pair values.
-    cut_cells: Vec<usize>,
-    cut_values: Vec<Vec<f64>>,
     /// The particles as they are in the current matrix.
     pub spheres: Vec<Sphere>,
     /// The potential at the P2 nodes.
@@ -595,14 +635,8 @@ impl Electrostatics {
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
         let mut setup = SetupTimes::default();
-        let Assembled {
-            reference,
-            scatter,
-            pattern,
-            cut_cells,
-            cut_values,
-            raw,
-        } = Assembled::new(&mesh, eps_c, spheres, &options, &mut setup);
+        let asm = ParticleAssembly::new(&mesh, eps_c, spheres, &options, &mut setup);
+        let pattern = &asm.pattern;
 
         let t = Instant::now();
         let mut bc = electrode_dirichlet(&mesh, electrodes);
@@ -633,7 +667,7 @@ impl Electrostatics {
         let mut sys = pattern.matrix.clone();
         let mut b = vec![0.0; mesh.n_p2()];
         let load = vec![0.0; mesh.n_p2()];
-        assembly::eliminate_dirichlet(&pattern.matrix, &raw, &load, &bc, &mut sys.vals, &mut b);
+        assembly::eliminate_dirichlet(&pattern.matrix, &asm.raw, &load, &bc, &mut sys.vals, &mut b);
         setup.dirichlet = t.elapsed().as_secs_f64();
 
         let t = Instant::now();
@@ -645,21 +679,16 @@ impl Electrostatics {
             .collect();
         let n = mesh.n_p2();
         Ok(Electrostatics {
-            raw,
+            asm,
             bc,
             b,
             mg,
             ws: CgWorkspace::new(n),
-            cut_cells,
-            cut_values,
             spheres: spheres.to_vec(),
             phi,
             mesh,
             options,
             eps_c,
-            reference,
-            scatter,
-            pattern,
             setup,
             solved: false,
             moved: Vec::new(),
@@ -718,31 +747,12 @@ impl Electrostatics {
     /// updated (its coarse levels only if `rebuild_coarse_on_update`). Returns seconds spent.
     pub fn set_particles(&mut self, spheres: &[Sphere]) -> Result<f64, FieldError> {
         let t = Instant::now();
-        let (new_cells, new_values) = cut_cell_values(
-            &self.mesh,
-            &self.reference,
-            self.eps_c,
-            spheres,
-            self.options.cut_depth,
-            self.options.laminate,
-        );
-        let rows = rows_of_cells(&self.mesh, &self.cut_cells, &new_cells);
-        self.cut_cells = new_cells;
-        self.cut_values = new_values;
-        let (mesh, cc, cv, eps_c) = (&self.mesh, &self.cut_cells, &self.cut_values, self.eps_c);
-        assembly::assemble_rows(
-            mesh,
-            &self.pattern,
-            &self.scatter,
-            &self.reference,
-            &mut self.raw,
-            Some(&rows),
-            |c| contribution(mesh, cc, cv, eps_c, c),
-        );
-        let a = &self.pattern.matrix;
+        let rows = self
+            .asm
+            .move_particles(&self.mesh, self.eps_c, spheres, &self.options);
         let (_, _, vals) = self.mg.fine_parts_mut();
         for &i in &rows {
-            self.b[i] = assembly::eliminate_row(a, &self.raw, 0.0, &self.bc, i, vals, 0);
+            self.b[i] = self.asm.eliminate_row(&self.bc, i, vals);
         }
         add_source_on(&mut self.b, &self.source, &rows);
         if let Some(margin) = self.options.local_margin {
@@ -929,7 +939,7 @@ impl Electrostatics {
             self.phi[i] = v;
         }
         // Only b changes: the eliminated matrix does not depend on the Dirichlet values.
-        let (a, raw, bc) = (&self.pattern.matrix, &self.raw, &self.bc);
+        let (a, raw, bc) = (&self.asm.pattern.matrix, &self.asm.raw, &self.bc);
         let rows: Vec<f64> = self
             .data_rows
             .par_iter()
@@ -983,12 +993,12 @@ impl Electrostatics {
     /// Electrostatic energy per eps0 of the current potential, (1/2) phi^T A phi =
     /// (1/2) int eps |grad phi|^2 (J per F/m; multiply by eps0 for joules).
     pub fn energy(&self) -> f64 {
-        let a = &self.pattern.matrix;
+        let a = &self.asm.pattern.matrix;
         let mut s = 0.0;
         for i in 0..a.nrows {
             let mut r = 0.0;
             for pos in a.row_ptr[i]..a.row_ptr[i + 1] {
-                r += self.raw[pos] * self.phi[a.col_idx[pos] as usize];
+                r += self.asm.raw[pos] * self.phi[a.col_idx[pos] as usize];
             }
             s += self.phi[i] * r;
         }
@@ -1029,7 +1039,7 @@ impl Electrostatics {
                     mesh.cell_widths(c),
                     Mesh::reflection(c),
                 );
-                let touched = self.cut_cells.binary_search(&ci).is_ok();
+                let touched = self.asm.cut_cells.binary_search(&ci).is_ok();
                 (0..6).map(move |t| {
                     if !touched {
                         return self.eps_c;
