@@ -606,6 +606,10 @@ pub struct DistributedPotential {
     pub kernel_seconds: KernelSeconds,
 }
 
+/// An owned row of [`DistributedPotential::owned_system`]: its global node, its (global
+/// column, value) pairs and its right-hand side.
+pub type OwnedRow = (usize, Vec<(usize, f64)>, f64);
+
 /// What [`DistributedPotential::set_particles`] needs: the local assembly and the Dirichlet
 /// data it eliminates, each local node's row in the owned block, the plane the block holds
 /// fixed, and the particles (device coordinates) as the matrix has them.
@@ -1032,9 +1036,9 @@ impl DistributedPotential {
         self.moving.as_ref().map(|m| &m.spheres[..])
     }
 
-    /// The owned rows of the matrix and the right-hand side (local row, its global node, the
-    /// row's (global column, value) pairs, b): for comparing two set-ups.
-    pub fn owned_system(&self) -> Vec<(usize, Vec<(usize, f64)>, f64)> {
+    /// The owned rows of the matrix and the right-hand side, in local order: for comparing
+    /// two set-ups.
+    pub fn owned_system(&self) -> Vec<OwnedRow> {
         let a = &self.a;
         self.runs
             .iter()
