@@ -54,7 +54,7 @@ if "ranks" in j:
         ps = j["particle_steps"]
         print(f"  particles (rank 0): DLM {ps['seconds']['dlm'] / j['steps']:.4f} s a step, forces "
               f"{ps['seconds']['forces'] / j['steps']:.5f} s a step (of which the potential "
-              f"{ps['seconds']['rank0_potential'] / j['steps']:.5f}), replica spread {ps['replica_spread']}")
+              f"{ps['seconds']['potential'] / j['steps']:.5f}), replica spread {ps['replica_spread']}")
 else:
     p = s["phases"]
     n = j["steps"]

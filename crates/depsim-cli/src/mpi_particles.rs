@@ -5,24 +5,27 @@
 //! field too), the field at the centres comes from the ranks owning them (one all-reduction),
 //! and rank 0 evaluates the point-dipole force and torque (an AC field's electrorotation
 //! torque) from it (`simulation::pd_wrenches`, the serial arithmetic).
-//! With the Maxwell stress rank 0 holds the serial run's electric stage
-//! (`simulation::ElectricStage`: the potential with the particles re-solved every step, the
-//! refined patches, the AC potential) and evaluates it at the particles' positions, which every
-//! rank holds alike; the other ranks hold no potential. The loads are broadcast, and the
-//! scenario's external loads added on every rank. After a step
+//! The Maxwell stress of a real field by the patch method is evaluated on the slabs
+//! (`depsim_mpi::mst::SlabMst`: the potential with the particles re-solved there every step,
+//! every rank holding its part, the refined patches on every rank, the same forces on every
+//! rank). In an AC field, or by the shell or surface rule, rank 0 holds the serial run's
+//! electric stage (`simulation::ElectricStage`) and evaluates it at the particles' positions,
+//! which every rank holds alike; the other ranks hold no potential. Rank 0's loads are
+//! broadcast, and the scenario's external loads added on every rank. After a step
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
 //! particles whose centre crossed a through-flow's outlet leave (with the Maxwell stress those
 //! whose surface comes within a barrier range of it, the stage set up anew), one row a
 //! particle in trajectories.csv (the serial run's columns), `[[injections]]` entering as the
 //! serial run's (the liquid's velocity at the entry from the rank owning it), and at the end each particle's
 //! last state and fate (`depsim::fate`). A checkpoint holds the particles as the serial run's
-//! (`Simulation::save_state`'s "bodies" and "departed", and rank 0's `ElectricStage::save`),
-//! so either continues the other's.
+//! (`Simulation::save_state`'s "bodies" and "departed", and the stage's arrays: `SlabMst::save`
+//! with each rank's rows of its potential, or rank 0's `ElectricStage::save`), so either
+//! continues the other's.
 
 use crate::app::AppError;
 use crate::run::SavedRun;
 use depsim::checkpoint::Checkpoint;
-use depsim::forces::ElectricForces;
+use depsim::forces::{ElectricForces, MstMethod, MstOptions};
 use depsim::linalg::vec3::{norm, sub};
 use depsim::particles::{RigidBody, Wrench};
 use depsim::resources::{check_memory, FLOW_RUN_BYTES_PER_NODE, RUN_BYTES_PER_NODE};
@@ -34,8 +37,9 @@ use depsim::simulation::{
 };
 use depsim_mpi::field::SlabField;
 use depsim_mpi::flow::DistributedFlow;
+use depsim_mpi::mst::SlabMst;
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
-use depsim_mpi::potential::SlabComm;
+use depsim_mpi::potential::{DistributedPotential, PhiRuns, SlabComm};
 use serde_json::{json, Value};
 use std::time::Instant;
 
@@ -63,6 +67,25 @@ pub(crate) struct ParticleTotals {
     pub mst: MstDiagnostics,
 }
 
+/// Whether a run of `sc` with particles takes the Maxwell stress on the slabs
+/// ([`SlabMst`]: a real field, the patch method); otherwise rank 0 holds the serial run's
+/// electric stage (an AC field, the shell or surface rule).
+pub(crate) fn mst_on_slabs(sc: &Scenario) -> bool {
+    sc.solver.force == ForceModel::Mst
+        && !sc.electrodes.is_empty()
+        && !depsim::electrostatics::needs_complex(sc)
+        && MstOptions::for_scenario(sc).method == MstMethod::Patch
+}
+
+/// The Maxwell-stress stage of a run on ranks.
+enum Stage {
+    /// The potentials in pieces on the slabs (every rank).
+    Slabs(Box<SlabMst>),
+    /// The serial run's electric stage on rank 0 (the potential with the particles solved
+    /// there, the Stokes step on every rank).
+    Rank0(Box<ElectricStage>),
+}
+
 /// The particles of a run on ranks (the same on every rank).
 pub(crate) struct RunParticles {
     parts: DistributedParticles,
@@ -81,9 +104,8 @@ pub(crate) struct RunParticles {
     /// The particle-free field on this rank's slab and the PD force rule (PD runs).
     pd: Option<(SlabField, ElectricForces)>,
     pd_run: bool,
-    /// The serial run's electric stage (rank 0 of a Maxwell-stress run: the potential with
-    /// the particles solved there, the Stokes step on every rank).
-    electric: Option<ElectricStage>,
+    /// The Maxwell stress's stage: on the slabs, or the serial run's on rank 0.
+    electric: Option<Stage>,
     mst_run: bool,
     /// trajectories.csv so far.
     pub csv: String,
@@ -93,35 +115,45 @@ pub(crate) struct RunParticles {
 
 impl RunParticles {
     /// The scenario's particles at their starting positions on `flow`'s mesh; `field`: the
-    /// particle-free field on this rank's slab (PD runs with electrodes). On `rank` 0 of a
-    /// Maxwell-stress run the serial electric stage is set up, its potential with the
-    /// particles solved unless `resume` (the checkpoint brings it).
+    /// particle-free field on this rank's slab (PD runs with electrodes, and the Maxwell stress
+    /// on the slabs with `free`, the particle-free potential, [`mst_on_slabs`]). With the
+    /// Maxwell stress the stage is set up (on rank 0 the serial one where not on the slabs),
+    /// its potential with the particles solved unless `resume` (the checkpoint brings it).
+    /// Collective.
     pub fn new(
         sc: &Scenario,
         flow: &DistributedFlow,
         field: Option<SlabField>,
-        rank: usize,
+        free: Option<DistributedPotential>,
         resume: bool,
+        comm: &mut SlabComm,
     ) -> Result<RunParticles, AppError> {
+        let rank = comm.rank_size().0;
         let pd_run = sc.solver.force == ForceModel::Pd;
         let mst_run = sc.solver.force == ForceModel::Mst;
-        let electric = if mst_run && rank == 0 {
-            // Rank 0 holds the serial potentials (the particle-free one and the one with the
-            // particles): the serial run's memory less its flow solver's.
-            let per_node = RUN_BYTES_PER_NODE - FLOW_RUN_BYTES_PER_NODE;
-            check_memory(
-                sc,
-                per_node,
-                "run on MPI ranks (rank 0's Maxwell-stress potentials)",
-            )
-            .map_err(AppError::input)?;
-            let stage = ElectricStage::new(sc, !resume).map_err(|e| match e {
-                depsim::simulation::SetupError::Input(m) => AppError::input(m),
-                other => AppError::failed(other.to_string()),
-            })?;
-            Some(stage)
-        } else {
-            None
+        let (field, electric) = match (free, field) {
+            (Some(free), Some(field0)) if mst_run => {
+                let stage = SlabMst::new(sc, free, field0, resume, comm);
+                let stage = crate::distributed::agree(comm, stage.map_err(AppError::failed))?;
+                (None, Some(Stage::Slabs(Box::new(stage))))
+            }
+            (_, field) if mst_run && rank == 0 => {
+                // Rank 0 holds the serial potentials (the particle-free one and the one with
+                // the particles): the serial run's memory less its flow solver's.
+                let per_node = RUN_BYTES_PER_NODE - FLOW_RUN_BYTES_PER_NODE;
+                check_memory(
+                    sc,
+                    per_node,
+                    "run on MPI ranks (rank 0's Maxwell-stress potentials)",
+                )
+                .map_err(AppError::input)?;
+                let stage = ElectricStage::new(sc, !resume).map_err(|e| match e {
+                    depsim::simulation::SetupError::Input(m) => AppError::input(m),
+                    other => AppError::failed(other.to_string()),
+                })?;
+                (field, Some(Stage::Rank0(Box::new(stage))))
+            }
+            (_, field) => (field, None),
         };
         let pd = match field {
             Some(f) if pd_run => Some((
@@ -172,13 +204,39 @@ impl RunParticles {
             c.push("departed", d.collect());
         }
         c.push("bodies", self.bodies.iter().flat_map(body_values).collect());
-        if let Some(es) = &self.electric {
+        if let Some(stage) = &self.electric {
+            let at = match stage {
+                Stage::Slabs(s) => s.set_up_at(),
+                Stage::Rank0(es) => es.set_up_at(),
+            };
             if !self.departed.is_empty() || !self.entered.is_empty() {
-                if let Some(at) = es.set_up_at() {
+                if let Some(at) = at {
                     c.push("electric_at", at.concat());
                 }
             }
-            es.save(c);
+            match stage {
+                Stage::Slabs(s) => s.save(c),
+                Stage::Rank0(es) => es.save(c),
+            }
+        }
+    }
+
+    /// Where the Maxwell stress's stage runs: "slabs" (every rank its part), "rank 0" (the
+    /// serial stage), or `None` without one.
+    pub fn mst_stage(&self) -> Option<&'static str> {
+        self.electric.as_ref().map(|s| match s {
+            Stage::Slabs(_) => "slabs",
+            Stage::Rank0(_) => "rank 0",
+        })
+    }
+
+    /// Before a checkpoint (collective): this rank's rows of the Maxwell stress's potential
+    /// with the particles where it is held on the slabs (its "phi"; the rest gathered for
+    /// [`RunParticles::save`] on rank 0).
+    pub fn gather(&mut self, comm: &mut SlabComm) -> Option<Vec<PhiRuns>> {
+        match &mut self.electric {
+            Some(Stage::Slabs(s)) => Some(vec![s.gather(comm)]),
+            _ => None,
         }
     }
 
@@ -198,7 +256,7 @@ impl RunParticles {
     /// The particles of checkpoint `c` (written on ranks or by the serial run): the departures
     /// taken out, the bodies in the box, the trajectories so far and the closest approach and
     /// hard contacts of the run's record.
-    pub fn restore(&mut self, c: &Checkpoint) -> Result<(), String> {
+    pub fn restore(&mut self, c: &Checkpoint, comm: &mut SlabComm) -> Result<(), String> {
         if c.has("entered") {
             let (counts, entered, waits) = checkpoint_injections(c, &self.scenario)?;
             for (body, p, entry) in entered {
@@ -232,8 +290,10 @@ impl RunParticles {
                 unresolved_steps: unresolved as usize,
             };
         }
-        if let Some(es) = &mut self.electric {
-            es.restore(c, &self.present, &self.bodies)?;
+        match &mut self.electric {
+            Some(Stage::Slabs(s)) => s.restore(c, &self.present, &self.bodies, comm)?,
+            Some(Stage::Rank0(es)) => es.restore(c, &self.present, &self.bodies)?,
+            None => {}
         }
         Ok(())
     }
@@ -278,21 +338,23 @@ impl RunParticles {
             self.admit(body, p, entry);
         }
         if added {
-            self.rebuild_electric()
+            self.rebuild_electric(comm)
                 .map_err(|e| format!("electric set-up (a particle entered): {e}"))?;
         }
         Ok(())
     }
 
-    /// Rank 0's Maxwell-stress stage for the particles in the box, where they are
-    /// (`Simulation::rebuild_electric`).
-    fn rebuild_electric(&mut self) -> Result<(), String> {
-        if let Some(es) = &mut self.electric {
-            let at = self.bodies.iter().map(|b| b.center).collect();
-            es.rebuild(&self.present, at, true)
-                .map_err(|e| e.to_string())?;
+    /// The Maxwell-stress stage set up anew for the particles in the box, where they are
+    /// (`Simulation::rebuild_electric`; collective on the slabs).
+    fn rebuild_electric(&mut self, comm: &mut SlabComm) -> Result<(), String> {
+        let at = self.bodies.iter().map(|b| b.center).collect();
+        match &mut self.electric {
+            Some(Stage::Slabs(s)) => s.rebuild(&self.present, at, true, comm),
+            Some(Stage::Rank0(es)) => es
+                .rebuild(&self.present, at, true)
+                .map_err(|e| e.to_string()),
+            None => Ok(()),
         }
-        Ok(())
     }
 
     /// What the injections did for summary.json (none without `[[injections]]`).
@@ -340,18 +402,24 @@ impl RunParticles {
                 )
             })
         } else if self.mst_run {
-            self.electric.as_mut().map(|es| {
-                es.wrenches(
-                    &self.present,
-                    &self.bodies,
-                    &mut tt.electric_times,
-                    &mut tt.mst,
-                )
-                .map(|(w, its)| {
+            // On the slabs every rank evaluates (collective; the same forces on every rank,
+            // rank 0's broadcast); the serial stage on rank 0 alone.
+            let (present, bodies) = (&self.present, &self.bodies);
+            let r = match self.electric.as_mut() {
+                Some(Stage::Slabs(s)) => {
+                    Some(s.wrenches(present, bodies, comm, &mut tt.electric_times, &mut tt.mst))
+                }
+                Some(Stage::Rank0(es)) => Some(
+                    es.wrenches(present, bodies, &mut tt.electric_times, &mut tt.mst)
+                        .map_err(|e| e.to_string()),
+                ),
+                None => None,
+            };
+            r.map(|r| {
+                r.map(|(w, its)| {
                     tt.potential_iterations += its;
                     w
                 })
-                .map_err(|e| e.to_string())
             })
         } else {
             None
@@ -440,7 +508,7 @@ impl RunParticles {
                 }
             }
             if self.bodies.len() < before {
-                self.rebuild_electric()
+                self.rebuild_electric(comm)
                     .map_err(|e| format!("electric set-up (a particle left): {e}"))?;
             }
         }

@@ -3,7 +3,8 @@
 //! solves it; of an AC field its real and imaginary parts, two real problems), then the flow
 //! step by step (`depsim_mpi::flow`), with the scenario's particles replicated on every rank
 //! (`mpi_particles`, `depsim_mpi::particles`; their point-dipole force and torque from the
-//! particle-free field gathered on rank 0, or their Maxwell-stress force from the serial
+//! particle-free field on the slabs sampled at the centres, their Maxwell-stress force of a
+//! real field by the patch method on the slabs, `depsim_mpi::mst`, otherwise from the serial
 //! electric stage on rank 0, which solves the potential with the particles there). Outputs:
 //! each rank its cells'
 //! velocity and pressure as `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end,
@@ -21,8 +22,9 @@
 //! pressure and their last change (the next Stokes solve's start) at their places in the
 //! serial mesh's numbering (`DistributedFlow::write_owned_state`), then rank 0 renames it; a
 //! Maxwell-stress run without particles adds the particle-free potential as its potential
-//! ("phi", an AC field's imaginary part "phi_im", each rank its rows), a PD run none (every
-//! resume solves it anew, as the serial run's). So
+//! ("phi", an AC field's imaginary part "phi_im", each rank its rows), one with particles on
+//! the slabs its potential with them ("phi", each rank its rows; the rest of its stage from
+//! rank 0), a PD run none (every resume solves it anew, as the serial run's). So
 //! `--resume` continues it on any number of ranks, the serial run continues it, and ranks
 //! continue a serial checkpoint (of a scenario they run): every rank reads the header and
 //! the rows of its own nodes and ghosts (`DistributedFlow::read_local_state`). On the same number of ranks the
@@ -36,7 +38,7 @@
 
 use crate::app::{self, AppError};
 use crate::distributed::{agree, peak_rss, per_rank, write_owned_piece, write_pvtu};
-use crate::mpi_particles::{RunParticles, TRAJECTORIES_HEADER};
+use crate::mpi_particles::{self, RunParticles, TRAJECTORIES_HEADER};
 use crate::run::{RunArgs, RunInfo, SavedRun};
 use depsim::checkpoint::write_values_at;
 use depsim::checkpoint::{self, Checkpoint};
@@ -47,7 +49,7 @@ use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
 use depsim_mpi::field::SlabField;
 use depsim_mpi::flow::{DistributedFlow, StatePlaces};
-use depsim_mpi::potential::{PhasorPotential, SlabComm};
+use depsim_mpi::potential::{PhasorPotential, PhiRuns, SlabComm};
 use serde_json::json;
 use std::path::Path;
 use std::sync::atomic::Ordering;
@@ -184,9 +186,6 @@ fn sent(comm: &SlabComm) -> (u64, u64) {
     (comm.halo_bytes, comm.reduce_bytes)
 }
 
-/// A rank's rows of a potential in runs of consecutive global nodes (first node, values).
-type PhiRuns = Vec<(usize, Vec<f64>)>;
-
 /// What the run did before this session and so far in it, for the checkpoint's record.
 struct Record {
     pvd: Vec<(f64, String)>,
@@ -250,9 +249,10 @@ struct CheckpointCost {
 /// with the flow's places left open, every rank its owned rows of the velocity, the pressure
 /// and their change into their places (`DistributedFlow::write_owned_state`), and once all
 /// have written and synced it rank 0 renames the file over the last one. `record` holds this
-/// session's totals; `phi` is this rank's rows of the particle-free potential of a
-/// Maxwell-stress run without particles (`DistributedPotential::owned_phi_runs`; an AC
-/// field's real and imaginary parts), written at their places as the flow's.
+/// session's totals; `phi` is this rank's rows of the Maxwell stress's potential: the
+/// particle-free one of a run without particles (`DistributedPotential::owned_phi_runs`; an
+/// AC field's real and imaginary parts), or the one with the particles on the slabs
+/// (`RunParticles::gather`), written at their places as the flow's.
 #[allow(clippy::too_many_arguments)]
 fn save(
     comm: &mut SlabComm,
@@ -314,7 +314,9 @@ fn save(
             for name in &parts[..phi.len()] {
                 c.push_elsewhere(name, n2);
             }
-            c.push("mst_particles", Vec::new());
+            if particles.is_none() {
+                c.push("mst_particles", Vec::new());
+            }
         }
         // The particle statistics: the Maxwell stress's record and the closest approach
         // (nothing met without particles).
@@ -422,12 +424,15 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
 
     // The particle-free potential (the serial run's, and the PD force's field): a real
     // field's, or the real and imaginary parts of an AC one; then the flow. With the Maxwell
-    // stress and particles rank 0's electric stage solves the potentials itself; without an
-    // electric force there is none, as in the serial run.
+    // stress and particles in a real field it is the stage's on the slabs (`SlabMst`); in an
+    // AC field, or by another rule than the patch method, rank 0's serial electric stage
+    // solves the potentials itself; without an electric force there is none, as in the
+    // serial run.
     let has_particles = !(sc.particles.is_empty() && sc.injections.is_empty());
-    let mst_stage = has_particles && sc.solver.force == ForceModel::Mst;
+    let slab_mst = has_particles && mpi_particles::mst_on_slabs(sc);
+    let rank0_mst = has_particles && sc.solver.force == ForceModel::Mst && !slab_mst;
     let force = sc.solver.force != ForceModel::None;
-    let potential = if !sc.electrodes.is_empty() && force && !mst_stage {
+    let potential = if !sc.electrodes.is_empty() && force && !rank0_mst {
         let mut free = sc.clone();
         free.particles.clear();
         let dp =
@@ -436,19 +441,21 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         let mut dp = agree(&mut comm, dp)?;
         let info = dp.solve(&mut comm).map_err(AppError::failed);
         let info = agree(&mut comm, info)?;
-        // The point dipole's field, each rank on its slab; the Maxwell stress without
-        // particles writes the potential into its checkpoints, each rank its rows.
-        let field = (sc.solver.force == ForceModel::Pd && has_particles)
+        // The point dipole's field, each rank on its slab (beside the Maxwell stress on the
+        // slabs too); the Maxwell stress without particles writes the potential into its
+        // checkpoints, each rank its rows.
+        let field = (has_particles && (sc.solver.force == ForceModel::Pd || slab_mst))
             .then(|| SlabField::recover(&dp, &[], &mut comm));
-        let phi: Option<Vec<PhiRuns>> = (sc.solver.force == ForceModel::Mst)
+        let phi: Option<Vec<PhiRuns>> = (sc.solver.force == ForceModel::Mst && !has_particles)
             .then(|| dp.parts.iter().map(|p| p.owned_phi_runs()).collect());
-        Some((info, phi, field))
+        let free = slab_mst.then(|| dp.parts.swap_remove(0));
+        Some((info, phi, field, free))
     } else {
         None
     };
-    let (potential, phi, field) = match potential {
-        Some((i, phi, field)) => (Some(i), phi, field),
-        None => (None, None, None),
+    let (potential, phi, field, free) = match potential {
+        Some((i, phi, field, free)) => (Some(i), phi, field, free),
+        None => (None, None, None, None),
     };
     let mesh =
         depsim::electrostatics::scenario_mesh(sc).map_err(|e| AppError::input(e.to_string()));
@@ -476,9 +483,9 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         Ok(None)
     } else {
         let resume = l.resume.is_some();
-        RunParticles::new(sc, &flow, field, rank, resume).and_then(|mut p| {
+        RunParticles::new(sc, &flow, field, free, resume, &mut comm).and_then(|mut p| {
             if let Some(c) = &l.resume {
-                p.restore(c).map_err(|e| {
+                p.restore(c, &mut comm).map_err(|e| {
                     AppError::input(format!(
                         "--resume {}: {}: {e}",
                         out.display(),
@@ -584,13 +591,16 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                 [iterations, cycles],
             );
             let session = (t_start.elapsed().as_secs_f64(), setup);
+            // The Maxwell stress's potential with the particles on the slabs: each rank its
+            // rows, as the particle-free one's.
+            let mst_phi = particles.as_mut().and_then(|p| p.gather(&mut comm));
             save(
                 &mut comm,
                 &flow,
                 &l,
                 &r,
                 session,
-                phi.as_deref(),
+                mst_phi.as_deref().or(phi.as_deref()),
                 particles.as_ref(),
                 &mut cost,
             )?;
@@ -790,14 +800,15 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                     "seconds": {
                         "dlm": t.dlm_seconds,
                         "forces": t.force_seconds,
-                        "rank0_potential": t.electric_times.potential,
-                        "rank0_force_evaluation": t.electric_times.forces,
+                        "potential": t.electric_times.potential,
+                        "force_evaluation": t.electric_times.forces,
                     },
                     "mst": (sc.solver.force == ForceModel::Mst).then(|| json!({
-                        "potential_cg_on_rank0": t.potential_iterations,
+                        "stage": p.mst_stage(),
+                        "potential_cg": t.potential_iterations,
                         "diagnostics": t.mst,
                     })),
-                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical); the Maxwell stress: the potential with the particles solved on rank 0 (its seconds inside forces)",
+                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical); the Maxwell stress: its stage on the slabs (every rank) or on rank 0 (its potential, serial), its potential's seconds and the force evaluation's (rank 0's) inside forces, its CG iterations with the patches' coarse corrections",
                 })
             }),
             "not_computed": "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says",

@@ -10,8 +10,10 @@
 //! each slab and sampled where it is held; `stokes`, the distributed Stokes step; `flow`,
 //! the flow step (the Stokes step and the advection); `particles`, the step with particles
 //! replicated on every rank (their loads, the rigid-body operator in the Stokes step, the
-//! DLM step, the move); `shells`, the Maxwell-stress force of shells on the mesh's cells from
-//! the potentials gathered on a box around each.
+//! DLM step, the move); `shells`, the patch method's Maxwell-stress force on the slabs (the
+//! shells on the mesh's cells from the potentials gathered on a box around each, the refined
+//! patches); `mst`, the Maxwell-stress stage of a run (the potential with the moving
+//! particles, the lagged patch correction, its checkpoint).
 #![warn(missing_docs)]
 // Component loops index several arrays by the same component, as the library does.
 #![allow(clippy::needless_range_loop)]
@@ -21,6 +23,8 @@ pub mod coarse;
 pub mod field;
 #[cfg(feature = "mpi")]
 pub mod flow;
+#[cfg(feature = "mpi")]
+pub mod mst;
 #[cfg(feature = "mpi")]
 pub mod particles;
 #[cfg(feature = "mpi")]

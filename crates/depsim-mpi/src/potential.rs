@@ -606,6 +606,10 @@ pub struct DistributedPotential {
     pub kernel_seconds: KernelSeconds,
 }
 
+/// A rank's rows of a potential in runs of consecutive global nodes (each run's first global
+/// node and its values): [`DistributedPotential::owned_phi_runs`].
+pub type PhiRuns = Vec<(usize, Vec<f64>)>;
+
 /// An owned row of [`DistributedPotential::owned_system`]: its global node, its (global
 /// column, value) pairs and its right-hand side.
 pub type OwnedRow = (usize, Vec<(usize, f64)>, f64);
@@ -846,7 +850,7 @@ impl DistributedPotential {
     /// The potential at the owned nodes in runs of consecutive global indices (each run's
     /// first global node and its values): this rank's rows of the potential in the serial
     /// numbering, to be written at their places of a file (`depsim::checkpoint`).
-    pub fn owned_phi_runs(&self) -> Vec<(usize, Vec<f64>)> {
+    pub fn owned_phi_runs(&self) -> PhiRuns {
         let owned = self.owned_runs().iter().cloned().flatten();
         crate::slab::global_runs(owned, |n| self.slab.global_node(n))
             .into_iter()
@@ -1080,6 +1084,11 @@ impl DistributedPotential {
         self.source_anywhere = comm.max(if self.source.is_empty() { 0.0 } else { 1.0 }) > 0.0;
     }
 
+    /// This rank's part of the extra source (owned local row, value).
+    pub fn source(&self) -> &[(usize, f64)] {
+        &self.source
+    }
+
     /// Whether a source is set on any rank.
     pub fn source_set(&self) -> bool {
         self.source_anywhere
@@ -1142,6 +1151,34 @@ impl DistributedPotential {
             });
         }
         let tol = rtol * bf;
+        // A warm re-solve smooths with the serial solver's warm degree (the residual left
+        // after a move is small).
+        let degree = self.mg.smoother_degree();
+        if let (Some(d), true) = (self.options.warm_smoother_degree, warm) {
+            self.mg.set_smoother_degree(d);
+        }
+        let res = self.cg(comm, n, tol, bf, rtol);
+        self.mg.set_smoother_degree(degree);
+        let (it, rnorm) = res?;
+        comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
+        Ok(SolveInfo {
+            iterations: it,
+            residual: rnorm / bf,
+            seconds: t.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Preconditioned CG from the current potential to the absolute residual `tol` (`bf`:
+    /// the free rows' right-hand side norm, `rtol` its relative form, for the messages);
+    /// returns the iterations and the final residual norm.
+    fn cg(
+        &mut self,
+        comm: &mut SlabComm,
+        n: usize,
+        tol: f64,
+        bf: f64,
+        rtol: f64,
+    ) -> Result<(usize, f64), String> {
         let (mut r, mut z, mut p, mut q) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         let mut rnorm = self.residual(comm, &mut r).sqrt();
         let mut it = 0;
@@ -1210,12 +1247,7 @@ impl DistributedPotential {
                 }
             }
         }
-        comm.exchange(&self.halo, &mut self.phi, &mut self.buf);
-        Ok(SolveInfo {
-            iterations: it,
-            residual: rnorm / bf,
-            seconds: t.elapsed().as_secs_f64(),
-        })
+        Ok((it, rnorm))
     }
 }
 

@@ -38,7 +38,25 @@ pub struct SlabCoarse<'a> {
     pub comm: &'a mut SlabComm,
 }
 
-impl SlabCoarse<'_> {
+impl<'a> SlabCoarse<'a> {
+    /// The potentials of a run's Maxwell-stress stage: `with` set up to move its particles
+    /// (`DistributedPotential::for_moving_particles`), its spheres those it has.
+    pub fn moving(
+        with: &'a mut DistributedPotential,
+        free: &'a DistributedPotential,
+        eps_c: f64,
+        comm: &'a mut SlabComm,
+    ) -> SlabCoarse<'a> {
+        let spheres = with.spheres().expect("a moving potential").to_vec();
+        SlabCoarse {
+            with,
+            free,
+            spheres,
+            eps_c,
+            comm,
+        }
+    }
+
     /// This rank's part of the P2 interpolant of `v` (local) at `x`: the serial interpolation
     /// where the rank owns the cell holding `x` on the global mesh, 0 elsewhere.
     fn owned_value(&self, v: &[f64], x: [f64; 3]) -> f64 {

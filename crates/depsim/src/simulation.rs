@@ -39,7 +39,7 @@ use crate::electrostatics::{
 };
 use crate::fem::Sphere;
 use crate::flow::{FlowError, FlowParams, FlowSolver};
-use crate::forces::patch::{Correction, PatchForces};
+use crate::forces::patch::{Correction, PatchForces, PatchSnapshot};
 use crate::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
 use crate::limits;
 use crate::linalg::cg::SolveError;
@@ -213,7 +213,9 @@ impl StepError {
     }
 }
 
-fn spheres_of(sc: &Scenario, bodies: &[RigidBody]) -> Vec<Sphere> {
+/// The dielectric spheres of `sc`'s particles (in its order) at the centres of `bodies`: what
+/// the potential with the particles is solved with.
+pub fn spheres_of(sc: &Scenario, bodies: &[RigidBody]) -> Vec<Sphere> {
     sc.particles
         .iter()
         .zip(bodies)
@@ -322,7 +324,7 @@ fn electric_forces(
 /// nothing, so the energy and the torque do not depend on the angle. What the stress integral
 /// gives is discretisation error (largest next to electrode edges on coarse meshes); it is
 /// reported, not applied.
-fn mst_wrenches(
+pub fn mst_wrenches(
     r: &[crate::forces::ParticleForces],
     bodies: &[RigidBody],
     diag: &mut MstDiagnostics,
@@ -405,7 +407,7 @@ impl Default for MstDiagnostics {
 }
 
 /// The force stage's view of the particles of `sc` (in its order) at the centres of `bodies`.
-fn force_particles(sc: &Scenario, bodies: &[RigidBody]) -> Vec<ForceParticle> {
+pub fn force_particles(sc: &Scenario, bodies: &[RigidBody]) -> Vec<ForceParticle> {
     sc.particles
         .iter()
         .zip(bodies)
@@ -655,30 +657,7 @@ impl ElectricStage {
         }
         if let Electric::Mst { es, patches } = &self.electric {
             c.push("phi", es.phi.clone());
-            // The particles the potential was solved with (the last step's starting
-            // positions): the next step's local correction works around them and the new ones.
-            let at = es.spheres.iter().map(|s| (s.center, s.radius));
-            c.push("mst_particles", sphere_values(at));
-            // The patches' defects, the source the next step's first solve starts with.
-            let (nodes, values): (Vec<f64>, Vec<f64>) =
-                es.source().iter().map(|&(i, v)| (i as f64, v)).unzip();
-            c.push("mst_source_nodes", nodes);
-            c.push("mst_source_values", values);
-            if let Some(p) = patches {
-                // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
-                let snap = p.snapshot();
-                let mut boxes = Vec::with_capacity(6 * snap.len());
-                for (i, s) in snap.into_iter().enumerate() {
-                    match s {
-                        Some((lo, hi, phi)) => {
-                            boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
-                            c.push(&format!("patch_phi_{i}"), phi);
-                        }
-                        None => boxes.extend([f64::NAN; 6]),
-                    }
-                }
-                c.push("patch_boxes", boxes);
-            }
+            save_mst_state(c, &es.spheres, es.source(), patches.as_deref());
         }
     }
 
@@ -714,46 +693,19 @@ impl ElectricStage {
             // its local correction boxes, is then the uninterrupted run's. Checkpoints
             // without "mst_particles" have the bodies' positions instead.
             let mut spheres = spheres_of(present, bodies);
-            if c.has("mst_particles") {
-                let at = c.array("mst_particles", Some(SPHERE_VALUES * spheres.len()))?;
-                for (s, v) in spheres.iter_mut().zip(at.chunks_exact(SPHERE_VALUES)) {
-                    s.center = [v[0], v[1], v[2]];
-                    s.radius = v[3];
-                }
-            }
+            checkpoint_mst_particles(c, &mut spheres)?;
             es.place_particles(&spheres)
                 .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
             let n = es.phi.len();
             es.set_potential(c.array("phi", Some(n))?);
-            if c.has("mst_source_nodes") {
-                let nodes = c.array("mst_source_nodes", None)?;
-                let values = c.array("mst_source_values", Some(nodes.len()))?;
-                let mut source = Vec::with_capacity(nodes.len());
-                for (&i, &v) in nodes.iter().zip(values) {
-                    if !(i >= 0.0 && i < n as f64 && i.fract() == 0.0) {
-                        return Err(format!("mst_source_nodes: node {i} of {n}"));
-                    }
-                    source.push((i as usize, v));
-                }
+            if let Some(source) = checkpoint_mst_source(c, n)? {
                 es.set_source(source);
             }
-            if let (Some(p), Some(f0), true) =
-                (patches, self.free_field.as_ref(), c.has("patch_boxes"))
-            {
-                let boxes = c.array("patch_boxes", None)?;
-                let mut snap = vec![];
-                for (i, b) in boxes.chunks(6).enumerate() {
-                    if b.iter().any(|v| v.is_nan()) {
-                        snap.push(None);
-                        continue;
-                    }
-                    if b.iter().any(|&v| !(v >= 0.0 && v.fract() == 0.0)) {
-                        return Err(format!("patch_boxes: particle {i}: {b:?}"));
-                    }
-                    let u = |k: usize| b[k] as usize;
-                    let phi = c.array(&format!("patch_phi_{i}"), None)?.to_vec();
-                    snap.push(Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], phi)));
-                }
+            if let (Some(p), Some(f0), Some(snap)) = (
+                patches,
+                self.free_field.as_ref(),
+                checkpoint_patch_states(c)?,
+            ) {
                 p.restore(es, &f0.phi, snap).map_err(|e| e.to_string())?;
             }
         }
@@ -1141,6 +1093,98 @@ pub fn body_of_values(v: &[f64]) -> RigidBody {
 
 /// Values per particle of the potential's particles in a checkpoint: centre, radius.
 const SPHERE_VALUES: usize = 4;
+
+/// The state of a Maxwell-stress stage with the real potential beside its "phi": the
+/// particles it was solved with (the next step's local correction works around them and
+/// the new ones), the patches' defects (the source the next step's first solve starts with:
+/// (node, value) in the whole mesh's numbering) and each particle's patch box and potential.
+pub fn save_mst_state(
+    c: &mut Checkpoint,
+    spheres: &[Sphere],
+    source: &[(usize, f64)],
+    patches: Option<&PatchForces>,
+) {
+    c.push(
+        "mst_particles",
+        sphere_values(spheres.iter().map(|s| (s.center, s.radius))),
+    );
+    let (nodes, values): (Vec<f64>, Vec<f64>) = source.iter().map(|&(i, v)| (i as f64, v)).unzip();
+    c.push("mst_source_nodes", nodes);
+    c.push("mst_source_values", values);
+    if let Some(p) = patches {
+        // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
+        let snap = p.snapshot();
+        let mut boxes = Vec::with_capacity(6 * snap.len());
+        for (i, s) in snap.into_iter().enumerate() {
+            match s {
+                Some((lo, hi, phi)) => {
+                    boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
+                    c.push(&format!("patch_phi_{i}"), phi);
+                }
+                None => boxes.extend([f64::NAN; 6]),
+            }
+        }
+        c.push("patch_boxes", boxes);
+    }
+}
+
+/// The particles a checkpoint's potential was solved with ("mst_particles", centre and
+/// radius) put into `spheres` (one a particle); a checkpoint without them leaves `spheres`.
+pub fn checkpoint_mst_particles(c: &Checkpoint, spheres: &mut [Sphere]) -> Result<(), String> {
+    if c.has("mst_particles") {
+        let at = c.array("mst_particles", Some(SPHERE_VALUES * spheres.len()))?;
+        for (s, v) in spheres.iter_mut().zip(at.chunks_exact(SPHERE_VALUES)) {
+            s.center = [v[0], v[1], v[2]];
+            s.radius = v[3];
+        }
+    }
+    Ok(())
+}
+
+/// The patches' defects of a checkpoint ((node, value), nodes below `n`), if it has them.
+pub fn checkpoint_mst_source(
+    c: &Checkpoint,
+    n: usize,
+) -> Result<Option<Vec<(usize, f64)>>, String> {
+    if !c.has("mst_source_nodes") {
+        return Ok(None);
+    }
+    let nodes = c.array("mst_source_nodes", None)?;
+    let values = c.array("mst_source_values", Some(nodes.len()))?;
+    let mut source = Vec::with_capacity(nodes.len());
+    for (&i, &v) in nodes.iter().zip(values) {
+        if !(i >= 0.0 && i < n as f64 && i.fract() == 0.0) {
+            return Err(format!("mst_source_nodes: node {i} of {n}"));
+        }
+        source.push((i as usize, v));
+    }
+    Ok(Some(source))
+}
+
+/// The patch boxes and potentials of a checkpoint, if it has them
+/// ([`PatchForces::restore`]'s snapshot).
+pub fn checkpoint_patch_states(
+    c: &Checkpoint,
+) -> Result<Option<Vec<Option<PatchSnapshot>>>, String> {
+    if !c.has("patch_boxes") {
+        return Ok(None);
+    }
+    let boxes = c.array("patch_boxes", None)?;
+    let mut snap = vec![];
+    for (i, b) in boxes.chunks(6).enumerate() {
+        if b.iter().any(|v| v.is_nan()) {
+            snap.push(None);
+            continue;
+        }
+        if b.iter().any(|&v| !(v >= 0.0 && v.fract() == 0.0)) {
+            return Err(format!("patch_boxes: particle {i}: {b:?}"));
+        }
+        let u = |k: usize| b[k] as usize;
+        let phi = c.array(&format!("patch_phi_{i}"), None)?.to_vec();
+        snap.push(Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], phi)));
+    }
+    Ok(Some(snap))
+}
 
 /// The potential's particles as a checkpoint array ([`SPHERE_VALUES`] each).
 fn sphere_values(spheres: impl Iterator<Item = ([f64; 3], f64)>) -> Vec<f64> {

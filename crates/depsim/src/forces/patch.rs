@@ -766,10 +766,22 @@ impl PatchForces {
         free_phi: &[f64],
         snapshot: Vec<Option<PatchSnapshot>>,
     ) -> Result<(), ForceError> {
-        let coarse = &mut SerialCoarse {
-            es: coarse,
-            free_phi,
-        };
+        self.restore_on(
+            &mut SerialCoarse {
+                es: coarse,
+                free_phi,
+            },
+            snapshot,
+        )
+    }
+
+    /// [`PatchForces::restore`] on any coarse potential (the patches' faces take the
+    /// particle-free coarse potential's values from it).
+    pub fn restore_on(
+        &mut self,
+        coarse: &mut dyn CoarsePotential,
+        snapshot: Vec<Option<PatchSnapshot>>,
+    ) -> Result<(), ForceError> {
         let mesh = coarse.device_mesh().clone();
         let cells = mesh.cells();
         self.states.clear();

@@ -1,0 +1,264 @@
+//! The Maxwell-stress stage of `depsim run` on MPI ranks for a real field ([`SlabMst`]): the
+//! serial run's electric stage (`simulation::ElectricStage` with the refined patches), its
+//! potentials held in pieces on the slabs.
+//!
+//! Every step, as the serial stage: the particles moved in the potential with them
+//! (`DistributedPotential::set_particles`: the rows their cells change, on each rank its
+//! local mesh), its warm solve with the last step's patch defects as its source (the lagged
+//! correction), the patch method's forces on the slabs (`PatchForces::compute_on` through
+//! [`SlabCoarse`]: every rank holds every patch), the particle-free field at the centres from
+//! the ranks owning them (the point dipole beside the stress), and the serial arithmetic of
+//! the applied force (`simulation::mst_wrenches`). Every call is collective, and every rank
+//! ends with the same forces. Where particles leave or enter the stage is set up anew with
+//! them where they are (the serial `ElectricStage::rebuild`).
+//!
+//! A checkpoint holds what the serial stage's does ([`SlabMst::save`]): "phi" (each rank writes its
+//! owned rows, as the flow's), "mst_particles", the source gathered on rank 0 in the global
+//! numbering, and each patch box with its potential; so either run continues the other's.
+
+use crate::field::SlabField;
+use crate::potential::{DistributedPotential, PhiRuns, SlabComm};
+use crate::shells::SlabCoarse;
+use crate::slab::global_runs;
+use depsim::checkpoint::Checkpoint;
+use depsim::electrostatics::PotentialOptions;
+use depsim::forces::patch::{Correction, PatchForces};
+use depsim::forces::{ElectricForces, MstMethod, MstOptions};
+use depsim::particles::{RigidBody, Wrench};
+use depsim::scenario::Scenario;
+use depsim::simulation::{
+    checkpoint_mst_particles, checkpoint_mst_source, checkpoint_patch_states, force_particles,
+    mst_wrenches, save_mst_state, spheres_of, MstDiagnostics, RunTimes,
+};
+use std::time::Instant;
+
+/// The Maxwell-stress stage of a real field on this rank's slab.
+pub struct SlabMst {
+    /// The potential with the particles (moving; its source the patches' defects).
+    pub with: DistributedPotential,
+    /// The particle-free potential and its field recovered on this rank's slab.
+    free: DistributedPotential,
+    field0: SlabField,
+    patches: PatchForces,
+    forces: ElectricForces,
+    options: PotentialOptions,
+    /// Where the particles were when the stage was last set up anew (a particle left or
+    /// entered).
+    at: Option<Vec<[f64; 3]>>,
+    /// The source gathered on rank 0 for the next checkpoint ([`SlabMst::gather`]).
+    gathered: Vec<(usize, f64)>,
+}
+
+impl SlabMst {
+    /// The stage of `present`'s particles at their positions there, the particle-free
+    /// potential `free` (solved, on the same slabs) with its field `field0`; the potential
+    /// with the particles solved unless `resume` (the checkpoint brings it). Collective.
+    pub fn new(
+        present: &Scenario,
+        free: DistributedPotential,
+        field0: SlabField,
+        resume: bool,
+        comm: &mut SlabComm,
+    ) -> Result<SlabMst, String> {
+        let options = PotentialOptions::time_loop_for(present);
+        let mst = MstOptions::for_scenario(present);
+        if mst.method != MstMethod::Patch {
+            return Err(format!(
+                "[solver] mst = \"{}\": the stage on the slabs is the patch method's",
+                present.solver.mst.name()
+            ));
+        }
+        let patches = PatchForces::for_scenario(present, mst.patch).map_err(|e| e.to_string())?;
+        // The serial run's force rule: the patch method with the other options the defaults.
+        let forces = ElectricForces::for_scenario(
+            MstOptions {
+                method: MstMethod::Patch,
+                ..Default::default()
+            },
+            present,
+        )
+        .map_err(|e| e.to_string())?;
+        let with = Self::potential(present, &options, !resume, comm)?;
+        Ok(SlabMst {
+            with,
+            free,
+            field0,
+            patches,
+            forces,
+            options,
+            at: None,
+            gathered: Vec::new(),
+        })
+    }
+
+    /// The potential with `sc`'s particles, solved from cold if `solve`.
+    fn potential(
+        sc: &Scenario,
+        options: &PotentialOptions,
+        solve: bool,
+        comm: &mut SlabComm,
+    ) -> Result<DistributedPotential, String> {
+        let mut with = DistributedPotential::for_moving_particles(sc, options.clone(), comm)?;
+        if solve {
+            with.solve(comm)
+                .map_err(|e| format!("potential with the particles: {e}"))?;
+        }
+        Ok(with)
+    }
+
+    /// Electric force and torque on every body of `present` at the bodies' positions, and the
+    /// potential's iterations (with the patches' coarse corrections); seconds into `times`,
+    /// the stress's view of its resolution into `diag`. Collective.
+    pub fn wrenches(
+        &mut self,
+        present: &Scenario,
+        bodies: &[RigidBody],
+        comm: &mut SlabComm,
+        times: &mut RunTimes,
+        diag: &mut MstDiagnostics,
+    ) -> Result<(Vec<Wrench>, usize), String> {
+        let t0 = Instant::now();
+        let moved = self.with.set_particles(&spheres_of(present, bodies), comm);
+        // The move has no collective: whether it failed anywhere is agreed on first.
+        let failed = comm.max(f64::from(u8::from(moved.is_err())));
+        if failed > 0.0 {
+            return Err(match moved {
+                Err(e) => format!("potential (particles moved): {e}"),
+                Ok(_) => "potential (particles moved): failed on another rank".into(),
+            });
+        }
+        let info = self
+            .with
+            .solve_from(comm, true)
+            .map_err(|e| format!("potential: {e}"))?;
+        let t1 = Instant::now();
+        times.potential += t1.duration_since(t0).as_secs_f64();
+        let centres: Vec<[f64; 3]> = bodies.iter().map(|b| b.center).collect();
+        let samples = self
+            .field0
+            .at_points(&centres, comm)
+            .into_iter()
+            .enumerate()
+            .map(|(i, c)| {
+                c.ok_or_else(|| {
+                    format!("particle {i}: centre outside the particle-free field's box")
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let eps_c = present.fluid.permittivity;
+        let res = self
+            .patches
+            .compute_on(
+                &mut SlabCoarse::moving(&mut self.with, &self.free, eps_c, comm),
+                Correction::Lagged,
+            )
+            .map_err(|e| format!("electric force (patch): {e}"))?;
+        let fp = force_particles(present, bodies);
+        let r = self
+            .forces
+            .compute_patched_sampled(&fp, &res, &samples, &self.with.global, eps_c)
+            .map_err(|e| format!("electric force: {e}"))?;
+        times.forces += t1.elapsed().as_secs_f64();
+        let its = info.iterations + self.patches.last.coarse_iterations;
+        Ok((mst_wrenches(&r, bodies, diag), its))
+    }
+
+    /// The stage set up anew for `present`'s particles at `at` (a particle left or entered:
+    /// the serial `ElectricStage::rebuild`), the potential with them solved if `solve`.
+    /// Collective.
+    pub fn rebuild(
+        &mut self,
+        present: &Scenario,
+        at: Vec<[f64; 3]>,
+        solve: bool,
+        comm: &mut SlabComm,
+    ) -> Result<(), String> {
+        let mut placed = present.clone();
+        for (p, c) in placed.particles.iter_mut().zip(&at) {
+            p.center = *c;
+        }
+        self.with = Self::potential(&placed, &self.options, solve, comm)?;
+        let mst = MstOptions::for_scenario(present);
+        self.patches = PatchForces::for_scenario(present, mst.patch).map_err(|e| e.to_string())?;
+        self.at = Some(at);
+        Ok(())
+    }
+
+    /// Where the stage was last set up anew, if a particle entered or left since the start.
+    pub fn set_up_at(&self) -> Option<&[[f64; 3]]> {
+        self.at.as_deref()
+    }
+
+    /// This rank's owned rows of the potential with the particles (runs of consecutive
+    /// global nodes), and the source gathered on rank 0 for [`SlabMst::save`]. Collective.
+    pub fn gather(&mut self, comm: &mut SlabComm) -> PhiRuns {
+        let source = self.with.source();
+        let idx: Vec<u64> = source
+            .iter()
+            .map(|&(l, _)| self.with.slab.global_node(l) as u64)
+            .collect();
+        let val: Vec<f64> = source.iter().map(|&(_, v)| v).collect();
+        self.gathered = crate::potential::gather_on_root(comm, &idx, &val)
+            .map(|(i, v)| i.into_iter().map(|i| i as usize).zip(v).collect())
+            .unwrap_or_default();
+        self.with.owned_phi_runs()
+    }
+
+    /// The stage's arrays of a checkpoint on rank 0 but "phi" (each rank writes its rows,
+    /// [`SlabMst::gather`]): the particles the potential was solved with, the source, the
+    /// patch boxes and their potentials.
+    pub fn save(&self, c: &mut Checkpoint) {
+        let spheres = self.with.spheres().expect("a moving potential");
+        save_mst_state(c, spheres, &self.gathered, Some(&self.patches));
+    }
+
+    /// The stage of checkpoint `c` (written on ranks or by the serial run) for `present`'s
+    /// particles with the restored `bodies`: set up anew at "electric_at" where it has it,
+    /// the particles placed where the potential was solved, its values at this rank's local
+    /// nodes, the source on the owned rows, the patches rebuilt with their potentials.
+    /// Collective.
+    pub fn restore(
+        &mut self,
+        c: &Checkpoint,
+        present: &Scenario,
+        bodies: &[RigidBody],
+        comm: &mut SlabComm,
+    ) -> Result<(), String> {
+        if c.has("electric_at") {
+            let at = c.array("electric_at", Some(3 * bodies.len()))?;
+            let at = at.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect();
+            self.rebuild(present, at, false, comm)?;
+        }
+        let mut spheres = spheres_of(present, bodies);
+        checkpoint_mst_particles(c, &mut spheres)?;
+        self.with
+            .set_particles(&spheres, comm)
+            .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
+        let slab = self.with.slab.clone();
+        let n = slab.global_counts().0;
+        match c.array_len("phi") {
+            Some(k) if k == n => {}
+            k => return Err(format!("phi: {k:?} values for the mesh's {n} nodes")),
+        }
+        for (g0, ls) in global_runs(0..self.with.phi.len(), |l| slab.global_node(l)) {
+            let len = ls.len();
+            self.with.phi[ls].copy_from_slice(&c.rows("phi", g0, len)?);
+        }
+        let source = checkpoint_mst_source(c, n)?.unwrap_or_default();
+        let owned = source
+            .into_iter()
+            .filter_map(|(g, v)| slab.owned_local_node(g).map(|l| (l, v)))
+            .collect();
+        self.with.set_source(owned, comm);
+        if let Some(snap) = checkpoint_patch_states(c)? {
+            let eps_c = present.fluid.permittivity;
+            self.patches
+                .restore_on(
+                    &mut SlabCoarse::moving(&mut self.with, &self.free, eps_c, comm),
+                    snap,
+                )
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+}
