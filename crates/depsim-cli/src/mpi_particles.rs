@@ -7,8 +7,8 @@
 //! torque) from it (`simulation::pd_wrenches`, the serial arithmetic).
 //! The Maxwell stress of a real field by the patch method is evaluated on the slabs
 //! (`depsim_mpi::mst::SlabMst`: the potential with the particles re-solved there every step,
-//! every rank holding its part, the refined patches on every rank, the same forces on every
-//! rank). In an AC field, or by the shell or surface rule, rank 0 holds the serial run's
+//! every rank holding its part, each refined patch on the rank owning its particle's centre,
+//! the same forces on every rank). In an AC field, or by the shell or surface rule, rank 0 holds the serial run's
 //! electric stage (`simulation::ElectricStage`) and evaluates it at the particles' positions,
 //! which every rank holds alike; the other ranks hold no potential. Rank 0's loads are
 //! broadcast, and the scenario's external loads added on every rank. After a step

@@ -6,7 +6,8 @@
 //! (`DistributedPotential::set_particles`: the rows their cells change, on each rank its
 //! local mesh), its warm solve with the last step's patch defects as its source (the lagged
 //! correction), the patch method's forces on the slabs (`PatchForces::compute_on` through
-//! [`SlabCoarse`]: every rank holds every patch), the particle-free field at the centres from
+//! [`SlabCoarse`]: each patch solved by the rank owning its particle's centre when its box
+//! was built), the particle-free field at the centres from
 //! the ranks owning them (the point dipole beside the stress), and the serial arithmetic of
 //! the applied force (`simulation::mst_wrenches`). Every call is collective, and every rank
 //! ends with the same forces. Where particles leave or enter the stage is set up anew with
@@ -14,7 +15,8 @@
 //!
 //! A checkpoint holds what the serial stage's does ([`SlabMst::save`]): "phi" (each rank writes its
 //! owned rows, as the flow's), "mst_particles", the source gathered on rank 0 in the global
-//! numbering, and each patch box with its potential; so either run continues the other's.
+//! numbering, and each patch box with its potential from the rank solving it; so either run
+//! continues the other's.
 
 use crate::field::SlabField;
 use crate::potential::{DistributedPotential, PhiRuns, SlabComm};
@@ -22,7 +24,7 @@ use crate::shells::SlabCoarse;
 use crate::slab::global_runs;
 use depsim::checkpoint::Checkpoint;
 use depsim::electrostatics::PotentialOptions;
-use depsim::forces::patch::{Correction, PatchForces};
+use depsim::forces::patch::{Correction, PatchForces, PatchSnapshot};
 use depsim::forces::{ElectricForces, MstMethod, MstOptions};
 use depsim::particles::{RigidBody, Wrench};
 use depsim::scenario::Scenario;
@@ -45,8 +47,10 @@ pub struct SlabMst {
     /// Where the particles were when the stage was last set up anew (a particle left or
     /// entered).
     at: Option<Vec<[f64; 3]>>,
-    /// The source gathered on rank 0 for the next checkpoint ([`SlabMst::gather`]).
+    /// The source and the patches gathered on rank 0 for the next checkpoint
+    /// ([`SlabMst::gather`]).
     gathered: Vec<(usize, f64)>,
+    gathered_patches: Vec<Option<PatchSnapshot>>,
 }
 
 impl SlabMst {
@@ -88,6 +92,7 @@ impl SlabMst {
             options,
             at: None,
             gathered: Vec::new(),
+            gathered_patches: Vec::new(),
         })
     }
 
@@ -190,8 +195,32 @@ impl SlabMst {
     }
 
     /// This rank's owned rows of the potential with the particles (runs of consecutive
-    /// global nodes), and the source gathered on rank 0 for [`SlabMst::save`]. Collective.
+    /// global nodes), and the source and the patches (each from the rank solving it)
+    /// gathered on rank 0 for [`SlabMst::save`]. Collective.
     pub fn gather(&mut self, comm: &mut SlabComm) -> PhiRuns {
+        // A patch as one row a value: its particle, then lo, hi and its potential.
+        let (mut idx, mut val) = (vec![], vec![]);
+        for (i, (lo, hi, phi)) in self.patches.snapshot_here() {
+            let v = lo.iter().chain(&hi).map(|&k| k as f64).chain(phi);
+            for x in v {
+                idx.push(i as u64);
+                val.push(x);
+            }
+        }
+        let n = self.with.spheres().map_or(0, |s| s.len());
+        self.gathered_patches = vec![None; n];
+        if let Some((idx, val)) = crate::potential::gather_on_root(comm, &idx, &val) {
+            let mut k = 0;
+            while k < idx.len() {
+                let i = idx[k] as usize;
+                let end = k + idx[k..].iter().take_while(|&&j| j == idx[k]).count();
+                let v = &val[k..end];
+                let u = |j: usize| v[j] as usize;
+                self.gathered_patches[i] =
+                    Some(([u(0), u(1), u(2)], [u(3), u(4), u(5)], v[6..].to_vec()));
+                k = end;
+            }
+        }
         let source = self.with.source();
         let idx: Vec<u64> = source
             .iter()
@@ -209,7 +238,12 @@ impl SlabMst {
     /// patch boxes and their potentials.
     pub fn save(&self, c: &mut Checkpoint) {
         let spheres = self.with.spheres().expect("a moving potential");
-        save_mst_state(c, spheres, &self.gathered, Some(&self.patches));
+        save_mst_state(
+            c,
+            spheres,
+            &self.gathered,
+            Some(self.gathered_patches.clone()),
+        );
     }
 
     /// The stage of checkpoint `c` (written on ranks or by the serial run) for `present`'s

@@ -110,6 +110,34 @@ impl SlabComm {
         self.reduce_seconds += t.elapsed().as_secs_f64();
     }
 
+    /// Every rank's `v` (lengths may differ), concatenated in rank order on every rank, and
+    /// where this rank's part starts in it.
+    pub fn all_gather(&mut self, v: &[f64]) -> (Vec<f64>, usize) {
+        let t = Instant::now();
+        let (rank, size) = self.rank_size();
+        let mut counts = vec![0i32; size];
+        self.cart
+            .all_gather_into(&(v.len() as i32), &mut counts[..]);
+        let displs: Vec<i32> = counts
+            .iter()
+            .scan(0, |a, &c| {
+                let d = *a;
+                *a += c;
+                Some(d)
+            })
+            .collect();
+        let total: usize = counts.iter().map(|&c| c as usize).sum();
+        let mut all = vec![0.0; total];
+        self.cart.all_gather_varcount_into(
+            v,
+            &mut PartitionMut::new(&mut all[..], &counts[..], &displs[..]),
+        );
+        self.reduce_bytes += 8 * v.len() as u64 + 4;
+        self.reductions += 2;
+        self.reduce_seconds += t.elapsed().as_secs_f64();
+        (all, displs[rank] as usize)
+    }
+
     /// The largest of `v` over all ranks.
     pub fn max(&mut self, v: f64) -> f64 {
         let mut out = 0.0;

@@ -7,11 +7,14 @@
 //! the serial integral runs on the box (`shell::shell_force_real`, the box's coordinates
 //! shifted to its corner by `Patch::shell_in`).
 //!
-//! A refined patch (a particle near a wall, an electrode edge or another particle) takes its
-//! boundary data at its faces' nodes from the rank owning each point's cell (the serial
-//! interpolation on the global mesh, one all-reduction), and every rank solves every patch
-//! (the same arithmetic on the same numbers); its defects enter the coarse equations on the
-//! ranks owning their rows, and the coarse potential is solved again on the slabs.
+//! A refined patch (a particle near a wall, an electrode edge or another particle) is solved
+//! by the rank owning its particle's centre when its box is built (the others keep the box's
+//! bounds alone): its boundary data at its faces' nodes come from the rank owning each
+//! point's cell (the serial interpolation on the global mesh; every rank's points gathered,
+//! one all-reduction), its defects go to every rank (gathered in particle order, as the
+//! serial solver adds them) and enter the coarse equations on the ranks owning their rows,
+//! the coarse potential is solved again on the slabs, and its force and torque are summed
+//! over the ranks (zeros but on its own).
 
 use crate::potential::{DistributedPotential, SlabComm};
 use crate::window::Window;
@@ -93,10 +96,44 @@ impl CoarsePotential for SlabCoarse<'_> {
     }
 
     fn values_at(&mut self, free: bool, xs: &[[f64; 3]]) -> Vec<f64> {
+        // Every rank's points (its own patches'), each rank's part of the interpolant at all
+        // of them summed, and this rank's share taken back.
+        let flat: Vec<f64> = xs.iter().flatten().copied().collect();
+        let (all, start) = self.comm.all_gather(&flat);
         let v = if free { &self.free.phi } else { &self.with.phi };
-        let mut out: Vec<f64> = xs.iter().map(|&x| self.owned_value(v, x)).collect();
+        let mut out: Vec<f64> = all
+            .chunks_exact(3)
+            .map(|x| self.owned_value(v, [x[0], x[1], x[2]]))
+            .collect();
         self.comm.sum(&mut out);
-        out
+        out[start / 3..start / 3 + xs.len()].to_vec()
+    }
+
+    fn solves_here(&self, x: [f64; 3]) -> bool {
+        let (global, slab) = (&self.with.global, &self.with.slab);
+        slab.cells
+            .contains(&locate_clamped(global, x).cell[slab.axis])
+    }
+
+    fn all_defects(&mut self, mine: Vec<(usize, Vec<(usize, f64)>)>) -> Vec<(usize, f64)> {
+        // (particle, node, value) triplets of every rank, in particle order (a particle's
+        // pairs all come from the one rank solving it, in their order).
+        let flat: Vec<f64> = mine
+            .iter()
+            .flat_map(|(i, d)| d.iter().flat_map(move |&(c, v)| [*i as f64, c as f64, v]))
+            .collect();
+        let (all, _) = self.comm.all_gather(&flat);
+        let mut triplets: Vec<&[f64]> = all.chunks_exact(3).collect();
+        triplets.sort_by_key(|t| t[0] as usize);
+        triplets.iter().map(|t| (t[1] as usize, t[2])).collect()
+    }
+
+    fn sum_over_processes(&mut self, v: &mut [f64]) {
+        self.comm.sum(v);
+    }
+
+    fn any_failed(&mut self, failed: bool) -> bool {
+        self.comm.max(f64::from(u8::from(failed))) > 0.0
     }
 
     fn set_defects(&mut self, fine: &[(usize, f64)]) {

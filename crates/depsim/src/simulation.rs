@@ -657,7 +657,8 @@ impl ElectricStage {
         }
         if let Electric::Mst { es, patches } = &self.electric {
             c.push("phi", es.phi.clone());
-            save_mst_state(c, &es.spheres, es.source(), patches.as_deref());
+            let snap = patches.as_deref().map(PatchForces::snapshot);
+            save_mst_state(c, &es.spheres, es.source(), snap);
         }
     }
 
@@ -1097,12 +1098,13 @@ const SPHERE_VALUES: usize = 4;
 /// The state of a Maxwell-stress stage with the real potential beside its "phi": the
 /// particles it was solved with (the next step's local correction works around them and
 /// the new ones), the patches' defects (the source the next step's first solve starts with:
-/// (node, value) in the whole mesh's numbering) and each particle's patch box and potential.
+/// (node, value) in the whole mesh's numbering) and each particle's patch box and potential
+/// (`PatchForces::snapshot`).
 pub fn save_mst_state(
     c: &mut Checkpoint,
     spheres: &[Sphere],
     source: &[(usize, f64)],
-    patches: Option<&PatchForces>,
+    patches: Option<Vec<Option<PatchSnapshot>>>,
 ) {
     c.push(
         "mst_particles",
@@ -1111,9 +1113,8 @@ pub fn save_mst_state(
     let (nodes, values): (Vec<f64>, Vec<f64>) = source.iter().map(|&(i, v)| (i as f64, v)).unzip();
     c.push("mst_source_nodes", nodes);
     c.push("mst_source_values", values);
-    if let Some(p) = patches {
+    if let Some(snap) = patches {
         // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
-        let snap = p.snapshot();
         let mut boxes = Vec::with_capacity(6 * snap.len());
         for (i, s) in snap.into_iter().enumerate() {
             match s {

@@ -311,6 +311,35 @@ struct PatchState {
     interior: Vec<(usize, usize)>,
 }
 
+/// Where a particle's stress shell lies in [`PatchForces`]: on the coarse cells, or on a patch
+/// box solved by this process or by another one (MPI ranks: the rank owning the particle's
+/// centre when the box was built, [`CoarsePotential::solves_here`]), of which the others keep
+/// the box alone.
+enum Slot {
+    Coarse,
+    Here(Box<PatchState>),
+    Elsewhere { lo: [usize; 3], hi: [usize; 3] },
+}
+
+impl Slot {
+    /// The patch box (coarse cells lo, hi), if the particle has one.
+    fn bounds(&self) -> Option<([usize; 3], [usize; 3])> {
+        match self {
+            Slot::Coarse => None,
+            Slot::Here(st) => Some((st.patch.lo, st.patch.hi)),
+            Slot::Elsewhere { lo, hi } => Some((*lo, *hi)),
+        }
+    }
+
+    /// The patch solved by this process.
+    fn here(&self) -> Option<&PatchState> {
+        match self {
+            Slot::Here(st) => Some(st),
+            _ => None,
+        }
+    }
+}
+
 /// The refined-patch shell force of every particle, with local defect correction (Hackbusch,
 /// Computing 33:271, 1984): the patches are solved with the coarse potential as boundary data,
 /// and the coarse potential with the particles re-solved with the patches' defects as sources
@@ -325,7 +354,7 @@ pub struct PatchForces {
     coarse_rule: ShellRule,
     device: Vec<ElectrodePatch>,
     edges: Vec<EdgeLine>,
-    states: Vec<Option<PatchState>>,
+    slots: Vec<Slot>,
     /// Fine nodes and CG iterations of the last call's solves, boxes built.
     pub last: PatchStats,
 }
@@ -384,7 +413,7 @@ impl PatchForces {
             coarse_rule,
             device,
             edges,
-            states: vec![],
+            slots: vec![],
             last: PatchStats::default(),
         })
     }
@@ -435,15 +464,16 @@ impl PatchForces {
         let radii: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
         let tree = SphereTree::new(&centers, &radii);
         let n = spheres.len();
-        self.states.resize_with(n, || None);
+        self.slots.resize_with(n, || Slot::Coarse);
         self.last = PatchStats::default();
         let mut shells = Vec::with_capacity(n);
+        let mut to_build = vec![];
         for (i, &c) in centers.iter().enumerate() {
-            let kept = self.states[i].is_some();
+            let kept = self.slots[i].bounds().is_some();
             let (g, hc, hf) = match self.place(&mesh, &tree, (&centers, &radii), i, kept) {
                 Placement::Coarse { shell, h } => {
                     // Resolved on the coarse cells: the shell there.
-                    self.states[i] = None;
+                    self.slots[i] = Slot::Coarse;
                     shells.push((shell, h));
                     continue;
                 }
@@ -456,16 +486,27 @@ impl PatchForces {
             // The box is kept while it holds the shell and a quarter of a cell around it (so
             // that it is rebuilt every half cell of motion or so, not at every cell line).
             let needed = Patch::cells_around(&mesh, c, g.r2 + KEEP_MARGIN * hc);
-            let keep = self.states[i].as_ref().is_some_and(|s| {
-                (0..3).all(|k| s.patch.lo[k] <= needed.0[k] && needed.1[k] <= s.patch.hi[k])
+            let keep = self.slots[i].bounds().is_some_and(|(lo, hi)| {
+                (0..3).all(|k| lo[k] <= needed.0[k] && needed.1[k] <= hi[k])
             });
             if !keep {
                 let reach = g.r2 + self.options.margin.max(KEEP_MARGIN) * hc;
                 let patch = Patch::around(&mesh, c, reach, self.options.factor);
-                self.states[i] = Some(self.build(patch, coarse)?);
+                self.slots[i] = Slot::Elsewhere {
+                    lo: patch.lo,
+                    hi: patch.hi,
+                };
+                if coarse.solves_here(c) {
+                    to_build.push((i, patch));
+                }
                 self.last.boxes_built += 1;
             }
             shells.push((g, hf));
+        }
+        // The new boxes of this process, their boundary data at once.
+        let (ids, patches): (Vec<usize>, Vec<Patch>) = to_build.into_iter().unzip();
+        for (i, st) in ids.into_iter().zip(self.build_all(patches, coarse)?) {
+            self.slots[i] = Slot::Here(Box::new(st));
         }
         // Lagged: the coarse potential was solved with the last call's defects as its source;
         // the patches are solved once from it and the new defects left for the next call.
@@ -475,7 +516,7 @@ impl PatchForces {
             Correction::Lagged if lagged => 0,
             Correction::Lagged => 1,
         };
-        let patched = self.states.iter().any(Option::is_some);
+        let patched = self.slots.iter().any(|s| s.bounds().is_some());
         if !patched && coarse.has_source() {
             // The last patched particle left its patch: its defects go with it.
             coarse.set_defects(&[]);
@@ -491,7 +532,7 @@ impl PatchForces {
             // depend on the threads).
             let mut points = vec![];
             let mut counts = vec![];
-            for st in self.states.iter().flatten() {
+            for st in self.slots.iter().filter_map(Slot::here) {
                 let p = st.solver.data_points();
                 counts.push(p.len());
                 points.extend(p.into_iter().map(|x| st.patch.to_global(x)));
@@ -503,13 +544,20 @@ impl PatchForces {
                 data.push(&values[at..at + k]);
                 at += k;
             }
-            let patches: Vec<&mut PatchState> = self.states.iter_mut().flatten().collect();
-            let solved: Vec<_> = patches
+            let patches: Vec<&mut PatchState> = self
+                .slots
+                .iter_mut()
+                .filter_map(|s| match s {
+                    Slot::Here(st) => Some(&mut **st),
+                    _ => None,
+                })
+                .collect();
+            let solved: Result<Vec<_>, _> = patches
                 .into_par_iter()
                 .zip(data)
                 .map(|(st, v)| solve_patch(st, v, &spheres).map(|r| (r, st.patch.mesh.n_p2())))
-                .collect::<Result<_, _>>()?;
-            for (its, n) in solved {
+                .collect();
+            for (its, n) in agreed(coarse, solved)? {
                 self.last.patch_iterations += its;
                 self.last.fine_nodes += n;
             }
@@ -524,22 +572,22 @@ impl PatchForces {
             }
         }
         let on_coarse: Vec<ShellGeometry> = self
-            .states
+            .slots
             .iter()
             .zip(&shells)
-            .filter(|(st, _)| st.is_none())
+            .filter(|(s, _)| matches!(s, Slot::Coarse))
             .map(|(_, (g, _))| g.clone())
             .collect();
         let mut coarse_forces = coarse
             .coarse_shell_forces(&on_coarse, &self.coarse_rule)?
             .into_iter();
         let rule = &self.rule;
-        let fine: Vec<Option<ForceTorque>> = self
-            .states
+        let fine: Result<Vec<Option<ForceTorque>>, ForceError> = self
+            .slots
             .par_iter()
             .zip(&shells)
-            .map(|(st, (g, _))| {
-                st.as_ref()
+            .map(|(s, (g, _))| {
+                s.here()
                     .map(|st| {
                         let (m, phi) = (&st.patch.mesh, &st.solver.phi);
                         let local = st.patch.shell_in(g);
@@ -547,16 +595,37 @@ impl PatchForces {
                     })
                     .transpose()
             })
-            .collect::<Result<_, ForceError>>()?;
-        let out = fine
-            .into_iter()
+            .collect();
+        let fine = agreed(coarse, fine)?;
+        // The patches' forces and statistics from the processes that solved them (zeros
+        // elsewhere), summed.
+        let mut shared = vec![0.0; 6 * n + 2];
+        for (k, f) in fine.iter().enumerate() {
+            if let Some((force, torque)) = f {
+                shared[6 * k..6 * k + 3].copy_from_slice(force);
+                shared[6 * k + 3..6 * k + 6].copy_from_slice(torque);
+            }
+        }
+        shared[6 * n] = self.last.patch_iterations as f64;
+        shared[6 * n + 1] = self.last.fine_nodes as f64;
+        coarse.sum_over_processes(&mut shared);
+        self.last.patch_iterations = shared[6 * n] as usize;
+        self.last.fine_nodes = shared[6 * n + 1] as usize;
+        let out = self
+            .slots
+            .iter()
             .zip(shells)
-            .map(|(f, (g, hf))| {
-                let (force, torque) = f.unwrap_or_else(|| {
-                    coarse_forces
+            .enumerate()
+            .map(|(k, (s, (g, hf)))| {
+                let (force, torque) = match s {
+                    Slot::Coarse => coarse_forces
                         .next()
-                        .expect("one coarse shell force a particle without a patch")
-                });
+                        .expect("one coarse shell force a particle without a patch"),
+                    _ => {
+                        let v = &shared[6 * k..6 * k + 6];
+                        ([v[0], v[1], v[2]], [v[3], v[4], v[5]])
+                    }
+                };
                 PatchResult {
                     force,
                     torque,
@@ -567,6 +636,17 @@ impl PatchForces {
             .collect();
         Ok(out)
     }
+}
+
+/// `r` if it is `Ok` on every process, else an error on all of them (this process's, or
+/// that another failed), so that none goes on to a collective call alone.
+fn agreed<T>(coarse: &mut dyn CoarsePotential, r: Result<T, ForceError>) -> Result<T, ForceError> {
+    if coarse.any_failed(r.is_err()) {
+        return Err(r
+            .err()
+            .unwrap_or_else(|| ForceError("patch: failed on another process".into())));
+    }
+    r
 }
 
 /// A force \[N\] and a torque \[N m\].
@@ -603,6 +683,23 @@ pub trait CoarsePotential {
         shells: &[ShellGeometry],
         rule: &ShellRule,
     ) -> Result<Vec<ForceTorque>, ForceError>;
+    /// Whether this process solves the patch of a particle centred at `x` (a potential held
+    /// in pieces: the one process owning the cell there; a whole one: always).
+    fn solves_here(&self, _x: [f64; 3]) -> bool {
+        true
+    }
+    /// Every process's patch defects in particle order, from this process's (particle, its
+    /// pairs), in particle order (a whole potential: its own).
+    fn all_defects(&mut self, mine: Vec<(usize, Vec<(usize, f64)>)>) -> Vec<(usize, f64)> {
+        mine.into_iter().flat_map(|(_, d)| d).collect()
+    }
+    /// `v` summed over the processes, element by element (each holds its patches' values and
+    /// zeros elsewhere; a whole potential: `v` as it is).
+    fn sum_over_processes(&mut self, _v: &mut [f64]) {}
+    /// Whether any process failed (`failed`: this one).
+    fn any_failed(&mut self, failed: bool) -> bool {
+        failed
+    }
 }
 
 /// The serial solver's potential and the particle-free one on the same mesh.
@@ -739,21 +836,47 @@ impl PatchForces {
     /// put in at the coarse nodes inside each patch (a later patch's where two overlap),
     /// negated (the defect the coarse equations there must carry to reproduce the patches).
     fn set_defects(&self, coarse: &mut dyn CoarsePotential) {
-        let mut fine = vec![];
-        for st in self.states.iter().flatten() {
-            fine.extend(st.interior.iter().map(|&(c, q)| (c, st.solver.phi[q])));
-        }
+        let mine = self
+            .slots
+            .iter()
+            .enumerate()
+            .filter_map(|(i, s)| {
+                s.here().map(|st| {
+                    let d = st.interior.iter().map(|&(c, q)| (c, st.solver.phi[q]));
+                    (i, d.collect())
+                })
+            })
+            .collect();
+        let fine = coarse.all_defects(mine);
         coarse.set_defects(&fine);
     }
 
     /// Every particle's box (coarse cells lo, hi) and fine potential: with the coarse potential
-    /// and its source, what the next [`PatchForces::compute`] starts from (checkpoints).
+    /// and its source, what the next [`PatchForces::compute`] starts from (checkpoints). Of a
+    /// whole potential: every patch is solved here ([`PatchForces::snapshot_here`] for pieces).
     pub fn snapshot(&self) -> Vec<Option<PatchSnapshot>> {
-        self.states
+        let mut snap: Vec<Option<PatchSnapshot>> = vec![None; self.slots.len()];
+        for (i, s) in self.snapshot_here() {
+            snap[i] = Some(s);
+        }
+        debug_assert!(
+            !self
+                .slots
+                .iter()
+                .any(|s| matches!(s, Slot::Elsewhere { .. })),
+            "a snapshot of patches solved elsewhere"
+        );
+        snap
+    }
+
+    /// The boxes and fine potentials of the patches this process solves, by particle.
+    pub fn snapshot_here(&self) -> Vec<(usize, PatchSnapshot)> {
+        self.slots
             .iter()
-            .map(|s| {
-                s.as_ref()
-                    .map(|s| (s.patch.lo, s.patch.hi, s.solver.phi.clone()))
+            .enumerate()
+            .filter_map(|(i, s)| {
+                s.here()
+                    .map(|s| (i, (s.patch.lo, s.patch.hi, s.solver.phi.clone())))
             })
             .collect()
     }
@@ -776,7 +899,9 @@ impl PatchForces {
     }
 
     /// [`PatchForces::restore`] on any coarse potential (the patches' faces take the
-    /// particle-free coarse potential's values from it).
+    /// particle-free coarse potential's values from it); a potential in pieces builds on
+    /// each process the boxes of the particles it solves ([`CoarsePotential::solves_here`]
+    /// at their centres now). Collective.
     pub fn restore_on(
         &mut self,
         coarse: &mut dyn CoarsePotential,
@@ -784,10 +909,12 @@ impl PatchForces {
     ) -> Result<(), ForceError> {
         let mesh = coarse.device_mesh().clone();
         let cells = mesh.cells();
-        self.states.clear();
-        for s in snapshot {
+        let centers: Vec<[f64; 3]> = coarse.spheres().iter().map(|s| s.center).collect();
+        self.slots.clear();
+        let mut to_build = vec![];
+        for (i, s) in snapshot.into_iter().enumerate() {
             let Some((lo, hi, phi)) = s else {
-                self.states.push(None);
+                self.slots.push(Slot::Coarse);
                 continue;
             };
             if (0..3).any(|k| !(lo[k] < hi[k] && hi[k] <= cells[k])) {
@@ -795,53 +922,104 @@ impl PatchForces {
                     "patch box {lo:?}..{hi:?} does not fit the mesh's {cells:?} cells"
                 )));
             }
-            let patch = Patch::from_cells(&mesh, lo, hi, self.options.factor);
-            let mut st = self.build(patch, coarse)?;
+            self.slots.push(Slot::Elsewhere { lo, hi });
+            if centers.get(i).is_none_or(|&c| coarse.solves_here(c)) {
+                let patch = Patch::from_cells(&mesh, lo, hi, self.options.factor);
+                to_build.push((i, patch, phi));
+            }
+        }
+        let (mut ids, mut patches, mut phis) = (vec![], vec![], vec![]);
+        for (i, p, phi) in to_build {
+            ids.push(i);
+            patches.push(p);
+            phis.push(phi);
+        }
+        let states = self.build_all(patches, coarse)?;
+        let mut sizes = Ok(());
+        for ((i, mut st), phi) in ids.into_iter().zip(states).zip(phis) {
             if phi.len() != st.solver.phi.len() {
-                return Err(ForceError(format!(
+                sizes = Err(ForceError(format!(
                     "patch potential of {} values for {} nodes",
                     phi.len(),
                     st.solver.phi.len()
                 )));
+                break;
             }
             st.solver.set_potential(&phi);
-            self.states.push(Some(st));
+            self.slots[i] = Slot::Here(Box::new(st));
         }
-        Ok(())
+        agreed(coarse, sizes)
     }
 
-    /// The solver on a box, set up without particles, and its particle-free potential.
+    /// The solvers on `patches` (this process's new boxes), each set up without particles,
+    /// and their particle-free potentials: the boundary data of all of them in one call.
+    fn build_all(
+        &self,
+        patches: Vec<Patch>,
+        coarse: &mut dyn CoarsePotential,
+    ) -> Result<Vec<PatchState>, ForceError> {
+        let mesh = coarse.device_mesh().clone();
+        let electrodes: Vec<Vec<ElectrodePatch>> = patches
+            .iter()
+            .map(|p| p.electrodes(&mesh, &self.device))
+            .collect();
+        // The faces inside the device take the particle-free coarse potential.
+        let mut points = vec![];
+        let mut counts = vec![];
+        for (patch, pe) in patches.iter().zip(&electrodes) {
+            let p = crate::electrostatics::data_points(&patch.mesh, pe);
+            counts.push(p.len());
+            points.extend(p.into_iter().map(|x| patch.to_global(x)));
+        }
+        let values = coarse.values_at(true, &points);
+        let mut at = 0;
+        let mut built = Ok(Vec::with_capacity(patches.len()));
+        for ((patch, pe), k) in patches.into_iter().zip(&electrodes).zip(counts) {
+            let data = &values[at..at + k];
+            at += k;
+            match self.build(patch, pe, data, coarse) {
+                Ok(st) => {
+                    if let Ok(b) = built.as_mut() {
+                        b.push(st);
+                    }
+                }
+                Err(e) => {
+                    built = Err(e);
+                    break;
+                }
+            }
+        }
+        agreed(coarse, built)
+    }
+
+    /// The solver on a box with the electrodes `pe` and the boundary data `values` at its
+    /// data points, set up without particles, and its particle-free potential.
     fn build(
         &self,
         patch: Patch,
-        coarse: &mut dyn CoarsePotential,
+        pe: &[ElectrodePatch],
+        values: &[f64],
+        coarse: &dyn CoarsePotential,
     ) -> Result<PatchState, ForceError> {
         let err = |e: crate::electrostatics::FieldError| ForceError(format!("patch: {e}"));
-        let mesh = coarse.device_mesh().clone();
+        let mesh = coarse.device_mesh();
         let mut potential = coarse.options().clone();
         potential.local_margin = None;
         potential.rebuild_coarse_on_update = false;
         potential.cut_depth = self.options.cut_depth;
         potential.warm_rtol = Some(self.options.warm_rtol);
-        let pe = patch.electrodes(&mesh, &self.device);
-        // The faces inside the device take the particle-free coarse potential.
-        let points: Vec<[f64; 3]> = crate::electrostatics::data_points(&patch.mesh, &pe)
-            .into_iter()
-            .map(|x| patch.to_global(x))
-            .collect();
-        let values = coarse.values_at(true, &points);
         let mut solver = Electrostatics::new_with_data_values(
             patch.mesh.clone(),
             coarse.eps_c(),
-            &pe,
-            &values,
+            pe,
+            values,
             &[],
             potential,
         )
         .map_err(err)?;
         solver.solve(false).map_err(err)?;
         let free_phi = solver.phi.clone();
-        let interior = patch.interior_nodes(&mesh, self.options.factor);
+        let interior = patch.interior_nodes(mesh, self.options.factor);
         Ok(PatchState {
             patch,
             solver,
