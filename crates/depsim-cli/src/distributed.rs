@@ -517,7 +517,7 @@ fn particle_forces(
             let solved = with.phi.clone();
             let mut coarse = depsim_mpi::shells::SlabCoarse {
                 with,
-                free: &free.parts[0],
+                free: &free.parts[0].phi,
                 spheres: spheres.to_vec(),
                 eps_c,
                 comm,

@@ -38,8 +38,9 @@ use std::time::Instant;
 pub struct SlabMst {
     /// The potential with the particles (moving; its source the patches' defects).
     pub with: DistributedPotential,
-    /// The particle-free potential and its field recovered on this rank's slab.
-    free: DistributedPotential,
+    /// The particle-free potential at the local nodes and its field recovered on this
+    /// rank's slab (its solver dropped).
+    free: Vec<f64>,
     field0: SlabField,
     patches: PatchForces,
     forces: ElectricForces,
@@ -55,7 +56,8 @@ pub struct SlabMst {
 
 impl SlabMst {
     /// The stage of `present`'s particles at their positions there, the particle-free
-    /// potential `free` (solved, on the same slabs) with its field `field0`; the potential
+    /// potential `free` (solved, on the same slabs: only its values are kept) with its field
+    /// `field0`; the potential
     /// with the particles solved unless `resume` (the checkpoint brings it). Collective.
     pub fn new(
         present: &Scenario,
@@ -85,7 +87,7 @@ impl SlabMst {
         let with = Self::potential(present, &options, !resume, comm)?;
         Ok(SlabMst {
             with,
-            free,
+            free: free.phi,
             field0,
             patches,
             forces,

@@ -31,8 +31,8 @@ use depsim::mesh::Mesh;
 pub struct SlabCoarse<'a> {
     /// The potential with the particles (the coarse one the patches correct).
     pub with: &'a mut DistributedPotential,
-    /// The particle-free potential.
-    pub free: &'a DistributedPotential,
+    /// The particle-free potential on the same slabs (local nodes, ghosts current).
+    pub free: &'a [f64],
     /// The particles, in the device's coordinates.
     pub spheres: Vec<Sphere>,
     /// The liquid's relative permittivity.
@@ -46,7 +46,7 @@ impl<'a> SlabCoarse<'a> {
     /// (`DistributedPotential::for_moving_particles`), its spheres those it has.
     pub fn moving(
         with: &'a mut DistributedPotential,
-        free: &'a DistributedPotential,
+        free: &'a [f64],
         eps_c: f64,
         comm: &'a mut SlabComm,
     ) -> SlabCoarse<'a> {
@@ -100,7 +100,7 @@ impl CoarsePotential for SlabCoarse<'_> {
         // of them summed, and this rank's share taken back.
         let flat: Vec<f64> = xs.iter().flatten().copied().collect();
         let (all, start) = self.comm.all_gather(&flat);
-        let v = if free { &self.free.phi } else { &self.with.phi };
+        let v = if free { self.free } else { &self.with.phi };
         let mut out: Vec<f64> = all
             .chunks_exact(3)
             .map(|x| self.owned_value(v, [x[0], x[1], x[2]]))
@@ -198,11 +198,7 @@ impl CoarsePotential for SlabCoarse<'_> {
         for w in &windows {
             let n = w.nodes.len();
             w.add_owned(&self.with.slab, &self.with.phi, &mut values[at..at + n]);
-            w.add_owned(
-                &self.free.slab,
-                &self.free.phi,
-                &mut values[at + n..at + 2 * n],
-            );
+            w.add_owned(&self.with.slab, self.free, &mut values[at + n..at + 2 * n]);
             at += 2 * n;
         }
         self.comm.sum(&mut values);
