@@ -28,7 +28,6 @@ use depsim::checkpoint::Checkpoint;
 use depsim::forces::{ElectricForces, MstMethod, MstOptions};
 use depsim::linalg::vec3::{norm, sub};
 use depsim::particles::{RigidBody, Wrench};
-use depsim::resources::{check_memory, FLOW_RUN_BYTES_PER_NODE, RUN_BYTES_PER_NODE};
 use depsim::scenario::{ForceModel, Particle, Scenario};
 use depsim::simulation::{
     body_of_values, body_values, check_motion, checkpoint_departures, checkpoint_injections,
@@ -139,14 +138,7 @@ impl RunParticles {
             }
             (_, field) if mst_run && rank == 0 => {
                 // Rank 0 holds the serial potentials (the particle-free one and the one with
-                // the particles): the serial run's memory less its flow solver's.
-                let per_node = RUN_BYTES_PER_NODE - FLOW_RUN_BYTES_PER_NODE;
-                check_memory(
-                    sc,
-                    per_node,
-                    "run on MPI ranks (rank 0's Maxwell-stress potentials)",
-                )
-                .map_err(AppError::input)?;
+                // the particles; `mpi_run` counts their memory in its check).
                 let stage = ElectricStage::new(sc, !resume).map_err(|e| match e {
                     depsim::simulation::SetupError::Input(m) => AppError::input(m),
                     other => AppError::failed(other.to_string()),

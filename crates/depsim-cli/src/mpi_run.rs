@@ -45,6 +45,10 @@ use depsim::checkpoint::{self, Checkpoint};
 use depsim::electrostatics::PotentialOptions;
 use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
+use depsim::resources::{
+    available_bytes, check_machine_memory, FLOW_RUN_BYTES_PER_NODE,
+    MPI_MST_RUN_BYTES_PER_LOCAL_NODE, MPI_RUN_BYTES_PER_LOCAL_NODE, RUN_BYTES_PER_NODE,
+};
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
 use depsim_mpi::field::SlabField;
@@ -379,6 +383,37 @@ fn save(
     Ok(())
 }
 
+/// Whether the run fits the memory of every machine (collective): each rank's estimate (its
+/// local P2 nodes at [`MPI_RUN_BYTES_PER_LOCAL_NODE`], or [`MPI_MST_RUN_BYTES_PER_LOCAL_NODE`]
+/// with the Maxwell stress on the slabs; rank 0's serial Maxwell-stress stage adds the serial
+/// run's memory less its flow solver's for every global node) summed over the ranks sharing
+/// a machine, against what that machine has. A decomposition the slabs refuse is left to
+/// their set-up's message.
+fn machine_memory(
+    sc: &Scenario,
+    comm: &mut SlabComm,
+    slab_mst: bool,
+    rank0_mst: bool,
+) -> Result<(), AppError> {
+    let (rank, size) = comm.rank_size();
+    let Ok(slab) = depsim_mpi::slab::Slab::new(sc.domain.cells, size, rank) else {
+        return Ok(());
+    };
+    let local = slab.local_dims().iter().product::<usize>() as f64;
+    let per_node = if slab_mst {
+        MPI_MST_RUN_BYTES_PER_LOCAL_NODE
+    } else {
+        MPI_RUN_BYTES_PER_LOCAL_NODE
+    };
+    let mut need = local * per_node;
+    if rank0_mst && rank == 0 {
+        need += slab.global_counts().0 as f64 * (RUN_BYTES_PER_NODE - FLOW_RUN_BYTES_PER_NODE);
+    }
+    let (need, ranks) = comm.machine_sum(need);
+    let (nodes, _) = comm.machine_sum(local);
+    check_machine_memory(sc, need, ranks, nodes, available_bytes()).map_err(AppError::input)
+}
+
 fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Result<(), AppError> {
     let t_start = Instant::now();
     let universe =
@@ -421,6 +456,11 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         Ok(())
     };
     agree(&mut comm, checked)?;
+    let has_particles = !(sc.particles.is_empty() && sc.injections.is_empty());
+    let slab_mst = has_particles && mpi_particles::mst_on_slabs(sc);
+    let rank0_mst = has_particles && sc.solver.force == ForceModel::Mst && !slab_mst;
+    let fits = machine_memory(sc, &mut comm, slab_mst, rank0_mst);
+    agree(&mut comm, fits)?;
 
     // The particle-free potential (the serial run's, and the PD force's field): a real
     // field's, or the real and imaginary parts of an AC one; then the flow. With the Maxwell
@@ -428,9 +468,6 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     // AC field, or by another rule than the patch method, rank 0's serial electric stage
     // solves the potentials itself; without an electric force there is none, as in the
     // serial run.
-    let has_particles = !(sc.particles.is_empty() && sc.injections.is_empty());
-    let slab_mst = has_particles && mpi_particles::mst_on_slabs(sc);
-    let rank0_mst = has_particles && sc.solver.force == ForceModel::Mst && !slab_mst;
     let force = sc.solver.force != ForceModel::None;
     let potential = if !sc.electrodes.is_empty() && force && !rank0_mst {
         let mut free = sc.clone();

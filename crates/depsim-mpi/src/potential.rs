@@ -138,6 +138,17 @@ impl SlabComm {
         (all, displs[rank] as usize)
     }
 
+    /// `v` summed over the ranks on this rank's machine (those sharing its memory), and how
+    /// many they are.
+    pub fn machine_sum(&mut self, v: f64) -> (f64, usize) {
+        let machine = self.cart.split_shared(self.cart.rank());
+        let mut out = [0.0; 2];
+        machine.all_reduce_into(&[v, 1.0][..], &mut out[..], SystemOperation::sum());
+        self.reduce_bytes += 16;
+        self.reductions += 1;
+        (out[0], out[1] as usize)
+    }
+
     /// The largest of `v` over all ranks.
     pub fn max(&mut self, v: f64) -> f64 {
         let mut out = 0.0;

@@ -38,6 +38,55 @@ pub fn available_bytes() -> Option<f64> {
         .map(|kb| kb * 1024.0)
 }
 
+/// Measured peak memory per local P2 node (owned and ghosts) of a rank of `depsim run` on MPI
+/// ranks without the Maxwell stress on the slabs (the distributed flow, the particle-free
+/// potential solved once, the particles replicated): 240-254 MB at 70,785-75,141 local nodes
+/// (the channel at 64x16x16 on 2 ranks, PD), 3.4 kB; with a margin.
+pub const MPI_RUN_BYTES_PER_LOCAL_NODE: f64 = 4.5e3;
+/// As [`MPI_RUN_BYTES_PER_LOCAL_NODE`] with the Maxwell stress on the slabs (the potential
+/// with the particles and its assembly, the particle-free one's values and field, the
+/// patches): 381 / 386 MB at 70,785 / 75,141 local nodes on 2 ranks and 207-216 MB at
+/// 35,937-40,293 on 4 (the channel at 64x16x16 with two particles), 5.1-5.4 kB; with a margin.
+pub const MPI_MST_RUN_BYTES_PER_LOCAL_NODE: f64 = 6.5e3;
+
+/// Refuse a run on MPI ranks whose ranks on one machine would together need more memory than
+/// it has: `need` is the sum of their estimates (bytes), `ranks` how many share the machine,
+/// `nodes` their local P2 nodes; `available` what the machine has ([`available_bytes`]).
+pub fn check_machine_memory(
+    sc: &Scenario,
+    need: f64,
+    ranks: usize,
+    nodes: f64,
+    available: Option<f64>,
+) -> Result<(), String> {
+    let Some(have) = available else {
+        return Ok(());
+    };
+    if need > have {
+        let c = sc.domain.cells;
+        return Err(format!(
+            "domain.cells = [{}, {}, {}]: `depsim run` on MPI ranks needs about {} on a machine running {ranks} of its ranks ({} local P2 nodes) but {} are available; use more machines or fewer cells",
+            c[0],
+            c[1],
+            c[2],
+            size_text(need),
+            nodes as u64,
+            size_text(have)
+        ));
+    }
+    Ok(())
+}
+
+/// Bytes as GiB, or as MiB below one GiB.
+fn size_text(bytes: f64) -> String {
+    let gib = bytes / 1024f64.powi(3);
+    if gib >= 1.0 {
+        format!("{gib:.1} GiB")
+    } else {
+        format!("{:.0} MiB", bytes / 1024f64.powi(2))
+    }
+}
+
 /// Refuse a scenario whose mesh would need more memory than the machine has (the message
 /// names `domain.cells`, the estimate and what is available).
 pub fn check_memory(sc: &Scenario, bytes_per_node: f64, command: &str) -> Result<(), String> {
