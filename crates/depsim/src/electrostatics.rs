@@ -457,11 +457,6 @@ impl ParticleAssembly {
         }
     }
 
-    /// The matrix's pattern (its values those of the set-up, before elimination).
-    pub fn pattern(&self) -> &Csr {
-        &self.pattern.matrix
-    }
-
     /// The particles moved to `spheres`: the rows of every node of the cells touched by the
     /// previous or the new spheres are gathered again (sorted, returned).
     pub fn move_particles(
