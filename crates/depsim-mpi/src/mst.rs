@@ -274,7 +274,8 @@ impl SlabMst {
         let n = slab.global_counts().0;
         match c.array_len("phi") {
             Some(k) if k == n => {}
-            k => return Err(format!("phi: {k:?} values for the mesh's {n} nodes")),
+            Some(k) => return Err(format!("phi: {k} values for the mesh's {n} nodes")),
+            None => return Err("no potential with the particles (\"phi\")".into()),
         }
         for (g0, ls) in global_runs(0..self.with.phi.len(), |l| slab.global_node(l)) {
             let len = ls.len();
