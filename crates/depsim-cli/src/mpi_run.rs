@@ -409,9 +409,8 @@ fn machine_memory(
     if rank0_mst && rank == 0 {
         need += slab.global_counts().0 as f64 * (RUN_BYTES_PER_NODE - FLOW_RUN_BYTES_PER_NODE);
     }
-    let (need, ranks) = comm.machine_sum(need);
-    let (nodes, _) = comm.machine_sum(local);
-    check_machine_memory(sc, need, ranks, nodes, available_bytes()).map_err(AppError::input)
+    let (sums, ranks) = comm.machine_sum(&[need, local]);
+    check_machine_memory(sc, sums[0], ranks, sums[1], available_bytes()).map_err(AppError::input)
 }
 
 fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Result<(), AppError> {

@@ -9,7 +9,10 @@
 //! moved one warm, from the last position's solution) must agree at every owned node to
 //! `bound` of the largest |phi|. Rank 0 prints the largest differences.
 //!
-//! `move_check SCENARIO [moves] [rtol] [bound]` (defaults 6, 1e-12 and 1e-9).
+//! With `rebuild` the coarse levels and the coarse grid are rebuilt at every move
+//! (`rebuild_coarse_on_update`).
+//!
+//! `move_check SCENARIO [moves] [rtol] [bound] [rebuild]` (defaults 6, 1e-12 and 1e-9).
 
 use depsim::electrostatics::{scenario_spheres, PotentialOptions};
 use depsim::scenario::Scenario;
@@ -29,9 +32,11 @@ fn main() {
     let mut sc = Scenario::from_toml_str(&std::fs::read_to_string(path).expect("the scenario"))
         .expect("a scenario");
     assert!(!sc.particles.is_empty(), "{path}: no particles to move");
+    let rebuild = args.get(4).is_some_and(|a| a == "rebuild");
     let opts = PotentialOptions {
         rtol,
         max_iter: 2000,
+        rebuild_coarse_on_update: rebuild,
         ..PotentialOptions::default()
     };
     let mut moved = DistributedPotential::for_moving_particles(&sc, opts.clone(), &mut comm)
@@ -95,8 +100,13 @@ fn main() {
     let rows = comm.max(rows_changed as f64);
     if rank == 0 {
         println!(
-            "{size} ranks: {moves} moves ({rows} rows changed on the busiest rank), phi within \
-             {worst_phi:.2e} (bound {bound:e})"
+            "{size} ranks{}: {moves} moves ({rows} rows changed on the busiest rank), phi within \
+             {worst_phi:.2e} (bound {bound:e})",
+            if rebuild {
+                ", coarse levels rebuilt"
+            } else {
+                ""
+            }
         );
     }
     assert!(rows > 0.0, "no row changed: the particles did not move");

@@ -118,14 +118,7 @@ impl SlabComm {
         let mut counts = vec![0i32; size];
         self.cart
             .all_gather_into(&(v.len() as i32), &mut counts[..]);
-        let displs: Vec<i32> = counts
-            .iter()
-            .scan(0, |a, &c| {
-                let d = *a;
-                *a += c;
-                Some(d)
-            })
-            .collect();
+        let displs = displacements(&counts, 1);
         let total: usize = counts.iter().map(|&c| c as usize).sum();
         let mut all = vec![0.0; total];
         self.cart.all_gather_varcount_into(
@@ -138,15 +131,17 @@ impl SlabComm {
         (all, displs[rank] as usize)
     }
 
-    /// `v` summed over the ranks on this rank's machine (those sharing its memory), and how
-    /// many they are.
-    pub fn machine_sum(&mut self, v: f64) -> (f64, usize) {
+    /// `v` summed over the ranks on this rank's machine (those sharing its memory), element
+    /// by element, and how many they are.
+    pub fn machine_sum(&mut self, v: &[f64]) -> (Vec<f64>, usize) {
         let machine = self.cart.split_shared(self.cart.rank());
-        let mut out = [0.0; 2];
-        machine.all_reduce_into(&[v, 1.0][..], &mut out[..], SystemOperation::sum());
-        self.reduce_bytes += 16;
+        let local: Vec<f64> = v.iter().copied().chain([1.0]).collect();
+        let mut out = vec![0.0; local.len()];
+        machine.all_reduce_into(&local[..], &mut out[..], SystemOperation::sum());
+        self.reduce_bytes += 8 * local.len() as u64;
         self.reductions += 1;
-        (out[0], out[1] as usize)
+        let ranks = out.pop().expect("the count") as usize;
+        (out, ranks)
     }
 
     /// The largest of `v` over all ranks.
@@ -253,16 +248,7 @@ pub fn gather_rows_on_root(
     if rank == 0 {
         let mut counts = vec![0i32; size];
         root.gather_into_root(&n, &mut counts[..]);
-        let displs = |k: i32| -> Vec<i32> {
-            counts
-                .iter()
-                .scan(0, |a, &c| {
-                    let d = *a;
-                    *a += k * c;
-                    Some(d)
-                })
-                .collect()
-        };
+        let displs = |k: i32| displacements(&counts, k);
         let total: usize = counts.iter().map(|&c| c as usize).sum();
         let (mut gi, mut gv) = (vec![0u64; total], vec![0.0; per * total]);
         root.gather_varcount_into_root(
@@ -309,6 +295,18 @@ fn block_index(n: usize, nodes: &[usize]) -> Vec<u32> {
     to_block
 }
 
+/// Where each rank's part starts in a gathered vector of `k * counts[r]` values from rank `r`.
+fn displacements(counts: &[i32], k: i32) -> Vec<i32> {
+    counts
+        .iter()
+        .scan(0, |a, &c| {
+            let d = *a;
+            *a += k * c;
+            Some(d)
+        })
+        .collect()
+}
+
 /// The block of the rows `nodes` (local indices, in the block's order) of `a`: columns off the
 /// block dropped, the rows and columns of `held` (a Dirichlet plane) reduced to the diagonal.
 pub(crate) fn block_of(a: &Csr, nodes: &[usize], held: &[bool]) -> Csr {
@@ -330,6 +328,30 @@ pub(crate) fn block_of(a: &Csr, nodes: &[usize], held: &[bool]) -> Csr {
         block.row_ptr.push(block.col_idx.len());
     }
     block
+}
+
+/// The coarse correction of the potential's preconditioner from the owned rows of `a` on
+/// `slab` (`fixed`: the local Dirichlet nodes), its factor of the form `form`: the coarse grid
+/// of at most [`POTENTIAL_COARSE_MAX_VERTICES`] vertices of the global mesh's `cells`.
+fn potential_coarse(
+    a: &Csr,
+    slab: &Slab,
+    cells: [usize; 3],
+    fixed: &[bool],
+    form: CoarseForm,
+    comm: &mut SlabComm,
+) -> Result<Coarse, String> {
+    let grid = CoarseGrid::at_most(cells, POTENTIAL_COARSE_MAX_VERTICES);
+    let rows = grid.interpolation(slab, fixed.to_vec());
+    Coarse::new(
+        a,
+        &slab.owned_runs(),
+        rows,
+        grid.vertices(),
+        |i| i,
+        form,
+        comm,
+    )
 }
 
 /// Scratch of the halo exchange.
@@ -612,7 +634,8 @@ pub struct DistributedPotential {
     pub offset: f64,
     a: Csr,
     b: Vec<f64>,
-    fixed: Vec<bool>,
+    /// The electrodes' Dirichlet data on the local nodes.
+    bc: Dirichlet,
     runs: Vec<Range<usize>>,
     halo: Halo,
     /// The preconditioner: the V-cycle of the owned block, on the owned mesh's numbering.
@@ -653,12 +676,11 @@ pub type PhiRuns = Vec<(usize, Vec<f64>)>;
 /// column, value) pairs and its right-hand side.
 pub type OwnedRow = (usize, Vec<(usize, f64)>, f64);
 
-/// What [`DistributedPotential::set_particles`] needs: the local assembly and the Dirichlet
-/// data it eliminates, each local node's row in the owned block, the plane the block holds
+/// What [`DistributedPotential::set_particles`] needs: the local assembly, each local node's
+/// row in the owned block, the plane the block holds
 /// fixed, and the particles (device coordinates) as the matrix has them.
 struct Moving {
     asm: ParticleAssembly,
-    bc: Dirichlet,
     to_block: Vec<u32>,
     held: Vec<bool>,
     spheres: Vec<Sphere>,
@@ -752,20 +774,9 @@ impl DistributedPotential {
             .map_err(|e| e.to_string())?;
 
         let coarse = if size > 1 {
-            let grid = CoarseGrid::at_most(global.cells(), POTENTIAL_COARSE_MAX_VERTICES);
-            let rows = grid.interpolation(&slab, bc.fixed.clone());
-            let n = grid.vertices();
             Some(
-                Coarse::new(
-                    &a,
-                    &slab.owned_runs(),
-                    rows,
-                    n,
-                    |i| i,
-                    CoarseForm::Auto,
-                    comm,
-                )
-                .map_err(|e| format!("potential set-up: {e}"))?,
+                potential_coarse(&a, &slab, global.cells(), &bc.fixed, CoarseForm::Auto, comm)
+                    .map_err(|e| format!("potential set-up: {e}"))?,
             )
         } else {
             None
@@ -781,7 +792,6 @@ impl DistributedPotential {
                 to_block: block_index(nl, &block_nodes),
                 held: ghost_top,
                 spheres: device_spheres,
-                bc: bc.clone(),
             })
         });
         Ok(DistributedPotential {
@@ -793,7 +803,7 @@ impl DistributedPotential {
             offset,
             a,
             b,
-            fixed: bc.fixed,
+            bc,
             mg,
             block_nodes,
             coarse,
@@ -841,14 +851,13 @@ impl DistributedPotential {
             ));
         }
         let sparse = matches!(co.factor, CoarseFactor::Sparse(..));
-        let grid = CoarseGrid::at_most(self.global.cells(), POTENTIAL_COARSE_MAX_VERTICES);
-        let rows = grid.interpolation(&self.slab, self.fixed.clone());
         let form = if sparse {
             CoarseForm::Dense
         } else {
             CoarseForm::Sparse
         };
-        let mut other = Coarse::new(&self.a, &self.runs, rows, n, |i| i, form, comm)?;
+        let cells = self.global.cells();
+        let mut other = potential_coarse(&self.a, &self.slab, cells, &self.bc.fixed, form, comm)?;
         let nl = self.phi.len();
         // A residual that is not smooth: a fixed pseudo-random value at each global node.
         let r: Vec<f64> = (0..nl)
@@ -936,7 +945,7 @@ impl DistributedPotential {
     /// `z = M r` on the owned nodes: the owned block's V-cycle.
     fn block(&mut self, r: &[f64], z: &mut [f64]) {
         for (k, &l) in self.block_nodes.iter().enumerate() {
-            self.block_r[k] = if self.fixed[l] { 0.0 } else { r[l] };
+            self.block_r[k] = if self.bc.fixed[l] { 0.0 } else { r[l] };
         }
         let t = Instant::now();
         self.mg.apply(&self.block_r, &mut self.block_z);
@@ -1015,6 +1024,36 @@ impl DistributedPotential {
         spheres: &[Sphere],
         comm: &mut SlabComm,
     ) -> Result<usize, String> {
+        let local = self.move_rows(spheres);
+        // The move itself has no collective: whether it failed anywhere is agreed on first.
+        if comm.max(f64::from(u8::from(local.is_err()))) > 0.0 {
+            return Err(local
+                .err()
+                .unwrap_or_else(|| "failed on another rank".into()));
+        }
+        if self.options.rebuild_coarse_on_update {
+            self.mg
+                .refresh(true)
+                .map_err(|e| format!("multigrid refresh: {e}"))?;
+            if self.coarse.is_some() {
+                let cells = self.global.cells();
+                let co = potential_coarse(
+                    &self.a,
+                    &self.slab,
+                    cells,
+                    &self.bc.fixed,
+                    CoarseForm::Auto,
+                    comm,
+                )?;
+                self.coarse = Some(co);
+            }
+        }
+        local
+    }
+
+    /// This rank's part of [`DistributedPotential::set_particles`]: the rows re-assembled and
+    /// re-eliminated, the block's rows rewritten and its fine level updated.
+    fn move_rows(&mut self, spheres: &[Sphere]) -> Result<usize, String> {
         let m = self
             .moving
             .as_deref_mut()
@@ -1024,7 +1063,7 @@ impl DistributedPotential {
             .asm
             .move_particles(&self.mesh, self.eps_c, &local, &self.options);
         for &i in &rows {
-            self.b[i] = m.asm.eliminate_row(&m.bc, i, &mut self.a.vals);
+            self.b[i] = m.asm.eliminate_row(&self.bc, i, &mut self.a.vals);
         }
         for &(i, v) in &self.source {
             if rows.binary_search(&i).is_ok() {
@@ -1051,25 +1090,6 @@ impl DistributedPotential {
             .fine_rows_changed(&block_rows)
             .map_err(|e| format!("multigrid update: {e}"))?;
         m.spheres = spheres.to_vec();
-        if self.options.rebuild_coarse_on_update {
-            self.mg
-                .refresh(true)
-                .map_err(|e| format!("multigrid refresh: {e}"))?;
-            if let Some(co) = &self.coarse {
-                let n = co.v.len();
-                let grid = CoarseGrid::at_most(self.global.cells(), POTENTIAL_COARSE_MAX_VERTICES);
-                let interp = grid.interpolation(&self.slab, self.fixed.clone());
-                self.coarse = Some(Coarse::new(
-                    &self.a,
-                    &self.runs,
-                    interp,
-                    n,
-                    |i| i,
-                    CoarseForm::Auto,
-                    comm,
-                )?);
-            }
-        }
         Ok(rows.len())
     }
 
@@ -1106,7 +1126,7 @@ impl DistributedPotential {
 
     /// Whether local node `l` is fixed (an electrode's).
     pub fn is_fixed(&self, l: usize) -> bool {
-        self.fixed[l]
+        self.bc.fixed[l]
     }
 
     /// Replace the extra nodal source added to the right-hand side (owned free local node,
@@ -1164,7 +1184,7 @@ impl DistributedPotential {
         let n = self.mesh.n_p2();
         if !warm {
             for (i, p) in self.phi.iter_mut().enumerate() {
-                if !self.fixed[i] {
+                if !self.bc.fixed[i] {
                     *p = 0.0;
                 }
             }
@@ -1176,7 +1196,7 @@ impl DistributedPotential {
         let mut norms = [0.0, 0.0];
         for run in &self.runs {
             for i in run.clone() {
-                norms[usize::from(self.fixed[i])] += self.b[i] * self.b[i];
+                norms[usize::from(self.bc.fixed[i])] += self.b[i] * self.b[i];
             }
         }
         comm.sum(&mut norms);
