@@ -125,15 +125,9 @@ impl SlabMst {
         diag: &mut MstDiagnostics,
     ) -> Result<(Vec<Wrench>, usize), String> {
         let t0 = Instant::now();
-        let moved = self.with.set_particles(&spheres_of(present, bodies), comm);
-        // The move has no collective: whether it failed anywhere is agreed on first.
-        let failed = comm.max(f64::from(u8::from(moved.is_err())));
-        if failed > 0.0 {
-            return Err(match moved {
-                Err(e) => format!("potential (particles moved): {e}"),
-                Ok(_) => "potential (particles moved): failed on another rank".into(),
-            });
-        }
+        self.with
+            .set_particles(&spheres_of(present, bodies), comm)
+            .map_err(|e| format!("potential (particles moved): {e}"))?;
         let info = self
             .with
             .solve_from(comm, true)
@@ -240,12 +234,7 @@ impl SlabMst {
     /// patch boxes and their potentials.
     pub fn save(&self, c: &mut Checkpoint) {
         let spheres = self.with.spheres().expect("a moving potential");
-        save_mst_state(
-            c,
-            spheres,
-            &self.gathered,
-            Some(self.gathered_patches.clone()),
-        );
+        save_mst_state(c, spheres, &self.gathered, Some(&self.gathered_patches));
     }
 
     /// The stage of checkpoint `c` (written on ranks or by the serial run) for `present`'s

@@ -60,12 +60,18 @@ impl<'a> SlabCoarse<'a> {
         }
     }
 
+    /// Whether this rank owns the cell of `loc` (on the global mesh).
+    fn owns(&self, loc: &depsim::mesh::Location) -> bool {
+        let slab = &self.with.slab;
+        slab.cells.contains(&loc.cell[slab.axis])
+    }
+
     /// This rank's part of the P2 interpolant of `v` (local) at `x`: the serial interpolation
     /// where the rank owns the cell holding `x` on the global mesh, 0 elsewhere.
     fn owned_value(&self, v: &[f64], x: [f64; 3]) -> f64 {
         let (global, slab) = (&self.with.global, &self.with.slab);
         let loc = locate_clamped(global, x);
-        if !slab.cells.contains(&loc.cell[slab.axis]) {
+        if !self.owns(&loc) {
             return 0.0;
         }
         interpolate_at(global, &loc, |n| {
@@ -110,9 +116,7 @@ impl CoarsePotential for SlabCoarse<'_> {
     }
 
     fn solves_here(&self, x: [f64; 3]) -> bool {
-        let (global, slab) = (&self.with.global, &self.with.slab);
-        slab.cells
-            .contains(&locate_clamped(global, x).cell[slab.axis])
+        self.owns(&locate_clamped(&self.with.global, x))
     }
 
     fn all_defects(&mut self, mine: Vec<(usize, Vec<(usize, f64)>)>) -> Vec<(usize, f64)> {

@@ -658,7 +658,7 @@ impl ElectricStage {
         if let Electric::Mst { es, patches } = &self.electric {
             c.push("phi", es.phi.clone());
             let snap = patches.as_deref().map(PatchForces::snapshot);
-            save_mst_state(c, &es.spheres, es.source(), snap);
+            save_mst_state(c, &es.spheres, es.source(), snap.as_deref());
         }
     }
 
@@ -1104,7 +1104,7 @@ pub fn save_mst_state(
     c: &mut Checkpoint,
     spheres: &[Sphere],
     source: &[(usize, f64)],
-    patches: Option<Vec<Option<PatchSnapshot>>>,
+    patches: Option<&[Option<PatchSnapshot>]>,
 ) {
     c.push(
         "mst_particles",
@@ -1116,11 +1116,11 @@ pub fn save_mst_state(
     if let Some(snap) = patches {
         // Each particle's patch box (coarse cells lo, hi; NaN: none yet) and potential.
         let mut boxes = Vec::with_capacity(6 * snap.len());
-        for (i, s) in snap.into_iter().enumerate() {
+        for (i, s) in snap.iter().enumerate() {
             match s {
                 Some((lo, hi, phi)) => {
-                    boxes.extend(lo.iter().chain(&hi).map(|&v| v as f64));
-                    c.push(&format!("patch_phi_{i}"), phi);
+                    boxes.extend(lo.iter().chain(hi).map(|&v| v as f64));
+                    c.push(&format!("patch_phi_{i}"), phi.clone());
                 }
                 None => boxes.extend([f64::NAN; 6]),
             }

@@ -928,15 +928,13 @@ impl PatchForces {
                 to_build.push((i, patch, phi));
             }
         }
-        let (mut ids, mut patches, mut phis) = (vec![], vec![], vec![]);
-        for (i, p, phi) in to_build {
-            ids.push(i);
-            patches.push(p);
-            phis.push(phi);
-        }
+        let (saved, patches): (Vec<_>, Vec<_>) = to_build
+            .into_iter()
+            .map(|(i, patch, phi)| ((i, phi), patch))
+            .unzip();
         let states = self.build_all(patches, coarse)?;
         let mut sizes = Ok(());
-        for ((i, mut st), phi) in ids.into_iter().zip(states).zip(phis) {
+        for ((i, phi), mut st) in saved.into_iter().zip(states) {
             if phi.len() != st.solver.phi.len() {
                 sizes = Err(ForceError(format!(
                     "patch potential of {} values for {} nodes",
@@ -973,22 +971,15 @@ impl PatchForces {
         }
         let values = coarse.values_at(true, &points);
         let mut at = 0;
-        let mut built = Ok(Vec::with_capacity(patches.len()));
-        for ((patch, pe), k) in patches.into_iter().zip(&electrodes).zip(counts) {
-            let data = &values[at..at + k];
-            at += k;
-            match self.build(patch, pe, data, coarse) {
-                Ok(st) => {
-                    if let Ok(b) = built.as_mut() {
-                        b.push(st);
-                    }
-                }
-                Err(e) => {
-                    built = Err(e);
-                    break;
-                }
-            }
-        }
+        let built = patches
+            .into_iter()
+            .zip(&electrodes)
+            .zip(counts)
+            .map(|((patch, pe), k)| {
+                at += k;
+                self.build(patch, pe, &values[at - k..at], coarse)
+            })
+            .collect();
         agreed(coarse, built)
     }
 
