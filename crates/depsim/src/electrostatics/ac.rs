@@ -216,12 +216,8 @@ pub struct AcElectrostatics {
     pub eps_c: Complex,
     /// The particles as they are in the current matrix.
     pub spheres: Vec<LossySphere>,
-    /// K' and K'' with the Dirichlet nodes eliminated (K'' has empty Dirichlet rows).
-    kr: Csr,
-    ks: Csr,
-    /// Right-hand side [f; g] of the conjugate block system.
-    b: Vec<f64>,
-    fixed: Vec<bool>,
+    /// The conjugate block system (K', K'' eliminated, [f; g], the fixed nodes).
+    sys: AcSystem,
     /// Multigrid of K' + K''.
     mg: Multigrid,
     /// Real part of the potential at the P2 nodes (V).
@@ -230,20 +226,8 @@ pub struct AcElectrostatics {
     pub phi_im: Vec<f64>,
     /// Wall-clock seconds of the set-up phases.
     pub setup: SetupTimes,
-    /// Cells touched by the particles (sorted) and their pair values of K' and K''.
-    cut_cells: Vec<usize>,
-    cut_vr: Vec<Vec<f64>>,
-    cut_vs: Vec<Vec<f64>>,
-    /// What re-assembles the rows a move changes: the cell reference, the scatter, the
-    /// pattern and the raw (not eliminated) values of K' and K'', the Dirichlet data of
-    /// x = Re phi and y = -Im phi.
-    reference: CellReference,
-    scatter: Scatter,
-    pattern: P2Pattern,
-    raw_r: Vec<f64>,
-    raw_s: Vec<f64>,
-    bc_x: Dirichlet,
-    bc_y: Dirichlet,
+    /// What re-assembles the rows a move changes.
+    asm: AcAssembly,
     /// Whether the potential is a solution (or a checkpoint's): a warm start starts from it.
     solved: bool,
     /// Boxes around the particles moved since the last solve, for the local correction, and
@@ -422,6 +406,252 @@ fn lossy_cut_cell_values(
     (cells, vr, vs)
 }
 
+/// The Dirichlet data of the conjugate system's unknowns x = Re phi and y = -Im phi on
+/// `mesh` from the electrodes' phasors `V e^{j phase}`; an electrode whose voltage is NaN takes
+/// its nodal values from `phi_d(x)`.
+pub fn phasor_dirichlet(
+    mesh: &Mesh,
+    electrodes: &[AcElectrode],
+    phi_d: &dyn Fn([f64; 3]) -> Complex,
+) -> Result<(Dirichlet, Dirichlet), FieldError> {
+    let part = |f: &dyn Fn(f64, f64) -> f64| -> Dirichlet {
+        let patches: Vec<ElectrodePatch> = electrodes
+            .iter()
+            .map(|e| {
+                let ph = e.phase_deg.to_radians();
+                let mut p = e.patch.clone();
+                if !p.voltage.is_nan() {
+                    p.voltage = f(p.voltage * ph.cos(), p.voltage * ph.sin());
+                }
+                p
+            })
+            .collect();
+        electrode_dirichlet(mesh, &patches)
+    };
+    let mut bx = part(&|re, _| re);
+    let mut by = part(&|_, im| -im);
+    if bx.count() == 0 {
+        return Err(FieldError::Input(
+            "electrodes: no mesh node lies on any electrode".into(),
+        ));
+    }
+    for i in 0..mesh.n_p2() {
+        if bx.fixed[i] && bx.value[i].is_nan() {
+            let v = phi_d(mesh.p2_point(i));
+            bx.value[i] = v.re;
+            by.value[i] = -v.im;
+        }
+    }
+    Ok((bx, by))
+}
+
+/// The conjugate block system on the nodes of a mesh (module documentation): K' and K'' with
+/// the Dirichlet nodes eliminated (K'' empty on the fixed rows), the right-hand side [f; g],
+/// and which nodes are fixed.
+pub struct AcSystem {
+    /// K', eliminated.
+    pub kr: Csr,
+    /// K'', eliminated, its fixed rows zero.
+    pub ks: Csr,
+    /// [f; g]: twice the nodes.
+    pub b: Vec<f64>,
+    /// The Dirichlet nodes.
+    pub fixed: Vec<bool>,
+}
+
+/// The raw K' and K'' of a mesh with its lossy particles, before the Dirichlet elimination,
+/// and what assembled them: kept by [`AcElectrostatics`] (and by a solver that holds a part
+/// of a mesh, `depsim-mpi`) to re-assemble the rows a move of the particles changes.
+pub struct AcAssembly {
+    reference: CellReference,
+    scatter: Scatter,
+    pattern: P2Pattern,
+    raw_r: Vec<f64>,
+    raw_s: Vec<f64>,
+    /// Cells touched by the particles (sorted) and their pair values of K' and K''.
+    cut_cells: Vec<usize>,
+    cut_vr: Vec<Vec<f64>>,
+    cut_vs: Vec<Vec<f64>>,
+    eps_c: Complex,
+    /// The Dirichlet data of x = Re phi and of y = -Im phi.
+    pub bc_x: Dirichlet,
+    /// See `bc_x`.
+    pub bc_y: Dirichlet,
+}
+
+impl AcAssembly {
+    /// Pattern, cut cells, the gather assembly of K' and K'' on `mesh` with the liquid
+    /// `eps_c` and the particles `spheres`, and the system with the Dirichlet data `bx`, `by`
+    /// (of x and y) eliminated; the seconds of the pattern, the assembly and the elimination
+    /// into `setup`.
+    pub fn new(
+        mesh: &Mesh,
+        eps_c: Complex,
+        bx: Dirichlet,
+        by: Dirichlet,
+        spheres: &[LossySphere],
+        options: &PotentialOptions,
+        setup: &mut SetupTimes,
+    ) -> (AcAssembly, AcSystem) {
+        let t = Instant::now();
+        let reference = CellReference::new();
+        let scatter = Scatter::new(&reference);
+        let pattern = P2Pattern::new(mesh, &reference);
+        setup.pattern = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let (cut_cells, vr, vs) = lossy_cut_cell_values(
+            mesh,
+            &reference,
+            eps_c,
+            spheres,
+            options.cut_depth,
+            options.laminate,
+        );
+        let nnz = pattern.matrix.nnz();
+        let (mut raw_r, mut raw_s) = (vec![0.0; nnz], vec![0.0; nnz]);
+        assembly::assemble_rows(
+            mesh,
+            &pattern,
+            &scatter,
+            &reference,
+            &mut raw_r,
+            None,
+            |c| contribution(mesh, &cut_cells, &vr, eps_c.re, c),
+        );
+        assembly::assemble_rows(
+            mesh,
+            &pattern,
+            &scatter,
+            &reference,
+            &mut raw_s,
+            None,
+            |c| contribution(mesh, &cut_cells, &vs, -eps_c.im, c),
+        );
+        setup.assembly = t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let n = mesh.n_p2();
+        let zero = vec![0.0; n];
+        let a = &pattern.matrix;
+        let mut kr = a.clone();
+        let mut ks = a.clone();
+        let (mut brx, mut bry, mut bsx, mut bsy) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        assembly::eliminate_dirichlet(a, &raw_r, &zero, &bx, &mut kr.vals, &mut brx);
+        assembly::eliminate_dirichlet(a, &raw_r, &zero, &by, &mut kr.vals, &mut bry);
+        assembly::eliminate_dirichlet(a, &raw_s, &zero, &bx, &mut ks.vals, &mut bsx);
+        assembly::eliminate_dirichlet(a, &raw_s, &zero, &by, &mut ks.vals, &mut bsy);
+        let fixed = bx.fixed.clone();
+        for i in 0..n {
+            if fixed[i] {
+                for pos in a.row_ptr[i]..a.row_ptr[i + 1] {
+                    ks.vals[pos] = 0.0;
+                }
+            }
+        }
+        // Free rows: f = -K' x_d + K'' y_d, g = -K'' x_d - K' y_d; fixed rows: K'_ii x = K'_ii x_d,
+        // K'_ii y = K'_ii y_d.
+        let mut b = vec![0.0; 2 * n];
+        for i in 0..n {
+            if fixed[i] {
+                b[i] = brx[i];
+                b[n + i] = bry[i];
+            } else {
+                b[i] = brx[i] - bsy[i];
+                b[n + i] = bsx[i] + bry[i];
+            }
+        }
+        setup.dirichlet = t.elapsed().as_secs_f64();
+        let asm = AcAssembly {
+            reference,
+            scatter,
+            pattern,
+            raw_r,
+            raw_s,
+            cut_cells,
+            cut_vr: vr,
+            cut_vs: vs,
+            eps_c,
+            bc_x: bx,
+            bc_y: by,
+        };
+        (asm, AcSystem { kr, ks, b, fixed })
+    }
+
+    /// The particles moved to `spheres` (the same media): the rows of K' and K'' of every
+    /// node of the cells the previous or the new spheres touch gathered again and
+    /// re-eliminated into `sys`, with their right-hand sides. Returns those rows (sorted).
+    pub fn move_particles(
+        &mut self,
+        mesh: &Mesh,
+        spheres: &[LossySphere],
+        options: &PotentialOptions,
+        sys: &mut AcSystem,
+    ) -> Vec<usize> {
+        let eps_c = self.eps_c;
+        let (new_cells, vr, vs) = lossy_cut_cell_values(
+            mesh,
+            &self.reference,
+            eps_c,
+            spheres,
+            options.cut_depth,
+            options.laminate,
+        );
+        let rows = super::rows_of_cells(mesh, &self.cut_cells, &new_cells);
+        self.cut_cells = new_cells;
+        self.cut_vr = vr;
+        self.cut_vs = vs;
+        let cc = &self.cut_cells;
+        let (pattern, scatter, reference) = (&self.pattern, &self.scatter, &self.reference);
+        let (vr, vs) = (&self.cut_vr, &self.cut_vs);
+        assembly::assemble_rows(
+            mesh,
+            pattern,
+            scatter,
+            reference,
+            &mut self.raw_r,
+            Some(&rows),
+            |c| contribution(mesh, cc, vr, eps_c.re, c),
+        );
+        assembly::assemble_rows(
+            mesh,
+            pattern,
+            scatter,
+            reference,
+            &mut self.raw_s,
+            Some(&rows),
+            |c| contribution(mesh, cc, vs, -eps_c.im, c),
+        );
+        let a = &self.pattern.matrix;
+        let n = a.nrows;
+        let (bx, by) = (&self.bc_x, &self.bc_y);
+        for &i in &rows {
+            let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
+            let brx =
+                assembly::eliminate_row(a, &self.raw_r, 0.0, bx, i, &mut sys.kr.vals[s..e], s);
+            let bry = assembly::eliminated_rhs(a, &self.raw_r, 0.0, by, i);
+            if sys.fixed[i] {
+                sys.ks.vals[s..e].iter_mut().for_each(|v| *v = 0.0);
+                sys.b[i] = brx;
+                sys.b[n + i] = bry;
+            } else {
+                let bsx =
+                    assembly::eliminate_row(a, &self.raw_s, 0.0, bx, i, &mut sys.ks.vals[s..e], s);
+                let bsy = assembly::eliminated_rhs(a, &self.raw_s, 0.0, by, i);
+                sys.b[i] = brx - bsy;
+                sys.b[n + i] = bsx + bry;
+            }
+        }
+        rows
+    }
+
+    /// Whether cell `ci` is touched by a particle.
+    pub fn touches(&self, ci: usize) -> bool {
+        self.cut_cells.binary_search(&ci).is_ok()
+    }
+}
+
 /// The block matrix `[K', -K''; K'', K']` of the conjugate system on `[x; y]`; K' and K'' share
 /// one pattern, and each row is the two matrices' row products (the same bits as two separate
 /// products added).
@@ -553,114 +783,22 @@ impl AcElectrostatics {
         check_spheres(spheres)?;
         let mut setup = SetupTimes::default();
         let t = Instant::now();
-        let reference = CellReference::new();
-        let scatter = Scatter::new(&reference);
-        let pattern = P2Pattern::new(&mesh, &reference);
-        setup.pattern = t.elapsed().as_secs_f64();
+        let (bx, by) = phasor_dirichlet(&mesh, electrodes, phi_d)?;
+        let dirichlet = t.elapsed().as_secs_f64();
+        let (asm, sys) = AcAssembly::new(&mesh, eps_c, bx, by, spheres, &options, &mut setup);
+        setup.dirichlet += dirichlet;
 
         let t = Instant::now();
-        let (cut_cells, vr, vs) = lossy_cut_cell_values(
-            &mesh,
-            &reference,
-            eps_c,
-            spheres,
-            options.cut_depth,
-            options.laminate,
-        );
-        let nnz = pattern.matrix.nnz();
-        let (mut raw_r, mut raw_s) = (vec![0.0; nnz], vec![0.0; nnz]);
-        assembly::assemble_rows(
-            &mesh,
-            &pattern,
-            &scatter,
-            &reference,
-            &mut raw_r,
-            None,
-            |c| contribution(&mesh, &cut_cells, &vr, eps_c.re, c),
-        );
-        assembly::assemble_rows(
-            &mesh,
-            &pattern,
-            &scatter,
-            &reference,
-            &mut raw_s,
-            None,
-            |c| contribution(&mesh, &cut_cells, &vs, -eps_c.im, c),
-        );
-        setup.assembly = t.elapsed().as_secs_f64();
-
-        let t = Instant::now();
-        let n = mesh.n_p2();
-        let part = |f: &dyn Fn(f64, f64) -> f64| -> Dirichlet {
-            let patches: Vec<ElectrodePatch> = electrodes
-                .iter()
-                .map(|e| {
-                    let ph = e.phase_deg.to_radians();
-                    let mut p = e.patch.clone();
-                    if !p.voltage.is_nan() {
-                        p.voltage = f(p.voltage * ph.cos(), p.voltage * ph.sin());
-                    }
-                    p
-                })
-                .collect();
-            electrode_dirichlet(&mesh, &patches)
-        };
-        // The conjugate system's unknowns: x = Re phi, y = -Im phi.
-        let mut bx = part(&|re, _| re);
-        let mut by = part(&|_, im| -im);
-        if bx.count() == 0 {
-            return Err(FieldError::Input(
-                "electrodes: no mesh node lies on any electrode".into(),
-            ));
-        }
-        for i in 0..n {
-            if bx.fixed[i] && bx.value[i].is_nan() {
-                let v = phi_d(mesh.p2_point(i));
-                bx.value[i] = v.re;
-                by.value[i] = -v.im;
-            }
-        }
-        let zero = vec![0.0; n];
-        let a = &pattern.matrix;
-        let mut kr = a.clone();
-        let mut ks = a.clone();
-        let (mut brx, mut bry, mut bsx, mut bsy) =
-            (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-        assembly::eliminate_dirichlet(a, &raw_r, &zero, &bx, &mut kr.vals, &mut brx);
-        assembly::eliminate_dirichlet(a, &raw_r, &zero, &by, &mut kr.vals, &mut bry);
-        assembly::eliminate_dirichlet(a, &raw_s, &zero, &bx, &mut ks.vals, &mut bsx);
-        assembly::eliminate_dirichlet(a, &raw_s, &zero, &by, &mut ks.vals, &mut bsy);
-        let fixed = bx.fixed.clone();
-        for i in 0..n {
-            if fixed[i] {
-                for pos in a.row_ptr[i]..a.row_ptr[i + 1] {
-                    ks.vals[pos] = 0.0;
-                }
-            }
-        }
-        // Free rows: f = -K' x_d + K'' y_d, g = -K'' x_d - K' y_d; fixed rows: K'_ii x = K'_ii x_d,
-        // K'_ii y = K'_ii y_d.
-        let mut b = vec![0.0; 2 * n];
-        for i in 0..n {
-            if fixed[i] {
-                b[i] = brx[i];
-                b[n + i] = bry[i];
-            } else {
-                b[i] = brx[i] - bsy[i];
-                b[n + i] = bsx[i] + bry[i];
-            }
-        }
-        setup.dirichlet = t.elapsed().as_secs_f64();
-
-        let t = Instant::now();
-        let mut sum = kr.clone();
+        let mut sum = sys.kr.clone();
         sum.vals
             .par_iter_mut()
-            .zip(ks.vals.par_iter())
+            .zip(sys.ks.vals.par_iter())
             .for_each(|(a, b)| *a += b);
-        let mg = build_multigrid(&mesh, sum, &bx, &options.multigrid)?;
+        let mg = build_multigrid(&mesh, sum, &asm.bc_x, &options.multigrid)?;
         setup.multigrid = t.elapsed().as_secs_f64();
 
+        let n = mesh.n_p2();
+        let (fixed, bx, by) = (&sys.fixed, &asm.bc_x, &asm.bc_y);
         let phi_re = (0..n)
             .map(|i| if fixed[i] { bx.value[i] } else { 0.0 })
             .collect();
@@ -673,24 +811,12 @@ impl AcElectrostatics {
             gmres: GmresParams::default(),
             eps_c,
             spheres: spheres.to_vec(),
-            kr,
-            ks,
-            b,
-            fixed,
+            sys,
             mg,
             phi_re,
             phi_im,
             setup,
-            cut_cells,
-            cut_vr: vr,
-            cut_vs: vs,
-            reference,
-            scatter,
-            pattern,
-            raw_r,
-            raw_s,
-            bc_x: bx,
-            bc_y: by,
+            asm,
             solved: false,
             moved: Vec::new(),
             local: Vec::new(),
@@ -769,61 +895,14 @@ impl AcElectrostatics {
     pub fn set_particles(&mut self, spheres: &[LossySphere]) -> Result<f64, FieldError> {
         let t = Instant::now();
         check_spheres(spheres)?;
-        let (new_cells, vr, vs) = lossy_cut_cell_values(
-            &self.mesh,
-            &self.reference,
-            self.eps_c,
-            spheres,
-            self.options.cut_depth,
-            self.options.laminate,
-        );
-        let rows = super::rows_of_cells(&self.mesh, &self.cut_cells, &new_cells);
-        self.cut_cells = new_cells;
-        self.cut_vr = vr;
-        self.cut_vs = vs;
-        let (mesh, cc, eps_c) = (&self.mesh, &self.cut_cells, self.eps_c);
-        let (pattern, scatter, reference) = (&self.pattern, &self.scatter, &self.reference);
-        let (vr, vs) = (&self.cut_vr, &self.cut_vs);
-        assembly::assemble_rows(
-            mesh,
-            pattern,
-            scatter,
-            reference,
-            &mut self.raw_r,
-            Some(&rows),
-            |c| contribution(mesh, cc, vr, eps_c.re, c),
-        );
-        assembly::assemble_rows(
-            mesh,
-            pattern,
-            scatter,
-            reference,
-            &mut self.raw_s,
-            Some(&rows),
-            |c| contribution(mesh, cc, vs, -eps_c.im, c),
-        );
-        let a = &self.pattern.matrix;
-        let n = a.nrows;
+        let rows = self
+            .asm
+            .move_particles(&self.mesh, spheres, &self.options, &mut self.sys);
         let (_, _, sum) = self.mg.fine_parts_mut();
+        let (kr, ks) = (&self.sys.kr, &self.sys.ks);
         for &i in &rows {
-            let (s, e) = (a.row_ptr[i], a.row_ptr[i + 1]);
-            let (bx, by) = (&self.bc_x, &self.bc_y);
-            let brx =
-                assembly::eliminate_row(a, &self.raw_r, 0.0, bx, i, &mut self.kr.vals[s..e], s);
-            let bry = assembly::eliminated_rhs(a, &self.raw_r, 0.0, by, i);
-            if self.fixed[i] {
-                self.ks.vals[s..e].iter_mut().for_each(|v| *v = 0.0);
-                self.b[i] = brx;
-                self.b[n + i] = bry;
-            } else {
-                let bsx =
-                    assembly::eliminate_row(a, &self.raw_s, 0.0, bx, i, &mut self.ks.vals[s..e], s);
-                let bsy = assembly::eliminated_rhs(a, &self.raw_s, 0.0, by, i);
-                self.b[i] = brx - bsy;
-                self.b[n + i] = bsx + bry;
-            }
-            for pos in s..e {
-                sum[pos] = self.kr.vals[pos] + self.ks.vals[pos];
+            for pos in kr.row_ptr[i]..kr.row_ptr[i + 1] {
+                sum[pos] = kr.vals[pos] + ks.vals[pos];
             }
         }
         if let Some(margin) = self.options.local_margin {
@@ -872,7 +951,13 @@ impl AcElectrostatics {
         if self.local.len() < m {
             self.local.resize_with(m, Default::default);
         }
-        let (mesh, sum, kr, ks, b) = (&self.mesh, self.mg.fine(), &self.kr, &self.ks, &self.b);
+        let (mesh, sum, kr, ks, b) = (
+            &self.mesh,
+            self.mg.fine(),
+            &self.sys.kr,
+            &self.sys.ks,
+            &self.sys.b,
+        );
         let mut state = (
             std::mem::take(&mut self.phi_re),
             std::mem::take(&mut self.phi_im),
@@ -904,7 +989,7 @@ impl AcElectrostatics {
         } else {
             self.moved.clear();
         }
-        let n = self.kr.nrows;
+        let n = self.sys.kr.nrows;
         let (ws, x, scratch) = self.work.get_or_insert_with(|| {
             (
                 gmres::GmresWorkspace::new(2 * n, self.gmres.restart),
@@ -913,13 +998,13 @@ impl AcElectrostatics {
             )
         });
         for i in 0..n {
-            let keep = warm || self.fixed[i];
+            let keep = warm || self.sys.fixed[i];
             x[i] = if keep { self.phi_re[i] } else { 0.0 };
             x[n + i] = if keep { -self.phi_im[i] } else { 0.0 };
         }
         let bnorm = (0..n)
-            .filter(|&i| !self.fixed[i])
-            .map(|i| self.b[i] * self.b[i] + self.b[n + i] * self.b[n + i])
+            .filter(|&i| !self.sys.fixed[i])
+            .map(|i| self.sys.b[i] * self.sys.b[i] + self.sys.b[n + i] * self.sys.b[n + i])
             .sum::<f64>()
             .sqrt();
         let bnorm = if bnorm > 0.0 { bnorm } else { 1.0 };
@@ -932,18 +1017,18 @@ impl AcElectrostatics {
             max_iter: self.options.max_iter,
         };
         let op = BlockOp {
-            kr: &self.kr,
-            ks: &self.ks,
+            kr: &self.sys.kr,
+            ks: &self.sys.ks,
         };
         let mut pre = Presb {
-            kr: &self.kr,
-            ks: &self.ks,
+            kr: &self.sys.kr,
+            ks: &self.sys.ks,
             mg: &mut self.mg,
             vcycles: self.gmres.vcycles,
             kind: self.gmres.preconditioner,
             scratch: std::mem::take(scratch),
         };
-        let res = gmres::gmres(&op, &mut pre, &self.b, x, &params, ws);
+        let res = gmres::gmres(&op, &mut pre, &self.sys.b, x, &params, ws);
         *scratch = pre.scratch;
         let info = res.map_err(|e| FieldError::Solve {
             phase: "GMRES (complex potential)",
@@ -1006,7 +1091,7 @@ impl AcElectrostatics {
                     mesh.cell_widths(c),
                     Mesh::reflection(c),
                 );
-                let touched = self.cut_cells.binary_search(&ci).is_ok();
+                let touched = self.asm.touches(ci);
                 let geo = &geo;
                 (0..6).map(move |t| {
                     if !touched {
@@ -1121,9 +1206,9 @@ mod tests {
             es.solve(false).unwrap();
             es.set_particles(&scenario_lossy_spheres(&moved, &centers))
                 .unwrap();
-            assert_eq!(es.kr.vals, fresh.kr.vals, "K' re-assembled");
-            assert_eq!(es.ks.vals, fresh.ks.vals, "K'' re-assembled");
-            assert_eq!(es.b, fresh.b);
+            assert_eq!(es.sys.kr.vals, fresh.sys.kr.vals, "K' re-assembled");
+            assert_eq!(es.sys.ks.vals, fresh.sys.ks.vals, "K'' re-assembled");
+            assert_eq!(es.sys.b, fresh.sys.b);
             let warm = es.solve(true).unwrap();
             assert!(
                 warm.iterations < cold.iterations,
