@@ -18,6 +18,8 @@
 // Component loops index several arrays by the same component, as the library does.
 #![allow(clippy::needless_range_loop)]
 
+#[cfg(feature = "mpi")]
+pub mod ac;
 pub mod coarse;
 #[cfg(feature = "mpi")]
 pub mod field;

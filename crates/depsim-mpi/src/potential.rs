@@ -374,7 +374,7 @@ pub struct SolveInfo {
 
 /// The sum of `a[i] b[i]` over the owned runs, in fixed blocks of 1024 summed in order (the
 /// same bits for any thread count).
-fn owned_dot(runs: &[Range<usize>], a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn owned_dot(runs: &[Range<usize>], a: &[f64], b: &[f64]) -> f64 {
     let mut s = 0.0;
     for r in runs {
         for (x, y) in a[r.clone()].chunks(1024).zip(b[r.clone()].chunks(1024)) {
@@ -622,6 +622,19 @@ impl Coarse {
     }
 }
 
+/// A rank's local mesh and its system: what [`DistributedPotential`] is set up from.
+pub(crate) struct LocalSystem {
+    pub slab: Slab,
+    pub global: Mesh,
+    pub mesh: Mesh,
+    pub offset: f64,
+    /// The matrix with the Dirichlet rows and columns eliminated, its right-hand side, and the
+    /// Dirichlet data.
+    pub a: Csr,
+    pub b: Vec<f64>,
+    pub bc: Dirichlet,
+}
+
 /// One rank's part of the potential problem.
 pub struct DistributedPotential {
     /// The rank's slab.
@@ -640,8 +653,11 @@ pub struct DistributedPotential {
     halo: Halo,
     /// The preconditioner: the V-cycle of the owned block, on the owned mesh's numbering.
     mg: Multigrid,
-    /// For each node of the owned mesh, its local node.
+    /// For each node of the owned mesh, its local node; for each local node its row in the
+    /// owned block (`u32::MAX`: none), and the plane the block holds fixed.
     block_nodes: Vec<usize>,
+    to_block: Vec<u32>,
+    held: Vec<bool>,
     /// The coarse correction (more than one rank).
     coarse: Option<Coarse>,
     /// Scratch vectors of the two-level preconditioner.
@@ -676,13 +692,10 @@ pub type PhiRuns = Vec<(usize, Vec<f64>)>;
 /// column, value) pairs and its right-hand side.
 pub type OwnedRow = (usize, Vec<(usize, f64)>, f64);
 
-/// What [`DistributedPotential::set_particles`] needs: the local assembly, each local node's
-/// row in the owned block, the plane the block holds
-/// fixed, and the particles (device coordinates) as the matrix has them.
+/// What [`DistributedPotential::set_particles`] needs: the local assembly and the particles
+/// (device coordinates) as the matrix has them.
 struct Moving {
     asm: ParticleAssembly,
-    to_block: Vec<u32>,
-    held: Vec<bool>,
     spheres: Vec<Sphere>,
 }
 
@@ -745,7 +758,48 @@ impl DistributedPotential {
         let spheres = slab.local_spheres(offset, &device_spheres);
         let eps_c = sc.fluid.permittivity;
         let (a, b, asm) = assemble_system(&mesh, eps_c, &spheres, &bc, &options);
+        let moving = movable.then(|| {
+            Box::new(Moving {
+                asm,
+                spheres: device_spheres,
+            })
+        });
+        let local = LocalSystem {
+            slab,
+            global,
+            mesh,
+            offset,
+            a,
+            b,
+            bc,
+        };
+        let mut dp = Self::from_system(local, options, eps_c, comm)?;
+        dp.moving = moving;
+        dp.setup_seconds = t.elapsed().as_secs_f64();
+        Ok(dp)
+    }
 
+    /// This rank's part of a potential problem from its local system (`a`, `b` with the
+    /// Dirichlet data `bc` eliminated, as `assemble_system` gives them on the local mesh):
+    /// the owned block's V-cycle and, on more than one rank, the coarse grid (collective).
+    /// `eps_c` is the liquid's relative permittivity the system has.
+    pub(crate) fn from_system(
+        local: LocalSystem,
+        options: PotentialOptions,
+        eps_c: f64,
+        comm: &mut SlabComm,
+    ) -> Result<Self, String> {
+        let t = Instant::now();
+        let size = comm.rank_size().1;
+        let LocalSystem {
+            slab,
+            global,
+            mesh,
+            offset,
+            a,
+            b,
+            bc,
+        } = local;
         // The owned block on the owned mesh: the rows of its nodes with the columns of the
         // ghosts below dropped; the ghost plane above (not on the last rank) held fixed, its
         // row the diagonal alone, as an electrode's.
@@ -786,14 +840,6 @@ impl DistributedPotential {
             .map(|i| if bc.fixed[i] { bc.value[i] } else { 0.0 })
             .collect();
         let nl = mesh.n_p2();
-        let moving = movable.then(|| {
-            Box::new(Moving {
-                asm,
-                to_block: block_index(nl, &block_nodes),
-                held: ghost_top,
-                spheres: device_spheres,
-            })
-        });
         Ok(DistributedPotential {
             runs: slab.owned_runs(),
             halo: slab.halo(),
@@ -805,6 +851,8 @@ impl DistributedPotential {
             b,
             bc,
             mg,
+            to_block: block_index(nl, &block_nodes),
+            held: ghost_top,
             block_nodes,
             coarse,
             scratch: [(); 3].map(|_| vec![0.0; if size > 1 { nl } else { 0 }]),
@@ -816,7 +864,7 @@ impl DistributedPotential {
             source_anywhere: false,
             options,
             eps_c,
-            moving,
+            moving: None,
             setup_seconds: t.elapsed().as_secs_f64(),
             kernel_seconds: KernelSeconds::default(),
         })
@@ -971,7 +1019,7 @@ impl DistributedPotential {
     /// `z = M r`: on one rank the owned block's V-cycle (the serial preconditioner); on more,
     /// the balanced two-level form `Q r + (I - Q A) B (I - A Q) r` of that block-Jacobi
     /// V-cycle `B` with the coarse correction `Q` (symmetric positive definite, so CG applies).
-    fn precondition(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
+    pub(crate) fn precondition(&mut self, comm: &mut SlabComm, r: &[f64], z: &mut [f64]) {
         if self.coarse.is_none() {
             self.block(r, z);
             return;
@@ -1032,23 +1080,30 @@ impl DistributedPotential {
                 .unwrap_or_else(|| "failed on another rank".into()));
         }
         if self.options.rebuild_coarse_on_update {
-            self.mg
-                .refresh(true)
-                .map_err(|e| format!("multigrid refresh: {e}"))?;
-            if self.coarse.is_some() {
-                let cells = self.global.cells();
-                let co = potential_coarse(
-                    &self.a,
-                    &self.slab,
-                    cells,
-                    &self.bc.fixed,
-                    CoarseForm::Auto,
-                    comm,
-                )?;
-                self.coarse = Some(co);
-            }
+            self.rebuild_coarse(comm)?;
         }
         local
+    }
+
+    /// The coarse levels of the owned block's V-cycle and the coarse grid rebuilt from the
+    /// current matrix (collective).
+    pub(crate) fn rebuild_coarse(&mut self, comm: &mut SlabComm) -> Result<(), String> {
+        self.mg
+            .refresh(true)
+            .map_err(|e| format!("multigrid refresh: {e}"))?;
+        if self.coarse.is_some() {
+            let cells = self.global.cells();
+            let co = potential_coarse(
+                &self.a,
+                &self.slab,
+                cells,
+                &self.bc.fixed,
+                CoarseForm::Auto,
+                comm,
+            )?;
+            self.coarse = Some(co);
+        }
+        Ok(())
     }
 
     /// This rank's part of [`DistributedPotential::set_particles`]: the rows re-assembled and
@@ -1070,15 +1125,24 @@ impl DistributedPotential {
                 self.b[i] += v;
             }
         }
+        m.spheres = spheres.to_vec();
+        self.rows_changed(&rows)?;
+        Ok(rows.len())
+    }
+
+    /// The matrix's local rows `rows` (sorted) have new values: the owned block's rows
+    /// rewritten from them and its V-cycle's fine level updated (its coarse levels and the
+    /// coarse grid keep theirs).
+    pub(crate) fn rows_changed(&mut self, rows: &[usize]) -> Result<(), String> {
         let (row_ptr, _, vals) = self.mg.fine_parts_mut();
         let mut block_rows = Vec::with_capacity(rows.len());
-        for &l in &rows {
-            let k = m.to_block[l];
+        for &l in rows {
+            let k = self.to_block[l];
             if k == u32::MAX {
                 continue;
             }
             let mut e = row_ptr[k as usize];
-            block_row(&self.a, l, &m.held, &m.to_block, |_, v| {
+            block_row(&self.a, l, &self.held, &self.to_block, |_, v| {
                 vals[e] = v;
                 e += 1;
             });
@@ -1088,9 +1152,18 @@ impl DistributedPotential {
         block_rows.sort_unstable();
         self.mg
             .fine_rows_changed(&block_rows)
-            .map_err(|e| format!("multigrid update: {e}"))?;
-        m.spheres = spheres.to_vec();
-        Ok(rows.len())
+            .map_err(|e| format!("multigrid update: {e}"))
+    }
+
+    /// The ghosts of the local vector `x` brought up to date from their owners (collective).
+    pub(crate) fn exchange(&mut self, comm: &mut SlabComm, x: &mut [f64]) {
+        comm.exchange(&self.halo, x, &mut self.buf);
+    }
+
+    /// The local matrix, for a solver that changes its rows (then
+    /// [`DistributedPotential::rows_changed`]).
+    pub(crate) fn matrix_mut(&mut self) -> &mut Csr {
+        &mut self.a
     }
 
     /// The particles the matrix has (device coordinates), where they move

@@ -550,6 +550,29 @@ impl CentreField {
     }
 }
 
+/// Refuses a particle whose radius or contrast is not a finite number (a radius > 0), and
+/// one whose clearance in `clear` (none for the point dipole alone) leaves no room for a
+/// stress surface.
+fn check_particles(particles: &[ForceParticle], clear: &[f64]) -> Result<(), ForceError> {
+    for (i, p) in particles.iter().enumerate() {
+        if !(p.radius.is_finite() && p.radius > 0.0 && p.beta.is_finite() && p.beta_im.is_finite())
+        {
+            return Err(ForceError(format!(
+                "particle {i}: radius {} m, beta {}: radius must be > 0 and both finite",
+                p.radius, p.beta
+            )));
+        }
+        if clear.get(i).is_some_and(|&c| c <= 0.0) {
+            return Err(ForceError(format!(
+                "particle {i} at ({:.4e}, {:.4e}, {:.4e}) m, radius {:.4e} m touches or \
+                 overlaps another particle or a wall: no MST surface fits",
+                p.center[0], p.center[1], p.center[2], p.radius
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Where the MST forces come from.
 #[derive(Clone, Copy)]
 enum Mst<'a> {
@@ -558,6 +581,9 @@ enum Mst<'a> {
     Field(&'a FieldSolution, &'a FieldSolution),
     /// Computed by [`patch::PatchForces`].
     Patched(&'a [patch::PatchResult]),
+    /// Integrated elsewhere by the shell rule (potentials held in pieces): each particle's
+    /// force and torque and its shell ([`ElectricForces::shell_geometries`]).
+    Shells(&'a [(patch::ForceTorque, shell::ShellGeometry)]),
     /// Not computed (the point dipole alone).
     None,
 }
@@ -709,6 +735,58 @@ impl ElectricForces {
         self.compute_core(particles, Mst::Patched(patched), free, false, mesh, eps_c)
     }
 
+    /// The shell of each particle as the shell rule places it ([`MstMethod::Shell`]) on
+    /// `mesh` (the device's: its cell widths near the centres, the electrode edges), for a
+    /// shell integral evaluated elsewhere (potentials held in pieces) and given back to
+    /// [`ElectricForces::compute_shells_sampled`]; refused as [`ElectricForces::compute`]
+    /// refuses a particle with no room for a stress surface.
+    pub fn shell_geometries(
+        &self,
+        particles: &[ForceParticle],
+        mesh: &Mesh,
+    ) -> Result<Vec<shell::ShellGeometry>, ForceError> {
+        let tree = tree_of(particles);
+        let gaps = nearest_gaps(&tree);
+        check_particles(particles, &clearances(particles, &gaps, mesh.size()))?;
+        Ok((0..particles.len())
+            .map(|i| {
+                let h = mesh.min_cell_width_near(particles[i].center);
+                shell::place_shell(&tree, i, h, &self.edges, &self.options.shell)
+            })
+            .collect())
+    }
+
+    /// The quadrature rule of the shell integral.
+    pub fn shell_rule(&self) -> &shell::ShellRule {
+        &self.shell_rule
+    }
+
+    /// The forces of the shell rule ([`MstMethod::Shell`]) from each particle's shell
+    /// integral (force and torque, in order) on the shells of
+    /// [`ElectricForces::shell_geometries`], with the particle-free field sampled at the
+    /// centres as [`ElectricForces::compute_pd_sampled`] (`complex`: an AC field): for
+    /// potentials held in pieces (MPI ranks). The same arithmetic as `compute` on the whole
+    /// fields.
+    pub fn compute_shells_sampled(
+        &self,
+        particles: &[ForceParticle],
+        shells: &[(patch::ForceTorque, shell::ShellGeometry)],
+        free: &[CentreField],
+        complex: bool,
+        mesh: &Mesh,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
+        if shells.len() != particles.len() || free.len() != particles.len() {
+            return Err(ForceError(format!(
+                "{} shell integrals and {} field samples for {} particles",
+                shells.len(),
+                free.len(),
+                particles.len()
+            )));
+        }
+        self.compute_core(particles, Mst::Shells(shells), free, complex, mesh, eps_c)
+    }
+
     fn compute_inner(
         &self,
         particles: &[ForceParticle],
@@ -752,25 +830,7 @@ impl ElectricForces {
             Mst::None => vec![],
             _ => clearances(particles, &gaps, size),
         };
-        for (i, p) in particles.iter().enumerate() {
-            if !(p.radius.is_finite()
-                && p.radius > 0.0
-                && p.beta.is_finite()
-                && p.beta_im.is_finite())
-            {
-                return Err(ForceError(format!(
-                    "particle {i}: radius {} m, beta {}: radius must be > 0 and both finite",
-                    p.radius, p.beta
-                )));
-            }
-            if !matches!(mst, Mst::None) && clear[i] <= 0.0 {
-                return Err(ForceError(format!(
-                    "particle {i} at ({:.4e}, {:.4e}, {:.4e}) m, radius {:.4e} m touches or \
-                     overlaps another particle or a wall: no MST surface fits",
-                    p.center[0], p.center[1], p.center[2], p.radius
-                )));
-            }
-        }
+        check_particles(particles, &clear)?;
         // RMS phasors E = R + j I and p = 4 pi eps0 eps_c a^3 K E, K = beta + j beta_im:
         // Re p = c (beta R - beta_im I), Im p = c (beta I + beta_im R).
         let complex = free_complex || particles.iter().any(|p| p.beta_im != 0.0);
@@ -811,6 +871,11 @@ impl ElectricForces {
                         patch::surface_gap(p.center, p.radius, gaps[i], size, g.edge_distance);
                     let room = (g.r2 - p.radius).min(gap) / q.h_fine;
                     (q.force, q.torque, g.r2, room, Some(g.clone()))
+                }
+                (Mst::Shells(s), _) => {
+                    let ((f, t), g) = &s[i];
+                    let room = (g.r2 - p.radius).min(g.edge_distance - p.radius) / h;
+                    (*f, *t, g.r2, room, Some(g.clone()))
                 }
                 (Mst::Field(..), MstMethod::Patch) => unreachable!("refused in compute"),
                 (Mst::None, _) => ([0.0; 3], [0.0; 3], p.radius, f64::INFINITY, None),

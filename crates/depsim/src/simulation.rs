@@ -367,7 +367,7 @@ fn timed_forces(
 /// electrorotation torque, physical, so it is applied (and not counted as spurious). With all
 /// phases equal (or opposite) the torque on a concentric sphere is zero, and what the stress
 /// integral gives is discretisation error: `mst_wrenches` reports it and applies none.
-fn ac_wrenches(r: &[crate::forces::ParticleForces], diag: &mut MstDiagnostics) -> Vec<Wrench> {
+pub fn ac_wrenches(r: &[crate::forces::ParticleForces], diag: &mut MstDiagnostics) -> Vec<Wrench> {
     let mut unresolved = false;
     for f in r {
         diag.min_clearance_cells = diag.min_clearance_cells.min(f.mst_clearance_cells);

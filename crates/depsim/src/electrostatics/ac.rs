@@ -156,7 +156,7 @@ pub enum BlockPreconditioner {
 }
 
 /// Refuses a frequency the complex potential cannot take (f <= 0: conduction at DC).
-fn check_frequency(f: f64) -> Result<(), FieldError> {
+pub fn check_frequency(f: f64) -> Result<(), FieldError> {
     if f > 0.0 {
         return Ok(());
     }
@@ -347,7 +347,7 @@ fn add_lossy_sphere_delta(
 
 /// Refuses a sphere that is not a passive medium (real part >= 0, imaginary part <= 0, not
 /// both 0, finite).
-fn check_spheres(spheres: &[LossySphere]) -> Result<(), FieldError> {
+pub fn check_spheres(spheres: &[LossySphere]) -> Result<(), FieldError> {
     for (i, s) in spheres.iter().enumerate() {
         if !(s.eps.re >= 0.0 && s.eps.im <= 0.0 && s.eps.abs() > 0.0 && s.eps.abs().is_finite()) {
             return Err(FieldError::Input(format!(
@@ -408,12 +408,13 @@ fn lossy_cut_cell_values(
 
 /// The Dirichlet data of the conjugate system's unknowns x = Re phi and y = -Im phi on
 /// `mesh` from the electrodes' phasors `V e^{j phase}`; an electrode whose voltage is NaN takes
-/// its nodal values from `phi_d(x)`.
+/// its nodal values from `phi_d(x)`. A mesh with no node on an electrode gets no fixed node
+/// (the caller refuses it, or a part of a mesh has none).
 pub fn phasor_dirichlet(
     mesh: &Mesh,
     electrodes: &[AcElectrode],
     phi_d: &dyn Fn([f64; 3]) -> Complex,
-) -> Result<(Dirichlet, Dirichlet), FieldError> {
+) -> (Dirichlet, Dirichlet) {
     let part = |f: &dyn Fn(f64, f64) -> f64| -> Dirichlet {
         let patches: Vec<ElectrodePatch> = electrodes
             .iter()
@@ -430,11 +431,6 @@ pub fn phasor_dirichlet(
     };
     let mut bx = part(&|re, _| re);
     let mut by = part(&|_, im| -im);
-    if bx.count() == 0 {
-        return Err(FieldError::Input(
-            "electrodes: no mesh node lies on any electrode".into(),
-        ));
-    }
     for i in 0..mesh.n_p2() {
         if bx.fixed[i] && bx.value[i].is_nan() {
             let v = phi_d(mesh.p2_point(i));
@@ -442,7 +438,41 @@ pub fn phasor_dirichlet(
             by.value[i] = -v.im;
         }
     }
-    Ok((bx, by))
+    (bx, by)
+}
+
+/// Refuses a liquid that is not a passive medium (real part > 0, imaginary part <= 0, finite).
+pub fn check_liquid(eps_c: Complex) -> Result<(), FieldError> {
+    if !(eps_c.re > 0.0 && eps_c.im <= 0.0 && eps_c.re.is_finite() && eps_c.im.is_finite()) {
+        return Err(FieldError::Input(format!(
+            "liquid complex permittivity {} {:+} j: needs a real part > 0 and an imaginary part <= 0",
+            eps_c.re, eps_c.im
+        )));
+    }
+    Ok(())
+}
+
+/// The electrodes of `sc` as phasors (their extents as the potential takes them), refused
+/// where there is none.
+pub fn scenario_ac_electrodes(sc: &Scenario) -> Result<Vec<AcElectrode>, FieldError> {
+    if sc.electrodes.is_empty() {
+        return Err(FieldError::Input(
+            "electrodes: none given: the potential problem needs at least one [[electrodes]] entry"
+                .into(),
+        ));
+    }
+    Ok(sc
+        .electrodes
+        .iter()
+        .map(|e| AcElectrode {
+            patch: ElectrodePatch {
+                wall: e.wall,
+                extent: super::effective_extent(sc, e),
+                voltage: e.voltage,
+            },
+            phase_deg: e.phase_deg,
+        })
+        .collect())
 }
 
 /// The conjugate block system on the nodes of a mesh (module documentation): K' and K'' with
@@ -687,7 +717,7 @@ impl LinOp for BlockOp<'_> {
 /// Row `i` of `[K', -K''; K'', K'] [xr; xi]`: (K' xr - K'' xi, K'' xr + K' xi), the two
 /// matrices sharing one pattern.
 #[inline]
-fn block_row(kr: &Csr, ks: &Csr, i: usize, xr: &[f64], xi: &[f64]) -> (f64, f64) {
+pub fn block_row(kr: &Csr, ks: &Csr, i: usize, xr: &[f64], xi: &[f64]) -> (f64, f64) {
     let (s, e) = (kr.row_ptr[i], kr.row_ptr[i + 1]);
     let (cols, vr, vs) = (&kr.col_idx[s..e], &kr.vals[s..e], &ks.vals[s..e]);
     // Four independent sums (the adds' latency bounds the loop otherwise).
@@ -774,16 +804,16 @@ impl AcElectrostatics {
         spheres: &[LossySphere],
         options: PotentialOptions,
     ) -> Result<Self, FieldError> {
-        if !(eps_c.re > 0.0 && eps_c.im <= 0.0 && eps_c.re.is_finite() && eps_c.im.is_finite()) {
-            return Err(FieldError::Input(format!(
-                "liquid complex permittivity {} {:+} j: needs a real part > 0 and an imaginary part <= 0",
-                eps_c.re, eps_c.im
-            )));
-        }
+        check_liquid(eps_c)?;
         check_spheres(spheres)?;
         let mut setup = SetupTimes::default();
         let t = Instant::now();
-        let (bx, by) = phasor_dirichlet(&mesh, electrodes, phi_d)?;
+        let (bx, by) = phasor_dirichlet(&mesh, electrodes, phi_d);
+        if bx.count() == 0 {
+            return Err(FieldError::Input(
+                "electrodes: no mesh node lies on any electrode".into(),
+            ));
+        }
         let dirichlet = t.elapsed().as_secs_f64();
         let (asm, sys) = AcAssembly::new(&mesh, eps_c, bx, by, spheres, &options, &mut setup);
         setup.dirichlet += dirichlet;
@@ -850,24 +880,7 @@ impl AcElectrostatics {
         let f = sc.field.frequency;
         check_frequency(f)?;
         let mesh = super::scenario_mesh(sc)?;
-        let electrodes: Vec<AcElectrode> = sc
-            .electrodes
-            .iter()
-            .map(|e| AcElectrode {
-                patch: ElectrodePatch {
-                    wall: e.wall,
-                    extent: super::effective_extent(sc, e),
-                    voltage: e.voltage,
-                },
-                phase_deg: e.phase_deg,
-            })
-            .collect();
-        if electrodes.is_empty() {
-            return Err(FieldError::Input(
-                "electrodes: none given: the potential problem needs at least one [[electrodes]] entry"
-                    .into(),
-            ));
-        }
+        let electrodes = scenario_ac_electrodes(sc)?;
         let eps_c = relative_complex(sc.fluid.permittivity, sc.fluid.conductivity, f);
         let spheres = scenario_lossy_spheres(sc, &centers_of(sc));
         let tm = t.elapsed().as_secs_f64();

@@ -408,10 +408,7 @@ pub fn shell_force(
     } else {
         None
     };
-    check_radii(shell)?;
-    let (f, t) = shell_integral(&field.mesh, &field.phi, &free.phi, im, shell, rule);
-    let c = super::EPS0 * eps_c;
-    Ok((scale(c, f), scale(c, t)))
+    shell_force_nodal(&field.mesh, &field.phi, &free.phi, im, eps_c, shell, rule)
 }
 
 /// [`shell_force`] of a real field from the nodal potentials on `mesh` (nothing copied):
@@ -424,16 +421,33 @@ pub fn shell_force_real(
     shell: &ShellGeometry,
     rule: &ShellRule,
 ) -> Result<([f64; 3], [f64; 3]), ForceError> {
-    if phi.len() != mesh.n_p2() || phi0.len() != mesh.n_p2() {
+    shell_force_nodal(mesh, phi, phi0, None, eps_c, shell, rule)
+}
+
+/// [`shell_force`] from the nodal potentials on `mesh` (nothing copied): `phi` with the
+/// particles, `phi0` without them, and for an AC field `im`, their imaginary parts (in
+/// that order): the time-averaged force and torque.
+pub fn shell_force_nodal(
+    mesh: &Mesh,
+    phi: &[f64],
+    phi0: &[f64],
+    im: Option<(&[f64], &[f64])>,
+    eps_c: f64,
+    shell: &ShellGeometry,
+    rule: &ShellRule,
+) -> Result<([f64; 3], [f64; 3]), ForceError> {
+    let mut lens = vec![phi.len(), phi0.len()];
+    if let Some((a, b)) = im {
+        lens.extend([a.len(), b.len()]);
+    }
+    if lens.iter().any(|&l| l != mesh.n_p2()) {
         return Err(ForceError(format!(
-            "shell force: {} and {} potential values for {} nodes",
-            phi.len(),
-            phi0.len(),
+            "shell force: {lens:?} potential values for {} nodes",
             mesh.n_p2()
         )));
     }
     check_radii(shell)?;
-    let (f, t) = shell_integral(mesh, phi, phi0, None, shell, rule);
+    let (f, t) = shell_integral(mesh, phi, phi0, im, shell, rule);
     let c = super::EPS0 * eps_c;
     Ok((scale(c, f), scale(c, t)))
 }
