@@ -8,9 +8,12 @@
 //! The Maxwell stress of a real field by the patch method is evaluated on the slabs
 //! (`depsim_mpi::mst::SlabMst`: the potential with the particles re-solved there every step,
 //! every rank holding its part, each refined patch on the rank owning its particle's centre,
-//! the same forces on every rank). In an AC field, or by the shell or surface rule, rank 0 holds the serial run's
-//! electric stage (`simulation::ElectricStage`) and evaluates it at the particles' positions,
-//! which every rank holds alike; the other ranks hold no potential. Rank 0's loads are
+//! the same forces on every rank), and so is an AC field's by the shell rule
+//! (`depsim_mpi::mst::SlabAcMst`: the complex potential with the lossy particles on the
+//! slabs). In a real field by the shell or surface rule, or an AC one by the surface rule,
+//! rank 0 holds the serial run's electric stage (`simulation::ElectricStage`) and evaluates
+//! it at the particles' positions, which every rank holds alike; the other ranks hold no
+//! potential. Rank 0's loads are
 //! broadcast, and the scenario's external loads added on every rank. After a step
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
 //! particles whose centre crossed a through-flow's outlet leave (with the Maxwell stress those
@@ -19,7 +22,8 @@
 //! serial run's (the liquid's velocity at the entry from the rank owning it), and at the end each particle's
 //! last state and fate (`depsim::fate`). A checkpoint holds the particles as the serial run's
 //! (`Simulation::save_state`'s "bodies" and "departed", and the stage's arrays: `SlabMst::save`
-//! with each rank's rows of its potential, or rank 0's `ElectricStage::save`), so either
+//! or `SlabAcMst::save` with each rank's rows of its potential, or rank 0's
+//! `ElectricStage::save`), so either
 //! continues the other's.
 
 use crate::app::AppError;
@@ -36,9 +40,9 @@ use depsim::simulation::{
 };
 use depsim_mpi::field::SlabField;
 use depsim_mpi::flow::DistributedFlow;
-use depsim_mpi::mst::SlabMst;
+use depsim_mpi::mst::{SlabAcMst, SlabMst};
 use depsim_mpi::particles::{DistributedParticles, ParticleStepReport};
-use depsim_mpi::potential::{DistributedPotential, PhiRuns, SlabComm};
+use depsim_mpi::potential::{PhasorPotential, PhiRuns, SlabComm};
 use serde_json::{json, Value};
 use std::time::Instant;
 
@@ -66,20 +70,26 @@ pub(crate) struct ParticleTotals {
     pub mst: MstDiagnostics,
 }
 
-/// Whether a run of `sc` with particles takes the Maxwell stress on the slabs
-/// ([`SlabMst`]: a real field, the patch method); otherwise rank 0 holds the serial run's
-/// electric stage (an AC field, the shell or surface rule).
+/// Whether a run of `sc` with particles takes the Maxwell stress on the slabs ([`SlabMst`]:
+/// a real field by the patch method; [`SlabAcMst`]: an AC field by the shell rule, which
+/// the patch method takes there); otherwise rank 0 holds the serial run's electric stage (a
+/// real field by the shell rule, the surface rule).
 pub(crate) fn mst_on_slabs(sc: &Scenario) -> bool {
+    let method = MstOptions::for_scenario(sc).method;
     sc.solver.force == ForceModel::Mst
         && !sc.electrodes.is_empty()
-        && !depsim::electrostatics::needs_complex(sc)
-        && MstOptions::for_scenario(sc).method == MstMethod::Patch
+        && if depsim::electrostatics::needs_complex(sc) {
+            method != MstMethod::Surface
+        } else {
+            method == MstMethod::Patch
+        }
 }
 
 /// The Maxwell-stress stage of a run on ranks.
 enum Stage {
-    /// The potentials in pieces on the slabs (every rank).
+    /// The potentials in pieces on the slabs (every rank): a real field's, an AC field's.
     Slabs(Box<SlabMst>),
+    AcSlabs(Box<SlabAcMst>),
     /// The serial run's electric stage on rank 0 (the potential with the particles solved
     /// there, the Stokes step on every rank).
     Rank0(Box<ElectricStage>),
@@ -123,7 +133,7 @@ impl RunParticles {
         sc: &Scenario,
         flow: &DistributedFlow,
         field: Option<SlabField>,
-        free: Option<DistributedPotential>,
+        free: Option<PhasorPotential>,
         resume: bool,
         comm: &mut SlabComm,
     ) -> Result<RunParticles, AppError> {
@@ -131,10 +141,16 @@ impl RunParticles {
         let pd_run = sc.solver.force == ForceModel::Pd;
         let mst_run = sc.solver.force == ForceModel::Mst;
         let (field, electric) = match (free, field) {
-            (Some(free), Some(field0)) if mst_run => {
-                let stage = SlabMst::new(sc, free, field0, resume, comm);
+            (Some(mut free), Some(field0)) if mst_run => {
+                let stage = if free.is_complex() {
+                    SlabAcMst::new(sc, free, field0, resume, comm)
+                        .map(|s| Stage::AcSlabs(Box::new(s)))
+                } else {
+                    SlabMst::new(sc, free.parts.swap_remove(0), field0, resume, comm)
+                        .map(|s| Stage::Slabs(Box::new(s)))
+                };
                 let stage = crate::distributed::agree(comm, stage.map_err(AppError::failed))?;
-                (None, Some(Stage::Slabs(Box::new(stage))))
+                (None, Some(stage))
             }
             (_, field) if mst_run && rank == 0 => {
                 // Rank 0 holds the serial potentials (the particle-free one and the one with
@@ -199,6 +215,7 @@ impl RunParticles {
         if let Some(stage) = &self.electric {
             let at = match stage {
                 Stage::Slabs(s) => s.set_up_at(),
+                Stage::AcSlabs(s) => s.set_up_at(),
                 Stage::Rank0(es) => es.set_up_at(),
             };
             if !self.departed.is_empty() || !self.entered.is_empty() {
@@ -208,6 +225,7 @@ impl RunParticles {
             }
             match stage {
                 Stage::Slabs(s) => s.save(c),
+                Stage::AcSlabs(s) => s.save(c),
                 Stage::Rank0(es) => es.save(c),
             }
         }
@@ -217,7 +235,7 @@ impl RunParticles {
     /// serial stage), or `None` without one.
     pub fn mst_stage(&self) -> Option<&'static str> {
         self.electric.as_ref().map(|s| match s {
-            Stage::Slabs(_) => "slabs",
+            Stage::Slabs(_) | Stage::AcSlabs(_) => "slabs",
             Stage::Rank0(_) => "rank 0",
         })
     }
@@ -228,6 +246,7 @@ impl RunParticles {
     pub fn gather(&mut self, comm: &mut SlabComm) -> Option<Vec<PhiRuns>> {
         match &mut self.electric {
             Some(Stage::Slabs(s)) => Some(vec![s.gather(comm)]),
+            Some(Stage::AcSlabs(s)) => Some(s.gather()),
             _ => None,
         }
     }
@@ -284,6 +303,7 @@ impl RunParticles {
         }
         match &mut self.electric {
             Some(Stage::Slabs(s)) => s.restore(c, &self.present, &self.bodies, comm)?,
+            Some(Stage::AcSlabs(s)) => s.restore(c, &self.present, &self.bodies, comm)?,
             Some(Stage::Rank0(es)) => es.restore(c, &self.present, &self.bodies)?,
             None => {}
         }
@@ -342,6 +362,7 @@ impl RunParticles {
         let at = self.bodies.iter().map(|b| b.center).collect();
         match &mut self.electric {
             Some(Stage::Slabs(s)) => s.rebuild(&self.present, at, true, comm),
+            Some(Stage::AcSlabs(s)) => s.rebuild(&self.present, at, true, comm),
             Some(Stage::Rank0(es)) => es
                 .rebuild(&self.present, at, true)
                 .map_err(|e| e.to_string()),
@@ -399,6 +420,9 @@ impl RunParticles {
             let (present, bodies) = (&self.present, &self.bodies);
             let r = match self.electric.as_mut() {
                 Some(Stage::Slabs(s)) => {
+                    Some(s.wrenches(present, bodies, comm, &mut tt.electric_times, &mut tt.mst))
+                }
+                Some(Stage::AcSlabs(s)) => {
                     Some(s.wrenches(present, bodies, comm, &mut tt.electric_times, &mut tt.mst))
                 }
                 Some(Stage::Rank0(es)) => Some(

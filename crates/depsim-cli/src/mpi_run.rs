@@ -47,7 +47,8 @@ use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
 use depsim::resources::{
     available_bytes, check_machine_memory, FLOW_RUN_BYTES_PER_NODE,
-    MPI_MST_RUN_BYTES_PER_LOCAL_NODE, MPI_RUN_BYTES_PER_LOCAL_NODE, RUN_BYTES_PER_NODE,
+    MPI_AC_MST_RUN_BYTES_PER_LOCAL_NODE, MPI_MST_RUN_BYTES_PER_LOCAL_NODE,
+    MPI_RUN_BYTES_PER_LOCAL_NODE, RUN_BYTES_PER_NODE,
 };
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
@@ -385,7 +386,8 @@ fn save(
 
 /// Whether the run fits the memory of every machine (collective): each rank's estimate (its
 /// local P2 nodes at [`MPI_RUN_BYTES_PER_LOCAL_NODE`], or [`MPI_MST_RUN_BYTES_PER_LOCAL_NODE`]
-/// with the Maxwell stress on the slabs; rank 0's serial Maxwell-stress stage adds the serial
+/// with the Maxwell stress on the slabs ([`MPI_AC_MST_RUN_BYTES_PER_LOCAL_NODE`] in an AC
+/// field); rank 0's serial Maxwell-stress stage adds the serial
 /// run's memory less its flow solver's for every global node) summed over the ranks sharing
 /// a machine, against what that machine has. A decomposition the slabs refuse is left to
 /// their set-up's message.
@@ -400,7 +402,9 @@ fn machine_memory(
         return Ok(());
     };
     let local = slab.local_dims().iter().product::<usize>() as f64;
-    let per_node = if slab_mst {
+    let per_node = if slab_mst && depsim::electrostatics::needs_complex(sc) {
+        MPI_AC_MST_RUN_BYTES_PER_LOCAL_NODE
+    } else if slab_mst {
         MPI_MST_RUN_BYTES_PER_LOCAL_NODE
     } else {
         MPI_RUN_BYTES_PER_LOCAL_NODE
@@ -463,9 +467,9 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
 
     // The particle-free potential (the serial run's, and the PD force's field): a real
     // field's, or the real and imaginary parts of an AC one; then the flow. With the Maxwell
-    // stress and particles in a real field it is the stage's on the slabs (`SlabMst`); in an
-    // AC field, or by another rule than the patch method, rank 0's serial electric stage
-    // solves the potentials itself; without an electric force there is none, as in the
+    // stress and particles on the slabs it is the stage's (`SlabMst`, `SlabAcMst`); where the
+    // stage is rank 0's serial one (`mpi_particles::mst_on_slabs`), that solves the
+    // potentials itself; without an electric force there is none, as in the
     // serial run.
     let force = sc.solver.force != ForceModel::None;
     let potential = if !sc.electrodes.is_empty() && force && !rank0_mst {
@@ -484,7 +488,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
             .then(|| SlabField::recover(&dp, &[], &mut comm));
         let phi: Option<Vec<PhiRuns>> = (sc.solver.force == ForceModel::Mst && !has_particles)
             .then(|| dp.parts.iter().map(|p| p.owned_phi_runs()).collect());
-        let free = slab_mst.then(|| dp.parts.swap_remove(0));
+        let free = slab_mst.then_some(dp);
         Some((info, phi, field, free))
     } else {
         None

@@ -1,4 +1,4 @@
-//! The Maxwell-stress stage of `depsim run` on MPI ranks for a real field ([`SlabMst`]): the
+//! The Maxwell-stress stages of `depsim run` on MPI ranks. For a real field ([`SlabMst`]): the
 //! serial run's electric stage (`simulation::ElectricStage` with the refined patches), its
 //! potentials held in pieces on the slabs.
 //!
@@ -18,19 +18,21 @@
 //! numbering, and each patch box with its potential from the rank solving it; so either run
 //! continues the other's.
 
+use crate::ac::DistributedAcPotential;
 use crate::field::SlabField;
-use crate::potential::{DistributedPotential, PhiRuns, SlabComm};
-use crate::shells::SlabCoarse;
+use crate::potential::{DistributedPotential, PhasorPotential, PhiRuns, SlabComm};
+use crate::shells::{window_shell_forces, SlabCoarse};
 use crate::slab::global_runs;
 use depsim::checkpoint::Checkpoint;
-use depsim::electrostatics::PotentialOptions;
+use depsim::electrostatics::{phases_differ, scenario_lossy_spheres, PotentialOptions};
 use depsim::forces::patch::{Correction, PatchForces, PatchSnapshot};
-use depsim::forces::{ElectricForces, MstMethod, MstOptions};
+use depsim::forces::{CentreField, ElectricForces, MstMethod, MstOptions};
 use depsim::particles::{RigidBody, Wrench};
 use depsim::scenario::Scenario;
 use depsim::simulation::{
-    checkpoint_mst_particles, checkpoint_mst_source, checkpoint_patch_states, force_particles,
-    mst_wrenches, save_mst_state, spheres_of, MstDiagnostics, RunTimes,
+    ac_mst_force_rule, ac_wrenches, checkpoint_ac_mst_centres, checkpoint_mst_particles,
+    checkpoint_mst_source, checkpoint_patch_states, force_particles, mst_wrenches,
+    save_ac_mst_particles, save_mst_state, spheres_of, MstDiagnostics, RunTimes,
 };
 use std::time::Instant;
 
@@ -135,17 +137,7 @@ impl SlabMst {
         let t1 = Instant::now();
         times.potential += t1.duration_since(t0).as_secs_f64();
         let centres: Vec<[f64; 3]> = bodies.iter().map(|b| b.center).collect();
-        let samples = self
-            .field0
-            .at_points(&centres, comm)
-            .into_iter()
-            .enumerate()
-            .map(|(i, c)| {
-                c.ok_or_else(|| {
-                    format!("particle {i}: centre outside the particle-free field's box")
-                })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let samples = centre_samples(&self.field0, &centres, comm)?;
         let eps_c = present.fluid.permittivity;
         let res = self
             .patches
@@ -284,6 +276,235 @@ impl SlabMst {
                     snap,
                 )
                 .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+}
+
+/// The particle-free field at the particles' centres, each from the rank holding it
+/// (collective); refused where a centre lies outside the box.
+fn centre_samples(
+    field0: &SlabField,
+    centres: &[[f64; 3]],
+    comm: &mut SlabComm,
+) -> Result<Vec<CentreField>, String> {
+    field0
+        .at_points(centres, comm)
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| {
+            c.ok_or_else(|| format!("particle {i}: centre outside the particle-free field's box"))
+        })
+        .collect()
+}
+
+/// The Maxwell-stress stage of an AC field on this rank's slab: the serial run's
+/// `Electric::AcMst` by the shell rule (the refined patches solve a real potential), its
+/// potentials held in pieces. Every step, as the serial stage: the particles moved in the
+/// complex potential with them ([`DistributedAcPotential::set_particles`]), its warm solve
+/// (without the serial solver's local correction around the moved particles: its GMRES
+/// starts from the last step's potential), the shells placed as the serial rule places them
+/// (`ElectricForces::shell_geometries`), each shell's time-averaged stress integrated on a
+/// box of cells gathered around it ([`window_shell_forces`], both parts of both potentials),
+/// the particle-free field at the centres from the ranks owning them, and the serial
+/// arithmetic of the applied force and torque (`simulation::mst_wrenches`, or
+/// `simulation::ac_wrenches` where the electrodes' phases differ: the electrorotation
+/// torque applied). Every call is collective, and every rank ends with the same forces.
+///
+/// A checkpoint holds what the serial stage's does: "phi" and "phi_im" (each rank writes
+/// its owned rows, [`SlabAcMst::gather`]) and "mst_particles" (rank 0, [`SlabAcMst::save`]),
+/// so either run continues the other's.
+pub struct SlabAcMst {
+    /// The complex potential with the particles (moving).
+    pub with: DistributedAcPotential,
+    /// The particle-free potential's real and imaginary part at the local nodes, and its
+    /// field on this rank's slab.
+    free: [Vec<f64>; 2],
+    field0: SlabField,
+    forces: ElectricForces,
+    /// Whether the torque is applied (the electrodes' phases differ).
+    torque: bool,
+    options: PotentialOptions,
+    /// Where the particles were when the stage was last set up anew.
+    at: Option<Vec<[f64; 3]>>,
+}
+
+impl SlabAcMst {
+    /// The stage of `present`'s particles at their positions there, with the particle-free
+    /// AC potential `free` (solved, on the same slabs: its two parts' values are kept) and
+    /// its field `field0`; the potential with the particles solved unless `resume`.
+    /// Collective.
+    pub fn new(
+        present: &Scenario,
+        free: PhasorPotential,
+        field0: SlabField,
+        resume: bool,
+        comm: &mut SlabComm,
+    ) -> Result<SlabAcMst, String> {
+        let options = PotentialOptions::time_loop_for(present);
+        let forces = ac_mst_force_rule(present).map_err(|e| e.to_string())?;
+        if forces.options.method != MstMethod::Shell {
+            return Err(format!(
+                "[solver] mst = \"{}\": the AC stage on the slabs is the shell rule's",
+                present.solver.mst.name()
+            ));
+        }
+        let [re, im]: [DistributedPotential; 2] = free
+            .parts
+            .try_into()
+            .map_err(|_| "the particle-free AC potential has two parts".to_string())?;
+        let with = Self::potential(present, &options, !resume, comm)?;
+        Ok(SlabAcMst {
+            with,
+            free: [re.phi, im.phi],
+            field0,
+            forces,
+            torque: phases_differ(present),
+            options,
+            at: None,
+        })
+    }
+
+    /// The complex potential with `sc`'s particles, solved from cold if `solve`.
+    fn potential(
+        sc: &Scenario,
+        options: &PotentialOptions,
+        solve: bool,
+        comm: &mut SlabComm,
+    ) -> Result<DistributedAcPotential, String> {
+        let mut with = DistributedAcPotential::for_scenario(sc, options.clone(), comm)?;
+        if solve {
+            with.solve(comm, false)
+                .map_err(|e| format!("potential with the particles: {e}"))?;
+        }
+        Ok(with)
+    }
+
+    /// Electric force and torque on every body of `present` at the bodies' positions, and the
+    /// potential's GMRES iterations; seconds into `times`, the stress's view of its
+    /// resolution into `diag`. Collective.
+    pub fn wrenches(
+        &mut self,
+        present: &Scenario,
+        bodies: &[RigidBody],
+        comm: &mut SlabComm,
+        times: &mut RunTimes,
+        diag: &mut MstDiagnostics,
+    ) -> Result<(Vec<Wrench>, usize), String> {
+        let t0 = Instant::now();
+        let centres: Vec<[f64; 3]> = bodies.iter().map(|b| b.center).collect();
+        self.with
+            .set_particles(&scenario_lossy_spheres(present, &centres), comm)
+            .map_err(|e| format!("potential (particles moved): {e}"))?;
+        let info = self
+            .with
+            .solve(comm, true)
+            .map_err(|e| format!("potential: {e}"))?;
+        let t1 = Instant::now();
+        times.potential += t1.duration_since(t0).as_secs_f64();
+        let samples = centre_samples(&self.field0, &centres, comm)?;
+        let fp = force_particles(present, bodies);
+        let eps_c = present.fluid.permittivity;
+        let (global, slab) = (&self.with.sum.global, &self.with.sum.slab);
+        let shells = self
+            .forces
+            .shell_geometries(&fp, global)
+            .map_err(|e| format!("electric force: {e}"))?;
+        let parts = [
+            &self.with.phi_re[..],
+            &self.free[0],
+            &self.with.phi_im,
+            &self.free[1],
+        ];
+        let rule = self.forces.shell_rule();
+        let ft = window_shell_forces(global, slab, comm, &parts, eps_c, &shells, rule)
+            .map_err(|e| format!("electric force: {e}"))?;
+        let shells: Vec<_> = ft.into_iter().zip(shells).collect();
+        let r = self
+            .forces
+            .compute_shells_sampled(&fp, &shells, &samples, true, global, eps_c)
+            .map_err(|e| format!("electric force: {e}"))?;
+        times.forces += t1.elapsed().as_secs_f64();
+        let w = if self.torque {
+            ac_wrenches(&r, diag)
+        } else {
+            mst_wrenches(&r, bodies, diag)
+        };
+        Ok((w, info.iterations))
+    }
+
+    /// The stage set up anew for `present`'s particles at `at` (a particle left or entered),
+    /// the potential with them solved if `solve`. Collective.
+    pub fn rebuild(
+        &mut self,
+        present: &Scenario,
+        at: Vec<[f64; 3]>,
+        solve: bool,
+        comm: &mut SlabComm,
+    ) -> Result<(), String> {
+        let mut placed = present.clone();
+        for (p, c) in placed.particles.iter_mut().zip(&at) {
+            p.center = *c;
+        }
+        self.with = Self::potential(&placed, &self.options, solve, comm)?;
+        self.at = Some(at);
+        Ok(())
+    }
+
+    /// Where the stage was last set up anew, if a particle entered or left since the start.
+    pub fn set_up_at(&self) -> Option<&[[f64; 3]]> {
+        self.at.as_deref()
+    }
+
+    /// This rank's owned rows of the potential with the particles, its real and its
+    /// imaginary part (runs of consecutive global nodes: "phi" and "phi_im").
+    pub fn gather(&self) -> Vec<PhiRuns> {
+        self.with.owned_phi_runs().into()
+    }
+
+    /// The stage's arrays of a checkpoint on rank 0 but "phi" and "phi_im" (each rank writes
+    /// its rows): the particles the potential was solved with.
+    pub fn save(&self, c: &mut Checkpoint) {
+        save_ac_mst_particles(c, &self.with.spheres);
+    }
+
+    /// The stage of checkpoint `c` (written on ranks or by the serial run) for `present`'s
+    /// particles with the restored `bodies`: set up anew at "electric_at" where it has it,
+    /// the particles placed where the potential was solved, both parts at this rank's local
+    /// nodes. Collective.
+    pub fn restore(
+        &mut self,
+        c: &Checkpoint,
+        present: &Scenario,
+        bodies: &[RigidBody],
+        comm: &mut SlabComm,
+    ) -> Result<(), String> {
+        if c.has("electric_at") {
+            let at = c.array("electric_at", Some(3 * bodies.len()))?;
+            let at = at.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect();
+            self.rebuild(present, at, false, comm)?;
+        }
+        let centres = checkpoint_ac_mst_centres(c, bodies.len())?;
+        self.with
+            .set_particles(&scenario_lossy_spheres(present, &centres), comm)
+            .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
+        let slab = self.with.sum.slab.clone();
+        let n = slab.global_counts().0;
+        let with = &mut self.with;
+        for (name, v) in [("phi", &mut with.phi_re), ("phi_im", &mut with.phi_im)] {
+            match c.array_len(name) {
+                Some(k) if k == n => {}
+                Some(k) => return Err(format!("{name}: {k} values for the mesh's {n} nodes")),
+                None => {
+                    return Err(format!(
+                        "no complex potential with the particles (\"{name}\")"
+                    ))
+                }
+            }
+            for (g0, ls) in global_runs(0..v.len(), |l| slab.global_node(l)) {
+                let len = ls.len();
+                v[ls].copy_from_slice(&c.rows(name, g0, len)?);
+            }
         }
         Ok(())
     }

@@ -17,6 +17,7 @@
 //! over the ranks (zeros but on its own).
 
 use crate::potential::{DistributedPotential, SlabComm};
+use crate::slab::Slab;
 use crate::window::Window;
 use depsim::electrostatics::{FieldError, PotentialOptions};
 use depsim::fem::Sphere;
@@ -189,39 +190,61 @@ impl CoarsePotential for SlabCoarse<'_> {
         shells: &[ShellGeometry],
         rule: &ShellRule,
     ) -> Result<Vec<ForceTorque>, ForceError> {
-        let global = &self.with.global;
-        // Each box holds the cells its shell reaches (the integral's points lie within the
-        // outer radius; the box's lines are the global mesh's).
-        let windows: Vec<Window> = shells
-            .iter()
-            .map(|g| Window::around(global, g.center, g.r2))
-            .collect();
-        let total: usize = windows.iter().map(|w| 2 * w.nodes.len()).sum();
-        let mut values = vec![0.0; total];
-        let mut at = 0;
-        for w in &windows {
-            let n = w.nodes.len();
-            w.add_owned(&self.with.slab, &self.with.phi, &mut values[at..at + n]);
-            w.add_owned(&self.with.slab, self.free, &mut values[at + n..at + 2 * n]);
-            at += 2 * n;
-        }
-        self.comm.sum(&mut values);
-        let mut at = 0;
-        let mut out = Vec::with_capacity(shells.len());
-        for (w, g) in windows.iter().zip(shells) {
-            let n = w.nodes.len();
-            let (phi, phi0) = values[at..at + 2 * n].split_at(n);
-            at += 2 * n;
-            let local = w.patch.shell_in(g);
-            out.push(shell::shell_force_real(
-                &w.patch.mesh,
-                phi,
-                phi0,
-                self.eps_c,
-                &local,
-                rule,
-            )?);
-        }
-        Ok(out)
+        let (global, slab) = (&self.with.global, &self.with.slab);
+        let parts = [&self.with.phi[..], self.free];
+        window_shell_forces(global, slab, self.comm, &parts, self.eps_c, shells, rule)
     }
+}
+
+/// The shell integral of each of `shells` (on the global mesh `global`) from the local
+/// vectors `parts` of this rank's `slab`: the potential with the particles and the
+/// particle-free one, for an AC field then their imaginary parts (four). Each part is
+/// gathered on a box of cells around its shell ([`Window`]: the cells the integral's points
+/// reach, within the outer radius; every rank its owned nodes of the box, one all-reduction
+/// for all boxes) and the serial integral runs on the box (`shell::shell_force_nodal`).
+/// Collective.
+pub fn window_shell_forces(
+    global: &Mesh,
+    slab: &Slab,
+    comm: &mut SlabComm,
+    parts: &[&[f64]],
+    eps_c: f64,
+    shells: &[ShellGeometry],
+    rule: &ShellRule,
+) -> Result<Vec<ForceTorque>, ForceError> {
+    let windows: Vec<Window> = shells
+        .iter()
+        .map(|g| Window::around(global, g.center, g.r2))
+        .collect();
+    let k = parts.len();
+    let total: usize = windows.iter().map(|w| k * w.nodes.len()).sum();
+    let mut values = vec![0.0; total];
+    let mut at = 0;
+    for w in &windows {
+        let n = w.nodes.len();
+        for p in parts {
+            w.add_owned(slab, p, &mut values[at..at + n]);
+            at += n;
+        }
+    }
+    comm.sum(&mut values);
+    let mut at = 0;
+    let mut out = Vec::with_capacity(shells.len());
+    for (w, g) in windows.iter().zip(shells) {
+        let n = w.nodes.len();
+        let v: Vec<&[f64]> = values[at..at + k * n].chunks(n).collect();
+        at += k * n;
+        let im = (k == 4).then(|| (v[2], v[3]));
+        let local = w.patch.shell_in(g);
+        out.push(shell::shell_force_nodal(
+            &w.patch.mesh,
+            v[0],
+            v[1],
+            im,
+            eps_c,
+            &local,
+            rule,
+        )?);
+    }
+    Ok(out)
 }

@@ -652,8 +652,7 @@ impl ElectricStage {
             // correction works around them and the new ones).
             c.push("phi", es.phi_re.clone());
             c.push("phi_im", es.phi_im.clone());
-            let at = es.spheres.iter().map(|s| (s.center, s.radius));
-            c.push("mst_particles", sphere_values(at));
+            save_ac_mst_particles(c, &es.spheres);
         }
         if let Electric::Mst { es, patches } = &self.electric {
             c.push("phi", es.phi.clone());
@@ -678,11 +677,7 @@ impl ElectricStage {
                 .map_err(|e| e.to_string())?;
         }
         if let Electric::AcMst { es, .. } = &mut self.electric {
-            let at = c.array("mst_particles", Some(SPHERE_VALUES * bodies.len()))?;
-            let centers: Vec<[f64; 3]> = at
-                .chunks_exact(SPHERE_VALUES)
-                .map(|v| [v[0], v[1], v[2]])
-                .collect();
+            let centers = checkpoint_ac_mst_centres(c, bodies.len())?;
             es.place_particles(&electrostatics::scenario_lossy_spheres(present, &centers))
                 .map_err(|e| format!("the potential with the checkpoint's particles: {e}"))?;
             let n = es.phi_re.len();
@@ -915,13 +910,24 @@ pub fn body_values(b: &RigidBody) -> [f64; BODY_VALUES] {
 fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, SetupError> {
     // A PD run evaluates the point dipole alone (`pd_only`: `compute_pd`); its method is
     // never used, the cheap surface rule is what it builds.
-    let method = match (electric, MstOptions::for_scenario(sc).method) {
-        (Electric::Pd, _) => MstMethod::Surface,
-        // The refined patches solve the real potential: an AC run takes the shell on the
-        // mesh (as `depsim field` does).
-        (Electric::AcMst { .. }, MstMethod::Patch) => MstMethod::Shell,
-        (_, m) => m,
-    };
+    match electric {
+        Electric::Pd => force_rule(sc, MstMethod::Surface),
+        Electric::AcMst { .. } => ac_mst_force_rule(sc),
+        _ => force_rule(sc, MstOptions::for_scenario(sc).method),
+    }
+}
+
+/// The force rule of an AC Maxwell-stress run of `sc`: the refined patches solve the real
+/// potential, so for the patch method it takes the shell on the mesh (as `depsim field`
+/// does); the surface rule where the scenario asks for it.
+pub fn ac_mst_force_rule(sc: &Scenario) -> Result<ElectricForces, SetupError> {
+    match MstOptions::for_scenario(sc).method {
+        MstMethod::Patch => force_rule(sc, MstMethod::Shell),
+        m => force_rule(sc, m),
+    }
+}
+
+fn force_rule(sc: &Scenario, method: MstMethod) -> Result<ElectricForces, SetupError> {
     ElectricForces::for_scenario(
         MstOptions {
             method,
@@ -1140,6 +1146,23 @@ pub fn checkpoint_mst_particles(c: &Checkpoint, spheres: &mut [Sphere]) -> Resul
         }
     }
     Ok(())
+}
+
+/// The particles the complex potential with the particles was solved with, into a
+/// checkpoint ("mst_particles": centre and radius of each).
+pub fn save_ac_mst_particles(c: &mut Checkpoint, spheres: &[electrostatics::LossySphere]) {
+    let at = spheres.iter().map(|s| (s.center, s.radius));
+    c.push("mst_particles", sphere_values(at));
+}
+
+/// The centres of the `n` particles a checkpoint's complex potential with the particles was
+/// solved with ([`save_ac_mst_particles`]).
+pub fn checkpoint_ac_mst_centres(c: &Checkpoint, n: usize) -> Result<Vec<[f64; 3]>, String> {
+    let at = c.array("mst_particles", Some(SPHERE_VALUES * n))?;
+    Ok(at
+        .chunks_exact(SPHERE_VALUES)
+        .map(|v| [v[0], v[1], v[2]])
+        .collect())
 }
 
 /// The patches' defects of a checkpoint ((node, value), nodes below `n`), if it has them.
