@@ -1,20 +1,28 @@
 //! `depsim field` on MPI ranks (the binary's feature `mpi`, started by `mpirun`): the
 //! potential solved on slabs (`depsim_mpi::potential`; an AC field without particles as its
-//! real and imaginary parts, two real problems), field.json on rank 0 with the probe values,
-//! the particles' forces (the point dipole; the Maxwell stress of the serial patch method on
-//! the slabs, `depsim_mpi::shells`), the bytes each rank sent and its peak memory, the field
-//! as one .vtu per rank with a .pvtu. An AC field with particles is refused in one line (a lossy particle or liquid
-//! around them couples the two parts: a truly complex system, which the ranks do not solve).
-//! An error on a rank stops every rank: the lowest rank that failed prints its message, the
-//! others exit with its status silently.
+//! real and imaginary parts, two real problems; with particles the complex system,
+//! `depsim_mpi::ac`), field.json on rank 0 with the probe values, the particles' forces (the
+//! point dipole; the Maxwell stress of the serial patch method on the slabs,
+//! `depsim_mpi::shells`, of an AC field the serial shell rule on boxes gathered around the
+//! shells), the bytes each rank sent and its peak memory, the field as one .vtu per rank with
+//! a .pvtu. An error on a rank stops every rank: the lowest rank that failed prints its
+//! message, the others exit with its status silently.
 
 use crate::app::{self, AppError, FieldArgs};
 use depsim::electrostatics::{PotentialOptions, PotentialSolver};
-use depsim::forces::ParticleForces;
+use depsim::forces::patch::{Correction, PatchForces};
+use depsim::forces::{
+    CentreField, ElectricForces, ForceError, ForceParticle, MstMethod, MstOptions, ParticleForces,
+};
 use depsim::mesh::Mesh;
 use depsim::output::vtu::{write_vtu, PointData};
+use depsim::scenario::{MstChoice, Scenario};
+use depsim_mpi::ac::DistributedAcPotential;
 use depsim_mpi::field::SlabField;
-use depsim_mpi::potential::{gather_rows_on_root, KernelSeconds, PhasorPotential, SlabComm};
+use depsim_mpi::mst::shells_on_the_mesh;
+use depsim_mpi::potential::{
+    gather_rows_on_root, DistributedPotential, KernelSeconds, PhasorPotential, SlabComm, SolveInfo,
+};
 use depsim_mpi::slab::Slab;
 use mpi::traits::*;
 use std::path::{Path, PathBuf};
@@ -125,6 +133,72 @@ pub struct MpiFieldArgs {
     pub check_serial: Option<f64>,
 }
 
+/// The potential `depsim field` solves on the ranks: real problems (a real field's, the parts
+/// of an AC one without particles), or the complex system of an AC field with particles.
+enum FieldPotential {
+    Parts(PhasorPotential),
+    Ac(Box<DistributedAcPotential>),
+}
+
+impl FieldPotential {
+    /// Set up for `sc` (collective).
+    fn for_scenario(
+        sc: &depsim::scenario::Scenario,
+        opts: &PotentialOptions,
+        comm: &mut SlabComm,
+    ) -> Result<FieldPotential, String> {
+        if depsim::electrostatics::needs_complex(sc) && !sc.particles.is_empty() {
+            DistributedAcPotential::for_scenario(sc, opts.clone(), comm)
+                .map(|a| FieldPotential::Ac(Box::new(a)))
+        } else {
+            PhasorPotential::for_scenario(sc, opts.clone(), comm).map(FieldPotential::Parts)
+        }
+    }
+
+    /// The real problem whose slab, meshes, coarse grid and node counts are the potential's
+    /// (the real part; K' + K'' of the complex system).
+    fn main(&self) -> &DistributedPotential {
+        match self {
+            FieldPotential::Parts(pp) => &pp.parts[0],
+            FieldPotential::Ac(ac) => &ac.sum,
+        }
+    }
+
+    /// The potential at the local nodes: the real part, and an AC field's imaginary part.
+    fn values(&self) -> Vec<&[f64]> {
+        match self {
+            FieldPotential::Parts(pp) => pp.parts.iter().map(|p| &p.phi[..]).collect(),
+            FieldPotential::Ac(ac) => vec![&ac.phi_re, &ac.phi_im],
+        }
+    }
+
+    fn is_complex(&self) -> bool {
+        self.values().len() == 2
+    }
+
+    /// Solve from cold (collective): each real problem, or the complex system once.
+    fn solve(&mut self, comm: &mut SlabComm) -> Result<Vec<SolveInfo>, String> {
+        match self {
+            FieldPotential::Parts(pp) => pp.solve(comm),
+            FieldPotential::Ac(ac) => ac.solve(comm, false).map(|i| vec![i]),
+        }
+    }
+
+    fn setup_seconds(&self) -> f64 {
+        match self {
+            FieldPotential::Parts(pp) => pp.parts.iter().map(|p| p.setup_seconds).sum(),
+            FieldPotential::Ac(ac) => ac.setup_seconds,
+        }
+    }
+
+    fn kernels(&self) -> Vec<&KernelSeconds> {
+        match self {
+            FieldPotential::Parts(pp) => pp.parts.iter().map(|p| &p.kernel_seconds).collect(),
+            FieldPotential::Ac(ac) => vec![&ac.sum.kernel_seconds],
+        }
+    }
+}
+
 /// `depsim field` on MPI ranks.
 pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let universe =
@@ -133,17 +207,6 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let (rank, size) = comm.rank_size();
     let loaded = app::load_scenario(args.scenario.as_deref(), app::DEFAULT_FIELD_SCENARIO)
         .and_then(|(sc, stem)| {
-            if depsim::electrostatics::needs_complex(&sc) && !sc.particles.is_empty() {
-                let n = sc.particles.len();
-                return Err(AppError::input(format!(
-                    "depsim field on MPI ranks: the scenario has an AC field (electrode phases, or \
-                     conducting media at field.frequency) with {n} particle{}: the ranks solve the AC \
-                     potential as two real problems, its real and imaginary parts, which holds \
-                     without particles (a lossy particle or liquid around them couples the two: a \
-                     truly complex system); on MPI ranks an AC field without particles; run it on one rank",
-                    if n == 1 { "" } else { "s" }
-                )));
-            }
             let probes = args
                 .probes
                 .iter()
@@ -178,7 +241,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         app::field_heading(&sc, &stem)
     ));
     let opts = options(&sc, extra.rtol);
-    let dp = PhasorPotential::for_scenario(&sc, opts.clone(), &mut comm).map_err(AppError::input);
+    let dp = FieldPotential::for_scenario(&sc, &opts, &mut comm).map_err(AppError::input);
     let mut pp = agree(&mut comm, dp)?;
     let lock = if rank == 0 {
         app::lock_out_dir(&out, Some(args.overwrite)).map(Some)
@@ -198,8 +261,9 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     );
     let infos = pp.solve(&mut comm).map_err(AppError::failed);
     let infos = agree(&mut comm, infos)?;
-    let dp = &pp.parts[0];
+    let dp = pp.main();
     let complex = pp.is_complex();
+    let ac_particles = matches!(pp, FieldPotential::Ac(_));
     // What the set-up and the solve sent, before the reporting below adds its own.
     let sent = (comm.halo_bytes - at_setup.0, comm.reduce_bytes - at_setup.1);
     let setup_bytes = at_setup.0 + at_setup.1;
@@ -213,16 +277,29 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let iterations: usize = infos.iter().map(|i| i.iterations).sum();
     let residual = infos.iter().map(|i| i.residual).fold(0.0, f64::max);
     let solve_s = per_rank(&mut comm, infos.iter().map(|i| i.seconds).sum());
-    let setup_s = per_rank(&mut comm, pp.parts.iter().map(|p| p.setup_seconds).sum());
+    let setup_s = per_rank(&mut comm, pp.setup_seconds());
     let its: Vec<String> = infos.iter().map(|i| i.iterations.to_string()).collect();
     say(format!(
-        "potential{}: {} P2 dofs on {size} ranks (slabs along {}), distributed CG with two-level multigrid{}: \
+        "potential{}: {} P2 dofs on {size} ranks (slabs along {}), {} with two-level multigrid{}: \
          {} iterations to relative residual {:.2e}; set-up {:.3} s, solve {:.3} s",
-        if complex { " (complex, AC: its real and imaginary parts, two real solves)" } else { "" },
+        if ac_particles {
+            " (complex, AC, with the particles: the conjugate block system)"
+        } else if complex {
+            " (complex, AC: its real and imaginary parts, two real solves)"
+        } else {
+            ""
+        },
         dp.global.n_p2(),
         ["x", "y", "z"][dp.slab.axis],
-        dp.coarse_grid()
-            .map_or(String::new(), |c| format!(" ({} coarse vertices)", c.vertices)),
+        if ac_particles {
+            "distributed GMRES with PRESB"
+        } else {
+            "distributed CG"
+        },
+        dp.coarse_grid().map_or(String::new(), |c| format!(
+            " ({} coarse vertices)",
+            c.vertices
+        )),
         its.join(" + "),
         residual,
         setup_s.iter().cloned().fold(0.0, f64::max),
@@ -233,7 +310,14 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     // E exchanged between them).
     let t = Instant::now();
     let spheres = depsim::electrostatics::scenario_spheres(&sc);
-    let field = SlabField::recover(&pp, &spheres, &mut comm);
+    let field = SlabField::recover_parts(
+        &dp.slab,
+        &dp.global,
+        dp.offset,
+        &pp.values(),
+        &spheres,
+        &mut comm,
+    );
     let recovery_s = per_rank(&mut comm, t.elapsed().as_secs_f64());
 
     // The probes' field: the rank owning each point's cell gives it; so the mid-plane
@@ -250,11 +334,16 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let forces = if sc.particles.is_empty() {
         None
     } else {
-        let f = particle_forces(&sc, &opts, &mut pp.parts[0], &spheres, &mut comm);
+        let f = match &mut pp {
+            FieldPotential::Parts(p) => {
+                particle_forces(&sc, &opts, &mut p.parts[0], &spheres, &mut comm)
+            }
+            FieldPotential::Ac(ac) => ac_particle_forces(&sc, &opts, ac, &mut comm),
+        };
         Some(agree(&mut comm, f)?)
     };
     let forces_s = t.elapsed().as_secs_f64();
-    let dp = &pp.parts[0];
+    let dp = pp.main();
 
     // The potential and the field: each rank its own cells.
     let piece = |r: usize| format!("field_{r:04}.vtu");
@@ -264,7 +353,14 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     agree(&mut comm, written)?;
 
     let check = match extra.check_serial {
-        Some(bound) => Some(check_against_serial(&mut comm, &pp, &sc, &opts, bound)?),
+        Some(bound) => Some(check_against_serial(
+            &mut comm,
+            dp,
+            &pp.values(),
+            &sc,
+            &opts,
+            bound,
+        )?),
         None => None,
     };
     let bytes = per_rank(&mut comm, (sent.0 + sent.1) as f64);
@@ -275,7 +371,7 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
     let local = per_rank(&mut comm, local_nodes as f64);
     let cells = per_rank(&mut comm, dp.slab.cells.len() as f64);
     let rss = per_rank(&mut comm, peak_rss() as f64);
-    let k = |f: fn(&KernelSeconds) -> f64| pp.parts.iter().map(|p| f(&p.kernel_seconds)).sum();
+    let k = |f: fn(&KernelSeconds) -> f64| pp.kernels().into_iter().map(f).sum();
     let seconds = [
         ("matvec", k(|k| k.matvec.get())),
         ("vcycle", k(|k| k.vcycle)),
@@ -322,10 +418,14 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             "slab_axis": AXES[dp.slab.axis],
             "dofs": dp.global.n_p2(),
             "solver": {
-                "method": "distributed CG; one rank: the serial multigrid V-cycle; more: two-level, block-Jacobi V-cycles of each rank's owned block balanced with a global coarse grid",
+                "method": if ac_particles {
+                    "distributed restarted GMRES of the conjugate block system with PRESB, its inner solves of K' + K'': one rank the serial multigrid V-cycle; more: two-level, block-Jacobi V-cycles of each rank's owned block balanced with a global coarse grid"
+                } else {
+                    "distributed CG; one rank: the serial multigrid V-cycle; more: two-level, block-Jacobi V-cycles of each rank's owned block balanced with a global coarse grid"
+                },
                 "iterations": iterations,
                 "residual": residual,
-                "parts": if complex {
+                "parts": if complex && !ac_particles {
                     serde_json::json!({
                         "note": "the AC potential without particles: its real and imaginary parts, two real solves (iterations: their sum, residual: the larger)",
                         "iterations": infos.iter().map(|i| i.iterations).collect::<Vec<_>>(),
@@ -391,10 +491,9 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
                 println!(
                     "forces: {forces_s:.3} s ({}; with the particle-free solve the point-dipole \
                      model needs)",
-                    if f.mst_missing.is_some() {
-                        "the point dipole alone".to_string()
-                    } else {
-                        "MST by the patch integral on the slabs".to_string()
+                    match f.mst_missing {
+                        Some(_) => "the point dipole alone".to_string(),
+                        None => format!("MST by the {} integral on the slabs", f.mst_used.name()),
                     }
                 );
                 app::print_forces(&f.forces, f.mst_missing.is_none());
@@ -433,15 +532,56 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
 struct RankForces {
     forces: Vec<ParticleForces>,
     caveats: Vec<Vec<String>>,
-    /// Why the Maxwell stress is not computed (its fields are then zero and left out of
-    /// field.json).
+    /// The Maxwell-stress rule used (an AC field takes the shell where the scenario asks for
+    /// patches, as serially).
+    mst_used: MstChoice,
+    /// Why the Maxwell stress is not computed (the surface rule; its fields are then zero
+    /// and left out of field.json).
     mst_missing: Option<String>,
 }
 
 impl RankForces {
+    /// The forces and their caveats as the serial `depsim field`'s, by the rule `mst_used`.
+    fn computed(
+        sc: &Scenario,
+        global: &Mesh,
+        forces: Vec<ParticleForces>,
+        mst_used: MstChoice,
+    ) -> Self {
+        RankForces {
+            caveats: depsim::field_study::caveats(sc, global, &forces),
+            forces,
+            mst_used,
+            mst_missing: None,
+        }
+    }
+
+    /// The point dipole alone (the surface rule is not done on the ranks), and why.
+    fn point_dipole(
+        sc: &Scenario,
+        stage: &ElectricForces,
+        fp: &[ForceParticle],
+        samples: &[CentreField],
+        complex: bool,
+        global: &Mesh,
+    ) -> Result<Self, AppError> {
+        let forces = stage
+            .compute_pd_sampled(fp, samples, complex, global, sc.fluid.permittivity)
+            .map_err(|e| AppError::failed(e.to_string()))?;
+        Ok(RankForces {
+            caveats: vec![vec![]; forces.len()],
+            forces,
+            mst_used: sc.solver.mst,
+            mst_missing: Some(format!(
+                "[solver] mst = \"{}\": on MPI ranks the patch method (the default) or the shell rule",
+                sc.solver.mst.name()
+            )),
+        })
+    }
+
     /// field.json's "particles", as the serial one's; without the Maxwell stress its fields
     /// are null and "mst_not_computed" says why.
-    fn json(&self, sc: &depsim::scenario::Scenario) -> Vec<serde_json::Value> {
+    fn json(&self, sc: &Scenario) -> Vec<serde_json::Value> {
         let mut out = app::particles_json(sc, &self.forces, &self.caveats);
         if let Some(why) = &self.mst_missing {
             for v in out.iter_mut().filter_map(|v| v.as_object_mut()) {
@@ -470,27 +610,20 @@ impl RankForces {
     }
 }
 
-/// The forces on the particles of a real field solved with them (`with`, the spheres
-/// `spheres`): the particle-free potential solved on the same slabs, its field at the centres
-/// (PD), and the Maxwell stress of the serial patch method with its one defect correction
-/// (`depsim_mpi::shells::SlabCoarse`; `with` is left as solved); under `[solver] mst` other
-/// than "patch" the point dipole alone, and why. Collective.
-fn particle_forces(
-    sc: &depsim::scenario::Scenario,
+/// The particle-free potential of `sc` solved on the slabs, its field on each slab, and that
+/// field at the particles' centres (collective).
+fn particle_free_samples(
+    sc: &Scenario,
     opts: &PotentialOptions,
-    with: &mut depsim_mpi::potential::DistributedPotential,
-    spheres: &[depsim::fem::Sphere],
     comm: &mut SlabComm,
-) -> Result<RankForces, AppError> {
-    use depsim::forces::patch::{Correction, PatchForces};
-    use depsim::forces::{ElectricForces, ForceParticle, MstMethod, MstOptions};
+) -> Result<(PhasorPotential, Vec<CentreField>), AppError> {
     let mut free_sc = sc.clone();
     free_sc.particles.clear();
     let failed = |e: String| AppError::failed(format!("particle-free potential: {e}"));
     let mut free = PhasorPotential::for_scenario(&free_sc, opts.clone(), comm).map_err(failed)?;
     free.solve(comm).map_err(failed)?;
     let field0 = SlabField::recover(&free, &[], comm);
-    let centres: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
+    let centres: Vec<[f64; 3]> = sc.particles.iter().map(|p| p.center).collect();
     let samples = field0
         .at_points(&centres, comm)
         .into_iter()
@@ -499,66 +632,108 @@ fn particle_forces(
             c.ok_or_else(|| AppError::failed(format!("particles[{i}]: centre outside the box")))
         })
         .collect::<Result<Vec<_>, _>>()?;
+    Ok((free, samples))
+}
+
+/// The forces on the particles of a real field solved with them (`with`, the spheres
+/// `spheres`): the particle-free potential solved on the same slabs, its field at the centres
+/// (PD), and the Maxwell stress of the serial `depsim field`: the patch method with its one
+/// defect correction (`depsim_mpi::shells::SlabCoarse`; `with` is left as solved), or the
+/// shell rule on the mesh (`depsim_mpi::mst::shells_on_the_mesh`, each shell on a box gathered
+/// around it); under `mst = "surface"` the point dipole alone, and why. Collective.
+fn particle_forces(
+    sc: &Scenario,
+    opts: &PotentialOptions,
+    with: &mut DistributedPotential,
+    spheres: &[depsim::fem::Sphere],
+    comm: &mut SlabComm,
+) -> Result<RankForces, AppError> {
+    let (free, samples) = particle_free_samples(sc, opts, comm)?;
     let eps_c = sc.fluid.permittivity;
     let fp: Vec<ForceParticle> = spheres
         .iter()
         .map(|s| ForceParticle::dc(s, eps_c))
         .collect();
     let mst = MstOptions::for_scenario(sc);
-    let force_err = |e: depsim::forces::ForceError| AppError::failed(e.to_string());
+    let force_err = |e: ForceError| AppError::failed(e.to_string());
     let stage = ElectricForces::for_scenario(mst.clone(), sc).map_err(force_err)?;
-    let shells = match mst.method {
-        MstMethod::Patch => {
-            // The serial `depsim field`'s: one defect correction where a particle has a patch.
-            // The correction changes the coarse potential; what is reported (the serial
-            // check's gather included) is the coarse solution as solved, so it is put back.
-            let mut patches =
-                PatchForces::for_scenario(sc, mst.patch.clone()).map_err(force_err)?;
-            let solved = with.phi.clone();
-            let mut coarse = depsim_mpi::shells::SlabCoarse {
-                with,
-                free: &free.parts[0].phi,
-                spheres: spheres.to_vec(),
-                eps_c,
-                comm,
-            };
-            let res = patches
-                .compute_on(&mut coarse, Correction::Iterate(1))
-                .map_err(force_err)?;
-            with.set_source(vec![], comm);
-            with.phi = solved;
-            Ok(res)
-        }
-        _ => Err(format!(
-            "[solver] mst = \"{}\": on MPI ranks the patch method alone (the default)",
-            sc.solver.mst.name()
-        )),
-    };
-    let global = &with.global;
-    let (forces, mst_missing) = match shells {
-        Ok(res) => (
-            stage
-                .compute_patched_sampled(&fp, &res, &samples, global, eps_c)
-                .map_err(force_err)?,
-            None,
-        ),
-        Err(why) => (
-            stage
-                .compute_pd_sampled(&fp, &samples, false, global, eps_c)
-                .map_err(force_err)?,
-            Some(why),
-        ),
-    };
-    let caveats = if mst_missing.is_none() {
-        depsim::field_study::caveats(sc, global, &forces)
+    if mst.method == MstMethod::Surface {
+        return RankForces::point_dipole(sc, &stage, &fp, &samples, false, &with.global);
+    }
+    let forces = if mst.method == MstMethod::Patch {
+        // The serial `depsim field`'s: one defect correction where a particle has a patch.
+        // The correction changes the coarse potential; what is reported (the serial check's
+        // gather included) is the coarse solution as solved, so it is put back.
+        let mut patches = PatchForces::for_scenario(sc, mst.patch.clone()).map_err(force_err)?;
+        let solved = with.phi.clone();
+        let mut coarse = depsim_mpi::shells::SlabCoarse {
+            with,
+            free: &free.parts[0].phi,
+            spheres: spheres.to_vec(),
+            eps_c,
+            comm,
+        };
+        let res = patches
+            .compute_on(&mut coarse, Correction::Iterate(1))
+            .map_err(force_err)?;
+        with.set_source(vec![], comm);
+        with.phi = solved;
+        stage
+            .compute_patched_sampled(&fp, &res, &samples, &with.global, eps_c)
+            .map_err(force_err)?
     } else {
-        vec![vec![]; forces.len()]
+        let parts = [&with.phi[..], &free.parts[0].phi];
+        let (global, slab) = (&with.global, &with.slab);
+        shells_on_the_mesh(&stage, &fp, &samples, global, slab, comm, &parts, eps_c)
+            .map_err(AppError::failed)?
     };
-    Ok(RankForces {
+    Ok(RankForces::computed(
+        sc,
+        &with.global,
         forces,
-        caveats,
-        mst_missing,
-    })
+        sc.solver.mst,
+    ))
+}
+
+/// The forces on the particles of an AC field solved with them (`with`): the particle-free
+/// potential's two parts solved on the same slabs, its field at the centres (PD and the
+/// electrorotation torque), and the time-averaged Maxwell stress of the serial `depsim field`
+/// for an AC field, the shell on the mesh where the scenario asks for patches or shells
+/// (`depsim_mpi::mst::shells_on_the_mesh`, each shell on a box gathered around it); under
+/// `mst = "surface"` the point dipole alone, and why. Collective.
+fn ac_particle_forces(
+    sc: &Scenario,
+    opts: &PotentialOptions,
+    with: &DistributedAcPotential,
+    comm: &mut SlabComm,
+) -> Result<RankForces, AppError> {
+    let (free, samples) = particle_free_samples(sc, opts, comm)?;
+    let eps_c = sc.fluid.permittivity;
+    let fp: Vec<ForceParticle> = sc
+        .particles
+        .iter()
+        .map(|p| ForceParticle::of_particle(p, sc))
+        .collect();
+    let force_err = |e: ForceError| AppError::failed(e.to_string());
+    // The serial `depsim field`'s rule: the shell where the scenario asks for patches.
+    let (mst, mst_used) = match MstOptions::for_scenario(sc) {
+        m if m.method == MstMethod::Patch => (MstOptions::shell(), MstChoice::Shell),
+        m => (m, sc.solver.mst),
+    };
+    let stage = ElectricForces::for_scenario(mst, sc).map_err(force_err)?;
+    let (global, slab) = (&with.sum.global, &with.sum.slab);
+    if stage.options.method == MstMethod::Surface {
+        return RankForces::point_dipole(sc, &stage, &fp, &samples, true, global);
+    }
+    let parts = [
+        &with.phi_re[..],
+        &free.parts[0].phi,
+        &with.phi_im,
+        &free.parts[1].phi,
+    ];
+    let forces = shells_on_the_mesh(&stage, &fp, &samples, global, slab, comm, &parts, eps_c)
+        .map_err(AppError::failed)?;
+    Ok(RankForces::computed(sc, global, forces, mst_used))
 }
 
 /// A rank's piece of the output: its cells (the owned mesh, [`Slab::owned_mesh`]), their
@@ -662,28 +837,29 @@ pub(crate) fn write_pvtu(
     app::write_whole(path, s.as_bytes())
 }
 
-/// Gather the potential on rank 0, solve the same problem there with the serial solver (the
-/// complex one for an AC field), and return the largest difference at the nodes relative to
+/// Gather the potential (its parts `parts` at the local nodes of `dp`'s slab) on rank 0, solve
+/// the same problem there with the serial solver (the complex one for an AC field), and
+/// return the largest difference at the nodes relative to
 /// the largest |phi| (each part; an AC field's |phi| the phasor's modulus); an error on every
 /// rank if it exceeds `bound`.
 fn check_against_serial(
     comm: &mut SlabComm,
-    pp: &PhasorPotential,
+    dp: &DistributedPotential,
+    parts: &[&[f64]],
     sc: &depsim::scenario::Scenario,
     opts: &PotentialOptions,
     bound: f64,
 ) -> Result<serde_json::Value, AppError> {
     let (_, size) = comm.rank_size();
-    let dp = &pp.parts[0];
     let mut idx = vec![];
     let mut val = vec![];
     for run in dp.owned_runs() {
         for l in run.clone() {
             idx.push(dp.slab.global_node(l) as u64);
-            val.extend(pp.parts.iter().map(|p| p.phi[l]));
+            val.extend(parts.iter().map(|p| p[l]));
         }
     }
-    let per = pp.parts.len();
+    let per = parts.len();
     let gathered = gather_rows_on_root(comm, &idx, &val, per);
     // Rank 0's comparison; its outcome, an error included, then agreed on every rank.
     let compare = |gi: Vec<u64>, gv: Vec<f64>| -> Result<serde_json::Value, AppError> {

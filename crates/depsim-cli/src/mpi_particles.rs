@@ -5,15 +5,14 @@
 //! field too), the field at the centres comes from the ranks owning them (one all-reduction),
 //! and rank 0 evaluates the point-dipole force and torque (an AC field's electrorotation
 //! torque) from it (`simulation::pd_wrenches`, the serial arithmetic).
-//! The Maxwell stress of a real field by the patch method is evaluated on the slabs
-//! (`depsim_mpi::mst::SlabMst`: the potential with the particles re-solved there every step,
-//! every rank holding its part, each refined patch on the rank owning its particle's centre,
-//! the same forces on every rank), and so is an AC field's by the shell rule
-//! (`depsim_mpi::mst::SlabAcMst`: the complex potential with the lossy particles on the
-//! slabs). In a real field by the shell or surface rule, or an AC one by the surface rule,
-//! rank 0 holds the serial run's electric stage (`simulation::ElectricStage`) and evaluates
-//! it at the particles' positions, which every rank holds alike; the other ranks hold no
-//! potential. Rank 0's loads are
+//! The Maxwell stress is evaluated on the slabs: of a real field by
+//! `depsim_mpi::mst::SlabMst` (the potential with the particles re-solved there every step,
+//! every rank holding its part; each refined patch of the patch method on the rank owning
+//! its particle's centre, each shell of the shell rule on a box gathered around it), of an
+//! AC field by `depsim_mpi::mst::SlabAcMst` (the complex potential with the lossy particles
+//! on the slabs); every rank ends with the same forces. By the surface rule rank 0 holds
+//! the serial run's electric stage (`simulation::ElectricStage`) and evaluates it at the
+//! particles' positions, which every rank holds alike; the other ranks hold no potential. Rank 0's loads are
 //! broadcast, and the scenario's external loads added on every rank. After a step
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
 //! particles whose centre crossed a through-flow's outlet leave (with the Maxwell stress those
@@ -71,18 +70,13 @@ pub(crate) struct ParticleTotals {
 }
 
 /// Whether a run of `sc` with particles takes the Maxwell stress on the slabs ([`SlabMst`]:
-/// a real field by the patch method; [`SlabAcMst`]: an AC field by the shell rule, which
-/// the patch method takes there); otherwise rank 0 holds the serial run's electric stage (a
-/// real field by the shell rule, the surface rule).
+/// a real field by the patch method or the shell rule; [`SlabAcMst`]: an AC field by the
+/// shell rule, which the patch method takes there); otherwise (the surface rule) rank 0
+/// holds the serial run's electric stage.
 pub(crate) fn mst_on_slabs(sc: &Scenario) -> bool {
-    let method = MstOptions::for_scenario(sc).method;
     sc.solver.force == ForceModel::Mst
         && !sc.electrodes.is_empty()
-        && if depsim::electrostatics::needs_complex(sc) {
-            method != MstMethod::Surface
-        } else {
-            method == MstMethod::Patch
-        }
+        && MstOptions::for_scenario(sc).method != MstMethod::Surface
 }
 
 /// The Maxwell-stress stage of a run on ranks.

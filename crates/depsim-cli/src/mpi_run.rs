@@ -428,6 +428,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
         let l = l.expect("particles refused in load");
         depsim::limits::check_steps(&l.info.sc, args.allow_long)
             .map_err(|r| AppError::input(r.message))?;
+        depsim::simulation::check_force_has_field(&l.info.sc).map_err(AppError::input)?;
         let warnings =
             depsim::limits::check_run(&l.info.sc).map_err(|r| AppError::input(r.message))?;
         let record = Record::of(l.resume.as_ref())
@@ -468,8 +469,8 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     // The particle-free potential (the serial run's, and the PD force's field): a real
     // field's, or the real and imaginary parts of an AC one; then the flow. With the Maxwell
     // stress and particles on the slabs it is the stage's (`SlabMst`, `SlabAcMst`); where the
-    // stage is rank 0's serial one (`mpi_particles::mst_on_slabs`), that solves the
-    // potentials itself; without an electric force there is none, as in the
+    // stage is rank 0's serial one (the surface rule, `mpi_particles::mst_on_slabs`), that
+    // solves the potentials itself; without an electric force there is none, as in the
     // serial run.
     let force = sc.solver.force != ForceModel::None;
     let potential = if !sc.electrodes.is_empty() && force && !rank0_mst {

@@ -1,7 +1,8 @@
 //! The field on MPI ranks, each rank on its slab: E, grad|E|^2 (and an AC field's imaginary
 //! parts and its twist curl(Re E x Im E); with particles in two halves, E exchanged between
-//! them, [`SlabField::recover`]) recovered by the serial recovery
-//! (`FieldSolution::recover`, `recover_complex`) on the rank's field mesh
+//! them, [`SlabField::recover_parts`]) recovered by the serial recovery
+//! (`FieldSolution::recover`, `recover_complex`, with particles `recover_with_e`,
+//! `recover_complex_with_e`) on the rank's field mesh
 //! ([`Slab::field_mesh`]: its local cells and the cell above), from its potential and the two
 //! planes above its ghosts that the rank above sends ([`Slab::field_halo`]). At the nodes of
 //! its owned cells that is the serial recovery of the whole mesh to rounding (the slab's
@@ -42,49 +43,74 @@ impl SlabField {
     /// more exchanges completing E beside the cuts ([`Slab::field_e_halo`]), then grad|E|^2.
     pub fn recover(pp: &PhasorPotential, spheres: &[Sphere], comm: &mut SlabComm) -> SlabField {
         let dp = &pp.parts[0];
-        let slab = dp.slab.clone();
+        let parts: Vec<&[f64]> = pp.parts.iter().map(|p| &p.phi[..]).collect();
+        Self::recover_parts(&dp.slab, &dp.global, dp.offset, &parts, spheres, comm)
+    }
+
+    /// [`SlabField::recover`] of the potential's parts `parts` at the local nodes of `slab`
+    /// (the real part, and an AC field's imaginary part; the local mesh starting at
+    /// `offset` along the slab's axis) with `spheres` (global coordinates) in it: also a
+    /// complex potential solved with its particles, both parts' E completed beside the cuts.
+    pub fn recover_parts(
+        slab: &Slab,
+        global: &Mesh,
+        offset: f64,
+        parts: &[&[f64]],
+        spheres: &[Sphere],
+        comm: &mut SlabComm,
+    ) -> SlabField {
+        let slab = slab.clone();
         let map = slab.field_nodes_of_local();
         let halo = slab.field_halo();
         let n: usize = slab.field_dims().iter().product();
         let mut buf = HaloBuffers::default();
-        let parts: Vec<Vec<f64>> = pp
-            .parts
+        let parts: Vec<Vec<f64>> = parts
             .iter()
             .map(|p| {
                 let mut x = vec![0.0; n];
                 for (l, &f) in map.iter().enumerate() {
-                    x[f] = p.phi[l];
+                    x[f] = p[l];
                 }
                 comm.exchange(&halo, &mut x, &mut buf);
                 x
             })
             .collect();
-        let mesh = slab.field_mesh(&dp.global);
+        let mesh = slab.field_mesh(global);
+        let moved = slab.local_spheres(offset, spheres);
+        // E averaged on each side of the particles' surfaces, completed beside the cuts by
+        // three more exchanges a part.
+        let mut averaged_e = |phi: &[f64]| {
+            let e = FieldSolution::recover_e_averaged(&mesh, phi, &moved);
+            let halo = slab.field_e_halo();
+            let mut e_k = vec![0.0; e.len()];
+            let mut complete = e;
+            for k in 0..3 {
+                for (x, v) in e_k.iter_mut().zip(&complete) {
+                    *x = v[k];
+                }
+                comm.exchange(&halo, &mut e_k, &mut buf);
+                for (v, x) in complete.iter_mut().zip(&e_k) {
+                    v[k] = *x;
+                }
+            }
+            complete
+        };
         let field = match &parts[..] {
+            [re, im] if !spheres.is_empty() => {
+                let e = [averaged_e(re), averaged_e(im)];
+                FieldSolution::recover_complex_with_e(&mesh, [re, im], &moved, e)
+            }
             [re, im] => FieldSolution::recover_complex(&mesh, re, im, &[]),
             [re] if !spheres.is_empty() => {
-                let moved = slab.local_spheres(dp.offset, spheres);
-                let e = FieldSolution::recover_e_averaged(&mesh, re, &moved);
-                let halo = slab.field_e_halo();
-                let mut e_k = vec![0.0; e.len()];
-                let mut complete = e;
-                for k in 0..3 {
-                    for (x, v) in e_k.iter_mut().zip(&complete) {
-                        *x = v[k];
-                    }
-                    comm.exchange(&halo, &mut e_k, &mut buf);
-                    for (v, x) in complete.iter_mut().zip(&e_k) {
-                        v[k] = *x;
-                    }
-                }
-                FieldSolution::recover_with_e(&mesh, re, &moved, complete)
+                let e = averaged_e(re);
+                FieldSolution::recover_with_e(&mesh, re, &moved, e)
             }
             parts => FieldSolution::recover(&mesh, &parts[0], &[]),
         };
         let owned = slab.owned_mesh_nodes().iter().map(|&l| map[l]).collect();
         SlabField {
             slab,
-            global: dp.global.clone(),
+            global: global.clone(),
             field,
             owned,
         }

@@ -1,42 +1,47 @@
-//! The Maxwell-stress stages of `depsim run` on MPI ranks. For a real field ([`SlabMst`]): the
-//! serial run's electric stage (`simulation::ElectricStage` with the refined patches), its
-//! potentials held in pieces on the slabs.
+//! The Maxwell-stress stages of `depsim run` on MPI ranks, the serial run's electric stage
+//! (`simulation::ElectricStage`) with its potentials held in pieces on the slabs: for a real
+//! field by the patch method or the shell rule [`SlabMst`], for an AC field [`SlabAcMst`].
 //!
-//! Every step, as the serial stage: the particles moved in the potential with them
-//! (`DistributedPotential::set_particles`: the rows their cells change, on each rank its
-//! local mesh), its warm solve with the last step's patch defects as its source (the lagged
+//! Every step of [`SlabMst`], as the serial stage: the particles moved in the potential with
+//! them (`DistributedPotential::set_particles`: the rows their cells change, on each rank its
+//! local mesh), its warm solve (with the last step's patch defects as its source: the lagged
 //! correction), the patch method's forces on the slabs (`PatchForces::compute_on` through
 //! [`SlabCoarse`]: each patch solved by the rank owning its particle's centre when its box
-//! was built), the particle-free field at the centres from
-//! the ranks owning them (the point dipole beside the stress), and the serial arithmetic of
-//! the applied force (`simulation::mst_wrenches`). Every call is collective, and every rank
-//! ends with the same forces. Where particles leave or enter the stage is set up anew with
-//! them where they are (the serial `ElectricStage::rebuild`).
+//! was built) or the shell rule's (each shell integrated on a box gathered around it,
+//! [`window_shell_forces`]; the surface rule stays with rank 0's serial stage), the particle-free field at the centres from the ranks owning
+//! them (the point dipole beside the stress), and the serial arithmetic of the applied force
+//! (`simulation::mst_wrenches`). Every call is collective, and every rank ends with the same
+//! forces. Where particles leave or enter the stage is set up anew with them where they are
+//! (the serial `ElectricStage::rebuild`).
 //!
-//! A checkpoint holds what the serial stage's does ([`SlabMst::save`]): "phi" (each rank writes its
-//! owned rows, as the flow's), "mst_particles", the source gathered on rank 0 in the global
-//! numbering, and each patch box with its potential from the rank solving it; so either run
-//! continues the other's.
+//! A checkpoint holds what the serial stage's does ([`SlabMst::save`]): "phi" (each rank
+//! writes its owned rows, as the flow's), "mst_particles", the source gathered on rank 0 in
+//! the global numbering, and each patch box with its potential from the rank solving it; so
+//! either run continues the other's.
 
 use crate::ac::DistributedAcPotential;
 use crate::field::SlabField;
 use crate::potential::{DistributedPotential, PhasorPotential, PhiRuns, SlabComm};
 use crate::shells::{window_shell_forces, SlabCoarse};
-use crate::slab::global_runs;
+use crate::slab::{global_runs, Slab};
 use depsim::checkpoint::Checkpoint;
 use depsim::electrostatics::{phases_differ, scenario_lossy_spheres, PotentialOptions};
 use depsim::forces::patch::{Correction, PatchForces, PatchSnapshot};
-use depsim::forces::{CentreField, ElectricForces, MstMethod, MstOptions};
+use depsim::forces::{
+    CentreField, ElectricForces, ForceError, ForceParticle, MstMethod, MstOptions, ParticleForces,
+};
+use depsim::mesh::Mesh;
 use depsim::particles::{RigidBody, Wrench};
 use depsim::scenario::Scenario;
 use depsim::simulation::{
     ac_mst_force_rule, ac_wrenches, checkpoint_ac_mst_centres, checkpoint_mst_particles,
-    checkpoint_mst_source, checkpoint_patch_states, force_particles, mst_wrenches,
+    checkpoint_mst_source, checkpoint_patch_states, force_particles, mst_force_rule, mst_wrenches,
     save_ac_mst_particles, save_mst_state, spheres_of, MstDiagnostics, RunTimes,
 };
 use std::time::Instant;
 
-/// The Maxwell-stress stage of a real field on this rank's slab.
+/// The Maxwell-stress stage of a real field on this rank's slab (the patch method or the
+/// shell rule).
 pub struct SlabMst {
     /// The potential with the particles (moving; its source the patches' defects).
     pub with: DistributedPotential,
@@ -44,7 +49,8 @@ pub struct SlabMst {
     /// rank's slab (its solver dropped).
     free: Vec<f64>,
     field0: SlabField,
-    patches: PatchForces,
+    /// The refined patches of the patch method; `None` for the shell rule on the mesh.
+    patches: Option<PatchForces>,
     forces: ElectricForces,
     options: PotentialOptions,
     /// Where the particles were when the stage was last set up anew (a particle left or
@@ -69,23 +75,17 @@ impl SlabMst {
         comm: &mut SlabComm,
     ) -> Result<SlabMst, String> {
         let options = PotentialOptions::time_loop_for(present);
-        let mst = MstOptions::for_scenario(present);
-        if mst.method != MstMethod::Patch {
+        // The serial run's force rule: the scenario's method with the other options the
+        // defaults.
+        let forces = mst_force_rule(present).map_err(|e| e.to_string())?;
+        if forces.options.method == MstMethod::Surface {
             return Err(format!(
-                "[solver] mst = \"{}\": the stage on the slabs is the patch method's",
+                "[solver] mst = \"{}\": the stage on the slabs is the patch method's or the \
+                 shell rule's",
                 present.solver.mst.name()
             ));
         }
-        let patches = PatchForces::for_scenario(present, mst.patch).map_err(|e| e.to_string())?;
-        // The serial run's force rule: the patch method with the other options the defaults.
-        let forces = ElectricForces::for_scenario(
-            MstOptions {
-                method: MstMethod::Patch,
-                ..Default::default()
-            },
-            present,
-        )
-        .map_err(|e| e.to_string())?;
+        let patches = Self::patches(present, &forces)?;
         let with = Self::potential(present, &options, !resume, comm)?;
         Ok(SlabMst {
             with,
@@ -98,6 +98,16 @@ impl SlabMst {
             gathered: Vec::new(),
             gathered_patches: Vec::new(),
         })
+    }
+
+    /// The patch method's refined patches for `present` (none for the shell rule).
+    fn patches(present: &Scenario, forces: &ElectricForces) -> Result<Option<PatchForces>, String> {
+        if forces.options.method != MstMethod::Patch {
+            return Ok(None);
+        }
+        let mst = MstOptions::for_scenario(present);
+        let p = PatchForces::for_scenario(present, mst.patch).map_err(|e| e.to_string())?;
+        Ok(Some(p))
     }
 
     /// The potential with `sc`'s particles, solved from cold if `solve`.
@@ -139,21 +149,42 @@ impl SlabMst {
         let centres: Vec<[f64; 3]> = bodies.iter().map(|b| b.center).collect();
         let samples = centre_samples(&self.field0, &centres, comm)?;
         let eps_c = present.fluid.permittivity;
-        let res = self
-            .patches
-            .compute_on(
-                &mut SlabCoarse::moving(&mut self.with, &self.free, eps_c, comm),
-                Correction::Lagged,
-            )
-            .map_err(|e| format!("electric force (patch): {e}"))?;
         let fp = force_particles(present, bodies);
-        let r = self
-            .forces
-            .compute_patched_sampled(&fp, &res, &samples, &self.with.global, eps_c)
-            .map_err(|e| format!("electric force: {e}"))?;
+        let global = &self.with.global;
+        let force_err = |e: depsim::forces::ForceError| format!("electric force: {e}");
+        let (r, coarse_its) = match self.patches.as_mut() {
+            Some(patches) => {
+                let res = patches
+                    .compute_on(
+                        &mut SlabCoarse::moving(&mut self.with, &self.free, eps_c, comm),
+                        Correction::Lagged,
+                    )
+                    .map_err(|e| format!("electric force (patch): {e}"))?;
+                let r = self
+                    .forces
+                    .compute_patched_sampled(&fp, &res, &samples, &self.with.global, eps_c)
+                    .map_err(force_err)?;
+                (r, patches.last.coarse_iterations)
+            }
+            None => {
+                let parts = [&self.with.phi[..], &self.free];
+                // The shell rule, each shell on a box gathered around it.
+                let slab = &self.with.slab;
+                let r = shells_on_the_mesh(
+                    &self.forces,
+                    &fp,
+                    &samples,
+                    global,
+                    slab,
+                    comm,
+                    &parts,
+                    eps_c,
+                )?;
+                (r, 0)
+            }
+        };
         times.forces += t1.elapsed().as_secs_f64();
-        let its = info.iterations + self.patches.last.coarse_iterations;
-        Ok((mst_wrenches(&r, bodies, diag), its))
+        Ok((mst_wrenches(&r, bodies, diag), info.iterations + coarse_its))
     }
 
     /// The stage set up anew for `present`'s particles at `at` (a particle left or entered:
@@ -171,8 +202,7 @@ impl SlabMst {
             p.center = *c;
         }
         self.with = Self::potential(&placed, &self.options, solve, comm)?;
-        let mst = MstOptions::for_scenario(present);
-        self.patches = PatchForces::for_scenario(present, mst.patch).map_err(|e| e.to_string())?;
+        self.patches = Self::patches(present, &self.forces)?;
         self.at = Some(at);
         Ok(())
     }
@@ -188,7 +218,8 @@ impl SlabMst {
     pub fn gather(&mut self, comm: &mut SlabComm) -> PhiRuns {
         // A patch as one row a value: its particle, then lo, hi and its potential.
         let (mut idx, mut val) = (vec![], vec![]);
-        for (i, (lo, hi, phi)) in self.patches.snapshot_here() {
+        let here = self.patches.as_ref().map_or(vec![], |p| p.snapshot_here());
+        for (i, (lo, hi, phi)) in here {
             let v = lo.iter().chain(&hi).map(|&k| k as f64).chain(phi);
             for x in v {
                 idx.push(i as u64);
@@ -226,7 +257,8 @@ impl SlabMst {
     /// patch boxes and their potentials.
     pub fn save(&self, c: &mut Checkpoint) {
         let spheres = self.with.spheres().expect("a moving potential");
-        save_mst_state(c, spheres, &self.gathered, Some(&self.gathered_patches));
+        let patches = self.patches.as_ref().map(|_| &self.gathered_patches[..]);
+        save_mst_state(c, spheres, &self.gathered, patches);
     }
 
     /// The stage of checkpoint `c` (written on ranks or by the serial run) for `present`'s
@@ -268,9 +300,9 @@ impl SlabMst {
             .filter_map(|(g, v)| slab.owned_local_node(g).map(|l| (l, v)))
             .collect();
         self.with.set_source(owned, comm);
-        if let Some(snap) = checkpoint_patch_states(c)? {
+        if let (Some(patches), Some(snap)) = (self.patches.as_mut(), checkpoint_patch_states(c)?) {
             let eps_c = present.fluid.permittivity;
-            self.patches
+            patches
                 .restore_on(
                     &mut SlabCoarse::moving(&mut self.with, &self.free, eps_c, comm),
                     snap,
@@ -406,24 +438,22 @@ impl SlabAcMst {
         let fp = force_particles(present, bodies);
         let eps_c = present.fluid.permittivity;
         let (global, slab) = (&self.with.sum.global, &self.with.sum.slab);
-        let shells = self
-            .forces
-            .shell_geometries(&fp, global)
-            .map_err(|e| format!("electric force: {e}"))?;
         let parts = [
             &self.with.phi_re[..],
             &self.free[0],
             &self.with.phi_im,
             &self.free[1],
         ];
-        let rule = self.forces.shell_rule();
-        let ft = window_shell_forces(global, slab, comm, &parts, eps_c, &shells, rule)
-            .map_err(|e| format!("electric force: {e}"))?;
-        let shells: Vec<_> = ft.into_iter().zip(shells).collect();
-        let r = self
-            .forces
-            .compute_shells_sampled(&fp, &shells, &samples, true, global, eps_c)
-            .map_err(|e| format!("electric force: {e}"))?;
+        let r = shells_on_the_mesh(
+            &self.forces,
+            &fp,
+            &samples,
+            global,
+            slab,
+            comm,
+            &parts,
+            eps_c,
+        )?;
         times.forces += t1.elapsed().as_secs_f64();
         let w = if self.torque {
             ac_wrenches(&r, diag)
@@ -508,4 +538,32 @@ impl SlabAcMst {
         }
         Ok(())
     }
+}
+
+/// The Maxwell-stress forces of the shell rule on the mesh as it is (`forces`' rule) from the
+/// potentials' local vectors `parts` on this rank's slab: with the particles and
+/// particle-free, for an AC field then both imaginary parts (four); the particle-free field at
+/// the particles' centres `samples`. Each shell is integrated on a box of cells gathered
+/// around it ([`window_shell_forces`]), then the serial arithmetic. Collective.
+#[allow(clippy::too_many_arguments)]
+pub fn shells_on_the_mesh(
+    forces: &ElectricForces,
+    fp: &[ForceParticle],
+    samples: &[CentreField],
+    global: &Mesh,
+    slab: &Slab,
+    comm: &mut SlabComm,
+    parts: &[&[f64]],
+    eps_c: f64,
+) -> Result<Vec<ParticleForces>, String> {
+    let force_err = |e: ForceError| format!("electric force: {e}");
+    let shells = forces.shell_geometries(fp, global).map_err(force_err)?;
+    let rule = forces.shell_rule();
+    let ft =
+        window_shell_forces(global, slab, comm, parts, eps_c, &shells, rule).map_err(force_err)?;
+    let shells: Vec<_> = ft.into_iter().zip(shells).collect();
+    let complex = parts.len() == 4;
+    forces
+        .compute_shells_sampled(fp, &shells, samples, complex, global, eps_c)
+        .map_err(force_err)
 }

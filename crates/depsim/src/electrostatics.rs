@@ -1766,18 +1766,67 @@ impl FieldSolution {
         let sides = Sides::new(mesh, spheres);
         let (e, g_re, f_re) = recover_e(mesh, &sides, phi_re);
         let (e_im, g_im, f_im) = recover_e(mesh, &sides, phi_im);
-        let mut twist = ac::twist(mesh, &sides, &e, &e_im);
+        Self::complex_from(
+            mesh,
+            &sides,
+            [phi_re, phi_im],
+            [e, e_im],
+            [g_re, g_im],
+            [&f_re, &f_im],
+        )
+    }
+
+    /// [`FieldSolution::recover_complex`] with particles from E of both parts at the nodes
+    /// (each [`FieldSolution::recover_e_averaged`]'s), as [`FieldSolution::recover_with_e`]
+    /// for a real field: for a field held in pieces (MPI ranks), which complete E where they
+    /// meet first (grad(E . E^*) and the twist at a node read E at the nodes of its cells).
+    pub fn recover_complex_with_e(
+        mesh: &Mesh,
+        phi: [&[f64]; 2],
+        spheres: &[Sphere],
+        e: [Vec<[f64; 3]>; 2],
+    ) -> Self {
+        let sides = Sides::new(mesh, spheres);
+        let free = spheres.is_empty();
+        let [f_re, f_im] = phi.map(|p| fit::fit_derivatives(mesh, &sides.cells, p));
+        let [e_re, e_im] = e;
+        let (e_re, g_re) = grad_e2_from(mesh, &sides, e_re, &f_re, free);
+        let (e_im, g_im) = grad_e2_from(mesh, &sides, e_im, &f_im, free);
+        Self::complex_from(
+            mesh,
+            &sides,
+            phi,
+            [e_re, e_im],
+            [g_re, g_im],
+            [&f_re, &f_im],
+        )
+    }
+
+    /// The complex field from both parts' E and grad|E|^2 and their fits: the twist
+    /// curl(Re E x Im E) averaged, from the fits where both parts have one.
+    fn complex_from(
+        mesh: &Mesh,
+        sides: &Sides,
+        phi: [&[f64]; 2],
+        e: [NodalVectors; 2],
+        g: [NodalVectors; 2],
+        fits: [&[Option<fit::Derivs>]; 2],
+    ) -> Self {
+        let [e, e_im] = e;
+        let [f_re, f_im] = fits;
+        let mut twist = ac::twist(mesh, sides, &e, &e_im);
         // With R = -grad phi_re, I = -grad phi_im: I_j grad R_j - R_j grad I_j
         // = H_re grad phi_im - H_im grad phi_re, from the fits where both parts have one.
         twist
             .par_iter_mut()
-            .zip(f_re.par_iter().zip(&f_im))
+            .zip(f_re.par_iter().zip(f_im))
             .for_each(|(t, f)| {
                 if let (Some((gr, hr)), Some((gi, hi))) = f {
                     let (a, b) = (fit::hess_times(hr, *gi), fit::hess_times(hi, *gr));
                     *t = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
                 }
             });
+        let [g_re, g_im] = g;
         let grad_e2 = g_re
             .iter()
             .zip(&g_im)
@@ -1785,10 +1834,10 @@ impl FieldSolution {
             .collect();
         FieldSolution {
             mesh: mesh.clone(),
-            phi: phi_re.to_vec(),
+            phi: phi[0].to_vec(),
             e,
             grad_e2,
-            phi_im: phi_im.to_vec(),
+            phi_im: phi[1].to_vec(),
             e_im,
             twist,
         }
@@ -2285,5 +2334,30 @@ mod tests {
         let bits = |v: &[[f64; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&halves.e), bits(&whole.e));
         assert_eq!(bits(&halves.grad_e2), bits(&whole.grad_e2));
+    }
+
+    /// The same for the complex field of a lossy bead in the rotating cage: both parts' E,
+    /// grad(E . E^*) and the twist from the halves are the whole recovery's, bit for bit.
+    #[test]
+    fn the_complex_recovery_in_two_halves_is_the_whole_one() {
+        let mut sc =
+            Scenario::from_toml_str(include_str!("../../../scenarios/electrorotation.toml"))
+                .unwrap();
+        sc.domain.cells = [8, 4, 8];
+        sc.particles[0].center = [0.45e-3, 0.25e-3, 0.55e-3];
+        let mut es = AcElectrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+        es.solve(false).unwrap();
+        let whole = es.field();
+        let spheres = scenario_spheres(&sc);
+        let e = [&es.phi_re, &es.phi_im]
+            .map(|p| FieldSolution::recover_e_averaged(&es.mesh, p, &spheres));
+        let halves =
+            FieldSolution::recover_complex_with_e(&es.mesh, [&es.phi_re, &es.phi_im], &spheres, e);
+        let bits = |v: &[[f64; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert!(whole.is_complex() && !whole.twist.is_empty());
+        assert_eq!(bits(&halves.e), bits(&whole.e));
+        assert_eq!(bits(&halves.e_im), bits(&whole.e_im));
+        assert_eq!(bits(&halves.grad_e2), bits(&whole.grad_e2));
+        assert_eq!(bits(&halves.twist), bits(&whole.twist));
     }
 }

@@ -913,8 +913,25 @@ fn forces_for(sc: &Scenario, electric: &Electric) -> Result<ElectricForces, Setu
     match electric {
         Electric::Pd => force_rule(sc, MstMethod::Surface),
         Electric::AcMst { .. } => ac_mst_force_rule(sc),
-        _ => force_rule(sc, MstOptions::for_scenario(sc).method),
+        _ => mst_force_rule(sc),
     }
+}
+
+/// Refuses an electric force model without electrodes (no field to move the particles).
+pub fn check_force_has_field(sc: &Scenario) -> Result<(), String> {
+    if sc.solver.force != ForceModel::None && sc.electrodes.is_empty() {
+        return Err(format!(
+            "solver.force = \"{}\": the scenario has no electrodes; use force = \"none\" for a run without a field",
+            sc.solver.force.name()
+        ));
+    }
+    Ok(())
+}
+
+/// The force rule of a Maxwell-stress run of `sc` in a real field: the scenario's method,
+/// the other options the defaults.
+pub fn mst_force_rule(sc: &Scenario) -> Result<ElectricForces, SetupError> {
+    force_rule(sc, MstOptions::for_scenario(sc).method)
 }
 
 /// The force rule of an AC Maxwell-stress run of `sc`: the refined patches solve the real
@@ -1242,12 +1259,7 @@ impl Simulation {
             crate::resources::RUN_BYTES_PER_NODE
         };
         crate::resources::check_memory(sc, per_node, "run").map_err(SetupError::Input)?;
-        if sc.solver.force != ForceModel::None && sc.electrodes.is_empty() {
-            return Err(SetupError::Input(format!(
-                "solver.force = \"{}\": the scenario has no electrodes; use force = \"none\" for a run without a field",
-                sc.solver.force.name()
-            )));
-        }
+        check_force_has_field(sc).map_err(SetupError::Input)?;
         let mesh =
             electrostatics::scenario_mesh(sc).map_err(|e| SetupError::Input(e.to_string()))?;
         let mut flow = FlowSolver::new(mesh, flow_params(sc))
