@@ -849,7 +849,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                         "potential_cg": t.potential_iterations,
                         "diagnostics": t.mst,
                     })),
-                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical); the Maxwell stress: its stage on the slabs (every rank) or on rank 0 (its potential, serial), its potential's seconds and the force evaluation's (rank 0's) inside forces, its CG iterations with the patches' coarse corrections",
+                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical); the Maxwell stress: its stage on the slabs (every rank) or on rank 0 (the surface rule: its potential, serial), its potential's seconds and the force evaluation's inside forces, potential_cg its potential's iterations (CG; GMRES in an AC field) with the patches' coarse corrections",
                 })
             }),
             "not_computed": "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says",
