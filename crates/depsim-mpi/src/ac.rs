@@ -36,8 +36,6 @@ pub struct DistributedAcPotential {
     asm: AcAssembly,
     /// The particles as the matrix has them (device coordinates).
     pub spheres: Vec<LossySphere>,
-    /// The liquid's relative complex permittivity.
-    pub eps_c: Complex,
     /// Real and imaginary part of the potential at the local nodes (ghosts current after a
     /// solve).
     pub phi_re: Vec<f64>,
@@ -45,8 +43,9 @@ pub struct DistributedAcPotential {
     pub phi_im: Vec<f64>,
     /// The solver's options.
     pub options: PotentialOptions,
-    /// The GMRES basis (`RESTART + 1` vectors of both halves), `M^{-1} v`, and the
-    /// preconditioner's work vectors, kept between solves.
+    /// The GMRES iterate, its basis (`RESTART + 1` vectors of both halves), `M^{-1} v`, and
+    /// the preconditioner's work vectors, kept between solves.
+    x: Vec<f64>,
     basis: Vec<Vec<f64>>,
     z: Vec<f64>,
     scratch: [Vec<f64>; 3],
@@ -111,10 +110,7 @@ impl DistributedAcPotential {
         let moved = local_spheres(&slab, offset, &spheres);
         let mut setup = SetupTimes::default();
         let (asm, sys) = AcAssembly::new(&mesh, eps_c, bx, by, &moved, &options, &mut setup);
-        let mut a = sys.kr.clone();
-        for (v, s) in a.vals.iter_mut().zip(&sys.ks.vals) {
-            *v += s;
-        }
+        let a = sys.sum();
         let n = mesh.n_p2();
         let local = LocalSystem {
             slab,
@@ -126,22 +122,16 @@ impl DistributedAcPotential {
             bc: asm.bc_x.clone(),
         };
         let sum = DistributedPotential::from_system(local, options.clone(), eps_c.re, comm)?;
-        let (fixed, bx, by) = (&sys.fixed, &asm.bc_x, &asm.bc_y);
-        let phi_re = (0..n)
-            .map(|i| if fixed[i] { bx.value[i] } else { 0.0 })
-            .collect();
-        let phi_im = (0..n)
-            .map(|i| if fixed[i] { -by.value[i] } else { 0.0 })
-            .collect();
+        let (phi_re, phi_im) = asm.electrode_potential();
         Ok(DistributedAcPotential {
             sum,
             sys,
             asm,
             spheres,
-            eps_c,
             phi_re,
             phi_im,
             options,
+            x: Vec::new(),
             basis: Vec::new(),
             z: Vec::new(),
             scratch: Default::default(),
@@ -167,13 +157,7 @@ impl DistributedAcPotential {
         let rows = self
             .asm
             .move_particles(&self.sum.mesh, &moved, &self.options, &mut self.sys);
-        let (kr, ks) = (&self.sys.kr, &self.sys.ks);
-        let a = self.sum.matrix_mut();
-        for &i in &rows {
-            for pos in kr.row_ptr[i]..kr.row_ptr[i + 1] {
-                a.vals[pos] = kr.vals[pos] + ks.vals[pos];
-            }
-        }
+        self.sys.sum_rows(&rows, &mut self.sum.matrix_mut().vals);
         let local = self.sum.rows_changed(&rows);
         // The move itself has no collective: whether it failed anywhere is agreed on first.
         if comm.max(f64::from(u8::from(local.is_err()))) > 0.0 {
@@ -195,8 +179,14 @@ impl DistributedAcPotential {
     pub fn solve(&mut self, comm: &mut SlabComm, warm: bool) -> Result<SolveInfo, String> {
         let t = Instant::now();
         let n = self.sum.mesh.n_p2();
+        if self.basis.len() != RESTART + 1 || self.z.len() != 2 * n {
+            self.x = vec![0.0; 2 * n];
+            self.basis = vec![vec![0.0; 2 * n]; RESTART + 1];
+            self.z = vec![0.0; 2 * n];
+            self.scratch = std::array::from_fn(|_| vec![0.0; n]);
+        }
         let fixed = &self.sys.fixed;
-        let mut x = vec![0.0; 2 * n];
+        let x = &mut self.x;
         for i in 0..n {
             let keep = warm || fixed[i];
             x[i] = if keep { self.phi_re[i] } else { 0.0 };
@@ -217,11 +207,6 @@ impl DistributedAcPotential {
             _ => self.options.rtol,
         };
         let tol = rtol * bnorm;
-        if self.basis.len() != RESTART + 1 || self.z.len() != 2 * n {
-            self.basis = vec![vec![0.0; 2 * n]; RESTART + 1];
-            self.z = vec![0.0; 2 * n];
-            self.scratch = std::array::from_fn(|_| vec![0.0; n]);
-        }
         let max_iter = self.options.max_iter;
         let mut k = Krylov {
             sum: &mut self.sum,
@@ -229,7 +214,7 @@ impl DistributedAcPotential {
             comm,
             runs: &runs,
             n,
-            x: &mut x,
+            x,
             v: &mut self.basis,
             z: &mut self.z,
             scratch: &mut self.scratch,
@@ -255,7 +240,7 @@ impl DistributedAcPotential {
             }
             iterations += c.iterations;
         };
-        let (xr, xi) = x.split_at_mut(n);
+        let (xr, xi) = self.x.split_at_mut(n);
         self.sum.exchange(comm, xr);
         self.sum.exchange(comm, xi);
         self.phi_re.copy_from_slice(xr);
@@ -270,22 +255,10 @@ impl DistributedAcPotential {
     }
 
     /// The real and the imaginary part at the owned nodes in runs of consecutive global
-    /// nodes, as [`DistributedPotential::owned_phi_runs`]: this rank's rows of "phi" and
+    /// nodes ([`DistributedPotential::owned_runs_of`]): this rank's rows of "phi" and
     /// "phi_im" of a checkpoint.
     pub fn owned_phi_runs(&self) -> [PhiRuns; 2] {
-        let slab = &self.sum.slab;
-        let owned = self.sum.owned_runs().iter().cloned().flatten();
-        let runs = crate::slab::global_runs(owned, |n| slab.global_node(n));
-        [&self.phi_re, &self.phi_im].map(|v| {
-            runs.iter()
-                .map(|(g0, ls)| (*g0, v[ls.clone()].to_vec()))
-                .collect()
-        })
-    }
-
-    /// Number of local nodes (owned and ghosts) and of owned nodes.
-    pub fn nodes(&self) -> (usize, usize) {
-        self.sum.nodes()
+        [&self.phi_re, &self.phi_im].map(|v| self.sum.owned_runs_of(v))
     }
 }
 

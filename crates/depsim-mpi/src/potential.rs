@@ -947,10 +947,16 @@ impl DistributedPotential {
     /// first global node and its values): this rank's rows of the potential in the serial
     /// numbering, to be written at their places of a file (`depsim::checkpoint`).
     pub fn owned_phi_runs(&self) -> PhiRuns {
+        self.owned_runs_of(&self.phi)
+    }
+
+    /// The local vector `v` at the owned nodes in runs of consecutive global indices, as
+    /// [`DistributedPotential::owned_phi_runs`].
+    pub fn owned_runs_of(&self, v: &[f64]) -> PhiRuns {
         let owned = self.owned_runs().iter().cloned().flatten();
         crate::slab::global_runs(owned, |n| self.slab.global_node(n))
             .into_iter()
-            .map(|(g0, ls)| (g0, self.phi[ls].to_vec()))
+            .map(|(g0, ls)| (g0, v[ls].to_vec()))
             .collect()
     }
 

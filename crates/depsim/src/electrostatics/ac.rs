@@ -489,6 +489,29 @@ pub struct AcSystem {
     pub fixed: Vec<bool>,
 }
 
+impl AcSystem {
+    /// K' + K'' (the preconditioner's matrix, symmetric positive definite).
+    pub fn sum(&self) -> Csr {
+        let mut sum = self.kr.clone();
+        sum.vals
+            .par_iter_mut()
+            .zip(self.ks.vals.par_iter())
+            .for_each(|(a, b)| *a += b);
+        sum
+    }
+
+    /// The rows `rows` of K' + K'' written into `vals` (the values of a matrix of their
+    /// pattern), after a move changed them.
+    pub fn sum_rows(&self, rows: &[usize], vals: &mut [f64]) {
+        let (kr, ks) = (&self.kr, &self.ks);
+        for &i in rows {
+            for pos in kr.row_ptr[i]..kr.row_ptr[i + 1] {
+                vals[pos] = kr.vals[pos] + ks.vals[pos];
+            }
+        }
+    }
+}
+
 /// The raw K' and K'' of a mesh with its lossy particles, before the Dirichlet elimination,
 /// and what assembled them: kept by [`AcElectrostatics`] (and by a solver that holds a part
 /// of a mesh, `depsim-mpi`) to re-assemble the rows a move of the particles changes.
@@ -676,6 +699,18 @@ impl AcAssembly {
         rows
     }
 
+    /// The potential's real and imaginary part with the electrodes' values at the fixed
+    /// nodes and zero elsewhere (where a cold solve starts).
+    pub fn electrode_potential(&self) -> (Vec<f64>, Vec<f64>) {
+        let (bx, by) = (&self.bc_x, &self.bc_y);
+        let part = |b: &Dirichlet, s: f64| -> Vec<f64> {
+            (0..b.fixed.len())
+                .map(|i| if b.fixed[i] { s * b.value[i] } else { 0.0 })
+                .collect()
+        };
+        (part(bx, 1.0), part(by, -1.0))
+    }
+
     /// Whether cell `ci` is touched by a particle.
     pub fn touches(&self, ci: usize) -> bool {
         self.cut_cells.binary_search(&ci).is_ok()
@@ -819,22 +854,9 @@ impl AcElectrostatics {
         setup.dirichlet += dirichlet;
 
         let t = Instant::now();
-        let mut sum = sys.kr.clone();
-        sum.vals
-            .par_iter_mut()
-            .zip(sys.ks.vals.par_iter())
-            .for_each(|(a, b)| *a += b);
-        let mg = build_multigrid(&mesh, sum, &asm.bc_x, &options.multigrid)?;
+        let mg = build_multigrid(&mesh, sys.sum(), &asm.bc_x, &options.multigrid)?;
         setup.multigrid = t.elapsed().as_secs_f64();
-
-        let n = mesh.n_p2();
-        let (fixed, bx, by) = (&sys.fixed, &asm.bc_x, &asm.bc_y);
-        let phi_re = (0..n)
-            .map(|i| if fixed[i] { bx.value[i] } else { 0.0 })
-            .collect();
-        let phi_im = (0..n)
-            .map(|i| if fixed[i] { -by.value[i] } else { 0.0 })
-            .collect();
+        let (phi_re, phi_im) = asm.electrode_potential();
         Ok(AcElectrostatics {
             mesh,
             options,
@@ -912,12 +934,7 @@ impl AcElectrostatics {
             .asm
             .move_particles(&self.mesh, spheres, &self.options, &mut self.sys);
         let (_, _, sum) = self.mg.fine_parts_mut();
-        let (kr, ks) = (&self.sys.kr, &self.sys.ks);
-        for &i in &rows {
-            for pos in kr.row_ptr[i]..kr.row_ptr[i + 1] {
-                sum[pos] = kr.vals[pos] + ks.vals[pos];
-            }
-        }
+        self.sys.sum_rows(&rows, sum);
         if let Some(margin) = self.options.local_margin {
             let old: Vec<Sphere> = self.spheres.iter().map(|s| s.geometry()).collect();
             let new: Vec<Sphere> = spheres.iter().map(|s| s.geometry()).collect();
