@@ -1999,6 +1999,7 @@ pub fn data_on_every_wall(size: [f64; 3]) -> Vec<ElectrodePatch> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::linalg::vec3;
 
     /// The default field scenario (the DEP cage, one particle) on `cells` cells, the particle
     /// at `start` if given, and the spheres with it moved by `dx`, `dz` cell widths (x).
@@ -2018,6 +2019,106 @@ mod tests {
         moved[0].center[0] += dx * h;
         moved[0].center[2] += dz * h;
         (sc, moved)
+    }
+
+    /// Two low-permittivity particles (eps_p / eps_c = 2 / 80) whose surfaces are half a cell
+    /// apart, placed so that tetrahedra in the gap are cut by both: the potential's matrix
+    /// stays positive definite and CG converges. Averaging such a tetrahedron one sphere at a
+    /// time made it indefinite (CG broke down at iteration 3 on this configuration).
+    #[test]
+    fn two_particles_in_one_tetrahedron_keep_the_potential_solvable() {
+        let toml = r#"
+title = "tiny channel, two particles half a cell apart"
+[domain]
+size = [0.4e-3, 0.2e-3, 0.2e-3]
+cells = [16, 8, 8]
+[fluid]
+permittivity = 80.0
+[[electrode_arrays]]
+wall = "z-"
+axis = "x"
+first = 0.1e-3
+width = 0.05e-3
+gap = 0.05e-3
+count = 2
+voltages = [10.0, -10.0]
+[[particles]]
+center = [0.1673456639e-3, 0.1e-3, 0.1288077946e-3]
+radius = 0.02e-3
+permittivity = 2.0
+[[particles]]
+center = [0.2063347081e-3, 0.1e-3, 0.09368625251e-3]
+radius = 0.02e-3
+permittivity = 2.0
+"#;
+        let sc = Scenario::from_toml_str(toml).unwrap();
+        let mut es = Electrostatics::for_scenario(&sc, PotentialOptions::default()).unwrap();
+        let info = es.solve(false).unwrap();
+        assert!(info.residual <= es.options.rtol, "{info:?}");
+    }
+
+    /// A particle touching a mesh node (the tiny channel's second particle: its lowest point is
+    /// the node (0.15, 0.1, 0.1) mm): E recovered on pieces of the mesh whose coordinates
+    /// start at another grid plane (as an MPI slab's do) is the whole mesh's E at the pieces'
+    /// interior nodes to rounding. Which side of the surface the touching node and its
+    /// elements count on must not depend on the rounding of the shifted coordinates.
+    #[test]
+    fn the_recovered_field_does_not_depend_on_where_the_coordinates_start() {
+        let size = [0.4e-3, 0.2e-3, 0.2e-3];
+        let cells = [16, 8, 8];
+        let mesh = Mesh::uniform(size, cells);
+        let sphere = Sphere {
+            center: [0.15e-3, 0.1e-3, 0.12e-3],
+            radius: 0.02e-3,
+            eps: 2.0,
+        };
+        // Any smooth potential: the recovery's arithmetic is what is compared.
+        let f = |p: [f64; 3]| 1e3 * p[0] * p[2] + 3e2 * p[1] * p[1] - 2e2 * p[2] + 5e2 * p[0];
+        let phi: Vec<f64> = mesh.p2_points().iter().map(|&p| f(p)).collect();
+        let whole = FieldSolution::recover_e_averaged(&mesh, &phi, &[sphere]);
+        let scale = whole.iter().map(|e| vec3::norm(*e)).fold(0.0, f64::max);
+        // Pieces from the cell (sx, sy, sz) on, with coordinates starting there (an MPI slab
+        // starts on one axis, a box gathered around a particle on all three).
+        let corners = (0..7 * 5 * 5).map(|c| [c % 7, (c / 7) % 5, c / 35]);
+        for corner in corners.skip(1) {
+            let shift: [f64; 3] = std::array::from_fn(|k| mesh.axes[k].lines[corner[k]]);
+            let axes: [AxisLines; 3] = std::array::from_fn(|k| {
+                let l = &mesh.axes[k].lines[corner[k]..];
+                AxisLines::from_lines(l.iter().map(|x| x - shift[k]).collect()).unwrap()
+            });
+            let piece = Mesh::new(axes);
+            let s = Sphere {
+                center: vec3::sub(sphere.center, shift),
+                ..sphere
+            };
+            let ph: Vec<f64> = piece
+                .p2_points()
+                .iter()
+                .map(|&p| f(vec3::add(p, shift)))
+                .collect();
+            let e = FieldSolution::recover_e_averaged(&piece, &ph, &[s]);
+            let d = piece.p2_dims();
+            let mut worst: f64 = 0.0;
+            // The piece's nodes away from its lower faces (whose nodes see only one side).
+            let from = |k: usize| if corner[k] > 0 { 2 } else { 0 };
+            for k in from(2)..d[2] {
+                for j in from(1)..d[1] {
+                    for i in from(0)..d[0] {
+                        let g = mesh.p2_index([
+                            i + 2 * corner[0],
+                            j + 2 * corner[1],
+                            k + 2 * corner[2],
+                        ]);
+                        let l = piece.p2_index([i, j, k]);
+                        worst = worst.max(vec3::norm(vec3::sub(e[l], whole[g])) / scale);
+                    }
+                }
+            }
+            assert!(
+                worst < 1e-12,
+                "coordinates from cell {corner:?}: E differs by {worst:e}"
+            );
+        }
     }
 
     /// A quadratic u lies in the P2 space, so the Galerkin solution of -lap u = f with u on

@@ -515,11 +515,161 @@ pub fn grad_products(geom: &TetGeom) -> [[f64; 4]; 4] {
     gg
 }
 
+/// One sphere's part of a tetrahedron that it cuts.
+#[derive(Clone, Copy, Debug)]
+pub struct TetShare {
+    /// The sphere's index in the list given to [`visit_sphere_cell`].
+    pub sphere: usize,
+    /// The moments of the part inside the sphere ([`cut_tet_moments`]).
+    pub moments: Moments,
+    /// The volume fraction of the tetrahedron inside the sphere.
+    pub frac: f64,
+    /// The sphere's outward unit normal at the tetrahedron's centroid (the laminate's normal).
+    pub normal: [f64; 3],
+}
+
+/// What spheres do to one cell, as [`visit_sphere_cell`] reports it.
+pub enum SpherePart<'a> {
+    /// Sphere `i` contains the whole cell.
+    Inside(usize),
+    /// A tetrahedron of the cell (its geometry and its ten nodes in the cell's block) cut by
+    /// the spheres in `shares` (one entry each, in sphere order; usually one, two where
+    /// particles nearly touch).
+    Cut(&'a TetGeom, [usize; 10], &'a [TetShare]),
+}
+
+/// Visits the spheres' effect on the cell with reflection pattern `r`, lower corner `origin`
+/// and widths `h`: `visit(Inside(i))` for each sphere containing the whole cell, then
+/// `visit(Cut(..))` once for each of the six tetrahedra that any sphere cuts, with every
+/// sphere's share of it. A tetrahedron cut by two spheres is visited once, so that its
+/// permittivity can be averaged over both particles and the liquid together (adding two
+/// one-sphere averages would count the liquid's part twice). Returns false when no sphere
+/// touches the cell.
+pub fn visit_sphere_cell(
+    r: usize,
+    origin: [f64; 3],
+    h: [f64; 3],
+    spheres: &[Sphere],
+    depth: u32,
+    mut visit: impl FnMut(SpherePart),
+) -> bool {
+    let mut touched = false;
+    let mut near = vec![];
+    for (i, s) in spheres.iter().enumerate() {
+        match classify_box(origin, h, s) {
+            Side::Outside => {}
+            Side::Inside => {
+                visit(SpherePart::Inside(i));
+                touched = true;
+            }
+            Side::Cut => near.push(i),
+        }
+    }
+    if near.is_empty() {
+        return touched;
+    }
+    let mut shares = Vec::with_capacity(near.len());
+    for t in 0..6 {
+        let geom = tet_geom(h, r, t);
+        let mut x = [[0.0; 3]; 4];
+        for v in 0..4 {
+            for k in 0..3 {
+                x[v][k] = origin[k] + geom.corners[v][k] * h[k];
+            }
+        }
+        shares.clear();
+        for &i in &near {
+            let s = &spheres[i];
+            if classify_tet(&x, s) == Side::Outside {
+                continue;
+            }
+            let m = cut_tet_moments(&x, geom.volume, s, depth);
+            if m[0][0] == 0.0 {
+                continue;
+            }
+            let mut c = [0.0; 3];
+            for v in &x {
+                for k in 0..3 {
+                    c[k] += 0.25 * v[k];
+                }
+            }
+            let mut nrm = [c[0] - s.center[0], c[1] - s.center[1], c[2] - s.center[2]];
+            let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
+            if len > 0.0 {
+                nrm.iter_mut().for_each(|v| *v /= len);
+            }
+            shares.push(TetShare {
+                sphere: i,
+                moments: m,
+                frac: m[0][0] / geom.volume,
+                normal: nrm,
+            });
+        }
+        if !shares.is_empty() {
+            touched = true;
+            visit(SpherePart::Cut(&geom, tet_block_nodes(r, t), &shares));
+        }
+    }
+    touched
+}
+
+/// The laminate (subpixel) average's normal projector of a cut tetrahedron: `n n^T` of the
+/// one sphere cutting it, the fraction-weighted mean of the spheres' projectors where several
+/// do. A convex combination of projectors has its eigenvalues in [0, 1], so the tensor
+/// `arith (I - N) + harm N` has its eigenvalues between the harmonic and the arithmetic mean
+/// and stays positive definite (Farjadpour et al., Opt. Lett. 31:2972, 2006, for the
+/// one-interface average).
+pub fn laminate_projector(shares: &[TetShare]) -> [[f64; 3]; 3] {
+    let total: f64 = shares.iter().map(|s| s.frac).sum();
+    let mut p = [[0.0; 3]; 3];
+    for s in shares {
+        let w = if shares.len() == 1 {
+            1.0
+        } else {
+            s.frac / total
+        };
+        for a in 0..3 {
+            for b in 0..3 {
+                p[a][b] += w * s.normal[a] * s.normal[b];
+            }
+        }
+    }
+    p
+}
+
+/// Adds the stiffness of a constant tensor coefficient `d` on one tetrahedron (`int (d grad
+/// phi_i) . grad phi_j`, by the degree-2 rule: the gradients are linear) into the cell's
+/// matrix at its ten `nodes`.
+pub fn add_tensor_stiffness(
+    geom: &TetGeom,
+    nodes: &[usize; 10],
+    d: &[[f64; 3]; 3],
+    out: &mut CellMatrix,
+) {
+    for (l, w) in tet_rule_deg2() {
+        let g = p2_grads(geom, l);
+        for i in 0..10 {
+            let mut dg = [0.0; 3];
+            for a in 0..3 {
+                for b in 0..3 {
+                    dg[a] += d[a][b] * g[i][b];
+                }
+            }
+            for j in 0..10 {
+                out[nodes[j]][nodes[i]] +=
+                    w * geom.volume * (dg[0] * g[j][0] + dg[1] * g[j][1] + dg[2] * g[j][2]);
+            }
+        }
+    }
+}
+
 /// The change of a cell's stiffness caused by spheres, added into `out`: `(eps_p - eps_c)`
 /// times the stiffness of tetrahedra wholly inside a sphere; in cut tetrahedra either the
-/// same restricted to the part inside (`laminate = false`, from the sub-tetrahedron moments)
-/// or the stiffness of the laminate-average permittivity tensor minus eps_c (`laminate =
-/// true`). Returns false when no sphere touches the cell (nothing added).
+/// same restricted to the part inside each sphere (`laminate = false`, from the sub-tetrahedron
+/// moments) or the stiffness of the laminate-average permittivity tensor minus eps_c
+/// (`laminate = true`): across the surface the permittivities act in series (harmonic mean),
+/// along it in parallel (arithmetic mean), over the liquid and every particle's fraction.
+/// Returns false when no sphere touches the cell (nothing added).
 #[allow(clippy::too_many_arguments)]
 pub fn add_sphere_delta(
     reference: &CellReference,
@@ -532,89 +682,43 @@ pub fn add_sphere_delta(
     laminate: bool,
     out: &mut CellMatrix,
 ) -> bool {
-    let mut touched = false;
-    for s in spheres {
-        let de = s.eps - eps_c;
-        match classify_box(origin, h, s) {
-            Side::Outside => continue,
-            Side::Inside => {
-                reference.add_constant(r, h, de, out);
-                touched = true;
-                continue;
-            }
-            Side::Cut => {}
-        }
-        for t in 0..6 {
-            let geom = tet_geom(h, r, t);
-            let mut x = [[0.0; 3]; 4];
-            for v in 0..4 {
-                for k in 0..3 {
-                    x[v][k] = origin[k] + geom.corners[v][k] * h[k];
-                }
-            }
-            if classify_tet(&x, s) == Side::Outside {
-                continue;
-            }
-            let m = cut_tet_moments(&x, geom.volume, s, depth);
-            if m[0][0] == 0.0 {
-                continue;
-            }
-            touched = true;
-            let nodes = tet_block_nodes(r, t);
-            let frac = m[0][0] / geom.volume;
+    visit_sphere_cell(r, origin, h, spheres, depth, |part| match part {
+        SpherePart::Inside(i) => reference.add_constant(r, h, spheres[i].eps - eps_c, out),
+        SpherePart::Cut(geom, nodes, shares) => {
+            let frac: f64 = shares.iter().map(|s| s.frac).sum();
             if laminate && frac < 1.0 - 1e-12 {
-                // Laminate (subpixel) average: across the surface the permittivities act in
-                // series (harmonic mean), along it in parallel (arithmetic mean), with the
-                // normal of the sphere at the tetrahedron's centroid (Farjadpour et al.,
-                // Opt. Lett. 31:2972, 2006, for the same unfitted-interface problem).
-                let mut c = [0.0; 3];
-                for v in &x {
-                    for k in 0..3 {
-                        c[k] += 0.25 * v[k];
-                    }
-                }
-                let mut nrm = [c[0] - s.center[0], c[1] - s.center[1], c[2] - s.center[2]];
-                let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
-                if len > 0.0 {
-                    nrm.iter_mut().for_each(|v| *v /= len);
-                }
-                let arith = frac * s.eps + (1.0 - frac) * eps_c;
-                let harm = 1.0 / (frac / s.eps + (1.0 - frac) / eps_c);
+                let arith = shares
+                    .iter()
+                    .fold(0.0, |a, s| a + s.frac * spheres[s.sphere].eps)
+                    + (1.0 - frac) * eps_c;
+                let harm = 1.0
+                    / (shares
+                        .iter()
+                        .fold(0.0, |a, s| a + s.frac / spheres[s.sphere].eps)
+                        + (1.0 - frac) / eps_c);
+                let n = laminate_projector(shares);
                 let mut d = [[0.0; 3]; 3];
                 for a in 0..3 {
                     for b in 0..3 {
                         let id = if a == b { 1.0 } else { 0.0 };
-                        d[a][b] =
-                            arith * (id - nrm[a] * nrm[b]) + harm * nrm[a] * nrm[b] - eps_c * id;
+                        d[a][b] = arith * (id - n[a][b]) + harm * n[a][b] - eps_c * id;
                     }
                 }
-                for (l, w) in tet_rule_deg2() {
-                    let g = p2_grads(&geom, l);
+                add_tensor_stiffness(geom, &nodes, &d, out);
+            } else {
+                let gg = grad_products(geom);
+                for s in shares {
+                    let de = spheres[s.sphere].eps - eps_c;
+                    let k = stiffness_from_moments(&s.moments, &gg);
                     for i in 0..10 {
-                        let mut dg = [0.0; 3];
-                        for a in 0..3 {
-                            for b in 0..3 {
-                                dg[a] += d[a][b] * g[i][b];
-                            }
-                        }
                         for j in 0..10 {
-                            out[nodes[j]][nodes[i]] += w
-                                * geom.volume
-                                * (dg[0] * g[j][0] + dg[1] * g[j][1] + dg[2] * g[j][2]);
+                            out[nodes[i]][nodes[j]] += de * k[i][j];
                         }
                     }
-                }
-                continue;
-            }
-            let k = stiffness_from_moments(&m, &grad_products(&geom));
-            for i in 0..10 {
-                for j in 0..10 {
-                    out[nodes[i]][nodes[j]] += de * k[i][j];
                 }
             }
         }
-    }
-    touched
+    })
 }
 
 /// Volume fraction of a tetrahedron (physical vertices) inside any of the spheres and the
@@ -834,5 +938,123 @@ mod tests {
             errs.push((v - exact).abs() / exact);
         }
         assert!(errs[2] < errs[0] && errs[2] < 2e-3, "{errs:?}");
+    }
+
+    /// The smallest pivot of the Cholesky factorisation of `k + s 1 1^T` (s = the mean
+    /// diagonal): positive when `k` is positive semi-definite with only the constants in its
+    /// kernel, negative or NaN when `k` has a negative eigenvalue.
+    fn deflated_min_pivot(k: &CellMatrix) -> f64 {
+        let n = 27;
+        let s = (0..n).map(|i| k[i][i]).sum::<f64>() / n as f64;
+        let mut a = [[0.0; 27]; 27];
+        for i in 0..n {
+            for j in 0..n {
+                a[i][j] = k[i][j] + s;
+            }
+        }
+        let mut min = f64::INFINITY;
+        for j in 0..n {
+            let d = a[j][j] - (0..j).map(|m| a[j][m] * a[j][m]).sum::<f64>();
+            min = min.min(d / s);
+            if d.is_nan() || d <= 0.0 {
+                return min.min(d);
+            }
+            let d = d.sqrt();
+            a[j][j] = d;
+            for i in j + 1..n {
+                a[i][j] = (a[i][j] - (0..j).map(|m| a[i][m] * a[j][m]).sum::<f64>()) / d;
+            }
+        }
+        min
+    }
+
+    #[test]
+    fn two_spheres_in_one_tetrahedron_keep_the_cell_positive() {
+        // Two low-permittivity spheres (eps_p / eps_c = 0.025, polystyrene in water) whose
+        // surfaces are 0.1 cells apart in the middle of a unit cell: the main diagonal that
+        // all six tetrahedra share crosses the gap, so every tetrahedron is cut by both.
+        // Averaged one sphere at a time, the normal permittivity of such a tetrahedron is
+        // harm_1 + harm_2 - eps_c < 0 and the cell matrix is indefinite.
+        let eps_c = 1.0;
+        let spheres = [
+            Sphere {
+                center: [-1.55, 0.5, 0.5],
+                radius: 2.0,
+                eps: 0.025,
+            },
+            Sphere {
+                center: [2.55, 0.5, 0.5],
+                radius: 2.0,
+                eps: 0.025,
+            },
+        ];
+        let reference = CellReference::new();
+        let (h, origin) = ([1.0; 3], [0.0; 3]);
+        for r in 0..8 {
+            let mut two = 0;
+            visit_sphere_cell(r, origin, h, &spheres, 3, |part| {
+                if let SpherePart::Cut(_, _, shares) = part {
+                    if shares.len() == 2 {
+                        two += 1;
+                    }
+                }
+            });
+            assert!(two > 0, "reflection {r}: no tetrahedron cut by both");
+            for laminate in [true, false] {
+                let mut k: CellMatrix = [[0.0; 27]; 27];
+                reference.add_constant(r, h, eps_c, &mut k);
+                add_sphere_delta(
+                    &reference, r, origin, h, eps_c, &spheres, 3, laminate, &mut k,
+                );
+                // The constants stay in the kernel (each row sums to zero).
+                for row in &k {
+                    assert!(row.iter().sum::<f64>().abs() < 1e-13);
+                }
+                let p = deflated_min_pivot(&k);
+                assert!(
+                    p > 1e-6,
+                    "reflection {r}, laminate {laminate}: min pivot {p:e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn one_sphere_laminate_is_the_series_parallel_average() {
+        // One sphere cutting a tetrahedron: the projector is n n^T of the sphere's normal.
+        let share = TetShare {
+            sphere: 0,
+            moments: [[0.0; 5]; 5],
+            frac: 0.3,
+            normal: [0.6, 0.0, 0.8],
+        };
+        let p = laminate_projector(&[share]);
+        let n = share.normal;
+        for a in 0..3 {
+            for b in 0..3 {
+                assert_eq!(p[a][b], n[a] * n[b]);
+            }
+        }
+        // Two spheres with opposite normals (the two sides of a gap): the same projector,
+        // whatever their fractions; with perpendicular normals the fraction-weighted mean.
+        let other = TetShare {
+            frac: 0.5,
+            normal: [-0.6, 0.0, -0.8],
+            ..share
+        };
+        let q = laminate_projector(&[share, other]);
+        let side = TetShare {
+            frac: 0.5,
+            normal: [0.8, 0.0, -0.6],
+            ..share
+        };
+        let m = laminate_projector(&[share, side]);
+        for a in 0..3 {
+            for b in 0..3 {
+                assert!((q[a][b] - n[a] * n[b]).abs() < 1e-15);
+                let w = (0.3 * n[a] * n[b] + 0.5 * side.normal[a] * side.normal[b]) / 0.8;
+                assert!((m[a][b] - w).abs() < 1e-15);
+            }
+        }
     }
 }

@@ -36,13 +36,13 @@ use super::{
 };
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::dielectric::{Complex, ShelledSphere, EPS0};
-use crate::fem::{self, CellMatrix, CellReference, Side, Sphere};
+use crate::fem::{self, CellMatrix, CellReference, Sphere};
 use crate::linalg::cg::{LinOp, Preconditioner};
 use crate::linalg::csr::Csr;
 use crate::linalg::gmres::{self, GmresError};
 use crate::linalg::map_mut;
 use crate::linalg::multigrid::Multigrid;
-use crate::mesh::{tet_block_nodes, Mesh};
+use crate::mesh::Mesh;
 use crate::scenario::Scenario;
 use rayon::prelude::*;
 use std::f64::consts::PI;
@@ -254,95 +254,60 @@ fn add_lossy_sphere_delta(
     h: [f64; 3],
     eps_c: Complex,
     spheres: &[LossySphere],
+    geo: &[Sphere],
     depth: u32,
     laminate: bool,
     re: &mut CellMatrix,
     ls: &mut CellMatrix,
 ) {
     let one = Complex::real(1.0);
-    for ls_sphere in spheres {
-        let s = ls_sphere.geometry();
-        let de = ls_sphere.eps - eps_c;
-        match fem::classify_box(origin, h, &s) {
-            Side::Outside => continue,
-            Side::Inside => {
-                reference.add_constant(r, h, de.re, re);
-                reference.add_constant(r, h, -de.im, ls);
-                continue;
-            }
-            Side::Cut => {}
+    fem::visit_sphere_cell(r, origin, h, geo, depth, |part| match part {
+        fem::SpherePart::Inside(i) => {
+            let de = spheres[i].eps - eps_c;
+            reference.add_constant(r, h, de.re, re);
+            reference.add_constant(r, h, -de.im, ls);
         }
-        for t in 0..6 {
-            let geom = fem::tet_geom(h, r, t);
-            let mut x = [[0.0; 3]; 4];
-            for v in 0..4 {
-                for k in 0..3 {
-                    x[v][k] = origin[k] + geom.corners[v][k] * h[k];
-                }
-            }
-            if fem::classify_tet(&x, &s) == Side::Outside {
-                continue;
-            }
-            let m = fem::cut_tet_moments(&x, geom.volume, &s, depth);
-            if m[0][0] == 0.0 {
-                continue;
-            }
-            let nodes = tet_block_nodes(r, t);
-            let frac = m[0][0] / geom.volume;
+        fem::SpherePart::Cut(geom, nodes, shares) => {
+            let frac: f64 = shares.iter().map(|s| s.frac).sum();
             if laminate && frac < 1.0 - 1e-12 {
-                let mut c = [0.0; 3];
-                for v in &x {
-                    for k in 0..3 {
-                        c[k] += 0.25 * v[k];
-                    }
-                }
-                let mut nrm = [c[0] - s.center[0], c[1] - s.center[1], c[2] - s.center[2]];
-                let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
-                if len > 0.0 {
-                    nrm.iter_mut().for_each(|v| *v /= len);
-                }
-                let ep = ls_sphere.eps;
-                let arith = frac * ep + (1.0 - frac) * eps_c;
-                let harm = one / (frac * (one / ep) + (1.0 - frac) * (one / eps_c));
-                // d = arith (I - n n) + harm n n - eps_c I, real part and minus imaginary part.
+                let zero = Complex::real(0.0);
+                let arith = shares
+                    .iter()
+                    .fold(zero, |a, s| a + s.frac * spheres[s.sphere].eps)
+                    + (1.0 - frac) * eps_c;
+                let harm = one
+                    / (shares
+                        .iter()
+                        .fold(zero, |a, s| a + s.frac * (one / spheres[s.sphere].eps))
+                        + (1.0 - frac) * (one / eps_c));
+                let n = fem::laminate_projector(shares);
+                // d = arith (I - N) + harm N - eps_c I, real part and minus imaginary part.
                 let mut d = [[[0.0; 3]; 3]; 2];
                 for a in 0..3 {
                     for b in 0..3 {
                         let id = if a == b { 1.0 } else { 0.0 };
-                        let nn = nrm[a] * nrm[b];
+                        let nn = n[a][b];
                         d[0][a][b] = arith.re * (id - nn) + harm.re * nn - eps_c.re * id;
                         d[1][a][b] = -(arith.im * (id - nn) + harm.im * nn - eps_c.im * id);
                     }
                 }
-                for (l, w) in fem::tet_rule_deg2() {
-                    let g = fem::p2_grads(&geom, l);
-                    for (part, out) in [(0usize, &mut *re), (1, &mut *ls)] {
-                        for i in 0..10 {
-                            let mut dg = [0.0; 3];
-                            for a in 0..3 {
-                                for b in 0..3 {
-                                    dg[a] += d[part][a][b] * g[i][b];
-                                }
-                            }
-                            for j in 0..10 {
-                                out[nodes[j]][nodes[i]] += w
-                                    * geom.volume
-                                    * (dg[0] * g[j][0] + dg[1] * g[j][1] + dg[2] * g[j][2]);
-                            }
+                fem::add_tensor_stiffness(geom, &nodes, &d[0], re);
+                fem::add_tensor_stiffness(geom, &nodes, &d[1], ls);
+            } else {
+                let gg = fem::grad_products(geom);
+                for s in shares {
+                    let de = spheres[s.sphere].eps - eps_c;
+                    let k = fem::stiffness_from_moments(&s.moments, &gg);
+                    for i in 0..10 {
+                        for j in 0..10 {
+                            re[nodes[i]][nodes[j]] += de.re * k[i][j];
+                            ls[nodes[i]][nodes[j]] -= de.im * k[i][j];
                         }
                     }
                 }
-                continue;
-            }
-            let k = fem::stiffness_from_moments(&m, &fem::grad_products(&geom));
-            for i in 0..10 {
-                for j in 0..10 {
-                    re[nodes[i]][nodes[j]] += de.re * k[i][j];
-                    ls[nodes[i]][nodes[j]] -= de.im * k[i][j];
-                }
             }
         }
-    }
+    });
 }
 
 /// Refuses a sphere that is not a passive medium (real part >= 0, imaginary part <= 0, not
@@ -389,6 +354,7 @@ fn lossy_cut_cell_values(
                 h,
                 eps_c,
                 spheres,
+                &geo,
                 depth,
                 laminate,
                 &mut kr,
