@@ -4,7 +4,7 @@
 //! `depsim_mpi::ac`), field.json on rank 0 with the probe values, the particles' forces (the
 //! point dipole; the Maxwell stress of the serial patch method on the slabs,
 //! `depsim_mpi::shells`, of an AC field the serial shell rule on boxes gathered around the
-//! shells), the bytes each rank sent and its peak memory, the field as one .vtu per rank with
+//! shells, the surface rule's points sampled from the field recovered on the slabs), the bytes each rank sent and its peak memory, the field as one .vtu per rank with
 //! a .pvtu. An error on a rank stops every rank: the lowest rank that failed prints its
 //! message, the others exit with its status silently.
 
@@ -19,7 +19,7 @@ use depsim::output::vtu::{write_vtu, PointData};
 use depsim::scenario::{MstChoice, Scenario};
 use depsim_mpi::ac::DistributedAcPotential;
 use depsim_mpi::field::SlabField;
-use depsim_mpi::mst::shells_on_the_mesh;
+use depsim_mpi::mst::{shells_on_the_mesh, surfaces_on_the_slabs};
 use depsim_mpi::potential::{
     gather_rows_on_root, DistributedPotential, KernelSeconds, PhasorPotential, SlabComm, SolveInfo,
 };
@@ -328,17 +328,17 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
         field.at_points(&[&plane.grid[..], &plane.arrows[..]].concat(), &mut comm);
     let arrow_fields = plane_fields.split_off(plane.grid.len());
 
-    // The forces on the particles: PD from the particle-free field at the centres, MST
-    // where the shells lie on the mesh's cells.
+    // The forces on the particles: PD from the particle-free field at the centres, the
+    // Maxwell stress by the scenario's rule on the slabs.
     let t = Instant::now();
     let forces = if sc.particles.is_empty() {
         None
     } else {
         let f = match &mut pp {
             FieldPotential::Parts(p) => {
-                particle_forces(&sc, &opts, &mut p.parts[0], &spheres, &mut comm)
+                particle_forces(&sc, &opts, &mut p.parts[0], &spheres, &field, &mut comm)
             }
-            FieldPotential::Ac(ac) => ac_particle_forces(&sc, &opts, ac, &mut comm),
+            FieldPotential::Ac(ac) => ac_particle_forces(&sc, &opts, ac, &field, &mut comm),
         };
         Some(agree(&mut comm, f)?)
     };
@@ -480,23 +480,17 @@ pub fn field(args: &FieldArgs, extra: &MpiFieldArgs) -> Result<(), AppError> {
             for c in f.caveats.iter().flatten() {
                 eprintln!("warning: {c}");
             }
-            if let Some(why) = &f.mst_missing {
-                eprintln!("warning: force_mst not computed on MPI ranks: {why}");
-            }
         }
         if args.json {
             println!("{text}");
         } else {
             if let Some(f) = &forces {
                 println!(
-                    "forces: {forces_s:.3} s ({}; with the particle-free solve the point-dipole \
-                     model needs)",
-                    match f.mst_missing {
-                        Some(_) => "the point dipole alone".to_string(),
-                        None => format!("MST by the {} integral on the slabs", f.mst_used.name()),
-                    }
+                    "forces: {forces_s:.3} s (MST by the {} integral on the slabs; with the particle-free \
+                     solve the point-dipole model needs)",
+                    f.mst_used.name()
                 );
-                app::print_forces(&f.forces, f.mst_missing.is_none());
+                app::print_forces(&f.forces, true);
             }
             for (c, x) in probe_fields.iter().zip(&probes) {
                 match c {
@@ -535,9 +529,6 @@ struct RankForces {
     /// The Maxwell-stress rule used (an AC field takes the shell where the scenario asks for
     /// patches, as serially).
     mst_used: MstChoice,
-    /// Why the Maxwell stress is not computed (the surface rule; its fields are then zero
-    /// and left out of field.json).
-    mst_missing: Option<String>,
 }
 
 impl RankForces {
@@ -552,61 +543,17 @@ impl RankForces {
             caveats: depsim::field_study::caveats(sc, global, &forces),
             forces,
             mst_used,
-            mst_missing: None,
         }
     }
 
-    /// The point dipole alone (the surface rule is not done on the ranks), and why.
-    fn point_dipole(
-        sc: &Scenario,
-        stage: &ElectricForces,
-        fp: &[ForceParticle],
-        samples: &[CentreField],
-        complex: bool,
-        global: &Mesh,
-    ) -> Result<Self, AppError> {
-        let forces = stage
-            .compute_pd_sampled(fp, samples, complex, global, sc.fluid.permittivity)
-            .map_err(|e| AppError::failed(e.to_string()))?;
-        Ok(RankForces {
-            caveats: vec![vec![]; forces.len()],
-            forces,
-            mst_used: sc.solver.mst,
-            mst_missing: Some(format!(
-                "[solver] mst = \"{}\": on MPI ranks the patch method (the default) or the shell rule",
-                sc.solver.mst.name()
-            )),
-        })
-    }
-
-    /// field.json's "particles", as the serial one's; without the Maxwell stress its fields
-    /// are null and "mst_not_computed" says why.
+    /// field.json's "particles", as the serial one's.
     fn json(&self, sc: &Scenario) -> Vec<serde_json::Value> {
-        let mut out = app::particles_json(sc, &self.forces, &self.caveats);
-        if let Some(why) = &self.mst_missing {
-            for v in out.iter_mut().filter_map(|v| v.as_object_mut()) {
-                for key in [
-                    "force_mst",
-                    "torque_mst",
-                    "mst_radius",
-                    "shell",
-                    "mst_clearance_cells",
-                    "mst_resolved",
-                ] {
-                    v.insert(key.into(), serde_json::Value::Null);
-                }
-                v.insert("mst_not_computed".into(), serde_json::json!(why));
-            }
-        }
-        out
+        app::particles_json(sc, &self.forces, &self.caveats)
     }
 
-    /// The arrows of the mid-plane pictures: the MST force, as serially (none without it).
+    /// The arrows of the mid-plane pictures: the MST force, as serially.
     fn arrows(&self) -> Vec<[f64; 3]> {
-        match self.mst_missing {
-            None => self.forces.iter().map(|f| f.force_mst).collect(),
-            Some(_) => vec![],
-        }
+        self.forces.iter().map(|f| f.force_mst).collect()
     }
 }
 
@@ -640,12 +587,14 @@ fn particle_free_samples(
 /// (PD), and the Maxwell stress of the serial `depsim field`: the patch method with its one
 /// defect correction (`depsim_mpi::shells::SlabCoarse`; `with` is left as solved), or the
 /// shell rule on the mesh (`depsim_mpi::mst::shells_on_the_mesh`, each shell on a box gathered
-/// around it); under `mst = "surface"` the point dipole alone, and why. Collective.
+/// around it), or the surface rule on `field`, the field with the particles recovered on the
+/// slabs (`depsim_mpi::mst::surfaces_on_the_slabs`). Collective.
 fn particle_forces(
     sc: &Scenario,
     opts: &PotentialOptions,
     with: &mut DistributedPotential,
     spheres: &[depsim::fem::Sphere],
+    field: &SlabField,
     comm: &mut SlabComm,
 ) -> Result<RankForces, AppError> {
     let (free, samples) = particle_free_samples(sc, opts, comm)?;
@@ -657,10 +606,10 @@ fn particle_forces(
     let mst = MstOptions::for_scenario(sc);
     let force_err = |e: ForceError| AppError::failed(e.to_string());
     let stage = ElectricForces::for_scenario(mst.clone(), sc).map_err(force_err)?;
-    if mst.method == MstMethod::Surface {
-        return RankForces::point_dipole(sc, &stage, &fp, &samples, false, &with.global);
-    }
-    let forces = if mst.method == MstMethod::Patch {
+    let forces = if mst.method == MstMethod::Surface {
+        surfaces_on_the_slabs(&stage, &fp, &samples, field, comm, eps_c)
+            .map_err(AppError::failed)?
+    } else if mst.method == MstMethod::Patch {
         // The serial `depsim field`'s: one defect correction where a particle has a patch.
         // The correction changes the coarse potential; what is reported (the serial check's
         // gather included) is the coarse solution as solved, so it is put back.
@@ -699,12 +648,14 @@ fn particle_forces(
 /// potential's two parts solved on the same slabs, its field at the centres (PD and the
 /// electrorotation torque), and the time-averaged Maxwell stress of the serial `depsim field`
 /// for an AC field, the shell on the mesh where the scenario asks for patches or shells
-/// (`depsim_mpi::mst::shells_on_the_mesh`, each shell on a box gathered around it); under
-/// `mst = "surface"` the point dipole alone, and why. Collective.
+/// (`depsim_mpi::mst::shells_on_the_mesh`, each shell on a box gathered around it), or the
+/// surface rule on `field`, the field with the particles recovered on the slabs (both parts,
+/// `depsim_mpi::mst::surfaces_on_the_slabs`). Collective.
 fn ac_particle_forces(
     sc: &Scenario,
     opts: &PotentialOptions,
     with: &DistributedAcPotential,
+    field: &SlabField,
     comm: &mut SlabComm,
 ) -> Result<RankForces, AppError> {
     let (free, samples) = particle_free_samples(sc, opts, comm)?;
@@ -723,7 +674,9 @@ fn ac_particle_forces(
     let stage = ElectricForces::for_scenario(mst, sc).map_err(force_err)?;
     let (global, slab) = (&with.sum.global, &with.sum.slab);
     if stage.options.method == MstMethod::Surface {
-        return RankForces::point_dipole(sc, &stage, &fp, &samples, true, global);
+        let forces = surfaces_on_the_slabs(&stage, &fp, &samples, field, comm, eps_c)
+            .map_err(AppError::failed)?;
+        return Ok(RankForces::computed(sc, global, forces, mst_used));
     }
     let parts = [
         &with.phi_re[..],

@@ -8,11 +8,10 @@
 //! The Maxwell stress is evaluated on the slabs: of a real field by
 //! `depsim_mpi::mst::SlabMst` (the potential with the particles re-solved there every step,
 //! every rank holding its part; each refined patch of the patch method on the rank owning
-//! its particle's centre, each shell of the shell rule on a box gathered around it), of an
+//! its particle's centre, each shell of the shell rule on a box gathered around it, each
+//! surface of the surface rule sampled where it lies), of an
 //! AC field by `depsim_mpi::mst::SlabAcMst` (the complex potential with the lossy particles
-//! on the slabs); every rank ends with the same forces. By the surface rule rank 0 holds
-//! the serial run's electric stage (`simulation::ElectricStage`) and evaluates it at the
-//! particles' positions, which every rank holds alike; the other ranks hold no potential. Rank 0's loads are
+//! on the slabs); every rank ends with the same forces. Rank 0's loads are
 //! broadcast, and the scenario's external loads added on every rank. After a step
 //! the serial checks and bookkeeping: the motion per step (`simulation::check_motion`), the
 //! particles whose centre crossed a through-flow's outlet leave (with the Maxwell stress those
@@ -21,21 +20,20 @@
 //! serial run's (the liquid's velocity at the entry from the rank owning it), and at the end each particle's
 //! last state and fate (`depsim::fate`). A checkpoint holds the particles as the serial run's
 //! (`Simulation::save_state`'s "bodies" and "departed", and the stage's arrays: `SlabMst::save`
-//! or `SlabAcMst::save` with each rank's rows of its potential, or rank 0's
-//! `ElectricStage::save`), so either
+//! or `SlabAcMst::save` with each rank's rows of its potential), so either
 //! continues the other's.
 
 use crate::app::AppError;
 use crate::run::SavedRun;
 use depsim::checkpoint::Checkpoint;
-use depsim::forces::{ElectricForces, MstMethod, MstOptions};
+use depsim::forces::ElectricForces;
 use depsim::linalg::vec3::{norm, sub};
 use depsim::particles::{RigidBody, Wrench};
 use depsim::scenario::{ForceModel, Particle, Scenario};
 use depsim::simulation::{
     body_of_values, body_values, check_motion, checkpoint_departures, checkpoint_injections,
     departure_values, due_injections, final_states_of, past_outlet, pd_force_rule, pd_wrenches,
-    save_injections, Departure, ElectricStage, MstDiagnostics, RunTimes, BODY_VALUES,
+    save_injections, Departure, MstDiagnostics, RunTimes, BODY_VALUES,
 };
 use depsim_mpi::field::SlabField;
 use depsim_mpi::flow::DistributedFlow;
@@ -61,7 +59,7 @@ pub(crate) struct ParticleTotals {
     /// and the broadcast).
     pub dlm_seconds: f64,
     pub force_seconds: f64,
-    /// The Maxwell stress's potential with the particles on rank 0: its CG iterations this
+    /// The Maxwell stress's potential with the particles: its CG iterations this
     /// session (with the patches' coarse corrections), its seconds (potential and force, as the serial
     /// run's phases), and the stress's view of its own resolution.
     pub potential_iterations: usize,
@@ -70,13 +68,11 @@ pub(crate) struct ParticleTotals {
 }
 
 /// Whether a run of `sc` with particles takes the Maxwell stress on the slabs ([`SlabMst`]:
-/// a real field by the patch method or the shell rule; [`SlabAcMst`]: an AC field by the
-/// shell rule, which the patch method takes there); otherwise (the surface rule) rank 0
-/// holds the serial run's electric stage.
+/// a real field by the patch method, the shell rule or the surface rule; [`SlabAcMst`]: an
+/// AC field by the shell rule, which the patch method takes there, or the surface rule):
+/// every Maxwell-stress run with electrodes.
 pub(crate) fn mst_on_slabs(sc: &Scenario) -> bool {
-    sc.solver.force == ForceModel::Mst
-        && !sc.electrodes.is_empty()
-        && MstOptions::for_scenario(sc).method != MstMethod::Surface
+    sc.solver.force == ForceModel::Mst && !sc.electrodes.is_empty()
 }
 
 /// The Maxwell-stress stage of a run on ranks.
@@ -84,9 +80,6 @@ enum Stage {
     /// The potentials in pieces on the slabs (every rank): a real field's, an AC field's.
     Slabs(Box<SlabMst>),
     AcSlabs(Box<SlabAcMst>),
-    /// The serial run's electric stage on rank 0 (the potential with the particles solved
-    /// there, the Stokes step on every rank).
-    Rank0(Box<ElectricStage>),
 }
 
 /// The particles of a run on ranks (the same on every rank).
@@ -107,7 +100,7 @@ pub(crate) struct RunParticles {
     /// The particle-free field on this rank's slab and the PD force rule (PD runs).
     pd: Option<(SlabField, ElectricForces)>,
     pd_run: bool,
-    /// The Maxwell stress's stage: on the slabs, or the serial run's on rank 0.
+    /// The Maxwell stress's stage on the slabs.
     electric: Option<Stage>,
     mst_run: bool,
     /// trajectories.csv so far.
@@ -120,8 +113,7 @@ impl RunParticles {
     /// The scenario's particles at their starting positions on `flow`'s mesh; `field`: the
     /// particle-free field on this rank's slab (PD runs with electrodes, and the Maxwell stress
     /// on the slabs with `free`, the particle-free potential, [`mst_on_slabs`]). With the
-    /// Maxwell stress the stage is set up (on rank 0 the serial one where not on the slabs),
-    /// its potential with the particles solved unless `resume` (the checkpoint brings it).
+    /// Maxwell stress the stage is set up on the slabs, its potential with the particles solved unless `resume` (the checkpoint brings it).
     /// Collective.
     pub fn new(
         sc: &Scenario,
@@ -131,7 +123,6 @@ impl RunParticles {
         resume: bool,
         comm: &mut SlabComm,
     ) -> Result<RunParticles, AppError> {
-        let rank = comm.rank_size().0;
         let pd_run = sc.solver.force == ForceModel::Pd;
         let mst_run = sc.solver.force == ForceModel::Mst;
         let (field, electric) = match (free, field) {
@@ -145,15 +136,6 @@ impl RunParticles {
                 };
                 let stage = crate::distributed::agree(comm, stage.map_err(AppError::failed))?;
                 (None, Some(stage))
-            }
-            (_, field) if mst_run && rank == 0 => {
-                // Rank 0 holds the serial potentials (the particle-free one and the one with
-                // the particles; `mpi_run` counts their memory in its check).
-                let stage = ElectricStage::new(sc, !resume).map_err(|e| match e {
-                    depsim::simulation::SetupError::Input(m) => AppError::input(m),
-                    other => AppError::failed(other.to_string()),
-                })?;
-                (field, Some(Stage::Rank0(Box::new(stage))))
             }
             (_, field) => (field, None),
         };
@@ -210,7 +192,6 @@ impl RunParticles {
             let at = match stage {
                 Stage::Slabs(s) => s.set_up_at(),
                 Stage::AcSlabs(s) => s.set_up_at(),
-                Stage::Rank0(es) => es.set_up_at(),
             };
             if !self.departed.is_empty() || !self.entered.is_empty() {
                 if let Some(at) = at {
@@ -220,18 +201,14 @@ impl RunParticles {
             match stage {
                 Stage::Slabs(s) => s.save(c),
                 Stage::AcSlabs(s) => s.save(c),
-                Stage::Rank0(es) => es.save(c),
             }
         }
     }
 
-    /// Where the Maxwell stress's stage runs: "slabs" (every rank its part), "rank 0" (the
-    /// serial stage), or `None` without one.
+    /// Where the Maxwell stress's stage runs: "slabs" (every rank its part), or `None`
+    /// without one.
     pub fn mst_stage(&self) -> Option<&'static str> {
-        self.electric.as_ref().map(|s| match s {
-            Stage::Slabs(_) | Stage::AcSlabs(_) => "slabs",
-            Stage::Rank0(_) => "rank 0",
-        })
+        self.electric.as_ref().map(|_| "slabs")
     }
 
     /// Before a checkpoint (collective): this rank's rows of the Maxwell stress's potential
@@ -298,7 +275,6 @@ impl RunParticles {
         match &mut self.electric {
             Some(Stage::Slabs(s)) => s.restore(c, &self.present, &self.bodies, comm)?,
             Some(Stage::AcSlabs(s)) => s.restore(c, &self.present, &self.bodies, comm)?,
-            Some(Stage::Rank0(es)) => es.restore(c, &self.present, &self.bodies)?,
             None => {}
         }
         Ok(())
@@ -328,7 +304,7 @@ impl RunParticles {
     /// each at its template's position with the liquid's velocity there, unless within a
     /// barrier range of a particle present (then it and the later ones of its entry wait).
     /// Collective (the velocity from the rank that owns the point). With the Maxwell stress
-    /// rank 0 sets its potential up anew with the particles where they are.
+    /// the stage is set up anew with the particles where they are.
     fn inject_due(&mut self, comm: &mut SlabComm, flow: &DistributedFlow) -> Result<(), String> {
         let due = due_injections(
             &self.scenario,
@@ -357,9 +333,6 @@ impl RunParticles {
         match &mut self.electric {
             Some(Stage::Slabs(s)) => s.rebuild(&self.present, at, true, comm),
             Some(Stage::AcSlabs(s)) => s.rebuild(&self.present, at, true, comm),
-            Some(Stage::Rank0(es)) => es
-                .rebuild(&self.present, at, true)
-                .map_err(|e| e.to_string()),
             None => Ok(()),
         }
     }
@@ -376,8 +349,8 @@ impl RunParticles {
         })
     }
 
-    /// The electric (rank 0's PD or Maxwell stress, broadcast) and external loads on the
-    /// particles in the box.
+    /// The electric (rank 0's PD, or the Maxwell stress on the slabs, broadcast) and external
+    /// loads on the particles in the box.
     fn loads(&mut self, comm: &mut SlabComm) -> Result<Vec<Wrench>, String> {
         let n = self.bodies.len();
         // Six numbers a particle and a last one that says whether rank 0's evaluation failed.
@@ -386,7 +359,7 @@ impl RunParticles {
         // The point dipole's field at the centres, from the ranks holding them (collective).
         let centres: Vec<[f64; 3]> = self.bodies.iter().map(|b| b.center).collect();
         let samples = self.pd.as_ref().map(|(f, _)| f.at_points(&centres, comm));
-        // Rank 0's evaluation (the other ranks hold no Maxwell-stress stage).
+        // Rank 0's PD evaluation, or every rank's Maxwell stress.
         let tt = &mut self.totals;
         let mine = if self.pd_run && comm.rank_size().0 == 0 {
             self.pd.as_ref().zip(samples).map(|((f, rule), s)| {
@@ -410,7 +383,7 @@ impl RunParticles {
             })
         } else if self.mst_run {
             // On the slabs every rank evaluates (collective; the same forces on every rank,
-            // rank 0's broadcast); the serial stage on rank 0 alone.
+            // rank 0's broadcast).
             let (present, bodies) = (&self.present, &self.bodies);
             let r = match self.electric.as_mut() {
                 Some(Stage::Slabs(s)) => {
@@ -419,10 +392,6 @@ impl RunParticles {
                 Some(Stage::AcSlabs(s)) => {
                     Some(s.wrenches(present, bodies, comm, &mut tt.electric_times, &mut tt.mst))
                 }
-                Some(Stage::Rank0(es)) => Some(
-                    es.wrenches(present, bodies, &mut tt.electric_times, &mut tt.mst)
-                        .map_err(|e| e.to_string()),
-                ),
                 None => None,
             };
             r.map(|r| {
@@ -494,8 +463,8 @@ impl RunParticles {
             .map_err(|e| e.message)?;
         let mut applied = applied;
         // The particles whose centre is past the outlet's plane leave; with the Maxwell stress
-        // those whose surface comes within a barrier range of it, and rank 0 sets the
-        // potential up anew with the rest (`Simulation::remove_departed`).
+        // those whose surface comes within a barrier range of it, and the stage is set up
+        // anew with the rest (`Simulation::remove_departed`).
         if let Some(wall) = self.present.inflow.map(|i| i.outlet()) {
             let size = self.present.domain.size;
             let mst_range = self.mst_run.then_some(self.parts.barrier().range);

@@ -3,9 +3,8 @@
 //! solves it; of an AC field its real and imaginary parts, two real problems), then the flow
 //! step by step (`depsim_mpi::flow`), with the scenario's particles replicated on every rank
 //! (`mpi_particles`, `depsim_mpi::particles`; their point-dipole force and torque from the
-//! particle-free field on the slabs sampled at the centres, their Maxwell-stress force of a
-//! real field by the patch method on the slabs, `depsim_mpi::mst`, otherwise from the serial
-//! electric stage on rank 0, which solves the potential with the particles there). Outputs:
+//! particle-free field on the slabs sampled at the centres, their Maxwell-stress force on
+//! the slabs by the scenario's rule, `depsim_mpi::mst`). Outputs:
 //! each rank its cells'
 //! velocity and pressure as `flow_NNNNNN_RRRR.vtu` every `output.every` steps and at the end,
 //! rank 0 the `flow_NNNNNN.pvtu` that joins them, `flow.pvd` over those, `trajectories.csv`
@@ -46,9 +45,8 @@ use depsim::electrostatics::PotentialOptions;
 use depsim::flow::{pressure_on_p2, FlowParams};
 use depsim::output::vtu::{write_pvd, PointData};
 use depsim::resources::{
-    available_bytes, check_machine_memory, FLOW_RUN_BYTES_PER_NODE,
-    MPI_AC_MST_RUN_BYTES_PER_LOCAL_NODE, MPI_MST_RUN_BYTES_PER_LOCAL_NODE,
-    MPI_RUN_BYTES_PER_LOCAL_NODE, RUN_BYTES_PER_NODE,
+    available_bytes, check_machine_memory, MPI_AC_MST_RUN_BYTES_PER_LOCAL_NODE,
+    MPI_MST_RUN_BYTES_PER_LOCAL_NODE, MPI_RUN_BYTES_PER_LOCAL_NODE,
 };
 use depsim::scenario::{ForceModel, Scenario, StokesChoice};
 use depsim::simulation::{Iterations, RunTimes};
@@ -387,16 +385,9 @@ fn save(
 /// Whether the run fits the memory of every machine (collective): each rank's estimate (its
 /// local P2 nodes at [`MPI_RUN_BYTES_PER_LOCAL_NODE`], or [`MPI_MST_RUN_BYTES_PER_LOCAL_NODE`]
 /// with the Maxwell stress on the slabs ([`MPI_AC_MST_RUN_BYTES_PER_LOCAL_NODE`] in an AC
-/// field); rank 0's serial Maxwell-stress stage adds the serial
-/// run's memory less its flow solver's for every global node) summed over the ranks sharing
-/// a machine, against what that machine has. A decomposition the slabs refuse is left to
+/// field)) summed over the ranks sharing a machine, against what that machine has. A decomposition the slabs refuse is left to
 /// their set-up's message.
-fn machine_memory(
-    sc: &Scenario,
-    comm: &mut SlabComm,
-    slab_mst: bool,
-    rank0_mst: bool,
-) -> Result<(), AppError> {
+fn machine_memory(sc: &Scenario, comm: &mut SlabComm, slab_mst: bool) -> Result<(), AppError> {
     let (rank, size) = comm.rank_size();
     let Ok(slab) = depsim_mpi::slab::Slab::new(sc.domain.cells, size, rank) else {
         return Ok(());
@@ -409,10 +400,7 @@ fn machine_memory(
     } else {
         MPI_RUN_BYTES_PER_LOCAL_NODE
     };
-    let mut need = local * per_node;
-    if rank0_mst && rank == 0 {
-        need += slab.global_counts().0 as f64 * (RUN_BYTES_PER_NODE - FLOW_RUN_BYTES_PER_NODE);
-    }
+    let need = local * per_node;
     let (sums, ranks) = comm.machine_sum(&[need, local]);
     check_machine_memory(sc, sums[0], ranks, sums[1], available_bytes()).map_err(AppError::input)
 }
@@ -462,18 +450,15 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
     agree(&mut comm, checked)?;
     let has_particles = !(sc.particles.is_empty() && sc.injections.is_empty());
     let slab_mst = has_particles && mpi_particles::mst_on_slabs(sc);
-    let rank0_mst = has_particles && sc.solver.force == ForceModel::Mst && !slab_mst;
-    let fits = machine_memory(sc, &mut comm, slab_mst, rank0_mst);
+    let fits = machine_memory(sc, &mut comm, slab_mst);
     agree(&mut comm, fits)?;
 
     // The particle-free potential (the serial run's, and the PD force's field): a real
     // field's, or the real and imaginary parts of an AC one; then the flow. With the Maxwell
-    // stress and particles on the slabs it is the stage's (`SlabMst`, `SlabAcMst`); where the
-    // stage is rank 0's serial one (the surface rule, `mpi_particles::mst_on_slabs`), that
-    // solves the potentials itself; without an electric force there is none, as in the
-    // serial run.
+    // stress and particles on the slabs it is the stage's (`SlabMst`, `SlabAcMst`); without
+    // an electric force there is none, as in the serial run.
     let force = sc.solver.force != ForceModel::None;
-    let potential = if !sc.electrodes.is_empty() && force && !rank0_mst {
+    let potential = if !sc.electrodes.is_empty() && force {
         let mut free = sc.clone();
         free.particles.clear();
         let dp =
@@ -849,7 +834,7 @@ fn run_on_ranks(args: &RunArgs, loaded: Result<Option<Loaded>, AppError>) -> Res
                         "potential_cg": t.potential_iterations,
                         "diagnostics": t.mst,
                     })),
-                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical); the Maxwell stress: its stage on the slabs (every rank) or on rank 0 (the surface rule: its potential, serial), its potential's seconds and the force evaluation's inside forces, potential_cg its potential's iterations (CG; GMRES in an AC field) with the patches' coarse corrections",
+                    "note": "replica_spread: the largest difference of a rank's particle state from rank 0's after a step (0: identical); the Maxwell stress: its stage on the slabs (every rank), its potential's seconds and the force evaluation's inside forces, potential_cg its potential's iterations (CG; GMRES in an AC field) with the patches' coarse corrections",
                 })
             }),
             "not_computed": "on MPI ranks: no pictures; the Stokes step is GMRES whatever solver.stokes says",

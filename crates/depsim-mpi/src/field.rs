@@ -19,6 +19,9 @@ use depsim::fem::Sphere;
 use depsim::forces::CentreField;
 use depsim::mesh::Mesh;
 
+/// E at a point of a Maxwell-stress surface, and an AC field's Im E there.
+pub type SurfaceE = ([f64; 3], Option<[f64; 3]>);
+
 /// One rank's part of the particle-free field.
 pub struct SlabField {
     /// The rank's slab.
@@ -60,20 +63,9 @@ impl SlabField {
         comm: &mut SlabComm,
     ) -> SlabField {
         let slab = slab.clone();
-        let map = slab.field_nodes_of_local();
-        let halo = slab.field_halo();
-        let n: usize = slab.field_dims().iter().product();
-        let mut buf = HaloBuffers::default();
         let parts: Vec<Vec<f64>> = parts
             .iter()
-            .map(|p| {
-                let mut x = vec![0.0; n];
-                for (l, &f) in map.iter().enumerate() {
-                    x[f] = p[l];
-                }
-                comm.exchange(&halo, &mut x, &mut buf);
-                x
-            })
+            .map(|p| on_field_mesh(&slab, p, comm))
             .collect();
         let mesh = slab.field_mesh(global);
         let moved = slab.local_spheres(offset, spheres);
@@ -81,19 +73,7 @@ impl SlabField {
         // three more exchanges a part.
         let mut averaged_e = |phi: &[f64]| {
             let e = FieldSolution::recover_e_averaged(&mesh, phi, &moved);
-            let halo = slab.field_e_halo();
-            let mut e_k = vec![0.0; e.len()];
-            let mut complete = e;
-            for k in 0..3 {
-                for (x, v) in e_k.iter_mut().zip(&complete) {
-                    *x = v[k];
-                }
-                comm.exchange(&halo, &mut e_k, &mut buf);
-                for (v, x) in complete.iter_mut().zip(&e_k) {
-                    v[k] = *x;
-                }
-            }
-            complete
+            complete_e(&slab, e, comm)
         };
         let field = match &parts[..] {
             [re, im] if !spheres.is_empty() => {
@@ -107,6 +87,12 @@ impl SlabField {
             }
             parts => FieldSolution::recover(&mesh, &parts[0], &[]),
         };
+        Self::of(slab, global, field)
+    }
+
+    /// The rank's part of a field recovered on its field mesh.
+    fn of(slab: Slab, global: &Mesh, field: FieldSolution) -> SlabField {
+        let map = slab.field_nodes_of_local();
         let owned = slab.owned_mesh_nodes().iter().map(|&l| map[l]).collect();
         SlabField {
             slab,
@@ -114,6 +100,69 @@ impl SlabField {
             field,
             owned,
         }
+    }
+
+    /// E (no grad|E|^2) of a real potential `phi` (the local nodes of `slab`, its mesh
+    /// starting at `offset`) solved with `spheres` (global coordinates), in and around the
+    /// balls `(centre, radius)` only (global coordinates): the serial
+    /// `FieldSolution::recover_e_near` on the rank's field mesh, completed beside the cuts
+    /// (NaN away from the balls). What the surface rule of the Maxwell stress samples
+    /// ([`SlabField::surface_e`]). Collective.
+    pub fn recover_e_near(
+        slab: &Slab,
+        global: &Mesh,
+        offset: f64,
+        phi: &[f64],
+        spheres: &[Sphere],
+        balls: &[([f64; 3], f64)],
+        comm: &mut SlabComm,
+    ) -> SlabField {
+        let slab = slab.clone();
+        let phi = on_field_mesh(&slab, phi, comm);
+        let mesh = slab.field_mesh(global);
+        let moved = slab.local_spheres(offset, spheres);
+        let moved_balls: Vec<([f64; 3], f64)> = balls
+            .iter()
+            .map(|&(mut c, r)| {
+                c[slab.axis] -= offset;
+                (c, r)
+            })
+            .collect();
+        let mut field = FieldSolution::recover_e_near(&mesh, &phi, &moved, &moved_balls);
+        field.e = complete_e(&slab, std::mem::take(&mut field.e), comm);
+        Self::of(slab, global, field)
+    }
+
+    /// The recovered E, and an AC field's Im E, at each point of `xs` from the rank owning
+    /// its cell (collective: one all-reduction, seven numbers a point), by the serial
+    /// surface rule's interpolation (`FieldSolution::interpolate_nodes`); None for a point
+    /// outside the box.
+    pub fn surface_e(&self, xs: &[[f64; 3]], comm: &mut SlabComm) -> Vec<Option<SurfaceE>> {
+        const PER: usize = 7;
+        let complex = self.is_complex();
+        let mut flat = vec![0.0; PER * xs.len()];
+        for (v, &x) in flat.chunks_exact_mut(PER).zip(xs) {
+            let Some(loc) = self.global.locate(x) else {
+                continue;
+            };
+            if !self.slab.cells.contains(&loc.cell[self.slab.axis]) {
+                continue;
+            }
+            let cell = self.slab.field_cell(loc.cell);
+            let nodes = self.field.mesh.tet_nodes(cell, loc.tet);
+            v[0] = 1.0;
+            let e = FieldSolution::interpolate_nodes(&self.field.e, &nodes, loc.bary);
+            v[1..4].copy_from_slice(&e);
+            if complex {
+                let ei = FieldSolution::interpolate_nodes(&self.field.e_im, &nodes, loc.bary);
+                v[4..7].copy_from_slice(&ei);
+            }
+        }
+        comm.sum(&mut flat);
+        let v3 = |v: &[f64]| [v[0], v[1], v[2]];
+        flat.chunks_exact(PER)
+            .map(|v| (v[0] == 1.0).then(|| (v3(&v[1..4]), complex.then(|| v3(&v[4..7])))))
+            .collect()
     }
 
     /// Whether the field is an AC one.
@@ -177,4 +226,37 @@ impl SlabField {
     pub fn on_owned_mesh<T: Copy>(&self, values: &[T]) -> Vec<T> {
         self.owned.iter().map(|&f| values[f]).collect()
     }
+}
+
+/// `values` at the local nodes of `slab` on its field mesh, the two planes above its ghosts
+/// from the rank above ([`Slab::field_halo`]; collective: one exchange).
+fn on_field_mesh(slab: &Slab, values: &[f64], comm: &mut SlabComm) -> Vec<f64> {
+    let map = slab.field_nodes_of_local();
+    let n: usize = slab.field_dims().iter().product();
+    let mut x = vec![0.0; n];
+    for (l, &f) in map.iter().enumerate() {
+        x[f] = values[l];
+    }
+    comm.exchange(&slab.field_halo(), &mut x, &mut HaloBuffers::default());
+    x
+}
+
+/// E at the field mesh's nodes, recovered on each rank's field mesh, completed beside the
+/// cuts from the rank whose recovery there is whole ([`Slab::field_e_halo`]; collective:
+/// three exchanges).
+fn complete_e(slab: &Slab, e: Vec<[f64; 3]>, comm: &mut SlabComm) -> Vec<[f64; 3]> {
+    let halo = slab.field_e_halo();
+    let mut buf = HaloBuffers::default();
+    let mut e_k = vec![0.0; e.len()];
+    let mut complete = e;
+    for k in 0..3 {
+        for (x, v) in e_k.iter_mut().zip(&complete) {
+            *x = v[k];
+        }
+        comm.exchange(&halo, &mut e_k, &mut buf);
+        for (v, x) in complete.iter_mut().zip(&e_k) {
+            v[k] = *x;
+        }
+    }
+    complete
 }

@@ -1,6 +1,7 @@
 //! The Maxwell-stress stages of `depsim run` on MPI ranks, the serial run's electric stage
 //! (`simulation::ElectricStage`) with its potentials held in pieces on the slabs: for a real
-//! field by the patch method or the shell rule [`SlabMst`], for an AC field [`SlabAcMst`].
+//! field by the patch method, the shell rule or the surface rule [`SlabMst`], for an AC
+//! field [`SlabAcMst`].
 //!
 //! Every step of [`SlabMst`], as the serial stage: the particles moved in the potential with
 //! them (`DistributedPotential::set_particles`: the rows their cells change, on each rank its
@@ -8,7 +9,9 @@
 //! correction), the patch method's forces on the slabs (`PatchForces::compute_on` through
 //! [`SlabCoarse`]: each patch solved by the rank owning its particle's centre when its box
 //! was built) or the shell rule's (each shell integrated on a box gathered around it,
-//! [`window_shell_forces`]; the surface rule stays with rank 0's serial stage), the particle-free field at the centres from the ranks owning
+//! [`window_shell_forces`]) or the surface rule's (E recovered on the slabs around the
+//! surfaces, each surface point sampled on the rank owning its cell,
+//! [`surfaces_on_the_slabs`]), the particle-free field at the centres from the ranks owning
 //! them (the point dipole beside the stress), and the serial arithmetic of the applied force
 //! (`simulation::mst_wrenches`). Every call is collective, and every rank ends with the same
 //! forces. Where particles leave or enter the stage is set up anew with them where they are
@@ -26,6 +29,7 @@ use crate::shells::{window_shell_forces, SlabCoarse};
 use crate::slab::{global_runs, Slab};
 use depsim::checkpoint::Checkpoint;
 use depsim::electrostatics::{phases_differ, scenario_lossy_spheres, PotentialOptions};
+use depsim::fem::Sphere;
 use depsim::forces::patch::{Correction, PatchForces, PatchSnapshot};
 use depsim::forces::{
     CentreField, ElectricForces, ForceError, ForceParticle, MstMethod, MstOptions, ParticleForces,
@@ -40,8 +44,8 @@ use depsim::simulation::{
 };
 use std::time::Instant;
 
-/// The Maxwell-stress stage of a real field on this rank's slab (the patch method or the
-/// shell rule).
+/// The Maxwell-stress stage of a real field on this rank's slab (the patch method, the shell
+/// rule or the surface rule).
 pub struct SlabMst {
     /// The potential with the particles (moving; its source the patches' defects).
     pub with: DistributedPotential,
@@ -49,7 +53,8 @@ pub struct SlabMst {
     /// rank's slab (its solver dropped).
     free: Vec<f64>,
     field0: SlabField,
-    /// The refined patches of the patch method; `None` for the shell rule on the mesh.
+    /// The refined patches of the patch method; `None` for the shell and the surface rule on
+    /// the mesh.
     patches: Option<PatchForces>,
     forces: ElectricForces,
     options: PotentialOptions,
@@ -78,13 +83,6 @@ impl SlabMst {
         // The serial run's force rule: the scenario's method with the other options the
         // defaults.
         let forces = mst_force_rule(present).map_err(|e| e.to_string())?;
-        if forces.options.method == MstMethod::Surface {
-            return Err(format!(
-                "[solver] mst = \"{}\": the stage on the slabs is the patch method's or the \
-                 shell rule's",
-                present.solver.mst.name()
-            ));
-        }
         let patches = Self::patches(present, &forces)?;
         let with = Self::potential(present, &options, !resume, comm)?;
         Ok(SlabMst {
@@ -165,6 +163,20 @@ impl SlabMst {
                     .compute_patched_sampled(&fp, &res, &samples, &self.with.global, eps_c)
                     .map_err(force_err)?;
                 (r, patches.last.coarse_iterations)
+            }
+            None if self.forces.options.method == MstMethod::Surface => {
+                // The surface rule: E recovered around the surfaces alone, as serially.
+                let size = present.domain.size;
+                let frac = self.forces.options.clearance_fraction;
+                let radii = depsim::forces::mst_radii(&fp, size, frac);
+                let balls: Vec<([f64; 3], f64)> = fp.iter().map(|p| p.center).zip(radii).collect();
+                let w = &self.with;
+                let spheres = w.spheres().expect("a moving potential");
+                let field = SlabField::recover_e_near(
+                    &w.slab, global, w.offset, &w.phi, spheres, &balls, comm,
+                );
+                let r = surfaces_on_the_slabs(&self.forces, &fp, &samples, &field, comm, eps_c)?;
+                (r, 0)
             }
             None => {
                 let parts = [&self.with.phi[..], &self.free];
@@ -375,12 +387,6 @@ impl SlabAcMst {
     ) -> Result<SlabAcMst, String> {
         let options = PotentialOptions::time_loop_for(present);
         let forces = ac_mst_force_rule(present).map_err(|e| e.to_string())?;
-        if forces.options.method != MstMethod::Shell {
-            return Err(format!(
-                "[solver] mst = \"{}\": the AC stage on the slabs is the shell rule's",
-                present.solver.mst.name()
-            ));
-        }
         let [re, im]: [DistributedPotential; 2] = free
             .parts
             .try_into()
@@ -438,22 +444,32 @@ impl SlabAcMst {
         let fp = force_particles(present, bodies);
         let eps_c = present.fluid.permittivity;
         let (global, slab) = (&self.with.sum.global, &self.with.sum.slab);
-        let parts = [
-            &self.with.phi_re[..],
-            &self.free[0],
-            &self.with.phi_im,
-            &self.free[1],
-        ];
-        let r = shells_on_the_mesh(
-            &self.forces,
-            &fp,
-            &samples,
-            global,
-            slab,
-            comm,
-            &parts,
-            eps_c,
-        )?;
+        let r = if self.forces.options.method == MstMethod::Surface {
+            // The surface rule: both parts' field with the particles recovered on the slabs,
+            // as the serial stage recovers it on the whole mesh.
+            let geo: Vec<Sphere> = self.with.spheres.iter().map(|s| s.geometry()).collect();
+            let parts = [&self.with.phi_re[..], &self.with.phi_im];
+            let offset = self.with.sum.offset;
+            let field = SlabField::recover_parts(slab, global, offset, &parts, &geo, comm);
+            surfaces_on_the_slabs(&self.forces, &fp, &samples, &field, comm, eps_c)?
+        } else {
+            let parts = [
+                &self.with.phi_re[..],
+                &self.free[0],
+                &self.with.phi_im,
+                &self.free[1],
+            ];
+            shells_on_the_mesh(
+                &self.forces,
+                &fp,
+                &samples,
+                global,
+                slab,
+                comm,
+                &parts,
+                eps_c,
+            )?
+        };
         times.forces += t1.elapsed().as_secs_f64();
         let w = if self.torque {
             ac_wrenches(&r, diag)
@@ -565,5 +581,56 @@ pub fn shells_on_the_mesh(
     let complex = parts.len() == 4;
     forces
         .compute_shells_sampled(fp, &shells, samples, complex, global, eps_c)
+        .map_err(force_err)
+}
+
+/// The Maxwell-stress forces of the surface rule (`forces`' rule) from the field with the
+/// particles recovered on this rank's slab (`with`: E, and an AC field's Im E, where the
+/// surfaces lie), the particle-free field at the particles' centres `samples`. Each surface's
+/// points are sampled on the ranks owning their cells (one all-reduction for all of them,
+/// [`SlabField::surface_e`]), then the serial integral (`forces::mst_from_surface_samples`)
+/// and the serial arithmetic. Collective.
+pub fn surfaces_on_the_slabs(
+    forces: &ElectricForces,
+    fp: &[ForceParticle],
+    samples: &[CentreField],
+    with: &SlabField,
+    comm: &mut SlabComm,
+    eps_c: f64,
+) -> Result<Vec<ParticleForces>, String> {
+    let force_err = |e: ForceError| format!("electric force: {e}");
+    let global = &with.global;
+    let surfaces = forces.surfaces(fp, global).map_err(force_err)?;
+    let rule = forces.surface_rule();
+    let points: Vec<Vec<[f64; 3]>> = surfaces
+        .iter()
+        .map(|&(c, r)| depsim::forces::surface_points(c, r, rule))
+        .collect();
+    let flat: Vec<[f64; 3]> = points.iter().flatten().copied().collect();
+    let mut sampled = with.surface_e(&flat, comm).into_iter();
+    let mut ft = Vec::with_capacity(surfaces.len());
+    for (&(c, r), pts) in surfaces.iter().zip(&points) {
+        let mut e = Vec::with_capacity(pts.len());
+        let mut e_im = Vec::with_capacity(pts.len());
+        for x in pts {
+            let (re, im) = sampled.next().flatten().ok_or_else(|| {
+                format!(
+                    "electric force: MST surface point ({:.4e}, {:.4e}, {:.4e}) m lies outside \
+                     the box (sphere of radius {r:.4e} m around ({:.4e}, {:.4e}, {:.4e}) m)",
+                    x[0], x[1], x[2], c[0], c[1], c[2]
+                )
+            })?;
+            e.push(re);
+            if let Some(im) = im {
+                e_im.push(im);
+            }
+        }
+        let e_im = with.is_complex().then_some(&e_im[..]);
+        ft.push(depsim::forces::mst_from_surface_samples(
+            &e, e_im, eps_c, r, rule,
+        ));
+    }
+    forces
+        .compute_surfaces_sampled(fp, &ft, samples, with.is_complex(), global, eps_c)
         .map_err(force_err)
 }

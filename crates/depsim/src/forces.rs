@@ -438,17 +438,48 @@ pub fn mst_on_sphere(
     rule: &SphereRule,
     how: FieldSample,
 ) -> Result<([f64; 3], [f64; 3]), ForceError> {
-    let mut f = [0.0; 3];
-    let mut t = [0.0; 3];
-    for (n, &w) in rule.directions.iter().zip(&rule.weights) {
-        let x = add(center, scale(r, *n));
-        let e = sample_e(field, x, how).ok_or_else(|| {
+    let points = surface_points(center, r, rule);
+    let mut e = Vec::with_capacity(points.len());
+    let mut e_im = Vec::with_capacity(if field.is_complex() { points.len() } else { 0 });
+    for &x in &points {
+        e.push(sample_e(field, x, how).ok_or_else(|| {
             ForceError(format!(
                 "MST surface point ({:.4e}, {:.4e}, {:.4e}) m lies outside the box \
                  (sphere of radius {r:.4e} m around ({:.4e}, {:.4e}, {:.4e}) m)",
                 x[0], x[1], x[2], center[0], center[1], center[2]
             ))
-        })?;
+        })?);
+        if field.is_complex() {
+            e_im.push(sample_e_im(field, x, how).expect("inside the box: the real part was"));
+        }
+    }
+    let e_im = field.is_complex().then_some(&e_im[..]);
+    Ok(mst_from_surface_samples(&e, e_im, eps_c, r, rule))
+}
+
+/// The points of `rule` on the sphere of radius `r` around `center`, where
+/// [`mst_on_sphere`] samples E (in the rule's order).
+pub fn surface_points(center: [f64; 3], r: f64, rule: &SphereRule) -> Vec<[f64; 3]> {
+    rule.directions
+        .iter()
+        .map(|n| add(center, scale(r, *n)))
+        .collect()
+}
+
+/// [`mst_on_sphere`]'s integral from E sampled at the [`surface_points`] (`e`, and an AC
+/// field's Im E, `e_im`): for a field held in pieces (MPI ranks), each point sampled where
+/// it is held. The same arithmetic.
+pub fn mst_from_surface_samples(
+    e: &[[f64; 3]],
+    e_im: Option<&[[f64; 3]]>,
+    eps_c: f64,
+    r: f64,
+    rule: &SphereRule,
+) -> ([f64; 3], [f64; 3]) {
+    let mut f = [0.0; 3];
+    let mut t = [0.0; 3];
+    for (j, (n, &w)) in rule.directions.iter().zip(&rule.weights).enumerate() {
+        let e = e[j];
         let en = dot(e, *n);
         let e2 = dot(e, e);
         let ws = w * r * r;
@@ -459,8 +490,8 @@ pub fn mst_on_sphere(
         for k in 0..3 {
             t[k] += ws * r * en * tn[k];
         }
-        if field.is_complex() {
-            let ei = sample_e_im(field, x, how).expect("inside the box: the real part was");
+        if let Some(e_im) = e_im {
+            let ei = e_im[j];
             let (eni, e2i) = (dot(ei, *n), dot(ei, ei));
             let tni = cross(*n, ei);
             for k in 0..3 {
@@ -470,7 +501,7 @@ pub fn mst_on_sphere(
         }
     }
     let c = EPS0 * eps_c;
-    Ok((scale(c, f), scale(c, t)))
+    (scale(c, f), scale(c, t))
 }
 
 /// The electric force on one particle, both ways, with the indicators of the PD model's
@@ -584,6 +615,9 @@ enum Mst<'a> {
     /// Integrated elsewhere by the shell rule (potentials held in pieces): each particle's
     /// force and torque and its shell ([`ElectricForces::shell_geometries`]).
     Shells(&'a [(patch::ForceTorque, shell::ShellGeometry)]),
+    /// Integrated elsewhere by the surface rule: each particle's force and torque on its
+    /// surface of [`ElectricForces::surfaces`].
+    Surfaces(&'a [patch::ForceTorque]),
     /// Not computed (the point dipole alone).
     None,
 }
@@ -787,6 +821,63 @@ impl ElectricForces {
         self.compute_core(particles, Mst::Shells(shells), free, complex, mesh, eps_c)
     }
 
+    /// The surface of each particle as the surface rule places it ([`MstMethod::Surface`]):
+    /// its centre and radius (the particle's radius plus `clearance_fraction` of its
+    /// clearance on `mesh`), for a surface integral sampled elsewhere (a field held in pieces:
+    /// [`surface_points`], [`mst_from_surface_samples`] with [`ElectricForces::surface_rule`])
+    /// and given back to [`ElectricForces::compute_surfaces_sampled`]; refused as
+    /// [`ElectricForces::compute`] refuses a particle with no room for a stress surface.
+    pub fn surfaces(
+        &self,
+        particles: &[ForceParticle],
+        mesh: &Mesh,
+    ) -> Result<Vec<([f64; 3], f64)>, ForceError> {
+        let clear = clearances(particles, &nearest_gaps(&tree_of(particles)), mesh.size());
+        check_particles(particles, &clear)?;
+        Ok(particles
+            .iter()
+            .zip(&clear)
+            .map(|(p, c)| (p.center, p.radius + self.options.clearance_fraction * c))
+            .collect())
+    }
+
+    /// The quadrature rule of the surface integral.
+    pub fn surface_rule(&self) -> &SphereRule {
+        &self.rule
+    }
+
+    /// The forces of the surface rule ([`MstMethod::Surface`]) from each particle's surface
+    /// integral (force and torque, in order) on the surfaces of [`ElectricForces::surfaces`],
+    /// with the particle-free field sampled at the centres as
+    /// [`ElectricForces::compute_pd_sampled`] (`complex`: an AC field): for fields held in
+    /// pieces (MPI ranks). The same arithmetic as `compute` on the whole fields.
+    pub fn compute_surfaces_sampled(
+        &self,
+        particles: &[ForceParticle],
+        surfaces: &[patch::ForceTorque],
+        free: &[CentreField],
+        complex: bool,
+        mesh: &Mesh,
+        eps_c: f64,
+    ) -> Result<Vec<ParticleForces>, ForceError> {
+        if surfaces.len() != particles.len() || free.len() != particles.len() {
+            return Err(ForceError(format!(
+                "{} surface integrals and {} field samples for {} particles",
+                surfaces.len(),
+                free.len(),
+                particles.len()
+            )));
+        }
+        self.compute_core(
+            particles,
+            Mst::Surfaces(surfaces),
+            free,
+            complex,
+            mesh,
+            eps_c,
+        )
+    }
+
     fn compute_inner(
         &self,
         particles: &[ForceParticle],
@@ -876,6 +967,10 @@ impl ElectricForces {
                     let ((f, t), g) = &s[i];
                     let room = (g.r2 - p.radius).min(g.edge_distance - p.radius) / h;
                     (*f, *t, g.r2, room, Some(g.clone()))
+                }
+                (Mst::Surfaces(s), _) => {
+                    let r = p.radius + self.options.clearance_fraction * clear[i];
+                    (s[i].0, s[i].1, r, (r - p.radius) / h, None)
                 }
                 (Mst::Field(..), MstMethod::Patch) => unreachable!("refused in compute"),
                 (Mst::None, _) => ([0.0; 3], [0.0; 3], p.radius, f64::INFINITY, None),

@@ -46,14 +46,17 @@ pub const MPI_RUN_BYTES_PER_LOCAL_NODE: f64 = 4.5e3;
 /// As [`MPI_RUN_BYTES_PER_LOCAL_NODE`] with the Maxwell stress on the slabs (the potential
 /// with the particles and its assembly, the particle-free one's values and field, the
 /// patches): 381 / 386 MB at 70,785 / 75,141 local nodes on 2 ranks and 207-216 MB at
-/// 35,937-40,293 on 4 (the channel at 64x16x16 with two particles), 5.1-5.4 kB; with a margin.
+/// 35,937-40,293 on 4 (the channel at 64x16x16 with two particles), 5.1-5.4 kB; by the
+/// surface rule 625 / 643 MB at 117,649 / 127,253 (the tiny channel at 48x24x24 on 2 ranks),
+/// 5.1-5.3 kB; with a margin.
 pub const MPI_MST_RUN_BYTES_PER_LOCAL_NODE: f64 = 6.5e3;
 /// As [`MPI_MST_RUN_BYTES_PER_LOCAL_NODE`] for an AC field (the complex potential with the
 /// particles: K', K'' and their raw assembly, K' + K'' and its preconditioner, the GMRES
 /// basis of both parts; the particle-free potential's two parts and their field): 973 / 985
 /// MB at 117,649 / 127,253 local nodes on 2 ranks and 512-540 MB at 60,025-69,629 on 4 (the
 /// tiny channel's two lossy particles at 48x24x24 cells), 7.7-8.5 kB, where the real stage
-/// of the same run takes 5.0-5.8 kB; with a margin.
+/// of the same run takes 5.0-5.8 kB; by the surface rule (both parts' field with the
+/// particles recovered every step) 961 / 985 MB on 2 ranks, 7.7-8.2 kB; with a margin.
 pub const MPI_AC_MST_RUN_BYTES_PER_LOCAL_NODE: f64 = 10e3;
 
 /// Refuse a run on MPI ranks whose ranks on one machine would together need more memory than
