@@ -524,8 +524,8 @@ fn electric_stage(
 /// The electric force stage of a run on its own: the force model's solvers (the potential
 /// with the particles for the Maxwell stress, re-solved every step), the particle-free field,
 /// the force rule, and where the potential with the particles was last set up anew. The
-/// serial [`Simulation`] holds one; a run on MPI ranks holds one on rank 0 for the Maxwell
-/// stress, where the Stokes step is distributed and the potential is not.
+/// serial [`Simulation`] holds one (a run on MPI ranks holds its stages in pieces:
+/// `depsim_mpi::mst`).
 pub struct ElectricStage {
     electric: Electric,
     /// The particle-free field (recovered once: it never changes).
