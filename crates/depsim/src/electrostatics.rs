@@ -1177,12 +1177,19 @@ fn cut_cell_values(
     depth: u32,
     laminate: bool,
 ) -> (Vec<usize>, Vec<Vec<f64>>) {
-    let cells = cells_touching(mesh, spheres);
-    let values = cells
+    let pairs = spheres_by_cell(mesh, spheres);
+    let runs = cell_runs(&pairs);
+    let cells = runs.iter().map(|(c, _)| *c).collect();
+    let values = runs
         .par_iter()
-        .map(|&ci| {
-            let c = mesh.cell_coords(ci);
+        .map(|(ci, range)| {
+            let c = mesh.cell_coords(*ci);
             let (r, h) = (Mesh::reflection(c), mesh.cell_widths(c));
+            // The spheres meeting this cell, in index order (the others add nothing).
+            let near: Vec<Sphere> = pairs[range.clone()]
+                .iter()
+                .map(|&(_, i)| spheres[i])
+                .collect();
             let mut k: fem::CellMatrix = [[0.0; 27]; 27];
             reference.add_constant(r, h, eps_c, &mut k);
             fem::add_sphere_delta(
@@ -1191,7 +1198,7 @@ fn cut_cell_values(
                 mesh.cell_origin(c),
                 h,
                 eps_c,
-                spheres,
+                &near,
                 depth,
                 laminate,
                 &mut k,
@@ -1207,8 +1214,20 @@ fn cut_cell_values(
 
 /// Cells whose box meets any sphere.
 pub fn cells_touching(mesh: &Mesh, spheres: &[Sphere]) -> Vec<usize> {
+    let mut out: Vec<usize> = spheres_by_cell(mesh, spheres)
+        .into_iter()
+        .map(|(c, _)| c)
+        .collect();
+    out.dedup();
+    out
+}
+
+/// Every (cell, sphere) pair whose cell box meets the sphere, sorted by cell, then by sphere:
+/// each cut cell's spheres without looking at the others (the assembly's cost is then linear
+/// in the particles).
+pub fn spheres_by_cell(mesh: &Mesh, spheres: &[Sphere]) -> Vec<(usize, usize)> {
     let mut out = vec![];
-    for s in spheres {
+    for (i, s) in spheres.iter().enumerate() {
         let mut lo = [0usize; 3];
         let mut hi = [0usize; 3];
         for k in 0..3 {
@@ -1225,15 +1244,26 @@ pub fn cells_touching(mesh: &Mesh, spheres: &[Sphere]) -> Vec<usize> {
                     if fem::classify_box(mesh.cell_origin(c), mesh.cell_widths(c), s)
                         != fem::Side::Outside
                     {
-                        out.push(mesh.cell_index(c));
+                        out.push((mesh.cell_index(c), i));
                     }
                 }
             }
         }
     }
     out.sort_unstable();
-    out.dedup();
     out
+}
+
+/// The cells of [`spheres_by_cell`] with the index range of each one's pairs.
+pub fn cell_runs(pairs: &[(usize, usize)]) -> Vec<(usize, std::ops::Range<usize>)> {
+    let mut runs: Vec<(usize, std::ops::Range<usize>)> = vec![];
+    for (k, &(c, _)) in pairs.iter().enumerate() {
+        match runs.last_mut() {
+            Some((last, r)) if *last == c => r.end = k + 1,
+            _ => runs.push((c, k..k + 1)),
+        }
+    }
+    runs
 }
 
 /// The multigrid hierarchy: P2 -> P1 on the same mesh -> P1 on meshes coarsened by two along

@@ -31,8 +31,8 @@
 //! has y = 0, and x is the real solve to solver tolerance.
 
 use super::{
-    build_multigrid, cells_touching, contribution, electrode_dirichlet, nodal_average, CgInfo,
-    ElectrodePatch, FieldError, FieldSolution, PotentialOptions, SetupTimes, Sides,
+    build_multigrid, cell_runs, contribution, electrode_dirichlet, nodal_average, spheres_by_cell,
+    CgInfo, ElectrodePatch, FieldError, FieldSolution, PotentialOptions, SetupTimes, Sides,
 };
 use crate::assembly::{self, Dirichlet, P2Pattern, Scatter};
 use crate::dielectric::{Complex, ShelledSphere, EPS0};
@@ -337,12 +337,18 @@ fn lossy_cut_cell_values(
     laminate: bool,
 ) -> PairValues {
     let geo: Vec<Sphere> = spheres.iter().map(|s| s.geometry()).collect();
-    let cells = cells_touching(mesh, &geo);
-    let (vr, vs): (Vec<Vec<f64>>, Vec<Vec<f64>>) = cells
+    let pairs = spheres_by_cell(mesh, &geo);
+    let runs = cell_runs(&pairs);
+    let cells = runs.iter().map(|(c, _)| *c).collect();
+    let (vr, vs): (Vec<Vec<f64>>, Vec<Vec<f64>>) = runs
         .par_iter()
-        .map(|&ci| {
-            let c = mesh.cell_coords(ci);
+        .map(|(ci, range)| {
+            let c = mesh.cell_coords(*ci);
             let (r, h) = (Mesh::reflection(c), mesh.cell_widths(c));
+            // The spheres meeting this cell, in index order (the others add nothing).
+            let ids = pairs[range.clone()].iter().map(|&(_, i)| i);
+            let near: Vec<LossySphere> = ids.clone().map(|i| spheres[i]).collect();
+            let near_geo: Vec<Sphere> = ids.map(|i| geo[i]).collect();
             let mut kr: CellMatrix = [[0.0; 27]; 27];
             let mut ks: CellMatrix = [[0.0; 27]; 27];
             reference.add_constant(r, h, eps_c.re, &mut kr);
@@ -353,8 +359,8 @@ fn lossy_cut_cell_values(
                 mesh.cell_origin(c),
                 h,
                 eps_c,
-                spheres,
-                &geo,
+                &near,
+                &near_geo,
                 depth,
                 laminate,
                 &mut kr,
