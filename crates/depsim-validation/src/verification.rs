@@ -106,13 +106,8 @@ pub fn p2_interpolation_error() -> f64 {
             + 0.4 * x[0] * x[2]
     };
     let vals: Vec<f64> = (0..mesh.n_p2()).map(|n| q(mesh.p2_point(n))).collect();
-    let mut s = 7u64;
-    let mut rnd = || {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (s >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut lcg = depsim::linalg::Lcg::new(7);
+    let mut rnd = || lcg.uniform();
     let mut err: f64 = 0.0;
     for _ in 0..5000 {
         let x = [rnd(), 0.7 * rnd(), 1.3 * rnd()];

@@ -712,13 +712,8 @@ mod tests {
             AxisLines::uniform(0.5, 3),
             AxisLines::uniform(1.0, 5),
         ]);
-        let mut s = 12345u64;
-        let mut rnd = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut lcg = crate::linalg::Lcg::new(12345);
+        let mut rnd = || lcg.uniform();
         for _ in 0..2000 {
             let x = [rnd(), 0.5 * rnd(), rnd()];
             let loc = m.locate(x).unwrap();

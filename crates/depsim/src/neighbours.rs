@@ -486,13 +486,8 @@ pub(crate) mod tests {
     /// Seeded spheres in a cube of side `side`, radii 0.5-1.5 (a linear congruential
     /// generator: reproducible, no dependency).
     pub(crate) fn spheres(n: usize, side: f64, seed: u64) -> (Vec<[f64; 3]>, Vec<f64>) {
-        let mut s = seed;
-        let mut next = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut lcg = crate::linalg::Lcg::new(seed);
+        let mut next = || lcg.uniform();
         let mut c = Vec::new();
         let mut r = Vec::new();
         for _ in 0..n {

@@ -3634,16 +3634,14 @@ mod tests {
         let mut op = RigidOperator::default();
         op.rebuild(&dlm, &bodies, |g| fixed[g], p.rho_l, p.dt, 100.0);
         let rnd = |seed: u64| -> Vec<f64> {
-            let mut s = seed;
+            let mut lcg = crate::linalg::Lcg::new(seed);
             (0..3 * n)
                 .map(|i| {
-                    s = s
-                        .wrapping_mul(6364136223846793005)
-                        .wrapping_add(1442695040888963407);
+                    let u = lcg.uniform();
                     if fixed[i % n] {
                         0.0
                     } else {
-                        ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+                        u - 0.5
                     }
                 })
                 .collect()

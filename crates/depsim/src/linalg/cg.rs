@@ -469,13 +469,8 @@ mod tests {
 
     /// SPD test matrix: B^T B + n I with a deterministic pseudo-random B.
     fn spd_dense(n: usize) -> Vec<Vec<f64>> {
-        let mut s = 12345u64;
-        let mut rnd = || {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-        };
+        let mut lcg = crate::linalg::Lcg::new(12345);
+        let mut rnd = || lcg.uniform() - 0.5;
         let b: Vec<Vec<f64>> = (0..n).map(|_| (0..n).map(|_| rnd()).collect()).collect();
         let mut a = vec![vec![0.0; n]; n];
         for i in 0..n {

@@ -29,6 +29,27 @@ pub use csr::{Csr, Ptap};
 pub use minres::{minres, MinresError, MinresInfo, MinresParams, MinresWorkspace};
 pub use multigrid::{MgError, Multigrid, MultigridParams, SparseLlt};
 
+/// Seeded uniform numbers in [0, 1) from a 64-bit linear congruential generator (Knuth's
+/// MMIX constants, the top 53 bits): the same sequence on every machine, for test data,
+/// benchmarks and validation samples (no dependency for a handful of numbers).
+pub struct Lcg(u64);
+
+impl Lcg {
+    /// The generator started at `seed`.
+    pub fn new(seed: u64) -> Self {
+        Lcg(seed)
+    }
+
+    /// The next number in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
 use rayon::prelude::*;
 
 /// From this length on, dot products sum in `RED_BLOCKS` fixed blocks (below, in one serial

@@ -1192,16 +1192,14 @@ mod tests {
     }
 
     fn pseudo(seed: u64, fixed: &[bool], n: usize) -> Vec<f64> {
-        let mut x = seed;
+        let mut lcg = crate::linalg::Lcg::new(seed);
         (0..n)
             .map(|i| {
-                x = x
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
+                let u = lcg.uniform();
                 if fixed[i % fixed.len()] {
                     0.0
                 } else {
-                    (x >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+                    u - 0.5
                 }
             })
             .collect()
