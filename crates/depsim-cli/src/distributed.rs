@@ -607,7 +607,8 @@ fn particle_forces(
     let force_err = |e: ForceError| AppError::failed(e.to_string());
     let stage = ElectricForces::for_scenario(mst.clone(), sc).map_err(force_err)?;
     let forces = if mst.method == MstMethod::Surface {
-        surfaces_on_the_slabs(&stage, &fp, &samples, field, comm, eps_c)
+        let surfaces = stage.surfaces(&fp, &with.global).map_err(force_err)?;
+        surfaces_on_the_slabs(&stage, &fp, &samples, &surfaces, field, comm, eps_c)
             .map_err(AppError::failed)?
     } else if mst.method == MstMethod::Patch {
         // The serial `depsim field`'s: one defect correction where a particle has a patch.
@@ -674,7 +675,8 @@ fn ac_particle_forces(
     let stage = ElectricForces::for_scenario(mst, sc).map_err(force_err)?;
     let (global, slab) = (&with.sum.global, &with.sum.slab);
     if stage.options.method == MstMethod::Surface {
-        let forces = surfaces_on_the_slabs(&stage, &fp, &samples, field, comm, eps_c)
+        let surfaces = stage.surfaces(&fp, global).map_err(force_err)?;
+        let forces = surfaces_on_the_slabs(&stage, &fp, &samples, &surfaces, field, comm, eps_c)
             .map_err(AppError::failed)?;
         return Ok(RankForces::computed(sc, global, forces, mst_used));
     }

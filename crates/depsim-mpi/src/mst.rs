@@ -165,17 +165,15 @@ impl SlabMst {
                 (r, patches.last.coarse_iterations)
             }
             None if self.forces.options.method == MstMethod::Surface => {
-                // The surface rule: E recovered around the surfaces alone, as serially.
-                let size = present.domain.size;
-                let frac = self.forces.options.clearance_fraction;
-                let radii = depsim::forces::mst_radii(&fp, size, frac);
-                let balls: Vec<([f64; 3], f64)> = fp.iter().map(|p| p.center).zip(radii).collect();
+                // The surface rule: E recovered in the surfaces' balls alone, as serially.
+                let surfaces = self.forces.surfaces(&fp, global).map_err(force_err)?;
                 let w = &self.with;
                 let spheres = w.spheres().expect("a moving potential");
                 let field = SlabField::recover_e_near(
-                    &w.slab, global, w.offset, &w.phi, spheres, &balls, comm,
+                    &w.slab, global, w.offset, &w.phi, spheres, &surfaces, comm,
                 );
-                let r = surfaces_on_the_slabs(&self.forces, &fp, &samples, &field, comm, eps_c)?;
+                let (forces, s) = (&self.forces, &samples);
+                let r = surfaces_on_the_slabs(forces, &fp, s, &surfaces, &field, comm, eps_c)?;
                 (r, 0)
             }
             None => {
@@ -451,7 +449,10 @@ impl SlabAcMst {
             let parts = [&self.with.phi_re[..], &self.with.phi_im];
             let offset = self.with.sum.offset;
             let field = SlabField::recover_parts(slab, global, offset, &parts, &geo, comm);
-            surfaces_on_the_slabs(&self.forces, &fp, &samples, &field, comm, eps_c)?
+            let surfaces = self.forces.surfaces(&fp, global);
+            let surfaces = surfaces.map_err(|e| format!("electric force: {e}"))?;
+            let (forces, s) = (&self.forces, &samples);
+            surfaces_on_the_slabs(forces, &fp, s, &surfaces, &field, comm, eps_c)?
         } else {
             let parts = [
                 &self.with.phi_re[..],
@@ -584,23 +585,24 @@ pub fn shells_on_the_mesh(
         .map_err(force_err)
 }
 
-/// The Maxwell-stress forces of the surface rule (`forces`' rule) from the field with the
-/// particles recovered on this rank's slab (`with`: E, and an AC field's Im E, where the
-/// surfaces lie), the particle-free field at the particles' centres `samples`. Each surface's
-/// points are sampled on the ranks owning their cells (one all-reduction for all of them,
+/// The Maxwell-stress forces of the surface rule (`forces`' rule) on its `surfaces`
+/// (`ElectricForces::surfaces`, centre and radius) from the field with the particles
+/// recovered on this rank's slab (`with`: E, and an AC field's Im E, where the surfaces lie),
+/// the particle-free field at the particles' centres `samples`. Each surface's points are
+/// sampled on the ranks owning their cells (one all-reduction for all of them,
 /// [`SlabField::surface_e`]), then the serial integral (`forces::mst_from_surface_samples`)
 /// and the serial arithmetic. Collective.
 pub fn surfaces_on_the_slabs(
     forces: &ElectricForces,
     fp: &[ForceParticle],
     samples: &[CentreField],
+    surfaces: &[([f64; 3], f64)],
     with: &SlabField,
     comm: &mut SlabComm,
     eps_c: f64,
 ) -> Result<Vec<ParticleForces>, String> {
     let force_err = |e: ForceError| format!("electric force: {e}");
     let global = &with.global;
-    let surfaces = forces.surfaces(fp, global).map_err(force_err)?;
     let rule = forces.surface_rule();
     let points: Vec<Vec<[f64; 3]>> = surfaces
         .iter()
@@ -613,13 +615,10 @@ pub fn surfaces_on_the_slabs(
         let mut e = Vec::with_capacity(pts.len());
         let mut e_im = Vec::with_capacity(pts.len());
         for x in pts {
-            let (re, im) = sampled.next().flatten().ok_or_else(|| {
-                format!(
-                    "electric force: MST surface point ({:.4e}, {:.4e}, {:.4e}) m lies outside \
-                     the box (sphere of radius {r:.4e} m around ({:.4e}, {:.4e}, {:.4e}) m)",
-                    x[0], x[1], x[2], c[0], c[1], c[2]
-                )
-            })?;
+            let (re, im) = sampled
+                .next()
+                .flatten()
+                .ok_or_else(|| force_err(depsim::forces::surface_point_outside(*x, r, c)))?;
             e.push(re);
             if let Some(im) = im {
                 e_im.push(im);

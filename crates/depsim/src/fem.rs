@@ -577,6 +577,12 @@ pub fn visit_sphere_cell(
                 x[v][k] = origin[k] + geom.corners[v][k] * h[k];
             }
         }
+        let mut c = [0.0; 3];
+        for v in &x {
+            for k in 0..3 {
+                c[k] += 0.25 * v[k];
+            }
+        }
         shares.clear();
         for &i in &near {
             let s = &spheres[i];
@@ -586,12 +592,6 @@ pub fn visit_sphere_cell(
             let m = cut_tet_moments(&x, geom.volume, s, depth);
             if m[0][0] == 0.0 {
                 continue;
-            }
-            let mut c = [0.0; 3];
-            for v in &x {
-                for k in 0..3 {
-                    c[k] += 0.25 * v[k];
-                }
             }
             let mut nrm = [c[0] - s.center[0], c[1] - s.center[1], c[2] - s.center[2]];
             let len = (nrm[0] * nrm[0] + nrm[1] * nrm[1] + nrm[2] * nrm[2]).sqrt();
@@ -1020,7 +1020,7 @@ mod tests {
     }
 
     #[test]
-    fn one_sphere_laminate_is_the_series_parallel_average() {
+    fn the_laminate_projector_is_n_n_for_one_sphere_and_the_fraction_weighted_mean_for_two() {
         // One sphere cutting a tetrahedron: the projector is n n^T of the sphere's normal.
         let share = TetShare {
             sphere: 0,

@@ -337,8 +337,39 @@ pub fn mst_radii(particles: &[ForceParticle], size: [f64; 3], fraction: f64) -> 
     clearances(particles, &nearest_gaps(&tree_of(particles)), size)
         .into_iter()
         .zip(particles)
-        .map(|(c, p)| p.radius + fraction * c)
+        .map(|(c, p)| surface_radius(p, c, fraction))
         .collect()
+}
+
+/// The surface rule's integration radius a + fraction * clearance.
+fn surface_radius(p: &ForceParticle, clearance: f64, fraction: f64) -> f64 {
+    p.radius + fraction * clearance
+}
+
+/// The refusal of a surface point `x` outside the box (the sphere of radius `r` around
+/// `center`), as [`mst_on_sphere`] and a surface sampled elsewhere give it.
+pub fn surface_point_outside(x: [f64; 3], r: f64, center: [f64; 3]) -> ForceError {
+    ForceError(format!(
+        "MST surface point ({:.4e}, {:.4e}, {:.4e}) m lies outside the box (sphere of radius \
+         {r:.4e} m around ({:.4e}, {:.4e}, {:.4e}) m)",
+        x[0], x[1], x[2], center[0], center[1], center[2]
+    ))
+}
+
+/// Refuses integrals or samples that are not one per particle, in [`ElectricForces`]'
+/// `compute_*_sampled`: `what` names the integrals, `given` how many there are.
+fn check_sampled(
+    what: &str,
+    given: usize,
+    free: usize,
+    particles: usize,
+) -> Result<(), ForceError> {
+    if given != particles || free != particles {
+        return Err(ForceError(format!(
+            "{given} {what} and {free} field samples for {particles} particles"
+        )));
+    }
+    Ok(())
 }
 
 /// Particle counts up to this sum the point dipoles' pair force pair by pair (the sum of
@@ -389,7 +420,7 @@ fn pair_forces(
 
 /// The integration radius of particle `i`: a + fraction * clearance.
 pub fn mst_radius(particles: &[ForceParticle], i: usize, size: [f64; 3], fraction: f64) -> f64 {
-    particles[i].radius + fraction * clearance(particles, i, size)
+    surface_radius(&particles[i], clearance(particles, i, size), fraction)
 }
 
 /// E at a point, `None` outside the box. One point location and one P2 interpolation of the
@@ -442,13 +473,7 @@ pub fn mst_on_sphere(
     let mut e = Vec::with_capacity(points.len());
     let mut e_im = Vec::with_capacity(if field.is_complex() { points.len() } else { 0 });
     for &x in &points {
-        e.push(sample_e(field, x, how).ok_or_else(|| {
-            ForceError(format!(
-                "MST surface point ({:.4e}, {:.4e}, {:.4e}) m lies outside the box \
-                 (sphere of radius {r:.4e} m around ({:.4e}, {:.4e}, {:.4e}) m)",
-                x[0], x[1], x[2], center[0], center[1], center[2]
-            ))
-        })?);
+        e.push(sample_e(field, x, how).ok_or_else(|| surface_point_outside(x, r, center))?);
         if field.is_complex() {
             e_im.push(sample_e_im(field, x, how).expect("inside the box: the real part was"));
         }
@@ -758,14 +783,7 @@ impl ElectricForces {
         mesh: &Mesh,
         eps_c: f64,
     ) -> Result<Vec<ParticleForces>, ForceError> {
-        if patched.len() != particles.len() || free.len() != particles.len() {
-            return Err(ForceError(format!(
-                "{} patch results and {} field samples for {} particles",
-                patched.len(),
-                free.len(),
-                particles.len()
-            )));
-        }
+        check_sampled("patch results", patched.len(), free.len(), particles.len())?;
         self.compute_core(particles, Mst::Patched(patched), free, false, mesh, eps_c)
     }
 
@@ -810,14 +828,7 @@ impl ElectricForces {
         mesh: &Mesh,
         eps_c: f64,
     ) -> Result<Vec<ParticleForces>, ForceError> {
-        if shells.len() != particles.len() || free.len() != particles.len() {
-            return Err(ForceError(format!(
-                "{} shell integrals and {} field samples for {} particles",
-                shells.len(),
-                free.len(),
-                particles.len()
-            )));
-        }
+        check_sampled("shell integrals", shells.len(), free.len(), particles.len())?;
         self.compute_core(particles, Mst::Shells(shells), free, complex, mesh, eps_c)
     }
 
@@ -837,7 +848,12 @@ impl ElectricForces {
         Ok(particles
             .iter()
             .zip(&clear)
-            .map(|(p, c)| (p.center, p.radius + self.options.clearance_fraction * c))
+            .map(|(p, &c)| {
+                (
+                    p.center,
+                    surface_radius(p, c, self.options.clearance_fraction),
+                )
+            })
             .collect())
     }
 
@@ -860,14 +876,12 @@ impl ElectricForces {
         mesh: &Mesh,
         eps_c: f64,
     ) -> Result<Vec<ParticleForces>, ForceError> {
-        if surfaces.len() != particles.len() || free.len() != particles.len() {
-            return Err(ForceError(format!(
-                "{} surface integrals and {} field samples for {} particles",
-                surfaces.len(),
-                free.len(),
-                particles.len()
-            )));
-        }
+        check_sampled(
+            "surface integrals",
+            surfaces.len(),
+            free.len(),
+            particles.len(),
+        )?;
         self.compute_core(
             particles,
             Mst::Surfaces(surfaces),
@@ -969,13 +983,13 @@ impl ElectricForces {
                     (*f, *t, g.r2, room, Some(g.clone()))
                 }
                 (Mst::Surfaces(s), _) => {
-                    let r = p.radius + self.options.clearance_fraction * clear[i];
+                    let r = surface_radius(p, clear[i], self.options.clearance_fraction);
                     (s[i].0, s[i].1, r, (r - p.radius) / h, None)
                 }
                 (Mst::Field(..), MstMethod::Patch) => unreachable!("refused in compute"),
                 (Mst::None, _) => ([0.0; 3], [0.0; 3], p.radius, f64::INFINITY, None),
                 (Mst::Field(with_particles, _), MstMethod::Surface) => {
-                    let r = p.radius + self.options.clearance_fraction * clear[i];
+                    let r = surface_radius(p, clear[i], self.options.clearance_fraction);
                     let (f, t) = mst_on_sphere(
                         with_particles,
                         eps_c,
